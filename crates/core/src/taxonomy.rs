@@ -1,0 +1,277 @@
+//! The defect taxonomy: canonical classes, the labels each is known by, and the defaults
+//! O&M needs from a class: its IEC TS 62446-3 class of abnormality and a power-loss factor.
+//!
+//! Aliases cover the paper's labels (`hotspot_single`, ...), the PVF-10 folder names and
+//! the InfraredSolarModules classes. Matching ignores case, spaces, `-` and `_`. An unknown
+//! label is never rejected: it becomes [`DefectClass::Other`] and the caller keeps the
+//! original label. Where each default comes from is documented in `docs/TAXONOMY.md`.
+
+use serde::{Deserialize, Serialize};
+use std::fmt;
+
+/// IEC TS 62446-3:2017 class of abnormality (CoA).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(into = "u8", try_from = "u8")]
+pub enum ClassOfAbnormality {
+    /// CoA 1: no abnormality (or nothing attributable to the module).
+    NoAbnormality = 1,
+    /// CoA 2: thermal abnormality; investigate, plan a repair.
+    ThermalAbnormality = 2,
+    /// CoA 3: safety-relevant abnormality; act promptly.
+    SafetyRelevant = 3,
+}
+
+impl ClassOfAbnormality {
+    /// The CoA as its number, 1 to 3.
+    pub fn number(self) -> u8 {
+        self as u8
+    }
+
+    /// The severity word used in exports and KML styles.
+    pub fn severity(self) -> &'static str {
+        match self {
+            Self::NoAbnormality => "none",
+            Self::ThermalAbnormality => "thermal",
+            Self::SafetyRelevant => "safety",
+        }
+    }
+}
+
+impl From<ClassOfAbnormality> for u8 {
+    fn from(c: ClassOfAbnormality) -> u8 {
+        c as u8
+    }
+}
+
+impl TryFrom<u8> for ClassOfAbnormality {
+    type Error = String;
+    fn try_from(v: u8) -> Result<Self, String> {
+        match v {
+            1 => Ok(Self::NoAbnormality),
+            2 => Ok(Self::ThermalAbnormality),
+            3 => Ok(Self::SafetyRelevant),
+            _ => Err(format!("class of abnormality must be 1, 2 or 3, not {v}")),
+        }
+    }
+}
+
+macro_rules! classes {
+    ($( $(#[$doc:meta])* $variant:ident => $name:literal, coa $coa:literal, loss $loss:literal,
+        aliases [$($alias:literal),* $(,)?] ;)*) => {
+        /// A canonical defect class. Serialised as its snake_case name.
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+        #[serde(rename_all = "snake_case")]
+        pub enum DefectClass {
+            $( $(#[$doc])* $variant, )*
+        }
+
+        impl DefectClass {
+            /// Every canonical class, in declaration order.
+            pub const ALL: &'static [DefectClass] = &[$(DefectClass::$variant),*];
+
+            /// The canonical snake_case name.
+            pub fn name(self) -> &'static str {
+                match self { $(DefectClass::$variant => $name,)* }
+            }
+
+            /// The default IEC TS 62446-3 class of abnormality.
+            pub fn default_coa(self) -> ClassOfAbnormality {
+                match self { $(DefectClass::$variant => coa($coa),)* }
+            }
+
+            /// The default fraction of the module's power lost, [0, 1].
+            pub fn power_loss_fraction(self) -> f64 {
+                match self { $(DefectClass::$variant => $loss,)* }
+            }
+
+            /// The labels (besides the canonical name) that map to this class.
+            pub fn aliases(self) -> &'static [&'static str] {
+                match self { $(DefectClass::$variant => &[$($alias),*],)* }
+            }
+        }
+    };
+}
+
+const fn coa(n: u8) -> ClassOfAbnormality {
+    match n {
+        1 => ClassOfAbnormality::NoAbnormality,
+        2 => ClassOfAbnormality::ThermalAbnormality,
+        _ => ClassOfAbnormality::SafetyRelevant,
+    }
+}
+
+classes! {
+    /// One hot cell or a local hot spot on one cell (paper `hotspot_single`; PVF-10
+    /// "hot cell"; InfraredSolarModules "Cell" and "Hot-Spot").
+    HotspotSingle => "hotspot_single", coa 2, loss 0.05,
+        aliases ["hotspot", "hot cell", "hot_cell", "cell", "hot-spot", "single hotspot"];
+    /// Several hot cells or hot spots on one module (InfraredSolarModules "Cell-Multi",
+    /// "Hot-Spot-Multi").
+    HotspotMulti => "hotspot_multi", coa 2, loss 0.15,
+        aliases ["cell-multi", "hot-spot-multi", "multi hotspot", "hotspots"];
+    /// A substring (one bypass-diode section) not producing: an activated or failed bypass
+    /// diode or an open substring (PVF-10 "substring open circuit"; InfraredSolarModules
+    /// "Diode").
+    SubstringOpen => "substring_open", coa 2, loss 0.333,
+        aliases ["substring open circuit", "diode", "bypass diode", "bypass_diode", "substring"];
+    /// Two or more substrings of one module not producing (InfraredSolarModules
+    /// "Diode-Multi").
+    SubstringOpenMulti => "substring_open_multi", coa 2, loss 0.667,
+        aliases ["diode-multi", "multi diode", "bypass diode multi"];
+    /// The whole module not producing: short-circuited or disconnected (PVF-10 "short
+    /// circuit panel"; InfraredSolarModules "Offline-Module").
+    ModuleOffline => "module_offline", coa 2, loss 1.0,
+        aliases ["short circuit panel", "offline-module", "offline module", "module short circuit", "panel short circuit"];
+    /// A whole string not producing, every module of it warm (PVF-10 "string short circuit").
+    StringOffline => "string_offline", coa 2, loss 1.0,
+        aliases ["string short circuit", "string open circuit", "string"];
+    /// Overheated junction box (PVF-10 "junction box heat"): a fire risk.
+    JunctionBoxHeat => "junction_box_heat", coa 3, loss 0.0,
+        aliases ["junction box heat", "junction box", "jbox", "hot junction box"];
+    /// Broken front glass (PVF-10 "break"): an electric-shock and water-ingress risk.
+    GlassBreakage => "glass_breakage", coa 3, loss 0.10,
+        aliases ["break", "broken glass", "glass break", "broken module"];
+    /// Cell cracks visible thermally (InfraredSolarModules "Cracking").
+    Cracking => "cracking", coa 2, loss 0.05,
+        aliases ["cracking", "crack", "cell crack", "microcrack"];
+    /// Soiling, including dirt collected along the lower frame edge (InfraredSolarModules
+    /// "Soiling"; PVF-10 "bottom dirt").
+    Soiling => "soiling", coa 2, loss 0.03,
+        aliases ["soiling", "bottom dirt", "dirt", "dust"];
+    /// Debris lying on the module: leaves, droppings, litter (PVF-10 "debris cover").
+    DebrisCover => "debris_cover", coa 2, loss 0.05,
+        aliases ["debris cover", "debris", "bird droppings"];
+    /// Vegetation shading or touching the module (InfraredSolarModules "Vegetation").
+    Vegetation => "vegetation", coa 2, loss 0.05,
+        aliases ["vegetation", "weeds", "plants"];
+    /// Shadow from a structure or neighbouring row: not a module fault
+    /// (InfraredSolarModules "Shadowing"; PVF-10 "shadow").
+    Shading => "shading", coa 1, loss 0.0,
+        aliases ["shadow", "shadowing", "shade", "shaded"];
+    /// A healthy module (PVF-10 "healthy panel"; InfraredSolarModules "No-Anomaly").
+    NoAnomaly => "no_anomaly", coa 1, loss 0.0,
+        aliases ["healthy panel", "no-anomaly", "healthy", "normal", "none"];
+    /// A label this taxonomy does not know; the original label is kept beside it. Treated
+    /// as a thermal abnormality until a person looks, never silently dropped.
+    Other => "other", coa 2, loss 0.0,
+        aliases [];
+}
+
+/// Lower-cases and drops separators so "Hot-Spot", "hot spot" and "hot_spot" compare equal.
+fn normalise(label: &str) -> String {
+    label
+        .chars()
+        .filter(|c| !matches!(c, ' ' | '-' | '_' | '\t'))
+        .flat_map(char::to_lowercase)
+        .collect()
+}
+
+impl DefectClass {
+    /// Maps any label to its canonical class; an unknown one is [`DefectClass::Other`].
+    ///
+    /// ```
+    /// use pvfleet_core::taxonomy::DefectClass;
+    /// assert_eq!(DefectClass::from_label("Hot-Spot-Multi"), DefectClass::HotspotMulti);
+    /// assert_eq!(DefectClass::from_label("substring open circuit"), DefectClass::SubstringOpen);
+    /// assert_eq!(DefectClass::from_label("bird nest"), DefectClass::Other);
+    /// ```
+    pub fn from_label(label: &str) -> DefectClass {
+        let key = normalise(label);
+        for &class in Self::ALL {
+            if normalise(class.name()) == key || class.aliases().iter().any(|a| normalise(a) == key)
+            {
+                return class;
+            }
+        }
+        DefectClass::Other
+    }
+
+    /// Whether this class is a fault to act on (everything but healthy modules and shading).
+    pub fn is_fault(self) -> bool {
+        !matches!(self, DefectClass::NoAnomaly | DefectClass::Shading)
+    }
+}
+
+impl fmt::Display for DefectClass {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_dataset_label_maps_to_a_known_class() {
+        let pvf10 = [
+            ("bottom dirt", DefectClass::Soiling),
+            ("break", DefectClass::GlassBreakage),
+            ("debris cover", DefectClass::DebrisCover),
+            ("junction box heat", DefectClass::JunctionBoxHeat),
+            ("hot cell", DefectClass::HotspotSingle),
+            ("shadow", DefectClass::Shading),
+            ("short circuit panel", DefectClass::ModuleOffline),
+            ("string short circuit", DefectClass::StringOffline),
+            ("substring open circuit", DefectClass::SubstringOpen),
+            ("healthy panel", DefectClass::NoAnomaly),
+        ];
+        let ism = [
+            ("Cell", DefectClass::HotspotSingle),
+            ("Cell-Multi", DefectClass::HotspotMulti),
+            ("Cracking", DefectClass::Cracking),
+            ("Hot-Spot", DefectClass::HotspotSingle),
+            ("Hot-Spot-Multi", DefectClass::HotspotMulti),
+            ("Shadowing", DefectClass::Shading),
+            ("Diode", DefectClass::SubstringOpen),
+            ("Diode-Multi", DefectClass::SubstringOpenMulti),
+            ("Vegetation", DefectClass::Vegetation),
+            ("Soiling", DefectClass::Soiling),
+            ("Offline-Module", DefectClass::ModuleOffline),
+            ("No-Anomaly", DefectClass::NoAnomaly),
+        ];
+        for (label, class) in pvf10.iter().chain(ism.iter()) {
+            assert_eq!(DefectClass::from_label(label), *class, "{label}");
+        }
+        assert_eq!(
+            DefectClass::from_label("hotspot_single"),
+            DefectClass::HotspotSingle
+        );
+        assert_eq!(
+            DefectClass::from_label("  HOT_SPOT "),
+            DefectClass::HotspotSingle
+        );
+    }
+
+    #[test]
+    fn unknown_labels_become_other() {
+        assert_eq!(DefectClass::from_label("snail trail"), DefectClass::Other);
+        assert_eq!(DefectClass::from_label(""), DefectClass::Other);
+    }
+
+    #[test]
+    fn aliases_are_unambiguous() {
+        let mut seen = std::collections::HashMap::new();
+        for &c in DefectClass::ALL {
+            for label in std::iter::once(c.name()).chain(c.aliases().iter().copied()) {
+                if let Some(prev) = seen.insert(normalise(label), c) {
+                    assert_eq!(prev, c, "{label} maps to both {prev} and {c}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn defaults_are_in_range_and_names_round_trip_through_serde() {
+        for &c in DefectClass::ALL {
+            let loss = c.power_loss_fraction();
+            assert!((0.0..=1.0).contains(&loss));
+            let json = serde_json::to_string(&c).unwrap();
+            assert_eq!(json, format!("\"{}\"", c.name()));
+            assert_eq!(serde_json::from_str::<DefectClass>(&json).unwrap(), c);
+            assert_eq!(DefectClass::from_label(c.name()), c);
+        }
+        assert_eq!(DefectClass::JunctionBoxHeat.default_coa().number(), 3);
+        assert_eq!(DefectClass::NoAnomaly.default_coa().number(), 1);
+    }
+}

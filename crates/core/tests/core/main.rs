@@ -1,0 +1,5 @@
+//! Integration tests of pvfleet-core's public API, one module per topic.
+
+mod dbscan;
+mod merge;
+mod report;

@@ -1,0 +1,471 @@
+//! Report v1 parsing and validation: the contract's example, and every rule with the JSON
+//! pointer it must name.
+
+use pvfleet_core::report::{parse_report, Limits, ProblemKind, Report};
+use pvfleet_core::taxonomy::DefectClass;
+use serde_json::{json, Value};
+
+/// The report of DESIGN.md, with the optional fields.
+fn design_example() -> Value {
+    json!({
+        "report_id": "7f1c9a2e-5d1b-4b8e-9a51-0c2d7e4f9a10",
+        "site_id": "PV-PLANT-08",
+        "uav": "M300 RTK",
+        "flight_id": "2025-09-30-a",
+        "ts_utc": "2025-09-30T10:12:33Z",
+        "detections": [
+            {"id": "clu_012a",
+             "class": "hotspot_single",
+             "conf": 0.91,
+             "temp_C": 82.4,
+             "centroid_wgs84": [49.407251, 26.984173],
+             "polygon_wgs84": [[49.407249, 26.984170], [49.407252, 26.984175], [49.407247, 26.984178]],
+             "media": {"rgb": "gs://bucket/vid123_03456.jpg", "tiff": "gs://bucket/vid123_03456.tif"},
+             "observations": 3,
+             "captured_utc": "2025-09-30T10:12:31Z"}
+        ]
+    })
+}
+
+fn parse(v: &Value) -> Result<Report, Vec<String>> {
+    parse_report(v.to_string().as_bytes(), &Limits::default())
+        .map_err(|r| r.problems.iter().map(ToString::to_string).collect())
+}
+
+fn problems(v: &Value) -> Vec<String> {
+    parse(v).expect_err("the report must be rejected")
+}
+
+/// Asserts the report is rejected with a problem at `pointer` whose message contains `text`.
+fn rejects(v: &Value, pointer: &str, text: &str) {
+    let p = problems(v);
+    assert!(
+        p.iter()
+            .any(|m| m.starts_with(&format!("{pointer}: ")) && m.contains(text)),
+        "expected {pointer}: …{text}… in {p:#?}"
+    );
+}
+
+fn with(mut v: Value, pointer: &str, new: Value) -> Value {
+    *v.pointer_mut(pointer)
+        .unwrap_or_else(|| panic!("no {pointer}")) = new;
+    v
+}
+
+#[test]
+fn design_example_parses_and_round_trips() {
+    let v = design_example();
+    let r = parse(&v).unwrap();
+    assert_eq!(r.site_id, "PV-PLANT-08");
+    assert_eq!(r.uav, "M300 RTK");
+    let d = &r.detections[0];
+    assert_eq!(d.class, DefectClass::HotspotSingle);
+    assert_eq!(d.temp_c, Some(82.4));
+    assert_eq!(d.centroid.lat_deg, 49.407251, "[lat, lon] order");
+    assert_eq!(d.observations, Some(3));
+    // Serialising gives back the very JSON that came in.
+    assert_eq!(serde_json::to_value(&r).unwrap(), v);
+    assert_eq!(parse(&serde_json::to_value(&r).unwrap()).unwrap(), r);
+}
+
+#[test]
+fn the_papers_listing_is_accepted_verbatim() {
+    // The paper's listing: no report_id, flight_id, observations or captured_utc.
+    let body = br#"{
+      "site_id": "PV-PLANT-08",
+      "uav": "M300 RTK",
+      "ts_utc": "2025-09-30T10:12:33Z",
+      "detections": [
+        {"id": "clu_012a",
+         "class": "hotspot_single",
+         "conf": 0.91,
+         "temp_C": 82.4,
+         "centroid_wgs84": [49.407251, 26.984173],
+         "polygon_wgs84": [[49.407249,26.984170],[49.407252,26.984175],[49.407247,26.984178]],
+         "media": {"rgb": "gs://bucket/vid123_03456.jpg",
+                   "tiff": "gs://bucket/vid123_03456.tif"}}
+      ]
+    }"#;
+    let r = parse_report(body, &Limits::default()).unwrap();
+    assert_eq!(r.report_id, None);
+    assert!(r.effective_id().starts_with("sha256:"));
+}
+
+#[test]
+fn derived_report_id_ignores_formatting_but_not_content() {
+    let mut v = design_example();
+    v.as_object_mut().unwrap().remove("report_id");
+    let compact = parse_report(v.to_string().as_bytes(), &Limits::default()).unwrap();
+    let pretty = parse_report(
+        serde_json::to_string_pretty(&v).unwrap().as_bytes(),
+        &Limits::default(),
+    )
+    .unwrap();
+    assert_eq!(compact.effective_id(), pretty.effective_id());
+    let changed = parse(&with(v, "/detections/0/conf", json!(0.92))).unwrap();
+    assert_ne!(changed.effective_id(), compact.effective_id());
+    assert_eq!(
+        parse(&design_example()).unwrap().effective_id(),
+        "7f1c9a2e-5d1b-4b8e-9a51-0c2d7e4f9a10"
+    );
+}
+
+#[test]
+fn unknown_fields_are_kept() {
+    let mut v = design_example();
+    v["firmware"] = json!({"version": "1.2"});
+    v["detections"][0]["module_id"] = json!("A-12-3");
+    v["detections"][0]["media"]["thumb"] = json!("gs://bucket/t.jpg");
+    let r = parse(&v).unwrap();
+    assert_eq!(r.extra["firmware"]["version"], "1.2");
+    assert_eq!(r.detections[0].extra["module_id"], "A-12-3");
+    assert_eq!(serde_json::to_value(&r).unwrap(), v);
+}
+
+#[test]
+fn unknown_labels_are_kept_as_other() {
+    let r = parse(&with(
+        design_example(),
+        "/detections/0/class",
+        json!("snail trail"),
+    ))
+    .unwrap();
+    assert_eq!(r.detections[0].class, DefectClass::Other);
+    assert_eq!(r.detections[0].label, "snail trail");
+}
+
+#[test]
+fn closed_and_unclosed_rings_are_both_accepted() {
+    let closed = json!([
+        [49.407249, 26.984170],
+        [49.407252, 26.984175],
+        [49.407247, 26.984178],
+        [49.407249, 26.984170]
+    ]);
+    let r = parse(&with(
+        design_example(),
+        "/detections/0/polygon_wgs84",
+        closed,
+    ))
+    .unwrap();
+    assert_eq!(r.detections[0].ring().len(), 3);
+}
+
+#[test]
+fn malformed_json() {
+    let p = parse_report(b"{\"site_id\": ", &Limits::default()).unwrap_err();
+    assert_eq!(p.problems.len(), 1);
+    assert_eq!(p.primary_kind(), ProblemKind::Malformed);
+    assert!(
+        p.problems[0]
+            .to_string()
+            .starts_with("(body): malformed JSON"),
+        "{p}"
+    );
+    let p = parse_report(&[0xff, 0xfe, b'{'], &Limits::default()).unwrap_err();
+    assert_eq!(p.primary_kind(), ProblemKind::Malformed);
+    assert!(parse_report(b"[1,2]", &Limits::default()).is_err());
+}
+
+#[test]
+fn non_finite_numbers() {
+    // JSON has no NaN or Infinity; an overflowing literal is refused, not read as inf.
+    let body = design_example().to_string().replace("0.91", "1e999");
+    let p = parse_report(body.as_bytes(), &Limits::default()).unwrap_err();
+    assert!(p.to_string().contains("number out of range"), "{p}");
+    let body = design_example().to_string().replace("0.91", "NaN");
+    assert!(parse_report(body.as_bytes(), &Limits::default()).is_err());
+}
+
+#[test]
+fn body_size_limit() {
+    let limits = Limits {
+        max_body_bytes: 100,
+        ..Limits::default()
+    };
+    let p = parse_report(design_example().to_string().as_bytes(), &limits).unwrap_err();
+    assert_eq!(p.primary_kind(), ProblemKind::TooLarge);
+}
+
+#[test]
+fn latitude_and_longitude_ranges() {
+    rejects(
+        &with(
+            design_example(),
+            "/detections/0/centroid_wgs84/0",
+            json!(90.5),
+        ),
+        "/detections/0/centroid_wgs84/0",
+        "latitude must be within [-90, 90]",
+    );
+    rejects(
+        &with(
+            design_example(),
+            "/detections/0/centroid_wgs84/1",
+            json!(-181),
+        ),
+        "/detections/0/centroid_wgs84/1",
+        "longitude must be within [-180, 180]",
+    );
+    rejects(
+        &with(
+            design_example(),
+            "/detections/0/polygon_wgs84/2/0",
+            json!(-95),
+        ),
+        "/detections/0/polygon_wgs84/2/0",
+        "latitude",
+    );
+    rejects(
+        &with(
+            design_example(),
+            "/detections/0/centroid_wgs84",
+            json!([49.4]),
+        ),
+        "/detections/0/centroid_wgs84",
+        "pair",
+    );
+}
+
+#[test]
+fn confidence_range() {
+    rejects(
+        &with(design_example(), "/detections/0/conf", json!(1.01)),
+        "/detections/0/conf",
+        "must be within [0, 1]",
+    );
+    rejects(
+        &with(design_example(), "/detections/0/conf", json!(-0.1)),
+        "/detections/0/conf",
+        "must be within [0, 1]",
+    );
+    rejects(
+        &with(design_example(), "/detections/0/conf", json!("high")),
+        "/detections/0/conf",
+        "must be a number",
+    );
+}
+
+#[test]
+fn polygon_with_fewer_than_three_distinct_vertices() {
+    let two = json!([
+        [49.407249, 26.984170],
+        [49.407252, 26.984175],
+        [49.407249, 26.984170]
+    ]);
+    rejects(
+        &with(design_example(), "/detections/0/polygon_wgs84", two),
+        "/detections/0/polygon_wgs84",
+        "at least 3 distinct vertices",
+    );
+}
+
+#[test]
+fn self_intersecting_polygon() {
+    // A bow-tie around the centroid.
+    let bowtie = json!([
+        [49.407247, 26.984170],
+        [49.407255, 26.984178],
+        [49.407255, 26.984170],
+        [49.407247, 26.984178]
+    ]);
+    rejects(
+        &with(design_example(), "/detections/0/polygon_wgs84", bowtie),
+        "/detections/0/polygon_wgs84",
+        "self-intersecting",
+    );
+    // Collinear vertices (zero area) are degenerate.
+    let line = json!([
+        [49.407247, 26.984170],
+        [49.407250, 26.984173],
+        [49.407253, 26.984176]
+    ]);
+    rejects(
+        &with(design_example(), "/detections/0/polygon_wgs84", line),
+        "/detections/0/polygon_wgs84",
+        "degenerate",
+    );
+}
+
+#[test]
+fn absurdly_large_polygon() {
+    // About 111 m × 73 m: 8,100 m², over the 2,000 m² default.
+    let big = json!([
+        [49.4068, 26.9837],
+        [49.4068, 26.9847],
+        [49.4078, 26.9847],
+        [49.4078, 26.9837]
+    ]);
+    let v = with(
+        with(design_example(), "/detections/0/polygon_wgs84", big),
+        "/detections/0/centroid_wgs84",
+        json!([49.4073, 26.9842]),
+    );
+    rejects(
+        &v,
+        "/detections/0/polygon_wgs84",
+        "more than the limit of 2000 m²",
+    );
+}
+
+#[test]
+fn centroid_far_from_its_polygon() {
+    // 0.001° of latitude is about 111 m.
+    rejects(
+        &with(
+            design_example(),
+            "/detections/0/centroid_wgs84",
+            json!([49.408251, 26.984173]),
+        ),
+        "/detections/0/centroid_wgs84",
+        "from its polygon",
+    );
+    // 30 m away is within the 50 m default.
+    assert!(parse(&with(
+        design_example(),
+        "/detections/0/centroid_wgs84",
+        json!([49.40752, 26.984173])
+    ))
+    .is_ok());
+}
+
+#[test]
+fn timestamps_must_be_rfc3339() {
+    rejects(
+        &with(design_example(), "/ts_utc", json!("2025-09-30 10:12")),
+        "/ts_utc",
+        "RFC 3339",
+    );
+    rejects(
+        &with(design_example(), "/ts_utc", json!(1727691153)),
+        "/ts_utc",
+        "RFC 3339",
+    );
+    rejects(
+        &with(
+            design_example(),
+            "/detections/0/captured_utc",
+            json!("yesterday"),
+        ),
+        "/detections/0/captured_utc",
+        "RFC 3339",
+    );
+    assert!(parse(&with(
+        design_example(),
+        "/ts_utc",
+        json!("2025-09-30T12:12:33.250+02:00")
+    ))
+    .is_ok());
+}
+
+#[test]
+fn duplicate_detection_ids() {
+    let mut v = design_example();
+    let d = v["detections"][0].clone();
+    v["detections"].as_array_mut().unwrap().push(d);
+    rejects(
+        &v,
+        "/detections/1/id",
+        "duplicate detection id \"clu_012a\"",
+    );
+}
+
+#[test]
+fn required_fields_and_types() {
+    let mut v = design_example();
+    v.as_object_mut().unwrap().remove("site_id");
+    rejects(&v, "/site_id", "is required");
+    rejects(
+        &with(design_example(), "/uav", json!(7)),
+        "/uav",
+        "must be a string",
+    );
+    rejects(
+        &with(design_example(), "/site_id", json!("a/b")),
+        "/site_id",
+        "must not contain '/'",
+    );
+    rejects(
+        &with(design_example(), "/detections", json!({})),
+        "/detections",
+        "must be an array",
+    );
+    rejects(
+        &with(design_example(), "/detections/0/media", json!("x")),
+        "/detections/0/media",
+        "must be an object",
+    );
+    rejects(
+        &with(design_example(), "/detections/0/observations", json!(0)),
+        "/detections/0/observations",
+        "≥ 1",
+    );
+    rejects(
+        &with(design_example(), "/detections/0/temp_C", json!(5000)),
+        "/detections/0/temp_C",
+        "within [-100, 1000]",
+    );
+    let mut v = design_example();
+    v["detections"][0].as_object_mut().unwrap().remove("conf");
+    rejects(&v, "/detections/0/conf", "is required");
+}
+
+#[test]
+fn configurable_count_limits() {
+    let limits = Limits {
+        max_detections: 2,
+        max_polygon_vertices: 3,
+        ..Limits::default()
+    };
+    let mut v = design_example();
+    for i in 0..3 {
+        let mut d = v["detections"][0].clone();
+        d["id"] = json!(format!("d{i}"));
+        v["detections"].as_array_mut().unwrap().push(d);
+    }
+    let p = parse_report(v.to_string().as_bytes(), &limits).unwrap_err();
+    assert_eq!(
+        p.problems[0].to_string(),
+        "/detections: holds 4 detections, more than the limit of 2"
+    );
+    let closed = json!([
+        [49.407249, 26.984170],
+        [49.407252, 26.984175],
+        [49.407247, 26.984178],
+        [49.407249, 26.984170]
+    ]);
+    let v = with(design_example(), "/detections/0/polygon_wgs84", closed);
+    let p = parse_report(v.to_string().as_bytes(), &limits).unwrap_err();
+    assert!(p.problems[0]
+        .to_string()
+        .starts_with("/detections/0/polygon_wgs84: has 4 vertices"));
+    // The defaults are the documented ones.
+    let d = Limits::default();
+    assert_eq!(
+        (d.max_detections, d.max_polygon_vertices, d.max_body_bytes),
+        (10_000, 256, 1 << 20)
+    );
+}
+
+#[test]
+fn every_problem_is_reported_not_just_the_first() {
+    let mut v = design_example();
+    v["ts_utc"] = json!("soon");
+    v["detections"][0]["conf"] = json!(3);
+    let mut d = v["detections"][0].clone();
+    d["id"] = json!("second");
+    d["centroid_wgs84"] = json!([100, 0]);
+    v["detections"].as_array_mut().unwrap().push(d);
+    let p = problems(&v);
+    let pointers: Vec<&str> = p.iter().map(|m| m.split(": ").next().unwrap()).collect();
+    assert_eq!(
+        pointers,
+        vec![
+            "/ts_utc",
+            "/detections/0/conf",
+            "/detections/1/conf",
+            "/detections/1/centroid_wgs84/0"
+        ],
+        "{p:#?}"
+    );
+}
