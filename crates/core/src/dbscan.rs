@@ -150,16 +150,34 @@ const BAND: f64 = 1e-6;
 /// Above this |Δλ| (radians) the small-angle form is not trusted.
 const SMALL_DLON: f64 = 1e-3;
 
+/// One latitude row's slice of the sorted points.
+struct Row {
+    row: u32,
+    start: usize,
+    end: usize,
+}
+
+/// How pairs between two rows are tested.
+struct Pass {
+    /// Half-width of the longitude window in key quanta; `None`: the whole row.
+    window: Option<i64>,
+    /// cosφ·cosφ at the two rows' middles, for the small-angle test.
+    cc: f64,
+    /// Below this the pair is certainly within ε; above `hi` certainly not.
+    lo: f64,
+    hi: f64,
+    /// The small-angle test is not trusted at all (near the poles).
+    exact_only: bool,
+}
+
 struct Grid {
-    /// (row << 32 | lon quantum), sorted.
-    keys: Vec<u64>,
+    /// (lat, lon) in radians, in sorted order.
+    pts: Vec<[f64; 2]>,
+    /// Longitude key of each sorted point.
+    lonk: Vec<u32>,
     /// Input index of each sorted point.
     idx: Vec<u32>,
-    lat: Vec<f64>,
-    lon: Vec<f64>,
-    cos: Vec<f32>,
-    /// Distinct rows: (row, start, end) into the sorted arrays.
-    rows: Vec<(u32, u32, u32)>,
+    rows: Vec<Row>,
     eps_rad: f64,
     /// sin²(ε / 2R): the haversine threshold.
     thr: f64,
@@ -174,9 +192,45 @@ fn lon_key(lon_rad: f64) -> u32 {
     (((lon_rad + PI) * LON_Q).floor()).clamp(0.0, u32::MAX as f64) as u32
 }
 
+fn bits(x: u32) -> u32 {
+    32 - x.leading_zeros()
+}
+
+/// LSD radix sort of u64 keys on bits `lo..hi`, 11 bits a pass, all histograms in one read.
+fn radix_sort_packed(keys: &mut Vec<u64>, lo: u32, hi: u32) {
+    const D: u32 = 11;
+    let passes = (hi - lo).div_ceil(D) as usize;
+    let mut hist = vec![[0usize; 1 << D]; passes];
+    for &k in keys.iter() {
+        for (p, h) in hist.iter_mut().enumerate() {
+            h[((k >> (lo + p as u32 * D)) & ((1 << D) - 1)) as usize] += 1;
+        }
+    }
+    let n = keys.len();
+    let mut tmp = vec![0u64; n];
+    for (p, h) in hist.iter_mut().enumerate() {
+        if h.contains(&n) {
+            continue;
+        }
+        let shift = lo + p as u32 * D;
+        let mut sum = 0;
+        for c in h.iter_mut() {
+            let v = *c;
+            *c = sum;
+            sum += v;
+        }
+        for &k in keys.iter() {
+            let d = ((k >> shift) & ((1 << D) - 1)) as usize;
+            tmp[h[d]] = k;
+            h[d] += 1;
+        }
+        std::mem::swap(keys, &mut tmp);
+    }
+}
+
 /// LSD radix sort of (key, payload) pairs by key, 8 bits a pass; passes whose digit is the
-/// same for every key are skipped (plants span few rows and a narrow longitude band).
-fn radix_sort(keys: &mut Vec<u64>, vals: &mut Vec<u32>) {
+/// same for every key are skipped.
+fn radix_sort_pairs(keys: &mut Vec<u64>, vals: &mut Vec<u32>) {
     let n = keys.len();
     let mut k2 = vec![0u64; n];
     let mut v2 = vec![0u32; n];
@@ -241,41 +295,92 @@ impl Grid {
     fn build(points: &[LatLon], params: DbscanParams) -> Grid {
         let n = points.len();
         let eps_rad = params.eps_m / MEAN_EARTH_RADIUS_M;
-        let mut keys = Vec::with_capacity(n);
-        let mut idx = Vec::with_capacity(n);
-        for (i, p) in points.iter().enumerate() {
-            let row = row_of(p.lat_deg.to_radians(), eps_rad) as u64;
-            keys.push(row << 32 | lon_key(p.lon_deg.to_radians()) as u64);
-            idx.push(i as u32);
+        let cell = |p: &LatLon| {
+            (
+                row_of(p.lat_deg.to_radians(), eps_rad),
+                lon_key(p.lon_deg.to_radians()),
+            )
+        };
+        let (mut rmin, mut rmax, mut lmin, mut lmax) = (u32::MAX, 0u32, u32::MAX, 0u32);
+        for p in points {
+            let (r, l) = cell(p);
+            rmin = rmin.min(r);
+            rmax = rmax.max(r);
+            lmin = lmin.min(l);
+            lmax = lmax.max(l);
         }
-        radix_sort(&mut keys, &mut idx);
-        let mut lat = Vec::with_capacity(n);
-        let mut lon = Vec::with_capacity(n);
-        let mut cos = Vec::with_capacity(n);
-        for &i in &idx {
-            let p = points[i as usize];
-            let phi = p.lat_deg.to_radians();
-            lat.push(phi);
-            lon.push(p.lon_deg.to_radians());
-            cos.push(phi.cos() as f32);
+        let (rbits, lbits) = if n == 0 {
+            (0, 0)
+        } else {
+            (bits(rmax - rmin), bits(lmax - lmin))
+        };
+        // Sorted (row, lon key, input index).
+        let mut rowk: Vec<u32> = Vec::with_capacity(n);
+        let mut lonk: Vec<u32> = Vec::with_capacity(n);
+        let mut idx: Vec<u32> = Vec::with_capacity(n);
+        if rbits + lbits <= 32 {
+            // Compact data (any one plant): the offset cell and the index pack into one u64,
+            // and only the cell bits need sorting.
+            let mut keys: Vec<u64> = points
+                .iter()
+                .enumerate()
+                .map(|(i, p)| {
+                    let (r, l) = cell(p);
+                    ((((r - rmin) as u64) << lbits | (l - lmin) as u64) << 32) | i as u64
+                })
+                .collect();
+            if rbits + lbits > 0 {
+                radix_sort_packed(&mut keys, 32, 32 + rbits + lbits);
+            }
+            let lmask = (1u64 << lbits) - 1;
+            for k in keys {
+                let c = k >> 32;
+                rowk.push(rmin + (c >> lbits) as u32);
+                lonk.push(lmin + (c & lmask) as u32);
+                idx.push(k as u32);
+            }
+        } else {
+            let mut keys: Vec<u64> = points
+                .iter()
+                .map(|p| {
+                    let (r, l) = cell(p);
+                    (r as u64) << 32 | l as u64
+                })
+                .collect();
+            let mut vals: Vec<u32> = (0..n as u32).collect();
+            radix_sort_pairs(&mut keys, &mut vals);
+            for k in keys {
+                rowk.push((k >> 32) as u32);
+                lonk.push(k as u32);
+            }
+            idx = vals;
         }
+        let pts: Vec<[f64; 2]> = idx
+            .iter()
+            .map(|&i| {
+                let p = points[i as usize];
+                [p.lat_deg.to_radians(), p.lon_deg.to_radians()]
+            })
+            .collect();
         let mut rows = Vec::new();
         let mut s = 0usize;
         while s < n {
-            let r = (keys[s] >> 32) as u32;
+            let r = rowk[s];
             let mut e = s + 1;
-            while e < n && (keys[e] >> 32) as u32 == r {
+            while e < n && rowk[e] == r {
                 e += 1;
             }
-            rows.push((r, s as u32, e as u32));
+            rows.push(Row {
+                row: r,
+                start: s,
+                end: e,
+            });
             s = e;
         }
         Grid {
-            keys,
+            pts,
+            lonk,
             idx,
-            lat,
-            lon,
-            cos,
             rows,
             eps_rad,
             thr: (eps_rad * 0.5).sin().powi(2),
@@ -283,48 +388,61 @@ impl Grid {
         }
     }
 
-    /// Half-width of the longitude window, in key quanta, for rows `r0..=r1`; `None` when
-    /// the window covers the whole circle (rows touching a pole).
-    fn window(&self, r0: u32, r1: u32) -> Option<i64> {
-        let lo = r0 as f64 * self.eps_rad - FRAC_PI_2;
-        let hi = (r1 as f64 + 1.0) * self.eps_rad - FRAC_PI_2;
+    /// The test settings for pairs between rows `r0` and `r1` (equal or adjacent).
+    fn pass(&self, r0: u32, r1: u32) -> Pass {
+        let edge = |r: f64| r * self.eps_rad - FRAC_PI_2;
+        let (lo, hi) = (edge(r0 as f64), edge(r1 as f64 + 1.0));
         let poleward = lo.abs().max(hi.abs()).min(FRAC_PI_2);
         let c = poleward.cos();
         // sin(Δλ/2) ≤ sin(ε/2)/cosφ bounds Δλ for any pair within ε at latitudes ≤ φ.
         let s = (self.eps_rad * 0.5).sin() / c;
-        if s.is_nan() || s >= 0.7 {
-            return None;
+        let window = if s.is_nan() || s >= 0.7 {
+            None
+        } else {
+            let dlon = 2.0 * s.asin() * (1.0 + 1e-9);
+            Some((dlon * LON_Q).ceil() as i64 + 2)
+        };
+        let mid = |r: u32| edge(r as f64 + 0.5).cos();
+        // Using the rows' middle latitudes instead of each point's errs by at most
+        // tanφ·ε relative; the band covers it.
+        let band = BAND + 2.0 * poleward.tan() * self.eps_rad;
+        Pass {
+            window,
+            cc: mid(r0) * mid(r1),
+            lo: self.thr * (1.0 - band),
+            hi: self.thr * (1.0 + band),
+            exact_only: band.is_nan() || band >= 1e-3,
         }
-        let dlon = 2.0 * s.asin() * (1.0 + 1e-9);
-        Some((dlon * LON_Q).ceil() as i64 + 2)
     }
 
     /// Exact haversine test: sin²(Δφ/2) + cosφᵢcosφⱼ sin²(Δλ/2) ≤ sin²(ε/2).
     fn exact(&self, i: usize, j: usize) -> (bool, f64) {
-        let a = hav(self.lat[i], self.lon[i], self.lat[j], self.lon[j]);
+        let ([li, gi], [lj, gj]) = (self.pts[i], self.pts[j]);
+        let a = hav(li, gi, lj, gj);
         (a <= self.thr, a)
     }
 
     #[inline]
-    fn within(&self, i: usize, j: usize) -> bool {
-        let dp = self.lat[j] - self.lat[i];
+    fn within(&self, i: usize, j: usize, pass: &Pass) -> bool {
+        let ([li, gi], [lj, gj]) = (self.pts[i], self.pts[j]);
+        let dp = lj - li;
         let a_lat = dp * dp * 0.25;
-        if a_lat > self.thr * (1.0 + BAND) {
+        if a_lat > pass.hi {
             return false;
         }
-        let mut dl = self.lon[j] - self.lon[i];
+        let mut dl = gj - gi;
         if dl > PI {
             dl -= 2.0 * PI;
         } else if dl < -PI {
             dl += 2.0 * PI;
         }
-        if dl.abs() > SMALL_DLON {
+        if pass.exact_only || dl.abs() > SMALL_DLON {
             return self.exact(i, j).0;
         }
-        let a = a_lat + (self.cos[i] as f64) * (self.cos[j] as f64) * dl * dl * 0.25;
-        if a < self.thr * (1.0 - BAND) {
+        let a = a_lat + pass.cc * dl * dl * 0.25;
+        if a < pass.lo {
             true
-        } else if a > self.thr * (1.0 + BAND) {
+        } else if a > pass.hi {
             false
         } else {
             self.exact(i, j).0
@@ -334,14 +452,16 @@ impl Grid {
     /// Calls `f(i, j)` once for every unordered pair of sorted positions within ε.
     fn for_each_pair(&self, mut f: impl FnMut(usize, usize)) {
         const TURN: i64 = 1i64 << 32;
-        for (ri, &(row, s, e)) in self.rows.iter().enumerate() {
-            let (s, e) = (s as usize, e as usize);
+        let key = |j: usize| self.lonk[j] as i64;
+        for (ri, row) in self.rows.iter().enumerate() {
+            let (s, e) = (row.start, row.end);
             // Same row.
-            match self.window(row, row) {
+            let pass = self.pass(row.row, row.row);
+            match pass.window {
                 None => {
                     for i in s..e {
                         for j in (i + 1)..e {
-                            if self.within(i, j) {
+                            if self.within(i, j, &pass) {
                                 f(i, j);
                             }
                         }
@@ -349,11 +469,10 @@ impl Grid {
                 }
                 Some(w) => {
                     for i in s..e {
-                        let ki = (self.keys[i] & 0xffff_ffff) as i64;
-                        let hi = ki + w;
+                        let hi = key(i) + w;
                         let mut j = i + 1;
-                        while j < e && ((self.keys[j] & 0xffff_ffff) as i64) <= hi {
-                            if self.within(i, j) {
+                        while j < e && key(j) <= hi {
+                            if self.within(i, j, &pass) {
                                 f(i, j);
                             }
                             j += 1;
@@ -361,8 +480,8 @@ impl Grid {
                         if hi >= TURN {
                             // Wrap past +180° to the start of the row.
                             let mut j = s;
-                            while j < i && ((self.keys[j] & 0xffff_ffff) as i64) <= hi - TURN {
-                                if self.within(i, j) {
+                            while j < i && key(j) <= hi - TURN {
+                                if self.within(i, j, &pass) {
                                     f(i, j);
                                 }
                                 j += 1;
@@ -372,25 +491,25 @@ impl Grid {
                 }
             }
             // The next row, when it is adjacent.
-            let Some(&(nrow, ns, ne)) = self.rows.get(ri + 1) else {
+            let Some(next) = self.rows.get(ri + 1) else {
                 continue;
             };
-            if nrow != row + 1 {
+            if next.row != row.row + 1 {
                 continue;
             }
-            let (ns, ne) = (ns as usize, ne as usize);
-            match self.window(row, nrow) {
+            let (ns, ne) = (next.start, next.end);
+            let pass = self.pass(row.row, next.row);
+            match pass.window {
                 None => {
                     for i in s..e {
                         for j in ns..ne {
-                            if self.within(i, j) {
+                            if self.within(i, j, &pass) {
                                 f(i, j);
                             }
                         }
                     }
                 }
                 Some(w) => {
-                    let key = |j: usize| (self.keys[j] & 0xffff_ffff) as i64;
                     let mut lo = ns;
                     for i in s..e {
                         let ki = key(i);
@@ -399,7 +518,7 @@ impl Grid {
                         }
                         let mut j = lo;
                         while j < ne && key(j) <= ki + w {
-                            if self.within(i, j) {
+                            if self.within(i, j, &pass) {
                                 f(i, j);
                             }
                             j += 1;
@@ -410,7 +529,7 @@ impl Grid {
                             let mut j = ne;
                             while j > ns && key(j - 1) >= from {
                                 j -= 1;
-                                if key(j) > ki + w && self.within(i, j) {
+                                if key(j) > ki + w && self.within(i, j, &pass) {
                                     f(i, j);
                                 }
                             }
@@ -420,7 +539,7 @@ impl Grid {
                             let to = ki + w - TURN;
                             let mut j = ns;
                             while j < ne && key(j) <= to && key(j) < ki - w {
-                                if self.within(i, j) {
+                                if self.within(i, j, &pass) {
                                     f(i, j);
                                 }
                                 j += 1;
@@ -433,7 +552,7 @@ impl Grid {
     }
 
     fn cluster(self) -> Clustering {
-        let n = self.keys.len();
+        let n = self.idx.len();
         let mut uf = UnionFind {
             parent: (0..n as u32).collect(),
         };
@@ -539,7 +658,7 @@ impl Grid {
         if dc != dk {
             return dc < dk;
         }
-        (self.lat[c], self.lon[c]) < (self.lat[cur], self.lon[cur])
+        self.pts[c] < self.pts[cur]
     }
 }
 

@@ -69,6 +69,16 @@ pub struct Enu {
 
 /// Wraps a longitude difference or value in degrees into [-180, 180).
 pub fn wrap_lon_deg(lon_deg: f64) -> f64 {
+    // The common cases without a division: already in range, or one turn out.
+    if (-180.0..180.0).contains(&lon_deg) {
+        return lon_deg;
+    }
+    if (180.0..540.0).contains(&lon_deg) {
+        return lon_deg - 360.0;
+    }
+    if (-540.0..-180.0).contains(&lon_deg) {
+        return lon_deg + 360.0;
+    }
     let w = (lon_deg + 180.0).rem_euclid(360.0) - 180.0;
     if w.is_finite() {
         w
@@ -558,6 +568,14 @@ mod tests {
             let back = f.geodetic_to_enu(f.enu_to_geodetic(q));
             let err = ((back.e_m - e).powi(2) + (back.n_m - n).powi(2) + (back.u_m - u).powi(2)).sqrt();
             prop_assert!(err < 1e-3, "err {err}");
+        }
+
+        #[test]
+        fn wrap_lon_is_a_whole_number_of_turns_into_range(x in -2000.0f64..2000.0) {
+            let w = wrap_lon_deg(x);
+            prop_assert!((-180.0..180.0).contains(&w), "{x} -> {w}");
+            let turns = (x - w) / 360.0;
+            prop_assert!((turns - turns.round()).abs() < 1e-9);
         }
 
         #[test]

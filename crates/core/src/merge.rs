@@ -4,7 +4,9 @@
 //! - **polygon**: the convex hull of every member polygon's vertices, computed in a local
 //!   metric frame. It contains the geometric union, is always one valid polygon (members
 //!   that do not touch are bridged, which is right for one physical fault seen fragmented),
-//!   and costs O(v log v) instead of a polygon union (see docs/BENCHMARKS.md).
+//!   and costs O(v log v) instead of a polygon union (see docs/BENCHMARKS.md). Andrew's
+//!   monotone chain over a reused buffer: `geo`'s quickhull allocates per call and was the
+//!   merge's largest cost.
 //! - **centroid**: the confidence-weighted mean of member centroids (plain mean when all
 //!   confidences are 0): repeated sightings average out positioning noise.
 //! - **class**: the confidence-weighted vote; ties go to the class declared first in
@@ -19,8 +21,6 @@ use crate::geodesy::{LatLon, LocalFrame};
 use crate::report::Media;
 use crate::taxonomy::{ClassOfAbnormality, DefectClass};
 use chrono::{DateTime, Utc};
-use geo::ConvexHull;
-use geo_types::{Coord, MultiPoint, Point};
 use serde_json::Value;
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
@@ -98,6 +98,16 @@ pub struct DefectSummary {
     pub attributes: BTreeMap<String, Value>,
 }
 
+fn hex(bytes: &[u8]) -> String {
+    const DIGITS: &[u8; 16] = b"0123456789abcdef";
+    let mut s = String::with_capacity(bytes.len() * 2);
+    for b in bytes {
+        s.push(DIGITS[(b >> 4) as usize] as char);
+        s.push(DIGITS[(b & 15) as usize] as char);
+    }
+    s
+}
+
 /// A defect id from its earliest observation: `D` and 16 hex digits of SHA-256 over the
 /// report key and detection id.
 pub fn defect_id(report_key: &str, detection_id: &str) -> String {
@@ -106,12 +116,45 @@ pub fn defect_id(report_key: &str, detection_id: &str) -> String {
     h.update([0u8]);
     h.update(detection_id.as_bytes());
     let d = h.finalize();
-    let hex: String = d[..8].iter().map(|b| format!("{b:02x}")).collect();
-    format!("D{hex}")
+    format!("D{}", hex(&d[..8]))
+}
+
+/// Reusable buffers, so that merging many clusters allocates only what the summaries keep.
+#[derive(Debug, Default)]
+pub struct MergeScratch {
+    vertices: Vec<(f64, f64)>,
+    hull: Vec<(f64, f64)>,
+}
+
+/// How many distinct values `key` takes over `members`, without allocating for small sets.
+fn distinct<'a, K: Ord + 'a>(
+    members: &[&'a Observation],
+    key: impl Fn(&'a Observation) -> K,
+) -> u32 {
+    if members.len() <= 16 {
+        let mut n = 0;
+        for (i, a) in members.iter().enumerate() {
+            let k = key(a);
+            if !members[..i].iter().any(|b| key(b) == k) {
+                n += 1;
+            }
+        }
+        n
+    } else {
+        let mut keys: Vec<K> = members.iter().map(|o| key(o)).collect();
+        keys.sort_unstable();
+        keys.dedup();
+        keys.len() as u32
+    }
 }
 
 /// Merges one cluster into a defect summary. `members` must not be empty.
 pub fn merge_cluster(members: &[&Observation]) -> DefectSummary {
+    merge_cluster_with(&mut MergeScratch::default(), members)
+}
+
+/// [`merge_cluster`] reusing `scratch` between calls.
+pub fn merge_cluster_with(scratch: &mut MergeScratch, members: &[&Observation]) -> DefectSummary {
     assert!(
         !members.is_empty(),
         "a cluster has at least one observation"
@@ -128,18 +171,18 @@ pub fn merge_cluster(members: &[&Observation]) -> DefectSummary {
         .expect("non-empty");
     let frame = LocalFrame::new(earliest.centroid);
 
-    let mut votes: BTreeMap<DefectClass, f64> = BTreeMap::new();
-    let mut class_histogram: BTreeMap<DefectClass, u32> = BTreeMap::new();
+    let n_classes = DefectClass::ALL.len();
+    let mut votes = [0.0f64; 32];
+    let mut counts = [0u32; 32];
+    debug_assert!(n_classes <= 32);
     let (mut sum_c, mut sum_c2, mut conf_max) = (0.0f64, 0.0f64, 0.0f64);
     let (mut cx, mut cy, mut mx, mut my) = (0.0, 0.0, 0.0, 0.0);
     let mut temp_peak_c: Option<f64> = None;
     let (mut first_seen, mut last_seen) = (earliest.captured, earliest.captured);
-    let mut vertices: Vec<Coord<f64>> = Vec::new();
-    let mut flights: Vec<(&str, Option<&str>)> = Vec::with_capacity(members.len());
-    let mut uavs: Vec<&str> = Vec::with_capacity(members.len());
+    scratch.vertices.clear();
     for o in members {
-        *votes.entry(o.class).or_default() += o.conf;
-        *class_histogram.entry(o.class).or_default() += 1;
+        votes[o.class as usize] += o.conf;
+        counts[o.class as usize] += 1;
         sum_c += o.conf;
         sum_c2 += o.conf * o.conf;
         conf_max = conf_max.max(o.conf);
@@ -153,32 +196,29 @@ pub fn merge_cluster(members: &[&Observation]) -> DefectSummary {
         }
         first_seen = first_seen.min(o.captured);
         last_seen = last_seen.max(o.captured);
-        for p in &o.ring {
-            let (x, y) = frame.to_local(*p);
-            vertices.push(Coord { x, y });
-        }
-        uavs.push(&o.uav);
-        flights.push((&o.uav, o.flight_id.as_deref()));
+        scratch
+            .vertices
+            .extend(o.ring.iter().map(|p| frame.to_local(*p)));
     }
-    uavs.sort_unstable();
-    uavs.dedup();
-    flights.sort_unstable();
-    flights.dedup();
     let n = members.len() as f64;
     let (ex, ey) = if sum_c > 0.0 {
         (cx / sum_c, cy / sum_c)
     } else {
         (mx / n, my / n)
     };
-    // Weighted vote; BTreeMap order breaks ties towards the first declared class.
-    let class = votes
-        .iter()
-        .fold(None::<(DefectClass, f64)>, |best, (&c, &v)| match best {
-            Some((_, bv)) if bv >= v => best,
-            _ => Some((c, v)),
-        })
-        .map(|(c, _)| c)
-        .expect("non-empty");
+    // Weighted vote among the classes seen; ties go to the first declared class.
+    let mut class = DefectClass::Other;
+    let mut best_vote = f64::NEG_INFINITY;
+    let mut class_histogram = BTreeMap::new();
+    for (k, &c) in DefectClass::ALL.iter().enumerate() {
+        if counts[k] > 0 {
+            class_histogram.insert(c, counts[k]);
+            if votes[k] > best_vote {
+                best_vote = votes[k];
+                class = c;
+            }
+        }
+    }
     let best_of_class = members
         .iter()
         .filter(|o| o.class == class)
@@ -197,8 +237,9 @@ pub fn merge_cluster(members: &[&Observation]) -> DefectSummary {
         })
         .expect("non-empty");
 
-    let (hull, area_m2) = hull_ring(vertices);
-    let polygon = hull.into_iter().map(|xy| frame.to_geo(xy)).collect();
+    convex_hull(&mut scratch.vertices, &mut scratch.hull);
+    let area_m2 = crate::geodesy::planar_area_centroid(&scratch.hull).0.abs();
+    let polygon = scratch.hull.iter().map(|&xy| frame.to_geo(xy)).collect();
     DefectSummary {
         id: defect_id(&earliest.report_key, &earliest.detection_id),
         class,
@@ -211,8 +252,8 @@ pub fn merge_cluster(members: &[&Observation]) -> DefectSummary {
         polygon,
         area_m2,
         observation_count: members.len() as u32,
-        flight_count: flights.len() as u32,
-        uav_count: uavs.len() as u32,
+        flight_count: distinct(members, |o| (o.uav.as_str(), o.flight_id.as_deref())),
+        uav_count: distinct(members, |o| o.uav.as_str()),
         first_seen,
         last_seen,
         coa: class.default_coa(),
@@ -222,19 +263,33 @@ pub fn merge_cluster(members: &[&Observation]) -> DefectSummary {
     }
 }
 
-/// The counter-clockwise convex hull (open ring) of local points, and its area.
-fn hull_ring(vertices: Vec<Coord<f64>>) -> (Vec<(f64, f64)>, f64) {
-    let mp: MultiPoint<f64> = vertices.into_iter().map(Point::from).collect();
-    let hull = mp.convex_hull();
-    let mut ring: Vec<(f64, f64)> = hull.exterior().coords().map(|c| (c.x, c.y)).collect();
-    if ring.len() > 1 && ring.first() == ring.last() {
-        ring.pop();
+fn cross(o: (f64, f64), a: (f64, f64), b: (f64, f64)) -> f64 {
+    (a.0 - o.0) * (b.1 - o.1) - (a.1 - o.1) * (b.0 - o.0)
+}
+
+/// Andrew's monotone chain: the counter-clockwise convex hull of `pts` (sorted in place)
+/// into `hull`, as an open ring without collinear vertices. O(v log v).
+pub fn convex_hull(pts: &mut [(f64, f64)], hull: &mut Vec<(f64, f64)>) {
+    hull.clear();
+    pts.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
+    if pts.len() < 3 {
+        hull.extend_from_slice(pts);
+        return;
     }
-    let (signed, _) = crate::geodesy::planar_area_centroid(&ring);
-    if signed < 0.0 {
-        ring.reverse();
+    for &p in pts.iter() {
+        while hull.len() >= 2 && cross(hull[hull.len() - 2], hull[hull.len() - 1], p) <= 0.0 {
+            hull.pop();
+        }
+        hull.push(p);
     }
-    (ring, signed.abs())
+    let lower = hull.len() + 1;
+    for &p in pts.iter().rev().skip(1) {
+        while hull.len() >= lower && cross(hull[hull.len() - 2], hull[hull.len() - 1], p) <= 0.0 {
+            hull.pop();
+        }
+        hull.push(p);
+    }
+    hull.pop();
 }
 
 /// Merges every cluster of a clustering. `observations[i]` has label
@@ -257,6 +312,7 @@ pub fn merge_clusters(observations: &[Observation], clustering: &Clustering) -> 
         fill[l as usize] += 1;
     }
     let mut members: Vec<&Observation> = Vec::new();
+    let mut scratch = MergeScratch::default();
     (0..k)
         .map(|c| {
             members.clear();
@@ -265,7 +321,64 @@ pub fn merge_clusters(observations: &[Observation], clustering: &Clustering) -> 
                     .iter()
                     .map(|&i| &observations[i as usize]),
             );
-            merge_cluster(&members)
+            merge_cluster_with(&mut scratch, &members)
         })
         .collect()
+}
+
+impl DefectSummary {
+    /// The polygon as a closed `geo_types::Polygon` with x = longitude, y = latitude
+    /// (degrees), for use with the georust ecosystem.
+    pub fn polygon_geo(&self) -> geo_types::Polygon<f64> {
+        let ring: Vec<geo_types::Coord<f64>> = self
+            .polygon
+            .iter()
+            .map(|p| geo_types::Coord {
+                x: p.lon_deg,
+                y: p.lat_deg,
+            })
+            .collect();
+        geo_types::Polygon::new(geo_types::LineString::new(ring), Vec::new())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        #[test]
+        fn hull_is_convex_ccw_and_contains_every_point(
+            mut pts in prop::collection::vec((-10.0f64..10.0, -10.0f64..10.0), 3..80),
+        ) {
+            let original = pts.clone();
+            let mut hull = Vec::new();
+            convex_hull(&mut pts, &mut hull);
+            let n = hull.len();
+            prop_assume!(n >= 3);
+            for i in 0..n {
+                let (a, b, c) = (hull[i], hull[(i + 1) % n], hull[(i + 2) % n]);
+                prop_assert!(cross(a, b, c) > 0.0, "strictly convex and counter-clockwise");
+                for &p in &original {
+                    prop_assert!(cross(a, b, p) >= -1e-9, "{p:?} outside edge {i}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn hull_of_a_square_with_inner_and_collinear_points() {
+        let mut pts = vec![
+            (0.0, 0.0),
+            (2.0, 0.0),
+            (1.0, 0.0),
+            (2.0, 2.0),
+            (0.0, 2.0),
+            (1.0, 1.0),
+        ];
+        let mut hull = Vec::new();
+        convex_hull(&mut pts, &mut hull);
+        assert_eq!(hull, vec![(0.0, 0.0), (2.0, 0.0), (2.0, 2.0), (0.0, 2.0)]);
+    }
 }
