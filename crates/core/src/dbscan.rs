@@ -8,13 +8,16 @@
 //! once is still a defect.
 //!
 //! ## How it is fast
-//! Points are bucketed in latitude rows one ε high and radix-sorted by (row, longitude), so
-//! every neighbour of a point lies in its own row or the next, inside a longitude window
-//! that a two-pointer sweep walks in order. A candidate pair is first tested with the
-//! small-angle form of the haversine (`Δφ²/4 + cosφᵢcosφⱼ·Δλ²/4` against `sin²(ε/2R)`); only
-//! pairs within a relative 10⁻⁶ of the threshold, or with a large Δλ (near the poles), are
-//! decided by the exact haversine. The window width follows the row's poleward edge, and wraps
-//! across the antimeridian, so the poles and ±180° need no special data.
+//! Points are bucketed in latitude rows one ε high and radix-sorted by (row, longitude key);
+//! for any one plant the offset cell and the point's index pack into one `u64`, so three
+//! 11-bit passes sort it. Every neighbour of a point then lies in its own row or the next,
+//! inside a longitude window that a two-pointer sweep walks in order. A candidate pair is
+//! first tested with the small-angle form of the haversine (`Δφ²/4 + cos²φ_row·Δλ²/4`
+//! against `sin²(ε/2R)`, with the cosines of the rows' middle latitudes); only pairs inside a
+//! band around the threshold that bounds that form's error (10⁻⁶ plus the row-cosine error),
+//! or with a large Δλ (near the poles), are decided by the exact haversine. The window width
+//! follows the rows' poleward edge and wraps across the antimeridian, so the poles and ±180°
+//! need no special data. Extra memory is about 34 bytes a point (see docs/BENCHMARKS.md).
 //!
 //! ## Determinism
 //! The partition depends only on the set of points, not on their order. A border point
@@ -192,6 +195,17 @@ fn lon_key(lon_rad: f64) -> u32 {
     (((lon_rad + PI) * LON_Q).floor()).clamp(0.0, u32::MAX as f64) as u32
 }
 
+#[inline(always)]
+fn prefetch<T>(r: &T) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: a prefetch is a hint; it never faults, and `r` is a valid reference anyway.
+    unsafe {
+        std::arch::x86_64::_mm_prefetch(r as *const T as *const i8, std::arch::x86_64::_MM_HINT_T0)
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = r;
+}
+
 fn bits(x: u32) -> u32 {
     32 - x.leading_zeros()
 }
@@ -301,14 +315,19 @@ impl Grid {
                 lon_key(p.lon_deg.to_radians()),
             )
         };
+        // One pass computes every cell and the cells' extent.
         let (mut rmin, mut rmax, mut lmin, mut lmax) = (u32::MAX, 0u32, u32::MAX, 0u32);
-        for p in points {
-            let (r, l) = cell(p);
-            rmin = rmin.min(r);
-            rmax = rmax.max(r);
-            lmin = lmin.min(l);
-            lmax = lmax.max(l);
-        }
+        let mut keys: Vec<u64> = points
+            .iter()
+            .map(|p| {
+                let (r, l) = cell(p);
+                rmin = rmin.min(r);
+                rmax = rmax.max(r);
+                lmin = lmin.min(l);
+                lmax = lmax.max(l);
+                (r as u64) << 32 | l as u64
+            })
+            .collect();
         let (rbits, lbits) = if n == 0 {
             (0, 0)
         } else {
@@ -321,14 +340,10 @@ impl Grid {
         if rbits + lbits <= 32 {
             // Compact data (any one plant): the offset cell and the index pack into one u64,
             // and only the cell bits need sorting.
-            let mut keys: Vec<u64> = points
-                .iter()
-                .enumerate()
-                .map(|(i, p)| {
-                    let (r, l) = cell(p);
-                    ((((r - rmin) as u64) << lbits | (l - lmin) as u64) << 32) | i as u64
-                })
-                .collect();
+            for (i, k) in keys.iter_mut().enumerate() {
+                let (r, l) = ((*k >> 32) as u32, *k as u32);
+                *k = ((((r - rmin) as u64) << lbits | (l - lmin) as u64) << 32) | i as u64;
+            }
             if rbits + lbits > 0 {
                 radix_sort_packed(&mut keys, 32, 32 + rbits + lbits);
             }
@@ -340,13 +355,6 @@ impl Grid {
                 idx.push(k as u32);
             }
         } else {
-            let mut keys: Vec<u64> = points
-                .iter()
-                .map(|p| {
-                    let (r, l) = cell(p);
-                    (r as u64) << 32 | l as u64
-                })
-                .collect();
             let mut vals: Vec<u32> = (0..n as u32).collect();
             radix_sort_pairs(&mut keys, &mut vals);
             for k in keys {
@@ -355,13 +363,17 @@ impl Grid {
             }
             idx = vals;
         }
-        let pts: Vec<[f64; 2]> = idx
-            .iter()
-            .map(|&i| {
-                let p = points[i as usize];
-                [p.lat_deg.to_radians(), p.lon_deg.to_radians()]
-            })
-            .collect();
+        // A random gather from the input: prefetching a few points ahead hides most of the
+        // memory latency.
+        const AHEAD: usize = 16;
+        let mut pts: Vec<[f64; 2]> = Vec::with_capacity(n);
+        for k in 0..n {
+            if let Some(&ahead) = idx.get(k + AHEAD) {
+                prefetch(&points[ahead as usize]);
+            }
+            let p = points[idx[k] as usize];
+            pts.push([p.lat_deg.to_radians(), p.lon_deg.to_radians()]);
+        }
         let mut rows = Vec::new();
         let mut s = 0usize;
         while s < n {
@@ -599,49 +611,53 @@ impl Grid {
                 }
             });
         }
-        // Label in sorted order: parents point to smaller positions, so one ascending pass
-        // compresses every path and a second names every root before its members.
+        // Label in sorted order. Parents point to smaller positions, so one ascending pass
+        // compresses every path; a second overwrites each parent[p] with p's label, which the
+        // later members of its cluster read (their root always comes earlier).
         for p in 0..n {
             let q = uf.parent[p] as usize;
             uf.parent[p] = uf.parent[q];
         }
+        let lab = &mut uf.parent;
         let mut labels = vec![0u32; n];
         let mut out_kinds = vec![PointKind::Noise; n];
+        let mut deferred = Vec::new();
         let mut next = 0u32;
         for p in 0..n {
-            let target = if kinds[p] == PointKind::Noise && !border_core.is_empty() {
-                let c = border_core[p];
-                if c != u32::MAX {
-                    kinds[p] = PointKind::Border;
-                    // Roots of core points are final after the compression pass.
-                    uf.parent[c as usize] as usize
+            let mut kind = kinds[p];
+            let core = border_core.get(p).copied().unwrap_or(u32::MAX);
+            let label = if kind == PointKind::Noise && core != u32::MAX {
+                kind = PointKind::Border;
+                let c = core as usize;
+                if c < p {
+                    Some(lab[c])
                 } else {
-                    p
+                    // Not yet overwritten: lab[c] is still c's root.
+                    let r = lab[c] as usize;
+                    (r < p).then(|| lab[r])
                 }
             } else {
-                uf.parent[p] as usize
+                let r = lab[p] as usize;
+                if r == p {
+                    next += 1;
+                    Some(next - 1)
+                } else {
+                    Some(lab[r])
+                }
             };
             let orig = self.idx[p] as usize;
-            if target == p {
-                labels[orig] = next;
-                next += 1;
-            } else if target < p {
-                labels[orig] = labels[self.idx[target] as usize];
-            } else {
-                // A border point whose core's root comes later: named when that root is.
-                labels[orig] = u32::MAX;
-            }
-            out_kinds[orig] = kinds[p];
-        }
-        // Second pass for the (rare) border points sorted before their cluster's root.
-        if !border_core.is_empty() {
-            for (p, &core) in border_core.iter().enumerate() {
-                let orig = self.idx[p] as usize;
-                if labels[orig] == u32::MAX {
-                    let root = uf.parent[core as usize] as usize;
-                    labels[orig] = labels[self.idx[root] as usize];
+            match label {
+                Some(l) => {
+                    lab[p] = l;
+                    labels[orig] = l;
                 }
+                // A border point whose cluster's root comes later: named after the pass.
+                None => deferred.push(p),
             }
+            out_kinds[orig] = kind;
+        }
+        for p in deferred {
+            labels[self.idx[p] as usize] = lab[border_core[p] as usize];
         }
         Clustering {
             labels,
