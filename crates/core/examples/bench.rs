@@ -146,21 +146,6 @@ fn main() {
         peak as f64 / n as f64,
         clustering.n_clusters
     );
-    if let Some(dir) = &write {
-        std::fs::create_dir_all(dir).unwrap();
-        let mut buf = Vec::with_capacity(n * 16);
-        for p in &points {
-            buf.extend_from_slice(&p.lat_deg.to_le_bytes());
-            buf.extend_from_slice(&p.lon_deg.to_le_bytes());
-        }
-        std::fs::write(dir.join("points.f64"), buf).unwrap();
-        let labels: Vec<u8> = clustering
-            .labels
-            .iter()
-            .flat_map(|l| l.to_le_bytes())
-            .collect();
-        std::fs::write(dir.join("labels.u32"), labels).unwrap();
-    }
     if merge {
         let frame_half = 0.25;
         let obs: Vec<Observation> = data
@@ -212,5 +197,21 @@ fn main() {
                 writeln!(w, "{l}\tSRID=4326;POLYGON(({}))", ring.join(",")).unwrap();
             }
         }
+    }
+    // Files are written after every measurement, so their writeback cannot disturb one.
+    if let Some(dir) = &write {
+        std::fs::create_dir_all(dir).unwrap();
+        let mut buf = Vec::with_capacity(n * 16);
+        for p in &points {
+            buf.extend_from_slice(&p.lat_deg.to_le_bytes());
+            buf.extend_from_slice(&p.lon_deg.to_le_bytes());
+        }
+        std::fs::write(dir.join("points.f64"), buf).unwrap();
+        let labels: Vec<u8> = clustering
+            .labels
+            .iter()
+            .flat_map(|l| l.to_le_bytes())
+            .collect();
+        std::fs::write(dir.join("labels.u32"), labels).unwrap();
     }
 }

@@ -277,7 +277,7 @@ fn radix_sort_pairs(keys: &mut Vec<u64>, vals: &mut Vec<u32>) {
 /// The haversine term a = sin²(Δφ/2) + cosφᵢcosφⱼ sin²(Δλ/2) of two points in radians; the
 /// one formula both the fast path and the reference use, so they agree to the last bit.
 #[inline]
-fn hav(lat_i: f64, lon_i: f64, lat_j: f64, lon_j: f64) -> f64 {
+pub(crate) fn hav(lat_i: f64, lon_i: f64, lat_j: f64, lon_j: f64) -> f64 {
     ((lat_j - lat_i) * 0.5).sin().powi(2)
         + lat_i.cos() * lat_j.cos() * ((lon_j - lon_i) * 0.5).sin().powi(2)
 }

@@ -22,6 +22,7 @@
 
 pub mod dbscan;
 pub mod export;
+pub mod fleet;
 pub mod geodesy;
 pub mod merge;
 pub mod report;

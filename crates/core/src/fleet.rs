@@ -1,0 +1,560 @@
+//! Incremental fleet consolidation: observations arrive report by report, from any flight
+//! or UAV of a site; after every insert the partition into defects is exactly the one batch
+//! DBSCAN ([`crate::dbscan::dbscan_haversine`]) gives on all observations so far, and each
+//! defect keeps a stable id.
+//!
+//! Inserting a report costs time proportional to the report and its neighbourhood, not to
+//! the site's history: new points only add ε-edges, so
+//! - core points stay core and core clusters only merge (a merge keeps the **oldest** id and
+//!   records the other as merged into it; ids are never reused);
+//! - a point can turn core only if a new point is within ε of it, and its own neighbours are
+//!   then the only ones whose cluster or border anchor can change (a second hop);
+//! - a border point follows the same rule as the batch algorithm (nearest core point, ties by
+//!   that point's coordinates), so it may move to another defect when a nearer core appears.
+//!
+//! The neighbourhood index is a hash grid over 3-D unit vectors (cells one ε-chord wide),
+//! which has no seam at the antimeridian and no singularity at the poles; the ε test is the
+//! same exact haversine expression the batch algorithm decides boundary pairs with.
+
+use crate::dbscan::{hav, DbscanError, DbscanParams, PointKind};
+use crate::geodesy::{LatLon, MEAN_EARTH_RADIUS_M};
+use crate::merge::defect_id;
+use chrono::{DateTime, Utc};
+use std::collections::{HashMap, HashSet};
+
+/// What identifies an observation: its age and the key its defect id derives from.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
+pub struct ObservationKey {
+    /// Capture time.
+    pub captured: DateTime<Utc>,
+    /// The report's idempotency key.
+    pub report_key: String,
+    /// The detection's id within the report.
+    pub detection_id: String,
+}
+
+/// How a new observation's defect came about in this insert.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AssignmentStatus {
+    /// The defect was created by this insert.
+    New,
+    /// The observation joined a defect that existed before.
+    Joined,
+    /// The defect existed before and absorbed other defects in this insert.
+    Merged,
+}
+
+/// Where one new observation went.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Assignment {
+    /// The defect's id.
+    pub defect_id: String,
+    /// New, joined or merged.
+    pub status: AssignmentStatus,
+}
+
+/// One defect absorbed by another.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct DefectMerge {
+    /// The absorbed (younger) defect; it now points to `into`.
+    pub from: String,
+    /// The surviving (oldest) defect.
+    pub into: String,
+}
+
+/// An existing border observation that moved to a nearer defect.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ObservationMove {
+    /// The observation's index (insertion order).
+    pub observation: u32,
+    /// Its former defect.
+    pub from: String,
+    /// Its defect now.
+    pub into: String,
+}
+
+/// What one insert changed.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct InsertOutcome {
+    /// One per inserted observation, in input order.
+    pub assignments: Vec<Assignment>,
+    /// Defects absorbed by older ones.
+    pub merges: Vec<DefectMerge>,
+    /// Existing observations that moved between defects.
+    pub moves: Vec<ObservationMove>,
+    /// Defects whose membership changed (created, grown, merged, moved from or to), sorted.
+    pub touched: Vec<String>,
+}
+
+#[derive(Debug, Clone)]
+struct Defect {
+    id: String,
+    /// Creation order: the smaller is older and survives a merge.
+    seq: u64,
+    members: Vec<u32>,
+    merged_into: Option<u32>,
+}
+
+/// Incremental haversine DBSCAN with stable defect ids, for one site.
+#[derive(Debug, Clone)]
+pub struct FleetClustering {
+    params: DbscanParams,
+    /// sin²(ε / 2R).
+    thr: f64,
+    /// Grid cell size on the sphere of radius R, metres (≥ the ε chord).
+    cell_m: f64,
+    pts: Vec<[f64; 2]>,
+    keys: Vec<ObservationKey>,
+    grid: HashMap<(i64, i64, i64), Vec<u32>>,
+    count: Vec<u32>,
+    core: Vec<bool>,
+    /// Border points: the core point they hang on; `u32::MAX` otherwise.
+    anchor: Vec<u32>,
+    defect_of: Vec<u32>,
+    defects: Vec<Defect>,
+    by_id: HashMap<String, u32>,
+    next_seq: u64,
+}
+
+const NONE: u32 = u32::MAX;
+
+/// Union-find over cluster tokens, local to one insert.
+struct Tokens {
+    parent: Vec<usize>,
+}
+
+impl Tokens {
+    fn add(&mut self) -> usize {
+        self.parent.push(self.parent.len());
+        self.parent.len() - 1
+    }
+    fn find(&mut self, mut x: usize) -> usize {
+        while self.parent[x] != x {
+            self.parent[x] = self.parent[self.parent[x]];
+            x = self.parent[x];
+        }
+        x
+    }
+    fn union(&mut self, a: usize, b: usize) {
+        let (a, b) = (self.find(a), self.find(b));
+        if a != b {
+            let (lo, hi) = if a < b { (a, b) } else { (b, a) };
+            self.parent[hi] = lo;
+        }
+    }
+}
+
+impl FleetClustering {
+    /// An empty site with these clustering parameters.
+    pub fn new(params: DbscanParams) -> Result<Self, DbscanError> {
+        crate::dbscan::dbscan_haversine(&[], params)?;
+        let eps_rad = params.eps_m / MEAN_EARTH_RADIUS_M;
+        let chord = 2.0 * MEAN_EARTH_RADIUS_M * (eps_rad * 0.5).sin();
+        Ok(Self {
+            params,
+            thr: (eps_rad * 0.5).sin().powi(2),
+            cell_m: chord * 1.001,
+            pts: Vec::new(),
+            keys: Vec::new(),
+            grid: HashMap::new(),
+            count: Vec::new(),
+            core: Vec::new(),
+            anchor: Vec::new(),
+            defect_of: Vec::new(),
+            defects: Vec::new(),
+            by_id: HashMap::new(),
+            next_seq: 0,
+        })
+    }
+
+    /// The clustering parameters.
+    pub fn params(&self) -> DbscanParams {
+        self.params
+    }
+
+    /// Number of observations held.
+    pub fn len(&self) -> usize {
+        self.pts.len()
+    }
+
+    /// Whether no observation is held.
+    pub fn is_empty(&self) -> bool {
+        self.pts.is_empty()
+    }
+
+    fn cell(&self, p: [f64; 2]) -> (i64, i64, i64) {
+        let (sl, cl) = p[0].sin_cos();
+        let (sg, cg) = p[1].sin_cos();
+        let r = MEAN_EARTH_RADIUS_M / self.cell_m;
+        (
+            (r * cl * cg).floor() as i64,
+            (r * cl * sg).floor() as i64,
+            (r * sl).floor() as i64,
+        )
+    }
+
+    /// Every other observation within ε of observation `i`.
+    fn neighbours(&self, i: u32) -> Vec<u32> {
+        let p = self.pts[i as usize];
+        let (x, y, z) = self.cell(p);
+        let mut out = Vec::new();
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                for dz in -1..=1 {
+                    if let Some(v) = self.grid.get(&(x + dx, y + dy, z + dz)) {
+                        for &j in v {
+                            let q = self.pts[j as usize];
+                            if j != i && hav(p[0], p[1], q[0], q[1]) <= self.thr {
+                                out.push(j);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    fn hav_between(&self, i: u32, j: u32) -> f64 {
+        let (p, q) = (self.pts[i as usize], self.pts[j as usize]);
+        hav(p[0], p[1], q[0], q[1])
+    }
+
+    /// The nearest core neighbour (ties by coordinates), as the batch algorithm picks it.
+    fn best_core(&self, i: u32, neighbours: &[u32]) -> u32 {
+        let mut best = NONE;
+        for &c in neighbours {
+            if !self.core[c as usize] {
+                continue;
+            }
+            if best == NONE {
+                best = c;
+                continue;
+            }
+            let (dc, db) = (self.hav_between(i, c), self.hav_between(i, best));
+            if dc < db || (dc == db && self.pts[c as usize] < self.pts[best as usize]) {
+                best = c;
+            }
+        }
+        best
+    }
+
+    fn new_defect(&mut self, key_of: u32) -> u32 {
+        let k = &self.keys[key_of as usize];
+        let id = defect_id(&k.report_key, &k.detection_id);
+        let d = self.defects.len() as u32;
+        self.by_id.insert(id.clone(), d);
+        self.defects.push(Defect {
+            id,
+            seq: self.next_seq,
+            members: Vec::new(),
+            merged_into: None,
+        });
+        self.next_seq += 1;
+        d
+    }
+
+    /// Inserts one report's observations (WGS84 centroids with their keys). Coordinates
+    /// must be valid WGS84 (as a validated report guarantees).
+    pub fn insert(&mut self, batch: &[(LatLon, ObservationKey)]) -> InsertOutcome {
+        let base = self.pts.len() as u32;
+        let m = self.params.min_pts as u32;
+        for (p, key) in batch {
+            let q = [p.lat_deg.to_radians(), p.lon_deg.to_radians()];
+            let i = self.pts.len() as u32;
+            self.pts.push(q);
+            self.keys.push(key.clone());
+            self.count.push(1);
+            self.core.push(false);
+            self.anchor.push(NONE);
+            self.defect_of.push(NONE);
+            let c = self.cell(q);
+            self.grid.entry(c).or_default().push(i);
+        }
+        let new: Vec<u32> = (base..self.pts.len() as u32).collect();
+        // 1. Neighbourhoods of the new points; counts of everyone they touch.
+        let mut nb: HashMap<u32, Vec<u32>> = HashMap::with_capacity(new.len() * 2);
+        for &n in &new {
+            let v = self.neighbours(n);
+            self.count[n as usize] = 1 + v.len() as u32;
+            for &q in &v {
+                if q < base {
+                    self.count[q as usize] += 1;
+                }
+            }
+            nb.insert(n, v);
+        }
+        // 2. Who turns core.
+        let mut newly_core: Vec<u32> = Vec::new();
+        for &n in &new {
+            if self.count[n as usize] >= m {
+                self.core[n as usize] = true;
+                newly_core.push(n);
+            }
+        }
+        let mut touched_old: Vec<u32> = nb
+            .values()
+            .flatten()
+            .copied()
+            .filter(|&q| q < base)
+            .collect();
+        touched_old.sort_unstable();
+        touched_old.dedup();
+        for &e in &touched_old {
+            if !self.core[e as usize] && self.count[e as usize] >= m {
+                self.core[e as usize] = true;
+                newly_core.push(e);
+            }
+        }
+        // 3. The second hop: neighbourhoods of existing points that turned core.
+        for &e in &newly_core {
+            if e < base {
+                let v = self.neighbours(e);
+                nb.insert(e, v);
+            }
+        }
+        // 4. Cluster tokens: one per existing defect involved, one per new core point.
+        let mut tokens = Tokens { parent: Vec::new() };
+        let mut defect_token: HashMap<u32, usize> = HashMap::new();
+        let mut point_token: HashMap<u32, usize> = HashMap::new();
+        let token_of = |i: u32,
+                        tokens: &mut Tokens,
+                        defect_token: &mut HashMap<u32, usize>,
+                        point_token: &mut HashMap<u32, usize>,
+                        this: &Self|
+         -> usize {
+            let d = this.defect_of[i as usize];
+            if d != NONE {
+                let d = this.resolve_index(d);
+                *defect_token.entry(d).or_insert_with(|| tokens.add())
+            } else {
+                *point_token.entry(i).or_insert_with(|| tokens.add())
+            }
+        };
+        for &c in &newly_core {
+            let tc = token_of(c, &mut tokens, &mut defect_token, &mut point_token, self);
+            for &q in &nb[&c] {
+                if self.core[q as usize] {
+                    let tq = token_of(q, &mut tokens, &mut defect_token, &mut point_token, self);
+                    tokens.union(tc, tq);
+                }
+            }
+        }
+        // 5. Border anchors of every non-core point a new core could have changed.
+        let mut candidates: Vec<u32> = new
+            .iter()
+            .copied()
+            .filter(|&n| !self.core[n as usize])
+            .collect();
+        for &c in &newly_core {
+            candidates.extend(nb[&c].iter().copied().filter(|&q| !self.core[q as usize]));
+        }
+        candidates.sort_unstable();
+        candidates.dedup();
+        // (point, new anchor, was noise before) for existing points whose anchor changed.
+        let mut reanchored: Vec<(u32, u32)> = Vec::new();
+        for &q in &candidates {
+            let v = match nb.get(&q) {
+                Some(v) => v.clone(),
+                None => self.neighbours(q),
+            };
+            let best = self.best_core(q, &v);
+            if q >= base {
+                self.anchor[q as usize] = best;
+                if best != NONE {
+                    // A new border point joins its anchor's cluster.
+                    let tb = token_of(best, &mut tokens, &mut defect_token, &mut point_token, self);
+                    point_token.insert(q, tb);
+                }
+            } else if best != self.anchor[q as usize] {
+                let was_noise = self.anchor[q as usize] == NONE;
+                self.anchor[q as usize] = best;
+                if was_noise {
+                    // A noise singleton absorbed into a cluster: a merge, oldest id wins.
+                    let tq = token_of(q, &mut tokens, &mut defect_token, &mut point_token, self);
+                    let tb = token_of(best, &mut tokens, &mut defect_token, &mut point_token, self);
+                    tokens.union(tq, tb);
+                } else {
+                    let _ = token_of(best, &mut tokens, &mut defect_token, &mut point_token, self);
+                    reanchored.push((q, best));
+                }
+            }
+        }
+        // 6. Resolve each token component to one defect: the oldest existing one, or a new
+        //    one named after the component's earliest new observation.
+        let mut comp_defects: HashMap<usize, Vec<u32>> = HashMap::new();
+        for (&d, &t) in &defect_token {
+            let r = tokens.find(t);
+            comp_defects.entry(r).or_default().push(d);
+        }
+        let mut comp_new_points: HashMap<usize, Vec<u32>> = HashMap::new();
+        for (&p, &t) in &point_token {
+            if p >= base {
+                let r = tokens.find(t);
+                comp_new_points.entry(r).or_default().push(p);
+            }
+        }
+        let mut roots: Vec<usize> = comp_defects
+            .keys()
+            .chain(comp_new_points.keys())
+            .copied()
+            .collect();
+        roots.sort_unstable();
+        roots.dedup();
+        let mut outcome = InsertOutcome::default();
+        let mut touched: Vec<u32> = Vec::new();
+        let mut comp_defect: HashMap<usize, u32> = HashMap::new();
+        let mut created: HashSet<u32> = HashSet::new();
+        let mut absorbed_into: HashSet<u32> = HashSet::new();
+        for r in roots {
+            let mut olds = comp_defects.remove(&r).unwrap_or_default();
+            olds.sort_by_key(|&d| self.defects[d as usize].seq);
+            let survivor = match olds.first() {
+                Some(&d) => d,
+                None => {
+                    let pts = &comp_new_points[&r];
+                    let first = *pts
+                        .iter()
+                        .min_by(|&&a, &&b| self.keys[a as usize].cmp(&self.keys[b as usize]))
+                        .expect("a component has a point");
+                    let d = self.new_defect(first);
+                    created.insert(d);
+                    d
+                }
+            };
+            for &d in olds.iter().skip(1) {
+                self.absorb(d, survivor);
+                outcome.merges.push(DefectMerge {
+                    from: self.defects[d as usize].id.clone(),
+                    into: self.defects[survivor as usize].id.clone(),
+                });
+                absorbed_into.insert(survivor);
+            }
+            comp_defect.insert(r, survivor);
+            touched.push(survivor);
+        }
+        // 7. Place the new points: core and border by component, noise alone.
+        for &n in &new {
+            let d = match point_token.get(&n) {
+                Some(&t) => comp_defect[&tokens.find(t)],
+                None => {
+                    let d = self.new_defect(n);
+                    created.insert(d);
+                    touched.push(d);
+                    d
+                }
+            };
+            self.defect_of[n as usize] = d;
+            self.defects[d as usize].members.push(n);
+        }
+        // 8. Existing border points that found a nearer core in another defect move.
+        for (q, best) in reanchored {
+            let from = self.resolve_index(self.defect_of[q as usize]);
+            let into = self.resolve_index(self.defect_of[best as usize]);
+            if from != into {
+                self.defects[from as usize].members.retain(|&x| x != q);
+                self.defects[into as usize].members.push(q);
+                self.defect_of[q as usize] = into;
+                outcome.moves.push(ObservationMove {
+                    observation: q,
+                    from: self.defects[from as usize].id.clone(),
+                    into: self.defects[into as usize].id.clone(),
+                });
+                touched.push(from);
+                touched.push(into);
+            }
+        }
+        outcome.assignments = new
+            .iter()
+            .map(|&n| {
+                let d = self.defect_of[n as usize];
+                let status = if created.contains(&d) {
+                    AssignmentStatus::New
+                } else if absorbed_into.contains(&d) {
+                    AssignmentStatus::Merged
+                } else {
+                    AssignmentStatus::Joined
+                };
+                Assignment {
+                    defect_id: self.defects[d as usize].id.clone(),
+                    status,
+                }
+            })
+            .collect();
+        let mut ids: Vec<String> = touched
+            .into_iter()
+            .map(|d| self.defects[self.resolve_index(d) as usize].id.clone())
+            .collect();
+        ids.sort_unstable();
+        ids.dedup();
+        outcome.touched = ids;
+        outcome
+    }
+
+    /// Moves every member of defect `from` into `into` and points `from` at it.
+    fn absorb(&mut self, from: u32, into: u32) {
+        let members = std::mem::take(&mut self.defects[from as usize].members);
+        for &o in &members {
+            self.defect_of[o as usize] = into;
+        }
+        self.defects[into as usize].members.extend(members);
+        self.defects[from as usize].merged_into = Some(into);
+    }
+
+    fn resolve_index(&self, mut d: u32) -> u32 {
+        while let Some(n) = self.defects[d as usize].merged_into {
+            d = n;
+        }
+        d
+    }
+
+    /// The live defect an id denotes, following merges; `None` for an unknown id.
+    pub fn resolve(&self, id: &str) -> Option<&str> {
+        let d = *self.by_id.get(id)?;
+        Some(&self.defects[self.resolve_index(d) as usize].id)
+    }
+
+    /// The defect id of observation `i`.
+    pub fn defect_of(&self, i: u32) -> &str {
+        &self.defects[self.resolve_index(self.defect_of[i as usize]) as usize].id
+    }
+
+    /// The observations (insertion indices) of a live defect.
+    pub fn members(&self, id: &str) -> Option<&[u32]> {
+        let d = *self.by_id.get(id)?;
+        let d = self.resolve_index(d);
+        Some(&self.defects[d as usize].members)
+    }
+
+    /// Ids of the live (not merged) defects, oldest first.
+    pub fn live_defects(&self) -> impl Iterator<Item = &str> {
+        self.defects
+            .iter()
+            .filter(|d| d.merged_into.is_none())
+            .map(|d| d.id.as_str())
+    }
+
+    /// One label per observation (a live defect's index): the partition, for comparison
+    /// with the batch algorithm.
+    pub fn labels(&self) -> Vec<u32> {
+        (0..self.pts.len() as u32)
+            .map(|i| self.resolve_index(self.defect_of[i as usize]))
+            .collect()
+    }
+
+    /// What each observation is now.
+    pub fn kinds(&self) -> Vec<PointKind> {
+        (0..self.pts.len())
+            .map(|i| {
+                if self.core[i] {
+                    PointKind::Core
+                } else if self.anchor[i] != NONE {
+                    PointKind::Border
+                } else {
+                    PointKind::Noise
+                }
+            })
+            .collect()
+    }
+}

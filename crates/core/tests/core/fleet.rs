@@ -1,0 +1,158 @@
+//! Incremental fleet consolidation equals batch DBSCAN after every report, with stable ids.
+
+use chrono::{Duration, TimeZone, Utc};
+use proptest::prelude::*;
+use pvfleet_core::dbscan::{dbscan_haversine, same_partition, DbscanParams};
+use pvfleet_core::fleet::{AssignmentStatus, FleetClustering, ObservationKey};
+use pvfleet_core::geodesy::{destination, LatLon};
+use std::collections::HashSet;
+
+fn key(report: usize, det: usize) -> ObservationKey {
+    ObservationKey {
+        captured: Utc.with_ymd_and_hms(2025, 9, 1, 8, 0, 0).unwrap()
+            + Duration::minutes(report as i64),
+        report_key: format!("r{report}"),
+        detection_id: format!("d{det}"),
+    }
+}
+
+fn anchors() -> impl Strategy<Value = LatLon> {
+    prop_oneof![
+        (-60.0f64..60.0, -180.0f64..180.0).prop_map(|(a, b)| LatLon::new(a, b)),
+        (-70.0f64..70.0, prop_oneof![Just(180.0), Just(-180.0)])
+            .prop_map(|(a, b)| LatLon::new(a, b)),
+        (prop_oneof![Just(90.0), Just(-89.99995)], -180.0f64..180.0)
+            .prop_map(|(a, b)| LatLon::new(a, b)),
+    ]
+}
+
+/// Runs the reports through the incremental engine, checking it against batch DBSCAN after
+/// every report, and the id rules throughout.
+fn check(reports: &[Vec<LatLon>], params: DbscanParams) -> Result<(), TestCaseError> {
+    let mut fleet = FleetClustering::new(params).unwrap();
+    let mut all: Vec<LatLon> = Vec::new();
+    let mut ever: HashSet<String> = HashSet::new();
+    for (r, pts) in reports.iter().enumerate() {
+        let batch: Vec<(LatLon, ObservationKey)> = pts
+            .iter()
+            .enumerate()
+            .map(|(d, p)| (*p, key(r, d)))
+            .collect();
+        let before_live: HashSet<String> = fleet.live_defects().map(String::from).collect();
+        let out = fleet.insert(&batch);
+        all.extend(pts.iter().copied());
+        prop_assert_eq!(out.assignments.len(), pts.len());
+        let batch_result = dbscan_haversine(&all, params).unwrap();
+        prop_assert_eq!(&fleet.kinds(), &batch_result.kinds);
+        prop_assert!(
+            same_partition(&fleet.labels(), &batch_result.labels),
+            "partition differs after report {}",
+            r
+        );
+        // Statuses tell the truth.
+        for a in &out.assignments {
+            match a.status {
+                AssignmentStatus::New => prop_assert!(!before_live.contains(&a.defect_id)),
+                AssignmentStatus::Joined | AssignmentStatus::Merged => {
+                    prop_assert!(before_live.contains(&a.defect_id))
+                }
+            }
+        }
+        // Merges keep the older id: the survivor existed before.
+        for m in &out.merges {
+            prop_assert!(before_live.contains(&m.into));
+            prop_assert_eq!(fleet.resolve(&m.from), fleet.resolve(&m.into));
+        }
+        // Every id ever handed out still resolves to a live defect; ids are never reused.
+        let live: HashSet<String> = fleet.live_defects().map(String::from).collect();
+        for a in &out.assignments {
+            ever.insert(a.defect_id.clone());
+        }
+        for id in &ever {
+            let to = fleet.resolve(id).map(String::from);
+            prop_assert!(to.as_ref().is_some_and(|t| live.contains(t)), "{} lost", id);
+        }
+        // A live defect not merged away keeps its id.
+        let merged: HashSet<&String> = out.merges.iter().map(|m| &m.from).collect();
+        for id in &before_live {
+            prop_assert!(
+                live.contains(id) || merged.contains(id),
+                "{} vanished without a merge",
+                id
+            );
+        }
+        // Members agree with the labels.
+        let members: usize = live.iter().map(|id| fleet.members(id).unwrap().len()).sum();
+        prop_assert_eq!(members, all.len());
+    }
+    Ok(())
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(150))]
+
+    #[test]
+    fn incremental_equals_batch_on_random_report_sequences(
+        anchor in anchors(),
+        reports in prop::collection::vec(
+            prop::collection::vec((0.0f64..360.0, 0.0f64..12.0), 0..25), 1..12),
+        eps_m in 0.5f64..2.0,
+        min_pts in 1usize..6,
+    ) {
+        let reports: Vec<Vec<LatLon>> = reports
+            .iter()
+            .map(|r| r.iter().map(|&(b, d)| destination(anchor, b, d)).collect())
+            .collect();
+        check(&reports, DbscanParams { eps_m, min_pts })?;
+    }
+
+    #[test]
+    fn incremental_equals_batch_on_lattice_reports(
+        anchor in anchors(),
+        reports in prop::collection::vec(prop::collection::vec((0u8..6, 0u8..4), 1..10), 1..10),
+        min_pts in 1usize..5,
+    ) {
+        // Defects on modules exactly eps apart, re-observed report after report.
+        let reports: Vec<Vec<LatLon>> = reports
+            .iter()
+            .map(|r| r.iter().map(|&(x, y)| {
+                destination(destination(anchor, 90.0, x as f64), 0.0, y as f64)
+            }).collect())
+            .collect();
+        check(&reports, DbscanParams { eps_m: 1.0, min_pts })?;
+    }
+}
+
+#[test]
+fn a_bridge_merges_two_defects_and_the_oldest_id_survives() {
+    let a = LatLon::new(49.4, 26.98);
+    let mut fleet = FleetClustering::new(DbscanParams::default()).unwrap();
+    let first = fleet.insert(&[(a, key(0, 0)), (destination(a, 90.0, 0.5), key(0, 1))]);
+    let b = destination(a, 90.0, 1.9);
+    let second = fleet.insert(&[(b, key(1, 0)), (destination(b, 90.0, 0.5), key(1, 1))]);
+    assert_ne!(
+        first.assignments[0].defect_id,
+        second.assignments[0].defect_id
+    );
+    assert!(second
+        .assignments
+        .iter()
+        .all(|x| x.status == AssignmentStatus::New));
+    // A detection between them bridges the two: one defect, with the first id.
+    let bridge = fleet.insert(&[(destination(a, 90.0, 1.2), key(2, 0))]);
+    let old = &first.assignments[0].defect_id;
+    assert_eq!(&bridge.assignments[0].defect_id, old);
+    assert_eq!(bridge.assignments[0].status, AssignmentStatus::Merged);
+    assert_eq!(bridge.merges.len(), 1);
+    assert_eq!(&bridge.merges[0].into, old);
+    assert_eq!(
+        fleet.resolve(&second.assignments[0].defect_id),
+        Some(old.as_str())
+    );
+    assert_eq!(fleet.live_defects().count(), 1);
+    assert_eq!(fleet.members(old).unwrap().len(), 5);
+    // A later sighting just joins.
+    let again = fleet.insert(&[(destination(a, 45.0, 0.2), key(3, 0))]);
+    assert_eq!(again.assignments[0].status, AssignmentStatus::Joined);
+    assert_eq!(&again.assignments[0].defect_id, old);
+}
