@@ -6,7 +6,6 @@
 //! temporary file beside the target and renamed into place, so a failure never leaves a
 //! half-written file.
 
-use crate::ConsolidateArgs;
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use pvfleet_core::dbscan::DbscanParams;
@@ -18,6 +17,29 @@ use std::collections::{BTreeMap, HashMap};
 use std::fs;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
+
+/// Arguments of `pvfleet consolidate`.
+#[derive(Debug, clap::Args)]
+pub struct ConsolidateArgs {
+    /// Report files (JSON, v1) or directories searched recursively for `*.json`.
+    #[arg(required = true, value_name = "REPORT.json|DIR")]
+    pub inputs: Vec<PathBuf>,
+    /// DBSCAN radius in metres (great-circle).
+    #[arg(long, default_value_t = 1.0, value_name = "METRES")]
+    pub eps_m: f64,
+    /// DBSCAN minimum neighbourhood size, the point itself included.
+    #[arg(long, default_value_t = 2, value_name = "N")]
+    pub min_pts: usize,
+    /// Write the defects as an RFC 7946 GeoJSON FeatureCollection here.
+    #[arg(long, value_name = "OUT.geojson")]
+    pub geojson: Option<PathBuf>,
+    /// Write the defects as a KML 2.2 document here.
+    #[arg(long, value_name = "OUT.kml")]
+    pub kml: Option<PathBuf>,
+    /// Skip invalid reports (each is reported on stderr) instead of refusing to write.
+    #[arg(long)]
+    pub skip_invalid: bool,
+}
 
 /// Expands the inputs into report files: files as given, directories searched recursively
 /// for `*.json`, in sorted order.

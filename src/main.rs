@@ -1,15 +1,16 @@
-//! `pvfleet`: the command line of the pvfleet service.
-//!
-//! Subcommands:
-//! - `consolidate`: read v1 report files, validate them, cluster every detection across
-//!   them with haversine DBSCAN and write the defects as GeoJSON and KML. It uses the same
-//!   core code as the service, for analysts who hold report files.
+//! `pvfleet`: the command line of the pvfleet service. See the README for every command.
 
-mod consolidate;
-
+use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
+use pvfleet::admin::TokenRequest;
+use pvfleet::auth::Role;
+use pvfleet::config::{Config, Layer, LogFormat};
+use pvfleet::consolidate::ConsolidateArgs;
+use pvfleet::store::PgStore;
+use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::process::ExitCode;
+use std::time::Duration;
 
 /// pvfleet turns UAV inspection reports of PV plants into one geo-located list of defects.
 #[derive(Debug, Parser)]
@@ -23,35 +24,297 @@ struct Cli {
 enum Command {
     /// Consolidate v1 report files (or directories of them) into one defect list.
     Consolidate(ConsolidateArgs),
+    /// Run the ingestion service (HTTP) against PostGIS.
+    Serve(ServeArgs),
+    /// Apply the database migrations and check PostGIS, then exit.
+    Migrate(DbArgs),
+    /// Sites (plants).
+    #[command(subcommand)]
+    Site(SiteCommand),
+    /// UAVs allowed to report on a site.
+    #[command(subcommand)]
+    Uav(UavCommand),
+    /// Bearer tokens.
+    #[command(subcommand)]
+    Token(TokenCommand),
 }
 
-/// Arguments of `pvfleet consolidate`.
+/// Where the configuration comes from (for every command that talks to the database).
 #[derive(Debug, clap::Args)]
-pub struct ConsolidateArgs {
-    /// Report files (JSON, v1) or directories searched recursively for `*.json`.
-    #[arg(required = true, value_name = "REPORT.json|DIR")]
-    pub inputs: Vec<PathBuf>,
-    /// DBSCAN radius in metres (great-circle).
-    #[arg(long, default_value_t = 1.0, value_name = "METRES")]
-    pub eps_m: f64,
-    /// DBSCAN minimum neighbourhood size, the point itself included.
-    #[arg(long, default_value_t = 2, value_name = "N")]
-    pub min_pts: usize,
-    /// Write the defects as an RFC 7946 GeoJSON FeatureCollection here.
-    #[arg(long, value_name = "OUT.geojson")]
-    pub geojson: Option<PathBuf>,
-    /// Write the defects as a KML 2.2 document here.
-    #[arg(long, value_name = "OUT.kml")]
-    pub kml: Option<PathBuf>,
-    /// Skip invalid reports (each is reported on stderr) instead of refusing to write.
-    #[arg(long)]
-    pub skip_invalid: bool,
+struct DbArgs {
+    /// TOML config file (also PVFLEET_CONFIG).
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// PostgreSQL/PostGIS URL (also PVFLEET_DATABASE_URL).
+    #[arg(long, value_name = "URL")]
+    database_url: Option<String>,
+}
+
+#[derive(Debug, clap::Args)]
+struct ServeArgs {
+    #[command(flatten)]
+    db: DbArgs,
+    /// HTTP listen address (also PVFLEET_LISTEN).
+    #[arg(long, value_name = "ADDR")]
+    listen: Option<SocketAddr>,
+    /// `human` or `json` (also PVFLEET_LOG_FORMAT).
+    #[arg(long, value_name = "FORMAT", value_parser = ["human", "json"])]
+    log_format: Option<String>,
+    /// Log filter (also PVFLEET_LOG_LEVEL).
+    #[arg(long, value_name = "FILTER")]
+    log_level: Option<String>,
+}
+
+#[derive(Debug, Subcommand)]
+enum SiteCommand {
+    /// Create a site.
+    Create {
+        #[command(flatten)]
+        db: DbArgs,
+        /// Site id (as in reports' site_id).
+        site_id: String,
+        /// Display name.
+        #[arg(long)]
+        name: Option<String>,
+        /// DBSCAN radius, metres.
+        #[arg(long)]
+        eps_m: Option<f64>,
+        /// DBSCAN minimum neighbourhood, the point itself included.
+        #[arg(long)]
+        min_pts: Option<i32>,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum UavCommand {
+    /// Register a UAV on a site.
+    Register {
+        #[command(flatten)]
+        db: DbArgs,
+        /// The site.
+        #[arg(long)]
+        site: String,
+        /// UAV id (as in reports' uav).
+        uav_id: String,
+        /// Airframe and payload, free text.
+        #[arg(long)]
+        model: Option<String>,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum TokenCommand {
+    /// Create a token and print it (shown once).
+    Create {
+        #[command(flatten)]
+        db: DbArgs,
+        /// ingest, viewer, operator, scada or admin.
+        #[arg(long, value_parser = ["ingest", "viewer", "operator", "scada", "admin"])]
+        role: String,
+        /// A site it is bound to (repeatable; not for admin).
+        #[arg(long = "site")]
+        sites: Vec<String>,
+        /// The UAV an ingest token is bound to.
+        #[arg(long)]
+        uav: Option<String>,
+        /// Free text, e.g. who holds it.
+        #[arg(long)]
+        label: Option<String>,
+        /// Expire after this many days.
+        #[arg(long)]
+        expires_in_days: Option<u32>,
+    },
+    /// List tokens (never their secrets).
+    List {
+        #[command(flatten)]
+        db: DbArgs,
+    },
+    /// Revoke a token by its id.
+    Revoke {
+        #[command(flatten)]
+        db: DbArgs,
+        /// The token id (the part after `pvf_`, before the second `_`).
+        token_id: String,
+    },
+}
+
+/// Defaults < file < environment < flags.
+fn load_config(db: &DbArgs, flags: Layer) -> Result<Config> {
+    let file = db
+        .config
+        .clone()
+        .or_else(|| std::env::var_os("PVFLEET_CONFIG").map(PathBuf::from));
+    let mut layer = Layer::default();
+    if let Some(f) = &file {
+        layer = layer.overlay(Layer::from_file(f)?);
+    }
+    layer = layer.overlay(Layer::from_env(std::env::vars())?);
+    let flags = Layer {
+        database_url: db.database_url.clone(),
+        ..flags
+    };
+    Ok(Config::resolve(layer.overlay(flags))?)
+}
+
+async fn store(db: &DbArgs) -> Result<PgStore> {
+    let config = load_config(db, Layer::default())?;
+    let store = PgStore::connect(&config.database_url, 2, Duration::from_secs(10)).await?;
+    store.migrate().await?;
+    Ok(store)
+}
+
+async fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Consolidate(args) => pvfleet::consolidate::run(&args),
+        Command::Serve(args) => {
+            let log_format = match args.log_format.as_deref() {
+                Some("json") => Some(LogFormat::Json),
+                Some(_) => Some(LogFormat::Human),
+                None => None,
+            };
+            let config = load_config(
+                &args.db,
+                Layer {
+                    listen: args.listen,
+                    log_format,
+                    log_level: args.log_level.clone(),
+                    ..Default::default()
+                },
+            )?;
+            pvfleet::telemetry::init(config.log_format, &config.log_level);
+            let app = pvfleet::startup::Application::build(config).await?;
+            let addr = app.addr();
+            tracing::info!(%addr, "pvfleet serving");
+            println!("pvfleet serving on http://{addr} (reports: POST /api/v1/reports; health: /healthz, /readyz; metrics: /metrics)");
+            app.run_until(pvfleet::startup::shutdown_signal()).await?;
+            tracing::info!("stopped");
+            Ok(())
+        }
+        Command::Migrate(db) => {
+            let config = load_config(&db, Layer::default())?;
+            let s = PgStore::connect(&config.database_url, 2, Duration::from_secs(10)).await?;
+            let postgis = s.migrate().await?;
+            println!(
+                "database at {} is migrated (PostGIS {postgis})",
+                config.redacted_database_url()
+            );
+            Ok(())
+        }
+        Command::Site(SiteCommand::Create {
+            db,
+            site_id,
+            name,
+            eps_m,
+            min_pts,
+        }) => {
+            let s = store(&db).await?;
+            let site = pvfleet::admin::create_site(&s, &site_id, name.as_deref(), eps_m, min_pts)
+                .await
+                .map_err(api_error)?;
+            println!(
+                "site {} created (eps {} m, min_pts {})",
+                site.site_id, site.eps_m, site.min_pts
+            );
+            Ok(())
+        }
+        Command::Uav(UavCommand::Register {
+            db,
+            site,
+            uav_id,
+            model,
+        }) => {
+            let s = store(&db).await?;
+            pvfleet::admin::register_uav(&s, &site, &uav_id, model.as_deref())
+                .await
+                .map_err(api_error)?;
+            println!("UAV {uav_id} registered on site {site}");
+            Ok(())
+        }
+        Command::Token(TokenCommand::Create {
+            db,
+            role,
+            sites,
+            uav,
+            label,
+            expires_in_days,
+        }) => {
+            let s = store(&db).await?;
+            let req = TokenRequest {
+                role: Role::parse(&role).context("unknown role")?,
+                sites,
+                uav,
+                label,
+                expires_in_days,
+            };
+            let made = pvfleet::admin::create_token(&s, &req)
+                .await
+                .map_err(api_error)?;
+            eprintln!(
+                "token {} ({}) created; it is shown only now:",
+                made.token_id, role
+            );
+            println!("{}", made.token);
+            Ok(())
+        }
+        Command::Token(TokenCommand::List { db }) => {
+            let s = store(&db).await?;
+            for t in s.list_tokens().await? {
+                println!(
+                    "{}  {:<8} uav={} sites={} {}{}",
+                    t.token_id,
+                    t.role.as_str(),
+                    t.uav_id.as_deref().unwrap_or("-"),
+                    if t.site_ids.is_empty() {
+                        "*".to_string()
+                    } else {
+                        t.site_ids.join(",")
+                    },
+                    t.label.as_deref().unwrap_or(""),
+                    if t.revoked_at.is_some() {
+                        "  (revoked)"
+                    } else {
+                        ""
+                    },
+                );
+            }
+            Ok(())
+        }
+        Command::Token(TokenCommand::Revoke { db, token_id }) => {
+            let s = store(&db).await?;
+            s.revoke_token(&token_id).await?;
+            println!("token {token_id} revoked");
+            Ok(())
+        }
+    }
+}
+
+/// Admin errors carry their own words; keep them for the one-line message.
+fn api_error(e: pvfleet::api::error::ApiError) -> anyhow::Error {
+    use pvfleet::api::error::ApiError as E;
+    anyhow::anyhow!(match e {
+        E::BadRequest(m)
+        | E::NotFound(m)
+        | E::Conflict(m)
+        | E::Forbidden(m)
+        | E::Internal(m)
+        | E::Unavailable(m) => m,
+        other => format!("{other:?}"),
+    })
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let result = match cli.command {
-        Command::Consolidate(args) => consolidate::run(&args),
+    let result = if matches!(cli.command, Command::Consolidate(_)) {
+        match cli.command {
+            Command::Consolidate(args) => pvfleet::consolidate::run(&args),
+            _ => unreachable!(),
+        }
+    } else {
+        tokio::runtime::Builder::new_multi_thread()
+            .enable_all()
+            .build()
+            .context("while starting the async runtime")
+            .and_then(|rt| rt.block_on(run(cli)))
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

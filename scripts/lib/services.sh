@@ -59,7 +59,7 @@ pg_start() {
   as_pg "$bin/pg_ctl" -D "$dir/data" -l "$dir/log" -w -t 60 \
     -o "-p $port -k $dir -c listen_addresses=127.0.0.1 -c fsync=off -c synchronous_commit=off" start >/dev/null
   export PGHOST=127.0.0.1 PGPORT=$port PGUSER=postgres PGDATABASE=postgres
-  export PVFLEET_TEST_PG_URL="postgres://postgres@127.0.0.1:$port/postgres"
+  export PVTEST_DATABASE_URL="postgres://postgres@127.0.0.1:$port/postgres"
 }
 
 pg_stop() {

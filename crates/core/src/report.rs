@@ -202,12 +202,18 @@ impl Report {
         if let Some(id) = &self.report_id {
             return id.clone();
         }
+        let digest = self.content_digest();
+        let hex: String = digest[..16].iter().map(|b| format!("{b:02x}")).collect();
+        format!("sha256:{hex}")
+    }
+
+    /// SHA-256 of the canonical payload (keys sorted, no whitespace): equal for the same
+    /// content however it was formatted. A replay under the same id must match it.
+    pub fn content_digest(&self) -> [u8; 32] {
         let value = serde_json::to_value(self).expect("a report always serialises");
         let mut canonical = String::new();
         write_canonical(&value, &mut canonical);
-        let digest = Sha256::digest(canonical.as_bytes());
-        let hex: String = digest[..16].iter().map(|b| format!("{b:02x}")).collect();
-        format!("sha256:{hex}")
+        Sha256::digest(canonical.as_bytes()).into()
     }
 
     /// The time an observation counts from: the detection's capture time or else the

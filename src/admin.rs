@@ -1,0 +1,129 @@
+//! Administration shared by the CLI and the admin endpoints: sites, UAVs, tokens. Input is
+//! checked here once, so both paths refuse the same things with the same words.
+
+use crate::api::error::ApiError;
+use crate::auth::Role;
+use crate::store::{PgStore, Site};
+use serde::{Deserialize, Serialize};
+
+/// Ids follow the report's rules: non-empty, no `/`, `+`, `#` or control characters.
+pub fn check_id(what: &str, id: &str) -> Result<(), ApiError> {
+    if id.trim().is_empty()
+        || id.len() > 256
+        || id
+            .chars()
+            .any(|c| c.is_control() || matches!(c, '/' | '+' | '#'))
+    {
+        return Err(ApiError::BadRequest(format!(
+            "{what} {id:?} must be 1–256 bytes without '/', '+', '#' or control characters"
+        )));
+    }
+    Ok(())
+}
+
+/// Creates a site with clustering settings (defaults: the paper's eps 1.0 m, min_pts 2).
+pub async fn create_site(
+    store: &PgStore,
+    site_id: &str,
+    name: Option<&str>,
+    eps_m: Option<f64>,
+    min_pts: Option<i32>,
+) -> Result<Site, ApiError> {
+    check_id("site_id", site_id)?;
+    let (eps_m, min_pts) = (eps_m.unwrap_or(1.0), min_pts.unwrap_or(2));
+    if !(0.01..=100_000.0).contains(&eps_m) {
+        return Err(ApiError::BadRequest(format!(
+            "eps_m must be within [0.01, 100000], got {eps_m}"
+        )));
+    }
+    if min_pts < 1 {
+        return Err(ApiError::BadRequest(format!(
+            "min_pts must be at least 1, got {min_pts}"
+        )));
+    }
+    Ok(store
+        .create_site(site_id, name.unwrap_or(site_id), eps_m, min_pts)
+        .await?)
+}
+
+/// Registers a UAV on a site.
+pub async fn register_uav(
+    store: &PgStore,
+    site_id: &str,
+    uav_id: &str,
+    model: Option<&str>,
+) -> Result<(), ApiError> {
+    check_id("uav_id", uav_id)?;
+    Ok(store.register_uav(site_id, uav_id, model).await?)
+}
+
+/// What a new token may do.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TokenRequest {
+    /// Role.
+    pub role: Role,
+    /// Sites (all but admin need at least one).
+    #[serde(default)]
+    pub sites: Vec<String>,
+    /// UAV (ingest only, required there).
+    pub uav: Option<String>,
+    /// Free text.
+    pub label: Option<String>,
+    /// Days until it expires.
+    pub expires_in_days: Option<u32>,
+}
+
+/// A token just made: the only time its secret is shown.
+#[derive(Debug, Clone, Serialize)]
+pub struct MadeToken {
+    /// The public id (for listing and revoking).
+    pub token_id: String,
+    /// The bearer token itself.
+    pub token: String,
+    /// Its role.
+    pub role: Role,
+}
+
+/// Makes and stores a token.
+pub async fn create_token(store: &PgStore, req: &TokenRequest) -> Result<MadeToken, ApiError> {
+    match (req.role, &req.uav) {
+        (Role::Ingest, None) => {
+            return Err(ApiError::BadRequest("an ingest token needs its UAV".into()))
+        }
+        (Role::Ingest, Some(u)) => check_id("uav", u)?,
+        (_, Some(_)) => {
+            return Err(ApiError::BadRequest(
+                "only ingest tokens are bound to a UAV".into(),
+            ))
+        }
+        _ => {}
+    }
+    if req.role != Role::Admin && req.sites.is_empty() {
+        return Err(ApiError::BadRequest(format!(
+            "a {} token needs at least one site",
+            req.role.as_str()
+        )));
+    }
+    let t =
+        crate::auth::generate().map_err(|e| ApiError::Internal(format!("no randomness: {e}")))?;
+    let expires = req
+        .expires_in_days
+        .map(|d| chrono::Utc::now() + chrono::Duration::days(d as i64));
+    store
+        .insert_token(&crate::store::TokenRow {
+            token_id: &t.token_id,
+            secret_hash: &t.secret_hash,
+            role: req.role,
+            uav_id: req.uav.as_deref(),
+            site_ids: &req.sites,
+            label: req.label.as_deref(),
+            expires_at: expires,
+        })
+        .await?;
+    Ok(MadeToken {
+        token_id: t.token_id,
+        token: t.token,
+        role: req.role,
+    })
+}

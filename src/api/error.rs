@@ -1,0 +1,150 @@
+//! The one mapping from errors to HTTP answers: RFC 9457 `application/problem+json`, with
+//! an `errors` member that names each bad field by JSON pointer. 5xx bodies say nothing of
+//! the cause; the cause chain is logged once, here.
+
+use crate::ingest::IngestError;
+use crate::store::StoreError;
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use pvfleet_core::report::{ProblemKind, Rejection};
+use serde_json::json;
+
+/// An error answer.
+#[derive(Debug)]
+pub enum ApiError {
+    /// 401: no, malformed, unknown, revoked or expired token.
+    Unauthorized,
+    /// 403: the token may not do this.
+    Forbidden(String),
+    /// 404.
+    NotFound(String),
+    /// 409.
+    Conflict(String),
+    /// 413.
+    TooLarge(usize),
+    /// 415.
+    UnsupportedMediaType(String),
+    /// 400: a request that is not even a report (bad gzip, bad JSON body of an admin call).
+    BadRequest(String),
+    /// 422 with per-field problems.
+    Invalid(Rejection),
+    /// 503: a dependency is down; retry later.
+    Unavailable(String),
+    /// 500.
+    Internal(String),
+}
+
+impl From<StoreError> for ApiError {
+    fn from(e: StoreError) -> Self {
+        match e {
+            StoreError::NotFound(m) => ApiError::NotFound(m),
+            StoreError::Conflict(m) => ApiError::Conflict(m),
+            StoreError::Connect { .. } => ApiError::Unavailable(e.to_string()),
+            StoreError::Query { ref source, .. }
+                if matches!(
+                    source,
+                    sqlx::Error::PoolTimedOut | sqlx::Error::Io(_) | sqlx::Error::PoolClosed
+                ) =>
+            {
+                ApiError::Unavailable(e.to_string())
+            }
+            other => ApiError::Internal(other.to_string()),
+        }
+    }
+}
+
+impl From<IngestError> for ApiError {
+    fn from(e: IngestError) -> Self {
+        match e {
+            IngestError::Invalid(r) if r.primary_kind() == ProblemKind::TooLarge => {
+                ApiError::TooLarge(0)
+            }
+            IngestError::Invalid(r) => ApiError::Invalid(r),
+            IngestError::Forbidden(m) => ApiError::Forbidden(m),
+            e @ IngestError::Conflict { .. } => ApiError::Conflict(e.to_string()),
+            IngestError::Store(s) => s.into(),
+        }
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let (status, title, detail, errors) = match self {
+            ApiError::Unauthorized => (
+                StatusCode::UNAUTHORIZED,
+                "Unauthorized",
+                "a valid bearer token is required: Authorization: Bearer pvf_…".to_string(),
+                None,
+            ),
+            ApiError::Forbidden(m) => (StatusCode::FORBIDDEN, "Forbidden", m, None),
+            ApiError::NotFound(m) => (StatusCode::NOT_FOUND, "Not found", m, None),
+            ApiError::Conflict(m) => (StatusCode::CONFLICT, "Conflict", m, None),
+            ApiError::TooLarge(limit) => (
+                StatusCode::PAYLOAD_TOO_LARGE,
+                "Payload too large",
+                if limit > 0 {
+                    format!("the body is larger than the limit of {limit} bytes")
+                } else {
+                    "the body is larger than the configured limit".to_string()
+                },
+                None,
+            ),
+            ApiError::UnsupportedMediaType(m) => (
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                "Unsupported media type",
+                m,
+                None,
+            ),
+            ApiError::BadRequest(m) => (StatusCode::BAD_REQUEST, "Bad request", m, None),
+            ApiError::Invalid(r) => {
+                let errors: Vec<_> = r
+                    .problems
+                    .iter()
+                    .map(|p| json!({"pointer": p.pointer, "detail": p.message, "reason": p.kind}))
+                    .collect();
+                (
+                    StatusCode::UNPROCESSABLE_ENTITY,
+                    "Invalid report",
+                    r.to_string(),
+                    Some(errors),
+                )
+            }
+            ApiError::Unavailable(cause) => {
+                tracing::warn!(%cause, "dependency unavailable");
+                (
+                    StatusCode::SERVICE_UNAVAILABLE,
+                    "Service unavailable",
+                    "a dependency is unavailable; retry later".to_string(),
+                    None,
+                )
+            }
+            ApiError::Internal(cause) => {
+                tracing::error!(%cause, "internal error");
+                (
+                    StatusCode::INTERNAL_SERVER_ERROR,
+                    "Internal error",
+                    "the request failed; it was logged".to_string(),
+                    None,
+                )
+            }
+        };
+        let mut body = json!({"type": "about:blank", "title": title, "status": status.as_u16(), "detail": detail});
+        if let Some(errors) = errors {
+            body["errors"] = json!(errors);
+        }
+        let mut resp = (status, body.to_string()).into_response();
+        resp.headers_mut().insert(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static("application/problem+json"),
+        );
+        if status == StatusCode::SERVICE_UNAVAILABLE {
+            resp.headers_mut()
+                .insert(header::RETRY_AFTER, HeaderValue::from_static("5"));
+        }
+        if status == StatusCode::UNAUTHORIZED {
+            resp.headers_mut()
+                .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+        }
+        resp
+    }
+}

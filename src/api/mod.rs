@@ -1,0 +1,255 @@
+//! The HTTP edge: routes, authentication, and the mapping of results to answers.
+
+pub mod error;
+
+use crate::auth::{Principal, Role};
+use crate::ingest::{accept_report, Transport};
+use crate::state::AppState;
+use crate::store::reports::report_status;
+use axum::body::{to_bytes, Body};
+use axum::extract::{Path, Query, State};
+use axum::http::{header, HeaderMap, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{delete, get, post};
+use axum::{Json, Router};
+use error::ApiError;
+use serde::Deserialize;
+use serde_json::{json, Value};
+use std::time::Duration;
+use tower_http::decompression::RequestDecompressionLayer;
+use tower_http::timeout::TimeoutLayer;
+use tower_http::trace::TraceLayer;
+
+/// The service's routes.
+pub fn router(state: AppState) -> Router {
+    let timeout = state.config.request_timeout;
+    Router::new()
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(metrics))
+        .route("/api/v1/reports", post(post_report))
+        .route("/api/v1/reports/{report_id}", get(get_report))
+        .route("/api/v1/admin/sites", post(create_site))
+        .route("/api/v1/admin/sites/{site_id}/uavs", post(register_uav))
+        .route("/api/v1/admin/tokens", post(create_token).get(list_tokens))
+        .route("/api/v1/admin/tokens/{token_id}", delete(revoke_token))
+        .layer(
+            RequestDecompressionLayer::new()
+                .gzip(true)
+                .pass_through_unaccepted(false),
+        )
+        .layer(TimeoutLayer::with_status_code(
+            StatusCode::REQUEST_TIMEOUT,
+            timeout.max(Duration::from_secs(1)),
+        ))
+        .layer(TraceLayer::new_for_http())
+        .with_state(state)
+}
+
+/// The bearer token's principal, or 401.
+async fn principal(state: &AppState, headers: &HeaderMap) -> Result<Principal, ApiError> {
+    let token = headers
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "))
+        .ok_or(ApiError::Unauthorized)?;
+    state
+        .store
+        .authenticate(token.trim())
+        .await?
+        .ok_or(ApiError::Unauthorized)
+}
+
+async fn admin(state: &AppState, headers: &HeaderMap) -> Result<Principal, ApiError> {
+    let p = principal(state, headers).await?;
+    if p.role != Role::Admin {
+        return Err(ApiError::Forbidden("this needs an admin token".into()));
+    }
+    Ok(p)
+}
+
+async fn healthz() -> &'static str {
+    "ok\n"
+}
+
+async fn readyz(State(state): State<AppState>) -> Response {
+    if state.store.ping().await {
+        (
+            StatusCode::OK,
+            Json(json!({"status": "ready", "database": "up"})),
+        )
+            .into_response()
+    } else {
+        (
+            StatusCode::SERVICE_UNAVAILABLE,
+            Json(json!({"status": "not ready", "database": "down"})),
+        )
+            .into_response()
+    }
+}
+
+async fn metrics(State(state): State<AppState>) -> Response {
+    (
+        [(
+            header::CONTENT_TYPE,
+            "application/openmetrics-text; version=1.0.0; charset=utf-8",
+        )],
+        state.metrics.render(),
+    )
+        .into_response()
+}
+
+async fn post_report(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    body: Body,
+) -> Result<Response, ApiError> {
+    let p = principal(&state, &headers).await?;
+    if let Some(ct) = headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+    {
+        let mime = ct.split(';').next().unwrap_or("").trim();
+        if !mime.eq_ignore_ascii_case("application/json") {
+            return Err(ApiError::UnsupportedMediaType(format!(
+                "reports are application/json, not {mime}"
+            )));
+        }
+    }
+    let limit = state.config.limits.max_body_bytes;
+    // The limit applies after decompression, so a small gzip bomb is cut off too.
+    let bytes = to_bytes(body, limit).await.map_err(|e| {
+        if std::error::Error::source(&e).is_some_and(|s| s.is::<http_body_util::LengthLimitError>())
+            || e.to_string().contains("length limit")
+        {
+            ApiError::TooLarge(limit)
+        } else {
+            ApiError::BadRequest(format!("could not read the body: {e}"))
+        }
+    })?;
+    let accepted = accept_report(&state, &p, &bytes, Transport::Http).await?;
+    let status = if accepted.duplicate {
+        StatusCode::OK
+    } else {
+        StatusCode::CREATED
+    };
+    Ok((status, Json(accepted.result)).into_response())
+}
+
+#[derive(Deserialize)]
+struct ReportQuery {
+    uav: Option<String>,
+}
+
+async fn get_report(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Path(report_id): Path<String>,
+    Query(q): Query<ReportQuery>,
+) -> Result<Json<Value>, ApiError> {
+    let p = principal(&state, &headers).await?;
+    let uav = match p.role {
+        Role::Ingest => p.uav_id.clone().expect("ingest tokens carry a UAV"),
+        Role::Admin => q
+            .uav
+            .ok_or_else(|| ApiError::BadRequest("an admin must name the UAV: ?uav=ID".into()))?,
+        _ => {
+            return Err(ApiError::Forbidden(
+                "only a UAV's ingest token (or an admin) may ask".into(),
+            ))
+        }
+    };
+    match report_status(state.store.pool(), &uav, &report_id).await? {
+        Some((site_id, received_at, seq)) if p.allows_site(&site_id) => Ok(Json(json!({
+            "report_id": report_id, "uav": uav, "site_id": site_id, "status": "stored",
+            "received_at": received_at, "consolidation_seq": seq,
+        }))),
+        _ => Err(ApiError::NotFound(format!(
+            "no stored report {report_id:?} of UAV {uav:?}"
+        ))),
+    }
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct NewSite {
+    site_id: String,
+    name: Option<String>,
+    eps_m: Option<f64>,
+    min_pts: Option<i32>,
+}
+
+fn json_body<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
+    serde_json::from_slice(bytes)
+        .map_err(|e| ApiError::BadRequest(format!("invalid JSON body: {e}")))
+}
+
+async fn create_site(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    body: axum::body::Bytes,
+) -> Result<Response, ApiError> {
+    admin(&state, &headers).await?;
+    let s: NewSite = json_body(&body)?;
+    let site = crate::admin::create_site(
+        &state.store,
+        &s.site_id,
+        s.name.as_deref(),
+        s.eps_m,
+        s.min_pts,
+    )
+    .await?;
+    Ok((StatusCode::CREATED, Json(site)).into_response())
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct NewUav {
+    uav_id: String,
+    model: Option<String>,
+}
+
+async fn register_uav(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Path(site_id): Path<String>,
+    body: axum::body::Bytes,
+) -> Result<Response, ApiError> {
+    admin(&state, &headers).await?;
+    let u: NewUav = json_body(&body)?;
+    crate::admin::register_uav(&state.store, &site_id, &u.uav_id, u.model.as_deref()).await?;
+    Ok((
+        StatusCode::CREATED,
+        Json(json!({"site_id": site_id, "uav_id": u.uav_id})),
+    )
+        .into_response())
+}
+
+async fn create_token(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    body: axum::body::Bytes,
+) -> Result<Response, ApiError> {
+    admin(&state, &headers).await?;
+    let req: crate::admin::TokenRequest = json_body(&body)?;
+    let made = crate::admin::create_token(&state.store, &req).await?;
+    Ok((StatusCode::CREATED, Json(made)).into_response())
+}
+
+async fn list_tokens(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+) -> Result<Response, ApiError> {
+    admin(&state, &headers).await?;
+    Ok(Json(state.store.list_tokens().await?).into_response())
+}
+
+async fn revoke_token(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Path(token_id): Path<String>,
+) -> Result<StatusCode, ApiError> {
+    admin(&state, &headers).await?;
+    state.store.revoke_token(&token_id).await?;
+    Ok(StatusCode::NO_CONTENT)
+}

@@ -1,0 +1,349 @@
+//! Service configuration, layered: built-in defaults, then an optional TOML file
+//! (`--config FILE` or `PVFLEET_CONFIG`), then `PVFLEET_*` environment variables, then
+//! command-line flags. Unknown keys are an error in every layer. Every key is documented in
+//! the README's configuration table; [`KEYS`] is the list both are checked against.
+
+use serde::Deserialize;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+/// Every configuration key, with its environment variable and a one-line description.
+pub const KEYS: &[(&str, &str)] = &[
+    (
+        "database_url",
+        "PostgreSQL/PostGIS URL, e.g. postgres://user@host:5432/pvfleet (required)",
+    ),
+    ("listen", "HTTP listen address (default 127.0.0.1:8080)"),
+    ("log_format", "`human` or `json` (default human)"),
+    (
+        "log_level",
+        "tracing filter, e.g. `info` or `pvfleet=debug,info` (default info)",
+    ),
+    ("db_max_connections", "database pool size (default 10)"),
+    (
+        "max_body_bytes",
+        "largest report body after decompression, bytes (default 1048576)",
+    ),
+    (
+        "max_detections",
+        "most detections per report (default 10000)",
+    ),
+    (
+        "max_polygon_vertices",
+        "most vertices per polygon (default 256)",
+    ),
+    (
+        "request_timeout_s",
+        "per-request timeout, seconds (default 30)",
+    ),
+    (
+        "shutdown_grace_s",
+        "how long in-flight work may take after a stop signal (default 30)",
+    ),
+];
+
+/// A configuration problem, named by its key and layer.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("while reading config file {path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// The file is not valid TOML or has an unknown or mistyped key.
+    #[error("in config file {path}: {message}")]
+    File {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+    /// An environment variable that is not a known key, or has a bad value.
+    #[error("environment variable {var}: {message}")]
+    Env {
+        /// The variable.
+        var: String,
+        /// What is wrong.
+        message: String,
+    },
+    /// A required key has no value in any layer.
+    #[error("{key} is required: set it in the config file, as PVFLEET_{env}, or as --{flag}")]
+    Missing {
+        /// The key.
+        key: &'static str,
+        /// Its environment name (upper case).
+        env: String,
+        /// Its flag name.
+        flag: String,
+    },
+    /// A value out of range.
+    #[error("{key}: {message}")]
+    Invalid {
+        /// The key.
+        key: &'static str,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+/// Log output format.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LogFormat {
+    /// Readable lines for a terminal.
+    Human,
+    /// One JSON object per line for log collectors.
+    Json,
+}
+
+/// One layer of configuration: every key optional.
+#[derive(Debug, Clone, Default, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Layer {
+    /// See [`KEYS`].
+    pub database_url: Option<String>,
+    /// See [`KEYS`].
+    pub listen: Option<SocketAddr>,
+    /// See [`KEYS`].
+    pub log_format: Option<LogFormat>,
+    /// See [`KEYS`].
+    pub log_level: Option<String>,
+    /// See [`KEYS`].
+    pub db_max_connections: Option<u32>,
+    /// See [`KEYS`].
+    pub max_body_bytes: Option<usize>,
+    /// See [`KEYS`].
+    pub max_detections: Option<usize>,
+    /// See [`KEYS`].
+    pub max_polygon_vertices: Option<usize>,
+    /// See [`KEYS`].
+    pub request_timeout_s: Option<u64>,
+    /// See [`KEYS`].
+    pub shutdown_grace_s: Option<u64>,
+}
+
+impl Layer {
+    /// Keys set in `over` replace those of `self`.
+    pub fn overlay(self, over: Layer) -> Layer {
+        Layer {
+            database_url: over.database_url.or(self.database_url),
+            listen: over.listen.or(self.listen),
+            log_format: over.log_format.or(self.log_format),
+            log_level: over.log_level.or(self.log_level),
+            db_max_connections: over.db_max_connections.or(self.db_max_connections),
+            max_body_bytes: over.max_body_bytes.or(self.max_body_bytes),
+            max_detections: over.max_detections.or(self.max_detections),
+            max_polygon_vertices: over.max_polygon_vertices.or(self.max_polygon_vertices),
+            request_timeout_s: over.request_timeout_s.or(self.request_timeout_s),
+            shutdown_grace_s: over.shutdown_grace_s.or(self.shutdown_grace_s),
+        }
+    }
+
+    /// Reads a TOML file layer.
+    pub fn from_file(path: &Path) -> Result<Layer, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        toml::from_str(&text).map_err(|e| ConfigError::File {
+            path: path.to_path_buf(),
+            message: e.message().to_string(),
+        })
+    }
+
+    /// Reads the `PVFLEET_*` variables from `vars`. `PVFLEET_CONFIG` names the file and is
+    /// not a key; any other unknown `PVFLEET_` variable is an error.
+    pub fn from_env(
+        vars: impl IntoIterator<Item = (String, String)>,
+    ) -> Result<Layer, ConfigError> {
+        let mut table = toml::Table::new();
+        for (var, value) in vars {
+            let Some(key) = var.strip_prefix("PVFLEET_") else {
+                continue;
+            };
+            if key == "CONFIG" {
+                continue;
+            }
+            let key = key.to_ascii_lowercase();
+            if !KEYS.iter().any(|(k, _)| *k == key) {
+                return Err(ConfigError::Env {
+                    var,
+                    message: "is not a pvfleet setting (see the README's configuration table)"
+                        .into(),
+                });
+            }
+            // Numbers stay numbers; anything else is a string.
+            let v = value
+                .parse::<i64>()
+                .map(toml::Value::Integer)
+                .unwrap_or(toml::Value::String(value));
+            table.insert(key, v);
+        }
+        Layer::deserialize(table).map_err(|e| ConfigError::Env {
+            var: "PVFLEET_*".into(),
+            message: e.message().to_string(),
+        })
+    }
+}
+
+/// The resolved service configuration.
+#[derive(Debug, Clone)]
+pub struct Config {
+    /// PostgreSQL URL (kept out of logs: see [`Config::redacted_database_url`]).
+    pub database_url: String,
+    /// HTTP listen address.
+    pub listen: SocketAddr,
+    /// Log format.
+    pub log_format: LogFormat,
+    /// Log filter.
+    pub log_level: String,
+    /// Pool size.
+    pub db_max_connections: u32,
+    /// Report validation limits.
+    pub limits: pvfleet_core::report::Limits,
+    /// Request timeout.
+    pub request_timeout: std::time::Duration,
+    /// Shutdown grace period.
+    pub shutdown_grace: std::time::Duration,
+}
+
+impl Config {
+    /// Resolves a merged layer into a configuration, with defaults.
+    pub fn resolve(layer: Layer) -> Result<Config, ConfigError> {
+        let database_url = layer.database_url.ok_or(ConfigError::Missing {
+            key: "database_url",
+            env: "DATABASE_URL".into(),
+            flag: "database-url".into(),
+        })?;
+        let limits = pvfleet_core::report::Limits {
+            max_body_bytes: layer.max_body_bytes.unwrap_or(1024 * 1024),
+            max_detections: layer.max_detections.unwrap_or(10_000),
+            max_polygon_vertices: layer.max_polygon_vertices.unwrap_or(256),
+            ..Default::default()
+        };
+        if limits.max_body_bytes < 1024 {
+            return Err(ConfigError::Invalid {
+                key: "max_body_bytes",
+                message: "must be at least 1024".into(),
+            });
+        }
+        let db_max_connections = layer.db_max_connections.unwrap_or(10);
+        if db_max_connections == 0 {
+            return Err(ConfigError::Invalid {
+                key: "db_max_connections",
+                message: "must be at least 1".into(),
+            });
+        }
+        Ok(Config {
+            database_url,
+            listen: layer
+                .listen
+                .unwrap_or_else(|| "127.0.0.1:8080".parse().expect("static address")),
+            log_format: layer.log_format.unwrap_or(LogFormat::Human),
+            log_level: layer.log_level.unwrap_or_else(|| "info".into()),
+            db_max_connections,
+            limits,
+            request_timeout: std::time::Duration::from_secs(layer.request_timeout_s.unwrap_or(30)),
+            shutdown_grace: std::time::Duration::from_secs(layer.shutdown_grace_s.unwrap_or(30)),
+        })
+    }
+
+    /// The database URL with any password replaced by `***`, for logs and errors.
+    pub fn redacted_database_url(&self) -> String {
+        redact_url(&self.database_url)
+    }
+}
+
+/// Replaces the password of a URL's userinfo with `***`.
+pub fn redact_url(url: &str) -> String {
+    let Some((scheme, rest)) = url.split_once("://") else {
+        return url.to_string();
+    };
+    let (auth, host) = match rest.rsplit_once('@') {
+        Some(x) => x,
+        None => return url.to_string(),
+    };
+    match auth.split_once(':') {
+        Some((user, _)) => format!("{scheme}://{user}:***@{host}"),
+        None => url.to_string(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn env(pairs: &[(&str, &str)]) -> Vec<(String, String)> {
+        pairs
+            .iter()
+            .map(|(a, b)| (a.to_string(), b.to_string()))
+            .collect()
+    }
+
+    #[test]
+    fn layers_override_in_order() {
+        let file: Layer = toml::from_str(
+            "database_url = \"postgres://a\"\nlisten = \"127.0.0.1:9000\"\nmax_detections = 5",
+        )
+        .unwrap();
+        let envl = Layer::from_env(env(&[
+            ("PVFLEET_LISTEN", "127.0.0.1:9001"),
+            ("HOME", "/root"),
+        ]))
+        .unwrap();
+        let flags = Layer {
+            max_detections: Some(7),
+            ..Default::default()
+        };
+        let c =
+            Config::resolve(Layer::default().overlay(file).overlay(envl).overlay(flags)).unwrap();
+        assert_eq!(c.database_url, "postgres://a");
+        assert_eq!(c.listen.port(), 9001);
+        assert_eq!(c.limits.max_detections, 7);
+        assert_eq!(c.limits.max_polygon_vertices, 256);
+    }
+
+    #[test]
+    fn unknown_keys_are_errors_in_every_layer() {
+        assert!(toml::from_str::<Layer>("databse_url = \"x\"").is_err());
+        let e = Layer::from_env(env(&[("PVFLEET_DATABSE_URL", "x")])).unwrap_err();
+        assert!(e.to_string().contains("PVFLEET_DATABSE_URL"), "{e}");
+        assert!(Layer::from_env(env(&[("PVFLEET_CONFIG", "/etc/pvfleet.toml")])).is_ok());
+        let e = Layer::from_env(env(&[("PVFLEET_MAX_DETECTIONS", "many")])).unwrap_err();
+        assert!(
+            e.to_string().contains("max_detections") || e.to_string().contains("invalid"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn every_key_is_documented_in_the_readme() {
+        let readme = include_str!("../README.md");
+        for (key, _) in KEYS {
+            assert!(readme.contains(&format!("`{key}`")), "README lacks {key}");
+            assert!(
+                readme.contains(&format!("PVFLEET_{}", key.to_ascii_uppercase())),
+                "README lacks PVFLEET_{}",
+                key.to_ascii_uppercase()
+            );
+        }
+    }
+
+    #[test]
+    fn a_missing_database_url_says_how_to_set_it() {
+        let e = Config::resolve(Layer::default()).unwrap_err();
+        assert_eq!(e.to_string(), "database_url is required: set it in the config file, as PVFLEET_DATABASE_URL, or as --database-url");
+    }
+
+    #[test]
+    fn passwords_are_redacted() {
+        assert_eq!(
+            redact_url("postgres://u:secret@h:5432/db"),
+            "postgres://u:***@h:5432/db"
+        );
+        assert_eq!(redact_url("postgres://u@h/db"), "postgres://u@h/db");
+    }
+}

@@ -1,0 +1,104 @@
+//! Fleet consolidation state per site, kept in memory beside the database.
+//!
+//! The database is the source of truth: every report carries its place in the site's
+//! consolidation order (`consolidation_seq`). Each replica keeps a [`FleetClustering`] per
+//! site and, under the site's advisory lock, first replays whatever reports other replicas
+//! consolidated since (cost proportional to those reports), then inserts the new one. The
+//! replay is the same sequence of inserts, so every replica derives the same defect ids. A
+//! transaction that fails drops the site's state; the next report rebuilds it from the
+//! database.
+
+use crate::store::reports::{observations_since, LockedSite};
+use crate::store::StoreError;
+use pvfleet_core::dbscan::DbscanParams;
+use pvfleet_core::fleet::{FleetClustering, ObservationKey};
+use sqlx::PgConnection;
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+/// One site's clustering and how far into the site's report order it is.
+#[derive(Debug)]
+pub struct SiteFleet {
+    /// The clustering.
+    pub clustering: FleetClustering,
+    /// The last consolidation_seq applied.
+    pub seq: i64,
+}
+
+/// The per-site slot: `None` until loaded, or after a failed transaction.
+pub type Slot = Arc<tokio::sync::Mutex<Option<SiteFleet>>>;
+
+/// Every site's slot.
+#[derive(Debug, Default)]
+pub struct FleetCache {
+    sites: Mutex<HashMap<String, Slot>>,
+}
+
+impl FleetCache {
+    /// The slot of a site (created empty on first use).
+    pub fn slot(&self, site_id: &str) -> Slot {
+        let mut m = self.sites.lock().expect("fleet cache lock");
+        m.entry(site_id.to_string()).or_default().clone()
+    }
+}
+
+/// Brings the slot's clustering up to the site's committed state, rebuilding it when the
+/// settings changed or it is missing.
+pub async fn catch_up(
+    tx: &mut PgConnection,
+    site_id: &str,
+    site: &LockedSite,
+    slot: &mut Option<SiteFleet>,
+) -> Result<(), StoreError> {
+    let params = DbscanParams {
+        eps_m: site.eps_m,
+        min_pts: site.min_pts.max(1) as usize,
+    };
+    let stale = match slot {
+        Some(f) => f.clustering.params() != params || f.seq > site.consolidation_seq,
+        None => true,
+    };
+    if stale {
+        let clustering = FleetClustering::new(params).map_err(|e| {
+            StoreError::Conflict(format!(
+                "site {site_id} has unusable clustering settings: {e}"
+            ))
+        })?;
+        *slot = Some(SiteFleet { clustering, seq: 0 });
+    }
+    let fleet = slot.as_mut().expect("just set");
+    if fleet.seq < site.consolidation_seq {
+        let rows = observations_since(tx, site_id, fleet.seq).await?;
+        let mut i = 0;
+        while i < rows.len() {
+            let seq = rows[i].consolidation_seq;
+            let mut j = i;
+            let mut batch = Vec::new();
+            while j < rows.len() && rows[j].consolidation_seq == seq {
+                let r = &rows[j];
+                batch.push((
+                    r.centroid,
+                    ObservationKey {
+                        captured: r.captured,
+                        report_key: r.report_key.clone(),
+                        detection_id: r.detection_id.clone(),
+                    },
+                ));
+                j += 1;
+            }
+            fleet.clustering.insert(&batch);
+            i = j;
+        }
+        fleet.seq = site.consolidation_seq;
+    }
+    if fleet.clustering.len() as i64 != site.observation_count {
+        // Reports without detections leave no rows; anything else is a bug: refuse to guess.
+        let held = fleet.clustering.len();
+        *slot = None;
+        return Err(StoreError::Conflict(format!(
+            "site {site_id}: fleet clustering holds {held} observations but the database {}; rebuilt on the next report",
+            site.observation_count
+        )));
+    }
+    Ok(())
+}

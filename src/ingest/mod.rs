@@ -1,0 +1,390 @@
+//! The one path every report takes, whatever its transport: validate, authorise, then in
+//! one transaction under the site's lock: idempotency check, fleet consolidation, and the
+//! writes of observations, defects, merges, the alarm journal and the report itself. The
+//! caller acknowledges (HTTP answer, MQTT ack) only after this returns `Ok`.
+
+use crate::auth::Principal;
+use crate::fleet::catch_up;
+use crate::state::AppState;
+use crate::store::reports::{self, NewObservation, StoredReport};
+use crate::store::{Doing, StoreError};
+use pvfleet_core::fleet::{AssignmentStatus, ObservationKey};
+use pvfleet_core::merge::{merge_cluster, Observation};
+use pvfleet_core::report::{parse_report, Problem, ProblemKind, Rejection, Report};
+use serde_json::{json, Value};
+use std::collections::{BTreeMap, HashSet};
+use std::time::Instant;
+
+/// How a report arrived.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Transport {
+    /// `POST /api/v1/reports`.
+    Http,
+    /// The MQTT reports topic.
+    Mqtt,
+    /// The command line.
+    Cli,
+}
+
+impl Transport {
+    /// The name stored and used as a metrics label.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Transport::Http => "http",
+            Transport::Mqtt => "mqtt",
+            Transport::Cli => "cli",
+        }
+    }
+}
+
+/// A report that is stored: just now, or earlier (a replay).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Accepted {
+    /// True when the report was already stored and nothing new was written.
+    pub duplicate: bool,
+    /// The answer: per detection, its defect and whether that defect is new, joined or
+    /// merged.
+    pub result: Value,
+}
+
+/// Why a report was not stored.
+#[derive(Debug, thiserror::Error)]
+pub enum IngestError {
+    /// The report is invalid; it will never become valid.
+    #[error(transparent)]
+    Invalid(#[from] Rejection),
+    /// The caller may not send this report.
+    #[error("{0}")]
+    Forbidden(String),
+    /// The same report id was stored earlier with different content.
+    #[error("report {report_id} of UAV {uav} was already stored with different content")]
+    Conflict {
+        /// The report id.
+        report_id: String,
+        /// The UAV.
+        uav: String,
+    },
+    /// The database failed; the report may be sent again.
+    #[error(transparent)]
+    Store(#[from] StoreError),
+}
+
+impl IngestError {
+    /// The metrics reason of a refusal.
+    pub fn reason(&self) -> &'static str {
+        match self {
+            IngestError::Invalid(r) => r.primary_kind().as_str(),
+            IngestError::Forbidden(_) => "forbidden",
+            IngestError::Conflict { .. } => "conflict",
+            IngestError::Store(_) => "store",
+        }
+    }
+}
+
+fn problem(pointer: &str, kind: ProblemKind, message: String) -> Rejection {
+    Rejection {
+        problems: vec![Problem {
+            pointer: pointer.into(),
+            message,
+            kind,
+        }],
+    }
+}
+
+/// Accepts one report body from an authenticated caller.
+pub async fn accept_report(
+    state: &AppState,
+    principal: &Principal,
+    raw: &[u8],
+    transport: Transport,
+) -> Result<Accepted, IngestError> {
+    let started = Instant::now();
+    let t = transport.as_str();
+    let result = accept_inner(state, principal, raw, transport).await;
+    match &result {
+        Ok(a) if a.duplicate => {
+            state
+                .metrics
+                .reports_duplicate
+                .get_or_create(&crate::metrics::Metrics::transport(t))
+                .inc();
+        }
+        Ok(a) => {
+            let labels = crate::metrics::Metrics::transport(t);
+            state.metrics.reports_accepted.get_or_create(&labels).inc();
+            let n = a.result["detections"].as_array().map_or(0, Vec::len) as u64;
+            state
+                .metrics
+                .detections_accepted
+                .get_or_create(&labels)
+                .inc_by(n);
+            state
+                .metrics
+                .ingest_seconds
+                .get_or_create(&labels)
+                .observe(started.elapsed().as_secs_f64());
+        }
+        Err(e) => state.metrics.rejected(t, e.reason()),
+    };
+    if let Err(IngestError::Invalid(rejection)) = &result {
+        // Kept for diagnosis: the caller is authenticated, so this is no open sink.
+        let problems = serde_json::to_value(&rejection.problems).unwrap_or(Value::Null);
+        let site = serde_json::from_slice::<Value>(raw)
+            .ok()
+            .and_then(|v| v["site_id"].as_str().map(String::from));
+        if let Err(e) = reports::insert_rejected(
+            state.store.pool(),
+            site.as_deref(),
+            principal.uav_id.as_deref(),
+            t,
+            raw,
+            rejection.primary_kind().as_str(),
+            &problems,
+        )
+        .await
+        {
+            tracing::warn!(error = %e, "could not keep a rejected report");
+        }
+    }
+    result
+}
+
+async fn accept_inner(
+    state: &AppState,
+    principal: &Principal,
+    raw: &[u8],
+    transport: Transport,
+) -> Result<Accepted, IngestError> {
+    let report = parse_report(raw, &state.config.limits)?;
+    if !principal.may_ingest(&report.site_id, &report.uav) {
+        return Err(IngestError::Forbidden(format!(
+            "this token may not send reports of UAV {:?} on site {:?}",
+            report.uav, report.site_id
+        )));
+    }
+    let slot = state.fleets.slot(&report.site_id);
+    let mut fleet_slot = slot.lock().await;
+    let mut tx = state
+        .store
+        .pool()
+        .begin()
+        .await
+        .doing("starting the report's transaction")?;
+    let Some(site) = reports::lock_site(&mut tx, &report.site_id).await? else {
+        return Err(problem(
+            "/site_id",
+            ProblemKind::OutOfRange,
+            format!("unknown site {:?}", report.site_id),
+        )
+        .into());
+    };
+    if !reports::uav_registered(&mut tx, &report.site_id, &report.uav).await? {
+        return Err(problem(
+            "/uav",
+            ProblemKind::OutOfRange,
+            format!(
+                "UAV {:?} is not registered on site {:?}",
+                report.uav, report.site_id
+            ),
+        )
+        .into());
+    }
+    let report_id = report.effective_id();
+    let digest = report.content_digest();
+    if let Some((stored, mut result)) =
+        reports::find_report(&mut tx, &report.site_id, &report.uav, &report_id).await?
+    {
+        if stored.as_slice() != digest.as_slice() {
+            return Err(IngestError::Conflict {
+                report_id,
+                uav: report.uav.clone(),
+            });
+        }
+        result["status"] = json!("duplicate");
+        return Ok(Accepted {
+            duplicate: true,
+            result,
+        });
+    }
+    if let Err(e) = catch_up(&mut tx, &report.site_id, &site, &mut fleet_slot).await {
+        *fleet_slot = None;
+        return Err(e.into());
+    }
+    // The in-memory clustering now runs ahead of the database until the commit: any failure
+    // from here on drops it, and the next report rebuilds it.
+    let outcome = consolidate_and_write(
+        state,
+        &mut tx,
+        &report,
+        &report_id,
+        &digest,
+        raw,
+        transport,
+        &site,
+        &mut fleet_slot,
+    )
+    .await;
+    let outcome = match outcome {
+        Ok(result) => tx
+            .commit()
+            .await
+            .doing("committing the report")
+            .map(|_| result),
+        Err(e) => Err(e),
+    };
+    match outcome {
+        Ok(result) => {
+            if let Some(f) = fleet_slot.as_mut() {
+                f.seq = site.consolidation_seq + 1;
+            }
+            Ok(Accepted {
+                duplicate: false,
+                result,
+            })
+        }
+        Err(e) => {
+            *fleet_slot = None;
+            Err(e.into())
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+async fn consolidate_and_write(
+    state: &AppState,
+    tx: &mut sqlx::PgConnection,
+    report: &Report,
+    report_id: &str,
+    digest: &[u8; 32],
+    raw: &[u8],
+    transport: Transport,
+    site: &reports::LockedSite,
+    fleet_slot: &mut Option<crate::fleet::SiteFleet>,
+) -> Result<Value, StoreError> {
+    let fleet = fleet_slot.as_mut().expect("caught up");
+    let consolidation_seq = site.consolidation_seq + 1;
+    let observations: Vec<Observation> = pvfleet_core::observations(std::slice::from_ref(report));
+    let base = fleet.clustering.len() as i64;
+    let batch: Vec<_> = observations
+        .iter()
+        .map(|o| {
+            (
+                o.centroid,
+                ObservationKey {
+                    captured: o.captured,
+                    report_key: o.report_key.clone(),
+                    detection_id: o.detection_id.clone(),
+                },
+            )
+        })
+        .collect();
+    let t = Instant::now();
+    let outcome = fleet.clustering.insert(&batch);
+    state
+        .metrics
+        .consolidation_seconds
+        .observe(t.elapsed().as_secs_f64());
+
+    let rows: Vec<NewObservation> = observations
+        .into_iter()
+        .zip(&outcome.assignments)
+        .enumerate()
+        .map(|(i, (observation, a))| NewObservation {
+            obs_seq: base + i as i64,
+            observation,
+            report_id: report_id.to_string(),
+            defect_id: a.defect_id.clone(),
+        })
+        .collect();
+    reports::insert_observations(tx, &report.site_id, consolidation_seq, &rows).await?;
+    for m in &outcome.merges {
+        reports::apply_merge(tx, &report.site_id, &m.from, &m.into, report_id).await?;
+    }
+    for mv in &outcome.moves {
+        reports::move_observation(tx, &report.site_id, mv.observation as i64, &mv.into).await?;
+    }
+    // Recompute the summaries of every defect whose membership changed.
+    let members = reports::defect_members(tx, &report.site_id, &outcome.touched).await?;
+    let mut by_defect: BTreeMap<String, Vec<Observation>> = BTreeMap::new();
+    for (id, o) in members {
+        by_defect.entry(id).or_default().push(o);
+    }
+    let summaries: Vec<_> = by_defect
+        .iter()
+        .map(|(id, obs)| {
+            let refs: Vec<&Observation> = obs.iter().collect();
+            let mut s = merge_cluster(&refs);
+            s.id = id.clone();
+            s
+        })
+        .collect();
+    reports::upsert_defects(tx, &report.site_id, &summaries).await?;
+
+    let created: HashSet<&str> = outcome
+        .assignments
+        .iter()
+        .filter(|a| a.status == AssignmentStatus::New)
+        .map(|a| a.defect_id.as_str())
+        .collect();
+    let mut events: Vec<(&str, String, Value)> = Vec::new();
+    for m in &outcome.merges {
+        events.push((
+            "merged",
+            m.from.clone(),
+            json!({"from": m.from, "into": m.into, "report_id": report_id}),
+        ));
+    }
+    for s in &summaries {
+        let kind = if created.contains(s.id.as_str()) {
+            "raised"
+        } else {
+            "updated"
+        };
+        events.push((
+            kind,
+            s.id.clone(),
+            json!({"class": s.class.name(), "coa": s.coa.number(), "severity": s.coa.severity(),
+                   "temp_peak_c": s.temp_peak_c, "observations": s.observation_count, "report_id": report_id}),
+        ));
+    }
+    reports::journal(tx, &report.site_id, &events).await?;
+
+    let detections: Vec<Value> = report
+        .detections
+        .iter()
+        .zip(&outcome.assignments)
+        .map(|(d, a)| json!({"id": d.id, "defect_id": a.defect_id, "assignment": a.status}))
+        .collect();
+    let merges: Vec<Value> = outcome
+        .merges
+        .iter()
+        .map(|m| json!({"from": m.from, "into": m.into}))
+        .collect();
+    let result = json!({
+        "report_id": report_id,
+        "site_id": report.site_id,
+        "uav": report.uav,
+        "status": "stored",
+        "consolidation_seq": consolidation_seq,
+        "detections": detections,
+        "merges": merges,
+    });
+    reports::insert_report(
+        tx,
+        &StoredReport {
+            site_id: &report.site_id,
+            uav_id: &report.uav,
+            report_id,
+            body_sha256: digest,
+            raw,
+            transport: transport.as_str(),
+            flight_id: report.flight_id.as_deref(),
+            ts_utc: report.ts_utc,
+            detections: report.detections.len() as i32,
+            consolidation_seq,
+            result: &result,
+        },
+    )
+    .await?;
+    Ok(result)
+}

@@ -1,0 +1,22 @@
+//! # pvfleet
+//!
+//! The cloud side of pvfleet: an Axum service that ingests v1 inspection reports from many
+//! UAVs, consolidates every site's detections across flights and UAVs into defects with
+//! stable ids (haversine DBSCAN, incremental and equal to a batch run), and keeps them in
+//! PostGIS. The pure logic lives in `pvfleet-core`; this crate is the I/O around it:
+//! configuration ([`config`]), HTTP ([`api`]), the ingest path shared by every transport
+//! ([`ingest`]), the store ([`store`]), per-site clustering state ([`fleet`]), auth
+//! ([`auth`]), and the `consolidate` subcommand for report files ([`consolidate`]).
+
+pub mod admin;
+pub mod api;
+pub mod auth;
+pub mod config;
+pub mod consolidate;
+pub mod fleet;
+pub mod ingest;
+pub mod metrics;
+pub mod startup;
+pub mod state;
+pub mod store;
+pub mod telemetry;

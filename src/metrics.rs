@@ -1,0 +1,110 @@
+//! Prometheus metrics, served at `/metrics` in the text exposition format.
+
+use prometheus_client::encoding::text::encode;
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::gauge::Gauge;
+use prometheus_client::metrics::histogram::{exponential_buckets, Histogram};
+use prometheus_client::registry::Registry;
+
+type Labels = Vec<(String, String)>;
+
+fn latency_histogram() -> Histogram {
+    // 0.5 ms … ~16 s.
+    Histogram::new(exponential_buckets(0.0005, 2.0, 16))
+}
+
+/// The service's metrics.
+pub struct Metrics {
+    registry: Registry,
+    /// Reports stored, by transport.
+    pub reports_accepted: Family<Labels, Counter>,
+    /// Detections stored, by transport.
+    pub detections_accepted: Family<Labels, Counter>,
+    /// Replays answered from the store, by transport.
+    pub reports_duplicate: Family<Labels, Counter>,
+    /// Reports refused, by transport and reason.
+    pub reports_rejected: Family<Labels, Counter>,
+    /// Time from receipt to commit, by transport.
+    pub ingest_seconds: Family<Labels, Histogram, fn() -> Histogram>,
+    /// Time spent in fleet consolidation per report.
+    pub consolidation_seconds: Histogram,
+    /// 1 while connected to the MQTT broker.
+    pub mqtt_connected: Gauge,
+}
+
+impl Default for Metrics {
+    fn default() -> Self {
+        let mut registry = Registry::with_prefix("pvfleet");
+        let m = Metrics {
+            reports_accepted: Family::default(),
+            detections_accepted: Family::default(),
+            reports_duplicate: Family::default(),
+            reports_rejected: Family::default(),
+            ingest_seconds: Family::new_with_constructor(latency_histogram),
+            consolidation_seconds: latency_histogram(),
+            mqtt_connected: Gauge::default(),
+            registry: Registry::default(),
+        };
+        registry.register(
+            "reports_accepted",
+            "Reports stored",
+            m.reports_accepted.clone(),
+        );
+        registry.register(
+            "detections_accepted",
+            "Detections stored",
+            m.detections_accepted.clone(),
+        );
+        registry.register(
+            "reports_duplicate",
+            "Replayed reports answered from the store",
+            m.reports_duplicate.clone(),
+        );
+        registry.register(
+            "reports_rejected",
+            "Reports refused, by reason",
+            m.reports_rejected.clone(),
+        );
+        registry.register(
+            "ingest_seconds",
+            "Receipt to commit of a report",
+            m.ingest_seconds.clone(),
+        );
+        registry.register(
+            "consolidation_seconds",
+            "Fleet consolidation of one report",
+            m.consolidation_seconds.clone(),
+        );
+        registry.register(
+            "mqtt_connected",
+            "1 while connected to the MQTT broker",
+            m.mqtt_connected.clone(),
+        );
+        Metrics { registry, ..m }
+    }
+}
+
+impl Metrics {
+    /// The label set of one transport.
+    pub fn transport(t: &str) -> Labels {
+        vec![("transport".into(), t.into())]
+    }
+
+    /// Counts a refused report.
+    pub fn rejected(&self, transport: &str, reason: &str) {
+        self.reports_rejected
+            .get_or_create(&vec![
+                ("transport".into(), transport.into()),
+                ("reason".into(), reason.into()),
+            ])
+            .inc();
+    }
+
+    /// The text exposition.
+    pub fn render(&self) -> String {
+        let mut out = String::new();
+        encode(&mut out, &self.registry).expect("writing to a String cannot fail");
+        out
+    }
+}

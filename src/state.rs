@@ -1,0 +1,42 @@
+//! What every request handler and ingest path shares.
+
+use crate::config::Config;
+use crate::fleet::FleetCache;
+use crate::metrics::Metrics;
+use crate::store::PgStore;
+use std::sync::Arc;
+
+/// Shared application state (cheap to clone).
+#[derive(Clone)]
+pub struct AppState(Arc<Inner>);
+
+/// The shared parts.
+pub struct Inner {
+    /// The resolved configuration.
+    pub config: Config,
+    /// The database.
+    pub store: PgStore,
+    /// Per-site fleet clustering.
+    pub fleets: FleetCache,
+    /// Prometheus metrics.
+    pub metrics: Metrics,
+}
+
+impl AppState {
+    /// Bundles the parts.
+    pub fn new(config: Config, store: PgStore) -> Self {
+        AppState(Arc::new(Inner {
+            config,
+            store,
+            fleets: FleetCache::default(),
+            metrics: Metrics::default(),
+        }))
+    }
+}
+
+impl std::ops::Deref for AppState {
+    type Target = Inner;
+    fn deref(&self) -> &Inner {
+        &self.0
+    }
+}

@@ -1,0 +1,575 @@
+//! The SQL of accepting a report: the per-site lock, idempotency, observations, defects,
+//! merges, the alarm journal and rejected reports. Every function here runs inside the one
+//! transaction of a report (except [`insert_rejected`] and [`report_status`]).
+
+use super::{Doing, StoreError};
+use chrono::{DateTime, Utc};
+use pvfleet_core::geodesy::LatLon;
+use pvfleet_core::merge::{DefectSummary, Observation};
+use pvfleet_core::report::Media;
+use pvfleet_core::taxonomy::DefectClass;
+use serde_json::Value;
+use sqlx::{PgConnection, PgPool, Row};
+
+/// The site row, read under its lock.
+#[derive(Debug, Clone)]
+pub struct LockedSite {
+    /// DBSCAN radius.
+    pub eps_m: f64,
+    /// DBSCAN minimum neighbourhood.
+    pub min_pts: i32,
+    /// Reports consolidated so far.
+    pub consolidation_seq: i64,
+    /// Observations held (next obs_seq).
+    pub observation_count: i64,
+}
+
+/// Takes the site's advisory lock for this transaction (serialising consolidation of the
+/// site across connections and replicas) and reads the site; `None` if it does not exist.
+pub async fn lock_site(
+    tx: &mut PgConnection,
+    site_id: &str,
+) -> Result<Option<LockedSite>, StoreError> {
+    sqlx::query("SELECT pg_advisory_xact_lock(hashtextextended('pvfleet/site/' || $1, 0))")
+        .bind(site_id)
+        .execute(&mut *tx)
+        .await
+        .doing("taking the site's consolidation lock")?;
+    let row = sqlx::query(
+        "SELECT eps_m, min_pts, consolidation_seq, observation_count FROM sites WHERE site_id = $1 FOR UPDATE",
+    )
+    .bind(site_id)
+    .fetch_optional(&mut *tx)
+    .await
+    .doing("reading the site")?;
+    Ok(row.map(|r| LockedSite {
+        eps_m: r.get(0),
+        min_pts: r.get(1),
+        consolidation_seq: r.get(2),
+        observation_count: r.get(3),
+    }))
+}
+
+/// Whether the UAV is registered on the site.
+pub async fn uav_registered(
+    tx: &mut PgConnection,
+    site_id: &str,
+    uav_id: &str,
+) -> Result<bool, StoreError> {
+    let n: i64 = sqlx::query_scalar("SELECT count(*) FROM uavs WHERE site_id = $1 AND uav_id = $2")
+        .bind(site_id)
+        .bind(uav_id)
+        .fetch_one(&mut *tx)
+        .await
+        .doing("checking the UAV's registration")?;
+    Ok(n > 0)
+}
+
+/// A stored report's content hash and the answer it was given.
+pub async fn find_report(
+    tx: &mut PgConnection,
+    site_id: &str,
+    uav_id: &str,
+    report_id: &str,
+) -> Result<Option<(Vec<u8>, Value)>, StoreError> {
+    let row = sqlx::query("SELECT body_sha256, result FROM reports WHERE site_id = $1 AND uav_id = $2 AND report_id = $3")
+        .bind(site_id)
+        .bind(uav_id)
+        .bind(report_id)
+        .fetch_optional(&mut *tx)
+        .await
+        .doing("looking up the report id")?;
+    Ok(row.map(|r| (r.get(0), r.get(1))))
+}
+
+/// One observation to replay into the fleet clustering.
+#[derive(Debug, Clone)]
+pub struct ReplayRow {
+    /// The report's place in the site's consolidation order.
+    pub consolidation_seq: i64,
+    /// Centroid.
+    pub centroid: LatLon,
+    /// Capture time.
+    pub captured: DateTime<Utc>,
+    /// Report key.
+    pub report_key: String,
+    /// Detection id.
+    pub detection_id: String,
+}
+
+/// The site's observations of reports consolidated after `after_seq`, in consolidation order.
+pub async fn observations_since(
+    tx: &mut PgConnection,
+    site_id: &str,
+    after_seq: i64,
+) -> Result<Vec<ReplayRow>, StoreError> {
+    let rows = sqlx::query(
+        "SELECT consolidation_seq, ST_Y(centroid::geometry), ST_X(centroid::geometry), captured_at, report_key, detection_id
+         FROM observations WHERE site_id = $1 AND consolidation_seq > $2 ORDER BY obs_seq",
+    )
+    .bind(site_id)
+    .bind(after_seq)
+    .fetch_all(&mut *tx)
+    .await
+    .doing("loading observations to catch the fleet clustering up")?;
+    Ok(rows
+        .into_iter()
+        .map(|r| ReplayRow {
+            consolidation_seq: r.get(0),
+            centroid: LatLon::new(r.get(1), r.get(2)),
+            captured: r.get(3),
+            report_key: r.get(4),
+            detection_id: r.get(5),
+        })
+        .collect())
+}
+
+/// WKT of a point, `lon lat` order.
+pub fn point_wkt(p: LatLon) -> String {
+    format!("SRID=4326;POINT({} {})", p.lon_deg, p.lat_deg)
+}
+
+/// WKT of an open ring as a closed polygon, `lon lat` order.
+pub fn polygon_wkt(ring: &[LatLon]) -> String {
+    let mut s = String::from("SRID=4326;POLYGON((");
+    for p in ring.iter().chain(ring.first()) {
+        s.push_str(&format!("{} {},", p.lon_deg, p.lat_deg));
+    }
+    s.pop();
+    s.push_str("))");
+    s
+}
+
+/// One observation row to insert.
+#[derive(Debug, Clone)]
+pub struct NewObservation {
+    /// Site-wide index (the fleet clustering's insertion index).
+    pub obs_seq: i64,
+    /// The observation.
+    pub observation: Observation,
+    /// The report's id as sent (or derived).
+    pub report_id: String,
+    /// Its defect.
+    pub defect_id: String,
+}
+
+/// Inserts a report's observations in one statement.
+pub async fn insert_observations(
+    tx: &mut PgConnection,
+    site_id: &str,
+    consolidation_seq: i64,
+    rows: &[NewObservation],
+) -> Result<(), StoreError> {
+    let mut seq = Vec::with_capacity(rows.len());
+    let (mut uav, mut report, mut key, mut flight, mut det) =
+        (vec![], vec![], vec![], vec![], vec![]);
+    let (mut class, mut label, mut conf, mut temp) = (vec![], vec![], vec![], vec![]);
+    let (mut centroid, mut polygon, mut media, mut captured, mut defect) =
+        (vec![], vec![], vec![], vec![], vec![]);
+    for r in rows {
+        let o = &r.observation;
+        seq.push(r.obs_seq);
+        uav.push(o.uav.clone());
+        report.push(r.report_id.clone());
+        key.push(o.report_key.clone());
+        flight.push(o.flight_id.clone());
+        det.push(o.detection_id.clone());
+        class.push(o.class.name().to_string());
+        label.push(o.label.clone());
+        conf.push(o.conf);
+        temp.push(o.temp_c);
+        centroid.push(point_wkt(o.centroid));
+        polygon.push(polygon_wkt(&o.ring));
+        media.push(
+            o.media
+                .as_ref()
+                .map(|m| serde_json::to_value(m).expect("media serialises")),
+        );
+        captured.push(o.captured);
+        defect.push(r.defect_id.clone());
+    }
+    sqlx::query(
+        "INSERT INTO observations (site_id, obs_seq, consolidation_seq, uav_id, report_id, report_key, flight_id,
+            detection_id, class, label, conf, temp_c, centroid, polygon, media, captured_at, defect_id)
+         SELECT $1, s, $2, u, r, k, f, d, c, l, cf, t, ST_GeogFromText(ce), ST_GeogFromText(po), m, ca, de
+         FROM UNNEST($3::bigint[], $4::text[], $5::text[], $6::text[], $7::text[], $8::text[], $9::text[],
+                     $10::text[], $11::float8[], $12::float8[], $13::text[], $14::text[], $15::jsonb[],
+                     $16::timestamptz[], $17::text[])
+              AS x(s, u, r, k, f, d, c, l, cf, t, ce, po, m, ca, de)",
+    )
+    .bind(site_id)
+    .bind(consolidation_seq)
+    .bind(&seq)
+    .bind(&uav)
+    .bind(&report)
+    .bind(&key)
+    .bind(&flight)
+    .bind(&det)
+    .bind(&class)
+    .bind(&label)
+    .bind(&conf)
+    .bind(&temp)
+    .bind(&centroid)
+    .bind(&polygon)
+    .bind(&media)
+    .bind(&captured)
+    .bind(&defect)
+    .execute(&mut *tx)
+    .await
+    .doing("storing the observations")?;
+    Ok(())
+}
+
+/// Records that `from` was merged into `into`: its observations follow, its row points on.
+pub async fn apply_merge(
+    tx: &mut PgConnection,
+    site_id: &str,
+    from: &str,
+    into: &str,
+    report_id: &str,
+) -> Result<(), StoreError> {
+    sqlx::query("UPDATE observations SET defect_id = $3 WHERE site_id = $1 AND defect_id = $2")
+        .bind(site_id)
+        .bind(from)
+        .bind(into)
+        .execute(&mut *tx)
+        .await
+        .doing("moving a merged defect's observations")?;
+    sqlx::query("UPDATE defects SET merged_into = $3, updated_at = now() WHERE site_id = $1 AND defect_id = $2")
+        .bind(site_id)
+        .bind(from)
+        .bind(into)
+        .execute(&mut *tx)
+        .await
+        .doing("marking a defect merged")?;
+    // Older merges into `from` now point at the survivor too, so a redirect is one hop.
+    sqlx::query("UPDATE defects SET merged_into = $3 WHERE site_id = $1 AND merged_into = $2")
+        .bind(site_id)
+        .bind(from)
+        .bind(into)
+        .execute(&mut *tx)
+        .await
+        .doing("re-pointing earlier merges")?;
+    sqlx::query(
+        "INSERT INTO defect_merges (site_id, from_defect, into_defect, reason, report_id)
+         VALUES ($1, $2, $3, 'an observation of this report bridged both defects', $4)",
+    )
+    .bind(site_id)
+    .bind(from)
+    .bind(into)
+    .bind(report_id)
+    .execute(&mut *tx)
+    .await
+    .doing("recording a merge")?;
+    Ok(())
+}
+
+/// Moves one observation to another defect (a border point that found a nearer core).
+pub async fn move_observation(
+    tx: &mut PgConnection,
+    site_id: &str,
+    obs_seq: i64,
+    into: &str,
+) -> Result<(), StoreError> {
+    sqlx::query("UPDATE observations SET defect_id = $3 WHERE site_id = $1 AND obs_seq = $2")
+        .bind(site_id)
+        .bind(obs_seq)
+        .bind(into)
+        .execute(&mut *tx)
+        .await
+        .doing("moving an observation")?;
+    Ok(())
+}
+
+/// Every observation of the given defects, grouped by defect.
+pub async fn defect_members(
+    tx: &mut PgConnection,
+    site_id: &str,
+    defect_ids: &[String],
+) -> Result<Vec<(String, Observation)>, StoreError> {
+    let rows = sqlx::query(
+        "SELECT defect_id, report_key, detection_id, uav_id, flight_id, class, label, conf, temp_c,
+                ST_Y(centroid::geometry), ST_X(centroid::geometry), ST_AsText(polygon::geometry), captured_at, media
+         FROM observations WHERE site_id = $1 AND defect_id = ANY($2) ORDER BY defect_id, obs_seq",
+    )
+    .bind(site_id)
+    .bind(defect_ids)
+    .fetch_all(&mut *tx)
+    .await
+    .doing("loading the members of changed defects")?;
+    rows.into_iter()
+        .map(|r| {
+            let class: String = r.get(5);
+            let wkt: String = r.get(11);
+            let media: Option<Value> = r.get(13);
+            Ok((
+                r.get(0),
+                Observation {
+                    report_key: r.get(1),
+                    detection_id: r.get(2),
+                    uav: r.get(3),
+                    flight_id: r.get(4),
+                    class: DefectClass::from_label(&class),
+                    label: r.get(6),
+                    conf: r.get(7),
+                    temp_c: r.get(8),
+                    centroid: LatLon::new(r.get(9), r.get(10)),
+                    ring: parse_polygon_wkt(&wkt),
+                    captured: r.get(12),
+                    media: media.map(media_from_json),
+                },
+            ))
+        })
+        .collect()
+}
+
+fn media_from_json(v: Value) -> Media {
+    let mut m = Media::default();
+    if let Value::Object(map) = v {
+        for (k, v) in map {
+            match (k.as_str(), v) {
+                ("rgb", Value::String(s)) => m.rgb = Some(s),
+                ("tiff", Value::String(s)) => m.tiff = Some(s),
+                (_, v) => {
+                    m.extra.insert(k, v);
+                }
+            }
+        }
+    }
+    m
+}
+
+/// Parses PostGIS's `POLYGON((lon lat,...))` into an open [lat, lon] ring.
+fn parse_polygon_wkt(wkt: &str) -> Vec<LatLon> {
+    let inner = wkt
+        .trim_start_matches("POLYGON")
+        .trim_start_matches('(')
+        .split(')')
+        .next()
+        .unwrap_or("");
+    let mut ring: Vec<LatLon> = inner
+        .split(',')
+        .filter_map(|pair| {
+            let mut it = pair.split_whitespace().map(|x| x.parse::<f64>());
+            match (it.next(), it.next()) {
+                (Some(Ok(lon)), Some(Ok(lat))) => Some(LatLon::new(lat, lon)),
+                _ => None,
+            }
+        })
+        .collect();
+    if ring.len() > 1 && ring.first() == ring.last() {
+        ring.pop();
+    }
+    ring
+}
+
+/// Writes defect summaries (insert or update), keeping operator status.
+pub async fn upsert_defects(
+    tx: &mut PgConnection,
+    site_id: &str,
+    defects: &[DefectSummary],
+) -> Result<(), StoreError> {
+    for d in defects {
+        let hist: serde_json::Map<String, Value> = d
+            .class_histogram
+            .iter()
+            .map(|(c, n)| (c.name().to_string(), Value::from(*n)))
+            .collect();
+        sqlx::query(
+            "INSERT INTO defects (site_id, defect_id, class, label, class_histogram, conf_max, conf_mean, temp_peak_c,
+                centroid, polygon, area_m2, observation_count, flight_count, uav_count, first_seen, last_seen, coa,
+                power_loss_fraction, media)
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, ST_GeogFromText($9), ST_GeogFromText($10), $11, $12, $13, $14,
+                $15, $16, $17, $18, $19)
+             ON CONFLICT (site_id, defect_id) DO UPDATE SET class = EXCLUDED.class, label = EXCLUDED.label,
+                class_histogram = EXCLUDED.class_histogram, conf_max = EXCLUDED.conf_max, conf_mean = EXCLUDED.conf_mean,
+                temp_peak_c = EXCLUDED.temp_peak_c, centroid = EXCLUDED.centroid, polygon = EXCLUDED.polygon,
+                area_m2 = EXCLUDED.area_m2, observation_count = EXCLUDED.observation_count,
+                flight_count = EXCLUDED.flight_count, uav_count = EXCLUDED.uav_count, first_seen = EXCLUDED.first_seen,
+                last_seen = EXCLUDED.last_seen, coa = EXCLUDED.coa, power_loss_fraction = EXCLUDED.power_loss_fraction,
+                media = EXCLUDED.media, merged_into = NULL, updated_at = now()",
+        )
+        .bind(site_id)
+        .bind(&d.id)
+        .bind(d.class.name())
+        .bind(&d.label)
+        .bind(Value::Object(hist))
+        .bind(d.conf_max)
+        .bind(d.conf_mean)
+        .bind(d.temp_peak_c)
+        .bind(point_wkt(d.centroid))
+        .bind(polygon_wkt(&d.polygon))
+        .bind(d.area_m2)
+        .bind(d.observation_count as i32)
+        .bind(d.flight_count as i32)
+        .bind(d.uav_count as i32)
+        .bind(d.first_seen)
+        .bind(d.last_seen)
+        .bind(d.coa.number() as i16)
+        .bind(d.power_loss_fraction)
+        .bind(d.media.as_ref().map(|m| serde_json::to_value(m).expect("media serialises")))
+        .execute(&mut *tx)
+        .await
+        .doing("writing a defect")?;
+    }
+    Ok(())
+}
+
+/// Appends alarm events `(event, defect_id, payload)` with the site's next sequence numbers.
+pub async fn journal(
+    tx: &mut PgConnection,
+    site_id: &str,
+    events: &[(&str, String, Value)],
+) -> Result<(), StoreError> {
+    if events.is_empty() {
+        return Ok(());
+    }
+    let last: i64 = sqlx::query_scalar(
+        "UPDATE sites SET alarm_seq = alarm_seq + $2 WHERE site_id = $1 RETURNING alarm_seq",
+    )
+    .bind(site_id)
+    .bind(events.len() as i64)
+    .fetch_one(&mut *tx)
+    .await
+    .doing("reserving alarm sequence numbers")?;
+    let first = last - events.len() as i64 + 1;
+    let seqs: Vec<i64> = (first..=last).collect();
+    let kinds: Vec<&str> = events.iter().map(|e| e.0).collect();
+    let ids: Vec<&str> = events.iter().map(|e| e.1.as_str()).collect();
+    let payloads: Vec<&Value> = events.iter().map(|e| &e.2).collect();
+    sqlx::query(
+        "INSERT INTO alarm_journal (site_id, seq, event, defect_id, payload)
+         SELECT $1, s, e, d, p FROM UNNEST($2::bigint[], $3::text[], $4::text[], $5::jsonb[]) AS x(s, e, d, p)",
+    )
+    .bind(site_id)
+    .bind(&seqs)
+    .bind(&kinds)
+    .bind(&ids)
+    .bind(&payloads)
+    .execute(&mut *tx)
+    .await
+    .doing("writing the alarm journal")?;
+    Ok(())
+}
+
+/// The report row and the site's counters after consolidating it.
+#[derive(Debug, Clone)]
+pub struct StoredReport<'a> {
+    /// Site.
+    pub site_id: &'a str,
+    /// UAV.
+    pub uav_id: &'a str,
+    /// Idempotency key.
+    pub report_id: &'a str,
+    /// Canonical content hash.
+    pub body_sha256: &'a [u8],
+    /// Bytes as received.
+    pub raw: &'a [u8],
+    /// `http`, `mqtt` or `cli`.
+    pub transport: &'a str,
+    /// Flight.
+    pub flight_id: Option<&'a str>,
+    /// Report time.
+    pub ts_utc: DateTime<Utc>,
+    /// Detections in it.
+    pub detections: i32,
+    /// Its place in the consolidation order.
+    pub consolidation_seq: i64,
+    /// The answer given.
+    pub result: &'a Value,
+}
+
+/// Stores the report, its flight, and advances the site's counters.
+pub async fn insert_report(tx: &mut PgConnection, r: &StoredReport<'_>) -> Result<(), StoreError> {
+    sqlx::query(
+        "INSERT INTO reports (site_id, uav_id, report_id, body_sha256, raw, transport, byte_size, flight_id, ts_utc,
+            detections, consolidation_seq, result)
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12)",
+    )
+    .bind(r.site_id)
+    .bind(r.uav_id)
+    .bind(r.report_id)
+    .bind(r.body_sha256)
+    .bind(r.raw)
+    .bind(r.transport)
+    .bind(r.raw.len() as i32)
+    .bind(r.flight_id)
+    .bind(r.ts_utc)
+    .bind(r.detections)
+    .bind(r.consolidation_seq)
+    .bind(r.result)
+    .execute(&mut *tx)
+    .await
+    .doing("storing the report")?;
+    if let Some(flight) = r.flight_id {
+        sqlx::query(
+            "INSERT INTO flights (site_id, flight_id, uav_id, first_report_at, last_report_at, reports, detections)
+             VALUES ($1, $2, $3, $4, $4, 1, $5)
+             ON CONFLICT (site_id, flight_id) DO UPDATE SET
+                first_report_at = LEAST(flights.first_report_at, EXCLUDED.first_report_at),
+                last_report_at = GREATEST(flights.last_report_at, EXCLUDED.last_report_at),
+                reports = flights.reports + 1, detections = flights.detections + EXCLUDED.detections",
+        )
+        .bind(r.site_id)
+        .bind(flight)
+        .bind(r.uav_id)
+        .bind(r.ts_utc)
+        .bind(r.detections)
+        .execute(&mut *tx)
+        .await
+        .doing("recording the flight")?;
+    }
+    sqlx::query(
+        "UPDATE sites SET consolidation_seq = $2, observation_count = observation_count + $3 WHERE site_id = $1",
+    )
+    .bind(r.site_id)
+    .bind(r.consolidation_seq)
+    .bind(r.detections as i64)
+    .execute(&mut *tx)
+    .await
+    .doing("advancing the site's counters")?;
+    Ok(())
+}
+
+/// Keeps a refused report for diagnosis (its own short transaction).
+pub async fn insert_rejected(
+    pool: &PgPool,
+    site_id: Option<&str>,
+    uav_id: Option<&str>,
+    transport: &str,
+    raw: &[u8],
+    reason: &str,
+    problems: &Value,
+) -> Result<(), StoreError> {
+    sqlx::query(
+        "INSERT INTO rejected_reports (site_id, uav_id, transport, raw, reason, problems) VALUES ($1, $2, $3, $4, $5, $6)",
+    )
+    .bind(site_id.unwrap_or(""))
+    .bind(uav_id)
+    .bind(transport)
+    .bind(raw)
+    .bind(reason)
+    .bind(problems)
+    .execute(pool)
+    .await
+    .doing("storing a rejected report")?;
+    Ok(())
+}
+
+/// Whether a UAV's report is stored: (site, received time, consolidation seq).
+pub async fn report_status(
+    pool: &PgPool,
+    uav_id: &str,
+    report_id: &str,
+) -> Result<Option<(String, DateTime<Utc>, i64)>, StoreError> {
+    let row = sqlx::query(
+        "SELECT site_id, received_at, consolidation_seq FROM reports WHERE uav_id = $1 AND report_id = $2
+         ORDER BY received_at LIMIT 1",
+    )
+    .bind(uav_id)
+    .bind(report_id)
+    .fetch_optional(pool)
+    .await
+    .doing("looking up a report")?;
+    Ok(row.map(|r| (r.get(0), r.get(1), r.get(2))))
+}

@@ -1,0 +1,254 @@
+//! Fleet consolidation through the service: across UAVs, merges, equality with the batch
+//! algorithm, and two replicas on one database.
+
+use crate::helpers::*;
+use pvfleet_core::dbscan::{same_partition, DbscanParams};
+use pvfleet_core::report::{parse_report, Limits};
+use serde_json::Value;
+use std::collections::HashMap;
+
+#[tokio::test]
+async fn two_uavs_seeing_the_same_faults_make_one_defect_each() {
+    let app = spawn_app().await;
+    let faults = [at(0.0, 0.0), at(5.0, 0.0), at(0.0, 7.0)];
+    let dets = |jitter: f64| -> Vec<Value> {
+        faults
+            .iter()
+            .enumerate()
+            .map(|(i, f)| {
+                detection(
+                    &format!("d{i}"),
+                    "hotspot_single",
+                    0.8,
+                    f.0 + jitter * 1e-6,
+                    f.1,
+                )
+            })
+            .collect()
+    };
+    let (_, first) = app
+        .post_report(&app.ingest_u1, &report("a", "S1", "U1", dets(1.0)))
+        .await;
+    let (s, second) = app
+        .post_report(&app.ingest_u2, &report("b", "S1", "U2", dets(-2.0)))
+        .await;
+    assert_eq!(s, 201);
+    for i in 0..3 {
+        assert_eq!(
+            second["detections"][i]["defect_id"],
+            first["detections"][i]["defect_id"]
+        );
+        assert_eq!(second["detections"][i]["assignment"], "joined");
+    }
+    let rows: Vec<(i32, i32)> = sqlx::query_as(
+        "SELECT observation_count, uav_count FROM defects WHERE merged_into IS NULL",
+    )
+    .fetch_all(app.store.pool())
+    .await
+    .unwrap();
+    assert_eq!(rows, vec![(2, 2); 3]);
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn a_bridging_observation_merges_and_the_oldest_id_survives() {
+    let app = spawn_app().await;
+    let (a, b, bridge) = (at(0.0, 0.0), at(1.8, 0.0), at(0.9, 0.0));
+    let (_, r1) = app
+        .post_report(
+            &app.ingest_u1,
+            &report(
+                "a",
+                "S1",
+                "U1",
+                vec![detection("x", "hotspot_single", 0.9, a.0, a.1)],
+            ),
+        )
+        .await;
+    let (_, r2) = app
+        .post_report(
+            &app.ingest_u2,
+            &report(
+                "b",
+                "S1",
+                "U2",
+                vec![detection("y", "hotspot_single", 0.9, b.0, b.1)],
+            ),
+        )
+        .await;
+    let old = r1["detections"][0]["defect_id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let young = r2["detections"][0]["defect_id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    assert_ne!(old, young);
+    let (_, r3) = app
+        .post_report(
+            &app.ingest_u1,
+            &report(
+                "c",
+                "S1",
+                "U1",
+                vec![detection("z", "hotspot_single", 0.7, bridge.0, bridge.1)],
+            ),
+        )
+        .await;
+    assert_eq!(r3["detections"][0]["defect_id"], old.as_str());
+    assert_eq!(r3["detections"][0]["assignment"], "merged");
+    assert_eq!(r3["merges"][0]["from"], young.as_str());
+    let merged_into: Option<String> =
+        sqlx::query_scalar("SELECT merged_into FROM defects WHERE defect_id = $1")
+            .bind(&young)
+            .fetch_one(app.store.pool())
+            .await
+            .unwrap();
+    assert_eq!(merged_into.as_deref(), Some(old.as_str()));
+    let n: i32 = sqlx::query_scalar("SELECT observation_count FROM defects WHERE defect_id = $1")
+        .bind(&old)
+        .fetch_one(app.store.pool())
+        .await
+        .unwrap();
+    assert_eq!(n, 3);
+    assert_eq!(app.count("defect_merges").await, 1);
+    let merged_events: i64 =
+        sqlx::query_scalar("SELECT count(*) FROM alarm_journal WHERE event = 'merged'")
+            .fetch_one(app.store.pool())
+            .await
+            .unwrap();
+    assert_eq!(merged_events, 1);
+    app.stop().await;
+}
+
+/// Seeded reports over a small plant block: faults on modules, several sightings each.
+fn random_reports(seed: u64, n_reports: usize) -> Vec<(String, Value)> {
+    let mut s = seed;
+    let mut next = move || {
+        s = s
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (s >> 33) as f64 / (1u64 << 31) as f64
+    };
+    let faults: Vec<(f64, f64)> = (0..15)
+        .map(|i| ((i % 5) as f64 * 1.05, (i / 5) as f64 * 2.2))
+        .collect();
+    (0..n_reports)
+        .map(|r| {
+            let uav = if r % 2 == 0 { "U1" } else { "U2" };
+            let dets: Vec<Value> = (0..6)
+                .map(|d| {
+                    let f = faults[(next() * faults.len() as f64) as usize % faults.len()];
+                    let p = at(f.0 + (next() - 0.5) * 0.8, f.1 + (next() - 0.5) * 0.8);
+                    detection(
+                        &format!("d{d}"),
+                        "hotspot_single",
+                        0.5 + next() * 0.5,
+                        p.0,
+                        p.1,
+                    )
+                })
+                .collect();
+            (uav.to_string(), report(&format!("r{r}"), "S1", uav, dets))
+        })
+        .collect()
+}
+
+/// The stored partition (defect of each (report, detection)) against batch DBSCAN.
+async fn assert_equals_batch(app: &TestApp, reports: &[(String, Value)]) {
+    let rows: Vec<(String, String, String)> = sqlx::query_as(
+        "SELECT report_id, detection_id, defect_id FROM observations ORDER BY obs_seq",
+    )
+    .fetch_all(app.store.pool())
+    .await
+    .unwrap();
+    let stored: HashMap<(String, String), String> =
+        rows.into_iter().map(|(r, d, x)| ((r, d), x)).collect();
+    let parsed: Vec<_> = reports
+        .iter()
+        .map(|(_, v)| parse_report(v.to_string().as_bytes(), &Limits::default()).unwrap())
+        .collect();
+    let obs = pvfleet_core::observations(&parsed);
+    let centroids: Vec<_> = obs.iter().map(|o| o.centroid).collect();
+    let batch =
+        pvfleet_core::dbscan::dbscan_haversine(&centroids, DbscanParams::default()).unwrap();
+    let mut ids: HashMap<String, u32> = HashMap::new();
+    let ours: Vec<u32> = obs
+        .iter()
+        .map(|o| {
+            let d = &stored[&(o.report_key.clone(), o.detection_id.clone())];
+            let next = ids.len() as u32;
+            *ids.entry(d.clone()).or_insert(next)
+        })
+        .collect();
+    assert!(
+        same_partition(&ours, &batch.labels),
+        "the stored defects differ from batch DBSCAN"
+    );
+    let live: i64 = sqlx::query_scalar("SELECT count(*) FROM defects WHERE merged_into IS NULL")
+        .fetch_one(app.store.pool())
+        .await
+        .unwrap();
+    assert_eq!(live as usize, batch.n_clusters);
+    let total: i64 =
+        sqlx::query_scalar("SELECT sum(observation_count) FROM defects WHERE merged_into IS NULL")
+            .fetch_one(app.store.pool())
+            .await
+            .unwrap();
+    assert_eq!(total as usize, obs.len());
+}
+
+#[tokio::test]
+async fn stored_defects_equal_batch_dbscan_over_all_reports() {
+    let app = spawn_app().await;
+    let reports = random_reports(7, 20);
+    for (uav, body) in &reports {
+        let t = if uav == "U1" {
+            &app.ingest_u1
+        } else {
+            &app.ingest_u2
+        };
+        let (s, r) = app.post_report(t, body).await;
+        assert_eq!(s, 201, "{r}");
+    }
+    assert_equals_batch(&app, &reports).await;
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn two_replicas_on_one_database_agree_with_one() {
+    let app = spawn_app().await;
+    let (addr2, stop2, task2) = start(&app.database_url).await;
+    let reports = random_reports(11, 24);
+    // Concurrent posts, split across both replicas.
+    let mut handles = Vec::new();
+    for (i, (uav, body)) in reports.iter().cloned().enumerate() {
+        let t = if uav == "U1" {
+            app.ingest_u1.clone()
+        } else {
+            app.ingest_u2.clone()
+        };
+        let addr = if i % 2 == 0 { app.addr } else { addr2 };
+        let http = app.http.clone();
+        handles.push(tokio::spawn(async move {
+            http.post(format!("http://{addr}/api/v1/reports"))
+                .bearer_auth(t)
+                .header("content-type", "application/json")
+                .body(body.to_string())
+                .send()
+                .await
+                .unwrap()
+                .status()
+                .as_u16()
+        }));
+    }
+    for h in handles {
+        assert_eq!(h.await.unwrap(), 201);
+    }
+    assert_eq!(app.count("reports").await, 24);
+    assert_equals_batch(&app, &reports).await;
+    let _ = stop2.send(());
+    task2.await.unwrap();
+    app.stop().await;
+}

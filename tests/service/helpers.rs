@@ -1,0 +1,205 @@
+//! Spawning the real service against the private PostgreSQL that `scripts/test` started:
+//! a fresh database per test, the real `Application::build`, port 0.
+
+use pvfleet::admin::{create_token, TokenRequest};
+use pvfleet::auth::Role;
+use pvfleet::config::{Config, Layer};
+use pvfleet::startup::Application;
+use pvfleet::store::PgStore;
+use serde_json::{json, Value};
+use sqlx::Connection;
+use std::net::SocketAddr;
+
+/// The server URL `scripts/test` exports; a test without it fails, never skips.
+pub fn server_url() -> String {
+    std::env::var("PVTEST_DATABASE_URL").expect(
+        "PVTEST_DATABASE_URL is not set: run the tests through scripts/test, which starts a private PostGIS",
+    )
+}
+
+/// Creates an empty database with a unique name and returns its URL.
+pub async fn fresh_database() -> String {
+    let server = server_url();
+    let mut bytes = [0u8; 6];
+    getrandom::fill(&mut bytes).unwrap();
+    let name = format!(
+        "pvtest_{}",
+        bytes.iter().map(|b| format!("{b:02x}")).collect::<String>()
+    );
+    let mut conn = sqlx::PgConnection::connect(&server)
+        .await
+        .expect("the test server answers");
+    sqlx::query(sqlx::AssertSqlSafe(format!("CREATE DATABASE {name}")))
+        .execute(&mut conn)
+        .await
+        .unwrap();
+    let (base, _) = server.rsplit_once('/').unwrap();
+    format!("{base}/{name}")
+}
+
+/// A running service with a site, two UAVs and tokens.
+pub struct TestApp {
+    pub addr: SocketAddr,
+    pub database_url: String,
+    pub store: PgStore,
+    pub http: reqwest::Client,
+    pub admin: String,
+    /// Ingest token of UAV "U1" on site "S1".
+    pub ingest_u1: String,
+    /// Ingest token of UAV "U2" on site "S1".
+    pub ingest_u2: String,
+    pub stop: Option<tokio::sync::oneshot::Sender<()>>,
+    pub task: Option<tokio::task::JoinHandle<()>>,
+}
+
+pub fn config(database_url: &str) -> Config {
+    Config::resolve(Layer {
+        database_url: Some(database_url.to_string()),
+        listen: Some("127.0.0.1:0".parse().unwrap()),
+        ..Default::default()
+    })
+    .unwrap()
+}
+
+/// Starts an Application on `database_url`; returns its address, stop sender and task.
+pub async fn start(
+    database_url: &str,
+) -> (
+    SocketAddr,
+    tokio::sync::oneshot::Sender<()>,
+    tokio::task::JoinHandle<()>,
+) {
+    let app = Application::build(config(database_url))
+        .await
+        .expect("the service starts");
+    let addr = app.addr();
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let task = tokio::spawn(async move {
+        app.run_until(async move {
+            let _ = rx.await;
+        })
+        .await
+        .unwrap();
+    });
+    (addr, tx, task)
+}
+
+pub async fn token(store: &PgStore, role: Role, sites: &[&str], uav: Option<&str>) -> String {
+    create_token(
+        store,
+        &TokenRequest {
+            role,
+            sites: sites.iter().map(|s| s.to_string()).collect(),
+            uav: uav.map(String::from),
+            label: Some("test".into()),
+            expires_in_days: None,
+        },
+    )
+    .await
+    .unwrap()
+    .token
+}
+
+pub async fn spawn_app() -> TestApp {
+    pvfleet::telemetry::init(pvfleet::config::LogFormat::Human, "warn");
+    let database_url = fresh_database().await;
+    let (addr, stop, task) = start(&database_url).await;
+    let store = PgStore::connect(&database_url, 2, std::time::Duration::from_secs(5))
+        .await
+        .unwrap();
+    pvfleet::admin::create_site(&store, "S1", Some("Plant one"), None, None)
+        .await
+        .unwrap();
+    pvfleet::admin::create_site(&store, "S2", Some("Plant two"), None, None)
+        .await
+        .unwrap();
+    for u in ["U1", "U2"] {
+        pvfleet::admin::register_uav(&store, "S1", u, Some("M300 RTK + H20T"))
+            .await
+            .unwrap();
+    }
+    pvfleet::admin::register_uav(&store, "S2", "U3", None)
+        .await
+        .unwrap();
+    let admin = token(&store, Role::Admin, &[], None).await;
+    let ingest_u1 = token(&store, Role::Ingest, &["S1"], Some("U1")).await;
+    let ingest_u2 = token(&store, Role::Ingest, &["S1"], Some("U2")).await;
+    TestApp {
+        addr,
+        database_url,
+        store,
+        http: reqwest::Client::new(),
+        admin,
+        ingest_u1,
+        ingest_u2,
+        stop: Some(stop),
+        task: Some(task),
+    }
+}
+
+impl TestApp {
+    pub fn url(&self, path: &str) -> String {
+        format!("http://{}{path}", self.addr)
+    }
+
+    pub async fn post_report(&self, token: &str, body: &Value) -> (u16, Value) {
+        let r = self
+            .http
+            .post(self.url("/api/v1/reports"))
+            .bearer_auth(token)
+            .header("content-type", "application/json")
+            .body(body.to_string())
+            .send()
+            .await
+            .unwrap();
+        let status = r.status().as_u16();
+        (status, r.json().await.unwrap_or(Value::Null))
+    }
+
+    pub async fn count(&self, table: &str) -> i64 {
+        sqlx::query_scalar(sqlx::AssertSqlSafe(format!("SELECT count(*) FROM {table}")))
+            .fetch_one(self.store.pool())
+            .await
+            .unwrap()
+    }
+
+    pub async fn stop(mut self) {
+        if let Some(s) = self.stop.take() {
+            let _ = s.send(());
+        }
+        if let Some(t) = self.task.take() {
+            t.await.unwrap();
+        }
+    }
+}
+
+/// A square detection polygon of half-size `half_m` around (lat, lon).
+pub fn detection(id: &str, class: &str, conf: f64, lat: f64, lon: f64) -> Value {
+    use pvfleet_core::geodesy::{destination, LatLon};
+    let c = LatLon::new(lat, lon);
+    let ring: Vec<[f64; 2]> = [45.0, 135.0, 225.0, 315.0]
+        .iter()
+        .map(|b| destination(c, *b, 0.3 * std::f64::consts::SQRT_2))
+        .map(|p| [p.lat_deg, p.lon_deg])
+        .collect();
+    json!({"id": id, "class": class, "conf": conf, "temp_C": 70.0,
+           "centroid_wgs84": [lat, lon], "polygon_wgs84": ring,
+           "media": {"rgb": format!("gs://b/{id}.jpg")}})
+}
+
+/// A report of UAV `uav` on site `site` with the given detections.
+pub fn report(report_id: &str, site: &str, uav: &str, detections: Vec<Value>) -> Value {
+    json!({"report_id": report_id, "site_id": site, "uav": uav, "flight_id": format!("{uav}-f1"),
+           "ts_utc": "2025-09-30T10:12:33Z", "detections": detections})
+}
+
+/// A point `east_m` metres east and `north_m` north of the test plant's origin.
+pub fn at(east_m: f64, north_m: f64) -> (f64, f64) {
+    use pvfleet_core::geodesy::{destination, LatLon};
+    let p = destination(
+        destination(LatLon::new(49.407251, 26.984173), 90.0, east_m),
+        0.0,
+        north_m,
+    );
+    (p.lat_deg, p.lon_deg)
+}

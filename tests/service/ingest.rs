@@ -1,0 +1,236 @@
+//! HTTP ingest: storing, idempotency, conflicts, validation errors, gzip, size limit.
+
+use crate::helpers::*;
+use serde_json::{json, Value};
+use std::io::Write;
+
+#[tokio::test]
+async fn a_report_is_stored_and_each_detection_gets_a_defect() {
+    let app = spawn_app().await;
+    let (a, b) = (at(0.0, 0.0), at(10.0, 0.0));
+    let body = report(
+        "r-1",
+        "S1",
+        "U1",
+        vec![
+            detection("d1", "hotspot_single", 0.9, a.0, a.1),
+            detection("d2", "Diode", 0.8, b.0, b.1),
+        ],
+    );
+    let (status, res) = app.post_report(&app.ingest_u1, &body).await;
+    assert_eq!(status, 201, "{res}");
+    assert_eq!(res["status"], "stored");
+    let dets = res["detections"].as_array().unwrap();
+    assert_eq!(dets.len(), 2);
+    assert!(dets.iter().all(|d| d["assignment"] == "new"));
+    assert_ne!(dets[0]["defect_id"], dets[1]["defect_id"]);
+    assert_eq!(app.count("observations").await, 2);
+    assert_eq!(app.count("defects").await, 2);
+    assert_eq!(app.count("reports").await, 1);
+    // The raw bytes are kept exactly as received.
+    let raw: Vec<u8> = sqlx::query_scalar("SELECT raw FROM reports")
+        .fetch_one(app.store.pool())
+        .await
+        .unwrap();
+    assert_eq!(raw, body.to_string().into_bytes());
+    // The defect row carries the merged fields.
+    let (class, coa, n): (String, i16, i32) =
+        sqlx::query_as("SELECT class, coa, observation_count FROM defects WHERE defect_id = $1")
+            .bind(dets[1]["defect_id"].as_str().unwrap())
+            .fetch_one(app.store.pool())
+            .await
+            .unwrap();
+    assert_eq!((class.as_str(), coa, n), ("substring_open", 2, 1));
+    // The UAV can confirm delivery.
+    let r = app
+        .http
+        .get(app.url("/api/v1/reports/r-1"))
+        .bearer_auth(&app.ingest_u1)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(v["status"], "stored");
+    let r = app
+        .http
+        .get(app.url("/api/v1/reports/nope"))
+        .bearer_auth(&app.ingest_u1)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 404);
+    // The alarm journal raised both.
+    let events: Vec<(i64, String)> =
+        sqlx::query_as("SELECT seq, event FROM alarm_journal ORDER BY seq")
+            .fetch_all(app.store.pool())
+            .await
+            .unwrap();
+    assert_eq!(
+        events,
+        vec![(1, "raised".to_string()), (2, "raised".to_string())]
+    );
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn a_replay_returns_the_original_result_and_stores_nothing() {
+    let app = spawn_app().await;
+    let a = at(0.0, 0.0);
+    let body = report(
+        "r-1",
+        "S1",
+        "U1",
+        vec![detection("d1", "hotspot_single", 0.9, a.0, a.1)],
+    );
+    let (s1, first) = app.post_report(&app.ingest_u1, &body).await;
+    assert_eq!(s1, 201);
+    // The same content, formatted differently, is the same report.
+    let r = app
+        .http
+        .post(app.url("/api/v1/reports"))
+        .bearer_auth(&app.ingest_u1)
+        .header("content-type", "application/json")
+        .body(serde_json::to_string_pretty(&body).unwrap())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let again: Value = r.json().await.unwrap();
+    assert_eq!(again["status"], "duplicate");
+    assert_eq!(again["detections"], first["detections"]);
+    assert_eq!(app.count("observations").await, 1);
+    assert_eq!(app.count("reports").await, 1);
+    // Other content under the same id is a conflict, and stores nothing either.
+    let changed = report(
+        "r-1",
+        "S1",
+        "U1",
+        vec![detection("d1", "hotspot_single", 0.5, a.0, a.1)],
+    );
+    let (s3, problem) = app.post_report(&app.ingest_u1, &changed).await;
+    assert_eq!(s3, 409, "{problem}");
+    assert_eq!(app.count("observations").await, 1);
+    // A report without report_id is keyed by its content hash.
+    let mut anon = body.clone();
+    anon.as_object_mut().unwrap().remove("report_id");
+    let (s4, r4) = app.post_report(&app.ingest_u1, &anon).await;
+    assert_eq!(s4, 201);
+    assert!(r4["report_id"].as_str().unwrap().starts_with("sha256:"));
+    let (s5, _) = app.post_report(&app.ingest_u1, &anon).await;
+    assert_eq!(s5, 200);
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn an_invalid_report_is_a_problem_naming_each_field_and_stores_nothing() {
+    let app = spawn_app().await;
+    let a = at(0.0, 0.0);
+    let mut body = report(
+        "r-bad",
+        "S1",
+        "U1",
+        vec![detection("d1", "hotspot_single", 1.4, a.0, a.1)],
+    );
+    body["ts_utc"] = json!("yesterday");
+    let r = app
+        .http
+        .post(app.url("/api/v1/reports"))
+        .bearer_auth(&app.ingest_u1)
+        .header("content-type", "application/json")
+        .body(body.to_string())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 422);
+    assert_eq!(r.headers()["content-type"], "application/problem+json");
+    let p: Value = r.json().await.unwrap();
+    let pointers: Vec<&str> = p["errors"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["pointer"].as_str().unwrap())
+        .collect();
+    assert_eq!(pointers, vec!["/ts_utc", "/detections/0/conf"]);
+    assert_eq!(p["status"], 422);
+    assert_eq!(app.count("observations").await, 0);
+    assert_eq!(app.count("reports").await, 0);
+    assert_eq!(app.count("rejected_reports").await, 1);
+    // Malformed JSON too.
+    let r = app
+        .http
+        .post(app.url("/api/v1/reports"))
+        .bearer_auth(&app.ingest_u1)
+        .header("content-type", "application/json")
+        .body("{\"site_id\":")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 422);
+    let p: Value = r.json().await.unwrap();
+    assert_eq!(p["errors"][0]["pointer"], "");
+    assert_eq!(p["errors"][0]["reason"], "malformed");
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn gzip_bodies_are_accepted_and_oversized_ones_refused() {
+    let app = spawn_app().await;
+    let a = at(0.0, 0.0);
+    let body = report(
+        "r-gz",
+        "S1",
+        "U1",
+        vec![detection("d1", "hotspot_single", 0.9, a.0, a.1)],
+    );
+    let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::default());
+    gz.write_all(body.to_string().as_bytes()).unwrap();
+    let r = app
+        .http
+        .post(app.url("/api/v1/reports"))
+        .bearer_auth(&app.ingest_u1)
+        .header("content-type", "application/json")
+        .header("content-encoding", "gzip")
+        .body(gz.finish().unwrap())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 201);
+    // 2 MiB of zeros compress to a few KiB: the limit applies after decompression.
+    let mut bomb = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::best());
+    bomb.write_all(&vec![b' '; 2 << 20]).unwrap();
+    let r = app
+        .http
+        .post(app.url("/api/v1/reports"))
+        .bearer_auth(&app.ingest_u1)
+        .header("content-type", "application/json")
+        .header("content-encoding", "gzip")
+        .body(bomb.finish().unwrap())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 413);
+    assert_eq!(r.headers()["content-type"], "application/problem+json");
+    let r = app
+        .http
+        .post(app.url("/api/v1/reports"))
+        .bearer_auth(&app.ingest_u1)
+        .header("content-type", "application/json")
+        .body(vec![b' '; 2 << 20])
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 413);
+    let r = app
+        .http
+        .post(app.url("/api/v1/reports"))
+        .bearer_auth(&app.ingest_u1)
+        .header("content-type", "text/plain")
+        .body(body.to_string())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 415);
+    assert_eq!(app.count("reports").await, 1);
+    app.stop().await;
+}
