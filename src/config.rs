@@ -40,6 +40,18 @@ pub const KEYS: &[(&str, &str)] = &[
         "shutdown_grace_s",
         "how long in-flight work may take after a stop signal (default 30)",
     ),
+    (
+        "mqtt_url",
+        "MQTT broker, mqtt://[user:pass@]host[:port]; unset: no MQTT ingest",
+    ),
+    (
+        "mqtt_client_id",
+        "MQTT client id, stable per replica (default pvfleet-<hostname>)",
+    ),
+    (
+        "mqtt_shared_group",
+        "shared-subscription group so replicas split the load (default none)",
+    ),
 ];
 
 /// A configuration problem, named by its key and layer.
@@ -123,6 +135,12 @@ pub struct Layer {
     pub request_timeout_s: Option<u64>,
     /// See [`KEYS`].
     pub shutdown_grace_s: Option<u64>,
+    /// See [`KEYS`].
+    pub mqtt_url: Option<String>,
+    /// See [`KEYS`].
+    pub mqtt_client_id: Option<String>,
+    /// See [`KEYS`].
+    pub mqtt_shared_group: Option<String>,
 }
 
 impl Layer {
@@ -139,6 +157,9 @@ impl Layer {
             max_polygon_vertices: over.max_polygon_vertices.or(self.max_polygon_vertices),
             request_timeout_s: over.request_timeout_s.or(self.request_timeout_s),
             shutdown_grace_s: over.shutdown_grace_s.or(self.shutdown_grace_s),
+            mqtt_url: over.mqtt_url.or(self.mqtt_url),
+            mqtt_client_id: over.mqtt_client_id.or(self.mqtt_client_id),
+            mqtt_shared_group: over.mqtt_shared_group.or(self.mqtt_shared_group),
         }
     }
 
@@ -208,6 +229,8 @@ pub struct Config {
     pub request_timeout: std::time::Duration,
     /// Shutdown grace period.
     pub shutdown_grace: std::time::Duration,
+    /// MQTT ingest, when configured.
+    pub mqtt: Option<crate::mqtt::MqttSettings>,
 }
 
 impl Config {
@@ -237,7 +260,30 @@ impl Config {
                 message: "must be at least 1".into(),
             });
         }
+        let mqtt = match &layer.mqtt_url {
+            Some(url) => {
+                let client_id = layer.mqtt_client_id.clone().unwrap_or_else(|| {
+                    let host = std::fs::read_to_string("/etc/hostname").unwrap_or_default();
+                    format!("pvfleet-{}", host.trim())
+                        .trim_end_matches('-')
+                        .to_string()
+                });
+                Some(
+                    crate::mqtt::MqttSettings::from_url(
+                        url,
+                        client_id,
+                        layer.mqtt_shared_group.clone(),
+                    )
+                    .map_err(|message| ConfigError::Invalid {
+                        key: "mqtt_url",
+                        message,
+                    })?,
+                )
+            }
+            None => None,
+        };
         Ok(Config {
+            mqtt,
             database_url,
             listen: layer
                 .listen

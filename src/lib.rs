@@ -16,6 +16,7 @@ pub mod consolidate;
 pub mod fleet;
 pub mod ingest;
 pub mod metrics;
+pub mod mqtt;
 pub mod startup;
 pub mod state;
 pub mod store;

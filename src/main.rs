@@ -63,6 +63,15 @@ struct ServeArgs {
     /// Log filter (also PVFLEET_LOG_LEVEL).
     #[arg(long, value_name = "FILTER")]
     log_level: Option<String>,
+    /// MQTT broker, mqtt://[user:pass@]host[:port] (also PVFLEET_MQTT_URL).
+    #[arg(long, value_name = "URL")]
+    mqtt_url: Option<String>,
+    /// MQTT client id, stable per replica (also PVFLEET_MQTT_CLIENT_ID).
+    #[arg(long, value_name = "ID")]
+    mqtt_client_id: Option<String>,
+    /// Shared-subscription group (also PVFLEET_MQTT_SHARED_GROUP).
+    #[arg(long, value_name = "GROUP")]
+    mqtt_shared_group: Option<String>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -178,6 +187,9 @@ async fn run(cli: Cli) -> Result<()> {
                     listen: args.listen,
                     log_format,
                     log_level: args.log_level.clone(),
+                    mqtt_url: args.mqtt_url.clone(),
+                    mqtt_client_id: args.mqtt_client_id.clone(),
+                    mqtt_shared_group: args.mqtt_shared_group.clone(),
                     ..Default::default()
                 },
             )?;

@@ -77,13 +77,19 @@ impl Application {
         let grace = self.state.config.shutdown_grace;
         let router = crate::api::router(self.state.clone());
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+        let mqtt = self
+            .state
+            .config
+            .mqtt
+            .clone()
+            .map(|m| crate::mqtt::spawn(self.state.clone(), m, stop_rx.clone()));
         let server = axum::serve(self.listener, router).with_graceful_shutdown(async move {
             shutdown.await;
             tracing::info!("stop requested: finishing in-flight requests");
             let _ = stop_tx.send(true);
         });
         let mut stop_rx2 = stop_rx.clone();
-        tokio::select! {
+        let served = tokio::select! {
             r = server => r,
             _ = async move {
                 let _ = stop_rx2.wait_for(|s| *s).await;
@@ -92,7 +98,14 @@ impl Application {
                 tracing::warn!(?grace, "grace period over: stopping with requests still in flight");
                 Ok(())
             }
+        };
+        if let Some(m) = mqtt {
+            // The worker finishes (commits and acks) the message it holds, then disconnects.
+            if tokio::time::timeout(grace, m).await.is_err() {
+                tracing::warn!("MQTT worker did not stop within the grace period");
+            }
         }
+        served
     }
 }
 

@@ -67,3 +67,11 @@ pg_stop() {
   [ -f "$dir/data/postmaster.pid" ] && as_pg "$(pg_bindir)/pg_ctl" -D "$dir/data" -m fast -w stop >/dev/null
   return 0
 }
+
+ensure_mosquitto() {
+  if ! command -v mosquitto >/dev/null && [ ! -x /usr/sbin/mosquitto ]; then
+    echo "installing Mosquitto (apt-get)..." >&2
+    apt_install mosquitto mosquitto-clients
+  fi
+  export PVTEST_MOSQUITTO=$(command -v mosquitto || echo /usr/sbin/mosquitto)
+}

@@ -73,19 +73,25 @@ async fn healthz() -> &'static str {
 }
 
 async fn readyz(State(state): State<AppState>) -> Response {
-    if state.store.ping().await {
-        (
-            StatusCode::OK,
-            Json(json!({"status": "ready", "database": "up"})),
-        )
-            .into_response()
+    let db = state.store.ping().await;
+    let broker = state
+        .config
+        .mqtt
+        .as_ref()
+        .map(|_| state.metrics.mqtt_connected.get() == 1);
+    let up = |b: bool| if b { "up" } else { "down" };
+    let ready = db && broker.unwrap_or(true);
+    let body = json!({
+        "status": if ready { "ready" } else { "not ready" },
+        "database": up(db),
+        "broker": broker.map_or("not configured", up),
+    });
+    let status = if ready {
+        StatusCode::OK
     } else {
-        (
-            StatusCode::SERVICE_UNAVAILABLE,
-            Json(json!({"status": "not ready", "database": "down"})),
-        )
-            .into_response()
-    }
+        StatusCode::SERVICE_UNAVAILABLE
+    };
+    (status, Json(body)).into_response()
 }
 
 async fn metrics(State(state): State<AppState>) -> Response {

@@ -52,24 +52,36 @@ pub struct TestApp {
     pub task: Option<tokio::task::JoinHandle<()>>,
 }
 
-pub fn config(database_url: &str) -> Config {
+/// MQTT settings of a test service: broker URL, client id, shared group.
+pub type MqttArgs<'a> = Option<(&'a str, &'a str, Option<&'a str>)>;
+
+pub fn config(database_url: &str, mqtt: MqttArgs<'_>) -> Config {
     Config::resolve(Layer {
         database_url: Some(database_url.to_string()),
         listen: Some("127.0.0.1:0".parse().unwrap()),
+        mqtt_url: mqtt.map(|m| m.0.to_string()),
+        mqtt_client_id: mqtt.map(|m| m.1.to_string()),
+        mqtt_shared_group: mqtt.and_then(|m| m.2.map(String::from)),
+        shutdown_grace_s: Some(5),
         ..Default::default()
     })
     .unwrap()
 }
 
-/// Starts an Application on `database_url`; returns its address, stop sender and task.
-pub async fn start(
-    database_url: &str,
-) -> (
+type Running = (
     SocketAddr,
     tokio::sync::oneshot::Sender<()>,
     tokio::task::JoinHandle<()>,
-) {
-    let app = Application::build(config(database_url))
+);
+
+/// Starts an Application on `database_url`; returns its address, stop sender and task.
+pub async fn start(database_url: &str) -> Running {
+    start_with(database_url, None).await
+}
+
+/// [`start`] with MQTT ingest.
+pub async fn start_with(database_url: &str, mqtt: MqttArgs<'_>) -> Running {
+    let app = Application::build(config(database_url, mqtt))
         .await
         .expect("the service starts");
     let addr = app.addr();
@@ -101,12 +113,22 @@ pub async fn token(store: &PgStore, role: Role, sites: &[&str], uav: Option<&str
 }
 
 pub async fn spawn_app() -> TestApp {
+    spawn_app_with(None, "", None).await
+}
+
+/// A fresh database with sites S1 (UAVs U1, U2) and S2 (U3), and a service on it; with MQTT
+/// ingest when `mqtt_url` is given.
+pub async fn spawn_app_with(
+    mqtt_url: Option<&str>,
+    client_id: &str,
+    shared: Option<&str>,
+) -> TestApp {
     pvfleet::telemetry::init(pvfleet::config::LogFormat::Human, "warn");
     let database_url = fresh_database().await;
-    let (addr, stop, task) = start(&database_url).await;
     let store = PgStore::connect(&database_url, 2, std::time::Duration::from_secs(5))
         .await
         .unwrap();
+    store.migrate().await.unwrap();
     pvfleet::admin::create_site(&store, "S1", Some("Plant one"), None, None)
         .await
         .unwrap();
@@ -121,6 +143,39 @@ pub async fn spawn_app() -> TestApp {
     pvfleet::admin::register_uav(&store, "S2", "U3", None)
         .await
         .unwrap();
+    app_on(
+        database_url,
+        store,
+        mqtt_url.map(|u| (u, client_id, shared)),
+    )
+    .await
+}
+
+/// Another service on an existing test database (a restart, or a second replica).
+pub async fn restart_app(database_url: &str, mqtt_url: Option<&str>, client_id: &str) -> TestApp {
+    restart_app_shared(database_url, mqtt_url, client_id, None).await
+}
+
+/// [`restart_app`] in a shared-subscription group.
+pub async fn restart_app_shared(
+    database_url: &str,
+    mqtt_url: Option<&str>,
+    client_id: &str,
+    shared: Option<&str>,
+) -> TestApp {
+    let store = PgStore::connect(database_url, 2, std::time::Duration::from_secs(5))
+        .await
+        .unwrap();
+    app_on(
+        database_url.to_string(),
+        store,
+        mqtt_url.map(|u| (u, client_id, shared)),
+    )
+    .await
+}
+
+async fn app_on(database_url: String, store: PgStore, mqtt: MqttArgs<'_>) -> TestApp {
+    let (addr, stop, task) = start_with(&database_url, mqtt).await;
     let admin = token(&store, Role::Admin, &[], None).await;
     let ingest_u1 = token(&store, Role::Ingest, &["S1"], Some("U1")).await;
     let ingest_u2 = token(&store, Role::Ingest, &["S1"], Some("U2")).await;
@@ -134,6 +189,30 @@ pub async fn spawn_app() -> TestApp {
         ingest_u2,
         stop: Some(stop),
         task: Some(task),
+    }
+}
+
+/// Waits until the service reports its broker connection up.
+pub async fn wait_connected(app: &TestApp) {
+    let deadline = tokio::time::Instant::now() + std::time::Duration::from_secs(15);
+    loop {
+        let r: Value = app
+            .http
+            .get(app.url("/readyz"))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        if r["broker"] == "up" {
+            return;
+        }
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "the service did not connect to the broker: {r}"
+        );
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
     }
 }
 

@@ -1,7 +1,10 @@
 //! The service against a real PostGIS (started by scripts/test), one module per topic.
 
 mod authz;
+mod broker;
 mod consolidation;
+mod faults;
 mod helpers;
 mod ingest;
+mod mqtt;
 mod ops;

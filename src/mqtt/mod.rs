@@ -1,0 +1,379 @@
+//! MQTT ingest: `pvfleet/v1/sites/{site_id}/uavs/{uav_id}/reports`, QoS 1, manual acks.
+//!
+//! One task owns the rumqttc event loop (polling it is what keeps the connection alive) and
+//! hands each PUBLISH to one worker over a bounded channel; the broker's in-flight window
+//! bounds what is queued. The worker runs every message through the same
+//! [`accept_report`](crate::ingest::accept_report) as HTTP and acks it **only after the
+//! commit**, in arrival order (as MQTT 3.1.1 requires). The session is persistent
+//! (`clean_session = false`), so what UAVs publish while the service is down is delivered
+//! when it is back, and an unacked message is delivered again after a crash.
+//!
+//! - invalid payload, topic/payload mismatch, conflicting replay: stored in
+//!   `rejected_reports`, acked (it will never become valid), receipt `rejected`;
+//! - database failure: not acked; retried with backoff until it commits or the service
+//!   stops (then the broker redelivers it);
+//! - broker loss: reconnect with backoff; the session resumes.
+//!
+//! After each commit or rejection a receipt `{"report_id", "status", "reason"?}` goes to
+//! `pvfleet/v1/sites/{site_id}/uavs/{uav_id}/receipts` (QoS 1).
+
+use crate::auth::{Principal, Role};
+use crate::ingest::{accept_report, IngestError, Transport};
+use crate::state::AppState;
+use crate::store::reports::insert_rejected;
+use rumqttc::{AsyncClient, Event, MqttOptions, Packet, Publish, QoS};
+use serde_json::{json, Value};
+use std::time::Duration;
+use tokio::sync::{mpsc, watch};
+
+/// Where and how to connect.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MqttSettings {
+    /// Broker host.
+    pub host: String,
+    /// Broker port.
+    pub port: u16,
+    /// User name and password, when the broker wants them.
+    pub credentials: Option<(String, String)>,
+    /// Client id: keep it stable per replica, the persistent session hangs on it.
+    pub client_id: String,
+    /// Shared-subscription group (`$share/{group}/…`) so replicas split the load.
+    pub shared_group: Option<String>,
+}
+
+impl MqttSettings {
+    /// Parses `mqtt://[user:pass@]host[:port]`.
+    pub fn from_url(
+        url: &str,
+        client_id: String,
+        shared_group: Option<String>,
+    ) -> Result<MqttSettings, String> {
+        let rest = url
+            .strip_prefix("mqtt://")
+            .or_else(|| url.strip_prefix("tcp://"))
+            .ok_or_else(|| {
+                format!(
+                    "mqtt_url must start with mqtt:// (TLS is not built in yet), got {}",
+                    crate::config::redact_url(url)
+                )
+            })?;
+        let (auth, hostport) = match rest.rsplit_once('@') {
+            Some((a, h)) => (Some(a), h),
+            None => (None, rest),
+        };
+        let hostport = hostport.trim_end_matches('/');
+        let (host, port) = match hostport.rsplit_once(':') {
+            Some((h, p)) => (
+                h,
+                p.parse::<u16>()
+                    .map_err(|_| format!("bad port in mqtt_url: {p}"))?,
+            ),
+            None => (hostport, 1883),
+        };
+        if host.is_empty() {
+            return Err("mqtt_url has no host".into());
+        }
+        let credentials = auth.map(|a| match a.split_once(':') {
+            Some((u, p)) => (u.to_string(), p.to_string()),
+            None => (a.to_string(), String::new()),
+        });
+        Ok(MqttSettings {
+            host: host.to_string(),
+            port,
+            credentials,
+            client_id,
+            shared_group,
+        })
+    }
+}
+
+/// The subscription filter, shared when a group is configured.
+pub fn reports_filter(shared_group: Option<&str>) -> String {
+    let base = "pvfleet/v1/sites/+/uavs/+/reports";
+    match shared_group {
+        Some(g) => format!("$share/{g}/{base}"),
+        None => base.to_string(),
+    }
+}
+
+/// `(site_id, uav_id)` of a reports topic.
+pub fn parse_topic(topic: &str) -> Option<(String, String)> {
+    let parts: Vec<&str> = topic.split('/').collect();
+    match parts.as_slice() {
+        ["pvfleet", "v1", "sites", site, "uavs", uav, "reports"]
+            if !site.is_empty() && !uav.is_empty() =>
+        {
+            Some((site.to_string(), uav.to_string()))
+        }
+        _ => None,
+    }
+}
+
+/// The receipts topic of a UAV on a site.
+pub fn receipt_topic(site: &str, uav: &str) -> String {
+    format!("pvfleet/v1/sites/{site}/uavs/{uav}/receipts")
+}
+
+/// Starts the event-loop task and the worker; both end when `stop` turns true.
+pub fn spawn(
+    state: AppState,
+    settings: MqttSettings,
+    stop: watch::Receiver<bool>,
+) -> tokio::task::JoinHandle<()> {
+    let mut opts = MqttOptions::new(
+        settings.client_id.clone(),
+        settings.host.clone(),
+        settings.port,
+    );
+    opts.set_keep_alive(Duration::from_secs(15));
+    opts.set_clean_session(false);
+    opts.set_manual_acks(true);
+    opts.set_max_packet_size(
+        state.config.limits.max_body_bytes + 64 * 1024,
+        state.config.limits.max_body_bytes + 64 * 1024,
+    );
+    if let Some((u, p)) = &settings.credentials {
+        opts.set_credentials(u.clone(), p.clone());
+    }
+    let (client, mut eventloop) = AsyncClient::new(opts, 64);
+    let (tx, rx) = mpsc::channel::<Publish>(1024);
+    let filter = reports_filter(settings.shared_group.as_deref());
+    let worker = tokio::spawn(worker(state.clone(), client.clone(), rx, stop.clone()));
+    tokio::spawn(async move {
+        let mut backoff = Duration::from_millis(200);
+        let mut stop_loop = stop.clone();
+        loop {
+            let event = tokio::select! {
+                e = eventloop.poll() => e,
+                _ = stop_loop.wait_for(|s| *s) => break,
+            };
+            match event {
+                Ok(Event::Incoming(Packet::ConnAck(ack))) => {
+                    backoff = Duration::from_millis(200);
+                    state.metrics.mqtt_connected.set(1);
+                    tracing::info!(session_present = ack.session_present, %filter, "connected to the MQTT broker");
+                    if let Err(e) = client.try_subscribe(filter.clone(), QoS::AtLeastOnce) {
+                        tracing::error!(error = %e, "could not subscribe");
+                    }
+                }
+                Ok(Event::Incoming(Packet::Publish(p))) => {
+                    if tx.send(p).await.is_err() {
+                        break;
+                    }
+                }
+                Ok(_) => {}
+                Err(e) => {
+                    state.metrics.mqtt_connected.set(0);
+                    tracing::warn!(error = %e, retry_in = ?backoff, "MQTT connection lost");
+                    tokio::select! {
+                        _ = tokio::time::sleep(backoff) => {}
+                        _ = stop_loop.wait_for(|s| *s) => break,
+                    }
+                    backoff = (backoff * 2).min(Duration::from_secs(30));
+                }
+            }
+        }
+        drop(tx);
+        // Let the worker finish (and ack) the message it holds before the connection goes.
+        let _ = worker.await;
+        let _ = client.try_disconnect();
+        let _ = tokio::time::timeout(Duration::from_secs(2), async {
+            while let Ok(e) = eventloop.poll().await {
+                if matches!(e, Event::Outgoing(rumqttc::Outgoing::Disconnect)) {
+                    break;
+                }
+            }
+        })
+        .await;
+        state.metrics.mqtt_connected.set(0);
+    })
+}
+
+async fn worker(
+    state: AppState,
+    client: AsyncClient,
+    mut rx: mpsc::Receiver<Publish>,
+    stop: watch::Receiver<bool>,
+) {
+    while let Some(p) = rx.recv().await {
+        if *stop.borrow() {
+            // Not acked: the broker delivers it again to the next session.
+            break;
+        }
+        if !handle(&state, &client, &p, &stop).await {
+            break;
+        }
+    }
+}
+
+/// Processes one message; false when the service is stopping and the message was left
+/// unacked.
+async fn handle(
+    state: &AppState,
+    client: &AsyncClient,
+    p: &Publish,
+    stop: &watch::Receiver<bool>,
+) -> bool {
+    let topic = p.topic.clone();
+    let Some((site, uav)) = parse_topic(&topic) else {
+        reject(
+            state,
+            client,
+            p,
+            None,
+            None,
+            "wrong_topic",
+            "not a pvfleet reports topic",
+        )
+        .await;
+        return true;
+    };
+    let principal = Principal {
+        token_id: format!("mqtt:{uav}"),
+        role: Role::Ingest,
+        uav_id: Some(uav.clone()),
+        site_ids: vec![site.clone()],
+    };
+    let mut backoff = Duration::from_millis(200);
+    loop {
+        match accept_report(state, &principal, &p.payload, Transport::Mqtt).await {
+            Ok(accepted) => {
+                ack(client, p).await;
+                let status = if accepted.duplicate {
+                    "duplicate"
+                } else {
+                    "stored"
+                };
+                receipt(
+                    client,
+                    &site,
+                    &uav,
+                    json!({"report_id": accepted.result["report_id"], "status": status}),
+                )
+                .await;
+                return true;
+            }
+            Err(IngestError::Store(e)) => {
+                tracing::warn!(error = %e, %topic, retry_in = ?backoff, "could not store an MQTT report; not acked, retrying");
+                let mut s = stop.clone();
+                tokio::select! {
+                    _ = tokio::time::sleep(backoff) => {}
+                    _ = s.wait_for(|v| *v) => return false,
+                }
+                backoff = (backoff * 2).min(Duration::from_secs(10));
+            }
+            Err(e) => {
+                // Invalid reports were kept by accept_report; keep the others here.
+                if !matches!(e, IngestError::Invalid(_)) {
+                    let problems = json!([{"pointer": "", "message": e.to_string()}]);
+                    if let Err(err) = insert_rejected(
+                        state.store.pool(),
+                        Some(&site),
+                        Some(&uav),
+                        "mqtt",
+                        &p.payload,
+                        e.reason(),
+                        &problems,
+                    )
+                    .await
+                    {
+                        tracing::warn!(error = %err, "could not keep a rejected MQTT report");
+                    }
+                }
+                tracing::info!(%topic, reason = e.reason(), "MQTT report rejected: {e}");
+                let report_id = serde_json::from_slice::<Value>(&p.payload)
+                    .ok()
+                    .and_then(|v| v.get("report_id").cloned());
+                ack(client, p).await;
+                receipt(
+                    client,
+                    &site,
+                    &uav,
+                    json!({"report_id": report_id, "status": "rejected", "reason": e.to_string()}),
+                )
+                .await;
+                return true;
+            }
+        }
+    }
+}
+
+async fn reject(
+    state: &AppState,
+    client: &AsyncClient,
+    p: &Publish,
+    site: Option<&str>,
+    uav: Option<&str>,
+    reason: &str,
+    why: &str,
+) {
+    let problems = json!([{"pointer": "", "message": why}]);
+    if let Err(e) = insert_rejected(
+        state.store.pool(),
+        site,
+        uav,
+        "mqtt",
+        &p.payload,
+        reason,
+        &problems,
+    )
+    .await
+    {
+        tracing::warn!(error = %e, "could not keep a rejected MQTT message");
+    }
+    state.metrics.rejected("mqtt", reason);
+    ack(client, p).await;
+}
+
+async fn ack(client: &AsyncClient, p: &Publish) {
+    if let Err(e) = client.ack(p).await {
+        tracing::warn!(error = %e, "could not ack; the broker will deliver the message again");
+    }
+}
+
+async fn receipt(client: &AsyncClient, site: &str, uav: &str, body: Value) {
+    if let Err(e) = client
+        .publish(
+            receipt_topic(site, uav),
+            QoS::AtLeastOnce,
+            false,
+            body.to_string(),
+        )
+        .await
+    {
+        tracing::warn!(error = %e, "could not publish a receipt");
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn topics_parse_and_mismatch() {
+        assert_eq!(
+            parse_topic("pvfleet/v1/sites/PV-8/uavs/M300 RTK/reports"),
+            Some(("PV-8".into(), "M300 RTK".into()))
+        );
+        assert_eq!(parse_topic("pvfleet/v1/sites/PV-8/uavs/U/receipts"), None);
+        assert_eq!(parse_topic("pvfleet/v1/sites//uavs/U/reports"), None);
+        assert_eq!(
+            reports_filter(Some("g")),
+            "$share/g/pvfleet/v1/sites/+/uavs/+/reports"
+        );
+    }
+
+    #[test]
+    fn urls_parse() {
+        let s = MqttSettings::from_url("mqtt://u:p@broker:1884", "c".into(), None).unwrap();
+        assert_eq!((s.host.as_str(), s.port), ("broker", 1884));
+        assert_eq!(s.credentials, Some(("u".into(), "p".into())));
+        assert_eq!(
+            MqttSettings::from_url("mqtt://h", "c".into(), None)
+                .unwrap()
+                .port,
+            1883
+        );
+        assert!(MqttSettings::from_url("mqtts://h", "c".into(), None).is_err());
+    }
+}
