@@ -17,6 +17,7 @@ pub mod fleet;
 pub mod ingest;
 pub mod metrics;
 pub mod mqtt;
+pub mod recluster;
 pub mod startup;
 pub mod state;
 pub mod store;

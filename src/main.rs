@@ -28,6 +28,20 @@ enum Command {
     Serve(ServeArgs),
     /// Apply the database migrations and check PostGIS, then exit.
     Migrate(DbArgs),
+    /// Re-run a site's consolidation (after a settings change) and print what changed.
+    Recluster {
+        #[command(flatten)]
+        db: DbArgs,
+        /// The site.
+        #[arg(long)]
+        site: String,
+        /// New DBSCAN radius, metres (kept when omitted).
+        #[arg(long)]
+        eps_m: Option<f64>,
+        /// New DBSCAN minimum neighbourhood (kept when omitted).
+        #[arg(long)]
+        min_pts: Option<i32>,
+    },
     /// Sites (plants).
     #[command(subcommand)]
     Site(SiteCommand),
@@ -209,6 +223,23 @@ async fn run(cli: Cli) -> Result<()> {
             println!(
                 "database at {} is migrated (PostGIS {postgis})",
                 config.redacted_database_url()
+            );
+            Ok(())
+        }
+        Command::Recluster {
+            db,
+            site,
+            eps_m,
+            min_pts,
+        } => {
+            let config = load_config(&db, Layer::default())?;
+            let s = PgStore::connect(&config.database_url, 2, Duration::from_secs(10)).await?;
+            s.migrate().await?;
+            let state = pvfleet::state::AppState::new(config, s);
+            let r = pvfleet::recluster::recluster(&state, &site, eps_m, min_pts).await?;
+            println!(
+                "site {site}: {} observations, {} defects before, {} after: {} kept, {} changed, {} merged away, {} split, {} new",
+                r.observations, r.before, r.after, r.kept, r.changed, r.merged, r.split, r.new
             );
             Ok(())
         }

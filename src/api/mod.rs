@@ -29,6 +29,7 @@ pub fn router(state: AppState) -> Router {
         .route("/metrics", get(metrics))
         .route("/api/v1/reports", post(post_report))
         .route("/api/v1/reports/{report_id}", get(get_report))
+        .route("/api/v1/defects/{defect_id}", get(get_defect))
         .route("/api/v1/admin/sites", post(create_site))
         .route("/api/v1/admin/sites/{site_id}/uavs", post(register_uav))
         .route("/api/v1/admin/tokens", post(create_token).get(list_tokens))
@@ -173,6 +174,39 @@ async fn get_report(
         _ => Err(ApiError::NotFound(format!(
             "no stored report {report_id:?} of UAV {uav:?}"
         ))),
+    }
+}
+
+/// A defect with its observations; a merged-away id redirects (308) to its survivor.
+async fn get_defect(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Path(defect_id): Path<String>,
+) -> Result<Response, ApiError> {
+    let p = principal(&state, &headers).await?;
+    if !matches!(p.role, Role::Viewer | Role::Operator | Role::Admin) {
+        return Err(ApiError::Forbidden(
+            "reading defects needs a viewer, operator or admin token".into(),
+        ));
+    }
+    let not_found = || ApiError::NotFound(format!("no defect {defect_id:?}"));
+    let (site, detail) = state
+        .store
+        .defect_detail(&defect_id)
+        .await?
+        .ok_or_else(not_found)?;
+    if !p.allows_site(&site) {
+        // Do not reveal that a defect exists on a site the token cannot see.
+        return Err(not_found());
+    }
+    match detail {
+        Ok(d) => Ok(Json(d).into_response()),
+        Err(survivor) => Ok((
+            StatusCode::PERMANENT_REDIRECT,
+            [(header::LOCATION, format!("/api/v1/defects/{survivor}"))],
+            Json(json!({"defect_id": defect_id, "merged_into": survivor})),
+        )
+            .into_response()),
     }
 }
 

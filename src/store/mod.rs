@@ -346,6 +346,60 @@ impl PgStore {
             .collect())
     }
 
+    /// A defect as JSON with its observations (capture order, at most 1,000) and the
+    /// defects merged into it; or, for a defect that was merged away, `Err(survivor)`.
+    /// `None` when no defect has that id. Also returns the defect's site.
+    pub async fn defect_detail(
+        &self,
+        defect_id: &str,
+    ) -> Result<Option<(String, Result<serde_json::Value, String>)>, StoreError> {
+        let row = sqlx::query(
+            "SELECT site_id, merged_into, jsonb_build_object(
+                'defect_id', defect_id, 'site_id', site_id, 'class', class, 'label', label,
+                'class_histogram', class_histogram, 'severity', CASE coa WHEN 1 THEN 'none' WHEN 2 THEN 'thermal' ELSE 'safety' END,
+                'coa', coa, 'conf_max', conf_max, 'conf_mean', conf_mean, 'temp_peak_c', temp_peak_c,
+                'centroid_wgs84', jsonb_build_array(ST_Y(centroid::geometry), ST_X(centroid::geometry)),
+                'polygon', ST_AsGeoJSON(polygon)::jsonb, 'area_m2', area_m2, 'power_loss_fraction', power_loss_fraction,
+                'observations', observation_count, 'flights', flight_count, 'uavs', uav_count,
+                'first_seen', first_seen, 'last_seen', last_seen, 'status', status, 'media', media)
+             FROM defects WHERE defect_id = $1 LIMIT 1",
+        )
+        .bind(defect_id)
+        .fetch_optional(&self.pool)
+        .await
+        .doing("reading a defect")?;
+        let Some(r) = row else { return Ok(None) };
+        let site: String = r.get(0);
+        if let Some(survivor) = r.get::<Option<String>, _>(1) {
+            return Ok(Some((site, Err(survivor))));
+        }
+        let mut detail: serde_json::Value = r.get(2);
+        let obs: Vec<serde_json::Value> = sqlx::query_scalar(
+            "SELECT jsonb_build_object('uav', uav_id, 'report_id', report_id, 'flight_id', flight_id,
+                'detection_id', detection_id, 'class', class, 'label', label, 'conf', conf, 'temp_c', temp_c,
+                'centroid_wgs84', jsonb_build_array(ST_Y(centroid::geometry), ST_X(centroid::geometry)),
+                'captured_utc', captured_at, 'media', media)
+             FROM observations WHERE site_id = $1 AND defect_id = $2 ORDER BY captured_at, obs_seq LIMIT 1000",
+        )
+        .bind(&site)
+        .bind(defect_id)
+        .fetch_all(&self.pool)
+        .await
+        .doing("reading a defect's observations")?;
+        let merges: Vec<serde_json::Value> = sqlx::query_scalar(
+            "SELECT jsonb_build_object('from', from_defect, 'merged_at', merged_at, 'reason', reason, 'report_id', report_id)
+             FROM defect_merges WHERE site_id = $1 AND into_defect = $2 ORDER BY merged_at",
+        )
+        .bind(&site)
+        .bind(defect_id)
+        .fetch_all(&self.pool)
+        .await
+        .doing("reading a defect's merges")?;
+        detail["observation_list"] = serde_json::Value::Array(obs);
+        detail["merged_from"] = serde_json::Value::Array(merges);
+        Ok(Some((site, Ok(detail))))
+    }
+
     /// Revokes a token; an unknown id is an error.
     pub async fn revoke_token(&self, token_id: &str) -> Result<(), StoreError> {
         let r = sqlx::query(

@@ -369,49 +369,98 @@ pub async fn upsert_defects(
     site_id: &str,
     defects: &[DefectSummary],
 ) -> Result<(), StoreError> {
+    if defects.is_empty() {
+        return Ok(());
+    }
+    // One statement for all of them: a 10,000-detection flight touches thousands.
+    let n = defects.len();
+    let (mut id, mut class, mut label, mut hist) = (
+        Vec::with_capacity(n),
+        Vec::with_capacity(n),
+        Vec::with_capacity(n),
+        Vec::with_capacity(n),
+    );
+    let (mut cmax, mut cmean, mut temp, mut cen, mut poly) =
+        (vec![], vec![], vec![], vec![], vec![]);
+    let (mut area, mut nobs, mut nfl, mut nuav, mut first, mut last, mut coa, mut loss, mut media) = (
+        vec![],
+        vec![],
+        vec![],
+        vec![],
+        vec![],
+        vec![],
+        vec![],
+        vec![],
+        vec![],
+    );
     for d in defects {
-        let hist: serde_json::Map<String, Value> = d
+        let h: serde_json::Map<String, Value> = d
             .class_histogram
             .iter()
             .map(|(c, n)| (c.name().to_string(), Value::from(*n)))
             .collect();
-        sqlx::query(
-            "INSERT INTO defects (site_id, defect_id, class, label, class_histogram, conf_max, conf_mean, temp_peak_c,
-                centroid, polygon, area_m2, observation_count, flight_count, uav_count, first_seen, last_seen, coa,
-                power_loss_fraction, media)
-             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, ST_GeogFromText($9), ST_GeogFromText($10), $11, $12, $13, $14,
-                $15, $16, $17, $18, $19)
-             ON CONFLICT (site_id, defect_id) DO UPDATE SET class = EXCLUDED.class, label = EXCLUDED.label,
-                class_histogram = EXCLUDED.class_histogram, conf_max = EXCLUDED.conf_max, conf_mean = EXCLUDED.conf_mean,
-                temp_peak_c = EXCLUDED.temp_peak_c, centroid = EXCLUDED.centroid, polygon = EXCLUDED.polygon,
-                area_m2 = EXCLUDED.area_m2, observation_count = EXCLUDED.observation_count,
-                flight_count = EXCLUDED.flight_count, uav_count = EXCLUDED.uav_count, first_seen = EXCLUDED.first_seen,
-                last_seen = EXCLUDED.last_seen, coa = EXCLUDED.coa, power_loss_fraction = EXCLUDED.power_loss_fraction,
-                media = EXCLUDED.media, merged_into = NULL, updated_at = now()",
-        )
-        .bind(site_id)
-        .bind(&d.id)
-        .bind(d.class.name())
-        .bind(&d.label)
-        .bind(Value::Object(hist))
-        .bind(d.conf_max)
-        .bind(d.conf_mean)
-        .bind(d.temp_peak_c)
-        .bind(point_wkt(d.centroid))
-        .bind(polygon_wkt(&d.polygon))
-        .bind(d.area_m2)
-        .bind(d.observation_count as i32)
-        .bind(d.flight_count as i32)
-        .bind(d.uav_count as i32)
-        .bind(d.first_seen)
-        .bind(d.last_seen)
-        .bind(d.coa.number() as i16)
-        .bind(d.power_loss_fraction)
-        .bind(d.media.as_ref().map(|m| serde_json::to_value(m).expect("media serialises")))
-        .execute(&mut *tx)
-        .await
-        .doing("writing a defect")?;
+        id.push(d.id.clone());
+        class.push(d.class.name());
+        label.push(d.label.clone());
+        hist.push(Value::Object(h));
+        cmax.push(d.conf_max);
+        cmean.push(d.conf_mean);
+        temp.push(d.temp_peak_c);
+        cen.push(point_wkt(d.centroid));
+        poly.push(polygon_wkt(&d.polygon));
+        area.push(d.area_m2);
+        nobs.push(d.observation_count as i32);
+        nfl.push(d.flight_count as i32);
+        nuav.push(d.uav_count as i32);
+        first.push(d.first_seen);
+        last.push(d.last_seen);
+        coa.push(d.coa.number() as i16);
+        loss.push(d.power_loss_fraction);
+        media.push(
+            d.media
+                .as_ref()
+                .map(|m| serde_json::to_value(m).expect("media serialises")),
+        );
     }
+    sqlx::query(
+        "INSERT INTO defects (site_id, defect_id, class, label, class_histogram, conf_max, conf_mean, temp_peak_c,
+            centroid, polygon, area_m2, observation_count, flight_count, uav_count, first_seen, last_seen, coa,
+            power_loss_fraction, media)
+         SELECT $1, i, c, l, h, cx, cm, t, ST_GeogFromText(ce), ST_GeogFromText(po), a, no, nf, nu, fs, ls, co, lo, me
+         FROM UNNEST($2::text[], $3::text[], $4::text[], $5::jsonb[], $6::float8[], $7::float8[], $8::float8[],
+                     $9::text[], $10::text[], $11::float8[], $12::int4[], $13::int4[], $14::int4[],
+                     $15::timestamptz[], $16::timestamptz[], $17::int2[], $18::float8[], $19::jsonb[])
+              AS x(i, c, l, h, cx, cm, t, ce, po, a, no, nf, nu, fs, ls, co, lo, me)
+         ON CONFLICT (site_id, defect_id) DO UPDATE SET class = EXCLUDED.class, label = EXCLUDED.label,
+            class_histogram = EXCLUDED.class_histogram, conf_max = EXCLUDED.conf_max, conf_mean = EXCLUDED.conf_mean,
+            temp_peak_c = EXCLUDED.temp_peak_c, centroid = EXCLUDED.centroid, polygon = EXCLUDED.polygon,
+            area_m2 = EXCLUDED.area_m2, observation_count = EXCLUDED.observation_count,
+            flight_count = EXCLUDED.flight_count, uav_count = EXCLUDED.uav_count, first_seen = EXCLUDED.first_seen,
+            last_seen = EXCLUDED.last_seen, coa = EXCLUDED.coa, power_loss_fraction = EXCLUDED.power_loss_fraction,
+            media = EXCLUDED.media, merged_into = NULL, updated_at = now()",
+    )
+    .bind(site_id)
+    .bind(&id)
+    .bind(&class)
+    .bind(&label)
+    .bind(&hist)
+    .bind(&cmax)
+    .bind(&cmean)
+    .bind(&temp)
+    .bind(&cen)
+    .bind(&poly)
+    .bind(&area)
+    .bind(&nobs)
+    .bind(&nfl)
+    .bind(&nuav)
+    .bind(&first)
+    .bind(&last)
+    .bind(&coa)
+    .bind(&loss)
+    .bind(&media)
+    .execute(&mut *tx)
+    .await
+    .doing("writing the changed defects")?;
     Ok(())
 }
 

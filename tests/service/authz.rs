@@ -63,6 +63,21 @@ async fn the_authz_matrix_of_report_ingest() {
     assert_eq!(s, 422);
     assert_eq!(p["errors"][0]["pointer"], "/site_id");
     assert_eq!(app.count("observations").await, 0);
+    // An expired token is refused.
+    let expired = pvfleet::admin::create_token(
+        &app.store,
+        &pvfleet::admin::TokenRequest {
+            role: Role::Ingest,
+            sites: vec!["S1".into()],
+            uav: Some("U1".into()),
+            label: None,
+            expires_in_days: Some(0),
+        },
+    )
+    .await
+    .unwrap()
+    .token;
+    assert_eq!(app.post_report(&expired, &ok).await.0, 401);
     // Revoked tokens stop working at once.
     assert_eq!(app.post_report(&app.ingest_u1, &ok).await.0, 201);
     let id = app.ingest_u1.split('_').nth(1).unwrap().to_string();

@@ -2,6 +2,7 @@
 //! algorithm, and two replicas on one database.
 
 use crate::helpers::*;
+
 use pvfleet_core::dbscan::{same_partition, DbscanParams};
 use pvfleet_core::report::{parse_report, Limits};
 use serde_json::Value;
@@ -119,6 +120,46 @@ async fn a_bridging_observation_merges_and_the_oldest_id_survives() {
             .await
             .unwrap();
     assert_eq!(merged_events, 1);
+    // The absorbed defect's URL redirects to the survivor, which lists all three sightings.
+    let viewer = token(&app.store, pvfleet::auth::Role::Viewer, &["S1"], None).await;
+    let no_redirects = reqwest::Client::builder()
+        .redirect(reqwest::redirect::Policy::none())
+        .build()
+        .unwrap();
+    let r = no_redirects
+        .get(app.url(&format!("/api/v1/defects/{young}")))
+        .bearer_auth(&viewer)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 308);
+    assert_eq!(
+        r.headers()["location"],
+        format!("/api/v1/defects/{old}").as_str()
+    );
+    let d: Value = app
+        .http
+        .get(app.url(&format!("/api/v1/defects/{young}")))
+        .bearer_auth(&viewer)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(d["defect_id"], old.as_str());
+    assert_eq!(d["observation_list"].as_array().unwrap().len(), 3);
+    assert_eq!(d["merged_from"][0]["from"], young.as_str());
+    // A token of another site sees nothing.
+    let other = token(&app.store, pvfleet::auth::Role::Viewer, &["S2"], None).await;
+    let r = app
+        .http
+        .get(app.url(&format!("/api/v1/defects/{old}")))
+        .bearer_auth(&other)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 404);
     app.stop().await;
 }
 
@@ -250,5 +291,76 @@ async fn two_replicas_on_one_database_agree_with_one() {
     assert_equals_batch(&app, &reports).await;
     let _ = stop2.send(());
     task2.await.unwrap();
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn recluster_with_a_smaller_eps_splits_and_says_so_and_keeps_ids() {
+    let app = spawn_app().await;
+    let reports = random_reports(3, 12);
+    for (uav, body) in &reports {
+        let t = if uav == "U1" {
+            &app.ingest_u1
+        } else {
+            &app.ingest_u2
+        };
+        assert_eq!(app.post_report(t, body).await.0, 201);
+    }
+    let before: Vec<String> =
+        sqlx::query_scalar("SELECT defect_id FROM defects WHERE merged_into IS NULL ORDER BY 1")
+            .fetch_all(app.store.pool())
+            .await
+            .unwrap();
+    let state = pvfleet::state::AppState::new(config(&app.database_url, None), app.store.clone());
+    // The same settings change nothing.
+    let same = pvfleet::recluster::recluster(&state, "S1", None, None)
+        .await
+        .unwrap();
+    assert_eq!(
+        (same.kept, same.changed, same.merged, same.split, same.new),
+        (before.len(), 0, 0, 0, 0)
+    );
+    // A smaller eps splits the chains of neighbouring modules.
+    let r = pvfleet::recluster::recluster(&state, "S1", Some(0.4), None)
+        .await
+        .unwrap();
+    assert!(r.after > r.before && r.split > 0, "{r:?}");
+    let params = DbscanParams {
+        eps_m: 0.4,
+        ..Default::default()
+    };
+    let parsed: Vec<_> = reports
+        .iter()
+        .map(|(_, v)| parse_report(v.to_string().as_bytes(), &Limits::default()).unwrap())
+        .collect();
+    let obs = pvfleet_core::observations(&parsed);
+    let centroids: Vec<_> = obs.iter().map(|o| o.centroid).collect();
+    let batch = pvfleet_core::dbscan::dbscan_haversine(&centroids, params).unwrap();
+    assert_eq!(r.after, batch.n_clusters);
+    // Ids of defects that persist are kept; the others redirect.
+    let after: Vec<String> =
+        sqlx::query_scalar("SELECT defect_id FROM defects WHERE merged_into IS NULL")
+            .fetch_all(app.store.pool())
+            .await
+            .unwrap();
+    assert!(before.iter().filter(|b| after.contains(b)).count() > 0);
+    // The service goes on consolidating with the new settings, consistently.
+    let more = random_reports(99, 3);
+    for (i, (uav, body)) in more.iter().enumerate() {
+        let mut body = body.clone();
+        body["report_id"] = serde_json::json!(format!("after-{i}"));
+        let t = if uav == "U1" {
+            &app.ingest_u1
+        } else {
+            &app.ingest_u2
+        };
+        assert_eq!(app.post_report(t, &body).await.0, 201);
+    }
+    let total: i64 =
+        sqlx::query_scalar("SELECT sum(observation_count) FROM defects WHERE merged_into IS NULL")
+            .fetch_one(app.store.pool())
+            .await
+            .unwrap();
+    assert_eq!(total, app.count("observations").await);
     app.stop().await;
 }

@@ -1,0 +1,235 @@
+//! `pvfleet recluster`: re-run a site's consolidation with (new) settings and say what
+//! changed.
+//!
+//! The site's reports are replayed in their committed order through the same incremental
+//! engine the service uses, so the result is the batch DBSCAN partition under the new
+//! settings and every replica, rebuilding its state the same way, derives the same ids.
+//! Where a cluster persists it keeps its id (the id of its oldest defect); a defect absorbed
+//! by another points at it (`merged_into`, its URL redirects), and a defect that split keeps
+//! its id on the part holding its earliest observation.
+
+use crate::fleet::SiteFleet;
+use crate::state::AppState;
+use crate::store::reports::{self, observations_since};
+use crate::store::{Doing, StoreError};
+use pvfleet_core::dbscan::DbscanParams;
+use pvfleet_core::fleet::{FleetClustering, ObservationKey};
+use pvfleet_core::merge::{merge_cluster, Observation};
+use serde_json::json;
+use sqlx::Row;
+use std::collections::{BTreeMap, HashMap, HashSet};
+
+/// What a recluster changed.
+#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize)]
+pub struct ReclusterSummary {
+    /// Observations re-clustered.
+    pub observations: usize,
+    /// Live defects before.
+    pub before: usize,
+    /// Live defects after.
+    pub after: usize,
+    /// Defects whose membership did not change.
+    pub kept: usize,
+    /// Defects that kept their id but gained or lost observations.
+    pub changed: usize,
+    /// Defects absorbed into another.
+    pub merged: usize,
+    /// Defects whose observations now fall into several defects.
+    pub split: usize,
+    /// Defects that did not exist before.
+    pub new: usize,
+}
+
+/// Re-clusters `site_id`, optionally with new settings, in one transaction.
+pub async fn recluster(
+    state: &AppState,
+    site_id: &str,
+    eps_m: Option<f64>,
+    min_pts: Option<i32>,
+) -> Result<ReclusterSummary, StoreError> {
+    let slot = state.fleets.slot(site_id);
+    let mut fleet_slot = slot.lock().await;
+    // Whatever happens, this replica rebuilds its state from the database next time.
+    *fleet_slot = None;
+    let mut tx = state
+        .store
+        .pool()
+        .begin()
+        .await
+        .doing("starting the recluster")?;
+    let Some(mut site) = reports::lock_site(&mut tx, site_id).await? else {
+        return Err(StoreError::NotFound(format!(
+            "site {site_id} does not exist"
+        )));
+    };
+    site.eps_m = eps_m.unwrap_or(site.eps_m);
+    site.min_pts = min_pts.unwrap_or(site.min_pts);
+    let params = DbscanParams {
+        eps_m: site.eps_m,
+        min_pts: site.min_pts.max(1) as usize,
+    };
+    let mut clustering = FleetClustering::new(params)
+        .map_err(|e| StoreError::Conflict(format!("unusable settings: {e}")))?;
+    sqlx::query("UPDATE sites SET eps_m = $2, min_pts = $3 WHERE site_id = $1")
+        .bind(site_id)
+        .bind(site.eps_m)
+        .bind(site.min_pts)
+        .execute(&mut *tx)
+        .await
+        .doing("saving the site's settings")?;
+    // Replay every report in committed order.
+    let rows = observations_since(&mut tx, site_id, 0).await?;
+    let mut i = 0;
+    while i < rows.len() {
+        let seq = rows[i].consolidation_seq;
+        let mut batch = Vec::new();
+        while i < rows.len() && rows[i].consolidation_seq == seq {
+            let r = &rows[i];
+            batch.push((
+                r.centroid,
+                ObservationKey {
+                    captured: r.captured,
+                    report_key: r.report_key.clone(),
+                    detection_id: r.detection_id.clone(),
+                },
+            ));
+            i += 1;
+        }
+        clustering.insert(&batch);
+    }
+    let old: Vec<(i64, String)> = sqlx::query(
+        "SELECT obs_seq, defect_id FROM observations WHERE site_id = $1 ORDER BY obs_seq",
+    )
+    .bind(site_id)
+    .fetch_all(&mut *tx)
+    .await
+    .doing("reading the current assignment")?
+    .into_iter()
+    .map(|r| (r.get(0), r.get(1)))
+    .collect();
+    let new: Vec<String> = (0..old.len() as u32)
+        .map(|o| clustering.defect_of(o).to_string())
+        .collect();
+
+    // Compare old and new membership.
+    let mut old_members: HashMap<&str, Vec<usize>> = HashMap::new();
+    let mut new_members: BTreeMap<&str, Vec<usize>> = BTreeMap::new();
+    for (k, ((_, o), n)) in old.iter().zip(&new).enumerate() {
+        old_members.entry(o.as_str()).or_default().push(k);
+        new_members.entry(n.as_str()).or_default().push(k);
+    }
+    let mut summary = ReclusterSummary {
+        observations: old.len(),
+        before: old_members.len(),
+        after: new_members.len(),
+        ..Default::default()
+    };
+    for (id, members) in &new_members {
+        match old_members.get(id) {
+            Some(m) if m == members => summary.kept += 1,
+            Some(_) => summary.changed += 1,
+            None => summary.new += 1,
+        }
+    }
+    let mut absorbed: Vec<(&str, &str)> = Vec::new();
+    for (id, members) in &old_members {
+        let targets: HashSet<&str> = members.iter().map(|&k| new[k].as_str()).collect();
+        if targets.len() > 1 {
+            summary.split += 1;
+        }
+        if !new_members.contains_key(id) {
+            // Gone: point it at where most of its observations went.
+            let mut count: HashMap<&str, usize> = HashMap::new();
+            for &k in members {
+                *count.entry(new[k].as_str()).or_default() += 1;
+            }
+            let into = count
+                .into_iter()
+                .max_by(|a, b| a.1.cmp(&b.1).then(b.0.cmp(a.0)))
+                .map(|x| x.0)
+                .expect("members");
+            absorbed.push((id, into));
+            summary.merged += 1;
+        }
+    }
+
+    // Write the new assignment, the summaries, merges and journal.
+    let seqs: Vec<i64> = old.iter().map(|o| o.0).collect();
+    sqlx::query(
+        "UPDATE observations o SET defect_id = x.d FROM UNNEST($2::bigint[], $3::text[]) AS x(s, d)
+         WHERE o.site_id = $1 AND o.obs_seq = x.s AND o.defect_id <> x.d",
+    )
+    .bind(site_id)
+    .bind(&seqs)
+    .bind(&new)
+    .execute(&mut *tx)
+    .await
+    .doing("writing the new assignment")?;
+    let ids: Vec<String> = new_members.keys().map(|s| s.to_string()).collect();
+    let members = reports::defect_members(&mut tx, site_id, &ids).await?;
+    let mut by_defect: BTreeMap<String, Vec<Observation>> = BTreeMap::new();
+    for (id, o) in members {
+        by_defect.entry(id).or_default().push(o);
+    }
+    let summaries: Vec<_> = by_defect
+        .iter()
+        .map(|(id, obs)| {
+            let refs: Vec<&Observation> = obs.iter().collect();
+            let mut s = merge_cluster(&refs);
+            s.id = id.clone();
+            s
+        })
+        .collect();
+    reports::upsert_defects(&mut tx, site_id, &summaries).await?;
+    let mut events = Vec::new();
+    for (from, into) in &absorbed {
+        sqlx::query("UPDATE defects SET merged_into = $3, updated_at = now() WHERE site_id = $1 AND defect_id = $2")
+            .bind(site_id)
+            .bind(from)
+            .bind(into)
+            .execute(&mut *tx)
+            .await
+            .doing("marking a defect merged")?;
+        sqlx::query("UPDATE defects SET merged_into = $3 WHERE site_id = $1 AND merged_into = $2")
+            .bind(site_id)
+            .bind(from)
+            .bind(into)
+            .execute(&mut *tx)
+            .await
+            .doing("re-pointing earlier merges")?;
+        sqlx::query(
+            "INSERT INTO defect_merges (site_id, from_defect, into_defect, reason) VALUES ($1, $2, $3, $4)
+             ON CONFLICT (site_id, from_defect) DO UPDATE SET into_defect = EXCLUDED.into_defect,
+                merged_at = now(), reason = EXCLUDED.reason",
+        )
+        .bind(site_id)
+        .bind(from)
+        .bind(into)
+        .bind(format!("recluster at eps {} m, min_pts {}", site.eps_m, site.min_pts))
+        .execute(&mut *tx)
+        .await
+        .doing("recording a merge")?;
+        events.push((
+            "merged",
+            from.to_string(),
+            json!({"from": from, "into": into, "reason": "recluster"}),
+        ));
+    }
+    for s in &summaries {
+        if old_members.get(s.id.as_str()) != new_members.get(s.id.as_str()) {
+            let kind = if old_members.contains_key(s.id.as_str()) {
+                "updated"
+            } else {
+                "raised"
+            };
+            events.push((kind, s.id.clone(), json!({"class": s.class.name(), "coa": s.coa.number(), "observations": s.observation_count, "reason": "recluster"})));
+        }
+    }
+    reports::journal(&mut tx, site_id, &events).await?;
+    tx.commit().await.doing("committing the recluster")?;
+    *fleet_slot = Some(SiteFleet {
+        clustering,
+        seq: site.consolidation_seq,
+    });
+    Ok(summary)
+}
