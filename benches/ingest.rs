@@ -201,7 +201,7 @@ async fn mqtt_run(broker: (&str, u16), site: &str, uav: &str, k: usize, n: usize
     let mut rng = Rng(4242);
     let bodies: Vec<(String, String)> = (0..n)
         .map(|i| {
-            let id = format!("mq-{uav}-{i}");
+            let id = format!("mq-{uav}-{k}-{i}");
             (
                 id.clone(),
                 make_report(&mut rng, &id, site, uav, k, 1500).to_string(),
@@ -347,47 +347,50 @@ async fn main() {
     }));
     tokio::time::sleep(Duration::from_millis(500)).await;
 
+    let only_flight = std::env::var_os("PVBENCH_ONLY_FLIGHT").is_some();
     eprintln!("COPY anchor...");
     let copy_rps = copy_anchor(&db, 100_000).await;
     let mut rows = Vec::new();
-    eprintln!("HTTP, 50 detections, 4 clients...");
-    let mut r = http_run(addr, &t1, "S1", "U1", 50, 4, 150 * scale, None, "h50").await;
-    r.what = "HTTP, 50 detections/report, 4 concurrent clients".into();
-    rows.push(r.row(copy_rps));
-    eprintln!("{}", rows.last().unwrap());
-    eprintln!("HTTP, 1000 detections, 4 clients...");
-    let mut r = http_run(addr, &t2, "S1", "U2", 1000, 4, 10 * scale, None, "h1k").await;
-    r.what = "HTTP, 1,000 detections/report, 4 concurrent clients".into();
-    rows.push(r.row(copy_rps));
-    eprintln!("{}", rows.last().unwrap());
-    eprintln!("HTTP at 100 reports/s of 50 detections...");
-    let mut r = http_run(
-        addr,
-        &t1,
-        "S1",
-        "U1",
-        50,
-        4,
-        250 * scale,
-        Some(100.0),
-        "rate",
-    )
-    .await;
-    r.what = "HTTP, 50 detections/report, paced at 100 reports/s".into();
-    rows.push(r.row(copy_rps));
-    eprintln!("{}", rows.last().unwrap());
-    let (host, port) = mqtt.trim_start_matches("mqtt://").rsplit_once(':').unwrap();
-    let port: u16 = port.parse().unwrap();
-    eprintln!("MQTT, 50 detections...");
-    let mut r = mqtt_run((host, port), "S2", "U3", 50, 400 * scale).await;
-    r.what = "MQTT QoS 1, 50 detections/report, publish → receipt".into();
-    rows.push(r.row(copy_rps));
-    eprintln!("{}", rows.last().unwrap());
-    eprintln!("MQTT, 1000 detections...");
-    let mut r = mqtt_run((host, port), "S2", "U3", 1000, 20 * scale).await;
-    r.what = "MQTT QoS 1, 1,000 detections/report, publish → receipt".into();
-    rows.push(r.row(copy_rps));
-    eprintln!("{}", rows.last().unwrap());
+    if !only_flight {
+        eprintln!("HTTP, 50 detections, 4 clients...");
+        let mut r = http_run(addr, &t1, "S1", "U1", 50, 4, 150 * scale, None, "h50").await;
+        r.what = "HTTP, 50 detections/report, 4 concurrent clients".into();
+        rows.push(r.row(copy_rps));
+        eprintln!("{}", rows.last().unwrap());
+        eprintln!("HTTP, 1000 detections, 4 clients...");
+        let mut r = http_run(addr, &t2, "S1", "U2", 1000, 4, 10 * scale, None, "h1k").await;
+        r.what = "HTTP, 1,000 detections/report, 4 concurrent clients".into();
+        rows.push(r.row(copy_rps));
+        eprintln!("{}", rows.last().unwrap());
+        eprintln!("HTTP at 100 reports/s of 50 detections...");
+        let mut r = http_run(
+            addr,
+            &t1,
+            "S1",
+            "U1",
+            50,
+            4,
+            250 * scale,
+            Some(100.0),
+            "rate",
+        )
+        .await;
+        r.what = "HTTP, 50 detections/report, paced at 100 reports/s".into();
+        rows.push(r.row(copy_rps));
+        eprintln!("{}", rows.last().unwrap());
+        let (host, port) = mqtt.trim_start_matches("mqtt://").rsplit_once(':').unwrap();
+        let port: u16 = port.parse().unwrap();
+        eprintln!("MQTT, 50 detections...");
+        let mut r = mqtt_run((host, port), "S2", "U3", 50, 400 * scale).await;
+        r.what = "MQTT QoS 1, 50 detections/report, publish → receipt".into();
+        rows.push(r.row(copy_rps));
+        eprintln!("{}", rows.last().unwrap());
+        eprintln!("MQTT, 1000 detections...");
+        let mut r = mqtt_run((host, port), "S2", "U3", 1000, 20 * scale).await;
+        r.what = "MQTT QoS 1, 1,000 detections/report, publish → receipt".into();
+        rows.push(r.row(copy_rps));
+        eprintln!("{}", rows.last().unwrap());
+    }
 
     // A 10,000-detection flight into a site already holding `seed_obs` observations.
     eprintln!("seeding site BIG with {seed_obs} observations...");

@@ -13,8 +13,7 @@ use crate::state::AppState;
 use crate::store::reports::{self, observations_since};
 use crate::store::{Doing, StoreError};
 use pvfleet_core::dbscan::DbscanParams;
-use pvfleet_core::fleet::{FleetClustering, ObservationKey};
-use pvfleet_core::merge::{merge_cluster, Observation};
+use pvfleet_core::fleet::FleetClustering;
 use serde_json::json;
 use sqlx::Row;
 use std::collections::{BTreeMap, HashMap, HashSet};
@@ -79,24 +78,7 @@ pub async fn recluster(
         .doing("saving the site's settings")?;
     // Replay every report in committed order.
     let rows = observations_since(&mut tx, site_id, 0).await?;
-    let mut i = 0;
-    while i < rows.len() {
-        let seq = rows[i].consolidation_seq;
-        let mut batch = Vec::new();
-        while i < rows.len() && rows[i].consolidation_seq == seq {
-            let r = &rows[i];
-            batch.push((
-                r.centroid,
-                ObservationKey {
-                    captured: r.captured,
-                    report_key: r.report_key.clone(),
-                    detection_id: r.detection_id.clone(),
-                },
-            ));
-            i += 1;
-        }
-        clustering.insert(&batch);
-    }
+    crate::fleet::replay(&mut clustering, &rows);
     let old: Vec<(i64, String)> = sqlx::query(
         "SELECT obs_seq, defect_id FROM observations WHERE site_id = $1 ORDER BY obs_seq",
     )
@@ -166,49 +148,15 @@ pub async fn recluster(
     .await
     .doing("writing the new assignment")?;
     let ids: Vec<String> = new_members.keys().map(|s| s.to_string()).collect();
-    let members = reports::defect_members(&mut tx, site_id, &ids).await?;
-    let mut by_defect: BTreeMap<String, Vec<Observation>> = BTreeMap::new();
-    for (id, o) in members {
-        by_defect.entry(id).or_default().push(o);
-    }
-    let summaries: Vec<_> = by_defect
-        .iter()
-        .map(|(id, obs)| {
-            let refs: Vec<&Observation> = obs.iter().collect();
-            let mut s = merge_cluster(&refs);
-            s.id = id.clone();
-            s
-        })
-        .collect();
+    let summaries = reports::summarise_defects(&mut tx, site_id, &ids).await?;
     reports::upsert_defects(&mut tx, site_id, &summaries).await?;
     let mut events = Vec::new();
     for (from, into) in &absorbed {
-        sqlx::query("UPDATE defects SET merged_into = $3, updated_at = now() WHERE site_id = $1 AND defect_id = $2")
-            .bind(site_id)
-            .bind(from)
-            .bind(into)
-            .execute(&mut *tx)
-            .await
-            .doing("marking a defect merged")?;
-        sqlx::query("UPDATE defects SET merged_into = $3 WHERE site_id = $1 AND merged_into = $2")
-            .bind(site_id)
-            .bind(from)
-            .bind(into)
-            .execute(&mut *tx)
-            .await
-            .doing("re-pointing earlier merges")?;
-        sqlx::query(
-            "INSERT INTO defect_merges (site_id, from_defect, into_defect, reason) VALUES ($1, $2, $3, $4)
-             ON CONFLICT (site_id, from_defect) DO UPDATE SET into_defect = EXCLUDED.into_defect,
-                merged_at = now(), reason = EXCLUDED.reason",
-        )
-        .bind(site_id)
-        .bind(from)
-        .bind(into)
-        .bind(format!("recluster at eps {} m, min_pts {}", site.eps_m, site.min_pts))
-        .execute(&mut *tx)
-        .await
-        .doing("recording a merge")?;
+        let reason = format!(
+            "recluster at eps {} m, min_pts {}",
+            site.eps_m, site.min_pts
+        );
+        reports::record_merge(&mut tx, site_id, from, into, &reason, None).await?;
         events.push((
             "merged",
             from.to_string(),

@@ -8,7 +8,7 @@
 //! transaction that fails drops the site's state; the next report rebuilds it from the
 //! database.
 
-use crate::store::reports::{observations_since, LockedSite};
+use crate::store::reports::{observations_since, LockedSite, ReplayRow};
 use crate::store::StoreError;
 use pvfleet_core::dbscan::DbscanParams;
 use pvfleet_core::fleet::{FleetClustering, ObservationKey};
@@ -42,6 +42,29 @@ impl FleetCache {
     }
 }
 
+/// Inserts stored observations report by report (rows in consolidation order), exactly as
+/// they were inserted when their reports were committed.
+pub fn replay(clustering: &mut FleetClustering, rows: &[ReplayRow]) {
+    let mut i = 0;
+    while i < rows.len() {
+        let seq = rows[i].consolidation_seq;
+        let mut batch = Vec::new();
+        while i < rows.len() && rows[i].consolidation_seq == seq {
+            let r = &rows[i];
+            batch.push((
+                r.centroid,
+                ObservationKey {
+                    captured: r.captured,
+                    report_key: r.report_key.clone(),
+                    detection_id: r.detection_id.clone(),
+                },
+            ));
+            i += 1;
+        }
+        clustering.insert(&batch);
+    }
+}
+
 /// Brings the slot's clustering up to the site's committed state, rebuilding it when the
 /// settings changed or it is missing.
 pub async fn catch_up(
@@ -69,26 +92,7 @@ pub async fn catch_up(
     let fleet = slot.as_mut().expect("just set");
     if fleet.seq < site.consolidation_seq {
         let rows = observations_since(tx, site_id, fleet.seq).await?;
-        let mut i = 0;
-        while i < rows.len() {
-            let seq = rows[i].consolidation_seq;
-            let mut j = i;
-            let mut batch = Vec::new();
-            while j < rows.len() && rows[j].consolidation_seq == seq {
-                let r = &rows[j];
-                batch.push((
-                    r.centroid,
-                    ObservationKey {
-                        captured: r.captured,
-                        report_key: r.report_key.clone(),
-                        detection_id: r.detection_id.clone(),
-                    },
-                ));
-                j += 1;
-            }
-            fleet.clustering.insert(&batch);
-            i = j;
-        }
+        replay(&mut fleet.clustering, &rows);
         fleet.seq = site.consolidation_seq;
     }
     if fleet.clustering.len() as i64 != site.observation_count {

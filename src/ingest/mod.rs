@@ -9,10 +9,10 @@ use crate::state::AppState;
 use crate::store::reports::{self, NewObservation, StoredReport};
 use crate::store::{Doing, StoreError};
 use pvfleet_core::fleet::{AssignmentStatus, ObservationKey};
-use pvfleet_core::merge::{merge_cluster, Observation};
+use pvfleet_core::merge::Observation;
 use pvfleet_core::report::{parse_report, Problem, ProblemKind, Rejection, Report};
 use serde_json::{json, Value};
-use std::collections::{BTreeMap, HashSet};
+use std::collections::HashSet;
 use std::time::Instant;
 
 /// How a report arrived.
@@ -298,26 +298,21 @@ async fn consolidate_and_write(
         .collect();
     reports::insert_observations(tx, &report.site_id, consolidation_seq, &rows).await?;
     for m in &outcome.merges {
-        reports::apply_merge(tx, &report.site_id, &m.from, &m.into, report_id).await?;
+        reports::record_merge(
+            tx,
+            &report.site_id,
+            &m.from,
+            &m.into,
+            "an observation of this report bridged both defects",
+            Some(report_id),
+        )
+        .await?;
     }
     for mv in &outcome.moves {
         reports::move_observation(tx, &report.site_id, mv.observation as i64, &mv.into).await?;
     }
     // Recompute the summaries of every defect whose membership changed.
-    let members = reports::defect_members(tx, &report.site_id, &outcome.touched).await?;
-    let mut by_defect: BTreeMap<String, Vec<Observation>> = BTreeMap::new();
-    for (id, o) in members {
-        by_defect.entry(id).or_default().push(o);
-    }
-    let summaries: Vec<_> = by_defect
-        .iter()
-        .map(|(id, obs)| {
-            let refs: Vec<&Observation> = obs.iter().collect();
-            let mut s = merge_cluster(&refs);
-            s.id = id.clone();
-            s
-        })
-        .collect();
+    let summaries = reports::summarise_defects(tx, &report.site_id, &outcome.touched).await?;
     reports::upsert_defects(tx, &report.site_id, &summaries).await?;
 
     let created: HashSet<&str> = outcome

@@ -220,13 +220,15 @@ pub async fn insert_observations(
     Ok(())
 }
 
-/// Records that `from` was merged into `into`: its observations follow, its row points on.
-pub async fn apply_merge(
+/// Records that `from` was merged into `into`: its observations follow, its row points on
+/// (and so do earlier merges into it, so a redirect is one hop), and the merge is logged.
+pub async fn record_merge(
     tx: &mut PgConnection,
     site_id: &str,
     from: &str,
     into: &str,
-    report_id: &str,
+    reason: &str,
+    report_id: Option<&str>,
 ) -> Result<(), StoreError> {
     sqlx::query("UPDATE observations SET defect_id = $3 WHERE site_id = $1 AND defect_id = $2")
         .bind(site_id)
@@ -235,33 +237,54 @@ pub async fn apply_merge(
         .execute(&mut *tx)
         .await
         .doing("moving a merged defect's observations")?;
-    sqlx::query("UPDATE defects SET merged_into = $3, updated_at = now() WHERE site_id = $1 AND defect_id = $2")
-        .bind(site_id)
-        .bind(from)
-        .bind(into)
-        .execute(&mut *tx)
-        .await
-        .doing("marking a defect merged")?;
-    // Older merges into `from` now point at the survivor too, so a redirect is one hop.
-    sqlx::query("UPDATE defects SET merged_into = $3 WHERE site_id = $1 AND merged_into = $2")
-        .bind(site_id)
-        .bind(from)
-        .bind(into)
-        .execute(&mut *tx)
-        .await
-        .doing("re-pointing earlier merges")?;
     sqlx::query(
-        "INSERT INTO defect_merges (site_id, from_defect, into_defect, reason, report_id)
-         VALUES ($1, $2, $3, 'an observation of this report bridged both defects', $4)",
+        "UPDATE defects SET merged_into = $3, updated_at = now()
+         WHERE site_id = $1 AND (defect_id = $2 OR merged_into = $2)",
     )
     .bind(site_id)
     .bind(from)
     .bind(into)
+    .execute(&mut *tx)
+    .await
+    .doing("marking a defect merged")?;
+    sqlx::query(
+        "INSERT INTO defect_merges (site_id, from_defect, into_defect, reason, report_id)
+         VALUES ($1, $2, $3, $4, $5)
+         ON CONFLICT (site_id, from_defect) DO UPDATE SET into_defect = EXCLUDED.into_defect,
+            merged_at = now(), reason = EXCLUDED.reason, report_id = EXCLUDED.report_id",
+    )
+    .bind(site_id)
+    .bind(from)
+    .bind(into)
+    .bind(reason)
     .bind(report_id)
     .execute(&mut *tx)
     .await
     .doing("recording a merge")?;
     Ok(())
+}
+
+/// The summaries of the given defects, recomputed from all their observations (the defect
+/// keeps its id; `merge_cluster` decides everything else).
+pub async fn summarise_defects(
+    tx: &mut PgConnection,
+    site_id: &str,
+    defect_ids: &[String],
+) -> Result<Vec<DefectSummary>, StoreError> {
+    let members = defect_members(tx, site_id, defect_ids).await?;
+    let mut by_defect: std::collections::BTreeMap<String, Vec<Observation>> = Default::default();
+    for (id, o) in members {
+        by_defect.entry(id).or_default().push(o);
+    }
+    Ok(by_defect
+        .into_iter()
+        .map(|(id, obs)| {
+            let refs: Vec<&Observation> = obs.iter().collect();
+            let mut s = pvfleet_core::merge::merge_cluster(&refs);
+            s.id = id;
+            s
+        })
+        .collect())
 }
 
 /// Moves one observation to another defect (a border point that found a nearer core).

@@ -1,19 +1,11 @@
 //! Faults during a stream of MQTT reports: the service killed with SIGKILL, PostgreSQL
 //! restarted. The invariant: every report the UAV published is stored exactly once.
 
-use crate::broker::Broker;
+use crate::broker::{free_port, Broker};
 use crate::helpers::*;
 use rumqttc::{AsyncClient, Event, MqttOptions, Packet, QoS};
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
 
 fn serve(db: &str, broker: &Broker, port: u16) -> Child {
     Command::new(env!("CARGO_BIN_EXE_pvfleet"))

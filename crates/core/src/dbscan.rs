@@ -65,6 +65,14 @@ pub enum DbscanError {
         /// Longitude given.
         lon: f64,
     },
+    /// A group list of the wrong length.
+    #[error("{groups} groups given for {points} points")]
+    Groups {
+        /// Points given.
+        points: usize,
+        /// Groups given.
+        groups: usize,
+    },
     /// More points than a `u32` index can address.
     #[error("at most {} points can be clustered at once", u32::MAX - 1)]
     TooMany,
@@ -121,6 +129,25 @@ pub fn dbscan_haversine(
     points: &[LatLon],
     params: DbscanParams,
 ) -> Result<Clustering, DbscanError> {
+    dbscan_haversine_grouped(points, None, params)
+}
+
+/// [`dbscan_haversine`] where two points are neighbours only if they are within ε **and**
+/// in the same group (for module-aware consolidation: the group is the module a point lies
+/// on, one shared value for points off the layout). `groups[i]` is point i's group.
+pub fn dbscan_haversine_grouped(
+    points: &[LatLon],
+    groups: Option<&[u32]>,
+    params: DbscanParams,
+) -> Result<Clustering, DbscanError> {
+    if let Some(g) = groups {
+        if g.len() != points.len() {
+            return Err(DbscanError::Groups {
+                points: points.len(),
+                groups: g.len(),
+            });
+        }
+    }
     if !(params.eps_m >= 0.01 && params.eps_m <= 100_000.0) {
         return Err(DbscanError::Eps(params.eps_m));
     }
@@ -143,7 +170,9 @@ pub fn dbscan_haversine(
             });
         }
     }
-    Ok(Grid::build(points, params).cluster())
+    let mut grid = Grid::build(points, params);
+    grid.groups = groups.map(|g| grid.idx.iter().map(|&i| g[i as usize]).collect());
+    Ok(grid.cluster())
 }
 
 /// Longitude quantum of the sort key: 2π / 2³².
@@ -185,6 +214,8 @@ struct Grid {
     /// sin²(ε / 2R): the haversine threshold.
     thr: f64,
     min_pts: usize,
+    /// Group of each sorted point: only points of one group are neighbours.
+    groups: Option<Vec<u32>>,
 }
 
 fn row_of(lat_rad: f64, eps_rad: f64) -> u32 {
@@ -397,6 +428,7 @@ impl Grid {
             eps_rad,
             thr: (eps_rad * 0.5).sin().powi(2),
             min_pts: params.min_pts,
+            groups: None,
         }
     }
 
@@ -436,6 +468,11 @@ impl Grid {
 
     #[inline]
     fn within(&self, i: usize, j: usize, pass: &Pass) -> bool {
+        if let Some(g) = &self.groups {
+            if g[i] != g[j] {
+                return false;
+            }
+        }
         let ([li, gi], [lj, gj]) = (self.pts[i], self.pts[j]);
         let dp = lj - li;
         let a_lat = dp * dp * 0.25;
@@ -680,7 +717,17 @@ impl Grid {
 
 /// The O(n²) reference: the same semantics by brute force, for tests and cross-checks.
 pub fn dbscan_bruteforce(points: &[LatLon], params: DbscanParams) -> Clustering {
+    dbscan_bruteforce_grouped(points, None, params)
+}
+
+/// The O(n²) reference of [`dbscan_haversine_grouped`].
+pub fn dbscan_bruteforce_grouped(
+    points: &[LatLon],
+    groups: Option<&[u32]>,
+    params: DbscanParams,
+) -> Clustering {
     let n = points.len();
+    let same = |i: usize, j: usize| groups.is_none_or(|g| g[i] == g[j]);
     let thr = (params.eps_m / MEAN_EARTH_RADIUS_M * 0.5).sin().powi(2);
     let rad: Vec<(f64, f64)> = points
         .iter()
@@ -688,7 +735,7 @@ pub fn dbscan_bruteforce(points: &[LatLon], params: DbscanParams) -> Clustering 
         .collect();
     let a = |i: usize, j: usize| hav(rad[i].0, rad[i].1, rad[j].0, rad[j].1);
     let nb: Vec<Vec<usize>> = (0..n)
-        .map(|i| (0..n).filter(|&j| a(i, j) <= thr).collect())
+        .map(|i| (0..n).filter(|&j| a(i, j) <= thr && same(i, j)).collect())
         .collect();
     let core: Vec<bool> = nb.iter().map(|v| v.len() >= params.min_pts).collect();
     let mut uf = UnionFind {

@@ -105,6 +105,8 @@ pub struct FleetClustering {
     /// Grid cell size on the sphere of radius R, metres (≥ the ε chord).
     cell_m: f64,
     pts: Vec<[f64; 2]>,
+    /// Module (or other group) of each point: only points of one group are neighbours.
+    group: Vec<u32>,
     keys: Vec<ObservationKey>,
     grid: HashMap<(i64, i64, i64), Vec<u32>>,
     count: Vec<u32>,
@@ -118,6 +120,9 @@ pub struct FleetClustering {
 }
 
 const NONE: u32 = u32::MAX;
+
+/// The group of points that belong to none (off the layout): they link with each other.
+pub const NO_GROUP: u32 = u32::MAX;
 
 /// Union-find over cluster tokens, local to one insert.
 struct Tokens {
@@ -156,6 +161,7 @@ impl FleetClustering {
             thr: (eps_rad * 0.5).sin().powi(2),
             cell_m: chord * 1.001,
             pts: Vec::new(),
+            group: Vec::new(),
             keys: Vec::new(),
             grid: HashMap::new(),
             count: Vec::new(),
@@ -205,7 +211,10 @@ impl FleetClustering {
                     if let Some(v) = self.grid.get(&(x + dx, y + dy, z + dz)) {
                         for &j in v {
                             let q = self.pts[j as usize];
-                            if j != i && hav(p[0], p[1], q[0], q[1]) <= self.thr {
+                            if j != i
+                                && self.group[j as usize] == self.group[i as usize]
+                                && hav(p[0], p[1], q[0], q[1]) <= self.thr
+                            {
                                 out.push(j);
                             }
                         }
@@ -258,9 +267,20 @@ impl FleetClustering {
     /// Inserts one report's observations (WGS84 centroids with their keys). Coordinates
     /// must be valid WGS84 (as a validated report guarantees).
     pub fn insert(&mut self, batch: &[(LatLon, ObservationKey)]) -> InsertOutcome {
+        let grouped: Vec<(LatLon, ObservationKey, u32)> = batch
+            .iter()
+            .map(|(p, k)| (*p, k.clone(), NO_GROUP))
+            .collect();
+        self.insert_grouped(&grouped)
+    }
+
+    /// [`FleetClustering::insert`] with each point's group (its module): points of different
+    /// groups are never neighbours, as in [`crate::dbscan::dbscan_haversine_grouped`].
+    pub fn insert_grouped(&mut self, batch: &[(LatLon, ObservationKey, u32)]) -> InsertOutcome {
         let base = self.pts.len() as u32;
         let m = self.params.min_pts as u32;
-        for (p, key) in batch {
+        for (p, key, g) in batch {
+            self.group.push(*g);
             let q = [p.lat_deg.to_radians(), p.lon_deg.to_radians()];
             let i = self.pts.len() as u32;
             self.pts.push(q);

@@ -24,6 +24,7 @@ pub mod dbscan;
 pub mod export;
 pub mod fleet;
 pub mod geodesy;
+pub mod layout;
 pub mod merge;
 pub mod report;
 pub mod taxonomy;

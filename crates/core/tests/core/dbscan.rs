@@ -286,3 +286,28 @@ fn bad_parameters_and_points_are_refused() {
     let empty = dbscan_haversine(&[], DbscanParams::default()).unwrap();
     assert_eq!(empty.n_clusters, 0);
 }
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(100))]
+
+    #[test]
+    fn grouped_equals_bruteforce_grouped(
+        anchor in anchors(),
+        seeds in prop::collection::vec((0.0f64..360.0, 0.0f64..1.0, 0.0f64..1.0, 0u32..4), 0..200),
+        min_pts in 1usize..5,
+    ) {
+        let pts = scattered(anchor, &seeds.iter().map(|s| (s.0, s.1, s.2)).collect::<Vec<_>>(), 8.0);
+        let groups: Vec<u32> = seeds.iter().map(|s| if s.3 == 3 { u32::MAX } else { s.3 }).collect();
+        let params = DbscanParams { eps_m: 1.0, min_pts };
+        let fast = pvfleet_core::dbscan::dbscan_haversine_grouped(&pts, Some(&groups), params).unwrap();
+        let slow = pvfleet_core::dbscan::dbscan_bruteforce_grouped(&pts, Some(&groups), params);
+        prop_assert_eq!(&fast.kinds, &slow.kinds);
+        prop_assert!(same_partition(&fast.labels, &slow.labels));
+        // No cluster spans two groups.
+        for (i, j) in (0..pts.len()).flat_map(|i| (0..pts.len()).map(move |j| (i, j))) {
+            if fast.labels[i] == fast.labels[j] && fast.kinds[i] == PointKind::Core && fast.kinds[j] == PointKind::Core {
+                prop_assert_eq!(groups[i], groups[j]);
+            }
+        }
+    }
+}

@@ -156,3 +156,32 @@ fn a_bridge_merges_two_defects_and_the_oldest_id_survives() {
     assert_eq!(again.assignments[0].status, AssignmentStatus::Joined);
     assert_eq!(&again.assignments[0].defect_id, old);
 }
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(80))]
+
+    #[test]
+    fn grouped_incremental_equals_grouped_batch(
+        anchor in anchors(),
+        reports in prop::collection::vec(
+            prop::collection::vec((0.0f64..360.0, 0.0f64..8.0, 0u32..3), 0..20), 1..8),
+        min_pts in 1usize..5,
+    ) {
+        let params = DbscanParams { eps_m: 1.0, min_pts };
+        let mut fleet = FleetClustering::new(params).unwrap();
+        let (mut all, mut groups) = (Vec::new(), Vec::new());
+        for (r, pts) in reports.iter().enumerate() {
+            let batch: Vec<_> = pts
+                .iter()
+                .enumerate()
+                .map(|(d, &(b, dist, g))| (destination(anchor, b, dist), key(r, d), g))
+                .collect();
+            fleet.insert_grouped(&batch);
+            all.extend(batch.iter().map(|b| b.0));
+            groups.extend(batch.iter().map(|b| b.2));
+            let batch_result = pvfleet_core::dbscan::dbscan_haversine_grouped(&all, Some(&groups), params).unwrap();
+            prop_assert_eq!(&fleet.kinds(), &batch_result.kinds);
+            prop_assert!(same_partition(&fleet.labels(), &batch_result.labels));
+        }
+    }
+}
