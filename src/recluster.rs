@@ -151,12 +151,16 @@ pub async fn recluster(
     let summaries = reports::summarise_defects(&mut tx, site_id, &ids).await?;
     reports::upsert_defects(&mut tx, site_id, &summaries).await?;
     let mut events = Vec::new();
+    let reason = format!(
+        "recluster at eps {} m, min_pts {}",
+        site.eps_m, site.min_pts
+    );
+    let pairs: Vec<(String, String)> = absorbed
+        .iter()
+        .map(|(f, i)| (f.to_string(), i.to_string()))
+        .collect();
+    reports::record_merges(&mut tx, site_id, &pairs, &reason, None).await?;
     for (from, into) in &absorbed {
-        let reason = format!(
-            "recluster at eps {} m, min_pts {}",
-            site.eps_m, site.min_pts
-        );
-        reports::record_merge(&mut tx, site_id, from, into, &reason, None).await?;
         events.push((
             "merged",
             from.to_string(),

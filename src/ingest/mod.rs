@@ -297,17 +297,19 @@ async fn consolidate_and_write(
         })
         .collect();
     reports::insert_observations(tx, &report.site_id, consolidation_seq, &rows).await?;
-    for m in &outcome.merges {
-        reports::record_merge(
-            tx,
-            &report.site_id,
-            &m.from,
-            &m.into,
-            "an observation of this report bridged both defects",
-            Some(report_id),
-        )
-        .await?;
-    }
+    let merges: Vec<(String, String)> = outcome
+        .merges
+        .iter()
+        .map(|m| (m.from.clone(), m.into.clone()))
+        .collect();
+    reports::record_merges(
+        tx,
+        &report.site_id,
+        &merges,
+        "an observation of this report bridged both defects",
+        Some(report_id),
+    )
+    .await?;
     for mv in &outcome.moves {
         reports::move_observation(tx, &report.site_id, mv.observation as i64, &mv.into).await?;
     }

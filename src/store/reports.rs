@@ -220,47 +220,55 @@ pub async fn insert_observations(
     Ok(())
 }
 
-/// Records that `from` was merged into `into`: its observations follow, its row points on
-/// (and so do earlier merges into it, so a redirect is one hop), and the merge is logged.
-pub async fn record_merge(
+/// Records merges `(from, into)`: the absorbed defects' observations follow, their rows
+/// point on (and so do earlier merges into them, so a redirect is one hop), and each merge is
+/// logged. Set-based: a report that bridges hundreds of defects costs three statements.
+pub async fn record_merges(
     tx: &mut PgConnection,
     site_id: &str,
-    from: &str,
-    into: &str,
+    merges: &[(String, String)],
     reason: &str,
     report_id: Option<&str>,
 ) -> Result<(), StoreError> {
-    sqlx::query("UPDATE observations SET defect_id = $3 WHERE site_id = $1 AND defect_id = $2")
-        .bind(site_id)
-        .bind(from)
-        .bind(into)
-        .execute(&mut *tx)
-        .await
-        .doing("moving a merged defect's observations")?;
+    if merges.is_empty() {
+        return Ok(());
+    }
+    let from: Vec<&str> = merges.iter().map(|m| m.0.as_str()).collect();
+    let into: Vec<&str> = merges.iter().map(|m| m.1.as_str()).collect();
     sqlx::query(
-        "UPDATE defects SET merged_into = $3, updated_at = now()
-         WHERE site_id = $1 AND (defect_id = $2 OR merged_into = $2)",
+        "UPDATE observations o SET defect_id = x.i FROM UNNEST($2::text[], $3::text[]) AS x(f, i)
+         WHERE o.site_id = $1 AND o.defect_id = x.f",
     )
     .bind(site_id)
-    .bind(from)
-    .bind(into)
+    .bind(&from)
+    .bind(&into)
     .execute(&mut *tx)
     .await
-    .doing("marking a defect merged")?;
+    .doing("moving merged defects' observations")?;
+    sqlx::query(
+        "UPDATE defects d SET merged_into = x.i, updated_at = now() FROM UNNEST($2::text[], $3::text[]) AS x(f, i)
+         WHERE d.site_id = $1 AND (d.defect_id = x.f OR d.merged_into = x.f)",
+    )
+    .bind(site_id)
+    .bind(&from)
+    .bind(&into)
+    .execute(&mut *tx)
+    .await
+    .doing("marking defects merged")?;
     sqlx::query(
         "INSERT INTO defect_merges (site_id, from_defect, into_defect, reason, report_id)
-         VALUES ($1, $2, $3, $4, $5)
+         SELECT $1, f, i, $4, $5 FROM UNNEST($2::text[], $3::text[]) AS x(f, i)
          ON CONFLICT (site_id, from_defect) DO UPDATE SET into_defect = EXCLUDED.into_defect,
             merged_at = now(), reason = EXCLUDED.reason, report_id = EXCLUDED.report_id",
     )
     .bind(site_id)
-    .bind(from)
-    .bind(into)
+    .bind(&from)
+    .bind(&into)
     .bind(reason)
     .bind(report_id)
     .execute(&mut *tx)
     .await
-    .doing("recording a merge")?;
+    .doing("recording merges")?;
     Ok(())
 }
 
