@@ -167,7 +167,7 @@ pub async fn recluster(
             json!({"from": from, "into": into, "reason": "recluster"}),
         ));
     }
-    for s in &summaries {
+    for (s, _) in &summaries {
         if old_members.get(s.id.as_str()) != new_members.get(s.id.as_str()) {
             let kind = if old_members.contains_key(s.id.as_str()) {
                 "updated"

@@ -9,10 +9,10 @@ use crate::state::AppState;
 use crate::store::reports::{self, NewObservation, StoredReport};
 use crate::store::{Doing, StoreError};
 use pvfleet_core::fleet::{AssignmentStatus, ObservationKey};
-use pvfleet_core::merge::Observation;
+use pvfleet_core::merge::{DefectAccumulator, Observation};
 use pvfleet_core::report::{parse_report, Problem, ProblemKind, Rejection, Report};
 use serde_json::{json, Value};
-use std::collections::HashSet;
+use std::collections::{HashMap, HashSet};
 use std::time::Instant;
 
 /// How a report arrived.
@@ -249,6 +249,74 @@ async fn accept_inner(
     }
 }
 
+/// The new summaries (with accumulators) of the defects an insert touched.
+async fn updated_summaries(
+    tx: &mut sqlx::PgConnection,
+    site_id: &str,
+    outcome: &pvfleet_core::fleet::InsertOutcome,
+    rows: &[NewObservation],
+) -> Result<Vec<(pvfleet_core::merge::DefectSummary, DefectAccumulator)>, StoreError> {
+    let moved: HashSet<&str> = outcome
+        .moves
+        .iter()
+        .flat_map(|m| [m.from.as_str(), m.into.as_str()])
+        .collect();
+    let mut wanted: Vec<String> = outcome.touched.clone();
+    wanted.extend(outcome.merges.iter().map(|m| m.from.clone()));
+    let mut stored = reports::accumulators(tx, site_id, &wanted).await?;
+    let created: HashSet<&str> = outcome
+        .assignments
+        .iter()
+        .filter(|a| a.status == AssignmentStatus::New)
+        .map(|a| a.defect_id.as_str())
+        .collect();
+    let mut added: HashMap<&str, Vec<&Observation>> = HashMap::new();
+    for r in rows {
+        added
+            .entry(r.defect_id.as_str())
+            .or_default()
+            .push(&r.observation);
+    }
+    let mut out = Vec::with_capacity(outcome.touched.len());
+    let mut recompute = Vec::new();
+    'defects: for id in &outcome.touched {
+        if moved.contains(id.as_str()) {
+            recompute.push(id.clone());
+            continue;
+        }
+        let mut acc = if created.contains(id.as_str()) {
+            None
+        } else {
+            match stored.remove(id) {
+                Some(a) => Some(a),
+                None => {
+                    recompute.push(id.clone());
+                    continue;
+                }
+            }
+        };
+        for m in outcome.merges.iter().filter(|m| &m.into == id) {
+            match (acc.as_mut(), stored.get(&m.from)) {
+                (Some(a), Some(f)) => a.merge(f),
+                _ => {
+                    recompute.push(id.clone());
+                    continue 'defects;
+                }
+            }
+        }
+        for o in added.get(id.as_str()).into_iter().flatten() {
+            match acc.as_mut() {
+                Some(a) => a.add(o),
+                None => acc = Some(DefectAccumulator::new(o)),
+            }
+        }
+        let acc = acc.expect("a touched defect has sightings");
+        out.push((acc.summary(id), acc));
+    }
+    out.extend(reports::summarise_defects(tx, site_id, &recompute).await?);
+    Ok(out)
+}
+
 #[allow(clippy::too_many_arguments)]
 async fn consolidate_and_write(
     state: &AppState,
@@ -313,8 +381,10 @@ async fn consolidate_and_write(
     for mv in &outcome.moves {
         reports::move_observation(tx, &report.site_id, mv.observation as i64, &mv.into).await?;
     }
-    // Recompute the summaries of every defect whose membership changed.
-    let summaries = reports::summarise_defects(tx, &report.site_id, &outcome.touched).await?;
+    // Update the summary of every defect whose membership changed: from its stored
+    // accumulator plus what this report added (cost proportional to the report), or from all
+    // its observations when it lost one (a border move) or has no accumulator yet.
+    let summaries = updated_summaries(tx, &report.site_id, &outcome, &rows).await?;
     reports::upsert_defects(tx, &report.site_id, &summaries).await?;
 
     let created: HashSet<&str> = outcome
@@ -331,7 +401,7 @@ async fn consolidate_and_write(
             json!({"from": m.from, "into": m.into, "report_id": report_id}),
         ));
     }
-    for s in &summaries {
+    for (s, _) in &summaries {
         let kind = if created.contains(s.id.as_str()) {
             "raised"
         } else {

@@ -5,7 +5,7 @@
 use super::{Doing, StoreError};
 use chrono::{DateTime, Utc};
 use pvfleet_core::geodesy::LatLon;
-use pvfleet_core::merge::{DefectSummary, Observation};
+use pvfleet_core::merge::{DefectAccumulator, DefectSummary, Observation};
 use pvfleet_core::report::Media;
 use pvfleet_core::taxonomy::DefectClass;
 use serde_json::Value;
@@ -273,12 +273,12 @@ pub async fn record_merges(
 }
 
 /// The summaries of the given defects, recomputed from all their observations (the defect
-/// keeps its id; `merge_cluster` decides everything else).
+/// keeps its id), with their accumulators.
 pub async fn summarise_defects(
     tx: &mut PgConnection,
     site_id: &str,
     defect_ids: &[String],
-) -> Result<Vec<DefectSummary>, StoreError> {
+) -> Result<Vec<(DefectSummary, DefectAccumulator)>, StoreError> {
     let members = defect_members(tx, site_id, defect_ids).await?;
     let mut by_defect: std::collections::BTreeMap<String, Vec<Observation>> = Default::default();
     for (id, o) in members {
@@ -288,9 +288,30 @@ pub async fn summarise_defects(
         .into_iter()
         .map(|(id, obs)| {
             let refs: Vec<&Observation> = obs.iter().collect();
-            let mut s = pvfleet_core::merge::merge_cluster(&refs);
-            s.id = id;
-            s
+            let acc = DefectAccumulator::from_members(&refs);
+            (acc.summary(&id), acc)
+        })
+        .collect())
+}
+
+/// The stored accumulators of the given defects (those that have one).
+pub async fn accumulators(
+    tx: &mut PgConnection,
+    site_id: &str,
+    defect_ids: &[String],
+) -> Result<std::collections::HashMap<String, DefectAccumulator>, StoreError> {
+    let rows = sqlx::query("SELECT defect_id, acc FROM defects WHERE site_id = $1 AND defect_id = ANY($2) AND acc IS NOT NULL")
+        .bind(site_id)
+        .bind(defect_ids)
+        .fetch_all(&mut *tx)
+        .await
+        .doing("loading defect accumulators")?;
+    Ok(rows
+        .into_iter()
+        .filter_map(|r| {
+            let id: String = r.get(0);
+            let v: Value = r.get(1);
+            serde_json::from_value(v).ok().map(|a| (id, a))
         })
         .collect())
 }
@@ -398,7 +419,7 @@ fn parse_polygon_wkt(wkt: &str) -> Vec<LatLon> {
 pub async fn upsert_defects(
     tx: &mut PgConnection,
     site_id: &str,
-    defects: &[DefectSummary],
+    defects: &[(DefectSummary, DefectAccumulator)],
 ) -> Result<(), StoreError> {
     if defects.is_empty() {
         return Ok(());
@@ -424,7 +445,9 @@ pub async fn upsert_defects(
         vec![],
         vec![],
     );
-    for d in defects {
+    let mut accs = Vec::with_capacity(n);
+    for (d, acc) in defects {
+        accs.push(serde_json::to_value(acc).expect("an accumulator serialises"));
         let h: serde_json::Map<String, Value> = d
             .class_histogram
             .iter()
@@ -456,19 +479,19 @@ pub async fn upsert_defects(
     sqlx::query(
         "INSERT INTO defects (site_id, defect_id, class, label, class_histogram, conf_max, conf_mean, temp_peak_c,
             centroid, polygon, area_m2, observation_count, flight_count, uav_count, first_seen, last_seen, coa,
-            power_loss_fraction, media)
-         SELECT $1, i, c, l, h, cx, cm, t, ST_GeogFromText(ce), ST_GeogFromText(po), a, no, nf, nu, fs, ls, co, lo, me
+            power_loss_fraction, media, acc)
+         SELECT $1, i, c, l, h, cx, cm, t, ST_GeogFromText(ce), ST_GeogFromText(po), a, no, nf, nu, fs, ls, co, lo, me, ac
          FROM UNNEST($2::text[], $3::text[], $4::text[], $5::jsonb[], $6::float8[], $7::float8[], $8::float8[],
                      $9::text[], $10::text[], $11::float8[], $12::int4[], $13::int4[], $14::int4[],
-                     $15::timestamptz[], $16::timestamptz[], $17::int2[], $18::float8[], $19::jsonb[])
-              AS x(i, c, l, h, cx, cm, t, ce, po, a, no, nf, nu, fs, ls, co, lo, me)
+                     $15::timestamptz[], $16::timestamptz[], $17::int2[], $18::float8[], $19::jsonb[], $20::jsonb[])
+              AS x(i, c, l, h, cx, cm, t, ce, po, a, no, nf, nu, fs, ls, co, lo, me, ac)
          ON CONFLICT (site_id, defect_id) DO UPDATE SET class = EXCLUDED.class, label = EXCLUDED.label,
             class_histogram = EXCLUDED.class_histogram, conf_max = EXCLUDED.conf_max, conf_mean = EXCLUDED.conf_mean,
             temp_peak_c = EXCLUDED.temp_peak_c, centroid = EXCLUDED.centroid, polygon = EXCLUDED.polygon,
             area_m2 = EXCLUDED.area_m2, observation_count = EXCLUDED.observation_count,
             flight_count = EXCLUDED.flight_count, uav_count = EXCLUDED.uav_count, first_seen = EXCLUDED.first_seen,
             last_seen = EXCLUDED.last_seen, coa = EXCLUDED.coa, power_loss_fraction = EXCLUDED.power_loss_fraction,
-            media = EXCLUDED.media, merged_into = NULL, updated_at = now()",
+            media = EXCLUDED.media, acc = EXCLUDED.acc, merged_into = NULL, updated_at = now()",
     )
     .bind(site_id)
     .bind(&id)
@@ -489,6 +512,7 @@ pub async fn upsert_defects(
     .bind(&coa)
     .bind(&loss)
     .bind(&media)
+    .bind(&accs)
     .execute(&mut *tx)
     .await
     .doing("writing the changed defects")?;

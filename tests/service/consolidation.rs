@@ -254,6 +254,35 @@ async fn stored_defects_equal_batch_dbscan_over_all_reports() {
         assert_eq!(s, 201, "{r}");
     }
     assert_equals_batch(&app, &reports).await;
+    // The summaries kept up incrementally equal summaries recomputed from all sightings.
+    let ids: Vec<String> = sqlx::query_scalar(
+        "SELECT defect_id FROM defects WHERE site_id = 'S1' AND merged_into IS NULL",
+    )
+    .fetch_all(app.store.pool())
+    .await
+    .unwrap();
+    let mut tx = app.store.pool().begin().await.unwrap();
+    let fresh = pvfleet::store::reports::summarise_defects(&mut tx, "S1", &ids)
+        .await
+        .unwrap();
+    for (s, _) in fresh {
+        let (n, conf_max, conf_mean, uavs, flights, class): (i32, f64, f64, i32, i32, String) = sqlx::query_as(
+            "SELECT observation_count, conf_max, conf_mean, uav_count, flight_count, class FROM defects WHERE defect_id = $1",
+        )
+        .bind(&s.id)
+        .fetch_one(app.store.pool())
+        .await
+        .unwrap();
+        assert_eq!(
+            (n as u32, uavs as u32, flights as u32),
+            (s.observation_count, s.uav_count, s.flight_count),
+            "{}",
+            s.id
+        );
+        assert_eq!(class, s.class.name());
+        assert_eq!(conf_max, s.conf_max);
+        assert!((conf_mean - s.conf_mean).abs() < 1e-9);
+    }
     app.stop().await;
 }
 

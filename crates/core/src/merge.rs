@@ -382,3 +382,305 @@ mod tests {
         assert_eq!(hull, vec![(0.0, 0.0), (2.0, 0.0), (2.0, 2.0), (0.0, 2.0)]);
     }
 }
+
+/// The running state of one defect's summary, so that a report's new sightings (and a
+/// merge of two defects) update it in time proportional to what is added, never by
+/// re-reading every stored sighting. Every field is mergeable: counts and sums, maxima,
+/// first and last times, per-class votes, the distinct UAVs and flights, and the convex
+/// hull (the hull of two hulls is the hull of all their vertices). [`Self::summary`] equals
+/// [`merge_cluster`] over the same observations (property-tested), with the same tie rules.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct DefectAccumulator {
+    n: u32,
+    sum_c: f64,
+    sum_c2: f64,
+    conf_max: f64,
+    temp_peak_c: Option<f64>,
+    first_seen: DateTime<Utc>,
+    last_seen: DateTime<Utc>,
+    /// Confidence-weighted mean centroid (or the plain mean while Σc = 0) and the plain mean.
+    weighted: LatLon,
+    plain: LatLon,
+    votes: BTreeMap<DefectClass, f64>,
+    counts: BTreeMap<DefectClass, u32>,
+    /// Per class: the best (conf, label) under merge_cluster's rule.
+    best_by_class: BTreeMap<DefectClass, (f64, String)>,
+    /// The best observation overall: (conf, report_key, detection_id, media).
+    best: (f64, String, String, Option<Value>),
+    uavs: std::collections::BTreeSet<String>,
+    flights: std::collections::BTreeSet<(String, Option<String>)>,
+    hull: Vec<LatLon>,
+    earliest: (DateTime<Utc>, String, String),
+}
+
+fn better_label(a: &(f64, String), b: &(f64, String)) -> bool {
+    // merge_cluster: highest confidence, then the smaller label.
+    a.0 > b.0 || (a.0 == b.0 && a.1 < b.1)
+}
+
+fn better_best(
+    a: &(f64, String, String, Option<Value>),
+    b: &(f64, String, String, Option<Value>),
+) -> bool {
+    // merge_cluster: highest confidence, then the smaller (report key, detection id).
+    a.0 > b.0 || (a.0 == b.0 && (&a.1, &a.2) < (&b.1, &b.2))
+}
+
+impl DefectAccumulator {
+    /// The state of a defect seen once.
+    pub fn new(o: &Observation) -> Self {
+        let mut hull_buf = Vec::new();
+        let frame = LocalFrame::new(o.centroid);
+        let mut pts: Vec<(f64, f64)> = o.ring.iter().map(|p| frame.to_local(*p)).collect();
+        convex_hull(&mut pts, &mut hull_buf);
+        DefectAccumulator {
+            n: 1,
+            sum_c: o.conf,
+            sum_c2: o.conf * o.conf,
+            conf_max: o.conf,
+            temp_peak_c: o.temp_c,
+            first_seen: o.captured,
+            last_seen: o.captured,
+            weighted: o.centroid,
+            plain: o.centroid,
+            votes: BTreeMap::from([(o.class, o.conf)]),
+            counts: BTreeMap::from([(o.class, 1)]),
+            best_by_class: BTreeMap::from([(o.class, (o.conf, o.label.clone()))]),
+            best: (
+                o.conf,
+                o.report_key.clone(),
+                o.detection_id.clone(),
+                o.media
+                    .as_ref()
+                    .map(|m| serde_json::to_value(m).expect("media serialises")),
+            ),
+            uavs: std::iter::once(o.uav.clone()).collect(),
+            flights: std::iter::once((o.uav.clone(), o.flight_id.clone())).collect(),
+            hull: hull_buf.into_iter().map(|xy| frame.to_geo(xy)).collect(),
+            earliest: (o.captured, o.report_key.clone(), o.detection_id.clone()),
+        }
+    }
+
+    /// The state of a whole cluster.
+    pub fn from_members(members: &[&Observation]) -> Self {
+        let mut acc = DefectAccumulator::new(members[0]);
+        for o in &members[1..] {
+            acc.add(o);
+        }
+        acc
+    }
+
+    /// Adds one sighting.
+    pub fn add(&mut self, o: &Observation) {
+        self.merge(&DefectAccumulator::new(o));
+    }
+
+    /// Adds every sighting of another defect (a merge).
+    pub fn merge(&mut self, other: &DefectAccumulator) {
+        let frame = LocalFrame::new(self.weighted);
+        let (wx, wy) = frame.to_local(self.weighted);
+        let (ox, oy) = frame.to_local(other.weighted);
+        let (ws, os) = (self.sum_c, other.sum_c);
+        let (px, py) = frame.to_local(self.plain);
+        let (qx, qy) = frame.to_local(other.plain);
+        let (n1, n2) = (self.n as f64, other.n as f64);
+        let plain = frame.to_geo((
+            (px * n1 + qx * n2) / (n1 + n2),
+            (py * n1 + qy * n2) / (n1 + n2),
+        ));
+        self.weighted = if ws + os > 0.0 {
+            frame.to_geo((
+                (wx * ws + ox * os) / (ws + os),
+                (wy * ws + oy * os) / (ws + os),
+            ))
+        } else {
+            plain
+        };
+        self.plain = plain;
+        self.n += other.n;
+        self.sum_c += other.sum_c;
+        self.sum_c2 += other.sum_c2;
+        self.conf_max = self.conf_max.max(other.conf_max);
+        self.temp_peak_c = match (self.temp_peak_c, other.temp_peak_c) {
+            (Some(a), Some(b)) => Some(a.max(b)),
+            (a, b) => a.or(b),
+        };
+        self.first_seen = self.first_seen.min(other.first_seen);
+        self.last_seen = self.last_seen.max(other.last_seen);
+        for (c, v) in &other.votes {
+            *self.votes.entry(*c).or_default() += v;
+        }
+        for (c, v) in &other.counts {
+            *self.counts.entry(*c).or_default() += v;
+        }
+        for (c, b) in &other.best_by_class {
+            match self.best_by_class.get(c) {
+                Some(mine) if !better_label(b, mine) => {}
+                _ => {
+                    self.best_by_class.insert(*c, b.clone());
+                }
+            }
+        }
+        if better_best(&other.best, &self.best) {
+            self.best = other.best.clone();
+        }
+        self.uavs.extend(other.uavs.iter().cloned());
+        self.flights.extend(other.flights.iter().cloned());
+        let mut pts: Vec<(f64, f64)> = self
+            .hull
+            .iter()
+            .chain(&other.hull)
+            .map(|p| frame.to_local(*p))
+            .collect();
+        let mut hull = Vec::new();
+        convex_hull(&mut pts, &mut hull);
+        self.hull = hull.into_iter().map(|xy| frame.to_geo(xy)).collect();
+        if other.earliest < self.earliest {
+            self.earliest = other.earliest.clone();
+        }
+    }
+
+    /// The defect's summary under `id`.
+    pub fn summary(&self, id: &str) -> DefectSummary {
+        let mut class = DefectClass::Other;
+        let mut best_vote = f64::NEG_INFINITY;
+        for (&c, &v) in &self.votes {
+            if v > best_vote {
+                best_vote = v;
+                class = c;
+            }
+        }
+        let frame = LocalFrame::new(self.weighted);
+        let local: Vec<(f64, f64)> = self.hull.iter().map(|p| frame.to_local(*p)).collect();
+        let area_m2 = crate::geodesy::planar_area_centroid(&local).0.abs();
+        DefectSummary {
+            id: id.to_string(),
+            class,
+            label: self.best_by_class[&class].1.clone(),
+            class_histogram: self.counts.clone(),
+            conf_max: self.conf_max,
+            conf_mean: if self.sum_c > 0.0 {
+                self.sum_c2 / self.sum_c
+            } else {
+                0.0
+            },
+            temp_peak_c: self.temp_peak_c,
+            centroid: self.weighted,
+            polygon: self.hull.clone(),
+            area_m2,
+            observation_count: self.n,
+            flight_count: self.flights.len() as u32,
+            uav_count: self.uavs.len() as u32,
+            first_seen: self.first_seen,
+            last_seen: self.last_seen,
+            coa: class.default_coa(),
+            power_loss_fraction: class.power_loss_fraction(),
+            media: self.best.3.clone().map(media_from_value),
+            attributes: BTreeMap::new(),
+        }
+    }
+
+    /// The id a defect made of these sightings gets ([`defect_id`] of the earliest).
+    pub fn derived_id(&self) -> String {
+        defect_id(&self.earliest.1, &self.earliest.2)
+    }
+}
+
+/// Media links from their JSON form (unknown keys kept).
+pub fn media_from_value(v: Value) -> Media {
+    let mut m = Media::default();
+    if let Value::Object(map) = v {
+        for (k, v) in map {
+            match (k.as_str(), v) {
+                ("rgb", Value::String(s)) => m.rgb = Some(s),
+                ("tiff", Value::String(s)) => m.tiff = Some(s),
+                (_, v) => {
+                    m.extra.insert(k, v);
+                }
+            }
+        }
+    }
+    m
+}
+
+#[cfg(test)]
+mod accumulator_tests {
+    use super::*;
+    use crate::geodesy::{destination, haversine_m};
+    use chrono::TimeZone;
+    use proptest::prelude::*;
+
+    fn obs(
+        k: usize,
+        c: LatLon,
+        class: DefectClass,
+        conf: f64,
+        uav: usize,
+        flight: usize,
+    ) -> Observation {
+        let ring = [45.0, 135.0, 225.0, 315.0]
+            .iter()
+            .map(|b| destination(c, *b, 0.3 + (k % 3) as f64 * 0.1))
+            .collect();
+        Observation {
+            report_key: format!("r{}", k / 3),
+            detection_id: format!("d{k}"),
+            uav: format!("u{uav}"),
+            flight_id: Some(format!("f{flight}")),
+            class,
+            label: format!("{}-{}", class.name(), k % 2),
+            conf,
+            temp_c: if k % 4 == 0 {
+                None
+            } else {
+                Some(40.0 + k as f64)
+            },
+            centroid: c,
+            ring,
+            captured: Utc.with_ymd_and_hms(2025, 1, 1, 0, 0, 0).unwrap()
+                + chrono::Duration::minutes((k * 7 % 11) as i64),
+            media: Some(Media {
+                rgb: Some(format!("gs://b/{k}.jpg")),
+                tiff: None,
+                extra: Default::default(),
+            }),
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn incremental_summary_equals_merge_cluster(
+            parts in prop::collection::vec((0.0f64..360.0, 0.0f64..1.5, 0usize..4, prop_oneof![Just(0.0), 0.0f64..1.0], 0usize..3, 0usize..4), 1..25),
+            split in 0usize..25,
+        ) {
+            let a = LatLon::new(49.4, 26.98);
+            let members: Vec<Observation> = parts
+                .iter()
+                .enumerate()
+                .map(|(k, &(b, d, c, conf, u, f))| obs(k, destination(a, b, d), DefectClass::ALL[c], conf, u, f))
+                .collect();
+            let refs: Vec<&Observation> = members.iter().collect();
+            let batch = merge_cluster(&refs);
+            // Two halves accumulated separately, then merged: as a report joining, or two
+            // defects merging.
+            let cut = 1 + split % refs.len();
+            let mut acc = DefectAccumulator::from_members(&refs[..cut]);
+            if cut < refs.len() {
+                acc.merge(&DefectAccumulator::from_members(&refs[cut..]));
+            }
+            let inc = acc.summary(&batch.id);
+            prop_assert_eq!(acc.derived_id(), batch.id.clone());
+            prop_assert_eq!(inc.class, batch.class);
+            prop_assert_eq!(&inc.label, &batch.label);
+            prop_assert_eq!(&inc.class_histogram, &batch.class_histogram);
+            prop_assert_eq!(inc.observation_count, batch.observation_count);
+            prop_assert_eq!((inc.flight_count, inc.uav_count), (batch.flight_count, batch.uav_count));
+            prop_assert_eq!((inc.first_seen, inc.last_seen), (batch.first_seen, batch.last_seen));
+            prop_assert_eq!(inc.temp_peak_c, batch.temp_peak_c);
+            prop_assert_eq!(&inc.media, &batch.media);
+            prop_assert!((inc.conf_mean - batch.conf_mean).abs() < 1e-9);
+            prop_assert!(haversine_m(inc.centroid, batch.centroid) < 1e-3);
+            prop_assert!((inc.area_m2 - batch.area_m2).abs() < 1e-3 * batch.area_m2.max(1.0));
+        }
+    }
+}
