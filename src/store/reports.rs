@@ -6,7 +6,6 @@ use super::{Doing, StoreError};
 use chrono::{DateTime, Utc};
 use pvfleet_core::geodesy::LatLon;
 use pvfleet_core::merge::{DefectAccumulator, DefectSummary, Observation};
-use pvfleet_core::report::Media;
 use pvfleet_core::taxonomy::DefectClass;
 use serde_json::Value;
 use sqlx::{PgConnection, PgPool, Row};
@@ -368,27 +367,11 @@ pub async fn defect_members(
                     centroid: LatLon::new(r.get(9), r.get(10)),
                     ring: parse_polygon_wkt(&wkt),
                     captured: r.get(12),
-                    media: media.map(media_from_json),
+                    media: media.map(pvfleet_core::merge::media_from_value),
                 },
             ))
         })
         .collect()
-}
-
-fn media_from_json(v: Value) -> Media {
-    let mut m = Media::default();
-    if let Value::Object(map) = v {
-        for (k, v) in map {
-            match (k.as_str(), v) {
-                ("rgb", Value::String(s)) => m.rgb = Some(s),
-                ("tiff", Value::String(s)) => m.tiff = Some(s),
-                (_, v) => {
-                    m.extra.insert(k, v);
-                }
-            }
-        }
-    }
-    m
 }
 
 /// Parses PostGIS's `POLYGON((lon lat,...))` into an open [lat, lon] ring.
