@@ -15,6 +15,7 @@ pub mod config;
 pub mod consolidate;
 pub mod fleet;
 pub mod ingest;
+pub mod layout;
 pub mod metrics;
 pub mod mqtt;
 pub mod recluster;

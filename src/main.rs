@@ -41,6 +41,9 @@ enum Command {
         /// New DBSCAN minimum neighbourhood (kept when omitted).
         #[arg(long)]
         min_pts: Option<i32>,
+        /// `plain` or `module_aware` (link sightings only on one module; needs a layout).
+        #[arg(long, value_parser = ["plain", "module_aware"])]
+        consolidation: Option<String>,
     },
     /// Sites (plants).
     #[command(subcommand)]
@@ -90,6 +93,16 @@ struct ServeArgs {
 
 #[derive(Debug, Subcommand)]
 enum SiteCommand {
+    /// Import a site's module layout (GeoJSON FeatureCollection or KML of module footprints).
+    ImportLayout {
+        #[command(flatten)]
+        db: DbArgs,
+        /// The site.
+        #[arg(long)]
+        site: String,
+        /// The layout file (.geojson, .json or .kml).
+        file: PathBuf,
+    },
     /// Create a site.
     Create {
         #[command(flatten)]
@@ -231,15 +244,47 @@ async fn run(cli: Cli) -> Result<()> {
             site,
             eps_m,
             min_pts,
+            consolidation,
         } => {
             let config = load_config(&db, Layer::default())?;
             let s = PgStore::connect(&config.database_url, 2, Duration::from_secs(10)).await?;
             s.migrate().await?;
             let state = pvfleet::state::AppState::new(config, s);
-            let r = pvfleet::recluster::recluster(&state, &site, eps_m, min_pts).await?;
+            let module_aware = consolidation.as_deref().map(|c| c == "module_aware");
+            let r =
+                pvfleet::recluster::recluster(&state, &site, eps_m, min_pts, module_aware).await?;
             println!(
                 "site {site}: {} observations, {} defects before, {} after: {} kept, {} changed, {} merged away, {} split, {} new",
                 r.observations, r.before, r.after, r.kept, r.changed, r.merged, r.split, r.new
+            );
+            Ok(())
+        }
+        Command::Site(SiteCommand::ImportLayout { db, site, file }) => {
+            let text = std::fs::read_to_string(&file)
+                .with_context(|| format!("while reading {}", file.display()))?;
+            let is_kml = file
+                .extension()
+                .is_some_and(|e| e.eq_ignore_ascii_case("kml"));
+            let layout = if is_kml {
+                pvfleet_core::layout::ModuleLayout::from_kml(&text)?
+            } else {
+                pvfleet_core::layout::ModuleLayout::from_geojson(&text)?
+            };
+            let config = load_config(&db, Layer::default())?;
+            let s = PgStore::connect(&config.database_url, 2, Duration::from_secs(10)).await?;
+            s.migrate().await?;
+            let state = pvfleet::state::AppState::new(config, s);
+            let r = pvfleet::layout::import_layout(&state, &site, &layout).await?;
+            println!(
+                "site {site}: {} modules imported; {} of {} stored sightings lie on a module{}",
+                r.modules,
+                r.observations_on_modules,
+                r.observations,
+                if r.recluster.is_some() {
+                    "; defects re-derived (module-aware)"
+                } else {
+                    ""
+                }
             );
             Ok(())
         }

@@ -45,6 +45,7 @@ pub async fn recluster(
     site_id: &str,
     eps_m: Option<f64>,
     min_pts: Option<i32>,
+    module_aware: Option<bool>,
 ) -> Result<ReclusterSummary, StoreError> {
     let slot = state.fleets.slot(site_id);
     let mut fleet_slot = slot.lock().await;
@@ -63,22 +64,36 @@ pub async fn recluster(
     };
     site.eps_m = eps_m.unwrap_or(site.eps_m);
     site.min_pts = min_pts.unwrap_or(site.min_pts);
+    site.module_aware = module_aware.unwrap_or(site.module_aware);
+    let layout = reports::load_layout(&mut tx, site_id)
+        .await?
+        .map(std::sync::Arc::new);
+    if site.module_aware && layout.is_none() {
+        return Err(StoreError::Conflict(format!(
+            "site {site_id} has no module layout: import one before turning module-aware consolidation on"
+        )));
+    }
     let params = DbscanParams {
         eps_m: site.eps_m,
         min_pts: site.min_pts.max(1) as usize,
     };
     let mut clustering = FleetClustering::new(params)
         .map_err(|e| StoreError::Conflict(format!("unusable settings: {e}")))?;
-    sqlx::query("UPDATE sites SET eps_m = $2, min_pts = $3 WHERE site_id = $1")
+    sqlx::query("UPDATE sites SET eps_m = $2, min_pts = $3, consolidation = $4 WHERE site_id = $1")
         .bind(site_id)
         .bind(site.eps_m)
         .bind(site.min_pts)
+        .bind(if site.module_aware {
+            "module_aware"
+        } else {
+            "plain"
+        })
         .execute(&mut *tx)
         .await
         .doing("saving the site's settings")?;
     // Replay every report in committed order.
     let rows = observations_since(&mut tx, site_id, 0).await?;
-    crate::fleet::replay(&mut clustering, &rows);
+    crate::fleet::replay(&mut clustering, &rows, site.module_aware);
     let old: Vec<(i64, String)> = sqlx::query(
         "SELECT obs_seq, defect_id FROM observations WHERE site_id = $1 ORDER BY obs_seq",
     )
@@ -182,6 +197,9 @@ pub async fn recluster(
     *fleet_slot = Some(SiteFleet {
         clustering,
         seq: site.consolidation_seq,
+        layout,
+        module_aware: site.module_aware,
+        layout_version: site.layout_version,
     });
     Ok(summary)
 }

@@ -32,6 +32,8 @@ pub fn router(state: AppState) -> Router {
         .route("/api/v1/defects/{defect_id}", get(get_defect))
         .route("/api/v1/admin/sites", post(create_site))
         .route("/api/v1/admin/sites/{site_id}/uavs", post(register_uav))
+        .route("/api/v1/admin/sites/{site_id}/layout", post(import_layout))
+        .route("/api/v1/admin/sites/{site_id}/recluster", post(recluster))
         .route("/api/v1/admin/tokens", post(create_token).get(list_tokens))
         .route("/api/v1/admin/tokens/{token_id}", delete(revoke_token))
         .layer(
@@ -263,6 +265,72 @@ async fn register_uav(
         Json(json!({"site_id": site_id, "uav_id": u.uav_id})),
     )
         .into_response())
+}
+
+/// Replaces a site's module layout (a GeoJSON FeatureCollection of module footprints).
+async fn import_layout(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Path(site_id): Path<String>,
+    body: axum::body::Bytes,
+) -> Result<Response, ApiError> {
+    admin(&state, &headers).await?;
+    let text = std::str::from_utf8(&body)
+        .map_err(|_| ApiError::BadRequest("the layout is not UTF-8".into()))?;
+    let layout = pvfleet_core::layout::ModuleLayout::from_geojson(text)
+        .map_err(|e| ApiError::BadRequest(e.to_string()))?;
+    let done = crate::layout::import_layout(&state, &site_id, &layout).await?;
+    Ok(Json(done).into_response())
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ReclusterRequest {
+    eps_m: Option<f64>,
+    min_pts: Option<i32>,
+    consolidation: Option<String>,
+}
+
+/// Re-runs a site's consolidation, optionally with new settings.
+async fn recluster(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Path(site_id): Path<String>,
+    body: axum::body::Bytes,
+) -> Result<Response, ApiError> {
+    admin(&state, &headers).await?;
+    let r: ReclusterRequest = if body.is_empty() {
+        ReclusterRequest {
+            eps_m: None,
+            min_pts: None,
+            consolidation: None,
+        }
+    } else {
+        json_body(&body)?
+    };
+    let module_aware = match r.consolidation.as_deref() {
+        None => None,
+        Some("plain") => Some(false),
+        Some("module_aware") => Some(true),
+        Some(other) => {
+            return Err(ApiError::BadRequest(format!(
+                "consolidation must be plain or module_aware, not {other:?}"
+            )))
+        }
+    };
+    if let Some(e) = r.eps_m {
+        if !(0.01..=100_000.0).contains(&e) {
+            return Err(ApiError::BadRequest(format!(
+                "eps_m must be within [0.01, 100000], got {e}"
+            )));
+        }
+    }
+    if r.min_pts.is_some_and(|m| m < 1) {
+        return Err(ApiError::BadRequest("min_pts must be at least 1".into()));
+    }
+    let summary =
+        crate::recluster::recluster(&state, &site_id, r.eps_m, r.min_pts, module_aware).await?;
+    Ok(Json(summary).into_response())
 }
 
 async fn create_token(

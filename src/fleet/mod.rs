@@ -8,10 +8,11 @@
 //! transaction that fails drops the site's state; the next report rebuilds it from the
 //! database.
 
-use crate::store::reports::{observations_since, LockedSite, ReplayRow};
+use crate::store::reports::{load_layout, observations_since, LockedSite, ReplayRow};
 use crate::store::StoreError;
 use pvfleet_core::dbscan::DbscanParams;
-use pvfleet_core::fleet::{FleetClustering, ObservationKey};
+use pvfleet_core::fleet::{FleetClustering, ObservationKey, NO_GROUP};
+use pvfleet_core::layout::ModuleLayout;
 use sqlx::PgConnection;
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -23,6 +24,26 @@ pub struct SiteFleet {
     pub clustering: FleetClustering,
     /// The last consolidation_seq applied.
     pub seq: i64,
+    /// The site's module layout, when it has one (observations snap to its modules).
+    pub layout: Option<Arc<ModuleLayout>>,
+    /// Whether sightings link only on the same module.
+    pub module_aware: bool,
+    /// The layout version this state was built with.
+    pub layout_version: i64,
+}
+
+impl SiteFleet {
+    /// The group an observation clusters in: its module when consolidation is module-aware.
+    pub fn group(&self, module_idx: Option<i32>) -> u32 {
+        group_of(self.module_aware, module_idx)
+    }
+}
+
+fn group_of(module_aware: bool, module_idx: Option<i32>) -> u32 {
+    match (module_aware, module_idx) {
+        (true, Some(m)) => m as u32,
+        _ => NO_GROUP,
+    }
 }
 
 /// The per-site slot: `None` until loaded, or after a failed transaction.
@@ -44,7 +65,7 @@ impl FleetCache {
 
 /// Inserts stored observations report by report (rows in consolidation order), exactly as
 /// they were inserted when their reports were committed.
-pub fn replay(clustering: &mut FleetClustering, rows: &[ReplayRow]) {
+pub fn replay(clustering: &mut FleetClustering, rows: &[ReplayRow], module_aware: bool) {
     let mut i = 0;
     while i < rows.len() {
         let seq = rows[i].consolidation_seq;
@@ -58,10 +79,11 @@ pub fn replay(clustering: &mut FleetClustering, rows: &[ReplayRow]) {
                     report_key: r.report_key.clone(),
                     detection_id: r.detection_id.clone(),
                 },
+                group_of(module_aware, r.module_idx),
             ));
             i += 1;
         }
-        clustering.insert(&batch);
+        clustering.insert_grouped(&batch);
     }
 }
 
@@ -78,7 +100,12 @@ pub async fn catch_up(
         min_pts: site.min_pts.max(1) as usize,
     };
     let stale = match slot {
-        Some(f) => f.clustering.params() != params || f.seq > site.consolidation_seq,
+        Some(f) => {
+            f.clustering.params() != params
+                || f.seq > site.consolidation_seq
+                || f.module_aware != site.module_aware
+                || f.layout_version != site.layout_version
+        }
         None => true,
     };
     if stale {
@@ -87,12 +114,19 @@ pub async fn catch_up(
                 "site {site_id} has unusable clustering settings: {e}"
             ))
         })?;
-        *slot = Some(SiteFleet { clustering, seq: 0 });
+        let layout = load_layout(tx, site_id).await?.map(Arc::new);
+        *slot = Some(SiteFleet {
+            clustering,
+            seq: 0,
+            layout,
+            module_aware: site.module_aware,
+            layout_version: site.layout_version,
+        });
     }
     let fleet = slot.as_mut().expect("just set");
     if fleet.seq < site.consolidation_seq {
         let rows = observations_since(tx, site_id, fleet.seq).await?;
-        replay(&mut fleet.clustering, &rows);
+        replay(&mut fleet.clustering, &rows, fleet.module_aware);
         fleet.seq = site.consolidation_seq;
     }
     if fleet.clustering.len() as i64 != site.observation_count {

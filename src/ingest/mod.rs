@@ -333,9 +333,21 @@ async fn consolidate_and_write(
     let consolidation_seq = site.consolidation_seq + 1;
     let observations: Vec<Observation> = pvfleet_core::observations(std::slice::from_ref(report));
     let base = fleet.clustering.len() as i64;
-    let batch: Vec<_> = observations
+    // Snap each sighting to the module it lies on, when the site has a layout.
+    let modules: Vec<Option<i32>> = observations
         .iter()
         .map(|o| {
+            fleet
+                .layout
+                .as_ref()
+                .and_then(|l| l.locate(o.centroid))
+                .map(|m| m as i32)
+        })
+        .collect();
+    let batch: Vec<_> = observations
+        .iter()
+        .zip(&modules)
+        .map(|(o, m)| {
             (
                 o.centroid,
                 ObservationKey {
@@ -343,11 +355,12 @@ async fn consolidate_and_write(
                     report_key: o.report_key.clone(),
                     detection_id: o.detection_id.clone(),
                 },
+                fleet.group(*m),
             )
         })
         .collect();
     let t = Instant::now();
-    let outcome = fleet.clustering.insert(&batch);
+    let outcome = fleet.clustering.insert_grouped(&batch);
     state
         .metrics
         .consolidation_seconds
@@ -356,12 +369,14 @@ async fn consolidate_and_write(
     let rows: Vec<NewObservation> = observations
         .into_iter()
         .zip(&outcome.assignments)
+        .zip(&modules)
         .enumerate()
-        .map(|(i, (observation, a))| NewObservation {
+        .map(|(i, ((observation, a), m))| NewObservation {
             obs_seq: base + i as i64,
             observation,
             report_id: report_id.to_string(),
             defect_id: a.defect_id.clone(),
+            module_idx: *m,
         })
         .collect();
     reports::insert_observations(tx, &report.site_id, consolidation_seq, &rows).await?;

@@ -375,11 +375,13 @@ impl PgStore {
         }
         let mut detail: serde_json::Value = r.get(2);
         let obs: Vec<serde_json::Value> = sqlx::query_scalar(
-            "SELECT jsonb_build_object('uav', uav_id, 'report_id', report_id, 'flight_id', flight_id,
-                'detection_id', detection_id, 'class', class, 'label', label, 'conf', conf, 'temp_c', temp_c,
-                'centroid_wgs84', jsonb_build_array(ST_Y(centroid::geometry), ST_X(centroid::geometry)),
-                'captured_utc', captured_at, 'media', media)
-             FROM observations WHERE site_id = $1 AND defect_id = $2 ORDER BY captured_at, obs_seq LIMIT 1000",
+            "SELECT jsonb_build_object('uav', o.uav_id, 'report_id', o.report_id, 'flight_id', o.flight_id,
+                'detection_id', o.detection_id, 'class', o.class, 'label', o.label, 'conf', o.conf, 'temp_c', o.temp_c,
+                'centroid_wgs84', jsonb_build_array(ST_Y(o.centroid::geometry), ST_X(o.centroid::geometry)),
+                'captured_utc', o.captured_at, 'media', o.media, 'module_id', m.module_id)
+             FROM observations o
+             LEFT JOIN site_modules m ON m.site_id = o.site_id AND m.module_idx = o.module_idx
+             WHERE o.site_id = $1 AND o.defect_id = $2 ORDER BY o.captured_at, o.obs_seq LIMIT 1000",
         )
         .bind(&site)
         .bind(defect_id)

@@ -21,6 +21,10 @@ pub struct LockedSite {
     pub consolidation_seq: i64,
     /// Observations held (next obs_seq).
     pub observation_count: i64,
+    /// Link sightings only on the same module (needs a layout).
+    pub module_aware: bool,
+    /// Bumped on every layout import.
+    pub layout_version: i64,
 }
 
 /// Takes the site's advisory lock for this transaction (serialising consolidation of the
@@ -35,7 +39,8 @@ pub async fn lock_site(
         .await
         .doing("taking the site's consolidation lock")?;
     let row = sqlx::query(
-        "SELECT eps_m, min_pts, consolidation_seq, observation_count FROM sites WHERE site_id = $1 FOR UPDATE",
+        "SELECT eps_m, min_pts, consolidation_seq, observation_count, consolidation = 'module_aware', layout_version
+         FROM sites WHERE site_id = $1 FOR UPDATE",
     )
     .bind(site_id)
     .fetch_optional(&mut *tx)
@@ -46,7 +51,40 @@ pub async fn lock_site(
         min_pts: r.get(1),
         consolidation_seq: r.get(2),
         observation_count: r.get(3),
+        module_aware: r.get(4),
+        layout_version: r.get(5),
     }))
+}
+
+/// The site's module layout, if it has one.
+pub async fn load_layout(
+    tx: &mut PgConnection,
+    site_id: &str,
+) -> Result<Option<pvfleet_core::layout::ModuleLayout>, StoreError> {
+    let rows = sqlx::query(
+        "SELECT module_id, ST_AsText(footprint::geometry) FROM site_modules WHERE site_id = $1 ORDER BY module_idx",
+    )
+    .bind(site_id)
+    .fetch_all(&mut *tx)
+    .await
+    .doing("loading the module layout")?;
+    if rows.is_empty() {
+        return Ok(None);
+    }
+    let modules = rows
+        .into_iter()
+        .map(|r| pvfleet_core::layout::Module {
+            id: r.get(0),
+            ring: parse_polygon_wkt(&r.get::<String, _>(1)),
+        })
+        .collect();
+    pvfleet_core::layout::ModuleLayout::new(modules)
+        .map(Some)
+        .map_err(|e| {
+            StoreError::Conflict(format!(
+                "the stored layout of site {site_id} is unusable: {e}"
+            ))
+        })
 }
 
 /// Whether the UAV is registered on the site.
@@ -94,6 +132,8 @@ pub struct ReplayRow {
     pub report_key: String,
     /// Detection id.
     pub detection_id: String,
+    /// The module it lies on.
+    pub module_idx: Option<i32>,
 }
 
 /// The site's observations of reports consolidated after `after_seq`, in consolidation order.
@@ -103,7 +143,8 @@ pub async fn observations_since(
     after_seq: i64,
 ) -> Result<Vec<ReplayRow>, StoreError> {
     let rows = sqlx::query(
-        "SELECT consolidation_seq, ST_Y(centroid::geometry), ST_X(centroid::geometry), captured_at, report_key, detection_id
+        "SELECT consolidation_seq, ST_Y(centroid::geometry), ST_X(centroid::geometry), captured_at, report_key, detection_id,
+                module_idx
          FROM observations WHERE site_id = $1 AND consolidation_seq > $2 ORDER BY obs_seq",
     )
     .bind(site_id)
@@ -119,6 +160,7 @@ pub async fn observations_since(
             captured: r.get(3),
             report_key: r.get(4),
             detection_id: r.get(5),
+            module_idx: r.get(6),
         })
         .collect())
 }
@@ -150,6 +192,8 @@ pub struct NewObservation {
     pub report_id: String,
     /// Its defect.
     pub defect_id: String,
+    /// The module it lies on.
+    pub module_idx: Option<i32>,
 }
 
 /// Inserts a report's observations in one statement.
@@ -163,6 +207,7 @@ pub async fn insert_observations(
     let (mut uav, mut report, mut key, mut flight, mut det) =
         (vec![], vec![], vec![], vec![], vec![]);
     let (mut class, mut label, mut conf, mut temp) = (vec![], vec![], vec![], vec![]);
+    let mut module = Vec::with_capacity(rows.len());
     let (mut centroid, mut polygon, mut media, mut captured, mut defect) =
         (vec![], vec![], vec![], vec![], vec![]);
     for r in rows {
@@ -186,15 +231,16 @@ pub async fn insert_observations(
         );
         captured.push(o.captured);
         defect.push(r.defect_id.clone());
+        module.push(r.module_idx);
     }
     sqlx::query(
         "INSERT INTO observations (site_id, obs_seq, consolidation_seq, uav_id, report_id, report_key, flight_id,
-            detection_id, class, label, conf, temp_c, centroid, polygon, media, captured_at, defect_id)
-         SELECT $1, s, $2, u, r, k, f, d, c, l, cf, t, ST_GeogFromText(ce), ST_GeogFromText(po), m, ca, de
+            detection_id, class, label, conf, temp_c, centroid, polygon, media, captured_at, defect_id, module_idx)
+         SELECT $1, s, $2, u, r, k, f, d, c, l, cf, t, ST_GeogFromText(ce), ST_GeogFromText(po), m, ca, de, mo
          FROM UNNEST($3::bigint[], $4::text[], $5::text[], $6::text[], $7::text[], $8::text[], $9::text[],
                      $10::text[], $11::float8[], $12::float8[], $13::text[], $14::text[], $15::jsonb[],
-                     $16::timestamptz[], $17::text[])
-              AS x(s, u, r, k, f, d, c, l, cf, t, ce, po, m, ca, de)",
+                     $16::timestamptz[], $17::text[], $18::int4[])
+              AS x(s, u, r, k, f, d, c, l, cf, t, ce, po, m, ca, de, mo)",
     )
     .bind(site_id)
     .bind(consolidation_seq)
@@ -213,6 +259,7 @@ pub async fn insert_observations(
     .bind(&media)
     .bind(&captured)
     .bind(&defect)
+    .bind(&module)
     .execute(&mut *tx)
     .await
     .doing("storing the observations")?;

@@ -342,7 +342,7 @@ async fn recluster_with_a_smaller_eps_splits_and_says_so_and_keeps_ids() {
             .unwrap();
     let state = pvfleet::state::AppState::new(config(&app.database_url, None), app.store.clone());
     // The same settings change nothing.
-    let same = pvfleet::recluster::recluster(&state, "S1", None, None)
+    let same = pvfleet::recluster::recluster(&state, "S1", None, None, None)
         .await
         .unwrap();
     assert_eq!(
@@ -350,7 +350,7 @@ async fn recluster_with_a_smaller_eps_splits_and_says_so_and_keeps_ids() {
         (before.len(), 0, 0, 0, 0)
     );
     // A smaller eps splits the chains of neighbouring modules.
-    let r = pvfleet::recluster::recluster(&state, "S1", Some(0.4), None)
+    let r = pvfleet::recluster::recluster(&state, "S1", Some(0.4), None, None)
         .await
         .unwrap();
     assert!(r.after > r.before && r.split > 0, "{r:?}");
@@ -391,5 +391,146 @@ async fn recluster_with_a_smaller_eps_splits_and_says_so_and_keeps_ids() {
             .await
             .unwrap();
     assert_eq!(total, app.count("observations").await);
+    app.stop().await;
+}
+
+/// A GeoJSON layout of one table: 2 tiers × 6 modules of 2.0 m × 1.0 m at the test origin,
+/// tiers 1.05 m apart (centres), ids `T{tier}-C{col}`.
+fn table_layout() -> String {
+    use pvfleet_core::geodesy::{LatLon, LocalFrame};
+    let f = LocalFrame::new(LatLon::new(49.407251, 26.984173));
+    let mut features = Vec::new();
+    for t in 0..2 {
+        for c in 0..6 {
+            let (x, y) = (c as f64 * 2.02, t as f64 * 1.05);
+            let ring: Vec<[f64; 2]> = [(0.0, 0.0), (2.0, 0.0), (2.0, 1.0), (0.0, 1.0), (0.0, 0.0)]
+                .iter()
+                .map(|(dx, dy)| f.to_geo((x + dx, y + dy)))
+                .map(|p| [p.lon_deg, p.lat_deg])
+                .collect();
+            features.push(serde_json::json!({"type": "Feature", "properties": {"module_id": format!("T{t}-C{c}")},
+                "geometry": {"type": "Polygon", "coordinates": [ring]}}));
+        }
+    }
+    serde_json::json!({"type": "FeatureCollection", "features": features}).to_string()
+}
+
+#[tokio::test]
+async fn module_aware_consolidation_keeps_defects_on_neighbouring_modules_apart() {
+    let app = spawn_app().await;
+    let no_redirects = reqwest::Client::new();
+    // Two hot spots 0.8 m apart, on the two tiers of one table (within eps = 1 m).
+    let (a, b) = (at(1.0, 0.7), at(1.0, 1.5));
+    let sight = |id: &str, uav: &str, jitter: f64| {
+        report(
+            id,
+            "S1",
+            uav,
+            vec![
+                detection("a", "hotspot_single", 0.9, a.0 + jitter * 1e-7, a.1),
+                detection("b", "hotspot_single", 0.8, b.0 - jitter * 1e-7, b.1),
+            ],
+        )
+    };
+    assert_eq!(
+        app.post_report(&app.ingest_u1, &sight("r1", "U1", 1.0))
+            .await
+            .0,
+        201
+    );
+    assert_eq!(
+        app.post_report(&app.ingest_u2, &sight("r2", "U2", -1.0))
+            .await
+            .0,
+        201
+    );
+    let live = || async {
+        sqlx::query_scalar::<_, i64>(
+            "SELECT count(*) FROM defects WHERE site_id = 'S1' AND merged_into IS NULL",
+        )
+        .fetch_one(app.store.pool())
+        .await
+        .unwrap()
+    };
+    assert_eq!(
+        live().await,
+        1,
+        "plain DBSCAN at eps 1 m chains the two modules"
+    );
+    // Import the layout; switching to module-aware needs it.
+    let r = no_redirects
+        .post(app.url("/api/v1/admin/sites/S1/recluster"))
+        .bearer_auth(&app.admin)
+        .body(serde_json::json!({"consolidation": "module_aware"}).to_string())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 409, "no layout yet");
+    let r = no_redirects
+        .post(app.url("/api/v1/admin/sites/S1/layout"))
+        .bearer_auth(&app.admin)
+        .body(table_layout())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let done: Value = r.json().await.unwrap();
+    assert_eq!(
+        (
+            done["modules"].as_u64(),
+            done["observations_on_modules"].as_u64()
+        ),
+        (Some(12), Some(4))
+    );
+    let r = no_redirects
+        .post(app.url("/api/v1/admin/sites/S1/recluster"))
+        .bearer_auth(&app.admin)
+        .body(serde_json::json!({"consolidation": "module_aware"}).to_string())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let summary: Value = r.json().await.unwrap();
+    assert_eq!(summary["split"], 1, "{summary}");
+    assert_eq!(live().await, 2);
+    // New sightings go on consolidating module by module, and name their module.
+    let (s, res) = app
+        .post_report(&app.ingest_u1, &sight("r3", "U1", 2.0))
+        .await;
+    assert_eq!(s, 201);
+    assert_eq!(res["detections"][0]["assignment"], "joined");
+    assert_ne!(
+        res["detections"][0]["defect_id"],
+        res["detections"][1]["defect_id"]
+    );
+    assert_eq!(live().await, 2);
+    let viewer = token(&app.store, pvfleet::auth::Role::Viewer, &["S1"], None).await;
+    let id = res["detections"][1]["defect_id"].as_str().unwrap();
+    let d: Value = app
+        .http
+        .get(app.url(&format!("/api/v1/defects/{id}")))
+        .bearer_auth(&viewer)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let modules: Vec<&str> = d["observation_list"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|o| o["module_id"].as_str().unwrap())
+        .collect();
+    assert_eq!(modules, vec!["T1-C0"; 3]);
+    // A second replica rebuilding from the database agrees.
+    let second = restart_app(&app.database_url, None, "").await;
+    let (s, res2) = second
+        .post_report(&second.ingest_u2, &sight("r4", "U2", 0.5))
+        .await;
+    assert_eq!(s, 201);
+    assert_eq!(res2["detections"][1]["defect_id"], id);
+    assert_eq!(live().await, 2);
+    second.stop().await;
     app.stop().await;
 }
