@@ -1,5 +1,6 @@
 //! Importing a site's module layout: stored in `site_modules`, every stored sighting snapped
-//! to its module again, and, when the site consolidates module-aware, its defects re-derived.
+//! to its module again, module-aware consolidation turned on (unless asked to keep plain)
+//! and the site's defects re-derived.
 
 use crate::state::AppState;
 use crate::store::reports::{self, polygon_wkt};
@@ -20,11 +21,14 @@ pub struct LayoutImport {
     pub recluster: Option<crate::recluster::ReclusterSummary>,
 }
 
-/// Replaces the site's layout (module ids as given; module order is the import order).
+/// Replaces the site's layout (module ids as given; module order is the import order) and,
+/// unless `keep_plain`, turns module-aware consolidation on: with a layout it recovers every
+/// defect where plain DBSCAN loses those on neighbouring modules (docs/EVALUATION.md).
 pub async fn import_layout(
     state: &AppState,
     site_id: &str,
     layout: &ModuleLayout,
+    keep_plain: bool,
 ) -> Result<LayoutImport, StoreError> {
     let slot = state.fleets.slot(site_id);
     let mut guard = slot.lock().await;
@@ -97,8 +101,9 @@ pub async fn import_layout(
     .doing("snapping sightings to modules")?;
     tx.commit().await.doing("committing the layout import")?;
     drop(guard);
-    let recluster = if site.module_aware {
-        Some(crate::recluster::recluster(state, site_id, None, None, None).await?)
+    let module_aware = site.module_aware || !keep_plain;
+    let recluster = if module_aware {
+        Some(crate::recluster::recluster(state, site_id, None, None, Some(true)).await?)
     } else {
         None
     };

@@ -102,6 +102,9 @@ enum SiteCommand {
         site: String,
         /// The layout file (.geojson, .json or .kml).
         file: PathBuf,
+        /// Keep plain DBSCAN instead of turning module-aware consolidation on.
+        #[arg(long)]
+        keep_plain: bool,
     },
     /// Create a site.
     Create {
@@ -259,7 +262,12 @@ async fn run(cli: Cli) -> Result<()> {
             );
             Ok(())
         }
-        Command::Site(SiteCommand::ImportLayout { db, site, file }) => {
+        Command::Site(SiteCommand::ImportLayout {
+            db,
+            site,
+            file,
+            keep_plain,
+        }) => {
             let text = std::fs::read_to_string(&file)
                 .with_context(|| format!("while reading {}", file.display()))?;
             let is_kml = file
@@ -274,7 +282,7 @@ async fn run(cli: Cli) -> Result<()> {
             let s = PgStore::connect(&config.database_url, 2, Duration::from_secs(10)).await?;
             s.migrate().await?;
             let state = pvfleet::state::AppState::new(config, s);
-            let r = pvfleet::layout::import_layout(&state, &site, &layout).await?;
+            let r = pvfleet::layout::import_layout(&state, &site, &layout, keep_plain).await?;
             println!(
                 "site {site}: {} modules imported; {} of {} stored sightings lie on a module{}",
                 r.modules,

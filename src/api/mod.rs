@@ -267,11 +267,19 @@ async fn register_uav(
         .into_response())
 }
 
-/// Replaces a site's module layout (a GeoJSON FeatureCollection of module footprints).
+#[derive(Deserialize)]
+struct LayoutQuery {
+    /// `plain` keeps plain DBSCAN; default: module-aware.
+    consolidation: Option<String>,
+}
+
+/// Replaces a site's module layout (a GeoJSON FeatureCollection of module footprints) and,
+/// unless `?consolidation=plain`, turns module-aware consolidation on.
 async fn import_layout(
     State(state): State<AppState>,
     headers: HeaderMap,
     Path(site_id): Path<String>,
+    Query(q): Query<LayoutQuery>,
     body: axum::body::Bytes,
 ) -> Result<Response, ApiError> {
     admin(&state, &headers).await?;
@@ -279,7 +287,16 @@ async fn import_layout(
         .map_err(|_| ApiError::BadRequest("the layout is not UTF-8".into()))?;
     let layout = pvfleet_core::layout::ModuleLayout::from_geojson(text)
         .map_err(|e| ApiError::BadRequest(e.to_string()))?;
-    let done = crate::layout::import_layout(&state, &site_id, &layout).await?;
+    let keep_plain = match q.consolidation.as_deref() {
+        None | Some("module_aware") => false,
+        Some("plain") => true,
+        Some(other) => {
+            return Err(ApiError::BadRequest(format!(
+                "consolidation must be plain or module_aware, not {other:?}"
+            )))
+        }
+    };
+    let done = crate::layout::import_layout(&state, &site_id, &layout, keep_plain).await?;
     Ok(Json(done).into_response())
 }
 

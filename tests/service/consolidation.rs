@@ -482,6 +482,10 @@ async fn module_aware_consolidation_keeps_defects_on_neighbouring_modules_apart(
         ),
         (Some(12), Some(4))
     );
+    // Importing a layout turned module-aware consolidation on and split the chained defect.
+    assert_eq!(done["recluster"]["split"], 1, "{done}");
+    assert_eq!(live().await, 2);
+    // Asking again changes nothing.
     let r = no_redirects
         .post(app.url("/api/v1/admin/sites/S1/recluster"))
         .bearer_auth(&app.admin)
@@ -491,8 +495,11 @@ async fn module_aware_consolidation_keeps_defects_on_neighbouring_modules_apart(
         .unwrap();
     assert_eq!(r.status(), 200);
     let summary: Value = r.json().await.unwrap();
-    assert_eq!(summary["split"], 1, "{summary}");
-    assert_eq!(live().await, 2);
+    assert_eq!(
+        (summary["kept"].as_u64(), summary["split"].as_u64()),
+        (Some(2), Some(0)),
+        "{summary}"
+    );
     // New sightings go on consolidating module by module, and name their module.
     let (s, res) = app
         .post_report(&app.ingest_u1, &sight("r3", "U1", 2.0))
