@@ -379,7 +379,10 @@ async fn consolidate_and_write(
             module_idx: *m,
         })
         .collect();
+    let t_consolidated = t.elapsed();
+    let t = Instant::now();
     reports::insert_observations(tx, &report.site_id, consolidation_seq, &rows).await?;
+    let t_observations = t.elapsed();
     let merges: Vec<(String, String)> = outcome
         .merges
         .iter()
@@ -399,8 +402,13 @@ async fn consolidate_and_write(
     // Update the summary of every defect whose membership changed: from its stored
     // accumulator plus what this report added (cost proportional to the report), or from all
     // its observations when it lost one (a border move) or has no accumulator yet.
+    let t = Instant::now();
     let summaries = updated_summaries(tx, &report.site_id, &outcome, &rows).await?;
+    let t_summaries = t.elapsed();
+    let t = Instant::now();
     reports::upsert_defects(tx, &report.site_id, &summaries).await?;
+    let t_defects = t.elapsed();
+    let t = Instant::now();
 
     let created: HashSet<&str> = outcome
         .assignments
@@ -430,6 +438,7 @@ async fn consolidate_and_write(
         ));
     }
     reports::journal(tx, &report.site_id, &events).await?;
+    let t_journal = t.elapsed();
 
     let detections: Vec<Value> = report
         .detections
@@ -468,5 +477,17 @@ async fn consolidate_and_write(
         },
     )
     .await?;
+    // Where a report's time goes, for tuning (`pvfleet::ingest=debug`).
+    tracing::debug!(
+        detections = rows.len(),
+        touched = summaries.len(),
+        merges = outcome.merges.len(),
+        ?t_consolidated,
+        ?t_observations,
+        ?t_summaries,
+        ?t_defects,
+        ?t_journal,
+        "report written"
+    );
     Ok(result)
 }
