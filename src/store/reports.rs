@@ -356,8 +356,15 @@ pub async fn accumulators(
         .into_iter()
         .filter_map(|r| {
             let id: String = r.get(0);
-            let v: Value = r.get(1);
-            serde_json::from_value(v).ok().map(|a| (id, a))
+            let v: Vec<u8> = r.get(1);
+            match serde_json::from_slice(&v) {
+                Ok(a) => Some((id, a)),
+                Err(e) => {
+                    // Recomputed from the sightings instead; say so, it should not happen.
+                    tracing::warn!(defect = %id, error = %e, "unreadable defect accumulator");
+                    None
+                }
+            }
         })
         .collect())
 }
@@ -477,7 +484,7 @@ pub async fn upsert_defects(
     );
     let mut accs = Vec::with_capacity(n);
     for (d, acc) in defects {
-        accs.push(serde_json::to_value(acc).expect("an accumulator serialises"));
+        accs.push(serde_json::to_vec(acc).expect("an accumulator serialises"));
         let h: serde_json::Map<String, Value> = d
             .class_histogram
             .iter()
@@ -513,7 +520,7 @@ pub async fn upsert_defects(
          SELECT $1, i, c, l, h, cx, cm, t, ST_GeogFromText(ce), ST_GeogFromText(po), a, no, nf, nu, fs, ls, co, lo, me, ac
          FROM UNNEST($2::text[], $3::text[], $4::text[], $5::jsonb[], $6::float8[], $7::float8[], $8::float8[],
                      $9::text[], $10::text[], $11::float8[], $12::int4[], $13::int4[], $14::int4[],
-                     $15::timestamptz[], $16::timestamptz[], $17::int2[], $18::float8[], $19::jsonb[], $20::jsonb[])
+                     $15::timestamptz[], $16::timestamptz[], $17::int2[], $18::float8[], $19::jsonb[], $20::bytea[])
               AS x(i, c, l, h, cx, cm, t, ce, po, a, no, nf, nu, fs, ls, co, lo, me, ac)
          ON CONFLICT (site_id, defect_id) DO UPDATE SET class = EXCLUDED.class, label = EXCLUDED.label,
             class_histogram = EXCLUDED.class_histogram, conf_max = EXCLUDED.conf_max, conf_mean = EXCLUDED.conf_mean,

@@ -262,6 +262,11 @@ async fn stored_defects_equal_batch_dbscan_over_all_reports() {
     .await
     .unwrap();
     let mut tx = app.store.pool().begin().await.unwrap();
+    // Every live defect carries a stored accumulator that reads back.
+    let accs = pvfleet::store::reports::accumulators(&mut tx, "S1", &ids)
+        .await
+        .unwrap();
+    assert_eq!(accs.len(), ids.len());
     let fresh = pvfleet::store::reports::summarise_defects(&mut tx, "S1", &ids)
         .await
         .unwrap();
