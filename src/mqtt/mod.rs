@@ -216,12 +216,10 @@ async fn handle(
 ) -> bool {
     let topic = p.topic.clone();
     let Some((site, uav)) = parse_topic(&topic) else {
-        reject(
+        reject_topic(
             state,
             client,
             p,
-            None,
-            None,
             "wrong_topic",
             "not a pvfleet reports topic",
         )
@@ -298,20 +296,19 @@ async fn handle(
     }
 }
 
-async fn reject(
+/// Keeps and acks a message on a topic that names no site and UAV (no receipt can go back).
+async fn reject_topic(
     state: &AppState,
     client: &AsyncClient,
     p: &Publish,
-    site: Option<&str>,
-    uav: Option<&str>,
     reason: &str,
     why: &str,
 ) {
     let problems = json!([{"pointer": "", "message": why}]);
     if let Err(e) = insert_rejected(
         state.store.pool(),
-        site,
-        uav,
+        None,
+        None,
         "mqtt",
         &p.payload,
         reason,

@@ -81,7 +81,7 @@ impl Broker {
 
     fn stop(&mut self) {
         if let Some(mut c) = self.child.take() {
-            unsafe_sigterm(c.id());
+            sigterm(c.id());
             let deadline = Instant::now() + Duration::from_secs(5);
             while c.try_wait().unwrap().is_none() && Instant::now() < deadline {
                 std::thread::sleep(Duration::from_millis(20));
@@ -92,7 +92,7 @@ impl Broker {
     }
 }
 
-fn unsafe_sigterm(pid: u32) {
+fn sigterm(pid: u32) {
     let _ = Command::new("kill")
         .arg("-TERM")
         .arg(pid.to_string())
