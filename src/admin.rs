@@ -21,6 +21,32 @@ pub fn check_id(what: &str, id: &str) -> Result<(), ApiError> {
     Ok(())
 }
 
+/// Checks clustering settings: eps within [0.01, 100000] m, min_pts at least 1.
+pub fn check_settings(eps_m: Option<f64>, min_pts: Option<i32>) -> Result<(), ApiError> {
+    if let Some(eps_m) = eps_m.filter(|e| !(0.01..=100_000.0).contains(e)) {
+        return Err(ApiError::BadRequest(format!(
+            "eps_m must be within [0.01, 100000], got {eps_m}"
+        )));
+    }
+    if let Some(min_pts) = min_pts.filter(|m| *m < 1) {
+        return Err(ApiError::BadRequest(format!(
+            "min_pts must be at least 1, got {min_pts}"
+        )));
+    }
+    Ok(())
+}
+
+/// Whether a consolidation name means module-aware: `module_aware` or `plain`.
+pub fn parse_consolidation(name: &str) -> Result<bool, ApiError> {
+    match name {
+        "module_aware" => Ok(true),
+        "plain" => Ok(false),
+        other => Err(ApiError::BadRequest(format!(
+            "consolidation must be plain or module_aware, not {other:?}"
+        ))),
+    }
+}
+
 /// Creates a site with clustering settings (defaults: the paper's eps 1.0 m, min_pts 2).
 pub async fn create_site(
     store: &PgStore,
@@ -30,17 +56,8 @@ pub async fn create_site(
     min_pts: Option<i32>,
 ) -> Result<Site, ApiError> {
     check_id("site_id", site_id)?;
+    check_settings(eps_m, min_pts)?;
     let (eps_m, min_pts) = (eps_m.unwrap_or(1.0), min_pts.unwrap_or(2));
-    if !(0.01..=100_000.0).contains(&eps_m) {
-        return Err(ApiError::BadRequest(format!(
-            "eps_m must be within [0.01, 100000], got {eps_m}"
-        )));
-    }
-    if min_pts < 1 {
-        return Err(ApiError::BadRequest(format!(
-            "min_pts must be at least 1, got {min_pts}"
-        )));
-    }
     Ok(store
         .create_site(site_id, name.unwrap_or(site_id), eps_m, min_pts)
         .await?)

@@ -253,7 +253,11 @@ async fn run(cli: Cli) -> Result<()> {
             let s = PgStore::connect(&config.database_url, 2, Duration::from_secs(10)).await?;
             s.migrate().await?;
             let state = pvfleet::state::AppState::new(config, s);
-            let module_aware = consolidation.as_deref().map(|c| c == "module_aware");
+            let module_aware = consolidation
+                .as_deref()
+                .map(pvfleet::admin::parse_consolidation)
+                .transpose()
+                .map_err(api_error)?;
             let r =
                 pvfleet::recluster::recluster(&state, &site, eps_m, min_pts, module_aware).await?;
             println!(

@@ -288,13 +288,8 @@ async fn import_layout(
     let layout = pvfleet_core::layout::ModuleLayout::from_geojson(text)
         .map_err(|e| ApiError::BadRequest(e.to_string()))?;
     let keep_plain = match q.consolidation.as_deref() {
-        None | Some("module_aware") => false,
-        Some("plain") => true,
-        Some(other) => {
-            return Err(ApiError::BadRequest(format!(
-                "consolidation must be plain or module_aware, not {other:?}"
-            )))
-        }
+        Some(name) => !crate::admin::parse_consolidation(name)?,
+        None => false,
     };
     let done = crate::layout::import_layout(&state, &site_id, &layout, keep_plain).await?;
     Ok(Json(done).into_response())
@@ -325,26 +320,12 @@ async fn recluster(
     } else {
         json_body(&body)?
     };
-    let module_aware = match r.consolidation.as_deref() {
-        None => None,
-        Some("plain") => Some(false),
-        Some("module_aware") => Some(true),
-        Some(other) => {
-            return Err(ApiError::BadRequest(format!(
-                "consolidation must be plain or module_aware, not {other:?}"
-            )))
-        }
-    };
-    if let Some(e) = r.eps_m {
-        if !(0.01..=100_000.0).contains(&e) {
-            return Err(ApiError::BadRequest(format!(
-                "eps_m must be within [0.01, 100000], got {e}"
-            )));
-        }
-    }
-    if r.min_pts.is_some_and(|m| m < 1) {
-        return Err(ApiError::BadRequest("min_pts must be at least 1".into()));
-    }
+    let module_aware = r
+        .consolidation
+        .as_deref()
+        .map(crate::admin::parse_consolidation)
+        .transpose()?;
+    crate::admin::check_settings(r.eps_m, r.min_pts)?;
     let summary =
         crate::recluster::recluster(&state, &site_id, r.eps_m, r.min_pts, module_aware).await?;
     Ok(Json(summary).into_response())

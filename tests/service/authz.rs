@@ -104,49 +104,32 @@ async fn admin_endpoints_need_an_admin() {
     let app = spawn_app().await;
     let body = serde_json::json!({"site_id": "S9", "name": "Nine"});
     let r = app
-        .http
-        .post(app.url("/api/v1/admin/sites"))
-        .bearer_auth(&app.ingest_u1)
-        .body(body.to_string())
-        .send()
-        .await
-        .unwrap();
+        .post("/api/v1/admin/sites", &app.ingest_u1, body.to_string())
+        .await;
     assert_eq!(r.status(), 403);
     let r = app
-        .http
-        .post(app.url("/api/v1/admin/sites"))
-        .bearer_auth(&app.admin)
-        .body(body.to_string())
-        .send()
-        .await
-        .unwrap();
+        .post("/api/v1/admin/sites", &app.admin, body.to_string())
+        .await;
     assert_eq!(r.status(), 201);
     let r = app
-        .http
-        .post(app.url("/api/v1/admin/sites"))
-        .bearer_auth(&app.admin)
-        .body(body.to_string())
-        .send()
-        .await
-        .unwrap();
+        .post("/api/v1/admin/sites", &app.admin, body.to_string())
+        .await;
     assert_eq!(r.status(), 409);
     let r = app
-        .http
-        .post(app.url("/api/v1/admin/sites/S9/uavs"))
-        .bearer_auth(&app.admin)
-        .body(serde_json::json!({"uav_id": "U7"}).to_string())
-        .send()
-        .await
-        .unwrap();
+        .post(
+            "/api/v1/admin/sites/S9/uavs",
+            &app.admin,
+            serde_json::json!({"uav_id": "U7"}).to_string(),
+        )
+        .await;
     assert_eq!(r.status(), 201);
     let r = app
-        .http
-        .post(app.url("/api/v1/admin/tokens"))
-        .bearer_auth(&app.admin)
-        .body(serde_json::json!({"role": "ingest", "sites": ["S9"], "uav": "U7"}).to_string())
-        .send()
-        .await
-        .unwrap();
+        .post(
+            "/api/v1/admin/tokens",
+            &app.admin,
+            serde_json::json!({"role": "ingest", "sites": ["S9"], "uav": "U7"}).to_string(),
+        )
+        .await;
     assert_eq!(r.status(), 201);
     let made: Value = r.json().await.unwrap();
     let t = made["token"].as_str().unwrap().to_string();
@@ -170,13 +153,12 @@ async fn admin_endpoints_need_an_admin() {
     assert!(!text.contains(t.split('_').nth(2).unwrap()));
     // Bad admin input is a 400 problem.
     let r = app
-        .http
-        .post(app.url("/api/v1/admin/tokens"))
-        .bearer_auth(&app.admin)
-        .body(serde_json::json!({"role": "ingest", "sites": ["S9"]}).to_string())
-        .send()
-        .await
-        .unwrap();
+        .post(
+            "/api/v1/admin/tokens",
+            &app.admin,
+            serde_json::json!({"role": "ingest", "sites": ["S9"]}).to_string(),
+        )
+        .await;
     assert_eq!(r.status(), 400);
     app.stop().await;
 }

@@ -423,7 +423,6 @@ fn table_layout() -> String {
 #[tokio::test]
 async fn module_aware_consolidation_keeps_defects_on_neighbouring_modules_apart() {
     let app = spawn_app().await;
-    let no_redirects = reqwest::Client::new();
     // Two hot spots 0.8 m apart, on the two tiers of one table (within eps = 1 m).
     let (a, b) = (at(1.0, 0.7), at(1.0, 1.5));
     let sight = |id: &str, uav: &str, jitter: f64| {
@@ -463,21 +462,17 @@ async fn module_aware_consolidation_keeps_defects_on_neighbouring_modules_apart(
         "plain DBSCAN at eps 1 m chains the two modules"
     );
     // Import the layout; switching to module-aware needs it.
-    let r = no_redirects
-        .post(app.url("/api/v1/admin/sites/S1/recluster"))
-        .bearer_auth(&app.admin)
-        .body(serde_json::json!({"consolidation": "module_aware"}).to_string())
-        .send()
-        .await
-        .unwrap();
+    let r = app
+        .post(
+            "/api/v1/admin/sites/S1/recluster",
+            &app.admin,
+            serde_json::json!({"consolidation": "module_aware"}).to_string(),
+        )
+        .await;
     assert_eq!(r.status(), 409, "no layout yet");
-    let r = no_redirects
-        .post(app.url("/api/v1/admin/sites/S1/layout"))
-        .bearer_auth(&app.admin)
-        .body(table_layout())
-        .send()
-        .await
-        .unwrap();
+    let r = app
+        .post("/api/v1/admin/sites/S1/layout", &app.admin, table_layout())
+        .await;
     assert_eq!(r.status(), 200);
     let done: Value = r.json().await.unwrap();
     assert_eq!(
@@ -491,13 +486,13 @@ async fn module_aware_consolidation_keeps_defects_on_neighbouring_modules_apart(
     assert_eq!(done["recluster"]["split"], 1, "{done}");
     assert_eq!(live().await, 2);
     // Asking again changes nothing.
-    let r = no_redirects
-        .post(app.url("/api/v1/admin/sites/S1/recluster"))
-        .bearer_auth(&app.admin)
-        .body(serde_json::json!({"consolidation": "module_aware"}).to_string())
-        .send()
-        .await
-        .unwrap();
+    let r = app
+        .post(
+            "/api/v1/admin/sites/S1/recluster",
+            &app.admin,
+            serde_json::json!({"consolidation": "module_aware"}).to_string(),
+        )
+        .await;
     assert_eq!(r.status(), 200);
     let summary: Value = r.json().await.unwrap();
     assert_eq!(

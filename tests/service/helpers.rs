@@ -221,6 +221,17 @@ impl TestApp {
         format!("http://{}{path}", self.addr)
     }
 
+    /// POSTs `body` to `path` with a bearer token (no content type: admin calls).
+    pub async fn post(&self, path: &str, token: &str, body: String) -> reqwest::Response {
+        self.http
+            .post(self.url(path))
+            .bearer_auth(token)
+            .body(body)
+            .send()
+            .await
+            .unwrap()
+    }
+
     pub async fn post_report(&self, token: &str, body: &Value) -> (u16, Value) {
         let r = self
             .http
