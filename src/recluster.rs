@@ -164,7 +164,7 @@ pub async fn recluster(
     .doing("writing the new assignment")?;
     let ids: Vec<String> = new_members.keys().map(|s| s.to_string()).collect();
     let summaries = reports::summarise_defects(&mut tx, site_id, &ids).await?;
-    reports::upsert_defects(&mut tx, site_id, &summaries).await?;
+    reports::upsert_defects(&mut tx, site_id, summaries.iter().map(|(s, a)| (s, a))).await?;
     let mut events = Vec::new();
     let reason = format!(
         "recluster at eps {} m, min_pts {}",

@@ -8,8 +8,9 @@ use crate::fleet::catch_up;
 use crate::state::AppState;
 use crate::store::reports::{self, NewObservation, StoredReport};
 use crate::store::{Doing, StoreError};
+use pvfleet_core::alarm::{alarm_event, Before};
 use pvfleet_core::fleet::{AssignmentStatus, ObservationKey};
-use pvfleet_core::merge::{DefectAccumulator, Observation};
+use pvfleet_core::merge::{DefectAccumulator, DefectSummary, Observation};
 use pvfleet_core::report::{parse_report, Problem, ProblemKind, Rejection, Report};
 use serde_json::{json, Value};
 use std::collections::{HashMap, HashSet};
@@ -249,13 +250,17 @@ async fn accept_inner(
     }
 }
 
+/// A touched defect's new summary and accumulator, and its summary before the report
+/// (`None` when it is new or was rebuilt from its sightings).
+type Touched = (DefectSummary, DefectAccumulator, Option<DefectSummary>);
+
 /// The new summaries (with accumulators) of the defects an insert touched.
 async fn updated_summaries(
     tx: &mut sqlx::PgConnection,
     site_id: &str,
     outcome: &pvfleet_core::fleet::InsertOutcome,
     rows: &[NewObservation],
-) -> Result<Vec<(pvfleet_core::merge::DefectSummary, DefectAccumulator)>, StoreError> {
+) -> Result<Vec<Touched>, StoreError> {
     let moved: HashSet<&str> = outcome
         .moves
         .iter()
@@ -284,11 +289,15 @@ async fn updated_summaries(
             recompute.push(id.clone());
             continue;
         }
+        let mut before = None;
         let mut acc = if created.contains(id.as_str()) {
             None
         } else {
             match stored.remove(id) {
-                Some(a) => Some(a),
+                Some(a) => {
+                    before = Some(a.summary(id));
+                    Some(a)
+                }
                 None => {
                     recompute.push(id.clone());
                     continue;
@@ -311,9 +320,14 @@ async fn updated_summaries(
             }
         }
         let acc = acc.expect("a touched defect has sightings");
-        out.push((acc.summary(id), acc));
+        out.push((acc.summary(id), acc, before));
     }
-    out.extend(reports::summarise_defects(tx, site_id, &recompute).await?);
+    out.extend(
+        reports::summarise_defects(tx, site_id, &recompute)
+            .await?
+            .into_iter()
+            .map(|(s, a)| (s, a, None)),
+    );
     Ok(out)
 }
 
@@ -403,10 +417,10 @@ async fn consolidate_and_write(
     // accumulator plus what this report added (cost proportional to the report), or from all
     // its observations when it lost one (a border move) or has no accumulator yet.
     let t = Instant::now();
-    let summaries = updated_summaries(tx, &report.site_id, &outcome, &rows).await?;
+    let touched = updated_summaries(tx, &report.site_id, &outcome, &rows).await?;
     let t_summaries = t.elapsed();
     let t = Instant::now();
-    reports::upsert_defects(tx, &report.site_id, &summaries).await?;
+    reports::upsert_defects(tx, &report.site_id, touched.iter().map(|(s, a, _)| (s, a))).await?;
     let t_defects = t.elapsed();
     let t = Instant::now();
 
@@ -424,18 +438,20 @@ async fn consolidate_and_write(
             json!({"from": m.from, "into": m.into, "report_id": report_id}),
         ));
     }
-    for (s, _) in &summaries {
-        let kind = if created.contains(s.id.as_str()) {
-            "raised"
-        } else {
-            "updated"
+    for (s, _, before) in &touched {
+        let before = match before {
+            Some(b) => Before::Known(b),
+            None if created.contains(s.id.as_str()) => Before::New,
+            None => Before::Unknown,
         };
-        events.push((
-            kind,
-            s.id.clone(),
-            json!({"class": s.class.name(), "coa": s.coa.number(), "severity": s.coa.severity(),
-                   "temp_peak_c": s.temp_peak_c, "observations": s.observation_count, "report_id": report_id}),
-        ));
+        if let Some(event) = alarm_event(before, s) {
+            events.push((
+                event.name(),
+                s.id.clone(),
+                json!({"class": s.class.name(), "coa": s.coa.number(), "severity": s.coa.severity(),
+                       "temp_peak_c": s.temp_peak_c, "observations": s.observation_count, "report_id": report_id}),
+            ));
+        }
     }
     reports::journal(tx, &report.site_id, &events).await?;
     let t_journal = t.elapsed();
@@ -480,7 +496,7 @@ async fn consolidate_and_write(
     // Where a report's time goes, for tuning (`pvfleet::ingest=debug`).
     tracing::debug!(
         detections = rows.len(),
-        touched = summaries.len(),
+        touched = touched.len(),
         merges = outcome.merges.len(),
         ?t_consolidated,
         ?t_observations,

@@ -4,6 +4,7 @@
 //! Geometry travels as WKT text built here and parsed by PostGIS (`ST_GeogFromText`), so
 //! no geometry type crosses the driver; coordinates are written `lon lat` as WKT requires.
 
+pub mod copy;
 pub mod reports;
 
 use crate::auth::{Principal, Role};

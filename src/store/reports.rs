@@ -2,6 +2,7 @@
 //! merges, the alarm journal and rejected reports. Every function here runs inside the one
 //! transaction of a report (except [`insert_rejected`] and [`report_status`]).
 
+use super::copy::CopyText;
 use super::{Doing, StoreError};
 use chrono::{DateTime, Utc};
 use pvfleet_core::geodesy::LatLon;
@@ -196,73 +197,55 @@ pub struct NewObservation {
     pub module_idx: Option<i32>,
 }
 
-/// Inserts a report's observations in one statement.
+/// Inserts a report's observations with one `COPY` (geography parsed from EWKT by PostGIS).
 pub async fn insert_observations(
     tx: &mut PgConnection,
     site_id: &str,
     consolidation_seq: i64,
     rows: &[NewObservation],
 ) -> Result<(), StoreError> {
-    let mut seq = Vec::with_capacity(rows.len());
-    let (mut uav, mut report, mut key, mut flight, mut det) =
-        (vec![], vec![], vec![], vec![], vec![]);
-    let (mut class, mut label, mut conf, mut temp) = (vec![], vec![], vec![], vec![]);
-    let mut module = Vec::with_capacity(rows.len());
-    let (mut centroid, mut polygon, mut media, mut captured, mut defect) =
-        (vec![], vec![], vec![], vec![], vec![]);
+    if rows.is_empty() {
+        return Ok(());
+    }
+    let mut text = CopyText::with_capacity(rows.len() * 400);
     for r in rows {
         let o = &r.observation;
-        seq.push(r.obs_seq);
-        uav.push(o.uav.clone());
-        report.push(r.report_id.clone());
-        key.push(o.report_key.clone());
-        flight.push(o.flight_id.clone());
-        det.push(o.detection_id.clone());
-        class.push(o.class.name().to_string());
-        label.push(o.label.clone());
-        conf.push(o.conf);
-        temp.push(o.temp_c);
-        centroid.push(point_wkt(o.centroid));
-        polygon.push(polygon_wkt(&o.ring));
-        media.push(
-            o.media
-                .as_ref()
-                .map(|m| serde_json::to_value(m).expect("media serialises")),
-        );
-        captured.push(o.captured);
-        defect.push(r.defect_id.clone());
-        module.push(r.module_idx);
+        let media = o
+            .media
+            .as_ref()
+            .map(|m| serde_json::to_string(m).expect("media serialises"));
+        text.text(site_id)
+            .plain(r.obs_seq)
+            .plain(consolidation_seq)
+            .text(&o.uav)
+            .text(&r.report_id)
+            .text(&o.report_key)
+            .opt_text(o.flight_id.as_deref())
+            .text(&o.detection_id)
+            .text(o.class.name())
+            .text(&o.label)
+            .plain(o.conf)
+            .opt_plain(o.temp_c)
+            .text(&point_wkt(o.centroid))
+            .text(&polygon_wkt(&o.ring))
+            .opt_text(media.as_deref())
+            .time(o.captured)
+            .text(&r.defect_id)
+            .opt_plain(r.module_idx);
+        text.end_row();
     }
-    sqlx::query(
-        "INSERT INTO observations (site_id, obs_seq, consolidation_seq, uav_id, report_id, report_key, flight_id,
-            detection_id, class, label, conf, temp_c, centroid, polygon, media, captured_at, defect_id, module_idx)
-         SELECT $1, s, $2, u, r, k, f, d, c, l, cf, t, ST_GeogFromText(ce), ST_GeogFromText(po), m, ca, de, mo
-         FROM UNNEST($3::bigint[], $4::text[], $5::text[], $6::text[], $7::text[], $8::text[], $9::text[],
-                     $10::text[], $11::float8[], $12::float8[], $13::text[], $14::text[], $15::jsonb[],
-                     $16::timestamptz[], $17::text[], $18::int4[])
-              AS x(s, u, r, k, f, d, c, l, cf, t, ce, po, m, ca, de, mo)",
-    )
-    .bind(site_id)
-    .bind(consolidation_seq)
-    .bind(&seq)
-    .bind(&uav)
-    .bind(&report)
-    .bind(&key)
-    .bind(&flight)
-    .bind(&det)
-    .bind(&class)
-    .bind(&label)
-    .bind(&conf)
-    .bind(&temp)
-    .bind(&centroid)
-    .bind(&polygon)
-    .bind(&media)
-    .bind(&captured)
-    .bind(&defect)
-    .bind(&module)
-    .execute(&mut *tx)
-    .await
-    .doing("storing the observations")?;
+    let mut copy = tx
+        .copy_in_raw(
+            "COPY observations (site_id, obs_seq, consolidation_seq, uav_id, report_id, report_key, flight_id,
+                detection_id, class, label, conf, temp_c, centroid, polygon, media, captured_at, defect_id, module_idx)
+             FROM STDIN",
+        )
+        .await
+        .doing("starting the observations COPY")?;
+    copy.send(text.as_bytes())
+        .await
+        .doing("sending the observations")?;
+    copy.finish().await.doing("storing the observations")?;
     Ok(())
 }
 
@@ -453,12 +436,12 @@ fn parse_polygon_wkt(wkt: &str) -> Vec<LatLon> {
 }
 
 /// Writes defect summaries (insert or update), keeping operator status.
-pub async fn upsert_defects(
+pub async fn upsert_defects<'a>(
     tx: &mut PgConnection,
     site_id: &str,
-    defects: &[(DefectSummary, DefectAccumulator)],
+    defects: impl ExactSizeIterator<Item = (&'a DefectSummary, &'a DefectAccumulator)>,
 ) -> Result<(), StoreError> {
-    if defects.is_empty() {
+    if defects.len() == 0 {
         return Ok(());
     }
     // One statement for all of them: a 10,000-detection flight touches thousands.
@@ -514,21 +497,29 @@ pub async fn upsert_defects(
         );
     }
     sqlx::query(
-        "INSERT INTO defects (site_id, defect_id, class, label, class_histogram, conf_max, conf_mean, temp_peak_c,
+        // An UPDATE of the defects that exist and an INSERT of the rest: cheaper than
+        // INSERT … ON CONFLICT DO UPDATE, whose speculative insertion costs an index probe
+        // and a conflict per existing row (~25 % of the statement in a re-flight).
+        "WITH x AS MATERIALIZED (
+            SELECT i, c, l, h, cx, cm, t, ST_GeogFromText(ce) AS ce, ST_GeogFromText(po) AS po, a, no, nf, nu, fs, ls,
+                   co, lo, me, ac
+            FROM UNNEST($2::text[], $3::text[], $4::text[], $5::jsonb[], $6::float8[], $7::float8[], $8::float8[],
+                        $9::text[], $10::text[], $11::float8[], $12::int4[], $13::int4[], $14::int4[],
+                        $15::timestamptz[], $16::timestamptz[], $17::int2[], $18::float8[], $19::jsonb[], $20::bytea[])
+                 AS u(i, c, l, h, cx, cm, t, ce, po, a, no, nf, nu, fs, ls, co, lo, me, ac)
+         ), updated AS (
+            UPDATE defects d SET class = x.c, label = x.l, class_histogram = x.h, conf_max = x.cx, conf_mean = x.cm,
+                temp_peak_c = x.t, centroid = x.ce, polygon = x.po, area_m2 = x.a, observation_count = x.no,
+                flight_count = x.nf, uav_count = x.nu, first_seen = x.fs, last_seen = x.ls, coa = x.co,
+                power_loss_fraction = x.lo, media = x.me, acc = x.ac, merged_into = NULL, updated_at = now()
+            FROM x WHERE d.site_id = $1 AND d.defect_id = x.i
+            RETURNING d.defect_id
+         )
+         INSERT INTO defects (site_id, defect_id, class, label, class_histogram, conf_max, conf_mean, temp_peak_c,
             centroid, polygon, area_m2, observation_count, flight_count, uav_count, first_seen, last_seen, coa,
             power_loss_fraction, media, acc)
-         SELECT $1, i, c, l, h, cx, cm, t, ST_GeogFromText(ce), ST_GeogFromText(po), a, no, nf, nu, fs, ls, co, lo, me, ac
-         FROM UNNEST($2::text[], $3::text[], $4::text[], $5::jsonb[], $6::float8[], $7::float8[], $8::float8[],
-                     $9::text[], $10::text[], $11::float8[], $12::int4[], $13::int4[], $14::int4[],
-                     $15::timestamptz[], $16::timestamptz[], $17::int2[], $18::float8[], $19::jsonb[], $20::bytea[])
-              AS x(i, c, l, h, cx, cm, t, ce, po, a, no, nf, nu, fs, ls, co, lo, me, ac)
-         ON CONFLICT (site_id, defect_id) DO UPDATE SET class = EXCLUDED.class, label = EXCLUDED.label,
-            class_histogram = EXCLUDED.class_histogram, conf_max = EXCLUDED.conf_max, conf_mean = EXCLUDED.conf_mean,
-            temp_peak_c = EXCLUDED.temp_peak_c, centroid = EXCLUDED.centroid, polygon = EXCLUDED.polygon,
-            area_m2 = EXCLUDED.area_m2, observation_count = EXCLUDED.observation_count,
-            flight_count = EXCLUDED.flight_count, uav_count = EXCLUDED.uav_count, first_seen = EXCLUDED.first_seen,
-            last_seen = EXCLUDED.last_seen, coa = EXCLUDED.coa, power_loss_fraction = EXCLUDED.power_loss_fraction,
-            media = EXCLUDED.media, acc = EXCLUDED.acc, merged_into = NULL, updated_at = now()",
+         SELECT $1, i, c, l, h, cx, cm, t, ce, po, a, no, nf, nu, fs, ls, co, lo, me, ac
+         FROM x WHERE i NOT IN (SELECT defect_id FROM updated)",
     )
     .bind(site_id)
     .bind(&id)

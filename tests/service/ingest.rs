@@ -234,3 +234,72 @@ async fn gzip_bodies_are_accepted_and_oversized_ones_refused() {
     assert_eq!(app.count("reports").await, 1);
     app.stop().await;
 }
+
+#[tokio::test]
+async fn text_that_copy_reserves_is_stored_exactly() {
+    // Observations go in through COPY's text format, where a backslash starts an escape
+    // (`\N` is NULL, `\t` a tab): backslashes in labels, ids and media links must arrive
+    // unchanged. (Control characters are refused by validation.)
+    let app = spawn_app().await;
+    let a = at(0.0, 0.0);
+    let mut d = detection(
+        "d\\t1\\x",
+        "weird\\tlabel\\nwith \\N and \\\\",
+        0.9,
+        a.0,
+        a.1,
+    );
+    d["media"] = json!({"rgb": "gs://b/a\\b\\tc.jpg"});
+    d.as_object_mut().unwrap().remove("temp_C");
+    let body = report("r\\-odd", "S1", "U1", vec![d]);
+    let (status, res) = app.post_report(&app.ingest_u1, &body).await;
+    assert_eq!(status, 201, "{res}");
+    let (det, label, rgb, temp, report_id): (String, String, String, Option<f64>, String) =
+        sqlx::query_as(
+            "SELECT detection_id, label, media->>'rgb', temp_c, report_id FROM observations",
+        )
+        .fetch_one(app.store.pool())
+        .await
+        .unwrap();
+    assert_eq!(det, "d\\t1\\x");
+    assert_eq!(label, "weird\\tlabel\\nwith \\N and \\\\");
+    assert_eq!(rgb, "gs://b/a\\b\\tc.jpg");
+    assert_eq!(temp, None);
+    assert_eq!(report_id, "r\\-odd");
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn a_resighting_journals_only_what_scada_acts_on() {
+    let app = spawn_app().await;
+    let a = at(0.0, 0.0);
+    let send = |id: &str, temp: f64| {
+        let mut d = detection(&format!("{id}-d"), "hotspot_single", 0.9, a.0, a.1);
+        d["temp_C"] = json!(temp);
+        report(id, "S1", "U1", vec![d])
+    };
+    for (id, temp) in [("r1", 70.0), ("r2", 70.0), ("r3", 70.4), ("r4", 75.0)] {
+        let (status, res) = app.post_report(&app.ingest_u1, &send(id, temp)).await;
+        assert_eq!(status, 201, "{res}");
+    }
+    let events: Vec<(String, Option<f64>, String)> = sqlx::query_as(
+        "SELECT event, (payload->>'temp_peak_c')::float8, payload->>'report_id' FROM alarm_journal ORDER BY seq",
+    )
+    .fetch_all(app.store.pool())
+    .await
+    .unwrap();
+    // r2 (same heat) and r3 (+0.4 K) change nothing an operator acts on; r4 (+5 K) does.
+    assert_eq!(
+        events,
+        vec![
+            ("raised".to_string(), Some(70.0), "r1".to_string()),
+            ("updated".to_string(), Some(75.0), "r4".to_string())
+        ]
+    );
+    let n: i32 = sqlx::query_scalar("SELECT observation_count FROM defects")
+        .fetch_one(app.store.pool())
+        .await
+        .unwrap();
+    assert_eq!(n, 4, "every sighting still counts on the defect");
+    app.stop().await;
+}

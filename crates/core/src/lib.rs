@@ -20,6 +20,7 @@
 //! assert_eq!(defects[0].class.name(), "hotspot_single");
 //! ```
 
+pub mod alarm;
 pub mod dbscan;
 pub mod export;
 pub mod fleet;
