@@ -442,6 +442,16 @@ async fn main() {
         flight_ms.push(t.elapsed().as_secs_f64() * 1000.0);
     }
     flight_ms.sort_by(f64::total_cmp);
+    // What a defect row weighs (a row over ~2 kB is TOASTed, and each update pays for it).
+    let (acc_b, poly_b, row_b, toast_b): (f64, f64, f64, i64) = sqlx::query_as(
+        "SELECT avg(pg_column_size(acc))::float8, avg(pg_column_size(polygon))::float8,
+                avg(pg_column_size(d.*))::float8,
+                (SELECT pg_relation_size(reltoastrelid) FROM pg_class WHERE relname = 'defects')
+         FROM defects d WHERE site_id = 'BIG'",
+    )
+    .fetch_one(state.store.pool())
+    .await
+    .unwrap();
 
     println!("COPY of observation rows (same columns, geography from WKT): {copy_rps:.0} rows/s");
     println!();
@@ -454,6 +464,9 @@ async fn main() {
     println!(
         "10,000-detection flight into a site holding {seed_obs} observations (in-process accept, commit included): {:.0} / {:.0} / {:.0} ms (3 runs)",
         flight_ms[0], flight_ms[1], flight_ms[2]
+    );
+    println!(
+        "defect rows of site BIG: accumulator {acc_b:.0} B, polygon {poly_b:.0} B, whole row {row_b:.0} B on average; TOAST {toast_b} B"
     );
     let _ = tx.send(());
     let _ = server_task.await;

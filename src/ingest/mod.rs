@@ -179,7 +179,10 @@ async fn accept_inner(
         )
         .into());
     };
-    if !reports::uav_registered(&mut tx, &report.site_id, &report.uav).await? {
+    let report_id = report.effective_id();
+    let digest = report.content_digest();
+    let pre = reports::precheck(&mut tx, &report.site_id, &report.uav, &report_id).await?;
+    if !pre.uav_registered {
         return Err(problem(
             "/uav",
             ProblemKind::OutOfRange,
@@ -190,11 +193,7 @@ async fn accept_inner(
         )
         .into());
     }
-    let report_id = report.effective_id();
-    let digest = report.content_digest();
-    if let Some((stored, mut result)) =
-        reports::find_report(&mut tx, &report.site_id, &report.uav, &report_id).await?
-    {
+    if let Some((stored, mut result)) = pre.stored {
         if stored.as_slice() != digest.as_slice() {
             return Err(IngestError::Conflict {
                 report_id,

@@ -88,36 +88,39 @@ pub async fn load_layout(
         })
 }
 
-/// Whether the UAV is registered on the site.
-pub async fn uav_registered(
-    tx: &mut PgConnection,
-    site_id: &str,
-    uav_id: &str,
-) -> Result<bool, StoreError> {
-    let n: i64 = sqlx::query_scalar("SELECT count(*) FROM uavs WHERE site_id = $1 AND uav_id = $2")
-        .bind(site_id)
-        .bind(uav_id)
-        .fetch_one(&mut *tx)
-        .await
-        .doing("checking the UAV's registration")?;
-    Ok(n > 0)
+/// What is known of a report before consolidating it: whether its UAV is registered on the
+/// site, and (for a replay) the stored content hash and answer.
+#[derive(Debug)]
+pub struct Precheck {
+    /// The UAV is registered on the site.
+    pub uav_registered: bool,
+    /// `(body_sha256, result)` when this report id of this UAV is already stored.
+    pub stored: Option<(Vec<u8>, Value)>,
 }
 
-/// A stored report's content hash and the answer it was given.
-pub async fn find_report(
+/// Reads the [`Precheck`] of a report, in one round trip.
+pub async fn precheck(
     tx: &mut PgConnection,
     site_id: &str,
     uav_id: &str,
     report_id: &str,
-) -> Result<Option<(Vec<u8>, Value)>, StoreError> {
-    let row = sqlx::query("SELECT body_sha256, result FROM reports WHERE site_id = $1 AND uav_id = $2 AND report_id = $3")
-        .bind(site_id)
-        .bind(uav_id)
-        .bind(report_id)
-        .fetch_optional(&mut *tx)
-        .await
-        .doing("looking up the report id")?;
-    Ok(row.map(|r| (r.get(0), r.get(1))))
+) -> Result<Precheck, StoreError> {
+    let row = sqlx::query(
+        "SELECT EXISTS (SELECT 1 FROM uavs WHERE site_id = $1 AND uav_id = $2), r.body_sha256, r.result
+         FROM (SELECT 1) AS one
+         LEFT JOIN reports r ON r.site_id = $1 AND r.uav_id = $2 AND r.report_id = $3",
+    )
+    .bind(site_id)
+    .bind(uav_id)
+    .bind(report_id)
+    .fetch_one(&mut *tx)
+    .await
+    .doing("checking the UAV's registration and the report id")?;
+    let digest: Option<Vec<u8>> = row.get(1);
+    Ok(Precheck {
+        uav_registered: row.get(0),
+        stored: digest.map(|d| (d, row.get(2))),
+    })
 }
 
 /// One observation to replay into the fleet clustering.
@@ -556,25 +559,19 @@ pub async fn journal(
     if events.is_empty() {
         return Ok(());
     }
-    let last: i64 = sqlx::query_scalar(
-        "UPDATE sites SET alarm_seq = alarm_seq + $2 WHERE site_id = $1 RETURNING alarm_seq",
-    )
-    .bind(site_id)
-    .bind(events.len() as i64)
-    .fetch_one(&mut *tx)
-    .await
-    .doing("reserving alarm sequence numbers")?;
-    let first = last - events.len() as i64 + 1;
-    let seqs: Vec<i64> = (first..=last).collect();
     let kinds: Vec<&str> = events.iter().map(|e| e.0).collect();
     let ids: Vec<&str> = events.iter().map(|e| e.1.as_str()).collect();
     let payloads: Vec<&Value> = events.iter().map(|e| &e.2).collect();
+    // Reserving the sequence numbers and writing the events is one statement; the UPDATE
+    // takes the site row's lock, so sequences are gap-free and strictly increasing.
     sqlx::query(
-        "INSERT INTO alarm_journal (site_id, seq, event, defect_id, payload)
-         SELECT $1, s, e, d, p FROM UNNEST($2::bigint[], $3::text[], $4::text[], $5::jsonb[]) AS x(s, e, d, p)",
+        "WITH s AS (UPDATE sites SET alarm_seq = alarm_seq + $2 WHERE site_id = $1 RETURNING alarm_seq)
+         INSERT INTO alarm_journal (site_id, seq, event, defect_id, payload)
+         SELECT $1, s.alarm_seq - $2 + x.n, x.e, x.d, x.p
+         FROM s, UNNEST($3::text[], $4::text[], $5::jsonb[]) WITH ORDINALITY AS x(e, d, p, n)",
     )
     .bind(site_id)
-    .bind(&seqs)
+    .bind(events.len() as i64)
     .bind(&kinds)
     .bind(&ids)
     .bind(&payloads)
@@ -613,10 +610,21 @@ pub struct StoredReport<'a> {
 
 /// Stores the report, its flight, and advances the site's counters.
 pub async fn insert_report(tx: &mut PgConnection, r: &StoredReport<'_>) -> Result<(), StoreError> {
+    // One statement: the report, its flight (when named) and the site's counters.
     sqlx::query(
-        "INSERT INTO reports (site_id, uav_id, report_id, body_sha256, raw, transport, byte_size, flight_id, ts_utc,
-            detections, consolidation_seq, result)
-         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12)",
+        "WITH report AS (
+            INSERT INTO reports (site_id, uav_id, report_id, body_sha256, raw, transport, byte_size, flight_id, ts_utc,
+                detections, consolidation_seq, result)
+            VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12)
+         ), flight AS (
+            INSERT INTO flights (site_id, flight_id, uav_id, first_report_at, last_report_at, reports, detections)
+            SELECT $1, $8, $2, $9, $9, 1, $10 WHERE $8::text IS NOT NULL
+            ON CONFLICT (site_id, flight_id) DO UPDATE SET
+                first_report_at = LEAST(flights.first_report_at, EXCLUDED.first_report_at),
+                last_report_at = GREATEST(flights.last_report_at, EXCLUDED.last_report_at),
+                reports = flights.reports + 1, detections = flights.detections + EXCLUDED.detections
+         )
+         UPDATE sites SET consolidation_seq = $11, observation_count = observation_count + $10 WHERE site_id = $1",
     )
     .bind(r.site_id)
     .bind(r.uav_id)
@@ -633,33 +641,6 @@ pub async fn insert_report(tx: &mut PgConnection, r: &StoredReport<'_>) -> Resul
     .execute(&mut *tx)
     .await
     .doing("storing the report")?;
-    if let Some(flight) = r.flight_id {
-        sqlx::query(
-            "INSERT INTO flights (site_id, flight_id, uav_id, first_report_at, last_report_at, reports, detections)
-             VALUES ($1, $2, $3, $4, $4, 1, $5)
-             ON CONFLICT (site_id, flight_id) DO UPDATE SET
-                first_report_at = LEAST(flights.first_report_at, EXCLUDED.first_report_at),
-                last_report_at = GREATEST(flights.last_report_at, EXCLUDED.last_report_at),
-                reports = flights.reports + 1, detections = flights.detections + EXCLUDED.detections",
-        )
-        .bind(r.site_id)
-        .bind(flight)
-        .bind(r.uav_id)
-        .bind(r.ts_utc)
-        .bind(r.detections)
-        .execute(&mut *tx)
-        .await
-        .doing("recording the flight")?;
-    }
-    sqlx::query(
-        "UPDATE sites SET consolidation_seq = $2, observation_count = observation_count + $3 WHERE site_id = $1",
-    )
-    .bind(r.site_id)
-    .bind(r.consolidation_seq)
-    .bind(r.detections as i64)
-    .execute(&mut *tx)
-    .await
-    .doing("advancing the site's counters")?;
     Ok(())
 }
 

@@ -301,5 +301,18 @@ async fn a_resighting_journals_only_what_scada_acts_on() {
         .await
         .unwrap();
     assert_eq!(n, 4, "every sighting still counts on the defect");
+    let flight: (String, i32, i32) =
+        sqlx::query_as("SELECT flight_id, reports, detections FROM flights")
+            .fetch_one(app.store.pool())
+            .await
+            .unwrap();
+    assert_eq!(flight, ("U1-f1".to_string(), 4, 4));
+    let (seq, obs): (i64, i64) = sqlx::query_as(
+        "SELECT consolidation_seq, observation_count FROM sites WHERE site_id = 'S1'",
+    )
+    .fetch_one(app.store.pool())
+    .await
+    .unwrap();
+    assert_eq!((seq, obs), (4, 4));
     app.stop().await;
 }
