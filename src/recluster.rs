@@ -151,19 +151,19 @@ pub async fn recluster(
     }
 
     // Write the new assignment, the summaries, merges and journal.
-    let seqs: Vec<i64> = old.iter().map(|o| o.0).collect();
-    sqlx::query(
-        "UPDATE observations o SET defect_id = x.d FROM UNNEST($2::bigint[], $3::text[]) AS x(s, d)
-         WHERE o.site_id = $1 AND o.obs_seq = x.s AND o.defect_id <> x.d",
-    )
-    .bind(site_id)
-    .bind(&seqs)
-    .bind(&new)
-    .execute(&mut *tx)
-    .await
-    .doing("writing the new assignment")?;
+    // Only the observations whose defect changed are written.
+    let moves: Vec<(i64, String)> = old
+        .iter()
+        .zip(&new)
+        .filter(|(o, n)| &o.1 != *n)
+        .map(|(o, n)| (o.0, n.clone()))
+        .collect();
+    reports::move_observations(&mut tx, site_id, &moves).await?;
     let ids: Vec<String> = new_members.keys().map(|s| s.to_string()).collect();
-    let summaries = reports::summarise_defects(&mut tx, site_id, &ids).await?;
+    let mut summaries = reports::summarise_defects(&mut tx, site_id, &ids).await?;
+    for (s, _) in &mut summaries {
+        s.grade(&site.severity);
+    }
     reports::upsert_defects(&mut tx, site_id, summaries.iter().map(|(s, a)| (s, a))).await?;
     let mut events = Vec::new();
     let reason = format!(

@@ -59,6 +59,8 @@ pg_start() {
   # Tests trade durability for speed; benchmarks (PG_DURABLE=1) keep PostgreSQL's defaults.
   local opts="-p $port -k $dir -c listen_addresses=127.0.0.1"
   [ "${PG_DURABLE:-0}" = 1 ] || opts="$opts -c fsync=off -c synchronous_commit=off"
+  # Extra server settings for diagnosis, e.g. PG_EXTRA_OPTS="-c shared_preload_libraries=auto_explain".
+  opts="$opts ${PG_EXTRA_OPTS:-}"
   as_pg "$bin/pg_ctl" -D "$dir/data" -l "$dir/log" -w -t 60 -o "$opts" start >/dev/null
   export PGHOST=127.0.0.1 PGPORT=$port PGUSER=postgres PGDATABASE=postgres
   export PVTEST_DATABASE_URL="postgres://postgres@127.0.0.1:$port/postgres"

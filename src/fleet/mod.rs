@@ -125,7 +125,7 @@ pub async fn catch_up(
     }
     let fleet = slot.as_mut().expect("just set");
     if fleet.seq < site.consolidation_seq {
-        let rows = observations_since(tx, site_id, fleet.seq).await?;
+        let rows = observations_since(tx, site_id, fleet.clustering.len() as i64).await?;
         replay(&mut fleet.clustering, &rows, fleet.module_aware);
         fleet.seq = site.consolidation_seq;
     }

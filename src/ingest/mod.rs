@@ -163,8 +163,10 @@ async fn accept_inner(
             report.uav, report.site_id
         )));
     }
+    let t_start = Instant::now();
     let slot = state.fleets.slot(&report.site_id);
     let mut fleet_slot = slot.lock().await;
+    let t_slot = t_start.elapsed();
     let mut tx = state
         .store
         .pool()
@@ -179,6 +181,7 @@ async fn accept_inner(
         )
         .into());
     };
+    let t_locked = t_start.elapsed();
     let report_id = report.effective_id();
     let digest = report.content_digest();
     let pre = reports::precheck(&mut tx, &report.site_id, &report.uav, &report_id).await?;
@@ -224,6 +227,7 @@ async fn accept_inner(
         &mut fleet_slot,
     )
     .await;
+    let t_written = t_start.elapsed();
     let outcome = match outcome {
         Ok(result) => tx
             .commit()
@@ -232,6 +236,14 @@ async fn accept_inner(
             .map(|_| result),
         Err(e) => Err(e),
     };
+    // Where a report's time goes under its site's lock, for tuning (`pvfleet::ingest=debug`).
+    tracing::debug!(
+        ?t_slot,
+        ?t_locked,
+        ?t_written,
+        t_committed = ?t_start.elapsed(),
+        "report committed"
+    );
     match outcome {
         Ok(result) => {
             if let Some(f) = fleet_slot.as_mut() {
@@ -409,14 +421,23 @@ async fn consolidate_and_write(
         Some(report_id),
     )
     .await?;
-    for mv in &outcome.moves {
-        reports::move_observation(tx, &report.site_id, mv.observation as i64, &mv.into).await?;
-    }
+    let moves: Vec<(i64, String)> = outcome
+        .moves
+        .iter()
+        .map(|mv| (mv.observation as i64, mv.into.clone()))
+        .collect();
+    reports::move_observations(tx, &report.site_id, &moves).await?;
     // Update the summary of every defect whose membership changed: from its stored
     // accumulator plus what this report added (cost proportional to the report), or from all
     // its observations when it lost one (a border move) or has no accumulator yet.
     let t = Instant::now();
-    let touched = updated_summaries(tx, &report.site_id, &outcome, &rows).await?;
+    let mut touched = updated_summaries(tx, &report.site_id, &outcome, &rows).await?;
+    for (now, _, before) in &mut touched {
+        now.grade(&site.severity);
+        if let Some(b) = before {
+            b.grade(&site.severity);
+        }
+    }
     let t_summaries = t.elapsed();
     let t = Instant::now();
     reports::upsert_defects(tx, &report.site_id, touched.iter().map(|(s, a, _)| (s, a))).await?;

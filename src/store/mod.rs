@@ -5,6 +5,7 @@
 //! no geometry type crosses the driver; coordinates are written `lon lat` as WKT requires.
 
 pub mod copy;
+pub mod defects;
 pub mod reports;
 
 use crate::auth::{Principal, Role};

@@ -26,6 +26,8 @@ pub struct LockedSite {
     pub module_aware: bool,
     /// Bumped on every layout import.
     pub layout_version: i64,
+    /// ΔT thresholds of the class of abnormality.
+    pub severity: pvfleet_core::taxonomy::SeverityThresholds,
 }
 
 /// Takes the site's advisory lock for this transaction (serialising consolidation of the
@@ -40,7 +42,8 @@ pub async fn lock_site(
         .await
         .doing("taking the site's consolidation lock")?;
     let row = sqlx::query(
-        "SELECT eps_m, min_pts, consolidation_seq, observation_count, consolidation = 'module_aware', layout_version
+        "SELECT eps_m, min_pts, consolidation_seq, observation_count, consolidation = 'module_aware', layout_version,
+                coa2_delta_t_k, coa3_delta_t_k
          FROM sites WHERE site_id = $1 FOR UPDATE",
     )
     .bind(site_id)
@@ -54,6 +57,10 @@ pub async fn lock_site(
         observation_count: r.get(3),
         module_aware: r.get(4),
         layout_version: r.get(5),
+        severity: pvfleet_core::taxonomy::SeverityThresholds {
+            coa2_delta_t_k: r.get(6),
+            coa3_delta_t_k: r.get(7),
+        },
     }))
 }
 
@@ -140,19 +147,21 @@ pub struct ReplayRow {
     pub module_idx: Option<i32>,
 }
 
-/// The site's observations of reports consolidated after `after_seq`, in consolidation order.
+/// The site's observations from `from_obs_seq` on, in consolidation order (observation
+/// sequence numbers are handed out in that order, so this is "every report consolidated
+/// after the first `from_obs_seq` observations", read as a primary-key range).
 pub async fn observations_since(
     tx: &mut PgConnection,
     site_id: &str,
-    after_seq: i64,
+    from_obs_seq: i64,
 ) -> Result<Vec<ReplayRow>, StoreError> {
     let rows = sqlx::query(
         "SELECT consolidation_seq, ST_Y(centroid::geometry), ST_X(centroid::geometry), captured_at, report_key, detection_id,
                 module_idx
-         FROM observations WHERE site_id = $1 AND consolidation_seq > $2 ORDER BY obs_seq",
+         FROM observations WHERE site_id = $1 AND obs_seq >= $2 ORDER BY obs_seq",
     )
     .bind(site_id)
-    .bind(after_seq)
+    .bind(from_obs_seq)
     .fetch_all(&mut *tx)
     .await
     .doing("loading observations to catch the fleet clustering up")?;
@@ -234,13 +243,15 @@ pub async fn insert_observations(
             .opt_text(media.as_deref())
             .time(o.captured)
             .text(&r.defect_id)
-            .opt_plain(r.module_idx);
+            .opt_plain(r.module_idx)
+            .opt_plain(o.delta_t_k);
         text.end_row();
     }
     let mut copy = tx
         .copy_in_raw(
             "COPY observations (site_id, obs_seq, consolidation_seq, uav_id, report_id, report_key, flight_id,
-                detection_id, class, label, conf, temp_c, centroid, polygon, media, captured_at, defect_id, module_idx)
+                detection_id, class, label, conf, temp_c, centroid, polygon, media, captured_at, defect_id, module_idx,
+                delta_t_k)
              FROM STDIN",
         )
         .await
@@ -267,9 +278,11 @@ pub async fn record_merges(
     }
     let from: Vec<&str> = merges.iter().map(|m| m.0.as_str()).collect();
     let into: Vec<&str> = merges.iter().map(|m| m.1.as_str()).collect();
+    // Each join also states its rows as an index condition (`= ANY`): with only the join
+    // to go on, and a site's statistics stale, the planner scanned every row of the site.
     sqlx::query(
         "UPDATE observations o SET defect_id = x.i FROM UNNEST($2::text[], $3::text[]) AS x(f, i)
-         WHERE o.site_id = $1 AND o.defect_id = x.f",
+         WHERE o.site_id = $1 AND o.defect_id = ANY($2::text[]) AND o.defect_id = x.f",
     )
     .bind(site_id)
     .bind(&from)
@@ -279,7 +292,7 @@ pub async fn record_merges(
     .doing("moving merged defects' observations")?;
     sqlx::query(
         "UPDATE defects d SET merged_into = x.i, updated_at = now() FROM UNNEST($2::text[], $3::text[]) AS x(f, i)
-         WHERE d.site_id = $1 AND (d.defect_id = x.f OR d.merged_into = x.f)",
+         WHERE d.site_id = $1 AND d.defect_id = ANY($2::text[]) AND d.defect_id = x.f",
     )
     .bind(site_id)
     .bind(&from)
@@ -287,6 +300,17 @@ pub async fn record_merges(
     .execute(&mut *tx)
     .await
     .doing("marking defects merged")?;
+    // Earlier merges into an absorbed defect now point at its survivor: a redirect is one hop.
+    sqlx::query(
+        "UPDATE defects d SET merged_into = x.i, updated_at = now() FROM UNNEST($2::text[], $3::text[]) AS x(f, i)
+         WHERE d.site_id = $1 AND d.merged_into = ANY($2::text[]) AND d.merged_into = x.f",
+    )
+    .bind(site_id)
+    .bind(&from)
+    .bind(&into)
+    .execute(&mut *tx)
+    .await
+    .doing("re-pointing earlier merges")?;
     sqlx::query(
         "INSERT INTO defect_merges (site_id, from_defect, into_defect, reason, report_id)
          SELECT $1, f, i, $4, $5 FROM UNNEST($2::text[], $3::text[]) AS x(f, i)
@@ -355,20 +379,28 @@ pub async fn accumulators(
         .collect())
 }
 
-/// Moves one observation to another defect (a border point that found a nearer core).
-pub async fn move_observation(
+/// Moves observations `(obs_seq, defect)` to other defects (border points that found a
+/// nearer core), in one statement.
+pub async fn move_observations(
     tx: &mut PgConnection,
     site_id: &str,
-    obs_seq: i64,
-    into: &str,
+    moves: &[(i64, String)],
 ) -> Result<(), StoreError> {
-    sqlx::query("UPDATE observations SET defect_id = $3 WHERE site_id = $1 AND obs_seq = $2")
-        .bind(site_id)
-        .bind(obs_seq)
-        .bind(into)
-        .execute(&mut *tx)
-        .await
-        .doing("moving an observation")?;
+    if moves.is_empty() {
+        return Ok(());
+    }
+    let seqs: Vec<i64> = moves.iter().map(|m| m.0).collect();
+    let into: Vec<&str> = moves.iter().map(|m| m.1.as_str()).collect();
+    sqlx::query(
+        "UPDATE observations o SET defect_id = x.d FROM UNNEST($2::bigint[], $3::text[]) AS x(s, d)
+         WHERE o.site_id = $1 AND o.obs_seq = ANY($2::bigint[]) AND o.obs_seq = x.s",
+    )
+    .bind(site_id)
+    .bind(&seqs)
+    .bind(&into)
+    .execute(&mut *tx)
+    .await
+    .doing("moving observations")?;
     Ok(())
 }
 
@@ -380,7 +412,7 @@ pub async fn defect_members(
 ) -> Result<Vec<(String, Observation)>, StoreError> {
     let rows = sqlx::query(
         "SELECT defect_id, report_key, detection_id, uav_id, flight_id, class, label, conf, temp_c,
-                ST_Y(centroid::geometry), ST_X(centroid::geometry), ST_AsText(polygon::geometry), captured_at, media
+                ST_Y(centroid::geometry), ST_X(centroid::geometry), ST_AsText(polygon::geometry), captured_at, media, delta_t_k
          FROM observations WHERE site_id = $1 AND defect_id = ANY($2) ORDER BY defect_id, obs_seq",
     )
     .bind(site_id)
@@ -404,6 +436,7 @@ pub async fn defect_members(
                     label: r.get(6),
                     conf: r.get(7),
                     temp_c: r.get(8),
+                    delta_t_k: r.get(14),
                     centroid: LatLon::new(r.get(9), r.get(10)),
                     ring: parse_polygon_wkt(&wkt),
                     captured: r.get(12),
@@ -415,7 +448,7 @@ pub async fn defect_members(
 }
 
 /// Parses PostGIS's `POLYGON((lon lat,...))` into an open [lat, lon] ring.
-fn parse_polygon_wkt(wkt: &str) -> Vec<LatLon> {
+pub(crate) fn parse_polygon_wkt(wkt: &str) -> Vec<LatLon> {
     let inner = wkt
         .trim_start_matches("POLYGON")
         .trim_start_matches('(')
@@ -469,6 +502,7 @@ pub async fn upsert_defects<'a>(
         vec![],
     );
     let mut accs = Vec::with_capacity(n);
+    let mut dts = Vec::with_capacity(n);
     for (d, acc) in defects {
         accs.push(serde_json::to_vec(acc).expect("an accumulator serialises"));
         let h: serde_json::Map<String, Value> = d
@@ -483,6 +517,7 @@ pub async fn upsert_defects<'a>(
         cmax.push(d.conf_max);
         cmean.push(d.conf_mean);
         temp.push(d.temp_peak_c);
+        dts.push(d.delta_t_k);
         cen.push(point_wkt(d.centroid));
         poly.push(polygon_wkt(&d.polygon));
         area.push(d.area_m2);
@@ -500,29 +535,27 @@ pub async fn upsert_defects<'a>(
         );
     }
     sqlx::query(
-        // An UPDATE of the defects that exist and an INSERT of the rest: cheaper than
-        // INSERT … ON CONFLICT DO UPDATE, whose speculative insertion costs an index probe
-        // and a conflict per existing row (~25 % of the statement in a re-flight).
-        "WITH x AS MATERIALIZED (
-            SELECT i, c, l, h, cx, cm, t, ST_GeogFromText(ce) AS ce, ST_GeogFromText(po) AS po, a, no, nf, nu, fs, ls,
-                   co, lo, me, ac
-            FROM UNNEST($2::text[], $3::text[], $4::text[], $5::jsonb[], $6::float8[], $7::float8[], $8::float8[],
-                        $9::text[], $10::text[], $11::float8[], $12::int4[], $13::int4[], $14::int4[],
-                        $15::timestamptz[], $16::timestamptz[], $17::int2[], $18::float8[], $19::jsonb[], $20::bytea[])
-                 AS u(i, c, l, h, cx, cm, t, ce, po, a, no, nf, nu, fs, ls, co, lo, me, ac)
-         ), updated AS (
-            UPDATE defects d SET class = x.c, label = x.l, class_histogram = x.h, conf_max = x.cx, conf_mean = x.cm,
-                temp_peak_c = x.t, centroid = x.ce, polygon = x.po, area_m2 = x.a, observation_count = x.no,
-                flight_count = x.nf, uav_count = x.nu, first_seen = x.fs, last_seen = x.ls, coa = x.co,
-                power_loss_fraction = x.lo, media = x.me, acc = x.ac, merged_into = NULL, updated_at = now()
-            FROM x WHERE d.site_id = $1 AND d.defect_id = x.i
-            RETURNING d.defect_id
-         )
-         INSERT INTO defects (site_id, defect_id, class, label, class_histogram, conf_max, conf_mean, temp_peak_c,
+        // INSERT … ON CONFLICT, not UPDATE … FROM UNNEST + INSERT: the UPDATE's join is a
+        // planner choice, and with a site's statistics stale it chose to scan every defect
+        // of the site (20,000 rows for a 50-detection report; found by the ingest bench).
+        // ON CONFLICT always probes the primary key.
+        "INSERT INTO defects (site_id, defect_id, class, label, class_histogram, conf_max, conf_mean, temp_peak_c,
             centroid, polygon, area_m2, observation_count, flight_count, uav_count, first_seen, last_seen, coa,
-            power_loss_fraction, media, acc)
-         SELECT $1, i, c, l, h, cx, cm, t, ce, po, a, no, nf, nu, fs, ls, co, lo, me, ac
-         FROM x WHERE i NOT IN (SELECT defect_id FROM updated)",
+            power_loss_fraction, media, acc, delta_t_k)
+         SELECT $1, i, c, l, h, cx, cm, t, ST_GeogFromText(ce), ST_GeogFromText(po), a, no, nf, nu, fs, ls, co, lo, me, ac, dt
+         FROM UNNEST($2::text[], $3::text[], $4::text[], $5::jsonb[], $6::float8[], $7::float8[], $8::float8[],
+                     $9::text[], $10::text[], $11::float8[], $12::int4[], $13::int4[], $14::int4[],
+                     $15::timestamptz[], $16::timestamptz[], $17::int2[], $18::float8[], $19::jsonb[], $20::bytea[],
+                     $21::float8[])
+              AS x(i, c, l, h, cx, cm, t, ce, po, a, no, nf, nu, fs, ls, co, lo, me, ac, dt)
+         ON CONFLICT (site_id, defect_id) DO UPDATE SET class = EXCLUDED.class, label = EXCLUDED.label,
+            class_histogram = EXCLUDED.class_histogram, conf_max = EXCLUDED.conf_max, conf_mean = EXCLUDED.conf_mean,
+            temp_peak_c = EXCLUDED.temp_peak_c, centroid = EXCLUDED.centroid, polygon = EXCLUDED.polygon,
+            area_m2 = EXCLUDED.area_m2, observation_count = EXCLUDED.observation_count,
+            flight_count = EXCLUDED.flight_count, uav_count = EXCLUDED.uav_count, first_seen = EXCLUDED.first_seen,
+            last_seen = EXCLUDED.last_seen, coa = EXCLUDED.coa, power_loss_fraction = EXCLUDED.power_loss_fraction,
+            media = EXCLUDED.media, acc = EXCLUDED.acc, delta_t_k = EXCLUDED.delta_t_k, merged_into = NULL,
+            updated_at = now()",
     )
     .bind(site_id)
     .bind(&id)
@@ -544,6 +577,7 @@ pub async fn upsert_defects<'a>(
     .bind(&loss)
     .bind(&media)
     .bind(&accs)
+    .bind(&dts)
     .execute(&mut *tx)
     .await
     .doing("writing the changed defects")?;

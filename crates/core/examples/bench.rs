@@ -166,6 +166,7 @@ fn main() {
                     label: class.name().to_string(),
                     conf: 0.5 + 0.5 * ((i * 7919) % 1000) as f64 / 1000.0,
                     temp_c: Some(40.0 + (i % 50) as f64),
+                    delta_t_k: Some((i % 50) as f64),
                     centroid: *c,
                     ring,
                     captured: chrono::DateTime::from_timestamp(

@@ -79,6 +79,7 @@ mod tests {
             label: "hotspot_single".into(),
             conf: 0.9,
             temp_c: Some(60.0),
+            delta_t_k: None,
             centroid: crate::geodesy::LatLon::new(49.41, 26.98),
             ring: vec![
                 crate::geodesy::LatLon::new(49.41, 26.98),

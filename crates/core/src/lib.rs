@@ -52,6 +52,7 @@ pub fn observations(reports: &[Report]) -> Vec<Observation> {
                 label: d.label.clone(),
                 conf: d.conf,
                 temp_c: d.temp_c,
+                delta_t_k: r.delta_t_k(d),
                 centroid: d.centroid,
                 ring: d.ring(),
                 captured: r.capture_time(d),

@@ -44,6 +44,9 @@ pub struct Observation {
     pub conf: f64,
     /// Peak temperature, °C.
     pub temp_c: Option<f64>,
+    /// ΔT over the module's reference, K, normalised to 1000 W/m² when known
+    /// ([`crate::report::Report::delta_t_k`]).
+    pub delta_t_k: Option<f64>,
     /// Centroid, WGS84.
     pub centroid: LatLon,
     /// Open polygon ring, WGS84.
@@ -71,6 +74,9 @@ pub struct DefectSummary {
     pub conf_mean: f64,
     /// Highest member peak temperature, °C.
     pub temp_peak_c: Option<f64>,
+    /// Highest member ΔT over the module's reference, K (normalised to 1000 W/m² where
+    /// the reports gave irradiance).
+    pub delta_t_k: Option<f64>,
     /// Location, WGS84.
     pub centroid: LatLon,
     /// Open, counter-clockwise ring (convex hull of the members), WGS84.
@@ -87,7 +93,8 @@ pub struct DefectSummary {
     pub first_seen: DateTime<Utc>,
     /// Latest capture time.
     pub last_seen: DateTime<Utc>,
-    /// Class of abnormality (the taxonomy default of the primary class).
+    /// Class of abnormality: the taxonomy default of the primary class until
+    /// [`DefectSummary::grade`] applies a site's ΔT thresholds.
     pub coa: ClassOfAbnormality,
     /// Fraction of the module's power lost (taxonomy default of the primary class).
     pub power_loss_fraction: f64,
@@ -96,6 +103,14 @@ pub struct DefectSummary {
     /// Further properties a caller attaches (status, site, module id); written by the
     /// exporters after the summary's own fields.
     pub attributes: BTreeMap<String, Value>,
+}
+
+impl DefectSummary {
+    /// Sets the class of abnormality from the primary class and ΔT under a site's
+    /// thresholds ([`crate::taxonomy::SeverityThresholds::grade`]).
+    pub fn grade(&mut self, thresholds: &crate::taxonomy::SeverityThresholds) {
+        self.coa = thresholds.grade(self.class, self.delta_t_k);
+    }
 }
 
 fn hex(bytes: &[u8]) -> String {
@@ -178,6 +193,7 @@ pub fn merge_cluster_with(scratch: &mut MergeScratch, members: &[&Observation]) 
     let (mut sum_c, mut sum_c2, mut conf_max) = (0.0f64, 0.0f64, 0.0f64);
     let (mut cx, mut cy, mut mx, mut my) = (0.0, 0.0, 0.0, 0.0);
     let mut temp_peak_c: Option<f64> = None;
+    let mut delta_t_k: Option<f64> = None;
     let (mut first_seen, mut last_seen) = (earliest.captured, earliest.captured);
     scratch.vertices.clear();
     for o in members {
@@ -193,6 +209,9 @@ pub fn merge_cluster_with(scratch: &mut MergeScratch, members: &[&Observation]) 
         my += y;
         if let Some(t) = o.temp_c {
             temp_peak_c = Some(temp_peak_c.map_or(t, |p| p.max(t)));
+        }
+        if let Some(t) = o.delta_t_k {
+            delta_t_k = Some(delta_t_k.map_or(t, |p| p.max(t)));
         }
         first_seen = first_seen.min(o.captured);
         last_seen = last_seen.max(o.captured);
@@ -248,6 +267,7 @@ pub fn merge_cluster_with(scratch: &mut MergeScratch, members: &[&Observation]) 
         conf_max,
         conf_mean: if sum_c > 0.0 { sum_c2 / sum_c } else { 0.0 },
         temp_peak_c,
+        delta_t_k,
         centroid: frame.to_geo((ex, ey)),
         polygon,
         area_m2,
@@ -396,6 +416,9 @@ pub struct DefectAccumulator {
     sum_c2: f64,
     conf_max: f64,
     temp_peak_c: Option<f64>,
+    /// Highest ΔT; absent in accumulators stored before ΔT existed.
+    #[serde(default)]
+    delta_t_k: Option<f64>,
     first_seen: DateTime<Utc>,
     last_seen: DateTime<Utc>,
     /// Confidence-weighted mean centroid (or the plain mean while Σc = 0) and the plain mean.
@@ -411,6 +434,13 @@ pub struct DefectAccumulator {
     flights: std::collections::BTreeSet<(String, Option<String>)>,
     hull: Vec<LatLon>,
     earliest: (DateTime<Utc>, String, String),
+}
+
+fn max_opt(a: Option<f64>, b: Option<f64>) -> Option<f64> {
+    match (a, b) {
+        (Some(a), Some(b)) => Some(a.max(b)),
+        (a, b) => a.or(b),
+    }
 }
 
 fn better_label(a: &(f64, String), b: &(f64, String)) -> bool {
@@ -439,6 +469,7 @@ impl DefectAccumulator {
             sum_c2: o.conf * o.conf,
             conf_max: o.conf,
             temp_peak_c: o.temp_c,
+            delta_t_k: o.delta_t_k,
             first_seen: o.captured,
             last_seen: o.captured,
             weighted: o.centroid,
@@ -501,10 +532,8 @@ impl DefectAccumulator {
         self.sum_c += other.sum_c;
         self.sum_c2 += other.sum_c2;
         self.conf_max = self.conf_max.max(other.conf_max);
-        self.temp_peak_c = match (self.temp_peak_c, other.temp_peak_c) {
-            (Some(a), Some(b)) => Some(a.max(b)),
-            (a, b) => a.or(b),
-        };
+        self.temp_peak_c = max_opt(self.temp_peak_c, other.temp_peak_c);
+        self.delta_t_k = max_opt(self.delta_t_k, other.delta_t_k);
         self.first_seen = self.first_seen.min(other.first_seen);
         self.last_seen = self.last_seen.max(other.last_seen);
         for (c, v) in &other.votes {
@@ -565,6 +594,7 @@ impl DefectAccumulator {
                 0.0
             },
             temp_peak_c: self.temp_peak_c,
+            delta_t_k: self.delta_t_k,
             centroid: self.weighted,
             polygon: self.hull.clone(),
             area_m2,
@@ -634,6 +664,11 @@ mod accumulator_tests {
                 None
             } else {
                 Some(40.0 + k as f64)
+            },
+            delta_t_k: if k % 3 == 0 {
+                None
+            } else {
+                Some((k % 47) as f64)
             },
             centroid: c,
             ring,

@@ -153,6 +153,12 @@ pub struct Detection {
     pub conf: f64,
     /// Peak temperature in °C (`temp_C` on the wire).
     pub temp_c: Option<f64>,
+    /// The module's reference temperature in °C, a healthy area of the same module or its
+    /// neighbours (`ref_temp_C`, optional; an extension of v1): ΔT is `temp_C` over it.
+    pub ref_temp_c: Option<f64>,
+    /// Plane-of-array irradiance in W/m² when the frame was taken (`irradiance_Wm2`,
+    /// optional; overrides the report's): ΔT is normalised to 1000 W/m² with it.
+    pub irradiance_wm2: Option<f64>,
     /// Centroid, WGS84 [lat, lon] (`centroid_wgs84`).
     pub centroid: LatLon,
     /// Polygon vertices as sent, WGS84 [lat, lon] (`polygon_wgs84`); see [`Detection::ring`].
@@ -188,6 +194,9 @@ pub struct Report {
     pub flight_id: Option<String>,
     /// When the report was made.
     pub ts_utc: DateTime<Utc>,
+    /// Plane-of-array irradiance in W/m² for every detection that gives none
+    /// (`irradiance_Wm2`, optional; an extension of v1).
+    pub irradiance_wm2: Option<f64>,
     /// The detections.
     pub detections: Vec<Detection>,
     /// Unknown top-level fields, as sent.
@@ -195,6 +204,17 @@ pub struct Report {
 }
 
 impl Report {
+    /// A detection's ΔT in kelvin: its peak temperature over its module's reference,
+    /// scaled to 1000 W/m² by the irradiance (the detection's, else the report's) when
+    /// known, as IEC TS 62446-3 compares hot spots. `None` without both temperatures.
+    pub fn delta_t_k(&self, d: &Detection) -> Option<f64> {
+        let dt = d.temp_c? - d.ref_temp_c?;
+        Some(match d.irradiance_wm2.or(self.irradiance_wm2) {
+            Some(g) => dt * 1000.0 / g,
+            None => dt,
+        })
+    }
+
     /// The idempotency key: `report_id` when sent, else `sha256:` and the first 32 hex
     /// digits of the SHA-256 of the canonical payload (keys sorted, no whitespace), so the
     /// same content always yields the same key whatever its formatting.
@@ -288,6 +308,12 @@ impl Serialize for Detection {
         if let Some(t) = self.temp_c {
             m.serialize_entry("temp_C", &t)?;
         }
+        if let Some(t) = self.ref_temp_c {
+            m.serialize_entry("ref_temp_C", &t)?;
+        }
+        if let Some(g) = self.irradiance_wm2 {
+            m.serialize_entry("irradiance_Wm2", &g)?;
+        }
         m.serialize_entry("centroid_wgs84", &latlon_json(&self.centroid))?;
         let poly: Vec<[f64; 2]> = self.polygon.iter().map(latlon_json).collect();
         m.serialize_entry("polygon_wgs84", &poly)?;
@@ -319,6 +345,9 @@ impl Serialize for Report {
             m.serialize_entry("flight_id", f)?;
         }
         m.serialize_entry("ts_utc", &rfc3339(&self.ts_utc))?;
+        if let Some(g) = self.irradiance_wm2 {
+            m.serialize_entry("irradiance_Wm2", &g)?;
+        }
         m.serialize_entry("detections", &self.detections)?;
         for (k, v) in &self.extra {
             m.serialize_entry(k, v)?;
@@ -596,6 +625,9 @@ impl Validator<'_> {
         let ts_utc = self
             .required(obj, "ts_utc", "")
             .and_then(|v| self.timestamp(v, "/ts_utc"));
+        let irradiance_wm2 = obj
+            .get("irradiance_Wm2")
+            .and_then(|v| self.irradiance(v, "/irradiance_Wm2"));
         let detections = self
             .required(obj, "detections", "")
             .and_then(|v| self.detections(v));
@@ -604,7 +636,13 @@ impl Validator<'_> {
             .filter(|(k, _)| {
                 !matches!(
                     k.as_str(),
-                    "report_id" | "site_id" | "uav" | "flight_id" | "ts_utc" | "detections"
+                    "report_id"
+                        | "site_id"
+                        | "uav"
+                        | "flight_id"
+                        | "ts_utc"
+                        | "irradiance_Wm2"
+                        | "detections"
                 )
             })
             .map(|(k, v)| (k.clone(), v.clone()))
@@ -618,6 +656,7 @@ impl Validator<'_> {
             uav: uav?,
             flight_id,
             ts_utc: ts_utc?,
+            irradiance_wm2,
             detections: detections?,
             extra,
         })
@@ -697,21 +736,15 @@ impl Validator<'_> {
                 }
                 ok
             });
-        let temp_c = obj.get("temp_C").and_then(|v| {
-            let p = format!("{ptr}/temp_C");
-            self.number(v, &p).filter(|t| {
-                // Hotter than any module fire or colder than any plant: a unit or sensor fault.
-                let ok = (-100.0..=1000.0).contains(t);
-                if !ok {
-                    self.push(
-                        &p,
-                        ProblemKind::OutOfRange,
-                        format!("must be a temperature in °C within [-100, 1000], got {t}"),
-                    );
-                }
-                ok
-            })
-        });
+        let temp_c = obj
+            .get("temp_C")
+            .and_then(|v| self.temperature(v, &format!("{ptr}/temp_C")));
+        let ref_temp_c = obj
+            .get("ref_temp_C")
+            .and_then(|v| self.temperature(v, &format!("{ptr}/ref_temp_C")));
+        let irradiance_wm2 = obj
+            .get("irradiance_Wm2")
+            .and_then(|v| self.irradiance(v, &format!("{ptr}/irradiance_Wm2")));
         let centroid = self
             .required(obj, "centroid_wgs84", ptr)
             .and_then(|v| self.position(v, &format!("{ptr}/centroid_wgs84")));
@@ -753,6 +786,8 @@ impl Validator<'_> {
                     "id" | "class"
                         | "conf"
                         | "temp_C"
+                        | "ref_temp_C"
+                        | "irradiance_Wm2"
                         | "centroid_wgs84"
                         | "polygon_wgs84"
                         | "media"
@@ -768,12 +803,46 @@ impl Validator<'_> {
             label,
             conf: conf?,
             temp_c,
+            ref_temp_c,
+            irradiance_wm2,
             centroid: centroid?,
             polygon: polygon?,
             media,
             observations,
             captured_utc,
             extra,
+        })
+    }
+
+    /// A temperature in °C: hotter than any module fire or colder than any plant is a unit
+    /// or sensor fault.
+    fn temperature(&mut self, v: &Value, ptr: &str) -> Option<f64> {
+        self.number(v, ptr).filter(|t| {
+            let ok = (-100.0..=1000.0).contains(t);
+            if !ok {
+                self.push(
+                    ptr,
+                    ProblemKind::OutOfRange,
+                    format!("must be a temperature in °C within [-100, 1000], got {t}"),
+                );
+            }
+            ok
+        })
+    }
+
+    /// Irradiance in W/m²: above zero and below the solar constant's ~1,361 W/m² plus
+    /// albedo headroom.
+    fn irradiance(&mut self, v: &Value, ptr: &str) -> Option<f64> {
+        self.number(v, ptr).filter(|g| {
+            let ok = *g > 0.0 && *g <= 1600.0;
+            if !ok {
+                self.push(
+                    ptr,
+                    ProblemKind::OutOfRange,
+                    format!("must be an irradiance in W/m² within (0, 1600], got {g}"),
+                );
+            }
+            ok
         })
     }
 

@@ -99,6 +99,9 @@ fn description(d: &DefectSummary) -> String {
     if let Some(t) = d.temp_peak_c {
         h.push_str(&format!("<br/>peak {t:.1} °C"));
     }
+    if let Some(t) = d.delta_t_k {
+        h.push_str(&format!(", ΔT {t:.1} K"));
+    }
     if let Some(m) = &d.media {
         for (name, url) in [("RGB", &m.rgb), ("TIFF", &m.tiff)] {
             if let Some(url) = url {

@@ -32,6 +32,10 @@ pub fn properties(d: &DefectSummary) -> Map<String, Value> {
     put("conf_mean", json!((d.conf_mean * 1e6).round() / 1e6));
     put("temp_peak_c", json!(d.temp_peak_c));
     put(
+        "delta_t_k",
+        json!(d.delta_t_k.map(|t| (t * 1e3).round() / 1e3)),
+    );
+    put(
         "centroid_wgs84",
         json!([round_deg(d.centroid.lat_deg), round_deg(d.centroid.lon_deg)]),
     );
@@ -95,6 +99,7 @@ pub(crate) mod fixtures {
             label: label.into(),
             conf,
             temp_c: Some(60.0 + conf * 20.0),
+            delta_t_k: Some(conf * 30.0),
             centroid: c,
             ring: square(c, 0.4),
             captured: Utc.with_ymd_and_hms(2025, 9, 30, 10, 12, 31).unwrap(),

@@ -25,6 +25,7 @@ fn obs(n: usize, c: LatLon, class: DefectClass, conf: f64, uav: &str, flight: &s
         label: class.name().into(),
         conf,
         temp_c: Some(50.0 + n as f64),
+        delta_t_k: None,
         centroid: c,
         ring: square(c, 0.3),
         captured: Utc.with_ymd_and_hms(2025, 9, 30, 10, 0, 0).unwrap()

@@ -469,3 +469,38 @@ fn every_problem_is_reported_not_just_the_first() {
         "{p:#?}"
     );
 }
+
+#[test]
+fn reference_temperature_and_irradiance_give_a_normalised_delta_t() {
+    let mut v = design_example();
+    v["detections"][0]["ref_temp_C"] = json!(42.4);
+    // No irradiance: ΔT as measured.
+    let r = parse(&v).unwrap();
+    assert_eq!(r.delta_t_k(&r.detections[0]), Some(82.4 - 42.4));
+    // The report's irradiance scales it to 1000 W/m²; a detection's own overrides it.
+    v["irradiance_Wm2"] = json!(800.0);
+    let r = parse(&v).unwrap();
+    assert!((r.delta_t_k(&r.detections[0]).unwrap() - 40.0 * 1000.0 / 800.0).abs() < 1e-9);
+    v["detections"][0]["irradiance_Wm2"] = json!(1000.0);
+    let r = parse(&v).unwrap();
+    assert!((r.delta_t_k(&r.detections[0]).unwrap() - 40.0).abs() < 1e-9);
+    // Both round-trip as sent, and neither is an unknown field.
+    assert_eq!(serde_json::to_value(&r).unwrap(), v);
+    assert!(r.extra.is_empty() && r.detections[0].extra.is_empty());
+    // Without a reference there is no ΔT.
+    let r = parse(&design_example()).unwrap();
+    assert_eq!(r.delta_t_k(&r.detections[0]), None);
+}
+
+#[test]
+fn reference_temperature_and_irradiance_ranges() {
+    let mut v = design_example();
+    v["detections"][0]["ref_temp_C"] = json!(-500.0);
+    rejects(&v, "/detections/0/ref_temp_C", "within [-100, 1000]");
+    let mut v = design_example();
+    v["irradiance_Wm2"] = json!(0.0);
+    rejects(&v, "/irradiance_Wm2", "within (0, 1600]");
+    let mut v = design_example();
+    v["detections"][0]["irradiance_Wm2"] = json!("bright");
+    rejects(&v, "/detections/0/irradiance_Wm2", "");
+}

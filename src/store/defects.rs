@@ -1,0 +1,471 @@
+//! The SQL of serving defects: the filtered, sorted, cursor-paged list (also the source of
+//! every export), a defect's detail, and the operator workflow's status changes.
+
+use super::{Doing, StoreError};
+use chrono::{DateTime, Utc};
+use pvfleet_core::geodesy::LatLon;
+use pvfleet_core::merge::{media_from_value, DefectSummary};
+use pvfleet_core::taxonomy::{ClassOfAbnormality, DefectClass};
+use serde_json::{json, Value};
+use sqlx::postgres::PgRow;
+use sqlx::{PgPool, Postgres, QueryBuilder, Row};
+use std::collections::BTreeMap;
+
+/// A defect's JSON as the API serves it (list items, detail, SCADA joins).
+pub const DEFECT_JSON: &str = "jsonb_build_object(
+    'defect_id', d.defect_id, 'site_id', d.site_id, 'class', d.class, 'label', d.label,
+    'class_histogram', d.class_histogram,
+    'severity', CASE d.coa WHEN 1 THEN 'none' WHEN 2 THEN 'thermal' ELSE 'safety' END, 'coa', d.coa,
+    'conf_max', d.conf_max, 'conf_mean', d.conf_mean, 'temp_peak_c', d.temp_peak_c, 'delta_t_k', d.delta_t_k,
+    'centroid_wgs84', jsonb_build_array(ST_Y(d.centroid::geometry), ST_X(d.centroid::geometry)),
+    'area_m2', d.area_m2, 'power_loss_fraction', d.power_loss_fraction,
+    'observations', d.observation_count, 'flights', d.flight_count, 'uavs', d.uav_count,
+    'first_seen', d.first_seen, 'last_seen', d.last_seen, 'status', d.status, 'media', d.media,
+    'updated_at', d.updated_at)";
+
+/// What the list can be sorted by. Every order ends with the defect id, so it is total and
+/// a cursor resumes exactly where a page ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SortKey {
+    /// Latest sighting (the default, newest first).
+    LastSeen,
+    /// Earliest sighting.
+    FirstSeen,
+    /// Peak temperature (defects without one sort as coldest).
+    TempPeak,
+    /// ΔT over the module reference (defects without one sort lowest).
+    DeltaT,
+    /// Highest confidence.
+    ConfMax,
+    /// Class of abnormality, then latest sighting.
+    Severity,
+    /// Defect id alone: stable even while defects are updated.
+    Id,
+}
+
+/// The type of one sort value, for the cursor.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum KeyType {
+    Time,
+    Num,
+}
+
+impl SortKey {
+    /// Parses `last_seen`, `temp_peak_c`, ... (the API's names).
+    pub fn parse(name: &str) -> Option<SortKey> {
+        Some(match name {
+            "last_seen" => SortKey::LastSeen,
+            "first_seen" => SortKey::FirstSeen,
+            "temp_peak_c" => SortKey::TempPeak,
+            "delta_t_k" => SortKey::DeltaT,
+            "conf_max" => SortKey::ConfMax,
+            "severity" => SortKey::Severity,
+            "id" => SortKey::Id,
+            _ => return None,
+        })
+    }
+
+    /// The API's name.
+    pub fn name(self) -> &'static str {
+        match self {
+            SortKey::LastSeen => "last_seen",
+            SortKey::FirstSeen => "first_seen",
+            SortKey::TempPeak => "temp_peak_c",
+            SortKey::DeltaT => "delta_t_k",
+            SortKey::ConfMax => "conf_max",
+            SortKey::Severity => "severity",
+            SortKey::Id => "id",
+        }
+    }
+
+    /// Every name, for error messages and the spec.
+    pub const NAMES: [&'static str; 7] = [
+        "last_seen",
+        "first_seen",
+        "temp_peak_c",
+        "delta_t_k",
+        "conf_max",
+        "severity",
+        "id",
+    ];
+
+    /// The SQL of the sort values before the id, with their types. Missing temperatures
+    /// and ΔT sort as -1e300, below every valid value (and finite, so a cursor holds it).
+    fn columns(self) -> &'static [(&'static str, KeyType)] {
+        match self {
+            SortKey::LastSeen => &[("d.last_seen", KeyType::Time)],
+            SortKey::FirstSeen => &[("d.first_seen", KeyType::Time)],
+            SortKey::TempPeak => &[("COALESCE(d.temp_peak_c, -1e300)", KeyType::Num)],
+            SortKey::DeltaT => &[("COALESCE(d.delta_t_k, -1e300)", KeyType::Num)],
+            SortKey::ConfMax => &[("d.conf_max", KeyType::Num)],
+            SortKey::Severity => &[
+                ("d.coa::float8", KeyType::Num),
+                ("d.last_seen", KeyType::Time),
+            ],
+            SortKey::Id => &[],
+        }
+    }
+}
+
+/// One sort value of a cursor.
+#[derive(Debug, Clone, PartialEq)]
+pub enum KeyValue {
+    /// A time.
+    Time(DateTime<Utc>),
+    /// A number.
+    Num(f64),
+}
+
+/// Where a page ended: the sort it belongs to and the last row's sort values and id.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Cursor {
+    /// The sort.
+    pub sort: SortKey,
+    /// Descending?
+    pub desc: bool,
+    /// The last row's sort values.
+    pub values: Vec<KeyValue>,
+    /// The last row's defect id.
+    pub defect_id: String,
+}
+
+impl Cursor {
+    /// The opaque form handed to clients: hex of a small JSON document.
+    pub fn encode(&self) -> String {
+        let values: Vec<Value> = self
+            .values
+            .iter()
+            .map(|v| match v {
+                KeyValue::Time(t) => json!(t.to_rfc3339_opts(chrono::SecondsFormat::Micros, true)),
+                KeyValue::Num(x) => json!(x),
+            })
+            .collect();
+        let doc = json!({"s": self.sort.name(), "d": self.desc, "v": values, "id": self.defect_id});
+        hex_encode(doc.to_string().as_bytes())
+    }
+
+    /// Reads a cursor back; `None` when it is not one of ours.
+    pub fn decode(text: &str) -> Option<Cursor> {
+        let bytes = hex_decode(text)?;
+        let doc: Value = serde_json::from_slice(&bytes).ok()?;
+        let sort = SortKey::parse(doc["s"].as_str()?)?;
+        let desc = doc["d"].as_bool()?;
+        let raw = doc["v"].as_array()?;
+        let cols = sort.columns();
+        if raw.len() != cols.len() {
+            return None;
+        }
+        let mut values = Vec::with_capacity(raw.len());
+        for (v, (_, ty)) in raw.iter().zip(cols) {
+            values.push(match ty {
+                KeyType::Time => KeyValue::Time(
+                    DateTime::parse_from_rfc3339(v.as_str()?)
+                        .ok()?
+                        .with_timezone(&Utc),
+                ),
+                KeyType::Num => KeyValue::Num(v.as_f64()?),
+            });
+        }
+        Some(Cursor {
+            sort,
+            desc,
+            values,
+            defect_id: doc["id"].as_str()?.to_string(),
+        })
+    }
+}
+
+fn hex_encode(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+fn hex_decode(text: &str) -> Option<Vec<u8>> {
+    if text.len() % 2 != 0 || text.len() > 4096 {
+        return None;
+    }
+    (0..text.len())
+        .step_by(2)
+        .map(|i| u8::from_str_radix(text.get(i..i + 2)?, 16).ok())
+        .collect()
+}
+
+/// A validated defect query: filters, order, page.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DefectQuery {
+    /// Longitude/latitude box `[min_lon, min_lat, max_lon, max_lat]` (RFC 7946 order;
+    /// `min_lon > max_lon` crosses the antimeridian).
+    pub bbox: Option<[f64; 4]>,
+    /// Canonical classes.
+    pub classes: Vec<DefectClass>,
+    /// Classes of abnormality.
+    pub coas: Vec<ClassOfAbnormality>,
+    /// Operator statuses.
+    pub statuses: Vec<String>,
+    /// Lowest `conf_max`.
+    pub min_conf: Option<f64>,
+    /// First seen at or after.
+    pub first_seen_after: Option<DateTime<Utc>>,
+    /// First seen at or before.
+    pub first_seen_before: Option<DateTime<Utc>>,
+    /// Last seen at or after.
+    pub last_seen_after: Option<DateTime<Utc>>,
+    /// Last seen at or before.
+    pub last_seen_before: Option<DateTime<Utc>>,
+    /// Seen on this flight.
+    pub flight: Option<String>,
+    /// Seen by this UAV.
+    pub uav: Option<String>,
+    /// Order.
+    pub sort: SortKey,
+    /// Descending?
+    pub desc: bool,
+    /// Resume after this row.
+    pub after: Option<Cursor>,
+    /// Rows at most (`None`: all, for exports).
+    pub limit: Option<i64>,
+}
+
+impl Default for DefectQuery {
+    fn default() -> Self {
+        DefectQuery {
+            bbox: None,
+            classes: vec![],
+            coas: vec![],
+            statuses: vec![],
+            min_conf: None,
+            first_seen_after: None,
+            first_seen_before: None,
+            last_seen_after: None,
+            last_seen_before: None,
+            flight: None,
+            uav: None,
+            sort: SortKey::LastSeen,
+            desc: true,
+            after: None,
+            limit: Some(100),
+        }
+    }
+}
+
+/// Builds the list's SQL: `select` columns, then the filters, order and limit.
+fn build(site_id: &str, q: &DefectQuery, select: &str) -> QueryBuilder<Postgres> {
+    let mut b = QueryBuilder::new("SELECT ");
+    b.push(select);
+    for (col, _) in q.sort.columns() {
+        b.push(", ").push(col);
+    }
+    b.push(" FROM defects d WHERE d.site_id = ");
+    b.push_bind(site_id);
+    b.push(" AND d.merged_into IS NULL");
+    if let Some([w, s, e, n]) = q.bbox {
+        b.push(" AND ST_Y(d.centroid::geometry) BETWEEN ")
+            .push_bind(s)
+            .push(" AND ")
+            .push_bind(n);
+        if w <= e {
+            // The geography GiST index narrows first; the exact test follows.
+            b.push(" AND d.centroid && ST_MakeEnvelope(")
+                .push_bind(w)
+                .push(", ")
+                .push_bind(s)
+                .push(", ")
+                .push_bind(e)
+                .push(", ")
+                .push_bind(n)
+                .push(", 4326)::geography");
+            b.push(" AND ST_X(d.centroid::geometry) BETWEEN ")
+                .push_bind(w)
+                .push(" AND ")
+                .push_bind(e);
+        } else {
+            b.push(" AND (ST_X(d.centroid::geometry) >= ")
+                .push_bind(w)
+                .push(" OR ST_X(d.centroid::geometry) <= ")
+                .push_bind(e)
+                .push(")");
+        }
+    }
+    if !q.classes.is_empty() {
+        let names: Vec<&str> = q.classes.iter().map(|c| c.name()).collect();
+        b.push(" AND d.class = ANY(").push_bind(names).push(")");
+    }
+    if !q.coas.is_empty() {
+        let coas: Vec<i16> = q.coas.iter().map(|c| c.number() as i16).collect();
+        b.push(" AND d.coa = ANY(").push_bind(coas).push(")");
+    }
+    if !q.statuses.is_empty() {
+        b.push(" AND d.status = ANY(")
+            .push_bind(q.statuses.clone())
+            .push(")");
+    }
+    if let Some(c) = q.min_conf {
+        b.push(" AND d.conf_max >= ").push_bind(c);
+    }
+    for (col, op, t) in [
+        ("d.first_seen", ">=", q.first_seen_after),
+        ("d.first_seen", "<=", q.first_seen_before),
+        ("d.last_seen", ">=", q.last_seen_after),
+        ("d.last_seen", "<=", q.last_seen_before),
+    ] {
+        if let Some(t) = t {
+            b.push(format!(" AND {col} {op} ")).push_bind(t);
+        }
+    }
+    if let Some(f) = &q.flight {
+        b.push(" AND d.defect_id IN (SELECT o.defect_id FROM observations o WHERE o.site_id = ")
+            .push_bind(site_id)
+            .push(" AND o.flight_id = ")
+            .push_bind(f.as_str())
+            .push(")");
+    }
+    if let Some(u) = &q.uav {
+        b.push(" AND d.defect_id IN (SELECT o.defect_id FROM observations o WHERE o.site_id = ")
+            .push_bind(site_id)
+            .push(" AND o.uav_id = ")
+            .push_bind(u.as_str())
+            .push(")");
+    }
+    let cols = q.sort.columns();
+    if let Some(c) = &q.after {
+        // Row comparison: everything strictly after the cursor in this order.
+        b.push(" AND (");
+        for (col, _) in cols {
+            b.push(col).push(", ");
+        }
+        b.push("d.defect_id) ")
+            .push(if q.desc { "<" } else { ">" })
+            .push(" (");
+        for v in &c.values {
+            match v {
+                KeyValue::Time(t) => b.push_bind(*t),
+                KeyValue::Num(x) => b.push_bind(*x),
+            };
+            b.push(", ");
+        }
+        b.push_bind(c.defect_id.as_str()).push(")");
+    }
+    let dir = if q.desc { " DESC" } else { " ASC" };
+    b.push(" ORDER BY ");
+    for (col, _) in cols {
+        b.push(col).push(dir).push(", ");
+    }
+    b.push("d.defect_id").push(dir);
+    if let Some(n) = q.limit {
+        b.push(" LIMIT ").push_bind(n);
+    }
+    b
+}
+
+fn key_values(row: &PgRow, sort: SortKey, first: usize) -> Vec<KeyValue> {
+    sort.columns()
+        .iter()
+        .enumerate()
+        .map(|(i, (_, ty))| match ty {
+            KeyType::Time => KeyValue::Time(row.get(first + i)),
+            KeyType::Num => KeyValue::Num(row.get(first + i)),
+        })
+        .collect()
+}
+
+/// One page of the list.
+#[derive(Debug)]
+pub struct DefectPage {
+    /// The defects as JSON.
+    pub defects: Vec<Value>,
+    /// The cursor of the next page, when there is one.
+    pub next: Option<Cursor>,
+}
+
+/// A page of a site's live defects (merged ones excluded).
+pub async fn list(pool: &PgPool, site_id: &str, q: &DefectQuery) -> Result<DefectPage, StoreError> {
+    let limit = q.limit.unwrap_or(100);
+    let mut probe = q.clone();
+    // One more than asked: whether a next page exists, without a count.
+    probe.limit = Some(limit + 1);
+    let select = format!("{DEFECT_JSON}, d.defect_id");
+    let mut b = build(site_id, &probe, &select);
+    let rows = b.build().fetch_all(pool).await.doing("listing defects")?;
+    let more = rows.len() as i64 > limit;
+    let mut defects = Vec::with_capacity(rows.len().min(limit as usize));
+    let mut next = None;
+    for (i, row) in rows.iter().take(limit as usize).enumerate() {
+        defects.push(row.get::<Value, _>(0));
+        if more && i as i64 == limit - 1 {
+            next = Some(Cursor {
+                sort: q.sort,
+                desc: q.desc,
+                values: key_values(row, q.sort, 2),
+                defect_id: row.get(1),
+            });
+        }
+    }
+    Ok(DefectPage { defects, next })
+}
+
+/// The columns [`summary_from_row`] reads, in its order.
+const SUMMARY_COLUMNS: &str = "d.defect_id, d.class, d.label, d.class_histogram, d.conf_max, d.conf_mean, d.temp_peak_c,
+    d.delta_t_k, ST_Y(d.centroid::geometry), ST_X(d.centroid::geometry), ST_AsText(d.polygon::geometry), d.area_m2,
+    d.observation_count, d.flight_count, d.uav_count, d.first_seen, d.last_seen, d.coa, d.power_loss_fraction,
+    d.media, d.status, d.site_id";
+
+fn summary_from_row(r: &PgRow) -> DefectSummary {
+    let hist: Value = r.get(3);
+    let class_histogram: BTreeMap<DefectClass, u32> = hist
+        .as_object()
+        .map(|m| {
+            m.iter()
+                .map(|(k, v)| (DefectClass::from_label(k), v.as_u64().unwrap_or(0) as u32))
+                .collect()
+        })
+        .unwrap_or_default();
+    let class: String = r.get(1);
+    let coa: i16 = r.get(17);
+    let media: Option<Value> = r.get(19);
+    let wkt: String = r.get(10);
+    let status: String = r.get(20);
+    let site: String = r.get(21);
+    let count = |i: usize| r.get::<i32, _>(i).max(0) as u32;
+    DefectSummary {
+        id: r.get(0),
+        class: DefectClass::from_label(&class),
+        label: r.get(2),
+        class_histogram,
+        conf_max: r.get(4),
+        conf_mean: r.get(5),
+        temp_peak_c: r.get(6),
+        delta_t_k: r.get(7),
+        centroid: LatLon::new(r.get(8), r.get(9)),
+        polygon: super::reports::parse_polygon_wkt(&wkt),
+        area_m2: r.get(11),
+        observation_count: count(12),
+        flight_count: count(13),
+        uav_count: count(14),
+        first_seen: r.get(15),
+        last_seen: r.get(16),
+        coa: ClassOfAbnormality::try_from(coa as u8)
+            .unwrap_or(ClassOfAbnormality::ThermalAbnormality),
+        power_loss_fraction: r.get(18),
+        media: media.map(media_from_value),
+        attributes: BTreeMap::from([
+            ("status".to_string(), json!(status)),
+            ("site_id".to_string(), json!(site)),
+        ]),
+    }
+}
+
+/// Calls `f` with every defect the query selects, one at a time as rows arrive from the
+/// database, so exports stream in constant memory however many defects a site has.
+pub async fn for_each_summary<E: From<StoreError>>(
+    pool: &PgPool,
+    site_id: &str,
+    q: &DefectQuery,
+    mut f: impl AsyncFnMut(DefectSummary) -> Result<(), E>,
+) -> Result<(), E> {
+    use futures_util::TryStreamExt;
+    let mut b = build(site_id, q, SUMMARY_COLUMNS);
+    let mut rows = b.build().fetch(pool);
+    while let Some(row) = rows.try_next().await.doing("reading defects to export")? {
+        f(summary_from_row(&row)).await?;
+    }
+    Ok(())
+}
