@@ -9,6 +9,7 @@ CREATE TABLE defect_status_changes (
     change_seq  bigint NOT NULL,
     at          timestamptz NOT NULL DEFAULT now(),
     actor       text NOT NULL,
+    token_id    text,
     from_status text NOT NULL,
     to_status   text NOT NULL,
     comment     text,

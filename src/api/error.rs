@@ -26,12 +26,28 @@ pub enum ApiError {
     UnsupportedMediaType(String),
     /// 400: a request that is not even a report (bad gzip, bad JSON body of an admin call).
     BadRequest(String),
-    /// 422 with per-field problems.
+    /// 422 with per-field problems of a report.
     Invalid(Rejection),
+    /// 422 with per-field problems of a request's query or body (pointers into the query
+    /// parameters as an object, or into the body).
+    InvalidRequest(Rejection),
     /// 503: a dependency is down; retry later.
     Unavailable(String),
     /// 500.
     Internal(String),
+}
+
+impl ApiError {
+    /// A 422 naming one bad field of the request.
+    pub fn field(pointer: &str, kind: ProblemKind, message: impl Into<String>) -> ApiError {
+        ApiError::InvalidRequest(Rejection {
+            problems: vec![pvfleet_core::report::Problem {
+                pointer: pointer.to_string(),
+                message: message.into(),
+                kind,
+            }],
+        })
+    }
 }
 
 impl From<StoreError> for ApiError {
@@ -96,6 +112,20 @@ impl IntoResponse for ApiError {
                 None,
             ),
             ApiError::BadRequest(m) => (StatusCode::BAD_REQUEST, "Bad request", m, None),
+            ApiError::InvalidRequest(r) => {
+                let errors: Vec<_> = r
+                    .problems
+                    .iter()
+                    .map(|p| json!({"pointer": p.pointer, "detail": p.message, "reason": p.kind}))
+                    .collect();
+                let detail: Vec<String> = r.problems.iter().map(ToString::to_string).collect();
+                (
+                    StatusCode::UNPROCESSABLE_ENTITY,
+                    "Invalid request",
+                    detail.join("; "),
+                    Some(errors),
+                )
+            }
             ApiError::Invalid(r) => {
                 let errors: Vec<_> = r
                     .problems

@@ -1,6 +1,9 @@
 //! The HTTP edge: routes, authentication, and the mapping of results to answers.
 
+pub mod defects;
 pub mod error;
+pub mod export;
+pub mod sites;
 
 use crate::auth::{Principal, Role};
 use crate::ingest::{accept_report, Transport};
@@ -29,7 +32,34 @@ pub fn router(state: AppState) -> Router {
         .route("/metrics", get(metrics))
         .route("/api/v1/reports", post(post_report))
         .route("/api/v1/reports/{report_id}", get(get_report))
-        .route("/api/v1/defects/{defect_id}", get(get_defect))
+        .route(
+            "/api/v1/defects/{defect_id}",
+            get(get_defect).patch(defects::patch_defect),
+        )
+        .route("/api/v1/sites", get(sites::list_sites))
+        .route("/api/v1/sites/{site_id}", get(sites::get_site))
+        .route("/api/v1/sites/{site_id}/flights", get(sites::list_flights))
+        .route("/api/v1/sites/{site_id}/uavs", get(sites::list_uavs))
+        .route(
+            "/api/v1/sites/{site_id}/defects",
+            get(defects::list_defects),
+        )
+        .route(
+            "/api/v1/sites/{site_id}/defects.geojson",
+            get(export::geojson),
+        )
+        .route("/api/v1/sites/{site_id}/defects.kml", get(export::kml))
+        .route("/api/v1/sites/{site_id}/defects.csv", get(export::csv))
+        .route("/api/v1/scada/sites/{site_id}/alarms", get(sites::alarms))
+        .route(
+            "/api/v1/scada/sites/{site_id}/alarms.csv",
+            get(sites::alarms_csv),
+        )
+        .route("/api/v1/scada/sites/{site_id}/summary", get(sites::summary))
+        .route(
+            "/api/v1/scada/sites/{site_id}/summary.csv",
+            get(sites::summary_csv),
+        )
         .route("/api/v1/admin/sites", post(create_site))
         .route("/api/v1/admin/sites/{site_id}/uavs", post(register_uav))
         .route("/api/v1/admin/sites/{site_id}/layout", post(import_layout))
@@ -61,6 +91,77 @@ async fn principal(state: &AppState, headers: &HeaderMap) -> Result<Principal, A
         .authenticate(token.trim())
         .await?
         .ok_or(ApiError::Unauthorized)
+}
+
+/// For exports that GIS tools fetch without headers (Google Earth's NetworkLink): the
+/// bearer token, or else an `access_token` query parameter (RFC 6750 §2.3). Returns the
+/// principal and the query without the token.
+async fn principal_or_query_token(
+    state: &AppState,
+    headers: &HeaderMap,
+    raw: Option<&str>,
+) -> Result<(Principal, Option<String>), ApiError> {
+    if headers.contains_key(header::AUTHORIZATION) {
+        return Ok((principal(state, headers).await?, raw.map(String::from)));
+    }
+    let pairs = defects::url_pairs(raw.unwrap_or(""));
+    let token = pairs
+        .iter()
+        .find(|(k, _)| k == "access_token")
+        .map(|(_, v)| v.clone())
+        .ok_or(ApiError::Unauthorized)?;
+    let p = state
+        .store
+        .authenticate(token.trim())
+        .await?
+        .ok_or(ApiError::Unauthorized)?;
+    let rest: Vec<String> = pairs
+        .iter()
+        .filter(|(k, _)| k != "access_token")
+        .map(|(k, v)| {
+            format!(
+                "{}={}",
+                defects::encode_component(k),
+                defects::encode_component(v)
+            )
+        })
+        .collect();
+    Ok((p, Some(rest.join("&"))))
+}
+
+/// Who may read a site's data through an endpoint.
+#[derive(Debug, Clone, Copy)]
+enum Reader {
+    /// Dashboards and exports: viewer, operator, admin.
+    Dashboard,
+    /// The SCADA alarm endpoints: scada, viewer, operator, admin.
+    Scada,
+}
+
+impl Reader {
+    /// 403 unless the principal's role reads this kind of endpoint and its sites include
+    /// `site`.
+    fn check(self, p: &Principal, site: &str) -> Result<(), ApiError> {
+        let role_ok = match self {
+            Reader::Dashboard => matches!(p.role, Role::Viewer | Role::Operator | Role::Admin),
+            Reader::Scada => matches!(
+                p.role,
+                Role::Scada | Role::Viewer | Role::Operator | Role::Admin
+            ),
+        };
+        if !role_ok {
+            return Err(ApiError::Forbidden(match self {
+                Reader::Dashboard => "this needs a viewer, operator or admin token".into(),
+                Reader::Scada => "this needs a scada, viewer, operator or admin token".into(),
+            }));
+        }
+        if !p.allows_site(site) {
+            return Err(ApiError::Forbidden(format!(
+                "this token may not read site {site:?}"
+            )));
+        }
+        Ok(())
+    }
 }
 
 async fn admin(state: &AppState, headers: &HeaderMap) -> Result<Principal, ApiError> {

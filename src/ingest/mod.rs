@@ -458,7 +458,24 @@ async fn consolidate_and_write(
             json!({"from": m.from, "into": m.into, "report_id": report_id}),
         ));
     }
+    // A resolved defect seen again reopens: the fault is back (or the repair did not hold).
+    let touched_ids: Vec<&str> = touched.iter().map(|(s, _, _)| s.id.as_str()).collect();
+    let reopened: HashSet<String> =
+        crate::store::defects::reopen_resolved(tx, &report.site_id, &touched_ids, report_id)
+            .await?
+            .into_iter()
+            .collect();
     for (s, _, before) in &touched {
+        if reopened.contains(&s.id) {
+            events.push((
+                "raised",
+                s.id.clone(),
+                json!({"class": s.class.name(), "coa": s.coa.number(), "severity": s.coa.severity(),
+                       "temp_peak_c": s.temp_peak_c, "observations": s.observation_count, "report_id": report_id,
+                       "reopened": true}),
+            ));
+            continue;
+        }
         let before = match before {
             Some(b) => Before::Known(b),
             None if created.contains(s.id.as_str()) => Before::New,

@@ -408,7 +408,8 @@ const SUMMARY_COLUMNS: &str = "d.defect_id, d.class, d.label, d.class_histogram,
     d.observation_count, d.flight_count, d.uav_count, d.first_seen, d.last_seen, d.coa, d.power_loss_fraction,
     d.media, d.status, d.site_id";
 
-fn summary_from_row(r: &PgRow) -> DefectSummary {
+/// A row of [`summary_query`] as a defect summary, with `status` and `site_id` attributes.
+pub fn summary_from_row(r: &PgRow) -> DefectSummary {
     let hist: Value = r.get(3);
     let class_histogram: BTreeMap<DefectClass, u32> = hist
         .as_object()
@@ -453,19 +454,242 @@ fn summary_from_row(r: &PgRow) -> DefectSummary {
     }
 }
 
-/// Calls `f` with every defect the query selects, one at a time as rows arrive from the
-/// database, so exports stream in constant memory however many defects a site has.
-pub async fn for_each_summary<E: From<StoreError>>(
+/// The query of every defect the query selects, as [`summary_from_row`] reads them:
+/// exports run it with `fetch`, so rows stream in constant memory however many defects a
+/// site has.
+pub fn summary_query(site_id: &str, q: &DefectQuery) -> QueryBuilder<Postgres> {
+    build(site_id, q, SUMMARY_COLUMNS)
+}
+
+/// The site a defect id belongs to.
+pub async fn site_of(pool: &PgPool, defect_id: &str) -> Result<Option<String>, StoreError> {
+    sqlx::query_scalar("SELECT site_id FROM defects WHERE defect_id = $1 LIMIT 1")
+        .bind(defect_id)
+        .fetch_optional(pool)
+        .await
+        .doing("finding a defect's site")
+}
+
+/// What a status change did.
+#[derive(Debug)]
+pub enum StatusOutcome {
+    /// Changed: the defect's new state.
+    Changed(Value),
+    /// Already in that status: nothing written.
+    Unchanged(Value),
+    /// The id was merged into this survivor.
+    Merged(String),
+    /// The workflow (or `expected_status`) refuses it: why.
+    Refused(String),
+}
+
+/// The journal event a status change is worth to SCADA.
+fn status_event(to: &str) -> &'static str {
+    match to {
+        "resolved" | "false_positive" => "cleared",
+        "open" => "raised",
+        _ => "updated",
+    }
+}
+
+/// One entry of a defect's audit trail.
+struct AuditEntry<'a> {
+    from: &'a str,
+    to: &'a str,
+    actor: &'a str,
+    token_id: Option<&'a str>,
+    comment: Option<&'a str>,
+    report_id: Option<&'a str>,
+}
+
+/// Appends a status change to a defect's audit trail.
+async fn log_change(
+    tx: &mut sqlx::PgConnection,
+    site_id: &str,
+    defect_id: &str,
+    e: AuditEntry<'_>,
+) -> Result<(), StoreError> {
+    sqlx::query(
+        "INSERT INTO defect_status_changes (site_id, defect_id, change_seq, actor, token_id, from_status, to_status, comment, report_id)
+         SELECT $1, $2, COALESCE(max(change_seq), 0) + 1, $3, $4, $5, $6, $7, $8
+         FROM defect_status_changes WHERE site_id = $1 AND defect_id = $2",
+    )
+    .bind(site_id)
+    .bind(defect_id)
+    .bind(e.actor)
+    .bind(e.token_id)
+    .bind(e.from)
+    .bind(e.to)
+    .bind(e.comment)
+    .bind(e.report_id)
+    .execute(&mut *tx)
+    .await
+    .doing("recording the status change")?;
+    Ok(())
+}
+
+/// Moves a defect to `to` if `allowed(from, to)` (and it is in `expected` when given), with
+/// its audit entry and journal event, in one transaction that holds the defect's row.
+#[allow(clippy::too_many_arguments)]
+pub async fn change_status(
     pool: &PgPool,
     site_id: &str,
-    q: &DefectQuery,
-    mut f: impl AsyncFnMut(DefectSummary) -> Result<(), E>,
-) -> Result<(), E> {
-    use futures_util::TryStreamExt;
-    let mut b = build(site_id, q, SUMMARY_COLUMNS);
-    let mut rows = b.build().fetch(pool);
-    while let Some(row) = rows.try_next().await.doing("reading defects to export")? {
-        f(summary_from_row(&row)).await?;
+    defect_id: &str,
+    to: &str,
+    expected: Option<&str>,
+    comment: Option<&str>,
+    actor: &str,
+    token_id: &str,
+    allowed: fn(&str, &str) -> bool,
+) -> Result<StatusOutcome, StoreError> {
+    let mut tx = pool.begin().await.doing("starting the status change")?;
+    let row = sqlx::query(
+        "SELECT status, merged_into, class, coa, temp_peak_c FROM defects WHERE site_id = $1 AND defect_id = $2 FOR UPDATE",
+    )
+    .bind(site_id)
+    .bind(defect_id)
+    .fetch_optional(&mut *tx)
+    .await
+    .doing("reading the defect")?
+    .ok_or_else(|| StoreError::NotFound(format!("no defect {defect_id:?}")))?;
+    let from: String = row.get(0);
+    if let Some(survivor) = row.get::<Option<String>, _>(1) {
+        return Ok(StatusOutcome::Merged(survivor));
     }
-    Ok(())
+    if let Some(e) = expected {
+        if e != from {
+            return Ok(StatusOutcome::Refused(format!(
+                "defect {defect_id} is {from}, not {e} as expected: someone changed it first"
+            )));
+        }
+    }
+    if !allowed(&from, to) {
+        return Ok(StatusOutcome::Refused(format!(
+            "a defect that is {from} cannot become {to}; a closed defect (resolved, false_positive) can only be reopened (open)"
+        )));
+    }
+    if from == to {
+        let v = state_json(&mut tx, site_id, defect_id).await?;
+        return Ok(StatusOutcome::Unchanged(v));
+    }
+    sqlx::query(
+        "UPDATE defects SET status = $3, updated_at = now() WHERE site_id = $1 AND defect_id = $2",
+    )
+    .bind(site_id)
+    .bind(defect_id)
+    .bind(to)
+    .execute(&mut *tx)
+    .await
+    .doing("changing the status")?;
+    log_change(
+        &mut tx,
+        site_id,
+        defect_id,
+        AuditEntry {
+            from: &from,
+            to,
+            actor,
+            token_id: Some(token_id),
+            comment,
+            report_id: None,
+        },
+    )
+    .await?;
+    let class: String = row.get(2);
+    let coa: i16 = row.get(3);
+    let temp: Option<f64> = row.get(4);
+    super::reports::journal(
+        &mut tx,
+        site_id,
+        &[(
+            status_event(to),
+            defect_id.to_string(),
+            json!({"class": class, "coa": coa, "severity": severity_name(coa), "temp_peak_c": temp,
+                   "status": to, "from_status": from, "by": actor, "comment": comment}),
+        )],
+    )
+    .await?;
+    let v = state_json(&mut tx, site_id, defect_id).await?;
+    tx.commit().await.doing("committing the status change")?;
+    Ok(StatusOutcome::Changed(v))
+}
+
+fn severity_name(coa: i16) -> &'static str {
+    match coa {
+        1 => "none",
+        2 => "thermal",
+        _ => "safety",
+    }
+}
+
+async fn state_json(
+    tx: &mut sqlx::PgConnection,
+    site_id: &str,
+    defect_id: &str,
+) -> Result<Value, StoreError> {
+    let q =
+        format!("SELECT {DEFECT_JSON} FROM defects d WHERE d.site_id = $1 AND d.defect_id = $2");
+    sqlx::query_scalar(sqlx::AssertSqlSafe(q))
+        .bind(site_id)
+        .bind(defect_id)
+        .fetch_one(&mut *tx)
+        .await
+        .doing("reading the defect")
+}
+
+/// Reopens the resolved defects among `defect_ids` that a report observed again, with an
+/// audit entry each; returns their ids (the caller journals them).
+pub async fn reopen_resolved(
+    tx: &mut sqlx::PgConnection,
+    site_id: &str,
+    defect_ids: &[&str],
+    report_id: &str,
+) -> Result<Vec<String>, StoreError> {
+    if defect_ids.is_empty() {
+        return Ok(vec![]);
+    }
+    let reopened: Vec<String> = sqlx::query_scalar(
+        "UPDATE defects SET status = 'open', updated_at = now()
+         WHERE site_id = $1 AND defect_id = ANY($2) AND status = 'resolved' RETURNING defect_id",
+    )
+    .bind(site_id)
+    .bind(defect_ids)
+    .fetch_all(&mut *tx)
+    .await
+    .doing("reopening resolved defects seen again")?;
+    for id in &reopened {
+        log_change(
+            tx,
+            site_id,
+            id,
+            AuditEntry {
+                from: "resolved",
+                to: "open",
+                actor: "pvfleet",
+                token_id: None,
+                comment: Some("observed again after it was resolved"),
+                report_id: Some(report_id),
+            },
+        )
+        .await?;
+    }
+    Ok(reopened)
+}
+
+/// A defect's audit trail, oldest first.
+pub async fn status_history(
+    pool: &PgPool,
+    site_id: &str,
+    defect_id: &str,
+) -> Result<Vec<Value>, StoreError> {
+    sqlx::query_scalar(
+        "SELECT jsonb_build_object('at', at, 'by', actor, 'token_id', token_id, 'from', from_status, 'to', to_status,
+                'comment', comment, 'report_id', report_id)
+         FROM defect_status_changes WHERE site_id = $1 AND defect_id = $2 ORDER BY change_seq",
+    )
+    .bind(site_id)
+    .bind(defect_id)
+    .fetch_all(pool)
+    .await
+    .doing("reading a defect's status history")
 }

@@ -7,6 +7,7 @@
 pub mod copy;
 pub mod defects;
 pub mod reports;
+pub mod sites;
 
 use crate::auth::{Principal, Role};
 use chrono::{DateTime, Utc};
@@ -355,21 +356,17 @@ impl PgStore {
         &self,
         defect_id: &str,
     ) -> Result<Option<(String, Result<serde_json::Value, String>)>, StoreError> {
-        let row = sqlx::query(
-            "SELECT site_id, merged_into, jsonb_build_object(
-                'defect_id', defect_id, 'site_id', site_id, 'class', class, 'label', label,
-                'class_histogram', class_histogram, 'severity', CASE coa WHEN 1 THEN 'none' WHEN 2 THEN 'thermal' ELSE 'safety' END,
-                'coa', coa, 'conf_max', conf_max, 'conf_mean', conf_mean, 'temp_peak_c', temp_peak_c,
-                'centroid_wgs84', jsonb_build_array(ST_Y(centroid::geometry), ST_X(centroid::geometry)),
-                'polygon', ST_AsGeoJSON(polygon)::jsonb, 'area_m2', area_m2, 'power_loss_fraction', power_loss_fraction,
-                'observations', observation_count, 'flights', flight_count, 'uavs', uav_count,
-                'first_seen', first_seen, 'last_seen', last_seen, 'status', status, 'media', media)
-             FROM defects WHERE defect_id = $1 LIMIT 1",
-        )
-        .bind(defect_id)
-        .fetch_optional(&self.pool)
-        .await
-        .doing("reading a defect")?;
+        let q = format!(
+            "SELECT d.site_id, d.merged_into,
+                    {} || jsonb_build_object('polygon', ST_AsGeoJSON(d.polygon)::jsonb)
+             FROM defects d WHERE d.defect_id = $1 LIMIT 1",
+            defects::DEFECT_JSON
+        );
+        let row = sqlx::query(sqlx::AssertSqlSafe(q))
+            .bind(defect_id)
+            .fetch_optional(&self.pool)
+            .await
+            .doing("reading a defect")?;
         let Some(r) = row else { return Ok(None) };
         let site: String = r.get(0);
         if let Some(survivor) = r.get::<Option<String>, _>(1) {
@@ -399,8 +396,10 @@ impl PgStore {
         .fetch_all(&self.pool)
         .await
         .doing("reading a defect's merges")?;
+        let history = defects::status_history(&self.pool, &site, defect_id).await?;
         detail["observation_list"] = serde_json::Value::Array(obs);
         detail["merged_from"] = serde_json::Value::Array(merges);
+        detail["status_history"] = serde_json::Value::Array(history);
         Ok(Some((site, Ok(detail))))
     }
 

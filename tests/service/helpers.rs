@@ -232,6 +232,39 @@ impl TestApp {
             .unwrap()
     }
 
+    /// GETs `path` with a bearer token: the status and the body as text.
+    pub async fn get(&self, path: &str, token: &str) -> (u16, String) {
+        let r = self
+            .http
+            .get(self.url(path))
+            .bearer_auth(token)
+            .send()
+            .await
+            .unwrap();
+        (r.status().as_u16(), r.text().await.unwrap())
+    }
+
+    /// GETs JSON; panics on anything but 200.
+    pub async fn get_json(&self, path: &str, token: &str) -> Value {
+        let (status, text) = self.get(path, token).await;
+        assert_eq!(status, 200, "GET {path}: {text}");
+        serde_json::from_str(&text).unwrap()
+    }
+
+    /// PATCHes JSON: the status and the body.
+    pub async fn patch(&self, path: &str, token: &str, body: Value) -> (u16, Value) {
+        let r = self
+            .http
+            .patch(self.url(path))
+            .bearer_auth(token)
+            .header("content-type", "application/json")
+            .body(body.to_string())
+            .send()
+            .await
+            .unwrap();
+        (r.status().as_u16(), r.json().await.unwrap_or(Value::Null))
+    }
+
     pub async fn post_report(&self, token: &str, body: &Value) -> (u16, Value) {
         let r = self
             .http

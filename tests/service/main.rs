@@ -8,3 +8,4 @@ mod helpers;
 mod ingest;
 mod mqtt;
 mod ops;
+mod serving;

@@ -47,6 +47,11 @@ impl<W: Write> GeoJsonWriter<W> {
         Ok(())
     }
 
+    /// The underlying writer (a streaming caller drains a buffer between features).
+    pub fn get_mut(&mut self) -> &mut W {
+        &mut self.out
+    }
+
     /// Closes the collection and returns the writer and the number of features written.
     pub fn finish(mut self) -> io::Result<(W, u64)> {
         self.out.write_all(b"\n]}\n")?;

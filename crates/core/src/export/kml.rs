@@ -234,6 +234,11 @@ impl<W: Write> KmlDocWriter<W> {
         Ok(())
     }
 
+    /// The underlying writer (a streaming caller drains a buffer between Placemarks).
+    pub fn get_mut(&mut self) -> &mut W {
+        &mut self.out
+    }
+
     /// Closes the document; returns the writer and the number of Placemarks written.
     pub fn finish(mut self) -> Result<(W, u64), KmlError> {
         self.out.write_all(b"</Document></kml>\n")?;

@@ -4,6 +4,7 @@
 //! defects a site has. Both carry the same fields, named the same way: [`properties`] is the
 //! one place that decides what a defect's exported fields are.
 
+pub mod csv;
 pub mod geojson;
 pub mod kml;
 

@@ -1,0 +1,567 @@
+//! Defects for O&M dashboards: the filtered, cursor-paged list of a site, and the operator
+//! workflow (`PATCH /api/v1/defects/{id}`). Query parameters are checked all at once and
+//! every bad one is named (pointer `/name`, the query read as an object).
+
+use super::error::ApiError;
+use super::{principal, Reader};
+use crate::state::AppState;
+use crate::store::defects::{self as store, Cursor, DefectQuery, SortKey};
+use axum::extract::{Path, RawQuery, State};
+use axum::http::{header, HeaderMap, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use chrono::{DateTime, Utc};
+use pvfleet_core::report::{Problem, ProblemKind, Rejection};
+use pvfleet_core::taxonomy::{ClassOfAbnormality, DefectClass};
+use serde_json::{json, Value};
+
+/// The operator statuses, in workflow order.
+pub const STATUSES: [&str; 5] = [
+    "open",
+    "acknowledged",
+    "dispatched",
+    "resolved",
+    "false_positive",
+];
+
+/// Most rows one page may hold.
+pub const MAX_LIMIT: i64 = 1000;
+
+/// The query parameters of the list and of the exports (which take no cursor or limit by
+/// default: they stream everything that matches).
+pub const FILTER_PARAMS: [&str; 11] = [
+    "bbox",
+    "class",
+    "severity",
+    "status",
+    "min_conf",
+    "first_seen_after",
+    "first_seen_before",
+    "last_seen_after",
+    "last_seen_before",
+    "flight",
+    "uav",
+];
+
+fn push(problems: &mut Vec<Problem>, name: &str, kind: ProblemKind, message: String) {
+    problems.push(Problem {
+        pointer: format!("/{name}"),
+        message,
+        kind,
+    });
+}
+
+fn time(problems: &mut Vec<Problem>, name: &str, v: &str) -> Option<DateTime<Utc>> {
+    match DateTime::parse_from_rfc3339(v) {
+        Ok(t) => Some(t.with_timezone(&Utc)),
+        Err(e) => {
+            push(
+                problems,
+                name,
+                ProblemKind::Timestamp,
+                format!("must be an RFC 3339 time, got {v:?} ({e})"),
+            );
+            None
+        }
+    }
+}
+
+/// Splits `a,b,c`, dropping empty parts.
+fn list(v: &str) -> impl Iterator<Item = &str> {
+    v.split(',').map(str::trim).filter(|s| !s.is_empty())
+}
+
+/// Parses the list's (or an export's) query string. `paged`: whether `sort`, `limit` and
+/// `cursor` are allowed. Every problem is reported, not just the first.
+pub fn parse_query(raw: Option<&str>, paged: bool) -> Result<DefectQuery, Rejection> {
+    let mut q = DefectQuery {
+        limit: if paged { Some(100) } else { None },
+        ..DefectQuery::default()
+    };
+    let mut problems = Vec::new();
+    let mut cursor_text = None;
+    let mut seen = std::collections::HashSet::new();
+    let pairs: Vec<(String, String)> = raw.map(url_pairs).unwrap_or_default();
+    for (name, v) in &pairs {
+        let name = name.as_str();
+        if !seen.insert(name.to_string()) {
+            push(
+                &mut problems,
+                name,
+                ProblemKind::Duplicate,
+                "is given twice; give one value (lists are comma-separated)".into(),
+            );
+            continue;
+        }
+        match name {
+            "bbox" => {
+                let parts: Vec<Option<f64>> = v
+                    .split(',')
+                    .map(|p| p.trim().parse::<f64>().ok().filter(|x| x.is_finite()))
+                    .collect();
+                match parts.as_slice() {
+                    [Some(w), Some(s), Some(e), Some(n)]
+                        if (-180.0..=180.0).contains(w)
+                            && (-180.0..=180.0).contains(e)
+                            && (-90.0..=90.0).contains(s)
+                            && (-90.0..=90.0).contains(n)
+                            && s <= n =>
+                    {
+                        q.bbox = Some([*w, *s, *e, *n])
+                    }
+                    _ => push(
+                        &mut problems,
+                        name,
+                        ProblemKind::OutOfRange,
+                        format!("must be min_lon,min_lat,max_lon,max_lat in degrees (min_lat ≤ max_lat), got {v:?}"),
+                    ),
+                }
+            }
+            "class" => {
+                for c in list(v) {
+                    match DefectClass::ALL.iter().find(|k| k.name() == c) {
+                        Some(k) => q.classes.push(*k),
+                        None => push(
+                            &mut problems,
+                            name,
+                            ProblemKind::OutOfRange,
+                            format!(
+                                "unknown class {c:?}; classes: {}",
+                                DefectClass::ALL
+                                    .iter()
+                                    .map(|k| k.name())
+                                    .collect::<Vec<_>>()
+                                    .join(", ")
+                            ),
+                        ),
+                    }
+                }
+            }
+            "severity" => {
+                for s in list(v) {
+                    let coa = match s {
+                        "none" | "1" => Some(ClassOfAbnormality::NoAbnormality),
+                        "thermal" | "2" => Some(ClassOfAbnormality::ThermalAbnormality),
+                        "safety" | "3" => Some(ClassOfAbnormality::SafetyRelevant),
+                        _ => None,
+                    };
+                    match coa {
+                        Some(c) => q.coas.push(c),
+                        None => push(
+                            &mut problems,
+                            name,
+                            ProblemKind::OutOfRange,
+                            format!(
+                                "unknown severity {s:?}; none, thermal, safety (or CoA 1, 2, 3)"
+                            ),
+                        ),
+                    }
+                }
+            }
+            "status" => {
+                for s in list(v) {
+                    if STATUSES.contains(&s) {
+                        q.statuses.push(s.to_string());
+                    } else {
+                        push(
+                            &mut problems,
+                            name,
+                            ProblemKind::OutOfRange,
+                            format!("unknown status {s:?}; {}", STATUSES.join(", ")),
+                        );
+                    }
+                }
+            }
+            "min_conf" => match v.parse::<f64>() {
+                Ok(c) if (0.0..=1.0).contains(&c) => q.min_conf = Some(c),
+                _ => push(
+                    &mut problems,
+                    name,
+                    ProblemKind::OutOfRange,
+                    format!("must be a number within [0, 1], got {v:?}"),
+                ),
+            },
+            "first_seen_after" => q.first_seen_after = time(&mut problems, name, v),
+            "first_seen_before" => q.first_seen_before = time(&mut problems, name, v),
+            "last_seen_after" => q.last_seen_after = time(&mut problems, name, v),
+            "last_seen_before" => q.last_seen_before = time(&mut problems, name, v),
+            "flight" if !v.is_empty() => q.flight = Some(v.clone()),
+            "uav" if !v.is_empty() => q.uav = Some(v.clone()),
+            "flight" | "uav" => push(
+                &mut problems,
+                name,
+                ProblemKind::OutOfRange,
+                "must not be empty".into(),
+            ),
+            "sort" if paged => {
+                let (desc, key) = match v.strip_prefix('-') {
+                    Some(k) => (true, k),
+                    None => (false, v.as_str()),
+                };
+                match SortKey::parse(key) {
+                    Some(k) => {
+                        q.sort = k;
+                        q.desc = desc;
+                    }
+                    None => push(
+                        &mut problems,
+                        name,
+                        ProblemKind::OutOfRange,
+                        format!(
+                            "unknown sort {v:?}; one of {} (prefix - for descending)",
+                            SortKey::NAMES.join(", ")
+                        ),
+                    ),
+                }
+            }
+            "limit" if paged => match v.parse::<i64>() {
+                Ok(n) if (1..=MAX_LIMIT).contains(&n) => q.limit = Some(n),
+                _ => push(
+                    &mut problems,
+                    name,
+                    ProblemKind::OutOfRange,
+                    format!("must be a whole number within [1, {MAX_LIMIT}], got {v:?}"),
+                ),
+            },
+            "cursor" if paged => cursor_text = Some(v.clone()),
+            _ => push(
+                &mut problems,
+                name,
+                ProblemKind::OutOfRange,
+                format!(
+                    "unknown parameter; this endpoint takes {}",
+                    allowed(paged).join(", ")
+                ),
+            ),
+        }
+    }
+    if let Some(text) = cursor_text {
+        match Cursor::decode(&text) {
+            Some(c) if c.sort == q.sort && c.desc == q.desc => q.after = Some(c),
+            Some(_) => push(
+                &mut problems,
+                "cursor",
+                ProblemKind::OutOfRange,
+                "belongs to another sort order; keep the sort of the page it came from".into(),
+            ),
+            None => push(
+                &mut problems,
+                "cursor",
+                ProblemKind::Malformed,
+                "is not a cursor this service handed out".into(),
+            ),
+        }
+    }
+    if problems.is_empty() {
+        Ok(q)
+    } else {
+        Err(Rejection { problems })
+    }
+}
+
+fn allowed(paged: bool) -> Vec<&'static str> {
+    let mut v = FILTER_PARAMS.to_vec();
+    if paged {
+        v.extend(["sort", "limit", "cursor"]);
+    }
+    v
+}
+
+/// `application/x-www-form-urlencoded` pairs (`+` is a space, `%XX` a byte); a query
+/// that is not even that reads as no pairs and the caller's checks name what is missing.
+pub fn url_pairs(raw: &str) -> Vec<(String, String)> {
+    serde_urlencoded::from_str(raw).unwrap_or_default()
+}
+
+/// `GET /api/v1/sites/{site_id}/defects`: one page of the site's live defects.
+pub async fn list_defects(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Path(site_id): Path<String>,
+    RawQuery(raw): RawQuery,
+) -> Result<Response, ApiError> {
+    let p = principal(&state, &headers).await?;
+    Reader::Dashboard.check(&p, &site_id)?;
+    let q = parse_query(raw.as_deref(), true).map_err(ApiError::InvalidRequest)?;
+    super::sites::require_site(&state, &site_id).await?;
+    let page = store::list(state.store.pool(), &site_id, &q).await?;
+    let next_cursor = page.next.as_ref().map(Cursor::encode);
+    let next = next_cursor.as_ref().map(|c| {
+        let mut pairs: Vec<(String, String)> = raw
+            .as_deref()
+            .map(url_pairs)
+            .unwrap_or_default()
+            .into_iter()
+            .filter(|(k, _)| k != "cursor")
+            .collect();
+        pairs.push(("cursor".into(), c.clone()));
+        format!(
+            "/api/v1/sites/{}/defects?{}",
+            encode_component(&site_id),
+            pairs
+                .iter()
+                .map(|(k, v)| format!("{}={}", encode_component(k), encode_component(v)))
+                .collect::<Vec<_>>()
+                .join("&")
+        )
+    });
+    Ok(Json(json!({
+        "site_id": site_id,
+        "sort": format!("{}{}", if q.desc { "-" } else { "" }, q.sort.name()),
+        "limit": q.limit,
+        "defects": page.defects,
+        "next_cursor": next_cursor,
+        "next": next,
+    }))
+    .into_response())
+}
+
+/// Percent-encodes everything but unreserved characters (RFC 3986).
+pub fn encode_component(s: &str) -> String {
+    let mut out = String::with_capacity(s.len());
+    for b in s.bytes() {
+        if b.is_ascii_alphanumeric() || matches!(b, b'-' | b'_' | b'.' | b'~') {
+            out.push(b as char);
+        } else {
+            out.push_str(&format!("%{b:02X}"));
+        }
+    }
+    out
+}
+
+/// The body of `PATCH /api/v1/defects/{id}`.
+#[derive(Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StatusChange {
+    /// The new status.
+    pub status: String,
+    /// Why (shown in the audit trail).
+    pub comment: Option<String>,
+    /// The person acting, when the token is shared (a dashboard's); recorded with the token.
+    pub by: Option<String>,
+    /// Refuse (409) unless the defect is in this status now: optimistic concurrency for
+    /// two operators working the same defect.
+    pub expected_status: Option<String>,
+}
+
+/// Whether the workflow allows `from → to`. Forward along open → acknowledged →
+/// dispatched → resolved (skipping allowed), false_positive from any open state, back one
+/// step or to open from an open state, and a closed defect only reopens.
+pub fn transition_allowed(from: &str, to: &str) -> bool {
+    let rank = |s: &str| STATUSES.iter().position(|x| *x == s);
+    match (from, to) {
+        (a, b) if a == b => true,
+        ("resolved" | "false_positive", "open") => true,
+        ("resolved" | "false_positive", _) => false,
+        (_, "false_positive") => true,
+        (a, b) => rank(a).is_some() && rank(b).is_some(),
+    }
+}
+
+fn check_change(c: &StatusChange) -> Result<(), ApiError> {
+    let mut problems = Vec::new();
+    if !STATUSES.contains(&c.status.as_str()) {
+        push(
+            &mut problems,
+            "status",
+            ProblemKind::OutOfRange,
+            format!("unknown status {:?}; {}", c.status, STATUSES.join(", ")),
+        );
+    }
+    if let Some(s) = &c.expected_status {
+        if !STATUSES.contains(&s.as_str()) {
+            push(
+                &mut problems,
+                "expected_status",
+                ProblemKind::OutOfRange,
+                format!("unknown status {s:?}; {}", STATUSES.join(", ")),
+            );
+        }
+    }
+    for (name, v, max) in [("comment", &c.comment, 2000), ("by", &c.by, 200)] {
+        if let Some(v) = v {
+            if v.chars().count() > max || v.chars().any(|ch| ch.is_control() && ch != '\n') {
+                push(
+                    &mut problems,
+                    name,
+                    ProblemKind::OutOfRange,
+                    format!("must be at most {max} characters without control characters"),
+                );
+            }
+        }
+    }
+    if problems.is_empty() {
+        Ok(())
+    } else {
+        Err(ApiError::InvalidRequest(Rejection { problems }))
+    }
+}
+
+/// `PATCH /api/v1/defects/{defect_id}`: moves a defect through the operator workflow.
+pub async fn patch_defect(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Path(defect_id): Path<String>,
+    body: axum::body::Bytes,
+) -> Result<Response, ApiError> {
+    let p = principal(&state, &headers).await?;
+    if !matches!(
+        p.role,
+        crate::auth::Role::Operator | crate::auth::Role::Admin
+    ) {
+        return Err(ApiError::Forbidden(
+            "changing a defect's status needs an operator or admin token".into(),
+        ));
+    }
+    let change: StatusChange = super::json_body(&body)?;
+    check_change(&change)?;
+    let not_found = || ApiError::NotFound(format!("no defect {defect_id:?}"));
+    let site = store::site_of(state.store.pool(), &defect_id)
+        .await?
+        .ok_or_else(not_found)?;
+    if !p.allows_site(&site) {
+        return Err(not_found());
+    }
+    let actor = match &change.by {
+        Some(by) => format!("{by} (token {})", p.token_id),
+        None => format!("token {}", p.token_id),
+    };
+    match store::change_status(
+        state.store.pool(),
+        &site,
+        &defect_id,
+        &change.status,
+        change.expected_status.as_deref(),
+        change.comment.as_deref(),
+        &actor,
+        &p.token_id,
+        transition_allowed,
+    )
+    .await?
+    {
+        store::StatusOutcome::Changed(v) | store::StatusOutcome::Unchanged(v) => {
+            Ok(Json(v).into_response())
+        }
+        store::StatusOutcome::Merged(survivor) => Ok((
+            StatusCode::PERMANENT_REDIRECT,
+            [(header::LOCATION, format!("/api/v1/defects/{survivor}"))],
+            Json(json!({"defect_id": defect_id, "merged_into": survivor})),
+        )
+            .into_response()),
+        store::StatusOutcome::Refused(why) => Err(ApiError::Conflict(why)),
+    }
+}
+
+/// The query's filters as JSON (echoed by exports' metadata).
+pub fn describe(q: &DefectQuery) -> Value {
+    json!({
+        "bbox": q.bbox, "class": q.classes.iter().map(|c| c.name()).collect::<Vec<_>>(),
+        "severity": q.coas.iter().map(|c| c.severity()).collect::<Vec<_>>(),
+        "status": q.statuses, "min_conf": q.min_conf, "flight": q.flight, "uav": q.uav,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_bad_parameter_is_named() {
+        let e = parse_query(
+            Some(
+                "bbox=1,2,3&class=hotspot_single,nope&severity=bad&min_conf=2&limit=0&sort=zz&x=1",
+            ),
+            true,
+        )
+        .unwrap_err();
+        let pointers: Vec<&str> = e.problems.iter().map(|p| p.pointer.as_str()).collect();
+        assert_eq!(
+            pointers,
+            [
+                "/bbox",
+                "/class",
+                "/severity",
+                "/min_conf",
+                "/limit",
+                "/sort",
+                "/x"
+            ]
+        );
+    }
+
+    #[test]
+    fn a_good_query_parses() {
+        let q = parse_query(
+            Some("bbox=26.9%2C49.4%2C27.0%2C49.5&class=hotspot_single,cracking&severity=safety,2&status=open&min_conf=0.5&last_seen_after=2025-09-30T00:00:00Z&sort=-temp_peak_c&limit=10&flight=f+1"),
+            true,
+        )
+        .unwrap();
+        assert_eq!(q.bbox, Some([26.9, 49.4, 27.0, 49.5]));
+        assert_eq!(
+            q.classes,
+            [DefectClass::HotspotSingle, DefectClass::Cracking]
+        );
+        assert_eq!(
+            q.coas,
+            [
+                ClassOfAbnormality::SafetyRelevant,
+                ClassOfAbnormality::ThermalAbnormality
+            ]
+        );
+        assert_eq!(q.statuses, ["open"]);
+        assert_eq!(q.min_conf, Some(0.5));
+        assert!(q.last_seen_after.is_some());
+        assert_eq!(
+            (q.sort, q.desc, q.limit),
+            (SortKey::TempPeak, true, Some(10))
+        );
+        assert_eq!(q.flight.as_deref(), Some("f 1"));
+    }
+
+    #[test]
+    fn exports_take_no_paging() {
+        let e = parse_query(Some("limit=5&cursor=00"), false).unwrap_err();
+        assert_eq!(e.problems.len(), 2);
+        assert_eq!(parse_query(None, false).unwrap().limit, None);
+    }
+
+    #[test]
+    fn cursors_round_trip_and_stay_with_their_sort() {
+        let c = Cursor {
+            sort: SortKey::Severity,
+            desc: true,
+            values: vec![
+                crate::store::defects::KeyValue::Num(3.0),
+                crate::store::defects::KeyValue::Time(
+                    DateTime::parse_from_rfc3339("2025-09-30T10:12:31.5Z")
+                        .unwrap()
+                        .with_timezone(&Utc),
+                ),
+            ],
+            defect_id: "D1".into(),
+        };
+        assert_eq!(Cursor::decode(&c.encode()), Some(c.clone()));
+        let raw = format!("sort=-severity&cursor={}", c.encode());
+        assert_eq!(
+            parse_query(Some(&raw), true).unwrap().after,
+            Some(c.clone())
+        );
+        let raw = format!("sort=last_seen&cursor={}", c.encode());
+        assert_eq!(
+            parse_query(Some(&raw), true).unwrap_err().problems[0].pointer,
+            "/cursor"
+        );
+        assert!(Cursor::decode("zz").is_none());
+    }
+
+    #[test]
+    fn the_workflow() {
+        assert!(transition_allowed("open", "acknowledged"));
+        assert!(transition_allowed("open", "resolved"));
+        assert!(transition_allowed("dispatched", "acknowledged"));
+        assert!(transition_allowed("acknowledged", "false_positive"));
+        assert!(transition_allowed("resolved", "open"));
+        assert!(!transition_allowed("resolved", "dispatched"));
+        assert!(!transition_allowed("false_positive", "resolved"));
+    }
+}

@@ -1,0 +1,276 @@
+//! Sites, flights and UAVs for dashboards, and the SCADA polling endpoints (JSON and CSV).
+
+use super::error::ApiError;
+use super::{principal, Reader};
+use crate::state::AppState;
+use crate::store::sites as store;
+use axum::extract::{Path, RawQuery, State};
+use axum::http::{header, HeaderMap};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use pvfleet_core::export::csv::field as csv_field;
+use pvfleet_core::report::ProblemKind;
+use serde_json::{json, Value};
+
+/// 404 unless the site exists.
+pub async fn require_site(state: &AppState, site_id: &str) -> Result<(), ApiError> {
+    if store::site_exists(state.store.pool(), site_id).await? {
+        Ok(())
+    } else {
+        Err(ApiError::NotFound(format!("no site {site_id:?}")))
+    }
+}
+
+/// Rejects every query parameter but `allowed`, naming each stray one.
+fn only_params(raw: Option<&str>, allowed: &[&str]) -> Result<Vec<(String, String)>, ApiError> {
+    let pairs = super::defects::url_pairs(raw.unwrap_or(""));
+    let problems: Vec<_> = pairs
+        .iter()
+        .filter(|(k, _)| !allowed.contains(&k.as_str()))
+        .map(|(k, _)| pvfleet_core::report::Problem {
+            pointer: format!("/{k}"),
+            message: if allowed.is_empty() {
+                "unknown parameter; this endpoint takes none".into()
+            } else {
+                format!(
+                    "unknown parameter; this endpoint takes {}",
+                    allowed.join(", ")
+                )
+            },
+            kind: ProblemKind::OutOfRange,
+        })
+        .collect();
+    if problems.is_empty() {
+        Ok(pairs)
+    } else {
+        Err(ApiError::InvalidRequest(pvfleet_core::report::Rejection {
+            problems,
+        }))
+    }
+}
+
+/// `GET /api/v1/sites`: the sites the token may read.
+pub async fn list_sites(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    RawQuery(raw): RawQuery,
+) -> Result<Response, ApiError> {
+    let p = principal(&state, &headers).await?;
+    if !matches!(
+        p.role,
+        crate::auth::Role::Viewer | crate::auth::Role::Operator | crate::auth::Role::Admin
+    ) {
+        return Err(ApiError::Forbidden(
+            "listing sites needs a viewer, operator or admin token".into(),
+        ));
+    }
+    only_params(raw.as_deref(), &[])?;
+    let only = (p.role != crate::auth::Role::Admin).then_some(p.site_ids.as_slice());
+    let sites = store::list_sites(state.store.pool(), only).await?;
+    Ok(Json(json!({ "sites": sites })).into_response())
+}
+
+/// `GET /api/v1/sites/{site_id}`: settings and counts by class, severity and status.
+pub async fn get_site(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Path(site_id): Path<String>,
+    RawQuery(raw): RawQuery,
+) -> Result<Response, ApiError> {
+    let p = principal(&state, &headers).await?;
+    Reader::Dashboard.check(&p, &site_id)?;
+    only_params(raw.as_deref(), &[])?;
+    let v = store::site_detail(state.store.pool(), &site_id)
+        .await?
+        .ok_or_else(|| ApiError::NotFound(format!("no site {site_id:?}")))?;
+    Ok(Json(v).into_response())
+}
+
+/// `GET /api/v1/sites/{site_id}/flights[?uav=U]`.
+pub async fn list_flights(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Path(site_id): Path<String>,
+    RawQuery(raw): RawQuery,
+) -> Result<Response, ApiError> {
+    let p = principal(&state, &headers).await?;
+    Reader::Dashboard.check(&p, &site_id)?;
+    let pairs = only_params(raw.as_deref(), &["uav"])?;
+    require_site(&state, &site_id).await?;
+    let uav = pairs
+        .iter()
+        .find(|(k, _)| k == "uav")
+        .map(|(_, v)| v.as_str());
+    let flights = store::flights(state.store.pool(), &site_id, uav).await?;
+    Ok(Json(json!({"site_id": site_id, "flights": flights})).into_response())
+}
+
+/// `GET /api/v1/sites/{site_id}/uavs`.
+pub async fn list_uavs(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Path(site_id): Path<String>,
+    RawQuery(raw): RawQuery,
+) -> Result<Response, ApiError> {
+    let p = principal(&state, &headers).await?;
+    Reader::Dashboard.check(&p, &site_id)?;
+    only_params(raw.as_deref(), &[])?;
+    require_site(&state, &site_id).await?;
+    let uavs = store::uavs(state.store.pool(), &site_id).await?;
+    Ok(Json(json!({"site_id": site_id, "uavs": uavs})).into_response())
+}
+
+/// Most events one poll returns.
+pub const MAX_ALARMS: i64 = 1000;
+
+fn alarm_params(raw: Option<&str>) -> Result<(i64, i64), ApiError> {
+    let pairs = only_params(raw, &["after_seq", "limit"])?;
+    let mut problems = Vec::new();
+    let mut after = 0;
+    let mut limit = 100;
+    for (k, v) in &pairs {
+        match (k.as_str(), v.parse::<i64>()) {
+            ("after_seq", Ok(n)) if n >= 0 => after = n,
+            ("limit", Ok(n)) if (1..=MAX_ALARMS).contains(&n) => limit = n,
+            (k, _) => problems.push(pvfleet_core::report::Problem {
+                pointer: format!("/{k}"),
+                message: if k == "limit" {
+                    format!("must be a whole number within [1, {MAX_ALARMS}], got {v:?}")
+                } else {
+                    format!("must be a whole number ≥ 0 (the last sequence number seen), got {v:?}")
+                },
+                kind: ProblemKind::OutOfRange,
+            }),
+        }
+    }
+    if problems.is_empty() {
+        Ok((after, limit))
+    } else {
+        Err(ApiError::InvalidRequest(pvfleet_core::report::Rejection {
+            problems,
+        }))
+    }
+}
+
+/// `GET /api/v1/scada/sites/{site_id}/alarms?after_seq=N&limit=M`: journal events after N,
+/// oldest first. A poller that stores `last_seq` and asks again after it never misses nor
+/// repeats an event.
+pub async fn alarms(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Path(site_id): Path<String>,
+    RawQuery(raw): RawQuery,
+) -> Result<Response, ApiError> {
+    let p = principal(&state, &headers).await?;
+    Reader::Scada.check(&p, &site_id)?;
+    let (after, limit) = alarm_params(raw.as_deref())?;
+    require_site(&state, &site_id).await?;
+    let events = store::alarms(state.store.pool(), &site_id, after, limit).await?;
+    let last = events.last().map_or(after, |e| e.seq);
+    Ok(Json(json!({
+        "site_id": site_id,
+        "after_seq": after,
+        "last_seq": last,
+        "more": events.len() as i64 == limit,
+        "events": events,
+    }))
+    .into_response())
+}
+
+fn opt<T: ToString>(v: &Option<T>) -> String {
+    v.as_ref().map(ToString::to_string).unwrap_or_default()
+}
+
+fn csv_response(body: String) -> Response {
+    (
+        [(
+            header::CONTENT_TYPE,
+            "text/csv; charset=utf-8; header=present",
+        )],
+        body,
+    )
+        .into_response()
+}
+
+/// `GET /api/v1/scada/sites/{site_id}/alarms.csv`: the same events for simple pollers.
+pub async fn alarms_csv(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Path(site_id): Path<String>,
+    RawQuery(raw): RawQuery,
+) -> Result<Response, ApiError> {
+    let p = principal(&state, &headers).await?;
+    Reader::Scada.check(&p, &site_id)?;
+    let (after, limit) = alarm_params(raw.as_deref())?;
+    require_site(&state, &site_id).await?;
+    let events = store::alarms(state.store.pool(), &site_id, after, limit).await?;
+    let mut out = String::from(
+        "seq,at,event,event_code,alarm_code,defect_id,class,class_code,coa,severity,temp_peak_c\r\n",
+    );
+    for e in &events {
+        let row = [
+            e.seq.to_string(),
+            e.at.to_rfc3339_opts(chrono::SecondsFormat::Millis, true),
+            e.event.clone(),
+            e.event_code.to_string(),
+            e.alarm_code.to_string(),
+            e.defect_id.clone(),
+            opt(&e.class),
+            opt(&e.class_code),
+            opt(&e.coa),
+            opt(&e.severity),
+            opt(&e.temp_peak_c),
+        ];
+        let fields: Vec<String> = row.iter().map(|f| csv_field(f)).collect();
+        out.push_str(&fields.join(","));
+        out.push_str("\r\n");
+    }
+    Ok(csv_response(out))
+}
+
+async fn summary_of(state: &AppState, site_id: &str) -> Result<store::ScadaSummary, ApiError> {
+    store::scada_summary(state.store.pool(), site_id)
+        .await?
+        .ok_or_else(|| ApiError::NotFound(format!("no site {site_id:?}")))
+}
+
+/// `GET /api/v1/scada/sites/{site_id}/summary`: flat registers for SCADA.
+pub async fn summary(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Path(site_id): Path<String>,
+    RawQuery(raw): RawQuery,
+) -> Result<Response, ApiError> {
+    let p = principal(&state, &headers).await?;
+    Reader::Scada.check(&p, &site_id)?;
+    only_params(raw.as_deref(), &[])?;
+    Ok(Json(summary_of(&state, &site_id).await?).into_response())
+}
+
+/// `GET /api/v1/scada/sites/{site_id}/summary.csv`: `register,value` rows.
+pub async fn summary_csv(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Path(site_id): Path<String>,
+    RawQuery(raw): RawQuery,
+) -> Result<Response, ApiError> {
+    let p = principal(&state, &headers).await?;
+    Reader::Scada.check(&p, &site_id)?;
+    only_params(raw.as_deref(), &[])?;
+    let s = summary_of(&state, &site_id).await?;
+    let v: Value = serde_json::to_value(&s).expect("a summary serialises");
+    let mut out = String::from("register,value\r\n");
+    for (k, v) in v.as_object().expect("an object") {
+        match v {
+            Value::Object(m) => {
+                for (c, n) in m {
+                    out.push_str(&format!("{},{}\r\n", csv_field(&format!("{k}.{c}")), n));
+                }
+            }
+            Value::Null => out.push_str(&format!("{k},\r\n")),
+            Value::String(s) => out.push_str(&format!("{k},{}\r\n", csv_field(s))),
+            other => out.push_str(&format!("{k},{other}\r\n")),
+        }
+    }
+    Ok(csv_response(out))
+}
