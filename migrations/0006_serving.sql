@@ -33,11 +33,16 @@ ALTER TABLE observations ADD COLUMN delta_t_k double precision;
 -- The defect's ΔT: the highest of its sightings.
 ALTER TABLE defects ADD COLUMN delta_t_k double precision;
 
--- The list's default order (newest first) and its cursor seek, and the severity order.
+-- The list's default order (newest first) and its cursor seek. Other orders sort the
+-- filtered rows: every index on defects or observations is paid by every ingest.
 DROP INDEX defects_live;
 CREATE INDEX defects_live ON defects (site_id, last_seen, defect_id) WHERE merged_into IS NULL;
-CREATE INDEX defects_severity ON defects (site_id, coa, last_seen, defect_id) WHERE merged_into IS NULL;
 -- Resolved defects, found again when a report re-observes them.
 CREATE INDEX defects_resolved ON defects (site_id, defect_id) WHERE status = 'resolved';
--- Flight and UAV filters of the list.
-CREATE INDEX observations_flight ON observations (site_id, flight_id, defect_id);
+-- A flight's reports (its observations follow through observations_report), for the
+-- list's flight filter and the flight view.
+CREATE INDEX reports_flight ON reports (site_id, flight_id) WHERE flight_id IS NOT NULL;
+-- A flight's coverage, kept as its reports arrive: the box around its sightings.
+ALTER TABLE flights
+    ADD COLUMN min_lat double precision, ADD COLUMN min_lon double precision,
+    ADD COLUMN max_lat double precision, ADD COLUMN max_lon double precision;

@@ -14,9 +14,13 @@ pub fn check_id(what: &str, id: &str) -> Result<(), ApiError> {
             .chars()
             .any(|c| c.is_control() || matches!(c, '/' | '+' | '#'))
     {
-        return Err(ApiError::BadRequest(format!(
-            "{what} {id:?} must be 1–256 bytes without '/', '+', '#' or control characters"
-        )));
+        return Err(ApiError::field(
+            &format!("/{what}"),
+            pvfleet_core::report::ProblemKind::OutOfRange,
+            format!(
+                "{what} {id:?} must be 1–256 bytes without '/', '+', '#' or control characters"
+            ),
+        ));
     }
     Ok(())
 }
@@ -24,14 +28,18 @@ pub fn check_id(what: &str, id: &str) -> Result<(), ApiError> {
 /// Checks clustering settings: eps within [0.01, 100000] m, min_pts at least 1.
 pub fn check_settings(eps_m: Option<f64>, min_pts: Option<i32>) -> Result<(), ApiError> {
     if let Some(eps_m) = eps_m.filter(|e| !(0.01..=100_000.0).contains(e)) {
-        return Err(ApiError::BadRequest(format!(
-            "eps_m must be within [0.01, 100000], got {eps_m}"
-        )));
+        return Err(ApiError::field(
+            "/eps_m",
+            pvfleet_core::report::ProblemKind::OutOfRange,
+            format!("eps_m must be within [0.01, 100000], got {eps_m}"),
+        ));
     }
     if let Some(min_pts) = min_pts.filter(|m| *m < 1) {
-        return Err(ApiError::BadRequest(format!(
-            "min_pts must be at least 1, got {min_pts}"
-        )));
+        return Err(ApiError::field(
+            "/min_pts",
+            pvfleet_core::report::ProblemKind::OutOfRange,
+            format!("min_pts must be at least 1, got {min_pts}"),
+        ));
     }
     Ok(())
 }
@@ -41,9 +49,11 @@ pub fn parse_consolidation(name: &str) -> Result<bool, ApiError> {
     match name {
         "module_aware" => Ok(true),
         "plain" => Ok(false),
-        other => Err(ApiError::BadRequest(format!(
-            "consolidation must be plain or module_aware, not {other:?}"
-        ))),
+        other => Err(ApiError::field(
+            "/consolidation",
+            pvfleet_core::report::ProblemKind::OutOfRange,
+            format!("consolidation must be plain or module_aware, not {other:?}"),
+        )),
     }
 }
 
@@ -75,7 +85,7 @@ pub async fn register_uav(
 }
 
 /// What a new token may do.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct TokenRequest {
     /// Role.
@@ -92,7 +102,7 @@ pub struct TokenRequest {
 }
 
 /// A token just made: the only time its secret is shown.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct MadeToken {
     /// The public id (for listing and revoking).
     pub token_id: String,
@@ -102,25 +112,47 @@ pub struct MadeToken {
     pub role: Role,
 }
 
+/// The longest a token may be made to last: ten years.
+pub const MAX_TOKEN_DAYS: u32 = 3650;
+
 /// Makes and stores a token.
 pub async fn create_token(store: &PgStore, req: &TokenRequest) -> Result<MadeToken, ApiError> {
+    use pvfleet_core::report::ProblemKind::{Missing, OutOfRange};
     match (req.role, &req.uav) {
         (Role::Ingest, None) => {
-            return Err(ApiError::BadRequest("an ingest token needs its UAV".into()))
+            return Err(ApiError::field(
+                "/uav",
+                Missing,
+                "an ingest token needs its UAV",
+            ))
         }
         (Role::Ingest, Some(u)) => check_id("uav", u)?,
         (_, Some(_)) => {
-            return Err(ApiError::BadRequest(
-                "only ingest tokens are bound to a UAV".into(),
+            return Err(ApiError::field(
+                "/uav",
+                OutOfRange,
+                "only ingest tokens are bound to a UAV",
             ))
         }
         _ => {}
     }
     if req.role != Role::Admin && req.sites.is_empty() {
-        return Err(ApiError::BadRequest(format!(
-            "a {} token needs at least one site",
-            req.role.as_str()
-        )));
+        return Err(ApiError::field(
+            "/sites",
+            Missing,
+            format!("a {} token needs at least one site", req.role.as_str()),
+        ));
+    }
+    if let Some(d) = req
+        .expires_in_days
+        .filter(|d| !(1..=MAX_TOKEN_DAYS).contains(d))
+    {
+        // Found by schemathesis: a huge value overflowed the expiry time and panicked.
+        return Err(ApiError::field(
+            "/expires_in_days",
+            OutOfRange,
+            format!("must be within [1, {MAX_TOKEN_DAYS}] days, got {d}"),
+        ));
     }
     let t =
         crate::auth::generate().map_err(|e| ApiError::Internal(format!("no randomness: {e}")))?;

@@ -9,7 +9,7 @@ use pvfleet_core::layout::ModuleLayout;
 use sqlx::Row;
 
 /// What an import did.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
 pub struct LayoutImport {
     /// Modules stored.
     pub modules: usize,

@@ -19,6 +19,7 @@ pub mod layout;
 pub mod metrics;
 pub mod mqtt;
 pub mod recluster;
+pub mod severity;
 pub mod startup;
 pub mod state;
 pub mod store;

@@ -26,6 +26,8 @@ enum Command {
     Consolidate(ConsolidateArgs),
     /// Run the ingestion service (HTTP) against PostGIS.
     Serve(ServeArgs),
+    /// Print the OpenAPI 3.1 description of the HTTP API (what openapi/openapi.json holds).
+    Openapi,
     /// Apply the database migrations and check PostGIS, then exit.
     Migrate(DbArgs),
     /// Re-run a site's consolidation (after a settings change) and print what changed.
@@ -105,6 +107,24 @@ enum SiteCommand {
         /// Keep plain DBSCAN instead of turning module-aware consolidation on.
         #[arg(long)]
         keep_plain: bool,
+    },
+    /// Change a site's severity settings (ΔT thresholds, rated module power) and regrade
+    /// its defects (docs/SEVERITY.md).
+    SetSeverity {
+        #[command(flatten)]
+        db: DbArgs,
+        /// The site.
+        #[arg(long)]
+        site: String,
+        /// ΔT (K, at 1000 W/m²) from which a hot spot is CoA 2 (default 10).
+        #[arg(long)]
+        coa2_delta_t_k: Option<f64>,
+        /// ΔT from which any fault is CoA 3 (default 40).
+        #[arg(long)]
+        coa3_delta_t_k: Option<f64>,
+        /// Rated power of one module, W (default 400), for the estimated affected kW.
+        #[arg(long)]
+        module_power_w: Option<f64>,
     },
     /// Create a site.
     Create {
@@ -232,6 +252,10 @@ async fn run(cli: Cli) -> Result<()> {
             tracing::info!("stopped");
             Ok(())
         }
+        Command::Openapi => {
+            print!("{}", pvfleet::api::openapi::spec_json());
+            Ok(())
+        }
         Command::Migrate(db) => {
             let config = load_config(&db, Layer::default())?;
             let s = PgStore::connect(&config.database_url, 2, Duration::from_secs(10)).await?;
@@ -297,6 +321,38 @@ async fn run(cli: Cli) -> Result<()> {
                 } else {
                     ""
                 }
+            );
+            Ok(())
+        }
+        Command::Site(SiteCommand::SetSeverity {
+            db,
+            site,
+            coa2_delta_t_k,
+            coa3_delta_t_k,
+            module_power_w,
+        }) => {
+            let config = load_config(&db, Layer::default())?;
+            let s = PgStore::connect(&config.database_url, 2, Duration::from_secs(10)).await?;
+            s.migrate().await?;
+            let state = pvfleet::state::AppState::new(config, s);
+            let r = pvfleet::severity::set_site_severity(
+                &state,
+                &site,
+                &pvfleet::severity::SeveritySettings {
+                    coa2_delta_t_k,
+                    coa3_delta_t_k,
+                    module_power_w,
+                },
+            )
+            .await?;
+            println!(
+                "site {site}: CoA 2 from ΔT {} K, CoA 3 from {} K, modules {} W; {} defects regraded: {} escalated, {} eased",
+                r.thresholds.coa2_delta_t_k,
+                r.thresholds.coa3_delta_t_k,
+                r.module_power_w,
+                r.defects,
+                r.escalated,
+                r.eased
             );
             Ok(())
         }

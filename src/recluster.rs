@@ -19,7 +19,7 @@ use sqlx::Row;
 use std::collections::{BTreeMap, HashMap, HashSet};
 
 /// What a recluster changed.
-#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize, utoipa::ToSchema)]
 pub struct ReclusterSummary {
     /// Observations re-clustered.
     pub observations: usize,

@@ -274,6 +274,35 @@ pub fn url_pairs(raw: &str) -> Vec<(String, String)> {
 }
 
 /// `GET /api/v1/sites/{site_id}/defects`: one page of the site's live defects.
+#[utoipa::path(
+    get,
+    path = "/api/v1/sites/{site_id}/defects",
+    tag = "defects",
+    summary = "A page of the site's defects: filters, sort, cursor",
+    params(("site_id" = String, Path, description = "The site"),
+        ("bbox" = Option<String>, Query, description = "min_lon,min_lat,max_lon,max_lat"),
+        ("class" = Option<String>, Query, description = "Canonical classes, comma-separated"),
+        ("severity" = Option<String>, Query, description = "none, thermal, safety (or 1, 2, 3), comma-separated"),
+        ("status" = Option<String>, Query, description = "Statuses, comma-separated"),
+        ("min_conf" = Option<f64>, Query, description = "Lowest conf_max, [0, 1]"),
+        ("first_seen_after" = Option<String>, Query, description = "RFC 3339"),
+        ("first_seen_before" = Option<String>, Query, description = "RFC 3339"),
+        ("last_seen_after" = Option<String>, Query, description = "RFC 3339"),
+        ("last_seen_before" = Option<String>, Query, description = "RFC 3339"),
+        ("flight" = Option<String>, Query, description = "Seen on this flight"),
+        ("uav" = Option<String>, Query, description = "Seen by this UAV"),
+        ("sort" = Option<String>, Query, description = "last_seen, first_seen, temp_peak_c, delta_t_k, conf_max, severity, id; prefix - for descending (default -last_seen)"),
+        ("limit" = Option<i64>, Query, description = "1–1000, default 100"),
+        ("cursor" = Option<String>, Query, description = "next_cursor of the previous page")),
+    responses(
+        (status = 200, description = "A page", body = super::openapi::DefectPage),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
 pub async fn list_defects(
     State(state): State<AppState>,
     headers: HeaderMap,
@@ -398,6 +427,25 @@ fn check_change(c: &StatusChange) -> Result<(), ApiError> {
 }
 
 /// `PATCH /api/v1/defects/{defect_id}`: moves a defect through the operator workflow.
+#[utoipa::path(
+    patch,
+    path = "/api/v1/defects/{defect_id}",
+    tag = "defects",
+    summary = "Move a defect through the workflow (operator)",
+    params(("defect_id" = String, Path)),
+    request_body(content = super::openapi::StatusChange, content_type = "application/json"),
+    responses(
+        (status = 200, description = "Its state now", body = super::openapi::Defect),
+        (status = 308, description = "Merged into another defect: see Location", body = super::openapi::MergedRedirect),
+        (status = 400, description = "A body that is not the expected JSON", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "Conflicts with the stored state", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
 pub async fn patch_defect(
     State(state): State<AppState>,
     headers: HeaderMap,

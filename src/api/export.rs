@@ -182,6 +182,33 @@ pub async fn export(
 }
 
 /// `GET /api/v1/sites/{site_id}/defects.geojson`.
+#[utoipa::path(
+    get,
+    path = "/api/v1/sites/{site_id}/defects.geojson",
+    tag = "exports",
+    summary = "The site's defects as RFC 7946 FeatureCollection, streamed",
+    params(("site_id" = String, Path, description = "The site"),
+        ("bbox" = Option<String>, Query, description = "min_lon,min_lat,max_lon,max_lat"),
+        ("class" = Option<String>, Query, description = "Canonical classes, comma-separated"),
+        ("severity" = Option<String>, Query, description = "none, thermal, safety (or 1, 2, 3), comma-separated"),
+        ("status" = Option<String>, Query, description = "Statuses, comma-separated"),
+        ("min_conf" = Option<f64>, Query, description = "Lowest conf_max, [0, 1]"),
+        ("first_seen_after" = Option<String>, Query, description = "RFC 3339"),
+        ("first_seen_before" = Option<String>, Query, description = "RFC 3339"),
+        ("last_seen_after" = Option<String>, Query, description = "RFC 3339"),
+        ("last_seen_before" = Option<String>, Query, description = "RFC 3339"),
+        ("flight" = Option<String>, Query, description = "Seen on this flight"),
+        ("uav" = Option<String>, Query, description = "Seen by this UAV"),
+        ("access_token" = Option<String>, Query, description = "The token, when no Authorization header can be sent")),
+    responses(
+        (status = 200, description = "Every matching defect", body = Object, content_type = "application/geo+json"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []), ("access_token" = []))
+)]
 pub async fn geojson(
     State(state): State<AppState>,
     headers: HeaderMap,
@@ -192,6 +219,33 @@ pub async fn geojson(
 }
 
 /// `GET /api/v1/sites/{site_id}/defects.kml`.
+#[utoipa::path(
+    get,
+    path = "/api/v1/sites/{site_id}/defects.kml",
+    tag = "exports",
+    summary = "The site's defects as KML 2.2 document, styled by severity, streamed",
+    params(("site_id" = String, Path, description = "The site"),
+        ("bbox" = Option<String>, Query, description = "min_lon,min_lat,max_lon,max_lat"),
+        ("class" = Option<String>, Query, description = "Canonical classes, comma-separated"),
+        ("severity" = Option<String>, Query, description = "none, thermal, safety (or 1, 2, 3), comma-separated"),
+        ("status" = Option<String>, Query, description = "Statuses, comma-separated"),
+        ("min_conf" = Option<f64>, Query, description = "Lowest conf_max, [0, 1]"),
+        ("first_seen_after" = Option<String>, Query, description = "RFC 3339"),
+        ("first_seen_before" = Option<String>, Query, description = "RFC 3339"),
+        ("last_seen_after" = Option<String>, Query, description = "RFC 3339"),
+        ("last_seen_before" = Option<String>, Query, description = "RFC 3339"),
+        ("flight" = Option<String>, Query, description = "Seen on this flight"),
+        ("uav" = Option<String>, Query, description = "Seen by this UAV"),
+        ("access_token" = Option<String>, Query, description = "The token, when no Authorization header can be sent")),
+    responses(
+        (status = 200, description = "Every matching defect", body = String, content_type = "application/vnd.google-earth.kml+xml"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []), ("access_token" = []))
+)]
 pub async fn kml(
     State(state): State<AppState>,
     headers: HeaderMap,
@@ -202,6 +256,33 @@ pub async fn kml(
 }
 
 /// `GET /api/v1/sites/{site_id}/defects.csv`.
+#[utoipa::path(
+    get,
+    path = "/api/v1/sites/{site_id}/defects.csv",
+    tag = "exports",
+    summary = "The site's defects as CSV for spreadsheets, streamed",
+    params(("site_id" = String, Path, description = "The site"),
+        ("bbox" = Option<String>, Query, description = "min_lon,min_lat,max_lon,max_lat"),
+        ("class" = Option<String>, Query, description = "Canonical classes, comma-separated"),
+        ("severity" = Option<String>, Query, description = "none, thermal, safety (or 1, 2, 3), comma-separated"),
+        ("status" = Option<String>, Query, description = "Statuses, comma-separated"),
+        ("min_conf" = Option<f64>, Query, description = "Lowest conf_max, [0, 1]"),
+        ("first_seen_after" = Option<String>, Query, description = "RFC 3339"),
+        ("first_seen_before" = Option<String>, Query, description = "RFC 3339"),
+        ("last_seen_after" = Option<String>, Query, description = "RFC 3339"),
+        ("last_seen_before" = Option<String>, Query, description = "RFC 3339"),
+        ("flight" = Option<String>, Query, description = "Seen on this flight"),
+        ("uav" = Option<String>, Query, description = "Seen by this UAV"),
+        ("access_token" = Option<String>, Query, description = "The token, when no Authorization header can be sent")),
+    responses(
+        (status = 200, description = "Every matching defect", body = String, content_type = "text/csv"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []), ("access_token" = []))
+)]
 pub async fn csv(
     State(state): State<AppState>,
     headers: HeaderMap,

@@ -3,6 +3,7 @@
 pub mod defects;
 pub mod error;
 pub mod export;
+pub mod openapi;
 pub mod sites;
 
 use crate::auth::{Principal, Role};
@@ -13,7 +14,7 @@ use axum::body::{to_bytes, Body};
 use axum::extract::{Path, Query, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
-use axum::routing::{delete, get, post};
+use axum::routing::{delete, get, patch, post};
 use axum::{Json, Router};
 use error::ApiError;
 use serde::Deserialize;
@@ -61,11 +62,18 @@ pub fn router(state: AppState) -> Router {
             get(sites::summary_csv),
         )
         .route("/api/v1/admin/sites", post(create_site))
+        .route("/api/v1/admin/sites/{site_id}", patch(set_site_severity))
         .route("/api/v1/admin/sites/{site_id}/uavs", post(register_uav))
         .route("/api/v1/admin/sites/{site_id}/layout", post(import_layout))
         .route("/api/v1/admin/sites/{site_id}/recluster", post(recluster))
         .route("/api/v1/admin/tokens", post(create_token).get(list_tokens))
         .route("/api/v1/admin/tokens/{token_id}", delete(revoke_token))
+        // The spec at /api/v1/openapi.json and an interactive page at /api/v1/docs/, both
+        // served from the binary (Swagger UI vendored: nothing is fetched at run time).
+        .merge(
+            utoipa_swagger_ui::SwaggerUi::new("/api/v1/docs")
+                .url("/api/v1/openapi.json", openapi::spec()),
+        )
         .layer(
             RequestDecompressionLayer::new()
                 .gzip(true)
@@ -75,8 +83,19 @@ pub fn router(state: AppState) -> Router {
             StatusCode::REQUEST_TIMEOUT,
             timeout.max(Duration::from_secs(1)),
         ))
+        // A panic answers 500 problem+json instead of dropping the connection.
+        .layer(tower_http::catch_panic::CatchPanicLayer::custom(on_panic))
         .layer(TraceLayer::new_for_http())
         .with_state(state)
+}
+
+fn on_panic(cause: Box<dyn std::any::Any + Send + 'static>) -> Response {
+    let what = cause
+        .downcast_ref::<String>()
+        .map(String::as_str)
+        .or_else(|| cause.downcast_ref::<&str>().copied())
+        .unwrap_or("a panic");
+    ApiError::Internal(format!("handler panicked: {what}")).into_response()
 }
 
 /// The bearer token's principal, or 401.
@@ -172,10 +191,15 @@ async fn admin(state: &AppState, headers: &HeaderMap) -> Result<Principal, ApiEr
     Ok(p)
 }
 
+#[utoipa::path(get, path = "/healthz", tag = "ops", summary = "Liveness",
+    responses((status = 200, description = "The process is up", body = String, content_type = "text/plain")))]
 async fn healthz() -> &'static str {
     "ok\n"
 }
 
+#[utoipa::path(get, path = "/readyz", tag = "ops", summary = "Readiness: database and broker reachable",
+    responses((status = 200, description = "Ready", body = openapi::Readiness),
+              (status = 503, description = "Not ready", body = openapi::Readiness)))]
 async fn readyz(State(state): State<AppState>) -> Response {
     let db = state.store.ping().await;
     let broker = state
@@ -198,6 +222,8 @@ async fn readyz(State(state): State<AppState>) -> Response {
     (status, Json(body)).into_response()
 }
 
+#[utoipa::path(get, path = "/metrics", tag = "ops", summary = "Prometheus metrics (OpenMetrics text)",
+    responses((status = 200, description = "Metrics", body = String, content_type = "application/openmetrics-text")))]
 async fn metrics(State(state): State<AppState>) -> Response {
     (
         [(
@@ -209,6 +235,26 @@ async fn metrics(State(state): State<AppState>) -> Response {
         .into_response()
 }
 
+#[utoipa::path(
+    post,
+    path = "/api/v1/reports",
+    tag = "ingest",
+    summary = "Store a v1 report (gzip allowed); idempotent per UAV and report id",
+    request_body(content = openapi::Report, content_type = "application/json"),
+    responses(
+        (status = 201, description = "Stored: each detection's defect", body = openapi::IngestResult),
+        (status = 200, description = "A replay: the original answer, nothing stored", body = openapi::IngestResult),
+        (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The same report id with different content", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Larger than the body limit", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Not application/json", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 400, description = "A body that is not the expected JSON", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 503, description = "A dependency is down; retry", body = openapi::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
 async fn post_report(
     State(state): State<AppState>,
     headers: HeaderMap,
@@ -251,6 +297,21 @@ struct ReportQuery {
     uav: Option<String>,
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/v1/reports/{report_id}",
+    tag = "ingest",
+    summary = "Whether a report is stored (ingest token of its UAV, or admin with ?uav=)",
+    params(("report_id" = String, Path), ("uav" = Option<String>, Query, description = "The UAV (admin tokens only)")),
+    responses(
+        (status = 200, description = "Stored", body = openapi::ReportStatus),
+        (status = 400, description = "A body that is not the expected JSON", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = openapi::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
 async fn get_report(
     State(state): State<AppState>,
     headers: HeaderMap,
@@ -280,6 +341,21 @@ async fn get_report(
     }
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/v1/defects/{defect_id}",
+    tag = "defects",
+    summary = "A defect with its sightings, merges and audit trail; a merged id redirects",
+    params(("defect_id" = String, Path)),
+    responses(
+        (status = 200, description = "The defect", body = openapi::DefectDetail),
+        (status = 308, description = "Merged into another defect: see Location", body = openapi::MergedRedirect),
+        (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = openapi::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
 /// A defect with its observations; a merged-away id redirects (308) to its survivor.
 async fn get_defect(
     State(state): State<AppState>,
@@ -327,6 +403,22 @@ fn json_body<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError
         .map_err(|e| ApiError::BadRequest(format!("invalid JSON body: {e}")))
 }
 
+#[utoipa::path(
+    post,
+    path = "/api/v1/admin/sites",
+    tag = "admin",
+    summary = "Create a site",
+    request_body(content = openapi::NewSite, content_type = "application/json"),
+    responses(
+        (status = 201, description = "Created", body = crate::store::Site),
+        (status = 400, description = "A body that is not the expected JSON", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "Conflicts with the stored state", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = openapi::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
 async fn create_site(
     State(state): State<AppState>,
     headers: HeaderMap,
@@ -352,6 +444,24 @@ struct NewUav {
     model: Option<String>,
 }
 
+#[utoipa::path(
+    post,
+    path = "/api/v1/admin/sites/{site_id}/uavs",
+    tag = "admin",
+    summary = "Register a UAV on a site",
+    params(("site_id" = String, Path, description = "The site")),
+    request_body(content = openapi::NewUav, content_type = "application/json"),
+    responses(
+        (status = 201, description = "Registered", body = Object),
+        (status = 400, description = "A body that is not the expected JSON", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "Conflicts with the stored state", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = openapi::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
 async fn register_uav(
     State(state): State<AppState>,
     headers: HeaderMap,
@@ -374,6 +484,23 @@ struct LayoutQuery {
     consolidation: Option<String>,
 }
 
+#[utoipa::path(
+    post,
+    path = "/api/v1/admin/sites/{site_id}/layout",
+    tag = "admin",
+    summary = "Import a module layout (GeoJSON FeatureCollection of footprints)",
+    params(("site_id" = String, Path, description = "The site"), ("consolidation" = Option<String>, Query, description = "`plain` keeps plain DBSCAN")),
+    request_body(content = Object, content_type = "application/geo+json"),
+    responses(
+        (status = 200, description = "Imported", body = crate::layout::LayoutImport),
+        (status = 400, description = "A body that is not the expected JSON", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = openapi::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
 /// Replaces a site's module layout (a GeoJSON FeatureCollection of module footprints) and,
 /// unless `?consolidation=plain`, turns module-aware consolidation on.
 async fn import_layout(
@@ -404,6 +531,23 @@ struct ReclusterRequest {
     consolidation: Option<String>,
 }
 
+#[utoipa::path(
+    post,
+    path = "/api/v1/admin/sites/{site_id}/recluster",
+    tag = "admin",
+    summary = "Re-run a site's consolidation, optionally with new settings",
+    params(("site_id" = String, Path, description = "The site")),
+    request_body(content = openapi::ReclusterRequest, content_type = "application/json"),
+    responses(
+        (status = 200, description = "What changed", body = crate::recluster::ReclusterSummary),
+        (status = 400, description = "A body that is not the expected JSON", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = openapi::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
 /// Re-runs a site's consolidation, optionally with new settings.
 async fn recluster(
     State(state): State<AppState>,
@@ -432,6 +576,59 @@ async fn recluster(
     Ok(Json(summary).into_response())
 }
 
+#[utoipa::path(
+    patch,
+    path = "/api/v1/admin/sites/{site_id}",
+    tag = "admin",
+    summary = "Change a site's severity settings and regrade its defects",
+    params(("site_id" = String, Path, description = "The site")),
+    request_body(content = openapi::SeveritySettings, content_type = "application/json"),
+    responses(
+        (status = 200, description = "Regraded", body = openapi::Regrade),
+        (status = 400, description = "A body that is not the expected JSON", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = openapi::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
+/// Changes a site's ΔT thresholds and rated module power and regrades its defects.
+async fn set_site_severity(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Path(site_id): Path<String>,
+    body: axum::body::Bytes,
+) -> Result<Response, ApiError> {
+    admin(&state, &headers).await?;
+    let s: crate::severity::SeveritySettings = json_body(&body)?;
+    match crate::severity::set_site_severity(&state, &site_id, &s).await {
+        Ok(r) => Ok(Json(r).into_response()),
+        Err(crate::severity::SeverityError::Invalid(pointer, m)) => Err(ApiError::field(
+            pointer,
+            pvfleet_core::report::ProblemKind::OutOfRange,
+            m,
+        )),
+        Err(crate::severity::SeverityError::Store(e)) => Err(e.into()),
+    }
+}
+
+#[utoipa::path(
+    post,
+    path = "/api/v1/admin/tokens",
+    tag = "admin",
+    summary = "Create a token (its secret is shown once)",
+    request_body(content = crate::admin::TokenRequest, content_type = "application/json"),
+    responses(
+        (status = 201, description = "Created", body = crate::admin::MadeToken),
+        (status = 400, description = "A body that is not the expected JSON", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = openapi::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
 async fn create_token(
     State(state): State<AppState>,
     headers: HeaderMap,
@@ -443,6 +640,18 @@ async fn create_token(
     Ok((StatusCode::CREATED, Json(made)).into_response())
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/v1/admin/tokens",
+    tag = "admin",
+    summary = "List tokens (never their secrets)",
+    responses(
+        (status = 200, description = "Tokens", body = Vec<crate::store::TokenInfo>),
+        (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
 async fn list_tokens(
     State(state): State<AppState>,
     headers: HeaderMap,
@@ -451,6 +660,20 @@ async fn list_tokens(
     Ok(Json(state.store.list_tokens().await?).into_response())
 }
 
+#[utoipa::path(
+    delete,
+    path = "/api/v1/admin/tokens/{token_id}",
+    tag = "admin",
+    summary = "Revoke a token",
+    params(("token_id" = String, Path)),
+    responses(
+        (status = 204, description = "Revoked"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = openapi::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
 async fn revoke_token(
     State(state): State<AppState>,
     headers: HeaderMap,

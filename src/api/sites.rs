@@ -50,6 +50,19 @@ fn only_params(raw: Option<&str>, allowed: &[&str]) -> Result<Vec<(String, Strin
 }
 
 /// `GET /api/v1/sites`: the sites the token may read.
+#[utoipa::path(
+    get,
+    path = "/api/v1/sites",
+    tag = "sites",
+    summary = "The sites the token may read",
+    responses(
+        (status = 200, description = "Sites", body = super::openapi::SiteList),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
 pub async fn list_sites(
     State(state): State<AppState>,
     headers: HeaderMap,
@@ -71,6 +84,21 @@ pub async fn list_sites(
 }
 
 /// `GET /api/v1/sites/{site_id}`: settings and counts by class, severity and status.
+#[utoipa::path(
+    get,
+    path = "/api/v1/sites/{site_id}",
+    tag = "sites",
+    summary = "A site: settings, counts by class, severity and status, affected kW",
+    params(("site_id" = String, Path, description = "The site")),
+    responses(
+        (status = 200, description = "The site", body = super::openapi::SiteDetail),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
 pub async fn get_site(
     State(state): State<AppState>,
     headers: HeaderMap,
@@ -87,6 +115,21 @@ pub async fn get_site(
 }
 
 /// `GET /api/v1/sites/{site_id}/flights[?uav=U]`.
+#[utoipa::path(
+    get,
+    path = "/api/v1/sites/{site_id}/flights",
+    tag = "sites",
+    summary = "A site's flights with coverage and counts",
+    params(("site_id" = String, Path, description = "The site"), ("uav" = Option<String>, Query, description = "Only this UAV's")),
+    responses(
+        (status = 200, description = "Flights", body = super::openapi::FlightList),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
 pub async fn list_flights(
     State(state): State<AppState>,
     headers: HeaderMap,
@@ -106,6 +149,21 @@ pub async fn list_flights(
 }
 
 /// `GET /api/v1/sites/{site_id}/uavs`.
+#[utoipa::path(
+    get,
+    path = "/api/v1/sites/{site_id}/uavs",
+    tag = "sites",
+    summary = "A site's UAVs",
+    params(("site_id" = String, Path, description = "The site")),
+    responses(
+        (status = 200, description = "UAVs", body = super::openapi::UavList),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
 pub async fn list_uavs(
     State(state): State<AppState>,
     headers: HeaderMap,
@@ -155,6 +213,21 @@ fn alarm_params(raw: Option<&str>) -> Result<(i64, i64), ApiError> {
 /// `GET /api/v1/scada/sites/{site_id}/alarms?after_seq=N&limit=M`: journal events after N,
 /// oldest first. A poller that stores `last_seq` and asks again after it never misses nor
 /// repeats an event.
+#[utoipa::path(
+    get,
+    path = "/api/v1/scada/sites/{site_id}/alarms",
+    tag = "scada",
+    summary = "Alarm events after a sequence number",
+    params(("site_id" = String, Path, description = "The site"), ("after_seq" = Option<i64>, Query, description = "The last sequence number seen (default 0)"), ("limit" = Option<i64>, Query, description = "1–1000, default 100")),
+    responses(
+        (status = 200, description = "Events", body = super::openapi::AlarmPage),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
 pub async fn alarms(
     State(state): State<AppState>,
     headers: HeaderMap,
@@ -193,6 +266,21 @@ fn csv_response(body: String) -> Response {
 }
 
 /// `GET /api/v1/scada/sites/{site_id}/alarms.csv`: the same events for simple pollers.
+#[utoipa::path(
+    get,
+    path = "/api/v1/scada/sites/{site_id}/alarms.csv",
+    tag = "scada",
+    summary = "Alarm events as CSV",
+    params(("site_id" = String, Path, description = "The site"), ("after_seq" = Option<i64>, Query, description = "The last sequence number seen (default 0)"), ("limit" = Option<i64>, Query, description = "1–1000, default 100")),
+    responses(
+        (status = 200, description = "Events", body = String, content_type = "text/csv"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
 pub async fn alarms_csv(
     State(state): State<AppState>,
     headers: HeaderMap,
@@ -235,6 +323,21 @@ async fn summary_of(state: &AppState, site_id: &str) -> Result<store::ScadaSumma
 }
 
 /// `GET /api/v1/scada/sites/{site_id}/summary`: flat registers for SCADA.
+#[utoipa::path(
+    get,
+    path = "/api/v1/scada/sites/{site_id}/summary",
+    tag = "scada",
+    summary = "Summary registers",
+    params(("site_id" = String, Path, description = "The site")),
+    responses(
+        (status = 200, description = "Registers", body = crate::store::sites::ScadaSummary),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
 pub async fn summary(
     State(state): State<AppState>,
     headers: HeaderMap,
@@ -248,6 +351,21 @@ pub async fn summary(
 }
 
 /// `GET /api/v1/scada/sites/{site_id}/summary.csv`: `register,value` rows.
+#[utoipa::path(
+    get,
+    path = "/api/v1/scada/sites/{site_id}/summary.csv",
+    tag = "scada",
+    summary = "Summary registers as CSV",
+    params(("site_id" = String, Path, description = "The site")),
+    responses(
+        (status = 200, description = "Registers", body = String, content_type = "text/csv"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
 pub async fn summary_csv(
     State(state): State<AppState>,
     headers: HeaderMap,

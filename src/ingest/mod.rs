@@ -408,6 +408,7 @@ async fn consolidate_and_write(
     let t = Instant::now();
     reports::insert_observations(tx, &report.site_id, consolidation_seq, &rows).await?;
     let t_observations = t.elapsed();
+    let t = Instant::now();
     let merges: Vec<(String, String)> = outcome
         .merges
         .iter()
@@ -427,6 +428,7 @@ async fn consolidate_and_write(
         .map(|mv| (mv.observation as i64, mv.into.clone()))
         .collect();
     reports::move_observations(tx, &report.site_id, &moves).await?;
+    let t_merges = t.elapsed();
     // Update the summary of every defect whose membership changed: from its stored
     // accumulator plus what this report added (cost proportional to the report), or from all
     // its observations when it lost one (a border move) or has no accumulator yet.
@@ -442,7 +444,6 @@ async fn consolidate_and_write(
     let t = Instant::now();
     reports::upsert_defects(tx, &report.site_id, touched.iter().map(|(s, a, _)| (s, a))).await?;
     let t_defects = t.elapsed();
-    let t = Instant::now();
 
     let created: HashSet<&str> = outcome
         .assignments
@@ -459,12 +460,15 @@ async fn consolidate_and_write(
         ));
     }
     // A resolved defect seen again reopens: the fault is back (or the repair did not hold).
+    let t = Instant::now();
     let touched_ids: Vec<&str> = touched.iter().map(|(s, _, _)| s.id.as_str()).collect();
     let reopened: HashSet<String> =
         crate::store::defects::reopen_resolved(tx, &report.site_id, &touched_ids, report_id)
             .await?
             .into_iter()
             .collect();
+    let t_reopen = t.elapsed();
+    let t = Instant::now();
     for (s, _, before) in &touched {
         if reopened.contains(&s.id) {
             events.push((
@@ -492,6 +496,7 @@ async fn consolidate_and_write(
     }
     reports::journal(tx, &report.site_id, &events).await?;
     let t_journal = t.elapsed();
+    let t = Instant::now();
 
     let detections: Vec<Value> = report
         .detections
@@ -527,9 +532,23 @@ async fn consolidate_and_write(
             detections: report.detections.len() as i32,
             consolidation_seq,
             result: &result,
+            bbox: report
+                .detections
+                .iter()
+                .map(|d| d.centroid)
+                .fold(None, |b, c| {
+                    let [a, o, z, w] = b.unwrap_or([c.lat_deg, c.lon_deg, c.lat_deg, c.lon_deg]);
+                    Some([
+                        a.min(c.lat_deg),
+                        o.min(c.lon_deg),
+                        z.max(c.lat_deg),
+                        w.max(c.lon_deg),
+                    ])
+                }),
         },
     )
     .await?;
+    let t_report = t.elapsed();
     // Where a report's time goes, for tuning (`pvfleet::ingest=debug`).
     tracing::debug!(
         detections = rows.len(),
@@ -537,9 +556,13 @@ async fn consolidate_and_write(
         merges = outcome.merges.len(),
         ?t_consolidated,
         ?t_observations,
+        ?t_merges,
+        moves = moves.len(),
         ?t_summaries,
+        ?t_reopen,
         ?t_defects,
         ?t_journal,
+        ?t_report,
         "report written"
     );
     Ok(result)

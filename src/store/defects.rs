@@ -312,11 +312,16 @@ fn build(site_id: &str, q: &DefectQuery, select: &str) -> QueryBuilder<Postgres>
         }
     }
     if let Some(f) = &q.flight {
-        b.push(" AND d.defect_id IN (SELECT o.defect_id FROM observations o WHERE o.site_id = ")
-            .push_bind(site_id)
-            .push(" AND o.flight_id = ")
-            .push_bind(f.as_str())
-            .push(")");
+        // Through the flight's reports: no index on observations.flight_id to pay at ingest.
+        b.push(
+            " AND d.defect_id IN (SELECT o.defect_id FROM reports r JOIN observations o
+              ON o.site_id = r.site_id AND o.uav_id = r.uav_id AND o.report_id = r.report_id
+              WHERE r.site_id = ",
+        )
+        .push_bind(site_id)
+        .push(" AND r.flight_id = ")
+        .push_bind(f.as_str())
+        .push(")");
     }
     if let Some(u) = &q.uav {
         b.push(" AND d.defect_id IN (SELECT o.defect_id FROM observations o WHERE o.site_id = ")

@@ -67,7 +67,7 @@ impl<T> Doing<T> for Result<T, sqlx::Error> {
 }
 
 /// A site as stored.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
 pub struct Site {
     /// Id.
     pub site_id: String,
@@ -84,7 +84,7 @@ pub struct Site {
 }
 
 /// A token as listed (never with its secret).
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
 pub struct TokenInfo {
     /// Public id.
     pub token_id: String,

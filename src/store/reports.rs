@@ -640,6 +640,8 @@ pub struct StoredReport<'a> {
     pub consolidation_seq: i64,
     /// The answer given.
     pub result: &'a Value,
+    /// The box around its detections' centroids: `[min_lat, min_lon, max_lat, max_lon]`.
+    pub bbox: Option<[f64; 4]>,
 }
 
 /// Stores the report, its flight, and advances the site's counters.
@@ -651,12 +653,15 @@ pub async fn insert_report(tx: &mut PgConnection, r: &StoredReport<'_>) -> Resul
                 detections, consolidation_seq, result)
             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12)
          ), flight AS (
-            INSERT INTO flights (site_id, flight_id, uav_id, first_report_at, last_report_at, reports, detections)
-            SELECT $1, $8, $2, $9, $9, 1, $10 WHERE $8::text IS NOT NULL
+            INSERT INTO flights (site_id, flight_id, uav_id, first_report_at, last_report_at, reports, detections,
+                min_lat, min_lon, max_lat, max_lon)
+            SELECT $1, $8, $2, $9, $9, 1, $10, $13, $14, $15, $16 WHERE $8::text IS NOT NULL
             ON CONFLICT (site_id, flight_id) DO UPDATE SET
                 first_report_at = LEAST(flights.first_report_at, EXCLUDED.first_report_at),
                 last_report_at = GREATEST(flights.last_report_at, EXCLUDED.last_report_at),
-                reports = flights.reports + 1, detections = flights.detections + EXCLUDED.detections
+                reports = flights.reports + 1, detections = flights.detections + EXCLUDED.detections,
+                min_lat = LEAST(flights.min_lat, EXCLUDED.min_lat), min_lon = LEAST(flights.min_lon, EXCLUDED.min_lon),
+                max_lat = GREATEST(flights.max_lat, EXCLUDED.max_lat), max_lon = GREATEST(flights.max_lon, EXCLUDED.max_lon)
          )
          UPDATE sites SET consolidation_seq = $11, observation_count = observation_count + $10 WHERE site_id = $1",
     )
@@ -672,6 +677,10 @@ pub async fn insert_report(tx: &mut PgConnection, r: &StoredReport<'_>) -> Resul
     .bind(r.detections)
     .bind(r.consolidation_seq)
     .bind(r.result)
+    .bind(r.bbox.map(|b| b[0]))
+    .bind(r.bbox.map(|b| b[1]))
+    .bind(r.bbox.map(|b| b[2]))
+    .bind(r.bbox.map(|b| b[3]))
     .execute(&mut *tx)
     .await
     .doing("storing the report")?;

@@ -66,8 +66,8 @@ pub async fn list_sites(pool: &PgPool, only: Option<&[String]>) -> Result<Vec<Va
         .doing("listing sites")
 }
 
-/// A site's flights (of one UAV when given), newest first, each with its coverage: the
-/// bounding box and convex-hull area of its sightings, and the defects it saw.
+/// A site's flights (of one UAV when given), newest first, each with its coverage (the box
+/// around its sightings and that box's area) and the defects it saw.
 pub async fn flights(
     pool: &PgPool,
     site_id: &str,
@@ -77,17 +77,13 @@ pub async fn flights(
         "SELECT jsonb_build_object('flight_id', f.flight_id, 'uav', f.uav_id,
             'first_report_at', f.first_report_at, 'last_report_at', f.last_report_at,
             'reports', f.reports, 'detections', f.detections,
-            'defects', c.defects,
-            'coverage', CASE WHEN c.n > 0 THEN jsonb_build_object(
-                'bbox', jsonb_build_array(ST_XMin(c.ext), ST_YMin(c.ext), ST_XMax(c.ext), ST_YMax(c.ext)),
-                'hull_area_m2', round(ST_Area(c.hull::geography)::numeric, 1)) END)
+            'defects', (SELECT count(DISTINCT o.defect_id) FROM reports r JOIN observations o
+                ON o.site_id = r.site_id AND o.uav_id = r.uav_id AND o.report_id = r.report_id
+                WHERE r.site_id = f.site_id AND r.flight_id = f.flight_id),
+            'coverage', CASE WHEN f.min_lat IS NOT NULL THEN jsonb_build_object(
+                'bbox', jsonb_build_array(f.min_lon, f.min_lat, f.max_lon, f.max_lat),
+                'bbox_area_m2', round(ST_Area(ST_MakeEnvelope(f.min_lon, f.min_lat, f.max_lon, f.max_lat, 4326)::geography)::numeric, 1)) END)
          FROM flights f
-         CROSS JOIN LATERAL (
-            SELECT count(*) AS n, count(DISTINCT o.defect_id) AS defects,
-                   ST_Extent(o.centroid::geometry)::geometry AS ext,
-                   ST_ConvexHull(ST_Collect(o.centroid::geometry)) AS hull
-            FROM observations o WHERE o.site_id = f.site_id AND o.flight_id = f.flight_id
-         ) c
          WHERE f.site_id = $1 AND ($2::text IS NULL OR f.uav_id = $2)
          ORDER BY f.last_report_at DESC, f.flight_id",
     )
@@ -115,7 +111,7 @@ pub async fn uavs(pool: &PgPool, site_id: &str) -> Result<Vec<Value>, StoreError
 }
 
 /// One alarm-journal event as the SCADA endpoints serve it.
-#[derive(Debug, Clone, serde::Serialize)]
+#[derive(Debug, Clone, serde::Serialize, utoipa::ToSchema)]
 pub struct AlarmEvent {
     /// The site's sequence number: strictly increasing, gap-free.
     pub seq: i64,
@@ -140,6 +136,7 @@ pub struct AlarmEvent {
     /// Its peak temperature then.
     pub temp_peak_c: Option<f64>,
     /// Everything journalled with it.
+    #[schema(value_type = Object)]
     pub payload: Value,
 }
 
@@ -216,7 +213,7 @@ pub async fn alarms(
 }
 
 /// The SCADA summary registers of a site (docs/SCADA.md).
-#[derive(Debug, Clone, serde::Serialize)]
+#[derive(Debug, Clone, serde::Serialize, utoipa::ToSchema)]
 pub struct ScadaSummary {
     /// The site.
     pub site_id: String,

@@ -64,19 +64,20 @@ async fn the_authz_matrix_of_report_ingest() {
     assert_eq!(p["errors"][0]["pointer"], "/site_id");
     assert_eq!(app.count("observations").await, 0);
     // An expired token is refused.
-    let expired = pvfleet::admin::create_token(
-        &app.store,
-        &pvfleet::admin::TokenRequest {
+    let t = pvfleet::auth::generate().unwrap();
+    app.store
+        .insert_token(&pvfleet::store::TokenRow {
+            token_id: &t.token_id,
+            secret_hash: &t.secret_hash,
             role: Role::Ingest,
-            sites: vec!["S1".into()],
-            uav: Some("U1".into()),
+            uav_id: Some("U1"),
+            site_ids: &["S1".to_string()],
             label: None,
-            expires_in_days: Some(0),
-        },
-    )
-    .await
-    .unwrap()
-    .token;
+            expires_at: Some(chrono::Utc::now() - chrono::Duration::seconds(1)),
+        })
+        .await
+        .unwrap();
+    let expired = t.token;
     assert_eq!(app.post_report(&expired, &ok).await.0, 401);
     // Revoked tokens stop working at once.
     assert_eq!(app.post_report(&app.ingest_u1, &ok).await.0, 201);
@@ -151,7 +152,7 @@ async fn admin_endpoints_need_an_admin() {
         .unwrap();
     let text = r.text().await.unwrap();
     assert!(!text.contains(t.split('_').nth(2).unwrap()));
-    // Bad admin input is a 400 problem.
+    // Bad admin input is a 422 problem naming the field.
     let r = app
         .post(
             "/api/v1/admin/tokens",
@@ -159,6 +160,19 @@ async fn admin_endpoints_need_an_admin() {
             serde_json::json!({"role": "ingest", "sites": ["S9"]}).to_string(),
         )
         .await;
-    assert_eq!(r.status(), 400);
+    assert_eq!(r.status(), 422);
+    let p: serde_json::Value = r.json().await.unwrap();
+    assert_eq!(p["errors"][0]["pointer"], "/uav");
+    // An expiry beyond ten years (once a panic: the time overflowed) is refused.
+    let r = app
+        .post(
+            "/api/v1/admin/tokens",
+            &app.admin,
+            serde_json::json!({"role": "admin", "expires_in_days": 2147483646u32}).to_string(),
+        )
+        .await;
+    assert_eq!(r.status(), 422);
+    let p: serde_json::Value = r.json().await.unwrap();
+    assert_eq!(p["errors"][0]["pointer"], "/expires_in_days");
     app.stop().await;
 }

@@ -82,3 +82,37 @@ async fn readiness_fails_when_the_database_is_gone() {
     assert_eq!(r.status(), 503);
     app.stop().await;
 }
+
+#[tokio::test]
+async fn the_spec_and_its_docs_page_are_served_offline() {
+    let app = crate::helpers::spawn_app().await;
+    let r = app
+        .http
+        .get(app.url("/api/v1/openapi.json"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let served: serde_json::Value = r.json().await.unwrap();
+    let committed: serde_json::Value =
+        serde_json::from_str(&pvfleet::api::openapi::spec_json()).unwrap();
+    assert_eq!(served, committed);
+    let r = app.http.get(app.url("/api/v1/docs/")).send().await.unwrap();
+    assert_eq!(r.status(), 200);
+    let page = r.text().await.unwrap();
+    assert!(page.contains("swagger-ui"), "{page}");
+    // Its assets come from the binary, not a CDN.
+    assert!(
+        !page.contains("https://"),
+        "the docs page must not load anything from the internet"
+    );
+    let r = app
+        .http
+        .get(app.url("/api/v1/docs/swagger-ui-bundle.js"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    assert!(r.bytes().await.unwrap().len() > 100_000);
+    app.stop().await;
+}

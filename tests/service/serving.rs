@@ -462,3 +462,71 @@ async fn delta_t_grades_severity_under_the_sites_thresholds() {
     assert_eq!(got, [(5.0, "none"), (40.0, "safety"), (40.0, "safety")]);
     app.stop().await;
 }
+
+#[tokio::test]
+async fn changing_a_sites_thresholds_regrades_and_journals() {
+    let app = spawn_app().await;
+    let scada = token(&app.store, Role::Scada, &["S1"], None).await;
+    let a = at(0.0, 0.0);
+    let mut d = detection("d", "hotspot_single", 0.9, a.0, a.1);
+    d["temp_C"] = json!(70.0);
+    d["ref_temp_C"] = json!(40.0); // ΔT 30 K: CoA 2 under the default 10/40 K
+    let (s, _) = app
+        .post_report(&app.ingest_u1, &report("r", "S1", "U1", vec![d]))
+        .await;
+    assert_eq!(s, 201);
+    let path = "/api/v1/admin/sites/S1";
+    let r = app
+        .http
+        .patch(app.url(path))
+        .bearer_auth(&app.admin)
+        .body(json!({"coa3_delta_t_k": 25.0, "module_power_w": 550.0}).to_string())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(
+        (v["escalated"].as_u64(), v["eased"].as_u64()),
+        (Some(1), Some(0)),
+        "{v}"
+    );
+    let alarms = app.get_json("/api/v1/scada/sites/S1/alarms", &scada).await;
+    let events: Vec<&str> = alarms["events"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["event"].as_str().unwrap())
+        .collect();
+    assert_eq!(events, ["raised", "escalated"]);
+    assert_eq!(alarms["events"][1]["severity"], "safety");
+    let site = app.get_json("/api/v1/sites/S1", &app.admin).await;
+    assert_eq!(site["settings"]["coa3_delta_t_k"], 25.0);
+    assert_eq!(site["settings"]["module_power_w"], 550.0);
+    // Thresholds out of order are refused, naming the field, and change nothing.
+    let r = app
+        .http
+        .patch(app.url(path))
+        .bearer_auth(&app.admin)
+        .body(json!({"coa2_delta_t_k": 30.0}).to_string())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 422);
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(v["errors"][0]["pointer"], "/coa2_delta_t_k");
+    let site = app.get_json("/api/v1/sites/S1", &app.admin).await;
+    assert_eq!(site["settings"]["coa2_delta_t_k"], 10.0);
+    // Only an admin may.
+    let operator = token(&app.store, Role::Operator, &["S1"], None).await;
+    let r = app
+        .http
+        .patch(app.url(path))
+        .bearer_auth(&operator)
+        .body("{}")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 403);
+    app.stop().await;
+}

@@ -1,0 +1,151 @@
+//! Changing a site's severity settings (ΔT thresholds, rated module power): stored under
+//! the site's lock, every live defect regraded, and each CoA that changed journalled
+//! (`escalated` when worse, `updated` when better), so SCADA follows.
+
+use crate::state::AppState;
+use crate::store::reports;
+use crate::store::{Doing, StoreError};
+use pvfleet_core::taxonomy::{DefectClass, SeverityThresholds};
+use serde_json::json;
+use sqlx::Row;
+
+/// The settings to change (`None`: keep).
+#[derive(Debug, Clone, Default, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SeveritySettings {
+    /// ΔT from which a hot spot is CoA 2, K.
+    pub coa2_delta_t_k: Option<f64>,
+    /// ΔT from which any fault is CoA 3, K.
+    pub coa3_delta_t_k: Option<f64>,
+    /// Rated power of one module, W.
+    pub module_power_w: Option<f64>,
+}
+
+/// What a change did.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Regrade {
+    /// The thresholds now in force.
+    pub thresholds: SeverityThresholds,
+    /// The rated module power now in force, W.
+    pub module_power_w: f64,
+    /// Live defects looked at.
+    pub defects: usize,
+    /// Those whose CoA got worse.
+    pub escalated: usize,
+    /// Those whose CoA got better.
+    pub eased: usize,
+}
+
+/// Why a change was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum SeverityError {
+    /// A value does not make sense: the field's JSON pointer and why.
+    #[error("{0}: {1}")]
+    Invalid(&'static str, String),
+    /// The database failed.
+    #[error(transparent)]
+    Store(#[from] StoreError),
+}
+
+/// Applies `s` to the site and regrades its defects, in one transaction.
+pub async fn set_site_severity(
+    state: &AppState,
+    site_id: &str,
+    s: &SeveritySettings,
+) -> Result<Regrade, SeverityError> {
+    if let Some(w) = s.module_power_w {
+        if !(w > 0.0 && w <= 5000.0) {
+            return Err(SeverityError::Invalid(
+                "/module_power_w",
+                format!("must be within (0, 5000] W, got {w}"),
+            ));
+        }
+    }
+    let mut tx = state
+        .store
+        .pool()
+        .begin()
+        .await
+        .doing("starting the severity change")?;
+    let Some(site) = reports::lock_site(&mut tx, site_id).await? else {
+        return Err(StoreError::NotFound(format!("site {site_id} does not exist")).into());
+    };
+    let thresholds = SeverityThresholds {
+        coa2_delta_t_k: s.coa2_delta_t_k.unwrap_or(site.severity.coa2_delta_t_k),
+        coa3_delta_t_k: s.coa3_delta_t_k.unwrap_or(site.severity.coa3_delta_t_k),
+    };
+    thresholds.validate().map_err(|m| {
+        let field = if s.coa3_delta_t_k.is_some() && s.coa2_delta_t_k.is_none() {
+            "/coa3_delta_t_k"
+        } else {
+            "/coa2_delta_t_k"
+        };
+        SeverityError::Invalid(field, m)
+    })?;
+    let power: f64 = sqlx::query_scalar(
+        "UPDATE sites SET coa2_delta_t_k = $2, coa3_delta_t_k = $3, module_power_w = COALESCE($4, module_power_w)
+         WHERE site_id = $1 RETURNING module_power_w",
+    )
+    .bind(site_id)
+    .bind(thresholds.coa2_delta_t_k)
+    .bind(thresholds.coa3_delta_t_k)
+    .bind(s.module_power_w)
+    .fetch_one(&mut *tx)
+    .await
+    .doing("saving the severity settings")?;
+    let rows = sqlx::query(
+        "SELECT defect_id, class, delta_t_k, coa, temp_peak_c FROM defects
+         WHERE site_id = $1 AND merged_into IS NULL ORDER BY defect_id",
+    )
+    .bind(site_id)
+    .fetch_all(&mut *tx)
+    .await
+    .doing("reading the site's defects")?;
+    let mut ids = Vec::new();
+    let mut coas = Vec::new();
+    let mut events = Vec::new();
+    let (mut escalated, mut eased) = (0, 0);
+    for r in &rows {
+        let id: String = r.get(0);
+        let class = DefectClass::from_label(&r.get::<String, _>(1));
+        let old: i16 = r.get(3);
+        let new = thresholds.grade(class, r.get(2));
+        if new.number() as i16 == old {
+            continue;
+        }
+        let worse = new.number() as i16 > old;
+        if worse {
+            escalated += 1;
+        } else {
+            eased += 1;
+        }
+        events.push((
+            if worse { "escalated" } else { "updated" },
+            id.clone(),
+            json!({"class": class.name(), "coa": new.number(), "severity": new.severity(),
+                   "temp_peak_c": r.get::<Option<f64>, _>(4), "from_coa": old,
+                   "reason": "the site's severity thresholds changed"}),
+        ));
+        ids.push(id);
+        coas.push(new.number() as i16);
+    }
+    sqlx::query(
+        "UPDATE defects d SET coa = x.c, updated_at = now() FROM UNNEST($2::text[], $3::int2[]) AS x(i, c)
+         WHERE d.site_id = $1 AND d.defect_id = ANY($2::text[]) AND d.defect_id = x.i",
+    )
+    .bind(site_id)
+    .bind(&ids)
+    .bind(&coas)
+    .execute(&mut *tx)
+    .await
+    .doing("regrading defects")?;
+    reports::journal(&mut tx, site_id, &events).await?;
+    tx.commit().await.doing("committing the severity change")?;
+    Ok(Regrade {
+        thresholds,
+        module_power_w: power,
+        defects: rows.len(),
+        escalated,
+        eased,
+    })
+}
