@@ -83,10 +83,37 @@ pub fn router(state: AppState) -> Router {
             StatusCode::REQUEST_TIMEOUT,
             timeout.max(Duration::from_secs(1)),
         ))
+        .layer(axum::middleware::from_fn(refuse_nul))
         // A panic answers 500 problem+json instead of dropping the connection.
         .layer(tower_http::catch_panic::CatchPanicLayer::custom(on_panic))
         .layer(TraceLayer::new_for_http())
         .with_state(state)
+}
+
+/// Refuses a URL whose path or query holds a NUL byte (`%00`): no id can contain one and
+/// PostgreSQL text cannot hold one, so it would otherwise fail as a server error (found by
+/// schemathesis). The problem names the parameter.
+async fn refuse_nul(req: axum::extract::Request, next: axum::middleware::Next) -> Response {
+    let uri = req.uri();
+    let bad = if uri.path().contains("%00") {
+        Some("/path".to_string())
+    } else {
+        uri.query().and_then(|q| {
+            defects::url_pairs(q)
+                .into_iter()
+                .find(|(k, v)| k.contains('\0') || v.contains('\0'))
+                .map(|(k, _)| format!("/{}", k.replace('\0', "")))
+        })
+    };
+    match bad {
+        Some(pointer) => ApiError::field(
+            &pointer,
+            pvfleet_core::report::ProblemKind::OutOfRange,
+            "must not contain a NUL byte",
+        )
+        .into_response(),
+        None => next.run(req).await,
+    }
 }
 
 fn on_panic(cause: Box<dyn std::any::Any + Send + 'static>) -> Response {
@@ -308,7 +335,8 @@ struct ReportQuery {
         (status = 400, description = "A body that is not the expected JSON", body = openapi::Problem, content_type = "application/problem+json"),
         (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
         (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such resource", body = openapi::Problem, content_type = "application/problem+json")
+        (status = 404, description = "No such resource", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = openapi::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
 )]
@@ -352,7 +380,8 @@ async fn get_report(
         (status = 308, description = "Merged into another defect: see Location", body = openapi::MergedRedirect),
         (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
         (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such resource", body = openapi::Problem, content_type = "application/problem+json")
+        (status = 404, description = "No such resource", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = openapi::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
 )]
@@ -648,7 +677,8 @@ async fn create_token(
     responses(
         (status = 200, description = "Tokens", body = Vec<crate::store::TokenInfo>),
         (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json")
+        (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = openapi::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
 )]
@@ -670,7 +700,8 @@ async fn list_tokens(
         (status = 204, description = "Revoked"),
         (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
         (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such resource", body = openapi::Problem, content_type = "application/problem+json")
+        (status = 404, description = "No such resource", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = openapi::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
 )]

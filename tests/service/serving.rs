@@ -530,3 +530,22 @@ async fn changing_a_sites_thresholds_regrades_and_journals() {
     assert_eq!(r.status(), 403);
     app.stop().await;
 }
+
+#[tokio::test]
+async fn a_nul_byte_in_a_url_is_a_named_problem_not_a_server_error() {
+    // Found by schemathesis: PostgreSQL text cannot hold NUL, so lookups failed with 500.
+    let app = spawn_app().await;
+    let (status, text) = app
+        .get("/api/v1/sites/S1/flights?uav=U%001", &app.admin)
+        .await;
+    assert_eq!(status, 422, "{text}");
+    let v: Value = serde_json::from_str(&text).unwrap();
+    assert_eq!(v["errors"][0]["pointer"], "/uav");
+    let (status, _) = app.get("/api/v1/reports/r%00?uav=U1", &app.admin).await;
+    assert_eq!(status, 422);
+    let (status, _) = app
+        .get("/api/v1/sites/S1/defects?flight=f%00", &app.admin)
+        .await;
+    assert_eq!(status, 422);
+    app.stop().await;
+}
