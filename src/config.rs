@@ -52,6 +52,18 @@ pub const KEYS: &[(&str, &str)] = &[
         "mqtt_shared_group",
         "shared-subscription group so replicas split the load (default none)",
     ),
+    (
+        "modbus_listen",
+        "Modbus TCP listen address for SCADA registers, e.g. 0.0.0.0:502; unset: off",
+    ),
+    (
+        "modbus_units",
+        "Modbus unit id of each site, e.g. `1=PV-PLANT-08,2=PV-PLANT-09` (needed with modbus_listen)",
+    ),
+    (
+        "public_url",
+        "the URL clients reach the service at, for links in KML network links (default: from the request)",
+    ),
 ];
 
 /// A configuration problem, named by its key and layer.
@@ -141,6 +153,12 @@ pub struct Layer {
     pub mqtt_client_id: Option<String>,
     /// See [`KEYS`].
     pub mqtt_shared_group: Option<String>,
+    /// See [`KEYS`].
+    pub modbus_listen: Option<SocketAddr>,
+    /// See [`KEYS`].
+    pub modbus_units: Option<String>,
+    /// See [`KEYS`].
+    pub public_url: Option<String>,
 }
 
 impl Layer {
@@ -160,6 +178,9 @@ impl Layer {
             mqtt_url: over.mqtt_url.or(self.mqtt_url),
             mqtt_client_id: over.mqtt_client_id.or(self.mqtt_client_id),
             mqtt_shared_group: over.mqtt_shared_group.or(self.mqtt_shared_group),
+            modbus_listen: over.modbus_listen.or(self.modbus_listen),
+            modbus_units: over.modbus_units.or(self.modbus_units),
+            public_url: over.public_url.or(self.public_url),
         }
     }
 
@@ -231,6 +252,10 @@ pub struct Config {
     pub shutdown_grace: std::time::Duration,
     /// MQTT ingest, when configured.
     pub mqtt: Option<crate::mqtt::MqttSettings>,
+    /// The Modbus TCP server, when configured.
+    pub modbus: Option<crate::modbus::ModbusSettings>,
+    /// The service's public base URL (no trailing slash), when configured.
+    pub public_url: Option<String>,
 }
 
 impl Config {
@@ -282,8 +307,44 @@ impl Config {
             }
             None => None,
         };
+        let modbus = match (layer.modbus_listen, &layer.modbus_units) {
+            (None, None) => None,
+            (None, Some(_)) => {
+                return Err(ConfigError::Invalid {
+                    key: "modbus_units",
+                    message: "is set but modbus_listen is not".into(),
+                })
+            }
+            (Some(_), None) => {
+                return Err(ConfigError::Invalid {
+                    key: "modbus_units",
+                    message: "is needed with modbus_listen (e.g. 1=PV-PLANT-08)".into(),
+                })
+            }
+            (Some(listen), Some(units)) => Some(crate::modbus::ModbusSettings {
+                listen,
+                units: crate::modbus::parse_units(units).map_err(|message| {
+                    ConfigError::Invalid {
+                        key: "modbus_units",
+                        message,
+                    }
+                })?,
+            }),
+        };
+        let public_url = match layer.public_url {
+            Some(u) if !(u.starts_with("http://") || u.starts_with("https://")) => {
+                return Err(ConfigError::Invalid {
+                    key: "public_url",
+                    message: format!("`{u}` is not an http:// or https:// URL"),
+                })
+            }
+            Some(u) => Some(u.trim_end_matches('/').to_string()),
+            None => None,
+        };
         Ok(Config {
             mqtt,
+            modbus,
+            public_url,
             database_url,
             listen: layer
                 .listen
@@ -382,6 +443,51 @@ mod tests {
     fn a_missing_database_url_says_how_to_set_it() {
         let e = Config::resolve(Layer::default()).unwrap_err();
         assert_eq!(e.to_string(), "database_url is required: set it in the config file, as PVFLEET_DATABASE_URL, or as --database-url");
+    }
+
+    #[test]
+    fn modbus_needs_both_keys_and_good_units() {
+        let base = || Layer {
+            database_url: Some("postgres://a".into()),
+            ..Default::default()
+        };
+        let on = Config::resolve(Layer {
+            modbus_listen: Some("127.0.0.1:5020".parse().unwrap()),
+            modbus_units: Some("1=PV-PLANT-08".into()),
+            ..base()
+        })
+        .unwrap();
+        assert_eq!(on.modbus.unwrap().units[&1], "PV-PLANT-08");
+        assert!(Config::resolve(base()).unwrap().modbus.is_none());
+        for layer in [
+            Layer {
+                modbus_units: Some("1=A".into()),
+                ..base()
+            },
+            Layer {
+                modbus_listen: Some("127.0.0.1:5020".parse().unwrap()),
+                ..base()
+            },
+            Layer {
+                modbus_listen: Some("127.0.0.1:5020".parse().unwrap()),
+                modbus_units: Some("x=A".into()),
+                ..base()
+            },
+        ] {
+            let e = Config::resolve(layer).unwrap_err();
+            assert!(e.to_string().starts_with("modbus_units: "), "{e}");
+        }
+    }
+
+    #[test]
+    fn public_urls_must_be_http() {
+        let e = Config::resolve(Layer {
+            database_url: Some("postgres://a".into()),
+            public_url: Some("ftp://x".into()),
+            ..Default::default()
+        })
+        .unwrap_err();
+        assert!(e.to_string().contains("public_url"), "{e}");
     }
 
     #[test]

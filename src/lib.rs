@@ -17,6 +17,7 @@ pub mod fleet;
 pub mod ingest;
 pub mod layout;
 pub mod metrics;
+pub mod modbus;
 pub mod mqtt;
 pub mod recluster;
 pub mod severity;

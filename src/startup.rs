@@ -12,6 +12,7 @@ use tokio::net::TcpListener;
 /// A built, not yet running, service.
 pub struct Application {
     listener: TcpListener,
+    modbus: Option<TcpListener>,
     state: AppState,
 }
 
@@ -50,8 +51,22 @@ impl Application {
                     addr: config.listen,
                     source,
                 })?;
+        let modbus = match &config.modbus {
+            Some(m) => {
+                Some(
+                    TcpListener::bind(m.listen)
+                        .await
+                        .map_err(|source| StartError::Bind {
+                            addr: m.listen,
+                            source,
+                        })?,
+                )
+            }
+            None => None,
+        };
         Ok(Application {
             listener,
+            modbus,
             state: AppState::new(config, store),
         })
     }
@@ -61,6 +76,11 @@ impl Application {
         self.listener
             .local_addr()
             .expect("a bound listener has an address")
+    }
+
+    /// The bound Modbus TCP address, when Modbus is on.
+    pub fn modbus_addr(&self) -> Option<SocketAddr> {
+        self.modbus.as_ref().and_then(|l| l.local_addr().ok())
     }
 
     /// The shared state.
@@ -83,6 +103,18 @@ impl Application {
             .mqtt
             .clone()
             .map(|m| crate::mqtt::spawn(self.state.clone(), m, stop_rx.clone()));
+        let modbus = match (self.modbus, &self.state.config.modbus) {
+            (Some(listener), Some(m)) => {
+                tracing::info!(addr = ?listener.local_addr().ok(), units = ?m.units, "Modbus TCP on");
+                Some(crate::modbus::spawn(
+                    self.state.clone(),
+                    listener,
+                    m.units.clone(),
+                    stop_rx.clone(),
+                ))
+            }
+            _ => None,
+        };
         let server = axum::serve(self.listener, router).with_graceful_shutdown(async move {
             shutdown.await;
             tracing::info!("stop requested: finishing in-flight requests");
@@ -99,6 +131,9 @@ impl Application {
                 Ok(())
             }
         };
+        if let Some(m) = modbus {
+            let _ = tokio::time::timeout(grace, m).await;
+        }
         if let Some(m) = mqtt {
             // The worker finishes (commits and acks) the message it holds, then disconnects.
             if tokio::time::timeout(grace, m).await.is_err() {

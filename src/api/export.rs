@@ -5,7 +5,7 @@
 //! a silently short but well-formed file).
 
 use super::error::ApiError;
-use super::{principal_or_query_token, Reader};
+use super::{principal_or_query_token, take_param, Reader};
 use crate::state::AppState;
 use crate::store::defects::{summary_from_row, summary_query, DefectQuery};
 use crate::store::{Doing, StoreError};
@@ -17,6 +17,7 @@ use bytes::Bytes;
 use pvfleet_core::export::csv::CsvWriter;
 use pvfleet_core::export::geojson::GeoJsonWriter;
 use pvfleet_core::export::kml::KmlDocWriter;
+use pvfleet_core::export::kmz::KmzWriter;
 use pvfleet_core::merge::DefectSummary;
 use std::io;
 
@@ -30,6 +31,8 @@ pub enum Format {
     GeoJson,
     /// KML 2.2 document.
     Kml,
+    /// The KML document zipped as `doc.kml` (KMZ).
+    Kmz,
     /// RFC 4180 CSV.
     Csv,
 }
@@ -39,6 +42,7 @@ impl Format {
         match self {
             Format::GeoJson => "application/geo+json",
             Format::Kml => "application/vnd.google-earth.kml+xml",
+            Format::Kmz => "application/vnd.google-earth.kmz",
             Format::Csv => "text/csv; charset=utf-8; header=present",
         }
     }
@@ -47,6 +51,7 @@ impl Format {
         match self {
             Format::GeoJson => "geojson",
             Format::Kml => "kml",
+            Format::Kmz => "kmz",
             Format::Csv => "csv",
         }
     }
@@ -55,57 +60,127 @@ impl Format {
 enum Sink {
     GeoJson(GeoJsonWriter<Vec<u8>>),
     Kml(KmlDocWriter<Vec<u8>>),
+    Kmz(KmlDocWriter<KmzWriter<Vec<u8>>>),
     Csv(CsvWriter<Vec<u8>>),
 }
 
+/// Why a streamed body stopped early.
 #[derive(Debug, thiserror::Error)]
-enum ExportError {
-    #[error(transparent)]
-    Store(#[from] StoreError),
-    #[error("writing the export: {0}")]
-    Write(String),
+pub(crate) enum StreamError {
+    /// The client went away: nothing to report.
     #[error("the client went away")]
     Closed,
+    /// The store or a writer failed: the body is cut short so the client sees the failure.
+    #[error("{0}")]
+    Failed(String),
+}
+
+impl From<StoreError> for StreamError {
+    fn from(e: StoreError) -> Self {
+        StreamError::Failed(e.to_string())
+    }
+}
+
+impl From<io::Error> for StreamError {
+    fn from(e: io::Error) -> Self {
+        StreamError::Failed(e.to_string())
+    }
+}
+
+/// One piece of a streamed body.
+pub(crate) type Chunk = Result<Bytes, io::Error>;
+
+/// Hands `buf` to the client once it passes [`CHUNK`] bytes.
+pub(crate) async fn send_if_full(
+    buf: &mut Vec<u8>,
+    tx: &tokio::sync::mpsc::Sender<Chunk>,
+) -> Result<(), StreamError> {
+    if buf.len() >= CHUNK {
+        send(std::mem::take(buf), tx).await?;
+    }
+    Ok(())
+}
+
+/// Hands `buf` to the client.
+pub(crate) async fn send(
+    buf: Vec<u8>,
+    tx: &tokio::sync::mpsc::Sender<Chunk>,
+) -> Result<(), StreamError> {
+    tx.send(Ok(Bytes::from(buf)))
+        .await
+        .map_err(|_| StreamError::Closed)
+}
+
+/// A response body fed by `produce`, run as its own task; a failure mid-stream is logged
+/// (`what` says of what) and aborts the body.
+pub(crate) fn streamed_body<F>(
+    what: &'static str,
+    site: String,
+    produce: impl FnOnce(tokio::sync::mpsc::Sender<Chunk>) -> F,
+) -> Body
+where
+    F: std::future::Future<Output = Result<(), StreamError>> + Send + 'static,
+{
+    let (tx, rx) = tokio::sync::mpsc::channel::<Chunk>(4);
+    let err_tx = tx.clone();
+    let work = produce(tx);
+    tokio::spawn(async move {
+        if let Err(StreamError::Failed(e)) = work.await {
+            tracing::error!(site = %site, error = %e, "{what} failed mid-stream");
+            let _ = err_tx.send(Err(io::Error::other(e))).await;
+        }
+    });
+    Body::from_stream(futures_util::stream::unfold(rx, |mut rx| async move {
+        rx.recv().await.map(|chunk| (chunk, rx))
+    }))
 }
 
 impl Sink {
-    fn new(format: Format, name: &str) -> Result<Sink, ExportError> {
-        let w = |e: &dyn std::fmt::Display| ExportError::Write(e.to_string());
+    fn new(format: Format, name: &str) -> Result<Sink, StreamError> {
+        let w = |e: &dyn std::fmt::Display| StreamError::Failed(e.to_string());
         Ok(match format {
             Format::GeoJson => Sink::GeoJson(GeoJsonWriter::new(Vec::new()).map_err(|e| w(&e))?),
             Format::Kml => Sink::Kml(KmlDocWriter::new(Vec::new(), name).map_err(|e| w(&e))?),
+            Format::Kmz => {
+                let zip = KmzWriter::new(Vec::new(), chrono::Utc::now()).map_err(|e| w(&e))?;
+                Sink::Kmz(KmlDocWriter::new(zip, name).map_err(|e| w(&e))?)
+            }
             Format::Csv => Sink::Csv(CsvWriter::new(Vec::new()).map_err(|e| w(&e))?),
         })
     }
 
-    fn write(&mut self, d: &DefectSummary) -> Result<(), ExportError> {
+    fn write(&mut self, d: &DefectSummary) -> Result<(), StreamError> {
         let r = match self {
             Sink::GeoJson(x) => x.write(d).map_err(|e| e.to_string()),
             Sink::Kml(x) => x.write(d).map_err(|e| e.to_string()),
+            Sink::Kmz(x) => x.write(d).map_err(|e| e.to_string()),
             Sink::Csv(x) => x.write(d).map_err(|e| e.to_string()),
         };
-        r.map_err(ExportError::Write)
+        r.map_err(StreamError::Failed)
     }
 
     fn buffer(&mut self) -> &mut Vec<u8> {
         match self {
             Sink::GeoJson(x) => x.get_mut(),
             Sink::Kml(x) => x.get_mut(),
+            Sink::Kmz(x) => x.get_mut().get_mut(),
             Sink::Csv(x) => x.get_mut(),
         }
     }
 
-    fn finish(self) -> Result<Vec<u8>, ExportError> {
+    fn finish(self) -> Result<Vec<u8>, StreamError> {
         let r = match self {
             Sink::GeoJson(x) => x.finish().map(|o| o.0).map_err(|e| e.to_string()),
             Sink::Kml(x) => x.finish().map(|o| o.0).map_err(|e| e.to_string()),
+            Sink::Kmz(x) => x
+                .finish()
+                .map_err(|e| e.to_string())
+                .and_then(|(zip, _)| zip.finish().map_err(|e| e.to_string())),
             Sink::Csv(x) => x.finish().map(|o| o.0).map_err(|e| e.to_string()),
         };
-        r.map_err(ExportError::Write)
+        r.map_err(StreamError::Failed)
     }
 }
-
-type Chunk = Result<Bytes, io::Error>;
 
 async fn produce(
     state: AppState,
@@ -113,24 +188,16 @@ async fn produce(
     q: DefectQuery,
     format: Format,
     tx: tokio::sync::mpsc::Sender<Chunk>,
-) -> Result<(), ExportError> {
+) -> Result<(), StreamError> {
     use futures_util::TryStreamExt;
     let mut sink = Sink::new(format, &format!("{site_id} defects"))?;
     let mut query = summary_query(&site_id, &q);
     let mut rows = query.build().fetch(state.store.pool());
     while let Some(row) = rows.try_next().await.doing("reading defects to export")? {
         sink.write(&summary_from_row(&row))?;
-        if sink.buffer().len() >= CHUNK {
-            let bytes = std::mem::take(sink.buffer());
-            tx.send(Ok(Bytes::from(bytes)))
-                .await
-                .map_err(|_| ExportError::Closed)?;
-        }
+        send_if_full(sink.buffer(), &tx).await?;
     }
-    let rest = sink.finish()?;
-    tx.send(Ok(Bytes::from(rest)))
-        .await
-        .map_err(|_| ExportError::Closed)
+    send(sink.finish()?, &tx).await
 }
 
 /// Streams the site's defects matching the query in `format`.
@@ -141,26 +208,15 @@ pub async fn export(
     raw: Option<String>,
     format: Format,
 ) -> Result<Response, ApiError> {
-    let (p, rest) = principal_or_query_token(state, headers, raw.as_deref()).await?;
-    Reader::Dashboard.check(&p, &site_id)?;
-    let q =
-        super::defects::parse_query(rest.as_deref(), false).map_err(ApiError::InvalidRequest)?;
+    let auth = principal_or_query_token(state, headers, raw.as_deref()).await?;
+    Reader::Dashboard.check(&auth.principal, &site_id)?;
+    let q = super::defects::parse_query(auth.rest.as_deref(), false)
+        .map_err(ApiError::InvalidRequest)?;
     super::sites::require_site(state, &site_id).await?;
-    let (tx, rx) = tokio::sync::mpsc::channel::<Chunk>(4);
     let task_state = state.clone();
-    let site = site_id.clone();
-    tokio::spawn(async move {
-        let err_tx = tx.clone();
-        if let Err(e) = produce(task_state, site.clone(), q, format, tx).await {
-            if !matches!(e, ExportError::Closed) {
-                tracing::error!(site = %site, error = %e, "export failed mid-stream");
-                let _ = err_tx.send(Err(io::Error::other(e.to_string()))).await;
-            }
-        }
+    let body = streamed_body("export", site_id.clone(), |tx| {
+        produce(task_state, site_id.clone(), q, format, tx)
     });
-    let body = Body::from_stream(futures_util::stream::unfold(rx, |mut rx| async move {
-        rx.recv().await.map(|chunk| (chunk, rx))
-    }));
     Ok((
         [
             (header::CONTENT_TYPE, format.content_type().to_string()),
@@ -255,6 +311,43 @@ pub async fn kml(
     export(&state, &headers, site_id, raw, Format::Kml).await
 }
 
+/// `GET /api/v1/sites/{site_id}/defects.kmz`.
+#[utoipa::path(
+    get,
+    path = "/api/v1/sites/{site_id}/defects.kmz",
+    tag = "exports",
+    summary = "The site's defects as KMZ (the KML document zipped), streamed",
+    params(("site_id" = String, Path, description = "The site"),
+        ("bbox" = Option<String>, Query, description = "min_lon,min_lat,max_lon,max_lat"),
+        ("class" = Option<String>, Query, description = "Canonical classes, comma-separated"),
+        ("severity" = Option<String>, Query, description = "none, thermal, safety (or 1, 2, 3), comma-separated"),
+        ("status" = Option<String>, Query, description = "Statuses, comma-separated"),
+        ("min_conf" = Option<f64>, Query, description = "Lowest conf_max, [0, 1]"),
+        ("first_seen_after" = Option<String>, Query, description = "RFC 3339"),
+        ("first_seen_before" = Option<String>, Query, description = "RFC 3339"),
+        ("last_seen_after" = Option<String>, Query, description = "RFC 3339"),
+        ("last_seen_before" = Option<String>, Query, description = "RFC 3339"),
+        ("flight" = Option<String>, Query, description = "Seen on this flight"),
+        ("uav" = Option<String>, Query, description = "Seen by this UAV"),
+        ("access_token" = Option<String>, Query, description = "The token, when no Authorization header can be sent")),
+    responses(
+        (status = 200, description = "Every matching defect", body = Vec<u8>, content_type = "application/vnd.google-earth.kmz"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []), ("access_token" = []))
+)]
+pub async fn kmz(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Path(site_id): Path<String>,
+    RawQuery(raw): RawQuery,
+) -> Result<Response, ApiError> {
+    export(&state, &headers, site_id, raw, Format::Kmz).await
+}
+
 /// `GET /api/v1/sites/{site_id}/defects.csv`.
 #[utoipa::path(
     get,
@@ -290,4 +383,115 @@ pub async fn csv(
     RawQuery(raw): RawQuery,
 ) -> Result<Response, ApiError> {
     export(&state, &headers, site_id, raw, Format::Csv).await
+}
+
+/// Refresh intervals a network link may ask for, seconds.
+pub const REFRESH_S: std::ops::RangeInclusive<u32> = 10..=86_400;
+
+/// The base URL links point at: the configured `public_url`, else the request's own
+/// scheme and host (`X-Forwarded-Proto` and `Host`) when they are plain, else the
+/// listen address.
+fn base_url(state: &AppState, headers: &HeaderMap) -> String {
+    if let Some(u) = &state.config.public_url {
+        return u.clone();
+    }
+    let plain = |s: &str| {
+        !s.is_empty()
+            && s.bytes()
+                .all(|b| b.is_ascii_alphanumeric() || b".-:[]".contains(&b))
+    };
+    let proto = headers
+        .get("x-forwarded-proto")
+        .and_then(|v| v.to_str().ok())
+        .filter(|p| *p == "https" || *p == "http")
+        .unwrap_or("http");
+    match headers.get(header::HOST).and_then(|v| v.to_str().ok()) {
+        Some(h) if plain(h) => format!("{proto}://{h}"),
+        _ => format!("http://{}", state.config.listen),
+    }
+}
+
+/// `GET /api/v1/sites/{site_id}/network-link.kml`.
+#[utoipa::path(
+    get,
+    path = "/api/v1/sites/{site_id}/network-link.kml",
+    tag = "exports",
+    summary = "A KML NetworkLink that keeps the site's defects live in Google Earth",
+    description = "Open it in Google Earth: it loads `defects.kmz` with the same filters every `refresh_s` seconds. The link carries the caller's token as `access_token` (Google Earth sends no headers), so hand out a viewer token bound to the site.",
+    params(("site_id" = String, Path, description = "The site"),
+        ("refresh_s" = Option<u32>, Query, description = "Seconds between reloads, [10, 86400] (default 300)"),
+        ("bbox" = Option<String>, Query, description = "min_lon,min_lat,max_lon,max_lat"),
+        ("class" = Option<String>, Query, description = "Canonical classes, comma-separated"),
+        ("severity" = Option<String>, Query, description = "none, thermal, safety (or 1, 2, 3), comma-separated"),
+        ("status" = Option<String>, Query, description = "Statuses, comma-separated"),
+        ("min_conf" = Option<f64>, Query, description = "Lowest conf_max, [0, 1]"),
+        ("first_seen_after" = Option<String>, Query, description = "RFC 3339"),
+        ("first_seen_before" = Option<String>, Query, description = "RFC 3339"),
+        ("last_seen_after" = Option<String>, Query, description = "RFC 3339"),
+        ("last_seen_before" = Option<String>, Query, description = "RFC 3339"),
+        ("flight" = Option<String>, Query, description = "Seen on this flight"),
+        ("uav" = Option<String>, Query, description = "Seen by this UAV"),
+        ("access_token" = Option<String>, Query, description = "The token, when no Authorization header can be sent")),
+    responses(
+        (status = 200, description = "The NetworkLink document", body = String, content_type = "application/vnd.google-earth.kml+xml"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []), ("access_token" = []))
+)]
+pub async fn network_link(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Path(site_id): Path<String>,
+    RawQuery(raw): RawQuery,
+) -> Result<Response, ApiError> {
+    let auth = principal_or_query_token(&state, &headers, raw.as_deref()).await?;
+    Reader::Dashboard.check(&auth.principal, &site_id)?;
+    let (refresh, rest) = take_param(auth.rest.as_deref(), "refresh_s")?;
+    let refresh_s = match refresh {
+        None => 300,
+        Some(v) => match v.trim().parse::<u32>() {
+            Ok(n) if REFRESH_S.contains(&n) => n,
+            _ => {
+                return Err(ApiError::field(
+                    "/refresh_s",
+                    pvfleet_core::report::ProblemKind::OutOfRange,
+                    format!(
+                        "must be a whole number of seconds within [{}, {}], got {v:?}",
+                        REFRESH_S.start(),
+                        REFRESH_S.end()
+                    ),
+                ))
+            }
+        },
+    };
+    // The filters are checked here, so a bad link fails now, not in Google Earth later.
+    super::defects::parse_query(rest.as_deref(), false).map_err(ApiError::InvalidRequest)?;
+    super::sites::require_site(&state, &site_id).await?;
+    let mut query = rest.unwrap_or_default();
+    if !query.is_empty() {
+        query.push('&');
+    }
+    query.push_str("access_token=");
+    query.push_str(&super::defects::encode_component(&auth.token));
+    let href = format!(
+        "{}/api/v1/sites/{}/defects.kmz?{query}",
+        base_url(&state, &headers),
+        super::defects::encode_component(&site_id),
+    );
+    let doc = pvfleet_core::export::kml::network_link(
+        &format!("{site_id} defects (live)"),
+        &href,
+        refresh_s,
+    );
+    Ok((
+        [
+            (header::CONTENT_TYPE, Format::Kml.content_type().to_string()),
+            (header::CACHE_CONTROL, "no-store".to_string()),
+        ],
+        doc,
+    )
+        .into_response())
 }

@@ -3,6 +3,7 @@
 pub mod defects;
 pub mod error;
 pub mod export;
+pub mod map;
 pub mod openapi;
 pub mod sites;
 
@@ -50,6 +51,12 @@ pub fn router(state: AppState) -> Router {
             get(export::geojson),
         )
         .route("/api/v1/sites/{site_id}/defects.kml", get(export::kml))
+        .route("/api/v1/sites/{site_id}/defects.kmz", get(export::kmz))
+        .route(
+            "/api/v1/sites/{site_id}/network-link.kml",
+            get(export::network_link),
+        )
+        .route("/api/v1/sites/{site_id}/map.svg", get(map::map_svg))
         .route("/api/v1/sites/{site_id}/defects.csv", get(export::csv))
         .route("/api/v1/scada/sites/{site_id}/alarms", get(sites::alarms))
         .route(
@@ -140,25 +147,44 @@ async fn principal(state: &AppState, headers: &HeaderMap) -> Result<Principal, A
 }
 
 /// For exports that GIS tools fetch without headers (Google Earth's NetworkLink): the
-/// bearer token, or else an `access_token` query parameter (RFC 6750 §2.3). Returns the
-/// principal and the query without the token.
+/// bearer token, or else an `access_token` query parameter (RFC 6750 §2.3).
+pub(crate) struct QueryAuth {
+    /// Who is asking.
+    pub principal: Principal,
+    /// The query without the token.
+    pub rest: Option<String>,
+    /// The token itself (a NetworkLink document hands it on to Google Earth).
+    pub token: String,
+}
+
 async fn principal_or_query_token(
     state: &AppState,
     headers: &HeaderMap,
     raw: Option<&str>,
-) -> Result<(Principal, Option<String>), ApiError> {
+) -> Result<QueryAuth, ApiError> {
+    if let Some(token) = headers
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "))
+    {
+        return Ok(QueryAuth {
+            principal: principal(state, headers).await?,
+            rest: raw.map(String::from),
+            token: token.trim().to_string(),
+        });
+    }
     if headers.contains_key(header::AUTHORIZATION) {
-        return Ok((principal(state, headers).await?, raw.map(String::from)));
+        return Err(ApiError::Unauthorized);
     }
     let pairs = defects::url_pairs(raw.unwrap_or(""));
     let token = pairs
         .iter()
         .find(|(k, _)| k == "access_token")
-        .map(|(_, v)| v.clone())
+        .map(|(_, v)| v.trim().to_string())
         .ok_or(ApiError::Unauthorized)?;
     let p = state
         .store
-        .authenticate(token.trim())
+        .authenticate(&token)
         .await?
         .ok_or(ApiError::Unauthorized)?;
     let rest: Vec<String> = pairs
@@ -172,7 +198,41 @@ async fn principal_or_query_token(
             )
         })
         .collect();
-    Ok((p, Some(rest.join("&"))))
+    Ok(QueryAuth {
+        principal: p,
+        rest: Some(rest.join("&")),
+        token,
+    })
+}
+
+/// Takes parameter `name` out of a query string: its value (when given) and the rest,
+/// re-encoded. A parameter given twice is one problem, named by pointer.
+pub(crate) fn take_param(
+    raw: Option<&str>,
+    name: &str,
+) -> Result<(Option<String>, Option<String>), ApiError> {
+    let pairs = defects::url_pairs(raw.unwrap_or(""));
+    let mut value = None;
+    let mut rest = Vec::new();
+    for (k, v) in pairs {
+        if k == name {
+            if value.is_some() {
+                return Err(ApiError::field(
+                    &format!("/{name}"),
+                    pvfleet_core::report::ProblemKind::Duplicate,
+                    "is given twice; give one value",
+                ));
+            }
+            value = Some(v);
+        } else {
+            rest.push(format!(
+                "{}={}",
+                defects::encode_component(&k),
+                defects::encode_component(&v)
+            ));
+        }
+    }
+    Ok((value, Some(rest.join("&"))))
 }
 
 /// Who may read a site's data through an endpoint.

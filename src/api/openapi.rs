@@ -462,7 +462,7 @@ impl Modify for Security {
         super::healthz, super::readyz, super::metrics,
         super::post_report, super::get_report, super::get_defect,
         super::defects::patch_defect, super::defects::list_defects,
-        super::export::geojson, super::export::kml, super::export::csv,
+        super::export::geojson, super::export::kml, super::export::kmz, super::export::network_link, super::map::map_svg, super::export::csv,
         super::sites::list_sites, super::sites::get_site, super::sites::list_flights, super::sites::list_uavs,
         super::sites::alarms, super::sites::alarms_csv, super::sites::summary, super::sites::summary_csv,
         super::create_site, super::set_site_severity, super::register_uav, super::import_layout, super::recluster,

@@ -401,7 +401,7 @@ async fn recluster_with_a_smaller_eps_splits_and_says_so_and_keeps_ids() {
 
 /// A GeoJSON layout of one table: 2 tiers × 6 modules of 2.0 m × 1.0 m at the test origin,
 /// tiers 1.05 m apart (centres), ids `T{tier}-C{col}`.
-fn table_layout() -> String {
+pub fn table_layout() -> String {
     use pvfleet_core::geodesy::{LatLon, LocalFrame};
     let f = LocalFrame::new(LatLon::new(49.407251, 26.984173));
     let mut features = Vec::new();

@@ -6,6 +6,8 @@ mod consolidation;
 mod faults;
 mod helpers;
 mod ingest;
+mod maps;
+mod modbus;
 mod mqtt;
 mod ops;
 mod serving;

@@ -8,7 +8,7 @@
 //! `http`, `https`, `gs` and `s3` URLs; anything else (`javascript:` above all) is shown as
 //! text.
 
-use super::{properties, round_deg};
+use super::{properties, round_deg, xml_escape};
 use crate::merge::DefectSummary;
 use crate::taxonomy::ClassOfAbnormality;
 use kml::types::{
@@ -48,21 +48,6 @@ fn style_colour(coa: ClassOfAbnormality) -> (&'static str, &'static str) {
 
 fn style_id(coa: ClassOfAbnormality) -> String {
     format!("coa{}", coa.number())
-}
-
-fn xml_escape(s: &str) -> String {
-    let mut o = String::with_capacity(s.len());
-    for c in s.chars() {
-        match c {
-            '&' => o.push_str("&amp;"),
-            '<' => o.push_str("&lt;"),
-            '>' => o.push_str("&gt;"),
-            '"' => o.push_str("&quot;"),
-            '\'' => o.push_str("&#39;"),
-            _ => o.push(c),
-        }
-    }
-    o
 }
 
 /// Whether a media link may become a clickable link.
@@ -247,6 +232,21 @@ impl<W: Write> KmlDocWriter<W> {
     }
 }
 
+/// A KML document holding one NetworkLink that Google Earth reloads every `refresh_s`
+/// seconds (and when the user asks), so a site's defects stay live on the globe. `href` is
+/// the absolute URL of the defects document (KMZ or KML) to load.
+pub fn network_link(name: &str, href: &str, refresh_s: u32) -> String {
+    format!(
+        "<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n\
+         <kml xmlns=\"http://www.opengis.net/kml/2.2\"><Document><name>{name}</name>\
+         <NetworkLink><name>{name}</name><open>1</open><refreshVisibility>0</refreshVisibility>\
+         <flyToView>0</flyToView><Link><href>{href}</href><refreshMode>onInterval</refreshMode>\
+         <refreshInterval>{refresh_s}</refreshInterval></Link></NetworkLink></Document></kml>\n",
+        name = xml_escape(name),
+        href = xml_escape(href),
+    )
+}
+
 /// Writes every defect of an iterator as one KML document; returns the count.
 pub fn write_kml<'a, W: Write>(
     out: W,
@@ -342,5 +342,20 @@ mod tests {
         assert!(!is_linkable(" JAVASCRIPT:alert(1)"));
         assert!(!is_linkable("file:///etc/passwd"));
         assert!(!is_linkable("https://x/a b"));
+    }
+
+    #[test]
+    fn a_network_link_reads_back_with_its_refresh() {
+        let doc = network_link(
+            "PV <8>",
+            "https://h/api/v1/sites/S/defects.kmz?a=1&b=2",
+            120,
+        );
+        let k: Kml = doc.parse().unwrap();
+        let text = format!("{k:?}");
+        assert!(text.contains("NetworkLink"), "{text}");
+        assert!(doc.contains("<href>https://h/api/v1/sites/S/defects.kmz?a=1&amp;b=2</href>"));
+        assert!(doc.contains("<refreshInterval>120</refreshInterval>"));
+        assert!(doc.contains("<name>PV &lt;8&gt;</name>"));
     }
 }

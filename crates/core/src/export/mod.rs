@@ -1,4 +1,5 @@
-//! Streaming writers for defect lists: GeoJSON (RFC 7946) and KML 2.2.
+//! Streaming writers for defect lists: GeoJSON (RFC 7946), KML 2.2 (and KMZ), CSV and an
+//! SVG map.
 //!
 //! Both write one defect at a time into any `io::Write`, so memory stays flat however many
 //! defects a site has. Both carry the same fields, named the same way: [`properties`] is the
@@ -7,10 +8,28 @@
 pub mod csv;
 pub mod geojson;
 pub mod kml;
+pub mod kmz;
+pub mod svg;
 
 use crate::merge::DefectSummary;
 use chrono::SecondsFormat;
 use serde_json::{json, Map, Value};
+
+/// Escapes text for XML content and attribute values.
+pub(crate) fn xml_escape(s: &str) -> String {
+    let mut o = String::with_capacity(s.len());
+    for c in s.chars() {
+        match c {
+            '&' => o.push_str("&amp;"),
+            '<' => o.push_str("&lt;"),
+            '>' => o.push_str("&gt;"),
+            '"' => o.push_str("&quot;"),
+            '\'' => o.push_str("&#39;"),
+            _ => o.push(c),
+        }
+    }
+    o
+}
 
 /// Rounds degrees to 1e-8° (about 1 mm), which keeps files small and diffs stable.
 pub(crate) fn round_deg(x: f64) -> f64 {

@@ -1,0 +1,172 @@
+//! KMZ, the KML NetworkLink for Google Earth, and the SVG map, against real PostGIS.
+
+use crate::helpers::*;
+use pvfleet::auth::Role;
+use serde_json::Value;
+
+/// Site S1 with `n` defects 5 m apart in a row, alternating hotspot_single (CoA 2) and
+/// junction_box_heat (CoA 3).
+async fn row_of_defects(app: &TestApp, n: usize) {
+    let dets: Vec<Value> = (0..n)
+        .map(|i| {
+            let p = at(5.0 * i as f64, 0.5);
+            let class = if i % 2 == 0 {
+                "hotspot_single"
+            } else {
+                "junction_box_heat"
+            };
+            detection(&format!("d{i}"), class, 0.9, p.0, p.1)
+        })
+        .collect();
+    let (status, res) = app
+        .post_report(&app.ingest_u1, &report("r-row", "S1", "U1", dets))
+        .await;
+    assert_eq!(status, 201, "{res}");
+}
+
+async fn get_bytes(app: &TestApp, url: &str, token: Option<&str>) -> (u16, String, Vec<u8>) {
+    let mut r = app.http.get(url);
+    if let Some(t) = token {
+        r = r.bearer_auth(t);
+    }
+    let r = r.send().await.unwrap();
+    let ct = r
+        .headers()
+        .get("content-type")
+        .map(|v| v.to_str().unwrap().to_string())
+        .unwrap_or_default();
+    (r.status().as_u16(), ct, r.bytes().await.unwrap().to_vec())
+}
+
+#[tokio::test]
+async fn kmz_holds_the_same_placemarks_as_kml() {
+    let app = spawn_app().await;
+    let viewer = token(&app.store, Role::Viewer, &["S1"], None).await;
+    row_of_defects(&app, 12).await;
+    let (status, ct, zip) = get_bytes(
+        &app,
+        &app.url("/api/v1/sites/S1/defects.kmz?class=junction_box_heat"),
+        Some(&viewer),
+    )
+    .await;
+    assert_eq!(status, 200);
+    assert_eq!(ct, "application/vnd.google-earth.kmz");
+    assert_eq!(&zip[..2], b"PK");
+    let doc = String::from_utf8(pvfleet_core::export::kmz::read_doc(&zip).unwrap()).unwrap();
+    let (_, kml) = app
+        .get(
+            "/api/v1/sites/S1/defects.kml?class=junction_box_heat",
+            &viewer,
+        )
+        .await;
+    assert_eq!(doc.matches("<Placemark").count(), 6);
+    assert_eq!(doc, kml, "the KMZ's doc.kml is the KML export");
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn a_network_link_points_google_earth_at_the_live_kmz() {
+    let app = spawn_app().await;
+    let viewer = token(&app.store, Role::Viewer, &["S1"], None).await;
+    row_of_defects(&app, 10).await;
+    let (status, doc) = app
+        .get(
+            "/api/v1/sites/S1/network-link.kml?refresh_s=60&severity=safety",
+            &viewer,
+        )
+        .await;
+    assert_eq!(status, 200, "{doc}");
+    assert!(
+        doc.contains("<refreshMode>onInterval</refreshMode>"),
+        "{doc}"
+    );
+    assert!(
+        doc.contains("<refreshInterval>60</refreshInterval>"),
+        "{doc}"
+    );
+    let href = doc
+        .split("<href>")
+        .nth(1)
+        .and_then(|s| s.split("</href>").next())
+        .unwrap()
+        .replace("&amp;", "&");
+    assert!(
+        href.starts_with(&format!("http://{}/api/v1/sites/S1/defects.kmz?", app.addr)),
+        "{href}"
+    );
+    assert!(
+        href.contains("severity=safety") && !href.contains("refresh_s"),
+        "{href}"
+    );
+    // Google Earth follows the link with no headers: the token travels in the link.
+    let (status, _, zip) = get_bytes(&app, &href, None).await;
+    assert_eq!(status, 200);
+    let kml = String::from_utf8(pvfleet_core::export::kmz::read_doc(&zip).unwrap()).unwrap();
+    assert_eq!(kml.matches("<Placemark").count(), 5, "the CoA 3 half");
+    // A link that would fail in Google Earth later fails now.
+    for (q, pointer) in [("refresh_s=5", "/refresh_s"), ("min_conf=2", "/min_conf")] {
+        let (status, body) = app
+            .get(&format!("/api/v1/sites/S1/network-link.kml?{q}"), &viewer)
+            .await;
+        assert_eq!(status, 422, "{q}: {body}");
+        let p: Value = serde_json::from_str(&body).unwrap();
+        assert_eq!(p["errors"][0]["pointer"], pointer, "{body}");
+    }
+    let (status, _) = app
+        .get("/api/v1/sites/NOPE/network-link.kml", &app.admin)
+        .await;
+    assert_eq!(status, 404);
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn the_map_draws_every_defect_by_severity_over_the_layout() {
+    let app = spawn_app().await;
+    let viewer = token(&app.store, Role::Viewer, &["S1"], None).await;
+    let (status, ct, empty) =
+        get_bytes(&app, &app.url("/api/v1/sites/S1/map.svg"), Some(&viewer)).await;
+    assert_eq!((status, ct.as_str()), (200, "image/svg+xml"));
+    assert!(String::from_utf8(empty)
+        .unwrap()
+        .contains("No defects to show"));
+    let r = app
+        .post(
+            "/api/v1/admin/sites/S1/layout",
+            &app.admin,
+            crate::consolidation::table_layout(),
+        )
+        .await;
+    assert_eq!(r.status(), 200);
+    row_of_defects(&app, 8).await;
+    let (status, svg) = app.get("/api/v1/sites/S1/map.svg", &viewer).await;
+    assert_eq!(status, 200);
+    assert_eq!(svg.matches(" sightings</title>").count(), 8);
+    assert!(svg.contains("CoA 2 · thermal abnormality (4)"), "{svg}");
+    assert!(svg.contains("CoA 3 · safety relevant (4)"));
+    assert!(svg.contains("module (12)"));
+    assert!(svg.contains("id=\"north-arrow\"") && svg.contains("id=\"scale-bar\""));
+    // CoA 3 is drawn last, on top.
+    let last_thermal = svg.rfind("CoA 2 · 1 sightings").unwrap();
+    let first_safety = svg.find("CoA 3 · 1 sightings").unwrap();
+    assert!(last_thermal < first_safety);
+    // Filters choose the defects; the frame stays the site's.
+    let (_, only) = app
+        .get("/api/v1/sites/S1/map.svg?severity=safety", &viewer)
+        .await;
+    assert_eq!(only.matches(" sightings</title>").count(), 4);
+    let frame = |s: &str| {
+        s.split("viewBox=\"")
+            .nth(1)
+            .unwrap()
+            .split('"')
+            .next()
+            .unwrap()
+            .to_string()
+    };
+    assert_eq!(frame(&svg), frame(&only));
+    let (status, body) = app.get("/api/v1/sites/S1/map.svg?bbox=1,2", &viewer).await;
+    assert_eq!(status, 422, "{body}");
+    let (status, _) = app.get("/api/v1/sites/S2/map.svg", &viewer).await;
+    assert_eq!(status, 403);
+    app.stop().await;
+}
