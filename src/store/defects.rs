@@ -409,25 +409,23 @@ pub async fn list(pool: &PgPool, site_id: &str, q: &DefectQuery) -> Result<Defec
 
 /// The columns [`summary_from_row`] reads, in its order.
 const SUMMARY_COLUMNS: &str = "d.defect_id, d.class, d.label, d.class_histogram, d.conf_max, d.conf_mean, d.temp_peak_c,
-    d.delta_t_k, ST_Y(d.centroid::geometry), ST_X(d.centroid::geometry), ST_AsText(d.polygon::geometry), d.area_m2,
+    d.delta_t_k, ST_Y(d.centroid::geometry), ST_X(d.centroid::geometry), ST_AsBinary(d.polygon), d.area_m2,
     d.observation_count, d.flight_count, d.uav_count, d.first_seen, d.last_seen, d.coa, d.power_loss_fraction,
     d.media, d.status, d.site_id";
 
 /// A row of [`summary_query`] as a defect summary, with `status` and `site_id` attributes.
 pub fn summary_from_row(r: &PgRow) -> DefectSummary {
-    let hist: Value = r.get(3);
+    // Typed decoding (not through serde_json::Value): the exports read 100,000s of rows.
+    let hist: sqlx::types::Json<BTreeMap<String, u32>> = r.get(3);
     let class_histogram: BTreeMap<DefectClass, u32> = hist
-        .as_object()
-        .map(|m| {
-            m.iter()
-                .map(|(k, v)| (DefectClass::from_label(k), v.as_u64().unwrap_or(0) as u32))
-                .collect()
-        })
-        .unwrap_or_default();
+        .0
+        .into_iter()
+        .map(|(k, v)| (DefectClass::from_label(&k), v))
+        .collect();
     let class: String = r.get(1);
     let coa: i16 = r.get(17);
     let media: Option<Value> = r.get(19);
-    let wkt: String = r.get(10);
+    let wkb: &[u8] = r.get(10);
     let status: String = r.get(20);
     let site: String = r.get(21);
     let count = |i: usize| r.get::<i32, _>(i).max(0) as u32;
@@ -441,7 +439,7 @@ pub fn summary_from_row(r: &PgRow) -> DefectSummary {
         temp_peak_c: r.get(6),
         delta_t_k: r.get(7),
         centroid: LatLon::new(r.get(8), r.get(9)),
-        polygon: super::reports::parse_polygon_wkt(&wkt),
+        polygon: super::reports::parse_polygon_wkb(wkb).unwrap_or_default(),
         area_m2: r.get(11),
         observation_count: count(12),
         flight_count: count(13),

@@ -447,6 +447,45 @@ pub async fn defect_members(
         .collect()
 }
 
+/// Parses a 2D WKB polygon (`ST_AsBinary`) into its exterior ring, open, as [lat, lon];
+/// `None` when the bytes are not one. Several times cheaper than WKT for the exports.
+pub(crate) fn parse_polygon_wkb(b: &[u8]) -> Option<Vec<LatLon>> {
+    let little = match b.first()? {
+        0 => false,
+        1 => true,
+        _ => return None,
+    };
+    let u32_at = |i: usize| -> Option<u32> {
+        let x: [u8; 4] = b.get(i..i + 4)?.try_into().ok()?;
+        Some(if little {
+            u32::from_le_bytes(x)
+        } else {
+            u32::from_be_bytes(x)
+        })
+    };
+    let f64_at = |i: usize| -> Option<f64> {
+        let x: [u8; 8] = b.get(i..i + 8)?.try_into().ok()?;
+        Some(if little {
+            f64::from_le_bytes(x)
+        } else {
+            f64::from_be_bytes(x)
+        })
+    };
+    if u32_at(1)? != 3 || u32_at(5)? == 0 {
+        return None; // not a 2D Polygon, or an empty one
+    }
+    let n = u32_at(9)? as usize;
+    let mut ring = Vec::with_capacity(n);
+    for k in 0..n {
+        let at = 13 + 16 * k;
+        ring.push(LatLon::new(f64_at(at + 8)?, f64_at(at)?));
+    }
+    if ring.len() > 1 && ring.first() == ring.last() {
+        ring.pop();
+    }
+    Some(ring)
+}
+
 /// Parses PostGIS's `POLYGON((lon lat,...))` into an open [lat, lon] ring.
 pub(crate) fn parse_polygon_wkt(wkt: &str) -> Vec<LatLon> {
     let inner = wkt
@@ -728,4 +767,68 @@ pub async fn report_status(
     .await
     .doing("looking up a report")?;
     Ok(row.map(|r| (r.get(0), r.get(1), r.get(2))))
+}
+
+#[cfg(test)]
+mod wkb_tests {
+    use super::*;
+
+    fn wkb(little: bool, pts: &[(f64, f64)]) -> Vec<u8> {
+        let mut b = vec![little as u8];
+        let u = |v: u32| {
+            if little {
+                v.to_le_bytes()
+            } else {
+                v.to_be_bytes()
+            }
+        };
+        let f = |v: f64| {
+            if little {
+                v.to_le_bytes()
+            } else {
+                v.to_be_bytes()
+            }
+        };
+        b.extend(u(3));
+        b.extend(u(1));
+        b.extend(u(pts.len() as u32));
+        for (x, y) in pts {
+            b.extend(f(*x));
+            b.extend(f(*y));
+        }
+        b
+    }
+
+    #[test]
+    fn wkb_and_wkt_read_the_same_ring() {
+        let pts = [
+            (26.98, 49.41),
+            (26.99, 49.41),
+            (26.99, 49.42),
+            (26.98, 49.41),
+        ];
+        let wkt = "POLYGON((26.98 49.41,26.99 49.41,26.99 49.42,26.98 49.41))";
+        for little in [true, false] {
+            assert_eq!(
+                parse_polygon_wkb(&wkb(little, &pts)).unwrap(),
+                parse_polygon_wkt(wkt)
+            );
+        }
+        assert_eq!(parse_polygon_wkt(wkt).len(), 3, "open ring");
+    }
+
+    #[test]
+    fn other_bytes_are_not_a_polygon() {
+        let pts = [(1.0, 2.0), (3.0, 4.0), (5.0, 6.0), (1.0, 2.0)];
+        let good = wkb(true, &pts);
+        assert!(
+            parse_polygon_wkb(&good[..good.len() - 3]).is_none(),
+            "truncated"
+        );
+        let mut point = good.clone();
+        point[1] = 1;
+        assert!(parse_polygon_wkb(&point).is_none(), "a Point");
+        assert!(parse_polygon_wkb(&[7]).is_none());
+        assert!(parse_polygon_wkb(&[]).is_none());
+    }
 }

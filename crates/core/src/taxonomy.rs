@@ -182,14 +182,28 @@ impl DefectClass {
     /// assert_eq!(DefectClass::from_label("bird nest"), DefectClass::Other);
     /// ```
     pub fn from_label(label: &str) -> DefectClass {
-        let key = normalise(label);
-        for &class in Self::ALL {
-            if normalise(class.name()) == key || class.aliases().iter().any(|a| normalise(a) == key)
-            {
-                return class;
-            }
+        // Canonical names (what the store and most reports carry) need no normalising.
+        if let Some(&class) = Self::ALL.iter().find(|c| c.name() == label) {
+            return class;
         }
-        DefectClass::Other
+        // Every name and alias normalised once: this runs for every detection and every
+        // exported row, and normalising the whole table per call was a third of an export.
+        static KEYS: std::sync::OnceLock<Vec<(String, DefectClass)>> = std::sync::OnceLock::new();
+        let keys = KEYS.get_or_init(|| {
+            Self::ALL
+                .iter()
+                .flat_map(|&c| {
+                    std::iter::once(normalise(c.name()))
+                        .chain(c.aliases().iter().map(|a| normalise(a)))
+                        .map(move |k| (k, c))
+                })
+                .collect()
+        });
+        let key = normalise(label);
+        keys.iter()
+            .find(|(k, _)| *k == key)
+            .map(|(_, c)| *c)
+            .unwrap_or(DefectClass::Other)
     }
 
     /// Whether this class is a fault to act on (everything but healthy modules and shading).

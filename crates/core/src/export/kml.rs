@@ -9,15 +9,14 @@
 //! text.
 
 use super::{properties, round_deg, xml_escape};
+use crate::geodesy::LatLon;
 use crate::merge::DefectSummary;
 use crate::taxonomy::ClassOfAbnormality;
-use kml::types::{
-    Coord, Element, Geometry, LineStyle, LinearRing, MultiGeometry, Placemark, Point, PolyStyle,
-    Polygon, Style,
-};
+use kml::types::{Element, LineStyle, PolyStyle, Style};
 use kml::{Kml, KmlWriter};
 use serde_json::Value;
 use std::collections::HashMap;
+use std::fmt::Write as _;
 use std::io::{self, Write};
 
 /// Errors while writing KML.
@@ -35,6 +34,8 @@ pub enum KmlError {
 pub struct KmlDocWriter<W: Write> {
     out: W,
     count: u64,
+    /// One Placemark's text, reused.
+    buf: String,
 }
 
 /// KML colours are aabbggrr.
@@ -113,68 +114,73 @@ fn text_el(name: &str, content: String) -> Element {
     }
 }
 
-fn extended_data(d: &DefectSummary) -> Element {
-    let children = properties(d)
-        .into_iter()
-        .map(|(k, v)| {
-            let value = match v {
-                Value::String(s) => s,
-                Value::Null => String::new(),
-                other => other.to_string(),
-            };
-            Element {
-                name: "Data".into(),
-                attrs: HashMap::from([("name".to_string(), k)]),
-                content: None,
-                children: vec![text_el("value", value)],
+/// Appends `s` escaped for XML text and attributes.
+fn push_escaped(out: &mut String, s: &str) {
+    let mut last = 0;
+    for (i, b) in s.bytes().enumerate() {
+        let rep = match b {
+            b'&' => "&amp;",
+            b'<' => "&lt;",
+            b'>' => "&gt;",
+            b'"' => "&quot;",
+            b'\'' => "&#39;",
+            _ => continue,
+        };
+        out.push_str(&s[last..i]);
+        out.push_str(rep);
+        last = i + 1;
+    }
+    out.push_str(&s[last..]);
+}
+
+fn push_coord(out: &mut String, p: LatLon) {
+    let _ = write!(out, "{},{},0", round_deg(p.lon_deg), round_deg(p.lat_deg));
+}
+
+/// Writes one Placemark into `out`, directly: children in the schema's order (name,
+/// description, styleUrl, ExtendedData, geometry); defaults (extrude, tessellate,
+/// altitudeMode) left out. Going through the `kml` crate's element tree made the export
+/// slower than ogr2ogr (docs/BENCHMARKS.md).
+fn placemark(out: &mut String, d: &DefectSummary) {
+    out.push_str("<Placemark id=\"");
+    push_escaped(out, &d.id);
+    out.push_str("\"><name>");
+    push_escaped(out, d.class.name());
+    out.push(' ');
+    push_escaped(out, &d.id);
+    out.push_str("</name><description>");
+    push_escaped(out, &description(d));
+    let _ = write!(
+        out,
+        "</description><styleUrl>#{}</styleUrl><ExtendedData>",
+        style_id(d.coa)
+    );
+    for (k, v) in properties(d) {
+        out.push_str("<Data name=\"");
+        push_escaped(out, &k);
+        out.push_str("\"><value>");
+        match v {
+            Value::String(s) => push_escaped(out, &s),
+            Value::Null => {}
+            Value::Number(n) => {
+                let _ = write!(out, "{n}");
             }
-        })
-        .collect();
-    Element {
-        name: "ExtendedData".into(),
-        attrs: HashMap::new(),
-        content: None,
-        children,
+            other => push_escaped(out, &other.to_string()),
+        }
+        out.push_str("</value></Data>");
     }
-}
-
-fn coord(lat: f64, lon: f64) -> Coord {
-    Coord::new(round_deg(lon), round_deg(lat), Some(0.0))
-}
-
-fn placemark(d: &DefectSummary) -> Placemark {
-    let mut ring: Vec<Coord> = d
-        .polygon
-        .iter()
-        .map(|p| coord(p.lat_deg, p.lon_deg))
-        .collect();
-    if let Some(first) = ring.first().cloned() {
-        ring.push(first);
+    out.push_str("</ExtendedData><MultiGeometry><Point><coordinates>");
+    push_coord(out, d.centroid);
+    out.push_str("</coordinates></Point><Polygon><outerBoundaryIs><LinearRing><coordinates>");
+    for (i, p) in d.polygon.iter().chain(d.polygon.first()).enumerate() {
+        if i > 0 {
+            out.push(' ');
+        }
+        push_coord(out, *p);
     }
-    let outer = LinearRing {
-        coords: ring,
-        ..Default::default()
-    };
-    let point = Point {
-        coord: coord(d.centroid.lat_deg, d.centroid.lon_deg),
-        ..Default::default()
-    };
-    let geometry = Geometry::MultiGeometry(MultiGeometry::new(vec![
-        Geometry::Point(point),
-        Geometry::Polygon(Polygon::new(outer, Vec::new())),
-    ]));
-    Placemark {
-        name: Some(format!("{} {}", d.class.name(), d.id)),
-        description: Some(description(d)),
-        geometry: Some(geometry),
-        // styleUrl is written as a child so it precedes ExtendedData, as the schema orders.
-        style_url: None,
-        attrs: HashMap::from([("id".to_string(), d.id.clone())]),
-        children: vec![
-            text_el("styleUrl", format!("#{}", style_id(d.coa))),
-            extended_data(d),
-        ],
-    }
+    out.push_str(
+        "</coordinates></LinearRing></outerBoundaryIs></Polygon></MultiGeometry></Placemark>\n",
+    );
 }
 
 impl<W: Write> KmlDocWriter<W> {
@@ -208,13 +214,18 @@ impl<W: Write> KmlDocWriter<W> {
             }
         }
         out.write_all(b"\n")?;
-        Ok(Self { out, count: 0 })
+        Ok(Self {
+            out,
+            count: 0,
+            buf: String::with_capacity(4096),
+        })
     }
 
     /// Writes one defect as a Placemark.
     pub fn write(&mut self, d: &DefectSummary) -> Result<(), KmlError> {
-        KmlWriter::<_, f64>::from_writer(&mut self.out).write(&Kml::Placemark(placemark(d)))?;
-        self.out.write_all(b"\n")?;
+        self.buf.clear();
+        placemark(&mut self.buf, d);
+        self.out.write_all(self.buf.as_bytes())?;
         self.count += 1;
         Ok(())
     }
@@ -264,6 +275,7 @@ pub fn write_kml<'a, W: Write>(
 mod tests {
     use super::*;
     use crate::export::fixtures;
+    use kml::types::{Geometry, Placemark};
 
     fn render() -> String {
         let mut out = Vec::new();

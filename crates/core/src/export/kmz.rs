@@ -22,11 +22,16 @@ const FLAGS: u16 = 0x0808;
 const DEFLATE: u16 = 8;
 /// ZIP 2.0: deflate.
 const VERSION: u16 = 20;
+/// Uncompressed bytes handed to deflate at a time.
+const BLOCK: usize = 64 * 1024;
 
 /// Writes `doc.kml` into a ZIP archive as it is produced; implements `io::Write` for the
 /// uncompressed KML.
 pub struct KmzWriter<W: Write> {
     enc: DeflateEncoder<W>,
+    /// KML not yet compressed: deflate is called on 64 KiB blocks, not on every small
+    /// write of the KML writer (which made it several times slower).
+    pending: Vec<u8>,
     crc: Crc,
     /// Uncompressed bytes so far (`Crc::amount` is 32-bit and would wrap).
     size: u64,
@@ -62,6 +67,7 @@ impl<W: Write> KmzWriter<W> {
         out.write_all(&h)?;
         Ok(KmzWriter {
             enc: DeflateEncoder::new(out, Compression::fast()),
+            pending: Vec::with_capacity(BLOCK),
             crc: Crc::new(),
             size: 0,
             dos_time,
@@ -76,6 +82,7 @@ impl<W: Write> KmzWriter<W> {
 
     /// Ends the entry and writes the data descriptor and the central directory.
     pub fn finish(mut self) -> io::Result<W> {
+        self.compress_pending()?;
         self.enc.try_finish()?;
         let too_big = || io::Error::other("the KMZ would pass 4 GiB; export fewer defects");
         let compressed = u32::try_from(self.enc.total_out()).map_err(|_| too_big())?;
@@ -120,15 +127,29 @@ impl<W: Write> KmzWriter<W> {
     }
 }
 
+impl<W: Write> KmzWriter<W> {
+    fn compress_pending(&mut self) -> io::Result<()> {
+        self.enc.write_all(&self.pending)?;
+        self.pending.clear();
+        Ok(())
+    }
+}
+
 impl<W: Write> Write for KmzWriter<W> {
     fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
-        let n = self.enc.write(buf)?;
-        self.crc.update(&buf[..n]);
-        self.size += n as u64;
-        Ok(n)
+        self.crc.update(buf);
+        self.size += buf.len() as u64;
+        self.pending.extend_from_slice(buf);
+        if self.pending.len() >= BLOCK {
+            self.compress_pending()?;
+        }
+        Ok(buf.len())
     }
 
+    /// Compresses what is pending and flushes deflate's output (a sync flush: it costs
+    /// ratio, so the exports never call it between rows).
     fn flush(&mut self) -> io::Result<()> {
+        self.compress_pending()?;
         self.enc.flush()
     }
 }
