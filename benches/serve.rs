@@ -64,9 +64,12 @@ fn make_report(id: &str, site: &str, uav: &str, first: usize, k: usize) -> Value
                 .map(|b| destination(c, *b, 0.35))
                 .map(|p| [p.lat_deg, p.lon_deg])
                 .collect();
+            // Confidence and temperature from independent hashes (correlated ones made the
+            // "hot and confident" query scan half the site: see docs/BENCHMARKS.md).
             let h = (m as u64).wrapping_mul(2654435761) % 1000;
+            let t = ((m as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40) % 400;
             json!({"id": format!("d{m}"), "class": CLASSES[m % CLASSES.len()],
-                   "conf": 0.5 + h as f64 / 2000.0, "temp_C": 55.0 + (h % 400) as f64 / 10.0,
+                   "conf": 0.5 + h as f64 / 2000.0, "temp_C": 55.0 + t as f64 / 10.0,
                    "centroid_wgs84": [c.lat_deg, c.lon_deg], "polygon_wgs84": ring,
                    "captured_utc": format!("2025-09-{:02}T10:{:02}:00Z", 1 + m % 28, m % 60),
                    "media": {"rgb": format!("https://media.example/{id}/{m}.jpg"),
