@@ -13,6 +13,7 @@ pub mod api;
 pub mod auth;
 pub mod config;
 pub mod consolidate;
+pub mod eval;
 pub mod fleet;
 pub mod ingest;
 pub mod layout;

@@ -28,6 +28,8 @@ enum Command {
     Serve(ServeArgs),
     /// Print the OpenAPI 3.1 description of the HTTP API (what openapi/openapi.json holds).
     Openapi,
+    /// Reproduce the paper's evaluations on simulated flights (docs/EVALUATION.md).
+    Eval(pvfleet::eval::EvalArgs),
     /// Apply the database migrations and check PostGIS, then exit.
     Migrate(DbArgs),
     /// Re-run a site's consolidation (after a settings change) and print what changed.
@@ -225,6 +227,7 @@ async fn store(db: &DbArgs) -> Result<PgStore> {
 async fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Consolidate(args) => pvfleet::consolidate::run(&args),
+        Command::Eval(args) => pvfleet::eval::eval(&args),
         Command::Serve(args) => {
             let log_format = match args.log_format.as_deref() {
                 Some("json") => Some(LogFormat::Json),
@@ -460,9 +463,10 @@ fn api_error(e: pvfleet::api::error::ApiError) -> anyhow::Error {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let result = if matches!(cli.command, Command::Consolidate(_)) {
+    let result = if matches!(cli.command, Command::Consolidate(_) | Command::Eval(_)) {
         match cli.command {
             Command::Consolidate(args) => pvfleet::consolidate::run(&args),
+            Command::Eval(args) => pvfleet::eval::eval(&args),
             _ => unreachable!(),
         }
     } else {

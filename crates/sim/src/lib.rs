@@ -11,6 +11,10 @@
 //! the onboard step did not merge), with Gaussian position error of the flight's accuracy
 //! (RTK or not), plus glare false alarms at random places.
 
+pub mod eval;
+pub mod flight;
+pub mod plot;
+
 use pvfleet_core::geodesy::{destination, LatLon, LocalFrame};
 use pvfleet_core::layout::{Module, ModuleLayout};
 

@@ -1,0 +1,552 @@
+//! The paper's evaluations, reproduced on simulated flights (docs/EVALUATION.md defines
+//! every figure): duplicate-induced false positives raw, after onboard de-duplication and
+//! after fleet consolidation; the DBSCAN eps sweep; the flight-envelope sweep; and the
+//! bandwidth of relevance-only reports against streaming the imagery.
+//!
+//! Definitions (per stage, over the records that stage outputs):
+//! - a **record** is one frame detection (raw), one onboard-merged detection (per flight) or
+//!   one consolidated defect (fleet);
+//! - a record is a **duplicate** when its majority truth already has an earlier record among
+//!   the fleet's output of that stage (a defect seen by six flights in five frames each is
+//!   one record and 29 duplicates raw, 5 after onboard de-duplication, 0 when consolidated);
+//!   the **Dup-FP rate** is duplicates / records;
+//! - a **glare FP** is a record with no true defect among its members;
+//! - **recall** is the share of true defects that are the majority of some record;
+//! - an **over-merge** is a record holding detections of two or more true defects.
+
+use crate::flight::{
+    dedup_onboard, fly, plant, reports, seed_defects, Camera, Defect, DetectorModel, Flight,
+    FlightPlan, MergedDetection, Plant,
+};
+use crate::plot::{line_chart, Series};
+use crate::Rng;
+use pvfleet_core::dbscan::{dbscan_haversine, DbscanParams};
+use pvfleet_core::geodesy::LatLon;
+use std::collections::{BTreeMap, HashSet};
+use std::fmt::Write as _;
+
+/// What to evaluate.
+#[derive(Debug, Clone)]
+pub struct EvalConfig {
+    /// Modules of the plant (10,000 ≈ 5 MW).
+    pub modules: usize,
+    /// Share of modules with a defect.
+    pub defect_fraction: f64,
+    /// UAVs.
+    pub uavs: usize,
+    /// Flights per UAV (one a week).
+    pub flights_per_uav: usize,
+    /// Seed.
+    pub seed: u64,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        EvalConfig {
+            modules: 10_000,
+            defect_fraction: 0.02,
+            uavs: 3,
+            flights_per_uav: 2,
+            seed: 2025,
+        }
+    }
+}
+
+/// Scores of one stage.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct StageScore {
+    /// Records the stage output.
+    pub records: usize,
+    /// Of those, duplicates.
+    pub duplicates: usize,
+    /// Of those, glare only.
+    pub glare: usize,
+    /// Records holding two or more true defects.
+    pub over_merges: usize,
+    /// True defects found (majority of some record).
+    pub found: usize,
+}
+
+impl StageScore {
+    /// duplicates / records.
+    pub fn dup_fp_rate(&self) -> f64 {
+        self.duplicates as f64 / self.records.max(1) as f64
+    }
+}
+
+/// Scores records given as member-truth lists, in order.
+pub fn score_records<'a>(records: impl IntoIterator<Item = &'a [Option<u32>]>) -> StageScore {
+    let mut s = StageScore::default();
+    let mut found = HashSet::new();
+    for members in records {
+        s.records += 1;
+        let mut counts: BTreeMap<u32, usize> = BTreeMap::new();
+        for t in members.iter().flatten() {
+            *counts.entry(*t).or_default() += 1;
+        }
+        if counts.is_empty() {
+            s.glare += 1;
+            continue;
+        }
+        if counts.len() > 1 {
+            s.over_merges += 1;
+        }
+        let major = counts
+            .iter()
+            .max_by(|a, b| a.1.cmp(b.1).then(b.0.cmp(a.0)))
+            .map(|x| *x.0)
+            .expect("non-empty");
+        if !found.insert(major) {
+            s.duplicates += 1;
+        }
+    }
+    s.found = found.len();
+    s
+}
+
+/// One flight, its onboard merge with the member truths kept.
+struct FlownFlight {
+    flight: Flight,
+    merged: Vec<MergedDetection>,
+    member_truths: Vec<Vec<Option<u32>>>,
+}
+
+fn onboard(flight: Flight, eps_m: f64) -> FlownFlight {
+    let params = DbscanParams { eps_m, min_pts: 2 };
+    let merged = dedup_onboard(&flight.detections, params);
+    // The same clustering again for the member truths (dedup_onboard keeps the majority).
+    let pts: Vec<LatLon> = flight.detections.iter().map(|d| d.centroid).collect();
+    let mut member_truths: Vec<Vec<Option<u32>>> = Vec::new();
+    if let Ok(c) = dbscan_haversine(&pts, params) {
+        member_truths = vec![Vec::new(); c.n_clusters];
+        for (i, &l) in c.labels.iter().enumerate() {
+            member_truths[l as usize].push(flight.detections[i].truth);
+        }
+        member_truths.retain(|m| !m.is_empty());
+    }
+    FlownFlight {
+        flight,
+        merged,
+        member_truths,
+    }
+}
+
+/// Fleet consolidation of every flight's onboard records: records as member-truth lists.
+fn consolidate(flights: &[FlownFlight], eps_m: f64) -> Vec<Vec<Option<u32>>> {
+    let mut pts = Vec::new();
+    let mut truths: Vec<&[Option<u32>]> = Vec::new();
+    for f in flights {
+        for (m, t) in f.merged.iter().zip(&f.member_truths) {
+            pts.push(m.centroid);
+            truths.push(t);
+        }
+    }
+    let Ok(c) = dbscan_haversine(&pts, DbscanParams { eps_m, min_pts: 2 }) else {
+        return Vec::new();
+    };
+    let mut out = vec![Vec::new(); c.n_clusters];
+    for (i, &l) in c.labels.iter().enumerate() {
+        out[l as usize].extend_from_slice(truths[i]);
+    }
+    out.retain(|m| !m.is_empty());
+    out
+}
+
+/// The fleet's flights over one plant.
+struct Campaign {
+    truth: Vec<Defect>,
+    flights: Vec<FlownFlight>,
+}
+
+fn campaign(
+    plant: &Plant,
+    truth: &[Defect],
+    plan: &FlightPlan,
+    n_flights: usize,
+    seed: u64,
+    eps_m: f64,
+    progress: &mut dyn FnMut(&str),
+) -> Campaign {
+    let mut flights = Vec::with_capacity(n_flights);
+    for k in 0..n_flights {
+        let mut rng = Rng(seed ^ (0x5eed_0000 + k as u64));
+        let f = fly(
+            plant,
+            truth,
+            plan,
+            &Camera::default(),
+            &DetectorModel::default(),
+            &mut rng,
+        );
+        flights.push(onboard(f, eps_m));
+        progress(&format!("flight {} of {n_flights}", k + 1));
+    }
+    Campaign {
+        truth: truth.to_vec(),
+        flights,
+    }
+}
+
+/// The three stages' scores of a campaign, each over the whole fleet's output: every
+/// frame detection; every flight's onboard records together (what concatenating the
+/// flights' reports gives); the consolidated defects.
+fn stages(c: &Campaign, fleet_eps_m: f64) -> [StageScore; 3] {
+    let frames: Vec<[Option<u32>; 1]> = c
+        .flights
+        .iter()
+        .flat_map(|f| f.flight.detections.iter().map(|d| [d.truth]))
+        .collect();
+    let raw = score_records(frames.iter().map(|x| &x[..]));
+    let onboard = score_records(
+        c.flights
+            .iter()
+            .flat_map(|f| f.member_truths.iter().map(|m| &m[..])),
+    );
+    let fleet_records = consolidate(&c.flights, fleet_eps_m);
+    let fleet = score_records(fleet_records.iter().map(|m| &m[..]));
+    [raw, onboard, fleet]
+}
+
+/// Everything `pvfleet eval` writes.
+#[derive(Debug, Clone)]
+pub struct EvalOutput {
+    /// The markdown of docs/EVALUATION.md's simulated-flight section.
+    pub markdown: String,
+    /// The eps sweep as CSV.
+    pub eps_csv: String,
+    /// The eps sweep plot, RTK flights.
+    pub eps_svg: String,
+    /// The eps sweep plot, flights without RTK.
+    pub eps_gnss_svg: String,
+    /// The simulated plant's module layout (GeoJSON), for a site to import.
+    pub layout_geojson: String,
+}
+
+/// Bytes of one radiometric thermal frame as an R-JPEG (640 × 512, ≈ 0.33 MB) and of one
+/// RGB frame as a JPEG (1920 × 1080, ≈ 1.0 MB): what streaming the imagery would send.
+const THERMAL_FRAME_MB: f64 = 0.33;
+const RGB_FRAME_MB: f64 = 1.0;
+
+/// Runs the four evaluations. `progress` hears of each flight flown.
+pub fn run(cfg: &EvalConfig, progress: &mut dyn FnMut(&str)) -> EvalOutput {
+    let origin = LatLon::new(49.4072, 26.9841);
+    let p = plant(origin, cfg.modules, 12);
+    let mut rng = Rng(cfg.seed);
+    let truth = seed_defects(&p, cfg.defect_fraction, 0.3, &mut rng);
+    let n_flights = cfg.uavs * cfg.flights_per_uav;
+    let mut md = String::new();
+    let _ = writeln!(
+        md,
+        "Plant: {} modules ({:.1} MW at {} W), {:.0} m × {:.0} m, {} ground-truth defects \
+         ({} % of modules, 30 % of them paired with the module across the table). Fleet: {} \
+         UAVs × {} flights. Camera: H20T thermal (640 × 512, 12 µm, 13.5 mm). Seed {}.\n",
+        p.places.len(),
+        p.megawatts(),
+        crate::flight::MODULE_POWER_W,
+        p.size_m.0,
+        p.size_m.1,
+        truth.len(),
+        cfg.defect_fraction * 100.0,
+        cfg.uavs,
+        cfg.flights_per_uav,
+        cfg.seed
+    );
+
+    // 1. Dup-FP by stage, RTK and not.
+    let _ = writeln!(md, "#### 1. Duplicate-induced false positives by stage\n");
+    let _ = writeln!(
+        md,
+        "| position | stage | records | duplicates | Dup-FP rate | glare FPs | over-merges | recall |"
+    );
+    let _ = writeln!(md, "|---|---|---:|---:|---:|---:|---:|---:|");
+    let mut campaigns = Vec::new();
+    for rtk in [true, false] {
+        let plan = FlightPlan {
+            rtk,
+            ..Default::default()
+        };
+        let c = campaign(&p, &truth, &plan, n_flights, cfg.seed, 1.0, progress);
+        let st = stages(&c, 1.0);
+        for (name, s) in [
+            "per-frame detections (raw)",
+            "onboard de-dup (every flight's reports)",
+            "fleet consolidation (all flights)",
+        ]
+        .iter()
+        .zip(st)
+        {
+            let _ = writeln!(
+                md,
+                "| {} | {name} | {} | {} | {:.3} | {} | {} | {:.3} |",
+                if rtk { "RTK" } else { "GNSS, no RTK" },
+                s.records,
+                s.duplicates,
+                s.dup_fp_rate(),
+                s.glare,
+                s.over_merges,
+                s.found as f64 / c.truth.len() as f64
+            );
+        }
+        campaigns.push(c);
+    }
+    let gnss = campaigns.pop().expect("the GNSS campaign ran");
+    let c = campaigns.pop().expect("the RTK campaign ran");
+
+    // 2. eps sweep: the same RTK flights de-duplicated onboard and consolidated with eps.
+    let _ = writeln!(
+        md,
+        "\n#### 2. DBSCAN eps sweep (onboard and fleet with the same eps, min_pts 2)\n"
+    );
+    let _ = writeln!(
+        md,
+        "| eps m | RTK: onboard records | fleet records | duplicates left | over-merges | true defects hidden | recall | no RTK: duplicates left | recall |"
+    );
+    let _ = writeln!(md, "|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    let mut csv = String::from(
+        "eps_m,onboard_records,fleet_records,duplicates_left,over_merges,hidden,recall,gnss_duplicates_left,gnss_recall\n",
+    );
+    let (mut dups, mut overs, mut hidden, mut gnss_dups, mut gnss_hidden) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for k in 1..=12 {
+        let eps = k as f64 * 0.25;
+        let flights: Vec<FlownFlight> = c
+            .flights
+            .iter()
+            .map(|f| onboard(f.flight.clone(), eps))
+            .collect();
+        let onboard_n: usize = flights.iter().map(|f| f.merged.len()).sum();
+        let recs = consolidate(&flights, eps);
+        let s = score_records(recs.iter().map(|m| &m[..]));
+        let recall = s.found as f64 / c.truth.len() as f64;
+        let lost = c.truth.len() - s.found;
+        let g_flights: Vec<FlownFlight> = gnss
+            .flights
+            .iter()
+            .map(|f| onboard(f.flight.clone(), eps))
+            .collect();
+        let g_recs = consolidate(&g_flights, eps);
+        let g = score_records(g_recs.iter().map(|m| &m[..]));
+        let g_recall = g.found as f64 / gnss.truth.len() as f64;
+        let _ = writeln!(
+            md,
+            "| {eps:.2} | {onboard_n} | {} | {} | {} | {lost} | {recall:.3} | {} | {g_recall:.3} |",
+            s.records, s.duplicates, s.over_merges, g.duplicates
+        );
+        let _ = writeln!(
+            csv,
+            "{eps},{onboard_n},{},{},{},{lost},{recall:.4},{},{g_recall:.4}",
+            s.records, s.duplicates, s.over_merges, g.duplicates
+        );
+        gnss_dups.push((eps, g.duplicates as f64));
+        gnss_hidden.push((eps, (gnss.truth.len() - g.found) as f64));
+        dups.push((eps, s.duplicates as f64));
+        overs.push((eps, s.over_merges as f64));
+        hidden.push((eps, lost as f64));
+    }
+    let svg = line_chart(
+        "With RTK: duplicates left, over-merges, defects hidden against eps",
+        "eps (m)",
+        "defect records",
+        &[
+            Series {
+                name: "duplicates left".into(),
+                colour: "#d62728",
+                points: dups,
+            },
+            Series {
+                name: "over-merges".into(),
+                colour: "#1f77b4",
+                points: overs,
+            },
+            Series {
+                name: "true defects hidden".into(),
+                colour: "#7f7f7f",
+                points: hidden,
+            },
+        ],
+        Some(1.0),
+    );
+    let gnss_svg = line_chart(
+        "Without RTK: duplicates left and true defects hidden against eps",
+        "eps (m)",
+        "defect records",
+        &[
+            Series {
+                name: "duplicates left".into(),
+                colour: "#d62728",
+                points: gnss_dups,
+            },
+            Series {
+                name: "true defects hidden".into(),
+                colour: "#7f7f7f",
+                points: gnss_hidden,
+            },
+        ],
+        Some(1.0),
+    );
+
+    // 3. Flight envelope: one flight per setting.
+    let _ = writeln!(
+        md,
+        "\n#### 3. Flight envelope (one RTK flight per setting)\n"
+    );
+    let _ = writeln!(
+        md,
+        "| altitude m | speed m/s | GSD cm | blur cm | frames | flight min | frame-level detection rate | recall after de-dup | Dup-FP raw → onboard |"
+    );
+    let _ = writeln!(md, "|---:|---:|---:|---:|---:|---:|---:|---:|---|");
+    let cam = Camera::default();
+    for (alt, v) in [
+        (5.0, 5.0),
+        (10.0, 5.0),
+        (15.0, 5.0),
+        (10.0, 2.0),
+        (10.0, 10.0),
+    ] {
+        let plan = FlightPlan {
+            altitude_m: alt,
+            speed_mps: v,
+            ..Default::default()
+        };
+        let one = campaign(&p, &truth, &plan, 1, cfg.seed ^ 0xe0, 1.0, progress);
+        let st = stages(&one, 1.0);
+        let f = &one.flights[0].flight;
+        let _ = writeln!(
+            md,
+            "| {alt:.0} | {v:.0} | {:.2} | {:.1} | {} | {:.1} | {:.3} | {:.3} | {:.3} → {:.3} |",
+            cam.gsd_m(alt) * 100.0,
+            v * cam.time_constant_s * 100.0,
+            f.frames,
+            f.duration_s / 60.0,
+            f.detected_in_view as f64 / f.in_view.max(1) as f64,
+            st[2].found as f64 / truth.len() as f64,
+            st[0].dup_fp_rate(),
+            st[1].dup_fp_rate()
+        );
+    }
+
+    // 4. Bandwidth over the RTK campaign.
+    let _ = writeln!(
+        md,
+        "\n#### 4. Bandwidth: imagery against relevance-only reports\n"
+    );
+    let start = chrono::DateTime::parse_from_rfc3339("2026-06-01T09:00:00Z")
+        .expect("a literal time")
+        .to_utc();
+    let (mut report_bytes, mut reports_n, mut minutes, mut frames) = (0usize, 0usize, 0.0, 0u64);
+    for (k, f) in c.flights.iter().enumerate() {
+        let uav = format!("M300-{:02}", k % cfg.uavs + 1);
+        let rs = reports(
+            "SIM-5MW",
+            &uav,
+            &format!("{uav}-w{}", k / cfg.uavs + 1),
+            start,
+            &f.merged,
+            50,
+        );
+        reports_n += rs.len();
+        report_bytes += rs.iter().map(String::len).sum::<usize>();
+        minutes += f.flight.duration_s / 60.0;
+        frames += f.flight.frames as u64;
+    }
+    let fps = frames as f64 / (minutes * 60.0);
+    let report_mb_min = report_bytes as f64 / 1e6 / minutes;
+    let _ = writeln!(
+        md,
+        "| stream | MB/min | of the thermal + RGB stream | saved |\n|---|---:|---:|---:|"
+    );
+    let rows = [
+        (
+            format!("every processed frame, thermal R-JPEG + RGB JPEG ({fps:.1} frames/s)"),
+            fps * 60.0 * (THERMAL_FRAME_MB + RGB_FRAME_MB),
+        ),
+        (
+            "one thermal + RGB frame a second".to_string(),
+            60.0 * (THERMAL_FRAME_MB + RGB_FRAME_MB),
+        ),
+        (
+            "the paper's raw-imagery baseline (PVF-10 profile)".to_string(),
+            14.5,
+        ),
+    ];
+    let full = rows[0].1;
+    for (name, mb) in &rows {
+        let _ = writeln!(md, "| {name} | {mb:.1} | {:.1} % | – |", 100.0 * mb / full);
+    }
+    let _ = writeln!(
+        md,
+        "| **v1 reports, relevance-only** ({reports_n} reports, {} detections, {:.0} B each) | **{report_mb_min:.4}** | {:.4} % | {:.3} % against 1 frame/s; {:.2} % against the paper's 14.5 MB/min |",
+        c.flights.iter().map(|f| f.merged.len()).sum::<usize>(),
+        report_bytes as f64 / c.flights.iter().map(|f| f.merged.len()).sum::<usize>().max(1) as f64,
+        100.0 * report_mb_min / full,
+        100.0 * (1.0 - report_mb_min / rows[1].1),
+        100.0 * (1.0 - report_mb_min / 14.5),
+    );
+    let _ = writeln!(
+        md,
+        "\nFlight time {:.1} min over {} flights; reports of 50 detections, uncompressed JSON.",
+        minutes,
+        c.flights.len()
+    );
+    EvalOutput {
+        markdown: md,
+        eps_csv: csv,
+        eps_svg: svg,
+        eps_gnss_svg: gnss_svg,
+        layout_geojson: p.geojson(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stages_score_duplicates_glare_and_over_merges() {
+        let recs: Vec<Vec<Option<u32>>> = vec![
+            vec![Some(0), Some(0)],
+            vec![Some(0)],
+            vec![None],
+            vec![Some(1), Some(2), Some(1)],
+        ];
+        let s = score_records(recs.iter().map(|m| &m[..]));
+        assert_eq!(
+            (s.records, s.duplicates, s.glare, s.over_merges, s.found),
+            (4, 1, 1, 1, 2)
+        );
+        assert!((s.dup_fp_rate() - 0.25).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_small_evaluation_runs_and_de_duplication_helps() {
+        let cfg = EvalConfig {
+            modules: 1040,
+            defect_fraction: 0.03,
+            uavs: 2,
+            flights_per_uav: 1,
+            seed: 7,
+        };
+        let mut flights = 0;
+        let out = run(&cfg, &mut |_| flights += 1);
+        assert_eq!(
+            flights,
+            2 * 2 + 5,
+            "two campaigns of two flights, five envelope flights"
+        );
+        assert!(out.markdown.contains("#### 4. Bandwidth"));
+        assert_eq!(out.eps_csv.lines().count(), 13);
+        assert!(out.eps_svg.contains("duplicates left"));
+        // Raw Dup-FP is high (overlapping frames), onboard de-dup cuts it, fleet more.
+        let rates: Vec<f64> = out
+            .markdown
+            .lines()
+            .filter(|l| l.starts_with("| RTK |"))
+            .map(|l| l.split('|').nth(5).unwrap().trim().parse().unwrap())
+            .collect();
+        assert_eq!(rates.len(), 3);
+        assert!(
+            rates[0] > 0.5 && rates[1] < rates[0] && rates[2] < rates[1],
+            "{rates:?}"
+        );
+    }
+}

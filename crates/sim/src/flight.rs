@@ -1,0 +1,762 @@
+//! A plant with its electrical hierarchy, ground-truth defects of every class with a ΔT,
+//! and UAVs flying lawnmower surveys over it frame by frame: what each frame's detector
+//! sees (misses, glare false alarms, fragments), the onboard de-duplication (haversine
+//! DBSCAN over the flight's detections, the paper's Algorithm 1) and the v1 reports that
+//! leave the drone. Deterministic for a seed; every detection keeps its truth.
+//!
+//! The sensing model, each constant named and documented where it is defined:
+//! - the camera is the H20T's radiometric thermal core (640 × 512, 12 µm pixels, 13.5 mm
+//!   lens), so the ground sampling distance is `pitch × altitude / focal`;
+//! - a defect is visible in a frame when its centre is in the footprint; it is detected with
+//!   a probability that falls with its size in pixels (altitude), with motion blur
+//!   (`speed × thermal time constant`, relative to the hot area's size) and with a small ΔT;
+//! - the reported position carries the pose error: a per-flight GNSS bias (RTK or not) and
+//!   per-frame attitude and pixel error;
+//! - glare false alarms appear per frame at random spots and follow the drone (specular
+//!   reflections move with the viewpoint), so they rarely line up across frames.
+
+use crate::Rng;
+use pvfleet_core::dbscan::{dbscan_haversine, DbscanParams};
+use pvfleet_core::geodesy::{LatLon, LocalFrame};
+use pvfleet_core::layout::{Module, ModuleLayout};
+use pvfleet_core::taxonomy::DefectClass;
+use serde_json::{json, Value};
+
+/// Module size and spacing of the simulated plant, metres.
+const MODULE_W: f64 = 2.0;
+const MODULE_H: f64 = 1.0;
+const GAP_X: f64 = 0.02;
+const GAP_Y: f64 = 0.05;
+/// Modules per string (one tier of a table); strings per combiner; combiners per inverter.
+const STRING_LEN: usize = 26;
+const STRINGS_PER_COMBINER: usize = 12;
+const COMBINERS_PER_INVERTER: usize = 8;
+/// Gap between tables in a row, and between rows of tables, metres.
+const TABLE_GAP: f64 = 1.0;
+const ROW_GAP: f64 = 4.0;
+/// Rated power of one module, W (for the plant's size in MW).
+pub const MODULE_POWER_W: f64 = 500.0;
+
+/// Where a module sits in the plant's electrical hierarchy.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ModulePlace {
+    /// Row of tables.
+    pub row: usize,
+    /// Table in the row.
+    pub table: usize,
+    /// String (global index).
+    pub string: usize,
+    /// Combiner box.
+    pub combiner: usize,
+    /// Inverter.
+    pub inverter: usize,
+}
+
+/// A simulated plant: the module layout and each module's place.
+#[derive(Debug, Clone)]
+pub struct Plant {
+    /// The layout (module ids `INV{i}-CB{c}-S{s}-M{m}`).
+    pub layout: ModuleLayout,
+    /// Per module, in layout order.
+    pub places: Vec<ModulePlace>,
+    /// South-west corner.
+    pub origin: LatLon,
+    /// Extent east and north, metres.
+    pub size_m: (f64, f64),
+}
+
+/// A plant of about `modules` modules: rows of tables of two tiers of one string each,
+/// `tables_per_row` tables a row.
+pub fn plant(origin: LatLon, modules: usize, tables_per_row: usize) -> Plant {
+    let f = LocalFrame::new(origin);
+    let per_table = 2 * STRING_LEN;
+    let tables = modules.div_ceil(per_table);
+    let rows = tables.div_ceil(tables_per_row);
+    let table_w = STRING_LEN as f64 * (MODULE_W + GAP_X) + TABLE_GAP;
+    let row_pitch = 2.0 * (MODULE_H + GAP_Y) + ROW_GAP;
+    let mut list = Vec::with_capacity(tables * per_table);
+    let mut places = Vec::with_capacity(tables * per_table);
+    for t in 0..tables {
+        let (row, table) = (t / tables_per_row, t % tables_per_row);
+        for tier in 0..2 {
+            let string = t * 2 + tier;
+            let combiner = string / STRINGS_PER_COMBINER;
+            let inverter = combiner / COMBINERS_PER_INVERTER;
+            for m in 0..STRING_LEN {
+                let x = table as f64 * table_w + m as f64 * (MODULE_W + GAP_X);
+                let y = row as f64 * row_pitch + tier as f64 * (MODULE_H + GAP_Y);
+                let ring = [
+                    (0.0, 0.0),
+                    (MODULE_W, 0.0),
+                    (MODULE_W, MODULE_H),
+                    (0.0, MODULE_H),
+                ]
+                .iter()
+                .map(|(dx, dy)| f.to_geo((x + dx, y + dy)))
+                .collect();
+                list.push(Module {
+                    id: format!("INV{inverter:02}-CB{combiner:03}-S{string:04}-M{m:02}"),
+                    ring,
+                });
+                places.push(ModulePlace {
+                    row,
+                    table,
+                    string,
+                    combiner,
+                    inverter,
+                });
+            }
+        }
+    }
+    Plant {
+        layout: ModuleLayout::new(list).expect("the simulated layout is valid"),
+        places,
+        origin,
+        size_m: (tables_per_row as f64 * table_w, rows as f64 * row_pitch),
+    }
+}
+
+impl Plant {
+    /// Rated power, MW.
+    pub fn megawatts(&self) -> f64 {
+        self.places.len() as f64 * MODULE_POWER_W / 1e6
+    }
+
+    /// The layout as a GeoJSON FeatureCollection a site can import (`module_id`, and the
+    /// electrical hierarchy as further properties).
+    pub fn geojson(&self) -> String {
+        let features: Vec<Value> = self
+            .layout
+            .modules()
+            .iter()
+            .zip(&self.places)
+            .map(|(m, p)| {
+                let mut ring: Vec<[f64; 2]> = m.ring.iter().map(|q| [q.lon_deg, q.lat_deg]).collect();
+                ring.push(ring[0]);
+                json!({"type": "Feature",
+                       "properties": {"module_id": m.id, "row": p.row, "table": p.table,
+                                      "string": p.string, "combiner": p.combiner, "inverter": p.inverter},
+                       "geometry": {"type": "Polygon", "coordinates": [ring]}})
+            })
+            .collect();
+        json!({"type": "FeatureCollection", "features": features}).to_string()
+    }
+}
+
+/// A ground-truth defect.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Defect {
+    /// Its class.
+    pub class: DefectClass,
+    /// The module it is on.
+    pub module: u32,
+    /// Where (for a module- or string-wide defect: the module's centre).
+    pub position: LatLon,
+    /// Peak temperature over the module's reference, K.
+    pub delta_t_k: f64,
+    /// Size of the hot area, metres (what the detector must resolve).
+    pub size_m: f64,
+}
+
+/// The class mix of defects and their ΔT range, K, and hot-area size, m. Shares follow the
+/// orders of magnitude of published IR surveys (docs/TAXONOMY.md): single hot cells dominate.
+const CLASS_MIX: [(DefectClass, f64, (f64, f64), f64); 10] = [
+    (DefectClass::HotspotSingle, 0.38, (8.0, 40.0), 0.16),
+    (DefectClass::HotspotMulti, 0.14, (6.0, 30.0), 0.35),
+    (DefectClass::SubstringOpen, 0.12, (3.0, 8.0), 0.6),
+    (DefectClass::JunctionBoxHeat, 0.06, (15.0, 50.0), 0.12),
+    (DefectClass::ModuleOffline, 0.05, (2.0, 6.0), 1.0),
+    (DefectClass::GlassBreakage, 0.04, (4.0, 20.0), 0.3),
+    (DefectClass::Cracking, 0.06, (2.0, 10.0), 0.25),
+    (DefectClass::Soiling, 0.08, (1.5, 6.0), 0.4),
+    (DefectClass::Shading, 0.04, (1.0, 4.0), 0.5),
+    (DefectClass::Vegetation, 0.03, (1.5, 5.0), 0.5),
+];
+
+/// Seeds defects on `fraction` of the modules, with the class mix above; a share of them in
+/// pairs on the module across the row (the fleet-scale chaining case, docs/EVALUATION.md).
+pub fn seed_defects(
+    plant: &Plant,
+    fraction: f64,
+    pair_fraction: f64,
+    rng: &mut Rng,
+) -> Vec<Defect> {
+    let modules = plant.layout.modules();
+    let n = ((modules.len() as f64) * fraction).round() as usize;
+    let mut taken = vec![false; modules.len()];
+    let mut out = Vec::with_capacity(n);
+    let total: f64 = CLASS_MIX.iter().map(|c| c.1).sum();
+    let make = |m: usize, rng: &mut Rng| {
+        let mut pick = rng.unit() * total;
+        let mut entry = CLASS_MIX[0];
+        for c in CLASS_MIX {
+            if pick < c.1 {
+                entry = c;
+                break;
+            }
+            pick -= c.1;
+        }
+        let (class, _, (lo, hi), size_m) = entry;
+        let f = LocalFrame::new(modules[m].ring[0]);
+        let whole = size_m >= 0.6;
+        let (x, y) = if whole {
+            (MODULE_W / 2.0, MODULE_H / 2.0)
+        } else {
+            (
+                0.15 + rng.unit() * (MODULE_W - 0.3),
+                0.15 + rng.unit() * (MODULE_H - 0.3),
+            )
+        };
+        Defect {
+            class,
+            module: m as u32,
+            position: f.to_geo((x, y)),
+            delta_t_k: lo + rng.unit() * (hi - lo),
+            size_m,
+        }
+    };
+    while out.len() < n {
+        let m = rng.below(modules.len());
+        if taken[m] {
+            continue;
+        }
+        taken[m] = true;
+        out.push(make(m, rng));
+        if rng.unit() < pair_fraction {
+            // The module in the other tier of the same table, same column.
+            let p = &plant.places[m];
+            let col = m % STRING_LEN;
+            let other_string = p.string ^ 1;
+            let n2 = other_string * STRING_LEN + col;
+            if n2 < modules.len() && !taken[n2] {
+                taken[n2] = true;
+                out.push(make(n2, rng));
+            }
+        }
+    }
+    out
+}
+
+/// The H20T's radiometric thermal camera.
+#[derive(Debug, Clone, Copy)]
+pub struct Camera {
+    /// Pixels across and along track.
+    pub width_px: u32,
+    /// Pixels along track.
+    pub height_px: u32,
+    /// Pixel pitch, m.
+    pub pitch_m: f64,
+    /// Focal length, m.
+    pub focal_m: f64,
+    /// Microbolometer thermal time constant, s (motion blur ≈ speed × this).
+    pub time_constant_s: f64,
+}
+
+impl Default for Camera {
+    fn default() -> Self {
+        Camera {
+            width_px: 640,
+            height_px: 512,
+            pitch_m: 12e-6,
+            focal_m: 13.5e-3,
+            time_constant_s: 0.010,
+        }
+    }
+}
+
+impl Camera {
+    /// Ground sampling distance at `altitude_m`, m per pixel.
+    pub fn gsd_m(&self, altitude_m: f64) -> f64 {
+        self.pitch_m * altitude_m / self.focal_m
+    }
+}
+
+/// How a UAV flies a survey.
+#[derive(Debug, Clone, Copy)]
+pub struct FlightPlan {
+    /// Height above the modules, m.
+    pub altitude_m: f64,
+    /// Ground speed, m/s.
+    pub speed_mps: f64,
+    /// Side overlap of neighbouring lines, [0, 1).
+    pub side_overlap: f64,
+    /// Frames the onboard detector processes per second.
+    pub detector_hz: f64,
+    /// RTK fix (per-flight bias σ 0.03 m) or plain GNSS (σ 1.5 m).
+    pub rtk: bool,
+}
+
+impl Default for FlightPlan {
+    fn default() -> Self {
+        FlightPlan {
+            altitude_m: 10.0,
+            speed_mps: 5.0,
+            side_overlap: 0.3,
+            detector_hz: 5.0,
+            rtk: true,
+        }
+    }
+}
+
+/// The detector's error model.
+#[derive(Debug, Clone, Copy)]
+pub struct DetectorModel {
+    /// Best per-frame detection probability (large, sharp, hot target).
+    pub p_max: f64,
+    /// Hot-area size in pixels at which detection is 50 % likely.
+    pub half_size_px: f64,
+    /// Motion blur as a share of the hot area's size at which detection falls to 1/e (the
+    /// smear relative to the target, not in pixels: flying lower magnifies both).
+    pub blur_scale: f64,
+    /// ΔT at which detection is 50 % likely, K.
+    pub half_delta_t_k: f64,
+    /// Glare false alarms per frame (Poisson mean).
+    pub glare_per_frame: f64,
+    /// Probability a detection comes as two fragments.
+    pub p_fragment: f64,
+    /// Probability the class is wrong (confused with another class of the mix).
+    pub p_confusion: f64,
+}
+
+impl Default for DetectorModel {
+    fn default() -> Self {
+        DetectorModel {
+            p_max: 0.92,
+            half_size_px: 9.0,
+            blur_scale: 0.8,
+            half_delta_t_k: 2.5,
+            glare_per_frame: 0.01,
+            p_fragment: 0.08,
+            p_confusion: 0.05,
+        }
+    }
+}
+
+fn logistic(x: f64) -> f64 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+impl DetectorModel {
+    /// Probability that one frame at ground sampling distance `gsd_m` with motion blur
+    /// `blur_m` (metres on the ground) detects `d`.
+    pub fn p_detect(&self, d: &Defect, gsd_m: f64, blur_m: f64) -> f64 {
+        let size_px = d.size_m / gsd_m;
+        self.p_max
+            * logistic((size_px - self.half_size_px) / (0.25 * self.half_size_px))
+            * (-(blur_m / d.size_m / self.blur_scale).powi(2)).exp()
+            * logistic((d.delta_t_k - self.half_delta_t_k) / 0.8)
+    }
+}
+
+/// One detection in one frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameDetection {
+    /// Frame number within the flight.
+    pub frame: u32,
+    /// Seconds since take-off.
+    pub t_s: f64,
+    /// Reported (projected) centre.
+    pub centroid: LatLon,
+    /// Reported class.
+    pub class: DefectClass,
+    /// Confidence.
+    pub conf: f64,
+    /// Peak temperature, °C.
+    pub temp_c: f64,
+    /// The true defect, `None` for glare.
+    pub truth: Option<u32>,
+}
+
+/// What one flight produced.
+#[derive(Debug, Clone)]
+pub struct Flight {
+    /// Frames processed.
+    pub frames: u32,
+    /// Flight time, s.
+    pub duration_s: f64,
+    /// Every frame detection.
+    pub detections: Vec<FrameDetection>,
+    /// (defect, frame) pairs where the defect was in view: the frame-level recall's base.
+    pub in_view: u64,
+    /// Of those, detected.
+    pub detected_in_view: u64,
+}
+
+/// Ambient module temperature the ΔT adds to, °C.
+const REFERENCE_TEMP_C: f64 = 45.0;
+/// Attitude error of the gimbal and IMU, degrees (1σ, per frame).
+const ATTITUDE_ERR_DEG: f64 = 0.3;
+/// Turn time at the end of each survey line, s.
+const TURN_S: f64 = 6.0;
+
+/// Flies one lawnmower survey over the plant (lines east–west, along the rows).
+pub fn fly(
+    plant: &Plant,
+    truth: &[Defect],
+    plan: &FlightPlan,
+    cam: &Camera,
+    det: &DetectorModel,
+    rng: &mut Rng,
+) -> Flight {
+    let f = LocalFrame::new(plant.origin);
+    let gsd = cam.gsd_m(plan.altitude_m);
+    let across = cam.width_px as f64 * gsd; // the long side across track
+    let along = cam.height_px as f64 * gsd;
+    let spacing = plan.speed_mps / plan.detector_hz;
+    let line_step = across * (1.0 - plan.side_overlap);
+    let blur_m = plan.speed_mps * cam.time_constant_s;
+    // Per-flight GNSS bias, metres east and north.
+    let bias_sigma = if plan.rtk { 0.03 } else { 1.5 };
+    let bias = (rng.gauss() * bias_sigma, rng.gauss() * bias_sigma);
+    let frame_sigma = ((plan.altitude_m * ATTITUDE_ERR_DEG.to_radians().tan()).powi(2)
+        + (2.0 * gsd).powi(2)
+        + if plan.rtk { 0.0 } else { 0.3f64.powi(2) })
+    .sqrt();
+    // Defects sorted by x for the in-view query.
+    let local: Vec<(f64, f64)> = truth.iter().map(|d| f.to_local(d.position)).collect();
+    let mut by_x: Vec<usize> = (0..truth.len()).collect();
+    by_x.sort_by(|&a, &b| local[a].0.total_cmp(&local[b].0));
+    let xs: Vec<f64> = by_x.iter().map(|&i| local[i].0).collect();
+    let (w, h) = plant.size_m;
+    let lines = ((h / line_step).ceil() as usize).max(1);
+    let mut out = Flight {
+        frames: 0,
+        duration_s: 0.0,
+        detections: Vec::new(),
+        in_view: 0,
+        detected_in_view: 0,
+    };
+    let mut t = 0.0;
+    for line in 0..lines {
+        let y = (line as f64 + 0.5) * line_step;
+        let steps = (w / spacing).ceil() as usize;
+        for s in 0..=steps {
+            let x = if line % 2 == 0 {
+                s as f64 * spacing
+            } else {
+                w - s as f64 * spacing
+            };
+            let frame = out.frames;
+            out.frames += 1;
+            let lo = xs.partition_point(|&v| v < x - across / 2.0);
+            let hi = xs.partition_point(|&v| v <= x + across / 2.0);
+            let offset = |rng: &mut Rng| {
+                (
+                    bias.0 + rng.gauss() * frame_sigma,
+                    bias.1 + rng.gauss() * frame_sigma,
+                )
+            };
+            for &k in &by_x[lo..hi] {
+                let (dx, dy) = local[k];
+                if (dy - y).abs() > along / 2.0 {
+                    continue;
+                }
+                out.in_view += 1;
+                let d = &truth[k];
+                let p = det.p_detect(d, gsd, blur_m);
+                if rng.unit() >= p {
+                    continue;
+                }
+                out.detected_in_view += 1;
+                let parts = if rng.unit() < det.p_fragment { 2 } else { 1 };
+                for part in 0..parts {
+                    let (ex, ey) = offset(rng);
+                    let frag = if parts == 2 {
+                        (part as f64 - 0.5) * 0.4 * d.size_m.max(0.3)
+                    } else {
+                        0.0
+                    };
+                    let class = if rng.unit() < det.p_confusion {
+                        CLASS_MIX[rng.below(CLASS_MIX.len())].0
+                    } else {
+                        d.class
+                    };
+                    out.detections.push(FrameDetection {
+                        frame,
+                        t_s: t,
+                        centroid: f.to_geo((dx + ex + frag, dy + ey)),
+                        class,
+                        conf: (0.45 + 0.5 * p + rng.gauss() * 0.05).clamp(0.3, 0.99),
+                        temp_c: REFERENCE_TEMP_C + d.delta_t_k + rng.gauss() * 0.7,
+                        truth: Some(k as u32),
+                    });
+                }
+            }
+            // Glare: Poisson arrivals (Knuth), at random spots of this frame.
+            let mut glare = 0;
+            let mut prod = rng.unit();
+            let limit = (-det.glare_per_frame).exp();
+            while prod > limit {
+                glare += 1;
+                prod *= rng.unit();
+            }
+            for _ in 0..glare {
+                let gx = x + (rng.unit() - 0.5) * across;
+                let gy = y + (rng.unit() - 0.5) * along;
+                out.detections.push(FrameDetection {
+                    frame,
+                    t_s: t,
+                    centroid: f.to_geo((gx, gy)),
+                    class: DefectClass::HotspotSingle,
+                    conf: (0.35 + rng.unit() * 0.35).min(0.99),
+                    temp_c: REFERENCE_TEMP_C + 3.0 + rng.unit() * 10.0,
+                    truth: None,
+                });
+            }
+            t += 1.0 / plan.detector_hz;
+        }
+        t += TURN_S;
+    }
+    out.duration_s = t;
+    out
+}
+
+/// One de-duplicated detection of a flight: a cluster of frame detections.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MergedDetection {
+    /// Mean centre of the members.
+    pub centroid: LatLon,
+    /// Confidence-weighted class vote.
+    pub class: DefectClass,
+    /// Highest member confidence.
+    pub conf: f64,
+    /// Highest member temperature.
+    pub temp_c: f64,
+    /// Member frame detections.
+    pub members: usize,
+    /// The majority truth of the members (`None`: glare).
+    pub truth: Option<u32>,
+    /// Time of the first member, s.
+    pub t_s: f64,
+}
+
+/// The onboard de-duplication: haversine DBSCAN over the flight's frame detections, every
+/// cluster (noise singletons included) merged into one detection.
+pub fn dedup_onboard(dets: &[FrameDetection], params: DbscanParams) -> Vec<MergedDetection> {
+    let points: Vec<LatLon> = dets.iter().map(|d| d.centroid).collect();
+    let Ok(c) = dbscan_haversine(&points, params) else {
+        return Vec::new();
+    };
+    let mut groups: Vec<Vec<usize>> = vec![Vec::new(); c.n_clusters];
+    for (i, &l) in c.labels.iter().enumerate() {
+        groups[l as usize].push(i);
+    }
+    groups
+        .into_iter()
+        .filter(|g| !g.is_empty())
+        .map(|g| {
+            let n = g.len() as f64;
+            let mut votes: std::collections::BTreeMap<DefectClass, f64> = Default::default();
+            let mut truths: std::collections::BTreeMap<Option<u32>, usize> = Default::default();
+            for &i in &g {
+                *votes.entry(dets[i].class).or_default() += dets[i].conf;
+                *truths.entry(dets[i].truth).or_default() += 1;
+            }
+            MergedDetection {
+                centroid: LatLon::new(
+                    g.iter().map(|&i| dets[i].centroid.lat_deg).sum::<f64>() / n,
+                    g.iter().map(|&i| dets[i].centroid.lon_deg).sum::<f64>() / n,
+                ),
+                class: votes
+                    .iter()
+                    .max_by(|a, b| a.1.total_cmp(b.1))
+                    .map(|x| *x.0)
+                    .unwrap_or(DefectClass::Other),
+                conf: g.iter().map(|&i| dets[i].conf).fold(0.0, f64::max),
+                temp_c: g.iter().map(|&i| dets[i].temp_c).fold(f64::MIN, f64::max),
+                members: g.len(),
+                truth: truths
+                    .iter()
+                    .max_by(|a, b| a.1.cmp(b.1).then(b.0.cmp(a.0)))
+                    .and_then(|x| *x.0),
+                t_s: g.iter().map(|&i| dets[i].t_s).fold(f64::MAX, f64::min),
+            }
+        })
+        .collect()
+}
+
+/// The v1 reports of a flight: one per `per_report` merged detections, in flight order, as
+/// the compact JSON that leaves the drone (square polygons of the hot area, media links).
+pub fn reports(
+    site: &str,
+    uav: &str,
+    flight_id: &str,
+    start: chrono::DateTime<chrono::Utc>,
+    merged: &[MergedDetection],
+    per_report: usize,
+) -> Vec<String> {
+    let mut sorted: Vec<&MergedDetection> = merged.iter().collect();
+    sorted.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
+    sorted
+        .chunks(per_report.max(1))
+        .enumerate()
+        .map(|(k, chunk)| {
+            let dets: Vec<Value> = chunk
+                .iter()
+                .enumerate()
+                .map(|(i, m)| {
+                    let f = LocalFrame::new(m.centroid);
+                    let r = 0.2;
+                    let ring: Vec<[f64; 2]> = [(-r, -r), (r, -r), (r, r), (-r, r)]
+                        .iter()
+                        .map(|&p| f.to_geo(p))
+                        .map(|p| [round7(p.lat_deg), round7(p.lon_deg)])
+                        .collect();
+                    let at = start + chrono::Duration::milliseconds((m.t_s * 1000.0) as i64);
+                    json!({"id": format!("clu_{k:03}_{i:03}"), "class": m.class.name(),
+                           "conf": (m.conf * 100.0).round() / 100.0,
+                           "temp_C": (m.temp_c * 10.0).round() / 10.0,
+                           "centroid_wgs84": [round7(m.centroid.lat_deg), round7(m.centroid.lon_deg)],
+                           "polygon_wgs84": ring,
+                           "captured_utc": at.to_rfc3339_opts(chrono::SecondsFormat::Secs, true),
+                           "media": {"rgb": format!("s3://pvfleet-media/{flight_id}/{k:03}_{i:03}.jpg")}})
+                })
+                .collect();
+            let ts = start
+                + chrono::Duration::milliseconds(
+                    (chunk.last().map_or(0.0, |m| m.t_s) * 1000.0) as i64,
+                );
+            json!({"report_id": format!("{flight_id}-{k:03}"), "site_id": site, "uav": uav,
+                   "flight_id": flight_id, "ts_utc": ts.to_rfc3339_opts(chrono::SecondsFormat::Secs, true),
+                   "ref_temp_C": REFERENCE_TEMP_C, "detections": dets})
+            .to_string()
+        })
+        .collect()
+}
+
+fn round7(x: f64) -> f64 {
+    (x * 1e7).round() / 1e7
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use pvfleet_core::geodesy::haversine_m;
+
+    fn small() -> Plant {
+        plant(LatLon::new(49.4, 26.98), 520, 5)
+    }
+
+    #[test]
+    fn the_plant_has_its_hierarchy_and_imports_as_a_layout() {
+        let p = small();
+        assert_eq!(p.places.len(), 520);
+        assert!((p.megawatts() - 0.26).abs() < 1e-9);
+        assert_eq!(p.places[0].string, 0);
+        assert_eq!(
+            p.places[STRING_LEN].string, 1,
+            "the second tier is the next string"
+        );
+        let back = ModuleLayout::from_geojson(&p.geojson()).unwrap();
+        assert_eq!(back.modules().len(), 520);
+        assert!(back.modules()[0].id.starts_with("INV00-CB000-S0000-M00"));
+    }
+
+    #[test]
+    fn gsd_and_footprint_follow_the_camera() {
+        let c = Camera::default();
+        assert!((c.gsd_m(10.0) - 0.008_888_9).abs() < 1e-6);
+        assert!((c.width_px as f64 * c.gsd_m(10.0) - 5.69).abs() < 0.01);
+    }
+
+    #[test]
+    fn detection_gets_harder_with_altitude_speed_and_small_delta_t() {
+        let m = DetectorModel::default();
+        let c = Camera::default();
+        let d = Defect {
+            class: DefectClass::HotspotSingle,
+            module: 0,
+            position: LatLon::new(0.0, 0.0),
+            delta_t_k: 20.0,
+            size_m: 0.16,
+        };
+        let p = |alt: f64, v: f64, dt: f64| {
+            let g = c.gsd_m(alt);
+            m.p_detect(
+                &Defect {
+                    delta_t_k: dt,
+                    ..d.clone()
+                },
+                g,
+                v * c.time_constant_s,
+            )
+        };
+        assert!(p(5.0, 5.0, 20.0) > p(10.0, 5.0, 20.0));
+        assert!(p(10.0, 5.0, 20.0) > p(15.0, 5.0, 20.0));
+        assert!(p(10.0, 2.0, 20.0) > p(10.0, 10.0, 20.0));
+        assert!(p(10.0, 5.0, 20.0) > p(10.0, 5.0, 2.0));
+        assert!(p(10.0, 5.0, 20.0) <= m.p_max);
+    }
+
+    #[test]
+    fn a_flight_is_deterministic_sees_its_truth_and_dedups_onboard() {
+        let p = small();
+        let mut rng = Rng(5);
+        let truth = seed_defects(&p, 0.05, 0.3, &mut rng);
+        assert!(truth.len() >= 26);
+        let fly_once = || {
+            let mut r = Rng(9);
+            fly(
+                &p,
+                &truth,
+                &FlightPlan::default(),
+                &Camera::default(),
+                &DetectorModel::default(),
+                &mut r,
+            )
+        };
+        let a = fly_once();
+        let b = fly_once();
+        assert_eq!(a.detections, b.detections);
+        assert!(a.frames > 100);
+        let seen: std::collections::HashSet<u32> =
+            a.detections.iter().filter_map(|d| d.truth).collect();
+        assert!(
+            seen.len() as f64 >= 0.8 * truth.len() as f64,
+            "{} of {}",
+            seen.len(),
+            truth.len()
+        );
+        for d in &a.detections {
+            if let Some(t) = d.truth {
+                assert!(haversine_m(d.centroid, truth[t as usize].position) < 1.0);
+            }
+        }
+        let merged = dedup_onboard(&a.detections, DbscanParams::default());
+        assert!(
+            merged.len() < a.detections.len() / 2,
+            "overlapping frames repeat each defect"
+        );
+        assert_eq!(
+            merged.iter().map(|m| m.members).sum::<usize>(),
+            a.detections.len()
+        );
+    }
+
+    #[test]
+    fn reports_are_valid_v1_of_every_detection() {
+        let p = small();
+        let mut rng = Rng(5);
+        let truth = seed_defects(&p, 0.05, 0.3, &mut rng);
+        let fl = fly(
+            &p,
+            &truth,
+            &FlightPlan::default(),
+            &Camera::default(),
+            &DetectorModel::default(),
+            &mut rng,
+        );
+        let merged = dedup_onboard(&fl.detections, DbscanParams::default());
+        let start = chrono::DateTime::parse_from_rfc3339("2026-06-01T09:00:00Z")
+            .unwrap()
+            .to_utc();
+        let rs = reports("SIM", "M300-01", "M300-01-w1", start, &merged, 40);
+        let mut n = 0;
+        for r in &rs {
+            let parsed = pvfleet_core::report::parse_report(r.as_bytes(), &Default::default())
+                .unwrap_or_else(|e| panic!("{e:?}"));
+            n += parsed.detections.len();
+        }
+        assert_eq!(n, merged.len());
+    }
+}
