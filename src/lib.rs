@@ -22,6 +22,7 @@ pub mod modbus;
 pub mod mqtt;
 pub mod recluster;
 pub mod severity;
+pub mod simulate;
 pub mod startup;
 pub mod state;
 pub mod store;

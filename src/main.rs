@@ -30,6 +30,9 @@ enum Command {
     Openapi,
     /// Reproduce the paper's evaluations on simulated flights (docs/EVALUATION.md).
     Eval(pvfleet::eval::EvalArgs),
+    /// Fly a simulated fleet over a simulated plant and send its reports to a running
+    /// service (HTTP and/or MQTT), then score the service's defects against the truth.
+    Simulate(pvfleet::simulate::SimulateArgs),
     /// Apply the database migrations and check PostGIS, then exit.
     Migrate(DbArgs),
     /// Re-run a site's consolidation (after a settings change) and print what changed.
@@ -228,6 +231,11 @@ async fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Consolidate(args) => pvfleet::consolidate::run(&args),
         Command::Eval(args) => pvfleet::eval::eval(&args),
+        Command::Simulate(args) => {
+            let s = pvfleet::simulate::simulate(&args).await?;
+            println!("{}", s.table());
+            Ok(())
+        }
         Command::Serve(args) => {
             let log_format = match args.log_format.as_deref() {
                 Some("json") => Some(LogFormat::Json),

@@ -25,6 +25,9 @@ use tower_http::decompression::RequestDecompressionLayer;
 use tower_http::timeout::TimeoutLayer;
 use tower_http::trace::TraceLayer;
 
+/// The largest module layout `POST …/layout` takes, bytes (about 180,000 modules).
+pub const LAYOUT_MAX_BYTES: usize = 64 << 20;
+
 /// The service's routes.
 pub fn router(state: AppState) -> Router {
     let timeout = state.config.request_timeout;
@@ -71,7 +74,11 @@ pub fn router(state: AppState) -> Router {
         .route("/api/v1/admin/sites", post(create_site))
         .route("/api/v1/admin/sites/{site_id}", patch(set_site_severity))
         .route("/api/v1/admin/sites/{site_id}/uavs", post(register_uav))
-        .route("/api/v1/admin/sites/{site_id}/layout", post(import_layout))
+        .route(
+            "/api/v1/admin/sites/{site_id}/layout",
+            // A plant's layout is large (10,000 modules ≈ 3.5 MB of GeoJSON).
+            post(import_layout).layer(axum::extract::DefaultBodyLimit::max(LAYOUT_MAX_BYTES)),
+        )
         .route("/api/v1/admin/sites/{site_id}/recluster", post(recluster))
         .route("/api/v1/admin/tokens", post(create_token).get(list_tokens))
         .route("/api/v1/admin/tokens/{token_id}", delete(revoke_token))

@@ -11,3 +11,4 @@ mod modbus;
 mod mqtt;
 mod ops;
 mod serving;
+mod simulate;
