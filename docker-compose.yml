@@ -16,7 +16,7 @@ services:
       retries: 20
 
   mqtt:
-    image: eclipse-mosquitto:2
+    image: eclipse-mosquitto:2.0.18
     volumes:
       - ./deploy/mosquitto.conf:/mosquitto/config/mosquitto.conf:ro
       - ./deploy/mosquitto.acl:/mosquitto/config/mosquitto.acl:ro

@@ -10,6 +10,8 @@ pub struct Broker {
     pub port: u16,
     dir: tempfile::TempDir,
     child: Option<Child>,
+    /// Extra configuration lines (authentication and ACL).
+    extra: String,
 }
 
 /// A port nothing listens on right now.
@@ -34,6 +36,39 @@ impl Broker {
             port: free_port(),
             dir,
             child: None,
+            extra: String::new(),
+        };
+        b.spawn();
+        b
+    }
+
+    /// A broker that wants a password (`users`, written with the real `mosquitto_passwd`)
+    /// and enforces the production ACL, `deploy/mosquitto.acl`.
+    pub fn start_with_acl(users: &[(&str, &str)]) -> Broker {
+        let dir = tempfile::tempdir().unwrap();
+        let passwd = dir.path().join("passwd");
+        std::fs::write(&passwd, "").unwrap();
+        for (u, p) in users {
+            let ok = Command::new("mosquitto_passwd")
+                .arg("-b")
+                .arg(&passwd)
+                .arg(u)
+                .arg(p)
+                .status()
+                .expect("mosquitto_passwd (Debian's mosquitto package) runs");
+            assert!(ok.success(), "mosquitto_passwd failed for {u}");
+        }
+        let acl = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("deploy/mosquitto.acl");
+        let extra = format!(
+            "allow_anonymous false\npassword_file {}\nacl_file {}\n",
+            passwd.display(),
+            acl.display()
+        );
+        let mut b = Broker {
+            port: free_port(),
+            dir,
+            child: None,
+            extra,
         };
         b.spawn();
         b
@@ -44,8 +79,13 @@ impl Broker {
         std::fs::write(
             &conf,
             format!(
-                "listener {} 127.0.0.1\nallow_anonymous true\npersistence true\npersistence_location {}/\nuser root\nmax_queued_messages 100000\n",
+                "listener {} 127.0.0.1\n{}persistence true\npersistence_location {}/\nuser root\nmax_queued_messages 100000\n",
                 self.port,
+                if self.extra.is_empty() {
+                    "allow_anonymous true\n"
+                } else {
+                    &self.extra
+                },
                 self.dir.path().display()
             ),
         )

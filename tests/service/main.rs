@@ -3,6 +3,7 @@
 mod authz;
 mod broker;
 mod consolidation;
+mod deploy;
 mod faults;
 mod helpers;
 mod ingest;
