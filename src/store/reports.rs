@@ -366,8 +366,8 @@ pub async fn accumulators(
         .into_iter()
         .filter_map(|r| {
             let id: String = r.get(0);
-            let v: Vec<u8> = r.get(1);
-            match serde_json::from_slice(&v) {
+            let v: &[u8] = r.get(1);
+            match DefectAccumulator::from_bytes(v) {
                 Ok(a) => Some((id, a)),
                 Err(e) => {
                     // Recomputed from the sightings instead; say so, it should not happen.
@@ -543,7 +543,7 @@ pub async fn upsert_defects<'a>(
     let mut accs = Vec::with_capacity(n);
     let mut dts = Vec::with_capacity(n);
     for (d, acc) in defects {
-        accs.push(serde_json::to_vec(acc).expect("an accumulator serialises"));
+        accs.push(acc.to_bytes());
         let h: serde_json::Map<String, Value> = d
             .class_histogram
             .iter()

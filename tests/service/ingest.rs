@@ -316,3 +316,49 @@ async fn a_resighting_journals_only_what_scada_acts_on() {
     assert_eq!((seq, obs), (4, 4));
     app.stop().await;
 }
+
+#[tokio::test]
+async fn accumulators_stored_as_json_before_the_binary_form_still_count() {
+    use pvfleet_core::merge::DefectAccumulator;
+    let app = spawn_app().await;
+    let p = at(3.0, 0.0);
+    let first = report(
+        "r-a",
+        "S1",
+        "U1",
+        vec![detection("d1", "hotspot_single", 0.8, p.0, p.1)],
+    );
+    assert_eq!(app.post_report(&app.ingest_u1, &first).await.0, 201);
+    // Rewrite the stored accumulator as the JSON that pvfleet stored until the binary form.
+    let (id, acc): (String, Vec<u8>) =
+        sqlx::query_as("SELECT defect_id, acc FROM defects WHERE site_id = 'S1'")
+            .fetch_one(app.store.pool())
+            .await
+            .unwrap();
+    assert_eq!(acc[0], 0xA1, "new rows are binary");
+    let json = serde_json::to_vec(&DefectAccumulator::from_bytes(&acc).unwrap()).unwrap();
+    sqlx::query("UPDATE defects SET acc = $1 WHERE site_id = 'S1' AND defect_id = $2")
+        .bind(&json)
+        .bind(&id)
+        .execute(app.store.pool())
+        .await
+        .unwrap();
+    // A second UAV sees it again: the old accumulator is read and the defect grows.
+    let again = report(
+        "r-b",
+        "S1",
+        "U2",
+        vec![detection("d1", "hotspot_single", 0.9, p.0, p.1)],
+    );
+    assert_eq!(app.post_report(&app.ingest_u2, &again).await.0, 201);
+    let (n, uavs, acc2): (i32, i32, Vec<u8>) = sqlx::query_as(
+        "SELECT observation_count, uav_count, acc FROM defects WHERE site_id = 'S1' AND defect_id = $1",
+    )
+    .bind(&id)
+    .fetch_one(app.store.pool())
+    .await
+    .unwrap();
+    assert_eq!((n, uavs), (2, 2));
+    assert_eq!(acc2[0], 0xA1, "rewritten in the binary form");
+    app.stop().await;
+}

@@ -633,6 +633,281 @@ pub fn media_from_value(v: Value) -> Media {
     m
 }
 
+/// Why stored accumulator bytes could not be read.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unreadable defect accumulator: {0}")]
+pub struct AccumulatorDecodeError(&'static str);
+
+/// The first byte of the binary accumulator encoding, version 1. JSON (the encoding before
+/// it) starts with `{`, so both are read.
+const ACC_V1: u8 = 0xA1;
+
+struct Enc(Vec<u8>);
+
+impl Enc {
+    fn uint(&mut self, mut v: u64) {
+        // LEB128: small counts and lengths take one byte.
+        loop {
+            let b = (v & 0x7f) as u8;
+            v >>= 7;
+            if v == 0 {
+                self.0.push(b);
+                return;
+            }
+            self.0.push(b | 0x80);
+        }
+    }
+    fn f64(&mut self, v: f64) {
+        self.0.extend_from_slice(&v.to_le_bytes());
+    }
+    fn opt_f64(&mut self, v: Option<f64>) {
+        match v {
+            Some(x) => {
+                self.0.push(1);
+                self.f64(x);
+            }
+            None => self.0.push(0),
+        }
+    }
+    fn str(&mut self, s: &str) {
+        self.uint(s.len() as u64);
+        self.0.extend_from_slice(s.as_bytes());
+    }
+    fn opt_str(&mut self, s: Option<&str>) {
+        match s {
+            Some(x) => {
+                self.0.push(1);
+                self.str(x);
+            }
+            None => self.0.push(0),
+        }
+    }
+    fn time(&mut self, t: DateTime<Utc>) {
+        self.0.extend_from_slice(&t.timestamp().to_le_bytes());
+        self.uint(t.timestamp_subsec_nanos() as u64);
+    }
+    fn latlon(&mut self, p: LatLon) {
+        self.f64(p.lat_deg);
+        self.f64(p.lon_deg);
+    }
+    fn class(&mut self, c: DefectClass) {
+        self.uint(c.code() as u64);
+    }
+}
+
+struct Dec<'a>(&'a [u8]);
+
+impl Dec<'_> {
+    fn take(&mut self, n: usize) -> Result<&[u8], AccumulatorDecodeError> {
+        if self.0.len() < n {
+            return Err(AccumulatorDecodeError("truncated"));
+        }
+        let (a, b) = self.0.split_at(n);
+        self.0 = b;
+        Ok(a)
+    }
+    fn byte(&mut self) -> Result<u8, AccumulatorDecodeError> {
+        Ok(self.take(1)?[0])
+    }
+    fn uint(&mut self) -> Result<u64, AccumulatorDecodeError> {
+        let mut v = 0u64;
+        for shift in (0..64).step_by(7) {
+            let b = self.byte()?;
+            v |= ((b & 0x7f) as u64) << shift;
+            if b & 0x80 == 0 {
+                return Ok(v);
+            }
+        }
+        Err(AccumulatorDecodeError("overlong integer"))
+    }
+    fn len(&mut self) -> Result<usize, AccumulatorDecodeError> {
+        let n = self.uint()? as usize;
+        // Every element takes at least a byte: a length past the rest is corrupt.
+        if n > self.0.len() {
+            return Err(AccumulatorDecodeError("length past the end"));
+        }
+        Ok(n)
+    }
+    fn f64(&mut self) -> Result<f64, AccumulatorDecodeError> {
+        Ok(f64::from_le_bytes(
+            self.take(8)?.try_into().expect("8 bytes"),
+        ))
+    }
+    fn flag(&mut self) -> Result<bool, AccumulatorDecodeError> {
+        match self.byte()? {
+            0 => Ok(false),
+            1 => Ok(true),
+            _ => Err(AccumulatorDecodeError("bad flag")),
+        }
+    }
+    fn opt_f64(&mut self) -> Result<Option<f64>, AccumulatorDecodeError> {
+        Ok(if self.flag()? {
+            Some(self.f64()?)
+        } else {
+            None
+        })
+    }
+    fn str(&mut self) -> Result<String, AccumulatorDecodeError> {
+        let n = self.len()?;
+        String::from_utf8(self.take(n)?.to_vec()).map_err(|_| AccumulatorDecodeError("not UTF-8"))
+    }
+    fn opt_str(&mut self) -> Result<Option<String>, AccumulatorDecodeError> {
+        Ok(if self.flag()? {
+            Some(self.str()?)
+        } else {
+            None
+        })
+    }
+    fn time(&mut self) -> Result<DateTime<Utc>, AccumulatorDecodeError> {
+        let secs = i64::from_le_bytes(self.take(8)?.try_into().expect("8 bytes"));
+        let nanos = self.uint()? as u32;
+        DateTime::from_timestamp(secs, nanos).ok_or(AccumulatorDecodeError("time out of range"))
+    }
+    fn latlon(&mut self) -> Result<LatLon, AccumulatorDecodeError> {
+        Ok(LatLon::new(self.f64()?, self.f64()?))
+    }
+    fn class(&mut self) -> Result<DefectClass, AccumulatorDecodeError> {
+        let code = self.uint()?;
+        DefectClass::ALL
+            .iter()
+            .copied()
+            .find(|c| c.code() as u64 == code)
+            .ok_or(AccumulatorDecodeError("unknown class code"))
+    }
+}
+
+impl DefectAccumulator {
+    /// The compact binary form stored per defect (about half the JSON's size, and several
+    /// times cheaper to write and read; docs/BENCHMARKS.md). Exact: [`Self::from_bytes`]
+    /// gives back an equal accumulator.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let mut e = Enc(Vec::with_capacity(256 + 24 * self.hull.len()));
+        e.0.push(ACC_V1);
+        e.uint(self.n as u64);
+        e.f64(self.sum_c);
+        e.f64(self.sum_c2);
+        e.f64(self.conf_max);
+        e.opt_f64(self.temp_peak_c);
+        e.opt_f64(self.delta_t_k);
+        e.time(self.first_seen);
+        e.time(self.last_seen);
+        e.latlon(self.weighted);
+        e.latlon(self.plain);
+        e.uint(self.votes.len() as u64);
+        for (c, v) in &self.votes {
+            e.class(*c);
+            e.f64(*v);
+        }
+        e.uint(self.counts.len() as u64);
+        for (c, n) in &self.counts {
+            e.class(*c);
+            e.uint(*n as u64);
+        }
+        e.uint(self.best_by_class.len() as u64);
+        for (c, (conf, label)) in &self.best_by_class {
+            e.class(*c);
+            e.f64(*conf);
+            e.str(label);
+        }
+        e.f64(self.best.0);
+        e.str(&self.best.1);
+        e.str(&self.best.2);
+        e.opt_str(self.best.3.as_ref().map(|v| v.to_string()).as_deref());
+        e.uint(self.uavs.len() as u64);
+        for u in &self.uavs {
+            e.str(u);
+        }
+        e.uint(self.flights.len() as u64);
+        for (u, f) in &self.flights {
+            e.str(u);
+            e.opt_str(f.as_deref());
+        }
+        e.uint(self.hull.len() as u64);
+        for p in &self.hull {
+            e.latlon(*p);
+        }
+        e.time(self.earliest.0);
+        e.str(&self.earliest.1);
+        e.str(&self.earliest.2);
+        e.0
+    }
+
+    /// Reads [`Self::to_bytes`]'s form, or the JSON stored before it.
+    pub fn from_bytes(b: &[u8]) -> Result<Self, AccumulatorDecodeError> {
+        match b.first() {
+            Some(&ACC_V1) => {}
+            Some(b'{') => {
+                return serde_json::from_slice(b).map_err(|_| AccumulatorDecodeError("bad JSON"))
+            }
+            _ => return Err(AccumulatorDecodeError("unknown encoding")),
+        }
+        let mut d = Dec(&b[1..]);
+        let n = d.uint()? as u32;
+        let (sum_c, sum_c2, conf_max) = (d.f64()?, d.f64()?, d.f64()?);
+        let (temp_peak_c, delta_t_k) = (d.opt_f64()?, d.opt_f64()?);
+        let (first_seen, last_seen) = (d.time()?, d.time()?);
+        let (weighted, plain) = (d.latlon()?, d.latlon()?);
+        let mut votes = BTreeMap::new();
+        for _ in 0..d.len()? {
+            votes.insert(d.class()?, d.f64()?);
+        }
+        let mut counts = BTreeMap::new();
+        for _ in 0..d.len()? {
+            counts.insert(d.class()?, d.uint()? as u32);
+        }
+        let mut best_by_class = BTreeMap::new();
+        for _ in 0..d.len()? {
+            let c = d.class()?;
+            best_by_class.insert(c, (d.f64()?, d.str()?));
+        }
+        let best_conf = d.f64()?;
+        let (key, det) = (d.str()?, d.str()?);
+        let media = match d.opt_str()? {
+            Some(text) => {
+                Some(serde_json::from_str(&text).map_err(|_| AccumulatorDecodeError("bad media"))?)
+            }
+            None => None,
+        };
+        let mut uavs = std::collections::BTreeSet::new();
+        for _ in 0..d.len()? {
+            uavs.insert(d.str()?);
+        }
+        let mut flights = std::collections::BTreeSet::new();
+        for _ in 0..d.len()? {
+            flights.insert((d.str()?, d.opt_str()?));
+        }
+        let n_hull = d.len()?;
+        let mut hull = Vec::with_capacity(n_hull);
+        for _ in 0..n_hull {
+            hull.push(d.latlon()?);
+        }
+        let earliest = (d.time()?, d.str()?, d.str()?);
+        if !d.0.is_empty() {
+            return Err(AccumulatorDecodeError("trailing bytes"));
+        }
+        Ok(DefectAccumulator {
+            n,
+            sum_c,
+            sum_c2,
+            conf_max,
+            temp_peak_c,
+            delta_t_k,
+            first_seen,
+            last_seen,
+            weighted,
+            plain,
+            votes,
+            counts,
+            best_by_class,
+            best: (best_conf, key, det, media),
+            uavs,
+            flights,
+            hull,
+            earliest,
+        })
+    }
+}
+
 #[cfg(test)]
 mod accumulator_tests {
     use super::*;
@@ -716,6 +991,20 @@ mod accumulator_tests {
             prop_assert!((inc.conf_mean - batch.conf_mean).abs() < 1e-9);
             prop_assert!(haversine_m(inc.centroid, batch.centroid) < 1e-3);
             prop_assert!((inc.area_m2 - batch.area_m2).abs() < 1e-3 * batch.area_m2.max(1.0));
+            // Stored and read back, in both encodings, it is the same accumulator.
+            let bytes = acc.to_bytes();
+            prop_assert_eq!(&DefectAccumulator::from_bytes(&bytes).unwrap(), &acc);
+            // The JSON stored before is still read (serde_json parses floats to within an
+            // ulp, not exactly: one reason the binary form replaced it).
+            let json = serde_json::to_vec(&acc).unwrap();
+            let old = DefectAccumulator::from_bytes(&json).unwrap();
+            prop_assert_eq!(old.n, acc.n);
+            prop_assert_eq!(&old.uavs, &acc.uavs);
+            prop_assert!(haversine_m(old.weighted, acc.weighted) < 1e-6);
+            prop_assert!(bytes.len() < json.len());
+            // Any cut of the bytes is an error, never a panic or a different accumulator.
+            let cut = split % bytes.len();
+            prop_assert!(DefectAccumulator::from_bytes(&bytes[..cut]).is_err());
         }
     }
 }
