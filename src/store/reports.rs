@@ -36,11 +36,17 @@ pub async fn lock_site(
     tx: &mut PgConnection,
     site_id: &str,
 ) -> Result<Option<LockedSite>, StoreError> {
-    sqlx::query("SELECT pg_advisory_xact_lock(hashtextextended('pvfleet/site/' || $1, 0))")
-        .bind(site_id)
-        .execute(&mut *tx)
-        .await
-        .doing("taking the site's consolidation lock")?;
+    // Custom plans for the rest of this transaction: a generic plan cached while a table
+    // was small (a new site, statistics not yet gathered) kept scanning the whole site for
+    // id lookups long after it had grown, and halved ingest (docs/BENCHMARKS.md).
+    sqlx::query(
+        "SELECT set_config('plan_cache_mode', 'force_custom_plan', true),
+                pg_advisory_xact_lock(hashtextextended('pvfleet/site/' || $1, 0))",
+    )
+    .bind(site_id)
+    .execute(&mut *tx)
+    .await
+    .doing("taking the site's consolidation lock")?;
     let row = sqlx::query(
         "SELECT eps_m, min_pts, consolidation_seq, observation_count, consolidation = 'module_aware', layout_version,
                 coa2_delta_t_k, coa3_delta_t_k
@@ -356,12 +362,19 @@ pub async fn accumulators(
     site_id: &str,
     defect_ids: &[String],
 ) -> Result<std::collections::HashMap<String, DefectAccumulator>, StoreError> {
-    let rows = sqlx::query("SELECT defect_id, acc FROM defects WHERE site_id = $1 AND defect_id = ANY($2) AND acc IS NOT NULL")
-        .bind(site_id)
-        .bind(defect_ids)
-        .fetch_all(&mut *tx)
-        .await
-        .doing("loading defect accumulators")?;
+    // A join on the ids, not `defect_id = ANY($2)`: PostgreSQL's generic plan for the ANY
+    // form (made while the table was small) used the key for the site only and filtered
+    // every defect of it, which halved ingest (docs/BENCHMARKS.md).
+    let rows = sqlx::query(
+        "SELECT d.defect_id, d.acc FROM unnest($2::text[]) AS w(id)
+         JOIN defects d ON d.site_id = $1 AND d.defect_id = w.id
+         WHERE d.acc IS NOT NULL",
+    )
+    .bind(site_id)
+    .bind(defect_ids)
+    .fetch_all(&mut *tx)
+    .await
+    .doing("loading defect accumulators")?;
     Ok(rows
         .into_iter()
         .filter_map(|r| {
@@ -411,9 +424,10 @@ pub async fn defect_members(
     defect_ids: &[String],
 ) -> Result<Vec<(String, Observation)>, StoreError> {
     let rows = sqlx::query(
-        "SELECT defect_id, report_key, detection_id, uav_id, flight_id, class, label, conf, temp_c,
-                ST_Y(centroid::geometry), ST_X(centroid::geometry), ST_AsText(polygon::geometry), captured_at, media, delta_t_k
-         FROM observations WHERE site_id = $1 AND defect_id = ANY($2) ORDER BY defect_id, obs_seq",
+        "SELECT o.defect_id, o.report_key, o.detection_id, o.uav_id, o.flight_id, o.class, o.label, o.conf, o.temp_c,
+                ST_Y(o.centroid::geometry), ST_X(o.centroid::geometry), ST_AsText(o.polygon::geometry), o.captured_at, o.media, o.delta_t_k
+         FROM unnest($2::text[]) AS w(id) JOIN observations o ON o.site_id = $1 AND o.defect_id = w.id
+         ORDER BY o.defect_id, o.obs_seq",
     )
     .bind(site_id)
     .bind(defect_ids)
