@@ -5,7 +5,7 @@
 //! counter-clockwise and closed; a polygon that crosses the antimeridian is split into a
 //! MultiPolygon at ±180° (RFC 7946 §3.1.9).
 
-use super::{properties, round_deg};
+use super::{for_each_field, round_deg, Field};
 use crate::geodesy::LatLon;
 use crate::merge::DefectSummary;
 use serde_json::{json, Value};
@@ -32,17 +32,46 @@ impl<W: Write> GeoJsonWriter<W> {
         Ok(Self { out, count: 0 })
     }
 
-    /// Writes one defect as a Feature.
+    /// Writes one defect as a Feature. Written directly (keys in serde_json's sorted order,
+    /// the same bytes as serialising the Feature object), with the properties streamed from
+    /// [`for_each_field`]: building a JSON map per defect was most of the export's cost.
     pub fn write(&mut self, d: &DefectSummary) -> io::Result<()> {
-        let feature = json!({
-            "type": "Feature",
-            "id": d.id,
-            "geometry": geometry(&d.polygon),
-            "properties": Value::Object(properties(d)),
+        let out = &mut self.out;
+        out.write_all(if self.count == 0 { b"\n" } else { b",\n" })?;
+        out.write_all(b"{\"geometry\":")?;
+        serde_json::to_writer(&mut *out, &geometry(&d.polygon))?;
+        out.write_all(b",\"id\":")?;
+        serde_json::to_writer(&mut *out, &d.id)?;
+        out.write_all(b",\"properties\":{")?;
+        let mut first = true;
+        let mut result = Ok(());
+        for_each_field(d, |k, v| {
+            if result.is_err() {
+                return;
+            }
+            result = (|| -> io::Result<()> {
+                if !first {
+                    out.write_all(b",")?;
+                }
+                first = false;
+                serde_json::to_writer(&mut *out, k)?;
+                out.write_all(b":")?;
+                match v {
+                    Field::Str(s) => serde_json::to_writer(&mut *out, s)?,
+                    Field::Text(s) => serde_json::to_writer(&mut *out, &s)?,
+                    Field::Num(x) => match serde_json::Number::from_f64(x) {
+                        Some(n) => write!(out, "{n}")?,
+                        None => out.write_all(b"null")?,
+                    },
+                    Field::Int(n) => write!(out, "{n}")?,
+                    Field::Null => out.write_all(b"null")?,
+                    Field::Json(v) => serde_json::to_writer(&mut *out, &v)?,
+                }
+                Ok(())
+            })();
         });
-        self.out
-            .write_all(if self.count == 0 { b"\n" } else { b",\n" })?;
-        serde_json::to_writer(&mut self.out, &feature)?;
+        result?;
+        out.write_all(b"},\"type\":\"Feature\"}")?;
         self.count += 1;
         Ok(())
     }

@@ -8,7 +8,7 @@
 //! `http`, `https`, `gs` and `s3` URLs; anything else (`javascript:` above all) is shown as
 //! text.
 
-use super::{properties, round_deg, xml_escape};
+use super::{for_each_field, round_deg, xml_escape, Field};
 use crate::geodesy::LatLon;
 use crate::merge::DefectSummary;
 use crate::taxonomy::ClassOfAbnormality;
@@ -155,20 +155,28 @@ fn placemark(out: &mut String, d: &DefectSummary) {
         "</description><styleUrl>#{}</styleUrl><ExtendedData>",
         style_id(d.coa)
     );
-    for (k, v) in properties(d) {
+    for_each_field(d, |k, v| {
         out.push_str("<Data name=\"");
-        push_escaped(out, &k);
+        push_escaped(out, k);
         out.push_str("\"><value>");
         match v {
-            Value::String(s) => push_escaped(out, &s),
-            Value::Null => {}
-            Value::Number(n) => {
+            Field::Str(s) => push_escaped(out, s),
+            Field::Text(s) => push_escaped(out, &s),
+            // As serde_json writes numbers (shortest round trip; whole floats keep ".0").
+            Field::Num(x) => {
+                if let Some(n) = serde_json::Number::from_f64(x) {
+                    let _ = write!(out, "{n}");
+                }
+            }
+            Field::Int(n) => {
                 let _ = write!(out, "{n}");
             }
-            other => push_escaped(out, &other.to_string()),
+            Field::Null | Field::Json(Value::Null) => {}
+            Field::Json(Value::String(s)) => push_escaped(out, &s),
+            Field::Json(other) => push_escaped(out, &other.to_string()),
         }
         out.push_str("</value></Data>");
-    }
+    });
     out.push_str("</ExtendedData><MultiGeometry><Point><coordinates>");
     push_coord(out, d.centroid);
     out.push_str("</coordinates></Point><Polygon><outerBoundaryIs><LinearRing><coordinates>");
@@ -274,7 +282,7 @@ pub fn write_kml<'a, W: Write>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::export::fixtures;
+    use crate::export::{fixtures, properties};
     use kml::types::{Geometry, Placemark};
 
     fn render() -> String {

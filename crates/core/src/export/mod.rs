@@ -36,60 +36,124 @@ pub(crate) fn round_deg(x: f64) -> f64 {
     (x * 1e8).round() / 1e8
 }
 
-/// A defect's exported fields, in a fixed order: its own fields, then its attributes.
+/// One exported field's value, borrowed where it can be (the writers run it per defect).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Field<'a> {
+    /// Text.
+    Str(&'a str),
+    /// Text made for the export (times).
+    Text(String),
+    /// A number (already rounded as exported).
+    Num(f64),
+    /// A whole number.
+    Int(u64),
+    /// No value.
+    Null,
+    /// A JSON value (histogram, media, centroid pair, an attribute).
+    Json(Value),
+}
+
+impl Field<'_> {
+    /// As a JSON value.
+    pub fn to_value(&self) -> Value {
+        match self {
+            Field::Str(s) => json!(s),
+            Field::Text(s) => json!(s),
+            Field::Num(x) => json!(x),
+            Field::Int(n) => json!(n),
+            Field::Null => Value::Null,
+            Field::Json(v) => v.clone(),
+        }
+    }
+}
+
+/// The built-in field names, in the (sorted) order [`for_each_field`] gives them.
+pub const FIELD_NAMES: [&str; 19] = [
+    "area_m2",
+    "centroid_wgs84",
+    "class",
+    "class_histogram",
+    "coa",
+    "conf_max",
+    "conf_mean",
+    "delta_t_k",
+    "first_seen",
+    "flights",
+    "id",
+    "label",
+    "last_seen",
+    "media",
+    "observations",
+    "power_loss_fraction",
+    "severity",
+    "temp_peak_c",
+    "uavs",
+];
+
+fn builtin<'a>(d: &'a DefectSummary, name: &str) -> Field<'a> {
+    let opt = |x: Option<f64>| x.map_or(Field::Null, Field::Num);
+    match name {
+        "area_m2" => Field::Num((d.area_m2 * 1e4).round() / 1e4),
+        "centroid_wgs84" => Field::Json(json!([
+            round_deg(d.centroid.lat_deg),
+            round_deg(d.centroid.lon_deg)
+        ])),
+        "class" => Field::Str(d.class.name()),
+        "class_histogram" => Field::Json(Value::Object(
+            d.class_histogram
+                .iter()
+                .map(|(c, n)| (c.name().to_string(), json!(n)))
+                .collect(),
+        )),
+        "coa" => Field::Int(d.coa.number() as u64),
+        "conf_max" => Field::Num(d.conf_max),
+        "conf_mean" => Field::Num((d.conf_mean * 1e6).round() / 1e6),
+        "delta_t_k" => opt(d.delta_t_k.map(|t| (t * 1e3).round() / 1e3)),
+        "first_seen" => Field::Text(d.first_seen.to_rfc3339_opts(SecondsFormat::AutoSi, true)),
+        "flights" => Field::Int(d.flight_count as u64),
+        "id" => Field::Str(&d.id),
+        "label" => Field::Str(&d.label),
+        "last_seen" => Field::Text(d.last_seen.to_rfc3339_opts(SecondsFormat::AutoSi, true)),
+        "media" => d.media.as_ref().map_or(Field::Null, |m| {
+            Field::Json(serde_json::to_value(m).expect("media serialises"))
+        }),
+        "observations" => Field::Int(d.observation_count as u64),
+        "power_loss_fraction" => Field::Num(d.power_loss_fraction),
+        "severity" => Field::Str(d.coa.severity()),
+        "temp_peak_c" => opt(d.temp_peak_c),
+        "uavs" => Field::Int(d.uav_count as u64),
+        _ => Field::Null,
+    }
+}
+
+/// Calls `f` with each exported field of a defect, sorted by name: its own fields
+/// ([`FIELD_NAMES`]), then its attributes merged in (a built-in name wins). The one place
+/// that decides what a defect's exported fields are; [`properties`] collects it into a map,
+/// the KML writer streams it without building one.
+pub fn for_each_field<'a>(d: &'a DefectSummary, mut f: impl FnMut(&'a str, Field<'a>)) {
+    let mut attrs = d
+        .attributes
+        .iter()
+        .filter(|(k, _)| !FIELD_NAMES.contains(&k.as_str()))
+        .peekable();
+    for name in FIELD_NAMES {
+        while let Some((k, v)) = attrs.next_if(|(k, _)| k.as_str() < name) {
+            f(k, Field::Json(v.clone()));
+        }
+        f(name, builtin(d, name));
+    }
+    for (k, v) in attrs {
+        f(k, Field::Json(v.clone()));
+    }
+}
+
+/// A defect's exported fields as a JSON object (sorted by name; see [`for_each_field`]).
 /// `centroid_wgs84` is `[lat, lon]` like the v1 report, whatever the container's order.
 pub fn properties(d: &DefectSummary) -> Map<String, Value> {
     let mut m = Map::new();
-    let mut put = |k: &str, v: Value| {
-        m.insert(k.to_string(), v);
-    };
-    put("id", json!(d.id));
-    put("class", json!(d.class.name()));
-    put("label", json!(d.label));
-    put("severity", json!(d.coa.severity()));
-    put("coa", json!(d.coa.number()));
-    put("conf_max", json!(d.conf_max));
-    put("conf_mean", json!((d.conf_mean * 1e6).round() / 1e6));
-    put("temp_peak_c", json!(d.temp_peak_c));
-    put(
-        "delta_t_k",
-        json!(d.delta_t_k.map(|t| (t * 1e3).round() / 1e3)),
-    );
-    put(
-        "centroid_wgs84",
-        json!([round_deg(d.centroid.lat_deg), round_deg(d.centroid.lon_deg)]),
-    );
-    put("area_m2", json!((d.area_m2 * 1e4).round() / 1e4));
-    put("power_loss_fraction", json!(d.power_loss_fraction));
-    put("observations", json!(d.observation_count));
-    put("flights", json!(d.flight_count));
-    put("uavs", json!(d.uav_count));
-    put(
-        "first_seen",
-        json!(d.first_seen.to_rfc3339_opts(SecondsFormat::AutoSi, true)),
-    );
-    put(
-        "last_seen",
-        json!(d.last_seen.to_rfc3339_opts(SecondsFormat::AutoSi, true)),
-    );
-    let hist: Map<String, Value> = d
-        .class_histogram
-        .iter()
-        .map(|(c, n)| (c.name().to_string(), json!(n)))
-        .collect();
-    put("class_histogram", Value::Object(hist));
-    put(
-        "media",
-        d.media
-            .as_ref()
-            .map(|m| serde_json::to_value(m).expect("media serialises"))
-            .unwrap_or(Value::Null),
-    );
-    for (k, v) in &d.attributes {
-        if !m.contains_key(k) {
-            m.insert(k.clone(), v.clone());
-        }
-    }
+    for_each_field(d, |k, v| {
+        m.insert(k.to_string(), v.to_value());
+    });
     m
 }
 
@@ -166,5 +230,31 @@ pub(crate) mod fixtures {
         );
         let antimeridian = merge_cluster(&[&am]);
         vec![first, hostile, antimeridian]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fields_come_sorted_with_attributes_merged_and_built_ins_winning() {
+        let mut d = fixtures::defects()[0].clone();
+        d.attributes.insert("status".into(), json!("open"));
+        d.attributes.insert("aaa_first".into(), json!(1));
+        d.attributes.insert("zzz_last".into(), json!(2));
+        d.attributes.insert("class".into(), json!("not the class"));
+        let mut names = Vec::new();
+        for_each_field(&d, |k, _| names.push(k.to_string()));
+        let mut sorted = names.clone();
+        sorted.sort();
+        assert_eq!(names, sorted);
+        assert_eq!(names.first().map(String::as_str), Some("aaa_first"));
+        assert_eq!(names.last().map(String::as_str), Some("zzz_last"));
+        assert_eq!(names.len(), FIELD_NAMES.len() + 3);
+        let p = properties(&d);
+        assert_eq!(p["class"], json!(d.class.name()), "a built-in name wins");
+        assert_eq!(p["status"], json!("open"));
+        assert_eq!(p.keys().cloned().collect::<Vec<_>>(), names);
     }
 }
