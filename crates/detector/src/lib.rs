@@ -7,5 +7,6 @@
 //! no image dependencies, so the service never builds them.
 
 pub mod camera;
+pub mod palette;
 pub mod radiometry;
 pub mod reacquire;
