@@ -1,0 +1,286 @@
+//! CLAHE (contrast-limited adaptive histogram equalisation) for the RGB stream, on
+//! luminance, the way OpenCV's `createCLAHE(clipLimit, tileGridSize).apply` does it on an
+//! 8-bit channel: the image (padded by reflection to a multiple of the grid) is cut into
+//! tiles; each tile's histogram is clipped at `clip_limit × tile pixels / 256` (at least 1),
+//! the excess spread evenly with the remainder stepped over the bins; each tile's
+//! cumulative histogram is its lookup table; every pixel blends the tables of the four
+//! nearest tile centres bilinearly. Checked against OpenCV on committed fixtures
+//! (`tests/fixtures`, made by `scripts/fixtures/make_clahe_fixture.py`).
+
+/// CLAHE settings (OpenCV's defaults: clip 40, 8 × 8 tiles; 2.0 is common for imagery).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Clahe {
+    /// Contrast limit, relative to a flat histogram.
+    pub clip_limit: f64,
+    /// Tiles across.
+    pub tiles_x: usize,
+    /// Tiles down.
+    pub tiles_y: usize,
+}
+
+impl Default for Clahe {
+    fn default() -> Self {
+        Clahe {
+            clip_limit: 2.0,
+            tiles_x: 8,
+            tiles_y: 8,
+        }
+    }
+}
+
+/// Reflect-101 index into `0..n` (`-1 → 1`, `n → n − 2`), OpenCV's default border.
+fn reflect101(i: isize, n: usize) -> usize {
+    let n = n as isize;
+    if n == 1 {
+        return 0;
+    }
+    let mut i = i;
+    while i < 0 || i >= n {
+        i = if i < 0 { -i } else { 2 * (n - 1) - i };
+    }
+    i as usize
+}
+
+impl Clahe {
+    /// Equalises one 8-bit channel (`width × height`, row-major).
+    pub fn apply_gray(&self, img: &[u8], width: usize, height: usize) -> Vec<u8> {
+        assert_eq!(img.len(), width * height, "image size");
+        let (tx, ty) = (self.tiles_x.max(1), self.tiles_y.max(1));
+        // The extended image is a multiple of the grid (padded on the right and bottom).
+        let ext_w = if width % tx == 0 {
+            width
+        } else {
+            width + tx - width % tx
+        };
+        let ext_h = if height % ty == 0 {
+            height
+        } else {
+            height + ty - height % ty
+        };
+        let (tw, th) = (ext_w / tx, ext_h / ty);
+        let tile_px = tw * th;
+        let clip = ((self.clip_limit * tile_px as f64 / 256.0) as usize).max(1);
+        let scale = 255.0f32 / tile_px as f32;
+        let mut luts = vec![[0u8; 256]; tx * ty];
+        for (t, lut) in luts.iter_mut().enumerate() {
+            let (cx, cy) = (t % tx, t / tx);
+            let mut hist = [0usize; 256];
+            for y in cy * th..(cy + 1) * th {
+                let sy = reflect101(y as isize, height);
+                for x in cx * tw..(cx + 1) * tw {
+                    hist[img[sy * width + reflect101(x as isize, width)] as usize] += 1;
+                }
+            }
+            if self.clip_limit > 0.0 {
+                let mut clipped = 0;
+                for h in hist.iter_mut() {
+                    if *h > clip {
+                        clipped += *h - clip;
+                        *h = clip;
+                    }
+                }
+                let batch = clipped / 256;
+                let mut residual = clipped - batch * 256;
+                for h in hist.iter_mut() {
+                    *h += batch;
+                }
+                if let Some(step) = 256usize.checked_div(residual) {
+                    let step = step.max(1);
+                    let mut i = 0;
+                    while i < 256 && residual > 0 {
+                        hist[i] += 1;
+                        residual -= 1;
+                        i += step;
+                    }
+                }
+            }
+            let mut sum = 0usize;
+            for (i, h) in hist.iter().enumerate() {
+                sum += h;
+                lut[i] = (sum as f32 * scale).round_ties_even().clamp(0.0, 255.0) as u8;
+            }
+        }
+        let (inv_tw, inv_th) = (1.0f32 / tw as f32, 1.0f32 / th as f32);
+        let mut out = vec![0u8; width * height];
+        for y in 0..height {
+            let tyf = y as f32 * inv_th - 0.5;
+            let ty1 = tyf.floor() as isize;
+            let ya = tyf - ty1 as f32;
+            let (t1, t2) = (ty1.max(0) as usize, ((ty1 + 1) as usize).min(ty - 1));
+            for x in 0..width {
+                let txf = x as f32 * inv_tw - 0.5;
+                let tx1 = txf.floor() as isize;
+                let xa = txf - tx1 as f32;
+                let (s1, s2) = (tx1.max(0) as usize, ((tx1 + 1) as usize).min(tx - 1));
+                let v = img[y * width + x] as usize;
+                let at = |r: usize, c: usize| luts[r * tx + c][v] as f32;
+                let res = (at(t1, s1) * (1.0 - xa) + at(t1, s2) * xa) * (1.0 - ya)
+                    + (at(t2, s1) * (1.0 - xa) + at(t2, s2) * xa) * ya;
+                out[y * width + x] = res.round_ties_even().clamp(0.0, 255.0) as u8;
+            }
+        }
+        out
+    }
+
+    /// Equalises an RGB image (interleaved, 8-bit) on its luminance: to full-range YCbCr
+    /// (BT.601), CLAHE on Y, back; colour (Cb, Cr) is kept.
+    pub fn apply_rgb(&self, rgb: &[u8], width: usize, height: usize) -> Vec<u8> {
+        assert_eq!(rgb.len(), width * height * 3, "image size");
+        let mut y = Vec::with_capacity(width * height);
+        let mut cbcr = Vec::with_capacity(width * height);
+        for p in rgb.chunks_exact(3) {
+            let (r, g, b) = (p[0] as f32, p[1] as f32, p[2] as f32);
+            let l = 0.299 * r + 0.587 * g + 0.114 * b;
+            y.push(l.round().clamp(0.0, 255.0) as u8);
+            cbcr.push((
+                -0.168_736 * r - 0.331_264 * g + 0.5 * b,
+                0.5 * r - 0.418_688 * g - 0.081_312 * b,
+            ));
+        }
+        let ye = self.apply_gray(&y, width, height);
+        let mut out = Vec::with_capacity(rgb.len());
+        for (l, (cb, cr)) in ye.iter().zip(cbcr) {
+            let l = *l as f32;
+            for c in [
+                l + 1.402 * cr,
+                l - 0.344_136 * cb - 0.714_136 * cr,
+                l + 1.772 * cb,
+            ] {
+                out.push(c.round().clamp(0.0, 255.0) as u8);
+            }
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::PathBuf;
+
+    fn read_pgm(name: &str) -> (usize, usize, Vec<u8>) {
+        let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/fixtures")
+            .join(name);
+        let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        // "P5\n{w} {h}\n255\n" then the pixels.
+        let mut fields = Vec::new();
+        let mut at = 0;
+        while fields.len() < 4 {
+            while bytes[at].is_ascii_whitespace() {
+                at += 1;
+            }
+            let start = at;
+            while !bytes[at].is_ascii_whitespace() {
+                at += 1;
+            }
+            fields.push(String::from_utf8(bytes[start..at].to_vec()).unwrap());
+        }
+        assert_eq!(fields[0], "P5");
+        let (w, h): (usize, usize) = (fields[1].parse().unwrap(), fields[2].parse().unwrap());
+        (w, h, bytes[at + 1..].to_vec())
+    }
+
+    /// Tolerance: none. The implementation is bit-exact with OpenCV 5.1.0 on every fixture
+    /// (the padded case included); the fixture script records the OpenCV version. If a
+    /// regenerated fixture from another OpenCV differs, allow one grey level here and say why.
+    #[test]
+    fn matches_opencv_on_the_fixtures() {
+        let cases = std::fs::read_to_string(
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/clahe_cases.txt"),
+        )
+        .unwrap();
+        let mut n = 0;
+        for line in cases
+            .lines()
+            .filter(|l| !l.starts_with('#') && !l.is_empty())
+        {
+            let f: Vec<&str> = line.split_whitespace().collect();
+            let c = Clahe {
+                clip_limit: f[1].parse().unwrap(),
+                tiles_x: f[2].parse().unwrap(),
+                tiles_y: f[3].parse().unwrap(),
+            };
+            let (w, h, input) = read_pgm(&format!("clahe_{}_in.pgm", f[0]));
+            let (_, _, expected) = read_pgm(&format!("clahe_{}_out.pgm", f[0]));
+            let got = c.apply_gray(&input, w, h);
+            let diffs: Vec<i32> = got
+                .iter()
+                .zip(&expected)
+                .map(|(a, b)| (*a as i32 - *b as i32).abs())
+                .collect();
+            let worst = diffs.iter().max().copied().unwrap_or(0);
+            let exact = diffs.iter().filter(|d| **d == 0).count() as f64 / diffs.len() as f64;
+            assert!(worst == 0, "case {}: worst {worst}, exact {exact:.4}", f[0]);
+            n += 1;
+        }
+        assert_eq!(n, 3);
+    }
+
+    #[test]
+    fn low_contrast_spreads_over_more_of_the_range() {
+        // A dim ramp of 20 grey levels comes out with a wider spread (CLAHE is local, so
+        // order is kept within a tile, not across the image).
+        let (w, h) = (64, 64);
+        let img: Vec<u8> = (0..w * h).map(|i| 100 + ((i % w) * 20 / w) as u8).collect();
+        let c = Clahe {
+            clip_limit: 40.0,
+            tiles_x: 2,
+            tiles_y: 2,
+        };
+        let out = c.apply_gray(&img, w, h);
+        let spread = |v: &[u8]| {
+            let m = v.iter().map(|x| *x as f64).sum::<f64>() / v.len() as f64;
+            (v.iter().map(|x| (*x as f64 - m).powi(2)).sum::<f64>() / v.len() as f64).sqrt()
+        };
+        assert!(
+            spread(&out) > 2.0 * spread(&img),
+            "{} vs {}",
+            spread(&out),
+            spread(&img)
+        );
+        // Within the first tile's half (16 px, before any blending with the next tile),
+        // brighter in stays brighter out.
+        assert!(
+            out[..16].windows(2).all(|p| p[1] >= p[0]),
+            "{:?}",
+            &out[..16]
+        );
+    }
+
+    #[test]
+    fn grey_rgb_equals_the_grey_channel_and_colour_survives() {
+        let (w, h, grey) = read_pgm("clahe_a_in.pgm");
+        let rgb: Vec<u8> = grey.iter().flat_map(|g| [*g, *g, *g]).collect();
+        let c = Clahe::default();
+        let out = c.apply_rgb(&rgb, w, h);
+        let eq = c.apply_gray(&grey, w, h);
+        for (px, g) in out.chunks(3).zip(&eq) {
+            assert!(px.iter().all(|v| (*v as i32 - *g as i32).abs() <= 1));
+        }
+        // A reddish image stays reddish.
+        let red: Vec<u8> = grey
+            .iter()
+            .flat_map(|g| [g.saturating_add(60), *g / 2, *g / 2])
+            .collect();
+        let out = c.apply_rgb(&red, w, h);
+        let (r, g): (u64, u64) = out
+            .chunks(3)
+            .fold((0, 0), |a, p| (a.0 + p[0] as u64, a.1 + p[1] as u64));
+        assert!(r > g * 3 / 2);
+    }
+
+    #[test]
+    fn borders_reflect_like_opencv() {
+        assert_eq!(
+            (
+                reflect101(-1, 5),
+                reflect101(-2, 5),
+                reflect101(5, 5),
+                reflect101(6, 5)
+            ),
+            (1, 2, 3, 2)
+        );
+        assert_eq!(reflect101(3, 1), 0);
+    }
+}
