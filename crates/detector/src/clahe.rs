@@ -66,9 +66,14 @@ impl Clahe {
             let (cx, cy) = (t % tx, t / tx);
             let mut hist = [0usize; 256];
             for y in cy * th..(cy + 1) * th {
-                let sy = reflect101(y as isize, height);
-                for x in cx * tw..(cx + 1) * tw {
-                    hist[img[sy * width + reflect101(x as isize, width)] as usize] += 1;
+                let row = &img[reflect101(y as isize, height) * width..][..width];
+                let (x0, x1) = (cx * tw, (cx + 1) * tw);
+                // Inside the image a slice; only the padding reflects.
+                for &v in &row[x0.min(width)..x1.min(width)] {
+                    hist[v as usize] += 1;
+                }
+                for x in x0.max(width)..x1 {
+                    hist[row[reflect101(x as isize, width)] as usize] += 1;
                 }
             }
             if self.clip_limit > 0.0 {
@@ -101,22 +106,29 @@ impl Clahe {
             }
         }
         let (inv_tw, inv_th) = (1.0f32 / tw as f32, 1.0f32 / th as f32);
+        // Per column, once: the two tiles it blends and the weight (OpenCV does the same).
+        let cols: Vec<(usize, usize, f32)> = (0..width)
+            .map(|x| {
+                let txf = x as f32 * inv_tw - 0.5;
+                let tx1 = txf.floor() as isize;
+                let xa = txf - tx1 as f32;
+                (tx1.max(0) as usize, ((tx1 + 1) as usize).min(tx - 1), xa)
+            })
+            .collect();
         let mut out = vec![0u8; width * height];
         for y in 0..height {
             let tyf = y as f32 * inv_th - 0.5;
             let ty1 = tyf.floor() as isize;
             let ya = tyf - ty1 as f32;
             let (t1, t2) = (ty1.max(0) as usize, ((ty1 + 1) as usize).min(ty - 1));
-            for x in 0..width {
-                let txf = x as f32 * inv_tw - 0.5;
-                let tx1 = txf.floor() as isize;
-                let xa = txf - tx1 as f32;
-                let (s1, s2) = (tx1.max(0) as usize, ((tx1 + 1) as usize).min(tx - 1));
-                let v = img[y * width + x] as usize;
-                let at = |r: usize, c: usize| luts[r * tx + c][v] as f32;
-                let res = (at(t1, s1) * (1.0 - xa) + at(t1, s2) * xa) * (1.0 - ya)
-                    + (at(t2, s1) * (1.0 - xa) + at(t2, s2) * xa) * ya;
-                out[y * width + x] = res.round_ties_even().clamp(0.0, 255.0) as u8;
+            let (top, bottom) = (&luts[t1 * tx..(t1 + 1) * tx], &luts[t2 * tx..(t2 + 1) * tx]);
+            let src = &img[y * width..(y + 1) * width];
+            let dst = &mut out[y * width..(y + 1) * width];
+            for ((d, &v), &(s1, s2, xa)) in dst.iter_mut().zip(src).zip(&cols) {
+                let v = v as usize;
+                let res = (top[s1][v] as f32 * (1.0 - xa) + top[s2][v] as f32 * xa) * (1.0 - ya)
+                    + (bottom[s1][v] as f32 * (1.0 - xa) + bottom[s2][v] as f32 * xa) * ya;
+                *d = res.round_ties_even().clamp(0.0, 255.0) as u8;
             }
         }
         out
@@ -126,27 +138,21 @@ impl Clahe {
     /// (BT.601), CLAHE on Y, back; colour (Cb, Cr) is kept.
     pub fn apply_rgb(&self, rgb: &[u8], width: usize, height: usize) -> Vec<u8> {
         assert_eq!(rgb.len(), width * height * 3, "image size");
-        let mut y = Vec::with_capacity(width * height);
-        let mut cbcr = Vec::with_capacity(width * height);
-        for p in rgb.chunks_exact(3) {
-            let (r, g, b) = (p[0] as f32, p[1] as f32, p[2] as f32);
-            let l = 0.299 * r + 0.587 * g + 0.114 * b;
-            y.push(l.round().clamp(0.0, 255.0) as u8);
-            cbcr.push((
-                -0.168_736 * r - 0.331_264 * g + 0.5 * b,
-                0.5 * r - 0.418_688 * g - 0.081_312 * b,
-            ));
-        }
+        // Luma in 16.16 fixed point (BT.601 weights), rounded.
+        let y: Vec<u8> = rgb
+            .chunks_exact(3)
+            .map(|p| {
+                ((19595 * p[0] as u32 + 38470 * p[1] as u32 + 7471 * p[2] as u32 + 32768) >> 16)
+                    as u8
+            })
+            .collect();
         let ye = self.apply_gray(&y, width, height);
+        // Keeping Cb and Cr is adding the luma change to every channel.
         let mut out = Vec::with_capacity(rgb.len());
-        for (l, (cb, cr)) in ye.iter().zip(cbcr) {
-            let l = *l as f32;
-            for c in [
-                l + 1.402 * cr,
-                l - 0.344_136 * cb - 0.714_136 * cr,
-                l + 1.772 * cb,
-            ] {
-                out.push(c.round().clamp(0.0, 255.0) as u8);
+        for ((p, &old), &new) in rgb.chunks_exact(3).zip(&y).zip(&ye) {
+            let d = new as i32 - old as i32;
+            for &c in p {
+                out.push((c as i32 + d).clamp(0, 255) as u8);
             }
         }
         out

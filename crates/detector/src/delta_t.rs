@@ -160,21 +160,26 @@ pub fn detect(
     s: &DeltaTSettings,
 ) -> Vec<HotSpot> {
     let mut out = Vec::new();
-    let medians: Vec<Option<f32>> = modules
+    // Each module's pixels once: for the row reference and for its own components.
+    let measured: Vec<Option<ModulePixels>> = modules
         .iter()
-        .map(|m| module_pixels(temps, width, height, m).map(|p| p.reference))
+        .map(|m| module_pixels(temps, width, height, m))
+        .collect();
+    let medians: Vec<Option<f32>> = measured
+        .iter()
+        .map(|p| p.as_ref().map(|p| p.reference))
         .collect();
     let mut known: Vec<f32> = medians.iter().flatten().copied().collect();
     let row_reference = (known.len() >= 3).then(|| {
         let mid = known.len() / 2;
         *known.select_nth_unstable_by(mid, f32::total_cmp).1
     });
-    for (m, median) in modules.iter().zip(&medians) {
+    for (k, (m, median)) in modules.iter().zip(&medians).enumerate() {
         let (Some(median), Some(row)) = (median, row_reference) else {
             continue;
         };
         if median - row >= s.min_delta_t_k {
-            let p = module_pixels(temps, width, height, m).expect("measured above");
+            let p = measured[k].as_ref().expect("measured above");
             out.push(HotSpot {
                 module_id: m.id.clone(),
                 class: DefectClass::ModuleOffline,
@@ -188,8 +193,8 @@ pub fn detect(
             });
         }
     }
-    for m in modules {
-        let Some(px) = module_pixels(temps, width, height, m) else {
+    for (m, px) in modules.iter().zip(measured) {
+        let Some(px) = px else {
             continue;
         };
         let (bu0, bv0, bu1, bv1) = px.bbox;

@@ -179,13 +179,56 @@ impl Radiometry {
         }
     }
 
-    /// A whole frame → °C, row-major (`NaN` where a count is outside the calibration).
+    /// A whole frame → °C, row-major (`NaN` where a count is outside the calibration). For
+    /// a stream of frames, build a [`CountsToCelsius`] once instead.
     pub fn frame(&self, raw: &[u16]) -> Result<Vec<f32>, RadiometryError> {
         self.validate()?;
         Ok(raw
             .iter()
             .map(|&v| self.celsius(v).map_or(f32::NAN, |t| t as f32))
             .collect())
+    }
+}
+
+/// A conversion table of every 16-bit count for one [`Radiometry`]: built once (about a
+/// millisecond) when the camera or the scene changes, then a frame is a table lookup per
+/// pixel instead of a logarithm and three Planck terms.
+#[derive(Debug, Clone)]
+pub struct CountsToCelsius {
+    table: Vec<f32>,
+    /// What the table converts with (recorded with each frame).
+    pub radiometry: Radiometry,
+}
+
+impl CountsToCelsius {
+    /// Builds the table.
+    pub fn new(radiometry: Radiometry) -> Result<Self, RadiometryError> {
+        radiometry.validate()?;
+        let table = match &radiometry {
+            // The scene terms are the same for every count: work them out once.
+            Radiometry::Planck { profile, scene } => {
+                let tau = profile.transmission(scene.distance_m, scene.air_c, scene.rh_pct);
+                let e = scene.emissivity;
+                let fixed = (1.0 - e) * tau * profile.raw_of(scene.reflected_c)
+                    + (1.0 - tau) * profile.raw_of(scene.air_c);
+                (0..=u16::MAX)
+                    .map(|v| {
+                        profile
+                            .temp_of((v as f64 - fixed) / (e * tau))
+                            .map_or(f32::NAN, |t| t as f32)
+                    })
+                    .collect()
+            }
+            r => (0..=u16::MAX)
+                .map(|v| r.celsius(v).map_or(f32::NAN, |t| t as f32))
+                .collect(),
+        };
+        Ok(CountsToCelsius { table, radiometry })
+    }
+
+    /// One frame → °C.
+    pub fn frame(&self, raw: &[u16]) -> Vec<f32> {
+        raw.iter().map(|&v| self.table[v as usize]).collect()
     }
 }
 
@@ -279,6 +322,27 @@ mod tests {
             },
         };
         assert!(r.celsius(s).unwrap() > 40.0);
+    }
+
+    #[test]
+    fn the_table_gives_what_the_formula_gives() {
+        let r = Radiometry::Planck {
+            profile: PlanckProfile::example_flir(),
+            scene: scene(),
+        };
+        let t = CountsToCelsius::new(r.clone()).unwrap();
+        let raw: Vec<u16> = (0..2000).map(|k| 7000 + k * 17).collect();
+        for (a, b) in t.frame(&raw).iter().zip(r.frame(&raw).unwrap()) {
+            assert!(a == &b || (a.is_nan() && b.is_nan()), "{a} {b}");
+        }
+        assert!(CountsToCelsius::new(Radiometry::Planck {
+            profile: PlanckProfile::example_flir(),
+            scene: Scene {
+                rh_pct: 120.0,
+                ..scene()
+            },
+        })
+        .is_err());
     }
 
     #[test]
