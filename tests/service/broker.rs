@@ -42,6 +42,19 @@ impl Broker {
         b
     }
 
+    /// A broker that keeps nothing on disk: a restart loses every message it held.
+    pub fn start_volatile() -> Broker {
+        let dir = tempfile::tempdir().unwrap();
+        let mut b = Broker {
+            port: free_port(),
+            dir,
+            child: None,
+            extra: "allow_anonymous true\npersistence false\n".into(),
+        };
+        b.spawn();
+        b
+    }
+
     /// A broker that wants a password (`users`, written with the real `mosquitto_passwd`)
     /// and enforces the production ACL, `deploy/mosquitto.acl`.
     pub fn start_with_acl(users: &[(&str, &str)]) -> Broker {
@@ -79,12 +92,14 @@ impl Broker {
         std::fs::write(
             &conf,
             format!(
-                "listener {} 127.0.0.1\n{}persistence true\npersistence_location {}/\nuser root\nmax_queued_messages 100000\n",
+                "listener {} 127.0.0.1\n{}persistence_location {}/\nuser root\nmax_queued_messages 100000\n",
                 self.port,
                 if self.extra.is_empty() {
-                    "allow_anonymous true\n"
+                    "allow_anonymous true\npersistence true\n".to_string()
+                } else if self.extra.contains("persistence") {
+                    self.extra.clone()
                 } else {
-                    &self.extra
+                    format!("{}persistence true\n", self.extra)
                 },
                 self.dir.path().display()
             ),

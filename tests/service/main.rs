@@ -11,5 +11,6 @@ mod maps;
 mod modbus;
 mod mqtt;
 mod ops;
+mod outbox;
 mod serving;
 mod simulate;

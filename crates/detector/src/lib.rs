@@ -1,14 +1,17 @@
 //! # pvfleet-detector
 //!
-//! What the drone's companion computer runs, as a library: so far radiometry (counts → °C,
-//! [`radiometry`]), palettes ([`palette`]), CLAHE ([`clahe`]), the radiometric ΔT detector ([`delta_t`]), the camera model (pixel ↔ WGS84 through the RTK pose, gimbal and lens;
-//! [`camera`]) and the adaptive re-acquisition controller (Rodrigues gimbal update, budget,
-//! confirmation; [`reacquire`]). Pure: no I/O,
-//! no image dependencies, so the service never builds them.
+//! What the drone's companion computer runs, as a library. So far: radiometry (counts → °C,
+//! [`radiometry`]), thermal palettes ([`palette`]), CLAHE for the RGB stream ([`clahe`]),
+//! the radiometric ΔT detector ([`delta_t`]), the camera model (pixel ↔ WGS84 through the
+//! RTK pose, gimbal and lens, [`camera`]), the adaptive re-acquisition controller
+//! (Rodrigues gimbal update, budget, confirmation, [`reacquire`]) and the durable outbox
+//! ([`outbox`], the one module that touches the disk). No image-format dependencies, so the
+//! service never builds them.
 
 pub mod camera;
 pub mod clahe;
 pub mod delta_t;
+pub mod outbox;
 pub mod palette;
 pub mod radiometry;
 pub mod reacquire;
