@@ -4,8 +4,9 @@
 //! [`radiometry`]), thermal palettes ([`palette`]), CLAHE for the RGB stream ([`clahe`]),
 //! the radiometric ΔT detector ([`delta_t`]), the camera model (pixel ↔ WGS84 through the
 //! RTK pose, gimbal and lens, [`camera`]), the adaptive re-acquisition controller
-//! (Rodrigues gimbal update, budget, confirmation, [`reacquire`]) and the durable outbox
-//! ([`outbox`], the one module that touches the disk). No image-format dependencies, so the
+//! (Rodrigues gimbal update, budget, confirmation, [`reacquire`]), the flight pipeline that
+//! chains them into v1 reports ([`pipeline`]) and the durable outbox ([`outbox`], the one
+//! module that touches the disk). No image-format dependencies, so the
 //! service never builds them.
 
 pub mod camera;
@@ -13,5 +14,6 @@ pub mod clahe;
 pub mod delta_t;
 pub mod outbox;
 pub mod palette;
+pub mod pipeline;
 pub mod radiometry;
 pub mod reacquire;

@@ -1,0 +1,321 @@
+//! The onboard pipeline of one flight, without the learned model: each frame's counts to
+//! °C, the site's module layout projected into the frame, the ΔT detector, every hot spot
+//! projected to WGS84 (its centroid and its box's corners); at the end of the flight the
+//! paper's within-flight haversine DBSCAN (core crate) merges the repeats of each defect
+//! and the result is cut into v1 reports.
+//!
+//! Re-acquisition is a separate decision per detection ([`crate::reacquire`]); wiring its
+//! re-shots into this loop needs the gimbal in the loop and is not done here yet.
+
+use crate::camera::{pixel_to_wgs84, wgs84_to_pixel, Intrinsics, Pose};
+use crate::delta_t::{detect, DeltaTSettings, ModuleInFrame};
+use crate::radiometry::CountsToCelsius;
+use chrono::{DateTime, Utc};
+use pvfleet_core::dbscan::{dbscan_haversine, DbscanParams};
+use pvfleet_core::geodesy::LatLon;
+use pvfleet_core::merge::{merge_clusters, Observation};
+use pvfleet_core::report::{Detection, Report};
+
+/// One thermal frame with its pose.
+#[derive(Debug, Clone)]
+pub struct Frame {
+    /// Raw counts, row-major.
+    pub raw: Vec<u16>,
+    /// Pose and gimbal when it was taken.
+    pub pose: Pose,
+    /// When it was taken.
+    pub captured: DateTime<Utc>,
+}
+
+/// A module of the site's layout.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModuleFootprint {
+    /// Its id.
+    pub id: String,
+    /// Its outline, WGS84.
+    pub ring: Vec<LatLon>,
+    /// Its cells.
+    pub cells: u32,
+}
+
+/// What one flight's pipeline holds.
+pub struct FlightPipeline {
+    cam: Intrinsics,
+    counts: CountsToCelsius,
+    modules: Vec<ModuleFootprint>,
+    settings: DeltaTSettings,
+    site: String,
+    uav: String,
+    flight: String,
+    observations: Vec<Observation>,
+    frames: u64,
+}
+
+impl FlightPipeline {
+    /// A pipeline for one flight of `uav` over `site`.
+    pub fn new(
+        cam: Intrinsics,
+        counts: CountsToCelsius,
+        modules: Vec<ModuleFootprint>,
+        site: &str,
+        uav: &str,
+        flight: &str,
+    ) -> Self {
+        FlightPipeline {
+            cam,
+            counts,
+            modules,
+            settings: DeltaTSettings::default(),
+            site: site.into(),
+            uav: uav.into(),
+            flight: flight.into(),
+            observations: Vec::new(),
+            frames: 0,
+        }
+    }
+
+    /// Frames processed so far.
+    pub fn frames(&self) -> u64 {
+        self.frames
+    }
+
+    /// Per-frame detections so far.
+    pub fn detections(&self) -> usize {
+        self.observations.len()
+    }
+
+    /// Runs one frame; returns how many hot spots it found.
+    pub fn process(&mut self, f: &Frame) -> usize {
+        let (w, h) = (self.cam.width as usize, self.cam.height as usize);
+        assert_eq!(f.raw.len(), w * h, "frame size");
+        let temps = self.counts.frame(&f.raw);
+        // The modules wholly in view, as pixel outlines.
+        let in_view: Vec<ModuleInFrame> = self
+            .modules
+            .iter()
+            .filter_map(|m| {
+                let outline: Option<Vec<(f64, f64)>> = m
+                    .ring
+                    .iter()
+                    .map(|p| {
+                        wgs84_to_pixel(&self.cam, &f.pose, *p).filter(|(u, v)| {
+                            (0.0..=w as f64).contains(u) && (0.0..=h as f64).contains(v)
+                        })
+                    })
+                    .collect();
+                Some(ModuleInFrame {
+                    id: m.id.clone(),
+                    outline: outline?,
+                    cells: m.cells,
+                })
+            })
+            .collect();
+        let hot = detect(&temps, w, h, &in_view, &self.settings);
+        for (k, s) in hot.iter().enumerate() {
+            let corners = [
+                (s.bbox.0 as f64, s.bbox.1 as f64),
+                (s.bbox.2 as f64 + 1.0, s.bbox.1 as f64),
+                (s.bbox.2 as f64 + 1.0, s.bbox.3 as f64 + 1.0),
+                (s.bbox.0 as f64, s.bbox.3 as f64 + 1.0),
+            ];
+            let ring: Option<Vec<LatLon>> = corners
+                .iter()
+                .map(|(u, v)| pixel_to_wgs84(&self.cam, &f.pose, *u, *v))
+                .collect();
+            let (Some(ring), Some(centroid)) = (
+                ring,
+                pixel_to_wgs84(&self.cam, &f.pose, s.centroid.0, s.centroid.1),
+            ) else {
+                continue;
+            };
+            self.observations.push(Observation {
+                report_key: self.flight.clone(),
+                detection_id: format!("f{}-{k}", self.frames),
+                uav: self.uav.clone(),
+                flight_id: Some(self.flight.clone()),
+                class: s.class,
+                label: s.class.name().to_string(),
+                conf: s.conf,
+                temp_c: Some(s.peak_c as f64),
+                delta_t_k: Some(s.delta_t_k as f64),
+                centroid,
+                ring,
+                captured: f.captured,
+                media: None,
+            });
+        }
+        self.frames += 1;
+        hot.len()
+    }
+
+    /// Ends the flight: within-flight DBSCAN (`params`, the paper's eps 1 m and min_pts 2
+    /// by default), one detection per cluster, `per_report` detections a report.
+    pub fn finish(self, params: DbscanParams, per_report: usize, at: DateTime<Utc>) -> Vec<Report> {
+        if self.observations.is_empty() {
+            return Vec::new();
+        }
+        let points: Vec<LatLon> = self.observations.iter().map(|o| o.centroid).collect();
+        let Ok(clustering) = dbscan_haversine(&points, params) else {
+            return Vec::new();
+        };
+        let defects = merge_clusters(&self.observations, &clustering);
+        let detections: Vec<Detection> = defects
+            .iter()
+            .enumerate()
+            .map(|(i, d)| Detection {
+                id: format!("clu_{i:04}"),
+                class: d.class,
+                label: d.label.clone(),
+                conf: (d.conf_max * 1000.0).round() / 1000.0,
+                temp_c: d.temp_peak_c.map(|t| (t * 10.0).round() / 10.0),
+                ref_temp_c: match (d.temp_peak_c, d.delta_t_k) {
+                    (Some(t), Some(dt)) => Some(((t - dt) * 10.0).round() / 10.0),
+                    _ => None,
+                },
+                irradiance_wm2: None,
+                centroid: d.centroid,
+                polygon: d.polygon.clone(),
+                media: None,
+                observations: Some(d.observation_count),
+                captured_utc: Some(d.first_seen),
+                extra: Default::default(),
+            })
+            .collect();
+        detections
+            .chunks(per_report.max(1))
+            .enumerate()
+            .map(|(k, chunk)| Report {
+                report_id: Some(format!("{}-{k:03}", self.flight)),
+                site_id: self.site.clone(),
+                uav: self.uav.clone(),
+                flight_id: Some(self.flight.clone()),
+                ts_utc: at,
+                irradiance_wm2: None,
+                detections: chunk.to_vec(),
+                extra: Default::default(),
+            })
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::radiometry::{PlanckProfile, Radiometry, Scene};
+    use pvfleet_core::geodesy::{haversine_m, LocalFrame};
+    use pvfleet_core::layout::{Module, ModuleLayout};
+
+    /// Renders what the camera sees: modules at 45 °C on 30 °C ground, a hot patch
+    /// (`hot`, radius 0.15 m) at 65 °C, as counts.
+    fn render(
+        cam: &Intrinsics,
+        pose: &Pose,
+        layout: &ModuleLayout,
+        hot: LatLon,
+        r: &Radiometry,
+    ) -> Vec<u16> {
+        let (w, h) = (cam.width as usize, cam.height as usize);
+        let mut raw = Vec::with_capacity(w * h);
+        for v in 0..h {
+            for u in 0..w {
+                let p = pixel_to_wgs84(cam, pose, u as f64 + 0.5, v as f64 + 0.5).unwrap();
+                let t = match layout.locate(p) {
+                    Some(_) if haversine_m(p, hot) < 0.15 => 65.0,
+                    Some(_) => 45.0,
+                    None => 30.0,
+                };
+                raw.push(r.counts(t).round() as u16);
+            }
+        }
+        raw
+    }
+
+    #[test]
+    fn three_overlapping_frames_give_one_defect_where_the_truth_is() {
+        let origin = LatLon::new(49.4072, 26.9841);
+        let f = LocalFrame::new(origin);
+        // Three modules of 2 × 1 m in a row along the flight line.
+        let modules: Vec<Module> = (0..3)
+            .map(|k| Module {
+                id: format!("M{k}"),
+                ring: [(0.0, 0.0), (1.0, 0.0), (1.0, 2.0), (0.0, 2.0)]
+                    .iter()
+                    .map(|(x, y)| f.to_geo((x - 0.5, y + k as f64 * 2.05 - 3.0)))
+                    .collect(),
+            })
+            .collect();
+        let layout = ModuleLayout::new(modules.clone()).unwrap();
+        let footprints = modules
+            .iter()
+            .map(|m| ModuleFootprint {
+                id: m.id.clone(),
+                ring: m.ring.clone(),
+                cells: 60,
+            })
+            .collect();
+        let hot = f.to_geo((0.1, 0.3)); // on the middle module
+        let r = Radiometry::Planck {
+            profile: PlanckProfile::example_flir(),
+            scene: Scene {
+                emissivity: 0.9,
+                reflected_c: 10.0,
+                air_c: 25.0,
+                rh_pct: 50.0,
+                distance_m: 8.0,
+            },
+        };
+        // A coarse camera (same field of view as the H20T's thermal, 160 × 128 px).
+        let cam = Intrinsics::ideal(160, 128, 13.5, 48.0);
+        let mut p = FlightPipeline::new(
+            cam,
+            CountsToCelsius::new(r.clone()).unwrap(),
+            footprints,
+            "S1",
+            "U1",
+            "U1-f1",
+        );
+        let t0 = DateTime::parse_from_rfc3339("2026-06-01T09:00:00Z")
+            .unwrap()
+            .to_utc();
+        for k in 0..3 {
+            // Flying north 0.5 m a frame, heading north, camera at nadir, 8 m up.
+            let at = f.to_geo((0.0, -0.5 + 0.5 * k as f64));
+            let pose = Pose {
+                lat_deg: at.lat_deg,
+                lon_deg: at.lon_deg,
+                h_ellipsoid_m: 328.0,
+                altitude_agl_m: 8.0,
+                roll_deg: 0.0,
+                pitch_deg: 0.0,
+                yaw_deg: 0.0,
+                gimbal_pitch_deg: -90.0,
+                gimbal_yaw_deg: 0.0,
+                gimbal_roll_deg: 0.0,
+            };
+            let raw = render(&cam, &pose, &layout, hot, &r);
+            let found = p.process(&Frame {
+                raw,
+                pose,
+                captured: t0 + chrono::Duration::milliseconds(200 * k),
+            });
+            assert_eq!(found, 1, "frame {k}");
+        }
+        assert_eq!((p.frames(), p.detections()), (3, 3));
+        let reports = p.finish(DbscanParams::default(), 50, t0);
+        assert_eq!(reports.len(), 1);
+        let d = &reports[0].detections;
+        assert_eq!(d.len(), 1, "the three sightings are one defect: {d:?}");
+        assert_eq!(d[0].observations, Some(3));
+        assert!(
+            haversine_m(d[0].centroid, hot) < 0.1,
+            "{} m off",
+            haversine_m(d[0].centroid, hot)
+        );
+        let dt = d[0].temp_c.unwrap() - d[0].ref_temp_c.unwrap();
+        assert!((dt - 20.0).abs() < 1.0, "ΔT {dt}");
+        // It is a v1 report the service accepts.
+        let json = serde_json::to_vec(&reports[0]).unwrap();
+        let back = pvfleet_core::report::parse_report(&json, &Default::default()).unwrap();
+        assert_eq!(back.detections.len(), 1);
+    }
+}
