@@ -10,6 +10,7 @@ mod ingest;
 mod maps;
 mod modbus;
 mod mqtt;
+mod onboard;
 mod ops;
 mod outbox;
 mod serving;

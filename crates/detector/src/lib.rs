@@ -6,8 +6,8 @@
 //! RTK pose, gimbal and lens, [`camera`]), the adaptive re-acquisition controller
 //! (Rodrigues gimbal update, budget, confirmation, [`reacquire`]), the flight pipeline that
 //! chains them into v1 reports ([`pipeline`]) and the durable outbox ([`outbox`], the one
-//! module that touches the disk). No image-format dependencies, so the
-//! service never builds them.
+//! module that touches the disk); [`synth`] renders frames with ground truth for tests. No
+//! image-format dependencies, so the service never builds them.
 
 pub mod camera;
 pub mod clahe;
@@ -17,3 +17,4 @@ pub mod palette;
 pub mod pipeline;
 pub mod radiometry;
 pub mod reacquire;
+pub mod synth;

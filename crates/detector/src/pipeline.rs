@@ -202,33 +202,9 @@ impl FlightPipeline {
 mod tests {
     use super::*;
     use crate::radiometry::{PlanckProfile, Radiometry, Scene};
+    use crate::synth::{render, HotPatch, SceneTruth};
     use pvfleet_core::geodesy::{haversine_m, LocalFrame};
     use pvfleet_core::layout::{Module, ModuleLayout};
-
-    /// Renders what the camera sees: modules at 45 °C on 30 °C ground, a hot patch
-    /// (`hot`, radius 0.15 m) at 65 °C, as counts.
-    fn render(
-        cam: &Intrinsics,
-        pose: &Pose,
-        layout: &ModuleLayout,
-        hot: LatLon,
-        r: &Radiometry,
-    ) -> Vec<u16> {
-        let (w, h) = (cam.width as usize, cam.height as usize);
-        let mut raw = Vec::with_capacity(w * h);
-        for v in 0..h {
-            for u in 0..w {
-                let p = pixel_to_wgs84(cam, pose, u as f64 + 0.5, v as f64 + 0.5).unwrap();
-                let t = match layout.locate(p) {
-                    Some(_) if haversine_m(p, hot) < 0.15 => 65.0,
-                    Some(_) => 45.0,
-                    None => 30.0,
-                };
-                raw.push(r.counts(t).round() as u16);
-            }
-        }
-        raw
-    }
 
     #[test]
     fn three_overlapping_frames_give_one_defect_where_the_truth_is() {
@@ -244,7 +220,17 @@ mod tests {
                     .collect(),
             })
             .collect();
-        let layout = ModuleLayout::new(modules.clone()).unwrap();
+        let hot = f.to_geo((0.1, 0.3)); // on the middle module
+        let scene = SceneTruth {
+            layout: ModuleLayout::new(modules.clone()).unwrap(),
+            module_c: 45.0,
+            ground_c: 30.0,
+            hot: vec![HotPatch {
+                centre: hot,
+                radius_m: 0.15,
+                temp_c: 65.0,
+            }],
+        };
         let footprints = modules
             .iter()
             .map(|m| ModuleFootprint {
@@ -253,7 +239,6 @@ mod tests {
                 cells: 60,
             })
             .collect();
-        let hot = f.to_geo((0.1, 0.3)); // on the middle module
         let r = Radiometry::Planck {
             profile: PlanckProfile::example_flir(),
             scene: Scene {
@@ -292,7 +277,7 @@ mod tests {
                 gimbal_yaw_deg: 0.0,
                 gimbal_roll_deg: 0.0,
             };
-            let raw = render(&cam, &pose, &layout, hot, &r);
+            let raw = render(&cam, &pose, &scene, &r);
             let found = p.process(&Frame {
                 raw,
                 pose,

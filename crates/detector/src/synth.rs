@@ -1,0 +1,59 @@
+//! A small renderer of radiometric frames with ground truth, for end-to-end tests of the
+//! pipeline: each pixel's ray meets the ground (the camera model), the module layout says
+//! whether it lands on a module, hot patches add their heat, and the radiometry turns the
+//! temperature into the counts the camera would report.
+
+use crate::camera::{pixel_to_wgs84, Intrinsics, Pose};
+use crate::radiometry::Radiometry;
+use pvfleet_core::geodesy::{haversine_m, LatLon};
+use pvfleet_core::layout::ModuleLayout;
+
+/// A hot patch on a module: centre, radius (m) and temperature (°C).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HotPatch {
+    /// Centre, WGS84.
+    pub centre: LatLon,
+    /// Radius, m.
+    pub radius_m: f64,
+    /// Temperature, °C.
+    pub temp_c: f64,
+}
+
+/// The scene's temperatures.
+#[derive(Debug, Clone)]
+pub struct SceneTruth {
+    /// The modules.
+    pub layout: ModuleLayout,
+    /// Healthy module temperature, °C.
+    pub module_c: f64,
+    /// Ground between modules, °C.
+    pub ground_c: f64,
+    /// Defects.
+    pub hot: Vec<HotPatch>,
+}
+
+/// Renders one frame's counts (row-major) as `cam` at `pose` would see `scene`.
+pub fn render(
+    cam: &Intrinsics,
+    pose: &Pose,
+    scene: &SceneTruth,
+    radiometry: &Radiometry,
+) -> Vec<u16> {
+    let (w, h) = (cam.width as usize, cam.height as usize);
+    let mut raw = Vec::with_capacity(w * h);
+    for v in 0..h {
+        for u in 0..w {
+            let t = match pixel_to_wgs84(cam, pose, u as f64 + 0.5, v as f64 + 0.5) {
+                Some(p) if scene.layout.locate(p).is_some() => scene
+                    .hot
+                    .iter()
+                    .filter(|s| haversine_m(p, s.centre) < s.radius_m)
+                    .map(|s| s.temp_c)
+                    .fold(scene.module_c, f64::max),
+                _ => scene.ground_c,
+            };
+            raw.push(radiometry.counts(t).round().clamp(0.0, 65535.0) as u16);
+        }
+    }
+    raw
+}

@@ -1,0 +1,140 @@
+//! End to end, drone to service: rendered radiometric frames of a small site with two hot
+//! spots go through the onboard pipeline (`pvfleet_detector`), into the durable outbox, to
+//! the service over HTTP with the UAV's ingest token; the outbox empties only on the
+//! service's answer, and the service lists one defect where each true hot spot is.
+
+use crate::helpers::*;
+use pvfleet_core::dbscan::DbscanParams;
+use pvfleet_core::geodesy::{haversine_m, LatLon, LocalFrame};
+use pvfleet_core::layout::{Module, ModuleLayout};
+use pvfleet_detector::camera::{Intrinsics, Pose};
+use pvfleet_detector::outbox::{Outbox, OutboxLimits};
+use pvfleet_detector::pipeline::{FlightPipeline, Frame, ModuleFootprint};
+use pvfleet_detector::radiometry::{CountsToCelsius, PlanckProfile, Radiometry, Scene};
+use pvfleet_detector::synth::{render, HotPatch, SceneTruth};
+use serde_json::Value;
+
+#[tokio::test]
+async fn frames_become_defects_at_the_truth() {
+    let app = spawn_app().await;
+    // The test site's origin (helpers::at), a row of four 2 × 1 m modules going north.
+    let origin = LatLon::new(49.407251, 26.984173);
+    let f = LocalFrame::new(origin);
+    let modules: Vec<Module> = (0..4)
+        .map(|k| Module {
+            id: format!("T0-C{k}"),
+            ring: [(0.0, 0.0), (1.0, 0.0), (1.0, 2.0), (0.0, 2.0)]
+                .iter()
+                .map(|(x, y)| f.to_geo((x - 0.5, y + k as f64 * 2.05)))
+                .collect(),
+        })
+        .collect();
+    let truth = [f.to_geo((0.1, 0.8)), f.to_geo((-0.2, 6.6))];
+    let scene = SceneTruth {
+        layout: ModuleLayout::new(modules.clone()).unwrap(),
+        module_c: 45.0,
+        ground_c: 30.0,
+        hot: truth
+            .iter()
+            .map(|c| HotPatch {
+                centre: *c,
+                radius_m: 0.15,
+                temp_c: 70.0,
+            })
+            .collect(),
+    };
+    let radiometry = Radiometry::Planck {
+        profile: PlanckProfile::example_flir(),
+        scene: Scene {
+            emissivity: 0.9,
+            reflected_c: 10.0,
+            air_c: 25.0,
+            rh_pct: 50.0,
+            distance_m: 8.0,
+        },
+    };
+    let cam = Intrinsics::ideal(160, 128, 13.5, 48.0);
+    let footprints = modules
+        .iter()
+        .map(|m| ModuleFootprint {
+            id: m.id.clone(),
+            ring: m.ring.clone(),
+            cells: 60,
+        })
+        .collect();
+    let mut pipeline = FlightPipeline::new(
+        cam,
+        CountsToCelsius::new(radiometry.clone()).unwrap(),
+        footprints,
+        "S1",
+        "U1",
+        "U1-e2e",
+    );
+    let t0 = chrono::DateTime::parse_from_rfc3339("2026-06-01T09:00:00Z")
+        .unwrap()
+        .to_utc();
+    // Flying north along the row at 8 m, a frame every 0.6 m (a module counts when the
+    // frame holds all of it).
+    for k in 0..16 {
+        let at = f.to_geo((0.0, -0.5 + 0.6 * k as f64));
+        let pose = Pose {
+            lat_deg: at.lat_deg,
+            lon_deg: at.lon_deg,
+            h_ellipsoid_m: 328.0,
+            altitude_agl_m: 8.0,
+            roll_deg: 0.0,
+            pitch_deg: 0.0,
+            yaw_deg: 0.0,
+            gimbal_pitch_deg: -90.0,
+            gimbal_yaw_deg: 0.0,
+            gimbal_roll_deg: 0.0,
+        };
+        pipeline.process(&Frame {
+            raw: render(&cam, &pose, &scene, &radiometry),
+            pose,
+            captured: t0 + chrono::Duration::milliseconds(120 * k),
+        });
+    }
+    assert!(
+        pipeline.detections() >= 4,
+        "each hot spot seen in several frames"
+    );
+    let reports = pipeline.finish(DbscanParams::default(), 50, t0);
+    let dir = tempfile::tempdir().unwrap();
+    let mut outbox = Outbox::open(dir.path(), OutboxLimits::default()).unwrap();
+    for r in &reports {
+        outbox.push(&serde_json::to_vec(r).unwrap()).unwrap();
+    }
+    for p in outbox.pending().unwrap() {
+        let body: Value = serde_json::from_slice(&p.body).unwrap();
+        let (status, answer) = app.post_report(&app.ingest_u1, &body).await;
+        assert_eq!(status, 201, "{answer}");
+        assert!(outbox.confirm(&p.report_id).unwrap());
+    }
+    assert!(outbox.is_empty());
+    let listed = app
+        .get_json("/api/v1/sites/S1/defects?limit=100", &app.admin)
+        .await;
+    let defects = listed["defects"].as_array().unwrap();
+    assert_eq!(defects.len(), 2, "{listed}");
+    for t in truth {
+        let nearest = defects
+            .iter()
+            .map(|d| {
+                let c = &d["centroid_wgs84"];
+                haversine_m(
+                    LatLon::new(c[0].as_f64().unwrap(), c[1].as_f64().unwrap()),
+                    t,
+                )
+            })
+            .fold(f64::MAX, f64::min);
+        assert!(nearest < 0.15, "a defect {nearest:.3} m from the truth");
+    }
+    assert!(
+        defects
+            .iter()
+            .all(|d| d["delta_t_k"].as_f64().unwrap() > 20.0),
+        "{listed}"
+    );
+    app.stop().await;
+}
