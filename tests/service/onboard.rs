@@ -77,18 +77,7 @@ async fn frames_become_defects_at_the_truth() {
     // frame holds all of it).
     for k in 0..16 {
         let at = f.to_geo((0.0, -0.5 + 0.6 * k as f64));
-        let pose = Pose {
-            lat_deg: at.lat_deg,
-            lon_deg: at.lon_deg,
-            h_ellipsoid_m: 328.0,
-            altitude_agl_m: 8.0,
-            roll_deg: 0.0,
-            pitch_deg: 0.0,
-            yaw_deg: 0.0,
-            gimbal_pitch_deg: -90.0,
-            gimbal_yaw_deg: 0.0,
-            gimbal_roll_deg: 0.0,
-        };
+        let pose = Pose::nadir(at, 320.0, 8.0);
         pipeline.process(&Frame {
             raw: render(&cam, &pose, &scene, &radiometry),
             pose,

@@ -213,6 +213,23 @@ pub struct Pose {
 }
 
 impl Pose {
+    /// Level flight heading north at `at`, camera straight down (gimbal pitch −90°),
+    /// `agl_m` above the ground whose ellipsoidal height is `ground_h_m`.
+    pub fn nadir(at: LatLon, ground_h_m: f64, agl_m: f64) -> Pose {
+        Pose {
+            lat_deg: at.lat_deg,
+            lon_deg: at.lon_deg,
+            h_ellipsoid_m: ground_h_m + agl_m,
+            altitude_agl_m: agl_m,
+            roll_deg: 0.0,
+            pitch_deg: 0.0,
+            yaw_deg: 0.0,
+            gimbal_pitch_deg: -90.0,
+            gimbal_yaw_deg: 0.0,
+            gimbal_roll_deg: 0.0,
+        }
+    }
+
     /// Body → NED.
     pub fn body_to_ned(&self) -> Mat3 {
         zyx(self.yaw_deg, self.pitch_deg, self.roll_deg)
@@ -323,18 +340,7 @@ pub(crate) mod tests {
     use pvfleet_core::geodesy::haversine_m;
 
     pub fn nadir() -> Pose {
-        Pose {
-            lat_deg: 49.4072,
-            lon_deg: 26.9841,
-            h_ellipsoid_m: 320.0,
-            altitude_agl_m: 10.0,
-            roll_deg: 0.0,
-            pitch_deg: 0.0,
-            yaw_deg: 0.0,
-            gimbal_pitch_deg: -90.0,
-            gimbal_yaw_deg: 0.0,
-            gimbal_roll_deg: 0.0,
-        }
+        Pose::nadir(LatLon::new(49.4072, 26.9841), 310.0, 10.0)
     }
 
     fn close(a: f64, b: f64, tol: f64) -> bool {

@@ -265,18 +265,7 @@ mod tests {
         for k in 0..3 {
             // Flying north 0.5 m a frame, heading north, camera at nadir, 8 m up.
             let at = f.to_geo((0.0, -0.5 + 0.5 * k as f64));
-            let pose = Pose {
-                lat_deg: at.lat_deg,
-                lon_deg: at.lon_deg,
-                h_ellipsoid_m: 328.0,
-                altitude_agl_m: 8.0,
-                roll_deg: 0.0,
-                pitch_deg: 0.0,
-                yaw_deg: 0.0,
-                gimbal_pitch_deg: -90.0,
-                gimbal_yaw_deg: 0.0,
-                gimbal_roll_deg: 0.0,
-            };
+            let pose = Pose::nadir(at, 320.0, 8.0);
             let raw = render(&cam, &pose, &scene, &r);
             let found = p.process(&Frame {
                 raw,
