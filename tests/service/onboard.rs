@@ -6,12 +6,12 @@
 use crate::helpers::*;
 use pvfleet_core::dbscan::DbscanParams;
 use pvfleet_core::geodesy::{haversine_m, LatLon, LocalFrame};
-use pvfleet_core::layout::{Module, ModuleLayout};
+use pvfleet_core::layout::ModuleLayout;
 use pvfleet_detector::camera::{Intrinsics, Pose};
 use pvfleet_detector::outbox::{Outbox, OutboxLimits};
 use pvfleet_detector::pipeline::{FlightPipeline, Frame, ModuleFootprint};
 use pvfleet_detector::radiometry::{CountsToCelsius, PlanckProfile, Radiometry, Scene};
-use pvfleet_detector::synth::{render, HotPatch, SceneTruth};
+use pvfleet_detector::synth::{module_column, render, HotPatch, SceneTruth};
 use serde_json::Value;
 
 #[tokio::test]
@@ -20,15 +20,7 @@ async fn frames_become_defects_at_the_truth() {
     // The test site's origin (helpers::at), a row of four 2 × 1 m modules going north.
     let origin = LatLon::new(49.407251, 26.984173);
     let f = LocalFrame::new(origin);
-    let modules: Vec<Module> = (0..4)
-        .map(|k| Module {
-            id: format!("T0-C{k}"),
-            ring: [(0.0, 0.0), (1.0, 0.0), (1.0, 2.0), (0.0, 2.0)]
-                .iter()
-                .map(|(x, y)| f.to_geo((x - 0.5, y + k as f64 * 2.05)))
-                .collect(),
-        })
-        .collect();
+    let modules = module_column(origin, 4, 0.0, "T0-C");
     let truth = [f.to_geo((0.1, 0.8)), f.to_geo((-0.2, 6.6))];
     let scene = SceneTruth {
         layout: ModuleLayout::new(modules.clone()).unwrap(),
@@ -54,14 +46,7 @@ async fn frames_become_defects_at_the_truth() {
         },
     };
     let cam = Intrinsics::ideal(160, 128, 13.5, 48.0);
-    let footprints = modules
-        .iter()
-        .map(|m| ModuleFootprint {
-            id: m.id.clone(),
-            ring: m.ring.clone(),
-            cells: 60,
-        })
-        .collect();
+    let footprints = ModuleFootprint::from_modules(&modules, 60);
     let mut pipeline = FlightPipeline::new(
         cam,
         CountsToCelsius::new(radiometry.clone()).unwrap(),

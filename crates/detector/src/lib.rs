@@ -12,6 +12,7 @@
 pub mod camera;
 pub mod clahe;
 pub mod delta_t;
+pub mod frames;
 pub mod outbox;
 pub mod palette;
 pub mod pipeline;

@@ -38,6 +38,23 @@ pub struct ModuleFootprint {
     pub cells: u32,
 }
 
+impl ModuleFootprint {
+    /// Every module of a layout, of `cells` cells each.
+    pub fn from_modules(
+        modules: &[pvfleet_core::layout::Module],
+        cells: u32,
+    ) -> Vec<ModuleFootprint> {
+        modules
+            .iter()
+            .map(|m| ModuleFootprint {
+                id: m.id.clone(),
+                ring: m.ring.clone(),
+                cells,
+            })
+            .collect()
+    }
+}
+
 /// What one flight's pipeline holds.
 pub struct FlightPipeline {
     cam: Intrinsics,
@@ -202,24 +219,16 @@ impl FlightPipeline {
 mod tests {
     use super::*;
     use crate::radiometry::{PlanckProfile, Radiometry, Scene};
-    use crate::synth::{render, HotPatch, SceneTruth};
+    use crate::synth::{module_column, render, HotPatch, SceneTruth};
     use pvfleet_core::geodesy::{haversine_m, LocalFrame};
-    use pvfleet_core::layout::{Module, ModuleLayout};
+    use pvfleet_core::layout::ModuleLayout;
 
     #[test]
     fn three_overlapping_frames_give_one_defect_where_the_truth_is() {
         let origin = LatLon::new(49.4072, 26.9841);
         let f = LocalFrame::new(origin);
         // Three modules of 2 × 1 m in a row along the flight line.
-        let modules: Vec<Module> = (0..3)
-            .map(|k| Module {
-                id: format!("M{k}"),
-                ring: [(0.0, 0.0), (1.0, 0.0), (1.0, 2.0), (0.0, 2.0)]
-                    .iter()
-                    .map(|(x, y)| f.to_geo((x - 0.5, y + k as f64 * 2.05 - 3.0)))
-                    .collect(),
-            })
-            .collect();
+        let modules = module_column(origin, 3, -3.0, "M");
         let hot = f.to_geo((0.1, 0.3)); // on the middle module
         let scene = SceneTruth {
             layout: ModuleLayout::new(modules.clone()).unwrap(),
@@ -231,14 +240,7 @@ mod tests {
                 temp_c: 65.0,
             }],
         };
-        let footprints = modules
-            .iter()
-            .map(|m| ModuleFootprint {
-                id: m.id.clone(),
-                ring: m.ring.clone(),
-                cells: 60,
-            })
-            .collect();
+        let footprints = ModuleFootprint::from_modules(&modules, 60);
         let r = Radiometry::Planck {
             profile: PlanckProfile::example_flir(),
             scene: Scene {

@@ -5,8 +5,24 @@
 
 use crate::camera::{pixel_to_wgs84, Intrinsics, Pose};
 use crate::radiometry::Radiometry;
-use pvfleet_core::geodesy::{haversine_m, LatLon};
-use pvfleet_core::layout::ModuleLayout;
+use pvfleet_core::geodesy::{haversine_m, LatLon, LocalFrame};
+use pvfleet_core::layout::{Module, ModuleLayout};
+
+/// `n` modules of 1 × 2 m (portrait) in a column going north, 5 cm apart, the first one's
+/// south edge `start_north_m` north of `origin` and centred on it east–west; ids
+/// `{prefix}{k}`.
+pub fn module_column(origin: LatLon, n: usize, start_north_m: f64, prefix: &str) -> Vec<Module> {
+    let f = LocalFrame::new(origin);
+    (0..n)
+        .map(|k| Module {
+            id: format!("{prefix}{k}"),
+            ring: [(0.0, 0.0), (1.0, 0.0), (1.0, 2.0), (0.0, 2.0)]
+                .iter()
+                .map(|(x, y)| f.to_geo((x - 0.5, y + k as f64 * 2.05 + start_north_m)))
+                .collect(),
+        })
+        .collect()
+}
 
 /// A hot patch on a module: centre, radius (m) and temperature (°C).
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -1,0 +1,215 @@
+//! `pvdetect run`: a folder of 16-bit TIFF thermal frames and their pose log through the
+//! onboard pipeline (no learned model: the radiometric ΔT detector), into the durable
+//! outbox as v1 reports, ready to be sent and confirmed.
+
+use clap::{Parser, Subcommand};
+use pvfleet_core::dbscan::DbscanParams;
+use pvfleet_core::layout::ModuleLayout;
+use pvfleet_detector::camera::Intrinsics;
+use pvfleet_detector::frames::{read_poses, read_tiff16};
+use pvfleet_detector::outbox::{Outbox, OutboxLimits};
+use pvfleet_detector::pipeline::{FlightPipeline, Frame, ModuleFootprint};
+use pvfleet_detector::radiometry::{CountsToCelsius, PlanckProfile, Radiometry, Scene};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+/// pvdetect runs the onboard pipeline on recorded frames.
+#[derive(Debug, Parser)]
+#[command(name = "pvdetect", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Frames + poses → ΔT detections → WGS84 → within-flight DBSCAN → reports in the outbox.
+    Run(RunArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct RunArgs {
+    /// Folder of 16-bit TIFF thermal frames.
+    #[arg(long)]
+    frames: PathBuf,
+    /// Pose log (CSV: file,captured_utc,lat_deg,lon_deg,h_ellipsoid_m,altitude_agl_m,roll_deg,
+    /// pitch_deg,yaw_deg,gimbal_pitch_deg,gimbal_yaw_deg,gimbal_roll_deg).
+    #[arg(long)]
+    poses: PathBuf,
+    /// The site's module layout (GeoJSON or KML, with module ids).
+    #[arg(long)]
+    layout: PathBuf,
+    /// Site id.
+    #[arg(long)]
+    site: String,
+    /// UAV id.
+    #[arg(long)]
+    uav: String,
+    /// Flight id.
+    #[arg(long)]
+    flight: String,
+    /// Outbox folder (created when missing).
+    #[arg(long)]
+    outbox: PathBuf,
+    /// Camera: h20t-thermal, or WIDTHxHEIGHT:FOCAL_MM:PIXEL_UM for a distortion-free one.
+    #[arg(long, default_value = "h20t-thermal")]
+    camera: String,
+    /// Counts format: `centikelvin`, or `planck:R1,R2,B,F,O` with the scene flags below.
+    #[arg(long, default_value = "centikelvin")]
+    radiometry: String,
+    /// Emissivity (Planck).
+    #[arg(long, default_value_t = 0.85)]
+    emissivity: f64,
+    /// Reflected apparent temperature, °C (Planck).
+    #[arg(long, default_value_t = 0.0)]
+    reflected_c: f64,
+    /// Air temperature, °C (Planck).
+    #[arg(long, default_value_t = 20.0)]
+    air_c: f64,
+    /// Relative humidity, % (Planck).
+    #[arg(long, default_value_t = 50.0)]
+    rh: f64,
+    /// Distance to the modules, m (Planck; default: each frame's height above ground is
+    /// not used, give the typical one).
+    #[arg(long, default_value_t = 10.0)]
+    distance_m: f64,
+    /// Detections per report.
+    #[arg(long, default_value_t = 50)]
+    per_report: usize,
+}
+
+fn camera(spec: &str) -> Result<Intrinsics, String> {
+    if spec == "h20t-thermal" {
+        return Ok(Intrinsics::h20t_thermal());
+    }
+    let bad = || format!("--camera {spec:?}: use h20t-thermal or WIDTHxHEIGHT:FOCAL_MM:PIXEL_UM");
+    let (size, rest) = spec.split_once(':').ok_or_else(bad)?;
+    let (w, h) = size.split_once('x').ok_or_else(bad)?;
+    let (f, p) = rest.split_once(':').ok_or_else(bad)?;
+    let num = |s: &str| s.parse::<f64>().ok().filter(|x| *x > 0.0).ok_or_else(bad);
+    Ok(Intrinsics::ideal(
+        w.parse().map_err(|_| bad())?,
+        h.parse().map_err(|_| bad())?,
+        num(f)?,
+        num(p)?,
+    ))
+}
+
+fn radiometry(a: &RunArgs) -> Result<Radiometry, String> {
+    if a.radiometry == "centikelvin" {
+        return Ok(Radiometry::CentiKelvin);
+    }
+    let consts = a.radiometry.strip_prefix("planck:").ok_or_else(|| {
+        format!(
+            "--radiometry {:?}: use centikelvin or planck:R1,R2,B,F,O",
+            a.radiometry
+        )
+    })?;
+    let v: Vec<f64> = consts
+        .split(',')
+        .map(|x| x.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| {
+            format!(
+                "--radiometry {:?}: five numbers after planck:",
+                a.radiometry
+            )
+        })?;
+    let [r1, r2, b, f, o] = v[..] else {
+        return Err(format!(
+            "--radiometry {:?}: five numbers after planck:",
+            a.radiometry
+        ));
+    };
+    let mut profile = PlanckProfile::example_flir();
+    (
+        profile.name,
+        profile.r1,
+        profile.r2,
+        profile.b,
+        profile.f,
+        profile.o,
+    ) = ("command line".into(), r1, r2, b, f, o);
+    Ok(Radiometry::Planck {
+        profile,
+        scene: Scene {
+            emissivity: a.emissivity,
+            reflected_c: a.reflected_c,
+            air_c: a.air_c,
+            rh_pct: a.rh,
+            distance_m: a.distance_m,
+        },
+    })
+}
+
+fn run(a: &RunArgs) -> Result<String, String> {
+    let cam = camera(&a.camera)?;
+    let counts = CountsToCelsius::new(radiometry(a)?).map_err(|e| e.to_string())?;
+    let text =
+        std::fs::read_to_string(&a.layout).map_err(|e| format!("{}: {e}", a.layout.display()))?;
+    let layout = if a
+        .layout
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("kml"))
+    {
+        ModuleLayout::from_kml(&text)
+    } else {
+        ModuleLayout::from_geojson(&text)
+    }
+    .map_err(|e| format!("{}: {e}", a.layout.display()))?;
+    let modules = ModuleFootprint::from_modules(layout.modules(), 60);
+    let poses = read_poses(&a.poses).map_err(|e| e.to_string())?;
+    if poses.is_empty() {
+        return Err(format!("{}: no frames listed", a.poses.display()));
+    }
+    let mut pipeline = FlightPipeline::new(cam, counts, modules, &a.site, &a.uav, &a.flight);
+    let bar = indicatif::ProgressBar::new(poses.len() as u64);
+    let mut hot = 0;
+    for p in &poses {
+        let (w, h, raw) = read_tiff16(&a.frames.join(&p.file)).map_err(|e| e.to_string())?;
+        if (w, h) != (cam.width, cam.height) {
+            return Err(format!(
+                "{}: {w} × {h} px, the camera is {} × {}",
+                p.file, cam.width, cam.height
+            ));
+        }
+        hot += pipeline.process(&Frame {
+            raw,
+            pose: p.pose,
+            captured: p.captured,
+        });
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let frames = pipeline.frames();
+    let last = poses.last().map(|p| p.captured).expect("not empty");
+    let reports = pipeline.finish(DbscanParams::default(), a.per_report, last);
+    let mut outbox = Outbox::open(&a.outbox, OutboxLimits::default()).map_err(|e| e.to_string())?;
+    let mut detections = 0;
+    for r in &reports {
+        detections += r.detections.len();
+        let body = serde_json::to_vec(r).map_err(|e| e.to_string())?;
+        outbox.push(&body).map_err(|e| e.to_string())?;
+    }
+    Ok(format!(
+        "{frames} frames, {hot} hot spots, {detections} detections in {} reports queued in {} ({} waiting)",
+        reports.len(),
+        a.outbox.display(),
+        outbox.len()
+    ))
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let Command::Run(args) = cli.command;
+    match run(&args) {
+        Ok(line) => {
+            println!("{line}");
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("pvdetect: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}

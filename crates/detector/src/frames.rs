@@ -1,0 +1,211 @@
+//! Frames on disk: 16-bit single-channel TIFF thermal frames (uncompressed, LZW or deflate),
+//! and the pose log that goes with a folder of them (one CSV line per frame).
+
+use crate::camera::Pose;
+use chrono::{DateTime, Utc};
+use std::path::{Path, PathBuf};
+
+/// Why a frame or the pose log could not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum FrameError {
+    /// The file.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// Not a 16-bit single-channel TIFF.
+    #[error("{path}: {message}")]
+    Tiff {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+    /// A bad pose line.
+    #[error("{path} line {line}: {message}")]
+    Pose {
+        /// The file.
+        path: PathBuf,
+        /// The line, from 1.
+        line: usize,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+/// Reads a 16-bit single-channel TIFF: (width, height, counts row-major).
+pub fn read_tiff16(path: &Path) -> Result<(u32, u32, Vec<u16>), FrameError> {
+    let bad = |message: String| FrameError::Tiff {
+        path: path.to_path_buf(),
+        message,
+    };
+    let file = std::fs::File::open(path).map_err(|source| FrameError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let mut dec = tiff::decoder::Decoder::new(std::io::BufReader::new(file))
+        .map_err(|e| bad(e.to_string()))?;
+    let (w, h) = dec.dimensions().map_err(|e| bad(e.to_string()))?;
+    match dec.read_image().map_err(|e| bad(e.to_string()))? {
+        tiff::decoder::DecodingResult::U16(v) if v.len() == (w * h) as usize => Ok((w, h, v)),
+        tiff::decoder::DecodingResult::U16(_) => {
+            Err(bad("more than one channel; a thermal frame has one".into()))
+        }
+        _ => Err(bad(
+            "not 16-bit samples; a radiometric frame is 16-bit".into()
+        )),
+    }
+}
+
+/// Writes a 16-bit single-channel TIFF (uncompressed).
+pub fn write_tiff16(
+    path: &Path,
+    width: u32,
+    height: u32,
+    counts: &[u16],
+) -> Result<(), FrameError> {
+    let io = |source| FrameError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    let file = std::fs::File::create(path).map_err(io)?;
+    let mut enc = tiff::encoder::TiffEncoder::new(std::io::BufWriter::new(file)).map_err(|e| {
+        FrameError::Tiff {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        }
+    })?;
+    enc.write_image::<tiff::encoder::colortype::Gray16>(width, height, counts)
+        .map_err(|e| FrameError::Tiff {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })
+}
+
+/// One line of the pose log.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PoseLine {
+    /// The frame's file name, relative to the frames folder.
+    pub file: String,
+    /// When it was taken.
+    pub captured: DateTime<Utc>,
+    /// The pose.
+    pub pose: Pose,
+}
+
+/// The header of a pose log (the columns, in order).
+pub const POSE_COLUMNS: &str = "file,captured_utc,lat_deg,lon_deg,h_ellipsoid_m,altitude_agl_m,roll_deg,pitch_deg,yaw_deg,gimbal_pitch_deg,gimbal_yaw_deg,gimbal_roll_deg";
+
+/// Reads a pose log: the header [`POSE_COLUMNS`], then one line per frame.
+pub fn read_poses(path: &Path) -> Result<Vec<PoseLine>, FrameError> {
+    let text = std::fs::read_to_string(path).map_err(|source| FrameError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let err = |line: usize, message: String| FrameError::Pose {
+        path: path.to_path_buf(),
+        line,
+        message,
+    };
+    let mut lines = text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty());
+    match lines.next() {
+        Some((_, h)) if h.trim() == POSE_COLUMNS => {}
+        _ => return Err(err(1, format!("the header must be `{POSE_COLUMNS}`"))),
+    }
+    lines
+        .map(|(i, l)| {
+            let f: Vec<&str> = l.split(',').map(str::trim).collect();
+            if f.len() != 12 {
+                return Err(err(i + 1, format!("{} fields, the header has 12", f.len())));
+            }
+            let captured = DateTime::parse_from_rfc3339(f[1])
+                .map_err(|e| err(i + 1, format!("captured_utc {:?}: {e}", f[1])))?
+                .to_utc();
+            let mut n = [0.0f64; 10];
+            for (k, v) in f[2..].iter().enumerate() {
+                n[k] = v
+                    .parse::<f64>()
+                    .ok()
+                    .filter(|x| x.is_finite())
+                    .ok_or_else(|| {
+                        err(i + 1, format!("column {} is not a number: {v:?}", k + 3))
+                    })?;
+            }
+            if !(-90.0..=90.0).contains(&n[0]) || !(-180.0..=180.0).contains(&n[1]) || n[3] <= 0.0 {
+                return Err(err(
+                    i + 1,
+                    "latitude, longitude or height above ground out of range".into(),
+                ));
+            }
+            Ok(PoseLine {
+                file: f[0].to_string(),
+                captured,
+                pose: Pose {
+                    lat_deg: n[0],
+                    lon_deg: n[1],
+                    h_ellipsoid_m: n[2],
+                    altitude_agl_m: n[3],
+                    roll_deg: n[4],
+                    pitch_deg: n[5],
+                    yaw_deg: n[6],
+                    gimbal_pitch_deg: n[7],
+                    gimbal_yaw_deg: n[8],
+                    gimbal_roll_deg: n[9],
+                },
+            })
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_frame_round_trips_through_tiff() {
+        let dir = std::env::temp_dir().join(format!("pvfleet-tiff-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("f.tif");
+        let counts: Vec<u16> = (0..64 * 48).map(|i| (i * 13 % 65521) as u16).collect();
+        write_tiff16(&path, 64, 48, &counts).unwrap();
+        assert_eq!(read_tiff16(&path).unwrap(), (64, 48, counts));
+        std::fs::write(dir.join("bad.tif"), b"not a tiff").unwrap();
+        assert!(read_tiff16(&dir.join("bad.tif")).is_err());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn pose_logs_parse_and_bad_lines_say_where() {
+        let dir = std::env::temp_dir().join(format!("pvfleet-poses-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("poses.csv");
+        std::fs::write(
+            &path,
+            format!(
+                "{POSE_COLUMNS}\nf0.tif,2026-06-01T09:00:00Z,49.4,26.98,330,10,0,0,90,-90,0,0\n"
+            ),
+        )
+        .unwrap();
+        let p = read_poses(&path).unwrap();
+        assert_eq!((p[0].file.as_str(), p[0].pose.yaw_deg), ("f0.tif", 90.0));
+        std::fs::write(
+            &path,
+            format!("{POSE_COLUMNS}\nf0.tif,2026-06-01T09:00:00Z,49.4,x,330,10,0,0,90,-90,0,0\n"),
+        )
+        .unwrap();
+        let e = read_poses(&path).unwrap_err().to_string();
+        assert!(e.contains("line 2") && e.contains("column 4"), "{e}");
+        std::fs::write(&path, "file,when\n").unwrap();
+        assert!(read_poses(&path)
+            .unwrap_err()
+            .to_string()
+            .contains("header"));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

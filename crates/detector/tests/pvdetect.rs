@@ -1,0 +1,123 @@
+//! `pvdetect run` as a user runs it: rendered 16-bit TIFF frames (centi-kelvin), a pose log
+//! and a GeoJSON layout in a folder; the reports land in the outbox, with the hot spot
+//! where the truth is; bad input is one readable line and a non-zero exit.
+
+use pvfleet_core::geodesy::{haversine_m, LatLon, LocalFrame};
+use pvfleet_core::layout::ModuleLayout;
+use pvfleet_detector::camera::{Intrinsics, Pose};
+use pvfleet_detector::frames::{write_tiff16, POSE_COLUMNS};
+use pvfleet_detector::outbox::{Outbox, OutboxLimits};
+use pvfleet_detector::radiometry::Radiometry;
+use pvfleet_detector::synth::{module_column, render, HotPatch, SceneTruth};
+use std::process::Command;
+
+#[test]
+fn frames_in_a_folder_become_reports_in_the_outbox() {
+    let dir = std::env::temp_dir().join(format!("pvdetect-e2e-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(dir.join("frames")).unwrap();
+    let origin = LatLon::new(49.4072, 26.9841);
+    let f = LocalFrame::new(origin);
+    let modules = module_column(origin, 3, 0.0, "M");
+    let features: Vec<serde_json::Value> = modules
+        .iter()
+        .map(|m| {
+            let mut ring: Vec<[f64; 2]> = m.ring.iter().map(|p| [p.lon_deg, p.lat_deg]).collect();
+            ring.push(ring[0]);
+            serde_json::json!({"type": "Feature", "properties": {"module_id": m.id},
+                               "geometry": {"type": "Polygon", "coordinates": [ring]}})
+        })
+        .collect();
+    std::fs::write(
+        dir.join("layout.geojson"),
+        serde_json::json!({"type": "FeatureCollection", "features": features}).to_string(),
+    )
+    .unwrap();
+    let truth = f.to_geo((0.2, 2.9));
+    let scene = SceneTruth {
+        layout: ModuleLayout::new(modules).unwrap(),
+        module_c: 42.0,
+        ground_c: 28.0,
+        hot: vec![HotPatch {
+            centre: truth,
+            radius_m: 0.15,
+            temp_c: 67.0,
+        }],
+    };
+    let cam = Intrinsics::ideal(160, 128, 13.5, 48.0);
+    let mut poses = format!("{POSE_COLUMNS}\n");
+    for k in 0..8 {
+        let at = f.to_geo((0.0, 1.0 + 0.5 * k as f64));
+        let pose = Pose::nadir(at, 320.0, 8.0);
+        let raw = render(&cam, &pose, &scene, &Radiometry::CentiKelvin);
+        let name = format!("f{k:03}.tif");
+        write_tiff16(&dir.join("frames").join(&name), 160, 128, &raw).unwrap();
+        poses.push_str(&format!(
+            "{name},2026-06-01T09:00:{:02}Z,{},{},328,8,0,0,0,-90,0,0\n",
+            k, at.lat_deg, at.lon_deg
+        ));
+    }
+    std::fs::write(dir.join("poses.csv"), poses).unwrap();
+    let run = |extra: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_pvdetect"))
+            .args(["run", "--frames"])
+            .arg(dir.join("frames"))
+            .arg("--poses")
+            .arg(dir.join("poses.csv"))
+            .arg("--layout")
+            .arg(dir.join("layout.geojson"))
+            .args([
+                "--site",
+                "S1",
+                "--uav",
+                "U1",
+                "--flight",
+                "U1-f9",
+                "--camera",
+                "160x128:13.5:48",
+            ])
+            .arg("--outbox")
+            .arg(dir.join("outbox"))
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let out = run(&[]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let line = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        line.starts_with("8 frames,") && line.contains("1 detections in 1 reports"),
+        "{line}"
+    );
+    let ob = Outbox::open(dir.join("outbox"), OutboxLimits::default()).unwrap();
+    let pending = ob.pending().unwrap();
+    assert_eq!(pending.len(), 1);
+    let report = pvfleet_core::report::parse_report(&pending[0].body, &Default::default()).unwrap();
+    assert_eq!(report.detections.len(), 1);
+    let d = &report.detections[0];
+    assert!(
+        haversine_m(d.centroid, truth) < 0.1,
+        "{} m off",
+        haversine_m(d.centroid, truth)
+    );
+    assert!((d.temp_c.unwrap() - 67.0).abs() < 0.5);
+    // Bad input: one readable line, a non-zero exit, nothing new in the outbox.
+    let out = run(&["--radiometry", "planck:1,2"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.starts_with("pvdetect: --radiometry") && err.lines().count() == 1,
+        "{err}"
+    );
+    assert_eq!(
+        Outbox::open(dir.join("outbox"), OutboxLimits::default())
+            .unwrap()
+            .len(),
+        1
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
