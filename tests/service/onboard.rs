@@ -10,9 +10,10 @@ use pvfleet_core::layout::ModuleLayout;
 use pvfleet_detector::camera::{Intrinsics, Pose};
 use pvfleet_detector::outbox::{Outbox, OutboxLimits};
 use pvfleet_detector::pipeline::{FlightPipeline, Frame, ModuleFootprint};
+use pvfleet_detector::publish::drain_http;
 use pvfleet_detector::radiometry::{CountsToCelsius, PlanckProfile, Radiometry, Scene};
 use pvfleet_detector::synth::{module_column, render, HotPatch, SceneTruth};
-use serde_json::Value;
+use std::time::Duration;
 
 #[tokio::test]
 async fn frames_become_defects_at_the_truth() {
@@ -79,12 +80,38 @@ async fn frames_become_defects_at_the_truth() {
     for r in &reports {
         outbox.push(&serde_json::to_vec(r).unwrap()).unwrap();
     }
-    for p in outbox.pending().unwrap() {
-        let body: Value = serde_json::from_slice(&p.body).unwrap();
-        let (status, answer) = app.post_report(&app.ingest_u1, &body).await;
-        assert_eq!(status, 201, "{answer}");
-        assert!(outbox.confirm(&p.report_id).unwrap());
-    }
+    // A report the service can never accept (confidence out of range) must not block
+    // the queue: it is set aside, the others go through.
+    let mut bad = serde_json::to_value(&reports[0]).unwrap();
+    bad["report_id"] = "U1-e2e-bad".into();
+    bad["detections"][0]["conf"] = 2.0.into();
+    outbox.push(bad.to_string().as_bytes()).unwrap();
+    // No service listening yet: nothing is lost, everything waits.
+    let closed = format!("http://127.0.0.1:{}", crate::broker::free_port());
+    let s = drain_http(
+        &mut outbox,
+        &closed,
+        &app.ingest_u1,
+        Duration::from_millis(700),
+    )
+    .await
+    .unwrap();
+    assert_eq!((s.stored, s.left), (0, reports.len() + 1), "{s:?}");
+    assert!(s.retries > 0);
+    let s = drain_http(
+        &mut outbox,
+        &format!("http://{}", app.addr),
+        &app.ingest_u1,
+        Duration::from_secs(20),
+    )
+    .await
+    .unwrap();
+    assert_eq!(
+        (s.stored, s.rejected, s.left),
+        (reports.len(), 1, 0),
+        "{s:?}"
+    );
+    assert!(s.bytes_sent > 0);
     assert!(outbox.is_empty());
     let listed = app
         .get_json("/api/v1/sites/S1/defects?limit=100", &app.admin)

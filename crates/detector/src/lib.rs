@@ -16,6 +16,7 @@ pub mod frames;
 pub mod outbox;
 pub mod palette;
 pub mod pipeline;
+pub mod publish;
 pub mod radiometry;
 pub mod reacquire;
 pub mod synth;

@@ -211,6 +211,27 @@ impl Outbox {
             .collect()
     }
 
+    /// The service refused `report_id` for good: it moves to the outbox's `rejected/`
+    /// folder with `reason` beside it (`.reason`), out of the resend queue. `false` when it
+    /// was not held.
+    pub fn reject(&mut self, report_id: &str, reason: &str) -> Result<bool, OutboxError> {
+        let Some(&seq) = self.by_id.get(report_id) else {
+            return Ok(false);
+        };
+        let dead = self.dir.join("rejected");
+        fs::create_dir_all(&dead).map_err(io_err(&dead))?;
+        let to = dead.join(format!("{seq:016}.report"));
+        fs::write(to.with_extension("reason"), reason).map_err(io_err(&to))?;
+        let from = file_of(&self.dir, seq);
+        fs::rename(&from, &to).map_err(io_err(&from))?;
+        sync_dir(&dead)?;
+        sync_dir(&self.dir)?;
+        self.by_id.remove(report_id);
+        let (_, size) = self.held.remove(&seq).expect("indexed both ways");
+        self.bytes -= size;
+        Ok(true)
+    }
+
     /// The service confirmed `report_id` is stored: it leaves the outbox. `false` when it
     /// was not held (a second receipt for the same report, say).
     pub fn confirm(&mut self, report_id: &str) -> Result<bool, OutboxError> {
@@ -234,6 +255,14 @@ mod tests {
         format!("{{\"report_id\":\"{id}\",\"pad\":\"{}\"}}", "x".repeat(n)).into_bytes()
     }
 
+    fn pending_ids(ob: &Outbox) -> Vec<String> {
+        ob.pending()
+            .unwrap()
+            .into_iter()
+            .map(|p| p.report_id)
+            .collect()
+    }
+
     fn tmpdir(name: &str) -> PathBuf {
         let d = std::env::temp_dir().join(format!("pvfleet-outbox-{name}-{}", std::process::id()));
         let _ = fs::remove_dir_all(&d);
@@ -249,12 +278,7 @@ mod tests {
         }
         drop(ob); // a crash after the pushes returned
         let mut ob = Outbox::open(&dir, OutboxLimits::default()).unwrap();
-        let ids: Vec<String> = ob
-            .pending()
-            .unwrap()
-            .into_iter()
-            .map(|p| p.report_id)
-            .collect();
+        let ids = pending_ids(&ob);
         assert_eq!(ids, ["r-1", "r-2", "r-3"]);
         assert!(ob.confirm("r-2").unwrap());
         assert!(
@@ -263,12 +287,7 @@ mod tests {
         );
         drop(ob);
         let mut ob = Outbox::open(&dir, OutboxLimits::default()).unwrap();
-        let ids: Vec<String> = ob
-            .pending()
-            .unwrap()
-            .into_iter()
-            .map(|p| p.report_id)
-            .collect();
+        let ids = pending_ids(&ob);
         assert_eq!(ids, ["r-1", "r-3"]);
         // New reports come after the old ones, whatever was confirmed.
         ob.push(&report("r-4", 1)).unwrap();
@@ -318,6 +337,22 @@ mod tests {
             2,
             "nothing half written"
         );
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_rejected_report_leaves_the_queue_for_the_rejected_folder() {
+        let dir = tmpdir("reject");
+        let mut ob = Outbox::open(&dir, OutboxLimits::default()).unwrap();
+        ob.push(&report("bad", 5)).unwrap();
+        ob.push(&report("good", 5)).unwrap();
+        assert!(ob.reject("bad", "HTTP 422: /detections/0/conf").unwrap());
+        drop(ob);
+        let ob = Outbox::open(&dir, OutboxLimits::default()).unwrap();
+        let ids = pending_ids(&ob);
+        assert_eq!(ids, ["good"]);
+        let reason = fs::read_to_string(dir.join("rejected/0000000000000000.reason")).unwrap();
+        assert!(reason.contains("422"));
         let _ = fs::remove_dir_all(&dir);
     }
 

@@ -25,6 +25,57 @@ struct Cli {
 enum Command {
     /// Frames + poses → ΔT detections → WGS84 → within-flight DBSCAN → reports in the outbox.
     Run(RunArgs),
+    /// Sends the outbox to the service over HTTP(S); a report leaves it only when stored.
+    Send(SendArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct SendArgs {
+    /// Outbox folder.
+    #[arg(long)]
+    outbox: PathBuf,
+    /// The service's base URL.
+    #[arg(long)]
+    url: String,
+    /// The UAV's ingest token.
+    #[arg(long, env = "PVFLEET_TOKEN", hide_env_values = true)]
+    token: String,
+    /// Give up retrying after this many seconds (what is left stays in the outbox).
+    #[arg(long, default_value_t = 300)]
+    timeout_s: u64,
+}
+
+fn send(a: &SendArgs) -> Result<String, String> {
+    let mut outbox = Outbox::open(&a.outbox, OutboxLimits::default()).map_err(|e| e.to_string())?;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| e.to_string())?;
+    let s = rt
+        .block_on(pvfleet_detector::publish::drain_http(
+            &mut outbox,
+            &a.url,
+            &a.token,
+            std::time::Duration::from_secs(a.timeout_s),
+        ))
+        .map_err(|e| e.to_string())?;
+    let line = format!(
+        "{} stored, {} rejected (see {}/rejected), {} retries, {} bytes sent, {} left",
+        s.stored,
+        s.rejected,
+        a.outbox.display(),
+        s.retries,
+        s.bytes_sent,
+        s.left
+    );
+    if s.left > 0 {
+        Err(format!(
+            "{line}: the service did not answer in {} s",
+            a.timeout_s
+        ))
+    } else {
+        Ok(line)
+    }
 }
 
 #[derive(Debug, clap::Args)]
@@ -201,8 +252,11 @@ fn run(a: &RunArgs) -> Result<String, String> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let Command::Run(args) = cli.command;
-    match run(&args) {
+    let result = match &cli.command {
+        Command::Run(args) => run(args),
+        Command::Send(args) => send(args),
+    };
+    match result {
         Ok(line) => {
             println!("{line}");
             ExitCode::SUCCESS
