@@ -8,7 +8,46 @@
 
 use serde_json::Value;
 use utoipa::openapi::security::{ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme};
-use utoipa::{Modify, OpenApi, ToSchema};
+use utoipa::{IntoParams, Modify, OpenApi, ToSchema};
+
+/// The defect filters of the list, the exports, the network link and the map (one
+/// description for all of them: `api::defects::FILTER_PARAMS` is what they accept).
+#[derive(IntoParams)]
+#[into_params(parameter_in = Query)]
+#[allow(dead_code)]
+pub struct DefectFilters {
+    /// min_lon,min_lat,max_lon,max_lat
+    bbox: Option<String>,
+    /// Canonical classes, comma-separated
+    class: Option<String>,
+    /// none, thermal, safety (or 1, 2, 3), comma-separated
+    severity: Option<String>,
+    /// Statuses, comma-separated
+    status: Option<String>,
+    /// Lowest conf_max, [0, 1]
+    min_conf: Option<f64>,
+    /// RFC 3339
+    first_seen_after: Option<String>,
+    /// RFC 3339
+    first_seen_before: Option<String>,
+    /// RFC 3339
+    last_seen_after: Option<String>,
+    /// RFC 3339
+    last_seen_before: Option<String>,
+    /// Seen on this flight
+    flight: Option<String>,
+    /// Seen by this UAV
+    uav: Option<String>,
+}
+
+/// The token as a query parameter, for clients that send no headers (Google Earth).
+#[derive(IntoParams)]
+#[into_params(parameter_in = Query)]
+#[allow(dead_code)]
+pub struct QueryToken {
+    /// The token, when no Authorization header can be sent
+    access_token: Option<String>,
+}
 
 /// An RFC 9457 problem: every error answer of the API.
 #[derive(ToSchema)]
