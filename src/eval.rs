@@ -12,21 +12,50 @@ pub const BEGIN: &str = "<!-- eval:begin (pvfleet eval --write-docs) -->";
 /// See [`BEGIN`].
 pub const END: &str = "<!-- eval:end -->";
 
-/// What `pvfleet eval` was asked.
+/// The simulated plant and fleet, as `pvfleet eval` and `pvfleet simulate` take them.
 #[derive(Debug, Clone, clap::Args)]
-pub struct EvalArgs {
+pub struct FleetArgs {
     /// Modules of the simulated plant (10,000 ≈ 5 MW).
     #[arg(long, default_value_t = 10_000)]
     pub modules: usize,
     /// UAVs of the fleet.
     #[arg(long, default_value_t = 3)]
     pub uavs: usize,
-    /// Flights per UAV.
+    /// Flights per UAV (a week apart).
     #[arg(long, default_value_t = 2)]
     pub flights: usize,
     /// Seed of the simulation.
     #[arg(long, default_value_t = 2025)]
     pub seed: u64,
+}
+
+impl FleetArgs {
+    /// Refuses a plant smaller than one table or a fleet that flies nothing.
+    pub fn check(&self) -> anyhow::Result<()> {
+        if self.modules < 52 || self.uavs == 0 || self.flights == 0 {
+            bail!("--modules must be at least 52 (one table), --uavs and --flights at least 1");
+        }
+        Ok(())
+    }
+
+    /// The simulation configuration these arguments ask for.
+    pub fn config(&self) -> EvalConfig {
+        EvalConfig {
+            modules: self.modules,
+            uavs: self.uavs,
+            flights_per_uav: self.flights,
+            seed: self.seed,
+            ..Default::default()
+        }
+    }
+}
+
+/// What `pvfleet eval` was asked.
+#[derive(Debug, Clone, clap::Args)]
+pub struct EvalArgs {
+    /// The plant and fleet.
+    #[command(flatten)]
+    pub fleet: FleetArgs,
     /// Directory for the CSV, the SVG plot and the plant's module layout (GeoJSON).
     #[arg(long, default_value = "target/eval")]
     pub out: PathBuf,
@@ -61,7 +90,7 @@ fn write(path: &Path, text: &str) -> anyhow::Result<()> {
 pub fn section(args: &EvalArgs, markdown: &str) -> String {
     let command = format!(
         "pvfleet eval --modules {} --uavs {} --flights {} --seed {}",
-        args.modules, args.uavs, args.flights, args.seed
+        args.fleet.modules, args.fleet.uavs, args.fleet.flights, args.fleet.seed
     );
     format!(
         "Made by `cargo run --release -- eval --write-docs` (`{command}`).\n\n{markdown}\n\
@@ -71,24 +100,11 @@ pub fn section(args: &EvalArgs, markdown: &str) -> String {
     )
 }
 
-/// The configuration `args` ask for.
-pub fn config(args: &EvalArgs) -> EvalConfig {
-    EvalConfig {
-        modules: args.modules,
-        uavs: args.uavs,
-        flights_per_uav: args.flights,
-        seed: args.seed,
-        ..Default::default()
-    }
-}
-
 /// Runs the evaluation and writes its outputs.
 pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
-    if args.modules < 52 || args.uavs == 0 || args.flights == 0 {
-        bail!("--modules must be at least 52 (one table), --uavs and --flights at least 1");
-    }
-    let cfg = config(args);
-    let total = (2 * args.uavs * args.flights + 5) as u64;
+    args.fleet.check()?;
+    let cfg = args.fleet.config();
+    let total = (2 * args.fleet.uavs * args.fleet.flights + 5) as u64;
     let bar = indicatif::ProgressBar::new(total).with_style(
         indicatif::ProgressStyle::with_template(
             "{spinner} simulating flights {bar:30} {pos}/{len} {msg} ({elapsed})",
@@ -158,7 +174,7 @@ mod tests {
             args: EvalArgs,
         }
         let args = Cli::parse_from(["eval"]).args;
-        let out = run(&config(&args), &mut |_| {});
+        let out = run(&args.fleet.config(), &mut |_| {});
         let doc = include_str!("../docs/EVALUATION.md");
         let want = splice(doc, &section(&args, &out.markdown)).unwrap();
         assert!(

@@ -8,10 +8,7 @@
 use anyhow::{bail, Context};
 use pvfleet_core::dbscan::DbscanParams;
 use pvfleet_core::geodesy::{haversine_m, LatLon};
-use pvfleet_sim::flight::{
-    dedup_onboard, fly, plant, reports, seed_defects, Camera, Defect, DetectorModel, FlightPlan,
-};
-use pvfleet_sim::Rng;
+use pvfleet_sim::flight::{dedup_onboard, fly, reports, Camera, Defect, DetectorModel, FlightPlan};
 use serde_json::{json, Value};
 use std::collections::HashMap;
 use std::time::Duration;
@@ -45,24 +42,15 @@ pub struct SimulateArgs {
     /// The site to report on (created when missing).
     #[arg(long, default_value = "SIM-5MW")]
     pub site: String,
-    /// Modules of the simulated plant.
-    #[arg(long, default_value_t = 10_000)]
-    pub modules: usize,
-    /// UAVs of the fleet.
-    #[arg(long, default_value_t = 3)]
-    pub uavs: usize,
-    /// Flights per UAV (a week apart).
-    #[arg(long, default_value_t = 2)]
-    pub flights: usize,
+    /// The plant and fleet (the same as `pvfleet eval` simulates).
+    #[command(flatten)]
+    pub fleet: crate::eval::FleetArgs,
     /// Fly with plain GNSS instead of RTK.
     #[arg(long)]
     pub no_rtk: bool,
     /// Import the plant's module layout first (turns module-aware consolidation on).
     #[arg(long)]
     pub import_layout: bool,
-    /// Seed.
-    #[arg(long, default_value_t = 2025)]
-    pub seed: u64,
 }
 
 /// What the simulated fleet did and how the service's defect list scores against the truth.
@@ -383,9 +371,8 @@ pub fn match_truth(truth: &[Defect], listed: &[LatLon]) -> (usize, usize, usize,
 
 /// Flies the fleet, sends the reports and scores the service's defect list.
 pub async fn simulate(args: &SimulateArgs) -> anyhow::Result<SimulationSummary> {
-    if args.modules < 52 || args.uavs == 0 || args.flights == 0 {
-        bail!("--modules must be at least 52 (one table), --uavs and --flights at least 1");
-    }
+    args.fleet.check()?;
+    let fleet = &args.fleet;
     if args.transport != Transport::Http && args.mqtt_url.is_none() {
         bail!("--transport {:?} needs --mqtt-url", args.transport);
     }
@@ -396,16 +383,14 @@ pub async fn simulate(args: &SimulateArgs) -> anyhow::Result<SimulationSummary> 
         base: args.url.trim_end_matches('/').to_string(),
         admin: args.token.clone(),
     };
-    let p = plant(LatLon::new(49.4072, 26.9841), args.modules, 12);
-    let mut rng = Rng(args.seed);
-    let truth = seed_defects(&p, 0.02, 0.3, &mut rng);
+    let (p, truth) = pvfleet_sim::eval::scenario(&fleet.config());
     let site = args.site.as_str();
     api.ensure(
         "/api/v1/admin/sites",
         json!({"site_id": site, "name": format!("Simulated plant, {:.1} MW", p.megawatts())}),
     )
     .await?;
-    let uavs: Vec<String> = (1..=args.uavs).map(|k| format!("M300-{k:02}")).collect();
+    let uavs: Vec<String> = (1..=fleet.uavs).map(|k| format!("M300-{k:02}")).collect();
     let mut tokens = HashMap::new();
     for u in &uavs {
         api.ensure(
@@ -445,7 +430,7 @@ pub async fn simulate(args: &SimulateArgs) -> anyhow::Result<SimulationSummary> 
         rtk: !args.no_rtk,
         ..Default::default()
     };
-    let n_flights = args.uavs * args.flights;
+    let n_flights = fleet.uavs * fleet.flights;
     let bar = indicatif::ProgressBar::new(n_flights as u64).with_style(
         indicatif::ProgressStyle::with_template(
             "{spinner} {msg:28} {bar:30} {pos}/{len} ({elapsed})",
@@ -477,9 +462,9 @@ pub async fn simulate(args: &SimulateArgs) -> anyhow::Result<SimulationSummary> 
     let mut sent_truths = std::collections::HashSet::new();
     let mut batches: Vec<(String, Vec<String>)> = Vec::new();
     for k in 0..n_flights {
-        let uav = &uavs[k % args.uavs];
-        let week = k / args.uavs;
-        let mut frng = Rng(args.seed ^ (0x5eed_0000 + k as u64));
+        let uav = &uavs[k % fleet.uavs];
+        let week = k / fleet.uavs;
+        let mut frng = pvfleet_sim::eval::flight_rng(fleet.seed, k);
         let f = fly(
             &p,
             &truth,
@@ -502,7 +487,7 @@ pub async fn simulate(args: &SimulateArgs) -> anyhow::Result<SimulationSummary> 
         summary.minutes += f.duration_s / 60.0;
         let t0 = start
             + chrono::Duration::weeks(week as i64)
-            + chrono::Duration::minutes(70 * (k % args.uavs) as i64);
+            + chrono::Duration::minutes(70 * (k % fleet.uavs) as i64);
         let rs = reports(site, uav, &format!("{uav}-w{}", week + 1), t0, &merged, 50);
         summary.bytes_sent += rs.iter().map(String::len).sum::<usize>();
         batches.push((uav.clone(), rs));

@@ -17,12 +17,14 @@ async fn a_simulated_fleet_reports_over_both_transports_and_is_consolidated() {
         mqtt_url: Some(broker.url()),
         transport: Transport::Both,
         site: "SIM".into(),
-        modules: 1040,
-        uavs: 2,
-        flights: 1,
+        fleet: pvfleet::eval::FleetArgs {
+            modules: 1040,
+            uavs: 2,
+            flights: 1,
+            seed: 11,
+        },
         no_rtk: false,
         import_layout: true,
-        seed: 11,
     };
     let s = simulate(&args).await.unwrap();
     assert!(s.reports_mqtt > 0 && s.reports_http > 0, "{s:?}");

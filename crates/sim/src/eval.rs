@@ -52,6 +52,20 @@ impl Default for EvalConfig {
     }
 }
 
+/// The plant and its ground truth for `cfg`: the same for `pvfleet eval` and `pvfleet
+/// simulate`, so the two can be compared figure for figure.
+pub fn scenario(cfg: &EvalConfig) -> (Plant, Vec<Defect>) {
+    let p = plant(LatLon::new(49.4072, 26.9841), cfg.modules, 12);
+    let mut rng = Rng(cfg.seed);
+    let truth = seed_defects(&p, cfg.defect_fraction, 0.3, &mut rng);
+    (p, truth)
+}
+
+/// The random stream of the campaign's `k`-th flight.
+pub fn flight_rng(seed: u64, k: usize) -> Rng {
+    Rng(seed ^ (0x5eed_0000 + k as u64))
+}
+
 /// Scores of one stage.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct StageScore {
@@ -169,7 +183,7 @@ fn campaign(
 ) -> Campaign {
     let mut flights = Vec::with_capacity(n_flights);
     for k in 0..n_flights {
-        let mut rng = Rng(seed ^ (0x5eed_0000 + k as u64));
+        let mut rng = flight_rng(seed, k);
         let f = fly(
             plant,
             truth,
@@ -229,10 +243,7 @@ const RGB_FRAME_MB: f64 = 1.0;
 
 /// Runs the four evaluations. `progress` hears of each flight flown.
 pub fn run(cfg: &EvalConfig, progress: &mut dyn FnMut(&str)) -> EvalOutput {
-    let origin = LatLon::new(49.4072, 26.9841);
-    let p = plant(origin, cfg.modules, 12);
-    let mut rng = Rng(cfg.seed);
-    let truth = seed_defects(&p, cfg.defect_fraction, 0.3, &mut rng);
+    let (p, truth) = scenario(cfg);
     let n_flights = cfg.uavs * cfg.flights_per_uav;
     let mut md = String::new();
     let _ = writeln!(
