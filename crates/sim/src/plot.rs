@@ -1,6 +1,7 @@
 //! A small SVG line chart for the evaluation's sweeps: numeric x, one or more series,
 //! axes with round ticks, a legend. No I/O: the caller writes the string.
 
+use pvfleet_core::export::xml_escape;
 use std::fmt::Write as _;
 
 /// One line of a chart.
@@ -22,12 +23,6 @@ fn nice_step(range: f64, ticks: f64) -> f64 {
         .map(|k| k * p)
         .find(|s| *s >= raw)
         .unwrap_or(10.0 * p)
-}
-
-fn esc(s: &str) -> String {
-    s.replace('&', "&amp;")
-        .replace('<', "&lt;")
-        .replace('>', "&gt;")
 }
 
 /// Renders a line chart, 720 × 420 px. A vertical marker is drawn at `marker_x` when given
@@ -63,7 +58,7 @@ pub fn line_chart(
          <rect width=\"100%\" height=\"100%\" fill=\"#fff\"/>\
          <text x=\"{}\" y=\"22\" font-size=\"15\" font-weight=\"bold\" text-anchor=\"middle\">{}</text>",
         w / 2.0,
-        esc(title)
+        xml_escape(title)
     );
     // Grid and y ticks.
     let mut y = 0.0;
@@ -107,9 +102,9 @@ pub fn line_chart(
         h - b,
         (l + w - r) / 2.0,
         h - 22.0,
-        esc(x_label),
+        xml_escape(x_label),
         (t + h - b) / 2.0,
-        esc(y_label)
+        xml_escape(y_label)
     );
     if let Some(m) = marker_x {
         let _ = write!(
@@ -150,7 +145,7 @@ pub fn line_chart(
             w - r - 166.0,
             w - r - 160.0,
             ly + 4.0,
-            esc(&ser.name),
+            xml_escape(&ser.name),
             c = ser.colour
         );
     }

@@ -8,7 +8,7 @@
 //! `http`, `https`, `gs` and `s3` URLs; anything else (`javascript:` above all) is shown as
 //! text.
 
-use super::{for_each_field, round_deg, xml_escape, Field};
+use super::{for_each_field, push_escaped, round_deg, xml_escape, Field};
 use crate::geodesy::LatLon;
 use crate::merge::DefectSummary;
 use crate::taxonomy::ClassOfAbnormality;
@@ -112,25 +112,6 @@ fn text_el(name: &str, content: String) -> Element {
         content: Some(content),
         children: Vec::new(),
     }
-}
-
-/// Appends `s` escaped for XML text and attributes.
-fn push_escaped(out: &mut String, s: &str) {
-    let mut last = 0;
-    for (i, b) in s.bytes().enumerate() {
-        let rep = match b {
-            b'&' => "&amp;",
-            b'<' => "&lt;",
-            b'>' => "&gt;",
-            b'"' => "&quot;",
-            b'\'' => "&#39;",
-            _ => continue,
-        };
-        out.push_str(&s[last..i]);
-        out.push_str(rep);
-        last = i + 1;
-    }
-    out.push_str(&s[last..]);
 }
 
 fn push_coord(out: &mut String, p: LatLon) {

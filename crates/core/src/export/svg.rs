@@ -7,6 +7,7 @@
 //! metres): over a plant's few kilometres its distortion is far below a pixel, and north is
 //! straight up, which is what the arrow says.
 
+use super::xml_escape;
 use crate::geodesy::{LatLon, MEAN_EARTH_RADIUS_M};
 use crate::merge::DefectSummary;
 use crate::taxonomy::ClassOfAbnormality;
@@ -143,10 +144,6 @@ fn metres_label(m: f64) -> String {
     }
 }
 
-fn escape(s: &str) -> String {
-    super::xml_escape(s)
-}
-
 /// Writes the map one element at a time: [`SvgMapWriter::write_module`] for every module
 /// first, then [`SvgMapWriter::write_defect`] for every defect, then
 /// [`SvgMapWriter::finish`].
@@ -182,8 +179,8 @@ impl<W: Write> SvgMapWriter<W> {
              <rect x=\"{MARGIN}\" y=\"{HEADER}\" width=\"{w}\" height=\"{mh}\" fill=\"#f4f6f2\" \
              stroke=\"#bbb\"/>\n\
              <g id=\"modules\" fill=\"#d5d9de\" stroke=\"#9aa3ad\" stroke-width=\"0.4\">\n",
-            t = escape(title),
-            s = escape(subtitle),
+            t = xml_escape(title),
+            s = xml_escape(subtitle),
             w = frame.map_w,
             mh = frame.map_h.round(),
         )?;
@@ -206,6 +203,7 @@ impl<W: Write> SvgMapWriter<W> {
         })
     }
 
+    /// Appends `ring` as an SVG points list to the line being built.
     fn points(&mut self, ring: &[LatLon]) {
         for (i, p) in ring.iter().enumerate() {
             let (x, y) = self.frame.px(*p);
@@ -248,8 +246,7 @@ impl<W: Write> SvgMapWriter<W> {
         self.line.clear();
         if d.polygon.len() >= 3 && (x1 - x0).max(y1 - y0) >= 2.0 * DOT_R {
             let _ = write!(self.line, "<polygon fill=\"{colour}\" points=\"");
-            let ring = d.polygon.clone();
-            self.points(&ring);
+            self.points(&d.polygon);
             self.line.push_str("\">");
         } else {
             let (x, y) = self.frame.px(d.centroid);
@@ -265,7 +262,7 @@ impl<W: Write> SvgMapWriter<W> {
         let _ = writeln!(
             self.line,
             "<title>{} · {} · CoA {}{dt} · {} sightings</title>{}",
-            escape(&d.id),
+            xml_escape(&d.id),
             d.class.name(),
             d.coa.number(),
             d.observation_count,
