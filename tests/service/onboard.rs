@@ -11,8 +11,8 @@ use pvfleet_detector::camera::{Intrinsics, Pose};
 use pvfleet_detector::outbox::{Outbox, OutboxLimits};
 use pvfleet_detector::pipeline::{FlightPipeline, Frame, ModuleFootprint};
 use pvfleet_detector::publish::drain_http;
-use pvfleet_detector::radiometry::{CountsToCelsius, PlanckProfile, Radiometry, Scene};
-use pvfleet_detector::synth::{module_column, render, HotPatch, SceneTruth};
+use pvfleet_detector::radiometry::CountsToCelsius;
+use pvfleet_detector::synth::{module_column, render, survey_radiometry, HotPatch, SceneTruth};
 use std::time::Duration;
 
 #[tokio::test]
@@ -36,16 +36,7 @@ async fn frames_become_defects_at_the_truth() {
             })
             .collect(),
     };
-    let radiometry = Radiometry::Planck {
-        profile: PlanckProfile::example_flir(),
-        scene: Scene {
-            emissivity: 0.9,
-            reflected_c: 10.0,
-            air_c: 25.0,
-            rh_pct: 50.0,
-            distance_m: 8.0,
-        },
-    };
+    let radiometry = survey_radiometry();
     let cam = Intrinsics::ideal(160, 128, 13.5, 48.0);
     let footprints = ModuleFootprint::from_modules(&modules, 60);
     let mut pipeline = FlightPipeline::new(

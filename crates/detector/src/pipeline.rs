@@ -218,8 +218,8 @@ impl FlightPipeline {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::radiometry::{PlanckProfile, Radiometry, Scene};
-    use crate::synth::{module_column, render, HotPatch, SceneTruth};
+
+    use crate::synth::{module_column, render, survey_radiometry, HotPatch, SceneTruth};
     use pvfleet_core::geodesy::{haversine_m, LocalFrame};
     use pvfleet_core::layout::ModuleLayout;
 
@@ -241,16 +241,7 @@ mod tests {
             }],
         };
         let footprints = ModuleFootprint::from_modules(&modules, 60);
-        let r = Radiometry::Planck {
-            profile: PlanckProfile::example_flir(),
-            scene: Scene {
-                emissivity: 0.9,
-                reflected_c: 10.0,
-                air_c: 25.0,
-                rh_pct: 50.0,
-                distance_m: 8.0,
-            },
-        };
+        let r = survey_radiometry();
         // A coarse camera (same field of view as the H20T's thermal, 160 × 128 px).
         let cam = Intrinsics::ideal(160, 128, 13.5, 48.0);
         let mut p = FlightPipeline::new(

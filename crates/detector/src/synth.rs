@@ -24,6 +24,21 @@ pub fn module_column(origin: LatLon, n: usize, start_north_m: f64, prefix: &str)
         .collect()
 }
 
+/// The radiometry of a typical survey scene for rendered frames: the example FLIR
+/// calibration, glass emissivity 0.9, a 10 °C sky, 25 °C air at 50 % humidity, 8 m away.
+pub fn survey_radiometry() -> Radiometry {
+    Radiometry::Planck {
+        profile: crate::radiometry::PlanckProfile::example_flir(),
+        scene: crate::radiometry::Scene {
+            emissivity: 0.9,
+            reflected_c: 10.0,
+            air_c: 25.0,
+            rh_pct: 50.0,
+            distance_m: 8.0,
+        },
+    }
+}
+
 /// A hot patch on a module: centre, radius (m) and temperature (°C).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct HotPatch {
