@@ -362,13 +362,10 @@ pub async fn accumulators(
     site_id: &str,
     defect_ids: &[String],
 ) -> Result<std::collections::HashMap<String, DefectAccumulator>, StoreError> {
-    // A join on the ids, not `defect_id = ANY($2)`: PostgreSQL's generic plan for the ANY
-    // form (made while the table was small) used the key for the site only and filtered
-    // every defect of it, which halved ingest (docs/BENCHMARKS.md).
+    // Planned for its ids (the ingest transaction forces custom plans, `lock_site`): a
+    // generic plan of this lookup once scanned the whole site (docs/BENCHMARKS.md).
     let rows = sqlx::query(
-        "SELECT d.defect_id, d.acc FROM unnest($2::text[]) AS w(id)
-         JOIN defects d ON d.site_id = $1 AND d.defect_id = w.id
-         WHERE d.acc IS NOT NULL",
+        "SELECT defect_id, acc FROM defects WHERE site_id = $1 AND defect_id = ANY($2) AND acc IS NOT NULL",
     )
     .bind(site_id)
     .bind(defect_ids)
@@ -424,10 +421,9 @@ pub async fn defect_members(
     defect_ids: &[String],
 ) -> Result<Vec<(String, Observation)>, StoreError> {
     let rows = sqlx::query(
-        "SELECT o.defect_id, o.report_key, o.detection_id, o.uav_id, o.flight_id, o.class, o.label, o.conf, o.temp_c,
-                ST_Y(o.centroid::geometry), ST_X(o.centroid::geometry), ST_AsText(o.polygon::geometry), o.captured_at, o.media, o.delta_t_k
-         FROM unnest($2::text[]) AS w(id) JOIN observations o ON o.site_id = $1 AND o.defect_id = w.id
-         ORDER BY o.defect_id, o.obs_seq",
+        "SELECT defect_id, report_key, detection_id, uav_id, flight_id, class, label, conf, temp_c,
+                ST_Y(centroid::geometry), ST_X(centroid::geometry), ST_AsText(polygon::geometry), captured_at, media, delta_t_k
+         FROM observations WHERE site_id = $1 AND defect_id = ANY($2) ORDER BY defect_id, obs_seq",
     )
     .bind(site_id)
     .bind(defect_ids)
