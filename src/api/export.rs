@@ -200,6 +200,22 @@ async fn produce(
     send(sink.finish()?, &tx).await
 }
 
+/// The checks every export-like endpoint (exports, map) makes, in order: the token (header
+/// or `access_token`), the right to read the site, the filters, the site's existence.
+pub(crate) async fn authorised_filters(
+    state: &AppState,
+    headers: &HeaderMap,
+    site_id: &str,
+    raw: Option<&str>,
+) -> Result<(super::QueryAuth, DefectQuery), ApiError> {
+    let auth = principal_or_query_token(state, headers, raw).await?;
+    Reader::Dashboard.check(&auth.principal, site_id)?;
+    let q = super::defects::parse_query(auth.rest.as_deref(), false)
+        .map_err(ApiError::InvalidRequest)?;
+    super::sites::require_site(state, site_id).await?;
+    Ok((auth, q))
+}
+
 /// Streams the site's defects matching the query in `format`.
 pub async fn export(
     state: &AppState,
@@ -208,11 +224,7 @@ pub async fn export(
     raw: Option<String>,
     format: Format,
 ) -> Result<Response, ApiError> {
-    let auth = principal_or_query_token(state, headers, raw.as_deref()).await?;
-    Reader::Dashboard.check(&auth.principal, &site_id)?;
-    let q = super::defects::parse_query(auth.rest.as_deref(), false)
-        .map_err(ApiError::InvalidRequest)?;
-    super::sites::require_site(state, &site_id).await?;
+    let (_, q) = authorised_filters(state, headers, &site_id, raw.as_deref()).await?;
     let task_state = state.clone();
     let body = streamed_body("export", site_id.clone(), |tx| {
         produce(task_state, site_id.clone(), q, format, tx)

@@ -6,7 +6,6 @@
 
 use super::error::ApiError;
 use super::export::{send, send_if_full, streamed_body, Chunk, StreamError};
-use super::{principal_or_query_token, Reader};
 use crate::state::AppState;
 use crate::store::defects::{summary_from_row, summary_query, SortKey};
 use crate::store::{Doing, StoreError};
@@ -137,11 +136,8 @@ pub async fn map_svg(
     Path(site_id): Path<String>,
     RawQuery(raw): RawQuery,
 ) -> Result<Response, ApiError> {
-    let auth = principal_or_query_token(&state, &headers, raw.as_deref()).await?;
-    Reader::Dashboard.check(&auth.principal, &site_id)?;
-    let mut q = super::defects::parse_query(auth.rest.as_deref(), false)
-        .map_err(ApiError::InvalidRequest)?;
-    super::sites::require_site(&state, &site_id).await?;
+    let (auth, mut q) =
+        super::export::authorised_filters(&state, &headers, &site_id, raw.as_deref()).await?;
     let bounds = match q.bbox {
         // A box across the antimeridian is drawn as the site's extent.
         Some([w, s, e, n]) if w <= e => Some(MapBounds {
