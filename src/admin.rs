@@ -3,7 +3,7 @@
 
 use crate::api::error::ApiError;
 use crate::auth::Role;
-use crate::store::{PgStore, Site};
+use crate::store::{Site, Store};
 use serde::{Deserialize, Serialize};
 
 /// Ids follow the report's rules: non-empty, no `/`, `+`, `#` or control characters.
@@ -58,8 +58,7 @@ pub fn parse_consolidation(name: &str) -> Result<bool, ApiError> {
 }
 
 /// Creates a site with clustering settings (defaults: the paper's eps 1.0 m, min_pts 2).
-pub async fn create_site(
-    store: &PgStore,
+pub async fn create_site(store: &impl Store,
     site_id: &str,
     name: Option<&str>,
     eps_m: Option<f64>,
@@ -74,8 +73,7 @@ pub async fn create_site(
 }
 
 /// Registers a UAV on a site.
-pub async fn register_uav(
-    store: &PgStore,
+pub async fn register_uav(store: &impl Store,
     site_id: &str,
     uav_id: &str,
     model: Option<&str>,
@@ -116,7 +114,7 @@ pub struct MadeToken {
 pub const MAX_TOKEN_DAYS: u32 = 3650;
 
 /// Makes and stores a token.
-pub async fn create_token(store: &PgStore, req: &TokenRequest) -> Result<MadeToken, ApiError> {
+pub async fn create_token(store: &impl Store, req: &TokenRequest) -> Result<MadeToken, ApiError> {
     use pvfleet_core::report::ProblemKind::{Missing, OutOfRange};
     match (req.role, &req.uav) {
         (Role::Ingest, None) => {

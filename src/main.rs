@@ -6,7 +6,7 @@ use pvfleet::admin::TokenRequest;
 use pvfleet::auth::Role;
 use pvfleet::config::{Config, Layer, LogFormat};
 use pvfleet::consolidate::ConsolidateArgs;
-use pvfleet::store::PgStore;
+use pvfleet::store::{AnyStore, Store};
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -220,9 +220,9 @@ fn load_config(db: &DbArgs, flags: Layer) -> Result<Config> {
     Ok(Config::resolve(layer.overlay(flags))?)
 }
 
-async fn store(db: &DbArgs) -> Result<PgStore> {
+async fn store(db: &DbArgs) -> Result<AnyStore> {
     let config = load_config(db, Layer::default())?;
-    let store = PgStore::connect(&config.database_url, 2, Duration::from_secs(10)).await?;
+    let store = AnyStore::connect(&config.database_url, 2, Duration::from_secs(10)).await?;
     store.migrate().await?;
     Ok(store)
 }
@@ -269,7 +269,7 @@ async fn run(cli: Cli) -> Result<()> {
         }
         Command::Migrate(db) => {
             let config = load_config(&db, Layer::default())?;
-            let s = PgStore::connect(&config.database_url, 2, Duration::from_secs(10)).await?;
+            let s = AnyStore::connect(&config.database_url, 2, Duration::from_secs(10)).await?;
             let postgis = s.migrate().await?;
             println!(
                 "database at {} is migrated (PostGIS {postgis})",
@@ -285,7 +285,7 @@ async fn run(cli: Cli) -> Result<()> {
             consolidation,
         } => {
             let config = load_config(&db, Layer::default())?;
-            let s = PgStore::connect(&config.database_url, 2, Duration::from_secs(10)).await?;
+            let s = AnyStore::connect(&config.database_url, 2, Duration::from_secs(10)).await?;
             s.migrate().await?;
             let state = pvfleet::state::AppState::new(config, s);
             let module_aware = consolidation
@@ -318,7 +318,7 @@ async fn run(cli: Cli) -> Result<()> {
                 pvfleet_core::layout::ModuleLayout::from_geojson(&text)?
             };
             let config = load_config(&db, Layer::default())?;
-            let s = PgStore::connect(&config.database_url, 2, Duration::from_secs(10)).await?;
+            let s = AnyStore::connect(&config.database_url, 2, Duration::from_secs(10)).await?;
             s.migrate().await?;
             let state = pvfleet::state::AppState::new(config, s);
             let r = pvfleet::layout::import_layout(&state, &site, &layout, keep_plain).await?;
@@ -343,7 +343,7 @@ async fn run(cli: Cli) -> Result<()> {
             module_power_w,
         }) => {
             let config = load_config(&db, Layer::default())?;
-            let s = PgStore::connect(&config.database_url, 2, Duration::from_secs(10)).await?;
+            let s = AnyStore::connect(&config.database_url, 2, Duration::from_secs(10)).await?;
             s.migrate().await?;
             let state = pvfleet::state::AppState::new(config, s);
             let r = pvfleet::severity::set_site_severity(

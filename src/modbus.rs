@@ -8,6 +8,7 @@
 //! the database cannot answer, the read fails with exception 4 (server device failure)
 //! rather than serving stale registers.
 
+use crate::store::Store;
 use crate::state::AppState;
 use crate::store::sites::ScadaSummary;
 use pvfleet_core::taxonomy::DefectClass;
@@ -153,7 +154,7 @@ impl tokio_modbus::server::Service for SummaryService {
         }
         let state = self.state.clone();
         Box::pin(async move {
-            let summary = crate::store::sites::scada_summary(state.store.pool(), &site)
+            let summary = state.store.scada_summary(&site)
                 .await
                 .map_err(|e| {
                     tracing::warn!(%site, error = %e, "Modbus read: the database did not answer");

@@ -10,12 +10,10 @@
 
 use crate::fleet::SiteFleet;
 use crate::state::AppState;
-use crate::store::reports::{self, observations_since};
-use crate::store::{Doing, StoreError};
+use crate::store::{summarise_defects, SiteTx, Store, StoreError};
 use pvfleet_core::dbscan::DbscanParams;
 use pvfleet_core::fleet::FleetClustering;
 use serde_json::json;
-use sqlx::Row;
 use std::collections::{BTreeMap, HashMap, HashSet};
 
 /// What a recluster changed.
@@ -51,13 +49,8 @@ pub async fn recluster(
     let mut fleet_slot = slot.lock().await;
     // Whatever happens, this replica rebuilds its state from the database next time.
     *fleet_slot = None;
-    let mut tx = state
-        .store
-        .pool()
-        .begin()
-        .await
-        .doing("starting the recluster")?;
-    let Some(mut site) = reports::lock_site(&mut tx, site_id).await? else {
+    let mut tx = state.store.begin().await?;
+    let Some(mut site) = tx.lock_site(site_id).await? else {
         return Err(StoreError::NotFound(format!(
             "site {site_id} does not exist"
         )));
@@ -65,9 +58,7 @@ pub async fn recluster(
     site.eps_m = eps_m.unwrap_or(site.eps_m);
     site.min_pts = min_pts.unwrap_or(site.min_pts);
     site.module_aware = module_aware.unwrap_or(site.module_aware);
-    let layout = reports::load_layout(&mut tx, site_id)
-        .await?
-        .map(std::sync::Arc::new);
+    let layout = tx.load_layout(site_id).await?.map(std::sync::Arc::new);
     if site.module_aware && layout.is_none() {
         return Err(StoreError::Conflict(format!(
             "site {site_id} has no module layout: import one before turning module-aware consolidation on"
@@ -79,31 +70,12 @@ pub async fn recluster(
     };
     let mut clustering = FleetClustering::new(params)
         .map_err(|e| StoreError::Conflict(format!("unusable settings: {e}")))?;
-    sqlx::query("UPDATE sites SET eps_m = $2, min_pts = $3, consolidation = $4 WHERE site_id = $1")
-        .bind(site_id)
-        .bind(site.eps_m)
-        .bind(site.min_pts)
-        .bind(if site.module_aware {
-            "module_aware"
-        } else {
-            "plain"
-        })
-        .execute(&mut *tx)
-        .await
-        .doing("saving the site's settings")?;
+    tx.save_clustering(site_id, site.eps_m, site.min_pts, site.module_aware)
+        .await?;
     // Replay every report in committed order.
-    let rows = observations_since(&mut tx, site_id, 0).await?;
+    let rows = tx.observations_since(site_id, 0).await?;
     crate::fleet::replay(&mut clustering, &rows, site.module_aware);
-    let old: Vec<(i64, String)> = sqlx::query(
-        "SELECT obs_seq, defect_id FROM observations WHERE site_id = $1 ORDER BY obs_seq",
-    )
-    .bind(site_id)
-    .fetch_all(&mut *tx)
-    .await
-    .doing("reading the current assignment")?
-    .into_iter()
-    .map(|r| (r.get(0), r.get(1)))
-    .collect();
+    let old: Vec<(i64, String)> = tx.observation_defects(site_id).await?;
     let new: Vec<String> = (0..old.len() as u32)
         .map(|o| clustering.defect_of(o).to_string())
         .collect();
@@ -158,13 +130,14 @@ pub async fn recluster(
         .filter(|(o, n)| &o.1 != *n)
         .map(|(o, n)| (o.0, n.clone()))
         .collect();
-    reports::move_observations(&mut tx, site_id, &moves).await?;
+    tx.move_observations(site_id, &moves).await?;
     let ids: Vec<String> = new_members.keys().map(|s| s.to_string()).collect();
-    let mut summaries = reports::summarise_defects(&mut tx, site_id, &ids).await?;
+    let mut summaries = summarise_defects(&mut tx, site_id, &ids).await?;
     for (s, _) in &mut summaries {
         s.grade(&site.severity);
     }
-    reports::upsert_defects(&mut tx, site_id, summaries.iter().map(|(s, a)| (s, a))).await?;
+    let rows_out: Vec<_> = summaries.iter().map(|(s, a)| (s, a)).collect();
+    tx.upsert_defects(site_id, &rows_out).await?;
     let mut events = Vec::new();
     let reason = format!(
         "recluster at eps {} m, min_pts {}",
@@ -174,7 +147,7 @@ pub async fn recluster(
         .iter()
         .map(|(f, i)| (f.to_string(), i.to_string()))
         .collect();
-    reports::record_merges(&mut tx, site_id, &pairs, &reason, None).await?;
+    tx.record_merges(site_id, &pairs, &reason, None).await?;
     for (from, into) in &absorbed {
         events.push((
             "merged",
@@ -192,8 +165,8 @@ pub async fn recluster(
             events.push((kind, s.id.clone(), json!({"class": s.class.name(), "coa": s.coa.number(), "observations": s.observation_count, "reason": "recluster"})));
         }
     }
-    reports::journal(&mut tx, site_id, &events).await?;
-    tx.commit().await.doing("committing the recluster")?;
+    tx.journal(site_id, &events).await?;
+    tx.commit().await?;
     *fleet_slot = Some(SiteFleet {
         clustering,
         seq: site.consolidation_seq,

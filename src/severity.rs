@@ -3,11 +3,9 @@
 //! (`escalated` when worse, `updated` when better), so SCADA follows.
 
 use crate::state::AppState;
-use crate::store::reports;
-use crate::store::{Doing, StoreError};
+use crate::store::{SiteTx, Store, StoreError};
 use pvfleet_core::taxonomy::{DefectClass, SeverityThresholds};
 use serde_json::json;
-use sqlx::Row;
 
 /// The settings to change (`None`: keep).
 #[derive(Debug, Clone, Default, serde::Deserialize)]
@@ -61,13 +59,8 @@ pub async fn set_site_severity(
             ));
         }
     }
-    let mut tx = state
-        .store
-        .pool()
-        .begin()
-        .await
-        .doing("starting the severity change")?;
-    let Some(site) = reports::lock_site(&mut tx, site_id).await? else {
+    let mut tx = state.store.begin().await?;
+    let Some(site) = tx.lock_site(site_id).await? else {
         return Err(StoreError::NotFound(format!("site {site_id} does not exist")).into());
     };
     let thresholds = SeverityThresholds {
@@ -82,38 +75,25 @@ pub async fn set_site_severity(
         };
         SeverityError::Invalid(field, m)
     })?;
-    let power: f64 = sqlx::query_scalar(
-        "UPDATE sites SET coa2_delta_t_k = $2, coa3_delta_t_k = $3, module_power_w = COALESCE($4, module_power_w)
-         WHERE site_id = $1 RETURNING module_power_w",
-    )
-    .bind(site_id)
-    .bind(thresholds.coa2_delta_t_k)
-    .bind(thresholds.coa3_delta_t_k)
-    .bind(s.module_power_w)
-    .fetch_one(&mut *tx)
-    .await
-    .doing("saving the severity settings")?;
-    let rows = sqlx::query(
-        "SELECT defect_id, class, delta_t_k, coa, temp_peak_c FROM defects
-         WHERE site_id = $1 AND merged_into IS NULL ORDER BY defect_id",
-    )
-    .bind(site_id)
-    .fetch_all(&mut *tx)
-    .await
-    .doing("reading the site's defects")?;
-    let mut ids = Vec::new();
+    let power = tx
+        .save_severity(
+            site_id,
+            thresholds.coa2_delta_t_k,
+            thresholds.coa3_delta_t_k,
+            s.module_power_w,
+        )
+        .await?;
+    let rows = tx.live_grades(site_id).await?;
     let mut coas = Vec::new();
     let mut events = Vec::new();
     let (mut escalated, mut eased) = (0, 0);
-    for r in &rows {
-        let id: String = r.get(0);
-        let class = DefectClass::from_label(&r.get::<String, _>(1));
-        let old: i16 = r.get(3);
-        let new = thresholds.grade(class, r.get(2));
-        if new.number() as i16 == old {
+    for (id, class, delta_t, old, temp) in &rows {
+        let class = DefectClass::from_label(class);
+        let new = thresholds.grade(class, *delta_t);
+        if new.number() as i16 == *old {
             continue;
         }
-        let worse = new.number() as i16 > old;
+        let worse = new.number() as i16 > *old;
         if worse {
             escalated += 1;
         } else {
@@ -123,24 +103,14 @@ pub async fn set_site_severity(
             if worse { "escalated" } else { "updated" },
             id.clone(),
             json!({"class": class.name(), "coa": new.number(), "severity": new.severity(),
-                   "temp_peak_c": r.get::<Option<f64>, _>(4), "from_coa": old,
+                   "temp_peak_c": temp, "from_coa": old,
                    "reason": "the site's severity thresholds changed"}),
         ));
-        ids.push(id);
-        coas.push(new.number() as i16);
+        coas.push((id.clone(), new.number() as i16));
     }
-    sqlx::query(
-        "UPDATE defects d SET coa = x.c, updated_at = now() FROM UNNEST($2::text[], $3::int2[]) AS x(i, c)
-         WHERE d.site_id = $1 AND d.defect_id = ANY($2::text[]) AND d.defect_id = x.i",
-    )
-    .bind(site_id)
-    .bind(&ids)
-    .bind(&coas)
-    .execute(&mut *tx)
-    .await
-    .doing("regrading defects")?;
-    reports::journal(&mut tx, site_id, &events).await?;
-    tx.commit().await.doing("committing the severity change")?;
+    tx.set_coas(site_id, &coas).await?;
+    tx.journal(site_id, &events).await?;
+    tx.commit().await?;
     Ok(Regrade {
         thresholds,
         module_power_w: power,

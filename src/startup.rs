@@ -3,7 +3,7 @@
 
 use crate::config::Config;
 use crate::state::AppState;
-use crate::store::PgStore;
+use crate::store::{AnyStore, Store};
 use std::future::Future;
 use std::net::SocketAddr;
 use std::time::Duration;
@@ -36,14 +36,14 @@ impl Application {
     /// Connects to the database, migrates it, checks PostGIS and binds the listener (port 0
     /// picks a free one).
     pub async fn build(config: Config) -> Result<Application, StartError> {
-        let store = PgStore::connect(
+        let store = AnyStore::connect(
             &config.database_url,
             config.db_max_connections,
             Duration::from_secs(30),
         )
         .await?;
-        let postgis = store.migrate().await?;
-        tracing::info!(database = %config.redacted_database_url(), %postgis, "database ready");
+        let version = store.migrate().await?;
+        tracing::info!(database = %config.redacted_database_url(), backend = store.backend(), %version, "database ready");
         let listener =
             TcpListener::bind(config.listen)
                 .await

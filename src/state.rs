@@ -3,7 +3,7 @@
 use crate::config::Config;
 use crate::fleet::FleetCache;
 use crate::metrics::Metrics;
-use crate::store::PgStore;
+use crate::store::AnyStore;
 use std::sync::Arc;
 
 /// Shared application state (cheap to clone).
@@ -15,7 +15,7 @@ pub struct Inner {
     /// The resolved configuration.
     pub config: Config,
     /// The database.
-    pub store: PgStore,
+    pub store: AnyStore,
     /// Per-site fleet clustering.
     pub fleets: FleetCache,
     /// Prometheus metrics.
@@ -24,7 +24,7 @@ pub struct Inner {
 
 impl AppState {
     /// Bundles the parts.
-    pub fn new(config: Config, store: PgStore) -> Self {
+    pub fn new(config: Config, store: AnyStore) -> Self {
         AppState(Arc::new(Inner {
             config,
             store,

@@ -2,6 +2,7 @@
 //! workflow (`PATCH /api/v1/defects/{id}`). Query parameters are checked all at once and
 //! every bad one is named (pointer `/name`, the query read as an object).
 
+use crate::store::Store;
 use super::error::ApiError;
 use super::{principal, Reader};
 use crate::state::AppState;
@@ -303,7 +304,7 @@ pub async fn list_defects(
     Reader::Dashboard.check(&p, &site_id)?;
     let q = parse_query(raw.as_deref(), true).map_err(ApiError::InvalidRequest)?;
     super::sites::require_site(&state, &site_id).await?;
-    let page = store::list(state.store.pool(), &site_id, &q).await?;
+    let page = state.store.list_defects(&site_id, &q).await?;
     let next_cursor = page.next.as_ref().map(Cursor::encode);
     let next = next_cursor.as_ref().map(|c| {
         let mut pairs: Vec<(String, String)> = raw
@@ -454,7 +455,7 @@ pub async fn patch_defect(
     let change: StatusChange = super::json_body(&body)?;
     check_change(&change)?;
     let not_found = || ApiError::NotFound(format!("no defect {defect_id:?}"));
-    let site = store::site_of(state.store.pool(), &defect_id)
+    let site = state.store.site_of(&defect_id)
         .await?
         .ok_or_else(not_found)?;
     if !p.allows_site(&site) {
@@ -464,18 +465,19 @@ pub async fn patch_defect(
         Some(by) => format!("{by} (token {})", p.token_id),
         None => format!("token {}", p.token_id),
     };
-    match store::change_status(
-        state.store.pool(),
-        &site,
-        &defect_id,
-        &change.status,
-        change.expected_status.as_deref(),
-        change.comment.as_deref(),
-        &actor,
-        &p.token_id,
-        transition_allowed,
-    )
-    .await?
+    match state
+        .store
+        .change_status(&crate::store::StatusChange {
+            site_id: &site,
+            defect_id: &defect_id,
+            to: &change.status,
+            expected: change.expected_status.as_deref(),
+            comment: change.comment.as_deref(),
+            actor: &actor,
+            token_id: &p.token_id,
+            allowed: transition_allowed,
+        })
+        .await?
     {
         store::StatusOutcome::Changed(v) | store::StatusOutcome::Unchanged(v) => {
             Ok(Json(v).into_response())

@@ -7,8 +7,8 @@
 use super::error::ApiError;
 use super::{principal_or_query_token, take_param, Reader};
 use crate::state::AppState;
-use crate::store::defects::{summary_from_row, summary_query, DefectQuery};
-use crate::store::{Doing, StoreError};
+use crate::store::defects::DefectQuery;
+use crate::store::{Store, StoreError};
 use axum::body::Body;
 use axum::extract::{Path, RawQuery, State};
 use axum::http::{header, HeaderMap};
@@ -65,6 +65,9 @@ enum Sink {
 }
 
 /// Why a streamed body stopped early.
+/// Rows read ahead of the writer: bounds an export's memory whatever the site's size.
+pub(crate) const ROWS_IN_FLIGHT: usize = 256;
+
 #[derive(Debug, thiserror::Error)]
 pub(crate) enum StreamError {
     /// The client went away: nothing to report.
@@ -189,14 +192,22 @@ async fn produce(
     format: Format,
     tx: tokio::sync::mpsc::Sender<Chunk>,
 ) -> Result<(), StreamError> {
-    use futures_util::TryStreamExt;
     let mut sink = Sink::new(format, &format!("{site_id} defects"))?;
-    let mut query = summary_query(&site_id, &q);
-    let mut rows = query.build().fetch(state.store.pool());
-    while let Some(row) = rows.try_next().await.doing("reading defects to export")? {
-        sink.write(&summary_from_row(&row))?;
-        send_if_full(sink.buffer(), &tx).await?;
-    }
+    let (rows_tx, rows) = tokio::sync::mpsc::channel(ROWS_IN_FLIGHT);
+    let reader = state.store.stream_defects(&site_id, &q, rows_tx);
+    let writer = async {
+        // Owned here: when writing fails the receiver goes, and the reader stops.
+        let mut rows = rows;
+        while let Some(d) = rows.recv().await {
+            sink.write(&d)?;
+            send_if_full(sink.buffer(), &tx).await?;
+        }
+        Ok::<_, StreamError>(())
+    };
+    let (read, written) = tokio::join!(reader, writer);
+    // A write failure (client gone) drops the receiver, which ends the read quietly.
+    written?;
+    read?;
     send(sink.finish()?, &tx).await
 }
 

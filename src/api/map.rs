@@ -7,53 +7,13 @@
 use super::error::ApiError;
 use super::export::{send, send_if_full, streamed_body, Chunk, StreamError};
 use crate::state::AppState;
-use crate::store::defects::{summary_from_row, summary_query, SortKey};
-use crate::store::{Doing, StoreError};
+use super::export::ROWS_IN_FLIGHT;
+use crate::store::defects::SortKey;
+use crate::store::Store;
 use axum::extract::{Path, RawQuery, State};
 use axum::http::{header, HeaderMap};
 use axum::response::{IntoResponse, Response};
 use pvfleet_core::export::svg::{MapBounds, SvgMapWriter};
-use pvfleet_core::geodesy::LatLon;
-use sqlx::{PgPool, Row};
-
-/// The extent of the site's modules, boundary and live defects.
-async fn site_extent(pool: &PgPool, site_id: &str) -> Result<Option<MapBounds>, StoreError> {
-    let row = sqlx::query(
-        "SELECT ST_XMin(e), ST_YMin(e), ST_XMax(e), ST_YMax(e) FROM (
-           SELECT ST_Extent(g) AS e FROM (
-             SELECT d.polygon::geometry AS g FROM defects d
-               WHERE d.site_id = $1 AND d.merged_into IS NULL
-             UNION ALL SELECT m.footprint::geometry FROM site_modules m WHERE m.site_id = $1
-             UNION ALL SELECT s.boundary::geometry FROM sites s
-               WHERE s.site_id = $1 AND s.boundary IS NOT NULL) parts) x",
-    )
-    .bind(site_id)
-    .fetch_one(pool)
-    .await
-    .doing("measuring the site's extent")?;
-    let v: [Option<f64>; 4] = [row.get(0), row.get(1), row.get(2), row.get(3)];
-    Ok(match v {
-        [Some(min_lon), Some(min_lat), Some(max_lon), Some(max_lat)] => Some(MapBounds {
-            min_lat,
-            min_lon,
-            max_lat,
-            max_lon,
-        }),
-        _ => None,
-    })
-}
-
-fn ring_of(geojson: &str) -> Vec<LatLon> {
-    let v: serde_json::Value = serde_json::from_str(geojson).unwrap_or_default();
-    v["coordinates"][0]
-        .as_array()
-        .map(|pts| {
-            pts.iter()
-                .filter_map(|p| Some(LatLon::new(p[1].as_f64()?, p[0].as_f64()?)))
-                .collect()
-        })
-        .unwrap_or_default()
-}
 
 async fn produce(
     state: AppState,
@@ -63,8 +23,6 @@ async fn produce(
     bounds: Option<MapBounds>,
     tx: tokio::sync::mpsc::Sender<Chunk>,
 ) -> Result<(), StreamError> {
-    use futures_util::TryStreamExt;
-    let pool = state.store.pool();
     let subtitle = format!(
         "{} · made {} · WGS84, north up",
         if filtered {
@@ -81,33 +39,34 @@ async fn produce(
         bounds,
     )?;
     if let Some(b) = bounds {
-        let mut modules = sqlx::query(
-            "SELECT ST_AsGeoJSON(footprint::geometry, 8) FROM site_modules
-             WHERE site_id = $1
-               AND footprint && ST_MakeEnvelope($2, $3, $4, $5, 4326)::geography
-             ORDER BY module_idx",
-        )
-        .bind(&site_id)
-        .bind(b.min_lon)
-        .bind(b.min_lat)
-        .bind(b.max_lon)
-        .bind(b.max_lat)
-        .fetch(pool);
-        while let Some(row) = modules
-            .try_next()
-            .await
-            .doing("reading the module layout")?
-        {
-            map.write_module(&ring_of(row.get(0)))?;
+        let (modules_tx, modules) = tokio::sync::mpsc::channel(ROWS_IN_FLIGHT);
+        let reader = state.store.stream_modules(&site_id, b, modules_tx);
+        let writer = async {
+            let mut modules = modules;
+            while let Some(ring) = modules.recv().await {
+                map.write_module(&ring)?;
+                send_if_full(map.get_mut(), &tx).await?;
+            }
+            Ok::<_, StreamError>(())
+        };
+        let (read, written) = tokio::join!(reader, writer);
+        written?;
+        read?;
+    }
+    let (rows_tx, rows) = tokio::sync::mpsc::channel(ROWS_IN_FLIGHT);
+    let reader = state.store.stream_defects(&site_id, &q, rows_tx);
+    let writer = async {
+        // Owned here: when writing fails the receiver goes, and the reader stops.
+        let mut rows = rows;
+        while let Some(d) = rows.recv().await {
+            map.write_defect(&d)?;
             send_if_full(map.get_mut(), &tx).await?;
         }
-    }
-    let mut query = summary_query(&site_id, &q);
-    let mut rows = query.build().fetch(pool);
-    while let Some(row) = rows.try_next().await.doing("reading defects to map")? {
-        map.write_defect(&summary_from_row(&row))?;
-        send_if_full(map.get_mut(), &tx).await?;
-    }
+        Ok::<_, StreamError>(())
+    };
+    let (read, written) = tokio::join!(reader, writer);
+    written?;
+    read?;
     let (rest, _) = map.finish()?;
     send(rest, &tx).await
 }
@@ -146,7 +105,7 @@ pub async fn map_svg(
             max_lat: n,
             max_lon: e,
         }),
-        _ => site_extent(state.store.pool(), &site_id).await?,
+        _ => state.store.site_extent(&site_id).await?,
     };
     // Least severe first, so CoA 3 is drawn on top.
     q.sort = SortKey::Severity;

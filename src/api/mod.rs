@@ -7,10 +7,10 @@ pub mod map;
 pub mod openapi;
 pub mod sites;
 
+use crate::store::Store;
 use crate::auth::{Principal, Role};
 use crate::ingest::{accept_report, Transport};
 use crate::state::AppState;
-use crate::store::reports::report_status;
 use axum::body::{to_bytes, Body};
 use axum::extract::{Path, Query, State};
 use axum::http::{header, HeaderMap, StatusCode};
@@ -425,7 +425,7 @@ async fn get_report(
             ))
         }
     };
-    match report_status(state.store.pool(), &uav, &report_id).await? {
+    match state.store.report_status(&uav, &report_id).await? {
         Some((site_id, received_at, seq)) if p.allows_site(&site_id) => Ok(Json(json!({
             "report_id": report_id, "uav": uav, "site_id": site_id, "status": "stored",
             "received_at": received_at, "consolidation_seq": seq,

@@ -1,5 +1,6 @@
 //! Sites, flights and UAVs for dashboards, and the SCADA polling endpoints (JSON and CSV).
 
+use crate::store::Store;
 use super::error::ApiError;
 use super::{principal, Reader};
 use crate::state::AppState;
@@ -14,7 +15,7 @@ use serde_json::{json, Value};
 
 /// 404 unless the site exists.
 pub async fn require_site(state: &AppState, site_id: &str) -> Result<(), ApiError> {
-    if store::site_exists(state.store.pool(), site_id).await? {
+    if state.store.site_exists(site_id).await? {
         Ok(())
     } else {
         Err(ApiError::NotFound(format!("no site {site_id:?}")))
@@ -79,7 +80,7 @@ pub async fn list_sites(
     }
     only_params(raw.as_deref(), &[])?;
     let only = (p.role != crate::auth::Role::Admin).then_some(p.site_ids.as_slice());
-    let sites = store::list_sites(state.store.pool(), only).await?;
+    let sites = state.store.list_sites(only).await?;
     Ok(Json(json!({ "sites": sites })).into_response())
 }
 
@@ -108,7 +109,7 @@ pub async fn get_site(
     let p = principal(&state, &headers).await?;
     Reader::Dashboard.check(&p, &site_id)?;
     only_params(raw.as_deref(), &[])?;
-    let v = store::site_detail(state.store.pool(), &site_id)
+    let v = state.store.site_detail(&site_id)
         .await?
         .ok_or_else(|| ApiError::NotFound(format!("no site {site_id:?}")))?;
     Ok(Json(v).into_response())
@@ -144,7 +145,7 @@ pub async fn list_flights(
         .iter()
         .find(|(k, _)| k == "uav")
         .map(|(_, v)| v.as_str());
-    let flights = store::flights(state.store.pool(), &site_id, uav).await?;
+    let flights = state.store.flights(&site_id, uav).await?;
     Ok(Json(json!({"site_id": site_id, "flights": flights})).into_response())
 }
 
@@ -174,7 +175,7 @@ pub async fn list_uavs(
     Reader::Dashboard.check(&p, &site_id)?;
     only_params(raw.as_deref(), &[])?;
     require_site(&state, &site_id).await?;
-    let uavs = store::uavs(state.store.pool(), &site_id).await?;
+    let uavs = state.store.uavs(&site_id).await?;
     Ok(Json(json!({"site_id": site_id, "uavs": uavs})).into_response())
 }
 
@@ -238,7 +239,7 @@ pub async fn alarms(
     Reader::Scada.check(&p, &site_id)?;
     let (after, limit) = alarm_params(raw.as_deref())?;
     require_site(&state, &site_id).await?;
-    let events = store::alarms(state.store.pool(), &site_id, after, limit).await?;
+    let events = state.store.alarms(&site_id, after, limit).await?;
     let last = events.last().map_or(after, |e| e.seq);
     Ok(Json(json!({
         "site_id": site_id,
@@ -291,7 +292,7 @@ pub async fn alarms_csv(
     Reader::Scada.check(&p, &site_id)?;
     let (after, limit) = alarm_params(raw.as_deref())?;
     require_site(&state, &site_id).await?;
-    let events = store::alarms(state.store.pool(), &site_id, after, limit).await?;
+    let events = state.store.alarms(&site_id, after, limit).await?;
     let mut out = String::from(
         "seq,at,event,event_code,alarm_code,defect_id,class,class_code,coa,severity,temp_peak_c\r\n",
     );
@@ -317,7 +318,7 @@ pub async fn alarms_csv(
 }
 
 async fn summary_of(state: &AppState, site_id: &str) -> Result<store::ScadaSummary, ApiError> {
-    store::scada_summary(state.store.pool(), site_id)
+    state.store.scada_summary(site_id)
         .await?
         .ok_or_else(|| ApiError::NotFound(format!("no site {site_id:?}")))
 }

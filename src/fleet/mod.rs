@@ -8,12 +8,11 @@
 //! transaction that fails drops the site's state; the next report rebuilds it from the
 //! database.
 
-use crate::store::reports::{load_layout, observations_since, LockedSite, ReplayRow};
-use crate::store::StoreError;
+use crate::store::reports::{LockedSite, ReplayRow};
+use crate::store::{SiteTx, StoreError};
 use pvfleet_core::dbscan::DbscanParams;
 use pvfleet_core::fleet::{FleetClustering, ObservationKey, NO_GROUP};
 use pvfleet_core::layout::ModuleLayout;
-use sqlx::PgConnection;
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
@@ -90,7 +89,7 @@ pub fn replay(clustering: &mut FleetClustering, rows: &[ReplayRow], module_aware
 /// Brings the slot's clustering up to the site's committed state, rebuilding it when the
 /// settings changed or it is missing.
 pub async fn catch_up(
-    tx: &mut PgConnection,
+    tx: &mut impl SiteTx,
     site_id: &str,
     site: &LockedSite,
     slot: &mut Option<SiteFleet>,
@@ -114,7 +113,7 @@ pub async fn catch_up(
                 "site {site_id} has unusable clustering settings: {e}"
             ))
         })?;
-        let layout = load_layout(tx, site_id).await?.map(Arc::new);
+        let layout = tx.load_layout(site_id).await?.map(Arc::new);
         *slot = Some(SiteFleet {
             clustering,
             seq: 0,
@@ -125,7 +124,9 @@ pub async fn catch_up(
     }
     let fleet = slot.as_mut().expect("just set");
     if fleet.seq < site.consolidation_seq {
-        let rows = observations_since(tx, site_id, fleet.clustering.len() as i64).await?;
+        let rows = tx
+            .observations_since(site_id, fleet.clustering.len() as i64)
+            .await?;
         replay(&mut fleet.clustering, &rows, fleet.module_aware);
         fleet.seq = site.consolidation_seq;
     }

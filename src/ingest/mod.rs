@@ -7,7 +7,7 @@ use crate::auth::Principal;
 use crate::fleet::catch_up;
 use crate::state::AppState;
 use crate::store::reports::{self, NewObservation, StoredReport};
-use crate::store::{Doing, StoreError};
+use crate::store::{AnyTx, SiteTx, Store, StoreError};
 use pvfleet_core::alarm::{alarm_event, Before};
 use pvfleet_core::fleet::{AssignmentStatus, ObservationKey};
 use pvfleet_core::merge::{DefectAccumulator, DefectSummary, Observation};
@@ -133,8 +133,7 @@ pub async fn accept_report(
         let site = serde_json::from_slice::<Value>(raw)
             .ok()
             .and_then(|v| v["site_id"].as_str().map(String::from));
-        if let Err(e) = reports::insert_rejected(
-            state.store.pool(),
+        if let Err(e) = state.store.insert_rejected(
             site.as_deref(),
             principal.uav_id.as_deref(),
             t,
@@ -167,13 +166,8 @@ async fn accept_inner(
     let slot = state.fleets.slot(&report.site_id);
     let mut fleet_slot = slot.lock().await;
     let t_slot = t_start.elapsed();
-    let mut tx = state
-        .store
-        .pool()
-        .begin()
-        .await
-        .doing("starting the report's transaction")?;
-    let Some(site) = reports::lock_site(&mut tx, &report.site_id).await? else {
+    let mut tx = state.store.begin().await?;
+    let Some(site) = tx.lock_site(&report.site_id).await? else {
         return Err(problem(
             "/site_id",
             ProblemKind::OutOfRange,
@@ -184,7 +178,7 @@ async fn accept_inner(
     let t_locked = t_start.elapsed();
     let report_id = report.effective_id();
     let digest = report.content_digest();
-    let pre = reports::precheck(&mut tx, &report.site_id, &report.uav, &report_id).await?;
+    let pre = tx.precheck(&report.site_id, &report.uav, &report_id).await?;
     if !pre.uav_registered {
         return Err(problem(
             "/uav",
@@ -229,11 +223,7 @@ async fn accept_inner(
     .await;
     let t_written = t_start.elapsed();
     let outcome = match outcome {
-        Ok(result) => tx
-            .commit()
-            .await
-            .doing("committing the report")
-            .map(|_| result),
+        Ok(result) => tx.commit().await.map(|_| result),
         Err(e) => Err(e),
     };
     // Where a report's time goes under its site's lock, for tuning (`pvfleet::ingest=debug`).
@@ -267,7 +257,7 @@ type Touched = (DefectSummary, DefectAccumulator, Option<DefectSummary>);
 
 /// The new summaries (with accumulators) of the defects an insert touched.
 async fn updated_summaries(
-    tx: &mut sqlx::PgConnection,
+    tx: &mut AnyTx,
     site_id: &str,
     outcome: &pvfleet_core::fleet::InsertOutcome,
     rows: &[NewObservation],
@@ -279,7 +269,7 @@ async fn updated_summaries(
         .collect();
     let mut wanted: Vec<String> = outcome.touched.clone();
     wanted.extend(outcome.merges.iter().map(|m| m.from.clone()));
-    let mut stored = reports::accumulators(tx, site_id, &wanted).await?;
+    let mut stored = tx.accumulators(site_id, &wanted).await?;
     let created: HashSet<&str> = outcome
         .assignments
         .iter()
@@ -334,7 +324,7 @@ async fn updated_summaries(
         out.push((acc.summary(id), acc, before));
     }
     out.extend(
-        reports::summarise_defects(tx, site_id, &recompute)
+        crate::store::summarise_defects(tx, site_id, &recompute)
             .await?
             .into_iter()
             .map(|(s, a)| (s, a, None)),
@@ -345,7 +335,7 @@ async fn updated_summaries(
 #[allow(clippy::too_many_arguments)]
 async fn consolidate_and_write(
     state: &AppState,
-    tx: &mut sqlx::PgConnection,
+    tx: &mut AnyTx,
     report: &Report,
     report_id: &str,
     digest: &[u8; 32],
@@ -406,7 +396,8 @@ async fn consolidate_and_write(
         .collect();
     let t_consolidated = t.elapsed();
     let t = Instant::now();
-    reports::insert_observations(tx, &report.site_id, consolidation_seq, &rows).await?;
+    tx.insert_observations(&report.site_id, consolidation_seq, &rows)
+        .await?;
     let t_observations = t.elapsed();
     let t = Instant::now();
     let merges: Vec<(String, String)> = outcome
@@ -414,8 +405,7 @@ async fn consolidate_and_write(
         .iter()
         .map(|m| (m.from.clone(), m.into.clone()))
         .collect();
-    reports::record_merges(
-        tx,
+    tx.record_merges(
         &report.site_id,
         &merges,
         "an observation of this report bridged both defects",
@@ -427,7 +417,7 @@ async fn consolidate_and_write(
         .iter()
         .map(|mv| (mv.observation as i64, mv.into.clone()))
         .collect();
-    reports::move_observations(tx, &report.site_id, &moves).await?;
+    tx.move_observations(&report.site_id, &moves).await?;
     let t_merges = t.elapsed();
     // Update the summary of every defect whose membership changed: from its stored
     // accumulator plus what this report added (cost proportional to the report), or from all
@@ -442,7 +432,8 @@ async fn consolidate_and_write(
     }
     let t_summaries = t.elapsed();
     let t = Instant::now();
-    reports::upsert_defects(tx, &report.site_id, touched.iter().map(|(s, a, _)| (s, a))).await?;
+    let rows_out: Vec<_> = touched.iter().map(|(s, a, _)| (s, a)).collect();
+    tx.upsert_defects(&report.site_id, &rows_out).await?;
     let t_defects = t.elapsed();
 
     let created: HashSet<&str> = outcome
@@ -463,7 +454,7 @@ async fn consolidate_and_write(
     let t = Instant::now();
     let touched_ids: Vec<&str> = touched.iter().map(|(s, _, _)| s.id.as_str()).collect();
     let reopened: HashSet<String> =
-        crate::store::defects::reopen_resolved(tx, &report.site_id, &touched_ids, report_id)
+        tx.reopen_resolved(&report.site_id, &touched_ids, report_id)
             .await?
             .into_iter()
             .collect();
@@ -494,7 +485,7 @@ async fn consolidate_and_write(
             ));
         }
     }
-    reports::journal(tx, &report.site_id, &events).await?;
+    tx.journal(&report.site_id, &events).await?;
     let t_journal = t.elapsed();
     let t = Instant::now();
 
@@ -518,8 +509,7 @@ async fn consolidate_and_write(
         "detections": detections,
         "merges": merges,
     });
-    reports::insert_report(
-        tx,
+    tx.insert_report(
         &StoredReport {
             site_id: &report.site_id,
             uav_id: &report.uav,

@@ -17,10 +17,10 @@
 //! After each commit or rejection a receipt `{"report_id", "status", "reason"?}` goes to
 //! `pvfleet/v1/sites/{site_id}/uavs/{uav_id}/receipts` (QoS 1).
 
+use crate::store::Store;
 use crate::auth::{Principal, Role};
 use crate::ingest::{accept_report, IngestError, Transport};
 use crate::state::AppState;
-use crate::store::reports::insert_rejected;
 use rumqttc::{AsyncClient, Event, MqttOptions, Packet, Publish, QoS};
 use serde_json::{json, Value};
 use std::time::Duration;
@@ -264,8 +264,7 @@ async fn handle(
                 // Invalid reports were kept by accept_report; keep the others here.
                 if !matches!(e, IngestError::Invalid(_)) {
                     let problems = json!([{"pointer": "", "message": e.to_string()}]);
-                    if let Err(err) = insert_rejected(
-                        state.store.pool(),
+                    if let Err(err) = state.store.insert_rejected(
                         Some(&site),
                         Some(&uav),
                         "mqtt",
@@ -305,8 +304,7 @@ async fn reject_topic(
     why: &str,
 ) {
     let problems = json!([{"pointer": "", "message": why}]);
-    if let Err(e) = insert_rejected(
-        state.store.pool(),
+    if let Err(e) = state.store.insert_rejected(
         None,
         None,
         "mqtt",

@@ -45,7 +45,7 @@ pub enum SortKey {
 
 /// The type of one sort value, for the cursor.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum KeyType {
+pub(crate) enum KeyType {
     Time,
     Num,
 }
@@ -91,7 +91,7 @@ impl SortKey {
 
     /// The SQL of the sort values before the id, with their types. Missing temperatures
     /// and ΔT sort as -1e300, below every valid value (and finite, so a cursor holds it).
-    fn columns(self) -> &'static [(&'static str, KeyType)] {
+    pub(crate) fn columns(self) -> &'static [(&'static str, KeyType)] {
         match self {
             SortKey::LastSeen => &[("d.last_seen", KeyType::Time)],
             SortKey::FirstSeen => &[("d.first_seen", KeyType::Time)],
@@ -103,6 +103,19 @@ impl SortKey {
                 ("d.last_seen", KeyType::Time),
             ],
             SortKey::Id => &[],
+        }
+    }
+}
+
+impl SortKey {
+    /// [`SortKey::columns`] in SQLite's terms (times are integer microseconds there).
+    pub(crate) fn sqlite_columns(self) -> &'static [(&'static str, KeyType)] {
+        match self {
+            SortKey::Severity => &[
+                ("CAST(d.coa AS REAL)", KeyType::Num),
+                ("d.last_seen", KeyType::Time),
+            ],
+            other => other.columns(),
         }
     }
 }
@@ -487,7 +500,7 @@ pub enum StatusOutcome {
 }
 
 /// The journal event a status change is worth to SCADA.
-fn status_event(to: &str) -> &'static str {
+pub(crate) fn status_event(to: &str) -> &'static str {
     match to {
         "resolved" | "false_positive" => "cleared",
         "open" => "raised",
@@ -533,18 +546,20 @@ async fn log_change(
 
 /// Moves a defect to `to` if `allowed(from, to)` (and it is in `expected` when given), with
 /// its audit entry and journal event, in one transaction that holds the defect's row.
-#[allow(clippy::too_many_arguments)]
 pub async fn change_status(
     pool: &PgPool,
-    site_id: &str,
-    defect_id: &str,
-    to: &str,
-    expected: Option<&str>,
-    comment: Option<&str>,
-    actor: &str,
-    token_id: &str,
-    allowed: fn(&str, &str) -> bool,
+    c: &super::StatusChange<'_>,
 ) -> Result<StatusOutcome, StoreError> {
+    let super::StatusChange {
+        site_id,
+        defect_id,
+        to,
+        expected,
+        comment,
+        actor,
+        token_id,
+        allowed,
+    } = *c;
     let mut tx = pool.begin().await.doing("starting the status change")?;
     let row = sqlx::query(
         "SELECT status, merged_into, class, coa, temp_peak_c FROM defects WHERE site_id = $1 AND defect_id = $2 FOR UPDATE",
@@ -617,7 +632,7 @@ pub async fn change_status(
     Ok(StatusOutcome::Changed(v))
 }
 
-fn severity_name(coa: i16) -> &'static str {
+pub(crate) fn severity_name(coa: i16) -> &'static str {
     match coa {
         1 => "none",
         2 => "thermal",

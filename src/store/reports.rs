@@ -334,28 +334,6 @@ pub async fn record_merges(
     Ok(())
 }
 
-/// The summaries of the given defects, recomputed from all their observations (the defect
-/// keeps its id), with their accumulators.
-pub async fn summarise_defects(
-    tx: &mut PgConnection,
-    site_id: &str,
-    defect_ids: &[String],
-) -> Result<Vec<(DefectSummary, DefectAccumulator)>, StoreError> {
-    let members = defect_members(tx, site_id, defect_ids).await?;
-    let mut by_defect: std::collections::BTreeMap<String, Vec<Observation>> = Default::default();
-    for (id, o) in members {
-        by_defect.entry(id).or_default().push(o);
-    }
-    Ok(by_defect
-        .into_iter()
-        .map(|(id, obs)| {
-            let refs: Vec<&Observation> = obs.iter().collect();
-            let acc = DefectAccumulator::from_members(&refs);
-            (acc.summary(&id), acc)
-        })
-        .collect())
-}
-
 /// The stored accumulators of the given defects (those that have one).
 pub async fn accumulators(
     tx: &mut PgConnection,
@@ -521,12 +499,12 @@ pub(crate) fn parse_polygon_wkt(wkt: &str) -> Vec<LatLon> {
 }
 
 /// Writes defect summaries (insert or update), keeping operator status.
-pub async fn upsert_defects<'a>(
+pub async fn upsert_defects(
     tx: &mut PgConnection,
     site_id: &str,
-    defects: impl ExactSizeIterator<Item = (&'a DefectSummary, &'a DefectAccumulator)>,
+    defects: &[(&DefectSummary, &DefectAccumulator)],
 ) -> Result<(), StoreError> {
-    if defects.len() == 0 {
+    if defects.is_empty() {
         return Ok(());
     }
     // One statement for all of them: a 10,000-detection flight touches thousands.
@@ -552,7 +530,7 @@ pub async fn upsert_defects<'a>(
     );
     let mut accs = Vec::with_capacity(n);
     let mut dts = Vec::with_capacity(n);
-    for (d, acc) in defects {
+    for &(d, acc) in defects {
         accs.push(acc.to_bytes());
         let h: serde_json::Map<String, Value> = d
             .class_histogram

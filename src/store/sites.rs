@@ -178,38 +178,61 @@ pub async fn alarms(
     Ok(rows
         .into_iter()
         .map(|r| {
-            let event: String = r.get(2);
-            let class: Option<String> = r.get(5);
-            let coa: Option<i32> = r.get(6);
-            let class_code = class
-                .as_deref()
-                .map(|c| pvfleet_core::taxonomy::DefectClass::from_label(c).code());
-            AlarmEvent {
-                seq: r.get(0),
-                at: r.get(1),
-                event_code: event_code(&event),
-                event,
-                alarm_code: match (class_code, coa) {
-                    (Some(c), Some(k)) => c * 10 + k as u16,
-                    _ => 0,
-                },
-                defect_id: r.get(3),
-                class,
-                class_code,
-                coa: coa.map(i64::from),
-                severity: coa.map(|c| {
-                    match c {
-                        1 => "none",
-                        2 => "thermal",
-                        _ => "safety",
-                    }
-                    .to_string()
-                }),
-                temp_peak_c: r.get(7),
-                payload: r.get(4),
-            }
+            AlarmEvent::new(
+                r.get(0),
+                r.get(1),
+                r.get(2),
+                r.get(3),
+                r.get(4),
+                r.get(5),
+                r.get(6),
+                r.get(7),
+            )
         })
         .collect())
+}
+
+impl AlarmEvent {
+    /// An event from its journal row and the class, CoA and temperature it stands for.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn new(
+        seq: i64,
+        at: chrono::DateTime<chrono::Utc>,
+        event: String,
+        defect_id: String,
+        payload: Value,
+        class: Option<String>,
+        coa: Option<i32>,
+        temp_peak_c: Option<f64>,
+    ) -> AlarmEvent {
+        let class_code = class
+            .as_deref()
+            .map(|c| pvfleet_core::taxonomy::DefectClass::from_label(c).code());
+        AlarmEvent {
+            seq,
+            at,
+            event_code: event_code(&event),
+            event,
+            alarm_code: match (class_code, coa) {
+                (Some(c), Some(k)) => c * 10 + k as u16,
+                _ => 0,
+            },
+            defect_id,
+            class,
+            class_code,
+            coa: coa.map(i64::from),
+            severity: coa.map(|c| {
+                match c {
+                    1 => "none",
+                    2 => "thermal",
+                    _ => "safety",
+                }
+                .to_string()
+            }),
+            temp_peak_c,
+            payload,
+        }
+    }
 }
 
 /// The SCADA summary registers of a site (docs/SCADA.md).

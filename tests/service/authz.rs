@@ -1,5 +1,6 @@
 //! Who may do what: no token, wrong role, wrong site, wrong UAV, revoked, unknown site.
 
+use pvfleet::store::Store;
 use crate::helpers::*;
 use pvfleet::auth::Role;
 use serde_json::Value;

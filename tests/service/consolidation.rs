@@ -1,6 +1,7 @@
 //! Fleet consolidation through the service: across UAVs, merges, equality with the batch
 //! algorithm, and two replicas on one database.
 
+use pvfleet::store::{SiteTx, Store};
 use crate::helpers::*;
 
 use pvfleet_core::dbscan::{same_partition, DbscanParams};
@@ -44,7 +45,7 @@ async fn two_uavs_seeing_the_same_faults_make_one_defect_each() {
     let rows: Vec<(i32, i32)> = sqlx::query_as(
         "SELECT observation_count, uav_count FROM defects WHERE merged_into IS NULL",
     )
-    .fetch_all(app.store.pool())
+    .fetch_all(app.pool())
     .await
     .unwrap();
     assert_eq!(rows, vec![(2, 2); 3]);
@@ -103,20 +104,20 @@ async fn a_bridging_observation_merges_and_the_oldest_id_survives() {
     let merged_into: Option<String> =
         sqlx::query_scalar("SELECT merged_into FROM defects WHERE defect_id = $1")
             .bind(&young)
-            .fetch_one(app.store.pool())
+            .fetch_one(app.pool())
             .await
             .unwrap();
     assert_eq!(merged_into.as_deref(), Some(old.as_str()));
     let n: i32 = sqlx::query_scalar("SELECT observation_count FROM defects WHERE defect_id = $1")
         .bind(&old)
-        .fetch_one(app.store.pool())
+        .fetch_one(app.pool())
         .await
         .unwrap();
     assert_eq!(n, 3);
     assert_eq!(app.count("defect_merges").await, 1);
     let merged_events: i64 =
         sqlx::query_scalar("SELECT count(*) FROM alarm_journal WHERE event = 'merged'")
-            .fetch_one(app.store.pool())
+            .fetch_one(app.pool())
             .await
             .unwrap();
     assert_eq!(merged_events, 1);
@@ -201,7 +202,7 @@ async fn assert_equals_batch(app: &TestApp, reports: &[(String, Value)]) {
     let rows: Vec<(String, String, String)> = sqlx::query_as(
         "SELECT report_id, detection_id, defect_id FROM observations ORDER BY obs_seq",
     )
-    .fetch_all(app.store.pool())
+    .fetch_all(app.pool())
     .await
     .unwrap();
     let stored: HashMap<(String, String), String> =
@@ -228,13 +229,13 @@ async fn assert_equals_batch(app: &TestApp, reports: &[(String, Value)]) {
         "the stored defects differ from batch DBSCAN"
     );
     let live: i64 = sqlx::query_scalar("SELECT count(*) FROM defects WHERE merged_into IS NULL")
-        .fetch_one(app.store.pool())
+        .fetch_one(app.pool())
         .await
         .unwrap();
     assert_eq!(live as usize, batch.n_clusters);
     let total: i64 =
         sqlx::query_scalar("SELECT sum(observation_count) FROM defects WHERE merged_into IS NULL")
-            .fetch_one(app.store.pool())
+            .fetch_one(app.pool())
             .await
             .unwrap();
     assert_eq!(total as usize, obs.len());
@@ -258,16 +259,14 @@ async fn stored_defects_equal_batch_dbscan_over_all_reports() {
     let ids: Vec<String> = sqlx::query_scalar(
         "SELECT defect_id FROM defects WHERE site_id = 'S1' AND merged_into IS NULL",
     )
-    .fetch_all(app.store.pool())
+    .fetch_all(app.pool())
     .await
     .unwrap();
-    let mut tx = app.store.pool().begin().await.unwrap();
+    let mut tx = app.store.begin().await.unwrap();
     // Every live defect carries a stored accumulator that reads back.
-    let accs = pvfleet::store::reports::accumulators(&mut tx, "S1", &ids)
-        .await
-        .unwrap();
+    let accs = tx.accumulators("S1", &ids).await.unwrap();
     assert_eq!(accs.len(), ids.len());
-    let fresh = pvfleet::store::reports::summarise_defects(&mut tx, "S1", &ids)
+    let fresh = pvfleet::store::summarise_defects(&mut tx, "S1", &ids)
         .await
         .unwrap();
     for (s, _) in fresh {
@@ -275,7 +274,7 @@ async fn stored_defects_equal_batch_dbscan_over_all_reports() {
             "SELECT observation_count, conf_max, conf_mean, uav_count, flight_count, class FROM defects WHERE defect_id = $1",
         )
         .bind(&s.id)
-        .fetch_one(app.store.pool())
+        .fetch_one(app.pool())
         .await
         .unwrap();
         assert_eq!(
@@ -342,10 +341,13 @@ async fn recluster_with_a_smaller_eps_splits_and_says_so_and_keeps_ids() {
     }
     let before: Vec<String> =
         sqlx::query_scalar("SELECT defect_id FROM defects WHERE merged_into IS NULL ORDER BY 1")
-            .fetch_all(app.store.pool())
+            .fetch_all(app.pool())
             .await
             .unwrap();
-    let state = pvfleet::state::AppState::new(config(&app.database_url, None), app.store.clone());
+    let state = pvfleet::state::AppState::new(
+        config(&app.database_url, None),
+        app.store.clone(),
+    );
     // The same settings change nothing.
     let same = pvfleet::recluster::recluster(&state, "S1", None, None, None)
         .await
@@ -374,7 +376,7 @@ async fn recluster_with_a_smaller_eps_splits_and_says_so_and_keeps_ids() {
     // Ids of defects that persist are kept; the others redirect.
     let after: Vec<String> =
         sqlx::query_scalar("SELECT defect_id FROM defects WHERE merged_into IS NULL")
-            .fetch_all(app.store.pool())
+            .fetch_all(app.pool())
             .await
             .unwrap();
     assert!(before.iter().filter(|b| after.contains(b)).count() > 0);
@@ -392,7 +394,7 @@ async fn recluster_with_a_smaller_eps_splits_and_says_so_and_keeps_ids() {
     }
     let total: i64 =
         sqlx::query_scalar("SELECT sum(observation_count) FROM defects WHERE merged_into IS NULL")
-            .fetch_one(app.store.pool())
+            .fetch_one(app.pool())
             .await
             .unwrap();
     assert_eq!(total, app.count("observations").await);
@@ -452,7 +454,7 @@ async fn module_aware_consolidation_keeps_defects_on_neighbouring_modules_apart(
         sqlx::query_scalar::<_, i64>(
             "SELECT count(*) FROM defects WHERE site_id = 'S1' AND merged_into IS NULL",
         )
-        .fetch_one(app.store.pool())
+        .fetch_one(app.pool())
         .await
         .unwrap()
     };

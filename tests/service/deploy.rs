@@ -114,7 +114,7 @@ async fn the_deploy_acl_confines_each_uav_to_its_own_topics() {
     assert_eq!(r["report_id"], "r-u2");
     tokio::time::sleep(Duration::from_millis(800)).await;
     let ids: Vec<String> = sqlx::query_scalar("SELECT report_id FROM reports ORDER BY report_id")
-        .fetch_all(app.store.pool())
+        .fetch_all(app.pool())
         .await
         .unwrap();
     assert_eq!(

@@ -1,6 +1,7 @@
 //! Faults during a stream of MQTT reports: the service killed with SIGKILL, PostgreSQL
 //! restarted. The invariant: every report the UAV published is stored exactly once.
 
+use pvfleet::store::Store;
 use crate::broker::{free_port, Broker};
 use crate::helpers::*;
 use rumqttc::{AsyncClient, Event, MqttOptions, Packet, QoS};

@@ -5,7 +5,7 @@ use pvfleet::admin::{create_token, TokenRequest};
 use pvfleet::auth::Role;
 use pvfleet::config::{Config, Layer};
 use pvfleet::startup::Application;
-use pvfleet::store::PgStore;
+use pvfleet::store::{AnyStore, Store};
 use serde_json::{json, Value};
 use sqlx::Connection;
 use std::net::SocketAddr;
@@ -41,7 +41,7 @@ pub async fn fresh_database() -> String {
 pub struct TestApp {
     pub addr: SocketAddr,
     pub database_url: String,
-    pub store: PgStore,
+    pub store: AnyStore,
     pub http: reqwest::Client,
     pub admin: String,
     /// Ingest token of UAV "U1" on site "S1".
@@ -96,7 +96,7 @@ pub async fn start_with(database_url: &str, mqtt: MqttArgs<'_>) -> Running {
     (addr, tx, task)
 }
 
-pub async fn token(store: &PgStore, role: Role, sites: &[&str], uav: Option<&str>) -> String {
+pub async fn token(store: &impl Store, role: Role, sites: &[&str], uav: Option<&str>) -> String {
     create_token(
         store,
         &TokenRequest {
@@ -123,9 +123,39 @@ pub async fn spawn_app_with(
     client_id: &str,
     shared: Option<&str>,
 ) -> TestApp {
+    spawn_app_on(Backend::Postgis, mqtt_url, client_id, shared).await
+}
+
+/// Which store a test service runs on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Backend {
+    /// A fresh database on the private PostGIS.
+    Postgis,
+    /// A fresh SQLite file in a temporary directory.
+    Sqlite,
+}
+
+/// A fresh, empty database of `backend`: its URL.
+pub async fn fresh_store(backend: Backend) -> String {
+    match backend {
+        Backend::Postgis => fresh_database().await,
+        Backend::Sqlite => {
+            let dir = tempfile::tempdir().unwrap().keep();
+            format!("sqlite://{}/pvfleet.db", dir.display())
+        }
+    }
+}
+
+/// [`spawn_app_with`] on either backend.
+pub async fn spawn_app_on(
+    backend: Backend,
+    mqtt_url: Option<&str>,
+    client_id: &str,
+    shared: Option<&str>,
+) -> TestApp {
     pvfleet::telemetry::init(pvfleet::config::LogFormat::Human, "warn");
-    let database_url = fresh_database().await;
-    let store = PgStore::connect(&database_url, 2, std::time::Duration::from_secs(5))
+    let database_url = fresh_store(backend).await;
+    let store = AnyStore::connect(&database_url, 2, std::time::Duration::from_secs(5))
         .await
         .unwrap();
     store.migrate().await.unwrap();
@@ -163,7 +193,7 @@ pub async fn restart_app_shared(
     client_id: &str,
     shared: Option<&str>,
 ) -> TestApp {
-    let store = PgStore::connect(database_url, 2, std::time::Duration::from_secs(5))
+    let store = AnyStore::connect(database_url, 2, std::time::Duration::from_secs(5))
         .await
         .unwrap();
     app_on(
@@ -174,7 +204,7 @@ pub async fn restart_app_shared(
     .await
 }
 
-async fn app_on(database_url: String, store: PgStore, mqtt: MqttArgs<'_>) -> TestApp {
+async fn app_on(database_url: String, store: AnyStore, mqtt: MqttArgs<'_>) -> TestApp {
     let (addr, stop, task) = start_with(&database_url, mqtt).await;
     let admin = token(&store, Role::Admin, &[], None).await;
     let ingest_u1 = token(&store, Role::Ingest, &["S1"], Some("U1")).await;
@@ -217,6 +247,13 @@ pub async fn wait_connected(app: &TestApp) {
 }
 
 impl TestApp {
+    /// The PostgreSQL pool of a PostGIS test service, for tests that inspect rows.
+    pub fn pool(&self) -> &sqlx::PgPool {
+        self.store
+            .postgis_pool()
+            .expect("this test inspects PostGIS rows")
+    }
+
     pub fn url(&self, path: &str) -> String {
         format!("http://{}{path}", self.addr)
     }
@@ -281,7 +318,7 @@ impl TestApp {
 
     pub async fn count(&self, table: &str) -> i64 {
         sqlx::query_scalar(sqlx::AssertSqlSafe(format!("SELECT count(*) FROM {table}")))
-            .fetch_one(self.store.pool())
+            .fetch_one(self.pool())
             .await
             .unwrap()
     }

@@ -29,7 +29,7 @@ async fn a_report_is_stored_and_each_detection_gets_a_defect() {
     assert_eq!(app.count("reports").await, 1);
     // The raw bytes are kept exactly as received.
     let raw: Vec<u8> = sqlx::query_scalar("SELECT raw FROM reports")
-        .fetch_one(app.store.pool())
+        .fetch_one(app.pool())
         .await
         .unwrap();
     assert_eq!(raw, body.to_string().into_bytes());
@@ -37,7 +37,7 @@ async fn a_report_is_stored_and_each_detection_gets_a_defect() {
     let (class, coa, n): (String, i16, i32) =
         sqlx::query_as("SELECT class, coa, observation_count FROM defects WHERE defect_id = $1")
             .bind(dets[1]["defect_id"].as_str().unwrap())
-            .fetch_one(app.store.pool())
+            .fetch_one(app.pool())
             .await
             .unwrap();
     assert_eq!((class.as_str(), coa, n), ("substring_open", 2, 1));
@@ -63,7 +63,7 @@ async fn a_report_is_stored_and_each_detection_gets_a_defect() {
     // The alarm journal raised both.
     let events: Vec<(i64, String)> =
         sqlx::query_as("SELECT seq, event FROM alarm_journal ORDER BY seq")
-            .fetch_all(app.store.pool())
+            .fetch_all(app.pool())
             .await
             .unwrap();
     assert_eq!(
@@ -258,7 +258,7 @@ async fn text_that_copy_reserves_is_stored_exactly() {
         sqlx::query_as(
             "SELECT detection_id, label, media->>'rgb', temp_c, report_id FROM observations",
         )
-        .fetch_one(app.store.pool())
+        .fetch_one(app.pool())
         .await
         .unwrap();
     assert_eq!(det, "d\\t1\\x");
@@ -285,7 +285,7 @@ async fn a_resighting_journals_only_what_scada_acts_on() {
     let events: Vec<(String, Option<f64>, String)> = sqlx::query_as(
         "SELECT event, (payload->>'temp_peak_c')::float8, payload->>'report_id' FROM alarm_journal ORDER BY seq",
     )
-    .fetch_all(app.store.pool())
+    .fetch_all(app.pool())
     .await
     .unwrap();
     // r2 (same heat) and r3 (+0.4 K) change nothing an operator acts on; r4 (+5 K) does.
@@ -297,20 +297,20 @@ async fn a_resighting_journals_only_what_scada_acts_on() {
         ]
     );
     let n: i32 = sqlx::query_scalar("SELECT observation_count FROM defects")
-        .fetch_one(app.store.pool())
+        .fetch_one(app.pool())
         .await
         .unwrap();
     assert_eq!(n, 4, "every sighting still counts on the defect");
     let flight: (String, i32, i32) =
         sqlx::query_as("SELECT flight_id, reports, detections FROM flights")
-            .fetch_one(app.store.pool())
+            .fetch_one(app.pool())
             .await
             .unwrap();
     assert_eq!(flight, ("U1-f1".to_string(), 4, 4));
     let (seq, obs): (i64, i64) = sqlx::query_as(
         "SELECT consolidation_seq, observation_count FROM sites WHERE site_id = 'S1'",
     )
-    .fetch_one(app.store.pool())
+    .fetch_one(app.pool())
     .await
     .unwrap();
     assert_eq!((seq, obs), (4, 4));
@@ -332,7 +332,7 @@ async fn accumulators_stored_as_json_before_the_binary_form_still_count() {
     // Rewrite the stored accumulator as the JSON that pvfleet stored until the binary form.
     let (id, acc): (String, Vec<u8>) =
         sqlx::query_as("SELECT defect_id, acc FROM defects WHERE site_id = 'S1'")
-            .fetch_one(app.store.pool())
+            .fetch_one(app.pool())
             .await
             .unwrap();
     assert_eq!(acc[0], 0xA1, "new rows are binary");
@@ -340,7 +340,7 @@ async fn accumulators_stored_as_json_before_the_binary_form_still_count() {
     sqlx::query("UPDATE defects SET acc = $1 WHERE site_id = 'S1' AND defect_id = $2")
         .bind(&json)
         .bind(&id)
-        .execute(app.store.pool())
+        .execute(app.pool())
         .await
         .unwrap();
     // A second UAV sees it again: the old accumulator is read and the defect grows.
@@ -355,7 +355,7 @@ async fn accumulators_stored_as_json_before_the_binary_form_still_count() {
         "SELECT observation_count, uav_count, acc FROM defects WHERE site_id = 'S1' AND defect_id = $1",
     )
     .bind(&id)
-    .fetch_one(app.store.pool())
+    .fetch_one(app.pool())
     .await
     .unwrap();
     assert_eq!((n, uavs), (2, 2));

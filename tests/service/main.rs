@@ -2,6 +2,7 @@
 
 mod authz;
 mod broker;
+mod conformance;
 mod consolidation;
 mod deploy;
 mod faults;

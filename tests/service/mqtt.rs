@@ -120,7 +120,7 @@ async fn a_report_over_mqtt_is_stored_once_and_receipted() {
     assert_eq!(app.count("reports").await, 1);
     assert_eq!(app.count("observations").await, 1);
     let transport: String = sqlx::query_scalar("SELECT transport FROM reports")
-        .fetch_one(app.store.pool())
+        .fetch_one(app.pool())
         .await
         .unwrap();
     assert_eq!(transport, "mqtt");

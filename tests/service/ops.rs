@@ -71,7 +71,7 @@ async fn readiness_fails_when_the_database_is_gone() {
     let mut conn = <sqlx::PgConnection as sqlx::Connection>::connect(&server)
         .await
         .unwrap();
-    app.store.pool().close().await;
+    app.pool().close().await;
     sqlx::query(sqlx::AssertSqlSafe(format!(
         "DROP DATABASE {name} WITH (FORCE)"
     )))

@@ -98,7 +98,7 @@ async fn an_outbox_delivers_every_report_once_across_a_volatile_broker_restart()
     assert!(resends >= 10, "the unconfirmed reports were sent again");
     let stored: Vec<String> =
         sqlx::query_scalar("SELECT report_id FROM reports WHERE site_id = 'S1' ORDER BY report_id")
-            .fetch_all(app.store.pool())
+            .fetch_all(app.pool())
             .await
             .unwrap();
     let want: Vec<String> = (0..20).map(|i| format!("ob-{i:02}")).collect();

@@ -234,7 +234,7 @@ async fn operators_move_defects_through_the_workflow_with_an_audit_trail() {
         "SELECT event, (payload->>'reopened')::bool FROM alarm_journal WHERE defect_id = $1 ORDER BY seq",
     )
     .bind(&id)
-    .fetch_all(app.store.pool())
+    .fetch_all(app.pool())
     .await
     .unwrap();
     let names: Vec<&str> = events.iter().map(|e| e.0.as_str()).collect();

@@ -29,7 +29,7 @@ async fn a_simulated_fleet_reports_over_both_transports_and_is_consolidated() {
     let s = simulate(&args).await.unwrap();
     assert!(s.reports_mqtt > 0 && s.reports_http > 0, "{s:?}");
     let stored: i64 = sqlx::query_scalar("SELECT count(*) FROM reports WHERE site_id = 'SIM'")
-        .fetch_one(app.store.pool())
+        .fetch_one(app.pool())
         .await
         .unwrap();
     assert_eq!(stored as usize, s.reports_http + s.reports_mqtt);
@@ -51,7 +51,7 @@ async fn a_simulated_fleet_reports_over_both_transports_and_is_consolidated() {
     // Running it again re-sends the same reports: replays, nothing new stored.
     let again = simulate(&args).await.unwrap();
     let stored2: i64 = sqlx::query_scalar("SELECT count(*) FROM reports WHERE site_id = 'SIM'")
-        .fetch_one(app.store.pool())
+        .fetch_one(app.pool())
         .await
         .unwrap();
     assert_eq!(stored2, stored);

@@ -1,0 +1,647 @@
+//! The store interface every backend implements ([`Store`] and its transaction
+//! [`SiteTx`]), and [`AnyStore`], the backend chosen at start from `database_url`:
+//! PostGIS (`postgres://…`) for production, or an embedded SQLite file (`sqlite://…`, the
+//! default when nothing is configured). Both pass the one conformance suite in
+//! `tests/service/conformance.rs`; the service only ever talks to this interface.
+
+use super::defects::{DefectPage, DefectQuery, StatusOutcome};
+use super::reports::{LockedSite, NewObservation, Precheck, ReplayRow, StoredReport};
+use super::sites::{AlarmEvent, ScadaSummary};
+use super::{PgStore, Site, SqliteStore, StoreError, TokenInfo, TokenRow};
+use crate::auth::Principal;
+use pvfleet_core::export::svg::MapBounds;
+use pvfleet_core::geodesy::LatLon;
+use pvfleet_core::layout::ModuleLayout;
+use pvfleet_core::merge::{DefectAccumulator, DefectSummary, Observation};
+use serde_json::Value;
+use std::collections::HashMap;
+use tokio::sync::mpsc::Sender;
+
+/// One live defect's grading inputs: id, class, ΔT, current CoA, peak temperature.
+pub type GradeRow = (String, String, Option<f64>, i16, Option<f64>);
+
+/// A status change asked for by an operator.
+#[derive(Debug, Clone, Copy)]
+pub struct StatusChange<'a> {
+    /// The site.
+    pub site_id: &'a str,
+    /// The defect.
+    pub defect_id: &'a str,
+    /// The new status.
+    pub to: &'a str,
+    /// Refuse unless the defect is in this status now.
+    pub expected: Option<&'a str>,
+    /// Free text for the audit trail.
+    pub comment: Option<&'a str>,
+    /// Who (the token's label or id).
+    pub actor: &'a str,
+    /// The token used.
+    pub token_id: &'a str,
+    /// The workflow: whether `from → to` is allowed.
+    pub allowed: fn(&str, &str) -> bool,
+}
+
+/// A store: sites, UAVs, tokens, reports, defects and the alarm journal.
+///
+/// Writes that consolidate a site run in a [`SiteTx`] from [`Store::begin`], which holds
+/// the site's lock once [`SiteTx::lock_site`] returns.
+#[allow(async_fn_in_trait)]
+pub trait Store: Clone + Send + Sync + 'static {
+    /// The backend's transaction.
+    type Tx: SiteTx;
+
+    /// `postgis` or `sqlite`.
+    fn backend(&self) -> &'static str;
+    /// Applies the schema migrations; returns the database's version line.
+    async fn migrate(&self) -> Result<String, StoreError>;
+    /// Whether the database answers.
+    async fn ping(&self) -> bool;
+    /// Starts a write transaction.
+    async fn begin(&self) -> Result<Self::Tx, StoreError>;
+
+    /// Creates a site; an existing id is a conflict.
+    async fn create_site(
+        &self,
+        site_id: &str,
+        name: &str,
+        eps_m: f64,
+        min_pts: i32,
+    ) -> Result<Site, StoreError>;
+    /// A site, if it exists.
+    async fn site(&self, site_id: &str) -> Result<Option<Site>, StoreError>;
+    /// Whether the site exists.
+    async fn site_exists(&self, site_id: &str) -> Result<bool, StoreError> {
+        Ok(self.site(site_id).await?.is_some())
+    }
+    /// Registers a UAV on a site (idempotent; a later model replaces the earlier).
+    async fn register_uav(
+        &self,
+        site_id: &str,
+        uav_id: &str,
+        model: Option<&str>,
+    ) -> Result<(), StoreError>;
+    /// Stores a new token's hash and rights; every bound site must exist.
+    async fn insert_token(&self, t: &TokenRow<'_>) -> Result<(), StoreError>;
+    /// The principal a presented token stands for; `None` when it is unknown, wrong,
+    /// revoked or expired.
+    async fn authenticate(&self, token: &str) -> Result<Option<Principal>, StoreError>;
+    /// Every token, newest first.
+    async fn list_tokens(&self) -> Result<Vec<TokenInfo>, StoreError>;
+    /// Revokes a token; an unknown id is an error.
+    async fn revoke_token(&self, token_id: &str) -> Result<(), StoreError>;
+    /// Whether any token exists (first start creates the admin token when none does).
+    async fn has_tokens(&self) -> Result<bool, StoreError>;
+
+    /// Keeps a refused report for diagnosis.
+    async fn insert_rejected(
+        &self,
+        site_id: Option<&str>,
+        uav_id: Option<&str>,
+        transport: &str,
+        raw: &[u8],
+        reason: &str,
+        problems: &Value,
+    ) -> Result<(), StoreError>;
+    /// Whether a UAV's report is stored: (site, received time, consolidation seq).
+    async fn report_status(
+        &self,
+        uav_id: &str,
+        report_id: &str,
+    ) -> Result<Option<(String, chrono::DateTime<chrono::Utc>, i64)>, StoreError>;
+
+    /// One site's overview with its defect counts.
+    async fn site_detail(&self, site_id: &str) -> Result<Option<Value>, StoreError>;
+    /// The sites a reader may see (`None`: all).
+    async fn list_sites(&self, only: Option<&[String]>) -> Result<Vec<Value>, StoreError>;
+    /// A site's flights (of one UAV when given), newest first.
+    async fn flights(&self, site_id: &str, uav: Option<&str>) -> Result<Vec<Value>, StoreError>;
+    /// A site's UAVs with what each sent.
+    async fn uavs(&self, site_id: &str) -> Result<Vec<Value>, StoreError>;
+    /// Alarm-journal events after `after_seq`, oldest first, at most `limit`.
+    async fn alarms(
+        &self,
+        site_id: &str,
+        after_seq: i64,
+        limit: i64,
+    ) -> Result<Vec<AlarmEvent>, StoreError>;
+    /// The SCADA summary, or `None` for an unknown site.
+    async fn scada_summary(&self, site_id: &str) -> Result<Option<ScadaSummary>, StoreError>;
+
+    /// A page of a site's live defects.
+    async fn list_defects(&self, site_id: &str, q: &DefectQuery)
+        -> Result<DefectPage, StoreError>;
+    /// Sends every defect the query selects, in its order, into `out` (exports and the map
+    /// stream them in constant memory). Stops quietly when the receiver is gone.
+    async fn stream_defects(
+        &self,
+        site_id: &str,
+        q: &DefectQuery,
+        out: Sender<DefectSummary>,
+    ) -> Result<(), StoreError>;
+    /// A defect with its sightings, merges and audit trail; `Err(survivor)` for one merged
+    /// away; `None` when unknown. With its site.
+    async fn defect_detail(
+        &self,
+        defect_id: &str,
+    ) -> Result<Option<(String, Result<Value, String>)>, StoreError>;
+    /// The site a defect id belongs to.
+    async fn site_of(&self, defect_id: &str) -> Result<Option<String>, StoreError>;
+    /// An operator's status change, with its audit entry and journal event.
+    async fn change_status(&self, c: &StatusChange<'_>) -> Result<StatusOutcome, StoreError>;
+    /// The extent of the site's modules, boundary and live defects.
+    async fn site_extent(&self, site_id: &str) -> Result<Option<MapBounds>, StoreError>;
+    /// Sends the footprints of the site's modules that meet `bounds` into `out`, in module
+    /// order.
+    async fn stream_modules(
+        &self,
+        site_id: &str,
+        bounds: MapBounds,
+        out: Sender<Vec<LatLon>>,
+    ) -> Result<(), StoreError>;
+}
+
+/// The write transaction of a store: everything a report, a layout import, a recluster or a
+/// severity change writes, committed together or not at all (dropping it rolls back).
+#[allow(async_fn_in_trait)]
+pub trait SiteTx: Send {
+    /// Takes the site's lock for this transaction and reads the site.
+    async fn lock_site(&mut self, site_id: &str) -> Result<Option<LockedSite>, StoreError>;
+    /// The site's module layout, if it has one.
+    async fn load_layout(&mut self, site_id: &str) -> Result<Option<ModuleLayout>, StoreError>;
+    /// Whether the UAV is registered, and the stored hash and answer of a replay.
+    async fn precheck(
+        &mut self,
+        site_id: &str,
+        uav_id: &str,
+        report_id: &str,
+    ) -> Result<Precheck, StoreError>;
+    /// The site's observations from `from_obs_seq` on, in consolidation order.
+    async fn observations_since(
+        &mut self,
+        site_id: &str,
+        from_obs_seq: i64,
+    ) -> Result<Vec<ReplayRow>, StoreError>;
+    /// Inserts a report's observations.
+    async fn insert_observations(
+        &mut self,
+        site_id: &str,
+        consolidation_seq: i64,
+        rows: &[NewObservation],
+    ) -> Result<(), StoreError>;
+    /// Records merges `(from, into)`: observations follow, rows and earlier merges point on.
+    async fn record_merges(
+        &mut self,
+        site_id: &str,
+        merges: &[(String, String)],
+        reason: &str,
+        report_id: Option<&str>,
+    ) -> Result<(), StoreError>;
+    /// The stored accumulators of the given defects (those that have one).
+    async fn accumulators(
+        &mut self,
+        site_id: &str,
+        defect_ids: &[String],
+    ) -> Result<HashMap<String, DefectAccumulator>, StoreError>;
+    /// Moves observations `(obs_seq, defect)` to other defects.
+    async fn move_observations(
+        &mut self,
+        site_id: &str,
+        moves: &[(i64, String)],
+    ) -> Result<(), StoreError>;
+    /// Every observation of the given defects, by defect id then sequence.
+    async fn defect_members(
+        &mut self,
+        site_id: &str,
+        defect_ids: &[String],
+    ) -> Result<Vec<(String, Observation)>, StoreError>;
+    /// Writes defect summaries (insert or update), keeping operator status.
+    async fn upsert_defects(
+        &mut self,
+        site_id: &str,
+        defects: &[(&DefectSummary, &DefectAccumulator)],
+    ) -> Result<(), StoreError>;
+    /// Appends alarm events with the site's next sequence numbers.
+    async fn journal(
+        &mut self,
+        site_id: &str,
+        events: &[(&str, String, Value)],
+    ) -> Result<(), StoreError>;
+    /// Reopens the resolved defects among `defect_ids`, with an audit entry each.
+    async fn reopen_resolved(
+        &mut self,
+        site_id: &str,
+        defect_ids: &[&str],
+        report_id: &str,
+    ) -> Result<Vec<String>, StoreError>;
+    /// Stores the report, its flight, and advances the site's counters.
+    async fn insert_report(&mut self, r: &StoredReport<'_>) -> Result<(), StoreError>;
+
+    /// Replaces the site's module layout and bumps its layout version.
+    async fn replace_layout(
+        &mut self,
+        site_id: &str,
+        layout: &ModuleLayout,
+    ) -> Result<(), StoreError>;
+    /// Every stored sighting's sequence number and centroid.
+    async fn observation_positions(
+        &mut self,
+        site_id: &str,
+    ) -> Result<Vec<(i64, LatLon)>, StoreError>;
+    /// Sets the module of sightings `(obs_seq, module_idx)`.
+    async fn set_observation_modules(
+        &mut self,
+        site_id: &str,
+        modules: &[(i64, Option<i32>)],
+    ) -> Result<(), StoreError>;
+    /// Saves the site's clustering settings.
+    async fn save_clustering(
+        &mut self,
+        site_id: &str,
+        eps_m: f64,
+        min_pts: i32,
+        module_aware: bool,
+    ) -> Result<(), StoreError>;
+    /// Every sighting's `(obs_seq, defect_id)`, in sequence order.
+    async fn observation_defects(&mut self, site_id: &str)
+        -> Result<Vec<(i64, String)>, StoreError>;
+    /// Saves the severity thresholds (and the module power when given); returns the power.
+    async fn save_severity(
+        &mut self,
+        site_id: &str,
+        coa2_delta_t_k: f64,
+        coa3_delta_t_k: f64,
+        module_power_w: Option<f64>,
+    ) -> Result<f64, StoreError>;
+    /// The site's live defects' grading inputs, by id.
+    async fn live_grades(&mut self, site_id: &str) -> Result<Vec<GradeRow>, StoreError>;
+    /// Sets defects' CoA `(defect_id, coa)`.
+    async fn set_coas(&mut self, site_id: &str, coas: &[(String, i16)]) -> Result<(), StoreError>;
+    /// Commits.
+    async fn commit(self) -> Result<(), StoreError>;
+}
+
+/// The summaries of the given defects recomputed from all their sightings (each keeps its
+/// id), with their accumulators.
+pub async fn summarise_defects(
+    tx: &mut impl SiteTx,
+    site_id: &str,
+    defect_ids: &[String],
+) -> Result<Vec<(DefectSummary, DefectAccumulator)>, StoreError> {
+    let members = tx.defect_members(site_id, defect_ids).await?;
+    let mut by_defect: std::collections::BTreeMap<String, Vec<Observation>> = Default::default();
+    for (id, o) in members {
+        by_defect.entry(id).or_default().push(o);
+    }
+    Ok(by_defect
+        .into_iter()
+        .map(|(id, obs)| {
+            let refs: Vec<&Observation> = obs.iter().collect();
+            let acc = DefectAccumulator::from_members(&refs);
+            (acc.summary(&id), acc)
+        })
+        .collect())
+}
+
+/// The store chosen at start.
+#[derive(Debug, Clone)]
+pub enum AnyStore {
+    /// PostgreSQL with PostGIS.
+    Postgis(PgStore),
+    /// An embedded SQLite file.
+    Sqlite(SqliteStore),
+}
+
+/// The transaction of an [`AnyStore`].
+pub enum AnyTx {
+    /// PostgreSQL.
+    Postgis(super::pg::PgTx),
+    /// SQLite.
+    Sqlite(super::sqlite::LiteTx),
+}
+
+impl AnyStore {
+    /// Connects to `url` (`postgres://…` or `sqlite://…`), retrying PostgreSQL for up to
+    /// `wait`; a SQLite file (and its directory) is created when missing.
+    pub async fn connect(
+        url: &str,
+        max_connections: u32,
+        wait: std::time::Duration,
+    ) -> Result<AnyStore, StoreError> {
+        if url.starts_with("sqlite:") {
+            Ok(AnyStore::Sqlite(
+                SqliteStore::connect(url, max_connections).await?,
+            ))
+        } else {
+            Ok(AnyStore::Postgis(
+                PgStore::connect(url, max_connections, wait).await?,
+            ))
+        }
+    }
+}
+
+impl AnyStore {
+    /// The PostgreSQL pool, when this is PostGIS (benchmarks and tests that inspect rows).
+    pub fn postgis_pool(&self) -> Option<&sqlx::PgPool> {
+        match self {
+            AnyStore::Postgis(s) => Some(s.pool()),
+            AnyStore::Sqlite(_) => None,
+        }
+    }
+}
+
+/// Calls the same method on whichever backend `$self` holds.
+macro_rules! each {
+    ($self:expr, $s:ident => $call:expr) => {
+        match $self {
+            AnyStore::Postgis($s) => $call,
+            AnyStore::Sqlite($s) => $call,
+        }
+    };
+}
+
+/// Calls the same method on whichever transaction `$self` holds.
+macro_rules! each_tx {
+    ($self:expr, $t:ident => $call:expr) => {
+        match $self {
+            AnyTx::Postgis($t) => $call,
+            AnyTx::Sqlite($t) => $call,
+        }
+    };
+}
+
+impl Store for AnyStore {
+    type Tx = AnyTx;
+
+    fn backend(&self) -> &'static str {
+        each!(self, s => s.backend())
+    }
+    async fn migrate(&self) -> Result<String, StoreError> {
+        each!(self, s => s.migrate().await)
+    }
+    async fn ping(&self) -> bool {
+        each!(self, s => s.ping().await)
+    }
+    async fn begin(&self) -> Result<AnyTx, StoreError> {
+        match self {
+            AnyStore::Postgis(s) => Ok(AnyTx::Postgis(s.begin().await?)),
+            AnyStore::Sqlite(s) => Ok(AnyTx::Sqlite(s.begin().await?)),
+        }
+    }
+    async fn create_site(
+        &self,
+        site_id: &str,
+        name: &str,
+        eps_m: f64,
+        min_pts: i32,
+    ) -> Result<Site, StoreError> {
+        each!(self, s => s.create_site(site_id, name, eps_m, min_pts).await)
+    }
+    async fn site(&self, site_id: &str) -> Result<Option<Site>, StoreError> {
+        each!(self, s => s.site(site_id).await)
+    }
+    async fn site_exists(&self, site_id: &str) -> Result<bool, StoreError> {
+        each!(self, s => s.site_exists(site_id).await)
+    }
+    async fn register_uav(
+        &self,
+        site_id: &str,
+        uav_id: &str,
+        model: Option<&str>,
+    ) -> Result<(), StoreError> {
+        each!(self, s => s.register_uav(site_id, uav_id, model).await)
+    }
+    async fn insert_token(&self, t: &TokenRow<'_>) -> Result<(), StoreError> {
+        each!(self, s => s.insert_token(t).await)
+    }
+    async fn authenticate(&self, token: &str) -> Result<Option<Principal>, StoreError> {
+        each!(self, s => s.authenticate(token).await)
+    }
+    async fn list_tokens(&self) -> Result<Vec<TokenInfo>, StoreError> {
+        each!(self, s => s.list_tokens().await)
+    }
+    async fn revoke_token(&self, token_id: &str) -> Result<(), StoreError> {
+        each!(self, s => s.revoke_token(token_id).await)
+    }
+    async fn has_tokens(&self) -> Result<bool, StoreError> {
+        each!(self, s => s.has_tokens().await)
+    }
+    async fn insert_rejected(
+        &self,
+        site_id: Option<&str>,
+        uav_id: Option<&str>,
+        transport: &str,
+        raw: &[u8],
+        reason: &str,
+        problems: &Value,
+    ) -> Result<(), StoreError> {
+        each!(self, s => s.insert_rejected(site_id, uav_id, transport, raw, reason, problems).await)
+    }
+    async fn report_status(
+        &self,
+        uav_id: &str,
+        report_id: &str,
+    ) -> Result<Option<(String, chrono::DateTime<chrono::Utc>, i64)>, StoreError> {
+        each!(self, s => s.report_status(uav_id, report_id).await)
+    }
+    async fn site_detail(&self, site_id: &str) -> Result<Option<Value>, StoreError> {
+        each!(self, s => s.site_detail(site_id).await)
+    }
+    async fn list_sites(&self, only: Option<&[String]>) -> Result<Vec<Value>, StoreError> {
+        each!(self, s => s.list_sites(only).await)
+    }
+    async fn flights(&self, site_id: &str, uav: Option<&str>) -> Result<Vec<Value>, StoreError> {
+        each!(self, s => s.flights(site_id, uav).await)
+    }
+    async fn uavs(&self, site_id: &str) -> Result<Vec<Value>, StoreError> {
+        each!(self, s => s.uavs(site_id).await)
+    }
+    async fn alarms(
+        &self,
+        site_id: &str,
+        after_seq: i64,
+        limit: i64,
+    ) -> Result<Vec<AlarmEvent>, StoreError> {
+        each!(self, s => s.alarms(site_id, after_seq, limit).await)
+    }
+    async fn scada_summary(&self, site_id: &str) -> Result<Option<ScadaSummary>, StoreError> {
+        each!(self, s => s.scada_summary(site_id).await)
+    }
+    async fn list_defects(
+        &self,
+        site_id: &str,
+        q: &DefectQuery,
+    ) -> Result<DefectPage, StoreError> {
+        each!(self, s => s.list_defects(site_id, q).await)
+    }
+    async fn stream_defects(
+        &self,
+        site_id: &str,
+        q: &DefectQuery,
+        out: Sender<DefectSummary>,
+    ) -> Result<(), StoreError> {
+        each!(self, s => s.stream_defects(site_id, q, out).await)
+    }
+    async fn defect_detail(
+        &self,
+        defect_id: &str,
+    ) -> Result<Option<(String, Result<Value, String>)>, StoreError> {
+        each!(self, s => s.defect_detail(defect_id).await)
+    }
+    async fn site_of(&self, defect_id: &str) -> Result<Option<String>, StoreError> {
+        each!(self, s => s.site_of(defect_id).await)
+    }
+    async fn change_status(&self, c: &StatusChange<'_>) -> Result<StatusOutcome, StoreError> {
+        each!(self, s => s.change_status(c).await)
+    }
+    async fn site_extent(&self, site_id: &str) -> Result<Option<MapBounds>, StoreError> {
+        each!(self, s => s.site_extent(site_id).await)
+    }
+    async fn stream_modules(
+        &self,
+        site_id: &str,
+        bounds: MapBounds,
+        out: Sender<Vec<LatLon>>,
+    ) -> Result<(), StoreError> {
+        each!(self, s => s.stream_modules(site_id, bounds, out).await)
+    }
+}
+
+impl SiteTx for AnyTx {
+    async fn lock_site(&mut self, site_id: &str) -> Result<Option<LockedSite>, StoreError> {
+        each_tx!(self, t => t.lock_site(site_id).await)
+    }
+    async fn load_layout(&mut self, site_id: &str) -> Result<Option<ModuleLayout>, StoreError> {
+        each_tx!(self, t => t.load_layout(site_id).await)
+    }
+    async fn precheck(
+        &mut self,
+        site_id: &str,
+        uav_id: &str,
+        report_id: &str,
+    ) -> Result<Precheck, StoreError> {
+        each_tx!(self, t => t.precheck(site_id, uav_id, report_id).await)
+    }
+    async fn observations_since(
+        &mut self,
+        site_id: &str,
+        from_obs_seq: i64,
+    ) -> Result<Vec<ReplayRow>, StoreError> {
+        each_tx!(self, t => t.observations_since(site_id, from_obs_seq).await)
+    }
+    async fn insert_observations(
+        &mut self,
+        site_id: &str,
+        consolidation_seq: i64,
+        rows: &[NewObservation],
+    ) -> Result<(), StoreError> {
+        each_tx!(self, t => t.insert_observations(site_id, consolidation_seq, rows).await)
+    }
+    async fn record_merges(
+        &mut self,
+        site_id: &str,
+        merges: &[(String, String)],
+        reason: &str,
+        report_id: Option<&str>,
+    ) -> Result<(), StoreError> {
+        each_tx!(self, t => t.record_merges(site_id, merges, reason, report_id).await)
+    }
+    async fn accumulators(
+        &mut self,
+        site_id: &str,
+        defect_ids: &[String],
+    ) -> Result<HashMap<String, DefectAccumulator>, StoreError> {
+        each_tx!(self, t => t.accumulators(site_id, defect_ids).await)
+    }
+    async fn move_observations(
+        &mut self,
+        site_id: &str,
+        moves: &[(i64, String)],
+    ) -> Result<(), StoreError> {
+        each_tx!(self, t => t.move_observations(site_id, moves).await)
+    }
+    async fn defect_members(
+        &mut self,
+        site_id: &str,
+        defect_ids: &[String],
+    ) -> Result<Vec<(String, Observation)>, StoreError> {
+        each_tx!(self, t => t.defect_members(site_id, defect_ids).await)
+    }
+    async fn upsert_defects(
+        &mut self,
+        site_id: &str,
+        defects: &[(&DefectSummary, &DefectAccumulator)],
+    ) -> Result<(), StoreError> {
+        each_tx!(self, t => t.upsert_defects(site_id, defects).await)
+    }
+    async fn journal(
+        &mut self,
+        site_id: &str,
+        events: &[(&str, String, Value)],
+    ) -> Result<(), StoreError> {
+        each_tx!(self, t => t.journal(site_id, events).await)
+    }
+    async fn reopen_resolved(
+        &mut self,
+        site_id: &str,
+        defect_ids: &[&str],
+        report_id: &str,
+    ) -> Result<Vec<String>, StoreError> {
+        each_tx!(self, t => t.reopen_resolved(site_id, defect_ids, report_id).await)
+    }
+    async fn insert_report(&mut self, r: &StoredReport<'_>) -> Result<(), StoreError> {
+        each_tx!(self, t => t.insert_report(r).await)
+    }
+    async fn replace_layout(
+        &mut self,
+        site_id: &str,
+        layout: &ModuleLayout,
+    ) -> Result<(), StoreError> {
+        each_tx!(self, t => t.replace_layout(site_id, layout).await)
+    }
+    async fn observation_positions(
+        &mut self,
+        site_id: &str,
+    ) -> Result<Vec<(i64, LatLon)>, StoreError> {
+        each_tx!(self, t => t.observation_positions(site_id).await)
+    }
+    async fn set_observation_modules(
+        &mut self,
+        site_id: &str,
+        modules: &[(i64, Option<i32>)],
+    ) -> Result<(), StoreError> {
+        each_tx!(self, t => t.set_observation_modules(site_id, modules).await)
+    }
+    async fn save_clustering(
+        &mut self,
+        site_id: &str,
+        eps_m: f64,
+        min_pts: i32,
+        module_aware: bool,
+    ) -> Result<(), StoreError> {
+        each_tx!(self, t => t.save_clustering(site_id, eps_m, min_pts, module_aware).await)
+    }
+    async fn observation_defects(
+        &mut self,
+        site_id: &str,
+    ) -> Result<Vec<(i64, String)>, StoreError> {
+        each_tx!(self, t => t.observation_defects(site_id).await)
+    }
+    async fn save_severity(
+        &mut self,
+        site_id: &str,
+        coa2_delta_t_k: f64,
+        coa3_delta_t_k: f64,
+        module_power_w: Option<f64>,
+    ) -> Result<f64, StoreError> {
+        each_tx!(self, t => t.save_severity(site_id, coa2_delta_t_k, coa3_delta_t_k, module_power_w).await)
+    }
+    async fn live_grades(&mut self, site_id: &str) -> Result<Vec<GradeRow>, StoreError> {
+        each_tx!(self, t => t.live_grades(site_id).await)
+    }
+    async fn set_coas(&mut self, site_id: &str, coas: &[(String, i16)]) -> Result<(), StoreError> {
+        each_tx!(self, t => t.set_coas(site_id, coas).await)
+    }
+    async fn commit(self) -> Result<(), StoreError> {
+        each_tx!(self, t => t.commit().await)
+    }
+}
