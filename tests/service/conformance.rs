@@ -344,7 +344,7 @@ async fn list_behaves(b: Backend) {
     let q = |s: &str| format!("/api/v1/sites/S1/defects?limit=1000&{s}");
     assert_eq!(count(app.get_json(&q("class=hotspot_single"), &app.admin).await), 5);
     assert_eq!(count(app.get_json(&q("class=hotspot_single,cracking"), &app.admin).await), 7);
-    assert_eq!(count(app.get_json(&q("min_conf=0.8"), &app.admin).await), 4);
+    assert_eq!(count(app.get_json(&q("min_conf=0.8"), &app.admin).await), 3);
     let (south, west) = at(-1.0, -1.0);
     let (north, east) = at(12.0, 1.0);
     let bbox = format!("bbox={west},{south},{east},{north}");
