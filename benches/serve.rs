@@ -173,6 +173,7 @@ async fn main() {
         listen: Some("127.0.0.1:0".parse().unwrap()),
         max_body_bytes: Some(16 << 20),
         db_max_connections: Some(8),
+        mqtt_embedded_listen: Some("off".into()),
         ..Default::default()
     })
     .unwrap();

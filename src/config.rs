@@ -11,7 +11,11 @@ use std::path::{Path, PathBuf};
 pub const KEYS: &[(&str, &str)] = &[
     (
         "database_url",
-        "PostgreSQL/PostGIS URL, e.g. postgres://user@host:5432/pvfleet (required)",
+        "postgres://user@host:5432/pvfleet (PostGIS) or sqlite://FILE (default sqlite://<data_dir>/pvfleet.db)",
+    ),
+    (
+        "data_dir",
+        "where the embedded store keeps its file (default ./pvfleet-data)",
     ),
     ("listen", "HTTP listen address (default 127.0.0.1:8080)"),
     ("log_format", "`human` or `json` (default human)"),
@@ -42,7 +46,11 @@ pub const KEYS: &[(&str, &str)] = &[
     ),
     (
         "mqtt_url",
-        "MQTT broker, mqtt://[user:pass@]host[:port]; unset: no MQTT ingest",
+        "MQTT broker, mqtt://[user:pass@]host[:port]; unset: the embedded broker (see mqtt_embedded_listen)",
+    ),
+    (
+        "mqtt_embedded_listen",
+        "where the embedded MQTT broker listens when mqtt_url is unset (default 127.0.0.1:1883; `off`: no MQTT ingest)",
     ),
     (
         "mqtt_client_id",
@@ -130,6 +138,8 @@ pub struct Layer {
     /// See [`KEYS`].
     pub database_url: Option<String>,
     /// See [`KEYS`].
+    pub data_dir: Option<PathBuf>,
+    /// See [`KEYS`].
     pub listen: Option<SocketAddr>,
     /// See [`KEYS`].
     pub log_format: Option<LogFormat>,
@@ -150,6 +160,8 @@ pub struct Layer {
     /// See [`KEYS`].
     pub mqtt_url: Option<String>,
     /// See [`KEYS`].
+    pub mqtt_embedded_listen: Option<String>,
+    /// See [`KEYS`].
     pub mqtt_client_id: Option<String>,
     /// See [`KEYS`].
     pub mqtt_shared_group: Option<String>,
@@ -166,6 +178,8 @@ impl Layer {
     pub fn overlay(self, over: Layer) -> Layer {
         Layer {
             database_url: over.database_url.or(self.database_url),
+            data_dir: over.data_dir.or(self.data_dir),
+            mqtt_embedded_listen: over.mqtt_embedded_listen.or(self.mqtt_embedded_listen),
             listen: over.listen.or(self.listen),
             log_format: over.log_format.or(self.log_format),
             log_level: over.log_level.or(self.log_level),
@@ -234,8 +248,12 @@ impl Layer {
 /// The resolved service configuration.
 #[derive(Debug, Clone)]
 pub struct Config {
-    /// PostgreSQL URL (kept out of logs: see [`Config::redacted_database_url`]).
+    /// PostgreSQL or SQLite URL (kept out of logs: see [`Config::redacted_database_url`]).
     pub database_url: String,
+    /// The data directory (the embedded store's file is in it by default).
+    pub data_dir: PathBuf,
+    /// Where the embedded MQTT broker listens when no `mqtt_url` is set (`None`: off).
+    pub embedded_mqtt: Option<SocketAddr>,
     /// HTTP listen address.
     pub listen: SocketAddr,
     /// Log format.
@@ -261,11 +279,44 @@ pub struct Config {
 impl Config {
     /// Resolves a merged layer into a configuration, with defaults.
     pub fn resolve(layer: Layer) -> Result<Config, ConfigError> {
-        let database_url = layer.database_url.ok_or(ConfigError::Missing {
-            key: "database_url",
-            env: "DATABASE_URL".into(),
-            flag: "database-url".into(),
-        })?;
+        let data_dir = layer
+            .data_dir
+            .clone()
+            .unwrap_or_else(|| PathBuf::from("pvfleet-data"));
+        let database_url = layer
+            .database_url
+            .clone()
+            .unwrap_or_else(|| format!("sqlite://{}/pvfleet.db", data_dir.display()));
+        if !(database_url.starts_with("postgres://")
+            || database_url.starts_with("postgresql://")
+            || database_url.starts_with("sqlite:"))
+        {
+            return Err(ConfigError::Invalid {
+                key: "database_url",
+                message: format!(
+                    "`{}` is neither postgres://… nor sqlite://…",
+                    redact_url(&database_url)
+                ),
+            });
+        }
+        let embedded_mqtt = match layer.mqtt_embedded_listen.as_deref() {
+            _ if layer.mqtt_url.is_some() => None,
+            Some("off") => None,
+            Some(a) => Some(a.parse::<SocketAddr>().map_err(|_| ConfigError::Invalid {
+                key: "mqtt_embedded_listen",
+                message: format!("`{a}` is not an address like 127.0.0.1:1883 (or `off`)"),
+            })?),
+            None if cfg!(feature = "embedded-broker") => {
+                Some("127.0.0.1:1883".parse().expect("static address"))
+            }
+            None => None,
+        };
+        if embedded_mqtt.is_some() && !cfg!(feature = "embedded-broker") {
+            return Err(ConfigError::Invalid {
+                key: "mqtt_embedded_listen",
+                message: "this build has no embedded broker (cargo feature embedded-broker); set mqtt_url or `off`".into(),
+            });
+        }
         let limits = pvfleet_core::report::Limits {
             max_body_bytes: layer.max_body_bytes.unwrap_or(1024 * 1024),
             max_detections: layer.max_detections.unwrap_or(10_000),
@@ -346,6 +397,8 @@ impl Config {
             modbus,
             public_url,
             database_url,
+            data_dir,
+            embedded_mqtt,
             listen: layer
                 .listen
                 .unwrap_or_else(|| "127.0.0.1:8080".parse().expect("static address")),
@@ -440,9 +493,46 @@ mod tests {
     }
 
     #[test]
-    fn a_missing_database_url_says_how_to_set_it() {
-        let e = Config::resolve(Layer::default()).unwrap_err();
-        assert_eq!(e.to_string(), "database_url is required: set it in the config file, as PVFLEET_DATABASE_URL, or as --database-url");
+    fn no_configuration_means_the_embedded_store_and_broker() {
+        let c = Config::resolve(Layer::default()).unwrap();
+        assert_eq!(c.database_url, "sqlite://pvfleet-data/pvfleet.db");
+        assert_eq!(c.embedded_mqtt, Some("127.0.0.1:1883".parse().unwrap()));
+        assert!(c.mqtt.is_none());
+        let c = Config::resolve(Layer {
+            data_dir: Some("/var/lib/pvfleet".into()),
+            mqtt_embedded_listen: Some("off".into()),
+            ..Default::default()
+        })
+        .unwrap();
+        assert_eq!(c.database_url, "sqlite:///var/lib/pvfleet/pvfleet.db");
+        assert_eq!(c.embedded_mqtt, None);
+        // An external broker replaces the embedded one.
+        let c = Config::resolve(Layer {
+            mqtt_url: Some("mqtt://broker:1883".into()),
+            ..Default::default()
+        })
+        .unwrap();
+        assert_eq!(c.embedded_mqtt, None);
+        assert!(c.mqtt.is_some());
+    }
+
+    #[test]
+    fn bad_store_and_broker_settings_say_what_is_wrong() {
+        let e = Config::resolve(Layer {
+            database_url: Some("mysql://u:secret@h/db".into()),
+            ..Default::default()
+        })
+        .unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "database_url: `mysql://u:***@h/db` is neither postgres://… nor sqlite://…"
+        );
+        let e = Config::resolve(Layer {
+            mqtt_embedded_listen: Some("everywhere".into()),
+            ..Default::default()
+        })
+        .unwrap_err();
+        assert!(e.to_string().starts_with("mqtt_embedded_listen: `everywhere`"), "{e}");
     }
 
     #[test]

@@ -10,9 +10,12 @@
 
 pub mod admin;
 pub mod api;
+#[cfg(feature = "embedded-broker")]
+pub mod broker;
 pub mod auth;
 pub mod config;
 pub mod consolidate;
+pub mod demo;
 pub mod eval;
 pub mod fleet;
 pub mod ingest;

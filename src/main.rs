@@ -24,7 +24,10 @@ struct Cli {
 enum Command {
     /// Consolidate v1 report files (or directories of them) into one defect list.
     Consolidate(ConsolidateArgs),
-    /// Run the ingestion service (HTTP) against PostGIS.
+    /// Run everything on embedded defaults: the service (SQLite store, embedded MQTT broker)
+    /// and a simulated 3-UAV fleet over a 5 MW plant; print the summary, then keep serving.
+    Demo(pvfleet::demo::DemoArgs),
+    /// Run the ingestion service (HTTP and MQTT) on PostGIS or the embedded SQLite store.
     Serve(ServeArgs),
     /// Print the OpenAPI 3.1 description of the HTTP API (what openapi/openapi.json holds).
     Openapi,
@@ -69,9 +72,13 @@ struct DbArgs {
     /// TOML config file (also PVFLEET_CONFIG).
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
-    /// PostgreSQL/PostGIS URL (also PVFLEET_DATABASE_URL).
+    /// postgres://… (PostGIS) or sqlite://FILE (also PVFLEET_DATABASE_URL; default the
+    /// embedded store in the data directory).
     #[arg(long, value_name = "URL")]
     database_url: Option<String>,
+    /// Data directory of the embedded store (also PVFLEET_DATA_DIR; default ./pvfleet-data).
+    #[arg(long, value_name = "DIR")]
+    data_dir: Option<PathBuf>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -96,6 +103,10 @@ struct ServeArgs {
     /// Shared-subscription group (also PVFLEET_MQTT_SHARED_GROUP).
     #[arg(long, value_name = "GROUP")]
     mqtt_shared_group: Option<String>,
+    /// Where the embedded MQTT broker listens when no --mqtt-url is given, or `off`
+    /// (also PVFLEET_MQTT_EMBEDDED_LISTEN; default 127.0.0.1:1883).
+    #[arg(long, value_name = "ADDR")]
+    mqtt_embedded_listen: Option<String>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -215,6 +226,7 @@ fn load_config(db: &DbArgs, flags: Layer) -> Result<Config> {
     layer = layer.overlay(Layer::from_env(std::env::vars())?);
     let flags = Layer {
         database_url: db.database_url.clone(),
+        data_dir: db.data_dir.clone(),
         ..flags
     };
     Ok(Config::resolve(layer.overlay(flags))?)
@@ -231,6 +243,10 @@ async fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Consolidate(args) => pvfleet::consolidate::run(&args),
         Command::Eval(args) => pvfleet::eval::eval(&args),
+        Command::Demo(args) => {
+            pvfleet::telemetry::init(LogFormat::Human, "warn");
+            pvfleet::demo::demo(&args).await
+        }
         Command::Simulate(args) => {
             let s = pvfleet::simulate::simulate(&args).await?;
             println!("{}", s.table());
@@ -251,14 +267,43 @@ async fn run(cli: Cli) -> Result<()> {
                     mqtt_url: args.mqtt_url.clone(),
                     mqtt_client_id: args.mqtt_client_id.clone(),
                     mqtt_shared_group: args.mqtt_shared_group.clone(),
+                    mqtt_embedded_listen: args.mqtt_embedded_listen.clone(),
                     ..Default::default()
                 },
             )?;
             pvfleet::telemetry::init(config.log_format, &config.log_level);
             let app = pvfleet::startup::Application::build(config).await?;
             let addr = app.addr();
-            tracing::info!(%addr, "pvfleet serving");
-            println!("pvfleet serving on http://{addr} (reports: POST /api/v1/reports; health: /healthz, /readyz; metrics: /metrics)");
+            let state = app.state().clone();
+            tracing::info!(%addr, backend = state.store.backend(), "pvfleet serving");
+            println!(
+                "pvfleet serving on http://{addr} ({} store at {})",
+                state.store.backend(),
+                state.config.redacted_database_url()
+            );
+            println!("  reports: POST http://{addr}/api/v1/reports; API docs: http://{addr}/api/v1/docs/; health: /healthz, /readyz; metrics: /metrics");
+            match (app.embedded_mqtt_addr(), &state.config.mqtt) {
+                (Some(m), _) => println!("  MQTT: embedded broker on mqtt://{m} (no passwords: keep it on a trusted network)"),
+                (None, Some(m)) => println!("  MQTT: subscribed at mqtt://{}:{}", m.host, m.port),
+                (None, None) => println!("  MQTT: off"),
+            }
+            // First start: no token at all, so nobody could administer it. Make one admin
+            // token and show it this once (only its hash is stored).
+            if !state.store.has_tokens().await? {
+                let t = pvfleet::admin::create_token(
+                    &state.store,
+                    &TokenRequest {
+                        role: Role::Admin,
+                        sites: vec![],
+                        uav: None,
+                        label: Some("first start".into()),
+                        expires_in_days: None,
+                    },
+                )
+                .await
+                .map_err(api_error)?;
+                println!("  first start: admin token (shown once, keep it safe): {}", t.token);
+            }
             app.run_until(pvfleet::startup::shutdown_signal()).await?;
             tracing::info!("stopped");
             Ok(())

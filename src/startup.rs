@@ -22,6 +22,10 @@ pub enum StartError {
     /// The database.
     #[error(transparent)]
     Store(#[from] crate::store::StoreError),
+    /// The embedded MQTT broker.
+    #[cfg(feature = "embedded-broker")]
+    #[error(transparent)]
+    Broker(#[from] crate::broker::BrokerError),
     /// The listen address.
     #[error("while binding {addr}: {source}")]
     Bind {
@@ -35,7 +39,7 @@ pub enum StartError {
 impl Application {
     /// Connects to the database, migrates it, checks PostGIS and binds the listener (port 0
     /// picks a free one).
-    pub async fn build(config: Config) -> Result<Application, StartError> {
+    pub async fn build(mut config: Config) -> Result<Application, StartError> {
         let store = AnyStore::connect(
             &config.database_url,
             config.db_max_connections,
@@ -44,6 +48,21 @@ impl Application {
         .await?;
         let version = store.migrate().await?;
         tracing::info!(database = %config.redacted_database_url(), backend = store.backend(), %version, "database ready");
+        #[cfg(feature = "embedded-broker")]
+        if let (None, Some(wanted)) = (&config.mqtt, config.embedded_mqtt) {
+            let addr = tokio::task::spawn_blocking(move || crate::broker::start(wanted))
+                .await
+                .expect("the broker start does not panic")?;
+            config.embedded_mqtt = Some(addr);
+            config.mqtt = Some(
+                crate::mqtt::MqttSettings::from_url(
+                    &format!("mqtt://{addr}"),
+                    "pvfleet-embedded".into(),
+                    None,
+                )
+                .expect("a plain mqtt:// URL"),
+            );
+        }
         let listener =
             TcpListener::bind(config.listen)
                 .await
@@ -81,6 +100,15 @@ impl Application {
     /// The bound Modbus TCP address, when Modbus is on.
     pub fn modbus_addr(&self) -> Option<SocketAddr> {
         self.modbus.as_ref().and_then(|l| l.local_addr().ok())
+    }
+
+    /// Where the embedded MQTT broker listens, when it runs.
+    pub fn embedded_mqtt_addr(&self) -> Option<SocketAddr> {
+        self.state
+            .config
+            .embedded_mqtt
+            .filter(|_| cfg!(feature = "embedded-broker"))
+            .filter(|_| self.state.config.mqtt.is_some())
     }
 
     /// The shared state.

@@ -518,8 +518,9 @@ async fn site_settings_behave(b: Backend) {
     assert_eq!(detail["modules"], 4);
     assert_eq!(detail["settings"]["consolidation"], "module_aware");
     assert_eq!(detail["defects"], 2, "the layout keeps the two modules apart");
-    // The map draws the layout.
+    // The map draws the layout's 4 modules and the 2 defects.
     let (_, svg) = app.get("/api/v1/sites/S1/map.svg", &app.admin).await;
+    assert!(svg.matches("<polygon").count() >= 4, "{svg}");
     // Severity thresholds regrade: ΔT 20 K is CoA 2 at 10/40 and CoA 3 at 5/15.
     let dt = report(
         "k2",

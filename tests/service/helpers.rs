@@ -63,6 +63,7 @@ pub fn config(database_url: &str, mqtt: MqttArgs<'_>) -> Config {
         mqtt_client_id: mqtt.map(|m| m.1.to_string()),
         mqtt_shared_group: mqtt.and_then(|m| m.2.map(String::from)),
         shutdown_grace_s: Some(5),
+        mqtt_embedded_listen: Some("off".into()),
         ..Default::default()
     })
     .unwrap()
