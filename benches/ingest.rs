@@ -449,7 +449,12 @@ async fn main() {
                 (SELECT pg_relation_size(reltoastrelid) FROM pg_class WHERE relname = 'defects')
          FROM defects d WHERE site_id = 'BIG'",
     )
-    .fetch_one(state.store.postgis_pool().expect("the benchmark runs on PostGIS"))
+    .fetch_one(
+        state
+            .store
+            .postgis_pool()
+            .expect("the benchmark runs on PostGIS"),
+    )
     .await
     .unwrap();
 

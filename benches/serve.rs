@@ -208,13 +208,23 @@ async fn main() {
     seed(&state, "BIG", "U9", n).await;
     seed(&state, "SMALL", "U8", small).await;
     sqlx::query("ANALYZE")
-        .execute(state.store.postgis_pool().expect("the benchmark runs on PostGIS"))
+        .execute(
+            state
+                .store
+                .postgis_pool()
+                .expect("the benchmark runs on PostGIS"),
+        )
         .await
         .unwrap();
     let live: i64 = sqlx::query_scalar(
         "SELECT count(*) FROM defects WHERE site_id = 'BIG' AND merged_into IS NULL",
     )
-    .fetch_one(state.store.postgis_pool().expect("the benchmark runs on PostGIS"))
+    .fetch_one(
+        state
+            .store
+            .postgis_pool()
+            .expect("the benchmark runs on PostGIS"),
+    )
     .await
     .unwrap();
     assert_eq!(live as usize, n, "every detection is its own defect");

@@ -58,7 +58,8 @@ pub fn parse_consolidation(name: &str) -> Result<bool, ApiError> {
 }
 
 /// Creates a site with clustering settings (defaults: the paper's eps 1.0 m, min_pts 2).
-pub async fn create_site(store: &impl Store,
+pub async fn create_site(
+    store: &impl Store,
     site_id: &str,
     name: Option<&str>,
     eps_m: Option<f64>,
@@ -73,7 +74,8 @@ pub async fn create_site(store: &impl Store,
 }
 
 /// Registers a UAV on a site.
-pub async fn register_uav(store: &impl Store,
+pub async fn register_uav(
+    store: &impl Store,
     site_id: &str,
     uav_id: &str,
     model: Option<&str>,

@@ -55,10 +55,11 @@ fn answers(addr: SocketAddr) -> bool {
     };
     let _ = s.set_read_timeout(Some(Duration::from_secs(2)));
     let mut ack = [0u8; 4];
-    let ok = s.write_all(CONNECT).is_ok()
-        && s.read_exact(&mut ack).is_ok()
-        && ack == [0x20, 2, 0, 0];
+    let ok =
+        s.write_all(CONNECT).is_ok() && s.read_exact(&mut ack).is_ok() && ack == [0x20, 2, 0, 0];
+    // DISCONNECT, then wait for the broker to close: closing first makes it log an error.
     let _ = s.write_all(&[0xE0, 0]);
+    let _ = s.read(&mut ack);
     ok
 }
 
@@ -111,10 +112,7 @@ pub fn start(wanted: SocketAddr) -> Result<SocketAddr, BrokerError> {
                 tracing::error!(error = %e, "the embedded MQTT broker stopped");
             }
         })
-        .map_err(|source| BrokerError::Port {
-            addr,
-            source,
-        })?;
+        .map_err(|source| BrokerError::Port { addr, source })?;
     let deadline = Instant::now() + Duration::from_secs(10);
     while !answers(addr) {
         if Instant::now() > deadline {
@@ -134,7 +132,10 @@ mod tests {
     fn the_broker_accepts_mqtt_connections() {
         let addr = start("127.0.0.1:0".parse().unwrap()).unwrap();
         assert!(answers(addr));
-        let nothing = TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap();
+        let nothing = TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap();
         assert!(!answers(nothing), "nothing listens there any more");
     }
 

@@ -532,7 +532,11 @@ mod tests {
             ..Default::default()
         })
         .unwrap_err();
-        assert!(e.to_string().starts_with("mqtt_embedded_listen: `everywhere`"), "{e}");
+        assert!(
+            e.to_string()
+                .starts_with("mqtt_embedded_listen: `everywhere`"),
+            "{e}"
+        );
     }
 
     #[test]

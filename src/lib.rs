@@ -10,9 +10,9 @@
 
 pub mod admin;
 pub mod api;
+pub mod auth;
 #[cfg(feature = "embedded-broker")]
 pub mod broker;
-pub mod auth;
 pub mod config;
 pub mod consolidate;
 pub mod demo;

@@ -302,7 +302,10 @@ async fn run(cli: Cli) -> Result<()> {
                 )
                 .await
                 .map_err(api_error)?;
-                println!("  first start: admin token (shown once, keep it safe): {}", t.token);
+                println!(
+                    "  first start: admin token (shown once, keep it safe): {}",
+                    t.token
+                );
             }
             app.run_until(pvfleet::startup::shutdown_signal()).await?;
             tracing::info!("stopped");

@@ -8,9 +8,9 @@
 //! the database cannot answer, the read fails with exception 4 (server device failure)
 //! rather than serving stale registers.
 
-use crate::store::Store;
 use crate::state::AppState;
 use crate::store::sites::ScadaSummary;
+use crate::store::Store;
 use pvfleet_core::taxonomy::DefectClass;
 use std::collections::BTreeMap;
 use std::future::Future;
@@ -154,7 +154,9 @@ impl tokio_modbus::server::Service for SummaryService {
         }
         let state = self.state.clone();
         Box::pin(async move {
-            let summary = state.store.scada_summary(&site)
+            let summary = state
+                .store
+                .scada_summary(&site)
                 .await
                 .map_err(|e| {
                     tracing::warn!(%site, error = %e, "Modbus read: the database did not answer");

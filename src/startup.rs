@@ -39,7 +39,9 @@ pub enum StartError {
 impl Application {
     /// Connects to the database, migrates it, checks PostGIS and binds the listener (port 0
     /// picks a free one).
-    pub async fn build(mut config: Config) -> Result<Application, StartError> {
+    pub async fn build(config: Config) -> Result<Application, StartError> {
+        #[cfg(feature = "embedded-broker")]
+        let mut config = config;
         let store = AnyStore::connect(
             &config.database_url,
             config.db_max_connections,

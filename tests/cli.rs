@@ -194,3 +194,76 @@ fn bad_arguments_are_one_readable_line() {
         text(&o.stderr)
     );
 }
+
+#[test]
+fn the_demo_runs_on_embedded_defaults_and_scores_against_the_truth() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("demo");
+    let out = pvfleet(&[
+        "demo",
+        "--exit",
+        "--data-dir",
+        s(&data),
+        "--listen",
+        "127.0.0.1:0",
+        "--mqtt-listen",
+        "127.0.0.1:0",
+        "--modules",
+        "800",
+        "--uavs",
+        "2",
+        "--flights",
+        "1",
+    ]);
+    let stdout = text(&out.stdout);
+    assert!(out.status.success(), "{stdout}\n{}", text(&out.stderr));
+    assert!(
+        data.join("demo.db").exists(),
+        "the embedded store is a file"
+    );
+    let row = |name: &str| {
+        stdout
+            .lines()
+            .find(|l| l.trim_start().starts_with(name))
+            .unwrap_or_else(|| panic!("no {name:?} row in\n{stdout}"))
+            .to_string()
+    };
+    // Reports went over both transports, into the embedded store, and were scored.
+    let sent = row("detections sent after onboard de-duplication");
+    assert!(sent.contains("HTTP") && !sent.contains(" 0 MQTT"), "{sent}");
+    let recall: f64 = row("unique-defect recall")
+        .split_whitespace()
+        .nth(2)
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!(recall > 0.5, "{recall}");
+    assert!(stdout.contains("/api/v1/sites/SIM-5MW/map.svg?access_token=pvf_"));
+    // A second demo starts afresh in the same directory.
+    let again = pvfleet(&[
+        "demo",
+        "--exit",
+        "--data-dir",
+        s(&data),
+        "--listen",
+        "127.0.0.1:0",
+        "--mqtt-listen",
+        "127.0.0.1:0",
+        "--modules",
+        "800",
+        "--uavs",
+        "2",
+        "--flights",
+        "1",
+    ]);
+    assert!(again.status.success(), "{}", text(&again.stderr));
+    assert_eq!(
+        row("unique defects listed by the service"),
+        text(&again.stdout)
+            .lines()
+            .find(|l| l
+                .trim_start()
+                .starts_with("unique defects listed by the service"))
+            .unwrap()
+    );
+}

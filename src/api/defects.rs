@@ -2,11 +2,11 @@
 //! workflow (`PATCH /api/v1/defects/{id}`). Query parameters are checked all at once and
 //! every bad one is named (pointer `/name`, the query read as an object).
 
-use crate::store::Store;
 use super::error::ApiError;
 use super::{principal, Reader};
 use crate::state::AppState;
 use crate::store::defects::{self as store, Cursor, DefectQuery, SortKey};
+use crate::store::Store;
 use axum::extract::{Path, RawQuery, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
@@ -455,7 +455,9 @@ pub async fn patch_defect(
     let change: StatusChange = super::json_body(&body)?;
     check_change(&change)?;
     let not_found = || ApiError::NotFound(format!("no defect {defect_id:?}"));
-    let site = state.store.site_of(&defect_id)
+    let site = state
+        .store
+        .site_of(&defect_id)
         .await?
         .ok_or_else(not_found)?;
     if !p.allows_site(&site) {

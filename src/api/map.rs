@@ -5,9 +5,9 @@
 //! with different filters line up. Streamed like the exports: memory stays flat.
 
 use super::error::ApiError;
+use super::export::ROWS_IN_FLIGHT;
 use super::export::{send, send_if_full, streamed_body, Chunk, StreamError};
 use crate::state::AppState;
-use super::export::ROWS_IN_FLIGHT;
 use crate::store::defects::SortKey;
 use crate::store::Store;
 use axum::extract::{Path, RawQuery, State};

@@ -7,10 +7,10 @@ pub mod map;
 pub mod openapi;
 pub mod sites;
 
-use crate::store::Store;
 use crate::auth::{Principal, Role};
 use crate::ingest::{accept_report, Transport};
 use crate::state::AppState;
+use crate::store::Store;
 use axum::body::{to_bytes, Body};
 use axum::extract::{Path, Query, State};
 use axum::http::{header, HeaderMap, StatusCode};

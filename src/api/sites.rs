@@ -1,10 +1,10 @@
 //! Sites, flights and UAVs for dashboards, and the SCADA polling endpoints (JSON and CSV).
 
-use crate::store::Store;
 use super::error::ApiError;
 use super::{principal, Reader};
 use crate::state::AppState;
 use crate::store::sites as store;
+use crate::store::Store;
 use axum::extract::{Path, RawQuery, State};
 use axum::http::{header, HeaderMap};
 use axum::response::{IntoResponse, Response};
@@ -109,7 +109,9 @@ pub async fn get_site(
     let p = principal(&state, &headers).await?;
     Reader::Dashboard.check(&p, &site_id)?;
     only_params(raw.as_deref(), &[])?;
-    let v = state.store.site_detail(&site_id)
+    let v = state
+        .store
+        .site_detail(&site_id)
         .await?
         .ok_or_else(|| ApiError::NotFound(format!("no site {site_id:?}")))?;
     Ok(Json(v).into_response())
@@ -318,7 +320,9 @@ pub async fn alarms_csv(
 }
 
 async fn summary_of(state: &AppState, site_id: &str) -> Result<store::ScadaSummary, ApiError> {
-    state.store.scada_summary(site_id)
+    state
+        .store
+        .scada_summary(site_id)
         .await?
         .ok_or_else(|| ApiError::NotFound(format!("no site {site_id:?}")))
 }

@@ -133,15 +133,17 @@ pub async fn accept_report(
         let site = serde_json::from_slice::<Value>(raw)
             .ok()
             .and_then(|v| v["site_id"].as_str().map(String::from));
-        if let Err(e) = state.store.insert_rejected(
-            site.as_deref(),
-            principal.uav_id.as_deref(),
-            t,
-            raw,
-            rejection.primary_kind().as_str(),
-            &problems,
-        )
-        .await
+        if let Err(e) = state
+            .store
+            .insert_rejected(
+                site.as_deref(),
+                principal.uav_id.as_deref(),
+                t,
+                raw,
+                rejection.primary_kind().as_str(),
+                &problems,
+            )
+            .await
         {
             tracing::warn!(error = %e, "could not keep a rejected report");
         }
@@ -178,7 +180,9 @@ async fn accept_inner(
     let t_locked = t_start.elapsed();
     let report_id = report.effective_id();
     let digest = report.content_digest();
-    let pre = tx.precheck(&report.site_id, &report.uav, &report_id).await?;
+    let pre = tx
+        .precheck(&report.site_id, &report.uav, &report_id)
+        .await?;
     if !pre.uav_registered {
         return Err(problem(
             "/uav",
@@ -453,11 +457,11 @@ async fn consolidate_and_write(
     // A resolved defect seen again reopens: the fault is back (or the repair did not hold).
     let t = Instant::now();
     let touched_ids: Vec<&str> = touched.iter().map(|(s, _, _)| s.id.as_str()).collect();
-    let reopened: HashSet<String> =
-        tx.reopen_resolved(&report.site_id, &touched_ids, report_id)
-            .await?
-            .into_iter()
-            .collect();
+    let reopened: HashSet<String> = tx
+        .reopen_resolved(&report.site_id, &touched_ids, report_id)
+        .await?
+        .into_iter()
+        .collect();
     let t_reopen = t.elapsed();
     let t = Instant::now();
     for (s, _, before) in &touched {
@@ -509,34 +513,32 @@ async fn consolidate_and_write(
         "detections": detections,
         "merges": merges,
     });
-    tx.insert_report(
-        &StoredReport {
-            site_id: &report.site_id,
-            uav_id: &report.uav,
-            report_id,
-            body_sha256: digest,
-            raw,
-            transport: transport.as_str(),
-            flight_id: report.flight_id.as_deref(),
-            ts_utc: report.ts_utc,
-            detections: report.detections.len() as i32,
-            consolidation_seq,
-            result: &result,
-            bbox: report
-                .detections
-                .iter()
-                .map(|d| d.centroid)
-                .fold(None, |b, c| {
-                    let [a, o, z, w] = b.unwrap_or([c.lat_deg, c.lon_deg, c.lat_deg, c.lon_deg]);
-                    Some([
-                        a.min(c.lat_deg),
-                        o.min(c.lon_deg),
-                        z.max(c.lat_deg),
-                        w.max(c.lon_deg),
-                    ])
-                }),
-        },
-    )
+    tx.insert_report(&StoredReport {
+        site_id: &report.site_id,
+        uav_id: &report.uav,
+        report_id,
+        body_sha256: digest,
+        raw,
+        transport: transport.as_str(),
+        flight_id: report.flight_id.as_deref(),
+        ts_utc: report.ts_utc,
+        detections: report.detections.len() as i32,
+        consolidation_seq,
+        result: &result,
+        bbox: report
+            .detections
+            .iter()
+            .map(|d| d.centroid)
+            .fold(None, |b, c| {
+                let [a, o, z, w] = b.unwrap_or([c.lat_deg, c.lon_deg, c.lat_deg, c.lon_deg]);
+                Some([
+                    a.min(c.lat_deg),
+                    o.min(c.lon_deg),
+                    z.max(c.lat_deg),
+                    w.max(c.lon_deg),
+                ])
+            }),
+    })
     .await?;
     let t_report = t.elapsed();
     // Where a report's time goes, for tuning (`pvfleet::ingest=debug`).

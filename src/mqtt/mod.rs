@@ -17,10 +17,10 @@
 //! After each commit or rejection a receipt `{"report_id", "status", "reason"?}` goes to
 //! `pvfleet/v1/sites/{site_id}/uavs/{uav_id}/receipts` (QoS 1).
 
-use crate::store::Store;
 use crate::auth::{Principal, Role};
 use crate::ingest::{accept_report, IngestError, Transport};
 use crate::state::AppState;
+use crate::store::Store;
 use rumqttc::{AsyncClient, Event, MqttOptions, Packet, Publish, QoS};
 use serde_json::{json, Value};
 use std::time::Duration;
@@ -264,15 +264,17 @@ async fn handle(
                 // Invalid reports were kept by accept_report; keep the others here.
                 if !matches!(e, IngestError::Invalid(_)) {
                     let problems = json!([{"pointer": "", "message": e.to_string()}]);
-                    if let Err(err) = state.store.insert_rejected(
-                        Some(&site),
-                        Some(&uav),
-                        "mqtt",
-                        &p.payload,
-                        e.reason(),
-                        &problems,
-                    )
-                    .await
+                    if let Err(err) = state
+                        .store
+                        .insert_rejected(
+                            Some(&site),
+                            Some(&uav),
+                            "mqtt",
+                            &p.payload,
+                            e.reason(),
+                            &problems,
+                        )
+                        .await
                     {
                         tracing::warn!(error = %err, "could not keep a rejected MQTT report");
                     }
@@ -304,15 +306,10 @@ async fn reject_topic(
     why: &str,
 ) {
     let problems = json!([{"pointer": "", "message": why}]);
-    if let Err(e) = state.store.insert_rejected(
-        None,
-        None,
-        "mqtt",
-        &p.payload,
-        reason,
-        &problems,
-    )
-    .await
+    if let Err(e) = state
+        .store
+        .insert_rejected(None, None, "mqtt", &p.payload, reason, &problems)
+        .await
     {
         tracing::warn!(error = %e, "could not keep a rejected MQTT message");
     }

@@ -128,8 +128,7 @@ pub trait Store: Clone + Send + Sync + 'static {
     async fn scada_summary(&self, site_id: &str) -> Result<Option<ScadaSummary>, StoreError>;
 
     /// A page of a site's live defects.
-    async fn list_defects(&self, site_id: &str, q: &DefectQuery)
-        -> Result<DefectPage, StoreError>;
+    async fn list_defects(&self, site_id: &str, q: &DefectQuery) -> Result<DefectPage, StoreError>;
     /// Sends every defect the query selects, in its order, into `out` (exports and the map
     /// stream them in constant memory). Stops quietly when the receiver is gone.
     async fn stream_defects(
@@ -262,8 +261,10 @@ pub trait SiteTx: Send {
         module_aware: bool,
     ) -> Result<(), StoreError>;
     /// Every sighting's `(obs_seq, defect_id)`, in sequence order.
-    async fn observation_defects(&mut self, site_id: &str)
-        -> Result<Vec<(i64, String)>, StoreError>;
+    async fn observation_defects(
+        &mut self,
+        site_id: &str,
+    ) -> Result<Vec<(i64, String)>, StoreError>;
     /// Saves the severity thresholds (and the module power when given); returns the power.
     async fn save_severity(
         &mut self,
@@ -466,11 +467,7 @@ impl Store for AnyStore {
     async fn scada_summary(&self, site_id: &str) -> Result<Option<ScadaSummary>, StoreError> {
         each!(self, s => s.scada_summary(site_id).await)
     }
-    async fn list_defects(
-        &self,
-        site_id: &str,
-        q: &DefectQuery,
-    ) -> Result<DefectPage, StoreError> {
+    async fn list_defects(&self, site_id: &str, q: &DefectQuery) -> Result<DefectPage, StoreError> {
         each!(self, s => s.list_defects(site_id, q).await)
     }
     async fn stream_defects(

@@ -124,4 +124,3 @@ pub struct TokenRow<'a> {
     /// Expiry.
     pub expires_at: Option<DateTime<Utc>>,
 }
-

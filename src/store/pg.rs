@@ -6,7 +6,9 @@
 
 use super::backend::{GradeRow, SiteTx, StatusChange, Store};
 use super::defects::{self, DefectPage, DefectQuery, StatusOutcome};
-use super::reports::{self, polygon_wkt, LockedSite, NewObservation, Precheck, ReplayRow, StoredReport};
+use super::reports::{
+    self, polygon_wkt, LockedSite, NewObservation, Precheck, ReplayRow, StoredReport,
+};
 use super::sites::{self, AlarmEvent, ScadaSummary};
 use super::{Doing, Site, StoreError, TokenInfo, TokenRow, MIN_POSTGIS};
 use crate::auth::{Principal, Role};
@@ -77,7 +79,6 @@ impl PgStore {
     pub fn pool(&self) -> &PgPool {
         &self.pool
     }
-
 }
 
 impl Store for PgStore {
@@ -327,10 +328,7 @@ impl Store for PgStore {
 
     async fn begin(&self) -> Result<PgTx, StoreError> {
         Ok(PgTx(
-            self.pool
-                .begin()
-                .await
-                .doing("starting a transaction")?,
+            self.pool.begin().await.doing("starting a transaction")?,
         ))
     }
 
@@ -354,7 +352,10 @@ impl Store for PgStore {
         reason: &str,
         problems: &Value,
     ) -> Result<(), StoreError> {
-        reports::insert_rejected(&self.pool, site_id, uav_id, transport, raw, reason, problems).await
+        reports::insert_rejected(
+            &self.pool, site_id, uav_id, transport, raw, reason, problems,
+        )
+        .await
     }
 
     async fn report_status(
@@ -394,11 +395,7 @@ impl Store for PgStore {
         sites::scada_summary(&self.pool, site_id).await
     }
 
-    async fn list_defects(
-        &self,
-        site_id: &str,
-        q: &DefectQuery,
-    ) -> Result<DefectPage, StoreError> {
+    async fn list_defects(&self, site_id: &str, q: &DefectQuery) -> Result<DefectPage, StoreError> {
         defects::list(&self.pool, site_id, q).await
     }
 
@@ -484,7 +481,6 @@ impl Store for PgStore {
         }
         Ok(())
     }
-
 }
 
 /// A PostgreSQL write transaction.
@@ -675,7 +671,11 @@ impl SiteTx for PgTx {
         .bind(site_id)
         .bind(eps_m)
         .bind(min_pts)
-        .bind(if module_aware { "module_aware" } else { "plain" })
+        .bind(if module_aware {
+            "module_aware"
+        } else {
+            "plain"
+        })
         .execute(&mut *self.0)
         .await
         .doing("saving the site's settings")?;

@@ -11,12 +11,10 @@
 
 use super::backend::{GradeRow, SiteTx, StatusChange, Store};
 use super::defects::{
-    severity_name, status_event, Cursor, DefectPage, DefectQuery, KeyType, KeyValue,
-    StatusOutcome,
+    severity_name, status_event, Cursor, DefectPage, DefectQuery, KeyType, KeyValue, StatusOutcome,
 };
 use super::reports::{
-    parse_polygon_wkt, polygon_wkt, LockedSite, NewObservation, Precheck, ReplayRow,
-    StoredReport,
+    parse_polygon_wkt, polygon_wkt, LockedSite, NewObservation, Precheck, ReplayRow, StoredReport,
 };
 use super::sites::{AlarmEvent, ScadaSummary};
 use super::{Doing, Site, StoreError, TokenInfo, TokenRow};
@@ -83,7 +81,12 @@ fn wkt(ring: &[LatLon]) -> String {
 /// The ring's box: `[min_lat, min_lon, max_lat, max_lon]`.
 fn ring_box(ring: &[LatLon]) -> [f64; 4] {
     ring.iter().fold(
-        [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY],
+        [
+            f64::INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NEG_INFINITY,
+        ],
         |b, p| {
             [
                 b[0].min(p.lat_deg),
@@ -113,7 +116,9 @@ pub struct SqliteStore {
 
 /// The file a `sqlite:` URL names (`sqlite://data/pvfleet.db`, `sqlite:///abs/x.db`).
 fn file_of(url: &str) -> Option<std::path::PathBuf> {
-    let rest = url.strip_prefix("sqlite://").or(url.strip_prefix("sqlite:"))?;
+    let rest = url
+        .strip_prefix("sqlite://")
+        .or(url.strip_prefix("sqlite:"))?;
     let path = rest.split('?').next().unwrap_or("");
     (!path.is_empty() && path != ":memory:").then(|| std::path::PathBuf::from(path))
 }
@@ -127,8 +132,7 @@ impl SqliteStore {
         };
         if let Some(dir) = file_of(url).as_deref().and_then(|f| f.parent()) {
             if !dir.as_os_str().is_empty() {
-                std::fs::create_dir_all(dir)
-                    .map_err(|e| connect_error(sqlx::Error::Io(e)))?;
+                std::fs::create_dir_all(dir).map_err(|e| connect_error(sqlx::Error::Io(e)))?;
             }
         }
         let options = SqliteConnectOptions::from_str(url)
@@ -341,8 +345,7 @@ fn build_list(site_id: &str, q: &DefectQuery) -> QueryBuilder<Sqlite> {
 }
 
 /// Defects that still need work (the PostGIS store's `OPEN`).
-const OPEN: &str =
-    "d.merged_into IS NULL AND d.status IN ('open', 'acknowledged', 'dispatched')";
+const OPEN: &str = "d.merged_into IS NULL AND d.status IN ('open', 'acknowledged', 'dispatched')";
 
 /// Counts `(key, n)` of a grouping query as a JSON object.
 async fn counts(
@@ -375,7 +378,9 @@ impl Store for SqliteStore {
     }
 
     async fn migrate(&self) -> Result<String, StoreError> {
-        sqlx::migrate!("./migrations-sqlite").run(&self.pool).await?;
+        sqlx::migrate!("./migrations-sqlite")
+            .run(&self.pool)
+            .await?;
         let v: String = sqlx::query_scalar("SELECT sqlite_version()")
             .fetch_one(&self.pool)
             .await
@@ -851,11 +856,7 @@ impl Store for SqliteStore {
         }))
     }
 
-    async fn list_defects(
-        &self,
-        site_id: &str,
-        q: &DefectQuery,
-    ) -> Result<DefectPage, StoreError> {
+    async fn list_defects(&self, site_id: &str, q: &DefectQuery) -> Result<DefectPage, StoreError> {
         let limit = q.limit.unwrap_or(100);
         let mut probe = q.clone();
         probe.limit = Some(limit + 1);
@@ -1034,14 +1035,16 @@ impl Store for SqliteStore {
                 defect_state(conn, c.site_id, c.defect_id).await?,
             ));
         }
-        sqlx::query("UPDATE defects SET status = ?3, updated_at = ?4 WHERE site_id = ?1 AND defect_id = ?2")
-            .bind(c.site_id)
-            .bind(c.defect_id)
-            .bind(c.to)
-            .bind(now)
-            .execute(&mut *conn)
-            .await
-            .doing("changing the status")?;
+        sqlx::query(
+            "UPDATE defects SET status = ?3, updated_at = ?4 WHERE site_id = ?1 AND defect_id = ?2",
+        )
+        .bind(c.site_id)
+        .bind(c.defect_id)
+        .bind(c.to)
+        .bind(now)
+        .execute(&mut *conn)
+        .await
+        .doing("changing the status")?;
         log_change(
             conn,
             now,
@@ -1092,9 +1095,13 @@ impl Store for SqliteStore {
                 .doing("reading the site's boundary")?
                 .flatten();
         let mut b: [Option<f64>; 4] = [row.get(0), row.get(1), row.get(2), row.get(3)];
-        if let Some(ring) = boundary.map(|w| parse_polygon_wkt(&w)).filter(|r| !r.is_empty()) {
+        if let Some(ring) = boundary
+            .map(|w| parse_polygon_wkt(&w))
+            .filter(|r| !r.is_empty())
+        {
             let r = ring_box(&ring);
-            let pick = |x: Option<f64>, y: f64, f: fn(f64, f64) -> f64| Some(x.map_or(y, |x| f(x, y)));
+            let pick =
+                |x: Option<f64>, y: f64, f: fn(f64, f64) -> f64| Some(x.map_or(y, |x| f(x, y)));
             b = [
                 pick(b[0], r[0], f64::min),
                 pick(b[1], r[1], f64::min),
@@ -1150,7 +1157,8 @@ async fn defect_state(
     site_id: &str,
     defect_id: &str,
 ) -> Result<Value, StoreError> {
-    let q = format!("SELECT {DEFECT_COLUMNS} FROM defects d WHERE d.site_id = ?1 AND d.defect_id = ?2");
+    let q =
+        format!("SELECT {DEFECT_COLUMNS} FROM defects d WHERE d.site_id = ?1 AND d.defect_id = ?2");
     let r = sqlx::query(sqlx::AssertSqlSafe(q))
         .bind(site_id)
         .bind(defect_id)
@@ -1214,16 +1222,20 @@ async fn journal(
     .doing("reserving alarm sequence numbers")?;
     let first = last - events.len() as i64 + 1;
     for (k, chunk) in events.chunks(ROWS_PER_INSERT).enumerate() {
-        let mut b: QueryBuilder<Sqlite> =
-            QueryBuilder::new("INSERT INTO alarm_journal (site_id, seq, event, defect_id, at, payload) ");
-        b.push_values(chunk.iter().enumerate(), |mut row, (i, (event, defect, payload))| {
-            row.push_bind(site_id.to_string())
-                .push_bind(first + (k * ROWS_PER_INSERT + i) as i64)
-                .push_bind(event.to_string())
-                .push_bind(defect.clone())
-                .push_bind(now)
-                .push_bind(payload.to_string());
-        });
+        let mut b: QueryBuilder<Sqlite> = QueryBuilder::new(
+            "INSERT INTO alarm_journal (site_id, seq, event, defect_id, at, payload) ",
+        );
+        b.push_values(
+            chunk.iter().enumerate(),
+            |mut row, (i, (event, defect, payload))| {
+                row.push_bind(site_id.to_string())
+                    .push_bind(first + (k * ROWS_PER_INSERT + i) as i64)
+                    .push_bind(event.to_string())
+                    .push_bind(defect.clone())
+                    .push_bind(now)
+                    .push_bind(payload.to_string());
+            },
+        );
         b.build()
             .execute(&mut *conn)
             .await
@@ -1399,8 +1411,7 @@ impl SiteTx for LiteTx {
         }
         let pairs = json_list(merges);
         // `m(f, i)`: each merge's absorbed and surviving defect.
-        const M: &str =
-            "WITH m(f, i) AS (SELECT value ->> 0, value ->> 1 FROM json_each(?2)) ";
+        const M: &str = "WITH m(f, i) AS (SELECT value ->> 0, value ->> 1 FROM json_each(?2)) ";
         for (sql, doing) in [
             ("UPDATE observations SET defect_id = (SELECT i FROM m WHERE f = observations.defect_id)
               WHERE site_id = ?1 AND defect_id IN (SELECT f FROM m)",
@@ -1808,7 +1819,11 @@ impl SiteTx for LiteTx {
         .bind(site_id)
         .bind(eps_m)
         .bind(min_pts)
-        .bind(if module_aware { "module_aware" } else { "plain" })
+        .bind(if module_aware {
+            "module_aware"
+        } else {
+            "plain"
+        })
         .execute(&mut *self.tx)
         .await
         .doing("saving the site's settings")?;

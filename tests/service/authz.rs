@@ -1,8 +1,8 @@
 //! Who may do what: no token, wrong role, wrong site, wrong UAV, revoked, unknown site.
 
-use pvfleet::store::Store;
 use crate::helpers::*;
 use pvfleet::auth::Role;
+use pvfleet::store::Store;
 use serde_json::Value;
 
 #[tokio::test]

@@ -155,7 +155,15 @@ async fn reports_behave(b: Backend) {
     // An unregistered UAV is refused by field.
     let t = token(&app.store, Role::Ingest, &["S1"], Some("U7")).await;
     let (status, problem) = app
-        .post_report(&t, &report("r7", "S1", "U7", vec![det_at("x", "hotspot", 0.9, 50.0, 0.0)]))
+        .post_report(
+            &t,
+            &report(
+                "r7",
+                "S1",
+                "U7",
+                vec![det_at("x", "hotspot", 0.9, 50.0, 0.0)],
+            ),
+        )
         .await;
     assert_eq!(status, 422, "{problem}");
     // Counts, report status, flights.
@@ -166,14 +174,22 @@ async fn reports_behave(b: Backend) {
     assert_eq!(site["uavs"], 2);
     let stored = app.store.report_status("U1", "r1").await.unwrap();
     assert_eq!(stored.map(|s| (s.0, s.2)), Some(("S1".to_string(), 1)));
-    assert!(app.store.report_status("U1", "nope").await.unwrap().is_none());
+    assert!(app
+        .store
+        .report_status("U1", "nope")
+        .await
+        .unwrap()
+        .is_none());
     let flights = app.store.flights("S1", Some("U1")).await.unwrap();
     assert_eq!(flights.len(), 1);
     assert_eq!(flights[0]["reports"], 1);
     assert_eq!(flights[0]["detections"], 2);
     assert_eq!(flights[0]["defects"], 2);
     let area = flights[0]["coverage"]["bbox_area_m2"].as_f64().unwrap();
-    assert_eq!(area, 0.0, "both sightings on one parallel: a box of no area");
+    assert_eq!(
+        area, 0.0,
+        "both sightings on one parallel: a box of no area"
+    );
     let uavs = app.store.uavs("S1").await.unwrap();
     assert_eq!(uavs[0]["reports"], 1);
     assert_eq!(uavs[1]["detections"], 1);
@@ -195,8 +211,14 @@ async fn merges_behave(b: Backend) {
         ],
     );
     let (_, first) = app.post_report(&app.ingest_u1, &r1).await;
-    let older = first["detections"][0]["defect_id"].as_str().unwrap().to_string();
-    let younger = first["detections"][2]["defect_id"].as_str().unwrap().to_string();
+    let older = first["detections"][0]["defect_id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let younger = first["detections"][2]["defect_id"]
+        .as_str()
+        .unwrap()
+        .to_string();
     assert_ne!(older, younger);
     let bridge = report(
         "m2",
@@ -342,16 +364,32 @@ async fn list_behaves(b: Backend) {
     // Filters.
     let count = |v: Value| v["defects"].as_array().unwrap().len();
     let q = |s: &str| format!("/api/v1/sites/S1/defects?limit=1000&{s}");
-    assert_eq!(count(app.get_json(&q("class=hotspot_single"), &app.admin).await), 5);
-    assert_eq!(count(app.get_json(&q("class=hotspot_single,cracking"), &app.admin).await), 7);
+    assert_eq!(
+        count(app.get_json(&q("class=hotspot_single"), &app.admin).await),
+        5
+    );
+    assert_eq!(
+        count(
+            app.get_json(&q("class=hotspot_single,cracking"), &app.admin)
+                .await
+        ),
+        7
+    );
     assert_eq!(count(app.get_json(&q("min_conf=0.8"), &app.admin).await), 3);
     let (south, west) = at(-1.0, -1.0);
     let (north, east) = at(12.0, 1.0);
     let bbox = format!("bbox={west},{south},{east},{north}");
-    assert_eq!(count(app.get_json(&q(&bbox), &app.admin).await), 3, "{bbox}");
+    assert_eq!(
+        count(app.get_json(&q(&bbox), &app.admin).await),
+        3,
+        "{bbox}"
+    );
     assert_eq!(count(app.get_json(&q("uav=U1"), &app.admin).await), 11);
     assert_eq!(count(app.get_json(&q("uav=U2"), &app.admin).await), 0);
-    assert_eq!(count(app.get_json(&q("flight=U1-f1"), &app.admin).await), 11);
+    assert_eq!(
+        count(app.get_json(&q("flight=U1-f1"), &app.admin).await),
+        11
+    );
     assert_eq!(count(app.get_json(&q("status=open"), &app.admin).await), 11);
     assert_eq!(
         count(
@@ -365,12 +403,24 @@ async fn list_behaves(b: Backend) {
 
 async fn status_behaves(b: Backend) {
     let app = app(b).await;
-    let r1 = report("s1", "S1", "U1", vec![det_at("a", "hotspot", 0.9, 0.0, 0.0)]);
+    let r1 = report(
+        "s1",
+        "S1",
+        "U1",
+        vec![det_at("a", "hotspot", 0.9, 0.0, 0.0)],
+    );
     let (_, body) = app.post_report(&app.ingest_u1, &r1).await;
-    let id = body["detections"][0]["defect_id"].as_str().unwrap().to_string();
+    let id = body["detections"][0]["defect_id"]
+        .as_str()
+        .unwrap()
+        .to_string();
     let path = format!("/api/v1/defects/{id}");
     let (status, v) = app
-        .patch(&path, &app.admin, json!({"status": "acknowledged", "comment": "seen"}))
+        .patch(
+            &path,
+            &app.admin,
+            json!({"status": "acknowledged", "comment": "seen"}),
+        )
         .await;
     assert_eq!(status, 200, "{v}");
     assert_eq!(v["status"], "acknowledged");
@@ -391,11 +441,18 @@ async fn status_behaves(b: Backend) {
         .await;
     assert_eq!(status, 409);
     assert_eq!(
-        app.patch(&path, &app.admin, json!({"status": "resolved"})).await.0,
+        app.patch(&path, &app.admin, json!({"status": "resolved"}))
+            .await
+            .0,
         200
     );
     // Seen again: reopened by pvfleet, with its audit entry and a raised event.
-    let r2 = report("s2", "S1", "U2", vec![det_at("b", "hotspot", 0.9, 0.2, 0.0)]);
+    let r2 = report(
+        "s2",
+        "S1",
+        "U2",
+        vec![det_at("b", "hotspot", 0.9, 0.2, 0.0)],
+    );
     assert_eq!(app.post_report(&app.ingest_u2, &r2).await.0, 201);
     let detail = app.get_json(&path, &app.admin).await;
     assert_eq!(detail["status"], "open");
@@ -468,13 +525,19 @@ fn layout_geojson(n: usize) -> Value {
     let features: Vec<Value> = (0..n)
         .map(|i| {
             let x = i as f64 * 2.0 - 1.0;
-            let ring: Vec<[f64; 2]> = [(x, -1.0), (x + 1.9, -1.0), (x + 1.9, 1.0), (x, 1.0), (x, -1.0)]
-                .iter()
-                .map(|&(e, n)| {
-                    let (lat, lon) = at(e, n);
-                    [lon, lat]
-                })
-                .collect();
+            let ring: Vec<[f64; 2]> = [
+                (x, -1.0),
+                (x + 1.9, -1.0),
+                (x + 1.9, 1.0),
+                (x, 1.0),
+                (x, -1.0),
+            ]
+            .iter()
+            .map(|&(e, n)| {
+                let (lat, lon) = at(e, n);
+                [lon, lat]
+            })
+            .collect();
             json!({"type": "Feature", "properties": {"module_id": format!("M{i}")},
                    "geometry": {"type": "Polygon", "coordinates": [ring]}})
         })
@@ -505,7 +568,10 @@ async fn site_settings_behave(b: Backend) {
         )
         .await;
     assert_eq!(r.status().as_u16(), 200, "{}", r.text().await.unwrap());
-    assert_eq!(app.store.site_detail("S1").await.unwrap().unwrap()["defects"], 1);
+    assert_eq!(
+        app.store.site_detail("S1").await.unwrap().unwrap()["defects"],
+        1
+    );
     let r = app
         .post(
             "/api/v1/admin/sites/S1/layout",
@@ -517,7 +583,10 @@ async fn site_settings_behave(b: Backend) {
     let detail = app.store.site_detail("S1").await.unwrap().unwrap();
     assert_eq!(detail["modules"], 4);
     assert_eq!(detail["settings"]["consolidation"], "module_aware");
-    assert_eq!(detail["defects"], 2, "the layout keeps the two modules apart");
+    assert_eq!(
+        detail["defects"], 2,
+        "the layout keeps the two modules apart"
+    );
     // The map draws the layout's 4 modules and the 2 defects.
     let (_, svg) = app.get("/api/v1/sites/S1/map.svg", &app.admin).await;
     assert!(svg.matches("<polygon").count() >= 4, "{svg}");
@@ -534,7 +603,10 @@ async fn site_settings_behave(b: Backend) {
     );
     let (status, body) = app.post_report(&app.ingest_u2, &dt).await;
     assert_eq!(status, 201, "{body}");
-    let id = body["detections"][0]["defect_id"].as_str().unwrap().to_string();
+    let id = body["detections"][0]["defect_id"]
+        .as_str()
+        .unwrap()
+        .to_string();
     let before = app
         .get_json(&format!("/api/v1/defects/{id}"), &app.admin)
         .await;
@@ -549,7 +621,10 @@ async fn site_settings_behave(b: Backend) {
     let after = app
         .get_json(&format!("/api/v1/defects/{id}"), &app.admin)
         .await;
-    assert_eq!((before["coa"].clone(), after["coa"].clone()), (json!(2), json!(3)));
+    assert_eq!(
+        (before["coa"].clone(), after["coa"].clone()),
+        (json!(2), json!(3))
+    );
     let detail = app.store.site_detail("S1").await.unwrap().unwrap();
     assert_eq!(detail["settings"]["module_power_w"], 500.0);
     app.stop().await;
@@ -557,7 +632,12 @@ async fn site_settings_behave(b: Backend) {
 
 async fn rollback_behaves(b: Backend) {
     let app = app(b).await;
-    let r = report("t1", "S1", "U1", vec![det_at("a", "hotspot", 0.9, 0.0, 0.0)]);
+    let r = report(
+        "t1",
+        "S1",
+        "U1",
+        vec![det_at("a", "hotspot", 0.9, 0.0, 0.0)],
+    );
     assert_eq!(app.post_report(&app.ingest_u1, &r).await.0, 201);
     let before = app.store.site_detail("S1").await.unwrap().unwrap();
     // Write through the interface, then drop the transaction: nothing stays.
@@ -566,7 +646,11 @@ async fn rollback_behaves(b: Backend) {
         let site = tx.lock_site("S1").await.unwrap().unwrap();
         tx.journal(
             "S1",
-            &[("raised", "X".to_string(), json!({"class": "hotspot", "coa": 2}))],
+            &[(
+                "raised",
+                "X".to_string(),
+                json!({"class": "hotspot", "coa": 2}),
+            )],
         )
         .await
         .unwrap();
@@ -664,7 +748,11 @@ async fn both_backends_give_the_same_defects_for_the_same_reports() {
     }
     for app in [&pg, &lite] {
         for (uav, r) in &reports {
-            let t = if *uav == "U1" { &app.ingest_u1 } else { &app.ingest_u2 };
+            let t = if *uav == "U1" {
+                &app.ingest_u1
+            } else {
+                &app.ingest_u2
+            };
             let (status, body) = app.post_report(t, r).await;
             assert_eq!(status, 201, "{body}");
         }

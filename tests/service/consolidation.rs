@@ -1,8 +1,8 @@
 //! Fleet consolidation through the service: across UAVs, merges, equality with the batch
 //! algorithm, and two replicas on one database.
 
-use pvfleet::store::{SiteTx, Store};
 use crate::helpers::*;
+use pvfleet::store::{SiteTx, Store};
 
 use pvfleet_core::dbscan::{same_partition, DbscanParams};
 use pvfleet_core::report::{parse_report, Limits};
@@ -344,10 +344,7 @@ async fn recluster_with_a_smaller_eps_splits_and_says_so_and_keeps_ids() {
             .fetch_all(app.pool())
             .await
             .unwrap();
-    let state = pvfleet::state::AppState::new(
-        config(&app.database_url, None),
-        app.store.clone(),
-    );
+    let state = pvfleet::state::AppState::new(config(&app.database_url, None), app.store.clone());
     // The same settings change nothing.
     let same = pvfleet::recluster::recluster(&state, "S1", None, None, None)
         .await

@@ -1,9 +1,9 @@
 //! Faults during a stream of MQTT reports: the service killed with SIGKILL, PostgreSQL
 //! restarted. The invariant: every report the UAV published is stored exactly once.
 
-use pvfleet::store::Store;
 use crate::broker::{free_port, Broker};
 use crate::helpers::*;
+use pvfleet::store::Store;
 use rumqttc::{AsyncClient, Event, MqttOptions, Packet, QoS};
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
