@@ -85,10 +85,20 @@ fn numbered(i: usize) -> serde_json::Value {
     )
 }
 
+/// Reports and observations the site holds, read through the store interface (either
+/// backend).
+async fn stored(app: &TestApp) -> (i64, i64) {
+    let s = app.store.site_detail("S1").await.unwrap().unwrap();
+    (
+        s["reports"].as_i64().unwrap(),
+        s["observations"].as_i64().unwrap(),
+    )
+}
+
 async fn wait_reports(app: &TestApp, n: i64, within: Duration) {
     let deadline = tokio::time::Instant::now() + within;
     loop {
-        let c = app.count("reports").await;
+        let c = stored(app).await.0;
         if c == n {
             return;
         }
@@ -103,8 +113,18 @@ async fn wait_reports(app: &TestApp, n: i64, within: Duration) {
 
 #[tokio::test]
 async fn a_service_killed_mid_burst_loses_and_doubles_nothing() {
+    killed_mid_burst(Backend::Postgis).await;
+}
+
+#[tokio::test]
+async fn a_service_on_the_embedded_store_killed_mid_burst_loses_and_doubles_nothing() {
+    killed_mid_burst(Backend::Sqlite).await;
+}
+
+async fn killed_mid_burst(backend: Backend) {
     let broker = Broker::start();
-    let seed = spawn_app().await; // database with sites, UAVs; its own service has no MQTT
+    // A store with sites and UAVs; the seed's own service has no MQTT.
+    let seed = spawn_app_on(backend, None, "", None).await;
     let db = seed.database_url.clone();
     let port = free_port();
     let mut child = serve(&db, &broker, port);
@@ -129,14 +149,14 @@ async fn a_service_killed_mid_burst_loses_and_doubles_nothing() {
         .unwrap();
     child.kill().unwrap();
     child.wait().unwrap();
-    let stored_at_kill = seed.count("reports").await;
+    let stored_at_kill = stored(&seed).await.0;
     assert!(
         stored_at_kill < N as i64,
         "the kill came too late to test anything"
     );
     let mut child = serve(&db, &broker, port);
     wait_reports(&seed, N as i64, Duration::from_secs(60)).await;
-    assert_eq!(seed.count("observations").await, N as i64);
+    assert_eq!(stored(&seed).await, (N as i64, N as i64));
     child.kill().unwrap();
     child.wait().unwrap();
     seed.stop().await;
