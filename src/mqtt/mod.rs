@@ -89,30 +89,14 @@ impl MqttSettings {
 
 /// The subscription filter, shared when a group is configured.
 pub fn reports_filter(shared_group: Option<&str>) -> String {
-    let base = "pvfleet/v1/sites/+/uavs/+/reports";
+    let base = pvfleet_core::topic::REPORTS_FILTER;
     match shared_group {
         Some(g) => format!("$share/{g}/{base}"),
         None => base.to_string(),
     }
 }
 
-/// `(site_id, uav_id)` of a reports topic.
-pub fn parse_topic(topic: &str) -> Option<(String, String)> {
-    let parts: Vec<&str> = topic.split('/').collect();
-    match parts.as_slice() {
-        ["pvfleet", "v1", "sites", site, "uavs", uav, "reports"]
-            if !site.is_empty() && !uav.is_empty() =>
-        {
-            Some((site.to_string(), uav.to_string()))
-        }
-        _ => None,
-    }
-}
-
-/// The receipts topic of a UAV on a site.
-pub fn receipt_topic(site: &str, uav: &str) -> String {
-    format!("pvfleet/v1/sites/{site}/uavs/{uav}/receipts")
-}
+pub use pvfleet_core::topic::{parse_reports_topic as parse_topic, receipts_topic as receipt_topic};
 
 /// Starts the event-loop task and the worker; both end when `stop` turns true.
 pub fn spawn(
@@ -152,9 +136,16 @@ pub fn spawn(
                     backoff = Duration::from_millis(200);
                     state.metrics.mqtt_connected.set(1);
                     tracing::info!(session_present = ack.session_present, %filter, "connected to the MQTT broker");
-                    if let Err(e) = client.try_subscribe(filter.clone(), QoS::AtLeastOnce) {
-                        tracing::error!(error = %e, "could not subscribe");
-                    }
+                    // Not `try_subscribe`: after a broker restart the request queue can be
+                    // full of acks and receipts, and a failed try left the service
+                    // unsubscribed until the next reconnect (found by the outbox test).
+                    // The subscribe waits for room while this loop keeps draining it.
+                    let (c, f) = (client.clone(), filter.clone());
+                    tokio::spawn(async move {
+                        if let Err(e) = c.subscribe(f, QoS::AtLeastOnce).await {
+                            tracing::error!(error = %e, "could not subscribe");
+                        }
+                    });
                 }
                 Ok(Event::Incoming(Packet::Publish(p))) => {
                     if tx.send(p).await.is_err() {

@@ -6,21 +6,30 @@
 use crate::broker::Broker;
 use crate::helpers::*;
 use pvfleet_detector::outbox::{Outbox, OutboxLimits};
-use rumqttc::{AsyncClient, Event, MqttOptions, Packet, QoS};
-use serde_json::Value;
+use pvfleet_detector::publish::{drain_mqtt, MqttTarget};
 use std::time::Duration;
 
-#[tokio::test]
+/// Reports in the outbox.
+const N: usize = 300;
+
+async fn stored_count(app: &TestApp) -> i64 {
+    sqlx::query_scalar("SELECT count(*) FROM reports")
+        .fetch_one(app.pool())
+        .await
+        .unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_outbox_delivers_every_report_once_across_a_volatile_broker_restart() {
     let mut broker = Broker::start_volatile();
     let app = spawn_app_with(Some(&broker.url()), "svc-outbox", None).await;
     wait_connected(&app).await;
     let dir = tempfile::tempdir().unwrap();
     let mut outbox = Outbox::open(dir.path(), OutboxLimits::default()).unwrap();
-    for i in 0..20 {
-        let p = at(3.0 * i as f64, 0.0);
+    for i in 0..N {
+        let p = at(3.0 * (i % 50) as f64, 3.0 * (i / 50) as f64);
         let r = report(
-            &format!("ob-{i:02}"),
+            &format!("ob-{i:03}"),
             "S1",
             "U1",
             vec![detection("d1", "hotspot_single", 0.9, p.0, p.1)],
@@ -28,80 +37,36 @@ async fn an_outbox_delivers_every_report_once_across_a_volatile_broker_restart()
         outbox.push(r.to_string().as_bytes()).unwrap();
     }
 
-    let mut opts = MqttOptions::new("uav-outbox", "127.0.0.1", broker.port);
-    opts.set_keep_alive(Duration::from_secs(5));
-    let (client, mut ev) = AsyncClient::new(opts, 100);
-    let (tx, mut receipts) = tokio::sync::mpsc::unbounded_channel::<Value>();
-    let (conn_tx, mut connected) = tokio::sync::mpsc::unbounded_channel::<()>();
-    let sub = client.clone();
-    tokio::spawn(async move {
-        loop {
-            match ev.poll().await {
-                Ok(Event::Incoming(Packet::ConnAck(_))) => {
-                    // (Re)subscribe on every connection: the volatile broker forgot us.
-                    let _ = sub
-                        .subscribe(pvfleet::mqtt::receipt_topic("S1", "U1"), QoS::AtLeastOnce)
-                        .await;
-                }
-                Ok(Event::Incoming(Packet::SubAck(_))) => {
-                    let _ = conn_tx.send(());
-                }
-                Ok(Event::Incoming(Packet::Publish(p))) => {
-                    let _ = tx.send(serde_json::from_slice(&p.payload).unwrap_or(Value::Null));
-                }
-                Ok(_) => {}
-                Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
-            }
-        }
-    });
-    let topic = "pvfleet/v1/sites/S1/uavs/U1/reports";
-    tokio::time::timeout(Duration::from_secs(10), connected.recv())
-        .await
-        .expect("subscribed");
-    // Send the first half, then the broker restarts and loses whatever it still held.
-    for p in outbox.pending().unwrap().into_iter().take(10) {
-        client
-            .publish(topic, QoS::AtLeastOnce, false, p.body)
+    // The drone's MQTT publisher drains it; the broker restarts mid-drain and loses
+    // whatever it still held.
+    let target = MqttTarget::from_url(&broker.url(), "uav-outbox").unwrap();
+    let drain = tokio::spawn(async move {
+        let s = drain_mqtt(&mut outbox, &target, Duration::from_secs(90))
             .await
             .unwrap();
+        (s, outbox)
+    });
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
+    while stored_count(&app).await < 20 {
+        assert!(tokio::time::Instant::now() < deadline, "nothing arrives");
+        tokio::time::sleep(Duration::from_millis(5)).await;
     }
+    let at_restart = stored_count(&app).await;
     broker.restart();
-    let deadline = tokio::time::Instant::now() + Duration::from_secs(60);
-    let mut resends = 0;
-    while !outbox.is_empty() {
-        assert!(
-            tokio::time::Instant::now() < deadline,
-            "{} reports never confirmed",
-            outbox.len()
-        );
-        // The outbox's rule: resend everything not yet confirmed, oldest first.
-        if tokio::time::timeout(Duration::from_secs(10), connected.recv())
-            .await
-            .is_ok()
-        {
-            while connected.try_recv().is_ok() {}
-        }
-        for p in outbox.pending().unwrap() {
-            let _ = client.publish(topic, QoS::AtLeastOnce, false, p.body).await;
-            resends += 1;
-        }
-        let until = tokio::time::Instant::now() + Duration::from_secs(3);
-        while let Ok(Some(r)) = tokio::time::timeout_at(until, receipts.recv()).await {
-            if matches!(r["status"].as_str(), Some("stored" | "duplicate")) {
-                outbox.confirm(r["report_id"].as_str().unwrap()).unwrap();
-            }
-            if outbox.is_empty() {
-                break;
-            }
-        }
-    }
-    assert!(resends >= 10, "the unconfirmed reports were sent again");
+    let (summary, outbox) = drain.await.unwrap();
+    assert!(
+        at_restart < N as i64,
+        "the restart came too late to test anything"
+    );
+    assert_eq!((summary.stored, summary.left), (N, 0), "{summary:?}");
+    assert!(summary.bytes_sent > 0);
+    assert!(outbox.is_empty());
     let stored: Vec<String> =
         sqlx::query_scalar("SELECT report_id FROM reports WHERE site_id = 'S1' ORDER BY report_id")
             .fetch_all(app.pool())
             .await
             .unwrap();
-    let want: Vec<String> = (0..20).map(|i| format!("ob-{i:02}")).collect();
+    let want: Vec<String> = (0..N).map(|i| format!("ob-{i:03}")).collect();
     assert_eq!(stored, want, "every report stored, each once");
     assert!(Outbox::open(dir.path(), OutboxLimits::default())
         .unwrap()

@@ -29,6 +29,7 @@ pub mod layout;
 pub mod merge;
 pub mod report;
 pub mod taxonomy;
+pub mod topic;
 
 #[cfg(test)]
 pub(crate) mod testutil;

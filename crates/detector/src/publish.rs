@@ -1,10 +1,14 @@
-//! Drains the outbox to the service over HTTP(S) (`POST /api/v1/reports` with the UAV's
-//! ingest token), oldest first. A report leaves the outbox only when the service answers
-//! that it is stored (201, or 200 for a replay); a refusal that can never succeed (4xx: the
-//! report is invalid, too large, or another body holds its id) moves it to the outbox's
-//! `rejected/` folder with the service's answer, so it stops blocking the queue and stays
-//! inspectable; anything else (no network, 5xx, 429) is retried with exponential backoff.
-//! Bytes sent are counted, resends included, for the bandwidth figures.
+//! Drains the outbox to the service, oldest first, over HTTP ([`drain_http`]: `POST
+//! /api/v1/reports` with the UAV's ingest token) or MQTT ([`drain_mqtt`]: QoS 1 to the
+//! UAV's reports topic). A report leaves the outbox only when the service says it is stored:
+//! over HTTP its 201 (or 200 for a replay), over MQTT its receipt (a broker's PUBACK only
+//! says the broker has it, and a broker without persistence loses it on restart). A refusal
+//! that can never succeed (HTTP 4xx, or a `rejected` receipt: the report is invalid, too
+//! large, or another body holds its id) moves it to the outbox's `rejected/` folder with the
+//! service's answer, so it stops blocking the queue and stays inspectable; anything else (no
+//! network, 5xx, 429, no receipt) is retried with exponential backoff. With the service's
+//! idempotency (a resend answers `duplicate`) delivery is exactly-once end to end. Bytes
+//! sent are counted, resends included, for the bandwidth figures.
 
 use crate::outbox::{Outbox, OutboxError};
 use std::time::Duration;
@@ -27,6 +31,9 @@ pub struct SendSummary {
 /// Why a drain stopped early.
 #[derive(Debug, thiserror::Error)]
 pub enum PublishError {
+    /// The broker URL is not `mqtt://[user:pass@]host[:port]`.
+    #[error("{0}")]
+    BadUrl(String),
     /// The outbox.
     #[error(transparent)]
     Outbox(#[from] OutboxError),
@@ -90,4 +97,237 @@ pub async fn drain_http(
     }
     s.left = outbox.len();
     Ok(s)
+}
+
+/// Where and as whom to publish over MQTT.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct MqttTarget {
+    /// Broker host.
+    pub host: String,
+    /// Broker port.
+    pub port: u16,
+    /// User name and password (with the shipped Mosquitto ACL: the UAV id and its
+    /// password).
+    pub credentials: Option<(String, String)>,
+    /// Client id (stable per UAV).
+    pub client_id: String,
+}
+
+impl MqttTarget {
+    /// Parses `mqtt://[user:pass@]host[:port]` (port 1883 by default).
+    pub fn from_url(url: &str, client_id: &str) -> Result<MqttTarget, PublishError> {
+        let rest = url.strip_prefix("mqtt://").ok_or_else(|| {
+            PublishError::BadUrl(format!(
+                "an MQTT broker URL starts with mqtt://, got {url:?}"
+            ))
+        })?;
+        let (auth, hostport) = match rest.rsplit_once('@') {
+            Some((a, h)) => (Some(a), h),
+            None => (None, rest),
+        };
+        let hostport = hostport.trim_end_matches('/');
+        let (host, port) = match hostport.rsplit_once(':') {
+            Some((h, p)) => (
+                h,
+                p.parse()
+                    .map_err(|_| PublishError::BadUrl(format!("bad port {p:?} in {url:?}")))?,
+            ),
+            None => (hostport, 1883),
+        };
+        if host.is_empty() {
+            return Err(PublishError::BadUrl(format!("no host in {url:?}")));
+        }
+        Ok(MqttTarget {
+            host: host.into(),
+            port,
+            credentials: auth.map(|a| match a.split_once(':') {
+                Some((u, p)) => (u.into(), p.into()),
+                None => (a.into(), String::new()),
+            }),
+            client_id: client_id.into(),
+        })
+    }
+}
+
+/// What the MQTT event loop tells the drain.
+enum Heard {
+    /// Connected and subscribed to every receipts topic: safe to publish.
+    Ready,
+    /// A receipt: `(report_id, status, reason)`.
+    Receipt(String, String, String),
+}
+
+/// The site and UAV a report body names (its topic).
+fn topic_of(body: &[u8]) -> Option<(String, String)> {
+    let v: serde_json::Value = serde_json::from_slice(body).ok()?;
+    Some((v["site_id"].as_str()?.into(), v["uav"].as_str()?.into()))
+}
+
+/// Drains `outbox` over MQTT: subscribes to the receipts of every UAV and site its reports
+/// name (again after every reconnect: a broker without persistence forgets subscriptions),
+/// publishes every unconfirmed report (QoS 1) to its reports topic, and confirms or rejects
+/// each by its receipt; what has no receipt after a wait is published again, the wait
+/// doubling (3 s to 30 s), until the outbox is empty or `deadline` passes.
+pub async fn drain_mqtt(
+    outbox: &mut Outbox,
+    target: &MqttTarget,
+    deadline: Duration,
+) -> Result<SendSummary, PublishError> {
+    use rumqttc::{AsyncClient, Event, MqttOptions, Packet, QoS};
+    let until = tokio::time::Instant::now() + deadline;
+    let mut s = SendSummary::default();
+    let mut topics: Vec<(String, String)> = Vec::new();
+    for p in outbox.pending()? {
+        match topic_of(&p.body) {
+            Some(t) if !topics.contains(&t) => topics.push(t),
+            Some(_) => {}
+            None => {
+                // Not a report the service could ever take (the outbox holds only valid
+                // JSON, so this is a body without site or UAV).
+                outbox.reject(&p.report_id, "no site_id or uav: no topic to publish to")?;
+                s.rejected += 1;
+            }
+        }
+    }
+    if outbox.is_empty() {
+        return Ok(s);
+    }
+    let mut opts = MqttOptions::new(&target.client_id, &target.host, target.port);
+    opts.set_keep_alive(Duration::from_secs(10));
+    opts.set_max_packet_size(64 * 1024 * 1024, 64 * 1024 * 1024);
+    if let Some((u, p)) = &target.credentials {
+        opts.set_credentials(u, p);
+    }
+    let (client, mut events) = AsyncClient::new(opts, 1000);
+    let (heard_tx, mut heard) = tokio::sync::mpsc::unbounded_channel::<Heard>();
+    let subscriber = client.clone();
+    let receipt_topics: Vec<String> = topics
+        .iter()
+        .map(|(site, uav)| pvfleet_core::topic::receipts_topic(site, uav))
+        .collect();
+    let wanted_acks = receipt_topics.len();
+    let event_loop = tokio::spawn(async move {
+        let mut acks = 0;
+        loop {
+            match events.poll().await {
+                Ok(Event::Incoming(Packet::ConnAck(_))) => {
+                    acks = 0;
+                    for t in &receipt_topics {
+                        let _ = subscriber.subscribe(t, QoS::AtLeastOnce).await;
+                    }
+                }
+                Ok(Event::Incoming(Packet::SubAck(_))) => {
+                    acks += 1;
+                    if acks == wanted_acks {
+                        let _ = heard_tx.send(Heard::Ready);
+                    }
+                }
+                Ok(Event::Incoming(Packet::Publish(p))) => {
+                    let v: serde_json::Value =
+                        serde_json::from_slice(&p.payload).unwrap_or_default();
+                    if let Some(id) = v["report_id"].as_str() {
+                        let _ = heard_tx.send(Heard::Receipt(
+                            id.into(),
+                            v["status"].as_str().unwrap_or_default().into(),
+                            v["reason"].as_str().unwrap_or_default().into(),
+                        ));
+                    }
+                }
+                Ok(_) => {}
+                Err(_) => tokio::time::sleep(Duration::from_millis(200)).await,
+            }
+        }
+    });
+    let mut wait = Duration::from_secs(3);
+    let mut ready = false;
+    let mut first = true;
+    while !outbox.is_empty() && tokio::time::Instant::now() < until {
+        // Publish only once subscribed, or a fast receipt would be missed.
+        while !ready {
+            match tokio::time::timeout_at(until, heard.recv()).await {
+                Ok(Some(Heard::Ready)) => ready = true,
+                Ok(Some(Heard::Receipt(..))) => {}
+                _ => break,
+            }
+        }
+        if !ready {
+            break;
+        }
+        if !first {
+            s.retries += outbox.len();
+        }
+        first = false;
+        for p in outbox.pending()? {
+            let Some((site, uav)) = topic_of(&p.body) else {
+                continue;
+            };
+            s.bytes_sent += p.body.len() as u64;
+            let topic = pvfleet_core::topic::reports_topic(&site, &uav);
+            if client
+                .publish(topic, QoS::AtLeastOnce, false, p.body)
+                .await
+                .is_err()
+            {
+                break;
+            }
+        }
+        // Collect receipts until everything is confirmed or the wait passes; a reconnect
+        // (Ready again) means the broker may have lost what it held: publish again.
+        let window = (tokio::time::Instant::now() + wait).min(until);
+        let mut progressed = false;
+        loop {
+            match tokio::time::timeout_at(window, heard.recv()).await {
+                Ok(Some(Heard::Receipt(id, status, reason))) => match status.as_str() {
+                    "stored" | "duplicate" => {
+                        if outbox.confirm(&id)? {
+                            s.stored += 1;
+                            progressed = true;
+                        }
+                    }
+                    "rejected" => {
+                        if outbox.reject(&id, &format!("rejected by the service: {reason}"))? {
+                            s.rejected += 1;
+                            progressed = true;
+                        }
+                    }
+                    _ => {}
+                },
+                Ok(Some(Heard::Ready)) => break,
+                Ok(None) | Err(_) => {
+                    ready = true;
+                    break;
+                }
+            }
+            if outbox.is_empty() {
+                break;
+            }
+        }
+        wait = if progressed {
+            Duration::from_secs(3)
+        } else {
+            (wait * 2).min(Duration::from_secs(30))
+        };
+    }
+    let _ = client.disconnect().await;
+    event_loop.abort();
+    s.left = outbox.len();
+    Ok(s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn mqtt_urls_parse_with_and_without_credentials() {
+        let t = MqttTarget::from_url("mqtt://U1:secret@broker.local:8883", "uav-U1").unwrap();
+        assert_eq!(
+            (t.host.as_str(), t.port, t.credentials),
+            ("broker.local", 8883, Some(("U1".into(), "secret".into())))
+        );
+        let t = MqttTarget::from_url("mqtt://10.0.0.2", "x").unwrap();
+        assert_eq!((t.port, t.credentials), (1883, None));
+        assert!(MqttTarget::from_url("https://x", "x").is_err());
+        assert!(MqttTarget::from_url("mqtt://:1883", "x").is_err());
+    }
 }
