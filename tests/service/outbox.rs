@@ -73,3 +73,31 @@ async fn an_outbox_delivers_every_report_once_across_a_volatile_broker_restart()
         .is_empty());
     app.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_report_the_service_refuses_over_mqtt_is_set_aside_and_the_rest_go_through() {
+    let broker = Broker::start();
+    let app = spawn_app_with(Some(&broker.url()), "svc-outbox-reject", None).await;
+    wait_connected(&app).await;
+    let dir = tempfile::tempdir().unwrap();
+    let mut outbox = Outbox::open(dir.path(), OutboxLimits::default()).unwrap();
+    for (i, conf) in [0.9, 2.0, 0.8].iter().enumerate() {
+        let p = at(5.0 * i as f64, 0.0);
+        let r = report(
+            &format!("rj-{i}"),
+            "S1",
+            "U1",
+            vec![detection("d1", "hotspot_single", *conf, p.0, p.1)],
+        );
+        outbox.push(r.to_string().as_bytes()).unwrap();
+    }
+    let target = MqttTarget::from_url(&broker.url(), "uav-reject").unwrap();
+    let s = drain_mqtt(&mut outbox, &target, Duration::from_secs(30))
+        .await
+        .unwrap();
+    assert_eq!((s.stored, s.rejected, s.left), (2, 1, 0), "{s:?}");
+    let kept = std::fs::read_dir(dir.path().join("rejected")).unwrap().count();
+    assert!(kept >= 1, "the refused report is kept with the service's answer");
+    assert_eq!(stored_count(&app).await, 2);
+    app.stop().await;
+}

@@ -25,7 +25,8 @@ struct Cli {
 enum Command {
     /// Frames + poses → ΔT detections → WGS84 → within-flight DBSCAN → reports in the outbox.
     Run(RunArgs),
-    /// Sends the outbox to the service over HTTP(S); a report leaves it only when stored.
+    /// Sends the outbox to the service over HTTP or MQTT; a report leaves it only when the
+    /// service confirms it stored it (HTTP answer or MQTT receipt).
     Send(SendArgs),
 }
 
@@ -34,12 +35,16 @@ struct SendArgs {
     /// Outbox folder.
     #[arg(long)]
     outbox: PathBuf,
-    /// The service's base URL.
-    #[arg(long)]
+    /// Where to: the service's base URL (http://…), or its MQTT broker
+    /// (mqtt://[uav:password@]host[:port]).
+    #[arg(long, alias = "publish")]
     url: String,
-    /// The UAV's ingest token.
+    /// The UAV's ingest token (HTTP).
     #[arg(long, env = "PVFLEET_TOKEN", hide_env_values = true)]
-    token: String,
+    token: Option<String>,
+    /// MQTT client id (default pvdetect-<first UAV in the outbox>).
+    #[arg(long)]
+    client_id: Option<String>,
     /// Give up retrying after this many seconds (what is left stays in the outbox).
     #[arg(long, default_value_t = 300)]
     timeout_s: u64,
@@ -51,14 +56,41 @@ fn send(a: &SendArgs) -> Result<String, String> {
         .enable_all()
         .build()
         .map_err(|e| e.to_string())?;
-    let s = rt
-        .block_on(pvfleet_detector::publish::drain_http(
+    let deadline = std::time::Duration::from_secs(a.timeout_s);
+    let s = if a.url.starts_with("mqtt://") {
+        let uav = outbox
+            .pending()
+            .map_err(|e| e.to_string())?
+            .first()
+            .and_then(|p| serde_json::from_slice::<serde_json::Value>(&p.body).ok())
+            .and_then(|v| v["uav"].as_str().map(String::from))
+            .unwrap_or_else(|| "uav".into());
+        let client_id = a.client_id.clone().unwrap_or(format!("pvdetect-{uav}"));
+        let target = pvfleet_detector::publish::MqttTarget::from_url(&a.url, &client_id)
+            .map_err(|e| e.to_string())?;
+        rt.block_on(pvfleet_detector::publish::drain_mqtt(
+            &mut outbox,
+            &target,
+            deadline,
+        ))
+    } else if a.url.starts_with("http://") {
+        let token = a
+            .token
+            .as_deref()
+            .ok_or("sending over HTTP needs --token (or PVFLEET_TOKEN)")?;
+        rt.block_on(pvfleet_detector::publish::drain_http(
             &mut outbox,
             &a.url,
-            &a.token,
-            std::time::Duration::from_secs(a.timeout_s),
+            token,
+            deadline,
         ))
-        .map_err(|e| e.to_string())?;
+    } else {
+        return Err(format!(
+            "--url must be http://… (the service) or mqtt://… (its broker), got {:?}; https:// and mqtts:// need TLS, which this build does not have",
+            a.url
+        ));
+    }
+    .map_err(|e| e.to_string())?;
     let line = format!(
         "{} stored, {} rejected (see {}/rejected), {} retries, {} bytes sent, {} left",
         s.stored,
