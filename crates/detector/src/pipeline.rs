@@ -4,11 +4,15 @@
 //! paper's within-flight haversine DBSCAN (core crate) merges the repeats of each defect
 //! and the result is cut into v1 reports.
 //!
-//! Re-acquisition is a separate decision per detection ([`crate::reacquire`]); wiring its
-//! re-shots into this loop needs the gimbal in the loop and is not done here yet.
+//! With adaptive re-acquisition on ([`FlightPipeline::with_reacquisition`]), each uncertain
+//! small hot spot is re-aimed (the Rodrigues gimbal command of [`crate::reacquire`]) and
+//! re-shot through the camera the caller passes to [`FlightPipeline::process_with`]; the
+//! re-shot frame confirms it (kept, from the centred view) or not (dropped: glare moves
+//! with the viewpoint, a hot cell does not), within the flight's re-shot budget.
 
 use crate::camera::{pixel_to_wgs84, wgs84_to_pixel, Intrinsics, Pose};
-use crate::delta_t::{detect, DeltaTSettings, ModuleInFrame};
+use crate::delta_t::{detect, DeltaTSettings, HotSpot, ModuleInFrame};
+use crate::reacquire::{GimbalLimits, Reacquisition, Verdict};
 use crate::radiometry::CountsToCelsius;
 use chrono::{DateTime, Utc};
 use pvfleet_core::dbscan::{dbscan_haversine, DbscanParams};
@@ -55,8 +59,23 @@ impl ModuleFootprint {
     }
 }
 
+/// What re-acquisition did during a flight.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ReshotStats {
+    /// Re-shots taken.
+    pub reshots: u32,
+    /// Candidates the re-shot confirmed (kept).
+    pub confirmed: u32,
+    /// Candidates it did not (dropped).
+    pub dropped: u32,
+    /// Re-shots the camera could not take (the candidate is kept as first seen).
+    pub missed: u32,
+}
+
 /// What one flight's pipeline holds.
 pub struct FlightPipeline {
+    reacquisition: Option<(Reacquisition, GimbalLimits)>,
+    reshot: ReshotStats,
     cam: Intrinsics,
     counts: CountsToCelsius,
     modules: Vec<ModuleFootprint>,
@@ -79,6 +98,8 @@ impl FlightPipeline {
         flight: &str,
     ) -> Self {
         FlightPipeline {
+            reacquisition: None,
+            reshot: ReshotStats::default(),
             cam,
             counts,
             modules,
@@ -101,12 +122,23 @@ impl FlightPipeline {
         self.observations.len()
     }
 
-    /// Runs one frame; returns how many hot spots it found.
-    pub fn process(&mut self, f: &Frame) -> usize {
+    /// Turns adaptive re-acquisition on with `policy` (τ_ra, size limit, budget) and the
+    /// gimbal's `limits`.
+    pub fn with_reacquisition(mut self, policy: Reacquisition, limits: GimbalLimits) -> Self {
+        self.reacquisition = Some((policy, limits));
+        self
+    }
+
+    /// What re-acquisition did so far.
+    pub fn reshot_stats(&self) -> ReshotStats {
+        self.reshot
+    }
+
+    /// The hot spots of one frame (the modules wholly in view, the ΔT detector).
+    fn hot_spots(&self, f: &Frame) -> Vec<HotSpot> {
         let (w, h) = (self.cam.width as usize, self.cam.height as usize);
         assert_eq!(f.raw.len(), w * h, "frame size");
         let temps = self.counts.frame(&f.raw);
-        // The modules wholly in view, as pixel outlines.
         let in_view: Vec<ModuleInFrame> = self
             .modules
             .iter()
@@ -127,40 +159,107 @@ impl FlightPipeline {
                 })
             })
             .collect();
-        let hot = detect(&temps, w, h, &in_view, &self.settings);
+        detect(&temps, w, h, &in_view, &self.settings)
+    }
+
+    /// Projects a hot spot of frame `f` to WGS84 and keeps it as an observation.
+    fn observe(&mut self, f: &Frame, s: &HotSpot, conf: f64, id: String) {
+        let corners = [
+            (s.bbox.0 as f64, s.bbox.1 as f64),
+            (s.bbox.2 as f64 + 1.0, s.bbox.1 as f64),
+            (s.bbox.2 as f64 + 1.0, s.bbox.3 as f64 + 1.0),
+            (s.bbox.0 as f64, s.bbox.3 as f64 + 1.0),
+        ];
+        let ring: Option<Vec<LatLon>> = corners
+            .iter()
+            .map(|(u, v)| pixel_to_wgs84(&self.cam, &f.pose, *u, *v))
+            .collect();
+        let (Some(ring), Some(centroid)) = (
+            ring,
+            pixel_to_wgs84(&self.cam, &f.pose, s.centroid.0, s.centroid.1),
+        ) else {
+            return;
+        };
+        self.observations.push(Observation {
+            report_key: self.flight.clone(),
+            detection_id: id,
+            uav: self.uav.clone(),
+            flight_id: Some(self.flight.clone()),
+            class: s.class,
+            label: s.class.name().to_string(),
+            conf,
+            temp_c: Some(s.peak_c as f64),
+            delta_t_k: Some(s.delta_t_k as f64),
+            centroid,
+            ring,
+            captured: f.captured,
+            media: None,
+        });
+    }
+
+    /// Runs one frame without re-shots; returns how many hot spots it found.
+    pub fn process(&mut self, f: &Frame) -> usize {
+        self.process_with(f, |_| None)
+    }
+
+    /// Runs one frame; returns how many hot spots it found. With re-acquisition on, each
+    /// candidate is re-shot by `reshoot(pose)` (the UAV's pose with the gimbal re-aimed;
+    /// `None` when the camera could not take it) and kept or dropped by the re-shot.
+    pub fn process_with(
+        &mut self,
+        f: &Frame,
+        mut reshoot: impl FnMut(&Pose) -> Option<Frame>,
+    ) -> usize {
+        let hot = self.hot_spots(f);
+        let mut reacquisition = self.reacquisition.take();
         for (k, s) in hot.iter().enumerate() {
-            let corners = [
-                (s.bbox.0 as f64, s.bbox.1 as f64),
-                (s.bbox.2 as f64 + 1.0, s.bbox.1 as f64),
-                (s.bbox.2 as f64 + 1.0, s.bbox.3 as f64 + 1.0),
-                (s.bbox.0 as f64, s.bbox.3 as f64 + 1.0),
-            ];
-            let ring: Option<Vec<LatLon>> = corners
-                .iter()
-                .map(|(u, v)| pixel_to_wgs84(&self.cam, &f.pose, *u, *v))
-                .collect();
-            let (Some(ring), Some(centroid)) = (
-                ring,
-                pixel_to_wgs84(&self.cam, &f.pose, s.centroid.0, s.centroid.1),
-            ) else {
+            let id = format!("f{}-{k}", self.frames);
+            let command = reacquisition.as_mut().and_then(|(policy, limits)| {
+                policy.plan(
+                    &self.cam,
+                    &f.pose,
+                    limits,
+                    s.centroid.0,
+                    s.centroid.1,
+                    s.area_px as f64,
+                    s.conf,
+                )
+            });
+            let Some(cmd) = command else {
+                self.observe(f, s, s.conf, id);
                 continue;
             };
-            self.observations.push(Observation {
-                report_key: self.flight.clone(),
-                detection_id: format!("f{}-{k}", self.frames),
-                uav: self.uav.clone(),
-                flight_id: Some(self.flight.clone()),
-                class: s.class,
-                label: s.class.name().to_string(),
-                conf: s.conf,
-                temp_c: Some(s.peak_c as f64),
-                delta_t_k: Some(s.delta_t_k as f64),
-                centroid,
-                ring,
-                captured: f.captured,
-                media: None,
+            self.reshot.reshots += 1;
+            let mut pose = f.pose;
+            pose.gimbal_pitch_deg = cmd.pitch_deg;
+            pose.gimbal_yaw_deg = cmd.yaw_deg;
+            let Some(shot) = reshoot(&pose) else {
+                self.reshot.missed += 1;
+                self.observe(f, s, s.conf, id);
+                continue;
+            };
+            // The re-shot's hot spot nearest the principal point is the candidate's.
+            let again = self.hot_spots(&shot);
+            let (cx, cy) = (self.cam.cx, self.cam.cy);
+            let nearest = again.iter().min_by(|a, b| {
+                let d = |h: &HotSpot| (h.centroid.0 - cx).hypot(h.centroid.1 - cy);
+                d(a).total_cmp(&d(b))
             });
+            let (policy, _) = reacquisition.as_ref().expect("planned with it");
+            match policy.judge(
+                &self.cam,
+                s.conf,
+                nearest.map(|h| (h.centroid.0, h.centroid.1, h.conf)),
+            ) {
+                Verdict::Confirmed { conf } => {
+                    self.reshot.confirmed += 1;
+                    let centred = nearest.expect("confirmed by a detection").clone();
+                    self.observe(&shot, &centred, conf, format!("{id}r"));
+                }
+                Verdict::Dropped => self.reshot.dropped += 1,
+            }
         }
+        self.reacquisition = reacquisition;
         self.frames += 1;
         hot.len()
     }
@@ -284,5 +383,116 @@ mod tests {
         let json = serde_json::to_vec(&reports[0]).unwrap();
         let back = pvfleet_core::report::parse_report(&json, &Default::default()).unwrap();
         assert_eq!(back.detections.len(), 1);
+    }
+
+    #[test]
+    fn a_reshot_confirms_a_hot_cell_and_drops_glare() {
+        let origin = LatLon::new(49.4072, 26.9841);
+        let f = LocalFrame::new(origin);
+        let modules = module_column(origin, 3, -3.0, "M");
+        let real = f.to_geo((0.1, 0.7));
+        let glare = f.to_geo((-0.1, -0.7));
+        let patch = |centre| HotPatch {
+            centre,
+            radius_m: 0.15,
+            temp_c: 51.0, // ΔT 6 K: an uncertain detection
+        };
+        let scene = |hot| SceneTruth {
+            layout: ModuleLayout::new(modules.clone()).unwrap(),
+            module_c: 45.0,
+            ground_c: 30.0,
+            hot,
+        };
+        // The glare is in the first frame only: it moves with the viewpoint.
+        let first = scene(vec![patch(real), patch(glare)]);
+        let world = scene(vec![patch(real)]);
+        let r = survey_radiometry();
+        let cam = Intrinsics::ideal(160, 128, 13.5, 48.0);
+        let mut policy = Reacquisition::new(0.9, 500.0, 5);
+        policy.confirm_radius_px = 20.0;
+        let mut p = FlightPipeline::new(
+            cam,
+            CountsToCelsius::new(r.clone()).unwrap(),
+            ModuleFootprint::from_modules(&modules, 60),
+            "S1",
+            "U1",
+            "U1-f1",
+        )
+        .with_reacquisition(policy, GimbalLimits::h20t());
+        let t0 = DateTime::parse_from_rfc3339("2026-06-01T09:00:00Z")
+            .unwrap()
+            .to_utc();
+        let pose = Pose::nadir(origin, 320.0, 8.0);
+        let mut aimed = Vec::new();
+        let found = p.process_with(
+            &Frame {
+                raw: render(&cam, &pose, &first, &r),
+                pose,
+                captured: t0,
+            },
+            |reaimed| {
+                aimed.push(*reaimed);
+                Some(Frame {
+                    raw: render(&cam, reaimed, &world, &r),
+                    pose: *reaimed,
+                    captured: t0 + chrono::Duration::milliseconds(400),
+                })
+            },
+        );
+        assert_eq!(found, 2, "both seen in the first frame");
+        let stats = p.reshot_stats();
+        assert_eq!(
+            (stats.reshots, stats.confirmed, stats.dropped),
+            (2, 1, 1),
+            "{stats:?}"
+        );
+        // Each re-shot looked at its candidate: the gimbal moved off nadir.
+        assert!(aimed.iter().all(|a| a.gimbal_pitch_deg > -90.0 + 1.0));
+        let reports = p.finish(DbscanParams::default(), 50, t0);
+        let d = &reports[0].detections;
+        assert_eq!(d.len(), 1, "the glare is gone: {d:?}");
+        assert!(haversine_m(d[0].centroid, real) < 0.1);
+    }
+
+    #[test]
+    fn without_a_camera_a_candidate_is_kept_as_first_seen() {
+        let origin = LatLon::new(49.4072, 26.9841);
+        let f = LocalFrame::new(origin);
+        let modules = module_column(origin, 3, -3.0, "M");
+        let scene = SceneTruth {
+            layout: ModuleLayout::new(modules.clone()).unwrap(),
+            module_c: 45.0,
+            ground_c: 30.0,
+            hot: vec![HotPatch {
+                centre: f.to_geo((0.1, 0.7)),
+                radius_m: 0.15,
+                temp_c: 51.0,
+            }],
+        };
+        let r = survey_radiometry();
+        let cam = Intrinsics::ideal(160, 128, 13.5, 48.0);
+        let mut p = FlightPipeline::new(
+            cam,
+            CountsToCelsius::new(r.clone()).unwrap(),
+            ModuleFootprint::from_modules(&modules, 60),
+            "S1",
+            "U1",
+            "U1-f1",
+        )
+        .with_reacquisition(Reacquisition::new(0.9, 500.0, 5), GimbalLimits::h20t());
+        let pose = Pose::nadir(origin, 320.0, 8.0);
+        let t0 = DateTime::parse_from_rfc3339("2026-06-01T09:00:00Z")
+            .unwrap()
+            .to_utc();
+        p.process_with(
+            &Frame {
+                raw: render(&cam, &pose, &scene, &r),
+                pose,
+                captured: t0,
+            },
+            |_| None,
+        );
+        assert_eq!(p.detections(), 1);
+        assert_eq!(p.reshot_stats().missed, 1);
     }
 }
