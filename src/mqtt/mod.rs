@@ -96,7 +96,9 @@ pub fn reports_filter(shared_group: Option<&str>) -> String {
     }
 }
 
-pub use pvfleet_core::topic::{parse_reports_topic as parse_topic, receipts_topic as receipt_topic};
+pub use pvfleet_core::topic::{
+    parse_reports_topic as parse_topic, receipts_topic as receipt_topic,
+};
 
 /// Starts the event-loop task and the worker; both end when `stop` turns true.
 pub fn spawn(

@@ -96,8 +96,13 @@ async fn a_report_the_service_refuses_over_mqtt_is_set_aside_and_the_rest_go_thr
         .await
         .unwrap();
     assert_eq!((s.stored, s.rejected, s.left), (2, 1, 0), "{s:?}");
-    let kept = std::fs::read_dir(dir.path().join("rejected")).unwrap().count();
-    assert!(kept >= 1, "the refused report is kept with the service's answer");
+    let kept = std::fs::read_dir(dir.path().join("rejected"))
+        .unwrap()
+        .count();
+    assert!(
+        kept >= 1,
+        "the refused report is kept with the service's answer"
+    );
     assert_eq!(stored_count(&app).await, 2);
     app.stop().await;
 }

@@ -41,6 +41,9 @@ mod tests {
             Some(("PV-8".into(), "M300 RTK".into()))
         );
         assert_eq!(parse_reports_topic(&receipts_topic("PV-8", "U1")), None);
-        assert_eq!(parse_reports_topic("pvfleet/v1/sites//uavs/U1/reports"), None);
+        assert_eq!(
+            parse_reports_topic("pvfleet/v1/sites//uavs/U1/reports"),
+            None
+        );
     }
 }

@@ -41,6 +41,17 @@ fn reflect101(i: isize, n: usize) -> usize {
     i as usize
 }
 
+/// `x.round_ties_even()` saturated to `u8`, for `x` in [0, 2²³): adding and taking away
+/// 2²³ leaves no fraction bits, so the FPU's round-to-nearest-even does the rounding.
+/// `f32::round_ties_even` is a library call per pixel on baseline x86-64 (no SSE4.1
+/// `roundss`); this is two additions the compiler can vectorise.
+#[inline]
+fn round_u8(x: f32) -> u8 {
+    const SHIFT: f32 = 8_388_608.0; // 2^23
+    let r = (x.max(0.0) + SHIFT) - SHIFT;
+    r.min(255.0) as u8
+}
+
 impl Clahe {
     /// Equalises one 8-bit channel (`width × height`, row-major).
     pub fn apply_gray(&self, img: &[u8], width: usize, height: usize) -> Vec<u8> {
@@ -106,7 +117,9 @@ impl Clahe {
             }
         }
         let (inv_tw, inv_th) = (1.0f32 / tw as f32, 1.0f32 / th as f32);
-        // Per column, once: the two tiles it blends and the weight (OpenCV does the same).
+        // Per column, once: the two tiles it blends and the weight (OpenCV does the same);
+        // then runs of columns that blend the same two tiles, so the inner loop reads four
+        // fixed tables with no index arithmetic.
         let cols: Vec<(usize, usize, f32)> = (0..width)
             .map(|x| {
                 let txf = x as f32 * inv_tw - 0.5;
@@ -115,20 +128,38 @@ impl Clahe {
                 (tx1.max(0) as usize, ((tx1 + 1) as usize).min(tx - 1), xa)
             })
             .collect();
+        let xa: Vec<f32> = cols.iter().map(|c| c.2).collect();
+        let xa1: Vec<f32> = cols.iter().map(|c| 1.0 - c.2).collect();
+        let mut runs: Vec<(usize, usize, usize, usize)> = Vec::new(); // (x0, x1, s1, s2)
+        for (x, &(s1, s2, _)) in cols.iter().enumerate() {
+            match runs.last_mut() {
+                Some(r) if r.2 == s1 && r.3 == s2 => r.1 = x + 1,
+                _ => runs.push((x, x + 1, s1, s2)),
+            }
+        }
         let mut out = vec![0u8; width * height];
         for y in 0..height {
             let tyf = y as f32 * inv_th - 0.5;
             let ty1 = tyf.floor() as isize;
             let ya = tyf - ty1 as f32;
+            let ya1 = 1.0 - ya;
             let (t1, t2) = (ty1.max(0) as usize, ((ty1 + 1) as usize).min(ty - 1));
             let (top, bottom) = (&luts[t1 * tx..(t1 + 1) * tx], &luts[t2 * tx..(t2 + 1) * tx]);
             let src = &img[y * width..(y + 1) * width];
             let dst = &mut out[y * width..(y + 1) * width];
-            for ((d, &v), &(s1, s2, xa)) in dst.iter_mut().zip(src).zip(&cols) {
-                let v = v as usize;
-                let res = (top[s1][v] as f32 * (1.0 - xa) + top[s2][v] as f32 * xa) * (1.0 - ya)
-                    + (bottom[s1][v] as f32 * (1.0 - xa) + bottom[s2][v] as f32 * xa) * ya;
-                *d = res.round_ties_even().clamp(0.0, 255.0) as u8;
+            for &(x0, x1, s1, s2) in &runs {
+                let (tl, tr, bl, br) = (&top[s1], &top[s2], &bottom[s1], &bottom[s2]);
+                for (((d, &v), &a), &a1) in dst[x0..x1]
+                    .iter_mut()
+                    .zip(&src[x0..x1])
+                    .zip(&xa[x0..x1])
+                    .zip(&xa1[x0..x1])
+                {
+                    let v = v as usize;
+                    let res = (tl[v] as f32 * a1 + tr[v] as f32 * a) * ya1
+                        + (bl[v] as f32 * a1 + br[v] as f32 * a) * ya;
+                    *d = round_u8(res);
+                }
             }
         }
         out
@@ -148,12 +179,17 @@ impl Clahe {
             .collect();
         let ye = self.apply_gray(&y, width, height);
         // Keeping Cb and Cr is adding the luma change to every channel.
-        let mut out = Vec::with_capacity(rgb.len());
-        for ((p, &old), &new) in rgb.chunks_exact(3).zip(&y).zip(&ye) {
-            let d = new as i32 - old as i32;
-            for &c in p {
-                out.push((c as i32 + d).clamp(0, 255) as u8);
-            }
+        let mut out = vec![0u8; rgb.len()];
+        for (((o, p), &old), &new) in out
+            .chunks_exact_mut(3)
+            .zip(rgb.chunks_exact(3))
+            .zip(&y)
+            .zip(&ye)
+        {
+            let d = new as i16 - old as i16;
+            o[0] = (p[0] as i16 + d).clamp(0, 255) as u8;
+            o[1] = (p[1] as i16 + d).clamp(0, 255) as u8;
+            o[2] = (p[2] as i16 + d).clamp(0, 255) as u8;
         }
         out
     }
@@ -190,6 +226,31 @@ mod tests {
     /// Tolerance: none. The implementation is bit-exact with OpenCV 5.1.0 on every fixture
     /// (the padded case included); the fixture script records the OpenCV version. If a
     /// regenerated fixture from another OpenCV differs, allow one grey level here and say why.
+    #[test]
+    fn the_fast_rounding_is_round_ties_even() {
+        // Every value the blend can produce lies in [0, 255]; check a dense sweep, the
+        // halves and their neighbours.
+        let mut x = 0.0f32;
+        while x <= 256.0 {
+            let want = x.round_ties_even().clamp(0.0, 255.0) as u8;
+            assert_eq!(round_u8(x), want, "{x}");
+            for y in [
+                x + 0.5,
+                f32::from_bits((x + 0.5).to_bits() + 1),
+                f32::from_bits((x + 0.5).to_bits() - 1),
+            ] {
+                assert_eq!(
+                    round_u8(y),
+                    y.round_ties_even().clamp(0.0, 255.0) as u8,
+                    "{y}"
+                );
+            }
+            x += 1.0 / 64.0;
+        }
+        assert_eq!(round_u8(-3.0), 0);
+        assert_eq!(round_u8(300.0), 255);
+    }
+
     #[test]
     fn matches_opencv_on_the_fixtures() {
         let cases = std::fs::read_to_string(

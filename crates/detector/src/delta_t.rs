@@ -73,6 +73,7 @@ pub struct HotSpot {
     pub conf: f64,
 }
 
+#[cfg(test)]
 fn inside(poly: &[(f64, f64)], x: f64, y: f64) -> bool {
     let mut inside = false;
     let n = poly.len();
@@ -84,6 +85,22 @@ fn inside(poly: &[(f64, f64)], x: f64, y: f64) -> bool {
         }
     }
     inside
+}
+
+/// The x thresholds where a horizontal line at `y` crosses the polygon's edges, sorted:
+/// the terms [`inside`] compares `x` with, so `x` is inside exactly when an odd number of
+/// them exceed it. One row's worth of [`inside`] calls in one pass over the edges.
+fn crossings(poly: &[(f64, f64)], y: f64, out: &mut Vec<f64>) {
+    out.clear();
+    let n = poly.len();
+    for i in 0..n {
+        let (xi, yi) = poly[i];
+        let (xj, yj) = poly[(i + n - 1) % n];
+        if (yi > y) != (yj > y) {
+            out.push((xj - xi) * (y - yi) / (yj - yi) + xi);
+        }
+    }
+    out.sort_by(f64::total_cmp);
 }
 
 /// A module's pixels: their median, centroid, bounding box and count.
@@ -125,13 +142,21 @@ fn module_pixels(
     let mut mask = vec![false; bw * (bv1 - bv0 + 1)];
     let mut values = Vec::new();
     let (mut cu, mut cv) = (0.0, 0.0);
+    let mut xs = Vec::with_capacity(m.outline.len());
     for v in bv0..=bv1 {
+        // Scanline form of `inside` (the same comparisons): walk the row's crossings.
+        crossings(&m.outline, v as f64 + 0.5, &mut xs);
+        let mut passed = 0; // crossings at or left of the pixel centre
         for u in bu0..=bu1 {
+            let x = u as f64 + 0.5;
+            while passed < xs.len() && xs[passed] <= x {
+                passed += 1;
+            }
             let t = temps[v * width + u];
-            if t.is_finite() && inside(&m.outline, u as f64 + 0.5, v as f64 + 0.5) {
+            if (xs.len() - passed) % 2 == 1 && t.is_finite() {
                 mask[(v - bv0) * bw + (u - bu0)] = true;
                 values.push(t);
-                cu += u as f64 + 0.5;
+                cu += x;
                 cv += v as f64 + 0.5;
             }
         }
@@ -325,6 +350,34 @@ pub fn detect(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn scanline_crossings_agree_with_the_point_test() {
+        // Convex, concave and tilted outlines, pixel centres over and around them.
+        let shapes: [&[(f64, f64)]; 3] = [
+            &[(10.2, 5.1), (60.7, 7.9), (58.3, 40.2), (8.9, 37.5)],
+            &[
+                (0.0, 0.0),
+                (30.0, 0.0),
+                (30.0, 30.0),
+                (15.0, 10.0),
+                (0.0, 30.0),
+            ],
+            &[(5.5, 20.0), (20.0, 5.5), (34.5, 20.0), (20.0, 34.5)],
+        ];
+        let mut xs = Vec::new();
+        for poly in shapes {
+            for v in 0..45 {
+                let y = v as f64 + 0.5;
+                crossings(poly, y, &mut xs);
+                for u in 0..70 {
+                    let x = u as f64 + 0.5;
+                    let odd = xs.iter().filter(|t| **t > x).count() % 2 == 1;
+                    assert_eq!(odd, inside(poly, x, y), "({x}, {y}) of {poly:?}");
+                }
+            }
+        }
+    }
 
     const W: usize = 200;
     const H: usize = 100;

@@ -150,9 +150,9 @@ pub fn normalise(temps: &[f32], span: Span) -> (Vec<u8>, (f32, f32)) {
 /// A rendering: interleaved RGB bytes, row-major.
 pub fn render(gray: &[u8], palette: Palette) -> Vec<u8> {
     let lut = palette.lut();
-    let mut out = Vec::with_capacity(gray.len() * 3);
-    for &g in gray {
-        out.extend_from_slice(&lut[g as usize]);
+    let mut out = vec![0u8; gray.len() * 3];
+    for (o, &g) in out.chunks_exact_mut(3).zip(gray) {
+        o.copy_from_slice(&lut[g as usize]);
     }
     out
 }

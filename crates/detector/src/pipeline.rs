@@ -12,8 +12,8 @@
 
 use crate::camera::{pixel_to_wgs84, wgs84_to_pixel, Intrinsics, Pose};
 use crate::delta_t::{detect, DeltaTSettings, HotSpot, ModuleInFrame};
-use crate::reacquire::{GimbalLimits, Reacquisition, Verdict};
 use crate::radiometry::CountsToCelsius;
+use crate::reacquire::{GimbalLimits, Reacquisition, Verdict};
 use chrono::{DateTime, Utc};
 use pvfleet_core::dbscan::{dbscan_haversine, DbscanParams};
 use pvfleet_core::geodesy::LatLon;

@@ -278,17 +278,15 @@ pub async fn drain_mqtt(
         loop {
             match tokio::time::timeout_at(window, heard.recv()).await {
                 Ok(Some(Heard::Receipt(id, status, reason))) => match status.as_str() {
-                    "stored" | "duplicate" => {
-                        if outbox.confirm(&id)? {
-                            s.stored += 1;
-                            progressed = true;
-                        }
+                    "stored" | "duplicate" if outbox.confirm(&id)? => {
+                        s.stored += 1;
+                        progressed = true;
                     }
-                    "rejected" => {
-                        if outbox.reject(&id, &format!("rejected by the service: {reason}"))? {
-                            s.rejected += 1;
-                            progressed = true;
-                        }
+                    "rejected"
+                        if outbox.reject(&id, &format!("rejected by the service: {reason}"))? =>
+                    {
+                        s.rejected += 1;
+                        progressed = true;
                     }
                     _ => {}
                 },
