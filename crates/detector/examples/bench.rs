@@ -91,12 +91,20 @@ fn main() {
     let tb = Instant::now();
     let table = CountsToCelsius::new(radiometry.clone()).expect("valid scene");
     let table_ms = tb.elapsed().as_secs_f64() * 1000.0;
-    let (mut t_rad, mut t_pal, mut t_clahe, mut t_det, mut t_proj, mut t_all) =
-        (vec![], vec![], vec![], vec![], vec![], vec![]);
+    // The frame as the camera writes it: a 16-bit TIFF file (in the page cache, as a file
+    // just written by the camera would be).
+    let tiff_path = std::env::temp_dir().join(format!("pvbench-{}.tiff", std::process::id()));
+    pvfleet_detector::frames::write_tiff16(&tiff_path, TW as u32, TH as u32, &raw)
+        .expect("a temporary TIFF");
+    let (mut t_tiff, mut t_rad, mut t_pal, mut t_clahe, mut t_det, mut t_proj, mut t_all) =
+        (vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
     let mut found = 0;
     for _ in 0..frames {
+        let tr = Instant::now();
+        let (_, _, read) = pvfleet_detector::frames::read_tiff16(&tiff_path).expect("reads back");
+        assert_eq!(read.len(), raw.len());
         let t0 = Instant::now();
-        let temps = table.frame(&raw);
+        let temps = table.frame(&read);
         let t1 = Instant::now();
         let (gray, _) = normalise(
             &temps,
@@ -137,13 +145,15 @@ fn main() {
         found = hot.len();
         std::hint::black_box((bytes, eq.len(), acc));
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1000.0;
+        t_tiff.push(ms(tr, t0));
         t_rad.push(ms(t0, t1));
         t_pal.push(ms(t1, t2));
         t_clahe.push(ms(t2, t3));
         t_det.push(ms(t3, t4));
         t_proj.push(ms(t4, t5));
-        t_all.push(ms(t0, t5));
+        t_all.push(ms(tr, t5));
     }
+    let _ = std::fs::remove_file(&tiff_path);
     let total = median(t_all);
     println!(
         "Per frame, median of {frames} ({found} hot spots found per frame, 12 modules in view):"
@@ -151,6 +161,10 @@ fn main() {
     println!();
     println!("| stage | ms per frame |");
     println!("|---|---:|");
+    println!(
+        "| reading the 16-bit TIFF, 640 × 512 (uncompressed) | {:.2} |",
+        median(t_tiff)
+    );
     println!("| radiometry (Planck with emissivity, reflections, atmosphere; table lookup), 640 × 512 | {:.2} |", median(t_rad));
     println!(
         "| 5 palette renderings + normalised map (auto-gain 1–99 %) | {:.2} |",
