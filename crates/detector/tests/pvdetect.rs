@@ -119,5 +119,27 @@ fn frames_in_a_folder_become_reports_in_the_outbox() {
             .len(),
         1
     );
+    // --publish with nobody listening: the run's reports wait in the outbox (nothing is
+    // lost), and the command says so and fails.
+    let closed = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap();
+    for url in [format!("http://{closed}"), format!("mqtt://{closed}")] {
+        let out = run(&["--publish", &url, "--token", "pvf_x_y", "--timeout-s", "1"]);
+        assert!(!out.status.success(), "{url}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("queued") && err.lines().count() == 1, "{err}");
+    }
+    let out = run(&["--publish", "https://example.invalid"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("need TLS"), "{err}");
+    assert_eq!(
+        Outbox::open(dir.join("outbox"), OutboxLimits::default())
+            .unwrap()
+            .len(),
+        1,
+        "the same flight queued again is the same report, held once"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

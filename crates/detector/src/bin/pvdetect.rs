@@ -159,6 +159,15 @@ struct RunArgs {
     /// Detections per report.
     #[arg(long, default_value_t = 50)]
     per_report: usize,
+    /// Then send the outbox: the service (http://…) or its broker (mqtt://…), as `send`.
+    #[arg(long, value_name = "URL")]
+    publish: Option<String>,
+    /// The UAV's ingest token (with --publish http://…).
+    #[arg(long, env = "PVFLEET_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+    /// Give up sending after this many seconds (what is left stays in the outbox).
+    #[arg(long, default_value_t = 300)]
+    timeout_s: u64,
 }
 
 fn camera(spec: &str) -> Result<Intrinsics, String> {
@@ -274,12 +283,25 @@ fn run(a: &RunArgs) -> Result<String, String> {
         let body = serde_json::to_vec(r).map_err(|e| e.to_string())?;
         outbox.push(&body).map_err(|e| e.to_string())?;
     }
-    Ok(format!(
+    let queued = format!(
         "{frames} frames, {hot} hot spots, {detections} detections in {} reports queued in {} ({} waiting)",
         reports.len(),
         a.outbox.display(),
         outbox.len()
-    ))
+    );
+    drop(outbox);
+    match &a.publish {
+        None => Ok(queued),
+        Some(url) => send(&SendArgs {
+            outbox: a.outbox.clone(),
+            url: url.clone(),
+            token: a.token.clone(),
+            client_id: None,
+            timeout_s: a.timeout_s,
+        })
+        .map(|sent| format!("{queued}; {sent}"))
+        .map_err(|e| format!("{queued}; {e}")),
+    }
 }
 
 fn main() -> ExitCode {
