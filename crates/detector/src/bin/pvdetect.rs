@@ -24,7 +24,7 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Frames + poses → ΔT detections → WGS84 → within-flight DBSCAN → reports in the outbox.
-    Run(RunArgs),
+    Run(Box<RunArgs>),
     /// Sends the outbox to the service over HTTP or MQTT; a report leaves it only when the
     /// service confirms it stored it (HTTP answer or MQTT receipt).
     Send(SendArgs),
