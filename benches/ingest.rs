@@ -113,6 +113,7 @@ async fn http_run(
     rate: Option<f64>,
     tag: &str,
 ) -> Run {
+    pvfleet::install_tls_provider();
     let http = reqwest::Client::new();
     let lat = Arc::new(Mutex::new(Vec::new()));
     let started = Instant::now();

@@ -228,6 +228,7 @@ async fn main() {
     .await
     .unwrap();
     assert_eq!(live as usize, n, "every detection is its own defect");
+    pvfleet::install_tls_provider();
     let http = reqwest::Client::new();
 
     // Exports.

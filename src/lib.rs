@@ -30,3 +30,12 @@ pub mod startup;
 pub mod state;
 pub mod store;
 pub mod telemetry;
+
+/// Installs rustls' ring crypto provider for every TLS client in the process (HTTPS in
+/// `simulate`, and in tests); idempotent. Each binary calls it first thing.
+pub fn install_tls_provider() {
+    // ring, not aws-lc-rs: aws-lc-rs (which adds post-quantum key exchange) needs cmake to
+    // build, which the build machines do not have.
+    #[allow(deprecated)]
+    let _ = rustls::crypto::ring::default_provider().install_default();
+}

@@ -518,6 +518,7 @@ fn api_error(e: pvfleet::api::error::ApiError) -> anyhow::Error {
 }
 
 fn main() -> ExitCode {
+    pvfleet::install_tls_provider();
     let cli = Cli::parse();
     let result = if matches!(cli.command, Command::Consolidate(_) | Command::Eval(_)) {
         match cli.command {

@@ -376,6 +376,7 @@ pub async fn simulate(args: &SimulateArgs) -> anyhow::Result<SimulationSummary> 
     if args.transport != Transport::Http && args.mqtt_url.is_none() {
         bail!("--transport {:?} needs --mqtt-url", args.transport);
     }
+    crate::install_tls_provider();
     let api = Api {
         http: reqwest::Client::builder()
             .timeout(Duration::from_secs(60))

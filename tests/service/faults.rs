@@ -23,6 +23,7 @@ fn serve(db: &str, broker: &Broker, port: u16) -> Child {
 }
 
 async fn wait_broker_up(port: u16) {
+    pvfleet::install_tls_provider();
     let http = reqwest::Client::new();
     let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
     loop {

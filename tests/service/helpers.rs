@@ -155,6 +155,7 @@ pub async fn spawn_app_on(
     shared: Option<&str>,
 ) -> TestApp {
     pvfleet::telemetry::init(pvfleet::config::LogFormat::Human, "warn");
+    pvfleet::install_tls_provider();
     let database_url = fresh_store(backend).await;
     let store = AnyStore::connect(&database_url, 2, std::time::Duration::from_secs(5))
         .await

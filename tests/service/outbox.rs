@@ -106,3 +106,37 @@ async fn a_report_the_service_refuses_over_mqtt_is_set_aside_and_the_rest_go_thr
     assert_eq!(stored_count(&app).await, 2);
     app.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_drone_publishes_over_tls_to_a_broker_with_a_private_ca() {
+    let (broker, tls_port, ca) = Broker::start_with_tls();
+    // The service reads the plain listener; the UAV publishes over TLS.
+    let app = spawn_app_with(Some(&broker.url()), "svc-outbox-tls", None).await;
+    wait_connected(&app).await;
+    let dir = tempfile::tempdir().unwrap();
+    let mut outbox = Outbox::open(dir.path(), OutboxLimits::default()).unwrap();
+    for i in 0..5 {
+        let p = at(4.0 * i as f64, 1.0);
+        let r = report(
+            &format!("tls-{i}"),
+            "S1",
+            "U1",
+            vec![detection("d1", "hotspot_single", 0.9, p.0, p.1)],
+        );
+        outbox.push(r.to_string().as_bytes()).unwrap();
+    }
+    let url = format!("mqtts://127.0.0.1:{tls_port}");
+    // Without the CA the broker's certificate is not trusted: nothing is sent, all waits.
+    let untrusted = MqttTarget::from_url(&url, "uav-tls").unwrap();
+    let s = drain_mqtt(&mut outbox, &untrusted, Duration::from_secs(2))
+        .await
+        .unwrap();
+    assert_eq!((s.stored, s.left), (0, 5), "{s:?}");
+    let trusted = untrusted.with_ca(ca).unwrap();
+    let s = drain_mqtt(&mut outbox, &trusted, Duration::from_secs(30))
+        .await
+        .unwrap();
+    assert_eq!((s.stored, s.left), (5, 0), "{s:?}");
+    assert_eq!(stored_count(&app).await, 5);
+    app.stop().await;
+}

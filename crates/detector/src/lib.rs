@@ -20,3 +20,12 @@ pub mod publish;
 pub mod radiometry;
 pub mod reacquire;
 pub mod synth;
+
+/// Installs rustls' ring crypto provider for the publishers' TLS (HTTPS, MQTT over TLS);
+/// idempotent.
+pub fn install_tls_provider() {
+    // ring, not aws-lc-rs: aws-lc-rs (which adds post-quantum key exchange) needs cmake to
+    // build, which the build machines do not have.
+    #[allow(deprecated)]
+    let _ = rustls::crypto::ring::default_provider().install_default();
+}

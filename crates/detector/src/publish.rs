@@ -49,6 +49,7 @@ pub async fn drain_http(
     token: &str,
     deadline: Duration,
 ) -> Result<SendSummary, PublishError> {
+    crate::install_tls_provider();
     let client = reqwest::Client::builder()
         .timeout(Duration::from_secs(30))
         .build()
@@ -111,16 +112,24 @@ pub struct MqttTarget {
     pub credentials: Option<(String, String)>,
     /// Client id (stable per UAV).
     pub client_id: String,
+    /// TLS (`mqtts://`): `Some(None)` trusts the system's roots, `Some(Some(pem))` this CA.
+    pub tls: Option<Option<Vec<u8>>>,
 }
 
 impl MqttTarget {
-    /// Parses `mqtt://[user:pass@]host[:port]` (port 1883 by default).
+    /// Parses `mqtt://[user:pass@]host[:port]` (port 1883 by default) or `mqtts://…` (TLS,
+    /// port 8883 by default, the system's trusted roots; [`MqttTarget::with_ca`] for a
+    /// private CA).
     pub fn from_url(url: &str, client_id: &str) -> Result<MqttTarget, PublishError> {
-        let rest = url.strip_prefix("mqtt://").ok_or_else(|| {
-            PublishError::BadUrl(format!(
-                "an MQTT broker URL starts with mqtt://, got {url:?}"
-            ))
-        })?;
+        let (rest, tls) = match (url.strip_prefix("mqtt://"), url.strip_prefix("mqtts://")) {
+            (Some(r), _) => (r, None),
+            (_, Some(r)) => (r, Some(None)),
+            _ => {
+                return Err(PublishError::BadUrl(format!(
+                    "an MQTT broker URL starts with mqtt:// or mqtts://, got {url:?}"
+                )))
+            }
+        };
         let (auth, hostport) = match rest.rsplit_once('@') {
             Some((a, h)) => (Some(a), h),
             None => (None, rest),
@@ -132,7 +141,7 @@ impl MqttTarget {
                 p.parse()
                     .map_err(|_| PublishError::BadUrl(format!("bad port {p:?} in {url:?}")))?,
             ),
-            None => (hostport, 1883),
+            None => (hostport, if tls.is_some() { 8883 } else { 1883 }),
         };
         if host.is_empty() {
             return Err(PublishError::BadUrl(format!("no host in {url:?}")));
@@ -145,7 +154,22 @@ impl MqttTarget {
                 None => (a.into(), String::new()),
             }),
             client_id: client_id.into(),
+            tls,
         })
+    }
+
+    /// Trusts the CA certificate(s) in `pem` (a private broker's) instead of the system's
+    /// roots; only for `mqtts://`.
+    pub fn with_ca(mut self, pem: Vec<u8>) -> Result<MqttTarget, PublishError> {
+        match self.tls {
+            Some(_) => {
+                self.tls = Some(Some(pem));
+                Ok(self)
+            }
+            None => Err(PublishError::BadUrl(
+                "a CA certificate is for mqtts:// (TLS) brokers".into(),
+            )),
+        }
     }
 }
 
@@ -197,6 +221,16 @@ pub async fn drain_mqtt(
     opts.set_max_packet_size(64 * 1024 * 1024, 64 * 1024 * 1024);
     if let Some((u, p)) = &target.credentials {
         opts.set_credentials(u, p);
+    }
+    match &target.tls {
+        None => {}
+        Some(ca) => {
+            crate::install_tls_provider();
+            opts.set_transport(match ca {
+                Some(pem) => rumqttc::Transport::tls(pem.clone(), None, None),
+                None => rumqttc::Transport::tls_with_default_config(),
+            });
+        }
     }
     let (client, mut events) = AsyncClient::new(opts, 1000);
     let (heard_tx, mut heard) = tokio::sync::mpsc::unbounded_channel::<Heard>();
@@ -324,7 +358,14 @@ mod tests {
             ("broker.local", 8883, Some(("U1".into(), "secret".into())))
         );
         let t = MqttTarget::from_url("mqtt://10.0.0.2", "x").unwrap();
-        assert_eq!((t.port, t.credentials), (1883, None));
+        assert_eq!((t.port, t.credentials, t.tls), (1883, None, None));
+        let t = MqttTarget::from_url("mqtts://broker.local", "x").unwrap();
+        assert_eq!((t.port, t.tls.clone()), (8883, Some(None)));
+        assert!(t.with_ca(b"pem".to_vec()).unwrap().tls == Some(Some(b"pem".to_vec())));
+        assert!(MqttTarget::from_url("mqtt://h", "x")
+            .unwrap()
+            .with_ca(vec![])
+            .is_err());
         assert!(MqttTarget::from_url("https://x", "x").is_err());
         assert!(MqttTarget::from_url("mqtt://:1883", "x").is_err());
     }

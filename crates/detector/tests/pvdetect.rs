@@ -131,9 +131,9 @@ fn frames_in_a_folder_become_reports_in_the_outbox() {
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(err.contains("queued") && err.lines().count() == 1, "{err}");
     }
-    let out = run(&["--publish", "https://example.invalid"]);
+    let out = run(&["--publish", "ftp://example.invalid"]);
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("need TLS"), "{err}");
+    assert!(err.contains("--url must be http(s)"), "{err}");
     assert_eq!(
         Outbox::open(dir.join("outbox"), OutboxLimits::default())
             .unwrap()

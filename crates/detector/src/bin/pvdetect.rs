@@ -45,6 +45,10 @@ struct SendArgs {
     /// MQTT client id (default pvdetect-<first UAV in the outbox>).
     #[arg(long)]
     client_id: Option<String>,
+    /// PEM file of the CA a private mqtts:// broker's certificate is signed by (default:
+    /// the system's trusted roots).
+    #[arg(long, value_name = "PEM")]
+    ca_file: Option<PathBuf>,
     /// Give up retrying after this many seconds (what is left stays in the outbox).
     #[arg(long, default_value_t = 300)]
     timeout_s: u64,
@@ -57,7 +61,7 @@ fn send(a: &SendArgs) -> Result<String, String> {
         .build()
         .map_err(|e| e.to_string())?;
     let deadline = std::time::Duration::from_secs(a.timeout_s);
-    let s = if a.url.starts_with("mqtt://") {
+    let s = if a.url.starts_with("mqtt://") || a.url.starts_with("mqtts://") {
         let uav = outbox
             .pending()
             .map_err(|e| e.to_string())?
@@ -66,14 +70,18 @@ fn send(a: &SendArgs) -> Result<String, String> {
             .and_then(|v| v["uav"].as_str().map(String::from))
             .unwrap_or_else(|| "uav".into());
         let client_id = a.client_id.clone().unwrap_or(format!("pvdetect-{uav}"));
-        let target = pvfleet_detector::publish::MqttTarget::from_url(&a.url, &client_id)
+        let mut target = pvfleet_detector::publish::MqttTarget::from_url(&a.url, &client_id)
             .map_err(|e| e.to_string())?;
+        if let Some(f) = &a.ca_file {
+            let pem = std::fs::read(f).map_err(|e| format!("{}: {e}", f.display()))?;
+            target = target.with_ca(pem).map_err(|e| e.to_string())?;
+        }
         rt.block_on(pvfleet_detector::publish::drain_mqtt(
             &mut outbox,
             &target,
             deadline,
         ))
-    } else if a.url.starts_with("http://") {
+    } else if a.url.starts_with("http://") || a.url.starts_with("https://") {
         let token = a
             .token
             .as_deref()
@@ -86,7 +94,7 @@ fn send(a: &SendArgs) -> Result<String, String> {
         ))
     } else {
         return Err(format!(
-            "--url must be http://… (the service) or mqtt://… (its broker), got {:?}; https:// and mqtts:// need TLS, which this build does not have",
+            "--url must be http(s)://… (the service) or mqtt(s)://… (its broker), got {:?}",
             a.url
         ));
     }
@@ -297,6 +305,7 @@ fn run(a: &RunArgs) -> Result<String, String> {
             url: url.clone(),
             token: a.token.clone(),
             client_id: None,
+            ca_file: None,
             timeout_s: a.timeout_s,
         })
         .map(|sent| format!("{queued}; {sent}"))
@@ -305,6 +314,7 @@ fn run(a: &RunArgs) -> Result<String, String> {
 }
 
 fn main() -> ExitCode {
+    pvfleet_detector::install_tls_provider();
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Run(args) => run(args),
