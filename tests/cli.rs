@@ -199,7 +199,7 @@ fn bad_arguments_are_one_readable_line() {
 fn the_demo_runs_on_embedded_defaults_and_scores_against_the_truth() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("demo");
-    let out = pvfleet(&[
+    let args = [
         "demo",
         "--exit",
         "--data-dir",
@@ -214,7 +214,8 @@ fn the_demo_runs_on_embedded_defaults_and_scores_against_the_truth() {
         "2",
         "--flights",
         "1",
-    ]);
+    ];
+    let out = pvfleet(&args);
     let stdout = text(&out.stdout);
     assert!(out.status.success(), "{stdout}\n{}", text(&out.stderr));
     assert!(
@@ -240,22 +241,7 @@ fn the_demo_runs_on_embedded_defaults_and_scores_against_the_truth() {
     assert!(recall > 0.5, "{recall}");
     assert!(stdout.contains("/api/v1/sites/SIM-5MW/map.svg?access_token=pvf_"));
     // A second demo starts afresh in the same directory.
-    let again = pvfleet(&[
-        "demo",
-        "--exit",
-        "--data-dir",
-        s(&data),
-        "--listen",
-        "127.0.0.1:0",
-        "--mqtt-listen",
-        "127.0.0.1:0",
-        "--modules",
-        "800",
-        "--uavs",
-        "2",
-        "--flights",
-        "1",
-    ]);
+    let again = pvfleet(&args);
     assert!(again.status.success(), "{}", text(&again.stderr));
     assert_eq!(
         row("unique defects listed by the service"),

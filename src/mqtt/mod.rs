@@ -42,45 +42,25 @@ pub struct MqttSettings {
 }
 
 impl MqttSettings {
-    /// Parses `mqtt://[user:pass@]host[:port]`.
+    /// Parses `mqtt://[user:pass@]host[:port]` (or `tcp://`).
     pub fn from_url(
         url: &str,
         client_id: String,
         shared_group: Option<String>,
     ) -> Result<MqttSettings, String> {
-        let rest = url
-            .strip_prefix("mqtt://")
-            .or_else(|| url.strip_prefix("tcp://"))
-            .ok_or_else(|| {
-                format!(
-                    "mqtt_url must start with mqtt:// (TLS is not built in yet), got {}",
-                    crate::config::redact_url(url)
-                )
-            })?;
-        let (auth, hostport) = match rest.rsplit_once('@') {
-            Some((a, h)) => (Some(a), h),
-            None => (None, rest),
-        };
-        let hostport = hostport.trim_end_matches('/');
-        let (host, port) = match hostport.rsplit_once(':') {
-            Some((h, p)) => (
-                h,
-                p.parse::<u16>()
-                    .map_err(|_| format!("bad port in mqtt_url: {p}"))?,
-            ),
-            None => (hostport, 1883),
-        };
-        if host.is_empty() {
-            return Err("mqtt_url has no host".into());
+        let plain = url.strip_prefix("tcp://").map(|r| format!("mqtt://{r}"));
+        let b = pvfleet_core::topic::BrokerUrl::parse(plain.as_deref().unwrap_or(url))
+            .map_err(|e| format!("mqtt_url: {e}"))?;
+        if b.tls {
+            return Err(
+                "mqtt_url: the service connects to its broker without TLS (mqtt://); put it beside the broker"
+                    .into(),
+            );
         }
-        let credentials = auth.map(|a| match a.split_once(':') {
-            Some((u, p)) => (u.to_string(), p.to_string()),
-            None => (a.to_string(), String::new()),
-        });
         Ok(MqttSettings {
-            host: host.to_string(),
-            port,
-            credentials,
+            host: b.host,
+            port: b.port,
+            credentials: b.credentials,
             client_id,
             shared_group,
         })

@@ -396,28 +396,50 @@ pub struct DefectPage {
 
 /// A page of a site's live defects (merged ones excluded).
 pub async fn list(pool: &PgPool, site_id: &str, q: &DefectQuery) -> Result<DefectPage, StoreError> {
-    let limit = q.limit.unwrap_or(100);
-    let mut probe = q.clone();
-    // One more than asked: whether a next page exists, without a count.
-    probe.limit = Some(limit + 1);
     let select = format!("{DEFECT_JSON}, d.defect_id");
-    let mut b = build(site_id, &probe, &select);
+    let mut b = build(site_id, &probe_query(q), &select);
     let rows = b.build().fetch_all(pool).await.doing("listing defects")?;
-    let more = rows.len() as i64 > limit;
-    let mut defects = Vec::with_capacity(rows.len().min(limit as usize));
+    Ok(page_of(q, &rows, |row| {
+        (
+            row.get::<Value, _>(0),
+            key_values(row, q.sort, 2),
+            row.get(1),
+        )
+    }))
+}
+
+/// The query of a page: one row more than asked, so the answer shows whether a next page
+/// exists without a count.
+pub(crate) fn probe_query(q: &DefectQuery) -> DefectQuery {
+    let mut probe = q.clone();
+    probe.limit = Some(q.limit.unwrap_or(100) + 1);
+    probe
+}
+
+/// A page from the rows of [`probe_query`]: each row read as its JSON, its sort values and
+/// its id by `read`; the cursor is the last row shown when one more came back.
+pub(crate) fn page_of<R>(
+    q: &DefectQuery,
+    rows: &[R],
+    read: impl Fn(&R) -> (Value, Vec<KeyValue>, String),
+) -> DefectPage {
+    let limit = q.limit.unwrap_or(100).max(0) as usize;
+    let more = rows.len() > limit;
+    let mut defects = Vec::with_capacity(rows.len().min(limit));
     let mut next = None;
-    for (i, row) in rows.iter().take(limit as usize).enumerate() {
-        defects.push(row.get::<Value, _>(0));
-        if more && i as i64 == limit - 1 {
+    for (i, row) in rows.iter().take(limit).enumerate() {
+        let (json, values, defect_id) = read(row);
+        defects.push(json);
+        if more && i + 1 == limit {
             next = Some(Cursor {
                 sort: q.sort,
                 desc: q.desc,
-                values: key_values(row, q.sort, 2),
-                defect_id: row.get(1),
+                values,
+                defect_id,
             });
         }
     }
-    Ok(DefectPage { defects, next })
+    DefectPage { defects, next }
 }
 
 /// The columns [`summary_from_row`] reads, in its order.

@@ -124,3 +124,36 @@ pub struct TokenRow<'a> {
     /// Expiry.
     pub expires_at: Option<DateTime<Utc>>,
 }
+
+/// A token row as the backends read it for [`Store::authenticate`]: its secret's hash,
+/// role, UAV, sites, and whether it is live (not revoked, not expired).
+pub(crate) struct StoredToken {
+    pub(crate) secret_hash: Vec<u8>,
+    pub(crate) role: String,
+    pub(crate) uav_id: Option<String>,
+    pub(crate) site_ids: Vec<String>,
+    pub(crate) live: bool,
+}
+
+/// The principal token `id` with `secret` stands for, given its stored row (`None`: no such
+/// id). An unknown id spends the same hashing work as a known one, so timing does not tell
+/// them apart; a wrong secret, a dead token or an unknown role is `None` alike.
+pub(crate) fn principal_of(
+    id: &str,
+    secret: &str,
+    stored: Option<StoredToken>,
+) -> Option<crate::auth::Principal> {
+    let Some(t) = stored else {
+        let _ = crate::auth::secret_matches(secret, &[0u8; 32]);
+        return None;
+    };
+    if !crate::auth::secret_matches(secret, &t.secret_hash) || !t.live {
+        return None;
+    }
+    Role::parse(&t.role).map(|role| crate::auth::Principal {
+        token_id: id.to_string(),
+        role,
+        uav_id: t.uav_id,
+        site_ids: t.site_ids,
+    })
+}

@@ -211,23 +211,17 @@ impl Store for PgStore {
         .fetch_optional(&self.pool)
         .await
         .doing("checking a token")?;
-        let Some(r) = row else {
-            // Spend the same hashing work as for a known id.
-            let _ = crate::auth::secret_matches(secret, &[0u8; 32]);
-            return Ok(None);
-        };
-        let hash: Vec<u8> = r.get(0);
-        let live: bool = r.get(4);
-        if !crate::auth::secret_matches(secret, &hash) || !live {
-            return Ok(None);
-        }
-        let role: String = r.get(1);
-        Ok(Role::parse(&role).map(|role| Principal {
-            token_id: id.to_string(),
-            role,
-            uav_id: r.get(2),
-            site_ids: r.get(3),
-        }))
+        Ok(super::principal_of(
+            id,
+            secret,
+            row.map(|r| super::StoredToken {
+                secret_hash: r.get(0),
+                role: r.get(1),
+                uav_id: r.get(2),
+                site_ids: r.get(3),
+                live: r.get(4),
+            }),
+        ))
     }
 
     /// Every token, newest first.

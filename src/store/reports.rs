@@ -82,16 +82,26 @@ pub async fn load_layout(
     .fetch_all(&mut *tx)
     .await
     .doing("loading the module layout")?;
-    if rows.is_empty() {
+    layout_of(
+        site_id,
+        rows.into_iter()
+            .map(|r| pvfleet_core::layout::Module {
+                id: r.get(0),
+                ring: parse_polygon_wkt(&r.get::<String, _>(1)),
+            })
+            .collect(),
+    )
+}
+
+/// The layout of stored modules (`None` when there are none; a layout that no longer
+/// builds is a conflict naming the site).
+pub(crate) fn layout_of(
+    site_id: &str,
+    modules: Vec<pvfleet_core::layout::Module>,
+) -> Result<Option<pvfleet_core::layout::ModuleLayout>, StoreError> {
+    if modules.is_empty() {
         return Ok(None);
     }
-    let modules = rows
-        .into_iter()
-        .map(|r| pvfleet_core::layout::Module {
-            id: r.get(0),
-            ring: parse_polygon_wkt(&r.get::<String, _>(1)),
-        })
-        .collect();
     pvfleet_core::layout::ModuleLayout::new(modules)
         .map(Some)
         .map_err(|e| {

@@ -11,7 +11,8 @@
 
 use super::backend::{GradeRow, SiteTx, StatusChange, Store};
 use super::defects::{
-    severity_name, status_event, Cursor, DefectPage, DefectQuery, KeyType, KeyValue, StatusOutcome,
+    page_of, probe_query, severity_name, status_event, DefectPage, DefectQuery, KeyType, KeyValue,
+    StatusOutcome,
 };
 use super::reports::{
     parse_polygon_wkt, polygon_wkt, LockedSite, NewObservation, Precheck, ReplayRow, StoredReport,
@@ -507,24 +508,17 @@ impl Store for SqliteStore {
         .fetch_optional(&self.pool)
         .await
         .doing("checking a token")?;
-        let Some(r) = row else {
-            // Spend the same hashing work as for a known id.
-            let _ = crate::auth::secret_matches(secret, &[0u8; 32]);
-            return Ok(None);
-        };
-        let hash: Vec<u8> = r.get(0);
-        let live: bool = r.get(4);
-        if !crate::auth::secret_matches(secret, &hash) || !live {
-            return Ok(None);
-        }
-        let role: String = r.get(1);
-        let sites: String = r.get(3);
-        Ok(Role::parse(&role).map(|role| Principal {
-            token_id: id.to_string(),
-            role,
-            uav_id: r.get(2),
-            site_ids: serde_json::from_str(&sites).unwrap_or_default(),
-        }))
+        Ok(super::principal_of(
+            id,
+            secret,
+            row.map(|r| super::StoredToken {
+                secret_hash: r.get(0),
+                role: r.get(1),
+                uav_id: r.get(2),
+                site_ids: serde_json::from_str(&r.get::<String, _>(3)).unwrap_or_default(),
+                live: r.get(4),
+            }),
+        ))
     }
 
     async fn list_tokens(&self) -> Result<Vec<TokenInfo>, StoreError> {
@@ -857,39 +851,24 @@ impl Store for SqliteStore {
     }
 
     async fn list_defects(&self, site_id: &str, q: &DefectQuery) -> Result<DefectPage, StoreError> {
-        let limit = q.limit.unwrap_or(100);
-        let mut probe = q.clone();
-        probe.limit = Some(limit + 1);
-        let rows = build_list(site_id, &probe)
+        let rows = build_list(site_id, &probe_query(q))
             .build()
             .fetch_all(&self.pool)
             .await
             .doing("listing defects")?;
-        let more = rows.len() as i64 > limit;
-        let mut defects = Vec::with_capacity(rows.len().min(limit as usize));
-        let mut next = None;
-        for (i, row) in rows.iter().take(limit as usize).enumerate() {
-            defects.push(defect_json(row));
-            if more && i as i64 == limit - 1 {
-                let values = q
-                    .sort
-                    .sqlite_columns()
-                    .iter()
-                    .enumerate()
-                    .map(|(k, (_, ty))| match ty {
-                        KeyType::Time => KeyValue::Time(time(row.get(AFTER_DEFECT + k))),
-                        KeyType::Num => KeyValue::Num(row.get(AFTER_DEFECT + k)),
-                    })
-                    .collect();
-                next = Some(Cursor {
-                    sort: q.sort,
-                    desc: q.desc,
-                    values,
-                    defect_id: row.get(0),
-                });
-            }
-        }
-        Ok(DefectPage { defects, next })
+        Ok(page_of(q, &rows, |row| {
+            let values = q
+                .sort
+                .sqlite_columns()
+                .iter()
+                .enumerate()
+                .map(|(k, (_, ty))| match ty {
+                    KeyType::Time => KeyValue::Time(time(row.get(AFTER_DEFECT + k))),
+                    KeyType::Num => KeyValue::Num(row.get(AFTER_DEFECT + k)),
+                })
+                .collect();
+            (defect_json(row), values, row.get(0))
+        }))
     }
 
     async fn stream_defects(
@@ -1284,21 +1263,15 @@ impl SiteTx for LiteTx {
         .fetch_all(&mut *self.tx)
         .await
         .doing("loading the module layout")?;
-        if rows.is_empty() {
-            return Ok(None);
-        }
-        let modules = rows
-            .into_iter()
-            .map(|r| pvfleet_core::layout::Module {
-                id: r.get(0),
-                ring: parse_polygon_wkt(&r.get::<String, _>(1)),
-            })
-            .collect();
-        ModuleLayout::new(modules).map(Some).map_err(|e| {
-            StoreError::Conflict(format!(
-                "the stored layout of site {site_id} is unusable: {e}"
-            ))
-        })
+        super::reports::layout_of(
+            site_id,
+            rows.into_iter()
+                .map(|r| pvfleet_core::layout::Module {
+                    id: r.get(0),
+                    ring: parse_polygon_wkt(&r.get::<String, _>(1)),
+                })
+                .collect(),
+        )
     }
 
     async fn precheck(

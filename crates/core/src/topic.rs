@@ -28,9 +28,83 @@ pub fn parse_reports_topic(topic: &str) -> Option<(String, String)> {
     }
 }
 
+/// A broker address: `mqtt://[user:pass@]host[:port]` (port 1883) or `mqtts://…` (TLS,
+/// port 8883).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct BrokerUrl {
+    /// Host name or address.
+    pub host: String,
+    /// Port.
+    pub port: u16,
+    /// User name and password (a password may be empty).
+    pub credentials: Option<(String, String)>,
+    /// `mqtts://`.
+    pub tls: bool,
+}
+
+impl BrokerUrl {
+    /// Parses a broker URL; the error names what is wrong, never the password.
+    pub fn parse(url: &str) -> Result<BrokerUrl, String> {
+        let (rest, tls) = match (url.strip_prefix("mqtt://"), url.strip_prefix("mqtts://")) {
+            (Some(r), _) => (r, false),
+            (_, Some(r)) => (r, true),
+            _ => return Err("a broker URL starts with mqtt:// or mqtts://".into()),
+        };
+        let (auth, hostport) = match rest.rsplit_once('@') {
+            Some((a, h)) => (Some(a), h),
+            None => (None, rest),
+        };
+        let hostport = hostport.trim_end_matches('/');
+        let (host, port) = match hostport.rsplit_once(':') {
+            Some((h, p)) => (
+                h,
+                p.parse::<u16>()
+                    .map_err(|_| format!("bad port {p:?} in the broker URL"))?,
+            ),
+            None => (hostport, if tls { 8883 } else { 1883 }),
+        };
+        if host.is_empty() {
+            return Err("the broker URL has no host".into());
+        }
+        Ok(BrokerUrl {
+            host: host.to_string(),
+            port,
+            credentials: auth.map(|a| match a.split_once(':') {
+                Some((u, p)) => (u.to_string(), p.to_string()),
+                None => (a.to_string(), String::new()),
+            }),
+            tls,
+        })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn broker_urls_parse_with_and_without_credentials_and_tls() {
+        let b = BrokerUrl::parse("mqtt://U1:s3cret@broker.local:1884/").unwrap();
+        assert_eq!(
+            (b.host.as_str(), b.port, b.credentials.clone(), b.tls),
+            (
+                "broker.local",
+                1884,
+                Some(("U1".into(), "s3cret".into())),
+                false
+            )
+        );
+        assert_eq!(BrokerUrl::parse("mqtt://10.0.0.2").unwrap().port, 1883);
+        let b = BrokerUrl::parse("mqtts://svc@b").unwrap();
+        assert_eq!(
+            (b.port, b.tls, b.credentials),
+            (8883, true, Some(("svc".into(), String::new())))
+        );
+        for bad in ["https://x", "mqtt://:1883", "mqtt://u:p@h:x"] {
+            let e = BrokerUrl::parse(bad).unwrap_err();
+            assert!(!e.contains("p@"), "{e}");
+        }
+    }
 
     #[test]
     fn topics_round_trip() {

@@ -385,6 +385,27 @@ mod tests {
         assert_eq!(back.detections.len(), 1);
     }
 
+    /// A pipeline over `modules` with re-acquisition by `policy`, and the flight's start.
+    fn reacquiring(
+        cam: Intrinsics,
+        modules: &[pvfleet_core::layout::Module],
+        policy: Reacquisition,
+    ) -> (FlightPipeline, DateTime<Utc>) {
+        let p = FlightPipeline::new(
+            cam,
+            CountsToCelsius::new(survey_radiometry()).unwrap(),
+            ModuleFootprint::from_modules(modules, 60),
+            "S1",
+            "U1",
+            "U1-f1",
+        )
+        .with_reacquisition(policy, GimbalLimits::h20t());
+        let t0 = DateTime::parse_from_rfc3339("2026-06-01T09:00:00Z")
+            .unwrap()
+            .to_utc();
+        (p, t0)
+    }
+
     #[test]
     fn a_reshot_confirms_a_hot_cell_and_drops_glare() {
         let origin = LatLon::new(49.4072, 26.9841);
@@ -410,18 +431,7 @@ mod tests {
         let cam = Intrinsics::ideal(160, 128, 13.5, 48.0);
         let mut policy = Reacquisition::new(0.9, 500.0, 5);
         policy.confirm_radius_px = 20.0;
-        let mut p = FlightPipeline::new(
-            cam,
-            CountsToCelsius::new(r.clone()).unwrap(),
-            ModuleFootprint::from_modules(&modules, 60),
-            "S1",
-            "U1",
-            "U1-f1",
-        )
-        .with_reacquisition(policy, GimbalLimits::h20t());
-        let t0 = DateTime::parse_from_rfc3339("2026-06-01T09:00:00Z")
-            .unwrap()
-            .to_utc();
+        let (mut p, t0) = reacquiring(cam, &modules, policy);
         let pose = Pose::nadir(origin, 320.0, 8.0);
         let mut aimed = Vec::new();
         let found = p.process_with(
@@ -471,19 +481,8 @@ mod tests {
         };
         let r = survey_radiometry();
         let cam = Intrinsics::ideal(160, 128, 13.5, 48.0);
-        let mut p = FlightPipeline::new(
-            cam,
-            CountsToCelsius::new(r.clone()).unwrap(),
-            ModuleFootprint::from_modules(&modules, 60),
-            "S1",
-            "U1",
-            "U1-f1",
-        )
-        .with_reacquisition(Reacquisition::new(0.9, 500.0, 5), GimbalLimits::h20t());
+        let (mut p, t0) = reacquiring(cam, &modules, Reacquisition::new(0.9, 500.0, 5));
         let pose = Pose::nadir(origin, 320.0, 8.0);
-        let t0 = DateTime::parse_from_rfc3339("2026-06-01T09:00:00Z")
-            .unwrap()
-            .to_utc();
         p.process_with(
             &Frame {
                 raw: render(&cam, &pose, &scene, &r),

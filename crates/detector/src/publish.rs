@@ -121,40 +121,13 @@ impl MqttTarget {
     /// port 8883 by default, the system's trusted roots; [`MqttTarget::with_ca`] for a
     /// private CA).
     pub fn from_url(url: &str, client_id: &str) -> Result<MqttTarget, PublishError> {
-        let (rest, tls) = match (url.strip_prefix("mqtt://"), url.strip_prefix("mqtts://")) {
-            (Some(r), _) => (r, None),
-            (_, Some(r)) => (r, Some(None)),
-            _ => {
-                return Err(PublishError::BadUrl(format!(
-                    "an MQTT broker URL starts with mqtt:// or mqtts://, got {url:?}"
-                )))
-            }
-        };
-        let (auth, hostport) = match rest.rsplit_once('@') {
-            Some((a, h)) => (Some(a), h),
-            None => (None, rest),
-        };
-        let hostport = hostport.trim_end_matches('/');
-        let (host, port) = match hostport.rsplit_once(':') {
-            Some((h, p)) => (
-                h,
-                p.parse()
-                    .map_err(|_| PublishError::BadUrl(format!("bad port {p:?} in {url:?}")))?,
-            ),
-            None => (hostport, if tls.is_some() { 8883 } else { 1883 }),
-        };
-        if host.is_empty() {
-            return Err(PublishError::BadUrl(format!("no host in {url:?}")));
-        }
+        let b = pvfleet_core::topic::BrokerUrl::parse(url).map_err(PublishError::BadUrl)?;
         Ok(MqttTarget {
-            host: host.into(),
-            port,
-            credentials: auth.map(|a| match a.split_once(':') {
-                Some((u, p)) => (u.into(), p.into()),
-                None => (a.into(), String::new()),
-            }),
+            host: b.host,
+            port: b.port,
+            credentials: b.credentials,
             client_id: client_id.into(),
-            tls,
+            tls: b.tls.then_some(None),
         })
     }
 
