@@ -1,16 +1,19 @@
 //! # pvfleet-detector
 //!
-//! What the drone's companion computer runs, as a library. So far: radiometry (counts → °C,
+//! What the drone's companion computer runs, as a library: radiometry (counts → °C,
 //! [`radiometry`]), thermal palettes ([`palette`]), CLAHE for the RGB stream ([`clahe`]),
 //! the radiometric ΔT detector ([`delta_t`]), the camera model (pixel ↔ WGS84 through the
 //! RTK pose, gimbal and lens, [`camera`]), the adaptive re-acquisition controller
 //! (Rodrigues gimbal update, budget, confirmation, [`reacquire`]), the flight pipeline that
-//! chains them into v1 reports ([`pipeline`]) and the durable outbox ([`outbox`], the one
-//! module that touches the disk); [`synth`] renders frames with ground truth for tests. No
-//! image-format dependencies, so the service never builds them.
+//! chains them into v1 reports ([`pipeline`]), the durable outbox ([`outbox`]) and its
+//! publishers over HTTP(S) and MQTT(S) ([`publish`]), 16-bit TIFF frames and pose logs
+//! ([`frames`]); [`synth`] renders frames with ground truth for tests and [`dataset`] the
+//! fusion model's registered thermal + RGB training data. The service does not depend on
+//! this crate, so it never builds its image dependencies.
 
 pub mod camera;
 pub mod clahe;
+pub mod dataset;
 pub mod delta_t;
 pub mod frames;
 pub mod outbox;
