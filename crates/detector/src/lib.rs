@@ -16,6 +16,7 @@ pub mod clahe;
 pub mod dataset;
 pub mod delta_t;
 pub mod frames;
+pub mod fusion;
 pub mod outbox;
 pub mod palette;
 pub mod pipeline;

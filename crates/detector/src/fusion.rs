@@ -1,0 +1,378 @@
+//! The palette-invariant thermal–RGB fusion detector (the paper's model), in burn on its
+//! pure-Rust CPU backend (the choice is measured in docs/FUSION.md).
+//!
+//! A shared thermal encoder f_θ runs on each of the M = 4 palette renderings of the frame;
+//! their mean z̄ is the thermal embedding and L_pal = (1/M) Σ‖z_m − z̄‖² pulls the renderings
+//! together. An RGB encoder g_φ runs on the CLAHE-normalised registered RGB frame. The gate
+//! g = σ(W_g[z̄ ‖ r] + b_g) (per channel and location, a 1 × 1 convolution) mixes them,
+//! u = g ⊙ z̄ + (1 − g) ⊙ r, and an anchor-free head at stride 8 predicts a class heatmap and,
+//! per location, the distances to the box's four sides. Loss = focal (CenterNet's, on a
+//! Gaussian-splatted heatmap) + λ_box GIoU + λ_pal L_pal. The thermal-only, RGB-only and
+//! fusion-without-L_pal variants of the ablation are the same network with parts off.
+
+use crate::clahe::Clahe;
+use crate::dataset::{Sample, CLASSES};
+use crate::palette::{training_renderings, Span};
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::PaddingConfig2d;
+use burn::prelude::*;
+use burn::tensor::activation::{relu, sigmoid};
+use burn::tensor::TensorData;
+
+/// Output stride of the head.
+pub const STRIDE: usize = 8;
+/// Feature channels.
+const C: usize = 32;
+/// Palette renderings per frame (the paper's M).
+pub const M: usize = 4;
+
+/// Which parts of the network run (the ablation's variants).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Variant {
+    /// The thermal stream alone (mean of the palette embeddings).
+    ThermalOnly,
+    /// The RGB stream alone.
+    RgbOnly,
+    /// Gated fusion of both.
+    Fusion,
+}
+
+/// Three stride-2 convolutions and one more: stride 8, `C` channels.
+#[derive(Module, Debug)]
+struct Encoder {
+    c1: Conv2d,
+    c2: Conv2d,
+    c3: Conv2d,
+    c4: Conv2d,
+}
+
+fn conv(i: usize, o: usize, k: usize, stride: usize, dev: &Device) -> Conv2d {
+    let p = k / 2;
+    Conv2dConfig::new([i, o], [k, k])
+        .with_stride([stride, stride])
+        .with_padding(PaddingConfig2d::Explicit(p, p, p, p))
+        .init(dev)
+}
+
+impl Encoder {
+    fn new(dev: &Device) -> Self {
+        Encoder {
+            c1: conv(3, 16, 3, 2, dev),
+            c2: conv(16, C, 3, 2, dev),
+            c3: conv(C, C, 3, 2, dev),
+            c4: conv(C, C, 3, 1, dev),
+        }
+    }
+
+    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let x = relu(self.c1.forward(x));
+        let x = relu(self.c2.forward(x));
+        let x = relu(self.c3.forward(x));
+        relu(self.c4.forward(x))
+    }
+}
+
+/// The network.
+#[derive(Module, Debug)]
+pub struct FusionNet {
+    thermal: Encoder,
+    rgb: Encoder,
+    gate: Conv2d,
+    head: Conv2d,
+    cls: Conv2d,
+    boxes: Conv2d,
+}
+
+/// What the network says of a batch: class probabilities `[B, K, h, w]`, box distances
+/// `[B, 4, h, w]` (left, top, right, bottom, in strides) and the palette-invariance term.
+pub struct Output {
+    /// Class probabilities.
+    pub heat: Tensor<4>,
+    /// Box side distances, strides.
+    pub boxes: Tensor<4>,
+    /// L_pal (zero for the RGB-only variant).
+    pub l_pal: Tensor<1>,
+}
+
+impl FusionNet {
+    /// A freshly initialised network on `dev`.
+    pub fn new(dev: &Device) -> Self {
+        FusionNet {
+            thermal: Encoder::new(dev),
+            rgb: Encoder::new(dev),
+            gate: conv(2 * C, C, 1, 1, dev),
+            head: conv(C, C, 3, 1, dev),
+            cls: conv(C, CLASSES.len(), 1, 1, dev),
+            boxes: conv(C, 4, 1, 1, dev),
+        }
+    }
+
+    /// Runs a batch: `palettes` `[B·M, 3, H, W]` (each frame's M renderings in a row),
+    /// `rgb` `[B, 3, H, W]`.
+    pub fn forward(&self, palettes: Tensor<4>, rgb: Tensor<4>, variant: Variant) -> Output {
+        let [b, _, _, _] = rgb.dims();
+        let dev = rgb.device();
+        let (z, l_pal) = if variant == Variant::RgbOnly {
+            (None, Tensor::zeros([1], &dev))
+        } else {
+            let z = self.thermal.forward(palettes);
+            let [_, c, h, w] = z.dims();
+            let z: Tensor<5> = z.reshape([b, M, c, h, w]);
+            let zbar: Tensor<4> = z.clone().mean_dim(1).squeeze_dim(1);
+            let l_pal = (z - zbar.clone().unsqueeze_dim(1))
+                .powf_scalar(2.0)
+                .sum_dim(2)
+                .mean();
+            (Some(zbar), l_pal)
+        };
+        let u = match (variant, z) {
+            (Variant::ThermalOnly, Some(zbar)) => zbar,
+            (Variant::RgbOnly, _) => self.rgb.forward(rgb),
+            (_, Some(zbar)) => {
+                let r = self.rgb.forward(rgb);
+                let g = sigmoid(
+                    self.gate
+                        .forward(Tensor::cat(vec![zbar.clone(), r.clone()], 1)),
+                );
+                g.clone() * zbar + (g.neg() + 1.0) * r
+            }
+            (_, None) => unreachable!("the thermal stream runs unless RGB-only"),
+        };
+        let f = relu(self.head.forward(u));
+        Output {
+            heat: sigmoid(self.cls.forward(f.clone())).clamp(1e-4, 1.0 - 1e-4),
+            boxes: self.boxes.forward(f).clamp(-6.0, 6.0).exp(),
+            l_pal,
+        }
+    }
+}
+
+/// A batch of samples as the network and the loss take it.
+pub struct Batch {
+    /// `[B·M, 3, H, W]` in [0, 1].
+    pub palettes: Tensor<4>,
+    /// `[B, 3, H, W]` in [0, 1], CLAHE-normalised.
+    pub rgb: Tensor<4>,
+    /// Target heatmap `[B, K, h, w]`: a Gaussian at each box centre, 1 at the centre.
+    pub heat: Tensor<4>,
+    /// Target box distances at the centres `[B, 4, h, w]` (strides).
+    pub boxes: Tensor<4>,
+    /// 1 at box centres `[B, 1, h, w]`.
+    pub centres: Tensor<4>,
+}
+
+/// Interleaved RGB bytes as `[3, H, W]` floats in [0, 1], appended to `out`.
+fn push_chw(rgb: &[u8], w: usize, h: usize, out: &mut Vec<f32>) {
+    for c in 0..3 {
+        out.extend((0..w * h).map(|i| rgb[i * 3 + c] as f32 / 255.0));
+    }
+}
+
+impl Batch {
+    /// Renders the palettes, CLAHE and targets of `samples` (all of one size) on `dev`.
+    pub fn new(samples: &[Sample], width: usize, height: usize, dev: &Device) -> Batch {
+        let (gw, gh) = (width / STRIDE, height / STRIDE);
+        let k = CLASSES.len();
+        let b = samples.len();
+        let mut palettes = Vec::with_capacity(b * M * 3 * width * height);
+        let mut rgb = Vec::with_capacity(b * 3 * width * height);
+        let mut heat = vec![0f32; b * k * gw * gh];
+        let mut boxes = vec![0f32; b * 4 * gw * gh];
+        let mut centres = vec![0f32; b * gw * gh];
+        let clahe = Clahe::default();
+        for (n, s) in samples.iter().enumerate() {
+            let (_, renders) = training_renderings(
+                &s.temps,
+                Span::Auto {
+                    low_pct: 1.0,
+                    high_pct: 99.0,
+                },
+            );
+            for r in &renders {
+                push_chw(r, width, height, &mut palettes);
+            }
+            push_chw(
+                &clahe.apply_rgb(&s.rgb, width, height),
+                width,
+                height,
+                &mut rgb,
+            );
+            for gt in &s.boxes {
+                let class = CLASSES
+                    .iter()
+                    .position(|c| *c == gt.class)
+                    .expect("dataset classes");
+                let (x0, y0, x1, y1) = gt.bbox;
+                let (cx, cy) = ((x0 + x1) / 2.0 / STRIDE as f32, (y0 + y1) / 2.0 / STRIDE as f32);
+                let (gx, gy) = ((cx as usize).min(gw - 1), (cy as usize).min(gh - 1));
+                // Gaussian radius from the box size (CenterNet's spirit), at least a cell.
+                let sigma = (((x1 - x0).min(y1 - y0) / STRIDE as f32) / 3.0).max(0.6);
+                for yy in 0..gh {
+                    for xx in 0..gw {
+                        let d2 = (xx as f32 - gx as f32).powi(2) + (yy as f32 - gy as f32).powi(2);
+                        let g = (-d2 / (2.0 * sigma * sigma)).exp();
+                        let at = ((n * k + class) * gh + yy) * gw + xx;
+                        heat[at] = heat[at].max(g);
+                    }
+                }
+                // Distances from the centre cell's middle to the box sides, in strides.
+                let (px, py) = (gx as f32 + 0.5, gy as f32 + 0.5);
+                let d = [
+                    (px - x0 / STRIDE as f32).max(0.05),
+                    (py - y0 / STRIDE as f32).max(0.05),
+                    (x1 / STRIDE as f32 - px).max(0.05),
+                    (y1 / STRIDE as f32 - py).max(0.05),
+                ];
+                for (j, v) in d.iter().enumerate() {
+                    boxes[((n * 4 + j) * gh + gy) * gw + gx] = *v;
+                }
+                centres[(n * gh + gy) * gw + gx] = 1.0;
+            }
+        }
+        let t = |v: Vec<f32>, shape: [usize; 4]| Tensor::<4>::from_data(TensorData::new(v, shape), dev);
+        Batch {
+            palettes: t(palettes, [b * M, 3, height, width]),
+            rgb: t(rgb, [b, 3, height, width]),
+            heat: t(heat, [b, k, gh, gw]),
+            boxes: t(boxes, [b, 4, gh, gw]),
+            centres: t(centres, [b, 1, gh, gw]),
+        }
+    }
+}
+
+/// The loss terms of one batch.
+pub struct Losses {
+    /// Focal + λ_box GIoU + λ_pal L_pal.
+    pub total: Tensor<1>,
+    /// CenterNet focal loss on the heatmap.
+    pub focal: f32,
+    /// 1 − GIoU at the box centres.
+    pub giou: f32,
+    /// L_pal.
+    pub pal: f32,
+}
+
+/// The weights of the loss terms.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LossWeights {
+    /// λ_box.
+    pub boxes: f32,
+    /// λ_pal (0: fusion without palette invariance).
+    pub pal: f32,
+}
+
+impl Default for LossWeights {
+    fn default() -> Self {
+        LossWeights { boxes: 2.0, pal: 0.1 }
+    }
+}
+
+/// The loss of `out` against `batch`.
+pub fn loss(out: &Output, batch: &Batch, w: LossWeights) -> Losses {
+    let p = out.heat.clone();
+    let y = batch.heat.clone();
+    let pos = y.clone().greater_equal_elem(0.999).float();
+    let n_pos = pos.clone().sum().into_scalar::<f32>().max(1.0);
+    // CenterNet: −(1−p)² log p at centres; −(1−y)⁴ p² log(1−p) elsewhere.
+    let l_pos = ((p.clone().neg() + 1.0).powf_scalar(2.0) * p.clone().log()) * pos.clone();
+    let l_neg = ((y.neg() + 1.0).powf_scalar(4.0)
+        * p.clone().powf_scalar(2.0)
+        * (p.neg() + 1.0).log())
+        * (pos.neg() + 1.0);
+    let focal = (l_pos + l_neg).sum().neg().div_scalar(n_pos);
+    // GIoU of boxes sharing their anchor point: sides measured from it.
+    let d = out.boxes.clone();
+    let t = batch.boxes.clone();
+    let side = |x: &Tensor<4>, i: usize| x.clone().narrow(1, i, 1);
+    let (pl, pt, pr, pb) = (side(&d, 0), side(&d, 1), side(&d, 2), side(&d, 3));
+    let (tl, tt, tr, tb) = (side(&t, 0), side(&t, 1), side(&t, 2), side(&t, 3));
+    let area_p = (pl.clone() + pr.clone()) * (pt.clone() + pb.clone());
+    let area_t = (tl.clone() + tr.clone()) * (tt.clone() + tb.clone());
+    let iw = pl.clone().min_pair(tl.clone()) + pr.clone().min_pair(tr.clone());
+    let ih = pt.clone().min_pair(tt.clone()) + pb.clone().min_pair(tb.clone());
+    let inter = iw * ih;
+    let union = area_p + area_t - inter.clone() + 1e-6;
+    let ew = pl.max_pair(tl) + pr.max_pair(tr);
+    let eh = pt.max_pair(tt) + pb.max_pair(tb);
+    let enclosing = ew * eh + 1e-6;
+    let giou = inter / union.clone() - (enclosing.clone() - union) / enclosing;
+    let l_giou = ((giou.neg() + 1.0) * batch.centres.clone())
+        .sum()
+        .div_scalar(batch.centres.clone().sum().into_scalar::<f32>().max(1.0));
+    let total = focal.clone() + l_giou.clone().mul_scalar(w.boxes) + out.l_pal.clone().mul_scalar(w.pal);
+    Losses {
+        focal: focal.into_scalar(),
+        giou: l_giou.into_scalar(),
+        pal: out.l_pal.clone().into_scalar(),
+        total,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dataset::{sample, DatasetConfig};
+    use burn::optim::{AdamWConfig, GradientsParams};
+
+    fn batch(n: u64, dev: &Device) -> Batch {
+        let cfg = DatasetConfig {
+            width: 64,
+            height: 48,
+            ..Default::default()
+        };
+        // Samples with at least one box, so the loss has positives.
+        let samples: Vec<Sample> = (0..)
+            .map(|i| sample(&cfg, i))
+            .filter(|s| !s.boxes.is_empty())
+            .take(n as usize)
+            .collect();
+        Batch::new(&samples, 64, 48, dev)
+    }
+
+    #[test]
+    fn the_targets_mark_each_box_centre() {
+        let dev = Device::flex();
+        let b = batch(3, &dev);
+        let centres: f32 = b.centres.clone().sum().into_scalar();
+        assert!(centres >= 3.0, "{centres}");
+        let peaks: f32 = b.heat.clone().greater_equal_elem(0.999).float().sum().into_scalar();
+        assert!(peaks >= centres - 0.5, "a heat peak at every centre");
+        assert_eq!(b.palettes.dims(), [3 * M, 3, 48, 64]);
+        assert_eq!(b.boxes.dims(), [3, 4, 6, 8]);
+    }
+
+    #[test]
+    fn every_variant_runs_and_only_thermal_ones_pay_l_pal() {
+        let dev = Device::flex();
+        let net = FusionNet::new(&dev);
+        let b = batch(2, &dev);
+        for v in [Variant::ThermalOnly, Variant::RgbOnly, Variant::Fusion] {
+            let out = net.forward(b.palettes.clone(), b.rgb.clone(), v);
+            assert_eq!(out.heat.dims(), [2, CLASSES.len(), 6, 8]);
+            let l = loss(&out, &b, LossWeights::default());
+            assert!(l.focal.is_finite() && l.giou.is_finite(), "{v:?}");
+            assert_eq!(l.pal == 0.0, v == Variant::RgbOnly, "{v:?}: {}", l.pal);
+        }
+    }
+
+    #[test]
+    fn a_few_training_steps_lower_the_loss() {
+        let dev = Device::flex().autodiff();
+        let mut net = FusionNet::new(&dev);
+        let mut opt = AdamWConfig::new().init();
+        let b = batch(4, &dev);
+        let mut first = None;
+        let mut last = 0.0;
+        for _ in 0..12 {
+            let out = net.forward(b.palettes.clone(), b.rgb.clone(), Variant::Fusion);
+            let l = loss(&out, &b, LossWeights::default());
+            let v: f32 = l.total.clone().into_scalar();
+            first.get_or_insert(v);
+            last = v;
+            let grads = GradientsParams::from_grads(l.total.backward(), &net);
+            net = opt.step(3e-3, net, grads);
+        }
+        let first = first.unwrap();
+        assert!(last < 0.8 * first, "loss {first} → {last}");
+    }
+}
