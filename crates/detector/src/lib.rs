@@ -24,6 +24,7 @@ pub mod publish;
 pub mod radiometry;
 pub mod reacquire;
 pub mod synth;
+pub mod train;
 
 /// Installs rustls' ring crypto provider for the publishers' TLS (HTTPS, MQTT over TLS);
 /// idempotent.

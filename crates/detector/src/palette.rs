@@ -20,6 +20,15 @@ pub enum Palette {
 }
 
 impl Palette {
+    /// Every palette.
+    pub const ALL: [Palette; 5] = [
+        Palette::Ironbow,
+        Palette::WhiteHot,
+        Palette::BlackHot,
+        Palette::Rainbow,
+        Palette::Sepia,
+    ];
+
     /// The four palettes of the paper's multi-palette training (M = 4).
     pub const TRAINING: [Palette; 4] = [
         Palette::Ironbow,

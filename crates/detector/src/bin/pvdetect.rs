@@ -28,6 +28,80 @@ enum Command {
     /// Sends the outbox to the service over HTTP or MQTT; a report leaves it only when the
     /// service confirms it stored it (HTTP answer or MQTT receipt).
     Send(SendArgs),
+    /// Trains the fusion detector on the simulated dataset (TOML config; resumes a run in
+    /// the same folder).
+    Train(TrainArgs),
+    /// Scores weights on the simulated test split (mAP, F1, recall, small-target recall).
+    Eval(EvalArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct TrainArgs {
+    /// The training configuration (TOML; see models/fusion.toml).
+    #[arg(long)]
+    config: PathBuf,
+    /// Where the weights and the progress go (and a run resumes from).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Debug, clap::Args)]
+struct EvalArgs {
+    /// Weights (SafeTensors).
+    #[arg(long)]
+    weights: PathBuf,
+    /// The configuration they were trained with (its size, seed and variant).
+    #[arg(long)]
+    config: PathBuf,
+    /// Test-split frames to score.
+    #[arg(long, default_value_t = 300)]
+    frames: usize,
+    /// Shoot the test frames in these palettes instead (comma-separated; the palette-shift
+    /// test).
+    #[arg(long, value_delimiter = ',')]
+    palettes: Vec<String>,
+    /// Confidence of the operating point (F1, recall).
+    #[arg(long, default_value_t = 0.3)]
+    threshold: f32,
+}
+
+fn train_cmd(a: &TrainArgs) -> Result<String, String> {
+    use pvfleet_detector::train::{train, TrainConfig};
+    let text = std::fs::read_to_string(&a.config).map_err(|e| format!("{}: {e}", a.config.display()))?;
+    let cfg = TrainConfig::from_toml(&text).map_err(|e| format!("{}: {e}", a.config.display()))?;
+    let bar = indicatif::ProgressBar::new(cfg.steps as u64).with_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} steps, {msg} [{elapsed_precise} < {eta_precise}]")
+            .expect("a valid template"),
+    );
+    let log = train(&cfg, &a.out, |step, _, loss| {
+        bar.set_position(step as u64);
+        bar.set_message(format!("loss {loss:.3}"));
+    })
+    .map_err(|e| e.to_string())?;
+    bar.finish_and_clear();
+    let first = log.log.first().map_or(f32::NAN, |l| l.loss);
+    let last = log.log.last().map_or(f32::NAN, |l| l.loss);
+    Ok(format!(
+        "{} steps of {} frames in {:.0} s, loss {first:.3} → {last:.3}; weights in {}",
+        log.steps_done,
+        cfg.batch,
+        log.seconds,
+        pvfleet_detector::train::weights_path(&a.out).display()
+    ))
+}
+
+fn eval_cmd(a: &EvalArgs) -> Result<String, String> {
+    use pvfleet_detector::train::{evaluate, load, TrainConfig};
+    let text = std::fs::read_to_string(&a.config).map_err(|e| format!("{}: {e}", a.config.display()))?;
+    let mut cfg = TrainConfig::from_toml(&text).map_err(|e| format!("{}: {e}", a.config.display()))?;
+    if !a.palettes.is_empty() {
+        cfg.palettes = a.palettes.clone();
+    }
+    let data = cfg.dataset().map_err(|e| e.to_string())?;
+    let variant = cfg.variant().map_err(|e| e.to_string())?;
+    let net = load(&a.weights, &burn::prelude::Device::flex()).map_err(|e| e.to_string())?;
+    let s = evaluate(&net, &data, variant, a.frames, a.threshold);
+    Ok(serde_json::to_string(&s).expect("scores serialise"))
 }
 
 #[derive(Debug, clap::Args)]
@@ -319,6 +393,8 @@ fn main() -> ExitCode {
     let result = match &cli.command {
         Command::Run(args) => run(args),
         Command::Send(args) => send(args),
+        Command::Train(args) => train_cmd(args),
+        Command::Eval(args) => eval_cmd(args),
     };
     match result {
         Ok(line) => {
