@@ -12,7 +12,7 @@
 
 use crate::clahe::Clahe;
 use crate::dataset::{Sample, CLASSES};
-use crate::palette::{training_renderings, Span};
+use crate::palette::{normalise, render, Palette, Span};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::PaddingConfig2d;
 use burn::prelude::*;
@@ -139,9 +139,21 @@ impl FusionNet {
             (_, None) => unreachable!("the thermal stream runs unless RGB-only"),
         };
         let f = relu(self.head.forward(u));
+        // The heatmap starts at the prior p ≈ 0.1 (bias −2.19, as CenterNet and RetinaNet
+        // initialise): at p = 0.5 the first steps' focal loss over thousands of negatives
+        // swamps everything. Box sides are exp of a tanh-bounded value, not of a clamped
+        // one: a clamp's zero gradient once froze the box branch for good.
+        let logits = self.cls.forward(f.clone()).sub_scalar(2.19);
+        let sides = self
+            .boxes
+            .forward(f)
+            .div_scalar(4.0)
+            .tanh()
+            .mul_scalar(4.0)
+            .exp();
         Output {
-            heat: sigmoid(self.cls.forward(f.clone())).clamp(1e-4, 1.0 - 1e-4),
-            boxes: self.boxes.forward(f).clamp(-6.0, 6.0).exp(),
+            heat: sigmoid(logits).clamp(1e-4, 1.0 - 1e-4),
+            boxes: sides,
             l_pal,
         }
     }
@@ -169,27 +181,41 @@ fn push_chw(rgb: &[u8], w: usize, h: usize, out: &mut Vec<f32>) {
 }
 
 impl Batch {
-    /// Renders the palettes, CLAHE and targets of `samples` (all of one size) on `dev`.
-    pub fn new(samples: &[Sample], width: usize, height: usize, dev: &Device) -> Batch {
+    /// Renders the palettes, CLAHE and targets of `samples` (all of one size) on `dev`. The
+    /// M renderings of a frame cycle through `palettes` (the four training palettes: one
+    /// each; a single held-out palette: four of it, the palette-shift test).
+    pub fn new(
+        samples: &[Sample],
+        palettes: &[Palette],
+        width: usize,
+        height: usize,
+        dev: &Device,
+    ) -> Batch {
+        assert!(!palettes.is_empty(), "at least one palette");
         let (gw, gh) = (width / STRIDE, height / STRIDE);
         let k = CLASSES.len();
         let b = samples.len();
-        let mut palettes = Vec::with_capacity(b * M * 3 * width * height);
+        let mut palette_data = Vec::with_capacity(b * M * 3 * width * height);
         let mut rgb = Vec::with_capacity(b * 3 * width * height);
         let mut heat = vec![0f32; b * k * gw * gh];
         let mut boxes = vec![0f32; b * 4 * gw * gh];
         let mut centres = vec![0f32; b * gw * gh];
         let clahe = Clahe::default();
         for (n, s) in samples.iter().enumerate() {
-            let (_, renders) = training_renderings(
+            let (gray, _) = normalise(
                 &s.temps,
                 Span::Auto {
                     low_pct: 1.0,
                     high_pct: 99.0,
                 },
             );
-            for r in &renders {
-                push_chw(r, width, height, &mut palettes);
+            for m in 0..M {
+                push_chw(
+                    &render(&gray, palettes[m % palettes.len()]),
+                    width,
+                    height,
+                    &mut palette_data,
+                );
             }
             push_chw(
                 &clahe.apply_rgb(&s.rgb, width, height),
@@ -203,7 +229,10 @@ impl Batch {
                     .position(|c| *c == gt.class)
                     .expect("dataset classes");
                 let (x0, y0, x1, y1) = gt.bbox;
-                let (cx, cy) = ((x0 + x1) / 2.0 / STRIDE as f32, (y0 + y1) / 2.0 / STRIDE as f32);
+                let (cx, cy) = (
+                    (x0 + x1) / 2.0 / STRIDE as f32,
+                    (y0 + y1) / 2.0 / STRIDE as f32,
+                );
                 let (gx, gy) = ((cx as usize).min(gw - 1), (cy as usize).min(gh - 1));
                 // Gaussian radius from the box size (CenterNet's spirit), at least a cell.
                 let sigma = (((x1 - x0).min(y1 - y0) / STRIDE as f32) / 3.0).max(0.6);
@@ -229,9 +258,10 @@ impl Batch {
                 centres[(n * gh + gy) * gw + gx] = 1.0;
             }
         }
-        let t = |v: Vec<f32>, shape: [usize; 4]| Tensor::<4>::from_data(TensorData::new(v, shape), dev);
+        let t =
+            |v: Vec<f32>, shape: [usize; 4]| Tensor::<4>::from_data(TensorData::new(v, shape), dev);
         Batch {
-            palettes: t(palettes, [b * M, 3, height, width]),
+            palettes: t(palette_data, [b * M, 3, height, width]),
             rgb: t(rgb, [b, 3, height, width]),
             heat: t(heat, [b, k, gh, gw]),
             boxes: t(boxes, [b, 4, gh, gw]),
@@ -263,7 +293,10 @@ pub struct LossWeights {
 
 impl Default for LossWeights {
     fn default() -> Self {
-        LossWeights { boxes: 2.0, pal: 0.1 }
+        LossWeights {
+            boxes: 2.0,
+            pal: 0.1,
+        }
     }
 }
 
@@ -275,10 +308,9 @@ pub fn loss(out: &Output, batch: &Batch, w: LossWeights) -> Losses {
     let n_pos = pos.clone().sum().into_scalar::<f32>().max(1.0);
     // CenterNet: −(1−p)² log p at centres; −(1−y)⁴ p² log(1−p) elsewhere.
     let l_pos = ((p.clone().neg() + 1.0).powf_scalar(2.0) * p.clone().log()) * pos.clone();
-    let l_neg = ((y.neg() + 1.0).powf_scalar(4.0)
-        * p.clone().powf_scalar(2.0)
-        * (p.neg() + 1.0).log())
-        * (pos.neg() + 1.0);
+    let l_neg =
+        ((y.neg() + 1.0).powf_scalar(4.0) * p.clone().powf_scalar(2.0) * (p.neg() + 1.0).log())
+            * (pos.neg() + 1.0);
     let focal = (l_pos + l_neg).sum().neg().div_scalar(n_pos);
     // GIoU of boxes sharing their anchor point: sides measured from it.
     let d = out.boxes.clone();
@@ -299,7 +331,8 @@ pub fn loss(out: &Output, batch: &Batch, w: LossWeights) -> Losses {
     let l_giou = ((giou.neg() + 1.0) * batch.centres.clone())
         .sum()
         .div_scalar(batch.centres.clone().sum().into_scalar::<f32>().max(1.0));
-    let total = focal.clone() + l_giou.clone().mul_scalar(w.boxes) + out.l_pal.clone().mul_scalar(w.pal);
+    let total =
+        focal.clone() + l_giou.clone().mul_scalar(w.boxes) + out.l_pal.clone().mul_scalar(w.pal);
     Losses {
         focal: focal.into_scalar(),
         giou: l_giou.into_scalar(),
@@ -326,7 +359,7 @@ mod tests {
             .filter(|s| !s.boxes.is_empty())
             .take(n as usize)
             .collect();
-        Batch::new(&samples, 64, 48, dev)
+        Batch::new(&samples, &Palette::TRAINING, 64, 48, dev)
     }
 
     #[test]
@@ -335,7 +368,13 @@ mod tests {
         let b = batch(3, &dev);
         let centres: f32 = b.centres.clone().sum().into_scalar();
         assert!(centres >= 3.0, "{centres}");
-        let peaks: f32 = b.heat.clone().greater_equal_elem(0.999).float().sum().into_scalar();
+        let peaks: f32 = b
+            .heat
+            .clone()
+            .greater_equal_elem(0.999)
+            .float()
+            .sum()
+            .into_scalar();
         assert!(peaks >= centres - 0.5, "a heat peak at every centre");
         assert_eq!(b.palettes.dims(), [3 * M, 3, 48, 64]);
         assert_eq!(b.boxes.dims(), [3, 4, 6, 8]);

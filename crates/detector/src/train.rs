@@ -153,11 +153,14 @@ impl TrainConfig {
 
     /// Parses a TOML configuration.
     pub fn from_toml(text: &str) -> Result<TrainConfig, TrainError> {
-        let c: TrainConfig = toml::from_str(text).map_err(|e| TrainError::Config(e.message().to_string()))?;
+        let c: TrainConfig =
+            toml::from_str(text).map_err(|e| TrainError::Config(e.message().to_string()))?;
         c.variant()?;
         c.dataset()?;
         if c.steps == 0 || c.batch == 0 || c.frames == 0 {
-            return Err(TrainError::Config("steps, batch and frames must be positive".into()));
+            return Err(TrainError::Config(
+                "steps, batch and frames must be positive".into(),
+            ));
         }
         Ok(c)
     }
@@ -210,7 +213,8 @@ fn save(net: &FusionNet, dir: &Path, log: &TrainLog) -> Result<(), TrainError> {
     let w = weights_path(dir);
     let tmp = dir.join("model.safetensors.tmp");
     let mut store = SafetensorsStore::from_file(&tmp);
-    net.save_into(&mut store).map_err(|e| file(&tmp, e.to_string()))?;
+    net.save_into(&mut store)
+        .map_err(|e| file(&tmp, e.to_string()))?;
     std::fs::rename(&tmp, &w).map_err(|e| file(&w, e.to_string()))?;
     let p = progress_path(dir);
     let text = serde_json::to_string_pretty(log).expect("the log serialises");
@@ -282,7 +286,13 @@ pub fn train(
             all.extend(mine);
             all
         });
-        let b = Batch::new(&samples, cfg.width as usize, cfg.height as usize, &dev);
+        let b = Batch::new(
+            &samples,
+            &data.palettes,
+            cfg.width as usize,
+            cfg.height as usize,
+            &dev,
+        );
         let out = net.forward(b.palettes.clone(), b.rgb.clone(), variant);
         let l = loss(&out, &b, weights);
         let total: f32 = l.total.clone().into_scalar();
@@ -346,7 +356,10 @@ pub fn decode(heat: &[f32], sides: &[f32], gw: usize, gh: usize, min_conf: f32) 
                     continue;
                 }
                 let s = |j: usize| sides[(j * gh + y) * gw + x] * STRIDE as f32;
-                let (px, py) = ((x as f32 + 0.5) * STRIDE as f32, (y as f32 + 0.5) * STRIDE as f32);
+                let (px, py) = (
+                    (x as f32 + 0.5) * STRIDE as f32,
+                    (y as f32 + 0.5) * STRIDE as f32,
+                );
                 out.push(Detected {
                     class: c,
                     conf: p,
@@ -417,9 +430,15 @@ pub struct Scores {
     pub fps: f64,
 }
 
+/// Per class, each detection's `(confidence, true positive)`.
+type Scored = Vec<Vec<(f32, bool)>>;
+
 /// Matches detections to truths greedily by confidence at `thr`: per class, `(conf, hit)`
 /// lists and the number of truths, and which truths were found.
-fn matches(frames: &[(Vec<Detected>, Vec<GtBox>)], thr: f32) -> (Vec<Vec<(f32, bool)>>, Vec<usize>, Vec<Vec<bool>>) {
+fn matches(
+    frames: &[(Vec<Detected>, Vec<GtBox>)],
+    thr: f32,
+) -> (Scored, Vec<usize>, Vec<Vec<bool>>) {
     let k = CLASSES.len();
     let mut scored = vec![Vec::new(); k];
     let mut n_gt = vec![0usize; k];
@@ -464,7 +483,7 @@ pub fn evaluate(
     let mut model_seconds = 0.0;
     for i in indices(data.seed, Split::Test, frames) {
         let s = sample(data, i);
-        let b = Batch::new(std::slice::from_ref(&s), w, h, &dev);
+        let b = Batch::new(std::slice::from_ref(&s), &data.palettes, w, h, &dev);
         let t = std::time::Instant::now();
         let out = net.forward(b.palettes, b.rgb, variant);
         let heat: Vec<f32> = out.heat.into_data().try_to_vec::<f32>().expect("f32");
@@ -481,14 +500,28 @@ pub fn evaluate(
             .map(|(s, n)| average_precision(s, *n))
             .collect();
         let present: Vec<f64> = aps.iter().copied().filter(|a| !a.is_nan()).collect();
-        (present.iter().sum::<f64>() / present.len().max(1) as f64, aps)
+        (
+            present.iter().sum::<f64>() / present.len().max(1) as f64,
+            aps,
+        )
     };
     let (map50, aps) = map_at(0.5);
-    let map50_95 = (0..10).map(|k| map_at(0.5 + 0.05 * k as f32).0).sum::<f64>() / 10.0;
+    let map50_95 = (0..10)
+        .map(|k| map_at(0.5 + 0.05 * k as f32).0)
+        .sum::<f64>()
+        / 10.0;
     // Operating point: detections above the threshold.
     let kept: Vec<(Vec<Detected>, Vec<GtBox>)> = scored_frames
         .iter()
-        .map(|(d, g)| (d.iter().copied().filter(|x| x.conf >= conf_threshold).collect(), g.clone()))
+        .map(|(d, g)| {
+            (
+                d.iter()
+                    .copied()
+                    .filter(|x| x.conf >= conf_threshold)
+                    .collect(),
+                g.clone(),
+            )
+        })
         .collect();
     let (scored, n_gt, found) = matches(&kept, 0.5);
     let f1s: Vec<f64> = scored
@@ -558,7 +591,10 @@ mod tests {
         let d = decode(&heat, &sides, gw, gh, 0.1);
         assert_eq!(d.len(), 1);
         let s = STRIDE as f32;
-        assert_eq!(d[0].bbox, (2.5 * s - 0.5 * s, 1.5 * s - s, 2.5 * s + s, 1.5 * s + s));
+        assert_eq!(
+            d[0].bbox,
+            (2.5 * s - 0.5 * s, 1.5 * s - s, 2.5 * s + s, 1.5 * s + s)
+        );
         assert!((iou(d[0].bbox, d[0].bbox) - 1.0).abs() < 1e-6);
     }
 
@@ -577,7 +613,10 @@ mod tests {
         // Resuming a finished run does nothing more; another configuration is refused.
         let again = train(&cfg, &dir, |_, _, _| panic!("nothing left to do")).unwrap();
         assert_eq!(again.steps_done, 6);
-        let other = TrainConfig { steps: 7, ..cfg.clone() };
+        let other = TrainConfig {
+            steps: 7,
+            ..cfg.clone()
+        };
         assert!(train(&other, &dir, |_, _, _| {}).is_err());
         let net = load(&weights_path(&dir), &Device::flex()).unwrap();
         let s = evaluate(&net, &cfg.dataset().unwrap(), Variant::Fusion, 6, 0.3);
@@ -590,7 +629,8 @@ mod tests {
     }
 
     fn tempfile_dir() -> PathBuf {
-        let d = std::env::temp_dir().join(format!("pvfleet-train-{}-{}", std::process::id(), line!()));
+        let d =
+            std::env::temp_dir().join(format!("pvfleet-train-{}-{}", std::process::id(), line!()));
         let _ = std::fs::remove_dir_all(&d);
         d
     }

@@ -56,8 +56,8 @@ struct EvalArgs {
     /// Test-split frames to score.
     #[arg(long, default_value_t = 300)]
     frames: usize,
-    /// Shoot the test frames in these palettes instead (comma-separated; the palette-shift
-    /// test).
+    /// Render the model's M inputs in these palettes instead of the training ones
+    /// (comma-separated, cycled; one palette the model never saw is the palette-shift test).
     #[arg(long, value_delimiter = ',')]
     palettes: Vec<String>,
     /// Confidence of the operating point (F1, recall).
@@ -67,11 +67,14 @@ struct EvalArgs {
 
 fn train_cmd(a: &TrainArgs) -> Result<String, String> {
     use pvfleet_detector::train::{train, TrainConfig};
-    let text = std::fs::read_to_string(&a.config).map_err(|e| format!("{}: {e}", a.config.display()))?;
+    let text =
+        std::fs::read_to_string(&a.config).map_err(|e| format!("{}: {e}", a.config.display()))?;
     let cfg = TrainConfig::from_toml(&text).map_err(|e| format!("{}: {e}", a.config.display()))?;
     let bar = indicatif::ProgressBar::new(cfg.steps as u64).with_style(
-        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} steps, {msg} [{elapsed_precise} < {eta_precise}]")
-            .expect("a valid template"),
+        indicatif::ProgressStyle::with_template(
+            "{bar:40} {pos}/{len} steps, {msg} [{elapsed_precise} < {eta_precise}]",
+        )
+        .expect("a valid template"),
     );
     let log = train(&cfg, &a.out, |step, _, loss| {
         bar.set_position(step as u64);
@@ -92,8 +95,10 @@ fn train_cmd(a: &TrainArgs) -> Result<String, String> {
 
 fn eval_cmd(a: &EvalArgs) -> Result<String, String> {
     use pvfleet_detector::train::{evaluate, load, TrainConfig};
-    let text = std::fs::read_to_string(&a.config).map_err(|e| format!("{}: {e}", a.config.display()))?;
-    let mut cfg = TrainConfig::from_toml(&text).map_err(|e| format!("{}: {e}", a.config.display()))?;
+    let text =
+        std::fs::read_to_string(&a.config).map_err(|e| format!("{}: {e}", a.config.display()))?;
+    let mut cfg =
+        TrainConfig::from_toml(&text).map_err(|e| format!("{}: {e}", a.config.display()))?;
     if !a.palettes.is_empty() {
         cfg.palettes = a.palettes.clone();
     }
