@@ -12,7 +12,7 @@
 
 use crate::clahe::Clahe;
 use crate::dataset::{Sample, CLASSES};
-use crate::palette::{normalise, render, Palette, Span};
+use crate::palette::{renderings, Palette, Span};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::PaddingConfig2d;
 use burn::prelude::*;
@@ -192,6 +192,7 @@ impl Batch {
         dev: &Device,
     ) -> Batch {
         assert!(!palettes.is_empty(), "at least one palette");
+        let cycled: Vec<Palette> = (0..M).map(|m| palettes[m % palettes.len()]).collect();
         let (gw, gh) = (width / STRIDE, height / STRIDE);
         let k = CLASSES.len();
         let b = samples.len();
@@ -202,20 +203,16 @@ impl Batch {
         let mut centres = vec![0f32; b * gw * gh];
         let clahe = Clahe::default();
         for (n, s) in samples.iter().enumerate() {
-            let (gray, _) = normalise(
+            let (_, renders) = renderings(
                 &s.temps,
                 Span::Auto {
                     low_pct: 1.0,
                     high_pct: 99.0,
                 },
+                &cycled,
             );
-            for m in 0..M {
-                push_chw(
-                    &render(&gray, palettes[m % palettes.len()]),
-                    width,
-                    height,
-                    &mut palette_data,
-                );
+            for r in &renders {
+                push_chw(r, width, height, &mut palette_data);
             }
             push_chw(
                 &clahe.apply_rgb(&s.rgb, width, height),

@@ -166,11 +166,11 @@ pub fn render(gray: &[u8], palette: Palette) -> Vec<u8> {
     out
 }
 
-/// The inputs the fusion model consumes for one frame: the normalised map and the four
-/// training palettes' renderings of it.
-pub fn training_renderings(temps: &[f32], span: Span) -> (Vec<u8>, [Vec<u8>; 4]) {
+/// The inputs the fusion model consumes for one frame: the normalised map and its
+/// renderings in `palettes` (the four training palettes, or a held-out one repeated).
+pub fn renderings(temps: &[f32], span: Span, palettes: &[Palette]) -> (Vec<u8>, Vec<Vec<u8>>) {
     let (gray, _) = normalise(temps, span);
-    let r = Palette::TRAINING.map(|p| render(&gray, p));
+    let r = palettes.iter().map(|p| render(&gray, *p)).collect();
     (gray, r)
 }
 
@@ -237,12 +237,13 @@ mod tests {
     #[test]
     fn every_rendering_is_a_lookup_of_one_map() {
         let temps = [f32::NAN, 25.0, 30.0, 35.0, 60.0];
-        let (gray, renders) = training_renderings(
+        let (gray, renders) = renderings(
             &temps,
             Span::Fixed {
                 min_c: 25.0,
                 max_c: 35.0,
             },
+            &Palette::TRAINING,
         );
         assert_eq!(gray, [0, 0, 128, 255, 255]);
         for (r, p) in renders.iter().zip(Palette::TRAINING) {

@@ -505,11 +505,10 @@ pub fn evaluate(
             aps,
         )
     };
-    let (map50, aps) = map_at(0.5);
-    let map50_95 = (0..10)
-        .map(|k| map_at(0.5 + 0.05 * k as f32).0)
-        .sum::<f64>()
-        / 10.0;
+    // mAP at IoU 0.5, 0.55, …, 0.95; the first is mAP@0.5, with its per-class APs.
+    let mut at_thresholds = (0..10).map(|k| map_at(0.5 + 0.05 * k as f32));
+    let (map50, aps) = at_thresholds.next().expect("ten thresholds");
+    let map50_95 = (map50 + at_thresholds.map(|m| m.0).sum::<f64>()) / 10.0;
     // Operating point: detections above the threshold.
     let kept: Vec<(Vec<Detected>, Vec<GtBox>)> = scored_frames
         .iter()
