@@ -59,6 +59,7 @@ async fn frames_become_defects_at_the_truth() {
             raw: render(&cam, &pose, &scene, &radiometry),
             pose,
             captured: t0 + chrono::Duration::milliseconds(120 * k),
+            rgb: None,
         });
     }
     assert!(

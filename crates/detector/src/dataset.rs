@@ -17,6 +17,7 @@
 //! (motion blur along track); and small targets (a single cell from 15 m is a few pixels).
 
 use crate::camera::{intersect, mul_v, transpose, Intrinsics, Plane, Pose};
+use crate::delta_t::ModuleInFrame;
 use crate::palette::{normalise, render, Palette, Span};
 use pvfleet_core::taxonomy::DefectClass;
 
@@ -122,6 +123,39 @@ pub struct Sample {
     pub altitude_m: f64,
     /// Speed, m/s.
     pub speed_mps: f64,
+    /// The thermal camera.
+    pub camera: Intrinsics,
+    /// Its pose (gimbal included).
+    pub pose: Pose,
+    /// The modules wholly in the thermal frame, outlines in its pixels (the site layout
+    /// projected, as the onboard pipeline does).
+    pub modules: Vec<ModuleInFrame>,
+}
+
+/// A re-shot of a sample's scene (adaptive re-acquisition): the gimbal re-aimed and the
+/// UAV hovering (no motion blur). Glare, a reflection, moves with the viewpoint: it is
+/// drawn again; the plant, its defects and the shadow stay.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Reshot {
+    /// Gimbal pitch, degrees (−90 nadir).
+    pub pitch_deg: f64,
+    /// Gimbal yaw, degrees.
+    pub yaw_deg: f64,
+    /// Which re-shot of the frame this is (draws the glare).
+    pub k: u64,
+}
+
+/// Maps pixel `uv` of sample `from` through the ground plane into sample `to` (two views
+/// of one scene: a frame and its re-shot).
+pub fn map_pixel(from: &Sample, to: &Sample, (u, v): (f64, f64)) -> Option<(f64, f64)> {
+    let p = intersect(
+        &from.camera,
+        &from.pose,
+        u,
+        v,
+        &Plane::ground(from.altitude_m),
+    )?;
+    project(&to.camera, &to.pose, p[1], p[0], (0.0, 0.0))
 }
 
 /// SplitMix64: small, fast and good enough for rendering choices.
@@ -485,9 +519,18 @@ fn blur_rows<T: Copy + Into<f64>>(
 
 /// Renders sample `index` of `cfg`'s dataset.
 pub fn sample(cfg: &DatasetConfig, index: u64) -> Sample {
+    render_view(cfg, index, None)
+}
+
+/// Renders a re-shot of sample `index` of `cfg`'s dataset.
+pub fn reshoot(cfg: &DatasetConfig, index: u64, shot: Reshot) -> Sample {
+    render_view(cfg, index, Some(shot))
+}
+
+fn render_view(cfg: &DatasetConfig, index: u64, reshot: Option<Reshot>) -> Sample {
     let mut rng = Rng::new(cfg.seed, index, 1);
     let altitude = rng.range(cfg.altitude_m);
-    let speed = rng.range(cfg.speed_mps);
+    let mut speed = rng.range(cfg.speed_mps);
     let mut pose = Pose::nadir(pvfleet_core::geodesy::LatLon::new(0.0, 0.0), 0.0, altitude);
     pose.roll_deg = rng.range((-3.0, 3.0));
     pose.pitch_deg = rng.range((-3.0, 3.0));
@@ -521,7 +564,7 @@ pub fn sample(cfg: &DatasetConfig, index: u64) -> Sample {
         }
     }
     let glare = rng.chance(cfg.glare_p);
-    let glare_at = (rng.range((-3.0, 3.0)) + ox, rng.range((-2.0, 2.0)) + oy);
+    let mut glare_at = (rng.range((-3.0, 3.0)) + ox, rng.range((-2.0, 2.0)) + oy);
     let glare_r = (rng.range((0.2, 0.6)), rng.range((0.15, 0.4)));
     let shadow = rng.chance(cfg.shadow_p).then(|| {
         let x = rng.range((-4.0, 2.0)) + ox;
@@ -534,6 +577,16 @@ pub fn sample(cfg: &DatasetConfig, index: u64) -> Sample {
     });
     let palette = cfg.palettes[rng.below(cfg.palettes.len())];
     let auto_gain = rng.chance(0.7);
+    if let Some(shot) = reshot {
+        // Every draw above is the scene's; the re-shot's own come from another stream.
+        let mut again = Rng::new(cfg.seed, index, 8 + shot.k);
+        glare_at = (again.range((-3.0, 3.0)) + ox, again.range((-2.0, 2.0)) + oy);
+        pose.gimbal_pitch_deg = shot.pitch_deg;
+        pose.gimbal_yaw_deg = shot.yaw_deg;
+        rgb_pose.gimbal_pitch_deg = shot.pitch_deg + 0.3;
+        rgb_pose.gimbal_yaw_deg = shot.yaw_deg + 0.4;
+        speed = 0.0;
+    }
     // What each ground point looks like: (°C, RGB).
     let look = |x: f64, y: f64| -> (f64, [f64; 3]) {
         let (mut t, mut c) = match module_at(x, y) {
@@ -672,6 +725,7 @@ pub fn sample(cfg: &DatasetConfig, index: u64) -> Sample {
         }
     };
     let (gray, _) = normalise(&temps, span);
+    let modules = modules_in_view(&thermal, &pose, (ox, oy));
     Sample {
         thermal_rgb: render(&gray, palette),
         temps,
@@ -684,7 +738,54 @@ pub fn sample(cfg: &DatasetConfig, index: u64) -> Sample {
         glare,
         altitude_m: altitude,
         speed_mps: speed,
+        camera: thermal,
+        pose,
+        modules,
     }
+}
+
+/// The modules wholly inside the frame of `cam` at `pose`, the plant shifted by `origin`.
+fn modules_in_view(cam: &Intrinsics, pose: &Pose, origin: (f64, f64)) -> Vec<ModuleInFrame> {
+    let (w, h) = (cam.width as f64, cam.height as f64);
+    let mut out = Vec::new();
+    let pitch = MODULE.0 + MODULE_GAP_M;
+    let (c0, c1) = (
+        ((origin.0 - 30.0) / pitch).floor() as i64,
+        ((origin.0 + 30.0) / pitch).ceil() as i64,
+    );
+    let (r0, r1) = (
+        ((origin.1 - 30.0) / ROW_PITCH_M).floor() as i64,
+        ((origin.1 + 30.0) / ROW_PITCH_M).ceil() as i64,
+    );
+    for row in r0..=r1 {
+        for col in c0..=c1 {
+            for upper in [false, true] {
+                let x0 = col as f64 * pitch;
+                let y0 = row as f64 * ROW_PITCH_M
+                    + if upper { MODULE.1 + MODULE_GAP_M } else { 0.0 };
+                let outline: Option<Vec<(f64, f64)>> = [
+                    (x0, y0),
+                    (x0 + MODULE.0, y0),
+                    (x0 + MODULE.0, y0 + MODULE.1),
+                    (x0, y0 + MODULE.1),
+                ]
+                .iter()
+                .map(|&(x, y)| {
+                    project(cam, pose, x - origin.0, y - origin.1, (0.0, 0.0))
+                        .filter(|(u, v)| (0.0..=w).contains(u) && (0.0..=h).contains(v))
+                })
+                .collect();
+                if let Some(outline) = outline {
+                    out.push(ModuleInFrame {
+                        id: format!("r{row}c{col}{}", if upper { "u" } else { "l" }),
+                        outline,
+                        cells: 60,
+                    });
+                }
+            }
+        }
+    }
+    out
 }
 
 fn overlaps(a: &Rect, b: &Rect) -> bool {
@@ -694,6 +795,56 @@ fn overlaps(a: &Rect, b: &Rect) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_reshot_centres_the_defect_and_maps_back_onto_the_frame() {
+        use crate::reacquire::{centre_on, GimbalLimits};
+        let cfg = DatasetConfig {
+            speed_mps: (0.0, 0.0), // no blur: the two views' boxes are then the same
+            ..DatasetConfig::default()
+        };
+        let mut checked = 0;
+        for i in indices(cfg.seed, Split::Test, 40) {
+            let s = sample(&cfg, i);
+            let Some(g) = s.boxes.first() else { continue };
+            let (u, v) = ((g.bbox.0 + g.bbox.2) / 2.0, (g.bbox.1 + g.bbox.3) / 2.0);
+            let cmd = centre_on(&s.camera, &s.pose, u as f64, v as f64, &GimbalLimits::h20t());
+            let shot = reshoot(
+                &cfg,
+                i,
+                Reshot {
+                    pitch_deg: cmd.pitch_deg,
+                    yaw_deg: cmd.yaw_deg,
+                    k: 1,
+                },
+            );
+            assert_eq!(shot.temps.len(), s.temps.len());
+            // The same defect (the re-shot view is turned by the gimbal's yaw: its box is
+            // not the frame's box turned, but its centre is the same ground point).
+            let again = shot
+                .boxes
+                .iter()
+                .find(|b| b.class == g.class && (b.delta_t_k - g.delta_t_k).abs() < 1e-6)
+                .expect("the defect is in the re-shot");
+            let (cu, cv) = ((again.bbox.0 + again.bbox.2) / 2.0, (again.bbox.1 + again.bbox.3) / 2.0);
+            // Its centre (boxes clipped by the frame's edge aside: their centre is not the
+            // defect's) is now at the principal point, and maps back onto the frame's.
+            let whole = g.bbox.0 > 0.0 && g.bbox.1 > 0.0 && g.bbox.2 < 160.0 && g.bbox.3 < 128.0;
+            if whole && !cmd.clamped {
+                assert!(
+                    (cu as f64 - s.camera.cx).abs() < 3.0 && (cv as f64 - s.camera.cy).abs() < 3.0,
+                    "centred: ({cu}, {cv})"
+                );
+                let back = map_pixel(&shot, &s, (cu as f64, cv as f64)).unwrap();
+                assert!(
+                    (back.0 - u as f64).abs() < 1.5 && (back.1 - v as f64).abs() < 1.5,
+                    "{back:?} vs ({u}, {v})"
+                );
+                checked += 1;
+            }
+        }
+        assert!(checked >= 5, "{checked} boxes checked");
+    }
 
     fn small() -> DatasetConfig {
         DatasetConfig {

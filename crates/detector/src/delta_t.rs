@@ -73,8 +73,8 @@ pub struct HotSpot {
     pub conf: f64,
 }
 
-#[cfg(test)]
-fn inside(poly: &[(f64, f64)], x: f64, y: f64) -> bool {
+/// Whether `(x, y)` is inside the polygon `poly` (even–odd rule).
+pub(crate) fn inside(poly: &[(f64, f64)], x: f64, y: f64) -> bool {
     let mut inside = false;
     let n = poly.len();
     for i in 0..n {

@@ -85,6 +85,46 @@ pub fn write_tiff16(
         })
 }
 
+/// Reads an 8-bit RGB TIFF (the payload's visible frame): (width, height, RGB interleaved).
+pub fn read_tiff_rgb8(path: &Path) -> Result<(u32, u32, Vec<u8>), FrameError> {
+    let bad = |message: String| FrameError::Tiff {
+        path: path.to_path_buf(),
+        message,
+    };
+    let file = std::fs::File::open(path).map_err(|source| FrameError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let mut dec = tiff::decoder::Decoder::new(std::io::BufReader::new(file))
+        .map_err(|e| bad(e.to_string()))?;
+    let (w, h) = dec.dimensions().map_err(|e| bad(e.to_string()))?;
+    match dec.read_image().map_err(|e| bad(e.to_string()))? {
+        tiff::decoder::DecodingResult::U8(v) if v.len() == (w * h * 3) as usize => Ok((w, h, v)),
+        _ => Err(bad("not an 8-bit RGB image".into())),
+    }
+}
+
+/// Writes an 8-bit RGB TIFF (uncompressed).
+pub fn write_tiff_rgb8(
+    path: &Path,
+    width: u32,
+    height: u32,
+    rgb: &[u8],
+) -> Result<(), FrameError> {
+    let tiff_err = |e: tiff::TiffError| FrameError::Tiff {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    };
+    let file = std::fs::File::create(path).map_err(|source| FrameError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    tiff::encoder::TiffEncoder::new(std::io::BufWriter::new(file))
+        .map_err(tiff_err)?
+        .write_image::<tiff::encoder::colortype::RGB8>(width, height, rgb)
+        .map_err(tiff_err)
+}
+
 /// One line of the pose log.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PoseLine {

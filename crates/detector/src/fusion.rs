@@ -37,6 +37,20 @@ pub enum Variant {
     Fusion,
 }
 
+impl std::str::FromStr for Variant {
+    type Err = String;
+
+    /// `fusion`, `thermal_only` or `rgb_only`.
+    fn from_str(s: &str) -> Result<Variant, String> {
+        match s {
+            "fusion" => Ok(Variant::Fusion),
+            "thermal_only" => Ok(Variant::ThermalOnly),
+            "rgb_only" => Ok(Variant::RgbOnly),
+            v => Err(format!("variant {v:?}: use fusion, thermal_only or rgb_only")),
+        }
+    }
+}
+
 /// Three stride-2 convolutions and one more: stride 8, `C` channels.
 #[derive(Module, Debug)]
 struct Encoder {
@@ -180,6 +194,38 @@ fn push_chw(rgb: &[u8], w: usize, h: usize, out: &mut Vec<f32>) {
     }
 }
 
+/// Appends one frame's network inputs: its M palette renderings (auto-gain 1–99 %) and
+/// its CLAHE-normalised registered RGB, each `[3, H, W]` in [0, 1]. One function for
+/// training, evaluation and the onboard detector, so they cannot drift apart.
+pub fn push_inputs(
+    temps: &[f32],
+    rgb: &[u8],
+    (width, height): (usize, usize),
+    palettes: &[Palette],
+    clahe: &Clahe,
+    (palette_out, rgb_out): (&mut Vec<f32>, &mut Vec<f32>),
+) {
+    let (_, renders) = renderings(
+        temps,
+        Span::Auto {
+            low_pct: 1.0,
+            high_pct: 99.0,
+        },
+        palettes,
+    );
+    for r in &renders {
+        push_chw(r, width, height, palette_out);
+    }
+    push_chw(&clahe.apply_rgb(rgb, width, height), width, height, rgb_out);
+}
+
+/// The M palettes of a frame's renderings: `palettes` cycled (the four training palettes:
+/// one each; a single held-out palette: four of it, the palette-shift test).
+pub fn cycled(palettes: &[Palette]) -> Vec<Palette> {
+    assert!(!palettes.is_empty(), "at least one palette");
+    (0..M).map(|m| palettes[m % palettes.len()]).collect()
+}
+
 impl Batch {
     /// Renders the palettes, CLAHE and targets of `samples` (all of one size) on `dev`. The
     /// M renderings of a frame cycle through `palettes` (the four training palettes: one
@@ -191,8 +237,7 @@ impl Batch {
         height: usize,
         dev: &Device,
     ) -> Batch {
-        assert!(!palettes.is_empty(), "at least one palette");
-        let cycled: Vec<Palette> = (0..M).map(|m| palettes[m % palettes.len()]).collect();
+        let cycled = cycled(palettes);
         let (gw, gh) = (width / STRIDE, height / STRIDE);
         let k = CLASSES.len();
         let b = samples.len();
@@ -203,22 +248,13 @@ impl Batch {
         let mut centres = vec![0f32; b * gw * gh];
         let clahe = Clahe::default();
         for (n, s) in samples.iter().enumerate() {
-            let (_, renders) = renderings(
+            push_inputs(
                 &s.temps,
-                Span::Auto {
-                    low_pct: 1.0,
-                    high_pct: 99.0,
-                },
+                &s.rgb,
+                (width, height),
                 &cycled,
-            );
-            for r in &renders {
-                push_chw(r, width, height, &mut palette_data);
-            }
-            push_chw(
-                &clahe.apply_rgb(&s.rgb, width, height),
-                width,
-                height,
-                &mut rgb,
+                &clahe,
+                (&mut palette_data, &mut rgb),
             );
             for gt in &s.boxes {
                 let class = CLASSES

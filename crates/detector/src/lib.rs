@@ -2,7 +2,8 @@
 //!
 //! What the drone's companion computer runs, as a library: radiometry (counts → °C,
 //! [`radiometry`]), thermal palettes ([`palette`]), CLAHE for the RGB stream ([`clahe`]),
-//! the radiometric ΔT detector ([`delta_t`]), the camera model (pixel ↔ WGS84 through the
+//! the radiometric ΔT detector ([`delta_t`]) and the detector interface the pipeline runs it
+//! or the fusion model behind ([`detector`]), the camera model (pixel ↔ WGS84 through the
 //! RTK pose, gimbal and lens, [`camera`]), the adaptive re-acquisition controller
 //! (Rodrigues gimbal update, budget, confirmation, [`reacquire`]), the flight pipeline that
 //! chains them into v1 reports ([`pipeline`]), the durable outbox ([`outbox`]) and its
@@ -15,10 +16,12 @@ pub mod camera;
 pub mod clahe;
 pub mod dataset;
 pub mod delta_t;
+pub mod detector;
 pub mod frames;
 pub mod fusion;
 pub mod outbox;
 pub mod palette;
+pub mod plot;
 pub mod pipeline;
 pub mod publish;
 pub mod radiometry;

@@ -11,7 +11,8 @@
 //! with the viewpoint, a hot cell does not), within the flight's re-shot budget.
 
 use crate::camera::{pixel_to_wgs84, wgs84_to_pixel, Intrinsics, Pose};
-use crate::delta_t::{detect, DeltaTSettings, HotSpot, ModuleInFrame};
+use crate::delta_t::{DeltaTSettings, HotSpot, ModuleInFrame};
+use crate::detector::{DeltaT, Detector, FrameView};
 use crate::radiometry::CountsToCelsius;
 use crate::reacquire::{GimbalLimits, Reacquisition, Verdict};
 use chrono::{DateTime, Utc};
@@ -29,6 +30,9 @@ pub struct Frame {
     pub pose: Pose,
     /// When it was taken.
     pub captured: DateTime<Utc>,
+    /// The RGB frame registered onto the thermal grid (RGB interleaved), when the payload
+    /// shot one (the fusion detector uses it).
+    pub rgb: Option<Vec<u8>>,
 }
 
 /// A module of the site's layout.
@@ -79,7 +83,7 @@ pub struct FlightPipeline {
     cam: Intrinsics,
     counts: CountsToCelsius,
     modules: Vec<ModuleFootprint>,
-    settings: DeltaTSettings,
+    detector: Box<dyn Detector + Send>,
     site: String,
     uav: String,
     flight: String,
@@ -103,7 +107,7 @@ impl FlightPipeline {
             cam,
             counts,
             modules,
-            settings: DeltaTSettings::default(),
+            detector: Box::new(DeltaT(DeltaTSettings::default())),
             site: site.into(),
             uav: uav.into(),
             flight: flight.into(),
@@ -122,6 +126,17 @@ impl FlightPipeline {
         self.observations.len()
     }
 
+    /// Runs `detector` on each frame instead of the ΔT rules.
+    pub fn with_detector(mut self, detector: Box<dyn Detector + Send>) -> Self {
+        self.detector = detector;
+        self
+    }
+
+    /// The detector's name.
+    pub fn detector_name(&self) -> &'static str {
+        self.detector.name()
+    }
+
     /// Turns adaptive re-acquisition on with `policy` (τ_ra, size limit, budget) and the
     /// gimbal's `limits`.
     pub fn with_reacquisition(mut self, policy: Reacquisition, limits: GimbalLimits) -> Self {
@@ -134,8 +149,8 @@ impl FlightPipeline {
         self.reshot
     }
 
-    /// The hot spots of one frame (the modules wholly in view, the ΔT detector).
-    fn hot_spots(&self, f: &Frame) -> Vec<HotSpot> {
+    /// The hot spots of one frame (the modules wholly in view, the detector).
+    fn hot_spots(&mut self, f: &Frame) -> Vec<HotSpot> {
         let (w, h) = (self.cam.width as usize, self.cam.height as usize);
         assert_eq!(f.raw.len(), w * h, "frame size");
         let temps = self.counts.frame(&f.raw);
@@ -159,7 +174,16 @@ impl FlightPipeline {
                 })
             })
             .collect();
-        detect(&temps, w, h, &in_view, &self.settings)
+        if let Some(rgb) = &f.rgb {
+            assert_eq!(rgb.len(), w * h * 3, "registered RGB frame size");
+        }
+        self.detector.detect(&FrameView {
+            temps: &temps,
+            width: w,
+            height: h,
+            rgb: f.rgb.as_deref(),
+            modules: &in_view,
+        })
     }
 
     /// Projects a hot spot of frame `f` to WGS84 and keeps it as an observation.
@@ -363,6 +387,7 @@ mod tests {
                 raw,
                 pose,
                 captured: t0 + chrono::Duration::milliseconds(200 * k),
+                rgb: None,
             });
             assert_eq!(found, 1, "frame {k}");
         }
@@ -439,6 +464,7 @@ mod tests {
                 raw: render(&cam, &pose, &first, &r),
                 pose,
                 captured: t0,
+                rgb: None,
             },
             |reaimed| {
                 aimed.push(*reaimed);
@@ -446,6 +472,7 @@ mod tests {
                     raw: render(&cam, reaimed, &world, &r),
                     pose: *reaimed,
                     captured: t0 + chrono::Duration::milliseconds(400),
+                    rgb: None,
                 })
             },
         );
@@ -488,6 +515,7 @@ mod tests {
                 raw: render(&cam, &pose, &scene, &r),
                 pose,
                 captured: t0,
+                rgb: None,
             },
             |_| None,
         );

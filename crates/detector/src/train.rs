@@ -110,14 +110,7 @@ pub enum TrainError {
 impl TrainConfig {
     /// The variant named by `variant`.
     pub fn variant(&self) -> Result<Variant, TrainError> {
-        match self.variant.as_str() {
-            "fusion" => Ok(Variant::Fusion),
-            "thermal_only" => Ok(Variant::ThermalOnly),
-            "rgb_only" => Ok(Variant::RgbOnly),
-            v => Err(TrainError::Config(format!(
-                "variant {v:?}: use fusion, thermal_only or rgb_only"
-            ))),
-        }
+        self.variant.parse().map_err(TrainError::Config)
     }
 
     /// The dataset the configuration trains on.
@@ -428,6 +421,9 @@ pub struct Scores {
     pub ap50: Vec<(String, f64)>,
     /// Frames per second of the model alone (batch 1, this machine).
     pub fps: f64,
+    /// Precision against recall at IoU 0.5, all classes together:
+    /// `(recall, precision, confidence)`, recall rising.
+    pub pr_curve: Vec<[f64; 3]>,
 }
 
 /// Per class, each detection's `(confidence, true positive)`.
@@ -468,6 +464,237 @@ fn matches(
     (scored, n_gt, found)
 }
 
+/// Runs the network on one sample: its decoded peaks above 0.01, and the seconds the
+/// network itself took (not the rendering of its inputs).
+pub fn model_detections(
+    net: &FusionNet,
+    variant: Variant,
+    s: &Sample,
+    palettes: &[Palette],
+    dev: &Device,
+) -> (Vec<Detected>, f64) {
+    let (w, h) = (s.camera.width as usize, s.camera.height as usize);
+    let (gw, gh) = (w / STRIDE, h / STRIDE);
+    let b = Batch::new(std::slice::from_ref(s), palettes, w, h, dev);
+    let t = std::time::Instant::now();
+    let out = net.forward(b.palettes, b.rgb, variant);
+    let heat: Vec<f32> = out.heat.into_data().try_to_vec::<f32>().expect("f32");
+    let sides: Vec<f32> = out.boxes.into_data().try_to_vec::<f32>().expect("f32");
+    let seconds = t.elapsed().as_secs_f64();
+    (decode(&heat, &sides, gw, gh, 0.01), seconds)
+}
+
+/// The ΔT detector's hot spots of one sample as scored detections (its classes among
+/// [`CLASSES`]; boxes from inclusive pixel bounds), and the seconds it took.
+pub fn delta_t_detections(s: &Sample) -> (Vec<Detected>, f64) {
+    use crate::detector::{DeltaT, Detector, FrameView};
+    let t = std::time::Instant::now();
+    let hot = DeltaT::default().detect(&FrameView {
+        temps: &s.temps,
+        width: s.camera.width as usize,
+        height: s.camera.height as usize,
+        rgb: Some(&s.rgb),
+        modules: &s.modules,
+    });
+    let seconds = t.elapsed().as_secs_f64();
+    let found = hot
+        .iter()
+        .filter_map(|h| {
+            Some(Detected {
+                class: CLASSES.iter().position(|c| *c == h.class)?,
+                conf: h.conf as f32,
+                bbox: (
+                    h.bbox.0 as f32,
+                    h.bbox.1 as f32,
+                    h.bbox.2 as f32 + 1.0,
+                    h.bbox.3 as f32 + 1.0,
+                ),
+            })
+        })
+        .collect();
+    (found, seconds)
+}
+
+/// The re-acquisition of the evaluation: which of a frame's detections are re-shot and
+/// how a re-shot is judged (the onboard controller's [`Reacquisition`] rules, at the
+/// model's frame size).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ReacquireRule {
+    /// Detections from this confidence up to `tau_ra` are candidates (below it, noise).
+    pub min_conf: f64,
+    /// The paper's τ_ra: detections below it are uncertain.
+    pub tau_ra: f64,
+    /// Only boxes smaller than this are re-shot, px².
+    pub max_area_px: f64,
+    /// Re-shots per frame.
+    pub budget: u32,
+    /// Confidence the re-shot detection needs to confirm.
+    pub tau_confirm: f64,
+    /// How near the re-shot's centre it must be, px.
+    pub radius_px: f64,
+}
+
+impl Default for ReacquireRule {
+    fn default() -> Self {
+        ReacquireRule {
+            min_conf: 0.1,
+            tau_ra: 0.3,
+            max_area_px: 256.0,
+            budget: 3,
+            // Chosen on the validation split (docs/EVALUATION.md): a re-shot confirms when
+            // it sees the class near its centre at all; 0.1 and 0.3 scored lower.
+            tau_confirm: 0.05,
+            radius_px: 12.0,
+        }
+    }
+}
+
+/// What re-acquisition did over an evaluation.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct ReacquireStats {
+    /// Re-shots taken.
+    pub reshots: u32,
+    /// Candidates confirmed.
+    pub confirmed: u32,
+    /// Candidates dropped.
+    pub dropped: u32,
+}
+
+/// Re-acquires the uncertain small detections of sample `index`: each is re-aimed at by
+/// the Rodrigues gimbal command, re-shot hovering (the simulator renders the same scene
+/// from the new gimbal angles; glare moves), run through `detect`, and kept with the
+/// higher of the two confidences, or dropped.
+pub fn reacquire(
+    data: &DatasetConfig,
+    index: u64,
+    s: &Sample,
+    found: Vec<Detected>,
+    rule: &ReacquireRule,
+    stats: &mut ReacquireStats,
+    mut detect: impl FnMut(&Sample) -> Vec<Detected>,
+) -> Vec<Detected> {
+    use crate::dataset::{reshoot, Reshot};
+    // Near nadir a yaw–pitch gimbal turns far in yaw to tilt sideways, so the re-shot
+    // view is turned by up to 90°: the controller turns it back about the principal point
+    // (the turn is known from the gimbal angles) before the detector sees it.
+    use crate::reacquire::{GimbalLimits, Reacquisition, Verdict};
+    let mut policy = Reacquisition::new(rule.tau_ra, rule.max_area_px, rule.budget);
+    policy.tau_confirm = rule.tau_confirm;
+    policy.confirm_radius_px = rule.radius_px;
+    let limits = GimbalLimits::h20t();
+    let mut order: Vec<usize> = (0..found.len()).collect();
+    order.sort_by(|a, b| found[*b].conf.total_cmp(&found[*a].conf));
+    let mut keep = vec![true; found.len()];
+    let mut out = found.clone();
+    for i in order {
+        let d = found[i];
+        if (d.conf as f64) < rule.min_conf {
+            continue;
+        }
+        let (u, v) = ((d.bbox.0 + d.bbox.2) / 2.0, (d.bbox.1 + d.bbox.3) / 2.0);
+        let area = ((d.bbox.2 - d.bbox.0) * (d.bbox.3 - d.bbox.1)) as f64;
+        let Some(cmd) = policy.plan(
+            &s.camera,
+            &s.pose,
+            &limits,
+            u as f64,
+            v as f64,
+            area,
+            d.conf as f64,
+        ) else {
+            continue;
+        };
+        stats.reshots += 1;
+        let shot = reshoot(
+            data,
+            index,
+            Reshot {
+                pitch_deg: cmd.pitch_deg,
+                yaw_deg: cmd.yaw_deg,
+                k: stats.reshots as u64,
+            },
+        );
+        let (cx, cy) = (s.camera.cx, s.camera.cy);
+        let centre = |x: &Detected| {
+            (
+                ((x.bbox.0 + x.bbox.2) / 2.0) as f64,
+                ((x.bbox.1 + x.bbox.3) / 2.0) as f64,
+            )
+        };
+        let again = detect(&upright(&shot, s));
+        let nearest = again.iter().filter(|x| x.class == d.class).min_by(|a, b| {
+            let dist = |x: &Detected| {
+                let (u, v) = centre(x);
+                (u - cx).hypot(v - cy)
+            };
+            dist(a).total_cmp(&dist(b))
+        });
+        let judged = policy.judge(
+            &s.camera,
+            d.conf as f64,
+            nearest.map(|x| {
+                let (u, v) = centre(x);
+                (u, v, x.conf as f64)
+            }),
+        );
+        match judged {
+            // The frame's own box stays: the re-shot view is turned by the gimbal's yaw,
+            // its axis-aligned box is not one in the frame (the pipeline projects the
+            // re-shot's box to WGS84 instead).
+            Verdict::Confirmed { conf } => {
+                stats.confirmed += 1;
+                out[i].conf = conf as f32;
+            }
+            Verdict::Dropped => {
+                stats.dropped += 1;
+                keep[i] = false;
+            }
+        }
+    }
+    out.into_iter()
+        .zip(keep)
+        .filter_map(|(d, k)| k.then_some(d))
+        .collect()
+}
+
+/// The re-shot `shot` of `frame` turned about its principal point so that its rows run
+/// as the frame's do (nearest pixel; the corners the turn brings in repeat the edge).
+fn upright(shot: &Sample, frame: &Sample) -> Sample {
+    use crate::dataset::map_pixel;
+    let (cx, cy) = (shot.camera.cx, shot.camera.cy);
+    let (Some(a), Some(b)) = (
+        map_pixel(shot, frame, (cx, cy)),
+        map_pixel(shot, frame, (cx + 10.0, cy)),
+    ) else {
+        return shot.clone();
+    };
+    // The re-shot's +u axis, seen in the frame; the turn takes the frame's +u onto it.
+    let angle = (b.1 - a.1).atan2(b.0 - a.0);
+    let (sin, cos) = angle.sin_cos();
+    let (w, h) = (shot.camera.width as usize, shot.camera.height as usize);
+    let mut temps = vec![0f32; w * h];
+    let mut rgb = vec![0u8; w * h * 3];
+    for v in 0..h {
+        for u in 0..w {
+            // Pixel (u, v) of the upright view is, in the re-shot, the point turned by −angle.
+            let (du, dv) = (u as f64 + 0.5 - cx, v as f64 + 0.5 - cy);
+            let (su, sv) = (cx + cos * du + sin * dv, cy - sin * du + cos * dv);
+            let (su, sv) = (
+                (su.floor() as isize).clamp(0, w as isize - 1) as usize,
+                (sv.floor() as isize).clamp(0, h as isize - 1) as usize,
+            );
+            temps[v * w + u] = shot.temps[sv * w + su];
+            rgb[(v * w + u) * 3..(v * w + u) * 3 + 3]
+                .copy_from_slice(&shot.rgb[(sv * w + su) * 3..(sv * w + su) * 3 + 3]);
+        }
+    }
+    Sample {
+        temps,
+        rgb,
+        ..shot.clone()
+    }
+}
+
 /// Scores weights on the first `frames` test-split frames of `data`.
 pub fn evaluate(
     net: &FusionNet,
@@ -477,19 +704,28 @@ pub fn evaluate(
     conf_threshold: f32,
 ) -> Scores {
     let dev = Device::flex();
-    let (w, h) = (data.width as usize, data.height as usize);
-    let (gw, gh) = (w / STRIDE, h / STRIDE);
+    score(data, Split::Test, frames, conf_threshold, |_, s| {
+        model_detections(net, variant, s, &data.palettes, &dev)
+    })
+}
+
+/// Scores a detector on the first `frames` frames of `split` (the test split for the
+/// tables; the validation split to tune on): `detect` gives a frame's detections (by its
+/// index and sample) and the seconds its detector took.
+pub fn score(
+    data: &DatasetConfig,
+    split: Split,
+    frames: usize,
+    conf_threshold: f32,
+    mut detect: impl FnMut(u64, &Sample) -> (Vec<Detected>, f64),
+) -> Scores {
     let mut scored_frames = Vec::new();
     let mut model_seconds = 0.0;
-    for i in indices(data.seed, Split::Test, frames) {
+    for i in indices(data.seed, split, frames) {
         let s = sample(data, i);
-        let b = Batch::new(std::slice::from_ref(&s), &data.palettes, w, h, &dev);
-        let t = std::time::Instant::now();
-        let out = net.forward(b.palettes, b.rgb, variant);
-        let heat: Vec<f32> = out.heat.into_data().try_to_vec::<f32>().expect("f32");
-        let sides: Vec<f32> = out.boxes.into_data().try_to_vec::<f32>().expect("f32");
-        model_seconds += t.elapsed().as_secs_f64();
-        scored_frames.push((decode(&heat, &sides, gw, gh, 0.01), s.boxes.clone()));
+        let (found, seconds) = detect(i, &s);
+        model_seconds += seconds;
+        scored_frames.push((found, s.boxes.clone()));
     }
     let truths: usize = scored_frames.iter().map(|f| f.1.len()).sum();
     let map_at = |thr: f32| {
@@ -506,6 +742,7 @@ pub fn evaluate(
         )
     };
     // mAP at IoU 0.5, 0.55, …, 0.95; the first is mAP@0.5, with its per-class APs.
+    let pr_curve = pr_curve(&matches(&scored_frames, 0.5));
     let mut at_thresholds = (0..10).map(|k| map_at(0.5 + 0.05 * k as f32));
     let (map50, aps) = at_thresholds.next().expect("ten thresholds");
     let map50_95 = (map50 + at_thresholds.map(|m| m.0).sum::<f64>()) / 10.0;
@@ -561,7 +798,38 @@ pub fn evaluate(
             .map(|(c, a)| (c.name().to_string(), a))
             .collect(),
         fps: scored_frames.len() as f64 / model_seconds.max(1e-9),
+        pr_curve,
     }
+}
+
+/// The precision–recall curve at IoU 0.5 of all classes' detections together (micro
+/// average), as `(recall, precision, confidence)` at most 200 points, recall rising.
+fn pr_curve((scored, n_gt, _): &(Scored, Vec<usize>, Vec<Vec<bool>>)) -> Vec<[f64; 3]> {
+    let total: usize = n_gt.iter().sum();
+    let mut all: Vec<(f32, bool)> = scored.iter().flatten().copied().collect();
+    all.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let (mut tp, mut fp) = (0usize, 0usize);
+    let mut points = Vec::with_capacity(all.len());
+    for (conf, hit) in &all {
+        if *hit {
+            tp += 1;
+        } else {
+            fp += 1;
+        }
+        points.push([
+            tp as f64 / total.max(1) as f64,
+            tp as f64 / (tp + fp) as f64,
+            *conf as f64,
+        ]);
+    }
+    let step = points.len().div_ceil(200).max(1);
+    let mut out: Vec<[f64; 3]> = points.iter().step_by(step).copied().collect();
+    if let Some(last) = points.last() {
+        if out.last() != Some(last) {
+            out.push(*last);
+        }
+    }
+    out
 }
 
 #[cfg(test)]
@@ -621,10 +889,50 @@ mod tests {
         let s = evaluate(&net, &cfg.dataset().unwrap(), Variant::Fusion, 6, 0.3);
         assert_eq!(s.frames, 6);
         assert!((0.0..=1.0).contains(&s.map50) && s.fps > 0.0);
+        assert!(!s.pr_curve.is_empty() && s.pr_curve.len() <= 201);
+        assert!(s.pr_curve.windows(2).all(|w| w[0][0] <= w[1][0] && w[0][2] >= w[1][2]));
+        assert!(s.pr_curve.iter().all(|p| (0.0..=1.0).contains(&p[1])));
         assert!(TrainConfig::from_toml("steps = 1\nvariant = \"both\"").is_err());
         assert!(TrainConfig::from_toml("steps = 1\nwidth = 100").is_err());
         assert!(TrainConfig::from_toml("steps = 1\nlearning_rate = 1").is_err());
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn reacquisition_confirms_what_the_reshot_sees_and_drops_what_it_does_not() {
+        use crate::dataset::{indices, sample};
+        let data = DatasetConfig::default();
+        let i = indices(data.seed, Split::Test, 1)[0];
+        let s = sample(&data, i);
+        let (cx, cy) = (s.camera.cx as f32, s.camera.cy as f32);
+        let det = |class, conf, (u, v): (f32, f32)| Detected {
+            class,
+            conf,
+            bbox: (u - 3.0, v - 3.0, u + 3.0, v + 3.0),
+        };
+        let found = vec![
+            det(0, 0.2, (40.0, 40.0)),   // uncertain and small: re-shot
+            det(1, 0.9, (100.0, 60.0)),  // certain: kept as is
+            det(0, 0.05, (120.0, 90.0)), // noise: not re-shot
+        ];
+        let rule = ReacquireRule::default();
+        let mut stats = ReacquireStats::default();
+        // The re-shot sees the class at its centre, more surely: confirmed, higher conf.
+        let kept = reacquire(&data, i, &s, found.clone(), &rule, &mut stats, |shot| {
+            assert_eq!(shot.speed_mps, 0.0, "re-shots hover");
+            vec![det(0, 0.6, (cx, cy))]
+        });
+        assert_eq!(stats, ReacquireStats { reshots: 1, confirmed: 1, dropped: 0 });
+        assert_eq!(kept.len(), 3);
+        assert_eq!(kept[0].conf, 0.6);
+        assert_eq!(kept[0].bbox, found[0].bbox, "the frame's own box stays");
+        // Another class there, or the class far from the centre: dropped.
+        for seen in [det(1, 0.6, (cx, cy)), det(0, 0.6, (cx + 30.0, cy))] {
+            let mut stats = ReacquireStats::default();
+            let kept = reacquire(&data, i, &s, found.clone(), &rule, &mut stats, |_| vec![seen]);
+            assert_eq!(stats.dropped, 1);
+            assert_eq!(kept, vec![found[1], found[2]]);
+        }
     }
 
     fn tempfile_dir() -> PathBuf {

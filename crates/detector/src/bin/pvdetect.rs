@@ -6,10 +6,14 @@ use clap::{Parser, Subcommand};
 use pvfleet_core::dbscan::DbscanParams;
 use pvfleet_core::layout::ModuleLayout;
 use pvfleet_detector::camera::Intrinsics;
-use pvfleet_detector::frames::{read_poses, read_tiff16};
+use pvfleet_detector::dataset::register_rgb;
+use pvfleet_detector::detector::FusionDetector;
+use pvfleet_detector::fusion::Variant;
+use pvfleet_detector::frames::{read_poses, read_tiff16, read_tiff_rgb8};
 use pvfleet_detector::outbox::{Outbox, OutboxLimits};
 use pvfleet_detector::pipeline::{FlightPipeline, Frame, ModuleFootprint};
 use pvfleet_detector::radiometry::{CountsToCelsius, PlanckProfile, Radiometry, Scene};
+use pvfleet_detector::train::ReacquireRule;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -31,8 +35,11 @@ enum Command {
     /// Trains the fusion detector on the simulated dataset (TOML config; resumes a run in
     /// the same folder).
     Train(TrainArgs),
-    /// Scores weights on the simulated test split (mAP, F1, recall, small-target recall).
+    /// Scores the fusion weights or the ΔT baseline on the simulated test split (mAP, F1,
+    /// recall, small-target recall), optionally with re-acquisition.
     Eval(EvalArgs),
+    /// Draws the precision–recall curves written by `eval --curve` into one SVG.
+    PrPlot(PrPlotArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -47,9 +54,33 @@ struct TrainArgs {
 
 #[derive(Debug, clap::Args)]
 struct EvalArgs {
-    /// Weights (SafeTensors).
-    #[arg(long)]
+    /// Weights (SafeTensors; not read with `--detector delta-t`).
+    #[arg(long, default_value = "models/fusion/model.safetensors")]
     weights: PathBuf,
+    /// What is scored: `fusion` (the weights, as the configuration's variant) or `delta-t`
+    /// (the radiometric baseline; the configuration gives only the test frames).
+    #[arg(long, default_value = "fusion")]
+    detector: String,
+    /// Re-acquire the uncertain small detections (re-aim, re-shoot, confirm or drop), as
+    /// the onboard controller does.
+    #[arg(long)]
+    reacquire: bool,
+    /// Write the scores with the precision–recall curve to this JSON file (for `pvdetect
+    /// pr-plot`), labelled `--label`.
+    #[arg(long)]
+    curve: Option<PathBuf>,
+    /// The curve's label (default: the detector and configuration).
+    #[arg(long)]
+    label: Option<String>,
+    /// Score the `validation` split instead of `test` (to tune thresholds on).
+    #[arg(long, default_value = "test")]
+    split: String,
+    /// Re-acquisition: a re-shot detection confirms at this confidence.
+    #[arg(long, default_value_t = ReacquireRule::default().tau_confirm)]
+    tau_confirm: f64,
+    /// Re-acquisition: detections below this confidence are uncertain (τ_ra).
+    #[arg(long, default_value_t = ReacquireRule::default().tau_ra)]
+    tau_ra: f64,
     /// The configuration they were trained with (its size, seed and variant).
     #[arg(long)]
     config: PathBuf,
@@ -94,7 +125,11 @@ fn train_cmd(a: &TrainArgs) -> Result<String, String> {
 }
 
 fn eval_cmd(a: &EvalArgs) -> Result<String, String> {
-    use pvfleet_detector::train::{evaluate, load, TrainConfig};
+    use pvfleet_detector::dataset::Split;
+    use pvfleet_detector::train::{
+        delta_t_detections, load, model_detections, reacquire, score, ReacquireStats,
+        TrainConfig,
+    };
     let text =
         std::fs::read_to_string(&a.config).map_err(|e| format!("{}: {e}", a.config.display()))?;
     let mut cfg =
@@ -104,9 +139,101 @@ fn eval_cmd(a: &EvalArgs) -> Result<String, String> {
     }
     let data = cfg.dataset().map_err(|e| e.to_string())?;
     let variant = cfg.variant().map_err(|e| e.to_string())?;
-    let net = load(&a.weights, &burn::prelude::Device::flex()).map_err(|e| e.to_string())?;
-    let s = evaluate(&net, &data, variant, a.frames, a.threshold);
-    Ok(serde_json::to_string(&s).expect("scores serialise"))
+    let mut stats = ReacquireStats::default();
+    let rule = ReacquireRule {
+        tau_confirm: a.tau_confirm,
+        tau_ra: a.tau_ra,
+        ..ReacquireRule::default()
+    };
+    let split = match a.split.as_str() {
+        "test" => Split::Test,
+        "validation" => Split::Validation,
+        s => return Err(format!("--split {s:?}: use test or validation")),
+    };
+    let bar = indicatif::ProgressBar::new(a.frames as u64);
+    let s = match a.detector.as_str() {
+        "delta-t" => score(&data, split, a.frames, a.threshold, |i, s| {
+            bar.inc(1);
+            let (found, secs) = delta_t_detections(s);
+            if a.reacquire {
+                let found = reacquire(&data, i, s, found, &rule, &mut stats, |shot| {
+                    delta_t_detections(shot).0
+                });
+                return (found, secs);
+            }
+            (found, secs)
+        }),
+        "fusion" => {
+            let dev = burn::prelude::Device::flex();
+            let net = load(&a.weights, &dev).map_err(|e| e.to_string())?;
+            score(&data, split, a.frames, a.threshold, |i, s| {
+                bar.inc(1);
+                let (found, secs) = model_detections(&net, variant, s, &data.palettes, &dev);
+                if a.reacquire {
+                    let found = reacquire(&data, i, s, found, &rule, &mut stats, |shot| {
+                        model_detections(&net, variant, shot, &data.palettes, &dev).0
+                    });
+                    return (found, secs);
+                }
+                (found, secs)
+            })
+        }
+        d => return Err(format!("--detector {d:?}: use fusion or delta-t")),
+    };
+    bar.finish_and_clear();
+    let label = a.label.clone().unwrap_or_else(|| {
+        format!(
+            "{} ({}){}",
+            a.detector,
+            a.config.display(),
+            if a.reacquire { " + re-acquisition" } else { "" }
+        )
+    });
+    let mut out = serde_json::to_value(&s).expect("scores serialise");
+    out["label"] = label.into();
+    if a.reacquire {
+        out["reacquisition"] = serde_json::to_value(stats).expect("stats serialise");
+    }
+    if let Some(path) = &a.curve {
+        std::fs::write(path, serde_json::to_vec_pretty(&out).expect("json"))
+            .map_err(|e| format!("{}: {e}", path.display()))?;
+    }
+    // The curve goes to the file; the line printed stays short.
+    out.as_object_mut().expect("an object").remove("pr_curve");
+    Ok(serde_json::to_string(&out).expect("scores serialise"))
+}
+
+#[derive(Debug, clap::Args)]
+struct PrPlotArgs {
+    /// The SVG to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// The title above the plot.
+    #[arg(long, default_value = "Precision–recall at IoU 0.5 (simulated test split)")]
+    title: String,
+    /// Curves written by `pvdetect eval --curve`.
+    #[arg(required = true)]
+    curves: Vec<PathBuf>,
+}
+
+fn pr_plot(a: &PrPlotArgs) -> Result<String, String> {
+    let mut curves = Vec::new();
+    for path in &a.curves {
+        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let v: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+        let points: Vec<[f64; 3]> = serde_json::from_value(v["pr_curve"].clone())
+            .map_err(|e| format!("{}: no pr_curve: {e}", path.display()))?;
+        let label = v["label"].as_str().unwrap_or("?").to_string();
+        let map50 = v["map50"].as_f64().unwrap_or(f64::NAN);
+        curves.push(pvfleet_detector::plot::Curve {
+            label: format!("{label}: mAP@0.5 {map50:.3}"),
+            points: points.iter().map(|p| (p[0], p[1])).collect(),
+        });
+    }
+    let svg = pvfleet_detector::plot::pr_svg(&a.title, &curves);
+    std::fs::write(&a.out, svg).map_err(|e| format!("{}: {e}", a.out.display()))?;
+    Ok(format!("{} curves in {}", curves.len(), a.out.display()))
 }
 
 #[derive(Debug, clap::Args)]
@@ -224,6 +351,28 @@ struct RunArgs {
     /// Camera: h20t-thermal, or WIDTHxHEIGHT:FOCAL_MM:PIXEL_UM for a distortion-free one.
     #[arg(long, default_value = "h20t-thermal")]
     camera: String,
+    /// The per-frame detector: `delta-t` (radiometric rules) or `fusion` (the learned
+    /// thermal–RGB model, `--weights`).
+    #[arg(long, default_value = "delta-t")]
+    detector: String,
+    /// The fusion model's weights (SafeTensors, from `pvdetect train`).
+    #[arg(long, default_value = "models/fusion/model.safetensors")]
+    weights: PathBuf,
+    /// The variant the weights were trained as: fusion, thermal_only or rgb_only.
+    #[arg(long, default_value = "fusion")]
+    variant: String,
+    /// Folder of 8-bit RGB TIFF frames named as the thermal ones (the fusion detector's RGB
+    /// stream; without it the RGB stream sees a flat grey frame).
+    #[arg(long)]
+    rgb_frames: Option<PathBuf>,
+    /// The calibrated RGB → thermal pixel homography, 9 numbers row-major (with
+    /// `--rgb-frames`).
+    #[arg(long, value_delimiter = ',', num_args = 9)]
+    rgb_homography: Option<Vec<f64>>,
+    /// Thermal pixels per model pixel; default from the first frame's altitude (the model's
+    /// training ground sampling distance).
+    #[arg(long)]
+    downscale: Option<usize>,
     /// Counts format: `centikelvin`, or `planck:R1,R2,B,F,O` with the scene flags below.
     #[arg(long, default_value = "centikelvin")]
     radiometry: String,
@@ -342,6 +491,24 @@ fn run(a: &RunArgs) -> Result<String, String> {
         return Err(format!("{}: no frames listed", a.poses.display()));
     }
     let mut pipeline = FlightPipeline::new(cam, counts, modules, &a.site, &a.uav, &a.flight);
+    let homography: Option<[f64; 9]> = match (&a.rgb_frames, &a.rgb_homography) {
+        (Some(_), Some(h)) => Some(h.as_slice().try_into().expect("clap takes 9")),
+        (Some(_), None) => return Err("--rgb-frames needs --rgb-homography".into()),
+        (None, Some(_)) => return Err("--rgb-homography needs --rgb-frames".into()),
+        (None, None) => None,
+    };
+    match a.detector.as_str() {
+        "delta-t" => {}
+        "fusion" => {
+            let variant: Variant = a.variant.parse()?;
+            let mut det = FusionDetector::load(&a.weights, variant).map_err(|e| e.to_string())?;
+            det.downscale = a.downscale.unwrap_or_else(|| {
+                FusionDetector::downscale_for(cam.width, poses[0].pose.altitude_agl_m)
+            });
+            pipeline = pipeline.with_detector(Box::new(det));
+        }
+        d => return Err(format!("--detector {d:?}: use delta-t or fusion")),
+    }
     let bar = indicatif::ProgressBar::new(poses.len() as u64);
     let mut hot = 0;
     for p in &poses {
@@ -352,10 +519,19 @@ fn run(a: &RunArgs) -> Result<String, String> {
                 p.file, cam.width, cam.height
             ));
         }
+        let rgb = match (&a.rgb_frames, &homography) {
+            (Some(dir), Some(to_thermal)) => {
+                let (rw, rh, rgb) =
+                    read_tiff_rgb8(&dir.join(&p.file)).map_err(|e| e.to_string())?;
+                Some(register_rgb(&rgb, (rw, rh), to_thermal, (w, h)))
+            }
+            _ => None,
+        };
         hot += pipeline.process(&Frame {
             raw,
             pose: p.pose,
             captured: p.captured,
+            rgb,
         });
         bar.inc(1);
     }
@@ -400,6 +576,7 @@ fn main() -> ExitCode {
         Command::Send(args) => send(args),
         Command::Train(args) => train_cmd(args),
         Command::Eval(args) => eval_cmd(args),
+        Command::PrPlot(args) => pr_plot(args),
     };
     match result {
         Ok(line) => {

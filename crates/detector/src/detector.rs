@@ -1,0 +1,312 @@
+//! The onboard pipeline's detector interface: what a detector sees of one frame
+//! ([`FrameView`]: °C, the registered RGB frame if the UAV shot one, the layout's modules
+//! in view) and what it returns (hot spots in pixels with class and confidence). Two
+//! detectors stand behind it: the radiometric ΔT rules ([`DeltaT`], needs no model) and the
+//! learned thermal–RGB fusion model ([`FusionDetector`], the shipped weights).
+
+use crate::clahe::Clahe;
+use crate::dataset::CLASSES;
+use crate::delta_t::{detect, inside, DeltaTSettings, HotSpot, ModuleInFrame};
+use crate::fusion::{cycled, push_inputs, FusionNet, Variant, M, STRIDE};
+use crate::palette::Palette;
+use crate::train::{decode, load, TrainError};
+use burn::prelude::*;
+use burn::tensor::TensorData;
+use std::path::Path;
+
+/// One frame as a detector sees it.
+#[derive(Debug, Clone, Copy)]
+pub struct FrameView<'a> {
+    /// Temperatures, °C, `width × height`, row-major.
+    pub temps: &'a [f32],
+    /// Width, px.
+    pub width: usize,
+    /// Height, px.
+    pub height: usize,
+    /// The RGB frame registered onto the thermal grid (`width × height`, RGB interleaved),
+    /// when the payload shot one.
+    pub rgb: Option<&'a [u8]>,
+    /// The layout's modules wholly in view, outlines in pixels.
+    pub modules: &'a [ModuleInFrame],
+}
+
+/// A per-frame defect detector.
+pub trait Detector {
+    /// Its name in logs and tables.
+    fn name(&self) -> &'static str;
+    /// The hot spots (defects) of one frame.
+    fn detect(&mut self, frame: &FrameView<'_>) -> Vec<HotSpot>;
+}
+
+/// The radiometric ΔT detector ([`crate::delta_t`]): module-relative thresholds and shape
+/// rules, no model.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct DeltaT(pub DeltaTSettings);
+
+impl Detector for DeltaT {
+    fn name(&self) -> &'static str {
+        "delta-t"
+    }
+
+    fn detect(&mut self, f: &FrameView<'_>) -> Vec<HotSpot> {
+        detect(f.temps, f.width, f.height, f.modules, &self.0)
+    }
+}
+
+/// The fusion model as a detector. Frames are downscaled by `downscale` (area average) to
+/// the ground sampling distance the model was trained at, padded to a multiple of the
+/// stride, run, and the boxes mapped back to the frame's pixels.
+pub struct FusionDetector {
+    net: FusionNet,
+    variant: Variant,
+    palettes: Vec<Palette>,
+    /// Peaks below this confidence are not reported.
+    pub min_conf: f32,
+    /// Input pixels per model pixel (1: the frame as shot).
+    pub downscale: usize,
+    clahe: Clahe,
+    dev: Device,
+}
+
+impl FusionDetector {
+    /// The weights at `path` (SafeTensors, as `pvdetect train` writes them), run as
+    /// `variant` (the variant they were trained as).
+    pub fn load(path: &Path, variant: Variant) -> Result<FusionDetector, TrainError> {
+        let dev = Device::flex();
+        Ok(FusionDetector::new(load(path, &dev)?, variant, dev))
+    }
+
+    /// A detector over a network already in memory.
+    pub fn new(net: FusionNet, variant: Variant, dev: Device) -> FusionDetector {
+        FusionDetector {
+            net,
+            variant,
+            palettes: cycled(&Palette::TRAINING),
+            min_conf: 0.3,
+            downscale: 1,
+            clahe: Clahe::default(),
+            dev,
+        }
+    }
+
+    /// Renders the M inputs in `palettes` (cycled) instead of the four training palettes.
+    pub fn with_palettes(mut self, palettes: &[Palette]) -> Self {
+        self.palettes = cycled(palettes);
+        self
+    }
+
+    /// The ground sampling distance the model was trained at, for an altitude and frame
+    /// width: the downscale that matches frames of `width` px shot from `altitude_m` to
+    /// the training data (160 px across the H20T's field of view from 5–15 m, 10 m
+    /// typical), at least 1.
+    pub fn downscale_for(width: u32, altitude_m: f64) -> usize {
+        let train_gsd = 10.0 / 160.0;
+        let gsd = altitude_m / width as f64;
+        ((train_gsd / gsd).round() as usize).max(1)
+    }
+}
+
+/// Area-average downscale by `d` of a `w × h` grid of `ch` channels, to `(w/d) × (h/d)`
+/// rounded up to a multiple of `STRIDE` (the edge replicated).
+fn shrink<T: Copy + Into<f32>>(
+    data: &[T],
+    (w, h): (usize, usize),
+    ch: usize,
+    d: usize,
+) -> (Vec<f32>, usize, usize) {
+    let (sw, sh) = (w.div_ceil(d), h.div_ceil(d));
+    let (pw, ph) = (sw.div_ceil(STRIDE) * STRIDE, sh.div_ceil(STRIDE) * STRIDE);
+    let mut out = vec![0f32; pw * ph * ch];
+    for y in 0..ph {
+        for x in 0..pw {
+            let (x0, y0) = ((x.min(sw - 1)) * d, (y.min(sh - 1)) * d);
+            let (x1, y1) = ((x0 + d).min(w), (y0 + d).min(h));
+            let n = ((x1 - x0) * (y1 - y0)) as f32;
+            for c in 0..ch {
+                let mut sum = 0f32;
+                for yy in y0..y1 {
+                    for xx in x0..x1 {
+                        sum += data[(yy * w + xx) * ch + c].into();
+                    }
+                }
+                out[(y * pw + x) * ch + c] = sum / n;
+            }
+        }
+    }
+    (out, pw, ph)
+}
+
+impl Detector for FusionDetector {
+    fn name(&self) -> &'static str {
+        "fusion"
+    }
+
+    fn detect(&mut self, f: &FrameView<'_>) -> Vec<HotSpot> {
+        let d = self.downscale.max(1);
+        let (temps, pw, ph) = shrink(f.temps, (f.width, f.height), 1, d);
+        // Without an RGB frame (a thermal-only payload, a night flight) the RGB stream
+        // sees a flat grey frame: the gate learned to lean on the thermal embedding there.
+        let grey;
+        let rgb_in = match f.rgb {
+            Some(rgb) => rgb,
+            None => {
+                grey = vec![128u8; f.width * f.height * 3];
+                &grey
+            }
+        };
+        let (rgb, _, _) = shrink(rgb_in, (f.width, f.height), 3, d);
+        let rgb: Vec<u8> = rgb.iter().map(|v| v.round() as u8).collect();
+        let mut pal = Vec::with_capacity(M * 3 * pw * ph);
+        let mut rgb_chw = Vec::with_capacity(3 * pw * ph);
+        push_inputs(
+            &temps,
+            &rgb,
+            (pw, ph),
+            &self.palettes,
+            &self.clahe,
+            (&mut pal, &mut rgb_chw),
+        );
+        let t = |v: Vec<f32>, shape: [usize; 4]| {
+            Tensor::<4>::from_data(TensorData::new(v, shape), &self.dev)
+        };
+        let out = self.net.forward(
+            t(pal, [M, 3, ph, pw]),
+            t(rgb_chw, [1, 3, ph, pw]),
+            self.variant,
+        );
+        let heat: Vec<f32> = out.heat.into_data().try_to_vec::<f32>().expect("f32");
+        let sides: Vec<f32> = out.boxes.into_data().try_to_vec::<f32>().expect("f32");
+        let found = decode(&heat, &sides, pw / STRIDE, ph / STRIDE, self.min_conf);
+        found
+            .into_iter()
+            .filter_map(|det| {
+                let s = d as f32;
+                let clip = |v: f32, n: usize| (v * s).clamp(0.0, n as f32 - 1.0) as usize;
+                let bbox = (
+                    clip(det.bbox.0, f.width),
+                    clip(det.bbox.1, f.height),
+                    clip(det.bbox.2, f.width),
+                    clip(det.bbox.3, f.height),
+                );
+                (bbox.2 > bbox.0 && bbox.3 > bbox.1).then(|| hot_spot(f, &det, bbox))
+            })
+            .collect()
+    }
+}
+
+/// A decoded box as a hot spot: its module (the one its centre is on, if any), the peak
+/// in the box over the median of the ring around it (the module's own surface).
+fn hot_spot(
+    f: &FrameView<'_>,
+    det: &crate::train::Detected,
+    bbox: (usize, usize, usize, usize),
+) -> HotSpot {
+    let centroid = (
+        (bbox.0 + bbox.2) as f64 / 2.0 + 0.5,
+        (bbox.1 + bbox.3) as f64 / 2.0 + 0.5,
+    );
+    let module_id = f
+        .modules
+        .iter()
+        .find(|m| inside(&m.outline, centroid.0, centroid.1))
+        .map(|m| m.id.clone())
+        .unwrap_or_default();
+    let mut peak = f32::MIN;
+    for y in bbox.1..=bbox.3 {
+        for x in bbox.0..=bbox.2 {
+            peak = peak.max(f.temps[y * f.width + x]);
+        }
+    }
+    let (bw, bh) = (bbox.2 - bbox.0 + 1, bbox.3 - bbox.1 + 1);
+    let (rx0, ry0) = (bbox.0.saturating_sub(bw), bbox.1.saturating_sub(bh));
+    let (rx1, ry1) = (
+        (bbox.2 + bw).min(f.width - 1),
+        (bbox.3 + bh).min(f.height - 1),
+    );
+    let mut ring: Vec<f32> = (ry0..=ry1)
+        .flat_map(|y| (rx0..=rx1).map(move |x| (x, y)))
+        .filter(|&(x, y)| !(bbox.0..=bbox.2).contains(&x) || !(bbox.1..=bbox.3).contains(&y))
+        .map(|(x, y)| f.temps[y * f.width + x])
+        .collect();
+    let reference = if ring.is_empty() {
+        peak
+    } else {
+        let mid = ring.len() / 2;
+        *ring.select_nth_unstable_by(mid, f32::total_cmp).1
+    };
+    HotSpot {
+        module_id,
+        class: CLASSES[det.class],
+        centroid,
+        bbox,
+        area_px: bw * bh,
+        peak_c: peak,
+        reference_c: reference,
+        delta_t_k: peak - reference,
+        conf: det.conf as f64,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dataset::{indices, sample, DatasetConfig, Split};
+
+    #[test]
+    fn shrinking_averages_blocks_and_pads_to_the_stride() {
+        let (w, h) = (20, 12);
+        let data: Vec<f32> = (0..w * h).map(|i| (i % w) as f32).collect();
+        let (out, pw, ph) = shrink(&data, (w, h), 1, 2);
+        assert_eq!((pw, ph), (16, 8));
+        // Columns 0 and 1 average to 0.5; the padding repeats the last real column (9).
+        assert_eq!(out[0], 0.5);
+        assert_eq!(out[9], 18.5);
+        assert_eq!(out[15], 18.5);
+        assert_eq!(out[7 * pw], out[5 * pw], "padded rows repeat the last one");
+    }
+
+    #[test]
+    fn the_downscale_matches_the_training_gsd() {
+        // 640 px from 40 m is the training data's 160 px from 10 m.
+        assert_eq!(FusionDetector::downscale_for(640, 40.0), 1);
+        assert_eq!(FusionDetector::downscale_for(640, 10.0), 4);
+        assert_eq!(FusionDetector::downscale_for(160, 10.0), 1);
+    }
+
+    #[test]
+    fn the_shipped_weights_behind_the_interface_find_the_test_frames_defects() {
+        let weights = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/fusion/model.safetensors");
+        let mut det = FusionDetector::load(&weights, Variant::Fusion).unwrap();
+        let data = DatasetConfig::default();
+        let (mut truths, mut hits, mut on_module) = (0, 0, 0);
+        for i in indices(data.seed, Split::Test, 30) {
+            let s = sample(&data, i);
+            let view = FrameView {
+                temps: &s.temps,
+                width: data.width as usize,
+                height: data.height as usize,
+                rgb: Some(&s.rgb),
+                modules: &s.modules,
+            };
+            let found = det.detect(&view);
+            on_module += found.iter().filter(|h| !h.module_id.is_empty()).count();
+            for g in &s.boxes {
+                truths += 1;
+                let (gx, gy) = ((g.bbox.0 + g.bbox.2) / 2.0, (g.bbox.1 + g.bbox.3) / 2.0);
+                hits += found.iter().any(|h| {
+                    h.class == g.class
+                        && (h.centroid.0 - gx as f64).abs() < 6.0
+                        && (h.centroid.1 - gy as f64).abs() < 6.0
+                }) as usize;
+            }
+            for h in &found {
+                assert!(h.bbox.2 < view.width && h.bbox.3 < view.height);
+                assert!(h.peak_c >= h.reference_c - 20.0 && h.conf >= 0.3);
+            }
+        }
+        assert!(truths > 10);
+        // The evaluation's recall at this threshold is ~0.58; a broken mapping finds ~none.
+        assert!(hits * 3 >= truths, "{hits} of {truths}");
+        assert!(on_module > 0, "detections are placed on the layout's modules");
+    }
+}
