@@ -92,6 +92,14 @@ fn main() {
         &mut fusion,
         &survey_frames,
     );
+    let mut single = FusionDetector::load(&weights, Variant::Fusion)
+        .expect("shipped weights")
+        .with_palettes(&[pvfleet_detector::palette::Palette::Ironbow]);
+    run(
+        "fusion, one rendering (ironbow), 640 × 512 from 20–60 m (downscale 1)",
+        &mut single,
+        &survey_frames,
+    );
     fusion.downscale = 4;
     run(
         "fusion, 640 × 512 from 5–15 m (downscale 4 to 160 × 128)",

@@ -7,7 +7,7 @@
 use crate::clahe::Clahe;
 use crate::dataset::CLASSES;
 use crate::delta_t::{detect, inside, DeltaTSettings, HotSpot, ModuleInFrame};
-use crate::fusion::{cycled, push_inputs, FusionNet, Variant, M, STRIDE};
+use crate::fusion::{push_inputs, FusionNet, Variant, STRIDE};
 use crate::palette::Palette;
 use crate::train::{decode, load, TrainError};
 use burn::prelude::*;
@@ -81,7 +81,7 @@ impl FusionDetector {
         FusionDetector {
             net,
             variant,
-            palettes: cycled(&Palette::TRAINING),
+            palettes: Palette::TRAINING.to_vec(),
             min_conf: 0.3,
             downscale: 1,
             clahe: Clahe::default(),
@@ -89,9 +89,13 @@ impl FusionDetector {
         }
     }
 
-    /// Renders the M inputs in `palettes` (cycled) instead of the four training palettes.
+    /// Renders the thermal frame in `palettes` (one rendering each) instead of the four
+    /// training palettes. One palette runs the thermal encoder once instead of four times:
+    /// the embedding is palette-invariant by training, so z̄ of one rendering stands for the
+    /// mean (docs/EVALUATION.md has what it costs).
     pub fn with_palettes(mut self, palettes: &[Palette]) -> Self {
-        self.palettes = cycled(palettes);
+        assert!(!palettes.is_empty(), "at least one palette");
+        self.palettes = palettes.to_vec();
         self
     }
 
@@ -156,7 +160,8 @@ impl Detector for FusionDetector {
         };
         let (rgb, _, _) = shrink(rgb_in, (f.width, f.height), 3, d);
         let rgb: Vec<u8> = rgb.iter().map(|v| v.round() as u8).collect();
-        let mut pal = Vec::with_capacity(M * 3 * pw * ph);
+        let m = self.palettes.len();
+        let mut pal = Vec::with_capacity(m * 3 * pw * ph);
         let mut rgb_chw = Vec::with_capacity(3 * pw * ph);
         push_inputs(
             &temps,
@@ -170,7 +175,7 @@ impl Detector for FusionDetector {
             Tensor::<4>::from_data(TensorData::new(v, shape), &self.dev)
         };
         let out = self.net.forward(
-            t(pal, [M, 3, ph, pw]),
+            t(pal, [m, 3, ph, pw]),
             t(rgb_chw, [1, 3, ph, pw]),
             self.variant,
         );

@@ -121,17 +121,20 @@ impl FusionNet {
         }
     }
 
-    /// Runs a batch: `palettes` `[B·M, 3, H, W]` (each frame's M renderings in a row),
-    /// `rgb` `[B, 3, H, W]`.
+    /// Runs a batch: `palettes` `[B·m, 3, H, W]` (each frame's m renderings in a row; M in
+    /// training), `rgb` `[B, 3, H, W]`.
     pub fn forward(&self, palettes: Tensor<4>, rgb: Tensor<4>, variant: Variant) -> Output {
         let [b, _, _, _] = rgb.dims();
         let dev = rgb.device();
         let (z, l_pal) = if variant == Variant::RgbOnly {
             (None, Tensor::zeros([1], &dev))
         } else {
+            // M renderings per frame in training; at inference any number (one is enough
+            // for a palette-invariant encoder, and a quarter of the thermal stream's time).
+            let m = palettes.dims()[0] / b;
             let z = self.thermal.forward(palettes);
             let [_, c, h, w] = z.dims();
-            let z: Tensor<5> = z.reshape([b, M, c, h, w]);
+            let z: Tensor<5> = z.reshape([b, m, c, h, w]);
             let zbar: Tensor<4> = z.clone().mean_dim(1).squeeze_dim(1);
             let l_pal = (z - zbar.clone().unsqueeze_dim(1))
                 .powf_scalar(2.0)

@@ -197,7 +197,53 @@ pub struct TrainLog {
 }
 
 /// Saves the weights and the progress, each through a temporary file renamed into place.
-fn save(net: &FusionNet, dir: &Path, log: &TrainLog) -> Result<(), TrainError> {
+/// Where a run keeps its optimiser's state (AdamW's moments), so a resumed run continues
+/// the same optimisation.
+fn optimiser_path(dir: &Path) -> PathBuf {
+    dir.join("optimizer.bpk")
+}
+
+/// Where a run keeps its parameters' ids: the optimiser's state is keyed by them, and a
+/// network loaded from SafeTensors gets fresh random ones.
+fn param_ids_path(dir: &Path) -> PathBuf {
+    dir.join("param_ids.json")
+}
+
+/// The network's parameter ids, in visiting order.
+fn param_ids(net: &FusionNet) -> Vec<u64> {
+    struct Ids(Vec<u64>);
+    impl burn::module::ModuleVisitor for Ids {
+        fn visit_float<const D: usize>(&mut self, p: &burn::module::Param<Tensor<D>>) {
+            self.0.push(p.id.val());
+        }
+    }
+    let mut ids = Ids(Vec::new());
+    net.visit(&mut ids);
+    ids.0
+}
+
+/// The network with its parameters' ids set to `ids` (visiting order), values untouched.
+fn with_param_ids(net: FusionNet, ids: &[u64]) -> FusionNet {
+    use burn::module::{Param, ParamId};
+    struct Reid<'a>(std::slice::Iter<'a, u64>);
+    impl burn::module::ModuleMapper for Reid<'_> {
+        fn map_float<const D: usize>(&mut self, p: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let (id, value, mapper) = p.consume();
+            let id = self.0.next().map_or(id, |saved| ParamId::from(*saved));
+            Param::from_mapped_value(id, value, mapper)
+        }
+    }
+    net.map(&mut Reid(ids.iter()))
+}
+
+/// Saves the weights, the optimiser and the progress, each by write-and-rename; the
+/// progress last, as the commit point of the checkpoint.
+fn save(
+    net: &FusionNet,
+    opt: &burn::optim::ModuleOptimizer,
+    dir: &Path,
+    log: &TrainLog,
+) -> Result<(), TrainError> {
     let file = |path: &Path, message: String| TrainError::File {
         path: path.to_path_buf(),
         message,
@@ -209,6 +255,14 @@ fn save(net: &FusionNet, dir: &Path, log: &TrainLog) -> Result<(), TrainError> {
     net.save_into(&mut store)
         .map_err(|e| file(&tmp, e.to_string()))?;
     std::fs::rename(&tmp, &w).map_err(|e| file(&w, e.to_string()))?;
+    let ids = param_ids_path(dir);
+    let text = serde_json::to_string(&param_ids(net)).expect("ids serialise");
+    std::fs::write(ids.with_extension("json.tmp"), text).map_err(|e| file(&ids, e.to_string()))?;
+    std::fs::rename(ids.with_extension("json.tmp"), &ids).map_err(|e| file(&ids, e.to_string()))?;
+    let o = optimiser_path(dir);
+    let tmp = dir.join("optimizer.tmp.bpk");
+    opt.save(&tmp).map_err(|e| file(&tmp, e.to_string()))?;
+    std::fs::rename(&tmp, &o).map_err(|e| file(&o, e.to_string()))?;
     let p = progress_path(dir);
     let text = serde_json::to_string_pretty(log).expect("the log serialises");
     std::fs::write(p.with_extension("json.tmp"), text).map_err(|e| file(&p, e.to_string()))?;
@@ -260,6 +314,24 @@ pub fn train(
     }
     let train_ids = indices(cfg.seed, Split::Train, cfg.frames);
     let mut opt = AdamWConfig::new().init();
+    // A run from before the optimiser was saved resumes with fresh moments.
+    if log.steps_done > 0 && optimiser_path(dir).exists() {
+        let text = std::fs::read_to_string(param_ids_path(dir)).map_err(|e| TrainError::File {
+            path: param_ids_path(dir),
+            message: e.to_string(),
+        })?;
+        let ids: Vec<u64> = serde_json::from_str(&text).map_err(|e| TrainError::File {
+            path: param_ids_path(dir),
+            message: e.to_string(),
+        })?;
+        net = with_param_ids(net, &ids);
+        opt = opt
+            .load(optimiser_path(dir))
+            .map_err(|e| TrainError::File {
+                path: optimiser_path(dir),
+                message: e.to_string(),
+            })?;
+    }
     let weights = LossWeights {
         boxes: cfg.lambda_box,
         pal: cfg.lambda_pal,
@@ -313,7 +385,7 @@ pub fn train(
         on_step(step + 1, cfg.steps, total);
         if (step + 1) % cfg.checkpoint_every == 0 || step + 1 == cfg.steps {
             log.seconds = base_seconds + started.elapsed().as_secs_f64();
-            save(&net, dir, &log)?;
+            save(&net, &opt, dir, &log)?;
         }
     }
     Ok(log)
@@ -867,7 +939,8 @@ mod tests {
 
     #[test]
     fn a_short_run_trains_saves_resumes_and_scores() {
-        let dir = tempfile_dir();
+        let _one_at_a_time = TRAINING.lock().unwrap_or_else(|e| e.into_inner());
+        let dir = tempfile_dir("short");
         let cfg = TrainConfig::from_toml(
             "steps = 6\nbatch = 2\nwidth = 64\nheight = 48\nframes = 12\ncheckpoint_every = 3\n",
         )
@@ -876,7 +949,7 @@ mod tests {
         let log = train(&cfg, &dir, |s, n, _| seen.push((s, n))).unwrap();
         assert_eq!(log.steps_done, 6);
         assert_eq!(seen.last(), Some(&(6, 6)));
-        assert!(weights_path(&dir).exists());
+        assert!(weights_path(&dir).exists() && optimiser_path(&dir).exists());
         // Resuming a finished run does nothing more; another configuration is refused.
         let again = train(&cfg, &dir, |_, _, _| panic!("nothing left to do")).unwrap();
         assert_eq!(again.steps_done, 6);
@@ -935,10 +1008,46 @@ mod tests {
         }
     }
 
-    fn tempfile_dir() -> PathBuf {
-        let d =
-            std::env::temp_dir().join(format!("pvfleet-train-{}-{}", std::process::id(), line!()));
-        let _ = std::fs::remove_dir_all(&d);
-        d
+    #[test]
+    fn a_resumed_run_ends_where_an_uninterrupted_one_does() {
+        let cfg = TrainConfig::from_toml(
+            "steps = 6\nbatch = 2\nwidth = 64\nheight = 48\nframes = 12\ncheckpoint_every = 3\n",
+        )
+        .unwrap();
+        let _one_at_a_time = TRAINING.lock().unwrap_or_else(|e| e.into_inner());
+        let whole = tempfile_dir("resume").join("whole");
+        let cut = tempfile_dir("resume").join("cut");
+        train(&cfg, &whole, |_, _, _| {}).unwrap();
+        // Killed after the checkpoint at step 3 (the progress bar's callback panics).
+        let killed = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            train(&cfg, &cut, |step, _, _| assert!(step < 4, "killed")).unwrap()
+        }));
+        assert!(killed.is_err());
+        let resumed = train(&cfg, &cut, |step, _, _| assert!(step >= 4)).unwrap();
+        assert_eq!(resumed.steps_done, 6);
+        // The two networks' heatmaps on one frame.
+        let data = cfg.dataset().unwrap();
+        let frame = sample(&data, indices(data.seed, Split::Test, 1)[0]);
+        let weights = |dir: &Path| -> Vec<f32> {
+            let dev = Device::flex();
+            let net = load(&weights_path(dir), &dev).unwrap();
+            let b = Batch::new(std::slice::from_ref(&frame), &data.palettes, 64, 48, &dev);
+            let out = net.forward(b.palettes, b.rgb, Variant::Fusion);
+            out.heat.into_data().try_to_vec::<f32>().unwrap()
+        };
+        let (a, b) = (weights(&whole), weights(&cut));
+        assert_eq!(a.len(), b.len());
+        let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+        // With the optimiser's moments restarted the outputs differ by far more.
+        assert!(worst < 1e-5, "largest difference {worst}");
+        let _ = std::fs::remove_dir_all(whole.parent().unwrap());
+    }
+
+    /// Training seeds the backend's one global generator: runs in parallel tests would
+    /// draw from each other's.
+    static TRAINING: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+    fn tempfile_dir(name: &str) -> PathBuf {
+        std::env::temp_dir().join(format!("pvfleet-train-{}-{name}", std::process::id()))
     }
 }

@@ -141,5 +141,62 @@ fn frames_in_a_folder_become_reports_in_the_outbox() {
         1,
         "the same flight queued again is the same report, held once"
     );
+    // The fusion detector behind the same command, with RGB frames (240 × 192, registered
+    // by a homography that halves and shifts them onto the thermal grid).
+    std::fs::create_dir_all(dir.join("rgb")).unwrap();
+    let rgb: Vec<u8> = (0..240 * 192 * 3).map(|i| (40 + i % 7 * 9) as u8).collect();
+    for k in 0..8 {
+        pvfleet_detector::frames::write_tiff_rgb8(
+            &dir.join("rgb").join(format!("f{k:03}.tif")),
+            240,
+            192,
+            &rgb,
+        )
+        .unwrap();
+    }
+    let weights = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/fusion/model.safetensors");
+    let h = "0.6667,0,0,0,0.6667,0,0,0,1";
+    let out = run(&[
+        "--detector",
+        "fusion",
+        "--weights",
+        weights,
+        "--rgb-frames",
+        dir.join("rgb").to_str().unwrap(),
+        "--rgb-homography",
+        h,
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    // (The model is scored on the simulator's frames elsewhere; this scene's flat RGB and
+    // round hot patch are not what it was trained on, so only the wiring is checked here.)
+    let line = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(line.starts_with("8 frames,"), "{line}");
+    let queued = Outbox::open(dir.join("outbox"), OutboxLimits::default())
+        .unwrap()
+        .len();
+    // Its bad input: one line each, nothing queued.
+    let missing = dir.join("none.safetensors");
+    for (args, says) in [
+        (vec!["--detector", "yolo"], "--detector \"yolo\""),
+        (vec!["--detector", "fusion", "--weights", missing.to_str().unwrap()], "none.safetensors"),
+        (vec!["--detector", "fusion", "--variant", "both", "--weights", weights], "variant \"both\""),
+        (vec!["--rgb-frames", dir.join("rgb").to_str().unwrap()], "needs --rgb-homography"),
+        (
+            vec!["--rgb-frames", dir.join("rgb").to_str().unwrap(), "--rgb-homography", "1,0,0"],
+            "9 numbers",
+        ),
+    ] {
+        let out = run(&args);
+        assert!(!out.status.success(), "{args:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(says) && err.lines().count() == 1, "{args:?}: {err}");
+    }
+    assert_eq!(
+        Outbox::open(dir.join("outbox"), OutboxLimits::default())
+            .unwrap()
+            .len(),
+        queued,
+        "bad input queues nothing"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

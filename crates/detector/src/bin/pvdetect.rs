@@ -367,7 +367,7 @@ struct RunArgs {
     rgb_frames: Option<PathBuf>,
     /// The calibrated RGB → thermal pixel homography, 9 numbers row-major (with
     /// `--rgb-frames`).
-    #[arg(long, value_delimiter = ',', num_args = 9)]
+    #[arg(long, value_delimiter = ',')]
     rgb_homography: Option<Vec<f64>>,
     /// Thermal pixels per model pixel; default from the first frame's altitude (the model's
     /// training ground sampling distance).
@@ -492,7 +492,12 @@ fn run(a: &RunArgs) -> Result<String, String> {
     }
     let mut pipeline = FlightPipeline::new(cam, counts, modules, &a.site, &a.uav, &a.flight);
     let homography: Option<[f64; 9]> = match (&a.rgb_frames, &a.rgb_homography) {
-        (Some(_), Some(h)) => Some(h.as_slice().try_into().expect("clap takes 9")),
+        (Some(_), Some(h)) => Some(h.as_slice().try_into().map_err(|_| {
+            format!(
+                "--rgb-homography: 9 numbers (row-major 3 × 3), not {}",
+                h.len()
+            )
+        })?),
         (Some(_), None) => return Err("--rgb-frames needs --rgb-homography".into()),
         (None, Some(_)) => return Err("--rgb-homography needs --rgb-frames".into()),
         (None, None) => None,
