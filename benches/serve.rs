@@ -174,6 +174,10 @@ async fn main() {
         max_body_bytes: Some(16 << 20),
         db_max_connections: Some(8),
         mqtt_embedded_listen: Some("off".into()),
+        // Tests and benches drive hundreds of requests a second from one address; the
+        // limits have their own test.
+        rate_limit_per_ip: Some(0),
+        rate_limit_per_token: Some(0),
         ..Default::default()
     })
     .unwrap();

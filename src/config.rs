@@ -41,6 +41,18 @@ pub const KEYS: &[(&str, &str)] = &[
         "per-request timeout, seconds (default 30)",
     ),
     (
+        "rate_limit_per_ip",
+        "HTTP requests a minute from one client IP, burst included (default 1200; 0: no limit)",
+    ),
+    (
+        "rate_limit_per_token",
+        "HTTP requests a minute with one bearer token (default 600; 0: no limit)",
+    ),
+    (
+        "cors_allowed_origins",
+        "browser origins allowed to call the API, comma-separated (https://dash.example.com); default none: no CORS headers",
+    ),
+    (
         "shutdown_grace_s",
         "how long in-flight work may take after a stop signal (default 30)",
     ),
@@ -158,6 +170,12 @@ pub struct Layer {
     /// See [`KEYS`].
     pub shutdown_grace_s: Option<u64>,
     /// See [`KEYS`].
+    pub rate_limit_per_ip: Option<u32>,
+    /// See [`KEYS`].
+    pub rate_limit_per_token: Option<u32>,
+    /// See [`KEYS`].
+    pub cors_allowed_origins: Option<String>,
+    /// See [`KEYS`].
     pub mqtt_url: Option<String>,
     /// See [`KEYS`].
     pub mqtt_embedded_listen: Option<String>,
@@ -189,6 +207,9 @@ impl Layer {
             max_polygon_vertices: over.max_polygon_vertices.or(self.max_polygon_vertices),
             request_timeout_s: over.request_timeout_s.or(self.request_timeout_s),
             shutdown_grace_s: over.shutdown_grace_s.or(self.shutdown_grace_s),
+            rate_limit_per_ip: over.rate_limit_per_ip.or(self.rate_limit_per_ip),
+            rate_limit_per_token: over.rate_limit_per_token.or(self.rate_limit_per_token),
+            cors_allowed_origins: over.cors_allowed_origins.or(self.cors_allowed_origins),
             mqtt_url: over.mqtt_url.or(self.mqtt_url),
             mqtt_client_id: over.mqtt_client_id.or(self.mqtt_client_id),
             mqtt_shared_group: over.mqtt_shared_group.or(self.mqtt_shared_group),
@@ -274,6 +295,10 @@ pub struct Config {
     pub modbus: Option<crate::modbus::ModbusSettings>,
     /// The service's public base URL (no trailing slash), when configured.
     pub public_url: Option<String>,
+    /// Per-IP and per-token request limits.
+    pub rate_limits: crate::api::guard::RateLimits,
+    /// Origins allowed by CORS (none: no CORS headers).
+    pub cors_allowed_origins: Vec<axum::http::HeaderValue>,
 }
 
 impl Config {
@@ -392,7 +417,36 @@ impl Config {
             Some(u) => Some(u.trim_end_matches('/').to_string()),
             None => None,
         };
+        let cors_allowed_origins = match &layer.cors_allowed_origins {
+            None => Vec::new(),
+            Some(list) => list
+                .split(',')
+                .map(str::trim)
+                .filter(|o| !o.is_empty())
+                .map(|o| {
+                    let bad = |why: &str| ConfigError::Invalid {
+                        key: "cors_allowed_origins",
+                        message: format!("`{o}` {why}"),
+                    };
+                    let rest = o
+                        .strip_prefix("https://")
+                        .or_else(|| o.strip_prefix("http://"))
+                        .ok_or_else(|| bad("is not an http:// or https:// origin"))?;
+                    if rest.is_empty() || rest.contains('/') || rest.contains('*') {
+                        return Err(bad(
+                            "is not an origin: scheme://host[:port], no path, no wildcard",
+                        ));
+                    }
+                    axum::http::HeaderValue::from_str(o).map_err(|_| bad("is not a header value"))
+                })
+                .collect::<Result<_, _>>()?,
+        };
         Ok(Config {
+            rate_limits: crate::api::guard::RateLimits {
+                per_ip: layer.rate_limit_per_ip.unwrap_or(1200),
+                per_token: layer.rate_limit_per_token.unwrap_or(600),
+            },
+            cors_allowed_origins,
             mqtt,
             modbus,
             public_url,

@@ -31,6 +31,8 @@ pub struct Metrics {
     pub consolidation_seconds: Histogram,
     /// 1 while connected to the MQTT broker.
     pub mqtt_connected: Gauge,
+    /// HTTP requests refused by a rate limit, by scope (`ip`, `token`).
+    pub rate_limited: Family<Labels, Counter>,
 }
 
 impl Default for Metrics {
@@ -44,6 +46,7 @@ impl Default for Metrics {
             ingest_seconds: Family::new_with_constructor(latency_histogram),
             consolidation_seconds: latency_histogram(),
             mqtt_connected: Gauge::default(),
+            rate_limited: Family::default(),
             registry: Registry::default(),
         };
         registry.register(
@@ -80,6 +83,11 @@ impl Default for Metrics {
             "mqtt_connected",
             "1 while connected to the MQTT broker",
             m.mqtt_connected.clone(),
+        );
+        registry.register(
+            "http_rate_limited",
+            "HTTP requests refused by a rate limit, by scope",
+            m.rate_limited.clone(),
         );
         Metrics { registry, ..m }
     }

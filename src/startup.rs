@@ -145,7 +145,11 @@ impl Application {
             }
             _ => None,
         };
-        let server = axum::serve(self.listener, router).with_graceful_shutdown(async move {
+        let server = axum::serve(
+            self.listener,
+            router.into_make_service_with_connect_info::<std::net::SocketAddr>(),
+        )
+        .with_graceful_shutdown(async move {
             shutdown.await;
             tracing::info!("stop requested: finishing in-flight requests");
             let _ = stop_tx.send(true);

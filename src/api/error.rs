@@ -31,6 +31,8 @@ pub enum ApiError {
     /// 422 with per-field problems of a request's query or body (pointers into the query
     /// parameters as an object, or into the body).
     InvalidRequest(Rejection),
+    /// 429: the client's request rate is over its limit; retry after this many seconds.
+    TooManyRequests(u64),
     /// 503: a dependency is down; retry later.
     Unavailable(String),
     /// 500.
@@ -139,6 +141,12 @@ impl IntoResponse for ApiError {
                     Some(errors),
                 )
             }
+            ApiError::TooManyRequests(secs) => (
+                StatusCode::TOO_MANY_REQUESTS,
+                "Too many requests",
+                format!("this client's request rate is over its limit: retry in {secs} s"),
+                None,
+            ),
             ApiError::Unavailable(cause) => {
                 tracing::warn!(%cause, "dependency unavailable");
                 (

@@ -3,6 +3,7 @@
 pub mod defects;
 pub mod error;
 pub mod export;
+pub mod guard;
 pub mod map;
 pub mod openapi;
 pub mod sites;
@@ -31,7 +32,14 @@ pub const LAYOUT_MAX_BYTES: usize = 64 << 20;
 /// The service's routes.
 pub fn router(state: AppState) -> Router {
     let timeout = state.config.request_timeout;
-    Router::new()
+    let limiter = guard::RateLimiter::new(state.config.rate_limits);
+    let hsts = state
+        .config
+        .public_url
+        .as_deref()
+        .is_some_and(|u| u.starts_with("https://"));
+    let cors = guard::cors(&state.config.cors_allowed_origins);
+    let app = Router::new()
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
@@ -98,10 +106,23 @@ pub fn router(state: AppState) -> Router {
             timeout.max(Duration::from_secs(1)),
         ))
         .layer(axum::middleware::from_fn(refuse_nul))
+        // Before authentication and body reading: a flood costs no hashing or parsing.
+        .layer(axum::middleware::from_fn_with_state(
+            (limiter, state.clone()),
+            guard::rate_limit,
+        ))
         // A panic answers 500 problem+json instead of dropping the connection.
         .layer(tower_http::catch_panic::CatchPanicLayer::custom(on_panic))
+        .layer(axum::middleware::from_fn_with_state(
+            hsts,
+            guard::security_headers,
+        ))
         .layer(TraceLayer::new_for_http())
-        .with_state(state)
+        .with_state(state);
+    match cors {
+        Some(cors) => app.layer(cors),
+        None => app,
+    }
 }
 
 /// Refuses a URL whose path or query holds a NUL byte (`%00`): no id can contain one and

@@ -64,6 +64,10 @@ pub fn config(database_url: &str, mqtt: MqttArgs<'_>) -> Config {
         mqtt_shared_group: mqtt.and_then(|m| m.2.map(String::from)),
         shutdown_grace_s: Some(5),
         mqtt_embedded_listen: Some("off".into()),
+        // Tests and benches drive hundreds of requests a second from one address; the
+        // limits have their own test.
+        rate_limit_per_ip: Some(0),
+        rate_limit_per_token: Some(0),
         ..Default::default()
     })
     .unwrap()

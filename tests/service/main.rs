@@ -14,5 +14,6 @@ mod mqtt;
 mod onboard;
 mod ops;
 mod outbox;
+mod security;
 mod serving;
 mod simulate;

@@ -4,12 +4,13 @@
 //! figure (24 FPS on a Jetson AGX Orin). The frames are the simulator's test split rendered
 //! at 640 × 512 from 20–60 m, the training data's ground sampling distance, so the model
 //! runs on them as shot (downscale 1); the downscale-4 row is a frame from 5–15 m shrunk
-//! to the model's input. What is timed is `Detector::detect`: renderings, CLAHE, the
-//! network, decoding and the boxes' temperatures. Prints a markdown table.
+//! to the model's input. What is timed is the RGB frame's registration onto the thermal
+//! grid (960 × 768 → 640 × 512) and `Detector::detect`: renderings, CLAHE, the network,
+//! decoding and the boxes' temperatures. Prints a markdown table.
 //!
 //! `cargo run --release -p pvfleet-detector --example fusion_fps [-- FRAMES]`
 
-use pvfleet_detector::dataset::{indices, sample, DatasetConfig, Split};
+use pvfleet_detector::dataset::{indices, register_rgb, sample, DatasetConfig, Split};
 use pvfleet_detector::detector::{DeltaT, Detector, FrameView, FusionDetector};
 use pvfleet_detector::fusion::Variant;
 use std::path::Path;
@@ -41,18 +42,22 @@ fn main() {
     };
     let (survey_frames, low_frames) = (render(&survey), render(&low));
     let mut rows = Vec::new();
-    let mut run = |name: &str, det: &mut dyn Detector, set: &[pvfleet_detector::dataset::Sample]| {
+    let mut run = |name: &str,
+                   det: &mut dyn Detector,
+                   set: &[pvfleet_detector::dataset::Sample]| {
         let mut ms = Vec::new();
         let (mut found, mut truths, mut hits) = (0, 0, 0);
         for s in set {
+            let t = Instant::now();
+            // The RGB camera's frame onto the thermal grid by the calibrated homography.
+            let rgb = register_rgb(&s.rgb_raw, s.rgb_size, &s.homography, (640, 512));
             let view = FrameView {
                 temps: &s.temps,
                 width: 640,
                 height: 512,
-                rgb: Some(&s.rgb),
+                rgb: Some(&rgb),
                 modules: &s.modules,
             };
-            let t = Instant::now();
             let hot = det.detect(&view);
             ms.push(t.elapsed().as_secs_f64() * 1000.0);
             found += hot.len();
@@ -111,7 +116,10 @@ fn main() {
         &mut DeltaT::default(),
         &survey_frames,
     );
-    println!("Median of {frames} test-split frames per row, 640 × 512 thermal + registered RGB:");
+    println!(
+        "Median of {frames} test-split frames per row, 640 × 512 thermal + RGB registered onto it, {} threads:",
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    );
     println!();
     println!("| detector | ms per frame | FPS | vs target 10 FPS | vs paper 24 FPS (Orin) | detections per frame | recall (class, centre) |");
     println!("|---|---:|---:|---:|---:|---:|---:|");

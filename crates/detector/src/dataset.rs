@@ -761,8 +761,8 @@ fn modules_in_view(cam: &Intrinsics, pose: &Pose, origin: (f64, f64)) -> Vec<Mod
         for col in c0..=c1 {
             for upper in [false, true] {
                 let x0 = col as f64 * pitch;
-                let y0 = row as f64 * ROW_PITCH_M
-                    + if upper { MODULE.1 + MODULE_GAP_M } else { 0.0 };
+                let y0 =
+                    row as f64 * ROW_PITCH_M + if upper { MODULE.1 + MODULE_GAP_M } else { 0.0 };
                 let outline: Option<Vec<(f64, f64)>> = [
                     (x0, y0),
                     (x0 + MODULE.0, y0),
@@ -808,7 +808,13 @@ mod tests {
             let s = sample(&cfg, i);
             let Some(g) = s.boxes.first() else { continue };
             let (u, v) = ((g.bbox.0 + g.bbox.2) / 2.0, (g.bbox.1 + g.bbox.3) / 2.0);
-            let cmd = centre_on(&s.camera, &s.pose, u as f64, v as f64, &GimbalLimits::h20t());
+            let cmd = centre_on(
+                &s.camera,
+                &s.pose,
+                u as f64,
+                v as f64,
+                &GimbalLimits::h20t(),
+            );
             let shot = reshoot(
                 &cfg,
                 i,
@@ -826,7 +832,10 @@ mod tests {
                 .iter()
                 .find(|b| b.class == g.class && (b.delta_t_k - g.delta_t_k).abs() < 1e-6)
                 .expect("the defect is in the re-shot");
-            let (cu, cv) = ((again.bbox.0 + again.bbox.2) / 2.0, (again.bbox.1 + again.bbox.3) / 2.0);
+            let (cu, cv) = (
+                (again.bbox.0 + again.bbox.2) / 2.0,
+                (again.bbox.1 + again.bbox.3) / 2.0,
+            );
             // Its centre (boxes clipped by the frame's edge aside: their centre is not the
             // defect's) is now at the principal point, and maps back onto the frame's.
             let whole = g.bbox.0 > 0.0 && g.bbox.1 > 0.0 && g.bbox.2 < 160.0 && g.bbox.3 < 128.0;

@@ -280,7 +280,8 @@ mod tests {
 
     #[test]
     fn the_shipped_weights_behind_the_interface_find_the_test_frames_defects() {
-        let weights = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/fusion/model.safetensors");
+        let weights =
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/fusion/model.safetensors");
         let mut det = FusionDetector::load(&weights, Variant::Fusion).unwrap();
         let data = DatasetConfig::default();
         let (mut truths, mut hits, mut on_module) = (0, 0, 0);
@@ -312,6 +313,9 @@ mod tests {
         assert!(truths > 10);
         // The evaluation's recall at this threshold is ~0.58; a broken mapping finds ~none.
         assert!(hits * 3 >= truths, "{hits} of {truths}");
-        assert!(on_module > 0, "detections are placed on the layout's modules");
+        assert!(
+            on_module > 0,
+            "detections are placed on the layout's modules"
+        );
     }
 }

@@ -105,12 +105,7 @@ pub fn read_tiff_rgb8(path: &Path) -> Result<(u32, u32, Vec<u8>), FrameError> {
 }
 
 /// Writes an 8-bit RGB TIFF (uncompressed).
-pub fn write_tiff_rgb8(
-    path: &Path,
-    width: u32,
-    height: u32,
-    rgb: &[u8],
-) -> Result<(), FrameError> {
+pub fn write_tiff_rgb8(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result<(), FrameError> {
     let tiff_err = |e: tiff::TiffError| FrameError::Tiff {
         path: path.to_path_buf(),
         message: e.to_string(),

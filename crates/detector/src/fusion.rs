@@ -46,7 +46,9 @@ impl std::str::FromStr for Variant {
             "fusion" => Ok(Variant::Fusion),
             "thermal_only" => Ok(Variant::ThermalOnly),
             "rgb_only" => Ok(Variant::RgbOnly),
-            v => Err(format!("variant {v:?}: use fusion, thermal_only or rgb_only")),
+            v => Err(format!(
+                "variant {v:?}: use fusion, thermal_only or rgb_only"
+            )),
         }
     }
 }

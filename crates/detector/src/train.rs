@@ -963,7 +963,10 @@ mod tests {
         assert_eq!(s.frames, 6);
         assert!((0.0..=1.0).contains(&s.map50) && s.fps > 0.0);
         assert!(!s.pr_curve.is_empty() && s.pr_curve.len() <= 201);
-        assert!(s.pr_curve.windows(2).all(|w| w[0][0] <= w[1][0] && w[0][2] >= w[1][2]));
+        assert!(s
+            .pr_curve
+            .windows(2)
+            .all(|w| w[0][0] <= w[1][0] && w[0][2] >= w[1][2]));
         assert!(s.pr_curve.iter().all(|p| (0.0..=1.0).contains(&p[1])));
         assert!(TrainConfig::from_toml("steps = 1\nvariant = \"both\"").is_err());
         assert!(TrainConfig::from_toml("steps = 1\nwidth = 100").is_err());
@@ -995,14 +998,23 @@ mod tests {
             assert_eq!(shot.speed_mps, 0.0, "re-shots hover");
             vec![det(0, 0.6, (cx, cy))]
         });
-        assert_eq!(stats, ReacquireStats { reshots: 1, confirmed: 1, dropped: 0 });
+        assert_eq!(
+            stats,
+            ReacquireStats {
+                reshots: 1,
+                confirmed: 1,
+                dropped: 0
+            }
+        );
         assert_eq!(kept.len(), 3);
         assert_eq!(kept[0].conf, 0.6);
         assert_eq!(kept[0].bbox, found[0].bbox, "the frame's own box stays");
         // Another class there, or the class far from the centre: dropped.
         for seen in [det(1, 0.6, (cx, cy)), det(0, 0.6, (cx + 30.0, cy))] {
             let mut stats = ReacquireStats::default();
-            let kept = reacquire(&data, i, &s, found.clone(), &rule, &mut stats, |_| vec![seen]);
+            let kept = reacquire(&data, i, &s, found.clone(), &rule, &mut stats, |_| {
+                vec![seen]
+            });
             assert_eq!(stats.dropped, 1);
             assert_eq!(kept, vec![found[1], found[2]]);
         }
@@ -1037,7 +1049,11 @@ mod tests {
         };
         let (a, b) = (weights(&whole), weights(&cut));
         assert_eq!(a.len(), b.len());
-        let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+        let worst = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max);
         // With the optimiser's moments restarted the outputs differ by far more.
         assert!(worst < 1e-5, "largest difference {worst}");
         let _ = std::fs::remove_dir_all(whole.parent().unwrap());

@@ -154,7 +154,10 @@ fn frames_in_a_folder_become_reports_in_the_outbox() {
         )
         .unwrap();
     }
-    let weights = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/fusion/model.safetensors");
+    let weights = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../models/fusion/model.safetensors"
+    );
     let h = "0.6667,0,0,0,0.6667,0,0,0,1";
     let out = run(&[
         "--detector",
@@ -166,7 +169,11 @@ fn frames_in_a_folder_become_reports_in_the_outbox() {
         "--rgb-homography",
         h,
     ]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     // (The model is scored on the simulator's frames elsewhere; this scene's flat RGB and
     // round hot patch are not what it was trained on, so only the wiring is checked here.)
     let line = String::from_utf8_lossy(&out.stdout).to_string();
@@ -178,18 +185,47 @@ fn frames_in_a_folder_become_reports_in_the_outbox() {
     let missing = dir.join("none.safetensors");
     for (args, says) in [
         (vec!["--detector", "yolo"], "--detector \"yolo\""),
-        (vec!["--detector", "fusion", "--weights", missing.to_str().unwrap()], "none.safetensors"),
-        (vec!["--detector", "fusion", "--variant", "both", "--weights", weights], "variant \"both\""),
-        (vec!["--rgb-frames", dir.join("rgb").to_str().unwrap()], "needs --rgb-homography"),
         (
-            vec!["--rgb-frames", dir.join("rgb").to_str().unwrap(), "--rgb-homography", "1,0,0"],
+            vec![
+                "--detector",
+                "fusion",
+                "--weights",
+                missing.to_str().unwrap(),
+            ],
+            "none.safetensors",
+        ),
+        (
+            vec![
+                "--detector",
+                "fusion",
+                "--variant",
+                "both",
+                "--weights",
+                weights,
+            ],
+            "variant \"both\"",
+        ),
+        (
+            vec!["--rgb-frames", dir.join("rgb").to_str().unwrap()],
+            "needs --rgb-homography",
+        ),
+        (
+            vec![
+                "--rgb-frames",
+                dir.join("rgb").to_str().unwrap(),
+                "--rgb-homography",
+                "1,0,0",
+            ],
             "9 numbers",
         ),
     ] {
         let out = run(&args);
         assert!(!out.status.success(), "{args:?}");
         let err = String::from_utf8_lossy(&out.stderr);
-        assert!(err.contains(says) && err.lines().count() == 1, "{args:?}: {err}");
+        assert!(
+            err.contains(says) && err.lines().count() == 1,
+            "{args:?}: {err}"
+        );
     }
     assert_eq!(
         Outbox::open(dir.join("outbox"), OutboxLimits::default())

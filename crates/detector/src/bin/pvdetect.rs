@@ -8,8 +8,8 @@ use pvfleet_core::layout::ModuleLayout;
 use pvfleet_detector::camera::Intrinsics;
 use pvfleet_detector::dataset::register_rgb;
 use pvfleet_detector::detector::FusionDetector;
-use pvfleet_detector::fusion::Variant;
 use pvfleet_detector::frames::{read_poses, read_tiff16, read_tiff_rgb8};
+use pvfleet_detector::fusion::Variant;
 use pvfleet_detector::outbox::{Outbox, OutboxLimits};
 use pvfleet_detector::pipeline::{FlightPipeline, Frame, ModuleFootprint};
 use pvfleet_detector::radiometry::{CountsToCelsius, PlanckProfile, Radiometry, Scene};
@@ -127,8 +127,7 @@ fn train_cmd(a: &TrainArgs) -> Result<String, String> {
 fn eval_cmd(a: &EvalArgs) -> Result<String, String> {
     use pvfleet_detector::dataset::Split;
     use pvfleet_detector::train::{
-        delta_t_detections, load, model_detections, reacquire, score, ReacquireStats,
-        TrainConfig,
+        delta_t_detections, load, model_detections, reacquire, score, ReacquireStats, TrainConfig,
     };
     let text =
         std::fs::read_to_string(&a.config).map_err(|e| format!("{}: {e}", a.config.display()))?;
@@ -209,7 +208,10 @@ struct PrPlotArgs {
     #[arg(long)]
     out: PathBuf,
     /// The title above the plot.
-    #[arg(long, default_value = "Precision–recall at IoU 0.5 (simulated test split)")]
+    #[arg(
+        long,
+        default_value = "Precision–recall at IoU 0.5 (simulated test split)"
+    )]
     title: String,
     /// Curves written by `pvdetect eval --curve`.
     #[arg(required = true)]

@@ -1,0 +1,252 @@
+//! What every HTTP answer passes through on its way out and every request on its way in,
+//! before any handler: security headers, per-client rate limits (per IP and per token), and
+//! CORS when (and only when) origins are configured.
+//!
+//! The rate limiter is a token bucket per key (the client's IP; the bearer token's id) in
+//! process memory: a replica limits what reaches it. The health probes and `/metrics` are
+//! not limited. A refused request is answered
+//! `429 Too Many Requests` as problem+json with `Retry-After`, before authentication, so a
+//! flood of bad tokens costs no hashing.
+
+use crate::api::error::ApiError;
+use crate::state::AppState;
+use axum::extract::ConnectInfo;
+use axum::http::{header, HeaderValue, Method};
+use axum::response::{IntoResponse, Response};
+use std::collections::HashMap;
+use std::net::{IpAddr, SocketAddr};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+/// Requests a minute each client may make (0: unlimited), per IP and per token.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RateLimits {
+    /// Per client IP address.
+    pub per_ip: u32,
+    /// Per bearer token (its id).
+    pub per_token: u32,
+}
+
+/// Whom a bucket belongs to.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+enum Client {
+    Ip(IpAddr),
+    Token(String),
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Bucket {
+    tokens: f64,
+    at: Instant,
+}
+
+/// The buckets of every client seen recently.
+#[derive(Debug, Clone)]
+pub struct RateLimiter {
+    limits: RateLimits,
+    buckets: Arc<Mutex<HashMap<Client, Bucket>>>,
+}
+
+/// Above this many clients, full (idle) buckets are forgotten.
+const PRUNE_ABOVE: usize = 10_000;
+
+impl RateLimiter {
+    /// A limiter with no client seen yet.
+    pub fn new(limits: RateLimits) -> Self {
+        RateLimiter {
+            limits,
+            buckets: Arc::new(Mutex::new(HashMap::new())),
+        }
+    }
+
+    /// Takes one request from `client`'s bucket of `per_minute` (burst `per_minute`, refilled
+    /// evenly over the minute); the wait before the next would be allowed when refused.
+    fn take(&self, client: Client, per_minute: u32, now: Instant) -> Result<(), Duration> {
+        if per_minute == 0 {
+            return Ok(());
+        }
+        let cap = per_minute as f64;
+        let rate = cap / 60.0;
+        let mut buckets = self.buckets.lock().unwrap_or_else(|e| e.into_inner());
+        if buckets.len() > PRUNE_ABOVE {
+            buckets.retain(|_, b| b.tokens + now.duration_since(b.at).as_secs_f64() * rate < cap);
+        }
+        let b = buckets.entry(client).or_insert(Bucket {
+            tokens: cap,
+            at: now,
+        });
+        b.tokens = (b.tokens + now.duration_since(b.at).as_secs_f64() * rate).min(cap);
+        b.at = now;
+        if b.tokens >= 1.0 {
+            b.tokens -= 1.0;
+            Ok(())
+        } else {
+            Err(Duration::from_secs_f64((1.0 - b.tokens) / rate))
+        }
+    }
+
+    /// Checks a request of `ip` with `authorization` against both limits: which limit
+    /// refused it (`ip` or `token`) and the wait, when one did.
+    fn check(
+        &self,
+        ip: Option<IpAddr>,
+        authorization: Option<&str>,
+    ) -> Result<(), (&'static str, Duration)> {
+        let now = Instant::now();
+        if let Some(ip) = ip {
+            self.take(Client::Ip(ip), self.limits.per_ip, now)
+                .map_err(|w| ("ip", w))?;
+        }
+        if let Some(id) = authorization.and_then(token_key) {
+            self.take(Client::Token(id), self.limits.per_token, now)
+                .map_err(|w| ("token", w))?;
+        }
+        Ok(())
+    }
+}
+
+/// The bucket key of a bearer token: its public id, never the secret (a token not of pvfleet's
+/// form is keyed by a digest of it).
+fn token_key(authorization: &str) -> Option<String> {
+    let token = authorization.strip_prefix("Bearer ")?.trim();
+    Some(match crate::auth::split(token) {
+        Some((id, _)) => id.to_string(),
+        None => {
+            use sha2::Digest;
+            let d = sha2::Sha256::digest(token.as_bytes());
+            d.iter().take(8).map(|b| format!("{b:02x}")).collect()
+        }
+    })
+}
+
+/// The rate-limiting middleware.
+pub async fn rate_limit(
+    axum::extract::State((limiter, state)): axum::extract::State<(RateLimiter, AppState)>,
+    req: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> Response {
+    // The orchestrator's probes and the metrics scrape are cheap and must not be starved.
+    if matches!(req.uri().path(), "/healthz" | "/readyz" | "/metrics") {
+        return next.run(req).await;
+    }
+    let ip = req
+        .extensions()
+        .get::<ConnectInfo<SocketAddr>>()
+        .map(|c| c.0.ip());
+    let auth = req
+        .headers()
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok());
+    match limiter.check(ip, auth) {
+        Ok(()) => next.run(req).await,
+        Err((scope, wait)) => {
+            state
+                .metrics
+                .rate_limited
+                .get_or_create(&vec![("scope".into(), scope.into())])
+                .inc();
+            let secs = wait.as_secs_f64().ceil().max(1.0) as u64;
+            let mut r = ApiError::TooManyRequests(secs).into_response();
+            r.headers_mut()
+                .insert(header::RETRY_AFTER, HeaderValue::from(secs));
+            r
+        }
+    }
+}
+
+/// The Content-Security-Policy of API answers: nothing may load, nothing may frame them.
+const CSP_API: &str =
+    "default-src 'none'; style-src 'unsafe-inline'; img-src data:; frame-ancestors 'none'";
+/// The interactive API page (vendored Swagger UI: its scripts and styles are inline or ours).
+const CSP_DOCS: &str = "default-src 'self'; script-src 'self' 'unsafe-inline'; style-src 'self' 'unsafe-inline'; img-src 'self' data:; frame-ancestors 'none'";
+
+/// Adds the security headers to every answer (a handler's own values stay).
+pub async fn security_headers(
+    axum::extract::State(hsts): axum::extract::State<bool>,
+    req: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> Response {
+    let docs = req.uri().path().starts_with("/api/v1/docs");
+    let mut r = next.run(req).await;
+    let h = r.headers_mut();
+    let mut set = |name: header::HeaderName, value: &'static str| {
+        h.entry(name)
+            .or_insert_with(|| HeaderValue::from_static(value));
+    };
+    set(header::X_CONTENT_TYPE_OPTIONS, "nosniff");
+    set(header::X_FRAME_OPTIONS, "DENY");
+    set(header::REFERRER_POLICY, "no-referrer");
+    set(
+        header::CONTENT_SECURITY_POLICY,
+        if docs { CSP_DOCS } else { CSP_API },
+    );
+    if hsts {
+        set(
+            header::STRICT_TRANSPORT_SECURITY,
+            "max-age=31536000; includeSubDomains",
+        );
+    }
+    r
+}
+
+/// The CORS layer for `origins` (exact origins, `https://host[:port]`), or none: without
+/// configured origins no CORS header is ever sent and browsers keep other sites out.
+pub fn cors(origins: &[HeaderValue]) -> Option<tower_http::cors::CorsLayer> {
+    use tower_http::cors::{AllowOrigin, CorsLayer};
+    (!origins.is_empty()).then(|| {
+        CorsLayer::new()
+            .allow_origin(AllowOrigin::list(origins.iter().cloned()))
+            .allow_methods([Method::GET, Method::POST, Method::PATCH, Method::DELETE])
+            .allow_headers([
+                header::AUTHORIZATION,
+                header::CONTENT_TYPE,
+                header::CONTENT_ENCODING,
+            ])
+            .max_age(Duration::from_secs(600))
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_bucket_allows_its_burst_then_refills_over_the_minute() {
+        let l = RateLimiter::new(RateLimits {
+            per_ip: 60,
+            per_token: 0,
+        });
+        let t0 = Instant::now();
+        let ip = Client::Ip("10.0.0.1".parse().unwrap());
+        for _ in 0..60 {
+            assert!(l.take(ip.clone(), 60, t0).is_ok());
+        }
+        let wait = l.take(ip.clone(), 60, t0).unwrap_err();
+        assert!((wait.as_secs_f64() - 1.0).abs() < 1e-6, "{wait:?}");
+        // One a second comes back; another client is not affected.
+        assert!(l
+            .take(ip.clone(), 60, t0 + Duration::from_millis(1001))
+            .is_ok());
+        assert!(l.take(ip, 60, t0 + Duration::from_millis(1002)).is_err());
+        assert!(l
+            .take(Client::Ip("10.0.0.2".parse().unwrap()), 60, t0)
+            .is_ok());
+        // 0 is no limit.
+        for _ in 0..1000 {
+            assert!(l.take(Client::Token("x".into()), 0, t0).is_ok());
+        }
+    }
+
+    #[test]
+    fn tokens_are_keyed_by_their_id_never_their_secret() {
+        let token = format!("pvf_{}_{}", "a1b2c3d4e5f6", "9".repeat(64));
+        assert_eq!(
+            token_key(&format!("Bearer {token}")).as_deref(),
+            Some("a1b2c3d4e5f6")
+        );
+        let odd = token_key("Bearer not-a-pvfleet-token").unwrap();
+        assert_eq!(odd.len(), 16);
+        assert!(!odd.contains("not-a"));
+        assert!(token_key("Basic dXNlcjpwYXNz").is_none());
+    }
+}
