@@ -439,6 +439,52 @@ enum StrRule {
     Text,
     /// An identifier that also appears in MQTT topics: no `/`, `+`, `#` or control chars.
     TopicSafe,
+    /// A media link: an absolute URL of an allowed scheme ([`MEDIA_SCHEMES`]) or a relative
+    /// path, with no `..` segment and no backslash (links end up in KML descriptions and
+    /// dashboards: `javascript:`, `data:` or `file:` there would run or read on a viewer's
+    /// machine).
+    MediaLink,
+}
+
+/// The URL schemes a media link may have (lower case); a link without a scheme is a path
+/// relative to the operator's media store.
+pub const MEDIA_SCHEMES: [&str; 4] = ["https", "http", "gs", "s3"];
+
+/// Why a media link is refused, if it is.
+pub fn media_link_problem(link: &str) -> Option<String> {
+    let scheme_end = link.find(':').filter(|i| {
+        link[..*i]
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '+' | '-' | '.'))
+    });
+    let rest = match scheme_end {
+        Some(i) => {
+            let scheme = link[..i].to_ascii_lowercase();
+            if !MEDIA_SCHEMES.contains(&scheme.as_str()) {
+                return Some(format!(
+                    "scheme `{scheme}:` is not allowed (https, http, gs, s3, or a relative path)"
+                ));
+            }
+            let Some(rest) = link[i + 1..].strip_prefix("//") else {
+                return Some(format!("must be {scheme}://host/path"));
+            };
+            rest
+        }
+        None if link.starts_with('/') => {
+            return Some("must be a URL or a relative path, not an absolute path".into())
+        }
+        None => link,
+    };
+    if rest.contains('\\') {
+        return Some("must not contain a backslash".into());
+    }
+    let path = rest.split(['?', '#']).next().unwrap_or("");
+    // Percent-encoded dots are dots to whoever follows the link.
+    let decoded = path.replace("%2e", ".").replace("%2E", ".");
+    if decoded.split('/').any(|seg| seg == "..") {
+        return Some("must not contain a `..` path segment".into());
+    }
+    None
 }
 
 impl Validator<'_> {
@@ -480,10 +526,16 @@ impl Validator<'_> {
         {
             let what = match rule {
                 StrRule::TopicSafe => "must not contain '/', '+', '#' or control characters",
-                StrRule::Text => "must not contain control characters",
+                StrRule::Text | StrRule::MediaLink => "must not contain control characters",
             };
             self.push(ptr, ProblemKind::OutOfRange, what.into());
             return None;
+        }
+        if matches!(rule, StrRule::MediaLink) {
+            if let Some(why) = media_link_problem(s) {
+                self.push(ptr, ProblemKind::OutOfRange, why);
+                return None;
+            }
         }
         Some(s.clone())
     }
@@ -858,8 +910,8 @@ impl Validator<'_> {
         let mut media = Media::default();
         for (k, val) in obj {
             match k.as_str() {
-                "rgb" => media.rgb = self.string(val, &format!("{ptr}/rgb"), StrRule::Text),
-                "tiff" => media.tiff = self.string(val, &format!("{ptr}/tiff"), StrRule::Text),
+                "rgb" => media.rgb = self.string(val, &format!("{ptr}/rgb"), StrRule::MediaLink),
+                "tiff" => media.tiff = self.string(val, &format!("{ptr}/tiff"), StrRule::MediaLink),
                 _ => {
                     media.extra.insert(k.clone(), val.clone());
                 }

@@ -504,3 +504,33 @@ fn reference_temperature_and_irradiance_ranges() {
     v["detections"][0]["irradiance_Wm2"] = json!("bright");
     rejects(&v, "/detections/0/irradiance_Wm2", "");
 }
+
+#[test]
+fn media_links_are_urls_of_allowed_schemes_or_relative_paths() {
+    for ok in [
+        "gs://bucket/vid123_03456.jpg",
+        "https://media.example.com/f/1.jpg?sig=a..b",
+        "S3://bucket/key.tif",
+        "flights/2025-09-30/f001.jpg",
+    ] {
+        let v = with(design_example(), "/detections/0/media/rgb", json!(ok));
+        assert!(parse(&v).is_ok(), "{ok}: {:?}", parse(&v).err());
+    }
+    for (bad, says) in [
+        ("javascript:alert(1)", "scheme `javascript:` is not allowed"),
+        ("JaVaScRiPt:alert(1)", "scheme `javascript:` is not allowed"),
+        (
+            "data:text/html,<script>x</script>",
+            "scheme `data:` is not allowed",
+        ),
+        ("file:///etc/passwd", "scheme `file:` is not allowed"),
+        ("https:evil", "must be https://host/path"),
+        ("/etc/passwd", "not an absolute path"),
+        ("../../etc/passwd", "`..` path segment"),
+        ("https://h/a/%2e%2e/b", "`..` path segment"),
+        ("flights\\..\\x", "backslash"),
+    ] {
+        let v = with(design_example(), "/detections/0/media/tiff", json!(bad));
+        rejects(&v, "/detections/0/media/tiff", says);
+    }
+}
