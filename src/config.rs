@@ -266,8 +266,8 @@ impl Layer {
     }
 }
 
-/// The resolved service configuration.
-#[derive(Debug, Clone)]
+/// The resolved service configuration (its `Debug` redacts passwords: it may be logged).
+#[derive(Clone)]
 pub struct Config {
     /// PostgreSQL or SQLite URL (kept out of logs: see [`Config::redacted_database_url`]).
     pub database_url: String,
@@ -299,6 +299,28 @@ pub struct Config {
     pub rate_limits: crate::api::guard::RateLimits,
     /// Origins allowed by CORS (none: no CORS headers).
     pub cors_allowed_origins: Vec<axum::http::HeaderValue>,
+}
+
+impl std::fmt::Debug for Config {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Config")
+            .field("database_url", &self.redacted_database_url())
+            .field("data_dir", &self.data_dir)
+            .field("embedded_mqtt", &self.embedded_mqtt)
+            .field("listen", &self.listen)
+            .field("log_format", &self.log_format)
+            .field("log_level", &self.log_level)
+            .field("db_max_connections", &self.db_max_connections)
+            .field("limits", &self.limits)
+            .field("request_timeout", &self.request_timeout)
+            .field("shutdown_grace", &self.shutdown_grace)
+            .field("mqtt", &self.mqtt)
+            .field("modbus", &self.modbus)
+            .field("public_url", &self.public_url)
+            .field("rate_limits", &self.rate_limits)
+            .field("cors_allowed_origins", &self.cors_allowed_origins)
+            .finish()
+    }
 }
 
 impl Config {
@@ -636,6 +658,19 @@ mod tests {
         })
         .unwrap_err();
         assert!(e.to_string().contains("public_url"), "{e}");
+    }
+
+    #[test]
+    fn a_logged_configuration_shows_no_password() {
+        let c = Config::resolve(Layer {
+            database_url: Some("postgres://pv:db-secret@h:5432/pvfleet".into()),
+            mqtt_url: Some("mqtt://svc:mqtt-secret@broker:1883".into()),
+            ..Default::default()
+        })
+        .unwrap();
+        let shown = format!("{c:?}");
+        assert!(!shown.contains("db-secret") && !shown.contains("mqtt-secret"), "{shown}");
+        assert!(shown.contains("pv:***@h") && shown.contains("\"svc\", \"***\""), "{shown}");
     }
 
     #[test]

@@ -26,8 +26,8 @@ use serde_json::{json, Value};
 use std::time::Duration;
 use tokio::sync::{mpsc, watch};
 
-/// Where and how to connect.
-#[derive(Debug, Clone, PartialEq)]
+/// Where and how to connect (its `Debug` shows `***` for the password).
+#[derive(Clone, PartialEq)]
 pub struct MqttSettings {
     /// Broker host.
     pub host: String,
@@ -39,6 +39,21 @@ pub struct MqttSettings {
     pub client_id: String,
     /// Shared-subscription group (`$share/{group}/…`) so replicas split the load.
     pub shared_group: Option<String>,
+}
+
+impl std::fmt::Debug for MqttSettings {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("MqttSettings")
+            .field("host", &self.host)
+            .field("port", &self.port)
+            .field(
+                "credentials",
+                &self.credentials.as_ref().map(|(user, _)| (user, "***")),
+            )
+            .field("client_id", &self.client_id)
+            .field("shared_group", &self.shared_group)
+            .finish()
+    }
 }
 
 impl MqttSettings {
