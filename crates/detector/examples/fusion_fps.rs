@@ -44,18 +44,21 @@ fn main() {
     let mut rows = Vec::new();
     let mut run = |name: &str,
                    det: &mut dyn Detector,
-                   set: &[pvfleet_detector::dataset::Sample]| {
+                   set: &[pvfleet_detector::dataset::Sample],
+                   uses_rgb: bool| {
         let mut ms = Vec::new();
         let (mut found, mut truths, mut hits) = (0, 0, 0);
         for s in set {
             let t = Instant::now();
-            // The RGB camera's frame onto the thermal grid by the calibrated homography.
-            let rgb = register_rgb(&s.rgb_raw, s.rgb_size, &s.homography, (640, 512));
+            // The RGB camera's frame onto the thermal grid by the calibrated homography
+            // (for the detectors that look at it).
+            let rgb = uses_rgb
+                .then(|| register_rgb(&s.rgb_raw, s.rgb_size, &s.homography, (640, 512)));
             let view = FrameView {
                 temps: &s.temps,
                 width: 640,
                 height: 512,
-                rgb: Some(&rgb),
+                rgb: rgb.as_deref(),
                 modules: &s.modules,
             };
             let hot = det.detect(&view);
@@ -96,6 +99,7 @@ fn main() {
         "fusion, 640 × 512 from 20–60 m (downscale 1)",
         &mut fusion,
         &survey_frames,
+        true,
     );
     let mut single = FusionDetector::load(&weights, Variant::Fusion)
         .expect("shipped weights")
@@ -104,17 +108,20 @@ fn main() {
         "fusion, one rendering (ironbow), 640 × 512 from 20–60 m (downscale 1)",
         &mut single,
         &survey_frames,
+        true,
     );
     fusion.downscale = 4;
     run(
         "fusion, 640 × 512 from 5–15 m (downscale 4 to 160 × 128)",
         &mut fusion,
         &low_frames,
+        true,
     );
     run(
         "ΔT detector (anchor), 640 × 512 from 20–60 m",
         &mut DeltaT::default(),
         &survey_frames,
+        false,
     );
     println!(
         "Median of {frames} test-split frames per row, 640 × 512 thermal + RGB registered onto it, {} threads:",

@@ -875,30 +875,27 @@ pub fn score(
 }
 
 /// The precision–recall curve at IoU 0.5 of all classes' detections together (micro
-/// average), as `(recall, precision, confidence)` at most 200 points, recall rising.
+/// average), as `(recall, precision, confidence)`, recall rising.
 fn pr_curve((scored, n_gt, _): &(Scored, Vec<usize>, Vec<Vec<bool>>)) -> Vec<[f64; 3]> {
     let total: usize = n_gt.iter().sum();
     let mut all: Vec<(f32, bool)> = scored.iter().flatten().copied().collect();
     all.sort_by(|a, b| b.0.total_cmp(&a.0));
     let (mut tp, mut fp) = (0usize, 0usize);
-    let mut points = Vec::with_capacity(all.len());
-    for (conf, hit) in &all {
+    // A point at each true positive (where recall steps up, precision is at its peak), and
+    // the last detection's: at most one per truth, however long the low-confidence tail.
+    let mut out = Vec::new();
+    for (k, (conf, hit)) in all.iter().enumerate() {
         if *hit {
             tp += 1;
         } else {
             fp += 1;
         }
-        points.push([
-            tp as f64 / total.max(1) as f64,
-            tp as f64 / (tp + fp) as f64,
-            *conf as f64,
-        ]);
-    }
-    let step = points.len().div_ceil(200).max(1);
-    let mut out: Vec<[f64; 3]> = points.iter().step_by(step).copied().collect();
-    if let Some(last) = points.last() {
-        if out.last() != Some(last) {
-            out.push(*last);
+        if *hit || k + 1 == all.len() {
+            out.push([
+                tp as f64 / total.max(1) as f64,
+                tp as f64 / (tp + fp) as f64,
+                *conf as f64,
+            ]);
         }
     }
     out
@@ -962,7 +959,7 @@ mod tests {
         let s = evaluate(&net, &cfg.dataset().unwrap(), Variant::Fusion, 6, 0.3);
         assert_eq!(s.frames, 6);
         assert!((0.0..=1.0).contains(&s.map50) && s.fps > 0.0);
-        assert!(!s.pr_curve.is_empty() && s.pr_curve.len() <= 201);
+        assert!(!s.pr_curve.is_empty() && s.pr_curve.len() <= s.truths + 1);
         assert!(s
             .pr_curve
             .windows(2)
