@@ -669,8 +669,14 @@ mod tests {
         })
         .unwrap();
         let shown = format!("{c:?}");
-        assert!(!shown.contains("db-secret") && !shown.contains("mqtt-secret"), "{shown}");
-        assert!(shown.contains("pv:***@h") && shown.contains("\"svc\", \"***\""), "{shown}");
+        assert!(
+            !shown.contains("db-secret") && !shown.contains("mqtt-secret"),
+            "{shown}"
+        );
+        assert!(
+            shown.contains("pv:***@h") && shown.contains("\"svc\", \"***\""),
+            "{shown}"
+        );
     }
 
     #[test]

@@ -15,12 +15,18 @@ pub fn receipts_topic(site: &str, uav: &str) -> String {
     format!("pvfleet/v1/sites/{site}/uavs/{uav}/receipts")
 }
 
+/// Whether a topic level can be a site or UAV id: not empty, no MQTT wildcard, no control
+/// character (NUL included: no id holds one, and PostgreSQL text cannot).
+fn is_id_level(level: &str) -> bool {
+    !level.is_empty() && !level.contains(['+', '#']) && !level.chars().any(char::is_control)
+}
+
 /// `(site_id, uav_id)` of a reports topic; `None` for any other topic.
 pub fn parse_reports_topic(topic: &str) -> Option<(String, String)> {
     let parts: Vec<&str> = topic.split('/').collect();
     match parts.as_slice() {
         ["pvfleet", "v1", "sites", site, "uavs", uav, "reports"]
-            if !site.is_empty() && !uav.is_empty() =>
+            if is_id_level(site) && is_id_level(uav) =>
         {
             Some((site.to_string(), uav.to_string()))
         }
@@ -119,5 +125,18 @@ mod tests {
             parse_reports_topic("pvfleet/v1/sites//uavs/U1/reports"),
             None
         );
+        // Found by the fuzzer (fuzz/fuzz_targets/topic.rs): NULs and wildcards in an id
+        // level were taken as a site id.
+        for bad in ["PV-PLAN\0\0\0+", "S+", "S#", "S\u{7f}"] {
+            assert_eq!(
+                parse_reports_topic(&format!("pvfleet/v1/sites/{bad}/uavs/U1/reports")),
+                None,
+                "{bad:?}"
+            );
+            assert_eq!(
+                parse_reports_topic(&format!("pvfleet/v1/sites/S1/uavs/{bad}/reports")),
+                None
+            );
+        }
     }
 }

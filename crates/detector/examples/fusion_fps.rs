@@ -52,8 +52,8 @@ fn main() {
             let t = Instant::now();
             // The RGB camera's frame onto the thermal grid by the calibrated homography
             // (for the detectors that look at it).
-            let rgb = uses_rgb
-                .then(|| register_rgb(&s.rgb_raw, s.rgb_size, &s.homography, (640, 512)));
+            let rgb =
+                uses_rgb.then(|| register_rgb(&s.rgb_raw, s.rgb_size, &s.homography, (640, 512)));
             let view = FrameView {
                 temps: &s.temps,
                 width: 640,

@@ -35,12 +35,12 @@ pub fn pr_svg(title: &str, curves: &[Curve]) -> String {
     );
     for k in 0..=10 {
         let v = k as f64 / 10.0;
-        let _ = write!(
+        let _ = writeln!(
             s,
             "<line x1=\"{0}\" y1=\"{1}\" x2=\"{0}\" y2=\"{2}\" stroke=\"#ddd\"/>\
              <line x1=\"{3}\" y1=\"{4}\" x2=\"{5}\" y2=\"{4}\" stroke=\"#ddd\"/>\
              <text x=\"{0}\" y=\"{6}\" text-anchor=\"middle\">{v:.1}</text>\
-             <text x=\"{7}\" y=\"{8}\" text-anchor=\"end\">{v:.1}</text>\n",
+             <text x=\"{7}\" y=\"{8}\" text-anchor=\"end\">{v:.1}</text>",
             x(v),
             top,
             top + size_y,
