@@ -440,7 +440,7 @@ enum StrRule {
     /// An identifier that also appears in MQTT topics: no `/`, `+`, `#` or control chars.
     TopicSafe,
     /// A media link: an absolute URL of an allowed scheme ([`MEDIA_SCHEMES`]) or a relative
-    /// path, with no `..` segment and no backslash (links end up in KML descriptions and
+    /// path, with no `..` segment (`/` or `\` separated; links end up in KML descriptions and
     /// dashboards: `javascript:`, `data:` or `file:` there would run or read on a viewer's
     /// machine).
     MediaLink,
@@ -475,13 +475,11 @@ pub fn media_link_problem(link: &str) -> Option<String> {
         }
         None => link,
     };
-    if rest.contains('\\') {
-        return Some("must not contain a backslash".into());
-    }
     let path = rest.split(['?', '#']).next().unwrap_or("");
-    // Percent-encoded dots are dots to whoever follows the link.
+    // Percent-encoded dots are dots to whoever follows the link, and some servers take a
+    // backslash for a slash.
     let decoded = path.replace("%2e", ".").replace("%2E", ".");
-    if decoded.split('/').any(|seg| seg == "..") {
+    if decoded.split(['/', '\\']).any(|seg| seg == "..") {
         return Some("must not contain a `..` path segment".into());
     }
     None

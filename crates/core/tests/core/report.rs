@@ -512,6 +512,7 @@ fn media_links_are_urls_of_allowed_schemes_or_relative_paths() {
         "https://media.example.com/f/1.jpg?sig=a..b",
         "S3://bucket/key.tif",
         "flights/2025-09-30/f001.jpg",
+        "gs://b/a\\b\\tc.jpg",
     ] {
         let v = with(design_example(), "/detections/0/media/rgb", json!(ok));
         assert!(parse(&v).is_ok(), "{ok}: {:?}", parse(&v).err());
@@ -528,7 +529,7 @@ fn media_links_are_urls_of_allowed_schemes_or_relative_paths() {
         ("/etc/passwd", "not an absolute path"),
         ("../../etc/passwd", "`..` path segment"),
         ("https://h/a/%2e%2e/b", "`..` path segment"),
-        ("flights\\..\\x", "backslash"),
+        ("flights\\..\\x", "`..` path segment"),
     ] {
         let v = with(design_example(), "/detections/0/media/tiff", json!(bad));
         rejects(&v, "/detections/0/media/tiff", says);
