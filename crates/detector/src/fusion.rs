@@ -434,7 +434,13 @@ mod tests {
 
     #[test]
     fn a_few_training_steps_lower_the_loss() {
+        // Seeded (under the lock: the generator is global), so the start is the same on
+        // every run; unseeded, one start in many fell short of the bar.
+        let _one_at_a_time = crate::TRAINING_LOCK
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
         let dev = Device::flex().autodiff();
+        dev.seed(2025);
         let mut net = FusionNet::new(&dev);
         let mut opt = AdamWConfig::new().init();
         let b = batch(4, &dev);

@@ -29,6 +29,11 @@ pub mod reacquire;
 pub mod synth;
 pub mod train;
 
+/// Training seeds burn's one global generator: tests that initialise or train networks take
+/// this lock, so that parallel tests do not draw from each other's seeds.
+#[cfg(test)]
+pub(crate) static TRAINING_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 /// Installs rustls' ring crypto provider for the publishers' TLS (HTTPS, MQTT over TLS);
 /// idempotent.
 pub fn install_tls_provider() {
