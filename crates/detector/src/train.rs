@@ -936,7 +936,9 @@ mod tests {
 
     #[test]
     fn a_short_run_trains_saves_resumes_and_scores() {
-        let _one_at_a_time = crate::TRAINING_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+        let _one_at_a_time = crate::TRAINING_LOCK
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
         let dir = tempfile_dir("short");
         let cfg = TrainConfig::from_toml(
             "steps = 6\nbatch = 2\nwidth = 64\nheight = 48\nframes = 12\ncheckpoint_every = 3\n",
@@ -1023,7 +1025,9 @@ mod tests {
             "steps = 6\nbatch = 2\nwidth = 64\nheight = 48\nframes = 12\ncheckpoint_every = 3\n",
         )
         .unwrap();
-        let _one_at_a_time = crate::TRAINING_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+        let _one_at_a_time = crate::TRAINING_LOCK
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
         let whole = tempfile_dir("resume").join("whole");
         let cut = tempfile_dir("resume").join("cut");
         train(&cfg, &whole, |_, _, _| {}).unwrap();
