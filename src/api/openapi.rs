@@ -488,6 +488,58 @@ impl Modify for Security {
     }
 }
 
+/// Adds the rate limit's `429` answer (problem+json with `Retry-After`) to every operation
+/// the limit applies to: all but the health probes and `/metrics`.
+struct RateLimited;
+
+impl Modify for RateLimited {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        use utoipa::openapi::header::HeaderBuilder;
+        use utoipa::openapi::{ContentBuilder, Ref, ResponseBuilder};
+        let answer = ResponseBuilder::new()
+            .description(
+                "Too many requests: this client's IP or token is over its rate limit \
+                 (rate_limit_per_ip, rate_limit_per_token); retry after Retry-After seconds",
+            )
+            .header(
+                "Retry-After",
+                HeaderBuilder::new()
+                    .schema(utoipa::openapi::schema::Object::with_type(
+                        utoipa::openapi::schema::Type::Integer,
+                    ))
+                    .description(Some("Seconds to wait"))
+                    .build(),
+            )
+            .content(
+                "application/problem+json",
+                ContentBuilder::new()
+                    .schema(Some(Ref::from_schema_name("Problem")))
+                    .build(),
+            )
+            .build();
+        for (path, item) in openapi.paths.paths.iter_mut() {
+            if matches!(path.as_str(), "/healthz" | "/readyz" | "/metrics") {
+                continue;
+            }
+            for op in [
+                &mut item.get,
+                &mut item.post,
+                &mut item.patch,
+                &mut item.delete,
+                &mut item.put,
+            ]
+            .into_iter()
+            .flatten()
+            {
+                op.responses
+                    .responses
+                    .entry("429".into())
+                    .or_insert_with(|| answer.clone().into());
+            }
+        }
+    }
+}
+
 /// The API description.
 #[derive(OpenApi)]
 #[openapi(
@@ -496,7 +548,7 @@ impl Modify for Security {
         description = "Fleet consolidation of UAV PV-inspection reports into one geo-located defect list: ingest, dashboards, GIS exports and SCADA polling. Errors are RFC 9457 problem+json.",
         license(name = "MIT OR Apache-2.0"),
     ),
-    modifiers(&Security),
+    modifiers(&Security, &RateLimited),
     paths(
         super::healthz, super::readyz, super::metrics,
         super::post_report, super::get_report, super::get_defect,
