@@ -55,11 +55,8 @@ fn main() {
             let rgb =
                 uses_rgb.then(|| register_rgb(&s.rgb_raw, s.rgb_size, &s.homography, (640, 512)));
             let view = FrameView {
-                temps: &s.temps,
-                width: 640,
-                height: 512,
                 rgb: rgb.as_deref(),
-                modules: &s.modules,
+                ..FrameView::of(s)
             };
             let hot = det.detect(&view);
             ms.push(t.elapsed().as_secs_f64() * 1000.0);
@@ -87,14 +84,7 @@ fn main() {
     };
     let mut fusion = FusionDetector::load(&weights, Variant::Fusion).expect("shipped weights");
     // One warm-up frame (allocations, the weights' first touch).
-    let s = &survey_frames[0];
-    fusion.detect(&FrameView {
-        temps: &s.temps,
-        width: 640,
-        height: 512,
-        rgb: Some(&s.rgb),
-        modules: &s.modules,
-    });
+    fusion.detect(&FrameView::of(&survey_frames[0]));
     run(
         "fusion, 640 × 512 from 20–60 m (downscale 1)",
         &mut fusion,

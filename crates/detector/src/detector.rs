@@ -30,6 +30,19 @@ pub struct FrameView<'a> {
     pub modules: &'a [ModuleInFrame],
 }
 
+impl<'a> FrameView<'a> {
+    /// A simulated sample as the pipeline would see it (its registered RGB frame included).
+    pub fn of(s: &'a crate::dataset::Sample) -> FrameView<'a> {
+        FrameView {
+            temps: &s.temps,
+            width: s.camera.width as usize,
+            height: s.camera.height as usize,
+            rgb: Some(&s.rgb),
+            modules: &s.modules,
+        }
+    }
+}
+
 /// A per-frame defect detector.
 pub trait Detector {
     /// Its name in logs and tables.
@@ -287,13 +300,7 @@ mod tests {
         let (mut truths, mut hits, mut on_module) = (0, 0, 0);
         for i in indices(data.seed, Split::Test, 30) {
             let s = sample(&data, i);
-            let view = FrameView {
-                temps: &s.temps,
-                width: data.width as usize,
-                height: data.height as usize,
-                rgb: Some(&s.rgb),
-                modules: &s.modules,
-            };
+            let view = FrameView::of(&s);
             let found = det.detect(&view);
             on_module += found.iter().filter(|h| !h.module_id.is_empty()).count();
             for g in &s.boxes {

@@ -36,26 +36,65 @@ pub enum FrameError {
     },
 }
 
-/// Reads a 16-bit single-channel TIFF: (width, height, counts row-major).
-pub fn read_tiff16(path: &Path) -> Result<(u32, u32, Vec<u16>), FrameError> {
-    let bad = |message: String| FrameError::Tiff {
+/// Opens and decodes a TIFF: (width, height, samples), any sample type.
+fn decode_tiff(path: &Path) -> Result<(u32, u32, tiff::decoder::DecodingResult), FrameError> {
+    let bad = |e: tiff::TiffError| FrameError::Tiff {
         path: path.to_path_buf(),
-        message,
+        message: e.to_string(),
     };
     let file = std::fs::File::open(path).map_err(|source| FrameError::Io {
         path: path.to_path_buf(),
         source,
     })?;
-    let mut dec = tiff::decoder::Decoder::new(std::io::BufReader::new(file))
-        .map_err(|e| bad(e.to_string()))?;
-    let (w, h) = dec.dimensions().map_err(|e| bad(e.to_string()))?;
-    match dec.read_image().map_err(|e| bad(e.to_string()))? {
-        tiff::decoder::DecodingResult::U16(v) if v.len() == (w * h) as usize => Ok((w, h, v)),
-        tiff::decoder::DecodingResult::U16(_) => {
-            Err(bad("more than one channel; a thermal frame has one".into()))
+    let mut dec = tiff::decoder::Decoder::new(std::io::BufReader::new(file)).map_err(bad)?;
+    let (w, h) = dec.dimensions().map_err(bad)?;
+    Ok((w, h, dec.read_image().map_err(bad)?))
+}
+
+/// Writes an uncompressed TIFF of colour type `C`.
+fn encode_tiff<C: tiff::encoder::colortype::ColorType>(
+    path: &Path,
+    width: u32,
+    height: u32,
+    data: &[C::Inner],
+) -> Result<(), FrameError>
+where
+    [C::Inner]: tiff::encoder::TiffValue,
+{
+    let bad = |e: tiff::TiffError| FrameError::Tiff {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    };
+    let file = std::fs::File::create(path).map_err(|source| FrameError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    tiff::encoder::TiffEncoder::new(std::io::BufWriter::new(file))
+        .map_err(bad)?
+        .write_image::<C>(width, height, data)
+        .map_err(bad)
+}
+
+fn wrong_kind(path: &Path, message: &str) -> FrameError {
+    FrameError::Tiff {
+        path: path.to_path_buf(),
+        message: message.into(),
+    }
+}
+
+/// Reads a 16-bit single-channel TIFF: (width, height, counts row-major).
+pub fn read_tiff16(path: &Path) -> Result<(u32, u32, Vec<u16>), FrameError> {
+    match decode_tiff(path)? {
+        (w, h, tiff::decoder::DecodingResult::U16(v)) if v.len() == (w * h) as usize => {
+            Ok((w, h, v))
         }
-        _ => Err(bad(
-            "not 16-bit samples; a radiometric frame is 16-bit".into()
+        (_, _, tiff::decoder::DecodingResult::U16(_)) => Err(wrong_kind(
+            path,
+            "more than one channel; a thermal frame has one",
+        )),
+        _ => Err(wrong_kind(
+            path,
+            "not 16-bit samples; a radiometric frame is 16-bit",
         )),
     }
 }
@@ -67,57 +106,22 @@ pub fn write_tiff16(
     height: u32,
     counts: &[u16],
 ) -> Result<(), FrameError> {
-    let io = |source| FrameError::Io {
-        path: path.to_path_buf(),
-        source,
-    };
-    let file = std::fs::File::create(path).map_err(io)?;
-    let mut enc = tiff::encoder::TiffEncoder::new(std::io::BufWriter::new(file)).map_err(|e| {
-        FrameError::Tiff {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        }
-    })?;
-    enc.write_image::<tiff::encoder::colortype::Gray16>(width, height, counts)
-        .map_err(|e| FrameError::Tiff {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        })
+    encode_tiff::<tiff::encoder::colortype::Gray16>(path, width, height, counts)
 }
 
 /// Reads an 8-bit RGB TIFF (the payload's visible frame): (width, height, RGB interleaved).
 pub fn read_tiff_rgb8(path: &Path) -> Result<(u32, u32, Vec<u8>), FrameError> {
-    let bad = |message: String| FrameError::Tiff {
-        path: path.to_path_buf(),
-        message,
-    };
-    let file = std::fs::File::open(path).map_err(|source| FrameError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    let mut dec = tiff::decoder::Decoder::new(std::io::BufReader::new(file))
-        .map_err(|e| bad(e.to_string()))?;
-    let (w, h) = dec.dimensions().map_err(|e| bad(e.to_string()))?;
-    match dec.read_image().map_err(|e| bad(e.to_string()))? {
-        tiff::decoder::DecodingResult::U8(v) if v.len() == (w * h * 3) as usize => Ok((w, h, v)),
-        _ => Err(bad("not an 8-bit RGB image".into())),
+    match decode_tiff(path)? {
+        (w, h, tiff::decoder::DecodingResult::U8(v)) if v.len() == (w * h * 3) as usize => {
+            Ok((w, h, v))
+        }
+        _ => Err(wrong_kind(path, "not an 8-bit RGB image")),
     }
 }
 
 /// Writes an 8-bit RGB TIFF (uncompressed).
 pub fn write_tiff_rgb8(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result<(), FrameError> {
-    let tiff_err = |e: tiff::TiffError| FrameError::Tiff {
-        path: path.to_path_buf(),
-        message: e.to_string(),
-    };
-    let file = std::fs::File::create(path).map_err(|source| FrameError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    tiff::encoder::TiffEncoder::new(std::io::BufWriter::new(file))
-        .map_err(tiff_err)?
-        .write_image::<tiff::encoder::colortype::RGB8>(width, height, rgb)
-        .map_err(tiff_err)
+    encode_tiff::<tiff::encoder::colortype::RGB8>(path, width, height, rgb)
 }
 
 /// One line of the pose log.

@@ -196,7 +196,14 @@ pub struct TrainLog {
     pub log: Vec<StepLog>,
 }
 
-/// Saves the weights and the progress, each through a temporary file renamed into place.
+/// A file that could not be read or written, and why.
+fn file_error(path: &Path, why: impl std::fmt::Display) -> TrainError {
+    TrainError::File {
+        path: path.to_path_buf(),
+        message: why.to_string(),
+    }
+}
+
 /// Where a run keeps its optimiser's state (AdamW's moments), so a resumed run continues
 /// the same optimisation.
 fn optimiser_path(dir: &Path) -> PathBuf {
@@ -244,39 +251,37 @@ fn save(
     dir: &Path,
     log: &TrainLog,
 ) -> Result<(), TrainError> {
-    let file = |path: &Path, message: String| TrainError::File {
-        path: path.to_path_buf(),
-        message,
-    };
-    std::fs::create_dir_all(dir).map_err(|e| file(dir, e.to_string()))?;
+    std::fs::create_dir_all(dir).map_err(|e| file_error(dir, e))?;
     let w = weights_path(dir);
     let tmp = dir.join("model.safetensors.tmp");
     let mut store = SafetensorsStore::from_file(&tmp);
-    net.save_into(&mut store)
-        .map_err(|e| file(&tmp, e.to_string()))?;
-    std::fs::rename(&tmp, &w).map_err(|e| file(&w, e.to_string()))?;
-    let ids = param_ids_path(dir);
-    let text = serde_json::to_string(&param_ids(net)).expect("ids serialise");
-    std::fs::write(ids.with_extension("json.tmp"), text).map_err(|e| file(&ids, e.to_string()))?;
-    std::fs::rename(ids.with_extension("json.tmp"), &ids).map_err(|e| file(&ids, e.to_string()))?;
+    net.save_into(&mut store).map_err(|e| file_error(&tmp, e))?;
+    std::fs::rename(&tmp, &w).map_err(|e| file_error(&w, e))?;
+    // A JSON file written whole, then renamed into place.
+    let json = |path: &Path, text: String| {
+        let tmp = path.with_extension("json.tmp");
+        std::fs::write(&tmp, text).map_err(|e| file_error(path, e))?;
+        std::fs::rename(&tmp, path).map_err(|e| file_error(path, e))
+    };
+    json(
+        &param_ids_path(dir),
+        serde_json::to_string(&param_ids(net)).expect("ids serialise"),
+    )?;
     let o = optimiser_path(dir);
     let tmp = dir.join("optimizer.tmp.bpk");
-    opt.save(&tmp).map_err(|e| file(&tmp, e.to_string()))?;
-    std::fs::rename(&tmp, &o).map_err(|e| file(&o, e.to_string()))?;
-    let p = progress_path(dir);
-    let text = serde_json::to_string_pretty(log).expect("the log serialises");
-    std::fs::write(p.with_extension("json.tmp"), text).map_err(|e| file(&p, e.to_string()))?;
-    std::fs::rename(p.with_extension("json.tmp"), &p).map_err(|e| file(&p, e.to_string()))
+    opt.save(&tmp).map_err(|e| file_error(&tmp, e))?;
+    std::fs::rename(&tmp, &o).map_err(|e| file_error(&o, e))?;
+    json(
+        &progress_path(dir),
+        serde_json::to_string_pretty(log).expect("the log serialises"),
+    )
 }
 
 /// Loads weights into a fresh network on `dev`.
 pub fn load(path: &Path, dev: &Device) -> Result<FusionNet, TrainError> {
     let mut net = FusionNet::new(dev);
     let mut store = SafetensorsStore::from_file(path);
-    net.load_from(&mut store).map_err(|e| TrainError::File {
-        path: path.to_path_buf(),
-        message: e.to_string(),
-    })?;
+    net.load_from(&mut store).map_err(|e| file_error(path, e))?;
     Ok(net)
 }
 
@@ -299,10 +304,8 @@ pub fn train(
     };
     let mut net = FusionNet::new(&dev);
     if let Ok(text) = std::fs::read_to_string(progress_path(dir)) {
-        let prior: TrainLog = serde_json::from_str(&text).map_err(|e| TrainError::File {
-            path: progress_path(dir),
-            message: e.to_string(),
-        })?;
+        let prior: TrainLog =
+            serde_json::from_str(&text).map_err(|e| file_error(&progress_path(dir), e))?;
         if prior.config != *cfg {
             return Err(TrainError::Config(format!(
                 "{} holds a run of another configuration: use a new folder",
@@ -316,21 +319,13 @@ pub fn train(
     let mut opt = AdamWConfig::new().init();
     // A run from before the optimiser was saved resumes with fresh moments.
     if log.steps_done > 0 && optimiser_path(dir).exists() {
-        let text = std::fs::read_to_string(param_ids_path(dir)).map_err(|e| TrainError::File {
-            path: param_ids_path(dir),
-            message: e.to_string(),
-        })?;
-        let ids: Vec<u64> = serde_json::from_str(&text).map_err(|e| TrainError::File {
-            path: param_ids_path(dir),
-            message: e.to_string(),
-        })?;
+        let ids_path = param_ids_path(dir);
+        let text = std::fs::read_to_string(&ids_path).map_err(|e| file_error(&ids_path, e))?;
+        let ids: Vec<u64> = serde_json::from_str(&text).map_err(|e| file_error(&ids_path, e))?;
         net = with_param_ids(net, &ids);
         opt = opt
             .load(optimiser_path(dir))
-            .map_err(|e| TrainError::File {
-                path: optimiser_path(dir),
-                message: e.to_string(),
-            })?;
+            .map_err(|e| file_error(&optimiser_path(dir), e))?;
     }
     let weights = LossWeights {
         boxes: cfg.lambda_box,
@@ -561,13 +556,7 @@ pub fn model_detections(
 pub fn delta_t_detections(s: &Sample) -> (Vec<Detected>, f64) {
     use crate::detector::{DeltaT, Detector, FrameView};
     let t = std::time::Instant::now();
-    let hot = DeltaT::default().detect(&FrameView {
-        temps: &s.temps,
-        width: s.camera.width as usize,
-        height: s.camera.height as usize,
-        rgb: Some(&s.rgb),
-        modules: &s.modules,
-    });
+    let hot = DeltaT::default().detect(&FrameView::of(s));
     let seconds = t.elapsed().as_secs_f64();
     let found = hot
         .iter()
@@ -646,34 +635,29 @@ pub fn reacquire(
     mut detect: impl FnMut(&Sample) -> Vec<Detected>,
 ) -> Vec<Detected> {
     use crate::dataset::{reshoot, Reshot};
-    // Near nadir a yaw–pitch gimbal turns far in yaw to tilt sideways, so the re-shot
-    // view is turned by up to 90°: the controller turns it back about the principal point
-    // (the turn is known from the gimbal angles) before the detector sees it.
     use crate::reacquire::{GimbalLimits, Reacquisition, Verdict};
     let mut policy = Reacquisition::new(rule.tau_ra, rule.max_area_px, rule.budget);
     policy.tau_confirm = rule.tau_confirm;
     policy.confirm_radius_px = rule.radius_px;
     let limits = GimbalLimits::h20t();
+    let centre = |x: &Detected| {
+        (
+            ((x.bbox.0 + x.bbox.2) / 2.0) as f64,
+            ((x.bbox.1 + x.bbox.3) / 2.0) as f64,
+        )
+    };
+    let mut found = found;
     let mut order: Vec<usize> = (0..found.len()).collect();
     order.sort_by(|a, b| found[*b].conf.total_cmp(&found[*a].conf));
     let mut keep = vec![true; found.len()];
-    let mut out = found.clone();
     for i in order {
         let d = found[i];
         if (d.conf as f64) < rule.min_conf {
             continue;
         }
-        let (u, v) = ((d.bbox.0 + d.bbox.2) / 2.0, (d.bbox.1 + d.bbox.3) / 2.0);
+        let (u, v) = centre(&d);
         let area = ((d.bbox.2 - d.bbox.0) * (d.bbox.3 - d.bbox.1)) as f64;
-        let Some(cmd) = policy.plan(
-            &s.camera,
-            &s.pose,
-            &limits,
-            u as f64,
-            v as f64,
-            area,
-            d.conf as f64,
-        ) else {
+        let Some(cmd) = policy.plan(&s.camera, &s.pose, &limits, u, v, area, d.conf as f64) else {
             continue;
         };
         stats.reshots += 1;
@@ -687,13 +671,10 @@ pub fn reacquire(
             },
         );
         let (cx, cy) = (s.camera.cx, s.camera.cy);
-        let centre = |x: &Detected| {
-            (
-                ((x.bbox.0 + x.bbox.2) / 2.0) as f64,
-                ((x.bbox.1 + x.bbox.3) / 2.0) as f64,
-            )
-        };
-        let again = detect(&upright(&shot, s));
+        // Near nadir a yaw–pitch gimbal turns far in yaw to tilt sideways, so the re-shot
+        // view is turned by up to 90°: it is turned back about the principal point (the
+        // turn is known from the gimbal angles) before the detector sees it.
+        let again = detect(&upright(shot, s));
         let nearest = again.iter().filter(|x| x.class == d.class).min_by(|a, b| {
             let dist = |x: &Detected| {
                 let (u, v) = centre(x);
@@ -715,7 +696,7 @@ pub fn reacquire(
             // re-shot's box to WGS84 instead).
             Verdict::Confirmed { conf } => {
                 stats.confirmed += 1;
-                out[i].conf = conf as f32;
+                found[i].conf = conf as f32;
             }
             Verdict::Dropped => {
                 stats.dropped += 1;
@@ -723,7 +704,8 @@ pub fn reacquire(
             }
         }
     }
-    out.into_iter()
+    found
+        .into_iter()
         .zip(keep)
         .filter_map(|(d, k)| k.then_some(d))
         .collect()
@@ -731,14 +713,14 @@ pub fn reacquire(
 
 /// The re-shot `shot` of `frame` turned about its principal point so that its rows run
 /// as the frame's do (nearest pixel; the corners the turn brings in repeat the edge).
-fn upright(shot: &Sample, frame: &Sample) -> Sample {
+fn upright(shot: Sample, frame: &Sample) -> Sample {
     use crate::dataset::map_pixel;
     let (cx, cy) = (shot.camera.cx, shot.camera.cy);
     let (Some(a), Some(b)) = (
-        map_pixel(shot, frame, (cx, cy)),
-        map_pixel(shot, frame, (cx + 10.0, cy)),
+        map_pixel(&shot, frame, (cx, cy)),
+        map_pixel(&shot, frame, (cx + 10.0, cy)),
     ) else {
-        return shot.clone();
+        return shot;
     };
     // The re-shot's +u axis, seen in the frame; the turn takes the frame's +u onto it.
     let angle = (b.1 - a.1).atan2(b.0 - a.0);
@@ -760,11 +742,7 @@ fn upright(shot: &Sample, frame: &Sample) -> Sample {
                 .copy_from_slice(&shot.rgb[(sv * w + su) * 3..(sv * w + su) * 3 + 3]);
         }
     }
-    Sample {
-        temps,
-        rgb,
-        ..shot.clone()
-    }
+    Sample { temps, rgb, ..shot }
 }
 
 /// Scores weights on the first `frames` test-split frames of `data`.

@@ -125,9 +125,10 @@ fn train_cmd(a: &TrainArgs) -> Result<String, String> {
 }
 
 fn eval_cmd(a: &EvalArgs) -> Result<String, String> {
-    use pvfleet_detector::dataset::Split;
+    use pvfleet_detector::dataset::{Sample, Split};
     use pvfleet_detector::train::{
-        delta_t_detections, load, model_detections, reacquire, score, ReacquireStats, TrainConfig,
+        delta_t_detections, load, model_detections, reacquire, score, Detected, ReacquireStats,
+        TrainConfig,
     };
     let text =
         std::fs::read_to_string(&a.config).map_err(|e| format!("{}: {e}", a.config.display()))?;
@@ -149,36 +150,28 @@ fn eval_cmd(a: &EvalArgs) -> Result<String, String> {
         "validation" => Split::Validation,
         s => return Err(format!("--split {s:?}: use test or validation")),
     };
-    let bar = indicatif::ProgressBar::new(a.frames as u64);
-    let s = match a.detector.as_str() {
-        "delta-t" => score(&data, split, a.frames, a.threshold, |i, s| {
-            bar.inc(1);
-            let (found, secs) = delta_t_detections(s);
-            if a.reacquire {
-                let found = reacquire(&data, i, s, found, &rule, &mut stats, |shot| {
-                    delta_t_detections(shot).0
-                });
-                return (found, secs);
-            }
-            (found, secs)
-        }),
+    // The scored detector: a frame's detections and the seconds the detector took.
+    type Detect<'a> = Box<dyn Fn(&Sample) -> (Vec<Detected>, f64) + 'a>;
+    let dev = burn::prelude::Device::flex();
+    let net;
+    let detect: Detect = match a.detector.as_str() {
+        "delta-t" => Box::new(delta_t_detections),
         "fusion" => {
-            let dev = burn::prelude::Device::flex();
-            let net = load(&a.weights, &dev).map_err(|e| e.to_string())?;
-            score(&data, split, a.frames, a.threshold, |i, s| {
-                bar.inc(1);
-                let (found, secs) = model_detections(&net, variant, s, &data.palettes, &dev);
-                if a.reacquire {
-                    let found = reacquire(&data, i, s, found, &rule, &mut stats, |shot| {
-                        model_detections(&net, variant, shot, &data.palettes, &dev).0
-                    });
-                    return (found, secs);
-                }
-                (found, secs)
-            })
+            net = load(&a.weights, &dev).map_err(|e| e.to_string())?;
+            Box::new(|s: &Sample| model_detections(&net, variant, s, &data.palettes, &dev))
         }
         d => return Err(format!("--detector {d:?}: use fusion or delta-t")),
     };
+    let bar = indicatif::ProgressBar::new(a.frames as u64);
+    let s = score(&data, split, a.frames, a.threshold, |i, s| {
+        bar.inc(1);
+        let (found, secs) = detect(s);
+        if !a.reacquire {
+            return (found, secs);
+        }
+        let found = reacquire(&data, i, s, found, &rule, &mut stats, |shot| detect(shot).0);
+        (found, secs)
+    });
     bar.finish_and_clear();
     let label = a.label.clone().unwrap_or_else(|| {
         format!(
