@@ -41,6 +41,14 @@ pub const KEYS: &[(&str, &str)] = &[
         "per-request timeout, seconds (default 30)",
     ),
     (
+        "header_read_timeout_s",
+        "how long a client may take to send a request's headers, and how long an idle keep-alive connection stays open, seconds (default 10)",
+    ),
+    (
+        "max_connections",
+        "most HTTP connections open at once; further clients wait in the listen queue (default 1024)",
+    ),
+    (
         "rate_limit_per_ip",
         "HTTP requests a minute from one client IP, burst included (default 1200; 0: no limit)",
     ),
@@ -168,6 +176,10 @@ pub struct Layer {
     /// See [`KEYS`].
     pub request_timeout_s: Option<u64>,
     /// See [`KEYS`].
+    pub header_read_timeout_s: Option<u64>,
+    /// See [`KEYS`].
+    pub max_connections: Option<usize>,
+    /// See [`KEYS`].
     pub shutdown_grace_s: Option<u64>,
     /// See [`KEYS`].
     pub rate_limit_per_ip: Option<u32>,
@@ -206,6 +218,8 @@ impl Layer {
             max_detections: over.max_detections.or(self.max_detections),
             max_polygon_vertices: over.max_polygon_vertices.or(self.max_polygon_vertices),
             request_timeout_s: over.request_timeout_s.or(self.request_timeout_s),
+            header_read_timeout_s: over.header_read_timeout_s.or(self.header_read_timeout_s),
+            max_connections: over.max_connections.or(self.max_connections),
             shutdown_grace_s: over.shutdown_grace_s.or(self.shutdown_grace_s),
             rate_limit_per_ip: over.rate_limit_per_ip.or(self.rate_limit_per_ip),
             rate_limit_per_token: over.rate_limit_per_token.or(self.rate_limit_per_token),
@@ -287,6 +301,11 @@ pub struct Config {
     pub limits: pvfleet_core::report::Limits,
     /// Request timeout.
     pub request_timeout: std::time::Duration,
+    /// How long a client may take over a request's headers (slow clients are cut off), also
+    /// the idle keep-alive limit.
+    pub header_read_timeout: std::time::Duration,
+    /// Most HTTP connections served at once.
+    pub max_connections: usize,
     /// Shutdown grace period.
     pub shutdown_grace: std::time::Duration,
     /// MQTT ingest, when configured.
@@ -313,6 +332,8 @@ impl std::fmt::Debug for Config {
             .field("db_max_connections", &self.db_max_connections)
             .field("limits", &self.limits)
             .field("request_timeout", &self.request_timeout)
+            .field("header_read_timeout", &self.header_read_timeout)
+            .field("max_connections", &self.max_connections)
             .field("shutdown_grace", &self.shutdown_grace)
             .field("mqtt", &self.mqtt)
             .field("modbus", &self.modbus)
@@ -374,6 +395,22 @@ impl Config {
             return Err(ConfigError::Invalid {
                 key: "max_body_bytes",
                 message: "must be at least 1024".into(),
+            });
+        }
+        let header_read_timeout_s = layer.header_read_timeout_s.unwrap_or(10);
+        if header_read_timeout_s == 0 {
+            return Err(ConfigError::Invalid {
+                key: "header_read_timeout_s",
+                message:
+                    "must be at least 1 (a slow client would otherwise hold its connection forever)"
+                        .into(),
+            });
+        }
+        let max_connections = layer.max_connections.unwrap_or(1024);
+        if max_connections == 0 {
+            return Err(ConfigError::Invalid {
+                key: "max_connections",
+                message: "must be at least 1".into(),
             });
         }
         let db_max_connections = layer.db_max_connections.unwrap_or(10);
@@ -483,6 +520,8 @@ impl Config {
             db_max_connections,
             limits,
             request_timeout: std::time::Duration::from_secs(layer.request_timeout_s.unwrap_or(30)),
+            header_read_timeout: std::time::Duration::from_secs(header_read_timeout_s),
+            max_connections,
             shutdown_grace: std::time::Duration::from_secs(layer.shutdown_grace_s.unwrap_or(30)),
         })
     }

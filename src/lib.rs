@@ -18,6 +18,7 @@ pub mod consolidate;
 pub mod demo;
 pub mod eval;
 pub mod fleet;
+pub mod http_server;
 pub mod ingest;
 pub mod layout;
 pub mod metrics;

@@ -145,11 +145,11 @@ impl Application {
             }
             _ => None,
         };
-        let server = axum::serve(
-            self.listener,
-            router.into_make_service_with_connect_info::<std::net::SocketAddr>(),
-        )
-        .with_graceful_shutdown(async move {
+        let limits = crate::http_server::ConnectionLimits {
+            header_read_timeout: self.state.config.header_read_timeout,
+            max_connections: self.state.config.max_connections,
+        };
+        let server = crate::http_server::serve(self.listener, router, limits, async move {
             shutdown.await;
             tracing::info!("stop requested: finishing in-flight requests");
             let _ = stop_tx.send(true);

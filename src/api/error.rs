@@ -31,6 +31,8 @@ pub enum ApiError {
     /// 422 with per-field problems of a request's query or body (pointers into the query
     /// parameters as an object, or into the body).
     InvalidRequest(Rejection),
+    /// 408: the request (its body included) took longer than the request timeout.
+    Timeout(std::time::Duration),
     /// 429: the client's request rate is over its limit; retry after this many seconds.
     TooManyRequests(u64),
     /// 503: a dependency is down; retry later.
@@ -141,6 +143,15 @@ impl IntoResponse for ApiError {
                     Some(errors),
                 )
             }
+            ApiError::Timeout(limit) => (
+                StatusCode::REQUEST_TIMEOUT,
+                "Request timeout",
+                format!(
+                    "the request was not completed within {} s (a slow body, or a slow dependency); nothing of it was stored unless a retry says duplicate",
+                    limit.as_secs()
+                ),
+                None,
+            ),
             ApiError::TooManyRequests(secs) => (
                 StatusCode::TOO_MANY_REQUESTS,
                 "Too many requests",

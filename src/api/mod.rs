@@ -23,7 +23,6 @@ use serde::Deserialize;
 use serde_json::{json, Value};
 use std::time::Duration;
 use tower_http::decompression::RequestDecompressionLayer;
-use tower_http::timeout::TimeoutLayer;
 use tower_http::trace::TraceLayer;
 
 /// The largest module layout `POST …/layout` takes, bytes (about 180,000 modules).
@@ -101,9 +100,9 @@ pub fn router(state: AppState) -> Router {
                 .gzip(true)
                 .pass_through_unaccepted(false),
         )
-        .layer(TimeoutLayer::with_status_code(
-            StatusCode::REQUEST_TIMEOUT,
+        .layer(axum::middleware::from_fn_with_state(
             timeout.max(Duration::from_secs(1)),
+            request_timeout,
         ))
         .layer(axum::middleware::from_fn(refuse_nul))
         // Before authentication and body reading: a flood costs no hashing or parsing.
@@ -128,6 +127,19 @@ pub fn router(state: AppState) -> Router {
 /// Refuses a URL whose path or query holds a NUL byte (`%00`): no id can contain one and
 /// PostgreSQL text cannot hold one, so it would otherwise fail as a server error (found by
 /// schemathesis). The problem names the parameter.
+/// Answers 408 problem+json when a request, reading its body included, takes longer than
+/// `limit`. The handler's future is dropped: an open transaction rolls back.
+async fn request_timeout(
+    axum::extract::State(limit): axum::extract::State<Duration>,
+    req: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> Response {
+    match tokio::time::timeout(limit, next.run(req)).await {
+        Ok(resp) => resp,
+        Err(_) => ApiError::Timeout(limit).into_response(),
+    }
+}
+
 async fn refuse_nul(req: axum::extract::Request, next: axum::middleware::Next) -> Response {
     let uri = req.uri();
     let bad = if uri.path().contains("%00") {

@@ -488,11 +488,12 @@ impl Modify for Security {
     }
 }
 
-/// Adds the rate limit's `429` answer (problem+json with `Retry-After`) to every operation
-/// the limit applies to: all but the health probes and `/metrics`.
-struct RateLimited;
+/// Adds the request timeout's `408` answer to every operation, and the rate limit's `429`
+/// (problem+json with `Retry-After`) to every operation the limit applies to: all but the
+/// health probes and `/metrics`.
+struct EdgeLimits;
 
-impl Modify for RateLimited {
+impl Modify for EdgeLimits {
     fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
         use utoipa::openapi::header::HeaderBuilder;
         use utoipa::openapi::{ContentBuilder, Ref, ResponseBuilder};
@@ -517,10 +518,20 @@ impl Modify for RateLimited {
                     .build(),
             )
             .build();
+        let timeout = ResponseBuilder::new()
+            .description(
+                "Request timeout: the request, its body included, took longer than \
+                 request_timeout_s; nothing of it was stored (a retry is safe)",
+            )
+            .content(
+                "application/problem+json",
+                ContentBuilder::new()
+                    .schema(Some(Ref::from_schema_name("Problem")))
+                    .build(),
+            )
+            .build();
         for (path, item) in openapi.paths.paths.iter_mut() {
-            if matches!(path.as_str(), "/healthz" | "/readyz" | "/metrics") {
-                continue;
-            }
+            let probe = matches!(path.as_str(), "/healthz" | "/readyz" | "/metrics");
             for op in [
                 &mut item.get,
                 &mut item.post,
@@ -533,8 +544,14 @@ impl Modify for RateLimited {
             {
                 op.responses
                     .responses
-                    .entry("429".into())
-                    .or_insert_with(|| answer.clone().into());
+                    .entry("408".into())
+                    .or_insert_with(|| timeout.clone().into());
+                if !probe {
+                    op.responses
+                        .responses
+                        .entry("429".into())
+                        .or_insert_with(|| answer.clone().into());
+                }
             }
         }
     }
@@ -548,7 +565,7 @@ impl Modify for RateLimited {
         description = "Fleet consolidation of UAV PV-inspection reports into one geo-located defect list: ingest, dashboards, GIS exports and SCADA polling. Errors are RFC 9457 problem+json.",
         license(name = "MIT OR Apache-2.0"),
     ),
-    modifiers(&Security, &RateLimited),
+    modifiers(&Security, &EdgeLimits),
     paths(
         super::healthz, super::readyz, super::metrics,
         super::post_report, super::get_report, super::get_defect,

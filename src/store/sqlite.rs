@@ -623,7 +623,7 @@ impl Store for SqliteStore {
                 (SELECT max(f.last_report_at) FROM flights f WHERE f.site_id = s.site_id),
                 (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND d.merged_into IS NULL),
                 (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}),
-                COALESCE((SELECT sum(d.power_loss_fraction) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}), 0)
+                COALESCE((SELECT sum(d.power_loss_fraction) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}), 0.0)
              FROM sites s WHERE s.site_id = ?1"
         );
         let Some(r) = sqlx::query(sqlx::AssertSqlSafe(q))
@@ -811,7 +811,7 @@ impl Store for SqliteStore {
                 (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN} AND d.coa = 3),
                 (SELECT max(d.temp_peak_c) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}),
                 (SELECT max(d.delta_t_k) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}),
-                COALESCE((SELECT sum(d.power_loss_fraction) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}), 0)
+                COALESCE((SELECT sum(d.power_loss_fraction) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}), 0.0)
                     * s.module_power_w / 1000.0,
                 (SELECT max(d.updated_at) FROM defects d WHERE d.site_id = s.site_id)
              FROM sites s WHERE s.site_id = ?1"

@@ -55,6 +55,13 @@ async fn sites_uavs_and_tokens_behave(b: Backend) {
         (site.eps_m, site.min_pts, site.consolidation_seq),
         (0.8, 3, 0)
     );
+    // A site without defects reads as zeros (the embedded store once panicked on the
+    // integer 0 its empty sum of power loss gave).
+    let detail = s.site_detail("S9").await.unwrap().unwrap();
+    assert_eq!(detail["reports"], 0);
+    assert_eq!(detail["estimated_affected_kw"], 0.0);
+    let summary = s.scada_summary("S9").await.unwrap().unwrap();
+    assert_eq!(summary.open_alarms, 0);
     assert!(matches!(
         s.register_uav("nope", "U9", None).await,
         Err(StoreError::NotFound(_))

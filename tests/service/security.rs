@@ -4,15 +4,25 @@
 //! checked.
 
 use crate::helpers::{config, fresh_store, Backend};
+use pvfleet::auth::Role;
 use pvfleet::config::{Config, Layer};
 use pvfleet::startup::Application;
+use pvfleet::store::{AnyStore, Store};
 use std::net::SocketAddr;
+use std::time::Duration;
 
 /// A service on a fresh SQLite store with `tweak` applied to the test configuration.
 async fn serve(tweak: impl FnOnce(&mut Layer)) -> (SocketAddr, tokio::sync::oneshot::Sender<()>) {
+    serve_on(&fresh_store(Backend::Sqlite).await, tweak).await
+}
+
+/// [`serve`] on an existing store.
+async fn serve_on(
+    url: &str,
+    tweak: impl FnOnce(&mut Layer),
+) -> (SocketAddr, tokio::sync::oneshot::Sender<()>) {
     pvfleet::install_tls_provider();
-    let url = fresh_store(Backend::Sqlite).await;
-    let base = config(&url, None);
+    let base = config(url, None);
     let mut layer = Layer {
         database_url: Some(base.database_url.clone()),
         listen: Some("127.0.0.1:0".parse().unwrap()),
@@ -191,4 +201,118 @@ async fn the_rate_limits_answer_429_with_retry_after_per_ip_and_per_token() {
             .status(),
         200
     );
+}
+
+/// Reads until the server closes the connection; what it sent.
+async fn read_to_close(stream: &mut tokio::net::TcpStream) -> String {
+    use tokio::io::AsyncReadExt;
+    let mut out = Vec::new();
+    let _ = tokio::time::timeout(Duration::from_secs(30), stream.read_to_end(&mut out)).await;
+    String::from_utf8_lossy(&out).into_owned()
+}
+
+#[tokio::test]
+async fn slow_and_idle_clients_are_cut_off_and_connections_are_capped() {
+    use tokio::io::AsyncWriteExt;
+    let url = fresh_store(Backend::Sqlite).await;
+    let store = AnyStore::connect(&url, 2, Duration::from_secs(5))
+        .await
+        .unwrap();
+    store.migrate().await.unwrap();
+    pvfleet::admin::create_site(&store, "S1", None, None, None)
+        .await
+        .unwrap();
+    pvfleet::admin::register_uav(&store, "S1", "U1", None)
+        .await
+        .unwrap();
+    let admin = crate::helpers::token(&store, Role::Admin, &[], None).await;
+    let (addr, _stop) = serve_on(&url, |l| {
+        l.header_read_timeout_s = Some(1);
+        l.request_timeout_s = Some(2);
+        l.max_connections = Some(2);
+    })
+    .await;
+
+    // Slowloris: headers a line at a time, never finished. The server hangs up even though
+    // the client keeps sending; the client stops trying after 30 lines (6 s).
+    let mut slow = tokio::net::TcpStream::connect(addr).await.unwrap();
+    slow.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")
+        .await
+        .unwrap();
+    let mut lines_sent = 0;
+    for i in 0..30 {
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        if slow
+            .write_all(format!("X-{i}: y\r\n").as_bytes())
+            .await
+            .is_err()
+        {
+            break;
+        }
+        lines_sent += 1;
+        let mut probe = [0u8; 1];
+        if let Ok(Ok(0)) =
+            tokio::time::timeout(Duration::from_millis(1), slow.peek(&mut probe)).await
+        {
+            break;
+        }
+    }
+    assert!(
+        lines_sent < 30,
+        "a client sending headers forever kept its connection"
+    );
+
+    // A slow body: the headers on time, then a byte every 200 ms of a 2,000-byte report.
+    let mut trickle = tokio::net::TcpStream::connect(addr).await.unwrap();
+    trickle
+        .write_all(
+            format!(
+                "POST /api/v1/reports HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {admin}\r\n\
+                 Content-Type: application/json\r\nContent-Length: 2000\r\n\r\n{{"
+            )
+            .as_bytes(),
+        )
+        .await
+        .unwrap();
+    let feeder = tokio::spawn(async move {
+        for _ in 0..40 {
+            tokio::time::sleep(Duration::from_millis(200)).await;
+            if trickle.write_all(b" ").await.is_err() {
+                break;
+            }
+        }
+        trickle
+    });
+    let mut trickle = feeder.await.unwrap();
+    let answer = read_to_close(&mut trickle).await;
+    assert!(answer.starts_with("HTTP/1.1 408"), "{answer}");
+    assert!(answer.contains("application/problem+json"), "{answer}");
+
+    // Two connections are the cap here: two idle ones hold both slots, and a third client
+    // is served only once the header deadline has closed one of them.
+    let mut idle_a = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let mut idle_b = tokio::net::TcpStream::connect(addr).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<&str>();
+    let tx_a = tx.clone();
+    let closer = tokio::spawn(async move {
+        let a = read_to_close(&mut idle_a).await;
+        let _ = tx_a.send("an idle connection closed");
+        let b = read_to_close(&mut idle_b).await;
+        (a, b)
+    });
+    let third = tokio::spawn(async move {
+        let r = reqwest::get(format!("http://{addr}/healthz"))
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 200);
+        let _ = tx.send("the third client answered");
+    });
+    assert_eq!(rx.recv().await, Some("an idle connection closed"));
+    assert_eq!(rx.recv().await, Some("the third client answered"));
+    third.await.unwrap();
+    closer.await.unwrap();
+    // Nothing of the slow report was stored.
+    let site = store.site_detail("S1").await.unwrap().unwrap();
+    assert_eq!(site["reports"], 0);
 }
