@@ -70,8 +70,9 @@ pub fn start(wanted: SocketAddr) -> Result<SocketAddr, BrokerError> {
     let connections = rumqttd::ConnectionSettings {
         connection_timeout_ms: 60_000,
         // Larger than the service's largest accepted report, so the service (not the
-        // broker) refuses an oversized one, with a receipt saying why.
-        max_payload_size: 64 * 1024 * 1024,
+        // broker) refuses an oversized one, with a receipt saying why; smaller than what
+        // the service reads (room for the topic), or one message would break its link.
+        max_payload_size: crate::mqtt::MQTT_MAX_PACKET_BYTES - 1024 * 1024,
         max_inflight_count: 500,
         auth: None,
         external_auth: None,

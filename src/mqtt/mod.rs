@@ -95,6 +95,11 @@ pub use pvfleet_core::topic::{
     parse_reports_topic as parse_topic, receipts_topic as receipt_topic,
 };
 
+/// The largest MQTT packet the service reads. A broker in front of it must carry less:
+/// `max_packet_size 66060288` (63 MiB) in `deploy/mosquitto.conf`, and the embedded
+/// broker's payload limit.
+pub const MQTT_MAX_PACKET_BYTES: usize = 64 * 1024 * 1024;
+
 /// Starts the event-loop task and the worker; both end when `stop` turns true.
 pub fn spawn(
     state: AppState,
@@ -109,10 +114,12 @@ pub fn spawn(
     opts.set_keep_alive(Duration::from_secs(15));
     opts.set_clean_session(false);
     opts.set_manual_acks(true);
-    opts.set_max_packet_size(
-        state.config.limits.max_body_bytes + 64 * 1024,
-        state.config.limits.max_body_bytes + 64 * 1024,
-    );
+    // A message larger than the client reads breaks the connection before it can be
+    // acked, and the broker delivers it again after every reconnect: one oversized report
+    // would stop ingest. So the service reads anything the broker may carry (deploy's
+    // `max_packet_size`, the embedded broker's limit) and refuses it with a receipt.
+    let read_limit = MQTT_MAX_PACKET_BYTES.max(state.config.limits.max_body_bytes + 64 * 1024);
+    opts.set_max_packet_size(read_limit, read_limit);
     if let Some((u, p)) = &settings.credentials {
         opts.set_credentials(u.clone(), p.clone());
     }

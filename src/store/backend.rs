@@ -14,6 +14,9 @@ use pvfleet_core::geodesy::LatLon;
 use pvfleet_core::layout::ModuleLayout;
 use pvfleet_core::merge::{DefectAccumulator, DefectSummary, Observation};
 use serde_json::Value;
+
+/// How much of a refused report's body is kept in `rejected_reports`.
+pub const REJECTED_KEPT_BYTES: usize = 64 * 1024;
 use std::collections::HashMap;
 use tokio::sync::mpsc::Sender;
 
@@ -92,7 +95,8 @@ pub trait Store: Clone + Send + Sync + 'static {
     /// Whether any token exists (first start creates the admin token when none does).
     async fn has_tokens(&self) -> Result<bool, StoreError>;
 
-    /// Keeps a refused report for diagnosis.
+    /// Keeps a refused report for diagnosis (through [`AnyStore`], at most
+    /// [`REJECTED_KEPT_BYTES`] of it).
     async fn insert_rejected(
         &self,
         site_id: Option<&str>,
@@ -435,6 +439,9 @@ impl Store for AnyStore {
         reason: &str,
         problems: &Value,
     ) -> Result<(), StoreError> {
+        // Kept for diagnosis, not as data: an oversized message (MQTT brings up to
+        // MQTT_MAX_PACKET_BYTES) is kept as its first 64 KiB.
+        let raw = &raw[..raw.len().min(REJECTED_KEPT_BYTES)];
         each!(self, s => s.insert_rejected(site_id, uav_id, transport, raw, reason, problems).await)
     }
     async fn report_status(

@@ -10,7 +10,9 @@ pub mod reports;
 pub mod sites;
 pub mod sqlite;
 
-pub use backend::{summarise_defects, AnyStore, AnyTx, SiteTx, StatusChange, Store};
+pub use backend::{
+    summarise_defects, AnyStore, AnyTx, SiteTx, StatusChange, Store, REJECTED_KEPT_BYTES,
+};
 pub use pg::PgStore;
 pub use sqlite::SqliteStore;
 

@@ -14,6 +14,9 @@ pub struct Broker {
     extra: String,
 }
 
+/// The lines of `deploy/mosquitto.conf` every test broker shares: its packet limit.
+const DEPLOY_LIMITS: &str = "max_packet_size 66060288\n";
+
 /// A port nothing listens on right now.
 pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")
@@ -180,7 +183,7 @@ impl Broker {
         std::fs::write(
             &conf,
             format!(
-                "listener {} 127.0.0.1\n{}persistence_location {}/\nuser root\nmax_queued_messages 100000\n",
+                "listener {} 127.0.0.1\n{}persistence_location {}/\nuser root\nmax_queued_messages 100000\n{}",
                 self.port,
                 if self.extra.is_empty() {
                     "allow_anonymous true\npersistence true\n".to_string()
@@ -189,7 +192,9 @@ impl Broker {
                 } else {
                     format!("{}persistence true\n", self.extra)
                 },
-                self.dir.path().display()
+                self.dir.path().display(),
+                // The production packet limit (deploy/mosquitto.conf).
+                DEPLOY_LIMITS,
             ),
         )
         .unwrap();
@@ -210,6 +215,25 @@ impl Broker {
             );
             std::thread::sleep(Duration::from_millis(20));
         }
+    }
+
+    /// Removes `user` from the password file of a [`Broker::start_with_acl`] broker and
+    /// has the broker reload it (SIGHUP): new connections of that user are refused.
+    pub fn remove_user(&self, user: &str) {
+        let ok = Command::new("mosquitto_passwd")
+            .arg("-D")
+            .arg(self.dir.path().join("passwd"))
+            .arg(user)
+            .status()
+            .expect("mosquitto_passwd runs");
+        assert!(ok.success(), "mosquitto_passwd -D {user} failed");
+        let pid = self.child.as_ref().expect("the broker runs").id();
+        let _ = Command::new("kill")
+            .arg("-HUP")
+            .arg(pid.to_string())
+            .status();
+        // The reload is asynchronous; give it a moment.
+        std::thread::sleep(Duration::from_millis(300));
     }
 
     pub fn url(&self) -> String {

@@ -1,6 +1,7 @@
 //! The service against a real PostGIS (started by scripts/test), one module per topic.
 
 mod authz;
+mod bad_input;
 mod broker;
 mod conformance;
 mod consolidation;

@@ -416,6 +416,21 @@ fn escape_token(t: &str) -> String {
     t.replace('~', "~0").replace('/', "~1")
 }
 
+/// A number as an error message shows it: plain while short, in exponent form when huge or
+/// tiny (`1e308`, not 309 digits).
+struct Shown(f64);
+
+impl std::fmt::Display for Shown {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let a = self.0.abs();
+        if a != 0.0 && !(1e-6..1e15).contains(&a) {
+            write!(f, "{:e}", self.0)
+        } else {
+            write!(f, "{}", self.0)
+        }
+    }
+}
+
 fn json_type(v: &Value) -> &'static str {
     match v {
         Value::Null => "null",
@@ -630,7 +645,7 @@ impl Validator<'_> {
                 self.push(
                     &format!("{ptr}/0"),
                     ProblemKind::OutOfRange,
-                    format!("latitude must be within [-90, 90], got {lat}"),
+                    format!("latitude must be within [-90, 90], got {}", Shown(*lat)),
                 );
             }
             ok
@@ -641,7 +656,7 @@ impl Validator<'_> {
                 self.push(
                     &format!("{ptr}/1"),
                     ProblemKind::OutOfRange,
-                    format!("longitude must be within [-180, 180], got {lon}"),
+                    format!("longitude must be within [-180, 180], got {}", Shown(*lon)),
                 );
             }
             ok
@@ -781,7 +796,7 @@ impl Validator<'_> {
                     self.push(
                         &format!("{ptr}/conf"),
                         ProblemKind::OutOfRange,
-                        format!("must be within [0, 1], got {c}"),
+                        format!("must be within [0, 1], got {}", Shown(*c)),
                     );
                 }
                 ok
@@ -873,7 +888,10 @@ impl Validator<'_> {
                 self.push(
                     ptr,
                     ProblemKind::OutOfRange,
-                    format!("must be a temperature in °C within [-100, 1000], got {t}"),
+                    format!(
+                        "must be a temperature in °C within [-100, 1000], got {}",
+                        Shown(*t)
+                    ),
                 );
             }
             ok
@@ -889,7 +907,10 @@ impl Validator<'_> {
                 self.push(
                     ptr,
                     ProblemKind::OutOfRange,
-                    format!("must be an irradiance in W/m² within (0, 1600], got {g}"),
+                    format!(
+                        "must be an irradiance in W/m² within (0, 1600], got {}",
+                        Shown(*g)
+                    ),
                 );
             }
             ok

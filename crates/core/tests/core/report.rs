@@ -535,3 +535,21 @@ fn media_links_are_urls_of_allowed_schemes_or_relative_paths() {
         rejects(&v, "/detections/0/media/tiff", says);
     }
 }
+
+#[test]
+fn huge_numbers_are_named_in_exponent_form() {
+    // 1e308 once came back as 309 digits in the problem's message.
+    let v = with(
+        design_example(),
+        "/detections/0/centroid_wgs84",
+        json!([1e308, -2.5e300]),
+    );
+    rejects(
+        &v,
+        "/detections/0/centroid_wgs84/0",
+        "latitude must be within [-90, 90], got 1e308",
+    );
+    rejects(&v, "/detections/0/centroid_wgs84/1", "got -2.5e300");
+    let v = with(design_example(), "/detections/0/conf", json!(1.5));
+    rejects(&v, "/detections/0/conf", "got 1.5");
+}
