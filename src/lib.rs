@@ -27,6 +27,7 @@ pub mod mqtt;
 pub mod recluster;
 pub mod severity;
 pub mod simulate;
+pub mod soak;
 pub mod startup;
 pub mod state;
 pub mod store;

@@ -36,6 +36,10 @@ enum Command {
     /// Fly a simulated fleet over a simulated plant and send its reports to a running
     /// service (HTTP and/or MQTT), then score the service's defects against the truth.
     Simulate(pvfleet::simulate::SimulateArgs),
+    /// Soak a running service: a simulated fleet at a steady rate for a long time (half
+    /// over MQTT), with readers; throughput, latency, errors and the service's memory over
+    /// time (docs/RELIABILITY.md).
+    Soak(pvfleet::soak::SoakArgs),
     /// Apply the database migrations and check PostGIS, then exit.
     Migrate(DbArgs),
     /// Re-run a site's consolidation (after a settings change) and print what changed.
@@ -246,6 +250,16 @@ async fn run(cli: Cli) -> Result<()> {
         Command::Demo(args) => {
             pvfleet::telemetry::init(LogFormat::Human, "warn");
             pvfleet::demo::demo(&args).await
+        }
+        Command::Soak(args) => {
+            let s = pvfleet::soak::soak(&args).await?;
+            println!("{}", s.markdown_row());
+            eprintln!(
+                "wrote {}/soak-{}.{{json,csv,svg}}",
+                args.out.display(),
+                args.label
+            );
+            Ok(())
         }
         Command::Simulate(args) => {
             let s = pvfleet::simulate::simulate(&args).await?;

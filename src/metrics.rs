@@ -33,6 +33,10 @@ pub struct Metrics {
     pub mqtt_connected: Gauge,
     /// HTTP requests refused by a rate limit, by scope (`ip`, `token`).
     pub rate_limited: Family<Labels, Counter>,
+    /// Observations held in memory by the consolidation indexes of the cached sites.
+    pub index_observations: Gauge,
+    /// Estimated heap bytes of those indexes.
+    pub index_bytes: Gauge,
 }
 
 impl Default for Metrics {
@@ -47,6 +51,8 @@ impl Default for Metrics {
             consolidation_seconds: latency_histogram(),
             mqtt_connected: Gauge::default(),
             rate_limited: Family::default(),
+            index_observations: Gauge::default(),
+            index_bytes: Gauge::default(),
             registry: Registry::default(),
         };
         registry.register(
@@ -88,6 +94,16 @@ impl Default for Metrics {
             "http_rate_limited",
             "HTTP requests refused by a rate limit, by scope",
             m.rate_limited.clone(),
+        );
+        registry.register(
+            "consolidation_index_observations",
+            "Observations held in memory by the consolidation indexes of the cached sites",
+            m.index_observations.clone(),
+        );
+        registry.register(
+            "consolidation_index_bytes",
+            "Estimated heap bytes of the consolidation indexes (every observation of a cached site stays in memory)",
+            m.index_bytes.clone(),
         );
         Metrics { registry, ..m }
     }

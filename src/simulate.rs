@@ -177,14 +177,20 @@ impl SimulationSummary {
 /// Imagery bytes per processed frame: thermal R-JPEG (≈ 0.33 MB) + RGB JPEG (≈ 1.0 MB).
 const IMAGERY_BYTES_PER_FRAME: f64 = 1.33e6;
 
-struct Api {
-    http: reqwest::Client,
-    base: String,
-    admin: String,
+/// The admin side of the HTTP API, for the tools that drive a running service.
+pub(crate) struct Api {
+    pub(crate) http: reqwest::Client,
+    pub(crate) base: String,
+    pub(crate) admin: String,
 }
 
 impl Api {
-    async fn post(&self, path: &str, token: &str, body: &Value) -> anyhow::Result<(u16, Value)> {
+    pub(crate) async fn post(
+        &self,
+        path: &str,
+        token: &str,
+        body: &Value,
+    ) -> anyhow::Result<(u16, Value)> {
         let r = self
             .http
             .post(format!("{}{path}", self.base))
@@ -199,7 +205,7 @@ impl Api {
         Ok((status, v))
     }
 
-    async fn get(&self, path: &str) -> anyhow::Result<Value> {
+    pub(crate) async fn get(&self, path: &str) -> anyhow::Result<Value> {
         let r = self
             .http
             .get(format!("{}{path}", self.base))
@@ -219,13 +225,54 @@ impl Api {
     }
 
     /// Creates what is missing; "already there" (409) is fine.
-    async fn ensure(&self, path: &str, body: Value) -> anyhow::Result<()> {
+    pub(crate) async fn ensure(&self, path: &str, body: Value) -> anyhow::Result<()> {
         let (s, v) = self.post(path, &self.admin, &body).await?;
         match s {
             200 | 201 | 409 => Ok(()),
             401 | 403 => bail!("the token is not an admin token ({s} from {path})"),
             _ => bail!("{path}: {s}: {}", v["detail"].as_str().unwrap_or("")),
         }
+    }
+}
+
+impl Api {
+    /// Creates the site and registers the UAVs (both when missing) and makes each UAV an
+    /// ingest token: UAV id → token.
+    pub(crate) async fn set_up_fleet(
+        &self,
+        site: &str,
+        name: &str,
+        uavs: &[String],
+        label: &str,
+    ) -> anyhow::Result<HashMap<String, String>> {
+        self.ensure(
+            "/api/v1/admin/sites",
+            json!({"site_id": site, "name": name}),
+        )
+        .await?;
+        let mut tokens = HashMap::new();
+        for u in uavs {
+            self.ensure(
+                &format!("/api/v1/admin/sites/{site}/uavs"),
+                json!({"uav_id": u, "model": "DJI M300 RTK + H20T (simulated)"}),
+            )
+            .await?;
+            let (s, v) = self
+                .post(
+                    "/api/v1/admin/tokens",
+                    &self.admin,
+                    &json!({"role": "ingest", "sites": [site], "uav": u, "label": label}),
+                )
+                .await?;
+            if s != 201 {
+                bail!("could not make an ingest token for {u}: {s}");
+            }
+            tokens.insert(
+                u.clone(),
+                v["token"].as_str().unwrap_or_default().to_string(),
+            );
+        }
+        Ok(tokens)
     }
 }
 
@@ -386,34 +433,15 @@ pub async fn simulate(args: &SimulateArgs) -> anyhow::Result<SimulationSummary> 
     };
     let (p, truth) = pvfleet_sim::eval::scenario(&fleet.config());
     let site = args.site.as_str();
-    api.ensure(
-        "/api/v1/admin/sites",
-        json!({"site_id": site, "name": format!("Simulated plant, {:.1} MW", p.megawatts())}),
-    )
-    .await?;
     let uavs: Vec<String> = (1..=fleet.uavs).map(|k| format!("M300-{k:02}")).collect();
-    let mut tokens = HashMap::new();
-    for u in &uavs {
-        api.ensure(
-            &format!("/api/v1/admin/sites/{site}/uavs"),
-            json!({"uav_id": u, "model": "DJI M300 RTK + H20T (simulated)"}),
+    let tokens = api
+        .set_up_fleet(
+            site,
+            &format!("Simulated plant, {:.1} MW", p.megawatts()),
+            &uavs,
+            "pvfleet simulate",
         )
         .await?;
-        let (s, v) = api
-            .post(
-                "/api/v1/admin/tokens",
-                &api.admin,
-                &json!({"role": "ingest", "sites": [site], "uav": u, "label": "pvfleet simulate"}),
-            )
-            .await?;
-        if s != 201 {
-            bail!("could not make an ingest token for {u}: {s}");
-        }
-        tokens.insert(
-            u.clone(),
-            v["token"].as_str().unwrap_or_default().to_string(),
-        );
-    }
     if args.import_layout {
         let r = api
             .http

@@ -352,6 +352,9 @@ async fn readyz(State(state): State<AppState>) -> Response {
 #[utoipa::path(get, path = "/metrics", tag = "ops", summary = "Prometheus metrics (OpenMetrics text)",
     responses((status = 200, description = "Metrics", body = String, content_type = "application/openmetrics-text")))]
 async fn metrics(State(state): State<AppState>) -> Response {
+    let (observations, bytes) = state.fleets.index_size();
+    state.metrics.index_observations.set(observations as i64);
+    state.metrics.index_bytes.set(bytes as i64);
     (
         [(
             header::CONTENT_TYPE,

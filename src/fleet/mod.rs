@@ -52,9 +52,30 @@ pub type Slot = Arc<tokio::sync::Mutex<Option<SiteFleet>>>;
 #[derive(Debug, Default)]
 pub struct FleetCache {
     sites: Mutex<HashMap<String, Slot>>,
+    /// Each site's index size at its last measurement (`index_size`).
+    last_sizes: Mutex<HashMap<String, (usize, usize)>>,
 }
 
 impl FleetCache {
+    /// Observations held and estimated heap bytes over every cached site's index. A site
+    /// busy ingesting right now keeps the figure it had at its last measurement.
+    pub fn index_size(&self) -> (usize, usize) {
+        let slots: Vec<(String, Slot)> = {
+            let m = self.sites.lock().expect("fleet cache lock");
+            m.iter().map(|(k, v)| (k.clone(), v.clone())).collect()
+        };
+        let mut last = self.last_sizes.lock().expect("fleet size lock");
+        for (site, slot) in slots {
+            if let Ok(g) = slot.try_lock() {
+                let size = g
+                    .as_ref()
+                    .map_or((0, 0), |f| (f.clustering.len(), f.clustering.heap_bytes()));
+                last.insert(site, size);
+            }
+        }
+        last.values().fold((0, 0), |a, (n, b)| (a.0 + n, a.1 + b))
+    }
+
     /// The slot of a site (created empty on first use).
     pub fn slot(&self, site_id: &str) -> Slot {
         let mut m = self.sites.lock().expect("fleet cache lock");

@@ -58,6 +58,20 @@ impl Broker {
         b
     }
 
+    /// A broker with `extra` configuration lines (more listeners, say), anonymous access and
+    /// persistence on.
+    pub fn start_with(extra: &str) -> Broker {
+        let dir = tempfile::tempdir().unwrap();
+        let mut b = Broker {
+            port: free_port(),
+            dir,
+            child: None,
+            extra: format!("allow_anonymous true\n{extra}"),
+        };
+        b.spawn();
+        b
+    }
+
     /// A broker that wants a password (`users`, written with the real `mosquitto_passwd`)
     /// and enforces the production ACL, `deploy/mosquitto.acl`.
     pub fn start_with_acl(users: &[(&str, &str)]) -> Broker {
@@ -243,6 +257,16 @@ impl Broker {
     /// Stops the broker gracefully (it writes its persistence) and starts it again.
     pub fn restart(&mut self) {
         self.stop();
+        self.spawn();
+    }
+
+    /// Kills the broker with SIGKILL (no chance to save its persistence) and starts it
+    /// again on the same port.
+    pub fn kill_and_restart(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
         self.spawn();
     }
 

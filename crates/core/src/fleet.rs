@@ -189,6 +189,38 @@ impl FleetClustering {
         self.pts.is_empty()
     }
 
+    /// An estimate of the heap this clustering holds, bytes: what an operator watches as
+    /// a site's history grows (every observation stays in the index; about 250 bytes each).
+    pub fn heap_bytes(&self) -> usize {
+        use std::mem::size_of;
+        let strings = |s: &String| s.capacity();
+        // A hash map entry: key, value and about one control word.
+        let grid_entry = size_of::<(i64, i64, i64)>() + size_of::<Vec<u32>>() + 8;
+        let by_id_entry = size_of::<String>() + size_of::<u32>() + 8;
+        self.pts.capacity() * size_of::<[f64; 2]>()
+            + self.group.capacity() * size_of::<u32>()
+            + self.keys.capacity() * size_of::<ObservationKey>()
+            + self
+                .keys
+                .iter()
+                .map(|k| strings(&k.report_key) + strings(&k.detection_id))
+                .sum::<usize>()
+            + self.grid.capacity() * grid_entry
+            + self.grid.values().map(|v| v.capacity() * 4).sum::<usize>()
+            + self.count.capacity() * 4
+            + self.core.capacity()
+            + self.anchor.capacity() * 4
+            + self.defect_of.capacity() * 4
+            + self.defects.capacity() * size_of::<Defect>()
+            + self
+                .defects
+                .iter()
+                .map(|d| d.id.capacity() + d.members.capacity() * 4)
+                .sum::<usize>()
+            + self.by_id.capacity() * by_id_entry
+            + self.by_id.keys().map(strings).sum::<usize>()
+    }
+
     fn cell(&self, p: [f64; 2]) -> (i64, i64, i64) {
         let (sl, cl) = p[0].sin_cos();
         let (sg, cg) = p[1].sin_cos();

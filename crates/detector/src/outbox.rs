@@ -182,12 +182,19 @@ impl Outbox {
         let seq = self.next_seq;
         let path = file_of(&self.dir, seq);
         let tmp = path.with_extension("tmp");
-        {
+        let written = (|| {
             let mut f = fs::File::create(&tmp).map_err(io_err(&tmp))?;
             f.write_all(body).map_err(io_err(&tmp))?;
             f.sync_all().map_err(io_err(&tmp))?;
+            drop(f);
+            fs::rename(&tmp, &path).map_err(io_err(&path))
+        })();
+        if let Err(e) = written {
+            // A full disk fails the write part-way: the partial file would hold space the
+            // next push needs (and is not a report). The caller still has the report.
+            let _ = fs::remove_file(&tmp);
+            return Err(e);
         }
-        fs::rename(&tmp, &path).map_err(io_err(&path))?;
         sync_dir(&self.dir)?;
         self.next_seq += 1;
         self.bytes += size;
