@@ -189,33 +189,31 @@ impl FleetClustering {
         self.pts.is_empty()
     }
 
-    /// An estimate of the heap this clustering holds, bytes: what an operator watches as
-    /// a site's history grows (every observation stays in the index; about 250 bytes each).
+    /// An estimate of the heap this clustering uses, bytes: what an operator watches as a
+    /// site's history grows (every observation stays in the index). Vectors count their
+    /// length, not their capacity: the unused tail of a grown vector is not resident until
+    /// it is written, so this tracks the process's resident memory.
     pub fn heap_bytes(&self) -> usize {
         use std::mem::size_of;
-        let strings = |s: &String| s.capacity();
-        // A hash map entry: key, value and about one control word.
-        let grid_entry = size_of::<(i64, i64, i64)>() + size_of::<Vec<u32>>() + 8;
-        let by_id_entry = size_of::<String>() + size_of::<u32>() + 8;
-        self.pts.capacity() * size_of::<[f64; 2]>()
-            + self.group.capacity() * size_of::<u32>()
-            + self.keys.capacity() * size_of::<ObservationKey>()
+        let strings = |s: &String| s.len();
+        // A hash map entry: key, value and about one control byte, over its capacity (a
+        // table's control bytes are all written when it grows).
+        let grid_entry = size_of::<(i64, i64, i64)>() + size_of::<Vec<u32>>() + 1;
+        let by_id_entry = size_of::<String>() + size_of::<u32>() + 1;
+        let n = self.pts.len();
+        n * (size_of::<[f64; 2]>() + 4 * 4 + 1 + size_of::<ObservationKey>())
             + self
                 .keys
                 .iter()
                 .map(|k| strings(&k.report_key) + strings(&k.detection_id))
                 .sum::<usize>()
             + self.grid.capacity() * grid_entry
-            + self.grid.values().map(|v| v.capacity() * 4).sum::<usize>()
-            + self.count.capacity() * 4
-            + self.core.capacity()
-            + self.anchor.capacity() * 4
-            + self.defect_of.capacity() * 4
-            + self.defects.capacity() * size_of::<Defect>()
+            + self.grid.values().map(|v| v.len() * 4).sum::<usize>()
+            + self.defects.len() * size_of::<Defect>()
             + self
                 .defects
                 .iter()
-                .map(|d| d.id.capacity() + d.members.capacity() * 4)
+                .map(|d| d.id.len() + d.members.len() * 4)
                 .sum::<usize>()
             + self.by_id.capacity() * by_id_entry
             + self.by_id.keys().map(strings).sum::<usize>()

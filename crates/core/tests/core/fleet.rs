@@ -185,3 +185,31 @@ proptest! {
         }
     }
 }
+
+#[test]
+fn the_index_size_grows_with_the_observations_it_holds() {
+    let mut fleet = FleetClustering::new(DbscanParams::default()).unwrap();
+    let empty = fleet.heap_bytes();
+    let origin = LatLon::new(49.4, 26.98);
+    let mut sizes = Vec::new();
+    for r in 0..20 {
+        let batch: Vec<(LatLon, ObservationKey)> = (0..50)
+            .map(|d| {
+                (
+                    destination(origin, 90.0, 3.0 * (r * 50 + d) as f64),
+                    key(r, d),
+                )
+            })
+            .collect();
+        fleet.insert(&batch);
+        sizes.push(fleet.heap_bytes());
+    }
+    assert_eq!(fleet.len(), 1000);
+    // At least the per-point vectors and keys, at most a few hundred bytes a point.
+    let per_point = (sizes[19] - empty) as f64 / 1000.0;
+    assert!(
+        (60.0..600.0).contains(&per_point),
+        "{per_point} bytes a point"
+    );
+    assert!(sizes.windows(2).all(|w| w[1] > w[0]), "{sizes:?}");
+}
