@@ -252,6 +252,11 @@ async fn run(cli: Cli) -> Result<()> {
             pvfleet::demo::demo(&args).await
         }
         Command::Soak(args) => {
+            if let Some(json) = &args.replot {
+                let svg = pvfleet::soak::replot(json)?;
+                eprintln!("wrote {}", svg.display());
+                return Ok(());
+            }
             let s = pvfleet::soak::soak(&args).await?;
             println!("{}", s.markdown_row());
             eprintln!(

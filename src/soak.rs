@@ -23,7 +23,14 @@ pub struct SoakArgs {
     pub url: String,
     /// An admin token (it sets up the site, the UAVs and their ingest tokens).
     #[arg(long, env = "PVFLEET_TOKEN", hide_env_values = true)]
-    pub token: String,
+    pub token: Option<String>,
+    /// Resend each UAV's first pass over and over (same report ids: answered as
+    /// duplicates, nothing new stored): the whole ingest path without the index growing.
+    #[arg(long)]
+    pub replays: bool,
+    /// Only redraw the SVG of an earlier run from its JSON (beside it), then exit.
+    #[arg(long, value_name = "JSON")]
+    pub replot: Option<PathBuf>,
     /// The broker the service listens on; without it every UAV uses HTTP.
     #[arg(long)]
     pub mqtt_url: Option<String>,
@@ -64,7 +71,7 @@ struct Sample {
 }
 
 /// A 10 s window of the run.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
 pub struct Window {
     /// End of the window, seconds since the start.
     pub t_s: f64,
@@ -84,7 +91,7 @@ pub struct Window {
 }
 
 /// What the run measured.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
 pub struct SoakSummary {
     /// The run's name.
     pub label: String,
@@ -298,12 +305,23 @@ fn next_report(pool: &[Value], uav: &str, n: usize) -> Value {
     r
 }
 
+/// The `n`-th report of a UAV: a fresh one, or in replay mode its first pass again.
+fn report_to_send(first_pass: &[Value], pool: &[Value], uav: &str, n: usize) -> Value {
+    if first_pass.is_empty() {
+        next_report(pool, uav, n)
+    } else {
+        first_pass[n % first_pass.len()].clone()
+    }
+}
+
 type Log = Arc<Mutex<Vec<Sample>>>;
 
 /// What each simulated UAV needs: who it is, what it sends, how often, until when, and
 /// where it records.
 struct UavRun {
     uav: String,
+    /// Resend the first pass (see `SoakArgs::replays`).
+    replays: bool,
     pool: Vec<Value>,
     every: Duration,
     until: Instant,
@@ -325,12 +343,21 @@ fn record(log: &Log, t0: Instant, sent: Instant, ok: bool, mqtt: bool) {
 async fn http_uav(http: reqwest::Client, url: String, token: String, run: UavRun) {
     let UavRun {
         uav,
+        replays,
         pool,
         every,
         until,
         t0,
         log,
     } = run;
+    // Replays resend these, byte for byte.
+    let first_pass: Vec<Value> = if replays {
+        (0..pool.len())
+            .map(|i| next_report(&pool, &uav, i))
+            .collect()
+    } else {
+        Vec::new()
+    };
     let mut tick = tokio::time::interval(every);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut n = 0;
@@ -339,7 +366,7 @@ async fn http_uav(http: reqwest::Client, url: String, token: String, run: UavRun
         if Instant::now() >= until {
             break;
         }
-        let body = next_report(&pool, &uav, n).to_string();
+        let body = report_to_send(&first_pass, &pool, &uav, n).to_string();
         n += 1;
         let sent = Instant::now();
         let ok = match http
@@ -365,12 +392,21 @@ async fn mqtt_uav(
 ) -> anyhow::Result<()> {
     let UavRun {
         uav,
+        replays,
         pool,
         every,
         until,
         t0,
         log,
     } = run;
+    // Replays resend these, byte for byte.
+    let first_pass: Vec<Value> = if replays {
+        (0..pool.len())
+            .map(|i| next_report(&pool, &uav, i))
+            .collect()
+    } else {
+        Vec::new()
+    };
     let mut opts = rumqttc::MqttOptions::new(
         format!("pvfleet-soak-{uav}"),
         broker.host.clone(),
@@ -418,7 +454,7 @@ async fn mqtt_uav(
         if Instant::now() >= until {
             break;
         }
-        let r = next_report(&pool, &uav, n);
+        let r = report_to_send(&first_pass, &pool, &uav, n);
         n += 1;
         let id = r["report_id"].as_str().unwrap_or_default().to_string();
         let sent = Instant::now();
@@ -447,6 +483,10 @@ pub async fn soak(args: &SoakArgs) -> anyhow::Result<SoakSummary> {
     if args.uavs == 0 || args.interval_s <= 0.0 || args.rate <= 0.0 || args.duration_s == 0 {
         bail!("--uavs, --interval-s, --rate and --duration-s must be positive");
     }
+    let token = args
+        .token
+        .clone()
+        .context("--token (or PVFLEET_TOKEN) is needed: an admin token of the service")?;
     crate::install_tls_provider();
     let http = reqwest::Client::builder()
         .timeout(Duration::from_secs(30))
@@ -455,7 +495,7 @@ pub async fn soak(args: &SoakArgs) -> anyhow::Result<SoakSummary> {
     let api = Api {
         http: http.clone(),
         base: args.url.trim_end_matches('/').to_string(),
-        admin: args.token.clone(),
+        admin: token.clone(),
     };
     let uavs: Vec<String> = (1..=args.uavs).map(|k| format!("SOAK-{k:03}")).collect();
     let tokens = api
@@ -492,6 +532,7 @@ pub async fn soak(args: &SoakArgs) -> anyhow::Result<SoakSummary> {
         let phase = every.mul_f64(k as f64 / uavs.len() as f64);
         let run = UavRun {
             uav: uav.clone(),
+            replays: args.replays,
             pool,
             every,
             until,
@@ -529,12 +570,8 @@ pub async fn soak(args: &SoakArgs) -> anyhow::Result<SoakSummary> {
             10.0,
         ),
     ] {
-        let (http, url, token, reads) = (
-            http.clone(),
-            api.base.clone(),
-            args.token.clone(),
-            reads.clone(),
-        );
+        let (http, url, token, reads) =
+            (http.clone(), api.base.clone(), token.clone(), reads.clone());
         tasks.spawn(async move {
             let mut tick = tokio::time::interval(Duration::from_secs_f64(period));
             while Instant::now() < until {
@@ -705,6 +742,18 @@ pub async fn soak(args: &SoakArgs) -> anyhow::Result<SoakSummary> {
     Ok(summary)
 }
 
+/// Redraws the SVG of an earlier run from its JSON summary; returns where it wrote.
+pub fn replot(json: &std::path::Path) -> anyhow::Result<PathBuf> {
+    let text = std::fs::read_to_string(json)
+        .with_context(|| format!("while reading {}", json.display()))?;
+    let summary: SoakSummary = serde_json::from_str(&text)
+        .with_context(|| format!("{} is not a pvfleet soak summary", json.display()))?;
+    let svg = json.with_extension("svg");
+    std::fs::write(&svg, plot(&summary))
+        .with_context(|| format!("while writing {}", svg.display()))?;
+    Ok(svg)
+}
+
 /// Three stacked panels over time: reports/s, p50 and p99 latency, resident memory.
 pub fn plot(s: &SoakSummary) -> String {
     let (w, panel_h, left, top) = (760.0, 150.0, 70.0, 40.0);
@@ -814,7 +863,7 @@ pub fn plot(s: &SoakSummary) -> String {
                 "<polyline fill=\"none\" stroke=\"{colour}\" stroke-width=\"1.5\" points=\"{}\"/>\
                  <text x=\"{:.1}\" y=\"{:.1}\" fill=\"{colour}\">{name}</text>",
                 path.join(" "),
-                left + plot_w - 60.0 + 30.0 * k as f64 - 30.0 * (series.len() - 1) as f64,
+                left + plot_w - 50.0 * (series.len() - k) as f64,
                 y0 - 4.0
             ));
         }
