@@ -320,8 +320,9 @@ type Log = Arc<Mutex<Vec<Sample>>>;
 /// where it records.
 struct UavRun {
     uav: String,
-    /// Resend the first pass (see `SoakArgs::replays`).
-    replays: bool,
+    /// In replay mode the first pass, resent byte for byte (see `SoakArgs::replays`);
+    /// empty otherwise.
+    first_pass: Vec<Value>,
     pool: Vec<Value>,
     every: Duration,
     until: Instant,
@@ -343,21 +344,13 @@ fn record(log: &Log, t0: Instant, sent: Instant, ok: bool, mqtt: bool) {
 async fn http_uav(http: reqwest::Client, url: String, token: String, run: UavRun) {
     let UavRun {
         uav,
-        replays,
+        first_pass,
         pool,
         every,
         until,
         t0,
         log,
     } = run;
-    // Replays resend these, byte for byte.
-    let first_pass: Vec<Value> = if replays {
-        (0..pool.len())
-            .map(|i| next_report(&pool, &uav, i))
-            .collect()
-    } else {
-        Vec::new()
-    };
     let mut tick = tokio::time::interval(every);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut n = 0;
@@ -392,21 +385,13 @@ async fn mqtt_uav(
 ) -> anyhow::Result<()> {
     let UavRun {
         uav,
-        replays,
+        first_pass,
         pool,
         every,
         until,
         t0,
         log,
     } = run;
-    // Replays resend these, byte for byte.
-    let first_pass: Vec<Value> = if replays {
-        (0..pool.len())
-            .map(|i| next_report(&pool, &uav, i))
-            .collect()
-    } else {
-        Vec::new()
-    };
     let mut opts = rumqttc::MqttOptions::new(
         format!("pvfleet-soak-{uav}"),
         broker.host.clone(),
@@ -532,7 +517,13 @@ pub async fn soak(args: &SoakArgs) -> anyhow::Result<SoakSummary> {
         let phase = every.mul_f64(k as f64 / uavs.len() as f64);
         let run = UavRun {
             uav: uav.clone(),
-            replays: args.replays,
+            first_pass: if args.replays {
+                (0..pool.len())
+                    .map(|i| next_report(&pool, uav, i))
+                    .collect()
+            } else {
+                Vec::new()
+            },
             pool,
             every,
             until,

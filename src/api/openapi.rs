@@ -497,6 +497,9 @@ impl Modify for EdgeLimits {
     fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
         use utoipa::openapi::header::HeaderBuilder;
         use utoipa::openapi::{ContentBuilder, Ref, ResponseBuilder};
+        let problem = ContentBuilder::new()
+            .schema(Some(Ref::from_schema_name("Problem")))
+            .build();
         let answer = ResponseBuilder::new()
             .description(
                 "Too many requests: this client's IP or token is over its rate limit \
@@ -511,24 +514,14 @@ impl Modify for EdgeLimits {
                     .description(Some("Seconds to wait"))
                     .build(),
             )
-            .content(
-                "application/problem+json",
-                ContentBuilder::new()
-                    .schema(Some(Ref::from_schema_name("Problem")))
-                    .build(),
-            )
+            .content("application/problem+json", problem.clone())
             .build();
         let timeout = ResponseBuilder::new()
             .description(
                 "Request timeout: the request, its body included, took longer than \
                  request_timeout_s; nothing of it was stored (a retry is safe)",
             )
-            .content(
-                "application/problem+json",
-                ContentBuilder::new()
-                    .schema(Some(Ref::from_schema_name("Problem")))
-                    .build(),
-            )
+            .content("application/problem+json", problem.clone())
             .build();
         for (path, item) in openapi.paths.paths.iter_mut() {
             let probe = matches!(path.as_str(), "/healthz" | "/readyz" | "/metrics");

@@ -2,7 +2,6 @@
 
 use crate::helpers::*;
 use pvfleet::auth::Role;
-use pvfleet::store::Store;
 use serde_json::Value;
 
 #[tokio::test]
@@ -65,20 +64,7 @@ async fn the_authz_matrix_of_report_ingest() {
     assert_eq!(p["errors"][0]["pointer"], "/site_id");
     assert_eq!(app.count("observations").await, 0);
     // An expired token is refused.
-    let t = pvfleet::auth::generate().unwrap();
-    app.store
-        .insert_token(&pvfleet::store::TokenRow {
-            token_id: &t.token_id,
-            secret_hash: &t.secret_hash,
-            role: Role::Ingest,
-            uav_id: Some("U1"),
-            site_ids: &["S1".to_string()],
-            label: None,
-            expires_at: Some(chrono::Utc::now() - chrono::Duration::seconds(1)),
-        })
-        .await
-        .unwrap();
-    let expired = t.token;
+    let expired = expired_ingest_token(&app.store).await;
     assert_eq!(app.post_report(&expired, &ok).await.0, 401);
     // Revoked tokens stop working at once.
     assert_eq!(app.post_report(&app.ingest_u1, &ok).await.0, 201);

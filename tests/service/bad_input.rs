@@ -432,22 +432,7 @@ async fn every_bad_input_class_over_http_is_refused_and_stores_nothing() {
             nothing(before, held(&app).await),
         );
     }
-    let expired = {
-        let g = pvfleet::auth::generate().unwrap();
-        app.store
-            .insert_token(&pvfleet::store::TokenRow {
-                token_id: &g.token_id,
-                secret_hash: &g.secret_hash,
-                role: Role::Ingest,
-                uav_id: Some("U1"),
-                site_ids: &["S1".to_string()],
-                label: None,
-                expires_at: Some(chrono::Utc::now() - chrono::Duration::seconds(1)),
-            })
-            .await
-            .unwrap();
-        g.token
-    };
+    let expired = expired_ingest_token(&app.store).await;
     let (status, ..) = post_raw(&app, &expired, good("r-exp", 0.0).to_string().into_bytes()).await;
     assert_eq!(status, 401);
     t.row(

@@ -244,21 +244,7 @@ async fn a_postgres_restart_mid_stream_loses_nothing() {
     // This test restarts its own PostgreSQL, not the one the other tests share.
     let dir = tempfile::tempdir().unwrap();
     let pg = dir.path().join("pg");
-    let sh = |cmd: &str| {
-        let out = Command::new("bash")
-            .arg("-c")
-            .arg(format!("source scripts/lib/services.sh && {cmd}"))
-            .current_dir(env!("CARGO_MANIFEST_DIR"))
-            .env("PGDIR", &pg)
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{cmd}: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        String::from_utf8_lossy(&out.stdout).trim().to_string()
-    };
+    let sh = |cmd: &str| services_sh(&pg, "", cmd);
     let url = sh("pg_start \"$PGDIR\" && echo $PVTEST_DATABASE_URL");
     let broker = Broker::start();
     // A database on the private server, seeded, with an MQTT service.

@@ -369,3 +369,41 @@ pub fn at(east_m: f64, north_m: f64) -> (f64, f64) {
     );
     (p.lat_deg, p.lon_deg)
 }
+
+/// Runs `cmd` in bash with `scripts/lib/services.sh` sourced, `PGDIR` set to `pgdir` and
+/// `PG_EXTRA_OPTS` to `pg_extra_opts` (for tests that run a PostgreSQL of their own);
+/// panics on failure, returns what it printed.
+pub fn services_sh(pgdir: &std::path::Path, pg_extra_opts: &str, cmd: &str) -> String {
+    let out = std::process::Command::new("bash")
+        .arg("-c")
+        .arg(format!("source scripts/lib/services.sh && {cmd}"))
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .env("PGDIR", pgdir)
+        .env("PG_EXTRA_OPTS", pg_extra_opts)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{cmd}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).trim().to_string()
+}
+
+/// An ingest token of UAV "U1" on site "S1" that expired a second ago.
+pub async fn expired_ingest_token(store: &impl Store) -> String {
+    let t = pvfleet::auth::generate().unwrap();
+    store
+        .insert_token(&pvfleet::store::TokenRow {
+            token_id: &t.token_id,
+            secret_hash: &t.secret_hash,
+            role: Role::Ingest,
+            uav_id: Some("U1"),
+            site_ids: &["S1".to_string()],
+            label: None,
+            expires_at: Some(chrono::Utc::now() - chrono::Duration::seconds(1)),
+        })
+        .await
+        .unwrap();
+    t.token
+}

@@ -109,22 +109,7 @@ async fn a_replica_cut_off_from_the_database_holds_its_reports_and_catches_up() 
     let dir = tempfile::tempdir().unwrap();
     let pg = dir.path().join("pg");
     let listen = format!("-c listen_addresses=127.0.0.1,{}", ns.db_host());
-    let sh = |cmd: &str| {
-        let out = Command::new("bash")
-            .arg("-c")
-            .arg(format!("source scripts/lib/services.sh && {cmd}"))
-            .current_dir(env!("CARGO_MANIFEST_DIR"))
-            .env("PGDIR", &pg)
-            .env("PG_EXTRA_OPTS", &listen)
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{cmd}: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        String::from_utf8_lossy(&out.stdout).trim().to_string()
-    };
+    let sh = |cmd: &str| services_sh(&pg, &listen, cmd);
     let url = sh("pg_start \"$PGDIR\" && echo $PVTEST_DATABASE_URL");
     // Trust the namespace's address too (a private throwaway server).
     sh("echo 'host all all 10.213.0.0/16 trust' >> \"$PGDIR/data/pg_hba.conf\" && as_pg \"$(pg_bindir)/pg_ctl\" -D \"$PGDIR/data\" reload >/dev/null");
