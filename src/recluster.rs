@@ -68,7 +68,7 @@ pub async fn recluster(
         eps_m: site.eps_m,
         min_pts: site.min_pts.max(1) as usize,
     };
-    let mut clustering = FleetClustering::new(params)
+    let mut clustering = FleetClustering::new(site_id, params)
         .map_err(|e| StoreError::Conflict(format!("unusable settings: {e}")))?;
     tx.save_clustering(site_id, site.eps_m, site.min_pts, site.module_aware)
         .await?;

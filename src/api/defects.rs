@@ -4,6 +4,7 @@
 
 use super::error::ApiError;
 use super::{principal, Reader};
+use crate::auth::Principal;
 use crate::state::AppState;
 use crate::store::defects::{self as store, Cursor, DefectQuery, SortKey};
 use crate::store::Store;
@@ -417,6 +418,36 @@ fn check_change(c: &StatusChange) -> Result<(), ApiError> {
     }
 }
 
+/// The one site of `defect_id` that the principal may see. Ids hash their site, so an id
+/// names one defect; a legacy id that two sites shared (before the id scheme 2 migration)
+/// is refused with the site-scoped URL to use instead.
+pub async fn site_of_defect(
+    state: &AppState,
+    p: &Principal,
+    defect_id: &str,
+) -> Result<String, ApiError> {
+    let mut sites = state.store.sites_of(defect_id).await?;
+    // Do not reveal that a defect exists on a site the token cannot see.
+    sites.retain(|s| p.allows_site(s));
+    match sites.len() {
+        0 => Err(ApiError::NotFound(format!("no defect {defect_id:?}"))),
+        1 => Ok(sites.remove(0)),
+        _ => Err(ApiError::Conflict(format!(
+            "defect id {defect_id:?} names a record on several sites ({}): use /api/v1/sites/{{site_id}}/defects/{defect_id}",
+            sites.join(", ")
+        ))),
+    }
+}
+
+/// Where a defect of `site_id` is found: the site-scoped URL, or the plain one.
+pub fn defect_url(site_id: &str, defect_id: &str, scoped: bool) -> String {
+    if scoped {
+        format!("/api/v1/sites/{site_id}/defects/{defect_id}")
+    } else {
+        format!("/api/v1/defects/{defect_id}")
+    }
+}
+
 /// `PATCH /api/v1/defects/{defect_id}`: moves a defect through the operator workflow.
 #[utoipa::path(
     patch,
@@ -443,7 +474,50 @@ pub async fn patch_defect(
     Path(defect_id): Path<String>,
     body: axum::body::Bytes,
 ) -> Result<Response, ApiError> {
-    let p = principal(&state, &headers).await?;
+    let p = operator(&state, &headers).await?;
+    let change: StatusChange = super::json_body(&body)?;
+    check_change(&change)?;
+    let site = site_of_defect(&state, &p, &defect_id).await?;
+    change_defect(&state, &p, &site, &defect_id, &change, false).await
+}
+
+/// `PATCH /api/v1/sites/{site_id}/defects/{defect_id}`: as the plain URL, on one site.
+#[utoipa::path(
+    patch,
+    path = "/api/v1/sites/{site_id}/defects/{defect_id}",
+    tag = "defects",
+    summary = "Move a defect of a site through the workflow (operator)",
+    params(("site_id" = String, Path), ("defect_id" = String, Path)),
+    request_body(content = super::openapi::StatusChange, content_type = "application/json"),
+    responses(
+        (status = 200, description = "Its state now", body = super::openapi::Defect),
+        (status = 308, description = "Merged into another defect: see Location", body = super::openapi::MergedRedirect),
+        (status = 400, description = "A body that is not the expected JSON", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "Conflicts with the stored state", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
+pub async fn patch_site_defect(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Path((site_id, defect_id)): Path<(String, String)>,
+    body: axum::body::Bytes,
+) -> Result<Response, ApiError> {
+    let p = operator(&state, &headers).await?;
+    let change: StatusChange = super::json_body(&body)?;
+    check_change(&change)?;
+    if !p.allows_site(&site_id) {
+        return Err(ApiError::NotFound(format!("no defect {defect_id:?}")));
+    }
+    change_defect(&state, &p, &site_id, &defect_id, &change, true).await
+}
+
+async fn operator(state: &AppState, headers: &HeaderMap) -> Result<Principal, ApiError> {
+    let p = principal(state, headers).await?;
     if !matches!(
         p.role,
         crate::auth::Role::Operator | crate::auth::Role::Admin
@@ -452,17 +526,17 @@ pub async fn patch_defect(
             "changing a defect's status needs an operator or admin token".into(),
         ));
     }
-    let change: StatusChange = super::json_body(&body)?;
-    check_change(&change)?;
-    let not_found = || ApiError::NotFound(format!("no defect {defect_id:?}"));
-    let site = state
-        .store
-        .site_of(&defect_id)
-        .await?
-        .ok_or_else(not_found)?;
-    if !p.allows_site(&site) {
-        return Err(not_found());
-    }
+    Ok(p)
+}
+
+async fn change_defect(
+    state: &AppState,
+    p: &Principal,
+    site: &str,
+    defect_id: &str,
+    change: &StatusChange,
+    scoped: bool,
+) -> Result<Response, ApiError> {
     let actor = match &change.by {
         Some(by) => format!("{by} (token {})", p.token_id),
         None => format!("token {}", p.token_id),
@@ -470,8 +544,8 @@ pub async fn patch_defect(
     match state
         .store
         .change_status(&crate::store::StatusChange {
-            site_id: &site,
-            defect_id: &defect_id,
+            site_id: site,
+            defect_id,
             to: &change.status,
             expected: change.expected_status.as_deref(),
             comment: change.comment.as_deref(),
@@ -486,7 +560,7 @@ pub async fn patch_defect(
         }
         store::StatusOutcome::Merged(survivor) => Ok((
             StatusCode::PERMANENT_REDIRECT,
-            [(header::LOCATION, format!("/api/v1/defects/{survivor}"))],
+            [(header::LOCATION, defect_url(site, &survivor, scoped))],
             Json(json!({"defect_id": defect_id, "merged_into": survivor})),
         )
             .into_response()),

@@ -59,7 +59,9 @@ impl From<StoreError> for ApiError {
         match e {
             StoreError::NotFound(m) => ApiError::NotFound(m),
             StoreError::Conflict(m) => ApiError::Conflict(m),
-            StoreError::Connect { .. } => ApiError::Unavailable(e.to_string()),
+            StoreError::Connect { .. } | StoreError::Busy(_) => {
+                ApiError::Unavailable(e.to_string())
+            }
             StoreError::Query { ref source, .. }
                 if matches!(
                     source,

@@ -57,6 +57,10 @@ pub fn router(state: AppState) -> Router {
             get(defects::list_defects),
         )
         .route(
+            "/api/v1/sites/{site_id}/defects/{defect_id}",
+            get(get_site_defect).patch(defects::patch_site_defect),
+        )
+        .route(
             "/api/v1/sites/{site_id}/defects.geojson",
             get(export::geojson),
         )
@@ -484,6 +488,7 @@ async fn get_report(
         (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
         (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such resource", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "A legacy id that names records on several sites: use the site-scoped URL", body = openapi::Problem, content_type = "application/problem+json"),
         (status = 422, description = "Bad fields, each named by pointer", body = openapi::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
@@ -494,27 +499,70 @@ async fn get_defect(
     headers: HeaderMap,
     Path(defect_id): Path<String>,
 ) -> Result<Response, ApiError> {
-    let p = principal(&state, &headers).await?;
+    let p = defect_reader(&state, &headers).await?;
+    let site = defects::site_of_defect(&state, &p, &defect_id).await?;
+    defect_answer(&state, &site, &defect_id, false).await
+}
+
+#[utoipa::path(
+    get,
+    path = "/api/v1/sites/{site_id}/defects/{defect_id}",
+    tag = "defects",
+    summary = "A defect of a site with its sightings, merges and audit trail; a merged id redirects",
+    params(("site_id" = String, Path), ("defect_id" = String, Path)),
+    responses(
+        (status = 200, description = "The defect", body = openapi::DefectDetail),
+        (status = 308, description = "Merged into another defect: see Location", body = openapi::MergedRedirect),
+        (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = openapi::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
+/// A defect of one site; a merged-away id redirects (308) to its survivor on that site.
+async fn get_site_defect(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Path((site_id, defect_id)): Path<(String, String)>,
+) -> Result<Response, ApiError> {
+    let p = defect_reader(&state, &headers).await?;
+    if !p.allows_site(&site_id) {
+        // Do not reveal that a defect exists on a site the token cannot see.
+        return Err(ApiError::NotFound(format!("no defect {defect_id:?}")));
+    }
+    defect_answer(&state, &site_id, &defect_id, true).await
+}
+
+async fn defect_reader(state: &AppState, headers: &HeaderMap) -> Result<Principal, ApiError> {
+    let p = principal(state, headers).await?;
     if !matches!(p.role, Role::Viewer | Role::Operator | Role::Admin) {
         return Err(ApiError::Forbidden(
             "reading defects needs a viewer, operator or admin token".into(),
         ));
     }
-    let not_found = || ApiError::NotFound(format!("no defect {defect_id:?}"));
-    let (site, detail) = state
+    Ok(p)
+}
+
+async fn defect_answer(
+    state: &AppState,
+    site: &str,
+    defect_id: &str,
+    scoped: bool,
+) -> Result<Response, ApiError> {
+    let (_, detail) = state
         .store
-        .defect_detail(&defect_id)
+        .defect_detail(site, defect_id)
         .await?
-        .ok_or_else(not_found)?;
-    if !p.allows_site(&site) {
-        // Do not reveal that a defect exists on a site the token cannot see.
-        return Err(not_found());
-    }
+        .ok_or_else(|| ApiError::NotFound(format!("no defect {defect_id:?}")))?;
     match detail {
         Ok(d) => Ok(Json(d).into_response()),
         Err(survivor) => Ok((
             StatusCode::PERMANENT_REDIRECT,
-            [(header::LOCATION, format!("/api/v1/defects/{survivor}"))],
+            [(
+                header::LOCATION,
+                defects::defect_url(site, &survivor, scoped),
+            )],
             Json(json!({"defect_id": defect_id, "merged_into": survivor})),
         )
             .into_response()),

@@ -561,8 +561,8 @@ impl Modify for EdgeLimits {
     modifiers(&Security, &EdgeLimits),
     paths(
         super::healthz, super::readyz, super::metrics,
-        super::post_report, super::get_report, super::get_defect,
-        super::defects::patch_defect, super::defects::list_defects,
+        super::post_report, super::get_report, super::get_defect, super::get_site_defect,
+        super::defects::patch_defect, super::defects::patch_site_defect, super::defects::list_defects,
         super::export::geojson, super::export::kml, super::export::kmz, super::export::network_link, super::map::map_svg, super::export::csv,
         super::sites::list_sites, super::sites::get_site, super::sites::list_flights, super::sites::list_uavs,
         super::sites::alarms, super::sites::alarms_csv, super::sites::summary, super::sites::summary_csv,

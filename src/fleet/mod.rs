@@ -4,9 +4,12 @@
 //! consolidation order (`consolidation_seq`). Each replica keeps a [`FleetClustering`] per
 //! site and, under the site's advisory lock, first replays whatever reports other replicas
 //! consolidated since (cost proportional to those reports), then inserts the new one. The
-//! replay is the same sequence of inserts, so every replica derives the same defect ids. A
-//! transaction that fails drops the site's state; the next report rebuilds it from the
-//! database.
+//! replay is the same sequence of inserts, so every replica derives the same defect ids.
+//! The slot holds committed state only: ingest takes the clustering out while it works and
+//! puts it back after the commit, so a transaction that fails, is rolled back or is dropped
+//! half-way leaves the slot empty, and the next report rebuilds it from the database.
+
+pub mod upgrade;
 
 use crate::store::reports::{LockedSite, ReplayRow};
 use crate::store::{SiteTx, StoreError};
@@ -96,6 +99,7 @@ pub fn replay(clustering: &mut FleetClustering, rows: &[ReplayRow], module_aware
                 r.centroid,
                 ObservationKey {
                     captured: r.captured,
+                    uav: r.uav.clone(),
                     report_key: r.report_key.clone(),
                     detection_id: r.detection_id.clone(),
                 },
@@ -108,7 +112,12 @@ pub fn replay(clustering: &mut FleetClustering, rows: &[ReplayRow], module_aware
 }
 
 /// Brings the slot's clustering up to the site's committed state, rebuilding it when the
-/// settings changed or it is missing.
+/// settings changed, it is missing, or it disagrees with the database.
+///
+/// The slot only ever holds committed state (ingest takes it out while it works and puts it
+/// back after the commit), so a disagreement means another path changed the site without
+/// this replica's knowledge: the state is rebuilt from the database at once, and only if a
+/// fresh rebuild still disagrees is the report refused, as [`StoreError::Busy`] (retry).
 pub async fn catch_up(
     tx: &mut impl SiteTx,
     site_id: &str,
@@ -119,46 +128,62 @@ pub async fn catch_up(
         eps_m: site.eps_m,
         min_pts: site.min_pts.max(1) as usize,
     };
-    let stale = match slot {
-        Some(f) => {
-            f.clustering.params() != params
-                || f.seq > site.consolidation_seq
-                || f.module_aware != site.module_aware
-                || f.layout_version != site.layout_version
-        }
-        None => true,
-    };
-    if stale {
-        let clustering = FleetClustering::new(params).map_err(|e| {
-            StoreError::Conflict(format!(
-                "site {site_id} has unusable clustering settings: {e}"
-            ))
-        })?;
-        let layout = tx.load_layout(site_id).await?.map(Arc::new);
-        *slot = Some(SiteFleet {
-            clustering,
-            seq: 0,
-            layout,
-            module_aware: site.module_aware,
-            layout_version: site.layout_version,
-        });
-    }
-    let fleet = slot.as_mut().expect("just set");
-    if fleet.seq < site.consolidation_seq {
-        let rows = tx
-            .observations_since(site_id, fleet.clustering.len() as i64)
-            .await?;
-        replay(&mut fleet.clustering, &rows, fleet.module_aware);
-        fleet.seq = site.consolidation_seq;
-    }
-    if fleet.clustering.len() as i64 != site.observation_count {
-        // Reports without detections leave no rows; anything else is a bug: refuse to guess.
-        let held = fleet.clustering.len();
-        *slot = None;
-        return Err(StoreError::Conflict(format!(
-            "site {site_id}: fleet clustering holds {held} observations but the database {}; rebuilt on the next report",
-            site.observation_count
+    if site.defect_id_scheme < upgrade::DEFECT_ID_SCHEME {
+        return Err(StoreError::Busy(format!(
+            "site {site_id}: its defect ids are not yet migrated (run `pvfleet migrate`); retry"
         )));
     }
-    Ok(())
+    for fresh_rebuild in [false, true] {
+        let stale = match slot {
+            Some(f) => {
+                f.clustering.params() != params
+                    || f.seq > site.consolidation_seq
+                    || f.module_aware != site.module_aware
+                    || f.layout_version != site.layout_version
+            }
+            None => true,
+        };
+        if stale {
+            let clustering = FleetClustering::new(site_id, params).map_err(|e| {
+                StoreError::Conflict(format!(
+                    "site {site_id} has unusable clustering settings: {e}"
+                ))
+            })?;
+            let layout = tx.load_layout(site_id).await?.map(Arc::new);
+            *slot = Some(SiteFleet {
+                clustering,
+                seq: 0,
+                layout,
+                module_aware: site.module_aware,
+                layout_version: site.layout_version,
+            });
+        }
+        let fleet = slot.as_mut().expect("just set");
+        if fleet.seq < site.consolidation_seq {
+            let rows = tx
+                .observations_since(site_id, fleet.clustering.len() as i64)
+                .await?;
+            replay(&mut fleet.clustering, &rows, fleet.module_aware);
+            fleet.seq = site.consolidation_seq;
+        }
+        // Reports without detections leave no rows, so counts are what is compared.
+        let held = fleet.clustering.len();
+        if held as i64 == site.observation_count {
+            return Ok(());
+        }
+        *slot = None;
+        if fresh_rebuild {
+            return Err(StoreError::Busy(format!(
+                "site {site_id}: a fresh fleet clustering holds {held} observations but the database {}; retry",
+                site.observation_count
+            )));
+        }
+        tracing::warn!(
+            site_id,
+            held,
+            stored = site.observation_count,
+            "fleet clustering disagreed with the database; rebuilding it"
+        );
+    }
+    unreachable!("the second pass returns")
 }

@@ -127,28 +127,55 @@ pub async fn accept_report(
         }
         Err(e) => state.metrics.rejected(t, e.reason()),
     };
-    if let Err(IngestError::Invalid(rejection)) = &result {
-        // Kept for diagnosis: the caller is authenticated, so this is no open sink.
-        let problems = serde_json::to_value(&rejection.problems).unwrap_or(Value::Null);
-        let site = serde_json::from_slice::<Value>(raw)
-            .ok()
-            .and_then(|v| v["site_id"].as_str().map(String::from));
-        if let Err(e) = state
-            .store
-            .insert_rejected(
-                site.as_deref(),
-                principal.uav_id.as_deref(),
-                t,
-                raw,
-                rejection.primary_kind().as_str(),
-                &problems,
-            )
-            .await
-        {
-            tracing::warn!(error = %e, "could not keep a rejected report");
-        }
+    if let Err(e) = &result {
+        keep_rejected(state, principal, raw, transport, e).await;
     }
     result
+}
+
+/// Keeps a refused report for diagnosis, the same way whatever its transport: every
+/// refusal that sending again cannot change (invalid, forbidden, conflicting) is kept in
+/// `rejected_reports`; a store failure is not (the report is retried, not refused). The
+/// caller is authenticated, so this is no open sink; a report for a site the caller may
+/// not see is kept without that site.
+async fn keep_rejected(
+    state: &AppState,
+    principal: &Principal,
+    raw: &[u8],
+    transport: Transport,
+    e: &IngestError,
+) {
+    let problems = match e {
+        IngestError::Invalid(rejection) => {
+            serde_json::to_value(&rejection.problems).unwrap_or(Value::Null)
+        }
+        IngestError::Forbidden(_) | IngestError::Conflict { .. } => {
+            json!([{"pointer": "", "message": e.to_string()}])
+        }
+        IngestError::Store(_) => return,
+    };
+    let reason = match e {
+        IngestError::Invalid(r) => r.primary_kind().as_str(),
+        other => other.reason(),
+    };
+    let site = serde_json::from_slice::<Value>(raw)
+        .ok()
+        .and_then(|v| v["site_id"].as_str().map(String::from))
+        .filter(|s| principal.allows_site(s));
+    if let Err(err) = state
+        .store
+        .insert_rejected(
+            site.as_deref(),
+            principal.uav_id.as_deref(),
+            transport.as_str(),
+            raw,
+            reason,
+            &problems,
+        )
+        .await
+    {
+        tracing::warn!(error = %err, "could not keep a rejected report");
+    }
 }
 
 async fn accept_inner(
@@ -164,6 +191,28 @@ async fn accept_inner(
             report.uav, report.site_id
         )));
     }
+    // The site-locked part runs as a task of its own: a caller that goes away (a request
+    // cancelled or timed out) does not cut a consolidation off half-way, so no site pays
+    // for it with a cold rebuild, and the report is committed or rolled back whole (a
+    // caller that lost the answer sends again and gets `duplicate`).
+    let task_state = state.clone();
+    let raw = raw.to_vec();
+    tokio::spawn(async move { consolidate_report(&task_state, report, &raw, transport).await })
+        .await
+        .map_err(|e| {
+            IngestError::Store(StoreError::Busy(format!(
+                "the consolidation of this report failed: {e}"
+            )))
+        })?
+}
+
+/// Validated and authorised: the report's consolidation and writes, under the site's lock.
+async fn consolidate_report(
+    state: &AppState,
+    report: Report,
+    raw: &[u8],
+    transport: Transport,
+) -> Result<Accepted, IngestError> {
     let t_start = Instant::now();
     let slot = state.fleets.slot(&report.site_id);
     let mut fleet_slot = slot.lock().await;
@@ -207,29 +256,18 @@ async fn accept_inner(
             result,
         });
     }
-    if let Err(e) = catch_up(&mut tx, &report.site_id, &site, &mut fleet_slot).await {
-        *fleet_slot = None;
-        return Err(e.into());
-    }
-    // The in-memory clustering now runs ahead of the database until the commit: any failure
-    // from here on drops it, and the next report rebuilds it.
-    let outcome = consolidate_and_write(
-        state,
-        &mut tx,
-        &report,
-        &report_id,
-        &digest,
-        raw,
-        transport,
-        &site,
-        &mut fleet_slot,
+    // The slot holds committed state only: the clustering is taken out while this report
+    // works on it and goes back after the commit. Whatever ends this early (an error, a
+    // rollback, a panic, a drop) leaves the slot empty, and the next report rebuilds it
+    // from the database.
+    let mut fleet = fleet_slot.take();
+    catch_up(&mut tx, &report.site_id, &site, &mut fleet).await?;
+    let result = consolidate_and_write(
+        state, &mut tx, &report, &report_id, &digest, raw, transport, &site, &mut fleet,
     )
-    .await;
+    .await?;
     let t_written = t_start.elapsed();
-    let outcome = match outcome {
-        Ok(result) => tx.commit().await.map(|_| result),
-        Err(e) => Err(e),
-    };
+    tx.commit().await?;
     // Where a report's time goes under its site's lock, for tuning (`pvfleet::ingest=debug`).
     tracing::debug!(
         ?t_slot,
@@ -238,21 +276,14 @@ async fn accept_inner(
         t_committed = ?t_start.elapsed(),
         "report committed"
     );
-    match outcome {
-        Ok(result) => {
-            if let Some(f) = fleet_slot.as_mut() {
-                f.seq = site.consolidation_seq + 1;
-            }
-            Ok(Accepted {
-                duplicate: false,
-                result,
-            })
-        }
-        Err(e) => {
-            *fleet_slot = None;
-            Err(e.into())
-        }
+    if let Some(f) = fleet.as_mut() {
+        f.seq = site.consolidation_seq + 1;
     }
+    *fleet_slot = fleet;
+    Ok(Accepted {
+        duplicate: false,
+        result,
+    })
 }
 
 /// A touched defect's new summary and accumulator, and its summary before the report
@@ -371,6 +402,7 @@ async fn consolidate_and_write(
                 o.centroid,
                 ObservationKey {
                     captured: o.captured,
+                    uav: o.uav.clone(),
                     report_key: o.report_key.clone(),
                     detection_id: o.detection_id.clone(),
                 },

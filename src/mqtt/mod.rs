@@ -256,24 +256,7 @@ async fn handle(
                 backoff = (backoff * 2).min(Duration::from_secs(10));
             }
             Err(e) => {
-                // Invalid reports were kept by accept_report; keep the others here.
-                if !matches!(e, IngestError::Invalid(_)) {
-                    let problems = json!([{"pointer": "", "message": e.to_string()}]);
-                    if let Err(err) = state
-                        .store
-                        .insert_rejected(
-                            Some(&site),
-                            Some(&uav),
-                            "mqtt",
-                            &p.payload,
-                            e.reason(),
-                            &problems,
-                        )
-                        .await
-                    {
-                        tracing::warn!(error = %err, "could not keep a rejected MQTT report");
-                    }
-                }
+                // accept_report kept the refused report, as for HTTP.
                 tracing::info!(%topic, reason = e.reason(), "MQTT report rejected: {e}");
                 let report_id = serde_json::from_slice::<Value>(&p.payload)
                     .ok()

@@ -94,6 +94,11 @@ pub trait Store: Clone + Send + Sync + 'static {
     async fn revoke_token(&self, token_id: &str) -> Result<(), StoreError>;
     /// Whether any token exists (first start creates the admin token when none does).
     async fn has_tokens(&self) -> Result<bool, StoreError>;
+    /// Sites whose defect ids follow a scheme older than `scheme`.
+    async fn sites_with_defect_id_scheme_below(
+        &self,
+        scheme: i16,
+    ) -> Result<Vec<String>, StoreError>;
 
     /// Keeps a refused report for diagnosis (through [`AnyStore`], at most
     /// [`REJECTED_KEPT_BYTES`] of it).
@@ -145,10 +150,12 @@ pub trait Store: Clone + Send + Sync + 'static {
     /// away; `None` when unknown. With its site.
     async fn defect_detail(
         &self,
+        site_id: &str,
         defect_id: &str,
     ) -> Result<Option<(String, Result<Value, String>)>, StoreError>;
-    /// The site a defect id belongs to.
-    async fn site_of(&self, defect_id: &str) -> Result<Option<String>, StoreError>;
+    /// The sites that hold a defect (or merged record) of this id, in site order: one for
+    /// every id made since ids hash the site, possibly several for a legacy id.
+    async fn sites_of(&self, defect_id: &str) -> Result<Vec<String>, StoreError>;
     /// An operator's status change, with its audit entry and journal event.
     async fn change_status(&self, c: &StatusChange<'_>) -> Result<StatusOutcome, StoreError>;
     /// The extent of the site's modules, boundary and live defects.
@@ -281,6 +288,15 @@ pub trait SiteTx: Send {
     async fn live_grades(&mut self, site_id: &str) -> Result<Vec<GradeRow>, StoreError>;
     /// Sets defects' CoA `(defect_id, coa)`.
     async fn set_coas(&mut self, site_id: &str, coas: &[(String, i16)]) -> Result<(), StoreError>;
+    /// For each `(old, new)` id pair of a renamed defect: the new defect takes the old one's
+    /// workflow (status, creation time and status history).
+    async fn carry_workflow(
+        &mut self,
+        site_id: &str,
+        renames: &[(String, String)],
+    ) -> Result<(), StoreError>;
+    /// Records that the site's defect ids follow scheme `scheme`.
+    async fn set_defect_id_scheme(&mut self, site_id: &str, scheme: i16) -> Result<(), StoreError>;
     /// Commits.
     async fn commit(self) -> Result<(), StoreError>;
 }
@@ -381,7 +397,10 @@ impl Store for AnyStore {
         each!(self, s => s.backend())
     }
     async fn migrate(&self) -> Result<String, StoreError> {
-        each!(self, s => s.migrate().await)
+        let version = each!(self, s => s.migrate().await)?;
+        // The data step of migration 0008: re-derive legacy defect ids.
+        crate::fleet::upgrade::upgrade_defect_ids(self).await?;
+        Ok(version)
     }
     async fn ping(&self) -> bool {
         each!(self, s => s.ping().await)
@@ -426,6 +445,12 @@ impl Store for AnyStore {
     }
     async fn revoke_token(&self, token_id: &str) -> Result<(), StoreError> {
         each!(self, s => s.revoke_token(token_id).await)
+    }
+    async fn sites_with_defect_id_scheme_below(
+        &self,
+        scheme: i16,
+    ) -> Result<Vec<String>, StoreError> {
+        each!(self, s => s.sites_with_defect_id_scheme_below(scheme).await)
     }
     async fn has_tokens(&self) -> Result<bool, StoreError> {
         each!(self, s => s.has_tokens().await)
@@ -487,12 +512,13 @@ impl Store for AnyStore {
     }
     async fn defect_detail(
         &self,
+        site_id: &str,
         defect_id: &str,
     ) -> Result<Option<(String, Result<Value, String>)>, StoreError> {
-        each!(self, s => s.defect_detail(defect_id).await)
+        each!(self, s => s.defect_detail(site_id, defect_id).await)
     }
-    async fn site_of(&self, defect_id: &str) -> Result<Option<String>, StoreError> {
-        each!(self, s => s.site_of(defect_id).await)
+    async fn sites_of(&self, defect_id: &str) -> Result<Vec<String>, StoreError> {
+        each!(self, s => s.sites_of(defect_id).await)
     }
     async fn change_status(&self, c: &StatusChange<'_>) -> Result<StatusOutcome, StoreError> {
         each!(self, s => s.change_status(c).await)
@@ -644,6 +670,16 @@ impl SiteTx for AnyTx {
     }
     async fn set_coas(&mut self, site_id: &str, coas: &[(String, i16)]) -> Result<(), StoreError> {
         each_tx!(self, t => t.set_coas(site_id, coas).await)
+    }
+    async fn carry_workflow(
+        &mut self,
+        site_id: &str,
+        renames: &[(String, String)],
+    ) -> Result<(), StoreError> {
+        each_tx!(self, t => t.carry_workflow(site_id, renames).await)
+    }
+    async fn set_defect_id_scheme(&mut self, site_id: &str, scheme: i16) -> Result<(), StoreError> {
+        each_tx!(self, t => t.set_defect_id_scheme(site_id, scheme).await)
     }
     async fn commit(self) -> Result<(), StoreError> {
         each_tx!(self, t => t.commit().await)

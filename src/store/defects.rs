@@ -499,11 +499,11 @@ pub fn summary_query(site_id: &str, q: &DefectQuery) -> QueryBuilder<Postgres> {
     build(site_id, q, SUMMARY_COLUMNS)
 }
 
-/// The site a defect id belongs to.
-pub async fn site_of(pool: &PgPool, defect_id: &str) -> Result<Option<String>, StoreError> {
-    sqlx::query_scalar("SELECT site_id FROM defects WHERE defect_id = $1 LIMIT 1")
+/// The sites holding a defect of this id, in site order.
+pub async fn sites_of(pool: &PgPool, defect_id: &str) -> Result<Vec<String>, StoreError> {
+    sqlx::query_scalar("SELECT site_id FROM defects WHERE defect_id = $1 ORDER BY site_id")
         .bind(defect_id)
-        .fetch_optional(pool)
+        .fetch_all(pool)
         .await
         .doing("finding a defect's site")
 }

@@ -56,6 +56,10 @@ pub enum StoreError {
     /// A row that must not exist does.
     #[error("{0}")]
     Conflict(String),
+    /// A passing state that the same request, sent again, gets past: the caller should
+    /// retry (HTTP 503 with `Retry-After`; MQTT: not acked, retried).
+    #[error("{0}")]
+    Busy(String),
 }
 
 /// Attaches what was being done to a driver error.

@@ -256,15 +256,17 @@ impl Store for PgStore {
     /// `None` when no defect has that id. Also returns the defect's site.
     async fn defect_detail(
         &self,
+        site_id: &str,
         defect_id: &str,
     ) -> Result<Option<(String, Result<serde_json::Value, String>)>, StoreError> {
         let q = format!(
             "SELECT d.site_id, d.merged_into,
                     {} || jsonb_build_object('polygon', ST_AsGeoJSON(d.polygon)::jsonb)
-             FROM defects d WHERE d.defect_id = $1 LIMIT 1",
+             FROM defects d WHERE d.site_id = $1 AND d.defect_id = $2",
             defects::DEFECT_JSON
         );
         let row = sqlx::query(sqlx::AssertSqlSafe(q))
+            .bind(site_id)
             .bind(defect_id)
             .fetch_optional(&self.pool)
             .await
@@ -328,6 +330,17 @@ impl Store for PgStore {
 
     async fn site_exists(&self, site_id: &str) -> Result<bool, StoreError> {
         sites::site_exists(&self.pool, site_id).await
+    }
+
+    async fn sites_with_defect_id_scheme_below(
+        &self,
+        scheme: i16,
+    ) -> Result<Vec<String>, StoreError> {
+        sqlx::query_scalar("SELECT site_id FROM sites WHERE defect_id_scheme < $1 ORDER BY site_id")
+            .bind(scheme)
+            .fetch_all(&self.pool)
+            .await
+            .doing("looking for sites with legacy defect ids")
     }
 
     async fn has_tokens(&self) -> Result<bool, StoreError> {
@@ -410,8 +423,8 @@ impl Store for PgStore {
         Ok(())
     }
 
-    async fn site_of(&self, defect_id: &str) -> Result<Option<String>, StoreError> {
-        defects::site_of(&self.pool, defect_id).await
+    async fn sites_of(&self, defect_id: &str) -> Result<Vec<String>, StoreError> {
+        defects::sites_of(&self.pool, defect_id).await
     }
 
     async fn change_status(&self, c: &StatusChange<'_>) -> Result<StatusOutcome, StoreError> {
@@ -742,6 +755,52 @@ impl SiteTx for PgTx {
         .execute(&mut *self.0)
         .await
         .doing("regrading defects")?;
+        Ok(())
+    }
+
+    async fn carry_workflow(
+        &mut self,
+        site_id: &str,
+        renames: &[(String, String)],
+    ) -> Result<(), StoreError> {
+        if renames.is_empty() {
+            return Ok(());
+        }
+        let old: Vec<&str> = renames.iter().map(|r| r.0.as_str()).collect();
+        let new: Vec<&str> = renames.iter().map(|r| r.1.as_str()).collect();
+        sqlx::query(
+            "UPDATE defects d SET status = o.status, created_at = o.created_at
+             FROM UNNEST($2::text[], $3::text[]) AS x(old, new)
+             JOIN defects o ON o.site_id = $1 AND o.defect_id = x.old
+             WHERE d.site_id = $1 AND d.defect_id = x.new",
+        )
+        .bind(site_id)
+        .bind(&old)
+        .bind(&new)
+        .execute(&mut *self.0)
+        .await
+        .doing("carrying renamed defects' status")?;
+        sqlx::query(
+            "UPDATE defect_status_changes c SET defect_id = x.new
+             FROM UNNEST($2::text[], $3::text[]) AS x(old, new)
+             WHERE c.site_id = $1 AND c.defect_id = x.old",
+        )
+        .bind(site_id)
+        .bind(&old)
+        .bind(&new)
+        .execute(&mut *self.0)
+        .await
+        .doing("carrying renamed defects' status history")?;
+        Ok(())
+    }
+
+    async fn set_defect_id_scheme(&mut self, site_id: &str, scheme: i16) -> Result<(), StoreError> {
+        sqlx::query("UPDATE sites SET defect_id_scheme = $2 WHERE site_id = $1")
+            .bind(site_id)
+            .bind(scheme)
+            .execute(&mut *self.0)
+            .await
+            .doing("recording the site's defect id scheme")?;
         Ok(())
     }
 

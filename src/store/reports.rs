@@ -28,6 +28,9 @@ pub struct LockedSite {
     pub layout_version: i64,
     /// ΔT thresholds of the class of abnormality.
     pub severity: pvfleet_core::taxonomy::SeverityThresholds,
+    /// How the site's defect ids are derived: 2 hashes the site and UAV
+    /// ([`pvfleet_core::merge::defect_id`]); 1 until the upgrade step re-derived them.
+    pub defect_id_scheme: i16,
 }
 
 /// Takes the site's advisory lock for this transaction (serialising consolidation of the
@@ -49,7 +52,7 @@ pub async fn lock_site(
     .doing("taking the site's consolidation lock")?;
     let row = sqlx::query(
         "SELECT eps_m, min_pts, consolidation_seq, observation_count, consolidation = 'module_aware', layout_version,
-                coa2_delta_t_k, coa3_delta_t_k
+                coa2_delta_t_k, coa3_delta_t_k, defect_id_scheme
          FROM sites WHERE site_id = $1 FOR UPDATE",
     )
     .bind(site_id)
@@ -67,6 +70,7 @@ pub async fn lock_site(
             coa2_delta_t_k: r.get(6),
             coa3_delta_t_k: r.get(7),
         },
+        defect_id_scheme: r.get(8),
     }))
 }
 
@@ -155,6 +159,8 @@ pub struct ReplayRow {
     pub centroid: LatLon,
     /// Capture time.
     pub captured: DateTime<Utc>,
+    /// The UAV that sent it.
+    pub uav: String,
     /// Report key.
     pub report_key: String,
     /// Detection id.
@@ -173,7 +179,7 @@ pub async fn observations_since(
 ) -> Result<Vec<ReplayRow>, StoreError> {
     let rows = sqlx::query(
         "SELECT consolidation_seq, ST_Y(centroid::geometry), ST_X(centroid::geometry), captured_at, report_key, detection_id,
-                module_idx
+                module_idx, uav_id
          FROM observations WHERE site_id = $1 AND obs_seq >= $2 ORDER BY obs_seq",
     )
     .bind(site_id)
@@ -190,6 +196,7 @@ pub async fn observations_since(
             report_key: r.get(4),
             detection_id: r.get(5),
             module_idx: r.get(6),
+            uav: r.get(7),
         })
         .collect())
 }
@@ -426,6 +433,7 @@ pub async fn defect_members(
             Ok((
                 r.get(0),
                 Observation {
+                    site_id: site_id.to_string(),
                     report_key: r.get(1),
                     detection_id: r.get(2),
                     uav: r.get(3),

@@ -405,7 +405,8 @@ impl Store for SqliteStore {
         min_pts: i32,
     ) -> Result<Site, StoreError> {
         let r = sqlx::query(
-            "INSERT INTO sites (site_id, name, eps_m, min_pts, created_at) VALUES (?1, ?2, ?3, ?4, ?5)
+            "INSERT INTO sites (site_id, name, eps_m, min_pts, created_at, defect_id_scheme)
+             VALUES (?1, ?2, ?3, ?4, ?5, 2)
              ON CONFLICT (site_id) DO NOTHING",
         )
         .bind(site_id)
@@ -561,6 +562,17 @@ impl Store for SqliteStore {
             return Err(StoreError::NotFound(format!("no token {token_id}")));
         }
         Ok(())
+    }
+
+    async fn sites_with_defect_id_scheme_below(
+        &self,
+        scheme: i16,
+    ) -> Result<Vec<String>, StoreError> {
+        sqlx::query_scalar("SELECT site_id FROM sites WHERE defect_id_scheme < ?1 ORDER BY site_id")
+            .bind(scheme)
+            .fetch_all(&self.pool)
+            .await
+            .doing("looking for sites with legacy defect ids")
     }
 
     async fn has_tokens(&self) -> Result<bool, StoreError> {
@@ -890,12 +902,14 @@ impl Store for SqliteStore {
 
     async fn defect_detail(
         &self,
+        site_id: &str,
         defect_id: &str,
     ) -> Result<Option<(String, Result<Value, String>)>, StoreError> {
         let q = format!(
-            "SELECT {DEFECT_COLUMNS}, d.merged_into FROM defects d WHERE d.defect_id = ?1 LIMIT 1"
+            "SELECT {DEFECT_COLUMNS}, d.merged_into FROM defects d WHERE d.site_id = ?1 AND d.defect_id = ?2"
         );
         let Some(r) = sqlx::query(sqlx::AssertSqlSafe(q))
+            .bind(site_id)
             .bind(defect_id)
             .fetch_optional(&self.pool)
             .await
@@ -970,10 +984,10 @@ impl Store for SqliteStore {
         Ok(Some((site, Ok(detail))))
     }
 
-    async fn site_of(&self, defect_id: &str) -> Result<Option<String>, StoreError> {
-        sqlx::query_scalar("SELECT site_id FROM defects WHERE defect_id = ?1 LIMIT 1")
+    async fn sites_of(&self, defect_id: &str) -> Result<Vec<String>, StoreError> {
+        sqlx::query_scalar("SELECT site_id FROM defects WHERE defect_id = ?1 ORDER BY site_id")
             .bind(defect_id)
-            .fetch_optional(&self.pool)
+            .fetch_all(&self.pool)
             .await
             .doing("finding a defect's site")
     }
@@ -1234,7 +1248,7 @@ impl SiteTx for LiteTx {
         // BEGIN IMMEDIATE already holds the write lock.
         let row = sqlx::query(
             "SELECT eps_m, min_pts, consolidation_seq, observation_count, consolidation = 'module_aware',
-                    layout_version, coa2_delta_t_k, coa3_delta_t_k
+                    layout_version, coa2_delta_t_k, coa3_delta_t_k, defect_id_scheme
              FROM sites WHERE site_id = ?1",
         )
         .bind(site_id)
@@ -1252,6 +1266,7 @@ impl SiteTx for LiteTx {
                 coa2_delta_t_k: r.get(6),
                 coa3_delta_t_k: r.get(7),
             },
+            defect_id_scheme: r.get::<i64, _>(8) as i16,
         }))
     }
 
@@ -1304,7 +1319,7 @@ impl SiteTx for LiteTx {
         from_obs_seq: i64,
     ) -> Result<Vec<ReplayRow>, StoreError> {
         let rows = sqlx::query(
-            "SELECT consolidation_seq, lat, lon, captured_at, report_key, detection_id, module_idx
+            "SELECT consolidation_seq, lat, lon, captured_at, report_key, detection_id, module_idx, uav_id
              FROM observations WHERE site_id = ?1 AND obs_seq >= ?2 ORDER BY obs_seq",
         )
         .bind(site_id)
@@ -1321,6 +1336,7 @@ impl SiteTx for LiteTx {
                 report_key: r.get(4),
                 detection_id: r.get(5),
                 module_idx: r.get(6),
+                uav: r.get(7),
             })
             .collect())
     }
@@ -1496,6 +1512,7 @@ impl SiteTx for LiteTx {
                 (
                     r.get(0),
                     Observation {
+                        site_id: site_id.to_string(),
                         report_key: r.get(1),
                         detection_id: r.get(2),
                         uav: r.get(3),
@@ -1876,6 +1893,49 @@ impl SiteTx for LiteTx {
         .execute(&mut *self.tx)
         .await
         .doing("regrading defects")?;
+        Ok(())
+    }
+
+    async fn carry_workflow(
+        &mut self,
+        site_id: &str,
+        renames: &[(String, String)],
+    ) -> Result<(), StoreError> {
+        if renames.is_empty() {
+            return Ok(());
+        }
+        let pairs = json_list(renames);
+        // `x(old, new)`: each renamed defect's old and new id.
+        const X: &str = "WITH x(old, new) AS (SELECT value ->> 0, value ->> 1 FROM json_each(?2)) ";
+        for (sql, doing) in [
+            ("UPDATE defects SET
+                 status = (SELECT o.status FROM x JOIN defects o ON o.site_id = ?1 AND o.defect_id = x.old
+                           WHERE x.new = defects.defect_id),
+                 created_at = (SELECT o.created_at FROM x JOIN defects o ON o.site_id = ?1 AND o.defect_id = x.old
+                               WHERE x.new = defects.defect_id)
+              WHERE site_id = ?1 AND defect_id IN (SELECT new FROM x)",
+             "carrying renamed defects' status"),
+            ("UPDATE defect_status_changes SET defect_id = (SELECT new FROM x WHERE x.old = defect_status_changes.defect_id)
+              WHERE site_id = ?1 AND defect_id IN (SELECT old FROM x)",
+             "carrying renamed defects' status history"),
+        ] {
+            sqlx::query(sqlx::AssertSqlSafe(format!("{X}{sql}")))
+                .bind(site_id)
+                .bind(&pairs)
+                .execute(&mut *self.tx)
+                .await
+                .doing(doing)?;
+        }
+        Ok(())
+    }
+
+    async fn set_defect_id_scheme(&mut self, site_id: &str, scheme: i16) -> Result<(), StoreError> {
+        sqlx::query("UPDATE sites SET defect_id_scheme = ?2 WHERE site_id = ?1")
+            .bind(site_id)
+            .bind(scheme)
+            .execute(&mut *self.tx)
+            .await
+            .doing("recording the site's defect id scheme")?;
         Ok(())
     }
 

@@ -8,23 +8,6 @@ use pvfleet::auth::Role;
 use pvfleet::store::{AnyStore, SiteTx, Store, StoreError};
 use serde_json::{json, Value};
 
-/// Runs `scenario` on both backends (each on its own fresh store).
-macro_rules! on_both {
-    ($name:ident, $scenario:ident) => {
-        mod $name {
-            use super::*;
-            #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-            async fn postgis() {
-                $scenario(Backend::Postgis).await;
-            }
-            #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-            async fn sqlite() {
-                $scenario(Backend::Sqlite).await;
-            }
-        }
-    };
-}
-
 on_both!(sites_uavs_and_tokens, sites_uavs_and_tokens_behave);
 on_both!(reports_consolidate_replay_and_conflict, reports_behave);
 on_both!(merges_redirect_and_journal, merges_behave);
@@ -487,7 +470,7 @@ async fn status_behaves(b: Backend) {
         .map(|a| a.event)
         .collect();
     assert_eq!(events, ["raised", "updated", "cleared", "raised"]);
-    assert_eq!(app.store.site_of(&id).await.unwrap().as_deref(), Some("S1"));
+    assert_eq!(app.store.sites_of(&id).await.unwrap(), ["S1"]);
     app.stop().await;
 }
 

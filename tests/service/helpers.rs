@@ -86,7 +86,12 @@ pub async fn start(database_url: &str) -> Running {
 
 /// [`start`] with MQTT ingest.
 pub async fn start_with(database_url: &str, mqtt: MqttArgs<'_>) -> Running {
-    let app = Application::build(config(database_url, mqtt))
+    start_configured(config(database_url, mqtt)).await
+}
+
+/// Starts an Application with this configuration.
+pub async fn start_configured(config: Config) -> Running {
+    let app = Application::build(config)
         .await
         .expect("the service starts");
     let addr = app.addr();
@@ -211,7 +216,33 @@ pub async fn restart_app_shared(
 }
 
 async fn app_on(database_url: String, store: AnyStore, mqtt: MqttArgs<'_>) -> TestApp {
-    let (addr, stop, task) = start_with(&database_url, mqtt).await;
+    app_configured(database_url, store, config_of(mqtt)).await
+}
+
+/// The test configuration of a database, with MQTT settings.
+fn config_of(mqtt: MqttArgs<'_>) -> impl FnOnce(&str) -> Config + '_ {
+    move |url| config(url, mqtt)
+}
+
+/// [`spawn_app_on`] (no MQTT) with the configuration changed by `tweak` first.
+pub async fn spawn_app_tuned(backend: Backend, tweak: impl FnOnce(&mut Config)) -> TestApp {
+    let app = spawn_app_on(backend, None, "", None).await;
+    let (database_url, store) = (app.database_url.clone(), app.store.clone());
+    app.stop().await;
+    app_configured(database_url, store, move |url| {
+        let mut c = config(url, None);
+        tweak(&mut c);
+        c
+    })
+    .await
+}
+
+async fn app_configured(
+    database_url: String,
+    store: AnyStore,
+    config: impl FnOnce(&str) -> Config,
+) -> TestApp {
+    let (addr, stop, task) = start_configured(config(&database_url)).await;
     let admin = token(&store, Role::Admin, &[], None).await;
     let ingest_u1 = token(&store, Role::Ingest, &["S1"], Some("U1")).await;
     let ingest_u2 = token(&store, Role::Ingest, &["S1"], Some("U2")).await;

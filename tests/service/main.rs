@@ -1,5 +1,22 @@
 //! The service against a real PostGIS (started by scripts/test), one module per topic.
 
+/// Runs `scenario` on both backends (each on its own fresh store).
+macro_rules! on_both {
+    ($name:ident, $scenario:ident) => {
+        mod $name {
+            use super::*;
+            #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+            async fn postgis() {
+                $scenario(Backend::Postgis).await;
+            }
+            #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+            async fn sqlite() {
+                $scenario(Backend::Sqlite).await;
+            }
+        }
+    };
+}
+
 mod authz;
 mod bad_input;
 mod broker;
@@ -10,6 +27,7 @@ mod faults;
 mod figures;
 mod helpers;
 mod ingest;
+mod integrity;
 mod maps;
 mod modbus;
 mod mqtt;

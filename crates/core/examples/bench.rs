@@ -158,6 +158,7 @@ fn main() {
                     .map(|(x, y)| f.to_geo((x * frame_half, y * frame_half)))
                     .collect();
                 Observation {
+                    site_id: "bench".into(),
                     report_key: format!("r{}", i / 50),
                     detection_id: format!("d{i}"),
                     uav: format!("uav-{}", i % 3),

@@ -71,6 +71,7 @@ mod tests {
 
     fn summary() -> DefectSummary {
         let o = Observation {
+            site_id: "s".into(),
             report_key: "r".into(),
             detection_id: "d".into(),
             uav: "u".into(),

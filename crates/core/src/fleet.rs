@@ -27,6 +27,8 @@ use std::collections::{HashMap, HashSet};
 pub struct ObservationKey {
     /// Capture time.
     pub captured: DateTime<Utc>,
+    /// The UAV that sent the report (report keys are unique only per UAV).
+    pub uav: String,
     /// The report's idempotency key.
     pub report_key: String,
     /// The detection's id within the report.
@@ -99,6 +101,8 @@ struct Defect {
 /// Incremental haversine DBSCAN with stable defect ids, for one site.
 #[derive(Debug, Clone)]
 pub struct FleetClustering {
+    /// The site: defect ids hash it, so that ids are unique across sites.
+    site_id: String,
     params: DbscanParams,
     /// sin²(ε / 2R).
     thr: f64,
@@ -151,12 +155,13 @@ impl Tokens {
 }
 
 impl FleetClustering {
-    /// An empty site with these clustering parameters.
-    pub fn new(params: DbscanParams) -> Result<Self, DbscanError> {
+    /// An empty clustering of site `site_id` with these parameters.
+    pub fn new(site_id: &str, params: DbscanParams) -> Result<Self, DbscanError> {
         crate::dbscan::dbscan_haversine(&[], params)?;
         let eps_rad = params.eps_m / MEAN_EARTH_RADIUS_M;
         let chord = 2.0 * MEAN_EARTH_RADIUS_M * (eps_rad * 0.5).sin();
         Ok(Self {
+            site_id: site_id.to_string(),
             params,
             thr: (eps_rad * 0.5).sin().powi(2),
             cell_m: chord * 1.001,
@@ -205,7 +210,7 @@ impl FleetClustering {
             + self
                 .keys
                 .iter()
-                .map(|k| strings(&k.report_key) + strings(&k.detection_id))
+                .map(|k| strings(&k.uav) + strings(&k.report_key) + strings(&k.detection_id))
                 .sum::<usize>()
             + self.grid.capacity() * grid_entry
             + self.grid.values().map(|v| v.len() * 4).sum::<usize>()
@@ -281,7 +286,7 @@ impl FleetClustering {
 
     fn new_defect(&mut self, key_of: u32) -> u32 {
         let k = &self.keys[key_of as usize];
-        let id = defect_id(&k.report_key, &k.detection_id);
+        let id = defect_id(&self.site_id, &k.uav, &k.report_key, &k.detection_id);
         let d = self.defects.len() as u32;
         self.by_id.insert(id.clone(), d);
         self.defects.push(Defect {

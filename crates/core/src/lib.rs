@@ -45,6 +45,7 @@ pub fn observations(reports: &[Report]) -> Vec<Observation> {
         .flat_map(|r| {
             let key = r.effective_id();
             r.detections.iter().map(move |d| Observation {
+                site_id: r.site_id.clone(),
                 report_key: key.clone(),
                 detection_id: d.id.clone(),
                 uav: r.uav.clone(),

@@ -13,8 +13,9 @@
 //!   [`DefectClass`]. The histogram counts every member's class.
 //! - **confidence**: the maximum, and the confidence-weighted mean Σc²/Σc.
 //! - **temperature**: the peak of the members' peaks.
-//! - **id**: derived from the earliest member (capture time, then report key, then detection
-//!   id), so it stays the same when later observations join.
+//! - **id**: derived from the earliest member (capture time, then UAV, report key and
+//!   detection id), so it stays the same when later observations join; it hashes the site
+//!   and the UAV with the report key, since report ids are unique only per UAV.
 
 use crate::dbscan::Clustering;
 use crate::geodesy::{LatLon, LocalFrame};
@@ -28,6 +29,8 @@ use std::collections::BTreeMap;
 /// One detection as the merge sees it: a report's detection with its provenance.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Observation {
+    /// The site the report is about.
+    pub site_id: String,
     /// The report's idempotency key ([`crate::report::Report::effective_id`]).
     pub report_key: String,
     /// The detection's id within the report.
@@ -124,8 +127,26 @@ fn hex(bytes: &[u8]) -> String {
 }
 
 /// A defect id from its earliest observation: `D` and 16 hex digits of SHA-256 over the
-/// report key and detection id.
-pub fn defect_id(report_key: &str, detection_id: &str) -> String {
+/// site, the UAV, the report key and the detection id (NUL-separated, after a scheme tag).
+///
+/// Report ids are idempotency keys per UAV, so two UAVs may both send a report "r1" with a
+/// detection "d1": the UAV and the site are part of the id, or the two defects would share
+/// one. Ids made before this scheme ([`legacy_defect_id`]) are re-derived by the service's
+/// migration, which keeps a redirect from each old id.
+pub fn defect_id(site_id: &str, uav: &str, report_key: &str, detection_id: &str) -> String {
+    let mut h = Sha256::new();
+    h.update(b"pvfleet-defect-v2");
+    for part in [site_id, uav, report_key, detection_id] {
+        h.update([0u8]);
+        h.update(part.as_bytes());
+    }
+    let d = h.finalize();
+    format!("D{}", hex(&d[..8]))
+}
+
+/// The id scheme before [`defect_id`]: the report key and detection id alone, which
+/// collided across UAVs and sites. Kept to recognise and migrate stored ids.
+pub fn legacy_defect_id(report_key: &str, detection_id: &str) -> String {
     let mut h = Sha256::new();
     h.update(report_key.as_bytes());
     h.update([0u8]);
@@ -177,8 +198,9 @@ pub fn merge_cluster_with(scratch: &mut MergeScratch, members: &[&Observation]) 
     let earliest = members
         .iter()
         .min_by(|a, b| {
-            (a.captured, &a.report_key, &a.detection_id).cmp(&(
+            (a.captured, &a.uav, &a.report_key, &a.detection_id).cmp(&(
                 b.captured,
+                &b.uav,
                 &b.report_key,
                 &b.detection_id,
             ))
@@ -260,7 +282,12 @@ pub fn merge_cluster_with(scratch: &mut MergeScratch, members: &[&Observation]) 
     let area_m2 = crate::geodesy::planar_area_centroid(&scratch.hull).0.abs();
     let polygon = scratch.hull.iter().map(|&xy| frame.to_geo(xy)).collect();
     DefectSummary {
-        id: defect_id(&earliest.report_key, &earliest.detection_id),
+        id: defect_id(
+            &earliest.site_id,
+            &earliest.uav,
+            &earliest.report_key,
+            &earliest.detection_id,
+        ),
         class,
         label: best_of_class.label.clone(),
         class_histogram,
@@ -433,7 +460,8 @@ pub struct DefectAccumulator {
     uavs: std::collections::BTreeSet<String>,
     flights: std::collections::BTreeSet<(String, Option<String>)>,
     hull: Vec<LatLon>,
-    earliest: (DateTime<Utc>, String, String),
+    /// The earliest sighting: (captured, UAV, report key, detection id).
+    earliest: (DateTime<Utc>, String, String, String),
 }
 
 fn max_opt(a: Option<f64>, b: Option<f64>) -> Option<f64> {
@@ -488,7 +516,12 @@ impl DefectAccumulator {
             uavs: std::iter::once(o.uav.clone()).collect(),
             flights: std::iter::once((o.uav.clone(), o.flight_id.clone())).collect(),
             hull: hull_buf.into_iter().map(|xy| frame.to_geo(xy)).collect(),
-            earliest: (o.captured, o.report_key.clone(), o.detection_id.clone()),
+            earliest: (
+                o.captured,
+                o.uav.clone(),
+                o.report_key.clone(),
+                o.detection_id.clone(),
+            ),
         }
     }
 
@@ -610,9 +643,15 @@ impl DefectAccumulator {
         }
     }
 
-    /// The id a defect made of these sightings gets ([`defect_id`] of the earliest).
-    pub fn derived_id(&self) -> String {
-        defect_id(&self.earliest.1, &self.earliest.2)
+    /// The id a defect of `site_id` made of these sightings gets ([`defect_id`] of the
+    /// earliest).
+    pub fn derived_id(&self, site_id: &str) -> String {
+        defect_id(
+            site_id,
+            &self.earliest.1,
+            &self.earliest.2,
+            &self.earliest.3,
+        )
     }
 }
 
@@ -641,6 +680,8 @@ pub struct AccumulatorDecodeError(&'static str);
 /// The first byte of the binary accumulator encoding, version 1. JSON (the encoding before
 /// it) starts with `{`, so both are read.
 const ACC_V1: u8 = 0xA1;
+/// V2 adds the earliest sighting's UAV (the defect id hashes it).
+const ACC_V2: u8 = 0xA2;
 
 struct Enc(Vec<u8>);
 
@@ -782,7 +823,7 @@ impl DefectAccumulator {
     /// gives back an equal accumulator.
     pub fn to_bytes(&self) -> Vec<u8> {
         let mut e = Enc(Vec::with_capacity(256 + 24 * self.hull.len()));
-        e.0.push(ACC_V1);
+        e.0.push(ACC_V2);
         e.uint(self.n as u64);
         e.f64(self.sum_c);
         e.f64(self.sum_c2);
@@ -829,13 +870,14 @@ impl DefectAccumulator {
         e.time(self.earliest.0);
         e.str(&self.earliest.1);
         e.str(&self.earliest.2);
+        e.str(&self.earliest.3);
         e.0
     }
 
     /// Reads [`Self::to_bytes`]'s form, or the JSON stored before it.
     pub fn from_bytes(b: &[u8]) -> Result<Self, AccumulatorDecodeError> {
         match b.first() {
-            Some(&ACC_V1) => {}
+            Some(&ACC_V1) | Some(&ACC_V2) => {}
             Some(b'{') => {
                 return serde_json::from_slice(b).map_err(|_| AccumulatorDecodeError("bad JSON"))
             }
@@ -881,7 +923,13 @@ impl DefectAccumulator {
         for _ in 0..n_hull {
             hull.push(d.latlon()?);
         }
-        let earliest = (d.time()?, d.str()?, d.str()?);
+        // V1 did not keep the UAV: such an accumulator's `derived_id` is not its id, and
+        // the service's id migration rewrites every one of them.
+        let earliest = if b[0] == ACC_V1 {
+            (d.time()?, String::new(), d.str()?, d.str()?)
+        } else {
+            (d.time()?, d.str()?, d.str()?, d.str()?)
+        };
         if !d.0.is_empty() {
             return Err(AccumulatorDecodeError("trailing bytes"));
         }
@@ -928,6 +976,7 @@ mod accumulator_tests {
             .map(|b| destination(c, *b, 0.3 + (k % 3) as f64 * 0.1))
             .collect();
         Observation {
+            site_id: "s".into(),
             report_key: format!("r{}", k / 3),
             detection_id: format!("d{k}"),
             uav: format!("u{uav}"),
@@ -979,7 +1028,7 @@ mod accumulator_tests {
                 acc.merge(&DefectAccumulator::from_members(&refs[cut..]));
             }
             let inc = acc.summary(&batch.id);
-            prop_assert_eq!(acc.derived_id(), batch.id.clone());
+            prop_assert_eq!(acc.derived_id("s"), batch.id.clone());
             prop_assert_eq!(inc.class, batch.class);
             prop_assert_eq!(&inc.label, &batch.label);
             prop_assert_eq!(&inc.class_histogram, &batch.class_histogram);

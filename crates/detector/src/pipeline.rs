@@ -205,6 +205,7 @@ impl FlightPipeline {
             return;
         };
         self.observations.push(Observation {
+            site_id: self.site.clone(),
             report_key: self.flight.clone(),
             detection_id: id,
             uav: self.uav.clone(),

@@ -6,12 +6,19 @@
 //! that can never succeed (HTTP 4xx, or a `rejected` receipt: the report is invalid, too
 //! large, or another body holds its id) moves it to the outbox's `rejected/` folder with the
 //! service's answer, so it stops blocking the queue and stays inspectable; anything else (no
-//! network, 5xx, 429, no receipt) is retried with exponential backoff. With the service's
+//! network, 5xx, 408, 429, no receipt) is retried with exponential backoff. With the service's
 //! idempotency (a resend answers `duplicate`) delivery is exactly-once end to end. Bytes
 //! sent are counted, resends included, for the bandwidth figures.
 
 use crate::outbox::{Outbox, OutboxError};
 use std::time::Duration;
+
+/// Whether an HTTP answer refuses the report for good: a 4xx, except 408 (the service timed
+/// the request out: the report may even be stored, and a resend says `duplicate`) and 429
+/// (rate limited). A report moved to `rejected/` on a passing state would be lost.
+pub fn is_final_refusal(status: u16) -> bool {
+    (400..500).contains(&status) && status != 408 && status != 429
+}
 
 /// How a drain went.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
@@ -78,7 +85,7 @@ pub async fn drain_http(
                 Ok(r) if r.status().as_u16() == 401 || r.status().as_u16() == 403 => {
                     return Err(PublishError::Unauthorized(r.status().as_u16()));
                 }
-                Ok(r) if r.status().is_client_error() && r.status().as_u16() != 429 => {
+                Ok(r) if is_final_refusal(r.status().as_u16()) => {
                     let status = r.status().as_u16();
                     let text = r.text().await.unwrap_or_default();
                     outbox.reject(&p.report_id, &format!("HTTP {status}: {text}"))?;
@@ -322,6 +329,17 @@ pub async fn drain_mqtt(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn passing_refusals_are_retried_and_final_ones_set_aside() {
+        // A 408 (the service timed the request out) moved an innocent report to rejected/.
+        for retried in [408, 429, 500, 502, 503, 504] {
+            assert!(!is_final_refusal(retried), "{retried}");
+        }
+        for final_ in [400, 404, 409, 413, 415, 422] {
+            assert!(is_final_refusal(final_), "{final_}");
+        }
+    }
 
     #[test]
     fn mqtt_urls_parse_with_and_without_credentials() {

@@ -185,6 +185,7 @@ pub(crate) mod fixtures {
 
     fn obs(id: &str, c: LatLon, class: DefectClass, label: &str, conf: f64) -> Observation {
         Observation {
+            site_id: "s-1".into(),
             report_key: "r-1".into(),
             detection_id: id.into(),
             uav: "M300 RTK".into(),

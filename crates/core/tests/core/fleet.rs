@@ -11,6 +11,7 @@ fn key(report: usize, det: usize) -> ObservationKey {
     ObservationKey {
         captured: Utc.with_ymd_and_hms(2025, 9, 1, 8, 0, 0).unwrap()
             + Duration::minutes(report as i64),
+        uav: "u1".into(),
         report_key: format!("r{report}"),
         detection_id: format!("d{det}"),
     }
@@ -29,7 +30,7 @@ fn anchors() -> impl Strategy<Value = LatLon> {
 /// Runs the reports through the incremental engine, checking it against batch DBSCAN after
 /// every report, and the id rules throughout.
 fn check(reports: &[Vec<LatLon>], params: DbscanParams) -> Result<(), TestCaseError> {
-    let mut fleet = FleetClustering::new(params).unwrap();
+    let mut fleet = FleetClustering::new("s1", params).unwrap();
     let mut all: Vec<LatLon> = Vec::new();
     let mut ever: HashSet<String> = HashSet::new();
     for (r, pts) in reports.iter().enumerate() {
@@ -126,7 +127,7 @@ proptest! {
 #[test]
 fn a_bridge_merges_two_defects_and_the_oldest_id_survives() {
     let a = LatLon::new(49.4, 26.98);
-    let mut fleet = FleetClustering::new(DbscanParams::default()).unwrap();
+    let mut fleet = FleetClustering::new("s1", DbscanParams::default()).unwrap();
     let first = fleet.insert(&[(a, key(0, 0)), (destination(a, 90.0, 0.5), key(0, 1))]);
     let b = destination(a, 90.0, 1.9);
     let second = fleet.insert(&[(b, key(1, 0)), (destination(b, 90.0, 0.5), key(1, 1))]);
@@ -157,6 +158,33 @@ fn a_bridge_merges_two_defects_and_the_oldest_id_survives() {
     assert_eq!(&again.assignments[0].defect_id, old);
 }
 
+#[test]
+fn the_same_report_and_detection_ids_from_two_uavs_or_sites_are_two_defects() {
+    // Report ids are idempotency keys per UAV: two UAVs both send "r0"/"d0", far apart.
+    let a = LatLon::new(49.4, 26.98);
+    let b = destination(a, 90.0, 1100.0);
+    let mut fleet = FleetClustering::new("s1", DbscanParams::default()).unwrap();
+    let first = fleet.insert(&[(a, key(0, 0))]);
+    let other_uav = ObservationKey {
+        uav: "u2".into(),
+        ..key(0, 0)
+    };
+    let second = fleet.insert(&[(b, other_uav.clone())]);
+    assert_eq!(second.assignments[0].status, AssignmentStatus::New);
+    assert_ne!(
+        first.assignments[0].defect_id,
+        second.assignments[0].defect_id
+    );
+    assert_eq!(fleet.live_defects().count(), 2);
+    // The same UAV and report on another site: another id again.
+    let mut elsewhere = FleetClustering::new("s2", DbscanParams::default()).unwrap();
+    let third = elsewhere.insert(&[(a, key(0, 0))]);
+    assert_ne!(
+        third.assignments[0].defect_id,
+        first.assignments[0].defect_id
+    );
+}
+
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(80))]
 
@@ -168,7 +196,7 @@ proptest! {
         min_pts in 1usize..5,
     ) {
         let params = DbscanParams { eps_m: 1.0, min_pts };
-        let mut fleet = FleetClustering::new(params).unwrap();
+        let mut fleet = FleetClustering::new("s1", params).unwrap();
         let (mut all, mut groups) = (Vec::new(), Vec::new());
         for (r, pts) in reports.iter().enumerate() {
             let batch: Vec<_> = pts
@@ -188,7 +216,7 @@ proptest! {
 
 #[test]
 fn the_index_size_grows_with_the_observations_it_holds() {
-    let mut fleet = FleetClustering::new(DbscanParams::default()).unwrap();
+    let mut fleet = FleetClustering::new("s1", DbscanParams::default()).unwrap();
     let empty = fleet.heap_bytes();
     let origin = LatLon::new(49.4, 26.98);
     let mut sizes = Vec::new();

@@ -17,6 +17,7 @@ fn square(c: LatLon, half_m: f64) -> Vec<LatLon> {
 
 fn obs(n: usize, c: LatLon, class: DefectClass, conf: f64, uav: &str, flight: &str) -> Observation {
     Observation {
+        site_id: "s1".into(),
         report_key: format!("r{n}"),
         detection_id: format!("d{n}"),
         uav: uav.into(),
@@ -85,7 +86,7 @@ fn merge_follows_the_documented_rules() {
         (4, 2, 3)
     );
     // The id comes from the earliest observation, n = 1.
-    assert_eq!(d.id, defect_id("r1", "d1"));
+    assert_eq!(d.id, defect_id("s1", members[1].uav.as_str(), "r1", "d1"));
     assert_eq!(d.first_seen, members[1].captured);
     assert_eq!(d.last_seen, members[3].captured);
     assert_eq!(d.coa.number(), 2);
