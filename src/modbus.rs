@@ -231,6 +231,7 @@ mod tests {
             last_update: Some(chrono::DateTime::from_timestamp(1_765_000_000, 0).unwrap()),
             last_seq: 0x1_0002,
             heartbeat: 1_765_000_123,
+            by_evidence: Default::default(),
         }
     }
 

@@ -165,6 +165,14 @@ pub async fn recluster(
             events.push((kind, s.id.clone(), json!({"class": s.class.name(), "coa": s.coa.number(), "observations": s.observation_count, "reason": "recluster"})));
         }
     }
+    // Evidence follows the new membership (counts journal nothing here: the defects'
+    // alarms were raised or cleared by their sightings, and a recluster is no sighting).
+    let mut coverage = crate::fleet::evidence::CoverageIndex::default();
+    for row in tx.coverage_since(site_id, 0).await? {
+        coverage.add(&row);
+    }
+    let known: Vec<_> = summaries.iter().map(|(s, a)| (s, a)).collect();
+    crate::fleet::evidence::refresh(&mut tx, site_id, &coverage, &known, &[]).await?;
     tx.journal(site_id, &events).await?;
     tx.commit().await?;
     *fleet_slot = Some(SiteFleet {
@@ -173,6 +181,7 @@ pub async fn recluster(
         layout,
         module_aware: site.module_aware,
         layout_version: site.layout_version,
+        coverage,
     });
     Ok(summary)
 }

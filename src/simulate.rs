@@ -89,6 +89,12 @@ pub struct SimulationSummary {
     pub hidden_by_merges: usize,
     /// Listed defects that stand for no true defect (glare false alarms).
     pub false_alarms: usize,
+    /// Listed defects whose evidence is `confirmed` or `probable` (docs/EVIDENCE.md).
+    pub actionable: usize,
+    /// Of those, glare (standing for no true defect).
+    pub actionable_glare: usize,
+    /// True defects that a confirmed or probable listed defect stands for.
+    pub actionable_found: usize,
 }
 
 impl SimulationSummary {
@@ -154,6 +160,24 @@ impl SimulationSummary {
             (
                 "listed defects that are glare (no true defect)",
                 self.false_alarms.to_string(),
+            ),
+            (
+                "listed as confirmed or probable",
+                format!(
+                    "{} ({} glare, {:.1} %)",
+                    self.actionable,
+                    self.actionable_glare,
+                    pct(self.actionable_glare, self.actionable)
+                ),
+            ),
+            (
+                "true defects seen: confirmed or probable",
+                format!(
+                    "{:.3} ({} of {})",
+                    self.actionable_found as f64 / self.found.max(1) as f64,
+                    self.actionable_found,
+                    self.found
+                ),
             ),
             (
                 "bytes sent / raw imagery",
@@ -368,7 +392,9 @@ async fn send_mqtt(
 }
 
 /// Every live defect of the site, through the list's cursor.
-async fn all_defects(api: &Api, site: &str) -> anyhow::Result<Vec<LatLon>> {
+/// Every live defect of the site: its centroid and whether its evidence is `confirmed` or
+/// `probable`.
+async fn all_defects(api: &Api, site: &str) -> anyhow::Result<Vec<(LatLon, bool)>> {
     let mut out = Vec::new();
     let mut path = format!("/api/v1/sites/{site}/defects?limit=1000&sort=id");
     loop {
@@ -376,7 +402,11 @@ async fn all_defects(api: &Api, site: &str) -> anyhow::Result<Vec<LatLon>> {
         for d in v["defects"].as_array().into_iter().flatten() {
             let c = &d["centroid_wgs84"];
             if let (Some(lat), Some(lon)) = (c[0].as_f64(), c[1].as_f64()) {
-                out.push(LatLon::new(lat, lon));
+                let actionable = matches!(
+                    d["evidence"]["state"].as_str(),
+                    Some("confirmed" | "probable")
+                );
+                out.push((LatLon::new(lat, lon), actionable));
             }
         }
         match v["next"].as_str() {
@@ -487,6 +517,9 @@ pub async fn simulate(args: &SimulateArgs) -> anyhow::Result<SimulationSummary> 
         found: 0,
         hidden_by_merges: 0,
         false_alarms: 0,
+        actionable: 0,
+        actionable_glare: 0,
+        actionable_found: 0,
     };
     let mut sent_truths = std::collections::HashSet::new();
     let mut batches: Vec<(String, Vec<String>)> = Vec::new();
@@ -517,7 +550,15 @@ pub async fn simulate(args: &SimulateArgs) -> anyhow::Result<SimulationSummary> 
         let t0 = start
             + chrono::Duration::weeks(week as i64)
             + chrono::Duration::minutes(70 * (k % fleet.uavs) as i64);
-        let rs = reports(site, uav, &format!("{uav}-w{}", week + 1), t0, &merged, 50);
+        let rs = reports(
+            site,
+            uav,
+            &format!("{uav}-w{}", week + 1),
+            t0,
+            &f,
+            &merged,
+            50,
+        );
         summary.bytes_sent += rs.iter().map(String::len).sum::<usize>();
         batches.push((uav.clone(), rs));
         bar.inc(1);
@@ -554,8 +595,14 @@ pub async fn simulate(args: &SimulateArgs) -> anyhow::Result<SimulationSummary> 
         }
     }
     bar.finish_and_clear();
-    let listed = all_defects(&api, site).await?;
+    let defects = all_defects(&api, site).await?;
+    let listed: Vec<LatLon> = defects.iter().map(|d| d.0).collect();
     let (found, dups, hidden, false_alarms) = match_truth(&truth, &listed);
+    let actionable: Vec<LatLon> = defects.iter().filter(|d| d.1).map(|d| d.0).collect();
+    let (actionable_found, _, _, actionable_glare) = match_truth(&truth, &actionable);
+    summary.actionable = actionable.len();
+    summary.actionable_glare = actionable_glare;
+    summary.actionable_found = actionable_found;
     summary.false_alarms = false_alarms;
     summary.defects = listed.len();
     summary.found = found;

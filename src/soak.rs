@@ -266,7 +266,7 @@ fn fleet_reports(site: &str, uavs: &[String]) -> Vec<Vec<Value>> {
                 &mut rng,
             );
             let merged = dedup_onboard(&f.detections, DbscanParams::default());
-            reports(site, uav, &format!("{uav}-soak"), start, &merged, 50)
+            reports(site, uav, &format!("{uav}-soak"), start, &f, &merged, 50)
                 .iter()
                 .filter_map(|r| serde_json::from_str(r).ok())
                 .collect()

@@ -13,6 +13,7 @@ use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 use chrono::{DateTime, Utc};
+use pvfleet_core::evidence::EvidenceState;
 use pvfleet_core::report::{Problem, ProblemKind, Rejection};
 use pvfleet_core::taxonomy::{ClassOfAbnormality, DefectClass};
 use serde_json::{json, Value};
@@ -31,11 +32,12 @@ pub const MAX_LIMIT: i64 = 1000;
 
 /// The query parameters of the list and of the exports (which take no cursor or limit by
 /// default: they stream everything that matches).
-pub const FILTER_PARAMS: [&str; 11] = [
+pub const FILTER_PARAMS: [&str; 12] = [
     "bbox",
     "class",
     "severity",
     "status",
+    "evidence",
     "min_conf",
     "first_seen_after",
     "first_seen_before",
@@ -171,6 +173,21 @@ pub fn parse_query(raw: Option<&str>, paged: bool) -> Result<DefectQuery, Reject
                             ProblemKind::OutOfRange,
                             format!("unknown status {s:?}; {}", STATUSES.join(", ")),
                         );
+                    }
+                }
+            }
+            "evidence" => {
+                for s in list(v) {
+                    match EvidenceState::from_name(s) {
+                        Some(e) => q.evidence.push(e),
+                        None => push(
+                            &mut problems,
+                            name,
+                            ProblemKind::OutOfRange,
+                            format!(
+                                "unknown evidence state {s:?}; confirmed, probable, unconfirmed, transient"
+                            ),
+                        ),
                     }
                 }
             }
@@ -573,7 +590,8 @@ pub fn describe(q: &DefectQuery) -> Value {
     json!({
         "bbox": q.bbox, "class": q.classes.iter().map(|c| c.name()).collect::<Vec<_>>(),
         "severity": q.coas.iter().map(|c| c.severity()).collect::<Vec<_>>(),
-        "status": q.statuses, "min_conf": q.min_conf, "flight": q.flight, "uav": q.uav,
+        "status": q.statuses, "evidence": q.evidence.iter().map(|e| e.name()).collect::<Vec<_>>(),
+        "min_conf": q.min_conf, "flight": q.flight, "uav": q.uav,
     })
 }
 

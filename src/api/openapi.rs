@@ -24,6 +24,8 @@ pub struct DefectFilters {
     severity: Option<String>,
     /// Statuses, comma-separated
     status: Option<String>,
+    /// Evidence states (confirmed, probable, unconfirmed, transient), comma-separated
+    evidence: Option<String>,
     /// Lowest conf_max, [0, 1]
     min_conf: Option<f64>,
     /// RFC 3339

@@ -9,6 +9,7 @@
 //! puts it back after the commit, so a transaction that fails, is rolled back or is dropped
 //! half-way leaves the slot empty, and the next report rebuilds it from the database.
 
+pub mod evidence;
 pub mod upgrade;
 
 use crate::store::reports::{LockedSite, ReplayRow};
@@ -32,6 +33,8 @@ pub struct SiteFleet {
     pub module_aware: bool,
     /// The layout version this state was built with.
     pub layout_version: i64,
+    /// Where the site's flights looked (every report's `coverage_wgs84`).
+    pub coverage: evidence::CoverageIndex,
 }
 
 impl SiteFleet {
@@ -156,10 +159,14 @@ pub async fn catch_up(
                 layout,
                 module_aware: site.module_aware,
                 layout_version: site.layout_version,
+                coverage: Default::default(),
             });
         }
         let fleet = slot.as_mut().expect("just set");
         if fleet.seq < site.consolidation_seq {
+            for row in tx.coverage_since(site_id, fleet.seq).await? {
+                fleet.coverage.add(&row);
+            }
             let rows = tx
                 .observations_since(site_id, fleet.clustering.len() as i64)
                 .await?;

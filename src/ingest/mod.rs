@@ -5,10 +5,12 @@
 
 use crate::auth::Principal;
 use crate::fleet::catch_up;
+use crate::fleet::evidence::flight_key;
 use crate::state::AppState;
-use crate::store::reports::{self, NewObservation, StoredReport};
+use crate::store::reports::{self, CoverageRow, NewObservation, StoredReport};
 use crate::store::{AnyTx, SiteTx, Store, StoreError};
 use pvfleet_core::alarm::{alarm_event, Before};
+use pvfleet_core::evidence::EvidenceState;
 use pvfleet_core::fleet::{AssignmentStatus, ObservationKey};
 use pvfleet_core::merge::{DefectAccumulator, DefectSummary, Observation};
 use pvfleet_core::report::{parse_report, Problem, ProblemKind, Rejection, Report};
@@ -472,6 +474,29 @@ async fn consolidate_and_write(
     tx.upsert_defects(&report.site_id, &rows_out).await?;
     let t_defects = t.elapsed();
 
+    // Evidence: where this report looked, and what that says of the defects it touched and
+    // of those it looked at without seeing them.
+    let t = Instant::now();
+    let flight = flight_key(&report.uav, report.flight_id.as_deref());
+    let coverage: Vec<CoverageRow> = report
+        .coverage
+        .iter()
+        .flatten()
+        .map(|ring| CoverageRow {
+            consolidation_seq,
+            flight_key: flight.clone(),
+            ring: ring.clone(),
+        })
+        .collect();
+    tx.insert_coverage(&report.site_id, &coverage).await?;
+    for row in &coverage {
+        fleet.coverage.add(row);
+    }
+    let evidence =
+        crate::fleet::evidence::refresh(tx, &report.site_id, &fleet.coverage, &rows_out, &coverage)
+            .await?;
+    let t_evidence = t.elapsed();
+
     let created: HashSet<&str> = outcome
         .assignments
         .iter()
@@ -512,6 +537,10 @@ async fn consolidate_and_write(
             None if created.contains(s.id.as_str()) => Before::New,
             None => Before::Unknown,
         };
+        // A transient defect (glare, a shadow) never alarms.
+        if evidence.states.get(&s.id) == Some(&EvidenceState::Transient) {
+            continue;
+        }
         if let Some(event) = alarm_event(before, s) {
             events.push((
                 event.name(),
@@ -520,6 +549,26 @@ async fn consolidate_and_write(
                        "temp_peak_c": s.temp_peak_c, "observations": s.observation_count, "report_id": report_id}),
             ));
         }
+    }
+    // Evidence changes the SCADA side acts on: a transient clears its alarm, a transient
+    // seen again raises one, and a confirmation updates it.
+    let by_id: HashMap<&str, &DefectSummary> =
+        touched.iter().map(|(s, _, _)| (s.id.as_str(), s)).collect();
+    for (id, from, to, p_real) in &evidence.changes {
+        let event = match (from, to) {
+            (_, EvidenceState::Transient) if !created.contains(id.as_str()) => "cleared",
+            (EvidenceState::Transient, _) => "raised",
+            (_, EvidenceState::Confirmed) => "updated",
+            _ => continue,
+        };
+        let mut payload = json!({"evidence": to.name(), "evidence_was": from.name(),
+                                 "p_real": p_real, "report_id": report_id});
+        if let Some(s) = by_id.get(id.as_str()) {
+            payload["class"] = json!(s.class.name());
+            payload["coa"] = json!(s.coa.number());
+            payload["severity"] = json!(s.coa.severity());
+        }
+        events.push((event, id.clone(), payload));
     }
     tx.journal(&report.site_id, &events).await?;
     let t_journal = t.elapsed();
@@ -585,6 +634,7 @@ async fn consolidate_and_write(
         ?t_summaries,
         ?t_reopen,
         ?t_defects,
+        ?t_evidence,
         ?t_journal,
         ?t_report,
         "report written"

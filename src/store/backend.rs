@@ -5,7 +5,9 @@
 //! `tests/service/conformance.rs`; the service only ever talks to this interface.
 
 use super::defects::{DefectPage, DefectQuery, StatusOutcome};
-use super::reports::{LockedSite, NewObservation, Precheck, ReplayRow, StoredReport};
+use super::reports::{
+    CoverageRow, EvidenceRow, LockedSite, NewObservation, Precheck, ReplayRow, StoredReport,
+};
 use super::sites::{AlarmEvent, ScadaSummary};
 use super::{PgStore, Site, SqliteStore, StoreError, TokenInfo, TokenRow};
 use crate::auth::Principal;
@@ -297,6 +299,33 @@ pub trait SiteTx: Send {
     ) -> Result<(), StoreError>;
     /// Records that the site's defect ids follow scheme `scheme`.
     async fn set_defect_id_scheme(&mut self, site_id: &str, scheme: i16) -> Result<(), StoreError>;
+    /// Keeps a report's coverage polygons.
+    async fn insert_coverage(
+        &mut self,
+        site_id: &str,
+        rows: &[CoverageRow],
+    ) -> Result<(), StoreError>;
+    /// The coverage of the site's reports after consolidation_seq `after_seq`, in order.
+    async fn coverage_since(
+        &mut self,
+        site_id: &str,
+        after_seq: i64,
+    ) -> Result<Vec<CoverageRow>, StoreError>;
+    /// Live defects whose centroid lies in `[min_lat, min_lon, max_lat, max_lon]`.
+    async fn live_defects_in_box(
+        &mut self,
+        site_id: &str,
+        bbox: [f64; 4],
+    ) -> Result<Vec<(String, LatLon)>, StoreError>;
+    /// The stored evidence state of these defects, by id.
+    async fn evidence_states(
+        &mut self,
+        site_id: &str,
+        defect_ids: &[String],
+    ) -> Result<HashMap<String, String>, StoreError>;
+    /// Writes defects' evidence.
+    async fn set_evidence(&mut self, site_id: &str, rows: &[EvidenceRow])
+        -> Result<(), StoreError>;
     /// Commits.
     async fn commit(self) -> Result<(), StoreError>;
 }
@@ -680,6 +709,41 @@ impl SiteTx for AnyTx {
     }
     async fn set_defect_id_scheme(&mut self, site_id: &str, scheme: i16) -> Result<(), StoreError> {
         each_tx!(self, t => t.set_defect_id_scheme(site_id, scheme).await)
+    }
+    async fn insert_coverage(
+        &mut self,
+        site_id: &str,
+        rows: &[CoverageRow],
+    ) -> Result<(), StoreError> {
+        each_tx!(self, t => t.insert_coverage(site_id, rows).await)
+    }
+    async fn coverage_since(
+        &mut self,
+        site_id: &str,
+        after_seq: i64,
+    ) -> Result<Vec<CoverageRow>, StoreError> {
+        each_tx!(self, t => t.coverage_since(site_id, after_seq).await)
+    }
+    async fn live_defects_in_box(
+        &mut self,
+        site_id: &str,
+        bbox: [f64; 4],
+    ) -> Result<Vec<(String, LatLon)>, StoreError> {
+        each_tx!(self, t => t.live_defects_in_box(site_id, bbox).await)
+    }
+    async fn evidence_states(
+        &mut self,
+        site_id: &str,
+        defect_ids: &[String],
+    ) -> Result<HashMap<String, String>, StoreError> {
+        each_tx!(self, t => t.evidence_states(site_id, defect_ids).await)
+    }
+    async fn set_evidence(
+        &mut self,
+        site_id: &str,
+        rows: &[EvidenceRow],
+    ) -> Result<(), StoreError> {
+        each_tx!(self, t => t.set_evidence(site_id, rows).await)
     }
     async fn commit(self) -> Result<(), StoreError> {
         each_tx!(self, t => t.commit().await)

@@ -21,6 +21,8 @@ pub const DEFECT_JSON: &str = "jsonb_build_object(
     'area_m2', d.area_m2, 'power_loss_fraction', d.power_loss_fraction,
     'observations', d.observation_count, 'flights', d.flight_count, 'uavs', d.uav_count,
     'first_seen', d.first_seen, 'last_seen', d.last_seen, 'status', d.status, 'media', d.media,
+    'evidence', jsonb_build_object('state', d.evidence_state, 'p_real', d.p_real,
+        'flights_seen', d.flight_count, 'flights_covering', GREATEST(d.flights_covering, d.flight_count)),
     'updated_at', d.updated_at)";
 
 /// What the list can be sorted by. Every order ends with the defect id, so it is total and
@@ -214,6 +216,8 @@ pub struct DefectQuery {
     pub coas: Vec<ClassOfAbnormality>,
     /// Operator statuses.
     pub statuses: Vec<String>,
+    /// Evidence states.
+    pub evidence: Vec<pvfleet_core::evidence::EvidenceState>,
     /// Lowest `conf_max`.
     pub min_conf: Option<f64>,
     /// First seen at or after.
@@ -245,6 +249,7 @@ impl Default for DefectQuery {
             classes: vec![],
             coas: vec![],
             statuses: vec![],
+            evidence: vec![],
             min_conf: None,
             first_seen_after: None,
             first_seen_before: None,
@@ -309,6 +314,12 @@ fn build(site_id: &str, q: &DefectQuery, select: &str) -> QueryBuilder<Postgres>
     if !q.statuses.is_empty() {
         b.push(" AND d.status = ANY(")
             .push_bind(q.statuses.clone())
+            .push(")");
+    }
+    if !q.evidence.is_empty() {
+        let names: Vec<&str> = q.evidence.iter().map(|e| e.name()).collect();
+        b.push(" AND d.evidence_state = ANY(")
+            .push_bind(names)
             .push(")");
     }
     if let Some(c) = q.min_conf {
@@ -446,7 +457,7 @@ pub(crate) fn page_of<R>(
 const SUMMARY_COLUMNS: &str = "d.defect_id, d.class, d.label, d.class_histogram, d.conf_max, d.conf_mean, d.temp_peak_c,
     d.delta_t_k, ST_Y(d.centroid::geometry), ST_X(d.centroid::geometry), ST_AsBinary(d.polygon), d.area_m2,
     d.observation_count, d.flight_count, d.uav_count, d.first_seen, d.last_seen, d.coa, d.power_loss_fraction,
-    d.media, d.status, d.site_id";
+    d.media, d.status, d.site_id, d.evidence_state, d.p_real, GREATEST(d.flights_covering, d.flight_count)";
 
 /// A row of [`summary_query`] as a defect summary, with `status` and `site_id` attributes.
 pub fn summary_from_row(r: &PgRow) -> DefectSummary {
@@ -464,6 +475,8 @@ pub fn summary_from_row(r: &PgRow) -> DefectSummary {
     let status: String = r.get(20);
     let site: String = r.get(21);
     let count = |i: usize| r.get::<i32, _>(i).max(0) as u32;
+    let evidence_state: String = r.get(22);
+    let p_real: Option<f64> = r.get(23);
     DefectSummary {
         id: r.get(0),
         class: DefectClass::from_label(&class),
@@ -485,11 +498,30 @@ pub fn summary_from_row(r: &PgRow) -> DefectSummary {
             .unwrap_or(ClassOfAbnormality::ThermalAbnormality),
         power_loss_fraction: r.get(18),
         media: media.map(media_from_value),
-        attributes: BTreeMap::from([
-            ("status".to_string(), json!(status)),
-            ("site_id".to_string(), json!(site)),
-        ]),
+        frames: Default::default(),
+        attributes: evidence_attributes(status, site, evidence_state, p_real, count(13), count(24)),
     }
+}
+
+/// The attributes the exports write after a summary's own fields: the workflow status, the
+/// site, and the evidence flattened (`evidence_state`, `p_real`, `flights_seen`,
+/// `flights_covering`), as flat formats carry it.
+pub fn evidence_attributes(
+    status: String,
+    site: String,
+    evidence_state: String,
+    p_real: Option<f64>,
+    flights_seen: u32,
+    flights_covering: u32,
+) -> BTreeMap<String, Value> {
+    BTreeMap::from([
+        ("status".to_string(), json!(status)),
+        ("site_id".to_string(), json!(site)),
+        ("evidence_state".to_string(), json!(evidence_state)),
+        ("p_real".to_string(), json!(p_real)),
+        ("flights_seen".to_string(), json!(flights_seen)),
+        ("flights_covering".to_string(), json!(flights_covering)),
+    ])
 }
 
 /// The query of every defect the query selects, as [`summary_from_row`] reads them:

@@ -7,7 +7,8 @@
 use super::backend::{GradeRow, SiteTx, StatusChange, Store};
 use super::defects::{self, DefectPage, DefectQuery, StatusOutcome};
 use super::reports::{
-    self, polygon_wkt, LockedSite, NewObservation, Precheck, ReplayRow, StoredReport,
+    self, polygon_wkt, CoverageRow, EvidenceRow, LockedSite, NewObservation, Precheck, ReplayRow,
+    StoredReport,
 };
 use super::sites::{self, AlarmEvent, ScadaSummary};
 use super::{Doing, Site, StoreError, TokenInfo, TokenRow, MIN_POSTGIS};
@@ -791,6 +792,131 @@ impl SiteTx for PgTx {
         .execute(&mut *self.0)
         .await
         .doing("carrying renamed defects' status history")?;
+        Ok(())
+    }
+
+    async fn insert_coverage(
+        &mut self,
+        site_id: &str,
+        rows: &[CoverageRow],
+    ) -> Result<(), StoreError> {
+        if rows.is_empty() {
+            return Ok(());
+        }
+        let seqs: Vec<i64> = rows.iter().map(|r| r.consolidation_seq).collect();
+        let idx: Vec<i32> = (0..rows.len() as i32).collect();
+        let keys: Vec<&str> = rows.iter().map(|r| r.flight_key.as_str()).collect();
+        let rings: Vec<Value> = rows.iter().map(CoverageRow::ring_json).collect();
+        let boxes: Vec<[f64; 4]> = rows.iter().map(CoverageRow::bbox).collect();
+        let col = |k: usize| boxes.iter().map(|b| b[k]).collect::<Vec<f64>>();
+        sqlx::query(
+            "INSERT INTO report_coverage (site_id, consolidation_seq, idx, flight_key, ring, min_lat, min_lon, max_lat, max_lon)
+             SELECT $1, * FROM UNNEST($2::int8[], $3::int4[], $4::text[], $5::jsonb[], $6::float8[], $7::float8[], $8::float8[], $9::float8[])",
+        )
+        .bind(site_id)
+        .bind(&seqs)
+        .bind(&idx)
+        .bind(&keys)
+        .bind(&rings)
+        .bind(col(0))
+        .bind(col(1))
+        .bind(col(2))
+        .bind(col(3))
+        .execute(&mut *self.0)
+        .await
+        .doing("keeping a report's coverage")?;
+        Ok(())
+    }
+
+    async fn coverage_since(
+        &mut self,
+        site_id: &str,
+        after_seq: i64,
+    ) -> Result<Vec<CoverageRow>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT consolidation_seq, flight_key, ring FROM report_coverage
+             WHERE site_id = $1 AND consolidation_seq > $2 ORDER BY consolidation_seq, idx",
+        )
+        .bind(site_id)
+        .bind(after_seq)
+        .fetch_all(&mut *self.0)
+        .await
+        .doing("loading the site's coverage")?;
+        Ok(rows
+            .iter()
+            .map(|r| CoverageRow {
+                consolidation_seq: r.get(0),
+                flight_key: r.get(1),
+                ring: reports::ring_from_json(&r.get::<Value, _>(2)),
+            })
+            .collect())
+    }
+
+    async fn live_defects_in_box(
+        &mut self,
+        site_id: &str,
+        bbox: [f64; 4],
+    ) -> Result<Vec<(String, LatLon)>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT defect_id, ST_Y(centroid::geometry), ST_X(centroid::geometry) FROM defects
+             WHERE site_id = $1 AND merged_into IS NULL
+               AND centroid && ST_MakeEnvelope($3, $2, $5, $4, 4326)::geography",
+        )
+        .bind(site_id)
+        .bind(bbox[0])
+        .bind(bbox[1])
+        .bind(bbox[2])
+        .bind(bbox[3])
+        .fetch_all(&mut *self.0)
+        .await
+        .doing("finding the defects a report's coverage holds")?;
+        Ok(rows
+            .iter()
+            .map(|r| (r.get(0), LatLon::new(r.get(1), r.get(2))))
+            .collect())
+    }
+
+    async fn evidence_states(
+        &mut self,
+        site_id: &str,
+        defect_ids: &[String],
+    ) -> Result<HashMap<String, String>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT defect_id, evidence_state FROM defects WHERE site_id = $1 AND defect_id = ANY($2)",
+        )
+        .bind(site_id)
+        .bind(defect_ids)
+        .fetch_all(&mut *self.0)
+        .await
+        .doing("reading defects' evidence")?;
+        Ok(rows.iter().map(|r| (r.get(0), r.get(1))).collect())
+    }
+
+    async fn set_evidence(
+        &mut self,
+        site_id: &str,
+        rows: &[EvidenceRow],
+    ) -> Result<(), StoreError> {
+        if rows.is_empty() {
+            return Ok(());
+        }
+        let ids: Vec<&str> = rows.iter().map(|r| r.defect_id.as_str()).collect();
+        let states: Vec<&str> = rows.iter().map(|r| r.state).collect();
+        let p: Vec<Option<f64>> = rows.iter().map(|r| r.p_real).collect();
+        let covering: Vec<i32> = rows.iter().map(|r| r.flights_covering).collect();
+        sqlx::query(
+            "UPDATE defects d SET evidence_state = x.s, p_real = x.p, flights_covering = x.c
+             FROM UNNEST($2::text[], $3::text[], $4::float8[], $5::int4[]) AS x(i, s, p, c)
+             WHERE d.site_id = $1 AND d.defect_id = ANY($2::text[]) AND d.defect_id = x.i",
+        )
+        .bind(site_id)
+        .bind(&ids)
+        .bind(&states)
+        .bind(&p)
+        .bind(&covering)
+        .execute(&mut *self.0)
+        .await
+        .doing("writing defects' evidence")?;
         Ok(())
     }
 

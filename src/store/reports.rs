@@ -201,6 +201,75 @@ pub async fn observations_since(
         .collect())
 }
 
+/// One polygon of a report's coverage, as stored.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CoverageRow {
+    /// The report's place in the site's consolidation order.
+    pub consolidation_seq: i64,
+    /// The flight it belongs to ([`crate::fleet::evidence::flight_key`]).
+    pub flight_key: String,
+    /// The ring, [lat, lon] vertices as sent.
+    pub ring: Vec<LatLon>,
+}
+
+impl CoverageRow {
+    /// `[min_lat, min_lon, max_lat, max_lon]`.
+    pub fn bbox(&self) -> [f64; 4] {
+        bbox_of(&self.ring)
+    }
+
+    /// The ring as JSON `[[lat, lon], ...]`.
+    pub fn ring_json(&self) -> Value {
+        Value::Array(
+            self.ring
+                .iter()
+                .map(|p| serde_json::json!([p.lat_deg, p.lon_deg]))
+                .collect(),
+        )
+    }
+}
+
+/// `[min_lat, min_lon, max_lat, max_lon]` of points (a ring that crosses the antimeridian
+/// gets the whole longitude range: coverage there is looked up by its exact test).
+pub fn bbox_of(ring: &[LatLon]) -> [f64; 4] {
+    let mut b = [f64::MAX, f64::MAX, f64::MIN, f64::MIN];
+    for p in ring {
+        b[0] = b[0].min(p.lat_deg);
+        b[1] = b[1].min(p.lon_deg);
+        b[2] = b[2].max(p.lat_deg);
+        b[3] = b[3].max(p.lon_deg);
+    }
+    if b[3] - b[1] > 180.0 {
+        b[1] = -180.0;
+        b[3] = 180.0;
+    }
+    b
+}
+
+/// A ring from its JSON form (rows written by [`CoverageRow::ring_json`]).
+pub fn ring_from_json(v: &Value) -> Vec<LatLon> {
+    v.as_array()
+        .map(|a| {
+            a.iter()
+                .filter_map(|p| Some(LatLon::new(p.get(0)?.as_f64()?, p.get(1)?.as_f64()?)))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// A defect's evidence as written.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EvidenceRow {
+    /// The defect.
+    pub defect_id: String,
+    /// Its state's name.
+    pub state: &'static str,
+    /// P(real), when known.
+    pub p_real: Option<f64>,
+    /// Distinct flights that imaged its place.
+    pub flights_covering: i32,
+}
+
 /// WKT of a point, `lon lat` order.
 pub fn point_wkt(p: LatLon) -> String {
     format!("SRID=4326;POINT({} {})", p.lon_deg, p.lat_deg)
@@ -447,6 +516,7 @@ pub async fn defect_members(
                     ring: parse_polygon_wkt(&wkt),
                     captured: r.get(12),
                     media: media.map(pvfleet_core::merge::media_from_value),
+                    frames: None,
                 },
             ))
         })

@@ -15,7 +15,10 @@ pub async fn site_exists(pool: &PgPool, site_id: &str) -> Result<bool, StoreErro
 }
 
 /// Defects that still need work: not merged away, not resolved, not a false positive.
-const OPEN: &str = "d.merged_into IS NULL AND d.status IN ('open', 'acknowledged', 'dispatched')";
+/// Defects needing work: live, not closed by an operator, and not `transient` (glare, a
+/// shadow: looked at again and not re-seen).
+const OPEN: &str = "d.merged_into IS NULL AND d.status IN ('open', 'acknowledged', 'dispatched')
+    AND d.evidence_state <> 'transient'";
 
 /// One site's overview: settings, and counts of its live defects by class, severity and
 /// status, with the estimated affected power of the open ones.
@@ -256,6 +259,9 @@ pub struct ScadaSummary {
     pub highest_delta_t_k: Option<f64>,
     /// Estimated power affected by open defects.
     pub affected_kw: f64,
+    /// Live defects by evidence state (confirmed, probable, unconfirmed, transient; every
+    /// state present, 0 when none).
+    pub by_evidence: std::collections::BTreeMap<String, i64>,
     /// When a defect of the site last changed.
     pub last_update: Option<chrono::DateTime<chrono::Utc>>,
     /// The last journal sequence number.
@@ -263,6 +269,21 @@ pub struct ScadaSummary {
     /// Seconds since the Unix epoch when this answer was made: a poller that sees it stop
     /// advancing knows the service (not the plant) went quiet.
     pub heartbeat: i64,
+}
+
+/// Counts by evidence state with every state present (0 when none).
+pub fn evidence_counts(
+    counts: impl Iterator<Item = (String, i64)>,
+) -> std::collections::BTreeMap<String, i64> {
+    let mut out: std::collections::BTreeMap<String, i64> =
+        pvfleet_core::evidence::EvidenceState::ALL
+            .iter()
+            .map(|s| (s.name().to_string(), 0))
+            .collect();
+    for (k, n) in counts {
+        *out.entry(k).or_default() += n;
+    }
+    out
 }
 
 /// Reads the summary, or `None` for an unknown site.
@@ -283,7 +304,9 @@ pub async fn scada_summary(
             (SELECT max(d.delta_t_k) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}),
             COALESCE((SELECT sum(d.power_loss_fraction) * s.module_power_w / 1000.0 FROM defects d WHERE d.site_id = s.site_id AND {OPEN}), 0),
             (SELECT max(d.updated_at) FROM defects d WHERE d.site_id = s.site_id),
-            extract(epoch FROM now())::bigint
+            extract(epoch FROM now())::bigint,
+            COALESCE((SELECT jsonb_object_agg(evidence_state, n) FROM (SELECT d.evidence_state, count(*) AS n
+                FROM defects d WHERE d.site_id = s.site_id AND d.merged_into IS NULL GROUP BY d.evidence_state) x), '{{}}')
          FROM sites s WHERE s.site_id = $1"
     );
     let Some(r) = sqlx::query(sqlx::AssertSqlSafe(q))
@@ -313,6 +336,13 @@ pub async fn scada_summary(
         highest_temp_c: r.get(6),
         highest_delta_t_k: r.get(7),
         affected_kw: (r.get::<f64, _>(8) * 1000.0).round() / 1000.0,
+        by_evidence: evidence_counts(
+            r.get::<Value, _>(11)
+                .as_object()
+                .into_iter()
+                .flatten()
+                .map(|(k, v)| (k.clone(), v.as_i64().unwrap_or(0))),
+        ),
         last_update: r.get(9),
         heartbeat: r.get(10),
     }))

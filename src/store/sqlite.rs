@@ -15,9 +15,10 @@ use super::defects::{
     StatusOutcome,
 };
 use super::reports::{
-    parse_polygon_wkt, polygon_wkt, LockedSite, NewObservation, Precheck, ReplayRow, StoredReport,
+    parse_polygon_wkt, polygon_wkt, CoverageRow, EvidenceRow, LockedSite, NewObservation, Precheck,
+    ReplayRow, StoredReport,
 };
-use super::sites::{AlarmEvent, ScadaSummary};
+use super::sites::{evidence_counts, AlarmEvent, ScadaSummary};
 use super::{Doing, Site, StoreError, TokenInfo, TokenRow};
 use crate::auth::{Principal, Role};
 use chrono::{DateTime, Utc};
@@ -174,10 +175,11 @@ impl SqliteStore {
 /// [`defect_summary`] read them.
 const DEFECT_COLUMNS: &str = "d.defect_id, d.site_id, d.class, d.label, d.class_histogram, d.coa, d.conf_max,
     d.conf_mean, d.temp_peak_c, d.delta_t_k, d.lat, d.lon, d.area_m2, d.power_loss_fraction, d.observation_count,
-    d.flight_count, d.uav_count, d.first_seen, d.last_seen, d.status, d.media, d.updated_at, d.polygon";
+    d.flight_count, d.uav_count, d.first_seen, d.last_seen, d.status, d.media, d.updated_at, d.polygon,
+    d.evidence_state, d.p_real, max(d.flights_covering, d.flight_count)";
 
 /// Columns after [`DEFECT_COLUMNS`] start here.
-const AFTER_DEFECT: usize = 23;
+const AFTER_DEFECT: usize = 26;
 
 /// A defect row as the API's JSON (the same fields as PostGIS's `DEFECT_JSON`).
 fn defect_json(r: &SqliteRow) -> Value {
@@ -194,6 +196,8 @@ fn defect_json(r: &SqliteRow) -> Value {
         "observations": r.get::<i64, _>(14), "flights": r.get::<i64, _>(15), "uavs": r.get::<i64, _>(16),
         "first_seen": time_json(r.get(17)), "last_seen": time_json(r.get(18)),
         "status": r.get::<String, _>(19), "media": json_col(r.get(20)),
+        "evidence": {"state": r.get::<String, _>(23), "p_real": r.get::<Option<f64>, _>(24),
+                     "flights_seen": r.get::<i64, _>(15), "flights_covering": r.get::<i64, _>(25)},
         "updated_at": time_json(r.get(21)),
     })
 }
@@ -231,10 +235,15 @@ fn defect_summary(r: &SqliteRow) -> DefectSummary {
             .unwrap_or(ClassOfAbnormality::ThermalAbnormality),
         power_loss_fraction: r.get(13),
         media: (!media.is_null()).then(|| media_from_value(media)),
-        attributes: BTreeMap::from([
-            ("status".to_string(), json!(r.get::<String, _>(19))),
-            ("site_id".to_string(), json!(r.get::<String, _>(1))),
-        ]),
+        frames: Default::default(),
+        attributes: super::defects::evidence_attributes(
+            r.get(19),
+            r.get(1),
+            r.get(23),
+            r.get(24),
+            count(15),
+            count(25),
+        ),
     }
 }
 
@@ -283,6 +292,12 @@ fn build_list(site_id: &str, q: &DefectQuery) -> QueryBuilder<Sqlite> {
     if !q.statuses.is_empty() {
         b.push(" AND d.status IN (SELECT value FROM json_each(")
             .push_bind(json_list(&q.statuses))
+            .push("))");
+    }
+    if !q.evidence.is_empty() {
+        let names: Vec<&str> = q.evidence.iter().map(|e| e.name()).collect();
+        b.push(" AND d.evidence_state IN (SELECT value FROM json_each(")
+            .push_bind(json_list(&names))
             .push("))");
     }
     if let Some(c) = q.min_conf {
@@ -346,7 +361,10 @@ fn build_list(site_id: &str, q: &DefectQuery) -> QueryBuilder<Sqlite> {
 }
 
 /// Defects that still need work (the PostGIS store's `OPEN`).
-const OPEN: &str = "d.merged_into IS NULL AND d.status IN ('open', 'acknowledged', 'dispatched')";
+/// Defects needing work: live, not closed by an operator, and not `transient` (glare, a
+/// shadow: looked at again and not re-seen).
+const OPEN: &str = "d.merged_into IS NULL AND d.status IN ('open', 'acknowledged', 'dispatched')
+    AND d.evidence_state <> 'transient'";
 
 /// Counts `(key, n)` of a grouping query as a JSON object.
 async fn counts(
@@ -655,7 +673,8 @@ impl Store for SqliteStore {
         let by_class = counts(
             &self.pool,
             "SELECT d.class, count(*) FROM defects d WHERE d.site_id = ?1
-               AND d.merged_into IS NULL AND d.status IN ('open', 'acknowledged', 'dispatched') GROUP BY d.class",
+               AND d.merged_into IS NULL AND d.status IN ('open', 'acknowledged', 'dispatched')
+               AND d.evidence_state <> 'transient' GROUP BY d.class",
             site_id,
         )
         .await?;
@@ -663,7 +682,8 @@ impl Store for SqliteStore {
             &self.pool,
             "SELECT CASE d.coa WHEN 1 THEN 'none' WHEN 2 THEN 'thermal' ELSE 'safety' END, count(*)
              FROM defects d WHERE d.site_id = ?1
-               AND d.merged_into IS NULL AND d.status IN ('open', 'acknowledged', 'dispatched') GROUP BY 1",
+               AND d.merged_into IS NULL AND d.status IN ('open', 'acknowledged', 'dispatched')
+               AND d.evidence_state <> 'transient' GROUP BY 1",
             site_id,
         )
         .await?;
@@ -839,7 +859,15 @@ impl Store for SqliteStore {
         let by_class = counts(
             &self.pool,
             "SELECT d.class, count(*) FROM defects d WHERE d.site_id = ?1
-               AND d.merged_into IS NULL AND d.status IN ('open', 'acknowledged', 'dispatched') GROUP BY d.class",
+               AND d.merged_into IS NULL AND d.status IN ('open', 'acknowledged', 'dispatched')
+               AND d.evidence_state <> 'transient' GROUP BY d.class",
+            site_id,
+        )
+        .await?;
+        let by_evidence = counts(
+            &self.pool,
+            "SELECT d.evidence_state, count(*) FROM defects d WHERE d.site_id = ?1
+               AND d.merged_into IS NULL GROUP BY d.evidence_state",
             site_id,
         )
         .await?;
@@ -857,6 +885,11 @@ impl Store for SqliteStore {
             highest_temp_c: r.get(5),
             highest_delta_t_k: r.get(6),
             affected_kw: round_to(r.get(7), 3),
+            by_evidence: evidence_counts(
+                by_evidence
+                    .into_iter()
+                    .map(|(k, v)| (k, v.as_i64().unwrap_or(0))),
+            ),
             last_update: r.get::<Option<i64>, _>(8).map(time),
             heartbeat: Utc::now().timestamp(),
         }))
@@ -1526,6 +1559,7 @@ impl SiteTx for LiteTx {
                         ring: parse_polygon_wkt(&r.get::<String, _>(11)),
                         captured: time(r.get(12)),
                         media: (!media.is_null()).then(|| media_from_value(media)),
+                        frames: None,
                     },
                 )
             })
@@ -1926,6 +1960,135 @@ impl SiteTx for LiteTx {
                 .await
                 .doing(doing)?;
         }
+        Ok(())
+    }
+
+    async fn insert_coverage(
+        &mut self,
+        site_id: &str,
+        rows: &[CoverageRow],
+    ) -> Result<(), StoreError> {
+        if rows.is_empty() {
+            return Ok(());
+        }
+        let items: Vec<Value> = rows
+            .iter()
+            .enumerate()
+            .map(|(i, r)| {
+                let b = r.bbox();
+                json!([
+                    r.consolidation_seq,
+                    i,
+                    r.flight_key,
+                    r.ring_json().to_string(),
+                    b[0],
+                    b[1],
+                    b[2],
+                    b[3]
+                ])
+            })
+            .collect();
+        sqlx::query(
+            "INSERT INTO report_coverage (site_id, consolidation_seq, idx, flight_key, ring, min_lat, min_lon, max_lat, max_lon)
+             SELECT ?1, value ->> 0, value ->> 1, value ->> 2, value ->> 3, value ->> 4, value ->> 5, value ->> 6, value ->> 7
+             FROM json_each(?2) WHERE true",
+        )
+        .bind(site_id)
+        .bind(Value::Array(items).to_string())
+        .execute(&mut *self.tx)
+        .await
+        .doing("keeping a report's coverage")?;
+        Ok(())
+    }
+
+    async fn coverage_since(
+        &mut self,
+        site_id: &str,
+        after_seq: i64,
+    ) -> Result<Vec<CoverageRow>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT consolidation_seq, flight_key, ring FROM report_coverage
+             WHERE site_id = ?1 AND consolidation_seq > ?2 ORDER BY consolidation_seq, idx",
+        )
+        .bind(site_id)
+        .bind(after_seq)
+        .fetch_all(&mut *self.tx)
+        .await
+        .doing("loading the site's coverage")?;
+        Ok(rows
+            .iter()
+            .map(|r| CoverageRow {
+                consolidation_seq: r.get(0),
+                flight_key: r.get(1),
+                ring: super::reports::ring_from_json(&json_col(r.get(2))),
+            })
+            .collect())
+    }
+
+    async fn live_defects_in_box(
+        &mut self,
+        site_id: &str,
+        bbox: [f64; 4],
+    ) -> Result<Vec<(String, LatLon)>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT defect_id, lat, lon FROM defects
+             WHERE site_id = ?1 AND merged_into IS NULL
+               AND lat BETWEEN ?2 AND ?4 AND lon BETWEEN ?3 AND ?5",
+        )
+        .bind(site_id)
+        .bind(bbox[0])
+        .bind(bbox[1])
+        .bind(bbox[2])
+        .bind(bbox[3])
+        .fetch_all(&mut *self.tx)
+        .await
+        .doing("finding the defects a report's coverage holds")?;
+        Ok(rows
+            .iter()
+            .map(|r| (r.get(0), LatLon::new(r.get(1), r.get(2))))
+            .collect())
+    }
+
+    async fn evidence_states(
+        &mut self,
+        site_id: &str,
+        defect_ids: &[String],
+    ) -> Result<HashMap<String, String>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT defect_id, evidence_state FROM defects
+             WHERE site_id = ?1 AND defect_id IN (SELECT value FROM json_each(?2))",
+        )
+        .bind(site_id)
+        .bind(json_list(defect_ids))
+        .fetch_all(&mut *self.tx)
+        .await
+        .doing("reading defects' evidence")?;
+        Ok(rows.iter().map(|r| (r.get(0), r.get(1))).collect())
+    }
+
+    async fn set_evidence(
+        &mut self,
+        site_id: &str,
+        rows: &[EvidenceRow],
+    ) -> Result<(), StoreError> {
+        if rows.is_empty() {
+            return Ok(());
+        }
+        let items: Vec<Value> = rows
+            .iter()
+            .map(|r| json!([r.defect_id, r.state, r.p_real, r.flights_covering]))
+            .collect();
+        sqlx::query(
+            "UPDATE defects SET evidence_state = x.s, p_real = x.p, flights_covering = x.c
+             FROM (SELECT value ->> 0 AS i, value ->> 1 AS s, value ->> 2 AS p, value ->> 3 AS c
+                   FROM json_each(?2)) AS x
+             WHERE defects.site_id = ?1 AND defects.defect_id = x.i",
+        )
+        .bind(site_id)
+        .bind(Value::Array(items).to_string())
+        .execute(&mut *self.tx)
+        .await
+        .doing("writing defects' evidence")?;
         Ok(())
     }
 

@@ -335,7 +335,11 @@ async fn accumulators_stored_as_json_before_the_binary_form_still_count() {
             .fetch_one(app.pool())
             .await
             .unwrap();
-    assert_eq!(acc[0], 0xA1, "new rows are binary");
+    assert_eq!(
+        acc[0],
+        pvfleet_core::merge::ACCUMULATOR_ENCODING,
+        "new rows are binary"
+    );
     let json = serde_json::to_vec(&DefectAccumulator::from_bytes(&acc).unwrap()).unwrap();
     sqlx::query("UPDATE defects SET acc = $1 WHERE site_id = 'S1' AND defect_id = $2")
         .bind(&json)
@@ -359,6 +363,10 @@ async fn accumulators_stored_as_json_before_the_binary_form_still_count() {
     .await
     .unwrap();
     assert_eq!((n, uavs), (2, 2));
-    assert_eq!(acc2[0], 0xA1, "rewritten in the binary form");
+    assert_eq!(
+        acc2[0],
+        pvfleet_core::merge::ACCUMULATOR_ENCODING,
+        "rewritten in the binary form"
+    );
     app.stop().await;
 }

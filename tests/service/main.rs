@@ -23,6 +23,7 @@ mod broker;
 mod conformance;
 mod consolidation;
 mod deploy;
+mod evidence;
 mod faults;
 mod figures;
 mod helpers;

@@ -176,6 +176,7 @@ fn main() {
                     )
                     .unwrap(),
                     media: None,
+                    frames: None,
                 }
             })
             .collect();

@@ -89,6 +89,7 @@ mod tests {
             ],
             captured: chrono::DateTime::UNIX_EPOCH,
             media: None,
+            frames: None,
         };
         merge_cluster(&[&o])
     }

@@ -22,6 +22,7 @@
 
 pub mod alarm;
 pub mod dbscan;
+pub mod evidence;
 pub mod export;
 pub mod fleet;
 pub mod geodesy;
@@ -59,6 +60,7 @@ pub fn observations(reports: &[Report]) -> Vec<Observation> {
                 ring: d.ring(),
                 captured: r.capture_time(d),
                 media: d.media.clone(),
+                frames: d.frames_seen.zip(d.frames_covering),
             })
         })
         .collect()

@@ -58,6 +58,41 @@ pub struct Observation {
     pub captured: DateTime<Utc>,
     /// Media links.
     pub media: Option<Media>,
+    /// Frames that saw it and frames that imaged it, when the report said
+    /// (`frames_seen`, `frames_covering`).
+    pub frames: Option<(u32, u32)>,
+}
+
+/// Within-flight persistence summed over a defect's sightings that stated it.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct FrameCounts {
+    /// Sightings that stated their frame counts.
+    pub sightings: u32,
+    /// Frames that saw it, over those sightings.
+    pub seen: u32,
+    /// Frames that imaged its place, over those sightings.
+    pub covering: u32,
+}
+
+impl FrameCounts {
+    /// The counts of one sighting.
+    pub fn of(o: &Observation) -> Self {
+        match o.frames {
+            Some((seen, covering)) => FrameCounts {
+                sightings: 1,
+                seen,
+                covering,
+            },
+            None => FrameCounts::default(),
+        }
+    }
+
+    /// Both counts together.
+    pub fn add(&mut self, other: FrameCounts) {
+        self.sightings = self.sightings.saturating_add(other.sightings);
+        self.seen = self.seen.saturating_add(other.seen);
+        self.covering = self.covering.saturating_add(other.covering);
+    }
 }
 
 /// One physical defect: the summary of a cluster of observations.
@@ -103,6 +138,8 @@ pub struct DefectSummary {
     pub power_loss_fraction: f64,
     /// Media of the highest-confidence observation.
     pub media: Option<Media>,
+    /// Within-flight persistence over the sightings that stated it.
+    pub frames: FrameCounts,
     /// Further properties a caller attaches (status, site, module id); written by the
     /// exporters after the summary's own fields.
     pub attributes: BTreeMap<String, Value>,
@@ -218,7 +255,9 @@ pub fn merge_cluster_with(scratch: &mut MergeScratch, members: &[&Observation]) 
     let mut delta_t_k: Option<f64> = None;
     let (mut first_seen, mut last_seen) = (earliest.captured, earliest.captured);
     scratch.vertices.clear();
+    let mut frames = FrameCounts::default();
     for o in members {
+        frames.add(FrameCounts::of(o));
         votes[o.class as usize] += o.conf;
         counts[o.class as usize] += 1;
         sum_c += o.conf;
@@ -306,6 +345,7 @@ pub fn merge_cluster_with(scratch: &mut MergeScratch, members: &[&Observation]) 
         coa: class.default_coa(),
         power_loss_fraction: class.power_loss_fraction(),
         media: best.media.clone(),
+        frames,
         attributes: BTreeMap::new(),
     }
 }
@@ -462,6 +502,9 @@ pub struct DefectAccumulator {
     hull: Vec<LatLon>,
     /// The earliest sighting: (captured, UAV, report key, detection id).
     earliest: (DateTime<Utc>, String, String, String),
+    /// Within-flight persistence (absent from accumulators stored before it).
+    #[serde(default)]
+    frames: FrameCounts,
 }
 
 fn max_opt(a: Option<f64>, b: Option<f64>) -> Option<f64> {
@@ -522,6 +565,7 @@ impl DefectAccumulator {
                 o.report_key.clone(),
                 o.detection_id.clone(),
             ),
+            frames: FrameCounts::of(o),
         }
     }
 
@@ -600,6 +644,7 @@ impl DefectAccumulator {
         if other.earliest < self.earliest {
             self.earliest = other.earliest.clone();
         }
+        self.frames.add(other.frames);
     }
 
     /// The defect's summary under `id`.
@@ -639,8 +684,14 @@ impl DefectAccumulator {
             coa: class.default_coa(),
             power_loss_fraction: class.power_loss_fraction(),
             media: self.best.3.clone().map(media_from_value),
+            frames: self.frames,
             attributes: BTreeMap::new(),
         }
+    }
+
+    /// The distinct flights among the sightings: (UAV, flight id).
+    pub fn flights(&self) -> impl Iterator<Item = &(String, Option<String>)> {
+        self.flights.iter()
     }
 
     /// The id a defect of `site_id` made of these sightings gets ([`defect_id`] of the
@@ -682,6 +733,10 @@ pub struct AccumulatorDecodeError(&'static str);
 const ACC_V1: u8 = 0xA1;
 /// V2 adds the earliest sighting's UAV (the defect id hashes it).
 const ACC_V2: u8 = 0xA2;
+/// V3 adds the within-flight frame counts.
+const ACC_V3: u8 = 0xA3;
+/// The first byte of [`DefectAccumulator::to_bytes`]'s encoding today.
+pub const ACCUMULATOR_ENCODING: u8 = ACC_V3;
 
 struct Enc(Vec<u8>);
 
@@ -823,7 +878,7 @@ impl DefectAccumulator {
     /// gives back an equal accumulator.
     pub fn to_bytes(&self) -> Vec<u8> {
         let mut e = Enc(Vec::with_capacity(256 + 24 * self.hull.len()));
-        e.0.push(ACC_V2);
+        e.0.push(ACC_V3);
         e.uint(self.n as u64);
         e.f64(self.sum_c);
         e.f64(self.sum_c2);
@@ -871,13 +926,16 @@ impl DefectAccumulator {
         e.str(&self.earliest.1);
         e.str(&self.earliest.2);
         e.str(&self.earliest.3);
+        e.uint(self.frames.sightings as u64);
+        e.uint(self.frames.seen as u64);
+        e.uint(self.frames.covering as u64);
         e.0
     }
 
     /// Reads [`Self::to_bytes`]'s form, or the JSON stored before it.
     pub fn from_bytes(b: &[u8]) -> Result<Self, AccumulatorDecodeError> {
         match b.first() {
-            Some(&ACC_V1) | Some(&ACC_V2) => {}
+            Some(&ACC_V1) | Some(&ACC_V2) | Some(&ACC_V3) => {}
             Some(b'{') => {
                 return serde_json::from_slice(b).map_err(|_| AccumulatorDecodeError("bad JSON"))
             }
@@ -930,6 +988,15 @@ impl DefectAccumulator {
         } else {
             (d.time()?, d.str()?, d.str()?, d.str()?)
         };
+        let frames = if b[0] == ACC_V3 {
+            FrameCounts {
+                sightings: d.uint()? as u32,
+                seen: d.uint()? as u32,
+                covering: d.uint()? as u32,
+            }
+        } else {
+            FrameCounts::default()
+        };
         if !d.0.is_empty() {
             return Err(AccumulatorDecodeError("trailing bytes"));
         }
@@ -952,6 +1019,7 @@ impl DefectAccumulator {
             flights,
             hull,
             earliest,
+            frames,
         })
     }
 }
@@ -1003,6 +1071,7 @@ mod accumulator_tests {
                 tiff: None,
                 extra: Default::default(),
             }),
+            frames: (k % 5 != 0).then_some((1 + (k % 3) as u32, 4 + (k % 4) as u32)),
         }
     }
 
@@ -1037,6 +1106,7 @@ mod accumulator_tests {
             prop_assert_eq!((inc.first_seen, inc.last_seen), (batch.first_seen, batch.last_seen));
             prop_assert_eq!(inc.temp_peak_c, batch.temp_peak_c);
             prop_assert_eq!(&inc.media, &batch.media);
+            prop_assert_eq!(inc.frames, batch.frames);
             prop_assert!((inc.conf_mean - batch.conf_mean).abs() < 1e-9);
             prop_assert!(haversine_m(inc.centroid, batch.centroid) < 1e-3);
             prop_assert!((inc.area_m2 - batch.area_m2).abs() < 1e-3 * batch.area_m2.max(1.0));

@@ -169,6 +169,13 @@ pub struct Detection {
     pub observations: Option<u32>,
     /// Capture time.
     pub captured_utc: Option<DateTime<Utc>>,
+    /// One-sigma position error per axis, m (`pos_sigma_m`, optional; an extension of v1).
+    pub pos_sigma_m: Option<f64>,
+    /// Frames of the flight in which it was detected (`frames_seen`, optional).
+    pub frames_seen: Option<u32>,
+    /// Frames of the flight that imaged its place (`frames_covering`, optional; at least
+    /// `frames_seen`): within-flight persistence, evidence that it is real.
+    pub frames_covering: Option<u32>,
     /// Unknown fields, as sent.
     pub extra: Map<String, Value>,
 }
@@ -199,6 +206,10 @@ pub struct Report {
     pub irradiance_wm2: Option<f64>,
     /// The detections.
     pub detections: Vec<Detection>,
+    /// The ground the report's frames imaged, as polygons ([lat, lon] rings as sent;
+    /// `coverage_wgs84`, optional; an extension of v1): where the flight looked, so that a
+    /// defect inside and not seen counts against being real.
+    pub coverage: Option<Vec<Vec<LatLon>>>,
     /// Unknown top-level fields, as sent.
     pub extra: Map<String, Value>,
 }
@@ -326,6 +337,15 @@ impl Serialize for Detection {
         if let Some(t) = &self.captured_utc {
             m.serialize_entry("captured_utc", &rfc3339(t))?;
         }
+        if let Some(s) = self.pos_sigma_m {
+            m.serialize_entry("pos_sigma_m", &s)?;
+        }
+        if let Some(n) = self.frames_seen {
+            m.serialize_entry("frames_seen", &n)?;
+        }
+        if let Some(n) = self.frames_covering {
+            m.serialize_entry("frames_covering", &n)?;
+        }
         for (k, v) in &self.extra {
             m.serialize_entry(k, v)?;
         }
@@ -349,12 +369,27 @@ impl Serialize for Report {
             m.serialize_entry("irradiance_Wm2", &g)?;
         }
         m.serialize_entry("detections", &self.detections)?;
+        if let Some(c) = &self.coverage {
+            let rings: Vec<Vec<[f64; 2]>> = c
+                .iter()
+                .map(|r| r.iter().map(latlon_json).collect())
+                .collect();
+            m.serialize_entry("coverage_wgs84", &rings)?;
+        }
         for (k, v) in &self.extra {
             m.serialize_entry(k, v)?;
         }
         m.end()
     }
 }
+
+/// At most this many coverage polygons per report.
+pub const MAX_COVERAGE_POLYGONS: usize = 1_000;
+/// At most this ground area per coverage polygon, m² (a frame strip along a 2 km line).
+pub const MAX_COVERAGE_AREA_M2: f64 = 200_000.0;
+/// The largest position error a detection may state, m (beyond it a sighting says nothing
+/// about which module it is on).
+pub const MAX_POS_SIGMA_M: f64 = 50.0;
 
 /// Parses and validates a report body with the given limits.
 ///
@@ -696,6 +731,8 @@ impl Validator<'_> {
         let detections = self
             .required(obj, "detections", "")
             .and_then(|v| self.detections(v));
+        let coverage = obj.get("coverage_wgs84").and_then(|v| self.coverage(v));
+        let coverage_ok = obj.get("coverage_wgs84").is_none() || coverage.is_some();
         let extra: Map<String, Value> = obj
             .iter()
             .filter(|(k, _)| {
@@ -708,11 +745,12 @@ impl Validator<'_> {
                         | "ts_utc"
                         | "irradiance_Wm2"
                         | "detections"
+                        | "coverage_wgs84"
                 )
             })
             .map(|(k, v)| (k.clone(), v.clone()))
             .collect();
-        if !(report_id_ok && flight_ok) {
+        if !(report_id_ok && flight_ok && coverage_ok) {
             return None;
         }
         Some(Report {
@@ -723,8 +761,74 @@ impl Validator<'_> {
             ts_utc: ts_utc?,
             irradiance_wm2,
             detections: detections?,
+            coverage,
             extra,
         })
+    }
+
+    /// `coverage_wgs84`: at most [`MAX_COVERAGE_POLYGONS`] polygons, each a valid ring of at
+    /// most [`MAX_COVERAGE_AREA_M2`].
+    fn coverage(&mut self, v: &Value) -> Option<Vec<Vec<LatLon>>> {
+        let ptr = "/coverage_wgs84";
+        let Value::Array(items) = v else {
+            self.push(
+                ptr,
+                ProblemKind::WrongType,
+                format!("must be an array of polygons, got {}", json_type(v)),
+            );
+            return None;
+        };
+        if items.len() > MAX_COVERAGE_POLYGONS {
+            self.push(
+                ptr,
+                ProblemKind::Limit,
+                format!(
+                    "holds {} polygons, more than the limit of {MAX_COVERAGE_POLYGONS}",
+                    items.len()
+                ),
+            );
+            return None;
+        }
+        let mut out = Vec::with_capacity(items.len());
+        let mut ok = true;
+        for (i, item) in items.iter().enumerate() {
+            let p = format!("{ptr}/{i}");
+            match self.polygon(item, &p) {
+                Some(ring) => {
+                    let area = crate::geodesy::polygon_area_m2(&open_ring(&ring));
+                    if area > MAX_COVERAGE_AREA_M2 {
+                        self.push(
+                            &p,
+                            ProblemKind::OutOfRange,
+                            format!(
+                                "covers {} m², more than one frame strip can ({MAX_COVERAGE_AREA_M2} m²)",
+                                Shown(area.round())
+                            ),
+                        );
+                        ok = false;
+                    } else {
+                        out.push(ring);
+                    }
+                }
+                None => ok = false,
+            }
+        }
+        ok.then_some(out)
+    }
+
+    /// A count of frames: a whole number ≥ `min`.
+    fn frame_count(&mut self, v: &Value, ptr: &str, min: u64) -> Option<u32> {
+        match v.as_u64() {
+            Some(n) if n >= min && n <= u32::MAX as u64 => Some(n as u32),
+            _ => {
+                self.push(
+                    ptr,
+                    ProblemKind::OutOfRange,
+                    format!("must be a whole number ≥ {min}, got {v}"),
+                );
+                None
+            }
+        }
     }
 
     fn detections(&mut self, v: &Value) -> Option<Vec<Detection>> {
@@ -836,6 +940,41 @@ impl Validator<'_> {
         let captured_utc = obj
             .get("captured_utc")
             .and_then(|v| self.timestamp(v, &format!("{ptr}/captured_utc")));
+        let pos_sigma_m = obj.get("pos_sigma_m").and_then(|v| {
+            let p = format!("{ptr}/pos_sigma_m");
+            self.number(v, &p).filter(|s| {
+                let ok = *s > 0.0 && *s <= MAX_POS_SIGMA_M;
+                if !ok {
+                    self.push(
+                        &p,
+                        ProblemKind::OutOfRange,
+                        format!("must be within (0, {MAX_POS_SIGMA_M}] m, got {}", Shown(*s)),
+                    );
+                }
+                ok
+            })
+        });
+        let frames_seen = obj
+            .get("frames_seen")
+            .and_then(|v| self.frame_count(v, &format!("{ptr}/frames_seen"), 1));
+        let frames_covering = obj
+            .get("frames_covering")
+            .and_then(|v| self.frame_count(v, &format!("{ptr}/frames_covering"), 1));
+        if obj.contains_key("frames_seen") != obj.contains_key("frames_covering") {
+            self.push(
+                ptr,
+                ProblemKind::Missing,
+                "frames_seen and frames_covering go together: send both or neither".into(),
+            );
+        } else if let (Some(s), Some(c)) = (frames_seen, frames_covering) {
+            if s > c {
+                self.push(
+                    &format!("{ptr}/frames_covering"),
+                    ProblemKind::OutOfRange,
+                    format!("must be at least frames_seen ({s}), got {c}"),
+                );
+            }
+        }
         if let (Some(c), Some(poly)) = (centroid, &polygon) {
             self.polygon_geometry(c, poly, ptr);
         }
@@ -858,6 +997,9 @@ impl Validator<'_> {
                         | "media"
                         | "observations"
                         | "captured_utc"
+                        | "pos_sigma_m"
+                        | "frames_seen"
+                        | "frames_covering"
                 )
             })
             .map(|(k, v)| (k.clone(), v.clone()))
@@ -875,6 +1017,9 @@ impl Validator<'_> {
             media,
             observations,
             captured_utc,
+            pos_sigma_m,
+            frames_seen,
+            frames_covering,
             extra,
         })
     }

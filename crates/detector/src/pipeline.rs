@@ -88,7 +88,68 @@ pub struct FlightPipeline {
     uav: String,
     flight: String,
     observations: Vec<Observation>,
+    /// The frame each observation was taken in.
+    observation_frames: Vec<u64>,
+    /// Each frame's ground footprint (its image corners on the ground), for the reports'
+    /// coverage and each detection's `frames_covering`.
+    footprints: Vec<Vec<LatLon>>,
     frames: u64,
+}
+
+/// At most this many coverage polygons per report (below the service's limit of
+/// [`pvfleet_core::report::MAX_COVERAGE_POLYGONS`]); consecutive frames merge into the
+/// convex hull of their footprints to stay under it.
+const COVERAGE_POLYGONS_PER_REPORT: usize = 500;
+
+/// Even-odd ray casting in degrees (a frame's footprint is metres across).
+fn inside(p: LatLon, ring: &[LatLon]) -> bool {
+    let (x, y) = (p.lon_deg, p.lat_deg);
+    let mut c = false;
+    for i in 0..ring.len() {
+        let (a, b) = (ring[i], ring[(i + 1) % ring.len()]);
+        if (a.lat_deg > y) != (b.lat_deg > y)
+            && x < (b.lon_deg - a.lon_deg) * (y - a.lat_deg) / (b.lat_deg - a.lat_deg) + a.lon_deg
+        {
+            c = !c;
+        }
+    }
+    c
+}
+
+/// The convex hull of rings, as one ring (a run of consecutive frames along a line).
+fn hull_of(rings: &[Vec<LatLon>]) -> Vec<LatLon> {
+    let Some(anchor) = rings.iter().flatten().next().copied() else {
+        return Vec::new();
+    };
+    let f = pvfleet_core::geodesy::LocalFrame::new(anchor);
+    let mut pts: Vec<(f64, f64)> = rings.iter().flatten().map(|p| f.to_local(*p)).collect();
+    pts.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
+    pts.dedup();
+    if pts.len() < 3 {
+        return pts.into_iter().map(|xy| f.to_geo(xy)).collect();
+    }
+    let cross = |o: (f64, f64), a: (f64, f64), b: (f64, f64)| {
+        (a.0 - o.0) * (b.1 - o.1) - (a.1 - o.1) * (b.0 - o.0)
+    };
+    let mut hull: Vec<(f64, f64)> = Vec::with_capacity(2 * pts.len());
+    for pass in 0..2 {
+        let start = hull.len();
+        let iter: Box<dyn Iterator<Item = &(f64, f64)>> = if pass == 0 {
+            Box::new(pts.iter())
+        } else {
+            Box::new(pts.iter().rev())
+        };
+        for &p in iter {
+            while hull.len() >= start + 2
+                && cross(hull[hull.len() - 2], hull[hull.len() - 1], p) <= 0.0
+            {
+                hull.pop();
+            }
+            hull.push(p);
+        }
+        hull.pop();
+    }
+    hull.into_iter().map(|xy| f.to_geo(xy)).collect()
 }
 
 impl FlightPipeline {
@@ -112,6 +173,8 @@ impl FlightPipeline {
             uav: uav.into(),
             flight: flight.into(),
             observations: Vec::new(),
+            observation_frames: Vec::new(),
+            footprints: Vec::new(),
             frames: 0,
         }
     }
@@ -219,7 +282,9 @@ impl FlightPipeline {
             ring,
             captured: f.captured,
             media: None,
+            frames: None,
         });
+        self.observation_frames.push(self.frames);
     }
 
     /// Runs one frame without re-shots; returns how many hot spots it found.
@@ -235,6 +300,16 @@ impl FlightPipeline {
         f: &Frame,
         mut reshoot: impl FnMut(&Pose) -> Option<Frame>,
     ) -> usize {
+        let (w, h) = (self.cam.width as f64, self.cam.height as f64);
+        let footprint: Option<Vec<LatLon>> = [(0.0, 0.0), (w, 0.0), (w, h), (0.0, h)]
+            .iter()
+            .map(|(u, v)| pixel_to_wgs84(&self.cam, &f.pose, *u, *v))
+            .collect();
+        // A frame whose corners do not all reach the ground (above the horizon) images no
+        // ground that can be bounded: it is left out of the coverage.
+        if let Some(ring) = footprint {
+            self.footprints.push(ring);
+        }
         let hot = self.hot_spots(f);
         let mut reacquisition = self.reacquisition.take();
         for (k, s) in hot.iter().enumerate() {
@@ -300,6 +375,20 @@ impl FlightPipeline {
             return Vec::new();
         };
         let defects = merge_clusters(&self.observations, &clustering);
+        // Within-flight persistence: the distinct frames each cluster was seen in, and the
+        // frames whose footprint holds its centroid.
+        let mut seen_in: Vec<Vec<u64>> = vec![Vec::new(); clustering.n_clusters];
+        for (i, &l) in clustering.labels.iter().enumerate() {
+            seen_in[l as usize].push(self.observation_frames[i]);
+        }
+        let frames_seen: Vec<u32> = seen_in
+            .iter_mut()
+            .map(|v| {
+                v.sort_unstable();
+                v.dedup();
+                v.len() as u32
+            })
+            .collect();
         let detections: Vec<Detection> = defects
             .iter()
             .enumerate()
@@ -319,9 +408,40 @@ impl FlightPipeline {
                 media: None,
                 observations: Some(d.observation_count),
                 captured_utc: Some(d.first_seen),
+                pos_sigma_m: None,
+                frames_seen: Some(frames_seen[i].max(1)),
+                frames_covering: Some(
+                    (self
+                        .footprints
+                        .iter()
+                        .filter(|fp| inside(d.centroid, fp))
+                        .count() as u32)
+                        .max(frames_seen[i].max(1)),
+                ),
                 extra: Default::default(),
             })
             .collect();
+        // The flight's coverage, split over its reports in frame order.
+        let n_reports = detections.len().div_ceil(per_report.max(1)).max(1);
+        let per_polygon = self
+            .footprints
+            .len()
+            .div_ceil(n_reports * COVERAGE_POLYGONS_PER_REPORT)
+            .max(1);
+        let polygons: Vec<Vec<LatLon>> = self
+            .footprints
+            .chunks(per_polygon)
+            .map(|run| {
+                if run.len() == 1 {
+                    run[0].clone()
+                } else {
+                    hull_of(run)
+                }
+            })
+            .filter(|r| r.len() >= 3)
+            .collect();
+        let per_report_polygons = polygons.len().div_ceil(n_reports).max(1);
+        let mut coverage = polygons.chunks(per_report_polygons).map(|c| c.to_vec());
         detections
             .chunks(per_report.max(1))
             .enumerate()
@@ -333,6 +453,7 @@ impl FlightPipeline {
                 ts_utc: at,
                 irradiance_wm2: None,
                 detections: chunk.to_vec(),
+                coverage: Some(coverage.next().unwrap_or_default()),
                 extra: Default::default(),
             })
             .collect()

@@ -452,6 +452,7 @@ pub fn run(cfg: &EvalConfig, progress: &mut dyn FnMut(&str)) -> EvalOutput {
             &uav,
             &format!("{uav}-w{}", k / cfg.uavs + 1),
             start,
+            &f.flight,
             &f.merged,
             50,
         );

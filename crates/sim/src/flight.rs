@@ -367,9 +367,26 @@ pub struct FrameDetection {
     pub truth: Option<u32>,
 }
 
+/// One survey line of a flight: where its frames were taken.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Line {
+    /// North offset of the line from the plant's origin, m.
+    pub y: f64,
+    /// Each frame's (seconds since take-off, east offset m), in time order.
+    pub frames: Vec<(f64, f64)>,
+    /// The frames' east offsets, sorted (for counting the frames that imaged a point).
+    sorted_x: Vec<f64>,
+}
+
 /// What one flight produced.
 #[derive(Debug, Clone)]
 pub struct Flight {
+    /// The plant's origin, which the lines' offsets count from.
+    pub origin: LatLon,
+    /// A frame's ground footprint: across and along the line, m.
+    pub footprint_m: (f64, f64),
+    /// The survey lines flown.
+    pub lines: Vec<Line>,
     /// Frames processed.
     pub frames: u32,
     /// Flight time, s.
@@ -420,6 +437,9 @@ pub fn fly(
     let (w, h) = plant.size_m;
     let lines = ((h / line_step).ceil() as usize).max(1);
     let mut out = Flight {
+        origin: plant.origin,
+        footprint_m: (across, along),
+        lines: Vec::with_capacity(lines),
         frames: 0,
         duration_s: 0.0,
         detections: Vec::new(),
@@ -430,12 +450,18 @@ pub fn fly(
     for line in 0..lines {
         let y = (line as f64 + 0.5) * line_step;
         let steps = (w / spacing).ceil() as usize;
+        let mut this_line = Line {
+            y,
+            frames: Vec::with_capacity(steps + 1),
+            sorted_x: Vec::new(),
+        };
         for s in 0..=steps {
             let x = if line % 2 == 0 {
                 s as f64 * spacing
             } else {
                 w - s as f64 * spacing
             };
+            this_line.frames.push((t, x));
             let frame = out.frames;
             out.frames += 1;
             let lo = xs.partition_point(|&v| v < x - across / 2.0);
@@ -505,10 +531,56 @@ pub fn fly(
             }
             t += 1.0 / plan.detector_hz;
         }
+        this_line.sorted_x = this_line.frames.iter().map(|f| f.1).collect();
+        this_line.sorted_x.sort_by(f64::total_cmp);
+        out.lines.push(this_line);
         t += TURN_S;
     }
     out.duration_s = t;
     out
+}
+
+impl Flight {
+    /// How many of the flight's frames imaged `p`.
+    pub fn frames_covering(&self, p: LatLon) -> u32 {
+        let (x, y) = LocalFrame::new(self.origin).to_local(p);
+        let (across, along) = self.footprint_m;
+        self.lines
+            .iter()
+            .filter(|l| (y - l.y).abs() <= along / 2.0)
+            .map(|l| {
+                let lo = l.sorted_x.partition_point(|&v| v < x - across / 2.0);
+                let hi = l.sorted_x.partition_point(|&v| v <= x + across / 2.0);
+                (hi - lo) as u32
+            })
+            .sum()
+    }
+
+    /// The ground the frames taken in `[t0, t1)` imaged: one rectangle per line flown in
+    /// that time, as [lat, lon] rings.
+    pub fn coverage(&self, t0: f64, t1: f64) -> Vec<Vec<LatLon>> {
+        let f = LocalFrame::new(self.origin);
+        let (across, along) = self.footprint_m;
+        self.lines
+            .iter()
+            .filter_map(|l| {
+                let xs = l
+                    .frames
+                    .iter()
+                    .filter(|(t, _)| *t >= t0 && *t < t1)
+                    .map(|(_, x)| *x);
+                let (lo, hi) = xs.fold((f64::MAX, f64::MIN), |(a, b), x| (a.min(x), b.max(x)));
+                (lo <= hi).then(|| {
+                    let (x0, x1) = (lo - across / 2.0, hi + across / 2.0);
+                    let (y0, y1) = (l.y - along / 2.0, l.y + along / 2.0);
+                    [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]
+                        .iter()
+                        .map(|&xy| f.to_geo(xy))
+                        .collect()
+                })
+            })
+            .collect()
+    }
 }
 
 /// One de-duplicated detection of a flight: a cluster of frame detections.
@@ -524,6 +596,8 @@ pub struct MergedDetection {
     pub temp_c: f64,
     /// Member frame detections.
     pub members: usize,
+    /// Distinct frames among the members.
+    pub frames_seen: u32,
     /// The majority truth of the members (`None`: glare).
     pub truth: Option<u32>,
     /// Time of the first member, s.
@@ -565,6 +639,12 @@ pub fn dedup_onboard(dets: &[FrameDetection], params: DbscanParams) -> Vec<Merge
                 conf: g.iter().map(|&i| dets[i].conf).fold(0.0, f64::max),
                 temp_c: g.iter().map(|&i| dets[i].temp_c).fold(f64::MIN, f64::max),
                 members: g.len(),
+                frames_seen: {
+                    let mut frames: Vec<u32> = g.iter().map(|&i| dets[i].frame).collect();
+                    frames.sort_unstable();
+                    frames.dedup();
+                    frames.len() as u32
+                },
                 truth: truths
                     .iter()
                     .max_by(|a, b| a.1.cmp(b.1).then(b.0.cmp(a.0)))
@@ -576,21 +656,44 @@ pub fn dedup_onboard(dets: &[FrameDetection], params: DbscanParams) -> Vec<Merge
 }
 
 /// The v1 reports of a flight: one per `per_report` merged detections, in flight order, as
-/// the compact JSON that leaves the drone (square polygons of the hot area, media links).
+/// the compact JSON that leaves the drone (square polygons of the hot area, media links),
+/// each with the ground its frames imaged (`coverage_wgs84`: the frames since the previous
+/// report, the last report to the end of the flight) and per detection the frames that saw
+/// it and that imaged it (`frames_seen`, `frames_covering`).
 pub fn reports(
     site: &str,
     uav: &str,
     flight_id: &str,
     start: chrono::DateTime<chrono::Utc>,
+    flight: &Flight,
     merged: &[MergedDetection],
     per_report: usize,
 ) -> Vec<String> {
     let mut sorted: Vec<&MergedDetection> = merged.iter().collect();
     sorted.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
-    sorted
-        .chunks(per_report.max(1))
+    let chunks: Vec<&[&MergedDetection]> = sorted.chunks(per_report.max(1)).collect();
+    let n_chunks = chunks.len();
+    let mut window_start = 0.0;
+    chunks
+        .into_iter()
         .enumerate()
         .map(|(k, chunk)| {
+            let window_end = if k + 1 == n_chunks {
+                f64::INFINITY
+            } else {
+                // Up to the first detection of the next report.
+                sorted[(k + 1) * per_report.max(1)].t_s
+            };
+            let coverage: Vec<Vec<[f64; 2]>> = flight
+                .coverage(window_start, window_end)
+                .iter()
+                .map(|ring| {
+                    ring.iter()
+                        .map(|p| [round7(p.lat_deg), round7(p.lon_deg)])
+                        .collect()
+                })
+                .collect();
+            window_start = window_end;
             let dets: Vec<Value> = chunk
                 .iter()
                 .enumerate()
@@ -603,7 +706,9 @@ pub fn reports(
                         .map(|p| [round7(p.lat_deg), round7(p.lon_deg)])
                         .collect();
                     let at = start + chrono::Duration::milliseconds((m.t_s * 1000.0) as i64);
+                    let covering = flight.frames_covering(m.centroid).max(m.frames_seen);
                     json!({"id": format!("clu_{k:03}_{i:03}"), "class": m.class.name(),
+                           "frames_seen": m.frames_seen, "frames_covering": covering,
                            "conf": (m.conf * 100.0).round() / 100.0,
                            "temp_C": (m.temp_c * 10.0).round() / 10.0,
                            "centroid_wgs84": [round7(m.centroid.lat_deg), round7(m.centroid.lon_deg)],
@@ -618,7 +723,7 @@ pub fn reports(
                 );
             json!({"report_id": format!("{flight_id}-{k:03}"), "site_id": site, "uav": uav,
                    "flight_id": flight_id, "ts_utc": ts.to_rfc3339_opts(chrono::SecondsFormat::Secs, true),
-                   "ref_temp_C": REFERENCE_TEMP_C, "detections": dets})
+                   "ref_temp_C": REFERENCE_TEMP_C, "detections": dets, "coverage_wgs84": coverage})
             .to_string()
         })
         .collect()
@@ -750,13 +855,54 @@ mod tests {
         let start = chrono::DateTime::parse_from_rfc3339("2026-06-01T09:00:00Z")
             .unwrap()
             .to_utc();
-        let rs = reports("SIM", "M300-01", "M300-01-w1", start, &merged, 40);
+        let rs = reports("SIM", "M300-01", "M300-01-w1", start, &fl, &merged, 40);
         let mut n = 0;
+        let mut coverage = Vec::new();
         for r in &rs {
             let parsed = pvfleet_core::report::parse_report(r.as_bytes(), &Default::default())
                 .unwrap_or_else(|e| panic!("{e:?}"));
             n += parsed.detections.len();
+            for d in &parsed.detections {
+                let (seen, covering) = (d.frames_seen.unwrap(), d.frames_covering.unwrap());
+                assert!(seen >= 1 && seen <= covering, "{seen} of {covering}");
+            }
+            coverage.extend(parsed.coverage.unwrap());
         }
         assert_eq!(n, merged.len());
+        // Together the reports' coverage holds every place the flight imaged: each true
+        // defect lies in some polygon, and no frame is lost between two reports.
+        let inside = |p: LatLon| {
+            coverage.iter().any(|ring| {
+                let (x, y) = (p.lon_deg, p.lat_deg);
+                let mut c = false;
+                for i in 0..ring.len() {
+                    let (a, b) = (ring[i], ring[(i + 1) % ring.len()]);
+                    if (a.lat_deg > y) != (b.lat_deg > y)
+                        && x < (b.lon_deg - a.lon_deg) * (y - a.lat_deg) / (b.lat_deg - a.lat_deg)
+                            + a.lon_deg
+                    {
+                        c = !c;
+                    }
+                }
+                c
+            })
+        };
+        for d in &truth {
+            if fl.frames_covering(d.position) > 0 {
+                assert!(inside(d.position), "a covered defect outside the coverage");
+            }
+        }
+        // A defect is imaged by several overlapping frames; glare shows in one.
+        let real: Vec<&MergedDetection> = merged.iter().filter(|m| m.truth.is_some()).collect();
+        let glare: Vec<&MergedDetection> = merged.iter().filter(|m| m.truth.is_none()).collect();
+        let mean = |v: &[&MergedDetection]| {
+            v.iter().map(|m| m.frames_seen as f64).sum::<f64>() / v.len().max(1) as f64
+        };
+        assert!(
+            mean(&real) > 2.0 * mean(&glare),
+            "{} vs {}",
+            mean(&real),
+            mean(&glare)
+        );
     }
 }

@@ -7,7 +7,7 @@ use serde_json::Value;
 use std::io::{self, Write};
 
 /// The header row, in column order.
-pub const COLUMNS: [&str; 22] = [
+pub const COLUMNS: [&str; 26] = [
     "id",
     "class",
     "label",
@@ -26,6 +26,10 @@ pub const COLUMNS: [&str; 22] = [
     "first_seen",
     "last_seen",
     "status",
+    "evidence_state",
+    "p_real",
+    "flights_seen",
+    "flights_covering",
     "module_id",
     "site_id",
     "rgb",
@@ -92,6 +96,10 @@ impl<W: Write> CsvWriter<W> {
             d.first_seen.to_rfc3339_opts(SecondsFormat::AutoSi, true),
             d.last_seen.to_rfc3339_opts(SecondsFormat::AutoSi, true),
             attr(d, "status"),
+            attr(d, "evidence_state"),
+            attr(d, "p_real"),
+            attr(d, "flights_seen"),
+            attr(d, "flights_covering"),
             attr(d, "module_id"),
             attr(d, "site_id"),
             media.and_then(|m| m.rgb.clone()).unwrap_or_default(),

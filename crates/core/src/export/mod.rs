@@ -203,6 +203,7 @@ pub(crate) mod fixtures {
                 tiff: Some(format!("gs://bucket/{id}.tif")),
                 extra: Default::default(),
             }),
+            frames: None,
         }
     }
 
@@ -240,6 +241,16 @@ pub(crate) mod fixtures {
             0.8,
         );
         let antimeridian = merge_cluster(&[&am]);
+        // The service attaches the evidence flattened, as every flat format carries it.
+        let mut first = first;
+        for (k, v) in [
+            ("evidence_state", serde_json::json!("confirmed")),
+            ("p_real", serde_json::json!(0.97)),
+            ("flights_seen", serde_json::json!(3)),
+            ("flights_covering", serde_json::json!(4)),
+        ] {
+            first.attributes.insert(k.into(), v);
+        }
         vec![first, hostile, antimeridian]
     }
 }
@@ -262,7 +273,8 @@ mod tests {
         assert_eq!(names, sorted);
         assert_eq!(names.first().map(String::as_str), Some("aaa_first"));
         assert_eq!(names.last().map(String::as_str), Some("zzz_last"));
-        assert_eq!(names.len(), FIELD_NAMES.len() + 3);
+        // The built-ins, the fixture's four evidence attributes and the three added here.
+        assert_eq!(names.len(), FIELD_NAMES.len() + 4 + 3);
         let p = properties(&d);
         assert_eq!(p["class"], json!(d.class.name()), "a built-in name wins");
         assert_eq!(p["status"], json!("open"));

@@ -32,6 +32,7 @@ fn obs(n: usize, c: LatLon, class: DefectClass, conf: f64, uav: &str, flight: &s
         captured: Utc.with_ymd_and_hms(2025, 9, 30, 10, 0, 0).unwrap()
             + Duration::minutes(n as i64),
         media: None,
+        frames: None,
     }
 }
 

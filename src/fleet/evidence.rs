@@ -1,0 +1,273 @@
+//! A site's coverage (where its flights looked) and each defect's evidence from it.
+//!
+//! Reports may carry `coverage_wgs84`, the ground their frames imaged. The site keeps every
+//! polygon (in the store, and in memory beside the clustering, indexed by a grid of cells);
+//! a defect's `flights_covering` is then the flights whose coverage contains its centroid,
+//! together with the flights that saw it, and [`pvfleet_core::evidence::assess`] turns the
+//! counts into `p_real` and a state. Coverage grows with flights flown, not with sightings.
+//!
+//! After every report the defects it touched and the live defects inside its coverage are
+//! re-assessed (coverage that arrives before a defect was first seen counts as well: the
+//! index holds all of it).
+
+use crate::store::reports::{CoverageRow, EvidenceRow};
+use crate::store::{SiteTx, StoreError};
+use pvfleet_core::evidence::{assess, Evidence, EvidenceCounts, EvidenceParams, EvidenceState};
+use pvfleet_core::geodesy::LatLon;
+use pvfleet_core::merge::{DefectAccumulator, DefectSummary};
+use std::collections::{BTreeSet, HashMap, HashSet};
+
+/// Grid cell of the coverage index, degrees (about 55 m of latitude).
+const CELL_DEG: f64 = 0.0005;
+
+/// What names one flight: the UAV and its flight id (`""` when the report gave none).
+pub fn flight_key(uav: &str, flight_id: Option<&str>) -> String {
+    format!("{uav}\u{1f}{}", flight_id.unwrap_or(""))
+}
+
+/// Every coverage polygon of a site, for "which flights imaged this point".
+#[derive(Debug, Clone, Default)]
+pub struct CoverageIndex {
+    polygons: Vec<(u32, Vec<LatLon>, [f64; 4])>,
+    flights: Vec<String>,
+    flight_ids: HashMap<String, u32>,
+    grid: HashMap<(i64, i64), Vec<u32>>,
+}
+
+fn cell(lat: f64, lon: f64) -> (i64, i64) {
+    (
+        (lat / CELL_DEG).floor() as i64,
+        (lon / CELL_DEG).floor() as i64,
+    )
+}
+
+/// Even-odd ray casting in degrees: coverage polygons are tens to hundreds of metres,
+/// where the plate carrée is straight enough.
+fn inside(p: LatLon, ring: &[LatLon]) -> bool {
+    let (x, y) = (p.lon_deg, p.lat_deg);
+    let mut inside = false;
+    let n = ring.len();
+    for i in 0..n {
+        let (a, b) = (ring[i], ring[(i + 1) % n]);
+        let (xa, ya, xb, yb) = (a.lon_deg, a.lat_deg, b.lon_deg, b.lat_deg);
+        if (ya > y) != (yb > y) && x < (xb - xa) * (y - ya) / (yb - ya) + xa {
+            inside = !inside;
+        }
+    }
+    inside
+}
+
+impl CoverageIndex {
+    /// Adds a polygon.
+    pub fn add(&mut self, row: &CoverageRow) {
+        let flight = match self.flight_ids.get(&row.flight_key) {
+            Some(&f) => f,
+            None => {
+                let f = self.flights.len() as u32;
+                self.flights.push(row.flight_key.clone());
+                self.flight_ids.insert(row.flight_key.clone(), f);
+                f
+            }
+        };
+        let mut ring = row.ring.clone();
+        if ring.len() > 1 && ring.first() == ring.last() {
+            ring.pop();
+        }
+        let b = row.bbox();
+        let k = self.polygons.len() as u32;
+        self.polygons.push((flight, ring, b));
+        let (lo, hi) = (cell(b[0], b[1]), cell(b[2], b[3]));
+        for i in lo.0..=hi.0 {
+            for j in lo.1..=hi.1 {
+                self.grid.entry((i, j)).or_default().push(k);
+            }
+        }
+    }
+
+    /// Polygons held.
+    pub fn len(&self) -> usize {
+        self.polygons.len()
+    }
+
+    /// Whether no coverage is held.
+    pub fn is_empty(&self) -> bool {
+        self.polygons.is_empty()
+    }
+
+    /// An estimate of the heap it uses, bytes.
+    pub fn heap_bytes(&self) -> usize {
+        use std::mem::size_of;
+        self.polygons
+            .iter()
+            .map(|p| size_of::<(u32, Vec<LatLon>, [f64; 4])>() + p.1.len() * size_of::<LatLon>())
+            .sum::<usize>()
+            + self.flights.iter().map(|f| 2 * f.len() + 64).sum::<usize>()
+            + self.grid.values().map(|v| 40 + 4 * v.len()).sum::<usize>()
+    }
+
+    /// The flights whose coverage contains `p`.
+    pub fn flights_at(&self, p: LatLon) -> BTreeSet<&str> {
+        let mut out = BTreeSet::new();
+        let Some(cands) = self.grid.get(&cell(p.lat_deg, p.lon_deg)) else {
+            return out;
+        };
+        for &k in cands {
+            let (f, ring, b) = &self.polygons[k as usize];
+            if p.lat_deg < b[0] || p.lat_deg > b[2] || p.lon_deg < b[1] || p.lon_deg > b[3] {
+                continue;
+            }
+            if inside(p, ring) {
+                out.insert(self.flights[*f as usize].as_str());
+            }
+        }
+        out
+    }
+}
+
+/// A defect's evidence from its accumulator (the flights that saw it, its frame counts)
+/// and the site's coverage.
+pub fn evidence_of(
+    summary: &DefectSummary,
+    acc: &DefectAccumulator,
+    coverage: &CoverageIndex,
+) -> Evidence {
+    let seen: BTreeSet<String> = acc
+        .flights()
+        .map(|(uav, f)| flight_key(uav, f.as_deref()))
+        .collect();
+    let mut covering: BTreeSet<&str> = coverage.flights_at(summary.centroid);
+    covering.extend(seen.iter().map(String::as_str));
+    let frames = summary.frames;
+    assess(
+        EvidenceCounts {
+            flights_seen: seen.len() as u32,
+            flights_covering: covering.len() as u32,
+            framed_sightings: frames.sightings,
+            frames_seen: frames.seen,
+            frames_covering: frames.covering,
+        },
+        &EvidenceParams::for_class(summary.class),
+    )
+}
+
+/// An evidence state change worth a journal event: `(defect, from, to, p_real)`.
+pub type StateChange = (String, EvidenceState, EvidenceState, Option<f64>);
+
+/// What [`refresh`] found: every assessed defect's state, and the changes among them.
+#[derive(Debug, Default)]
+pub struct Refreshed {
+    /// Each assessed defect's state now.
+    pub states: HashMap<String, EvidenceState>,
+    /// The defects whose state changed.
+    pub changes: Vec<StateChange>,
+}
+
+/// Re-assesses these defects (summaries with their accumulators at hand) and the live
+/// defects inside `new_coverage`, writes their evidence, and returns what changed.
+pub async fn refresh(
+    tx: &mut impl SiteTx,
+    site_id: &str,
+    coverage: &CoverageIndex,
+    known: &[(&DefectSummary, &DefectAccumulator)],
+    new_coverage: &[CoverageRow],
+) -> Result<Refreshed, StoreError> {
+    let mut assessed: Vec<(String, Evidence)> = known
+        .iter()
+        .map(|(s, a)| (s.id.clone(), evidence_of(s, a, coverage)))
+        .collect();
+    let known_ids: HashSet<&str> = known.iter().map(|(s, _)| s.id.as_str()).collect();
+    let mut inside: Vec<String> = Vec::new();
+    for row in new_coverage {
+        for (id, c) in tx.live_defects_in_box(site_id, row.bbox()).await? {
+            if !known_ids.contains(id.as_str())
+                && !inside.contains(&id)
+                && self::inside(c, &row.ring)
+            {
+                inside.push(id);
+            }
+        }
+    }
+    if !inside.is_empty() {
+        let accs = tx.accumulators(site_id, &inside).await?;
+        for id in &inside {
+            if let Some(a) = accs.get(id) {
+                let s = a.summary(id);
+                assessed.push((id.clone(), evidence_of(&s, a, coverage)));
+            }
+        }
+    }
+    let ids: Vec<String> = assessed.iter().map(|(id, _)| id.clone()).collect();
+    let before = tx.evidence_states(site_id, &ids).await?;
+    let mut changes = Vec::new();
+    let states = assessed
+        .iter()
+        .map(|(id, e)| (id.clone(), e.state))
+        .collect();
+    let rows: Vec<EvidenceRow> = assessed
+        .iter()
+        .map(|(id, e)| {
+            let was = before
+                .get(id)
+                .and_then(|s| EvidenceState::from_name(s))
+                .unwrap_or(EvidenceState::Unconfirmed);
+            if was != e.state {
+                changes.push((id.clone(), was, e.state, e.p_real));
+            }
+            EvidenceRow {
+                defect_id: id.clone(),
+                state: e.state.name(),
+                p_real: e.p_real,
+                flights_covering: e.flights_covering as i32,
+            }
+        })
+        .collect();
+    tx.set_evidence(site_id, &rows).await?;
+    Ok(Refreshed { states, changes })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use pvfleet_core::geodesy::destination;
+
+    fn square(c: LatLon, half: f64, key: &str, seq: i64) -> CoverageRow {
+        CoverageRow {
+            consolidation_seq: seq,
+            flight_key: key.into(),
+            ring: [45.0, 135.0, 225.0, 315.0]
+                .iter()
+                .map(|b| destination(c, *b, half * std::f64::consts::SQRT_2))
+                .collect(),
+        }
+    }
+
+    #[test]
+    fn flights_covering_a_point_are_found_once_each() {
+        let a = LatLon::new(49.4, 26.98);
+        let mut idx = CoverageIndex::default();
+        idx.add(&square(a, 30.0, "u1\u{1f}f1", 1));
+        idx.add(&square(destination(a, 90.0, 20.0), 30.0, "u1\u{1f}f1", 2));
+        idx.add(&square(a, 100.0, "u2\u{1f}f1", 3));
+        idx.add(&square(destination(a, 0.0, 500.0), 30.0, "u3\u{1f}f1", 4));
+        let at = idx.flights_at(a);
+        assert_eq!(
+            at.into_iter().collect::<Vec<_>>(),
+            ["u1\u{1f}f1", "u2\u{1f}f1"]
+        );
+        assert!(idx.flights_at(destination(a, 180.0, 200.0)).is_empty());
+        assert_eq!(
+            idx.flights_at(destination(a, 0.0, 500.0))
+                .into_iter()
+                .collect::<Vec<_>>(),
+            ["u3\u{1f}f1"]
+        );
+        assert_eq!(idx.len(), 4);
+    }
+
+    #[test]
+    fn flight_keys_keep_uav_and_flight_apart() {
+        assert_ne!(flight_key("u", None), flight_key("u", Some("f")));
+        assert_ne!(flight_key("u1", Some("f")), flight_key("u2", Some("f")));
+        assert_eq!(flight_key("u", Some("f")), flight_key("u", Some("f")));
+    }
+}
