@@ -140,7 +140,8 @@ async fn the_map_draws_every_defect_by_severity_over_the_layout() {
     row_of_defects(&app, 8).await;
     let (status, svg) = app.get("/api/v1/sites/S1/map.svg", &viewer).await;
     assert_eq!(status, 200);
-    assert_eq!(svg.matches(" sightings</title>").count(), 8);
+    // Reports without coverage: every defect unconfirmed, and the tooltip says so.
+    assert_eq!(svg.matches(" sightings · unconfirmed</title>").count(), 8);
     assert!(svg.contains("CoA 2 · thermal abnormality (4)"), "{svg}");
     assert!(svg.contains("CoA 3 · safety relevant (4)"));
     assert!(svg.contains("module (12)"));
@@ -153,7 +154,7 @@ async fn the_map_draws_every_defect_by_severity_over_the_layout() {
     let (_, only) = app
         .get("/api/v1/sites/S1/map.svg?severity=safety", &viewer)
         .await;
-    assert_eq!(only.matches(" sightings</title>").count(), 4);
+    assert_eq!(only.matches(" sightings · unconfirmed</title>").count(), 4);
     let frame = |s: &str| {
         s.split("viewBox=\"")
             .nth(1)

@@ -22,7 +22,8 @@ use crate::plot::{line_chart, Series};
 use crate::Rng;
 use pvfleet_core::dbscan::{dbscan_haversine, DbscanParams};
 use pvfleet_core::geodesy::LatLon;
-use std::collections::{BTreeMap, HashSet};
+use pvfleet_core::taxonomy::DefectClass;
+use std::collections::{BTreeMap, HashMap, HashSet};
 use std::fmt::Write as _;
 
 /// What to evaluate.
@@ -164,6 +165,111 @@ fn consolidate(flights: &[FlownFlight], eps_m: f64) -> Vec<Vec<Option<u32>>> {
     }
     out.retain(|m| !m.is_empty());
     out
+}
+
+/// How the fleet's consolidated records fare under the evidence model.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct EvidenceScore {
+    /// Consolidated records.
+    pub records: usize,
+    /// Of those, `confirmed` or `probable`.
+    pub actionable: usize,
+    /// Of those, glare (no true defect among their members' majority).
+    pub actionable_glare: usize,
+    /// Records that end `transient`.
+    pub transient: usize,
+    /// Distinct true defects some record stands for.
+    pub seen: usize,
+    /// Of those, standing for by a `confirmed` or `probable` record.
+    pub seen_actionable: usize,
+}
+
+/// Consolidates the flights' onboard records at `eps_m` and assesses each cluster's evidence
+/// from the flights that saw it, the flights whose frames imaged its place, and its frame
+/// counts (as the service does from the reports' coverage and frame counts).
+fn evidence_score(flights: &[FlownFlight], eps_m: f64) -> EvidenceScore {
+    use pvfleet_core::evidence::{assess, EvidenceCounts, EvidenceParams, EvidenceState};
+    let mut pts = Vec::new();
+    let mut owner: Vec<(usize, usize)> = Vec::new();
+    for (k, f) in flights.iter().enumerate() {
+        for (i, m) in f.merged.iter().enumerate() {
+            pts.push(m.centroid);
+            owner.push((k, i));
+        }
+    }
+    let Ok(c) = dbscan_haversine(&pts, DbscanParams { eps_m, min_pts: 2 }) else {
+        return EvidenceScore::default();
+    };
+    let mut members: Vec<Vec<usize>> = vec![Vec::new(); c.n_clusters];
+    for (i, &l) in c.labels.iter().enumerate() {
+        members[l as usize].push(i);
+    }
+    let mut s = EvidenceScore::default();
+    let (mut seen, mut seen_actionable) = (HashSet::new(), HashSet::new());
+    for m in members.iter().filter(|m| !m.is_empty()) {
+        let n = m.len() as f64;
+        let centre = LatLon::new(
+            m.iter().map(|&i| pts[i].lat_deg).sum::<f64>() / n,
+            m.iter().map(|&i| pts[i].lon_deg).sum::<f64>() / n,
+        );
+        let seen_by: HashSet<usize> = m.iter().map(|&i| owner[i].0).collect();
+        let covering = flights
+            .iter()
+            .enumerate()
+            .filter(|(k, f)| seen_by.contains(k) || f.flight.frames_covering(centre) > 0)
+            .count();
+        let (mut frames_seen, mut frames_covering) = (0u32, 0u32);
+        let mut truths: HashMap<Option<u32>, usize> = HashMap::new();
+        let mut votes: HashMap<DefectClass, usize> = HashMap::new();
+        for &i in m {
+            let (k, j) = owner[i];
+            let d = &flights[k].merged[j];
+            frames_seen += d.frames_seen;
+            frames_covering += flights[k]
+                .flight
+                .frames_covering(d.centroid)
+                .max(d.frames_seen);
+            *truths.entry(d.truth).or_default() += 1;
+            *votes.entry(d.class).or_default() += 1;
+        }
+        let class = votes
+            .into_iter()
+            .max_by(|a, b| a.1.cmp(&b.1).then(b.0.cmp(&a.0)))
+            .map(|x| x.0)
+            .unwrap_or(DefectClass::Other);
+        let e = assess(
+            EvidenceCounts {
+                flights_seen: seen_by.len() as u32,
+                flights_covering: covering as u32,
+                framed_sightings: m.len() as u32,
+                frames_seen,
+                frames_covering,
+            },
+            &EvidenceParams::for_class(class),
+        );
+        let truth = truths
+            .into_iter()
+            .max_by(|a, b| a.1.cmp(&b.1).then(b.0.cmp(&a.0)))
+            .and_then(|x| x.0);
+        let actionable = matches!(e.state, EvidenceState::Confirmed | EvidenceState::Probable);
+        s.records += 1;
+        s.transient += usize::from(e.state == EvidenceState::Transient);
+        if actionable {
+            s.actionable += 1;
+            if truth.is_none() {
+                s.actionable_glare += 1;
+            }
+        }
+        if let Some(t) = truth {
+            seen.insert(t);
+            if actionable {
+                seen_actionable.insert(t);
+            }
+        }
+    }
+    s.seen = seen.len();
+    s.seen_actionable = seen_actionable.len();
+    s
 }
 
 /// The fleet's flights over one plant.
@@ -499,6 +605,77 @@ pub fn run(cfg: &EvalConfig, progress: &mut dyn FnMut(&str)) -> EvalOutput {
         "\nFlight time {:.1} min over {} flights; reports of 50 detections, uncompressed JSON.",
         minutes,
         c.flights.len()
+    );
+
+    // 5. Evidence across flights: what the list says is real.
+    let _ = writeln!(
+        md,
+        "\n#### 5. Evidence: confirmed and probable defects after one and two passes\n"
+    );
+    let _ = writeln!(
+        md,
+        "| position | passes | defect records | confirmed + probable | glare among them | transient | true defects seen | seen and confirmed or probable |\n|---|---:|---:|---:|---:|---:|---:|---:|"
+    );
+    for (name, camp) in [("RTK", &c), ("GNSS, no RTK", &gnss)] {
+        for passes in 1..=cfg.flights_per_uav {
+            let e = evidence_score(&camp.flights[..passes * cfg.uavs], 1.0);
+            let _ = writeln!(
+                md,
+                "| {name} | {passes} | {} | {} | {} ({:.1} %) | {} | {} | {:.3} ({} of {}) |",
+                e.records,
+                e.actionable,
+                e.actionable_glare,
+                100.0 * e.actionable_glare as f64 / e.actionable.max(1) as f64,
+                e.transient,
+                e.seen,
+                e.seen_actionable as f64 / e.seen.max(1) as f64,
+                e.seen_actionable,
+                e.seen
+            );
+        }
+    }
+    // The same over five seeds (plants, defects and flights drawn anew): the spread.
+    let _ = writeln!(
+        md,
+        "\nOver five seeds ({}–{}), all passes: mean [min–max].\n\n| position | glare among confirmed + probable | seen and confirmed or probable |\n|---|---:|---:|",
+        cfg.seed,
+        cfg.seed + 4
+    );
+    for rtk in [true, false] {
+        let plan = FlightPlan {
+            rtk,
+            ..Default::default()
+        };
+        let (mut glare, mut recall) = (Vec::new(), Vec::new());
+        for seed in cfg.seed..cfg.seed + 5 {
+            let (p5, truth5) = scenario(&EvalConfig {
+                seed,
+                ..cfg.clone()
+            });
+            let camp = campaign(&p5, &truth5, &plan, n_flights, seed, 1.0, progress);
+            let e = evidence_score(&camp.flights, 1.0);
+            glare.push(100.0 * e.actionable_glare as f64 / e.actionable.max(1) as f64);
+            recall.push(e.seen_actionable as f64 / e.seen.max(1) as f64);
+        }
+        let stats = |v: &[f64]| {
+            let mean = v.iter().sum::<f64>() / v.len() as f64;
+            let lo = v.iter().copied().fold(f64::MAX, f64::min);
+            let hi = v.iter().copied().fold(f64::MIN, f64::max);
+            (mean, lo, hi)
+        };
+        let (gm, gl, gh) = stats(&glare);
+        let (rm, rl, rh) = stats(&recall);
+        let _ = writeln!(
+            md,
+            "| {} | {gm:.1} % [{gl:.1}–{gh:.1}] | {rm:.3} [{rl:.3}–{rh:.3}] |",
+            if rtk { "RTK" } else { "GNSS, no RTK" }
+        );
+    }
+    let _ = writeln!(
+        md,
+        "\nEach flight images the whole plant. A record's evidence (docs/EVIDENCE.md) counts the \
+         flights that saw it of those whose frames imaged it, and its frames seen of frames \
+         covering; glare shows in one frame and is not re-seen, so it ends `transient`."
     );
     EvalOutput {
         markdown: md,

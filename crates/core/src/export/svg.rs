@@ -151,6 +151,8 @@ pub struct SvgMapWriter<W: Write> {
     out: W,
     frame: Frame,
     counts: [u64; 3],
+    /// Defects drawn faded: evidence `transient` (looked at again and not re-seen).
+    transient: u64,
     modules: u64,
     in_defects: bool,
     line: String,
@@ -199,6 +201,7 @@ impl<W: Write> SvgMapWriter<W> {
             counts: [0; 3],
             modules: 0,
             in_defects: false,
+            transient: 0,
             line: String::with_capacity(512),
         })
     }
@@ -226,7 +229,8 @@ impl<W: Write> SvgMapWriter<W> {
     }
 
     /// Draws one defect: its polygon where that is big enough to see, else a dot, in the
-    /// colour of its class of abnormality, with a tooltip.
+    /// colour of its class of abnormality, with a tooltip; faded when its evidence (the
+    /// `evidence_state` attribute) is `transient`.
     pub fn write_defect(&mut self, d: &DefectSummary) -> io::Result<()> {
         if !self.in_defects {
             self.out
@@ -234,7 +238,19 @@ impl<W: Write> SvgMapWriter<W> {
             self.in_defects = true;
         }
         let colour = coa_colour(d.coa);
-        self.counts[d.coa.number() as usize - 1] += 1;
+        let state = d
+            .attributes
+            .get("evidence_state")
+            .and_then(|v| v.as_str())
+            .unwrap_or("");
+        // The legend counts a transient defect apart from its CoA: it needs no crew.
+        let faded = if state == "transient" {
+            self.transient += 1;
+            " fill-opacity=\"0.18\" stroke-opacity=\"0.3\""
+        } else {
+            self.counts[d.coa.number() as usize - 1] += 1;
+            ""
+        };
         let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
         for p in &d.polygon {
             let (x, y) = self.frame.px(*p);
@@ -245,14 +261,14 @@ impl<W: Write> SvgMapWriter<W> {
         }
         self.line.clear();
         if d.polygon.len() >= 3 && (x1 - x0).max(y1 - y0) >= 2.0 * DOT_R {
-            let _ = write!(self.line, "<polygon fill=\"{colour}\" points=\"");
+            let _ = write!(self.line, "<polygon fill=\"{colour}\"{faded} points=\"");
             self.points(&d.polygon);
             self.line.push_str("\">");
         } else {
             let (x, y) = self.frame.px(d.centroid);
             let _ = write!(
                 self.line,
-                "<circle fill=\"{colour}\" cx=\"{x:.1}\" cy=\"{y:.1}\" r=\"{DOT_R}\">"
+                "<circle fill=\"{colour}\"{faded} cx=\"{x:.1}\" cy=\"{y:.1}\" r=\"{DOT_R}\">"
             );
         }
         let dt = d
@@ -261,11 +277,16 @@ impl<W: Write> SvgMapWriter<W> {
             .unwrap_or_default();
         let _ = writeln!(
             self.line,
-            "<title>{} · {} · CoA {}{dt} · {} sightings</title>{}",
+            "<title>{} · {} · CoA {}{dt} · {} sightings{}</title>{}",
             xml_escape(&d.id),
             d.class.name(),
             d.coa.number(),
             d.observation_count,
+            if state.is_empty() {
+                String::new()
+            } else {
+                format!(" · {}", xml_escape(state))
+            },
             if self.line.starts_with("<polygon") {
                 "</polygon>"
             } else {
@@ -276,7 +297,7 @@ impl<W: Write> SvgMapWriter<W> {
     }
 
     /// Draws the legend, the scale bar and the north arrow, closes the picture and returns
-    /// the writer and the defects drawn per CoA (1, 2, 3).
+    /// the writer and the defects drawn per CoA (1, 2, 3), transient ones left out.
     pub fn finish(mut self) -> io::Result<(W, [u64; 3])> {
         let f = self.frame;
         let mut s = String::with_capacity(2048);
@@ -321,6 +342,20 @@ impl<W: Write> SvgMapWriter<W> {
                 y = top - 9.0,
                 tx = x + 20.0,
                 n = self.modules,
+            );
+        }
+        if self.transient > 0 {
+            let y = top + 18.0;
+            let _ = write!(
+                s,
+                "<circle cx=\"{cx}\" cy=\"{cy}\" r=\"6\" fill=\"{c}\" fill-opacity=\"0.18\" \
+                 stroke=\"#333\" stroke-opacity=\"0.3\" stroke-width=\"0.6\"/><text x=\"{tx}\" \
+                 y=\"{y}\">faded: transient, looked at again and not re-seen ({n})</text>",
+                cx = MARGIN + 6.0,
+                cy = y - 4.0,
+                c = coa_colour(ClassOfAbnormality::ThermalAbnormality),
+                tx = MARGIN + 18.0,
+                n = self.transient,
             );
         }
         s.push_str("</g>\n");
@@ -451,6 +486,28 @@ mod tests {
             3
         );
         assert!(svg.trim_end().ends_with("</svg>"));
+    }
+
+    #[test]
+    fn transient_defects_are_drawn_faded_and_counted_apart() {
+        let mut w = SvgMapWriter::new(Vec::new(), "p", "sub", None).unwrap();
+        for (i, state) in ["confirmed", "transient", "transient", "probable"]
+            .iter()
+            .enumerate()
+        {
+            let mut d = summary_at(49.41 + i as f64 * 1e-4, 26.98);
+            d.coa = ClassOfAbnormality::ThermalAbnormality;
+            d.attributes
+                .insert("evidence_state".into(), serde_json::json!(state));
+            w.write_defect(&d).unwrap();
+        }
+        let (out, counts) = w.finish().unwrap();
+        assert_eq!(counts, [0, 2, 0], "the two transient ones need no crew");
+        let svg = String::from_utf8(out).unwrap();
+        // Two faded defects and the faded legend entry.
+        assert_eq!(svg.matches("fill-opacity=\"0.18\"").count(), 3, "{svg}");
+        assert!(svg.contains("not re-seen (2)"));
+        assert!(svg.contains("· transient</title>"));
     }
 
     #[test]
