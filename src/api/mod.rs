@@ -429,6 +429,7 @@ async fn post_report(
 #[derive(Deserialize)]
 struct ReportQuery {
     uav: Option<String>,
+    site: Option<String>,
 }
 
 #[utoipa::path(
@@ -436,13 +437,15 @@ struct ReportQuery {
     path = "/api/v1/reports/{report_id}",
     tag = "ingest",
     summary = "Whether a report is stored (ingest token of its UAV, or admin with ?uav=)",
-    params(("report_id" = String, Path), ("uav" = Option<String>, Query, description = "The UAV (admin tokens only)")),
+    params(("report_id" = String, Path), ("uav" = Option<String>, Query, description = "The UAV (admin tokens only)"),
+           ("site" = Option<String>, Query, description = "The site, where the UAV id is registered on several the token may see")),
     responses(
         (status = 200, description = "Stored", body = openapi::ReportStatus),
         (status = 400, description = "A body that is not the expected JSON", body = openapi::Problem, content_type = "application/problem+json"),
         (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
         (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such resource", body = openapi::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "Stored on several sites the token may see: add ?site=", body = openapi::Problem, content_type = "application/problem+json"),
         (status = 422, description = "Bad fields, each named by pointer", body = openapi::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
@@ -465,13 +468,30 @@ async fn get_report(
             ))
         }
     };
-    match state.store.report_status(&uav, &report_id).await? {
-        Some((site_id, received_at, seq)) if p.allows_site(&site_id) => Ok(Json(json!({
+    // The same UAV id on two sites may have sent the same report id to each: only the
+    // token's sites count, and `?site=` picks one.
+    let found: Vec<_> = state
+        .store
+        .report_status(&uav, &report_id)
+        .await?
+        .into_iter()
+        .filter(|r| p.allows_site(&r.0) && q.site.as_deref().is_none_or(|s| s == r.0))
+        .collect();
+    match found.as_slice() {
+        [(site_id, received_at, seq)] => Ok(Json(json!({
             "report_id": report_id, "uav": uav, "site_id": site_id, "status": "stored",
             "received_at": received_at, "consolidation_seq": seq,
         }))),
-        _ => Err(ApiError::NotFound(format!(
+        [] => Err(ApiError::NotFound(format!(
             "no stored report {report_id:?} of UAV {uav:?}"
+        ))),
+        several => Err(ApiError::Conflict(format!(
+            "report {report_id:?} of UAV {uav:?} is stored on several sites ({}): add ?site=",
+            several
+                .iter()
+                .map(|r| r.0.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
         ))),
     }
 }

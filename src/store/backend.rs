@@ -114,11 +114,13 @@ pub trait Store: Clone + Send + Sync + 'static {
         problems: &Value,
     ) -> Result<(), StoreError>;
     /// Whether a UAV's report is stored: (site, received time, consolidation seq).
+    /// Every stored report of this UAV and id, oldest first: `(site, received, seq)`. A UAV
+    /// id may be registered on several sites, and report ids are unique per site and UAV.
     async fn report_status(
         &self,
         uav_id: &str,
         report_id: &str,
-    ) -> Result<Option<(String, chrono::DateTime<chrono::Utc>, i64)>, StoreError>;
+    ) -> Result<Vec<(String, chrono::DateTime<chrono::Utc>, i64)>, StoreError>;
 
     /// One site's overview with its defect counts.
     async fn site_detail(&self, site_id: &str) -> Result<Option<Value>, StoreError>;
@@ -502,7 +504,7 @@ impl Store for AnyStore {
         &self,
         uav_id: &str,
         report_id: &str,
-    ) -> Result<Option<(String, chrono::DateTime<chrono::Utc>, i64)>, StoreError> {
+    ) -> Result<Vec<(String, chrono::DateTime<chrono::Utc>, i64)>, StoreError> {
         each!(self, s => s.report_status(uav_id, report_id).await)
     }
     async fn site_detail(&self, site_id: &str) -> Result<Option<Value>, StoreError> {

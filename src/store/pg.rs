@@ -370,7 +370,7 @@ impl Store for PgStore {
         &self,
         uav_id: &str,
         report_id: &str,
-    ) -> Result<Option<(String, chrono::DateTime<chrono::Utc>, i64)>, StoreError> {
+    ) -> Result<Vec<(String, chrono::DateTime<chrono::Utc>, i64)>, StoreError> {
         reports::report_status(&self.pool, uav_id, report_id).await
     }
 

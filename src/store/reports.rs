@@ -832,17 +832,20 @@ pub async fn report_status(
     pool: &PgPool,
     uav_id: &str,
     report_id: &str,
-) -> Result<Option<(String, DateTime<Utc>, i64)>, StoreError> {
-    let row = sqlx::query(
+) -> Result<Vec<(String, DateTime<Utc>, i64)>, StoreError> {
+    let rows = sqlx::query(
         "SELECT site_id, received_at, consolidation_seq FROM reports WHERE uav_id = $1 AND report_id = $2
-         ORDER BY received_at LIMIT 1",
+         ORDER BY received_at, site_id",
     )
     .bind(uav_id)
     .bind(report_id)
-    .fetch_optional(pool)
+    .fetch_all(pool)
     .await
     .doing("looking up a report")?;
-    Ok(row.map(|r| (r.get(0), r.get(1), r.get(2))))
+    Ok(rows
+        .iter()
+        .map(|r| (r.get(0), r.get(1), r.get(2)))
+        .collect())
 }
 
 #[cfg(test)]

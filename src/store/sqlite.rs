@@ -630,17 +630,20 @@ impl Store for SqliteStore {
         &self,
         uav_id: &str,
         report_id: &str,
-    ) -> Result<Option<(String, DateTime<Utc>, i64)>, StoreError> {
-        let row = sqlx::query(
+    ) -> Result<Vec<(String, DateTime<Utc>, i64)>, StoreError> {
+        let rows = sqlx::query(
             "SELECT site_id, received_at, consolidation_seq FROM reports WHERE uav_id = ?1 AND report_id = ?2
-             ORDER BY received_at LIMIT 1",
+             ORDER BY received_at, site_id",
         )
         .bind(uav_id)
         .bind(report_id)
-        .fetch_optional(&self.pool)
+        .fetch_all(&self.pool)
         .await
         .doing("looking up a report")?;
-        Ok(row.map(|r| (r.get(0), time(r.get(1)), r.get(2))))
+        Ok(rows
+            .iter()
+            .map(|r| (r.get(0), time(r.get(1)), r.get(2)))
+            .collect())
     }
 
     async fn site_detail(&self, site_id: &str) -> Result<Option<Value>, StoreError> {

@@ -163,13 +163,14 @@ async fn reports_behave(b: Backend) {
     assert_eq!(site["defects"], 2);
     assert_eq!(site["uavs"], 2);
     let stored = app.store.report_status("U1", "r1").await.unwrap();
-    assert_eq!(stored.map(|s| (s.0, s.2)), Some(("S1".to_string(), 1)));
+    let stored: Vec<(String, i64)> = stored.into_iter().map(|s| (s.0, s.2)).collect();
+    assert_eq!(stored, [("S1".to_string(), 1)]);
     assert!(app
         .store
         .report_status("U1", "nope")
         .await
         .unwrap()
-        .is_none());
+        .is_empty());
     let flights = app.store.flights("S1", Some("U1")).await.unwrap();
     assert_eq!(flights.len(), 1);
     assert_eq!(flights[0]["reports"], 1);

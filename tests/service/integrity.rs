@@ -115,6 +115,16 @@ async fn same_ids_behave(b: Backend) {
         .unwrap()
         .to_string();
     assert!(id3 != id1 && id3 != id2, "{id3} repeats a defect of S1");
+    // The outbox asks whether its report is stored: U1's token on S2 is told about S2's
+    // report, not 404 because S1's copy came first; an admin names the site.
+    let status = app.get_json("/api/v1/reports/r1", &u1_s2).await;
+    assert_eq!(status["site_id"], "S2", "{status}");
+    let (st, _) = app.get("/api/v1/reports/r1?uav=U1", &app.admin).await;
+    assert_eq!(st, 409, "on two sites: ambiguous for an admin");
+    let status = app
+        .get_json("/api/v1/reports/r1?uav=U1&site=S1", &app.admin)
+        .await;
+    assert_eq!(status["site_id"], "S1", "{status}");
     // Looked up by site: each site answers only its own.
     let (st, _) = app
         .get(&format!("/api/v1/sites/S2/defects/{id3}"), &app.admin)
@@ -334,7 +344,7 @@ async fn cut_off_behaves(b: Backend) {
         .report_status("U1", "cut")
         .await
         .unwrap()
-        .is_none()
+        .is_empty()
     {
         assert!(
             tokio::time::Instant::now() < deadline,

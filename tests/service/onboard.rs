@@ -67,6 +67,18 @@ async fn frames_become_defects_at_the_truth() {
         "each hot spot seen in several frames"
     );
     let reports = pipeline.finish(DbscanParams::default(), 50, t0);
+    // The reports say where the frames looked and how persistently each hot spot showed:
+    // the camera footprints cover both truths, and each was seen in most of the frames
+    // that imaged it.
+    let coverage: Vec<&Vec<LatLon>> = reports
+        .iter()
+        .flat_map(|r| r.coverage.iter().flatten())
+        .collect();
+    assert!(!coverage.is_empty());
+    for d in reports.iter().flat_map(|r| &r.detections) {
+        let (seen, covering) = (d.frames_seen.unwrap(), d.frames_covering.unwrap());
+        assert!(seen >= 2 && 2 * seen >= covering, "{seen} of {covering}");
+    }
     let dir = tempfile::tempdir().unwrap();
     let mut outbox = Outbox::open(dir.path(), OutboxLimits::default()).unwrap();
     for r in &reports {
@@ -127,6 +139,11 @@ async fn frames_become_defects_at_the_truth() {
         defects
             .iter()
             .all(|d| d["delta_t_k"].as_f64().unwrap() > 20.0),
+        "{listed}"
+    );
+    // One flight, frames that saw them again and again: probable, not yet confirmed.
+    assert!(
+        defects.iter().all(|d| d["evidence"]["state"] == "probable"),
         "{listed}"
     );
     app.stop().await;

@@ -91,8 +91,13 @@ pub struct FlightPipeline {
     /// The frame each observation was taken in.
     observation_frames: Vec<u64>,
     /// Each frame's ground footprint (its image corners on the ground), for the reports'
-    /// coverage and each detection's `frames_covering`.
+    /// coverage.
     footprints: Vec<Vec<LatLon>>,
+    /// Each frame's modules wholly in view (indices into `modules`): the frames that could
+    /// have detected a hot spot on a module, for its `frames_covering`.
+    frames_modules: Vec<Vec<u32>>,
+    /// The module index of `hot_spots`' last frame's modules in view.
+    last_in_view: Vec<u32>,
     frames: u64,
 }
 
@@ -175,6 +180,8 @@ impl FlightPipeline {
             observations: Vec::new(),
             observation_frames: Vec::new(),
             footprints: Vec::new(),
+            frames_modules: Vec::new(),
+            last_in_view: Vec::new(),
             frames: 0,
         }
     }
@@ -217,10 +224,13 @@ impl FlightPipeline {
         let (w, h) = (self.cam.width as usize, self.cam.height as usize);
         assert_eq!(f.raw.len(), w * h, "frame size");
         let temps = self.counts.frame(&f.raw);
+        self.last_in_view.clear();
+        let mut in_view_idx = Vec::new();
         let in_view: Vec<ModuleInFrame> = self
             .modules
             .iter()
-            .filter_map(|m| {
+            .enumerate()
+            .filter_map(|(k, m)| {
                 let outline: Option<Vec<(f64, f64)>> = m
                     .ring
                     .iter()
@@ -230,13 +240,16 @@ impl FlightPipeline {
                         })
                     })
                     .collect();
+                let outline = outline?;
+                in_view_idx.push(k as u32);
                 Some(ModuleInFrame {
                     id: m.id.clone(),
-                    outline: outline?,
+                    outline,
                     cells: m.cells,
                 })
             })
             .collect();
+        self.last_in_view = in_view_idx;
         if let Some(rgb) = &f.rgb {
             assert_eq!(rgb.len(), w * h * 3, "registered RGB frame size");
         }
@@ -311,6 +324,8 @@ impl FlightPipeline {
             self.footprints.push(ring);
         }
         let hot = self.hot_spots(f);
+        self.frames_modules
+            .push(std::mem::take(&mut self.last_in_view));
         let mut reacquisition = self.reacquisition.take();
         for (k, s) in hot.iter().enumerate() {
             let id = format!("f{}-{k}", self.frames);
@@ -364,6 +379,20 @@ impl FlightPipeline {
         hot.len()
     }
 
+    /// The frames that could have detected a hot spot at `p`: those holding its module
+    /// wholly in view (the detector judges whole modules), or, off the layout, those whose
+    /// footprint holds it.
+    fn frames_covering(&self, p: LatLon) -> u32 {
+        match self.modules.iter().position(|m| inside(p, &m.ring)) {
+            Some(m) => self
+                .frames_modules
+                .iter()
+                .filter(|v| v.binary_search(&(m as u32)).is_ok())
+                .count() as u32,
+            None => self.footprints.iter().filter(|fp| inside(p, fp)).count() as u32,
+        }
+    }
+
     /// Ends the flight: within-flight DBSCAN (`params`, the paper's eps 1 m and min_pts 2
     /// by default), one detection per cluster, `per_report` detections a report.
     pub fn finish(self, params: DbscanParams, per_report: usize, at: DateTime<Utc>) -> Vec<Report> {
@@ -410,14 +439,7 @@ impl FlightPipeline {
                 captured_utc: Some(d.first_seen),
                 pos_sigma_m: None,
                 frames_seen: Some(frames_seen[i].max(1)),
-                frames_covering: Some(
-                    (self
-                        .footprints
-                        .iter()
-                        .filter(|fp| inside(d.centroid, fp))
-                        .count() as u32)
-                        .max(frames_seen[i].max(1)),
-                ),
+                frames_covering: Some(self.frames_covering(d.centroid).max(frames_seen[i].max(1))),
                 extra: Default::default(),
             })
             .collect();

@@ -719,15 +719,26 @@ mod tests {
         let out = run(&cfg, &mut |_| flights += 1);
         assert_eq!(
             flights,
-            2 * 2 + 5,
-            "two campaigns of two flights, five envelope flights"
+            2 * 2 + 5 + 2 * 5 * 2,
+            "two campaigns of two flights, five envelope flights, and the evidence's five \
+             seeds of two campaigns"
         );
         assert!(out.markdown.contains("#### 4. Bandwidth"));
+        // Evidence: no glare is called real with RTK, and most true defects are.
+        let rtk = out
+            .markdown
+            .lines()
+            .find(|l| l.starts_with("| RTK | 1 |"))
+            .expect("the evidence row");
+        let cells: Vec<&str> = rtk.split('|').map(str::trim).collect();
+        assert!(cells[5].starts_with("0 "), "{rtk}");
+        let share: f64 = cells[8].split(' ').next().unwrap().parse().expect(rtk);
+        assert!(share > 0.8, "{rtk}");
         assert_eq!(out.eps_csv.lines().count(), 13);
         assert!(out.eps_svg.contains("duplicates left"));
         // Raw Dup-FP is high (overlapping frames), onboard de-dup cuts it, fleet more.
-        let rates: Vec<f64> = out
-            .markdown
+        let section_1 = out.markdown.split("#### 2.").next().unwrap();
+        let rates: Vec<f64> = section_1
             .lines()
             .filter(|l| l.starts_with("| RTK |"))
             .map(|l| l.split('|').nth(5).unwrap().trim().parse().unwrap())
