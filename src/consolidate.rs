@@ -182,23 +182,55 @@ pub fn load(files: &[PathBuf], skip_invalid: bool) -> Result<Loaded> {
     })
 }
 
-/// Consolidates each site on its own; defects carry their `site_id` attribute.
+/// Consolidates each site on its own; defects carry their `site_id` attribute and their
+/// evidence (`evidence_state`, `p_real`, `flights_seen`, `flights_covering`) from the
+/// reports' coverage and frame counts, as the service computes it (docs/EVIDENCE.md).
 pub fn consolidate_by_site(
     reports: Vec<Report>,
     params: DbscanParams,
 ) -> Result<Vec<DefectSummary>> {
+    use crate::fleet::evidence::{evidence_of, flight_key, CoverageIndex};
+    use pvfleet_core::merge::DefectAccumulator;
     let mut by_site: BTreeMap<String, Vec<Report>> = BTreeMap::new();
     for r in reports {
         by_site.entry(r.site_id.clone()).or_default().push(r);
     }
     let mut all = Vec::new();
     for (site, reports) in by_site {
-        let mut defects = pvfleet_core::consolidate(&reports, params)
+        let obs = pvfleet_core::observations(&reports);
+        let centroids: Vec<_> = obs.iter().map(|o| o.centroid).collect();
+        let clustering = pvfleet_core::dbscan::dbscan_haversine(&centroids, params)
             .with_context(|| format!("while clustering site {site}"))?;
-        for d in &mut defects {
-            d.attributes
-                .insert("site_id".into(), serde_json::Value::String(site.clone()));
+        // merge_clusters gives one defect per cluster label, in label order.
+        let mut defects = pvfleet_core::merge::merge_clusters(&obs, &clustering);
+        let mut members: Vec<Vec<&pvfleet_core::merge::Observation>> =
+            vec![Vec::new(); clustering.n_clusters];
+        for (o, &l) in obs.iter().zip(&clustering.labels) {
+            members[l as usize].push(o);
         }
+        let mut coverage = CoverageIndex::default();
+        for (seq, r) in reports.iter().enumerate() {
+            for ring in r.coverage.iter().flatten() {
+                coverage.add(&crate::store::reports::CoverageRow {
+                    consolidation_seq: seq as i64,
+                    flight_key: flight_key(&r.uav, r.flight_id.as_deref()),
+                    ring: ring.clone(),
+                });
+            }
+        }
+        for (d, m) in defects.iter_mut().zip(&members) {
+            let e = evidence_of(d, &DefectAccumulator::from_members(m), &coverage);
+            for (k, v) in [
+                ("site_id", serde_json::json!(site)),
+                ("evidence_state", serde_json::json!(e.state.name())),
+                ("p_real", serde_json::json!(e.p_real)),
+                ("flights_seen", serde_json::json!(e.flights_seen)),
+                ("flights_covering", serde_json::json!(e.flights_covering)),
+            ] {
+                d.attributes.insert(k.into(), v);
+            }
+        }
+        defects.sort_by(|a, b| a.id.cmp(&b.id));
         all.extend(defects);
     }
     Ok(all)

@@ -73,6 +73,24 @@ fn consolidates_the_sample_reports_into_geojson_and_kml() {
     assert!(features
         .iter()
         .all(|f| f["properties"]["site_id"] == "PV-PLANT-08"));
+    // The sample reports carry no coverage: a defect one flight saw is unconfirmed (no
+    // guess), one that several flights saw leans real.
+    for f in features {
+        let p = &f["properties"];
+        let seen = p["flights_seen"].as_u64().unwrap();
+        assert_eq!(p["flights_covering"].as_u64().unwrap(), seen, "{p}");
+        match seen {
+            1 => assert_eq!(
+                (p["evidence_state"].as_str(), &p["p_real"]),
+                (Some("unconfirmed"), &Value::Null),
+                "{p}"
+            ),
+            _ => assert!(
+                matches!(p["evidence_state"].as_str(), Some("probable" | "confirmed")),
+                "{p}"
+            ),
+        }
+    }
     let kml = std::fs::read_to_string(&k).unwrap();
     assert_eq!(kml.matches("<Placemark ").count(), features.len());
 }
