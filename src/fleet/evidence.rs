@@ -176,13 +176,28 @@ pub async fn refresh(
         .map(|(s, a)| (s.id.clone(), evidence_of(s, a, coverage)))
         .collect();
     let known_ids: HashSet<&str> = known.iter().map(|(s, _)| s.id.as_str()).collect();
+    // One box query over the whole new coverage (a report's frames are one stretch of its
+    // flight), then the exact test against each polygon.
     let mut inside: Vec<String> = Vec::new();
-    for row in new_coverage {
-        for (id, c) in tx.live_defects_in_box(site_id, row.bbox()).await? {
-            if !known_ids.contains(id.as_str())
-                && !inside.contains(&id)
-                && self::inside(c, &row.ring)
-            {
+    if !new_coverage.is_empty() {
+        let boxes: Vec<[f64; 4]> = new_coverage.iter().map(CoverageRow::bbox).collect();
+        let all = boxes.iter().fold(boxes[0], |a, b| {
+            [
+                a[0].min(b[0]),
+                a[1].min(b[1]),
+                a[2].max(b[2]),
+                a[3].max(b[3]),
+            ]
+        });
+        for (id, c) in tx.live_defects_in_box(site_id, all).await? {
+            let covered = new_coverage.iter().zip(&boxes).any(|(row, b)| {
+                c.lat_deg >= b[0]
+                    && c.lat_deg <= b[2]
+                    && c.lon_deg >= b[1]
+                    && c.lon_deg <= b[3]
+                    && self::inside(c, &row.ring)
+            });
+            if covered && !known_ids.contains(id.as_str()) {
                 inside.push(id);
             }
         }
