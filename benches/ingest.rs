@@ -315,6 +315,10 @@ async fn main() {
         mqtt_client_id: Some("pvbench-service".into()),
         max_body_bytes: Some(16 << 20),
         db_max_connections: Some(8),
+        // The clients are all on one address, hundreds of requests a second: the rate
+        // limits (on by default since the hardening issue) answered 429 and broke the run.
+        rate_limit_per_ip: Some(0),
+        rate_limit_per_token: Some(0),
         ..Default::default()
     })
     .unwrap();

@@ -218,22 +218,34 @@ pub async fn refresh(
         .iter()
         .map(|(id, e)| (id.clone(), e.state))
         .collect();
+    // Only what changed is written: a defect row is the costliest write of ingest, and a
+    // re-sighting by the same flight changes no count.
     let rows: Vec<EvidenceRow> = assessed
         .iter()
-        .map(|(id, e)| {
-            let was = before
-                .get(id)
-                .and_then(|s| EvidenceState::from_name(s))
+        .filter_map(|(id, e)| {
+            let stored = before.get(id);
+            let was = stored
+                .and_then(|s| EvidenceState::from_name(s.state))
                 .unwrap_or(EvidenceState::Unconfirmed);
             if was != e.state {
                 changes.push((id.clone(), was, e.state, e.p_real));
             }
-            EvidenceRow {
+            let unchanged = stored.is_some_and(|s| {
+                s.state == e.state.name()
+                    && match (s.p_real, e.p_real) {
+                        (Some(a), Some(b)) => (a - b).abs() < 1e-12,
+                        (None, None) => true,
+                        _ => false,
+                    }
+                    // Stored 0 (never written) reads as covered by the sighting flights.
+                    && s.flights_covering.max(e.flights_seen as i32) == e.flights_covering as i32
+            });
+            (!unchanged).then(|| EvidenceRow {
                 defect_id: id.clone(),
                 state: e.state.name(),
                 p_real: e.p_real,
                 flights_covering: e.flights_covering as i32,
-            }
+            })
         })
         .collect();
     tx.set_evidence(site_id, &rows).await?;

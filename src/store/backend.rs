@@ -319,12 +319,13 @@ pub trait SiteTx: Send {
         site_id: &str,
         bbox: [f64; 4],
     ) -> Result<Vec<(String, LatLon)>, StoreError>;
-    /// The stored evidence state of these defects, by id.
+    /// The stored evidence of these defects, by id (`flights_covering` as stored: 0 until
+    /// first written).
     async fn evidence_states(
         &mut self,
         site_id: &str,
         defect_ids: &[String],
-    ) -> Result<HashMap<String, String>, StoreError>;
+    ) -> Result<HashMap<String, EvidenceRow>, StoreError>;
     /// Writes defects' evidence.
     async fn set_evidence(&mut self, site_id: &str, rows: &[EvidenceRow])
         -> Result<(), StoreError>;
@@ -737,7 +738,7 @@ impl SiteTx for AnyTx {
         &mut self,
         site_id: &str,
         defect_ids: &[String],
-    ) -> Result<HashMap<String, String>, StoreError> {
+    ) -> Result<HashMap<String, EvidenceRow>, StoreError> {
         each_tx!(self, t => t.evidence_states(site_id, defect_ids).await)
     }
     async fn set_evidence(

@@ -880,16 +880,29 @@ impl SiteTx for PgTx {
         &mut self,
         site_id: &str,
         defect_ids: &[String],
-    ) -> Result<HashMap<String, String>, StoreError> {
+    ) -> Result<HashMap<String, EvidenceRow>, StoreError> {
         let rows = sqlx::query(
-            "SELECT defect_id, evidence_state FROM defects WHERE site_id = $1 AND defect_id = ANY($2)",
+            "SELECT defect_id, evidence_state, p_real, flights_covering FROM defects
+             WHERE site_id = $1 AND defect_id = ANY($2)",
         )
         .bind(site_id)
         .bind(defect_ids)
         .fetch_all(&mut *self.0)
         .await
         .doing("reading defects' evidence")?;
-        Ok(rows.iter().map(|r| (r.get(0), r.get(1))).collect())
+        Ok(rows
+            .iter()
+            .map(|r| {
+                let id: String = r.get(0);
+                let row = EvidenceRow {
+                    defect_id: id.clone(),
+                    state: reports::state_name(r.get(1)),
+                    p_real: r.get(2),
+                    flights_covering: r.get(3),
+                };
+                (id, row)
+            })
+            .collect())
     }
 
     async fn set_evidence(

@@ -257,6 +257,13 @@ pub fn ring_from_json(v: &Value) -> Vec<LatLon> {
         .unwrap_or_default()
 }
 
+/// The state name as stored, for rows read back ([`EvidenceRow::state`] is `'static`).
+pub fn state_name(s: &str) -> &'static str {
+    pvfleet_core::evidence::EvidenceState::from_name(s)
+        .unwrap_or(pvfleet_core::evidence::EvidenceState::Unconfirmed)
+        .name()
+}
+
 /// A defect's evidence as written.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EvidenceRow {

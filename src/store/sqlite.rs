@@ -2056,9 +2056,9 @@ impl SiteTx for LiteTx {
         &mut self,
         site_id: &str,
         defect_ids: &[String],
-    ) -> Result<HashMap<String, String>, StoreError> {
+    ) -> Result<HashMap<String, EvidenceRow>, StoreError> {
         let rows = sqlx::query(
-            "SELECT defect_id, evidence_state FROM defects
+            "SELECT defect_id, evidence_state, p_real, flights_covering FROM defects
              WHERE site_id = ?1 AND defect_id IN (SELECT value FROM json_each(?2))",
         )
         .bind(site_id)
@@ -2066,7 +2066,19 @@ impl SiteTx for LiteTx {
         .fetch_all(&mut *self.tx)
         .await
         .doing("reading defects' evidence")?;
-        Ok(rows.iter().map(|r| (r.get(0), r.get(1))).collect())
+        Ok(rows
+            .iter()
+            .map(|r| {
+                let id: String = r.get(0);
+                let row = EvidenceRow {
+                    defect_id: id.clone(),
+                    state: super::reports::state_name(r.get(1)),
+                    p_real: r.get(2),
+                    flights_covering: r.get::<i64, _>(3) as i32,
+                };
+                (id, row)
+            })
+            .collect())
     }
 
     async fn set_evidence(
