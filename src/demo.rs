@@ -119,9 +119,12 @@ pub async fn demo(args: &DemoArgs) -> anyhow::Result<()> {
     println!("  map (SVG)          {base}/api/v1/sites/{site}/map.svg?{q}");
     println!("  Google Earth (KML) {base}/api/v1/sites/{site}/network-link.kml?{q}");
     println!("  GeoJSON for GIS    {base}/api/v1/sites/{site}/defects.geojson?{q}");
+    println!(
+        "  the crew's list    {base}/api/v1/sites/{site}/defects.csv?evidence=confirmed,probable&{q}"
+    );
     println!("  API docs           {base}/api/v1/docs/");
     println!("Ask the API (admin token {admin}):");
-    println!("  curl -H 'Authorization: Bearer {admin}' {base}/api/v1/sites/{site}/defects");
+    println!("  curl -H 'Authorization: Bearer {admin}' '{base}/api/v1/sites/{site}/defects?evidence=confirmed,probable'");
     println!("  curl -H 'Authorization: Bearer {admin}' {base}/api/v1/scada/sites/{site}/summary");
     if args.exit {
         let _ = stop_tx.send(());
