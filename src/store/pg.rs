@@ -892,16 +892,7 @@ impl SiteTx for PgTx {
         .doing("reading defects' evidence")?;
         Ok(rows
             .iter()
-            .map(|r| {
-                let id: String = r.get(0);
-                let row = EvidenceRow {
-                    defect_id: id.clone(),
-                    state: reports::state_name(r.get(1)),
-                    p_real: r.get(2),
-                    flights_covering: r.get(3),
-                };
-                (id, row)
-            })
+            .map(|r| EvidenceRow::stored(r.get(0), r.get(1), r.get(2), r.get(3)))
             .collect())
     }
 

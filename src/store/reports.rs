@@ -257,11 +257,28 @@ pub fn ring_from_json(v: &Value) -> Vec<LatLon> {
         .unwrap_or_default()
 }
 
-/// The state name as stored, for rows read back ([`EvidenceRow::state`] is `'static`).
-pub fn state_name(s: &str) -> &'static str {
-    pvfleet_core::evidence::EvidenceState::from_name(s)
-        .unwrap_or(pvfleet_core::evidence::EvidenceState::Unconfirmed)
-        .name()
+impl EvidenceRow {
+    /// A stored row read back, keyed by its defect (the state name as stored; an unknown
+    /// one reads as `unconfirmed`).
+    pub fn stored(
+        defect_id: String,
+        state: &str,
+        p_real: Option<f64>,
+        flights_covering: i32,
+    ) -> (String, EvidenceRow) {
+        let state = pvfleet_core::evidence::EvidenceState::from_name(state)
+            .unwrap_or(pvfleet_core::evidence::EvidenceState::Unconfirmed)
+            .name();
+        (
+            defect_id.clone(),
+            EvidenceRow {
+                defect_id,
+                state,
+                p_real,
+                flights_covering,
+            },
+        )
+    }
 }
 
 /// A defect's evidence as written.

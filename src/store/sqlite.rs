@@ -2068,16 +2068,7 @@ impl SiteTx for LiteTx {
         .doing("reading defects' evidence")?;
         Ok(rows
             .iter()
-            .map(|r| {
-                let id: String = r.get(0);
-                let row = EvidenceRow {
-                    defect_id: id.clone(),
-                    state: super::reports::state_name(r.get(1)),
-                    p_real: r.get(2),
-                    flights_covering: r.get::<i64, _>(3) as i32,
-                };
-                (id, row)
-            })
+            .map(|r| EvidenceRow::stored(r.get(0), r.get(1), r.get(2), r.get::<i64, _>(3) as i32))
             .collect())
     }
 
