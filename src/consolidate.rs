@@ -189,7 +189,7 @@ pub fn consolidate_by_site(
     reports: Vec<Report>,
     params: DbscanParams,
 ) -> Result<Vec<DefectSummary>> {
-    use crate::fleet::evidence::{evidence_of, flight_key, CoverageIndex};
+    use crate::fleet::evidence::{evidence_of, CoverageIndex};
     use pvfleet_core::merge::DefectAccumulator;
     let mut by_site: BTreeMap<String, Vec<Report>> = BTreeMap::new();
     for r in reports {
@@ -210,12 +210,8 @@ pub fn consolidate_by_site(
         }
         let mut coverage = CoverageIndex::default();
         for (seq, r) in reports.iter().enumerate() {
-            for ring in r.coverage.iter().flatten() {
-                coverage.add(&crate::store::reports::CoverageRow {
-                    consolidation_seq: seq as i64,
-                    flight_key: flight_key(&r.uav, r.flight_id.as_deref()),
-                    ring: ring.clone(),
-                });
+            for row in crate::store::reports::CoverageRow::of_report(r, seq as i64) {
+                coverage.add(&row);
             }
         }
         for (d, m) in defects.iter_mut().zip(&members) {

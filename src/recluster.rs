@@ -167,10 +167,7 @@ pub async fn recluster(
     }
     // Evidence follows the new membership (counts journal nothing here: the defects'
     // alarms were raised or cleared by their sightings, and a recluster is no sighting).
-    let mut coverage = crate::fleet::evidence::CoverageIndex::default();
-    for row in tx.coverage_since(site_id, 0).await? {
-        coverage.add(&row);
-    }
+    let coverage = crate::fleet::evidence::CoverageIndex::load(&mut tx, site_id).await?;
     let known: Vec<_> = summaries.iter().map(|(s, a)| (s, a)).collect();
     crate::fleet::evidence::refresh(&mut tx, site_id, &coverage, &known, &[]).await?;
     tx.journal(site_id, &events).await?;

@@ -13,7 +13,7 @@
 use crate::store::reports::{CoverageRow, EvidenceRow};
 use crate::store::{SiteTx, StoreError};
 use pvfleet_core::evidence::{assess, Evidence, EvidenceCounts, EvidenceParams, EvidenceState};
-use pvfleet_core::geodesy::LatLon;
+use pvfleet_core::geodesy::{ring_contains, LatLon};
 use pvfleet_core::merge::{DefectAccumulator, DefectSummary};
 use std::collections::{BTreeSet, HashMap, HashSet};
 
@@ -41,22 +41,6 @@ fn cell(lat: f64, lon: f64) -> (i64, i64) {
     )
 }
 
-/// Even-odd ray casting in degrees: coverage polygons are tens to hundreds of metres,
-/// where the plate carrée is straight enough.
-fn inside(p: LatLon, ring: &[LatLon]) -> bool {
-    let (x, y) = (p.lon_deg, p.lat_deg);
-    let mut inside = false;
-    let n = ring.len();
-    for i in 0..n {
-        let (a, b) = (ring[i], ring[(i + 1) % n]);
-        let (xa, ya, xb, yb) = (a.lon_deg, a.lat_deg, b.lon_deg, b.lat_deg);
-        if (ya > y) != (yb > y) && x < (xb - xa) * (y - ya) / (yb - ya) + xa {
-            inside = !inside;
-        }
-    }
-    inside
-}
-
 impl CoverageIndex {
     /// Adds a polygon.
     pub fn add(&mut self, row: &CoverageRow) {
@@ -82,6 +66,15 @@ impl CoverageIndex {
                 self.grid.entry((i, j)).or_default().push(k);
             }
         }
+    }
+
+    /// Every coverage polygon stored for the site.
+    pub async fn load(tx: &mut impl SiteTx, site_id: &str) -> Result<Self, StoreError> {
+        let mut index = CoverageIndex::default();
+        for row in tx.coverage_since(site_id, 0).await? {
+            index.add(&row);
+        }
+        Ok(index)
     }
 
     /// Polygons held.
@@ -116,7 +109,7 @@ impl CoverageIndex {
             if p.lat_deg < b[0] || p.lat_deg > b[2] || p.lon_deg < b[1] || p.lon_deg > b[3] {
                 continue;
             }
-            if inside(p, ring) {
+            if ring_contains(ring, p) {
                 out.insert(self.flights[*f as usize].as_str());
             }
         }
@@ -195,7 +188,7 @@ pub async fn refresh(
                     && c.lat_deg <= b[2]
                     && c.lon_deg >= b[1]
                     && c.lon_deg <= b[3]
-                    && self::inside(c, &row.ring)
+                    && ring_contains(&row.ring, c)
             });
             if covered && !known_ids.contains(id.as_str()) {
                 inside.push(id);

@@ -73,9 +73,12 @@ impl FleetCache {
         let mut last = self.last_sizes.lock().expect("fleet size lock");
         for (site, slot) in slots {
             if let Ok(g) = slot.try_lock() {
-                let size = g
-                    .as_ref()
-                    .map_or((0, 0), |f| (f.clustering.len(), f.clustering.heap_bytes()));
+                let size = g.as_ref().map_or((0, 0), |f| {
+                    (
+                        f.clustering.len(),
+                        f.clustering.heap_bytes() + f.coverage.heap_bytes(),
+                    )
+                });
                 last.insert(site, size);
             }
         }

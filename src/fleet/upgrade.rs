@@ -148,10 +148,7 @@ pub async fn upgrade_site(store: &AnyStore, site_id: &str) -> Result<IdUpgrade, 
     let rows_out: Vec<_> = summaries.iter().map(|(s, a)| (s, a)).collect();
     tx.upsert_defects(site_id, &rows_out).await?;
     tx.carry_workflow(site_id, &renames).await?;
-    let mut coverage = super::evidence::CoverageIndex::default();
-    for row in tx.coverage_since(site_id, 0).await? {
-        coverage.add(&row);
-    }
+    let coverage = super::evidence::CoverageIndex::load(&mut tx, site_id).await?;
     let known: Vec<_> = summaries.iter().map(|(s, a)| (s, a)).collect();
     super::evidence::refresh(&mut tx, site_id, &coverage, &known, &[]).await?;
 

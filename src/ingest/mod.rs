@@ -5,7 +5,6 @@
 
 use crate::auth::Principal;
 use crate::fleet::catch_up;
-use crate::fleet::evidence::flight_key;
 use crate::state::AppState;
 use crate::store::reports::{self, CoverageRow, NewObservation, StoredReport};
 use crate::store::{AnyTx, SiteTx, Store, StoreError};
@@ -477,17 +476,7 @@ async fn consolidate_and_write(
     // Evidence: where this report looked, and what that says of the defects it touched and
     // of those it looked at without seeing them.
     let t = Instant::now();
-    let flight = flight_key(&report.uav, report.flight_id.as_deref());
-    let coverage: Vec<CoverageRow> = report
-        .coverage
-        .iter()
-        .flatten()
-        .map(|ring| CoverageRow {
-            consolidation_seq,
-            flight_key: flight.clone(),
-            ring: ring.clone(),
-        })
-        .collect();
+    let coverage = CoverageRow::of_report(report, consolidation_seq);
     tx.insert_coverage(&report.site_id, &coverage).await?;
     for row in &coverage {
         fleet.coverage.add(row);

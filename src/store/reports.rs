@@ -213,6 +213,25 @@ pub struct CoverageRow {
 }
 
 impl CoverageRow {
+    /// A report's coverage polygons, as rows of its flight at `consolidation_seq`.
+    pub fn of_report(
+        report: &pvfleet_core::report::Report,
+        consolidation_seq: i64,
+    ) -> Vec<CoverageRow> {
+        let flight_key =
+            crate::fleet::evidence::flight_key(&report.uav, report.flight_id.as_deref());
+        report
+            .coverage
+            .iter()
+            .flatten()
+            .map(|ring| CoverageRow {
+                consolidation_seq,
+                flight_key: flight_key.clone(),
+                ring: ring.clone(),
+            })
+            .collect()
+    }
+
     /// `[min_lat, min_lon, max_lat, max_lon]`.
     pub fn bbox(&self) -> [f64; 4] {
         bbox_of(&self.ring)

@@ -299,6 +299,24 @@ pub fn polygon_area_m2(ring: &[LatLon]) -> f64 {
     planar_area_centroid(&pts).0.abs()
 }
 
+/// Whether `p` lies inside a WGS84 ring ([lat, lon] vertices, open or closed): even-odd ray
+/// casting in degrees, for rings up to a few hundred metres across (camera footprints,
+/// coverage strips), where the plate carrée is straight enough. Not for rings that cross
+/// the antimeridian or a pole.
+pub fn ring_contains(ring: &[LatLon], p: LatLon) -> bool {
+    let (x, y) = (p.lon_deg, p.lat_deg);
+    let mut inside = false;
+    let n = ring.len();
+    for i in 0..n {
+        let (a, b) = (ring[i], ring[(i + 1) % n]);
+        let (xa, ya, xb, yb) = (a.lon_deg, a.lat_deg, b.lon_deg, b.lat_deg);
+        if (ya > y) != (yb > y) && x < (xb - xa) * (y - ya) / (yb - ya) + xa {
+            inside = !inside;
+        }
+    }
+    inside
+}
+
 /// Area centroid of a WGS84 polygon ring ([lat, lon] vertices, open or closed), computed in
 /// the local ENU frame at its first vertex and mapped back to WGS84. A degenerate ring gives
 /// the mean of its vertices.
@@ -404,6 +422,24 @@ impl LocalFrame {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_ring_contains_its_inside_open_or_closed() {
+        let c = LatLon::new(49.4, 26.98);
+        let open: Vec<LatLon> = [45.0, 135.0, 225.0, 315.0]
+            .iter()
+            .map(|b| destination(c, *b, 10.0))
+            .collect();
+        let mut closed = open.clone();
+        closed.push(open[0]);
+        for ring in [&open, &closed] {
+            assert!(ring_contains(ring, c));
+            assert!(ring_contains(ring, destination(c, 0.0, 6.0)));
+            assert!(!ring_contains(ring, destination(c, 0.0, 8.0)));
+            assert!(!ring_contains(ring, destination(c, 90.0, 100.0)));
+        }
+        assert!(!ring_contains(&[], c));
+    }
     use proptest::prelude::*;
 
     fn close(a: f64, b: f64, tol: f64) -> bool {

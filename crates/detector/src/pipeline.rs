@@ -17,7 +17,7 @@ use crate::radiometry::CountsToCelsius;
 use crate::reacquire::{GimbalLimits, Reacquisition, Verdict};
 use chrono::{DateTime, Utc};
 use pvfleet_core::dbscan::{dbscan_haversine, DbscanParams};
-use pvfleet_core::geodesy::LatLon;
+use pvfleet_core::geodesy::{ring_contains, LatLon};
 use pvfleet_core::merge::{merge_clusters, Observation};
 use pvfleet_core::report::{Detection, Report};
 
@@ -106,21 +106,6 @@ pub struct FlightPipeline {
 /// convex hull of their footprints to stay under it.
 const COVERAGE_POLYGONS_PER_REPORT: usize = 500;
 
-/// Even-odd ray casting in degrees (a frame's footprint is metres across).
-fn inside(p: LatLon, ring: &[LatLon]) -> bool {
-    let (x, y) = (p.lon_deg, p.lat_deg);
-    let mut c = false;
-    for i in 0..ring.len() {
-        let (a, b) = (ring[i], ring[(i + 1) % ring.len()]);
-        if (a.lat_deg > y) != (b.lat_deg > y)
-            && x < (b.lon_deg - a.lon_deg) * (y - a.lat_deg) / (b.lat_deg - a.lat_deg) + a.lon_deg
-        {
-            c = !c;
-        }
-    }
-    c
-}
-
 /// The convex hull of rings, as one ring (a run of consecutive frames along a line).
 fn hull_of(rings: &[Vec<LatLon>]) -> Vec<LatLon> {
     let Some(anchor) = rings.iter().flatten().next().copied() else {
@@ -128,32 +113,8 @@ fn hull_of(rings: &[Vec<LatLon>]) -> Vec<LatLon> {
     };
     let f = pvfleet_core::geodesy::LocalFrame::new(anchor);
     let mut pts: Vec<(f64, f64)> = rings.iter().flatten().map(|p| f.to_local(*p)).collect();
-    pts.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
-    pts.dedup();
-    if pts.len() < 3 {
-        return pts.into_iter().map(|xy| f.to_geo(xy)).collect();
-    }
-    let cross = |o: (f64, f64), a: (f64, f64), b: (f64, f64)| {
-        (a.0 - o.0) * (b.1 - o.1) - (a.1 - o.1) * (b.0 - o.0)
-    };
-    let mut hull: Vec<(f64, f64)> = Vec::with_capacity(2 * pts.len());
-    for pass in 0..2 {
-        let start = hull.len();
-        let iter: Box<dyn Iterator<Item = &(f64, f64)>> = if pass == 0 {
-            Box::new(pts.iter())
-        } else {
-            Box::new(pts.iter().rev())
-        };
-        for &p in iter {
-            while hull.len() >= start + 2
-                && cross(hull[hull.len() - 2], hull[hull.len() - 1], p) <= 0.0
-            {
-                hull.pop();
-            }
-            hull.push(p);
-        }
-        hull.pop();
-    }
+    let mut hull = Vec::new();
+    pvfleet_core::merge::convex_hull(&mut pts, &mut hull);
     hull.into_iter().map(|xy| f.to_geo(xy)).collect()
 }
 
@@ -383,13 +344,17 @@ impl FlightPipeline {
     /// wholly in view (the detector judges whole modules), or, off the layout, those whose
     /// footprint holds it.
     fn frames_covering(&self, p: LatLon) -> u32 {
-        match self.modules.iter().position(|m| inside(p, &m.ring)) {
+        match self.modules.iter().position(|m| ring_contains(&m.ring, p)) {
             Some(m) => self
                 .frames_modules
                 .iter()
                 .filter(|v| v.binary_search(&(m as u32)).is_ok())
                 .count() as u32,
-            None => self.footprints.iter().filter(|fp| inside(p, fp)).count() as u32,
+            None => self
+                .footprints
+                .iter()
+                .filter(|fp| ring_contains(fp, p))
+                .count() as u32,
         }
     }
 
@@ -485,6 +450,27 @@ impl FlightPipeline {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_run_of_footprints_becomes_their_hull() {
+        use pvfleet_core::geodesy::destination;
+        let c = LatLon::new(49.4, 26.98);
+        let square = |centre: LatLon| -> Vec<LatLon> {
+            [45.0, 135.0, 225.0, 315.0]
+                .iter()
+                .map(|b| destination(centre, *b, 2.0 * std::f64::consts::SQRT_2))
+                .collect()
+        };
+        let run = [square(c), square(destination(c, 90.0, 3.0))];
+        let hull = hull_of(&run);
+        // A 7 m × 4 m rectangle (the shared edges' vertices may stay, a hair off the line).
+        assert!(hull.len() >= 4, "{hull:?}");
+        let area = pvfleet_core::geodesy::polygon_area_m2(&hull);
+        assert!((area - 28.0).abs() < 0.2, "{area}");
+        assert!(ring_contains(&hull, destination(c, 90.0, 1.5)));
+        assert!(!ring_contains(&hull, destination(c, 90.0, 6.0)));
+        assert!(hull_of(&[]).is_empty());
+    }
 
     use crate::synth::{module_column, render, survey_radiometry, HotPatch, SceneTruth};
     use pvfleet_core::geodesy::{haversine_m, LocalFrame};

@@ -872,20 +872,9 @@ mod tests {
         // Together the reports' coverage holds every place the flight imaged: each true
         // defect lies in some polygon, and no frame is lost between two reports.
         let inside = |p: LatLon| {
-            coverage.iter().any(|ring| {
-                let (x, y) = (p.lon_deg, p.lat_deg);
-                let mut c = false;
-                for i in 0..ring.len() {
-                    let (a, b) = (ring[i], ring[(i + 1) % ring.len()]);
-                    if (a.lat_deg > y) != (b.lat_deg > y)
-                        && x < (b.lon_deg - a.lon_deg) * (y - a.lat_deg) / (b.lat_deg - a.lat_deg)
-                            + a.lon_deg
-                    {
-                        c = !c;
-                    }
-                }
-                c
-            })
+            coverage
+                .iter()
+                .any(|ring| pvfleet_core::geodesy::ring_contains(ring, p))
         };
         for d in &truth {
             if fl.frames_covering(d.position) > 0 {
