@@ -57,6 +57,32 @@ pub fn parse_consolidation(name: &str) -> Result<bool, ApiError> {
     }
 }
 
+/// Whether a split name means the statistical split: `statistical` or `none`.
+pub fn parse_split(name: &str) -> Result<bool, ApiError> {
+    match name {
+        "statistical" => Ok(true),
+        "none" => Ok(false),
+        other => Err(ApiError::field(
+            "/split",
+            pvfleet_core::report::ProblemKind::OutOfRange,
+            format!("split must be statistical or none, not {other:?}"),
+        )),
+    }
+}
+
+/// Checks a site's default position error, m per axis.
+pub fn check_pos_sigma(pos_sigma_m: Option<f64>) -> Result<(), ApiError> {
+    let max = pvfleet_core::report::MAX_POS_SIGMA_M;
+    match pos_sigma_m {
+        Some(s) if !(s > 0.0 && s <= max) => Err(ApiError::field(
+            "/pos_sigma_m",
+            pvfleet_core::report::ProblemKind::OutOfRange,
+            format!("pos_sigma_m must be within (0, {max}] m, got {s}"),
+        )),
+        _ => Ok(()),
+    }
+}
+
 /// Creates a site with clustering settings (defaults: the paper's eps 1.0 m, min_pts 2).
 pub async fn create_site(
     store: &impl Store,

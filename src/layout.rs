@@ -1,6 +1,7 @@
 //! Importing a site's module layout: stored in `site_modules`, every stored sighting snapped
-//! to its module again, module-aware consolidation turned on (unless asked to keep plain)
-//! and the site's defects re-derived.
+//! to its module again and the site's defects re-derived: with the statistical split, the
+//! layout becomes its prior; without it, module-aware linking is turned on (unless asked to
+//! keep plain).
 
 use crate::state::AppState;
 use crate::store::{SiteTx, Store, StoreError};
@@ -15,13 +16,14 @@ pub struct LayoutImport {
     pub observations_on_modules: usize,
     /// Stored sightings in all.
     pub observations: usize,
-    /// The recluster that followed, for a module-aware site.
+    /// The recluster that followed (a site with the split, or module-aware).
     pub recluster: Option<crate::recluster::ReclusterSummary>,
 }
 
-/// Replaces the site's layout (module ids as given; module order is the import order) and,
-/// unless `keep_plain`, turns module-aware consolidation on: with a layout it recovers every
-/// defect where plain DBSCAN loses those on neighbouring modules (docs/EVALUATION.md).
+/// Replaces the site's layout (module ids as given; module order is the import order) and
+/// re-derives the site's defects with it: as the split's prior when the site splits
+/// clusters, else (unless `keep_plain`) by turning module-aware linking on, which recovers
+/// the defects plain DBSCAN loses on neighbouring modules (docs/EVALUATION.md).
 pub async fn import_layout(
     state: &AppState,
     site_id: &str,
@@ -48,9 +50,23 @@ pub async fn import_layout(
     tx.set_observation_modules(site_id, &snapped).await?;
     tx.commit().await?;
     drop(guard);
-    let module_aware = site.module_aware || !keep_plain;
-    let recluster = if module_aware {
-        Some(crate::recluster::recluster(state, site_id, None, None, Some(true)).await?)
+    // With the statistical split the layout is the split's prior (at most one defect per
+    // module) and linking stays plain: module-aware linking leaves the sightings that spill
+    // over a module edge as duplicate records (docs/EVALUATION.md). Without the split, the
+    // import turns module-aware linking on unless asked to keep plain.
+    let module_aware = site.module_aware || (!keep_plain && !site.split);
+    let recluster = if module_aware || site.split {
+        Some(
+            crate::recluster::recluster(
+                state,
+                site_id,
+                crate::recluster::ReclusterSettings {
+                    module_aware: Some(module_aware),
+                    ..Default::default()
+                },
+            )
+            .await?,
+        )
     } else {
         None
     };

@@ -58,6 +58,13 @@ enum Command {
         /// `plain` or `module_aware` (link sightings only on one module; needs a layout).
         #[arg(long, value_parser = ["plain", "module_aware"])]
         consolidation: Option<String>,
+        /// `statistical` (split each DBSCAN cluster into the defects it holds, by their
+        /// position errors; new sites' default) or `none` (one defect per cluster).
+        #[arg(long, value_parser = ["statistical", "none"])]
+        split: Option<String>,
+        /// Position error assumed where a report states none, m per axis (0.25 with RTK).
+        #[arg(long, value_name = "M")]
+        pos_sigma_m: Option<f64>,
     },
     /// Sites (plants).
     #[command(subcommand)]
@@ -350,6 +357,8 @@ async fn run(cli: Cli) -> Result<()> {
             eps_m,
             min_pts,
             consolidation,
+            split,
+            pos_sigma_m,
         } => {
             let config = load_config(&db, Layer::default())?;
             let s = AnyStore::connect(&config.database_url, 2, Duration::from_secs(10)).await?;
@@ -360,8 +369,24 @@ async fn run(cli: Cli) -> Result<()> {
                 .map(pvfleet::admin::parse_consolidation)
                 .transpose()
                 .map_err(api_error)?;
-            let r =
-                pvfleet::recluster::recluster(&state, &site, eps_m, min_pts, module_aware).await?;
+            let split = split
+                .as_deref()
+                .map(pvfleet::admin::parse_split)
+                .transpose()
+                .map_err(api_error)?;
+            pvfleet::admin::check_pos_sigma(pos_sigma_m).map_err(api_error)?;
+            let r = pvfleet::recluster::recluster(
+                &state,
+                &site,
+                pvfleet::recluster::ReclusterSettings {
+                    eps_m,
+                    min_pts,
+                    module_aware,
+                    split,
+                    pos_sigma_m,
+                },
+            )
+            .await?;
             println!(
                 "site {site}: {} observations, {} defects before, {} after: {} kept, {} changed, {} merged away, {} split, {} new",
                 r.observations, r.before, r.after, r.kept, r.changed, r.merged, r.split, r.new
@@ -395,7 +420,7 @@ async fn run(cli: Cli) -> Result<()> {
                 r.observations_on_modules,
                 r.observations,
                 if r.recluster.is_some() {
-                    "; defects re-derived (module-aware)"
+                    "; defects re-derived with it"
                 } else {
                     ""
                 }

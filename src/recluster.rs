@@ -6,13 +6,12 @@
 //! settings and every replica, rebuilding its state the same way, derives the same ids.
 //! Where a cluster persists it keeps its id (the id of its oldest defect); a defect absorbed
 //! by another points at it (`merged_into`, its URL redirects), and a defect that split keeps
-//! its id on the part holding its earliest observation.
+//! its id on the part holding its earliest observation. With the statistical split, the
+//! split layer's id rules apply ([`pvfleet_core::fleet::FleetClustering::with_split`]).
 
 use crate::fleet::SiteFleet;
 use crate::state::AppState;
 use crate::store::{summarise_defects, SiteTx, Store, StoreError};
-use pvfleet_core::dbscan::DbscanParams;
-use pvfleet_core::fleet::FleetClustering;
 use serde_json::json;
 use std::collections::{BTreeMap, HashMap, HashSet};
 
@@ -37,13 +36,26 @@ pub struct ReclusterSummary {
     pub new: usize,
 }
 
+/// New consolidation settings for a recluster; `None` keeps the site's.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ReclusterSettings {
+    /// DBSCAN radius, m.
+    pub eps_m: Option<f64>,
+    /// DBSCAN minimum neighbourhood.
+    pub min_pts: Option<i32>,
+    /// Link sightings only on one module (needs a layout).
+    pub module_aware: Option<bool>,
+    /// Split clusters into the defects they hold ([`pvfleet_core::split`]).
+    pub split: Option<bool>,
+    /// Position error assumed where a report states none, m.
+    pub pos_sigma_m: Option<f64>,
+}
+
 /// Re-clusters `site_id`, optionally with new settings, in one transaction.
 pub async fn recluster(
     state: &AppState,
     site_id: &str,
-    eps_m: Option<f64>,
-    min_pts: Option<i32>,
-    module_aware: Option<bool>,
+    settings: ReclusterSettings,
 ) -> Result<ReclusterSummary, StoreError> {
     let slot = state.fleets.slot(site_id);
     let mut fleet_slot = slot.lock().await;
@@ -55,26 +67,22 @@ pub async fn recluster(
             "site {site_id} does not exist"
         )));
     };
-    site.eps_m = eps_m.unwrap_or(site.eps_m);
-    site.min_pts = min_pts.unwrap_or(site.min_pts);
-    site.module_aware = module_aware.unwrap_or(site.module_aware);
+    site.eps_m = settings.eps_m.unwrap_or(site.eps_m);
+    site.min_pts = settings.min_pts.unwrap_or(site.min_pts);
+    site.module_aware = settings.module_aware.unwrap_or(site.module_aware);
+    site.split = settings.split.unwrap_or(site.split);
+    site.pos_sigma_m = settings.pos_sigma_m.unwrap_or(site.pos_sigma_m);
     let layout = tx.load_layout(site_id).await?.map(std::sync::Arc::new);
     if site.module_aware && layout.is_none() {
         return Err(StoreError::Conflict(format!(
             "site {site_id} has no module layout: import one before turning module-aware consolidation on"
         )));
     }
-    let params = DbscanParams {
-        eps_m: site.eps_m,
-        min_pts: site.min_pts.max(1) as usize,
-    };
-    let mut clustering = FleetClustering::new(site_id, params)
-        .map_err(|e| StoreError::Conflict(format!("unusable settings: {e}")))?;
-    tx.save_clustering(site_id, site.eps_m, site.min_pts, site.module_aware)
-        .await?;
+    let mut clustering = crate::fleet::clustering_for(site_id, &site)?;
+    tx.save_clustering(site_id, &site).await?;
     // Replay every report in committed order.
     let rows = tx.observations_since(site_id, 0).await?;
-    crate::fleet::replay(&mut clustering, &rows, site.module_aware);
+    crate::fleet::replay(&mut clustering, &rows, &site);
     let old: Vec<(i64, String)> = tx.observation_defects(site_id).await?;
     let new: Vec<String> = (0..old.len() as u32)
         .map(|o| clustering.defect_of(o).to_string())
@@ -177,6 +185,8 @@ pub async fn recluster(
         seq: site.consolidation_seq,
         layout,
         module_aware: site.module_aware,
+        split: site.split,
+        pos_sigma_m: site.pos_sigma_m,
         layout_version: site.layout_version,
         coverage,
     });

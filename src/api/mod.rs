@@ -723,12 +723,14 @@ async fn import_layout(
     Ok(Json(done).into_response())
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, Default)]
 #[serde(deny_unknown_fields)]
 struct ReclusterRequest {
     eps_m: Option<f64>,
     min_pts: Option<i32>,
     consolidation: Option<String>,
+    split: Option<String>,
+    pos_sigma_m: Option<f64>,
 }
 
 #[utoipa::path(
@@ -757,11 +759,7 @@ async fn recluster(
 ) -> Result<Response, ApiError> {
     admin(&state, &headers).await?;
     let r: ReclusterRequest = if body.is_empty() {
-        ReclusterRequest {
-            eps_m: None,
-            min_pts: None,
-            consolidation: None,
-        }
+        ReclusterRequest::default()
     } else {
         json_body(&body)?
     };
@@ -770,9 +768,25 @@ async fn recluster(
         .as_deref()
         .map(crate::admin::parse_consolidation)
         .transpose()?;
+    let split = r
+        .split
+        .as_deref()
+        .map(crate::admin::parse_split)
+        .transpose()?;
     crate::admin::check_settings(r.eps_m, r.min_pts)?;
-    let summary =
-        crate::recluster::recluster(&state, &site_id, r.eps_m, r.min_pts, module_aware).await?;
+    crate::admin::check_pos_sigma(r.pos_sigma_m)?;
+    let summary = crate::recluster::recluster(
+        &state,
+        &site_id,
+        crate::recluster::ReclusterSettings {
+            eps_m: r.eps_m,
+            min_pts: r.min_pts,
+            module_aware,
+            split,
+            pos_sigma_m: r.pos_sigma_m,
+        },
+    )
+    .await?;
     Ok(Json(summary).into_response())
 }
 

@@ -156,6 +156,10 @@ pub struct IngestResult {
     detections: Vec<Assignment>,
     /// Defects this report merged.
     merges: Vec<Merge>,
+    /// Defects split off an existing one by the statistical split (`from` keeps the rest,
+    /// `into` is the part now a defect of its own; absent in answers stored before the split
+    /// existed).
+    splits: Option<Vec<Merge>>,
 }
 
 /// A detection's defect.
@@ -424,8 +428,12 @@ pub struct NewUav {
 pub struct ReclusterRequest {
     eps_m: Option<f64>,
     min_pts: Option<i32>,
-    /// `plain` or `module_aware`.
+    /// `plain` or `module_aware` (how sightings link).
     consolidation: Option<String>,
+    /// `statistical` (split each cluster into the defects it holds; new sites) or `none`.
+    split: Option<String>,
+    /// Position error assumed where a report states none, m per axis (default 0.25, RTK).
+    pos_sigma_m: Option<f64>,
 }
 
 /// A status change.

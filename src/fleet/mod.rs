@@ -15,8 +15,9 @@ pub mod upgrade;
 use crate::store::reports::{LockedSite, ReplayRow};
 use crate::store::{SiteTx, StoreError};
 use pvfleet_core::dbscan::DbscanParams;
-use pvfleet_core::fleet::{FleetClustering, ObservationKey, NO_GROUP};
+use pvfleet_core::fleet::{FleetClustering, ObservationKey, Sighting, NO_GROUP};
 use pvfleet_core::layout::ModuleLayout;
+use pvfleet_core::split::SplitParams;
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
@@ -31,6 +32,10 @@ pub struct SiteFleet {
     pub layout: Option<Arc<ModuleLayout>>,
     /// Whether sightings link only on the same module.
     pub module_aware: bool,
+    /// Whether clusters are split into the defects they hold.
+    pub split: bool,
+    /// The position error assumed where a report states none, m.
+    pub pos_sigma_m: f64,
     /// The layout version this state was built with.
     pub layout_version: i64,
     /// Where the site's flights looked (every report's `coverage_wgs84`).
@@ -42,6 +47,24 @@ impl SiteFleet {
     pub fn group(&self, module_idx: Option<i32>) -> u32 {
         group_of(self.module_aware, module_idx)
     }
+
+    /// One sighting as this site's clustering takes it.
+    pub fn sighting(
+        &self,
+        key: ObservationKey,
+        at: pvfleet_core::geodesy::LatLon,
+        module_idx: Option<i32>,
+        pos_sigma_m: Option<f64>,
+    ) -> Sighting {
+        sighting(
+            self.module_aware,
+            self.pos_sigma_m,
+            key,
+            at,
+            module_idx,
+            pos_sigma_m,
+        )
+    }
 }
 
 fn group_of(module_aware: bool, module_idx: Option<i32>) -> u32 {
@@ -49,6 +72,42 @@ fn group_of(module_aware: bool, module_idx: Option<i32>) -> u32 {
         (true, Some(m)) => m as u32,
         _ => NO_GROUP,
     }
+}
+
+fn sighting(
+    module_aware: bool,
+    default_sigma_m: f64,
+    key: ObservationKey,
+    at: pvfleet_core::geodesy::LatLon,
+    module_idx: Option<i32>,
+    pos_sigma_m: Option<f64>,
+) -> Sighting {
+    Sighting {
+        at,
+        key,
+        group: group_of(module_aware, module_idx),
+        module: module_idx.map(|m| m as u32),
+        sigma_m: pos_sigma_m.unwrap_or(default_sigma_m),
+    }
+}
+
+/// An empty clustering with the site's settings: DBSCAN with its ε and minPts, and the
+/// statistical split when the site uses it.
+pub fn clustering_for(site_id: &str, site: &LockedSite) -> Result<FleetClustering, StoreError> {
+    let params = DbscanParams {
+        eps_m: site.eps_m,
+        min_pts: site.min_pts.max(1) as usize,
+    };
+    let built = if site.split {
+        FleetClustering::with_split(site_id, params, SplitParams::default())
+    } else {
+        FleetClustering::new(site_id, params)
+    };
+    built.map_err(|e| {
+        StoreError::Conflict(format!(
+            "site {site_id} has unusable clustering settings: {e}"
+        ))
+    })
 }
 
 /// The per-site slot: `None` until loaded, or after a failed transaction.
@@ -93,27 +152,30 @@ impl FleetCache {
 }
 
 /// Inserts stored observations report by report (rows in consolidation order), exactly as
-/// they were inserted when their reports were committed.
-pub fn replay(clustering: &mut FleetClustering, rows: &[ReplayRow], module_aware: bool) {
+/// they were inserted when their reports were committed, with the site's settings.
+pub fn replay(clustering: &mut FleetClustering, rows: &[ReplayRow], site: &LockedSite) {
     let mut i = 0;
     while i < rows.len() {
         let seq = rows[i].consolidation_seq;
         let mut batch = Vec::new();
         while i < rows.len() && rows[i].consolidation_seq == seq {
             let r = &rows[i];
-            batch.push((
-                r.centroid,
+            batch.push(sighting(
+                site.module_aware,
+                site.pos_sigma_m,
                 ObservationKey {
                     captured: r.captured,
                     uav: r.uav.clone(),
                     report_key: r.report_key.clone(),
                     detection_id: r.detection_id.clone(),
                 },
-                group_of(module_aware, r.module_idx),
+                r.centroid,
+                r.module_idx,
+                r.pos_sigma_m,
             ));
             i += 1;
         }
-        clustering.insert_grouped(&batch);
+        clustering.insert_sightings(&batch);
     }
 }
 
@@ -134,6 +196,7 @@ pub async fn catch_up(
         eps_m: site.eps_m,
         min_pts: site.min_pts.max(1) as usize,
     };
+    let split = site.split.then(SplitParams::default);
     if site.defect_id_scheme < upgrade::DEFECT_ID_SCHEME {
         return Err(StoreError::Busy(format!(
             "site {site_id}: its defect ids are not yet migrated (run `pvfleet migrate`); retry"
@@ -143,6 +206,8 @@ pub async fn catch_up(
         let stale = match slot {
             Some(f) => {
                 f.clustering.params() != params
+                    || f.clustering.split_params() != split
+                    || f.pos_sigma_m != site.pos_sigma_m
                     || f.seq > site.consolidation_seq
                     || f.module_aware != site.module_aware
                     || f.layout_version != site.layout_version
@@ -150,17 +215,15 @@ pub async fn catch_up(
             None => true,
         };
         if stale {
-            let clustering = FleetClustering::new(site_id, params).map_err(|e| {
-                StoreError::Conflict(format!(
-                    "site {site_id} has unusable clustering settings: {e}"
-                ))
-            })?;
+            let clustering = clustering_for(site_id, site)?;
             let layout = tx.load_layout(site_id).await?.map(Arc::new);
             *slot = Some(SiteFleet {
                 clustering,
                 seq: 0,
                 layout,
                 module_aware: site.module_aware,
+                split: site.split,
+                pos_sigma_m: site.pos_sigma_m,
                 layout_version: site.layout_version,
                 coverage: Default::default(),
             });
@@ -173,7 +236,7 @@ pub async fn catch_up(
             let rows = tx
                 .observations_since(site_id, fleet.clustering.len() as i64)
                 .await?;
-            replay(&mut fleet.clustering, &rows, fleet.module_aware);
+            replay(&mut fleet.clustering, &rows, site);
             fleet.seq = site.consolidation_seq;
         }
         // Reports without detections leave no rows, so counts are what is compared.

@@ -18,8 +18,6 @@
 
 use super::replay;
 use crate::store::{summarise_defects, AnyStore, SiteTx, Store, StoreError};
-use pvfleet_core::dbscan::DbscanParams;
-use pvfleet_core::fleet::FleetClustering;
 use serde_json::json;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 
@@ -72,17 +70,9 @@ pub async fn upgrade_site(store: &AnyStore, site_id: &str) -> Result<IdUpgrade, 
         // Another replica did it first.
         return Ok(IdUpgrade::default());
     }
-    let params = DbscanParams {
-        eps_m: site.eps_m,
-        min_pts: site.min_pts.max(1) as usize,
-    };
-    let mut clustering = FleetClustering::new(site_id, params).map_err(|e| {
-        StoreError::Conflict(format!(
-            "site {site_id} has unusable clustering settings: {e}"
-        ))
-    })?;
+    let mut clustering = super::clustering_for(site_id, &site)?;
     let rows = tx.observations_since(site_id, 0).await?;
-    replay(&mut clustering, &rows, site.module_aware);
+    replay(&mut clustering, &rows, &site);
     let old: Vec<(i64, String)> = tx.observation_defects(site_id).await?;
     if old.len() != clustering.len() {
         return Err(StoreError::Busy(format!(

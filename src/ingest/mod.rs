@@ -298,10 +298,13 @@ async fn updated_summaries(
     outcome: &pvfleet_core::fleet::InsertOutcome,
     rows: &[NewObservation],
 ) -> Result<Vec<Touched>, StoreError> {
+    // A defect that lost or gained existing sightings (a border move, a split), or lives
+    // again after a merge (its stored accumulator is stale), is summarised from its rows.
     let moved: HashSet<&str> = outcome
         .moves
         .iter()
         .flat_map(|m| [m.from.as_str(), m.into.as_str()])
+        .chain(outcome.revived.iter().map(String::as_str))
         .collect();
     let mut wanted: Vec<String> = outcome.touched.clone();
     wanted.extend(outcome.merges.iter().map(|m| m.from.clone()));
@@ -395,24 +398,28 @@ async fn consolidate_and_write(
                 .map(|m| m as i32)
         })
         .collect();
+    // The position error each detection stated (observations are in detection order).
+    let sigmas: Vec<Option<f64>> = report.detections.iter().map(|d| d.pos_sigma_m).collect();
     let batch: Vec<_> = observations
         .iter()
         .zip(&modules)
-        .map(|(o, m)| {
-            (
-                o.centroid,
+        .zip(&sigmas)
+        .map(|((o, m), sigma)| {
+            fleet.sighting(
                 ObservationKey {
                     captured: o.captured,
                     uav: o.uav.clone(),
                     report_key: o.report_key.clone(),
                     detection_id: o.detection_id.clone(),
                 },
-                fleet.group(*m),
+                o.centroid,
+                *m,
+                *sigma,
             )
         })
         .collect();
     let t = Instant::now();
-    let outcome = fleet.clustering.insert_grouped(&batch);
+    let outcome = fleet.clustering.insert_sightings(&batch);
     state
         .metrics
         .consolidation_seconds
@@ -422,13 +429,15 @@ async fn consolidate_and_write(
         .into_iter()
         .zip(&outcome.assignments)
         .zip(&modules)
+        .zip(&sigmas)
         .enumerate()
-        .map(|(i, ((observation, a), m))| NewObservation {
+        .map(|(i, (((observation, a), m), sigma))| NewObservation {
             obs_seq: base + i as i64,
             observation,
             report_id: report_id.to_string(),
             defect_id: a.defect_id.clone(),
             module_idx: *m,
+            pos_sigma_m: *sigma,
         })
         .collect();
     let t_consolidated = t.elapsed();
@@ -486,11 +495,20 @@ async fn consolidate_and_write(
             .await?;
     let t_evidence = t.elapsed();
 
+    // New to the list: created by this report, split off an existing defect, or a merged
+    // defect that is one of its own again.
+    let split_from: HashMap<&str, &str> = outcome
+        .splits
+        .iter()
+        .map(|x| (x.into.as_str(), x.from.as_str()))
+        .collect();
     let created: HashSet<&str> = outcome
         .assignments
         .iter()
         .filter(|a| a.status == AssignmentStatus::New)
         .map(|a| a.defect_id.as_str())
+        .chain(split_from.keys().copied())
+        .chain(outcome.revived.iter().map(String::as_str))
         .collect();
     let mut events: Vec<(&str, String, Value)> = Vec::new();
     for m in &outcome.merges {
@@ -531,12 +549,12 @@ async fn consolidate_and_write(
             continue;
         }
         if let Some(event) = alarm_event(before, s) {
-            events.push((
-                event.name(),
-                s.id.clone(),
-                json!({"class": s.class.name(), "coa": s.coa.number(), "severity": s.coa.severity(),
-                       "temp_peak_c": s.temp_peak_c, "observations": s.observation_count, "report_id": report_id}),
-            ));
+            let mut payload = json!({"class": s.class.name(), "coa": s.coa.number(), "severity": s.coa.severity(),
+                       "temp_peak_c": s.temp_peak_c, "observations": s.observation_count, "report_id": report_id});
+            if let Some(from) = split_from.get(s.id.as_str()) {
+                payload["split_from"] = json!(from);
+            }
+            events.push((event.name(), s.id.clone(), payload));
         }
     }
     // Evidence changes the SCADA side acts on: a transient clears its alarm, a transient
@@ -582,6 +600,11 @@ async fn consolidate_and_write(
         "consolidation_seq": consolidation_seq,
         "detections": detections,
         "merges": merges,
+        "splits": outcome
+            .splits
+            .iter()
+            .map(|x| json!({"from": x.from, "into": x.into}))
+            .collect::<Vec<_>>(),
     });
     tx.insert_report(&StoredReport {
         site_id: &report.site_id,

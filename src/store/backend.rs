@@ -267,13 +267,11 @@ pub trait SiteTx: Send {
         site_id: &str,
         modules: &[(i64, Option<i32>)],
     ) -> Result<(), StoreError>;
-    /// Saves the site's clustering settings.
+    /// Saves the site's clustering settings (ε, minPts, linking, split, default σ).
     async fn save_clustering(
         &mut self,
         site_id: &str,
-        eps_m: f64,
-        min_pts: i32,
-        module_aware: bool,
+        settings: &LockedSite,
     ) -> Result<(), StoreError>;
     /// Every sighting's `(obs_seq, defect_id)`, in sequence order.
     async fn observation_defects(
@@ -676,11 +674,9 @@ impl SiteTx for AnyTx {
     async fn save_clustering(
         &mut self,
         site_id: &str,
-        eps_m: f64,
-        min_pts: i32,
-        module_aware: bool,
+        settings: &LockedSite,
     ) -> Result<(), StoreError> {
-        each_tx!(self, t => t.save_clustering(site_id, eps_m, min_pts, module_aware).await)
+        each_tx!(self, t => t.save_clustering(site_id, settings).await)
     }
     async fn observation_defects(
         &mut self,

@@ -109,7 +109,7 @@ impl Store for PgStore {
         min_pts: i32,
     ) -> Result<Site, StoreError> {
         let r = sqlx::query(
-            "INSERT INTO sites (site_id, name, eps_m, min_pts) VALUES ($1, $2, $3, $4)
+            "INSERT INTO sites (site_id, name, eps_m, min_pts, split) VALUES ($1, $2, $3, $4, 'statistical')
              ON CONFLICT (site_id) DO NOTHING",
         )
         .bind(site_id)
@@ -669,21 +669,22 @@ impl SiteTx for PgTx {
     async fn save_clustering(
         &mut self,
         site_id: &str,
-        eps_m: f64,
-        min_pts: i32,
-        module_aware: bool,
+        settings: &LockedSite,
     ) -> Result<(), StoreError> {
         sqlx::query(
-            "UPDATE sites SET eps_m = $2, min_pts = $3, consolidation = $4 WHERE site_id = $1",
+            "UPDATE sites SET eps_m = $2, min_pts = $3, consolidation = $4, split = $5, pos_sigma_m = $6
+             WHERE site_id = $1",
         )
         .bind(site_id)
-        .bind(eps_m)
-        .bind(min_pts)
-        .bind(if module_aware {
+        .bind(settings.eps_m)
+        .bind(settings.min_pts)
+        .bind(if settings.module_aware {
             "module_aware"
         } else {
             "plain"
         })
+        .bind(if settings.split { "statistical" } else { "none" })
+        .bind(settings.pos_sigma_m)
         .execute(&mut *self.0)
         .await
         .doing("saving the site's settings")?;

@@ -24,6 +24,10 @@ pub struct LockedSite {
     pub observation_count: i64,
     /// Link sightings only on the same module (needs a layout).
     pub module_aware: bool,
+    /// Split each DBSCAN cluster into the defects it holds ([`pvfleet_core::split`]).
+    pub split: bool,
+    /// Position error assumed for a sighting whose report states none, m per axis.
+    pub pos_sigma_m: f64,
     /// Bumped on every layout import.
     pub layout_version: i64,
     /// ΔT thresholds of the class of abnormality.
@@ -52,7 +56,7 @@ pub async fn lock_site(
     .doing("taking the site's consolidation lock")?;
     let row = sqlx::query(
         "SELECT eps_m, min_pts, consolidation_seq, observation_count, consolidation = 'module_aware', layout_version,
-                coa2_delta_t_k, coa3_delta_t_k, defect_id_scheme
+                coa2_delta_t_k, coa3_delta_t_k, defect_id_scheme, split = 'statistical', pos_sigma_m
          FROM sites WHERE site_id = $1 FOR UPDATE",
     )
     .bind(site_id)
@@ -71,6 +75,8 @@ pub async fn lock_site(
             coa3_delta_t_k: r.get(7),
         },
         defect_id_scheme: r.get(8),
+        split: r.get(9),
+        pos_sigma_m: r.get(10),
     }))
 }
 
@@ -167,6 +173,8 @@ pub struct ReplayRow {
     pub detection_id: String,
     /// The module it lies on.
     pub module_idx: Option<i32>,
+    /// The position error its report stated, m.
+    pub pos_sigma_m: Option<f64>,
 }
 
 /// The site's observations from `from_obs_seq` on, in consolidation order (observation
@@ -179,7 +187,7 @@ pub async fn observations_since(
 ) -> Result<Vec<ReplayRow>, StoreError> {
     let rows = sqlx::query(
         "SELECT consolidation_seq, ST_Y(centroid::geometry), ST_X(centroid::geometry), captured_at, report_key, detection_id,
-                module_idx, uav_id
+                module_idx, uav_id, pos_sigma_m
          FROM observations WHERE site_id = $1 AND obs_seq >= $2 ORDER BY obs_seq",
     )
     .bind(site_id)
@@ -197,6 +205,7 @@ pub async fn observations_since(
             detection_id: r.get(5),
             module_idx: r.get(6),
             uav: r.get(7),
+            pos_sigma_m: r.get(8),
         })
         .collect())
 }
@@ -342,6 +351,8 @@ pub struct NewObservation {
     pub defect_id: String,
     /// The module it lies on.
     pub module_idx: Option<i32>,
+    /// The position error its report stated, m.
+    pub pos_sigma_m: Option<f64>,
 }
 
 /// Inserts a report's observations with one `COPY` (geography parsed from EWKT by PostGIS).
@@ -379,14 +390,15 @@ pub async fn insert_observations(
             .time(o.captured)
             .text(&r.defect_id)
             .opt_plain(r.module_idx)
-            .opt_plain(o.delta_t_k);
+            .opt_plain(o.delta_t_k)
+            .opt_plain(r.pos_sigma_m);
         text.end_row();
     }
     let mut copy = tx
         .copy_in_raw(
             "COPY observations (site_id, obs_seq, consolidation_seq, uav_id, report_id, report_key, flight_id,
                 detection_id, class, label, conf, temp_c, centroid, polygon, media, captured_at, defect_id, module_idx,
-                delta_t_k)
+                delta_t_k, pos_sigma_m)
              FROM STDIN",
         )
         .await

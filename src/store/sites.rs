@@ -27,6 +27,7 @@ pub async fn site_detail(pool: &PgPool, site_id: &str) -> Result<Option<Value>, 
         "SELECT jsonb_build_object(
             'site_id', s.site_id, 'name', s.name,
             'settings', jsonb_build_object('eps_m', s.eps_m, 'min_pts', s.min_pts, 'consolidation', s.consolidation,
+                'split', s.split, 'pos_sigma_m', s.pos_sigma_m,
                 'coa2_delta_t_k', s.coa2_delta_t_k, 'coa3_delta_t_k', s.coa3_delta_t_k, 'module_power_w', s.module_power_w),
             'created_at', s.created_at,
             'reports', s.consolidation_seq, 'observations', s.observation_count, 'last_alarm_seq', s.alarm_seq,

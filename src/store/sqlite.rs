@@ -423,8 +423,8 @@ impl Store for SqliteStore {
         min_pts: i32,
     ) -> Result<Site, StoreError> {
         let r = sqlx::query(
-            "INSERT INTO sites (site_id, name, eps_m, min_pts, created_at, defect_id_scheme)
-             VALUES (?1, ?2, ?3, ?4, ?5, 2)
+            "INSERT INTO sites (site_id, name, eps_m, min_pts, created_at, defect_id_scheme, split)
+             VALUES (?1, ?2, ?3, ?4, ?5, 2, 'statistical')
              ON CONFLICT (site_id) DO NOTHING",
         )
         .bind(site_id)
@@ -656,7 +656,8 @@ impl Store for SqliteStore {
                 (SELECT max(f.last_report_at) FROM flights f WHERE f.site_id = s.site_id),
                 (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND d.merged_into IS NULL),
                 (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}),
-                COALESCE((SELECT sum(d.power_loss_fraction) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}), 0.0)
+                COALESCE((SELECT sum(d.power_loss_fraction) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}), 0.0),
+                s.split, s.pos_sigma_m
              FROM sites s WHERE s.site_id = ?1"
         );
         let Some(r) = sqlx::query(sqlx::AssertSqlSafe(q))
@@ -695,7 +696,8 @@ impl Store for SqliteStore {
         Ok(Some(json!({
             "site_id": r.get::<String, _>(0), "name": r.get::<String, _>(1),
             "settings": {"eps_m": r.get::<f64, _>(2), "min_pts": r.get::<i64, _>(3),
-                "consolidation": r.get::<String, _>(4), "coa2_delta_t_k": r.get::<f64, _>(5),
+                "consolidation": r.get::<String, _>(4), "split": r.get::<String, _>(19),
+                "pos_sigma_m": r.get::<f64, _>(20), "coa2_delta_t_k": r.get::<f64, _>(5),
                 "coa3_delta_t_k": r.get::<f64, _>(6), "module_power_w": power_w},
             "created_at": time_json(r.get(8)),
             "reports": r.get::<i64, _>(9), "observations": r.get::<i64, _>(10),
@@ -1284,7 +1286,8 @@ impl SiteTx for LiteTx {
         // BEGIN IMMEDIATE already holds the write lock.
         let row = sqlx::query(
             "SELECT eps_m, min_pts, consolidation_seq, observation_count, consolidation = 'module_aware',
-                    layout_version, coa2_delta_t_k, coa3_delta_t_k, defect_id_scheme
+                    layout_version, coa2_delta_t_k, coa3_delta_t_k, defect_id_scheme, split = 'statistical',
+                    pos_sigma_m
              FROM sites WHERE site_id = ?1",
         )
         .bind(site_id)
@@ -1303,6 +1306,8 @@ impl SiteTx for LiteTx {
                 coa3_delta_t_k: r.get(7),
             },
             defect_id_scheme: r.get::<i64, _>(8) as i16,
+            split: r.get(9),
+            pos_sigma_m: r.get(10),
         }))
     }
 
@@ -1355,7 +1360,8 @@ impl SiteTx for LiteTx {
         from_obs_seq: i64,
     ) -> Result<Vec<ReplayRow>, StoreError> {
         let rows = sqlx::query(
-            "SELECT consolidation_seq, lat, lon, captured_at, report_key, detection_id, module_idx, uav_id
+            "SELECT consolidation_seq, lat, lon, captured_at, report_key, detection_id, module_idx, uav_id,
+                    pos_sigma_m
              FROM observations WHERE site_id = ?1 AND obs_seq >= ?2 ORDER BY obs_seq",
         )
         .bind(site_id)
@@ -1373,6 +1379,7 @@ impl SiteTx for LiteTx {
                 detection_id: r.get(5),
                 module_idx: r.get(6),
                 uav: r.get(7),
+                pos_sigma_m: r.get(8),
             })
             .collect())
     }
@@ -1387,7 +1394,7 @@ impl SiteTx for LiteTx {
             let mut b: QueryBuilder<Sqlite> = QueryBuilder::new(
                 "INSERT INTO observations (site_id, obs_seq, consolidation_seq, uav_id, report_id, report_key,
                     flight_id, detection_id, class, label, conf, temp_c, lat, lon, polygon, media, captured_at,
-                    defect_id, module_idx, delta_t_k) ",
+                    defect_id, module_idx, delta_t_k, pos_sigma_m) ",
             );
             b.push_values(chunk, |mut row, r| {
                 let o = &r.observation;
@@ -1414,7 +1421,8 @@ impl SiteTx for LiteTx {
                     .push_bind(us(o.captured))
                     .push_bind(r.defect_id.clone())
                     .push_bind(r.module_idx)
-                    .push_bind(o.delta_t_k);
+                    .push_bind(o.delta_t_k)
+                    .push_bind(r.pos_sigma_m);
             });
             b.build()
                 .execute(&mut *self.tx)
@@ -1836,21 +1844,22 @@ impl SiteTx for LiteTx {
     async fn save_clustering(
         &mut self,
         site_id: &str,
-        eps_m: f64,
-        min_pts: i32,
-        module_aware: bool,
+        settings: &LockedSite,
     ) -> Result<(), StoreError> {
         sqlx::query(
-            "UPDATE sites SET eps_m = ?2, min_pts = ?3, consolidation = ?4 WHERE site_id = ?1",
+            "UPDATE sites SET eps_m = ?2, min_pts = ?3, consolidation = ?4, split = ?5, pos_sigma_m = ?6
+             WHERE site_id = ?1",
         )
         .bind(site_id)
-        .bind(eps_m)
-        .bind(min_pts)
-        .bind(if module_aware {
+        .bind(settings.eps_m)
+        .bind(settings.min_pts)
+        .bind(if settings.module_aware {
             "module_aware"
         } else {
             "plain"
         })
+        .bind(if settings.split { "statistical" } else { "none" })
+        .bind(settings.pos_sigma_m)
         .execute(&mut *self.tx)
         .await
         .doing("saving the site's settings")?;

@@ -189,6 +189,7 @@ async fn reports_behave(b: Backend) {
 
 async fn merges_behave(b: Backend) {
     let app = app(b).await;
+    app.without_split("S1").await;
     // Two defects 1.6 m apart, then a sighting between them bridges both (eps 1 m).
     let r1 = report(
         "m1",
@@ -538,6 +539,7 @@ fn layout_geojson(n: usize) -> Value {
 
 async fn site_settings_behave(b: Backend) {
     let app = app(b).await;
+    app.without_split("S1").await;
     // Two hot cells on neighbouring modules 1.2 m apart chain at eps 1.5 m without a layout.
     let r = report(
         "k1",
@@ -645,7 +647,14 @@ async fn rollback_behaves(b: Backend) {
         )
         .await
         .unwrap();
-        tx.save_clustering("S1", 3.0, 5, false).await.unwrap();
+        let changed = pvfleet::store::reports::LockedSite {
+            eps_m: 3.0,
+            min_pts: 5,
+            split: !site.split,
+            pos_sigma_m: 1.0,
+            ..site.clone()
+        };
+        tx.save_clustering("S1", &changed).await.unwrap();
         assert_eq!(site.consolidation_seq, 1);
     }
     let after = app.store.site_detail("S1").await.unwrap().unwrap();

@@ -5,6 +5,7 @@ use crate::helpers::*;
 use pvfleet::store::{SiteTx, Store};
 
 use pvfleet_core::dbscan::{same_partition, DbscanParams};
+use pvfleet_core::fleet::{batch_partition, ObservationKey, Sighting, NO_GROUP};
 use pvfleet_core::report::{parse_report, Limits};
 use serde_json::Value;
 use std::collections::HashMap;
@@ -212,9 +213,28 @@ async fn assert_equals_batch(app: &TestApp, reports: &[(String, Value)]) {
         .map(|(_, v)| parse_report(v.to_string().as_bytes(), &Limits::default()).unwrap())
         .collect();
     let obs = pvfleet_core::observations(&parsed);
-    let centroids: Vec<_> = obs.iter().map(|o| o.centroid).collect();
-    let batch =
-        pvfleet_core::dbscan::dbscan_haversine(&centroids, DbscanParams::default()).unwrap();
+    // New sites split clusters with the RTK default σ (no layout here).
+    let sightings: Vec<Sighting> = obs
+        .iter()
+        .map(|o| Sighting {
+            at: o.centroid,
+            key: ObservationKey {
+                captured: o.captured,
+                uav: o.uav.clone(),
+                report_key: o.report_key.clone(),
+                detection_id: o.detection_id.clone(),
+            },
+            group: NO_GROUP,
+            module: None,
+            sigma_m: pvfleet_core::split::DEFAULT_SIGMA_M,
+        })
+        .collect();
+    let batch = batch_partition(
+        &sightings,
+        DbscanParams::default(),
+        Some(&pvfleet_core::split::SplitParams::default()),
+    )
+    .unwrap();
     let mut ids: HashMap<String, u32> = HashMap::new();
     let ours: Vec<u32> = obs
         .iter()
@@ -225,14 +245,15 @@ async fn assert_equals_batch(app: &TestApp, reports: &[(String, Value)]) {
         })
         .collect();
     assert!(
-        same_partition(&ours, &batch.labels),
-        "the stored defects differ from batch DBSCAN"
+        same_partition(&ours, &batch),
+        "the stored defects differ from batch DBSCAN with the split"
     );
     let live: i64 = sqlx::query_scalar("SELECT count(*) FROM defects WHERE merged_into IS NULL")
         .fetch_one(app.pool())
         .await
         .unwrap();
-    assert_eq!(live as usize, batch.n_clusters);
+    let distinct: std::collections::HashSet<u32> = batch.iter().copied().collect();
+    assert_eq!(live as usize, distinct.len());
     let total: i64 =
         sqlx::query_scalar("SELECT sum(observation_count) FROM defects WHERE merged_into IS NULL")
             .fetch_one(app.pool())
@@ -330,6 +351,8 @@ async fn two_replicas_on_one_database_agree_with_one() {
 #[tokio::test]
 async fn recluster_with_a_smaller_eps_splits_and_says_so_and_keeps_ids() {
     let app = spawn_app().await;
+    // DBSCAN's own ε at work: one defect per cluster.
+    app.without_split("S1").await;
     let reports = random_reports(3, 12);
     for (uav, body) in &reports {
         let t = if uav == "U1" {
@@ -346,7 +369,7 @@ async fn recluster_with_a_smaller_eps_splits_and_says_so_and_keeps_ids() {
             .unwrap();
     let state = pvfleet::state::AppState::new(config(&app.database_url, None), app.store.clone());
     // The same settings change nothing.
-    let same = pvfleet::recluster::recluster(&state, "S1", None, None, None)
+    let same = pvfleet::recluster::recluster(&state, "S1", Default::default())
         .await
         .unwrap();
     assert_eq!(
@@ -354,9 +377,16 @@ async fn recluster_with_a_smaller_eps_splits_and_says_so_and_keeps_ids() {
         (before.len(), 0, 0, 0, 0)
     );
     // A smaller eps splits the chains of neighbouring modules.
-    let r = pvfleet::recluster::recluster(&state, "S1", Some(0.4), None, None)
-        .await
-        .unwrap();
+    let r = pvfleet::recluster::recluster(
+        &state,
+        "S1",
+        pvfleet::recluster::ReclusterSettings {
+            eps_m: Some(0.4),
+            ..Default::default()
+        },
+    )
+    .await
+    .unwrap();
     assert!(r.after > r.before && r.split > 0, "{r:?}");
     let params = DbscanParams {
         eps_m: 0.4,
@@ -422,6 +452,7 @@ pub fn table_layout() -> String {
 #[tokio::test]
 async fn module_aware_consolidation_keeps_defects_on_neighbouring_modules_apart() {
     let app = spawn_app().await;
+    app.without_split("S1").await;
     // Two hot spots 0.8 m apart, on the two tiers of one table (within eps = 1 m).
     let (a, b) = (at(1.0, 0.7), at(1.0, 1.5));
     let sight = |id: &str, uav: &str, jitter: f64| {

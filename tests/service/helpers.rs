@@ -284,6 +284,19 @@ pub async fn wait_connected(app: &TestApp) {
 }
 
 impl TestApp {
+    /// Switches a site to one defect per DBSCAN cluster (no statistical split), for tests
+    /// about DBSCAN's own behaviour (chains, bridges, ε).
+    pub async fn without_split(&self, site: &str) {
+        let r = self
+            .post(
+                &format!("/api/v1/admin/sites/{site}/recluster"),
+                &self.admin,
+                serde_json::json!({"split": "none"}).to_string(),
+            )
+            .await;
+        assert_eq!(r.status(), 200, "{}", r.text().await.unwrap());
+    }
+
     /// The PostgreSQL pool of a PostGIS test service, for tests that inspect rows.
     pub fn pool(&self) -> &sqlx::PgPool {
         self.store

@@ -19,6 +19,7 @@
 use crate::dbscan::{hav, DbscanError, DbscanParams, PointKind};
 use crate::geodesy::{LatLon, MEAN_EARTH_RADIUS_M};
 use crate::merge::defect_id;
+use crate::split::{split_cluster, SplitParams, SplitSighting};
 use chrono::{DateTime, Utc};
 use std::collections::{HashMap, HashSet};
 
@@ -87,6 +88,20 @@ pub struct InsertOutcome {
     pub moves: Vec<ObservationMove>,
     /// Defects whose membership changed (created, grown, merged, moved from or to), sorted.
     pub touched: Vec<String>,
+    /// Defects the split made of part of an existing one (`from` keeps the rest).
+    pub splits: Vec<DefectSplit>,
+    /// Defects that had been merged into another and are a defect of their own again (a
+    /// split gave their founding sighting a part of its own), sorted.
+    pub revived: Vec<String>,
+}
+
+/// A defect split off another.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct DefectSplit {
+    /// The defect that held the sightings.
+    pub from: String,
+    /// The defect they now form (new, or one that lives again).
+    pub into: String,
 }
 
 #[derive(Debug, Clone)]
@@ -121,6 +136,57 @@ pub struct FleetClustering {
     defects: Vec<Defect>,
     by_id: HashMap<String, u32>,
     next_seq: u64,
+    /// The statistical split of clusters into defects, when the site uses it; without it
+    /// each DBSCAN cluster is one defect.
+    split: Option<SplitLayer>,
+}
+
+/// One defect of the split layer: a part of a DBSCAN cluster.
+#[derive(Debug, Clone)]
+struct Record {
+    id: String,
+    /// Creation order: the smaller is older and survives a merge.
+    seq: u64,
+    members: Vec<u32>,
+    merged_into: Option<u32>,
+}
+
+/// The defects the statistical split makes of the clusters, with their stable ids.
+#[derive(Debug, Clone)]
+struct SplitLayer {
+    params: SplitParams,
+    sigma: Vec<f64>,
+    module: Vec<Option<u32>>,
+    record_of: Vec<u32>,
+    records: Vec<Record>,
+    by_id: HashMap<String, u32>,
+    /// The defect each founding sighting founded.
+    founded: HashMap<u32, u32>,
+    next_seq: u64,
+}
+
+impl SplitLayer {
+    fn resolve(&self, mut r: u32) -> u32 {
+        while let Some(n) = self.records[r as usize].merged_into {
+            r = n;
+        }
+        r
+    }
+}
+
+/// One sighting to insert: where, what it is, how it links and how sure its position is.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Sighting {
+    /// Reported centroid (valid WGS84).
+    pub at: LatLon,
+    /// Its key (age and the id it would found a defect with).
+    pub key: ObservationKey,
+    /// Its linking group ([`NO_GROUP`] unless consolidation is module-aware).
+    pub group: u32,
+    /// The module it lies on, when the site has a layout (the split's prior).
+    pub module: Option<u32>,
+    /// One-sigma position error per axis, metres (the report's, else the site's default).
+    pub sigma_m: f64,
 }
 
 const NONE: u32 = u32::MAX;
@@ -176,7 +242,38 @@ impl FleetClustering {
             defects: Vec::new(),
             by_id: HashMap::new(),
             next_seq: 0,
+            split: None,
         })
+    }
+
+    /// An empty clustering that splits each DBSCAN cluster into the defects it holds
+    /// ([`crate::split`]). Ids then follow the split layer's rules: a defect is named after
+    /// the sighting that founded it and lives where that sighting lives; when a cluster's
+    /// parts change, each part is claimed by the defects whose founders it holds (the oldest
+    /// wins, the others merge into it), and a part no defect claims takes the id of its
+    /// earliest sighting (a new defect, or a merged one that lives again).
+    pub fn with_split(
+        site_id: &str,
+        params: DbscanParams,
+        split: SplitParams,
+    ) -> Result<Self, DbscanError> {
+        let mut c = Self::new(site_id, params)?;
+        c.split = Some(SplitLayer {
+            params: split,
+            sigma: Vec::new(),
+            module: Vec::new(),
+            record_of: Vec::new(),
+            records: Vec::new(),
+            by_id: HashMap::new(),
+            founded: HashMap::new(),
+            next_seq: 0,
+        });
+        Ok(c)
+    }
+
+    /// The split's parameters, when clusters are split.
+    pub fn split_params(&self) -> Option<SplitParams> {
+        self.split.as_ref().map(|s| s.params)
     }
 
     /// The clustering parameters.
@@ -222,6 +319,17 @@ impl FleetClustering {
                 .sum::<usize>()
             + self.by_id.capacity() * by_id_entry
             + self.by_id.keys().map(strings).sum::<usize>()
+            + self.split.as_ref().map_or(0, |l| {
+                n * (size_of::<f64>() + size_of::<Option<u32>>() + 4)
+                    + l.records.len() * size_of::<Record>()
+                    + l.records
+                        .iter()
+                        .map(|r| r.id.len() + r.members.len() * 4)
+                        .sum::<usize>()
+                    + l.by_id.capacity() * by_id_entry
+                    + l.founded.capacity() * (2 * size_of::<u32>() + 1)
+                    + l.by_id.keys().map(strings).sum::<usize>()
+            })
     }
 
     fn cell(&self, p: [f64; 2]) -> (i64, i64, i64) {
@@ -312,6 +420,41 @@ impl FleetClustering {
     /// [`FleetClustering::insert`] with each point's group (its module): points of different
     /// groups are never neighbours, as in [`crate::dbscan::dbscan_haversine_grouped`].
     pub fn insert_grouped(&mut self, batch: &[(LatLon, ObservationKey, u32)]) -> InsertOutcome {
+        let sightings: Vec<Sighting> = batch
+            .iter()
+            .map(|(p, k, g)| Sighting {
+                at: *p,
+                key: k.clone(),
+                group: *g,
+                module: (*g != NO_GROUP).then_some(*g),
+                sigma_m: crate::split::DEFAULT_SIGMA_M,
+            })
+            .collect();
+        self.insert_sightings(&sightings)
+    }
+
+    /// Inserts one report's sightings: the incremental DBSCAN, then, when clusters are
+    /// split, the split of every cluster the insert changed.
+    pub fn insert_sightings(&mut self, batch: &[Sighting]) -> InsertOutcome {
+        let grouped: Vec<(LatLon, ObservationKey, u32)> = batch
+            .iter()
+            .map(|s| (s.at, s.key.clone(), s.group))
+            .collect();
+        let clusters = self.insert_clusters(&grouped);
+        if self.split.is_none() {
+            return clusters;
+        }
+        let layer = self.split.as_mut().expect("checked");
+        for s in batch {
+            layer.sigma.push(s.sigma_m);
+            layer.module.push(s.module);
+            layer.record_of.push(NONE);
+        }
+        self.resplit(&clusters)
+    }
+
+    /// The DBSCAN layer's insert: clusters (the defects when nothing is split).
+    fn insert_clusters(&mut self, batch: &[(LatLon, ObservationKey, u32)]) -> InsertOutcome {
         let base = self.pts.len() as u32;
         let m = self.params.min_pts as u32;
         for (p, key, g) in batch {
@@ -547,6 +690,175 @@ impl FleetClustering {
         outcome
     }
 
+    /// Re-splits every cluster the DBSCAN insert touched and names the parts (the split
+    /// layer's id rules, [`FleetClustering::with_split`]).
+    fn resplit(&mut self, clusters: &InsertOutcome) -> InsertOutcome {
+        let mut touched_clusters: Vec<u32> = clusters
+            .touched
+            .iter()
+            .map(|id| self.resolve_index(self.by_id[id]))
+            .collect();
+        touched_clusters.sort_by_key(|&c| self.defects[c as usize].seq);
+        touched_clusters.dedup();
+        let layer = self.split.as_mut().expect("split layer");
+        // 1. The parts of each touched cluster, in cluster age then canonical order.
+        let mut parts: Vec<Vec<u32>> = Vec::new();
+        for &c in &touched_clusters {
+            let members = &self.defects[c as usize].members;
+            let sightings: Vec<SplitSighting> = members
+                .iter()
+                .map(|&o| {
+                    let p = self.pts[o as usize];
+                    SplitSighting {
+                        at: LatLon::new(p[0].to_degrees(), p[1].to_degrees()),
+                        sigma_m: layer.sigma[o as usize],
+                        module: layer.module[o as usize],
+                    }
+                })
+                .collect();
+            let labels = split_cluster(&sightings, &layer.params);
+            let k = labels.iter().copied().max().map_or(0, |m| m as usize + 1);
+            let mut ps: Vec<Vec<u32>> = vec![Vec::new(); k];
+            for (&o, &l) in members.iter().zip(&labels) {
+                ps[l as usize].push(o);
+            }
+            parts.extend(ps);
+        }
+        // 2. Each part's defect: claimed by the live defects whose founders it holds (the
+        //    oldest wins, the others merge into it), else named after its earliest sighting.
+        let mut outcome = InsertOutcome::default();
+        let mut merged_now: HashMap<u32, u32> = HashMap::new();
+        let mut created: HashSet<u32> = HashSet::new();
+        let mut absorbed_into: HashSet<u32> = HashSet::new();
+        let mut part_record: Vec<u32> = Vec::with_capacity(parts.len());
+        for part in &parts {
+            let mut claims: Vec<u32> = part
+                .iter()
+                .filter_map(|&o| {
+                    let r = *layer.founded.get(&o)?;
+                    layer.records[r as usize].merged_into.is_none().then_some(r)
+                })
+                .collect();
+            claims.sort_by_key(|&r| layer.records[r as usize].seq);
+            let record = match claims.first() {
+                Some(&w) => {
+                    for &r in &claims[1..] {
+                        layer.records[r as usize].merged_into = Some(w);
+                        merged_now.insert(r, w);
+                        absorbed_into.insert(w);
+                        outcome.merges.push(DefectMerge {
+                            from: layer.records[r as usize].id.clone(),
+                            into: layer.records[w as usize].id.clone(),
+                        });
+                    }
+                    w
+                }
+                None => {
+                    let first = *part
+                        .iter()
+                        .min_by(|&&a, &&b| self.keys[a as usize].cmp(&self.keys[b as usize]))
+                        .expect("a part has a sighting");
+                    let k = &self.keys[first as usize];
+                    let id = defect_id(&self.site_id, &k.uav, &k.report_key, &k.detection_id);
+                    match layer.by_id.get(&id) {
+                        Some(&r) => {
+                            layer.records[r as usize].merged_into = None;
+                            outcome.revived.push(id);
+                            created.insert(r);
+                            r
+                        }
+                        None => {
+                            let r = layer.records.len() as u32;
+                            layer.by_id.insert(id.clone(), r);
+                            layer.founded.insert(first, r);
+                            layer.records.push(Record {
+                                id,
+                                seq: layer.next_seq,
+                                members: Vec::new(),
+                                merged_into: None,
+                            });
+                            layer.next_seq += 1;
+                            created.insert(r);
+                            r
+                        }
+                    }
+                }
+            };
+            part_record.push(record);
+        }
+        // 3. Membership: the parts' sightings leave their former defects and join their
+        //    part's; a former sighting that did not follow a merge is a move.
+        let affected: HashSet<u32> = parts.iter().flatten().copied().collect();
+        let mut former: Vec<u32> = affected
+            .iter()
+            .map(|&o| layer.record_of[o as usize])
+            .filter(|&r| r != NONE)
+            .collect();
+        former.sort_unstable();
+        former.dedup();
+        for &r in &former {
+            layer.records[r as usize]
+                .members
+                .retain(|o| !affected.contains(o));
+        }
+        let mut touched: Vec<u32> = former.clone();
+        let mut split_seen: HashSet<u32> = HashSet::new();
+        for (part, &r) in parts.iter().zip(&part_record) {
+            touched.push(r);
+            let mut members = part.clone();
+            members.sort_unstable();
+            for &o in &members {
+                let prev = layer.record_of[o as usize];
+                if prev != NONE {
+                    let via = merged_now.get(&prev).copied().unwrap_or(prev);
+                    if via != r {
+                        outcome.moves.push(ObservationMove {
+                            observation: o,
+                            from: layer.records[prev as usize].id.clone(),
+                            into: layer.records[r as usize].id.clone(),
+                        });
+                        if created.contains(&r) && split_seen.insert(r) {
+                            outcome.splits.push(DefectSplit {
+                                from: layer.records[via as usize].id.clone(),
+                                into: layer.records[r as usize].id.clone(),
+                            });
+                        }
+                    }
+                }
+                layer.record_of[o as usize] = r;
+            }
+            layer.records[r as usize].members.extend(members);
+        }
+        let new_obs = clusters.assignments.len();
+        let base = self.pts.len() - new_obs;
+        outcome.assignments = (base..self.pts.len())
+            .map(|o| {
+                let r = layer.record_of[o];
+                let status = if created.contains(&r) {
+                    AssignmentStatus::New
+                } else if absorbed_into.contains(&r) {
+                    AssignmentStatus::Merged
+                } else {
+                    AssignmentStatus::Joined
+                };
+                Assignment {
+                    defect_id: layer.records[r as usize].id.clone(),
+                    status,
+                }
+            })
+            .collect();
+        let mut ids: Vec<String> = touched
+            .into_iter()
+            .filter(|r| layer.records[*r as usize].merged_into.is_none())
+            .map(|r| layer.records[r as usize].id.clone())
+            .collect();
+        ids.sort_unstable();
+        ids.dedup();
+        outcome.touched = ids;
+        outcome.revived.sort_unstable();
+        outcome
+    }
+
     /// Moves every member of defect `from` into `into` and points `from` at it.
     fn absorb(&mut self, from: u32, into: u32) {
         let members = std::mem::take(&mut self.defects[from as usize].members);
@@ -566,33 +878,57 @@ impl FleetClustering {
 
     /// The live defect an id denotes, following merges; `None` for an unknown id.
     pub fn resolve(&self, id: &str) -> Option<&str> {
+        if let Some(l) = &self.split {
+            let r = l.resolve(*l.by_id.get(id)?);
+            return Some(&l.records[r as usize].id);
+        }
         let d = *self.by_id.get(id)?;
         Some(&self.defects[self.resolve_index(d) as usize].id)
     }
 
     /// The defect id of observation `i`.
     pub fn defect_of(&self, i: u32) -> &str {
+        if let Some(l) = &self.split {
+            return &l.records[l.record_of[i as usize] as usize].id;
+        }
         &self.defects[self.resolve_index(self.defect_of[i as usize]) as usize].id
     }
 
     /// The observations (insertion indices) of a live defect.
     pub fn members(&self, id: &str) -> Option<&[u32]> {
+        if let Some(l) = &self.split {
+            let r = l.resolve(*l.by_id.get(id)?);
+            return Some(&l.records[r as usize].members);
+        }
         let d = *self.by_id.get(id)?;
         let d = self.resolve_index(d);
         Some(&self.defects[d as usize].members)
     }
 
     /// Ids of the live (not merged) defects, oldest first.
-    pub fn live_defects(&self) -> impl Iterator<Item = &str> {
-        self.defects
-            .iter()
-            .filter(|d| d.merged_into.is_none())
-            .map(|d| d.id.as_str())
+    pub fn live_defects(&self) -> Box<dyn Iterator<Item = &str> + '_> {
+        if let Some(l) = &self.split {
+            return Box::new(
+                l.records
+                    .iter()
+                    .filter(|r| r.merged_into.is_none() && !r.members.is_empty())
+                    .map(|r| r.id.as_str()),
+            );
+        }
+        Box::new(
+            self.defects
+                .iter()
+                .filter(|d| d.merged_into.is_none())
+                .map(|d| d.id.as_str()),
+        )
     }
 
     /// One label per observation (a live defect's index): the partition, for comparison
     /// with the batch algorithm.
     pub fn labels(&self) -> Vec<u32> {
+        if let Some(l) = &self.split {
+            return l.record_of.clone();
+        }
         (0..self.pts.len() as u32)
             .map(|i| self.resolve_index(self.defect_of[i as usize]))
             .collect()
@@ -612,4 +948,32 @@ impl FleetClustering {
             })
             .collect()
     }
+}
+
+/// The partition [`FleetClustering`] reaches on these sightings, computed in one batch:
+/// grouped DBSCAN, then, with `split`, each cluster split as the incremental engine splits
+/// it (from the same radians its index keeps). The reference the engine is tested against.
+pub fn batch_partition(
+    sightings: &[Sighting],
+    params: DbscanParams,
+    split: Option<&SplitParams>,
+) -> Result<Vec<u32>, DbscanError> {
+    let pts: Vec<LatLon> = sightings.iter().map(|s| s.at).collect();
+    let groups: Vec<u32> = sightings.iter().map(|s| s.group).collect();
+    let clusters = crate::dbscan::dbscan_haversine_grouped(&pts, Some(&groups), params)?.labels;
+    let Some(split) = split else {
+        return Ok(clusters);
+    };
+    let parts: Vec<SplitSighting> = sightings
+        .iter()
+        .map(|s| SplitSighting {
+            at: LatLon::new(
+                s.at.lat_deg.to_radians().to_degrees(),
+                s.at.lon_deg.to_radians().to_degrees(),
+            ),
+            sigma_m: s.sigma_m,
+            module: s.module,
+        })
+        .collect();
+    Ok(crate::split::split_clusters(&parts, &clusters, split))
 }

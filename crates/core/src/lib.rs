@@ -29,6 +29,7 @@ pub mod geodesy;
 pub mod layout;
 pub mod merge;
 pub mod report;
+pub mod split;
 pub mod taxonomy;
 pub mod topic;
 

@@ -3,8 +3,9 @@
 use chrono::{Duration, TimeZone, Utc};
 use proptest::prelude::*;
 use pvfleet_core::dbscan::{dbscan_haversine, same_partition, DbscanParams};
-use pvfleet_core::fleet::{AssignmentStatus, FleetClustering, ObservationKey};
+use pvfleet_core::fleet::{AssignmentStatus, FleetClustering, ObservationKey, Sighting};
 use pvfleet_core::geodesy::{destination, LatLon};
+use pvfleet_core::split::SplitParams;
 use std::collections::HashSet;
 
 fn key(report: usize, det: usize) -> ObservationKey {
@@ -240,4 +241,130 @@ fn the_index_size_grows_with_the_observations_it_holds() {
         "{per_point} bytes a point"
     );
     assert!(sizes.windows(2).all(|w| w[1] > w[0]), "{sizes:?}");
+}
+
+fn batch_split(all: &[Sighting], params: DbscanParams) -> Vec<u32> {
+    pvfleet_core::fleet::batch_partition(all, params, Some(&SplitParams::default())).unwrap()
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(60))]
+
+    /// Incremental consolidation with the statistical split equals the batch reference
+    /// after every report, and the id rules hold: every sighting's defect is live, an id
+    /// once seen always resolves to a live defect, statuses tell the truth.
+    #[test]
+    fn split_incremental_equals_split_batch(
+        anchor in anchors(),
+        reports in prop::collection::vec(
+            prop::collection::vec((0usize..3, 0.0f64..360.0, 0.0f64..0.6, 0u32..2), 0..16), 1..8),
+        sigma in prop_oneof![Just(0.25), Just(0.5)],
+        module_aware in any::<bool>(),
+    ) {
+        let params = DbscanParams { eps_m: 1.0, min_pts: 2 };
+        let mut fleet = FleetClustering::with_split("s1", params, SplitParams::default()).unwrap();
+        // Three defect sites 1.05 m apart along a row, each sighting scattered around one.
+        let centres = [anchor, destination(anchor, 90.0, 1.05), destination(anchor, 90.0, 2.1)];
+        let mut all: Vec<Sighting> = Vec::new();
+        let mut ever: HashSet<String> = HashSet::new();
+        for (r, pts) in reports.iter().enumerate() {
+            let batch: Vec<Sighting> = pts
+                .iter()
+                .enumerate()
+                .map(|(d, &(c, b, dist, m))| {
+                    let module = c as u32 * 2 + m;
+                    Sighting {
+                        at: destination(centres[c], b, dist),
+                        key: key(r, d),
+                        group: if module_aware { module } else { pvfleet_core::fleet::NO_GROUP },
+                        module: Some(module),
+                        sigma_m: sigma,
+                    }
+                })
+                .collect();
+            let before_live: HashSet<String> = fleet.live_defects().map(String::from).collect();
+            let out = fleet.insert_sightings(&batch);
+            all.extend(batch.iter().cloned());
+            prop_assert_eq!(out.assignments.len(), batch.len());
+            prop_assert!(
+                same_partition(&fleet.labels(), &batch_split(&all, params)),
+                "partition differs after report {}", r
+            );
+            let live: HashSet<String> = fleet.live_defects().map(String::from).collect();
+            for a in &out.assignments {
+                prop_assert!(live.contains(&a.defect_id));
+                if a.status != AssignmentStatus::New {
+                    prop_assert!(before_live.contains(&a.defect_id));
+                }
+            }
+            for m in &out.merges {
+                prop_assert!(!live.contains(&m.from) || out.revived.contains(&m.from));
+                prop_assert!(before_live.contains(&m.from));
+            }
+            for i in 0..all.len() as u32 {
+                prop_assert!(live.contains(fleet.defect_of(i)));
+            }
+            ever.extend(out.assignments.iter().map(|a| a.defect_id.clone()));
+            for id in &ever {
+                let now = fleet.resolve(id);
+                prop_assert!(now.is_some_and(|n| live.contains(n)), "{} resolves to {:?}", id, now);
+            }
+        }
+    }
+}
+
+#[test]
+fn a_split_keeps_the_older_defects_id_and_names_the_new_part_after_its_first_sighting() {
+    let params = DbscanParams {
+        eps_m: 1.0,
+        min_pts: 2,
+    };
+    let mut fleet = FleetClustering::with_split("s1", params, SplitParams::default()).unwrap();
+    let a = LatLon::new(49.4, 26.98);
+    let b = destination(a, 0.0, 1.05);
+    let sight = |p: LatLon, r: usize, d: usize| Sighting {
+        at: p,
+        key: key(r, d),
+        group: pvfleet_core::fleet::NO_GROUP,
+        module: None,
+        sigma_m: 0.25,
+    };
+    // Flight 1 sees A twice and B once; B's one sighting chains into A's cluster.
+    let first = fleet.insert_sightings(&[
+        sight(a, 0, 0),
+        sight(destination(a, 90.0, 0.1), 0, 1),
+        sight(destination(b, 180.0, 0.4), 0, 2),
+    ]);
+    let a_id = first.assignments[0].defect_id.clone();
+    assert!(
+        first.assignments.iter().all(|x| x.defect_id == a_id),
+        "{first:?}"
+    );
+    // Flights 2–4 see B well: it becomes a defect of its own, named after its first sighting.
+    let mut out = Default::default();
+    for r in 1..4 {
+        out = fleet.insert_sightings(&[
+            sight(destination(a, 180.0, 0.05 * r as f64), r, 0),
+            sight(destination(b, 90.0, 0.05 * r as f64), r, 1),
+            sight(destination(b, 0.0, 0.05 * r as f64), r, 2),
+        ]);
+        if !out.splits.is_empty() {
+            break;
+        }
+    }
+    assert_eq!(out.splits.len(), 1, "{out:?}");
+    assert_eq!(out.splits[0].from, a_id);
+    let b_id = fleet.defect_of(2).to_string();
+    assert_ne!(b_id, a_id);
+    assert_eq!(fleet.defect_of(0), a_id);
+    assert_eq!(
+        b_id,
+        pvfleet_core::merge::defect_id("s1", "u1", "r0", "d2"),
+        "the new part is named after its earliest sighting"
+    );
+    assert!(out
+        .moves
+        .iter()
+        .any(|m| m.observation == 2 && m.into == b_id));
+    assert_eq!(fleet.live_defects().count(), 2);
 }

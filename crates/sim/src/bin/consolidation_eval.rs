@@ -9,6 +9,7 @@ use pvfleet_core::dbscan::{dbscan_haversine_grouped, DbscanParams};
 use pvfleet_core::fleet::NO_GROUP;
 use pvfleet_core::geodesy::LatLon;
 use pvfleet_core::layout::ModuleLayout;
+use pvfleet_core::split::{split_cluster, SplitParams, SplitSighting};
 use pvfleet_sim::{score, simulate, synthetic_layout, SimConfig};
 
 #[derive(Clone, Copy)]
@@ -16,6 +17,42 @@ enum Mode {
     Plain,
     Linked,
     Split,
+    Statistical { layout: bool },
+}
+
+/// Plain DBSCAN, then each cluster split by [`split_cluster`] with the stated σ (and the
+/// modules as the prior when `layout`).
+fn statistical(
+    pts: &[LatLon],
+    groups: &[u32],
+    labels: &[u32],
+    sigma: f64,
+    layout: bool,
+) -> Vec<u32> {
+    use std::collections::BTreeMap;
+    let mut clusters: BTreeMap<u32, Vec<usize>> = BTreeMap::new();
+    for (i, &l) in labels.iter().enumerate() {
+        clusters.entry(l).or_default().push(i);
+    }
+    let mut out = vec![0; labels.len()];
+    let mut next = 0;
+    for members in clusters.values() {
+        let s: Vec<SplitSighting> = members
+            .iter()
+            .map(|&i| SplitSighting {
+                at: pts[i],
+                sigma_m: sigma,
+                module: (layout && groups[i] != NO_GROUP).then_some(groups[i]),
+            })
+            .collect();
+        let parts = split_cluster(&s, &SplitParams::default());
+        let k = parts.iter().copied().max().unwrap_or(0) + 1;
+        for (&i, &p) in members.iter().zip(&parts) {
+            out[i] = next + p;
+        }
+        next += k;
+    }
+    out
 }
 
 /// Splits each cluster by module where two or more modules each hold ≥ 2 of its sightings
@@ -119,6 +156,14 @@ fn main() {
                 "module split (a module part needs ≥ 2 sightings and ≥ 25 % of the cluster)",
                 Mode::Split,
             ),
+            (
+                "statistical split (no layout)",
+                Mode::Statistical { layout: false },
+            ),
+            (
+                "statistical split (layout as prior)",
+                Mode::Statistical { layout: true },
+            ),
         ] {
             for eps in [0.5, 1.0, 1.5, 2.0] {
                 let (mut rec, mut dup, mut over, mut fa, mut cl, mut n) = (0.0, 0, 0, 0, 0, 0);
@@ -151,6 +196,9 @@ fn main() {
                                 .labels
                         }
                         Mode::Split => split_by_module(&pts, &groups, &plain()),
+                        Mode::Statistical { layout } => {
+                            statistical(&pts, &groups, &plain(), sigma, layout)
+                        }
                     };
                     let s = score(&obs, &labels, truth.len());
                     rec += s.recall;

@@ -1,0 +1,652 @@
+//! How many distinct defects one DBSCAN cluster holds: a statistical test on its sightings.
+//!
+//! DBSCAN at the paper's ε = 1 m chains the sightings of defects on neighbouring modules
+//! (about 1 m apart) into one cluster; a smaller ε splits one defect's scattered sightings
+//! into several. Each sighting's position error is known (its `pos_sigma_m`, or the site's
+//! default), so a cluster is modelled as a mixture of isotropic Gaussians with those known
+//! variances: only the means and weights are fitted (EM). Components are added one at a
+//! time (each split proposed along a component's principal axis, and, with a module layout,
+//! by the modules its sightings lie on) while the Bayesian information criterion falls, and a
+//! split is kept only when
+//! - every component holds at least `min_sightings` sightings' worth of weight (a defect seen
+//!   once inside another's cluster is a stray sighting, not a second defect), and
+//! - every two means are at least `min_separation_sigma` pooled σ apart (an EM fit of two
+//!   components to one Gaussian converges to means 1.6 σ apart, so 2 σ keeps sampling noise
+//!   from splitting one defect in two), and
+//! - with a layout, no two components lie on the same module. The module a sighting falls on
+//!   is a function of its position, so it is no evidence of its own; the layout enters as the
+//!   prior on the defects instead: at most one per module in a cluster.
+//!
+//! The result depends only on the set of sightings, never on their order (they are sorted
+//! before anything is summed), so an incremental consolidation that re-splits a cluster
+//! whenever it changes gives exactly what a batch run gives.
+
+use crate::geodesy::{LatLon, LocalFrame};
+
+/// The position error assumed where neither the report nor the site says (RTK with attitude
+/// and terrain error), metres per axis.
+pub const DEFAULT_SIGMA_M: f64 = 0.25;
+
+/// One sighting as the split sees it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SplitSighting {
+    /// Reported centroid.
+    pub at: LatLon,
+    /// One-sigma position error per axis, metres (> 0).
+    pub sigma_m: f64,
+    /// The module it lies on, when the site has a layout.
+    pub module: Option<u32>,
+}
+
+/// The split's parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SplitParams {
+    /// Two defects' means must be at least this many pooled σ apart.
+    pub min_separation_sigma: f64,
+    /// Sightings' worth of weight a defect needs.
+    pub min_sightings: f64,
+    /// At most this many defects per cluster.
+    pub max_components: usize,
+    /// Above this many sightings, the cluster is binned (cells of a quarter of the smallest
+    /// σ) before fitting, so a defect seen thousands of times costs its extent, not its
+    /// history.
+    pub max_points: usize,
+}
+
+impl Default for SplitParams {
+    fn default() -> Self {
+        SplitParams {
+            min_separation_sigma: 2.0,
+            min_sightings: 2.0,
+            max_components: 32,
+            max_points: 512,
+        }
+    }
+}
+
+/// A (possibly binned) weighted point in local metres.
+#[derive(Debug, Clone, Copy)]
+struct Pt {
+    x: f64,
+    y: f64,
+    /// σ², m².
+    var: f64,
+    w: f64,
+    module: Option<u32>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Comp {
+    x: f64,
+    y: f64,
+    pi: f64,
+}
+
+/// A fitted mixture.
+#[derive(Debug, Clone)]
+struct Fit {
+    comps: Vec<Comp>,
+    log_lik: f64,
+    /// Responsibilities, point-major (`n × k`).
+    resp: Vec<f64>,
+}
+
+const MAX_ITER: usize = 60;
+const TOL: f64 = 1e-7;
+
+/// Log-density of a point under one component (isotropic, known variance).
+fn log_phi(p: &Pt, c: &Comp) -> f64 {
+    let d2 = (p.x - c.x).powi(2) + (p.y - c.y).powi(2);
+    -d2 / (2.0 * p.var) - (2.0 * std::f64::consts::PI * p.var).ln()
+}
+
+/// EM for the means and weights from these starting means.
+fn em(pts: &[Pt], start: &[Comp]) -> Fit {
+    let k = start.len();
+    let n = pts.len();
+    let mut comps = start.to_vec();
+    let mut resp = vec![0.0; n * k];
+    let mut prev = f64::NEG_INFINITY;
+    let mut log_lik = prev;
+    let mut lp = vec![0.0; k];
+    for _ in 0..MAX_ITER {
+        // E step.
+        log_lik = 0.0;
+        for (i, p) in pts.iter().enumerate() {
+            let mut m = f64::NEG_INFINITY;
+            for (j, c) in comps.iter().enumerate() {
+                lp[j] = c.pi.max(1e-300).ln() + log_phi(p, c);
+                m = m.max(lp[j]);
+            }
+            let s: f64 = lp.iter().map(|v| (v - m).exp()).sum();
+            let lse = m + s.ln();
+            log_lik += p.w * lse;
+            for j in 0..k {
+                resp[i * k + j] = (lp[j] - lse).exp();
+            }
+        }
+        // M step: precision-weighted means, weights by responsibility.
+        let total: f64 = pts.iter().map(|p| p.w).sum();
+        for (j, c) in comps.iter_mut().enumerate() {
+            let (mut sw, mut sx, mut sy, mut sr) = (0.0, 0.0, 0.0, 0.0);
+            for (i, p) in pts.iter().enumerate() {
+                let r = resp[i * k + j] * p.w;
+                sr += r;
+                let a = r / p.var;
+                sw += a;
+                sx += a * p.x;
+                sy += a * p.y;
+            }
+            if sw > 0.0 {
+                c.x = sx / sw;
+                c.y = sy / sw;
+            }
+            c.pi = sr / total;
+        }
+        if (log_lik - prev).abs() <= TOL * log_lik.abs().max(1.0) {
+            break;
+        }
+        prev = log_lik;
+    }
+    Fit {
+        comps,
+        log_lik,
+        resp,
+    }
+}
+
+fn bic(fit: &Fit, n_eff: f64) -> f64 {
+    let k = fit.comps.len() as f64;
+    -2.0 * fit.log_lik + (3.0 * k - 1.0) * n_eff.ln()
+}
+
+/// The component each point is assigned to (largest responsibility, ties to the lower).
+fn hard(fit: &Fit, n: usize) -> Vec<usize> {
+    let k = fit.comps.len();
+    (0..n)
+        .map(|i| {
+            let row = &fit.resp[i * k..(i + 1) * k];
+            let mut best = 0;
+            for j in 1..k {
+                if row[j] > row[best] {
+                    best = j;
+                }
+            }
+            best
+        })
+        .collect()
+}
+
+/// Whether a fit satisfies the constraints a split must meet.
+fn admissible(pts: &[Pt], fit: &Fit, params: &SplitParams) -> bool {
+    let k = fit.comps.len();
+    let mut weight = vec![0.0; k];
+    let mut var = vec![0.0; k];
+    for (i, p) in pts.iter().enumerate() {
+        for j in 0..k {
+            let r = fit.resp[i * k + j] * p.w;
+            weight[j] += r;
+            var[j] += r * p.var;
+        }
+    }
+    if weight.iter().any(|&w| w < params.min_sightings) {
+        return false;
+    }
+    for a in 0..k {
+        for b in a + 1..k {
+            let pooled = ((var[a] / weight[a] + var[b] / weight[b]) / 2.0).sqrt();
+            let d = ((fit.comps[a].x - fit.comps[b].x).powi(2)
+                + (fit.comps[a].y - fit.comps[b].y).powi(2))
+            .sqrt();
+            if d < params.min_separation_sigma * pooled {
+                return false;
+            }
+        }
+    }
+    // With a layout: at most one defect per module (the module holding most of a
+    // component's weight is where it lies).
+    let assign = hard(fit, pts.len());
+    let mut modules: Vec<Vec<(u32, f64)>> = vec![Vec::new(); k];
+    for (p, &j) in pts.iter().zip(&assign) {
+        if let Some(m) = p.module {
+            match modules[j].iter_mut().find(|(g, _)| *g == m) {
+                Some(e) => e.1 += p.w,
+                None => modules[j].push((m, p.w)),
+            }
+        }
+    }
+    let mut homes: Vec<u32> = modules
+        .iter()
+        .filter_map(|v| {
+            v.iter()
+                .max_by(|a, b| a.1.total_cmp(&b.1).then(b.0.cmp(&a.0)))
+                .map(|e| e.0)
+        })
+        .collect();
+    let before = homes.len();
+    homes.sort_unstable();
+    homes.dedup();
+    homes.len() == before && assign_counts_ok(&assign, k)
+}
+
+/// Every component keeps at least one point after hard assignment.
+fn assign_counts_ok(assign: &[usize], k: usize) -> bool {
+    let mut seen = vec![false; k];
+    for &j in assign {
+        seen[j] = true;
+    }
+    seen.iter().all(|&s| s)
+}
+
+/// Starting means for splitting component `c` of `fit` in two along its principal axis.
+fn principal_split(pts: &[Pt], fit: &Fit, c: usize) -> Option<[Comp; 2]> {
+    let k = fit.comps.len();
+    let (mut sw, mut sx, mut sy) = (0.0, 0.0, 0.0);
+    for (i, p) in pts.iter().enumerate() {
+        let r = fit.resp[i * k + c] * p.w;
+        sw += r;
+        sx += r * p.x;
+        sy += r * p.y;
+    }
+    if sw <= 0.0 {
+        return None;
+    }
+    let (mx, my) = (sx / sw, sy / sw);
+    let (mut cxx, mut cxy, mut cyy) = (0.0, 0.0, 0.0);
+    for (i, p) in pts.iter().enumerate() {
+        let r = fit.resp[i * k + c] * p.w;
+        let (dx, dy) = (p.x - mx, p.y - my);
+        cxx += r * dx * dx;
+        cxy += r * dx * dy;
+        cyy += r * dy * dy;
+    }
+    let (cxx, cxy, cyy) = (cxx / sw, cxy / sw, cyy / sw);
+    // The largest eigenvalue of the 2 × 2 covariance and its eigenvector.
+    let tr = cxx + cyy;
+    let det = cxx * cyy - cxy * cxy;
+    let l1 = tr / 2.0 + ((tr * tr / 4.0 - det).max(0.0)).sqrt();
+    if l1 <= 0.0 {
+        return None;
+    }
+    let (vx, vy) = if cxy.abs() > 1e-12 {
+        (l1 - cyy, cxy)
+    } else if cxx >= cyy {
+        (1.0, 0.0)
+    } else {
+        (0.0, 1.0)
+    };
+    let norm = (vx * vx + vy * vy).sqrt();
+    let s = 0.8 * l1.sqrt() / norm;
+    let pi = fit.comps[c].pi / 2.0;
+    Some([
+        Comp {
+            x: mx - s * vx,
+            y: my - s * vy,
+            pi,
+        },
+        Comp {
+            x: mx + s * vx,
+            y: my + s * vy,
+            pi,
+        },
+    ])
+}
+
+/// Starting means for splitting component `c` by the modules its points lie on (one per
+/// module that holds at least `min_sightings` of them).
+fn module_split(pts: &[Pt], fit: &Fit, c: usize, params: &SplitParams) -> Option<Vec<Comp>> {
+    let assign = hard(fit, pts.len());
+    let mut groups: Vec<(u32, f64, f64, f64)> = Vec::new();
+    for (p, &j) in pts.iter().zip(&assign) {
+        let (Some(m), true) = (p.module, j == c) else {
+            continue;
+        };
+        match groups.iter_mut().find(|g| g.0 == m) {
+            Some(g) => {
+                g.1 += p.w;
+                g.2 += p.w * p.x;
+                g.3 += p.w * p.y;
+            }
+            None => groups.push((m, p.w, p.w * p.x, p.w * p.y)),
+        }
+    }
+    groups.retain(|g| g.1 >= params.min_sightings);
+    if groups.len() < 2 {
+        return None;
+    }
+    groups.sort_by_key(|g| g.0);
+    let pi = fit.comps[c].pi / groups.len() as f64;
+    Some(
+        groups
+            .iter()
+            .map(|g| Comp {
+                x: g.2 / g.1,
+                y: g.3 / g.1,
+                pi,
+            })
+            .collect(),
+    )
+}
+
+/// The sightings' indices sorted by coordinates, σ and module.
+fn canonical_order(sightings: &[SplitSighting]) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..sightings.len()).collect();
+    let key = |s: &SplitSighting| (s.at.lat_deg, s.at.lon_deg, s.sigma_m, s.module);
+    order.sort_by(|&a, &b| {
+        let (ka, kb) = (key(&sightings[a]), key(&sightings[b]));
+        ka.0.total_cmp(&kb.0)
+            .then(ka.1.total_cmp(&kb.1))
+            .then(ka.2.total_cmp(&kb.2))
+            .then(ka.3.cmp(&kb.3))
+    });
+    order
+}
+
+/// Canonical order of the input and local coordinates (anchored on the first point in that
+/// order), binned when there are many.
+fn prepare(sightings: &[SplitSighting], params: &SplitParams) -> (Vec<Pt>, Vec<usize>, Vec<usize>) {
+    let order = canonical_order(sightings);
+    let frame = LocalFrame::new(sightings[order[0]].at);
+    let raw: Vec<Pt> = order
+        .iter()
+        .map(|&i| {
+            let s = &sightings[i];
+            let (x, y) = frame.to_local(s.at);
+            Pt {
+                x,
+                y,
+                var: s.sigma_m * s.sigma_m,
+                w: 1.0,
+                module: s.module,
+            }
+        })
+        .collect();
+    // `bin_of[r]`: the point (or bin) the r-th sorted sighting went to.
+    if raw.len() <= params.max_points {
+        let bins = (0..raw.len()).collect();
+        return (raw, bins, order);
+    }
+    let cell = raw.iter().map(|p| p.var.sqrt()).fold(f64::MAX, f64::min) / 4.0;
+    let mut index: std::collections::BTreeMap<(i64, i64, Option<u32>), usize> =
+        std::collections::BTreeMap::new();
+    let mut bins: Vec<Pt> = Vec::new();
+    let mut bin_of = Vec::with_capacity(raw.len());
+    for p in &raw {
+        let k = (
+            (p.x / cell).floor() as i64,
+            (p.y / cell).floor() as i64,
+            p.module,
+        );
+        let b = *index.entry(k).or_insert_with(|| {
+            bins.push(Pt {
+                x: 0.0,
+                y: 0.0,
+                var: 0.0,
+                w: 0.0,
+                module: p.module,
+            });
+            bins.len() - 1
+        });
+        let t = &mut bins[b];
+        t.x += p.x;
+        t.y += p.y;
+        t.var += p.var;
+        t.w += 1.0;
+        bin_of.push(b);
+    }
+    for t in &mut bins {
+        t.x /= t.w;
+        t.y /= t.w;
+        t.var /= t.w;
+    }
+    (bins, bin_of, order)
+}
+
+/// Splits one cluster: a label per sighting (`0..k`, in input order), the same label for the
+/// sightings of one defect. Labels are numbered by the component's first sighting in the
+/// canonical (coordinate) order, so they too do not depend on the input order.
+pub fn split_cluster(sightings: &[SplitSighting], params: &SplitParams) -> Vec<u32> {
+    let n = sightings.len();
+    if (n as f64) < 2.0 * params.min_sightings || n < 2 {
+        return vec![0; n];
+    }
+    let (pts, bin_of, order) = prepare(sightings, params);
+    let n_eff: f64 = pts.iter().map(|p| p.w).sum();
+    let (sx, sy) = pts.iter().fold((0.0, 0.0), |a, p| {
+        (a.0 + p.w * p.x / p.var, a.1 + p.w * p.y / p.var)
+    });
+    let sp: f64 = pts.iter().map(|p| p.w / p.var).sum();
+    let mut best = em(
+        &pts,
+        &[Comp {
+            x: sx / sp,
+            y: sy / sp,
+            pi: 1.0,
+        }],
+    );
+    let mut best_bic = bic(&best, n_eff);
+    while best.comps.len() < params.max_components {
+        let mut winner: Option<(f64, Fit)> = None;
+        for c in 0..best.comps.len() {
+            let mut proposals: Vec<Vec<Comp>> = Vec::new();
+            if let Some(two) = principal_split(&pts, &best, c) {
+                proposals.push(two.to_vec());
+            }
+            if let Some(parts) = module_split(&pts, &best, c, params) {
+                proposals.push(parts);
+            }
+            for parts in proposals {
+                if best.comps.len() - 1 + parts.len() > params.max_components {
+                    continue;
+                }
+                let mut start: Vec<Comp> = best.comps.clone();
+                start.splice(c..=c, parts);
+                let fit = em(&pts, &start);
+                let b = bic(&fit, n_eff);
+                if b < best_bic
+                    && winner.as_ref().is_none_or(|(wb, _)| b < *wb)
+                    && admissible(&pts, &fit, params)
+                {
+                    winner = Some((b, fit));
+                }
+            }
+        }
+        match winner {
+            Some((b, fit)) => {
+                best_bic = b;
+                best = fit;
+            }
+            None => break,
+        }
+    }
+    // Labels in canonical order of each component's first point.
+    let assign = hard(&best, pts.len());
+    let mut renumber: Vec<Option<u32>> = vec![None; best.comps.len()];
+    let mut next = 0;
+    let mut label_of_bin = Vec::with_capacity(pts.len());
+    for &j in &assign {
+        let l = *renumber[j].get_or_insert_with(|| {
+            next += 1;
+            next - 1
+        });
+        label_of_bin.push(l);
+    }
+    // Back to input order: the r-th sorted sighting is `order[r]`.
+    let mut labels = vec![0; n];
+    for (r, &i) in order.iter().enumerate() {
+        labels[i] = label_of_bin[bin_of[r]];
+    }
+    labels
+}
+
+/// Splits every cluster of a clustering (`labels`, one per sighting): the batch reference
+/// of the incremental consolidation, and what the evaluation runs. Returns one label per
+/// sighting; sightings of one defect share it.
+pub fn split_clusters(
+    sightings: &[SplitSighting],
+    labels: &[u32],
+    params: &SplitParams,
+) -> Vec<u32> {
+    assert_eq!(sightings.len(), labels.len());
+    let mut clusters: std::collections::BTreeMap<u32, Vec<usize>> = Default::default();
+    for (i, &l) in labels.iter().enumerate() {
+        clusters.entry(l).or_default().push(i);
+    }
+    let mut out = vec![0; labels.len()];
+    let mut next = 0;
+    for members in clusters.values() {
+        let s: Vec<SplitSighting> = members.iter().map(|&i| sightings[i]).collect();
+        let parts = split_cluster(&s, params);
+        let k = parts.iter().copied().max().map_or(0, |m| m + 1);
+        for (&i, &p) in members.iter().zip(&parts) {
+            out[i] = next + p;
+        }
+        next += k;
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geodesy::destination;
+
+    fn gauss(state: &mut u64) -> f64 {
+        // Box–Muller on a 64-bit LCG: deterministic test noise.
+        let mut u = || {
+            *state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((*state >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+        };
+        let (a, b) = (u(), u());
+        (-2.0 * a.ln()).sqrt() * (2.0 * std::f64::consts::PI * b).cos()
+    }
+
+    fn around(c: LatLon, n: usize, sigma: f64, seed: &mut u64) -> Vec<SplitSighting> {
+        let f = LocalFrame::new(c);
+        (0..n)
+            .map(|_| SplitSighting {
+                at: f.to_geo((gauss(seed) * sigma, gauss(seed) * sigma)),
+                sigma_m: sigma,
+                module: None,
+            })
+            .collect()
+    }
+
+    fn parts(labels: &[u32]) -> usize {
+        labels.iter().copied().max().map_or(0, |m| m as usize + 1)
+    }
+
+    #[test]
+    fn two_defects_a_metre_apart_are_two_and_one_defect_stays_one() {
+        let a = LatLon::new(49.4, 26.98);
+        let b = destination(a, 0.0, 1.05);
+        let (mut one_kept, mut two_found) = (0, 0);
+        for trial in 0..50u64 {
+            let mut seed = trial * 7919 + 1;
+            let single = around(a, 9, 0.25, &mut seed);
+            one_kept += usize::from(parts(&split_cluster(&single, &SplitParams::default())) == 1);
+            let mut pair = around(a, 9, 0.25, &mut seed);
+            pair.extend(around(b, 9, 0.25, &mut seed));
+            let labels = split_cluster(&pair, &SplitParams::default());
+            if parts(&labels) == 2 {
+                // And each part is (mostly) one defect's.
+                let first: Vec<u32> = labels[..9].to_vec();
+                let zeros = first.iter().filter(|&&l| l == 0).count();
+                let major = zeros.max(9 - zeros);
+                assert!(major >= 7, "trial {trial}: {labels:?}");
+                two_found += 1;
+            }
+        }
+        assert!(one_kept >= 48, "one defect kept whole in {one_kept}/50");
+        assert!(two_found >= 48, "two defects found in {two_found}/50");
+    }
+
+    #[test]
+    fn a_stray_sighting_is_not_a_defect_and_close_means_are_one() {
+        let a = LatLon::new(-33.9, 18.4);
+        let mut seed = 42;
+        let mut s = around(a, 10, 0.25, &mut seed);
+        s.push(SplitSighting {
+            at: destination(a, 90.0, 1.0),
+            sigma_m: 0.25,
+            module: None,
+        });
+        assert_eq!(parts(&split_cluster(&s, &SplitParams::default())), 1);
+        // Two defects 0.3 m apart (1.2 σ) cannot be told apart: one.
+        let mut close = around(a, 10, 0.25, &mut seed);
+        close.extend(around(destination(a, 0.0, 0.3), 10, 0.25, &mut seed));
+        assert_eq!(parts(&split_cluster(&close, &SplitParams::default())), 1);
+    }
+
+    #[test]
+    fn with_a_layout_two_parts_on_one_module_are_one_defect() {
+        let a = LatLon::new(49.4, 26.98);
+        let b = destination(a, 90.0, 1.2);
+        let mut seed = 5;
+        let mut s = around(a, 12, 0.25, &mut seed);
+        s.extend(around(b, 12, 0.25, &mut seed));
+        assert_eq!(parts(&split_cluster(&s, &SplitParams::default())), 2);
+        let on_one: Vec<SplitSighting> = s
+            .iter()
+            .map(|x| SplitSighting {
+                module: Some(7),
+                ..*x
+            })
+            .collect();
+        assert_eq!(parts(&split_cluster(&on_one, &SplitParams::default())), 1);
+    }
+
+    #[test]
+    fn the_position_error_decides_what_is_separable() {
+        // The same two groups 1.05 m apart: two defects at RTK accuracy, one at 1 m.
+        let a = LatLon::new(10.0, 100.0);
+        let b = destination(a, 45.0, 1.05);
+        let mut seed = 9;
+        let mut s = around(a, 9, 0.25, &mut seed);
+        s.extend(around(b, 9, 0.25, &mut seed));
+        assert_eq!(parts(&split_cluster(&s, &SplitParams::default())), 2);
+        let vague: Vec<SplitSighting> = s
+            .iter()
+            .map(|x| SplitSighting { sigma_m: 1.0, ..*x })
+            .collect();
+        assert_eq!(parts(&split_cluster(&vague, &SplitParams::default())), 1);
+    }
+
+    #[test]
+    fn a_defect_seen_thousands_of_times_is_binned_and_stays_one() {
+        let a = LatLon::new(49.4, 26.98);
+        let mut seed = 3;
+        let s = around(a, 5000, 0.25, &mut seed);
+        assert_eq!(parts(&split_cluster(&s, &SplitParams::default())), 1);
+        let mut two = s.clone();
+        two.extend(around(destination(a, 0.0, 1.05), 5000, 0.25, &mut seed));
+        let labels = split_cluster(&two, &SplitParams::default());
+        assert_eq!(parts(&labels), 2);
+        let wrong = labels[..5000].iter().filter(|&&l| l != labels[0]).count();
+        assert!(wrong < 100, "{wrong} of 5000 sightings misassigned");
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+
+        #[test]
+        fn the_split_does_not_depend_on_the_order(
+            pts in proptest::collection::vec((0.0f64..360.0, 0.0f64..2.5, 0u32..3), 1..40),
+            rot in 0usize..40,
+        ) {
+            let a = LatLon::new(49.4, 26.98);
+            let s: Vec<SplitSighting> = pts
+                .iter()
+                .map(|&(b, d, m)| SplitSighting { at: destination(a, b, d), sigma_m: 0.25, module: Some(m) })
+                .collect();
+            let labels = split_cluster(&s, &SplitParams::default());
+            let mut r = s.clone();
+            r.rotate_left(rot % s.len());
+            let mut back = split_cluster(&r, &SplitParams::default());
+            back.rotate_right(rot % s.len());
+            proptest::prop_assert!(crate::dbscan::same_partition(&labels, &back));
+        }
+    }
+}
