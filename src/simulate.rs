@@ -535,7 +535,11 @@ pub async fn simulate(args: &SimulateArgs) -> anyhow::Result<SimulationSummary> 
             &DetectorModel::default(),
             &mut frng,
         );
-        let merged = dedup_onboard(&f.detections, DbscanParams::default());
+        let merged = dedup_onboard(
+            &f.detections,
+            DbscanParams::default(),
+            Some(f.frame_sigma_m),
+        );
         for m in &merged {
             if let Some(t) = m.truth {
                 if !sent_truths.insert(t) {

@@ -265,7 +265,11 @@ fn fleet_reports(site: &str, uavs: &[String]) -> Vec<Vec<Value>> {
                 &DetectorModel::default(),
                 &mut rng,
             );
-            let merged = dedup_onboard(&f.detections, DbscanParams::default());
+            let merged = dedup_onboard(
+                &f.detections,
+                DbscanParams::default(),
+                Some(f.frame_sigma_m),
+            );
             reports(site, uav, &format!("{uav}-soak"), start, &f, &merged, 50)
                 .iter()
                 .filter_map(|r| serde_json::from_str(r).ok())

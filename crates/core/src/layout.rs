@@ -272,15 +272,14 @@ mod tests {
     }
 
     #[test]
-    fn the_real_pampa_layout_reads_when_shared_data_is_present() {
+    fn the_real_pampa_layout_reads() {
         let path = concat!(
             env!("CARGO_MANIFEST_DIR"),
-            "/../../../shared/data/pampa-layout/Paneles_BP-A-1.kml"
+            "/../../tests/data/pampa-layout/Paneles_BP-A-1.kml"
         );
-        let Ok(text) = std::fs::read_to_string(path) else {
-            // shared/ sits beside every checkout here and in CI; a user's clone may lack it.
-            return;
-        };
+        // The data ships with the repository: missing data fails the test.
+        let text = std::fs::read_to_string(path)
+            .unwrap_or_else(|e| panic!("cannot read the Pampa layout at {path}: {e}"));
         let l = ModuleLayout::from_kml(&text).unwrap();
         assert_eq!(l.modules().len(), 2560);
         assert_eq!(l.modules()[0].id, "001_001");

@@ -126,15 +126,18 @@ struct FlownFlight {
     member_truths: Vec<Vec<Option<u32>>>,
 }
 
-fn onboard(flight: Flight, eps_m: f64) -> FlownFlight {
+/// Onboard de-duplication of one flight: DBSCAN at `eps_m`, then, with `split`, each
+/// cluster split by the flight's frame scatter (as the product's onboard stage does).
+fn onboard(flight: Flight, eps_m: f64, split: bool) -> FlownFlight {
     let params = DbscanParams { eps_m, min_pts: 2 };
-    let merged = dedup_onboard(&flight.detections, params);
+    let sigma = split.then_some(flight.frame_sigma_m);
+    let merged = dedup_onboard(&flight.detections, params, sigma);
     // The same clustering again for the member truths (dedup_onboard keeps the majority).
-    let pts: Vec<LatLon> = flight.detections.iter().map(|d| d.centroid).collect();
     let mut member_truths: Vec<Vec<Option<u32>>> = Vec::new();
-    if let Ok(c) = dbscan_haversine(&pts, params) {
-        member_truths = vec![Vec::new(); c.n_clusters];
-        for (i, &l) in c.labels.iter().enumerate() {
+    if let Some(labels) = crate::flight::onboard_labels(&flight.detections, params, sigma) {
+        let n = labels.iter().copied().max().map_or(0, |m| m as usize + 1);
+        member_truths = vec![Vec::new(); n];
+        for (i, &l) in labels.iter().enumerate() {
             member_truths[l as usize].push(flight.detections[i].truth);
         }
         member_truths.retain(|m| !m.is_empty());
@@ -144,6 +147,57 @@ fn onboard(flight: Flight, eps_m: f64) -> FlownFlight {
         merged,
         member_truths,
     }
+}
+
+/// The service's consolidation of every flight's onboard records (DBSCAN at `eps_m`, then
+/// the statistical split with each flight's stated position error): a label per record, in
+/// flight then record order.
+fn service_labels(flights: &[FlownFlight], eps_m: f64) -> Option<Vec<u32>> {
+    let sightings: Vec<pvfleet_core::fleet::Sighting> = flights
+        .iter()
+        .enumerate()
+        .flat_map(|(k, f)| {
+            f.merged
+                .iter()
+                .enumerate()
+                .map(move |(i, m)| pvfleet_core::fleet::Sighting {
+                    at: m.centroid,
+                    key: pvfleet_core::fleet::ObservationKey {
+                        captured: chrono::DateTime::UNIX_EPOCH,
+                        uav: String::new(),
+                        report_key: k.to_string(),
+                        detection_id: i.to_string(),
+                    },
+                    group: pvfleet_core::fleet::NO_GROUP,
+                    module: None,
+                    sigma_m: f.flight.stated_sigma_m,
+                })
+        })
+        .collect();
+    pvfleet_core::fleet::batch_partition(
+        &sightings,
+        DbscanParams { eps_m, min_pts: 2 },
+        Some(&pvfleet_core::split::SplitParams::default()),
+    )
+    .ok()
+}
+
+/// [`service_labels`]' records as member-truth lists.
+fn consolidate_split(flights: &[FlownFlight], eps_m: f64) -> Vec<Vec<Option<u32>>> {
+    let truths: Vec<&[Option<u32>]> = flights
+        .iter()
+        .flat_map(|f| f.member_truths.iter().map(|t| &t[..]))
+        .collect();
+    let Some(labels) = service_labels(flights, eps_m) else {
+        return Vec::new();
+    };
+    let n = labels.iter().copied().max().map_or(0, |m| m as usize + 1);
+    let mut out = vec![Vec::new(); n];
+    for (i, &l) in labels.iter().enumerate() {
+        out[l as usize].extend_from_slice(truths[i]);
+    }
+    out.retain(|m| !m.is_empty());
+    out
 }
 
 /// Fleet consolidation of every flight's onboard records: records as member-truth lists.
@@ -184,9 +238,11 @@ pub struct EvidenceScore {
     pub seen_actionable: usize,
 }
 
-/// Consolidates the flights' onboard records at `eps_m` and assesses each cluster's evidence
-/// from the flights that saw it, the flights whose frames imaged its place, and its frame
-/// counts (as the service does from the reports' coverage and frame counts).
+/// Consolidates the flights' onboard records as the service does (DBSCAN at `eps_m`, then
+/// the statistical split with each flight's stated position error) and assesses each
+/// defect's evidence from the flights that saw it, the flights whose frames imaged its
+/// place, and its frame counts (as the service does from the reports' coverage and frame
+/// counts).
 fn evidence_score(flights: &[FlownFlight], eps_m: f64) -> EvidenceScore {
     use pvfleet_core::evidence::{assess, EvidenceCounts, EvidenceParams, EvidenceState};
     let mut pts = Vec::new();
@@ -197,11 +253,12 @@ fn evidence_score(flights: &[FlownFlight], eps_m: f64) -> EvidenceScore {
             owner.push((k, i));
         }
     }
-    let Ok(c) = dbscan_haversine(&pts, DbscanParams { eps_m, min_pts: 2 }) else {
+    let Some(labels) = service_labels(flights, eps_m) else {
         return EvidenceScore::default();
     };
-    let mut members: Vec<Vec<usize>> = vec![Vec::new(); c.n_clusters];
-    for (i, &l) in c.labels.iter().enumerate() {
+    let n = labels.iter().copied().max().map_or(0, |m| m as usize + 1);
+    let mut members: Vec<Vec<usize>> = vec![Vec::new(); n];
+    for (i, &l) in labels.iter().enumerate() {
         members[l as usize].push(i);
     }
     let mut s = EvidenceScore::default();
@@ -298,7 +355,7 @@ fn campaign(
             &DetectorModel::default(),
             &mut rng,
         );
-        flights.push(onboard(f, eps_m));
+        flights.push(onboard(f, eps_m, true));
         progress(&format!("flight {} of {n_flights}", k + 1));
     }
     Campaign {
@@ -310,7 +367,7 @@ fn campaign(
 /// The three stages' scores of a campaign, each over the whole fleet's output: every
 /// frame detection; every flight's onboard records together (what concatenating the
 /// flights' reports gives); the consolidated defects.
-fn stages(c: &Campaign, fleet_eps_m: f64) -> [StageScore; 3] {
+fn stages(c: &Campaign, fleet_eps_m: f64) -> [StageScore; 4] {
     let frames: Vec<[Option<u32>; 1]> = c
         .flights
         .iter()
@@ -324,7 +381,9 @@ fn stages(c: &Campaign, fleet_eps_m: f64) -> [StageScore; 3] {
     );
     let fleet_records = consolidate(&c.flights, fleet_eps_m);
     let fleet = score_records(fleet_records.iter().map(|m| &m[..]));
-    [raw, onboard, fleet]
+    let split_records = consolidate_split(&c.flights, fleet_eps_m);
+    let split = score_records(split_records.iter().map(|m| &m[..]));
+    [raw, onboard, fleet, split]
 }
 
 /// Everything `pvfleet eval` writes.
@@ -387,7 +446,8 @@ pub fn run(cfg: &EvalConfig, progress: &mut dyn FnMut(&str)) -> EvalOutput {
         for (name, s) in [
             "per-frame detections (raw)",
             "onboard de-dup (every flight's reports)",
-            "fleet consolidation (all flights)",
+            "fleet consolidation (all flights), DBSCAN only",
+            "fleet consolidation, DBSCAN + statistical split (the service)",
         ]
         .iter()
         .zip(st)
@@ -429,7 +489,7 @@ pub fn run(cfg: &EvalConfig, progress: &mut dyn FnMut(&str)) -> EvalOutput {
         let flights: Vec<FlownFlight> = c
             .flights
             .iter()
-            .map(|f| onboard(f.flight.clone(), eps))
+            .map(|f| onboard(f.flight.clone(), eps, false))
             .collect();
         let onboard_n: usize = flights.iter().map(|f| f.merged.len()).sum();
         let recs = consolidate(&flights, eps);
@@ -439,7 +499,7 @@ pub fn run(cfg: &EvalConfig, progress: &mut dyn FnMut(&str)) -> EvalOutput {
         let g_flights: Vec<FlownFlight> = gnss
             .flights
             .iter()
-            .map(|f| onboard(f.flight.clone(), eps))
+            .map(|f| onboard(f.flight.clone(), eps, false))
             .collect();
         let g_recs = consolidate(&g_flights, eps);
         let g = score_records(g_recs.iter().map(|m| &m[..]));
@@ -736,17 +796,21 @@ mod tests {
         assert!(share > 0.8, "{rtk}");
         assert_eq!(out.eps_csv.lines().count(), 13);
         assert!(out.eps_svg.contains("duplicates left"));
-        // Raw Dup-FP is high (overlapping frames), onboard de-dup cuts it, fleet more.
+        // Raw Dup-FP is high (overlapping frames), onboard de-dup cuts it, fleet more, and
+        // the split keeps it there while recall is no lower than DBSCAN alone.
         let section_1 = out.markdown.split("#### 2.").next().unwrap();
-        let rates: Vec<f64> = section_1
+        let rows: Vec<Vec<String>> = section_1
             .lines()
             .filter(|l| l.starts_with("| RTK |"))
-            .map(|l| l.split('|').nth(5).unwrap().trim().parse().unwrap())
+            .map(|l| l.split('|').map(|c| c.trim().to_string()).collect())
             .collect();
-        assert_eq!(rates.len(), 3);
+        let rates: Vec<f64> = rows.iter().map(|r| r[5].parse().unwrap()).collect();
+        let recall: Vec<f64> = rows.iter().map(|r| r[8].parse().unwrap()).collect();
+        assert_eq!(rates.len(), 4);
         assert!(
-            rates[0] > 0.5 && rates[1] < rates[0] && rates[2] < rates[1],
+            rates[0] > 0.5 && rates[1] < rates[0] && rates[2] < rates[1] && rates[3] <= rates[1],
             "{rates:?}"
         );
+        assert!(recall[3] >= recall[2], "{recall:?}");
     }
 }

@@ -397,6 +397,13 @@ pub struct Flight {
     pub in_view: u64,
     /// Of those, detected.
     pub detected_in_view: u64,
+    /// The position error the UAV states for its detections (`pos_sigma_m`): its per-flight
+    /// GNSS error and per-frame attitude and pixel error together, m per axis.
+    pub stated_sigma_m: f64,
+    /// The scatter of one defect's frame detections within the flight (attitude and pixel
+    /// error; the GNSS bias is common to the flight), m per axis: what onboard
+    /// de-duplication splits clusters by.
+    pub frame_sigma_m: f64,
 }
 
 /// Ambient module temperature the ΔT adds to, °C.
@@ -445,6 +452,8 @@ pub fn fly(
         detections: Vec::new(),
         in_view: 0,
         detected_in_view: 0,
+        stated_sigma_m: (bias_sigma * bias_sigma + frame_sigma * frame_sigma).sqrt(),
+        frame_sigma_m: frame_sigma,
     };
     let mut t = 0.0;
     for line in 0..lines {
@@ -604,15 +613,49 @@ pub struct MergedDetection {
     pub t_s: f64,
 }
 
-/// The onboard de-duplication: haversine DBSCAN over the flight's frame detections, every
-/// cluster (noise singletons included) merged into one detection.
-pub fn dedup_onboard(dets: &[FrameDetection], params: DbscanParams) -> Vec<MergedDetection> {
+/// The onboard clustering of one flight's frame detections: DBSCAN, then, with
+/// `split_sigma_m`, each cluster split into the defects it holds by that scatter
+/// ([`pvfleet_core::split`]). A label per detection; `None` for unusable parameters.
+pub fn onboard_labels(
+    dets: &[FrameDetection],
+    params: DbscanParams,
+    split_sigma_m: Option<f64>,
+) -> Option<Vec<u32>> {
     let points: Vec<LatLon> = dets.iter().map(|d| d.centroid).collect();
-    let Ok(c) = dbscan_haversine(&points, params) else {
+    let c = dbscan_haversine(&points, params).ok()?;
+    Some(match split_sigma_m {
+        Some(sigma_m) => {
+            let s: Vec<pvfleet_core::split::SplitSighting> = points
+                .iter()
+                .map(|&at| pvfleet_core::split::SplitSighting {
+                    at,
+                    sigma_m,
+                    module: None,
+                })
+                .collect();
+            pvfleet_core::split::split_clusters(
+                &s,
+                &c.labels,
+                &pvfleet_core::split::SplitParams::default(),
+            )
+        }
+        None => c.labels,
+    })
+}
+/// The onboard de-duplication: the flight's frame detections clustered by
+/// [`onboard_labels`] (DBSCAN, split by `split_sigma_m` when given), every part (noise
+/// singletons included) merged into one detection.
+pub fn dedup_onboard(
+    dets: &[FrameDetection],
+    params: DbscanParams,
+    split_sigma_m: Option<f64>,
+) -> Vec<MergedDetection> {
+    let Some(labels) = onboard_labels(dets, params, split_sigma_m) else {
         return Vec::new();
     };
-    let mut groups: Vec<Vec<usize>> = vec![Vec::new(); c.n_clusters];
-    for (i, &l) in c.labels.iter().enumerate() {
+    let n = labels.iter().copied().max().map_or(0, |m| m as usize + 1);
+    let mut groups: Vec<Vec<usize>> = vec![Vec::new(); n];
+    for (i, &l) in labels.iter().enumerate() {
         groups[l as usize].push(i);
     }
     groups
@@ -659,7 +702,8 @@ pub fn dedup_onboard(dets: &[FrameDetection], params: DbscanParams) -> Vec<Merge
 /// the compact JSON that leaves the drone (square polygons of the hot area, media links),
 /// each with the ground its frames imaged (`coverage_wgs84`: the frames since the previous
 /// report, the last report to the end of the flight) and per detection the frames that saw
-/// it and that imaged it (`frames_seen`, `frames_covering`).
+/// it and that imaged it (`frames_seen`, `frames_covering`) and the position error the UAV
+/// states (`pos_sigma_m`).
 pub fn reports(
     site: &str,
     uav: &str,
@@ -709,6 +753,7 @@ pub fn reports(
                     let covering = flight.frames_covering(m.centroid).max(m.frames_seen);
                     json!({"id": format!("clu_{k:03}_{i:03}"), "class": m.class.name(),
                            "frames_seen": m.frames_seen, "frames_covering": covering,
+                           "pos_sigma_m": (flight.stated_sigma_m * 1000.0).round() / 1000.0,
                            "conf": (m.conf * 100.0).round() / 100.0,
                            "temp_C": (m.temp_c * 10.0).round() / 10.0,
                            "centroid_wgs84": [round7(m.centroid.lat_deg), round7(m.centroid.lon_deg)],
@@ -827,7 +872,7 @@ mod tests {
                 assert!(haversine_m(d.centroid, truth[t as usize].position) < 1.0);
             }
         }
-        let merged = dedup_onboard(&a.detections, DbscanParams::default());
+        let merged = dedup_onboard(&a.detections, DbscanParams::default(), None);
         assert!(
             merged.len() < a.detections.len() / 2,
             "overlapping frames repeat each defect"
@@ -851,7 +896,7 @@ mod tests {
             &DetectorModel::default(),
             &mut rng,
         );
-        let merged = dedup_onboard(&fl.detections, DbscanParams::default());
+        let merged = dedup_onboard(&fl.detections, DbscanParams::default(), None);
         let start = chrono::DateTime::parse_from_rfc3339("2026-06-01T09:00:00Z")
             .unwrap()
             .to_utc();

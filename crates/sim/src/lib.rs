@@ -241,8 +241,12 @@ pub struct Scores {
     pub recall: f64,
     /// Extra records: clusters whose majority is a true defect already counted.
     pub duplicates_left: usize,
-    /// Clusters that hold observations of two or more true defects.
+    /// Over-merges: records that hold most of the sightings of two or more true defects
+    /// (two real defects listed as one; the second is lost to recall as well).
     pub over_merges: usize,
+    /// Records that hold any sighting of a second true defect (a stray sighting assigned to
+    /// its neighbour's record; both defects may still be listed).
+    pub mixed_records: usize,
     /// Clusters made of glare only.
     pub false_alarms: usize,
 }
@@ -256,7 +260,24 @@ pub fn score(obs: &[SimObservation], labels: &[u32], n_truth: usize) -> Scores {
     }
     let seen: HashSet<u32> = obs.iter().filter_map(|o| o.truth).collect();
     let mut found: HashSet<u32> = HashSet::new();
-    let (mut duplicates_left, mut over_merges, mut false_alarms) = (0, 0, 0);
+    let (mut duplicates_left, mut mixed_records, mut false_alarms) = (0, 0, 0);
+    // Each true defect's home: the record holding most of its sightings (ties: lowest).
+    let mut per_truth: BTreeMap<u32, BTreeMap<u32, usize>> = BTreeMap::new();
+    for (o, &l) in obs.iter().zip(labels) {
+        if let Some(t) = o.truth {
+            *per_truth.entry(t).or_default().entry(l).or_default() += 1;
+        }
+    }
+    let mut homes: BTreeMap<u32, usize> = BTreeMap::new();
+    for records in per_truth.values() {
+        let home = records
+            .iter()
+            .max_by(|a, b| a.1.cmp(b.1).then(b.0.cmp(a.0)))
+            .map(|x| *x.0)
+            .expect("a seen defect has a record");
+        *homes.entry(home).or_default() += 1;
+    }
+    let over_merges = homes.values().filter(|&&n| n >= 2).count();
     for members in clusters.values() {
         let mut counts: BTreeMap<u32, usize> = BTreeMap::new();
         for t in members.iter().flatten() {
@@ -267,7 +288,7 @@ pub fn score(obs: &[SimObservation], labels: &[u32], n_truth: usize) -> Scores {
             continue;
         }
         if counts.len() > 1 {
-            over_merges += 1;
+            mixed_records += 1;
         }
         let major = counts
             .iter()
@@ -285,6 +306,7 @@ pub fn score(obs: &[SimObservation], labels: &[u32], n_truth: usize) -> Scores {
         recall: found.len() as f64 / seen.len().max(1) as f64,
         duplicates_left,
         over_merges,
+        mixed_records,
         false_alarms,
     }
 }
@@ -332,10 +354,15 @@ mod tests {
         // second record of truth 0; cluster 2 is glare; cluster 3 is truth 2.
         let s = score(&obs, &[0, 0, 0, 1, 2, 3], 3);
         assert_eq!((s.clusters, s.over_merges, s.false_alarms), (4, 1, 1));
-        assert_eq!(s.duplicates_left, 1);
+        assert_eq!((s.duplicates_left, s.mixed_records), (1, 1));
         assert!(
             (s.recall - 2.0 / 3.0).abs() < 1e-12,
             "truth 1 was lost in the merge"
         );
+        // A stray sighting of truth 1 in truth 0's record mixes it, but truth 1 keeps its
+        // own record: no over-merge, nothing lost.
+        let obs = vec![o(Some(0)), o(Some(0)), o(Some(1)), o(Some(1)), o(Some(1))];
+        let s = score(&obs, &[0, 0, 0, 1, 1], 2);
+        assert_eq!((s.over_merges, s.mixed_records, s.recall), (0, 1, 1.0));
     }
 }

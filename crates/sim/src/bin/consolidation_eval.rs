@@ -1,15 +1,18 @@
-//! The consolidation trade-off at fleet scale: plain haversine DBSCAN against
-//! module-aware DBSCAN (neighbours only on the same module), over eps, for RTK and
-//! non-RTK position accuracy. Prints the markdown table of docs/EVALUATION.md.
+//! The consolidation trade-off at fleet scale, on the synthetic block and on the real Pampa
+//! layout (`tests/data/pampa-layout/`): first the service's consolidation (haversine DBSCAN
+//! at ε = 1 m, min_pts 2, then the statistical split) without and with the layout imported,
+//! against the targets; then every method over ε, for RTK and non-RTK accuracy. Prints the
+//! markdown tables of docs/EVALUATION.md.
 //!
 //! `cargo run --release -p pvfleet-sim --bin consolidation-eval -- [LAYOUT.kml|LAYOUT.geojson]`
-//! (default: a synthetic block of 40 rows × 2 tiers × 30 modules).
+//! (with a file: only that layout).
 
 use pvfleet_core::dbscan::{dbscan_haversine_grouped, DbscanParams};
 use pvfleet_core::fleet::NO_GROUP;
+use pvfleet_core::fleet::{batch_partition, ObservationKey, Sighting};
 use pvfleet_core::geodesy::LatLon;
 use pvfleet_core::layout::ModuleLayout;
-use pvfleet_core::split::{split_cluster, SplitParams, SplitSighting};
+use pvfleet_core::split::SplitParams;
 use pvfleet_sim::{score, simulate, synthetic_layout, SimConfig};
 
 #[derive(Clone, Copy)]
@@ -20,39 +23,32 @@ enum Mode {
     Statistical { layout: bool },
 }
 
-/// Plain DBSCAN, then each cluster split by [`split_cluster`] with the stated σ (and the
-/// modules as the prior when `layout`).
-fn statistical(
-    pts: &[LatLon],
-    groups: &[u32],
-    labels: &[u32],
-    sigma: f64,
-    layout: bool,
-) -> Vec<u32> {
-    use std::collections::BTreeMap;
-    let mut clusters: BTreeMap<u32, Vec<usize>> = BTreeMap::new();
-    for (i, &l) in labels.iter().enumerate() {
-        clusters.entry(l).or_default().push(i);
-    }
-    let mut out = vec![0; labels.len()];
-    let mut next = 0;
-    for members in clusters.values() {
-        let s: Vec<SplitSighting> = members
-            .iter()
-            .map(|&i| SplitSighting {
-                at: pts[i],
-                sigma_m: sigma,
-                module: (layout && groups[i] != NO_GROUP).then_some(groups[i]),
-            })
-            .collect();
-        let parts = split_cluster(&s, &SplitParams::default());
-        let k = parts.iter().copied().max().unwrap_or(0) + 1;
-        for (&i, &p) in members.iter().zip(&parts) {
-            out[i] = next + p;
-        }
-        next += k;
-    }
-    out
+/// The service's consolidation on these sightings: grouped DBSCAN (plain linking), then
+/// each cluster split with the stated σ, the modules as the prior when `layout`
+/// ([`batch_partition`], what the incremental engine reaches).
+fn statistical(pts: &[LatLon], groups: &[u32], eps: f64, sigma: f64, layout: bool) -> Vec<u32> {
+    let sightings: Vec<Sighting> = pts
+        .iter()
+        .zip(groups)
+        .enumerate()
+        .map(|(i, (p, &g))| Sighting {
+            at: *p,
+            key: ObservationKey {
+                captured: chrono::DateTime::UNIX_EPOCH,
+                uav: String::new(),
+                report_key: String::new(),
+                detection_id: i.to_string(),
+            },
+            group: NO_GROUP,
+            module: (layout && g != NO_GROUP).then_some(g),
+            sigma_m: sigma,
+        })
+        .collect();
+    let params = DbscanParams {
+        eps_m: eps,
+        min_pts: 2,
+    };
+    batch_partition(&sightings, params, Some(&SplitParams::default())).expect("valid")
 }
 
 /// Splits each cluster by module where two or more modules each hold ≥ 2 of its sightings
@@ -117,37 +113,155 @@ fn split_by_module(pts: &[LatLon], groups: &[u32], labels: &[u32]) -> Vec<u32> {
     out
 }
 
+/// Reads a layout file (KML or GeoJSON), or exits with one line.
+fn read_layout(path: &str) -> ModuleLayout {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| {
+        eprintln!("error: cannot read {path}: {e}");
+        std::process::exit(1)
+    });
+    let l = if path.ends_with(".kml") {
+        ModuleLayout::from_kml(&text)
+    } else {
+        ModuleLayout::from_geojson(&text)
+    };
+    l.unwrap_or_else(|e| {
+        eprintln!("error: {path}: {e}");
+        std::process::exit(1)
+    })
+}
+
+/// One method's scores over seeds 1–5.
+struct Runs(Vec<pvfleet_sim::Scores>);
+
+impl Runs {
+    fn of(
+        layout: &ModuleLayout,
+        sigma: f64,
+        labels: impl Fn(&[LatLon], &[u32]) -> Vec<u32>,
+    ) -> Runs {
+        Runs(
+            (1..=5)
+                .map(|seed| {
+                    let cfg = SimConfig {
+                        sigma_m: sigma,
+                        seed,
+                        ..SimConfig::default()
+                    };
+                    let (truth, obs) = simulate(layout, &cfg);
+                    let pts: Vec<LatLon> = obs.iter().map(|o| o.centroid).collect();
+                    let groups: Vec<u32> = pts
+                        .iter()
+                        .map(|p| layout.locate(*p).unwrap_or(NO_GROUP))
+                        .collect();
+                    score(&obs, &labels(&pts, &groups), truth.len())
+                })
+                .collect(),
+        )
+    }
+    fn mean(&self, f: impl Fn(&pvfleet_sim::Scores) -> f64) -> f64 {
+        self.0.iter().map(&f).sum::<f64>() / self.0.len() as f64
+    }
+    /// `mean [min–max]` of a per-seed figure.
+    fn spread(&self, f: impl Fn(&pvfleet_sim::Scores) -> f64, digits: usize) -> String {
+        let v: Vec<f64> = self.0.iter().map(&f).collect();
+        let lo = v.iter().copied().fold(f64::MAX, f64::min);
+        let hi = v.iter().copied().fold(f64::MIN, f64::max);
+        format!("{:.digits$} [{lo:.digits$}–{hi:.digits$}]", self.mean(&f))
+    }
+}
+
+fn share(n: usize, s: &pvfleet_sim::Scores) -> f64 {
+    100.0 * n as f64 / s.seen.max(1) as f64
+}
+
+/// The targets table: the service's consolidation, each plant without and with its layout.
+fn targets(plants: &[(String, ModuleLayout)]) {
+    println!("| plant | layout | accuracy | defect records | unique-defect recall | duplicates (% of true defects) | over-merges (%) | records with a stray sighting | glare records | targets |");
+    println!("|---|---|---|---:|---:|---:|---:|---:|---:|---|");
+    for (name, layout) in plants {
+        for (acc, sigma) in [("RTK (σ 0.25 m)", 0.25), ("no RTK (σ 1.0 m)", 1.0)] {
+            for with_layout in [false, true] {
+                let runs = Runs::of(layout, sigma, |pts, groups| {
+                    statistical(pts, groups, 1.0, sigma, with_layout)
+                });
+                let recall = runs.mean(|s| s.recall);
+                let dup = runs.mean(|s| share(s.duplicates_left, s));
+                let over = runs.mean(|s| share(s.over_merges, s));
+                let verdict = if sigma > 0.5 {
+                    "reported (no target)".to_string()
+                } else {
+                    let ok = |b: bool| if b { "met" } else { "**not met**" };
+                    format!(
+                        "recall {}, duplicates {}, over-merges {}",
+                        ok(recall >= 0.98),
+                        ok(dup <= 2.0),
+                        ok(over <= 1.0)
+                    )
+                };
+                println!(
+                    "| {name} | {} | {acc} | {:.0} | {} | {} | {} | {:.1} | {:.1} | {verdict} |",
+                    if with_layout {
+                        "imported (prior)"
+                    } else {
+                        "none"
+                    },
+                    runs.mean(|s| s.clusters as f64),
+                    runs.spread(|s| s.recall, 3),
+                    runs.spread(|s| share(s.duplicates_left, s), 1),
+                    runs.spread(|s| share(s.over_merges, s), 1),
+                    runs.mean(|s| s.mixed_records as f64),
+                    runs.mean(|s| s.false_alarms as f64),
+                );
+            }
+        }
+    }
+}
+
 fn main() {
     let arg = std::env::args().nth(1);
-    let (layout, name) = match &arg {
-        Some(path) => {
-            let text = std::fs::read_to_string(path).unwrap_or_else(|e| {
-                eprintln!("error: cannot read {path}: {e}");
-                std::process::exit(1)
-            });
-            let l = if path.ends_with(".kml") {
-                ModuleLayout::from_kml(&text)
-            } else {
-                ModuleLayout::from_geojson(&text)
-            };
-            let l = l.unwrap_or_else(|e| {
-                eprintln!("error: {e}");
-                std::process::exit(1)
-            });
-            (l, path.rsplit('/').next().unwrap_or(path).to_string())
-        }
-        None => (
-            synthetic_layout(LatLon::new(49.4072, 26.9841), 40, 2, 30),
-            "synthetic 40×2×30".to_string(),
-        ),
+    let plants: Vec<(String, ModuleLayout)> = match &arg {
+        Some(path) => vec![(
+            path.rsplit('/').next().unwrap_or(path).to_string(),
+            read_layout(path),
+        )],
+        None => vec![
+            (
+                "synthetic 40×2×30".to_string(),
+                synthetic_layout(LatLon::new(49.4072, 26.9841), 40, 2, 30),
+            ),
+            (
+                "Pampa BP-A-1 (real)".to_string(),
+                read_layout(concat!(
+                    env!("CARGO_MANIFEST_DIR"),
+                    "/../../tests/data/pampa-layout/Paneles_BP-A-1.kml"
+                )),
+            ),
+        ],
     };
     println!(
-        "Layout: {name}, {} modules. 5 % of modules defective, 30 % of defects with a companion on the adjacent module across the row; 3 UAVs × 3 flights, p(detect) 0.9, 15 % fragments, 10 glare false alarms per flight; seeds 1–5 pooled.",
-        layout.modules().len()
+        "5 % of modules defective, 30 % of defects with a companion on the adjacent module across the row; 3 UAVs × 3 flights, p(detect) 0.9, 15 % fragments, 10 glare false alarms per flight; seeds 1–5 (mean [min–max] over seeds)."
     );
     println!();
-    println!("| accuracy | method | eps (m) | defect records | unique-defect recall | duplicates left | over-merges | glare records |");
-    println!("|---|---|---:|---:|---:|---:|---:|---:|");
+    println!(
+        "### The service's consolidation against the targets (ε 1 m, min_pts 2, statistical split)"
+    );
+    println!();
+    targets(&plants);
+    for (name, layout) in &plants {
+        println!();
+        println!(
+            "### Every method over ε: {name} ({} modules)",
+            layout.modules().len()
+        );
+        println!();
+        methods(layout);
+    }
+}
+
+/// The sweep: every method over ε, RTK and no RTK (means over seeds).
+fn methods(layout: &ModuleLayout) {
+    println!("| accuracy | method | eps (m) | defect records | unique-defect recall | duplicates left | over-merges | records with a stray sighting | glare records |");
+    println!("|---|---|---:|---:|---:|---:|---:|---:|---:|");
     for (acc, sigma) in [("RTK (σ 0.25 m)", 0.25), ("no RTK (σ 1.0 m)", 1.0)] {
         for (method, mode) in [
             ("plain DBSCAN", Mode::Plain),
@@ -165,56 +279,38 @@ fn main() {
                 Mode::Statistical { layout: true },
             ),
         ] {
-            for eps in [0.5, 1.0, 1.5, 2.0] {
-                let (mut rec, mut dup, mut over, mut fa, mut cl, mut n) = (0.0, 0, 0, 0, 0, 0);
-                for seed in 1..=5 {
-                    let cfg = SimConfig {
-                        sigma_m: sigma,
-                        seed,
-                        ..SimConfig::default()
-                    };
-                    let (truth, obs) = simulate(&layout, &cfg);
-                    let pts: Vec<LatLon> = obs.iter().map(|o| o.centroid).collect();
-                    let groups: Vec<u32> = pts
-                        .iter()
-                        .map(|p| layout.locate(*p).unwrap_or(NO_GROUP))
-                        .collect();
-                    let params = DbscanParams {
-                        eps_m: eps,
-                        min_pts: 2,
-                    };
+            for eps in [0.5, 1.0, 1.5, 2.0, 3.0] {
+                let params = DbscanParams {
+                    eps_m: eps,
+                    min_pts: 2,
+                };
+                let runs = Runs::of(layout, sigma, |pts, groups| {
                     let plain = || {
-                        dbscan_haversine_grouped(&pts, None, params)
+                        dbscan_haversine_grouped(pts, None, params)
                             .expect("valid")
                             .labels
                     };
-                    let labels = match mode {
+                    match mode {
                         Mode::Plain => plain(),
                         Mode::Linked => {
-                            dbscan_haversine_grouped(&pts, Some(&groups), params)
+                            dbscan_haversine_grouped(pts, Some(groups), params)
                                 .expect("valid")
                                 .labels
                         }
-                        Mode::Split => split_by_module(&pts, &groups, &plain()),
+                        Mode::Split => split_by_module(pts, groups, &plain()),
                         Mode::Statistical { layout } => {
-                            statistical(&pts, &groups, &plain(), sigma, layout)
+                            statistical(pts, groups, eps, sigma, layout)
                         }
-                    };
-                    let s = score(&obs, &labels, truth.len());
-                    rec += s.recall;
-                    dup += s.duplicates_left;
-                    over += s.over_merges;
-                    fa += s.false_alarms;
-                    cl += s.clusters;
-                    n += 1;
-                }
+                    }
+                });
                 println!(
-                    "| {acc} | {method} | {eps} | {} | {:.3} | {} | {} | {} |",
-                    cl / n,
-                    rec / n as f64,
-                    dup / n,
-                    over / n,
-                    fa / n
+                    "| {acc} | {method} | {eps} | {:.0} | {:.3} | {:.0} | {:.0} | {:.0} | {:.0} |",
+                    runs.mean(|s| s.clusters as f64),
+                    runs.mean(|s| s.recall),
+                    runs.mean(|s| s.duplicates_left as f64),
+                    runs.mean(|s| s.over_merges as f64),
+                    runs.mean(|s| s.mixed_records as f64),
+                    runs.mean(|s| s.false_alarms as f64),
                 );
             }
         }
