@@ -39,3 +39,4 @@ mod partition;
 mod security;
 mod serving;
 mod simulate;
+mod split;
