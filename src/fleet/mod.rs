@@ -99,7 +99,11 @@ pub fn clustering_for(site_id: &str, site: &LockedSite) -> Result<FleetClusterin
         min_pts: site.min_pts.max(1) as usize,
     };
     let built = if site.split {
+        // The statistical consolidation also bounds its index where defects are seen over
+        // and over (saturation); sites without the split keep exact DBSCAN, as their
+        // stored defects were derived.
         FleetClustering::with_split(site_id, params, SplitParams::default())
+            .map(|c| c.with_saturation(SATURATION_PER_CELL))
     } else {
         FleetClustering::new(site_id, params)
     };
@@ -109,6 +113,10 @@ pub fn clustering_for(site_id: &str, site: &LockedSite) -> Result<FleetClusterin
         ))
     })
 }
+
+/// Indexed sightings a fine cell (ε/2√3 wide) holds before it absorbs more
+/// ([`FleetClustering::with_saturation`]): about 300 a defect at RTK scatter.
+pub const SATURATION_PER_CELL: u32 = 32;
 
 /// The per-site slot: `None` until loaded, or after a failed transaction.
 pub type Slot = Arc<tokio::sync::Mutex<Option<SiteFleet>>>;

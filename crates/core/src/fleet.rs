@@ -139,7 +139,23 @@ pub struct FleetClustering {
     /// The statistical split of clusters into defects, when the site uses it; without it
     /// each DBSCAN cluster is one defect.
     split: Option<SplitLayer>,
+    /// Saturation (see [`FleetClustering::with_saturation`]): the indexed sightings of each
+    /// fine cell, and how many a cell holds before it absorbs.
+    saturation: Option<u32>,
+    fine: HashMap<(i64, i64, i64), Vec<u32>>,
+    /// Fine cell size on the sphere of radius R, metres (ε / 2√3: a cell's diagonal is ε/2).
+    fine_m: f64,
+    /// Every observation in insertion order: its indexed point, or [`ABSORBED`] | the
+    /// indexed point it was absorbed by (its host, whose defect it follows).
+    obs: Vec<u32>,
+    /// The observation each indexed point is.
+    obs_of_point: Vec<u32>,
+    /// Observations each indexed point hosts.
+    hosted: Vec<u32>,
 }
+
+/// The flag of an absorbed observation in [`FleetClustering`]'s observation table.
+const ABSORBED: u32 = 1 << 31;
 
 /// One defect of the split layer: a part of a DBSCAN cluster.
 #[derive(Debug, Clone)]
@@ -243,7 +259,58 @@ impl FleetClustering {
             by_id: HashMap::new(),
             next_seq: 0,
             split: None,
+            saturation: None,
+            fine: HashMap::new(),
+            fine_m: params.eps_m / (2.0 * 3f64.sqrt()),
+            obs: Vec::new(),
+            obs_of_point: Vec::new(),
+            hosted: Vec::new(),
         })
+    }
+
+    /// Bounds the index where a defect is seen over and over: once a fine cell (a cube of
+    /// side ε/2√3 on the unit-vector grid, so its sightings are all within ε/2 of each
+    /// other, all core and all of one cluster) holds `per_cell` indexed sightings, a new
+    /// sighting falling in it is *absorbed*: it joins the defect of the nearest indexed
+    /// sighting of the cell (its host, and follows it through later splits and merges), is
+    /// stored and counted in that defect's summary, but is not indexed, so it neither
+    /// links clusters nor enters the split's fit. The index then grows with the ground its
+    /// defects cover, not with how often they are seen, and an insert costs what its
+    /// neighbourhood holds, at most `per_cell` a cell. Below saturation nothing changes
+    /// (incremental equals batch); above it, the partition is that of the indexed
+    /// sightings, each absorbed one with its host.
+    pub fn with_saturation(mut self, per_cell: u32) -> Self {
+        self.saturation = Some(per_cell.max(self.params.min_pts as u32).max(1));
+        self
+    }
+
+    /// Indexed sightings (the rest were absorbed); at most the observations held.
+    pub fn indexed(&self) -> usize {
+        self.pts.len()
+    }
+
+    fn fine_cell(&self, p: [f64; 2]) -> (i64, i64, i64) {
+        let (sl, cl) = p[0].sin_cos();
+        let (sg, cg) = p[1].sin_cos();
+        let r = MEAN_EARTH_RADIUS_M / self.fine_m;
+        (
+            (r * cl * cg).floor() as i64,
+            (r * cl * sg).floor() as i64,
+            (r * sl).floor() as i64,
+        )
+    }
+
+    /// The live defect of indexed point `p`.
+    fn defect_of_point(&self, p: u32) -> &str {
+        if let Some(l) = &self.split {
+            return &l.records[l.record_of[p as usize] as usize].id;
+        }
+        &self.defects[self.resolve_index(self.defect_of[p as usize]) as usize].id
+    }
+
+    /// The indexed point observation `i` is, or is hosted by.
+    fn point_of(&self, i: u32) -> u32 {
+        self.obs[i as usize] & !ABSORBED
     }
 
     /// An empty clustering that splits each DBSCAN cluster into the defects it holds
@@ -281,14 +348,14 @@ impl FleetClustering {
         self.params
     }
 
-    /// Number of observations held.
+    /// Number of observations held (indexed and absorbed).
     pub fn len(&self) -> usize {
-        self.pts.len()
+        self.obs.len()
     }
 
     /// Whether no observation is held.
     pub fn is_empty(&self) -> bool {
-        self.pts.is_empty()
+        self.obs.is_empty()
     }
 
     /// An estimate of the heap this clustering uses, bytes: what an operator watches as a
@@ -319,6 +386,10 @@ impl FleetClustering {
                 .sum::<usize>()
             + self.by_id.capacity() * by_id_entry
             + self.by_id.keys().map(strings).sum::<usize>()
+            + self.obs.len() * 4
+            + n * 8
+            + self.fine.capacity() * grid_entry
+            + self.fine.values().map(|v| v.len() * 4).sum::<usize>()
             + self.split.as_ref().map_or(0, |l| {
                 n * (size_of::<f64>() + size_of::<Option<u32>>() + 4)
                     + l.records.len() * size_of::<Record>()
@@ -434,23 +505,154 @@ impl FleetClustering {
     }
 
     /// Inserts one report's sightings: the incremental DBSCAN, then, when clusters are
-    /// split, the split of every cluster the insert changed.
+    /// split, the split of every cluster the insert changed; sightings in a saturated cell
+    /// are absorbed ([`FleetClustering::with_saturation`]).
     pub fn insert_sightings(&mut self, batch: &[Sighting]) -> InsertOutcome {
-        let grouped: Vec<(LatLon, ObservationKey, u32)> = batch
+        // Which sightings are indexed, and the host of each absorbed one.
+        let mut host: Vec<Option<u32>> = Vec::with_capacity(batch.len());
+        for s in batch {
+            let q = [s.at.lat_deg.to_radians(), s.at.lon_deg.to_radians()];
+            let h = self.saturation.and_then(|per_cell| {
+                let v = self.fine.get(&self.fine_cell(q))?;
+                if v.len() < per_cell as usize {
+                    return None;
+                }
+                v.iter()
+                    .copied()
+                    .filter(|&p| self.group[p as usize] == s.group)
+                    .min_by(|&a, &b| {
+                        let (pa, pb) = (self.pts[a as usize], self.pts[b as usize]);
+                        hav(q[0], q[1], pa[0], pa[1])
+                            .total_cmp(&hav(q[0], q[1], pb[0], pb[1]))
+                            .then(a.cmp(&b))
+                    })
+            });
+            host.push(h);
+        }
+        let indexed: Vec<&Sighting> = batch
+            .iter()
+            .zip(&host)
+            .filter(|(_, h)| h.is_none())
+            .map(|(s, _)| s)
+            .collect();
+        let grouped: Vec<(LatLon, ObservationKey, u32)> = indexed
             .iter()
             .map(|s| (s.at, s.key.clone(), s.group))
             .collect();
-        let clusters = self.insert_clusters(&grouped);
-        if self.split.is_none() {
-            return clusters;
+        let point_base = self.pts.len() as u32;
+        let mut points = self.insert_clusters(&grouped);
+        if let Some(layer) = self.split.as_mut() {
+            for s in &indexed {
+                layer.sigma.push(s.sigma_m);
+                layer.module.push(s.module);
+                layer.record_of.push(NONE);
+            }
         }
-        let layer = self.split.as_mut().expect("checked");
-        for s in batch {
-            layer.sigma.push(s.sigma_m);
-            layer.module.push(s.module);
-            layer.record_of.push(NONE);
+        if self.split.is_some() {
+            points = self.resplit(&points);
         }
-        self.resplit(&clusters)
+        // The observation table: indexed points and absorbed sightings in input order.
+        let obs_base = self.obs.len() as u32;
+        let mut next_point = point_base;
+        for (k, h) in host.iter().enumerate() {
+            match h {
+                None => {
+                    self.obs.push(next_point);
+                    self.obs_of_point.push(obs_base + k as u32);
+                    self.hosted.push(0);
+                    if self.saturation.is_some() {
+                        let c = self.fine_cell(self.pts[next_point as usize]);
+                        self.fine.entry(c).or_default().push(next_point);
+                    }
+                    next_point += 1;
+                }
+                Some(p) => {
+                    self.obs.push(ABSORBED | p);
+                    self.hosted[*p as usize] += 1;
+                }
+            }
+        }
+        self.to_observations(points, &host, obs_base)
+    }
+
+    /// A point-level outcome in terms of observations: indexed points' moves carry their
+    /// hosted sightings along, absorbed sightings are assigned with their hosts.
+    fn to_observations(
+        &self,
+        points: InsertOutcome,
+        host: &[Option<u32>],
+        obs_base: u32,
+    ) -> InsertOutcome {
+        let mut out = points;
+        let mut moves = Vec::with_capacity(out.moves.len());
+        let moved_hosts: HashMap<u32, &ObservationMove> = out
+            .moves
+            .iter()
+            .filter(|m| self.hosted[m.observation as usize] > 0)
+            .map(|m| (m.observation, m))
+            .collect();
+        for m in &out.moves {
+            moves.push(ObservationMove {
+                observation: self.obs_of_point[m.observation as usize],
+                ..m.clone()
+            });
+        }
+        if !moved_hosts.is_empty() {
+            // Rare (a split or move of a dense defect's sightings): one pass over the table.
+            for (i, &v) in self.obs.iter().enumerate() {
+                if v & ABSORBED != 0 && (i as u32) < obs_base {
+                    if let Some(m) = moved_hosts.get(&(v & !ABSORBED)) {
+                        moves.push(ObservationMove {
+                            observation: i as u32,
+                            from: m.from.clone(),
+                            into: m.into.clone(),
+                        });
+                    }
+                }
+            }
+        }
+        moves.sort_by_key(|m| m.observation);
+        out.moves = moves;
+        if host.iter().all(Option::is_none) {
+            return out;
+        }
+        let new_ids: HashSet<String> = out
+            .assignments
+            .iter()
+            .filter(|a| a.status == AssignmentStatus::New)
+            .map(|a| a.defect_id.clone())
+            .chain(out.splits.iter().map(|x| x.into.clone()))
+            .chain(out.revived.iter().cloned())
+            .collect();
+        let grown: HashSet<&str> = out.merges.iter().map(|m| m.into.as_str()).collect();
+        let mut indexed = std::mem::take(&mut out.assignments).into_iter();
+        let mut assignments = Vec::with_capacity(host.len());
+        let mut touched: Vec<String> = std::mem::take(&mut out.touched);
+        for h in host {
+            match h {
+                None => assignments.push(indexed.next().expect("one per indexed sighting")),
+                Some(p) => {
+                    let id = self.defect_of_point(*p).to_string();
+                    let status = if new_ids.contains(&id) {
+                        AssignmentStatus::New
+                    } else if grown.contains(id.as_str()) {
+                        AssignmentStatus::Merged
+                    } else {
+                        AssignmentStatus::Joined
+                    };
+                    touched.push(id.clone());
+                    assignments.push(Assignment {
+                        defect_id: id,
+                        status,
+                    });
+                }
+            }
+        }
+        touched.sort_unstable();
+        touched.dedup();
+        out.assignments = assignments;
+        out.touched = touched;
+        out
     }
 
     /// The DBSCAN layer's insert: clusters (the defects when nothing is split).
@@ -888,21 +1090,30 @@ impl FleetClustering {
 
     /// The defect id of observation `i`.
     pub fn defect_of(&self, i: u32) -> &str {
-        if let Some(l) = &self.split {
-            return &l.records[l.record_of[i as usize] as usize].id;
-        }
-        &self.defects[self.resolve_index(self.defect_of[i as usize]) as usize].id
+        self.defect_of_point(self.point_of(i))
     }
 
-    /// The observations (insertion indices) of a live defect.
-    pub fn members(&self, id: &str) -> Option<&[u32]> {
-        if let Some(l) = &self.split {
+    /// The observations (insertion indices, ascending) of a live defect.
+    pub fn members(&self, id: &str) -> Option<Vec<u32>> {
+        let points: &[u32] = if let Some(l) = &self.split {
             let r = l.resolve(*l.by_id.get(id)?);
-            return Some(&l.records[r as usize].members);
+            &l.records[r as usize].members
+        } else {
+            let d = self.resolve_index(*self.by_id.get(id)?);
+            &self.defects[d as usize].members
+        };
+        let mut out: Vec<u32> = points
+            .iter()
+            .map(|&p| self.obs_of_point[p as usize])
+            .collect();
+        if points.iter().any(|&p| self.hosted[p as usize] > 0) {
+            let mine: HashSet<u32> = points.iter().copied().collect();
+            out.extend((0..self.obs.len() as u32).filter(|&i| {
+                self.obs[i as usize] & ABSORBED != 0 && mine.contains(&self.point_of(i))
+            }));
         }
-        let d = *self.by_id.get(id)?;
-        let d = self.resolve_index(d);
-        Some(&self.defects[d as usize].members)
+        out.sort_unstable();
+        Some(out)
     }
 
     /// Ids of the live (not merged) defects, oldest first.
@@ -926,15 +1137,19 @@ impl FleetClustering {
     /// One label per observation (a live defect's index): the partition, for comparison
     /// with the batch algorithm.
     pub fn labels(&self) -> Vec<u32> {
-        if let Some(l) = &self.split {
-            return l.record_of.clone();
-        }
-        (0..self.pts.len() as u32)
-            .map(|i| self.resolve_index(self.defect_of[i as usize]))
+        let of_point: Vec<u32> = if let Some(l) = &self.split {
+            l.record_of.clone()
+        } else {
+            (0..self.pts.len() as u32)
+                .map(|i| self.resolve_index(self.defect_of[i as usize]))
+                .collect()
+        };
+        (0..self.obs.len() as u32)
+            .map(|i| of_point[self.point_of(i) as usize])
             .collect()
     }
 
-    /// What each observation is now.
+    /// What each indexed observation is now (every observation, below saturation).
     pub fn kinds(&self) -> Vec<PointKind> {
         (0..self.pts.len())
             .map(|i| {

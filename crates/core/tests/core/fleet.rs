@@ -368,3 +368,120 @@ fn a_split_keeps_the_older_defects_id_and_names_the_new_part_after_its_first_sig
         .any(|m| m.observation == 2 && m.into == b_id));
     assert_eq!(fleet.live_defects().count(), 2);
 }
+
+/// What the service's database does with an outcome: new rows get their assignment, merges
+/// re-point every row of the absorbed defect, moves re-point one row.
+fn apply(mirror: &mut Vec<String>, out: &pvfleet_core::fleet::InsertOutcome) {
+    mirror.extend(out.assignments.iter().map(|a| a.defect_id.clone()));
+    for m in &out.merges {
+        for d in mirror.iter_mut() {
+            if *d == m.from {
+                *d = m.into.clone();
+            }
+        }
+    }
+    for mv in &out.moves {
+        mirror[mv.observation as usize] = mv.into.clone();
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(60))]
+
+    /// The outcome of every insert, applied as the service applies it to its rows, keeps
+    /// the rows equal to the clustering, with the split and with saturation absorbing most
+    /// sightings (a low per-cell bound forces it); every absorbed sighting is counted.
+    #[test]
+    fn outcomes_applied_as_the_store_does_track_the_clustering(
+        anchor in anchors(),
+        reports in prop::collection::vec(
+            prop::collection::vec((0usize..3, 0.0f64..360.0, 0.0f64..0.5), 0..24), 1..10),
+        per_cell in 2u32..6,
+        split in any::<bool>(),
+    ) {
+        let params = DbscanParams { eps_m: 1.0, min_pts: 2 };
+        let base = if split {
+            FleetClustering::with_split("s1", params, SplitParams::default()).unwrap()
+        } else {
+            FleetClustering::new("s1", params).unwrap()
+        };
+        let mut fleet = base.with_saturation(per_cell);
+        let centres = [anchor, destination(anchor, 90.0, 1.05), destination(anchor, 0.0, 0.7)];
+        let mut mirror: Vec<String> = Vec::new();
+        for (r, pts) in reports.iter().enumerate() {
+            let batch: Vec<Sighting> = pts
+                .iter()
+                .enumerate()
+                .map(|(d, &(c, b, dist))| Sighting {
+                    at: destination(centres[c], b, dist),
+                    key: key(r, d),
+                    group: pvfleet_core::fleet::NO_GROUP,
+                    module: None,
+                    sigma_m: 0.25,
+                })
+                .collect();
+            let out = fleet.insert_sightings(&batch);
+            prop_assert_eq!(out.assignments.len(), batch.len());
+            apply(&mut mirror, &out);
+            prop_assert_eq!(mirror.len(), fleet.len());
+            for (i, d) in mirror.iter().enumerate() {
+                prop_assert_eq!(d.as_str(), fleet.defect_of(i as u32), "row {} after report {}", i, r);
+            }
+            let live: Vec<String> = fleet.live_defects().map(String::from).collect();
+            let held: usize = live.iter().map(|id| fleet.members(id).unwrap().len()).sum();
+            prop_assert_eq!(held, fleet.len());
+        }
+    }
+}
+
+#[test]
+fn a_defect_seen_thousands_of_times_keeps_a_bounded_index() {
+    let params = DbscanParams {
+        eps_m: 1.0,
+        min_pts: 2,
+    };
+    let mut fleet = FleetClustering::with_split("s1", params, SplitParams::default())
+        .unwrap()
+        .with_saturation(32);
+    let a = LatLon::new(49.4, 26.98);
+    let b = destination(a, 0.0, 1.05);
+    // Deterministic scatter (σ ≈ 0.2 m) around two spots 1.05 m apart, 200 reports.
+    let mut state = 7u64;
+    let mut unit = move || {
+        state = state
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((state >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+    };
+    for r in 0..200 {
+        let batch: Vec<Sighting> = (0..20)
+            .map(|d| {
+                let spot = if d % 2 == 0 { a } else { b };
+                let (u, v) = (unit(), unit());
+                let radius = 0.2 * (-2.0 * u.ln()).sqrt();
+                Sighting {
+                    at: destination(spot, v * 360.0, radius),
+                    key: key(r, d),
+                    group: pvfleet_core::fleet::NO_GROUP,
+                    module: None,
+                    sigma_m: 0.25,
+                }
+            })
+            .collect();
+        fleet.insert_sightings(&batch);
+    }
+    assert_eq!(fleet.len(), 4000);
+    assert!(
+        fleet.indexed() < 1500,
+        "{} of 4000 sightings indexed",
+        fleet.indexed()
+    );
+    // Still two defects, each holding (almost) only its own spot's sightings.
+    let live: Vec<String> = fleet.live_defects().map(String::from).collect();
+    assert_eq!(live.len(), 2, "{live:?}");
+    let of_a = fleet.defect_of(0).to_string();
+    let wrong = (0..4000u32)
+        .filter(|&i| (i % 2 == 0) != (fleet.defect_of(i) == of_a))
+        .count();
+    assert!(wrong < 80, "{wrong} of 4000 sightings on the other defect");
+}
