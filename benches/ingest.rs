@@ -3,6 +3,7 @@
 //!
 //! Run through `scripts/bench/ingest` (it starts a durable private PostgreSQL and a private
 //! Mosquitto and sets PVBENCH_DATABASE_URL / PVBENCH_MQTT_URL). Prints markdown rows.
+//! `PVBENCH_EXACT_DBSCAN=1` runs the sites without the statistical split (the anchor).
 
 use pvfleet::admin::{create_site, create_token, register_uav, TokenRequest};
 use pvfleet::auth::{Principal, Role};
@@ -333,6 +334,23 @@ async fn main() {
     }
     for (s, u) in [("S1", "U1"), ("S1", "U2"), ("S2", "U3"), ("BIG", "U9")] {
         register_uav(&store, s, u, None).await.unwrap();
+    }
+    // PVBENCH_EXACT_DBSCAN=1: the consolidation before the statistical split (one defect per
+    // DBSCAN cluster, every sighting indexed), the anchor the split is compared with.
+    if std::env::var_os("PVBENCH_EXACT_DBSCAN").is_some() {
+        for s in ["S1", "S2", "BIG"] {
+            pvfleet::recluster::recluster(
+                &state,
+                s,
+                pvfleet::recluster::ReclusterSettings {
+                    split: Some(false),
+                    ..Default::default()
+                },
+            )
+            .await
+            .unwrap();
+        }
+        println!("(exact DBSCAN, no statistical split)");
     }
     let tok = |role, sites: &[&str], uav: Option<&str>| TokenRequest {
         role,

@@ -8,3 +8,9 @@ ALTER TABLE sites ADD COLUMN pos_sigma_m REAL NOT NULL DEFAULT 0.25
     CHECK (pos_sigma_m > 0 AND pos_sigma_m <= 100);
 ALTER TABLE observations ADD COLUMN pos_sigma_m REAL
     CHECK (pos_sigma_m IS NULL OR pos_sigma_m > 0);
+
+-- The defects a report's coverage re-assesses (docs/EVIDENCE.md): live and not transient. A
+-- transient one changes only when seen again, so a site flown over and over does not
+-- re-assess every glare it ever recorded.
+CREATE INDEX defects_assessable ON defects (site_id, lat, lon)
+    WHERE merged_into IS NULL AND evidence_state <> 'transient';

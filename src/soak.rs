@@ -28,6 +28,16 @@ pub struct SoakArgs {
     /// duplicates, nothing new stored): the whole ingest path without the index growing.
     #[arg(long)]
     pub replays: bool,
+    /// Fly every pass over the same ground (new report ids, the same defects): each defect
+    /// is re-observed thousands of times, the dense case the consolidation index must
+    /// survive (docs/RELIABILITY.md).
+    #[arg(long, conflicts_with = "replays")]
+    pub same_ground: bool,
+    /// Consolidate the site with exact DBSCAN, one defect per cluster (no statistical split,
+    /// no saturation): the consolidation before the clean-list issue, as the anchor a run
+    /// is compared with.
+    #[arg(long)]
+    pub exact_dbscan: bool,
     /// Only redraw the SVG of an earlier run from its JSON (beside it), then exit.
     #[arg(long, value_name = "JSON")]
     pub replot: Option<PathBuf>,
@@ -285,8 +295,9 @@ const PASS_SHIFT_DEG: f64 = 0.004;
 
 /// The next report of a UAV: its `n`-th, with a unique id and the current time, on the
 /// ground of its pass.
-fn next_report(pool: &[Value], uav: &str, n: usize) -> Value {
+fn next_report(pool: &[Value], uav: &str, n: usize, same_ground: bool) -> Value {
     let pass = n / pool.len();
+    let moved = if same_ground { 0 } else { pass };
     let mut r = pool[n % pool.len()].clone();
     r["report_id"] = Value::from(format!("{uav}-soak-{n:07}"));
     r["flight_id"] = Value::from(format!("{uav}-soak-{pass}"));
@@ -294,7 +305,7 @@ fn next_report(pool: &[Value], uav: &str, n: usize) -> Value {
         Value::from(chrono::Utc::now().to_rfc3339_opts(chrono::SecondsFormat::Secs, true));
     let shift = |p: &mut Value| {
         if let Some(lat) = p[0].as_f64() {
-            p[0] = Value::from(lat + PASS_SHIFT_DEG * pass as f64);
+            p[0] = Value::from(lat + PASS_SHIFT_DEG * moved as f64);
         }
     };
     if let Some(ds) = r["detections"].as_array_mut() {
@@ -310,9 +321,15 @@ fn next_report(pool: &[Value], uav: &str, n: usize) -> Value {
 }
 
 /// The `n`-th report of a UAV: a fresh one, or in replay mode its first pass again.
-fn report_to_send(first_pass: &[Value], pool: &[Value], uav: &str, n: usize) -> Value {
+fn report_to_send(
+    first_pass: &[Value],
+    pool: &[Value],
+    uav: &str,
+    n: usize,
+    same_ground: bool,
+) -> Value {
     if first_pass.is_empty() {
-        next_report(pool, uav, n)
+        next_report(pool, uav, n, same_ground)
     } else {
         first_pass[n % first_pass.len()].clone()
     }
@@ -328,6 +345,8 @@ struct UavRun {
     /// empty otherwise.
     first_pass: Vec<Value>,
     pool: Vec<Value>,
+    /// Every pass over the same ground (`SoakArgs::same_ground`).
+    same_ground: bool,
     every: Duration,
     until: Instant,
     t0: Instant,
@@ -350,6 +369,7 @@ async fn http_uav(http: reqwest::Client, url: String, token: String, run: UavRun
         uav,
         first_pass,
         pool,
+        same_ground,
         every,
         until,
         t0,
@@ -363,7 +383,7 @@ async fn http_uav(http: reqwest::Client, url: String, token: String, run: UavRun
         if Instant::now() >= until {
             break;
         }
-        let body = report_to_send(&first_pass, &pool, &uav, n).to_string();
+        let body = report_to_send(&first_pass, &pool, &uav, n, same_ground).to_string();
         n += 1;
         let sent = Instant::now();
         let ok = match http
@@ -391,6 +411,7 @@ async fn mqtt_uav(
         uav,
         first_pass,
         pool,
+        same_ground,
         every,
         until,
         t0,
@@ -443,7 +464,7 @@ async fn mqtt_uav(
         if Instant::now() >= until {
             break;
         }
-        let r = report_to_send(&first_pass, &pool, &uav, n);
+        let r = report_to_send(&first_pass, &pool, &uav, n, same_ground);
         n += 1;
         let id = r["report_id"].as_str().unwrap_or_default().to_string();
         let sent = Instant::now();
@@ -490,6 +511,19 @@ pub async fn soak(args: &SoakArgs) -> anyhow::Result<SoakSummary> {
     let tokens = api
         .set_up_fleet(&args.site, "Soak plant (simulated)", &uavs, "pvfleet soak")
         .await?;
+    if args.exact_dbscan {
+        let (status, body) = api
+            .post(
+                &format!("/api/v1/admin/sites/{}/recluster", args.site),
+                &token,
+                &serde_json::json!({"split": "none"}),
+            )
+            .await?;
+        anyhow::ensure!(
+            status == 200,
+            "switching the site to exact DBSCAN: {status} {body}"
+        );
+    }
     let broker = match &args.mqtt_url {
         Some(u) => Some(
             crate::mqtt::MqttSettings::from_url(u, "pvfleet-soak".into(), None)
@@ -523,12 +557,13 @@ pub async fn soak(args: &SoakArgs) -> anyhow::Result<SoakSummary> {
             uav: uav.clone(),
             first_pass: if args.replays {
                 (0..pool.len())
-                    .map(|i| next_report(&pool, uav, i))
+                    .map(|i| next_report(&pool, uav, i, false))
                     .collect()
             } else {
                 Vec::new()
             },
             pool,
+            same_ground: args.same_ground,
             every,
             until,
             t0,

@@ -8,7 +8,9 @@
 //!
 //! After every report the defects it touched and the live defects inside its coverage are
 //! re-assessed (coverage that arrives before a defect was first seen counts as well: the
-//! index holds all of it).
+//! index holds all of it). A `transient` defect is re-assessed only when it is seen again
+//! (coverage alone cannot change its state, and a site flown over and over would otherwise
+//! re-assess every glare it ever recorded); its `flights_covering` then catches up.
 
 use crate::store::reports::{CoverageRow, EvidenceRow};
 use crate::store::{SiteTx, StoreError};
@@ -155,8 +157,9 @@ pub struct Refreshed {
     pub changes: Vec<StateChange>,
 }
 
-/// Re-assesses these defects (summaries with their accumulators at hand) and the live
-/// defects inside `new_coverage`, writes their evidence, and returns what changed.
+/// Re-assesses these defects (summaries with their accumulators at hand) and the live,
+/// non-transient defects inside `new_coverage`, writes their evidence, and returns what
+/// changed.
 pub async fn refresh(
     tx: &mut impl SiteTx,
     site_id: &str,
@@ -164,10 +167,12 @@ pub async fn refresh(
     known: &[(&DefectSummary, &DefectAccumulator)],
     new_coverage: &[CoverageRow],
 ) -> Result<Refreshed, StoreError> {
+    let t0 = std::time::Instant::now();
     let mut assessed: Vec<(String, Evidence)> = known
         .iter()
         .map(|(s, a)| (s.id.clone(), evidence_of(s, a, coverage)))
         .collect();
+    let t_known = t0.elapsed();
     let known_ids: HashSet<&str> = known.iter().map(|(s, _)| s.id.as_str()).collect();
     // One box query over the whole new coverage (a report's frames are one stretch of its
     // flight), then the exact test against each polygon.
@@ -195,8 +200,11 @@ pub async fn refresh(
             }
         }
     }
+    let t_box = t0.elapsed();
+    let mut t_accs = t_box;
     if !inside.is_empty() {
         let accs = tx.accumulators(site_id, &inside).await?;
+        t_accs = t0.elapsed();
         for id in &inside {
             if let Some(a) = accs.get(id) {
                 let s = a.summary(id);
@@ -204,8 +212,10 @@ pub async fn refresh(
             }
         }
     }
+    let t_inside = t0.elapsed();
     let ids: Vec<String> = assessed.iter().map(|(id, _)| id.clone()).collect();
     let before = tx.evidence_states(site_id, &ids).await?;
+    let t_before = t0.elapsed();
     let mut changes = Vec::new();
     let states = assessed
         .iter()
@@ -242,6 +252,20 @@ pub async fn refresh(
         })
         .collect();
     tx.set_evidence(site_id, &rows).await?;
+    // Where the evidence step's time goes, cumulative (`pvfleet::fleet=debug`).
+    tracing::debug!(
+        known = known.len(),
+        inside = inside.len(),
+        polygons = coverage.len(),
+        ?t_known,
+        ?t_box,
+        ?t_accs,
+        ?t_inside,
+        ?t_before,
+        t_written = ?t0.elapsed(),
+        written = rows.len(),
+        "evidence refreshed"
+    );
     Ok(Refreshed { states, changes })
 }
 

@@ -860,7 +860,7 @@ impl SiteTx for PgTx {
     ) -> Result<Vec<(String, LatLon)>, StoreError> {
         let rows = sqlx::query(
             "SELECT defect_id, ST_Y(centroid::geometry), ST_X(centroid::geometry) FROM defects
-             WHERE site_id = $1 AND merged_into IS NULL
+             WHERE site_id = $1 AND merged_into IS NULL AND evidence_state <> 'transient'
                AND centroid && ST_MakeEnvelope($3, $2, $5, $4, 4326)::geography",
         )
         .bind(site_id)

@@ -2044,7 +2044,7 @@ impl SiteTx for LiteTx {
     ) -> Result<Vec<(String, LatLon)>, StoreError> {
         let rows = sqlx::query(
             "SELECT defect_id, lat, lon FROM defects
-             WHERE site_id = ?1 AND merged_into IS NULL
+             WHERE site_id = ?1 AND merged_into IS NULL AND evidence_state <> 'transient'
                AND lat BETWEEN ?2 AND ?4 AND lon BETWEEN ?3 AND ?5",
         )
         .bind(site_id)
