@@ -936,8 +936,8 @@ mod tests {
             "captured_utc": "2025-01-01T00:00:00Z", "centroid_wgs84": [49.0, 26.0],
             "polygon_wgs84": [[49.0, 26.0], [49.1, 26.0], [49.0, 26.1]]}]}),
         ];
-        let a = next_report(&pool, "U", 0);
-        let b = next_report(&pool, "U", 1);
+        let a = next_report(&pool, "U", 0, false);
+        let b = next_report(&pool, "U", 1, false);
         assert_ne!(a["report_id"], b["report_id"]);
         assert_ne!(a["flight_id"], b["flight_id"]);
         assert!(a["detections"][0].get("captured_utc").is_none());
@@ -946,6 +946,13 @@ mod tests {
         let lat = |v: &Value, i: usize| v["detections"][0]["polygon_wgs84"][i][0].as_f64().unwrap();
         assert!((lat(&b, 1) - lat(&a, 1) - PASS_SHIFT_DEG).abs() < 1e-12);
         assert_eq!(b["detections"][0]["centroid_wgs84"][1], 26.0);
+        // On the same ground (the dense soak) the second pass is where the first was.
+        let c = next_report(&pool, "U", 1, true);
+        assert_ne!(c["report_id"], a["report_id"]);
+        assert_eq!(
+            c["detections"][0]["polygon_wgs84"],
+            a["detections"][0]["polygon_wgs84"]
+        );
     }
 
     #[test]

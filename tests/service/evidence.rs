@@ -117,7 +117,10 @@ async fn evidence_behaves(b: Backend) {
         e["state"], "transient",
         "seen once, covered five times: {e}"
     );
-    assert!(e["p_real"].as_f64().unwrap() < 0.01, "{e}");
+    // Once transient it is re-assessed only when seen again (coverage alone cannot change
+    // its state): its counts stop where it turned transient, at the third covering flight.
+    assert!(e["p_real"].as_f64().unwrap() <= 0.05, "{e}");
+    assert_eq!(e["flights_covering"], 3, "{e}");
 
     // Within one flight, on ground no other flight imaged: frames that imaged a spot and
     // did not see it are evidence too.
@@ -228,6 +231,23 @@ async fn evidence_behaves(b: Backend) {
             .any(|(e, p)| e == "updated" && p["evidence"] == "confirmed"),
         "{:?}",
         of(&real)
+    );
+
+    // Seen again, the glare spot is re-assessed from the whole coverage: every flight that
+    // imaged it counts (f0–f4 and this one; two of six seeing it is still transient).
+    let (s, a) = app
+        .post_report(
+            &app.ingest_u2,
+            &flight_report("f6", "U2", "f6", vec![det_at("g-again", 10.05, 0.05)]),
+        )
+        .await;
+    assert_eq!(s, 201, "{a}");
+    assert_eq!(a["detections"][0]["defect_id"], glare.as_str(), "{a}");
+    let e = evidence_of(&app, &glare).await;
+    assert_eq!(
+        (e["flights_seen"].clone(), e["flights_covering"].clone()),
+        (json!(2), json!(6)),
+        "{e}"
     );
     app.stop().await;
 }
