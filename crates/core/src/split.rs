@@ -51,6 +51,11 @@ pub struct SplitParams {
     /// σ) before fitting, so a defect seen thousands of times costs its extent, not its
     /// history.
     pub max_points: usize,
+    /// Above this many (binned) points the cluster is left whole, one defect, as DBSCAN
+    /// made it: the fit's cost grows with points × components, and a cluster that large is
+    /// a chain of many defects (a row of hot modules) whose split would hold its site's lock
+    /// for minutes. Such a cluster is listed as one record, as before the split existed.
+    pub max_fit_points: usize,
 }
 
 impl Default for SplitParams {
@@ -60,6 +65,7 @@ impl Default for SplitParams {
             min_sightings: 2.0,
             max_components: 32,
             max_points: 512,
+            max_fit_points: 1024,
         }
     }
 }
@@ -411,6 +417,9 @@ pub fn split_cluster(sightings: &[SplitSighting], params: &SplitParams) -> Vec<u
         return vec![0; n];
     }
     let (pts, bin_of, order) = prepare(sightings, params);
+    if pts.len() > params.max_fit_points {
+        return vec![0; n];
+    }
     let n_eff: f64 = pts.iter().map(|p| p.w).sum();
     let (sx, sy) = pts.iter().fold((0.0, 0.0), |a, p| {
         (a.0 + p.w * p.x / p.var, a.1 + p.w * p.y / p.var)
@@ -426,37 +435,70 @@ pub fn split_cluster(sightings: &[SplitSighting], params: &SplitParams) -> Vec<u
     );
     let mut best_bic = bic(&best, n_eff);
     while best.comps.len() < params.max_components {
-        let mut winner: Option<(f64, Fit)> = None;
+        // Proposals are fitted on the component's own sightings (a split changes little
+        // elsewhere), so a round costs the cluster once, not once per component; the best
+        // few are then refitted on the whole cluster and must pass there.
+        let assign = hard(&best, pts.len());
+        let mut candidates: Vec<(f64, usize, Vec<Comp>)> = Vec::new();
         for c in 0..best.comps.len() {
+            let local: Vec<Pt> = pts
+                .iter()
+                .zip(&assign)
+                .filter(|(_, &j)| j == c)
+                .map(|(p, _)| *p)
+                .collect();
+            if local.iter().map(|p| p.w).sum::<f64>() < 2.0 * params.min_sightings {
+                continue;
+            }
+            let one = em(
+                &local,
+                &[Comp {
+                    pi: 1.0,
+                    ..best.comps[c]
+                }],
+            );
             let mut proposals: Vec<Vec<Comp>> = Vec::new();
-            if let Some(two) = principal_split(&pts, &best, c) {
+            if let Some(two) = principal_split(&local, &one, 0) {
                 proposals.push(two.to_vec());
             }
-            if let Some(parts) = module_split(&pts, &best, c, params) {
+            if let Some(parts) = module_split(&local, &one, 0, params) {
                 proposals.push(parts);
             }
             for parts in proposals {
                 if best.comps.len() - 1 + parts.len() > params.max_components {
                     continue;
                 }
-                let mut start: Vec<Comp> = best.comps.clone();
-                start.splice(c..=c, parts);
-                let fit = em(&pts, &start);
-                let b = bic(&fit, n_eff);
-                if b < best_bic
-                    && winner.as_ref().is_none_or(|(wb, _)| b < *wb)
-                    && admissible(&pts, &fit, params)
-                {
-                    winner = Some((b, fit));
+                let fit = em(&local, &parts);
+                let gain = -2.0 * (fit.log_lik - one.log_lik)
+                    + 3.0 * (parts.len() as f64 - 1.0) * n_eff.ln();
+                if gain < 0.0 && admissible(&local, &fit, params) {
+                    candidates.push((gain, c, fit.comps));
                 }
             }
         }
-        match winner {
-            Some((b, fit)) => {
+        candidates.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        let mut accepted = false;
+        for (_, c, parts) in candidates.into_iter().take(3) {
+            let scale = best.comps[c].pi;
+            let mut start: Vec<Comp> = best.comps.clone();
+            start.splice(
+                c..=c,
+                parts.into_iter().map(|p| Comp {
+                    pi: p.pi * scale,
+                    ..p
+                }),
+            );
+            let fit = em(&pts, &start);
+            let b = bic(&fit, n_eff);
+            if b < best_bic && admissible(&pts, &fit, params) {
                 best_bic = b;
                 best = fit;
+                accepted = true;
+                break;
             }
-            None => break,
+        }
+        if !accepted {
+            break;
         }
     }
     // Labels in canonical order of each component's first point.
@@ -612,6 +654,25 @@ mod tests {
             .map(|x| SplitSighting { sigma_m: 1.0, ..*x })
             .collect();
         assert_eq!(parts(&split_cluster(&vague, &SplitParams::default())), 1);
+    }
+
+    #[test]
+    fn a_cluster_too_large_to_fit_is_left_whole() {
+        // A row of 60 hot spots 1.05 m apart, 30 sightings each with 0.3 m spread: 1,800
+        // sightings over 63 m that binning cannot reduce below the fit's bound.
+        let a = LatLon::new(49.4, 26.98);
+        let mut seed = 11;
+        let mut s = Vec::new();
+        for k in 0..60 {
+            s.extend(around(
+                destination(a, 90.0, 1.05 * k as f64),
+                30,
+                0.3,
+                &mut seed,
+            ));
+        }
+        let labels = split_cluster(&s, &SplitParams::default());
+        assert_eq!(parts(&labels), 1);
     }
 
     #[test]
