@@ -154,6 +154,19 @@ pub struct FleetClustering {
     hosted: Vec<u32>,
 }
 
+/// The cell of `p` ([lat, lon] radians) in a grid over 3-D unit vectors scaled to the mean
+/// Earth radius, cells `cell_m` metres wide: no seam at the antimeridian, none at the poles.
+fn unit_vector_cell(p: [f64; 2], cell_m: f64) -> (i64, i64, i64) {
+    let (sl, cl) = p[0].sin_cos();
+    let (sg, cg) = p[1].sin_cos();
+    let r = MEAN_EARTH_RADIUS_M / cell_m;
+    (
+        (r * cl * cg).floor() as i64,
+        (r * cl * sg).floor() as i64,
+        (r * sl).floor() as i64,
+    )
+}
+
 /// The flag of an absorbed observation in [`FleetClustering`]'s observation table.
 const ABSORBED: u32 = 1 << 31;
 
@@ -290,14 +303,7 @@ impl FleetClustering {
     }
 
     fn fine_cell(&self, p: [f64; 2]) -> (i64, i64, i64) {
-        let (sl, cl) = p[0].sin_cos();
-        let (sg, cg) = p[1].sin_cos();
-        let r = MEAN_EARTH_RADIUS_M / self.fine_m;
-        (
-            (r * cl * cg).floor() as i64,
-            (r * cl * sg).floor() as i64,
-            (r * sl).floor() as i64,
-        )
+        unit_vector_cell(p, self.fine_m)
     }
 
     /// The live defect of indexed point `p`.
@@ -404,14 +410,7 @@ impl FleetClustering {
     }
 
     fn cell(&self, p: [f64; 2]) -> (i64, i64, i64) {
-        let (sl, cl) = p[0].sin_cos();
-        let (sg, cg) = p[1].sin_cos();
-        let r = MEAN_EARTH_RADIUS_M / self.cell_m;
-        (
-            (r * cl * cg).floor() as i64,
-            (r * cl * sg).floor() as i64,
-            (r * sl).floor() as i64,
-        )
+        unit_vector_cell(p, self.cell_m)
     }
 
     /// Every other observation within ε of observation `i`.
