@@ -48,6 +48,20 @@ pub enum AssignmentStatus {
     Merged,
 }
 
+impl AssignmentStatus {
+    /// The status of a sighting whose defect was `created` or has `grown` (absorbed others)
+    /// in this insert: creation first, then growth, else it joined.
+    fn of(created: bool, grown: bool) -> Self {
+        if created {
+            AssignmentStatus::New
+        } else if grown {
+            AssignmentStatus::Merged
+        } else {
+            AssignmentStatus::Joined
+        }
+    }
+}
+
 /// Where one new observation went.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Assignment {
@@ -632,13 +646,8 @@ impl FleetClustering {
                 None => assignments.push(indexed.next().expect("one per indexed sighting")),
                 Some(p) => {
                     let id = self.defect_of_point(*p).to_string();
-                    let status = if new_ids.contains(&id) {
-                        AssignmentStatus::New
-                    } else if grown.contains(id.as_str()) {
-                        AssignmentStatus::Merged
-                    } else {
-                        AssignmentStatus::Joined
-                    };
+                    let status =
+                        AssignmentStatus::of(new_ids.contains(&id), grown.contains(id.as_str()));
                     touched.push(id.clone());
                     assignments.push(Assignment {
                         defect_id: id,
@@ -868,13 +877,7 @@ impl FleetClustering {
             .iter()
             .map(|&n| {
                 let d = self.defect_of[n as usize];
-                let status = if created.contains(&d) {
-                    AssignmentStatus::New
-                } else if absorbed_into.contains(&d) {
-                    AssignmentStatus::Merged
-                } else {
-                    AssignmentStatus::Joined
-                };
+                let status = AssignmentStatus::of(created.contains(&d), absorbed_into.contains(&d));
                 Assignment {
                     defect_id: self.defects[d as usize].id.clone(),
                     status,
@@ -1035,13 +1038,7 @@ impl FleetClustering {
         outcome.assignments = (base..self.pts.len())
             .map(|o| {
                 let r = layer.record_of[o];
-                let status = if created.contains(&r) {
-                    AssignmentStatus::New
-                } else if absorbed_into.contains(&r) {
-                    AssignmentStatus::Merged
-                } else {
-                    AssignmentStatus::Joined
-                };
+                let status = AssignmentStatus::of(created.contains(&r), absorbed_into.contains(&r));
                 Assignment {
                     defect_id: layer.records[r as usize].id.clone(),
                     status,
