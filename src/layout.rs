@@ -3,8 +3,9 @@
 //! layout becomes its prior; without it, module-aware linking is turned on (unless asked to
 //! keep plain).
 
+use crate::fleet::consolidation::SiteConsolidation;
 use crate::state::AppState;
-use crate::store::{SiteTx, Store, StoreError};
+use crate::store::{SiteTx, StoreError};
 use pvfleet_core::layout::ModuleLayout;
 
 /// What an import did.
@@ -30,15 +31,13 @@ pub async fn import_layout(
     layout: &ModuleLayout,
     keep_plain: bool,
 ) -> Result<LayoutImport, StoreError> {
-    let slot = state.fleets.slot(site_id);
-    let mut guard = slot.lock().await;
-    *guard = None;
-    let mut tx = state.store.begin().await?;
-    let Some(site) = tx.lock_site(site_id).await? else {
+    let Some(mut c) = SiteConsolidation::open_rebuilding(state, site_id).await? else {
         return Err(StoreError::NotFound(format!(
             "site {site_id} does not exist"
         )));
     };
+    let site = c.site().clone();
+    let tx = c.tx();
     tx.replace_layout(site_id, layout).await?;
     // Snap every stored sighting to the new layout.
     let snapped: Vec<(i64, Option<i32>)> = tx
@@ -48,8 +47,7 @@ pub async fn import_layout(
         .map(|(seq, p)| (seq, layout.locate(p).map(|m| m as i32)))
         .collect();
     tx.set_observation_modules(site_id, &snapped).await?;
-    tx.commit().await?;
-    drop(guard);
+    c.commit().await?;
     // With the statistical split the layout is the split's prior (at most one defect per
     // module) and linking stays plain: module-aware linking leaves the sightings that spill
     // over a module edge as duplicate records (docs/EVALUATION.md). Without the split, the

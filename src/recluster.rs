@@ -9,10 +9,11 @@
 //! its id on the part holding its earliest observation. With the statistical split, the
 //! split layer's id rules apply ([`pvfleet_core::fleet::FleetClustering::with_split`]).
 
+use crate::fleet::consolidation::SiteConsolidation;
 use crate::fleet::SiteFleet;
 use crate::state::AppState;
-use crate::store::{summarise_defects, SiteTx, Store, StoreError};
-use serde_json::json;
+use crate::store::{summarise_defects, SiteTx, StoreError};
+use pvfleet_core::journal::{JournalEvent, JournalKind, Rederivation};
 use std::collections::{BTreeMap, HashMap, HashSet};
 
 /// What a recluster changed.
@@ -57,21 +58,20 @@ pub async fn recluster(
     site_id: &str,
     settings: ReclusterSettings,
 ) -> Result<ReclusterSummary, StoreError> {
-    let slot = state.fleets.slot(site_id);
-    let mut fleet_slot = slot.lock().await;
     // Whatever happens, this replica rebuilds its state from the database next time.
-    *fleet_slot = None;
-    let mut tx = state.store.begin().await?;
-    let Some(mut site) = tx.lock_site(site_id).await? else {
+    let Some(mut c) = SiteConsolidation::open_rebuilding(state, site_id).await? else {
         return Err(StoreError::NotFound(format!(
             "site {site_id} does not exist"
         )));
     };
+    let site = c.site_mut();
     site.eps_m = settings.eps_m.unwrap_or(site.eps_m);
     site.min_pts = settings.min_pts.unwrap_or(site.min_pts);
     site.module_aware = settings.module_aware.unwrap_or(site.module_aware);
     site.split = settings.split.unwrap_or(site.split);
     site.pos_sigma_m = settings.pos_sigma_m.unwrap_or(site.pos_sigma_m);
+    let site = c.site().clone();
+    let tx = c.tx();
     let layout = tx.load_layout(site_id).await?.map(std::sync::Arc::new);
     if site.module_aware && layout.is_none() {
         return Err(StoreError::Conflict(format!(
@@ -140,13 +140,12 @@ pub async fn recluster(
         .collect();
     tx.move_observations(site_id, &moves).await?;
     let ids: Vec<String> = new_members.keys().map(|s| s.to_string()).collect();
-    let mut summaries = summarise_defects(&mut tx, site_id, &ids).await?;
+    let mut summaries = summarise_defects(tx, site_id, &ids).await?;
     for (s, _) in &mut summaries {
         s.grade(&site.severity);
     }
     let rows_out: Vec<_> = summaries.iter().map(|(s, a)| (s, a)).collect();
     tx.upsert_defects(site_id, &rows_out).await?;
-    let mut events = Vec::new();
     let reason = format!(
         "recluster at eps {} m, min_pts {}",
         site.eps_m, site.min_pts
@@ -156,31 +155,27 @@ pub async fn recluster(
         .map(|(f, i)| (f.to_string(), i.to_string()))
         .collect();
     tx.record_merges(site_id, &pairs, &reason, None).await?;
-    for (from, into) in &absorbed {
-        events.push((
-            "merged",
-            from.to_string(),
-            json!({"from": from, "into": into, "reason": "recluster"}),
-        ));
-    }
+    let mut events: Vec<JournalEvent> = absorbed
+        .iter()
+        .map(|(from, into)| JournalEvent::merged(from, into, None, Some(Rederivation::Recluster)))
+        .collect();
     for (s, _) in &summaries {
         if old_members.get(s.id.as_str()) != new_members.get(s.id.as_str()) {
             let kind = if old_members.contains_key(s.id.as_str()) {
-                "updated"
+                JournalKind::Updated
             } else {
-                "raised"
+                JournalKind::Raised
             };
-            events.push((kind, s.id.clone(), json!({"class": s.class.name(), "coa": s.coa.number(), "observations": s.observation_count, "reason": "recluster"})));
+            events.push(JournalEvent::rederived(kind, s, Rederivation::Recluster));
         }
     }
     // Evidence follows the new membership (counts journal nothing here: the defects'
     // alarms were raised or cleared by their sightings, and a recluster is no sighting).
-    let coverage = crate::fleet::evidence::CoverageIndex::load(&mut tx, site_id).await?;
+    let coverage = crate::fleet::evidence::CoverageIndex::load(tx, site_id).await?;
     let known: Vec<_> = summaries.iter().map(|(s, a)| (s, a)).collect();
-    crate::fleet::evidence::refresh(&mut tx, site_id, &coverage, &known, &[]).await?;
-    tx.journal(site_id, &events).await?;
-    tx.commit().await?;
-    *fleet_slot = Some(SiteFleet {
+    crate::fleet::evidence::refresh(tx, site_id, &coverage, &known, &[]).await?;
+    c.journal(events);
+    c.replace_fleet(SiteFleet {
         clustering,
         seq: site.consolidation_seq,
         layout,
@@ -190,5 +185,6 @@ pub async fn recluster(
         layout_version: site.layout_version,
         coverage,
     });
+    c.commit().await?;
     Ok(summary)
 }

@@ -2,10 +2,11 @@
 //! the site's lock, every live defect regraded, and each CoA that changed journalled
 //! (`escalated` when worse, `updated` when better), so SCADA follows.
 
+use crate::fleet::consolidation::SiteConsolidation;
 use crate::state::AppState;
-use crate::store::{SiteTx, Store, StoreError};
+use crate::store::{SiteTx, StoreError};
+use pvfleet_core::journal::{EventDetail, Grade, JournalEvent, JournalKind};
 use pvfleet_core::taxonomy::{DefectClass, SeverityThresholds};
-use serde_json::json;
 
 /// The settings to change (`None`: keep).
 #[derive(Debug, Clone, Default, serde::Deserialize)]
@@ -59,10 +60,13 @@ pub async fn set_site_severity(
             ));
         }
     }
-    let mut tx = state.store.begin().await?;
-    let Some(site) = tx.lock_site(site_id).await? else {
+    // The site's consolidation lock: a report consolidated meanwhile grades with the new
+    // thresholds or is regraded here, never neither.
+    let Some(mut c) = SiteConsolidation::open(state, site_id).await? else {
         return Err(StoreError::NotFound(format!("site {site_id} does not exist")).into());
     };
+    let site = c.site().clone();
+    let tx = c.tx();
     let thresholds = SeverityThresholds {
         coa2_delta_t_k: s.coa2_delta_t_k.unwrap_or(site.severity.coa2_delta_t_k),
         coa3_delta_t_k: s.coa3_delta_t_k.unwrap_or(site.severity.coa3_delta_t_k),
@@ -99,18 +103,24 @@ pub async fn set_site_severity(
         } else {
             eased += 1;
         }
-        events.push((
-            if worse { "escalated" } else { "updated" },
-            id.clone(),
-            json!({"class": class.name(), "coa": new.number(), "severity": new.severity(),
-                   "temp_peak_c": temp, "from_coa": old,
-                   "reason": "the site's severity thresholds changed"}),
-        ));
+        events.push(JournalEvent {
+            kind: if worse {
+                JournalKind::Escalated
+            } else {
+                JournalKind::Updated
+            },
+            defect_id: id.clone(),
+            detail: EventDetail::Regraded {
+                grade: Grade::new(class, new, *temp),
+                from_coa: (*old).clamp(0, 255) as u8,
+                reason: "the site's severity thresholds changed",
+            },
+        });
         coas.push((id.clone(), new.number() as i16));
     }
     tx.set_coas(site_id, &coas).await?;
-    tx.journal(site_id, &events).await?;
-    tx.commit().await?;
+    c.journal(events);
+    c.commit().await?;
     Ok(Regrade {
         thresholds,
         module_power_w: power,

@@ -376,8 +376,8 @@ async fn metrics(State(state): State<AppState>) -> Response {
     summary = "Store a v1 report (gzip allowed); idempotent per UAV and report id",
     request_body(content = openapi::Report, content_type = "application/json"),
     responses(
-        (status = 201, description = "Stored: each detection's defect", body = openapi::IngestResult),
-        (status = 200, description = "A replay: the original answer, nothing stored", body = openapi::IngestResult),
+        (status = 201, description = "Stored: each detection's defect", body = crate::ingest::IngestResult),
+        (status = 200, description = "A replay: the original answer, nothing stored", body = crate::ingest::IngestResult),
         (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
         (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json"),
         (status = 409, description = "The same report id with different content", body = openapi::Problem, content_type = "application/problem+json"),

@@ -137,53 +137,6 @@ pub struct Detection {
     captured_utc: Option<String>,
 }
 
-/// What happened to each detection of a stored report.
-#[derive(ToSchema)]
-#[allow(dead_code)]
-pub struct IngestResult {
-    /// The report id (sent or derived).
-    report_id: String,
-    /// Site.
-    site_id: String,
-    /// UAV.
-    uav: String,
-    /// `stored` (201) or `duplicate` (200, a replay).
-    #[schema(example = "stored")]
-    status: String,
-    /// Its place in the site's consolidation order.
-    consolidation_seq: i64,
-    /// Per detection.
-    detections: Vec<Assignment>,
-    /// Defects this report merged.
-    merges: Vec<Merge>,
-    /// Defects split off an existing one by the statistical split (`from` keeps the rest,
-    /// `into` is the part now a defect of its own; absent in answers stored before the split
-    /// existed).
-    splits: Option<Vec<Merge>>,
-}
-
-/// A detection's defect.
-#[derive(ToSchema)]
-#[allow(dead_code)]
-pub struct Assignment {
-    /// The detection id.
-    id: String,
-    /// Its defect.
-    defect_id: String,
-    /// `new`, `joined` or `merged`.
-    assignment: String,
-}
-
-/// Two defects became one.
-#[derive(ToSchema)]
-#[allow(dead_code)]
-pub struct Merge {
-    /// The absorbed defect.
-    from: String,
-    /// The survivor.
-    into: String,
-}
-
 /// Whether a report is stored (a UAV outbox's end-to-end confirmation).
 #[derive(ToSchema)]
 #[allow(dead_code)]
@@ -580,7 +533,8 @@ impl Modify for EdgeLimits {
         super::create_token, super::list_tokens, super::revoke_token,
     ),
     components(schemas(
-        Problem, ProblemField, Report, Detection, IngestResult, Assignment, Merge, ReportStatus,
+        Problem, ProblemField, Report, Detection, crate::ingest::IngestResult,
+        crate::ingest::ReportState, crate::ingest::Assignment, crate::ingest::DefectPair, ReportStatus,
         Defect, DefectDetail, DefectPage, MergedRedirect, SiteItem, SiteList, SiteDetail, Flight,
         FlightList, Uav, UavList, AlarmPage, crate::store::sites::AlarmEvent,
         crate::store::sites::ScadaSummary, Readiness, NewSite, NewUav, ReclusterRequest,

@@ -9,6 +9,7 @@
 //! puts it back after the commit, so a transaction that fails, is rolled back or is dropped
 //! half-way leaves the slot empty, and the next report rebuilds it from the database.
 
+pub mod consolidation;
 pub mod evidence;
 pub mod upgrade;
 

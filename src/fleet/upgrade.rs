@@ -18,7 +18,7 @@
 
 use super::replay;
 use crate::store::{summarise_defects, AnyStore, SiteTx, Store, StoreError};
-use serde_json::json;
+use pvfleet_core::journal::{JournalEvent, JournalKind, Rederivation};
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 
 /// The defect id scheme this build derives ids with.
@@ -145,19 +145,19 @@ pub async fn upgrade_site(store: &AnyStore, site_id: &str) -> Result<IdUpgrade, 
     let targets: BTreeSet<&str> = target.values().copied().collect();
     let mut events = Vec::new();
     for (from, into) in &renames {
-        events.push((
-            "merged",
-            from.clone(),
-            json!({"from": from, "into": into, "reason": "id_scheme"}),
+        events.push(JournalEvent::merged(
+            from,
+            into,
+            None,
+            Some(Rederivation::IdScheme),
         ));
     }
     for (s, _) in &summaries {
         if !targets.contains(s.id.as_str()) {
-            events.push((
-                "raised",
-                s.id.clone(),
-                json!({"class": s.class.name(), "coa": s.coa.number(), "severity": s.coa.severity(),
-                       "temp_peak_c": s.temp_peak_c, "observations": s.observation_count, "reason": "id_scheme"}),
+            events.push(JournalEvent::rederived(
+                JournalKind::Raised,
+                s,
+                Rederivation::IdScheme,
             ));
         }
     }

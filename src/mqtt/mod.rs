@@ -232,16 +232,11 @@ async fn handle(
         match accept_report(state, &principal, &p.payload, Transport::Mqtt).await {
             Ok(accepted) => {
                 ack(client, p).await;
-                let status = if accepted.duplicate {
-                    "duplicate"
-                } else {
-                    "stored"
-                };
                 receipt(
                     client,
                     &site,
                     &uav,
-                    json!({"report_id": accepted.result["report_id"], "status": status}),
+                    json!({"report_id": accepted.result.report_id, "status": accepted.result.status}),
                 )
                 .await;
                 return true;

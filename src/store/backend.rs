@@ -13,6 +13,7 @@ use super::{PgStore, Site, SqliteStore, StoreError, TokenInfo, TokenRow};
 use crate::auth::Principal;
 use pvfleet_core::export::svg::MapBounds;
 use pvfleet_core::geodesy::LatLon;
+use pvfleet_core::journal::JournalEvent;
 use pvfleet_core::layout::ModuleLayout;
 use pvfleet_core::merge::{DefectAccumulator, DefectSummary, Observation};
 use serde_json::Value;
@@ -235,11 +236,7 @@ pub trait SiteTx: Send {
         defects: &[(&DefectSummary, &DefectAccumulator)],
     ) -> Result<(), StoreError>;
     /// Appends alarm events with the site's next sequence numbers.
-    async fn journal(
-        &mut self,
-        site_id: &str,
-        events: &[(&str, String, Value)],
-    ) -> Result<(), StoreError>;
+    async fn journal(&mut self, site_id: &str, events: &[JournalEvent]) -> Result<(), StoreError>;
     /// Reopens the resolved defects among `defect_ids`, with an audit entry each.
     async fn reopen_resolved(
         &mut self,
@@ -633,11 +630,7 @@ impl SiteTx for AnyTx {
     ) -> Result<(), StoreError> {
         each_tx!(self, t => t.upsert_defects(site_id, defects).await)
     }
-    async fn journal(
-        &mut self,
-        site_id: &str,
-        events: &[(&str, String, Value)],
-    ) -> Result<(), StoreError> {
+    async fn journal(&mut self, site_id: &str, events: &[JournalEvent]) -> Result<(), StoreError> {
         each_tx!(self, t => t.journal(site_id, events).await)
     }
     async fn reopen_resolved(

@@ -4,6 +4,7 @@
 use super::{Doing, StoreError};
 use chrono::{DateTime, Utc};
 use pvfleet_core::geodesy::LatLon;
+use pvfleet_core::journal::{EventDetail, Grade, JournalEvent, JournalKind};
 use pvfleet_core::merge::{media_from_value, DefectSummary};
 use pvfleet_core::taxonomy::{ClassOfAbnormality, DefectClass};
 use serde_json::{json, Value};
@@ -553,12 +554,38 @@ pub enum StatusOutcome {
     Refused(String),
 }
 
-/// The journal event a status change is worth to SCADA.
-pub(crate) fn status_event(to: &str) -> &'static str {
-    match to {
-        "resolved" | "false_positive" => "cleared",
-        "open" => "raised",
-        _ => "updated",
+/// The journal event a status change is worth to SCADA (the defect's class, CoA and peak
+/// temperature as stored).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn status_event(
+    defect_id: &str,
+    class: &str,
+    coa: i64,
+    temp_peak_c: Option<f64>,
+    to: &str,
+    from: &str,
+    by: &str,
+    comment: Option<&str>,
+) -> JournalEvent {
+    let kind = match to {
+        "resolved" | "false_positive" => JournalKind::Cleared,
+        "open" => JournalKind::Raised,
+        _ => JournalKind::Updated,
+    };
+    let coa = u8::try_from(coa)
+        .ok()
+        .and_then(|n| ClassOfAbnormality::try_from(n).ok())
+        .unwrap_or(ClassOfAbnormality::SafetyRelevant);
+    JournalEvent {
+        kind,
+        defect_id: defect_id.to_string(),
+        detail: EventDetail::Status {
+            grade: Grade::new(DefectClass::from_label(class), coa, temp_peak_c),
+            status: to.to_string(),
+            from_status: from.to_string(),
+            by: by.to_string(),
+            comment: comment.map(String::from),
+        },
     }
 }
 
@@ -673,11 +700,15 @@ pub async fn change_status(
     super::reports::journal(
         &mut tx,
         site_id,
-        &[(
-            status_event(to),
-            defect_id.to_string(),
-            json!({"class": class, "coa": coa, "severity": severity_name(coa), "temp_peak_c": temp,
-                   "status": to, "from_status": from, "by": actor, "comment": comment}),
+        &[status_event(
+            defect_id,
+            &class,
+            coa.into(),
+            temp,
+            to,
+            &from,
+            actor,
+            comment,
         )],
     )
     .await?;

@@ -60,6 +60,10 @@ pub enum StoreError {
     /// retry (HTTP 503 with `Retry-After`; MQTT: not acked, retried).
     #[error("{0}")]
     Busy(String),
+    /// Stored data does not read back as what this version wrote (a fault to look into,
+    /// not the caller's).
+    #[error("{0}")]
+    Corrupt(String),
 }
 
 /// Attaches what was being done to a driver error.

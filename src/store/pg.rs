@@ -15,6 +15,7 @@ use super::{Doing, Site, StoreError, TokenInfo, TokenRow, MIN_POSTGIS};
 use crate::auth::{Principal, Role};
 use pvfleet_core::export::svg::MapBounds;
 use pvfleet_core::geodesy::LatLon;
+use pvfleet_core::journal::JournalEvent;
 use pvfleet_core::layout::ModuleLayout;
 use pvfleet_core::merge::{DefectAccumulator, DefectSummary, Observation};
 use serde_json::Value;
@@ -571,11 +572,7 @@ impl SiteTx for PgTx {
         reports::upsert_defects(&mut self.0, site_id, defects).await
     }
 
-    async fn journal(
-        &mut self,
-        site_id: &str,
-        events: &[(&str, String, Value)],
-    ) -> Result<(), StoreError> {
+    async fn journal(&mut self, site_id: &str, events: &[JournalEvent]) -> Result<(), StoreError> {
         reports::journal(&mut self.0, site_id, events).await
     }
 

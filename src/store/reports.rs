@@ -6,6 +6,7 @@ use super::copy::CopyText;
 use super::{Doing, StoreError};
 use chrono::{DateTime, Utc};
 use pvfleet_core::geodesy::LatLon;
+use pvfleet_core::journal::JournalEvent;
 use pvfleet_core::merge::{DefectAccumulator, DefectSummary, Observation};
 use pvfleet_core::taxonomy::DefectClass;
 use serde_json::Value;
@@ -754,18 +755,18 @@ pub async fn upsert_defects(
     Ok(())
 }
 
-/// Appends alarm events `(event, defect_id, payload)` with the site's next sequence numbers.
+/// Appends alarm events with the site's next sequence numbers.
 pub async fn journal(
     tx: &mut PgConnection,
     site_id: &str,
-    events: &[(&str, String, Value)],
+    events: &[JournalEvent],
 ) -> Result<(), StoreError> {
     if events.is_empty() {
         return Ok(());
     }
-    let kinds: Vec<&str> = events.iter().map(|e| e.0).collect();
-    let ids: Vec<&str> = events.iter().map(|e| e.1.as_str()).collect();
-    let payloads: Vec<&Value> = events.iter().map(|e| &e.2).collect();
+    let kinds: Vec<&str> = events.iter().map(|e| e.kind.name()).collect();
+    let ids: Vec<&str> = events.iter().map(|e| e.defect_id.as_str()).collect();
+    let payloads: Vec<Value> = events.iter().map(JournalEvent::payload).collect();
     // Reserving the sequence numbers and writing the events is one statement; the UPDATE
     // takes the site row's lock, so sequences are gap-free and strictly increasing.
     sqlx::query(

@@ -24,6 +24,7 @@ use crate::auth::{Principal, Role};
 use chrono::{DateTime, Utc};
 use pvfleet_core::export::svg::MapBounds;
 use pvfleet_core::geodesy::LatLon;
+use pvfleet_core::journal::JournalEvent;
 use pvfleet_core::layout::ModuleLayout;
 use pvfleet_core::merge::{media_from_value, DefectAccumulator, DefectSummary, Observation};
 use pvfleet_core::taxonomy::{ClassOfAbnormality, DefectClass, SeverityThresholds};
@@ -1094,11 +1095,15 @@ impl Store for SqliteStore {
             conn,
             now,
             c.site_id,
-            &[(
-                status_event(c.to),
-                c.defect_id.to_string(),
-                json!({"class": class, "coa": coa, "severity": severity_name(coa as i16), "temp_peak_c": temp,
-                       "status": c.to, "from_status": from, "by": c.actor, "comment": c.comment}),
+            &[status_event(
+                c.defect_id,
+                &class,
+                coa,
+                temp,
+                c.to,
+                &from,
+                c.actor,
+                c.comment,
             )],
         )
         .await?;
@@ -1238,7 +1243,7 @@ async fn journal(
     conn: &mut SqliteConnection,
     now: i64,
     site_id: &str,
-    events: &[(&str, String, Value)],
+    events: &[JournalEvent],
 ) -> Result<(), StoreError> {
     if events.is_empty() {
         return Ok(());
@@ -1256,17 +1261,14 @@ async fn journal(
         let mut b: QueryBuilder<Sqlite> = QueryBuilder::new(
             "INSERT INTO alarm_journal (site_id, seq, event, defect_id, at, payload) ",
         );
-        b.push_values(
-            chunk.iter().enumerate(),
-            |mut row, (i, (event, defect, payload))| {
-                row.push_bind(site_id.to_string())
-                    .push_bind(first + (k * ROWS_PER_INSERT + i) as i64)
-                    .push_bind(event.to_string())
-                    .push_bind(defect.clone())
-                    .push_bind(now)
-                    .push_bind(payload.to_string());
-            },
-        );
+        b.push_values(chunk.iter().enumerate(), |mut row, (i, e)| {
+            row.push_bind(site_id.to_string())
+                .push_bind(first + (k * ROWS_PER_INSERT + i) as i64)
+                .push_bind(e.kind.name())
+                .push_bind(e.defect_id.clone())
+                .push_bind(now)
+                .push_bind(e.payload().to_string());
+        });
         b.build()
             .execute(&mut *conn)
             .await
@@ -1650,11 +1652,7 @@ impl SiteTx for LiteTx {
         Ok(())
     }
 
-    async fn journal(
-        &mut self,
-        site_id: &str,
-        events: &[(&str, String, Value)],
-    ) -> Result<(), StoreError> {
+    async fn journal(&mut self, site_id: &str, events: &[JournalEvent]) -> Result<(), StoreError> {
         journal(&mut self.tx, self.now, site_id, events).await
     }
 

@@ -639,10 +639,8 @@ async fn rollback_behaves(b: Backend) {
         let site = tx.lock_site("S1").await.unwrap().unwrap();
         tx.journal(
             "S1",
-            &[(
-                "raised",
-                "X".to_string(),
-                json!({"class": "hotspot", "coa": 2}),
+            &[pvfleet_core::journal::JournalEvent::merged(
+                "X", "Y", None, None,
             )],
         )
         .await

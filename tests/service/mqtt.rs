@@ -169,6 +169,86 @@ async fn invalid_and_mismatched_messages_are_kept_acked_and_receipted_rejected()
     again.stop().await;
 }
 
+/// One rejection policy: the same refusals over HTTP and over MQTT keep the same rows in
+/// `rejected_reports` (reason and problems) and count under the same metric reasons.
+#[tokio::test]
+async fn both_transports_reject_the_same_reports_the_same_way() {
+    let broker = Broker::start();
+    let app = spawn_app_with(Some(&broker.url()), "svc-rej", None).await;
+    let mut u = uav(&broker, "uav-rej", "S1", "U1").await;
+    wait_connected(&app).await;
+    let refusals = |tag: &str| {
+        let mut invalid = one(&format!("{tag}-bad"), 0.0);
+        invalid["detections"][0]["conf"] = serde_json::json!(3.0);
+        let mut forbidden = one(&format!("{tag}-other"), 1.0);
+        forbidden["uav"] = serde_json::json!("U2");
+        let first = one(&format!("{tag}-dup"), 2.0);
+        let mut conflicting = first.clone();
+        conflicting["detections"][0]["conf"] = serde_json::json!(0.5);
+        (invalid, forbidden, first, conflicting)
+    };
+    let (invalid, forbidden, first, conflicting) = refusals("h");
+    assert_eq!(app.post_report(&app.ingest_u1, &invalid).await.0, 422);
+    assert_eq!(app.post_report(&app.ingest_u1, &forbidden).await.0, 403);
+    assert_eq!(app.post_report(&app.ingest_u1, &first).await.0, 201);
+    assert_eq!(app.post_report(&app.ingest_u1, &conflicting).await.0, 409);
+    let (invalid, forbidden, first, conflicting) = refusals("m");
+    for (body, status) in [
+        (&invalid, "rejected"),
+        (&forbidden, "rejected"),
+        (&first, "stored"),
+        (&conflicting, "rejected"),
+    ] {
+        u.publish("S1", "U1", body).await;
+        assert_eq!(u.receipt().await["status"], status, "{body}");
+    }
+    let pool = app.pool().clone();
+    let kept = |transport: &'static str| {
+        let pool = pool.clone();
+        async move {
+            sqlx::query_as::<_, (String, String, Value)>(
+            "SELECT reason, site_id, problems FROM rejected_reports WHERE transport = $1 ORDER BY rejected_id",
+        )
+        .bind(transport)
+        .fetch_all(&pool)
+        .await
+        .unwrap()
+        .into_iter()
+        // The problems name report ids, which differ by transport here.
+        .map(|(reason, site, problems)| {
+            let text = problems.to_string().replace("h-", "").replace("m-", "");
+            (reason, site, text)
+        })
+        .collect::<Vec<_>>()
+        }
+    };
+    let http = kept("http").await;
+    assert_eq!(http.len(), 3, "{http:?}");
+    assert_eq!(
+        http.iter().map(|r| r.0.as_str()).collect::<Vec<_>>()[1..],
+        ["forbidden", "conflict"]
+    );
+    assert_eq!(kept("mqtt").await, http);
+    let metrics = app
+        .http
+        .get(app.url("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    for reason in ["forbidden", "conflict"] {
+        for transport in ["http", "mqtt"] {
+            let line = format!(
+                "pvfleet_reports_rejected_total{{transport=\"{transport}\",reason=\"{reason}\"}} 1"
+            );
+            assert!(metrics.contains(&line), "{line} not in\n{metrics}");
+        }
+    }
+    app.stop().await;
+}
+
 #[tokio::test]
 async fn reports_sent_while_the_service_is_down_arrive_when_it_is_back() {
     let broker = Broker::start();

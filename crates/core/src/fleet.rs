@@ -37,7 +37,7 @@ pub struct ObservationKey {
 }
 
 /// How a new observation's defect came about in this insert.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum AssignmentStatus {
     /// The defect was created by this insert.

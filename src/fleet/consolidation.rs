@@ -1,0 +1,478 @@
+//! One site's consolidation, as one value: the site's slot and row lock, the transaction,
+//! the clustering caught up to the committed state, and the journal events it gathers.
+//!
+//! Every path that changes a site's defects goes through a [`SiteConsolidation`]: ingest
+//! ([`SiteConsolidation::add_report`]), `pvfleet recluster` and layout imports
+//! ([`crate::recluster`], [`crate::layout`]) and severity changes ([`crate::severity`]).
+//! (The id upgrade of [`super::upgrade`] runs in `migrate`, before any replica holds
+//! state, on the store alone.) Its state follows the transaction: the clustering is taken out of
+//! the slot when the consolidation opens and goes back only after [`SiteConsolidation::commit`];
+//! a consolidation dropped before (an error, a cancelled request, a panic) leaves the slot
+//! empty, and the next one rebuilds it from the database.
+
+use super::{catch_up, SiteFleet};
+use crate::state::AppState;
+use crate::store::reports::{CoverageRow, LockedSite, NewObservation};
+use crate::store::{summarise_defects, AnyTx, SiteTx, Store, StoreError};
+use pvfleet_core::alarm::{alarm_event, Before};
+use pvfleet_core::evidence::EvidenceState;
+use pvfleet_core::fleet::{AssignmentStatus, InsertOutcome, ObservationKey};
+use pvfleet_core::journal::{EventDetail, Grade, JournalEvent, JournalKind};
+use pvfleet_core::merge::{DefectAccumulator, DefectSummary, Observation};
+use pvfleet_core::report::Report;
+use std::collections::{HashMap, HashSet};
+use std::time::Instant;
+use tokio::sync::OwnedMutexGuard;
+
+/// A site locked for consolidation (see the module header).
+pub struct SiteConsolidation {
+    state: AppState,
+    site_id: String,
+    site: LockedSite,
+    tx: AnyTx,
+    slot: OwnedMutexGuard<Option<SiteFleet>>,
+    /// The clustering, once taken out of the slot (`taken`): a consolidation that never
+    /// needed it (a duplicate report) leaves the slot as it was.
+    fleet: Option<SiteFleet>,
+    taken: bool,
+    /// Reports consolidated by this value (each takes the next `consolidation_seq`).
+    reports_added: i64,
+    journal: Vec<JournalEvent>,
+}
+
+/// What consolidating one report did.
+#[derive(Debug, Clone)]
+pub struct ReportConsolidated {
+    /// Its place in the site's consolidation order.
+    pub consolidation_seq: i64,
+    /// The clustering's outcome: each detection's defect, merges, splits.
+    pub outcome: InsertOutcome,
+    /// Defects whose summaries changed.
+    pub touched: usize,
+}
+
+impl SiteConsolidation {
+    /// Takes the site's slot (this replica's state) and then its row lock in a new
+    /// transaction; `None` when the site does not exist.
+    pub async fn open(state: &AppState, site_id: &str) -> Result<Option<Self>, StoreError> {
+        let slot = state.fleets.slot(site_id).lock_owned().await;
+        Self::locked(state, site_id, slot).await
+    }
+
+    /// As [`open`](Self::open), discarding this replica's state first: for a change that
+    /// re-derives the site (a recluster, a layout import, an id upgrade).
+    pub async fn open_rebuilding(
+        state: &AppState,
+        site_id: &str,
+    ) -> Result<Option<Self>, StoreError> {
+        let mut slot = state.fleets.slot(site_id).lock_owned().await;
+        *slot = None;
+        Self::locked(state, site_id, slot).await
+    }
+
+    async fn locked(
+        state: &AppState,
+        site_id: &str,
+        slot: OwnedMutexGuard<Option<SiteFleet>>,
+    ) -> Result<Option<Self>, StoreError> {
+        let mut tx = state.store.begin().await?;
+        let Some(site) = tx.lock_site(site_id).await? else {
+            return Ok(None);
+        };
+        Ok(Some(SiteConsolidation {
+            state: state.clone(),
+            site_id: site_id.to_string(),
+            site,
+            tx,
+            slot,
+            fleet: None,
+            taken: false,
+            reports_added: 0,
+            journal: Vec::new(),
+        }))
+    }
+
+    /// The site's settings and counters as locked.
+    pub fn site(&self) -> &LockedSite {
+        &self.site
+    }
+
+    /// The site's settings, to change for this transaction (a recluster's new settings).
+    pub fn site_mut(&mut self) -> &mut LockedSite {
+        &mut self.site
+    }
+
+    /// The site's id.
+    pub fn site_id(&self) -> &str {
+        &self.site_id
+    }
+
+    /// The transaction, for the writes that are not consolidation's own (the report row, a
+    /// layout, settings).
+    pub fn tx(&mut self) -> &mut AnyTx {
+        &mut self.tx
+    }
+
+    /// Queues journal events, written with the commit.
+    pub fn journal(&mut self, events: impl IntoIterator<Item = JournalEvent>) {
+        self.journal.extend(events);
+    }
+
+    /// Replaces this replica's clustering with one derived in this transaction (a
+    /// recluster); it goes into the slot with the commit.
+    pub fn replace_fleet(&mut self, fleet: SiteFleet) {
+        self.take_fleet();
+        self.fleet = Some(fleet);
+    }
+
+    /// Takes the clustering out of the slot (once): from here on the slot is empty until
+    /// the commit, so whatever ends this consolidation early leaves no half-applied state.
+    fn take_fleet(&mut self) {
+        if !self.taken {
+            self.fleet = self.slot.take();
+            self.taken = true;
+        }
+    }
+
+    /// Writes the queued journal events and commits; the clustering then goes back into the
+    /// slot, as far into the site's order as this transaction went.
+    pub async fn commit(mut self) -> Result<(), StoreError> {
+        if !self.journal.is_empty() {
+            self.tx.journal(&self.site_id, &self.journal).await?;
+        }
+        self.tx.commit().await?;
+        if self.taken {
+            if let Some(f) = self.fleet.as_mut() {
+                f.seq = self.site.consolidation_seq + self.reports_added;
+            }
+            *self.slot = self.fleet.take();
+        }
+        Ok(())
+    }
+
+    /// Consolidates one validated, authorised report that is not stored yet: clusters its
+    /// sightings, writes observations, merges, moves, the touched defects' summaries and
+    /// grades, coverage and evidence, reopens resolved defects seen again, and queues the
+    /// journal events. The report row itself is the caller's.
+    pub async fn add_report(
+        &mut self,
+        report: &Report,
+        report_id: &str,
+    ) -> Result<ReportConsolidated, StoreError> {
+        self.take_fleet();
+        // Reports consolidated earlier in this transaction are in the clustering already.
+        if self.reports_added == 0 {
+            catch_up(&mut self.tx, &self.site_id, &self.site, &mut self.fleet).await?;
+        }
+        let fleet = self.fleet.as_mut().expect("caught up");
+        let tx = &mut self.tx;
+        let site_id = self.site_id.as_str();
+        let consolidation_seq = self.site.consolidation_seq + self.reports_added + 1;
+        let observations: Vec<Observation> =
+            pvfleet_core::observations(std::slice::from_ref(report));
+        let base = fleet.clustering.len() as i64;
+        // Snap each sighting to the module it lies on, when the site has a layout.
+        let modules: Vec<Option<i32>> = observations
+            .iter()
+            .map(|o| {
+                fleet
+                    .layout
+                    .as_ref()
+                    .and_then(|l| l.locate(o.centroid))
+                    .map(|m| m as i32)
+            })
+            .collect();
+        // The position error each detection stated (observations are in detection order).
+        let sigmas: Vec<Option<f64>> = report.detections.iter().map(|d| d.pos_sigma_m).collect();
+        let batch: Vec<_> = observations
+            .iter()
+            .zip(&modules)
+            .zip(&sigmas)
+            .map(|((o, m), sigma)| {
+                fleet.sighting(
+                    ObservationKey {
+                        captured: o.captured,
+                        uav: o.uav.clone(),
+                        report_key: o.report_key.clone(),
+                        detection_id: o.detection_id.clone(),
+                    },
+                    o.centroid,
+                    *m,
+                    *sigma,
+                )
+            })
+            .collect();
+        let t = Instant::now();
+        let outcome = fleet.clustering.insert_sightings(&batch);
+        self.state
+            .metrics
+            .consolidation_seconds
+            .observe(t.elapsed().as_secs_f64());
+        let t_consolidated = t.elapsed();
+
+        let rows: Vec<NewObservation> = observations
+            .into_iter()
+            .zip(&outcome.assignments)
+            .zip(&modules)
+            .zip(&sigmas)
+            .enumerate()
+            .map(|(i, (((observation, a), m), sigma))| NewObservation {
+                obs_seq: base + i as i64,
+                observation,
+                report_id: report_id.to_string(),
+                defect_id: a.defect_id.clone(),
+                module_idx: *m,
+                pos_sigma_m: *sigma,
+            })
+            .collect();
+        let t = Instant::now();
+        tx.insert_observations(site_id, consolidation_seq, &rows)
+            .await?;
+        let merges: Vec<(String, String)> = outcome
+            .merges
+            .iter()
+            .map(|m| (m.from.clone(), m.into.clone()))
+            .collect();
+        tx.record_merges(
+            site_id,
+            &merges,
+            "an observation of this report bridged both defects",
+            Some(report_id),
+        )
+        .await?;
+        let moves: Vec<(i64, String)> = outcome
+            .moves
+            .iter()
+            .map(|mv| (mv.observation as i64, mv.into.clone()))
+            .collect();
+        tx.move_observations(site_id, &moves).await?;
+        let t_observations = t.elapsed();
+        // Update the summary of every defect whose membership changed: from its stored
+        // accumulator plus what this report added (cost proportional to the report), or from
+        // all its observations when it lost one (a border move) or has no accumulator yet.
+        let t = Instant::now();
+        let mut touched = updated_summaries(tx, site_id, &outcome, &rows).await?;
+        for (now, _, before) in &mut touched {
+            now.grade(&self.site.severity);
+            if let Some(b) = before {
+                b.grade(&self.site.severity);
+            }
+        }
+        let rows_out: Vec<_> = touched.iter().map(|(s, a, _)| (s, a)).collect();
+        tx.upsert_defects(site_id, &rows_out).await?;
+        let t_defects = t.elapsed();
+
+        // Evidence: where this report looked, and what that says of the defects it touched
+        // and of those it looked at without seeing them.
+        let t = Instant::now();
+        let coverage = CoverageRow::of_report(report, consolidation_seq);
+        tx.insert_coverage(site_id, &coverage).await?;
+        for row in &coverage {
+            fleet.coverage.add(row);
+        }
+        let evidence =
+            super::evidence::refresh(tx, site_id, &fleet.coverage, &rows_out, &coverage).await?;
+        let t_evidence = t.elapsed();
+
+        // A resolved defect seen again reopens: the fault is back (or the repair did not
+        // hold).
+        let t = Instant::now();
+        let touched_ids: Vec<&str> = touched.iter().map(|(s, _, _)| s.id.as_str()).collect();
+        let reopened: HashSet<String> = tx
+            .reopen_resolved(site_id, &touched_ids, report_id)
+            .await?
+            .into_iter()
+            .collect();
+        let events = report_events(&outcome, &touched, &reopened, &evidence, report_id);
+        self.journal.extend(events);
+        let t_journal = t.elapsed();
+        self.reports_added += 1;
+        // Where a report's time goes, for tuning (`pvfleet::fleet=debug`).
+        tracing::debug!(
+            detections = rows.len(),
+            touched = touched.len(),
+            merges = outcome.merges.len(),
+            moves = moves.len(),
+            ?t_consolidated,
+            ?t_observations,
+            ?t_defects,
+            ?t_evidence,
+            ?t_journal,
+            "report consolidated"
+        );
+        Ok(ReportConsolidated {
+            consolidation_seq,
+            touched: touched.len(),
+            outcome,
+        })
+    }
+}
+
+/// A touched defect's new summary and accumulator, and its summary before the report
+/// (`None` when it is new or was rebuilt from its sightings).
+type Touched = (DefectSummary, DefectAccumulator, Option<DefectSummary>);
+
+/// The journal events one report is worth: merges, alarms of the defects it touched (new,
+/// split off, reopened, worse), and the evidence changes SCADA acts on.
+fn report_events(
+    outcome: &InsertOutcome,
+    touched: &[Touched],
+    reopened: &HashSet<String>,
+    evidence: &super::evidence::Refreshed,
+    report_id: &str,
+) -> Vec<JournalEvent> {
+    // New to the list: created by this report, split off an existing defect, or a merged
+    // defect that is one of its own again.
+    let split_from: HashMap<&str, &str> = outcome
+        .splits
+        .iter()
+        .map(|x| (x.into.as_str(), x.from.as_str()))
+        .collect();
+    let created: HashSet<&str> = outcome
+        .assignments
+        .iter()
+        .filter(|a| a.status == AssignmentStatus::New)
+        .map(|a| a.defect_id.as_str())
+        .chain(split_from.keys().copied())
+        .chain(outcome.revived.iter().map(String::as_str))
+        .collect();
+    let mut events: Vec<JournalEvent> = outcome
+        .merges
+        .iter()
+        .map(|m| JournalEvent::merged(&m.from, &m.into, Some(report_id), None))
+        .collect();
+    for (s, _, before) in touched {
+        let sighting = |split_from: Option<&str>, reopened: bool| EventDetail::Sighting {
+            grade: Grade::of(s),
+            observations: s.observation_count,
+            report_id: report_id.to_string(),
+            split_from: split_from.map(String::from),
+            reopened,
+        };
+        if reopened.contains(&s.id) {
+            events.push(JournalEvent {
+                kind: JournalKind::Raised,
+                defect_id: s.id.clone(),
+                detail: sighting(None, true),
+            });
+            continue;
+        }
+        let before = match before {
+            Some(b) => Before::Known(b),
+            None if created.contains(s.id.as_str()) => Before::New,
+            None => Before::Unknown,
+        };
+        // A transient defect (glare, a shadow) never alarms.
+        if evidence.states.get(&s.id) == Some(&EvidenceState::Transient) {
+            continue;
+        }
+        if let Some(event) = alarm_event(before, s) {
+            events.push(JournalEvent {
+                kind: event.into(),
+                defect_id: s.id.clone(),
+                detail: sighting(split_from.get(s.id.as_str()).copied(), false),
+            });
+        }
+    }
+    // Evidence changes the SCADA side acts on: a transient clears its alarm, a transient
+    // seen again raises one, and a confirmation updates it.
+    let by_id: HashMap<&str, &DefectSummary> =
+        touched.iter().map(|(s, _, _)| (s.id.as_str(), s)).collect();
+    for (id, from, to, p_real) in &evidence.changes {
+        let kind = match (from, to) {
+            (_, EvidenceState::Transient) if !created.contains(id.as_str()) => JournalKind::Cleared,
+            (EvidenceState::Transient, _) => JournalKind::Raised,
+            (_, EvidenceState::Confirmed) => JournalKind::Updated,
+            _ => continue,
+        };
+        events.push(JournalEvent::evidence(
+            kind,
+            id,
+            (*from, *to),
+            *p_real,
+            report_id,
+            by_id.get(id.as_str()).map(|s| Grade::of(s)),
+        ));
+    }
+    events
+}
+
+/// The new summaries (with accumulators) of the defects an insert touched.
+async fn updated_summaries(
+    tx: &mut AnyTx,
+    site_id: &str,
+    outcome: &InsertOutcome,
+    rows: &[NewObservation],
+) -> Result<Vec<Touched>, StoreError> {
+    // A defect that lost or gained existing sightings (a border move, a split), or lives
+    // again after a merge (its stored accumulator is stale), is summarised from its rows.
+    let moved: HashSet<&str> = outcome
+        .moves
+        .iter()
+        .flat_map(|m| [m.from.as_str(), m.into.as_str()])
+        .chain(outcome.revived.iter().map(String::as_str))
+        .collect();
+    let mut wanted: Vec<String> = outcome.touched.clone();
+    wanted.extend(outcome.merges.iter().map(|m| m.from.clone()));
+    let mut stored = tx.accumulators(site_id, &wanted).await?;
+    let created: HashSet<&str> = outcome
+        .assignments
+        .iter()
+        .filter(|a| a.status == AssignmentStatus::New)
+        .map(|a| a.defect_id.as_str())
+        .collect();
+    let mut added: HashMap<&str, Vec<&Observation>> = HashMap::new();
+    for r in rows {
+        added
+            .entry(r.defect_id.as_str())
+            .or_default()
+            .push(&r.observation);
+    }
+    let mut out = Vec::with_capacity(outcome.touched.len());
+    let mut recompute = Vec::new();
+    'defects: for id in &outcome.touched {
+        if moved.contains(id.as_str()) {
+            recompute.push(id.clone());
+            continue;
+        }
+        let mut before = None;
+        let mut acc = if created.contains(id.as_str()) {
+            None
+        } else {
+            match stored.remove(id) {
+                Some(a) => {
+                    before = Some(a.summary(id));
+                    Some(a)
+                }
+                None => {
+                    recompute.push(id.clone());
+                    continue;
+                }
+            }
+        };
+        for m in outcome.merges.iter().filter(|m| &m.into == id) {
+            match (acc.as_mut(), stored.get(&m.from)) {
+                (Some(a), Some(f)) => a.merge(f),
+                _ => {
+                    recompute.push(id.clone());
+                    continue 'defects;
+                }
+            }
+        }
+        for o in added.get(id.as_str()).into_iter().flatten() {
+            match acc.as_mut() {
+                Some(a) => a.add(o),
+                None => acc = Some(DefectAccumulator::new(o)),
+            }
+        }
+        let acc = acc.expect("a touched defect has sightings");
+        out.push((acc.summary(id), acc, before));
+    }
+    out.extend(
+        summarise_defects(tx, site_id, &recompute)
+            .await?
+            .into_iter()
+            .map(|(s, a)| (s, a, None)),
+    );
+    Ok(out)
+}
