@@ -92,6 +92,59 @@ pub const KEYS: &[(&str, &str)] = &[
         "public_url",
         "the URL clients reach the service at, for links in KML network links (default: from the request)",
     ),
+    (
+        "database_url_file",
+        "a file holding database_url (a Docker or Kubernetes secret); not with database_url",
+    ),
+    (
+        "mqtt_password_file",
+        "a file holding the password of mqtt_url's user (replaces one in the URL)",
+    ),
+    (
+        "tls_cert_file",
+        "PEM certificate chain of the HTTPS listener; with tls_key_file the service speaks HTTPS only (reloaded on SIGHUP)",
+    ),
+    (
+        "tls_key_file",
+        "PEM private key of tls_cert_file",
+    ),
+    (
+        "tls_client_ca_file",
+        "PEM CA certificates of UAV client certificates: reports are then accepted only over connections with one (bearer tokens still apply)",
+    ),
+    (
+        "mqtt_ca_file",
+        "PEM CA certificates to trust for an mqtts:// broker instead of the system's roots",
+    ),
+    (
+        "mqtt_client_cert_file",
+        "PEM client certificate for an mqtts:// broker that requires one (with mqtt_client_key_file)",
+    ),
+    (
+        "mqtt_client_key_file",
+        "PEM private key of mqtt_client_cert_file",
+    ),
+];
+
+/// `PVFLEET_*` variables that other pvfleet tools and the compose file read: the service
+/// ignores them (any other unknown `PVFLEET_` variable is an error, to catch typos).
+pub const OTHER_TOOLS_VARS: &[(&str, &str)] = &[
+    (
+        "PVFLEET_CONFIG",
+        "the configuration file of `pvfleet` (not a key: names the file)",
+    ),
+    (
+        "PVFLEET_TOKEN",
+        "bearer token of `pvdetect send`, `pvfleet simulate` and `pvfleet soak`",
+    ),
+    (
+        "PVFLEET_DB_PASSWORD",
+        "docker-compose.yml: the database password the compose file puts into database_url",
+    ),
+    (
+        "PVFLEET_MQTT_PASSWORD",
+        "docker-compose.yml: the broker password the compose file puts into mqtt_url",
+    ),
 ];
 
 /// A configuration problem, named by its key and layer.
@@ -201,6 +254,22 @@ pub struct Layer {
     pub modbus_units: Option<String>,
     /// See [`KEYS`].
     pub public_url: Option<String>,
+    /// See [`KEYS`].
+    pub database_url_file: Option<PathBuf>,
+    /// See [`KEYS`].
+    pub mqtt_password_file: Option<PathBuf>,
+    /// See [`KEYS`].
+    pub tls_cert_file: Option<PathBuf>,
+    /// See [`KEYS`].
+    pub tls_key_file: Option<PathBuf>,
+    /// See [`KEYS`].
+    pub tls_client_ca_file: Option<PathBuf>,
+    /// See [`KEYS`].
+    pub mqtt_ca_file: Option<PathBuf>,
+    /// See [`KEYS`].
+    pub mqtt_client_cert_file: Option<PathBuf>,
+    /// See [`KEYS`].
+    pub mqtt_client_key_file: Option<PathBuf>,
 }
 
 impl Layer {
@@ -230,6 +299,14 @@ impl Layer {
             modbus_listen: over.modbus_listen.or(self.modbus_listen),
             modbus_units: over.modbus_units.or(self.modbus_units),
             public_url: over.public_url.or(self.public_url),
+            database_url_file: over.database_url_file.or(self.database_url_file),
+            mqtt_password_file: over.mqtt_password_file.or(self.mqtt_password_file),
+            tls_cert_file: over.tls_cert_file.or(self.tls_cert_file),
+            tls_key_file: over.tls_key_file.or(self.tls_key_file),
+            tls_client_ca_file: over.tls_client_ca_file.or(self.tls_client_ca_file),
+            mqtt_ca_file: over.mqtt_ca_file.or(self.mqtt_ca_file),
+            mqtt_client_cert_file: over.mqtt_client_cert_file.or(self.mqtt_client_cert_file),
+            mqtt_client_key_file: over.mqtt_client_key_file.or(self.mqtt_client_key_file),
         }
     }
 
@@ -245,8 +322,9 @@ impl Layer {
         })
     }
 
-    /// Reads the `PVFLEET_*` variables from `vars`. `PVFLEET_CONFIG` names the file and is
-    /// not a key; any other unknown `PVFLEET_` variable is an error.
+    /// Reads the `PVFLEET_*` variables from `vars`. `PVFLEET_CONFIG` names the file, and
+    /// the variables of [`OTHER_TOOLS_VARS`] belong to other tools: neither is a key; any
+    /// other unknown `PVFLEET_` variable is an error.
     pub fn from_env(
         vars: impl IntoIterator<Item = (String, String)>,
     ) -> Result<Layer, ConfigError> {
@@ -255,7 +333,7 @@ impl Layer {
             let Some(key) = var.strip_prefix("PVFLEET_") else {
                 continue;
             };
-            if key == "CONFIG" {
+            if OTHER_TOOLS_VARS.iter().any(|(v, _)| *v == var) {
                 continue;
             }
             let key = key.to_ascii_lowercase();
@@ -318,6 +396,8 @@ pub struct Config {
     pub rate_limits: crate::api::guard::RateLimits,
     /// Origins allowed by CORS (none: no CORS headers).
     pub cors_allowed_origins: Vec<axum::http::HeaderValue>,
+    /// The HTTPS listener's files, when the service speaks HTTPS (then only HTTPS).
+    pub https: Option<crate::tls::ServerTlsFiles>,
 }
 
 impl std::fmt::Debug for Config {
@@ -340,6 +420,7 @@ impl std::fmt::Debug for Config {
             .field("public_url", &self.public_url)
             .field("rate_limits", &self.rate_limits)
             .field("cors_allowed_origins", &self.cors_allowed_origins)
+            .field("https", &self.https)
             .finish()
     }
 }
@@ -351,10 +432,17 @@ impl Config {
             .data_dir
             .clone()
             .unwrap_or_else(|| PathBuf::from("pvfleet-data"));
-        let database_url = layer
-            .database_url
-            .clone()
-            .unwrap_or_else(|| format!("sqlite://{}/pvfleet.db", data_dir.display()));
+        let database_url = match (&layer.database_url, &layer.database_url_file) {
+            (Some(_), Some(_)) => {
+                return Err(ConfigError::Invalid {
+                    key: "database_url_file",
+                    message: "is set together with database_url: set one of them".into(),
+                })
+            }
+            (None, Some(f)) => secret_file("database_url_file", f)?,
+            (Some(u), None) => u.clone(),
+            (None, None) => format!("sqlite://{}/pvfleet.db", data_dir.display()),
+        };
         if !(database_url.starts_with("postgres://")
             || database_url.starts_with("postgresql://")
             || database_url.starts_with("sqlite:"))
@@ -420,6 +508,21 @@ impl Config {
                 message: "must be at least 1".into(),
             });
         }
+        let mqtt_password = match &layer.mqtt_password_file {
+            Some(f) if layer.mqtt_url.is_some() => Some(secret_file("mqtt_password_file", f)?),
+            Some(_) => {
+                return Err(ConfigError::Invalid {
+                    key: "mqtt_password_file",
+                    message: "is set but mqtt_url is not".into(),
+                })
+            }
+            None => None,
+        };
+        let mqtt_tls_files = [
+            ("mqtt_ca_file", &layer.mqtt_ca_file),
+            ("mqtt_client_cert_file", &layer.mqtt_client_cert_file),
+            ("mqtt_client_key_file", &layer.mqtt_client_key_file),
+        ];
         let mqtt = match &layer.mqtt_url {
             Some(url) => {
                 let client_id = layer.mqtt_client_id.clone().unwrap_or_else(|| {
@@ -428,19 +531,101 @@ impl Config {
                         .trim_end_matches('-')
                         .to_string()
                 });
-                Some(
-                    crate::mqtt::MqttSettings::from_url(
-                        url,
-                        client_id,
-                        layer.mqtt_shared_group.clone(),
-                    )
-                    .map_err(|message| ConfigError::Invalid {
-                        key: "mqtt_url",
-                        message,
-                    })?,
+                let mut m = crate::mqtt::MqttSettings::from_url(
+                    url,
+                    client_id,
+                    layer.mqtt_shared_group.clone(),
                 )
+                .map_err(|message| ConfigError::Invalid {
+                    key: "mqtt_url",
+                    message,
+                })?;
+                if let Some(password) = mqtt_password {
+                    let Some((user, _)) = &m.credentials else {
+                        return Err(ConfigError::Invalid {
+                            key: "mqtt_password_file",
+                            message: "mqtt_url names no user (mqtt://user@host) for the password"
+                                .into(),
+                        });
+                    };
+                    m.credentials = Some((user.clone(), password));
+                }
+                match (&m.tls, mqtt_tls_files.iter().find(|f| f.1.is_some())) {
+                    (None, Some((key, _))) => {
+                        return Err(ConfigError::Invalid {
+                            key,
+                            message: "is for an mqtts:// broker, and mqtt_url is mqtt://".into(),
+                        })
+                    }
+                    (Some(_), _) => {
+                        m.tls = Some(
+                            crate::tls::MqttTls::load(
+                                layer.mqtt_ca_file.as_deref(),
+                                layer.mqtt_client_cert_file.as_deref(),
+                                layer.mqtt_client_key_file.as_deref(),
+                            )
+                            .map_err(|e| ConfigError::Invalid {
+                                key: tls_key_of(&e, &mqtt_tls_files),
+                                message: e.to_string(),
+                            })?,
+                        )
+                    }
+                    (None, None) => {}
+                }
+                Some(m)
             }
-            None => None,
+            None => {
+                if let Some((key, _)) = mqtt_tls_files.iter().find(|f| f.1.is_some()) {
+                    return Err(ConfigError::Invalid {
+                        key,
+                        message: "is set but mqtt_url is not".into(),
+                    });
+                }
+                None
+            }
+        };
+        let https = match (&layer.tls_cert_file, &layer.tls_key_file) {
+            (None, None) => {
+                if layer.tls_client_ca_file.is_some() {
+                    return Err(ConfigError::Invalid {
+                        key: "tls_client_ca_file",
+                        message: "needs HTTPS: set tls_cert_file and tls_key_file".into(),
+                    });
+                }
+                None
+            }
+            (Some(cert), Some(key)) => {
+                let files = crate::tls::ServerTlsFiles {
+                    cert_file: cert.clone(),
+                    key_file: key.clone(),
+                    client_ca_file: layer.tls_client_ca_file.clone(),
+                };
+                // Loaded once here so that a bad file stops the start with its name.
+                crate::tls::server_config(&files).map_err(|e| ConfigError::Invalid {
+                    key: tls_key_of(
+                        &e,
+                        &[
+                            ("tls_cert_file", &layer.tls_cert_file),
+                            ("tls_key_file", &layer.tls_key_file),
+                            ("tls_client_ca_file", &layer.tls_client_ca_file),
+                        ],
+                    ),
+                    message: e.to_string(),
+                })?;
+                Some(files)
+            }
+            (Some(_), None) => {
+                return Err(ConfigError::Invalid {
+                    key: "tls_key_file",
+                    message: "is needed with tls_cert_file".into(),
+                })
+            }
+            (None, Some(_)) => {
+                return Err(ConfigError::Invalid {
+                    key: "tls_cert_file",
+                    message: "is needed with tls_key_file".into(),
+                })
+            }
         };
         let modbus = match (layer.modbus_listen, &layer.modbus_units) {
             (None, None) => None,
@@ -501,6 +686,7 @@ impl Config {
                 .collect::<Result<_, _>>()?,
         };
         Ok(Config {
+            https,
             rate_limits: crate::api::guard::RateLimits {
                 per_ip: layer.rate_limit_per_ip.unwrap_or(1200),
                 per_token: layer.rate_limit_per_token.unwrap_or(600),
@@ -530,6 +716,35 @@ impl Config {
     pub fn redacted_database_url(&self) -> String {
         redact_url(&self.database_url)
     }
+}
+
+/// The contents of a secret file, without the line end an editor or `echo` adds.
+fn secret_file(key: &'static str, path: &Path) -> Result<String, ConfigError> {
+    let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Invalid {
+        key,
+        message: format!("{}: {e}", path.display()),
+    })?;
+    let value = text.trim_end_matches(['\n', '\r']).to_string();
+    if value.is_empty() {
+        return Err(ConfigError::Invalid {
+            key,
+            message: format!("{} is empty", path.display()),
+        });
+    }
+    Ok(value)
+}
+
+/// The key whose file a TLS error names (the first key when none does).
+fn tls_key_of(e: &crate::tls::TlsError, keys: &[(&'static str, &Option<PathBuf>)]) -> &'static str {
+    let named = match e {
+        crate::tls::TlsError::Read { path, .. }
+        | crate::tls::TlsError::Missing { path, .. }
+        | crate::tls::TlsError::Validity { path, .. }
+        | crate::tls::TlsError::Refused { path, .. } => path,
+    };
+    keys.iter()
+        .find(|(_, p)| p.as_deref() == Some(named.as_path()))
+        .map_or(keys[0].0, |(k, _)| k)
 }
 
 /// Replaces the password of a URL's userinfo with `***`.
@@ -605,6 +820,23 @@ mod tests {
                 key.to_ascii_uppercase()
             );
         }
+        for (var, _) in OTHER_TOOLS_VARS {
+            assert!(readme.contains(&format!("`{var}`")), "README lacks {var}");
+        }
+    }
+
+    #[test]
+    fn other_tools_variables_are_not_settings_and_typos_still_are_errors() {
+        let l = Layer::from_env(env(&[
+            ("PVFLEET_TOKEN", "pvf_x"),
+            ("PVFLEET_DB_PASSWORD", "pw"),
+            ("PVFLEET_MQTT_PASSWORD", "pw"),
+            ("PVFLEET_CONFIG", "/etc/pvfleet.toml"),
+        ]))
+        .unwrap();
+        assert_eq!(l, Layer::default());
+        let e = Layer::from_env(env(&[("PVFLEET_TOKENS", "x")])).unwrap_err();
+        assert!(e.to_string().contains("PVFLEET_TOKENS"), "{e}");
     }
 
     #[test]

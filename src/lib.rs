@@ -32,6 +32,7 @@ pub mod startup;
 pub mod state;
 pub mod store;
 pub mod telemetry;
+pub mod tls;
 
 /// Installs rustls' ring crypto provider for every TLS client in the process (HTTPS in
 /// `simulate`, and in tests); idempotent. Each binary calls it first thing.

@@ -6,6 +6,7 @@ use crate::state::AppState;
 use crate::store::{AnyStore, Store};
 use std::future::Future;
 use std::net::SocketAddr;
+use std::sync::Arc;
 use std::time::Duration;
 use tokio::net::TcpListener;
 
@@ -149,7 +150,29 @@ impl Application {
             header_read_timeout: self.state.config.header_read_timeout,
             max_connections: self.state.config.max_connections,
         };
-        let server = crate::http_server::serve(self.listener, router, limits, async move {
+        let tls = match &self.state.config.https {
+            Some(files) => {
+                let tls =
+                    Arc::new(crate::tls::ReloadableTls::load(files.clone()).map_err(|e| {
+                        std::io::Error::new(std::io::ErrorKind::InvalidData, e.to_string())
+                    })?);
+                tracing::info!(cert = %files.cert_file.display(), client_certificates = files.client_ca_file.is_some(), "HTTPS only; SIGHUP reloads the certificate");
+                // Registered here, before the service answers anyone: a SIGHUP that came
+                // before its handler would end the process (the default action).
+                #[cfg(unix)]
+                match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup()) {
+                    Ok(hup) => {
+                        tokio::spawn(reload_on_sighup(tls.clone(), hup, stop_rx.clone()));
+                    }
+                    Err(e) => {
+                        tracing::warn!(error = %e, "no SIGHUP handler: the certificate reloads only with a restart")
+                    }
+                }
+                Some(tls)
+            }
+            None => None,
+        };
+        let server = crate::http_server::serve(self.listener, router, limits, tls, async move {
             shutdown.await;
             tracing::info!("stop requested: finishing in-flight requests");
             let _ = stop_tx.send(true);
@@ -175,6 +198,30 @@ impl Application {
             }
         }
         served
+    }
+}
+
+/// Reads the HTTPS certificate again on every SIGHUP until `stop`: connections already
+/// open keep theirs; a renewal that does not load leaves the one in use.
+#[cfg(unix)]
+async fn reload_on_sighup(
+    tls: Arc<crate::tls::ReloadableTls>,
+    mut hup: tokio::signal::unix::Signal,
+    mut stop: tokio::sync::watch::Receiver<bool>,
+) {
+    loop {
+        tokio::select! {
+            _ = hup.recv() => {}
+            _ = stop.wait_for(|s| *s) => return,
+        }
+        match tls.reload() {
+            Ok(()) => {
+                tracing::info!(cert = %tls.files().cert_file.display(), "TLS certificate reloaded")
+            }
+            Err(e) => {
+                tracing::error!(error = %e, "TLS certificate not reloaded: the previous one stays in use")
+            }
+        }
     }
 }
 

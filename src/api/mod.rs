@@ -32,11 +32,12 @@ pub const LAYOUT_MAX_BYTES: usize = 64 << 20;
 pub fn router(state: AppState) -> Router {
     let timeout = state.config.request_timeout;
     let limiter = guard::RateLimiter::new(state.config.rate_limits);
-    let hsts = state
-        .config
-        .public_url
-        .as_deref()
-        .is_some_and(|u| u.starts_with("https://"));
+    let hsts = state.config.https.is_some()
+        || state
+            .config
+            .public_url
+            .as_deref()
+            .is_some_and(|u| u.starts_with("https://"));
     let cors = guard::cors(&state.config.cors_allowed_origins);
     let app = Router::new()
         .route("/healthz", get(healthz))
@@ -391,10 +392,24 @@ async fn metrics(State(state): State<AppState>) -> Response {
 )]
 async fn post_report(
     State(state): State<AppState>,
+    conn_tls: Option<axum::Extension<crate::tls::ConnectionTls>>,
     headers: HeaderMap,
     body: Body,
 ) -> Result<Response, ApiError> {
     let p = principal(&state, &headers).await?;
+    // With tls_client_ca_file set, a UAV proves itself by its certificate too (the token
+    // alone, copied off a drone, is not enough).
+    if state
+        .config
+        .https
+        .as_ref()
+        .is_some_and(|h| h.client_ca_file.is_some())
+        && !conn_tls.is_some_and(|t| t.client_certificate)
+    {
+        return Err(ApiError::Forbidden(
+            "reports need a client certificate signed by the service's tls_client_ca_file".into(),
+        ));
+    }
     if let Some(ct) = headers
         .get(header::CONTENT_TYPE)
         .and_then(|v| v.to_str().ok())

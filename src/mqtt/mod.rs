@@ -39,6 +39,8 @@ pub struct MqttSettings {
     pub client_id: String,
     /// Shared-subscription group (`$share/{group}/…`) so replicas split the load.
     pub shared_group: Option<String>,
+    /// TLS (`mqtts://`): the CA to trust and a client certificate, when configured.
+    pub tls: Option<crate::tls::MqttTls>,
 }
 
 impl std::fmt::Debug for MqttSettings {
@@ -52,12 +54,14 @@ impl std::fmt::Debug for MqttSettings {
             )
             .field("client_id", &self.client_id)
             .field("shared_group", &self.shared_group)
+            .field("tls", &self.tls)
             .finish()
     }
 }
 
 impl MqttSettings {
-    /// Parses `mqtt://[user:pass@]host[:port]` (or `tcp://`).
+    /// Parses `mqtt://[user:pass@]host[:port]` (or `tcp://`), or `mqtts://…` (TLS, port
+    /// 8883 by default, the system's roots until [`MqttSettings::tls`] says otherwise).
     pub fn from_url(
         url: &str,
         client_id: String,
@@ -66,18 +70,16 @@ impl MqttSettings {
         let plain = url.strip_prefix("tcp://").map(|r| format!("mqtt://{r}"));
         let b = pvfleet_core::topic::BrokerUrl::parse(plain.as_deref().unwrap_or(url))
             .map_err(|e| format!("mqtt_url: {e}"))?;
-        if b.tls {
-            return Err(
-                "mqtt_url: the service connects to its broker without TLS (mqtt://); put it beside the broker"
-                    .into(),
-            );
-        }
         Ok(MqttSettings {
             host: b.host,
             port: b.port,
             credentials: b.credentials,
             client_id,
             shared_group,
+            tls: b.tls.then_some(crate::tls::MqttTls {
+                ca_pem: None,
+                client: None,
+            }),
         })
     }
 }
@@ -123,6 +125,9 @@ pub fn spawn(
     if let Some((u, p)) = &settings.credentials {
         opts.set_credentials(u.clone(), p.clone());
     }
+    if let Some(tls) = &settings.tls {
+        opts.set_transport(tls.transport());
+    }
     let (client, mut eventloop) = AsyncClient::new(opts, 64);
     let (tx, rx) = mpsc::channel::<Publish>(1024);
     let filter = reports_filter(settings.shared_group.as_deref());
@@ -157,6 +162,18 @@ pub fn spawn(
                     }
                 }
                 Ok(_) => {}
+                Err(rumqttc::ConnectionError::Tls(e)) => {
+                    // Not a passing fault: the broker's certificate is not trusted (wrong CA,
+                    // expired, another host name) or the broker refused ours. Said loudly;
+                    // still retried, a renewed certificate on the broker fixes it.
+                    state.metrics.mqtt_connected.set(0);
+                    tracing::error!(error = %e, retry_in = ?backoff, "TLS to the MQTT broker failed: check mqtt_ca_file and the broker's certificate");
+                    tokio::select! {
+                        _ = tokio::time::sleep(backoff) => {}
+                        _ = stop_loop.wait_for(|s| *s) => break,
+                    }
+                    backoff = (backoff * 2).min(Duration::from_secs(30));
+                }
                 Err(e) => {
                     state.metrics.mqtt_connected.set(0);
                     tracing::warn!(error = %e, retry_in = ?backoff, "MQTT connection lost");
@@ -339,6 +356,13 @@ mod tests {
                 .port,
             1883
         );
-        assert!(MqttSettings::from_url("mqtts://h", "c".into(), None).is_err());
+        let tls = MqttSettings::from_url("mqtts://h", "c".into(), None).unwrap();
+        assert_eq!(tls.port, 8883);
+        assert!(tls.tls.is_some());
+        assert!(MqttSettings::from_url("mqtt://h", "c".into(), None)
+            .unwrap()
+            .tls
+            .is_none());
+        assert!(MqttSettings::from_url("http://h", "c".into(), None).is_err());
     }
 }

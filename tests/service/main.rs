@@ -40,3 +40,4 @@ mod security;
 mod serving;
 mod simulate;
 mod split;
+mod tls;

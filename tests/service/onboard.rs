@@ -96,6 +96,7 @@ async fn frames_become_defects_at_the_truth() {
         &mut outbox,
         &closed,
         &app.ingest_u1,
+        &Default::default(),
         Duration::from_millis(700),
     )
     .await
@@ -106,6 +107,7 @@ async fn frames_become_defects_at_the_truth() {
         &mut outbox,
         &format!("http://{}", app.addr),
         &app.ingest_u1,
+        &Default::default(),
         Duration::from_secs(20),
     )
     .await

@@ -44,9 +44,47 @@ pub enum PublishError {
     /// The outbox.
     #[error(transparent)]
     Outbox(#[from] OutboxError),
+    /// A CA file or client certificate that does not load.
+    #[error("TLS: {0}")]
+    BadTls(String),
     /// The token is refused: nothing will get through until it is fixed.
     #[error("the service refused the token ({0}); check --token")]
     Unauthorized(u16),
+}
+
+/// How an HTTPS service is trusted and how the UAV proves itself (besides its token).
+#[derive(Debug, Clone, Default)]
+pub struct HttpTls {
+    /// PEM of the CA(s) a private service's certificate is signed by: trusted instead of
+    /// the system's roots.
+    pub ca_pem: Option<Vec<u8>>,
+    /// PEM of the UAV's client certificate followed by its key, for a service that asks
+    /// for one (`tls_client_ca_file`).
+    pub identity_pem: Option<Vec<u8>>,
+}
+
+impl HttpTls {
+    /// The HTTP client these settings make.
+    fn client(&self) -> Result<reqwest::Client, PublishError> {
+        let mut b = reqwest::Client::builder().timeout(Duration::from_secs(30));
+        if let Some(pem) = &self.ca_pem {
+            let certs = reqwest::Certificate::from_pem_bundle(pem)
+                .map_err(|e| PublishError::BadTls(format!("the CA file: {e}")))?;
+            if certs.is_empty() {
+                return Err(PublishError::BadTls(
+                    "the CA file holds no certificate".into(),
+                ));
+            }
+            b = b.tls_certs_only(certs);
+        }
+        if let Some(pem) = &self.identity_pem {
+            let id = reqwest::Identity::from_pem(pem)
+                .map_err(|e| PublishError::BadTls(format!("the client certificate: {e}")))?;
+            b = b.identity(id);
+        }
+        b.build()
+            .map_err(|e| PublishError::BadTls(format!("the HTTPS client: {e}")))
+    }
 }
 
 /// Drains `outbox` to `base_url` with `token`, retrying until `deadline` passes.
@@ -54,13 +92,11 @@ pub async fn drain_http(
     outbox: &mut Outbox,
     base_url: &str,
     token: &str,
+    tls: &HttpTls,
     deadline: Duration,
 ) -> Result<SendSummary, PublishError> {
     crate::install_tls_provider();
-    let client = reqwest::Client::builder()
-        .timeout(Duration::from_secs(30))
-        .build()
-        .expect("an HTTP client builds");
+    let client = tls.client()?;
     let url = format!("{}/api/v1/reports", base_url.trim_end_matches('/'));
     let until = tokio::time::Instant::now() + deadline;
     let mut s = SendSummary::default();

@@ -246,10 +246,17 @@ struct SendArgs {
     /// MQTT client id (default pvdetect-<first UAV in the outbox>).
     #[arg(long)]
     client_id: Option<String>,
-    /// PEM file of the CA a private mqtts:// broker's certificate is signed by (default:
-    /// the system's trusted roots).
+    /// PEM file of the CA a private mqtts:// broker's or https:// service's certificate is
+    /// signed by (default: the system's trusted roots).
     #[arg(long, value_name = "PEM")]
     ca_file: Option<PathBuf>,
+    /// PEM file of this UAV's client certificate, for an https:// service that asks for
+    /// one (with --client-key).
+    #[arg(long, value_name = "PEM", requires = "client_key")]
+    client_cert: Option<PathBuf>,
+    /// PEM file of the client certificate's key.
+    #[arg(long, value_name = "PEM", requires = "client_cert")]
+    client_key: Option<PathBuf>,
     /// Give up retrying after this many seconds (what is left stays in the outbox).
     #[arg(long, default_value_t = 300)]
     timeout_s: u64,
@@ -287,10 +294,19 @@ fn send(a: &SendArgs) -> Result<String, String> {
             .token
             .as_deref()
             .ok_or("sending over HTTP needs --token (or PVFLEET_TOKEN)")?;
+        let read = |f: &PathBuf| std::fs::read(f).map_err(|e| format!("{}: {e}", f.display()));
+        let tls = pvfleet_detector::publish::HttpTls {
+            ca_pem: a.ca_file.as_ref().map(read).transpose()?,
+            identity_pem: match (&a.client_cert, &a.client_key) {
+                (Some(c), Some(k)) => Some([read(c)?, read(k)?].concat()),
+                _ => None,
+            },
+        };
         rt.block_on(pvfleet_detector::publish::drain_http(
             &mut outbox,
             &a.url,
             token,
+            &tls,
             deadline,
         ))
     } else {
@@ -561,6 +577,8 @@ fn run(a: &RunArgs) -> Result<String, String> {
             token: a.token.clone(),
             client_id: None,
             ca_file: None,
+            client_cert: None,
+            client_key: None,
             timeout_s: a.timeout_s,
         })
         .map(|sent| format!("{queued}; {sent}"))
