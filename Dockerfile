@@ -8,6 +8,6 @@ FROM debian:bookworm-slim
 RUN useradd --system --uid 10001 pvfleet
 COPY --from=build /src/target/release/pvfleet /usr/local/bin/pvfleet
 USER pvfleet
-EXPOSE 8080
+EXPOSE 8443
 ENTRYPOINT ["pvfleet"]
 CMD ["serve"]

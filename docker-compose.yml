@@ -1,6 +1,7 @@
-# Production-like stack: PostGIS, Mosquitto (persistence on, ACL per UAV) and pvfleet.
-# `docker compose up` builds pvfleet from this checkout. (There is no Docker engine on the
-# development machines: this file is written for operators and is not exercised by CI.)
+# Production-like stack: PostGIS, Mosquitto (TLS only, persistence on, ACL per UAV) and
+# pvfleet over HTTPS. `docker compose up` builds pvfleet from this checkout; deploy/README.md
+# walks through a first run (certificates, the password file, the first admin token).
+# Plain ports are off: the service answers HTTPS on 8443 and the broker mqtts on 8883.
 services:
   db:
     image: postgis/postgis:15-3.4
@@ -21,9 +22,10 @@ services:
       - ./deploy/mosquitto.conf:/mosquitto/config/mosquitto.conf:ro
       - ./deploy/mosquitto.acl:/mosquitto/config/mosquitto.acl:ro
       - ./deploy/passwd:/mosquitto/config/passwd:ro
+      - ./deploy/certs:/mosquitto/certs:ro
       - mqttdata:/mosquitto/data
     ports:
-      - "1883:1883"
+      - "8883:8883"
 
   pvfleet:
     build: .
@@ -32,15 +34,20 @@ services:
         condition: service_healthy
       mqtt:
         condition: service_started
+    volumes:
+      - ./deploy/certs:/certs:ro
     environment:
       PVFLEET_DATABASE_URL: postgres://pvfleet:${PVFLEET_DB_PASSWORD}@db:5432/pvfleet
-      PVFLEET_MQTT_URL: mqtt://pvfleet-service:${PVFLEET_MQTT_PASSWORD:?set PVFLEET_MQTT_PASSWORD}@mqtt:1883
+      PVFLEET_MQTT_URL: mqtts://pvfleet-service:${PVFLEET_MQTT_PASSWORD:?set PVFLEET_MQTT_PASSWORD}@mqtt:8883
+      PVFLEET_MQTT_CA_FILE: /certs/ca.pem
       PVFLEET_MQTT_CLIENT_ID: pvfleet-1
       PVFLEET_MQTT_SHARED_GROUP: pvfleet
-      PVFLEET_LISTEN: 0.0.0.0:8080
+      PVFLEET_TLS_CERT_FILE: /certs/server.pem
+      PVFLEET_TLS_KEY_FILE: /certs/server.key
+      PVFLEET_LISTEN: 0.0.0.0:8443
       PVFLEET_LOG_FORMAT: json
     ports:
-      - "8080:8080"
+      - "8443:8443"
 
 volumes:
   pgdata:

@@ -302,15 +302,25 @@ async fn run(cli: Cli) -> Result<()> {
             let addr = app.addr();
             let state = app.state().clone();
             tracing::info!(%addr, backend = state.store.backend(), "pvfleet serving");
+            let scheme = if state.config.https.is_some() {
+                "https"
+            } else {
+                "http"
+            };
             println!(
-                "pvfleet serving on http://{addr} ({} store at {})",
+                "pvfleet serving on {scheme}://{addr} ({} store at {})",
                 state.store.backend(),
                 state.config.redacted_database_url()
             );
-            println!("  reports: POST http://{addr}/api/v1/reports; API docs: http://{addr}/api/v1/docs/; health: /healthz, /readyz; metrics: /metrics");
+            println!("  reports: POST {scheme}://{addr}/api/v1/reports; API docs: {scheme}://{addr}/api/v1/docs/; health: /healthz, /readyz; metrics: /metrics");
             match (app.embedded_mqtt_addr(), &state.config.mqtt) {
                 (Some(m), _) => println!("  MQTT: embedded broker on mqtt://{m} (no passwords: keep it on a trusted network)"),
-                (None, Some(m)) => println!("  MQTT: subscribed at mqtt://{}:{}", m.host, m.port),
+                (None, Some(m)) => println!(
+                    "  MQTT: subscribed at {}://{}:{}",
+                    if m.tls.is_some() { "mqtts" } else { "mqtt" },
+                    m.host,
+                    m.port
+                ),
                 (None, None) => println!("  MQTT: off"),
             }
             // First start: no token at all, so nobody could administer it. Make one admin

@@ -133,3 +133,115 @@ async fn the_deploy_acl_confines_each_uav_to_its_own_topics() {
     );
     app.stop().await;
 }
+
+/// Kills the broker it holds when dropped.
+struct Running(std::process::Child);
+
+impl Drop for Running {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// The shipped `deploy/mosquitto.conf`, verbatim but for its paths and port: TLS only, with
+/// certificates from `deploy/make-certs.sh`; the service reads it over mqtts:// as the compose
+/// file configures it, and a UAV publishes over TLS with its password.
+#[tokio::test]
+async fn the_deploy_broker_speaks_tls_only_with_the_certificates_the_script_makes() {
+    let certs = tempfile::tempdir().unwrap();
+    crate::tls::make_certs(certs.path(), &[]);
+    let dir = tempfile::tempdir().unwrap();
+    let passwd = dir.path().join("passwd");
+    std::fs::write(&passwd, "").unwrap();
+    for (u, p) in [("pvfleet-service", "pw-svc"), ("U1", "pw-U1")] {
+        let ok = std::process::Command::new("mosquitto_passwd")
+            .arg("-b")
+            .arg(&passwd)
+            .args([u, p])
+            .status()
+            .expect("mosquitto_passwd runs");
+        assert!(ok.success());
+    }
+    std::fs::create_dir_all(dir.path().join("data")).unwrap();
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let port = crate::broker::free_port();
+    let mut conf = std::fs::read_to_string(root.join("deploy/mosquitto.conf")).unwrap();
+    for (from, to) in [
+        (
+            "listener 8883".to_string(),
+            format!("listener {port} 127.0.0.1"),
+        ),
+        (
+            "/mosquitto/certs/".into(),
+            format!("{}/", certs.path().display()),
+        ),
+        (
+            "/mosquitto/config/passwd".into(),
+            passwd.display().to_string(),
+        ),
+        (
+            "/mosquitto/config/mosquitto.acl".into(),
+            root.join("deploy/mosquitto.acl").display().to_string(),
+        ),
+        (
+            "/mosquitto/data/".into(),
+            format!("{}/", dir.path().join("data").display()),
+        ),
+    ] {
+        assert!(conf.contains(&from), "deploy/mosquitto.conf lost {from:?}");
+        conf = conf.replace(&from, &to);
+    }
+    conf.push_str("user root\n");
+    let conf_file = dir.path().join("mosquitto.conf");
+    std::fs::write(&conf_file, conf).unwrap();
+    let _broker = Running(
+        std::process::Command::new(std::env::var("PVTEST_MOSQUITTO").unwrap())
+            .arg("-c")
+            .arg(&conf_file)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .expect("mosquitto starts"),
+    );
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "no TLS listener on {port}"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let ca = certs.path().join("ca.pem");
+    let mut m = pvfleet::mqtt::MqttSettings::from_url(
+        &format!("mqtts://pvfleet-service:pw-svc@127.0.0.1:{port}"),
+        "svc-deploy-tls".into(),
+        Some("pvfleet".into()),
+    )
+    .unwrap();
+    m.tls = Some(pvfleet::tls::MqttTls::load(Some(&ca), None, None).unwrap());
+    let app = spawn_app_tuned(Backend::Postgis, move |c| c.mqtt = Some(m)).await;
+    wait_connected(&app).await;
+    let outbox_dir = tempfile::tempdir().unwrap();
+    let mut outbox = pvfleet_detector::outbox::Outbox::open(
+        outbox_dir.path(),
+        pvfleet_detector::outbox::OutboxLimits::default(),
+    )
+    .unwrap();
+    outbox
+        .push(one("r-tls", "U1", 0.0).to_string().as_bytes())
+        .unwrap();
+    let target = pvfleet_detector::publish::MqttTarget::from_url(
+        &format!("mqtts://U1:pw-U1@127.0.0.1:{port}"),
+        "uav-U1-tls",
+    )
+    .unwrap()
+    .with_ca(std::fs::read(&ca).unwrap())
+    .unwrap();
+    let s = pvfleet_detector::publish::drain_mqtt(&mut outbox, &target, Duration::from_secs(30))
+        .await
+        .unwrap();
+    assert_eq!((s.stored, s.left), (1, 0), "{s:?}");
+    assert_eq!(app.count("reports").await, 1);
+    app.stop().await;
+}

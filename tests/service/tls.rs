@@ -15,7 +15,7 @@ use std::process::Command;
 use std::time::Duration;
 
 /// Runs `deploy/make-certs.sh` into `dir` (for 127.0.0.1 and localhost, valid 2 days).
-fn make_certs(dir: &Path, clients: &[&str]) {
+pub fn make_certs(dir: &Path, clients: &[&str]) {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("deploy/make-certs.sh");
     let mut cmd = Command::new("bash");
     cmd.arg(script)
