@@ -315,6 +315,8 @@ async fn main() {
         mqtt_url: Some(mqtt.clone()),
         mqtt_client_id: Some("pvbench-service".into()),
         max_body_bytes: Some(16 << 20),
+        // The 10,000-detection flight is one report.
+        max_detections: Some(10_000),
         db_max_connections: Some(8),
         // The clients are all on one address, hundreds of requests a second: the rate
         // limits (on by default since the hardening issue) answered 429 and broke the run.

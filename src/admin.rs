@@ -6,13 +6,14 @@ use crate::auth::Role;
 use crate::store::{Site, Store};
 use serde::{Deserialize, Serialize};
 
-/// Ids follow the report's rules: non-empty, no `/`, `+`, `#` or control characters.
+/// Ids follow the report's rules: non-empty, no `/`, `+`, `#`, control characters or
+/// characters XML refuses (they would break every KML and SVG of the site).
 pub fn check_id(what: &str, id: &str) -> Result<(), ApiError> {
     if id.trim().is_empty()
         || id.len() > 256
         || id
             .chars()
-            .any(|c| c.is_control() || matches!(c, '/' | '+' | '#'))
+            .any(|c| pvfleet_core::report::not_xml_text(c) || matches!(c, '/' | '+' | '#'))
     {
         return Err(ApiError::field(
             &format!("/{what}"),
@@ -23,6 +24,46 @@ pub fn check_id(what: &str, id: &str) -> Result<(), ApiError> {
         ));
     }
     Ok(())
+}
+
+/// A new site's id: 1 to 64 ASCII letters, digits, `.`, `_` or `-`, starting with a letter or
+/// digit. Site ids name URLs, MQTT topics and files: `..`, a leading space or a look-alike
+/// letter from another script (`РV-PLANT` with a Cyrillic Р) would make a second site that
+/// reads like the first. (Sites made before this rule keep their ids.)
+pub fn check_site_id(id: &str) -> Result<(), ApiError> {
+    let ok = (1..=64).contains(&id.len())
+        && id.as_bytes()[0].is_ascii_alphanumeric()
+        && id
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'.' | b'_' | b'-'));
+    if !ok {
+        return Err(ApiError::field(
+            "/site_id",
+            pvfleet_core::report::ProblemKind::OutOfRange,
+            format!(
+                "site_id {id:?} must be 1–64 ASCII letters, digits, '.', '_' or '-', starting with a letter or digit"
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Free text an operator types (a site's name, a UAV's model, a token's label): at most
+/// 256 bytes, no control characters or characters XML refuses.
+pub fn check_text(field: &str, text: Option<&str>) -> Result<(), ApiError> {
+    match text {
+        Some(t) if t.len() > 256 || t.chars().any(pvfleet_core::report::not_xml_text) => {
+            Err(ApiError::field(
+                &format!("/{field}"),
+                pvfleet_core::report::ProblemKind::OutOfRange,
+                format!(
+                    "{field} must be at most 256 bytes without control characters, got {} bytes",
+                    t.len()
+                ),
+            ))
+        }
+        _ => Ok(()),
+    }
 }
 
 /// Checks clustering settings: eps within [0.01, 100000] m, min_pts at least 1.
@@ -91,7 +132,8 @@ pub async fn create_site(
     eps_m: Option<f64>,
     min_pts: Option<i32>,
 ) -> Result<Site, ApiError> {
-    check_id("site_id", site_id)?;
+    check_site_id(site_id)?;
+    check_text("name", name)?;
     check_settings(eps_m, min_pts)?;
     let (eps_m, min_pts) = (eps_m.unwrap_or(1.0), min_pts.unwrap_or(2));
     Ok(store
@@ -107,6 +149,7 @@ pub async fn register_uav(
     model: Option<&str>,
 ) -> Result<(), ApiError> {
     check_id("uav_id", uav_id)?;
+    check_text("model", model)?;
     Ok(store.register_uav(site_id, uav_id, model).await?)
 }
 
@@ -162,6 +205,15 @@ pub async fn create_token(store: &impl Store, req: &TokenRequest) -> Result<Made
         }
         _ => {}
     }
+    if req.role == Role::Admin && !req.sites.is_empty() {
+        // It would be global anyway: refused rather than silently wider than asked.
+        return Err(ApiError::field(
+            "/sites",
+            OutOfRange,
+            "an admin token is global: it cannot be bound to sites (use an operator token for one site)",
+        ));
+    }
+    check_text("label", req.label.as_deref())?;
     if req.role != Role::Admin && req.sites.is_empty() {
         return Err(ApiError::field(
             "/sites",

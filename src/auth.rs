@@ -112,6 +112,14 @@ pub fn hash_secret(secret: &str) -> Vec<u8> {
     Sha256::digest(secret.as_bytes()).to_vec()
 }
 
+/// The token of an `Authorization` header value with the Bearer scheme (the scheme name
+/// is case-insensitive, RFC 9110 §11.1), trimmed; `None` for another scheme or none.
+pub fn bearer(authorization: &str) -> Option<&str> {
+    let (scheme, token) = authorization.trim_start().split_once(' ')?;
+    let token = token.trim();
+    (scheme.eq_ignore_ascii_case("bearer") && !token.is_empty()).then_some(token)
+}
+
 /// Splits `pvf_<id>_<secret>` into id and secret; `None` when it is not of that form.
 pub fn split(token: &str) -> Option<(&str, &str)> {
     let rest = token.strip_prefix("pvf_")?;
@@ -151,6 +159,12 @@ mod tests {
     fn malformed_tokens_do_not_split() {
         assert!(split("pvf_abc").is_none());
         assert!(split("Bearer x").is_none());
+        assert_eq!(bearer("Bearer pvf_x"), Some("pvf_x"));
+        assert_eq!(bearer("bearer  pvf_x "), Some("pvf_x"));
+        assert_eq!(bearer("BEARER pvf_x"), Some("pvf_x"));
+        assert_eq!(bearer("Basic dXNlcjpwYXNz"), None);
+        assert_eq!(bearer("Bearer "), None);
+        assert_eq!(bearer("Bearerpvf_x"), None);
         assert!(split(&format!("pvf_{}_{}", "z".repeat(12), "0".repeat(64))).is_none());
     }
 

@@ -30,7 +30,7 @@ pub const KEYS: &[(&str, &str)] = &[
     ),
     (
         "max_detections",
-        "most detections per report (default 10000)",
+        "most detections per report (default 2000: what fits in the default max_body_bytes)",
     ),
     (
         "max_polygon_vertices",
@@ -475,7 +475,7 @@ impl Config {
         }
         let limits = pvfleet_core::report::Limits {
             max_body_bytes: layer.max_body_bytes.unwrap_or(1024 * 1024),
-            max_detections: layer.max_detections.unwrap_or(10_000),
+            max_detections: layer.max_detections.unwrap_or(2_000),
             max_polygon_vertices: layer.max_polygon_vertices.unwrap_or(256),
             ..Default::default()
         };

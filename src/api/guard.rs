@@ -105,18 +105,15 @@ impl RateLimiter {
     }
 }
 
-/// The bucket key of a bearer token: its public id, never the secret (a token not of pvfleet's
-/// form is keyed by a digest of it).
+/// The bucket key of a bearer token: a digest of the whole token, secret included. Token
+/// ids are no secret (every viewer sees them in status histories), so a bucket keyed by the
+/// id alone let anyone who knew one lock its holder out with wrong secrets; now requests
+/// without the secret fill buckets of their own, and count against their client's IP.
 fn token_key(authorization: &str) -> Option<String> {
-    let token = authorization.strip_prefix("Bearer ")?.trim();
-    Some(match crate::auth::split(token) {
-        Some((id, _)) => id.to_string(),
-        None => {
-            use sha2::Digest;
-            let d = sha2::Sha256::digest(token.as_bytes());
-            d.iter().take(8).map(|b| format!("{b:02x}")).collect()
-        }
-    })
+    use sha2::Digest;
+    let token = crate::auth::bearer(authorization)?;
+    let d = sha2::Sha256::digest(token.as_bytes());
+    Some(d.iter().take(8).map(|b| format!("{b:02x}")).collect())
 }
 
 /// The rate-limiting middleware.
@@ -189,6 +186,43 @@ pub async fn security_headers(
     r
 }
 
+/// Makes every error answer problem+json: axum's own (an unknown route, a method the route
+/// does not take, an extractor's rejection of a path or query) come as plain text or with no
+/// body at all, which a client reading `application/problem+json` cannot parse. The status
+/// and headers (`Allow` of a 405) stay; the text, when there is one, becomes the detail.
+pub async fn problems_only(req: axum::extract::Request, next: axum::middleware::Next) -> Response {
+    let (method, path) = (req.method().clone(), req.uri().path().to_string());
+    let r = next.run(req).await;
+    let status = r.status();
+    // A deliberate body (problem+json, or the JSON of `/readyz`'s 503) stays; only what has
+    // no body or plain text is axum's own.
+    let bare = r
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .is_none_or(|v| v.as_bytes().starts_with(b"text/plain"));
+    if !(status.is_client_error() || status.is_server_error()) || !bare {
+        return r;
+    }
+    let (mut parts, body) = r.into_parts();
+    let text = axum::body::to_bytes(body, 4096).await.unwrap_or_default();
+    let text = String::from_utf8_lossy(&text).trim().to_string();
+    let title = status.canonical_reason().unwrap_or("Error");
+    let detail = match status.as_u16() {
+        404 if text.is_empty() => format!("no such endpoint: {method} {path}"),
+        405 => format!("{method} is not allowed on {path}"),
+        _ if text.is_empty() => title.to_string(),
+        _ => text,
+    };
+    let body = serde_json::json!({"type": "about:blank", "title": title,
+                                  "status": status.as_u16(), "detail": detail});
+    parts.headers.insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("application/problem+json"),
+    );
+    parts.headers.remove(header::CONTENT_LENGTH);
+    Response::from_parts(parts, axum::body::Body::from(body.to_string()))
+}
+
 /// The CORS layer for `origins` (exact origins, `https://host[:port]`), or none: without
 /// configured origins no CORS header is ever sent and browsers keep other sites out.
 pub fn cors(origins: &[HeaderValue]) -> Option<tower_http::cors::CorsLayer> {
@@ -238,15 +272,27 @@ mod tests {
     }
 
     #[test]
-    fn tokens_are_keyed_by_their_id_never_their_secret() {
-        let token = format!("pvf_{}_{}", "a1b2c3d4e5f6", "9".repeat(64));
-        assert_eq!(
-            token_key(&format!("Bearer {token}")).as_deref(),
-            Some("a1b2c3d4e5f6")
-        );
-        let odd = token_key("Bearer not-a-pvfleet-token").unwrap();
-        assert_eq!(odd.len(), 16);
-        assert!(!odd.contains("not-a"));
+    fn a_tokens_id_without_its_secret_does_not_share_its_bucket() {
+        let id = "a1b2c3d4e5f6";
+        let real = format!("pvf_{id}_{}", "9".repeat(64));
+        let guessed = format!("pvf_{id}_{}", "0".repeat(64));
+        let k = token_key(&format!("Bearer {real}")).unwrap();
+        assert_eq!(k.len(), 16);
+        assert!(!k.contains(id), "the key shows neither id nor secret");
+        assert_ne!(token_key(&format!("Bearer {guessed}")).unwrap(), k);
+        // The scheme is case-insensitive (RFC 9110); other schemes have no token bucket.
+        assert_eq!(token_key(&format!("bearer {real}")).unwrap(), k);
         assert!(token_key("Basic dXNlcjpwYXNz").is_none());
+        // Someone hammering a known id with wrong secrets leaves the holder's bucket full.
+        let l = RateLimiter::new(RateLimits {
+            per_ip: 0,
+            per_token: 60,
+        });
+        let t0 = Instant::now();
+        for _ in 0..100 {
+            let _ = l.check(None, Some(&format!("Bearer {guessed}")));
+        }
+        assert!(l.check(None, Some(&format!("Bearer {real}"))).is_ok());
+        let _ = t0;
     }
 }

@@ -110,6 +110,7 @@ pub fn router(state: AppState) -> Router {
             request_timeout,
         ))
         .layer(axum::middleware::from_fn(refuse_nul))
+        .layer(axum::middleware::from_fn(guard::problems_only))
         // Before authentication and body reading: a flood costs no hashing or parsing.
         .layer(axum::middleware::from_fn_with_state(
             (limiter, state.clone()),
@@ -182,11 +183,11 @@ async fn principal(state: &AppState, headers: &HeaderMap) -> Result<Principal, A
     let token = headers
         .get(header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.strip_prefix("Bearer "))
+        .and_then(crate::auth::bearer)
         .ok_or(ApiError::Unauthorized)?;
     state
         .store
-        .authenticate(token.trim())
+        .authenticate(token)
         .await?
         .ok_or(ApiError::Unauthorized)
 }
@@ -210,7 +211,7 @@ async fn principal_or_query_token(
     if let Some(token) = headers
         .get(header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.strip_prefix("Bearer "))
+        .and_then(crate::auth::bearer)
     {
         return Ok(QueryAuth {
             principal: principal(state, headers).await?,

@@ -126,6 +126,35 @@ fn file_of(url: &str) -> Option<std::path::PathBuf> {
     (!path.is_empty() && path != ":memory:").then(|| std::path::PathBuf::from(path))
 }
 
+/// Makes the database file readable by its owner only (0600): it holds token hashes, the
+/// plant's layout and every report. SQLite gives its `-wal` and `-shm` files the database
+/// file's permissions, so they follow. A file made before with wider permissions is
+/// narrowed.
+fn private_file(file: &std::path::Path) -> std::io::Result<()> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::{OpenOptionsExt, PermissionsExt};
+        match std::fs::metadata(file) {
+            Ok(m) if m.permissions().mode() & 0o077 != 0 => {
+                tracing::warn!(file = %file.display(), "the database file was readable by others: now 0600");
+                std::fs::set_permissions(file, std::fs::Permissions::from_mode(0o600))?;
+            }
+            Ok(_) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                std::fs::OpenOptions::new()
+                    .write(true)
+                    .create_new(true)
+                    .mode(0o600)
+                    .open(file)?;
+            }
+            Err(e) => return Err(e),
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = file;
+    Ok(())
+}
+
 impl SqliteStore {
     /// Opens (creating when missing, with its directory) the database file of `url`.
     pub async fn connect(url: &str, max_connections: u32) -> Result<SqliteStore, StoreError> {
@@ -137,6 +166,9 @@ impl SqliteStore {
             if !dir.as_os_str().is_empty() {
                 std::fs::create_dir_all(dir).map_err(|e| connect_error(sqlx::Error::Io(e)))?;
             }
+        }
+        if let Some(file) = file_of(url) {
+            private_file(&file).map_err(|e| connect_error(sqlx::Error::Io(e)))?;
         }
         let options = SqliteConnectOptions::from_str(url)
             .map_err(connect_error)?

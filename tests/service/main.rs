@@ -27,6 +27,7 @@ mod evidence;
 mod faults;
 mod figures;
 mod helpers;
+mod hostile;
 mod ingest;
 mod integrity;
 mod maps;

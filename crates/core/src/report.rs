@@ -40,7 +40,9 @@ impl Default for Limits {
     fn default() -> Self {
         Self {
             max_body_bytes: 1024 * 1024,
-            max_detections: 10_000,
+            // Agrees with the body limit: an onboard detection is about 380 bytes of compact
+            // JSON, so 2,000 of them fit in 1 MiB (10,000 never could).
+            max_detections: 2_000,
             max_polygon_vertices: 256,
             max_centroid_offset_m: 50.0,
             max_polygon_area_m2: 2_000.0,
@@ -502,6 +504,11 @@ pub const MEDIA_SCHEMES: [&str; 4] = ["https", "http", "gs", "s3"];
 
 /// Why a media link is refused, if it is.
 pub fn media_link_problem(link: &str) -> Option<String> {
+    // A leading space hides a scheme from a check that reads from the first character, and
+    // browsers strip it before following the link (" javascript:…").
+    if link.chars().any(char::is_whitespace) {
+        return Some("must not contain white space (percent-encode it as %20)".into());
+    }
     let scheme_end = link.find(':').filter(|i| {
         link[..*i]
             .chars()
@@ -523,6 +530,12 @@ pub fn media_link_problem(link: &str) -> Option<String> {
         None if link.starts_with('/') => {
             return Some("must be a URL or a relative path, not an absolute path".into())
         }
+        // `\\host\share\x.jpg` is a UNC path: clicked on Windows it sends the user's NTLM
+        // hash to that host. (Inside a URL a backslash is only part of an object's key.)
+        None if link.contains('\\') => return Some(
+            "a relative path must not contain a backslash (a UNC or Windows path is not a link)"
+                .into(),
+        ),
         None => link,
     };
     let path = rest.split(['?', '#']).next().unwrap_or("");
@@ -533,6 +546,27 @@ pub fn media_link_problem(link: &str) -> Option<String> {
         return Some("must not contain a `..` path segment".into());
     }
     None
+}
+
+/// A character XML 1.0 does not allow in text (what KML, GPX and SVG readers refuse the
+/// whole file over): control characters and the noncharacters U+FFFE and U+FFFF. (Tab and
+/// line ends are allowed by XML but refused here as control characters in ids and labels.)
+pub fn not_xml_text(c: char) -> bool {
+    c.is_control() || c == '\u{FFFE}' || c == '\u{FFFF}'
+}
+
+/// The first instant no report time may reach: a clock set to year 9999 is a broken clock,
+/// not a flight (and sorts every list wrong). Any past time is accepted: a UAV whose clock
+/// was never set reports 1970, and its reports are kept.
+fn latest_timestamp() -> DateTime<Utc> {
+    DateTime::from_timestamp(4_102_444_800, 0).expect("2100-01-01 is a time")
+}
+
+/// A key of `media` besides `rgb` and `tiff`: short, plain.
+fn media_key_ok(k: &str) -> bool {
+    (1..=32).contains(&k.len())
+        && k.bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
 }
 
 impl Validator<'_> {
@@ -569,12 +603,16 @@ impl Validator<'_> {
             );
             return None;
         }
-        if s.chars().any(char::is_control)
+        if s.chars().any(not_xml_text)
             || matches!(rule, StrRule::TopicSafe) && s.contains(['/', '+', '#'])
         {
             let what = match rule {
-                StrRule::TopicSafe => "must not contain '/', '+', '#' or control characters",
-                StrRule::Text | StrRule::MediaLink => "must not contain control characters",
+                StrRule::TopicSafe => {
+                    "must not contain '/', '+', '#', control characters or U+FFFE/U+FFFF"
+                }
+                StrRule::Text | StrRule::MediaLink => {
+                    "must not contain control characters or U+FFFE/U+FFFF (not allowed in XML: KML readers refuse the whole file)"
+                }
             };
             self.push(ptr, ProblemKind::OutOfRange, what.into());
             return None;
@@ -637,6 +675,14 @@ impl Validator<'_> {
             return None;
         };
         match DateTime::parse_from_rfc3339(s) {
+            Ok(t) if t.with_timezone(&Utc) >= latest_timestamp() => {
+                self.push(
+                    ptr,
+                    ProblemKind::Timestamp,
+                    format!("must be before 2100-01-01T00:00:00Z, got {s}"),
+                );
+                None
+            }
             Ok(t) => Some(t.with_timezone(&Utc)),
             Err(e) => {
                 self.push(
@@ -1077,7 +1123,16 @@ impl Validator<'_> {
                 "rgb" => media.rgb = self.string(val, &format!("{ptr}/rgb"), StrRule::MediaLink),
                 "tiff" => media.tiff = self.string(val, &format!("{ptr}/tiff"), StrRule::MediaLink),
                 _ => {
-                    media.extra.insert(k.clone(), val.clone());
+                    let p = format!("{ptr}/{}", escape_token(k));
+                    if !media_key_ok(k) {
+                        self.push(
+                            &p,
+                            ProblemKind::OutOfRange,
+                            "a media key is 1 to 32 letters, digits, '_' or '-'".into(),
+                        );
+                    } else if let Some(link) = self.string(val, &p, StrRule::MediaLink) {
+                        media.extra.insert(k.clone(), Value::String(link));
+                    }
                 }
             }
         }

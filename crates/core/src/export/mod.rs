@@ -15,21 +15,34 @@ use crate::merge::DefectSummary;
 use chrono::SecondsFormat;
 use serde_json::{json, Map, Value};
 
-/// Appends `s` escaped for XML text and attributes.
+/// Appends `s` escaped for XML text and attributes. Characters XML 1.0 does not allow at
+/// all (control characters but tab and line ends, U+FFFE, U+FFFF) become U+FFFD: ingest
+/// refuses them, and one that got in some other way must not make a whole KML unreadable.
 pub(crate) fn push_escaped(out: &mut String, s: &str) {
+    let bytes = s.as_bytes();
     let mut last = 0;
-    for (i, b) in s.bytes().enumerate() {
-        let rep = match b {
-            b'&' => "&amp;",
-            b'<' => "&lt;",
-            b'>' => "&gt;",
-            b'"' => "&quot;",
-            b'\'' => "&#39;",
+    for (i, &b) in bytes.iter().enumerate() {
+        let (rep, len) = match b {
+            b'&' => ("&amp;", 1),
+            b'<' => ("&lt;", 1),
+            b'>' => ("&gt;", 1),
+            b'"' => ("&quot;", 1),
+            b'\'' => ("&#39;", 1),
+            0x00..=0x1f if !matches!(b, b'\t' | b'\n' | b'\r') => ("\u{FFFD}", 1),
+            // U+FFFE and U+FFFF: EF BF BE, EF BF BF.
+            0xef if bytes.get(i + 1) == Some(&0xbf)
+                && matches!(bytes.get(i + 2), Some(0xbe | 0xbf)) =>
+            {
+                ("\u{FFFD}", 3)
+            }
             _ => continue,
         };
+        if i < last {
+            continue;
+        }
         out.push_str(&s[last..i]);
         out.push_str(rep);
-        last = i + 1;
+        last = i + len;
     }
     out.push_str(&s[last..]);
 }
@@ -258,6 +271,17 @@ pub(crate) mod fixtures {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn characters_xml_refuses_never_reach_a_file() {
+        assert_eq!(xml_escape("a<b & 'c'"), "a&lt;b &amp; &#39;c&#39;");
+        assert_eq!(
+            xml_escape("x\u{FFFE}y\u{FFFF}z\u{1}\tq\u{FFFD}"),
+            "x\u{FFFD}y\u{FFFD}z\u{FFFD}\tq\u{FFFD}"
+        );
+        // Other characters of the same bytes' neighbourhood stay.
+        assert_eq!(xml_escape("\u{FFEF}\u{EFBF}é"), "\u{FFEF}\u{EFBF}é");
+    }
 
     #[test]
     fn fields_come_sorted_with_attributes_merged_and_built_ins_winning() {

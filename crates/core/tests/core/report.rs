@@ -443,7 +443,7 @@ fn configurable_count_limits() {
     let d = Limits::default();
     assert_eq!(
         (d.max_detections, d.max_polygon_vertices, d.max_body_bytes),
-        (10_000, 256, 1 << 20)
+        (2_000, 256, 1 << 20)
     );
 }
 
@@ -529,7 +529,13 @@ fn media_links_are_urls_of_allowed_schemes_or_relative_paths() {
         ("/etc/passwd", "not an absolute path"),
         ("../../etc/passwd", "`..` path segment"),
         ("https://h/a/%2e%2e/b", "`..` path segment"),
-        ("flights\\..\\x", "`..` path segment"),
+        ("flights\\..\\x", "must not contain a backslash"),
+        ("https://h/a/%2e%2e/b?x", "`..` path segment"),
+        // Found by the hostile probe: a leading space hid the scheme, a UNC path leaks
+        // the clicking user's NTLM hash.
+        (" javascript:alert(1)", "must not contain white space"),
+        ("https://h/a b.jpg", "must not contain white space"),
+        ("\\\\evil\\share\\x.jpg", "must not contain a backslash"),
     ] {
         let v = with(design_example(), "/detections/0/media/tiff", json!(bad));
         rejects(&v, "/detections/0/media/tiff", says);
@@ -552,4 +558,35 @@ fn huge_numbers_are_named_in_exponent_form() {
     rejects(&v, "/detections/0/centroid_wgs84/1", "got -2.5e300");
     let v = with(design_example(), "/detections/0/conf", json!(1.5));
     rejects(&v, "/detections/0/conf", "got 1.5");
+}
+
+#[test]
+fn every_media_key_and_link_is_checked_and_xml_invalid_text_refused() {
+    let media = |key: &str, link: &str| {
+        let mut v = design_example();
+        v["detections"][0]["media"][key] = json!(link);
+        v
+    };
+    let v = media("thermal", "javascript:alert(1)");
+    rejects(&v, "/detections/0/media/thermal", "scheme `javascript:`");
+    let v = media("a b", "https://h/x.jpg");
+    rejects(&v, "/detections/0/media/a b", "a media key is");
+    let v = media("ir_raw", "s3://b/x.tif");
+    let r = parse(&v).unwrap();
+    assert_eq!(
+        r.detections[0].media.as_ref().unwrap().extra["ir_raw"],
+        "s3://b/x.tif"
+    );
+    for (pointer, text) in [
+        ("/detections/0/class", "hotspot\u{FFFE}"),
+        ("/detections/0/id", "d\u{FFFF}"),
+        ("/site_id", "PV\u{FFFE}"),
+    ] {
+        let v = with(design_example(), pointer, json!(text));
+        rejects(&v, pointer, "U+FFFE/U+FFFF");
+    }
+    let v = with(design_example(), "/ts_utc", json!("9999-12-31T23:59:59Z"));
+    rejects(&v, "/ts_utc", "must be before 2100-01-01");
+    let v = with(design_example(), "/ts_utc", json!("1970-01-01T00:00:00Z"));
+    assert!(parse(&v).is_ok());
 }
