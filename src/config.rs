@@ -93,6 +93,10 @@ pub const KEYS: &[(&str, &str)] = &[
         "the URL clients reach the service at, for links in KML network links (default: from the request)",
     ),
     (
+        "trusted_proxies",
+        "reverse proxies (address blocks, comma-separated: 10.0.0.0/8,::1) whose Forwarded / X-Forwarded-For the per-IP rate limit believes; default none: the peer address",
+    ),
+    (
         "database_url_file",
         "a file holding database_url (a Docker or Kubernetes secret); not with database_url",
     ),
@@ -255,6 +259,8 @@ pub struct Layer {
     /// See [`KEYS`].
     pub public_url: Option<String>,
     /// See [`KEYS`].
+    pub trusted_proxies: Option<String>,
+    /// See [`KEYS`].
     pub database_url_file: Option<PathBuf>,
     /// See [`KEYS`].
     pub mqtt_password_file: Option<PathBuf>,
@@ -299,6 +305,7 @@ impl Layer {
             modbus_listen: over.modbus_listen.or(self.modbus_listen),
             modbus_units: over.modbus_units.or(self.modbus_units),
             public_url: over.public_url.or(self.public_url),
+            trusted_proxies: over.trusted_proxies.or(self.trusted_proxies),
             database_url_file: over.database_url_file.or(self.database_url_file),
             mqtt_password_file: over.mqtt_password_file.or(self.mqtt_password_file),
             tls_cert_file: over.tls_cert_file.or(self.tls_cert_file),
@@ -398,6 +405,8 @@ pub struct Config {
     pub cors_allowed_origins: Vec<axum::http::HeaderValue>,
     /// The HTTPS listener's files, when the service speaks HTTPS (then only HTTPS).
     pub https: Option<crate::tls::ServerTlsFiles>,
+    /// Reverse proxies whose forwarding headers name the client.
+    pub trusted_proxies: Vec<crate::api::guard::Cidr>,
 }
 
 impl std::fmt::Debug for Config {
@@ -421,6 +430,7 @@ impl std::fmt::Debug for Config {
             .field("rate_limits", &self.rate_limits)
             .field("cors_allowed_origins", &self.cors_allowed_origins)
             .field("https", &self.https)
+            .field("trusted_proxies", &self.trusted_proxies)
             .finish()
     }
 }
@@ -685,7 +695,21 @@ impl Config {
                 })
                 .collect::<Result<_, _>>()?,
         };
+        let trusted_proxies = match &layer.trusted_proxies {
+            None => Vec::new(),
+            Some(list) => list
+                .split(',')
+                .filter(|s| !s.trim().is_empty())
+                .map(|s| {
+                    s.parse().map_err(|message| ConfigError::Invalid {
+                        key: "trusted_proxies",
+                        message,
+                    })
+                })
+                .collect::<Result<_, _>>()?,
+        };
         Ok(Config {
+            trusted_proxies,
             https,
             rate_limits: crate::api::guard::RateLimits {
                 per_ip: layer.rate_limit_per_ip.unwrap_or(1200),

@@ -27,6 +27,109 @@ pub struct RateLimits {
     pub per_token: u32,
 }
 
+/// An address block, `10.0.0.0/8` or `2001:db8::/32` (a bare address is one host).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Cidr {
+    net: IpAddr,
+    prefix: u8,
+}
+
+impl std::str::FromStr for Cidr {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Cidr, String> {
+        let bad = || format!("`{s}` is not an address block like 10.0.0.0/8 or 2001:db8::/32");
+        let (addr, prefix) = match s.trim().split_once('/') {
+            Some((a, p)) => (a, Some(p)),
+            None => (s.trim(), None),
+        };
+        let net: IpAddr = addr.parse().map_err(|_| bad())?;
+        let max = if net.is_ipv4() { 32 } else { 128 };
+        let prefix = match prefix {
+            Some(p) => p.parse::<u8>().ok().filter(|p| *p <= max).ok_or_else(bad)?,
+            None => max,
+        };
+        Ok(Cidr { net, prefix })
+    }
+}
+
+impl Cidr {
+    /// Whether `ip` lies in the block (an IPv4-mapped IPv6 address counts as its IPv4).
+    pub fn contains(&self, ip: IpAddr) -> bool {
+        let ip = match ip {
+            IpAddr::V6(v6) => v6.to_ipv4_mapped().map_or(ip, IpAddr::V4),
+            v4 => v4,
+        };
+        let bits = |a: IpAddr| -> (u128, u32) {
+            match a {
+                IpAddr::V4(v) => (u128::from(u32::from(v)), 32),
+                IpAddr::V6(v) => (u128::from(v), 128),
+            }
+        };
+        let ((n, nw), (a, aw)) = (bits(self.net), bits(ip));
+        if nw != aw {
+            return false;
+        }
+        let shift = nw - u32::from(self.prefix);
+        shift >= nw || (n >> shift) == (a >> shift)
+    }
+}
+
+/// The client a request comes from: the peer, or, when the peer is a trusted proxy, the
+/// nearest address in `Forwarded` (RFC 7239) or else `X-Forwarded-For` that is not itself a
+/// trusted proxy (headers a client sends itself are only believed as far as a proxy we
+/// trust appended to them).
+pub fn client_ip(peer: IpAddr, headers: &axum::http::HeaderMap, trusted: &[Cidr]) -> IpAddr {
+    let is_trusted = |ip: IpAddr| trusted.iter().any(|c| c.contains(ip));
+    if !is_trusted(peer) {
+        return peer;
+    }
+    let values = |name: header::HeaderName| -> Vec<String> {
+        headers
+            .get_all(name)
+            .iter()
+            .filter_map(|v| v.to_str().ok())
+            .flat_map(|v| v.split(','))
+            .map(|x| x.trim().to_string())
+            .collect()
+    };
+    let forwarded: Vec<String> = values(header::FORWARDED)
+        .iter()
+        .filter_map(|elem| {
+            elem.split(';').find_map(|pair| {
+                let (k, v) = pair.trim().split_once('=')?;
+                k.trim()
+                    .eq_ignore_ascii_case("for")
+                    .then(|| v.trim().trim_matches('"').to_string())
+            })
+        })
+        .collect();
+    let chain = if forwarded.is_empty() {
+        values(header::HeaderName::from_static("x-forwarded-for"))
+    } else {
+        forwarded
+    };
+    let parse = |s: &str| -> Option<IpAddr> {
+        // `[2001:db8::1]:4711`, `192.0.2.1:4711`, or a bare address.
+        let s = s
+            .strip_prefix('[')
+            .map_or(s, |r| r.split(']').next().unwrap_or(r));
+        s.parse()
+            .ok()
+            .or_else(|| s.rsplit_once(':').and_then(|(a, _)| a.parse().ok()))
+    };
+    let mut client = peer;
+    for hop in chain.iter().rev() {
+        match parse(hop) {
+            Some(ip) if is_trusted(ip) => client = ip,
+            Some(ip) => return ip,
+            // `unknown` or an obfuscated id: nothing nearer can be believed.
+            None => return client,
+        }
+    }
+    client
+}
+
 /// Whom a bucket belongs to.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 enum Client {
@@ -45,6 +148,7 @@ struct Bucket {
 pub struct RateLimiter {
     limits: RateLimits,
     buckets: Arc<Mutex<HashMap<Client, Bucket>>>,
+    trusted_proxies: Arc<[Cidr]>,
 }
 
 /// Above this many clients, full (idle) buckets are forgotten.
@@ -53,9 +157,15 @@ const PRUNE_ABOVE: usize = 10_000;
 impl RateLimiter {
     /// A limiter with no client seen yet.
     pub fn new(limits: RateLimits) -> Self {
+        Self::behind(limits, &[])
+    }
+
+    /// A limiter that believes the forwarding headers of these proxies ([`client_ip`]).
+    pub fn behind(limits: RateLimits, trusted_proxies: &[Cidr]) -> Self {
         RateLimiter {
             limits,
             buckets: Arc::new(Mutex::new(HashMap::new())),
+            trusted_proxies: trusted_proxies.into(),
         }
     }
 
@@ -129,7 +239,7 @@ pub async fn rate_limit(
     let ip = req
         .extensions()
         .get::<ConnectInfo<SocketAddr>>()
-        .map(|c| c.0.ip());
+        .map(|c| client_ip(c.0.ip(), req.headers(), &limiter.trusted_proxies));
     let auth = req
         .headers()
         .get(header::AUTHORIZATION)
@@ -269,6 +379,72 @@ mod tests {
         for _ in 0..1000 {
             assert!(l.take(Client::Token("x".into()), 0, t0).is_ok());
         }
+    }
+
+    #[test]
+    fn address_blocks_parse_and_contain() {
+        let c: Cidr = "10.0.0.0/8".parse().unwrap();
+        assert!(c.contains("10.200.1.2".parse().unwrap()));
+        assert!(!c.contains("11.0.0.1".parse().unwrap()));
+        assert!(
+            c.contains("::ffff:10.1.1.1".parse().unwrap()),
+            "IPv4-mapped"
+        );
+        let one: Cidr = "127.0.0.1".parse().unwrap();
+        assert!(one.contains("127.0.0.1".parse().unwrap()));
+        assert!(!one.contains("127.0.0.2".parse().unwrap()));
+        let v6: Cidr = "2001:db8::/32".parse().unwrap();
+        assert!(v6.contains("2001:db8:1::5".parse().unwrap()));
+        assert!(!v6.contains("10.0.0.1".parse().unwrap()));
+        let all: Cidr = "0.0.0.0/0".parse().unwrap();
+        assert!(all.contains("203.0.113.9".parse().unwrap()));
+        for bad in ["10.0.0.0/33", "example.com", "10.0.0/8", "::/129", ""] {
+            assert!(bad.parse::<Cidr>().is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn the_client_is_the_nearest_untrusted_hop_and_only_behind_a_trusted_proxy() {
+        let trusted: Vec<Cidr> = vec!["10.0.0.0/8".parse().unwrap()];
+        let proxy: IpAddr = "10.0.0.5".parse().unwrap();
+        let h = |pairs: &[(&str, &str)]| {
+            let mut m = axum::http::HeaderMap::new();
+            for (k, v) in pairs {
+                m.append(
+                    axum::http::HeaderName::from_bytes(k.as_bytes()).unwrap(),
+                    v.parse().unwrap(),
+                );
+            }
+            m
+        };
+        let ip = |s: &str| s.parse::<IpAddr>().unwrap();
+        // A client's own header, straight to us: ignored.
+        let direct = ip("203.0.113.7");
+        assert_eq!(
+            client_ip(direct, &h(&[("x-forwarded-for", "1.2.3.4")]), &trusted),
+            direct
+        );
+        // Behind the proxy: the address it appended, not what the client claimed before it.
+        let xff = h(&[("x-forwarded-for", "1.2.3.4, 198.51.100.2")]);
+        assert_eq!(client_ip(proxy, &xff, &trusted), ip("198.51.100.2"));
+        // Two trusted hops are skipped.
+        let xff = h(&[("x-forwarded-for", "198.51.100.2, 10.0.0.9")]);
+        assert_eq!(client_ip(proxy, &xff, &trusted), ip("198.51.100.2"));
+        // Forwarded (RFC 7239) wins, with ports and IPv6 brackets.
+        let fwd = h(&[
+            (
+                "forwarded",
+                "for=192.0.2.60;proto=https, for=\"[2001:db8::1]:4711\"",
+            ),
+            ("x-forwarded-for", "1.1.1.1"),
+        ]);
+        assert_eq!(client_ip(proxy, &fwd, &trusted), ip("2001:db8::1"));
+        let fwd = h(&[("forwarded", "for=192.0.2.60:8080")]);
+        assert_eq!(client_ip(proxy, &fwd, &trusted), ip("192.0.2.60"));
+        // No header, or an unknown hop: the nearest believable address.
+        assert_eq!(client_ip(proxy, &h(&[]), &trusted), proxy);
+        let unknown = h(&[("forwarded", "for=unknown")]);
+        assert_eq!(client_ip(proxy, &unknown, &trusted), proxy);
     }
 
     #[test]

@@ -31,7 +31,8 @@ pub const LAYOUT_MAX_BYTES: usize = 64 << 20;
 /// The service's routes.
 pub fn router(state: AppState) -> Router {
     let timeout = state.config.request_timeout;
-    let limiter = guard::RateLimiter::new(state.config.rate_limits);
+    let limiter =
+        guard::RateLimiter::behind(state.config.rate_limits, &state.config.trusted_proxies);
     let hsts = state.config.https.is_some()
         || state
             .config

@@ -316,3 +316,43 @@ async fn slow_and_idle_clients_are_cut_off_and_connections_are_capped() {
     let site = store.site_detail("S1").await.unwrap().unwrap();
     assert_eq!(site["reports"], 0);
 }
+
+/// Behind a trusted reverse proxy the per-IP limit counts each client by the address the
+/// proxy forwarded; a client's own forwarding header, sent straight, is not believed.
+#[tokio::test]
+async fn behind_a_trusted_proxy_each_client_has_its_own_limit() {
+    let get = |addr: SocketAddr, xff: &'static str| async move {
+        reqwest::Client::new()
+            .get(format!("http://{addr}/api/v1/sites"))
+            .header("x-forwarded-for", xff)
+            .send()
+            .await
+            .unwrap()
+            .status()
+            .as_u16()
+    };
+    let (addr, _stop) = serve(|l| {
+        l.rate_limit_per_ip = Some(3);
+        l.trusted_proxies = Some("127.0.0.1/32".into());
+    })
+    .await;
+    let first: Vec<u16> = [
+        get(addr, "198.51.100.1").await,
+        get(addr, "198.51.100.1").await,
+        get(addr, "198.51.100.1").await,
+        get(addr, "198.51.100.1").await,
+    ]
+    .into();
+    assert_eq!(first, [401, 401, 401, 429]);
+    assert_eq!(
+        get(addr, "198.51.100.2").await,
+        401,
+        "another client behind the proxy"
+    );
+    // Without the proxy trusted, the header is the client's own claim: one bucket for all.
+    let (addr, _stop2) = serve(|l| l.rate_limit_per_ip = Some(3)).await;
+    for xff in ["198.51.100.1", "198.51.100.2", "198.51.100.3"] {
+        assert_eq!(get(addr, xff).await, 401);
+    }
+    assert_eq!(get(addr, "198.51.100.4").await, 429);
+}

@@ -6,12 +6,87 @@
 //! that can never succeed (HTTP 4xx, or a `rejected` receipt: the report is invalid, too
 //! large, or another body holds its id) moves it to the outbox's `rejected/` folder with the
 //! service's answer, so it stops blocking the queue and stays inspectable; anything else (no
-//! network, 5xx, 408, 429, no receipt) is retried with exponential backoff. With the service's
+//! network, 5xx, 408, 429, no receipt) is retried with exponential backoff and full jitter,
+//! honouring a 429's or 503's `Retry-After`. With the service's
 //! idempotency (a resend answers `duplicate`) delivery is exactly-once end to end. Bytes
 //! sent are counted, resends included, for the bandwidth figures.
 
 use crate::outbox::{Outbox, OutboxError};
 use std::time::Duration;
+
+/// Waits between retries: exponential (200 ms, doubling up to 30 s) with full jitter (each
+/// wait a uniform draw between 0 and the current cap), so that a fleet that lost the service
+/// at the same moment does not come back in lockstep and knock it over again. A server's
+/// `Retry-After` is a floor.
+#[derive(Debug, Clone)]
+pub struct Backoff {
+    cap: Duration,
+    state: u64,
+}
+
+/// The first cap of [`Backoff`].
+const BACKOFF_FIRST: Duration = Duration::from_millis(200);
+/// The largest cap of [`Backoff`].
+const BACKOFF_MAX: Duration = Duration::from_secs(30);
+
+impl Backoff {
+    /// A backoff seeded from the clock and the process (UAVs differ from each other).
+    pub fn new() -> Self {
+        let t = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos() as u64);
+        Self::with_seed(t ^ (u64::from(std::process::id()) << 32))
+    }
+
+    /// A backoff with a fixed seed (tests).
+    pub fn with_seed(seed: u64) -> Self {
+        Backoff {
+            cap: BACKOFF_FIRST,
+            state: seed | 1,
+        }
+    }
+
+    /// Back to the first cap (after a success).
+    pub fn reset(&mut self) {
+        self.cap = BACKOFF_FIRST;
+    }
+
+    /// The next wait: a draw in [0, cap] (the cap then doubles), at least `retry_after`.
+    pub fn next(&mut self, retry_after: Option<Duration>) -> Duration {
+        // xorshift64*: enough to spread a fleet's retries.
+        self.state ^= self.state >> 12;
+        self.state ^= self.state << 25;
+        self.state ^= self.state >> 27;
+        let draw =
+            (self.state.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 11) as f64 / (1u64 << 53) as f64;
+        let wait = self.cap.mul_f64(draw);
+        self.cap = (self.cap * 2).min(BACKOFF_MAX);
+        retry_after.map_or(wait, |r| r.max(wait))
+    }
+}
+
+impl Default for Backoff {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+/// The wait a 429 or 503 asks for in `Retry-After` (delta-seconds; at most an hour).
+fn retry_after(r: &reqwest::Response) -> Option<Duration> {
+    let status = r.status().as_u16();
+    if status != 429 && status != 503 {
+        return None;
+    }
+    let secs: u64 = r
+        .headers()
+        .get(reqwest::header::RETRY_AFTER)?
+        .to_str()
+        .ok()?
+        .trim()
+        .parse()
+        .ok()?;
+    Some(Duration::from_secs(secs.min(3600)))
+}
 
 /// Whether an HTTP answer refuses the report for good: a 4xx, except 408 (the service timed
 /// the request out: the report may even be stored, and a resend says `duplicate`) and 429
@@ -100,7 +175,7 @@ pub async fn drain_http(
     let url = format!("{}/api/v1/reports", base_url.trim_end_matches('/'));
     let until = tokio::time::Instant::now() + deadline;
     let mut s = SendSummary::default();
-    let mut backoff = Duration::from_millis(200);
+    let mut backoff = Backoff::new();
     'queue: for p in outbox.pending()? {
         loop {
             s.bytes_sent += p.body.len() as u64;
@@ -115,7 +190,7 @@ pub async fn drain_http(
                 Ok(r) if r.status().as_u16() == 200 || r.status().as_u16() == 201 => {
                     outbox.confirm(&p.report_id)?;
                     s.stored += 1;
-                    backoff = Duration::from_millis(200);
+                    backoff.reset();
                     continue 'queue;
                 }
                 Ok(r) if r.status().as_u16() == 401 || r.status().as_u16() == 403 => {
@@ -128,13 +203,13 @@ pub async fn drain_http(
                     s.rejected += 1;
                     continue 'queue;
                 }
-                _ => {
+                other => {
                     s.retries += 1;
-                    if tokio::time::Instant::now() + backoff > until {
+                    let wait = backoff.next(other.as_ref().ok().and_then(retry_after));
+                    if tokio::time::Instant::now() + wait > until {
                         break 'queue;
                     }
-                    tokio::time::sleep(backoff).await;
-                    backoff = (backoff * 2).min(Duration::from_secs(30));
+                    tokio::time::sleep(wait).await;
                 }
             }
         }
@@ -365,6 +440,37 @@ pub async fn drain_mqtt(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn backoff_has_full_jitter_under_a_doubling_cap_and_honours_retry_after() {
+        let mut b = Backoff::with_seed(7);
+        let mut caps = Vec::new();
+        for _ in 0..12 {
+            caps.push(b.cap);
+            let w = b.next(None);
+            assert!(w <= *caps.last().unwrap(), "{w:?} over {caps:?}");
+        }
+        assert_eq!(caps[0], BACKOFF_FIRST);
+        assert_eq!(caps[1], BACKOFF_FIRST * 2);
+        assert_eq!(*caps.last().unwrap(), BACKOFF_MAX);
+        // Draws spread over the whole range (full jitter), not around the cap.
+        let mut b = Backoff::with_seed(42);
+        let draws: Vec<f64> = (0..400)
+            .map(|_| {
+                b.reset();
+                b.next(None).as_secs_f64() / BACKOFF_FIRST.as_secs_f64()
+            })
+            .collect();
+        assert!(draws.iter().any(|d| *d < 0.1) && draws.iter().any(|d| *d > 0.9));
+        let mean = draws.iter().sum::<f64>() / draws.len() as f64;
+        assert!((0.4..0.6).contains(&mean), "{mean}");
+        // Two UAVs seeded differently wait differently.
+        let (mut u1, mut u2) = (Backoff::with_seed(1), Backoff::with_seed(2));
+        assert_ne!(u1.next(None), u2.next(None));
+        // The server's Retry-After is a floor, and resets do not lower it.
+        let mut b = Backoff::with_seed(3);
+        assert!(b.next(Some(Duration::from_secs(5))) >= Duration::from_secs(5));
+    }
 
     #[test]
     fn passing_refusals_are_retried_and_final_ones_set_aside() {
