@@ -147,11 +147,19 @@ struct Bucket {
 #[derive(Debug, Clone)]
 pub struct RateLimiter {
     limits: RateLimits,
-    buckets: Arc<Mutex<HashMap<Client, Bucket>>>,
+    buckets: Arc<Mutex<Buckets>>,
     trusted_proxies: Arc<[Cidr]>,
 }
 
-/// Above this many clients, full (idle) buckets are forgotten.
+/// The buckets, and when idle ones were last forgotten.
+#[derive(Debug, Default)]
+struct Buckets {
+    by_client: HashMap<Client, Bucket>,
+    pruned: Option<Instant>,
+}
+
+/// Above this many clients, full (idle) buckets are forgotten, at most once a second (a
+/// scan per request past 10,000 clients would make a flood of distinct clients quadratic).
 const PRUNE_ABOVE: usize = 10_000;
 
 impl RateLimiter {
@@ -164,7 +172,7 @@ impl RateLimiter {
     pub fn behind(limits: RateLimits, trusted_proxies: &[Cidr]) -> Self {
         RateLimiter {
             limits,
-            buckets: Arc::new(Mutex::new(HashMap::new())),
+            buckets: Arc::new(Mutex::new(Buckets::default())),
             trusted_proxies: trusted_proxies.into(),
         }
     }
@@ -177,11 +185,17 @@ impl RateLimiter {
         }
         let cap = per_minute as f64;
         let rate = cap / 60.0;
-        let mut buckets = self.buckets.lock().unwrap_or_else(|e| e.into_inner());
-        if buckets.len() > PRUNE_ABOVE {
-            buckets.retain(|_, b| b.tokens + now.duration_since(b.at).as_secs_f64() * rate < cap);
+        let mut guard = self.buckets.lock().unwrap_or_else(|e| e.into_inner());
+        let all = &mut *guard;
+        let due = all
+            .pruned
+            .is_none_or(|t| now.duration_since(t) >= Duration::from_secs(1));
+        if all.by_client.len() > PRUNE_ABOVE && due {
+            all.by_client
+                .retain(|_, b| b.tokens + now.duration_since(b.at).as_secs_f64() * rate < cap);
+            all.pruned = Some(now);
         }
-        let b = buckets.entry(client).or_insert(Bucket {
+        let b = all.by_client.entry(client).or_insert(Bucket {
             tokens: cap,
             at: now,
         });
@@ -379,6 +393,32 @@ mod tests {
         for _ in 0..1000 {
             assert!(l.take(Client::Token("x".into()), 0, t0).is_ok());
         }
+    }
+
+    #[test]
+    fn idle_buckets_are_forgotten_at_most_once_a_second() {
+        let l = RateLimiter::new(RateLimits {
+            per_ip: 60,
+            per_token: 0,
+        });
+        let t0 = Instant::now();
+        let ip = |i: u32| Client::Ip(IpAddr::V4(std::net::Ipv4Addr::from(i)));
+        for i in 0..(PRUNE_ABOVE as u32 + 500) {
+            assert!(l.take(ip(i), 60, t0).is_ok());
+        }
+        // Past the threshold, the first take prunes (nothing is idle yet) and stamps it...
+        assert!(l.take(ip(1 << 30), 60, t0).is_ok());
+        let stamp = l.buckets.lock().unwrap().pruned;
+        assert_eq!(stamp, Some(t0));
+        // ...and takes within the second do not scan again.
+        assert!(l
+            .take(ip(1 << 31), 60, t0 + Duration::from_millis(500))
+            .is_ok());
+        assert_eq!(l.buckets.lock().unwrap().pruned, stamp);
+        // A second on, every bucket has refilled: they are forgotten.
+        assert!(l.take(ip(7), 60, t0 + Duration::from_secs(2)).is_ok());
+        let b = l.buckets.lock().unwrap();
+        assert!(b.by_client.len() <= 2, "{}", b.by_client.len());
     }
 
     #[test]
