@@ -48,6 +48,12 @@ services:
       PVFLEET_LOG_FORMAT: json
     ports:
       - "8443:8443"
+    healthcheck:
+      # The image has no curl: the binary asks its own /readyz (database and broker up).
+      test: ["CMD", "pvfleet", "healthcheck", "--url", "https://localhost:8443", "--ca-file", "/certs/ca.pem"]
+      interval: 10s
+      timeout: 6s
+      retries: 5
 
 volumes:
   pgdata:

@@ -31,6 +31,16 @@ enum Command {
     Serve(ServeArgs),
     /// Print the OpenAPI 3.1 description of the HTTP API (what openapi/openapi.json holds).
     Openapi,
+    /// Ask a running service whether it is ready (`GET /readyz`): exit 0 when it is, 1 with
+    /// one line saying why not (a container healthcheck: the image has no curl).
+    Healthcheck {
+        /// The service's base URL.
+        #[arg(long, default_value = "http://127.0.0.1:8080")]
+        url: String,
+        /// PEM file of the CA a private HTTPS certificate is signed by.
+        #[arg(long, value_name = "PEM")]
+        ca_file: Option<std::path::PathBuf>,
+    },
     /// Reproduce the paper's evaluations on simulated flights (docs/EVALUATION.md).
     Eval(pvfleet::eval::EvalArgs),
     /// Fly a simulated fleet over a simulated plant and send its reports to a running
@@ -349,6 +359,29 @@ async fn run(cli: Cli) -> Result<()> {
         }
         Command::Openapi => {
             print!("{}", pvfleet::api::openapi::spec_json());
+            Ok(())
+        }
+        Command::Healthcheck { url, ca_file } => {
+            let mut b = reqwest::Client::builder().timeout(Duration::from_secs(5));
+            if let Some(f) = &ca_file {
+                let pem = std::fs::read(f).with_context(|| format!("reading {}", f.display()))?;
+                let certs = reqwest::Certificate::from_pem_bundle(&pem)
+                    .with_context(|| format!("{} holds no PEM certificate", f.display()))?;
+                b = b.tls_certs_only(certs);
+            }
+            let readyz = format!("{}/readyz", url.trim_end_matches('/'));
+            let r = b
+                .build()?
+                .get(&readyz)
+                .send()
+                .await
+                .with_context(|| format!("no answer from {readyz}"))?;
+            let status = r.status();
+            let body = r.text().await.unwrap_or_default();
+            if !status.is_success() {
+                anyhow::bail!("not ready ({status}): {body}");
+            }
+            println!("{body}");
             Ok(())
         }
         Command::Migrate(db) => {

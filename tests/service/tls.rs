@@ -151,6 +151,21 @@ async fn https_serves_clients_that_trust_its_ca_and_nobody_over_plain_http() {
     .unwrap();
     assert_eq!((s.stored, s.left), (3, 0), "{s:?}");
     assert_eq!(app.count("reports").await, 4);
+    // The container healthcheck (`pvfleet healthcheck`, the image has no curl).
+    let healthcheck = |extra: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_pvfleet"))
+            .args(["healthcheck", "--url", &https_url(&app, "")])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let ok = healthcheck(&["--ca-file", ca.to_str().unwrap()]);
+    assert!(ok.status.success(), "{ok:?}");
+    assert!(String::from_utf8_lossy(&ok.stdout).contains("\"ready\""));
+    let untrusted = healthcheck(&[]);
+    assert_eq!(untrusted.status.code(), Some(1), "{untrusted:?}");
+    let line = String::from_utf8_lossy(&untrusted.stderr);
+    assert!(line.contains("no answer from https://127.0.0.1:"), "{line}");
     app.stop().await;
 }
 
