@@ -115,9 +115,26 @@ pub async fn demo(args: &DemoArgs) -> anyhow::Result<()> {
     .await?;
     println!("\n{}", summary.table());
     let q = format!("access_token={admin}");
+    // Google Earth's link holds its token in a file made for sharing: a viewer token of
+    // this site alone, not the admin's.
+    let viewer = create_token(
+        &state.store,
+        &TokenRequest {
+            role: Role::Viewer,
+            sites: vec![site.into()],
+            uav: None,
+            label: Some("demo: Google Earth network link".into()),
+            expires_in_days: None,
+        },
+    )
+    .await
+    .map_err(|e| anyhow::anyhow!("could not make the demo's viewer token: {e:?}"))?
+    .token;
     println!("Open in a browser, Google Earth or QGIS (the token is in the link):");
     println!("  map (SVG)          {base}/api/v1/sites/{site}/map.svg?{q}");
-    println!("  Google Earth (KML) {base}/api/v1/sites/{site}/network-link.kml?{q}");
+    println!(
+        "  Google Earth (KML) {base}/api/v1/sites/{site}/network-link.kml?access_token={viewer}"
+    );
     println!("  GeoJSON for GIS    {base}/api/v1/sites/{site}/defects.geojson?{q}");
     println!(
         "  the crew's list    {base}/api/v1/sites/{site}/defects.csv?evidence=confirmed,probable&{q}"

@@ -367,10 +367,11 @@ pub async fn csv(
 /// Refresh intervals a network link may ask for, seconds.
 pub const REFRESH_S: std::ops::RangeInclusive<u32> = 10..=86_400;
 
-/// The base URL links point at: the configured `public_url`, else the request's own
-/// scheme and host (`X-Forwarded-Proto` and `Host`) when they are plain, else the
+/// The base URL links point at: the configured `public_url`; else the request's own host
+/// (`Host`, when it is plain) with the scheme the service speaks, or the one a trusted
+/// proxy says in `X-Forwarded-Proto` (a client's own claim is not believed); else the
 /// listen address.
-fn base_url(state: &AppState, headers: &HeaderMap) -> String {
+fn base_url(state: &AppState, headers: &HeaderMap, peer: Option<std::net::IpAddr>) -> String {
     if let Some(u) = &state.config.public_url {
         return u.clone();
     }
@@ -379,14 +380,21 @@ fn base_url(state: &AppState, headers: &HeaderMap) -> String {
             && s.bytes()
                 .all(|b| b.is_ascii_alphanumeric() || b".-:[]".contains(&b))
     };
+    let own = if state.config.https.is_some() {
+        "https"
+    } else {
+        "http"
+    };
+    let from_proxy =
+        peer.is_some_and(|p| state.config.trusted_proxies.iter().any(|c| c.contains(p)));
     let proto = headers
         .get("x-forwarded-proto")
         .and_then(|v| v.to_str().ok())
-        .filter(|p| *p == "https" || *p == "http")
-        .unwrap_or("http");
+        .filter(|p| from_proxy && (*p == "https" || *p == "http"))
+        .unwrap_or(own);
     match headers.get(header::HOST).and_then(|v| v.to_str().ok()) {
         Some(h) if plain(h) => format!("{proto}://{h}"),
-        _ => format!("http://{}", state.config.listen),
+        _ => format!("{own}://{}", state.config.listen),
     }
 }
 
@@ -396,7 +404,7 @@ fn base_url(state: &AppState, headers: &HeaderMap) -> String {
     path = "/api/v1/sites/{site_id}/network-link.kml",
     tag = "exports",
     summary = "A KML NetworkLink that keeps the site's defects live in Google Earth",
-    description = "Open it in Google Earth: it loads `defects.kmz` with the same filters every `refresh_s` seconds. The link carries the caller's token as `access_token` (Google Earth sends no headers), so hand out a viewer token bound to the site.",
+    description = "Open it in Google Earth: it loads `defects.kmz` with the same filters every `refresh_s` seconds. The link carries the caller's token as `access_token` (Google Earth sends no headers), so it is made only for a viewer token bound to this site alone (403 otherwise): a file made for sharing never holds a token that can do more.",
     params(("site_id" = String, Path, description = "The site"),
         ("refresh_s" = Option<u32>, Query, description = "Seconds between reloads, [10, 86400] (default 300)"),
         super::openapi::DefectFilters, super::openapi::QueryToken),
@@ -411,6 +419,7 @@ fn base_url(state: &AppState, headers: &HeaderMap) -> String {
 )]
 pub async fn network_link(
     State(state): State<AppState>,
+    peer: Option<axum::Extension<axum::extract::ConnectInfo<std::net::SocketAddr>>>,
     headers: HeaderMap,
     Path(site_id): Path<String>,
     RawQuery(raw): RawQuery,
@@ -438,6 +447,14 @@ pub async fn network_link(
     // The filters are checked here, so a bad link fails now, not in Google Earth later.
     super::defects::parse_query(rest.as_deref(), false).map_err(ApiError::InvalidRequest)?;
     super::sites::require_site(&state, &site_id).await?;
+    // The document carries its token in a file made for sharing (Google Earth sends no
+    // headers): only a token that can do no more than read this one site may go into it.
+    let p = &auth.principal;
+    if p.role != crate::auth::Role::Viewer || p.site_ids != [site_id.as_str()] {
+        return Err(ApiError::Forbidden(format!(
+            "a network link carries its token in a file made for sharing: ask with a viewer token bound to site {site_id} alone (pvfleet token create --role viewer --site {site_id} --label \"Google Earth\"), which can be revoked on its own"
+        )));
+    }
     let mut query = rest.unwrap_or_default();
     if !query.is_empty() {
         query.push('&');
@@ -446,7 +463,7 @@ pub async fn network_link(
     query.push_str(&super::defects::encode_component(&auth.token));
     let href = format!(
         "{}/api/v1/sites/{}/defects.kmz?{query}",
-        base_url(&state, &headers),
+        base_url(&state, &headers, peer.map(|c| c.0 .0.ip())),
         super::defects::encode_component(&site_id),
     );
     let doc = pvfleet_core::export::kml::network_link(

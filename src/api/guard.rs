@@ -288,7 +288,16 @@ pub async fn security_headers(
     next: axum::middleware::Next,
 ) -> Response {
     let docs = req.uri().path().starts_with("/api/v1/docs");
+    // A token in the URL must not be kept by a cache (or a browser's) with the answer.
+    let query_token = req
+        .uri()
+        .query()
+        .is_some_and(|q| q.split('&').any(|p| p.starts_with("access_token=")));
     let mut r = next.run(req).await;
+    if query_token {
+        r.headers_mut()
+            .insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
+    }
     let h = r.headers_mut();
     let mut set = |name: header::HeaderName, value: &'static str| {
         h.entry(name)

@@ -116,6 +116,39 @@ async fn a_network_link_points_google_earth_at_the_live_kmz() {
         .get("/api/v1/sites/NOPE/network-link.kml", &app.admin)
         .await;
     assert_eq!(status, 404);
+    // Found by the hostile probe: the link embedded whatever token asked for it, an admin's
+    // included, in a file made for sharing. Only a viewer token of this site alone goes in.
+    let wide = token(&app.store, Role::Viewer, &["S1", "S2"], None).await;
+    let operator = token(&app.store, Role::Operator, &["S1"], None).await;
+    for (who, t) in [
+        ("admin", &app.admin),
+        ("two-site viewer", &wide),
+        ("operator", &operator),
+    ] {
+        let (status, body) = app.get("/api/v1/sites/S1/network-link.kml", t).await;
+        assert_eq!(status, 403, "{who}: {body}");
+        assert!(
+            body.contains("viewer token bound to site S1 alone"),
+            "{body}"
+        );
+    }
+    // The KMZ fetched with the token in the URL is never cached with it.
+    let r = app.http.get(&href).send().await.unwrap();
+    assert_eq!(r.headers()["cache-control"], "no-store");
+    // Without public_url, a client's own X-Forwarded-Proto is not believed.
+    let r = app
+        .http
+        .get(app.url("/api/v1/sites/S1/network-link.kml"))
+        .bearer_auth(&viewer)
+        .header("x-forwarded-proto", "https")
+        .send()
+        .await
+        .unwrap();
+    let doc = r.text().await.unwrap();
+    assert!(
+        doc.contains(&format!("<href>http://{}/", app.addr)),
+        "{doc}"
+    );
     app.stop().await;
 }
 
