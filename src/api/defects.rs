@@ -322,6 +322,10 @@ pub async fn list_defects(
     Reader::Dashboard.check(&p, &site_id)?;
     let q = parse_query(raw.as_deref(), true).map_err(ApiError::InvalidRequest)?;
     super::sites::require_site(&state, &site_id).await?;
+    let tag = super::cache::site_tag(&state, &site_id, "list", raw.as_deref()).await?;
+    if let Some(r) = super::cache::unchanged(&headers, &tag) {
+        return Ok(r);
+    }
     let page = state.store.list_defects(&site_id, &q).await?;
     let next_cursor = page.next.as_ref().map(Cursor::encode);
     let next = next_cursor.as_ref().map(|c| {
@@ -343,15 +347,24 @@ pub async fn list_defects(
                 .join("&")
         )
     });
-    Ok(Json(json!({
-        "site_id": site_id,
-        "sort": format!("{}{}", if q.desc { "-" } else { "" }, q.sort.name()),
-        "limit": q.limit,
-        "defects": page.defects,
-        "next_cursor": next_cursor,
-        "next": next,
-    }))
-    .into_response())
+    Ok((
+        [
+            (header::ETAG, tag.header()),
+            (
+                header::CACHE_CONTROL,
+                axum::http::HeaderValue::from_static(super::cache::REVALIDATE),
+            ),
+        ],
+        Json(json!({
+            "site_id": site_id,
+            "sort": format!("{}{}", if q.desc { "-" } else { "" }, q.sort.name()),
+            "limit": q.limit,
+            "defects": page.defects,
+            "next_cursor": next_cursor,
+            "next": next,
+        })),
+    )
+        .into_response())
 }
 
 /// Percent-encodes everything but unreserved characters (RFC 3986).

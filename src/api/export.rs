@@ -235,7 +235,12 @@ pub async fn export(
     raw: Option<String>,
     format: Format,
 ) -> Result<Response, ApiError> {
-    let (_, q) = authorised_filters(state, headers, &site_id, raw.as_deref()).await?;
+    let (auth, q) = authorised_filters(state, headers, &site_id, raw.as_deref()).await?;
+    let tag =
+        super::cache::site_tag(state, &site_id, format.extension(), auth.rest.as_deref()).await?;
+    if let Some(r) = super::cache::unchanged(headers, &tag) {
+        return Ok(r);
+    }
     let task_state = state.clone();
     let body = streamed_body("export", site_id.clone(), |tx| {
         produce(task_state, site_id.clone(), q, format, tx)
@@ -254,6 +259,11 @@ pub async fn export(
                     format.extension()
                 ),
             ),
+            (
+                header::ETAG,
+                tag.header().to_str().unwrap_or_default().to_string(),
+            ),
+            (header::CACHE_CONTROL, super::cache::REVALIDATE.to_string()),
         ],
         body,
     )

@@ -97,6 +97,10 @@ pub async fn map_svg(
 ) -> Result<Response, ApiError> {
     let (auth, mut q) =
         super::export::authorised_filters(&state, &headers, &site_id, raw.as_deref()).await?;
+    let tag = super::cache::site_tag(&state, &site_id, "map", auth.rest.as_deref()).await?;
+    if let Some(r) = super::cache::unchanged(&headers, &tag) {
+        return Ok(r);
+    }
     let bounds = match q.bbox {
         // A box across the antimeridian is drawn as the site's extent.
         Some([w, s, e, n]) if w <= e => Some(MapBounds {
@@ -116,8 +120,15 @@ pub async fn map_svg(
     });
     Ok((
         [
-            (header::CONTENT_TYPE, "image/svg+xml"),
-            (header::CACHE_CONTROL, "no-store"),
+            (
+                header::CONTENT_TYPE,
+                axum::http::HeaderValue::from_static("image/svg+xml"),
+            ),
+            (
+                header::CACHE_CONTROL,
+                axum::http::HeaderValue::from_static(super::cache::REVALIDATE),
+            ),
+            (header::ETAG, tag.header()),
         ],
         body,
     )

@@ -1,5 +1,6 @@
 //! The HTTP edge: routes, authentication, and the mapping of results to answers.
 
+pub(crate) mod cache;
 pub mod defects;
 pub mod error;
 pub mod export;

@@ -165,6 +165,10 @@ pub trait Store: Clone + Send + Sync + 'static {
     async fn change_status(&self, c: &StatusChange<'_>) -> Result<StatusOutcome, StoreError>;
     /// The extent of the site's modules, boundary and live defects.
     async fn site_extent(&self, site_id: &str) -> Result<Option<MapBounds>, StoreError>;
+    /// What changes whenever anything a site's lists and exports show can change (reports
+    /// consolidated, journal events, the layout, settings, thresholds, the name), as text;
+    /// `None` when the site does not exist. Entity tags are made from it.
+    async fn site_version(&self, site_id: &str) -> Result<Option<String>, StoreError>;
     /// Sends the footprints of the site's modules that meet `bounds` into `out`, in module
     /// order.
     async fn stream_modules(
@@ -552,6 +556,9 @@ impl Store for AnyStore {
     }
     async fn site_extent(&self, site_id: &str) -> Result<Option<MapBounds>, StoreError> {
         each!(self, s => s.site_extent(site_id).await)
+    }
+    async fn site_version(&self, site_id: &str) -> Result<Option<String>, StoreError> {
+        each!(self, s => s.site_version(site_id).await)
     }
     async fn stream_modules(
         &self,

@@ -22,6 +22,19 @@ use chrono::{DateTime, Utc};
 /// Oldest PostGIS accepted: 3.0 (geography functions and `ST_MakeValid` behaviour relied on).
 pub const MIN_POSTGIS: (u32, u32) = (3, 0);
 
+/// The expression of a site's version ([`Store::site_version`]), the same in both
+/// backends' SQL: every column whose change can change what the site's lists show. (A macro
+/// so that each backend's statement stays one static string.)
+macro_rules! site_version_sql {
+    ($placeholder:literal) => {
+        concat!(
+            "SELECT consolidation_seq || '/' || alarm_seq || '/' || layout_version || '/' || eps_m || '/' || min_pts || '/' || consolidation || '/' || split || '/' || pos_sigma_m || '/' || coa2_delta_t_k || '/' || coa3_delta_t_k || '/' || module_power_w || '/' || defect_id_scheme || '/' || name FROM sites WHERE site_id = ",
+            $placeholder
+        )
+    };
+}
+pub(crate) use site_version_sql;
+
 /// Store errors, each naming what it was doing.
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {

@@ -433,6 +433,14 @@ impl Store for PgStore {
         defects::change_status(&self.pool, c).await
     }
 
+    async fn site_version(&self, site_id: &str) -> Result<Option<String>, StoreError> {
+        sqlx::query_scalar(super::site_version_sql!("$1"))
+            .bind(site_id)
+            .fetch_optional(&self.pool)
+            .await
+            .doing("reading the site's version")
+    }
+
     async fn site_extent(&self, site_id: &str) -> Result<Option<MapBounds>, StoreError> {
         let row = sqlx::query(
             "SELECT ST_XMin(e), ST_YMin(e), ST_XMax(e), ST_YMax(e) FROM (

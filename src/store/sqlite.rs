@@ -1144,6 +1144,14 @@ impl Store for SqliteStore {
         Ok(StatusOutcome::Changed(v))
     }
 
+    async fn site_version(&self, site_id: &str) -> Result<Option<String>, StoreError> {
+        sqlx::query_scalar(super::site_version_sql!("?1"))
+            .bind(site_id)
+            .fetch_optional(&self.pool)
+            .await
+            .doing("reading the site's version")
+    }
+
     async fn site_extent(&self, site_id: &str) -> Result<Option<MapBounds>, StoreError> {
         let row = sqlx::query(
             "SELECT min(a), min(o), max(z), max(w) FROM (

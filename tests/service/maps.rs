@@ -204,3 +204,82 @@ async fn the_map_draws_every_defect_by_severity_over_the_layout() {
     assert_eq!(status, 403);
     app.stop().await;
 }
+
+/// Dashboards and GIS tools that ask again with `If-None-Match` get 304 until something the
+/// answer shows changes: a report, a status change, a severity change.
+async fn unchanged_answers_are_304_until_the_site_changes(b: Backend) {
+    let app = spawn_app_on(b, None, "", None).await;
+    row_of_defects(&app, 4).await;
+    let get = |path: String, tag: Option<String>| {
+        let mut r = app.http.get(app.url(&path)).bearer_auth(&app.admin);
+        if let Some(t) = tag {
+            r = r.header("if-none-match", t);
+        }
+        async move {
+            let r = r.send().await.unwrap();
+            let tag = r
+                .headers()
+                .get("etag")
+                .map(|v| v.to_str().unwrap().to_string());
+            (r.status().as_u16(), tag, r.bytes().await.unwrap().len())
+        }
+    };
+    let paths = [
+        "/api/v1/sites/S1/defects",
+        "/api/v1/sites/S1/defects.kml",
+        "/api/v1/sites/S1/defects.kmz",
+        "/api/v1/sites/S1/defects.geojson?severity=safety",
+        "/api/v1/sites/S1/defects.csv",
+        "/api/v1/sites/S1/map.svg",
+    ];
+    let mut tags = Vec::new();
+    for p in paths {
+        let (status, tag, len) = get(p.into(), None).await;
+        assert_eq!(status, 200, "{p}");
+        let tag = tag.unwrap_or_else(|| panic!("{p}: no ETag"));
+        assert!(tag.starts_with("W/\""), "{p}: {tag}");
+        assert!(len > 0);
+        let (status, again, len) = get(p.into(), Some(tag.clone())).await;
+        assert_eq!((status, len), (304, 0), "{p}");
+        assert_eq!(again.as_deref(), Some(tag.as_str()), "{p}");
+        tags.push(tag);
+    }
+    // Another query is another answer.
+    let (_, other, _) = get("/api/v1/sites/S1/defects.geojson".into(), None).await;
+    assert_ne!(other.as_deref(), Some(tags[3].as_str()));
+    // A new report changes every answer.
+    let p = at(100.0, 0.5);
+    let r = report(
+        "r-more",
+        "S1",
+        "U1",
+        vec![detection("x", "hotspot_single", 0.9, p.0, p.1)],
+    );
+    assert_eq!(app.post_report(&app.ingest_u1, &r).await.0, 201);
+    for (p, old) in paths.iter().zip(&tags) {
+        let (status, tag, _) = get(p.to_string(), Some(old.clone())).await;
+        assert_eq!(status, 200, "{p} after a report");
+        assert_ne!(tag.as_deref(), Some(old.as_str()));
+    }
+    // So does an operator's status change.
+    let (_, tag, _) = get(paths[1].into(), None).await;
+    let list: Value = app.get_json("/api/v1/sites/S1/defects", &app.admin).await;
+    let id = list["defects"][0]["defect_id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let r = app
+        .http
+        .patch(app.url(&format!("/api/v1/sites/S1/defects/{id}")))
+        .bearer_auth(&app.admin)
+        .json(&serde_json::json!({"status": "acknowledged"}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let (status, _, _) = get(paths[1].into(), tag).await;
+    assert_eq!(status, 200, "after a status change");
+    app.stop().await;
+}
+
+on_both!(etags, unchanged_answers_are_304_until_the_site_changes);
