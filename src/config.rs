@@ -93,6 +93,14 @@ pub const KEYS: &[(&str, &str)] = &[
         "the URL clients reach the service at, for links in KML network links (default: from the request)",
     ),
     (
+        "rejected_retention_days",
+        "days refused reports are kept for diagnosis in rejected_reports (default 30)",
+    ),
+    (
+        "rejected_max_rows",
+        "most refused reports kept; the oldest go first (default 100000)",
+    ),
+    (
         "trusted_proxies",
         "reverse proxies (address blocks, comma-separated: 10.0.0.0/8,::1) whose Forwarded / X-Forwarded-For the per-IP rate limit believes; default none: the peer address",
     ),
@@ -259,6 +267,10 @@ pub struct Layer {
     /// See [`KEYS`].
     pub public_url: Option<String>,
     /// See [`KEYS`].
+    pub rejected_retention_days: Option<u32>,
+    /// See [`KEYS`].
+    pub rejected_max_rows: Option<u32>,
+    /// See [`KEYS`].
     pub trusted_proxies: Option<String>,
     /// See [`KEYS`].
     pub database_url_file: Option<PathBuf>,
@@ -305,6 +317,10 @@ impl Layer {
             modbus_listen: over.modbus_listen.or(self.modbus_listen),
             modbus_units: over.modbus_units.or(self.modbus_units),
             public_url: over.public_url.or(self.public_url),
+            rejected_retention_days: over
+                .rejected_retention_days
+                .or(self.rejected_retention_days),
+            rejected_max_rows: over.rejected_max_rows.or(self.rejected_max_rows),
             trusted_proxies: over.trusted_proxies.or(self.trusted_proxies),
             database_url_file: over.database_url_file.or(self.database_url_file),
             mqtt_password_file: over.mqtt_password_file.or(self.mqtt_password_file),
@@ -407,6 +423,18 @@ pub struct Config {
     pub https: Option<crate::tls::ServerTlsFiles>,
     /// Reverse proxies whose forwarding headers name the client.
     pub trusted_proxies: Vec<crate::api::guard::Cidr>,
+    /// How long, and how many, refused reports are kept.
+    pub rejected_retention: RejectedRetention,
+}
+
+/// How long, and how many, refused reports `rejected_reports` keeps (a UAV sending garbage
+/// at its rate limit must not grow it without end).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RejectedRetention {
+    /// Days a refused report is kept.
+    pub days: u32,
+    /// Most refused reports kept.
+    pub max_rows: u32,
 }
 
 impl std::fmt::Debug for Config {
@@ -431,6 +459,7 @@ impl std::fmt::Debug for Config {
             .field("cors_allowed_origins", &self.cors_allowed_origins)
             .field("https", &self.https)
             .field("trusted_proxies", &self.trusted_proxies)
+            .field("rejected_retention", &self.rejected_retention)
             .finish()
     }
 }
@@ -708,7 +737,18 @@ impl Config {
                 })
                 .collect::<Result<_, _>>()?,
         };
+        let rejected_retention = RejectedRetention {
+            days: layer.rejected_retention_days.unwrap_or(30),
+            max_rows: layer.rejected_max_rows.unwrap_or(100_000),
+        };
+        if rejected_retention.days == 0 {
+            return Err(ConfigError::Invalid {
+                key: "rejected_retention_days",
+                message: "must be at least 1".into(),
+            });
+        }
         Ok(Config {
+            rejected_retention,
             trusted_proxies,
             https,
             rate_limits: crate::api::guard::RateLimits {

@@ -146,6 +146,7 @@ impl Application {
             }
             _ => None,
         };
+        tokio::spawn(prune_rejected_reports(self.state.clone(), stop_rx.clone()));
         let limits = crate::http_server::ConnectionLimits {
             header_read_timeout: self.state.config.header_read_timeout,
             max_connections: self.state.config.max_connections,
@@ -221,6 +222,36 @@ async fn reload_on_sighup(
             Err(e) => {
                 tracing::error!(error = %e, "TLS certificate not reloaded: the previous one stays in use")
             }
+        }
+    }
+}
+
+/// Forgets refused reports past their retention (`rejected_retention_days`,
+/// `rejected_max_rows`) at start and every hour, until `stop`. Every replica does it; the
+/// deletes are idempotent.
+async fn prune_rejected_reports(state: AppState, mut stop: tokio::sync::watch::Receiver<bool>) {
+    let r = state.config.rejected_retention;
+    loop {
+        let before = chrono::Utc::now() - chrono::Duration::days(i64::from(r.days));
+        match state
+            .store
+            .prune_rejected(before, i64::from(r.max_rows))
+            .await
+        {
+            Ok(0) => {}
+            Ok(n) => tracing::info!(
+                forgotten = n,
+                days = r.days,
+                max_rows = r.max_rows,
+                "rejected reports past their retention forgotten"
+            ),
+            Err(e) => {
+                tracing::warn!(error = %e, "could not prune rejected reports; retrying in an hour")
+            }
+        }
+        tokio::select! {
+            _ = tokio::time::sleep(Duration::from_secs(3600)) => {}
+            _ = stop.wait_for(|s| *s) => return,
         }
     }
 }

@@ -114,6 +114,13 @@ pub trait Store: Clone + Send + Sync + 'static {
         reason: &str,
         problems: &Value,
     ) -> Result<(), StoreError>;
+    /// Forgets refused reports received before `before`, then all but the newest `keep`;
+    /// how many went.
+    async fn prune_rejected(
+        &self,
+        before: chrono::DateTime<chrono::Utc>,
+        keep: i64,
+    ) -> Result<u64, StoreError>;
     /// Whether a UAV's report is stored: (site, received time, consolidation seq).
     /// Every stored report of this UAV and id, oldest first: `(site, received, seq)`. A UAV
     /// id may be registered on several sites, and report ids are unique per site and UAV.
@@ -485,6 +492,13 @@ impl Store for AnyStore {
     }
     async fn has_tokens(&self) -> Result<bool, StoreError> {
         each!(self, s => s.has_tokens().await)
+    }
+    async fn prune_rejected(
+        &self,
+        before: chrono::DateTime<chrono::Utc>,
+        keep: i64,
+    ) -> Result<u64, StoreError> {
+        each!(self, s => s.prune_rejected(before, keep).await)
     }
     async fn insert_rejected(
         &self,

@@ -659,6 +659,29 @@ impl Store for SqliteStore {
         Ok(())
     }
 
+    async fn prune_rejected(
+        &self,
+        before: chrono::DateTime<chrono::Utc>,
+        keep: i64,
+    ) -> Result<u64, StoreError> {
+        let old = sqlx::query("DELETE FROM rejected_reports WHERE received_at < ?1")
+            .bind(us(before))
+            .execute(&self.pool)
+            .await
+            .doing("forgetting old rejected reports")?
+            .rows_affected();
+        let over = sqlx::query(
+            "DELETE FROM rejected_reports WHERE rejected_id <= (
+               SELECT rejected_id FROM rejected_reports ORDER BY rejected_id DESC LIMIT 1 OFFSET ?1)",
+        )
+        .bind(keep)
+        .execute(&self.pool)
+        .await
+        .doing("capping the rejected reports")?
+        .rows_affected();
+        Ok(old + over)
+    }
+
     async fn report_status(
         &self,
         uav_id: &str,

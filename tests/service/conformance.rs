@@ -16,6 +16,10 @@ on_both!(status_workflow_and_reopen, status_behaves);
 on_both!(exports_and_map, exports_behave);
 on_both!(layout_recluster_and_severity, site_settings_behave);
 on_both!(a_failed_transaction_leaves_nothing, rollback_behaves);
+on_both!(
+    rejected_reports_are_kept_within_their_retention,
+    retention_behaves
+);
 
 async fn app(backend: Backend) -> TestApp {
     spawn_app_on(backend, None, "", None).await
@@ -766,4 +770,43 @@ async fn both_backends_give_the_same_defects_for_the_same_reports() {
     assert_eq!(lite.store.backend(), "sqlite");
     pg.stop().await;
     lite.stop().await;
+}
+
+/// `rejected_reports` is bounded: refused reports past their age go, and beyond the cap the
+/// oldest go first (a UAV sending garbage at its rate limit cannot grow it without end).
+async fn retention_behaves(b: Backend) {
+    let app = app(b).await;
+    for i in 0..5 {
+        app.store
+            .insert_rejected(
+                Some("S1"),
+                Some("U1"),
+                "http",
+                format!("garbage {i}").as_bytes(),
+                "malformed",
+                &json!([]),
+            )
+            .await
+            .unwrap();
+    }
+    let long_ago = chrono::Utc::now() - chrono::Duration::days(30);
+    // Nothing is old yet; the cap of 2 keeps the two newest.
+    assert_eq!(app.store.prune_rejected(long_ago, 2).await.unwrap(), 3);
+    assert_eq!(
+        app.store.prune_rejected(long_ago, 2).await.unwrap(),
+        0,
+        "idempotent"
+    );
+    if b == Backend::Postgis {
+        let raws: Vec<Vec<u8>> =
+            sqlx::query_scalar("SELECT raw FROM rejected_reports ORDER BY rejected_id")
+                .fetch_all(app.pool())
+                .await
+                .unwrap();
+        assert_eq!(raws, [b"garbage 3".to_vec(), b"garbage 4".to_vec()]);
+    }
+    // Everything received before now + 1 s is past an age of "now".
+    let later = chrono::Utc::now() + chrono::Duration::seconds(1);
+    assert_eq!(app.store.prune_rejected(later, 100).await.unwrap(), 2);
+    app.stop().await;
 }
