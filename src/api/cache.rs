@@ -81,6 +81,32 @@ pub(crate) fn unchanged(headers: &HeaderMap, tag: &Tag) -> Option<Response> {
     })
 }
 
+/// The strong tag of one defect's answer (its JSON), for `If-Match` on a status change.
+pub(crate) fn defect_tag(detail: &serde_json::Value) -> Tag {
+    let bytes = serde_json::to_vec(detail).expect("a defect serialises");
+    let hex: String = Sha256::digest(&bytes)[..12]
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect();
+    Tag(format!("\"{hex}\""))
+}
+
+/// Whether `If-Match` (when sent) names `tag`, by strong comparison (RFC 9110 §13.1.1: a
+/// weak tag never matches); `*` matches any existing defect.
+pub(crate) fn if_match_holds(headers: &HeaderMap, tag: &Tag) -> bool {
+    let mut sent = headers
+        .get_all(header::IF_MATCH)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(','))
+        .map(str::trim)
+        .peekable();
+    if sent.peek().is_none() {
+        return true;
+    }
+    sent.any(|t| t == "*" || t == tag.0)
+}
+
 /// What these answers say to caches: keep them privately, but ask every time (with the tag).
 pub(crate) const REVALIDATE: &str = "private, no-cache";
 

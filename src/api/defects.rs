@@ -494,6 +494,7 @@ pub fn defect_url(site_id: &str, defect_id: &str, scoped: bool) -> String {
         (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
         (status = 409, description = "Conflicts with the stored state", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 412, description = "`If-Match` names the defect as it no longer is: read it again", body = super::openapi::Problem, content_type = "application/problem+json"),
         (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
@@ -508,7 +509,7 @@ pub async fn patch_defect(
     let change: StatusChange = super::json_body(&body)?;
     check_change(&change)?;
     let site = site_of_defect(&state, &p, &defect_id).await?;
-    change_defect(&state, &p, &site, &defect_id, &change, false).await
+    change_defect(&state, &headers, &p, &site, &defect_id, &change, false).await
 }
 
 /// `PATCH /api/v1/sites/{site_id}/defects/{defect_id}`: as the plain URL, on one site.
@@ -527,6 +528,7 @@ pub async fn patch_defect(
         (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
         (status = 409, description = "Conflicts with the stored state", body = super::openapi::Problem, content_type = "application/problem+json"),
+        (status = 412, description = "`If-Match` names the defect as it no longer is: read it again", body = super::openapi::Problem, content_type = "application/problem+json"),
         (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
@@ -543,7 +545,7 @@ pub async fn patch_site_defect(
     if !p.allows_site(&site_id) {
         return Err(ApiError::NotFound(format!("no defect {defect_id:?}")));
     }
-    change_defect(&state, &p, &site_id, &defect_id, &change, true).await
+    change_defect(&state, &headers, &p, &site_id, &defect_id, &change, true).await
 }
 
 async fn operator(state: &AppState, headers: &HeaderMap) -> Result<Principal, ApiError> {
@@ -559,14 +561,41 @@ async fn operator(state: &AppState, headers: &HeaderMap) -> Result<Principal, Ap
     Ok(p)
 }
 
+/// The defect's answer (`GET`) as it is now, for its tag; `None` when merged away or gone.
+async fn current_detail(
+    state: &AppState,
+    site: &str,
+    defect_id: &str,
+) -> Result<Option<Value>, ApiError> {
+    Ok(state
+        .store
+        .defect_detail(site, defect_id)
+        .await?
+        .and_then(|(_, d)| d.ok()))
+}
+
 async fn change_defect(
     state: &AppState,
+    headers: &HeaderMap,
     p: &Principal,
     site: &str,
     defect_id: &str,
     change: &StatusChange,
     scoped: bool,
 ) -> Result<Response, ApiError> {
+    // `If-Match` (the ETag of the defect as the client read it): refused with 412 when
+    // anything of it changed since, a stricter guard than `expected_status`.
+    if headers.contains_key(header::IF_MATCH) {
+        if let Some(now) = current_detail(state, site, defect_id).await? {
+            let tag = super::cache::defect_tag(&now);
+            if !super::cache::if_match_holds(headers, &tag) {
+                return Err(ApiError::PreconditionFailed(format!(
+                    "defect {defect_id} changed since it was read (its ETag is now {}): read it again",
+                    tag.header().to_str().unwrap_or_default()
+                )));
+            }
+        }
+    }
     let actor = match &change.by {
         Some(by) => format!("{by} (token {})", p.token_id),
         None => format!("token {}", p.token_id),
@@ -586,7 +615,13 @@ async fn change_defect(
         .await?
     {
         store::StatusOutcome::Changed(v) | store::StatusOutcome::Unchanged(v) => {
-            Ok(Json(v).into_response())
+            // The tag of the defect's GET answer now, for the next If-Match.
+            let mut r = Json(v).into_response();
+            if let Some(now) = current_detail(state, site, defect_id).await? {
+                r.headers_mut()
+                    .insert(header::ETAG, super::cache::defect_tag(&now).header());
+            }
+            Ok(r)
         }
         store::StatusOutcome::Merged(survivor) => Ok((
             StatusCode::PERMANENT_REDIRECT,

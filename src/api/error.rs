@@ -20,6 +20,8 @@ pub enum ApiError {
     NotFound(String),
     /// 409.
     Conflict(String),
+    /// 412: an `If-Match` that no longer names the resource.
+    PreconditionFailed(String),
     /// 413.
     TooLarge(usize),
     /// 415.
@@ -101,6 +103,9 @@ impl IntoResponse for ApiError {
             ApiError::Forbidden(m) => (StatusCode::FORBIDDEN, "Forbidden", m, None),
             ApiError::NotFound(m) => (StatusCode::NOT_FOUND, "Not found", m, None),
             ApiError::Conflict(m) => (StatusCode::CONFLICT, "Conflict", m, None),
+            ApiError::PreconditionFailed(m) => {
+                (StatusCode::PRECONDITION_FAILED, "Precondition failed", m, None)
+            }
             ApiError::TooLarge(limit) => (
                 StatusCode::PAYLOAD_TOO_LARGE,
                 "Payload too large",

@@ -594,7 +594,7 @@ async fn defect_answer(
         .await?
         .ok_or_else(|| ApiError::NotFound(format!("no defect {defect_id:?}")))?;
     match detail {
-        Ok(d) => Ok(Json(d).into_response()),
+        Ok(d) => Ok(([(header::ETAG, cache::defect_tag(&d).header())], Json(d)).into_response()),
         Err(survivor) => Ok((
             StatusCode::PERMANENT_REDIRECT,
             [(

@@ -279,6 +279,34 @@ async fn unchanged_answers_are_304_until_the_site_changes(b: Backend) {
     assert_eq!(r.status(), 200);
     let (status, _, _) = get(paths[1].into(), tag).await;
     assert_eq!(status, 200, "after a status change");
+    // A status change with If-Match: the defect's ETag as read, refused (412) once stale.
+    let url = app.url(&format!("/api/v1/sites/S1/defects/{id}"));
+    let r = app
+        .http
+        .get(&url)
+        .bearer_auth(&app.admin)
+        .send()
+        .await
+        .unwrap();
+    let read = r.headers()["etag"].to_str().unwrap().to_string();
+    assert!(!read.starts_with("W/"), "a strong tag: {read}");
+    let patch = |if_match: &str, status: &str| {
+        app.http
+            .patch(&url)
+            .bearer_auth(&app.admin)
+            .header("if-match", if_match)
+            .json(&serde_json::json!({"status": status}))
+            .send()
+    };
+    let r = patch(&read, "dispatched").await.unwrap();
+    assert_eq!(r.status(), 200);
+    let next = r.headers()["etag"].to_str().unwrap().to_string();
+    assert_ne!(next, read);
+    let r = patch(&read, "resolved").await.unwrap();
+    assert_eq!(r.status(), 412, "a stale tag");
+    assert_eq!(r.headers()["content-type"], "application/problem+json");
+    let r = patch(&next, "resolved").await.unwrap();
+    assert_eq!(r.status(), 200);
     app.stop().await;
 }
 
