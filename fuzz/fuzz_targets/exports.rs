@@ -62,6 +62,7 @@ fuzz_target!(|input: Input| {
             tiff: input.tiff,
             extra: Default::default(),
         }),
+        frames: Default::default(),
         attributes: input
             .attributes
             .into_iter()
