@@ -263,15 +263,7 @@ async fn app_configured(
 pub async fn wait_connected(app: &TestApp) {
     let deadline = tokio::time::Instant::now() + std::time::Duration::from_secs(15);
     loop {
-        let r: Value = app
-            .http
-            .get(app.url("/readyz"))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
+        let r = app.readiness().await;
         if r["broker"] == "up" {
             return;
         }
@@ -284,6 +276,30 @@ pub async fn wait_connected(app: &TestApp) {
 }
 
 impl TestApp {
+    /// The `/readyz` answer (whatever its status).
+    pub async fn readiness(&self) -> Value {
+        self.http
+            .get(self.url("/readyz"))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap()
+    }
+
+    /// The `/metrics` exposition.
+    pub async fn metrics(&self) -> String {
+        self.http
+            .get(self.url("/metrics"))
+            .send()
+            .await
+            .unwrap()
+            .text()
+            .await
+            .unwrap()
+    }
+
     /// Switches a site to one defect per DBSCAN cluster (no statistical split), for tests
     /// about DBSCAN's own behaviour (chains, bridges, ε).
     pub async fn without_split(&self, site: &str) {

@@ -229,15 +229,7 @@ async fn both_transports_reject_the_same_reports_the_same_way() {
         ["forbidden", "conflict"]
     );
     assert_eq!(kept("mqtt").await, http);
-    let metrics = app
-        .http
-        .get(app.url("/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let metrics = app.metrics().await;
     for reason in ["forbidden", "conflict"] {
         for transport in ["http", "mqtt"] {
             let line = format!(
@@ -295,15 +287,7 @@ async fn replicas_on_a_shared_subscription_store_each_report_once() {
     assert_eq!(app.count("observations").await, 40);
     // Both replicas did work: the broker split the subscription between them.
     for a in [&app, &second] {
-        let m = a
-            .http
-            .get(a.url("/metrics"))
-            .send()
-            .await
-            .unwrap()
-            .text()
-            .await
-            .unwrap();
+        let m = a.metrics().await;
         let line = m
             .lines()
             .find(|l| l.starts_with("pvfleet_reports_accepted_total{transport=\"mqtt\"}"));

@@ -28,15 +28,7 @@ async fn health_readiness_and_metrics() {
     );
     bad["detections"][0]["conf"] = serde_json::json!(7);
     app.post_report(&app.ingest_u1, &bad).await;
-    let text = app
-        .http
-        .get(app.url("/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let text = app.metrics().await;
     assert!(
         text.contains("pvfleet_reports_accepted_total{transport=\"http\"} 1"),
         "{text}"

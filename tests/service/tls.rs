@@ -331,15 +331,7 @@ async fn the_service_reads_its_broker_over_mqtts_with_a_private_ca() {
     let m = settings(&other.path().join("ca.pem"), "svc-mqtts-wrong");
     let wrong = spawn_app_tuned(Backend::Postgis, move |c| c.mqtt = Some(m)).await;
     tokio::time::sleep(Duration::from_secs(2)).await;
-    let ready: serde_json::Value = wrong
-        .http
-        .get(wrong.url("/readyz"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let ready = wrong.readiness().await;
     assert_eq!(ready["broker"], "down", "{ready}");
     wrong.stop().await;
 }
