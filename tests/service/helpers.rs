@@ -420,6 +420,18 @@ pub fn report(report_id: &str, site: &str, uav: &str, detections: Vec<Value>) ->
 }
 
 /// A point `east_m` metres east and `north_m` north of the test plant's origin.
+/// A report of UAV U1 on site S1 with one single-cell hot spot `east_m` metres east of the
+/// test origin ([`at`]).
+pub fn u1_report(report_id: &str, east_m: f64) -> Value {
+    let p = at(east_m, 0.0);
+    report(
+        report_id,
+        "S1",
+        "U1",
+        vec![detection("d1", "hotspot_single", 0.9, p.0, p.1)],
+    )
+}
+
 pub fn at(east_m: f64, north_m: f64) -> (f64, f64) {
     use pvfleet_core::geodesy::{destination, LatLon};
     let p = destination(

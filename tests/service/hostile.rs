@@ -8,16 +8,6 @@
 use crate::helpers::*;
 use serde_json::{json, Value};
 
-fn one(report_id: &str, east: f64) -> Value {
-    let p = at(east, 0.0);
-    report(
-        report_id,
-        "S1",
-        "U1",
-        vec![detection("d1", "hotspot_single", 0.9, p.0, p.1)],
-    )
-}
-
 /// The pointers of a 422 problem.
 async fn pointers(r: reqwest::Response) -> Vec<String> {
     assert_eq!(r.status(), 422);
@@ -133,7 +123,7 @@ async fn characters_xml_refuses_and_links_that_run_or_leak_are_refused_at_ingest
         ),
     ];
     for (k, (change, pointer)) in cases.into_iter().enumerate() {
-        let mut r = one(&format!("h-{k}"), 0.0);
+        let mut r = u1_report(&format!("h-{k}"), 0.0);
         for (key, v) in change.as_object().unwrap() {
             r["detections"][0][key] = v.clone();
         }
@@ -149,7 +139,7 @@ async fn characters_xml_refuses_and_links_that_run_or_leak_are_refused_at_ingest
         .await;
         assert_eq!(got, [pointer], "case {k}");
     }
-    let mut r = one("h-year", 0.0);
+    let mut r = u1_report("h-year", 0.0);
     r["ts_utc"] = json!("9999-12-31T23:59:59Z");
     let got = pointers(
         app.http
@@ -163,11 +153,11 @@ async fn characters_xml_refuses_and_links_that_run_or_leak_are_refused_at_ingest
     .await;
     assert_eq!(got, ["/ts_utc"]);
     // A clock that was never set (1970) is still kept: its reports are real.
-    let mut r = one("h-1970", 0.0);
+    let mut r = u1_report("h-1970", 0.0);
     r["ts_utc"] = json!("1970-01-01T00:00:00Z");
     assert_eq!(app.post_report(&app.ingest_u1, &r).await.0, 201);
     // Extra media links of good form are kept; nothing refused was stored.
-    let mut r = one("h-ok", 8.0);
+    let mut r = u1_report("h-ok", 8.0);
     r["detections"][0]["media"] =
         json!({"rgb": "https://example.com/a.jpg", "ir_raw": "s3://b/a.tif"});
     assert_eq!(app.post_report(&app.ingest_u1, &r).await.0, 201);

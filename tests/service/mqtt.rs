@@ -85,23 +85,13 @@ async fn wait_for_count(app: &TestApp, table: &str, n: i64) {
     }
 }
 
-fn one(report_id: &str, east: f64) -> Value {
-    let p = at(east, 0.0);
-    report(
-        report_id,
-        "S1",
-        "U1",
-        vec![detection("d1", "hotspot_single", 0.9, p.0, p.1)],
-    )
-}
-
 #[tokio::test]
 async fn a_report_over_mqtt_is_stored_once_and_receipted() {
     let broker = Broker::start();
     let app = spawn_app_with(Some(&broker.url()), "svc-a", None).await;
     let mut u = uav(&broker, "uav-u1", "S1", "U1").await;
     wait_connected(&app).await;
-    u.publish("S1", "U1", &one("m-1", 0.0)).await;
+    u.publish("S1", "U1", &u1_report("m-1", 0.0)).await;
     let r = u.receipt().await;
     assert_eq!(r["status"], "stored", "{r}");
     assert_eq!(r["report_id"], "m-1");
@@ -115,7 +105,7 @@ async fn a_report_over_mqtt_is_stored_once_and_receipted() {
         .unwrap();
     assert_eq!(s.status(), 200);
     // A resend is harmless.
-    u.publish("S1", "U1", &one("m-1", 0.0)).await;
+    u.publish("S1", "U1", &u1_report("m-1", 0.0)).await;
     assert_eq!(u.receipt().await["status"], "duplicate");
     assert_eq!(app.count("reports").await, 1);
     assert_eq!(app.count("observations").await, 1);
@@ -133,7 +123,7 @@ async fn invalid_and_mismatched_messages_are_kept_acked_and_receipted_rejected()
     let app = spawn_app_with(Some(&broker.url()), "svc-b", None).await;
     let mut u = uav(&broker, "uav-u1b", "S1", "U1").await;
     wait_connected(&app).await;
-    let mut bad = one("m-bad", 0.0);
+    let mut bad = u1_report("m-bad", 0.0);
     bad["detections"][0]["conf"] = serde_json::json!(3.0);
     u.publish("S1", "U1", &bad).await;
     let r = u.receipt().await;
@@ -143,7 +133,7 @@ async fn invalid_and_mismatched_messages_are_kept_acked_and_receipted_rejected()
         "{r}"
     );
     // The topic says U1, the payload says U2.
-    let mut other = one("m-x", 0.0);
+    let mut other = u1_report("m-x", 0.0);
     other["uav"] = serde_json::json!("U2");
     u.publish("S1", "U1", &other).await;
     assert_eq!(u.receipt().await["status"], "rejected");
@@ -178,11 +168,11 @@ async fn both_transports_reject_the_same_reports_the_same_way() {
     let mut u = uav(&broker, "uav-rej", "S1", "U1").await;
     wait_connected(&app).await;
     let refusals = |tag: &str| {
-        let mut invalid = one(&format!("{tag}-bad"), 0.0);
+        let mut invalid = u1_report(&format!("{tag}-bad"), 0.0);
         invalid["detections"][0]["conf"] = serde_json::json!(3.0);
-        let mut forbidden = one(&format!("{tag}-other"), 1.0);
+        let mut forbidden = u1_report(&format!("{tag}-other"), 1.0);
         forbidden["uav"] = serde_json::json!("U2");
-        let first = one(&format!("{tag}-dup"), 2.0);
+        let first = u1_report(&format!("{tag}-dup"), 2.0);
         let mut conflicting = first.clone();
         conflicting["detections"][0]["conf"] = serde_json::json!(0.5);
         (invalid, forbidden, first, conflicting)
@@ -250,7 +240,7 @@ async fn reports_sent_while_the_service_is_down_arrive_when_it_is_back() {
     app.stop().await;
     let u = uav(&broker, "uav-u1c", "S1", "U1").await;
     for i in 0..5 {
-        u.publish("S1", "U1", &one(&format!("down-{i}"), i as f64 * 3.0))
+        u.publish("S1", "U1", &u1_report(&format!("down-{i}"), i as f64 * 3.0))
             .await;
     }
     // The broker keeps them for the persistent session, across its own restart too.
@@ -260,7 +250,7 @@ async fn reports_sent_while_the_service_is_down_arrive_when_it_is_back() {
     let app = restart_app(&db, Some(&broker.url()), "svc-c").await;
     wait_for_count(&app, "reports", 5).await;
     let mut u = uav(&broker, "uav-u1c2", "S1", "U1").await;
-    u.publish("S1", "U1", &one("after", 100.0)).await;
+    u.publish("S1", "U1", &u1_report("after", 100.0)).await;
     assert_eq!(u.receipt().await["status"], "stored");
     app.stop().await;
 }
@@ -280,8 +270,12 @@ async fn replicas_on_a_shared_subscription_store_each_report_once() {
     wait_connected(&second).await;
     let u = uav(&broker, "uav-u1d", "S1", "U1").await;
     for i in 0..40 {
-        u.publish("S1", "U1", &one(&format!("s-{i}"), (i % 10) as f64 * 0.7))
-            .await;
+        u.publish(
+            "S1",
+            "U1",
+            &u1_report(&format!("s-{i}"), (i % 10) as f64 * 0.7),
+        )
+        .await;
     }
     wait_for_count(&app, "reports", 40).await;
     assert_eq!(app.count("observations").await, 40);

@@ -6,13 +6,12 @@
 use crate::helpers::*;
 use pvfleet_core::dbscan::DbscanParams;
 use pvfleet_core::geodesy::{haversine_m, LatLon, LocalFrame};
-use pvfleet_core::layout::ModuleLayout;
 use pvfleet_detector::camera::{Intrinsics, Pose};
 use pvfleet_detector::outbox::{Outbox, OutboxLimits};
 use pvfleet_detector::pipeline::{FlightPipeline, Frame, ModuleFootprint};
 use pvfleet_detector::publish::drain_http;
 use pvfleet_detector::radiometry::CountsToCelsius;
-use pvfleet_detector::synth::{module_column, render, survey_radiometry, HotPatch, SceneTruth};
+use pvfleet_detector::synth::{render, survey_radiometry, two_hot_spots_on_a_row};
 use std::time::Duration;
 
 #[tokio::test]
@@ -21,21 +20,8 @@ async fn frames_become_defects_at_the_truth() {
     // The test site's origin (helpers::at), a row of four 2 × 1 m modules going north.
     let origin = LatLon::new(49.407251, 26.984173);
     let f = LocalFrame::new(origin);
-    let modules = module_column(origin, 4, 0.0, "T0-C");
-    let truth = [f.to_geo((0.1, 0.8)), f.to_geo((-0.2, 6.6))];
-    let scene = SceneTruth {
-        layout: ModuleLayout::new(modules.clone()).unwrap(),
-        module_c: 45.0,
-        ground_c: 30.0,
-        hot: truth
-            .iter()
-            .map(|c| HotPatch {
-                centre: *c,
-                radius_m: 0.15,
-                temp_c: 70.0,
-            })
-            .collect(),
-    };
+    let (modules, scene) = two_hot_spots_on_a_row(origin, "T0-C");
+    let truth: Vec<LatLon> = scene.hot.iter().map(|h| h.centre).collect();
     let radiometry = survey_radiometry();
     let cam = Intrinsics::ideal(160, 128, 13.5, 48.0);
     let footprints = ModuleFootprint::from_modules(&modules, 60);

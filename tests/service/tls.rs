@@ -50,21 +50,24 @@ fn https_url(app: &TestApp, path: &str) -> String {
 
 /// A client trusting only the CA in `dir`.
 fn trusting(dir: &Path) -> reqwest::Client {
-    let pem = std::fs::read(dir.join("ca.pem")).unwrap();
-    reqwest::Client::builder()
-        .tls_certs_only(reqwest::Certificate::from_pem_bundle(&pem).unwrap())
-        .build()
-        .unwrap()
+    trusting_as(dir, None)
 }
 
-fn one(report_id: &str, east: f64) -> serde_json::Value {
-    let p = at(east, 0.0);
-    report(
-        report_id,
-        "S1",
-        "U1",
-        vec![detection("d1", "hotspot_single", 0.9, p.0, p.1)],
-    )
+/// A client trusting only the CA in `dir`, presenting the client certificate `name` made
+/// there (`client-NAME.pem` and `.key`) when given.
+fn trusting_as(dir: &Path, name: Option<&str>) -> reqwest::Client {
+    let pem = std::fs::read(dir.join("ca.pem")).unwrap();
+    let mut b = reqwest::Client::builder()
+        .tls_certs_only(reqwest::Certificate::from_pem_bundle(&pem).unwrap());
+    if let Some(n) = name {
+        let identity = [
+            std::fs::read(dir.join(format!("client-{n}.pem"))).unwrap(),
+            std::fs::read(dir.join(format!("client-{n}.key"))).unwrap(),
+        ]
+        .concat();
+        b = b.identity(reqwest::Identity::from_pem(&identity).unwrap());
+    }
+    b.build().unwrap()
 }
 
 // Multi-threaded: curl runs as a blocking child process while the service answers it.
@@ -87,7 +90,7 @@ async fn https_serves_clients_that_trust_its_ca_and_nobody_over_plain_http() {
     let r = client
         .post(https_url(&app, "/api/v1/reports"))
         .bearer_auth(&app.ingest_u1)
-        .json(&one("tls-1", 0.0))
+        .json(&u1_report("tls-1", 0.0))
         .send()
         .await
         .unwrap();
@@ -122,7 +125,7 @@ async fn https_serves_clients_that_trust_its_ca_and_nobody_over_plain_http() {
     let outbox_dir = tempfile::tempdir().unwrap();
     let mut outbox = Outbox::open(outbox_dir.path(), OutboxLimits::default()).unwrap();
     for i in 0..3 {
-        let r = one(&format!("tls-outbox-{i}"), 5.0 + 4.0 * i as f64);
+        let r = u1_report(&format!("tls-outbox-{i}"), 5.0 + 4.0 * i as f64);
         outbox.push(r.to_string().as_bytes()).unwrap();
     }
     let base = https_url(&app, "");
@@ -175,21 +178,7 @@ async fn with_a_client_ca_reports_need_a_uav_certificate_and_reading_does_not() 
     make_certs(dir.path(), &["U1"]);
     let app = https_app(files(dir.path(), true)).await;
     let plain = trusting(dir.path());
-    let identity = [
-        std::fs::read(dir.path().join("client-U1.pem")).unwrap(),
-        std::fs::read(dir.path().join("client-U1.key")).unwrap(),
-    ]
-    .concat();
-    let with_cert = reqwest::Client::builder()
-        .tls_certs_only(
-            reqwest::Certificate::from_pem_bundle(
-                &std::fs::read(dir.path().join("ca.pem")).unwrap(),
-            )
-            .unwrap(),
-        )
-        .identity(reqwest::Identity::from_pem(&identity).unwrap())
-        .build()
-        .unwrap();
+    let with_cert = trusting_as(dir.path(), Some("U1"));
     // A dashboard without a certificate reads.
     let r = plain
         .get(https_url(&app, "/api/v1/sites"))
@@ -202,7 +191,7 @@ async fn with_a_client_ca_reports_need_a_uav_certificate_and_reading_does_not() 
     let r = plain
         .post(https_url(&app, "/api/v1/reports"))
         .bearer_auth(&app.ingest_u1)
-        .json(&one("cc-1", 0.0))
+        .json(&u1_report("cc-1", 0.0))
         .send()
         .await
         .unwrap();
@@ -217,7 +206,7 @@ async fn with_a_client_ca_reports_need_a_uav_certificate_and_reading_does_not() 
     let r = with_cert
         .post(https_url(&app, "/api/v1/reports"))
         .bearer_auth(&app.ingest_u1)
-        .json(&one("cc-1", 0.0))
+        .json(&u1_report("cc-1", 0.0))
         .send()
         .await
         .unwrap();
@@ -225,7 +214,7 @@ async fn with_a_client_ca_reports_need_a_uav_certificate_and_reading_does_not() 
     // The certificate does not replace the token.
     let r = with_cert
         .post(https_url(&app, "/api/v1/reports"))
-        .json(&one("cc-2", 4.0))
+        .json(&u1_report("cc-2", 4.0))
         .send()
         .await
         .unwrap();
@@ -315,7 +304,7 @@ async fn the_service_reads_its_broker_over_mqtts_with_a_private_ca() {
             "pvfleet/v1/sites/S1/uavs/U1/reports",
             rumqttc::QoS::AtLeastOnce,
             false,
-            one("mqtts-1", 0.0).to_string(),
+            u1_report("mqtts-1", 0.0).to_string(),
         )
         .await
         .unwrap();

@@ -7,11 +7,10 @@
 //! `cargo run -p pvfleet-detector --example sample_flight -- examples/flight`
 
 use pvfleet_core::geodesy::{LatLon, LocalFrame};
-use pvfleet_core::layout::ModuleLayout;
 use pvfleet_detector::camera::{Intrinsics, Pose};
 use pvfleet_detector::frames::{write_tiff16, POSE_COLUMNS};
 use pvfleet_detector::radiometry::Radiometry;
-use pvfleet_detector::synth::{module_column, render, HotPatch, SceneTruth};
+use pvfleet_detector::synth::{render, two_hot_spots_on_a_row};
 use std::fmt::Write as _;
 use std::path::PathBuf;
 
@@ -25,21 +24,7 @@ fn main() {
     // Inside the demo's simulated plant (SIM-5MW, origin 49.4 N 26.98 E), west of its rows.
     let origin = LatLon::new(49.40001, 26.97990);
     let f = LocalFrame::new(origin);
-    let modules = module_column(origin, 4, 0.0, "SAMPLE-C");
-    let hot = [f.to_geo((0.1, 0.8)), f.to_geo((-0.2, 6.6))];
-    let scene = SceneTruth {
-        layout: ModuleLayout::new(modules.clone()).expect("a layout"),
-        module_c: 45.0,
-        ground_c: 30.0,
-        hot: hot
-            .iter()
-            .map(|c| HotPatch {
-                centre: *c,
-                radius_m: 0.15,
-                temp_c: 70.0,
-            })
-            .collect(),
-    };
+    let (modules, scene) = two_hot_spots_on_a_row(origin, "SAMPLE-C");
     let radiometry = Radiometry::CentiKelvin;
     let cam = Intrinsics::ideal(160, 128, 13.5, 48.0);
     let t0 = chrono::DateTime::parse_from_rfc3339("2026-06-01T09:00:00Z")
@@ -90,9 +75,10 @@ fn main() {
         serde_json::to_string_pretty(&layout).expect("json") + "\n",
     )
     .expect("the layout");
-    let truth: Vec<[f64; 2]> = hot
+    let truth: Vec<[f64; 2]> = scene
+        .hot
         .iter()
-        .map(|c| [round(c.lat_deg), round(c.lon_deg)])
+        .map(|h| [round(h.centre.lat_deg), round(h.centre.lon_deg)])
         .collect();
     std::fs::write(
         out.join("truth.json"),

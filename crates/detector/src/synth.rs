@@ -63,6 +63,29 @@ pub struct SceneTruth {
     pub hot: Vec<HotPatch>,
 }
 
+/// A row of four modules going north from `origin` ([`module_column`], ids `{prefix}0..3`)
+/// at 45 °C over 30 °C ground, with two 70 °C hot spots of 15 cm radius, on the first and the
+/// fourth module: the scene of the end-to-end test and of `examples/flight/`. Returns the
+/// modules and the scene (the hot spots' centres are its `hot`).
+pub fn two_hot_spots_on_a_row(origin: LatLon, prefix: &str) -> (Vec<Module>, SceneTruth) {
+    let f = LocalFrame::new(origin);
+    let modules = module_column(origin, 4, 0.0, prefix);
+    let scene = SceneTruth {
+        layout: ModuleLayout::new(modules.clone()).expect("a column of modules is a layout"),
+        module_c: 45.0,
+        ground_c: 30.0,
+        hot: [(0.1, 0.8), (-0.2, 6.6)]
+            .iter()
+            .map(|xy| HotPatch {
+                centre: f.to_geo(*xy),
+                radius_m: 0.15,
+                temp_c: 70.0,
+            })
+            .collect(),
+    };
+    (modules, scene)
+}
+
 /// Renders one frame's counts (row-major) as `cam` at `pose` would see `scene`.
 pub fn render(
     cam: &Intrinsics,
