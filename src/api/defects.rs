@@ -321,7 +321,7 @@ pub async fn list_defects(
     let p = principal(&state, &headers).await?;
     Reader::Dashboard.check(&p, &site_id)?;
     let q = parse_query(raw.as_deref(), true).map_err(ApiError::InvalidRequest)?;
-    super::sites::require_site(&state, &site_id).await?;
+    // The site's existence, read with its version (the list's entity tag).
     let tag = super::cache::site_tag(&state, &site_id, "list", raw.as_deref()).await?;
     if let Some(r) = super::cache::unchanged(&headers, &tag) {
         return Ok(r);

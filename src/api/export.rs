@@ -212,19 +212,21 @@ async fn produce(
 }
 
 /// The checks every export-like endpoint (exports, map) makes, in order: the token (header
-/// or `access_token`), the right to read the site, the filters, the site's existence.
+/// or `access_token`), the right to read the site, the filters, the site's existence (read
+/// with its version: the answer's entity tag for `what`, [`super::cache`]).
 pub(crate) async fn authorised_filters(
     state: &AppState,
     headers: &HeaderMap,
     site_id: &str,
     raw: Option<&str>,
-) -> Result<(super::QueryAuth, DefectQuery), ApiError> {
+    what: &str,
+) -> Result<(super::QueryAuth, DefectQuery, super::cache::Tag), ApiError> {
     let auth = principal_or_query_token(state, headers, raw).await?;
     Reader::Dashboard.check(&auth.principal, site_id)?;
     let q = super::defects::parse_query(auth.rest.as_deref(), false)
         .map_err(ApiError::InvalidRequest)?;
-    super::sites::require_site(state, site_id).await?;
-    Ok((auth, q))
+    let tag = super::cache::site_tag(state, site_id, what, auth.rest.as_deref()).await?;
+    Ok((auth, q, tag))
 }
 
 /// Streams the site's defects matching the query in `format`.
@@ -235,9 +237,8 @@ pub async fn export(
     raw: Option<String>,
     format: Format,
 ) -> Result<Response, ApiError> {
-    let (auth, q) = authorised_filters(state, headers, &site_id, raw.as_deref()).await?;
-    let tag =
-        super::cache::site_tag(state, &site_id, format.extension(), auth.rest.as_deref()).await?;
+    let (_, q, tag) =
+        authorised_filters(state, headers, &site_id, raw.as_deref(), format.extension()).await?;
     if let Some(r) = super::cache::unchanged(headers, &tag) {
         return Ok(r);
     }

@@ -95,9 +95,9 @@ pub async fn map_svg(
     Path(site_id): Path<String>,
     RawQuery(raw): RawQuery,
 ) -> Result<Response, ApiError> {
-    let (auth, mut q) =
-        super::export::authorised_filters(&state, &headers, &site_id, raw.as_deref()).await?;
-    let tag = super::cache::site_tag(&state, &site_id, "map", auth.rest.as_deref()).await?;
+    let (auth, mut q, tag) =
+        super::export::authorised_filters(&state, &headers, &site_id, raw.as_deref(), "map")
+            .await?;
     if let Some(r) = super::cache::unchanged(&headers, &tag) {
         return Ok(r);
     }
