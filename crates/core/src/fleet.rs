@@ -121,8 +121,10 @@ pub struct DefectSplit {
 #[derive(Debug, Clone)]
 struct Defect {
     id: String,
-    /// Creation order: the smaller is older and survives a merge.
+    /// Age: the order of the insert that created it, then its founding point's key (see
+    /// [`FleetClustering::age`]); the older survives a merge.
     seq: u64,
+    founder: u32,
     members: Vec<u32>,
     merged_into: Option<u32>,
 }
@@ -149,7 +151,10 @@ pub struct FleetClustering {
     defect_of: Vec<u32>,
     defects: Vec<Defect>,
     by_id: HashMap<String, u32>,
-    next_seq: u64,
+    /// The order of the insert under way ([`FleetClustering::insert_report`]).
+    order: u64,
+    /// The order the next [`FleetClustering::insert_sightings`] takes.
+    next_order: u64,
     /// The statistical split of clusters into defects, when the site uses it; without it
     /// each DBSCAN cluster is one defect.
     split: Option<SplitLayer>,
@@ -188,8 +193,9 @@ const ABSORBED: u32 = 1 << 31;
 #[derive(Debug, Clone)]
 struct Record {
     id: String,
-    /// Creation order: the smaller is older and survives a merge.
+    /// Age, as a [`Defect`]'s: the creating insert's order, then the founder's key.
     seq: u64,
+    founder: u32,
     members: Vec<u32>,
     merged_into: Option<u32>,
 }
@@ -205,7 +211,6 @@ struct SplitLayer {
     by_id: HashMap<String, u32>,
     /// The defect each founding sighting founded.
     founded: HashMap<u32, u32>,
-    next_seq: u64,
 }
 
 impl SplitLayer {
@@ -284,7 +289,8 @@ impl FleetClustering {
             defect_of: Vec::new(),
             defects: Vec::new(),
             by_id: HashMap::new(),
-            next_seq: 0,
+            order: 0,
+            next_order: 0,
             split: None,
             saturation: None,
             fine: HashMap::new(),
@@ -353,7 +359,6 @@ impl FleetClustering {
             records: Vec::new(),
             by_id: HashMap::new(),
             founded: HashMap::new(),
-            next_seq: 0,
         });
         Ok(c)
     }
@@ -483,12 +488,20 @@ impl FleetClustering {
         self.by_id.insert(id.clone(), d);
         self.defects.push(Defect {
             id,
-            seq: self.next_seq,
+            seq: self.order,
+            founder: key_of,
             members: Vec::new(),
             merged_into: None,
         });
-        self.next_seq += 1;
         d
+    }
+
+    /// A defect's age, for "the older survives": the site-wide order of the insert that
+    /// created it, then its founding sighting's key. Both are the same whatever else the
+    /// clustering holds, so a clustering of some of a site's components, replayed in the
+    /// site's order, ages them as the whole history does ([`crate::neighbourhood`]).
+    fn age(&self, seq: u64, founder: u32) -> (u64, &ObservationKey) {
+        (seq, &self.keys[founder as usize])
     }
 
     /// Inserts one report's observations (WGS84 centroids with their keys). Coordinates
@@ -521,6 +534,16 @@ impl FleetClustering {
     /// split, the split of every cluster the insert changed; sightings in a saturated cell
     /// are absorbed ([`FleetClustering::with_saturation`]).
     pub fn insert_sightings(&mut self, batch: &[Sighting]) -> InsertOutcome {
+        self.insert_report(batch, self.next_order)
+    }
+
+    /// [`FleetClustering::insert_sightings`] for the report at `order` in the site's
+    /// consolidation order (the store's `consolidation_seq`): the order ages the defects it
+    /// creates, so a clustering holding part of a site ([`crate::neighbourhood`]) replays
+    /// that part with the orders its reports had. Orders must not decrease.
+    pub fn insert_report(&mut self, batch: &[Sighting], order: u64) -> InsertOutcome {
+        self.order = order;
+        self.next_order = self.next_order.max(order + 1);
         // Which sightings are indexed, and the host of each absorbed one.
         let mut host: Vec<Option<u32>> = Vec::with_capacity(batch.len());
         for s in batch {
@@ -817,7 +840,10 @@ impl FleetClustering {
         let mut absorbed_into: HashSet<u32> = HashSet::new();
         for r in roots {
             let mut olds = comp_defects.remove(&r).unwrap_or_default();
-            olds.sort_by_key(|&d| self.defects[d as usize].seq);
+            olds.sort_by(|&a, &b| {
+                let (a, b) = (&self.defects[a as usize], &self.defects[b as usize]);
+                self.age(a.seq, a.founder).cmp(&self.age(b.seq, b.founder))
+            });
             let survivor = match olds.first() {
                 Some(&d) => d,
                 None => {
@@ -902,7 +928,10 @@ impl FleetClustering {
             .iter()
             .map(|id| self.resolve_index(self.by_id[id]))
             .collect();
-        touched_clusters.sort_by_key(|&c| self.defects[c as usize].seq);
+        touched_clusters.sort_by(|&a, &b| {
+            let (a, b) = (&self.defects[a as usize], &self.defects[b as usize]);
+            self.age(a.seq, a.founder).cmp(&self.age(b.seq, b.founder))
+        });
         touched_clusters.dedup();
         let layer = self.split.as_mut().expect("split layer");
         // 1. The parts of each touched cluster, in cluster age then canonical order.
@@ -943,7 +972,11 @@ impl FleetClustering {
                     layer.records[r as usize].merged_into.is_none().then_some(r)
                 })
                 .collect();
-            claims.sort_by_key(|&r| layer.records[r as usize].seq);
+            let keys = &self.keys;
+            claims.sort_by(|&a, &b| {
+                let (a, b) = (&layer.records[a as usize], &layer.records[b as usize]);
+                (a.seq, &keys[a.founder as usize]).cmp(&(b.seq, &keys[b.founder as usize]))
+            });
             let record = match claims.first() {
                 Some(&w) => {
                     for &r in &claims[1..] {
@@ -977,11 +1010,11 @@ impl FleetClustering {
                             layer.founded.insert(first, r);
                             layer.records.push(Record {
                                 id,
-                                seq: layer.next_seq,
+                                seq: self.order,
+                                founder: first,
                                 members: Vec::new(),
                                 merged_into: None,
                             });
-                            layer.next_seq += 1;
                             created.insert(r);
                             r
                         }

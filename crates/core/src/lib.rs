@@ -29,6 +29,7 @@ pub mod geodesy;
 pub mod journal;
 pub mod layout;
 pub mod merge;
+pub mod neighbourhood;
 pub mod report;
 pub mod split;
 pub mod taxonomy;

@@ -4,7 +4,8 @@ use chrono::{Duration, TimeZone, Utc};
 use proptest::prelude::*;
 use pvfleet_core::dbscan::{dbscan_haversine, same_partition, DbscanParams};
 use pvfleet_core::fleet::{AssignmentStatus, FleetClustering, ObservationKey, Sighting};
-use pvfleet_core::geodesy::{destination, LatLon};
+use pvfleet_core::geodesy::{destination, haversine_m, LatLon};
+use pvfleet_core::neighbourhood::ClosureSearch;
 use pvfleet_core::split::SplitParams;
 use std::collections::HashSet;
 
@@ -484,4 +485,168 @@ fn a_defect_seen_thousands_of_times_keeps_a_bounded_index() {
         .filter(|&i| (i % 2 == 0) != (fleet.defect_of(i) == of_a))
         .count();
     assert!(wrong < 80, "{wrong} of 4000 sightings on the other defect");
+}
+
+/// What a replica holds in the working-set design: whole ε-components of the site, with
+/// the store's id (global sighting index) of each sighting it holds.
+struct WorkingSet {
+    clustering: FleetClustering,
+    global: Vec<usize>,
+    held: HashSet<usize>,
+}
+
+fn working_set(split: bool) -> WorkingSet {
+    let params = DbscanParams {
+        eps_m: 1.0,
+        min_pts: 2,
+    };
+    let clustering = if split {
+        FleetClustering::with_split("s1", params, SplitParams::default())
+            .unwrap()
+            .with_saturation(3)
+    } else {
+        FleetClustering::new("s1", params).unwrap()
+    };
+    WorkingSet {
+        clustering,
+        global: Vec::new(),
+        held: HashSet::new(),
+    }
+}
+
+/// An outcome in global sighting indices, with its id lists sorted, for comparison.
+fn canonical(
+    out: &pvfleet_core::fleet::InsertOutcome,
+    global: &[usize],
+) -> (
+    Vec<String>,
+    Vec<(String, String)>,
+    Vec<(usize, String)>,
+    Vec<String>,
+) {
+    let mut merges: Vec<(String, String)> = out
+        .merges
+        .iter()
+        .map(|m| (m.from.clone(), m.into.clone()))
+        .chain(out.splits.iter().map(|s| (s.into.clone(), s.from.clone())))
+        .collect();
+    merges.sort();
+    let mut moves: Vec<(usize, String)> = out
+        .moves
+        .iter()
+        .map(|m| (global[m.observation as usize], m.into.clone()))
+        .collect();
+    moves.sort();
+    let mut touched = out.touched.clone();
+    touched.extend(out.revived.iter().cloned());
+    touched.sort();
+    (
+        out.assignments
+            .iter()
+            .map(|a| a.defect_id.clone())
+            .collect(),
+        merges,
+        moves,
+        touched,
+    )
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(80))]
+
+    /// The working-set design gives every report the outcome the whole history gives: before
+    /// each report the replica loads (from a store answering the search's probes) the
+    /// components the report reaches that it does not hold, replayed in the site's order,
+    /// and it may drop everything it holds between any two reports.
+    #[test]
+    fn a_working_set_of_whole_components_gives_the_whole_historys_outcomes(
+        anchor in anchors(),
+        reports in prop::collection::vec(
+            (prop::collection::vec((0usize..4, 0.0f64..360.0, 0.0f64..0.9, 0u32..2), 0..14),
+             any::<bool>()), 1..12),
+        split in any::<bool>(),
+        module_aware in any::<bool>(),
+    ) {
+        // Four spots along a row, two of them 1.05 m apart and two far off, so that reports
+        // reach some components and not others.
+        let centres = [
+            anchor,
+            destination(anchor, 90.0, 1.05),
+            destination(anchor, 90.0, 6.0),
+            destination(anchor, 0.0, 9.0),
+        ];
+        let mut whole = working_set(split).clustering;
+        let mut ws = working_set(split);
+        // The store: every sighting so far, with the report it came in.
+        let mut stored: Vec<(usize, Sighting)> = Vec::new();
+        for (r, (pts, drop_first)) in reports.iter().enumerate() {
+            let batch: Vec<Sighting> = pts
+                .iter()
+                .enumerate()
+                .map(|(d, &(c, b, dist, m))| {
+                    let module = c as u32 * 2 + m;
+                    Sighting {
+                        at: destination(centres[c], b, dist),
+                        key: key(r, d),
+                        group: if module_aware { module } else { pvfleet_core::fleet::NO_GROUP },
+                        module: Some(module),
+                        sigma_m: 0.25,
+                    }
+                })
+                .collect();
+            if *drop_first {
+                ws = working_set(split);
+            }
+            // Load what the report reaches and the replica does not hold.
+            let mut search = ClosureSearch::new(1.0, batch.iter().map(|s| s.at));
+            loop {
+                let probes = search.probes();
+                if probes.is_empty() {
+                    break;
+                }
+                let rows: Vec<(i64, LatLon)> = stored
+                    .iter()
+                    .enumerate()
+                    .filter(|(g, (_, s))| {
+                        !ws.held.contains(g)
+                            && probes.iter().any(|p| haversine_m(p.at, s.at) <= p.radius_m)
+                    })
+                    .map(|(g, (_, s))| (g as i64, s.at))
+                    .collect();
+                search.offer(rows);
+            }
+            let mut found: Vec<usize> = search.found().iter().map(|&g| g as usize).collect();
+            found.sort_unstable();
+            let mut i = 0;
+            while i < found.len() {
+                let report = stored[found[i]].0;
+                let mut replay = Vec::new();
+                while i < found.len() && stored[found[i]].0 == report {
+                    replay.push(stored[found[i]].1.clone());
+                    ws.global.push(found[i]);
+                    ws.held.insert(found[i]);
+                    i += 1;
+                }
+                ws.clustering.insert_report(&replay, report as u64);
+            }
+            let base = stored.len();
+            let expected = whole.insert_sightings(&batch);
+            let global_whole: Vec<usize> = (0..base + batch.len()).collect();
+            let got = ws.clustering.insert_report(&batch, r as u64);
+            for k in 0..batch.len() {
+                ws.global.push(base + k);
+                ws.held.insert(base + k);
+                stored.push((r, batch[k].clone()));
+            }
+            prop_assert_eq!(
+                canonical(&got, &ws.global),
+                canonical(&expected, &global_whole),
+                "report {}", r
+            );
+            // Every sighting held has the defect the whole history gives it.
+            for (local, &g) in ws.global.iter().enumerate() {
+                prop_assert_eq!(ws.clustering.defect_of(local as u32), whole.defect_of(g as u32));
+            }
+        }
+    }
 }

@@ -1,0 +1,330 @@
+//! The part of a site's history a new report can touch, found from the store.
+//!
+//! Incremental DBSCAN ([`crate::fleet`]) changes only the ε-connected components of the
+//! sightings a report lands on: core points, border anchors, merges, the statistical split
+//! and saturation are all decided inside one component (a saturation cell is ε/2 across, so
+//! it lies in one component too). A replica therefore does not need a site's whole history
+//! in memory: it holds a *working set* of whole components (closed under ε-links, whatever
+//! the modules), and before a report goes in it loads, from the store, the components the
+//! report's sightings reach that it does not hold yet, replayed in the site's consolidation
+//! order. The outcome is the one the whole history gives (property-tested in
+//! `tests/core/fleet.rs`), and the working set may be dropped at any time.
+//!
+//! [`ClosureSearch`] is the pure half of that load: it asks for the ground to read
+//! ([`Probe`]s, a cell at a time, never the same cell twice) and takes what the store
+//! returned, until no sighting within ε of what it found is left unread. The store's half
+//! is a radius query (PostGIS `ST_DWithin` on its GiST index; SQLite a latitude range on
+//! its index, [`Probe::boxes`]).
+
+use crate::dbscan::hav;
+use crate::geodesy::{LatLon, MEAN_EARTH_RADIUS_M};
+use std::collections::{HashMap, HashSet};
+
+/// A disc of ground to read: every stored sighting within `radius_m` of `at` (great-circle
+/// distance on the mean sphere). The store may return more; never less.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Probe {
+    /// Centre.
+    pub at: LatLon,
+    /// Radius, metres (it already carries the margin for the store's own sphere).
+    pub radius_m: f64,
+}
+
+/// A latitude/longitude box, degrees: `[min_lat, min_lon, max_lat, max_lon]`.
+pub type LatLonBox = [f64; 4];
+
+impl Probe {
+    /// Boxes (one, or two across the antimeridian) that hold the probe's disc: for a store
+    /// that can only range over latitude and longitude. Near a pole the box takes every
+    /// longitude.
+    pub fn boxes(&self) -> Vec<LatLonBox> {
+        let d = self.radius_m / MEAN_EARTH_RADIUS_M;
+        let dlat = d.to_degrees();
+        let (lat0, lat1) = (self.at.lat_deg - dlat, self.at.lat_deg + dlat);
+        let (lo_lat, hi_lat) = (lat0.max(-90.0), lat1.min(90.0));
+        let cos = self.at.lat_deg.to_radians().cos();
+        // The widest longitude a spherical cap of angular radius d reaches from its centre.
+        let ratio = d.sin() / cos;
+        if lat0 <= -90.0 || lat1 >= 90.0 || !(ratio < 1.0) {
+            return vec![[lo_lat, -180.0, hi_lat, 180.0]];
+        }
+        let dlon = ratio.asin().to_degrees() * 1.000_001 + 1e-12;
+        let (lon0, lon1) = (self.at.lon_deg - dlon, self.at.lon_deg + dlon);
+        if lon0 < -180.0 {
+            vec![
+                [lo_lat, -180.0, hi_lat, lon1],
+                [lo_lat, lon0 + 360.0, hi_lat, 180.0],
+            ]
+        } else if lon1 > 180.0 {
+            vec![
+                [lo_lat, lon0, hi_lat, 180.0],
+                [lo_lat, -180.0, hi_lat, lon1 - 360.0],
+            ]
+        } else {
+            vec![[lo_lat, lon0, hi_lat, lon1]]
+        }
+    }
+
+    /// Whether `p` lies in one of [`Probe::boxes`].
+    pub fn boxes_hold(boxes: &[LatLonBox], p: LatLon) -> bool {
+        boxes.iter().any(|b| {
+            p.lat_deg >= b[0] && p.lat_deg <= b[2] && p.lon_deg >= b[1] && p.lon_deg <= b[3]
+        })
+    }
+}
+
+/// The grid cell of `p` ([lat, lon] radians) over 3-D unit vectors, cells `cell_m` wide (as
+/// the fleet index keys its cells: no seam at the antimeridian, none at the poles).
+fn cell(p: [f64; 2], cell_m: f64) -> (i64, i64, i64) {
+    let (sl, cl) = p[0].sin_cos();
+    let (sg, cg) = p[1].sin_cos();
+    let r = MEAN_EARTH_RADIUS_M / cell_m;
+    (
+        (r * cl * cg).floor() as i64,
+        (r * cl * sg).floor() as i64,
+        (r * sl).floor() as i64,
+    )
+}
+
+fn radians(p: LatLon) -> [f64; 2] {
+    [p.lat_deg.to_radians(), p.lon_deg.to_radians()]
+}
+
+/// A breadth-first search, over ε-links, of the stored sightings a report reaches (see the
+/// module header). Ids are the store's (a site's observation sequence numbers).
+#[derive(Debug, Clone)]
+pub struct ClosureSearch {
+    /// sin²(ε / 2R): the fleet index's own ε test.
+    thr: f64,
+    cell_m: f64,
+    radius_m: f64,
+    /// Seeds and sightings found: the points whose neighbours must all be read.
+    reached: HashMap<(i64, i64, i64), Vec<[f64; 2]>>,
+    /// Cells probed already, and cells waiting to be.
+    probed: HashSet<(i64, i64, i64)>,
+    pending: Vec<((i64, i64, i64), LatLon)>,
+    /// Everything the store returned that is not reached (yet), by cell.
+    unlinked: HashMap<(i64, i64, i64), Vec<(i64, [f64; 2])>>,
+    seen: HashSet<i64>,
+    found: Vec<i64>,
+}
+
+impl ClosureSearch {
+    /// A search from these points (the new report's sightings) at the site's ε.
+    pub fn new(eps_m: f64, seeds: impl IntoIterator<Item = LatLon>) -> Self {
+        let eps_rad = eps_m / MEAN_EARTH_RADIUS_M;
+        let chord = 2.0 * MEAN_EARTH_RADIUS_M * (eps_rad * 0.5).sin();
+        let cell_m = chord * 1.001;
+        let mut s = ClosureSearch {
+            thr: (eps_rad * 0.5).sin().powi(2),
+            cell_m,
+            // Any point of a cell is within √3 cells of the probe's centre (itself a point
+            // of the cell), and its ε-neighbours within ε more; 1 % and 5 cm of margin for
+            // the store's sphere and rounding.
+            radius_m: (eps_m + 3f64.sqrt() * cell_m) * 1.01 + 0.05,
+            reached: HashMap::new(),
+            probed: HashSet::new(),
+            pending: Vec::new(),
+            unlinked: HashMap::new(),
+            seen: HashSet::new(),
+            found: Vec::new(),
+        };
+        for p in seeds {
+            s.reach(p);
+        }
+        s
+    }
+
+    fn reach(&mut self, p: LatLon) {
+        let q = radians(p);
+        let c = cell(q, self.cell_m);
+        self.reached.entry(c).or_default().push(q);
+        if self.probed.insert(c) {
+            self.pending.push((c, p));
+        }
+    }
+
+    /// Whether `q` is within ε of a reached point.
+    fn linked(&self, q: [f64; 2]) -> bool {
+        let (x, y, z) = cell(q, self.cell_m);
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                for dz in -1..=1 {
+                    if let Some(v) = self.reached.get(&(x + dx, y + dy, z + dz)) {
+                        if v.iter().any(|p| hav(q[0], q[1], p[0], p[1]) <= self.thr) {
+                            return true;
+                        }
+                    }
+                }
+            }
+        }
+        false
+    }
+
+    /// The ground still to read; empty when the search is done. Each cell is asked for once.
+    pub fn probes(&mut self) -> Vec<Probe> {
+        self.pending
+            .drain(..)
+            .map(|(_, at)| Probe {
+                at,
+                radius_m: self.radius_m,
+            })
+            .collect()
+    }
+
+    /// Takes what the store returned for the last [`ClosureSearch::probes`]: `(id, where)`
+    /// of stored sightings (more than asked for is fine, and repeats are ignored). Sightings
+    /// the caller already holds must not be offered: their components are held whole.
+    pub fn offer(&mut self, rows: impl IntoIterator<Item = (i64, LatLon)>) {
+        let mut queue: Vec<(i64, LatLon)> = Vec::new();
+        for (id, p) in rows {
+            if !self.seen.insert(id) {
+                continue;
+            }
+            let q = radians(p);
+            if self.linked(q) {
+                queue.push((id, p));
+            } else {
+                self.unlinked
+                    .entry(cell(q, self.cell_m))
+                    .or_default()
+                    .push((id, q));
+            }
+        }
+        // Each sighting reached may link sightings read earlier that were not linked then.
+        while let Some((id, p)) = queue.pop() {
+            self.found.push(id);
+            self.reach(p);
+            let q = radians(p);
+            let (x, y, z) = cell(q, self.cell_m);
+            for dx in -1..=1 {
+                for dy in -1..=1 {
+                    for dz in -1..=1 {
+                        let k = (x + dx, y + dy, z + dz);
+                        let Some(v) = self.unlinked.get_mut(&k) else {
+                            continue;
+                        };
+                        let thr = self.thr;
+                        let mut i = 0;
+                        while i < v.len() {
+                            let (oid, o) = v[i];
+                            if hav(q[0], q[1], o[0], o[1]) <= thr {
+                                v.swap_remove(i);
+                                queue
+                                    .push((oid, LatLon::new(o[0].to_degrees(), o[1].to_degrees())));
+                            } else {
+                                i += 1;
+                            }
+                        }
+                        if v.is_empty() {
+                            self.unlinked.remove(&k);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// The stored sightings reached so far (ids, unordered): once [`ClosureSearch::probes`]
+    /// is empty, every stored sighting ε-connected to a seed through sightings not held.
+    pub fn found(&self) -> &[i64] {
+        &self.found
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geodesy::{destination, haversine_m};
+
+    #[test]
+    fn boxes_hold_the_disc_across_the_antimeridian_and_near_the_poles() {
+        for at in [
+            LatLon::new(49.4, 26.98),
+            LatLon::new(10.0, 179.99999),
+            LatLon::new(-33.0, -179.99999),
+            LatLon::new(89.99999, 12.0),
+            LatLon::new(-89.99999, -100.0),
+            LatLon::new(0.0, 0.0),
+        ] {
+            let probe = Probe { at, radius_m: 3.0 };
+            let boxes = probe.boxes();
+            for b in &boxes {
+                assert!(b[0] <= b[2] && b[1] <= b[3], "{b:?}");
+                assert!(b[1] >= -180.0 && b[3] <= 180.0, "{b:?}");
+            }
+            for bearing in (0..360).step_by(5) {
+                let p = destination(at, bearing as f64, 2.999);
+                assert!(Probe::boxes_hold(&boxes, p), "{at:?} {bearing}: {p:?}");
+            }
+            // The box is not the whole world (except at a pole).
+            let far = destination(at, 90.0, 50.0);
+            if at.lat_deg.abs() < 89.0 {
+                assert!(!Probe::boxes_hold(&boxes, far), "{at:?}");
+            }
+        }
+    }
+
+    /// A store that answers probes by brute force.
+    fn answer(stored: &[(i64, LatLon)], probes: &[Probe]) -> Vec<(i64, LatLon)> {
+        stored
+            .iter()
+            .filter(|(_, p)| probes.iter().any(|q| haversine_m(q.at, *p) <= q.radius_m))
+            .copied()
+            .collect()
+    }
+
+    #[test]
+    fn the_search_follows_a_chain_and_stops_at_a_gap() {
+        let a = LatLon::new(49.4, 26.98);
+        // A chain 0.8 m a step for 20 m, then a 1.5 m gap, then more.
+        let mut stored: Vec<(i64, LatLon)> = (0..26)
+            .map(|i| (i, destination(a, 90.0, 0.8 * i as f64)))
+            .collect();
+        stored.push((100, destination(a, 90.0, 0.8 * 25.0 + 1.5)));
+        stored.push((101, destination(a, 0.0, 30.0)));
+        let mut s = ClosureSearch::new(1.0, [destination(a, 270.0, 0.6)]);
+        let mut rounds = 0;
+        loop {
+            let probes = s.probes();
+            if probes.is_empty() {
+                break;
+            }
+            rounds += 1;
+            s.offer(answer(&stored, &probes));
+        }
+        let mut found = s.found().to_vec();
+        found.sort();
+        assert_eq!(found, (0..26).collect::<Vec<i64>>());
+        assert!(rounds > 1);
+        // Nothing within reach: nothing found, one round.
+        let mut s = ClosureSearch::new(1.0, [destination(a, 180.0, 10.0)]);
+        let probes = s.probes();
+        assert_eq!(probes.len(), 1);
+        s.offer(answer(&stored, &probes));
+        assert!(s.probes().is_empty());
+        assert!(s.found().is_empty());
+    }
+
+    #[test]
+    fn a_sighting_read_early_is_linked_when_a_later_one_reaches_it() {
+        let a = LatLon::new(-20.0, 179.9999999);
+        // 2 is read by the first probe but linked only through 1 (found in the same answer).
+        let stored = [
+            (1, destination(a, 90.0, 0.9)),
+            (2, destination(a, 90.0, 1.8)),
+        ];
+        let mut s = ClosureSearch::new(1.0, [a]);
+        loop {
+            let probes = s.probes();
+            if probes.is_empty() {
+                break;
+            }
+            // The store answers in any order.
+            s.offer(answer(&stored, &probes).into_iter().rev());
+        }
+        let mut found = s.found().to_vec();
+        found.sort();
+        assert_eq!(found, [1, 2]);
+    }
+}
