@@ -45,7 +45,7 @@ impl Probe {
         let cos = self.at.lat_deg.to_radians().cos();
         // The widest longitude a spherical cap of angular radius d reaches from its centre.
         let ratio = d.sin() / cos;
-        if lat0 <= -90.0 || lat1 >= 90.0 || !(ratio < 1.0) {
+        if lat0 <= -90.0 || lat1 >= 90.0 || ratio.is_nan() || ratio >= 1.0 {
             return vec![[lo_lat, -180.0, hi_lat, 180.0]];
         }
         let dlon = ratio.asin().to_degrees() * 1.000_001 + 1e-12;
@@ -86,6 +86,9 @@ fn cell(p: [f64; 2], cell_m: f64) -> (i64, i64, i64) {
     )
 }
 
+/// A cell of the search's grid.
+type Cell = (i64, i64, i64);
+
 fn radians(p: LatLon) -> [f64; 2] {
     [p.lat_deg.to_radians(), p.lon_deg.to_radians()]
 }
@@ -99,12 +102,12 @@ pub struct ClosureSearch {
     cell_m: f64,
     radius_m: f64,
     /// Seeds and sightings found: the points whose neighbours must all be read.
-    reached: HashMap<(i64, i64, i64), Vec<[f64; 2]>>,
+    reached: HashMap<Cell, Vec<[f64; 2]>>,
     /// Cells probed already, and cells waiting to be.
-    probed: HashSet<(i64, i64, i64)>,
-    pending: Vec<((i64, i64, i64), LatLon)>,
+    probed: HashSet<Cell>,
+    pending: Vec<(Cell, LatLon)>,
     /// Everything the store returned that is not reached (yet), by cell.
-    unlinked: HashMap<(i64, i64, i64), Vec<(i64, [f64; 2])>>,
+    unlinked: HashMap<Cell, Vec<(i64, [f64; 2])>>,
     seen: HashSet<i64>,
     found: Vec<i64>,
 }
