@@ -514,16 +514,16 @@ fn working_set(split: bool) -> WorkingSet {
     }
 }
 
-/// An outcome in global sighting indices, with its id lists sorted, for comparison.
-fn canonical(
-    out: &pvfleet_core::fleet::InsertOutcome,
-    global: &[usize],
-) -> (
+/// Assignments, merges and splits, moves, touched: an outcome in comparable form.
+type Canonical = (
     Vec<String>,
     Vec<(String, String)>,
     Vec<(usize, String)>,
     Vec<String>,
-) {
+);
+
+/// An outcome in global sighting indices, with its id lists sorted, for comparison.
+fn canonical(out: &pvfleet_core::fleet::InsertOutcome, global: &[usize]) -> Canonical {
     let mut merges: Vec<(String, String)> = out
         .merges
         .iter()
@@ -633,10 +633,10 @@ proptest! {
             let expected = whole.insert_sightings(&batch);
             let global_whole: Vec<usize> = (0..base + batch.len()).collect();
             let got = ws.clustering.insert_report(&batch, r as u64);
-            for k in 0..batch.len() {
+            for (k, s) in batch.iter().enumerate() {
                 ws.global.push(base + k);
                 ws.held.insert(base + k);
-                stored.push((r, batch[k].clone()));
+                stored.push((r, s.clone()));
             }
             prop_assert_eq!(
                 canonical(&got, &ws.global),
