@@ -101,6 +101,10 @@ pub const KEYS: &[(&str, &str)] = &[
         "most refused reports kept; the oldest go first (default 100000)",
     ),
     (
+        "consolidation_cache_mib",
+        "the most memory this replica's consolidation working sets hold, MiB: beyond it a site's working set is dropped and re-read from the database near the next report (default 16)",
+    ),
+    (
         "trusted_proxies",
         "reverse proxies (address blocks, comma-separated: 10.0.0.0/8,::1) whose Forwarded / X-Forwarded-For the per-IP rate limit believes; default none: the peer address",
     ),
@@ -271,6 +275,8 @@ pub struct Layer {
     /// See [`KEYS`].
     pub rejected_max_rows: Option<u32>,
     /// See [`KEYS`].
+    pub consolidation_cache_mib: Option<u32>,
+    /// See [`KEYS`].
     pub trusted_proxies: Option<String>,
     /// See [`KEYS`].
     pub database_url_file: Option<PathBuf>,
@@ -321,6 +327,9 @@ impl Layer {
                 .rejected_retention_days
                 .or(self.rejected_retention_days),
             rejected_max_rows: over.rejected_max_rows.or(self.rejected_max_rows),
+            consolidation_cache_mib: over
+                .consolidation_cache_mib
+                .or(self.consolidation_cache_mib),
             trusted_proxies: over.trusted_proxies.or(self.trusted_proxies),
             database_url_file: over.database_url_file.or(self.database_url_file),
             mqtt_password_file: over.mqtt_password_file.or(self.mqtt_password_file),
@@ -425,6 +434,9 @@ pub struct Config {
     pub trusted_proxies: Vec<crate::api::guard::Cidr>,
     /// How long, and how many, refused reports are kept.
     pub rejected_retention: RejectedRetention,
+    /// The most heap the consolidation working sets hold together, bytes
+    /// ([`crate::fleet::FleetCache`]).
+    pub consolidation_cache_bytes: usize,
 }
 
 /// How long, and how many, refused reports `rejected_reports` keeps (a UAV sending garbage
@@ -460,6 +472,7 @@ impl std::fmt::Debug for Config {
             .field("https", &self.https)
             .field("trusted_proxies", &self.trusted_proxies)
             .field("rejected_retention", &self.rejected_retention)
+            .field("consolidation_cache_bytes", &self.consolidation_cache_bytes)
             .finish()
     }
 }
@@ -747,7 +760,10 @@ impl Config {
                 message: "must be at least 1".into(),
             });
         }
+        let consolidation_cache_bytes =
+            layer.consolidation_cache_mib.unwrap_or(16) as usize * 1024 * 1024;
         Ok(Config {
+            consolidation_cache_bytes,
             rejected_retention,
             trusted_proxies,
             https,

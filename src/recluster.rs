@@ -10,7 +10,6 @@
 //! split layer's id rules apply ([`pvfleet_core::fleet::FleetClustering::with_split`]).
 
 use crate::fleet::consolidation::SiteConsolidation;
-use crate::fleet::SiteFleet;
 use crate::state::AppState;
 use crate::store::{summarise_defects, SiteTx, StoreError};
 use pvfleet_core::journal::{JournalEvent, JournalKind, Rederivation};
@@ -171,20 +170,12 @@ pub async fn recluster(
     }
     // Evidence follows the new membership (counts journal nothing here: the defects'
     // alarms were raised or cleared by their sightings, and a recluster is no sighting).
-    let coverage = crate::fleet::evidence::CoverageIndex::load(tx, site_id).await?;
+    let mut coverage = crate::fleet::evidence::CoverageIndex::default();
     let known: Vec<_> = summaries.iter().map(|(s, a)| (s, a)).collect();
-    crate::fleet::evidence::refresh(tx, site_id, &coverage, &known, &[]).await?;
+    crate::fleet::evidence::refresh(tx, site_id, &mut coverage, &known, &[]).await?;
     c.journal(events);
-    c.replace_fleet(SiteFleet {
-        clustering,
-        seq: site.consolidation_seq,
-        layout,
-        module_aware: site.module_aware,
-        split: site.split,
-        pos_sigma_m: site.pos_sigma_m,
-        layout_version: site.layout_version,
-        coverage,
-    });
+    // This replica's working set stays empty (the consolidation opened rebuilding): the
+    // next report reads what it reaches under the new settings.
     c.commit().await?;
     Ok(summary)
 }

@@ -26,9 +26,9 @@ impl AppState {
     /// Bundles the parts.
     pub fn new(config: Config, store: AnyStore) -> Self {
         AppState(Arc::new(Inner {
+            fleets: FleetCache::with_budget(config.consolidation_cache_bytes),
             config,
             store,
-            fleets: FleetCache::default(),
             metrics: Metrics::default(),
         }))
     }

@@ -118,13 +118,6 @@ impl SiteConsolidation {
         self.journal.extend(events);
     }
 
-    /// Replaces this replica's clustering with one derived in this transaction (a
-    /// recluster); it goes into the slot with the commit.
-    pub fn replace_fleet(&mut self, fleet: SiteFleet) {
-        self.take_fleet();
-        self.fleet = Some(fleet);
-    }
-
     /// Takes the clustering out of the slot (once): from here on the slot is empty until
     /// the commit, so whatever ends this consolidation early leaves no half-applied state.
     fn take_fleet(&mut self) {
@@ -145,7 +138,9 @@ impl SiteConsolidation {
             if let Some(f) = self.fleet.as_mut() {
                 f.seq = self.site.consolidation_seq + self.reports_added;
             }
-            *self.slot = self.fleet.take();
+            let mut fleet = self.fleet.take();
+            self.state.fleets.after_commit(&self.site_id, &mut fleet);
+            *self.slot = fleet;
         }
         Ok(())
     }
@@ -170,7 +165,8 @@ impl SiteConsolidation {
         let consolidation_seq = self.site.consolidation_seq + self.reports_added + 1;
         let observations: Vec<Observation> =
             pvfleet_core::observations(std::slice::from_ref(report));
-        let base = fleet.clustering.len() as i64;
+        // The next sightings' places in the site's order.
+        let base = fleet.observations;
         // Snap each sighting to the module it lies on, when the site has a layout.
         let modules: Vec<Option<i32>> = observations
             .iter()
@@ -202,8 +198,19 @@ impl SiteConsolidation {
                 )
             })
             .collect();
+        // The components the report reaches, read from the store where not held.
         let t = Instant::now();
-        let outcome = fleet.clustering.insert_sightings(&batch);
+        let read = fleet.load_reach(tx, site_id, &self.site, &batch).await?;
+        let t_read = t.elapsed();
+        let t = Instant::now();
+        let outcome = fleet
+            .clustering
+            .insert_report(&batch, consolidation_seq as u64);
+        for k in 0..batch.len() as i64 {
+            fleet.obs_seq.push(base + k);
+            fleet.held.insert(base + k);
+        }
+        fleet.observations += batch.len() as i64;
         self.state
             .metrics
             .consolidation_seconds
@@ -243,7 +250,7 @@ impl SiteConsolidation {
         let moves: Vec<(i64, String)> = outcome
             .moves
             .iter()
-            .map(|mv| (mv.observation as i64, mv.into.clone()))
+            .map(|mv| (fleet.obs_seq[mv.observation as usize], mv.into.clone()))
             .collect();
         tx.move_observations(site_id, &moves).await?;
         let t_observations = t.elapsed();
@@ -271,7 +278,8 @@ impl SiteConsolidation {
             fleet.coverage.add(row);
         }
         let evidence =
-            super::evidence::refresh(tx, site_id, &fleet.coverage, &rows_out, &coverage).await?;
+            super::evidence::refresh(tx, site_id, &mut fleet.coverage, &rows_out, &coverage)
+                .await?;
         let t_evidence = t.elapsed();
 
         // A resolved defect seen again reopens: the fault is back (or the repair did not
@@ -293,6 +301,8 @@ impl SiteConsolidation {
             touched = touched.len(),
             merges = outcome.merges.len(),
             moves = moves.len(),
+            read,
+            ?t_read,
             ?t_consolidated,
             ?t_observations,
             ?t_defects,

@@ -1,14 +1,15 @@
 //! A site's coverage (where its flights looked) and each defect's evidence from it.
 //!
 //! Reports may carry `coverage_wgs84`, the ground their frames imaged. The site keeps every
-//! polygon (in the store, and in memory beside the clustering, indexed by a grid of cells);
+//! polygon in the store; a replica reads, into a grid of cells beside its working set, the
+//! polygons of the cells holding the defects it assesses (each cell once);
 //! a defect's `flights_covering` is then the flights whose coverage contains its centroid,
 //! together with the flights that saw it, and [`pvfleet_core::evidence::assess`] turns the
 //! counts into `p_real` and a state. Coverage grows with flights flown, not with sightings.
 //!
 //! After every report the defects it touched and the live defects inside its coverage are
-//! re-assessed (coverage that arrives before a defect was first seen counts as well: the
-//! index holds all of it). A `transient` defect is re-assessed only when it is seen again
+//! re-assessed (coverage that arrives before a defect was first seen counts as well: a
+//! cell is read whole from the store). A `transient` defect is re-assessed only when it is seen again
 //! (coverage alone cannot change its state, and a site flown over and over would otherwise
 //! re-assess every glare it ever recorded); its `flights_covering` then catches up.
 
@@ -27,13 +28,19 @@ pub fn flight_key(uav: &str, flight_id: Option<&str>) -> String {
     format!("{uav}\u{1f}{}", flight_id.unwrap_or(""))
 }
 
-/// Every coverage polygon of a site, for "which flights imaged this point".
+/// A site's coverage polygons near the defects assessed, for "which flights imaged this
+/// point": the cells [`CoverageIndex::read_cells`] read hold every polygon of the site that
+/// meets them.
 #[derive(Debug, Clone, Default)]
 pub struct CoverageIndex {
     polygons: Vec<(u32, Vec<LatLon>, [f64; 4])>,
     flights: Vec<String>,
     flight_ids: HashMap<String, u32>,
     grid: HashMap<(i64, i64), Vec<u32>>,
+    /// `(consolidation_seq, idx)` of each polygon held.
+    held: HashSet<(i64, i32)>,
+    /// Cells read whole from the store.
+    read: HashSet<(i64, i64)>,
 }
 
 fn cell(lat: f64, lon: f64) -> (i64, i64) {
@@ -44,8 +51,11 @@ fn cell(lat: f64, lon: f64) -> (i64, i64) {
 }
 
 impl CoverageIndex {
-    /// Adds a polygon.
+    /// Adds a polygon (once: a polygon held already is skipped).
     pub fn add(&mut self, row: &CoverageRow) {
+        if !self.held.insert((row.consolidation_seq, row.idx)) {
+            return;
+        }
         let flight = match self.flight_ids.get(&row.flight_key) {
             Some(&f) => f,
             None => {
@@ -70,13 +80,42 @@ impl CoverageIndex {
         }
     }
 
-    /// Every coverage polygon stored for the site.
-    pub async fn load(tx: &mut impl SiteTx, site_id: &str) -> Result<Self, StoreError> {
-        let mut index = CoverageIndex::default();
-        for row in tx.coverage_since(site_id, 0).await? {
-            index.add(&row);
+    /// Reads from the store every polygon meeting the cells of these points that are not
+    /// read yet: afterwards [`CoverageIndex::flights_at`] answers for each point.
+    pub async fn read_cells(
+        &mut self,
+        tx: &mut impl SiteTx,
+        site_id: &str,
+        points: impl IntoIterator<Item = LatLon>,
+    ) -> Result<(), StoreError> {
+        let mut cells: Vec<(i64, i64)> = points
+            .into_iter()
+            .map(|p| cell(p.lat_deg, p.lon_deg))
+            .filter(|c| !self.read.contains(c))
+            .collect();
+        cells.sort_unstable();
+        cells.dedup();
+        if cells.is_empty() {
+            return Ok(());
         }
-        Ok(index)
+        // A hair wider than the cell: a polygon whose box ends on its edge is in it.
+        let pad = CELL_DEG * 1e-6;
+        let boxes: Vec<[f64; 4]> = cells
+            .iter()
+            .map(|&(i, j)| {
+                [
+                    i as f64 * CELL_DEG - pad,
+                    j as f64 * CELL_DEG - pad,
+                    (i + 1) as f64 * CELL_DEG + pad,
+                    (j + 1) as f64 * CELL_DEG + pad,
+                ]
+            })
+            .collect();
+        for row in tx.coverage_in_boxes(site_id, &boxes).await? {
+            self.add(&row);
+        }
+        self.read.extend(cells);
+        Ok(())
     }
 
     /// Polygons held.
@@ -98,9 +137,12 @@ impl CoverageIndex {
             .sum::<usize>()
             + self.flights.iter().map(|f| 2 * f.len() + 64).sum::<usize>()
             + self.grid.values().map(|v| 40 + 4 * v.len()).sum::<usize>()
+            + self.held.capacity() * 13
+            + self.read.capacity() * 17
     }
 
-    /// The flights whose coverage contains `p`.
+    /// The flights whose coverage contains `p`, among the polygons held (all of the site's
+    /// once `p`'s cell is read).
     pub fn flights_at(&self, p: LatLon) -> BTreeSet<&str> {
         let mut out = BTreeSet::new();
         let Some(cands) = self.grid.get(&cell(p.lat_deg, p.lon_deg)) else {
@@ -163,11 +205,14 @@ pub struct Refreshed {
 pub async fn refresh(
     tx: &mut impl SiteTx,
     site_id: &str,
-    coverage: &CoverageIndex,
+    coverage: &mut CoverageIndex,
     known: &[(&DefectSummary, &DefectAccumulator)],
     new_coverage: &[CoverageRow],
 ) -> Result<Refreshed, StoreError> {
     let t0 = std::time::Instant::now();
+    coverage
+        .read_cells(tx, site_id, known.iter().map(|(s, _)| s.centroid))
+        .await?;
     let mut assessed: Vec<(String, Evidence)> = known
         .iter()
         .map(|(s, a)| (s.id.clone(), evidence_of(s, a, coverage)))
@@ -205,11 +250,15 @@ pub async fn refresh(
     if !inside.is_empty() {
         let accs = tx.accumulators(site_id, &inside).await?;
         t_accs = t0.elapsed();
-        for id in &inside {
-            if let Some(a) = accs.get(id) {
-                let s = a.summary(id);
-                assessed.push((id.clone(), evidence_of(&s, a, coverage)));
-            }
+        let summaries: Vec<(DefectSummary, &DefectAccumulator)> = inside
+            .iter()
+            .filter_map(|id| accs.get(id).map(|a| (a.summary(id), a)))
+            .collect();
+        coverage
+            .read_cells(tx, site_id, summaries.iter().map(|(s, _)| s.centroid))
+            .await?;
+        for (s, a) in &summaries {
+            assessed.push((s.id.clone(), evidence_of(s, a, coverage)));
         }
     }
     let t_inside = t0.elapsed();
@@ -277,6 +326,7 @@ mod tests {
     fn square(c: LatLon, half: f64, key: &str, seq: i64) -> CoverageRow {
         CoverageRow {
             consolidation_seq: seq,
+            idx: 0,
             flight_key: key.into(),
             ring: [45.0, 135.0, 225.0, 315.0]
                 .iter()

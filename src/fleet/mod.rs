@@ -1,13 +1,18 @@
-//! Fleet consolidation state per site, kept in memory beside the database.
+//! Fleet consolidation state per site, kept in memory beside the database: a bounded
+//! *working set*, not the site's history.
 //!
 //! The database is the source of truth: every report carries its place in the site's
-//! consolidation order (`consolidation_seq`). Each replica keeps a [`FleetClustering`] per
-//! site and, under the site's advisory lock, first replays whatever reports other replicas
-//! consolidated since (cost proportional to those reports), then inserts the new one. The
-//! replay is the same sequence of inserts, so every replica derives the same defect ids.
-//! The slot holds committed state only: ingest takes the clustering out while it works and
-//! puts it back after the commit, so a transaction that fails, is rolled back or is dropped
-//! half-way leaves the slot empty, and the next report rebuilds it from the database.
+//! consolidation order (`consolidation_seq`), every sighting its `obs_seq`. A replica keeps,
+//! per site, a [`FleetClustering`] of some whole ε-components of the site's sightings
+//! ([`pvfleet_core::neighbourhood`]): before a report goes in, the components it reaches
+//! that are not held are read from the store near the report (PostGIS GiST / SQLite index)
+//! and replayed in the site's order, so every replica derives the same defects and ids as
+//! the whole history would. The working set only ever holds committed state (ingest takes
+//! it out while it works and puts it back after the commit), and it may be dropped at any
+//! time: when it is behind the database (another replica consolidated since), after a
+//! failed transaction, or when the replica's memory budget (`consolidation_cache_mib`)
+//! is spent ([`FleetCache::after_commit`]). Memory follows the ground being flown now, not
+//! the site's history.
 
 pub mod consolidation;
 pub mod evidence;
@@ -18,17 +23,28 @@ use crate::store::{SiteTx, StoreError};
 use pvfleet_core::dbscan::DbscanParams;
 use pvfleet_core::fleet::{FleetClustering, ObservationKey, Sighting, NO_GROUP};
 use pvfleet_core::layout::ModuleLayout;
+use pvfleet_core::neighbourhood::ClosureSearch;
 use pvfleet_core::split::SplitParams;
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::sync::{Arc, Mutex};
 
-/// One site's clustering and how far into the site's report order it is.
+/// One site's working set: its clustering of whole components, which stored sighting
+/// each held one is, and how far into the site's report order it is.
 #[derive(Debug)]
 pub struct SiteFleet {
-    /// The clustering.
+    /// The clustering (local sighting indices).
     pub clustering: FleetClustering,
+    /// The store's `obs_seq` of each held sighting, by local index.
+    pub obs_seq: Vec<i64>,
+    /// The same, as a set: what the neighbour search must not read again.
+    pub held: HashSet<i64>,
     /// The last consolidation_seq applied.
     pub seq: i64,
+    /// The site's sightings in the store when this state was current (the next `obs_seq`).
+    pub observations: i64,
+    /// The heap right after the largest read of stored components since this set was
+    /// made, bytes: a set holding a big component is not dropped just to read it again.
+    pub loaded_bytes: usize,
     /// The site's module layout, when it has one (observations snap to its modules).
     pub layout: Option<Arc<ModuleLayout>>,
     /// Whether sightings link only on the same module.
@@ -39,11 +55,63 @@ pub struct SiteFleet {
     pub pos_sigma_m: f64,
     /// The layout version this state was built with.
     pub layout_version: i64,
-    /// Where the site's flights looked (every report's `coverage_wgs84`).
+    /// Where the site's flights looked, read near the defects assessed.
     pub coverage: evidence::CoverageIndex,
 }
 
 impl SiteFleet {
+    /// Estimated heap of the clustering and coverage held, bytes.
+    pub fn heap_bytes(&self) -> usize {
+        self.clustering.heap_bytes()
+            + self.coverage.heap_bytes()
+            + self.obs_seq.len() * 8
+            + self.held.capacity() * 9
+    }
+
+    /// Reads from the store the components `batch` reaches that this set does not hold,
+    /// and replays them in the site's order; returns the sightings read.
+    pub async fn load_reach(
+        &mut self,
+        tx: &mut impl SiteTx,
+        site_id: &str,
+        site: &LockedSite,
+        batch: &[Sighting],
+    ) -> Result<usize, StoreError> {
+        let mut search = ClosureSearch::new(site.eps_m, batch.iter().map(|s| s.at));
+        let mut rows: HashMap<i64, ReplayRow> = HashMap::new();
+        loop {
+            let probes = search.probes();
+            if probes.is_empty() {
+                break;
+            }
+            let near = tx.observations_near(site_id, &probes).await?;
+            let fresh: Vec<ReplayRow> = near
+                .into_iter()
+                .filter(|r| !self.held.contains(&r.obs_seq))
+                .collect();
+            search.offer(fresh.iter().map(|r| (r.obs_seq, r.centroid)));
+            for r in fresh {
+                rows.insert(r.obs_seq, r);
+            }
+        }
+        let mut found: Vec<ReplayRow> = search
+            .found()
+            .iter()
+            .filter_map(|k| rows.remove(k))
+            .collect();
+        if found.is_empty() {
+            return Ok(0);
+        }
+        found.sort_by_key(|r| r.obs_seq);
+        for r in &found {
+            self.obs_seq.push(r.obs_seq);
+            self.held.insert(r.obs_seq);
+        }
+        replay(&mut self.clustering, &found, site);
+        self.loaded_bytes = self.loaded_bytes.max(self.heap_bytes());
+        Ok(found.len())
+    }
+
     /// The group an observation clusters in: its module when consolidation is module-aware.
     pub fn group(&self, module_idx: Option<i32>) -> u32 {
         group_of(self.module_aware, module_idx)
@@ -122,17 +190,35 @@ pub const SATURATION_PER_CELL: u32 = 32;
 /// The per-site slot: `None` until loaded, or after a failed transaction.
 pub type Slot = Arc<tokio::sync::Mutex<Option<SiteFleet>>>;
 
-/// Every site's slot.
+/// Every site's slot, and the memory budget over all of them.
 #[derive(Debug, Default)]
 pub struct FleetCache {
     sites: Mutex<HashMap<String, Slot>>,
-    /// Each site's index size at its last measurement (`index_size`).
-    last_sizes: Mutex<HashMap<String, (usize, usize)>>,
+    /// Each site's index size at its last measurement, and when it last took a report.
+    last_sizes: Mutex<HashMap<String, SiteSize>>,
+    /// The most heap the working sets hold together, bytes.
+    budget_bytes: usize,
+}
+
+/// A site's working set at its last measurement.
+#[derive(Debug, Clone, Copy, Default)]
+struct SiteSize {
+    observations: usize,
+    bytes: usize,
+    used: Option<std::time::Instant>,
 }
 
 impl FleetCache {
-    /// Observations held and estimated heap bytes over every cached site's index. A site
-    /// busy ingesting right now keeps the figure it had at its last measurement.
+    /// An empty cache whose working sets hold at most `budget_bytes` together.
+    pub fn with_budget(budget_bytes: usize) -> Self {
+        FleetCache {
+            budget_bytes,
+            ..Default::default()
+        }
+    }
+
+    /// Observations held and estimated heap bytes over every cached site's working set. A
+    /// site busy ingesting right now keeps the figure it had at its last measurement.
     pub fn index_size(&self) -> (usize, usize) {
         let slots: Vec<(String, Slot)> = {
             let m = self.sites.lock().expect("fleet cache lock");
@@ -141,16 +227,13 @@ impl FleetCache {
         let mut last = self.last_sizes.lock().expect("fleet size lock");
         for (site, slot) in slots {
             if let Ok(g) = slot.try_lock() {
-                let size = g.as_ref().map_or((0, 0), |f| {
-                    (
-                        f.clustering.len(),
-                        f.clustering.heap_bytes() + f.coverage.heap_bytes(),
-                    )
-                });
-                last.insert(site, size);
+                let e = last.entry(site).or_default();
+                e.observations = g.as_ref().map_or(0, |f| f.clustering.len());
+                e.bytes = g.as_ref().map_or(0, SiteFleet::heap_bytes);
             }
         }
-        last.values().fold((0, 0), |a, (n, b)| (a.0 + n, a.1 + b))
+        last.values()
+            .fold((0, 0), |a, s| (a.0 + s.observations, a.1 + s.bytes))
     }
 
     /// The slot of a site (created empty on first use).
@@ -158,10 +241,60 @@ impl FleetCache {
         let mut m = self.sites.lock().expect("fleet cache lock");
         m.entry(site_id.to_string()).or_default().clone()
     }
+
+    /// Keeps the budget after a commit put `fleet` back for `site_id`: a working set over
+    /// the budget on its own is dropped (unless it is no more than twice what its last read
+    /// of stored components left, so that a site whose one component is that big does not
+    /// read it again on every report), and while the sets together are over it, other
+    /// sites' are dropped, least recently used first (a site busy right now is skipped).
+    pub fn after_commit(&self, site_id: &str, fleet: &mut Option<SiteFleet>) {
+        let bytes = fleet.as_ref().map_or(0, SiteFleet::heap_bytes);
+        if let Some(f) = fleet.as_ref() {
+            if bytes > self.budget_bytes && bytes > 2 * f.loaded_bytes {
+                tracing::debug!(
+                    site_id,
+                    bytes,
+                    observations = f.clustering.len(),
+                    "consolidation working set over budget; dropped"
+                );
+                *fleet = None;
+            }
+        }
+        let mut last = self.last_sizes.lock().expect("fleet size lock");
+        let me = last.entry(site_id.to_string()).or_default();
+        me.bytes = fleet.as_ref().map_or(0, SiteFleet::heap_bytes);
+        me.observations = fleet.as_ref().map_or(0, |f| f.clustering.len());
+        me.used = Some(std::time::Instant::now());
+        let mut total: usize = last.values().map(|s| s.bytes).sum();
+        if total <= self.budget_bytes {
+            return;
+        }
+        let mut others: Vec<(String, SiteSize)> = last
+            .iter()
+            .filter(|(k, s)| k.as_str() != site_id && s.bytes > 0)
+            .map(|(k, s)| (k.clone(), *s))
+            .collect();
+        others.sort_by_key(|(_, s)| s.used);
+        let sites = self.sites.lock().expect("fleet cache lock");
+        for (other, size) in others {
+            if total <= self.budget_bytes {
+                break;
+            }
+            let Some(slot) = sites.get(&other) else {
+                continue;
+            };
+            if let Ok(mut g) = slot.try_lock() {
+                *g = None;
+                total -= size.bytes;
+                last.insert(other, SiteSize::default());
+            }
+        }
+    }
 }
 
-/// Inserts stored observations report by report (rows in consolidation order), exactly as
-/// they were inserted when their reports were committed, with the site's settings.
+/// Inserts stored observations report by report (rows in consolidation order, all of a
+/// site or whole components of it), as they were inserted when their reports were
+/// committed, with the site's settings.
 pub fn replay(clustering: &mut FleetClustering, rows: &[ReplayRow], site: &LockedSite) {
     let mut i = 0;
     while i < rows.len() {
@@ -184,17 +317,17 @@ pub fn replay(clustering: &mut FleetClustering, rows: &[ReplayRow], site: &Locke
             ));
             i += 1;
         }
-        clustering.insert_sightings(&batch);
+        clustering.insert_report(&batch, seq as u64);
     }
 }
 
-/// Brings the slot's clustering up to the site's committed state, rebuilding it when the
-/// settings changed, it is missing, or it disagrees with the database.
+/// Makes the slot's working set current for the site's committed state: kept when it is
+/// exactly as far as the database (same settings, same last report, same sightings), else
+/// started empty (the components a report needs are read then, [`SiteFleet::load_reach`]).
 ///
 /// The slot only ever holds committed state (ingest takes it out while it works and puts it
-/// back after the commit), so a disagreement means another path changed the site without
-/// this replica's knowledge: the state is rebuilt from the database at once, and only if a
-/// fresh rebuild still disagrees is the report refused, as [`StoreError::Busy`] (retry).
+/// back after the commit), so a working set behind the database means another replica (or
+/// another path) changed the site since: it is dropped, never patched.
 pub async fn catch_up(
     tx: &mut impl SiteTx,
     site_id: &str,
@@ -211,61 +344,42 @@ pub async fn catch_up(
             "site {site_id}: its defect ids are not yet migrated (run `pvfleet migrate`); retry"
         )));
     }
-    for fresh_rebuild in [false, true] {
-        let stale = match slot {
-            Some(f) => {
-                f.clustering.params() != params
-                    || f.clustering.split_params() != split
-                    || f.pos_sigma_m != site.pos_sigma_m
-                    || f.seq > site.consolidation_seq
-                    || f.module_aware != site.module_aware
-                    || f.layout_version != site.layout_version
-            }
-            None => true,
-        };
-        if stale {
-            let clustering = clustering_for(site_id, site)?;
-            let layout = tx.load_layout(site_id).await?.map(Arc::new);
-            *slot = Some(SiteFleet {
-                clustering,
-                seq: 0,
-                layout,
-                module_aware: site.module_aware,
-                split: site.split,
-                pos_sigma_m: site.pos_sigma_m,
-                layout_version: site.layout_version,
-                coverage: Default::default(),
-            });
-        }
-        let fleet = slot.as_mut().expect("just set");
-        if fleet.seq < site.consolidation_seq {
-            for row in tx.coverage_since(site_id, fleet.seq).await? {
-                fleet.coverage.add(&row);
-            }
-            let rows = tx
-                .observations_since(site_id, fleet.clustering.len() as i64)
-                .await?;
-            replay(&mut fleet.clustering, &rows, site);
-            fleet.seq = site.consolidation_seq;
-        }
-        // Reports without detections leave no rows, so counts are what is compared.
-        let held = fleet.clustering.len();
-        if held as i64 == site.observation_count {
-            return Ok(());
-        }
-        *slot = None;
-        if fresh_rebuild {
-            return Err(StoreError::Busy(format!(
-                "site {site_id}: a fresh fleet clustering holds {held} observations but the database {}; retry",
-                site.observation_count
-            )));
-        }
-        tracing::warn!(
-            site_id,
-            held,
-            stored = site.observation_count,
-            "fleet clustering disagreed with the database; rebuilding it"
-        );
+    let current = slot.as_ref().is_some_and(|f| {
+        f.clustering.params() == params
+            && f.clustering.split_params() == split
+            && f.pos_sigma_m == site.pos_sigma_m
+            && f.seq == site.consolidation_seq
+            && f.observations == site.observation_count
+            && f.module_aware == site.module_aware
+            && f.layout_version == site.layout_version
+    });
+    if !current {
+        let layout = tx.load_layout(site_id).await?.map(Arc::new);
+        *slot = Some(SiteFleet::empty(site_id, site, layout)?);
     }
-    unreachable!("the second pass returns")
+    Ok(())
+}
+
+impl SiteFleet {
+    /// An empty working set for the site's current settings.
+    pub fn empty(
+        site_id: &str,
+        site: &LockedSite,
+        layout: Option<Arc<ModuleLayout>>,
+    ) -> Result<SiteFleet, StoreError> {
+        Ok(SiteFleet {
+            clustering: clustering_for(site_id, site)?,
+            obs_seq: Vec::new(),
+            held: HashSet::new(),
+            seq: site.consolidation_seq,
+            observations: site.observation_count,
+            loaded_bytes: 0,
+            layout,
+            module_aware: site.module_aware,
+            split: site.split,
+            pos_sigma_m: site.pos_sigma_m,
+            layout_version: site.layout_version,
+            coverage: Default::default(),
+        })
+    }
 }

@@ -138,9 +138,9 @@ pub async fn upgrade_site(store: &AnyStore, site_id: &str) -> Result<IdUpgrade, 
     let rows_out: Vec<_> = summaries.iter().map(|(s, a)| (s, a)).collect();
     tx.upsert_defects(site_id, &rows_out).await?;
     tx.carry_workflow(site_id, &renames).await?;
-    let coverage = super::evidence::CoverageIndex::load(&mut tx, site_id).await?;
+    let mut coverage = super::evidence::CoverageIndex::default();
     let known: Vec<_> = summaries.iter().map(|(s, a)| (s, a)).collect();
-    super::evidence::refresh(&mut tx, site_id, &coverage, &known, &[]).await?;
+    super::evidence::refresh(&mut tx, site_id, &mut coverage, &known, &[]).await?;
 
     let targets: BTreeSet<&str> = target.values().copied().collect();
     let mut events = Vec::new();

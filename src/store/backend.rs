@@ -16,6 +16,7 @@ use pvfleet_core::geodesy::LatLon;
 use pvfleet_core::journal::JournalEvent;
 use pvfleet_core::layout::ModuleLayout;
 use pvfleet_core::merge::{DefectAccumulator, DefectSummary, Observation};
+use pvfleet_core::neighbourhood::Probe;
 use serde_json::Value;
 
 /// How much of a refused report's body is kept in `rejected_reports`.
@@ -207,6 +208,13 @@ pub trait SiteTx: Send {
         site_id: &str,
         from_obs_seq: i64,
     ) -> Result<Vec<ReplayRow>, StoreError>;
+    /// The site's observations within each probe's disc (at least; each once, in no
+    /// order): the store's half of [`pvfleet_core::neighbourhood::ClosureSearch`].
+    async fn observations_near(
+        &mut self,
+        site_id: &str,
+        probes: &[Probe],
+    ) -> Result<Vec<ReplayRow>, StoreError>;
     /// Inserts a report's observations.
     async fn insert_observations(
         &mut self,
@@ -313,11 +321,12 @@ pub trait SiteTx: Send {
         site_id: &str,
         rows: &[CoverageRow],
     ) -> Result<(), StoreError>;
-    /// The coverage of the site's reports after consolidation_seq `after_seq`, in order.
-    async fn coverage_since(
+    /// The coverage polygons whose boxes meet any of these `[min_lat, min_lon, max_lat,
+    /// max_lon]` boxes (each once, in no order).
+    async fn coverage_in_boxes(
         &mut self,
         site_id: &str,
-        after_seq: i64,
+        boxes: &[[f64; 4]],
     ) -> Result<Vec<CoverageRow>, StoreError>;
     /// Live defects whose centroid lies in `[min_lat, min_lon, max_lat, max_lon]`.
     async fn live_defects_in_box(
@@ -606,6 +615,13 @@ impl SiteTx for AnyTx {
     ) -> Result<Vec<ReplayRow>, StoreError> {
         each_tx!(self, t => t.observations_since(site_id, from_obs_seq).await)
     }
+    async fn observations_near(
+        &mut self,
+        site_id: &str,
+        probes: &[Probe],
+    ) -> Result<Vec<ReplayRow>, StoreError> {
+        each_tx!(self, t => t.observations_near(site_id, probes).await)
+    }
     async fn insert_observations(
         &mut self,
         site_id: &str,
@@ -730,12 +746,12 @@ impl SiteTx for AnyTx {
     ) -> Result<(), StoreError> {
         each_tx!(self, t => t.insert_coverage(site_id, rows).await)
     }
-    async fn coverage_since(
+    async fn coverage_in_boxes(
         &mut self,
         site_id: &str,
-        after_seq: i64,
+        boxes: &[[f64; 4]],
     ) -> Result<Vec<CoverageRow>, StoreError> {
-        each_tx!(self, t => t.coverage_since(site_id, after_seq).await)
+        each_tx!(self, t => t.coverage_in_boxes(site_id, boxes).await)
     }
     async fn live_defects_in_box(
         &mut self,

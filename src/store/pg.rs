@@ -18,6 +18,7 @@ use pvfleet_core::geodesy::LatLon;
 use pvfleet_core::journal::JournalEvent;
 use pvfleet_core::layout::ModuleLayout;
 use pvfleet_core::merge::{DefectAccumulator, DefectSummary, Observation};
+use pvfleet_core::neighbourhood::Probe;
 use serde_json::Value;
 use sqlx::postgres::{PgPool, PgPoolOptions};
 use sqlx::Row;
@@ -552,6 +553,14 @@ impl SiteTx for PgTx {
         reports::observations_since(&mut self.0, site_id, from_obs_seq).await
     }
 
+    async fn observations_near(
+        &mut self,
+        site_id: &str,
+        probes: &[Probe],
+    ) -> Result<Vec<ReplayRow>, StoreError> {
+        reports::observations_near(&mut self.0, site_id, probes).await
+    }
+
     async fn insert_observations(
         &mut self,
         site_id: &str,
@@ -833,7 +842,7 @@ impl SiteTx for PgTx {
             return Ok(());
         }
         let seqs: Vec<i64> = rows.iter().map(|r| r.consolidation_seq).collect();
-        let idx: Vec<i32> = (0..rows.len() as i32).collect();
+        let idx: Vec<i32> = rows.iter().map(|r| r.idx).collect();
         let keys: Vec<&str> = rows.iter().map(|r| r.flight_key.as_str()).collect();
         let rings: Vec<Value> = rows.iter().map(CoverageRow::ring_json).collect();
         let boxes: Vec<[f64; 4]> = rows.iter().map(CoverageRow::bbox).collect();
@@ -857,28 +866,29 @@ impl SiteTx for PgTx {
         Ok(())
     }
 
-    async fn coverage_since(
+    async fn coverage_in_boxes(
         &mut self,
         site_id: &str,
-        after_seq: i64,
+        boxes: &[[f64; 4]],
     ) -> Result<Vec<CoverageRow>, StoreError> {
+        let col = |k: usize| boxes.iter().map(|b| b[k]).collect::<Vec<f64>>();
+        // The box expression is the one report_coverage_box indexes (0011).
         let rows = sqlx::query(
-            "SELECT consolidation_seq, flight_key, ring FROM report_coverage
-             WHERE site_id = $1 AND consolidation_seq > $2 ORDER BY consolidation_seq, idx",
+            "SELECT consolidation_seq, idx, flight_key, ring FROM report_coverage c
+             WHERE site_id = $1 AND EXISTS (
+                 SELECT 1 FROM UNNEST($2::float8[], $3::float8[], $4::float8[], $5::float8[]) AS b(lat0, lon0, lat1, lon1)
+                 WHERE box(point(c.min_lon, c.min_lat), point(c.max_lon, c.max_lat))
+                       && box(point(b.lon0, b.lat0), point(b.lon1, b.lat1)))",
         )
         .bind(site_id)
-        .bind(after_seq)
+        .bind(col(0))
+        .bind(col(1))
+        .bind(col(2))
+        .bind(col(3))
         .fetch_all(&mut *self.0)
         .await
-        .doing("loading the site's coverage")?;
-        Ok(rows
-            .iter()
-            .map(|r| CoverageRow {
-                consolidation_seq: r.get(0),
-                flight_key: r.get(1),
-                ring: reports::ring_from_json(&r.get::<Value, _>(2)),
-            })
-            .collect())
+        .doing("reading the coverage near a defect")?;
+        Ok(rows.iter().map(coverage_row).collect())
     }
 
     async fn live_defects_in_box(
@@ -965,5 +975,15 @@ impl SiteTx for PgTx {
 
     async fn commit(self) -> Result<(), StoreError> {
         self.0.commit().await.doing("committing")
+    }
+}
+
+/// A [`CoverageRow`] from `consolidation_seq, idx, flight_key, ring`.
+fn coverage_row(r: &sqlx::postgres::PgRow) -> CoverageRow {
+    CoverageRow {
+        consolidation_seq: r.get(0),
+        idx: r.get(1),
+        flight_key: r.get(2),
+        ring: reports::ring_from_json(&r.get::<Value, _>(3)),
     }
 }

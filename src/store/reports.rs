@@ -8,6 +8,7 @@ use chrono::{DateTime, Utc};
 use pvfleet_core::geodesy::LatLon;
 use pvfleet_core::journal::JournalEvent;
 use pvfleet_core::merge::{DefectAccumulator, DefectSummary, Observation};
+use pvfleet_core::neighbourhood::Probe;
 use pvfleet_core::taxonomy::DefectClass;
 use serde_json::Value;
 use sqlx::{PgConnection, PgPool, Row};
@@ -160,6 +161,8 @@ pub async fn precheck(
 /// One observation to replay into the fleet clustering.
 #[derive(Debug, Clone)]
 pub struct ReplayRow {
+    /// The observation's place in the site's order (`obs_seq`).
+    pub obs_seq: i64,
     /// The report's place in the site's consolidation order.
     pub consolidation_seq: i64,
     /// Centroid.
@@ -188,27 +191,58 @@ pub async fn observations_since(
 ) -> Result<Vec<ReplayRow>, StoreError> {
     let rows = sqlx::query(
         "SELECT consolidation_seq, ST_Y(centroid::geometry), ST_X(centroid::geometry), captured_at, report_key, detection_id,
-                module_idx, uav_id, pos_sigma_m
+                module_idx, uav_id, pos_sigma_m, obs_seq
          FROM observations WHERE site_id = $1 AND obs_seq >= $2 ORDER BY obs_seq",
     )
     .bind(site_id)
     .bind(from_obs_seq)
     .fetch_all(&mut *tx)
     .await
-    .doing("loading observations to catch the fleet clustering up")?;
-    Ok(rows
-        .into_iter()
-        .map(|r| ReplayRow {
-            consolidation_seq: r.get(0),
-            centroid: LatLon::new(r.get(1), r.get(2)),
-            captured: r.get(3),
-            report_key: r.get(4),
-            detection_id: r.get(5),
-            module_idx: r.get(6),
-            uav: r.get(7),
-            pos_sigma_m: r.get(8),
-        })
-        .collect())
+    .doing("loading observations to replay the site's consolidation")?;
+    Ok(rows.iter().map(replay_row).collect())
+}
+
+/// A [`ReplayRow`] from the columns both replay queries select, in their order.
+fn replay_row(r: &sqlx::postgres::PgRow) -> ReplayRow {
+    ReplayRow {
+        consolidation_seq: r.get(0),
+        centroid: LatLon::new(r.get(1), r.get(2)),
+        captured: r.get(3),
+        report_key: r.get(4),
+        detection_id: r.get(5),
+        module_idx: r.get(6),
+        uav: r.get(7),
+        pos_sigma_m: r.get(8),
+        obs_seq: r.get(9),
+    }
+}
+
+/// The site's observations within each probe's radius (great-circle, PostGIS's sphere), by
+/// the centroid's GiST index; each once, in no particular order.
+pub async fn observations_near(
+    tx: &mut PgConnection,
+    site_id: &str,
+    probes: &[Probe],
+) -> Result<Vec<ReplayRow>, StoreError> {
+    let lat: Vec<f64> = probes.iter().map(|p| p.at.lat_deg).collect();
+    let lon: Vec<f64> = probes.iter().map(|p| p.at.lon_deg).collect();
+    let radius: Vec<f64> = probes.iter().map(|p| p.radius_m).collect();
+    let rows = sqlx::query(
+        "SELECT consolidation_seq, ST_Y(centroid::geometry), ST_X(centroid::geometry), captured_at, report_key, detection_id,
+                module_idx, uav_id, pos_sigma_m, obs_seq
+         FROM observations o
+         WHERE site_id = $1 AND EXISTS (
+             SELECT 1 FROM UNNEST($2::float8[], $3::float8[], $4::float8[]) AS p(lat, lon, r)
+             WHERE ST_DWithin(o.centroid, ST_SetSRID(ST_MakePoint(p.lon, p.lat), 4326)::geography, p.r, false))",
+    )
+    .bind(site_id)
+    .bind(&lat)
+    .bind(&lon)
+    .bind(&radius)
+    .fetch_all(&mut *tx)
+    .await
+    .doing("reading the sightings near a report")?;
+    Ok(rows.iter().map(replay_row).collect())
 }
 
 /// One polygon of a report's coverage, as stored.
@@ -216,6 +250,8 @@ pub async fn observations_since(
 pub struct CoverageRow {
     /// The report's place in the site's consolidation order.
     pub consolidation_seq: i64,
+    /// The polygon's place in its report's coverage.
+    pub idx: i32,
     /// The flight it belongs to ([`crate::fleet::evidence::flight_key`]).
     pub flight_key: String,
     /// The ring, [lat, lon] vertices as sent.
@@ -234,8 +270,10 @@ impl CoverageRow {
             .coverage
             .iter()
             .flatten()
-            .map(|ring| CoverageRow {
+            .enumerate()
+            .map(|(idx, ring)| CoverageRow {
                 consolidation_seq,
+                idx: idx as i32,
                 flight_key: flight_key.clone(),
                 ring: ring.clone(),
             })

@@ -27,6 +27,7 @@ use pvfleet_core::geodesy::LatLon;
 use pvfleet_core::journal::JournalEvent;
 use pvfleet_core::layout::ModuleLayout;
 use pvfleet_core::merge::{media_from_value, DefectAccumulator, DefectSummary, Observation};
+use pvfleet_core::neighbourhood::Probe;
 use pvfleet_core::taxonomy::{ClassOfAbnormality, DefectClass, SeverityThresholds};
 use serde_json::{json, Map, Value};
 use sqlx::sqlite::{
@@ -34,7 +35,7 @@ use sqlx::sqlite::{
     SqliteRow, SqliteSynchronous,
 };
 use sqlx::{QueryBuilder, Row, Sqlite};
-use std::collections::{BTreeMap, HashMap};
+use std::collections::{BTreeMap, HashMap, HashSet};
 use std::str::FromStr;
 use std::time::Duration;
 use tokio::sync::mpsc::Sender;
@@ -1426,27 +1427,49 @@ impl SiteTx for LiteTx {
     ) -> Result<Vec<ReplayRow>, StoreError> {
         let rows = sqlx::query(
             "SELECT consolidation_seq, lat, lon, captured_at, report_key, detection_id, module_idx, uav_id,
-                    pos_sigma_m
+                    pos_sigma_m, obs_seq
              FROM observations WHERE site_id = ?1 AND obs_seq >= ?2 ORDER BY obs_seq",
         )
         .bind(site_id)
         .bind(from_obs_seq)
         .fetch_all(&mut *self.tx)
         .await
-        .doing("loading observations to catch the fleet clustering up")?;
-        Ok(rows
-            .into_iter()
-            .map(|r| ReplayRow {
-                consolidation_seq: r.get(0),
-                centroid: LatLon::new(r.get(1), r.get(2)),
-                captured: time(r.get(3)),
-                report_key: r.get(4),
-                detection_id: r.get(5),
-                module_idx: r.get(6),
-                uav: r.get(7),
-                pos_sigma_m: r.get(8),
-            })
-            .collect())
+        .doing("loading observations to replay the site's consolidation")?;
+        Ok(rows.iter().map(replay_row).collect())
+    }
+
+    async fn observations_near(
+        &mut self,
+        site_id: &str,
+        probes: &[Probe],
+    ) -> Result<Vec<ReplayRow>, StoreError> {
+        // A latitude range on (site_id, lat) per probe box, then the exact box test.
+        let mut out = Vec::new();
+        let mut seen = HashSet::new();
+        for probe in probes {
+            for b in probe.boxes() {
+                let rows = sqlx::query(
+                    "SELECT consolidation_seq, lat, lon, captured_at, report_key, detection_id, module_idx, uav_id,
+                            pos_sigma_m, obs_seq
+                     FROM observations
+                     WHERE site_id = ?1 AND lat BETWEEN ?2 AND ?4 AND lon BETWEEN ?3 AND ?5",
+                )
+                .bind(site_id)
+                .bind(b[0])
+                .bind(b[1])
+                .bind(b[2])
+                .bind(b[3])
+                .fetch_all(&mut *self.tx)
+                .await
+                .doing("reading the sightings near a report")?;
+                out.extend(
+                    rows.iter()
+                        .map(replay_row)
+                        .filter(|r| seen.insert(r.obs_seq)),
+                );
+            }
+        }
+        Ok(out)
     }
 
     async fn insert_observations(
@@ -2046,12 +2069,11 @@ impl SiteTx for LiteTx {
         }
         let items: Vec<Value> = rows
             .iter()
-            .enumerate()
-            .map(|(i, r)| {
+            .map(|r| {
                 let b = r.bbox();
                 json!([
                     r.consolidation_seq,
-                    i,
+                    r.idx,
                     r.flight_key,
                     r.ring_json().to_string(),
                     b[0],
@@ -2074,28 +2096,35 @@ impl SiteTx for LiteTx {
         Ok(())
     }
 
-    async fn coverage_since(
+    async fn coverage_in_boxes(
         &mut self,
         site_id: &str,
-        after_seq: i64,
+        boxes: &[[f64; 4]],
     ) -> Result<Vec<CoverageRow>, StoreError> {
-        let rows = sqlx::query(
-            "SELECT consolidation_seq, flight_key, ring FROM report_coverage
-             WHERE site_id = ?1 AND consolidation_seq > ?2 ORDER BY consolidation_seq, idx",
-        )
-        .bind(site_id)
-        .bind(after_seq)
-        .fetch_all(&mut *self.tx)
-        .await
-        .doing("loading the site's coverage")?;
-        Ok(rows
-            .iter()
-            .map(|r| CoverageRow {
-                consolidation_seq: r.get(0),
-                flight_key: r.get(1),
-                ring: super::reports::ring_from_json(&json_col(r.get(2))),
-            })
-            .collect())
+        let mut out = Vec::new();
+        let mut seen = HashSet::new();
+        for b in boxes {
+            let rows = sqlx::query(
+                "SELECT c.consolidation_seq, c.idx, c.flight_key, c.ring
+                 FROM report_coverage_box r JOIN report_coverage c ON c.rowid = r.id
+                 WHERE r.max_lat >= ?2 AND r.min_lat <= ?4 AND r.max_lon >= ?3 AND r.min_lon <= ?5
+                   AND c.site_id = ?1",
+            )
+            .bind(site_id)
+            .bind(b[0])
+            .bind(b[1])
+            .bind(b[2])
+            .bind(b[3])
+            .fetch_all(&mut *self.tx)
+            .await
+            .doing("reading the coverage near a defect")?;
+            out.extend(
+                rows.iter()
+                    .map(coverage_row)
+                    .filter(|c| seen.insert((c.consolidation_seq, c.idx))),
+            );
+        }
+        Ok(out)
     }
 
     async fn live_defects_in_box(
@@ -2211,5 +2240,30 @@ mod tests {
             time_json(Some(us(t))),
             json!("2026-12-13T10:00:00.123456+00:00")
         );
+    }
+}
+
+/// A [`ReplayRow`] from the columns both replay queries select, in their order.
+fn replay_row(r: &SqliteRow) -> ReplayRow {
+    ReplayRow {
+        consolidation_seq: r.get(0),
+        centroid: LatLon::new(r.get(1), r.get(2)),
+        captured: time(r.get(3)),
+        report_key: r.get(4),
+        detection_id: r.get(5),
+        module_idx: r.get(6),
+        uav: r.get(7),
+        pos_sigma_m: r.get(8),
+        obs_seq: r.get(9),
+    }
+}
+
+/// A [`CoverageRow`] from `consolidation_seq, idx, flight_key, ring`.
+fn coverage_row(r: &SqliteRow) -> CoverageRow {
+    CoverageRow {
+        consolidation_seq: r.get(0),
+        idx: r.get(1),
+        flight_key: r.get(2),
+        ring: super::reports::ring_from_json(&json_col(r.get(3))),
     }
 }

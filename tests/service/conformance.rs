@@ -20,6 +20,10 @@ on_both!(
     rejected_reports_are_kept_within_their_retention,
     retention_behaves
 );
+on_both!(
+    a_working_set_dropped_and_read_again_gives_the_whole_historys_defects,
+    working_set_behaves
+);
 
 async fn app(backend: Backend) -> TestApp {
     spawn_app_on(backend, None, "", None).await
@@ -677,9 +681,12 @@ fn numbers_as_f64(v: &mut Value) {
 }
 
 /// The defects, journal and counts a fixed sequence of reports leaves, as comparable JSON.
-async fn outcome_of(store: &AnyStore, app: &TestApp) -> Value {
+async fn outcome_of(store: &AnyStore, app: &TestApp, site_id: &str) -> Value {
     let list = app
-        .get_json("/api/v1/sites/S1/defects?limit=1000&sort=id", &app.admin)
+        .get_json(
+            &format!("/api/v1/sites/{site_id}/defects?limit=1000&sort=id"),
+            &app.admin,
+        )
         .await;
     let defects: Vec<Value> = list["defects"]
         .as_array()
@@ -706,13 +713,13 @@ async fn outcome_of(store: &AnyStore, app: &TestApp) -> Value {
         })
         .collect();
     let journal: Vec<Value> = store
-        .alarms("S1", 0, 10_000)
+        .alarms(site_id, 0, 10_000)
         .await
         .unwrap()
         .into_iter()
         .map(|a| json!([a.seq, a.event, a.defect_id, a.alarm_code]))
         .collect();
-    let mut site = store.site_detail("S1").await.unwrap().unwrap();
+    let mut site = store.site_detail(site_id).await.unwrap().unwrap();
     site.as_object_mut().unwrap().remove("created_at");
     site.as_object_mut().unwrap().remove("last_report_at");
     let mut out = json!({"defects": defects, "journal": journal, "site": site});
@@ -759,8 +766,8 @@ async fn both_backends_give_the_same_defects_for_the_same_reports() {
             assert_eq!(status, 201, "{body}");
         }
     }
-    let a = outcome_of(&pg.store, &pg).await;
-    let b = outcome_of(&lite.store, &lite).await;
+    let a = outcome_of(&pg.store, &pg, "S1").await;
+    let b = outcome_of(&lite.store, &lite, "S1").await;
     let n = a["defects"].as_array().unwrap().len();
     assert!((15..=20).contains(&n), "120 sightings of 20 defects: {n}");
     assert_eq!(a["defects"], b["defects"]);
@@ -809,4 +816,55 @@ async fn retention_behaves(b: Backend) {
     let later = chrono::Utc::now() + chrono::Duration::seconds(1);
     assert_eq!(app.store.prune_rejected(later, 100).await.unwrap(), 2);
     app.stop().await;
+}
+
+/// The consolidation working set is a cache: a replica that keeps nothing between reports
+/// (budget 0: dropped after each commit, unless its last read left it over half its size)
+/// and reads what each report reaches from the store leaves the same defects, journal and
+/// counts as one that keeps the site, on a simulated fleet (glare, coverage, a layout,
+/// sightings that chain, merge and split).
+async fn working_set_behaves(b: Backend) {
+    let kept = app(b).await;
+    let dropped = spawn_app_tuned(b, |c| c.consolidation_cache_bytes = 0).await;
+    for app in [&kept, &dropped] {
+        let args = pvfleet::simulate::SimulateArgs {
+            url: format!("http://{}", app.addr),
+            token: app.admin.clone(),
+            mqtt_url: None,
+            transport: pvfleet::simulate::Transport::Http,
+            site: "SIM".into(),
+            fleet: pvfleet::eval::FleetArgs {
+                modules: 520,
+                uavs: 2,
+                flights: 2,
+                seed: 5,
+            },
+            no_rtk: false,
+            import_layout: true,
+        };
+        pvfleet::simulate::simulate(&args).await.unwrap();
+    }
+    let a = outcome_of(&kept.store, &kept, "SIM").await;
+    let d = outcome_of(&dropped.store, &dropped, "SIM").await;
+    let n = a["defects"].as_array().unwrap().len();
+    assert!(n >= 20, "{n} defects");
+    assert_eq!(a["defects"], d["defects"]);
+    assert_eq!(a["journal"], d["journal"]);
+    assert_eq!(a["site"], d["site"]);
+    // The one kept its working set, the other holds (almost) nothing: what it held was read
+    // back from the store report by report.
+    let held = |m: String| -> f64 {
+        m.lines()
+            .find_map(|l| l.strip_prefix("pvfleet_consolidation_index_observations "))
+            .unwrap()
+            .trim()
+            .parse()
+            .unwrap()
+    };
+    let (k, r) = (held(kept.metrics().await), held(dropped.metrics().await));
+    let stored = a["site"]["observations"].as_f64().unwrap();
+    assert_eq!(k, stored, "the kept working set holds the site");
+    assert!(r < k / 2.0, "dropped: {r} of {k} held");
+    kept.stop().await;
+    dropped.stop().await;
 }
