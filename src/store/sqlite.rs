@@ -2212,6 +2212,31 @@ impl SiteTx for LiteTx {
     }
 }
 
+/// A [`ReplayRow`] from the columns both replay queries select, in their order.
+fn replay_row(r: &SqliteRow) -> ReplayRow {
+    ReplayRow {
+        consolidation_seq: r.get(0),
+        centroid: LatLon::new(r.get(1), r.get(2)),
+        captured: time(r.get(3)),
+        report_key: r.get(4),
+        detection_id: r.get(5),
+        module_idx: r.get(6),
+        uav: r.get(7),
+        pos_sigma_m: r.get(8),
+        obs_seq: r.get(9),
+    }
+}
+
+/// A [`CoverageRow`] from `consolidation_seq, idx, flight_key, ring`.
+fn coverage_row(r: &SqliteRow) -> CoverageRow {
+    CoverageRow {
+        consolidation_seq: r.get(0),
+        idx: r.get(1),
+        flight_key: r.get(2),
+        ring: super::reports::ring_from_json(&json_col(r.get(3))),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -2240,30 +2265,5 @@ mod tests {
             time_json(Some(us(t))),
             json!("2026-12-13T10:00:00.123456+00:00")
         );
-    }
-}
-
-/// A [`ReplayRow`] from the columns both replay queries select, in their order.
-fn replay_row(r: &SqliteRow) -> ReplayRow {
-    ReplayRow {
-        consolidation_seq: r.get(0),
-        centroid: LatLon::new(r.get(1), r.get(2)),
-        captured: time(r.get(3)),
-        report_key: r.get(4),
-        detection_id: r.get(5),
-        module_idx: r.get(6),
-        uav: r.get(7),
-        pos_sigma_m: r.get(8),
-        obs_seq: r.get(9),
-    }
-}
-
-/// A [`CoverageRow`] from `consolidation_seq, idx, flight_key, ring`.
-fn coverage_row(r: &SqliteRow) -> CoverageRow {
-    CoverageRow {
-        consolidation_seq: r.get(0),
-        idx: r.get(1),
-        flight_key: r.get(2),
-        ring: super::reports::ring_from_json(&json_col(r.get(3))),
     }
 }
