@@ -37,6 +37,10 @@ pub struct Metrics {
     pub index_observations: Gauge,
     /// Estimated heap bytes of those indexes.
     pub index_bytes: Gauge,
+    /// Consolidation working sets dropped (over the memory budget).
+    pub working_set_drops: Counter,
+    /// Stored sightings read back into working sets (components a report reached).
+    pub working_set_reads: Counter,
 }
 
 impl Default for Metrics {
@@ -53,6 +57,8 @@ impl Default for Metrics {
             rate_limited: Family::default(),
             index_observations: Gauge::default(),
             index_bytes: Gauge::default(),
+            working_set_drops: Counter::default(),
+            working_set_reads: Counter::default(),
             registry: Registry::default(),
         };
         registry.register(
@@ -102,8 +108,18 @@ impl Default for Metrics {
         );
         registry.register(
             "consolidation_index_bytes",
-            "Estimated heap bytes of the consolidation indexes (every observation of a cached site stays in memory)",
+            "Estimated heap bytes of the consolidation working sets (bounded by consolidation_cache_mib)",
             m.index_bytes.clone(),
+        );
+        registry.register(
+            "consolidation_working_set_drops",
+            "Consolidation working sets dropped to keep the memory budget",
+            m.working_set_drops.clone(),
+        );
+        registry.register(
+            "consolidation_working_set_reads",
+            "Stored sightings read back into consolidation working sets",
+            m.working_set_reads.clone(),
         );
         Metrics { registry, ..m }
     }

@@ -139,7 +139,8 @@ impl SiteConsolidation {
                 f.seq = self.site.consolidation_seq + self.reports_added;
             }
             let mut fleet = self.fleet.take();
-            self.state.fleets.after_commit(&self.site_id, &mut fleet);
+            let dropped = self.state.fleets.after_commit(&self.site_id, &mut fleet);
+            self.state.metrics.working_set_drops.inc_by(dropped);
             *self.slot = fleet;
         }
         Ok(())
@@ -202,6 +203,7 @@ impl SiteConsolidation {
         let t = Instant::now();
         let read = fleet.load_reach(tx, site_id, &self.site, &batch).await?;
         let t_read = t.elapsed();
+        self.state.metrics.working_set_reads.inc_by(read as u64);
         let t = Instant::now();
         let outcome = fleet
             .clustering

@@ -38,6 +38,11 @@ pub struct SiteFleet {
     pub obs_seq: Vec<i64>,
     /// The same, as a set: what the neighbour search must not read again.
     pub held: HashSet<i64>,
+    /// The search over the store, as far as this set has taken it (a cell read once is
+    /// not read again).
+    pub search: ClosureSearch,
+    /// The site's sightings when this set was made: every later one is held.
+    pub start: i64,
     /// The last consolidation_seq applied.
     pub seq: i64,
     /// The site's sightings in the store when this state was current (the next `obs_seq`).
@@ -66,6 +71,7 @@ impl SiteFleet {
             + self.coverage.heap_bytes()
             + self.obs_seq.len() * 8
             + self.held.capacity() * 9
+            + self.search.heap_bytes()
     }
 
     /// Reads from the store the components `batch` reaches that this set does not hold,
@@ -77,32 +83,32 @@ impl SiteFleet {
         site: &LockedSite,
         batch: &[Sighting],
     ) -> Result<usize, StoreError> {
-        let mut search = ClosureSearch::new(site.eps_m, batch.iter().map(|s| s.at));
-        let mut rows: HashMap<i64, ReplayRow> = HashMap::new();
+        self.search.reach_from(batch.iter().map(|s| s.at));
         loop {
-            let probes = search.probes();
+            let probes = self.search.probes();
             if probes.is_empty() {
                 break;
             }
-            let near = tx.observations_near(site_id, &probes).await?;
-            let fresh: Vec<ReplayRow> = near
-                .into_iter()
-                .filter(|r| !self.held.contains(&r.obs_seq))
-                .collect();
-            search.offer(fresh.iter().map(|r| (r.obs_seq, r.centroid)));
-            for r in fresh {
-                rows.insert(r.obs_seq, r);
-            }
+            let near = tx.observations_near(site_id, &probes, self.start).await?;
+            let held = &self.held;
+            self.search.offer(
+                near.iter()
+                    .filter(|r| !held.contains(&r.obs_seq))
+                    .map(|r| (r.obs_seq, r.centroid)),
+            );
         }
-        let mut found: Vec<ReplayRow> = search
-            .found()
-            .iter()
-            .filter_map(|k| rows.remove(k))
-            .collect();
-        if found.is_empty() {
+        let wanted = self.search.take_found();
+        if wanted.is_empty() {
             return Ok(0);
         }
-        found.sort_by_key(|r| r.obs_seq);
+        let found = tx.observations_by_seq(site_id, &wanted).await?;
+        if found.len() != wanted.len() {
+            return Err(StoreError::Busy(format!(
+                "site {site_id}: {} sightings found near the report but {} read back; retry",
+                wanted.len(),
+                found.len()
+            )));
+        }
         for r in &found {
             self.obs_seq.push(r.obs_seq);
             self.held.insert(r.obs_seq);
@@ -247,7 +253,9 @@ impl FleetCache {
     /// of stored components left, so that a site whose one component is that big does not
     /// read it again on every report), and while the sets together are over it, other
     /// sites' are dropped, least recently used first (a site busy right now is skipped).
-    pub fn after_commit(&self, site_id: &str, fleet: &mut Option<SiteFleet>) {
+    /// Returns how many sets were dropped.
+    pub fn after_commit(&self, site_id: &str, fleet: &mut Option<SiteFleet>) -> u64 {
+        let mut dropped = 0;
         let bytes = fleet.as_ref().map_or(0, SiteFleet::heap_bytes);
         if let Some(f) = fleet.as_ref() {
             if bytes > self.budget_bytes && bytes > 2 * f.loaded_bytes {
@@ -258,6 +266,7 @@ impl FleetCache {
                     "consolidation working set over budget; dropped"
                 );
                 *fleet = None;
+                dropped += 1;
             }
         }
         let mut last = self.last_sizes.lock().expect("fleet size lock");
@@ -267,7 +276,7 @@ impl FleetCache {
         me.used = Some(std::time::Instant::now());
         let mut total: usize = last.values().map(|s| s.bytes).sum();
         if total <= self.budget_bytes {
-            return;
+            return dropped;
         }
         let mut others: Vec<(String, SiteSize)> = last
             .iter()
@@ -286,9 +295,11 @@ impl FleetCache {
             if let Ok(mut g) = slot.try_lock() {
                 *g = None;
                 total -= size.bytes;
+                dropped += 1;
                 last.insert(other, SiteSize::default());
             }
         }
+        dropped
     }
 }
 
@@ -371,6 +382,8 @@ impl SiteFleet {
             clustering: clustering_for(site_id, site)?,
             obs_seq: Vec::new(),
             held: HashSet::new(),
+            search: ClosureSearch::new(site.eps_m),
+            start: site.observation_count,
             seq: site.consolidation_seq,
             observations: site.observation_count,
             loaded_bytes: 0,

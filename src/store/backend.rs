@@ -208,12 +208,20 @@ pub trait SiteTx: Send {
         site_id: &str,
         from_obs_seq: i64,
     ) -> Result<Vec<ReplayRow>, StoreError>;
-    /// The site's observations within each probe's disc (at least; each once, in no
-    /// order): the store's half of [`pvfleet_core::neighbourhood::ClosureSearch`].
+    /// The site's observations before `before_obs_seq` within each probe's disc (at least;
+    /// each once, in no order): the store's half of
+    /// [`pvfleet_core::neighbourhood::ClosureSearch`].
     async fn observations_near(
         &mut self,
         site_id: &str,
         probes: &[Probe],
+        before_obs_seq: i64,
+    ) -> Result<Vec<ReplayRow>, StoreError>;
+    /// These observations of the site (by `obs_seq`), in consolidation order.
+    async fn observations_by_seq(
+        &mut self,
+        site_id: &str,
+        obs_seqs: &[i64],
     ) -> Result<Vec<ReplayRow>, StoreError>;
     /// Inserts a report's observations.
     async fn insert_observations(
@@ -619,8 +627,16 @@ impl SiteTx for AnyTx {
         &mut self,
         site_id: &str,
         probes: &[Probe],
+        before_obs_seq: i64,
     ) -> Result<Vec<ReplayRow>, StoreError> {
-        each_tx!(self, t => t.observations_near(site_id, probes).await)
+        each_tx!(self, t => t.observations_near(site_id, probes, before_obs_seq).await)
+    }
+    async fn observations_by_seq(
+        &mut self,
+        site_id: &str,
+        obs_seqs: &[i64],
+    ) -> Result<Vec<ReplayRow>, StoreError> {
+        each_tx!(self, t => t.observations_by_seq(site_id, obs_seqs).await)
     }
     async fn insert_observations(
         &mut self,

@@ -557,8 +557,17 @@ impl SiteTx for PgTx {
         &mut self,
         site_id: &str,
         probes: &[Probe],
+        before_obs_seq: i64,
     ) -> Result<Vec<ReplayRow>, StoreError> {
-        reports::observations_near(&mut self.0, site_id, probes).await
+        reports::observations_near(&mut self.0, site_id, probes, before_obs_seq).await
+    }
+
+    async fn observations_by_seq(
+        &mut self,
+        site_id: &str,
+        obs_seqs: &[i64],
+    ) -> Result<Vec<ReplayRow>, StoreError> {
+        reports::observations_by_seq(&mut self.0, site_id, obs_seqs).await
     }
 
     async fn insert_observations(
@@ -873,12 +882,15 @@ impl SiteTx for PgTx {
     ) -> Result<Vec<CoverageRow>, StoreError> {
         let col = |k: usize| boxes.iter().map(|b| b[k]).collect::<Vec<f64>>();
         // The box expression is the one report_coverage_box indexes (0011).
+        // Driven from the boxes, one index scan each.
         let rows = sqlx::query(
-            "SELECT consolidation_seq, idx, flight_key, ring FROM report_coverage c
-             WHERE site_id = $1 AND EXISTS (
-                 SELECT 1 FROM UNNEST($2::float8[], $3::float8[], $4::float8[], $5::float8[]) AS b(lat0, lon0, lat1, lon1)
-                 WHERE box(point(c.min_lon, c.min_lat), point(c.max_lon, c.max_lat))
-                       && box(point(b.lon0, b.lat0), point(b.lon1, b.lat1)))",
+            "SELECT DISTINCT ON (c.consolidation_seq, c.idx) c.consolidation_seq, c.idx, c.flight_key, c.ring
+             FROM UNNEST($2::float8[], $3::float8[], $4::float8[], $5::float8[]) AS b(lat0, lon0, lat1, lon1)
+             JOIN report_coverage c
+               ON box(point(c.min_lon, c.min_lat), point(c.max_lon, c.max_lat))
+                  && box(point(b.lon0, b.lat0), point(b.lon1, b.lat1))
+             WHERE c.site_id = $1
+             ORDER BY c.consolidation_seq, c.idx",
         )
         .bind(site_id)
         .bind(col(0))

@@ -217,31 +217,55 @@ fn replay_row(r: &sqlx::postgres::PgRow) -> ReplayRow {
     }
 }
 
-/// The site's observations within each probe's radius (great-circle, PostGIS's sphere), by
-/// the centroid's GiST index; each once, in no particular order.
+/// The site's observations before `before_obs_seq` within each probe's radius
+/// (great-circle, PostGIS's sphere), by the centroid's GiST index; each once, in no order.
 pub async fn observations_near(
     tx: &mut PgConnection,
     site_id: &str,
     probes: &[Probe],
+    before_obs_seq: i64,
 ) -> Result<Vec<ReplayRow>, StoreError> {
     let lat: Vec<f64> = probes.iter().map(|p| p.at.lat_deg).collect();
     let lon: Vec<f64> = probes.iter().map(|p| p.at.lon_deg).collect();
     let radius: Vec<f64> = probes.iter().map(|p| p.radius_m).collect();
     let rows = sqlx::query(
-        "SELECT consolidation_seq, ST_Y(centroid::geometry), ST_X(centroid::geometry), captured_at, report_key, detection_id,
-                module_idx, uav_id, pos_sigma_m, obs_seq
-         FROM observations o
-         WHERE site_id = $1 AND EXISTS (
-             SELECT 1 FROM UNNEST($2::float8[], $3::float8[], $4::float8[]) AS p(lat, lon, r)
-             WHERE ST_DWithin(o.centroid, ST_SetSRID(ST_MakePoint(p.lon, p.lat), 4326)::geography, p.r, false))",
+        // Driven from the probes, one GiST index scan each (a semi-join from the site's
+        // observations would scan all of them).
+        "SELECT DISTINCT ON (o.obs_seq) o.consolidation_seq, ST_Y(o.centroid::geometry), ST_X(o.centroid::geometry),
+                o.captured_at, o.report_key, o.detection_id, o.module_idx, o.uav_id, o.pos_sigma_m, o.obs_seq
+         FROM UNNEST($2::float8[], $3::float8[], $4::float8[]) AS p(lat, lon, r)
+         JOIN observations o
+           ON ST_DWithin(o.centroid, ST_SetSRID(ST_MakePoint(p.lon, p.lat), 4326)::geography, p.r, false)
+         WHERE o.site_id = $1 AND o.obs_seq < $5
+         ORDER BY o.obs_seq",
     )
     .bind(site_id)
     .bind(&lat)
     .bind(&lon)
     .bind(&radius)
+    .bind(before_obs_seq)
     .fetch_all(&mut *tx)
     .await
     .doing("reading the sightings near a report")?;
+    Ok(rows.iter().map(replay_row).collect())
+}
+
+/// These observations of the site (by `obs_seq`), in consolidation order.
+pub async fn observations_by_seq(
+    tx: &mut PgConnection,
+    site_id: &str,
+    obs_seqs: &[i64],
+) -> Result<Vec<ReplayRow>, StoreError> {
+    let rows = sqlx::query(
+        "SELECT consolidation_seq, ST_Y(centroid::geometry), ST_X(centroid::geometry), captured_at, report_key, detection_id,
+                module_idx, uav_id, pos_sigma_m, obs_seq
+         FROM observations WHERE site_id = $1 AND obs_seq = ANY($2) ORDER BY obs_seq",
+    )
+    .bind(site_id)
+    .bind(obs_seqs)
+    .fetch_all(&mut *tx)
+    .await
+    .doing("reading the sightings a report reaches")?;
     Ok(rows.iter().map(replay_row).collect())
 }
 

@@ -1442,6 +1442,7 @@ impl SiteTx for LiteTx {
         &mut self,
         site_id: &str,
         probes: &[Probe],
+        before_obs_seq: i64,
     ) -> Result<Vec<ReplayRow>, StoreError> {
         // A latitude range on (site_id, lat) per probe box, then the exact box test.
         let mut out = Vec::new();
@@ -1452,13 +1453,15 @@ impl SiteTx for LiteTx {
                     "SELECT consolidation_seq, lat, lon, captured_at, report_key, detection_id, module_idx, uav_id,
                             pos_sigma_m, obs_seq
                      FROM observations
-                     WHERE site_id = ?1 AND lat BETWEEN ?2 AND ?4 AND lon BETWEEN ?3 AND ?5",
+                     WHERE site_id = ?1 AND lat BETWEEN ?2 AND ?4 AND lon BETWEEN ?3 AND ?5
+                       AND obs_seq < ?6",
                 )
                 .bind(site_id)
                 .bind(b[0])
                 .bind(b[1])
                 .bind(b[2])
                 .bind(b[3])
+                .bind(before_obs_seq)
                 .fetch_all(&mut *self.tx)
                 .await
                 .doing("reading the sightings near a report")?;
@@ -1470,6 +1473,25 @@ impl SiteTx for LiteTx {
             }
         }
         Ok(out)
+    }
+
+    async fn observations_by_seq(
+        &mut self,
+        site_id: &str,
+        obs_seqs: &[i64],
+    ) -> Result<Vec<ReplayRow>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT consolidation_seq, lat, lon, captured_at, report_key, detection_id, module_idx, uav_id,
+                    pos_sigma_m, obs_seq
+             FROM observations
+             WHERE site_id = ?1 AND obs_seq IN (SELECT value FROM json_each(?2)) ORDER BY obs_seq",
+        )
+        .bind(site_id)
+        .bind(serde_json::to_string(obs_seqs).expect("integers serialise"))
+        .fetch_all(&mut *self.tx)
+        .await
+        .doing("reading the sightings a report reaches")?;
+        Ok(rows.iter().map(replay_row).collect())
     }
 
     async fn insert_observations(

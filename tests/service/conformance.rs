@@ -834,9 +834,9 @@ async fn working_set_behaves(b: Backend) {
             transport: pvfleet::simulate::Transport::Http,
             site: "SIM".into(),
             fleet: pvfleet::eval::FleetArgs {
-                modules: 520,
+                modules: 1040,
                 uavs: 2,
-                flights: 2,
+                flights: 3,
                 seed: 5,
             },
             no_rtk: false,
@@ -851,20 +851,30 @@ async fn working_set_behaves(b: Backend) {
     assert_eq!(a["defects"], d["defects"]);
     assert_eq!(a["journal"], d["journal"]);
     assert_eq!(a["site"], d["site"]);
-    // The one kept its working set, the other holds (almost) nothing: what it held was read
-    // back from the store report by report.
-    let held = |m: String| -> f64 {
+    // The one kept its working set whole; the other dropped its set again and again and
+    // read what each report reached back from the store.
+    let metric = |m: &str, name: &str| -> f64 {
         m.lines()
-            .find_map(|l| l.strip_prefix("pvfleet_consolidation_index_observations "))
-            .unwrap()
+            .find_map(|l| l.strip_prefix(&format!("{name} ")))
+            .unwrap_or_else(|| panic!("no {name}"))
             .trim()
             .parse()
             .unwrap()
     };
-    let (k, r) = (held(kept.metrics().await), held(dropped.metrics().await));
+    let (k, d) = (kept.metrics().await, dropped.metrics().await);
     let stored = a["site"]["observations"].as_f64().unwrap();
-    assert_eq!(k, stored, "the kept working set holds the site");
-    assert!(r < k / 2.0, "dropped: {r} of {k} held");
+    let held = "pvfleet_consolidation_index_observations";
+    let drops = "pvfleet_consolidation_working_set_drops_total";
+    let reads = "pvfleet_consolidation_working_set_reads_total";
+    assert_eq!(
+        metric(&k, held),
+        stored,
+        "the kept working set holds the site"
+    );
+    assert_eq!(metric(&k, drops), 0.0);
+    assert_eq!(metric(&k, reads), 0.0);
+    assert!(metric(&d, drops) >= 3.0, "{}", metric(&d, drops));
+    assert!(metric(&d, reads) > 0.0);
     kept.stop().await;
     dropped.stop().await;
 }

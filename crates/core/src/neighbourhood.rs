@@ -12,9 +12,12 @@
 //!
 //! [`ClosureSearch`] is the pure half of that load: it asks for the ground to read
 //! ([`Probe`]s, a cell at a time, never the same cell twice) and takes what the store
-//! returned, until no sighting within ε of what it found is left unread. The store's half
-//! is a radius query (PostGIS `ST_DWithin` on its GiST index; SQLite a latitude range on
-//! its index, [`Probe::boxes`]).
+//! returned, until no sighting within ε of what it reached is left unread. It lives as long
+//! as the working set: a cell once read is not read again (what the store held there then
+//! is either held now or remembered as not reached, and whatever came later was inserted
+//! into the working set itself), so a report on ground the set covers costs no read. The
+//! store's half is a radius query (PostGIS `ST_DWithin` on its GiST index; SQLite a
+//! latitude range on its index, [`Probe::boxes`]).
 
 use crate::dbscan::hav;
 use crate::geodesy::{LatLon, MEAN_EARTH_RADIUS_M};
@@ -93,15 +96,17 @@ fn radians(p: LatLon) -> [f64; 2] {
     [p.lat_deg.to_radians(), p.lon_deg.to_radians()]
 }
 
-/// A breadth-first search, over ε-links, of the stored sightings a report reaches (see the
-/// module header). Ids are the store's (a site's observation sequence numbers).
+/// A breadth-first search, over ε-links, of the stored sightings the reports of a working
+/// set reach (see the module header). Ids are the store's (a site's observation sequence
+/// numbers).
 #[derive(Debug, Clone)]
 pub struct ClosureSearch {
     /// sin²(ε / 2R): the fleet index's own ε test.
     thr: f64,
     cell_m: f64,
     radius_m: f64,
-    /// Seeds and sightings found: the points whose neighbours must all be read.
+    /// Seeds and sightings found (everything the working set holds): the points whose
+    /// neighbours must all be read.
     reached: HashMap<Cell, Vec<[f64; 2]>>,
     /// Cells probed already, and cells waiting to be.
     probed: HashSet<Cell>,
@@ -113,12 +118,12 @@ pub struct ClosureSearch {
 }
 
 impl ClosureSearch {
-    /// A search from these points (the new report's sightings) at the site's ε.
-    pub fn new(eps_m: f64, seeds: impl IntoIterator<Item = LatLon>) -> Self {
+    /// A search at the site's ε that has reached nothing yet.
+    pub fn new(eps_m: f64) -> Self {
         let eps_rad = eps_m / MEAN_EARTH_RADIUS_M;
         let chord = 2.0 * MEAN_EARTH_RADIUS_M * (eps_rad * 0.5).sin();
         let cell_m = chord * 1.001;
-        let mut s = ClosureSearch {
+        ClosureSearch {
             thr: (eps_rad * 0.5).sin().powi(2),
             cell_m,
             // Any point of a cell is within √3 cells of the probe's centre (itself a point
@@ -131,11 +136,13 @@ impl ClosureSearch {
             unlinked: HashMap::new(),
             seen: HashSet::new(),
             found: Vec::new(),
-        };
-        for p in seeds {
-            s.reach(p);
         }
-        s
+    }
+
+    /// Reaches these points (a new report's sightings, about to be inserted): sightings
+    /// read earlier within ε of them are found at once, and their cells are to be read.
+    pub fn reach_from(&mut self, seeds: impl IntoIterator<Item = LatLon>) {
+        self.expand(seeds.into_iter().map(|p| (None, p)).collect());
     }
 
     fn reach(&mut self, p: LatLon) {
@@ -179,14 +186,14 @@ impl ClosureSearch {
     /// of stored sightings (more than asked for is fine, and repeats are ignored). Sightings
     /// the caller already holds must not be offered: their components are held whole.
     pub fn offer(&mut self, rows: impl IntoIterator<Item = (i64, LatLon)>) {
-        let mut queue: Vec<(i64, LatLon)> = Vec::new();
+        let mut queue: Vec<(Option<i64>, LatLon)> = Vec::new();
         for (id, p) in rows {
             if !self.seen.insert(id) {
                 continue;
             }
             let q = radians(p);
             if self.linked(q) {
-                queue.push((id, p));
+                queue.push((Some(id), p));
             } else {
                 self.unlinked
                     .entry(cell(q, self.cell_m))
@@ -194,9 +201,16 @@ impl ClosureSearch {
                     .push((id, q));
             }
         }
-        // Each sighting reached may link sightings read earlier that were not linked then.
+        self.expand(queue);
+    }
+
+    /// Reaches each queued point (a stored sighting found, or a seed) and, in turn, every
+    /// sighting read earlier that is within ε of it.
+    fn expand(&mut self, mut queue: Vec<(Option<i64>, LatLon)>) {
         while let Some((id, p)) = queue.pop() {
-            self.found.push(id);
+            if let Some(id) = id {
+                self.found.push(id);
+            }
             self.reach(p);
             let q = radians(p);
             let (x, y, z) = cell(q, self.cell_m);
@@ -213,8 +227,10 @@ impl ClosureSearch {
                             let (oid, o) = v[i];
                             if hav(q[0], q[1], o[0], o[1]) <= thr {
                                 v.swap_remove(i);
-                                queue
-                                    .push((oid, LatLon::new(o[0].to_degrees(), o[1].to_degrees())));
+                                queue.push((
+                                    Some(oid),
+                                    LatLon::new(o[0].to_degrees(), o[1].to_degrees()),
+                                ));
                             } else {
                                 i += 1;
                             }
@@ -228,13 +244,24 @@ impl ClosureSearch {
         }
     }
 
-    /// The stored sightings reached so far (ids, unordered): once [`ClosureSearch::probes`]
-    /// is empty, every stored sighting ε-connected to a seed through sightings not held.
-    pub fn found(&self) -> &[i64] {
-        &self.found
+    /// The stored sightings found since the last call (ids, unordered), for the caller to
+    /// read and replay: once [`ClosureSearch::probes`] is empty, every stored sighting
+    /// ε-connected to a seed through sightings the caller did not hold.
+    pub fn take_found(&mut self) -> Vec<i64> {
+        std::mem::take(&mut self.found)
+    }
+
+    /// An estimate of the heap it uses, bytes.
+    pub fn heap_bytes(&self) -> usize {
+        let points: usize = self.reached.values().map(|v| v.len() * 16 + 48).sum();
+        let unlinked: usize = self.unlinked.values().map(|v| v.len() * 24 + 48).sum();
+        points
+            + unlinked
+            + self.probed.capacity() * 25
+            + self.seen.capacity() * 9
+            + self.found.capacity() * 8
     }
 }
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -286,7 +313,10 @@ mod tests {
             .collect();
         stored.push((100, destination(a, 90.0, 0.8 * 25.0 + 1.5)));
         stored.push((101, destination(a, 0.0, 30.0)));
-        let mut s = ClosureSearch::new(1.0, [destination(a, 270.0, 0.6)]);
+        // Read with the first cells, linked to nothing then.
+        stored.push((102, destination(a, 180.0, 1.6)));
+        let mut s = ClosureSearch::new(1.0);
+        s.reach_from([destination(a, 270.0, 0.6)]);
         let mut rounds = 0;
         loop {
             let probes = s.probes();
@@ -296,17 +326,27 @@ mod tests {
             rounds += 1;
             s.offer(answer(&stored, &probes));
         }
-        let mut found = s.found().to_vec();
+        let mut found = s.take_found();
         found.sort();
         assert_eq!(found, (0..26).collect::<Vec<i64>>());
         assert!(rounds > 1);
+        // A later seed next to what the first read remembered finds it without a read.
+        s.reach_from([destination(a, 180.0, 0.9)]);
+        assert_eq!(s.take_found(), [102]);
+        for p in s.probes() {
+            assert!(answer(&stored, &[p]).iter().all(|(id, _)| *id <= 102));
+        }
         // Nothing within reach: nothing found, one round.
-        let mut s = ClosureSearch::new(1.0, [destination(a, 180.0, 10.0)]);
+        let mut s = ClosureSearch::new(1.0);
+        s.reach_from([destination(a, 180.0, 10.0)]);
         let probes = s.probes();
         assert_eq!(probes.len(), 1);
         s.offer(answer(&stored, &probes));
         assert!(s.probes().is_empty());
-        assert!(s.found().is_empty());
+        assert!(s.take_found().is_empty());
+        // Reaching from the same point again reads nothing more.
+        s.reach_from([destination(a, 180.0, 10.0)]);
+        assert!(s.probes().is_empty());
     }
 
     #[test]
@@ -317,7 +357,8 @@ mod tests {
             (1, destination(a, 90.0, 0.9)),
             (2, destination(a, 90.0, 1.8)),
         ];
-        let mut s = ClosureSearch::new(1.0, [a]);
+        let mut s = ClosureSearch::new(1.0);
+        s.reach_from([a]);
         loop {
             let probes = s.probes();
             if probes.is_empty() {
@@ -326,7 +367,7 @@ mod tests {
             // The store answers in any order.
             s.offer(answer(&stored, &probes).into_iter().rev());
         }
-        let mut found = s.found().to_vec();
+        let mut found = s.take_found();
         found.sort();
         assert_eq!(found, [1, 2]);
     }

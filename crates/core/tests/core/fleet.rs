@@ -493,6 +493,7 @@ struct WorkingSet {
     clustering: FleetClustering,
     global: Vec<usize>,
     held: HashSet<usize>,
+    search: ClosureSearch,
 }
 
 fn working_set(split: bool) -> WorkingSet {
@@ -511,6 +512,7 @@ fn working_set(split: bool) -> WorkingSet {
         clustering,
         global: Vec::new(),
         held: HashSet::new(),
+        search: ClosureSearch::new(1.0),
     }
 }
 
@@ -598,7 +600,8 @@ proptest! {
                 ws = working_set(split);
             }
             // Load what the report reaches and the replica does not hold.
-            let mut search = ClosureSearch::new(1.0, batch.iter().map(|s| s.at));
+            let search = &mut ws.search;
+            search.reach_from(batch.iter().map(|s| s.at));
             loop {
                 let probes = search.probes();
                 if probes.is_empty() {
@@ -615,7 +618,7 @@ proptest! {
                     .collect();
                 search.offer(rows);
             }
-            let mut found: Vec<usize> = search.found().iter().map(|&g| g as usize).collect();
+            let mut found: Vec<usize> = search.take_found().iter().map(|&g| g as usize).collect();
             found.sort_unstable();
             let mut i = 0;
             while i < found.len() {
