@@ -47,9 +47,11 @@ pub struct SiteFleet {
     pub seq: i64,
     /// The site's sightings in the store when this state was current (the next `obs_seq`).
     pub observations: i64,
-    /// The heap right after the largest read of stored components since this set was
-    /// made, bytes: a set holding a big component is not dropped just to read it again.
-    pub loaded_bytes: usize,
+    /// The most sightings one read of stored components brought in since this set was made:
+    /// a set holding a big component is not dropped just to read it again.
+    pub largest_read: usize,
+    /// The last exact heap measurement: `(sightings held, bytes)`.
+    measured: std::cell::Cell<(usize, usize)>,
     /// The site's module layout, when it has one (observations snap to its modules).
     pub layout: Option<Arc<ModuleLayout>>,
     /// Whether sightings link only on the same module.
@@ -72,6 +74,20 @@ impl SiteFleet {
             + self.obs_seq.len() * 8
             + self.held.capacity() * 9
             + self.search.heap_bytes()
+    }
+
+    /// [`SiteFleet::heap_bytes`] measured again only when the set grew by an eighth (or
+    /// shrank) since the last measurement, and scaled in between: the exact figure walks
+    /// every sighting, and this runs after every commit.
+    pub fn heap_estimate(&self) -> usize {
+        let n = self.clustering.len() + self.coverage.len();
+        let (m, bytes) = self.measured.get();
+        if m == 0 || n < m || n > m + m / 8 {
+            let bytes = self.heap_bytes();
+            self.measured.set((n, bytes));
+            return bytes;
+        }
+        bytes * n / m
     }
 
     /// Reads from the store the components `batch` reaches that this set does not hold,
@@ -114,7 +130,7 @@ impl SiteFleet {
             self.held.insert(r.obs_seq);
         }
         replay(&mut self.clustering, &found, site);
-        self.loaded_bytes = self.loaded_bytes.max(self.heap_bytes());
+        self.largest_read = self.largest_read.max(found.len());
         Ok(found.len())
     }
 
@@ -235,7 +251,7 @@ impl FleetCache {
             if let Ok(g) = slot.try_lock() {
                 let e = last.entry(site).or_default();
                 e.observations = g.as_ref().map_or(0, |f| f.clustering.len());
-                e.bytes = g.as_ref().map_or(0, SiteFleet::heap_bytes);
+                e.bytes = g.as_ref().map_or(0, SiteFleet::heap_estimate);
             }
         }
         last.values()
@@ -249,16 +265,17 @@ impl FleetCache {
     }
 
     /// Keeps the budget after a commit put `fleet` back for `site_id`: a working set over
-    /// the budget on its own is dropped (unless it is no more than twice what its last read
-    /// of stored components left, so that a site whose one component is that big does not
-    /// read it again on every report), and while the sets together are over it, other
-    /// sites' are dropped, least recently used first (a site busy right now is skipped).
+    /// the budget on its own is dropped (unless it holds no more than twice the sightings of
+    /// its largest read of stored components, so that a site whose one component is that big
+    /// does not read it again on every report), and while the sets together are over it,
+    /// other sites' are dropped, least recently used first (a site busy right now is
+    /// skipped).
     /// Returns how many sets were dropped.
     pub fn after_commit(&self, site_id: &str, fleet: &mut Option<SiteFleet>) -> u64 {
         let mut dropped = 0;
-        let bytes = fleet.as_ref().map_or(0, SiteFleet::heap_bytes);
+        let bytes = fleet.as_ref().map_or(0, SiteFleet::heap_estimate);
         if let Some(f) = fleet.as_ref() {
-            if bytes > self.budget_bytes && bytes > 2 * f.loaded_bytes {
+            if bytes > self.budget_bytes && f.clustering.len() > 2 * f.largest_read {
                 tracing::debug!(
                     site_id,
                     bytes,
@@ -271,7 +288,7 @@ impl FleetCache {
         }
         let mut last = self.last_sizes.lock().expect("fleet size lock");
         let me = last.entry(site_id.to_string()).or_default();
-        me.bytes = fleet.as_ref().map_or(0, SiteFleet::heap_bytes);
+        me.bytes = fleet.as_ref().map_or(0, SiteFleet::heap_estimate);
         me.observations = fleet.as_ref().map_or(0, |f| f.clustering.len());
         me.used = Some(std::time::Instant::now());
         let mut total: usize = last.values().map(|s| s.bytes).sum();
@@ -386,7 +403,8 @@ impl SiteFleet {
             start: site.observation_count,
             seq: site.consolidation_seq,
             observations: site.observation_count,
-            loaded_bytes: 0,
+            largest_read: 0,
+            measured: Default::default(),
             layout,
             module_aware: site.module_aware,
             split: site.split,

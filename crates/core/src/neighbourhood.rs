@@ -96,6 +96,11 @@ fn radians(p: LatLon) -> [f64; 2] {
     [p.lat_deg.to_radians(), p.lon_deg.to_radians()]
 }
 
+/// Cells waiting beyond which [`ClosureSearch::probes`] groups them.
+pub const GROUP_ABOVE: usize = 32;
+/// Cells per side of a probe group.
+pub const GROUP_CELLS: i64 = 8;
+
 /// A breadth-first search, over ε-links, of the stored sightings the reports of a working
 /// set reach (see the module header). Ids are the store's (a site's observation sequence
 /// numbers).
@@ -171,15 +176,43 @@ impl ClosureSearch {
         false
     }
 
-    /// The ground still to read; empty when the search is done. Each cell is asked for once.
+    /// The ground still to read; empty when the search is done. Each cell is asked for once:
+    /// one disc per cell, or, when many cells wait (a big report on ground not read yet),
+    /// one disc per group of [`GROUP_CELLS`]³ cells holding every waiting cell's disc, so
+    /// that a 10,000-sighting flight costs hundreds of index scans, not thousands.
     pub fn probes(&mut self) -> Vec<Probe> {
-        self.pending
-            .drain(..)
-            .map(|(_, at)| Probe {
+        if self.pending.len() <= GROUP_ABOVE {
+            return self
+                .pending
+                .drain(..)
+                .map(|(_, at)| Probe {
+                    at,
+                    radius_m: self.radius_m,
+                })
+                .collect();
+        }
+        let mut groups: HashMap<Cell, (LatLon, f64)> = HashMap::new();
+        let k = GROUP_CELLS;
+        for (c, at) in self.pending.drain(..) {
+            let g = (c.0.div_euclid(k), c.1.div_euclid(k), c.2.div_euclid(k));
+            let e = groups.entry(g).or_insert((at, 0.0));
+            // The group's disc holds this cell's: its centre's distance to the cell's point
+            // plus the cell's own radius.
+            e.1 = e.1.max(crate::geodesy::haversine_m(e.0, at));
+        }
+        let mut out: Vec<Probe> = groups
+            .into_values()
+            .map(|(at, spread)| Probe {
                 at,
-                radius_m: self.radius_m,
+                radius_m: (spread + self.radius_m) * 1.001 + 0.01,
             })
-            .collect()
+            .collect();
+        out.sort_by(|a, b| {
+            (a.at.lat_deg, a.at.lon_deg)
+                .partial_cmp(&(b.at.lat_deg, b.at.lon_deg))
+                .unwrap_or(std::cmp::Ordering::Equal)
+        });
+        out
     }
 
     /// Takes what the store returned for the last [`ClosureSearch::probes`]: `(id, where)`
@@ -347,6 +380,67 @@ mod tests {
         // Reaching from the same point again reads nothing more.
         s.reach_from([destination(a, 180.0, 10.0)]);
         assert!(s.probes().is_empty());
+    }
+
+    /// Every stored sighting ε-connected to a seed, by brute force.
+    fn closure(stored: &[(i64, LatLon)], seeds: &[LatLon], eps: f64) -> Vec<i64> {
+        let mut reached: Vec<LatLon> = seeds.to_vec();
+        let mut found: Vec<i64> = Vec::new();
+        loop {
+            let before = found.len();
+            for (id, p) in stored {
+                if !found.contains(id) && reached.iter().any(|q| haversine_m(*p, *q) <= eps * 0.999)
+                {
+                    found.push(*id);
+                    reached.push(*p);
+                }
+            }
+            if found.len() == before {
+                break;
+            }
+        }
+        found.sort();
+        found
+    }
+
+    #[test]
+    fn many_seeds_are_read_in_groups_and_reach_what_single_cells_reach() {
+        let a = LatLon::new(49.4, 26.98);
+        // 400 stored sightings on a 0.9 m-pitch lattice with gaps, 200 seeds over it.
+        let mut stored = Vec::new();
+        for i in 0..20 {
+            for j in 0..20 {
+                if (i * 7 + j * 3) % 5 != 0 {
+                    let p = destination(destination(a, 90.0, 0.9 * i as f64), 0.0, 1.4 * j as f64);
+                    stored.push(((i * 20 + j) as i64, p));
+                }
+            }
+        }
+        let seeds: Vec<LatLon> = (0..200)
+            .map(|k| {
+                destination(
+                    destination(a, 90.0, 0.17 * k as f64),
+                    0.0,
+                    0.13 * (k % 37) as f64,
+                )
+            })
+            .collect();
+        let mut s = ClosureSearch::new(1.0);
+        s.reach_from(seeds.iter().copied());
+        let mut probes_asked = 0;
+        loop {
+            let probes = s.probes();
+            if probes.is_empty() {
+                break;
+            }
+            probes_asked += probes.len();
+            s.offer(answer(&stored, &probes));
+        }
+        assert!(probes_asked < 200, "{probes_asked} probes for 200 seeds");
+        let mut found = s.take_found();
+        found.sort();
+        assert_eq!(found, closure(&stored, &seeds, 1.0));
+        assert!(!found.is_empty());
     }
 
     #[test]
