@@ -882,14 +882,15 @@ impl SiteTx for PgTx {
     ) -> Result<Vec<CoverageRow>, StoreError> {
         let col = |k: usize| boxes.iter().map(|b| b[k]).collect::<Vec<f64>>();
         // The box expression is the one report_coverage_box indexes (0011).
-        // Driven from the boxes, one index scan each.
+        // Driven from the boxes, one index scan each; the site is written so that the
+        // primary key cannot serve it (see `observations_near`).
         let rows = sqlx::query(
             "SELECT DISTINCT ON (c.consolidation_seq, c.idx) c.consolidation_seq, c.idx, c.flight_key, c.ring
              FROM UNNEST($2::float8[], $3::float8[], $4::float8[], $5::float8[]) AS b(lat0, lon0, lat1, lon1)
              JOIN report_coverage c
                ON box(point(c.min_lon, c.min_lat), point(c.max_lon, c.max_lat))
                   && box(point(b.lon0, b.lat0), point(b.lon1, b.lat1))
-             WHERE c.site_id = $1
+             WHERE coalesce(c.site_id, '') = $1
              ORDER BY c.consolidation_seq, c.idx",
         )
         .bind(site_id)

@@ -230,13 +230,17 @@ pub async fn observations_near(
     let radius: Vec<f64> = probes.iter().map(|p| p.radius_m).collect();
     let rows = sqlx::query(
         // Driven from the probes, one GiST index scan each (a semi-join from the site's
-        // observations would scan all of them).
+        // observations would scan all of them). The site and the history bound are written so
+        // that no btree index can serve them: with statistics a little stale (a site growing
+        // fast) the planner ANDed the primary key's range `obs_seq < $5`, estimated at 99
+        // rows and in fact the whole site, into every probe (200 ms a report in the soak).
+        // The bound is a filter on the GiST's few rows.
         "SELECT DISTINCT ON (o.obs_seq) o.consolidation_seq, ST_Y(o.centroid::geometry), ST_X(o.centroid::geometry),
                 o.captured_at, o.report_key, o.detection_id, o.module_idx, o.uav_id, o.pos_sigma_m, o.obs_seq
          FROM UNNEST($2::float8[], $3::float8[], $4::float8[]) AS p(lat, lon, r)
          JOIN observations o
            ON ST_DWithin(o.centroid, ST_SetSRID(ST_MakePoint(p.lon, p.lat), 4326)::geography, p.r, false)
-         WHERE o.site_id = $1 AND o.obs_seq < $5
+         WHERE coalesce(o.site_id, '') = $1 AND o.obs_seq + 0 < $5
          ORDER BY o.obs_seq",
     )
     .bind(site_id)

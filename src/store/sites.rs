@@ -293,21 +293,28 @@ pub async fn scada_summary(
     site_id: &str,
 ) -> Result<Option<ScadaSummary>, StoreError> {
     use sqlx::Row;
+    // One pass over the site's live defects, grouped, instead of a scan per figure (a
+    // poller asks every few seconds, and a site holds hundreds of thousands of defects).
     let q = format!(
-        "SELECT s.alarm_seq,
-            (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}),
-            (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN} AND d.coa = 1),
-            (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN} AND d.coa = 2),
-            (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN} AND d.coa = 3),
-            COALESCE((SELECT jsonb_object_agg(class, n) FROM (SELECT d.class, count(*) AS n FROM defects d
-                WHERE d.site_id = s.site_id AND {OPEN} GROUP BY d.class) x), '{{}}'),
-            (SELECT max(d.temp_peak_c) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}),
-            (SELECT max(d.delta_t_k) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}),
-            COALESCE((SELECT sum(d.power_loss_fraction) * s.module_power_w / 1000.0 FROM defects d WHERE d.site_id = s.site_id AND {OPEN}), 0),
+        "WITH g AS (
+            SELECT d.class, d.evidence_state, d.coa, ({OPEN}) AS open, count(*) AS n,
+                   max(d.temp_peak_c) AS t, max(d.delta_t_k) AS dt, sum(d.power_loss_fraction) AS loss
+            FROM defects d WHERE d.site_id = $1 AND d.merged_into IS NULL
+            GROUP BY 1, 2, 3, 4)
+         SELECT s.alarm_seq,
+            COALESCE((SELECT sum(n) FROM g WHERE open), 0)::bigint,
+            COALESCE((SELECT sum(n) FROM g WHERE open AND coa = 1), 0)::bigint,
+            COALESCE((SELECT sum(n) FROM g WHERE open AND coa = 2), 0)::bigint,
+            COALESCE((SELECT sum(n) FROM g WHERE open AND coa = 3), 0)::bigint,
+            COALESCE((SELECT jsonb_object_agg(class, n) FROM (SELECT class, sum(n)::bigint AS n FROM g
+                WHERE open GROUP BY class) x), '{{}}'),
+            (SELECT max(t) FROM g WHERE open),
+            (SELECT max(dt) FROM g WHERE open),
+            COALESCE((SELECT sum(loss) FROM g WHERE open) * s.module_power_w / 1000.0, 0),
             (SELECT max(d.updated_at) FROM defects d WHERE d.site_id = s.site_id),
             extract(epoch FROM now())::bigint,
-            COALESCE((SELECT jsonb_object_agg(evidence_state, n) FROM (SELECT d.evidence_state, count(*) AS n
-                FROM defects d WHERE d.site_id = s.site_id AND d.merged_into IS NULL GROUP BY d.evidence_state) x), '{{}}')
+            COALESCE((SELECT jsonb_object_agg(evidence_state, n) FROM (SELECT evidence_state, sum(n)::bigint AS n
+                FROM g GROUP BY evidence_state) x), '{{}}')
          FROM sites s WHERE s.site_id = $1"
     );
     let Some(r) = sqlx::query(sqlx::AssertSqlSafe(q))
