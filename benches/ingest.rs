@@ -3,7 +3,8 @@
 //!
 //! Run through `scripts/bench/ingest` (it starts a durable private PostgreSQL and a private
 //! Mosquitto and sets PVBENCH_DATABASE_URL / PVBENCH_MQTT_URL). Prints markdown rows.
-//! `PVBENCH_EXACT_DBSCAN=1` runs the sites without the statistical split (the anchor).
+//! `PVBENCH_EXACT_DBSCAN=1` runs the sites without the statistical split (the anchor);
+//! `PVBENCH_CACHE_MIB` sets the consolidation working-set budget (default 16 MiB).
 
 use pvfleet::admin::{create_site, create_token, register_uav, TokenRequest};
 use pvfleet::auth::{Principal, Role};
@@ -322,6 +323,11 @@ async fn main() {
         // limits (on by default since the hardening issue) answered 429 and broke the run.
         rate_limit_per_ip: Some(0),
         rate_limit_per_token: Some(0),
+        // PVBENCH_CACHE_MIB: the consolidation working-set budget (a large one holds the
+        // whole site, as the design before the working set did: the anchor).
+        consolidation_cache_mib: std::env::var("PVBENCH_CACHE_MIB")
+            .ok()
+            .map(|v| v.parse().expect("PVBENCH_CACHE_MIB is MiB")),
         ..Default::default()
     })
     .unwrap();

@@ -47,9 +47,9 @@ pub struct SiteFleet {
     pub seq: i64,
     /// The site's sightings in the store when this state was current (the next `obs_seq`).
     pub observations: i64,
-    /// The most sightings one read of stored components brought in since this set was made:
-    /// a set holding a big component is not dropped just to read it again.
-    pub largest_read: usize,
+    /// Sightings read from the store into this set since it was made: a set filled mostly
+    /// by reads is not dropped only to read the same components again (thrashing).
+    pub read_total: usize,
     /// The last exact heap measurement: `(sightings held, bytes)`.
     measured: std::cell::Cell<(usize, usize)>,
     /// The site's module layout, when it has one (observations snap to its modules).
@@ -130,7 +130,7 @@ impl SiteFleet {
             self.held.insert(r.obs_seq);
         }
         replay(&mut self.clustering, &found, site);
-        self.largest_read = self.largest_read.max(found.len());
+        self.read_total += found.len();
         Ok(found.len())
     }
 
@@ -265,9 +265,9 @@ impl FleetCache {
     }
 
     /// Keeps the budget after a commit put `fleet` back for `site_id`: a working set over
-    /// the budget on its own is dropped (unless it holds no more than twice the sightings of
-    /// its largest read of stored components, so that a site whose one component is that big
-    /// does not read it again on every report), and while the sets together are over it,
+    /// the budget on its own is dropped (unless half of it or more was read from the store
+    /// since it was made: dropping it would only read the same hot components again on the
+    /// next reports, so such a set outgrows the budget), and while the sets together are over it,
     /// other sites' are dropped, least recently used first (a site busy right now is
     /// skipped).
     /// Returns how many sets were dropped.
@@ -275,7 +275,7 @@ impl FleetCache {
         let mut dropped = 0;
         let bytes = fleet.as_ref().map_or(0, SiteFleet::heap_estimate);
         if let Some(f) = fleet.as_ref() {
-            if bytes > self.budget_bytes && f.clustering.len() > 2 * f.largest_read {
+            if bytes > self.budget_bytes && f.clustering.len() > 2 * f.read_total {
                 tracing::debug!(
                     site_id,
                     bytes,
@@ -403,7 +403,7 @@ impl SiteFleet {
             start: site.observation_count,
             seq: site.consolidation_seq,
             observations: site.observation_count,
-            largest_read: 0,
+            read_total: 0,
             measured: Default::default(),
             layout,
             module_aware: site.module_aware,
