@@ -267,7 +267,8 @@ impl FleetCache {
     /// Keeps the budget after a commit put `fleet` back for `site_id`: a working set over
     /// the budget on its own is dropped (unless half of it or more was read from the store
     /// since it was made: dropping it would only read the same hot components again on the
-    /// next reports, so such a set outgrows the budget), and while the sets together are over it,
+    /// next reports, so such a set may grow to four times the budget), and while the sets
+    /// together are over it,
     /// other sites' are dropped, least recently used first (a site busy right now is
     /// skipped).
     /// Returns how many sets were dropped.
@@ -275,7 +276,8 @@ impl FleetCache {
         let mut dropped = 0;
         let bytes = fleet.as_ref().map_or(0, SiteFleet::heap_estimate);
         if let Some(f) = fleet.as_ref() {
-            if bytes > self.budget_bytes && f.clustering.len() > 2 * f.read_total {
+            let mostly_live = f.clustering.len() > 2 * f.read_total;
+            if bytes > self.budget_bytes && (mostly_live || bytes > 4 * self.budget_bytes) {
                 tracing::debug!(
                     site_id,
                     bytes,
