@@ -175,7 +175,7 @@ pub struct FleetClustering {
 
 /// The cell of `p` ([lat, lon] radians) in a grid over 3-D unit vectors scaled to the mean
 /// Earth radius, cells `cell_m` metres wide: no seam at the antimeridian, none at the poles.
-fn unit_vector_cell(p: [f64; 2], cell_m: f64) -> (i64, i64, i64) {
+pub(crate) fn unit_vector_cell(p: [f64; 2], cell_m: f64) -> (i64, i64, i64) {
     let (sl, cl) = p[0].sin_cos();
     let (sg, cg) = p[1].sin_cos();
     let r = MEAN_EARTH_RADIUS_M / cell_m;

@@ -76,17 +76,9 @@ impl Probe {
     }
 }
 
-/// The grid cell of `p` ([lat, lon] radians) over 3-D unit vectors, cells `cell_m` wide (as
-/// the fleet index keys its cells: no seam at the antimeridian, none at the poles).
+/// The grid cell of `p` ([lat, lon] radians), as the fleet index keys its cells.
 fn cell(p: [f64; 2], cell_m: f64) -> (i64, i64, i64) {
-    let (sl, cl) = p[0].sin_cos();
-    let (sg, cg) = p[1].sin_cos();
-    let r = MEAN_EARTH_RADIUS_M / cell_m;
-    (
-        (r * cl * cg).floor() as i64,
-        (r * cl * sg).floor() as i64,
-        (r * sl).floor() as i64,
-    )
+    crate::fleet::unit_vector_cell(p, cell_m)
 }
 
 /// A cell of the search's grid.
