@@ -210,7 +210,6 @@ impl SiteConsolidation {
             .insert_report(&batch, consolidation_seq as u64);
         for k in 0..batch.len() as i64 {
             fleet.obs_seq.push(base + k);
-            fleet.held.insert(base + k);
         }
         fleet.observations += batch.len() as i64;
         self.state

@@ -36,7 +36,9 @@ pub struct SiteFleet {
     pub clustering: FleetClustering,
     /// The store's `obs_seq` of each held sighting, by local index.
     pub obs_seq: Vec<i64>,
-    /// The same, as a set: what the neighbour search must not read again.
+    /// The sightings from before `start` read into this set: what the neighbour search must
+    /// not read again (it reads only history before `start`, so later sightings, all held,
+    /// need no entry).
     pub held: HashSet<i64>,
     /// The search over the store, as far as this set has taken it (a cell read once is
     /// not read again).
