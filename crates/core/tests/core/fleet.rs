@@ -248,6 +248,34 @@ fn batch_split(all: &[Sighting], params: DbscanParams) -> Vec<u32> {
     pvfleet_core::fleet::batch_partition(all, params, Some(&SplitParams::default())).unwrap()
 }
 
+/// Report `r`'s sightings: each `(centre, bearing, distance, module half)` scattered around
+/// one of `centres`, two modules per centre (the group when `module_aware`).
+fn report_around(
+    centres: &[LatLon],
+    r: usize,
+    pts: &[(usize, f64, f64, u32)],
+    module_aware: bool,
+    sigma_m: f64,
+) -> Vec<Sighting> {
+    pts.iter()
+        .enumerate()
+        .map(|(d, &(c, b, dist, m))| {
+            let module = c as u32 * 2 + m;
+            Sighting {
+                at: destination(centres[c], b, dist),
+                key: key(r, d),
+                group: if module_aware {
+                    module
+                } else {
+                    pvfleet_core::fleet::NO_GROUP
+                },
+                module: Some(module),
+                sigma_m,
+            }
+        })
+        .collect()
+}
+
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(60))]
 
@@ -269,20 +297,7 @@ proptest! {
         let mut all: Vec<Sighting> = Vec::new();
         let mut ever: HashSet<String> = HashSet::new();
         for (r, pts) in reports.iter().enumerate() {
-            let batch: Vec<Sighting> = pts
-                .iter()
-                .enumerate()
-                .map(|(d, &(c, b, dist, m))| {
-                    let module = c as u32 * 2 + m;
-                    Sighting {
-                        at: destination(centres[c], b, dist),
-                        key: key(r, d),
-                        group: if module_aware { module } else { pvfleet_core::fleet::NO_GROUP },
-                        module: Some(module),
-                        sigma_m: sigma,
-                    }
-                })
-                .collect();
+            let batch = report_around(&centres, r, pts, module_aware, sigma);
             let before_live: HashSet<String> = fleet.live_defects().map(String::from).collect();
             let out = fleet.insert_sightings(&batch);
             all.extend(batch.iter().cloned());
@@ -582,20 +597,7 @@ proptest! {
         // The store: every sighting so far, with the report it came in.
         let mut stored: Vec<(usize, Sighting)> = Vec::new();
         for (r, (pts, drop_first)) in reports.iter().enumerate() {
-            let batch: Vec<Sighting> = pts
-                .iter()
-                .enumerate()
-                .map(|(d, &(c, b, dist, m))| {
-                    let module = c as u32 * 2 + m;
-                    Sighting {
-                        at: destination(centres[c], b, dist),
-                        key: key(r, d),
-                        group: if module_aware { module } else { pvfleet_core::fleet::NO_GROUP },
-                        module: Some(module),
-                        sigma_m: 0.25,
-                    }
-                })
-                .collect();
+            let batch = report_around(&centres, r, pts, module_aware, 0.25);
             if *drop_first {
                 ws = working_set(split);
             }
