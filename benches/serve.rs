@@ -238,14 +238,24 @@ async fn main() {
     // Exports.
     let mut export_rows = Vec::new();
     let mut times = std::collections::HashMap::new();
+    // PVBENCH_ONLY=kml (a format): that export alone, run PVBENCH_REPEAT times (default 3),
+    // and its anchor; no list rounds. For profiling one writer.
+    let only = std::env::var("PVBENCH_ONLY").ok();
+    let repeat: usize = std::env::var("PVBENCH_REPEAT")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(3);
     for format in ["geojson", "kml", "kmz"] {
+        if only.as_deref().is_some_and(|o| o != format) {
+            continue;
+        }
         for site in ["SMALL", "BIG"] {
             let url = format!("http://{addr}/api/v1/sites/{site}/defects.{format}");
             fetch(&http, &url, &viewer).await; // warm
             let mut secs = Vec::new();
             let mut bytes = 0;
             let mut peak = 0;
-            for _ in 0..3 {
+            for _ in 0..repeat {
                 let before = LIVE.load(Ordering::Relaxed);
                 PEAK.store(before, Ordering::Relaxed);
                 let (b, s) = fetch(&http, &url, &viewer).await;
@@ -277,6 +287,9 @@ async fn main() {
     let mut anchor_rows = Vec::new();
     let mut ratios = Vec::new();
     for (format, driver, ext) in [("kml", "KML", "kml"), ("geojson", "GeoJSON", "geojson")] {
+        if !times.contains_key(&(format, "BIG")) {
+            continue;
+        }
         let runs: Vec<(f64, u64)> = (0..3)
             .map(|_| ogr2ogr(driver, &pg, "BIG", &format!("{out_dir}/ogr.{ext}")))
             .collect();
@@ -335,7 +348,7 @@ async fn main() {
     ];
     let mut list_rows = Vec::new();
     let mut all = Vec::new();
-    for (what, q) in &queries {
+    for (what, q) in queries.iter().filter(|_| only.is_none()) {
         let mut lat = Vec::new();
         for _ in 0..60 {
             // Each round walks five pages with the cursor.
@@ -397,12 +410,14 @@ async fn main() {
     for r in &list_rows {
         println!("{r}");
     }
-    println!(
-        "| **all** | | {} | {:.1} | **{:.1}** |",
-        all.len(),
-        pct(&all, 0.5),
-        pct(&all, 0.99)
-    );
+    if !all.is_empty() {
+        println!(
+            "| **all** | | {} | {:.1} | **{:.1}** |",
+            all.len(),
+            pct(&all, 0.5),
+            pct(&all, 0.99)
+        );
+    }
     let _ = tx.send(());
     let _ = server_task.await;
 }

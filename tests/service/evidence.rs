@@ -205,7 +205,7 @@ async fn evidence_behaves(b: Backend) {
             &app.admin,
         )
         .await;
-    assert!(kml.contains("<Data name=\"evidence_state\"><value>confirmed</value></Data>"));
+    assert!(kml.contains("<SimpleData name=\"evidence_state\">confirmed</SimpleData>"));
 
     // SCADA: the glare's alarm was cleared when it turned transient; the blink, transient
     // from its first sighting, never alarmed; the defect's confirmation is an update.

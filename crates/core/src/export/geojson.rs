@@ -23,13 +23,19 @@ use std::io::{self, Write};
 pub struct GeoJsonWriter<W: Write> {
     out: W,
     count: u64,
+    /// One structured field's JSON text, reused.
+    json: String,
 }
 
 impl<W: Write> GeoJsonWriter<W> {
     /// Starts the collection.
     pub fn new(mut out: W) -> io::Result<Self> {
         out.write_all(b"{\"type\":\"FeatureCollection\",\"features\":[")?;
-        Ok(Self { out, count: 0 })
+        Ok(Self {
+            out,
+            count: 0,
+            json: String::new(),
+        })
     }
 
     /// Writes one defect as a Feature. Written directly (keys in serde_json's sorted order,
@@ -45,6 +51,7 @@ impl<W: Write> GeoJsonWriter<W> {
         out.write_all(b",\"properties\":{")?;
         let mut first = true;
         let mut result = Ok(());
+        let json = &mut self.json;
         for_each_field(d, |k, v| {
             if result.is_err() {
                 return;
@@ -66,6 +73,11 @@ impl<W: Write> GeoJsonWriter<W> {
                     Field::Int(n) => write!(out, "{n}")?,
                     Field::Null => out.write_all(b"null")?,
                     Field::Json(v) => serde_json::to_writer(&mut *out, &v)?,
+                    other => {
+                        json.clear();
+                        other.push_json(json);
+                        out.write_all(json.as_bytes())?;
+                    }
                 }
                 Ok(())
             })();

@@ -8,7 +8,7 @@
 //! `http`, `https`, `gs` and `s3` URLs; anything else (`javascript:` above all) is shown as
 //! text.
 
-use super::{for_each_field, push_escaped, round_deg, xml_escape, Field};
+use super::{for_each_field, push_deg, push_escaped, push_u64, xml_escape, Field};
 use crate::geodesy::LatLon;
 use crate::merge::DefectSummary;
 use crate::taxonomy::ClassOfAbnormality;
@@ -35,7 +35,7 @@ pub struct KmlDocWriter<W: Write> {
     out: W,
     count: u64,
     /// One Placemark's text, reused.
-    buf: String,
+    buf: Buffers,
 }
 
 /// KML colours are aabbggrr.
@@ -60,49 +60,59 @@ pub fn is_linkable(url: &str) -> bool {
         && !url.chars().any(|c| c.is_control() || c.is_whitespace())
 }
 
-fn plural(n: u32, what: &str) -> String {
-    if n == 1 {
-        format!("1 {what}")
-    } else {
-        format!("{n} {what}s")
-    }
-}
-
-/// The description: an HTML fragment (escaped again by the XML writer, as KML requires).
-fn description(d: &DefectSummary) -> String {
-    let mut h = format!(
-        "<b>{}</b> ({}), severity {} (CoA {})<br/>confidence max {:.2}, mean {:.2}; {}, {}, {}",
-        xml_escape(d.class.name()),
-        xml_escape(&d.label),
+/// Appends the description: an HTML fragment in a CDATA section (text in it escaped once,
+/// as HTML; the section needs no second escaping, and `]]>` cannot occur in escaped text).
+fn push_description(out: &mut String, d: &DefectSummary) {
+    out.push_str("<b>");
+    push_escaped(out, d.class.name());
+    out.push_str("</b> (");
+    push_escaped(out, &d.label);
+    let _ = write!(
+        out,
+        "), severity {} (CoA {})<br/>confidence max {:.2}, mean {:.2}; ",
         d.coa.severity(),
         d.coa.number(),
         d.conf_max,
         d.conf_mean,
-        plural(d.observation_count, "observation"),
-        plural(d.flight_count, "flight"),
-        plural(d.uav_count, "UAV"),
     );
+    for (i, (n, what)) in [
+        (d.observation_count, "observation"),
+        (d.flight_count, "flight"),
+        (d.uav_count, "UAV"),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        if i > 0 {
+            out.push_str(", ");
+        }
+        push_u64(out, n as u64);
+        out.push(' ');
+        out.push_str(what);
+        if n != 1 {
+            out.push('s');
+        }
+    }
     if let Some(t) = d.temp_peak_c {
-        h.push_str(&format!("<br/>peak {t:.1} °C"));
+        let _ = write!(out, "<br/>peak {t:.1} °C");
     }
     if let Some(t) = d.delta_t_k {
-        h.push_str(&format!(", ΔT {t:.1} K"));
+        let _ = write!(out, ", ΔT {t:.1} K");
     }
     if let Some(m) = &d.media {
         for (name, url) in [("RGB", &m.rgb), ("TIFF", &m.tiff)] {
             if let Some(url) = url {
                 if is_linkable(url) {
-                    h.push_str(&format!(
-                        "<br/><a href=\"{}\">{name}</a>",
-                        xml_escape(url.trim())
-                    ));
+                    out.push_str("<br/><a href=\"");
+                    push_escaped(out, url.trim());
+                    let _ = write!(out, "\">{name}</a>");
                 } else {
-                    h.push_str(&format!("<br/>{name}: {}", xml_escape(url)));
+                    let _ = write!(out, "<br/>{name}: ");
+                    push_escaped(out, url);
                 }
             }
         }
     }
-    h
 }
 
 fn text_el(name: &str, content: String) -> Element {
@@ -115,50 +125,150 @@ fn text_el(name: &str, content: String) -> Element {
 }
 
 fn push_coord(out: &mut String, p: LatLon) {
-    let _ = write!(out, "{},{},0", round_deg(p.lon_deg), round_deg(p.lat_deg));
+    push_deg(out, p.lon_deg);
+    out.push(',');
+    push_deg(out, p.lat_deg);
+    out.push_str(",0");
 }
 
-/// Writes one Placemark into `out`, directly: children in the schema's order (name,
+/// The id of the document's Schema, which every Placemark's SchemaData names.
+const SCHEMA_ID: &str = "defect";
+
+/// The fields the Schema declares, with their KML types, sorted by name: a defect's own
+/// fields ([`FIELD_NAMES`](super::FIELD_NAMES)) and the attributes the service gives every exported defect
+/// (workflow status, site, evidence, module). Typed fields reach GIS tools as numbers, not
+/// text; an attribute not listed here, or whose value does not have the declared type, is
+/// written as untyped `Data`.
+const SCHEMA_FIELDS: [(&str, &str); 26] = [
+    ("area_m2", "double"),
+    ("centroid_wgs84", "string"),
+    ("class", "string"),
+    ("class_histogram", "string"),
+    ("coa", "int"),
+    ("conf_max", "double"),
+    ("conf_mean", "double"),
+    ("delta_t_k", "double"),
+    ("evidence_state", "string"),
+    ("first_seen", "string"),
+    ("flights", "int"),
+    ("flights_covering", "int"),
+    ("flights_seen", "int"),
+    ("id", "string"),
+    ("label", "string"),
+    ("last_seen", "string"),
+    ("media", "string"),
+    ("module_id", "string"),
+    ("observations", "int"),
+    ("p_real", "double"),
+    ("power_loss_fraction", "double"),
+    ("severity", "string"),
+    ("site_id", "string"),
+    ("status", "string"),
+    ("temp_peak_c", "double"),
+    ("uavs", "int"),
+];
+
+/// The declared type of a field whose value has it (see [`SCHEMA_FIELDS`]).
+fn schema_type(name: &str, v: &Field) -> Option<&'static str> {
+    let i = SCHEMA_FIELDS.binary_search_by(|(n, _)| n.cmp(&name)).ok()?;
+    let ty = SCHEMA_FIELDS[i].1;
+    let fits = match v {
+        Field::Attr(Value::Null) | Field::Null => true,
+        Field::Attr(Value::String(_)) => ty == "string",
+        Field::Attr(Value::Number(n)) => match ty {
+            "double" => true,
+            "int" => n.is_i64(),
+            _ => false,
+        },
+        Field::Attr(_) => false,
+        // A defect's own fields are written with their declared types.
+        _ => true,
+    };
+    fits.then_some(ty)
+}
+
+/// Appends a field's value as XML text.
+fn push_value(out: &mut String, scratch: &mut String, v: &Field) {
+    match v {
+        Field::Str(s) => push_escaped(out, s),
+        Field::Text(s) => push_escaped(out, s),
+        // As serde_json writes numbers (shortest round trip; whole floats keep ".0").
+        Field::Num(x) => {
+            if let Some(n) = serde_json::Number::from_f64(*x) {
+                let _ = write!(out, "{n}");
+            }
+        }
+        Field::Int(n) => push_u64(out, *n),
+        Field::Null | Field::Attr(Value::Null) => {}
+        Field::Attr(Value::String(s)) => push_escaped(out, s),
+        other => {
+            scratch.clear();
+            other.push_json(scratch);
+            push_escaped(out, scratch);
+        }
+    }
+}
+
+/// Buffers one Placemark is written with, reused from one to the next.
+#[derive(Default)]
+struct Buffers {
+    /// The Placemark.
+    out: String,
+    /// Its SchemaData's SimpleData elements (written after any untyped Data, as the
+    /// schema orders them).
+    typed: String,
+    /// One structured value's JSON text.
+    scratch: String,
+}
+
+/// Writes one Placemark into `b.out`, directly: children in the schema's order (name,
 /// description, styleUrl, ExtendedData, geometry); defaults (extrude, tessellate,
-/// altitudeMode) left out. Going through the `kml` crate's element tree made the export
-/// slower than ogr2ogr (docs/BENCHMARKS.md).
-fn placemark(out: &mut String, d: &DefectSummary) {
+/// altitudeMode) and empty typed fields left out. Going through the `kml` crate's element
+/// tree made the export slower than ogr2ogr (docs/BENCHMARKS.md).
+fn placemark(b: &mut Buffers, d: &DefectSummary) {
+    let Buffers {
+        out,
+        typed,
+        scratch,
+    } = b;
     out.push_str("<Placemark id=\"");
     push_escaped(out, &d.id);
     out.push_str("\"><name>");
     push_escaped(out, d.class.name());
     out.push(' ');
     push_escaped(out, &d.id);
-    out.push_str("</name><description>");
-    push_escaped(out, &description(d));
+    out.push_str("</name><description><![CDATA[");
+    push_description(out, d);
     let _ = write!(
         out,
-        "</description><styleUrl>#{}</styleUrl><ExtendedData>",
+        "]]></description><styleUrl>#{}</styleUrl><ExtendedData>",
         style_id(d.coa)
     );
+    typed.clear();
     for_each_field(d, |k, v| {
-        out.push_str("<Data name=\"");
-        push_escaped(out, k);
-        out.push_str("\"><value>");
-        match v {
-            Field::Str(s) => push_escaped(out, s),
-            Field::Text(s) => push_escaped(out, &s),
-            // As serde_json writes numbers (shortest round trip; whole floats keep ".0").
-            Field::Num(x) => {
-                if let Some(n) = serde_json::Number::from_f64(x) {
-                    let _ = write!(out, "{n}");
-                }
+        // A defect's own fields are all declared (a test holds the list to it); only
+        // attributes are looked up.
+        if !matches!(v, Field::Attr(_)) || schema_type(k, &v).is_some() {
+            if matches!(v, Field::Null | Field::Attr(Value::Null)) {
+                return;
             }
-            Field::Int(n) => {
-                let _ = write!(out, "{n}");
-            }
-            Field::Null | Field::Json(Value::Null) => {}
-            Field::Json(Value::String(s)) => push_escaped(out, &s),
-            Field::Json(other) => push_escaped(out, &other.to_string()),
+            // Declared names are plain ASCII: nothing to escape.
+            typed.push_str("<SimpleData name=\"");
+            typed.push_str(k);
+            typed.push_str("\">");
+            push_value(typed, scratch, &v);
+            typed.push_str("</SimpleData>");
+        } else {
+            out.push_str("<Data name=\"");
+            push_escaped(out, k);
+            out.push_str("\"><value>");
+            push_value(out, scratch, &v);
+            out.push_str("</value></Data>");
         }
-        out.push_str("</value></Data>");
     });
-    out.push_str("</ExtendedData><MultiGeometry><Point><coordinates>");
+    let _ = write!(out, "<SchemaData schemaUrl=\"#{SCHEMA_ID}\">");
+    out.push_str(typed);
+    out.push_str("</SchemaData></ExtendedData><MultiGeometry><Point><coordinates>");
     push_coord(out, d.centroid);
     out.push_str("</coordinates></Point><Polygon><outerBoundaryIs><LinearRing><coordinates>");
     for (i, p) in d.polygon.iter().chain(d.polygon.first()).enumerate() {
@@ -202,19 +312,27 @@ impl<W: Write> KmlDocWriter<W> {
                 }))?;
             }
         }
-        out.write_all(b"\n")?;
+        let mut schema = format!("<Schema name=\"{SCHEMA_ID}\" id=\"{SCHEMA_ID}\">");
+        for (name, ty) in SCHEMA_FIELDS {
+            let _ = write!(schema, "<SimpleField type=\"{ty}\" name=\"{name}\"/>");
+        }
+        schema.push_str("</Schema>\n");
+        out.write_all(schema.as_bytes())?;
         Ok(Self {
             out,
             count: 0,
-            buf: String::with_capacity(4096),
+            buf: Buffers {
+                out: String::with_capacity(4096),
+                ..Default::default()
+            },
         })
     }
 
     /// Writes one defect as a Placemark.
     pub fn write(&mut self, d: &DefectSummary) -> Result<(), KmlError> {
-        self.buf.clear();
+        self.buf.out.clear();
         placemark(&mut self.buf, d);
-        self.out.write_all(self.buf.as_bytes())?;
+        self.out.write_all(self.buf.out.as_bytes())?;
         self.count += 1;
         Ok(())
     }
@@ -307,23 +425,46 @@ mod tests {
                 panic!("expected a Polygon");
             };
             assert_eq!(poly.outer.coords.len(), d.polygon.len() + 1);
-            // ExtendedData carries every exported field, with the label intact.
+            // ExtendedData carries every exported field that has a value (typed ones in
+            // the SchemaData, others as Data), with the label intact.
             let ext = pm
                 .children
                 .iter()
                 .find(|c| c.name == "ExtendedData")
                 .unwrap();
-            let fields: HashMap<String, String> = ext
-                .children
-                .iter()
-                .map(|c| {
-                    (
-                        c.attrs["name"].clone(),
-                        c.children[0].content.clone().unwrap_or_default(),
-                    )
-                })
-                .collect();
-            assert_eq!(fields.len(), properties(d).len());
+            let mut fields: HashMap<String, String> = HashMap::new();
+            for c in &ext.children {
+                match c.name.as_str() {
+                    "Data" => {
+                        fields.insert(
+                            c.attrs["name"].clone(),
+                            c.children[0].content.clone().unwrap_or_default(),
+                        );
+                    }
+                    "SchemaData" => {
+                        assert_eq!(c.attrs["schemaUrl"], "#defect");
+                        for f in &c.children {
+                            assert_eq!(f.name, "SimpleData");
+                            fields.insert(
+                                f.attrs["name"].clone(),
+                                f.content.clone().unwrap_or_default(),
+                            );
+                        }
+                    }
+                    other => panic!("unexpected {other} in ExtendedData"),
+                }
+            }
+            let props = properties(d);
+            let with_values = props.values().filter(|v| !v.is_null()).count();
+            assert_eq!(fields.len(), with_values, "{fields:?}");
+            for (k, v) in &props {
+                let text = match v {
+                    Value::Null => continue,
+                    Value::String(s) => s.clone(),
+                    other => other.to_string(),
+                };
+                assert_eq!(fields[k], text, "{k}");
+            }
             assert_eq!(fields["label"], d.label);
             assert_eq!(fields["id"], d.id);
         }
@@ -333,6 +474,48 @@ mod tests {
         assert!(!desc.contains("<script>"), "{desc}");
         assert!(!desc.contains("href=\"javascript"), "{desc}");
         assert!(desc.contains("RGB: javascript:alert(1)"));
+    }
+
+    #[test]
+    fn the_schema_declares_every_field_of_a_defect_sorted() {
+        let names: Vec<&str> = SCHEMA_FIELDS.iter().map(|f| f.0).collect();
+        let mut sorted = names.clone();
+        sorted.sort_unstable();
+        sorted.dedup();
+        assert_eq!(
+            names, sorted,
+            "sorted and unique (looked up by binary search)"
+        );
+        for f in crate::export::FIELD_NAMES {
+            assert!(names.contains(&f), "{f} is not declared");
+        }
+        let doc = render();
+        for (name, ty) in SCHEMA_FIELDS {
+            assert!(doc.contains(&format!("<SimpleField type=\"{ty}\" name=\"{name}\"/>")));
+        }
+    }
+
+    #[test]
+    fn an_attribute_of_another_type_is_written_untyped() {
+        let mut d = fixtures::defects().remove(0);
+        d.attributes
+            .insert("p_real".into(), serde_json::json!("high"));
+        d.attributes
+            .insert("inspector note".into(), serde_json::json!("<checked>"));
+        let mut b = Buffers::default();
+        placemark(&mut b, &d);
+        assert!(
+            b.out
+                .contains("<Data name=\"p_real\"><value>high</value></Data>"),
+            "{}",
+            b.out
+        );
+        assert!(b
+            .out
+            .contains("<Data name=\"inspector note\"><value>&lt;checked&gt;</value></Data>"));
+        assert!(!b.out.contains("<SimpleData name=\"p_real\">"));
+        // Untyped Data come before the SchemaData, as KML 2.2 orders them.
+        assert!(b.out.find("<Data ").unwrap() < b.out.find("<SchemaData").unwrap());
     }
 
     #[test]
