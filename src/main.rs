@@ -260,8 +260,9 @@ async fn store(db: &DbArgs) -> Result<AnyStore> {
     Ok(store)
 }
 
-async fn run(cli: Cli) -> Result<()> {
-    match cli.command {
+async fn run(command: Command) -> Result<()> {
+    match command {
+        // File commands: synchronous, on the runtime's thread (nothing else runs there).
         Command::Consolidate(args) => pvfleet::consolidate::run(&args),
         Command::Eval(args) => pvfleet::eval::eval(&args),
         Command::Demo(args) => {
@@ -607,19 +608,11 @@ fn api_error(e: pvfleet::api::error::ApiError) -> anyhow::Error {
 fn main() -> ExitCode {
     pvfleet::install_tls_provider();
     let cli = Cli::parse();
-    let result = if matches!(cli.command, Command::Consolidate(_) | Command::Eval(_)) {
-        match cli.command {
-            Command::Consolidate(args) => pvfleet::consolidate::run(&args),
-            Command::Eval(args) => pvfleet::eval::eval(&args),
-            _ => unreachable!(),
-        }
-    } else {
-        tokio::runtime::Builder::new_multi_thread()
-            .enable_all()
-            .build()
-            .context("while starting the async runtime")
-            .and_then(|rt| rt.block_on(run(cli)))
-    };
+    let result = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("while starting the async runtime")
+        .and_then(|rt| rt.block_on(run(cli.command)));
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

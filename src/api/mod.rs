@@ -132,9 +132,6 @@ pub fn router(state: AppState) -> Router {
     }
 }
 
-/// Refuses a URL whose path or query holds a NUL byte (`%00`): no id can contain one and
-/// PostgreSQL text cannot hold one, so it would otherwise fail as a server error (found by
-/// schemathesis). The problem names the parameter.
 /// Answers 408 problem+json when a request, reading its body included, takes longer than
 /// `limit`. The handler's future is dropped: an open transaction rolls back.
 async fn request_timeout(
@@ -148,6 +145,9 @@ async fn request_timeout(
     }
 }
 
+/// Refuses a URL whose path or query holds a NUL byte (`%00`): no id can contain one and
+/// PostgreSQL text cannot hold one, so it would otherwise fail as a server error (found by
+/// schemathesis). The problem names the parameter.
 async fn refuse_nul(req: axum::extract::Request, next: axum::middleware::Next) -> Response {
     let uri = req.uri();
     let bad = if uri.path().contains("%00") {

@@ -5,6 +5,7 @@
 pub mod backend;
 pub mod copy;
 pub mod defects;
+pub mod migrations;
 pub mod pg;
 pub mod reports;
 pub mod sites;

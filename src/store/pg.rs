@@ -93,7 +93,9 @@ impl Store for PgStore {
 
     /// Applies the migrations in `migrations/`, then checks the PostGIS version.
     async fn migrate(&self) -> Result<String, StoreError> {
-        sqlx::migrate!("./migrations").run(&self.pool).await?;
+        super::migrations::migrator(super::migrations::POSTGIS)
+            .run(&self.pool)
+            .await?;
         self.check_postgis().await
     }
 

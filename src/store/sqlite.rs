@@ -431,7 +431,7 @@ impl Store for SqliteStore {
     }
 
     async fn migrate(&self) -> Result<String, StoreError> {
-        sqlx::migrate!("./migrations-sqlite")
+        super::migrations::migrator(super::migrations::SQLITE)
             .run(&self.pool)
             .await?;
         let v: String = sqlx::query_scalar("SELECT sqlite_version()")

@@ -203,14 +203,29 @@ fn collect_kml(k: &kml::Kml, out: &mut Vec<Module>, index: &mut usize) -> Result
                     .map(|c| LatLon::new(c.y, c.x))
                     .collect::<Vec<_>>(),
             );
+            // `<Data name="Id…"><value>` (Google Earth, the Pampa layout) or
+            // `<SchemaData><SimpleData name="Id…">` (QGIS, ogr2ogr), whichever comes first.
             let from_data = p
                 .children
                 .iter()
                 .filter(|c| c.name == "ExtendedData")
                 .flat_map(|c| c.children.iter())
-                .find(|d| d.attrs.get("name").is_some_and(|n| n.starts_with("Id")))
-                .and_then(|d| d.children.iter().find(|v| v.name == "value"))
-                .and_then(|v| v.content.clone());
+                .flat_map(|d| {
+                    let simple = (d.name == "SchemaData").then_some(&d.children);
+                    std::iter::once(d).chain(simple.into_iter().flatten())
+                })
+                .find(|d| {
+                    matches!(d.name.as_str(), "Data" | "SimpleData")
+                        && d.attrs.get("name").is_some_and(|n| n.starts_with("Id"))
+                })
+                .and_then(|d| match d.name.as_str() {
+                    "SimpleData" => d.content.clone(),
+                    _ => d
+                        .children
+                        .iter()
+                        .find(|v| v.name == "value")
+                        .and_then(|v| v.content.clone()),
+                });
             let id = from_data
                 .or_else(|| p.name.clone())
                 .or_else(|| p.attrs.get("id").cloned())
@@ -286,6 +301,32 @@ mod tests {
         let m = &l.modules()[10];
         let c = crate::geodesy::polygon_centroid(&m.ring).unwrap();
         assert_eq!(l.locate(c), Some(10));
+    }
+
+    #[test]
+    fn a_layout_with_schema_data_takes_its_ids_from_the_simple_data() {
+        // As QGIS and ogr2ogr write KML: typed fields in SchemaData, the name elsewhere.
+        let pm = |name: &str, id: &str, lon: f64| {
+            format!(
+                "<Placemark><name>{name}</name><ExtendedData><SchemaData schemaUrl=\"#m\">\
+                 <SimpleData name=\"Zone\">A</SimpleData><SimpleData name=\"Id panel\">{id}</SimpleData>\
+                 </SchemaData></ExtendedData><Polygon><outerBoundaryIs><LinearRing><coordinates>\
+                 {lon},-33.0 {lon2},-33.0 {lon2},-33.00001 {lon},-33.00001 {lon},-33.0\
+                 </coordinates></LinearRing></outerBoundaryIs></Polygon></Placemark>",
+                lon2 = lon + 0.00001
+            )
+        };
+        let text = format!(
+            "<?xml version=\"1.0\"?><kml xmlns=\"http://www.opengis.net/kml/2.2\"><Document>\
+             <Schema name=\"m\" id=\"m\"><SimpleField type=\"string\" name=\"Id panel\"/></Schema>{}{}\
+             </Document></kml>",
+            pm("row 1", "P-001", -70.0),
+            pm("row 1", "P-002", -69.9999)
+        );
+        let l = ModuleLayout::from_kml(&text).unwrap();
+        let mut ids: Vec<&str> = l.modules().iter().map(|m| m.id.as_str()).collect();
+        ids.sort_unstable();
+        assert_eq!(ids, ["P-001", "P-002"]);
     }
 
     #[test]
