@@ -8,6 +8,7 @@
 //! the database cannot answer, the read fails with exception 4 (server device failure)
 //! rather than serving stale registers.
 
+pub use crate::config::{parse_units, ModbusSettings};
 use crate::state::AppState;
 use crate::store::sites::ScadaSummary;
 use crate::store::Store;
@@ -31,40 +32,6 @@ pub const CLASS_BASE: u16 = 100;
 pub const NO_VALUE_I16: i16 = i16::MIN;
 /// The most registers one read may ask for (Modbus application protocol, 6.3).
 const MAX_READ: u16 = 125;
-
-/// Modbus settings: where to listen and which unit id is which site.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct ModbusSettings {
-    /// TCP listen address.
-    pub listen: SocketAddr,
-    /// Unit id → site id.
-    pub units: BTreeMap<u8, String>,
-}
-
-/// Parses `1=PV-PLANT-08,2=PV-PLANT-09`.
-pub fn parse_units(text: &str) -> Result<BTreeMap<u8, String>, String> {
-    let mut units = BTreeMap::new();
-    for part in text.split(',').map(str::trim).filter(|p| !p.is_empty()) {
-        let (id, site) = part
-            .split_once('=')
-            .ok_or_else(|| format!("`{part}` is not unit=site"))?;
-        let id: u8 = id
-            .trim()
-            .parse()
-            .map_err(|_| format!("unit id `{}` is not a number from 0 to 255", id.trim()))?;
-        let site = site.trim();
-        if site.is_empty() {
-            return Err(format!("unit {id} names no site"));
-        }
-        if units.insert(id, site.to_string()).is_some() {
-            return Err(format!("unit {id} is given twice"));
-        }
-    }
-    if units.is_empty() {
-        return Err("names no unit (e.g. 1=PV-PLANT-08)".into());
-    }
-    Ok(units)
-}
 
 fn saturate_u32(v: i64) -> u32 {
     v.clamp(0, u32::MAX as i64) as u32

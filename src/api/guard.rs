@@ -9,6 +9,7 @@
 //! flood of bad tokens costs no hashing.
 
 use crate::api::error::ApiError;
+pub use crate::config::{Cidr, RateLimits};
 use crate::state::AppState;
 use axum::extract::ConnectInfo;
 use axum::http::{header, HeaderValue, Method};
@@ -17,63 +18,6 @@ use std::collections::HashMap;
 use std::net::{IpAddr, SocketAddr};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-
-/// Requests a minute each client may make (0: unlimited), per IP and per token.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct RateLimits {
-    /// Per client IP address.
-    pub per_ip: u32,
-    /// Per bearer token (its id).
-    pub per_token: u32,
-}
-
-/// An address block, `10.0.0.0/8` or `2001:db8::/32` (a bare address is one host).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Cidr {
-    net: IpAddr,
-    prefix: u8,
-}
-
-impl std::str::FromStr for Cidr {
-    type Err = String;
-
-    fn from_str(s: &str) -> Result<Cidr, String> {
-        let bad = || format!("`{s}` is not an address block like 10.0.0.0/8 or 2001:db8::/32");
-        let (addr, prefix) = match s.trim().split_once('/') {
-            Some((a, p)) => (a, Some(p)),
-            None => (s.trim(), None),
-        };
-        let net: IpAddr = addr.parse().map_err(|_| bad())?;
-        let max = if net.is_ipv4() { 32 } else { 128 };
-        let prefix = match prefix {
-            Some(p) => p.parse::<u8>().ok().filter(|p| *p <= max).ok_or_else(bad)?,
-            None => max,
-        };
-        Ok(Cidr { net, prefix })
-    }
-}
-
-impl Cidr {
-    /// Whether `ip` lies in the block (an IPv4-mapped IPv6 address counts as its IPv4).
-    pub fn contains(&self, ip: IpAddr) -> bool {
-        let ip = match ip {
-            IpAddr::V6(v6) => v6.to_ipv4_mapped().map_or(ip, IpAddr::V4),
-            v4 => v4,
-        };
-        let bits = |a: IpAddr| -> (u128, u32) {
-            match a {
-                IpAddr::V4(v) => (u128::from(u32::from(v)), 32),
-                IpAddr::V6(v) => (u128::from(v), 128),
-            }
-        };
-        let ((n, nw), (a, aw)) = (bits(self.net), bits(ip));
-        if nw != aw {
-            return false;
-        }
-        let shift = nw - u32::from(self.prefix);
-        shift >= nw || (n >> shift) == (a >> shift)
-    }
-}
 
 /// The client a request comes from: the peer, or, when the peer is a trusted proxy, the
 /// nearest address in `Forwarded` (RFC 7239) or else `X-Forwarded-For` that is not itself a

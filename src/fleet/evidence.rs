@@ -23,10 +23,7 @@ use std::collections::{BTreeSet, HashMap, HashSet};
 /// Grid cell of the coverage index, degrees (about 55 m of latitude).
 const CELL_DEG: f64 = 0.0005;
 
-/// What names one flight: the UAV and its flight id (`""` when the report gave none).
-pub fn flight_key(uav: &str, flight_id: Option<&str>) -> String {
-    format!("{uav}\u{1f}{}", flight_id.unwrap_or(""))
-}
+pub use pvfleet_core::evidence::flight_key;
 
 /// A site's coverage polygons near the defects assessed, for "which flights imaged this
 /// point": the cells [`CoverageIndex::read_cells`] read hold every polygon of the site that

@@ -18,6 +18,7 @@
 //! `pvfleet/v1/sites/{site_id}/uavs/{uav_id}/receipts` (QoS 1).
 
 use crate::auth::{Principal, Role};
+pub use crate::config::MqttSettings;
 use crate::ingest::{accept_report, IngestError, Transport};
 use crate::state::AppState;
 use crate::store::Store;
@@ -25,64 +26,6 @@ use rumqttc::{AsyncClient, Event, MqttOptions, Packet, Publish, QoS};
 use serde_json::{json, Value};
 use std::time::Duration;
 use tokio::sync::{mpsc, watch};
-
-/// Where and how to connect (its `Debug` shows `***` for the password).
-#[derive(Clone, PartialEq)]
-pub struct MqttSettings {
-    /// Broker host.
-    pub host: String,
-    /// Broker port.
-    pub port: u16,
-    /// User name and password, when the broker wants them.
-    pub credentials: Option<(String, String)>,
-    /// Client id: keep it stable per replica, the persistent session hangs on it.
-    pub client_id: String,
-    /// Shared-subscription group (`$share/{group}/…`) so replicas split the load.
-    pub shared_group: Option<String>,
-    /// TLS (`mqtts://`): the CA to trust and a client certificate, when configured.
-    pub tls: Option<crate::tls::MqttTls>,
-}
-
-impl std::fmt::Debug for MqttSettings {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("MqttSettings")
-            .field("host", &self.host)
-            .field("port", &self.port)
-            .field(
-                "credentials",
-                &self.credentials.as_ref().map(|(user, _)| (user, "***")),
-            )
-            .field("client_id", &self.client_id)
-            .field("shared_group", &self.shared_group)
-            .field("tls", &self.tls)
-            .finish()
-    }
-}
-
-impl MqttSettings {
-    /// Parses `mqtt://[user:pass@]host[:port]` (or `tcp://`), or `mqtts://…` (TLS, port
-    /// 8883 by default, the system's roots until [`MqttSettings::tls`] says otherwise).
-    pub fn from_url(
-        url: &str,
-        client_id: String,
-        shared_group: Option<String>,
-    ) -> Result<MqttSettings, String> {
-        let plain = url.strip_prefix("tcp://").map(|r| format!("mqtt://{r}"));
-        let b = pvfleet_core::topic::BrokerUrl::parse(plain.as_deref().unwrap_or(url))
-            .map_err(|e| format!("mqtt_url: {e}"))?;
-        Ok(MqttSettings {
-            host: b.host,
-            port: b.port,
-            credentials: b.credentials,
-            client_id,
-            shared_group,
-            tls: b.tls.then_some(crate::tls::MqttTls {
-                ca_pem: None,
-                client: None,
-            }),
-        })
-    }
-}
 
 /// The subscription filter, shared when a group is configured.
 pub fn reports_filter(shared_group: Option<&str>) -> String {

@@ -280,7 +280,7 @@ pub struct CoverageRow {
     pub consolidation_seq: i64,
     /// The polygon's place in its report's coverage.
     pub idx: i32,
-    /// The flight it belongs to ([`crate::fleet::evidence::flight_key`]).
+    /// The flight it belongs to ([`pvfleet_core::evidence::flight_key`]).
     pub flight_key: String,
     /// The ring, [lat, lon] vertices as sent.
     pub ring: Vec<LatLon>,
@@ -293,7 +293,7 @@ impl CoverageRow {
         consolidation_seq: i64,
     ) -> Vec<CoverageRow> {
         let flight_key =
-            crate::fleet::evidence::flight_key(&report.uav, report.flight_id.as_deref());
+            pvfleet_core::evidence::flight_key(&report.uav, report.flight_id.as_deref());
         report
             .coverage
             .iter()

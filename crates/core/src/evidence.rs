@@ -35,6 +35,12 @@
 
 use crate::taxonomy::DefectClass;
 
+/// What names one flight: the UAV and its flight id (`""` when the report gave none), as the
+/// service counts `flights_seen` and `flights_covering`.
+pub fn flight_key(uav: &str, flight_id: Option<&str>) -> String {
+    format!("{uav}\u{1f}{}", flight_id.unwrap_or(""))
+}
+
 /// Per-flight and per-frame detection and re-appearance rates, and the state thresholds.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EvidenceParams {

@@ -3,7 +3,10 @@
 //! command-line flags. Unknown keys are an error in every layer. Every key is documented in
 //! the README's configuration table; [`KEYS`] is the list both are checked against.
 
+mod settings;
+
 use serde::Deserialize;
+pub use settings::{parse_units, Cidr, ModbusSettings, MqttSettings, RateLimits};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
@@ -419,19 +422,19 @@ pub struct Config {
     /// Shutdown grace period.
     pub shutdown_grace: std::time::Duration,
     /// MQTT ingest, when configured.
-    pub mqtt: Option<crate::mqtt::MqttSettings>,
+    pub mqtt: Option<MqttSettings>,
     /// The Modbus TCP server, when configured.
-    pub modbus: Option<crate::modbus::ModbusSettings>,
+    pub modbus: Option<ModbusSettings>,
     /// The service's public base URL (no trailing slash), when configured.
     pub public_url: Option<String>,
     /// Per-IP and per-token request limits.
-    pub rate_limits: crate::api::guard::RateLimits,
+    pub rate_limits: RateLimits,
     /// Origins allowed by CORS (none: no CORS headers).
     pub cors_allowed_origins: Vec<axum::http::HeaderValue>,
     /// The HTTPS listener's files, when the service speaks HTTPS (then only HTTPS).
     pub https: Option<crate::tls::ServerTlsFiles>,
     /// Reverse proxies whose forwarding headers name the client.
-    pub trusted_proxies: Vec<crate::api::guard::Cidr>,
+    pub trusted_proxies: Vec<Cidr>,
     /// How long, and how many, refused reports are kept.
     pub rejected_retention: RejectedRetention,
     /// The most heap the consolidation working sets hold together, bytes
@@ -583,15 +586,11 @@ impl Config {
                         .trim_end_matches('-')
                         .to_string()
                 });
-                let mut m = crate::mqtt::MqttSettings::from_url(
-                    url,
-                    client_id,
-                    layer.mqtt_shared_group.clone(),
-                )
-                .map_err(|message| ConfigError::Invalid {
-                    key: "mqtt_url",
-                    message,
-                })?;
+                let mut m = MqttSettings::from_url(url, client_id, layer.mqtt_shared_group.clone())
+                    .map_err(|message| ConfigError::Invalid {
+                        key: "mqtt_url",
+                        message,
+                    })?;
                 if let Some(password) = mqtt_password {
                     let Some((user, _)) = &m.credentials else {
                         return Err(ConfigError::Invalid {
@@ -693,13 +692,11 @@ impl Config {
                     message: "is needed with modbus_listen (e.g. 1=PV-PLANT-08)".into(),
                 })
             }
-            (Some(listen), Some(units)) => Some(crate::modbus::ModbusSettings {
+            (Some(listen), Some(units)) => Some(ModbusSettings {
                 listen,
-                units: crate::modbus::parse_units(units).map_err(|message| {
-                    ConfigError::Invalid {
-                        key: "modbus_units",
-                        message,
-                    }
+                units: parse_units(units).map_err(|message| ConfigError::Invalid {
+                    key: "modbus_units",
+                    message,
                 })?,
             }),
         };
@@ -767,7 +764,7 @@ impl Config {
             rejected_retention,
             trusted_proxies,
             https,
-            rate_limits: crate::api::guard::RateLimits {
+            rate_limits: RateLimits {
                 per_ip: layer.rate_limit_per_ip.unwrap_or(1200),
                 per_token: layer.rate_limit_per_token.unwrap_or(600),
             },
@@ -891,7 +888,7 @@ mod tests {
 
     #[test]
     fn every_key_is_documented_in_the_readme() {
-        let readme = include_str!("../README.md");
+        let readme = include_str!("../../README.md");
         for (key, _) in KEYS {
             assert!(readme.contains(&format!("`{key}`")), "README lacks {key}");
             assert!(
