@@ -10,9 +10,10 @@
 //!
 //! `cargo run --release -p pvfleet-detector --example fusion_fps [-- FRAMES]`
 
-use pvfleet_detector::dataset::{indices, register_rgb, sample, DatasetConfig, Split};
+use pvfleet_detector::dataset::{indices, sample, DatasetConfig, Split};
 use pvfleet_detector::detector::{DeltaT, Detector, FrameView, FusionDetector};
 use pvfleet_detector::fusion::Variant;
+use pvfleet_detector::registration::register_rgb;
 use std::path::Path;
 use std::time::Instant;
 

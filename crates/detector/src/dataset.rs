@@ -19,6 +19,7 @@
 use crate::camera::{intersect, mul_v, transpose, Intrinsics, Plane, Pose};
 use crate::delta_t::ModuleInFrame;
 use crate::palette::{normalise, render, Palette, Span};
+use crate::registration::{homography, register_rgb};
 use pvfleet_core::taxonomy::DefectClass;
 
 /// The classes the model detects, in its output order.
@@ -388,106 +389,6 @@ fn project(
     cam.pixel(d)
 }
 
-/// Solves the 8 × 8 system of a homography through four or more correspondences
-/// (least squares via the normal equations), `src → dst`.
-fn homography(src: &[(f64, f64)], dst: &[(f64, f64)]) -> [f64; 9] {
-    let mut ata = [[0.0f64; 8]; 8];
-    let mut atb = [0.0f64; 8];
-    for (&(x, y), &(u, v)) in src.iter().zip(dst) {
-        for (row, rhs) in [
-            ([x, y, 1.0, 0.0, 0.0, 0.0, -u * x, -u * y], u),
-            ([0.0, 0.0, 0.0, x, y, 1.0, -v * x, -v * y], v),
-        ] {
-            for i in 0..8 {
-                atb[i] += row[i] * rhs;
-                for j in 0..8 {
-                    ata[i][j] += row[i] * row[j];
-                }
-            }
-        }
-    }
-    // Gaussian elimination with partial pivoting.
-    let mut m = ata;
-    let mut b = atb;
-    for c in 0..8 {
-        let p = (c..8)
-            .max_by(|&i, &j| m[i][c].abs().total_cmp(&m[j][c].abs()))
-            .expect("rows");
-        m.swap(c, p);
-        b.swap(c, p);
-        let pivot = m[c];
-        for r in 0..8 {
-            if r != c && pivot[c] != 0.0 {
-                let f = m[r][c] / pivot[c];
-                for (x, p) in m[r][c..].iter_mut().zip(&pivot[c..]) {
-                    *x -= f * p;
-                }
-                b[r] -= f * b[c];
-            }
-        }
-    }
-    let h: Vec<f64> = (0..8).map(|i| b[i] / m[i][i]).collect();
-    [h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7], 1.0]
-}
-
-/// Applies a homography to a point.
-pub fn apply_homography(h: &[f64; 9], (x, y): (f64, f64)) -> (f64, f64) {
-    let w = h[6] * x + h[7] * y + h[8];
-    (
-        (h[0] * x + h[1] * y + h[2]) / w,
-        (h[3] * x + h[4] * y + h[5]) / w,
-    )
-}
-
-/// Inverts a 3 × 3 matrix (a homography).
-fn invert(h: &[f64; 9]) -> [f64; 9] {
-    let [a, b, c, d, e, f, g, i, j] = *h;
-    let det = a * (e * j - f * i) - b * (d * j - f * g) + c * (d * i - e * g);
-    [
-        (e * j - f * i) / det,
-        (c * i - b * j) / det,
-        (b * f - c * e) / det,
-        (f * g - d * j) / det,
-        (a * j - c * g) / det,
-        (c * d - a * f) / det,
-        (d * i - e * g) / det,
-        (b * g - a * i) / det,
-        (a * e - b * d) / det,
-    ]
-}
-
-/// Warps the RGB frame onto the thermal grid with the RGB → thermal homography (bilinear;
-/// black outside the RGB frame).
-pub fn register_rgb(
-    rgb: &[u8],
-    (rw, rh): (u32, u32),
-    h: &[f64; 9],
-    (w, ht): (u32, u32),
-) -> Vec<u8> {
-    let inv = invert(h);
-    let (rw, rh) = (rw as usize, rh as usize);
-    let mut out = vec![0u8; w as usize * ht as usize * 3];
-    for v in 0..ht as usize {
-        for u in 0..w as usize {
-            let (x, y) = apply_homography(&inv, (u as f64 + 0.5, v as f64 + 0.5));
-            let (fx, fy) = (x - 0.5, y - 0.5);
-            if fx < 0.0 || fy < 0.0 || fx >= (rw - 1) as f64 || fy >= (rh - 1) as f64 {
-                continue;
-            }
-            let (x0, y0) = (fx as usize, fy as usize);
-            let (ax, ay) = (fx - x0 as f64, fy - y0 as f64);
-            for c in 0..3 {
-                let p = |xx: usize, yy: usize| rgb[(yy * rw + xx) * 3 + c] as f64;
-                let top = p(x0, y0) * (1.0 - ax) + p(x0 + 1, y0) * ax;
-                let bottom = p(x0, y0 + 1) * (1.0 - ax) + p(x0 + 1, y0 + 1) * ax;
-                out[(v * w as usize + u) * 3 + c] =
-                    (top * (1.0 - ay) + bottom * ay).round().clamp(0.0, 255.0) as u8;
-            }
-        }
-    }
-    out
-}
-
 /// A horizontal box blur of `len` px (along track: the frames' rows run across it here,
 /// so the blur is along `u`), on `channels` interleaved channels.
 fn blur_rows<T: Copy + Into<f64>>(
@@ -795,6 +696,7 @@ fn overlaps(a: &Rect, b: &Rect) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::registration::apply_homography;
 
     #[test]
     fn a_reshot_centres_the_defect_and_maps_back_onto_the_frame() {
@@ -948,29 +850,6 @@ mod tests {
         // Registered RGB covers the thermal grid (the RGB camera sees wider).
         let black = s.rgb.chunks_exact(3).filter(|p| p == &[0, 0, 0]).count();
         assert!(black < s.rgb.len() / 3 / 50, "{black} unregistered pixels");
-        let h = homography(
-            &[
-                (0.0, 0.0),
-                (10.0, 0.0),
-                (10.0, 10.0),
-                (0.0, 10.0),
-                (5.0, 3.0),
-            ],
-            &[
-                (1.0, 2.0),
-                (21.0, 2.0),
-                (21.0, 22.0),
-                (1.0, 22.0),
-                (11.0, 8.0),
-            ],
-        );
-        let (x, y) = apply_homography(&h, (7.0, 7.0));
-        assert!(
-            (x - 15.0).abs() < 1e-9 && (y - 16.0).abs() < 1e-9,
-            "({x}, {y})"
-        );
-        let back = apply_homography(&invert(&h), (x, y));
-        assert!((back.0 - 7.0).abs() < 1e-9 && (back.1 - 7.0).abs() < 1e-9);
     }
 
     #[test]

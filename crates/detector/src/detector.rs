@@ -8,8 +8,8 @@ use crate::clahe::Clahe;
 use crate::dataset::CLASSES;
 use crate::delta_t::{detect, inside, DeltaTSettings, HotSpot, ModuleInFrame};
 use crate::fusion::{push_inputs, FusionNet, Variant, STRIDE};
+use crate::model::{decode, load, ModelError};
 use crate::palette::Palette;
-use crate::train::{decode, load, TrainError};
 use burn::prelude::*;
 use burn::tensor::TensorData;
 use std::path::Path;
@@ -84,7 +84,7 @@ pub struct FusionDetector {
 impl FusionDetector {
     /// The weights at `path` (SafeTensors, as `pvdetect train` writes them), run as
     /// `variant` (the variant they were trained as).
-    pub fn load(path: &Path, variant: Variant) -> Result<FusionDetector, TrainError> {
+    pub fn load(path: &Path, variant: Variant) -> Result<FusionDetector, ModelError> {
         let dev = Device::flex();
         Ok(FusionDetector::new(load(path, &dev)?, variant, dev))
     }
@@ -216,7 +216,7 @@ impl Detector for FusionDetector {
 /// in the box over the median of the ring around it (the module's own surface).
 fn hot_spot(
     f: &FrameView<'_>,
-    det: &crate::train::Detected,
+    det: &crate::model::Detected,
     bbox: (usize, usize, usize, usize),
 ) -> HotSpot {
     let centroid = (

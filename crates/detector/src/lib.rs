@@ -8,8 +8,10 @@
 //! (Rodrigues gimbal update, budget, confirmation, [`reacquire`]), the flight pipeline that
 //! chains them into v1 reports ([`pipeline`]), the durable outbox ([`outbox`]) and its
 //! publishers over HTTP(S) and MQTT(S) ([`publish`]), 16-bit TIFF frames and pose logs
-//! ([`frames`]); [`synth`] renders frames with ground truth for tests and [`dataset`] the
-//! fusion model's registered thermal + RGB training data. The service does not depend on
+//! ([`frames`]), RGB → thermal registration ([`registration`]); [`synth`] renders frames
+//! with ground truth for tests and [`dataset`] the fusion model's registered thermal + RGB
+//! training data. The fusion model: its network ([`fusion`]), its weights and decoding
+//! ([`model`], all that inference needs), training ([`train`]) and scoring ([`eval`]). The service does not depend on
 //! this crate, so it never builds its image dependencies.
 
 pub mod camera;
@@ -17,8 +19,10 @@ pub mod clahe;
 pub mod dataset;
 pub mod delta_t;
 pub mod detector;
+pub mod eval;
 pub mod frames;
 pub mod fusion;
+pub mod model;
 pub mod outbox;
 pub mod palette;
 pub mod pipeline;
@@ -26,6 +30,7 @@ pub mod plot;
 pub mod publish;
 pub mod radiometry;
 pub mod reacquire;
+pub mod registration;
 pub mod synth;
 pub mod train;
 

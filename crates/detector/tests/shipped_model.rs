@@ -4,8 +4,10 @@
 //! change that breaks the model, its decoding or the data it was trained on fails here.
 
 use burn::prelude::Device;
+use pvfleet_detector::eval::evaluate;
 use pvfleet_detector::fusion::Variant;
-use pvfleet_detector::train::{evaluate, load, TrainConfig};
+use pvfleet_detector::model::load;
+use pvfleet_detector::train::TrainConfig;
 use std::path::Path;
 
 /// Floors at about half of what the shipped weights score on these 40 frames (mAP@0.5

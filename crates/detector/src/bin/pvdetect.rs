@@ -6,14 +6,14 @@ use clap::{Parser, Subcommand};
 use pvfleet_core::dbscan::DbscanParams;
 use pvfleet_core::layout::ModuleLayout;
 use pvfleet_detector::camera::Intrinsics;
-use pvfleet_detector::dataset::register_rgb;
 use pvfleet_detector::detector::FusionDetector;
+use pvfleet_detector::eval::ReacquireRule;
 use pvfleet_detector::frames::{read_poses, read_tiff16, read_tiff_rgb8};
 use pvfleet_detector::fusion::Variant;
 use pvfleet_detector::outbox::{Outbox, OutboxLimits};
 use pvfleet_detector::pipeline::{FlightPipeline, Frame, ModuleFootprint};
 use pvfleet_detector::radiometry::{CountsToCelsius, PlanckProfile, Radiometry, Scene};
-use pvfleet_detector::train::ReacquireRule;
+use pvfleet_detector::registration::register_rgb;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -120,16 +120,17 @@ fn train_cmd(a: &TrainArgs) -> Result<String, String> {
         log.steps_done,
         cfg.batch,
         log.seconds,
-        pvfleet_detector::train::weights_path(&a.out).display()
+        pvfleet_detector::model::weights_path(&a.out).display()
     ))
 }
 
 fn eval_cmd(a: &EvalArgs) -> Result<String, String> {
     use pvfleet_detector::dataset::{Sample, Split};
-    use pvfleet_detector::train::{
-        delta_t_detections, load, model_detections, reacquire, score, Detected, ReacquireStats,
-        TrainConfig,
+    use pvfleet_detector::eval::{
+        delta_t_detections, model_detections, reacquire, score, ReacquireStats,
     };
+    use pvfleet_detector::model::{load, Detected};
+    use pvfleet_detector::train::TrainConfig;
     let text =
         std::fs::read_to_string(&a.config).map_err(|e| format!("{}: {e}", a.config.display()))?;
     let mut cfg =
