@@ -1,21 +1,55 @@
 //! Administration shared by the CLI and the admin endpoints: sites, UAVs, tokens. Input is
 //! checked here once, so both paths refuse the same things with the same words.
 
-use crate::api::error::ApiError;
 use crate::auth::Role;
-use crate::store::{Site, Store};
+use crate::store::{Site, Store, StoreError};
+use pvfleet_core::report::ProblemKind;
 use serde::{Deserialize, Serialize};
+
+/// Why an administrative change was refused or failed. The HTTP edge maps it once
+/// (`From<AdminError> for AdminError`: a bad field is a 422 naming it); the command line
+/// prints it as one line.
+#[derive(Debug, thiserror::Error)]
+pub enum AdminError {
+    /// A bad field of the request.
+    #[error("{pointer}: {message}")]
+    Field {
+        /// JSON pointer of the field (`/eps_m`, `/sites/0`).
+        pointer: String,
+        /// What is wrong with it.
+        kind: ProblemKind,
+        /// Why, in words.
+        message: String,
+    },
+    /// The store refused (unknown site, duplicate) or failed.
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    /// No randomness for a token's secret.
+    #[error("no randomness for a token: {0}")]
+    Randomness(String),
+}
+
+impl AdminError {
+    /// A bad field.
+    pub fn field(pointer: &str, kind: ProblemKind, message: impl Into<String>) -> AdminError {
+        AdminError::Field {
+            pointer: pointer.to_string(),
+            kind,
+            message: message.into(),
+        }
+    }
+}
 
 /// Ids follow the report's rules: non-empty, no `/`, `+`, `#`, control characters or
 /// characters XML refuses (they would break every KML and SVG of the site).
-pub fn check_id(what: &str, id: &str) -> Result<(), ApiError> {
+pub fn check_id(what: &str, id: &str) -> Result<(), AdminError> {
     if id.trim().is_empty()
         || id.len() > 256
         || id
             .chars()
             .any(|c| pvfleet_core::report::not_xml_text(c) || matches!(c, '/' | '+' | '#'))
     {
-        return Err(ApiError::field(
+        return Err(AdminError::field(
             &format!("/{what}"),
             pvfleet_core::report::ProblemKind::OutOfRange,
             format!(
@@ -30,14 +64,14 @@ pub fn check_id(what: &str, id: &str) -> Result<(), ApiError> {
 /// digit. Site ids name URLs, MQTT topics and files: `..`, a leading space or a look-alike
 /// letter from another script (`РV-PLANT` with a Cyrillic Р) would make a second site that
 /// reads like the first. (Sites made before this rule keep their ids.)
-pub fn check_site_id(id: &str) -> Result<(), ApiError> {
+pub fn check_site_id(id: &str) -> Result<(), AdminError> {
     let ok = (1..=64).contains(&id.len())
         && id.as_bytes()[0].is_ascii_alphanumeric()
         && id
             .bytes()
             .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'.' | b'_' | b'-'));
     if !ok {
-        return Err(ApiError::field(
+        return Err(AdminError::field(
             "/site_id",
             pvfleet_core::report::ProblemKind::OutOfRange,
             format!(
@@ -50,10 +84,10 @@ pub fn check_site_id(id: &str) -> Result<(), ApiError> {
 
 /// Free text an operator types (a site's name, a UAV's model, a token's label): at most
 /// 256 bytes, no control characters or characters XML refuses.
-pub fn check_text(field: &str, text: Option<&str>) -> Result<(), ApiError> {
+pub fn check_text(field: &str, text: Option<&str>) -> Result<(), AdminError> {
     match text {
         Some(t) if t.len() > 256 || t.chars().any(pvfleet_core::report::not_xml_text) => {
-            Err(ApiError::field(
+            Err(AdminError::field(
                 &format!("/{field}"),
                 pvfleet_core::report::ProblemKind::OutOfRange,
                 format!(
@@ -67,16 +101,16 @@ pub fn check_text(field: &str, text: Option<&str>) -> Result<(), ApiError> {
 }
 
 /// Checks clustering settings: eps within [0.01, 100000] m, min_pts at least 1.
-pub fn check_settings(eps_m: Option<f64>, min_pts: Option<i32>) -> Result<(), ApiError> {
+pub fn check_settings(eps_m: Option<f64>, min_pts: Option<i32>) -> Result<(), AdminError> {
     if let Some(eps_m) = eps_m.filter(|e| !(0.01..=100_000.0).contains(e)) {
-        return Err(ApiError::field(
+        return Err(AdminError::field(
             "/eps_m",
             pvfleet_core::report::ProblemKind::OutOfRange,
             format!("eps_m must be within [0.01, 100000], got {eps_m}"),
         ));
     }
     if let Some(min_pts) = min_pts.filter(|m| *m < 1) {
-        return Err(ApiError::field(
+        return Err(AdminError::field(
             "/min_pts",
             pvfleet_core::report::ProblemKind::OutOfRange,
             format!("min_pts must be at least 1, got {min_pts}"),
@@ -86,11 +120,11 @@ pub fn check_settings(eps_m: Option<f64>, min_pts: Option<i32>) -> Result<(), Ap
 }
 
 /// Whether a consolidation name means module-aware: `module_aware` or `plain`.
-pub fn parse_consolidation(name: &str) -> Result<bool, ApiError> {
+pub fn parse_consolidation(name: &str) -> Result<bool, AdminError> {
     match name {
         "module_aware" => Ok(true),
         "plain" => Ok(false),
-        other => Err(ApiError::field(
+        other => Err(AdminError::field(
             "/consolidation",
             pvfleet_core::report::ProblemKind::OutOfRange,
             format!("consolidation must be plain or module_aware, not {other:?}"),
@@ -99,11 +133,11 @@ pub fn parse_consolidation(name: &str) -> Result<bool, ApiError> {
 }
 
 /// Whether a split name means the statistical split: `statistical` or `none`.
-pub fn parse_split(name: &str) -> Result<bool, ApiError> {
+pub fn parse_split(name: &str) -> Result<bool, AdminError> {
     match name {
         "statistical" => Ok(true),
         "none" => Ok(false),
-        other => Err(ApiError::field(
+        other => Err(AdminError::field(
             "/split",
             pvfleet_core::report::ProblemKind::OutOfRange,
             format!("split must be statistical or none, not {other:?}"),
@@ -112,10 +146,10 @@ pub fn parse_split(name: &str) -> Result<bool, ApiError> {
 }
 
 /// Checks a site's default position error, m per axis.
-pub fn check_pos_sigma(pos_sigma_m: Option<f64>) -> Result<(), ApiError> {
+pub fn check_pos_sigma(pos_sigma_m: Option<f64>) -> Result<(), AdminError> {
     let max = pvfleet_core::report::MAX_POS_SIGMA_M;
     match pos_sigma_m {
-        Some(s) if !(s > 0.0 && s <= max) => Err(ApiError::field(
+        Some(s) if !(s > 0.0 && s <= max) => Err(AdminError::field(
             "/pos_sigma_m",
             pvfleet_core::report::ProblemKind::OutOfRange,
             format!("pos_sigma_m must be within (0, {max}] m, got {s}"),
@@ -131,7 +165,7 @@ pub async fn create_site(
     name: Option<&str>,
     eps_m: Option<f64>,
     min_pts: Option<i32>,
-) -> Result<Site, ApiError> {
+) -> Result<Site, AdminError> {
     check_site_id(site_id)?;
     check_text("name", name)?;
     check_settings(eps_m, min_pts)?;
@@ -147,7 +181,7 @@ pub async fn register_uav(
     site_id: &str,
     uav_id: &str,
     model: Option<&str>,
-) -> Result<(), ApiError> {
+) -> Result<(), AdminError> {
     check_id("uav_id", uav_id)?;
     check_text("model", model)?;
     Ok(store.register_uav(site_id, uav_id, model).await?)
@@ -185,11 +219,11 @@ pub struct MadeToken {
 pub const MAX_TOKEN_DAYS: u32 = 3650;
 
 /// Makes and stores a token.
-pub async fn create_token(store: &impl Store, req: &TokenRequest) -> Result<MadeToken, ApiError> {
+pub async fn create_token(store: &impl Store, req: &TokenRequest) -> Result<MadeToken, AdminError> {
     use pvfleet_core::report::ProblemKind::{Missing, OutOfRange};
     match (req.role, &req.uav) {
         (Role::Ingest, None) => {
-            return Err(ApiError::field(
+            return Err(AdminError::field(
                 "/uav",
                 Missing,
                 "an ingest token needs its UAV",
@@ -197,7 +231,7 @@ pub async fn create_token(store: &impl Store, req: &TokenRequest) -> Result<Made
         }
         (Role::Ingest, Some(u)) => check_id("uav", u)?,
         (_, Some(_)) => {
-            return Err(ApiError::field(
+            return Err(AdminError::field(
                 "/uav",
                 OutOfRange,
                 "only ingest tokens are bound to a UAV",
@@ -207,7 +241,7 @@ pub async fn create_token(store: &impl Store, req: &TokenRequest) -> Result<Made
     }
     if req.role == Role::Admin && !req.sites.is_empty() {
         // It would be global anyway: refused rather than silently wider than asked.
-        return Err(ApiError::field(
+        return Err(AdminError::field(
             "/sites",
             OutOfRange,
             "an admin token is global: it cannot be bound to sites (use an operator token for one site)",
@@ -215,7 +249,7 @@ pub async fn create_token(store: &impl Store, req: &TokenRequest) -> Result<Made
     }
     check_text("label", req.label.as_deref())?;
     if req.role != Role::Admin && req.sites.is_empty() {
-        return Err(ApiError::field(
+        return Err(AdminError::field(
             "/sites",
             Missing,
             format!("a {} token needs at least one site", req.role.as_str()),
@@ -226,14 +260,13 @@ pub async fn create_token(store: &impl Store, req: &TokenRequest) -> Result<Made
         .filter(|d| !(1..=MAX_TOKEN_DAYS).contains(d))
     {
         // Found by schemathesis: a huge value overflowed the expiry time and panicked.
-        return Err(ApiError::field(
+        return Err(AdminError::field(
             "/expires_in_days",
             OutOfRange,
             format!("must be within [1, {MAX_TOKEN_DAYS}] days, got {d}"),
         ));
     }
-    let t =
-        crate::auth::generate().map_err(|e| ApiError::Internal(format!("no randomness: {e}")))?;
+    let t = crate::auth::generate().map_err(|e| AdminError::Randomness(e.to_string()))?;
     let expires = req
         .expires_in_days
         .map(|d| chrono::Utc::now() + chrono::Duration::days(d as i64));

@@ -87,7 +87,7 @@ pub async fn demo(args: &DemoArgs) -> anyhow::Result<()> {
         },
     )
     .await
-    .map_err(|e| anyhow::anyhow!("could not make the demo's admin token: {e:?}"))?
+    .map_err(|e| anyhow::anyhow!("could not make the demo's admin token: {e}"))?
     .token;
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let server = tokio::spawn(app.run_until(async move {

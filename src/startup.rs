@@ -15,6 +15,7 @@ pub struct Application {
     listener: TcpListener,
     modbus: Option<TcpListener>,
     state: AppState,
+    first_start: Option<crate::admin::MadeToken>,
 }
 
 /// Why the service could not start.
@@ -27,6 +28,9 @@ pub enum StartError {
     #[cfg(feature = "embedded-broker")]
     #[error(transparent)]
     Broker(#[from] crate::broker::BrokerError),
+    /// The first start's admin token could not be made.
+    #[error("while making the first admin token: {0}")]
+    FirstToken(#[from] crate::admin::AdminError),
     /// The listen address.
     #[error("while binding {addr}: {source}")]
     Bind {
@@ -51,6 +55,25 @@ impl Application {
         .await?;
         let version = store.migrate().await?;
         tracing::info!(database = %config.redacted_database_url(), backend = store.backend(), %version, "database ready");
+        // First start: no token at all, so nobody could administer the service. Make one
+        // admin token; the caller shows it this once (only its hash is stored).
+        let first_start = if store.has_tokens().await? {
+            None
+        } else {
+            Some(
+                crate::admin::create_token(
+                    &store,
+                    &crate::admin::TokenRequest {
+                        role: crate::auth::Role::Admin,
+                        sites: vec![],
+                        uav: None,
+                        label: Some("first start".into()),
+                        expires_in_days: None,
+                    },
+                )
+                .await?,
+            )
+        };
         #[cfg(feature = "embedded-broker")]
         if let (None, Some(wanted)) = (&config.mqtt, config.embedded_mqtt) {
             let addr = tokio::task::spawn_blocking(move || crate::broker::start(wanted))
@@ -90,7 +113,14 @@ impl Application {
             listener,
             modbus,
             state: AppState::new(config, store),
+            first_start,
         })
+    }
+
+    /// The admin token made because the store held no token at all (its first start), to
+    /// be shown once; `None` on every later start.
+    pub fn first_start_token(&self) -> Option<&crate::admin::MadeToken> {
+        self.first_start.as_ref()
     }
 
     /// The bound address.

@@ -56,6 +56,21 @@ impl ApiError {
     }
 }
 
+impl From<crate::admin::AdminError> for ApiError {
+    fn from(e: crate::admin::AdminError) -> Self {
+        use crate::admin::AdminError as A;
+        match e {
+            A::Field {
+                pointer,
+                kind,
+                message,
+            } => ApiError::field(&pointer, kind, message),
+            A::Store(e) => e.into(),
+            A::Randomness(m) => ApiError::Internal(format!("no randomness: {m}")),
+        }
+    }
+}
+
 impl From<StoreError> for ApiError {
     fn from(e: StoreError) -> Self {
         match e {

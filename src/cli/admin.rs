@@ -1,7 +1,7 @@
 //! The administration commands: `migrate`, `recluster`, `site …`, `uav register` and
 //! `token …`, each on the database the configuration names.
 
-use super::{api_error, load_config, open_state, open_store, DbArgs};
+use super::{load_config, open_state, open_store, DbArgs};
 use anyhow::{Context, Result};
 use clap::Subcommand;
 use pvfleet::admin::TokenRequest;
@@ -141,14 +141,12 @@ pub async fn recluster(
     let module_aware = consolidation
         .as_deref()
         .map(pvfleet::admin::parse_consolidation)
-        .transpose()
-        .map_err(api_error)?;
+        .transpose()?;
     let split = split
         .as_deref()
         .map(pvfleet::admin::parse_split)
-        .transpose()
-        .map_err(api_error)?;
-    pvfleet::admin::check_pos_sigma(pos_sigma_m).map_err(api_error)?;
+        .transpose()?;
+    pvfleet::admin::check_pos_sigma(pos_sigma_m)?;
     let r = pvfleet::recluster::recluster(
         &state,
         &site,
@@ -239,9 +237,8 @@ pub async fn site(command: SiteCommand) -> Result<()> {
             min_pts,
         } => {
             let s = open_store(&db).await?;
-            let site = pvfleet::admin::create_site(&s, &site_id, name.as_deref(), eps_m, min_pts)
-                .await
-                .map_err(api_error)?;
+            let site =
+                pvfleet::admin::create_site(&s, &site_id, name.as_deref(), eps_m, min_pts).await?;
             println!(
                 "site {} created (eps {} m, min_pts {})",
                 site.site_id, site.eps_m, site.min_pts
@@ -261,9 +258,7 @@ pub async fn uav(command: UavCommand) -> Result<()> {
             model,
         } => {
             let s = open_store(&db).await?;
-            pvfleet::admin::register_uav(&s, &site, &uav_id, model.as_deref())
-                .await
-                .map_err(api_error)?;
+            pvfleet::admin::register_uav(&s, &site, &uav_id, model.as_deref()).await?;
             println!("UAV {uav_id} registered on site {site}");
             Ok(())
         }
@@ -289,9 +284,7 @@ pub async fn token(command: TokenCommand) -> Result<()> {
                 label,
                 expires_in_days,
             };
-            let made = pvfleet::admin::create_token(&s, &req)
-                .await
-                .map_err(api_error)?;
+            let made = pvfleet::admin::create_token(&s, &req).await?;
             eprintln!(
                 "token {} ({}) created; it is shown only now:",
                 made.token_id, role

@@ -176,17 +176,3 @@ pub async fn run(command: Command) -> Result<()> {
         Command::Token(c) => admin::token(c).await,
     }
 }
-
-/// Admin errors carry their own words; keep them for the one-line message.
-pub fn api_error(e: pvfleet::api::error::ApiError) -> anyhow::Error {
-    use pvfleet::api::error::ApiError as E;
-    anyhow::anyhow!(match e {
-        E::BadRequest(m)
-        | E::NotFound(m)
-        | E::Conflict(m)
-        | E::Forbidden(m)
-        | E::Internal(m)
-        | E::Unavailable(m) => m,
-        other => format!("{other:?}"),
-    })
-}

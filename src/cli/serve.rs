@@ -1,10 +1,8 @@
 //! `pvfleet serve` and `pvfleet healthcheck`: the service itself, and the probe a
 //! container runs against it.
 
-use super::{api_error, load_config, DbArgs};
+use super::{load_config, DbArgs};
 use anyhow::{Context, Result};
-use pvfleet::admin::TokenRequest;
-use pvfleet::auth::Role;
 use pvfleet::config::{Layer, LogFormat};
 use pvfleet::store::Store;
 use std::net::SocketAddr;
@@ -86,21 +84,7 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
         ),
         (None, None) => println!("  MQTT: off"),
     }
-    // First start: no token at all, so nobody could administer it. Make one admin
-    // token and show it this once (only its hash is stored).
-    if !state.store.has_tokens().await? {
-        let t = pvfleet::admin::create_token(
-            &state.store,
-            &TokenRequest {
-                role: Role::Admin,
-                sites: vec![],
-                uav: None,
-                label: Some("first start".into()),
-                expires_in_days: None,
-            },
-        )
-        .await
-        .map_err(api_error)?;
+    if let Some(t) = app.first_start_token() {
         println!(
             "  first start: admin token (shown once, keep it safe): {}",
             t.token

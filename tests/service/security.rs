@@ -356,3 +356,53 @@ async fn behind_a_trusted_proxy_each_client_has_its_own_limit() {
     }
     assert_eq!(get(addr, "198.51.100.4").await, 429);
 }
+
+#[tokio::test]
+async fn the_first_start_makes_one_admin_token_and_later_starts_none() {
+    let url = fresh_store(Backend::Sqlite).await;
+    let layer = || Layer {
+        database_url: Some(config(&url, None).database_url),
+        listen: Some("127.0.0.1:0".parse().unwrap()),
+        mqtt_embedded_listen: Some("off".into()),
+        ..Default::default()
+    };
+    let first = Application::build(Config::resolve(layer()).unwrap())
+        .await
+        .unwrap();
+    let token = first
+        .first_start_token()
+        .expect("an empty store gets an admin token")
+        .token
+        .clone();
+    assert_eq!(first.first_start_token().unwrap().role, Role::Admin);
+    let addr = first.addr();
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let task = tokio::spawn(first.run_until(async move {
+        let _ = rx.await;
+    }));
+    // The token administers the service.
+    let r = reqwest::Client::new()
+        .get(format!("http://{addr}/api/v1/admin/tokens"))
+        .bearer_auth(&token)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let listed: serde_json::Value = r.json().await.unwrap();
+    assert_eq!(listed.as_array().map(Vec::len), Some(1), "{listed}");
+    let _ = tx.send(());
+    task.await.unwrap().unwrap();
+    // The next start finds it and makes none.
+    let again = Application::build(Config::resolve(layer()).unwrap())
+        .await
+        .unwrap();
+    assert!(again.first_start_token().is_none());
+    let store = AnyStore::connect(
+        &again.state().config.database_url,
+        1,
+        Duration::from_secs(5),
+    )
+    .await
+    .unwrap();
+    assert_eq!(store.list_tokens().await.unwrap().len(), 1);
+}
