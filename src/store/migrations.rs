@@ -72,13 +72,9 @@ mod tests {
     use super::*;
     use std::path::Path;
 
-    /// What sqlx itself reads from a folder, as (version, description, checksum, no_tx).
-    async fn from_folder(dir: &str) -> Vec<(i64, String, Vec<u8>, bool)> {
-        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join(dir);
-        Migrator::new(path.as_path())
-            .await
-            .unwrap()
-            .iter()
+    /// A migrator's migrations as (version, description, checksum, no_tx).
+    fn listed(m: &Migrator) -> Vec<(i64, String, Vec<u8>, bool)> {
+        m.iter()
             .map(|m| {
                 (
                     m.version,
@@ -90,18 +86,14 @@ mod tests {
             .collect()
     }
 
+    /// What sqlx itself reads from a folder.
+    async fn from_folder(dir: &str) -> Vec<(i64, String, Vec<u8>, bool)> {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join(dir);
+        listed(&Migrator::new(path.as_path()).await.unwrap())
+    }
+
     fn embedded(files: &'static [File]) -> Vec<(i64, String, Vec<u8>, bool)> {
-        migrator(files)
-            .iter()
-            .map(|m| {
-                (
-                    m.version,
-                    m.description.to_string(),
-                    m.checksum.to_vec(),
-                    m.no_tx,
-                )
-            })
-            .collect()
+        listed(&migrator(files))
     }
 
     #[tokio::test]
