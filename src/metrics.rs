@@ -41,6 +41,11 @@ pub struct Metrics {
     pub working_set_drops: Counter,
     /// Stored sightings read back into working sets (components a report reached).
     pub working_set_reads: Counter,
+    /// HTTP requests by route template and status: time to the response's head (a
+    /// streamed export's body is not included).
+    pub http_request_seconds: Family<Labels, Histogram, fn() -> Histogram>,
+    /// 1, labelled with the service's version.
+    pub build_info: Family<Labels, Gauge>,
 }
 
 impl Default for Metrics {
@@ -59,6 +64,8 @@ impl Default for Metrics {
             index_bytes: Gauge::default(),
             working_set_drops: Counter::default(),
             working_set_reads: Counter::default(),
+            http_request_seconds: Family::new_with_constructor(latency_histogram),
+            build_info: Family::default(),
             registry: Registry::default(),
         };
         registry.register(
@@ -120,6 +127,29 @@ impl Default for Metrics {
             "consolidation_working_set_reads",
             "Stored sightings read back into consolidation working sets",
             m.working_set_reads.clone(),
+        );
+        registry.register(
+            "http_request_duration_seconds",
+            "HTTP requests by route template and status, to the response's head",
+            m.http_request_seconds.clone(),
+        );
+        // Both limits' series exist from the start at 0 (a dashboard shows "none refused",
+        // not "no data").
+        for scope in ["ip", "token"] {
+            m.rate_limited
+                .get_or_create(&vec![("scope".to_string(), scope.to_string())])
+                .inc_by(0);
+        }
+        m.build_info
+            .get_or_create(&vec![(
+                "version".to_string(),
+                env!("CARGO_PKG_VERSION").to_string(),
+            )])
+            .set(1);
+        registry.register(
+            "build_info",
+            "1, labelled with the running pvfleet version",
+            m.build_info.clone(),
         );
         Metrics { registry, ..m }
     }

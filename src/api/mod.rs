@@ -96,6 +96,12 @@ pub fn router(state: AppState) -> Router {
         .route("/api/v1/admin/sites/{site_id}/recluster", post(recluster))
         .route("/api/v1/admin/tokens", post(create_token).get(list_tokens))
         .route("/api/v1/admin/tokens/{token_id}", delete(revoke_token))
+        // Every routed request's duration by its route template (bounded labels: the
+        // templates, not the paths) and status.
+        .route_layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            record_request,
+        ))
         // The spec at /api/v1/openapi.json and an interactive page at /api/v1/docs/, both
         // served from the binary (Swagger UI vendored: nothing is fetched at run time).
         .merge(
@@ -130,6 +136,30 @@ pub fn router(state: AppState) -> Router {
         Some(cors) => app.layer(cors),
         None => app,
     }
+}
+
+/// Records a routed request's duration under its route template and status.
+async fn record_request(
+    axum::extract::State(state): axum::extract::State<AppState>,
+    req: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> Response {
+    let route = req
+        .extensions()
+        .get::<axum::extract::MatchedPath>()
+        .map_or("unmatched", |m| m.as_str())
+        .to_string();
+    let started = std::time::Instant::now();
+    let resp = next.run(req).await;
+    state
+        .metrics
+        .http_request_seconds
+        .get_or_create(&vec![
+            ("route".to_string(), route),
+            ("status".to_string(), resp.status().as_u16().to_string()),
+        ])
+        .observe(started.elapsed().as_secs_f64());
+    resp
 }
 
 /// Answers 408 problem+json when a request, reading its body included, takes longer than

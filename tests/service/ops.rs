@@ -51,6 +51,34 @@ async fn health_readiness_and_metrics() {
         text.contains("pvfleet_consolidation_seconds_count 1"),
         "{text}"
     );
+    // Every routed request by its route template and status: the two reports (one
+    // stored, one refused), the probes; the build's version.
+    for line in [
+        "pvfleet_http_request_duration_seconds_count{route=\"/api/v1/reports\",status=\"201\"} 1",
+        "pvfleet_http_request_duration_seconds_count{route=\"/api/v1/reports\",status=\"422\"} 1",
+        "pvfleet_http_request_duration_seconds_count{route=\"/healthz\",status=\"200\"} 1",
+        "pvfleet_http_request_duration_seconds_count{route=\"/readyz\",status=\"200\"} 1",
+    ] {
+        assert!(text.contains(line), "{line} in\n{text}");
+    }
+    assert!(
+        text.contains(&format!(
+            "pvfleet_build_info{{version=\"{}\"}} 1",
+            env!("CARGO_PKG_VERSION")
+        )),
+        "{text}"
+    );
+    // A defect's path is counted under its template, never its id.
+    let (status, _) = app
+        .get("/api/v1/sites/S1/defects/Dnothing", &app.admin)
+        .await;
+    assert_eq!(status, 404);
+    let text = app.metrics().await;
+    assert!(
+        text.contains("route=\"/api/v1/sites/{site_id}/defects/{defect_id}\",status=\"404\""),
+        "{text}"
+    );
+    assert!(!text.contains("Dnothing"), "{text}");
     app.stop().await;
 }
 
@@ -106,5 +134,61 @@ async fn the_spec_and_its_docs_page_are_served_offline() {
         .unwrap();
     assert_eq!(r.status(), 200);
     assert!(r.bytes().await.unwrap().len() > 100_000);
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn the_shipped_dashboard_reads_only_metrics_the_service_exposes() {
+    let app = spawn_app().await;
+    // A family is exposed once it has a series: store a report, replay it, refuse one.
+    let a = at(0.0, 0.0);
+    let good = report(
+        "r",
+        "S1",
+        "U1",
+        vec![detection("d", "hotspot_single", 0.9, a.0, a.1)],
+    );
+    assert_eq!(app.post_report(&app.ingest_u1, &good).await.0, 201);
+    assert_eq!(app.post_report(&app.ingest_u1, &good).await.0, 200);
+    let mut bad = good.clone();
+    bad["report_id"] = serde_json::json!("r-bad");
+    bad["detections"][0]["conf"] = serde_json::json!(7);
+    assert_eq!(app.post_report(&app.ingest_u1, &bad).await.0, 422);
+    let exposed = app.metrics().await;
+    let dashboard: serde_json::Value =
+        serde_json::from_str(include_str!("../../deploy/grafana/pvfleet-dashboard.json"))
+            .expect("the dashboard is JSON");
+    let mut exprs = Vec::new();
+    for panel in dashboard["panels"].as_array().expect("panels") {
+        for target in panel["targets"].as_array().expect("targets") {
+            exprs.push(target["expr"].as_str().expect("an expression").to_string());
+        }
+    }
+    assert!(exprs.len() >= 10, "{exprs:?}");
+    let mut names = std::collections::BTreeSet::new();
+    for e in &exprs {
+        let mut rest = e.as_str();
+        while let Some(i) = rest.find("pvfleet_") {
+            let name: String = rest[i..]
+                .chars()
+                .take_while(|c| c.is_ascii_alphanumeric() || *c == '_')
+                .collect();
+            rest = &rest[i + name.len()..];
+            names.insert(name);
+        }
+    }
+    for name in &names {
+        // A counter is exposed as NAME_total, a histogram as NAME_bucket/_sum/_count; the
+        // TYPE line carries the family's own name.
+        let family = ["_bucket", "_count", "_sum", "_total"]
+            .iter()
+            .find_map(|s| name.strip_suffix(s))
+            .unwrap_or(name);
+        assert!(
+            exposed.contains(&format!("# TYPE {family} ")),
+            "the dashboard reads {name}, which /metrics does not expose:\n{exposed}"
+        );
+    }
+    assert!(names.len() >= 12, "{names:?}");
     app.stop().await;
 }
