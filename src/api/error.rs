@@ -66,7 +66,7 @@ impl From<crate::admin::AdminError> for ApiError {
                 message,
             } => ApiError::field(&pointer, kind, message),
             A::Store(e) => e.into(),
-            A::Randomness(m) => ApiError::Internal(format!("no randomness: {m}")),
+            other @ A::Randomness(_) => ApiError::Internal(other.to_string()),
         }
     }
 }

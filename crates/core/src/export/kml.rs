@@ -168,23 +168,17 @@ const SCHEMA_FIELDS: [(&str, &str); 26] = [
     ("uavs", "int"),
 ];
 
-/// The declared type of a field whose value has it (see [`SCHEMA_FIELDS`]).
-fn schema_type(name: &str, v: &Field) -> Option<&'static str> {
-    let i = SCHEMA_FIELDS.binary_search_by(|(n, _)| n.cmp(&name)).ok()?;
-    let ty = SCHEMA_FIELDS[i].1;
-    let fits = match v {
-        Field::Attr(Value::Null) | Field::Null => true,
-        Field::Attr(Value::String(_)) => ty == "string",
-        Field::Attr(Value::Number(n)) => match ty {
-            "double" => true,
-            "int" => n.is_i64(),
-            _ => false,
-        },
-        Field::Attr(_) => false,
-        // A defect's own fields are written with their declared types.
-        _ => true,
+/// Whether the schema declares this attribute with its value's type (see
+/// [`SCHEMA_FIELDS`]); a null fits any type.
+fn attribute_is_declared(name: &str, v: &Value) -> bool {
+    let Ok(i) = SCHEMA_FIELDS.binary_search_by(|(n, _)| n.cmp(&name)) else {
+        return false;
     };
-    fits.then_some(ty)
+    match (SCHEMA_FIELDS[i].1, v) {
+        (_, Value::Null) | ("string", Value::String(_)) | ("double", Value::Number(_)) => true,
+        ("int", Value::Number(n)) => n.is_i64(),
+        _ => false,
+    }
 }
 
 /// Appends a field's value as XML text.
@@ -248,7 +242,11 @@ fn placemark(b: &mut Buffers, d: &DefectSummary) {
     for_each_field(d, |k, v| {
         // A defect's own fields are all declared (a test holds the list to it); only
         // attributes are looked up.
-        if !matches!(v, Field::Attr(_)) || schema_type(k, &v).is_some() {
+        let declared = match &v {
+            Field::Attr(a) => attribute_is_declared(k, a),
+            _ => true,
+        };
+        if declared {
             if matches!(v, Field::Null | Field::Attr(Value::Null)) {
                 return;
             }
