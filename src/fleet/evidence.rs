@@ -18,27 +18,33 @@ use crate::store::{SiteTx, StoreError};
 use pvfleet_core::evidence::{assess, Evidence, EvidenceCounts, EvidenceParams, EvidenceState};
 use pvfleet_core::geodesy::{ring_contains, LatLon};
 use pvfleet_core::merge::{DefectAccumulator, DefectSummary};
-use std::collections::{BTreeSet, HashMap, HashSet};
+use std::collections::{HashMap, HashSet};
 
 /// Grid cell of the coverage index, degrees (about 55 m of latitude).
 const CELL_DEG: f64 = 0.0005;
 
-pub use pvfleet_core::evidence::flight_key;
+pub use pvfleet_core::evidence::{flight_hash, flight_key};
 
 /// A site's coverage polygons near the defects assessed, for "which flights imaged this
 /// point": the cells [`CoverageIndex::read_cells`] read hold every polygon of the site that
 /// meets them.
+///
+/// Each cell lists its polygons by flight ([`flight_hash`]es, sorted), so that counting the
+/// flights that imaged a point beyond those that saw it walks the two sorted lists and
+/// tests only the polygons of the other flights: a site flown over hundreds of times costs
+/// a comparison per flight, not a point-in-polygon test per frame.
 #[derive(Debug, Clone, Default)]
 pub struct CoverageIndex {
-    polygons: Vec<(u32, Vec<LatLon>, [f64; 4])>,
-    flights: Vec<String>,
-    flight_ids: HashMap<String, u32>,
-    grid: HashMap<(i64, i64), Vec<u32>>,
+    polygons: Vec<(Vec<LatLon>, [f64; 4])>,
+    grid: HashMap<(i64, i64), Vec<FlightPolygons>>,
     /// `(consolidation_seq, idx)` of each polygon held.
     held: HashSet<(i64, i32)>,
     /// Cells read whole from the store.
     read: HashSet<(i64, i64)>,
 }
+
+/// One flight's polygons in a cell: its [`flight_hash`] and their indexes.
+type FlightPolygons = (u64, Vec<u32>);
 
 fn cell(lat: f64, lon: f64) -> (i64, i64) {
     (
@@ -53,26 +59,22 @@ impl CoverageIndex {
         if !self.held.insert((row.consolidation_seq, row.idx)) {
             return;
         }
-        let flight = match self.flight_ids.get(&row.flight_key) {
-            Some(&f) => f,
-            None => {
-                let f = self.flights.len() as u32;
-                self.flights.push(row.flight_key.clone());
-                self.flight_ids.insert(row.flight_key.clone(), f);
-                f
-            }
-        };
+        let flight = flight_hash(&row.flight_key);
         let mut ring = row.ring.clone();
         if ring.len() > 1 && ring.first() == ring.last() {
             ring.pop();
         }
         let b = row.bbox();
         let k = self.polygons.len() as u32;
-        self.polygons.push((flight, ring, b));
+        self.polygons.push((ring, b));
         let (lo, hi) = (cell(b[0], b[1]), cell(b[2], b[3]));
         for i in lo.0..=hi.0 {
             for j in lo.1..=hi.1 {
-                self.grid.entry((i, j)).or_default().push(k);
+                let by_flight = self.grid.entry((i, j)).or_default();
+                match by_flight.binary_search_by_key(&flight, |(f, _)| *f) {
+                    Ok(at) => by_flight[at].1.push(k),
+                    Err(at) => by_flight.insert(at, (flight, vec![k])),
+                }
             }
         }
     }
@@ -130,31 +132,55 @@ impl CoverageIndex {
         use std::mem::size_of;
         self.polygons
             .iter()
-            .map(|p| size_of::<(u32, Vec<LatLon>, [f64; 4])>() + p.1.len() * size_of::<LatLon>())
+            .map(|p| size_of::<(Vec<LatLon>, [f64; 4])>() + p.0.len() * size_of::<LatLon>())
             .sum::<usize>()
-            + self.flights.iter().map(|f| 2 * f.len() + 64).sum::<usize>()
-            + self.grid.values().map(|v| 40 + 4 * v.len()).sum::<usize>()
+            + self
+                .grid
+                .values()
+                .map(|v| 40 + v.iter().map(|(_, ks)| 40 + 4 * ks.len()).sum::<usize>())
+                .sum::<usize>()
             + self.held.capacity() * 13
             + self.read.capacity() * 17
     }
 
     /// The flights whose coverage contains `p`, among the polygons held (all of the site's
-    /// once `p`'s cell is read).
-    pub fn flights_at(&self, p: LatLon) -> BTreeSet<&str> {
-        let mut out = BTreeSet::new();
-        let Some(cands) = self.grid.get(&cell(p.lat_deg, p.lon_deg)) else {
-            return out;
+    /// once `p`'s cell is read), sorted.
+    pub fn flights_at(&self, p: LatLon) -> Vec<u64> {
+        let mut out = Vec::new();
+        self.each_flight_at(p, &[], |f| out.push(f));
+        out
+    }
+
+    /// How many flights' coverage contains `p` besides the flights in `seen` (sorted).
+    pub fn flights_at_beyond(&self, p: LatLon, seen: &[u64]) -> u32 {
+        let mut n = 0;
+        self.each_flight_at(p, seen, |_| n += 1);
+        n
+    }
+
+    fn each_flight_at(&self, p: LatLon, skip: &[u64], mut found: impl FnMut(u64)) {
+        let Some(by_flight) = self.grid.get(&cell(p.lat_deg, p.lon_deg)) else {
+            return;
         };
-        for &k in cands {
-            let (f, ring, b) = &self.polygons[k as usize];
-            if p.lat_deg < b[0] || p.lat_deg > b[2] || p.lon_deg < b[1] || p.lon_deg > b[3] {
+        let mut skip = skip.iter().peekable();
+        for (flight, polygons) in by_flight {
+            // Both lists are sorted: step `skip` up to this flight.
+            while skip.next_if(|s| *s < flight).is_some() {}
+            if skip.peek() == Some(&flight) {
                 continue;
             }
-            if ring_contains(ring, p) {
-                out.insert(self.flights[*f as usize].as_str());
+            let inside = polygons.iter().any(|&k| {
+                let (ring, b) = &self.polygons[k as usize];
+                p.lat_deg >= b[0]
+                    && p.lat_deg <= b[2]
+                    && p.lon_deg >= b[1]
+                    && p.lon_deg <= b[3]
+                    && ring_contains(ring, p)
+            });
+            if inside {
+                found(*flight);
             }
         }
-        out
     }
 }
 
@@ -165,17 +191,13 @@ pub fn evidence_of(
     acc: &DefectAccumulator,
     coverage: &CoverageIndex,
 ) -> Evidence {
-    let seen: BTreeSet<String> = acc
-        .flights()
-        .map(|(uav, f)| flight_key(uav, f.as_deref()))
-        .collect();
-    let mut covering: BTreeSet<&str> = coverage.flights_at(summary.centroid);
-    covering.extend(seen.iter().map(String::as_str));
+    let seen = acc.flights();
+    let covering = seen.len() as u32 + coverage.flights_at_beyond(summary.centroid, seen);
     let frames = summary.frames;
     assess(
         EvidenceCounts {
             flights_seen: seen.len() as u32,
-            flights_covering: covering.len() as u32,
+            flights_covering: covering,
             framed_sightings: frames.sightings,
             frames_seen: frames.seen,
             frames_covering: frames.covering,
@@ -340,19 +362,24 @@ mod tests {
         idx.add(&square(destination(a, 90.0, 20.0), 30.0, "u1\u{1f}f1", 2));
         idx.add(&square(a, 100.0, "u2\u{1f}f1", 3));
         idx.add(&square(destination(a, 0.0, 500.0), 30.0, "u3\u{1f}f1", 4));
-        let at = idx.flights_at(a);
-        assert_eq!(
-            at.into_iter().collect::<Vec<_>>(),
-            ["u1\u{1f}f1", "u2\u{1f}f1"]
+        let (u1, u2, u3) = (
+            flight_hash("u1\u{1f}f1"),
+            flight_hash("u2\u{1f}f1"),
+            flight_hash("u3\u{1f}f1"),
         );
+        let mut both = vec![u1, u2];
+        both.sort_unstable();
+        assert_eq!(idx.flights_at(a), both);
         assert!(idx.flights_at(destination(a, 180.0, 200.0)).is_empty());
-        assert_eq!(
-            idx.flights_at(destination(a, 0.0, 500.0))
-                .into_iter()
-                .collect::<Vec<_>>(),
-            ["u3\u{1f}f1"]
-        );
+        assert_eq!(idx.flights_at(destination(a, 0.0, 500.0)), [u3]);
         assert_eq!(idx.len(), 4);
+        // Beyond the flights that saw it: only the others count.
+        assert_eq!(idx.flights_at_beyond(a, &[]), 2);
+        assert_eq!(idx.flights_at_beyond(a, &[u1]), 1);
+        assert_eq!(idx.flights_at_beyond(a, &both), 0);
+        let mut unrelated = vec![u3, u1 ^ 1, u2 ^ 1];
+        unrelated.sort_unstable();
+        assert_eq!(idx.flights_at_beyond(a, &unrelated), 2);
     }
 
     #[test]

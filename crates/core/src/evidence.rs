@@ -41,6 +41,32 @@ pub fn flight_key(uav: &str, flight_id: Option<&str>) -> String {
     format!("{uav}\u{1f}{}", flight_id.unwrap_or(""))
 }
 
+/// A flight as a number: the 64-bit FNV-1a hash of its [`flight_key`], stable across
+/// versions and machines (accumulators store it). Sets of flights are kept as these numbers
+/// so that a defect seen by hundreds of flights costs eight bytes for each, and comparing
+/// two sets compares integers; at 64 bits two flights of one defect collide with a
+/// chance of about n² / 2⁶⁵ (below 10⁻¹¹ for a million flights).
+pub fn flight_hash(key: &str) -> u64 {
+    fnv1a(FNV_OFFSET, key.as_bytes())
+}
+
+/// [`flight_hash`] of `flight_key(uav, flight_id)`, without building the key.
+pub fn flight_of(uav: &str, flight_id: Option<&str>) -> u64 {
+    let h = fnv1a(FNV_OFFSET, uav.as_bytes());
+    let h = fnv1a(h, "\u{1f}".as_bytes());
+    fnv1a(h, flight_id.unwrap_or("").as_bytes())
+}
+
+const FNV_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
+
+fn fnv1a(mut h: u64, bytes: &[u8]) -> u64 {
+    for &b in bytes {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    h
+}
+
 /// Per-flight and per-frame detection and re-appearance rates, and the state thresholds.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EvidenceParams {
@@ -223,6 +249,24 @@ pub fn assess(c: EvidenceCounts, params: &EvidenceParams) -> Evidence {
 mod tests {
     use super::*;
     use proptest::prelude::*;
+
+    #[test]
+    fn a_flight_hash_is_fnv1a_of_its_key() {
+        // Published FNV-1a 64 vectors: the stored numbers must never change.
+        assert_eq!(flight_hash(""), 0xcbf2_9ce4_8422_2325);
+        assert_eq!(flight_hash("a"), 0xaf63_dc4c_8601_ec8c);
+        assert_eq!(flight_hash("foobar"), 0x8594_4171_f739_67e8);
+    }
+
+    proptest! {
+        #[test]
+        fn flight_of_hashes_the_flight_key(uav in "\\PC{0,12}", flight in proptest::option::of("\\PC{0,12}")) {
+            prop_assert_eq!(
+                flight_of(&uav, flight.as_deref()),
+                flight_hash(&flight_key(&uav, flight.as_deref()))
+            );
+        }
+    }
 
     fn flights(seen: u32, covering: u32) -> Evidence {
         assess(

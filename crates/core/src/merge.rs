@@ -338,7 +338,9 @@ pub fn merge_cluster_with(scratch: &mut MergeScratch, members: &[&Observation]) 
         polygon,
         area_m2,
         observation_count: members.len() as u32,
-        flight_count: distinct(members, |o| (o.uav.as_str(), o.flight_id.as_deref())),
+        flight_count: distinct(members, |o| {
+            crate::evidence::flight_of(&o.uav, o.flight_id.as_deref())
+        }),
         uav_count: distinct(members, |o| o.uav.as_str()),
         first_seen,
         last_seen,
@@ -498,13 +500,62 @@ pub struct DefectAccumulator {
     /// The best observation overall: (conf, report_key, detection_id, media).
     best: (f64, String, String, Option<Value>),
     uavs: std::collections::BTreeSet<String>,
-    flights: std::collections::BTreeSet<(String, Option<String>)>,
+    /// The distinct flights, as [`crate::evidence::flight_hash`]es, sorted.
+    #[serde(deserialize_with = "flights_from_json")]
+    flights: Vec<u64>,
     hull: Vec<LatLon>,
     /// The earliest sighting: (captured, UAV, report key, detection id).
     earliest: (DateTime<Utc>, String, String, String),
     /// Within-flight persistence (absent from accumulators stored before it).
     #[serde(default)]
     frames: FrameCounts,
+}
+
+/// Reads an accumulator's flights from JSON: the hashes, or the `[uav, flight]` pairs that
+/// accumulators stored as JSON kept.
+fn flights_from_json<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<u64>, D::Error> {
+    #[derive(serde::Deserialize)]
+    #[serde(untagged)]
+    enum Flight {
+        Hash(u64),
+        Pair(String, Option<String>),
+    }
+    let mut out: Vec<u64> = <Vec<Flight> as serde::Deserialize>::deserialize(d)?
+        .into_iter()
+        .map(|f| match f {
+            Flight::Hash(h) => h,
+            Flight::Pair(uav, flight) => crate::evidence::flight_of(&uav, flight.as_deref()),
+        })
+        .collect();
+    out.sort_unstable();
+    out.dedup();
+    Ok(out)
+}
+
+/// The union of two sorted, duplicate-free lists, sorted.
+fn union_sorted(a: &[u64], b: &[u64]) -> Vec<u64> {
+    let mut out = Vec::with_capacity(a.len() + b.len());
+    let (mut i, mut j) = (0, 0);
+    while i < a.len() && j < b.len() {
+        match a[i].cmp(&b[j]) {
+            std::cmp::Ordering::Less => {
+                out.push(a[i]);
+                i += 1;
+            }
+            std::cmp::Ordering::Greater => {
+                out.push(b[j]);
+                j += 1;
+            }
+            std::cmp::Ordering::Equal => {
+                out.push(a[i]);
+                i += 1;
+                j += 1;
+            }
+        }
+    }
+    out.extend_from_slice(&a[i..]);
+    out.extend_from_slice(&b[j..]);
+    out
 }
 
 fn max_opt(a: Option<f64>, b: Option<f64>) -> Option<f64> {
@@ -557,7 +608,7 @@ impl DefectAccumulator {
                     .map(|m| serde_json::to_value(m).expect("media serialises")),
             ),
             uavs: std::iter::once(o.uav.clone()).collect(),
-            flights: std::iter::once((o.uav.clone(), o.flight_id.clone())).collect(),
+            flights: vec![crate::evidence::flight_of(&o.uav, o.flight_id.as_deref())],
             hull: hull_buf.into_iter().map(|xy| frame.to_geo(xy)).collect(),
             earliest: (
                 o.captured,
@@ -631,7 +682,15 @@ impl DefectAccumulator {
             self.best = other.best.clone();
         }
         self.uavs.extend(other.uavs.iter().cloned());
-        self.flights.extend(other.flights.iter().cloned());
+        match other.flights.as_slice() {
+            // A sighting's one flight: found or inserted in place, no new list.
+            [f] => {
+                if let Err(at) = self.flights.binary_search(f) {
+                    self.flights.insert(at, *f);
+                }
+            }
+            more => self.flights = union_sorted(&self.flights, more),
+        }
         let mut pts: Vec<(f64, f64)> = self
             .hull
             .iter()
@@ -689,9 +748,10 @@ impl DefectAccumulator {
         }
     }
 
-    /// The distinct flights among the sightings: (UAV, flight id).
-    pub fn flights(&self) -> impl Iterator<Item = &(String, Option<String>)> {
-        self.flights.iter()
+    /// The distinct flights among the sightings, as [`crate::evidence::flight_hash`]es of
+    /// their flight keys, sorted.
+    pub fn flights(&self) -> &[u64] {
+        &self.flights
     }
 
     /// The id a defect of `site_id` made of these sightings gets ([`defect_id`] of the
@@ -735,8 +795,11 @@ const ACC_V1: u8 = 0xA1;
 const ACC_V2: u8 = 0xA2;
 /// V3 adds the within-flight frame counts.
 const ACC_V3: u8 = 0xA3;
+/// V4 keeps the flights as eight-byte hashes instead of `(UAV, flight)` strings (a defect
+/// flown over for years is seen by hundreds of flights).
+const ACC_V4: u8 = 0xA4;
 /// The first byte of [`DefectAccumulator::to_bytes`]'s encoding today.
-pub const ACCUMULATOR_ENCODING: u8 = ACC_V3;
+pub const ACCUMULATOR_ENCODING: u8 = ACC_V4;
 
 struct Enc(Vec<u8>);
 
@@ -878,7 +941,7 @@ impl DefectAccumulator {
     /// gives back an equal accumulator.
     pub fn to_bytes(&self) -> Vec<u8> {
         let mut e = Enc(Vec::with_capacity(256 + 24 * self.hull.len()));
-        e.0.push(ACC_V3);
+        e.0.push(ACC_V4);
         e.uint(self.n as u64);
         e.f64(self.sum_c);
         e.f64(self.sum_c2);
@@ -914,9 +977,8 @@ impl DefectAccumulator {
             e.str(u);
         }
         e.uint(self.flights.len() as u64);
-        for (u, f) in &self.flights {
-            e.str(u);
-            e.opt_str(f.as_deref());
+        for f in &self.flights {
+            e.0.extend_from_slice(&f.to_le_bytes());
         }
         e.uint(self.hull.len() as u64);
         for p in &self.hull {
@@ -935,7 +997,7 @@ impl DefectAccumulator {
     /// Reads [`Self::to_bytes`]'s form, or the JSON stored before it.
     pub fn from_bytes(b: &[u8]) -> Result<Self, AccumulatorDecodeError> {
         match b.first() {
-            Some(&ACC_V1) | Some(&ACC_V2) | Some(&ACC_V3) => {}
+            Some(&ACC_V1) | Some(&ACC_V2) | Some(&ACC_V3) | Some(&ACC_V4) => {}
             Some(b'{') => {
                 return serde_json::from_slice(b).map_err(|_| AccumulatorDecodeError("bad JSON"))
             }
@@ -972,9 +1034,22 @@ impl DefectAccumulator {
         for _ in 0..d.len()? {
             uavs.insert(d.str()?);
         }
-        let mut flights = std::collections::BTreeSet::new();
-        for _ in 0..d.len()? {
-            flights.insert((d.str()?, d.opt_str()?));
+        let n_flights = d.len()?;
+        let mut flights = Vec::with_capacity(n_flights);
+        if b[0] == ACC_V4 {
+            for _ in 0..n_flights {
+                flights.push(u64::from_le_bytes(d.take(8)?.try_into().expect("8 bytes")));
+            }
+            if flights.windows(2).any(|w| w[0] >= w[1]) {
+                return Err(AccumulatorDecodeError("flights not sorted"));
+            }
+        } else {
+            for _ in 0..n_flights {
+                let (uav, flight) = (d.str()?, d.opt_str()?);
+                flights.push(crate::evidence::flight_of(&uav, flight.as_deref()));
+            }
+            flights.sort_unstable();
+            flights.dedup();
         }
         let n_hull = d.len()?;
         let mut hull = Vec::with_capacity(n_hull);
@@ -988,7 +1063,7 @@ impl DefectAccumulator {
         } else {
             (d.time()?, d.str()?, d.str()?, d.str()?)
         };
-        let frames = if b[0] == ACC_V3 {
+        let frames = if b[0] >= ACC_V3 {
             FrameCounts {
                 sightings: d.uint()? as u32,
                 seen: d.uint()? as u32,
@@ -1073,6 +1148,83 @@ mod accumulator_tests {
             }),
             frames: (k % 5 != 0).then_some((1 + (k % 3) as u32, 4 + (k % 4) as u32)),
         }
+    }
+
+    /// Six sightings by two UAVs over three flights each.
+    fn six_sightings() -> Vec<Observation> {
+        let c = LatLon::new(49.4, 26.98);
+        (0..6)
+            .map(|k| {
+                let p = destination(c, 60.0 * k as f64, 0.2);
+                obs(
+                    k,
+                    p,
+                    DefectClass::ALL[0],
+                    0.5 + 0.05 * k as f64,
+                    k % 2,
+                    k % 3,
+                )
+            })
+            .collect()
+    }
+
+    #[test]
+    fn an_accumulator_stored_with_flight_strings_reads_as_hashes() {
+        // `to_bytes` of `six_sightings` written by the V3 encoder (flights as (UAV, flight)
+        // strings), as defects stored before V4 hold it.
+        const V3: &str = "a3060000000000000e409a99999999190340000000000000e83f010000000000804640010000000000001440808574670000000000d88774670000000000aab2983233b3484086a87744e1fa3a403233333333b348407b14ae47e1fa3a4001010000000000000e400101060101000000000000e83f10686f7473706f745f73696e676c652d31000000000000e83f02723102643501167b22726762223a2267733a2f2f622f352e6a7067227d02027530027531060275300102663002753001026631027530010266320275310102663002753101026631027531010266320805916a5533b348406f4a8dcde0fa3a407062122033b34840214b8dcde0fa3a408573511633b348407d32f2dde0fa3a403ed5fb1033b3484040d6dd1de1fa3a403ed5fb1033b348408bddcec1e1fa3a40d403544633b348403edecec1e1fa3a40c8f2145033b348402cf769b1e1fa3a4005916a5533b3484083537e71e1fa3a40808574670000000000027530027230026430040816";
+        let bytes: Vec<u8> = (0..V3.len())
+            .step_by(2)
+            .map(|i| u8::from_str_radix(&V3[i..i + 2], 16).unwrap())
+            .collect();
+        let old = DefectAccumulator::from_bytes(&bytes).unwrap();
+        let o = six_sightings();
+        let refs: Vec<&Observation> = o.iter().collect();
+        let now = DefectAccumulator::from_members(&refs);
+        assert_eq!(old, now);
+        let mut want: Vec<u64> = (0..2)
+            .flat_map(|u| (0..3).map(move |f| (u, f)))
+            .map(|(u, f)| crate::evidence::flight_of(&format!("u{u}"), Some(&format!("f{f}"))))
+            .collect();
+        want.sort_unstable();
+        assert_eq!(old.flights(), want.as_slice());
+        assert_eq!(old.summary("D1").flight_count, 6);
+        // Written again, it is V4 and reads back equal.
+        assert_eq!(now.to_bytes()[0], ACC_V4);
+        assert_eq!(DefectAccumulator::from_bytes(&now.to_bytes()).unwrap(), now);
+    }
+
+    #[test]
+    fn an_accumulator_stored_as_json_with_flight_pairs_reads_as_hashes() {
+        let o = six_sightings();
+        let refs: Vec<&Observation> = o.iter().collect();
+        let acc = DefectAccumulator::from_members(&refs);
+        let mut json = serde_json::to_value(&acc).unwrap();
+        // The JSON form before V4 kept the flights as [uav, flight] pairs, in any order.
+        json["flights"] = serde_json::json!([
+            ["u1", "f2"],
+            ["u0", "f0"],
+            ["u1", "f0"],
+            ["u0", "f1"],
+            ["u0", "f2"],
+            ["u1", "f1"],
+            ["u0", "f0"]
+        ]);
+        let old = DefectAccumulator::from_bytes(&serde_json::to_vec(&json).unwrap()).unwrap();
+        assert_eq!(old.flights(), acc.flights());
+        assert_eq!(old.summary("D1").flight_count, 6);
+    }
+
+    #[test]
+    fn unsorted_flight_hashes_are_refused() {
+        let o = six_sightings();
+        let refs: Vec<&Observation> = o.iter().collect();
+        let mut acc = DefectAccumulator::from_members(&refs);
+        acc.flights.reverse();
+        assert_eq!(
+            DefectAccumulator::from_bytes(&acc.to_bytes()),
+            Err(AccumulatorDecodeError("flights not sorted"))
+        );
     }
 
     proptest! {
