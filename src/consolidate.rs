@@ -210,7 +210,7 @@ pub fn consolidate_by_site(
         }
         let mut coverage = CoverageIndex::default();
         for (seq, r) in reports.iter().enumerate() {
-            for row in crate::store::reports::CoverageRow::of_report(r, seq as i64) {
+            for row in crate::store::CoverageRow::of_report(r, seq as i64) {
                 coverage.add(&row);
             }
         }

@@ -10,7 +10,7 @@
 
 pub use crate::config::{parse_units, ModbusSettings};
 use crate::state::AppState;
-use crate::store::sites::ScadaSummary;
+use crate::store::ScadaSummary;
 use crate::store::Store;
 use pvfleet_core::taxonomy::DefectClass;
 use std::collections::BTreeMap;

@@ -91,13 +91,14 @@ pub async fn set_site_severity(
     let mut coas = Vec::new();
     let mut events = Vec::new();
     let (mut escalated, mut eased) = (0, 0);
-    for (id, class, delta_t, old, temp) in &rows {
-        let class = DefectClass::from_label(class);
-        let new = thresholds.grade(class, *delta_t);
-        if new.number() as i16 == *old {
+    for row in &rows {
+        let class = DefectClass::from_label(&row.class);
+        let new = thresholds.grade(class, row.delta_t_k);
+        let old = row.coa;
+        if new.number() as i16 == old {
             continue;
         }
-        let worse = new.number() as i16 > *old;
+        let worse = new.number() as i16 > old;
         if worse {
             escalated += 1;
         } else {
@@ -109,14 +110,14 @@ pub async fn set_site_severity(
             } else {
                 JournalKind::Updated
             },
-            defect_id: id.clone(),
+            defect_id: row.defect_id.clone(),
             detail: EventDetail::Regraded {
-                grade: Grade::new(class, new, *temp),
-                from_coa: (*old).clamp(0, 255) as u8,
+                grade: Grade::new(class, new, row.temp_peak_c),
+                from_coa: old.clamp(0, 255) as u8,
                 reason: "the site's severity thresholds changed",
             },
         });
-        coas.push((id.clone(), new.number() as i16));
+        coas.push((row.defect_id.clone(), new.number() as i16));
     }
     tx.set_coas(site_id, &coas).await?;
     c.journal(events);

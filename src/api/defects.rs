@@ -6,8 +6,8 @@ use super::error::ApiError;
 use super::{principal, Reader};
 use crate::auth::Principal;
 use crate::state::AppState;
-use crate::store::defects::{self as store, Cursor, DefectQuery, SortKey};
 use crate::store::Store;
+use crate::store::{self, Cursor, DefectQuery, SortKey};
 use axum::extract::{Path, RawQuery, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
@@ -713,8 +713,8 @@ mod tests {
             sort: SortKey::Severity,
             desc: true,
             values: vec![
-                crate::store::defects::KeyValue::Num(3.0),
-                crate::store::defects::KeyValue::Time(
+                crate::store::KeyValue::Num(3.0),
+                crate::store::KeyValue::Time(
                     DateTime::parse_from_rfc3339("2025-09-30T10:12:31.5Z")
                         .unwrap()
                         .with_timezone(&Utc),

@@ -7,7 +7,7 @@
 use super::error::ApiError;
 use super::{principal_or_query_token, take_param, Reader};
 use crate::state::AppState;
-use crate::store::defects::DefectQuery;
+use crate::store::DefectQuery;
 use crate::store::{Store, StoreError};
 use axum::body::Body;
 use axum::extract::{Path, RawQuery, State};

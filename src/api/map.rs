@@ -8,7 +8,7 @@ use super::error::ApiError;
 use super::export::ROWS_IN_FLIGHT;
 use super::export::{send, send_if_full, streamed_body, Chunk, StreamError};
 use crate::state::AppState;
-use crate::store::defects::SortKey;
+use crate::store::SortKey;
 use crate::store::Store;
 use axum::extract::{Path, RawQuery, State};
 use axum::http::{header, HeaderMap};
@@ -18,7 +18,7 @@ use pvfleet_core::export::svg::{MapBounds, SvgMapWriter};
 async fn produce(
     state: AppState,
     site_id: String,
-    q: crate::store::defects::DefectQuery,
+    q: crate::store::DefectQuery,
     filtered: bool,
     bounds: Option<MapBounds>,
     tx: tokio::sync::mpsc::Sender<Chunk>,

@@ -340,7 +340,7 @@ pub struct AlarmPage {
     last_seq: i64,
     /// True when `limit` events came back: ask again at once.
     more: bool,
-    events: Vec<crate::store::sites::AlarmEvent>,
+    events: Vec<crate::store::AlarmEvent>,
 }
 
 /// Readiness.
@@ -536,8 +536,8 @@ impl Modify for EdgeLimits {
         Problem, ProblemField, Report, Detection, crate::ingest::IngestResult,
         crate::ingest::ReportState, crate::ingest::Assignment, crate::ingest::DefectPair, ReportStatus,
         Defect, DefectDetail, DefectPage, MergedRedirect, SiteItem, SiteList, SiteDetail, Flight,
-        FlightList, Uav, UavList, AlarmPage, crate::store::sites::AlarmEvent,
-        crate::store::sites::ScadaSummary, Readiness, NewSite, NewUav, ReclusterRequest,
+        FlightList, Uav, UavList, AlarmPage, crate::store::AlarmEvent,
+        crate::store::ScadaSummary, Readiness, NewSite, NewUav, ReclusterRequest,
         StatusChange, SeveritySettings, Regrade,
     )),
     tags(

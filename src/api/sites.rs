@@ -3,7 +3,6 @@
 use super::error::ApiError;
 use super::{principal, Reader};
 use crate::state::AppState;
-use crate::store::sites as store;
 use crate::store::Store;
 use axum::extract::{Path, RawQuery, State};
 use axum::http::{header, HeaderMap};
@@ -319,7 +318,10 @@ pub async fn alarms_csv(
     Ok(csv_response(out))
 }
 
-async fn summary_of(state: &AppState, site_id: &str) -> Result<store::ScadaSummary, ApiError> {
+async fn summary_of(
+    state: &AppState,
+    site_id: &str,
+) -> Result<crate::store::ScadaSummary, ApiError> {
     state
         .store
         .scada_summary(site_id)
@@ -335,7 +337,7 @@ async fn summary_of(state: &AppState, site_id: &str) -> Result<store::ScadaSumma
     summary = "Summary registers",
     params(("site_id" = String, Path, description = "The site")),
     responses(
-        (status = 200, description = "Registers", body = crate::store::sites::ScadaSummary),
+        (status = 200, description = "Registers", body = crate::store::ScadaSummary),
         (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
         (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),

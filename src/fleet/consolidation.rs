@@ -12,8 +12,8 @@
 
 use super::{catch_up, SiteFleet};
 use crate::state::AppState;
-use crate::store::reports::{CoverageRow, LockedSite, NewObservation};
 use crate::store::{summarise_defects, AnyTx, SiteTx, Store, StoreError};
+use crate::store::{CoverageRow, LockedSite, NewObservation};
 use pvfleet_core::alarm::{alarm_event, Before};
 use pvfleet_core::evidence::EvidenceState;
 use pvfleet_core::fleet::{AssignmentStatus, InsertOutcome, ObservationKey};

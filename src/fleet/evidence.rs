@@ -13,7 +13,7 @@
 //! (coverage alone cannot change its state, and a site flown over and over would otherwise
 //! re-assess every glare it ever recorded); its `flights_covering` then catches up.
 
-use crate::store::reports::{CoverageRow, EvidenceRow};
+use crate::store::{CoverageRow, EvidenceRow};
 use crate::store::{SiteTx, StoreError};
 use pvfleet_core::evidence::{assess, Evidence, EvidenceCounts, EvidenceParams, EvidenceState};
 use pvfleet_core::geodesy::{ring_contains, LatLon};

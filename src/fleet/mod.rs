@@ -18,7 +18,7 @@ pub mod consolidation;
 pub mod evidence;
 pub mod upgrade;
 
-use crate::store::reports::{LockedSite, ReplayRow};
+use crate::store::{LockedSite, ReplayRow};
 use crate::store::{SiteTx, StoreError};
 use pvfleet_core::dbscan::DbscanParams;
 use pvfleet_core::fleet::{FleetClustering, ObservationKey, Sighting, NO_GROUP};

@@ -6,7 +6,7 @@
 use crate::auth::Principal;
 use crate::fleet::consolidation::{ReportConsolidated, SiteConsolidation};
 use crate::state::AppState;
-use crate::store::reports::StoredReport;
+use crate::store::StoredReport;
 use crate::store::{SiteTx, Store, StoreError};
 use pvfleet_core::fleet::AssignmentStatus;
 use pvfleet_core::report::{parse_report, Problem, ProblemKind, Rejection, Report};

@@ -3,7 +3,7 @@
 //! One task owns the rumqttc event loop (polling it is what keeps the connection alive) and
 //! hands each PUBLISH to one worker over a bounded channel; the broker's in-flight window
 //! bounds what is queued. The worker runs every message through the same
-//! [`accept_report`](crate::ingest::accept_report) as HTTP and acks it **only after the
+//! [`crate::ingest::accept_report`] as HTTP and acks it **only after the
 //! commit**, in arrival order (as MQTT 3.1.1 requires). The session is persistent
 //! (`clean_session = false`), so what UAVs publish while the service is down is delivered
 //! when it is back, and an unacked message is delivered again after a crash.

@@ -1,21 +1,31 @@
-//! Where pvfleet keeps its data: the [`Store`] interface ([`backend`]), its two backends,
-//! PostGIS ([`pg`], with the SQL in [`reports`], [`defects`] and [`sites`]) and embedded
-//! SQLite ([`sqlite`]), and the types they share.
+//! Where pvfleet keeps its data, laid out by backend:
+//!
+//! - [`traits`]: the interface, [`Store`] and its site transaction [`SiteTx`];
+//! - [`types`]: what crosses it, the same for both backends (rows, queries, pages, events);
+//! - [`any`]: [`AnyStore`], the backend chosen at start, the one place naming both;
+//! - [`postgres`] and [`sqlite`]: each backend, in the same four files by job: `ingest`
+//!   (a report's transaction, rejected reports), `serving` (the defect list, detail,
+//!   exports, status changes), `sites` (sites, UAVs, flights, SCADA, the map extent) and
+//!   `tokens`; each backend's `mod.rs` holds its connection and the `Store` impl, which
+//!   only hands each call to its job's file;
+//! - [`migrations`]: the embedded schema of both.
+//!
+//! Files inside one backend's folder import each other through its `mod.rs` (`use
+//! super::*`): the folder is one unit, its helpers shared by its jobs; no backend imports the
+//! other.
 
-pub mod backend;
-pub mod copy;
-pub mod defects;
+pub mod any;
 pub mod migrations;
-pub mod pg;
-pub mod reports;
-pub mod sites;
+pub mod postgres;
 pub mod sqlite;
+pub mod traits;
+pub mod types;
 
-pub use backend::{
-    summarise_defects, AnyStore, AnyTx, SiteTx, StatusChange, Store, REJECTED_KEPT_BYTES,
-};
-pub use pg::PgStore;
+pub use any::{AnyStore, AnyTx};
+pub use postgres::PgStore;
 pub use sqlite::SqliteStore;
+pub use traits::{summarise_defects, GradeRow, SiteTx, StatusChange, Store, REJECTED_KEPT_BYTES};
+pub use types::*;
 
 use crate::auth::Role;
 use chrono::{DateTime, Utc};

@@ -653,7 +653,7 @@ async fn rollback_behaves(b: Backend) {
         )
         .await
         .unwrap();
-        let changed = pvfleet::store::reports::LockedSite {
+        let changed = pvfleet::store::LockedSite {
             eps_m: 3.0,
             min_pts: 5,
             split: !site.split,

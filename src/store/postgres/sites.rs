@@ -1,7 +1,9 @@
-//! The SQL of the dashboards' site views: sites with their counts, flights with their
-//! coverage, UAVs, and the SCADA journal and summary.
+//! The SQL of sites: creating and reading them, registering UAVs, the dashboards' views
+//! (sites with their counts, flights with their coverage, UAVs), the SCADA journal and
+//! summary, a site's version and map extent.
 
-use super::{Doing, StoreError};
+use super::*;
+use crate::store::*;
 use serde_json::Value;
 use sqlx::PgPool;
 
@@ -114,48 +116,6 @@ pub async fn uavs(pool: &PgPool, site_id: &str) -> Result<Vec<Value>, StoreError
     .doing("listing UAVs")
 }
 
-/// One alarm-journal event as the SCADA endpoints serve it.
-#[derive(Debug, Clone, serde::Serialize, utoipa::ToSchema)]
-pub struct AlarmEvent {
-    /// The site's sequence number: strictly increasing, gap-free.
-    pub seq: i64,
-    /// When it was journalled.
-    pub at: chrono::DateTime<chrono::Utc>,
-    /// raised, updated, escalated, cleared or merged.
-    pub event: String,
-    /// The event's numeric code (docs/SCADA.md).
-    pub event_code: u16,
-    /// class code × 10 + CoA (docs/SCADA.md); 0 when the class is unknown.
-    pub alarm_code: u16,
-    /// The defect.
-    pub defect_id: String,
-    /// Its class then.
-    pub class: Option<String>,
-    /// Its class code.
-    pub class_code: Option<u16>,
-    /// Its CoA then.
-    pub coa: Option<i64>,
-    /// none, thermal or safety.
-    pub severity: Option<String>,
-    /// Its peak temperature then.
-    pub temp_peak_c: Option<f64>,
-    /// Everything journalled with it.
-    #[schema(value_type = Object)]
-    pub payload: Value,
-}
-
-/// The numeric code of a journal event (docs/SCADA.md).
-pub fn event_code(event: &str) -> u16 {
-    match event {
-        "raised" => 1,
-        "updated" => 2,
-        "escalated" => 3,
-        "cleared" => 4,
-        "merged" => 5,
-        _ => 0,
-    }
-}
-
 /// Events after `after_seq`, oldest first, at most `limit`. For `merged` events (which name
 /// no class) the surviving defect's current class is given.
 pub async fn alarms(
@@ -194,97 +154,6 @@ pub async fn alarms(
             )
         })
         .collect())
-}
-
-impl AlarmEvent {
-    /// An event from its journal row and the class, CoA and temperature it stands for.
-    #[allow(clippy::too_many_arguments)]
-    pub(crate) fn new(
-        seq: i64,
-        at: chrono::DateTime<chrono::Utc>,
-        event: String,
-        defect_id: String,
-        payload: Value,
-        class: Option<String>,
-        coa: Option<i32>,
-        temp_peak_c: Option<f64>,
-    ) -> AlarmEvent {
-        let class_code = class
-            .as_deref()
-            .map(|c| pvfleet_core::taxonomy::DefectClass::from_label(c).code());
-        AlarmEvent {
-            seq,
-            at,
-            event_code: event_code(&event),
-            event,
-            alarm_code: match (class_code, coa) {
-                (Some(c), Some(k)) => c * 10 + k as u16,
-                _ => 0,
-            },
-            defect_id,
-            class,
-            class_code,
-            coa: coa.map(i64::from),
-            severity: coa.map(|c| {
-                match c {
-                    1 => "none",
-                    2 => "thermal",
-                    _ => "safety",
-                }
-                .to_string()
-            }),
-            temp_peak_c,
-            payload,
-        }
-    }
-}
-
-/// The SCADA summary registers of a site (docs/SCADA.md).
-#[derive(Debug, Clone, serde::Serialize, utoipa::ToSchema)]
-pub struct ScadaSummary {
-    /// The site.
-    pub site_id: String,
-    /// Open alarms (defects needing work).
-    pub open_alarms: i64,
-    /// Open alarms of CoA 1.
-    pub open_none: i64,
-    /// Open alarms of CoA 2.
-    pub open_thermal: i64,
-    /// Open alarms of CoA 3.
-    pub open_safety: i64,
-    /// Open alarms per class name.
-    pub open_by_class: std::collections::BTreeMap<String, i64>,
-    /// The hottest open defect's peak temperature.
-    pub highest_temp_c: Option<f64>,
-    /// The largest open ΔT.
-    pub highest_delta_t_k: Option<f64>,
-    /// Estimated power affected by open defects.
-    pub affected_kw: f64,
-    /// Live defects by evidence state (confirmed, probable, unconfirmed, transient; every
-    /// state present, 0 when none).
-    pub by_evidence: std::collections::BTreeMap<String, i64>,
-    /// When a defect of the site last changed.
-    pub last_update: Option<chrono::DateTime<chrono::Utc>>,
-    /// The last journal sequence number.
-    pub last_seq: i64,
-    /// Seconds since the Unix epoch when this answer was made: a poller that sees it stop
-    /// advancing knows the service (not the plant) went quiet.
-    pub heartbeat: i64,
-}
-
-/// Counts by evidence state with every state present (0 when none).
-pub fn evidence_counts(
-    counts: impl Iterator<Item = (String, i64)>,
-) -> std::collections::BTreeMap<String, i64> {
-    let mut out: std::collections::BTreeMap<String, i64> =
-        pvfleet_core::evidence::EvidenceState::ALL
-            .iter()
-            .map(|s| (s.name().to_string(), 0))
-            .collect();
-    for (k, n) in counts {
-        *out.entry(k).or_default() += n;
-    }
-    out
 }
 
 /// Reads the summary, or `None` for an unknown site.
@@ -354,4 +223,130 @@ pub async fn scada_summary(
         last_update: r.get(9),
         heartbeat: r.get(10),
     }))
+}
+
+/// Creates a site.
+pub(super) async fn create_site(
+    store: &PgStore,
+    site_id: &str,
+    name: &str,
+    eps_m: f64,
+    min_pts: i32,
+) -> Result<Site, StoreError> {
+    let r = sqlx::query(
+        "INSERT INTO sites (site_id, name, eps_m, min_pts, split) VALUES ($1, $2, $3, $4, 'statistical')
+         ON CONFLICT (site_id) DO NOTHING",
+    )
+    .bind(site_id)
+    .bind(name)
+    .bind(eps_m)
+    .bind(min_pts)
+    .execute(&store.pool)
+    .await
+    .doing("creating a site")?;
+    if r.rows_affected() == 0 {
+        return Err(StoreError::Conflict(format!(
+            "site {site_id} already exists"
+        )));
+    }
+    store
+        .site(site_id)
+        .await?
+        .ok_or_else(|| StoreError::NotFound(format!("site {site_id}")))
+}
+
+/// A site, if it exists.
+pub(super) async fn site(store: &PgStore, site_id: &str) -> Result<Option<Site>, StoreError> {
+    let row = sqlx::query(
+        "SELECT site_id, name, eps_m, min_pts, consolidation_seq, observation_count
+         FROM sites WHERE site_id = $1",
+    )
+    .bind(site_id)
+    .fetch_optional(&store.pool)
+    .await
+    .doing("reading a site")?;
+    Ok(row.map(|r| Site {
+        site_id: r.get(0),
+        name: r.get(1),
+        eps_m: r.get(2),
+        min_pts: r.get(3),
+        consolidation_seq: r.get(4),
+        observation_count: r.get(5),
+    }))
+}
+
+/// Registers a UAV on a site (idempotent).
+pub(super) async fn register_uav(
+    store: &PgStore,
+    site_id: &str,
+    uav_id: &str,
+    model: Option<&str>,
+) -> Result<(), StoreError> {
+    if store.site(site_id).await?.is_none() {
+        return Err(StoreError::NotFound(format!(
+            "site {site_id} does not exist"
+        )));
+    }
+    sqlx::query(
+        "INSERT INTO uavs (site_id, uav_id, model) VALUES ($1, $2, $3)
+         ON CONFLICT (site_id, uav_id) DO UPDATE SET model = COALESCE(EXCLUDED.model, uavs.model)",
+    )
+    .bind(site_id)
+    .bind(uav_id)
+    .bind(model)
+    .execute(&store.pool)
+    .await
+    .doing("registering a UAV")?;
+    Ok(())
+}
+
+pub(super) async fn sites_with_defect_id_scheme_below(
+    store: &PgStore,
+    scheme: i16,
+) -> Result<Vec<String>, StoreError> {
+    sqlx::query_scalar("SELECT site_id FROM sites WHERE defect_id_scheme < $1 ORDER BY site_id")
+        .bind(scheme)
+        .fetch_all(&store.pool)
+        .await
+        .doing("looking for sites with legacy defect ids")
+}
+
+pub(super) async fn site_version(
+    store: &PgStore,
+    site_id: &str,
+) -> Result<Option<String>, StoreError> {
+    sqlx::query_scalar(super::site_version_sql!("$1"))
+        .bind(site_id)
+        .fetch_optional(&store.pool)
+        .await
+        .doing("reading the site's version")
+}
+
+pub(super) async fn site_extent(
+    store: &PgStore,
+    site_id: &str,
+) -> Result<Option<MapBounds>, StoreError> {
+    let row = sqlx::query(
+        "SELECT ST_XMin(e), ST_YMin(e), ST_XMax(e), ST_YMax(e) FROM (
+           SELECT ST_Extent(g) AS e FROM (
+             SELECT d.polygon::geometry AS g FROM defects d
+               WHERE d.site_id = $1 AND d.merged_into IS NULL
+             UNION ALL SELECT m.footprint::geometry FROM site_modules m WHERE m.site_id = $1
+             UNION ALL SELECT s.boundary::geometry FROM sites s
+               WHERE s.site_id = $1 AND s.boundary IS NOT NULL) parts) x",
+    )
+    .bind(site_id)
+    .fetch_one(&store.pool)
+    .await
+    .doing("measuring the site's extent")?;
+    let v: [Option<f64>; 4] = [row.get(0), row.get(1), row.get(2), row.get(3)];
+    Ok(match v {
+        [Some(min_lon), Some(min_lat), Some(max_lon), Some(max_lat)] => Some(MapBounds {
+            min_lat,
+            min_lon,
+            max_lat,
+            max_lon,
+        }),
+        _ => None,
+    })
 }

@@ -1,43 +1,21 @@
 //! The SQL of accepting a report: the per-site lock, idempotency, observations, defects,
-//! merges, the alarm journal and rejected reports. Every function here runs inside the one
-//! transaction of a report (except [`insert_rejected`] and [`report_status`]).
+//! merges, coverage, evidence, reopening, and rejected reports; [`PgTx`], the site
+//! transaction. Every function here runs inside the one transaction of a report (except
+//! [`insert_rejected`], `prune_rejected` and [`report_status`]).
 
 use super::copy::CopyText;
-use super::{Doing, StoreError};
+use super::*;
+use crate::store::*;
 use chrono::{DateTime, Utc};
 use pvfleet_core::geodesy::LatLon;
 use pvfleet_core::journal::JournalEvent;
+use pvfleet_core::layout::ModuleLayout;
 use pvfleet_core::merge::{DefectAccumulator, DefectSummary, Observation};
 use pvfleet_core::neighbourhood::Probe;
 use pvfleet_core::taxonomy::DefectClass;
 use serde_json::Value;
 use sqlx::{PgConnection, PgPool, Row};
-
-/// The site row, read under its lock.
-#[derive(Debug, Clone)]
-pub struct LockedSite {
-    /// DBSCAN radius.
-    pub eps_m: f64,
-    /// DBSCAN minimum neighbourhood.
-    pub min_pts: i32,
-    /// Reports consolidated so far.
-    pub consolidation_seq: i64,
-    /// Observations held (next obs_seq).
-    pub observation_count: i64,
-    /// Link sightings only on the same module (needs a layout).
-    pub module_aware: bool,
-    /// Split each DBSCAN cluster into the defects it holds ([`pvfleet_core::split`]).
-    pub split: bool,
-    /// Position error assumed for a sighting whose report states none, m per axis.
-    pub pos_sigma_m: f64,
-    /// Bumped on every layout import.
-    pub layout_version: i64,
-    /// ΔT thresholds of the class of abnormality.
-    pub severity: pvfleet_core::taxonomy::SeverityThresholds,
-    /// How the site's defect ids are derived: 2 hashes the site and UAV
-    /// ([`pvfleet_core::merge::defect_id`]); 1 until the upgrade step re-derived them.
-    pub defect_id_scheme: i16,
-}
+use std::collections::HashMap;
 
 /// Takes the site's advisory lock for this transaction (serialising consolidation of the
 /// site across connections and replicas) and reads the site; `None` if it does not exist.
@@ -105,34 +83,6 @@ pub async fn load_layout(
     )
 }
 
-/// The layout of stored modules (`None` when there are none; a layout that no longer
-/// builds is a conflict naming the site).
-pub(crate) fn layout_of(
-    site_id: &str,
-    modules: Vec<pvfleet_core::layout::Module>,
-) -> Result<Option<pvfleet_core::layout::ModuleLayout>, StoreError> {
-    if modules.is_empty() {
-        return Ok(None);
-    }
-    pvfleet_core::layout::ModuleLayout::new(modules)
-        .map(Some)
-        .map_err(|e| {
-            StoreError::Conflict(format!(
-                "the stored layout of site {site_id} is unusable: {e}"
-            ))
-        })
-}
-
-/// What is known of a report before consolidating it: whether its UAV is registered on the
-/// site, and (for a replay) the stored content hash and answer.
-#[derive(Debug)]
-pub struct Precheck {
-    /// The UAV is registered on the site.
-    pub uav_registered: bool,
-    /// `(body_sha256, result)` when this report id of this UAV is already stored.
-    pub stored: Option<(Vec<u8>, Value)>,
-}
-
 /// Reads the [`Precheck`] of a report, in one round trip.
 pub async fn precheck(
     tx: &mut PgConnection,
@@ -156,29 +106,6 @@ pub async fn precheck(
         uav_registered: row.get(0),
         stored: digest.map(|d| (d, row.get(2))),
     })
-}
-
-/// One observation to replay into the fleet clustering.
-#[derive(Debug, Clone)]
-pub struct ReplayRow {
-    /// The observation's place in the site's order (`obs_seq`).
-    pub obs_seq: i64,
-    /// The report's place in the site's consolidation order.
-    pub consolidation_seq: i64,
-    /// Centroid.
-    pub centroid: LatLon,
-    /// Capture time.
-    pub captured: DateTime<Utc>,
-    /// The UAV that sent it.
-    pub uav: String,
-    /// Report key.
-    pub report_key: String,
-    /// Detection id.
-    pub detection_id: String,
-    /// The module it lies on.
-    pub module_idx: Option<i32>,
-    /// The position error its report stated, m.
-    pub pos_sigma_m: Option<f64>,
 }
 
 /// The site's observations from `from_obs_seq` on, in consolidation order (observation
@@ -271,155 +198,6 @@ pub async fn observations_by_seq(
     .await
     .doing("reading the sightings a report reaches")?;
     Ok(rows.iter().map(replay_row).collect())
-}
-
-/// One polygon of a report's coverage, as stored.
-#[derive(Debug, Clone, PartialEq)]
-pub struct CoverageRow {
-    /// The report's place in the site's consolidation order.
-    pub consolidation_seq: i64,
-    /// The polygon's place in its report's coverage.
-    pub idx: i32,
-    /// The flight it belongs to ([`pvfleet_core::evidence::flight_key`]).
-    pub flight_key: String,
-    /// The ring, [lat, lon] vertices as sent.
-    pub ring: Vec<LatLon>,
-}
-
-impl CoverageRow {
-    /// A report's coverage polygons, as rows of its flight at `consolidation_seq`.
-    pub fn of_report(
-        report: &pvfleet_core::report::Report,
-        consolidation_seq: i64,
-    ) -> Vec<CoverageRow> {
-        let flight_key =
-            pvfleet_core::evidence::flight_key(&report.uav, report.flight_id.as_deref());
-        report
-            .coverage
-            .iter()
-            .flatten()
-            .enumerate()
-            .map(|(idx, ring)| CoverageRow {
-                consolidation_seq,
-                idx: idx as i32,
-                flight_key: flight_key.clone(),
-                ring: ring.clone(),
-            })
-            .collect()
-    }
-
-    /// `[min_lat, min_lon, max_lat, max_lon]`.
-    pub fn bbox(&self) -> [f64; 4] {
-        bbox_of(&self.ring)
-    }
-
-    /// The ring as JSON `[[lat, lon], ...]`.
-    pub fn ring_json(&self) -> Value {
-        Value::Array(
-            self.ring
-                .iter()
-                .map(|p| serde_json::json!([p.lat_deg, p.lon_deg]))
-                .collect(),
-        )
-    }
-}
-
-/// `[min_lat, min_lon, max_lat, max_lon]` of points (a ring that crosses the antimeridian
-/// gets the whole longitude range: coverage there is looked up by its exact test).
-pub fn bbox_of(ring: &[LatLon]) -> [f64; 4] {
-    let mut b = [f64::MAX, f64::MAX, f64::MIN, f64::MIN];
-    for p in ring {
-        b[0] = b[0].min(p.lat_deg);
-        b[1] = b[1].min(p.lon_deg);
-        b[2] = b[2].max(p.lat_deg);
-        b[3] = b[3].max(p.lon_deg);
-    }
-    if b[3] - b[1] > 180.0 {
-        b[1] = -180.0;
-        b[3] = 180.0;
-    }
-    b
-}
-
-/// A ring from its JSON form (rows written by [`CoverageRow::ring_json`]).
-pub fn ring_from_json(v: &Value) -> Vec<LatLon> {
-    v.as_array()
-        .map(|a| {
-            a.iter()
-                .filter_map(|p| Some(LatLon::new(p.get(0)?.as_f64()?, p.get(1)?.as_f64()?)))
-                .collect()
-        })
-        .unwrap_or_default()
-}
-
-impl EvidenceRow {
-    /// A stored row read back, keyed by its defect (the state name as stored; an unknown
-    /// one reads as `unconfirmed`).
-    pub fn stored(
-        defect_id: String,
-        state: &str,
-        p_real: Option<f64>,
-        flights_covering: i32,
-    ) -> (String, EvidenceRow) {
-        let state = pvfleet_core::evidence::EvidenceState::from_name(state)
-            .unwrap_or(pvfleet_core::evidence::EvidenceState::Unconfirmed)
-            .name();
-        (
-            defect_id.clone(),
-            EvidenceRow {
-                defect_id,
-                state,
-                p_real,
-                flights_covering,
-            },
-        )
-    }
-}
-
-/// A defect's evidence as written.
-#[derive(Debug, Clone, PartialEq)]
-pub struct EvidenceRow {
-    /// The defect.
-    pub defect_id: String,
-    /// Its state's name.
-    pub state: &'static str,
-    /// P(real), when known.
-    pub p_real: Option<f64>,
-    /// Distinct flights that imaged its place.
-    pub flights_covering: i32,
-}
-
-/// WKT of a point, `lon lat` order.
-pub fn point_wkt(p: LatLon) -> String {
-    format!("SRID=4326;POINT({} {})", p.lon_deg, p.lat_deg)
-}
-
-/// WKT of an open ring as a closed polygon, `lon lat` order.
-pub fn polygon_wkt(ring: &[LatLon]) -> String {
-    let mut s = String::from("SRID=4326;POLYGON((");
-    for p in ring.iter().chain(ring.first()) {
-        s.push_str(&format!("{} {},", p.lon_deg, p.lat_deg));
-    }
-    s.pop();
-    s.push_str("))");
-    s
-}
-
-/// One observation row to insert.
-#[derive(Debug, Clone)]
-pub struct NewObservation {
-    /// Site-wide index (the fleet clustering's insertion index).
-    pub obs_seq: i64,
-    /// The observation.
-    pub observation: Observation,
-    /// The report's id as sent (or derived).
-    pub report_id: String,
-    /// Its defect.
-    pub defect_id: String,
-    /// The module it lies on.
-    pub module_idx: Option<i32>,
-    /// The position error its report stated, m.
-    pub pos_sigma_m: Option<f64>,
 }
 
 /// Inserts a report's observations with one `COPY` (geography parsed from EWKT by PostGIS).
@@ -645,69 +423,6 @@ pub async fn defect_members(
         .collect()
 }
 
-/// Parses a 2D WKB polygon (`ST_AsBinary`) into its exterior ring, open, as [lat, lon];
-/// `None` when the bytes are not one. Several times cheaper than WKT for the exports.
-pub(crate) fn parse_polygon_wkb(b: &[u8]) -> Option<Vec<LatLon>> {
-    let little = match b.first()? {
-        0 => false,
-        1 => true,
-        _ => return None,
-    };
-    let u32_at = |i: usize| -> Option<u32> {
-        let x: [u8; 4] = b.get(i..i + 4)?.try_into().ok()?;
-        Some(if little {
-            u32::from_le_bytes(x)
-        } else {
-            u32::from_be_bytes(x)
-        })
-    };
-    let f64_at = |i: usize| -> Option<f64> {
-        let x: [u8; 8] = b.get(i..i + 8)?.try_into().ok()?;
-        Some(if little {
-            f64::from_le_bytes(x)
-        } else {
-            f64::from_be_bytes(x)
-        })
-    };
-    if u32_at(1)? != 3 || u32_at(5)? == 0 {
-        return None; // not a 2D Polygon, or an empty one
-    }
-    let n = u32_at(9)? as usize;
-    let mut ring = Vec::with_capacity(n);
-    for k in 0..n {
-        let at = 13 + 16 * k;
-        ring.push(LatLon::new(f64_at(at + 8)?, f64_at(at)?));
-    }
-    if ring.len() > 1 && ring.first() == ring.last() {
-        ring.pop();
-    }
-    Some(ring)
-}
-
-/// Parses PostGIS's `POLYGON((lon lat,...))` into an open [lat, lon] ring.
-pub(crate) fn parse_polygon_wkt(wkt: &str) -> Vec<LatLon> {
-    let inner = wkt
-        .trim_start_matches("POLYGON")
-        .trim_start_matches('(')
-        .split(')')
-        .next()
-        .unwrap_or("");
-    let mut ring: Vec<LatLon> = inner
-        .split(',')
-        .filter_map(|pair| {
-            let mut it = pair.split_whitespace().map(|x| x.parse::<f64>());
-            match (it.next(), it.next()) {
-                (Some(Ok(lon)), Some(Ok(lat))) => Some(LatLon::new(lat, lon)),
-                _ => None,
-            }
-        })
-        .collect();
-    if ring.len() > 1 && ring.first() == ring.last() {
-        ring.pop();
-    }
-    ring
-}
-
 /// Writes defect summaries (insert or update), keeping operator status.
 pub async fn upsert_defects(
     tx: &mut PgConnection,
@@ -821,66 +536,6 @@ pub async fn upsert_defects(
     Ok(())
 }
 
-/// Appends alarm events with the site's next sequence numbers.
-pub async fn journal(
-    tx: &mut PgConnection,
-    site_id: &str,
-    events: &[JournalEvent],
-) -> Result<(), StoreError> {
-    if events.is_empty() {
-        return Ok(());
-    }
-    let kinds: Vec<&str> = events.iter().map(|e| e.kind.name()).collect();
-    let ids: Vec<&str> = events.iter().map(|e| e.defect_id.as_str()).collect();
-    let payloads: Vec<Value> = events.iter().map(JournalEvent::payload).collect();
-    // Reserving the sequence numbers and writing the events is one statement; the UPDATE
-    // takes the site row's lock, so sequences are gap-free and strictly increasing.
-    sqlx::query(
-        "WITH s AS (UPDATE sites SET alarm_seq = alarm_seq + $2 WHERE site_id = $1 RETURNING alarm_seq)
-         INSERT INTO alarm_journal (site_id, seq, event, defect_id, payload)
-         SELECT $1, s.alarm_seq - $2 + x.n, x.e, x.d, x.p
-         FROM s, UNNEST($3::text[], $4::text[], $5::jsonb[]) WITH ORDINALITY AS x(e, d, p, n)",
-    )
-    .bind(site_id)
-    .bind(events.len() as i64)
-    .bind(&kinds)
-    .bind(&ids)
-    .bind(&payloads)
-    .execute(&mut *tx)
-    .await
-    .doing("writing the alarm journal")?;
-    Ok(())
-}
-
-/// The report row and the site's counters after consolidating it.
-#[derive(Debug, Clone)]
-pub struct StoredReport<'a> {
-    /// Site.
-    pub site_id: &'a str,
-    /// UAV.
-    pub uav_id: &'a str,
-    /// Idempotency key.
-    pub report_id: &'a str,
-    /// Canonical content hash.
-    pub body_sha256: &'a [u8],
-    /// Bytes as received.
-    pub raw: &'a [u8],
-    /// `http`, `mqtt` or `cli`.
-    pub transport: &'a str,
-    /// Flight.
-    pub flight_id: Option<&'a str>,
-    /// Report time.
-    pub ts_utc: DateTime<Utc>,
-    /// Detections in it.
-    pub detections: i32,
-    /// Its place in the consolidation order.
-    pub consolidation_seq: i64,
-    /// The answer given.
-    pub result: &'a Value,
-    /// The box around its detections' centroids: `[min_lat, min_lon, max_lat, max_lon]`.
-    pub bbox: Option<[f64; 4]>,
-}
-
 /// Stores the report, its flight, and advances the site's counters.
 pub async fn insert_report(tx: &mut PgConnection, r: &StoredReport<'_>) -> Result<(), StoreError> {
     // One statement: the report, its flight (when named) and the site's counters.
@@ -968,6 +623,551 @@ pub async fn report_status(
         .iter()
         .map(|r| (r.get(0), r.get(1), r.get(2)))
         .collect())
+}
+
+/// Reopens the resolved defects among `defect_ids` that a report observed again, with an
+/// audit entry each; returns their ids (the caller journals them).
+pub async fn reopen_resolved(
+    tx: &mut sqlx::PgConnection,
+    site_id: &str,
+    defect_ids: &[&str],
+    report_id: &str,
+) -> Result<Vec<String>, StoreError> {
+    if defect_ids.is_empty() {
+        return Ok(vec![]);
+    }
+    let reopened: Vec<String> = sqlx::query_scalar(
+        "UPDATE defects SET status = 'open', updated_at = now()
+         WHERE site_id = $1 AND defect_id = ANY($2) AND status = 'resolved' RETURNING defect_id",
+    )
+    .bind(site_id)
+    .bind(defect_ids)
+    .fetch_all(&mut *tx)
+    .await
+    .doing("reopening resolved defects seen again")?;
+    for id in &reopened {
+        log_change(
+            tx,
+            site_id,
+            id,
+            AuditEntry {
+                from: "resolved",
+                to: "open",
+                actor: "pvfleet",
+                token_id: None,
+                comment: Some("observed again after it was resolved"),
+                report_id: Some(report_id),
+            },
+        )
+        .await?;
+    }
+    Ok(reopened)
+}
+
+/// A PostgreSQL write transaction.
+pub struct PgTx(pub sqlx::Transaction<'static, sqlx::Postgres>);
+
+impl SiteTx for PgTx {
+    async fn lock_site(&mut self, site_id: &str) -> Result<Option<LockedSite>, StoreError> {
+        lock_site(&mut self.0, site_id).await
+    }
+
+    async fn load_layout(&mut self, site_id: &str) -> Result<Option<ModuleLayout>, StoreError> {
+        load_layout(&mut self.0, site_id).await
+    }
+
+    async fn precheck(
+        &mut self,
+        site_id: &str,
+        uav_id: &str,
+        report_id: &str,
+    ) -> Result<Precheck, StoreError> {
+        precheck(&mut self.0, site_id, uav_id, report_id).await
+    }
+
+    async fn observations_since(
+        &mut self,
+        site_id: &str,
+        from_obs_seq: i64,
+    ) -> Result<Vec<ReplayRow>, StoreError> {
+        observations_since(&mut self.0, site_id, from_obs_seq).await
+    }
+
+    async fn observations_near(
+        &mut self,
+        site_id: &str,
+        probes: &[Probe],
+        before_obs_seq: i64,
+    ) -> Result<Vec<ReplayRow>, StoreError> {
+        observations_near(&mut self.0, site_id, probes, before_obs_seq).await
+    }
+
+    async fn observations_by_seq(
+        &mut self,
+        site_id: &str,
+        obs_seqs: &[i64],
+    ) -> Result<Vec<ReplayRow>, StoreError> {
+        observations_by_seq(&mut self.0, site_id, obs_seqs).await
+    }
+
+    async fn insert_observations(
+        &mut self,
+        site_id: &str,
+        consolidation_seq: i64,
+        rows: &[NewObservation],
+    ) -> Result<(), StoreError> {
+        insert_observations(&mut self.0, site_id, consolidation_seq, rows).await
+    }
+
+    async fn record_merges(
+        &mut self,
+        site_id: &str,
+        merges: &[(String, String)],
+        reason: &str,
+        report_id: Option<&str>,
+    ) -> Result<(), StoreError> {
+        record_merges(&mut self.0, site_id, merges, reason, report_id).await
+    }
+
+    async fn accumulators(
+        &mut self,
+        site_id: &str,
+        defect_ids: &[String],
+    ) -> Result<HashMap<String, DefectAccumulator>, StoreError> {
+        accumulators(&mut self.0, site_id, defect_ids).await
+    }
+
+    async fn move_observations(
+        &mut self,
+        site_id: &str,
+        moves: &[(i64, String)],
+    ) -> Result<(), StoreError> {
+        move_observations(&mut self.0, site_id, moves).await
+    }
+
+    async fn defect_members(
+        &mut self,
+        site_id: &str,
+        defect_ids: &[String],
+    ) -> Result<Vec<(String, Observation)>, StoreError> {
+        defect_members(&mut self.0, site_id, defect_ids).await
+    }
+
+    async fn upsert_defects(
+        &mut self,
+        site_id: &str,
+        defects: &[(&DefectSummary, &DefectAccumulator)],
+    ) -> Result<(), StoreError> {
+        upsert_defects(&mut self.0, site_id, defects).await
+    }
+
+    async fn journal(&mut self, site_id: &str, events: &[JournalEvent]) -> Result<(), StoreError> {
+        journal(&mut self.0, site_id, events).await
+    }
+
+    async fn reopen_resolved(
+        &mut self,
+        site_id: &str,
+        defect_ids: &[&str],
+        report_id: &str,
+    ) -> Result<Vec<String>, StoreError> {
+        reopen_resolved(&mut self.0, site_id, defect_ids, report_id).await
+    }
+
+    async fn insert_report(&mut self, r: &StoredReport<'_>) -> Result<(), StoreError> {
+        insert_report(&mut self.0, r).await
+    }
+
+    async fn replace_layout(
+        &mut self,
+        site_id: &str,
+        layout: &ModuleLayout,
+    ) -> Result<(), StoreError> {
+        sqlx::query("DELETE FROM site_modules WHERE site_id = $1")
+            .bind(site_id)
+            .execute(&mut *self.0)
+            .await
+            .doing("removing the previous layout")?;
+        let idx: Vec<i32> = (0..layout.modules().len() as i32).collect();
+        let ids: Vec<&str> = layout.modules().iter().map(|m| m.id.as_str()).collect();
+        let wkt: Vec<String> = layout
+            .modules()
+            .iter()
+            .map(|m| polygon_wkt(&m.ring))
+            .collect();
+        sqlx::query(
+            "INSERT INTO site_modules (site_id, module_idx, module_id, footprint)
+             SELECT $1, i, m, ST_GeogFromText(w) FROM UNNEST($2::int4[], $3::text[], $4::text[]) AS x(i, m, w)",
+        )
+        .bind(site_id)
+        .bind(&idx)
+        .bind(&ids)
+        .bind(&wkt)
+        .execute(&mut *self.0)
+        .await
+        .doing("storing the layout")?;
+        sqlx::query("UPDATE sites SET layout_version = layout_version + 1 WHERE site_id = $1")
+            .bind(site_id)
+            .execute(&mut *self.0)
+            .await
+            .doing("bumping the layout version")?;
+        Ok(())
+    }
+
+    async fn observation_positions(
+        &mut self,
+        site_id: &str,
+    ) -> Result<Vec<(i64, LatLon)>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT obs_seq, ST_Y(centroid::geometry), ST_X(centroid::geometry) FROM observations
+             WHERE site_id = $1 ORDER BY obs_seq",
+        )
+        .bind(site_id)
+        .fetch_all(&mut *self.0)
+        .await
+        .doing("reading sightings to snap")?;
+        Ok(rows
+            .iter()
+            .map(|r| (r.get(0), LatLon::new(r.get(1), r.get(2))))
+            .collect())
+    }
+
+    async fn set_observation_modules(
+        &mut self,
+        site_id: &str,
+        modules: &[(i64, Option<i32>)],
+    ) -> Result<(), StoreError> {
+        let seqs: Vec<i64> = modules.iter().map(|m| m.0).collect();
+        let idx: Vec<Option<i32>> = modules.iter().map(|m| m.1).collect();
+        sqlx::query(
+            "UPDATE observations o SET module_idx = x.m FROM UNNEST($2::bigint[], $3::int4[]) AS x(s, m)
+             WHERE o.site_id = $1 AND o.obs_seq = x.s",
+        )
+        .bind(site_id)
+        .bind(&seqs)
+        .bind(&idx)
+        .execute(&mut *self.0)
+        .await
+        .doing("snapping sightings to modules")?;
+        Ok(())
+    }
+
+    async fn save_clustering(
+        &mut self,
+        site_id: &str,
+        settings: &LockedSite,
+    ) -> Result<(), StoreError> {
+        sqlx::query(
+            "UPDATE sites SET eps_m = $2, min_pts = $3, consolidation = $4, split = $5, pos_sigma_m = $6
+             WHERE site_id = $1",
+        )
+        .bind(site_id)
+        .bind(settings.eps_m)
+        .bind(settings.min_pts)
+        .bind(if settings.module_aware {
+            "module_aware"
+        } else {
+            "plain"
+        })
+        .bind(if settings.split { "statistical" } else { "none" })
+        .bind(settings.pos_sigma_m)
+        .execute(&mut *self.0)
+        .await
+        .doing("saving the site's settings")?;
+        Ok(())
+    }
+
+    async fn observation_defects(
+        &mut self,
+        site_id: &str,
+    ) -> Result<Vec<(i64, String)>, StoreError> {
+        Ok(sqlx::query(
+            "SELECT obs_seq, defect_id FROM observations WHERE site_id = $1 ORDER BY obs_seq",
+        )
+        .bind(site_id)
+        .fetch_all(&mut *self.0)
+        .await
+        .doing("reading the current assignment")?
+        .into_iter()
+        .map(|r| (r.get(0), r.get(1)))
+        .collect())
+    }
+
+    async fn save_severity(
+        &mut self,
+        site_id: &str,
+        coa2_delta_t_k: f64,
+        coa3_delta_t_k: f64,
+        module_power_w: Option<f64>,
+    ) -> Result<f64, StoreError> {
+        sqlx::query_scalar(
+            "UPDATE sites SET coa2_delta_t_k = $2, coa3_delta_t_k = $3, module_power_w = COALESCE($4, module_power_w)
+             WHERE site_id = $1 RETURNING module_power_w",
+        )
+        .bind(site_id)
+        .bind(coa2_delta_t_k)
+        .bind(coa3_delta_t_k)
+        .bind(module_power_w)
+        .fetch_one(&mut *self.0)
+        .await
+        .doing("saving the severity settings")
+    }
+
+    async fn live_grades(&mut self, site_id: &str) -> Result<Vec<GradeRow>, StoreError> {
+        Ok(sqlx::query(
+            "SELECT defect_id, class, delta_t_k, coa, temp_peak_c FROM defects
+             WHERE site_id = $1 AND merged_into IS NULL ORDER BY defect_id",
+        )
+        .bind(site_id)
+        .fetch_all(&mut *self.0)
+        .await
+        .doing("reading the site's defects")?
+        .iter()
+        .map(|r| GradeRow {
+            defect_id: r.get("defect_id"),
+            class: r.get("class"),
+            delta_t_k: r.get("delta_t_k"),
+            coa: r.get("coa"),
+            temp_peak_c: r.get("temp_peak_c"),
+        })
+        .collect())
+    }
+
+    async fn set_coas(&mut self, site_id: &str, coas: &[(String, i16)]) -> Result<(), StoreError> {
+        if coas.is_empty() {
+            return Ok(());
+        }
+        let ids: Vec<&str> = coas.iter().map(|c| c.0.as_str()).collect();
+        let values: Vec<i16> = coas.iter().map(|c| c.1).collect();
+        sqlx::query(
+            "UPDATE defects d SET coa = x.c, updated_at = now() FROM UNNEST($2::text[], $3::int2[]) AS x(i, c)
+             WHERE d.site_id = $1 AND d.defect_id = ANY($2::text[]) AND d.defect_id = x.i",
+        )
+        .bind(site_id)
+        .bind(&ids)
+        .bind(&values)
+        .execute(&mut *self.0)
+        .await
+        .doing("regrading defects")?;
+        Ok(())
+    }
+
+    async fn carry_workflow(
+        &mut self,
+        site_id: &str,
+        renames: &[(String, String)],
+    ) -> Result<(), StoreError> {
+        if renames.is_empty() {
+            return Ok(());
+        }
+        let old: Vec<&str> = renames.iter().map(|r| r.0.as_str()).collect();
+        let new: Vec<&str> = renames.iter().map(|r| r.1.as_str()).collect();
+        sqlx::query(
+            "UPDATE defects d SET status = o.status, created_at = o.created_at
+             FROM UNNEST($2::text[], $3::text[]) AS x(old, new)
+             JOIN defects o ON o.site_id = $1 AND o.defect_id = x.old
+             WHERE d.site_id = $1 AND d.defect_id = x.new",
+        )
+        .bind(site_id)
+        .bind(&old)
+        .bind(&new)
+        .execute(&mut *self.0)
+        .await
+        .doing("carrying renamed defects' status")?;
+        sqlx::query(
+            "UPDATE defect_status_changes c SET defect_id = x.new
+             FROM UNNEST($2::text[], $3::text[]) AS x(old, new)
+             WHERE c.site_id = $1 AND c.defect_id = x.old",
+        )
+        .bind(site_id)
+        .bind(&old)
+        .bind(&new)
+        .execute(&mut *self.0)
+        .await
+        .doing("carrying renamed defects' status history")?;
+        Ok(())
+    }
+
+    async fn insert_coverage(
+        &mut self,
+        site_id: &str,
+        rows: &[CoverageRow],
+    ) -> Result<(), StoreError> {
+        if rows.is_empty() {
+            return Ok(());
+        }
+        let seqs: Vec<i64> = rows.iter().map(|r| r.consolidation_seq).collect();
+        let idx: Vec<i32> = rows.iter().map(|r| r.idx).collect();
+        let keys: Vec<&str> = rows.iter().map(|r| r.flight_key.as_str()).collect();
+        let rings: Vec<Value> = rows.iter().map(CoverageRow::ring_json).collect();
+        let boxes: Vec<[f64; 4]> = rows.iter().map(CoverageRow::bbox).collect();
+        let col = |k: usize| boxes.iter().map(|b| b[k]).collect::<Vec<f64>>();
+        sqlx::query(
+            "INSERT INTO report_coverage (site_id, consolidation_seq, idx, flight_key, ring, min_lat, min_lon, max_lat, max_lon)
+             SELECT $1, * FROM UNNEST($2::int8[], $3::int4[], $4::text[], $5::jsonb[], $6::float8[], $7::float8[], $8::float8[], $9::float8[])",
+        )
+        .bind(site_id)
+        .bind(&seqs)
+        .bind(&idx)
+        .bind(&keys)
+        .bind(&rings)
+        .bind(col(0))
+        .bind(col(1))
+        .bind(col(2))
+        .bind(col(3))
+        .execute(&mut *self.0)
+        .await
+        .doing("keeping a report's coverage")?;
+        Ok(())
+    }
+
+    async fn coverage_in_boxes(
+        &mut self,
+        site_id: &str,
+        boxes: &[[f64; 4]],
+    ) -> Result<Vec<CoverageRow>, StoreError> {
+        let col = |k: usize| boxes.iter().map(|b| b[k]).collect::<Vec<f64>>();
+        // The box expression is the one report_coverage_box indexes (0011).
+        // Driven from the boxes, one index scan each; the site is written so that the
+        // primary key cannot serve it (see `observations_near`).
+        let rows = sqlx::query(
+            "SELECT DISTINCT ON (c.consolidation_seq, c.idx) c.consolidation_seq, c.idx, c.flight_key, c.ring
+             FROM UNNEST($2::float8[], $3::float8[], $4::float8[], $5::float8[]) AS b(lat0, lon0, lat1, lon1)
+             JOIN report_coverage c
+               ON box(point(c.min_lon, c.min_lat), point(c.max_lon, c.max_lat))
+                  && box(point(b.lon0, b.lat0), point(b.lon1, b.lat1))
+             WHERE coalesce(c.site_id, '') = $1
+             ORDER BY c.consolidation_seq, c.idx",
+        )
+        .bind(site_id)
+        .bind(col(0))
+        .bind(col(1))
+        .bind(col(2))
+        .bind(col(3))
+        .fetch_all(&mut *self.0)
+        .await
+        .doing("reading the coverage near a defect")?;
+        Ok(rows.iter().map(coverage_row).collect())
+    }
+
+    async fn live_defects_in_box(
+        &mut self,
+        site_id: &str,
+        bbox: [f64; 4],
+    ) -> Result<Vec<(String, LatLon)>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT defect_id, ST_Y(centroid::geometry), ST_X(centroid::geometry) FROM defects
+             WHERE site_id = $1 AND merged_into IS NULL AND evidence_state <> 'transient'
+               AND centroid && ST_MakeEnvelope($3, $2, $5, $4, 4326)::geography",
+        )
+        .bind(site_id)
+        .bind(bbox[0])
+        .bind(bbox[1])
+        .bind(bbox[2])
+        .bind(bbox[3])
+        .fetch_all(&mut *self.0)
+        .await
+        .doing("finding the defects a report's coverage holds")?;
+        Ok(rows
+            .iter()
+            .map(|r| (r.get(0), LatLon::new(r.get(1), r.get(2))))
+            .collect())
+    }
+
+    async fn evidence_states(
+        &mut self,
+        site_id: &str,
+        defect_ids: &[String],
+    ) -> Result<HashMap<String, EvidenceRow>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT defect_id, evidence_state, p_real, flights_covering FROM defects
+             WHERE site_id = $1 AND defect_id = ANY($2)",
+        )
+        .bind(site_id)
+        .bind(defect_ids)
+        .fetch_all(&mut *self.0)
+        .await
+        .doing("reading defects' evidence")?;
+        Ok(rows
+            .iter()
+            .map(|r| EvidenceRow::stored(r.get(0), r.get(1), r.get(2), r.get(3)))
+            .collect())
+    }
+
+    async fn set_evidence(
+        &mut self,
+        site_id: &str,
+        rows: &[EvidenceRow],
+    ) -> Result<(), StoreError> {
+        if rows.is_empty() {
+            return Ok(());
+        }
+        let ids: Vec<&str> = rows.iter().map(|r| r.defect_id.as_str()).collect();
+        let states: Vec<&str> = rows.iter().map(|r| r.state).collect();
+        let p: Vec<Option<f64>> = rows.iter().map(|r| r.p_real).collect();
+        let covering: Vec<i32> = rows.iter().map(|r| r.flights_covering).collect();
+        sqlx::query(
+            "UPDATE defects d SET evidence_state = x.s, p_real = x.p, flights_covering = x.c
+             FROM UNNEST($2::text[], $3::text[], $4::float8[], $5::int4[]) AS x(i, s, p, c)
+             WHERE d.site_id = $1 AND d.defect_id = ANY($2::text[]) AND d.defect_id = x.i",
+        )
+        .bind(site_id)
+        .bind(&ids)
+        .bind(&states)
+        .bind(&p)
+        .bind(&covering)
+        .execute(&mut *self.0)
+        .await
+        .doing("writing defects' evidence")?;
+        Ok(())
+    }
+
+    async fn set_defect_id_scheme(&mut self, site_id: &str, scheme: i16) -> Result<(), StoreError> {
+        sqlx::query("UPDATE sites SET defect_id_scheme = $2 WHERE site_id = $1")
+            .bind(site_id)
+            .bind(scheme)
+            .execute(&mut *self.0)
+            .await
+            .doing("recording the site's defect id scheme")?;
+        Ok(())
+    }
+
+    async fn commit(self) -> Result<(), StoreError> {
+        self.0.commit().await.doing("committing")
+    }
+}
+
+/// A [`CoverageRow`] from `consolidation_seq, idx, flight_key, ring`.
+fn coverage_row(r: &sqlx::postgres::PgRow) -> CoverageRow {
+    CoverageRow {
+        consolidation_seq: r.get(0),
+        idx: r.get(1),
+        flight_key: r.get(2),
+        ring: ring_from_json(&r.get::<Value, _>(3)),
+    }
+}
+
+pub(super) async fn prune_rejected(
+    store: &PgStore,
+    before: chrono::DateTime<chrono::Utc>,
+    keep: i64,
+) -> Result<u64, StoreError> {
+    let old = sqlx::query("DELETE FROM rejected_reports WHERE received_at < $1")
+        .bind(before)
+        .execute(&store.pool)
+        .await
+        .doing("forgetting old rejected reports")?
+        .rows_affected();
+    let over = sqlx::query(
+        "DELETE FROM rejected_reports WHERE rejected_id <= (
+           SELECT rejected_id FROM rejected_reports ORDER BY rejected_id DESC OFFSET $1 LIMIT 1)",
+    )
+    .bind(keep)
+    .execute(&store.pool)
+    .await
+    .doing("capping the rejected reports")?
+    .rows_affected();
+    Ok(old + over)
 }
 
 #[cfg(test)]

@@ -1,0 +1,443 @@
+//! SQLite: sites, UAVs, flights, the SCADA alarms and summary, the map's extent.
+
+use super::*;
+
+/// Defects that still need work (the PostGIS store's `OPEN`).
+/// Defects needing work: live, not closed by an operator, and not `transient` (glare, a
+/// shadow: looked at again and not re-seen).
+pub(super) const OPEN: &str =
+    "d.merged_into IS NULL AND d.status IN ('open', 'acknowledged', 'dispatched')
+    AND d.evidence_state <> 'transient'";
+
+/// Counts `(key, n)` of a grouping query as a JSON object.
+pub(super) async fn counts(
+    pool: &SqlitePool,
+    sql: &'static str,
+    site_id: &str,
+) -> Result<Map<String, Value>, StoreError> {
+    let rows = sqlx::query(sql)
+        .bind(site_id)
+        .fetch_all(pool)
+        .await
+        .doing("counting a site's defects")?;
+    Ok(rows
+        .iter()
+        .map(|r| (r.get::<String, _>(0), json!(r.get::<i64, _>(1))))
+        .collect())
+}
+
+/// Round to `digits` decimals, as the PostGIS store's `round(…::numeric, digits)`.
+pub(super) fn round_to(x: f64, digits: i32) -> f64 {
+    let k = 10f64.powi(digits);
+    (x * k).round() / k
+}
+
+pub(super) async fn create_site(
+    store: &SqliteStore,
+    site_id: &str,
+    name: &str,
+    eps_m: f64,
+    min_pts: i32,
+) -> Result<Site, StoreError> {
+    let r = sqlx::query(
+        "INSERT INTO sites (site_id, name, eps_m, min_pts, created_at, defect_id_scheme, split)
+         VALUES (?1, ?2, ?3, ?4, ?5, 2, 'statistical')
+         ON CONFLICT (site_id) DO NOTHING",
+    )
+    .bind(site_id)
+    .bind(name)
+    .bind(eps_m)
+    .bind(min_pts)
+    .bind(now_us())
+    .execute(&store.pool)
+    .await
+    .doing("creating a site")?;
+    if r.rows_affected() == 0 {
+        return Err(StoreError::Conflict(format!(
+            "site {site_id} already exists"
+        )));
+    }
+    store
+        .site(site_id)
+        .await?
+        .ok_or_else(|| StoreError::NotFound(format!("site {site_id}")))
+}
+
+pub(super) async fn site(store: &SqliteStore, site_id: &str) -> Result<Option<Site>, StoreError> {
+    let row = sqlx::query(
+        "SELECT site_id, name, eps_m, min_pts, consolidation_seq, observation_count
+         FROM sites WHERE site_id = ?1",
+    )
+    .bind(site_id)
+    .fetch_optional(&store.pool)
+    .await
+    .doing("reading a site")?;
+    Ok(row.map(|r| Site {
+        site_id: r.get(0),
+        name: r.get(1),
+        eps_m: r.get(2),
+        min_pts: r.get(3),
+        consolidation_seq: r.get(4),
+        observation_count: r.get(5),
+    }))
+}
+
+pub(super) async fn register_uav(
+    store: &SqliteStore,
+    site_id: &str,
+    uav_id: &str,
+    model: Option<&str>,
+) -> Result<(), StoreError> {
+    if store.site(site_id).await?.is_none() {
+        return Err(StoreError::NotFound(format!(
+            "site {site_id} does not exist"
+        )));
+    }
+    sqlx::query(
+        "INSERT INTO uavs (site_id, uav_id, model, created_at) VALUES (?1, ?2, ?3, ?4)
+         ON CONFLICT (site_id, uav_id) DO UPDATE SET model = COALESCE(excluded.model, uavs.model)",
+    )
+    .bind(site_id)
+    .bind(uav_id)
+    .bind(model)
+    .bind(now_us())
+    .execute(&store.pool)
+    .await
+    .doing("registering a UAV")?;
+    Ok(())
+}
+
+pub(super) async fn sites_with_defect_id_scheme_below(
+    store: &SqliteStore,
+    scheme: i16,
+) -> Result<Vec<String>, StoreError> {
+    sqlx::query_scalar("SELECT site_id FROM sites WHERE defect_id_scheme < ?1 ORDER BY site_id")
+        .bind(scheme)
+        .fetch_all(&store.pool)
+        .await
+        .doing("looking for sites with legacy defect ids")
+}
+
+pub(super) async fn site_detail(
+    store: &SqliteStore,
+    site_id: &str,
+) -> Result<Option<Value>, StoreError> {
+    let q = format!(
+        "SELECT s.site_id, s.name, s.eps_m, s.min_pts, s.consolidation, s.coa2_delta_t_k, s.coa3_delta_t_k,
+            s.module_power_w, s.created_at, s.consolidation_seq, s.observation_count, s.alarm_seq,
+            (SELECT count(*) FROM site_modules m WHERE m.site_id = s.site_id),
+            (SELECT count(*) FROM uavs u WHERE u.site_id = s.site_id),
+            (SELECT count(*) FROM flights f WHERE f.site_id = s.site_id),
+            (SELECT max(f.last_report_at) FROM flights f WHERE f.site_id = s.site_id),
+            (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND d.merged_into IS NULL),
+            (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}),
+            COALESCE((SELECT sum(d.power_loss_fraction) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}), 0.0),
+            s.split, s.pos_sigma_m
+         FROM sites s WHERE s.site_id = ?1"
+    );
+    let Some(r) = sqlx::query(sqlx::AssertSqlSafe(q))
+        .bind(site_id)
+        .fetch_optional(&store.pool)
+        .await
+        .doing("reading a site")?
+    else {
+        return Ok(None);
+    };
+    let by_status = counts(
+        &store.pool,
+        "SELECT d.status, count(*) FROM defects d WHERE d.site_id = ?1 AND d.merged_into IS NULL GROUP BY d.status",
+        site_id,
+    )
+    .await?;
+    let by_class = counts(
+        &store.pool,
+        "SELECT d.class, count(*) FROM defects d WHERE d.site_id = ?1
+           AND d.merged_into IS NULL AND d.status IN ('open', 'acknowledged', 'dispatched')
+           AND d.evidence_state <> 'transient' GROUP BY d.class",
+        site_id,
+    )
+    .await?;
+    let by_severity = counts(
+        &store.pool,
+        "SELECT CASE d.coa WHEN 1 THEN 'none' WHEN 2 THEN 'thermal' ELSE 'safety' END, count(*)
+         FROM defects d WHERE d.site_id = ?1
+           AND d.merged_into IS NULL AND d.status IN ('open', 'acknowledged', 'dispatched')
+           AND d.evidence_state <> 'transient' GROUP BY 1",
+        site_id,
+    )
+    .await?;
+    let power_w: f64 = r.get(7);
+    let loss: f64 = r.get(18);
+    Ok(Some(json!({
+        "site_id": r.get::<String, _>(0), "name": r.get::<String, _>(1),
+        "settings": {"eps_m": r.get::<f64, _>(2), "min_pts": r.get::<i64, _>(3),
+            "consolidation": r.get::<String, _>(4), "split": r.get::<String, _>(19),
+            "pos_sigma_m": r.get::<f64, _>(20), "coa2_delta_t_k": r.get::<f64, _>(5),
+            "coa3_delta_t_k": r.get::<f64, _>(6), "module_power_w": power_w},
+        "created_at": time_json(r.get(8)),
+        "reports": r.get::<i64, _>(9), "observations": r.get::<i64, _>(10),
+        "last_alarm_seq": r.get::<i64, _>(11),
+        "modules": r.get::<i64, _>(12), "uavs": r.get::<i64, _>(13), "flights": r.get::<i64, _>(14),
+        "last_report_at": time_json(r.get(15)),
+        "defects": r.get::<i64, _>(16), "open_defects": r.get::<i64, _>(17),
+        "by_status": by_status, "open_by_class": by_class, "open_by_severity": by_severity,
+        "estimated_affected_kw": round_to(loss * power_w / 1000.0, 3),
+    })))
+}
+
+pub(super) async fn list_sites(
+    store: &SqliteStore,
+    only: Option<&[String]>,
+) -> Result<Vec<Value>, StoreError> {
+    let q = format!(
+        "SELECT s.site_id, s.name, s.consolidation_seq,
+            (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}),
+            (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN} AND d.coa = 3)
+         FROM sites s WHERE ?1 IS NULL OR s.site_id IN (SELECT value FROM json_each(?1))
+         ORDER BY s.site_id"
+    );
+    let rows = sqlx::query(sqlx::AssertSqlSafe(q))
+        .bind(only.map(json_list))
+        .fetch_all(&store.pool)
+        .await
+        .doing("listing sites")?;
+    Ok(rows
+        .iter()
+        .map(|r| {
+            let id: String = r.get(0);
+            json!({"site_id": id, "name": r.get::<String, _>(1), "reports": r.get::<i64, _>(2),
+                   "open_defects": r.get::<i64, _>(3), "open_safety_defects": r.get::<i64, _>(4),
+                   "url": format!("/api/v1/sites/{id}")})
+        })
+        .collect())
+}
+
+pub(super) async fn flights(
+    store: &SqliteStore,
+    site_id: &str,
+    uav: Option<&str>,
+) -> Result<Vec<Value>, StoreError> {
+    let rows = sqlx::query(
+        "SELECT f.flight_id, f.uav_id, f.first_report_at, f.last_report_at, f.reports, f.detections,
+            (SELECT count(DISTINCT o.defect_id) FROM reports r JOIN observations o
+                ON o.site_id = r.site_id AND o.uav_id = r.uav_id AND o.report_id = r.report_id
+                WHERE r.site_id = f.site_id AND r.flight_id = f.flight_id),
+            f.min_lat, f.min_lon, f.max_lat, f.max_lon
+         FROM flights f
+         WHERE f.site_id = ?1 AND (?2 IS NULL OR f.uav_id = ?2)
+         ORDER BY f.last_report_at DESC, f.flight_id",
+    )
+    .bind(site_id)
+    .bind(uav)
+    .fetch_all(&store.pool)
+    .await
+    .doing("listing flights")?;
+    Ok(rows
+        .iter()
+        .map(|r| {
+            let b: [Option<f64>; 4] = [r.get(7), r.get(8), r.get(9), r.get(10)];
+            let coverage = match b {
+                [Some(s), Some(w), Some(n), Some(e)] => {
+                    let ring = [
+                        LatLon::new(s, w),
+                        LatLon::new(s, e),
+                        LatLon::new(n, e),
+                        LatLon::new(n, w),
+                    ];
+                    json!({"bbox": [w, s, e, n],
+                           "bbox_area_m2": round_to(pvfleet_core::geodesy::polygon_area_m2(&ring), 1)})
+                }
+                _ => Value::Null,
+            };
+            json!({"flight_id": r.get::<String, _>(0), "uav": r.get::<String, _>(1),
+                   "first_report_at": time_json(r.get(2)), "last_report_at": time_json(r.get(3)),
+                   "reports": r.get::<i64, _>(4), "detections": r.get::<i64, _>(5),
+                   "defects": r.get::<i64, _>(6), "coverage": coverage})
+        })
+        .collect())
+}
+
+pub(super) async fn uavs(store: &SqliteStore, site_id: &str) -> Result<Vec<Value>, StoreError> {
+    let rows = sqlx::query(
+        "SELECT u.uav_id, u.model, u.created_at,
+            (SELECT count(*) FROM flights f WHERE f.site_id = u.site_id AND f.uav_id = u.uav_id),
+            COALESCE((SELECT sum(f.reports) FROM flights f WHERE f.site_id = u.site_id AND f.uav_id = u.uav_id), 0),
+            COALESCE((SELECT sum(f.detections) FROM flights f WHERE f.site_id = u.site_id AND f.uav_id = u.uav_id), 0),
+            (SELECT max(r.received_at) FROM reports r WHERE r.site_id = u.site_id AND r.uav_id = u.uav_id)
+         FROM uavs u WHERE u.site_id = ?1 ORDER BY u.uav_id",
+    )
+    .bind(site_id)
+    .fetch_all(&store.pool)
+    .await
+    .doing("listing UAVs")?;
+    Ok(rows
+        .iter()
+        .map(|r| {
+            json!({"uav": r.get::<String, _>(0), "model": r.get::<Option<String>, _>(1),
+                   "registered_at": time_json(r.get(2)), "flights": r.get::<i64, _>(3),
+                   "reports": r.get::<i64, _>(4), "detections": r.get::<i64, _>(5),
+                   "last_report_at": time_json(r.get(6))})
+        })
+        .collect())
+}
+
+pub(super) async fn alarms(
+    store: &SqliteStore,
+    site_id: &str,
+    after_seq: i64,
+    limit: i64,
+) -> Result<Vec<AlarmEvent>, StoreError> {
+    let rows = sqlx::query(
+        "SELECT j.seq, j.at, j.event, j.defect_id, j.payload,
+                COALESCE(j.payload ->> '$.class', d.class),
+                COALESCE(CAST(j.payload ->> '$.coa' AS INTEGER), d.coa),
+                COALESCE(j.payload ->> '$.temp_peak_c',
+                         CASE WHEN json_type(j.payload, '$.class') IS NOT NULL THEN NULL ELSE d.temp_peak_c END)
+         FROM alarm_journal j
+         LEFT JOIN defects d ON d.site_id = j.site_id
+            AND d.defect_id = COALESCE(j.payload ->> '$.into', j.defect_id)
+         WHERE j.site_id = ?1 AND j.seq > ?2 ORDER BY j.seq LIMIT ?3",
+    )
+    .bind(site_id)
+    .bind(after_seq)
+    .bind(limit)
+    .fetch_all(&store.pool)
+    .await
+    .doing("reading the alarm journal")?;
+    Ok(rows
+        .iter()
+        .map(|r| {
+            AlarmEvent::new(
+                r.get(0),
+                time(r.get(1)),
+                r.get(2),
+                r.get(3),
+                json_col(r.get(4)),
+                r.get(5),
+                r.get::<Option<i64>, _>(6).map(|c| c as i32),
+                r.get(7),
+            )
+        })
+        .collect())
+}
+
+pub(super) async fn scada_summary(
+    store: &SqliteStore,
+    site_id: &str,
+) -> Result<Option<ScadaSummary>, StoreError> {
+    let q = format!(
+        "SELECT s.alarm_seq,
+            (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}),
+            (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN} AND d.coa = 1),
+            (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN} AND d.coa = 2),
+            (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN} AND d.coa = 3),
+            (SELECT max(d.temp_peak_c) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}),
+            (SELECT max(d.delta_t_k) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}),
+            COALESCE((SELECT sum(d.power_loss_fraction) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}), 0.0)
+                * s.module_power_w / 1000.0,
+            (SELECT max(d.updated_at) FROM defects d WHERE d.site_id = s.site_id)
+         FROM sites s WHERE s.site_id = ?1"
+    );
+    let Some(r) = sqlx::query(sqlx::AssertSqlSafe(q))
+        .bind(site_id)
+        .fetch_optional(&store.pool)
+        .await
+        .doing("reading the SCADA summary")?
+    else {
+        return Ok(None);
+    };
+    let by_class = counts(
+        &store.pool,
+        "SELECT d.class, count(*) FROM defects d WHERE d.site_id = ?1
+           AND d.merged_into IS NULL AND d.status IN ('open', 'acknowledged', 'dispatched')
+           AND d.evidence_state <> 'transient' GROUP BY d.class",
+        site_id,
+    )
+    .await?;
+    let by_evidence = counts(
+        &store.pool,
+        "SELECT d.evidence_state, count(*) FROM defects d WHERE d.site_id = ?1
+           AND d.merged_into IS NULL GROUP BY d.evidence_state",
+        site_id,
+    )
+    .await?;
+    Ok(Some(ScadaSummary {
+        site_id: site_id.to_string(),
+        last_seq: r.get(0),
+        open_alarms: r.get(1),
+        open_none: r.get(2),
+        open_thermal: r.get(3),
+        open_safety: r.get(4),
+        open_by_class: by_class
+            .into_iter()
+            .map(|(k, v)| (k, v.as_i64().unwrap_or(0)))
+            .collect(),
+        highest_temp_c: r.get(5),
+        highest_delta_t_k: r.get(6),
+        affected_kw: round_to(r.get(7), 3),
+        by_evidence: evidence_counts(
+            by_evidence
+                .into_iter()
+                .map(|(k, v)| (k, v.as_i64().unwrap_or(0))),
+        ),
+        last_update: r.get::<Option<i64>, _>(8).map(time),
+        heartbeat: Utc::now().timestamp(),
+    }))
+}
+
+pub(super) async fn site_version(
+    store: &SqliteStore,
+    site_id: &str,
+) -> Result<Option<String>, StoreError> {
+    sqlx::query_scalar(super::site_version_sql!("?1"))
+        .bind(site_id)
+        .fetch_optional(&store.pool)
+        .await
+        .doing("reading the site's version")
+}
+
+pub(super) async fn site_extent(
+    store: &SqliteStore,
+    site_id: &str,
+) -> Result<Option<MapBounds>, StoreError> {
+    let row = sqlx::query(
+        "SELECT min(a), min(o), max(z), max(w) FROM (
+           SELECT min_lat AS a, min_lon AS o, max_lat AS z, max_lon AS w FROM defects
+             WHERE site_id = ?1 AND merged_into IS NULL
+           UNION ALL SELECT min_lat, min_lon, max_lat, max_lon FROM site_modules WHERE site_id = ?1)",
+    )
+    .bind(site_id)
+    .fetch_one(&store.pool)
+    .await
+    .doing("measuring the site's extent")?;
+    let boundary: Option<String> =
+        sqlx::query_scalar("SELECT boundary FROM sites WHERE site_id = ?1")
+            .bind(site_id)
+            .fetch_optional(&store.pool)
+            .await
+            .doing("reading the site's boundary")?
+            .flatten();
+    let mut b: [Option<f64>; 4] = [row.get(0), row.get(1), row.get(2), row.get(3)];
+    if let Some(ring) = boundary
+        .map(|w| parse_polygon_wkt(&w))
+        .filter(|r| !r.is_empty())
+    {
+        let r = ring_box(&ring);
+        let pick = |x: Option<f64>, y: f64, f: fn(f64, f64) -> f64| Some(x.map_or(y, |x| f(x, y)));
+        b = [
+            pick(b[0], r[0], f64::min),
+            pick(b[1], r[1], f64::min),
+            pick(b[2], r[2], f64::max),
+            pick(b[3], r[3], f64::max),
+        ];
+    }
+    Ok(match b {
+        [Some(min_lat), Some(min_lon), Some(max_lat), Some(max_lon)] => Some(MapBounds {
+            min_lat,
+            min_lon,
+            max_lat,
+            max_lon,
+        }),
+        _ => None,
+    })
+}

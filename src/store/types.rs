@@ -1,0 +1,768 @@
+//! The store's vocabulary, the same for every backend: what a site transaction reads and
+//! writes (locked site, replay and coverage rows, new observations, evidence, stored
+//! reports), the defect list's query, sort keys, cursor and page, status outcomes, the
+//! SCADA alarm events and summary, and the few pure helpers both backends share (paging,
+//! status events, severity names, WKT text).
+
+use crate::store::*;
+use chrono::{DateTime, Utc};
+use pvfleet_core::geodesy::LatLon;
+use pvfleet_core::journal::{EventDetail, Grade, JournalEvent, JournalKind};
+use pvfleet_core::merge::Observation;
+use pvfleet_core::taxonomy::{ClassOfAbnormality, DefectClass};
+use serde_json::{json, Value};
+use std::collections::BTreeMap;
+
+/// The site row, read under its lock.
+#[derive(Debug, Clone)]
+pub struct LockedSite {
+    /// DBSCAN radius.
+    pub eps_m: f64,
+    /// DBSCAN minimum neighbourhood.
+    pub min_pts: i32,
+    /// Reports consolidated so far.
+    pub consolidation_seq: i64,
+    /// Observations held (next obs_seq).
+    pub observation_count: i64,
+    /// Link sightings only on the same module (needs a layout).
+    pub module_aware: bool,
+    /// Split each DBSCAN cluster into the defects it holds ([`pvfleet_core::split`]).
+    pub split: bool,
+    /// Position error assumed for a sighting whose report states none, m per axis.
+    pub pos_sigma_m: f64,
+    /// Bumped on every layout import.
+    pub layout_version: i64,
+    /// ΔT thresholds of the class of abnormality.
+    pub severity: pvfleet_core::taxonomy::SeverityThresholds,
+    /// How the site's defect ids are derived: 2 hashes the site and UAV
+    /// ([`pvfleet_core::merge::defect_id`]); 1 until the upgrade step re-derived them.
+    pub defect_id_scheme: i16,
+}
+
+/// What is known of a report before consolidating it: whether its UAV is registered on the
+/// site, and (for a replay) the stored content hash and answer.
+#[derive(Debug)]
+pub struct Precheck {
+    /// The UAV is registered on the site.
+    pub uav_registered: bool,
+    /// `(body_sha256, result)` when this report id of this UAV is already stored.
+    pub stored: Option<(Vec<u8>, Value)>,
+}
+
+/// One observation to replay into the fleet clustering.
+#[derive(Debug, Clone)]
+pub struct ReplayRow {
+    /// The observation's place in the site's order (`obs_seq`).
+    pub obs_seq: i64,
+    /// The report's place in the site's consolidation order.
+    pub consolidation_seq: i64,
+    /// Centroid.
+    pub centroid: LatLon,
+    /// Capture time.
+    pub captured: DateTime<Utc>,
+    /// The UAV that sent it.
+    pub uav: String,
+    /// Report key.
+    pub report_key: String,
+    /// Detection id.
+    pub detection_id: String,
+    /// The module it lies on.
+    pub module_idx: Option<i32>,
+    /// The position error its report stated, m.
+    pub pos_sigma_m: Option<f64>,
+}
+
+/// One polygon of a report's coverage, as stored.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CoverageRow {
+    /// The report's place in the site's consolidation order.
+    pub consolidation_seq: i64,
+    /// The polygon's place in its report's coverage.
+    pub idx: i32,
+    /// The flight it belongs to ([`pvfleet_core::evidence::flight_key`]).
+    pub flight_key: String,
+    /// The ring, [lat, lon] vertices as sent.
+    pub ring: Vec<LatLon>,
+}
+
+/// `[min_lat, min_lon, max_lat, max_lon]` of points (a ring that crosses the antimeridian
+/// gets the whole longitude range: coverage there is looked up by its exact test).
+pub fn bbox_of(ring: &[LatLon]) -> [f64; 4] {
+    let mut b = [f64::MAX, f64::MAX, f64::MIN, f64::MIN];
+    for p in ring {
+        b[0] = b[0].min(p.lat_deg);
+        b[1] = b[1].min(p.lon_deg);
+        b[2] = b[2].max(p.lat_deg);
+        b[3] = b[3].max(p.lon_deg);
+    }
+    if b[3] - b[1] > 180.0 {
+        b[1] = -180.0;
+        b[3] = 180.0;
+    }
+    b
+}
+
+/// A ring from its JSON form (rows written by [`CoverageRow::ring_json`]).
+pub fn ring_from_json(v: &Value) -> Vec<LatLon> {
+    v.as_array()
+        .map(|a| {
+            a.iter()
+                .filter_map(|p| Some(LatLon::new(p.get(0)?.as_f64()?, p.get(1)?.as_f64()?)))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// A defect's evidence as written.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EvidenceRow {
+    /// The defect.
+    pub defect_id: String,
+    /// Its state's name.
+    pub state: &'static str,
+    /// P(real), when known.
+    pub p_real: Option<f64>,
+    /// Distinct flights that imaged its place.
+    pub flights_covering: i32,
+}
+
+/// WKT of a point, `lon lat` order.
+pub fn point_wkt(p: LatLon) -> String {
+    format!("SRID=4326;POINT({} {})", p.lon_deg, p.lat_deg)
+}
+
+/// WKT of an open ring as a closed polygon, `lon lat` order.
+pub fn polygon_wkt(ring: &[LatLon]) -> String {
+    let mut s = String::from("SRID=4326;POLYGON((");
+    for p in ring.iter().chain(ring.first()) {
+        s.push_str(&format!("{} {},", p.lon_deg, p.lat_deg));
+    }
+    s.pop();
+    s.push_str("))");
+    s
+}
+
+/// One observation row to insert.
+#[derive(Debug, Clone)]
+pub struct NewObservation {
+    /// Site-wide index (the fleet clustering's insertion index).
+    pub obs_seq: i64,
+    /// The observation.
+    pub observation: Observation,
+    /// The report's id as sent (or derived).
+    pub report_id: String,
+    /// Its defect.
+    pub defect_id: String,
+    /// The module it lies on.
+    pub module_idx: Option<i32>,
+    /// The position error its report stated, m.
+    pub pos_sigma_m: Option<f64>,
+}
+
+/// Parses PostGIS's `POLYGON((lon lat,...))` into an open [lat, lon] ring.
+pub(crate) fn parse_polygon_wkt(wkt: &str) -> Vec<LatLon> {
+    let inner = wkt
+        .trim_start_matches("POLYGON")
+        .trim_start_matches('(')
+        .split(')')
+        .next()
+        .unwrap_or("");
+    let mut ring: Vec<LatLon> = inner
+        .split(',')
+        .filter_map(|pair| {
+            let mut it = pair.split_whitespace().map(|x| x.parse::<f64>());
+            match (it.next(), it.next()) {
+                (Some(Ok(lon)), Some(Ok(lat))) => Some(LatLon::new(lat, lon)),
+                _ => None,
+            }
+        })
+        .collect();
+    if ring.len() > 1 && ring.first() == ring.last() {
+        ring.pop();
+    }
+    ring
+}
+
+/// The report row and the site's counters after consolidating it.
+#[derive(Debug, Clone)]
+pub struct StoredReport<'a> {
+    /// Site.
+    pub site_id: &'a str,
+    /// UAV.
+    pub uav_id: &'a str,
+    /// Idempotency key.
+    pub report_id: &'a str,
+    /// Canonical content hash.
+    pub body_sha256: &'a [u8],
+    /// Bytes as received.
+    pub raw: &'a [u8],
+    /// `http`, `mqtt` or `cli`.
+    pub transport: &'a str,
+    /// Flight.
+    pub flight_id: Option<&'a str>,
+    /// Report time.
+    pub ts_utc: DateTime<Utc>,
+    /// Detections in it.
+    pub detections: i32,
+    /// Its place in the consolidation order.
+    pub consolidation_seq: i64,
+    /// The answer given.
+    pub result: &'a Value,
+    /// The box around its detections' centroids: `[min_lat, min_lon, max_lat, max_lon]`.
+    pub bbox: Option<[f64; 4]>,
+}
+
+/// What the list can be sorted by. Every order ends with the defect id, so it is total and
+/// a cursor resumes exactly where a page ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SortKey {
+    /// Latest sighting (the default, newest first).
+    LastSeen,
+    /// Earliest sighting.
+    FirstSeen,
+    /// Peak temperature (defects without one sort as coldest).
+    TempPeak,
+    /// ΔT over the module reference (defects without one sort lowest).
+    DeltaT,
+    /// Highest confidence.
+    ConfMax,
+    /// Class of abnormality, then latest sighting.
+    Severity,
+    /// Defect id alone: stable even while defects are updated.
+    Id,
+}
+
+/// The type of one sort value, for the cursor.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum KeyType {
+    Time,
+    Num,
+}
+
+/// One sort value of a cursor.
+#[derive(Debug, Clone, PartialEq)]
+pub enum KeyValue {
+    /// A time.
+    Time(DateTime<Utc>),
+    /// A number.
+    Num(f64),
+}
+
+/// Where a page ended: the sort it belongs to and the last row's sort values and id.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Cursor {
+    /// The sort.
+    pub sort: SortKey,
+    /// Descending?
+    pub desc: bool,
+    /// The last row's sort values.
+    pub values: Vec<KeyValue>,
+    /// The last row's defect id.
+    pub defect_id: String,
+}
+
+fn hex_encode(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+fn hex_decode(text: &str) -> Option<Vec<u8>> {
+    if text.len() % 2 != 0 || text.len() > 4096 {
+        return None;
+    }
+    (0..text.len())
+        .step_by(2)
+        .map(|i| u8::from_str_radix(text.get(i..i + 2)?, 16).ok())
+        .collect()
+}
+
+/// A validated defect query: filters, order, page.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DefectQuery {
+    /// Longitude/latitude box `[min_lon, min_lat, max_lon, max_lat]` (RFC 7946 order;
+    /// `min_lon > max_lon` crosses the antimeridian).
+    pub bbox: Option<[f64; 4]>,
+    /// Canonical classes.
+    pub classes: Vec<DefectClass>,
+    /// Classes of abnormality.
+    pub coas: Vec<ClassOfAbnormality>,
+    /// Operator statuses.
+    pub statuses: Vec<String>,
+    /// Evidence states.
+    pub evidence: Vec<pvfleet_core::evidence::EvidenceState>,
+    /// Lowest `conf_max`.
+    pub min_conf: Option<f64>,
+    /// First seen at or after.
+    pub first_seen_after: Option<DateTime<Utc>>,
+    /// First seen at or before.
+    pub first_seen_before: Option<DateTime<Utc>>,
+    /// Last seen at or after.
+    pub last_seen_after: Option<DateTime<Utc>>,
+    /// Last seen at or before.
+    pub last_seen_before: Option<DateTime<Utc>>,
+    /// Seen on this flight.
+    pub flight: Option<String>,
+    /// Seen by this UAV.
+    pub uav: Option<String>,
+    /// Order.
+    pub sort: SortKey,
+    /// Descending?
+    pub desc: bool,
+    /// Resume after this row.
+    pub after: Option<Cursor>,
+    /// Rows at most (`None`: all, for exports).
+    pub limit: Option<i64>,
+}
+
+/// One page of the list.
+#[derive(Debug)]
+pub struct DefectPage {
+    /// The defects as JSON.
+    pub defects: Vec<Value>,
+    /// The cursor of the next page, when there is one.
+    pub next: Option<Cursor>,
+}
+
+/// The query of a page: one row more than asked, so the answer shows whether a next page
+/// exists without a count.
+pub(crate) fn probe_query(q: &DefectQuery) -> DefectQuery {
+    let mut probe = q.clone();
+    probe.limit = Some(q.limit.unwrap_or(100) + 1);
+    probe
+}
+
+/// A page from the rows of [`probe_query`]: each row read as its JSON, its sort values and
+/// its id by `read`; the cursor is the last row shown when one more came back.
+pub(crate) fn page_of<R>(
+    q: &DefectQuery,
+    rows: &[R],
+    read: impl Fn(&R) -> (Value, Vec<KeyValue>, String),
+) -> DefectPage {
+    let limit = q.limit.unwrap_or(100).max(0) as usize;
+    let more = rows.len() > limit;
+    let mut defects = Vec::with_capacity(rows.len().min(limit));
+    let mut next = None;
+    for (i, row) in rows.iter().take(limit).enumerate() {
+        let (json, values, defect_id) = read(row);
+        defects.push(json);
+        if more && i + 1 == limit {
+            next = Some(Cursor {
+                sort: q.sort,
+                desc: q.desc,
+                values,
+                defect_id,
+            });
+        }
+    }
+    DefectPage { defects, next }
+}
+
+/// The attributes the exports write after a summary's own fields: the workflow status, the
+/// site, and the evidence flattened (`evidence_state`, `p_real`, `flights_seen`,
+/// `flights_covering`), as flat formats carry it.
+pub fn evidence_attributes(
+    status: String,
+    site: String,
+    evidence_state: String,
+    p_real: Option<f64>,
+    flights_seen: u32,
+    flights_covering: u32,
+) -> BTreeMap<String, Value> {
+    BTreeMap::from([
+        ("status".to_string(), json!(status)),
+        ("site_id".to_string(), json!(site)),
+        ("evidence_state".to_string(), json!(evidence_state)),
+        ("p_real".to_string(), json!(p_real)),
+        ("flights_seen".to_string(), json!(flights_seen)),
+        ("flights_covering".to_string(), json!(flights_covering)),
+    ])
+}
+
+/// What a status change did.
+#[derive(Debug)]
+pub enum StatusOutcome {
+    /// Changed: the defect's new state.
+    Changed(Value),
+    /// Already in that status: nothing written.
+    Unchanged(Value),
+    /// The id was merged into this survivor.
+    Merged(String),
+    /// The workflow (or `expected_status`) refuses it: why.
+    Refused(String),
+}
+
+/// The journal event a status change is worth to SCADA (the defect's class, CoA and peak
+/// temperature as stored).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn status_event(
+    defect_id: &str,
+    class: &str,
+    coa: i64,
+    temp_peak_c: Option<f64>,
+    to: &str,
+    from: &str,
+    by: &str,
+    comment: Option<&str>,
+) -> JournalEvent {
+    let kind = match to {
+        "resolved" | "false_positive" => JournalKind::Cleared,
+        "open" => JournalKind::Raised,
+        _ => JournalKind::Updated,
+    };
+    let coa = u8::try_from(coa)
+        .ok()
+        .and_then(|n| ClassOfAbnormality::try_from(n).ok())
+        .unwrap_or(ClassOfAbnormality::SafetyRelevant);
+    JournalEvent {
+        kind,
+        defect_id: defect_id.to_string(),
+        detail: EventDetail::Status {
+            grade: Grade::new(DefectClass::from_label(class), coa, temp_peak_c),
+            status: to.to_string(),
+            from_status: from.to_string(),
+            by: by.to_string(),
+            comment: comment.map(String::from),
+        },
+    }
+}
+
+pub(crate) fn severity_name(coa: i16) -> &'static str {
+    match coa {
+        1 => "none",
+        2 => "thermal",
+        _ => "safety",
+    }
+}
+
+/// One alarm-journal event as the SCADA endpoints serve it.
+#[derive(Debug, Clone, serde::Serialize, utoipa::ToSchema)]
+pub struct AlarmEvent {
+    /// The site's sequence number: strictly increasing, gap-free.
+    pub seq: i64,
+    /// When it was journalled.
+    pub at: chrono::DateTime<chrono::Utc>,
+    /// raised, updated, escalated, cleared or merged.
+    pub event: String,
+    /// The event's numeric code (docs/SCADA.md).
+    pub event_code: u16,
+    /// class code × 10 + CoA (docs/SCADA.md); 0 when the class is unknown.
+    pub alarm_code: u16,
+    /// The defect.
+    pub defect_id: String,
+    /// Its class then.
+    pub class: Option<String>,
+    /// Its class code.
+    pub class_code: Option<u16>,
+    /// Its CoA then.
+    pub coa: Option<i64>,
+    /// none, thermal or safety.
+    pub severity: Option<String>,
+    /// Its peak temperature then.
+    pub temp_peak_c: Option<f64>,
+    /// Everything journalled with it.
+    #[schema(value_type = Object)]
+    pub payload: Value,
+}
+
+/// The numeric code of a journal event (docs/SCADA.md).
+pub fn event_code(event: &str) -> u16 {
+    match event {
+        "raised" => 1,
+        "updated" => 2,
+        "escalated" => 3,
+        "cleared" => 4,
+        "merged" => 5,
+        _ => 0,
+    }
+}
+
+/// The SCADA summary registers of a site (docs/SCADA.md).
+#[derive(Debug, Clone, serde::Serialize, utoipa::ToSchema)]
+pub struct ScadaSummary {
+    /// The site.
+    pub site_id: String,
+    /// Open alarms (defects needing work).
+    pub open_alarms: i64,
+    /// Open alarms of CoA 1.
+    pub open_none: i64,
+    /// Open alarms of CoA 2.
+    pub open_thermal: i64,
+    /// Open alarms of CoA 3.
+    pub open_safety: i64,
+    /// Open alarms per class name.
+    pub open_by_class: std::collections::BTreeMap<String, i64>,
+    /// The hottest open defect's peak temperature.
+    pub highest_temp_c: Option<f64>,
+    /// The largest open ΔT.
+    pub highest_delta_t_k: Option<f64>,
+    /// Estimated power affected by open defects.
+    pub affected_kw: f64,
+    /// Live defects by evidence state (confirmed, probable, unconfirmed, transient; every
+    /// state present, 0 when none).
+    pub by_evidence: std::collections::BTreeMap<String, i64>,
+    /// When a defect of the site last changed.
+    pub last_update: Option<chrono::DateTime<chrono::Utc>>,
+    /// The last journal sequence number.
+    pub last_seq: i64,
+    /// Seconds since the Unix epoch when this answer was made: a poller that sees it stop
+    /// advancing knows the service (not the plant) went quiet.
+    pub heartbeat: i64,
+}
+
+/// Counts by evidence state with every state present (0 when none).
+pub fn evidence_counts(
+    counts: impl Iterator<Item = (String, i64)>,
+) -> std::collections::BTreeMap<String, i64> {
+    let mut out: std::collections::BTreeMap<String, i64> =
+        pvfleet_core::evidence::EvidenceState::ALL
+            .iter()
+            .map(|s| (s.name().to_string(), 0))
+            .collect();
+    for (k, n) in counts {
+        *out.entry(k).or_default() += n;
+    }
+    out
+}
+
+impl CoverageRow {
+    /// A report's coverage polygons, as rows of its flight at `consolidation_seq`.
+    pub fn of_report(
+        report: &pvfleet_core::report::Report,
+        consolidation_seq: i64,
+    ) -> Vec<CoverageRow> {
+        let flight_key =
+            pvfleet_core::evidence::flight_key(&report.uav, report.flight_id.as_deref());
+        report
+            .coverage
+            .iter()
+            .flatten()
+            .enumerate()
+            .map(|(idx, ring)| CoverageRow {
+                consolidation_seq,
+                idx: idx as i32,
+                flight_key: flight_key.clone(),
+                ring: ring.clone(),
+            })
+            .collect()
+    }
+
+    /// `[min_lat, min_lon, max_lat, max_lon]`.
+    pub fn bbox(&self) -> [f64; 4] {
+        bbox_of(&self.ring)
+    }
+
+    /// The ring as JSON `[[lat, lon], ...]`.
+    pub fn ring_json(&self) -> Value {
+        Value::Array(
+            self.ring
+                .iter()
+                .map(|p| serde_json::json!([p.lat_deg, p.lon_deg]))
+                .collect(),
+        )
+    }
+}
+
+impl EvidenceRow {
+    /// A stored row read back, keyed by its defect (the state name as stored; an unknown
+    /// one reads as `unconfirmed`).
+    pub fn stored(
+        defect_id: String,
+        state: &str,
+        p_real: Option<f64>,
+        flights_covering: i32,
+    ) -> (String, EvidenceRow) {
+        let state = pvfleet_core::evidence::EvidenceState::from_name(state)
+            .unwrap_or(pvfleet_core::evidence::EvidenceState::Unconfirmed)
+            .name();
+        (
+            defect_id.clone(),
+            EvidenceRow {
+                defect_id,
+                state,
+                p_real,
+                flights_covering,
+            },
+        )
+    }
+}
+
+impl SortKey {
+    /// Parses `last_seen`, `temp_peak_c`, ... (the API's names).
+    pub fn parse(name: &str) -> Option<SortKey> {
+        Some(match name {
+            "last_seen" => SortKey::LastSeen,
+            "first_seen" => SortKey::FirstSeen,
+            "temp_peak_c" => SortKey::TempPeak,
+            "delta_t_k" => SortKey::DeltaT,
+            "conf_max" => SortKey::ConfMax,
+            "severity" => SortKey::Severity,
+            "id" => SortKey::Id,
+            _ => return None,
+        })
+    }
+
+    /// The API's name.
+    pub fn name(self) -> &'static str {
+        match self {
+            SortKey::LastSeen => "last_seen",
+            SortKey::FirstSeen => "first_seen",
+            SortKey::TempPeak => "temp_peak_c",
+            SortKey::DeltaT => "delta_t_k",
+            SortKey::ConfMax => "conf_max",
+            SortKey::Severity => "severity",
+            SortKey::Id => "id",
+        }
+    }
+
+    /// Every name, for error messages and the spec.
+    pub const NAMES: [&'static str; 7] = [
+        "last_seen",
+        "first_seen",
+        "temp_peak_c",
+        "delta_t_k",
+        "conf_max",
+        "severity",
+        "id",
+    ];
+
+    /// The types of the sort values before the id (each backend's `sort_columns` gives
+    /// their SQL, in this order). Missing temperatures and ΔT sort as -1e300, below every
+    /// valid value (and finite, so a cursor holds it).
+    pub(crate) fn key_types(self) -> &'static [KeyType] {
+        match self {
+            SortKey::LastSeen | SortKey::FirstSeen => &[KeyType::Time],
+            SortKey::TempPeak | SortKey::DeltaT | SortKey::ConfMax => &[KeyType::Num],
+            SortKey::Severity => &[KeyType::Num, KeyType::Time],
+            SortKey::Id => &[],
+        }
+    }
+}
+
+impl Cursor {
+    /// The opaque form handed to clients: hex of a small JSON document.
+    pub fn encode(&self) -> String {
+        let values: Vec<Value> = self
+            .values
+            .iter()
+            .map(|v| match v {
+                KeyValue::Time(t) => json!(t.to_rfc3339_opts(chrono::SecondsFormat::Micros, true)),
+                KeyValue::Num(x) => json!(x),
+            })
+            .collect();
+        let doc = json!({"s": self.sort.name(), "d": self.desc, "v": values, "id": self.defect_id});
+        hex_encode(doc.to_string().as_bytes())
+    }
+
+    /// Reads a cursor back; `None` when it is not one of ours.
+    pub fn decode(text: &str) -> Option<Cursor> {
+        let bytes = hex_decode(text)?;
+        let doc: Value = serde_json::from_slice(&bytes).ok()?;
+        let sort = SortKey::parse(doc["s"].as_str()?)?;
+        let desc = doc["d"].as_bool()?;
+        let raw = doc["v"].as_array()?;
+        let types = sort.key_types();
+        if raw.len() != types.len() {
+            return None;
+        }
+        let mut values = Vec::with_capacity(raw.len());
+        for (v, ty) in raw.iter().zip(types) {
+            values.push(match ty {
+                KeyType::Time => KeyValue::Time(
+                    DateTime::parse_from_rfc3339(v.as_str()?)
+                        .ok()?
+                        .with_timezone(&Utc),
+                ),
+                KeyType::Num => KeyValue::Num(v.as_f64()?),
+            });
+        }
+        Some(Cursor {
+            sort,
+            desc,
+            values,
+            defect_id: doc["id"].as_str()?.to_string(),
+        })
+    }
+}
+
+impl Default for DefectQuery {
+    fn default() -> Self {
+        DefectQuery {
+            bbox: None,
+            classes: vec![],
+            coas: vec![],
+            statuses: vec![],
+            evidence: vec![],
+            min_conf: None,
+            first_seen_after: None,
+            first_seen_before: None,
+            last_seen_after: None,
+            last_seen_before: None,
+            flight: None,
+            uav: None,
+            sort: SortKey::LastSeen,
+            desc: true,
+            after: None,
+            limit: Some(100),
+        }
+    }
+}
+
+impl AlarmEvent {
+    /// An event from its journal row and the class, CoA and temperature it stands for.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn new(
+        seq: i64,
+        at: chrono::DateTime<chrono::Utc>,
+        event: String,
+        defect_id: String,
+        payload: Value,
+        class: Option<String>,
+        coa: Option<i32>,
+        temp_peak_c: Option<f64>,
+    ) -> AlarmEvent {
+        let class_code = class
+            .as_deref()
+            .map(|c| pvfleet_core::taxonomy::DefectClass::from_label(c).code());
+        AlarmEvent {
+            seq,
+            at,
+            event_code: event_code(&event),
+            event,
+            alarm_code: match (class_code, coa) {
+                (Some(c), Some(k)) => c * 10 + k as u16,
+                _ => 0,
+            },
+            defect_id,
+            class,
+            class_code,
+            coa: coa.map(i64::from),
+            severity: coa.map(|c| {
+                match c {
+                    1 => "none",
+                    2 => "thermal",
+                    _ => "safety",
+                }
+                .to_string()
+            }),
+            temp_peak_c,
+            payload,
+        }
+    }
+}
+
+/// The layout of stored modules (`None` when there are none; a layout that no longer
+/// builds is a conflict naming the site).
+pub(crate) fn layout_of(
+    site_id: &str,
+    modules: Vec<pvfleet_core::layout::Module>,
+) -> Result<Option<pvfleet_core::layout::ModuleLayout>, StoreError> {
+    if modules.is_empty() {
+        return Ok(None);
+    }
+    pvfleet_core::layout::ModuleLayout::new(modules)
+        .map(Some)
+        .map_err(|e| {
+            StoreError::Conflict(format!(
+                "the stored layout of site {site_id} is unusable: {e}"
+            ))
+        })
+}
