@@ -9,7 +9,7 @@ use pvfleet_core::journal::{EventDetail, Grade, JournalEvent, JournalKind};
 use pvfleet_core::taxonomy::{DefectClass, SeverityThresholds};
 
 /// The settings to change (`None`: keep).
-#[derive(Debug, Clone, Default, serde::Deserialize)]
+#[derive(Debug, Clone, Default, serde::Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SeveritySettings {
     /// ΔT from which a hot spot is CoA 2, K.
@@ -21,9 +21,10 @@ pub struct SeveritySettings {
 }
 
 /// What a change did.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
 pub struct Regrade {
-    /// The thresholds now in force.
+    /// The thresholds now in force: `coa2_delta_t_k`, `coa3_delta_t_k`.
+    #[schema(value_type = Object)]
     pub thresholds: SeverityThresholds,
     /// The rated module power now in force, W.
     pub module_power_w: f64,

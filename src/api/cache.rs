@@ -83,7 +83,7 @@ pub(crate) fn unchanged(headers: &HeaderMap, tag: &Tag) -> Option<Response> {
 }
 
 /// The strong tag of one defect's answer (its JSON), for `If-Match` on a status change.
-pub(crate) fn defect_tag(detail: &serde_json::Value) -> Tag {
+pub(crate) fn defect_tag(detail: &crate::store::DefectDetail) -> Tag {
     let bytes = serde_json::to_vec(detail).expect("a defect serialises");
     let hex: String = Sha256::digest(&bytes)[..12]
         .iter()

@@ -32,20 +32,52 @@ pub const MAX_LIMIT: i64 = 1000;
 
 /// The query parameters of the list and of the exports (which take no cursor or limit by
 /// default: they stream everything that matches).
-pub const FILTER_PARAMS: [&str; 12] = [
-    "bbox",
-    "class",
-    "severity",
-    "status",
-    "evidence",
-    "min_conf",
-    "first_seen_after",
-    "first_seen_before",
-    "last_seen_after",
-    "last_seen_before",
-    "flight",
-    "uav",
+pub const FILTER_PARAMS: [FilterParam; 12] = [
+    FilterParam::text("bbox", "min_lon,min_lat,max_lon,max_lat"),
+    FilterParam::text("class", "Canonical classes, comma-separated"),
+    FilterParam::text(
+        "severity",
+        "none, thermal, safety (or 1, 2, 3), comma-separated",
+    ),
+    FilterParam::text("status", "Statuses, comma-separated"),
+    FilterParam::text(
+        "evidence",
+        "Evidence states (confirmed, probable, unconfirmed, transient), comma-separated",
+    ),
+    FilterParam {
+        name: "min_conf",
+        number: true,
+        description: "Lowest conf_max, [0, 1]",
+    },
+    FilterParam::text("first_seen_after", "RFC 3339"),
+    FilterParam::text("first_seen_before", "RFC 3339"),
+    FilterParam::text("last_seen_after", "RFC 3339"),
+    FilterParam::text("last_seen_before", "RFC 3339"),
+    FilterParam::text("flight", "Seen on this flight"),
+    FilterParam::text("uav", "Seen by this UAV"),
 ];
+
+/// One filter of [`FILTER_PARAMS`]: what the parser accepts and what OpenAPI describes
+/// (`schema::DefectFilters` is built from this table).
+#[derive(Debug, Clone, Copy)]
+pub struct FilterParam {
+    /// The query parameter.
+    pub name: &'static str,
+    /// Whether its value is a number (else text).
+    pub number: bool,
+    /// For the API description.
+    pub description: &'static str,
+}
+
+impl FilterParam {
+    const fn text(name: &'static str, description: &'static str) -> Self {
+        FilterParam {
+            name,
+            number: false,
+            description,
+        }
+    }
+}
 
 fn push(problems: &mut Vec<Problem>, name: &str, kind: ProblemKind, message: String) {
     problems.push(Problem {
@@ -279,7 +311,7 @@ pub fn parse_query(raw: Option<&str>, paged: bool) -> Result<DefectQuery, Reject
 }
 
 fn allowed(paged: bool) -> Vec<&'static str> {
-    let mut v = FILTER_PARAMS.to_vec();
+    let mut v: Vec<&str> = FILTER_PARAMS.iter().map(|f| f.name).collect();
     if paged {
         v.extend(["sort", "limit", "cursor"]);
     }
@@ -299,16 +331,16 @@ pub fn url_pairs(raw: &str) -> Vec<(String, String)> {
     tag = "defects",
     summary = "A page of the site's defects: filters, sort, cursor",
     params(("site_id" = String, Path, description = "The site"),
-        super::openapi::DefectFilters,
+        super::schema::DefectFilters,
         ("sort" = Option<String>, Query, description = "last_seen, first_seen, temp_peak_c, delta_t_k, conf_max, severity, id; prefix - for descending (default -last_seen)"),
         ("limit" = Option<i64>, Query, description = "1–1000, default 100"),
         ("cursor" = Option<String>, Query, description = "next_cursor of the previous page")),
     responses(
-        (status = 200, description = "A page", body = super::openapi::DefectPage),
-        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+        (status = 200, description = "A page", body = super::schema::DefectPage),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::schema::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
 )]
@@ -355,14 +387,14 @@ pub async fn list_defects(
                 axum::http::HeaderValue::from_static(super::cache::REVALIDATE),
             ),
         ],
-        Json(json!({
-            "site_id": site_id,
-            "sort": format!("{}{}", if q.desc { "-" } else { "" }, q.sort.name()),
-            "limit": q.limit,
-            "defects": page.defects,
-            "next_cursor": next_cursor,
-            "next": next,
-        })),
+        Json(super::schema::DefectPage {
+            defects: page.defects,
+            limit: q.limit.unwrap_or(100),
+            next,
+            next_cursor,
+            site_id,
+            sort: format!("{}{}", if q.desc { "-" } else { "" }, q.sort.name()),
+        }),
     )
         .into_response())
 }
@@ -380,11 +412,12 @@ pub fn encode_component(s: &str) -> String {
     out
 }
 
-/// The body of `PATCH /api/v1/defects/{id}`.
-#[derive(Debug, serde::Deserialize)]
+/// A status change (the body of `PATCH /api/v1/defects/{id}`).
+#[derive(Debug, serde::Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct StatusChange {
-    /// The new status.
+    /// open, acknowledged, dispatched, resolved or false_positive.
+    #[schema(example = "acknowledged")]
     pub status: String,
     /// Why (shown in the audit trail).
     pub comment: Option<String>,
@@ -485,17 +518,17 @@ pub fn defect_url(site_id: &str, defect_id: &str, scoped: bool) -> String {
     tag = "defects",
     summary = "Move a defect through the workflow (operator)",
     params(("defect_id" = String, Path)),
-    request_body(content = super::openapi::StatusChange, content_type = "application/json"),
+    request_body(content = StatusChange, content_type = "application/json"),
     responses(
-        (status = 200, description = "Its state now", body = super::openapi::Defect),
-        (status = 308, description = "Merged into another defect: see Location", body = super::openapi::MergedRedirect),
-        (status = 400, description = "A body that is not the expected JSON", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 409, description = "Conflicts with the stored state", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 412, description = "`If-Match` names the defect as it no longer is: read it again", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+        (status = 200, description = "Its state now", body = crate::store::Defect),
+        (status = 308, description = "Merged into another defect: see Location", body = super::schema::MergedRedirect),
+        (status = 400, description = "A body that is not the expected JSON", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "Conflicts with the stored state", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 412, description = "`If-Match` names the defect as it no longer is: read it again", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::schema::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
 )]
@@ -519,17 +552,17 @@ pub async fn patch_defect(
     tag = "defects",
     summary = "Move a defect of a site through the workflow (operator)",
     params(("site_id" = String, Path), ("defect_id" = String, Path)),
-    request_body(content = super::openapi::StatusChange, content_type = "application/json"),
+    request_body(content = StatusChange, content_type = "application/json"),
     responses(
-        (status = 200, description = "Its state now", body = super::openapi::Defect),
-        (status = 308, description = "Merged into another defect: see Location", body = super::openapi::MergedRedirect),
-        (status = 400, description = "A body that is not the expected JSON", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 409, description = "Conflicts with the stored state", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 412, description = "`If-Match` names the defect as it no longer is: read it again", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+        (status = 200, description = "Its state now", body = crate::store::Defect),
+        (status = 308, description = "Merged into another defect: see Location", body = super::schema::MergedRedirect),
+        (status = 400, description = "A body that is not the expected JSON", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "Conflicts with the stored state", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 412, description = "`If-Match` names the defect as it no longer is: read it again", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::schema::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
 )]
@@ -566,7 +599,7 @@ async fn current_detail(
     state: &AppState,
     site: &str,
     defect_id: &str,
-) -> Result<Option<Value>, ApiError> {
+) -> Result<Option<crate::store::DefectDetail>, ApiError> {
     Ok(state
         .store
         .defect_detail(site, defect_id)
@@ -626,7 +659,10 @@ async fn change_defect(
         store::StatusOutcome::Merged(survivor) => Ok((
             StatusCode::PERMANENT_REDIRECT,
             [(header::LOCATION, defect_url(site, &survivor, scoped))],
-            Json(json!({"defect_id": defect_id, "merged_into": survivor})),
+            Json(super::schema::MergedRedirect {
+                defect_id: defect_id.to_string(),
+                merged_into: survivor,
+            }),
         )
             .into_response()),
         store::StatusOutcome::Refused(why) => Err(ApiError::Conflict(why)),

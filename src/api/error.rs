@@ -7,7 +7,6 @@ use crate::store::StoreError;
 use axum::http::{header, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use pvfleet_core::report::{ProblemKind, Rejection};
-use serde_json::json;
 
 /// An error answer.
 #[derive(Debug)]
@@ -142,7 +141,11 @@ impl IntoResponse for ApiError {
                 let errors: Vec<_> = r
                     .problems
                     .iter()
-                    .map(|p| json!({"pointer": p.pointer, "detail": p.message, "reason": p.kind}))
+                    .map(|p| super::schema::ProblemField {
+                        detail: p.message.clone(),
+                        pointer: p.pointer.clone(),
+                        reason: p.kind.as_str(),
+                    })
                     .collect();
                 let detail: Vec<String> = r.problems.iter().map(ToString::to_string).collect();
                 (
@@ -156,7 +159,11 @@ impl IntoResponse for ApiError {
                 let errors: Vec<_> = r
                     .problems
                     .iter()
-                    .map(|p| json!({"pointer": p.pointer, "detail": p.message, "reason": p.kind}))
+                    .map(|p| super::schema::ProblemField {
+                        detail: p.message.clone(),
+                        pointer: p.pointer.clone(),
+                        reason: p.kind.as_str(),
+                    })
                     .collect();
                 (
                     StatusCode::UNPROCESSABLE_ENTITY,
@@ -199,11 +206,15 @@ impl IntoResponse for ApiError {
                 )
             }
         };
-        let mut body = json!({"type": "about:blank", "title": title, "status": status.as_u16(), "detail": detail});
-        if let Some(errors) = errors {
-            body["errors"] = json!(errors);
-        }
-        let mut resp = (status, body.to_string()).into_response();
+        let body = super::schema::Problem {
+            detail,
+            errors,
+            status: status.as_u16(),
+            title,
+            kind: "about:blank",
+        };
+        let body = serde_json::to_string(&body).expect("a problem serialises");
+        let mut resp = (status, body).into_response();
         resp.headers_mut().insert(
             header::CONTENT_TYPE,
             HeaderValue::from_static("application/problem+json"),

@@ -278,13 +278,13 @@ pub async fn export(
     tag = "exports",
     summary = "The site's defects as RFC 7946 FeatureCollection, streamed",
     params(("site_id" = String, Path, description = "The site"),
-        super::openapi::DefectFilters, super::openapi::QueryToken),
+        super::schema::DefectFilters, super::schema::QueryToken),
     responses(
         (status = 200, description = "Every matching defect", body = Object, content_type = "application/geo+json"),
-        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::schema::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []), ("access_token" = []))
 )]
@@ -304,13 +304,13 @@ pub async fn geojson(
     tag = "exports",
     summary = "The site's defects as KML 2.2 document, styled by severity, streamed",
     params(("site_id" = String, Path, description = "The site"),
-        super::openapi::DefectFilters, super::openapi::QueryToken),
+        super::schema::DefectFilters, super::schema::QueryToken),
     responses(
         (status = 200, description = "Every matching defect", body = String, content_type = "application/vnd.google-earth.kml+xml"),
-        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::schema::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []), ("access_token" = []))
 )]
@@ -330,13 +330,13 @@ pub async fn kml(
     tag = "exports",
     summary = "The site's defects as KMZ (the KML document zipped), streamed",
     params(("site_id" = String, Path, description = "The site"),
-        super::openapi::DefectFilters, super::openapi::QueryToken),
+        super::schema::DefectFilters, super::schema::QueryToken),
     responses(
         (status = 200, description = "Every matching defect", body = Vec<u8>, content_type = "application/vnd.google-earth.kmz"),
-        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::schema::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []), ("access_token" = []))
 )]
@@ -356,13 +356,13 @@ pub async fn kmz(
     tag = "exports",
     summary = "The site's defects as CSV for spreadsheets, streamed",
     params(("site_id" = String, Path, description = "The site"),
-        super::openapi::DefectFilters, super::openapi::QueryToken),
+        super::schema::DefectFilters, super::schema::QueryToken),
     responses(
         (status = 200, description = "Every matching defect", body = String, content_type = "text/csv"),
-        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::schema::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []), ("access_token" = []))
 )]
@@ -418,13 +418,13 @@ fn base_url(state: &AppState, headers: &HeaderMap, peer: Option<std::net::IpAddr
     description = "Open it in Google Earth: it loads `defects.kmz` with the same filters every `refresh_s` seconds. The link carries the caller's token as `access_token` (Google Earth sends no headers), so it is made only for a viewer token bound to this site alone (403 otherwise): a file made for sharing never holds a token that can do more.",
     params(("site_id" = String, Path, description = "The site"),
         ("refresh_s" = Option<u32>, Query, description = "Seconds between reloads, [10, 86400] (default 300)"),
-        super::openapi::DefectFilters, super::openapi::QueryToken),
+        super::schema::DefectFilters, super::schema::QueryToken),
     responses(
         (status = 200, description = "The NetworkLink document", body = String, content_type = "application/vnd.google-earth.kml+xml"),
-        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::schema::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []), ("access_token" = []))
 )]

@@ -290,14 +290,20 @@ pub async fn problems_only(req: axum::extract::Request, next: axum::middleware::
         _ if text.is_empty() => title.to_string(),
         _ => text,
     };
-    let body = serde_json::json!({"type": "about:blank", "title": title,
-                                  "status": status.as_u16(), "detail": detail});
+    let body = serde_json::to_string(&super::schema::Problem {
+        detail,
+        errors: None,
+        status: status.as_u16(),
+        title,
+        kind: "about:blank",
+    })
+    .expect("a problem serialises");
     parts.headers.insert(
         header::CONTENT_TYPE,
         HeaderValue::from_static("application/problem+json"),
     );
     parts.headers.remove(header::CONTENT_LENGTH);
-    Response::from_parts(parts, axum::body::Body::from(body.to_string()))
+    Response::from_parts(parts, axum::body::Body::from(body))
 }
 
 /// The CORS layer for `origins` (exact origins, `https://host[:port]`), or none: without

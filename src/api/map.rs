@@ -79,13 +79,13 @@ async fn produce(
     summary = "An SVG map of the site's defects by severity, with legend, scale bar and north arrow",
     description = "Defects are drawn by their polygon (or a dot when too small to see) in the colour of their class of abnormality, CoA 3 on top; the site's module layout, when imported, in grey. The frame is the site's extent, or `bbox`.",
     params(("site_id" = String, Path, description = "The site"),
-        super::openapi::DefectFilters, super::openapi::QueryToken),
+        super::schema::DefectFilters, super::schema::QueryToken),
     responses(
         (status = 200, description = "The map", body = String, content_type = "image/svg+xml"),
-        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::schema::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []), ("access_token" = []))
 )]

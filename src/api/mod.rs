@@ -7,6 +7,7 @@ pub mod export;
 pub mod guard;
 pub mod map;
 pub mod openapi;
+pub mod schema;
 pub mod sites;
 
 use crate::auth::{Principal, Role};
@@ -21,7 +22,6 @@ use axum::routing::{delete, get, patch, post};
 use axum::{Json, Router};
 use error::ApiError;
 use serde::Deserialize;
-use serde_json::{json, Value};
 use std::time::Duration;
 use tower_http::decompression::RequestDecompressionLayer;
 use tower_http::trace::TraceLayer;
@@ -257,7 +257,7 @@ async fn principal_or_query_token(
     let pairs = defects::url_pairs(raw.unwrap_or(""));
     let token = pairs
         .iter()
-        .find(|(k, _)| k == "access_token")
+        .find(|(k, _)| k == schema::ACCESS_TOKEN_PARAM)
         .map(|(_, v)| v.trim().to_string())
         .ok_or(ApiError::Unauthorized)?;
     let p = state
@@ -267,7 +267,7 @@ async fn principal_or_query_token(
         .ok_or(ApiError::Unauthorized)?;
     let rest: Vec<String> = pairs
         .iter()
-        .filter(|(k, _)| k != "access_token")
+        .filter(|(k, _)| k != schema::ACCESS_TOKEN_PARAM)
         .map(|(k, v)| {
             format!(
                 "{}={}",
@@ -363,8 +363,8 @@ async fn healthz() -> &'static str {
 }
 
 #[utoipa::path(get, path = "/readyz", tag = "ops", summary = "Readiness: database and broker reachable",
-    responses((status = 200, description = "Ready", body = openapi::Readiness),
-              (status = 503, description = "Not ready", body = openapi::Readiness)))]
+    responses((status = 200, description = "Ready", body = schema::Readiness),
+              (status = 503, description = "Not ready", body = schema::Readiness)))]
 async fn readyz(State(state): State<AppState>) -> Response {
     let db = state.store.ping().await;
     let broker = state
@@ -374,11 +374,11 @@ async fn readyz(State(state): State<AppState>) -> Response {
         .map(|_| state.metrics.mqtt_connected.get() == 1);
     let up = |b: bool| if b { "up" } else { "down" };
     let ready = db && broker.unwrap_or(true);
-    let body = json!({
-        "status": if ready { "ready" } else { "not ready" },
-        "database": up(db),
-        "broker": broker.map_or("not configured", up),
-    });
+    let body = schema::Readiness {
+        broker: broker.map_or("not configured", up),
+        database: up(db),
+        status: if ready { "ready" } else { "not ready" },
+    };
     let status = if ready {
         StatusCode::OK
     } else {
@@ -412,14 +412,14 @@ async fn metrics(State(state): State<AppState>) -> Response {
     responses(
         (status = 201, description = "Stored: each detection's defect", body = crate::ingest::IngestResult),
         (status = 200, description = "A replay: the original answer, nothing stored", body = crate::ingest::IngestResult),
-        (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 409, description = "The same report id with different content", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Larger than the body limit", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Not application/json", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 400, description = "A body that is not the expected JSON", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Bad fields, each named by pointer", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 503, description = "A dependency is down; retry", body = openapi::Problem, content_type = "application/problem+json")
+        (status = 401, description = "No, unknown, revoked or expired token", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The same report id with different content", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Larger than the body limit", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Not application/json", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 400, description = "A body that is not the expected JSON", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 503, description = "A dependency is down; retry", body = schema::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
 )]
@@ -488,13 +488,13 @@ struct ReportQuery {
     params(("report_id" = String, Path), ("uav" = Option<String>, Query, description = "The UAV (admin tokens only)"),
            ("site" = Option<String>, Query, description = "The site, where the UAV id is registered on several the token may see")),
     responses(
-        (status = 200, description = "Stored", body = openapi::ReportStatus),
-        (status = 400, description = "A body that is not the expected JSON", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such resource", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 409, description = "Stored on several sites the token may see: add ?site=", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Bad fields, each named by pointer", body = openapi::Problem, content_type = "application/problem+json")
+        (status = 200, description = "Stored", body = schema::ReportStatus),
+        (status = 400, description = "A body that is not the expected JSON", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "Stored on several sites the token may see: add ?site=", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = schema::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
 )]
@@ -503,7 +503,7 @@ async fn get_report(
     headers: HeaderMap,
     Path(report_id): Path<String>,
     Query(q): Query<ReportQuery>,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<schema::ReportStatus>, ApiError> {
     let p = principal(&state, &headers).await?;
     let uav = match p.role {
         Role::Ingest => p.uav_id.clone().expect("ingest tokens carry a UAV"),
@@ -526,10 +526,14 @@ async fn get_report(
         .filter(|r| p.allows_site(&r.0) && q.site.as_deref().is_none_or(|s| s == r.0))
         .collect();
     match found.as_slice() {
-        [(site_id, received_at, seq)] => Ok(Json(json!({
-            "report_id": report_id, "uav": uav, "site_id": site_id, "status": "stored",
-            "received_at": received_at, "consolidation_seq": seq,
-        }))),
+        [(site_id, received_at, seq)] => Ok(Json(schema::ReportStatus {
+            consolidation_seq: *seq,
+            received_at: *received_at,
+            report_id,
+            site_id: site_id.clone(),
+            status: "stored",
+            uav,
+        })),
         [] => Err(ApiError::NotFound(format!(
             "no stored report {report_id:?} of UAV {uav:?}"
         ))),
@@ -551,13 +555,13 @@ async fn get_report(
     summary = "A defect with its sightings, merges and audit trail; a merged id redirects",
     params(("defect_id" = String, Path)),
     responses(
-        (status = 200, description = "The defect", body = openapi::DefectDetail),
-        (status = 308, description = "Merged into another defect: see Location", body = openapi::MergedRedirect),
-        (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such resource", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 409, description = "A legacy id that names records on several sites: use the site-scoped URL", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Bad fields, each named by pointer", body = openapi::Problem, content_type = "application/problem+json")
+        (status = 200, description = "The defect", body = crate::store::DefectDetail),
+        (status = 308, description = "Merged into another defect: see Location", body = schema::MergedRedirect),
+        (status = 401, description = "No, unknown, revoked or expired token", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "A legacy id that names records on several sites: use the site-scoped URL", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = schema::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
 )]
@@ -579,12 +583,12 @@ async fn get_defect(
     summary = "A defect of a site with its sightings, merges and audit trail; a merged id redirects",
     params(("site_id" = String, Path), ("defect_id" = String, Path)),
     responses(
-        (status = 200, description = "The defect", body = openapi::DefectDetail),
-        (status = 308, description = "Merged into another defect: see Location", body = openapi::MergedRedirect),
-        (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such resource", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Bad fields, each named by pointer", body = openapi::Problem, content_type = "application/problem+json")
+        (status = 200, description = "The defect", body = crate::store::DefectDetail),
+        (status = 308, description = "Merged into another defect: see Location", body = schema::MergedRedirect),
+        (status = 401, description = "No, unknown, revoked or expired token", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = schema::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
 )]
@@ -631,19 +635,13 @@ async fn defect_answer(
                 header::LOCATION,
                 defects::defect_url(site, &survivor, scoped),
             )],
-            Json(json!({"defect_id": defect_id, "merged_into": survivor})),
+            Json(schema::MergedRedirect {
+                defect_id: defect_id.to_string(),
+                merged_into: survivor,
+            }),
         )
             .into_response()),
     }
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct NewSite {
-    site_id: String,
-    name: Option<String>,
-    eps_m: Option<f64>,
-    min_pts: Option<i32>,
 }
 
 fn json_body<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
@@ -656,14 +654,14 @@ fn json_body<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError
     path = "/api/v1/admin/sites",
     tag = "admin",
     summary = "Create a site",
-    request_body(content = openapi::NewSite, content_type = "application/json"),
+    request_body(content = schema::NewSite, content_type = "application/json"),
     responses(
         (status = 201, description = "Created", body = crate::store::Site),
-        (status = 400, description = "A body that is not the expected JSON", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 409, description = "Conflicts with the stored state", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Bad fields, each named by pointer", body = openapi::Problem, content_type = "application/problem+json")
+        (status = 400, description = "A body that is not the expected JSON", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "Conflicts with the stored state", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = schema::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
 )]
@@ -673,7 +671,7 @@ async fn create_site(
     body: axum::body::Bytes,
 ) -> Result<Response, ApiError> {
     admin(&state, &headers).await?;
-    let s: NewSite = json_body(&body)?;
+    let s: schema::NewSite = json_body(&body)?;
     let site = crate::admin::create_site(
         &state.store,
         &s.site_id,
@@ -685,28 +683,21 @@ async fn create_site(
     Ok((StatusCode::CREATED, Json(site)).into_response())
 }
 
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct NewUav {
-    uav_id: String,
-    model: Option<String>,
-}
-
 #[utoipa::path(
     post,
     path = "/api/v1/admin/sites/{site_id}/uavs",
     tag = "admin",
     summary = "Register a UAV on a site",
     params(("site_id" = String, Path, description = "The site")),
-    request_body(content = openapi::NewUav, content_type = "application/json"),
+    request_body(content = schema::NewUav, content_type = "application/json"),
     responses(
-        (status = 201, description = "Registered", body = Object),
-        (status = 400, description = "A body that is not the expected JSON", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such resource", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 409, description = "Conflicts with the stored state", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Bad fields, each named by pointer", body = openapi::Problem, content_type = "application/problem+json")
+        (status = 201, description = "Registered", body = schema::UavRegistered),
+        (status = 400, description = "A body that is not the expected JSON", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "Conflicts with the stored state", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = schema::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
 )]
@@ -717,11 +708,14 @@ async fn register_uav(
     body: axum::body::Bytes,
 ) -> Result<Response, ApiError> {
     admin(&state, &headers).await?;
-    let u: NewUav = json_body(&body)?;
+    let u: schema::NewUav = json_body(&body)?;
     crate::admin::register_uav(&state.store, &site_id, &u.uav_id, u.model.as_deref()).await?;
     Ok((
         StatusCode::CREATED,
-        Json(json!({"site_id": site_id, "uav_id": u.uav_id})),
+        Json(schema::UavRegistered {
+            site_id,
+            uav_id: u.uav_id,
+        }),
     )
         .into_response())
 }
@@ -741,11 +735,11 @@ struct LayoutQuery {
     request_body(content = Object, content_type = "application/geo+json"),
     responses(
         (status = 200, description = "Imported", body = crate::layout::LayoutImport),
-        (status = 400, description = "A body that is not the expected JSON", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such resource", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Bad fields, each named by pointer", body = openapi::Problem, content_type = "application/problem+json")
+        (status = 400, description = "A body that is not the expected JSON", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = schema::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
 )]
@@ -771,30 +765,20 @@ async fn import_layout(
     Ok(Json(done).into_response())
 }
 
-#[derive(Deserialize, Default)]
-#[serde(deny_unknown_fields)]
-struct ReclusterRequest {
-    eps_m: Option<f64>,
-    min_pts: Option<i32>,
-    consolidation: Option<String>,
-    split: Option<String>,
-    pos_sigma_m: Option<f64>,
-}
-
 #[utoipa::path(
     post,
     path = "/api/v1/admin/sites/{site_id}/recluster",
     tag = "admin",
     summary = "Re-run a site's consolidation, optionally with new settings",
     params(("site_id" = String, Path, description = "The site")),
-    request_body(content = openapi::ReclusterRequest, content_type = "application/json"),
+    request_body(content = schema::ReclusterRequest, content_type = "application/json"),
     responses(
         (status = 200, description = "What changed", body = crate::recluster::ReclusterSummary),
-        (status = 400, description = "A body that is not the expected JSON", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such resource", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Bad fields, each named by pointer", body = openapi::Problem, content_type = "application/problem+json")
+        (status = 400, description = "A body that is not the expected JSON", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = schema::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
 )]
@@ -806,8 +790,8 @@ async fn recluster(
     body: axum::body::Bytes,
 ) -> Result<Response, ApiError> {
     admin(&state, &headers).await?;
-    let r: ReclusterRequest = if body.is_empty() {
-        ReclusterRequest::default()
+    let r: schema::ReclusterRequest = if body.is_empty() {
+        schema::ReclusterRequest::default()
     } else {
         json_body(&body)?
     };
@@ -844,14 +828,14 @@ async fn recluster(
     tag = "admin",
     summary = "Change a site's severity settings and regrade its defects",
     params(("site_id" = String, Path, description = "The site")),
-    request_body(content = openapi::SeveritySettings, content_type = "application/json"),
+    request_body(content = crate::severity::SeveritySettings, content_type = "application/json"),
     responses(
-        (status = 200, description = "Regraded", body = openapi::Regrade),
-        (status = 400, description = "A body that is not the expected JSON", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such resource", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Bad fields, each named by pointer", body = openapi::Problem, content_type = "application/problem+json")
+        (status = 200, description = "Regraded", body = crate::severity::Regrade),
+        (status = 400, description = "A body that is not the expected JSON", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = schema::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
 )]
@@ -883,11 +867,11 @@ async fn set_site_severity(
     request_body(content = crate::admin::TokenRequest, content_type = "application/json"),
     responses(
         (status = 201, description = "Created", body = crate::admin::MadeToken),
-        (status = 400, description = "A body that is not the expected JSON", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such resource", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Bad fields, each named by pointer", body = openapi::Problem, content_type = "application/problem+json")
+        (status = 400, description = "A body that is not the expected JSON", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = schema::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
 )]
@@ -909,9 +893,9 @@ async fn create_token(
     summary = "List tokens (never their secrets)",
     responses(
         (status = 200, description = "Tokens", body = Vec<crate::store::TokenInfo>),
-        (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Bad fields, each named by pointer", body = openapi::Problem, content_type = "application/problem+json")
+        (status = 401, description = "No, unknown, revoked or expired token", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = schema::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
 )]
@@ -931,10 +915,10 @@ async fn list_tokens(
     params(("token_id" = String, Path)),
     responses(
         (status = 204, description = "Revoked"),
-        (status = 401, description = "No, unknown, revoked or expired token", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "The token may not do this", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such resource", body = openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Bad fields, each named by pointer", body = openapi::Problem, content_type = "application/problem+json")
+        (status = 401, description = "No, unknown, revoked or expired token", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = schema::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
 )]

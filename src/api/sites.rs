@@ -10,7 +10,7 @@ use axum::response::{IntoResponse, Response};
 use axum::Json;
 use pvfleet_core::export::csv::field as csv_field;
 use pvfleet_core::report::ProblemKind;
-use serde_json::{json, Value};
+use serde_json::Value;
 
 /// 404 unless the site exists.
 pub async fn require_site(state: &AppState, site_id: &str) -> Result<(), ApiError> {
@@ -56,10 +56,10 @@ fn only_params(raw: Option<&str>, allowed: &[&str]) -> Result<Vec<(String, Strin
     tag = "sites",
     summary = "The sites the token may read",
     responses(
-        (status = 200, description = "Sites", body = super::openapi::SiteList),
-        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+        (status = 200, description = "Sites", body = super::schema::SiteList),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::schema::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
 )]
@@ -80,7 +80,7 @@ pub async fn list_sites(
     only_params(raw.as_deref(), &[])?;
     let only = (p.role != crate::auth::Role::Admin).then_some(p.site_ids.as_slice());
     let sites = state.store.list_sites(only).await?;
-    Ok(Json(json!({ "sites": sites })).into_response())
+    Ok(Json(super::schema::SiteList { sites }).into_response())
 }
 
 /// `GET /api/v1/sites/{site_id}`: settings and counts by class, severity and status.
@@ -91,11 +91,11 @@ pub async fn list_sites(
     summary = "A site: settings, counts by class, severity and status, affected kW",
     params(("site_id" = String, Path, description = "The site")),
     responses(
-        (status = 200, description = "The site", body = super::openapi::SiteDetail),
-        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+        (status = 200, description = "The site", body = crate::store::SiteDetail),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::schema::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
 )]
@@ -124,11 +124,11 @@ pub async fn get_site(
     summary = "A site's flights with coverage and counts",
     params(("site_id" = String, Path, description = "The site"), ("uav" = Option<String>, Query, description = "Only this UAV's")),
     responses(
-        (status = 200, description = "Flights", body = super::openapi::FlightList),
-        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+        (status = 200, description = "Flights", body = super::schema::FlightList),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::schema::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
 )]
@@ -147,7 +147,7 @@ pub async fn list_flights(
         .find(|(k, _)| k == "uav")
         .map(|(_, v)| v.as_str());
     let flights = state.store.flights(&site_id, uav).await?;
-    Ok(Json(json!({"site_id": site_id, "flights": flights})).into_response())
+    Ok(Json(super::schema::FlightList { flights, site_id }).into_response())
 }
 
 /// `GET /api/v1/sites/{site_id}/uavs`.
@@ -158,11 +158,11 @@ pub async fn list_flights(
     summary = "A site's UAVs",
     params(("site_id" = String, Path, description = "The site")),
     responses(
-        (status = 200, description = "UAVs", body = super::openapi::UavList),
-        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+        (status = 200, description = "UAVs", body = super::schema::UavList),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::schema::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
 )]
@@ -177,7 +177,7 @@ pub async fn list_uavs(
     only_params(raw.as_deref(), &[])?;
     require_site(&state, &site_id).await?;
     let uavs = state.store.uavs(&site_id).await?;
-    Ok(Json(json!({"site_id": site_id, "uavs": uavs})).into_response())
+    Ok(Json(super::schema::UavList { site_id, uavs }).into_response())
 }
 
 /// Most events one poll returns.
@@ -222,11 +222,11 @@ fn alarm_params(raw: Option<&str>) -> Result<(i64, i64), ApiError> {
     summary = "Alarm events after a sequence number",
     params(("site_id" = String, Path, description = "The site"), ("after_seq" = Option<i64>, Query, description = "The last sequence number seen (default 0)"), ("limit" = Option<i64>, Query, description = "1–1000, default 100")),
     responses(
-        (status = 200, description = "Events", body = super::openapi::AlarmPage),
-        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+        (status = 200, description = "Events", body = super::schema::AlarmPage),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::schema::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
 )]
@@ -242,13 +242,13 @@ pub async fn alarms(
     require_site(&state, &site_id).await?;
     let events = state.store.alarms(&site_id, after, limit).await?;
     let last = events.last().map_or(after, |e| e.seq);
-    Ok(Json(json!({
-        "site_id": site_id,
-        "after_seq": after,
-        "last_seq": last,
-        "more": events.len() as i64 == limit,
-        "events": events,
-    }))
+    Ok(Json(super::schema::AlarmPage {
+        after_seq: after,
+        more: events.len() as i64 == limit,
+        events,
+        last_seq: last,
+        site_id,
+    })
     .into_response())
 }
 
@@ -276,10 +276,10 @@ fn csv_response(body: String) -> Response {
     params(("site_id" = String, Path, description = "The site"), ("after_seq" = Option<i64>, Query, description = "The last sequence number seen (default 0)"), ("limit" = Option<i64>, Query, description = "1–1000, default 100")),
     responses(
         (status = 200, description = "Events", body = String, content_type = "text/csv"),
-        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::schema::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
 )]
@@ -338,10 +338,10 @@ async fn summary_of(
     params(("site_id" = String, Path, description = "The site")),
     responses(
         (status = 200, description = "Registers", body = crate::store::ScadaSummary),
-        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::schema::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
 )]
@@ -366,10 +366,10 @@ pub async fn summary(
     params(("site_id" = String, Path, description = "The site")),
     responses(
         (status = 200, description = "Registers", body = String, content_type = "text/csv"),
-        (status = 401, description = "No, unknown, revoked or expired token", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "The token may not do this", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such resource", body = super::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Bad fields, each named by pointer", body = super::openapi::Problem, content_type = "application/problem+json")
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::schema::Problem, content_type = "application/problem+json")
     ),
     security(("bearer" = []))
 )]

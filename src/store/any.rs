@@ -174,16 +174,16 @@ impl Store for AnyStore {
     ) -> Result<Vec<(String, chrono::DateTime<chrono::Utc>, i64)>, StoreError> {
         each!(self, s => s.report_status(uav_id, report_id).await)
     }
-    async fn site_detail(&self, site_id: &str) -> Result<Option<Value>, StoreError> {
+    async fn site_detail(&self, site_id: &str) -> Result<Option<SiteDetail>, StoreError> {
         each!(self, s => s.site_detail(site_id).await)
     }
-    async fn list_sites(&self, only: Option<&[String]>) -> Result<Vec<Value>, StoreError> {
+    async fn list_sites(&self, only: Option<&[String]>) -> Result<Vec<SiteItem>, StoreError> {
         each!(self, s => s.list_sites(only).await)
     }
-    async fn flights(&self, site_id: &str, uav: Option<&str>) -> Result<Vec<Value>, StoreError> {
+    async fn flights(&self, site_id: &str, uav: Option<&str>) -> Result<Vec<Flight>, StoreError> {
         each!(self, s => s.flights(site_id, uav).await)
     }
-    async fn uavs(&self, site_id: &str) -> Result<Vec<Value>, StoreError> {
+    async fn uavs(&self, site_id: &str) -> Result<Vec<Uav>, StoreError> {
         each!(self, s => s.uavs(site_id).await)
     }
     async fn alarms(
@@ -212,7 +212,7 @@ impl Store for AnyStore {
         &self,
         site_id: &str,
         defect_id: &str,
-    ) -> Result<Option<(String, Result<Value, String>)>, StoreError> {
+    ) -> Result<Option<(String, Result<DefectDetail, String>)>, StoreError> {
         each!(self, s => s.defect_detail(site_id, defect_id).await)
     }
     async fn sites_of(&self, defect_id: &str) -> Result<Vec<String>, StoreError> {

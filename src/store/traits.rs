@@ -138,13 +138,13 @@ pub trait Store: Clone + Send + Sync + 'static {
     ) -> Result<Vec<(String, chrono::DateTime<chrono::Utc>, i64)>, StoreError>;
 
     /// One site's overview with its defect counts.
-    async fn site_detail(&self, site_id: &str) -> Result<Option<Value>, StoreError>;
+    async fn site_detail(&self, site_id: &str) -> Result<Option<SiteDetail>, StoreError>;
     /// The sites a reader may see (`None`: all).
-    async fn list_sites(&self, only: Option<&[String]>) -> Result<Vec<Value>, StoreError>;
+    async fn list_sites(&self, only: Option<&[String]>) -> Result<Vec<SiteItem>, StoreError>;
     /// A site's flights (of one UAV when given), newest first.
-    async fn flights(&self, site_id: &str, uav: Option<&str>) -> Result<Vec<Value>, StoreError>;
+    async fn flights(&self, site_id: &str, uav: Option<&str>) -> Result<Vec<Flight>, StoreError>;
     /// A site's UAVs with what each sent.
-    async fn uavs(&self, site_id: &str) -> Result<Vec<Value>, StoreError>;
+    async fn uavs(&self, site_id: &str) -> Result<Vec<Uav>, StoreError>;
     /// Alarm-journal events after `after_seq`, oldest first, at most `limit`.
     async fn alarms(
         &self,
@@ -171,7 +171,7 @@ pub trait Store: Clone + Send + Sync + 'static {
         &self,
         site_id: &str,
         defect_id: &str,
-    ) -> Result<Option<(String, Result<Value, String>)>, StoreError>;
+    ) -> Result<Option<(String, Result<DefectDetail, String>)>, StoreError>;
     /// The sites that hold a defect (or merged record) of this id, in site order: one for
     /// every id made since ids hash the site, possibly several for a legacy id.
     async fn sites_of(&self, defect_id: &str) -> Result<Vec<String>, StoreError>;

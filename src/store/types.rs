@@ -316,8 +316,8 @@ pub struct DefectQuery {
 /// One page of the list.
 #[derive(Debug)]
 pub struct DefectPage {
-    /// The defects as JSON.
-    pub defects: Vec<Value>,
+    /// The defects.
+    pub defects: Vec<Defect>,
     /// The cursor of the next page, when there is one.
     pub next: Option<Cursor>,
 }
@@ -335,7 +335,7 @@ pub(crate) fn probe_query(q: &DefectQuery) -> DefectQuery {
 pub(crate) fn page_of<R>(
     q: &DefectQuery,
     rows: &[R],
-    read: impl Fn(&R) -> (Value, Vec<KeyValue>, String),
+    read: impl Fn(&R) -> (Defect, Vec<KeyValue>, String),
 ) -> DefectPage {
     let limit = q.limit.unwrap_or(100).max(0) as usize;
     let more = rows.len() > limit;
@@ -381,9 +381,9 @@ pub fn evidence_attributes(
 #[derive(Debug)]
 pub enum StatusOutcome {
     /// Changed: the defect's new state.
-    Changed(Value),
+    Changed(Defect),
     /// Already in that status: nothing written.
-    Unchanged(Value),
+    Unchanged(Defect),
     /// The id was merged into this survivor.
     Merged(String),
     /// The workflow (or `expected_status`) refuses it: why.
@@ -426,11 +426,13 @@ pub(crate) fn status_event(
 }
 
 pub(crate) fn severity_name(coa: i16) -> &'static str {
-    match coa {
-        1 => "none",
-        2 => "thermal",
-        _ => "safety",
-    }
+    // The taxonomy names them; a stored CoA outside 1–3 (the schema refuses it) reads as
+    // the worst.
+    u8::try_from(coa)
+        .ok()
+        .and_then(|c| ClassOfAbnormality::try_from(c).ok())
+        .unwrap_or(ClassOfAbnormality::SafetyRelevant)
+        .severity()
 }
 
 /// One alarm-journal event as the SCADA endpoints serve it.
@@ -765,4 +767,394 @@ pub(crate) fn layout_of(
                 "the stored layout of site {site_id} is unusable: {e}"
             ))
         })
+}
+
+/// Serializes a time as the API writes every time: RFC 3339 with `+00:00`, fractional
+/// seconds as needed (0, 3, 6 or 9 digits).
+pub fn rfc3339<S: serde::Serializer>(t: &DateTime<Utc>, s: S) -> Result<S::Ok, S::Error> {
+    s.serialize_str(&t.to_rfc3339_opts(chrono::SecondsFormat::AutoSi, false))
+}
+
+/// [`rfc3339`] of an optional time.
+pub fn rfc3339_opt<S: serde::Serializer>(
+    t: &Option<DateTime<Utc>>,
+    s: S,
+) -> Result<S::Ok, S::Error> {
+    match t {
+        Some(t) => rfc3339(t, s),
+        None => s.serialize_none(),
+    }
+}
+
+// The one shape of a defect's answer (a list item, the head of its detail, the answer of a
+// status change): both backends read their rows into it and OpenAPI describes this type,
+// so the answer and its description cannot drift. Fields are in alphabetical order, the
+// order the answer had when it was built as a JSON map.
+/// A defect as the list and the dashboards show it.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
+pub struct Defect {
+    /// Area of its polygon (the hull of its sightings), m².
+    pub area_m2: f64,
+    /// `[lat, lon]`.
+    pub centroid_wgs84: [f64; 2],
+    /// Canonical class.
+    pub class: String,
+    /// Sightings per class.
+    #[schema(value_type = Object)]
+    pub class_histogram: Value,
+    /// IEC TS 62446-3 class of abnormality, 1–3.
+    #[schema(minimum = 1, maximum = 3)]
+    pub coa: i16,
+    /// Highest confidence of its sightings.
+    pub conf_max: f64,
+    /// Confidence-weighted mean confidence.
+    pub conf_mean: f64,
+    /// Stable id.
+    pub defect_id: String,
+    /// ΔT over the module reference, K (at 1000 W/m² when irradiance was sent).
+    pub delta_t_k: Option<f64>,
+    /// Whether it is real: seen, and not seen where the fleet looked (docs/EVIDENCE.md).
+    pub evidence: DefectEvidence,
+    /// Its first sighting, RFC 3339.
+    #[serde(serialize_with = "rfc3339")]
+    #[schema(value_type = String)]
+    pub first_seen: DateTime<Utc>,
+    /// Distinct flights that saw it.
+    pub flights: i64,
+    /// The label as sent (of its best sighting of its class).
+    pub label: String,
+    /// Its last sighting, RFC 3339.
+    #[serde(serialize_with = "rfc3339")]
+    #[schema(value_type = String)]
+    pub last_seen: DateTime<Utc>,
+    /// Media of the best sighting.
+    #[schema(value_type = Option<Object>)]
+    pub media: Option<Value>,
+    /// Sightings.
+    pub observations: i64,
+    /// Share of a module's power it costs (taxonomy default of its class).
+    pub power_loss_fraction: f64,
+    /// none, thermal or safety (the CoA's name).
+    pub severity: &'static str,
+    /// The site.
+    pub site_id: String,
+    /// open, acknowledged, dispatched, resolved, false_positive.
+    pub status: String,
+    /// Peak temperature, °C.
+    pub temp_peak_c: Option<f64>,
+    /// Distinct UAVs that saw it.
+    pub uavs: i64,
+    /// When its row last changed, RFC 3339.
+    #[serde(serialize_with = "rfc3339")]
+    #[schema(value_type = String)]
+    pub updated_at: DateTime<Utc>,
+}
+
+/// A defect's evidence in its answer.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
+pub struct DefectEvidence {
+    /// Flights whose coverage contains it, the sighting flights included.
+    pub flights_covering: i64,
+    /// Distinct flights that saw it.
+    pub flights_seen: i64,
+    /// P(real); null while nothing but the sighting flight is known.
+    pub p_real: Option<f64>,
+    /// confirmed, probable, unconfirmed or transient.
+    pub state: String,
+}
+
+/// A defect with its sightings, merges and audit trail (`GET` of one defect).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
+pub struct DefectDetail {
+    // Flattened: the detail is the defect's fields and these. (No doc comment: utoipa would
+    // wrap the inlined schema in a `oneOf` to carry it.)
+    #[serde(flatten)]
+    #[schema(inline)]
+    pub(crate) defect: Defect,
+    /// Defects merged into it, oldest first.
+    pub merged_from: Vec<DefectMerge>,
+    /// Its sightings (at most 1,000, oldest first).
+    pub observation_list: Vec<DefectSighting>,
+    /// Its polygon, a GeoJSON Polygon (`[lon, lat]` positions).
+    #[schema(value_type = Object)]
+    pub polygon: Value,
+    /// Status changes, oldest first.
+    pub status_history: Vec<StatusHistoryEntry>,
+}
+
+/// One sighting of a defect in its detail.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
+pub struct DefectSighting {
+    /// When the frame was captured, RFC 3339.
+    #[serde(serialize_with = "rfc3339")]
+    #[schema(value_type = String)]
+    pub captured_utc: DateTime<Utc>,
+    /// `[lat, lon]`.
+    pub centroid_wgs84: [f64; 2],
+    /// Canonical class.
+    pub class: String,
+    /// Confidence, [0, 1].
+    pub conf: f64,
+    /// The detection's id in its report.
+    pub detection_id: String,
+    /// The flight.
+    pub flight_id: Option<String>,
+    /// The label as sent.
+    pub label: String,
+    /// Media links.
+    #[schema(value_type = Option<Object>)]
+    pub media: Option<Value>,
+    /// The module it lies on, with a layout.
+    pub module_id: Option<String>,
+    /// The report.
+    pub report_id: String,
+    /// Peak temperature, °C.
+    pub temp_c: Option<f64>,
+    /// The UAV.
+    pub uav: String,
+}
+
+/// A defect merged into another.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
+pub struct DefectMerge {
+    /// The defect merged away.
+    pub from: String,
+    /// When, RFC 3339.
+    #[serde(serialize_with = "rfc3339")]
+    #[schema(value_type = String)]
+    pub merged_at: DateTime<Utc>,
+    /// Why.
+    pub reason: String,
+    /// The report that bridged both, when a report did.
+    pub report_id: Option<String>,
+}
+
+/// One status change of a defect's audit trail.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
+pub struct StatusHistoryEntry {
+    /// When, RFC 3339.
+    #[serde(serialize_with = "rfc3339")]
+    #[schema(value_type = String)]
+    pub at: DateTime<Utc>,
+    /// Who (the person named, and the token).
+    pub by: String,
+    /// Free text.
+    pub comment: Option<String>,
+    /// The status before.
+    pub from: String,
+    /// The report that reopened it, for a reopening.
+    pub report_id: Option<String>,
+    /// The status after.
+    pub to: String,
+    /// The token used.
+    pub token_id: Option<String>,
+}
+
+/// A site in the list.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
+pub struct SiteItem {
+    /// Its name.
+    pub name: String,
+    /// Open defects (open, acknowledged or dispatched; not `transient`).
+    pub open_defects: i64,
+    /// Open defects of CoA 3.
+    pub open_safety_defects: i64,
+    /// Reports consolidated.
+    pub reports: i64,
+    /// The site.
+    pub site_id: String,
+    /// Its overview's path.
+    pub url: String,
+}
+
+/// A site's consolidation and grading settings.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
+pub struct SiteSettings {
+    /// ΔT from which a thermal class is CoA 2, K.
+    pub coa2_delta_t_k: f64,
+    /// ΔT from which a thermal class is CoA 3, K.
+    pub coa3_delta_t_k: f64,
+    /// `plain` or `module_aware` (how sightings link).
+    pub consolidation: String,
+    /// DBSCAN radius, m.
+    pub eps_m: f64,
+    /// DBSCAN minimum neighbourhood.
+    pub min_pts: i64,
+    /// Rated power of one module, W.
+    pub module_power_w: f64,
+    /// Position error assumed where a report states none, m per axis.
+    pub pos_sigma_m: f64,
+    /// `statistical` or `none` (whether a cluster is split into the defects it holds).
+    pub split: String,
+}
+
+/// A site's overview.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
+pub struct SiteDetail {
+    /// Live defects by status.
+    pub by_status: BTreeMap<String, i64>,
+    /// When it was created, RFC 3339.
+    #[serde(serialize_with = "rfc3339")]
+    #[schema(value_type = String)]
+    pub created_at: DateTime<Utc>,
+    /// Live defects.
+    pub defects: i64,
+    /// Σ power-loss fraction of open defects × rated module power, kW.
+    pub estimated_affected_kw: f64,
+    /// Flights flown.
+    pub flights: i64,
+    /// The last alarm-journal sequence number.
+    pub last_alarm_seq: i64,
+    /// The last report's time, RFC 3339.
+    #[serde(serialize_with = "rfc3339_opt")]
+    #[schema(value_type = Option<String>)]
+    pub last_report_at: Option<DateTime<Utc>>,
+    /// Modules of its layout.
+    pub modules: i64,
+    /// Its name.
+    pub name: String,
+    /// Sightings stored.
+    pub observations: i64,
+    /// Open defects by class.
+    pub open_by_class: BTreeMap<String, i64>,
+    /// Open defects by severity (none, thermal, safety).
+    pub open_by_severity: BTreeMap<String, i64>,
+    /// Open defects.
+    pub open_defects: i64,
+    /// Reports consolidated.
+    pub reports: i64,
+    /// Its settings.
+    pub settings: SiteSettings,
+    /// The site.
+    pub site_id: String,
+    /// UAVs registered.
+    pub uavs: i64,
+}
+
+/// The ground a flight's reports covered.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
+pub struct FlightCoverage {
+    /// `[min_lon, min_lat, max_lon, max_lat]` of its detections.
+    pub bbox: [f64; 4],
+    /// The box's area, m².
+    pub bbox_area_m2: f64,
+}
+
+/// A flight.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
+pub struct Flight {
+    /// Where its detections lie; null before any.
+    pub coverage: Option<FlightCoverage>,
+    /// Distinct defects it saw.
+    pub defects: i64,
+    /// Detections reported.
+    pub detections: i64,
+    /// Its first report, RFC 3339.
+    #[serde(serialize_with = "rfc3339")]
+    #[schema(value_type = String)]
+    pub first_report_at: DateTime<Utc>,
+    /// The flight.
+    pub flight_id: String,
+    /// Its last report, RFC 3339.
+    #[serde(serialize_with = "rfc3339")]
+    #[schema(value_type = String)]
+    pub last_report_at: DateTime<Utc>,
+    /// Reports sent.
+    pub reports: i64,
+    /// The UAV.
+    pub uav: String,
+}
+
+/// A UAV of a site.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
+pub struct Uav {
+    /// Detections reported.
+    pub detections: i64,
+    /// Flights flown.
+    pub flights: i64,
+    /// Its last report's arrival, RFC 3339.
+    #[serde(serialize_with = "rfc3339_opt")]
+    #[schema(value_type = Option<String>)]
+    pub last_report_at: Option<DateTime<Utc>>,
+    /// The model, as registered.
+    pub model: Option<String>,
+    /// When it was registered, RFC 3339.
+    #[serde(serialize_with = "rfc3339")]
+    #[schema(value_type = String)]
+    pub registered_at: DateTime<Utc>,
+    /// Reports sent.
+    pub reports: i64,
+    /// The UAV.
+    pub uav: String,
+}
+
+/// Round to `digits` decimals, as the PostGIS store's `round(…::numeric, digits)`.
+pub(crate) fn round_to(x: f64, digits: i32) -> f64 {
+    let k = 10f64.powi(digits);
+    (x * k).round() / k
+}
+
+/// A site's list item (its overview's path from its id).
+pub(crate) fn site_item(
+    site_id: String,
+    name: String,
+    reports: i64,
+    open_defects: i64,
+    open_safety_defects: i64,
+) -> SiteItem {
+    SiteItem {
+        url: format!("/api/v1/sites/{site_id}"),
+        name,
+        open_defects,
+        open_safety_defects,
+        reports,
+        site_id,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(serde::Serialize)]
+    struct At {
+        #[serde(serialize_with = "rfc3339")]
+        at: DateTime<Utc>,
+        #[serde(serialize_with = "rfc3339_opt")]
+        maybe: Option<DateTime<Utc>>,
+    }
+
+    #[test]
+    fn times_are_written_as_rfc3339_with_an_offset_and_the_digits_they_need() {
+        let t = |s: &str| DateTime::parse_from_rfc3339(s).unwrap().with_timezone(&Utc);
+        let json = |at: &At| serde_json::to_value(at).unwrap();
+        assert_eq!(
+            json(&At {
+                at: t("2026-12-13T10:00:00.123456Z"),
+                maybe: None
+            }),
+            json!({"at": "2026-12-13T10:00:00.123456+00:00", "maybe": null})
+        );
+        assert_eq!(
+            json(&At {
+                at: t("2026-12-13T10:00:00Z"),
+                maybe: Some(t("2026-12-13T10:00:00.5Z"))
+            }),
+            json!({"at": "2026-12-13T10:00:00+00:00", "maybe": "2026-12-13T10:00:00.500+00:00"})
+        );
+    }
+
+    #[test]
+    fn every_coa_has_the_taxonomy_s_severity_name() {
+        for c in [
+            ClassOfAbnormality::NoAbnormality,
+            ClassOfAbnormality::ThermalAbnormality,
+            ClassOfAbnormality::SafetyRelevant,
+        ] {
+            assert_eq!(severity_name(u8::from(c) as i16), c.severity());
+        }
+        // Outside 1–3 (the schema refuses it): the worst, never a panic.
+        assert_eq!(severity_name(0), "safety");
+        assert_eq!(severity_name(-7), "safety");
+    }
 }

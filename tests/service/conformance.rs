@@ -48,7 +48,7 @@ async fn sites_uavs_and_tokens_behave(b: Backend) {
     );
     // A site without defects reads as zeros (the embedded store once panicked on the
     // integer 0 its empty sum of power loss gave).
-    let detail = s.site_detail("S9").await.unwrap().unwrap();
+    let detail = json_of(s.site_detail("S9").await.unwrap().unwrap());
     assert_eq!(detail["reports"], 0);
     assert_eq!(detail["estimated_affected_kw"], 0.0);
     let summary = s.scada_summary("S9").await.unwrap().unwrap();
@@ -60,8 +60,8 @@ async fn sites_uavs_and_tokens_behave(b: Backend) {
     // Registering again keeps the model unless a new one is given.
     s.register_uav("S9", "U9", Some("M300")).await.unwrap();
     s.register_uav("S9", "U9", None).await.unwrap();
-    let uavs = s.uavs("S9").await.unwrap();
-    assert_eq!(uavs.len(), 1);
+    let uavs = json_of(s.uavs("S9").await.unwrap());
+    assert_eq!(uavs.as_array().unwrap().len(), 1);
     assert_eq!(uavs[0]["model"], "M300");
     // Tokens: a bound ingest token authenticates to its rights; a wrong secret, a revoked
     // token and an unknown id do not.
@@ -179,8 +179,8 @@ async fn reports_behave(b: Backend) {
         .await
         .unwrap()
         .is_empty());
-    let flights = app.store.flights("S1", Some("U1")).await.unwrap();
-    assert_eq!(flights.len(), 1);
+    let flights = json_of(app.store.flights("S1", Some("U1")).await.unwrap());
+    assert_eq!(flights.as_array().unwrap().len(), 1);
     assert_eq!(flights[0]["reports"], 1);
     assert_eq!(flights[0]["detections"], 2);
     assert_eq!(flights[0]["defects"], 2);
@@ -189,7 +189,7 @@ async fn reports_behave(b: Backend) {
         area, 0.0,
         "both sightings on one parallel: a box of no area"
     );
-    let uavs = app.store.uavs("S1").await.unwrap();
+    let uavs = json_of(app.store.uavs("S1").await.unwrap());
     assert_eq!(uavs[0]["reports"], 1);
     assert_eq!(uavs[1]["detections"], 1);
     app.stop().await;
@@ -570,7 +570,7 @@ async fn site_settings_behave(b: Backend) {
         .await;
     assert_eq!(r.status().as_u16(), 200, "{}", r.text().await.unwrap());
     assert_eq!(
-        app.store.site_detail("S1").await.unwrap().unwrap()["defects"],
+        json_of(app.store.site_detail("S1").await.unwrap().unwrap())["defects"],
         1
     );
     let r = app
@@ -581,7 +581,7 @@ async fn site_settings_behave(b: Backend) {
         )
         .await;
     assert_eq!(r.status().as_u16(), 200, "{}", r.text().await.unwrap());
-    let detail = app.store.site_detail("S1").await.unwrap().unwrap();
+    let detail = json_of(app.store.site_detail("S1").await.unwrap().unwrap());
     assert_eq!(detail["modules"], 4);
     assert_eq!(detail["settings"]["consolidation"], "module_aware");
     assert_eq!(
@@ -626,7 +626,7 @@ async fn site_settings_behave(b: Backend) {
         (before["coa"].clone(), after["coa"].clone()),
         (json!(2), json!(3))
     );
-    let detail = app.store.site_detail("S1").await.unwrap().unwrap();
+    let detail = json_of(app.store.site_detail("S1").await.unwrap().unwrap());
     assert_eq!(detail["settings"]["module_power_w"], 500.0);
     app.stop().await;
 }
@@ -640,7 +640,7 @@ async fn rollback_behaves(b: Backend) {
         vec![det_at("a", "hotspot", 0.9, 0.0, 0.0)],
     );
     assert_eq!(app.post_report(&app.ingest_u1, &r).await.0, 201);
-    let before = app.store.site_detail("S1").await.unwrap().unwrap();
+    let before = json_of(app.store.site_detail("S1").await.unwrap().unwrap());
     // Write through the interface, then drop the transaction: nothing stays.
     {
         let mut tx = app.store.begin().await.unwrap();
@@ -663,7 +663,7 @@ async fn rollback_behaves(b: Backend) {
         tx.save_clustering("S1", &changed).await.unwrap();
         assert_eq!(site.consolidation_seq, 1);
     }
-    let after = app.store.site_detail("S1").await.unwrap().unwrap();
+    let after = json_of(app.store.site_detail("S1").await.unwrap().unwrap());
     assert_eq!(before, after);
     assert_eq!(app.store.alarms("S1", 0, 100).await.unwrap().len(), 1);
     assert!(app.store.ping().await);
@@ -719,7 +719,7 @@ async fn outcome_of(store: &AnyStore, app: &TestApp, site_id: &str) -> Value {
         .into_iter()
         .map(|a| json!([a.seq, a.event, a.defect_id, a.alarm_code]))
         .collect();
-    let mut site = store.site_detail(site_id).await.unwrap().unwrap();
+    let mut site = json_of(store.site_detail(site_id).await.unwrap().unwrap());
     site.as_object_mut().unwrap().remove("created_at");
     site.as_object_mut().unwrap().remove("last_report_at");
     let mut out = json!({"defects": defects, "journal": journal, "site": site});
@@ -877,4 +877,9 @@ async fn working_set_behaves(b: Backend) {
     assert!(metric(&d, reads) > 0.0);
     kept.stop().await;
     dropped.stop().await;
+}
+
+/// A store answer as the JSON the API serves.
+fn json_of<T: serde::Serialize>(answer: T) -> serde_json::Value {
+    serde_json::to_value(answer).expect("a store answer serialises")
 }

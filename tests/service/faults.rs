@@ -140,7 +140,7 @@ fn numbered(i: usize) -> serde_json::Value {
 /// Reports and observations the site holds, read through the store interface (either
 /// backend).
 async fn stored(app: &TestApp) -> (i64, i64) {
-    let s = app.store.site_detail("S1").await.unwrap().unwrap();
+    let s = json_of(app.store.site_detail("S1").await.unwrap().unwrap());
     (
         s["reports"].as_i64().unwrap(),
         s["observations"].as_i64().unwrap(),
@@ -439,4 +439,9 @@ async fn skewed_uav_clocks_lose_nothing_and_the_alarm_journal_keeps_arrival_orde
     }
     .check_and_write("clock-skew");
     app.stop().await;
+}
+
+/// A store answer as the JSON the API serves.
+fn json_of<T: serde::Serialize>(answer: T) -> serde_json::Value {
+    serde_json::to_value(answer).expect("a store answer serialises")
 }

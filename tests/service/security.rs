@@ -313,7 +313,7 @@ async fn slow_and_idle_clients_are_cut_off_and_connections_are_capped() {
     third.await.unwrap();
     closer.await.unwrap();
     // Nothing of the slow report was stored.
-    let site = store.site_detail("S1").await.unwrap().unwrap();
+    let site = json_of(store.site_detail("S1").await.unwrap().unwrap());
     assert_eq!(site["reports"], 0);
 }
 
@@ -405,4 +405,9 @@ async fn the_first_start_makes_one_admin_token_and_later_starts_none() {
     .await
     .unwrap();
     assert_eq!(store.list_tokens().await.unwrap().len(), 1);
+}
+
+/// A store answer as the JSON the API serves.
+fn json_of<T: serde::Serialize>(answer: T) -> serde_json::Value {
+    serde_json::to_value(answer).expect("a store answer serialises")
 }

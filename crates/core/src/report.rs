@@ -51,6 +51,19 @@ impl Default for Limits {
     }
 }
 
+/// The fields of a report that the contract defines (every other field is kept as given,
+/// in `extra`); the API description lists the same (a test holds them together).
+pub const REPORT_FIELDS: [&str; 8] = [
+    "report_id",
+    "site_id",
+    "uav",
+    "flight_id",
+    "ts_utc",
+    "irradiance_Wm2",
+    "detections",
+    "coverage_wgs84",
+];
+
 /// Why a field was refused; the service counts rejects by this reason.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -781,19 +794,7 @@ impl Validator<'_> {
         let coverage_ok = obj.get("coverage_wgs84").is_none() || coverage.is_some();
         let extra: Map<String, Value> = obj
             .iter()
-            .filter(|(k, _)| {
-                !matches!(
-                    k.as_str(),
-                    "report_id"
-                        | "site_id"
-                        | "uav"
-                        | "flight_id"
-                        | "ts_utc"
-                        | "irradiance_Wm2"
-                        | "detections"
-                        | "coverage_wgs84"
-                )
-            })
+            .filter(|(k, _)| !REPORT_FIELDS.contains(&k.as_str()))
             .map(|(k, v)| (k.clone(), v.clone()))
             .collect();
         if !(report_id_ok && flight_ok && coverage_ok) {

@@ -144,7 +144,7 @@ impl Store for PgStore {
         &self,
         site_id: &str,
         defect_id: &str,
-    ) -> Result<Option<(String, Result<serde_json::Value, String>)>, StoreError> {
+    ) -> Result<Option<(String, Result<DefectDetail, String>)>, StoreError> {
         serving::defect_detail(self, site_id, defect_id).await
     }
 
@@ -204,19 +204,19 @@ impl Store for PgStore {
         ingest::report_status(&self.pool, uav_id, report_id).await
     }
 
-    async fn site_detail(&self, site_id: &str) -> Result<Option<Value>, StoreError> {
+    async fn site_detail(&self, site_id: &str) -> Result<Option<SiteDetail>, StoreError> {
         sites::site_detail(&self.pool, site_id).await
     }
 
-    async fn list_sites(&self, only: Option<&[String]>) -> Result<Vec<Value>, StoreError> {
+    async fn list_sites(&self, only: Option<&[String]>) -> Result<Vec<SiteItem>, StoreError> {
         sites::list_sites(&self.pool, only).await
     }
 
-    async fn flights(&self, site_id: &str, uav: Option<&str>) -> Result<Vec<Value>, StoreError> {
+    async fn flights(&self, site_id: &str, uav: Option<&str>) -> Result<Vec<Flight>, StoreError> {
         sites::flights(&self.pool, site_id, uav).await
     }
 
-    async fn uavs(&self, site_id: &str) -> Result<Vec<Value>, StoreError> {
+    async fn uavs(&self, site_id: &str) -> Result<Vec<Uav>, StoreError> {
         sites::uavs(&self.pool, site_id).await
     }
 

@@ -11,19 +11,52 @@ use sqlx::postgres::PgRow;
 use sqlx::{PgPool, Postgres, QueryBuilder, Row};
 use std::collections::BTreeMap;
 
-/// A defect's JSON as the API serves it (list items, detail, SCADA joins).
-pub const DEFECT_JSON: &str = "jsonb_build_object(
-    'defect_id', d.defect_id, 'site_id', d.site_id, 'class', d.class, 'label', d.label,
-    'class_histogram', d.class_histogram,
-    'severity', CASE d.coa WHEN 1 THEN 'none' WHEN 2 THEN 'thermal' ELSE 'safety' END, 'coa', d.coa,
-    'conf_max', d.conf_max, 'conf_mean', d.conf_mean, 'temp_peak_c', d.temp_peak_c, 'delta_t_k', d.delta_t_k,
-    'centroid_wgs84', jsonb_build_array(ST_Y(d.centroid::geometry), ST_X(d.centroid::geometry)),
-    'area_m2', d.area_m2, 'power_loss_fraction', d.power_loss_fraction,
-    'observations', d.observation_count, 'flights', d.flight_count, 'uavs', d.uav_count,
-    'first_seen', d.first_seen, 'last_seen', d.last_seen, 'status', d.status, 'media', d.media,
-    'evidence', jsonb_build_object('state', d.evidence_state, 'p_real', d.p_real,
-        'flights_seen', d.flight_count, 'flights_covering', GREATEST(d.flights_covering, d.flight_count)),
-    'updated_at', d.updated_at)";
+/// The columns [`defect_from_row`] reads, by name.
+pub const DEFECT_COLUMNS: &str =
+    "d.defect_id, d.site_id, d.class, d.label, d.class_histogram, d.coa,
+    d.conf_max, d.conf_mean, d.temp_peak_c, d.delta_t_k,
+    ST_Y(d.centroid::geometry) AS lat, ST_X(d.centroid::geometry) AS lon, d.area_m2,
+    d.power_loss_fraction, d.observation_count, d.flight_count, d.uav_count, d.first_seen,
+    d.last_seen, d.status, d.media, d.evidence_state, d.p_real,
+    GREATEST(d.flights_covering, d.flight_count) AS flights_covering, d.updated_at";
+
+/// A defect's row ([`DEFECT_COLUMNS`]) as its answer.
+pub fn defect_from_row(r: &PgRow) -> Defect {
+    let coa: i16 = r.get("coa");
+    let flights = r.get::<i32, _>("flight_count") as i64;
+    Defect {
+        area_m2: r.get("area_m2"),
+        centroid_wgs84: [r.get("lat"), r.get("lon")],
+        class: r.get("class"),
+        class_histogram: r
+            .get::<Option<Value>, _>("class_histogram")
+            .unwrap_or(Value::Null),
+        coa,
+        conf_max: r.get("conf_max"),
+        conf_mean: r.get("conf_mean"),
+        defect_id: r.get("defect_id"),
+        delta_t_k: r.get("delta_t_k"),
+        evidence: DefectEvidence {
+            flights_covering: r.get::<i32, _>("flights_covering") as i64,
+            flights_seen: flights,
+            p_real: r.get("p_real"),
+            state: r.get("evidence_state"),
+        },
+        first_seen: r.get("first_seen"),
+        flights,
+        label: r.get("label"),
+        last_seen: r.get("last_seen"),
+        media: r.get::<Option<Value>, _>("media").filter(|m| !m.is_null()),
+        observations: r.get::<i32, _>("observation_count") as i64,
+        power_loss_fraction: r.get("power_loss_fraction"),
+        severity: severity_name(coa),
+        site_id: r.get("site_id"),
+        status: r.get("status"),
+        temp_peak_c: r.get("temp_peak_c"),
+        uavs: r.get::<i32, _>("uav_count") as i64,
+        updated_at: r.get("updated_at"),
+    }
+}
 
 /// The SQL of a sort's values before the id, in the order of [`SortKey::key_types`]
 /// (missing temperatures and ΔT as -1e300).
@@ -39,12 +72,15 @@ fn sort_columns(sort: SortKey) -> &'static [&'static str] {
     }
 }
 
+/// The names the sort values are selected under, in the order of [`SortKey::key_types`].
+const SORT_VALUES: [&str; 3] = ["sort_value_0", "sort_value_1", "sort_value_2"];
+
 /// Builds the list's SQL: `select` columns, then the filters, order and limit.
 fn build(site_id: &str, q: &DefectQuery, select: &str) -> QueryBuilder<Postgres> {
     let mut b = QueryBuilder::new("SELECT ");
     b.push(select);
-    for col in sort_columns(q.sort) {
-        b.push(", ").push(col);
+    for (col, name) in sort_columns(q.sort).iter().zip(SORT_VALUES) {
+        b.push(", ").push(col).push(" AS ").push(name);
     }
     b.push(" FROM defects d WHERE d.site_id = ");
     b.push_bind(site_id);
@@ -159,27 +195,26 @@ fn build(site_id: &str, q: &DefectQuery, select: &str) -> QueryBuilder<Postgres>
     b
 }
 
-fn key_values(row: &PgRow, sort: SortKey, first: usize) -> Vec<KeyValue> {
+fn key_values(row: &PgRow, sort: SortKey) -> Vec<KeyValue> {
     sort.key_types()
         .iter()
-        .enumerate()
-        .map(|(i, ty)| match ty {
-            KeyType::Time => KeyValue::Time(row.get(first + i)),
-            KeyType::Num => KeyValue::Num(row.get(first + i)),
+        .zip(SORT_VALUES)
+        .map(|(ty, name)| match ty {
+            KeyType::Time => KeyValue::Time(row.get(name)),
+            KeyType::Num => KeyValue::Num(row.get(name)),
         })
         .collect()
 }
 
 /// A page of a site's live defects (merged ones excluded).
 pub async fn list(pool: &PgPool, site_id: &str, q: &DefectQuery) -> Result<DefectPage, StoreError> {
-    let select = format!("{DEFECT_JSON}, d.defect_id");
-    let mut b = build(site_id, &probe_query(q), &select);
+    let mut b = build(site_id, &probe_query(q), DEFECT_COLUMNS);
     let rows = b.build().fetch_all(pool).await.doing("listing defects")?;
     Ok(page_of(q, &rows, |row| {
         (
-            row.get::<Value, _>(0),
-            key_values(row, q.sort, 2),
-            row.get(1),
+            defect_from_row(row),
+            key_values(row, q.sort),
+            row.get("defect_id"),
         )
     }))
 }
@@ -293,7 +328,7 @@ pub async fn change_status(
         )));
     }
     if from == to {
-        let v = state_json(&mut tx, site_id, defect_id).await?;
+        let v = defect_state(&mut tx, site_id, defect_id).await?;
         return Ok(StatusOutcome::Unchanged(v));
     }
     sqlx::query(
@@ -337,24 +372,25 @@ pub async fn change_status(
         )],
     )
     .await?;
-    let v = state_json(&mut tx, site_id, defect_id).await?;
+    let v = defect_state(&mut tx, site_id, defect_id).await?;
     tx.commit().await.doing("committing the status change")?;
     Ok(StatusOutcome::Changed(v))
 }
 
-async fn state_json(
+async fn defect_state(
     tx: &mut sqlx::PgConnection,
     site_id: &str,
     defect_id: &str,
-) -> Result<Value, StoreError> {
+) -> Result<Defect, StoreError> {
     let q =
-        format!("SELECT {DEFECT_JSON} FROM defects d WHERE d.site_id = $1 AND d.defect_id = $2");
-    sqlx::query_scalar(sqlx::AssertSqlSafe(q))
+        format!("SELECT {DEFECT_COLUMNS} FROM defects d WHERE d.site_id = $1 AND d.defect_id = $2");
+    let row = sqlx::query(sqlx::AssertSqlSafe(q))
         .bind(site_id)
         .bind(defect_id)
         .fetch_one(&mut *tx)
         .await
-        .doing("reading the defect")
+        .doing("reading the defect")?;
+    Ok(defect_from_row(&row))
 }
 
 /// A defect's audit trail, oldest first.
@@ -362,17 +398,27 @@ pub async fn status_history(
     pool: &PgPool,
     site_id: &str,
     defect_id: &str,
-) -> Result<Vec<Value>, StoreError> {
-    sqlx::query_scalar(
-        "SELECT jsonb_build_object('at', at, 'by', actor, 'token_id', token_id, 'from', from_status, 'to', to_status,
-                'comment', comment, 'report_id', report_id)
+) -> Result<Vec<StatusHistoryEntry>, StoreError> {
+    Ok(sqlx::query(
+        "SELECT at, actor, token_id, from_status, to_status, comment, report_id
          FROM defect_status_changes WHERE site_id = $1 AND defect_id = $2 ORDER BY change_seq",
     )
     .bind(site_id)
     .bind(defect_id)
     .fetch_all(pool)
     .await
-    .doing("reading a defect's status history")
+    .doing("reading a defect's status history")?
+    .iter()
+    .map(|h| StatusHistoryEntry {
+        at: h.get("at"),
+        by: h.get("actor"),
+        comment: h.get("comment"),
+        from: h.get("from_status"),
+        report_id: h.get("report_id"),
+        to: h.get("to_status"),
+        token_id: h.get("token_id"),
+    })
+    .collect())
 }
 
 /// A defect as JSON with its observations (capture order, at most 1,000) and the
@@ -382,12 +428,10 @@ pub(super) async fn defect_detail(
     store: &PgStore,
     site_id: &str,
     defect_id: &str,
-) -> Result<Option<(String, Result<serde_json::Value, String>)>, StoreError> {
+) -> Result<Option<(String, Result<DefectDetail, String>)>, StoreError> {
     let q = format!(
-        "SELECT d.site_id, d.merged_into,
-                {} || jsonb_build_object('polygon', ST_AsGeoJSON(d.polygon)::jsonb)
-         FROM defects d WHERE d.site_id = $1 AND d.defect_id = $2",
-        serving::DEFECT_JSON
+        "SELECT {DEFECT_COLUMNS}, d.merged_into, ST_AsGeoJSON(d.polygon)::jsonb AS polygon
+         FROM defects d WHERE d.site_id = $1 AND d.defect_id = $2"
     );
     let row = sqlx::query(sqlx::AssertSqlSafe(q))
         .bind(site_id)
@@ -396,16 +440,14 @@ pub(super) async fn defect_detail(
         .await
         .doing("reading a defect")?;
     let Some(r) = row else { return Ok(None) };
-    let site: String = r.get(0);
-    if let Some(survivor) = r.get::<Option<String>, _>(1) {
+    let site: String = r.get("site_id");
+    if let Some(survivor) = r.get::<Option<String>, _>("merged_into") {
         return Ok(Some((site, Err(survivor))));
     }
-    let mut detail: serde_json::Value = r.get(2);
-    let obs: Vec<serde_json::Value> = sqlx::query_scalar(
-        "SELECT jsonb_build_object('uav', o.uav_id, 'report_id', o.report_id, 'flight_id', o.flight_id,
-            'detection_id', o.detection_id, 'class', o.class, 'label', o.label, 'conf', o.conf, 'temp_c', o.temp_c,
-            'centroid_wgs84', jsonb_build_array(ST_Y(o.centroid::geometry), ST_X(o.centroid::geometry)),
-            'captured_utc', o.captured_at, 'media', o.media, 'module_id', m.module_id)
+    let observation_list = sqlx::query(
+        "SELECT o.uav_id, o.report_id, o.flight_id, o.detection_id, o.class, o.label, o.conf, o.temp_c,
+                ST_Y(o.centroid::geometry) AS lat, ST_X(o.centroid::geometry) AS lon, o.captured_at,
+                o.media, m.module_id
          FROM observations o
          LEFT JOIN site_modules m ON m.site_id = o.site_id AND m.module_idx = o.module_idx
          WHERE o.site_id = $1 AND o.defect_id = $2 ORDER BY o.captured_at, o.obs_seq LIMIT 1000",
@@ -414,21 +456,51 @@ pub(super) async fn defect_detail(
     .bind(defect_id)
     .fetch_all(&store.pool)
     .await
-    .doing("reading a defect's observations")?;
-    let merges: Vec<serde_json::Value> = sqlx::query_scalar(
-        "SELECT jsonb_build_object('from', from_defect, 'merged_at', merged_at, 'reason', reason, 'report_id', report_id)
+    .doing("reading a defect's observations")?
+    .iter()
+    .map(|o| DefectSighting {
+        captured_utc: o.get("captured_at"),
+        centroid_wgs84: [o.get("lat"), o.get("lon")],
+        class: o.get("class"),
+        conf: o.get("conf"),
+        detection_id: o.get("detection_id"),
+        flight_id: o.get("flight_id"),
+        label: o.get("label"),
+        media: o.get::<Option<Value>, _>("media").filter(|m| !m.is_null()),
+        module_id: o.get("module_id"),
+        report_id: o.get("report_id"),
+        temp_c: o.get("temp_c"),
+        uav: o.get("uav_id"),
+    })
+    .collect();
+    let merged_from = sqlx::query(
+        "SELECT from_defect, merged_at, reason, report_id
          FROM defect_merges WHERE site_id = $1 AND into_defect = $2 ORDER BY merged_at",
     )
     .bind(&site)
     .bind(defect_id)
     .fetch_all(&store.pool)
     .await
-    .doing("reading a defect's merges")?;
-    let history = serving::status_history(&store.pool, &site, defect_id).await?;
-    detail["observation_list"] = serde_json::Value::Array(obs);
-    detail["merged_from"] = serde_json::Value::Array(merges);
-    detail["status_history"] = serde_json::Value::Array(history);
-    Ok(Some((site, Ok(detail))))
+    .doing("reading a defect's merges")?
+    .iter()
+    .map(|m| DefectMerge {
+        from: m.get("from_defect"),
+        merged_at: m.get("merged_at"),
+        reason: m.get("reason"),
+        report_id: m.get("report_id"),
+    })
+    .collect();
+    let status_history = status_history(&store.pool, &site, defect_id).await?;
+    Ok(Some((
+        site,
+        Ok(DefectDetail {
+            defect: defect_from_row(&r),
+            merged_from,
+            observation_list,
+            polygon: r.get("polygon"),
+            status_history,
+        }),
+    )))
 }
 
 pub(super) async fn stream_defects(

@@ -6,6 +6,7 @@ use super::*;
 use crate::store::*;
 use serde_json::Value;
 use sqlx::PgPool;
+use std::collections::BTreeMap;
 
 /// Whether the site exists.
 pub async fn site_exists(pool: &PgPool, site_id: &str) -> Result<bool, StoreError> {
@@ -24,52 +25,119 @@ const OPEN: &str = "d.merged_into IS NULL AND d.status IN ('open', 'acknowledged
 
 /// One site's overview: settings, and counts of its live defects by class, severity and
 /// status, with the estimated affected power of the open ones.
-pub async fn site_detail(pool: &PgPool, site_id: &str) -> Result<Option<Value>, StoreError> {
+pub async fn site_detail(pool: &PgPool, site_id: &str) -> Result<Option<SiteDetail>, StoreError> {
     let q = format!(
-        "SELECT jsonb_build_object(
-            'site_id', s.site_id, 'name', s.name,
-            'settings', jsonb_build_object('eps_m', s.eps_m, 'min_pts', s.min_pts, 'consolidation', s.consolidation,
-                'split', s.split, 'pos_sigma_m', s.pos_sigma_m,
-                'coa2_delta_t_k', s.coa2_delta_t_k, 'coa3_delta_t_k', s.coa3_delta_t_k, 'module_power_w', s.module_power_w),
-            'created_at', s.created_at,
-            'reports', s.consolidation_seq, 'observations', s.observation_count, 'last_alarm_seq', s.alarm_seq,
-            'modules', (SELECT count(*) FROM site_modules m WHERE m.site_id = s.site_id),
-            'uavs', (SELECT count(*) FROM uavs u WHERE u.site_id = s.site_id),
-            'flights', (SELECT count(*) FROM flights f WHERE f.site_id = s.site_id),
-            'last_report_at', (SELECT max(f.last_report_at) FROM flights f WHERE f.site_id = s.site_id),
-            'defects', (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND d.merged_into IS NULL),
-            'open_defects', (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}),
-            'by_status', COALESCE((SELECT jsonb_object_agg(status, n) FROM (SELECT d.status, count(*) AS n FROM defects d
-                WHERE d.site_id = s.site_id AND d.merged_into IS NULL GROUP BY d.status) x), '{{}}'),
-            'open_by_class', COALESCE((SELECT jsonb_object_agg(class, n) FROM (SELECT d.class, count(*) AS n FROM defects d
-                WHERE d.site_id = s.site_id AND {OPEN} GROUP BY d.class) x), '{{}}'),
-            'open_by_severity', COALESCE((SELECT jsonb_object_agg(sev, n) FROM (SELECT CASE d.coa WHEN 1 THEN 'none' WHEN 2 THEN 'thermal' ELSE 'safety' END AS sev,
-                count(*) AS n FROM defects d WHERE d.site_id = s.site_id AND {OPEN} GROUP BY 1) x), '{{}}'),
-            'estimated_affected_kw', COALESCE((SELECT round((sum(d.power_loss_fraction) * s.module_power_w / 1000.0)::numeric, 3)
-                FROM defects d WHERE d.site_id = s.site_id AND {OPEN}), 0)
-         ) FROM sites s WHERE s.site_id = $1"
+        "SELECT s.site_id, s.name, s.eps_m, s.min_pts, s.consolidation, s.split, s.pos_sigma_m,
+            s.coa2_delta_t_k, s.coa3_delta_t_k, s.module_power_w, s.created_at,
+            s.consolidation_seq AS reports, s.observation_count AS observations, s.alarm_seq,
+            (SELECT count(*) FROM site_modules m WHERE m.site_id = s.site_id) AS modules,
+            (SELECT count(*) FROM uavs u WHERE u.site_id = s.site_id) AS uavs,
+            (SELECT count(*) FROM flights f WHERE f.site_id = s.site_id) AS flights,
+            (SELECT max(f.last_report_at) FROM flights f WHERE f.site_id = s.site_id) AS last_report_at,
+            (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND d.merged_into IS NULL) AS defects,
+            (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}) AS open_defects,
+            COALESCE((SELECT sum(d.power_loss_fraction) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}), 0)
+                AS open_loss
+         FROM sites s WHERE s.site_id = $1"
     );
-    sqlx::query_scalar(sqlx::AssertSqlSafe(q))
+    let Some(r) = sqlx::query(sqlx::AssertSqlSafe(q))
         .bind(site_id)
         .fetch_optional(pool)
         .await
-        .doing("reading a site")
+        .doing("reading a site")?
+    else {
+        return Ok(None);
+    };
+    let counts = |sql: String| async move {
+        sqlx::query_as::<_, (String, i64)>(sqlx::AssertSqlSafe(sql))
+            .bind(site_id)
+            .fetch_all(pool)
+            .await
+            .doing("counting a site's defects")
+            .map(|rows| rows.into_iter().collect::<BTreeMap<String, i64>>())
+    };
+    let by_status = counts(
+        "SELECT d.status, count(*) FROM defects d WHERE d.site_id = $1 AND d.merged_into IS NULL GROUP BY d.status"
+            .to_string(),
+    )
+    .await?;
+    let open_by_class = counts(format!(
+        "SELECT d.class, count(*) FROM defects d WHERE d.site_id = $1 AND {OPEN} GROUP BY d.class"
+    ))
+    .await?;
+    let mut open_by_severity = BTreeMap::new();
+    for (coa, n) in sqlx::query_as::<_, (i16, i64)>(sqlx::AssertSqlSafe(format!(
+        "SELECT d.coa, count(*) FROM defects d WHERE d.site_id = $1 AND {OPEN} GROUP BY d.coa"
+    )))
+    .bind(site_id)
+    .fetch_all(pool)
+    .await
+    .doing("counting a site's defects")?
+    {
+        *open_by_severity
+            .entry(severity_name(coa).to_string())
+            .or_insert(0) += n;
+    }
+    let power_w: f64 = r.get("module_power_w");
+    let loss: f64 = r.get("open_loss");
+    Ok(Some(SiteDetail {
+        by_status,
+        created_at: r.get("created_at"),
+        defects: r.get("defects"),
+        estimated_affected_kw: round_to(loss * power_w / 1000.0, 3),
+        flights: r.get("flights"),
+        last_alarm_seq: r.get("alarm_seq"),
+        last_report_at: r.get("last_report_at"),
+        modules: r.get("modules"),
+        name: r.get("name"),
+        observations: r.get("observations"),
+        open_by_class,
+        open_by_severity,
+        open_defects: r.get("open_defects"),
+        reports: r.get("reports"),
+        settings: SiteSettings {
+            coa2_delta_t_k: r.get("coa2_delta_t_k"),
+            coa3_delta_t_k: r.get("coa3_delta_t_k"),
+            consolidation: r.get("consolidation"),
+            eps_m: r.get("eps_m"),
+            min_pts: r.get::<i32, _>("min_pts") as i64,
+            module_power_w: power_w,
+            pos_sigma_m: r.get("pos_sigma_m"),
+            split: r.get("split"),
+        },
+        site_id: r.get("site_id"),
+        uavs: r.get("uavs"),
+    }))
 }
 
 /// The sites a reader may see (`None`: all), with their open-defect counts.
-pub async fn list_sites(pool: &PgPool, only: Option<&[String]>) -> Result<Vec<Value>, StoreError> {
+pub async fn list_sites(
+    pool: &PgPool,
+    only: Option<&[String]>,
+) -> Result<Vec<SiteItem>, StoreError> {
     let q = format!(
-        "SELECT jsonb_build_object('site_id', s.site_id, 'name', s.name, 'reports', s.consolidation_seq,
-            'open_defects', (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}),
-            'open_safety_defects', (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN} AND d.coa = 3),
-            'url', '/api/v1/sites/' || s.site_id)
+        "SELECT s.site_id, s.name, s.consolidation_seq AS reports,
+            (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}) AS open_defects,
+            (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN} AND d.coa = 3)
+                AS open_safety_defects
          FROM sites s WHERE $1::text[] IS NULL OR s.site_id = ANY($1) ORDER BY s.site_id"
     );
-    sqlx::query_scalar(sqlx::AssertSqlSafe(q))
+    Ok(sqlx::query(sqlx::AssertSqlSafe(q))
         .bind(only)
         .fetch_all(pool)
         .await
-        .doing("listing sites")
+        .doing("listing sites")?
+        .iter()
+        .map(|r| {
+            site_item(
+                r.get("site_id"),
+                r.get("name"),
+                r.get("reports"),
+                r.get("open_defects"),
+                r.get("open_safety_defects"),
+            )
+        })
+        .collect())
 }
 
 /// A site's flights (of one UAV when given), newest first, each with its coverage (the box
@@ -78,17 +146,14 @@ pub async fn flights(
     pool: &PgPool,
     site_id: &str,
     uav: Option<&str>,
-) -> Result<Vec<Value>, StoreError> {
-    sqlx::query_scalar(
-        "SELECT jsonb_build_object('flight_id', f.flight_id, 'uav', f.uav_id,
-            'first_report_at', f.first_report_at, 'last_report_at', f.last_report_at,
-            'reports', f.reports, 'detections', f.detections,
-            'defects', (SELECT count(DISTINCT o.defect_id) FROM reports r JOIN observations o
+) -> Result<Vec<Flight>, StoreError> {
+    Ok(sqlx::query(
+        "SELECT f.flight_id, f.uav_id, f.first_report_at, f.last_report_at, f.reports, f.detections,
+            (SELECT count(DISTINCT o.defect_id) FROM reports r JOIN observations o
                 ON o.site_id = r.site_id AND o.uav_id = r.uav_id AND o.report_id = r.report_id
-                WHERE r.site_id = f.site_id AND r.flight_id = f.flight_id),
-            'coverage', CASE WHEN f.min_lat IS NOT NULL THEN jsonb_build_object(
-                'bbox', jsonb_build_array(f.min_lon, f.min_lat, f.max_lon, f.max_lat),
-                'bbox_area_m2', round(ST_Area(ST_MakeEnvelope(f.min_lon, f.min_lat, f.max_lon, f.max_lat, 4326)::geography)::numeric, 1)) END)
+                WHERE r.site_id = f.site_id AND r.flight_id = f.flight_id) AS defects,
+            f.min_lat, f.min_lon, f.max_lat, f.max_lon,
+            ST_Area(ST_MakeEnvelope(f.min_lon, f.min_lat, f.max_lon, f.max_lat, 4326)::geography) AS bbox_area_m2
          FROM flights f
          WHERE f.site_id = $1 AND ($2::text IS NULL OR f.uav_id = $2)
          ORDER BY f.last_report_at DESC, f.flight_id",
@@ -97,23 +162,58 @@ pub async fn flights(
     .bind(uav)
     .fetch_all(pool)
     .await
-    .doing("listing flights")
+    .doing("listing flights")?
+    .iter()
+    .map(|r| {
+        let bbox: [Option<f64>; 4] = [r.get("min_lon"), r.get("min_lat"), r.get("max_lon"), r.get("max_lat")];
+        Flight {
+            coverage: match (bbox, r.get::<Option<f64>, _>("bbox_area_m2")) {
+                ([Some(w), Some(s), Some(e), Some(n)], Some(area)) => Some(FlightCoverage {
+                    bbox: [w, s, e, n],
+                    bbox_area_m2: round_to(area, 1),
+                }),
+                _ => None,
+            },
+            defects: r.get("defects"),
+            detections: r.get::<i32, _>("detections") as i64,
+            first_report_at: r.get("first_report_at"),
+            flight_id: r.get("flight_id"),
+            last_report_at: r.get("last_report_at"),
+            reports: r.get::<i32, _>("reports") as i64,
+            uav: r.get("uav_id"),
+        }
+    })
+    .collect())
 }
 
 /// A site's UAVs with what each sent.
-pub async fn uavs(pool: &PgPool, site_id: &str) -> Result<Vec<Value>, StoreError> {
-    sqlx::query_scalar(
-        "SELECT jsonb_build_object('uav', u.uav_id, 'model', u.model, 'registered_at', u.created_at,
-            'flights', (SELECT count(*) FROM flights f WHERE f.site_id = u.site_id AND f.uav_id = u.uav_id),
-            'reports', COALESCE((SELECT sum(f.reports) FROM flights f WHERE f.site_id = u.site_id AND f.uav_id = u.uav_id), 0),
-            'detections', COALESCE((SELECT sum(f.detections) FROM flights f WHERE f.site_id = u.site_id AND f.uav_id = u.uav_id), 0),
-            'last_report_at', (SELECT max(r.received_at) FROM reports r WHERE r.site_id = u.site_id AND r.uav_id = u.uav_id))
+pub async fn uavs(pool: &PgPool, site_id: &str) -> Result<Vec<Uav>, StoreError> {
+    Ok(sqlx::query(
+        "SELECT u.uav_id, u.model, u.created_at,
+            (SELECT count(*) FROM flights f WHERE f.site_id = u.site_id AND f.uav_id = u.uav_id) AS flights,
+            COALESCE((SELECT sum(f.reports) FROM flights f WHERE f.site_id = u.site_id AND f.uav_id = u.uav_id), 0)::int8
+                AS reports,
+            COALESCE((SELECT sum(f.detections) FROM flights f WHERE f.site_id = u.site_id AND f.uav_id = u.uav_id), 0)::int8
+                AS detections,
+            (SELECT max(r.received_at) FROM reports r WHERE r.site_id = u.site_id AND r.uav_id = u.uav_id)
+                AS last_report_at
          FROM uavs u WHERE u.site_id = $1 ORDER BY u.uav_id",
     )
     .bind(site_id)
     .fetch_all(pool)
     .await
-    .doing("listing UAVs")
+    .doing("listing UAVs")?
+    .iter()
+    .map(|r| Uav {
+        detections: r.get("detections"),
+        flights: r.get("flights"),
+        last_report_at: r.get("last_report_at"),
+        model: r.get("model"),
+        registered_at: r.get("created_at"),
+        reports: r.get("reports"),
+        uav: r.get("uav_id"),
+    })
+    .collect())
 }
 
 /// Events after `after_seq`, oldest first, at most `limit`. For `merged` events (which name

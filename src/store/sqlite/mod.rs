@@ -53,13 +53,6 @@ fn time(v: i64) -> DateTime<Utc> {
     DateTime::from_timestamp_micros(v).unwrap_or_default()
 }
 
-/// A stored time as the API writes times (RFC 3339, `+00:00`, as PostgreSQL's JSON does).
-fn time_json(v: Option<i64>) -> Value {
-    v.map_or(Value::Null, |v| {
-        json!(time(v).to_rfc3339_opts(chrono::SecondsFormat::AutoSi, false))
-    })
-}
-
 fn now_us() -> i64 {
     us(Utc::now())
 }
@@ -309,19 +302,19 @@ impl Store for SqliteStore {
         ingest::report_status(self, uav_id, report_id).await
     }
 
-    async fn site_detail(&self, site_id: &str) -> Result<Option<Value>, StoreError> {
+    async fn site_detail(&self, site_id: &str) -> Result<Option<SiteDetail>, StoreError> {
         sites::site_detail(self, site_id).await
     }
 
-    async fn list_sites(&self, only: Option<&[String]>) -> Result<Vec<Value>, StoreError> {
+    async fn list_sites(&self, only: Option<&[String]>) -> Result<Vec<SiteItem>, StoreError> {
         sites::list_sites(self, only).await
     }
 
-    async fn flights(&self, site_id: &str, uav: Option<&str>) -> Result<Vec<Value>, StoreError> {
+    async fn flights(&self, site_id: &str, uav: Option<&str>) -> Result<Vec<Flight>, StoreError> {
         sites::flights(self, site_id, uav).await
     }
 
-    async fn uavs(&self, site_id: &str) -> Result<Vec<Value>, StoreError> {
+    async fn uavs(&self, site_id: &str) -> Result<Vec<Uav>, StoreError> {
         sites::uavs(self, site_id).await
     }
 
@@ -355,7 +348,7 @@ impl Store for SqliteStore {
         &self,
         site_id: &str,
         defect_id: &str,
-    ) -> Result<Option<(String, Result<Value, String>)>, StoreError> {
+    ) -> Result<Option<(String, Result<DefectDetail, String>)>, StoreError> {
         serving::defect_detail(self, site_id, defect_id).await
     }
 
@@ -482,9 +475,5 @@ mod tests {
             .unwrap()
             .with_timezone(&Utc);
         assert_eq!(time(us(t)), t);
-        assert_eq!(
-            time_json(Some(us(t))),
-            json!("2026-12-13T10:00:00.123456+00:00")
-        );
     }
 }

@@ -28,30 +28,40 @@ fn sort_columns(sort: SortKey) -> &'static [&'static str] {
 /// [`SortKey::key_types`].
 const SORT_VALUES: [&str; 3] = ["sort_value_0", "sort_value_1", "sort_value_2"];
 
-/// A defect row as the API's JSON (the same fields as PostGIS's `DEFECT_JSON`).
-pub(super) fn defect_json(r: &SqliteRow) -> Value {
-    let coa: i64 = r.get("coa");
-    json!({
-        "defect_id": r.get::<String, _>("defect_id"), "site_id": r.get::<String, _>("site_id"),
-        "class": r.get::<String, _>("class"), "label": r.get::<String, _>("label"),
-        "class_histogram": json_col(r.get("class_histogram")),
-        "severity": severity_name(coa as i16), "coa": coa,
-        "conf_max": r.get::<f64, _>("conf_max"), "conf_mean": r.get::<f64, _>("conf_mean"),
-        "temp_peak_c": r.get::<Option<f64>, _>("temp_peak_c"),
-        "delta_t_k": r.get::<Option<f64>, _>("delta_t_k"),
-        "centroid_wgs84": [r.get::<f64, _>("lat"), r.get::<f64, _>("lon")],
-        "area_m2": r.get::<f64, _>("area_m2"),
-        "power_loss_fraction": r.get::<f64, _>("power_loss_fraction"),
-        "observations": r.get::<i64, _>("observation_count"),
-        "flights": r.get::<i64, _>("flight_count"), "uavs": r.get::<i64, _>("uav_count"),
-        "first_seen": time_json(r.get("first_seen")), "last_seen": time_json(r.get("last_seen")),
-        "status": r.get::<String, _>("status"), "media": json_col(r.get("media")),
-        "evidence": {"state": r.get::<String, _>("evidence_state"),
-                     "p_real": r.get::<Option<f64>, _>("p_real"),
-                     "flights_seen": r.get::<i64, _>("flight_count"),
-                     "flights_covering": r.get::<i64, _>("flights_covering")},
-        "updated_at": time_json(r.get("updated_at")),
-    })
+/// A defect's row ([`DEFECT_COLUMNS`]) as its answer.
+pub(super) fn defect_from_row(r: &SqliteRow) -> Defect {
+    let coa = r.get::<i64, _>("coa") as i16;
+    let flights: i64 = r.get("flight_count");
+    Defect {
+        area_m2: r.get("area_m2"),
+        centroid_wgs84: [r.get("lat"), r.get("lon")],
+        class: r.get("class"),
+        class_histogram: json_col(r.get("class_histogram")),
+        coa,
+        conf_max: r.get("conf_max"),
+        conf_mean: r.get("conf_mean"),
+        defect_id: r.get("defect_id"),
+        delta_t_k: r.get("delta_t_k"),
+        evidence: DefectEvidence {
+            flights_covering: r.get("flights_covering"),
+            flights_seen: flights,
+            p_real: r.get("p_real"),
+            state: r.get("evidence_state"),
+        },
+        first_seen: time(r.get("first_seen")),
+        flights,
+        label: r.get("label"),
+        last_seen: time(r.get("last_seen")),
+        media: Some(json_col(r.get("media"))).filter(|m| !m.is_null()),
+        observations: r.get("observation_count"),
+        power_loss_fraction: r.get("power_loss_fraction"),
+        severity: severity_name(coa),
+        site_id: r.get("site_id"),
+        status: r.get("status"),
+        temp_peak_c: r.get("temp_peak_c"),
+        uavs: r.get("uav_count"),
+        updated_at: time(r.get("updated_at")),
+    }
 }
 
 /// A defect row as a summary, with `status` and `site_id` attributes (for the exports).
@@ -233,7 +243,7 @@ pub(super) async fn list_defects(
                 KeyType::Num => KeyValue::Num(row.get(name)),
             })
             .collect();
-        (defect_json(row), values, row.get("defect_id"))
+        (defect_from_row(row), values, row.get("defect_id"))
     }))
 }
 
@@ -258,7 +268,7 @@ pub(super) async fn defect_detail(
     store: &SqliteStore,
     site_id: &str,
     defect_id: &str,
-) -> Result<Option<(String, Result<Value, String>)>, StoreError> {
+) -> Result<Option<(String, Result<DefectDetail, String>)>, StoreError> {
     let q = format!(
         "SELECT {DEFECT_COLUMNS}, d.merged_into FROM defects d WHERE d.site_id = ?1 AND d.defect_id = ?2"
     );
@@ -275,9 +285,7 @@ pub(super) async fn defect_detail(
     if let Some(survivor) = r.get::<Option<String>, _>("merged_into") {
         return Ok(Some((site, Err(survivor))));
     }
-    let mut detail = defect_json(&r);
-    detail["polygon"] = geojson_polygon(&parse_polygon_wkt(&r.get::<String, _>("polygon")));
-    let obs: Vec<Value> = sqlx::query(
+    let observation_list = sqlx::query(
         "SELECT o.uav_id, o.report_id, o.flight_id, o.detection_id, o.class, o.label, o.conf, o.temp_c,
                 o.lat, o.lon, o.captured_at, o.media, m.module_id
          FROM observations o
@@ -290,17 +298,22 @@ pub(super) async fn defect_detail(
     .await
     .doing("reading a defect's observations")?
     .iter()
-    .map(|o| {
-        json!({"uav": o.get::<String, _>(0), "report_id": o.get::<String, _>(1),
-               "flight_id": o.get::<Option<String>, _>(2), "detection_id": o.get::<String, _>(3),
-               "class": o.get::<String, _>(4), "label": o.get::<String, _>(5), "conf": o.get::<f64, _>(6),
-               "temp_c": o.get::<Option<f64>, _>(7),
-               "centroid_wgs84": [o.get::<f64, _>(8), o.get::<f64, _>(9)],
-               "captured_utc": time_json(o.get(10)), "media": json_col(o.get(11)),
-               "module_id": o.get::<Option<String>, _>(12)})
+    .map(|o| DefectSighting {
+        captured_utc: time(o.get("captured_at")),
+        centroid_wgs84: [o.get("lat"), o.get("lon")],
+        class: o.get("class"),
+        conf: o.get("conf"),
+        detection_id: o.get("detection_id"),
+        flight_id: o.get("flight_id"),
+        label: o.get("label"),
+        media: Some(json_col(o.get("media"))).filter(|m| !m.is_null()),
+        module_id: o.get("module_id"),
+        report_id: o.get("report_id"),
+        temp_c: o.get("temp_c"),
+        uav: o.get("uav_id"),
     })
     .collect();
-    let merges: Vec<Value> = sqlx::query(
+    let merged_from = sqlx::query(
         "SELECT from_defect, merged_at, reason, report_id FROM defect_merges
          WHERE site_id = ?1 AND into_defect = ?2 ORDER BY merged_at",
     )
@@ -310,12 +323,14 @@ pub(super) async fn defect_detail(
     .await
     .doing("reading a defect's merges")?
     .iter()
-    .map(|m| {
-        json!({"from": m.get::<String, _>(0), "merged_at": time_json(m.get(1)),
-               "reason": m.get::<String, _>(2), "report_id": m.get::<Option<String>, _>(3)})
+    .map(|m| DefectMerge {
+        from: m.get("from_defect"),
+        merged_at: time(m.get("merged_at")),
+        reason: m.get("reason"),
+        report_id: m.get("report_id"),
     })
     .collect();
-    let history: Vec<Value> = sqlx::query(
+    let status_history = sqlx::query(
         "SELECT at, actor, token_id, from_status, to_status, comment, report_id
          FROM defect_status_changes WHERE site_id = ?1 AND defect_id = ?2 ORDER BY change_seq",
     )
@@ -325,17 +340,26 @@ pub(super) async fn defect_detail(
     .await
     .doing("reading a defect's status history")?
     .iter()
-    .map(|h| {
-        json!({"at": time_json(h.get(0)), "by": h.get::<String, _>(1),
-               "token_id": h.get::<Option<String>, _>(2), "from": h.get::<String, _>(3),
-               "to": h.get::<String, _>(4), "comment": h.get::<Option<String>, _>(5),
-               "report_id": h.get::<Option<String>, _>(6)})
+    .map(|h| StatusHistoryEntry {
+        at: time(h.get("at")),
+        by: h.get("actor"),
+        comment: h.get("comment"),
+        from: h.get("from_status"),
+        report_id: h.get("report_id"),
+        to: h.get("to_status"),
+        token_id: h.get("token_id"),
     })
     .collect();
-    detail["observation_list"] = Value::Array(obs);
-    detail["merged_from"] = Value::Array(merges);
-    detail["status_history"] = Value::Array(history);
-    Ok(Some((site, Ok(detail))))
+    Ok(Some((
+        site,
+        Ok(DefectDetail {
+            defect: defect_from_row(&r),
+            merged_from,
+            observation_list,
+            polygon: geojson_polygon(&parse_polygon_wkt(&r.get::<String, _>("polygon"))),
+            status_history,
+        }),
+    )))
 }
 
 pub(super) async fn sites_of(
@@ -468,7 +492,7 @@ pub(super) async fn defect_state(
     conn: &mut SqliteConnection,
     site_id: &str,
     defect_id: &str,
-) -> Result<Value, StoreError> {
+) -> Result<Defect, StoreError> {
     let q =
         format!("SELECT {DEFECT_COLUMNS} FROM defects d WHERE d.site_id = ?1 AND d.defect_id = ?2");
     let r = sqlx::query(sqlx::AssertSqlSafe(q))
@@ -477,5 +501,5 @@ pub(super) async fn defect_state(
         .fetch_one(&mut *conn)
         .await
         .doing("reading the defect")?;
-    Ok(defect_json(&r))
+    Ok(defect_from_row(&r))
 }

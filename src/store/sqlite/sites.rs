@@ -14,7 +14,7 @@ pub(super) async fn counts(
     pool: &SqlitePool,
     sql: &'static str,
     site_id: &str,
-) -> Result<Map<String, Value>, StoreError> {
+) -> Result<BTreeMap<String, i64>, StoreError> {
     let rows = sqlx::query(sql)
         .bind(site_id)
         .fetch_all(pool)
@@ -22,14 +22,8 @@ pub(super) async fn counts(
         .doing("counting a site's defects")?;
     Ok(rows
         .iter()
-        .map(|r| (r.get::<String, _>(0), json!(r.get::<i64, _>(1))))
+        .map(|r| (r.get::<String, _>(0), r.get::<i64, _>(1)))
         .collect())
-}
-
-/// Round to `digits` decimals, as the PostGIS store's `round(…::numeric, digits)`.
-pub(super) fn round_to(x: f64, digits: i32) -> f64 {
-    let k = 10f64.powi(digits);
-    (x * k).round() / k
 }
 
 pub(super) async fn create_site(
@@ -121,7 +115,7 @@ pub(super) async fn sites_with_defect_id_scheme_below(
 pub(super) async fn site_detail(
     store: &SqliteStore,
     site_id: &str,
-) -> Result<Option<Value>, StoreError> {
+) -> Result<Option<SiteDetail>, StoreError> {
     let q = format!(
         "SELECT s.site_id, s.name, s.eps_m, s.min_pts, s.consolidation, s.coa2_delta_t_k, s.coa3_delta_t_k,
             s.module_power_w, s.created_at, s.consolidation_seq, s.observation_count, s.alarm_seq,
@@ -159,36 +153,54 @@ pub(super) async fn site_detail(
     .await?;
     let by_severity = counts(
         &store.pool,
-        "SELECT CASE d.coa WHEN 1 THEN 'none' WHEN 2 THEN 'thermal' ELSE 'safety' END, count(*)
+        "SELECT CAST(d.coa AS TEXT), count(*)
          FROM defects d WHERE d.site_id = ?1
            AND d.merged_into IS NULL AND d.status IN ('open', 'acknowledged', 'dispatched')
-           AND d.evidence_state <> 'transient' GROUP BY 1",
+           AND d.evidence_state <> 'transient' GROUP BY d.coa",
         site_id,
     )
     .await?;
+    let mut open_by_severity = BTreeMap::new();
+    for (coa, n) in by_severity {
+        let name = severity_name(coa.parse().unwrap_or(3));
+        *open_by_severity.entry(name.to_string()).or_insert(0) += n;
+    }
     let power_w: f64 = r.get(7);
     let loss: f64 = r.get(18);
-    Ok(Some(json!({
-        "site_id": r.get::<String, _>(0), "name": r.get::<String, _>(1),
-        "settings": {"eps_m": r.get::<f64, _>(2), "min_pts": r.get::<i64, _>(3),
-            "consolidation": r.get::<String, _>(4), "split": r.get::<String, _>(19),
-            "pos_sigma_m": r.get::<f64, _>(20), "coa2_delta_t_k": r.get::<f64, _>(5),
-            "coa3_delta_t_k": r.get::<f64, _>(6), "module_power_w": power_w},
-        "created_at": time_json(r.get(8)),
-        "reports": r.get::<i64, _>(9), "observations": r.get::<i64, _>(10),
-        "last_alarm_seq": r.get::<i64, _>(11),
-        "modules": r.get::<i64, _>(12), "uavs": r.get::<i64, _>(13), "flights": r.get::<i64, _>(14),
-        "last_report_at": time_json(r.get(15)),
-        "defects": r.get::<i64, _>(16), "open_defects": r.get::<i64, _>(17),
-        "by_status": by_status, "open_by_class": by_class, "open_by_severity": by_severity,
-        "estimated_affected_kw": round_to(loss * power_w / 1000.0, 3),
-    })))
+    Ok(Some(SiteDetail {
+        by_status,
+        created_at: time(r.get(8)),
+        defects: r.get(16),
+        estimated_affected_kw: round_to(loss * power_w / 1000.0, 3),
+        flights: r.get(14),
+        last_alarm_seq: r.get(11),
+        last_report_at: r.get::<Option<i64>, _>(15).map(time),
+        modules: r.get(12),
+        name: r.get(1),
+        observations: r.get(10),
+        open_by_class: by_class,
+        open_by_severity,
+        open_defects: r.get(17),
+        reports: r.get(9),
+        settings: SiteSettings {
+            coa2_delta_t_k: r.get(5),
+            coa3_delta_t_k: r.get(6),
+            consolidation: r.get(4),
+            eps_m: r.get(2),
+            min_pts: r.get(3),
+            module_power_w: power_w,
+            pos_sigma_m: r.get(20),
+            split: r.get(19),
+        },
+        site_id: r.get(0),
+        uavs: r.get(13),
+    }))
 }
 
 pub(super) async fn list_sites(
     store: &SqliteStore,
     only: Option<&[String]>,
-) -> Result<Vec<Value>, StoreError> {
+) -> Result<Vec<SiteItem>, StoreError> {
     let q = format!(
         "SELECT s.site_id, s.name, s.consolidation_seq,
             (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}),
@@ -203,12 +215,7 @@ pub(super) async fn list_sites(
         .doing("listing sites")?;
     Ok(rows
         .iter()
-        .map(|r| {
-            let id: String = r.get(0);
-            json!({"site_id": id, "name": r.get::<String, _>(1), "reports": r.get::<i64, _>(2),
-                   "open_defects": r.get::<i64, _>(3), "open_safety_defects": r.get::<i64, _>(4),
-                   "url": format!("/api/v1/sites/{id}")})
-        })
+        .map(|r| site_item(r.get(0), r.get(1), r.get(2), r.get(3), r.get(4)))
         .collect())
 }
 
@@ -216,7 +223,7 @@ pub(super) async fn flights(
     store: &SqliteStore,
     site_id: &str,
     uav: Option<&str>,
-) -> Result<Vec<Value>, StoreError> {
+) -> Result<Vec<Flight>, StoreError> {
     let rows = sqlx::query(
         "SELECT f.flight_id, f.uav_id, f.first_report_at, f.last_report_at, f.reports, f.detections,
             (SELECT count(DISTINCT o.defect_id) FROM reports r JOIN observations o
@@ -244,20 +251,28 @@ pub(super) async fn flights(
                         LatLon::new(n, e),
                         LatLon::new(n, w),
                     ];
-                    json!({"bbox": [w, s, e, n],
-                           "bbox_area_m2": round_to(pvfleet_core::geodesy::polygon_area_m2(&ring), 1)})
+                    Some(FlightCoverage {
+                        bbox: [w, s, e, n],
+                        bbox_area_m2: round_to(pvfleet_core::geodesy::polygon_area_m2(&ring), 1),
+                    })
                 }
-                _ => Value::Null,
+                _ => None,
             };
-            json!({"flight_id": r.get::<String, _>(0), "uav": r.get::<String, _>(1),
-                   "first_report_at": time_json(r.get(2)), "last_report_at": time_json(r.get(3)),
-                   "reports": r.get::<i64, _>(4), "detections": r.get::<i64, _>(5),
-                   "defects": r.get::<i64, _>(6), "coverage": coverage})
+            Flight {
+                coverage,
+                defects: r.get(6),
+                detections: r.get(5),
+                first_report_at: time(r.get(2)),
+                flight_id: r.get(0),
+                last_report_at: time(r.get(3)),
+                reports: r.get(4),
+                uav: r.get(1),
+            }
         })
         .collect())
 }
 
-pub(super) async fn uavs(store: &SqliteStore, site_id: &str) -> Result<Vec<Value>, StoreError> {
+pub(super) async fn uavs(store: &SqliteStore, site_id: &str) -> Result<Vec<Uav>, StoreError> {
     let rows = sqlx::query(
         "SELECT u.uav_id, u.model, u.created_at,
             (SELECT count(*) FROM flights f WHERE f.site_id = u.site_id AND f.uav_id = u.uav_id),
@@ -272,11 +287,14 @@ pub(super) async fn uavs(store: &SqliteStore, site_id: &str) -> Result<Vec<Value
     .doing("listing UAVs")?;
     Ok(rows
         .iter()
-        .map(|r| {
-            json!({"uav": r.get::<String, _>(0), "model": r.get::<Option<String>, _>(1),
-                   "registered_at": time_json(r.get(2)), "flights": r.get::<i64, _>(3),
-                   "reports": r.get::<i64, _>(4), "detections": r.get::<i64, _>(5),
-                   "last_report_at": time_json(r.get(6))})
+        .map(|r| Uav {
+            detections: r.get(5),
+            flights: r.get(3),
+            last_report_at: r.get::<Option<i64>, _>(6).map(time),
+            model: r.get(1),
+            registered_at: time(r.get(2)),
+            reports: r.get(4),
+            uav: r.get(0),
         })
         .collect())
 }
@@ -368,18 +386,11 @@ pub(super) async fn scada_summary(
         open_none: r.get(2),
         open_thermal: r.get(3),
         open_safety: r.get(4),
-        open_by_class: by_class
-            .into_iter()
-            .map(|(k, v)| (k, v.as_i64().unwrap_or(0)))
-            .collect(),
+        open_by_class: by_class.into_iter().collect(),
         highest_temp_c: r.get(5),
         highest_delta_t_k: r.get(6),
         affected_kw: round_to(r.get(7), 3),
-        by_evidence: evidence_counts(
-            by_evidence
-                .into_iter()
-                .map(|(k, v)| (k, v.as_i64().unwrap_or(0))),
-        ),
+        by_evidence: evidence_counts(by_evidence.into_iter()),
         last_update: r.get::<Option<i64>, _>(8).map(time),
         heartbeat: Utc::now().timestamp(),
     }))

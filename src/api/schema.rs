@@ -1,0 +1,241 @@
+//! The API's own answer types, beside the store's ([`crate::store::Defect`] and its
+//! detail): each handler answers with one of these, and `openapi.rs` describes the same
+//! types, so an answer and its description cannot drift. Fields are in alphabetical order,
+//! the order of the answers when they were built as JSON maps.
+
+use crate::store::Defect;
+use serde::Serialize;
+use utoipa::openapi::path::{Parameter, ParameterBuilder, ParameterIn};
+use utoipa::openapi::schema::{KnownFormat, ObjectBuilder, SchemaFormat, Type};
+use utoipa::openapi::Required;
+use utoipa::{IntoParams, ToSchema};
+
+/// The query parameter that carries a token for clients that send no headers (Google
+/// Earth): the exports and the map read it, and OpenAPI names it.
+pub const ACCESS_TOKEN_PARAM: &str = "access_token";
+
+/// The defect filters of the list, the exports, the network link and the map, described
+/// from the table the parser reads ([`super::defects::FILTER_PARAMS`]): the description
+/// lists exactly what is accepted.
+pub struct DefectFilters;
+
+impl IntoParams for DefectFilters {
+    fn into_params(_: impl Fn() -> Option<ParameterIn>) -> Vec<Parameter> {
+        super::defects::FILTER_PARAMS
+            .iter()
+            .map(|f| {
+                let schema = if f.number {
+                    ObjectBuilder::new()
+                        .schema_type(Type::Number)
+                        .format(Some(SchemaFormat::KnownFormat(KnownFormat::Double)))
+                } else {
+                    ObjectBuilder::new().schema_type(Type::String)
+                };
+                query_param(f.name, f.description, schema)
+            })
+            .collect()
+    }
+}
+
+/// The token as a query parameter ([`ACCESS_TOKEN_PARAM`]).
+pub struct QueryToken;
+
+impl IntoParams for QueryToken {
+    fn into_params(_: impl Fn() -> Option<ParameterIn>) -> Vec<Parameter> {
+        vec![query_param(
+            ACCESS_TOKEN_PARAM,
+            "The token, when no Authorization header can be sent",
+            ObjectBuilder::new().schema_type(Type::String),
+        )]
+    }
+}
+
+fn query_param(name: &str, description: &str, schema: ObjectBuilder) -> Parameter {
+    ParameterBuilder::new()
+        .name(name)
+        .parameter_in(ParameterIn::Query)
+        .description(Some(description))
+        .required(Required::False)
+        .schema(Some(schema.build()))
+        .build()
+}
+
+/// One page of the defect list.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct DefectPage {
+    /// The defects of this page.
+    pub defects: Vec<Defect>,
+    /// The page size used (1–1000).
+    pub limit: i64,
+    /// The next page's path, filters kept; null on the last.
+    pub next: Option<String>,
+    /// Pass as `cursor` for the next page; null on the last.
+    pub next_cursor: Option<String>,
+    /// The site.
+    pub site_id: String,
+    /// The order used.
+    #[schema(example = "-last_seen")]
+    pub sort: String,
+}
+
+/// A merged-away defect: follow `Location` to the survivor.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct MergedRedirect {
+    /// The id asked for.
+    pub defect_id: String,
+    /// The defect it was merged into.
+    pub merged_into: String,
+}
+
+/// The sites a token may read.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct SiteList {
+    /// The sites, by id.
+    pub sites: Vec<crate::store::SiteItem>,
+}
+
+/// A site's flights, newest first.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct FlightList {
+    /// The flights.
+    pub flights: Vec<crate::store::Flight>,
+    /// The site.
+    pub site_id: String,
+}
+
+/// A site's UAVs.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct UavList {
+    /// The site.
+    pub site_id: String,
+    /// The UAVs, by id.
+    pub uavs: Vec<crate::store::Uav>,
+}
+
+/// One poll of the alarm journal.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct AlarmPage {
+    /// The `after_seq` asked for.
+    pub after_seq: i64,
+    /// The events after it, oldest first.
+    pub events: Vec<crate::store::AlarmEvent>,
+    /// Pass as `after_seq` next time.
+    pub last_seq: i64,
+    /// True when `limit` events came back: ask again at once.
+    pub more: bool,
+    /// The site.
+    pub site_id: String,
+}
+
+/// Readiness.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Readiness {
+    /// `up`, `down` or `not configured`.
+    pub broker: &'static str,
+    /// `up` or `down`.
+    pub database: &'static str,
+    /// `ready` or `not ready`.
+    pub status: &'static str,
+}
+
+/// Whether a report is stored (a UAV outbox's end-to-end confirmation).
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ReportStatus {
+    /// Its place in the site's consolidation order.
+    pub consolidation_seq: i64,
+    /// When it was stored, RFC 3339.
+    #[serde(serialize_with = "crate::store::rfc3339")]
+    #[schema(value_type = String)]
+    pub received_at: chrono::DateTime<chrono::Utc>,
+    /// The report.
+    pub report_id: String,
+    /// Its site.
+    pub site_id: String,
+    /// `stored`.
+    pub status: &'static str,
+    /// The UAV.
+    pub uav: String,
+}
+
+/// A registered UAV.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct UavRegistered {
+    /// The site.
+    pub site_id: String,
+    /// The UAV.
+    pub uav_id: String,
+}
+
+/// An RFC 9457 problem: every error answer of the API.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Problem {
+    /// What went wrong, for people.
+    pub detail: String,
+    /// For 422: each bad field.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub errors: Option<Vec<ProblemField>>,
+    /// The HTTP status.
+    #[schema(example = 422)]
+    pub status: u16,
+    /// Short summary of the status.
+    #[schema(example = "Invalid request")]
+    pub title: &'static str,
+    /// Always `about:blank`.
+    #[serde(rename = "type")]
+    #[schema(example = "about:blank")]
+    pub kind: &'static str,
+}
+
+/// One bad field of a request or report.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ProblemField {
+    /// Why.
+    #[schema(example = "must be within [0, 1], got 1.5")]
+    pub detail: String,
+    /// JSON pointer into the body, or `/name` of a query parameter.
+    #[schema(example = "/detections/3/conf")]
+    pub pointer: String,
+    /// The kind of problem.
+    #[schema(example = "out_of_range")]
+    pub reason: &'static str,
+}
+
+/// A new site.
+#[derive(Debug, serde::Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct NewSite {
+    /// The site's id.
+    pub site_id: String,
+    /// Its name (default: the id).
+    pub name: Option<String>,
+    /// DBSCAN radius, m (default 1.0).
+    pub eps_m: Option<f64>,
+    /// DBSCAN minimum neighbourhood (default 2).
+    pub min_pts: Option<i32>,
+}
+
+/// A UAV to register.
+#[derive(Debug, serde::Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct NewUav {
+    /// The UAV's id, as its reports name it.
+    pub uav_id: String,
+    /// Its model.
+    pub model: Option<String>,
+}
+
+/// A recluster request (absent: keep).
+#[derive(Debug, Default, serde::Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ReclusterRequest {
+    /// DBSCAN radius, m.
+    pub eps_m: Option<f64>,
+    /// DBSCAN minimum neighbourhood.
+    pub min_pts: Option<i32>,
+    /// `plain` or `module_aware` (how sightings link).
+    pub consolidation: Option<String>,
+    /// `statistical` (split each cluster into the defects it holds; new sites) or `none`.
+    pub split: Option<String>,
+    /// Position error assumed where a report states none, m per axis (default 0.25, RTK).
+    pub pos_sigma_m: Option<f64>,
+}
