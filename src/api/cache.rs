@@ -27,7 +27,7 @@ impl Tag {
 }
 
 /// The tag of answer `what` (e.g. `kml`, `list`) to `query` (without the token) on the
-/// site as it is now; 404 (`no site "…"`, as [`super::sites::require_site`]) when the site
+/// site as it is now; 404 (`no site "…"`, as [`super::query::require_site`]) when the site
 /// does not exist, so the tagged answers need no existence check of their own.
 pub(crate) async fn site_tag(
     state: &AppState,

@@ -223,8 +223,8 @@ pub(crate) async fn authorised_filters(
 ) -> Result<(super::QueryAuth, DefectQuery, super::cache::Tag), ApiError> {
     let auth = principal_or_query_token(state, headers, raw).await?;
     Reader::Dashboard.check(&auth.principal, site_id)?;
-    let q = super::defects::parse_query(auth.rest.as_deref(), false)
-        .map_err(ApiError::InvalidRequest)?;
+    let q =
+        super::query::parse_query(auth.rest.as_deref(), false).map_err(ApiError::InvalidRequest)?;
     let tag = super::cache::site_tag(state, site_id, what, auth.rest.as_deref()).await?;
     Ok((auth, q, tag))
 }
@@ -456,8 +456,8 @@ pub async fn network_link(
         },
     };
     // The filters are checked here, so a bad link fails now, not in Google Earth later.
-    super::defects::parse_query(rest.as_deref(), false).map_err(ApiError::InvalidRequest)?;
-    super::sites::require_site(&state, &site_id).await?;
+    super::query::parse_query(rest.as_deref(), false).map_err(ApiError::InvalidRequest)?;
+    super::query::require_site(&state, &site_id).await?;
     // The document carries its token in a file made for sharing (Google Earth sends no
     // headers): only a token that can do no more than read this one site may go into it.
     let p = &auth.principal;
@@ -471,11 +471,11 @@ pub async fn network_link(
         query.push('&');
     }
     query.push_str("access_token=");
-    query.push_str(&super::defects::encode_component(&auth.token));
+    query.push_str(&super::query::encode_component(&auth.token));
     let href = format!(
         "{}/api/v1/sites/{}/defects.kmz?{query}",
         base_url(&state, &headers, peer.map(|c| c.0 .0.ip())),
-        super::defects::encode_component(&site_id),
+        super::query::encode_component(&site_id),
     );
     let doc = pvfleet_core::export::kml::network_link(
         &format!("{site_id} defects (live)"),

@@ -7,6 +7,7 @@ pub mod export;
 pub mod guard;
 pub mod map;
 pub mod openapi;
+pub mod query;
 pub mod schema;
 pub mod sites;
 
@@ -184,7 +185,7 @@ async fn refuse_nul(req: axum::extract::Request, next: axum::middleware::Next) -
         Some("/path".to_string())
     } else {
         uri.query().and_then(|q| {
-            defects::url_pairs(q)
+            query::url_pairs(q)
                 .into_iter()
                 .find(|(k, v)| k.contains('\0') || v.contains('\0'))
                 .map(|(k, _)| format!("/{}", k.replace('\0', "")))
@@ -254,7 +255,7 @@ async fn principal_or_query_token(
     if headers.contains_key(header::AUTHORIZATION) {
         return Err(ApiError::Unauthorized);
     }
-    let pairs = defects::url_pairs(raw.unwrap_or(""));
+    let pairs = query::url_pairs(raw.unwrap_or(""));
     let token = pairs
         .iter()
         .find(|(k, _)| k == schema::ACCESS_TOKEN_PARAM)
@@ -271,8 +272,8 @@ async fn principal_or_query_token(
         .map(|(k, v)| {
             format!(
                 "{}={}",
-                defects::encode_component(k),
-                defects::encode_component(v)
+                query::encode_component(k),
+                query::encode_component(v)
             )
         })
         .collect();
@@ -289,7 +290,7 @@ pub(crate) fn take_param(
     raw: Option<&str>,
     name: &str,
 ) -> Result<(Option<String>, Option<String>), ApiError> {
-    let pairs = defects::url_pairs(raw.unwrap_or(""));
+    let pairs = query::url_pairs(raw.unwrap_or(""));
     let mut value = None;
     let mut rest = Vec::new();
     for (k, v) in pairs {
@@ -305,8 +306,8 @@ pub(crate) fn take_param(
         } else {
             rest.push(format!(
                 "{}={}",
-                defects::encode_component(&k),
-                defects::encode_component(&v)
+                query::encode_component(&k),
+                query::encode_component(&v)
             ));
         }
     }

@@ -15,13 +15,13 @@ use utoipa::{IntoParams, ToSchema};
 pub const ACCESS_TOKEN_PARAM: &str = "access_token";
 
 /// The defect filters of the list, the exports, the network link and the map, described
-/// from the table the parser reads ([`super::defects::FILTER_PARAMS`]): the description
+/// from the table the parser reads ([`FILTER_PARAMS`]): the description
 /// lists exactly what is accepted.
 pub struct DefectFilters;
 
 impl IntoParams for DefectFilters {
     fn into_params(_: impl Fn() -> Option<ParameterIn>) -> Vec<Parameter> {
-        super::defects::FILTER_PARAMS
+        FILTER_PARAMS
             .iter()
             .map(|f| {
                 let schema = if f.number {
@@ -238,4 +238,53 @@ pub struct ReclusterRequest {
     pub split: Option<String>,
     /// Position error assumed where a report states none, m per axis (default 0.25, RTK).
     pub pos_sigma_m: Option<f64>,
+}
+
+/// The query parameters of the list and of the exports (which take no cursor or limit by
+/// default: they stream everything that matches).
+pub const FILTER_PARAMS: [FilterParam; 12] = [
+    FilterParam::text("bbox", "min_lon,min_lat,max_lon,max_lat"),
+    FilterParam::text("class", "Canonical classes, comma-separated"),
+    FilterParam::text(
+        "severity",
+        "none, thermal, safety (or 1, 2, 3), comma-separated",
+    ),
+    FilterParam::text("status", "Statuses, comma-separated"),
+    FilterParam::text(
+        "evidence",
+        "Evidence states (confirmed, probable, unconfirmed, transient), comma-separated",
+    ),
+    FilterParam {
+        name: "min_conf",
+        number: true,
+        description: "Lowest conf_max, [0, 1]",
+    },
+    FilterParam::text("first_seen_after", "RFC 3339"),
+    FilterParam::text("first_seen_before", "RFC 3339"),
+    FilterParam::text("last_seen_after", "RFC 3339"),
+    FilterParam::text("last_seen_before", "RFC 3339"),
+    FilterParam::text("flight", "Seen on this flight"),
+    FilterParam::text("uav", "Seen by this UAV"),
+];
+
+/// One filter of [`FILTER_PARAMS`]: what the parser accepts and what OpenAPI describes
+/// (`schema::DefectFilters` is built from this table).
+#[derive(Debug, Clone, Copy)]
+pub struct FilterParam {
+    /// The query parameter.
+    pub name: &'static str,
+    /// Whether its value is a number (else text).
+    pub number: bool,
+    /// For the API description.
+    pub description: &'static str,
+}
+
+impl FilterParam {
+    const fn text(name: &'static str, description: &'static str) -> Self {
+        FilterParam {
+            name,
+            number: false,
+            description,
+        }
+    }
 }

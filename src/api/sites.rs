@@ -1,6 +1,7 @@
 //! Sites, flights and UAVs for dashboards, and the SCADA polling endpoints (JSON and CSV).
 
 use super::error::ApiError;
+use super::query::{only_params, require_site};
 use super::{principal, Reader};
 use crate::state::AppState;
 use crate::store::Store;
@@ -11,43 +12,6 @@ use axum::Json;
 use pvfleet_core::export::csv::field as csv_field;
 use pvfleet_core::report::ProblemKind;
 use serde_json::Value;
-
-/// 404 unless the site exists.
-pub async fn require_site(state: &AppState, site_id: &str) -> Result<(), ApiError> {
-    if state.store.site_exists(site_id).await? {
-        Ok(())
-    } else {
-        Err(ApiError::NotFound(format!("no site {site_id:?}")))
-    }
-}
-
-/// Rejects every query parameter but `allowed`, naming each stray one.
-fn only_params(raw: Option<&str>, allowed: &[&str]) -> Result<Vec<(String, String)>, ApiError> {
-    let pairs = super::defects::url_pairs(raw.unwrap_or(""));
-    let problems: Vec<_> = pairs
-        .iter()
-        .filter(|(k, _)| !allowed.contains(&k.as_str()))
-        .map(|(k, _)| pvfleet_core::report::Problem {
-            pointer: format!("/{k}"),
-            message: if allowed.is_empty() {
-                "unknown parameter; this endpoint takes none".into()
-            } else {
-                format!(
-                    "unknown parameter; this endpoint takes {}",
-                    allowed.join(", ")
-                )
-            },
-            kind: ProblemKind::OutOfRange,
-        })
-        .collect();
-    if problems.is_empty() {
-        Ok(pairs)
-    } else {
-        Err(ApiError::InvalidRequest(pvfleet_core::report::Rejection {
-            problems,
-        }))
-    }
-}
 
 /// `GET /api/v1/sites`: the sites the token may read.
 #[utoipa::path(
