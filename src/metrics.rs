@@ -46,6 +46,9 @@ pub struct Metrics {
     pub http_request_seconds: Family<Labels, Histogram, fn() -> Histogram>,
     /// 1, labelled with the service's version.
     pub build_info: Family<Labels, Gauge>,
+    /// Open defects by site, severity and evidence state, read from the store at each
+    /// scrape ([`Metrics::set_open_defects`]).
+    pub open_defects: Family<Labels, Gauge>,
 }
 
 impl Default for Metrics {
@@ -66,6 +69,7 @@ impl Default for Metrics {
             working_set_reads: Counter::default(),
             http_request_seconds: Family::new_with_constructor(latency_histogram),
             build_info: Family::default(),
+            open_defects: Family::default(),
             registry: Registry::default(),
         };
         registry.register(
@@ -151,6 +155,11 @@ impl Default for Metrics {
             "1, labelled with the running pvfleet version",
             m.build_info.clone(),
         );
+        registry.register(
+            "open_defects",
+            "Open defects (open, acknowledged, dispatched) by site, severity and evidence state, read from the store at each scrape",
+            m.open_defects.clone(),
+        );
         Metrics { registry, ..m }
     }
 }
@@ -169,6 +178,24 @@ impl Metrics {
                 ("reason".into(), reason.into()),
             ])
             .inc();
+    }
+
+    /// Replaces the open-defect gauge's series with these counts (a combination no longer
+    /// present disappears: a site whose last open defect closed shows no stale series).
+    pub fn set_open_defects(&self, counts: &[crate::store::OpenDefectCount]) {
+        self.open_defects.clear();
+        for c in counts {
+            self.open_defects
+                .get_or_create(&vec![
+                    ("site".to_string(), c.site_id.clone()),
+                    (
+                        "severity".to_string(),
+                        crate::store::severity_name(c.coa).to_string(),
+                    ),
+                    ("evidence".to_string(), c.evidence_state.clone()),
+                ])
+                .set(c.count);
+        }
     }
 
     /// The text exposition.

@@ -394,6 +394,13 @@ async fn metrics(State(state): State<AppState>) -> Response {
     let (observations, bytes) = state.fleets.index_size();
     state.metrics.index_observations.set(observations as i64);
     state.metrics.index_bytes.set(bytes as i64);
+    // Read at each scrape, so the gauge is never behind the store; a store that cannot
+    // answer leaves the last counts (and the scrape still answers: /metrics is how one
+    // sees that the store is down).
+    match state.store.open_defect_counts().await {
+        Ok(counts) => state.metrics.set_open_defects(&counts),
+        Err(e) => tracing::warn!(error = %e, "open defect counts for /metrics"),
+    }
     (
         [(
             header::CONTENT_TYPE,

@@ -197,6 +197,9 @@ impl Store for AnyStore {
     async fn scada_summary(&self, site_id: &str) -> Result<Option<ScadaSummary>, StoreError> {
         each!(self, s => s.scada_summary(site_id).await)
     }
+    async fn open_defect_counts(&self) -> Result<Vec<OpenDefectCount>, StoreError> {
+        each!(self, s => s.open_defect_counts().await)
+    }
     async fn list_defects(&self, site_id: &str, q: &DefectQuery) -> Result<DefectPage, StoreError> {
         each!(self, s => s.list_defects(site_id, q).await)
     }

@@ -154,6 +154,8 @@ pub trait Store: Clone + Send + Sync + 'static {
     ) -> Result<Vec<AlarmEvent>, StoreError>;
     /// The SCADA summary, or `None` for an unknown site.
     async fn scada_summary(&self, site_id: &str) -> Result<Option<ScadaSummary>, StoreError>;
+    /// Every site's open defects counted by CoA and evidence state (for `/metrics`).
+    async fn open_defect_counts(&self) -> Result<Vec<OpenDefectCount>, StoreError>;
 
     /// A page of a site's live defects.
     async fn list_defects(&self, site_id: &str, q: &DefectQuery) -> Result<DefectPage, StoreError>;

@@ -1112,6 +1112,29 @@ pub(crate) fn site_item(
     }
 }
 
+/// How many defects of a site are open (open, acknowledged or dispatched) with one CoA and
+/// one evidence state (`transient` included): the `/metrics` gauge's rows.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OpenDefectCount {
+    /// The site.
+    pub site_id: String,
+    /// The class of abnormality, 1–3.
+    pub coa: i16,
+    /// confirmed, probable, unconfirmed or transient.
+    pub evidence_state: String,
+    /// How many.
+    pub count: i64,
+}
+
+/// The SQL of [`OpenDefectCount`]s, the same in both backends (the partial index
+/// `defects_by_evidence` serves it).
+pub(crate) const OPEN_DEFECT_COUNTS_SQL: &str =
+    "SELECT d.site_id, d.coa, d.evidence_state, count(*) AS n
+     FROM defects d
+     WHERE d.merged_into IS NULL AND d.status IN ('open', 'acknowledged', 'dispatched')
+     GROUP BY d.site_id, d.coa, d.evidence_state
+     ORDER BY d.site_id, d.coa, d.evidence_state";
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -192,3 +192,88 @@ async fn the_shipped_dashboard_reads_only_metrics_the_service_exposes() {
     assert!(names.len() >= 12, "{names:?}");
     app.stop().await;
 }
+
+/// The `pvfleet_open_defects` series of a scrape: (site, severity, evidence) → count.
+fn open_defect_series(scrape: &str) -> std::collections::BTreeMap<(String, String, String), i64> {
+    let mut out = std::collections::BTreeMap::new();
+    for line in scrape
+        .lines()
+        .filter(|l| l.starts_with("pvfleet_open_defects{"))
+    {
+        let (labels, value) = line["pvfleet_open_defects{".len()..]
+            .split_once("} ")
+            .expect("a series line");
+        let label = |name: &str| {
+            let start = labels.find(&format!("{name}=\"")).expect(name) + name.len() + 2;
+            labels[start..start + labels[start..].find('"').unwrap()].to_string()
+        };
+        out.insert(
+            (label("site"), label("severity"), label("evidence")),
+            value.trim().parse().expect("a count"),
+        );
+    }
+    out
+}
+
+async fn open_defects_gauge_follows_the_list(backend: Backend) {
+    let app = spawn_app_on(backend, None, "m", None).await;
+    // Three defects far apart: two hot spots and a soiling patch.
+    let d = |id: &str, class: &str, east: f64| {
+        let p = at(east, 0.0);
+        detection(id, class, 0.9, p.0, p.1)
+    };
+    let r = report(
+        "r1",
+        "S1",
+        "U1",
+        vec![
+            d("a", "hotspot_single", 0.0),
+            d("b", "hotspot_single", 40.0),
+            d("c", "soiling", 80.0),
+        ],
+    );
+    assert_eq!(app.post_report(&app.ingest_u1, &r).await.0, 201);
+    let list = app
+        .get_json("/api/v1/sites/S1/defects?limit=1000", &app.admin)
+        .await;
+    let defects = list["defects"].as_array().unwrap().clone();
+    assert_eq!(defects.len(), 3, "{list}");
+    // What the list says, counted as the gauge counts it.
+    let expect = |defects: &[serde_json::Value]| {
+        let mut m = std::collections::BTreeMap::new();
+        for d in defects {
+            let key = (
+                "S1".to_string(),
+                d["severity"].as_str().unwrap().to_string(),
+                d["evidence"]["state"].as_str().unwrap().to_string(),
+            );
+            *m.entry(key).or_insert(0) += 1;
+        }
+        m
+    };
+    assert_eq!(open_defect_series(&app.metrics().await), expect(&defects));
+    // Resolving one takes it out; the series of a combination with none left goes away.
+    let gone = &defects[0];
+    let path = format!(
+        "/api/v1/sites/S1/defects/{}",
+        gone["defect_id"].as_str().unwrap()
+    );
+    let (s, v) = app
+        .patch(&path, &app.admin, serde_json::json!({"status": "resolved"}))
+        .await;
+    assert_eq!(s, 200, "{v}");
+    assert_eq!(
+        open_defect_series(&app.metrics().await),
+        expect(&defects[1..])
+    );
+}
+
+#[tokio::test]
+async fn the_open_defects_gauge_counts_each_site_s_open_defects_postgis() {
+    open_defects_gauge_follows_the_list(Backend::Postgis).await;
+}
+
+#[tokio::test]
+async fn the_open_defects_gauge_counts_each_site_s_open_defects_sqlite() {
+    open_defects_gauge_follows_the_list(Backend::Sqlite).await;
+}

@@ -232,6 +232,9 @@ impl Store for PgStore {
     async fn scada_summary(&self, site_id: &str) -> Result<Option<ScadaSummary>, StoreError> {
         sites::scada_summary(&self.pool, site_id).await
     }
+    async fn open_defect_counts(&self) -> Result<Vec<OpenDefectCount>, StoreError> {
+        sites::open_defect_counts(self).await
+    }
 
     async fn list_defects(&self, site_id: &str, q: &DefectQuery) -> Result<DefectPage, StoreError> {
         serving::list(&self.pool, site_id, q).await

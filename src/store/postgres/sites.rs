@@ -450,3 +450,20 @@ pub(super) async fn site_extent(
         _ => None,
     })
 }
+
+pub(super) async fn open_defect_counts(
+    store: &PgStore,
+) -> Result<Vec<OpenDefectCount>, StoreError> {
+    Ok(sqlx::query(OPEN_DEFECT_COUNTS_SQL)
+        .fetch_all(&store.pool)
+        .await
+        .doing("counting open defects")?
+        .iter()
+        .map(|r| OpenDefectCount {
+            site_id: r.get("site_id"),
+            coa: r.get("coa"),
+            evidence_state: r.get("evidence_state"),
+            count: r.get("n"),
+        })
+        .collect())
+}

@@ -452,3 +452,20 @@ pub(super) async fn site_extent(
         _ => None,
     })
 }
+
+pub(super) async fn open_defect_counts(
+    store: &SqliteStore,
+) -> Result<Vec<OpenDefectCount>, StoreError> {
+    Ok(sqlx::query(OPEN_DEFECT_COUNTS_SQL)
+        .fetch_all(&store.pool)
+        .await
+        .doing("counting open defects")?
+        .iter()
+        .map(|r| OpenDefectCount {
+            site_id: r.get("site_id"),
+            coa: r.get::<i64, _>("coa") as i16,
+            evidence_state: r.get("evidence_state"),
+            count: r.get("n"),
+        })
+        .collect())
+}
