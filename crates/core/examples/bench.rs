@@ -64,26 +64,7 @@ fn measure<T>(f: impl FnOnce() -> T) -> (T, f64, usize) {
     (out, secs, PEAK.load(Ordering::Relaxed) - base)
 }
 
-struct SplitMix(u64);
-impl SplitMix {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-    fn unit(&mut self) -> f64 {
-        (self.next() >> 11) as f64 / (1u64 << 53) as f64
-    }
-    fn below(&mut self, n: u64) -> u64 {
-        self.next() % n
-    }
-    fn gauss(&mut self) -> f64 {
-        let (u, v) = (self.unit().max(1e-300), self.unit());
-        (-2.0 * u.ln()).sqrt() * (2.0 * std::f64::consts::PI * v).cos()
-    }
-}
+use pvfleet_core::rng::Rng as SplitMix;
 
 /// The synthetic plant's observations: (centroid, class) in shuffled order.
 fn plant(n: usize, seed: u64) -> Vec<(LatLon, DefectClass)> {
@@ -96,9 +77,9 @@ fn plant(n: usize, seed: u64) -> Vec<(LatLon, DefectClass)> {
     let pitch = 1.05;
     let mut out = Vec::with_capacity(n);
     while out.len() < true_obs {
-        let m = rng.below(side * side);
+        let m = rng.below((side * side) as usize) as u64;
         let (cx, cy) = ((m % side) as f64 * pitch, (m / side) as f64 * pitch);
-        let class = DefectClass::ALL[rng.below(12) as usize];
+        let class = DefectClass::ALL[rng.below(12)];
         let sigma = 0.2 + 0.2 * rng.unit();
         for _ in 0..(1 + rng.below(6)) {
             if out.len() == true_obs {
@@ -114,7 +95,7 @@ fn plant(n: usize, seed: u64) -> Vec<(LatLon, DefectClass)> {
         out.push((p, DefectClass::Other));
     }
     for i in (1..out.len()).rev() {
-        let j = rng.below(i as u64 + 1) as usize;
+        let j = rng.below(i + 1);
         out.swap(i, j);
     }
     out

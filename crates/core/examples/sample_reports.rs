@@ -10,18 +10,11 @@
 use pvfleet_core::geodesy::{LatLon, LocalFrame};
 use serde_json::{json, Value};
 
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> f64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-    }
-    fn noise(&mut self, sigma: f64) -> f64 {
-        (self.next() + self.next() + self.next() - 1.5) * 2.0 * sigma
-    }
+use pvfleet_core::rng::Rng;
+
+/// Noise of about `sigma`: the sum of three uniforms, centred.
+fn noise(rng: &mut Rng, sigma: f64) -> f64 {
+    (rng.unit() + rng.unit() + rng.unit() - 1.5) * 2.0 * sigma
 }
 
 fn r7(x: f64) -> f64 {
@@ -101,23 +94,23 @@ fn main() {
             );
             let fragments = if (k + u) % 4 == 0 { 2 } else { 1 };
             for f in 0..fragments {
-                let pos = (x + rng.noise(0.25), y + rng.noise(0.25));
-                let conf = 0.55 + 0.4 * rng.next();
+                let pos = (x + noise(&mut rng, 0.25), y + noise(&mut rng, 0.25));
+                let conf = 0.55 + 0.4 * rng.unit();
                 dets.push(detection(
                     &frame,
                     format!("clu_{k:03}{}", (b'a' + f as u8) as char),
                     label,
                     conf,
-                    temp + rng.noise(2.0),
+                    temp + noise(&mut rng, 2.0),
                     pos,
-                    (0.3 + 0.2 * rng.next(), 0.3 + 0.2 * rng.next()),
+                    (0.3 + 0.2 * rng.unit(), 0.3 + 0.2 * rng.unit()),
                     &format!("{flight}/{k:03}_{f}"),
                     &captured,
                 ));
             }
         }
         // A glare false alarm somewhere different on each flight, and an unknown label.
-        let glare = (8.0 + 11.0 * u as f64, 13.0 + rng.noise(0.5));
+        let glare = (8.0 + 11.0 * u as f64, 13.0 + noise(&mut rng, 0.5));
         dets.push(detection(
             &frame,
             "clu_900a".into(),

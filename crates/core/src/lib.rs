@@ -31,6 +31,7 @@ pub mod layout;
 pub mod merge;
 pub mod neighbourhood;
 pub mod report;
+pub mod rng;
 pub mod split;
 pub mod taxonomy;
 pub mod topic;

@@ -20,6 +20,7 @@ use crate::camera::{intersect, mul_v, transpose, Intrinsics, Plane, Pose};
 use crate::delta_t::ModuleInFrame;
 use crate::palette::{normalise, render, Palette, Span};
 use crate::registration::{homography, register_rgb};
+use pvfleet_core::rng::Rng;
 use pvfleet_core::taxonomy::DefectClass;
 
 /// The classes the model detects, in its output order.
@@ -159,40 +160,17 @@ pub fn map_pixel(from: &Sample, to: &Sample, (u, v): (f64, f64)) -> Option<(f64,
     project(&to.camera, &to.pose, p[1], p[0], (0.0, 0.0))
 }
 
-/// SplitMix64: small, fast and good enough for rendering choices.
-#[derive(Debug, Clone)]
-struct Rng(u64);
-
-impl Rng {
-    fn new(seed: u64, index: u64, stream: u64) -> Rng {
-        let mut r = Rng(seed ^ index.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ stream << 56);
-        r.next();
-        r
-    }
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-    fn unit(&mut self) -> f64 {
-        (self.next() >> 11) as f64 / (1u64 << 53) as f64
-    }
-    fn range(&mut self, (a, b): (f64, f64)) -> f64 {
-        a + (b - a) * self.unit()
-    }
-    fn below(&mut self, n: usize) -> usize {
-        (self.next() % n as u64) as usize
-    }
-    fn chance(&mut self, p: f64) -> bool {
-        self.unit() < p
-    }
+/// The generator of one sample's stream: the seed, the sample and the stream mixed into
+/// SplitMix64's state (each sample's rendering choices are fixed by the seed alone).
+fn seeded(seed: u64, index: u64, stream: u64) -> Rng {
+    let mut r = Rng(seed ^ index.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ stream << 56);
+    r.next_u64();
+    r
 }
 
 /// The split of sample `index`: fixed by the seed.
 pub fn split_of(seed: u64, index: u64) -> Split {
-    let u = Rng::new(seed, index, 7).unit();
+    let u = seeded(seed, index, 7).unit();
     if u < 0.8 {
         Split::Train
     } else if u < 0.9 {
@@ -429,7 +407,7 @@ pub fn reshoot(cfg: &DatasetConfig, index: u64, shot: Reshot) -> Sample {
 }
 
 fn render_view(cfg: &DatasetConfig, index: u64, reshot: Option<Reshot>) -> Sample {
-    let mut rng = Rng::new(cfg.seed, index, 1);
+    let mut rng = seeded(cfg.seed, index, 1);
     let altitude = rng.range(cfg.altitude_m);
     let mut speed = rng.range(cfg.speed_mps);
     let mut pose = Pose::nadir(pvfleet_core::geodesy::LatLon::new(0.0, 0.0), 0.0, altitude);
@@ -480,7 +458,7 @@ fn render_view(cfg: &DatasetConfig, index: u64, reshot: Option<Reshot>) -> Sampl
     let auto_gain = rng.chance(0.7);
     if let Some(shot) = reshot {
         // Every draw above is the scene's; the re-shot's own come from another stream.
-        let mut again = Rng::new(cfg.seed, index, 8 + shot.k);
+        let mut again = seeded(cfg.seed, index, 8 + shot.k);
         glare_at = (again.range((-3.0, 3.0)) + ox, again.range((-2.0, 2.0)) + oy);
         pose.gimbal_pitch_deg = shot.pitch_deg;
         pose.gimbal_yaw_deg = shot.yaw_deg;
@@ -834,7 +812,7 @@ mod tests {
         let c = small();
         let s = sample(&c, 3);
         // Recompute both projections of a ground point the fit did not use.
-        let mut rng = Rng::new(c.seed, 3, 1);
+        let mut rng = seeded(c.seed, 3, 1);
         let altitude = rng.range(c.altitude_m);
         assert!((altitude - s.altitude_m).abs() < 1e-12);
         // The homography maps the RGB frame's centre near the thermal frame's centre (the

@@ -215,33 +215,21 @@ mod tests {
     use crate::camera::tests::nadir;
     use crate::camera::{pixel_to_wgs84, wgs84_to_pixel};
 
-    struct Rng(u64);
-    impl Rng {
-        fn unit(&mut self) -> f64 {
-            self.0 = self
-                .0
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (self.0 >> 11) as f64 / (1u64 << 53) as f64
-        }
-        fn range(&mut self, a: f64, b: f64) -> f64 {
-            a + (b - a) * self.unit()
-        }
-    }
+    use pvfleet_core::rng::Rng;
 
     #[test]
     fn rodrigues_takes_a_onto_b() {
         let mut rng = Rng(3);
         for _ in 0..1000 {
             let a = normalise([
-                rng.range(-1.0, 1.0),
-                rng.range(-1.0, 1.0),
-                rng.range(-1.0, 1.0),
+                rng.range((-1.0, 1.0)),
+                rng.range((-1.0, 1.0)),
+                rng.range((-1.0, 1.0)),
             ]);
             let b = normalise([
-                rng.range(-1.0, 1.0),
-                rng.range(-1.0, 1.0),
-                rng.range(-1.0, 1.0),
+                rng.range((-1.0, 1.0)),
+                rng.range((-1.0, 1.0)),
+                rng.range((-1.0, 1.0)),
             ]);
             let r = rodrigues(a, b);
             let got = mul_v(&r, a);
@@ -268,15 +256,15 @@ mod tests {
         let mut tried = 0;
         for _ in 0..2000 {
             let pose = Pose {
-                roll_deg: rng.range(-8.0, 8.0),
-                pitch_deg: rng.range(-8.0, 8.0),
-                yaw_deg: rng.range(-180.0, 180.0),
-                gimbal_pitch_deg: rng.range(-90.0, -45.0),
-                gimbal_yaw_deg: rng.range(-30.0, 30.0),
-                altitude_agl_m: rng.range(5.0, 30.0),
+                roll_deg: rng.range((-8.0, 8.0)),
+                pitch_deg: rng.range((-8.0, 8.0)),
+                yaw_deg: rng.range((-180.0, 180.0)),
+                gimbal_pitch_deg: rng.range((-90.0, -45.0)),
+                gimbal_yaw_deg: rng.range((-30.0, 30.0)),
+                altitude_agl_m: rng.range((5.0, 30.0)),
                 ..nadir()
             };
-            let (u, v) = (rng.range(0.0, 640.0), rng.range(0.0, 512.0));
+            let (u, v) = (rng.range((0.0, 640.0)), rng.range((0.0, 512.0)));
             let Some(target) = pixel_to_wgs84(&cam, &pose, u, v) else {
                 continue;
             };

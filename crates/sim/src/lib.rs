@@ -18,33 +18,8 @@ pub mod plot;
 use pvfleet_core::geodesy::{destination, LatLon, LocalFrame};
 use pvfleet_core::layout::{Module, ModuleLayout};
 
-/// splitmix64: small, fast, seedable.
-#[derive(Debug, Clone)]
-pub struct Rng(pub u64);
-
-impl Rng {
-    /// Next 64 random bits.
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-    /// Uniform in [0, 1).
-    pub fn unit(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-    }
-    /// Uniform in 0..n.
-    pub fn below(&mut self, n: usize) -> usize {
-        (self.next_u64() % n as u64) as usize
-    }
-    /// Standard normal (Box–Muller).
-    pub fn gauss(&mut self) -> f64 {
-        let (u, v) = (self.unit().max(1e-300), self.unit());
-        (-2.0 * u.ln()).sqrt() * (2.0 * std::f64::consts::PI * v).cos()
-    }
-}
+/// The workspace's seedable generator (SplitMix64).
+pub use pvfleet_core::rng::Rng;
 
 /// A synthetic block of a plant: `rows` rows of tables, each table `tiers` modules high
 /// (north–south, 1.0 m modules with 5 cm gaps) and `cols` modules wide (2.0 m, 2 cm gaps),
