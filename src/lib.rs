@@ -14,9 +14,6 @@ pub mod auth;
 #[cfg(feature = "embedded-broker")]
 pub mod broker;
 pub mod config;
-pub mod consolidate;
-pub mod demo;
-pub mod eval;
 pub mod fleet;
 pub mod http_server;
 pub mod ingest;
@@ -26,13 +23,12 @@ pub mod modbus;
 pub mod mqtt;
 pub mod recluster;
 pub mod severity;
-pub mod simulate;
-pub mod soak;
 pub mod startup;
 pub mod state;
 pub mod store;
 pub mod telemetry;
 pub mod tls;
+pub mod tools;
 
 /// Installs rustls' ring crypto provider for every TLS client in the process (HTTPS in
 /// `simulate`, and in tests); idempotent. Each binary calls it first thing.

@@ -11,9 +11,9 @@ use admin::{SiteCommand, TokenCommand, UavCommand};
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 use pvfleet::config::{Config, Layer};
-use pvfleet::consolidate::ConsolidateArgs;
 use pvfleet::state::AppState;
 use pvfleet::store::{AnyStore, Store};
+use pvfleet::tools::consolidate::ConsolidateArgs;
 use serve::ServeArgs;
 use std::path::PathBuf;
 use std::time::Duration;
@@ -34,7 +34,7 @@ pub enum Command {
     Consolidate(ConsolidateArgs),
     /// Run everything on embedded defaults: the service (SQLite store, embedded MQTT broker)
     /// and a simulated 3-UAV fleet over a 5 MW plant; print the summary, then keep serving.
-    Demo(pvfleet::demo::DemoArgs),
+    Demo(pvfleet::tools::demo::DemoArgs),
     /// Run the ingestion service (HTTP and MQTT) on PostGIS or the embedded SQLite store.
     Serve(ServeArgs),
     /// Print the OpenAPI 3.1 description of the HTTP API (what openapi/openapi.json holds).
@@ -50,14 +50,14 @@ pub enum Command {
         ca_file: Option<std::path::PathBuf>,
     },
     /// Reproduce the paper's evaluations on simulated flights (docs/EVALUATION.md).
-    Eval(pvfleet::eval::EvalArgs),
+    Eval(pvfleet::tools::eval::EvalArgs),
     /// Fly a simulated fleet over a simulated plant and send its reports to a running
     /// service (HTTP and/or MQTT), then score the service's defects against the truth.
-    Simulate(pvfleet::simulate::SimulateArgs),
+    Simulate(pvfleet::tools::simulate::SimulateArgs),
     /// Soak a running service: a simulated fleet at a steady rate for a long time (half
     /// over MQTT), with readers; throughput, latency, errors and the service's memory over
     /// time (docs/RELIABILITY.md).
-    Soak(pvfleet::soak::SoakArgs),
+    Soak(pvfleet::tools::soak::SoakArgs),
     /// Apply the database migrations and check PostGIS, then exit.
     Migrate(DbArgs),
     /// Re-run a site's consolidation (after a settings change) and print what changed.
@@ -150,8 +150,8 @@ pub async fn open_state(db: &DbArgs) -> Result<AppState> {
 pub async fn run(command: Command) -> Result<()> {
     match command {
         // File commands: synchronous, on the runtime's thread (nothing else runs there).
-        Command::Consolidate(args) => pvfleet::consolidate::run(&args),
-        Command::Eval(args) => pvfleet::eval::eval(&args),
+        Command::Consolidate(args) => pvfleet::tools::consolidate::run(&args),
+        Command::Eval(args) => pvfleet::tools::eval::eval(&args),
         Command::Demo(args) => tools::demo(args).await,
         Command::Soak(args) => tools::soak(args).await,
         Command::Simulate(args) => tools::simulate(args).await,

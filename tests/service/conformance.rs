@@ -827,13 +827,13 @@ async fn working_set_behaves(b: Backend) {
     let kept = app(b).await;
     let dropped = spawn_app_tuned(b, |c| c.consolidation_cache_bytes = 0).await;
     for app in [&kept, &dropped] {
-        let args = pvfleet::simulate::SimulateArgs {
+        let args = pvfleet::tools::simulate::SimulateArgs {
             url: format!("http://{}", app.addr),
             token: app.admin.clone(),
             mqtt_url: None,
-            transport: pvfleet::simulate::Transport::Http,
+            transport: pvfleet::tools::simulate::Transport::Http,
             site: "SIM".into(),
-            fleet: pvfleet::eval::FleetArgs {
+            fleet: pvfleet::tools::eval::FleetArgs {
                 modules: 1040,
                 uavs: 2,
                 flights: 3,
@@ -842,7 +842,7 @@ async fn working_set_behaves(b: Backend) {
             no_rtk: false,
             import_layout: true,
         };
-        pvfleet::simulate::simulate(&args).await.unwrap();
+        pvfleet::tools::simulate::simulate(&args).await.unwrap();
     }
     let a = outcome_of(&kept.store, &kept, "SIM").await;
     let d = outcome_of(&dropped.store, &dropped, "SIM").await;

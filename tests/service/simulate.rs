@@ -4,7 +4,7 @@
 
 use crate::broker::Broker;
 use crate::helpers::*;
-use pvfleet::simulate::{simulate, SimulateArgs, Transport};
+use pvfleet::tools::simulate::{simulate, SimulateArgs, Transport};
 
 #[tokio::test]
 async fn a_simulated_fleet_reports_over_both_transports_and_is_consolidated() {
@@ -17,7 +17,7 @@ async fn a_simulated_fleet_reports_over_both_transports_and_is_consolidated() {
         mqtt_url: Some(broker.url()),
         transport: Transport::Both,
         site: "SIM".into(),
-        fleet: pvfleet::eval::FleetArgs {
+        fleet: pvfleet::tools::eval::FleetArgs {
             modules: 1040,
             uavs: 2,
             flights: 1,

@@ -5,7 +5,7 @@
 //! resident memory over time, which must stay flat. Writes a JSON summary, a CSV of 10 s
 //! windows and an SVG plot.
 
-use crate::simulate::Api;
+use crate::tools::simulate::Api;
 use anyhow::{bail, Context};
 use pvfleet_core::dbscan::DbscanParams;
 use pvfleet_sim::flight::{dedup_onboard, fly, reports, Camera, DetectorModel, FlightPlan};

@@ -44,7 +44,7 @@ pub struct SimulateArgs {
     pub site: String,
     /// The plant and fleet (the same as `pvfleet eval` simulates).
     #[command(flatten)]
-    pub fleet: crate::eval::FleetArgs,
+    pub fleet: crate::tools::eval::FleetArgs,
     /// Fly with plain GNSS instead of RTK.
     #[arg(long)]
     pub no_rtk: bool,

@@ -175,12 +175,12 @@ mod tests {
         }
         let args = Cli::parse_from(["eval"]).args;
         let out = run(&args.fleet.config(), &mut |_| {});
-        let doc = include_str!("../docs/EVALUATION.md");
+        let doc = include_str!("../../docs/EVALUATION.md");
         let want = splice(doc, &section(&args, &out.markdown)).unwrap();
         assert!(
             doc == want,
             "docs/EVALUATION.md is stale: run `cargo run --release -- eval --write-docs`"
         );
-        assert_eq!(include_str!("../docs/img/eps-sweep.svg"), out.eps_svg);
+        assert_eq!(include_str!("../../docs/img/eps-sweep.svg"), out.eps_svg);
     }
 }

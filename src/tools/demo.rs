@@ -8,7 +8,7 @@
 use crate::admin::{create_token, TokenRequest};
 use crate::auth::Role;
 use crate::config::{Config, Layer};
-use crate::simulate::{simulate, SimulateArgs, Transport};
+use crate::tools::simulate::{simulate, SimulateArgs, Transport};
 use anyhow::Context;
 use std::net::{SocketAddr, TcpListener};
 use std::path::PathBuf;
@@ -30,7 +30,7 @@ pub struct DemoArgs {
     pub exit: bool,
     /// The plant and fleet.
     #[command(flatten)]
-    pub fleet: crate::eval::FleetArgs,
+    pub fleet: crate::tools::eval::FleetArgs,
 }
 
 /// `addr`, or a free port on its interface when it is taken (said on stderr).
