@@ -129,6 +129,7 @@ impl SiteConsolidation {
 
     /// Writes the queued journal events and commits; the clustering then goes back into the
     /// slot, as far into the site's order as this transaction went.
+    #[tracing::instrument(name = "commit", skip_all, fields(site = %self.site_id))]
     pub async fn commit(mut self) -> Result<(), StoreError> {
         if !self.journal.is_empty() {
             self.tx.journal(&self.site_id, &self.journal).await?;
@@ -150,6 +151,7 @@ impl SiteConsolidation {
     /// sightings, writes observations, merges, moves, the touched defects' summaries and
     /// grades, coverage and evidence, reopens resolved defects seen again, and queues the
     /// journal events. The report row itself is the caller's.
+    #[tracing::instrument(name = "add_report", skip_all)]
     pub async fn add_report(
         &mut self,
         report: &Report,

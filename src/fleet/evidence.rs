@@ -221,6 +221,7 @@ pub struct Refreshed {
 /// Re-assesses these defects (summaries with their accumulators at hand) and the live,
 /// non-transient defects inside `new_coverage`, writes their evidence, and returns what
 /// changed.
+#[tracing::instrument(name = "evidence", skip_all, fields(known = known.len(), coverage = new_coverage.len()))]
 pub async fn refresh(
     tx: &mut impl SiteTx,
     site_id: &str,

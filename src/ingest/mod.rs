@@ -13,6 +13,7 @@ use pvfleet_core::report::{parse_report, Problem, ProblemKind, Rejection, Report
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 use std::time::Instant;
+use tracing::Instrument;
 
 /// How a report arrived.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -180,6 +181,11 @@ fn problem(pointer: &str, kind: ProblemKind, message: String) -> Rejection {
 }
 
 /// Accepts one report body from an authenticated caller.
+///
+/// Runs in an `ingest` span (transport, body size); the site-locked part in a
+/// `consolidate_report` span (site, UAV, report id, detections), so every log line of a report
+/// names it.
+#[tracing::instrument(name = "ingest", skip_all, fields(transport = transport.as_str(), bytes = raw.len()))]
 pub async fn accept_report(
     state: &AppState,
     principal: &Principal,
@@ -284,16 +290,24 @@ async fn accept_inner(
     // caller that lost the answer sends again and gets `duplicate`).
     let task_state = state.clone();
     let raw = raw.to_vec();
-    tokio::spawn(async move { consolidate_report(&task_state, report, &raw, transport).await })
-        .await
-        .map_err(|e| {
-            IngestError::Store(StoreError::Busy(format!(
-                "the consolidation of this report failed: {e}"
-            )))
-        })?
+    tokio::spawn(
+        async move { consolidate_report(&task_state, report, &raw, transport).await }
+            .in_current_span(),
+    )
+    .await
+    .map_err(|e| {
+        IngestError::Store(StoreError::Busy(format!(
+            "the consolidation of this report failed: {e}"
+        )))
+    })?
 }
 
 /// Validated and authorised: the report's consolidation and writes, under the site's lock.
+#[tracing::instrument(
+    name = "consolidate_report",
+    skip_all,
+    fields(site = %report.site_id, uav = %report.uav, report_id = report.report_id.as_deref().unwrap_or(""), detections = report.detections.len())
+)]
 async fn consolidate_report(
     state: &AppState,
     report: Report,
