@@ -630,6 +630,7 @@ impl SortKey {
     /// their SQL, in this order). Missing temperatures and ΔT sort as -1e300, below every
     /// valid value (and finite, so a cursor holds it).
     pub(crate) fn key_types(self) -> &'static [KeyType] {
+        // (The SQL of these values: `sort_columns`, below.)
         match self {
             SortKey::LastSeen | SortKey::FirstSeen => &[KeyType::Time],
             SortKey::TempPeak | SortKey::DeltaT | SortKey::ConfMax => &[KeyType::Num],
@@ -638,6 +639,26 @@ impl SortKey {
         }
     }
 }
+
+impl SortKey {
+    /// The SQL of the sort values before the id, in the order of [`SortKey::key_types`]:
+    /// the same in both backends but for the CoA as a number (`coa_number`, the expression
+    /// each backend's sort index is built on). Missing temperatures and ΔT sort as -1e300.
+    pub(crate) fn sort_columns(self, coa_number: &'static str) -> Vec<&'static str> {
+        match self {
+            SortKey::LastSeen => vec!["d.last_seen"],
+            SortKey::FirstSeen => vec!["d.first_seen"],
+            SortKey::TempPeak => vec!["COALESCE(d.temp_peak_c, -1e300)"],
+            SortKey::DeltaT => vec!["COALESCE(d.delta_t_k, -1e300)"],
+            SortKey::ConfMax => vec!["d.conf_max"],
+            SortKey::Severity => vec![coa_number, "d.last_seen"],
+            SortKey::Id => vec![],
+        }
+    }
+}
+
+/// The names the sort values are selected under, in the order of [`SortKey::key_types`].
+pub(crate) const SORT_VALUES: [&str; 3] = ["sort_value_0", "sort_value_1", "sort_value_2"];
 
 impl Cursor {
     /// The opaque form handed to clients: hex of a small JSON document.

@@ -58,22 +58,12 @@ pub fn defect_from_row(r: &PgRow) -> Defect {
     }
 }
 
-/// The SQL of a sort's values before the id, in the order of [`SortKey::key_types`]
-/// (missing temperatures and ΔT as -1e300).
-fn sort_columns(sort: SortKey) -> &'static [&'static str] {
-    match sort {
-        SortKey::LastSeen => &["d.last_seen"],
-        SortKey::FirstSeen => &["d.first_seen"],
-        SortKey::TempPeak => &["COALESCE(d.temp_peak_c, -1e300)"],
-        SortKey::DeltaT => &["COALESCE(d.delta_t_k, -1e300)"],
-        SortKey::ConfMax => &["d.conf_max"],
-        SortKey::Severity => &["d.coa::float8", "d.last_seen"],
-        SortKey::Id => &[],
-    }
-}
+/// The CoA as a number, as this backend's severity sort index is built on it.
+const COA_NUMBER: &str = "d.coa::float8";
 
-/// The names the sort values are selected under, in the order of [`SortKey::key_types`].
-const SORT_VALUES: [&str; 3] = ["sort_value_0", "sort_value_1", "sort_value_2"];
+fn sort_columns(sort: SortKey) -> Vec<&'static str> {
+    sort.sort_columns(COA_NUMBER)
+}
 
 /// Builds the list's SQL: `select` columns, then the filters, order and limit.
 fn build(site_id: &str, q: &DefectQuery, select: &str) -> QueryBuilder<Postgres> {
@@ -168,7 +158,7 @@ fn build(site_id: &str, q: &DefectQuery, select: &str) -> QueryBuilder<Postgres>
     if let Some(c) = &q.after {
         // Row comparison: everything strictly after the cursor in this order.
         b.push(" AND (");
-        for col in cols {
+        for col in &cols {
             b.push(col).push(", ");
         }
         b.push("d.defect_id) ")
@@ -185,7 +175,7 @@ fn build(site_id: &str, q: &DefectQuery, select: &str) -> QueryBuilder<Postgres>
     }
     let dir = if q.desc { " DESC" } else { " ASC" };
     b.push(" ORDER BY ");
-    for col in cols {
+    for col in &cols {
         b.push(col).push(dir).push(", ");
     }
     b.push("d.defect_id").push(dir);

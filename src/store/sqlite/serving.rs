@@ -10,23 +10,12 @@ pub(super) const DEFECT_COLUMNS: &str = "d.defect_id, d.site_id, d.class, d.labe
     d.flight_count, d.uav_count, d.first_seen, d.last_seen, d.status, d.media, d.updated_at, d.polygon,
     d.evidence_state, d.p_real, max(d.flights_covering, d.flight_count) AS flights_covering";
 
-/// The SQL of a sort's values before the id, in the order of [`SortKey::key_types`]
-/// (times are integer microseconds here; missing temperatures and ΔT as -1e300).
-fn sort_columns(sort: SortKey) -> &'static [&'static str] {
-    match sort {
-        SortKey::LastSeen => &["d.last_seen"],
-        SortKey::FirstSeen => &["d.first_seen"],
-        SortKey::TempPeak => &["COALESCE(d.temp_peak_c, -1e300)"],
-        SortKey::DeltaT => &["COALESCE(d.delta_t_k, -1e300)"],
-        SortKey::ConfMax => &["d.conf_max"],
-        SortKey::Severity => &["CAST(d.coa AS REAL)", "d.last_seen"],
-        SortKey::Id => &[],
-    }
-}
+/// The CoA as a number, as this backend's severity sort index is built on it.
+const COA_NUMBER: &str = "CAST(d.coa AS REAL)";
 
-/// The names the list's sort values are selected under, in the order of
-/// [`SortKey::key_types`].
-const SORT_VALUES: [&str; 3] = ["sort_value_0", "sort_value_1", "sort_value_2"];
+fn sort_columns(sort: SortKey) -> Vec<&'static str> {
+    sort.sort_columns(COA_NUMBER)
+}
 
 /// A defect's row ([`DEFECT_COLUMNS`]) as its answer.
 pub(super) fn defect_from_row(r: &SqliteRow) -> Defect {
@@ -195,8 +184,8 @@ pub(super) fn build_list(site_id: &str, q: &DefectQuery) -> QueryBuilder<Sqlite>
     }
     if let Some(c) = &q.after {
         b.push(" AND (");
-        for col in cols {
-            b.push(*col).push(", ");
+        for col in &cols {
+            b.push(col).push(", ");
         }
         b.push("d.defect_id) ")
             .push(if q.desc { "<" } else { ">" })
@@ -212,8 +201,8 @@ pub(super) fn build_list(site_id: &str, q: &DefectQuery) -> QueryBuilder<Sqlite>
     }
     let dir = if q.desc { " DESC" } else { " ASC" };
     b.push(" ORDER BY ");
-    for col in cols {
-        b.push(*col).push(dir).push(", ");
+    for col in &cols {
+        b.push(col).push(dir).push(", ");
     }
     b.push("d.defect_id").push(dir);
     if let Some(n) = q.limit {
