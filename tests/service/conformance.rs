@@ -878,8 +878,3 @@ async fn working_set_behaves(b: Backend) {
     kept.stop().await;
     dropped.stop().await;
 }
-
-/// A store answer as the JSON the API serves.
-fn json_of<T: serde::Serialize>(answer: T) -> serde_json::Value {
-    serde_json::to_value(answer).expect("a store answer serialises")
-}

@@ -440,8 +440,3 @@ async fn skewed_uav_clocks_lose_nothing_and_the_alarm_journal_keeps_arrival_orde
     .check_and_write("clock-skew");
     app.stop().await;
 }
-
-/// A store answer as the JSON the API serves.
-fn json_of<T: serde::Serialize>(answer: T) -> serde_json::Value {
-    serde_json::to_value(answer).expect("a store answer serialises")
-}

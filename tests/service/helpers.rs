@@ -479,3 +479,8 @@ pub async fn expired_ingest_token(store: &impl Store) -> String {
         .unwrap();
     t.token
 }
+
+/// A store answer as the JSON the API serves.
+pub fn json_of<T: serde::Serialize>(answer: T) -> serde_json::Value {
+    serde_json::to_value(answer).expect("a store answer serialises")
+}

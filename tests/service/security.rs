@@ -3,7 +3,7 @@
 //! per-token rate limits answering 429 problem+json with `Retry-After` before any token is
 //! checked.
 
-use crate::helpers::{config, fresh_store, Backend};
+use crate::helpers::{config, fresh_store, json_of, Backend};
 use pvfleet::auth::Role;
 use pvfleet::config::{Config, Layer};
 use pvfleet::startup::Application;
@@ -405,9 +405,4 @@ async fn the_first_start_makes_one_admin_token_and_later_starts_none() {
     .await
     .unwrap();
     assert_eq!(store.list_tokens().await.unwrap().len(), 1);
-}
-
-/// A store answer as the JSON the API serves.
-fn json_of<T: serde::Serialize>(answer: T) -> serde_json::Value {
-    serde_json::to_value(answer).expect("a store answer serialises")
 }
