@@ -417,23 +417,9 @@ async fn updated_summaries(
     outcome: &InsertOutcome,
     rows: &[NewObservation],
 ) -> Result<Vec<Touched>, StoreError> {
-    // A defect that lost or gained existing sightings (a border move, a split), or lives
-    // again after a merge (its stored accumulator is stale), is summarised from its rows.
-    let moved: HashSet<&str> = outcome
-        .moves
-        .iter()
-        .flat_map(|m| [m.from.as_str(), m.into.as_str()])
-        .chain(outcome.revived.iter().map(String::as_str))
-        .collect();
-    let mut wanted: Vec<String> = outcome.touched.clone();
-    wanted.extend(outcome.merges.iter().map(|m| m.from.clone()));
-    let mut stored = tx.accumulators(site_id, &wanted).await?;
-    let created: HashSet<&str> = outcome
-        .assignments
-        .iter()
-        .filter(|a| a.status == AssignmentStatus::New)
-        .map(|a| a.defect_id.as_str())
-        .collect();
+    let mut stored = tx
+        .accumulators(site_id, &accumulators_wanted(outcome))
+        .await?;
     let mut added: HashMap<&str, Vec<&Observation>> = HashMap::new();
     for r in rows {
         added
@@ -441,6 +427,48 @@ async fn updated_summaries(
             .or_default()
             .push(&r.observation);
     }
+    let (mut out, recompute) = accumulate(outcome, &added, &mut stored);
+    out.extend(
+        summarise_defects(tx, site_id, &recompute)
+            .await?
+            .into_iter()
+            .map(|(s, a)| (s, a, None)),
+    );
+    Ok(out)
+}
+
+/// The stored accumulators [`accumulate`] reads: the touched defects' and those merged into
+/// them.
+fn accumulators_wanted(outcome: &InsertOutcome) -> Vec<String> {
+    let mut wanted: Vec<String> = outcome.touched.clone();
+    wanted.extend(outcome.merges.iter().map(|m| m.from.clone()));
+    wanted
+}
+
+/// Applies one insert to the touched defects' stored accumulators (taken out of `stored`):
+/// each new summary is its stored accumulator, plus those of the defects merged into it,
+/// plus the report's sightings it gained (`added`, by defect). Returns those, and the ids
+/// that must be summarised from their rows instead: a defect that gained or lost existing
+/// sightings (a border move, a split), that absorbed a defect which lost some of its
+/// sightings elsewhere in the same insert (that defect's accumulator still holds them), that
+/// lives again after a merge (its stored accumulator is stale), or that has none stored.
+fn accumulate(
+    outcome: &InsertOutcome,
+    added: &HashMap<&str, Vec<&Observation>>,
+    stored: &mut HashMap<String, DefectAccumulator>,
+) -> (Vec<Touched>, Vec<String>) {
+    let moved: HashSet<&str> = outcome
+        .moves
+        .iter()
+        .flat_map(|m| [m.from.as_str(), m.into.as_str()])
+        .chain(outcome.revived.iter().map(String::as_str))
+        .collect();
+    let created: HashSet<&str> = outcome
+        .assignments
+        .iter()
+        .filter(|a| a.status == AssignmentStatus::New)
+        .map(|a| a.defect_id.as_str())
+        .collect();
     let mut out = Vec::with_capacity(outcome.touched.len());
     let mut recompute = Vec::new();
     'defects: for id in &outcome.touched {
@@ -464,6 +492,10 @@ async fn updated_summaries(
             }
         };
         for m in outcome.merges.iter().filter(|m| &m.into == id) {
+            if moved.contains(m.from.as_str()) {
+                recompute.push(id.clone());
+                continue 'defects;
+            }
             match (acc.as_mut(), stored.get(&m.from)) {
                 (Some(a), Some(f)) => a.merge(f),
                 _ => {
@@ -481,11 +513,141 @@ async fn updated_summaries(
         let acc = acc.expect("a touched defect has sightings");
         out.push((acc.summary(id), acc, before));
     }
-    out.extend(
-        summarise_defects(tx, site_id, &recompute)
-            .await?
-            .into_iter()
-            .map(|(s, a)| (s, a, None)),
-    );
-    Ok(out)
+    (out, recompute)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use pvfleet_core::dbscan::DbscanParams;
+    use pvfleet_core::fleet::{FleetClustering, Sighting, NO_GROUP};
+    use pvfleet_core::geodesy::{LatLon, LocalFrame};
+    use pvfleet_core::rng::Rng;
+    use pvfleet_core::split::SplitParams;
+    use pvfleet_core::taxonomy::DefectClass;
+
+    /// Reports over a row of neighbouring defects (0.5–1.5 m apart: DBSCAN chains them,
+    /// the split separates them), each flight seeing some of them once, in a random order.
+    fn flights(rng: &mut Rng) -> Vec<Vec<Observation>> {
+        let frame = LocalFrame::new(LatLon::new(48.0, 11.0));
+        let mut x = 0.0;
+        let truth: Vec<(f64, f64)> = (0..rng.below(6) + 3)
+            .map(|_| {
+                x += rng.range((0.5, 1.5));
+                (x, rng.range((-0.3, 0.3)))
+            })
+            .collect();
+        let t0 = chrono::DateTime::parse_from_rfc3339("2026-06-01T10:00:00Z")
+            .unwrap()
+            .with_timezone(&chrono::Utc);
+        (0..rng.below(20) + 10)
+            .map(|f| {
+                let uav = format!("U{}", f % 3);
+                truth
+                    .iter()
+                    .enumerate()
+                    .filter_map(|(d, &(x, y))| {
+                        if !rng.chance(0.6) {
+                            return None;
+                        }
+                        let at = frame.to_geo((x + 0.15 * rng.gauss(), y + 0.15 * rng.gauss()));
+                        Some(Observation {
+                            site_id: "S".into(),
+                            report_key: format!("r{f}"),
+                            detection_id: format!("d{d}"),
+                            uav: uav.clone(),
+                            flight_id: Some(format!("f{f}")),
+                            class: DefectClass::HotspotSingle,
+                            label: "hotspot".into(),
+                            conf: 0.9,
+                            temp_c: None,
+                            delta_t_k: Some(10.0),
+                            centroid: at,
+                            ring: vec![at],
+                            captured: t0 + chrono::Duration::minutes(f as i64),
+                            media: None,
+                            frames: None,
+                        })
+                    })
+                    .collect()
+            })
+            .filter(|r: &Vec<Observation>| !r.is_empty())
+            .collect()
+    }
+
+    /// Bug: a defect absorbed in the same insert in which some of its sightings moved to
+    /// a third defect handed its whole stored accumulator to its survivor, which then
+    /// counted those sightings twice (a live defect with one sighting too many).
+    #[test]
+    fn accumulators_follow_membership_in_any_report_order() {
+        let mut recomputed = 0;
+        for seed in 0..60u64 {
+            let mut rng = Rng(seed);
+            let mut reports = flights(&mut rng);
+            // Any order: the order concurrent replicas happen to consolidate in.
+            for i in (1..reports.len()).rev() {
+                reports.swap(i, rng.below(i + 1));
+            }
+            let params = DbscanParams {
+                eps_m: 1.0,
+                min_pts: 2,
+            };
+            let mut clustering = FleetClustering::with_split("S", params, SplitParams::default())
+                .unwrap()
+                .with_saturation(crate::fleet::SATURATION_PER_CELL);
+            let mut seen: Vec<Observation> = Vec::new();
+            let mut store: HashMap<String, DefectAccumulator> = HashMap::new();
+            for (k, report) in reports.iter().enumerate() {
+                let batch: Vec<Sighting> = report
+                    .iter()
+                    .map(|o| Sighting {
+                        at: o.centroid,
+                        key: ObservationKey {
+                            captured: o.captured,
+                            uav: o.uav.clone(),
+                            report_key: o.report_key.clone(),
+                            detection_id: o.detection_id.clone(),
+                        },
+                        group: NO_GROUP,
+                        module: None,
+                        sigma_m: 0.15,
+                    })
+                    .collect();
+                let outcome = clustering.insert_report(&batch, k as u64 + 1);
+                seen.extend(report.iter().cloned());
+                let mut added: HashMap<&str, Vec<&Observation>> = HashMap::new();
+                for (a, o) in outcome.assignments.iter().zip(report) {
+                    added.entry(a.defect_id.as_str()).or_default().push(o);
+                }
+                let mut stored: HashMap<String, DefectAccumulator> = accumulators_wanted(&outcome)
+                    .into_iter()
+                    .filter_map(|id| store.get(&id).map(|a| (id, a.clone())))
+                    .collect();
+                let (out, recompute) = accumulate(&outcome, &added, &mut stored);
+                recomputed += recompute.len();
+                for (s, a, _) in out {
+                    store.insert(s.id, a);
+                }
+                for id in recompute {
+                    let members: Vec<&Observation> = clustering
+                        .members(&id)
+                        .unwrap()
+                        .iter()
+                        .map(|&i| &seen[i as usize])
+                        .collect();
+                    store.insert(id, DefectAccumulator::from_members(&members));
+                }
+                for id in clustering.live_defects() {
+                    let n = clustering.members(id).unwrap().len();
+                    assert_eq!(
+                        store[id].summary(id).observation_count as usize,
+                        n,
+                        "seed {seed}, report {k}: defect {id}"
+                    );
+                }
+            }
+        }
+        // The row's defects did split and merge: the paths under test ran.
+        assert!(recomputed > 0);
+    }
 }
