@@ -416,7 +416,7 @@ async fn metrics(State(state): State<AppState>) -> Response {
     path = "/api/v1/reports",
     tag = "ingest",
     summary = "Store a v1 report (gzip allowed); idempotent per UAV and report id",
-    request_body(content = openapi::Report, content_type = "application/json"),
+    request_body(content = schema::Report, content_type = "application/json"),
     responses(
         (status = 201, description = "Stored: each detection's defect", body = crate::ingest::IngestResult),
         (status = 200, description = "A replay: the original answer, nothing stored", body = crate::ingest::IngestResult),

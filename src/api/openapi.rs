@@ -6,74 +6,8 @@
 //! schemathesis (run by scripts/test against a live server) checks every answer against
 //! them, so a drift between the two fails the suite.
 
-use serde_json::Value;
 use utoipa::openapi::security::{ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme};
-use utoipa::{Modify, OpenApi, ToSchema};
-
-// The report and its detections are the one description kept beside the code it describes:
-// `pvfleet_core::report` parses them by hand (every bad field named by its JSON pointer,
-// unknown fields kept), and the core crate, linked on board, carries no OpenAPI. The test
-// below holds the report's fields to `REPORT_FIELDS`, the list the parser reads.
-/// A v1 detection report (docs/DESIGN: the wire contract). Unknown fields are kept.
-#[derive(ToSchema)]
-#[allow(dead_code, non_snake_case)]
-pub struct Report {
-    /// Idempotency key per UAV; derived from the content when absent.
-    report_id: Option<String>,
-    /// The plant.
-    #[schema(example = "PV-PLANT-08")]
-    site_id: String,
-    /// The UAV.
-    #[schema(example = "M300 RTK")]
-    uav: String,
-    /// The flight.
-    flight_id: Option<String>,
-    /// RFC 3339.
-    ts_utc: String,
-    /// Plane-of-array irradiance, W/m² (extension).
-    irradiance_Wm2: Option<f64>,
-    /// Onboard-merged detections.
-    detections: Vec<Detection>,
-    /// The ground the report's frames imaged: polygons of `[lat, lon]` rings (evidence:
-    /// flights that looked and did not see).
-    coverage_wgs84: Option<Vec<Vec<Vec<f64>>>>,
-}
-
-/// One detection of a report.
-#[derive(ToSchema)]
-#[allow(dead_code, non_snake_case)]
-pub struct Detection {
-    /// Unique within the report.
-    id: String,
-    /// The label (any; mapped to a canonical class).
-    #[schema(example = "hotspot_single")]
-    class: String,
-    /// Confidence, [0, 1].
-    conf: f64,
-    /// Peak temperature, °C.
-    temp_C: Option<f64>,
-    /// Module reference temperature, °C (extension).
-    ref_temp_C: Option<f64>,
-    /// Irradiance, W/m² (extension).
-    irradiance_Wm2: Option<f64>,
-    /// `[lat, lon]`.
-    centroid_wgs84: Vec<f64>,
-    /// `[[lat, lon], …]`, at least 3 distinct vertices.
-    polygon_wgs84: Vec<Vec<f64>>,
-    /// Media links (`rgb`, `tiff`, others kept).
-    #[schema(value_type = Object)]
-    media: Option<Value>,
-    /// Frames merged on board.
-    observations: Option<u32>,
-    /// RFC 3339.
-    captured_utc: Option<String>,
-    /// Position error of the centroid, m per axis (else the site's default).
-    pos_sigma_m: Option<f64>,
-    /// Frames of the flight in which it was detected (with `frames_covering`).
-    frames_seen: Option<u32>,
-    /// Frames of the flight that imaged its place (`frames_seen ≤ frames_covering`).
-    frames_covering: Option<u32>,
-}
+use utoipa::{Modify, OpenApi};
 
 /// Adds the bearer scheme (and the query-token scheme of the exports).
 struct Security;
@@ -183,7 +117,7 @@ impl Modify for EdgeLimits {
         super::create_token, super::list_tokens, super::revoke_token,
     ),
     components(schemas(
-        super::schema::Problem, super::schema::ProblemField, Report, Detection,
+        super::schema::Problem, super::schema::ProblemField, super::schema::Report, super::schema::Detection,
         crate::ingest::IngestResult, crate::ingest::ReportState, crate::ingest::Assignment,
         crate::ingest::DefectPair, super::schema::ReportStatus,
         crate::store::Defect, crate::store::DefectEvidence, crate::store::DefectDetail,
@@ -225,16 +159,40 @@ pub fn spec_json() -> String {
 
 #[cfg(test)]
 mod tests {
+    /// The report and detection schemas list the contract's fields, and only those (their
+    /// tables are the parser's, held by pvfleet-core's tests).
     #[test]
     fn the_described_report_has_the_fields_the_parser_reads() {
         let spec = serde_json::to_value(super::spec()).unwrap();
-        let props = spec["components"]["schemas"]["Report"]["properties"]
-            .as_object()
-            .unwrap();
-        let mut described: Vec<&str> = props.keys().map(String::as_str).collect();
-        let mut parsed = pvfleet_core::report::REPORT_FIELDS.to_vec();
-        described.sort_unstable();
-        parsed.sort_unstable();
-        assert_eq!(described, parsed);
+        for (name, table) in [
+            ("Report", pvfleet_core::wire::REPORT_FIELDS),
+            ("Detection", pvfleet_core::wire::DETECTION_FIELDS),
+        ] {
+            let schema = &spec["components"]["schemas"][name];
+            let mut described: Vec<&str> = schema["properties"]
+                .as_object()
+                .unwrap()
+                .keys()
+                .map(String::as_str)
+                .collect();
+            let mut parsed: Vec<&str> = table.iter().map(|f| f.name).collect();
+            described.sort_unstable();
+            parsed.sort_unstable();
+            assert_eq!(described, parsed, "{name}");
+            let mut required: Vec<&str> = schema["required"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_str().unwrap())
+                .collect();
+            let mut wanted: Vec<&str> = table
+                .iter()
+                .filter(|f| f.required)
+                .map(|f| f.name)
+                .collect();
+            required.sort_unstable();
+            wanted.sort_unstable();
+            assert_eq!(required, wanted, "{name}");
+        }
     }
 }

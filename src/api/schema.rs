@@ -6,7 +6,7 @@
 use crate::store::Defect;
 use serde::Serialize;
 use utoipa::openapi::path::{Parameter, ParameterBuilder, ParameterIn};
-use utoipa::openapi::schema::{KnownFormat, ObjectBuilder, SchemaFormat, Type};
+use utoipa::openapi::schema::{KnownFormat, ObjectBuilder, Schema, SchemaFormat, Type};
 use utoipa::openapi::Required;
 use utoipa::{IntoParams, ToSchema};
 
@@ -286,5 +286,149 @@ impl FilterParam {
             number: false,
             description,
         }
+    }
+}
+
+/// The body of `POST /api/v1/reports`: a v1 detection report, described from the
+/// contract's table ([`pvfleet_core::wire::REPORT_FIELDS`]), the one the parser reads (the
+/// report is parsed by hand, every bad field named by its JSON pointer; unknown fields are
+/// kept).
+pub struct Report;
+
+/// One detection of a [`Report`] ([`pvfleet_core::wire::DETECTION_FIELDS`]).
+pub struct Detection;
+
+impl utoipa::PartialSchema for Report {
+    fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+        wire_object(
+            pvfleet_core::wire::REPORT_FIELDS,
+            "A v1 detection report (docs/DESIGN: the wire contract). Unknown fields are kept.",
+        )
+    }
+}
+
+impl ToSchema for Report {
+    fn schemas(
+        schemas: &mut Vec<(
+            String,
+            utoipa::openapi::RefOr<utoipa::openapi::schema::Schema>,
+        )>,
+    ) {
+        schemas.push((
+            Detection::name().into(),
+            <Detection as utoipa::PartialSchema>::schema(),
+        ));
+    }
+}
+
+impl utoipa::PartialSchema for Detection {
+    fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+        wire_object(
+            pvfleet_core::wire::DETECTION_FIELDS,
+            "One detection of a report. Unknown fields are kept.",
+        )
+    }
+}
+
+impl ToSchema for Detection {}
+
+/// An object schema of a contract table: each field with its type, bounds, meaning and
+/// example; the required ones listed.
+fn wire_object(
+    fields: &[pvfleet_core::wire::WireField],
+    description: &str,
+) -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+    let mut object = ObjectBuilder::new()
+        .schema_type(Type::Object)
+        .description(Some(description));
+    for f in fields {
+        let mut property = wire_type(f.ty);
+        let examples: Vec<serde_json::Value> = f
+            .example
+            .iter()
+            .map(|e| serde_json::from_str(e).expect("the contract's examples are JSON"))
+            .collect();
+        match &mut property {
+            Schema::Object(o) => (o.description, o.examples) = (Some(f.doc.into()), examples),
+            Schema::Array(a) => (a.description, a.examples) = (Some(f.doc.into()), examples),
+            _ => unreachable!("contract types are objects or arrays"),
+        }
+        object = object.property(f.name, property);
+        if f.required {
+            object = object.required(f.name);
+        }
+    }
+    object.build().into()
+}
+
+/// The schema of one contract type (without its description).
+fn wire_type(ty: pvfleet_core::wire::WireType) -> Schema {
+    use pvfleet_core::wire::WireType;
+    use utoipa::openapi::schema::ArrayBuilder;
+    use utoipa::openapi::{Ref, RefOr};
+    let number = || {
+        ObjectBuilder::new()
+            .schema_type(Type::Number)
+            .format(Some(SchemaFormat::KnownFormat(KnownFormat::Double)))
+    };
+    let position = || {
+        ArrayBuilder::new()
+            .items(number())
+            .min_items(Some(2))
+            .max_items(Some(2))
+            .description(Some("`[lat, lon]`, WGS84 degrees"))
+    };
+    let polygon = || {
+        ArrayBuilder::new()
+            .items(position())
+            .min_items(Some(3))
+            .description(Some("`[[lat, lon], …]`, at least 3 distinct vertices"))
+    };
+    match ty {
+        WireType::Text => Schema::Object(
+            // Not empty nor only white space, as the parser holds.
+            ObjectBuilder::new()
+                .schema_type(Type::String)
+                .min_length(Some(1))
+                .pattern(Some(r"\S"))
+                .build(),
+        ),
+        WireType::Timestamp => Schema::Object(
+            ObjectBuilder::new()
+                .schema_type(Type::String)
+                .format(Some(SchemaFormat::KnownFormat(KnownFormat::DateTime)))
+                .build(),
+        ),
+        WireType::Number(b) => {
+            let n = number().maximum(Some(b.max));
+            let n = if b.exclusive_min {
+                n.exclusive_minimum(Some(b.min))
+            } else {
+                n.minimum(Some(b.min))
+            };
+            Schema::Object(n.build())
+        }
+        WireType::Count(min) => Schema::Object(
+            ObjectBuilder::new()
+                .schema_type(Type::Integer)
+                .minimum(Some(min))
+                .build(),
+        ),
+        WireType::Position => Schema::Array(position().build()),
+        WireType::Polygon => Schema::Array(polygon().build()),
+        WireType::Polygons => Schema::Array(ArrayBuilder::new().items(polygon()).build()),
+        WireType::Detections => Schema::Array(
+            ArrayBuilder::new()
+                .items(RefOr::<Schema>::Ref(Ref::from_schema_name(
+                    Detection::name(),
+                )))
+                .build(),
+        ),
+        WireType::Media => Schema::Object(
+            ObjectBuilder::new()
+                .schema_type(Type::Object)
+                .additional_properties(Some(ObjectBuilder::new().schema_type(Type::String)))
+                .build(),
+        ),
     }
 }

@@ -35,6 +35,7 @@ pub mod rng;
 pub mod split;
 pub mod taxonomy;
 pub mod topic;
+pub mod wire;
 
 #[cfg(test)]
 pub(crate) mod testutil;

@@ -51,18 +51,11 @@ impl Default for Limits {
     }
 }
 
+use crate::wire::{known, CONFIDENCE, IRRADIANCE_WM2, POS_SIGMA_M, TEMPERATURE_C};
 /// The fields of a report that the contract defines (every other field is kept as given,
-/// in `extra`); the API description lists the same (a test holds them together).
-pub const REPORT_FIELDS: [&str; 8] = [
-    "report_id",
-    "site_id",
-    "uav",
-    "flight_id",
-    "ts_utc",
-    "irradiance_Wm2",
-    "detections",
-    "coverage_wgs84",
-];
+/// in `extra`), with their types and meaning; the API description is built from the same
+/// table.
+pub use crate::wire::{DETECTION_FIELDS, REPORT_FIELDS};
 
 /// Why a field was refused; the service counts rejects by this reason.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
@@ -404,7 +397,7 @@ pub const MAX_COVERAGE_POLYGONS: usize = 1_000;
 pub const MAX_COVERAGE_AREA_M2: f64 = 200_000.0;
 /// The largest position error a detection may state, m (beyond it a sighting says nothing
 /// about which module it is on).
-pub const MAX_POS_SIGMA_M: f64 = 50.0;
+pub const MAX_POS_SIGMA_M: f64 = POS_SIGMA_M.max;
 
 /// Parses and validates a report body with the given limits.
 ///
@@ -794,7 +787,7 @@ impl Validator<'_> {
         let coverage_ok = obj.get("coverage_wgs84").is_none() || coverage.is_some();
         let extra: Map<String, Value> = obj
             .iter()
-            .filter(|(k, _)| !REPORT_FIELDS.contains(&k.as_str()))
+            .filter(|(k, _)| !known(REPORT_FIELDS, k))
             .map(|(k, v)| (k.clone(), v.clone()))
             .collect();
         if !(report_id_ok && flight_ok && coverage_ok) {
@@ -942,12 +935,12 @@ impl Validator<'_> {
             .required(obj, "conf", ptr)
             .and_then(|v| self.number(v, &format!("{ptr}/conf")))
             .filter(|c| {
-                let ok = (0.0..=1.0).contains(c);
+                let ok = CONFIDENCE.contains(*c);
                 if !ok {
                     self.push(
                         &format!("{ptr}/conf"),
                         ProblemKind::OutOfRange,
-                        format!("must be within [0, 1], got {}", Shown(*c)),
+                        format!("must be within {}, got {}", CONFIDENCE.shown(), Shown(*c)),
                     );
                 }
                 ok
@@ -990,12 +983,16 @@ impl Validator<'_> {
         let pos_sigma_m = obj.get("pos_sigma_m").and_then(|v| {
             let p = format!("{ptr}/pos_sigma_m");
             self.number(v, &p).filter(|s| {
-                let ok = *s > 0.0 && *s <= MAX_POS_SIGMA_M;
+                let ok = POS_SIGMA_M.contains(*s);
                 if !ok {
                     self.push(
                         &p,
                         ProblemKind::OutOfRange,
-                        format!("must be within (0, {MAX_POS_SIGMA_M}] m, got {}", Shown(*s)),
+                        format!(
+                            "must be within {} m, got {}",
+                            POS_SIGMA_M.shown(),
+                            Shown(*s)
+                        ),
                     );
                 }
                 ok
@@ -1031,24 +1028,7 @@ impl Validator<'_> {
         let label = label?;
         let extra = obj
             .iter()
-            .filter(|(k, _)| {
-                !matches!(
-                    k.as_str(),
-                    "id" | "class"
-                        | "conf"
-                        | "temp_C"
-                        | "ref_temp_C"
-                        | "irradiance_Wm2"
-                        | "centroid_wgs84"
-                        | "polygon_wgs84"
-                        | "media"
-                        | "observations"
-                        | "captured_utc"
-                        | "pos_sigma_m"
-                        | "frames_seen"
-                        | "frames_covering"
-                )
-            })
+            .filter(|(k, _)| !known(DETECTION_FIELDS, k))
             .map(|(k, v)| (k.clone(), v.clone()))
             .collect();
         Some(Detection {
@@ -1075,13 +1055,14 @@ impl Validator<'_> {
     /// or sensor fault.
     fn temperature(&mut self, v: &Value, ptr: &str) -> Option<f64> {
         self.number(v, ptr).filter(|t| {
-            let ok = (-100.0..=1000.0).contains(t);
+            let ok = TEMPERATURE_C.contains(*t);
             if !ok {
                 self.push(
                     ptr,
                     ProblemKind::OutOfRange,
                     format!(
-                        "must be a temperature in °C within [-100, 1000], got {}",
+                        "must be a temperature in °C within {}, got {}",
+                        TEMPERATURE_C.shown(),
                         Shown(*t)
                     ),
                 );
@@ -1094,13 +1075,14 @@ impl Validator<'_> {
     /// albedo headroom.
     fn irradiance(&mut self, v: &Value, ptr: &str) -> Option<f64> {
         self.number(v, ptr).filter(|g| {
-            let ok = *g > 0.0 && *g <= 1600.0;
+            let ok = IRRADIANCE_WM2.contains(*g);
             if !ok {
                 self.push(
                     ptr,
                     ProblemKind::OutOfRange,
                     format!(
-                        "must be an irradiance in W/m² within (0, 1600], got {}",
+                        "must be an irradiance in W/m² within {}, got {}",
+                        IRRADIANCE_WM2.shown(),
                         Shown(*g)
                     ),
                 );

@@ -590,3 +590,90 @@ fn every_media_key_and_link_is_checked_and_xml_invalid_text_refused() {
     let v = with(design_example(), "/ts_utc", json!("1970-01-01T00:00:00Z"));
     assert!(parse(&v).is_ok());
 }
+
+/// A valid value of each contract type, made from the table alone.
+fn wire_value(ty: pvfleet_core::wire::WireType) -> Value {
+    use pvfleet_core::wire::{WireType, DETECTION_FIELDS};
+    let square = json!([
+        [48.0, 11.0],
+        [48.0, 11.00001],
+        [48.00001, 11.00001],
+        [48.00001, 11.0]
+    ]);
+    match ty {
+        WireType::Text => json!("x-1"),
+        WireType::Timestamp => json!("2026-06-01T10:00:00Z"),
+        WireType::Number(b) => json!(b.max),
+        WireType::Count(n) => json!(n),
+        WireType::Position => json!([48.000005, 11.000005]),
+        WireType::Polygon => square,
+        WireType::Polygons => json!([square]),
+        WireType::Media => json!({"rgb": "https://example.org/f.jpg"}),
+        WireType::Detections => json!([Value::Object(
+            DETECTION_FIELDS
+                .iter()
+                .map(|f| (f.name.to_string(), wire_value(f.ty)))
+                .collect()
+        )]),
+    }
+}
+
+/// The contract's tables are the parser's: a report with every field they list parses
+/// with nothing left over as unknown, writes back exactly those fields, and each field the
+/// table calls required is refused by name when missing (and each optional one is not).
+#[test]
+fn the_wire_tables_are_what_the_parser_reads() {
+    use pvfleet_core::wire::{DETECTION_FIELDS, REPORT_FIELDS};
+    let mut full = Value::Object(
+        REPORT_FIELDS
+            .iter()
+            .map(|f| (f.name.to_string(), wire_value(f.ty)))
+            .collect(),
+    );
+    full["site_id"] = json!("S1");
+    let r = parse(&full).unwrap();
+    assert!(r.extra.is_empty(), "{:?}", r.extra);
+    assert!(
+        r.detections[0].extra.is_empty(),
+        "{:?}",
+        r.detections[0].extra
+    );
+    let back = serde_json::to_value(&r).unwrap();
+    let keys = |v: &Value| {
+        let mut k: Vec<String> = v.as_object().unwrap().keys().cloned().collect();
+        k.sort();
+        k
+    };
+    let names = |t: &[pvfleet_core::wire::WireField]| {
+        let mut n: Vec<String> = t.iter().map(|f| f.name.to_string()).collect();
+        n.sort();
+        n
+    };
+    assert_eq!(keys(&back), names(REPORT_FIELDS));
+    assert_eq!(keys(&back["detections"][0]), names(DETECTION_FIELDS));
+    for (table, at) in [(REPORT_FIELDS, ""), (DETECTION_FIELDS, "/detections/0")] {
+        for f in table {
+            let mut v = full.clone();
+            v.pointer_mut(if at.is_empty() { "" } else { at })
+                .unwrap()
+                .as_object_mut()
+                .unwrap()
+                .remove(f.name);
+            // frames_seen and frames_covering go together: one alone is refused either way.
+            if f.name.starts_with("frames_") {
+                continue;
+            }
+            match parse(&v) {
+                Ok(_) => assert!(!f.required, "{at}/{} is required", f.name),
+                Err(p) => {
+                    assert!(f.required, "{at}/{} is optional: {p:?}", f.name);
+                    assert!(
+                        p.iter().any(|m| m.contains(f.name)),
+                        "{at}/{}: {p:?}",
+                        f.name
+                    );
+                }
+            }
+        }
+    }
+}
