@@ -133,9 +133,12 @@ where
             let _ = err_tx.send(Err(io::Error::other(e))).await;
         }
     });
-    Body::from_stream(futures_util::stream::unfold(rx, |mut rx| async move {
-        rx.recv().await.map(|chunk| (chunk, rx))
-    }))
+    // Fused: a body layer (gzip) may poll again after the end, which an unfused `unfold`
+    // answers with a panic.
+    Body::from_stream(futures_util::StreamExt::fuse(futures_util::stream::unfold(
+        rx,
+        |mut rx| async move { rx.recv().await.map(|chunk| (chunk, rx)) },
+    )))
 }
 
 impl Sink {

@@ -1,12 +1,14 @@
 //! The HTTP edge: routes, authentication, and the mapping of results to answers.
 
 pub(crate) mod cache;
+pub mod console;
 pub mod defects;
 pub mod error;
 pub mod export;
 pub mod guard;
 pub mod map;
 pub mod openapi;
+pub mod points;
 pub mod query;
 pub mod schema;
 pub mod sites;
@@ -24,6 +26,7 @@ use axum::{Json, Router};
 use error::ApiError;
 use serde::Deserialize;
 use std::time::Duration;
+use tower_http::compression::CompressionLayer;
 use tower_http::decompression::RequestDecompressionLayer;
 use tower_http::trace::TraceLayer;
 
@@ -43,6 +46,22 @@ pub fn router(state: AppState) -> Router {
             .is_some_and(|u| u.starts_with("https://"));
     let cors = guard::cors(&state.config.cors_allowed_origins);
     let app = Router::new()
+        .route("/", get(console::root))
+        .route("/console", get(console::root))
+        .route("/console/", get(console::index))
+        .route(
+            "/console/assets/{hash}/{*path}",
+            get(console::asset).layer(CompressionLayer::new()),
+        )
+        .route("/api/v1/me", get(me))
+        .route(
+            "/api/v1/sites/{site_id}/map/points",
+            get(points::points).layer(CompressionLayer::new()),
+        )
+        .route(
+            "/api/v1/sites/{site_id}/map/modules",
+            get(points::modules).layer(CompressionLayer::new()),
+        )
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
@@ -355,6 +374,27 @@ async fn admin(state: &AppState, headers: &HeaderMap) -> Result<Principal, ApiEr
         return Err(ApiError::Forbidden("this needs an admin token".into()));
     }
     Ok(p)
+}
+
+/// `GET /api/v1/me`: who the token is (the console shows what its role may do).
+#[utoipa::path(get, path = "/api/v1/me", tag = "auth",
+    summary = "The token's own identity: its id, role, sites and UAV",
+    responses(
+        (status = 200, description = "Who this token is", body = schema::Me),
+        (status = 401, description = "No, unknown, revoked or expired token", body = schema::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = [])))]
+async fn me(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+) -> Result<Json<schema::Me>, ApiError> {
+    let p = principal(&state, &headers).await?;
+    Ok(Json(schema::Me {
+        role: p.role.as_str(),
+        site_ids: p.site_ids,
+        token_id: p.token_id,
+        uav_id: p.uav_id,
+    }))
 }
 
 #[utoipa::path(get, path = "/healthz", tag = "ops", summary = "Liveness",

@@ -111,6 +111,7 @@ impl Modify for EdgeLimits {
         super::post_report, super::get_report, super::get_defect, super::get_site_defect,
         super::defects::patch_defect, super::defects::patch_site_defect, super::defects::list_defects,
         super::export::geojson, super::export::kml, super::export::kmz, super::export::network_link, super::map::map_svg, super::export::csv,
+        super::points::points, super::points::modules, super::me,
         super::sites::list_sites, super::sites::get_site, super::sites::list_flights, super::sites::list_uavs,
         super::sites::alarms, super::sites::alarms_csv, super::sites::summary, super::sites::summary_csv,
         super::create_site, super::set_site_severity, super::register_uav, super::import_layout, super::recluster,
@@ -127,7 +128,7 @@ impl Modify for EdgeLimits {
         crate::store::Flight, crate::store::FlightCoverage, super::schema::FlightList,
         crate::store::Uav, super::schema::UavList, super::schema::UavRegistered,
         super::schema::AlarmPage, crate::store::AlarmEvent, crate::store::ScadaSummary,
-        super::schema::Readiness, super::schema::NewSite, super::schema::NewUav,
+        super::schema::Readiness, super::schema::Me, super::schema::NewSite, super::schema::NewUav,
         super::schema::ReclusterRequest, super::defects::StatusChange,
         crate::severity::SeveritySettings, crate::severity::Regrade,
     )),
@@ -138,6 +139,7 @@ impl Modify for EdgeLimits {
         (name = "sites", description = "Sites, flights and UAVs"),
         (name = "scada", description = "Alarm journal and summary registers for SCADA (docs/SCADA.md)"),
         (name = "admin", description = "Sites, UAVs, layouts, tokens"),
+        (name = "auth", description = "The token's own identity"),
         (name = "ops", description = "Health, readiness, metrics"),
     )
 )]

@@ -127,6 +127,20 @@ pub struct AlarmPage {
     pub site_id: String,
 }
 
+/// Who a token is (`GET /api/v1/me`).
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Me {
+    /// ingest, viewer, operator, scada or admin.
+    #[schema(example = "operator")]
+    pub role: &'static str,
+    /// The sites it is bound to (empty for admin, which reaches every site).
+    pub site_ids: Vec<String>,
+    /// Its public id.
+    pub token_id: String,
+    /// The UAV an ingest token sends for.
+    pub uav_id: Option<String>,
+}
+
 /// Readiness.
 #[derive(Debug, Serialize, ToSchema)]
 pub struct Readiness {

@@ -1024,6 +1024,8 @@ pub struct SiteDetail {
     pub estimated_affected_kw: f64,
     /// Flights flown.
     pub flights: i64,
+    /// Flights with a report in the last 30 days.
+    pub flights_last_30_days: i64,
     /// The last alarm-journal sequence number.
     pub last_alarm_seq: i64,
     /// The last report's time, RFC 3339.
@@ -1036,6 +1038,9 @@ pub struct SiteDetail {
     pub name: String,
     /// Sightings stored.
     pub observations: i64,
+    /// Defects in an open status (open, acknowledged, dispatched) by evidence state,
+    /// `transient` included: what "open" leaves out, and why.
+    pub open_by_evidence: BTreeMap<String, i64>,
     /// Open defects by class.
     pub open_by_class: BTreeMap<String, i64>,
     /// Open defects by severity (none, thermal, safety).

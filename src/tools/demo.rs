@@ -130,6 +130,24 @@ pub async fn demo(args: &DemoArgs) -> anyhow::Result<()> {
     .await
     .map_err(|e| anyhow::anyhow!("could not make the demo's viewer token: {e:?}"))?
     .token;
+    // The console's link carries an operator token of this site (the workflow buttons
+    // work; the admin token stays out of browsers). The page takes it from the fragment,
+    // which never reaches the server or its logs, and removes it from the address bar.
+    let operator = create_token(
+        &state.store,
+        &TokenRequest {
+            role: Role::Operator,
+            sites: vec![site.into()],
+            uav: None,
+            label: Some("demo: O&M console".into()),
+            expires_in_days: None,
+        },
+    )
+    .await
+    .map_err(|e| anyhow::anyhow!("could not make the demo's operator token: {e:?}"))?
+    .token;
+    println!("\nThe O&M console (map, worklist, defects, alarms; operator token in the link):");
+    println!("  {base}/console/#token={operator}\n");
     println!("Open in a browser, Google Earth or QGIS (the token is in the link):");
     println!("  map (SVG)          {base}/api/v1/sites/{site}/map.svg?{q}");
     println!(

@@ -33,6 +33,8 @@ pub async fn site_detail(pool: &PgPool, site_id: &str) -> Result<Option<SiteDeta
             (SELECT count(*) FROM site_modules m WHERE m.site_id = s.site_id) AS modules,
             (SELECT count(*) FROM uavs u WHERE u.site_id = s.site_id) AS uavs,
             (SELECT count(*) FROM flights f WHERE f.site_id = s.site_id) AS flights,
+            (SELECT count(*) FROM flights f WHERE f.site_id = s.site_id
+               AND f.last_report_at >= now() - interval '30 days') AS flights_30d,
             (SELECT max(f.last_report_at) FROM flights f WHERE f.site_id = s.site_id) AS last_report_at,
             (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND d.merged_into IS NULL) AS defects,
             (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}) AS open_defects,
@@ -61,6 +63,13 @@ pub async fn site_detail(pool: &PgPool, site_id: &str) -> Result<Option<SiteDeta
             .to_string(),
     )
     .await?;
+    let open_by_evidence = counts(
+        "SELECT d.evidence_state, count(*) FROM defects d WHERE d.site_id = $1
+           AND d.merged_into IS NULL AND d.status IN ('open', 'acknowledged', 'dispatched')
+         GROUP BY d.evidence_state"
+            .to_string(),
+    )
+    .await?;
     let open_by_class = counts(format!(
         "SELECT d.class, count(*) FROM defects d WHERE d.site_id = $1 AND {OPEN} GROUP BY d.class"
     ))
@@ -86,12 +95,14 @@ pub async fn site_detail(pool: &PgPool, site_id: &str) -> Result<Option<SiteDeta
         defects: r.get("defects"),
         estimated_affected_kw: round_to(loss * power_w / 1000.0, 3),
         flights: r.get("flights"),
+        flights_last_30_days: r.get("flights_30d"),
         last_alarm_seq: r.get("alarm_seq"),
         last_report_at: r.get("last_report_at"),
         modules: r.get("modules"),
         name: r.get("name"),
         observations: r.get("observations"),
         open_by_class,
+        open_by_evidence,
         open_by_severity,
         open_defects: r.get("open_defects"),
         reports: r.get("reports"),

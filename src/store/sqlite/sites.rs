@@ -126,11 +126,14 @@ pub(super) async fn site_detail(
             (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND d.merged_into IS NULL),
             (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}),
             COALESCE((SELECT sum(d.power_loss_fraction) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}), 0.0),
-            s.split, s.pos_sigma_m
+            s.split, s.pos_sigma_m,
+            (SELECT count(*) FROM flights f WHERE f.site_id = s.site_id AND f.last_report_at >= ?2)
          FROM sites s WHERE s.site_id = ?1"
     );
+    let month_ago = now_us() - 30 * 86_400 * 1_000_000;
     let Some(r) = sqlx::query(sqlx::AssertSqlSafe(q))
         .bind(site_id)
+        .bind(month_ago)
         .fetch_optional(&store.pool)
         .await
         .doing("reading a site")?
@@ -140,6 +143,14 @@ pub(super) async fn site_detail(
     let by_status = counts(
         &store.pool,
         "SELECT d.status, count(*) FROM defects d WHERE d.site_id = ?1 AND d.merged_into IS NULL GROUP BY d.status",
+        site_id,
+    )
+    .await?;
+    let by_evidence = counts(
+        &store.pool,
+        "SELECT d.evidence_state, count(*) FROM defects d WHERE d.site_id = ?1
+           AND d.merged_into IS NULL AND d.status IN ('open', 'acknowledged', 'dispatched')
+         GROUP BY d.evidence_state",
         site_id,
     )
     .await?;
@@ -173,12 +184,14 @@ pub(super) async fn site_detail(
         defects: r.get(16),
         estimated_affected_kw: round_to(loss * power_w / 1000.0, 3),
         flights: r.get(14),
+        flights_last_30_days: r.get(21),
         last_alarm_seq: r.get(11),
         last_report_at: r.get::<Option<i64>, _>(15).map(time),
         modules: r.get(12),
         name: r.get(1),
         observations: r.get(10),
         open_by_class: by_class,
+        open_by_evidence: by_evidence,
         open_by_severity,
         open_defects: r.get(17),
         reports: r.get(9),

@@ -1,0 +1,210 @@
+// Canvas layers for Leaflet that stay fast with 100,000 defects: points are projected once
+// (to zoom-0 pixels) and every redraw scales them, batching one path per style. A click
+// picks the nearest point within a few pixels.
+
+import { COA } from './ui.js';
+
+/* global L */
+
+const DPR = () => window.devicePixelRatio || 1;
+
+/** A canvas sized to the map, redrawn after every move or zoom. */
+const CanvasLayer = L.Layer.extend({
+  onAdd(map) {
+    this._map = map;
+    this._canvas = L.DomUtil.create('canvas', 'pv-canvas leaflet-zoom-hide');
+    map.getPanes().overlayPane.appendChild(this._canvas);
+    map.on('moveend zoomend resize viewreset', this._reset, this);
+    this._reset();
+  },
+
+  onRemove(map) {
+    this._canvas.remove();
+    map.off('moveend zoomend resize viewreset', this._reset, this);
+  },
+
+  _reset() {
+    const map = this._map;
+    const size = map.getSize();
+    const dpr = DPR();
+    const c = this._canvas;
+    L.DomUtil.setPosition(c, map.containerPointToLayerPoint([0, 0]));
+    c.width = Math.round(size.x * dpr);
+    c.height = Math.round(size.y * dpr);
+    c.style.width = `${size.x}px`;
+    c.style.height = `${size.y}px`;
+    const ctx = c.getContext('2d');
+    ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+    ctx.clearRect(0, 0, size.x, size.y);
+    // The global pixel of the container's corner at this zoom.
+    const corner = map.containerPointToLayerPoint([0, 0]).add(map.getPixelOrigin());
+    this._draw(ctx, Math.pow(2, map.getZoom()), corner, size);
+  },
+});
+
+function project(map, lat, lon) {
+  const p = map.options.crs.latLngToPoint(L.latLng(lat, lon), 0);
+  return [p.x, p.y];
+}
+
+/** Module footprints, outlined in grey (filled when too small to outline). */
+export const ModuleLayer = CanvasLayer.extend({
+  initialize(rings) {
+    this._rings = rings; // [[lat, lon, lat, lon, …], …]
+  },
+
+  onAdd(map) {
+    this._xy = this._rings.map((r) => {
+      const out = new Float64Array(r.length);
+      for (let i = 0; i < r.length; i += 2) {
+        const [x, y] = project(map, r[i], r[i + 1]);
+        out[i] = x;
+        out[i + 1] = y;
+      }
+      return out;
+    });
+    CanvasLayer.prototype.onAdd.call(this, map);
+  },
+
+  _draw(ctx, scale, corner, size) {
+    ctx.beginPath();
+    for (const r of this._xy) {
+      const x0 = r[0] * scale - corner.x;
+      const y0 = r[1] * scale - corner.y;
+      if (x0 < -200 || y0 < -200 || x0 > size.x + 200 || y0 > size.y + 200) continue;
+      ctx.moveTo(x0, y0);
+      for (let i = 2; i < r.length; i += 2) ctx.lineTo(r[i] * scale - corner.x, r[i + 1] * scale - corner.y);
+      ctx.closePath();
+    }
+    ctx.fillStyle = '#e9ecef';
+    ctx.fill();
+    ctx.strokeStyle = '#868e96';
+    ctx.lineWidth = 0.75;
+    ctx.stroke();
+  },
+});
+
+/**
+ * Defects as points: coloured and shaped by CoA (CoA 3 drawn last, on top), `transient`
+ * ones faded, the selected one ringed.
+ */
+export const DefectLayer = CanvasLayer.extend({
+  initialize(opts = {}) {
+    this._onPick = opts.onPick;
+    this._points = null;
+    this._selected = null;
+  },
+
+  /** Sets the points: `{ids, lat, lon, coa, transient}` columns (arrays of one length). */
+  setPoints(points) {
+    this._points = points;
+    if (this._map) {
+      this._projectAll();
+      this._reset();
+    }
+  },
+
+  /** Rings the defect `id` (or none). */
+  select(id) {
+    this._selected = id;
+    if (this._map) this._reset();
+  },
+
+  onAdd(map) {
+    map.on('click', this._click, this);
+    if (this._points) this._projectAll();
+    CanvasLayer.prototype.onAdd.call(this, map);
+  },
+
+  onRemove(map) {
+    map.off('click', this._click, this);
+    CanvasLayer.prototype.onRemove.call(this, map);
+  },
+
+  _projectAll() {
+    const p = this._points;
+    const n = p.ids.length;
+    this._x = new Float64Array(n);
+    this._y = new Float64Array(n);
+    for (let i = 0; i < n; i++) {
+      const [x, y] = project(this._map, p.lat[i], p.lon[i]);
+      this._x[i] = x;
+      this._y[i] = y;
+    }
+    this._sx = new Float32Array(n);
+    this._sy = new Float32Array(n);
+  },
+
+  _draw(ctx, scale, corner, size) {
+    const p = this._points;
+    if (!p) return;
+    const n = p.ids.length;
+    const r = Math.max(3, Math.min(8, 2 + this._map.getZoom() - 14));
+    for (let i = 0; i < n; i++) {
+      this._sx[i] = this._x[i] * scale - corner.x;
+      this._sy[i] = this._y[i] * scale - corner.y;
+    }
+    const visible = (i) => this._sx[i] > -r && this._sy[i] > -r && this._sx[i] < size.x + r && this._sy[i] < size.y + r;
+    for (const faded of [true, false]) {
+      for (const coa of [1, 2, 3]) {
+        const style = COA[coa];
+        ctx.beginPath();
+        let any = false;
+        for (let i = 0; i < n; i++) {
+          if (p.coa[i] !== coa || p.transient[i] !== faded || !visible(i)) continue;
+          shape(ctx, style.shape, this._sx[i], this._sy[i], r);
+          any = true;
+        }
+        if (!any) continue;
+        ctx.globalAlpha = faded ? 0.3 : 1;
+        ctx.fillStyle = style.colour;
+        ctx.fill();
+        ctx.strokeStyle = '#111';
+        ctx.lineWidth = 1;
+        ctx.stroke();
+        ctx.globalAlpha = 1;
+      }
+    }
+    if (this._selected !== null) {
+      const i = p.ids.indexOf(this._selected);
+      if (i >= 0) {
+        ctx.beginPath();
+        ctx.arc(this._sx[i], this._sy[i], r + 6, 0, 2 * Math.PI);
+        ctx.strokeStyle = '#000';
+        ctx.lineWidth = 3;
+        ctx.stroke();
+      }
+    }
+  },
+
+  _click(e) {
+    const p = this._points;
+    if (!p || !this._onPick) return;
+    const at = e.containerPoint;
+    let best = -1;
+    let bestD = 12 * 12;
+    for (let i = 0; i < p.ids.length; i++) {
+      const dx = this._sx[i] - at.x;
+      const dy = this._sy[i] - at.y;
+      const d = dx * dx + dy * dy;
+      if (d < bestD) { bestD = d; best = i; }
+    }
+    if (best >= 0) this._onPick(p.ids[best]);
+  },
+});
+
+function shape(ctx, kind, x, y, r) {
+  if (kind === 'square') {
+    ctx.moveTo(x - r, y - r);
+    ctx.rect(x - r, y - r, 2 * r, 2 * r);
+  } else if (kind === 'triangle') {
+    const h = r * 1.25;
+    ctx.moveTo(x, y - h);
+    ctx.lineTo(x + h, y + h * 0.8);
+    ctx.lineTo(x - h, y + h * 0.8);
+    ctx.closePath();
+  } else {
+    ctx.moveTo(x + r, y);
+    ctx.arc(x, y, r, 0, 2 * Math.PI);
+  }
+}
