@@ -58,7 +58,8 @@ export async function sitePage(ctx, site) {
     api(`/api/v1/sites/${seg(site)}/uavs`),
   ]);
   const f = loadFilters(site);
-  const state = { sort: '-severity', cursors: [null], page: 0, bbox: null, points: null };
+  // `pages[i]`: the path of page i (the API's `next` links; page 0 is built from the form).
+  const state = { sort: '-severity', pages: [null], page: 0, bbox: null, points: null };
 
   const mapEl = el('div', { id: 'map', class: 'map', role: 'region', 'aria-label': 'Map of the site\'s defects' });
   const count = el('p', { id: 'map-count', class: 'muted', 'aria-live': 'polite' }, 'Loading the map…');
@@ -124,8 +125,9 @@ export async function sitePage(ctx, site) {
 
   const map = L.map(mapEl, { preferCanvas: true, zoomSnap: 0.25, maxZoom: 23, keyboard: true, attributionControl: true });
   map.attributionControl.setPrefix('Leaflet');
-  if (detail.basemap_url) {
-    L.tileLayer(detail.basemap_url, { maxZoom: 23, maxNativeZoom: 20, attribution: detail.basemap_attribution || '' }).addTo(map);
+  if (detail.basemap) {
+    // The site's orthophoto or basemap (configured; none by default: nothing is fetched).
+    L.tileLayer(detail.basemap.url, { maxZoom: 23, maxNativeZoom: 20, attribution: detail.basemap.attribution || '' }).addTo(map);
   }
   const defects = new DefectLayer({ onPick: (id) => { location.hash = `#/sites/${seg(site)}/defects/${seg(id)}`; } });
   let fitted = false;
@@ -176,15 +178,13 @@ export async function sitePage(ctx, site) {
   }
 
   async function loadTable() {
-    const params = {
-      ...filterParams(f), sort: state.sort, limit: PAGE, cursor: state.cursors[state.page],
-      bbox: state.bbox,
-    };
+    const params = { ...filterParams(f), sort: state.sort, limit: PAGE, bbox: state.bbox };
+    const path = state.pages[state.page] || `/api/v1/sites/${seg(site)}/defects${query(params)}`;
     const t0 = performance.now();
-    const { data } = await api(`/api/v1/sites/${seg(site)}/defects${query(params)}`, { signal: leave.signal });
+    const { data } = await api(path, { signal: leave.signal });
     renderTable(data);
     performance.measure('pv-table-page', { start: t0 });
-    if (data.next) state.cursors[state.page + 1] = data.next;
+    state.pages[state.page + 1] = data.next || null;
     fill(pager,
       el('button', { type: 'button', class: 'secondary', disabled: state.page === 0, onclick: () => { state.page -= 1; loadTable().catch(show); } }, '‹ Previous'),
       el('span', { class: 'muted' }, ` Page ${state.page + 1} `),
@@ -198,7 +198,7 @@ export async function sitePage(ctx, site) {
     return el('th', { scope: 'col', 'aria-sort': active ? (desc ? 'descending' : 'ascending') : 'none' },
       el('button', { type: 'button', class: 'sort', onclick: () => {
         state.sort = active && desc ? key : `-${key}`;
-        state.cursors = [null];
+        state.pages = [null];
         state.page = 0;
         loadTable().catch(show);
       } }, label, active ? (desc ? ' ▼' : ' ▲') : ''));
@@ -230,7 +230,7 @@ export async function sitePage(ctx, site) {
   }
 
   function refresh() {
-    state.cursors = [null];
+    state.pages = [null];
     state.page = 0;
     loadPoints().catch(show);
     loadTable().catch(show);
@@ -239,7 +239,7 @@ export async function sitePage(ctx, site) {
   map.on('moveend', () => {
     const b = map.getBounds();
     state.bbox = [b.getWest(), b.getSouth(), b.getEast(), b.getNorth()].map((x) => x.toFixed(7)).join(',');
-    state.cursors = [null];
+    state.pages = [null];
     state.page = 0;
     loadTable().catch(show);
   });

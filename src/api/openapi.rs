@@ -124,7 +124,7 @@ impl Modify for EdgeLimits {
         crate::store::Defect, crate::store::DefectEvidence, crate::store::DefectDetail,
         crate::store::DefectSighting, crate::store::DefectMerge, crate::store::StatusHistoryEntry,
         super::schema::DefectPage, super::schema::MergedRedirect, crate::store::SiteItem,
-        super::schema::SiteList, crate::store::SiteDetail, crate::store::SiteSettings,
+        super::schema::SiteList, crate::store::SiteDetail, crate::store::Basemap, crate::store::SiteSettings,
         crate::store::Flight, crate::store::FlightCoverage, super::schema::FlightList,
         crate::store::Uav, super::schema::UavList, super::schema::UavRegistered,
         super::schema::AlarmPage, crate::store::AlarmEvent, crate::store::ScadaSummary,

@@ -72,11 +72,19 @@ pub async fn get_site(
     let p = principal(&state, &headers).await?;
     Reader::Dashboard.check(&p, &site_id)?;
     only_params(raw.as_deref(), &[])?;
-    let v = state
+    let mut v = state
         .store
         .site_detail(&site_id)
         .await?
         .ok_or_else(|| ApiError::NotFound(format!("no site {site_id:?}")))?;
+    v.basemap = state
+        .config
+        .console_basemap_url
+        .as_ref()
+        .map(|u| crate::store::Basemap {
+            url: u.replace("{site_id}", &super::query::encode_component(&site_id)),
+            attribution: state.config.console_basemap_attribution.clone(),
+        });
     Ok(Json(v).into_response())
 }
 

@@ -96,6 +96,14 @@ pub const KEYS: &[(&str, &str)] = &[
         "the URL clients reach the service at, for links in KML network links (default: from the request)",
     ),
     (
+        "console_basemap_url",
+        "a tile URL the console's site map draws under the defects, e.g. an orthophoto: `https://tiles.example.com/{site_id}/{z}/{x}/{y}.png` (`{site_id}` is the site's; default none: no basemap, nothing fetched)",
+    ),
+    (
+        "console_basemap_attribution",
+        "the basemap's attribution, shown on the map (e.g. `© Example Orthophoto 2026`)",
+    ),
+    (
         "rejected_retention_days",
         "days refused reports are kept for diagnosis in rejected_reports (default 30)",
     ),
@@ -274,6 +282,10 @@ pub struct Layer {
     /// See [`KEYS`].
     pub public_url: Option<String>,
     /// See [`KEYS`].
+    pub console_basemap_url: Option<String>,
+    /// See [`KEYS`].
+    pub console_basemap_attribution: Option<String>,
+    /// See [`KEYS`].
     pub rejected_retention_days: Option<u32>,
     /// See [`KEYS`].
     pub rejected_max_rows: Option<u32>,
@@ -326,6 +338,10 @@ impl Layer {
             modbus_listen: over.modbus_listen.or(self.modbus_listen),
             modbus_units: over.modbus_units.or(self.modbus_units),
             public_url: over.public_url.or(self.public_url),
+            console_basemap_url: over.console_basemap_url.or(self.console_basemap_url),
+            console_basemap_attribution: over
+                .console_basemap_attribution
+                .or(self.console_basemap_attribution),
             rejected_retention_days: over
                 .rejected_retention_days
                 .or(self.rejected_retention_days),
@@ -427,6 +443,10 @@ pub struct Config {
     pub modbus: Option<ModbusSettings>,
     /// The service's public base URL (no trailing slash), when configured.
     pub public_url: Option<String>,
+    /// The console's basemap tile URL template (`{site_id}`, `{z}`, `{x}`, `{y}`), if any.
+    pub console_basemap_url: Option<String>,
+    /// Its attribution.
+    pub console_basemap_attribution: Option<String>,
     /// Per-IP and per-token request limits.
     pub rate_limits: RateLimits,
     /// Origins allowed by CORS (none: no CORS headers).
@@ -710,6 +730,20 @@ impl Config {
             Some(u) => Some(u.trim_end_matches('/').to_string()),
             None => None,
         };
+        let console_basemap_url = match layer.console_basemap_url {
+            Some(u)
+                if !(u.starts_with("https://") || u.starts_with("http://"))
+                    || !["{z}", "{x}", "{y}"].iter().all(|p| u.contains(p)) =>
+            {
+                return Err(ConfigError::Invalid {
+                    key: "console_basemap_url",
+                    message: format!(
+                        "`{u}` is not an http(s) tile URL with {{z}}, {{x}} and {{y}}"
+                    ),
+                })
+            }
+            u => u,
+        };
         let cors_allowed_origins = match &layer.cors_allowed_origins {
             None => Vec::new(),
             Some(list) => list
@@ -772,6 +806,8 @@ impl Config {
             mqtt,
             modbus,
             public_url,
+            console_basemap_url,
+            console_basemap_attribution: layer.console_basemap_attribution,
             database_url,
             data_dir,
             embedded_mqtt,
@@ -1006,6 +1042,30 @@ mod tests {
         })
         .unwrap_err();
         assert!(e.to_string().contains("public_url"), "{e}");
+    }
+
+    #[test]
+    fn a_basemap_is_an_http_tile_url() {
+        for bad in [
+            "ftp://t/{z}/{x}/{y}.png",
+            "https://t/tiles.png",
+            "javascript:{z}{x}{y}",
+        ] {
+            let e = Config::resolve(Layer {
+                database_url: Some("postgres://a".into()),
+                console_basemap_url: Some(bad.into()),
+                ..Default::default()
+            })
+            .unwrap_err();
+            assert!(e.to_string().starts_with("console_basemap_url: "), "{e}");
+        }
+        let c = Config::resolve(Layer {
+            database_url: Some("postgres://a".into()),
+            console_basemap_url: Some("https://t/{site_id}/{z}/{x}/{y}.png".into()),
+            ..Default::default()
+        })
+        .unwrap();
+        assert!(c.console_basemap_url.is_some());
     }
 
     #[test]

@@ -1009,9 +1009,21 @@ pub struct SiteSettings {
     pub split: String,
 }
 
+/// The tiles a site's map is drawn on (the console's `console_basemap_url`).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
+pub struct Basemap {
+    /// A tile URL template (`{z}`, `{x}`, `{y}`).
+    pub url: String,
+    /// Its attribution, shown on the map.
+    pub attribution: Option<String>,
+}
+
 /// A site's overview.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
 pub struct SiteDetail {
+    /// The tiles its map is drawn on, when the service is configured with some.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub basemap: Option<Basemap>,
     /// Live defects by status.
     pub by_status: BTreeMap<String, i64>,
     /// When it was created, RFC 3339.

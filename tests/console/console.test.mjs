@@ -149,6 +149,24 @@ try {
   await page.select('#f-severity', '');
   await page.waitForFunction((want) => (document.getElementById('map-count')?.textContent || '').startsWith(`${want.toLocaleString()} defects`), { timeout: 20000 }, n);
 
+  // The worklist pages by the API's cursor: page 2 holds other defects.
+  step = 'paging';
+  await page.waitForSelector('#worklist tbody tr.row');
+  const page1 = await page.$$eval('#worklist tbody tr.row', (rows) => rows.map((r) => r.dataset.id));
+  if (page1.length === 50) {
+    const [next] = await page.$$('xpath/.//button[contains(., "Next")]');
+    await next.click();
+    await page.waitForFunction((first) => {
+      const r = document.querySelector('#worklist tbody tr.row');
+      return r && r.dataset.id !== first;
+    }, { timeout: 20000 }, page1[0]);
+    const page2 = await page.$$eval('#worklist tbody tr.row', (rows) => rows.map((r) => r.dataset.id));
+    for (const id of page2) assert.ok(!page1.includes(id), `page 2 repeats ${id}`);
+    const [prev] = await page.$$('xpath/.//button[contains(., "Previous")]');
+    await prev.click();
+    await page.waitForFunction((first) => document.querySelector('#worklist tbody tr.row')?.dataset.id === first, { timeout: 20000 }, page1[0]);
+  }
+
   // 5. A viewer's defect page: no workflow buttons.
   step = 'viewer defect';
   const first = await page.$eval('#worklist tbody tr.row', (r) => r.dataset.id);

@@ -21,6 +21,7 @@ mod authz;
 mod bad_input;
 mod broker;
 mod conformance;
+mod console;
 mod consolidation;
 mod deploy;
 mod evidence;

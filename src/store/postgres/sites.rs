@@ -90,6 +90,7 @@ pub async fn site_detail(pool: &PgPool, site_id: &str) -> Result<Option<SiteDeta
     let power_w: f64 = r.get("module_power_w");
     let loss: f64 = r.get("open_loss");
     Ok(Some(SiteDetail {
+        basemap: None,
         by_status,
         created_at: r.get("created_at"),
         defects: r.get("defects"),

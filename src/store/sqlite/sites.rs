@@ -179,6 +179,7 @@ pub(super) async fn site_detail(
     let power_w: f64 = r.get(7);
     let loss: f64 = r.get(18);
     Ok(Some(SiteDetail {
+        basemap: None,
         by_status,
         created_at: time(r.get(8)),
         defects: r.get(16),
