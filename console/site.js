@@ -130,22 +130,18 @@ export async function sitePage(ctx, site) {
     L.tileLayer(detail.basemap.url, { maxZoom: 23, maxNativeZoom: 20, attribution: detail.basemap.attribution || '' }).addTo(map);
   }
   const defects = new DefectLayer({ onPick: (id) => { location.hash = `#/sites/${seg(site)}/defects/${seg(id)}`; } });
-  let fitted = false;
+  // A view until the site's extent comes (the layers need one to draw).
+  map.setView([0, 0], 2);
+  defects.addTo(map);
 
-  try {
+  async function loadModules() {
     const { data: modules } = await api(`/api/v1/sites/${seg(site)}/map/modules`, { signal: leave.signal });
     if (modules.extent) {
       const [w, s, e, n] = modules.extent;
-      map.fitBounds([[s, w], [n, e]]);
-      fitted = true;
+      map.fitBounds([[s, w], [n, e]], { animate: false });
     }
     if (modules.modules.length) new ModuleLayer(modules.modules).addTo(map);
-  } catch (e) {
-    if (e.name === 'AbortError') return;
-    throw e;
   }
-  if (!fitted) map.setView([0, 0], 2);
-  defects.addTo(map);
 
   async function loadPoints() {
     count.textContent = 'Loading the defects…';
@@ -236,6 +232,14 @@ export async function sitePage(ctx, site) {
     loadTable().catch(show);
   }
 
+  // The points and the layout load side by side; the worklist follows the fitted view.
+  const points = loadPoints();
+  try {
+    await loadModules();
+  } catch (e) {
+    if (e.name === 'AbortError') return;
+    throw e;
+  }
   map.on('moveend', () => {
     const b = map.getBounds();
     state.bbox = [b.getWest(), b.getSouth(), b.getEast(), b.getNorth()].map((x) => x.toFixed(7)).join(',');
@@ -245,7 +249,7 @@ export async function sitePage(ctx, site) {
   });
   const b = map.getBounds();
   state.bbox = [b.getWest(), b.getSouth(), b.getEast(), b.getNorth()].map((x) => x.toFixed(7)).join(',');
-  await Promise.all([loadPoints(), loadTable()]).catch(show);
+  await Promise.all([points, loadTable()]).catch(show);
   performance.mark('pv-site-interactive');
 }
 
