@@ -70,7 +70,7 @@ export async function defectPage(ctx, site, id) {
 
   const mapEl = el('div', { id: 'defect-map', class: 'map small', role: 'img', 'aria-label': 'The defect and its sightings' });
   const facts = [
-    ['Class', `${d.class} (${d.label})`], ['CoA', coaBadge(d.coa)], ['ΔT', `${num(d.delta_t_k, 1)} K`],
+    ['Class', d.label && d.label !== d.class ? `${d.class} (reported as ${d.label})` : d.class], ['CoA', coaBadge(d.coa)], ['ΔT', `${num(d.delta_t_k, 1)} K`],
     ['Peak temperature', `${num(d.temp_peak_c, 1)} °C`], ['Evidence', `${d.evidence.state}: ${EVIDENCE[d.evidence.state] || ''}`],
     ['p(real)', num(d.evidence.p_real, 2)], ['Sightings', `${d.observations} by ${d.uavs} UAV(s) over ${d.flights} flight(s)`],
     ['First seen', when(d.first_seen)], ['Last seen', when(d.last_seen)],

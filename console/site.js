@@ -97,9 +97,12 @@ export async function sitePage(ctx, site) {
     } }, 'Clear filters'));
 
   const formats = [
-    ['KML', 'defects.kml'], ['KMZ', 'defects.kmz'], ['GeoJSON', 'defects.geojson'],
-    ['CSV', 'defects.csv'], ['Google Earth network link', 'network-link.kml'],
+    ['KML', 'defects.kml'], ['KMZ', 'defects.kmz'], ['GeoJSON', 'defects.geojson'], ['CSV', 'defects.csv'],
   ];
+  // A network link carries its token in a file made for sharing: the API makes one only
+  // for a viewer token of this site alone.
+  const linkable = ctx.me.role === 'viewer' && ctx.me.site_ids.length === 1 && ctx.me.site_ids[0] === site;
+  if (linkable) formats.push(['Google Earth network link', 'network-link.kml']);
   fill(exports, el('span', { class: 'muted' }, 'Export the filtered defects: '),
     formats.map(([name, file]) => el('button', { type: 'button', class: 'link', onclick: async () => {
       try {
@@ -108,7 +111,9 @@ export async function sitePage(ctx, site) {
       } catch (e) {
         toast(e.message, 'error');
       }
-    } }, name)));
+    } }, name)),
+    linkable ? null : el('span', { class: 'muted small' },
+      '(A Google Earth network link needs a viewer token of this site alone: it carries the token.)'));
 
   fill(ctx.main,
     el('nav', { class: 'crumbs', 'aria-label': 'Breadcrumb' }, el('a', { href: '#/sites' }, 'Sites'), ' › ', detail.name || site),

@@ -149,6 +149,15 @@ try {
   await page.select('#f-severity', '');
   await page.waitForFunction((want) => (document.getElementById('map-count')?.textContent || '').startsWith(`${want.toLocaleString()} defects`), { timeout: 20000 }, n);
 
+  // The exports of the current filters (fetched with the token, saved from memory).
+  step = 'exports';
+  for (const name of ['CSV', 'Google Earth network link']) {
+    const [button] = await page.$$(`xpath/.//div[contains(@class, "exports")]//button[normalize-space(.) = "${name}"]`);
+    assert.ok(button, `an export button ${name}`);
+    await button.click();
+    await page.waitForFunction((n) => (document.getElementById('toast')?.textContent || '').startsWith(`${n} saved`), { timeout: 20000 }, name);
+  }
+
   // The worklist pages by the API's cursor: page 2 holds other defects.
   step = 'paging';
   await page.waitForSelector('#worklist tbody tr.row');
