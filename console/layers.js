@@ -23,7 +23,16 @@ const CanvasLayer = L.Layer.extend({
     map.off('moveend zoomend resize viewreset', this._reset, this);
   },
 
+  /** Redraws at the next frame: a fit or a zoom fires several events, one draw serves all. */
   _reset() {
+    if (this._frame) return;
+    this._frame = requestAnimationFrame(() => {
+      this._frame = null;
+      if (this._map) this._redraw();
+    });
+  },
+
+  _redraw() {
     const map = this._map;
     const size = map.getSize();
     const dpr = DPR();
@@ -39,6 +48,16 @@ const CanvasLayer = L.Layer.extend({
     // The global pixel of the container's corner at this zoom.
     const corner = map.containerPointToLayerPoint([0, 0]).add(map.getPixelOrigin());
     this._draw(ctx, Math.pow(2, map.getZoom()), corner, size);
+    for (const done of this._waiting || []) done();
+    this._waiting = [];
+  },
+
+  /** Resolves once the layer has drawn what it holds now. */
+  drawn() {
+    return new Promise((resolve) => {
+      (this._waiting = this._waiting || []).push(resolve);
+      this._reset();
+    });
   },
 });
 
@@ -140,31 +159,39 @@ export const DefectLayer = CanvasLayer.extend({
     if (!p) return;
     const n = p.ids.length;
     const r = Math.max(3, Math.min(8, 2 + this._map.getZoom() - 14));
+    // One pass: screen positions, and the visible points by style (faded first, then CoA
+    // 1, 2, 3: CoA 3 ends on top).
+    const groups = Array.from({ length: 8 }, () => []);
+    let visible = 0;
     for (let i = 0; i < n; i++) {
-      this._sx[i] = this._x[i] * scale - corner.x;
-      this._sy[i] = this._y[i] * scale - corner.y;
+      const x = this._x[i] * scale - corner.x;
+      const y = this._y[i] * scale - corner.y;
+      this._sx[i] = x;
+      this._sy[i] = y;
+      if (x < -r || y < -r || x > size.x + r || y > size.y + r) continue;
+      groups[(p.transient[i] ? 0 : 4) + p.coa[i]].push(i);
+      visible++;
     }
-    const visible = (i) => this._sx[i] > -r && this._sy[i] > -r && this._sx[i] < size.x + r && this._sy[i] < size.y + r;
-    for (const faded of [true, false]) {
-      for (const coa of [1, 2, 3]) {
-        const style = COA[coa];
-        ctx.beginPath();
-        let any = false;
-        for (let i = 0; i < n; i++) {
-          if (p.coa[i] !== coa || p.transient[i] !== faded || !visible(i)) continue;
-          shape(ctx, style.shape, this._sx[i], this._sy[i], r);
-          any = true;
-        }
-        if (!any) continue;
-        ctx.globalAlpha = faded ? 0.3 : 1;
-        ctx.fillStyle = style.colour;
-        ctx.fill();
+    // Outlines only while they can be told apart: 100,000 outlined shapes cost more than
+    // they show.
+    const outline = visible < 20000;
+    for (let g = 0; g < 8; g++) {
+      const idx = groups[g];
+      if (!idx.length) continue;
+      const style = COA[g % 4] || COA[1];
+      ctx.beginPath();
+      for (const i of idx) shape(ctx, style.shape, this._sx[i], this._sy[i], r);
+      ctx.globalAlpha = g < 4 ? 0.3 : 1;
+      ctx.fillStyle = style.colour;
+      ctx.fill();
+      if (outline) {
         ctx.strokeStyle = '#111';
         ctx.lineWidth = 1;
         ctx.stroke();
-        ctx.globalAlpha = 1;
       }
+      ctx.globalAlpha = 1;
     }
+    this._visible = visible;
     if (this._selected !== null) {
       const i = p.ids.indexOf(this._selected);
       if (i >= 0) {

@@ -59,7 +59,7 @@ export async function sitePage(ctx, site) {
   ]);
   const f = loadFilters(site);
   // `pages[i]`: the path of page i (the API's `next` links; page 0 is built from the form).
-  const state = { sort: '-severity', pages: [null], page: 0, bbox: null, points: null };
+  const state = { sort: '-severity', pages: [null], page: 0, bbox: null, points: null, extent: null };
 
   const mapEl = el('div', { id: 'map', class: 'map', role: 'region', 'aria-label': 'Map of the site\'s defects' });
   const count = el('p', { id: 'map-count', class: 'muted', 'aria-live': 'polite' }, 'Loading the map…');
@@ -143,7 +143,8 @@ export async function sitePage(ctx, site) {
     const { data: modules } = await api(`/api/v1/sites/${seg(site)}/map/modules`, { signal: leave.signal });
     if (modules.extent) {
       const [w, s, e, n] = modules.extent;
-      map.fitBounds([[s, w], [n, e]], { animate: false });
+      state.extent = L.latLngBounds([[s, w], [n, e]]);
+      map.fitBounds(state.extent, { animate: false });
     }
     if (modules.modules.length) new ModuleLayer(modules.modules).addTo(map);
   }
@@ -168,6 +169,7 @@ export async function sitePage(ctx, site) {
     }
     state.points = pts;
     defects.setPoints(pts);
+    await defects.drawn();
     const sel = classSelect.querySelector('select');
     if (sel.options.length <= 2) {
       fill(sel, [['', 'Any class'], ...data.classes.map((c) => [c, c.replace(/_/g, ' ')])]
@@ -245,15 +247,22 @@ export async function sitePage(ctx, site) {
     if (e.name === 'AbortError') return;
     throw e;
   }
-  map.on('moveend', () => {
+  // The worklist lists the defects in view: no box while the whole site is in view (the
+  // plain list, served from its sort index).
+  function viewBox() {
     const b = map.getBounds();
-    state.bbox = [b.getWest(), b.getSouth(), b.getEast(), b.getNorth()].map((x) => x.toFixed(7)).join(',');
+    if (state.extent && b.contains(state.extent)) return null;
+    return [b.getWest(), b.getSouth(), b.getEast(), b.getNorth()].map((x) => x.toFixed(7)).join(',');
+  }
+  map.on('moveend', () => {
+    const box = viewBox();
+    if (box === state.bbox) return;
+    state.bbox = box;
     state.pages = [null];
     state.page = 0;
     loadTable().catch(show);
   });
-  const b = map.getBounds();
-  state.bbox = [b.getWest(), b.getSouth(), b.getEast(), b.getNorth()].map((x) => x.toFixed(7)).join(',');
+  state.bbox = viewBox();
   await Promise.all([points, loadTable()]).catch(show);
   performance.mark('pv-site-interactive');
 }

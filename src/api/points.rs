@@ -8,13 +8,12 @@
 use super::error::ApiError;
 use super::export::{send, send_if_full, streamed_body, Chunk, StreamError, ROWS_IN_FLIGHT};
 use crate::state::AppState;
-use crate::store::Store;
+use crate::store::{DefectPoint, Store};
 use axum::extract::{Path, RawQuery, State};
 use axum::http::{header, HeaderMap, HeaderValue};
 use axum::response::{IntoResponse, Response};
 use pvfleet_core::evidence::EvidenceState;
 use pvfleet_core::export::svg::MapBounds;
-use pvfleet_core::merge::DefectSummary;
 use pvfleet_core::taxonomy::DefectClass;
 use serde_json::{json, Value};
 
@@ -41,16 +40,15 @@ fn index_of(names: &[&str], name: &str) -> Option<usize> {
 }
 
 /// One defect as a point row.
-fn point_row(d: &DefectSummary, classes: &[&str], evidence: &[&str]) -> Value {
-    let attr = |k: &str| d.attributes.get(k).and_then(Value::as_str).unwrap_or("");
+fn point_row(d: &DefectPoint, classes: &[&str], evidence: &[&str]) -> Value {
     json!([
-        d.id,
-        deg(d.centroid.lat_deg),
-        deg(d.centroid.lon_deg),
-        d.coa as u8,
-        index_of(classes, d.class.name()),
-        index_of(evidence, attr("evidence_state")),
-        index_of(&super::query::STATUSES, attr("status")),
+        d.defect_id,
+        deg(d.lat),
+        deg(d.lon),
+        d.coa,
+        index_of(classes, &d.class),
+        index_of(evidence, &d.evidence_state),
+        index_of(&super::query::STATUSES, &d.status),
         d.delta_t_k.map(|t| (t * 10.0).round() / 10.0),
     ])
 }
@@ -75,7 +73,7 @@ async fn produce_points(
     buf.pop();
     buf.extend_from_slice(b",\"rows\":[");
     let (rows_tx, rows) = tokio::sync::mpsc::channel(ROWS_IN_FLIGHT);
-    let reader = state.store.stream_defects(&site_id, &q, rows_tx);
+    let reader = state.store.stream_points(&site_id, &q, rows_tx);
     let writer = async {
         let mut rows = rows;
         let mut first = true;

@@ -211,6 +211,14 @@ impl Store for AnyStore {
     ) -> Result<(), StoreError> {
         each!(self, s => s.stream_defects(site_id, q, out).await)
     }
+    async fn stream_points(
+        &self,
+        site_id: &str,
+        q: &DefectQuery,
+        out: Sender<DefectPoint>,
+    ) -> Result<(), StoreError> {
+        each!(self, s => s.stream_points(site_id, q, out).await)
+    }
     async fn defect_detail(
         &self,
         site_id: &str,

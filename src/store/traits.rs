@@ -167,6 +167,14 @@ pub trait Store: Clone + Send + Sync + 'static {
         q: &DefectQuery,
         out: Sender<DefectSummary>,
     ) -> Result<(), StoreError>;
+    /// As [`Store::stream_defects`], each defect as a map point only (a few columns: what
+    /// a browser map of 100,000 defects can take).
+    async fn stream_points(
+        &self,
+        site_id: &str,
+        q: &DefectQuery,
+        out: Sender<DefectPoint>,
+    ) -> Result<(), StoreError>;
     /// A defect with its sightings, merges and audit trail; `Err(survivor)` for one merged
     /// away; `None` when unknown. With its site.
     async fn defect_detail(

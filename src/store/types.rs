@@ -1009,6 +1009,52 @@ pub struct SiteSettings {
     pub split: String,
 }
 
+/// One defect as a map draws it (`GET …/map/points`): what the list's row holds, less
+/// everything but position, grade, state and ΔT.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DefectPoint {
+    /// Its id.
+    pub defect_id: String,
+    /// Centroid latitude, degrees.
+    pub lat: f64,
+    /// Centroid longitude, degrees.
+    pub lon: f64,
+    /// Class of abnormality, 1–3.
+    pub coa: i16,
+    /// Canonical class.
+    pub class: String,
+    /// Evidence state.
+    pub evidence_state: String,
+    /// Workflow status.
+    pub status: String,
+    /// ΔT, K.
+    pub delta_t_k: Option<f64>,
+}
+
+impl DefectPoint {
+    /// A point from a row with the columns `defect_id, lat, lon, coa, class,
+    /// evidence_state, status, delta_t_k` (both backends select them under these names).
+    pub(crate) fn from_row<'r, R: sqlx::Row>(r: &'r R) -> Self
+    where
+        &'static str: sqlx::ColumnIndex<R>,
+        String: sqlx::Decode<'r, R::Database> + sqlx::Type<R::Database>,
+        f64: sqlx::Decode<'r, R::Database> + sqlx::Type<R::Database>,
+        i16: sqlx::Decode<'r, R::Database> + sqlx::Type<R::Database>,
+        Option<f64>: sqlx::Decode<'r, R::Database> + sqlx::Type<R::Database>,
+    {
+        DefectPoint {
+            defect_id: r.get("defect_id"),
+            lat: r.get("lat"),
+            lon: r.get("lon"),
+            coa: r.get("coa"),
+            class: r.get("class"),
+            evidence_state: r.get("evidence_state"),
+            status: r.get("status"),
+            delta_t_k: r.get("delta_t_k"),
+        }
+    }
+}
+
 /// The tiles a site's map is drawn on (the console's `console_basemap_url`).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
 pub struct Basemap {

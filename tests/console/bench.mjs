@@ -69,6 +69,8 @@ for (const s of sites) {
   console.error(`seeded ${s.id}: ${s.n} defects in ${((Date.now() - t) / 1000).toFixed(1)} s`);
 }
 
+if (process.env.SEED_ONLY) process.exit(0);
+
 const browser = await puppeteer.launch({
   executablePath: process.env.CHROMIUM || '/usr/bin/chromium',
   headless: true,

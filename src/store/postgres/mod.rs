@@ -249,6 +249,15 @@ impl Store for PgStore {
         serving::stream_defects(self, site_id, q, out).await
     }
 
+    async fn stream_points(
+        &self,
+        site_id: &str,
+        q: &DefectQuery,
+        out: Sender<DefectPoint>,
+    ) -> Result<(), StoreError> {
+        serving::stream_points(self, site_id, q, out).await
+    }
+
     async fn sites_of(&self, defect_id: &str) -> Result<Vec<String>, StoreError> {
         serving::sites_of(&self.pool, defect_id).await
     }

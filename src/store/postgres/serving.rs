@@ -510,6 +510,28 @@ pub(super) async fn stream_defects(
     Ok(())
 }
 
+/// The columns of a [`DefectPoint`], by the names it reads.
+const POINT_COLUMNS: &str =
+    "d.defect_id, ST_Y(d.centroid::geometry) AS lat, ST_X(d.centroid::geometry) AS lon,
+    d.coa, d.class, d.evidence_state, d.status, d.delta_t_k";
+
+pub(super) async fn stream_points(
+    store: &PgStore,
+    site_id: &str,
+    q: &DefectQuery,
+    out: Sender<DefectPoint>,
+) -> Result<(), StoreError> {
+    use futures_util::TryStreamExt;
+    let mut query = build(site_id, q, POINT_COLUMNS);
+    let mut rows = query.build().fetch(&store.pool);
+    while let Some(row) = rows.try_next().await.doing("reading defects")? {
+        if out.send(DefectPoint::from_row(&row)).await.is_err() {
+            break;
+        }
+    }
+    Ok(())
+}
+
 pub(super) async fn stream_modules(
     store: &PgStore,
     site_id: &str,

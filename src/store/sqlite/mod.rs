@@ -347,6 +347,15 @@ impl Store for SqliteStore {
         serving::stream_defects(self, site_id, q, out).await
     }
 
+    async fn stream_points(
+        &self,
+        site_id: &str,
+        q: &DefectQuery,
+        out: Sender<DefectPoint>,
+    ) -> Result<(), StoreError> {
+        serving::stream_points(self, site_id, q, out).await
+    }
+
     async fn defect_detail(
         &self,
         site_id: &str,

@@ -101,9 +101,14 @@ pub(super) fn defect_summary(r: &SqliteRow) -> DefectSummary {
 /// The list's SQL (the PostGIS builder's twin): `DEFECT_COLUMNS`, the sort values, the
 /// filters, the cursor seek, the order and the limit.
 pub(super) fn build_list(site_id: &str, q: &DefectQuery) -> QueryBuilder<Sqlite> {
+    build_select(site_id, q, DEFECT_COLUMNS)
+}
+
+/// [`build_list`] with other columns.
+fn build_select(site_id: &str, q: &DefectQuery, columns: &str) -> QueryBuilder<Sqlite> {
     let cols = sort_columns(q.sort);
     let mut b = QueryBuilder::new("SELECT ");
-    b.push(DEFECT_COLUMNS);
+    b.push(columns.to_string());
     for (col, name) in cols.iter().zip(SORT_VALUES) {
         b.push(", ").push(*col).push(" AS ").push(name);
     }
@@ -247,6 +252,27 @@ pub(super) async fn stream_defects(
     let mut rows = query.build().fetch(&store.pool);
     while let Some(row) = rows.try_next().await.doing("reading defects")? {
         if out.send(defect_summary(&row)).await.is_err() {
+            break;
+        }
+    }
+    Ok(())
+}
+
+/// The columns of a [`DefectPoint`], by the names it reads.
+const POINT_COLUMNS: &str =
+    "d.defect_id, d.lat, d.lon, d.coa, d.class, d.evidence_state, d.status, d.delta_t_k";
+
+pub(super) async fn stream_points(
+    store: &SqliteStore,
+    site_id: &str,
+    q: &DefectQuery,
+    out: Sender<DefectPoint>,
+) -> Result<(), StoreError> {
+    use futures_util::TryStreamExt;
+    let mut query = build_select(site_id, q, POINT_COLUMNS);
+    let mut rows = query.build().fetch(&store.pool);
+    while let Some(row) = rows.try_next().await.doing("reading defects")? {
+        if out.send(DefectPoint::from_row(&row)).await.is_err() {
             break;
         }
     }
