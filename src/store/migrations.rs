@@ -33,6 +33,7 @@ pub const POSTGIS: &[File] = files!("migrations":
     "0009_evidence.sql",
     "0010_statistical_split.sql",
     "0011_neighbour_search.sql",
+    "0012_centroid_statistics.sql",
 );
 
 /// `migrations-sqlite/`: the embedded SQLite store.
@@ -103,6 +104,6 @@ mod tests {
         // migrated before).
         assert_eq!(embedded(POSTGIS), from_folder("migrations").await);
         assert_eq!(embedded(SQLITE), from_folder("migrations-sqlite").await);
-        assert_eq!(embedded(POSTGIS).len(), 11);
+        assert_eq!(embedded(POSTGIS).len(), 12);
     }
 }
