@@ -172,24 +172,14 @@ export const DefectLayer = CanvasLayer.extend({
       groups[(p.transient[i] ? 0 : 4) + p.coa[i]].push(i);
       visible++;
     }
-    // Outlines only while they can be told apart: 100,000 outlined shapes cost more than
-    // they show.
-    const outline = visible < 20000;
+    // Each style's shape is drawn once into a sprite and stamped at every point: 100,000
+    // points cost a few tens of milliseconds (one path of 100,000 shapes costs seconds).
     for (let g = 0; g < 8; g++) {
       const idx = groups[g];
       if (!idx.length) continue;
-      const style = COA[g % 4] || COA[1];
-      ctx.beginPath();
-      for (const i of idx) shape(ctx, style.shape, this._sx[i], this._sy[i], r);
-      ctx.globalAlpha = g < 4 ? 0.3 : 1;
-      ctx.fillStyle = style.colour;
-      ctx.fill();
-      if (outline) {
-        ctx.strokeStyle = '#111';
-        ctx.lineWidth = 1;
-        ctx.stroke();
-      }
-      ctx.globalAlpha = 1;
+      const sprite = spriteOf(g % 4, g < 4, r);
+      const half = sprite.size / 2;
+      for (const i of idx) ctx.drawImage(sprite.canvas, this._sx[i] - half, this._sy[i] - half, sprite.size, sprite.size);
     }
     this._visible = visible;
     if (this._selected !== null) {
@@ -219,6 +209,34 @@ export const DefectLayer = CanvasLayer.extend({
     if (best >= 0) this._onPick(p.ids[best]);
   },
 });
+
+const sprites = new Map();
+
+/** A CoA's shape (faded or not) of radius `r`, outlined, on a small canvas at the screen's density. */
+function spriteOf(coa, faded, r) {
+  const dpr = DPR();
+  const key = `${coa}/${faded}/${r}/${dpr}`;
+  let s = sprites.get(key);
+  if (s) return s;
+  const size = Math.ceil(2 * r * 1.3 + 4);
+  const canvas = document.createElement('canvas');
+  canvas.width = Math.ceil(size * dpr);
+  canvas.height = Math.ceil(size * dpr);
+  const ctx = canvas.getContext('2d');
+  ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+  const style = COA[coa] || COA[1];
+  ctx.beginPath();
+  shape(ctx, style.shape, size / 2, size / 2, r);
+  ctx.globalAlpha = faded ? 0.3 : 1;
+  ctx.fillStyle = style.colour;
+  ctx.fill();
+  ctx.strokeStyle = '#111';
+  ctx.lineWidth = 1;
+  ctx.stroke();
+  s = { canvas, size };
+  sprites.set(key, s);
+  return s;
+}
 
 function shape(ctx, kind, x, y, r) {
   if (kind === 'square') {

@@ -52,12 +52,19 @@ export async function sitePage(ctx, site) {
   document.title = `${site} · pvfleet`;
   const leave = new AbortController();
   window.addEventListener('pv:leave', () => leave.abort(), { once: true });
+  const f = loadFilters(site);
+  // The map's data is asked for first, beside the page's: it is the largest.
+  const pointsPath = () => `/api/v1/sites/${seg(site)}/map/points${query(filterParams(f))}`;
+  let pending = { path: pointsPath(), answer: api(pointsPath(), { signal: leave.signal }) };
+  const modulesAnswer = api(`/api/v1/sites/${seg(site)}/map/modules`, { signal: leave.signal });
+  // Unhandled until awaited below; a failure then shows where it is awaited.
+  pending.answer.catch(() => {});
+  modulesAnswer.catch(() => {});
   const [{ data: detail }, { data: flights }, { data: uavs }] = await Promise.all([
     api(`/api/v1/sites/${seg(site)}`),
     api(`/api/v1/sites/${seg(site)}/flights`),
     api(`/api/v1/sites/${seg(site)}/uavs`),
   ]);
-  const f = loadFilters(site);
   // `pages[i]`: the path of page i (the API's `next` links; page 0 is built from the form).
   const state = { sort: '-severity', pages: [null], page: 0, bbox: null, points: null, extent: null };
 
@@ -140,7 +147,7 @@ export async function sitePage(ctx, site) {
   defects.addTo(map);
 
   async function loadModules() {
-    const { data: modules } = await api(`/api/v1/sites/${seg(site)}/map/modules`, { signal: leave.signal });
+    const { data: modules } = await modulesAnswer;
     if (modules.extent) {
       const [w, s, e, n] = modules.extent;
       state.extent = L.latLngBounds([[s, w], [n, e]]);
@@ -152,7 +159,11 @@ export async function sitePage(ctx, site) {
   async function loadPoints() {
     count.textContent = 'Loading the defects…';
     const t0 = performance.now();
-    const { data } = await api(`/api/v1/sites/${seg(site)}/map/points${query(filterParams(f))}`, { signal: leave.signal });
+    // The answer asked for at the start, while the filters are still those it was asked with.
+    const path = pointsPath();
+    const answer = pending && pending.path === path ? pending.answer : api(path, { signal: leave.signal });
+    pending = null;
+    const { data } = await answer;
     const n = data.rows.length;
     const pts = {
       ids: new Array(n), lat: new Float64Array(n), lon: new Float64Array(n),
