@@ -1,8 +1,8 @@
 //! What a browser map needs, compactly: `GET /api/v1/sites/{site_id}/map/points` (each
 //! matching defect as one short row: id, position, CoA, class, evidence, status, ΔT; the
 //! list's filters) and `GET /api/v1/sites/{site_id}/map/modules` (the layout's footprints
-//! as flat coordinate lists, and the site's extent). 100,000 defects are about 6 MB of
-//! rows (≈ 1 MB gzipped) instead of the 78 MB GeoJSON. Both stream from the store in
+//! as flat coordinate lists, and the site's extent). 100,000 defects are 5.7 MB of
+//! rows (1.5 MB gzipped) instead of the 78 MB GeoJSON. Both stream from the store in
 //! constant memory, like the exports, and carry the site's entity tag.
 
 use super::error::ApiError;
