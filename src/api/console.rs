@@ -107,6 +107,19 @@ fn with_headers(
     r
 }
 
+/// The console's routes: `/` and `/console` send to `/console/`, the page, its assets.
+pub fn router<S: Clone + Send + Sync + 'static>() -> axum::Router<S> {
+    use axum::routing::get;
+    axum::Router::new()
+        .route("/", get(root))
+        .route("/console", get(root))
+        .route("/console/", get(index))
+        .route(
+            "/console/assets/{hash}/{*path}",
+            get(asset).layer(tower_http::compression::CompressionLayer::new()),
+        )
+}
+
 /// `GET /`: the console.
 pub async fn root() -> Redirect {
     Redirect::permanent("/console/")

@@ -46,13 +46,6 @@ pub fn router(state: AppState) -> Router {
             .is_some_and(|u| u.starts_with("https://"));
     let cors = guard::cors(&state.config.cors_allowed_origins);
     let app = Router::new()
-        .route("/", get(console::root))
-        .route("/console", get(console::root))
-        .route("/console/", get(console::index))
-        .route(
-            "/console/assets/{hash}/{*path}",
-            get(console::asset).layer(CompressionLayer::new()),
-        )
         .route("/api/v1/me", get(me))
         .route(
             "/api/v1/sites/{site_id}/map/points",
@@ -122,6 +115,8 @@ pub fn router(state: AppState) -> Router {
             state.clone(),
             record_request,
         ))
+        // The O&M console's pages (not the API: like the docs page, not in its description).
+        .merge(console::router())
         // The spec at /api/v1/openapi.json and an interactive page at /api/v1/docs/, both
         // served from the binary (Swagger UI vendored: nothing is fetched at run time).
         .merge(
