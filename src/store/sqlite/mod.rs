@@ -481,6 +481,39 @@ mod tests {
         assert_eq!(file_of("postgres://x"), None);
     }
 
+    /// The flights' defect count reads each of the flight's reports by `reports_flight`
+    /// and its sightings by `observations_report`: the plan SQLite chose by itself walked
+    /// the site's sightings for each flight (22 s for 100,000 sightings).
+    #[tokio::test]
+    async fn the_flights_query_reads_a_flights_reports_first() {
+        let dir = tempfile::tempdir().unwrap();
+        let url = format!("sqlite://{}/plan.db", dir.path().display());
+        let store = SqliteStore::connect(&url, 1).await.unwrap();
+        store.migrate().await.unwrap();
+        let plan: Vec<String> = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "EXPLAIN QUERY PLAN {}",
+            sites::FLIGHTS_SQL
+        )))
+        .bind("S")
+        .bind(None::<String>)
+        .fetch_all(&store.pool)
+        .await
+        .unwrap()
+        .iter()
+        .map(|r| r.get::<String, _>(3))
+        .collect();
+        let reports = plan
+            .iter()
+            .position(|d| d.contains("r USING INDEX reports_flight"));
+        let sightings = plan
+            .iter()
+            .position(|d| d.contains("o USING INDEX observations_report"));
+        assert!(
+            matches!((reports, sightings), (Some(a), Some(b)) if a < b),
+            "{plan:#?}"
+        );
+    }
+
     #[test]
     fn times_round_trip_through_microseconds() {
         let t = DateTime::parse_from_rfc3339("2026-12-13T10:00:00.123456Z")

@@ -233,26 +233,31 @@ pub(super) async fn list_sites(
         .collect())
 }
 
+/// A site's flights with the distinct defects each saw. The flight's reports are read first
+/// (`CROSS JOIN` fixes SQLite's join order: left to itself, SQLite walked every sighting of
+/// the site and looked for its report among the flight's, 22 s for one flight of 100,000
+/// sightings; now each report's sightings by their index, 0.15 s).
+pub(super) const FLIGHTS_SQL: &str =
+    "SELECT f.flight_id, f.uav_id, f.first_report_at, f.last_report_at, f.reports, f.detections,
+        (SELECT count(DISTINCT o.defect_id) FROM reports r CROSS JOIN observations o
+            ON o.site_id = r.site_id AND o.uav_id = r.uav_id AND o.report_id = r.report_id
+            WHERE r.site_id = f.site_id AND r.flight_id = f.flight_id),
+        f.min_lat, f.min_lon, f.max_lat, f.max_lon
+     FROM flights f
+     WHERE f.site_id = ?1 AND (?2 IS NULL OR f.uav_id = ?2)
+     ORDER BY f.last_report_at DESC, f.flight_id";
+
 pub(super) async fn flights(
     store: &SqliteStore,
     site_id: &str,
     uav: Option<&str>,
 ) -> Result<Vec<Flight>, StoreError> {
-    let rows = sqlx::query(
-        "SELECT f.flight_id, f.uav_id, f.first_report_at, f.last_report_at, f.reports, f.detections,
-            (SELECT count(DISTINCT o.defect_id) FROM reports r JOIN observations o
-                ON o.site_id = r.site_id AND o.uav_id = r.uav_id AND o.report_id = r.report_id
-                WHERE r.site_id = f.site_id AND r.flight_id = f.flight_id),
-            f.min_lat, f.min_lon, f.max_lat, f.max_lon
-         FROM flights f
-         WHERE f.site_id = ?1 AND (?2 IS NULL OR f.uav_id = ?2)
-         ORDER BY f.last_report_at DESC, f.flight_id",
-    )
-    .bind(site_id)
-    .bind(uav)
-    .fetch_all(&store.pool)
-    .await
-    .doing("listing flights")?;
+    let rows = sqlx::query(FLIGHTS_SQL)
+        .bind(site_id)
+        .bind(uav)
+        .fetch_all(&store.pool)
+        .await
+        .doing("listing flights")?;
     Ok(rows
         .iter()
         .map(|r| {
