@@ -86,7 +86,18 @@ export const ModuleLayer = CanvasLayer.extend({
   },
 
   _draw(ctx, scale, corner, size) {
+    ctx.fillStyle = '#e9ecef';
+    ctx.strokeStyle = '#868e96';
+    ctx.lineWidth = 0.75;
+    // Paths of a thousand footprints at most: one path of a whole plant's modules costs
+    // far more to fill than its parts (as the points did).
+    const flush = () => {
+      ctx.fill();
+      ctx.stroke();
+      ctx.beginPath();
+    };
     ctx.beginPath();
+    let inPath = 0;
     for (const r of this._xy) {
       const x0 = r[0] * scale - corner.x;
       const y0 = r[1] * scale - corner.y;
@@ -94,12 +105,12 @@ export const ModuleLayer = CanvasLayer.extend({
       ctx.moveTo(x0, y0);
       for (let i = 2; i < r.length; i += 2) ctx.lineTo(r[i] * scale - corner.x, r[i + 1] * scale - corner.y);
       ctx.closePath();
+      if (++inPath === 1000) {
+        flush();
+        inPath = 0;
+      }
     }
-    ctx.fillStyle = '#e9ecef';
-    ctx.fill();
-    ctx.strokeStyle = '#868e96';
-    ctx.lineWidth = 0.75;
-    ctx.stroke();
+    if (inPath) flush();
   },
 });
 
@@ -123,20 +134,45 @@ export const DefectLayer = CanvasLayer.extend({
     }
   },
 
-  /** Rings the defect `id` (or none). */
+  /** Rings the defect `id` (or none), on a canvas of its own: the points stay as drawn. */
   select(id) {
     this._selected = id;
-    if (this._map) this._reset();
+    if (this._map) this._ring();
+  },
+
+  _ring() {
+    const c = this._ringCanvas;
+    const size = this._map.getSize();
+    const dpr = DPR();
+    L.DomUtil.setPosition(c, this._map.containerPointToLayerPoint([0, 0]));
+    c.width = Math.round(size.x * dpr);
+    c.height = Math.round(size.y * dpr);
+    c.style.width = `${size.x}px`;
+    c.style.height = `${size.y}px`;
+    const ctx = c.getContext('2d');
+    ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+    const p = this._points;
+    const i = p && this._selected !== null ? p.ids.indexOf(this._selected) : -1;
+    if (i < 0 || !this._sx) return;
+    const r = Math.max(3, Math.min(8, 2 + this._map.getZoom() - 14));
+    ctx.beginPath();
+    ctx.arc(this._sx[i], this._sy[i], r + 6, 0, 2 * Math.PI);
+    ctx.strokeStyle = '#000';
+    ctx.lineWidth = 3;
+    ctx.stroke();
   },
 
   onAdd(map) {
     map.on('click', this._click, this);
     if (this._points) this._projectAll();
     CanvasLayer.prototype.onAdd.call(this, map);
+    this._ringCanvas = L.DomUtil.create('canvas', 'pv-canvas leaflet-zoom-hide');
+    map.getPanes().overlayPane.appendChild(this._ringCanvas);
   },
 
   onRemove(map) {
     map.off('click', this._click, this);
+    this._ringCanvas.remove();
     CanvasLayer.prototype.onRemove.call(this, map);
   },
 
@@ -182,16 +218,7 @@ export const DefectLayer = CanvasLayer.extend({
       for (const i of idx) ctx.drawImage(sprite.canvas, this._sx[i] - half, this._sy[i] - half, sprite.size, sprite.size);
     }
     this._visible = visible;
-    if (this._selected !== null) {
-      const i = p.ids.indexOf(this._selected);
-      if (i >= 0) {
-        ctx.beginPath();
-        ctx.arc(this._sx[i], this._sy[i], r + 6, 0, 2 * Math.PI);
-        ctx.strokeStyle = '#000';
-        ctx.lineWidth = 3;
-        ctx.stroke();
-      }
-    }
+    this._ring();
   },
 
   _click(e) {
