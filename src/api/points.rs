@@ -61,38 +61,61 @@ async fn produce_points(
 ) -> Result<(), StreamError> {
     let classes: Vec<&str> = DefectClass::ALL.iter().map(|c| c.name()).collect();
     let evidence: Vec<&str> = EvidenceState::ALL.iter().map(|e| e.name()).collect();
-    let mut buf = serde_json::to_vec(&json!({
+    let header = json!({
         "site_id": site_id,
         "columns": POINT_COLUMNS,
         "classes": classes,
         "evidence_states": evidence,
         "statuses": super::query::STATUSES,
-    }))
-    .map_err(|e| StreamError::Failed(e.to_string()))?;
-    // Reopen the object for the rows.
-    buf.pop();
-    buf.extend_from_slice(b",\"rows\":[");
+    });
     let (rows_tx, rows) = tokio::sync::mpsc::channel(ROWS_IN_FLIGHT);
     let reader = state.store.stream_points(&site_id, &q, rows_tx);
+    stream_object(
+        header,
+        "rows",
+        reader,
+        rows,
+        |d| point_row(d, &classes, &evidence),
+        &tx,
+    )
+    .await
+}
+
+/// Streams the JSON object `header` with one more member, `key`: an array of what `rows`
+/// receives while `reader` fills it, each as `row` writes it.
+async fn stream_object<T, R: serde::Serialize>(
+    header: Value,
+    key: &str,
+    reader: impl std::future::Future<Output = Result<(), crate::store::StoreError>>,
+    mut rows: tokio::sync::mpsc::Receiver<T>,
+    row: impl Fn(&T) -> R,
+    tx: &tokio::sync::mpsc::Sender<Chunk>,
+) -> Result<(), StreamError> {
+    let failed = |e: serde_json::Error| StreamError::Failed(e.to_string());
+    let mut buf = serde_json::to_vec(&header).map_err(failed)?;
+    // Reopen the object for the array.
+    buf.pop();
+    buf.extend_from_slice(if buf.len() > 1 { b"," } else { b"" });
+    serde_json::to_writer(&mut buf, key).map_err(failed)?;
+    buf.extend_from_slice(b":[");
     let writer = async {
-        let mut rows = rows;
         let mut first = true;
-        while let Some(d) = rows.recv().await {
+        while let Some(item) = rows.recv().await {
             if !first {
                 buf.push(b',');
             }
             first = false;
-            serde_json::to_writer(&mut buf, &point_row(&d, &classes, &evidence))
-                .map_err(|e| StreamError::Failed(e.to_string()))?;
-            send_if_full(&mut buf, &tx).await?;
+            serde_json::to_writer(&mut buf, &row(&item)).map_err(failed)?;
+            send_if_full(&mut buf, tx).await?;
         }
         Ok::<_, StreamError>(())
     };
     let (read, written) = tokio::join!(reader, writer);
+    // A write failure (client gone) drops the receiver, which ends the read quietly.
     written?;
     read?;
     buf.extend_from_slice(b"]}");
-    send(buf, &tx).await
+    send(buf, tx).await
 }
 
 fn json_stream(tag: &super::cache::Tag, body: axum::body::Body) -> Response {
@@ -164,37 +187,24 @@ async fn produce_modules(
             deg(b.max_lat),
         ]
     });
-    let mut buf = serde_json::to_vec(&json!({ "site_id": site_id, "extent": extent_json }))
-        .map_err(|e| StreamError::Failed(e.to_string()))?;
-    buf.pop();
-    buf.extend_from_slice(b",\"modules\":[");
-    if let Some(b) = extent {
-        let (modules_tx, modules) = tokio::sync::mpsc::channel(ROWS_IN_FLIGHT);
-        let reader = state.store.stream_modules(&site_id, b, modules_tx);
-        let writer = async {
-            let mut modules = modules;
-            let mut first = true;
-            while let Some(ring) = modules.recv().await {
-                if !first {
-                    buf.push(b',');
-                }
-                first = false;
-                let flat: Vec<f64> = ring
-                    .iter()
-                    .flat_map(|p| [deg(p.lat_deg), deg(p.lon_deg)])
-                    .collect();
-                serde_json::to_writer(&mut buf, &flat)
-                    .map_err(|e| StreamError::Failed(e.to_string()))?;
-                send_if_full(&mut buf, &tx).await?;
+    let header = json!({ "site_id": site_id, "extent": extent_json });
+    let (modules_tx, modules) = tokio::sync::mpsc::channel(ROWS_IN_FLIGHT);
+    // An empty site has no extent and no modules: the sender goes at once, the array is empty.
+    let reader = async {
+        match extent {
+            Some(b) => state.store.stream_modules(&site_id, b, modules_tx).await,
+            None => {
+                drop(modules_tx);
+                Ok(())
             }
-            Ok::<_, StreamError>(())
-        };
-        let (read, written) = tokio::join!(reader, writer);
-        written?;
-        read?;
-    }
-    buf.extend_from_slice(b"]}");
-    send(buf, &tx).await
+        }
+    };
+    let flat = |ring: &Vec<pvfleet_core::geodesy::LatLon>| -> Vec<f64> {
+        ring.iter()
+            .flat_map(|p| [deg(p.lat_deg), deg(p.lon_deg)])
+            .collect()
+    };
+    stream_object(header, "modules", reader, modules, flat, &tx).await
 }
 
 /// `GET /api/v1/sites/{site_id}/map/modules`.

@@ -8,21 +8,9 @@ use pvfleet::auth::Role;
 use serde_json::Value;
 use std::io::Read;
 
-/// Site S1 with `n` defects 5 m apart in a row, alternating hotspot_single (CoA 2) and
-/// junction_box_heat (CoA 3), reported now (this month's flight).
+/// Site S1 with `n` defects in a row ([`row_report`]), reported now (this month's flight).
 async fn row_of_defects(app: &TestApp, n: usize) {
-    let dets: Vec<Value> = (0..n)
-        .map(|i| {
-            let p = at(5.0 * i as f64, 0.5);
-            let class = if i % 2 == 0 {
-                "hotspot_single"
-            } else {
-                "junction_box_heat"
-            };
-            detection(&format!("d{i}"), class, 0.9, p.0, p.1)
-        })
-        .collect();
-    let mut r = report("r-row", "S1", "U1", dets);
+    let mut r = row_report(n);
     r["ts_utc"] = Value::String(chrono::Utc::now().to_rfc3339());
     r["flight_id"] = Value::String("F-now".into());
     let (status, res) = app.post_report(&app.ingest_u1, &r).await;

@@ -422,6 +422,23 @@ pub fn report(report_id: &str, site: &str, uav: &str, detections: Vec<Value>) ->
 /// A point `east_m` metres east and `north_m` north of the test plant's origin.
 /// A report of UAV U1 on site S1 with one single-cell hot spot `east_m` metres east of the
 /// test origin ([`at`]).
+/// U1's report `r-row` on S1 of `n` detections 5 m apart in a row, alternating
+/// hotspot_single (CoA 2) and junction_box_heat (CoA 3): `n` defects.
+pub fn row_report(n: usize) -> Value {
+    let dets: Vec<Value> = (0..n)
+        .map(|i| {
+            let p = at(5.0 * i as f64, 0.5);
+            let class = if i % 2 == 0 {
+                "hotspot_single"
+            } else {
+                "junction_box_heat"
+            };
+            detection(&format!("d{i}"), class, 0.9, p.0, p.1)
+        })
+        .collect();
+    report("r-row", "S1", "U1", dets)
+}
+
 pub fn u1_report(report_id: &str, east_m: f64) -> Value {
     let p = at(east_m, 0.0);
     report(

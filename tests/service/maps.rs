@@ -4,23 +4,9 @@ use crate::helpers::*;
 use pvfleet::auth::Role;
 use serde_json::Value;
 
-/// Site S1 with `n` defects 5 m apart in a row, alternating hotspot_single (CoA 2) and
-/// junction_box_heat (CoA 3).
+/// Site S1 with `n` defects 5 m apart in a row ([`row_report`]).
 async fn row_of_defects(app: &TestApp, n: usize) {
-    let dets: Vec<Value> = (0..n)
-        .map(|i| {
-            let p = at(5.0 * i as f64, 0.5);
-            let class = if i % 2 == 0 {
-                "hotspot_single"
-            } else {
-                "junction_box_heat"
-            };
-            detection(&format!("d{i}"), class, 0.9, p.0, p.1)
-        })
-        .collect();
-    let (status, res) = app
-        .post_report(&app.ingest_u1, &report("r-row", "S1", "U1", dets))
-        .await;
+    let (status, res) = app.post_report(&app.ingest_u1, &row_report(n)).await;
     assert_eq!(status, 201, "{res}");
 }
 
