@@ -352,6 +352,14 @@ fn wire_object(
     fields: &[pvfleet_core::wire::WireField],
     description: &str,
 ) -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+    Schema::Object(wire_fields(fields, description)).into()
+}
+
+/// The object of a contract table's fields.
+fn wire_fields(
+    fields: &[pvfleet_core::wire::WireField],
+    description: &str,
+) -> utoipa::openapi::schema::Object {
     let mut object = ObjectBuilder::new()
         .schema_type(Type::Object)
         .description(Some(description));
@@ -372,7 +380,7 @@ fn wire_object(
             object = object.required(f.name);
         }
     }
-    object.build().into()
+    object.build()
 }
 
 /// The schema of one contract type (without its description).
@@ -428,6 +436,17 @@ fn wire_type(ty: pvfleet_core::wire::WireType) -> Schema {
                 .minimum(Some(min))
                 .build(),
         ),
+        WireType::Integer(min, max) => Schema::Object(
+            ObjectBuilder::new()
+                .schema_type(Type::Integer)
+                .minimum(Some(min))
+                .maximum(Some(max))
+                .build(),
+        ),
+        WireType::Conditions => Schema::Object(wire_fields(
+            pvfleet_core::wire::CONDITIONS_FIELDS,
+            "Capture conditions (all optional; other keys kept).",
+        )),
         WireType::Position => Schema::Array(position().build()),
         WireType::Polygon => Schema::Array(polygon().build()),
         WireType::Polygons => Schema::Array(ArrayBuilder::new().items(polygon()).build()),

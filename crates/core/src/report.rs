@@ -148,6 +148,24 @@ pub struct Media {
     pub extra: Map<String, Value>,
 }
 
+/// The conditions a capture was made in (`conditions`, optional; an extension of v1): what
+/// IEC TS 62446-3 asks an inspection to state. Unknown keys are kept.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Conditions {
+    /// Irradiance in the plane of the modules, W/m².
+    pub irradiance_poa_w_m2: Option<f64>,
+    /// Air temperature, °C.
+    pub ambient_c: Option<f64>,
+    /// Wind speed, m/s.
+    pub wind_m_s: Option<f64>,
+    /// Cloud cover, okta (0–8).
+    pub cloud_okta: Option<u8>,
+    /// Module temperature, °C.
+    pub module_temp_c: Option<f64>,
+    /// Any other keys, as sent.
+    pub extra: Map<String, Value>,
+}
+
 /// One onboard-merged detection of a report.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Detection {
@@ -184,6 +202,9 @@ pub struct Detection {
     /// Frames of the flight that imaged its place (`frames_covering`, optional; at least
     /// `frames_seen`): within-flight persistence, evidence that it is real.
     pub frames_covering: Option<u32>,
+    /// The conditions its frame was taken in (`conditions`, optional; overrides the
+    /// report's).
+    pub conditions: Option<Conditions>,
     /// Unknown fields, as sent.
     pub extra: Map<String, Value>,
 }
@@ -218,6 +239,8 @@ pub struct Report {
     /// `coverage_wgs84`, optional; an extension of v1): where the flight looked, so that a
     /// defect inside and not seen counts against being real.
     pub coverage: Option<Vec<Vec<LatLon>>>,
+    /// The conditions the report's frames were taken in (`conditions`, optional).
+    pub conditions: Option<Conditions>,
     /// Unknown top-level fields, as sent.
     pub extra: Map<String, Value>,
 }
@@ -228,10 +251,20 @@ impl Report {
     /// known, as IEC TS 62446-3 compares hot spots. `None` without both temperatures.
     pub fn delta_t_k(&self, d: &Detection) -> Option<f64> {
         let dt = d.temp_c? - d.ref_temp_c?;
-        Some(match d.irradiance_wm2.or(self.irradiance_wm2) {
+        Some(match self.irradiance_for(d) {
             Some(g) => dt * 1000.0 / g,
             None => dt,
         })
+    }
+
+    /// The plane-of-array irradiance a detection was seen under, W/m²: the detection's
+    /// `irradiance_Wm2`, else its measured `conditions`, else the report's (in that order).
+    pub fn irradiance_for(&self, d: &Detection) -> Option<f64> {
+        let measured = |c: &Option<Conditions>| c.as_ref().and_then(|c| c.irradiance_poa_w_m2);
+        d.irradiance_wm2
+            .or(measured(&d.conditions))
+            .or(self.irradiance_wm2)
+            .or(measured(&self.conditions))
     }
 
     /// The idempotency key: `report_id` when sent, else `sha256:` and the first 32 hex
@@ -318,6 +351,31 @@ impl Serialize for Media {
     }
 }
 
+impl Serialize for Conditions {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        let mut m = s.serialize_map(None)?;
+        if let Some(v) = self.irradiance_poa_w_m2 {
+            m.serialize_entry("irradiance_poa_w_m2", &v)?;
+        }
+        if let Some(v) = self.ambient_c {
+            m.serialize_entry("ambient_c", &v)?;
+        }
+        if let Some(v) = self.wind_m_s {
+            m.serialize_entry("wind_m_s", &v)?;
+        }
+        if let Some(v) = self.cloud_okta {
+            m.serialize_entry("cloud_okta", &v)?;
+        }
+        if let Some(v) = self.module_temp_c {
+            m.serialize_entry("module_temp_c", &v)?;
+        }
+        for (k, v) in &self.extra {
+            m.serialize_entry(k, v)?;
+        }
+        m.end()
+    }
+}
+
 impl Serialize for Detection {
     fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
         let mut m = s.serialize_map(None)?;
@@ -354,6 +412,9 @@ impl Serialize for Detection {
         if let Some(n) = self.frames_covering {
             m.serialize_entry("frames_covering", &n)?;
         }
+        if let Some(c) = &self.conditions {
+            m.serialize_entry("conditions", c)?;
+        }
         for (k, v) in &self.extra {
             m.serialize_entry(k, v)?;
         }
@@ -383,6 +444,9 @@ impl Serialize for Report {
                 .map(|r| r.iter().map(latlon_json).collect())
                 .collect();
             m.serialize_entry("coverage_wgs84", &rings)?;
+        }
+        if let Some(c) = &self.conditions {
+            m.serialize_entry("conditions", c)?;
         }
         for (k, v) in &self.extra {
             m.serialize_entry(k, v)?;
@@ -785,12 +849,16 @@ impl Validator<'_> {
             .and_then(|v| self.detections(v));
         let coverage = obj.get("coverage_wgs84").and_then(|v| self.coverage(v));
         let coverage_ok = obj.get("coverage_wgs84").is_none() || coverage.is_some();
+        let conditions = obj
+            .get("conditions")
+            .and_then(|v| self.conditions(v, "/conditions"));
+        let conditions_ok = obj.get("conditions").is_none() || conditions.is_some();
         let extra: Map<String, Value> = obj
             .iter()
             .filter(|(k, _)| !known(REPORT_FIELDS, k))
             .map(|(k, v)| (k.clone(), v.clone()))
             .collect();
-        if !(report_id_ok && flight_ok && coverage_ok) {
+        if !(report_id_ok && flight_ok && coverage_ok && conditions_ok) {
             return None;
         }
         Some(Report {
@@ -802,6 +870,7 @@ impl Validator<'_> {
             irradiance_wm2,
             detections: detections?,
             coverage,
+            conditions,
             extra,
         })
     }
@@ -1004,6 +1073,9 @@ impl Validator<'_> {
         let frames_covering = obj
             .get("frames_covering")
             .and_then(|v| self.frame_count(v, &format!("{ptr}/frames_covering"), 1));
+        let conditions = obj
+            .get("conditions")
+            .and_then(|v| self.conditions(v, &format!("{ptr}/conditions")));
         if obj.contains_key("frames_seen") != obj.contains_key("frames_covering") {
             self.push(
                 ptr,
@@ -1047,6 +1119,7 @@ impl Validator<'_> {
             pos_sigma_m,
             frames_seen,
             frames_covering,
+            conditions,
             extra,
         })
     }
@@ -1088,6 +1161,67 @@ impl Validator<'_> {
                 );
             }
             ok
+        })
+    }
+
+    /// `conditions`: an object of [`crate::wire::CONDITIONS_FIELDS`] within their bounds;
+    /// other keys are kept.
+    fn conditions(&mut self, v: &Value, ptr: &str) -> Option<Conditions> {
+        let Value::Object(obj) = v else {
+            self.push(
+                ptr,
+                ProblemKind::WrongType,
+                format!(
+                    "must be an object of capture conditions, got {}",
+                    json_type(v)
+                ),
+            );
+            return None;
+        };
+        let before = self.problems.len();
+        let bounded = |this: &mut Self, key: &str, b: crate::wire::Bounds, unit: &str| {
+            let p = format!("{ptr}/{key}");
+            obj.get(key).and_then(|v| this.number(v, &p)).filter(|x| {
+                let ok = b.contains(*x);
+                if !ok {
+                    this.push(
+                        &p,
+                        ProblemKind::OutOfRange,
+                        format!("must be within {}{unit}, got {}", b.shown(), Shown(*x)),
+                    );
+                }
+                ok
+            })
+        };
+        let irradiance_poa_w_m2 = bounded(self, "irradiance_poa_w_m2", IRRADIANCE_WM2, " W/m²");
+        let ambient_c = bounded(self, "ambient_c", crate::wire::AMBIENT_C, " °C");
+        let wind_m_s = bounded(self, "wind_m_s", crate::wire::WIND_M_S, " m/s");
+        let module_temp_c = bounded(self, "module_temp_c", TEMPERATURE_C, " °C");
+        let cloud_okta = obj.get("cloud_okta").and_then(|v| match v.as_u64() {
+            Some(n) if n <= 8 => Some(n as u8),
+            _ => {
+                self.push(
+                    &format!("{ptr}/cloud_okta"),
+                    ProblemKind::OutOfRange,
+                    format!("must be a whole number of okta within [0, 8], got {v}"),
+                );
+                None
+            }
+        });
+        if self.problems.len() > before {
+            return None;
+        }
+        Some(Conditions {
+            irradiance_poa_w_m2,
+            ambient_c,
+            wind_m_s,
+            cloud_okta,
+            module_temp_c,
+            extra: obj
+                .iter()
+                .filter(|(k, _)| !known(crate::wire::CONDITIONS_FIELDS, k))
+                .map(|(k, v)| (k.clone(), v.clone()))
+                .collect(),
         })
     }
 

@@ -66,6 +66,20 @@ pub const POS_SIGMA_M: Bounds = Bounds {
     max: 50.0,
 };
 
+/// Air temperature at the plant, °C (the extremes measured on Earth, with margin).
+pub const AMBIENT_C: Bounds = Bounds {
+    min: -90.0,
+    exclusive_min: false,
+    max: 60.0,
+};
+
+/// Wind speed, m/s (a gale is 17–20 m/s; nobody flies in more than twice that).
+pub const WIND_M_S: Bounds = Bounds {
+    min: 0.0,
+    exclusive_min: false,
+    max: 60.0,
+};
+
 /// A field's JSON shape.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum WireType {
@@ -77,6 +91,8 @@ pub enum WireType {
     Number(Bounds),
     /// A whole number of at least this.
     Count(u64),
+    /// A whole number within `[min, max]`.
+    Integer(u64, u64),
     /// `[lat, lon]`, WGS84 degrees.
     Position,
     /// `[[lat, lon], …]`: a ring of at least 3 distinct vertices.
@@ -87,6 +103,9 @@ pub enum WireType {
     Detections,
     /// An object of media links (`rgb`, `tiff`, other keys kept).
     Media,
+    /// The conditions a capture was made in, an object of [`CONDITIONS_FIELDS`] (other
+    /// keys kept).
+    Conditions,
 }
 
 /// One field of the contract.
@@ -153,6 +172,12 @@ pub const REPORT_FIELDS: &[WireField] = &[
         WireType::Detections,
         true,
         "Onboard-merged detections.",
+    ),
+    field(
+        "conditions",
+        WireType::Conditions,
+        false,
+        "The conditions the report's frames were taken in, where the detections state none (extension: IEC TS 62446-3 makes an inspection valid only under stated conditions).",
     ),
     field(
         "coverage_wgs84",
@@ -241,6 +266,46 @@ pub const DETECTION_FIELDS: &[WireField] = &[
         false,
         "Frames of the flight that imaged its place, at least `frames_seen` (extension).",
     ),
+    field(
+        "conditions",
+        WireType::Conditions,
+        false,
+        "The conditions its frame was taken in (overrides the report's; extension).",
+    ),
+];
+
+/// The fields of a capture's conditions (all optional; an extension of v1).
+pub const CONDITIONS_FIELDS: &[WireField] = &[
+    field(
+        "irradiance_poa_w_m2",
+        WireType::Number(IRRADIANCE_WM2),
+        false,
+        "Irradiance in the plane of the modules, W/m², measured (ΔT is normalised to 1000 W/m² with it where no `irradiance_Wm2` is given).",
+    ),
+    field(
+        "ambient_c",
+        WireType::Number(AMBIENT_C),
+        false,
+        "Air temperature, °C.",
+    ),
+    field(
+        "wind_m_s",
+        WireType::Number(WIND_M_S),
+        false,
+        "Wind speed, m/s.",
+    ),
+    field(
+        "cloud_okta",
+        WireType::Integer(0, 8),
+        false,
+        "Cloud cover, okta (eighths of the sky).",
+    ),
+    field(
+        "module_temp_c",
+        WireType::Number(TEMPERATURE_C),
+        false,
+        "Module back-sheet temperature, °C, where measured.",
+    ),
 ];
 
 /// Whether `name` is one of `fields`.
@@ -263,7 +328,7 @@ mod tests {
 
     #[test]
     fn names_are_unique_and_examples_are_json() {
-        for table in [REPORT_FIELDS, DETECTION_FIELDS] {
+        for table in [REPORT_FIELDS, DETECTION_FIELDS, CONDITIONS_FIELDS] {
             let mut names: Vec<_> = table.iter().map(|f| f.name).collect();
             names.sort_unstable();
             names.dedup();

@@ -405,6 +405,7 @@ impl FlightPipeline {
                 pos_sigma_m: None,
                 frames_seen: Some(frames_seen[i].max(1)),
                 frames_covering: Some(self.frames_covering(d.centroid).max(frames_seen[i].max(1))),
+                conditions: None,
                 extra: Default::default(),
             })
             .collect();
@@ -441,6 +442,7 @@ impl FlightPipeline {
                 irradiance_wm2: None,
                 detections: chunk.to_vec(),
                 coverage: Some(coverage.next().unwrap_or_default()),
+                conditions: None,
                 extra: Default::default(),
             })
             .collect()

@@ -605,6 +605,13 @@ fn wire_value(ty: pvfleet_core::wire::WireType) -> Value {
         WireType::Timestamp => json!("2026-06-01T10:00:00Z"),
         WireType::Number(b) => json!(b.max),
         WireType::Count(n) => json!(n),
+        WireType::Integer(_, max) => json!(max),
+        WireType::Conditions => Value::Object(
+            pvfleet_core::wire::CONDITIONS_FIELDS
+                .iter()
+                .map(|f| (f.name.to_string(), wire_value(f.ty)))
+                .collect(),
+        ),
         WireType::Position => json!([48.000005, 11.000005]),
         WireType::Polygon => square,
         WireType::Polygons => json!([square]),
@@ -651,6 +658,13 @@ fn the_wire_tables_are_what_the_parser_reads() {
     };
     assert_eq!(keys(&back), names(REPORT_FIELDS));
     assert_eq!(keys(&back["detections"][0]), names(DETECTION_FIELDS));
+    let conditions = pvfleet_core::wire::CONDITIONS_FIELDS;
+    assert_eq!(keys(&back["conditions"]), names(conditions));
+    assert_eq!(
+        keys(&back["detections"][0]["conditions"]),
+        names(conditions)
+    );
+    assert!(r.conditions.as_ref().unwrap().extra.is_empty());
     for (table, at) in [(REPORT_FIELDS, ""), (DETECTION_FIELDS, "/detections/0")] {
         for f in table {
             let mut v = full.clone();
@@ -676,4 +690,62 @@ fn the_wire_tables_are_what_the_parser_reads() {
             }
         }
     }
+}
+
+/// Capture conditions (an extension of v1): bounded, named by pointer when wrong, unknown
+/// keys kept, and the measured irradiance normalises ΔT where no `irradiance_Wm2` is given
+/// (the detection's conditions before the report's).
+#[test]
+fn capture_conditions_are_checked_kept_and_normalise_delta_t() {
+    let mut v = design_example();
+    v["detections"][0]["ref_temp_C"] = json!(42.4);
+    v["conditions"] =
+        json!({"irradiance_poa_w_m2": 800.0, "wind_m_s": 3.5, "cloud_okta": 1, "station": "met-2"});
+    let r = parse(&v).unwrap();
+    let c = r.conditions.as_ref().unwrap();
+    assert_eq!(
+        (c.irradiance_poa_w_m2, c.wind_m_s, c.cloud_okta),
+        (Some(800.0), Some(3.5), Some(1))
+    );
+    assert_eq!(c.extra["station"], "met-2");
+    let d = &r.detections[0];
+    // 40 K at 800 W/m² is 50 K at 1000 W/m².
+    assert!((r.delta_t_k(d).unwrap() - 50.0).abs() < 1e-9);
+    // The detection's own conditions win over the report's, and irradiance_Wm2 over both.
+    v["detections"][0]["conditions"] = json!({"irradiance_poa_w_m2": 1000.0});
+    let r = parse(&v).unwrap();
+    assert!((r.delta_t_k(&r.detections[0]).unwrap() - 40.0).abs() < 1e-9);
+    v["detections"][0]["irradiance_Wm2"] = json!(500.0);
+    let r = parse(&v).unwrap();
+    assert!((r.delta_t_k(&r.detections[0]).unwrap() - 80.0).abs() < 1e-9);
+    // Written back as sent.
+    let back = serde_json::to_value(&r).unwrap();
+    assert_eq!(back["conditions"]["station"], "met-2");
+    assert_eq!(
+        back["detections"][0]["conditions"]["irradiance_poa_w_m2"],
+        1000.0
+    );
+    // Each bad value is named.
+    for (pointer, bad, text) in [
+        ("/conditions/cloud_okta", json!(9), "okta"),
+        ("/conditions/cloud_okta", json!(1.5), "okta"),
+        ("/conditions/wind_m_s", json!(-1), "within [0, 60]"),
+        ("/conditions/irradiance_poa_w_m2", json!(0), "(0, 1600]"),
+        ("/conditions/ambient_c", json!("hot"), "number"),
+        (
+            "/detections/0/conditions/module_temp_c",
+            json!(2000),
+            "within",
+        ),
+    ] {
+        let mut w = design_example();
+        w["conditions"] = json!({});
+        w["detections"][0]["conditions"] = json!({});
+        let (parent, key) = pointer.rsplit_once('/').unwrap();
+        w.pointer_mut(parent).unwrap()[key] = bad;
+        rejects(&w, pointer, text);
+    }
+    let mut w = design_example();
+    w["conditions"] = json!([800]);
+    rejects(&w, "/conditions", "object");
 }
