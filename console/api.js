@@ -28,6 +28,13 @@ export class ApiError extends Error {
   }
 }
 
+/** The ApiError of a refused answer, with its problem document when it has one. */
+async function refusal(r) {
+  let problem = null;
+  try { problem = await r.json(); } catch (_) { /* not a problem document */ }
+  return new ApiError(r.status, problem, `${r.status} ${r.statusText}`);
+}
+
 /**
  * Calls the API: `path` from the site root, JSON in and out. Returns `{data, etag}`;
  * throws ApiError on a refusal. `opts.signal` cancels it.
@@ -48,11 +55,7 @@ export async function api(path, opts = {}) {
     if (e.name === 'AbortError') throw e;
     throw new ApiError(0, null, 'The pvfleet service cannot be reached. Check the connection and try again.');
   }
-  if (!r.ok) {
-    let problem = null;
-    try { problem = await r.json(); } catch (_) { /* not a problem document */ }
-    throw new ApiError(r.status, problem, `${r.status} ${r.statusText}`);
-  }
+  if (!r.ok) throw await refusal(r);
   const data = r.status === 204 ? null : await r.json();
   return { data, etag: r.headers.get('ETag') };
 }
@@ -60,11 +63,7 @@ export async function api(path, opts = {}) {
 /** Fetches `path` with the token and saves it as `filename` (the token stays out of URLs). */
 export async function download(path, filename) {
   const r = await fetch(path, { headers: { Authorization: `Bearer ${token()}` } });
-  if (!r.ok) {
-    let problem = null;
-    try { problem = await r.json(); } catch (_) { /* not a problem document */ }
-    throw new ApiError(r.status, problem, `${r.status} ${r.statusText}`);
-  }
+  if (!r.ok) throw await refusal(r);
   const blob = await r.blob();
   const url = URL.createObjectURL(blob);
   const a = document.createElement('a');

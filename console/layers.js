@@ -8,6 +8,29 @@ import { COA } from './ui.js';
 
 const DPR = () => window.devicePixelRatio || 1;
 
+/**
+ * Places `canvas` over the map's container at the screen's density and clears it; returns
+ * its context (in CSS pixels) and the container's size.
+ */
+function fitCanvas(canvas, map) {
+  const size = map.getSize();
+  const dpr = DPR();
+  L.DomUtil.setPosition(canvas, map.containerPointToLayerPoint([0, 0]));
+  canvas.width = Math.round(size.x * dpr);
+  canvas.height = Math.round(size.y * dpr);
+  canvas.style.width = `${size.x}px`;
+  canvas.style.height = `${size.y}px`;
+  const ctx = canvas.getContext('2d');
+  ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+  ctx.clearRect(0, 0, size.x, size.y);
+  return { ctx, size };
+}
+
+/** A defect's radius in pixels at `zoom`: larger as the map zooms in. */
+function pointRadius(zoom) {
+  return Math.max(3, Math.min(8, 2 + zoom - 14));
+}
+
 /** A canvas sized to the map, redrawn after every move or zoom. */
 const CanvasLayer = L.Layer.extend({
   onAdd(map) {
@@ -34,17 +57,7 @@ const CanvasLayer = L.Layer.extend({
 
   _redraw() {
     const map = this._map;
-    const size = map.getSize();
-    const dpr = DPR();
-    const c = this._canvas;
-    L.DomUtil.setPosition(c, map.containerPointToLayerPoint([0, 0]));
-    c.width = Math.round(size.x * dpr);
-    c.height = Math.round(size.y * dpr);
-    c.style.width = `${size.x}px`;
-    c.style.height = `${size.y}px`;
-    const ctx = c.getContext('2d');
-    ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
-    ctx.clearRect(0, 0, size.x, size.y);
+    const { ctx, size } = fitCanvas(this._canvas, map);
     // The global pixel of the container's corner at this zoom.
     const corner = map.containerPointToLayerPoint([0, 0]).add(map.getPixelOrigin());
     this._draw(ctx, Math.pow(2, map.getZoom()), corner, size);
@@ -141,20 +154,11 @@ export const DefectLayer = CanvasLayer.extend({
   },
 
   _ring() {
-    const c = this._ringCanvas;
-    const size = this._map.getSize();
-    const dpr = DPR();
-    L.DomUtil.setPosition(c, this._map.containerPointToLayerPoint([0, 0]));
-    c.width = Math.round(size.x * dpr);
-    c.height = Math.round(size.y * dpr);
-    c.style.width = `${size.x}px`;
-    c.style.height = `${size.y}px`;
-    const ctx = c.getContext('2d');
-    ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+    const { ctx } = fitCanvas(this._ringCanvas, this._map);
     const p = this._points;
     const i = p && this._selected !== null ? p.ids.indexOf(this._selected) : -1;
     if (i < 0 || !this._sx) return;
-    const r = Math.max(3, Math.min(8, 2 + this._map.getZoom() - 14));
+    const r = pointRadius(this._map.getZoom());
     ctx.beginPath();
     ctx.arc(this._sx[i], this._sy[i], r + 6, 0, 2 * Math.PI);
     ctx.strokeStyle = '#000';
@@ -194,7 +198,7 @@ export const DefectLayer = CanvasLayer.extend({
     const p = this._points;
     if (!p) return;
     const n = p.ids.length;
-    const r = Math.max(3, Math.min(8, 2 + this._map.getZoom() - 14));
+    const r = pointRadius(this._map.getZoom());
     // One pass: screen positions, and the visible points by style (faded first, then CoA
     // 1, 2, 3: CoA 3 ends on top).
     const groups = Array.from({ length: 8 }, () => []);

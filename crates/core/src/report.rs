@@ -1002,18 +1002,7 @@ impl Validator<'_> {
             .and_then(|v| self.string(v, &format!("{ptr}/class"), StrRule::Text));
         let conf = self
             .required(obj, "conf", ptr)
-            .and_then(|v| self.number(v, &format!("{ptr}/conf")))
-            .filter(|c| {
-                let ok = CONFIDENCE.contains(*c);
-                if !ok {
-                    self.push(
-                        &format!("{ptr}/conf"),
-                        ProblemKind::OutOfRange,
-                        format!("must be within {}, got {}", CONFIDENCE.shown(), Shown(*c)),
-                    );
-                }
-                ok
-            });
+            .and_then(|v| self.within(v, &format!("{ptr}/conf"), CONFIDENCE, "", ""));
         let temp_c = obj
             .get("temp_C")
             .and_then(|v| self.temperature(v, &format!("{ptr}/temp_C")));
@@ -1049,24 +1038,9 @@ impl Validator<'_> {
         let captured_utc = obj
             .get("captured_utc")
             .and_then(|v| self.timestamp(v, &format!("{ptr}/captured_utc")));
-        let pos_sigma_m = obj.get("pos_sigma_m").and_then(|v| {
-            let p = format!("{ptr}/pos_sigma_m");
-            self.number(v, &p).filter(|s| {
-                let ok = POS_SIGMA_M.contains(*s);
-                if !ok {
-                    self.push(
-                        &p,
-                        ProblemKind::OutOfRange,
-                        format!(
-                            "must be within {} m, got {}",
-                            POS_SIGMA_M.shown(),
-                            Shown(*s)
-                        ),
-                    );
-                }
-                ok
-            })
-        });
+        let pos_sigma_m = obj
+            .get("pos_sigma_m")
+            .and_then(|v| self.within(v, &format!("{ptr}/pos_sigma_m"), POS_SIGMA_M, "", " m"));
         let frames_seen = obj
             .get("frames_seen")
             .and_then(|v| self.frame_count(v, &format!("{ptr}/frames_seen"), 1));
@@ -1127,36 +1101,34 @@ impl Validator<'_> {
     /// A temperature in °C: hotter than any module fire or colder than any plant is a unit
     /// or sensor fault.
     fn temperature(&mut self, v: &Value, ptr: &str) -> Option<f64> {
-        self.number(v, ptr).filter(|t| {
-            let ok = TEMPERATURE_C.contains(*t);
-            if !ok {
-                self.push(
-                    ptr,
-                    ProblemKind::OutOfRange,
-                    format!(
-                        "must be a temperature in °C within {}, got {}",
-                        TEMPERATURE_C.shown(),
-                        Shown(*t)
-                    ),
-                );
-            }
-            ok
-        })
+        self.within(v, ptr, TEMPERATURE_C, "a temperature in °C ", "")
     }
 
     /// Irradiance in W/m²: above zero and below the solar constant's ~1,361 W/m² plus
     /// albedo headroom.
     fn irradiance(&mut self, v: &Value, ptr: &str) -> Option<f64> {
-        self.number(v, ptr).filter(|g| {
-            let ok = IRRADIANCE_WM2.contains(*g);
+        self.within(v, ptr, IRRADIANCE_WM2, "an irradiance in W/m² ", "")
+    }
+
+    /// A finite number within `b`; refused as "must be {what}within {b}{unit}, got x".
+    fn within(
+        &mut self,
+        v: &Value,
+        ptr: &str,
+        b: crate::wire::Bounds,
+        what: &str,
+        unit: &str,
+    ) -> Option<f64> {
+        self.number(v, ptr).filter(|x| {
+            let ok = b.contains(*x);
             if !ok {
                 self.push(
                     ptr,
                     ProblemKind::OutOfRange,
                     format!(
-                        "must be an irradiance in W/m² within {}, got {}",
-                        IRRADIANCE_WM2.shown(),
-                        Shown(*g)
+                        "must be {what}within {}{unit}, got {}",
+                        b.shown(),
+                        Shown(*x)
                     ),
                 );
             }
@@ -1179,24 +1151,14 @@ impl Validator<'_> {
             return None;
         };
         let before = self.problems.len();
-        let bounded = |this: &mut Self, key: &str, b: crate::wire::Bounds, unit: &str| {
-            let p = format!("{ptr}/{key}");
-            obj.get(key).and_then(|v| this.number(v, &p)).filter(|x| {
-                let ok = b.contains(*x);
-                if !ok {
-                    this.push(
-                        &p,
-                        ProblemKind::OutOfRange,
-                        format!("must be within {}{unit}, got {}", b.shown(), Shown(*x)),
-                    );
-                }
-                ok
-            })
+        let mut bounded = |key: &str, b: crate::wire::Bounds, unit: &str| {
+            obj.get(key)
+                .and_then(|v| self.within(v, &format!("{ptr}/{key}"), b, "", unit))
         };
-        let irradiance_poa_w_m2 = bounded(self, "irradiance_poa_w_m2", IRRADIANCE_WM2, " W/m²");
-        let ambient_c = bounded(self, "ambient_c", crate::wire::AMBIENT_C, " °C");
-        let wind_m_s = bounded(self, "wind_m_s", crate::wire::WIND_M_S, " m/s");
-        let module_temp_c = bounded(self, "module_temp_c", TEMPERATURE_C, " °C");
+        let irradiance_poa_w_m2 = bounded("irradiance_poa_w_m2", IRRADIANCE_WM2, " W/m²");
+        let ambient_c = bounded("ambient_c", crate::wire::AMBIENT_C, " °C");
+        let wind_m_s = bounded("wind_m_s", crate::wire::WIND_M_S, " m/s");
+        let module_temp_c = bounded("module_temp_c", TEMPERATURE_C, " °C");
         let cloud_okta = obj.get("cloud_okta").and_then(|v| match v.as_u64() {
             Some(n) if n <= 8 => Some(n as u8),
             _ => {
