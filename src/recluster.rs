@@ -144,7 +144,8 @@ pub async fn recluster(
         s.grade(&site.severity);
     }
     let rows_out: Vec<_> = summaries.iter().map(|(s, a)| (s, a)).collect();
-    tx.upsert_defects(site_id, &rows_out).await?;
+    let capture = crate::fleet::capture::defect_validities(tx, site_id, &rows_out).await?;
+    tx.upsert_defects(site_id, &rows_out, &capture).await?;
     let reason = format!(
         "recluster at eps {} m, min_pts {}",
         site.eps_m, site.min_pts

@@ -67,6 +67,10 @@ pub fn router(state: AppState) -> Router {
         .route("/api/v1/sites", get(sites::list_sites))
         .route("/api/v1/sites/{site_id}", get(sites::get_site))
         .route("/api/v1/sites/{site_id}/flights", get(sites::list_flights))
+        .route(
+            "/api/v1/sites/{site_id}/flights/{flight_id}/conditions",
+            post(sites::post_flight_conditions),
+        )
         .route("/api/v1/sites/{site_id}/uavs", get(sites::list_uavs))
         .route(
             "/api/v1/sites/{site_id}/defects",
@@ -894,7 +898,7 @@ async fn set_site_severity(
     match crate::severity::set_site_severity(&state, &site_id, &s).await {
         Ok(r) => Ok(Json(r).into_response()),
         Err(crate::severity::SeverityError::Invalid(pointer, m)) => Err(ApiError::field(
-            pointer,
+            &pointer,
             pvfleet_core::report::ProblemKind::OutOfRange,
             m,
         )),

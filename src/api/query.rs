@@ -170,6 +170,21 @@ pub fn parse_query(raw: Option<&str>, paged: bool) -> Result<DefectQuery, Reject
                     }
                 }
             }
+            "capture_validity" => {
+                for s in list(v) {
+                    match pvfleet_core::validity::CaptureValidity::from_name(s) {
+                        Some(c) => q.capture.push(c),
+                        None => push(
+                            &mut problems,
+                            name,
+                            ProblemKind::OutOfRange,
+                            format!(
+                                "unknown capture validity {s:?}; valid, marginal, unknown, invalid"
+                            ),
+                        ),
+                    }
+                }
+            }
             "min_conf" => match v.parse::<f64>() {
                 Ok(c) if (0.0..=1.0).contains(&c) => q.min_conf = Some(c),
                 _ => push(
@@ -290,6 +305,7 @@ pub fn describe(q: &DefectQuery) -> Value {
         "bbox": q.bbox, "class": q.classes.iter().map(|c| c.name()).collect::<Vec<_>>(),
         "severity": q.coas.iter().map(|c| c.severity()).collect::<Vec<_>>(),
         "status": q.statuses, "evidence": q.evidence.iter().map(|e| e.name()).collect::<Vec<_>>(),
+        "capture_validity": q.capture.iter().map(|v| v.name()).collect::<Vec<_>>(),
         "min_conf": q.min_conf, "flight": q.flight, "uav": q.uav,
     })
 }

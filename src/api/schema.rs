@@ -256,7 +256,7 @@ pub struct ReclusterRequest {
 
 /// The query parameters of the list and of the exports (which take no cursor or limit by
 /// default: they stream everything that matches).
-pub const FILTER_PARAMS: [FilterParam; 12] = [
+pub const FILTER_PARAMS: [FilterParam; 13] = [
     FilterParam::text("bbox", "min_lon,min_lat,max_lon,max_lat"),
     FilterParam::text("class", "Canonical classes, comma-separated"),
     FilterParam::text(
@@ -267,6 +267,10 @@ pub const FILTER_PARAMS: [FilterParam; 12] = [
     FilterParam::text(
         "evidence",
         "Evidence states (confirmed, probable, unconfirmed, transient), comma-separated",
+    ),
+    FilterParam::text(
+        "capture_validity",
+        "Capture validities (valid, marginal, unknown, invalid: seen only in invalid flights), comma-separated",
     ),
     FilterParam {
         name: "min_conf",
@@ -345,6 +349,32 @@ impl utoipa::PartialSchema for Detection {
 }
 
 impl ToSchema for Detection {}
+
+/// Capture conditions ([`pvfleet_core::wire::CONDITIONS_FIELDS`]): in a report, a detection,
+/// or posted for a flight.
+pub struct Conditions;
+
+impl utoipa::PartialSchema for Conditions {
+    fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+        wire_object(
+            pvfleet_core::wire::CONDITIONS_FIELDS,
+            "Capture conditions, measured (all optional, at least one when posted; other keys kept).",
+        )
+    }
+}
+
+impl ToSchema for Conditions {}
+
+/// What posting a flight's conditions did.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ConditionsPosted {
+    /// The site.
+    pub site_id: String,
+    /// The flights of that label (one per UAV) as they now stand.
+    pub flights: Vec<crate::store::Flight>,
+    /// Defects whose capture validity was re-derived because a flight's grade changed.
+    pub defects_regraded: usize,
+}
 
 /// An object schema of a contract table: each field with its type, bounds, meaning and
 /// example; the required ones listed.

@@ -122,6 +122,89 @@ pub async fn list_flights(
     Ok(Json(super::schema::FlightList { flights, site_id }).into_response())
 }
 
+/// `POST /api/v1/sites/{site_id}/flights/{flight_id}/conditions[?uav=U]`: an operator's
+/// measurement of a flight's capture conditions (a pyranometer, the plant's met station).
+#[utoipa::path(
+    post,
+    path = "/api/v1/sites/{site_id}/flights/{flight_id}/conditions",
+    tag = "sites",
+    summary = "Post a flight's measured capture conditions (operator); regrades the flight and its defects",
+    description = "The posted quantities replace what the flight's reports measured (the others keep the reports'); the flight is graded by the site's limits (valid, marginal, invalid, unknown; docs/SEVERITY.md) and every defect it saw gets its capture validity again. Without `uav`, every UAV's flight of this label takes the measurement. Posting again replaces the earlier measurement.",
+    params(
+        ("site_id" = String, Path, description = "The site"),
+        ("flight_id" = String, Path, description = "The flight's label"),
+        ("uav" = Option<String>, Query, description = "Only this UAV's flight of that label")
+    ),
+    request_body(content = super::schema::Conditions, content_type = "application/json"),
+    responses(
+        (status = 200, description = "Stored; the flights as they now stand", body = super::schema::ConditionsPosted),
+        (status = 400, description = "A body that is not JSON", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such site or flight", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::schema::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
+pub async fn post_flight_conditions(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Path((site_id, flight_id)): Path<(String, String)>,
+    RawQuery(raw): RawQuery,
+    body: axum::body::Bytes,
+) -> Result<Response, ApiError> {
+    let p = principal(&state, &headers).await?;
+    if !matches!(
+        p.role,
+        crate::auth::Role::Operator | crate::auth::Role::Admin
+    ) {
+        return Err(ApiError::Forbidden(
+            "posting a flight's conditions needs an operator or admin token".into(),
+        ));
+    }
+    if !p.allows_site(&site_id) {
+        return Err(ApiError::Forbidden(format!(
+            "this token may not act on site {site_id}"
+        )));
+    }
+    let pairs = only_params(raw.as_deref(), &["uav"])?;
+    let uav = pairs
+        .iter()
+        .find(|(k, _)| k == "uav")
+        .map(|(_, v)| v.as_str());
+    let value: Value = serde_json::from_slice(&body)
+        .map_err(|e| ApiError::BadRequest(format!("invalid JSON body: {e}")))?;
+    let posted =
+        pvfleet_core::report::validate_conditions(&value, "").map_err(ApiError::InvalidRequest)?;
+    let measured = pvfleet_core::validity::ConditionsRange::of(&posted);
+    if measured.is_empty() {
+        return Err(ApiError::field(
+            "",
+            ProblemKind::Missing,
+            "must measure at least one of irradiance_poa_w_m2, ambient_c, wind_m_s, cloud_okta, module_temp_c",
+        ));
+    }
+    let actor = format!("token {}", p.token_id);
+    let done =
+        crate::fleet::capture::post_conditions(&state, &site_id, &flight_id, uav, &posted, &actor)
+            .await?;
+    // The flights of that label as the list shows them.
+    let flights = state
+        .store
+        .flights(&site_id, uav)
+        .await?
+        .into_iter()
+        .filter(|f| f.flight_id == flight_id)
+        .collect();
+    debug_assert!(!done.flights.is_empty());
+    Ok(Json(super::schema::ConditionsPosted {
+        site_id,
+        flights,
+        defects_regraded: done.defects_regraded,
+    })
+    .into_response())
+}
+
 /// `GET /api/v1/sites/{site_id}/uavs`.
 #[utoipa::path(
     get,

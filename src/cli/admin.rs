@@ -215,6 +215,7 @@ pub async fn site(command: SiteCommand) -> Result<()> {
                     coa2_delta_t_k,
                     coa3_delta_t_k,
                     module_power_w,
+                    capture_limits: None,
                 },
             )
             .await?;

@@ -269,7 +269,15 @@ impl SiteConsolidation {
             }
         }
         let rows_out: Vec<_> = touched.iter().map(|(s, a, _)| (s, a)).collect();
-        tx.upsert_defects(site_id, &rows_out).await?;
+        // Capture validity: this report's measured conditions into its flight's grade
+        // first, then each touched defect the best of its flights.
+        let regraded_flight = super::capture::fold_report(tx, site_id, &self.site, report).await?;
+        let capture = super::capture::defect_validities(tx, site_id, &rows_out).await?;
+        tx.upsert_defects(site_id, &rows_out, &capture).await?;
+        if let Some(flight) = regraded_flight {
+            // The flight's grade changed: the defects it saw before this report too.
+            super::capture::regrade_defects_of(tx, site_id, &[flight]).await?;
+        }
         let t_defects = t.elapsed();
 
         // Evidence: where this report looked, and what that says of the defects it touched

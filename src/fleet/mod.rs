@@ -14,6 +14,7 @@
 //! is spent ([`FleetCache::after_commit`]). Memory follows the ground being flown now, not
 //! the site's history.
 
+pub mod capture;
 pub mod consolidation;
 pub mod evidence;
 pub mod upgrade;

@@ -136,7 +136,8 @@ pub async fn upgrade_site(store: &AnyStore, site_id: &str) -> Result<IdUpgrade, 
         s.grade(&site.severity);
     }
     let rows_out: Vec<_> = summaries.iter().map(|(s, a)| (s, a)).collect();
-    tx.upsert_defects(site_id, &rows_out).await?;
+    let capture = super::capture::defect_validities(&mut tx, site_id, &rows_out).await?;
+    tx.upsert_defects(site_id, &rows_out, &capture).await?;
     tx.carry_workflow(site_id, &renames).await?;
     let mut coverage = super::evidence::CoverageIndex::default();
     let known: Vec<_> = summaries.iter().map(|(s, a)| (s, a)).collect();

@@ -10,6 +10,7 @@ use pvfleet_core::journal::JournalEvent;
 use pvfleet_core::layout::ModuleLayout;
 use pvfleet_core::merge::{DefectAccumulator, DefectSummary, Observation};
 use pvfleet_core::neighbourhood::Probe;
+use pvfleet_core::validity::{CaptureValidity, ValidityLimits};
 use serde_json::Value;
 use std::collections::HashMap;
 use tokio::sync::mpsc::Sender;
@@ -327,8 +328,9 @@ impl SiteTx for AnyTx {
         &mut self,
         site_id: &str,
         defects: &[(&DefectSummary, &DefectAccumulator)],
+        capture: &[CaptureValidity],
     ) -> Result<(), StoreError> {
-        each_tx!(self, t => t.upsert_defects(site_id, defects).await)
+        each_tx!(self, t => t.upsert_defects(site_id, defects, capture).await)
     }
     async fn journal(&mut self, site_id: &str, events: &[JournalEvent]) -> Result<(), StoreError> {
         each_tx!(self, t => t.journal(site_id, events).await)
@@ -436,6 +438,57 @@ impl SiteTx for AnyTx {
         rows: &[EvidenceRow],
     ) -> Result<(), StoreError> {
         each_tx!(self, t => t.set_evidence(site_id, rows).await)
+    }
+    async fn flight_conditions(
+        &mut self,
+        site_id: &str,
+        flight_id: &str,
+        uav_id: Option<&str>,
+    ) -> Result<Vec<FlightConditionsRow>, StoreError> {
+        each_tx!(self, t => t.flight_conditions(site_id, flight_id, uav_id).await)
+    }
+    async fn graded_flights(
+        &mut self,
+        site_id: &str,
+    ) -> Result<Vec<FlightConditionsRow>, StoreError> {
+        each_tx!(self, t => t.graded_flights(site_id).await)
+    }
+    async fn save_flight_conditions(
+        &mut self,
+        site_id: &str,
+        row: &FlightConditionsRow,
+        at: chrono::DateTime<chrono::Utc>,
+    ) -> Result<(), StoreError> {
+        each_tx!(self, t => t.save_flight_conditions(site_id, row, at).await)
+    }
+    async fn flight_validities(
+        &mut self,
+        site_id: &str,
+        flight_hashes: &[u64],
+    ) -> Result<HashMap<u64, CaptureValidity>, StoreError> {
+        each_tx!(self, t => t.flight_validities(site_id, flight_hashes).await)
+    }
+    async fn defects_of_flight(
+        &mut self,
+        site_id: &str,
+        uav_id: &str,
+        flight_id: &str,
+    ) -> Result<Vec<String>, StoreError> {
+        each_tx!(self, t => t.defects_of_flight(site_id, uav_id, flight_id).await)
+    }
+    async fn set_capture_validity(
+        &mut self,
+        site_id: &str,
+        rows: &[(String, CaptureValidity)],
+    ) -> Result<(), StoreError> {
+        each_tx!(self, t => t.set_capture_validity(site_id, rows).await)
+    }
+    async fn save_validity_limits(
+        &mut self,
+        site_id: &str,
+        limits: &ValidityLimits,
+    ) -> Result<(), StoreError> {
+        each_tx!(self, t => t.save_validity_limits(site_id, limits).await)
     }
     async fn commit(self) -> Result<(), StoreError> {
         each_tx!(self, t => t.commit().await)

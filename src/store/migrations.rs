@@ -34,6 +34,7 @@ pub const POSTGIS: &[File] = files!("migrations":
     "0010_statistical_split.sql",
     "0011_neighbour_search.sql",
     "0012_centroid_statistics.sql",
+    "0013_capture_conditions.sql",
 );
 
 /// `migrations-sqlite/`: the embedded SQLite store.
@@ -43,6 +44,7 @@ pub const SQLITE: &[File] = files!("migrations-sqlite":
     "0003_evidence.sql",
     "0004_statistical_split.sql",
     "0005_neighbour_search.sql",
+    "0006_capture_conditions.sql",
 );
 
 /// The migrator of these files, as sqlx would read them from their folder.

@@ -11,6 +11,7 @@ use pvfleet_core::journal::JournalEvent;
 use pvfleet_core::layout::ModuleLayout;
 use pvfleet_core::merge::{DefectAccumulator, DefectSummary, Observation};
 use pvfleet_core::neighbourhood::Probe;
+use pvfleet_core::validity::{CaptureValidity, ValidityLimits};
 use serde_json::Value;
 use std::collections::HashMap;
 use tokio::sync::mpsc::Sender;
@@ -272,11 +273,13 @@ pub trait SiteTx: Send {
         site_id: &str,
         defect_ids: &[String],
     ) -> Result<Vec<(String, Observation)>, StoreError>;
-    /// Writes defect summaries (insert or update), keeping operator status.
+    /// Writes defect summaries (insert or update) with each one's capture validity
+    /// (`capture[i]` is `defects[i]`'s), keeping operator status.
     async fn upsert_defects(
         &mut self,
         site_id: &str,
         defects: &[(&DefectSummary, &DefectAccumulator)],
+        capture: &[CaptureValidity],
     ) -> Result<(), StoreError>;
     /// Appends alarm events with the site's next sequence numbers.
     async fn journal(&mut self, site_id: &str, events: &[JournalEvent]) -> Result<(), StoreError>;
@@ -368,6 +371,52 @@ pub trait SiteTx: Send {
     /// Writes defects' evidence.
     async fn set_evidence(&mut self, site_id: &str, rows: &[EvidenceRow])
         -> Result<(), StoreError>;
+    /// The stored conditions of the flights of this label (of one UAV when given), by UAV.
+    async fn flight_conditions(
+        &mut self,
+        site_id: &str,
+        flight_id: &str,
+        uav_id: Option<&str>,
+    ) -> Result<Vec<FlightConditionsRow>, StoreError>;
+    /// Every flight of the site with measured or posted conditions.
+    async fn graded_flights(
+        &mut self,
+        site_id: &str,
+    ) -> Result<Vec<FlightConditionsRow>, StoreError>;
+    /// Writes a flight's conditions and grade; a flight without a row yet gets one (no
+    /// reports counted, first seen at `at`).
+    async fn save_flight_conditions(
+        &mut self,
+        site_id: &str,
+        row: &FlightConditionsRow,
+        at: chrono::DateTime<chrono::Utc>,
+    ) -> Result<(), StoreError>;
+    /// The grades of those of these flights (by [`FlightConditionsRow::flight_hash`]) that
+    /// have one other than `unknown`.
+    async fn flight_validities(
+        &mut self,
+        site_id: &str,
+        flight_hashes: &[u64],
+    ) -> Result<HashMap<u64, CaptureValidity>, StoreError>;
+    /// The live defects a flight saw.
+    async fn defects_of_flight(
+        &mut self,
+        site_id: &str,
+        uav_id: &str,
+        flight_id: &str,
+    ) -> Result<Vec<String>, StoreError>;
+    /// Sets defects' capture validity.
+    async fn set_capture_validity(
+        &mut self,
+        site_id: &str,
+        rows: &[(String, CaptureValidity)],
+    ) -> Result<(), StoreError>;
+    /// Saves the site's capture-condition limits.
+    async fn save_validity_limits(
+        &mut self,
+        site_id: &str,
+        limits: &ValidityLimits,
+    ) -> Result<(), StoreError>;
     /// Commits.
     async fn commit(self) -> Result<(), StoreError>;
 }

@@ -37,6 +37,8 @@ pub struct LockedSite {
     /// How the site's defect ids are derived: 2 hashes the site and UAV
     /// ([`pvfleet_core::merge::defect_id`]); 1 until the upgrade step re-derived them.
     pub defect_id_scheme: i16,
+    /// The capture-condition limits its flights are graded by.
+    pub validity: pvfleet_core::validity::ValidityLimits,
 }
 
 /// What is known of a report before consolidating it: whether its UAV is registered on the
@@ -124,6 +126,73 @@ pub struct EvidenceRow {
     pub p_real: Option<f64>,
     /// Distinct flights that imaged its place.
     pub flights_covering: i32,
+}
+
+/// A flight's capture conditions as stored: what its reports measured, what an operator
+/// posted, and the grade of the two together.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FlightConditionsRow {
+    /// The UAV that flew it.
+    pub uav_id: String,
+    /// The flight's label.
+    pub flight_id: String,
+    /// What its reports and detections measured, gathered.
+    pub reported: Option<pvfleet_core::validity::ConditionsRange>,
+    /// An operator's measurement, as posted.
+    pub posted: Option<pvfleet_core::report::Conditions>,
+    /// When it was posted.
+    pub posted_at: Option<DateTime<Utc>>,
+    /// Who posted it (the token's label or id).
+    pub posted_by: Option<String>,
+    /// The grade stored with them.
+    pub validity: pvfleet_core::validity::CaptureValidity,
+}
+
+impl FlightConditionsRow {
+    /// A flight with nothing measured yet.
+    pub fn new(uav_id: &str, flight_id: &str) -> Self {
+        FlightConditionsRow {
+            uav_id: uav_id.to_string(),
+            flight_id: flight_id.to_string(),
+            reported: None,
+            posted: None,
+            posted_at: None,
+            posted_by: None,
+            validity: pvfleet_core::validity::CaptureValidity::Unknown,
+        }
+    }
+
+    /// The conditions the grade reads: the reports' with the posted quantities in place.
+    pub fn effective(&self) -> Option<pvfleet_core::validity::ConditionsRange> {
+        match (&self.reported, &self.posted) {
+            (None, None) => None,
+            (r, Some(p)) => Some(r.clone().unwrap_or_default().overlaid(p)),
+            (Some(r), None) => Some(r.clone()),
+        }
+    }
+
+    /// The grade of these conditions under `limits`.
+    pub fn assess(
+        &self,
+        limits: &pvfleet_core::validity::ValidityLimits,
+    ) -> pvfleet_core::validity::Assessment {
+        pvfleet_core::validity::assess(&self.effective().unwrap_or_default(), limits)
+    }
+
+    /// The flight's key as the defects' accumulators hold it.
+    pub fn flight_hash(&self) -> u64 {
+        pvfleet_core::evidence::flight_of(&self.uav_id, Some(&self.flight_id))
+    }
+}
+
+/// A posted conditions object as stored (JSON), read back.
+pub fn posted_conditions(v: Option<Value>) -> Option<pvfleet_core::report::Conditions> {
+    v.and_then(|v| pvfleet_core::report::validate_conditions(&v, "").ok())
+}
+
+/// A reported conditions range as stored (JSON), read back.
+pub fn reported_conditions(v: Option<Value>) -> Option<pvfleet_core::validity::ConditionsRange> {
+    v.and_then(|v| serde_json::from_value(v).ok())
 }
 
 /// WKT of a point, `lon lat` order.
@@ -289,6 +358,8 @@ pub struct DefectQuery {
     pub statuses: Vec<String>,
     /// Evidence states.
     pub evidence: Vec<pvfleet_core::evidence::EvidenceState>,
+    /// Capture validities.
+    pub capture: Vec<pvfleet_core::validity::CaptureValidity>,
     /// Lowest `conf_max`.
     pub min_conf: Option<f64>,
     /// First seen at or after.
@@ -357,8 +428,8 @@ pub(crate) fn page_of<R>(
 }
 
 /// The attributes the exports write after a summary's own fields: the workflow status, the
-/// site, and the evidence flattened (`evidence_state`, `p_real`, `flights_seen`,
-/// `flights_covering`), as flat formats carry it.
+/// site, the evidence flattened (`evidence_state`, `p_real`, `flights_seen`,
+/// `flights_covering`), as flat formats carry it, and the capture validity.
 pub fn evidence_attributes(
     status: String,
     site: String,
@@ -366,8 +437,10 @@ pub fn evidence_attributes(
     p_real: Option<f64>,
     flights_seen: u32,
     flights_covering: u32,
+    capture_validity: String,
 ) -> BTreeMap<String, Value> {
     BTreeMap::from([
+        ("capture_validity".to_string(), json!(capture_validity)),
         ("status".to_string(), json!(status)),
         ("site_id".to_string(), json!(site)),
         ("evidence_state".to_string(), json!(evidence_state)),
@@ -501,6 +574,9 @@ pub struct ScadaSummary {
     /// Live defects by evidence state (confirmed, probable, unconfirmed, transient; every
     /// state present, 0 when none).
     pub by_evidence: std::collections::BTreeMap<String, i64>,
+    /// Open defects seen only in flights whose capture conditions were out of limits
+    /// (capture validity `invalid`; docs/SEVERITY.md): their ΔT is not to be trusted.
+    pub open_seen_only_in_invalid_flights: i64,
     /// When a defect of the site last changed.
     pub last_update: Option<chrono::DateTime<chrono::Utc>>,
     /// The last journal sequence number.
@@ -714,6 +790,7 @@ impl Default for DefectQuery {
             coas: vec![],
             statuses: vec![],
             evidence: vec![],
+            capture: vec![],
             min_conf: None,
             first_seen_after: None,
             first_seen_before: None,
@@ -816,6 +893,9 @@ pub fn rfc3339_opt<S: serde::Serializer>(
 pub struct Defect {
     /// Area of its polygon (the hull of its sightings), m².
     pub area_m2: f64,
+    /// The best grade of the flights that saw it (valid, marginal, unknown, invalid;
+    /// `invalid`: seen only in flights whose capture conditions were out of limits).
+    pub capture_validity: String,
     /// `[lat, lon]`.
     pub centroid_wgs84: [f64; 2],
     /// Canonical class.
@@ -1147,6 +1227,59 @@ pub struct Flight {
     pub reports: i64,
     /// The UAV.
     pub uav: String,
+    /// Its capture conditions; null while nothing was measured or posted.
+    pub conditions: Option<FlightConditions>,
+    /// Its grade under the site's limits (IEC TS 62446-3, docs/SEVERITY.md): valid,
+    /// marginal, invalid or unknown.
+    pub validity: &'static str,
+    /// Why it is not `valid`: each limit crossed or approached, worst first.
+    pub validity_reasons: Vec<String>,
+}
+
+/// A flight's capture conditions in its answer.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
+pub struct FlightConditions {
+    /// What the grade reads: the reports' measurements with the posted quantities in place,
+    /// as ranges (`irradiance_min_w_m2`, `irradiance_max_w_m2`, `ambient_min_c`,
+    /// `ambient_max_c`, `wind_max_m_s`, `cloud_max_okta`, `module_temp_max_c`).
+    #[schema(value_type = Object)]
+    pub effective: Value,
+    /// What its reports and detections measured, gathered (same members); null when none did.
+    #[schema(value_type = Option<Object>)]
+    pub reported: Option<Value>,
+    /// An operator's measurement (`POST …/flights/{flight_id}/conditions`), as posted.
+    #[schema(value_type = Option<Object>)]
+    pub posted: Option<Value>,
+    /// When it was posted, RFC 3339.
+    #[serde(serialize_with = "rfc3339_opt")]
+    #[schema(value_type = Option<String>)]
+    pub posted_at: Option<DateTime<Utc>>,
+    /// Who posted it.
+    pub posted_by: Option<String>,
+}
+
+impl FlightConditionsRow {
+    /// The flight answer's `conditions`, `validity` and `validity_reasons` under `limits`.
+    pub fn answer(
+        &self,
+        limits: &pvfleet_core::validity::ValidityLimits,
+    ) -> (Option<FlightConditions>, &'static str, Vec<String>) {
+        let a = self.assess(limits);
+        let conditions = self.effective().map(|e| FlightConditions {
+            effective: serde_json::to_value(e).expect("a conditions range serialises"),
+            reported: self
+                .reported
+                .as_ref()
+                .map(|r| serde_json::to_value(r).expect("a conditions range serialises")),
+            posted: self
+                .posted
+                .as_ref()
+                .map(|p| serde_json::to_value(p).expect("conditions serialise")),
+            posted_at: self.posted_at,
+            posted_by: self.posted_by.clone(),
+        });
+        (conditions, a.validity.name(), a.reasons)
+    }
 }
 
 /// A UAV of a site.

@@ -35,6 +35,7 @@ pub mod rng;
 pub mod split;
 pub mod taxonomy;
 pub mod topic;
+pub mod validity;
 pub mod wire;
 
 #[cfg(test)]

@@ -518,6 +518,22 @@ pub fn validate_value(value: &Value, limits: &Limits) -> Result<Report, Rejectio
     }
 }
 
+/// Validates a capture-conditions object on its own (an operator posting a flight's
+/// measured conditions), with each bad member named by a pointer under `pointer`.
+pub fn validate_conditions(value: &Value, pointer: &str) -> Result<Conditions, Rejection> {
+    let limits = Limits::default();
+    let mut v = Validator {
+        limits: &limits,
+        problems: Vec::new(),
+    };
+    match v.conditions(value, pointer) {
+        Some(c) if v.problems.is_empty() => Ok(c),
+        _ => Err(Rejection {
+            problems: v.problems,
+        }),
+    }
+}
+
 /// Escapes one JSON-pointer reference token (RFC 6901 §3).
 fn escape_token(t: &str) -> String {
     t.replace('~', "~0").replace('/', "~1")

@@ -13,6 +13,7 @@ use pvfleet_core::layout::ModuleLayout;
 use pvfleet_core::merge::{DefectAccumulator, DefectSummary, Observation};
 use pvfleet_core::neighbourhood::Probe;
 use pvfleet_core::taxonomy::DefectClass;
+use pvfleet_core::validity::{CaptureValidity, ValidityLimits};
 use serde_json::Value;
 use sqlx::{PgConnection, PgPool, Row};
 use std::collections::HashMap;
@@ -36,7 +37,9 @@ pub async fn lock_site(
     .doing("taking the site's consolidation lock")?;
     let row = sqlx::query(
         "SELECT eps_m, min_pts, consolidation_seq, observation_count, consolidation = 'module_aware', layout_version,
-                coa2_delta_t_k, coa3_delta_t_k, defect_id_scheme, split = 'statistical', pos_sigma_m
+                coa2_delta_t_k, coa3_delta_t_k, defect_id_scheme, split = 'statistical', pos_sigma_m,
+                validity_irradiance_min_w_m2, validity_irradiance_marginal_w_m2, validity_wind_max_m_s,
+                validity_wind_marginal_m_s, validity_cloud_max_okta
          FROM sites WHERE site_id = $1 FOR UPDATE",
     )
     .bind(site_id)
@@ -57,6 +60,13 @@ pub async fn lock_site(
         defect_id_scheme: r.get(8),
         split: r.get(9),
         pos_sigma_m: r.get(10),
+        validity: pvfleet_core::validity::ValidityLimits {
+            irradiance_min_w_m2: r.get(11),
+            irradiance_marginal_w_m2: r.get(12),
+            wind_max_m_s: r.get(13),
+            wind_marginal_m_s: r.get(14),
+            cloud_max_okta: r.get::<i16, _>(15).clamp(0, 8) as u8,
+        },
     }))
 }
 
@@ -428,7 +438,14 @@ pub async fn upsert_defects(
     tx: &mut PgConnection,
     site_id: &str,
     defects: &[(&DefectSummary, &DefectAccumulator)],
+    capture: &[CaptureValidity],
 ) -> Result<(), StoreError> {
+    assert_eq!(
+        defects.len(),
+        capture.len(),
+        "one capture validity per defect"
+    );
+    let capture: Vec<&str> = capture.iter().map(|v| v.name()).collect();
     if defects.is_empty() {
         return Ok(());
     }
@@ -493,13 +510,13 @@ pub async fn upsert_defects(
         // ON CONFLICT always probes the primary key.
         "INSERT INTO defects (site_id, defect_id, class, label, class_histogram, conf_max, conf_mean, temp_peak_c,
             centroid, polygon, area_m2, observation_count, flight_count, uav_count, first_seen, last_seen, coa,
-            power_loss_fraction, media, acc, delta_t_k)
-         SELECT $1, i, c, l, h, cx, cm, t, ST_GeogFromText(ce), ST_GeogFromText(po), a, no, nf, nu, fs, ls, co, lo, me, ac, dt
+            power_loss_fraction, media, acc, delta_t_k, capture_validity)
+         SELECT $1, i, c, l, h, cx, cm, t, ST_GeogFromText(ce), ST_GeogFromText(po), a, no, nf, nu, fs, ls, co, lo, me, ac, dt, cv
          FROM UNNEST($2::text[], $3::text[], $4::text[], $5::jsonb[], $6::float8[], $7::float8[], $8::float8[],
                      $9::text[], $10::text[], $11::float8[], $12::int4[], $13::int4[], $14::int4[],
                      $15::timestamptz[], $16::timestamptz[], $17::int2[], $18::float8[], $19::jsonb[], $20::bytea[],
-                     $21::float8[])
-              AS x(i, c, l, h, cx, cm, t, ce, po, a, no, nf, nu, fs, ls, co, lo, me, ac, dt)
+                     $21::float8[], $22::text[])
+              AS x(i, c, l, h, cx, cm, t, ce, po, a, no, nf, nu, fs, ls, co, lo, me, ac, dt, cv)
          ON CONFLICT (site_id, defect_id) DO UPDATE SET class = EXCLUDED.class, label = EXCLUDED.label,
             class_histogram = EXCLUDED.class_histogram, conf_max = EXCLUDED.conf_max, conf_mean = EXCLUDED.conf_mean,
             temp_peak_c = EXCLUDED.temp_peak_c, centroid = EXCLUDED.centroid, polygon = EXCLUDED.polygon,
@@ -507,7 +524,7 @@ pub async fn upsert_defects(
             flight_count = EXCLUDED.flight_count, uav_count = EXCLUDED.uav_count, first_seen = EXCLUDED.first_seen,
             last_seen = EXCLUDED.last_seen, coa = EXCLUDED.coa, power_loss_fraction = EXCLUDED.power_loss_fraction,
             media = EXCLUDED.media, acc = EXCLUDED.acc, delta_t_k = EXCLUDED.delta_t_k, merged_into = NULL,
-            updated_at = now()",
+            capture_validity = EXCLUDED.capture_validity, updated_at = now()",
     )
     .bind(site_id)
     .bind(&id)
@@ -530,6 +547,7 @@ pub async fn upsert_defects(
     .bind(&media)
     .bind(&accs)
     .bind(&dts)
+    .bind(&capture)
     .execute(&mut *tx)
     .await
     .doing("writing the changed defects")?;
@@ -548,7 +566,7 @@ pub async fn insert_report(tx: &mut PgConnection, r: &StoredReport<'_>) -> Resul
             INSERT INTO flights (site_id, flight_id, uav_id, first_report_at, last_report_at, reports, detections,
                 min_lat, min_lon, max_lat, max_lon)
             SELECT $1, $8, $2, $9, $9, 1, $10, $13, $14, $15, $16 WHERE $8::text IS NOT NULL
-            ON CONFLICT (site_id, flight_id) DO UPDATE SET
+            ON CONFLICT (site_id, uav_id, flight_id) DO UPDATE SET
                 first_report_at = LEAST(flights.first_report_at, EXCLUDED.first_report_at),
                 last_report_at = GREATEST(flights.last_report_at, EXCLUDED.last_report_at),
                 reports = flights.reports + 1, detections = flights.detections + EXCLUDED.detections,
@@ -757,8 +775,9 @@ impl SiteTx for PgTx {
         &mut self,
         site_id: &str,
         defects: &[(&DefectSummary, &DefectAccumulator)],
+        capture: &[CaptureValidity],
     ) -> Result<(), StoreError> {
-        upsert_defects(&mut self.0, site_id, defects).await
+        upsert_defects(&mut self.0, site_id, defects, capture).await
     }
 
     async fn journal(&mut self, site_id: &str, events: &[JournalEvent]) -> Result<(), StoreError> {
@@ -1132,8 +1151,197 @@ impl SiteTx for PgTx {
         Ok(())
     }
 
+    async fn flight_conditions(
+        &mut self,
+        site_id: &str,
+        flight_id: &str,
+        uav_id: Option<&str>,
+    ) -> Result<Vec<FlightConditionsRow>, StoreError> {
+        let rows = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "SELECT {FLIGHT_CONDITIONS} FROM flights
+             WHERE site_id = $1 AND flight_id = $2 AND ($3::text IS NULL OR uav_id = $3) ORDER BY uav_id"
+        )))
+        .bind(site_id)
+        .bind(flight_id)
+        .bind(uav_id)
+        .fetch_all(&mut *self.0)
+        .await
+        .doing("reading a flight's conditions")?;
+        Ok(rows.iter().map(flight_conditions_row).collect())
+    }
+
+    async fn graded_flights(
+        &mut self,
+        site_id: &str,
+    ) -> Result<Vec<FlightConditionsRow>, StoreError> {
+        let rows = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "SELECT {FLIGHT_CONDITIONS} FROM flights
+             WHERE site_id = $1 AND (conditions_reported IS NOT NULL OR conditions_posted IS NOT NULL)
+             ORDER BY uav_id, flight_id"
+        )))
+        .bind(site_id)
+        .fetch_all(&mut *self.0)
+        .await
+        .doing("reading the site's flight conditions")?;
+        Ok(rows.iter().map(flight_conditions_row).collect())
+    }
+
+    async fn save_flight_conditions(
+        &mut self,
+        site_id: &str,
+        row: &FlightConditionsRow,
+        at: chrono::DateTime<chrono::Utc>,
+    ) -> Result<(), StoreError> {
+        let reported = row
+            .reported
+            .as_ref()
+            .map(|r| serde_json::to_value(r).expect("a conditions range serialises"));
+        let posted = row
+            .posted
+            .as_ref()
+            .map(|p| serde_json::to_value(p).expect("conditions serialise"));
+        sqlx::query(
+            "INSERT INTO flights (site_id, flight_id, uav_id, first_report_at, last_report_at, reports, detections,
+                conditions_reported, conditions_posted, conditions_posted_at, conditions_posted_by, flight_hash, validity)
+             VALUES ($1, $2, $3, $4, $4, 0, 0, $5, $6, $7, $8, $9, $10)
+             ON CONFLICT (site_id, uav_id, flight_id) DO UPDATE SET
+                conditions_reported = EXCLUDED.conditions_reported, conditions_posted = EXCLUDED.conditions_posted,
+                conditions_posted_at = EXCLUDED.conditions_posted_at, conditions_posted_by = EXCLUDED.conditions_posted_by,
+                flight_hash = EXCLUDED.flight_hash, validity = EXCLUDED.validity",
+        )
+        .bind(site_id)
+        .bind(&row.flight_id)
+        .bind(&row.uav_id)
+        .bind(at)
+        .bind(reported)
+        .bind(posted)
+        .bind(row.posted_at)
+        .bind(&row.posted_by)
+        .bind(row.flight_hash() as i64)
+        .bind(row.validity.name())
+        .execute(&mut *self.0)
+        .await
+        .doing("writing a flight's conditions")?;
+        Ok(())
+    }
+
+    async fn flight_validities(
+        &mut self,
+        site_id: &str,
+        flight_hashes: &[u64],
+    ) -> Result<HashMap<u64, CaptureValidity>, StoreError> {
+        if flight_hashes.is_empty() {
+            return Ok(HashMap::new());
+        }
+        let hashes: Vec<i64> = flight_hashes.iter().map(|h| *h as i64).collect();
+        let rows = sqlx::query(
+            "SELECT flight_hash, validity FROM flights
+             WHERE site_id = $1 AND validity <> 'unknown' AND flight_hash = ANY($2)",
+        )
+        .bind(site_id)
+        .bind(&hashes)
+        .fetch_all(&mut *self.0)
+        .await
+        .doing("reading flights' validity")?;
+        Ok(rows
+            .iter()
+            .filter_map(|r| {
+                let v = CaptureValidity::from_name(r.get::<&str, _>(1))?;
+                Some((r.get::<i64, _>(0) as u64, v))
+            })
+            .collect())
+    }
+
+    async fn defects_of_flight(
+        &mut self,
+        site_id: &str,
+        uav_id: &str,
+        flight_id: &str,
+    ) -> Result<Vec<String>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT DISTINCT o.defect_id FROM reports r JOIN observations o
+                ON o.site_id = r.site_id AND o.uav_id = r.uav_id AND o.report_id = r.report_id
+             JOIN defects d ON d.site_id = o.site_id AND d.defect_id = o.defect_id AND d.merged_into IS NULL
+             WHERE r.site_id = $1 AND r.uav_id = $2 AND r.flight_id = $3
+             ORDER BY o.defect_id",
+        )
+        .bind(site_id)
+        .bind(uav_id)
+        .bind(flight_id)
+        .fetch_all(&mut *self.0)
+        .await
+        .doing("reading a flight's defects")?;
+        Ok(rows.iter().map(|r| r.get(0)).collect())
+    }
+
+    async fn set_capture_validity(
+        &mut self,
+        site_id: &str,
+        rows: &[(String, CaptureValidity)],
+    ) -> Result<(), StoreError> {
+        if rows.is_empty() {
+            return Ok(());
+        }
+        let ids: Vec<&str> = rows.iter().map(|r| r.0.as_str()).collect();
+        let v: Vec<&str> = rows.iter().map(|r| r.1.name()).collect();
+        sqlx::query(
+            "UPDATE defects d SET capture_validity = x.v, updated_at = now()
+             FROM UNNEST($2::text[], $3::text[]) AS x(i, v)
+             WHERE d.site_id = $1 AND d.defect_id = ANY($2::text[]) AND d.defect_id = x.i
+               AND d.capture_validity IS DISTINCT FROM x.v",
+        )
+        .bind(site_id)
+        .bind(&ids)
+        .bind(&v)
+        .execute(&mut *self.0)
+        .await
+        .doing("writing defects' capture validity")?;
+        Ok(())
+    }
+
+    async fn save_validity_limits(
+        &mut self,
+        site_id: &str,
+        l: &ValidityLimits,
+    ) -> Result<(), StoreError> {
+        sqlx::query(
+            "UPDATE sites SET validity_irradiance_min_w_m2 = $2, validity_irradiance_marginal_w_m2 = $3,
+                validity_wind_max_m_s = $4, validity_wind_marginal_m_s = $5, validity_cloud_max_okta = $6
+             WHERE site_id = $1",
+        )
+        .bind(site_id)
+        .bind(l.irradiance_min_w_m2)
+        .bind(l.irradiance_marginal_w_m2)
+        .bind(l.wind_max_m_s)
+        .bind(l.wind_marginal_m_s)
+        .bind(l.cloud_max_okta as i16)
+        .execute(&mut *self.0)
+        .await
+        .doing("saving the site's capture-condition limits")?;
+        Ok(())
+    }
+
     async fn commit(self) -> Result<(), StoreError> {
         self.0.commit().await.doing("committing")
+    }
+}
+
+/// The columns [`flight_conditions_row`] reads.
+const FLIGHT_CONDITIONS: &str =
+    "uav_id, flight_id, conditions_reported, conditions_posted, conditions_posted_at,
+    conditions_posted_by, validity";
+
+/// A flight's conditions from its row ([`FLIGHT_CONDITIONS`]).
+fn flight_conditions_row(r: &sqlx::postgres::PgRow) -> FlightConditionsRow {
+    FlightConditionsRow {
+        uav_id: r.get(0),
+        flight_id: r.get(1),
+        reported: reported_conditions(r.get(2)),
+        posted: posted_conditions(r.get(3)),
+        posted_at: r.get(4),
+        posted_by: r.get(5),
+        validity: CaptureValidity::from_name(r.get::<&str, _>(6))
+            .unwrap_or(CaptureValidity::Unknown),
     }
 }
 

@@ -18,7 +18,7 @@ pub const DEFECT_COLUMNS: &str =
     ST_Y(d.centroid::geometry) AS lat, ST_X(d.centroid::geometry) AS lon, d.area_m2,
     d.power_loss_fraction, d.observation_count, d.flight_count, d.uav_count, d.first_seen,
     d.last_seen, d.status, d.media, d.evidence_state, d.p_real,
-    GREATEST(d.flights_covering, d.flight_count) AS flights_covering, d.updated_at";
+    GREATEST(d.flights_covering, d.flight_count) AS flights_covering, d.updated_at, d.capture_validity";
 
 /// A defect's row ([`DEFECT_COLUMNS`]) as its answer.
 pub fn defect_from_row(r: &PgRow) -> Defect {
@@ -26,6 +26,7 @@ pub fn defect_from_row(r: &PgRow) -> Defect {
     let flights = r.get::<i32, _>("flight_count") as i64;
     Defect {
         area_m2: r.get("area_m2"),
+        capture_validity: r.get("capture_validity"),
         centroid_wgs84: [r.get("lat"), r.get("lon")],
         class: r.get("class"),
         class_histogram: r
@@ -114,6 +115,12 @@ fn build(site_id: &str, q: &DefectQuery, select: &str) -> QueryBuilder<Postgres>
     if !q.statuses.is_empty() {
         b.push(" AND d.status = ANY(")
             .push_bind(q.statuses.clone())
+            .push(")");
+    }
+    if !q.capture.is_empty() {
+        let names: Vec<&str> = q.capture.iter().map(|v| v.name()).collect();
+        b.push(" AND d.capture_validity = ANY(")
+            .push_bind(names)
             .push(")");
     }
     if !q.evidence.is_empty() {
@@ -213,7 +220,8 @@ pub async fn list(pool: &PgPool, site_id: &str, q: &DefectQuery) -> Result<Defec
 const SUMMARY_COLUMNS: &str = "d.defect_id, d.class, d.label, d.class_histogram, d.conf_max, d.conf_mean, d.temp_peak_c,
     d.delta_t_k, ST_Y(d.centroid::geometry), ST_X(d.centroid::geometry), ST_AsBinary(d.polygon), d.area_m2,
     d.observation_count, d.flight_count, d.uav_count, d.first_seen, d.last_seen, d.coa, d.power_loss_fraction,
-    d.media, d.status, d.site_id, d.evidence_state, d.p_real, GREATEST(d.flights_covering, d.flight_count)";
+    d.media, d.status, d.site_id, d.evidence_state, d.p_real, GREATEST(d.flights_covering, d.flight_count),
+    d.capture_validity";
 
 /// A row of [`summary_query`] as a defect summary, with `status` and `site_id` attributes.
 pub fn summary_from_row(r: &PgRow) -> DefectSummary {
@@ -255,7 +263,15 @@ pub fn summary_from_row(r: &PgRow) -> DefectSummary {
         power_loss_fraction: r.get(18),
         media: media.map(media_from_value),
         frames: Default::default(),
-        attributes: evidence_attributes(status, site, evidence_state, p_real, count(13), count(24)),
+        attributes: evidence_attributes(
+            status,
+            site,
+            evidence_state,
+            p_real,
+            count(13),
+            count(24),
+            r.get(25),
+        ),
     }
 }
 

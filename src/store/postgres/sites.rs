@@ -163,12 +163,15 @@ pub async fn flights(
         "SELECT f.flight_id, f.uav_id, f.first_report_at, f.last_report_at, f.reports, f.detections,
             (SELECT count(DISTINCT o.defect_id) FROM reports r JOIN observations o
                 ON o.site_id = r.site_id AND o.uav_id = r.uav_id AND o.report_id = r.report_id
-                WHERE r.site_id = f.site_id AND r.flight_id = f.flight_id) AS defects,
+                WHERE r.site_id = f.site_id AND r.uav_id = f.uav_id AND r.flight_id = f.flight_id) AS defects,
             f.min_lat, f.min_lon, f.max_lat, f.max_lon,
-            ST_Area(ST_MakeEnvelope(f.min_lon, f.min_lat, f.max_lon, f.max_lat, 4326)::geography) AS bbox_area_m2
-         FROM flights f
+            ST_Area(ST_MakeEnvelope(f.min_lon, f.min_lat, f.max_lon, f.max_lat, 4326)::geography) AS bbox_area_m2,
+            f.conditions_reported, f.conditions_posted, f.conditions_posted_at, f.conditions_posted_by, f.validity,
+            s.validity_irradiance_min_w_m2, s.validity_irradiance_marginal_w_m2, s.validity_wind_max_m_s,
+            s.validity_wind_marginal_m_s, s.validity_cloud_max_okta
+         FROM flights f JOIN sites s ON s.site_id = f.site_id
          WHERE f.site_id = $1 AND ($2::text IS NULL OR f.uav_id = $2)
-         ORDER BY f.last_report_at DESC, f.flight_id",
+         ORDER BY f.last_report_at DESC, f.flight_id, f.uav_id",
     )
     .bind(site_id)
     .bind(uav)
@@ -178,7 +181,27 @@ pub async fn flights(
     .iter()
     .map(|r| {
         let bbox: [Option<f64>; 4] = [r.get("min_lon"), r.get("min_lat"), r.get("max_lon"), r.get("max_lat")];
+        let limits = pvfleet_core::validity::ValidityLimits {
+            irradiance_min_w_m2: r.get("validity_irradiance_min_w_m2"),
+            irradiance_marginal_w_m2: r.get("validity_irradiance_marginal_w_m2"),
+            wind_max_m_s: r.get("validity_wind_max_m_s"),
+            wind_marginal_m_s: r.get("validity_wind_marginal_m_s"),
+            cloud_max_okta: r.get::<i16, _>("validity_cloud_max_okta").clamp(0, 8) as u8,
+        };
+        let (conditions, validity, validity_reasons) = FlightConditionsRow {
+            uav_id: r.get("uav_id"),
+            flight_id: r.get("flight_id"),
+            reported: reported_conditions(r.get("conditions_reported")),
+            posted: posted_conditions(r.get("conditions_posted")),
+            posted_at: r.get("conditions_posted_at"),
+            posted_by: r.get("conditions_posted_by"),
+            validity: pvfleet_core::validity::CaptureValidity::Unknown,
+        }
+        .answer(&limits);
         Flight {
+            conditions,
+            validity,
+            validity_reasons,
             coverage: match (bbox, r.get::<Option<f64>, _>("bbox_area_m2")) {
                 ([Some(w), Some(s), Some(e), Some(n)], Some(area)) => Some(FlightCoverage {
                     bbox: [w, s, e, n],
@@ -278,10 +301,11 @@ pub async fn scada_summary(
     // poller asks every few seconds, and a site holds hundreds of thousands of defects).
     let q = format!(
         "WITH g AS (
-            SELECT d.class, d.evidence_state, d.coa, ({OPEN}) AS open, count(*) AS n,
+            SELECT d.class, d.evidence_state, d.coa, ({OPEN}) AS open, d.capture_validity = 'invalid' AS invalid,
+                   count(*) AS n,
                    max(d.temp_peak_c) AS t, max(d.delta_t_k) AS dt, sum(d.power_loss_fraction) AS loss
             FROM defects d WHERE d.site_id = $1 AND d.merged_into IS NULL
-            GROUP BY 1, 2, 3, 4)
+            GROUP BY 1, 2, 3, 4, 5)
          SELECT s.alarm_seq,
             COALESCE((SELECT sum(n) FROM g WHERE open), 0)::bigint,
             COALESCE((SELECT sum(n) FROM g WHERE open AND coa = 1), 0)::bigint,
@@ -295,7 +319,8 @@ pub async fn scada_summary(
             (SELECT max(d.updated_at) FROM defects d WHERE d.site_id = s.site_id),
             extract(epoch FROM now())::bigint,
             COALESCE((SELECT jsonb_object_agg(evidence_state, n) FROM (SELECT evidence_state, sum(n)::bigint AS n
-                FROM g GROUP BY evidence_state) x), '{{}}')
+                FROM g GROUP BY evidence_state) x), '{{}}'),
+            COALESCE((SELECT sum(n) FROM g WHERE open AND invalid), 0)::bigint
          FROM sites s WHERE s.site_id = $1"
     );
     let Some(r) = sqlx::query(sqlx::AssertSqlSafe(q))
@@ -308,6 +333,7 @@ pub async fn scada_summary(
     };
     let by_class: Value = r.get(5);
     Ok(Some(ScadaSummary {
+        open_seen_only_in_invalid_flights: r.get(12),
         site_id: site_id.to_string(),
         last_seq: r.get(0),
         open_alarms: r.get(1),

@@ -2,6 +2,7 @@
 //! reports kept and refused.
 
 use super::*;
+use pvfleet_core::validity::{CaptureValidity, ValidityLimits};
 
 /// A SQLite write transaction, with the time its writes are stamped with.
 pub struct LiteTx {
@@ -15,7 +16,8 @@ impl SiteTx for LiteTx {
         let row = sqlx::query(
             "SELECT eps_m, min_pts, consolidation_seq, observation_count, consolidation = 'module_aware',
                     layout_version, coa2_delta_t_k, coa3_delta_t_k, defect_id_scheme, split = 'statistical',
-                    pos_sigma_m
+                    pos_sigma_m, validity_irradiance_min_w_m2, validity_irradiance_marginal_w_m2,
+                    validity_wind_max_m_s, validity_wind_marginal_m_s, validity_cloud_max_okta
              FROM sites WHERE site_id = ?1",
         )
         .bind(site_id)
@@ -36,6 +38,13 @@ impl SiteTx for LiteTx {
             defect_id_scheme: r.get::<i64, _>(8) as i16,
             split: r.get(9),
             pos_sigma_m: r.get(10),
+            validity: pvfleet_core::validity::ValidityLimits {
+                irradiance_min_w_m2: r.get(11),
+                irradiance_marginal_w_m2: r.get(12),
+                wind_max_m_s: r.get(13),
+                wind_marginal_m_s: r.get(14),
+                cloud_max_okta: r.get::<i64, _>(15).clamp(0, 8) as u8,
+            },
         }))
     }
 
@@ -353,16 +362,23 @@ impl SiteTx for LiteTx {
         &mut self,
         site_id: &str,
         defects: &[(&DefectSummary, &DefectAccumulator)],
+        capture: &[CaptureValidity],
     ) -> Result<(), StoreError> {
+        assert_eq!(
+            defects.len(),
+            capture.len(),
+            "one capture validity per defect"
+        );
         let now = self.now;
-        for chunk in defects.chunks(ROWS_PER_INSERT) {
+        let rows: Vec<_> = defects.iter().zip(capture).collect();
+        for chunk in rows.chunks(ROWS_PER_INSERT) {
             let mut b: QueryBuilder<Sqlite> = QueryBuilder::new(
                 "INSERT INTO defects (site_id, defect_id, class, label, class_histogram, conf_max, conf_mean,
                     temp_peak_c, delta_t_k, lat, lon, polygon, min_lat, min_lon, max_lat, max_lon, area_m2,
                     observation_count, flight_count, uav_count, first_seen, last_seen, coa, power_loss_fraction,
-                    media, acc, created_at, updated_at) ",
+                    media, acc, created_at, updated_at, capture_validity) ",
             );
-            b.push_values(chunk, |mut row, &(d, acc)| {
+            b.push_values(chunk, |mut row, &(&(d, acc), capture)| {
                 let hist: Map<String, Value> = d
                     .class_histogram
                     .iter()
@@ -400,7 +416,8 @@ impl SiteTx for LiteTx {
                     )
                     .push_bind(acc.to_bytes())
                     .push_bind(now)
-                    .push_bind(now);
+                    .push_bind(now)
+                    .push_bind(capture.name());
             });
             b.push(
                 " ON CONFLICT (site_id, defect_id) DO UPDATE SET class = excluded.class, label = excluded.label,
@@ -412,7 +429,8 @@ impl SiteTx for LiteTx {
                 flight_count = excluded.flight_count, uav_count = excluded.uav_count,
                 first_seen = excluded.first_seen, last_seen = excluded.last_seen, coa = excluded.coa,
                 power_loss_fraction = excluded.power_loss_fraction, media = excluded.media, acc = excluded.acc,
-                merged_into = NULL, updated_at = excluded.updated_at",
+                merged_into = NULL, updated_at = excluded.updated_at,
+                capture_validity = excluded.capture_validity",
             );
             b.build()
                 .execute(&mut *self.tx)
@@ -496,7 +514,7 @@ impl SiteTx for LiteTx {
                 "INSERT INTO flights (site_id, flight_id, uav_id, first_report_at, last_report_at, reports, detections,
                     min_lat, min_lon, max_lat, max_lon)
                  VALUES (?1, ?2, ?3, ?4, ?4, 1, ?5, ?6, ?7, ?8, ?9)
-                 ON CONFLICT (site_id, flight_id) DO UPDATE SET
+                 ON CONFLICT (site_id, uav_id, flight_id) DO UPDATE SET
                     first_report_at = min(flights.first_report_at, excluded.first_report_at),
                     last_report_at = max(flights.last_report_at, excluded.last_report_at),
                     reports = flights.reports + 1, detections = flights.detections + excluded.detections,
@@ -889,8 +907,200 @@ impl SiteTx for LiteTx {
         Ok(())
     }
 
+    async fn flight_conditions(
+        &mut self,
+        site_id: &str,
+        flight_id: &str,
+        uav_id: Option<&str>,
+    ) -> Result<Vec<FlightConditionsRow>, StoreError> {
+        let rows = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "SELECT {FLIGHT_CONDITIONS} FROM flights
+             WHERE site_id = ?1 AND flight_id = ?2 AND (?3 IS NULL OR uav_id = ?3) ORDER BY uav_id"
+        )))
+        .bind(site_id)
+        .bind(flight_id)
+        .bind(uav_id)
+        .fetch_all(&mut *self.tx)
+        .await
+        .doing("reading a flight's conditions")?;
+        Ok(rows.iter().map(flight_conditions_row).collect())
+    }
+
+    async fn graded_flights(
+        &mut self,
+        site_id: &str,
+    ) -> Result<Vec<FlightConditionsRow>, StoreError> {
+        let rows = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "SELECT {FLIGHT_CONDITIONS} FROM flights
+             WHERE site_id = ?1 AND (conditions_reported IS NOT NULL OR conditions_posted IS NOT NULL)
+             ORDER BY uav_id, flight_id"
+        )))
+        .bind(site_id)
+        .fetch_all(&mut *self.tx)
+        .await
+        .doing("reading the site's flight conditions")?;
+        Ok(rows.iter().map(flight_conditions_row).collect())
+    }
+
+    async fn save_flight_conditions(
+        &mut self,
+        site_id: &str,
+        row: &FlightConditionsRow,
+        at: DateTime<Utc>,
+    ) -> Result<(), StoreError> {
+        let reported = row
+            .reported
+            .as_ref()
+            .map(|r| serde_json::to_string(r).expect("a conditions range serialises"));
+        let posted = row
+            .posted
+            .as_ref()
+            .map(|p| serde_json::to_string(p).expect("conditions serialise"));
+        sqlx::query(
+            "INSERT INTO flights (site_id, flight_id, uav_id, first_report_at, last_report_at, reports, detections,
+                conditions_reported, conditions_posted, conditions_posted_at, conditions_posted_by, flight_hash, validity)
+             VALUES (?1, ?2, ?3, ?4, ?4, 0, 0, ?5, ?6, ?7, ?8, ?9, ?10)
+             ON CONFLICT (site_id, uav_id, flight_id) DO UPDATE SET
+                conditions_reported = excluded.conditions_reported, conditions_posted = excluded.conditions_posted,
+                conditions_posted_at = excluded.conditions_posted_at, conditions_posted_by = excluded.conditions_posted_by,
+                flight_hash = excluded.flight_hash, validity = excluded.validity",
+        )
+        .bind(site_id)
+        .bind(&row.flight_id)
+        .bind(&row.uav_id)
+        .bind(us(at))
+        .bind(reported)
+        .bind(posted)
+        .bind(row.posted_at.map(us))
+        .bind(&row.posted_by)
+        .bind(row.flight_hash() as i64)
+        .bind(row.validity.name())
+        .execute(&mut *self.tx)
+        .await
+        .doing("writing a flight's conditions")?;
+        Ok(())
+    }
+
+    async fn flight_validities(
+        &mut self,
+        site_id: &str,
+        flight_hashes: &[u64],
+    ) -> Result<HashMap<u64, CaptureValidity>, StoreError> {
+        if flight_hashes.is_empty() {
+            return Ok(HashMap::new());
+        }
+        let hashes: Vec<i64> = flight_hashes.iter().map(|h| *h as i64).collect();
+        let rows = sqlx::query(
+            "SELECT flight_hash, validity FROM flights
+             WHERE site_id = ?1 AND validity <> 'unknown'
+               AND flight_hash IN (SELECT value FROM json_each(?2))",
+        )
+        .bind(site_id)
+        .bind(serde_json::to_string(&hashes).expect("numbers serialise"))
+        .fetch_all(&mut *self.tx)
+        .await
+        .doing("reading flights' validity")?;
+        Ok(rows
+            .iter()
+            .filter_map(|r| {
+                let v = CaptureValidity::from_name(r.get::<&str, _>(1))?;
+                Some((r.get::<i64, _>(0) as u64, v))
+            })
+            .collect())
+    }
+
+    async fn defects_of_flight(
+        &mut self,
+        site_id: &str,
+        uav_id: &str,
+        flight_id: &str,
+    ) -> Result<Vec<String>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT DISTINCT o.defect_id FROM reports r CROSS JOIN observations o
+                ON o.site_id = r.site_id AND o.uav_id = r.uav_id AND o.report_id = r.report_id
+             JOIN defects d ON d.site_id = o.site_id AND d.defect_id = o.defect_id AND d.merged_into IS NULL
+             WHERE r.site_id = ?1 AND r.uav_id = ?2 AND r.flight_id = ?3
+             ORDER BY o.defect_id",
+        )
+        .bind(site_id)
+        .bind(uav_id)
+        .bind(flight_id)
+        .fetch_all(&mut *self.tx)
+        .await
+        .doing("reading a flight's defects")?;
+        Ok(rows.iter().map(|r| r.get(0)).collect())
+    }
+
+    async fn set_capture_validity(
+        &mut self,
+        site_id: &str,
+        rows: &[(String, CaptureValidity)],
+    ) -> Result<(), StoreError> {
+        if rows.is_empty() {
+            return Ok(());
+        }
+        let items: Vec<Value> = rows.iter().map(|(id, v)| json!([id, v.name()])).collect();
+        sqlx::query(
+            "UPDATE defects SET capture_validity = x.v, updated_at = ?3
+             FROM (SELECT value ->> 0 AS i, value ->> 1 AS v FROM json_each(?2)) AS x
+             WHERE defects.site_id = ?1 AND defects.defect_id = x.i AND defects.capture_validity <> x.v",
+        )
+        .bind(site_id)
+        .bind(Value::Array(items).to_string())
+        .bind(self.now)
+        .execute(&mut *self.tx)
+        .await
+        .doing("writing defects' capture validity")?;
+        Ok(())
+    }
+
+    async fn save_validity_limits(
+        &mut self,
+        site_id: &str,
+        l: &ValidityLimits,
+    ) -> Result<(), StoreError> {
+        sqlx::query(
+            "UPDATE sites SET validity_irradiance_min_w_m2 = ?2, validity_irradiance_marginal_w_m2 = ?3,
+                validity_wind_max_m_s = ?4, validity_wind_marginal_m_s = ?5, validity_cloud_max_okta = ?6
+             WHERE site_id = ?1",
+        )
+        .bind(site_id)
+        .bind(l.irradiance_min_w_m2)
+        .bind(l.irradiance_marginal_w_m2)
+        .bind(l.wind_max_m_s)
+        .bind(l.wind_marginal_m_s)
+        .bind(l.cloud_max_okta as i64)
+        .execute(&mut *self.tx)
+        .await
+        .doing("saving the site's capture-condition limits")?;
+        Ok(())
+    }
+
     async fn commit(self) -> Result<(), StoreError> {
         self.tx.commit().await.doing("committing")
+    }
+}
+
+/// The columns [`flight_conditions_row`] reads.
+const FLIGHT_CONDITIONS: &str =
+    "uav_id, flight_id, conditions_reported, conditions_posted, conditions_posted_at,
+    conditions_posted_by, validity";
+
+/// A flight's conditions from its row ([`FLIGHT_CONDITIONS`]).
+fn flight_conditions_row(r: &sqlx::sqlite::SqliteRow) -> FlightConditionsRow {
+    let json = |i: usize| {
+        r.get::<Option<String>, _>(i)
+            .and_then(|t| serde_json::from_str::<Value>(&t).ok())
+    };
+    FlightConditionsRow {
+        uav_id: r.get(0),
+        flight_id: r.get(1),
+        reported: reported_conditions(json(2)),
+        posted: posted_conditions(json(3)),
+        posted_at: r.get::<Option<i64>, _>(4).map(time),
+        posted_by: r.get(5),
+        validity: CaptureValidity::from_name(r.get::<&str, _>(6))
+            .unwrap_or(CaptureValidity::Unknown),
     }
 }
 

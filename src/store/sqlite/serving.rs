@@ -8,7 +8,7 @@ use super::*;
 pub(super) const DEFECT_COLUMNS: &str = "d.defect_id, d.site_id, d.class, d.label, d.class_histogram, d.coa, d.conf_max,
     d.conf_mean, d.temp_peak_c, d.delta_t_k, d.lat, d.lon, d.area_m2, d.power_loss_fraction, d.observation_count,
     d.flight_count, d.uav_count, d.first_seen, d.last_seen, d.status, d.media, d.updated_at, d.polygon,
-    d.evidence_state, d.p_real, max(d.flights_covering, d.flight_count) AS flights_covering";
+    d.evidence_state, d.p_real, max(d.flights_covering, d.flight_count) AS flights_covering, d.capture_validity";
 
 /// The CoA as a number, as this backend's severity sort index is built on it.
 const COA_NUMBER: &str = "CAST(d.coa AS REAL)";
@@ -23,6 +23,7 @@ pub(super) fn defect_from_row(r: &SqliteRow) -> Defect {
     let flights: i64 = r.get("flight_count");
     Defect {
         area_m2: r.get("area_m2"),
+        capture_validity: r.get("capture_validity"),
         centroid_wgs84: [r.get("lat"), r.get("lon")],
         class: r.get("class"),
         class_histogram: json_col(r.get("class_histogram")),
@@ -94,6 +95,7 @@ pub(super) fn defect_summary(r: &SqliteRow) -> DefectSummary {
             r.get("p_real"),
             count("flight_count"),
             count("flights_covering"),
+            r.get("capture_validity"),
         ),
     }
 }
@@ -148,6 +150,12 @@ fn build_select(site_id: &str, q: &DefectQuery, columns: &str) -> QueryBuilder<S
     if !q.statuses.is_empty() {
         b.push(" AND d.status IN (SELECT value FROM json_each(")
             .push_bind(json_list(&q.statuses))
+            .push("))");
+    }
+    if !q.capture.is_empty() {
+        let names: Vec<&str> = q.capture.iter().map(|v| v.name()).collect();
+        b.push(" AND d.capture_validity IN (SELECT value FROM json_each(")
+            .push_bind(json_list(&names))
             .push("))");
     }
     if !q.evidence.is_empty() {

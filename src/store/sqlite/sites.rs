@@ -241,11 +241,14 @@ pub(super) const FLIGHTS_SQL: &str =
     "SELECT f.flight_id, f.uav_id, f.first_report_at, f.last_report_at, f.reports, f.detections,
         (SELECT count(DISTINCT o.defect_id) FROM reports r CROSS JOIN observations o
             ON o.site_id = r.site_id AND o.uav_id = r.uav_id AND o.report_id = r.report_id
-            WHERE r.site_id = f.site_id AND r.flight_id = f.flight_id),
-        f.min_lat, f.min_lon, f.max_lat, f.max_lon
-     FROM flights f
+            WHERE r.site_id = f.site_id AND r.uav_id = f.uav_id AND r.flight_id = f.flight_id),
+        f.min_lat, f.min_lon, f.max_lat, f.max_lon,
+        f.conditions_reported, f.conditions_posted, f.conditions_posted_at, f.conditions_posted_by,
+        s.validity_irradiance_min_w_m2, s.validity_irradiance_marginal_w_m2, s.validity_wind_max_m_s,
+        s.validity_wind_marginal_m_s, s.validity_cloud_max_okta
+     FROM flights f JOIN sites s ON s.site_id = f.site_id
      WHERE f.site_id = ?1 AND (?2 IS NULL OR f.uav_id = ?2)
-     ORDER BY f.last_report_at DESC, f.flight_id";
+     ORDER BY f.last_report_at DESC, f.flight_id, f.uav_id";
 
 pub(super) async fn flights(
     store: &SqliteStore,
@@ -277,7 +280,31 @@ pub(super) async fn flights(
                 }
                 _ => None,
             };
+            let json = |i: usize| {
+                r.get::<Option<String>, _>(i)
+                    .and_then(|t| serde_json::from_str::<Value>(&t).ok())
+            };
+            let limits = pvfleet_core::validity::ValidityLimits {
+                irradiance_min_w_m2: r.get(15),
+                irradiance_marginal_w_m2: r.get(16),
+                wind_max_m_s: r.get(17),
+                wind_marginal_m_s: r.get(18),
+                cloud_max_okta: r.get::<i64, _>(19).clamp(0, 8) as u8,
+            };
+            let (conditions, validity, validity_reasons) = FlightConditionsRow {
+                uav_id: r.get(1),
+                flight_id: r.get(0),
+                reported: reported_conditions(json(11)),
+                posted: posted_conditions(json(12)),
+                posted_at: r.get::<Option<i64>, _>(13).map(time),
+                posted_by: r.get(14),
+                validity: pvfleet_core::validity::CaptureValidity::Unknown,
+            }
+            .answer(&limits);
             Flight {
+                conditions,
+                validity,
+                validity_reasons,
                 coverage,
                 defects: r.get(6),
                 detections: r.get(5),
@@ -372,7 +399,9 @@ pub(super) async fn scada_summary(
             (SELECT max(d.delta_t_k) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}),
             COALESCE((SELECT sum(d.power_loss_fraction) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}), 0.0)
                 * s.module_power_w / 1000.0,
-            (SELECT max(d.updated_at) FROM defects d WHERE d.site_id = s.site_id)
+            (SELECT max(d.updated_at) FROM defects d WHERE d.site_id = s.site_id),
+            (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}
+                AND d.capture_validity = 'invalid')
          FROM sites s WHERE s.site_id = ?1"
     );
     let Some(r) = sqlx::query(sqlx::AssertSqlSafe(q))
@@ -399,6 +428,7 @@ pub(super) async fn scada_summary(
     )
     .await?;
     Ok(Some(ScadaSummary {
+        open_seen_only_in_invalid_flights: r.get(9),
         site_id: site_id.to_string(),
         last_seq: r.get(0),
         open_alarms: r.get(1),

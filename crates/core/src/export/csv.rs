@@ -7,7 +7,7 @@ use serde_json::Value;
 use std::io::{self, Write};
 
 /// The header row, in column order.
-pub const COLUMNS: [&str; 26] = [
+pub const COLUMNS: [&str; 27] = [
     "id",
     "class",
     "label",
@@ -30,6 +30,7 @@ pub const COLUMNS: [&str; 26] = [
     "p_real",
     "flights_seen",
     "flights_covering",
+    "capture_validity",
     "module_id",
     "site_id",
     "rgb",
@@ -100,6 +101,7 @@ impl<W: Write> CsvWriter<W> {
             attr(d, "p_real"),
             attr(d, "flights_seen"),
             attr(d, "flights_covering"),
+            attr(d, "capture_validity"),
             attr(d, "module_id"),
             attr(d, "site_id"),
             media.and_then(|m| m.rgb.clone()).unwrap_or_default(),

@@ -139,8 +139,9 @@ const SCHEMA_ID: &str = "defect";
 /// (workflow status, site, evidence, module). Typed fields reach GIS tools as numbers, not
 /// text; an attribute not listed here, or whose value does not have the declared type, is
 /// written as untyped `Data`.
-const SCHEMA_FIELDS: [(&str, &str); 26] = [
+const SCHEMA_FIELDS: [(&str, &str); 27] = [
     ("area_m2", "double"),
+    ("capture_validity", "string"),
     ("centroid_wgs84", "string"),
     ("class", "string"),
     ("class_histogram", "string"),
