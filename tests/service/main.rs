@@ -20,6 +20,7 @@ macro_rules! on_both {
 mod authz;
 mod bad_input;
 mod broker;
+mod capture;
 mod conformance;
 mod console;
 mod consolidation;
