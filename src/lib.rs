@@ -17,6 +17,7 @@ pub mod config;
 pub mod fleet;
 pub mod http_server;
 pub mod ingest;
+pub mod inspection;
 pub mod layout;
 pub mod metrics;
 pub mod modbus;

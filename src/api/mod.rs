@@ -6,6 +6,7 @@ pub mod defects;
 pub mod error;
 pub mod export;
 pub mod guard;
+pub mod inspections;
 pub mod map;
 pub mod openapi;
 pub mod points;
@@ -70,6 +71,14 @@ pub fn router(state: AppState) -> Router {
         .route(
             "/api/v1/sites/{site_id}/flights/{flight_id}/conditions",
             post(sites::post_flight_conditions),
+        )
+        .route(
+            "/api/v1/sites/{site_id}/inspections",
+            get(inspections::list_inspections).post(inspections::group_flights),
+        )
+        .route(
+            "/api/v1/sites/{site_id}/inspections/{inspection_id}",
+            get(inspections::get_inspection),
         )
         .route("/api/v1/sites/{site_id}/uavs", get(sites::list_uavs))
         .route(

@@ -371,6 +371,7 @@ async fn consolidate_report(
             raw,
             transport: transport.as_str(),
             flight_id: report.flight_id.as_deref(),
+            inspection_id: report.inspection_id.as_deref(),
             ts_utc: report.ts_utc,
             detections: report.detections.len() as i32,
             consolidation_seq: done.consolidation_seq,

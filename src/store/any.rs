@@ -247,6 +247,33 @@ impl Store for AnyStore {
     ) -> Result<(), StoreError> {
         each!(self, s => s.stream_modules(site_id, bounds, out).await)
     }
+    async fn inspections(&self, site_id: &str) -> Result<Vec<InspectionRow>, StoreError> {
+        each!(self, s => s.inspections(site_id).await)
+    }
+    async fn inspection_defects(
+        &self,
+        site_id: &str,
+        inspection_id: &str,
+    ) -> Result<Vec<InspectionDefectCount>, StoreError> {
+        each!(self, s => s.inspection_defects(site_id, inspection_id).await)
+    }
+    async fn inspection_coverage(
+        &self,
+        site_id: &str,
+        inspection_id: &str,
+    ) -> Result<Vec<Vec<LatLon>>, StoreError> {
+        each!(self, s => s.inspection_coverage(site_id, inspection_id).await)
+    }
+    async fn group_flights(
+        &self,
+        site_id: &str,
+        inspection_id: &str,
+        name: Option<&str>,
+        created_by: &str,
+        flights: &[(String, String)],
+    ) -> Result<Grouped, StoreError> {
+        each!(self, s => s.group_flights(site_id, inspection_id, name, created_by, flights).await)
+    }
 }
 
 impl SiteTx for AnyTx {

@@ -35,6 +35,7 @@ pub const POSTGIS: &[File] = files!("migrations":
     "0011_neighbour_search.sql",
     "0012_centroid_statistics.sql",
     "0013_capture_conditions.sql",
+    "0014_inspections.sql",
 );
 
 /// `migrations-sqlite/`: the embedded SQLite store.
@@ -45,6 +46,7 @@ pub const SQLITE: &[File] = files!("migrations-sqlite":
     "0004_statistical_split.sql",
     "0005_neighbour_search.sql",
     "0006_capture_conditions.sql",
+    "0007_inspections.sql",
 );
 
 /// The migrator of these files, as sqlx would read them from their folder.
@@ -106,6 +108,6 @@ mod tests {
         // migrated before).
         assert_eq!(embedded(POSTGIS), from_folder("migrations").await);
         assert_eq!(embedded(SQLITE), from_folder("migrations-sqlite").await);
-        assert_eq!(embedded(POSTGIS).len(), 12);
+        assert_eq!(embedded(POSTGIS).len(), 14);
     }
 }

@@ -144,6 +144,31 @@ pub trait Store: Clone + Send + Sync + 'static {
     async fn list_sites(&self, only: Option<&[String]>) -> Result<Vec<SiteItem>, StoreError>;
     /// A site's flights (of one UAV when given), newest first.
     async fn flights(&self, site_id: &str, uav: Option<&str>) -> Result<Vec<Flight>, StoreError>;
+    /// A site's inspections, oldest first.
+    async fn inspections(&self, site_id: &str) -> Result<Vec<InspectionRow>, StoreError>;
+    /// Live defects seen in an inspection's flights, counted by class, CoA, evidence state
+    /// and capture validity.
+    async fn inspection_defects(
+        &self,
+        site_id: &str,
+        inspection_id: &str,
+    ) -> Result<Vec<InspectionDefectCount>, StoreError>;
+    /// The coverage polygons of an inspection's reports.
+    async fn inspection_coverage(
+        &self,
+        site_id: &str,
+        inspection_id: &str,
+    ) -> Result<Vec<Vec<LatLon>>, StoreError>;
+    /// Makes an inspection (or renames it, when `name` is given) and puts these flights
+    /// (`(uav, flight)`) in it, in one transaction; nothing when a flight does not exist.
+    async fn group_flights(
+        &self,
+        site_id: &str,
+        inspection_id: &str,
+        name: Option<&str>,
+        created_by: &str,
+        flights: &[(String, String)],
+    ) -> Result<Grouped, StoreError>;
     /// A site's UAVs with what each sent.
     async fn uavs(&self, site_id: &str) -> Result<Vec<Uav>, StoreError>;
     /// Alarm-journal events after `after_seq`, oldest first, at most `limit`.

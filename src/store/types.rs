@@ -269,6 +269,8 @@ pub struct StoredReport<'a> {
     pub transport: &'a str,
     /// Flight.
     pub flight_id: Option<&'a str>,
+    /// The inspection its flight joins (when the flight is in none yet).
+    pub inspection_id: Option<&'a str>,
     /// Report time.
     pub ts_utc: DateTime<Utc>,
     /// Detections in it.
@@ -1229,11 +1231,45 @@ pub struct Flight {
     pub uav: String,
     /// Its capture conditions; null while nothing was measured or posted.
     pub conditions: Option<FlightConditions>,
+    /// The inspection it belongs to, if any.
+    pub inspection_id: Option<String>,
     /// Its grade under the site's limits (IEC TS 62446-3, docs/SEVERITY.md): valid,
     /// marginal, invalid or unknown.
     pub validity: &'static str,
     /// Why it is not `valid`: each limit crossed or approached, worst first.
     pub validity_reasons: Vec<String>,
+}
+
+/// An inspection as stored: a named group of a site's flights.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InspectionRow {
+    /// Its id.
+    pub inspection_id: String,
+    /// Its name.
+    pub name: String,
+    /// When it was made.
+    pub created_at: DateTime<Utc>,
+    /// What made it: `report <uav>/<report_id>` or `token <id>`.
+    pub created_by: String,
+}
+
+/// Live defects seen in an inspection's flights, counted by `(class, CoA, evidence state,
+/// capture validity)`.
+pub type InspectionDefectCount = (String, i16, String, String, i64);
+
+/// What grouping flights into an inspection did.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Grouped {
+    /// Stored: whether the inspection was new, and the flights that left another
+    /// inspection for it (`(uav, flight, from)`).
+    Done {
+        /// The inspection did not exist before.
+        created: bool,
+        /// Flights moved from another inspection.
+        moved: Vec<(String, String, String)>,
+    },
+    /// Nothing stored: these flights (indices into the request) do not exist.
+    MissingFlights(Vec<usize>),
 }
 
 /// A flight's capture conditions in its answer.

@@ -31,6 +31,7 @@ mod figures;
 mod helpers;
 mod hostile;
 mod ingest;
+mod inspections;
 mod integrity;
 mod maps;
 mod modbus;

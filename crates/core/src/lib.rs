@@ -26,6 +26,7 @@ pub mod evidence;
 pub mod export;
 pub mod fleet;
 pub mod geodesy;
+pub mod inspection;
 pub mod journal;
 pub mod layout;
 pub mod merge;

@@ -228,6 +228,9 @@ pub struct Report {
     pub uav: String,
     /// The flight id, when sent.
     pub flight_id: Option<String>,
+    /// The inspection (survey campaign) its flight belongs to (`inspection_id`, optional;
+    /// an extension of v1).
+    pub inspection_id: Option<String>,
     /// When the report was made.
     pub ts_utc: DateTime<Utc>,
     /// Plane-of-array irradiance in W/m² for every detection that gives none
@@ -432,6 +435,9 @@ impl Serialize for Report {
         m.serialize_entry("uav", &self.uav)?;
         if let Some(f) = &self.flight_id {
             m.serialize_entry("flight_id", f)?;
+        }
+        if let Some(i) = &self.inspection_id {
+            m.serialize_entry("inspection_id", i)?;
         }
         m.serialize_entry("ts_utc", &rfc3339(&self.ts_utc))?;
         if let Some(g) = self.irradiance_wm2 {
@@ -854,6 +860,10 @@ impl Validator<'_> {
             .get("flight_id")
             .and_then(|v| self.string(v, "/flight_id", StrRule::Text));
         let flight_ok = obj.get("flight_id").is_none() || flight_id.is_some();
+        let inspection_id = obj
+            .get("inspection_id")
+            .and_then(|v| self.string(v, "/inspection_id", StrRule::TopicSafe));
+        let inspection_ok = obj.get("inspection_id").is_none() || inspection_id.is_some();
         let ts_utc = self
             .required(obj, "ts_utc", "")
             .and_then(|v| self.timestamp(v, "/ts_utc"));
@@ -874,7 +884,7 @@ impl Validator<'_> {
             .filter(|(k, _)| !known(REPORT_FIELDS, k))
             .map(|(k, v)| (k.clone(), v.clone()))
             .collect();
-        if !(report_id_ok && flight_ok && coverage_ok && conditions_ok) {
+        if !(report_id_ok && flight_ok && inspection_ok && coverage_ok && conditions_ok) {
             return None;
         }
         Some(Report {
@@ -882,6 +892,7 @@ impl Validator<'_> {
             site_id: site_id?,
             uav: uav?,
             flight_id,
+            inspection_id,
             ts_utc: ts_utc?,
             irradiance_wm2,
             detections: detections?,

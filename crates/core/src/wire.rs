@@ -156,6 +156,12 @@ pub const REPORT_FIELDS: &[WireField] = &[
     ),
     field("flight_id", WireType::Text, false, "The flight."),
     field(
+        "inspection_id",
+        WireType::Text,
+        false,
+        "The inspection (survey campaign) the report's flight belongs to; the flight joins it on its first report that names one (extension).",
+    ),
+    field(
         "ts_utc",
         WireType::Timestamp,
         true,

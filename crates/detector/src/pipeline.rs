@@ -438,6 +438,7 @@ impl FlightPipeline {
                 site_id: self.site.clone(),
                 uav: self.uav.clone(),
                 flight_id: Some(self.flight.clone()),
+                inspection_id: None,
                 ts_utc: at,
                 irradiance_wm2: None,
                 detections: chunk.to_vec(),

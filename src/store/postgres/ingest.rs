@@ -562,11 +562,19 @@ pub async fn insert_report(tx: &mut PgConnection, r: &StoredReport<'_>) -> Resul
             INSERT INTO reports (site_id, uav_id, report_id, body_sha256, raw, transport, byte_size, flight_id, ts_utc,
                 detections, consolidation_seq, result)
             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12)
+         ), inspection AS (
+            INSERT INTO inspections (site_id, inspection_id, name, created_by)
+            SELECT $1, $17, $17, 'report ' || $2 || '/' || $3 WHERE $8::text IS NOT NULL AND $17::text IS NOT NULL
+                -- Only when the flight joins it (a flight in an inspection stays there).
+                AND NOT EXISTS (SELECT 1 FROM flights f WHERE f.site_id = $1 AND f.uav_id = $2
+                    AND f.flight_id = $8 AND f.inspection_id IS NOT NULL)
+            ON CONFLICT DO NOTHING
          ), flight AS (
             INSERT INTO flights (site_id, flight_id, uav_id, first_report_at, last_report_at, reports, detections,
-                min_lat, min_lon, max_lat, max_lon)
-            SELECT $1, $8, $2, $9, $9, 1, $10, $13, $14, $15, $16 WHERE $8::text IS NOT NULL
+                min_lat, min_lon, max_lat, max_lon, inspection_id)
+            SELECT $1, $8, $2, $9, $9, 1, $10, $13, $14, $15, $16, $17 WHERE $8::text IS NOT NULL
             ON CONFLICT (site_id, uav_id, flight_id) DO UPDATE SET
+                inspection_id = COALESCE(flights.inspection_id, EXCLUDED.inspection_id),
                 first_report_at = LEAST(flights.first_report_at, EXCLUDED.first_report_at),
                 last_report_at = GREATEST(flights.last_report_at, EXCLUDED.last_report_at),
                 reports = flights.reports + 1, detections = flights.detections + EXCLUDED.detections,
@@ -591,6 +599,7 @@ pub async fn insert_report(tx: &mut PgConnection, r: &StoredReport<'_>) -> Resul
     .bind(r.bbox.map(|b| b[1]))
     .bind(r.bbox.map(|b| b[2]))
     .bind(r.bbox.map(|b| b[3]))
+    .bind(r.inspection_id)
     .execute(&mut *tx)
     .await
     .doing("storing the report")?;

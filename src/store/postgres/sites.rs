@@ -167,6 +167,7 @@ pub async fn flights(
             f.min_lat, f.min_lon, f.max_lat, f.max_lon,
             ST_Area(ST_MakeEnvelope(f.min_lon, f.min_lat, f.max_lon, f.max_lat, 4326)::geography) AS bbox_area_m2,
             f.conditions_reported, f.conditions_posted, f.conditions_posted_at, f.conditions_posted_by, f.validity,
+            f.inspection_id,
             s.validity_irradiance_min_w_m2, s.validity_irradiance_marginal_w_m2, s.validity_wind_max_m_s,
             s.validity_wind_marginal_m_s, s.validity_cloud_max_okta
          FROM flights f JOIN sites s ON s.site_id = f.site_id
@@ -200,6 +201,7 @@ pub async fn flights(
         .answer(&limits);
         Flight {
             conditions,
+            inspection_id: r.get("inspection_id"),
             validity,
             validity_reasons,
             coverage: match (bbox, r.get::<Option<f64>, _>("bbox_area_m2")) {
@@ -504,4 +506,146 @@ pub(super) async fn open_defect_counts(
             count: r.get("n"),
         })
         .collect())
+}
+
+/// A site's inspections, oldest first.
+pub(super) async fn inspections(
+    pool: &PgPool,
+    site_id: &str,
+) -> Result<Vec<InspectionRow>, StoreError> {
+    Ok(sqlx::query(
+        "SELECT inspection_id, name, created_at, created_by FROM inspections
+         WHERE site_id = $1 ORDER BY created_at, inspection_id",
+    )
+    .bind(site_id)
+    .fetch_all(pool)
+    .await
+    .doing("listing inspections")?
+    .iter()
+    .map(|r| InspectionRow {
+        inspection_id: r.get(0),
+        name: r.get(1),
+        created_at: r.get(2),
+        created_by: r.get(3),
+    })
+    .collect())
+}
+
+/// The live defects an inspection's flights saw, counted.
+pub(super) async fn inspection_defects(
+    pool: &PgPool,
+    site_id: &str,
+    inspection_id: &str,
+) -> Result<Vec<InspectionDefectCount>, StoreError> {
+    Ok(sqlx::query(
+        "SELECT d.class, d.coa, d.evidence_state, d.capture_validity, count(*) FROM defects d
+         WHERE d.site_id = $1 AND d.merged_into IS NULL AND d.defect_id IN (
+            SELECT o.defect_id FROM flights f
+            JOIN reports r ON r.site_id = f.site_id AND r.uav_id = f.uav_id AND r.flight_id = f.flight_id
+            JOIN observations o ON o.site_id = r.site_id AND o.uav_id = r.uav_id AND o.report_id = r.report_id
+            WHERE f.site_id = $1 AND f.inspection_id = $2)
+         GROUP BY 1, 2, 3, 4 ORDER BY 1, 2, 3, 4",
+    )
+    .bind(site_id)
+    .bind(inspection_id)
+    .fetch_all(pool)
+    .await
+    .doing("counting an inspection's defects")?
+    .iter()
+    .map(|r| (r.get(0), r.get(1), r.get(2), r.get(3), r.get(4)))
+    .collect())
+}
+
+/// The coverage polygons of an inspection's reports.
+pub(super) async fn inspection_coverage(
+    pool: &PgPool,
+    site_id: &str,
+    inspection_id: &str,
+) -> Result<Vec<Vec<LatLon>>, StoreError> {
+    Ok(sqlx::query(
+        "SELECT rc.ring FROM report_coverage rc
+         JOIN reports r ON r.site_id = rc.site_id AND r.consolidation_seq = rc.consolidation_seq
+         JOIN flights f ON f.site_id = r.site_id AND f.uav_id = r.uav_id AND f.flight_id = r.flight_id
+         WHERE rc.site_id = $1 AND f.inspection_id = $2
+         ORDER BY rc.consolidation_seq, rc.idx",
+    )
+    .bind(site_id)
+    .bind(inspection_id)
+    .fetch_all(pool)
+    .await
+    .doing("reading an inspection's coverage")?
+    .iter()
+    .map(|r| ring_from_json(&r.get::<Value, _>(0)))
+    .collect())
+}
+
+/// Makes or renames an inspection and puts flights in it, in one transaction.
+pub(super) async fn group_flights(
+    pool: &PgPool,
+    site_id: &str,
+    inspection_id: &str,
+    name: Option<&str>,
+    created_by: &str,
+    flights: &[(String, String)],
+) -> Result<Grouped, StoreError> {
+    let mut tx = pool.begin().await.doing("starting a transaction")?;
+    let uavs: Vec<&str> = flights.iter().map(|f| f.0.as_str()).collect();
+    let ids: Vec<&str> = flights.iter().map(|f| f.1.as_str()).collect();
+    let rows = sqlx::query(
+        "SELECT x.n, f.inspection_id, f.flight_id IS NOT NULL
+         FROM UNNEST($2::text[], $3::text[]) WITH ORDINALITY AS x(u, fl, n)
+         LEFT JOIN flights f ON f.site_id = $1 AND f.uav_id = x.u AND f.flight_id = x.fl
+         ORDER BY x.n",
+    )
+    .bind(site_id)
+    .bind(&uavs)
+    .bind(&ids)
+    .fetch_all(&mut *tx)
+    .await
+    .doing("reading the flights to group")?;
+    let missing: Vec<usize> = rows
+        .iter()
+        .filter(|r| !r.get::<bool, _>(2))
+        .map(|r| r.get::<i64, _>(0) as usize - 1)
+        .collect();
+    if !missing.is_empty() {
+        return Ok(Grouped::MissingFlights(missing));
+    }
+    let moved = rows
+        .iter()
+        .filter_map(|r| {
+            let from: Option<String> = r.get(1);
+            let k = r.get::<i64, _>(0) as usize - 1;
+            from.filter(|f| f != inspection_id)
+                .map(|f| (flights[k].0.clone(), flights[k].1.clone(), f))
+        })
+        .collect();
+    let created = sqlx::query(
+        "INSERT INTO inspections (site_id, inspection_id, name, created_by)
+         VALUES ($1, $2, COALESCE($3, $2), $4)
+         ON CONFLICT (site_id, inspection_id) DO UPDATE SET name = COALESCE($3, inspections.name)
+         RETURNING (xmax = 0)",
+    )
+    .bind(site_id)
+    .bind(inspection_id)
+    .bind(name)
+    .bind(created_by)
+    .fetch_one(&mut *tx)
+    .await
+    .doing("storing the inspection")?
+    .get::<bool, _>(0);
+    sqlx::query(
+        "UPDATE flights f SET inspection_id = $2
+         FROM UNNEST($3::text[], $4::text[]) AS x(u, fl)
+         WHERE f.site_id = $1 AND f.uav_id = x.u AND f.flight_id = x.fl",
+    )
+    .bind(site_id)
+    .bind(inspection_id)
+    .bind(&uavs)
+    .bind(&ids)
+    .execute(&mut *tx)
+    .await
+    .doing("grouping flights")?;
+    tx.commit().await.doing("committing")?;
+    Ok(Grouped::Done { created, moved })
 }

@@ -503,6 +503,25 @@ impl SiteTx for LiteTx {
         .await
         .doing("storing the report")?;
         if let Some(flight) = r.flight_id {
+            // The inspection first: only when the flight joins it (a flight in one stays).
+            if let Some(inspection) = r.inspection_id {
+                sqlx::query(
+                    "INSERT INTO inspections (site_id, inspection_id, name, created_at, created_by)
+                     SELECT ?1, ?2, ?2, ?3, 'report ' || ?4 || '/' || ?5
+                     WHERE NOT EXISTS (SELECT 1 FROM flights f WHERE f.site_id = ?1 AND f.uav_id = ?4
+                        AND f.flight_id = ?6 AND f.inspection_id IS NOT NULL)
+                     ON CONFLICT DO NOTHING",
+                )
+                .bind(r.site_id)
+                .bind(inspection)
+                .bind(self.now)
+                .bind(r.uav_id)
+                .bind(r.report_id)
+                .bind(flight)
+                .execute(&mut *self.tx)
+                .await
+                .doing("storing the report's inspection")?;
+            }
             // PostgreSQL's LEAST/GREATEST ignore NULLs; SQLite's min/max do not.
             let keep = |f: &str, c: &str| {
                 format!(
@@ -512,9 +531,10 @@ impl SiteTx for LiteTx {
             };
             let sql = format!(
                 "INSERT INTO flights (site_id, flight_id, uav_id, first_report_at, last_report_at, reports, detections,
-                    min_lat, min_lon, max_lat, max_lon)
-                 VALUES (?1, ?2, ?3, ?4, ?4, 1, ?5, ?6, ?7, ?8, ?9)
+                    min_lat, min_lon, max_lat, max_lon, inspection_id)
+                 VALUES (?1, ?2, ?3, ?4, ?4, 1, ?5, ?6, ?7, ?8, ?9, ?10)
                  ON CONFLICT (site_id, uav_id, flight_id) DO UPDATE SET
+                    inspection_id = COALESCE(flights.inspection_id, excluded.inspection_id),
                     first_report_at = min(flights.first_report_at, excluded.first_report_at),
                     last_report_at = max(flights.last_report_at, excluded.last_report_at),
                     reports = flights.reports + 1, detections = flights.detections + excluded.detections,
@@ -534,6 +554,7 @@ impl SiteTx for LiteTx {
                 .bind(r.bbox.map(|b| b[1]))
                 .bind(r.bbox.map(|b| b[2]))
                 .bind(r.bbox.map(|b| b[3]))
+                .bind(r.inspection_id)
                 .execute(&mut *self.tx)
                 .await
                 .doing("storing the report's flight")?;

@@ -314,6 +314,37 @@ impl Store for SqliteStore {
         sites::flights(self, site_id, uav).await
     }
 
+    async fn inspections(&self, site_id: &str) -> Result<Vec<InspectionRow>, StoreError> {
+        sites::inspections(self, site_id).await
+    }
+
+    async fn inspection_defects(
+        &self,
+        site_id: &str,
+        inspection_id: &str,
+    ) -> Result<Vec<InspectionDefectCount>, StoreError> {
+        sites::inspection_defects(self, site_id, inspection_id).await
+    }
+
+    async fn inspection_coverage(
+        &self,
+        site_id: &str,
+        inspection_id: &str,
+    ) -> Result<Vec<Vec<LatLon>>, StoreError> {
+        sites::inspection_coverage(self, site_id, inspection_id).await
+    }
+
+    async fn group_flights(
+        &self,
+        site_id: &str,
+        inspection_id: &str,
+        name: Option<&str>,
+        created_by: &str,
+        flights: &[(String, String)],
+    ) -> Result<Grouped, StoreError> {
+        sites::group_flights(self, site_id, inspection_id, name, created_by, flights).await
+    }
+
     async fn uavs(&self, site_id: &str) -> Result<Vec<Uav>, StoreError> {
         sites::uavs(self, site_id).await
     }

@@ -245,7 +245,7 @@ pub(super) const FLIGHTS_SQL: &str =
         f.min_lat, f.min_lon, f.max_lat, f.max_lon,
         f.conditions_reported, f.conditions_posted, f.conditions_posted_at, f.conditions_posted_by,
         s.validity_irradiance_min_w_m2, s.validity_irradiance_marginal_w_m2, s.validity_wind_max_m_s,
-        s.validity_wind_marginal_m_s, s.validity_cloud_max_okta
+        s.validity_wind_marginal_m_s, s.validity_cloud_max_okta, f.inspection_id
      FROM flights f JOIN sites s ON s.site_id = f.site_id
      WHERE f.site_id = ?1 AND (?2 IS NULL OR f.uav_id = ?2)
      ORDER BY f.last_report_at DESC, f.flight_id, f.uav_id";
@@ -303,6 +303,7 @@ pub(super) async fn flights(
             .answer(&limits);
             Flight {
                 conditions,
+                inspection_id: r.get(20),
                 validity,
                 validity_reasons,
                 coverage,
@@ -517,4 +518,153 @@ pub(super) async fn open_defect_counts(
             count: r.get("n"),
         })
         .collect())
+}
+
+pub(super) async fn inspections(
+    store: &SqliteStore,
+    site_id: &str,
+) -> Result<Vec<InspectionRow>, StoreError> {
+    Ok(sqlx::query(
+        "SELECT inspection_id, name, created_at, created_by FROM inspections
+         WHERE site_id = ?1 ORDER BY created_at, inspection_id",
+    )
+    .bind(site_id)
+    .fetch_all(&store.pool)
+    .await
+    .doing("listing inspections")?
+    .iter()
+    .map(|r| InspectionRow {
+        inspection_id: r.get(0),
+        name: r.get(1),
+        created_at: time(r.get(2)),
+        created_by: r.get(3),
+    })
+    .collect())
+}
+
+pub(super) async fn inspection_defects(
+    store: &SqliteStore,
+    site_id: &str,
+    inspection_id: &str,
+) -> Result<Vec<InspectionDefectCount>, StoreError> {
+    Ok(sqlx::query(
+        "SELECT d.class, d.coa, d.evidence_state, d.capture_validity, count(*) FROM defects d
+         WHERE d.site_id = ?1 AND d.merged_into IS NULL AND d.defect_id IN (
+            SELECT o.defect_id FROM flights f
+            CROSS JOIN reports r ON r.site_id = f.site_id AND r.uav_id = f.uav_id AND r.flight_id = f.flight_id
+            CROSS JOIN observations o ON o.site_id = r.site_id AND o.uav_id = r.uav_id AND o.report_id = r.report_id
+            WHERE f.site_id = ?1 AND f.inspection_id = ?2)
+         GROUP BY 1, 2, 3, 4 ORDER BY 1, 2, 3, 4",
+    )
+    .bind(site_id)
+    .bind(inspection_id)
+    .fetch_all(&store.pool)
+    .await
+    .doing("counting an inspection's defects")?
+    .iter()
+    .map(|r| {
+        (
+            r.get(0),
+            r.get::<i64, _>(1) as i16,
+            r.get(2),
+            r.get(3),
+            r.get(4),
+        )
+    })
+    .collect())
+}
+
+pub(super) async fn inspection_coverage(
+    store: &SqliteStore,
+    site_id: &str,
+    inspection_id: &str,
+) -> Result<Vec<Vec<LatLon>>, StoreError> {
+    Ok(sqlx::query(
+        "SELECT rc.ring FROM flights f
+         CROSS JOIN reports r ON r.site_id = f.site_id AND r.uav_id = f.uav_id AND r.flight_id = f.flight_id
+         CROSS JOIN report_coverage rc ON rc.site_id = r.site_id AND rc.consolidation_seq = r.consolidation_seq
+         WHERE f.site_id = ?1 AND f.inspection_id = ?2
+         ORDER BY rc.consolidation_seq, rc.idx",
+    )
+    .bind(site_id)
+    .bind(inspection_id)
+    .fetch_all(&store.pool)
+    .await
+    .doing("reading an inspection's coverage")?
+    .iter()
+    .map(|r| ring_from_json(&json_col(r.get(0))))
+    .collect())
+}
+
+pub(super) async fn group_flights(
+    store: &SqliteStore,
+    site_id: &str,
+    inspection_id: &str,
+    name: Option<&str>,
+    created_by: &str,
+    flights: &[(String, String)],
+) -> Result<Grouped, StoreError> {
+    let mut tx = store.begin_immediate().await?;
+    let mut missing = Vec::new();
+    let mut moved = Vec::new();
+    for (k, (uav, flight)) in flights.iter().enumerate() {
+        let row = sqlx::query(
+            "SELECT inspection_id FROM flights WHERE site_id = ?1 AND uav_id = ?2 AND flight_id = ?3",
+        )
+        .bind(site_id)
+        .bind(uav)
+        .bind(flight)
+        .fetch_optional(&mut *tx.tx)
+        .await
+        .doing("reading the flights to group")?;
+        match row {
+            None => missing.push(k),
+            Some(r) => {
+                if let Some(from) = r.get::<Option<String>, _>(0).filter(|f| f != inspection_id) {
+                    moved.push((uav.clone(), flight.clone(), from));
+                }
+            }
+        }
+    }
+    if !missing.is_empty() {
+        return Ok(Grouped::MissingFlights(missing));
+    }
+    let existed =
+        sqlx::query("SELECT 1 FROM inspections WHERE site_id = ?1 AND inspection_id = ?2")
+            .bind(site_id)
+            .bind(inspection_id)
+            .fetch_optional(&mut *tx.tx)
+            .await
+            .doing("reading the inspection")?
+            .is_some();
+    sqlx::query(
+        "INSERT INTO inspections (site_id, inspection_id, name, created_at, created_by)
+         VALUES (?1, ?2, COALESCE(?3, ?2), ?4, ?5)
+         ON CONFLICT (site_id, inspection_id) DO UPDATE SET name = COALESCE(?3, inspections.name)",
+    )
+    .bind(site_id)
+    .bind(inspection_id)
+    .bind(name)
+    .bind(tx.now)
+    .bind(created_by)
+    .execute(&mut *tx.tx)
+    .await
+    .doing("storing the inspection")?;
+    for (uav, flight) in flights {
+        sqlx::query(
+            "UPDATE flights SET inspection_id = ?2 WHERE site_id = ?1 AND uav_id = ?3 AND flight_id = ?4",
+        )
+        .bind(site_id)
+        .bind(inspection_id)
+        .bind(uav)
+        .bind(flight)
+        .execute(&mut *tx.tx)
+        .await
+        .doing("grouping flights")?;
+    }
+    tx.tx.commit().await.doing("committing")?;
+    Ok(Grouped::Done {
+        created: !existed,
+        moved,
+    })
 }

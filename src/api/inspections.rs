@@ -1,0 +1,282 @@
+//! Inspections over HTTP: list a site's, read one with its flights, and group flights into
+//! one (docs/INSPECTIONS.md).
+
+use super::error::ApiError;
+use super::query::{only_params, require_site};
+use super::{principal, Reader};
+use crate::inspection::{assess, module_centres, Inspection};
+use crate::state::AppState;
+use crate::store::{Flight, Grouped, Store, StoreError};
+use axum::extract::{Path, RawQuery, State};
+use axum::http::{HeaderMap, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use pvfleet_core::report::ProblemKind;
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+/// A site's inspections.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct InspectionList {
+    /// The site.
+    pub site_id: String,
+    /// Oldest first.
+    pub inspections: Vec<Inspection>,
+}
+
+/// One inspection with its flights.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct InspectionDetail {
+    /// What it amounts to.
+    pub inspection: Inspection,
+    /// Its flights, newest first.
+    pub flights: Vec<Flight>,
+}
+
+/// A flight named by its UAV and label.
+#[derive(Debug, Clone, Deserialize, Serialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct FlightRef {
+    /// The UAV.
+    pub uav: String,
+    /// The flight's label.
+    pub flight_id: String,
+}
+
+/// Making an inspection or putting flights in one.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct GroupFlights {
+    /// The inspection (made when new): 1–256 bytes without `/`, `+`, `#` or control
+    /// characters.
+    pub inspection_id: String,
+    /// Its name (kept when absent; the id when new).
+    pub name: Option<String>,
+    /// Flights to put in it; a flight in another inspection moves to this one.
+    #[serde(default)]
+    pub flights: Vec<FlightRef>,
+}
+
+/// A flight that left another inspection.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct MovedFlight {
+    /// The UAV.
+    pub uav: String,
+    /// The flight's label.
+    pub flight_id: String,
+    /// The inspection it was in.
+    pub from: String,
+}
+
+/// What grouping did.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct FlightsGrouped {
+    /// The inspection as it now stands.
+    pub inspection: Inspection,
+    /// Flights moved from another inspection.
+    pub moved: Vec<MovedFlight>,
+}
+
+async fn detail(state: &AppState, site_id: &str, id: &str) -> Result<InspectionDetail, ApiError> {
+    let rows = state.store.inspections(site_id).await?;
+    let Some(row) = rows.iter().find(|r| r.inspection_id == id) else {
+        return Err(
+            StoreError::NotFound(format!("site {site_id} has no inspection {id:?}")).into(),
+        );
+    };
+    let flights = state.store.flights(site_id, None).await?;
+    let modules = module_centres(&state.store, site_id).await?;
+    let inspection = assess(&state.store, site_id, row, &flights, &modules).await?;
+    let flights = flights
+        .into_iter()
+        .filter(|f| f.inspection_id.as_deref() == Some(id))
+        .collect();
+    Ok(InspectionDetail {
+        inspection,
+        flights,
+    })
+}
+
+/// `GET /api/v1/sites/{site_id}/inspections`.
+#[utoipa::path(
+    get,
+    path = "/api/v1/sites/{site_id}/inspections",
+    tag = "inspections",
+    summary = "A site's inspections: period, flights, validity, coverage and defect counts",
+    params(("site_id" = String, Path, description = "The site")),
+    responses(
+        (status = 200, description = "Inspections, oldest first", body = InspectionList),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::schema::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
+pub async fn list_inspections(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Path(site_id): Path<String>,
+    RawQuery(raw): RawQuery,
+) -> Result<Response, ApiError> {
+    let p = principal(&state, &headers).await?;
+    Reader::Dashboard.check(&p, &site_id)?;
+    only_params(raw.as_deref(), &[])?;
+    require_site(&state, &site_id).await?;
+    let rows = state.store.inspections(&site_id).await?;
+    let flights = state.store.flights(&site_id, None).await?;
+    let modules = if rows.is_empty() {
+        Vec::new()
+    } else {
+        module_centres(&state.store, &site_id).await?
+    };
+    let mut inspections = Vec::with_capacity(rows.len());
+    for row in &rows {
+        inspections.push(assess(&state.store, &site_id, row, &flights, &modules).await?);
+    }
+    Ok(Json(InspectionList {
+        site_id,
+        inspections,
+    })
+    .into_response())
+}
+
+/// `GET /api/v1/sites/{site_id}/inspections/{inspection_id}`.
+#[utoipa::path(
+    get,
+    path = "/api/v1/sites/{site_id}/inspections/{inspection_id}",
+    tag = "inspections",
+    summary = "One inspection with its flights",
+    params(("site_id" = String, Path, description = "The site"), ("inspection_id" = String, Path, description = "The inspection")),
+    responses(
+        (status = 200, description = "The inspection", body = InspectionDetail),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::schema::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
+pub async fn get_inspection(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Path((site_id, inspection_id)): Path<(String, String)>,
+    RawQuery(raw): RawQuery,
+) -> Result<Response, ApiError> {
+    let p = principal(&state, &headers).await?;
+    Reader::Dashboard.check(&p, &site_id)?;
+    only_params(raw.as_deref(), &[])?;
+    require_site(&state, &site_id).await?;
+    Ok(Json(detail(&state, &site_id, &inspection_id).await?).into_response())
+}
+
+/// `POST /api/v1/sites/{site_id}/inspections`.
+#[utoipa::path(
+    post,
+    path = "/api/v1/sites/{site_id}/inspections",
+    tag = "inspections",
+    summary = "Make an inspection or put flights in one (operator)",
+    description = "Makes the inspection when it is new (201) and puts the named flights in it; a flight that was in another inspection moves (the answer lists it). Every flight must exist: one that does not refuses the whole request with 422, naming it by pointer, and nothing is stored.",
+    params(("site_id" = String, Path, description = "The site")),
+    request_body(content = GroupFlights, content_type = "application/json"),
+    responses(
+        (status = 200, description = "Flights put in an existing inspection", body = FlightsGrouped),
+        (status = 201, description = "The inspection was made", body = FlightsGrouped),
+        (status = 400, description = "A body that is not the expected JSON", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::schema::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
+pub async fn group_flights(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Path(site_id): Path<String>,
+    body: axum::body::Bytes,
+) -> Result<Response, ApiError> {
+    let p = principal(&state, &headers).await?;
+    if !matches!(
+        p.role,
+        crate::auth::Role::Operator | crate::auth::Role::Admin
+    ) {
+        return Err(ApiError::Forbidden(
+            "grouping flights into an inspection needs an operator or admin token".into(),
+        ));
+    }
+    if !p.allows_site(&site_id) {
+        return Err(ApiError::Forbidden(format!(
+            "this token may not act on site {site_id:?}"
+        )));
+    }
+    let req: GroupFlights = serde_json::from_slice(&body)
+        .map_err(|e| ApiError::BadRequest(format!("invalid JSON body: {e}")))?;
+    crate::admin::check_id("inspection_id", &req.inspection_id)?;
+    crate::admin::check_text("name", req.name.as_deref())?;
+    if req.name.as_deref().is_some_and(|n| n.trim().is_empty()) {
+        return Err(ApiError::field(
+            "/name",
+            ProblemKind::OutOfRange,
+            "name must not be empty",
+        ));
+    }
+    require_site(&state, &site_id).await?;
+    let flights: Vec<(String, String)> = req
+        .flights
+        .iter()
+        .map(|f| (f.uav.clone(), f.flight_id.clone()))
+        .collect();
+    let created_by = format!("token {}", p.token_id);
+    let (created, moved) = match state
+        .store
+        .group_flights(
+            &site_id,
+            &req.inspection_id,
+            req.name.as_deref(),
+            &created_by,
+            &flights,
+        )
+        .await?
+    {
+        Grouped::Done { created, moved } => (created, moved),
+        Grouped::MissingFlights(missing) => {
+            let k = missing[0];
+            return Err(ApiError::field(
+                &format!("/flights/{k}"),
+                ProblemKind::OutOfRange,
+                format!(
+                    "site {site_id} has no flight {:?} of UAV {:?}{}",
+                    flights[k].1,
+                    flights[k].0,
+                    if missing.len() > 1 {
+                        format!(
+                            " (and {} more flights that do not exist)",
+                            missing.len() - 1
+                        )
+                    } else {
+                        String::new()
+                    }
+                ),
+            ));
+        }
+    };
+    let d = detail(&state, &site_id, &req.inspection_id).await?;
+    let answer = FlightsGrouped {
+        inspection: d.inspection,
+        moved: moved
+            .into_iter()
+            .map(|(uav, flight_id, from)| MovedFlight {
+                uav,
+                flight_id,
+                from,
+            })
+            .collect(),
+    };
+    let status = if created {
+        StatusCode::CREATED
+    } else {
+        StatusCode::OK
+    };
+    Ok((status, Json(answer)).into_response())
+}
