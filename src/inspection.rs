@@ -208,3 +208,176 @@ pub async fn assess(
         defects,
     })
 }
+
+/// A defect as one side of a comparison saw it.
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct SeenIn {
+    /// Its sightings in that inspection.
+    pub sightings: i64,
+    /// The highest ΔT of those sightings, K.
+    pub delta_t_k: Option<f64>,
+    /// The CoA that ΔT grades to under the site's thresholds, 1–3.
+    pub coa: u8,
+}
+
+/// What became of one defect between two inspections.
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct ComparedDefect {
+    /// The defect.
+    pub defect_id: String,
+    /// Its canonical class.
+    pub class: String,
+    /// `[lat, lon]`.
+    pub centroid_wgs84: [f64; 2],
+    /// new, persisting, worsened, improved, resolved or not_covered.
+    pub change: &'static str,
+    /// As the earlier inspection saw it; null when it did not.
+    pub a: Option<SeenIn>,
+    /// As the later inspection saw it; null when it did not.
+    pub b: Option<SeenIn>,
+    /// Whether the later inspection imaged its place (seen there, or inside its coverage).
+    pub covered_in_b: bool,
+}
+
+/// Two inspections compared.
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct Comparison {
+    /// The site.
+    pub site_id: String,
+    /// The earlier inspection.
+    pub a: String,
+    /// The later inspection.
+    pub b: String,
+    /// The ΔT step that counts as worse or better, K.
+    pub step_k: f64,
+    /// Defects by change (every change present).
+    pub counts: BTreeMap<String, i64>,
+    /// Every defect either inspection saw, by id.
+    pub defects: Vec<ComparedDefect>,
+}
+
+/// Compares inspection `a` with a later `b`: each live defect either saw, classified by
+/// [`pvfleet_core::compare::classify`] under the site's thresholds. `NotFound` when the site
+/// or either inspection does not exist.
+pub async fn compare(
+    store: &AnyStore,
+    site_id: &str,
+    a: &str,
+    b: &str,
+    step_k: f64,
+) -> Result<Comparison, StoreError> {
+    use pvfleet_core::compare::{classify, Change, Seen};
+    let Some(site) = store.site_detail(site_id).await? else {
+        return Err(StoreError::NotFound(format!(
+            "site {site_id} does not exist"
+        )));
+    };
+    let known = store.inspections(site_id).await?;
+    for id in [a, b] {
+        if !known.iter().any(|r| r.inspection_id == id) {
+            return Err(StoreError::NotFound(format!(
+                "site {site_id} has no inspection {id:?}"
+            )));
+        }
+    }
+    let thresholds = pvfleet_core::taxonomy::SeverityThresholds {
+        coa2_delta_t_k: site.settings.coa2_delta_t_k,
+        coa3_delta_t_k: site.settings.coa3_delta_t_k,
+    };
+    let rows = store
+        .inspection_sightings(site_id, &[a.to_string(), b.to_string()])
+        .await?;
+    // One entry per defect: (class, centroid, seen in a, seen in b).
+    type Sides = (
+        String,
+        LatLon,
+        Option<(i64, Option<f64>)>,
+        Option<(i64, Option<f64>)>,
+    );
+    let mut by_defect: BTreeMap<String, Sides> = BTreeMap::new();
+    for r in rows {
+        let e = by_defect
+            .entry(r.defect_id.clone())
+            .or_insert_with(|| (r.class.clone(), r.centroid, None, None));
+        let side = Some((r.sightings, r.delta_t_k));
+        // Comparing an inspection with itself: both sides are the one inspection.
+        if r.inspection_id == a {
+            e.2 = side;
+        }
+        if r.inspection_id == b {
+            e.3 = side;
+        }
+    }
+    let centres: Vec<LatLon> = by_defect.values().map(|v| v.1).collect();
+    let covered =
+        pvfleet_core::inspection::imaged(&centres, &store.inspection_coverage(site_id, b).await?);
+    let mut counts = all_of(Change::ALL.iter().map(|c| c.name()));
+    let mut defects = Vec::with_capacity(by_defect.len());
+    for ((id, (class_name, c, sa, sb)), in_coverage) in by_defect.into_iter().zip(covered) {
+        let class = pvfleet_core::taxonomy::DefectClass::from_label(&class_name);
+        let seen = |s: Option<(i64, Option<f64>)>| s.map(|(_, dt)| Seen { delta_t_k: dt });
+        let covered_in_b = in_coverage || sb.is_some();
+        let Some(change) = classify(class, seen(sa), seen(sb), covered_in_b, &thresholds, step_k)
+        else {
+            continue;
+        };
+        *counts.entry(change.name().to_string()).or_default() += 1;
+        let side = |s: Option<(i64, Option<f64>)>| {
+            s.map(|(n, dt)| SeenIn {
+                sightings: n,
+                delta_t_k: dt.map(|t| (t * 1e3).round() / 1e3),
+                coa: thresholds.grade(class, dt).number(),
+            })
+        };
+        defects.push(ComparedDefect {
+            defect_id: id,
+            class: class_name,
+            centroid_wgs84: [c.lat_deg, c.lon_deg],
+            change: change.name(),
+            a: side(sa),
+            b: side(sb),
+            covered_in_b,
+        });
+    }
+    Ok(Comparison {
+        site_id: site_id.to_string(),
+        a: a.to_string(),
+        b: b.to_string(),
+        step_k,
+        counts,
+        defects,
+    })
+}
+
+/// A comparison as CSV: one row per defect (`defect_id,class,lat,lon,change,a_sightings,
+/// a_delta_t_k,a_coa,b_sightings,b_delta_t_k,b_coa,covered_in_b`), fields quoted as the
+/// defect CSV's are.
+pub fn comparison_csv(c: &Comparison) -> String {
+    use pvfleet_core::export::csv::field;
+    let mut out = String::from(
+        "defect_id,class,lat,lon,change,a_sightings,a_delta_t_k,a_coa,b_sightings,b_delta_t_k,b_coa,covered_in_b\r\n",
+    );
+    let side = |s: &Option<SeenIn>| match s {
+        Some(s) => [
+            s.sightings.to_string(),
+            s.delta_t_k.map(|t| t.to_string()).unwrap_or_default(),
+            s.coa.to_string(),
+        ],
+        None => [String::new(), String::new(), String::new()],
+    };
+    for d in &c.defects {
+        let mut row = vec![
+            field(&d.defect_id),
+            field(&d.class),
+            d.centroid_wgs84[0].to_string(),
+            d.centroid_wgs84[1].to_string(),
+            d.change.to_string(),
+        ];
+        row.extend(side(&d.a));
+        row.extend(side(&d.b));
+        row.push(d.covered_in_b.to_string());
+        out.push_str(&row.join(","));
+        out.push_str("\r\n");
+    }
+    out
+}

@@ -280,3 +280,90 @@ pub async fn group_flights(
     };
     Ok((status, Json(answer)).into_response())
 }
+
+/// `GET /api/v1/sites/{site_id}/inspections/{a}/compare/{b}[?step_k=5&format=csv]`.
+#[utoipa::path(
+    get,
+    path = "/api/v1/sites/{site_id}/inspections/{a}/compare/{b}",
+    tag = "inspections",
+    summary = "What became of each defect between an inspection and a later one",
+    description = "Each live defect either inspection saw: `new` (seen in b only), `persisting`, `worsened` (ΔT up by `step_k` or more, or the CoA up), `improved`, `resolved` (b imaged its place and did not see it) or `not_covered` (b did not look there). ΔT and CoA per side are from that inspection's own sightings. `format=csv` answers CSV.",
+    params(
+        ("site_id" = String, Path, description = "The site"),
+        ("a" = String, Path, description = "The earlier inspection"),
+        ("b" = String, Path, description = "The later inspection"),
+        ("step_k" = Option<f64>, Query, description = "The ΔT step that counts as worse or better, K, (0, 100] (default 5)"),
+        ("format" = Option<String>, Query, description = "`json` (default) or `csv`")
+    ),
+    responses(
+        (status = 200, description = "The comparison", body = crate::inspection::Comparison),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::schema::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
+pub async fn compare_inspections(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Path((site_id, a, b)): Path<(String, String, String)>,
+    RawQuery(raw): RawQuery,
+) -> Result<Response, ApiError> {
+    let p = principal(&state, &headers).await?;
+    Reader::Dashboard.check(&p, &site_id)?;
+    let pairs = only_params(raw.as_deref(), &["step_k", "format"])?;
+    let get = |k: &str| pairs.iter().find(|(n, _)| n == k).map(|(_, v)| v.as_str());
+    let step_k = match get("step_k") {
+        None => pvfleet_core::compare::DEFAULT_STEP_K,
+        Some(v) => match v.parse::<f64>() {
+            Ok(s) if s > 0.0 && s <= 100.0 => s,
+            _ => {
+                return Err(ApiError::field(
+                    "/step_k",
+                    ProblemKind::OutOfRange,
+                    format!("must be a number within (0, 100] K, got {v:?}"),
+                ))
+            }
+        },
+    };
+    let csv = match get("format") {
+        None | Some("json") => false,
+        Some("csv") => true,
+        Some(other) => {
+            return Err(ApiError::field(
+                "/format",
+                ProblemKind::OutOfRange,
+                format!("must be json or csv, got {other:?}"),
+            ))
+        }
+    };
+    let c = crate::inspection::compare(&state.store, &site_id, &a, &b, step_k).await?;
+    if csv {
+        let name = format!("{site_id}-{a}-vs-{b}.csv")
+            .chars()
+            .map(|ch| {
+                if ch.is_ascii_alphanumeric() || "-_.".contains(ch) {
+                    ch
+                } else {
+                    '_'
+                }
+            })
+            .collect::<String>();
+        return Ok((
+            [
+                (
+                    axum::http::header::CONTENT_TYPE,
+                    "text/csv; charset=utf-8".to_string(),
+                ),
+                (
+                    axum::http::header::CONTENT_DISPOSITION,
+                    format!("attachment; filename=\"{name}\""),
+                ),
+            ],
+            crate::inspection::comparison_csv(&c),
+        )
+            .into_response());
+    }
+    Ok(Json(c).into_response())
+}

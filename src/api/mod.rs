@@ -80,6 +80,10 @@ pub fn router(state: AppState) -> Router {
             "/api/v1/sites/{site_id}/inspections/{inspection_id}",
             get(inspections::get_inspection),
         )
+        .route(
+            "/api/v1/sites/{site_id}/inspections/{a}/compare/{b}",
+            get(inspections::compare_inspections),
+        )
         .route("/api/v1/sites/{site_id}/uavs", get(sites::list_uavs))
         .route(
             "/api/v1/sites/{site_id}/defects",

@@ -257,6 +257,13 @@ impl Store for AnyStore {
     ) -> Result<Vec<InspectionDefectCount>, StoreError> {
         each!(self, s => s.inspection_defects(site_id, inspection_id).await)
     }
+    async fn inspection_sightings(
+        &self,
+        site_id: &str,
+        inspection_ids: &[String],
+    ) -> Result<Vec<InspectionSighting>, StoreError> {
+        each!(self, s => s.inspection_sightings(site_id, inspection_ids).await)
+    }
     async fn inspection_coverage(
         &self,
         site_id: &str,

@@ -153,6 +153,13 @@ pub trait Store: Clone + Send + Sync + 'static {
         site_id: &str,
         inspection_id: &str,
     ) -> Result<Vec<InspectionDefectCount>, StoreError>;
+    /// The live defects these inspections' flights saw, per defect and inspection, in
+    /// defect order.
+    async fn inspection_sightings(
+        &self,
+        site_id: &str,
+        inspection_ids: &[String],
+    ) -> Result<Vec<InspectionSighting>, StoreError>;
     /// The coverage polygons of an inspection's reports.
     async fn inspection_coverage(
         &self,

@@ -1257,6 +1257,23 @@ pub struct InspectionRow {
 /// capture validity)`.
 pub type InspectionDefectCount = (String, i16, String, String, i64);
 
+/// A live defect as one inspection's flights saw it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InspectionSighting {
+    /// The defect.
+    pub defect_id: String,
+    /// Its class, as stored.
+    pub class: String,
+    /// Its centroid.
+    pub centroid: LatLon,
+    /// The inspection.
+    pub inspection_id: String,
+    /// The highest ΔT of its sightings in that inspection, K.
+    pub delta_t_k: Option<f64>,
+    /// Its sightings in that inspection.
+    pub sightings: i64,
+}
+
 /// What grouping flights into an inspection did.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Grouped {

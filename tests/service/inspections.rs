@@ -235,3 +235,165 @@ async fn inspections_behave(b: Backend) {
     assert_eq!(s, 404);
     app.stop().await;
 }
+
+on_both!(two_inspections_compare_defect_by_defect, comparison_behaves);
+
+/// A report of U1's flight `flight` in inspection `inspection`: detections at these
+/// eastings with these ΔT, and coverage strips.
+fn survey(
+    id: &str,
+    flight: &str,
+    inspection: &str,
+    dets: &[(f64, f64)],
+    strips: &[(f64, f64)],
+) -> Value {
+    let dets = dets
+        .iter()
+        .enumerate()
+        .map(|(i, (e, dt))| {
+            let (lat, lon) = at(*e, 0.0);
+            let mut d = detection(&format!("{id}-{i}"), "hotspot_single", 0.8, lat, lon);
+            d["ref_temp_C"] = json!(70.0 - dt);
+            d
+        })
+        .collect();
+    let mut r = report(id, "S1", "U1", dets);
+    r["flight_id"] = json!(flight);
+    r["inspection_id"] = json!(inspection);
+    let polygons: Vec<Value> = strips
+        .iter()
+        .map(|(a, b)| strip(*a, *b)[0].clone())
+        .collect();
+    r["coverage_wgs84"] = json!(polygons);
+    r
+}
+
+async fn comparison_behaves(b: Backend) {
+    let app = spawn_app_on(b, None, "", None).await;
+    let y1 = survey(
+        "y1",
+        "F1",
+        "2025",
+        &[
+            (0.0, 12.0),
+            (10.0, 12.0),
+            (20.0, 20.0),
+            (30.0, 38.0),
+            (40.0, 15.0),
+            (50.0, 15.0),
+        ],
+        &[(-5.0, 60.0)],
+    );
+    assert_eq!(app.post_report(&app.ingest_u1, &y1).await.0, 201);
+    // A year later: 0 m as it was, 10 m 6 K hotter, 20 m 6 K cooler, 30 m past 40 K (CoA
+    // 3), 40 m not looked at, 50 m looked at and gone, a new one at 25 m.
+    let y2 = survey(
+        "y2",
+        "F2",
+        "2026",
+        &[
+            (0.0, 14.0),
+            (10.0, 18.0),
+            (20.0, 14.0),
+            (30.0, 41.0),
+            (25.0, 12.0),
+        ],
+        &[(-5.0, 35.0), (45.0, 60.0)],
+    );
+    assert_eq!(app.post_report(&app.ingest_u1, &y2).await.0, 201);
+    let c = app
+        .get_json("/api/v1/sites/S1/inspections/2025/compare/2026", &app.admin)
+        .await;
+    assert_eq!(
+        c["counts"],
+        json!({"new": 1, "persisting": 1, "worsened": 2, "improved": 1, "resolved": 1, "not_covered": 1}),
+        "{c}"
+    );
+    let change_at = |east: f64| -> String {
+        let (lat, lon) = at(east, 0.0);
+        c["defects"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|d| {
+                (d["centroid_wgs84"][0].as_f64().unwrap() - lat).abs() < 1e-6
+                    && (d["centroid_wgs84"][1].as_f64().unwrap() - lon).abs() < 1e-6
+            })
+            .unwrap_or_else(|| panic!("no defect at {east} m: {c}"))["change"]
+            .as_str()
+            .unwrap()
+            .to_string()
+    };
+    for (east, change) in [
+        (0.0, "persisting"),
+        (10.0, "worsened"),
+        (20.0, "improved"),
+        (30.0, "worsened"),
+        (40.0, "not_covered"),
+        (50.0, "resolved"),
+        (25.0, "new"),
+    ] {
+        assert_eq!(change_at(east), change, "at {east} m");
+    }
+    let thirty = c["defects"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|d| d["b"]["delta_t_k"] == 41.0)
+        .unwrap();
+    assert_eq!(
+        (thirty["a"]["coa"].clone(), thirty["b"]["coa"].clone()),
+        (json!(2), json!(3))
+    );
+    // A larger step: 6 K is no longer worse or better; the CoA rise still is.
+    let wide = app
+        .get_json(
+            "/api/v1/sites/S1/inspections/2025/compare/2026?step_k=10",
+            &app.admin,
+        )
+        .await;
+    assert_eq!(wide["counts"]["worsened"], 1);
+    assert_eq!(wide["counts"]["persisting"], 3);
+    // The other way round: what was new is gone (its place was imaged by 2025).
+    let back = app
+        .get_json("/api/v1/sites/S1/inspections/2026/compare/2025", &app.admin)
+        .await;
+    assert_eq!(back["counts"]["resolved"], 1);
+    assert_eq!(back["counts"]["new"], 2);
+    assert_eq!(back["counts"]["improved"], 2);
+    // CSV, one row per defect.
+    let (s, csv) = app
+        .get(
+            "/api/v1/sites/S1/inspections/2025/compare/2026?format=csv",
+            &app.admin,
+        )
+        .await;
+    assert_eq!(s, 200);
+    let lines: Vec<&str> = csv.lines().collect();
+    assert!(
+        lines[0].starts_with("defect_id,class,lat,lon,change,"),
+        "{csv}"
+    );
+    assert_eq!(lines.len(), 8);
+    assert_eq!(lines.iter().filter(|l| l.contains(",worsened,")).count(), 2);
+    // Bad requests name what is wrong.
+    for (q, pointer) in [
+        ("?step_k=0", "/step_k"),
+        ("?format=xml", "/format"),
+        ("?colour=1", "/colour"),
+    ] {
+        let (s, body) = app
+            .get(
+                &format!("/api/v1/sites/S1/inspections/2025/compare/2026{q}"),
+                &app.admin,
+            )
+            .await;
+        assert_eq!(s, 422, "{q}: {body}");
+        assert!(body.contains(pointer), "{q}: {body}");
+    }
+    let (s, _) = app
+        .get("/api/v1/sites/S1/inspections/2025/compare/2099", &app.admin)
+        .await;
+    assert_eq!(s, 404);
+    app.stop().await;
+}

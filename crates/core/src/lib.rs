@@ -21,6 +21,7 @@
 //! ```
 
 pub mod alarm;
+pub mod compare;
 pub mod dbscan;
 pub mod evidence;
 pub mod export;

@@ -228,6 +228,14 @@ impl Store for PgStore {
         sites::inspection_defects(&self.pool, site_id, inspection_id).await
     }
 
+    async fn inspection_sightings(
+        &self,
+        site_id: &str,
+        inspection_ids: &[String],
+    ) -> Result<Vec<InspectionSighting>, StoreError> {
+        sites::inspection_sightings(&self.pool, site_id, inspection_ids).await
+    }
+
     async fn inspection_coverage(
         &self,
         site_id: &str,

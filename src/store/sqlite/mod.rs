@@ -326,6 +326,14 @@ impl Store for SqliteStore {
         sites::inspection_defects(self, site_id, inspection_id).await
     }
 
+    async fn inspection_sightings(
+        &self,
+        site_id: &str,
+        inspection_ids: &[String],
+    ) -> Result<Vec<InspectionSighting>, StoreError> {
+        sites::inspection_sightings(self, site_id, inspection_ids).await
+    }
+
     async fn inspection_coverage(
         &self,
         site_id: &str,

@@ -668,3 +668,36 @@ pub(super) async fn group_flights(
         moved,
     })
 }
+
+pub(super) async fn inspection_sightings(
+    store: &SqliteStore,
+    site_id: &str,
+    inspection_ids: &[String],
+) -> Result<Vec<InspectionSighting>, StoreError> {
+    Ok(sqlx::query(
+        "SELECT d.defect_id, d.class, d.lat, d.lon, x.inspection_id, x.dt, x.n
+         FROM (SELECT o.defect_id, f.inspection_id, max(o.delta_t_k) AS dt, count(*) AS n
+               FROM flights f
+               CROSS JOIN reports r ON r.site_id = f.site_id AND r.uav_id = f.uav_id AND r.flight_id = f.flight_id
+               CROSS JOIN observations o ON o.site_id = r.site_id AND o.uav_id = r.uav_id AND o.report_id = r.report_id
+               WHERE f.site_id = ?1 AND f.inspection_id IN (SELECT value FROM json_each(?2))
+               GROUP BY 1, 2) x
+         JOIN defects d ON d.site_id = ?1 AND d.defect_id = x.defect_id AND d.merged_into IS NULL
+         ORDER BY d.defect_id, x.inspection_id",
+    )
+    .bind(site_id)
+    .bind(json_list(inspection_ids))
+    .fetch_all(&store.pool)
+    .await
+    .doing("reading inspections' sightings")?
+    .iter()
+    .map(|r| InspectionSighting {
+        defect_id: r.get(0),
+        class: r.get(1),
+        centroid: LatLon::new(r.get(2), r.get(3)),
+        inspection_id: r.get(4),
+        delta_t_k: r.get(5),
+        sightings: r.get(6),
+    })
+    .collect())
+}
