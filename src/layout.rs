@@ -47,6 +47,15 @@ pub async fn import_layout(
         .map(|(seq, p)| (seq, layout.locate(p).map(|m| m as i32)))
         .collect();
     tx.set_observation_modules(site_id, &snapped).await?;
+    // Every live defect on the module its centroid lies on (a recluster below re-derives
+    // them with the same rule).
+    let defects: Vec<(String, Option<i32>)> = tx
+        .live_defect_centroids(site_id)
+        .await?
+        .into_iter()
+        .map(|(id, c)| (id, layout.locate(c).map(|m| m as i32)))
+        .collect();
+    tx.set_defect_modules(site_id, &defects).await?;
     c.commit().await?;
     // With the statistical split the layout is the split's prior (at most one defect per
     // module) and linking stays plain: module-aware linking leaves the sightings that spill

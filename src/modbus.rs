@@ -186,6 +186,7 @@ mod tests {
             open_thermal: 2,
             open_safety: 3,
             open_seen_only_in_invalid_flights: 0,
+            open_by_inverter: Default::default(),
             open_by_class: [
                 ("hotspot_single".to_string(), 4),
                 ("junction_box_heat".to_string(), 2),

@@ -144,8 +144,9 @@ pub async fn recluster(
         s.grade(&site.severity);
     }
     let rows_out: Vec<_> = summaries.iter().map(|(s, a)| (s, a)).collect();
-    let capture = crate::fleet::capture::defect_validities(tx, site_id, &rows_out).await?;
-    tx.upsert_defects(site_id, &rows_out, &capture).await?;
+    let marks =
+        crate::fleet::capture::defect_marks(tx, site_id, &rows_out, layout.as_deref()).await?;
+    tx.upsert_defects(site_id, &rows_out, &marks).await?;
     let reason = format!(
         "recluster at eps {} m, min_pts {}",
         site.eps_m, site.min_pts

@@ -784,14 +784,27 @@ async fn register_uav(
 struct LayoutQuery {
     /// `plain` keeps plain DBSCAN; default: module-aware.
     consolidation: Option<String>,
+    /// The property names of each level of the electrical hierarchy (comma-separated; in
+    /// place of the defaults, docs/LAYOUT.md).
+    inverter: Option<String>,
+    combiner: Option<String>,
+    string: Option<String>,
+    table: Option<String>,
 }
 
 #[utoipa::path(
     post,
     path = "/api/v1/admin/sites/{site_id}/layout",
     tag = "admin",
-    summary = "Import a module layout (GeoJSON FeatureCollection of footprints)",
-    params(("site_id" = String, Path, description = "The site"), ("consolidation" = Option<String>, Query, description = "`plain` keeps plain DBSCAN")),
+    summary = "Import a module layout (GeoJSON FeatureCollection or KML of footprints, with the owner's properties)",
+    params(
+        ("site_id" = String, Path, description = "The site"),
+        ("consolidation" = Option<String>, Query, description = "`plain` keeps plain DBSCAN"),
+        ("inverter" = Option<String>, Query, description = "The property naming each module's inverter (comma-separated names, first found wins; default: inverter, inverter_id, inv, inversor)"),
+        ("combiner" = Option<String>, Query, description = "The property naming its combiner box (default: combiner, combiner_box, combiner_id, cb, string_box, caja)"),
+        ("string" = Option<String>, Query, description = "The property naming its string (default: string, string_id, str, cadena, string_no)"),
+        ("table" = Option<String>, Query, description = "The property naming its table (default: table, table_id, mesa, tracker, rack, structure)")
+    ),
     request_body(content = Object, content_type = "application/geo+json"),
     responses(
         (status = 200, description = "Imported", body = crate::layout::LayoutImport),
@@ -815,8 +828,32 @@ async fn import_layout(
     admin(&state, &headers).await?;
     let text = std::str::from_utf8(&body)
         .map_err(|_| ApiError::BadRequest("the layout is not UTF-8".into()))?;
-    let layout = pvfleet_core::layout::ModuleLayout::from_geojson(text)
+    let mut layout = pvfleet_core::layout::ModuleLayout::from_text(text)
         .map_err(|e| ApiError::BadRequest(e.to_string()))?;
+    let mut map = pvfleet_core::layout::FieldMap::default();
+    for (level, names) in [
+        ("inverter", &q.inverter),
+        ("combiner", &q.combiner),
+        ("string", &q.string),
+        ("table", &q.table),
+    ] {
+        if let Some(names) = names {
+            let names: Vec<String> = names
+                .split(',')
+                .map(|n| n.trim().to_string())
+                .filter(|n| !n.is_empty())
+                .collect();
+            if names.is_empty() {
+                return Err(ApiError::field(
+                    &format!("/{level}"),
+                    pvfleet_core::report::ProblemKind::OutOfRange,
+                    "must name at least one property",
+                ));
+            }
+            map = map.with(level, names).expect("a known level");
+        }
+    }
+    layout.remap(&map);
     let keep_plain = match q.consolidation.as_deref() {
         Some(name) => !crate::admin::parse_consolidation(name)?,
         None => false,

@@ -198,6 +198,23 @@ pub fn parse_query(raw: Option<&str>, paged: bool) -> Result<DefectQuery, Reject
             "first_seen_before" => q.first_seen_before = time(&mut problems, name, v),
             "last_seen_after" => q.last_seen_after = time(&mut problems, name, v),
             "last_seen_before" => q.last_seen_before = time(&mut problems, name, v),
+            "inverter" | "combiner" | "string" | "table" => {
+                let values: Vec<String> = list(v).map(str::to_string).collect();
+                if values.is_empty() {
+                    push(
+                        &mut problems,
+                        name,
+                        ProblemKind::OutOfRange,
+                        "must name at least one, comma-separated".into(),
+                    );
+                }
+                match name {
+                    "inverter" => q.inverters.extend(values),
+                    "combiner" => q.combiners.extend(values),
+                    "string" => q.strings.extend(values),
+                    _ => q.tables.extend(values),
+                }
+            }
             "flight" if !v.is_empty() => q.flight = Some(v.clone()),
             "uav" if !v.is_empty() => q.uav = Some(v.clone()),
             "flight" | "uav" => push(
@@ -306,6 +323,7 @@ pub fn describe(q: &DefectQuery) -> Value {
         "severity": q.coas.iter().map(|c| c.severity()).collect::<Vec<_>>(),
         "status": q.statuses, "evidence": q.evidence.iter().map(|e| e.name()).collect::<Vec<_>>(),
         "capture_validity": q.capture.iter().map(|v| v.name()).collect::<Vec<_>>(),
+        "inverter": q.inverters, "combiner": q.combiners, "string": q.strings, "table": q.tables,
         "min_conf": q.min_conf, "flight": q.flight, "uav": q.uav,
     })
 }

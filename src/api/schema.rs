@@ -256,7 +256,7 @@ pub struct ReclusterRequest {
 
 /// The query parameters of the list and of the exports (which take no cursor or limit by
 /// default: they stream everything that matches).
-pub const FILTER_PARAMS: [FilterParam; 13] = [
+pub const FILTER_PARAMS: [FilterParam; 17] = [
     FilterParam::text("bbox", "min_lon,min_lat,max_lon,max_lat"),
     FilterParam::text("class", "Canonical classes, comma-separated"),
     FilterParam::text(
@@ -281,6 +281,13 @@ pub const FILTER_PARAMS: [FilterParam; 13] = [
     FilterParam::text("first_seen_before", "RFC 3339"),
     FilterParam::text("last_seen_after", "RFC 3339"),
     FilterParam::text("last_seen_before", "RFC 3339"),
+    FilterParam::text(
+        "inverter",
+        "On modules of these inverters (the layout's electrical hierarchy), comma-separated",
+    ),
+    FilterParam::text("combiner", "On modules of these combiner boxes, comma-separated"),
+    FilterParam::text("string", "On modules of these strings, comma-separated"),
+    FilterParam::text("table", "On modules of these tables, comma-separated"),
     FilterParam::text("flight", "Seen on this flight"),
     FilterParam::text("uav", "Seen by this UAV"),
 ];

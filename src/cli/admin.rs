@@ -25,6 +25,11 @@ pub enum SiteCommand {
         /// Keep plain DBSCAN instead of turning module-aware consolidation on.
         #[arg(long)]
         keep_plain: bool,
+        /// A level of the electrical hierarchy read from other properties than the
+        /// defaults: `LEVEL=NAME[,NAME…]`, LEVEL one of inverter, combiner, string, table
+        /// (repeatable; docs/LAYOUT.md).
+        #[arg(long = "field", value_name = "LEVEL=NAMES")]
+        fields: Vec<String>,
     },
     /// Change a site's severity settings (ΔT thresholds, rated module power) and regrade
     /// its defects (docs/SEVERITY.md).
@@ -174,17 +179,33 @@ pub async fn site(command: SiteCommand) -> Result<()> {
             site,
             file,
             keep_plain,
+            fields,
         } => {
             let text = std::fs::read_to_string(&file)
                 .with_context(|| format!("while reading {}", file.display()))?;
             let is_kml = file
                 .extension()
                 .is_some_and(|e| e.eq_ignore_ascii_case("kml"));
-            let layout = if is_kml {
+            let mut layout = if is_kml {
                 pvfleet_core::layout::ModuleLayout::from_kml(&text)?
             } else {
                 pvfleet_core::layout::ModuleLayout::from_geojson(&text)?
             };
+            let mut map = pvfleet_core::layout::FieldMap::default();
+            for f in &fields {
+                let (level, names) = f.split_once('=').with_context(|| {
+                    format!("--field {f:?}: expected LEVEL=NAME[,NAME…], e.g. table=Mesa")
+                })?;
+                let names: Vec<String> = names
+                    .split(',')
+                    .map(|n| n.trim().to_string())
+                    .filter(|n| !n.is_empty())
+                    .collect();
+                map = map.with(level.trim(), names).with_context(|| {
+                    format!("--field {f:?}: the level must be inverter, combiner, string or table")
+                })?;
+            }
+            layout.remap(&map);
             let state = open_state(&db).await?;
             let r = pvfleet::layout::import_layout(&state, &site, &layout, keep_plain).await?;
             println!(

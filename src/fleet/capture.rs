@@ -10,7 +10,8 @@
 
 use super::consolidation::SiteConsolidation;
 use crate::state::AppState;
-use crate::store::{FlightConditionsRow, LockedSite, SiteTx, StoreError};
+use crate::store::{DefectMarks, FlightConditionsRow, LockedSite, SiteTx, StoreError};
+use pvfleet_core::layout::ModuleLayout;
 use pvfleet_core::merge::{DefectAccumulator, DefectSummary};
 use pvfleet_core::report::{Conditions, Report};
 use pvfleet_core::validity::{CaptureValidity, ConditionsRange, ValidityLimits};
@@ -23,6 +24,25 @@ fn best_of(acc: &DefectAccumulator, grades: &HashMap<u64, CaptureValidity>) -> C
             .iter()
             .map(|f| grades.get(f).copied().unwrap_or(CaptureValidity::Unknown)),
     )
+}
+
+/// Each of these defects' marks (in their order): its capture validity
+/// ([`defect_validities`]) and the module of `layout` its centroid lies on.
+pub async fn defect_marks(
+    tx: &mut impl SiteTx,
+    site_id: &str,
+    defects: &[(&DefectSummary, &DefectAccumulator)],
+    layout: Option<&ModuleLayout>,
+) -> Result<Vec<DefectMarks>, StoreError> {
+    let capture = defect_validities(tx, site_id, defects).await?;
+    Ok(defects
+        .iter()
+        .zip(capture)
+        .map(|((s, _), capture)| DefectMarks {
+            capture,
+            module_idx: layout.and_then(|l| l.locate(s.centroid)).map(|m| m as i32),
+        })
+        .collect())
 }
 
 /// The capture validity of each of these defects (in their order), from the grades of the

@@ -272,8 +272,9 @@ impl SiteConsolidation {
         // Capture validity: this report's measured conditions into its flight's grade
         // first, then each touched defect the best of its flights.
         let regraded_flight = super::capture::fold_report(tx, site_id, &self.site, report).await?;
-        let capture = super::capture::defect_validities(tx, site_id, &rows_out).await?;
-        tx.upsert_defects(site_id, &rows_out, &capture).await?;
+        let marks =
+            super::capture::defect_marks(tx, site_id, &rows_out, fleet.layout.as_deref()).await?;
+        tx.upsert_defects(site_id, &rows_out, &marks).await?;
         if let Some(flight) = regraded_flight {
             // The flight's grade changed: the defects it saw before this report too.
             super::capture::regrade_defects_of(tx, site_id, &[flight]).await?;

@@ -136,8 +136,9 @@ pub async fn upgrade_site(store: &AnyStore, site_id: &str) -> Result<IdUpgrade, 
         s.grade(&site.severity);
     }
     let rows_out: Vec<_> = summaries.iter().map(|(s, a)| (s, a)).collect();
-    let capture = super::capture::defect_validities(&mut tx, site_id, &rows_out).await?;
-    tx.upsert_defects(site_id, &rows_out, &capture).await?;
+    let layout = tx.load_layout(site_id).await?;
+    let marks = super::capture::defect_marks(&mut tx, site_id, &rows_out, layout.as_ref()).await?;
+    tx.upsert_defects(site_id, &rows_out, &marks).await?;
     tx.carry_workflow(site_id, &renames).await?;
     let mut coverage = super::evidence::CoverageIndex::default();
     let known: Vec<_> = summaries.iter().map(|(s, a)| (s, a)).collect();

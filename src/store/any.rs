@@ -362,9 +362,9 @@ impl SiteTx for AnyTx {
         &mut self,
         site_id: &str,
         defects: &[(&DefectSummary, &DefectAccumulator)],
-        capture: &[CaptureValidity],
+        marks: &[DefectMarks],
     ) -> Result<(), StoreError> {
-        each_tx!(self, t => t.upsert_defects(site_id, defects, capture).await)
+        each_tx!(self, t => t.upsert_defects(site_id, defects, marks).await)
     }
     async fn journal(&mut self, site_id: &str, events: &[JournalEvent]) -> Result<(), StoreError> {
         each_tx!(self, t => t.journal(site_id, events).await)
@@ -516,6 +516,19 @@ impl SiteTx for AnyTx {
         rows: &[(String, CaptureValidity)],
     ) -> Result<(), StoreError> {
         each_tx!(self, t => t.set_capture_validity(site_id, rows).await)
+    }
+    async fn live_defect_centroids(
+        &mut self,
+        site_id: &str,
+    ) -> Result<Vec<(String, LatLon)>, StoreError> {
+        each_tx!(self, t => t.live_defect_centroids(site_id).await)
+    }
+    async fn set_defect_modules(
+        &mut self,
+        site_id: &str,
+        modules: &[(String, Option<i32>)],
+    ) -> Result<(), StoreError> {
+        each_tx!(self, t => t.set_defect_modules(site_id, modules).await)
     }
     async fn save_validity_limits(
         &mut self,

@@ -36,6 +36,7 @@ pub const POSTGIS: &[File] = files!("migrations":
     "0012_centroid_statistics.sql",
     "0013_capture_conditions.sql",
     "0014_inspections.sql",
+    "0015_electrical_hierarchy.sql",
 );
 
 /// `migrations-sqlite/`: the embedded SQLite store.
@@ -47,6 +48,7 @@ pub const SQLITE: &[File] = files!("migrations-sqlite":
     "0005_neighbour_search.sql",
     "0006_capture_conditions.sql",
     "0007_inspections.sql",
+    "0008_electrical_hierarchy.sql",
 );
 
 /// The migrator of these files, as sqlx would read them from their folder.
@@ -108,6 +110,6 @@ mod tests {
         // migrated before).
         assert_eq!(embedded(POSTGIS), from_folder("migrations").await);
         assert_eq!(embedded(SQLITE), from_folder("migrations-sqlite").await);
-        assert_eq!(embedded(POSTGIS).len(), 14);
+        assert_eq!(embedded(POSTGIS).len(), 15);
     }
 }

@@ -305,13 +305,13 @@ pub trait SiteTx: Send {
         site_id: &str,
         defect_ids: &[String],
     ) -> Result<Vec<(String, Observation)>, StoreError>;
-    /// Writes defect summaries (insert or update) with each one's capture validity
-    /// (`capture[i]` is `defects[i]`'s), keeping operator status.
+    /// Writes defect summaries (insert or update) with each one's marks (`marks[i]` is
+    /// `defects[i]`'s), keeping operator status.
     async fn upsert_defects(
         &mut self,
         site_id: &str,
         defects: &[(&DefectSummary, &DefectAccumulator)],
-        capture: &[CaptureValidity],
+        marks: &[DefectMarks],
     ) -> Result<(), StoreError>;
     /// Appends alarm events with the site's next sequence numbers.
     async fn journal(&mut self, site_id: &str, events: &[JournalEvent]) -> Result<(), StoreError>;
@@ -442,6 +442,17 @@ pub trait SiteTx: Send {
         &mut self,
         site_id: &str,
         rows: &[(String, CaptureValidity)],
+    ) -> Result<(), StoreError>;
+    /// Every live defect's centroid.
+    async fn live_defect_centroids(
+        &mut self,
+        site_id: &str,
+    ) -> Result<Vec<(String, LatLon)>, StoreError>;
+    /// Sets defects' modules `(defect_id, module_idx)`.
+    async fn set_defect_modules(
+        &mut self,
+        site_id: &str,
+        modules: &[(String, Option<i32>)],
     ) -> Result<(), StoreError>;
     /// Saves the site's capture-condition limits.
     async fn save_validity_limits(

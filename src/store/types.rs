@@ -128,6 +128,16 @@ pub struct EvidenceRow {
     pub flights_covering: i32,
 }
 
+/// What a defect row carries beyond its summary: its capture validity, and the module of
+/// the site's layout its centroid lies on.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DefectMarks {
+    /// The best grade of the flights that saw it.
+    pub capture: pvfleet_core::validity::CaptureValidity,
+    /// Its module (index in the layout's import order), if it lies on one.
+    pub module_idx: Option<i32>,
+}
+
 /// A flight's capture conditions as stored: what its reports measured, what an operator
 /// posted, and the grade of the two together.
 #[derive(Debug, Clone, PartialEq)]
@@ -362,6 +372,14 @@ pub struct DefectQuery {
     pub evidence: Vec<pvfleet_core::evidence::EvidenceState>,
     /// Capture validities.
     pub capture: Vec<pvfleet_core::validity::CaptureValidity>,
+    /// On modules of these inverters.
+    pub inverters: Vec<String>,
+    /// On modules of these combiner boxes.
+    pub combiners: Vec<String>,
+    /// On modules of these strings.
+    pub strings: Vec<String>,
+    /// On modules of these tables.
+    pub tables: Vec<String>,
     /// Lowest `conf_max`.
     pub min_conf: Option<f64>,
     /// First seen at or after.
@@ -579,6 +597,8 @@ pub struct ScadaSummary {
     /// Open defects seen only in flights whose capture conditions were out of limits
     /// (capture validity `invalid`; docs/SEVERITY.md): their ΔT is not to be trusted.
     pub open_seen_only_in_invalid_flights: i64,
+    /// Open alarms per inverter of the layout's electrical hierarchy (docs/LAYOUT.md).
+    pub open_by_inverter: std::collections::BTreeMap<String, i64>,
     /// When a defect of the site last changed.
     pub last_update: Option<chrono::DateTime<chrono::Utc>>,
     /// The last journal sequence number.
@@ -793,6 +813,10 @@ impl Default for DefectQuery {
             statuses: vec![],
             evidence: vec![],
             capture: vec![],
+            inverters: vec![],
+            combiners: vec![],
+            strings: vec![],
+            tables: vec![],
             min_conf: None,
             first_seen_after: None,
             first_seen_before: None,
@@ -933,6 +957,9 @@ pub struct Defect {
     /// Media of the best sighting.
     #[schema(value_type = Option<Object>)]
     pub media: Option<Value>,
+    /// The module of the site's layout it lies on, with its place in the electrical
+    /// hierarchy; null off the layout or without one.
+    pub module: Option<DefectModule>,
     /// Sightings.
     pub observations: i64,
     /// Share of a module's power it costs (taxonomy default of its class).
@@ -952,6 +979,64 @@ pub struct Defect {
     #[schema(value_type = String)]
     pub updated_at: DateTime<Utc>,
 }
+
+/// The module a defect lies on (docs/LAYOUT.md).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
+pub struct DefectModule {
+    /// The owner's module id.
+    pub module_id: String,
+    /// Its inverter.
+    pub inverter: Option<String>,
+    /// Its combiner box.
+    pub combiner: Option<String>,
+    /// Its string.
+    pub string: Option<String>,
+    /// Its table.
+    pub table: Option<String>,
+}
+
+impl DefectModule {
+    /// The module of a defect row's `module_id, inverter, combiner, string_name,
+    /// table_name` (none without a module id).
+    pub fn of(
+        module_id: Option<String>,
+        inverter: Option<String>,
+        combiner: Option<String>,
+        string: Option<String>,
+        table: Option<String>,
+    ) -> Option<DefectModule> {
+        Some(DefectModule {
+            module_id: module_id?,
+            inverter,
+            combiner,
+            string,
+            table,
+        })
+    }
+
+    /// As the flat exports carry it: `module_id`, `inverter`, `combiner`, `string`, `table`.
+    pub fn attributes(m: Option<&DefectModule>, into: &mut BTreeMap<String, Value>) {
+        let Some(m) = m else { return };
+        into.insert("module_id".into(), json!(m.module_id));
+        for (k, v) in [
+            ("inverter", &m.inverter),
+            ("combiner", &m.combiner),
+            ("string", &m.string),
+            ("table", &m.table),
+        ] {
+            if let Some(v) = v {
+                into.insert(k.into(), json!(v));
+            }
+        }
+    }
+}
+
+/// The SQL that joins a defect (`d`) to its module (`m`), for every defect reader.
+pub const DEFECT_WITH_MODULE: &str =
+    "defects d LEFT JOIN site_modules m ON m.site_id = d.site_id AND m.module_idx = d.module_idx";
+
+/// The module columns every defect reader selects (after its own), by these names.
+pub const MODULE_COLUMNS: &str = "m.module_id, m.inverter, m.combiner, m.string_name, m.table_name";
 
 /// A defect's evidence in its answer.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
@@ -1073,6 +1158,8 @@ pub struct SiteItem {
 /// A site's consolidation and grading settings.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
 pub struct SiteSettings {
+    /// The capture-condition limits its flights are graded by (docs/SEVERITY.md).
+    pub capture_limits: crate::severity::CaptureLimits,
     /// ΔT from which a thermal class is CoA 2, K.
     pub coa2_delta_t_k: f64,
     /// ΔT from which a thermal class is CoA 3, K.
@@ -1146,6 +1233,51 @@ pub struct Basemap {
     pub attribution: Option<String>,
 }
 
+/// One inverter's open defects.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
+pub struct InverterRollup {
+    /// The inverter.
+    pub inverter: String,
+    /// Its open defects (as `open_defects` counts them).
+    pub open: i64,
+    /// The same by severity: none, thermal, safety (every one present).
+    pub by_severity: BTreeMap<String, i64>,
+    /// Σ power-loss fraction of them × the site's rated module power, kW.
+    pub affected_kw: f64,
+}
+
+/// Folds `(inverter, coa, count, Σ power-loss fraction)` rows into one rollup per inverter.
+pub fn inverter_rollups(
+    rows: Vec<(String, i16, i64, f64)>,
+    module_power_w: f64,
+) -> Vec<InverterRollup> {
+    let mut by: BTreeMap<String, InverterRollup> = BTreeMap::new();
+    for (inverter, coa, n, loss) in rows {
+        let r = by
+            .entry(inverter.clone())
+            .or_insert_with(|| InverterRollup {
+                inverter,
+                open: 0,
+                by_severity: ["none", "thermal", "safety"]
+                    .iter()
+                    .map(|s| (s.to_string(), 0))
+                    .collect(),
+                affected_kw: 0.0,
+            });
+        r.open += n;
+        *r.by_severity
+            .entry(severity_name(coa).to_string())
+            .or_default() += n;
+        r.affected_kw += loss * module_power_w / 1000.0;
+    }
+    by.into_values()
+        .map(|mut r| {
+            r.affected_kw = round_to(r.affected_kw, 3);
+            r
+        })
+        .collect()
+}
+
 /// A site's overview.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
 pub struct SiteDetail {
@@ -1178,6 +1310,9 @@ pub struct SiteDetail {
     pub name: String,
     /// Sightings stored.
     pub observations: i64,
+    /// Open defects per inverter of the layout's electrical hierarchy (docs/LAYOUT.md), by
+    /// inverter; empty without a hierarchy.
+    pub open_by_inverter: Vec<InverterRollup>,
     /// Defects in an open status (open, acknowledged, dispatched) by evidence state,
     /// `transient` included: what "open" leaves out, and why.
     pub open_by_evidence: BTreeMap<String, i64>,

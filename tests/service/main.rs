@@ -29,6 +29,7 @@ mod evidence;
 mod faults;
 mod figures;
 mod helpers;
+mod hierarchy;
 mod hostile;
 mod ingest;
 mod inspections;

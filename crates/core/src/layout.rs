@@ -7,15 +7,126 @@
 
 use crate::geodesy::{LatLon, LocalFrame};
 use crate::report::distance_to_polygon;
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 
-/// One module: its id and footprint (open ring, WGS84).
+/// One module: its id, footprint (open ring, WGS84), the owner's properties as the file
+/// gave them, and its place in the electrical hierarchy read from them.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Module {
     /// The owner's module id.
     pub id: String,
     /// Footprint, open ring, WGS84 [lat, lon].
     pub ring: Vec<LatLon>,
+    /// Every property of the feature (GeoJSON `properties`, KML `ExtendedData`), as text.
+    pub properties: BTreeMap<String, String>,
+    /// Its inverter, combiner, string and table, by the [`FieldMap`] the layout was read
+    /// with.
+    pub hierarchy: Hierarchy,
+}
+
+impl Module {
+    /// A module with no properties.
+    pub fn new(id: impl Into<String>, ring: Vec<LatLon>) -> Module {
+        Module {
+            id: id.into(),
+            ring,
+            properties: BTreeMap::new(),
+            hierarchy: Hierarchy::default(),
+        }
+    }
+}
+
+/// A module's place in the plant's electrical hierarchy (what an O&M crew works by).
+#[derive(Debug, Clone, Default, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub struct Hierarchy {
+    /// The inverter it feeds.
+    pub inverter: Option<String>,
+    /// The combiner box of its string.
+    pub combiner: Option<String>,
+    /// Its string.
+    pub string: Option<String>,
+    /// Its table (mounting structure, tracker row).
+    pub table: Option<String>,
+}
+
+/// Which owner property names give each level of the [`Hierarchy`]: the first property of
+/// a module whose name matches one of a level's names (case, spaces, `_`, `-` and `.`
+/// ignored) gives that level.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct FieldMap {
+    /// Names of the inverter property.
+    pub inverter: Vec<String>,
+    /// Names of the combiner property.
+    pub combiner: Vec<String>,
+    /// Names of the string property.
+    pub string: Vec<String>,
+    /// Names of the table property.
+    pub table: Vec<String>,
+}
+
+impl Default for FieldMap {
+    /// The names common in as-built layouts, English and Spanish (the Pampa layout's
+    /// `Mesa` is its table): docs/LAYOUT.md.
+    fn default() -> Self {
+        let v = |names: &[&str]| names.iter().map(|s| s.to_string()).collect();
+        FieldMap {
+            inverter: v(&["inverter", "inverter_id", "inv", "inversor"]),
+            combiner: v(&[
+                "combiner",
+                "combiner_box",
+                "combiner_id",
+                "cb",
+                "string_box",
+                "caja",
+            ]),
+            string: v(&["string", "string_id", "str", "cadena", "string_no"]),
+            table: v(&["table", "table_id", "mesa", "tracker", "rack", "structure"]),
+        }
+    }
+}
+
+/// A property name as [`FieldMap`] compares it.
+fn folded(name: &str) -> String {
+    name.chars()
+        .filter(|c| !matches!(c, ' ' | '_' | '-' | '.'))
+        .flat_map(char::to_lowercase)
+        .collect()
+}
+
+impl FieldMap {
+    /// The map with one level's names replaced (`level`: inverter, combiner, string, table);
+    /// `None` for an unknown level.
+    pub fn with(mut self, level: &str, names: Vec<String>) -> Option<FieldMap> {
+        match level {
+            "inverter" => self.inverter = names,
+            "combiner" => self.combiner = names,
+            "string" => self.string = names,
+            "table" => self.table = names,
+            _ => return None,
+        }
+        Some(self)
+    }
+
+    /// A module's hierarchy from its properties.
+    pub fn hierarchy(&self, properties: &BTreeMap<String, String>) -> Hierarchy {
+        let folded_props: Vec<(String, &String)> =
+            properties.iter().map(|(k, v)| (folded(k), v)).collect();
+        let find = |names: &[String]| {
+            names.iter().find_map(|n| {
+                let n = folded(n);
+                folded_props
+                    .iter()
+                    .find(|(k, v)| *k == n && !v.trim().is_empty())
+                    .map(|(_, v)| v.trim().to_string())
+            })
+        };
+        Hierarchy {
+            inverter: find(&self.inverter),
+            combiner: find(&self.combiner),
+            string: find(&self.string),
+            table: find(&self.table),
+        }
+    }
 }
 
 /// Why a layout could not be read.
@@ -100,6 +211,22 @@ impl ModuleLayout {
         &self.modules
     }
 
+    /// Re-reads every module's hierarchy from its properties with another field map.
+    pub fn remap(&mut self, map: &FieldMap) {
+        for m in &mut self.modules {
+            m.hierarchy = map.hierarchy(&m.properties);
+        }
+    }
+
+    /// Reads a layout from GeoJSON or KML, whichever the text is (KML starts with `<`).
+    pub fn from_text(text: &str) -> Result<ModuleLayout, LayoutError> {
+        if text.trim_start().starts_with('<') {
+            Self::from_kml(text)
+        } else {
+            Self::from_geojson(text)
+        }
+    }
+
     /// The index of the module a point lies on (or within [`SNAP_TOLERANCE_M`] of, the
     /// nearest); `None` off the layout.
     pub fn locate(&self, p: LatLon) -> Option<u32> {
@@ -158,7 +285,29 @@ impl ModuleLayout {
             if ring.len() < 3 {
                 return Err(err("a footprint needs at least 3 distinct vertices"));
             }
-            modules.push(Module { id, ring });
+            let properties: BTreeMap<String, String> = props
+                .as_object()
+                .map(|o| {
+                    o.iter()
+                        .filter_map(|(k, v)| {
+                            let text = match v {
+                                serde_json::Value::String(s) => s.clone(),
+                                serde_json::Value::Number(n) => n.to_string(),
+                                serde_json::Value::Bool(b) => b.to_string(),
+                                _ => return None,
+                            };
+                            Some((k.clone(), text))
+                        })
+                        .collect()
+                })
+                .unwrap_or_default();
+            let hierarchy = FieldMap::default().hierarchy(&properties);
+            modules.push(Module {
+                id,
+                ring,
+                properties,
+                hierarchy,
+            });
         }
         ModuleLayout::new(modules)
     }
@@ -203,9 +352,9 @@ fn collect_kml(k: &kml::Kml, out: &mut Vec<Module>, index: &mut usize) -> Result
                     .map(|c| LatLon::new(c.y, c.x))
                     .collect::<Vec<_>>(),
             );
-            // `<Data name="Id…"><value>` (Google Earth, the Pampa layout) or
-            // `<SchemaData><SimpleData name="Id…">` (QGIS, ogr2ogr), whichever comes first.
-            let from_data = p
+            // `<Data name="…"><value>` (Google Earth, the Pampa layout) or
+            // `<SchemaData><SimpleData name="…">` (QGIS, ogr2ogr), in document order.
+            let data: Vec<(String, String)> = p
                 .children
                 .iter()
                 .filter(|c| c.name == "ExtendedData")
@@ -214,18 +363,29 @@ fn collect_kml(k: &kml::Kml, out: &mut Vec<Module>, index: &mut usize) -> Result
                     let simple = (d.name == "SchemaData").then_some(&d.children);
                     std::iter::once(d).chain(simple.into_iter().flatten())
                 })
-                .find(|d| {
-                    matches!(d.name.as_str(), "Data" | "SimpleData")
-                        && d.attrs.get("name").is_some_and(|n| n.starts_with("Id"))
+                .filter(|d| matches!(d.name.as_str(), "Data" | "SimpleData"))
+                .filter_map(|d| {
+                    let name = d.attrs.get("name")?.clone();
+                    let value = match d.name.as_str() {
+                        "SimpleData" => d.content.clone(),
+                        _ => d
+                            .children
+                            .iter()
+                            .find(|v| v.name == "value")
+                            .and_then(|v| v.content.clone()),
+                    }?;
+                    Some((name, value))
                 })
-                .and_then(|d| match d.name.as_str() {
-                    "SimpleData" => d.content.clone(),
-                    _ => d
-                        .children
-                        .iter()
-                        .find(|v| v.name == "value")
-                        .and_then(|v| v.content.clone()),
-                });
+                .collect();
+            // The id: the first value named like `Id…`.
+            let from_data = data
+                .iter()
+                .find(|(n, _)| n.starts_with("Id"))
+                .map(|(_, v)| v.clone());
+            let mut properties = BTreeMap::new();
+            for (n, v) in data {
+                properties.entry(n).or_insert(v);
+            }
             let id = from_data
                 .or_else(|| p.name.clone())
                 .or_else(|| p.attrs.get("id").cloned())
@@ -234,7 +394,13 @@ fn collect_kml(k: &kml::Kml, out: &mut Vec<Module>, index: &mut usize) -> Result
                     message: "a Placemark without an id".into(),
                 })?;
             if ring.len() >= 3 {
-                out.push(Module { id, ring });
+                let hierarchy = FieldMap::default().hierarchy(&properties);
+                out.push(Module {
+                    id,
+                    ring,
+                    properties,
+                    hierarchy,
+                });
             }
             Ok(())
         }
@@ -259,10 +425,7 @@ mod tests {
                     .iter()
                     .map(|(dx, dy)| f.to_geo((x + dx, y + dy)))
                     .collect();
-                modules.push(Module {
-                    id: format!("R{r}C{c}"),
-                    ring,
-                });
+                modules.push(Module::new(format!("R{r}C{c}"), ring));
             }
         }
         ModuleLayout::new(modules).unwrap()
@@ -298,6 +461,16 @@ mod tests {
         let l = ModuleLayout::from_kml(&text).unwrap();
         assert_eq!(l.modules().len(), 2560);
         assert_eq!(l.modules()[0].id, "001_001");
+        // The owner's properties are kept; `Mesa` is the table.
+        assert_eq!(l.modules()[0].properties["Zona PV"], "BP-A-1");
+        assert_eq!(l.modules()[0].hierarchy.table.as_deref(), Some("Mesa_001"));
+        assert_eq!(l.modules()[0].hierarchy.inverter, None);
+        let tables: std::collections::BTreeSet<&str> = l
+            .modules()
+            .iter()
+            .filter_map(|m| m.hierarchy.table.as_deref())
+            .collect();
+        assert!(tables.len() > 10, "{} tables", tables.len());
         let m = &l.modules()[10];
         let c = crate::geodesy::polygon_centroid(&m.ring).unwrap();
         assert_eq!(l.locate(c), Some(10));
@@ -327,6 +500,26 @@ mod tests {
         let mut ids: Vec<&str> = l.modules().iter().map(|m| m.id.as_str()).collect();
         ids.sort_unstable();
         assert_eq!(ids, ["P-001", "P-002"]);
+    }
+
+    #[test]
+    fn the_field_map_reads_the_hierarchy_and_can_be_overridden() {
+        let fc = r#"{"type":"FeatureCollection","features":[
+          {"type":"Feature","properties":{"module_id":"A-1","Inverter ID":"INV-03","String":12,"CB":"CB-3.2","Mesa":"T-7","note":""},
+           "geometry":{"type":"Polygon","coordinates":[[[26.98,49.4],[26.98003,49.4],[26.98003,49.40001],[26.98,49.40001],[26.98,49.4]]]}}]}"#;
+        let mut l = ModuleLayout::from_text(fc).unwrap();
+        let h = &l.modules()[0].hierarchy;
+        assert_eq!(h.inverter.as_deref(), Some("INV-03"));
+        assert_eq!(h.string.as_deref(), Some("12"));
+        assert_eq!(h.combiner.as_deref(), Some("CB-3.2"));
+        assert_eq!(h.table.as_deref(), Some("T-7"));
+        let map = FieldMap::default()
+            .with("inverter", vec!["note".into(), "Mesa".into()])
+            .unwrap();
+        l.remap(&map);
+        // An empty value does not count: the next name gives it.
+        assert_eq!(l.modules()[0].hierarchy.inverter.as_deref(), Some("T-7"));
+        assert!(FieldMap::default().with("transformer", vec![]).is_none());
     }
 
     #[test]

@@ -14,12 +14,14 @@ use pvfleet_core::layout::{Module, ModuleLayout};
 pub fn module_column(origin: LatLon, n: usize, start_north_m: f64, prefix: &str) -> Vec<Module> {
     let f = LocalFrame::new(origin);
     (0..n)
-        .map(|k| Module {
-            id: format!("{prefix}{k}"),
-            ring: [(0.0, 0.0), (1.0, 0.0), (1.0, 2.0), (0.0, 2.0)]
-                .iter()
-                .map(|(x, y)| f.to_geo((x - 0.5, y + k as f64 * 2.05 + start_north_m)))
-                .collect(),
+        .map(|k| {
+            Module::new(
+                format!("{prefix}{k}"),
+                [(0.0, 0.0), (1.0, 0.0), (1.0, 2.0), (0.0, 2.0)]
+                    .iter()
+                    .map(|(x, y)| f.to_geo((x - 0.5, y + k as f64 * 2.05 + start_north_m)))
+                    .collect(),
+            )
         })
         .collect()
 }

@@ -94,10 +94,10 @@ pub fn plant(origin: LatLon, modules: usize, tables_per_row: usize) -> Plant {
                 .iter()
                 .map(|(dx, dy)| f.to_geo((x + dx, y + dy)))
                 .collect();
-                list.push(Module {
-                    id: format!("INV{inverter:02}-CB{combiner:03}-S{string:04}-M{m:02}"),
+                list.push(Module::new(
+                    format!("INV{inverter:02}-CB{combiner:03}-S{string:04}-M{m:02}"),
                     ring,
-                });
+                ));
                 places.push(ModulePlace {
                     row,
                     table,

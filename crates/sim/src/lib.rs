@@ -36,10 +36,7 @@ pub fn synthetic_layout(origin: LatLon, rows: usize, tiers: usize, cols: usize) 
                     .iter()
                     .map(|(dx, dy)| f.to_geo((x + dx, y + dy)))
                     .collect();
-                modules.push(Module {
-                    id: format!("R{r}-T{t}-C{c}"),
-                    ring,
-                });
+                modules.push(Module::new(format!("R{r}-T{t}-C{c}"), ring));
             }
         }
     }

@@ -85,9 +85,11 @@ pub async fn load_layout(
     layout_of(
         site_id,
         rows.into_iter()
-            .map(|r| pvfleet_core::layout::Module {
-                id: r.get(0),
-                ring: parse_polygon_wkt(&r.get::<String, _>(1)),
+            .map(|r| {
+                pvfleet_core::layout::Module::new(
+                    r.get::<String, _>(0),
+                    parse_polygon_wkt(&r.get::<String, _>(1)),
+                )
             })
             .collect(),
     )
@@ -438,14 +440,11 @@ pub async fn upsert_defects(
     tx: &mut PgConnection,
     site_id: &str,
     defects: &[(&DefectSummary, &DefectAccumulator)],
-    capture: &[CaptureValidity],
+    marks: &[DefectMarks],
 ) -> Result<(), StoreError> {
-    assert_eq!(
-        defects.len(),
-        capture.len(),
-        "one capture validity per defect"
-    );
-    let capture: Vec<&str> = capture.iter().map(|v| v.name()).collect();
+    assert_eq!(defects.len(), marks.len(), "one set of marks per defect");
+    let capture: Vec<&str> = marks.iter().map(|m| m.capture.name()).collect();
+    let modules: Vec<Option<i32>> = marks.iter().map(|m| m.module_idx).collect();
     if defects.is_empty() {
         return Ok(());
     }
@@ -510,13 +509,13 @@ pub async fn upsert_defects(
         // ON CONFLICT always probes the primary key.
         "INSERT INTO defects (site_id, defect_id, class, label, class_histogram, conf_max, conf_mean, temp_peak_c,
             centroid, polygon, area_m2, observation_count, flight_count, uav_count, first_seen, last_seen, coa,
-            power_loss_fraction, media, acc, delta_t_k, capture_validity)
-         SELECT $1, i, c, l, h, cx, cm, t, ST_GeogFromText(ce), ST_GeogFromText(po), a, no, nf, nu, fs, ls, co, lo, me, ac, dt, cv
+            power_loss_fraction, media, acc, delta_t_k, capture_validity, module_idx)
+         SELECT $1, i, c, l, h, cx, cm, t, ST_GeogFromText(ce), ST_GeogFromText(po), a, no, nf, nu, fs, ls, co, lo, me, ac, dt, cv, mi
          FROM UNNEST($2::text[], $3::text[], $4::text[], $5::jsonb[], $6::float8[], $7::float8[], $8::float8[],
                      $9::text[], $10::text[], $11::float8[], $12::int4[], $13::int4[], $14::int4[],
                      $15::timestamptz[], $16::timestamptz[], $17::int2[], $18::float8[], $19::jsonb[], $20::bytea[],
-                     $21::float8[], $22::text[])
-              AS x(i, c, l, h, cx, cm, t, ce, po, a, no, nf, nu, fs, ls, co, lo, me, ac, dt, cv)
+                     $21::float8[], $22::text[], $23::int4[])
+              AS x(i, c, l, h, cx, cm, t, ce, po, a, no, nf, nu, fs, ls, co, lo, me, ac, dt, cv, mi)
          ON CONFLICT (site_id, defect_id) DO UPDATE SET class = EXCLUDED.class, label = EXCLUDED.label,
             class_histogram = EXCLUDED.class_histogram, conf_max = EXCLUDED.conf_max, conf_mean = EXCLUDED.conf_mean,
             temp_peak_c = EXCLUDED.temp_peak_c, centroid = EXCLUDED.centroid, polygon = EXCLUDED.polygon,
@@ -524,7 +523,7 @@ pub async fn upsert_defects(
             flight_count = EXCLUDED.flight_count, uav_count = EXCLUDED.uav_count, first_seen = EXCLUDED.first_seen,
             last_seen = EXCLUDED.last_seen, coa = EXCLUDED.coa, power_loss_fraction = EXCLUDED.power_loss_fraction,
             media = EXCLUDED.media, acc = EXCLUDED.acc, delta_t_k = EXCLUDED.delta_t_k, merged_into = NULL,
-            capture_validity = EXCLUDED.capture_validity, updated_at = now()",
+            capture_validity = EXCLUDED.capture_validity, module_idx = EXCLUDED.module_idx, updated_at = now()",
     )
     .bind(site_id)
     .bind(&id)
@@ -548,6 +547,7 @@ pub async fn upsert_defects(
     .bind(&accs)
     .bind(&dts)
     .bind(&capture)
+    .bind(&modules)
     .execute(&mut *tx)
     .await
     .doing("writing the changed defects")?;
@@ -784,9 +784,9 @@ impl SiteTx for PgTx {
         &mut self,
         site_id: &str,
         defects: &[(&DefectSummary, &DefectAccumulator)],
-        capture: &[CaptureValidity],
+        marks: &[DefectMarks],
     ) -> Result<(), StoreError> {
-        upsert_defects(&mut self.0, site_id, defects, capture).await
+        upsert_defects(&mut self.0, site_id, defects, marks).await
     }
 
     async fn journal(&mut self, site_id: &str, events: &[JournalEvent]) -> Result<(), StoreError> {
@@ -823,14 +823,38 @@ impl SiteTx for PgTx {
             .iter()
             .map(|m| polygon_wkt(&m.ring))
             .collect();
+        let props: Vec<Option<Value>> = layout
+            .modules()
+            .iter()
+            .map(|m| {
+                (!m.properties.is_empty())
+                    .then(|| serde_json::to_value(&m.properties).expect("text serialises"))
+            })
+            .collect();
+        let level =
+            |f: fn(&pvfleet_core::layout::Hierarchy) -> &Option<String>| -> Vec<Option<&str>> {
+                layout
+                    .modules()
+                    .iter()
+                    .map(|m| f(&m.hierarchy).as_deref())
+                    .collect()
+            };
         sqlx::query(
-            "INSERT INTO site_modules (site_id, module_idx, module_id, footprint)
-             SELECT $1, i, m, ST_GeogFromText(w) FROM UNNEST($2::int4[], $3::text[], $4::text[]) AS x(i, m, w)",
+            "INSERT INTO site_modules (site_id, module_idx, module_id, footprint, properties, inverter, combiner,
+                string_name, table_name)
+             SELECT $1, i, m, ST_GeogFromText(w), p, inv, cb, st, tb
+             FROM UNNEST($2::int4[], $3::text[], $4::text[], $5::jsonb[], $6::text[], $7::text[], $8::text[], $9::text[])
+                AS x(i, m, w, p, inv, cb, st, tb)",
         )
         .bind(site_id)
         .bind(&idx)
         .bind(&ids)
         .bind(&wkt)
+        .bind(&props)
+        .bind(level(|h| &h.inverter))
+        .bind(level(|h| &h.combiner))
+        .bind(level(|h| &h.string))
+        .bind(level(|h| &h.table))
         .execute(&mut *self.0)
         .await
         .doing("storing the layout")?;
@@ -1305,6 +1329,49 @@ impl SiteTx for PgTx {
         .execute(&mut *self.0)
         .await
         .doing("writing defects' capture validity")?;
+        Ok(())
+    }
+
+    async fn live_defect_centroids(
+        &mut self,
+        site_id: &str,
+    ) -> Result<Vec<(String, LatLon)>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT defect_id, ST_Y(centroid::geometry), ST_X(centroid::geometry) FROM defects
+             WHERE site_id = $1 AND merged_into IS NULL",
+        )
+        .bind(site_id)
+        .fetch_all(&mut *self.0)
+        .await
+        .doing("reading live defects' centroids")?;
+        Ok(rows
+            .iter()
+            .map(|r| (r.get(0), LatLon::new(r.get(1), r.get(2))))
+            .collect())
+    }
+
+    async fn set_defect_modules(
+        &mut self,
+        site_id: &str,
+        modules: &[(String, Option<i32>)],
+    ) -> Result<(), StoreError> {
+        if modules.is_empty() {
+            return Ok(());
+        }
+        let ids: Vec<&str> = modules.iter().map(|m| m.0.as_str()).collect();
+        let idx: Vec<Option<i32>> = modules.iter().map(|m| m.1).collect();
+        sqlx::query(
+            "UPDATE defects d SET module_idx = x.m
+             FROM UNNEST($2::text[], $3::int4[]) AS x(i, m)
+             WHERE d.site_id = $1 AND d.defect_id = ANY($2::text[]) AND d.defect_id = x.i
+               AND d.module_idx IS DISTINCT FROM x.m",
+        )
+        .bind(site_id)
+        .bind(&ids)
+        .bind(&idx)
+        .execute(&mut *self.0)
+        .await
+        .doing("setting defects' modules")?;
         Ok(())
     }
 

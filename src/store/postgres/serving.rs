@@ -18,7 +18,8 @@ pub const DEFECT_COLUMNS: &str =
     ST_Y(d.centroid::geometry) AS lat, ST_X(d.centroid::geometry) AS lon, d.area_m2,
     d.power_loss_fraction, d.observation_count, d.flight_count, d.uav_count, d.first_seen,
     d.last_seen, d.status, d.media, d.evidence_state, d.p_real,
-    GREATEST(d.flights_covering, d.flight_count) AS flights_covering, d.updated_at, d.capture_validity";
+    GREATEST(d.flights_covering, d.flight_count) AS flights_covering, d.updated_at, d.capture_validity,
+    m.module_id, m.inverter, m.combiner, m.string_name, m.table_name";
 
 /// A defect's row ([`DEFECT_COLUMNS`]) as its answer.
 pub fn defect_from_row(r: &PgRow) -> Defect {
@@ -48,6 +49,13 @@ pub fn defect_from_row(r: &PgRow) -> Defect {
         label: r.get("label"),
         last_seen: r.get("last_seen"),
         media: r.get::<Option<Value>, _>("media").filter(|m| !m.is_null()),
+        module: DefectModule::of(
+            r.get("module_id"),
+            r.get("inverter"),
+            r.get("combiner"),
+            r.get("string_name"),
+            r.get("table_name"),
+        ),
         observations: r.get::<i32, _>("observation_count") as i64,
         power_loss_fraction: r.get("power_loss_fraction"),
         severity: severity_name(coa),
@@ -73,7 +81,9 @@ fn build(site_id: &str, q: &DefectQuery, select: &str) -> QueryBuilder<Postgres>
     for (col, name) in sort_columns(q.sort).iter().zip(SORT_VALUES) {
         b.push(", ").push(col).push(" AS ").push(name);
     }
-    b.push(" FROM defects d WHERE d.site_id = ");
+    b.push(" FROM ")
+        .push(DEFECT_WITH_MODULE)
+        .push(" WHERE d.site_id = ");
     b.push_bind(site_id);
     b.push(" AND d.merged_into IS NULL");
     if let Some([w, s, e, n]) = q.bbox {
@@ -122,6 +132,18 @@ fn build(site_id: &str, q: &DefectQuery, select: &str) -> QueryBuilder<Postgres>
         b.push(" AND d.capture_validity = ANY(")
             .push_bind(names)
             .push(")");
+    }
+    for (col, values) in [
+        ("m.inverter", &q.inverters),
+        ("m.combiner", &q.combiners),
+        ("m.string_name", &q.strings),
+        ("m.table_name", &q.tables),
+    ] {
+        if !values.is_empty() {
+            b.push(format!(" AND {col} = ANY("))
+                .push_bind(values.clone())
+                .push(")");
+        }
     }
     if !q.evidence.is_empty() {
         let names: Vec<&str> = q.evidence.iter().map(|e| e.name()).collect();
@@ -221,7 +243,7 @@ const SUMMARY_COLUMNS: &str = "d.defect_id, d.class, d.label, d.class_histogram,
     d.delta_t_k, ST_Y(d.centroid::geometry), ST_X(d.centroid::geometry), ST_AsBinary(d.polygon), d.area_m2,
     d.observation_count, d.flight_count, d.uav_count, d.first_seen, d.last_seen, d.coa, d.power_loss_fraction,
     d.media, d.status, d.site_id, d.evidence_state, d.p_real, GREATEST(d.flights_covering, d.flight_count),
-    d.capture_validity";
+    d.capture_validity, m.module_id, m.inverter, m.combiner, m.string_name, m.table_name";
 
 /// A row of [`summary_query`] as a defect summary, with `status` and `site_id` attributes.
 pub fn summary_from_row(r: &PgRow) -> DefectSummary {
@@ -263,15 +285,20 @@ pub fn summary_from_row(r: &PgRow) -> DefectSummary {
         power_loss_fraction: r.get(18),
         media: media.map(media_from_value),
         frames: Default::default(),
-        attributes: evidence_attributes(
-            status,
-            site,
-            evidence_state,
-            p_real,
-            count(13),
-            count(24),
-            r.get(25),
-        ),
+        attributes: {
+            let mut a = evidence_attributes(
+                status,
+                site,
+                evidence_state,
+                p_real,
+                count(13),
+                count(24),
+                r.get(25),
+            );
+            let module = DefectModule::of(r.get(26), r.get(27), r.get(28), r.get(29), r.get(30));
+            DefectModule::attributes(module.as_ref(), &mut a);
+            a
+        },
     }
 }
 
@@ -389,7 +416,7 @@ async fn defect_state(
     defect_id: &str,
 ) -> Result<Defect, StoreError> {
     let q =
-        format!("SELECT {DEFECT_COLUMNS} FROM defects d WHERE d.site_id = $1 AND d.defect_id = $2");
+        format!("SELECT {DEFECT_COLUMNS} FROM {DEFECT_WITH_MODULE} WHERE d.site_id = $1 AND d.defect_id = $2");
     let row = sqlx::query(sqlx::AssertSqlSafe(q))
         .bind(site_id)
         .bind(defect_id)
@@ -437,7 +464,7 @@ pub(super) async fn defect_detail(
 ) -> Result<Option<(String, Result<DefectDetail, String>)>, StoreError> {
     let q = format!(
         "SELECT {DEFECT_COLUMNS}, d.merged_into, ST_AsGeoJSON(d.polygon)::jsonb AS polygon
-         FROM defects d WHERE d.site_id = $1 AND d.defect_id = $2"
+         FROM {DEFECT_WITH_MODULE} WHERE d.site_id = $1 AND d.defect_id = $2"
     );
     let row = sqlx::query(sqlx::AssertSqlSafe(q))
         .bind(site_id)

@@ -23,12 +23,31 @@ pub async fn site_exists(pool: &PgPool, site_id: &str) -> Result<bool, StoreErro
 const OPEN: &str = "d.merged_into IS NULL AND d.status IN ('open', 'acknowledged', 'dispatched')
     AND d.evidence_state <> 'transient'";
 
+/// The open defects on modules with an inverter: `(inverter, coa, count, Σ loss)`.
+async fn inverter_rows(
+    pool: &PgPool,
+    site_id: &str,
+) -> Result<Vec<(String, i16, i64, f64)>, StoreError> {
+    sqlx::query_as::<_, (String, i16, i64, f64)>(sqlx::AssertSqlSafe(format!(
+        "SELECT m.inverter, d.coa, count(*), sum(d.power_loss_fraction)
+         FROM defects d JOIN site_modules m ON m.site_id = d.site_id AND m.module_idx = d.module_idx
+         WHERE d.site_id = $1 AND {OPEN} AND m.inverter IS NOT NULL
+         GROUP BY m.inverter, d.coa ORDER BY m.inverter, d.coa"
+    )))
+    .bind(site_id)
+    .fetch_all(pool)
+    .await
+    .doing("counting open defects per inverter")
+}
+
 /// One site's overview: settings, and counts of its live defects by class, severity and
 /// status, with the estimated affected power of the open ones.
 pub async fn site_detail(pool: &PgPool, site_id: &str) -> Result<Option<SiteDetail>, StoreError> {
     let q = format!(
         "SELECT s.site_id, s.name, s.eps_m, s.min_pts, s.consolidation, s.split, s.pos_sigma_m,
             s.coa2_delta_t_k, s.coa3_delta_t_k, s.module_power_w, s.created_at,
+            s.validity_irradiance_min_w_m2, s.validity_irradiance_marginal_w_m2, s.validity_wind_max_m_s,
+            s.validity_wind_marginal_m_s, s.validity_cloud_max_okta,
             s.consolidation_seq AS reports, s.observation_count AS observations, s.alarm_seq,
             (SELECT count(*) FROM site_modules m WHERE m.site_id = s.site_id) AS modules,
             (SELECT count(*) FROM uavs u WHERE u.site_id = s.site_id) AS uavs,
@@ -89,7 +108,9 @@ pub async fn site_detail(pool: &PgPool, site_id: &str) -> Result<Option<SiteDeta
     }
     let power_w: f64 = r.get("module_power_w");
     let loss: f64 = r.get("open_loss");
+    let open_by_inverter = inverter_rollups(inverter_rows(pool, site_id).await?, power_w);
     Ok(Some(SiteDetail {
+        open_by_inverter,
         basemap: None,
         by_status,
         created_at: r.get("created_at"),
@@ -108,6 +129,13 @@ pub async fn site_detail(pool: &PgPool, site_id: &str) -> Result<Option<SiteDeta
         open_defects: r.get("open_defects"),
         reports: r.get("reports"),
         settings: SiteSettings {
+            capture_limits: crate::severity::CaptureLimits {
+                irradiance_min_w_m2: r.get("validity_irradiance_min_w_m2"),
+                irradiance_marginal_w_m2: r.get("validity_irradiance_marginal_w_m2"),
+                wind_max_m_s: r.get("validity_wind_max_m_s"),
+                wind_marginal_m_s: r.get("validity_wind_marginal_m_s"),
+                cloud_max_okta: r.get::<i16, _>("validity_cloud_max_okta").clamp(0, 8) as u8,
+            },
             coa2_delta_t_k: r.get("coa2_delta_t_k"),
             coa3_delta_t_k: r.get("coa3_delta_t_k"),
             consolidation: r.get("consolidation"),
@@ -334,7 +362,12 @@ pub async fn scada_summary(
         return Ok(None);
     };
     let by_class: Value = r.get(5);
+    let mut open_by_inverter = BTreeMap::new();
+    for (inverter, _, n, _) in inverter_rows(pool, site_id).await? {
+        *open_by_inverter.entry(inverter).or_insert(0) += n;
+    }
     Ok(Some(ScadaSummary {
+        open_by_inverter,
         open_seen_only_in_invalid_flights: r.get(12),
         site_id: site_id.to_string(),
         last_seq: r.get(0),

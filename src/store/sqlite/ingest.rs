@@ -59,9 +59,11 @@ impl SiteTx for LiteTx {
         layout_of(
             site_id,
             rows.into_iter()
-                .map(|r| pvfleet_core::layout::Module {
-                    id: r.get(0),
-                    ring: parse_polygon_wkt(&r.get::<String, _>(1)),
+                .map(|r| {
+                    pvfleet_core::layout::Module::new(
+                        r.get::<String, _>(0),
+                        parse_polygon_wkt(&r.get::<String, _>(1)),
+                    )
                 })
                 .collect(),
         )
@@ -362,23 +364,19 @@ impl SiteTx for LiteTx {
         &mut self,
         site_id: &str,
         defects: &[(&DefectSummary, &DefectAccumulator)],
-        capture: &[CaptureValidity],
+        marks: &[DefectMarks],
     ) -> Result<(), StoreError> {
-        assert_eq!(
-            defects.len(),
-            capture.len(),
-            "one capture validity per defect"
-        );
+        assert_eq!(defects.len(), marks.len(), "one set of marks per defect");
         let now = self.now;
-        let rows: Vec<_> = defects.iter().zip(capture).collect();
+        let rows: Vec<_> = defects.iter().zip(marks).collect();
         for chunk in rows.chunks(ROWS_PER_INSERT) {
             let mut b: QueryBuilder<Sqlite> = QueryBuilder::new(
                 "INSERT INTO defects (site_id, defect_id, class, label, class_histogram, conf_max, conf_mean,
                     temp_peak_c, delta_t_k, lat, lon, polygon, min_lat, min_lon, max_lat, max_lon, area_m2,
                     observation_count, flight_count, uav_count, first_seen, last_seen, coa, power_loss_fraction,
-                    media, acc, created_at, updated_at, capture_validity) ",
+                    media, acc, created_at, updated_at, capture_validity, module_idx) ",
             );
-            b.push_values(chunk, |mut row, &(&(d, acc), capture)| {
+            b.push_values(chunk, |mut row, &(&(d, acc), marks)| {
                 let hist: Map<String, Value> = d
                     .class_histogram
                     .iter()
@@ -417,7 +415,8 @@ impl SiteTx for LiteTx {
                     .push_bind(acc.to_bytes())
                     .push_bind(now)
                     .push_bind(now)
-                    .push_bind(capture.name());
+                    .push_bind(marks.capture.name())
+                    .push_bind(marks.module_idx);
             });
             b.push(
                 " ON CONFLICT (site_id, defect_id) DO UPDATE SET class = excluded.class, label = excluded.label,
@@ -430,7 +429,7 @@ impl SiteTx for LiteTx {
                 first_seen = excluded.first_seen, last_seen = excluded.last_seen, coa = excluded.coa,
                 power_loss_fraction = excluded.power_loss_fraction, media = excluded.media, acc = excluded.acc,
                 merged_into = NULL, updated_at = excluded.updated_at,
-                capture_validity = excluded.capture_validity",
+                capture_validity = excluded.capture_validity, module_idx = excluded.module_idx",
             );
             b.build()
                 .execute(&mut *self.tx)
@@ -584,7 +583,8 @@ impl SiteTx for LiteTx {
         let modules = layout.modules();
         for (k, chunk) in modules.chunks(ROWS_PER_INSERT).enumerate() {
             let mut b: QueryBuilder<Sqlite> = QueryBuilder::new(
-                "INSERT INTO site_modules (site_id, module_idx, module_id, footprint, min_lat, min_lon, max_lat, max_lon) ",
+                "INSERT INTO site_modules (site_id, module_idx, module_id, footprint, min_lat, min_lon, max_lat, max_lon,
+                    properties, inverter, combiner, string_name, table_name) ",
             );
             b.push_values(chunk.iter().enumerate(), |mut row, (i, m)| {
                 let [a, o, z, w] = ring_box(&m.ring);
@@ -595,7 +595,16 @@ impl SiteTx for LiteTx {
                     .push_bind(a)
                     .push_bind(o)
                     .push_bind(z)
-                    .push_bind(w);
+                    .push_bind(w)
+                    .push_bind(
+                        (!m.properties.is_empty()).then(|| {
+                            serde_json::to_string(&m.properties).expect("text serialises")
+                        }),
+                    )
+                    .push_bind(m.hierarchy.inverter.clone())
+                    .push_bind(m.hierarchy.combiner.clone())
+                    .push_bind(m.hierarchy.string.clone())
+                    .push_bind(m.hierarchy.table.clone());
             });
             b.build()
                 .execute(&mut *self.tx)
@@ -1072,6 +1081,45 @@ impl SiteTx for LiteTx {
         .execute(&mut *self.tx)
         .await
         .doing("writing defects' capture validity")?;
+        Ok(())
+    }
+
+    async fn live_defect_centroids(
+        &mut self,
+        site_id: &str,
+    ) -> Result<Vec<(String, LatLon)>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT defect_id, lat, lon FROM defects WHERE site_id = ?1 AND merged_into IS NULL",
+        )
+        .bind(site_id)
+        .fetch_all(&mut *self.tx)
+        .await
+        .doing("reading live defects' centroids")?;
+        Ok(rows
+            .iter()
+            .map(|r| (r.get(0), LatLon::new(r.get(1), r.get(2))))
+            .collect())
+    }
+
+    async fn set_defect_modules(
+        &mut self,
+        site_id: &str,
+        modules: &[(String, Option<i32>)],
+    ) -> Result<(), StoreError> {
+        if modules.is_empty() {
+            return Ok(());
+        }
+        let items: Vec<Value> = modules.iter().map(|(id, m)| json!([id, m])).collect();
+        sqlx::query(
+            "UPDATE defects SET module_idx = x.m
+             FROM (SELECT value ->> 0 AS i, value ->> 1 AS m FROM json_each(?2)) AS x
+             WHERE defects.site_id = ?1 AND defects.defect_id = x.i",
+        )
+        .bind(site_id)
+        .bind(Value::Array(items).to_string())
+        .execute(&mut *self.tx)
+        .await
+        .doing("setting defects' modules")?;
         Ok(())
     }
 

@@ -8,7 +8,8 @@ use super::*;
 pub(super) const DEFECT_COLUMNS: &str = "d.defect_id, d.site_id, d.class, d.label, d.class_histogram, d.coa, d.conf_max,
     d.conf_mean, d.temp_peak_c, d.delta_t_k, d.lat, d.lon, d.area_m2, d.power_loss_fraction, d.observation_count,
     d.flight_count, d.uav_count, d.first_seen, d.last_seen, d.status, d.media, d.updated_at, d.polygon,
-    d.evidence_state, d.p_real, max(d.flights_covering, d.flight_count) AS flights_covering, d.capture_validity";
+    d.evidence_state, d.p_real, max(d.flights_covering, d.flight_count) AS flights_covering, d.capture_validity,
+    m.module_id, m.inverter, m.combiner, m.string_name, m.table_name";
 
 /// The CoA as a number, as this backend's severity sort index is built on it.
 const COA_NUMBER: &str = "CAST(d.coa AS REAL)";
@@ -43,6 +44,13 @@ pub(super) fn defect_from_row(r: &SqliteRow) -> Defect {
         label: r.get("label"),
         last_seen: time(r.get("last_seen")),
         media: Some(json_col(r.get("media"))).filter(|m| !m.is_null()),
+        module: DefectModule::of(
+            r.get("module_id"),
+            r.get("inverter"),
+            r.get("combiner"),
+            r.get("string_name"),
+            r.get("table_name"),
+        ),
         observations: r.get("observation_count"),
         power_loss_fraction: r.get("power_loss_fraction"),
         severity: severity_name(coa),
@@ -88,15 +96,26 @@ pub(super) fn defect_summary(r: &SqliteRow) -> DefectSummary {
         power_loss_fraction: r.get("power_loss_fraction"),
         media: (!media.is_null()).then(|| media_from_value(media)),
         frames: Default::default(),
-        attributes: evidence_attributes(
-            r.get("status"),
-            r.get("site_id"),
-            r.get("evidence_state"),
-            r.get("p_real"),
-            count("flight_count"),
-            count("flights_covering"),
-            r.get("capture_validity"),
-        ),
+        attributes: {
+            let mut a = evidence_attributes(
+                r.get("status"),
+                r.get("site_id"),
+                r.get("evidence_state"),
+                r.get("p_real"),
+                count("flight_count"),
+                count("flights_covering"),
+                r.get("capture_validity"),
+            );
+            let module = DefectModule::of(
+                r.get("module_id"),
+                r.get("inverter"),
+                r.get("combiner"),
+                r.get("string_name"),
+                r.get("table_name"),
+            );
+            DefectModule::attributes(module.as_ref(), &mut a);
+            a
+        },
     }
 }
 
@@ -114,7 +133,9 @@ fn build_select(site_id: &str, q: &DefectQuery, columns: &str) -> QueryBuilder<S
     for (col, name) in cols.iter().zip(SORT_VALUES) {
         b.push(", ").push(*col).push(" AS ").push(name);
     }
-    b.push(" FROM defects d WHERE d.site_id = ")
+    b.push(" FROM ")
+        .push(DEFECT_WITH_MODULE)
+        .push(" WHERE d.site_id = ")
         .push_bind(site_id.to_string());
     b.push(" AND d.merged_into IS NULL");
     if let Some([w, s, e, n]) = q.bbox {
@@ -157,6 +178,18 @@ fn build_select(site_id: &str, q: &DefectQuery, columns: &str) -> QueryBuilder<S
         b.push(" AND d.capture_validity IN (SELECT value FROM json_each(")
             .push_bind(json_list(&names))
             .push("))");
+    }
+    for (col, values) in [
+        ("m.inverter", &q.inverters),
+        ("m.combiner", &q.combiners),
+        ("m.string_name", &q.strings),
+        ("m.table_name", &q.tables),
+    ] {
+        if !values.is_empty() {
+            b.push(format!(" AND {col} IN (SELECT value FROM json_each("))
+                .push_bind(json_list(values))
+                .push("))");
+        }
     }
     if !q.evidence.is_empty() {
         let names: Vec<&str> = q.evidence.iter().map(|e| e.name()).collect();
@@ -293,7 +326,7 @@ pub(super) async fn defect_detail(
     defect_id: &str,
 ) -> Result<Option<(String, Result<DefectDetail, String>)>, StoreError> {
     let q = format!(
-        "SELECT {DEFECT_COLUMNS}, d.merged_into FROM defects d WHERE d.site_id = ?1 AND d.defect_id = ?2"
+        "SELECT {DEFECT_COLUMNS}, d.merged_into FROM {DEFECT_WITH_MODULE} WHERE d.site_id = ?1 AND d.defect_id = ?2"
     );
     let Some(r) = sqlx::query(sqlx::AssertSqlSafe(q))
         .bind(site_id)
@@ -517,7 +550,7 @@ pub(super) async fn defect_state(
     defect_id: &str,
 ) -> Result<Defect, StoreError> {
     let q =
-        format!("SELECT {DEFECT_COLUMNS} FROM defects d WHERE d.site_id = ?1 AND d.defect_id = ?2");
+        format!("SELECT {DEFECT_COLUMNS} FROM {DEFECT_WITH_MODULE} WHERE d.site_id = ?1 AND d.defect_id = ?2");
     let r = sqlx::query(sqlx::AssertSqlSafe(q))
         .bind(site_id)
         .bind(defect_id)

@@ -127,7 +127,9 @@ pub(super) async fn site_detail(
             (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}),
             COALESCE((SELECT sum(d.power_loss_fraction) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}), 0.0),
             s.split, s.pos_sigma_m,
-            (SELECT count(*) FROM flights f WHERE f.site_id = s.site_id AND f.last_report_at >= ?2)
+            (SELECT count(*) FROM flights f WHERE f.site_id = s.site_id AND f.last_report_at >= ?2),
+            s.validity_irradiance_min_w_m2, s.validity_irradiance_marginal_w_m2, s.validity_wind_max_m_s,
+            s.validity_wind_marginal_m_s, s.validity_cloud_max_okta
          FROM sites s WHERE s.site_id = ?1"
     );
     let month_ago = now_us() - 30 * 86_400 * 1_000_000;
@@ -178,7 +180,9 @@ pub(super) async fn site_detail(
     }
     let power_w: f64 = r.get(7);
     let loss: f64 = r.get(18);
+    let open_by_inverter = inverter_rollups(inverter_rows(store, site_id).await?, power_w);
     Ok(Some(SiteDetail {
+        open_by_inverter,
         basemap: None,
         by_status,
         created_at: time(r.get(8)),
@@ -197,6 +201,13 @@ pub(super) async fn site_detail(
         open_defects: r.get(17),
         reports: r.get(9),
         settings: SiteSettings {
+            capture_limits: crate::severity::CaptureLimits {
+                irradiance_min_w_m2: r.get(22),
+                irradiance_marginal_w_m2: r.get(23),
+                wind_max_m_s: r.get(24),
+                wind_marginal_m_s: r.get(25),
+                cloud_max_okta: r.get::<i64, _>(26).clamp(0, 8) as u8,
+            },
             coa2_delta_t_k: r.get(5),
             coa3_delta_t_k: r.get(6),
             consolidation: r.get(4),
@@ -386,6 +397,28 @@ pub(super) async fn alarms(
         .collect())
 }
 
+/// The open defects on modules with an inverter: `(inverter, coa, count, Σ loss)`.
+async fn inverter_rows(
+    store: &SqliteStore,
+    site_id: &str,
+) -> Result<Vec<(String, i16, i64, f64)>, StoreError> {
+    Ok(
+        sqlx::query_as::<_, (String, i64, i64, f64)>(sqlx::AssertSqlSafe(format!(
+            "SELECT m.inverter, d.coa, count(*), sum(d.power_loss_fraction)
+         FROM defects d JOIN site_modules m ON m.site_id = d.site_id AND m.module_idx = d.module_idx
+         WHERE d.site_id = ?1 AND {OPEN} AND m.inverter IS NOT NULL
+         GROUP BY m.inverter, d.coa ORDER BY m.inverter, d.coa"
+        )))
+        .bind(site_id)
+        .fetch_all(&store.pool)
+        .await
+        .doing("counting open defects per inverter")?
+        .into_iter()
+        .map(|(i, c, n, l)| (i, c as i16, n, l))
+        .collect(),
+    )
+}
+
 pub(super) async fn scada_summary(
     store: &SqliteStore,
     site_id: &str,
@@ -428,7 +461,12 @@ pub(super) async fn scada_summary(
         site_id,
     )
     .await?;
+    let mut open_by_inverter = BTreeMap::new();
+    for (inverter, _, n, _) in inverter_rows(store, site_id).await? {
+        *open_by_inverter.entry(inverter).or_insert(0) += n;
+    }
     Ok(Some(ScadaSummary {
+        open_by_inverter,
         open_seen_only_in_invalid_flights: r.get(9),
         site_id: site_id.to_string(),
         last_seq: r.get(0),

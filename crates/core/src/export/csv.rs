@@ -7,7 +7,7 @@ use serde_json::Value;
 use std::io::{self, Write};
 
 /// The header row, in column order.
-pub const COLUMNS: [&str; 27] = [
+pub const COLUMNS: [&str; 31] = [
     "id",
     "class",
     "label",
@@ -32,6 +32,10 @@ pub const COLUMNS: [&str; 27] = [
     "flights_covering",
     "capture_validity",
     "module_id",
+    "inverter",
+    "combiner",
+    "string",
+    "table",
     "site_id",
     "rgb",
     "tiff",
@@ -103,6 +107,10 @@ impl<W: Write> CsvWriter<W> {
             attr(d, "flights_covering"),
             attr(d, "capture_validity"),
             attr(d, "module_id"),
+            attr(d, "inverter"),
+            attr(d, "combiner"),
+            attr(d, "string"),
+            attr(d, "table"),
             attr(d, "site_id"),
             media.and_then(|m| m.rgb.clone()).unwrap_or_default(),
             media.and_then(|m| m.tiff.clone()).unwrap_or_default(),

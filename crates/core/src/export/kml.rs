@@ -139,13 +139,14 @@ const SCHEMA_ID: &str = "defect";
 /// (workflow status, site, evidence, module). Typed fields reach GIS tools as numbers, not
 /// text; an attribute not listed here, or whose value does not have the declared type, is
 /// written as untyped `Data`.
-const SCHEMA_FIELDS: [(&str, &str); 27] = [
+const SCHEMA_FIELDS: [(&str, &str); 31] = [
     ("area_m2", "double"),
     ("capture_validity", "string"),
     ("centroid_wgs84", "string"),
     ("class", "string"),
     ("class_histogram", "string"),
     ("coa", "int"),
+    ("combiner", "string"),
     ("conf_max", "double"),
     ("conf_mean", "double"),
     ("delta_t_k", "double"),
@@ -155,6 +156,7 @@ const SCHEMA_FIELDS: [(&str, &str); 27] = [
     ("flights_covering", "int"),
     ("flights_seen", "int"),
     ("id", "string"),
+    ("inverter", "string"),
     ("label", "string"),
     ("last_seen", "string"),
     ("media", "string"),
@@ -165,6 +167,8 @@ const SCHEMA_FIELDS: [(&str, &str); 27] = [
     ("severity", "string"),
     ("site_id", "string"),
     ("status", "string"),
+    ("string", "string"),
+    ("table", "string"),
     ("temp_peak_c", "double"),
     ("uavs", "int"),
 ];
