@@ -30,6 +30,7 @@ pub mod store;
 pub mod telemetry;
 pub mod tls;
 pub mod tools;
+pub mod webhooks;
 
 /// Installs rustls' ring crypto provider for every TLS client in the process (HTTPS in
 /// `simulate`, and in tests); idempotent. Each binary calls it first thing.

@@ -41,6 +41,12 @@ pub struct Metrics {
     pub working_set_drops: Counter,
     /// Stored sightings read back into working sets (components a report reached).
     pub working_set_reads: Counter,
+    /// Webhook deliveries a receiver acknowledged.
+    pub webhook_deliveries: Counter,
+    /// Webhook delivery attempts that failed.
+    pub webhook_failures: Counter,
+    /// Webhooks disabled after repeated failure.
+    pub webhooks_disabled: Counter,
     /// HTTP requests by route template and status: time to the response's head (a
     /// streamed export's body is not included).
     pub http_request_seconds: Family<Labels, Histogram, fn() -> Histogram>,
@@ -67,6 +73,9 @@ impl Default for Metrics {
             index_bytes: Gauge::default(),
             working_set_drops: Counter::default(),
             working_set_reads: Counter::default(),
+            webhook_deliveries: Counter::default(),
+            webhook_failures: Counter::default(),
+            webhooks_disabled: Counter::default(),
             http_request_seconds: Family::new_with_constructor(latency_histogram),
             build_info: Family::default(),
             open_defects: Family::default(),
@@ -121,6 +130,21 @@ impl Default for Metrics {
             "consolidation_index_bytes",
             "Estimated heap bytes of the consolidation working sets (bounded by consolidation_cache_mib)",
             m.index_bytes.clone(),
+        );
+        registry.register(
+            "webhook_deliveries",
+            "Webhook deliveries a receiver acknowledged (2xx)",
+            m.webhook_deliveries.clone(),
+        );
+        registry.register(
+            "webhook_delivery_failures",
+            "Webhook delivery attempts that failed (retried, or disabling the webhook)",
+            m.webhook_failures.clone(),
+        );
+        registry.register(
+            "webhooks_disabled",
+            "Webhooks disabled after repeated delivery failure",
+            m.webhooks_disabled.clone(),
         );
         registry.register(
             "consolidation_working_set_drops",

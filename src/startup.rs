@@ -177,6 +177,7 @@ impl Application {
             _ => None,
         };
         tokio::spawn(prune_rejected_reports(self.state.clone(), stop_rx.clone()));
+        tokio::spawn(crate::webhooks::run(self.state.clone(), stop_rx.clone()));
         let limits = crate::http_server::ConnectionLimits {
             header_read_timeout: self.state.config.header_read_timeout,
             max_connections: self.state.config.max_connections,

@@ -13,6 +13,7 @@ pub mod points;
 pub mod query;
 pub mod schema;
 pub mod sites;
+pub mod webhooks;
 
 use crate::auth::{Principal, Role};
 use crate::ingest::{accept_report, Transport};
@@ -126,6 +127,14 @@ pub fn router(state: AppState) -> Router {
         .route("/api/v1/admin/sites/{site_id}/recluster", post(recluster))
         .route("/api/v1/admin/tokens", post(create_token).get(list_tokens))
         .route("/api/v1/admin/tokens/{token_id}", delete(revoke_token))
+        .route(
+            "/api/v1/admin/webhooks",
+            post(webhooks::create_webhook).get(webhooks::list_webhooks),
+        )
+        .route(
+            "/api/v1/admin/webhooks/{webhook_id}",
+            delete(webhooks::delete_webhook),
+        )
         // Every routed request's duration by its route template (bounded labels: the
         // templates, not the paths) and status.
         .route_layer(axum::middleware::from_fn_with_state(

@@ -116,6 +116,14 @@ pub const KEYS: &[(&str, &str)] = &[
         "the most memory this replica's consolidation working sets hold, MiB: beyond it a site's working set is dropped and re-read from the database near the next report (default 16)",
     ),
     (
+        "webhook_retry_base_ms",
+        "the first wait before a failed webhook delivery is retried, ms; each later wait doubles (jittered ×0.5–1.5, at most an hour) (default 1000)",
+    ),
+    (
+        "webhook_max_attempts",
+        "failed attempts of one delivery after which its webhook is disabled (default 12)",
+    ),
+    (
         "trusted_proxies",
         "reverse proxies (address blocks, comma-separated: 10.0.0.0/8,::1) whose Forwarded / X-Forwarded-For the per-IP rate limit believes; default none: the peer address",
     ),
@@ -292,6 +300,10 @@ pub struct Layer {
     /// See [`KEYS`].
     pub consolidation_cache_mib: Option<u32>,
     /// See [`KEYS`].
+    pub webhook_retry_base_ms: Option<u64>,
+    /// See [`KEYS`].
+    pub webhook_max_attempts: Option<u32>,
+    /// See [`KEYS`].
     pub trusted_proxies: Option<String>,
     /// See [`KEYS`].
     pub database_url_file: Option<PathBuf>,
@@ -349,6 +361,8 @@ impl Layer {
             consolidation_cache_mib: over
                 .consolidation_cache_mib
                 .or(self.consolidation_cache_mib),
+            webhook_retry_base_ms: over.webhook_retry_base_ms.or(self.webhook_retry_base_ms),
+            webhook_max_attempts: over.webhook_max_attempts.or(self.webhook_max_attempts),
             trusted_proxies: over.trusted_proxies.or(self.trusted_proxies),
             database_url_file: over.database_url_file.or(self.database_url_file),
             mqtt_password_file: over.mqtt_password_file.or(self.mqtt_password_file),
@@ -460,6 +474,17 @@ pub struct Config {
     /// The most heap the consolidation working sets hold together, bytes
     /// ([`crate::fleet::FleetCache`]).
     pub consolidation_cache_bytes: usize,
+    /// How webhook deliveries are retried.
+    pub webhooks: WebhookRetry,
+}
+
+/// How failed webhook deliveries are retried (docs/WEBHOOKS.md).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct WebhookRetry {
+    /// The first wait.
+    pub base: std::time::Duration,
+    /// Failed attempts of one delivery after which its webhook is disabled.
+    pub max_attempts: u32,
 }
 
 /// How long, and how many, refused reports `rejected_reports` keeps (a UAV sending garbage
@@ -496,6 +521,7 @@ impl std::fmt::Debug for Config {
             .field("trusted_proxies", &self.trusted_proxies)
             .field("rejected_retention", &self.rejected_retention)
             .field("consolidation_cache_bytes", &self.consolidation_cache_bytes)
+            .field("webhooks", &self.webhooks)
             .finish()
     }
 }
@@ -793,7 +819,22 @@ impl Config {
         }
         let consolidation_cache_bytes =
             layer.consolidation_cache_mib.unwrap_or(16) as usize * 1024 * 1024;
+        let webhooks = WebhookRetry {
+            base: std::time::Duration::from_millis(layer.webhook_retry_base_ms.unwrap_or(1000)),
+            max_attempts: layer.webhook_max_attempts.unwrap_or(12),
+        };
+        if webhooks.base.is_zero() || webhooks.max_attempts == 0 {
+            return Err(ConfigError::Invalid {
+                key: if webhooks.base.is_zero() {
+                    "webhook_retry_base_ms"
+                } else {
+                    "webhook_max_attempts"
+                },
+                message: "must be at least 1".into(),
+            });
+        }
         Ok(Config {
+            webhooks,
             consolidation_cache_bytes,
             rejected_retention,
             trusted_proxies,

@@ -247,6 +247,34 @@ impl Store for AnyStore {
     ) -> Result<(), StoreError> {
         each!(self, s => s.stream_modules(site_id, bounds, out).await)
     }
+    async fn create_webhook(&self, w: &NewWebhook<'_>) -> Result<(), StoreError> {
+        each!(self, s => s.create_webhook(w).await)
+    }
+    async fn webhooks(&self) -> Result<Vec<WebhookInfo>, StoreError> {
+        each!(self, s => s.webhooks().await)
+    }
+    async fn delete_webhook(&self, webhook_id: &str) -> Result<(), StoreError> {
+        each!(self, s => s.delete_webhook(webhook_id).await)
+    }
+    async fn claim_deliveries(
+        &self,
+        limit: i64,
+        lease: std::time::Duration,
+    ) -> Result<Vec<Delivery>, StoreError> {
+        each!(self, s => s.claim_deliveries(limit, lease).await)
+    }
+    async fn delivery_done(&self, d: &Delivery, status: u16) -> Result<(), StoreError> {
+        each!(self, s => s.delivery_done(d, status).await)
+    }
+    async fn delivery_failed(
+        &self,
+        d: &Delivery,
+        status: Option<u16>,
+        error: &str,
+        retry_at: Option<chrono::DateTime<chrono::Utc>>,
+    ) -> Result<(), StoreError> {
+        each!(self, s => s.delivery_failed(d, status, error, retry_at).await)
+    }
     async fn inspections(&self, site_id: &str) -> Result<Vec<InspectionRow>, StoreError> {
         each!(self, s => s.inspections(site_id).await)
     }

@@ -37,6 +37,7 @@ pub const POSTGIS: &[File] = files!("migrations":
     "0013_capture_conditions.sql",
     "0014_inspections.sql",
     "0015_electrical_hierarchy.sql",
+    "0016_webhooks.sql",
 );
 
 /// `migrations-sqlite/`: the embedded SQLite store.
@@ -49,6 +50,7 @@ pub const SQLITE: &[File] = files!("migrations-sqlite":
     "0006_capture_conditions.sql",
     "0007_inspections.sql",
     "0008_electrical_hierarchy.sql",
+    "0009_webhooks.sql",
 );
 
 /// The migrator of these files, as sqlx would read them from their folder.
@@ -110,6 +112,6 @@ mod tests {
         // migrated before).
         assert_eq!(embedded(POSTGIS), from_folder("migrations").await);
         assert_eq!(embedded(SQLITE), from_folder("migrations-sqlite").await);
-        assert_eq!(embedded(POSTGIS).len(), 15);
+        assert_eq!(embedded(POSTGIS).len(), 16);
     }
 }

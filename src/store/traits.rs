@@ -176,6 +176,30 @@ pub trait Store: Clone + Send + Sync + 'static {
         created_by: &str,
         flights: &[(String, String)],
     ) -> Result<Grouped, StoreError>;
+    /// Creates a webhook; an existing id is a conflict.
+    async fn create_webhook(&self, w: &NewWebhook<'_>) -> Result<(), StoreError>;
+    /// Every webhook with its delivery counts, oldest first.
+    async fn webhooks(&self) -> Result<Vec<WebhookInfo>, StoreError>;
+    /// Deletes a webhook and its outbox; an unknown id is `NotFound`.
+    async fn delete_webhook(&self, webhook_id: &str) -> Result<(), StoreError>;
+    /// Claims up to `limit` due deliveries of enabled webhooks for `lease` (another
+    /// replica skips them meanwhile; after it they are due again), oldest due first.
+    async fn claim_deliveries(
+        &self,
+        limit: i64,
+        lease: std::time::Duration,
+    ) -> Result<Vec<Delivery>, StoreError>;
+    /// Records a delivery the receiver acknowledged.
+    async fn delivery_done(&self, d: &Delivery, status: u16) -> Result<(), StoreError>;
+    /// Records a failed attempt: due again at `retry_at`, or (`None`) the webhook disabled
+    /// with `error` as the reason.
+    async fn delivery_failed(
+        &self,
+        d: &Delivery,
+        status: Option<u16>,
+        error: &str,
+        retry_at: Option<chrono::DateTime<chrono::Utc>>,
+    ) -> Result<(), StoreError>;
     /// A site's UAVs with what each sent.
     async fn uavs(&self, site_id: &str) -> Result<Vec<Uav>, StoreError>;
     /// Alarm-journal events after `after_seq`, oldest first, at most `limit`.

@@ -128,6 +128,67 @@ pub struct EvidenceRow {
     pub flights_covering: i32,
 }
 
+/// A webhook to create.
+#[derive(Debug, Clone)]
+pub struct NewWebhook<'a> {
+    /// Its id.
+    pub webhook_id: &'a str,
+    /// Where deliveries are POSTed.
+    pub url: &'a str,
+    /// Journal event names it takes (empty: all).
+    pub events: &'a [String],
+    /// Sites it takes events of (empty: all).
+    pub site_ids: &'a [String],
+    /// The HMAC key of its signatures.
+    pub secret: &'a str,
+}
+
+/// A webhook as the admin API shows it (never its secret).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
+pub struct WebhookInfo {
+    /// Its id.
+    pub webhook_id: String,
+    /// Where deliveries are POSTed.
+    pub url: String,
+    /// Journal event names it takes (empty: all).
+    pub events: Vec<String>,
+    /// Sites it takes events of (empty: all).
+    pub site_ids: Vec<String>,
+    /// When it was made, RFC 3339.
+    #[serde(serialize_with = "rfc3339")]
+    #[schema(value_type = String)]
+    pub created_at: DateTime<Utc>,
+    /// When repeated failure disabled it, RFC 3339; null while enabled.
+    #[serde(serialize_with = "rfc3339_opt")]
+    #[schema(value_type = Option<String>)]
+    pub disabled_at: Option<DateTime<Utc>>,
+    /// Why it was disabled.
+    pub disabled_reason: Option<String>,
+    /// Deliveries acknowledged by the receiver (2xx).
+    pub delivered: i64,
+    /// Deliveries not yet acknowledged.
+    pub pending: i64,
+    /// The latest failure of a pending delivery.
+    pub last_error: Option<String>,
+}
+
+/// A delivery claimed for sending.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Delivery {
+    /// The webhook.
+    pub webhook_id: String,
+    /// Its URL.
+    pub url: String,
+    /// Its secret.
+    pub secret: String,
+    /// The event's site.
+    pub site_id: String,
+    /// The event's journal sequence number.
+    pub seq: i64,
+    /// Failed attempts so far.
+    pub attempts: i32,
+}
+
 /// What a defect row carries beyond its summary: its capture validity, and the module of
 /// the site's layout its centroid lies on.
 #[derive(Debug, Clone, Copy, PartialEq)]

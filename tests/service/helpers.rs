@@ -237,6 +237,19 @@ pub async fn spawn_app_tuned(backend: Backend, tweak: impl FnOnce(&mut Config)) 
     .await
 }
 
+/// [`restart_app`] (no MQTT) with the configuration changed by `tweak` first.
+pub async fn restart_app_tuned(database_url: &str, tweak: impl FnOnce(&mut Config)) -> TestApp {
+    let store = AnyStore::connect(database_url, 2, std::time::Duration::from_secs(5))
+        .await
+        .unwrap();
+    app_configured(database_url.to_string(), store, move |url| {
+        let mut c = config(url, None);
+        tweak(&mut c);
+        c
+    })
+    .await
+}
+
 async fn app_configured(
     database_url: String,
     store: AnyStore,

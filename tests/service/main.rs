@@ -46,3 +46,4 @@ mod serving;
 mod simulate;
 mod split;
 mod tls;
+mod webhooks;

@@ -38,6 +38,7 @@ pub mod split;
 pub mod taxonomy;
 pub mod topic;
 pub mod validity;
+pub mod webhook;
 pub mod wire;
 
 #[cfg(test)]

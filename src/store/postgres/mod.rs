@@ -11,6 +11,7 @@ pub mod ingest;
 pub mod serving;
 pub mod sites;
 pub mod tokens;
+pub mod webhooks;
 
 pub use ingest::PgTx;
 
@@ -216,6 +217,40 @@ impl Store for PgStore {
         sites::flights(&self.pool, site_id, uav).await
     }
 
+    async fn create_webhook(&self, w: &NewWebhook<'_>) -> Result<(), StoreError> {
+        webhooks::create_webhook(&self.pool, w).await
+    }
+
+    async fn webhooks(&self) -> Result<Vec<WebhookInfo>, StoreError> {
+        webhooks::webhooks(&self.pool).await
+    }
+
+    async fn delete_webhook(&self, webhook_id: &str) -> Result<(), StoreError> {
+        webhooks::delete_webhook(&self.pool, webhook_id).await
+    }
+
+    async fn claim_deliveries(
+        &self,
+        limit: i64,
+        lease: std::time::Duration,
+    ) -> Result<Vec<Delivery>, StoreError> {
+        webhooks::claim_deliveries(&self.pool, limit, lease).await
+    }
+
+    async fn delivery_done(&self, d: &Delivery, status: u16) -> Result<(), StoreError> {
+        webhooks::delivery_done(&self.pool, d, status).await
+    }
+
+    async fn delivery_failed(
+        &self,
+        d: &Delivery,
+        status: Option<u16>,
+        error: &str,
+        retry_at: Option<chrono::DateTime<chrono::Utc>>,
+    ) -> Result<(), StoreError> {
+        webhooks::delivery_failed(&self.pool, d, status, error, retry_at).await
+    }
+
     async fn inspections(&self, site_id: &str) -> Result<Vec<InspectionRow>, StoreError> {
         sites::inspections(&self.pool, site_id).await
     }
@@ -411,10 +446,19 @@ pub async fn journal(
     // Reserving the sequence numbers and writing the events is one statement; the UPDATE
     // takes the site row's lock, so sequences are gap-free and strictly increasing.
     sqlx::query(
-        "WITH s AS (UPDATE sites SET alarm_seq = alarm_seq + $2 WHERE site_id = $1 RETURNING alarm_seq)
-         INSERT INTO alarm_journal (site_id, seq, event, defect_id, payload)
-         SELECT $1, s.alarm_seq - $2 + x.n, x.e, x.d, x.p
-         FROM s, UNNEST($3::text[], $4::text[], $5::jsonb[]) WITH ORDINALITY AS x(e, d, p, n)",
+        // Each event also goes into the outbox of every enabled webhook that takes it, in
+        // the same statement: a committed event is never lost to its subscribers.
+        "WITH s AS (UPDATE sites SET alarm_seq = alarm_seq + $2 WHERE site_id = $1 RETURNING alarm_seq),
+         a AS (
+            INSERT INTO alarm_journal (site_id, seq, event, defect_id, payload)
+            SELECT $1, s.alarm_seq - $2 + x.n, x.e, x.d, x.p
+            FROM s, UNNEST($3::text[], $4::text[], $5::jsonb[]) WITH ORDINALITY AS x(e, d, p, n)
+            RETURNING site_id, seq, event)
+         INSERT INTO webhook_outbox (webhook_id, site_id, seq)
+         SELECT w.webhook_id, a.site_id, a.seq FROM a JOIN webhooks w
+           ON w.disabled_at IS NULL
+          AND (cardinality(w.events) = 0 OR a.event = ANY(w.events))
+          AND (cardinality(w.site_ids) = 0 OR a.site_id = ANY(w.site_ids))",
     )
     .bind(site_id)
     .bind(events.len() as i64)

@@ -16,6 +16,7 @@ mod ingest;
 mod serving;
 mod sites;
 mod tokens;
+mod webhooks;
 
 pub use ingest::LiteTx;
 
@@ -314,6 +315,40 @@ impl Store for SqliteStore {
         sites::flights(self, site_id, uav).await
     }
 
+    async fn create_webhook(&self, w: &NewWebhook<'_>) -> Result<(), StoreError> {
+        webhooks::create_webhook(self, w).await
+    }
+
+    async fn webhooks(&self) -> Result<Vec<WebhookInfo>, StoreError> {
+        webhooks::webhooks(self).await
+    }
+
+    async fn delete_webhook(&self, webhook_id: &str) -> Result<(), StoreError> {
+        webhooks::delete_webhook(self, webhook_id).await
+    }
+
+    async fn claim_deliveries(
+        &self,
+        limit: i64,
+        lease: std::time::Duration,
+    ) -> Result<Vec<Delivery>, StoreError> {
+        webhooks::claim_deliveries(self, limit, lease).await
+    }
+
+    async fn delivery_done(&self, d: &Delivery, status: u16) -> Result<(), StoreError> {
+        webhooks::delivery_done(self, d, status).await
+    }
+
+    async fn delivery_failed(
+        &self,
+        d: &Delivery,
+        status: Option<u16>,
+        error: &str,
+        retry_at: Option<chrono::DateTime<chrono::Utc>>,
+    ) -> Result<(), StoreError> {
+        webhooks::delivery_failed(self, d, status, error, retry_at).await
+    }
+
     async fn inspections(&self, site_id: &str) -> Result<Vec<InspectionRow>, StoreError> {
         sites::inspections(self, site_id).await
     }
@@ -499,6 +534,23 @@ async fn journal(
             .await
             .doing("writing the alarm journal")?;
     }
+    // Each event into the outbox of every enabled webhook that takes it, in the same
+    // transaction: a committed event is never lost to its subscribers.
+    sqlx::query(
+        "INSERT INTO webhook_outbox (webhook_id, site_id, seq, next_attempt_at)
+         SELECT w.webhook_id, a.site_id, a.seq, ?4 FROM alarm_journal a JOIN webhooks w
+           ON w.disabled_at IS NULL
+          AND (w.events = '[]' OR a.event IN (SELECT value FROM json_each(w.events)))
+          AND (w.site_ids = '[]' OR a.site_id IN (SELECT value FROM json_each(w.site_ids)))
+         WHERE a.site_id = ?1 AND a.seq BETWEEN ?2 AND ?3",
+    )
+    .bind(site_id)
+    .bind(first)
+    .bind(last)
+    .bind(now)
+    .execute(&mut *conn)
+    .await
+    .doing("queueing webhook deliveries")?;
     Ok(())
 }
 
