@@ -84,7 +84,8 @@ pub struct InspectionDefects {
     pub total: i64,
     /// By canonical class.
     pub by_class: BTreeMap<String, i64>,
-    /// By severity: `none`, `thermal`, `safety` (CoA 1–3; every one present).
+    /// By severity: `none`, `thermal`, `safety` (every one present): the CoA of the
+    /// highest ΔT among this inspection's own sightings of each defect.
     pub by_severity: BTreeMap<String, i64>,
     /// By evidence state (every state present).
     pub by_evidence: BTreeMap<String, i64>,
@@ -117,14 +118,44 @@ fn all_of<'a>(names: impl IntoIterator<Item = &'a str>) -> BTreeMap<String, i64>
     names.into_iter().map(|n| (n.to_string(), 0)).collect()
 }
 
+/// A defect as one inspection saw it: its highest ΔT among that inspection's sightings and
+/// the CoA that ΔT grades to under the site's thresholds (not the defect's grade over all
+/// its sightings: an inspection reports what it found).
+pub fn graded(
+    s: &crate::store::InspectionSighting,
+    thresholds: &pvfleet_core::taxonomy::SeverityThresholds,
+) -> pvfleet_core::taxonomy::ClassOfAbnormality {
+    thresholds.grade(
+        pvfleet_core::taxonomy::DefectClass::from_label(&s.class),
+        s.delta_t_k,
+    )
+}
+
+/// The site's severity thresholds.
+pub async fn thresholds_of(
+    store: &AnyStore,
+    site_id: &str,
+) -> Result<pvfleet_core::taxonomy::SeverityThresholds, StoreError> {
+    let Some(site) = store.site_detail(site_id).await? else {
+        return Err(StoreError::NotFound(format!(
+            "site {site_id} does not exist"
+        )));
+    };
+    Ok(pvfleet_core::taxonomy::SeverityThresholds {
+        coa2_delta_t_k: site.settings.coa2_delta_t_k,
+        coa3_delta_t_k: site.settings.coa3_delta_t_k,
+    })
+}
+
 /// What an inspection amounts to, from its row, the site's flights (those of other
-/// inspections are skipped) and the site's module centres.
+/// inspections are skipped), the site's module centres and its severity thresholds.
 pub async fn assess(
     store: &AnyStore,
     site_id: &str,
     row: &InspectionRow,
     site_flights: &[Flight],
     modules: &[LatLon],
+    thresholds: &pvfleet_core::taxonomy::SeverityThresholds,
 ) -> Result<Inspection, StoreError> {
     let flights: Vec<&Flight> = site_flights
         .iter()
@@ -168,18 +199,21 @@ pub async fn assess(
         by_capture_validity: all_of(CaptureValidity::ALL.iter().map(|v| v.name())),
         ..Default::default()
     };
-    for (class, coa, evidence, capture, n) in store
-        .inspection_defects(site_id, &row.inspection_id)
+    for s in store
+        .inspection_sightings(site_id, std::slice::from_ref(&row.inspection_id))
         .await?
     {
-        defects.total += n;
-        *defects.by_class.entry(class).or_default() += n;
+        defects.total += 1;
         *defects
             .by_severity
-            .entry(crate::store::severity_name(coa).to_string())
-            .or_default() += n;
-        *defects.by_evidence.entry(evidence).or_default() += n;
-        *defects.by_capture_validity.entry(capture).or_default() += n;
+            .entry(graded(&s, thresholds).severity().to_string())
+            .or_default() += 1;
+        *defects.by_class.entry(s.class).or_default() += 1;
+        *defects.by_evidence.entry(s.evidence_state).or_default() += 1;
+        *defects
+            .by_capture_validity
+            .entry(s.capture_validity)
+            .or_default() += 1;
     }
     Ok(Inspection {
         inspection_id: row.inspection_id.clone(),
@@ -380,4 +414,328 @@ pub fn comparison_csv(c: &Comparison) -> String {
         out.push_str("\r\n");
     }
     out
+}
+
+/// Why an inspection's report could not be made.
+#[derive(Debug, thiserror::Error)]
+pub enum ReportFailed {
+    /// The store failed, or the site or inspection does not exist.
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    /// The map could not be drawn.
+    #[error("drawing the map: {0}")]
+    Map(String),
+    /// The PDF could not be written.
+    #[error(transparent)]
+    Pdf(#[from] pvfleet_report::ReportError),
+}
+
+fn range_text(lo: Option<f64>, hi: Option<f64>, unit: &str) -> Option<String> {
+    match (lo, hi) {
+        (Some(a), Some(b)) if (a - b).abs() < 1e-9 => Some(format!("{a:.0} {unit}")),
+        (Some(a), Some(b)) => Some(format!("{a:.0}–{b:.0} {unit}")),
+        (Some(a), None) | (None, Some(a)) => Some(format!("{a:.0} {unit}")),
+        (None, None) => None,
+    }
+}
+
+/// The inspection report of `inspection_id` as a PDF (docs/INSPECTIONS.md): cover with the
+/// site, period, conditions and validity; the summary by class and CoA with affected kW;
+/// the map of the defects its flights saw; every CoA 2–3 one of them; the comparison with
+/// the inspection before it.
+pub async fn report_pdf(
+    state: &crate::state::AppState,
+    site_id: &str,
+    inspection_id: &str,
+) -> Result<pvfleet_report::Pdf, ReportFailed> {
+    use pvfleet_core::taxonomy::ClassOfAbnormality;
+    use pvfleet_report::{DefectRow, InspectionReport, SummaryRow};
+    let store = &state.store;
+    let Some(site) = store.site_detail(site_id).await? else {
+        return Err(StoreError::NotFound(format!("site {site_id} does not exist")).into());
+    };
+    let rows = store.inspections(site_id).await?;
+    let Some(row) = rows.iter().find(|r| r.inspection_id == inspection_id) else {
+        return Err(StoreError::NotFound(format!(
+            "site {site_id} has no inspection {inspection_id:?}"
+        ))
+        .into());
+    };
+    let flights = store.flights(site_id, None).await?;
+    let modules = module_centres(store, site_id).await?;
+    let thresholds = pvfleet_core::taxonomy::SeverityThresholds {
+        coa2_delta_t_k: site.settings.coa2_delta_t_k,
+        coa3_delta_t_k: site.settings.coa3_delta_t_k,
+    };
+    let insp = assess(store, site_id, row, &flights, &modules, &thresholds).await?;
+    let mine: Vec<&Flight> = flights
+        .iter()
+        .filter(|f| f.inspection_id.as_deref() == Some(inspection_id))
+        .collect();
+
+    let day = |t: DateTime<Utc>| t.format("%Y-%m-%d %H:%M UTC").to_string();
+    let mut facts = vec![
+        (
+            "Period".to_string(),
+            insp.period
+                .as_ref()
+                .map(|p| format!("{} – {}", day(p.start), day(p.end)))
+                .unwrap_or_else(|| "no flights yet".into()),
+        ),
+        (
+            "Flights".to_string(),
+            format!(
+                "{} by {} UAV{} ({} reports, {} detections)",
+                insp.flights,
+                insp.uavs,
+                if insp.uavs == 1 { "" } else { "s" },
+                insp.reports,
+                insp.detections
+            ),
+        ),
+        (
+            "Coverage".to_string(),
+            match &insp.coverage {
+                Some(c) if c.polygons > 0 => format!(
+                    "{} of {} modules imaged ({:.1} %)",
+                    c.modules_imaged,
+                    c.modules,
+                    c.share * 100.0
+                ),
+                Some(c) => format!("{} modules; the reports stated no coverage", c.modules),
+                None => "no module layout".into(),
+            },
+        ),
+        (
+            "Defects seen".to_string(),
+            format!(
+                "{} ({} none, {} thermal, {} safety)",
+                insp.defects.total,
+                insp.defects.by_severity["none"],
+                insp.defects.by_severity["thermal"],
+                insp.defects.by_severity["safety"]
+            ),
+        ),
+    ];
+    facts.push((
+        "Severity thresholds".to_string(),
+        format!(
+            "CoA 2 from ΔT {} K, CoA 3 from {} K; modules {} W",
+            site.settings.coa2_delta_t_k,
+            site.settings.coa3_delta_t_k,
+            site.settings.module_power_w
+        ),
+    ));
+
+    // Conditions over its flights, and why it is not valid.
+    let eff: Vec<pvfleet_core::validity::ConditionsRange> = mine
+        .iter()
+        .filter_map(|f| f.conditions.as_ref())
+        .filter_map(|c| serde_json::from_value(c.effective.clone()).ok())
+        .collect();
+    let all = eff.iter().fold(
+        pvfleet_core::validity::ConditionsRange::default(),
+        |a, b| a.union(b),
+    );
+    let mut conditions = Vec::new();
+    for (label, text) in [
+        (
+            "Irradiance (module plane)",
+            range_text(all.irradiance_min_w_m2, all.irradiance_max_w_m2, "W/m²"),
+        ),
+        (
+            "Air temperature",
+            range_text(all.ambient_min_c, all.ambient_max_c, "°C"),
+        ),
+        (
+            "Wind, highest",
+            all.wind_max_m_s.map(|w| format!("{w:.1} m/s")),
+        ),
+        (
+            "Cloud cover, highest",
+            all.cloud_max_okta.map(|o| format!("{o} okta")),
+        ),
+        (
+            "Module temperature, highest",
+            all.module_temp_max_c.map(|t| format!("{t:.0} °C")),
+        ),
+    ] {
+        conditions.push((
+            label.to_string(),
+            text.unwrap_or_else(|| "not measured".into()),
+        ));
+    }
+    conditions.push((
+        "Flights by validity".to_string(),
+        insp.flights_by_validity
+            .iter()
+            .map(|(k, n)| format!("{n} {k}"))
+            .collect::<Vec<_>>()
+            .join(", "),
+    ));
+    let mut reasons: Vec<String> = mine
+        .iter()
+        .flat_map(|f| {
+            f.validity_reasons
+                .iter()
+                .map(move |r| format!("{} / {}: {r}", f.uav, f.flight_id))
+        })
+        .collect();
+    reasons.truncate(12);
+
+    // The summary by class and CoA, with affected kW.
+    // Each defect as this inspection saw it (its own ΔT and CoA).
+    let seen = store
+        .inspection_sightings(site_id, &[inspection_id.to_string()])
+        .await?;
+    let mut by_class: BTreeMap<String, SummaryRow> = BTreeMap::new();
+    for s in &seen {
+        let r = by_class
+            .entry(s.class.clone())
+            .or_insert_with(|| SummaryRow {
+                class: s.class.clone(),
+                by_coa: [0; 3],
+                affected_kw: 0.0,
+            });
+        r.by_coa[(graded(s, &thresholds).number().clamp(1, 3) - 1) as usize] += 1;
+        r.affected_kw += s.power_loss_fraction * site.settings.module_power_w / 1000.0;
+    }
+    let as_seen: BTreeMap<&str, &crate::store::InspectionSighting> =
+        seen.iter().map(|s| (s.defect_id.as_str(), s)).collect();
+
+    // The map and the CoA 2–3 defects of its flights.
+    let q = crate::store::DefectQuery {
+        inspection: Some(inspection_id.to_string()),
+        // Every one (the default query is a page of the list).
+        limit: None,
+        ..Default::default()
+    };
+    let map_svg = Some(crate::api::map::svg_document(state, site_id, q.clone()).await?);
+    // Transient ones (looked at again and never re-seen: glare, shadows) are left out of
+    // the crew's table; the summary above counts them. CoA and ΔT are this inspection's.
+    let worst = crate::store::DefectQuery {
+        evidence: vec![
+            EvidenceState::Confirmed,
+            EvidenceState::Probable,
+            EvidenceState::Unconfirmed,
+        ],
+        sort: crate::store::SortKey::Severity,
+        desc: true,
+        ..q
+    };
+    let (tx, mut rx) = tokio::sync::mpsc::channel(1024);
+    let read = store.stream_defects(site_id, &worst, tx);
+    let collect = async {
+        let mut out = Vec::new();
+        while let Some(d) = rx.recv().await {
+            let Some(s) = as_seen.get(d.id.as_str()) else {
+                continue;
+            };
+            let coa = graded(s, &thresholds);
+            if coa == ClassOfAbnormality::NoAbnormality {
+                continue;
+            }
+            let attr = |k: &str| match d.attributes.get(k) {
+                Some(serde_json::Value::String(s)) => s.clone(),
+                Some(serde_json::Value::Null) | None => String::new(),
+                Some(v) => v.to_string(),
+            };
+            let inv_string = [attr("inverter"), attr("string")]
+                .into_iter()
+                .filter(|s| !s.is_empty())
+                .collect::<Vec<_>>()
+                .join(" / ");
+            out.push(DefectRow {
+                id: d.id.clone(),
+                module: attr("module_id"),
+                inverter_string: inv_string,
+                class: d.class.name().to_string(),
+                delta_t: s.delta_t_k.map(|t| format!("{t:.1}")).unwrap_or_default(),
+                coa: coa.number(),
+                evidence: attr("evidence_state"),
+                link: d
+                    .media
+                    .as_ref()
+                    .and_then(|m| m.rgb.clone())
+                    .unwrap_or_default(),
+            });
+        }
+        out
+    };
+    let (read, mut defects) = tokio::join!(read, collect);
+    read?;
+    // Worst first by this inspection's grade, then hottest.
+    defects.sort_by(|a, b| {
+        b.coa.cmp(&a.coa).then(
+            b.delta_t
+                .parse::<f64>()
+                .unwrap_or(f64::MIN)
+                .total_cmp(&a.delta_t.parse::<f64>().unwrap_or(f64::MIN)),
+        )
+    });
+
+    // The inspection before it (by its period's start), compared.
+    let mut earlier: Vec<(DateTime<Utc>, &InspectionRow)> = Vec::new();
+    for r in rows.iter().filter(|r| r.inspection_id != inspection_id) {
+        let start = flights
+            .iter()
+            .filter(|f| f.inspection_id.as_deref() == Some(r.inspection_id.as_str()))
+            .map(|f| f.first_report_at)
+            .min();
+        if let (Some(s), Some(p)) = (start, &insp.period) {
+            if s < p.start {
+                earlier.push((s, r));
+            }
+        }
+    }
+    earlier.sort_by_key(|e| e.0);
+    let comparison = match earlier.last() {
+        Some((_, prev)) => {
+            let c = compare(
+                store,
+                site_id,
+                &prev.inspection_id,
+                inspection_id,
+                pvfleet_core::compare::DEFAULT_STEP_K,
+            )
+            .await?;
+            Some((
+                format!("{} ({})", prev.name, prev.inspection_id),
+                pvfleet_core::compare::Change::ALL
+                    .iter()
+                    .map(|ch| (ch.name().replace('_', " "), c.counts[ch.name()]))
+                    .collect(),
+            ))
+        }
+        None => None,
+    };
+
+    let report = InspectionReport {
+        site: format!("{} ({})", site.name, site_id),
+        inspection: format!("Inspection {} ({})", insp.name, insp.inspection_id),
+        facts,
+        validity: (insp.validity.to_string(), reasons),
+        conditions,
+        summary: by_class.into_values().collect(),
+        map_svg,
+        defects_note: {
+            let transient = insp
+                .defects
+                .by_evidence
+                .get("transient")
+                .copied()
+                .unwrap_or(0);
+            format!("Left out: {transient} transient defects (looked at again, never re-seen: glare, shadows).")
+        },
+        defects,
+        comparison,
+        footer: format!(
+            "pvfleet {} · {} · {} · made {}",
+            env!("CARGO_PKG_VERSION"),
+            site_id,
+            inspection_id,
+            day(Utc::now())
+        ),
+    };
+    Ok(pvfleet_report::render(&report)?)
 }

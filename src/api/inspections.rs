@@ -86,7 +86,8 @@ async fn detail(state: &AppState, site_id: &str, id: &str) -> Result<InspectionD
     };
     let flights = state.store.flights(site_id, None).await?;
     let modules = module_centres(&state.store, site_id).await?;
-    let inspection = assess(&state.store, site_id, row, &flights, &modules).await?;
+    let thresholds = crate::inspection::thresholds_of(&state.store, site_id).await?;
+    let inspection = assess(&state.store, site_id, row, &flights, &modules, &thresholds).await?;
     let flights = flights
         .into_iter()
         .filter(|f| f.inspection_id.as_deref() == Some(id))
@@ -130,9 +131,11 @@ pub async fn list_inspections(
     } else {
         module_centres(&state.store, &site_id).await?
     };
+    let thresholds = crate::inspection::thresholds_of(&state.store, &site_id).await?;
     let mut inspections = Vec::with_capacity(rows.len());
     for row in &rows {
-        inspections.push(assess(&state.store, &site_id, row, &flights, &modules).await?);
+        inspections
+            .push(assess(&state.store, &site_id, row, &flights, &modules, &thresholds).await?);
     }
     Ok(Json(InspectionList {
         site_id,
@@ -366,4 +369,57 @@ pub async fn compare_inspections(
             .into_response());
     }
     Ok(Json(c).into_response())
+}
+
+/// `GET /api/v1/sites/{site_id}/inspections/{inspection_id}/report.pdf`.
+#[utoipa::path(
+    get,
+    path = "/api/v1/sites/{site_id}/inspections/{inspection_id}/report.pdf",
+    tag = "inspections",
+    summary = "The inspection's report as PDF: cover, conditions and validity, summary by class and CoA, map, CoA 2-3 defects, comparison",
+    params(("site_id" = String, Path, description = "The site"), ("inspection_id" = String, Path, description = "The inspection")),
+    responses(
+        (status = 200, description = "The report", body = String, content_type = "application/pdf"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::schema::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
+pub async fn report_pdf(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Path((site_id, inspection_id)): Path<(String, String)>,
+    RawQuery(raw): RawQuery,
+) -> Result<Response, ApiError> {
+    let p = principal(&state, &headers).await?;
+    Reader::Dashboard.check(&p, &site_id)?;
+    only_params(raw.as_deref(), &[])?;
+    require_site(&state, &site_id).await?;
+    let pdf = crate::inspection::report_pdf(&state, &site_id, &inspection_id).await?;
+    let name: String = format!("{site_id}-{inspection_id}.pdf")
+        .chars()
+        .map(|ch| {
+            if ch.is_ascii_alphanumeric() || "-_.".contains(ch) {
+                ch
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    Ok((
+        [
+            (
+                axum::http::header::CONTENT_TYPE,
+                "application/pdf".to_string(),
+            ),
+            (
+                axum::http::header::CONTENT_DISPOSITION,
+                format!("inline; filename=\"{name}\""),
+            ),
+        ],
+        pdf.bytes,
+    )
+        .into_response())
 }

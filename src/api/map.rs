@@ -71,6 +71,35 @@ async fn produce(
     send(rest, &tx).await
 }
 
+/// The map of the defects `q` selects over the site's whole extent, as one SVG document
+/// (the inspection report embeds it).
+pub async fn svg_document(
+    state: &AppState,
+    site_id: &str,
+    mut q: crate::store::DefectQuery,
+) -> Result<String, crate::inspection::ReportFailed> {
+    use crate::inspection::ReportFailed;
+    let bounds = state.store.site_extent(site_id).await?;
+    q.sort = SortKey::Severity;
+    q.desc = false;
+    let (tx, mut rx) = tokio::sync::mpsc::channel(ROWS_IN_FLIGHT);
+    let made = produce(state.clone(), site_id.to_string(), q, true, bounds, tx);
+    let collect = async {
+        let mut out = Vec::new();
+        while let Some(chunk) = rx.recv().await {
+            match chunk {
+                Ok(b) => out.extend_from_slice(&b),
+                Err(e) => return Err(e),
+            }
+        }
+        Ok(out)
+    };
+    let (made, bytes) = tokio::join!(made, collect);
+    made.map_err(|e| ReportFailed::Map(format!("{e:?}")))?;
+    let bytes = bytes.map_err(|e| ReportFailed::Map(e.to_string()))?;
+    String::from_utf8(bytes).map_err(|e| ReportFailed::Map(format!("not UTF-8: {e}")))
+}
+
 /// `GET /api/v1/sites/{site_id}/map.svg`.
 #[utoipa::path(
     get,

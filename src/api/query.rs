@@ -215,9 +215,10 @@ pub fn parse_query(raw: Option<&str>, paged: bool) -> Result<DefectQuery, Reject
                     _ => q.tables.extend(values),
                 }
             }
+            "inspection" if !v.is_empty() => q.inspection = Some(v.clone()),
             "flight" if !v.is_empty() => q.flight = Some(v.clone()),
             "uav" if !v.is_empty() => q.uav = Some(v.clone()),
-            "flight" | "uav" => push(
+            "flight" | "uav" | "inspection" => push(
                 &mut problems,
                 name,
                 ProblemKind::OutOfRange,
@@ -324,7 +325,7 @@ pub fn describe(q: &DefectQuery) -> Value {
         "status": q.statuses, "evidence": q.evidence.iter().map(|e| e.name()).collect::<Vec<_>>(),
         "capture_validity": q.capture.iter().map(|v| v.name()).collect::<Vec<_>>(),
         "inverter": q.inverters, "combiner": q.combiners, "string": q.strings, "table": q.tables,
-        "min_conf": q.min_conf, "flight": q.flight, "uav": q.uav,
+        "min_conf": q.min_conf, "flight": q.flight, "uav": q.uav, "inspection": q.inspection,
     })
 }
 

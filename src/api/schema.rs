@@ -256,7 +256,7 @@ pub struct ReclusterRequest {
 
 /// The query parameters of the list and of the exports (which take no cursor or limit by
 /// default: they stream everything that matches).
-pub const FILTER_PARAMS: [FilterParam; 17] = [
+pub const FILTER_PARAMS: [FilterParam; 18] = [
     FilterParam::text("bbox", "min_lon,min_lat,max_lon,max_lat"),
     FilterParam::text("class", "Canonical classes, comma-separated"),
     FilterParam::text(
@@ -289,6 +289,7 @@ pub const FILTER_PARAMS: [FilterParam; 17] = [
     FilterParam::text("string", "On modules of these strings, comma-separated"),
     FilterParam::text("table", "On modules of these tables, comma-separated"),
     FilterParam::text("flight", "Seen on this flight"),
+    FilterParam::text("inspection", "Seen by a flight of this inspection"),
     FilterParam::text("uav", "Seen by this UAV"),
 ];
 

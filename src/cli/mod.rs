@@ -60,6 +60,21 @@ pub enum Command {
     Soak(pvfleet::tools::soak::SoakArgs),
     /// Apply the database migrations and check PostGIS, then exit.
     Migrate(DbArgs),
+    /// Write an inspection's report as PDF (cover, conditions and validity, summary by
+    /// class and CoA, map, CoA 2–3 defects, comparison with the previous inspection).
+    Report {
+        #[command(flatten)]
+        db: DbArgs,
+        /// The site.
+        #[arg(long)]
+        site: String,
+        /// The inspection.
+        #[arg(long)]
+        inspection: String,
+        /// Where to write the PDF.
+        #[arg(long, value_name = "FILE.pdf")]
+        out: PathBuf,
+    },
     /// Re-run a site's consolidation (after a settings change) and print what changed.
     Recluster {
         #[command(flatten)]
@@ -162,6 +177,23 @@ pub async fn run(command: Command) -> Result<()> {
         }
         Command::Healthcheck { url, ca_file } => serve::healthcheck(url, ca_file).await,
         Command::Migrate(db) => admin::migrate(db).await,
+        Command::Report {
+            db,
+            site,
+            inspection,
+            out,
+        } => {
+            let state = open_state(&db).await?;
+            let pdf = pvfleet::inspection::report_pdf(&state, &site, &inspection).await?;
+            std::fs::write(&out, &pdf.bytes)
+                .map_err(|e| anyhow::anyhow!("while writing {}: {e}", out.display()))?;
+            println!(
+                "{}: the report of inspection {inspection} of site {site}, {} pages",
+                out.display(),
+                pdf.pages
+            );
+            Ok(())
+        }
         Command::Recluster {
             db,
             site,

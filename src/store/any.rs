@@ -278,13 +278,6 @@ impl Store for AnyStore {
     async fn inspections(&self, site_id: &str) -> Result<Vec<InspectionRow>, StoreError> {
         each!(self, s => s.inspections(site_id).await)
     }
-    async fn inspection_defects(
-        &self,
-        site_id: &str,
-        inspection_id: &str,
-    ) -> Result<Vec<InspectionDefectCount>, StoreError> {
-        each!(self, s => s.inspection_defects(site_id, inspection_id).await)
-    }
     async fn inspection_sightings(
         &self,
         site_id: &str,

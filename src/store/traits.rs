@@ -146,13 +146,6 @@ pub trait Store: Clone + Send + Sync + 'static {
     async fn flights(&self, site_id: &str, uav: Option<&str>) -> Result<Vec<Flight>, StoreError>;
     /// A site's inspections, oldest first.
     async fn inspections(&self, site_id: &str) -> Result<Vec<InspectionRow>, StoreError>;
-    /// Live defects seen in an inspection's flights, counted by class, CoA, evidence state
-    /// and capture validity.
-    async fn inspection_defects(
-        &self,
-        site_id: &str,
-        inspection_id: &str,
-    ) -> Result<Vec<InspectionDefectCount>, StoreError>;
     /// The live defects these inspections' flights saw, per defect and inspection, in
     /// defect order.
     async fn inspection_sightings(

@@ -441,6 +441,8 @@ pub struct DefectQuery {
     pub strings: Vec<String>,
     /// On modules of these tables.
     pub tables: Vec<String>,
+    /// Seen by a flight of this inspection.
+    pub inspection: Option<String>,
     /// Lowest `conf_max`.
     pub min_conf: Option<f64>,
     /// First seen at or after.
@@ -878,6 +880,7 @@ impl Default for DefectQuery {
             combiners: vec![],
             strings: vec![],
             tables: vec![],
+            inspection: None,
             min_conf: None,
             first_seen_after: None,
             first_seen_before: None,
@@ -1449,10 +1452,6 @@ pub struct InspectionRow {
     pub created_by: String,
 }
 
-/// Live defects seen in an inspection's flights, counted by `(class, CoA, evidence state,
-/// capture validity)`.
-pub type InspectionDefectCount = (String, i16, String, String, i64);
-
 /// A live defect as one inspection's flights saw it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct InspectionSighting {
@@ -1468,6 +1467,12 @@ pub struct InspectionSighting {
     pub delta_t_k: Option<f64>,
     /// Its sightings in that inspection.
     pub sightings: i64,
+    /// Its evidence state now.
+    pub evidence_state: String,
+    /// Its capture validity now.
+    pub capture_validity: String,
+    /// The share of a module's power its class costs.
+    pub power_loss_fraction: f64,
 }
 
 /// What grouping flights into an inspection did.

@@ -554,10 +554,12 @@ pub async fn simulate(args: &SimulateArgs) -> anyhow::Result<SimulationSummary> 
         let t0 = start
             + chrono::Duration::weeks(week as i64)
             + chrono::Duration::minutes(70 * (k % fleet.uavs) as i64);
+        // Each week's flights are one survey of the plant: one inspection.
         let rs = reports(
             site,
             uav,
             &format!("{uav}-w{}", week + 1),
+            Some(&format!("week-{}", week + 1)),
             t0,
             &f,
             &merged,

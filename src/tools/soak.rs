@@ -280,10 +280,19 @@ fn fleet_reports(site: &str, uavs: &[String]) -> Vec<Vec<Value>> {
                 DbscanParams::default(),
                 Some(f.frame_sigma_m),
             );
-            reports(site, uav, &format!("{uav}-soak"), start, &f, &merged, 50)
-                .iter()
-                .filter_map(|r| serde_json::from_str(r).ok())
-                .collect()
+            reports(
+                site,
+                uav,
+                &format!("{uav}-soak"),
+                None,
+                start,
+                &f,
+                &merged,
+                50,
+            )
+            .iter()
+            .filter_map(|r| serde_json::from_str(r).ok())
+            .collect()
         })
         .collect()
 }

@@ -397,3 +397,112 @@ async fn comparison_behaves(b: Backend) {
     assert_eq!(s, 404);
     app.stop().await;
 }
+
+on_both!(
+    an_inspection_reports_as_pdf_with_the_apis_counts,
+    pdf_behaves
+);
+
+/// The text of a PDF (poppler's pdftotext), white space collapsed.
+fn pdf_text(pdf: &[u8]) -> String {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("r.pdf");
+    std::fs::write(&path, pdf).unwrap();
+    let out = std::process::Command::new("pdftotext")
+        .arg("-layout")
+        .arg(&path)
+        .arg("-")
+        .output()
+        .unwrap_or_else(|e| {
+            panic!("pdftotext (Debian poppler-utils) is needed; scripts/test installs it: {e}")
+        });
+    assert!(
+        out.status.success(),
+        "pdftotext: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout)
+        .split_whitespace()
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+async fn pdf_behaves(b: Backend) {
+    let app = spawn_app_on(b, None, "", None).await;
+    let mut y1 = survey(
+        "y1",
+        "F1",
+        "2025",
+        &[(0.0, 12.0), (10.0, 45.0), (20.0, 5.0)],
+        &[(-5.0, 30.0)],
+    );
+    y1["conditions"] = json!({"irradiance_poa_w_m2": 650.0, "wind_m_s": 2.0});
+    assert_eq!(app.post_report(&app.ingest_u1, &y1).await.0, 201);
+    let mut y2 = survey(
+        "y2",
+        "F2",
+        "2026",
+        &[(0.0, 18.0), (10.0, 46.0)],
+        &[(-5.0, 30.0)],
+    );
+    y2["conditions"] = json!({"irradiance_poa_w_m2": 880.0});
+    y2["ts_utc"] = json!("2026-09-30T10:12:33Z");
+    assert_eq!(app.post_report(&app.ingest_u1, &y2).await.0, 201);
+
+    let r = app
+        .http
+        .get(app.url("/api/v1/sites/S1/inspections/2026/report.pdf"))
+        .bearer_auth(&app.admin)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.headers()["content-type"], "application/pdf");
+    let pdf = r.bytes().await.unwrap();
+    assert!(pdf.starts_with(b"%PDF-"));
+    let text = pdf_text(&pdf);
+    let api = inspection(&app, "2026").await;
+    let i = &api["inspection"];
+    for want in [
+        "Thermographic inspection report".to_string(),
+        "Plant one (S1)".to_string(),
+        "Inspection 2026 (2026)".to_string(),
+        format!("Defects seen {} (", i["defects"]["total"]),
+        format!("Validity: {}", i["validity"]),
+        "Irradiance (module plane) 880 W/m²".to_string(),
+        "Compared with the previous inspection: 2025 (2025)".to_string(),
+        // ΔT at 1000 W/m²: 18.5 → 20.5 K persists, 69.2 → 52.3 K improved.
+        "worsened 0".to_string(),
+        "improved 1".to_string(),
+        "persisting 1".to_string(),
+        "resolved 1".to_string(),
+        "Map of the defects by CoA".to_string(),
+        "Defects of CoA 2 and 3 (2 listed, worst first)".to_string(),
+    ] {
+        let want = want.replace('"', "");
+        assert!(text.contains(&want), "{want:?} not in the PDF: {text}");
+    }
+    // The summary's total row is the API's count by severity.
+    let s = &i["defects"]["by_severity"];
+    let total_row = format!(
+        "all classes {} {} {} {}",
+        s["none"], s["thermal"], s["safety"], i["defects"]["total"]
+    );
+    assert!(text.contains(&total_row), "{total_row:?} not in: {text}");
+    // The first inspection has nothing before it; an unknown one is 404.
+    let r = app
+        .http
+        .get(app.url("/api/v1/sites/S1/inspections/2025/report.pdf"))
+        .bearer_auth(&app.admin)
+        .send()
+        .await
+        .unwrap();
+    let first = pdf_text(&r.bytes().await.unwrap());
+    assert!(!first.contains("Compared with the previous"), "{first}");
+    assert!(first.contains("Validity: marginal"), "{first}");
+    let (s, _) = app
+        .get("/api/v1/sites/S1/inspections/nope/report.pdf", &app.admin)
+        .await;
+    assert_eq!(s, 404);
+    app.stop().await;
+}

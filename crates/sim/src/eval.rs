@@ -617,6 +617,7 @@ pub fn run(cfg: &EvalConfig, progress: &mut dyn FnMut(&str)) -> EvalOutput {
             "SIM-5MW",
             &uav,
             &format!("{uav}-w{}", k / cfg.uavs + 1),
+            None,
             start,
             &f.flight,
             &f.merged,

@@ -708,6 +708,7 @@ pub fn reports(
     site: &str,
     uav: &str,
     flight_id: &str,
+    inspection: Option<&str>,
     start: chrono::DateTime<chrono::Utc>,
     flight: &Flight,
     merged: &[MergedDetection],
@@ -766,10 +767,13 @@ pub fn reports(
                 + chrono::Duration::milliseconds(
                     (chunk.last().map_or(0.0, |m| m.t_s) * 1000.0) as i64,
                 );
-            json!({"report_id": format!("{flight_id}-{k:03}"), "site_id": site, "uav": uav,
+            let mut r = json!({"report_id": format!("{flight_id}-{k:03}"), "site_id": site, "uav": uav,
                    "flight_id": flight_id, "ts_utc": ts.to_rfc3339_opts(chrono::SecondsFormat::Secs, true),
-                   "ref_temp_C": REFERENCE_TEMP_C, "detections": dets, "coverage_wgs84": coverage})
-            .to_string()
+                   "ref_temp_C": REFERENCE_TEMP_C, "detections": dets, "coverage_wgs84": coverage});
+            if let Some(i) = inspection {
+                r["inspection_id"] = json!(i);
+            }
+            r.to_string()
         })
         .collect()
 }
@@ -900,7 +904,16 @@ mod tests {
         let start = chrono::DateTime::parse_from_rfc3339("2026-06-01T09:00:00Z")
             .unwrap()
             .to_utc();
-        let rs = reports("SIM", "M300-01", "M300-01-w1", start, &fl, &merged, 40);
+        let rs = reports(
+            "SIM",
+            "M300-01",
+            "M300-01-w1",
+            None,
+            start,
+            &fl,
+            &merged,
+            40,
+        );
         let mut n = 0;
         let mut coverage = Vec::new();
         for r in &rs {

@@ -164,6 +164,18 @@ fn build(site_id: &str, q: &DefectQuery, select: &str) -> QueryBuilder<Postgres>
             b.push(format!(" AND {col} {op} ")).push_bind(t);
         }
     }
+    if let Some(i) = &q.inspection {
+        b.push(
+            " AND d.defect_id IN (SELECT o.defect_id FROM flights f
+              JOIN reports r ON r.site_id = f.site_id AND r.uav_id = f.uav_id AND r.flight_id = f.flight_id
+              JOIN observations o ON o.site_id = r.site_id AND o.uav_id = r.uav_id AND o.report_id = r.report_id
+              WHERE f.site_id = ",
+        )
+        .push_bind(site_id)
+        .push(" AND f.inspection_id = ")
+        .push_bind(i.as_str())
+        .push(")");
+    }
     if let Some(f) = &q.flight {
         // Through the flight's reports: no index on observations.flight_id to pay at ingest.
         b.push(

@@ -564,31 +564,6 @@ pub(super) async fn inspections(
     .collect())
 }
 
-/// The live defects an inspection's flights saw, counted.
-pub(super) async fn inspection_defects(
-    pool: &PgPool,
-    site_id: &str,
-    inspection_id: &str,
-) -> Result<Vec<InspectionDefectCount>, StoreError> {
-    Ok(sqlx::query(
-        "SELECT d.class, d.coa, d.evidence_state, d.capture_validity, count(*) FROM defects d
-         WHERE d.site_id = $1 AND d.merged_into IS NULL AND d.defect_id IN (
-            SELECT o.defect_id FROM flights f
-            JOIN reports r ON r.site_id = f.site_id AND r.uav_id = f.uav_id AND r.flight_id = f.flight_id
-            JOIN observations o ON o.site_id = r.site_id AND o.uav_id = r.uav_id AND o.report_id = r.report_id
-            WHERE f.site_id = $1 AND f.inspection_id = $2)
-         GROUP BY 1, 2, 3, 4 ORDER BY 1, 2, 3, 4",
-    )
-    .bind(site_id)
-    .bind(inspection_id)
-    .fetch_all(pool)
-    .await
-    .doing("counting an inspection's defects")?
-    .iter()
-    .map(|r| (r.get(0), r.get(1), r.get(2), r.get(3), r.get(4)))
-    .collect())
-}
-
 /// The coverage polygons of an inspection's reports.
 pub(super) async fn inspection_coverage(
     pool: &PgPool,
@@ -691,7 +666,7 @@ pub(super) async fn inspection_sightings(
 ) -> Result<Vec<InspectionSighting>, StoreError> {
     Ok(sqlx::query(
         "SELECT d.defect_id, d.class, ST_Y(d.centroid::geometry), ST_X(d.centroid::geometry),
-                x.inspection_id, x.dt, x.n
+                x.inspection_id, x.dt, x.n, d.evidence_state, d.capture_validity, d.power_loss_fraction
          FROM (SELECT o.defect_id, f.inspection_id, max(o.delta_t_k) AS dt, count(*) AS n
                FROM flights f
                JOIN reports r ON r.site_id = f.site_id AND r.uav_id = f.uav_id AND r.flight_id = f.flight_id
@@ -714,6 +689,9 @@ pub(super) async fn inspection_sightings(
         inspection_id: r.get(4),
         delta_t_k: r.get(5),
         sightings: r.get(6),
+        evidence_state: r.get(7),
+        capture_validity: r.get(8),
+        power_loss_fraction: r.get(9),
     })
     .collect())
 }

@@ -353,14 +353,6 @@ impl Store for SqliteStore {
         sites::inspections(self, site_id).await
     }
 
-    async fn inspection_defects(
-        &self,
-        site_id: &str,
-        inspection_id: &str,
-    ) -> Result<Vec<InspectionDefectCount>, StoreError> {
-        sites::inspection_defects(self, site_id, inspection_id).await
-    }
-
     async fn inspection_sightings(
         &self,
         site_id: &str,

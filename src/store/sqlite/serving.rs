@@ -210,6 +210,18 @@ fn build_select(site_id: &str, q: &DefectQuery, columns: &str) -> QueryBuilder<S
             b.push(format!(" AND {col} {op} ")).push_bind(us(t));
         }
     }
+    if let Some(i) = &q.inspection {
+        b.push(
+            " AND d.defect_id IN (SELECT o.defect_id FROM flights f
+              CROSS JOIN reports r ON r.site_id = f.site_id AND r.uav_id = f.uav_id AND r.flight_id = f.flight_id
+              CROSS JOIN observations o ON o.site_id = r.site_id AND o.uav_id = r.uav_id AND o.report_id = r.report_id
+              WHERE f.site_id = ",
+        )
+        .push_bind(site_id.to_string())
+        .push(" AND f.inspection_id = ")
+        .push_bind(i.clone())
+        .push(")");
+    }
     if let Some(f) = &q.flight {
         b.push(
             " AND d.defect_id IN (SELECT o.defect_id FROM reports r JOIN observations o

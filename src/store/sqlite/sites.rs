@@ -580,38 +580,6 @@ pub(super) async fn inspections(
     .collect())
 }
 
-pub(super) async fn inspection_defects(
-    store: &SqliteStore,
-    site_id: &str,
-    inspection_id: &str,
-) -> Result<Vec<InspectionDefectCount>, StoreError> {
-    Ok(sqlx::query(
-        "SELECT d.class, d.coa, d.evidence_state, d.capture_validity, count(*) FROM defects d
-         WHERE d.site_id = ?1 AND d.merged_into IS NULL AND d.defect_id IN (
-            SELECT o.defect_id FROM flights f
-            CROSS JOIN reports r ON r.site_id = f.site_id AND r.uav_id = f.uav_id AND r.flight_id = f.flight_id
-            CROSS JOIN observations o ON o.site_id = r.site_id AND o.uav_id = r.uav_id AND o.report_id = r.report_id
-            WHERE f.site_id = ?1 AND f.inspection_id = ?2)
-         GROUP BY 1, 2, 3, 4 ORDER BY 1, 2, 3, 4",
-    )
-    .bind(site_id)
-    .bind(inspection_id)
-    .fetch_all(&store.pool)
-    .await
-    .doing("counting an inspection's defects")?
-    .iter()
-    .map(|r| {
-        (
-            r.get(0),
-            r.get::<i64, _>(1) as i16,
-            r.get(2),
-            r.get(3),
-            r.get(4),
-        )
-    })
-    .collect())
-}
-
 pub(super) async fn inspection_coverage(
     store: &SqliteStore,
     site_id: &str,
@@ -713,7 +681,8 @@ pub(super) async fn inspection_sightings(
     inspection_ids: &[String],
 ) -> Result<Vec<InspectionSighting>, StoreError> {
     Ok(sqlx::query(
-        "SELECT d.defect_id, d.class, d.lat, d.lon, x.inspection_id, x.dt, x.n
+        "SELECT d.defect_id, d.class, d.lat, d.lon, x.inspection_id, x.dt, x.n, d.evidence_state,
+                d.capture_validity, d.power_loss_fraction
          FROM (SELECT o.defect_id, f.inspection_id, max(o.delta_t_k) AS dt, count(*) AS n
                FROM flights f
                CROSS JOIN reports r ON r.site_id = f.site_id AND r.uav_id = f.uav_id AND r.flight_id = f.flight_id
@@ -736,6 +705,9 @@ pub(super) async fn inspection_sightings(
         inspection_id: r.get(4),
         delta_t_k: r.get(5),
         sightings: r.get(6),
+        evidence_state: r.get(7),
+        capture_validity: r.get(8),
+        power_loss_fraction: r.get(9),
     })
     .collect())
 }
