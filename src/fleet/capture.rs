@@ -126,7 +126,7 @@ pub async fn fold_report(
     }
     tx.save_flight_conditions(site_id, &now, report.ts_utc)
         .await?;
-    Ok((now.validity != stored.validity).then(|| (now.uav_id, now.flight_id)))
+    Ok((now.validity != stored.validity).then_some((now.uav_id, now.flight_id)))
 }
 
 /// What posting a flight's conditions did.

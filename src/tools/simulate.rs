@@ -556,10 +556,12 @@ pub async fn simulate(args: &SimulateArgs) -> anyhow::Result<SimulationSummary> 
             + chrono::Duration::minutes(70 * (k % fleet.uavs) as i64);
         // Each week's flights are one survey of the plant: one inspection.
         let rs = reports(
-            site,
-            uav,
-            &format!("{uav}-w{}", week + 1),
-            Some(&format!("week-{}", week + 1)),
+            &pvfleet_sim::flight::FlightLabel {
+                site,
+                uav,
+                flight_id: &format!("{uav}-w{}", week + 1),
+                inspection: Some(&format!("week-{}", week + 1)),
+            },
             t0,
             &f,
             &merged,

@@ -281,10 +281,12 @@ fn fleet_reports(site: &str, uavs: &[String]) -> Vec<Vec<Value>> {
                 Some(f.frame_sigma_m),
             );
             reports(
-                site,
-                uav,
-                &format!("{uav}-soak"),
-                None,
+                &pvfleet_sim::flight::FlightLabel {
+                    site,
+                    uav,
+                    flight_id: &format!("{uav}-soak"),
+                    inspection: None,
+                },
                 start,
                 &f,
                 &merged,

@@ -106,14 +106,14 @@ async fn hierarchy_behaves(b: Backend) {
     assert_eq!(module_of(&app, &off).await, Value::Null);
 
     // Filters by each level.
-    assert_eq!(list_ids(&app, "inverter=INV-2").await, [on_m4.clone()]);
+    assert_eq!(list_ids(&app, "inverter=INV-2").await, [on_m4.as_str()]);
     let mut both = vec![on_m1.clone(), on_m4.clone()];
     both.sort();
     assert_eq!(list_ids(&app, "inverter=INV-1,INV-2").await, both);
-    assert_eq!(list_ids(&app, "table=T-1").await, [on_m1.clone()]);
+    assert_eq!(list_ids(&app, "table=T-1").await, [on_m1.as_str()]);
     assert_eq!(
         list_ids(&app, "string=5&combiner=CB-A").await,
-        [on_m4.clone()]
+        [on_m4.as_str()]
     );
     assert!(list_ids(&app, "inverter=INV-9").await.is_empty());
     let (s, body) = app

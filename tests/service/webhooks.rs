@@ -11,10 +11,14 @@ use std::time::Duration;
 
 on_both!(webhooks_deliver_signed_events_exactly_once, webhooks_behave);
 
+/// One request the receiver got: its body as JSON, its timestamp and signature headers,
+/// and its raw body.
+type Got = (Value, String, String, String);
+
 /// What the receiver got: each request's headers of interest and body.
 #[derive(Clone, Default)]
 struct Inbox {
-    got: Arc<Mutex<Vec<(Value, String, String, String)>>>,
+    got: Arc<Mutex<Vec<Got>>>,
     /// Answer this status to the next requests while > 0 (counts down), else 200.
     fail_next: Arc<Mutex<u32>>,
     /// Answer 503 to everything while set.
@@ -72,7 +76,7 @@ async fn subscribe(app: &TestApp, body: Value) -> (u16, Value) {
 }
 
 /// Waits until `ok` holds of the inbox (20 s at most).
-async fn until(inbox: &Inbox, what: &str, ok: impl Fn(&[(Value, String, String, String)]) -> bool) {
+async fn until(inbox: &Inbox, what: &str, ok: impl Fn(&[Got]) -> bool) {
     for _ in 0..400 {
         if ok(&inbox.got.lock().unwrap()) {
             return;

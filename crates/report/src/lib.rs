@@ -142,6 +142,12 @@ fn fit(s: &str, width: f32, size: f32) -> String {
     }
 }
 
+/// An RGB colour.
+type Rgb = (u8, u8, u8);
+
+/// A table row: its cells, and the colour of the square before it (if any).
+type Row = (Vec<String>, Option<Rgb>);
+
 /// A page being written, top-down: `y` is the next baseline from the top.
 struct Writer {
     pages: Vec<Vec<Op>>,
@@ -253,7 +259,7 @@ impl Writer {
 
     /// A table: column `(title, width)`s and rows of cells; a header row on every page it
     /// spans, light bands every other row, and `mark` a coloured square before a row.
-    fn table(&mut self, cols: &[(&str, f32)], rows: &[(Vec<String>, Option<(u8, u8, u8)>)]) {
+    fn table(&mut self, cols: &[(&str, f32)], rows: &[Row]) {
         let size = 7.5;
         let header = |w: &mut Writer| {
             w.room(30.0);
@@ -391,7 +397,7 @@ pub fn render(r: &InspectionReport) -> Result<Pdf, ReportError> {
 
     // The summary by class and CoA.
     w.heading("Summary by class and class of abnormality (CoA)");
-    let mut rows: Vec<(Vec<String>, Option<(u8, u8, u8)>)> = r
+    let mut rows: Vec<Row> = r
         .summary
         .iter()
         .map(|s| {

@@ -614,10 +614,12 @@ pub fn run(cfg: &EvalConfig, progress: &mut dyn FnMut(&str)) -> EvalOutput {
     for (k, f) in c.flights.iter().enumerate() {
         let uav = format!("M300-{:02}", k % cfg.uavs + 1);
         let rs = reports(
-            "SIM-5MW",
-            &uav,
-            &format!("{uav}-w{}", k / cfg.uavs + 1),
-            None,
+            &crate::flight::FlightLabel {
+                site: "SIM-5MW",
+                uav: &uav,
+                flight_id: &format!("{uav}-w{}", k / cfg.uavs + 1),
+                inspection: None,
+            },
             start,
             &f.flight,
             &f.merged,

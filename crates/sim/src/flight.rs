@@ -698,6 +698,19 @@ pub fn dedup_onboard(
         .collect()
 }
 
+/// Who flew a flight, as its reports name it.
+#[derive(Debug, Clone, Copy)]
+pub struct FlightLabel<'a> {
+    /// The site.
+    pub site: &'a str,
+    /// The UAV.
+    pub uav: &'a str,
+    /// The flight.
+    pub flight_id: &'a str,
+    /// The inspection it belongs to, if any.
+    pub inspection: Option<&'a str>,
+}
+
 /// The v1 reports of a flight: one per `per_report` merged detections, in flight order, as
 /// the compact JSON that leaves the drone (square polygons of the hot area, media links),
 /// each with the ground its frames imaged (`coverage_wgs84`: the frames since the previous
@@ -705,15 +718,18 @@ pub fn dedup_onboard(
 /// it and that imaged it (`frames_seen`, `frames_covering`) and the position error the UAV
 /// states (`pos_sigma_m`).
 pub fn reports(
-    site: &str,
-    uav: &str,
-    flight_id: &str,
-    inspection: Option<&str>,
+    label: &FlightLabel<'_>,
     start: chrono::DateTime<chrono::Utc>,
     flight: &Flight,
     merged: &[MergedDetection],
     per_report: usize,
 ) -> Vec<String> {
+    let FlightLabel {
+        site,
+        uav,
+        flight_id,
+        inspection,
+    } = *label;
     let mut sorted: Vec<&MergedDetection> = merged.iter().collect();
     sorted.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
     let chunks: Vec<&[&MergedDetection]> = sorted.chunks(per_report.max(1)).collect();
@@ -905,10 +921,12 @@ mod tests {
             .unwrap()
             .to_utc();
         let rs = reports(
-            "SIM",
-            "M300-01",
-            "M300-01-w1",
-            None,
+            &FlightLabel {
+                site: "SIM",
+                uav: "M300-01",
+                flight_id: "M300-01-w1",
+                inspection: None,
+            },
             start,
             &fl,
             &merged,
