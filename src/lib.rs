@@ -13,6 +13,7 @@ pub mod api;
 pub mod auth;
 #[cfg(feature = "embedded-broker")]
 pub mod broker;
+pub mod conditions;
 pub mod config;
 pub mod fleet;
 pub mod http_server;

@@ -55,15 +55,6 @@ impl ApiError {
     }
 }
 
-impl From<crate::inspection::ReportFailed> for ApiError {
-    fn from(e: crate::inspection::ReportFailed) -> Self {
-        match e {
-            crate::inspection::ReportFailed::Store(e) => e.into(),
-            other => ApiError::Internal(other.to_string()),
-        }
-    }
-}
-
 impl From<crate::admin::AdminError> for ApiError {
     fn from(e: crate::admin::AdminError) -> Self {
         use crate::admin::AdminError as A;

@@ -397,7 +397,11 @@ pub async fn report_pdf(
     Reader::Dashboard.check(&p, &site_id)?;
     only_params(raw.as_deref(), &[])?;
     require_site(&state, &site_id).await?;
-    let pdf = crate::inspection::report_pdf(&state, &site_id, &inspection_id).await?;
+    let pdf = match inspection_pdf(&state, &site_id, &inspection_id).await {
+        Ok(pdf) => pdf,
+        Err(ReportFailed::Store(e)) => return Err(e.into()),
+        Err(other) => return Err(ApiError::Internal(other.to_string())),
+    };
     let name: String = format!("{site_id}-{inspection_id}.pdf")
         .chars()
         .map(|ch| {
@@ -422,4 +426,337 @@ pub async fn report_pdf(
         pdf.bytes,
     )
         .into_response())
+}
+
+/// Why an inspection's report could not be made.
+#[derive(Debug, thiserror::Error)]
+pub enum ReportFailed {
+    /// The store failed, or the site or inspection does not exist.
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    /// The map could not be drawn.
+    #[error("drawing the map: {0}")]
+    Map(String),
+    /// The PDF could not be written.
+    #[error(transparent)]
+    Pdf(#[from] pvfleet_report::ReportError),
+}
+
+fn range_text(lo: Option<f64>, hi: Option<f64>, unit: &str) -> Option<String> {
+    match (lo, hi) {
+        (Some(a), Some(b)) if (a - b).abs() < 1e-9 => Some(format!("{a:.0} {unit}")),
+        (Some(a), Some(b)) => Some(format!("{a:.0}–{b:.0} {unit}")),
+        (Some(a), None) | (None, Some(a)) => Some(format!("{a:.0} {unit}")),
+        (None, None) => None,
+    }
+}
+
+/// The inspection report of `inspection_id` as a PDF (docs/INSPECTIONS.md): cover with the
+/// site, period, conditions and validity; the summary by class and CoA with affected kW;
+/// the map of the defects its flights saw; every CoA 2–3 one of them; the comparison with
+/// the inspection before it.
+pub async fn inspection_pdf(
+    state: &crate::state::AppState,
+    site_id: &str,
+    inspection_id: &str,
+) -> Result<pvfleet_report::Pdf, ReportFailed> {
+    use crate::inspection::{compare, graded};
+    use crate::store::InspectionRow;
+    use chrono::{DateTime, Utc};
+    use pvfleet_core::evidence::EvidenceState;
+    use pvfleet_core::taxonomy::ClassOfAbnormality;
+    use pvfleet_report::{DefectRow, InspectionReport, SummaryRow};
+    use std::collections::BTreeMap;
+    let store = &state.store;
+    let Some(site) = store.site_detail(site_id).await? else {
+        return Err(StoreError::NotFound(format!("site {site_id} does not exist")).into());
+    };
+    let rows = store.inspections(site_id).await?;
+    let Some(row) = rows.iter().find(|r| r.inspection_id == inspection_id) else {
+        return Err(StoreError::NotFound(format!(
+            "site {site_id} has no inspection {inspection_id:?}"
+        ))
+        .into());
+    };
+    let flights = store.flights(site_id, None).await?;
+    let modules = module_centres(store, site_id).await?;
+    let thresholds = pvfleet_core::taxonomy::SeverityThresholds {
+        coa2_delta_t_k: site.settings.coa2_delta_t_k,
+        coa3_delta_t_k: site.settings.coa3_delta_t_k,
+    };
+    let insp = assess(store, site_id, row, &flights, &modules, &thresholds).await?;
+    let mine: Vec<&Flight> = flights
+        .iter()
+        .filter(|f| f.inspection_id.as_deref() == Some(inspection_id))
+        .collect();
+
+    let day = |t: DateTime<Utc>| t.format("%Y-%m-%d %H:%M UTC").to_string();
+    let mut facts = vec![
+        (
+            "Period".to_string(),
+            insp.period
+                .as_ref()
+                .map(|p| format!("{} – {}", day(p.start), day(p.end)))
+                .unwrap_or_else(|| "no flights yet".into()),
+        ),
+        (
+            "Flights".to_string(),
+            format!(
+                "{} by {} UAV{} ({} reports, {} detections)",
+                insp.flights,
+                insp.uavs,
+                if insp.uavs == 1 { "" } else { "s" },
+                insp.reports,
+                insp.detections
+            ),
+        ),
+        (
+            "Coverage".to_string(),
+            match &insp.coverage {
+                Some(c) if c.polygons > 0 => format!(
+                    "{} of {} modules imaged ({:.1} %)",
+                    c.modules_imaged,
+                    c.modules,
+                    c.share * 100.0
+                ),
+                Some(c) => format!("{} modules; the reports stated no coverage", c.modules),
+                None => "no module layout".into(),
+            },
+        ),
+        (
+            "Defects seen".to_string(),
+            format!(
+                "{} ({} none, {} thermal, {} safety)",
+                insp.defects.total,
+                insp.defects.by_severity["none"],
+                insp.defects.by_severity["thermal"],
+                insp.defects.by_severity["safety"]
+            ),
+        ),
+    ];
+    facts.push((
+        "Severity thresholds".to_string(),
+        format!(
+            "CoA 2 from ΔT {} K, CoA 3 from {} K; modules {} W",
+            site.settings.coa2_delta_t_k,
+            site.settings.coa3_delta_t_k,
+            site.settings.module_power_w
+        ),
+    ));
+
+    // Conditions over its flights, and why it is not valid.
+    let eff: Vec<pvfleet_core::validity::ConditionsRange> = mine
+        .iter()
+        .filter_map(|f| f.conditions.as_ref())
+        .filter_map(|c| serde_json::from_value(c.effective.clone()).ok())
+        .collect();
+    let all = eff.iter().fold(
+        pvfleet_core::validity::ConditionsRange::default(),
+        |a, b| a.union(b),
+    );
+    let mut conditions = Vec::new();
+    for (label, text) in [
+        (
+            "Irradiance (module plane)",
+            range_text(all.irradiance_min_w_m2, all.irradiance_max_w_m2, "W/m²"),
+        ),
+        (
+            "Air temperature",
+            range_text(all.ambient_min_c, all.ambient_max_c, "°C"),
+        ),
+        (
+            "Wind, highest",
+            all.wind_max_m_s.map(|w| format!("{w:.1} m/s")),
+        ),
+        (
+            "Cloud cover, highest",
+            all.cloud_max_okta.map(|o| format!("{o} okta")),
+        ),
+        (
+            "Module temperature, highest",
+            all.module_temp_max_c.map(|t| format!("{t:.0} °C")),
+        ),
+    ] {
+        conditions.push((
+            label.to_string(),
+            text.unwrap_or_else(|| "not measured".into()),
+        ));
+    }
+    conditions.push((
+        "Flights by validity".to_string(),
+        insp.flights_by_validity
+            .iter()
+            .map(|(k, n)| format!("{n} {k}"))
+            .collect::<Vec<_>>()
+            .join(", "),
+    ));
+    let mut reasons: Vec<String> = mine
+        .iter()
+        .flat_map(|f| {
+            f.validity_reasons
+                .iter()
+                .map(move |r| format!("{} / {}: {r}", f.uav, f.flight_id))
+        })
+        .collect();
+    reasons.truncate(12);
+
+    // The summary by class and CoA, with affected kW.
+    // Each defect as this inspection saw it (its own ΔT and CoA).
+    let seen = store
+        .inspection_sightings(site_id, &[inspection_id.to_string()])
+        .await?;
+    let mut by_class: BTreeMap<String, SummaryRow> = BTreeMap::new();
+    for s in &seen {
+        let r = by_class
+            .entry(s.class.clone())
+            .or_insert_with(|| SummaryRow {
+                class: s.class.clone(),
+                by_coa: [0; 3],
+                affected_kw: 0.0,
+            });
+        r.by_coa[(graded(s, &thresholds).number().clamp(1, 3) - 1) as usize] += 1;
+        r.affected_kw += s.power_loss_fraction * site.settings.module_power_w / 1000.0;
+    }
+    let as_seen: BTreeMap<&str, &crate::store::InspectionSighting> =
+        seen.iter().map(|s| (s.defect_id.as_str(), s)).collect();
+
+    // The map and the CoA 2–3 defects of its flights.
+    let q = crate::store::DefectQuery {
+        inspection: Some(inspection_id.to_string()),
+        // Every one (the default query is a page of the list).
+        limit: None,
+        ..Default::default()
+    };
+    let map_svg = Some(
+        super::map::svg_document(state, site_id, q.clone())
+            .await
+            .map_err(ReportFailed::Map)?,
+    );
+    // Transient ones (looked at again and never re-seen: glare, shadows) are left out of
+    // the crew's table; the summary above counts them. CoA and ΔT are this inspection's.
+    let worst = crate::store::DefectQuery {
+        evidence: vec![
+            EvidenceState::Confirmed,
+            EvidenceState::Probable,
+            EvidenceState::Unconfirmed,
+        ],
+        sort: crate::store::SortKey::Severity,
+        desc: true,
+        ..q
+    };
+    let (tx, mut rx) = tokio::sync::mpsc::channel(1024);
+    let read = store.stream_defects(site_id, &worst, tx);
+    let collect = async {
+        let mut out = Vec::new();
+        while let Some(d) = rx.recv().await {
+            let Some(s) = as_seen.get(d.id.as_str()) else {
+                continue;
+            };
+            let coa = graded(s, &thresholds);
+            if coa == ClassOfAbnormality::NoAbnormality {
+                continue;
+            }
+            let attr = |k: &str| match d.attributes.get(k) {
+                Some(serde_json::Value::String(s)) => s.clone(),
+                Some(serde_json::Value::Null) | None => String::new(),
+                Some(v) => v.to_string(),
+            };
+            let inv_string = [attr("inverter"), attr("string")]
+                .into_iter()
+                .filter(|s| !s.is_empty())
+                .collect::<Vec<_>>()
+                .join(" / ");
+            out.push(DefectRow {
+                id: d.id.clone(),
+                module: attr("module_id"),
+                inverter_string: inv_string,
+                class: d.class.name().to_string(),
+                delta_t: s.delta_t_k.map(|t| format!("{t:.1}")).unwrap_or_default(),
+                coa: coa.number(),
+                evidence: attr("evidence_state"),
+                link: d
+                    .media
+                    .as_ref()
+                    .and_then(|m| m.rgb.clone())
+                    .unwrap_or_default(),
+            });
+        }
+        out
+    };
+    let (read, mut defects) = tokio::join!(read, collect);
+    read?;
+    // Worst first by this inspection's grade, then hottest.
+    defects.sort_by(|a, b| {
+        b.coa.cmp(&a.coa).then(
+            b.delta_t
+                .parse::<f64>()
+                .unwrap_or(f64::MIN)
+                .total_cmp(&a.delta_t.parse::<f64>().unwrap_or(f64::MIN)),
+        )
+    });
+
+    // The inspection before it (by its period's start), compared.
+    let mut earlier: Vec<(DateTime<Utc>, &InspectionRow)> = Vec::new();
+    for r in rows.iter().filter(|r| r.inspection_id != inspection_id) {
+        let start = flights
+            .iter()
+            .filter(|f| f.inspection_id.as_deref() == Some(r.inspection_id.as_str()))
+            .map(|f| f.first_report_at)
+            .min();
+        if let (Some(s), Some(p)) = (start, &insp.period) {
+            if s < p.start {
+                earlier.push((s, r));
+            }
+        }
+    }
+    earlier.sort_by_key(|e| e.0);
+    let comparison = match earlier.last() {
+        Some((_, prev)) => {
+            let c = compare(
+                store,
+                site_id,
+                &prev.inspection_id,
+                inspection_id,
+                pvfleet_core::compare::DEFAULT_STEP_K,
+            )
+            .await?;
+            Some((
+                format!("{} ({})", prev.name, prev.inspection_id),
+                pvfleet_core::compare::Change::ALL
+                    .iter()
+                    .map(|ch| (ch.name().replace('_', " "), c.counts[ch.name()]))
+                    .collect(),
+            ))
+        }
+        None => None,
+    };
+
+    let report = InspectionReport {
+        site: format!("{} ({})", site.name, site_id),
+        inspection: format!("Inspection {} ({})", insp.name, insp.inspection_id),
+        facts,
+        validity: (insp.validity.to_string(), reasons),
+        conditions,
+        summary: by_class.into_values().collect(),
+        map_svg,
+        defects_note: {
+            let transient = insp
+                .defects
+                .by_evidence
+                .get("transient")
+                .copied()
+                .unwrap_or(0);
+            format!("Left out: {transient} transient defects (looked at again, never re-seen: glare, shadows).")
+        },
+        defects,
+        comparison,
+        footer: format!(
+            "pvfleet {} · {} · {} · made {}",
+            env!("CARGO_PKG_VERSION"),
+            site_id,
+            inspection_id,
+            day(Utc::now())
+        ),
+    };
+    Ok(pvfleet_report::render(&report)?)
 }

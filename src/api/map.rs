@@ -77,9 +77,12 @@ pub async fn svg_document(
     state: &AppState,
     site_id: &str,
     mut q: crate::store::DefectQuery,
-) -> Result<String, crate::inspection::ReportFailed> {
-    use crate::inspection::ReportFailed;
-    let bounds = state.store.site_extent(site_id).await?;
+) -> Result<String, String> {
+    let bounds = state
+        .store
+        .site_extent(site_id)
+        .await
+        .map_err(|e| e.to_string())?;
     q.sort = SortKey::Severity;
     q.desc = false;
     let (tx, mut rx) = tokio::sync::mpsc::channel(ROWS_IN_FLIGHT);
@@ -95,9 +98,9 @@ pub async fn svg_document(
         Ok(out)
     };
     let (made, bytes) = tokio::join!(made, collect);
-    made.map_err(|e| ReportFailed::Map(format!("{e:?}")))?;
-    let bytes = bytes.map_err(|e| ReportFailed::Map(e.to_string()))?;
-    String::from_utf8(bytes).map_err(|e| ReportFailed::Map(format!("not UTF-8: {e}")))
+    made.map_err(|e| e.to_string())?;
+    let bytes = bytes.map_err(|e| e.to_string())?;
+    String::from_utf8(bytes).map_err(|e| format!("not UTF-8: {e}"))
 }
 
 /// `GET /api/v1/sites/{site_id}/map.svg`.

@@ -186,7 +186,7 @@ pub async fn post_flight_conditions(
     }
     let actor = format!("token {}", p.token_id);
     let done =
-        crate::fleet::capture::post_conditions(&state, &site_id, &flight_id, uav, &posted, &actor)
+        crate::conditions::post_conditions(&state, &site_id, &flight_id, uav, &posted, &actor)
             .await?;
     // The flights of that label as the list shows them.
     let flights = state

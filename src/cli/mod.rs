@@ -184,7 +184,7 @@ pub async fn run(command: Command) -> Result<()> {
             out,
         } => {
             let state = open_state(&db).await?;
-            let pdf = pvfleet::inspection::report_pdf(&state, &site, &inspection).await?;
+            let pdf = pvfleet::api::inspections::inspection_pdf(&state, &site, &inspection).await?;
             std::fs::write(&out, &pdf.bytes)
                 .map_err(|e| anyhow::anyhow!("while writing {}: {e}", out.display()))?;
             println!(
