@@ -224,6 +224,20 @@ pub async fn group_flights(
             "name must not be empty",
         ));
     }
+    for (k, f) in req.flights.iter().enumerate() {
+        for (name, v) in [("uav", &f.uav), ("flight_id", &f.flight_id)] {
+            if v.trim().is_empty()
+                || v.len() > 256
+                || v.chars().any(pvfleet_core::report::not_xml_text)
+            {
+                return Err(ApiError::field(
+                    &format!("/flights/{k}/{name}"),
+                    ProblemKind::OutOfRange,
+                    format!("{name} must be 1–256 bytes without control characters"),
+                ));
+            }
+        }
+    }
     require_site(&state, &site_id).await?;
     let flights: Vec<(String, String)> = req
         .flights

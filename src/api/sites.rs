@@ -176,6 +176,26 @@ pub async fn post_flight_conditions(
         .map_err(|e| ApiError::BadRequest(format!("invalid JSON body: {e}")))?;
     let posted =
         pvfleet_core::report::validate_conditions(&value, "").map_err(ApiError::InvalidRequest)?;
+    // A report may carry members of its own; an operator's measurement is only what
+    // pvfleet grades by (a typo must not pass silently).
+    if let Some(k) = posted.extra.keys().next() {
+        return Err(ApiError::field(
+            &format!("/{}", k.replace('~', "~0").replace('/', "~1")),
+            ProblemKind::OutOfRange,
+            "unknown member; irradiance_poa_w_m2, ambient_c, wind_m_s, cloud_okta, module_temp_c",
+        ));
+    }
+    // No flight has an id with control characters (reports refuse them).
+    if [Some(flight_id.as_str()), uav]
+        .into_iter()
+        .flatten()
+        .any(|v| v.chars().any(pvfleet_core::report::not_xml_text))
+    {
+        return Err(crate::store::StoreError::NotFound(format!(
+            "site {site_id} has no such flight"
+        ))
+        .into());
+    }
     let measured = pvfleet_core::validity::ConditionsRange::of(&posted);
     if measured.is_empty() {
         return Err(ApiError::field(

@@ -49,11 +49,15 @@ fn check(req: &WebhookRequest) -> Result<(), ApiError> {
             "must be an absolute https:// or http:// URL",
         ));
     }
-    if req.url.len() > 2048 || !url.username().is_empty() || url.password().is_some() {
+    if req.url.len() > 2048
+        || !url.username().is_empty()
+        || url.password().is_some()
+        || req.url.chars().any(pvfleet_core::report::not_xml_text)
+    {
         return Err(ApiError::field(
             "/url",
             ProblemKind::OutOfRange,
-            "must be at most 2048 bytes, without user or password (the signature authenticates)",
+            "must be at most 2048 bytes, without user, password or control characters (the signature authenticates)",
         ));
     }
     for (k, e) in req.events.iter().enumerate() {
@@ -62,6 +66,22 @@ fn check(req: &WebhookRequest) -> Result<(), ApiError> {
                 &format!("/events/{k}"),
                 ProblemKind::OutOfRange,
                 format!("unknown event {e:?}; {}", EVENTS.join(", ")),
+            ));
+        }
+    }
+    if req.secret.chars().any(pvfleet_core::report::not_xml_text) {
+        return Err(ApiError::field(
+            "/secret",
+            ProblemKind::OutOfRange,
+            "must have no control characters",
+        ));
+    }
+    for (k, s) in req.sites.iter().enumerate() {
+        if s.is_empty() || s.len() > 256 || s.chars().any(pvfleet_core::report::not_xml_text) {
+            return Err(ApiError::field(
+                &format!("/sites/{k}"),
+                ProblemKind::OutOfRange,
+                format!("site {s:?} does not exist"),
             ));
         }
     }

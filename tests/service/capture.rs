@@ -212,6 +212,25 @@ async fn capture_behaves(b: Backend) {
     );
     let (s, p) = post_conditions(&app, path, &app.admin, json!({})).await;
     assert_eq!(s, 422, "{p}");
+    // Unknown members are refused (they would be kept with NUL and all: schemathesis).
+    let (s, p) = post_conditions(
+        &app,
+        path,
+        &app.admin,
+        json!({"wind_m_s": 1.0, "sunny": "y\u{0}es"}),
+    )
+    .await;
+    assert_eq!(s, 422, "{p}");
+    assert_eq!(p["errors"][0]["pointer"], "/sunny");
+    // A control character in the path is refused at the edge, never a server error.
+    let (s, p) = post_conditions(
+        &app,
+        "/api/v1/sites/S1/flights/F%002/conditions",
+        &app.admin,
+        json!({"wind_m_s": 1.0}),
+    )
+    .await;
+    assert_eq!(s, 422, "{p}");
     let (s, _) = post_conditions(
         &app,
         "/api/v1/sites/S1/flights/F9/conditions",

@@ -182,6 +182,15 @@ async fn inspections_behave(b: Backend) {
         .get("/api/v1/sites/S1/inspections/bad", &app.admin)
         .await;
     assert_eq!(s, 404, "nothing of a refused request is stored");
+    // NUL and other control characters never reach the database (schemathesis found it).
+    let (s, p) = group(
+        &app,
+        &operator,
+        json!({"inspection_id": "x", "flights": [{"uav": "U1\u{0}", "flight_id": "F2"}]}),
+    )
+    .await;
+    assert_eq!(s, 422, "{p}");
+    assert_eq!(p["errors"][0]["pointer"], "/flights/0/uav");
     let (s, p) = group(&app, &operator, json!({"inspection_id": "a/b"})).await;
     assert_eq!(s, 422, "{p}");
     assert_eq!(p["errors"][0]["pointer"], "/inspection_id");

@@ -128,6 +128,19 @@ async fn webhooks_behave(b: Backend) {
             json!({"url": url, "secret": SECRET, "sites": ["NOPE"]}),
             "/sites/0",
         ),
+        // Hostile but valid JSON (found by schemathesis: NUL reached the database).
+        (
+            json!({"url": url, "secret": "a secret with a \u{0} in it"}),
+            "/secret",
+        ),
+        (
+            json!({"url": url, "secret": SECRET, "sites": ["S1\u{0}"]}),
+            "/sites/0",
+        ),
+        (
+            json!({"url": format!("{url}\u{0}x"), "secret": SECRET}),
+            "/url",
+        ),
     ] {
         let (s, p) = subscribe(&app, body).await;
         assert_eq!(s, 422, "{p}");
