@@ -158,6 +158,11 @@ pub async fn demo(args: &DemoArgs) -> anyhow::Result<()> {
         "  the crew's list    {base}/api/v1/sites/{site}/defects.csv?evidence=confirmed,probable&{q}"
     );
     println!("  API docs           {base}/api/v1/docs/");
+    println!("The inspection report of week 2 (PDF; each simulated week is one inspection):");
+    println!(
+        "  pvfleet report --database-url sqlite://{} --site {site} --inspection week-2 --out week-2.pdf",
+        db.display()
+    );
     println!("Ask the API (admin token {admin}):");
     println!("  curl -H 'Authorization: Bearer {admin}' '{base}/api/v1/sites/{site}/defects?evidence=confirmed,probable'");
     println!("  curl -H 'Authorization: Bearer {admin}' {base}/api/v1/scada/sites/{site}/summary");
