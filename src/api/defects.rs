@@ -216,7 +216,7 @@ pub async fn patch_defect(
     Path(defect_id): Path<String>,
     body: axum::body::Bytes,
 ) -> Result<Response, ApiError> {
-    let p = operator(&state, &headers).await?;
+    let p = super::operator(&state, &headers, None, "changing a defect's status").await?;
     let change: StatusChange = super::json_body(&body)?;
     check_change(&change)?;
     let site = site_of_defect(&state, &p, &defect_id).await?;
@@ -250,26 +250,13 @@ pub async fn patch_site_defect(
     Path((site_id, defect_id)): Path<(String, String)>,
     body: axum::body::Bytes,
 ) -> Result<Response, ApiError> {
-    let p = operator(&state, &headers).await?;
+    let p = super::operator(&state, &headers, None, "changing a defect's status").await?;
     let change: StatusChange = super::json_body(&body)?;
     check_change(&change)?;
     if !p.allows_site(&site_id) {
         return Err(ApiError::NotFound(format!("no defect {defect_id:?}")));
     }
     change_defect(&state, &headers, &p, &site_id, &defect_id, &change, true).await
-}
-
-async fn operator(state: &AppState, headers: &HeaderMap) -> Result<Principal, ApiError> {
-    let p = principal(state, headers).await?;
-    if !matches!(
-        p.role,
-        crate::auth::Role::Operator | crate::auth::Role::Admin
-    ) {
-        return Err(ApiError::Forbidden(
-            "changing a defect's status needs an operator or admin token".into(),
-        ));
-    }
-    Ok(p)
 }
 
 /// The defect's answer (`GET`) as it is now, for its tag; `None` when merged away or gone.

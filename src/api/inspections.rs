@@ -77,6 +77,22 @@ pub struct FlightsGrouped {
     pub moved: Vec<MovedFlight>,
 }
 
+/// What every inspection read checks: a dashboard token that may read the site, only the
+/// `allowed` query parameters (returned), and that the site exists.
+async fn read_site(
+    state: &AppState,
+    headers: &HeaderMap,
+    site_id: &str,
+    raw: Option<&str>,
+    allowed: &[&str],
+) -> Result<Vec<(String, String)>, ApiError> {
+    let p = principal(state, headers).await?;
+    Reader::Dashboard.check(&p, site_id)?;
+    let pairs = only_params(raw, allowed)?;
+    require_site(state, site_id).await?;
+    Ok(pairs)
+}
+
 async fn detail(state: &AppState, site_id: &str, id: &str) -> Result<InspectionDetail, ApiError> {
     let rows = state.store.inspections(site_id).await?;
     let Some(row) = rows.iter().find(|r| r.inspection_id == id) else {
@@ -120,10 +136,7 @@ pub async fn list_inspections(
     Path(site_id): Path<String>,
     RawQuery(raw): RawQuery,
 ) -> Result<Response, ApiError> {
-    let p = principal(&state, &headers).await?;
-    Reader::Dashboard.check(&p, &site_id)?;
-    only_params(raw.as_deref(), &[])?;
-    require_site(&state, &site_id).await?;
+    read_site(&state, &headers, &site_id, raw.as_deref(), &[]).await?;
     let rows = state.store.inspections(&site_id).await?;
     let flights = state.store.flights(&site_id, None).await?;
     let modules = if rows.is_empty() {
@@ -166,10 +179,7 @@ pub async fn get_inspection(
     Path((site_id, inspection_id)): Path<(String, String)>,
     RawQuery(raw): RawQuery,
 ) -> Result<Response, ApiError> {
-    let p = principal(&state, &headers).await?;
-    Reader::Dashboard.check(&p, &site_id)?;
-    only_params(raw.as_deref(), &[])?;
-    require_site(&state, &site_id).await?;
+    read_site(&state, &headers, &site_id, raw.as_deref(), &[]).await?;
     Ok(Json(detail(&state, &site_id, &inspection_id).await?).into_response())
 }
 
@@ -199,20 +209,13 @@ pub async fn group_flights(
     Path(site_id): Path<String>,
     body: axum::body::Bytes,
 ) -> Result<Response, ApiError> {
-    let p = principal(&state, &headers).await?;
-    if !matches!(
-        p.role,
-        crate::auth::Role::Operator | crate::auth::Role::Admin
-    ) {
-        return Err(ApiError::Forbidden(
-            "grouping flights into an inspection needs an operator or admin token".into(),
-        ));
-    }
-    if !p.allows_site(&site_id) {
-        return Err(ApiError::Forbidden(format!(
-            "this token may not act on site {site_id:?}"
-        )));
-    }
+    let p = super::operator(
+        &state,
+        &headers,
+        Some(&site_id),
+        "grouping flights into an inspection",
+    )
+    .await?;
     let req: GroupFlights = serde_json::from_slice(&body)
         .map_err(|e| ApiError::BadRequest(format!("invalid JSON body: {e}")))?;
     crate::admin::check_id("inspection_id", &req.inspection_id)?;
@@ -327,9 +330,14 @@ pub async fn compare_inspections(
     Path((site_id, a, b)): Path<(String, String, String)>,
     RawQuery(raw): RawQuery,
 ) -> Result<Response, ApiError> {
-    let p = principal(&state, &headers).await?;
-    Reader::Dashboard.check(&p, &site_id)?;
-    let pairs = only_params(raw.as_deref(), &["step_k", "format"])?;
+    let pairs = read_site(
+        &state,
+        &headers,
+        &site_id,
+        raw.as_deref(),
+        &["step_k", "format"],
+    )
+    .await?;
     let get = |k: &str| pairs.iter().find(|(n, _)| n == k).map(|(_, v)| v.as_str());
     let step_k = match get("step_k") {
         None => pvfleet_core::compare::DEFAULT_STEP_K,
@@ -407,10 +415,7 @@ pub async fn report_pdf(
     Path((site_id, inspection_id)): Path<(String, String)>,
     RawQuery(raw): RawQuery,
 ) -> Result<Response, ApiError> {
-    let p = principal(&state, &headers).await?;
-    Reader::Dashboard.check(&p, &site_id)?;
-    only_params(raw.as_deref(), &[])?;
-    require_site(&state, &site_id).await?;
+    read_site(&state, &headers, &site_id, raw.as_deref(), &[]).await?;
     let pdf = match inspection_pdf(&state, &site_id, &inspection_id).await {
         Ok(pdf) => pdf,
         Err(ReportFailed::Store(e)) => return Err(e.into()),

@@ -393,6 +393,28 @@ impl Reader {
     }
 }
 
+/// 403 unless the token is an operator's or an admin's (and, with `site`, may act on it);
+/// `doing` names the action in the refusal.
+async fn operator(
+    state: &AppState,
+    headers: &HeaderMap,
+    site: Option<&str>,
+    doing: &str,
+) -> Result<Principal, ApiError> {
+    let p = principal(state, headers).await?;
+    if !matches!(p.role, Role::Operator | Role::Admin) {
+        return Err(ApiError::Forbidden(format!(
+            "{doing} needs an operator or admin token"
+        )));
+    }
+    if let Some(site) = site.filter(|s| !p.allows_site(s)) {
+        return Err(ApiError::Forbidden(format!(
+            "this token may not act on site {site:?}"
+        )));
+    }
+    Ok(p)
+}
+
 async fn admin(state: &AppState, headers: &HeaderMap) -> Result<Principal, ApiError> {
     let p = principal(state, headers).await?;
     if p.role != Role::Admin {

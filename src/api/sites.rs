@@ -153,20 +153,13 @@ pub async fn post_flight_conditions(
     RawQuery(raw): RawQuery,
     body: axum::body::Bytes,
 ) -> Result<Response, ApiError> {
-    let p = principal(&state, &headers).await?;
-    if !matches!(
-        p.role,
-        crate::auth::Role::Operator | crate::auth::Role::Admin
-    ) {
-        return Err(ApiError::Forbidden(
-            "posting a flight's conditions needs an operator or admin token".into(),
-        ));
-    }
-    if !p.allows_site(&site_id) {
-        return Err(ApiError::Forbidden(format!(
-            "this token may not act on site {site_id}"
-        )));
-    }
+    let p = super::operator(
+        &state,
+        &headers,
+        Some(&site_id),
+        "posting a flight's conditions",
+    )
+    .await?;
     let pairs = only_params(raw.as_deref(), &["uav"])?;
     let uav = pairs
         .iter()

@@ -520,31 +520,6 @@ async fn exports_behave(b: Backend) {
     app.stop().await;
 }
 
-/// A module layout of `n` modules 2 m wide in a row along the test plant's origin.
-fn layout_geojson(n: usize) -> Value {
-    let features: Vec<Value> = (0..n)
-        .map(|i| {
-            let x = i as f64 * 2.0 - 1.0;
-            let ring: Vec<[f64; 2]> = [
-                (x, -1.0),
-                (x + 1.9, -1.0),
-                (x + 1.9, 1.0),
-                (x, 1.0),
-                (x, -1.0),
-            ]
-            .iter()
-            .map(|&(e, n)| {
-                let (lat, lon) = at(e, n);
-                [lon, lat]
-            })
-            .collect();
-            json!({"type": "Feature", "properties": {"module_id": format!("M{i}")},
-                   "geometry": {"type": "Polygon", "coordinates": [ring]}})
-        })
-        .collect();
-    json!({"type": "FeatureCollection", "features": features})
-}
-
 async fn site_settings_behave(b: Backend) {
     let app = app(b).await;
     app.without_split("S1").await;

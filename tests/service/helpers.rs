@@ -514,3 +514,28 @@ pub async fn expired_ingest_token(store: &impl Store) -> String {
 pub fn json_of<T: serde::Serialize>(answer: T) -> serde_json::Value {
     serde_json::to_value(answer).expect("a store answer serialises")
 }
+
+/// A module layout of `n` modules 2 m wide in a row along the test plant's origin.
+pub fn layout_geojson(n: usize) -> Value {
+    let features: Vec<Value> = (0..n)
+        .map(|i| {
+            let x = i as f64 * 2.0 - 1.0;
+            let ring: Vec<[f64; 2]> = [
+                (x, -1.0),
+                (x + 1.9, -1.0),
+                (x + 1.9, 1.0),
+                (x, 1.0),
+                (x, -1.0),
+            ]
+            .iter()
+            .map(|&(e, n)| {
+                let (lat, lon) = at(e, n);
+                [lon, lat]
+            })
+            .collect();
+            json!({"type": "Feature", "properties": {"module_id": format!("M{i}")},
+                   "geometry": {"type": "Polygon", "coordinates": [ring]}})
+        })
+        .collect();
+    json!({"type": "FeatureCollection", "features": features})
+}

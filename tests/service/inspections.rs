@@ -11,31 +11,6 @@ on_both!(
     inspections_behave
 );
 
-/// A row of `n` modules 2 m wide along the test plant's origin (centres at 2i − 0.05 m).
-fn layout(n: usize) -> Value {
-    let features: Vec<Value> = (0..n)
-        .map(|i| {
-            let x = i as f64 * 2.0 - 1.0;
-            let ring: Vec<[f64; 2]> = [
-                (x, -1.0),
-                (x + 1.9, -1.0),
-                (x + 1.9, 1.0),
-                (x, 1.0),
-                (x, -1.0),
-            ]
-            .iter()
-            .map(|&(e, n)| {
-                let (lat, lon) = at(e, n);
-                [lon, lat]
-            })
-            .collect();
-            json!({"type": "Feature", "properties": {"module_id": format!("M{i}")},
-                   "geometry": {"type": "Polygon", "coordinates": [ring]}})
-        })
-        .collect();
-    json!({"type": "FeatureCollection", "features": features})
-}
-
 /// A `[lat, lon]` rectangle from east `e0` to `e1` m, 3 m either side of the row.
 fn strip(e0: f64, e1: f64) -> Value {
     let ring: Vec<[f64; 2]> = [(e0, -3.0), (e1, -3.0), (e1, 3.0), (e0, 3.0)]
@@ -81,7 +56,7 @@ async fn inspections_behave(b: Backend) {
         .post(
             "/api/v1/admin/sites/S1/layout",
             &app.admin,
-            layout(10).to_string(),
+            layout_geojson(10).to_string(),
         )
         .await;
     assert_eq!(r.status(), 200, "{}", r.text().await.unwrap());
