@@ -284,14 +284,17 @@ pub struct Comparison {
     pub b: String,
     /// The ΔT step that counts as worse or better, K.
     pub step_k: f64,
+    /// Whether transient defects (looked at again, never re-seen) are in it.
+    pub include_transient: bool,
     /// Defects by change (every change present).
     pub counts: BTreeMap<String, i64>,
     /// Every defect either inspection saw, by id.
     pub defects: Vec<ComparedDefect>,
 }
 
-/// Compares inspection `a` with a later `b`: each live defect either saw, classified by
-/// [`pvfleet_core::compare::classify`] under the site's thresholds. `NotFound` when the site
+/// Compares inspection `a` with a later `b`: each live defect either saw (transient ones
+/// only with `include_transient`), classified by [`pvfleet_core::compare::classify`] under
+/// the site's thresholds. `NotFound` when the site
 /// or either inspection does not exist.
 pub async fn compare(
     store: &AnyStore,
@@ -299,6 +302,7 @@ pub async fn compare(
     a: &str,
     b: &str,
     step_k: f64,
+    include_transient: bool,
 ) -> Result<Comparison, StoreError> {
     use pvfleet_core::compare::{classify, Change, Seen};
     let Some(site) = store.site_detail(site_id).await? else {
@@ -330,6 +334,11 @@ pub async fn compare(
     );
     let mut by_defect: BTreeMap<String, Sides> = BTreeMap::new();
     for r in rows {
+        // Glare and shadows (looked at again, never re-seen) are no defect to follow from
+        // one inspection to the next, unless asked for.
+        if !include_transient && r.evidence_state == "transient" {
+            continue;
+        }
         let e = by_defect
             .entry(r.defect_id.clone())
             .or_insert_with(|| (r.class.clone(), r.centroid, None, None));
@@ -378,6 +387,7 @@ pub async fn compare(
         a: a.to_string(),
         b: b.to_string(),
         step_k,
+        include_transient,
         counts,
         defects,
     })

@@ -307,13 +307,14 @@ pub async fn group_flights(
     path = "/api/v1/sites/{site_id}/inspections/{a}/compare/{b}",
     tag = "inspections",
     summary = "What became of each defect between an inspection and a later one",
-    description = "Each live defect either inspection saw: `new` (seen in b only), `persisting`, `worsened` (ΔT up by `step_k` or more, or the CoA up), `improved`, `resolved` (b imaged its place and did not see it) or `not_covered` (b did not look there). ΔT and CoA per side are from that inspection's own sightings. `format=csv` answers CSV.",
+    description = "Each live defect either inspection saw: `new` (seen in b only), `persisting`, `worsened` (ΔT up by `step_k` or more, or the CoA up), `improved`, `resolved` (b imaged its place and did not see it) or `not_covered` (b did not look there). ΔT and CoA per side are from that inspection's own sightings. `format=csv` answers CSV, `format=svg` a map of the defects coloured by change.",
     params(
         ("site_id" = String, Path, description = "The site"),
         ("a" = String, Path, description = "The earlier inspection"),
         ("b" = String, Path, description = "The later inspection"),
         ("step_k" = Option<f64>, Query, description = "The ΔT step that counts as worse or better, K, (0, 100] (default 5)"),
-        ("format" = Option<String>, Query, description = "`json` (default) or `csv`")
+        ("format" = Option<String>, Query, description = "`json` (default), `csv`, or `svg` (a map of the defects coloured by change)"),
+        ("include_transient" = Option<bool>, Query, description = "Also the transient defects (looked at again, never re-seen: glare, shadows); default false")
     ),
     responses(
         (status = 200, description = "The comparison", body = crate::inspection::Comparison),
@@ -335,7 +336,7 @@ pub async fn compare_inspections(
         &headers,
         &site_id,
         raw.as_deref(),
-        &["step_k", "format"],
+        &["step_k", "format", "include_transient"],
     )
     .await?;
     let get = |k: &str| pairs.iter().find(|(n, _)| n == k).map(|(_, v)| v.as_str());
@@ -352,19 +353,37 @@ pub async fn compare_inspections(
             }
         },
     };
-    let csv = match get("format") {
-        None | Some("json") => false,
-        Some("csv") => true,
+    let format = match get("format") {
+        None => "json",
+        Some(f @ ("json" | "csv" | "svg")) => f,
         Some(other) => {
             return Err(ApiError::field(
                 "/format",
                 ProblemKind::OutOfRange,
-                format!("must be json or csv, got {other:?}"),
+                format!("must be json, csv or svg, got {other:?}"),
             ))
         }
     };
-    let c = crate::inspection::compare(&state.store, &site_id, &a, &b, step_k).await?;
-    if csv {
+    let include_transient = match get("include_transient") {
+        None | Some("false") => false,
+        Some("true") => true,
+        Some(other) => {
+            return Err(ApiError::field(
+                "/include_transient",
+                ProblemKind::OutOfRange,
+                format!("must be true or false, got {other:?}"),
+            ))
+        }
+    };
+    let c = crate::inspection::compare(&state.store, &site_id, &a, &b, step_k, include_transient)
+        .await?;
+    if format == "svg" {
+        let svg = super::map::comparison_svg(&state, &site_id, &c)
+            .await
+            .map_err(ApiError::Internal)?;
+        return Ok(([(axum::http::header::CONTENT_TYPE, "image/svg+xml")], svg).into_response());
+    }
+    if format == "csv" {
         let name = format!("{site_id}-{a}-vs-{b}.csv")
             .chars()
             .map(|ch| {
@@ -729,6 +748,7 @@ pub async fn inspection_pdf(
         }
     }
     earlier.sort_by_key(|e| e.0);
+    let mut comparison_map_svg = None;
     let comparison = match earlier.last() {
         Some((_, prev)) => {
             let c = compare(
@@ -737,8 +757,14 @@ pub async fn inspection_pdf(
                 &prev.inspection_id,
                 inspection_id,
                 pvfleet_core::compare::DEFAULT_STEP_K,
+                false,
             )
             .await?;
+            comparison_map_svg = Some(
+                super::map::comparison_svg(state, site_id, &c)
+                    .await
+                    .map_err(ReportFailed::Map)?,
+            );
             Some((
                 format!("{} ({})", prev.name, prev.inspection_id),
                 pvfleet_core::compare::Change::ALL
@@ -758,6 +784,7 @@ pub async fn inspection_pdf(
         conditions,
         summary: by_class.into_values().collect(),
         map_svg,
+        comparison_map_svg,
         defects_note: {
             let transient = insp
                 .defects

@@ -103,6 +103,99 @@ pub async fn svg_document(
     String::from_utf8(bytes).map_err(|e| format!("not UTF-8: {e}"))
 }
 
+/// A map of what became of each defect between two inspections (the comparison's
+/// defects coloured by change over the site's layout), as one SVG document.
+pub async fn comparison_svg(
+    state: &AppState,
+    site_id: &str,
+    c: &crate::inspection::Comparison,
+) -> Result<String, String> {
+    use pvfleet_core::export::svg::MapKey;
+    let bounds = state
+        .store
+        .site_extent(site_id)
+        .await
+        .map_err(|e| e.to_string())?;
+    let changes: std::collections::HashMap<&str, &str> = c
+        .defects
+        .iter()
+        .map(|d| (d.defect_id.as_str(), d.change))
+        .collect();
+    // The compared defects, read by each inspection (a defect either saw).
+    let mut defects: Vec<pvfleet_core::merge::DefectSummary> = Vec::new();
+    let mut seen = std::collections::HashSet::new();
+    for inspection in [&c.a, &c.b] {
+        let q = crate::store::DefectQuery {
+            inspection: Some(inspection.clone()),
+            limit: None,
+            ..Default::default()
+        };
+        let (tx, mut rx) = tokio::sync::mpsc::channel(ROWS_IN_FLIGHT);
+        let read = state.store.stream_defects(site_id, &q, tx);
+        let collect = async {
+            let mut got = Vec::new();
+            while let Some(d) = rx.recv().await {
+                got.push(d);
+            }
+            got
+        };
+        let (read, got) = tokio::join!(read, collect);
+        read.map_err(|e| e.to_string())?;
+        for mut d in got {
+            if let Some(change) = changes.get(d.id.as_str()) {
+                if seen.insert(d.id.clone()) {
+                    d.attributes
+                        .insert("change".into(), serde_json::json!(change));
+                    defects.push(d);
+                }
+            }
+        }
+    }
+    // What needs a crew on top: not covered and resolved first, new and worsened last.
+    let rank = |d: &pvfleet_core::merge::DefectSummary| match d.attributes["change"].as_str() {
+        Some("not_covered") => 0,
+        Some("resolved") => 1,
+        Some("improved") => 2,
+        Some("persisting") => 3,
+        Some("new") => 4,
+        _ => 5,
+    };
+    defects.sort_by_key(|d| (rank(d), d.id.clone()));
+    let mut map = SvgMapWriter::keyed(
+        Vec::new(),
+        &format!("{site_id}: {} → {}, what became of each defect", c.a, c.b),
+        &format!(
+            "ΔT step {} K · made {} · WGS84, north up",
+            c.step_k,
+            chrono::Utc::now().format("%Y-%m-%d %H:%M UTC")
+        ),
+        bounds,
+        MapKey::Change,
+    )
+    .map_err(|e| e.to_string())?;
+    if let Some(b) = bounds {
+        let (tx, mut rx) = tokio::sync::mpsc::channel(ROWS_IN_FLIGHT);
+        let read = state.store.stream_modules(site_id, b, tx);
+        let collect = async {
+            let mut rings = Vec::new();
+            while let Some(r) = rx.recv().await {
+                rings.push(r);
+            }
+            rings
+        };
+        let (read, rings) = tokio::join!(read, collect);
+        read.map_err(|e| e.to_string())?;
+        for r in &rings {
+            map.write_module(r).map_err(|e| e.to_string())?;
+        }
+    }
+    for d in &defects {
+        map.write_defect(d).map_err(|e| e.to_string())?;
+    }
+    let (out, _) = map.finish().map_err(|e| e.to_string())?;
+    String::from_utf8(out).map_err(|e| format!("not UTF-8: {e}"))
+}
+
 /// `GET /api/v1/sites/{site_id}/map.svg`.
 #[utoipa::path(
     get,

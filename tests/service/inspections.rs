@@ -360,10 +360,29 @@ async fn comparison_behaves(b: Backend) {
     );
     assert_eq!(lines.len(), 8);
     assert_eq!(lines.iter().filter(|l| l.contains(",worsened,")).count(), 2);
+    // A map of the changes.
+    let (s, svg) = app
+        .get(
+            "/api/v1/sites/S1/inspections/2025/compare/2026?format=svg",
+            &app.admin,
+        )
+        .await;
+    assert_eq!(s, 200);
+    for entry in [
+        "new (1)",
+        "persisting (1)",
+        "worsened (2)",
+        "improved (1)",
+        "resolved (1)",
+        "not covered (1)",
+    ] {
+        assert!(svg.contains(entry), "{entry} not in the map: {svg}");
+    }
     // Bad requests name what is wrong.
     for (q, pointer) in [
         ("?step_k=0", "/step_k"),
         ("?format=xml", "/format"),
+        ("?include_transient=maybe", "/include_transient"),
         ("?colour=1", "/colour"),
     ] {
         let (s, body) = app
@@ -461,6 +480,7 @@ async fn pdf_behaves(b: Backend) {
         "persisting 1".to_string(),
         "resolved 1".to_string(),
         "Map of the defects by CoA".to_string(),
+        "What became of each defect since 2025 (2025)".to_string(),
         "Defects of CoA 2 and 3 (2 listed, worst first)".to_string(),
     ] {
         let want = want.replace('"', "");

@@ -44,6 +44,8 @@ pub struct InspectionReport {
     pub summary: Vec<SummaryRow>,
     /// The map as an SVG document (pvfleet's `map.svg`); none: no map page.
     pub map_svg: Option<String>,
+    /// The map of the comparison (defects coloured by change); none: no such page.
+    pub comparison_map_svg: Option<String>,
     /// Every CoA 2–3 defect, worst first.
     pub defects: Vec<DefectRow>,
     /// A line under the defect table's title (what it leaves out), or empty.
@@ -100,6 +102,18 @@ pub enum ReportError {
 struct Fonts {
     regular: Font,
     bold: Font,
+}
+
+/// How the maps' SVG is read: with the embedded fonts as its sans-serif.
+fn svg_options() -> usvg::Options<'static> {
+    let mut db = usvg::fontdb::Database::new();
+    db.load_font_data(REGULAR.to_vec());
+    db.load_font_data(BOLD.to_vec());
+    db.set_sans_serif_family("DejaVu Sans");
+    usvg::Options {
+        fontdb: Arc::new(db),
+        ..Default::default()
+    }
 }
 
 fn fonts() -> Fonts {
@@ -452,20 +466,23 @@ pub fn render(r: &InspectionReport) -> Result<Pdf, ReportError> {
         w.table(&[("change", 200.0), ("defects", 80.0)], &rows);
     }
 
-    // The map, on a page of its own.
-    if let Some(svg) = &r.map_svg {
-        let mut db = usvg::fontdb::Database::new();
-        db.load_font_data(REGULAR.to_vec());
-        db.load_font_data(BOLD.to_vec());
-        db.set_sans_serif_family("DejaVu Sans");
-        let options = usvg::Options {
-            fontdb: Arc::new(db),
-            ..Default::default()
-        };
-        let tree = usvg::Tree::from_data(svg.as_bytes(), &options)
+    // The maps, each on a page of its own.
+    let maps = [
+        (r.map_svg.as_ref(), "Map of the defects by CoA".to_string()),
+        (
+            r.comparison_map_svg.as_ref(),
+            match &r.comparison {
+                Some((previous, _)) => format!("What became of each defect since {previous}"),
+                None => "What became of each defect".to_string(),
+            },
+        ),
+    ];
+    for (svg, title) in maps {
+        let Some(svg) = svg else { continue };
+        let tree = usvg::Tree::from_data(svg.as_bytes(), &svg_options())
             .map_err(|e| ReportError::Map(e.to_string()))?;
         w.new_page();
-        w.heading("Map of the defects by CoA");
+        w.heading(&title);
         let (tw, th) = (tree.size().width(), tree.size().height());
         let avail_w = PAGE_W - 2.0 * MARGIN;
         let avail_h = PAGE_H - w.y - MARGIN - 20.0;
@@ -673,6 +690,7 @@ mod tests {
                 })
                 .collect(),
             comparison: Some(("Spring 2026".into(), vec![("new".into(), 4), ("resolved".into(), 1)])),
+            comparison_map_svg: None,
             defects_note: String::new(),
             footer: "made by pvfleet".into(),
         }

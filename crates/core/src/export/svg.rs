@@ -51,6 +51,23 @@ pub fn coa_colour(coa: ClassOfAbnormality) -> &'static str {
     }
 }
 
+/// What a map's colours say.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MapKey {
+    /// Each defect's class of abnormality (transient ones faded).
+    Coa,
+    /// What became of each defect between two inspections: its `change` attribute
+    /// ([`crate::compare::Change`]).
+    Change,
+}
+
+/// Fill colour of each change between two inspections, in [`crate::compare::Change::ALL`]
+/// order: new red, persisting amber, worsened dark red, improved blue, resolved green, not
+/// covered grey.
+pub const CHANGE_COLOURS: [&str; 6] = [
+    "#dc2626", "#f59e0b", "#7f1d1d", "#2563eb", "#16a34a", "#9ca3af",
+];
+
 fn coa_label(coa: ClassOfAbnormality) -> &'static str {
     match coa {
         ClassOfAbnormality::NoAbnormality => "CoA 1 · no abnormality",
@@ -150,7 +167,9 @@ fn metres_label(m: f64) -> String {
 pub struct SvgMapWriter<W: Write> {
     out: W,
     frame: Frame,
-    counts: [u64; 3],
+    key: MapKey,
+    /// Defects drawn per legend entry (CoA 1–3, or each change).
+    counts: Vec<u64>,
     /// Defects drawn faded: evidence `transient` (looked at again and not re-seen).
     transient: u64,
     modules: u64,
@@ -161,11 +180,17 @@ pub struct SvgMapWriter<W: Write> {
 impl<W: Write> SvgMapWriter<W> {
     /// Starts the picture. `bounds` is what the map shows (`None`: an empty site), `title`
     /// and `subtitle` go in the header.
-    pub fn new(
+    pub fn new(out: W, title: &str, subtitle: &str, bounds: Option<MapBounds>) -> io::Result<Self> {
+        Self::keyed(out, title, subtitle, bounds, MapKey::Coa)
+    }
+
+    /// As [`SvgMapWriter::new`], the defects coloured by `key`.
+    pub fn keyed(
         mut out: W,
         title: &str,
         subtitle: &str,
         bounds: Option<MapBounds>,
+        key: MapKey,
     ) -> io::Result<Self> {
         let frame = Frame::new(bounds);
         let h = frame.height().round();
@@ -198,7 +223,14 @@ impl<W: Write> SvgMapWriter<W> {
         Ok(SvgMapWriter {
             out,
             frame,
-            counts: [0; 3],
+            key,
+            counts: vec![
+                0;
+                match key {
+                    MapKey::Coa => 3,
+                    MapKey::Change => CHANGE_COLOURS.len(),
+                }
+            ],
             modules: 0,
             in_defects: false,
             transient: 0,
@@ -237,19 +269,37 @@ impl<W: Write> SvgMapWriter<W> {
                 .write_all(b"</g>\n<g id=\"defects\" stroke=\"#333\" stroke-width=\"0.6\">\n")?;
             self.in_defects = true;
         }
-        let colour = coa_colour(d.coa);
         let state = d
             .attributes
             .get("evidence_state")
             .and_then(|v| v.as_str())
             .unwrap_or("");
-        // The legend counts a transient defect apart from its CoA: it needs no crew.
-        let faded = if state == "transient" {
-            self.transient += 1;
-            " fill-opacity=\"0.18\" stroke-opacity=\"0.3\""
-        } else {
-            self.counts[d.coa.number() as usize - 1] += 1;
-            ""
+        let (colour, faded) = match self.key {
+            // The legend counts a transient defect apart from its CoA: it needs no crew.
+            MapKey::Coa if state == "transient" => {
+                self.transient += 1;
+                (
+                    coa_colour(d.coa),
+                    " fill-opacity=\"0.18\" stroke-opacity=\"0.3\"",
+                )
+            }
+            MapKey::Coa => {
+                self.counts[d.coa.number() as usize - 1] += 1;
+                (coa_colour(d.coa), "")
+            }
+            MapKey::Change => {
+                let change = d
+                    .attributes
+                    .get("change")
+                    .and_then(|v| v.as_str())
+                    .and_then(crate::compare::Change::from_name);
+                let k = crate::compare::Change::ALL
+                    .iter()
+                    .position(|c| Some(*c) == change)
+                    .unwrap_or(CHANGE_COLOURS.len() - 1);
+                self.counts[k] += 1;
+                (CHANGE_COLOURS[k], "")
+            }
         };
         let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
         for p in &d.polygon {
@@ -297,8 +347,9 @@ impl<W: Write> SvgMapWriter<W> {
     }
 
     /// Draws the legend, the scale bar and the north arrow, closes the picture and returns
-    /// the writer and the defects drawn per CoA (1, 2, 3), transient ones left out.
-    pub fn finish(mut self) -> io::Result<(W, [u64; 3])> {
+    /// the writer and the defects drawn per legend entry (CoA 1, 2, 3 with transient ones
+    /// left out, or each change).
+    pub fn finish(mut self) -> io::Result<(W, Vec<u64>)> {
         let f = self.frame;
         let mut s = String::with_capacity(2048);
         s.push_str("</g>\n");
@@ -318,23 +369,40 @@ impl<W: Write> SvgMapWriter<W> {
         // Legend and counts, below the map.
         let top = HEADER + f.map_h + 22.0;
         let _ = write!(s, "<g id=\"legend\" font-size=\"12\">");
-        for (i, coa) in COAS.iter().enumerate() {
-            let x = MARGIN + i as f64 * 230.0;
+        let entries: Vec<(&str, String)> = match self.key {
+            MapKey::Coa => COAS
+                .iter()
+                .map(|c| (coa_colour(*c), coa_label(*c).to_string()))
+                .collect(),
+            MapKey::Change => crate::compare::Change::ALL
+                .iter()
+                .zip(CHANGE_COLOURS)
+                .map(|(c, colour)| (colour, c.name().replace('_', " ")))
+                .collect(),
+        };
+        let step = if entries.len() > 3 { 160.0 } else { 230.0 };
+        for (i, (colour, label)) in entries.iter().enumerate() {
+            let x = MARGIN + i as f64 * step;
             let _ = write!(
                 s,
                 "<circle cx=\"{cx}\" cy=\"{cy}\" r=\"6\" fill=\"{c}\" stroke=\"#333\" \
                  stroke-width=\"0.6\"/><text x=\"{tx}\" y=\"{ty}\">{label} ({n})</text>",
                 cx = x + 6.0,
                 cy = top - 4.0,
-                c = coa_colour(*coa),
+                c = colour,
                 tx = x + 18.0,
                 ty = top,
-                label = coa_label(*coa),
+                label = xml_escape(label),
                 n = self.counts[i],
             );
         }
         if self.modules > 0 {
-            let x = MARGIN + 3.0 * 230.0;
+            // Beside the CoA entries, or below the six changes.
+            let (x, top) = if entries.len() > 3 {
+                (MARGIN + 3.0 * 230.0, top + 18.0)
+            } else {
+                (MARGIN + 3.0 * 230.0, top)
+            };
             let _ = write!(
                 s,
                 "<rect x=\"{x}\" y=\"{y}\" width=\"14\" height=\"10\" fill=\"#d5d9de\" \
@@ -526,5 +594,30 @@ mod tests {
         let svg = String::from_utf8(out).unwrap();
         assert_eq!(counts, [0, 0, 0]);
         assert!(svg.contains("No defects to show") && svg.contains("(0)"));
+    }
+
+    #[test]
+    fn a_comparison_map_colours_and_counts_by_change() {
+        let b = MapBounds {
+            min_lat: 49.4,
+            min_lon: 26.98,
+            max_lat: 49.401,
+            max_lon: 26.981,
+        };
+        let mut w = SvgMapWriter::keyed(Vec::new(), "t", "s", Some(b), MapKey::Change).unwrap();
+        for change in ["new", "resolved", "new", "not_covered"] {
+            let mut d = summary_at(49.4005, 26.9805);
+            d.attributes
+                .insert("change".into(), serde_json::json!(change));
+            w.write_defect(&d).unwrap();
+        }
+        let (out, counts) = w.finish().unwrap();
+        assert_eq!(counts, [2, 0, 0, 0, 1, 1]);
+        let svg = String::from_utf8(out).unwrap();
+        assert!(
+            svg.contains("not covered (1)") && svg.contains("new (2)"),
+            "{svg}"
+        );
+        assert!(svg.contains(CHANGE_COLOURS[4]));
     }
 }
