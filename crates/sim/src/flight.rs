@@ -768,7 +768,10 @@ pub fn reports(
                         .collect();
                     let at = start + chrono::Duration::milliseconds((m.t_s * 1000.0) as i64);
                     let covering = flight.frames_covering(m.centroid).max(m.frames_seen);
+                    // The reference is each detection's (the contract reads it there: a
+                    // report-level one was kept as an unknown field and gave no ΔT).
                     json!({"id": format!("clu_{k:03}_{i:03}"), "class": m.class.name(),
+                           "ref_temp_C": REFERENCE_TEMP_C,
                            "frames_seen": m.frames_seen, "frames_covering": covering,
                            "pos_sigma_m": (flight.stated_sigma_m * 1000.0).round() / 1000.0,
                            "conf": (m.conf * 100.0).round() / 100.0,
@@ -785,7 +788,7 @@ pub fn reports(
                 );
             let mut r = json!({"report_id": format!("{flight_id}-{k:03}"), "site_id": site, "uav": uav,
                    "flight_id": flight_id, "ts_utc": ts.to_rfc3339_opts(chrono::SecondsFormat::Secs, true),
-                   "ref_temp_C": REFERENCE_TEMP_C, "detections": dets, "coverage_wgs84": coverage});
+                   "detections": dets, "coverage_wgs84": coverage});
             if let Some(i) = inspection {
                 r["inspection_id"] = json!(i);
             }
@@ -938,9 +941,22 @@ mod tests {
             let parsed = pvfleet_core::report::parse_report(r.as_bytes(), &Default::default())
                 .unwrap_or_else(|e| panic!("{e:?}"));
             n += parsed.detections.len();
+            // Every field is the contract's (nothing left unread), and every detection has
+            // a ΔT to grade by.
+            assert!(
+                parsed.extra.is_empty(),
+                "unknown fields: {:?}",
+                parsed.extra
+            );
             for d in &parsed.detections {
                 let (seen, covering) = (d.frames_seen.unwrap(), d.frames_covering.unwrap());
                 assert!(seen >= 1 && seen <= covering, "{seen} of {covering}");
+                assert!(parsed.delta_t_k(d).is_some(), "a detection without ΔT");
+                assert!(
+                    d.extra.is_empty(),
+                    "unknown detection fields: {:?}",
+                    d.extra
+                );
             }
             coverage.extend(parsed.coverage.unwrap());
         }
