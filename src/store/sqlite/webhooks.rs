@@ -88,6 +88,17 @@ pub(super) async fn claim_deliveries(
     limit: i64,
     lease: std::time::Duration,
 ) -> Result<Vec<Delivery>, StoreError> {
+    // Most polls find nothing due: look first without the write lock, which ingest needs.
+    let due: Option<i64> = sqlx::query_scalar(
+        "SELECT 1 FROM webhook_outbox WHERE delivered_at IS NULL AND next_attempt_at <= ?1 LIMIT 1",
+    )
+    .bind(now_us())
+    .fetch_optional(&store.pool)
+    .await
+    .doing("looking for due webhook deliveries")?;
+    if due.is_none() {
+        return Ok(Vec::new());
+    }
     // BEGIN IMMEDIATE holds the database's write lock: one claimer at a time.
     let mut tx = store.begin_immediate().await?;
     let now = tx.now;
