@@ -806,3 +806,61 @@ pub async fn inspection_pdf(
     };
     Ok(pvfleet_report::render(&report)?)
 }
+
+/// `DELETE /api/v1/sites/{site_id}/inspections/{inspection_id}/flights/{flight_id}[?uav=U]`.
+#[utoipa::path(
+    delete,
+    path = "/api/v1/sites/{site_id}/inspections/{inspection_id}/flights/{flight_id}",
+    tag = "inspections",
+    summary = "Take a flight out of an inspection (operator); it joins none",
+    params(
+        ("site_id" = String, Path, description = "The site"),
+        ("inspection_id" = String, Path, description = "The inspection"),
+        ("flight_id" = String, Path, description = "The flight's label"),
+        ("uav" = Option<String>, Query, description = "Only this UAV's flight of that label (default: every UAV's)")
+    ),
+    responses(
+        (status = 204, description = "Taken out"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such flight in that inspection", body = super::schema::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Bad fields, each named by pointer", body = super::schema::Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
+pub async fn ungroup_flight(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Path((site_id, inspection_id, flight_id)): Path<(String, String, String)>,
+    RawQuery(raw): RawQuery,
+) -> Result<Response, ApiError> {
+    super::operator(
+        &state,
+        &headers,
+        Some(&site_id),
+        "taking a flight out of an inspection",
+    )
+    .await?;
+    let pairs = only_params(raw.as_deref(), &["uav"])?;
+    let uav = pairs
+        .iter()
+        .find(|(k, _)| k == "uav")
+        .map(|(_, v)| v.as_str());
+    let storable = |v: &str| !v.chars().any(pvfleet_core::report::not_xml_text);
+    let n = if storable(&flight_id) && storable(&inspection_id) && uav.is_none_or(storable) {
+        state
+            .store
+            .ungroup_flights(&site_id, &inspection_id, &flight_id, uav)
+            .await?
+    } else {
+        0
+    };
+    if n == 0 {
+        return Err(StoreError::NotFound(format!(
+            "inspection {inspection_id:?} of site {site_id} has no flight {flight_id:?}{}",
+            uav.map(|u| format!(" of UAV {u:?}")).unwrap_or_default()
+        ))
+        .into());
+    }
+    Ok(StatusCode::NO_CONTENT.into_response())
+}

@@ -82,6 +82,10 @@ pub fn router(state: AppState) -> Router {
             get(inspections::get_inspection),
         )
         .route(
+            "/api/v1/sites/{site_id}/inspections/{inspection_id}/flights/{flight_id}",
+            delete(inspections::ungroup_flight),
+        )
+        .route(
             "/api/v1/sites/{site_id}/inspections/{inspection_id}/report.pdf",
             get(inspections::report_pdf),
         )

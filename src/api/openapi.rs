@@ -115,6 +115,7 @@ impl Modify for EdgeLimits {
         super::sites::list_sites, super::sites::get_site, super::sites::list_flights, super::sites::post_flight_conditions, super::sites::list_uavs,
         super::inspections::list_inspections, super::inspections::get_inspection, super::inspections::group_flights,
         super::inspections::compare_inspections, super::inspections::report_pdf,
+        super::inspections::ungroup_flight,
         super::sites::alarms, super::sites::alarms_csv, super::sites::summary, super::sites::summary_csv,
         super::create_site, super::set_site_severity, super::register_uav, super::import_layout, super::recluster,
         super::create_token, super::list_tokens, super::revoke_token,

@@ -247,6 +247,15 @@ impl Store for AnyStore {
     ) -> Result<(), StoreError> {
         each!(self, s => s.stream_modules(site_id, bounds, out).await)
     }
+    async fn ungroup_flights(
+        &self,
+        site_id: &str,
+        inspection_id: &str,
+        flight_id: &str,
+        uav_id: Option<&str>,
+    ) -> Result<u64, StoreError> {
+        each!(self, s => s.ungroup_flights(site_id, inspection_id, flight_id, uav_id).await)
+    }
     async fn create_webhook(&self, w: &NewWebhook<'_>) -> Result<(), StoreError> {
         each!(self, s => s.create_webhook(w).await)
     }

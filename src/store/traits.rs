@@ -169,6 +169,14 @@ pub trait Store: Clone + Send + Sync + 'static {
         created_by: &str,
         flights: &[(String, String)],
     ) -> Result<Grouped, StoreError>;
+    /// Takes flights of this label (of one UAV when given) out of an inspection; how many.
+    async fn ungroup_flights(
+        &self,
+        site_id: &str,
+        inspection_id: &str,
+        flight_id: &str,
+        uav_id: Option<&str>,
+    ) -> Result<u64, StoreError>;
     /// Creates a webhook; an existing id is a conflict.
     async fn create_webhook(&self, w: &NewWebhook<'_>) -> Result<(), StoreError>;
     /// Every webhook with its delivery counts, oldest first.

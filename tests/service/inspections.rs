@@ -217,6 +217,31 @@ async fn inspections_behave(b: Backend) {
     assert_eq!(f7["inspection_id"], "2027-spring");
     let (s, _) = app.get("/api/v1/sites/S1/inspections/nope", &viewer).await;
     assert_eq!(s, 404);
+
+    // Taken out again: F2 belongs to no inspection; a second time, or another's, is 404.
+    let delete = |path: &str, token: &str| {
+        app.http
+            .delete(app.url(path))
+            .bearer_auth(token.to_string())
+            .send()
+    };
+    let path = "/api/v1/sites/S1/inspections/2026-summer/flights/F2?uav=U1";
+    assert_eq!(delete(path, &viewer).await.unwrap().status(), 403);
+    assert_eq!(delete(path, &operator).await.unwrap().status(), 204);
+    assert_eq!(delete(path, &operator).await.unwrap().status(), 404);
+    let wrong = "/api/v1/sites/S1/inspections/2027-spring/flights/F1";
+    assert_eq!(delete(wrong, &operator).await.unwrap().status(), 404);
+    let summer = inspection(&app, "2026-summer").await;
+    assert_eq!(summer["inspection"]["flights"], 1, "{summer}");
+    let flights = app.get_json("/api/v1/sites/S1/flights", &viewer).await;
+    let f2 = flights["flights"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|f| f["flight_id"] == "F2")
+        .unwrap()
+        .clone();
+    assert_eq!(f2["inspection_id"], Value::Null);
     app.stop().await;
 }
 

@@ -315,6 +315,27 @@ impl Store for SqliteStore {
         sites::flights(self, site_id, uav).await
     }
 
+    async fn ungroup_flights(
+        &self,
+        site_id: &str,
+        inspection_id: &str,
+        flight_id: &str,
+        uav_id: Option<&str>,
+    ) -> Result<u64, StoreError> {
+        Ok(sqlx::query(
+            "UPDATE flights SET inspection_id = NULL
+             WHERE site_id = ?1 AND inspection_id = ?2 AND flight_id = ?3 AND (?4 IS NULL OR uav_id = ?4)",
+        )
+        .bind(site_id)
+        .bind(inspection_id)
+        .bind(flight_id)
+        .bind(uav_id)
+        .execute(&self.pool)
+        .await
+        .doing("taking flights out of an inspection")?
+        .rows_affected())
+    }
+
     async fn create_webhook(&self, w: &NewWebhook<'_>) -> Result<(), StoreError> {
         webhooks::create_webhook(self, w).await
     }
