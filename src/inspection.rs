@@ -98,20 +98,11 @@ pub async fn module_centres(store: &AnyStore, site_id: &str) -> Result<Vec<LatLo
     let Some(bounds) = store.site_extent(site_id).await? else {
         return Ok(Vec::new());
     };
-    let (tx, mut rx) = tokio::sync::mpsc::channel(1024);
-    let read = store.stream_modules(site_id, bounds, tx);
-    let collect = async {
-        let mut out = Vec::new();
-        while let Some(ring) = rx.recv().await {
-            if let Some(c) = pvfleet_core::geodesy::polygon_centroid(&ring) {
-                out.push(c);
-            }
-        }
-        out
-    };
-    let (read, out) = tokio::join!(read, collect);
-    read?;
-    Ok(out)
+    let rings = crate::store::collected(|tx| store.stream_modules(site_id, bounds, tx)).await?;
+    Ok(rings
+        .iter()
+        .filter_map(|r| pvfleet_core::geodesy::polygon_centroid(r))
+        .collect())
 }
 
 fn all_of<'a>(names: impl IntoIterator<Item = &'a str>) -> BTreeMap<String, i64> {
@@ -303,13 +294,9 @@ pub async fn compare(
     b: &str,
     step_k: f64,
     include_transient: bool,
+    thresholds: &pvfleet_core::taxonomy::SeverityThresholds,
 ) -> Result<Comparison, StoreError> {
     use pvfleet_core::compare::{classify, Change, Seen};
-    let Some(site) = store.site_detail(site_id).await? else {
-        return Err(StoreError::NotFound(format!(
-            "site {site_id} does not exist"
-        )));
-    };
     let known = store.inspections(site_id).await?;
     for id in [a, b] {
         if !known.iter().any(|r| r.inspection_id == id) {
@@ -318,10 +305,6 @@ pub async fn compare(
             )));
         }
     }
-    let thresholds = pvfleet_core::taxonomy::SeverityThresholds {
-        coa2_delta_t_k: site.settings.coa2_delta_t_k,
-        coa3_delta_t_k: site.settings.coa3_delta_t_k,
-    };
     let rows = store
         .inspection_sightings(site_id, &[a.to_string(), b.to_string()])
         .await?;
@@ -360,7 +343,7 @@ pub async fn compare(
         let class = pvfleet_core::taxonomy::DefectClass::from_label(&class_name);
         let seen = |s: Option<(i64, Option<f64>)>| s.map(|(_, dt)| Seen { delta_t_k: dt });
         let covered_in_b = in_coverage || sb.is_some();
-        let Some(change) = classify(class, seen(sa), seen(sb), covered_in_b, &thresholds, step_k)
+        let Some(change) = classify(class, seen(sa), seen(sb), covered_in_b, thresholds, step_k)
         else {
             continue;
         };

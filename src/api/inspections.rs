@@ -77,6 +77,20 @@ pub struct FlightsGrouped {
     pub moved: Vec<MovedFlight>,
 }
 
+/// A download's file name: anything but ASCII letters, digits, `-`, `_` and `.` in the
+/// ids made `_`, safe for a `Content-Disposition` header.
+fn file_name(name: &str) -> String {
+    name.chars()
+        .map(|ch| {
+            if ch.is_ascii_alphanumeric() || "-_.".contains(ch) {
+                ch
+            } else {
+                '_'
+            }
+        })
+        .collect()
+}
+
 /// What every inspection read checks: a dashboard token that may read the site, only the
 /// `allowed` query parameters (returned), and that the site exists.
 async fn read_site(
@@ -339,7 +353,7 @@ pub async fn compare_inspections(
         &["step_k", "format", "include_transient"],
     )
     .await?;
-    let get = |k: &str| pairs.iter().find(|(n, _)| n == k).map(|(_, v)| v.as_str());
+    let get = |k: &str| super::query::param(&pairs, k);
     let step_k = match get("step_k") {
         None => pvfleet_core::compare::DEFAULT_STEP_K,
         Some(v) => match v.parse::<f64>() {
@@ -375,8 +389,17 @@ pub async fn compare_inspections(
             ))
         }
     };
-    let c = crate::inspection::compare(&state.store, &site_id, &a, &b, step_k, include_transient)
-        .await?;
+    let thresholds = crate::inspection::thresholds_of(&state.store, &site_id).await?;
+    let c = crate::inspection::compare(
+        &state.store,
+        &site_id,
+        &a,
+        &b,
+        step_k,
+        include_transient,
+        &thresholds,
+    )
+    .await?;
     if format == "svg" {
         let svg = super::map::comparison_svg(&state, &site_id, &c)
             .await
@@ -384,16 +407,7 @@ pub async fn compare_inspections(
         return Ok(([(axum::http::header::CONTENT_TYPE, "image/svg+xml")], svg).into_response());
     }
     if format == "csv" {
-        let name = format!("{site_id}-{a}-vs-{b}.csv")
-            .chars()
-            .map(|ch| {
-                if ch.is_ascii_alphanumeric() || "-_.".contains(ch) {
-                    ch
-                } else {
-                    '_'
-                }
-            })
-            .collect::<String>();
+        let name = file_name(&format!("{site_id}-{a}-vs-{b}.csv"));
         return Ok((
             [
                 (
@@ -440,16 +454,7 @@ pub async fn report_pdf(
         Err(ReportFailed::Store(e)) => return Err(e.into()),
         Err(other) => return Err(ApiError::Internal(other.to_string())),
     };
-    let name: String = format!("{site_id}-{inspection_id}.pdf")
-        .chars()
-        .map(|ch| {
-            if ch.is_ascii_alphanumeric() || "-_.".contains(ch) {
-                ch
-            } else {
-                '_'
-            }
-        })
-        .collect();
+    let name = file_name(&format!("{site_id}-{inspection_id}.pdf"));
     Ok((
         [
             (
@@ -682,47 +687,37 @@ pub async fn inspection_pdf(
         desc: true,
         ..q
     };
-    let (tx, mut rx) = tokio::sync::mpsc::channel(1024);
-    let read = store.stream_defects(site_id, &worst, tx);
-    let collect = async {
-        let mut out = Vec::new();
-        while let Some(d) = rx.recv().await {
-            let Some(s) = as_seen.get(d.id.as_str()) else {
-                continue;
-            };
-            let coa = graded(s, &thresholds);
-            if coa == ClassOfAbnormality::NoAbnormality {
-                continue;
-            }
-            let attr = |k: &str| match d.attributes.get(k) {
-                Some(serde_json::Value::String(s)) => s.clone(),
-                Some(serde_json::Value::Null) | None => String::new(),
-                Some(v) => v.to_string(),
-            };
-            let inv_string = [attr("inverter"), attr("string")]
-                .into_iter()
-                .filter(|s| !s.is_empty())
-                .collect::<Vec<_>>()
-                .join(" / ");
-            out.push(DefectRow {
-                id: d.id.clone(),
-                module: attr("module_id"),
-                inverter_string: inv_string,
-                class: d.class.name().to_string(),
-                delta_t: s.delta_t_k.map(|t| format!("{t:.1}")).unwrap_or_default(),
-                coa: coa.number(),
-                evidence: attr("evidence_state"),
-                link: d
-                    .media
-                    .as_ref()
-                    .and_then(|m| m.rgb.clone())
-                    .unwrap_or_default(),
-            });
-        }
-        out
-    };
-    let (read, mut defects) = tokio::join!(read, collect);
-    read?;
+    let mut defects: Vec<DefectRow> =
+        crate::store::collected(|tx| store.stream_defects(site_id, &worst, tx))
+            .await?
+            .into_iter()
+            .filter_map(|d| {
+                let s = as_seen.get(d.id.as_str())?;
+                let coa = graded(s, &thresholds);
+                if coa == ClassOfAbnormality::NoAbnormality {
+                    return None;
+                }
+                let inv_string = [d.attribute_text("inverter"), d.attribute_text("string")]
+                    .into_iter()
+                    .filter(|s| !s.is_empty())
+                    .collect::<Vec<_>>()
+                    .join(" / ");
+                Some(DefectRow {
+                    id: d.id.clone(),
+                    module: d.attribute_text("module_id"),
+                    inverter_string: inv_string,
+                    class: d.class.name().to_string(),
+                    delta_t: s.delta_t_k.map(|t| format!("{t:.1}")).unwrap_or_default(),
+                    coa: coa.number(),
+                    evidence: d.attribute_text("evidence_state"),
+                    link: d
+                        .media
+                        .as_ref()
+                        .and_then(|m| m.rgb.clone())
+                        .unwrap_or_default(),
+                })
+            })
+            .collect();
     // Worst first by this inspection's grade, then hottest.
     defects.sort_by(|a, b| {
         b.coa.cmp(&a.coa).then(
@@ -758,6 +753,7 @@ pub async fn inspection_pdf(
                 inspection_id,
                 pvfleet_core::compare::DEFAULT_STEP_K,
                 false,
+                &thresholds,
             )
             .await?;
             comparison_map_svg = Some(
@@ -842,10 +838,7 @@ pub async fn ungroup_flight(
     )
     .await?;
     let pairs = only_params(raw.as_deref(), &["uav"])?;
-    let uav = pairs
-        .iter()
-        .find(|(k, _)| k == "uav")
-        .map(|(_, v)| v.as_str());
+    let uav = super::query::param(&pairs, "uav");
     let storable = |v: &str| !v.chars().any(pvfleet_core::report::not_xml_text);
     let n = if storable(&flight_id) && storable(&inspection_id) && uav.is_none_or(storable) {
         state

@@ -130,17 +130,9 @@ pub async fn comparison_svg(
             limit: None,
             ..Default::default()
         };
-        let (tx, mut rx) = tokio::sync::mpsc::channel(ROWS_IN_FLIGHT);
-        let read = state.store.stream_defects(site_id, &q, tx);
-        let collect = async {
-            let mut got = Vec::new();
-            while let Some(d) = rx.recv().await {
-                got.push(d);
-            }
-            got
-        };
-        let (read, got) = tokio::join!(read, collect);
-        read.map_err(|e| e.to_string())?;
+        let got = crate::store::collected(|tx| state.store.stream_defects(site_id, &q, tx))
+            .await
+            .map_err(|e| e.to_string())?;
         for mut d in got {
             if let Some(change) = changes.get(d.id.as_str()) {
                 if seen.insert(d.id.clone()) {
@@ -174,17 +166,9 @@ pub async fn comparison_svg(
     )
     .map_err(|e| e.to_string())?;
     if let Some(b) = bounds {
-        let (tx, mut rx) = tokio::sync::mpsc::channel(ROWS_IN_FLIGHT);
-        let read = state.store.stream_modules(site_id, b, tx);
-        let collect = async {
-            let mut rings = Vec::new();
-            while let Some(r) = rx.recv().await {
-                rings.push(r);
-            }
-            rings
-        };
-        let (read, rings) = tokio::join!(read, collect);
-        read.map_err(|e| e.to_string())?;
+        let rings = crate::store::collected(|tx| state.store.stream_modules(site_id, b, tx))
+            .await
+            .map_err(|e| e.to_string())?;
         for r in &rings {
             map.write_module(r).map_err(|e| e.to_string())?;
         }

@@ -338,6 +338,14 @@ pub async fn require_site(state: &AppState, site_id: &str) -> Result<(), ApiErro
     }
 }
 
+/// The value of query parameter `name` among `pairs` (the first when repeated).
+pub fn param<'a>(pairs: &'a [(String, String)], name: &str) -> Option<&'a str> {
+    pairs
+        .iter()
+        .find(|(k, _)| k == name)
+        .map(|(_, v)| v.as_str())
+}
+
 /// Rejects every query parameter but `allowed`, naming each stray one.
 pub fn only_params(raw: Option<&str>, allowed: &[&str]) -> Result<Vec<(String, String)>, ApiError> {
     let pairs = url_pairs(raw.unwrap_or(""));

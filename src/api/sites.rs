@@ -114,10 +114,7 @@ pub async fn list_flights(
     Reader::Dashboard.check(&p, &site_id)?;
     let pairs = only_params(raw.as_deref(), &["uav"])?;
     require_site(&state, &site_id).await?;
-    let uav = pairs
-        .iter()
-        .find(|(k, _)| k == "uav")
-        .map(|(_, v)| v.as_str());
+    let uav = super::query::param(&pairs, "uav");
     let flights = state.store.flights(&site_id, uav).await?;
     Ok(Json(super::schema::FlightList { flights, site_id }).into_response())
 }
@@ -161,10 +158,7 @@ pub async fn post_flight_conditions(
     )
     .await?;
     let pairs = only_params(raw.as_deref(), &["uav"])?;
-    let uav = pairs
-        .iter()
-        .find(|(k, _)| k == "uav")
-        .map(|(_, v)| v.as_str());
+    let uav = super::query::param(&pairs, "uav");
     let value: Value = serde_json::from_slice(&body)
         .map_err(|e| ApiError::BadRequest(format!("invalid JSON body: {e}")))?;
     let posted =

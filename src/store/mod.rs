@@ -90,6 +90,28 @@ pub enum StoreError {
     Corrupt(String),
 }
 
+/// Everything a streaming read (`read(sender)`: `stream_defects`, `stream_modules`, …)
+/// sends, collected, for the few callers that need it whole (a PDF, a comparison map).
+pub async fn collected<T, Fut>(
+    read: impl FnOnce(tokio::sync::mpsc::Sender<T>) -> Fut,
+) -> Result<Vec<T>, StoreError>
+where
+    Fut: std::future::Future<Output = Result<(), StoreError>>,
+{
+    let (tx, mut rx) = tokio::sync::mpsc::channel(1024);
+    let read = read(tx);
+    let collect = async {
+        let mut out = Vec::new();
+        while let Some(x) = rx.recv().await {
+            out.push(x);
+        }
+        out
+    };
+    let (read, out) = tokio::join!(read, collect);
+    read?;
+    Ok(out)
+}
+
 /// Attaches what was being done to a driver error.
 pub trait Doing<T> {
     /// Maps the error into [`StoreError::Query`].

@@ -146,6 +146,16 @@ pub struct DefectSummary {
 }
 
 impl DefectSummary {
+    /// An attribute as flat text: a string as it is, a missing or null one empty, any
+    /// other value as its JSON (what the CSV writes, and the PDF's table).
+    pub fn attribute_text(&self, key: &str) -> String {
+        match self.attributes.get(key) {
+            Some(Value::String(s)) => s.clone(),
+            Some(Value::Null) | None => String::new(),
+            Some(v) => v.to_string(),
+        }
+    }
+
     /// Sets the class of abnormality from the primary class and ΔT under a site's
     /// thresholds ([`crate::taxonomy::SeverityThresholds::grade`]).
     pub fn grade(&mut self, thresholds: &crate::taxonomy::SeverityThresholds) {

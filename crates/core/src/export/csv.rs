@@ -3,7 +3,6 @@
 
 use crate::merge::DefectSummary;
 use chrono::SecondsFormat;
-use serde_json::Value;
 use std::io::{self, Write};
 
 /// The header row, in column order.
@@ -62,14 +61,6 @@ pub struct CsvWriter<W: Write> {
     count: u64,
 }
 
-fn attr(d: &DefectSummary, k: &str) -> String {
-    match d.attributes.get(k) {
-        Some(Value::String(s)) => s.clone(),
-        Some(Value::Null) | None => String::new(),
-        Some(v) => v.to_string(),
-    }
-}
-
 impl<W: Write> CsvWriter<W> {
     /// Writes the header row.
     pub fn new(mut out: W) -> io::Result<Self> {
@@ -100,18 +91,18 @@ impl<W: Write> CsvWriter<W> {
             d.uav_count.to_string(),
             d.first_seen.to_rfc3339_opts(SecondsFormat::AutoSi, true),
             d.last_seen.to_rfc3339_opts(SecondsFormat::AutoSi, true),
-            attr(d, "status"),
-            attr(d, "evidence_state"),
-            attr(d, "p_real"),
-            attr(d, "flights_seen"),
-            attr(d, "flights_covering"),
-            attr(d, "capture_validity"),
-            attr(d, "module_id"),
-            attr(d, "inverter"),
-            attr(d, "combiner"),
-            attr(d, "string"),
-            attr(d, "table"),
-            attr(d, "site_id"),
+            d.attribute_text("status"),
+            d.attribute_text("evidence_state"),
+            d.attribute_text("p_real"),
+            d.attribute_text("flights_seen"),
+            d.attribute_text("flights_covering"),
+            d.attribute_text("capture_validity"),
+            d.attribute_text("module_id"),
+            d.attribute_text("inverter"),
+            d.attribute_text("combiner"),
+            d.attribute_text("string"),
+            d.attribute_text("table"),
+            d.attribute_text("site_id"),
             media.and_then(|m| m.rgb.clone()).unwrap_or_default(),
             media.and_then(|m| m.tiff.clone()).unwrap_or_default(),
         ];
