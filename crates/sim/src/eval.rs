@@ -15,14 +15,16 @@
 //! - an **over-merge** is a record holding detections of two or more true defects.
 
 use crate::flight::{
-    dedup_onboard, fly, plant, reports, seed_defects, Camera, Defect, DetectorModel, Flight,
-    FlightPlan, MergedDetection, Plant,
+    dedup_onboard, fly, next_year, plant, reports, seed_defects, Camera, Defect, DetectorModel,
+    Fate, Flight, FlightPlan, MergedDetection, NextYear, Plant, YearParams, REFERENCE_TEMP_C,
 };
 use crate::plot::{line_chart, Series};
 use crate::Rng;
+use pvfleet_core::compare::{classify, Change, Seen, DEFAULT_STEP_K};
 use pvfleet_core::dbscan::{dbscan_haversine, DbscanParams};
 use pvfleet_core::geodesy::LatLon;
 use pvfleet_core::taxonomy::DefectClass;
+use pvfleet_core::taxonomy::SeverityThresholds;
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::fmt::Write as _;
 
@@ -238,13 +240,27 @@ pub struct EvidenceScore {
     pub seen_actionable: usize,
 }
 
+/// One consolidated defect record, as the service assesses it.
+struct AssessedRecord {
+    /// Its members: (flight, onboard record) pairs.
+    members: Vec<(usize, usize)>,
+    /// The mean of the members' centres.
+    centre: LatLon,
+    /// The members' class vote.
+    class: DefectClass,
+    /// Its evidence over all the flights.
+    state: pvfleet_core::evidence::EvidenceState,
+    /// The majority truth of its members (`None`: glare).
+    truth: Option<u32>,
+}
+
 /// Consolidates the flights' onboard records as the service does (DBSCAN at `eps_m`, then
 /// the statistical split with each flight's stated position error) and assesses each
 /// defect's evidence from the flights that saw it, the flights whose frames imaged its
 /// place, and its frame counts (as the service does from the reports' coverage and frame
 /// counts).
-fn evidence_score(flights: &[FlownFlight], eps_m: f64) -> EvidenceScore {
-    use pvfleet_core::evidence::{assess, EvidenceCounts, EvidenceParams, EvidenceState};
+fn assessed_records(flights: &[FlownFlight], eps_m: f64) -> Vec<AssessedRecord> {
+    use pvfleet_core::evidence::{assess, EvidenceCounts, EvidenceParams};
     let mut pts = Vec::new();
     let mut owner: Vec<(usize, usize)> = Vec::new();
     for (k, f) in flights.iter().enumerate() {
@@ -254,15 +270,14 @@ fn evidence_score(flights: &[FlownFlight], eps_m: f64) -> EvidenceScore {
         }
     }
     let Some(labels) = service_labels(flights, eps_m) else {
-        return EvidenceScore::default();
+        return Vec::new();
     };
     let n = labels.iter().copied().max().map_or(0, |m| m as usize + 1);
     let mut members: Vec<Vec<usize>> = vec![Vec::new(); n];
     for (i, &l) in labels.iter().enumerate() {
         members[l as usize].push(i);
     }
-    let mut s = EvidenceScore::default();
-    let (mut seen, mut seen_actionable) = (HashSet::new(), HashSet::new());
+    let mut out = Vec::with_capacity(n);
     for m in members.iter().filter(|m| !m.is_empty()) {
         let n = m.len() as f64;
         let centre = LatLon::new(
@@ -308,16 +323,34 @@ fn evidence_score(flights: &[FlownFlight], eps_m: f64) -> EvidenceScore {
             .into_iter()
             .max_by(|a, b| a.1.cmp(&b.1).then(b.0.cmp(&a.0)))
             .and_then(|x| x.0);
-        let actionable = matches!(e.state, EvidenceState::Confirmed | EvidenceState::Probable);
+        out.push(AssessedRecord {
+            members: m.iter().map(|&i| owner[i]).collect(),
+            centre,
+            class,
+            state: e.state,
+            truth,
+        });
+    }
+    out
+}
+
+/// How the fleet's consolidated records ([`assessed_records`]) fare under the evidence
+/// model.
+fn evidence_score(flights: &[FlownFlight], eps_m: f64) -> EvidenceScore {
+    use pvfleet_core::evidence::EvidenceState;
+    let mut s = EvidenceScore::default();
+    let (mut seen, mut seen_actionable) = (HashSet::new(), HashSet::new());
+    for r in assessed_records(flights, eps_m) {
+        let actionable = matches!(r.state, EvidenceState::Confirmed | EvidenceState::Probable);
         s.records += 1;
-        s.transient += usize::from(e.state == EvidenceState::Transient);
+        s.transient += usize::from(r.state == EvidenceState::Transient);
         if actionable {
             s.actionable += 1;
-            if truth.is_none() {
+            if r.truth.is_none() {
                 s.actionable_glare += 1;
             }
         }
-        if let Some(t) = truth {
+        if let Some(t) = r.truth {
             seen.insert(t);
             if actionable {
                 seen_actionable.insert(t);
@@ -327,6 +360,195 @@ fn evidence_score(flights: &[FlownFlight], eps_m: f64) -> EvidenceScore {
     s.seen = seen.len();
     s.seen_actionable = seen_actionable.len();
     s
+}
+
+/// Two years' inspections compared (docs/INSPECTIONS.md) and scored against the truth.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct YearOverYear {
+    /// True defects by true change (rows, in [`Change::ALL`] order) and measured change
+    /// (columns, in that order, then "not listed": never seen, or only in a record that
+    /// ends `transient` and so is left out of the comparison).
+    pub confusion: [[usize; 7]; 6],
+    /// Glare records the comparison lists (not `transient`), by measured change.
+    pub glare: [usize; 6],
+}
+
+impl YearOverYear {
+    /// The share of the true defects of change `c` the comparison calls `c`; `None` when
+    /// there are none.
+    pub fn share_right(&self, c: Change) -> Option<f64> {
+        let i = c as usize;
+        let n: usize = self.confusion[i].iter().sum();
+        (n > 0).then(|| self.confusion[i][i] as f64 / n as f64)
+    }
+
+    /// The share of all true defects whose change the comparison gets right.
+    pub fn overall_right(&self) -> f64 {
+        let n: usize = self.confusion.iter().flatten().sum();
+        let right: usize = (0..6).map(|i| self.confusion[i][i]).sum();
+        right as f64 / n.max(1) as f64
+    }
+}
+
+/// The true change of every defect over two years (indexed by its id, [`NextYear::ids`]):
+/// what the comparison would say with every defect seen at its true ΔT.
+pub fn true_changes(
+    one: &[Defect],
+    two: &NextYear,
+    thresholds: &SeverityThresholds,
+    step_k: f64,
+) -> Vec<Change> {
+    let mut out: Vec<Change> = two
+        .fates
+        .iter()
+        .map(|f| match f {
+            Fate::Repaired => Change::Resolved,
+            _ => Change::Persisting, // set below from the two ΔTs
+        })
+        .collect();
+    for (id, d) in two.ids.iter().zip(&two.defects) {
+        let id = *id as usize;
+        let was = one.get(id).map(|d| Seen {
+            delta_t_k: Some(d.delta_t_k),
+        });
+        let now = Seen {
+            delta_t_k: Some(d.delta_t_k),
+        };
+        let c =
+            classify(d.class, was, Some(now), true, thresholds, step_k).expect("seen in year two");
+        if id < out.len() {
+            out[id] = c;
+        } else {
+            out.push(c);
+        }
+    }
+    out
+}
+
+/// The service's comparison of year one (`flights[..n_one]`) with year two (the rest), over
+/// the records consolidated from both years' flights together, scored against `truth`
+/// ([`true_changes`]). Each true defect is judged by the record holding most of its
+/// sightings; a record's ΔT in a year is the highest of that year's sightings, and year
+/// two covers it when one of its flights imaged its place.
+fn year_over_year(
+    flights: &[FlownFlight],
+    n_one: usize,
+    truth: &[Change],
+    thresholds: &SeverityThresholds,
+    step_k: f64,
+) -> YearOverYear {
+    use pvfleet_core::evidence::EvidenceState;
+    let records = assessed_records(flights, 1.0);
+    let mut out = YearOverYear::default();
+    let mut measured = Vec::with_capacity(records.len());
+    for r in &records {
+        let year = |in_year: &dyn Fn(usize) -> bool| {
+            r.members
+                .iter()
+                .filter(|(k, _)| in_year(*k))
+                .map(|&(k, i)| flights[k].merged[i].temp_c - REFERENCE_TEMP_C)
+                .reduce(f64::max)
+                .map(|dt| Seen {
+                    delta_t_k: Some(dt),
+                })
+        };
+        let (a, b) = (year(&|k| k < n_one), year(&|k| k >= n_one));
+        let covered = b.is_some()
+            || flights[n_one..]
+                .iter()
+                .any(|f| f.flight.frames_covering(r.centre) > 0);
+        let change = (r.state != EvidenceState::Transient)
+            .then(|| classify(r.class, a, b, covered, thresholds, step_k))
+            .flatten();
+        if let (None, Some(c)) = (r.truth, change) {
+            out.glare[c as usize] += 1;
+        }
+        measured.push(change);
+    }
+    // Each true defect's home: the record with most of its sightings (ties: the first).
+    let mut home: HashMap<u32, (usize, usize)> = HashMap::new();
+    for (k, r) in records.iter().enumerate() {
+        let mut counts: HashMap<u32, usize> = HashMap::new();
+        for &(f, i) in &r.members {
+            if let Some(t) = flights[f].merged[i].truth {
+                *counts.entry(t).or_default() += 1;
+            }
+        }
+        for (t, n) in counts {
+            let e = home.entry(t).or_insert((k, n));
+            if n > e.1 {
+                *e = (k, n);
+            }
+        }
+    }
+    for (t, c) in truth.iter().enumerate() {
+        let column = home
+            .get(&(t as u32))
+            .and_then(|&(k, _)| measured[k])
+            .map_or(6, |m| m as usize);
+        out.confusion[*c as usize][column] += 1;
+    }
+    out
+}
+
+/// Year two's flights over the aged plant, each detection's truth named by its id over both
+/// years.
+fn year_two_flights(
+    plant: &Plant,
+    year: &NextYear,
+    plan: &FlightPlan,
+    n_flights: usize,
+    seed: u64,
+    progress: &mut dyn FnMut(&str),
+) -> Vec<FlownFlight> {
+    (0..n_flights)
+        .map(|k| {
+            let mut rng = flight_rng(seed ^ 0x7ea2_0000, k);
+            let mut f = fly(
+                plant,
+                &year.defects,
+                plan,
+                &Camera::default(),
+                &DetectorModel::default(),
+                &mut rng,
+            );
+            for d in &mut f.detections {
+                d.truth = d.truth.map(|t| year.ids[t as usize]);
+            }
+            progress(&format!("year two: flight {} of {n_flights}", k + 1));
+            onboard(f, 1.0, true)
+        })
+        .collect()
+}
+
+/// Year one's campaign, the plant aged a year and flown again, compared.
+fn two_years(
+    p: &Plant,
+    truth: &[Defect],
+    year_one: Vec<FlownFlight>,
+    cfg: &EvalConfig,
+    progress: &mut dyn FnMut(&str),
+) -> (NextYear, YearOverYear) {
+    let thresholds = SeverityThresholds::default();
+    let year = next_year(
+        p,
+        truth,
+        &YearParams::default(),
+        &mut Rng(cfg.seed ^ 0x9ea2),
+    );
+    let changes = true_changes(truth, &year, &thresholds, DEFAULT_STEP_K);
+    let n_one = year_one.len();
+    let mut flights = year_one;
+    flights.extend(year_two_flights(
+        p,
+        &year,
+        &FlightPlan::default(),
+        n_one,
+        cfg.seed,
+        progress,
+    ));
+    let score = year_over_year(&flights, n_one, &changes, &thresholds, DEFAULT_STEP_K);
+    (year, score)
 }
 
 /// The fleet's flights over one plant.
@@ -740,6 +962,115 @@ pub fn run(cfg: &EvalConfig, progress: &mut dyn FnMut(&str)) -> EvalOutput {
          flights that saw it of those whose frames imaged it, and its frames seen of frames \
          covering; glare shows in one frame and is not re-seen, so it ends `transient`."
     );
+
+    // 6. Year over year: the plant a year on, flown again, compared with year one.
+    let _ = writeln!(
+        md,
+        "\n#### 6. Year over year: two inspections compared against the truth\n"
+    );
+    let n_one = c.flights.len();
+    let (year, yoy) = two_years(&p, &truth, c.flights, cfg, progress);
+    let fates = |f: Fate| year.fates.iter().filter(|&&x| x == f).count();
+    let _ = writeln!(
+        md,
+        "A year on, of year one's {} defects {} are repaired, {} grow (ΔT up 6–20 K), {} ease \
+         (ΔT down 6–12 K, to at least 1 K) and {} stay (ΔT ±0.7 K); {} new ones appear. The \
+         same fleet (RTK) flies {n_one} flights each year; the service's comparison (step 5 K, \
+         the default CoA thresholds, `transient` records left out) runs over the records \
+         consolidated from both years' flights, each true defect judged by the record that \
+         holds most of its sightings. A true change is what the comparison would say at the \
+         true ΔTs (a small change that crosses a CoA threshold is `worsened` or `improved`).\n",
+        truth.len(),
+        fates(Fate::Repaired),
+        fates(Fate::Grown),
+        fates(Fate::Eased),
+        fates(Fate::Unchanged),
+        year.ids.len() - (truth.len() - fates(Fate::Repaired)),
+    );
+    let names: Vec<&str> = Change::ALL.iter().map(|c| c.name()).collect();
+    let _ = writeln!(
+        md,
+        "| true change | defects | {} | not listed | right |\n|---|---:|{}---:|---:|",
+        names.join(" | "),
+        "---:|".repeat(6)
+    );
+    for c in Change::ALL {
+        let row = &yoy.confusion[c as usize];
+        let n: usize = row.iter().sum();
+        if n == 0 {
+            continue;
+        }
+        let cells: Vec<String> = row.iter().map(usize::to_string).collect();
+        let _ = writeln!(
+            md,
+            "| {} | {n} | {} | {:.3} |",
+            c.name(),
+            cells.join(" | "),
+            yoy.share_right(c).unwrap_or(0.0)
+        );
+    }
+    let glare: Vec<String> = yoy.glare.iter().map(usize::to_string).collect();
+    let _ = writeln!(
+        md,
+        "| glare (no true defect) | {} | {} | – | – |",
+        yoy.glare.iter().sum::<usize>(),
+        glare.join(" | ")
+    );
+    let _ = writeln!(
+        md,
+        "| **all true defects** | {} | | | | | | | | **{:.3}** |",
+        yoy.confusion.iter().flatten().sum::<usize>(),
+        yoy.overall_right()
+    );
+    let mut per_seed: Vec<YearOverYear> = Vec::new();
+    for seed in cfg.seed..cfg.seed + 5 {
+        let cfg5 = EvalConfig {
+            seed,
+            ..cfg.clone()
+        };
+        let (p5, truth5) = scenario(&cfg5);
+        let one = campaign(
+            &p5,
+            &truth5,
+            &FlightPlan::default(),
+            n_flights,
+            seed,
+            1.0,
+            progress,
+        );
+        per_seed.push(two_years(&p5, &truth5, one.flights, &cfg5, progress).1);
+    }
+    let _ = writeln!(
+        md,
+        "\nOver five seeds ({}–{}; plants, defects, fates and flights drawn anew): share right, \
+         mean [min–max].\n\n| true change | right |\n|---|---:|",
+        cfg.seed,
+        cfg.seed + 4
+    );
+    let spread = |v: Vec<f64>| {
+        let mean = v.iter().sum::<f64>() / v.len().max(1) as f64;
+        let lo = v.iter().copied().fold(f64::MAX, f64::min);
+        let hi = v.iter().copied().fold(f64::MIN, f64::max);
+        format!("{mean:.3} [{lo:.3}–{hi:.3}]")
+    };
+    for c in Change::ALL {
+        let v: Vec<f64> = per_seed.iter().filter_map(|y| y.share_right(c)).collect();
+        if !v.is_empty() {
+            let _ = writeln!(md, "| {} | {} |", c.name(), spread(v));
+        }
+    }
+    let _ = writeln!(
+        md,
+        "| glare records listed | {} |\n| **all true defects** | **{}** |",
+        spread(
+            per_seed
+                .iter()
+                .map(|y| y.glare.iter().sum::<usize>() as f64)
+                .collect()
+        )
+        .replace(".000", ""),
+        spread(per_seed.iter().map(YearOverYear::overall_right).collect())
+    );
     EvalOutput {
         markdown: md,
         eps_csv: csv,
@@ -752,6 +1083,41 @@ pub fn run(cfg: &EvalConfig, progress: &mut dyn FnMut(&str)) -> EvalOutput {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn true_changes_follow_the_fates_at_the_true_delta_t() {
+        let d = |dt: f64| Defect {
+            class: DefectClass::HotspotSingle,
+            module: 0,
+            position: LatLon::new(0.0, 0.0),
+            delta_t_k: dt,
+            size_m: 0.16,
+        };
+        let one = vec![d(12.0), d(12.0), d(20.0), d(12.0), d(38.0)];
+        let two = NextYear {
+            defects: vec![d(22.0), d(13.0), d(9.0), d(41.0), d(30.0)],
+            ids: vec![1, 2, 3, 4, 5],
+            fates: vec![
+                Fate::Repaired,
+                Fate::Grown,
+                Fate::Eased,
+                Fate::Unchanged,
+                Fate::Grown,
+            ],
+        };
+        let t = true_changes(&one, &two, &SeverityThresholds::default(), 5.0);
+        assert_eq!(
+            t,
+            vec![
+                Change::Resolved,
+                Change::Worsened, // 12 → 22 K
+                Change::Improved, // 20 → 13 K
+                Change::Improved, // 12 → 9 K: by less than the step, but CoA 2 → 1
+                Change::Worsened, // 38 → 41 K: "unchanged", yet CoA 2 → 3 (the ΔTs decide)
+                Change::New,
+            ]
+        );
+    }
 
     #[test]
     fn stages_score_duplicates_glare_and_over_merges() {
@@ -782,10 +1148,30 @@ mod tests {
         let out = run(&cfg, &mut |_| flights += 1);
         assert_eq!(
             flights,
-            2 * 2 + 5 + 2 * 5 * 2,
-            "two campaigns of two flights, five envelope flights, and the evidence's five \
-             seeds of two campaigns"
+            2 * 2 + 5 + 2 * 5 * 2 + 2 + 5 * (2 + 2),
+            "two campaigns of two flights, five envelope flights, the evidence's five seeds \
+             of two campaigns, year two's flights, and five seeds of two years"
         );
+        // Year over year: the comparison gets most defects' change right, the repaired ones
+        // resolved and the new ones new.
+        let section_6 = out.markdown.split("#### 6.").nth(1).expect("section 6");
+        let right = |name: &str| -> f64 {
+            let row = section_6
+                .lines()
+                .find(|l| l.starts_with(&format!("| {name} |")))
+                .unwrap_or_else(|| panic!("no {name} row in {section_6}"));
+            row.rsplit('|')
+                .nth(1)
+                .unwrap()
+                .trim()
+                .trim_matches('*')
+                .parse()
+                .expect(row)
+        };
+        assert!(right("resolved") > 0.8, "{section_6}");
+        assert!(right("new") > 0.7, "{section_6}");
+        assert!(right("persisting") > 0.7, "{section_6}");
+        assert!(right("**all true defects**") > 0.7, "{section_6}");
         assert!(out.markdown.contains("#### 4. Bandwidth"));
         // Evidence: no glare is called real with RTK, and most true defects are.
         let rtk = out

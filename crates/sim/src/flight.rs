@@ -237,6 +237,107 @@ pub fn seed_defects(
     out
 }
 
+/// What became of a defect a year on (the truth a comparison of the two inspections is
+/// scored against, docs/EVALUATION.md).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Fate {
+    /// Repaired or replaced: gone in year two.
+    Repaired,
+    /// Hotter: ΔT up 6–20 K.
+    Grown,
+    /// Cooler (cleaned, the shade cut back, a bypass diode replaced): ΔT down 6–12 K, to at
+    /// least 1 K.
+    Eased,
+    /// The same fault, ΔT within ±0.7 K (1σ).
+    Unchanged,
+}
+
+/// How a plant changes over a year.
+#[derive(Debug, Clone, Copy)]
+pub struct YearParams {
+    /// Share of defects repaired.
+    pub p_repaired: f64,
+    /// Share that grow.
+    pub p_grown: f64,
+    /// Share that ease.
+    pub p_eased: f64,
+    /// New defects, as a share of the modules.
+    pub new_fraction: f64,
+}
+
+impl Default for YearParams {
+    fn default() -> Self {
+        YearParams {
+            p_repaired: 0.15,
+            p_grown: 0.15,
+            p_eased: 0.05,
+            new_fraction: 0.01,
+        }
+    }
+}
+
+/// The plant a year on.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NextYear {
+    /// The defects present in year two (what its flights see).
+    pub defects: Vec<Defect>,
+    /// For each of `defects`, its id over both years: year one's index for a defect that
+    /// stayed, `year_one.len() + k` for the `k`-th new one.
+    pub ids: Vec<u32>,
+    /// Each year-one defect's fate.
+    pub fates: Vec<Fate>,
+}
+
+/// Ages the plant by a year: each of `year_one` is repaired, grows, eases or stays (shares
+/// in `params`), and new defects appear on modules that had none (the class mix and pairing
+/// of [`seed_defects`]).
+pub fn next_year(
+    plant: &Plant,
+    year_one: &[Defect],
+    params: &YearParams,
+    rng: &mut Rng,
+) -> NextYear {
+    let mut out = NextYear {
+        defects: Vec::with_capacity(year_one.len()),
+        ids: Vec::with_capacity(year_one.len()),
+        fates: Vec::with_capacity(year_one.len()),
+    };
+    for (k, d) in year_one.iter().enumerate() {
+        let pick = rng.unit();
+        let fate = if pick < params.p_repaired {
+            Fate::Repaired
+        } else if pick < params.p_repaired + params.p_grown {
+            Fate::Grown
+        } else if pick < params.p_repaired + params.p_grown + params.p_eased {
+            Fate::Eased
+        } else {
+            Fate::Unchanged
+        };
+        out.fates.push(fate);
+        let delta_t_k = match fate {
+            Fate::Repaired => continue,
+            Fate::Grown => d.delta_t_k + 6.0 + rng.unit() * 14.0,
+            Fate::Eased => (d.delta_t_k - 6.0 - rng.unit() * 6.0).max(1.0),
+            Fate::Unchanged => (d.delta_t_k + rng.gauss() * 0.7).max(1.0),
+        };
+        out.defects.push(Defect { delta_t_k, ..*d });
+        out.ids.push(k as u32);
+    }
+    // New defects on modules free in both years: seeded over the plant, the taken ones
+    // dropped (the fraction is of the modules, so this is close to `new_fraction`).
+    let taken: std::collections::HashSet<u32> = year_one.iter().map(|d| d.module).collect();
+    let fresh = seed_defects(plant, params.new_fraction, 0.3, rng);
+    for (k, d) in fresh
+        .into_iter()
+        .filter(|d| !taken.contains(&d.module))
+        .enumerate()
+    {
+        out.ids.push((year_one.len() + k) as u32);
+        out.defects.push(d);
+    }
+    out
+}
+
 /// The H20T's radiometric thermal camera.
 #[derive(Debug, Clone, Copy)]
 pub struct Camera {
@@ -407,7 +508,7 @@ pub struct Flight {
 }
 
 /// Ambient module temperature the ΔT adds to, °C.
-const REFERENCE_TEMP_C: f64 = 45.0;
+pub const REFERENCE_TEMP_C: f64 = 45.0;
 /// Attitude error of the gimbal and IMU, degrees (1σ, per frame).
 const ATTITUDE_ERR_DEG: f64 = 0.3;
 /// Turn time at the end of each survey line, s.
@@ -859,6 +960,68 @@ mod tests {
         assert!(p(10.0, 2.0, 20.0) > p(10.0, 10.0, 20.0));
         assert!(p(10.0, 5.0, 20.0) > p(10.0, 5.0, 2.0));
         assert!(p(10.0, 5.0, 20.0) <= m.p_max);
+    }
+
+    #[test]
+    fn a_year_on_defects_are_repaired_grow_ease_or_stay_and_new_ones_appear() {
+        let p = plant(LatLon::new(49.4, 26.98), 4000, 12);
+        let one = seed_defects(&p, 0.05, 0.3, &mut Rng(3));
+        let params = YearParams::default();
+        let two = next_year(&p, &one, &params, &mut Rng(4));
+        assert_eq!(two, next_year(&p, &one, &params, &mut Rng(4)), "seeded");
+        assert_eq!(two.fates.len(), one.len());
+        assert_eq!(two.defects.len(), two.ids.len());
+        let stayed: Vec<(u32, &Defect)> = two
+            .ids
+            .iter()
+            .zip(&two.defects)
+            .filter(|(&id, _)| (id as usize) < one.len())
+            .map(|(&id, d)| (id, d))
+            .collect();
+        let share =
+            |f: Fate| two.fates.iter().filter(|&&x| x == f).count() as f64 / one.len() as f64;
+        // 200 defects: each share within about three standard errors.
+        assert!((share(Fate::Repaired) - params.p_repaired).abs() < 0.08);
+        assert!((share(Fate::Grown) - params.p_grown).abs() < 0.08);
+        assert_eq!(
+            stayed.len(),
+            one.len() - two.fates.iter().filter(|&&f| f == Fate::Repaired).count(),
+            "every defect but the repaired ones is there a year on"
+        );
+        for (id, d) in stayed {
+            let before = &one[id as usize];
+            assert_eq!(
+                (d.module, d.class, d.position),
+                (before.module, before.class, before.position)
+            );
+            let rise = d.delta_t_k - before.delta_t_k;
+            match two.fates[id as usize] {
+                Fate::Grown => assert!((6.0..=20.0).contains(&rise), "{rise}"),
+                Fate::Eased => assert!(rise <= -6.0 || d.delta_t_k == 1.0, "{rise}"),
+                Fate::Unchanged => assert!(rise.abs() < 5.0 || d.delta_t_k == 1.0, "{rise}"),
+                Fate::Repaired => unreachable!("a repaired defect is gone"),
+            }
+        }
+        let old: std::collections::HashSet<u32> = one.iter().map(|d| d.module).collect();
+        let new: Vec<(u32, &Defect)> = two
+            .ids
+            .iter()
+            .zip(&two.defects)
+            .filter(|(&id, _)| id as usize >= one.len())
+            .map(|(&id, d)| (id, d))
+            .collect();
+        assert!(new.len() > 20, "about 1 % of 4,000 modules: {}", new.len());
+        for (k, (id, d)) in new.iter().enumerate() {
+            assert_eq!(
+                *id as usize,
+                one.len() + k,
+                "new ids count on from year one's"
+            );
+            assert!(
+                !old.contains(&d.module),
+                "a new defect is on a module free in year one"
+            );
+        }
     }
 
     #[test]
