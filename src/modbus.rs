@@ -21,10 +21,20 @@ use std::sync::Arc;
 use tokio::net::TcpListener;
 use tokio_modbus::prelude::{ExceptionCode, Request, Response, SlaveRequest};
 
-/// The register map's version, register 0.
-pub const MAP_VERSION: u16 = 1;
+/// The register map's version, register 0 (2: the inverter blocks).
+pub const MAP_VERSION: u16 = 2;
+/// Where the per-inverter blocks start: inverter `k` (in name order) at
+/// `INVERTER_BASE + k × INVERTER_BLOCK`.
+pub const INVERTER_BASE: u16 = 200;
+/// Registers per inverter block.
+pub const INVERTER_BLOCK: u16 = 16;
+/// Inverters the map has blocks for (a site with more lists the rest over REST).
+pub const MAX_INVERTERS: u16 = 512;
+/// Registers of an inverter's name (two bytes each, UTF-8, NUL-padded, cut at a character
+/// boundary).
+const NAME_REGISTERS: usize = 8;
 /// Registers served per unit: addresses 0 to `REGISTER_COUNT - 1`.
-pub const REGISTER_COUNT: u16 = 200;
+pub const REGISTER_COUNT: u16 = INVERTER_BASE + MAX_INVERTERS * INVERTER_BLOCK;
 /// Where the open-alarms-by-class block starts: register `CLASS_BASE + class code`.
 pub const CLASS_BASE: u16 = 100;
 /// The value of a signed register with nothing to report (no open defect has a
@@ -47,6 +57,21 @@ fn tenths_i16(v: Option<f64>) -> u16 {
 fn put_u32(regs: &mut [u16], at: usize, v: u32) {
     regs[at] = (v >> 16) as u16;
     regs[at + 1] = v as u16;
+}
+
+/// Writes `name` into `regs` as UTF-8, two bytes a register (high byte first), NUL-padded;
+/// a name too long is cut at the last whole character that fits.
+fn put_name(regs: &mut [u16], name: &str) {
+    let room = regs.len() * 2;
+    let mut end = name.len().min(room);
+    while !name.is_char_boundary(end) {
+        end -= 1;
+    }
+    let mut bytes = name.as_bytes()[..end].to_vec();
+    bytes.resize(room, 0);
+    for (r, pair) in regs.iter_mut().zip(bytes.chunks(2)) {
+        *r = u16::from_be_bytes([pair[0], pair[1]]);
+    }
 }
 
 /// The register map of one site (docs/SCADA.md): 32-bit values are two registers, high
@@ -74,6 +99,24 @@ pub fn registers(s: &ScadaSummary) -> Vec<u16> {
         14,
         (s.affected_kw * 10.0).round().clamp(0.0, u32::MAX as f64) as u32,
     );
+    r[16] = count(s.inverters.len() as i64);
+    r[17] = s.inverters.len().min(MAX_INVERTERS as usize) as u16;
+    r[18] = INVERTER_BASE;
+    r[19] = INVERTER_BLOCK;
+    for (k, inv) in s.inverters.iter().take(MAX_INVERTERS as usize).enumerate() {
+        let at = INVERTER_BASE as usize + k * INVERTER_BLOCK as usize;
+        put_name(&mut r[at..at + NAME_REGISTERS], &inv.inverter);
+        let sev = |name: &str| count(inv.by_severity.get(name).copied().unwrap_or(0));
+        r[at + 8] = count(inv.open);
+        r[at + 9] = sev("none");
+        r[at + 10] = sev("thermal");
+        r[at + 11] = sev("safety");
+        put_u32(
+            &mut r,
+            at + 12,
+            (inv.affected_kw * 10.0).round().clamp(0.0, u32::MAX as f64) as u32,
+        );
+    }
     for (class, n) in &s.open_by_class {
         let code = DefectClass::ALL
             .iter()
@@ -187,6 +230,10 @@ mod tests {
             open_safety: 3,
             open_seen_only_in_invalid_flights: 0,
             open_by_inverter: Default::default(),
+            inverters: vec![
+                rollup("INV-01", [1, 2, 0], 0.25),
+                rollup("Wechselrichter-Süd-Ost-12", [0, 0, 70_000], 12_345.6),
+            ],
             open_by_class: [
                 ("hotspot_single".to_string(), 4),
                 ("junction_box_heat".to_string(), 2),
@@ -202,6 +249,90 @@ mod tests {
             heartbeat: 1_765_000_123,
             by_evidence: Default::default(),
         }
+    }
+
+    fn rollup(name: &str, by: [i64; 3], kw: f64) -> crate::store::InverterRollup {
+        crate::store::InverterRollup {
+            inverter: name.into(),
+            open: by.iter().sum(),
+            by_severity: ["none", "thermal", "safety"]
+                .iter()
+                .zip(by)
+                .map(|(s, n)| (s.to_string(), n))
+                .collect(),
+            affected_kw: kw,
+        }
+    }
+
+    /// The name an inverter block's first registers hold.
+    fn name_at(r: &[u16], at: usize) -> String {
+        let bytes: Vec<u8> = r[at..at + NAME_REGISTERS]
+            .iter()
+            .flat_map(|v| v.to_be_bytes())
+            .take_while(|&b| b != 0)
+            .collect();
+        String::from_utf8(bytes).expect("whole characters")
+    }
+
+    #[test]
+    fn each_inverter_has_its_block_in_name_order() {
+        let r = registers(&summary());
+        assert_eq!(
+            (r[16], r[17], r[18], r[19]),
+            (2, 2, INVERTER_BASE, INVERTER_BLOCK)
+        );
+        let b0 = INVERTER_BASE as usize;
+        assert_eq!(name_at(&r, b0), "INV-01");
+        assert_eq!(&r[b0 + 8..b0 + 12], &[3, 1, 2, 0]);
+        assert_eq!(
+            ((r[b0 + 12] as u32) << 16) | r[b0 + 13] as u32,
+            3,
+            "0.25 kW × 10, rounded"
+        );
+        let b1 = b0 + INVERTER_BLOCK as usize;
+        // 16 bytes hold "Wechselrichter-S" and not half of the "ü" that follows.
+        assert_eq!(name_at(&r, b1), "Wechselrichter-S");
+        assert_eq!(
+            &r[b1 + 8..b1 + 12],
+            &[u16::MAX, 0, 0, u16::MAX],
+            "counts saturate"
+        );
+        assert_eq!(((r[b1 + 12] as u32) << 16) | r[b1 + 13] as u32, 123_456);
+        assert!(r[b1 + INVERTER_BLOCK as usize..]
+            .iter()
+            .take(INVERTER_BLOCK as usize)
+            .all(|&v| v == 0));
+        let mut cut = [0u16; 2];
+        put_name(&mut cut, "Süd");
+        assert_eq!(
+            cut,
+            [
+                u16::from_be_bytes([b'S', 0xc3]),
+                u16::from_be_bytes([0xbc, b'd'])
+            ]
+        );
+        put_name(&mut cut, "ABCü");
+        assert_eq!(
+            cut,
+            [
+                u16::from_be_bytes([b'A', b'B']),
+                u16::from_be_bytes([b'C', 0])
+            ],
+            "no half character"
+        );
+    }
+
+    #[test]
+    fn a_site_with_more_inverters_than_blocks_says_how_many() {
+        let mut s = summary();
+        s.inverters = (0..MAX_INVERTERS as usize + 3)
+            .map(|k| rollup(&format!("I{k:04}"), [1, 0, 0], 0.0))
+            .collect();
+        let r = registers(&s);
+        assert_eq!((r[16], r[17]), (MAX_INVERTERS + 3, MAX_INVERTERS));
+        let last = INVERTER_BASE as usize + (MAX_INVERTERS as usize - 1) * INVERTER_BLOCK as usize;
+        assert_eq!(name_at(&r, last), format!("I{:04}", MAX_INVERTERS - 1));
+        assert_eq!(r.len(), REGISTER_COUNT as usize);
     }
 
     #[test]

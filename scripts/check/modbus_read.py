@@ -31,14 +31,30 @@ def main():
         h = c.read_holding_registers(0, count=16, **kw)
     i = c.read_input_registers(0, count=16, **kw)
     by_class = c.read_holding_registers(100, count=100, **kw)
-    bad = c.read_holding_registers(190, count=20, **kw)
+    inv = c.read_holding_registers(16, count=4, **kw)
+    n_blocks = min(len(s["inverters"]), 7)
+    blocks = c.read_holding_registers(200, count=max(16 * n_blocks, 1), **kw)
+    bad = c.read_holding_registers(200 + 512 * 16 - 10, count=20, **kw)
     c.close()
-    for name, r in [("holding", h), ("input", i), ("by class", by_class)]:
+    for name, r in [("holding", h), ("input", i), ("by class", by_class), ("inverter", inv),
+                    ("inverter blocks", blocks)]:
         if r.isError():
             sys.exit(f"modbus: reading the {name} registers failed: {r}")
-    h, i = h.registers, i.registers
+    h, i, inv, blocks = h.registers, i.registers, inv.registers, blocks.registers
+
+    def block(k):
+        b = blocks[16 * k:16 * k + 16]
+        name = b"".join(v.to_bytes(2, "big") for v in b[:8]).rstrip(b"\0").decode()
+        return [name, b[8], b[9], b[10], b[11], u32(b, 12)]
+
+    def rollup(r):
+        sev = r["by_severity"]
+        return [r["inverter"].encode()[:16].decode(errors="ignore"), r["open"], sev["none"],
+                sev["thermal"], sev["safety"], round(r["affected_kw"] * 10)]
+
     checks = [
-        ("map version", h[0], 1),
+        ("map version", h[0], 2),
+        ("inverters, blocks, base, size", inv, [len(s["inverters"]), min(len(s["inverters"]), 512), 200, 16]),
         ("status", h[1], 1),
         ("open_alarms", h[8], s["open_alarms"]),
         ("open_none", h[9], s["open_none"]),
@@ -51,7 +67,7 @@ def main():
         ("input = holding", i[8:16], h[8:16]),
         ("sum by class", sum(by_class.registers), s["open_alarms"]),
         ("past the map is an exception", bad.isError(), True),
-    ]
+    ] + [(f"inverter block {k}", block(k), rollup(s["inverters"][k])) for k in range(n_blocks)]
     if s["open_alarms"] == 0:
         sys.exit("modbus: the summary has no open alarms, nothing to compare")
     failed = [f"{n}: registers {got!r}, expected {want!r}" for n, got, want in checks if got != want]

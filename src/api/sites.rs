@@ -447,17 +447,28 @@ pub async fn summary_csv(
     let s = summary_of(&state, &site_id).await?;
     let v: Value = serde_json::to_value(&s).expect("a summary serialises");
     let mut out = String::from("register,value\r\n");
-    for (k, v) in v.as_object().expect("an object") {
-        match v {
-            Value::Object(m) => {
-                for (c, n) in m {
-                    out.push_str(&format!("{},{}\r\n", csv_field(&format!("{k}.{c}")), n));
-                }
-            }
-            Value::Null => out.push_str(&format!("{k},\r\n")),
-            Value::String(s) => out.push_str(&format!("{k},{}\r\n", csv_field(s))),
-            other => out.push_str(&format!("{k},{other}\r\n")),
-        }
-    }
+    register_rows(&mut out, "", &v);
     Ok(csv_response(out))
+}
+
+/// One `register,value` row per leaf of `v`: objects' keys and arrays' indices joined by
+/// dots (`open_by_class.hotspot_single`, `inverters.0.by_severity.safety`).
+fn register_rows(out: &mut String, prefix: &str, v: &Value) {
+    let name = |k: &str| {
+        if prefix.is_empty() {
+            k.to_string()
+        } else {
+            format!("{prefix}.{k}")
+        }
+    };
+    match v {
+        Value::Object(m) => m.iter().for_each(|(k, v)| register_rows(out, &name(k), v)),
+        Value::Array(a) => a
+            .iter()
+            .enumerate()
+            .for_each(|(k, v)| register_rows(out, &name(&k.to_string()), v)),
+        Value::Null => out.push_str(&format!("{},\r\n", csv_field(prefix))),
+        Value::String(s) => out.push_str(&format!("{},{}\r\n", csv_field(prefix), csv_field(s))),
+        other => out.push_str(&format!("{},{other}\r\n", csv_field(prefix))),
+    }
 }

@@ -38,6 +38,7 @@ pub const POSTGIS: &[File] = files!("migrations":
     "0014_inspections.sql",
     "0015_electrical_hierarchy.sql",
     "0016_webhooks.sql",
+    "0017_site_inverters.sql",
 );
 
 /// `migrations-sqlite/`: the embedded SQLite store.
@@ -51,6 +52,7 @@ pub const SQLITE: &[File] = files!("migrations-sqlite":
     "0007_inspections.sql",
     "0008_electrical_hierarchy.sql",
     "0009_webhooks.sql",
+    "0010_site_inverters.sql",
 );
 
 /// The migrator of these files, as sqlx would read them from their folder.
@@ -112,6 +114,6 @@ mod tests {
         // migrated before).
         assert_eq!(embedded(POSTGIS), from_folder("migrations").await);
         assert_eq!(embedded(SQLITE), from_folder("migrations-sqlite").await);
-        assert_eq!(embedded(POSTGIS).len(), 16);
+        assert_eq!(embedded(POSTGIS).len(), 17);
     }
 }

@@ -660,8 +660,12 @@ pub struct ScadaSummary {
     /// Open defects seen only in flights whose capture conditions were out of limits
     /// (capture validity `invalid`; docs/SEVERITY.md): their ΔT is not to be trusted.
     pub open_seen_only_in_invalid_flights: i64,
-    /// Open alarms per inverter of the layout's electrical hierarchy (docs/LAYOUT.md).
+    /// Open alarms per inverter of the layout's electrical hierarchy (docs/LAYOUT.md), the
+    /// inverters with one or more.
     pub open_by_inverter: std::collections::BTreeMap<String, i64>,
+    /// Every inverter of the layout, in name order (the order of the Modbus map's inverter
+    /// blocks), with its open alarms by severity and their affected power.
+    pub inverters: Vec<InverterRollup>,
     /// When a defect of the site last changed.
     pub last_update: Option<chrono::DateTime<chrono::Utc>>,
     /// The last journal sequence number.
@@ -1310,24 +1314,42 @@ pub struct InverterRollup {
     pub affected_kw: f64,
 }
 
-/// Folds `(inverter, coa, count, Σ power-loss fraction)` rows into one rollup per inverter.
+/// Every inverter a layout names, in name order (byte order): the order the rollups and the
+/// Modbus blocks list them in (docs/SCADA.md).
+pub fn layout_inverters(layout: &pvfleet_core::layout::ModuleLayout) -> Vec<String> {
+    let names: std::collections::BTreeSet<&str> = layout
+        .modules()
+        .iter()
+        .filter_map(|m| m.hierarchy.inverter.as_deref())
+        .collect();
+    names.into_iter().map(str::to_string).collect()
+}
+
+/// Folds `(inverter, coa, count, Σ power-loss fraction)` rows into one rollup per inverter:
+/// every one of `inverters` (the layout's, [`layout_inverters`]) listed, 0 when it has no
+/// open defect, in name order.
 pub fn inverter_rollups(
+    inverters: &[String],
     rows: Vec<(String, i16, i64, f64)>,
     module_power_w: f64,
 ) -> Vec<InverterRollup> {
-    let mut by: BTreeMap<String, InverterRollup> = BTreeMap::new();
+    let empty = |inverter: String| InverterRollup {
+        inverter,
+        open: 0,
+        by_severity: ["none", "thermal", "safety"]
+            .iter()
+            .map(|s| (s.to_string(), 0))
+            .collect(),
+        affected_kw: 0.0,
+    };
+    let mut by: BTreeMap<String, InverterRollup> = inverters
+        .iter()
+        .map(|i| (i.clone(), empty(i.clone())))
+        .collect();
     for (inverter, coa, n, loss) in rows {
         let r = by
             .entry(inverter.clone())
-            .or_insert_with(|| InverterRollup {
-                inverter,
-                open: 0,
-                by_severity: ["none", "thermal", "safety"]
-                    .iter()
-                    .map(|s| (s.to_string(), 0))
-                    .collect(),
-                affected_kw: 0.0,
-            });
+            .or_insert_with(|| empty(inverter));
         r.open += n;
         *r.by_severity
             .entry(severity_name(coa).to_string())
@@ -1339,6 +1361,15 @@ pub fn inverter_rollups(
             r.affected_kw = round_to(r.affected_kw, 3);
             r
         })
+        .collect()
+}
+
+/// The inverters of `rollups` with one or more open defects, and how many.
+pub fn open_by_inverter(rollups: &[InverterRollup]) -> BTreeMap<String, i64> {
+    rollups
+        .iter()
+        .filter(|r| r.open > 0)
+        .map(|r| (r.inverter.clone(), r.open))
         .collect()
 }
 
@@ -1374,8 +1405,9 @@ pub struct SiteDetail {
     pub name: String,
     /// Sightings stored.
     pub observations: i64,
-    /// Open defects per inverter of the layout's electrical hierarchy (docs/LAYOUT.md), by
-    /// inverter; empty without a hierarchy.
+    /// Open defects per inverter of the layout's electrical hierarchy (docs/LAYOUT.md): every
+    /// inverter of the layout, in name order, those without open defects too; empty without
+    /// a hierarchy.
     pub open_by_inverter: Vec<InverterRollup>,
     /// Defects in an open status (open, acknowledged, dispatched) by evidence state,
     /// `transient` included: what "open" leaves out, and why.

@@ -858,9 +858,12 @@ impl SiteTx for PgTx {
         .execute(&mut *self.0)
         .await
         .doing("storing the layout")?;
-        sqlx::query("UPDATE sites SET layout_version = layout_version + 1 WHERE site_id = $1")
-            .bind(site_id)
-            .execute(&mut *self.0)
+        sqlx::query(
+            "UPDATE sites SET layout_version = layout_version + 1, inverters = $2 WHERE site_id = $1",
+        )
+        .bind(site_id)
+        .bind(serde_json::to_value(layout_inverters(layout)).expect("names serialise"))
+        .execute(&mut *self.0)
             .await
             .doing("bumping the layout version")?;
         Ok(())

@@ -40,12 +40,19 @@ async fn inverter_rows(
     .doing("counting open defects per inverter")
 }
 
+/// The names of a `sites.inverters` array, in name order.
+fn inverter_names(v: Value) -> Vec<String> {
+    let mut names: Vec<String> = serde_json::from_value(v).unwrap_or_default();
+    names.sort_unstable();
+    names
+}
+
 /// One site's overview: settings, and counts of its live defects by class, severity and
 /// status, with the estimated affected power of the open ones.
 pub async fn site_detail(pool: &PgPool, site_id: &str) -> Result<Option<SiteDetail>, StoreError> {
     let q = format!(
         "SELECT s.site_id, s.name, s.eps_m, s.min_pts, s.consolidation, s.split, s.pos_sigma_m,
-            s.coa2_delta_t_k, s.coa3_delta_t_k, s.module_power_w, s.created_at,
+            s.coa2_delta_t_k, s.coa3_delta_t_k, s.module_power_w, s.created_at, s.inverters,
             s.validity_irradiance_min_w_m2, s.validity_irradiance_marginal_w_m2, s.validity_wind_max_m_s,
             s.validity_wind_marginal_m_s, s.validity_cloud_max_okta,
             s.consolidation_seq AS reports, s.observation_count AS observations, s.alarm_seq,
@@ -108,7 +115,11 @@ pub async fn site_detail(pool: &PgPool, site_id: &str) -> Result<Option<SiteDeta
     }
     let power_w: f64 = r.get("module_power_w");
     let loss: f64 = r.get("open_loss");
-    let open_by_inverter = inverter_rollups(inverter_rows(pool, site_id).await?, power_w);
+    let open_by_inverter = inverter_rollups(
+        &inverter_names(r.get("inverters")),
+        inverter_rows(pool, site_id).await?,
+        power_w,
+    );
     Ok(Some(SiteDetail {
         open_by_inverter,
         basemap: None,
@@ -350,7 +361,8 @@ pub async fn scada_summary(
             extract(epoch FROM now())::bigint,
             COALESCE((SELECT jsonb_object_agg(evidence_state, n) FROM (SELECT evidence_state, sum(n)::bigint AS n
                 FROM g GROUP BY evidence_state) x), '{{}}'),
-            COALESCE((SELECT sum(n) FROM g WHERE open AND invalid), 0)::bigint
+            COALESCE((SELECT sum(n) FROM g WHERE open AND invalid), 0)::bigint,
+            s.inverters, s.module_power_w
          FROM sites s WHERE s.site_id = $1"
     );
     let Some(r) = sqlx::query(sqlx::AssertSqlSafe(q))
@@ -362,12 +374,14 @@ pub async fn scada_summary(
         return Ok(None);
     };
     let by_class: Value = r.get(5);
-    let mut open_by_inverter = BTreeMap::new();
-    for (inverter, _, n, _) in inverter_rows(pool, site_id).await? {
-        *open_by_inverter.entry(inverter).or_insert(0) += n;
-    }
+    let inverters = inverter_rollups(
+        &inverter_names(r.get(13)),
+        inverter_rows(pool, site_id).await?,
+        r.get(14),
+    );
     Ok(Some(ScadaSummary {
-        open_by_inverter,
+        open_by_inverter: open_by_inverter(&inverters),
+        inverters,
         open_seen_only_in_invalid_flights: r.get(12),
         site_id: site_id.to_string(),
         last_seq: r.get(0),

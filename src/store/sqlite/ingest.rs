@@ -611,9 +611,12 @@ impl SiteTx for LiteTx {
                 .await
                 .doing("storing the layout")?;
         }
-        sqlx::query("UPDATE sites SET layout_version = layout_version + 1 WHERE site_id = ?1")
-            .bind(site_id)
-            .execute(&mut *self.tx)
+        sqlx::query(
+            "UPDATE sites SET layout_version = layout_version + 1, inverters = ?2 WHERE site_id = ?1",
+        )
+        .bind(site_id)
+        .bind(serde_json::to_string(&layout_inverters(layout)).expect("names serialise"))
+        .execute(&mut *self.tx)
             .await
             .doing("bumping the layout version")?;
         Ok(())

@@ -129,7 +129,7 @@ pub(super) async fn site_detail(
             s.split, s.pos_sigma_m,
             (SELECT count(*) FROM flights f WHERE f.site_id = s.site_id AND f.last_report_at >= ?2),
             s.validity_irradiance_min_w_m2, s.validity_irradiance_marginal_w_m2, s.validity_wind_max_m_s,
-            s.validity_wind_marginal_m_s, s.validity_cloud_max_okta
+            s.validity_wind_marginal_m_s, s.validity_cloud_max_okta, s.inverters
          FROM sites s WHERE s.site_id = ?1"
     );
     let month_ago = now_us() - 30 * 86_400 * 1_000_000;
@@ -180,7 +180,11 @@ pub(super) async fn site_detail(
     }
     let power_w: f64 = r.get(7);
     let loss: f64 = r.get(18);
-    let open_by_inverter = inverter_rollups(inverter_rows(store, site_id).await?, power_w);
+    let open_by_inverter = inverter_rollups(
+        &inverter_names(r.get(27)),
+        inverter_rows(store, site_id).await?,
+        power_w,
+    );
     Ok(Some(SiteDetail {
         open_by_inverter,
         basemap: None,
@@ -398,6 +402,13 @@ pub(super) async fn alarms(
 }
 
 /// The open defects on modules with an inverter: `(inverter, coa, count, Σ loss)`.
+/// The names of a `sites.inverters` array, in name order.
+fn inverter_names(text: String) -> Vec<String> {
+    let mut names: Vec<String> = serde_json::from_str(&text).unwrap_or_default();
+    names.sort_unstable();
+    names
+}
+
 async fn inverter_rows(
     store: &SqliteStore,
     site_id: &str,
@@ -435,7 +446,8 @@ pub(super) async fn scada_summary(
                 * s.module_power_w / 1000.0,
             (SELECT max(d.updated_at) FROM defects d WHERE d.site_id = s.site_id),
             (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}
-                AND d.capture_validity = 'invalid')
+                AND d.capture_validity = 'invalid'),
+            s.inverters, s.module_power_w
          FROM sites s WHERE s.site_id = ?1"
     );
     let Some(r) = sqlx::query(sqlx::AssertSqlSafe(q))
@@ -461,12 +473,14 @@ pub(super) async fn scada_summary(
         site_id,
     )
     .await?;
-    let mut open_by_inverter = BTreeMap::new();
-    for (inverter, _, n, _) in inverter_rows(store, site_id).await? {
-        *open_by_inverter.entry(inverter).or_insert(0) += n;
-    }
+    let inverters = inverter_rollups(
+        &inverter_names(r.get(10)),
+        inverter_rows(store, site_id).await?,
+        r.get(11),
+    );
     Ok(Some(ScadaSummary {
-        open_by_inverter,
+        open_by_inverter: open_by_inverter(&inverters),
+        inverters,
         open_seen_only_in_invalid_flights: r.get(9),
         site_id: site_id.to_string(),
         last_seq: r.get(0),
