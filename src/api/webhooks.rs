@@ -14,7 +14,14 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 /// The journal event names a webhook may take.
-pub const EVENTS: [&str; 5] = ["raised", "escalated", "updated", "cleared", "merged"];
+pub const EVENTS: [&str; 6] = [
+    "raised",
+    "escalated",
+    "updated",
+    "cleared",
+    "merged",
+    "webhook_disabled",
+];
 
 /// A webhook to create.
 #[derive(Debug, Deserialize, ToSchema)]
@@ -22,7 +29,8 @@ pub const EVENTS: [&str; 5] = ["raised", "escalated", "updated", "cleared", "mer
 pub struct WebhookRequest {
     /// Where deliveries are POSTed: an absolute `https://` (or `http://`) URL.
     pub url: String,
-    /// Journal events it takes: raised, escalated, updated, cleared, merged (default: all).
+    /// Journal events it takes: raised, escalated, updated, cleared, merged,
+    /// webhook_disabled (default: all).
     #[serde(default)]
     pub events: Vec<String>,
     /// Sites it takes events of (default: all).

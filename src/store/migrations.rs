@@ -39,6 +39,7 @@ pub const POSTGIS: &[File] = files!("migrations":
     "0015_electrical_hierarchy.sql",
     "0016_webhooks.sql",
     "0017_site_inverters.sql",
+    "0018_webhook_disabled_event.sql",
 );
 
 /// `migrations-sqlite/`: the embedded SQLite store.
@@ -53,6 +54,7 @@ pub const SQLITE: &[File] = files!("migrations-sqlite":
     "0008_electrical_hierarchy.sql",
     "0009_webhooks.sql",
     "0010_site_inverters.sql",
+    "0011_webhook_disabled_event.sql",
 );
 
 /// The migrator of these files, as sqlx would read them from their folder.
@@ -114,6 +116,6 @@ mod tests {
         // migrated before).
         assert_eq!(embedded(POSTGIS), from_folder("migrations").await);
         assert_eq!(embedded(SQLITE), from_folder("migrations-sqlite").await);
-        assert_eq!(embedded(POSTGIS).len(), 17);
+        assert_eq!(embedded(POSTGIS).len(), 18);
     }
 }

@@ -598,13 +598,13 @@ pub struct AlarmEvent {
     pub seq: i64,
     /// When it was journalled.
     pub at: chrono::DateTime<chrono::Utc>,
-    /// raised, updated, escalated, cleared or merged.
+    /// raised, updated, escalated, cleared, merged, or webhook_disabled.
     pub event: String,
     /// The event's numeric code (docs/SCADA.md).
     pub event_code: u16,
     /// class code × 10 + CoA (docs/SCADA.md); 0 when the class is unknown.
     pub alarm_code: u16,
-    /// The defect.
+    /// The defect (empty for `webhook_disabled`, which names none).
     pub defect_id: String,
     /// Its class then.
     pub class: Option<String>,
@@ -629,6 +629,7 @@ pub fn event_code(event: &str) -> u16 {
         "escalated" => 3,
         "cleared" => 4,
         "merged" => 5,
+        "webhook_disabled" => 6,
         _ => 0,
     }
 }

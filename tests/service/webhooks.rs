@@ -247,7 +247,15 @@ async fn webhooks_behave(b: Backend) {
         "S2's event went to no one"
     );
 
-    // A receiver that always fails: disabled after 4 attempts, then left alone.
+    // A receiver that always fails: disabled after 4 attempts, then left alone; the
+    // disabling is a journal event, which a second webhook that takes it hears of.
+    let (watch_url, watch) = receiver().await;
+    let (s, w2) = subscribe(
+        &app,
+        json!({"url": watch_url, "secret": SECRET, "events": ["webhook_disabled"]}),
+    )
+    .await;
+    assert_eq!(s, 201, "{w2}");
     *inbox.fail_next.lock().unwrap() = 1_000;
     let before = inbox.got.lock().unwrap().len();
     let (s, _) = app
@@ -274,6 +282,36 @@ async fn webhooks_behave(b: Backend) {
         "{w}"
     );
     assert_eq!(w["pending"], 1);
+    until(&watch, "the webhook_disabled event", |g| !g.is_empty()).await;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let told = watch.got.lock().unwrap().clone();
+    assert_eq!(told.len(), 1, "one event, told once: {told:?}");
+    let e = &told[0].0["event"];
+    assert_eq!(e["event"], "webhook_disabled", "{e}");
+    assert_eq!(
+        (e["event_code"].as_i64(), e["defect_id"].as_str()),
+        (Some(6), Some(""))
+    );
+    assert_eq!(e["payload"]["webhook_id"], id.as_str(), "{e}");
+    assert_eq!(e["payload"]["attempts"], 4, "{e}");
+    assert!(
+        e["payload"]["url"].as_str().unwrap().ends_with("/hook"),
+        "{e}"
+    );
+    let journal = app
+        .get_json(
+            "/api/v1/scada/sites/S1/alarms?after_seq=0&limit=1000",
+            &app.admin,
+        )
+        .await;
+    let disabled: Vec<&Value> = journal["events"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|e| e["event"] == "webhook_disabled")
+        .collect();
+    assert_eq!(disabled.len(), 1, "{journal}");
+    assert_eq!(disabled[0]["seq"], e["seq"]);
     let metrics = app.metrics().await;
     assert!(
         metrics.contains("pvfleet_webhooks_disabled_total 1"),

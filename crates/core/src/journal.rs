@@ -26,6 +26,8 @@ pub enum JournalKind {
     Cleared,
     /// The defect is now part of another.
     Merged,
+    /// A webhook was disabled after repeated failed deliveries (no defect: docs/WEBHOOKS.md).
+    WebhookDisabled,
 }
 
 impl JournalKind {
@@ -37,6 +39,7 @@ impl JournalKind {
             JournalKind::Updated => "updated",
             JournalKind::Cleared => "cleared",
             JournalKind::Merged => "merged",
+            JournalKind::WebhookDisabled => "webhook_disabled",
         }
     }
 }
@@ -159,6 +162,19 @@ pub enum EventDetail {
         /// Why.
         reason: &'static str,
     },
+    /// A webhook stopped after repeated failed deliveries.
+    WebhookDisabled {
+        /// The webhook.
+        webhook_id: String,
+        /// Where it POSTed to.
+        url: String,
+        /// The delivery that failed last (`{site_id}:{seq}`).
+        delivery_id: String,
+        /// Its failed attempts.
+        attempts: u32,
+        /// Why, in words (the last failure).
+        reason: String,
+    },
     /// A person changed its workflow status.
     Status {
         /// The defect's grade.
@@ -190,6 +206,29 @@ impl JournalEvent {
     /// The payload stored beside the event (a JSON object).
     pub fn payload(&self) -> serde_json::Value {
         serde_json::to_value(&self.detail).expect("journal payloads serialise")
+    }
+
+    /// Webhook `webhook_id` (POSTing to `url`) was disabled after `attempts` failed
+    /// attempts of delivery `delivery_id`, the last failing for `reason`. It names no
+    /// defect: its `defect_id` is empty.
+    pub fn webhook_disabled(
+        webhook_id: &str,
+        url: &str,
+        delivery_id: &str,
+        attempts: u32,
+        reason: &str,
+    ) -> Self {
+        JournalEvent {
+            kind: JournalKind::WebhookDisabled,
+            defect_id: String::new(),
+            detail: EventDetail::WebhookDisabled {
+                webhook_id: webhook_id.to_string(),
+                url: url.to_string(),
+                delivery_id: delivery_id.to_string(),
+                attempts,
+                reason: reason.to_string(),
+            },
+        }
     }
 
     /// `from` was absorbed into `into`.

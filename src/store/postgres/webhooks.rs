@@ -148,7 +148,7 @@ pub(super) async fn delivery_failed(
     .await
     .doing("recording a failed webhook delivery")?;
     if retry_at.is_none() {
-        sqlx::query(
+        let disabled = sqlx::query(
             "UPDATE webhooks SET disabled_at = now(), disabled_reason = $2
              WHERE webhook_id = $1 AND disabled_at IS NULL",
         )
@@ -157,6 +157,18 @@ pub(super) async fn delivery_failed(
         .execute(&mut *tx)
         .await
         .doing("disabling a webhook")?;
+        if disabled.rows_affected() == 1 {
+            // Told in the journal of the site whose delivery failed, in the same
+            // transaction (other webhooks that take the event hear of it).
+            let event = pvfleet_core::journal::JournalEvent::webhook_disabled(
+                &d.webhook_id,
+                &d.url,
+                &format!("{}:{}", d.site_id, d.seq),
+                d.attempts as u32 + 1,
+                error,
+            );
+            super::journal(&mut tx, &d.site_id, &[event]).await?;
+        }
     }
     tx.commit().await.doing("committing")
 }

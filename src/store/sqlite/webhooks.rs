@@ -183,7 +183,7 @@ pub(super) async fn delivery_failed(
     .await
     .doing("recording a failed webhook delivery")?;
     if retry_at.is_none() {
-        sqlx::query(
+        let disabled = sqlx::query(
             "UPDATE webhooks SET disabled_at = ?2, disabled_reason = ?3
              WHERE webhook_id = ?1 AND disabled_at IS NULL",
         )
@@ -193,6 +193,18 @@ pub(super) async fn delivery_failed(
         .execute(&mut *tx.tx)
         .await
         .doing("disabling a webhook")?;
+        if disabled.rows_affected() == 1 {
+            // Told in the journal of the site whose delivery failed, in the same
+            // transaction (other webhooks that take the event hear of it).
+            let event = pvfleet_core::journal::JournalEvent::webhook_disabled(
+                &d.webhook_id,
+                &d.url,
+                &format!("{}:{}", d.site_id, d.seq),
+                d.attempts as u32 + 1,
+                error,
+            );
+            journal(&mut tx.tx, tx.now, &d.site_id, &[event]).await?;
+        }
     }
     tx.tx.commit().await.doing("committing")
 }
