@@ -14,6 +14,7 @@ const EVENTS = {
   3: ['escalated', 'its class of abnormality got worse (ΔT crossed the site\'s CoA 3 threshold)'],
   4: ['cleared', 'an operator resolved it or marked it a false positive, or later flights looked and did not see it again (transient)'],
   5: ['merged', 'it was found to be the same defect as an older one: the older id stays (re-key it)'],
+  6: ['webhook_disabled', 'a webhook stopped after repeated failed deliveries (no defect; an admin subscribes it again)'],
 };
 
 export async function alarmsPage(ctx, site) {
@@ -50,7 +51,9 @@ export async function alarmsPage(ctx, site) {
     return el('tr', { class: `event-${name}` },
       el('td', { class: 'n' }, String(e.seq)), el('td', {}, when(e.at)),
       el('td', { title: text }, `${e.event_code} ${name}`), el('td', {}, alarm),
-      el('td', {}, defectLink(e.defect_id)), el('td', {}, e.coa ? coaBadge(e.coa) : '—'),
+      el('td', {}, e.defect_id ? defectLink(e.defect_id)
+        : el('span', { class: 'muted' }, e.payload?.webhook_id ? `webhook ${e.payload.webhook_id}` : '—')),
+      el('td', {}, e.coa ? coaBadge(e.coa) : '—'),
       el('td', { class: 'n' }, num(e.temp_peak_c, 1)));
   }
 
