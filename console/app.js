@@ -1,6 +1,6 @@
 // The pvfleet O&M console: a one-page app over the REST API, no framework and no build
 // step. Routes live in the fragment (#/sites, #/sites/S, #/sites/S/defects/D,
-// #/sites/S/alarms); a `#token=` fragment is taken once, kept in sessionStorage and
+// #/sites/S/alarms, #/sites/S/inspections, #/sites/S/inspections/A/compare/B); a `#token=` fragment is taken once, kept in sessionStorage and
 // removed from the address bar.
 
 import { api, ApiError, clearToken, setToken, token } from './api.js';
@@ -9,6 +9,7 @@ import { sitesPage } from './sites.js';
 import { sitePage } from './site.js';
 import { defectPage } from './defect.js';
 import { alarmsPage } from './alarms.js';
+import { comparePage, inspectionsPage } from './inspections.js';
 
 const main = document.getElementById('main');
 
@@ -99,6 +100,10 @@ async function route() {
     if (parts.length === 1) return await sitesPage(ctx);
     if (parts.length === 2) return await sitePage(ctx, parts[1]);
     if (parts[2] === 'alarms') return await alarmsPage(ctx, parts[1]);
+    if (parts[2] === 'inspections' && parts[4] === 'compare' && parts[3] && parts[5]) {
+      return await comparePage(ctx, parts[1], parts[3], parts[5]);
+    }
+    if (parts[2] === 'inspections') return await inspectionsPage(ctx, parts[1]);
     if (parts[2] === 'defects' && parts[3]) return await defectPage(ctx, parts[1], parts[3]);
     return await sitesPage(ctx);
   } catch (e) {

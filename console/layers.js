@@ -132,13 +132,22 @@ export const ModuleLayer = CanvasLayer.extend({
  * ones faded, the selected one ringed.
  */
 export const DefectLayer = CanvasLayer.extend({
+  /**
+   * `opts.onPick(id)` hears of a click on a point. `opts.styles`, when given, draws each
+   * point by the style its `style` column names (`[{colour, shape}]`, drawn in that order,
+   * the last on top) instead of by CoA.
+   */
   initialize(opts = {}) {
     this._onPick = opts.onPick;
+    this._styles = opts.styles || null;
     this._points = null;
     this._selected = null;
   },
 
-  /** Sets the points: `{ids, lat, lon, coa, transient}` columns (arrays of one length). */
+  /**
+   * Sets the points: `{ids, lat, lon, coa, transient}` columns (arrays of one length), or
+   * with `styles`, `{ids, lat, lon, style}`.
+   */
   setPoints(points) {
     this._points = points;
     if (this._map) {
@@ -201,7 +210,8 @@ export const DefectLayer = CanvasLayer.extend({
     const r = pointRadius(this._map.getZoom());
     // One pass: screen positions, and the visible points by style (faded first, then CoA
     // 1, 2, 3: CoA 3 ends on top).
-    const groups = Array.from({ length: 8 }, () => []);
+    const styles = this._styles;
+    const groups = Array.from({ length: styles ? styles.length : 8 }, () => []);
     let visible = 0;
     for (let i = 0; i < n; i++) {
       const x = this._x[i] * scale - corner.x;
@@ -209,15 +219,15 @@ export const DefectLayer = CanvasLayer.extend({
       this._sx[i] = x;
       this._sy[i] = y;
       if (x < -r || y < -r || x > size.x + r || y > size.y + r) continue;
-      groups[(p.transient[i] ? 0 : 4) + p.coa[i]].push(i);
+      groups[styles ? p.style[i] : (p.transient[i] ? 0 : 4) + p.coa[i]].push(i);
       visible++;
     }
     // Each style's shape is drawn once into a sprite and stamped at every point: 100,000
     // points cost a few tens of milliseconds (one path of 100,000 shapes costs seconds).
-    for (let g = 0; g < 8; g++) {
+    for (let g = 0; g < groups.length; g++) {
       const idx = groups[g];
       if (!idx.length) continue;
-      const sprite = spriteOf(g % 4, g < 4, r);
+      const sprite = styles ? spriteOf(styles[g], false, r) : spriteOf(COA[g % 4] || COA[1], g < 4, r);
       const half = sprite.size / 2;
       for (const i of idx) ctx.drawImage(sprite.canvas, this._sx[i] - half, this._sy[i] - half, sprite.size, sprite.size);
     }
@@ -243,10 +253,10 @@ export const DefectLayer = CanvasLayer.extend({
 
 const sprites = new Map();
 
-/** A CoA's shape (faded or not) of radius `r`, outlined, on a small canvas at the screen's density. */
-function spriteOf(coa, faded, r) {
+/** A style's shape (`{colour, shape}`, faded or not) of radius `r`, outlined, on a small canvas at the screen's density. */
+function spriteOf(style, faded, r) {
   const dpr = DPR();
-  const key = `${coa}/${faded}/${r}/${dpr}`;
+  const key = `${style.colour}/${style.shape}/${faded}/${r}/${dpr}`;
   let s = sprites.get(key);
   if (s) return s;
   const size = Math.ceil(2 * r * 1.3 + 4);
@@ -255,7 +265,6 @@ function spriteOf(coa, faded, r) {
   canvas.height = Math.ceil(size * dpr);
   const ctx = canvas.getContext('2d');
   ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
-  const style = COA[coa] || COA[1];
   ctx.beginPath();
   shape(ctx, style.shape, size / 2, size / 2, r);
   ctx.globalAlpha = faded ? 0.3 : 1;

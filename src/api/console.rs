@@ -46,6 +46,7 @@ const ASSETS: &[Asset] = &[
     asset!("site.js", JS),
     asset!("defect.js", JS),
     asset!("alarms.js", JS),
+    asset!("inspections.js", JS),
     asset!("console.css", CSS),
     asset!("icon.svg", "image/svg+xml"),
     asset!("vendor/leaflet/leaflet.js", JS),

@@ -11,8 +11,8 @@
 // defects as the API has; a filter narrows the map and the table to what the API answers
 // for it; a viewer sees no workflow buttons; an operator's button changes the defect
 // through the API (status, audit trail, alarm journal); a stale change is refused and the
-// page reloads; a SCADA token reaches the alarms only; no console errors; no request
-// leaves 127.0.0.1.
+// page reloads; the inspections list, and two compared on the map with the API's counts; a
+// SCADA token reaches the alarms only; no console errors; no request leaves 127.0.0.1.
 
 import puppeteer from 'puppeteer-core';
 import { mkdirSync } from 'node:fs';
@@ -222,6 +222,33 @@ try {
   await page.goto(`${base}/console/#/sites/${enc(site)}/alarms`, { waitUntil: 'networkidle0' });
   await page.waitForSelector('#alarms tbody tr.event-updated');
   await shot(page, 'alarms');
+  await page.close();
+
+  // 8b. The inspections, and two of them compared on the map: the page's counts are the
+  // API's, the map draws the ticked changes, and ticking persisting adds exactly those.
+  step = 'inspections';
+  page = await newPage('inspections');
+  await page.goto(`${base}/console/#token=${enc(tokens.viewer)}&next=${enc(`#/sites/${enc(site)}/inspections`)}`, { waitUntil: 'networkidle0' });
+  await page.waitForSelector('#inspections tbody tr');
+  const inspections = (await api(`/api/v1/sites/${enc(site)}/inspections`)).body.inspections;
+  const listed = await page.$$eval('#inspections tbody tr', (rows) => rows.length);
+  assert.equal(listed, inspections.length, 'one row per inspection');
+  assert.ok(inspections.length >= 2, `the site has two inspections to compare (${inspections.length})`);
+  await shot(page, 'inspections');
+  await page.click('#compare-form button[type="submit"]');
+  const [ia, ib] = [inspections[inspections.length - 2].inspection_id, inspections[inspections.length - 1].inspection_id];
+  await page.waitForFunction(() => /defects on the map/.test(document.getElementById('map-count')?.textContent || ''), { timeout: 30000 });
+  assert.ok(page.url().endsWith(`#/sites/${enc(site)}/inspections/${enc(ia)}/compare/${enc(ib)}`), `the compare page, got ${page.url()}`);
+  const cmp = (await api(`/api/v1/sites/${enc(site)}/inspections/${enc(ia)}/compare/${enc(ib)}`)).body;
+  const legend = await page.$$eval('#change-legend label', (ls) => ls.map((l) => [l.querySelector('input').dataset.change, Number(l.querySelector('strong').textContent)]));
+  assert.deepEqual(Object.fromEntries(legend), cmp.counts, 'the legend counts are the API\'s');
+  const drawnCount = async () => Number((await text(page, '#map-count')).split(' of ')[0].replace(/[^\d]/g, ''));
+  const notPersisting = cmp.defects.filter((d) => d.change !== 'persisting').length;
+  assert.equal(await drawnCount(), notPersisting, 'persisting hidden at first');
+  await page.click('#change-legend input[data-change="persisting"]');
+  await page.waitForFunction((n) => document.getElementById('map-count').textContent.startsWith(n.toLocaleString()), { timeout: 20000 }, cmp.defects.length);
+  assert.equal(await drawnCount(), cmp.defects.length, 'every defect with persisting ticked');
+  await shot(page, 'compare');
   await page.close();
 
   // 9. A SCADA token reaches the alarms, and nothing else.
