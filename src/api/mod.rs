@@ -141,7 +141,7 @@ pub fn router(state: AppState) -> Router {
         )
         .route(
             "/api/v1/admin/webhooks/{webhook_id}",
-            delete(webhooks::delete_webhook),
+            delete(webhooks::delete_webhook).patch(webhooks::change_webhook),
         )
         // Every routed request's duration by its route template (bounded labels: the
         // templates, not the paths) and status.

@@ -119,7 +119,7 @@ impl Modify for EdgeLimits {
         super::sites::alarms, super::sites::alarms_csv, super::sites::summary, super::sites::summary_csv,
         super::create_site, super::set_site_severity, super::register_uav, super::import_layout, super::recluster,
         super::create_token, super::list_tokens, super::revoke_token,
-        super::webhooks::create_webhook, super::webhooks::list_webhooks, super::webhooks::delete_webhook,
+        super::webhooks::create_webhook, super::webhooks::list_webhooks, super::webhooks::delete_webhook, super::webhooks::change_webhook,
     ),
     components(schemas(
         super::schema::Problem, super::schema::ProblemField, super::schema::Report, super::schema::Detection,
@@ -134,7 +134,7 @@ impl Modify for EdgeLimits {
         crate::inspection::Inspection, crate::inspection::Period, crate::inspection::InspectionCoverage,
         crate::inspection::InspectionDefects, super::inspections::InspectionList, super::inspections::InspectionDetail,
         super::inspections::FlightRef, super::inspections::GroupFlights, super::inspections::MovedFlight,
-        super::inspections::FlightsGrouped, super::webhooks::WebhookRequest, super::webhooks::WebhookList,
+        super::inspections::FlightsGrouped, super::webhooks::WebhookRequest, super::webhooks::WebhookList, super::webhooks::WebhookChange,
         crate::store::WebhookInfo, crate::inspection::Comparison, crate::inspection::ComparedDefect,
         crate::inspection::SeenIn,
         crate::store::Uav, super::schema::UavList, super::schema::UavRegistered,

@@ -211,3 +211,53 @@ pub async fn delete_webhook(
     state.store.delete_webhook(&webhook_id).await?;
     Ok(StatusCode::NO_CONTENT.into_response())
 }
+
+/// A change to a webhook.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct WebhookChange {
+    /// `true` enables a disabled webhook (its pending deliveries are due at once, their
+    /// attempts counted afresh); `false` pauses it (deliveries keep queueing, none is sent).
+    pub enabled: bool,
+}
+
+/// `PATCH /api/v1/admin/webhooks/{webhook_id}`.
+#[utoipa::path(
+    patch,
+    path = "/api/v1/admin/webhooks/{webhook_id}",
+    tag = "admin",
+    summary = "Enable a disabled webhook again, or pause one",
+    params(("webhook_id" = String, Path, description = "The webhook")),
+    request_body(content = WebhookChange, content_type = "application/json"),
+    responses(
+        (status = 200, description = "The webhook now", body = crate::store::WebhookInfo),
+        (status = 400, description = "A body that is not the expected JSON", body = Problem, content_type = "application/problem+json"),
+        (status = 401, description = "No, unknown, revoked or expired token", body = Problem, content_type = "application/problem+json"),
+        (status = 403, description = "The token may not do this", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such resource", body = Problem, content_type = "application/problem+json")
+    ),
+    security(("bearer" = []))
+)]
+pub async fn change_webhook(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Path(webhook_id): Path<String>,
+    body: axum::body::Bytes,
+) -> Result<Response, ApiError> {
+    let p = super::admin(&state, &headers).await?;
+    let change: WebhookChange = serde_json::from_slice(&body)
+        .map_err(|e| ApiError::BadRequest(format!("invalid JSON body: {e}")))?;
+    let reason = format!("paused by token {}", p.token_id);
+    state
+        .store
+        .set_webhook_disabled(&webhook_id, (!change.enabled).then_some(reason.as_str()))
+        .await?;
+    let now = state
+        .store
+        .webhooks()
+        .await?
+        .into_iter()
+        .find(|w| w.webhook_id == webhook_id)
+        .ok_or_else(|| ApiError::Internal(format!("webhook {webhook_id} vanished")))?;
+    Ok(Json(now).into_response())
+}

@@ -265,6 +265,13 @@ impl Store for AnyStore {
     async fn delete_webhook(&self, webhook_id: &str) -> Result<(), StoreError> {
         each!(self, s => s.delete_webhook(webhook_id).await)
     }
+    async fn set_webhook_disabled(
+        &self,
+        webhook_id: &str,
+        disabled_reason: Option<&str>,
+    ) -> Result<(), StoreError> {
+        each!(self, s => s.set_webhook_disabled(webhook_id, disabled_reason).await)
+    }
     async fn claim_deliveries(
         &self,
         limit: i64,

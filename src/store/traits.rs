@@ -183,6 +183,14 @@ pub trait Store: Clone + Send + Sync + 'static {
     async fn webhooks(&self) -> Result<Vec<WebhookInfo>, StoreError>;
     /// Deletes a webhook and its outbox; an unknown id is `NotFound`.
     async fn delete_webhook(&self, webhook_id: &str) -> Result<(), StoreError>;
+    /// Enables a webhook again (its pending deliveries due now, their attempts counted
+    /// afresh), or (`disabled_reason` given) disables it with that reason; an unknown id is
+    /// `NotFound`. Enabling an enabled webhook, or disabling a disabled one, changes nothing.
+    async fn set_webhook_disabled(
+        &self,
+        webhook_id: &str,
+        disabled_reason: Option<&str>,
+    ) -> Result<(), StoreError>;
     /// Claims up to `limit` due deliveries of enabled webhooks for `lease` (another
     /// replica skips them meanwhile; after it they are due again), oldest due first.
     async fn claim_deliveries(

@@ -318,6 +318,67 @@ async fn webhooks_behave(b: Backend) {
         "{metrics}"
     );
 
+    // Enabled again in place: the pending delivery is due at once and arrives, with the
+    // id it failed with; paused again, it keeps its reason; bad changes are refused.
+    let patch = |id: String, body: Value| {
+        let app = &app;
+        async move {
+            let r = app
+                .http
+                .patch(app.url(&format!("/api/v1/admin/webhooks/{id}")))
+                .bearer_auth(&app.admin)
+                .json(&body)
+                .send()
+                .await
+                .unwrap();
+            let s = r.status().as_u16();
+            (s, r.json::<Value>().await.unwrap_or(Value::Null))
+        }
+    };
+    let failed_id = inbox.got.lock().unwrap().last().unwrap().0["delivery_id"].clone();
+    *inbox.fail_next.lock().unwrap() = 0;
+    let (s, w) = patch(id.clone(), json!({"enabled": true})).await;
+    assert_eq!(s, 200, "{w}");
+    assert!(
+        w["disabled_at"].is_null() && w["disabled_reason"].is_null(),
+        "{w}"
+    );
+    until(&inbox, "the pending delivery after enabling", |g| {
+        g.len() > before + 4
+    })
+    .await;
+    assert_eq!(
+        inbox.got.lock().unwrap()[before + 4].0["delivery_id"],
+        failed_id
+    );
+    for _ in 0..100 {
+        if webhook(&app, &id).await["pending"] == 0 {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(webhook(&app, &id).await["pending"], 0);
+    let (s, w) = patch(id.clone(), json!({"enabled": false})).await;
+    assert_eq!(s, 200, "{w}");
+    assert!(
+        w["disabled_reason"]
+            .as_str()
+            .unwrap()
+            .starts_with("paused by token"),
+        "{w}"
+    );
+    assert_eq!(patch(id.clone(), json!({"enabled": "yes"})).await.0, 400);
+    assert_eq!(
+        patch(id.clone(), json!({"enabled": true, "url": "x"}))
+            .await
+            .0,
+        400
+    );
+    assert_eq!(
+        patch("wh_nope".into(), json!({"enabled": true})).await.0,
+        404
+    );
+
     // Unsubscribed: gone, and an unknown id is 404.
     let r = app
         .http

@@ -893,9 +893,31 @@ pub fn reports(
             if let Some(i) = inspection {
                 r["inspection_id"] = json!(i);
             }
+            r["conditions"] = conditions_at(flight.origin, ts);
             r.to_string()
         })
         .collect()
+}
+
+/// The capture conditions a report states at `at` over a plant at `origin` (report v1
+/// `conditions`, docs/SEVERITY.md): a clear summer day, the irradiance in the module plane
+/// following the sun (1000 W/m² at solar noon, falling with the hour angle; below 600, the
+/// capture floor, about 4.4 h from noon), a light breeze that varies within the minute, one
+/// okta of cloud, and the modules' reference temperature.
+pub fn conditions_at(origin: LatLon, at: chrono::DateTime<chrono::Utc>) -> Value {
+    use chrono::Timelike;
+    let utc_h = at.num_seconds_from_midnight() as f64 / 3600.0;
+    let from_noon_h = (utc_h + origin.lon_deg / 15.0 - 12.0).rem_euclid(24.0);
+    let from_noon_h = from_noon_h.min(24.0 - from_noon_h);
+    let angle = (from_noon_h * 12.0).min(90.0).to_radians();
+    let minute = at.num_seconds_from_midnight() as f64 / 60.0;
+    json!({
+        "irradiance_poa_w_m2": (1000.0 * angle.cos()).round(),
+        "ambient_c": ((18.0 + 8.0 * (from_noon_h * 15.0).min(90.0).to_radians().cos()) * 10.0).round() / 10.0,
+        "wind_m_s": ((2.75 + 0.75 * (minute / 7.0).sin()) * 10.0).round() / 10.0,
+        "cloud_okta": 1,
+        "module_temp_c": REFERENCE_TEMP_C,
+    })
 }
 
 fn round7(x: f64) -> f64 {
@@ -924,6 +946,26 @@ mod tests {
         let back = ModuleLayout::from_geojson(&p.geojson()).unwrap();
         assert_eq!(back.modules().len(), 520);
         assert!(back.modules()[0].id.starts_with("INV00-CB000-S0000-M00"));
+    }
+
+    #[test]
+    fn the_sun_sets_the_irradiance_through_the_day() {
+        let at = |h: u32, lon: f64| {
+            let t = chrono::DateTime::parse_from_rfc3339(&format!("2026-06-01T{h:02}:00:00Z"))
+                .unwrap()
+                .to_utc();
+            conditions_at(LatLon::new(49.4, lon), t)["irradiance_poa_w_m2"]
+                .as_f64()
+                .unwrap()
+        };
+        assert_eq!(at(12, 0.0), 1000.0, "solar noon at Greenwich");
+        assert_eq!(at(10, 30.0), 1000.0, "two hours east is noon at 10:00 UTC");
+        assert!(at(9, 0.0) < at(11, 0.0) && at(15, 0.0) < at(13, 0.0));
+        assert!(
+            at(7, 0.0) < 600.0,
+            "early morning is below the capture floor"
+        );
+        assert_eq!(at(0, 0.0), 0.0, "night");
     }
 
     #[test]
@@ -1110,6 +1152,14 @@ mod tests {
                 parsed.extra.is_empty(),
                 "unknown fields: {:?}",
                 parsed.extra
+            );
+            // Each report states its capture conditions, within what a clear day gives.
+            let c = parsed.conditions.as_ref().expect("conditions");
+            let irr = c.irradiance_poa_w_m2.expect("irradiance");
+            assert!((0.0..=1000.0).contains(&irr), "{irr}");
+            assert!(
+                c.wind_m_s.is_some_and(|w| (2.0..=3.5).contains(&w)),
+                "{c:?}"
             );
             for d in &parsed.detections {
                 let (seen, covering) = (d.frames_seen.unwrap(), d.frames_covering.unwrap());

@@ -249,6 +249,13 @@ impl Store for PgStore {
     async fn delete_webhook(&self, webhook_id: &str) -> Result<(), StoreError> {
         webhooks::delete_webhook(&self.pool, webhook_id).await
     }
+    async fn set_webhook_disabled(
+        &self,
+        webhook_id: &str,
+        disabled_reason: Option<&str>,
+    ) -> Result<(), StoreError> {
+        webhooks::set_webhook_disabled(&self.pool, webhook_id, disabled_reason).await
+    }
 
     async fn claim_deliveries(
         &self,

@@ -69,6 +69,48 @@ pub(super) async fn delete_webhook(pool: &PgPool, webhook_id: &str) -> Result<()
     Ok(())
 }
 
+pub(super) async fn set_webhook_disabled(
+    pool: &PgPool,
+    webhook_id: &str,
+    disabled_reason: Option<&str>,
+) -> Result<(), StoreError> {
+    let mut tx = pool.begin().await.doing("starting a transaction")?;
+    let changed = sqlx::query(
+        "UPDATE webhooks SET disabled_at = CASE WHEN $2::text IS NULL THEN NULL ELSE now() END,
+            disabled_reason = $2
+         WHERE webhook_id = $1 AND (disabled_at IS NULL) = ($2::text IS NOT NULL)",
+    )
+    .bind(webhook_id)
+    .bind(disabled_reason)
+    .execute(&mut *tx)
+    .await
+    .doing("enabling or disabling a webhook")?
+    .rows_affected();
+    if changed == 0 {
+        let exists: bool =
+            sqlx::query_scalar("SELECT EXISTS (SELECT 1 FROM webhooks WHERE webhook_id = $1)")
+                .bind(webhook_id)
+                .fetch_one(&mut *tx)
+                .await
+                .doing("looking a webhook up")?;
+        if !exists {
+            return Err(StoreError::NotFound(format!(
+                "webhook {webhook_id} does not exist"
+            )));
+        }
+    } else if disabled_reason.is_none() {
+        sqlx::query(
+            "UPDATE webhook_outbox SET attempts = 0, next_attempt_at = now()
+             WHERE webhook_id = $1 AND delivered_at IS NULL",
+        )
+        .bind(webhook_id)
+        .execute(&mut *tx)
+        .await
+        .doing("making a webhook's deliveries due")?;
+    }
+    tx.commit().await.doing("committing")
+}
+
 pub(super) async fn claim_deliveries(
     pool: &PgPool,
     limit: i64,
