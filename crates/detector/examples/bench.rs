@@ -27,13 +27,7 @@ fn main() {
         .unwrap_or(40);
     let radiometry = Radiometry::Planck {
         profile: PlanckProfile::example_flir(),
-        scene: Scene {
-            emissivity: 0.85,
-            reflected_c: -10.0,
-            air_c: 25.0,
-            rh_pct: 50.0,
-            distance_m: 10.0,
-        },
+        scene: Scene::new(0.85, -10.0, 25.0, 50.0, 10.0),
     };
     // Modules of 225 × 112 px (2 × 1 m at 0.89 cm/px) in a grid, 45 °C, some hot cells.
     let mut modules = Vec::new();

@@ -2,11 +2,22 @@
 //!
 //! **Planck (FLIR-style) model.** A camera's calibration maps a blackbody at temperature
 //! `T` (K) to counts `raw(T) = R1 / (R2 · (exp(B / T) − F)) − O`. What the sensor sees of a
-//! surface at `d` metres is the object's emission, its reflection of the surroundings and
-//! the air's own emission: `S = ε·τ·raw(T_obj) + (1 − ε)·τ·raw(T_refl) + (1 − τ)·raw(T_atm)`,
-//! with the atmosphere's transmission `τ` from distance, humidity and air temperature
-//! (the two-band water-vapour model cameras use, constants α1, α2, β1, β2, X). Solving for
-//! `raw(T_obj)` and inverting the calibration gives the object temperature.
+//! surface at `d` metres is the object's emission, its reflection of the surroundings, the
+//! air's own emission and an IR window's (FLIR's model, as in Thermimage and flirpy): the
+//! path is split at the window, half the distance either side, each half transmitting
+//! `τ₁ = τ₂ = τ(d/2)` (the two-band water-vapour model cameras use, constants α1, α2, β1,
+//! β2, X, from humidity and air temperature), the window transmitting `w` and emitting at
+//! its own temperature (its reflection taken as 0):
+//!
+//! ```text
+//! S = ε·τ₁·w·τ₂·raw(T_obj) + (1 − ε)·τ₁·w·τ₂·raw(T_refl) + (1 − τ₁)·w·τ₂·raw(T_atm)
+//!     + (1 − w)·τ₂·raw(T_win) + (1 − τ₂)·raw(T_atm)
+//! ```
+//!
+//! Without a window (`w` = 1) this is the
+//! one-path model with `τ = τ(d/2)²`, which is not `τ(d)` (the model goes with √d): using
+//! `τ(d)` reads a real FLIR frame 0.13 °C off at 50 m. Solving for `raw(T_obj)` and inverting
+//! the calibration gives the object temperature.
 //!
 //! **Linear formats.** Centi-kelvin TIFF (DJI's and many radiometric exports) and a generic
 //! gain/offset.
@@ -99,6 +110,43 @@ pub struct Scene {
     pub rh_pct: f64,
     /// Distance to the object, m.
     pub distance_m: f64,
+    /// The IR window's temperature, °C (no effect when its transmission is 1).
+    pub window_c: f64,
+    /// The IR window's transmission, (0, 1]; 1 without a window.
+    pub window_transmission: f64,
+}
+
+impl Scene {
+    /// A scene without an IR window.
+    pub fn new(
+        emissivity: f64,
+        reflected_c: f64,
+        air_c: f64,
+        rh_pct: f64,
+        distance_m: f64,
+    ) -> Self {
+        Scene {
+            emissivity,
+            reflected_c,
+            air_c,
+            rh_pct,
+            distance_m,
+            window_c: air_c,
+            window_transmission: 1.0,
+        }
+    }
+
+    /// The terms of the sensor signal `S = gain · raw(T_obj) + offset`, in counts.
+    fn signal(&self, profile: &PlanckProfile) -> (f64, f64) {
+        let t = profile.transmission(self.distance_m / 2.0, self.air_c, self.rh_pct);
+        let (e, w) = (self.emissivity, self.window_transmission);
+        let atm = profile.raw_of(self.air_c);
+        let offset = (1.0 - e) * t * w * t * profile.raw_of(self.reflected_c)
+            + (1.0 - t) * w * t * atm
+            + (1.0 - w) * t * profile.raw_of(self.window_c)
+            + (1.0 - t) * atm;
+        (e * t * w * t, offset)
+    }
 }
 
 /// How a frame's counts became temperatures (recorded with each frame).
@@ -143,6 +191,11 @@ impl Radiometry {
             if !(scene.distance_m >= 0.0 && scene.distance_m.is_finite()) {
                 return Err(RadiometryError::Scene("distance must be ≥ 0 m"));
             }
+            if !(scene.window_transmission > 0.0 && scene.window_transmission <= 1.0) {
+                return Err(RadiometryError::Scene(
+                    "IR window transmission must be within (0, 1]",
+                ));
+            }
         }
         Ok(())
     }
@@ -154,12 +207,8 @@ impl Radiometry {
             Radiometry::CentiKelvin => Some(v / 100.0 - KELVIN),
             Radiometry::Linear { gain, offset } => Some(gain * v + offset),
             Radiometry::Planck { profile, scene } => {
-                let tau = profile.transmission(scene.distance_m, scene.air_c, scene.rh_pct);
-                let e = scene.emissivity;
-                let refl = profile.raw_of(scene.reflected_c);
-                let atm = profile.raw_of(scene.air_c);
-                let obj = (v - (1.0 - e) * tau * refl - (1.0 - tau) * atm) / (e * tau);
-                profile.temp_of(obj)
+                let (gain, offset) = scene.signal(profile);
+                profile.temp_of((v - offset) / gain)
             }
         }
     }
@@ -170,11 +219,8 @@ impl Radiometry {
             Radiometry::CentiKelvin => (t_c + KELVIN) * 100.0,
             Radiometry::Linear { gain, offset } => (t_c - offset) / gain,
             Radiometry::Planck { profile, scene } => {
-                let tau = profile.transmission(scene.distance_m, scene.air_c, scene.rh_pct);
-                let e = scene.emissivity;
-                e * tau * profile.raw_of(t_c)
-                    + (1.0 - e) * tau * profile.raw_of(scene.reflected_c)
-                    + (1.0 - tau) * profile.raw_of(scene.air_c)
+                let (gain, offset) = scene.signal(profile);
+                gain * profile.raw_of(t_c) + offset
             }
         }
     }
@@ -207,14 +253,11 @@ impl CountsToCelsius {
         let table = match &radiometry {
             // The scene terms are the same for every count: work them out once.
             Radiometry::Planck { profile, scene } => {
-                let tau = profile.transmission(scene.distance_m, scene.air_c, scene.rh_pct);
-                let e = scene.emissivity;
-                let fixed = (1.0 - e) * tau * profile.raw_of(scene.reflected_c)
-                    + (1.0 - tau) * profile.raw_of(scene.air_c);
+                let (gain, offset) = scene.signal(profile);
                 (0..=u16::MAX)
                     .map(|v| {
                         profile
-                            .temp_of((v as f64 - fixed) / (e * tau))
+                            .temp_of((v as f64 - offset) / gain)
                             .map_or(f32::NAN, |t| t as f32)
                     })
                     .collect()
@@ -237,13 +280,7 @@ mod tests {
     use super::*;
 
     fn scene() -> Scene {
-        Scene {
-            emissivity: 0.95,
-            reflected_c: 20.0,
-            air_c: 20.0,
-            rh_pct: 50.0,
-            distance_m: 10.0,
-        }
+        Scene::new(0.95, 20.0, 20.0, 50.0, 10.0)
     }
 
     #[test]
@@ -297,11 +334,9 @@ mod tests {
             let r = Radiometry::Planck {
                 profile: p.clone(),
                 scene: Scene {
-                    emissivity: e,
-                    reflected_c: 30.0,
-                    air_c: 30.0,
-                    rh_pct: 60.0,
-                    distance_m: d,
+                    window_c: 30.0,
+                    window_transmission: if d > 10.0 { 0.9 } else { 1.0 },
+                    ..Scene::new(e, 30.0, 30.0, 60.0, d)
                 },
             };
             let t = r.celsius(s.round() as u16).unwrap();
@@ -322,6 +357,39 @@ mod tests {
             },
         };
         assert!(r.celsius(s).unwrap() > 40.0);
+    }
+
+    #[test]
+    fn a_warm_ir_window_adds_counts_that_are_taken_out_again() {
+        // The same counts behind a window warmer than the object read colder than without
+        // it, and the conversion round-trips through the window.
+        let p = PlanckProfile::example_flir();
+        let open = Radiometry::Planck {
+            profile: p.clone(),
+            scene: scene(),
+        };
+        let windowed = Radiometry::Planck {
+            profile: p,
+            scene: Scene {
+                window_c: 60.0,
+                window_transmission: 0.8,
+                ..scene()
+            },
+        };
+        let raw = open.counts(40.0).round() as u16;
+        assert!(windowed.celsius(raw).unwrap() < 40.0);
+        let back = windowed
+            .celsius(windowed.counts(40.0).round() as u16)
+            .unwrap();
+        assert!((back - 40.0).abs() < 0.05, "{back}");
+        let bad = Radiometry::Planck {
+            profile: PlanckProfile::example_flir(),
+            scene: Scene {
+                window_transmission: 0.0,
+                ..scene()
+            },
+        };
+        assert!(bad.validate().is_err());
     }
 
     #[test]

@@ -31,13 +31,7 @@ pub fn module_column(origin: LatLon, n: usize, start_north_m: f64, prefix: &str)
 pub fn survey_radiometry() -> Radiometry {
     Radiometry::Planck {
         profile: crate::radiometry::PlanckProfile::example_flir(),
-        scene: crate::radiometry::Scene {
-            emissivity: 0.9,
-            reflected_c: 10.0,
-            air_c: 25.0,
-            rh_pct: 50.0,
-            distance_m: 8.0,
-        },
+        scene: crate::radiometry::Scene::new(0.9, 10.0, 25.0, 50.0, 8.0),
     }
 }
 

@@ -236,3 +236,78 @@ fn frames_in_a_folder_become_reports_in_the_outbox() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn temps_writes_a_flir_files_temperatures_and_says_what_it_used() {
+    let dir = std::env::temp_dir().join(format!("pvdetect-temps-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let data =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples/flir-duo-pro-r");
+    let temps = |file: &std::path::Path, extra: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_pvdetect"))
+            .arg("temps")
+            .arg(file)
+            .arg("--csv")
+            .arg(dir.join("t.csv"))
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let out = temps(&data.join("frame_000000.fff"), &["--every", "8"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let said = String::from_utf8_lossy(&out.stderr);
+    for part in [
+        "camera: Duo Pro R",
+        "planck: R1 364058",
+        "emissivity 0.9399",
+        "distance 50.00 m",
+        "gps: 53.4489064",
+    ] {
+        assert!(said.contains(part), "no {part:?} in {said}");
+    }
+    // The CSV is flirpy's grid: the same pixels and counts, °C within 0.01.
+    let ours = std::fs::read_to_string(dir.join("t.csv")).unwrap();
+    let theirs = std::fs::read_to_string(data.join("flirpy_reference_every8px.csv")).unwrap();
+    assert_eq!(ours.lines().count(), theirs.lines().count());
+    assert_eq!(
+        ours.lines().next(),
+        theirs.lines().next(),
+        "the same header"
+    );
+    for (a, b) in ours.lines().zip(theirs.lines()).skip(1) {
+        let (a, b): (Vec<&str>, Vec<&str>) = (a.split(',').collect(), b.split(',').collect());
+        assert_eq!(a[..3], b[..3]);
+        let (x, y): (f64, f64) = (a[3].parse().unwrap(), b[3].parse().unwrap());
+        assert!((x - y).abs() < 0.01, "{a:?} {b:?}");
+    }
+    // Bad files: one readable line, a non-zero exit.
+    std::fs::write(
+        dir.join("cut.fff"),
+        &std::fs::read(data.join("frame_000000.fff")).unwrap()[..5000],
+    )
+    .unwrap();
+    std::fs::write(
+        dir.join("plain.jpg"),
+        include_bytes!("fixtures/preview_8x8.jpg"),
+    )
+    .unwrap();
+    for (file, why) in [
+        ("cut.fff", "truncated"),
+        ("plain.jpg", "not radiometric"),
+        ("missing.fff", "No such file"),
+    ] {
+        let out = temps(&dir.join(file), &[]);
+        assert!(!out.status.success(), "{file}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            err.starts_with("pvdetect: ") && err.contains(why) && err.lines().count() == 1,
+            "{file}: {err}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

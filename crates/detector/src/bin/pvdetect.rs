@@ -1,6 +1,7 @@
 //! `pvdetect run`: a folder of 16-bit TIFF thermal frames and their pose log through the
 //! onboard pipeline (no learned model: the radiometric ΔT detector), into the durable
-//! outbox as v1 reports, ready to be sent and confirmed.
+//! outbox as v1 reports, ready to be sent and confirmed. `pvdetect temps`: a FLIR
+//! radiometric file's temperatures as CSV, for checking against other tools.
 
 use clap::{Parser, Subcommand};
 use pvfleet_core::dbscan::DbscanParams;
@@ -40,6 +41,111 @@ enum Command {
     Eval(EvalArgs),
     /// Draws the precision–recall curves written by `eval --curve` into one SVG.
     PrPlot(PrPlotArgs),
+    /// A FLIR radiometric file's temperatures (FFF, or a radiometric JPEG) as CSV
+    /// `row,col,raw,temp_c`, converted with the file's own calibration and scene; the
+    /// metadata used goes to standard error.
+    Temps(TempsArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct TempsArgs {
+    /// The file: FLIR FFF or radiometric JPEG.
+    file: PathBuf,
+    /// Every Nth pixel along rows and columns (1: every pixel).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
+    every: u32,
+    /// Where the CSV goes.
+    #[arg(long)]
+    csv: PathBuf,
+}
+
+/// What a FLIR file says about itself, for a person checking the conversion.
+fn flir_metadata(f: &pvfleet_detector::flir::FlirFrame) -> String {
+    let c = &f.camera;
+    let mut out = format!(
+        "camera: {} (part {}, serial {}, software {}), {} × {} px{}\n\
+         planck: R1 {} R2 {} B {} F {} O {}; atmosphere: alpha1 {} alpha2 {} beta1 {} beta2 {} X {}\n\
+         scene: emissivity {:.4}, distance {:.2} m, reflected {:.2} °C, air {:.2} °C, humidity {:.1} %, IR window {:.2} °C transmitting {:.3}\n",
+        c.camera_model,
+        c.camera_part_number,
+        c.camera_serial_number,
+        c.camera_software,
+        f.width,
+        f.height,
+        if f.png { " (counts stored as PNG)" } else { "" },
+        c.planck_r1,
+        c.planck_r2,
+        c.planck_b,
+        c.planck_f,
+        c.planck_o,
+        c.atmospheric[0],
+        c.atmospheric[1],
+        c.atmospheric[2],
+        c.atmospheric[3],
+        c.atmospheric[4],
+        c.emissivity,
+        c.object_distance_m,
+        c.reflected_c,
+        c.atmospheric_c,
+        c.relative_humidity_pct,
+        c.ir_window_c,
+        c.ir_window_transmission,
+    );
+    if let Some(t) = c.taken {
+        out.push_str(&format!("taken: {}\n", t.to_rfc3339()));
+    }
+    if let Some(g) = &f.gps {
+        out.push_str(&format!(
+            "gps: {:.7}, {:.7}, altitude {:.2} m, track {:.1}°, {} ({})\n",
+            g.latitude_deg,
+            g.longitude_deg,
+            g.altitude_m,
+            g.track_deg,
+            g.map_datum,
+            if g.valid { "valid" } else { "not valid" }
+        ));
+    }
+    out
+}
+
+fn temps(a: &TempsArgs) -> Result<String, String> {
+    let bytes = std::fs::read(&a.file).map_err(|e| format!("{}: {e}", a.file.display()))?;
+    let f =
+        pvfleet_detector::flir::read(&bytes).map_err(|e| format!("{}: {e}", a.file.display()))?;
+    eprint!("{}", flir_metadata(&f));
+    let r = f.radiometry();
+    r.validate()
+        .map_err(|e| format!("{}: {e}", a.file.display()))?;
+    let step = a.every as usize;
+    let mut csv = String::from("row,col,raw,temp_c\n");
+    let (mut n, mut lo, mut hi, mut outside) = (0usize, f64::MAX, f64::MIN, 0usize);
+    for row in (0..f.height as usize).step_by(step) {
+        for col in (0..f.width as usize).step_by(step) {
+            let raw = f.raw[row * f.width as usize + col];
+            match r.celsius(raw) {
+                Some(t) => {
+                    csv.push_str(&format!("{row},{col},{raw},{t:.6}\n"));
+                    (lo, hi) = (lo.min(t), hi.max(t));
+                }
+                None => {
+                    csv.push_str(&format!("{row},{col},{raw},\n"));
+                    outside += 1;
+                }
+            }
+            n += 1;
+        }
+    }
+    std::fs::write(&a.csv, csv).map_err(|e| format!("{}: {e}", a.csv.display()))?;
+    Ok(format!(
+        "{n} pixels of {} to {}: {lo:.2} to {hi:.2} °C{}",
+        a.file.display(),
+        a.csv.display(),
+        if outside > 0 {
+            format!(" ({outside} outside the calibration, left empty)")
+        } else {
+            String::new()
+        }
+    ))
 }
 
 #[derive(Debug, clap::Args)]
@@ -472,13 +578,7 @@ fn radiometry(a: &RunArgs) -> Result<Radiometry, String> {
     ) = ("command line".into(), r1, r2, b, f, o);
     Ok(Radiometry::Planck {
         profile,
-        scene: Scene {
-            emissivity: a.emissivity,
-            reflected_c: a.reflected_c,
-            air_c: a.air_c,
-            rh_pct: a.rh,
-            distance_m: a.distance_m,
-        },
+        scene: Scene::new(a.emissivity, a.reflected_c, a.air_c, a.rh, a.distance_m),
     })
 }
 
@@ -596,6 +696,7 @@ fn main() -> ExitCode {
         Command::Train(args) => train_cmd(args),
         Command::Eval(args) => eval_cmd(args),
         Command::PrPlot(args) => pr_plot(args),
+        Command::Temps(args) => temps(args),
     };
     match result {
         Ok(line) => {
