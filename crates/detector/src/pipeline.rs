@@ -147,6 +147,17 @@ impl FlightPipeline {
         }
     }
 
+    /// What the next frames' counts are converted with.
+    pub fn counts(&self) -> &CountsToCelsius {
+        &self.counts
+    }
+
+    /// Converts the next frames' counts with `counts` instead (files that carry their own
+    /// calibration and scene, as FLIR's do, change it from frame to frame).
+    pub fn set_counts(&mut self, counts: CountsToCelsius) {
+        self.counts = counts;
+    }
+
     /// Frames processed so far.
     pub fn frames(&self) -> u64 {
         self.frames

@@ -311,3 +311,105 @@ fn temps_writes_a_flir_files_temperatures_and_says_what_it_used() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_folder_of_flir_files_runs_without_a_pose_log() {
+    let dir = std::env::temp_dir().join(format!("pvdetect-flir-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(dir.join("frames")).unwrap();
+    let data =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples/flir-duo-pro-r");
+    let fff = std::fs::read(data.join("frame_000000.fff")).unwrap();
+    // The same frame as an FFF file and as a radiometric JPEG.
+    std::fs::write(dir.join("frames/a.fff"), &fff).unwrap();
+    let jpeg =
+        pvfleet_detector::flir::radiometric_jpeg(include_bytes!("fixtures/preview_8x8.jpg"), &fff)
+            .unwrap();
+    std::fs::write(dir.join("frames/b.jpg"), jpeg).unwrap();
+    // A module under the camera's GPS position (the frame's scene is featureless).
+    let at = LatLon::new(53.448_906_4, -2.815_026_2);
+    let f = LocalFrame::new(at);
+    let ring: Vec<[f64; 2]> = [
+        (-1.0, -0.5),
+        (1.0, -0.5),
+        (1.0, 0.5),
+        (-1.0, 0.5),
+        (-1.0, -0.5),
+    ]
+    .iter()
+    .map(|&p| {
+        let g = f.to_geo(p);
+        [g.lon_deg, g.lat_deg]
+    })
+    .collect();
+    std::fs::write(
+        dir.join("layout.geojson"),
+        serde_json::json!({"type": "FeatureCollection", "features": [{"type": "Feature",
+            "properties": {"module_id": "M1"}, "geometry": {"type": "Polygon", "coordinates": [ring]}}]})
+        .to_string(),
+    )
+    .unwrap();
+    let run = |extra: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_pvdetect"))
+            .args(["run", "--frames"])
+            .arg(dir.join("frames"))
+            .arg("--layout")
+            .arg(dir.join("layout.geojson"))
+            .args([
+                "--site",
+                "S1",
+                "--uav",
+                "U1",
+                "--flight",
+                "duo-1",
+                "--camera",
+                "640x512:13:17",
+            ])
+            .arg("--outbox")
+            .arg(dir.join("outbox"))
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let out = run(&["--altitude-agl", "40"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let line = String::from_utf8_lossy(&out.stdout);
+    assert!(line.starts_with("2 frames, 0 hot spots"), "{line}");
+    // Without the height above the modules, or in a folder of no FLIR file: one line.
+    let out = run(&[]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("--altitude-agl") && err.lines().count() == 1,
+        "{err}"
+    );
+    std::fs::create_dir_all(dir.join("empty")).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_pvdetect"))
+        .args(["run", "--frames"])
+        .arg(dir.join("empty"))
+        .arg("--layout")
+        .arg(dir.join("layout.geojson"))
+        .args([
+            "--site",
+            "S1",
+            "--uav",
+            "U1",
+            "--flight",
+            "x",
+            "--altitude-agl",
+            "40",
+        ])
+        .arg("--outbox")
+        .arg(dir.join("outbox"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("no FLIR files") && err.lines().count() == 1,
+        "{err}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

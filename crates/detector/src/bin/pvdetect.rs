@@ -444,13 +444,27 @@ fn send(a: &SendArgs) -> Result<String, String> {
 
 #[derive(Debug, clap::Args)]
 struct RunArgs {
-    /// Folder of 16-bit TIFF thermal frames.
+    /// Folder of thermal frames: 16-bit TIFFs named by the pose log, or (without one) FLIR
+    /// radiometric files (FFF, radiometric JPEG), each with its own calibration, scene, GPS
+    /// position and time.
     #[arg(long)]
     frames: PathBuf,
     /// Pose log (CSV: file,captured_utc,lat_deg,lon_deg,h_ellipsoid_m,altitude_agl_m,roll_deg,
-    /// pitch_deg,yaw_deg,gimbal_pitch_deg,gimbal_yaw_deg,gimbal_roll_deg).
+    /// pitch_deg,yaw_deg,gimbal_pitch_deg,gimbal_yaw_deg,gimbal_roll_deg); without it the
+    /// folder's FLIR files give the poses.
     #[arg(long)]
-    poses: PathBuf,
+    poses: Option<PathBuf>,
+    /// FLIR files without a pose log: the height above the modules, m (their GPS altitude is
+    /// above sea level, not above the ground).
+    #[arg(long)]
+    altitude_agl: Option<f64>,
+    /// FLIR files without a pose log: the gimbal's pitch, degrees (−90: straight down).
+    #[arg(long, default_value_t = -90.0, allow_hyphen_values = true)]
+    gimbal_pitch_deg: f64,
+    /// FLIR files without a pose log: the heading, degrees from north (default: each file's
+    /// GPS track).
+    #[arg(long)]
+    heading_deg: Option<f64>,
     /// The site's module layout (GeoJSON or KML, with module ids).
     #[arg(long)]
     layout: PathBuf,
@@ -491,7 +505,8 @@ struct RunArgs {
     /// training ground sampling distance).
     #[arg(long)]
     downscale: Option<usize>,
-    /// Counts format: `centikelvin`, or `planck:R1,R2,B,F,O` with the scene flags below.
+    /// Counts format of TIFF frames: `centikelvin`, or `planck:R1,R2,B,F,O` with the scene
+    /// flags below (FLIR files carry their own).
     #[arg(long, default_value = "centikelvin")]
     radiometry: String,
     /// Emissivity (Planck).
@@ -582,6 +597,89 @@ fn radiometry(a: &RunArgs) -> Result<Radiometry, String> {
     })
 }
 
+/// Where a run's frames come from.
+enum FrameSource {
+    /// TIFF frames named by a pose log.
+    Tiff(Vec<pvfleet_detector::frames::PoseLine>),
+    /// FLIR files, in name order.
+    Flir(Vec<PathBuf>),
+}
+
+/// The folder's FLIR files (`.fff`, `.jpg`, `.jpeg`), in name order.
+fn flir_files(dir: &std::path::Path) -> Result<Vec<PathBuf>, String> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| format!("{}: {e}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.extension().and_then(|x| x.to_str()).is_some_and(|x| {
+                ["fff", "jpg", "jpeg"]
+                    .iter()
+                    .any(|e| x.eq_ignore_ascii_case(e))
+            })
+        })
+        .collect();
+    files.sort();
+    if files.is_empty() {
+        return Err(format!(
+            "{}: no FLIR files (.fff, .jpg) in it; TIFF frames need a pose log (--poses)",
+            dir.display()
+        ));
+    }
+    Ok(files)
+}
+
+/// One FLIR file as a frame of the run.
+struct FlirInput {
+    file: String,
+    width: u32,
+    height: u32,
+    raw: Vec<u16>,
+    radiometry: Radiometry,
+    pose: pvfleet_detector::camera::Pose,
+    captured: chrono::DateTime<chrono::Utc>,
+}
+
+/// Reads a FLIR file, its pose from its GPS and the run's flags.
+fn load_flir(path: &std::path::Path, a: &RunArgs) -> Result<FlirInput, String> {
+    let name = path.display();
+    let bytes = std::fs::read(path).map_err(|e| format!("{name}: {e}"))?;
+    let f = pvfleet_detector::flir::read(&bytes).map_err(|e| format!("{name}: {e}"))?;
+    let agl = a.altitude_agl.ok_or_else(|| {
+        format!("{name}: FLIR files without a pose log need --altitude-agl (their GPS altitude is above sea level)")
+    })?;
+    let gps = f.gps.as_ref().filter(|g| g.valid).ok_or_else(|| {
+        format!("{name}: no valid GPS fix in the file: give a pose log (--poses)")
+    })?;
+    let captured =
+        f.camera.taken.map(|t| t.to_utc()).ok_or_else(|| {
+            format!("{name}: no capture time in the file: give a pose log (--poses)")
+        })?;
+    let pose = pvfleet_detector::camera::Pose {
+        lat_deg: gps.latitude_deg,
+        lon_deg: gps.longitude_deg,
+        h_ellipsoid_m: gps.altitude_m,
+        altitude_agl_m: agl,
+        roll_deg: 0.0,
+        pitch_deg: 0.0,
+        yaw_deg: a.heading_deg.unwrap_or(gps.track_deg),
+        gimbal_pitch_deg: a.gimbal_pitch_deg,
+        gimbal_yaw_deg: 0.0,
+        gimbal_roll_deg: 0.0,
+    };
+    Ok(FlirInput {
+        file: path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default(),
+        width: f.width,
+        height: f.height,
+        radiometry: f.radiometry(),
+        raw: f.raw,
+        pose,
+        captured,
+    })
+}
+
 fn run(a: &RunArgs) -> Result<String, String> {
     let cam = camera(&a.camera)?;
     let counts = CountsToCelsius::new(radiometry(a)?).map_err(|e| e.to_string())?;
@@ -598,10 +696,26 @@ fn run(a: &RunArgs) -> Result<String, String> {
     }
     .map_err(|e| format!("{}: {e}", a.layout.display()))?;
     let modules = ModuleFootprint::from_modules(layout.modules(), 60);
-    let poses = read_poses(&a.poses).map_err(|e| e.to_string())?;
-    if poses.is_empty() {
-        return Err(format!("{}: no frames listed", a.poses.display()));
-    }
+    let source = match &a.poses {
+        Some(path) => {
+            let poses = read_poses(path).map_err(|e| e.to_string())?;
+            if poses.is_empty() {
+                return Err(format!("{}: no frames listed", path.display()));
+            }
+            FrameSource::Tiff(poses)
+        }
+        None => FrameSource::Flir(flir_files(&a.frames)?),
+    };
+    let counts = match &source {
+        FrameSource::Tiff(_) => counts,
+        // The first file's own conversion (the loop follows each file's).
+        FrameSource::Flir(files) => CountsToCelsius::new(load_flir(&files[0], a)?.radiometry)
+            .map_err(|e| format!("{}: {e}", files[0].display()))?,
+    };
+    let first_agl = match &source {
+        FrameSource::Tiff(poses) => poses[0].pose.altitude_agl_m,
+        FrameSource::Flir(_) => a.altitude_agl.unwrap_or(10.0),
+    };
     let mut pipeline = FlightPipeline::new(cam, counts, modules, &a.site, &a.uav, &a.flight);
     let homography: Option<[f64; 9]> = match (&a.rgb_frames, &a.rgb_homography) {
         (Some(_), Some(h)) => Some(h.as_slice().try_into().map_err(|_| {
@@ -619,42 +733,63 @@ fn run(a: &RunArgs) -> Result<String, String> {
         "fusion" => {
             let variant: Variant = a.variant.parse()?;
             let mut det = FusionDetector::load(&a.weights, variant).map_err(|e| e.to_string())?;
-            det.downscale = a.downscale.unwrap_or_else(|| {
-                FusionDetector::downscale_for(cam.width, poses[0].pose.altitude_agl_m)
-            });
+            det.downscale = a
+                .downscale
+                .unwrap_or_else(|| FusionDetector::downscale_for(cam.width, first_agl));
             pipeline = pipeline.with_detector(Box::new(det));
         }
         d => return Err(format!("--detector {d:?}: use delta-t or fusion")),
     }
-    let bar = indicatif::ProgressBar::new(poses.len() as u64);
-    let mut hot = 0;
-    for p in &poses {
-        let (w, h, raw) = read_tiff16(&a.frames.join(&p.file)).map_err(|e| e.to_string())?;
+    let n = match &source {
+        FrameSource::Tiff(poses) => poses.len(),
+        FrameSource::Flir(files) => files.len(),
+    };
+    let bar = indicatif::ProgressBar::new(n as u64);
+    let (mut hot, mut last) = (0, None);
+    for k in 0..n {
+        let (file, w, h, raw, pose, captured) = match &source {
+            FrameSource::Tiff(poses) => {
+                let p = &poses[k];
+                let (w, h, raw) =
+                    read_tiff16(&a.frames.join(&p.file)).map_err(|e| e.to_string())?;
+                (p.file.clone(), w, h, raw, p.pose, p.captured)
+            }
+            FrameSource::Flir(files) => {
+                let f = load_flir(&files[k], a)?;
+                if f.radiometry != pipeline.counts().radiometry {
+                    pipeline.set_counts(
+                        CountsToCelsius::new(f.radiometry)
+                            .map_err(|e| format!("{}: {e}", files[k].display()))?,
+                    );
+                }
+                (f.file, f.width, f.height, f.raw, f.pose, f.captured)
+            }
+        };
         if (w, h) != (cam.width, cam.height) {
             return Err(format!(
-                "{}: {w} × {h} px, the camera is {} × {}",
-                p.file, cam.width, cam.height
+                "{file}: {w} × {h} px, the camera is {} × {}",
+                cam.width, cam.height
             ));
         }
         let rgb = match (&a.rgb_frames, &homography) {
             (Some(dir), Some(to_thermal)) => {
-                let (rw, rh, rgb) =
-                    read_tiff_rgb8(&dir.join(&p.file)).map_err(|e| e.to_string())?;
+                let (rw, rh, rgb) = read_tiff_rgb8(&dir.join(&file)).map_err(|e| e.to_string())?;
                 Some(register_rgb(&rgb, (rw, rh), to_thermal, (w, h)))
             }
             _ => None,
         };
         hot += pipeline.process(&Frame {
             raw,
-            pose: p.pose,
-            captured: p.captured,
+            pose,
+            captured,
             rgb,
         });
+        last = Some(last.map_or(captured, |l: chrono::DateTime<chrono::Utc>| l.max(captured)));
         bar.inc(1);
     }
     bar.finish_and_clear();
     let frames = pipeline.frames();
-    let last = poses.last().map(|p| p.captured).expect("not empty");
+    let last = last.expect("at least one frame");
     let reports = pipeline.finish(DbscanParams::default(), a.per_report, last);
     let mut outbox = Outbox::open(&a.outbox, OutboxLimits::default()).map_err(|e| e.to_string())?;
     let mut detections = 0;
