@@ -8,7 +8,7 @@
 //! (Rodrigues gimbal update, budget, confirmation, [`reacquire`]), the flight pipeline that
 //! chains them into v1 reports ([`pipeline`]), the durable outbox ([`outbox`]) and its
 //! publishers over HTTP(S) and MQTT(S) ([`publish`]), 16-bit TIFF frames and pose logs
-//! ([`frames`]), FLIR FFF files and radiometric JPEGs as cameras write them ([`flir`]), RGB → thermal registration ([`registration`]); [`synth`] renders frames
+//! ([`frames`]), FLIR FFF files and radiometric JPEGs as cameras write them ([`flir`]), palette-rendered JPEGs read back to relative temperatures and screened for hot spots ([`relative`]), RGB → thermal registration ([`registration`]); [`synth`] renders frames
 //! with ground truth for tests and [`dataset`] the fusion model's registered thermal + RGB
 //! training data. The fusion model: its network ([`fusion`]), its weights and decoding
 //! ([`model`], all that inference needs), training ([`train`]) and scoring ([`eval`]). The service does not depend on
@@ -32,6 +32,7 @@ pub mod publish;
 pub mod radiometry;
 pub mod reacquire;
 pub mod registration;
+pub mod relative;
 pub mod synth;
 pub mod train;
 

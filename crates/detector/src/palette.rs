@@ -174,9 +174,203 @@ pub fn renderings(temps: &[f32], span: Span, palettes: &[Palette]) -> (Vec<u8>, 
     (gray, r)
 }
 
+/// A palette read backwards: each colour to the map value (0 = the span's cold end, 255 =
+/// the hot end) whose palette colour is nearest (RGB distance). Distinct colours are looked
+/// up once per frame.
+#[derive(Debug, Clone)]
+pub struct Inverse {
+    /// The palette.
+    pub palette: Palette,
+    lut: [[u8; 3]; 256],
+}
+
+/// What a rendered frame's colours say about its palette.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Recognised {
+    /// The palette whose colours are nearest.
+    pub palette: Palette,
+    /// The frame's mean distance to that palette's colours, RGB units (JPEG noise is a few).
+    pub mean_error: f64,
+}
+
+/// Why a frame's palette could not be named.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+#[error("unknown palette: the nearest known one, {}, is {:.1} RGB units off on average (at most {MAX_PALETTE_ERROR} is accepted); name it with --palette, or render the frames with a known one", .nearest.name(), .mean_error)]
+pub struct UnknownPalette {
+    /// The nearest known palette.
+    pub nearest: Palette,
+    /// Its mean distance.
+    pub mean_error: f64,
+}
+
+/// The largest mean colour distance at which a frame is taken to be in a known palette.
+pub const MAX_PALETTE_ERROR: f64 = 12.0;
+
+fn dist2(a: [u8; 3], b: [u8; 3]) -> u32 {
+    (0..3)
+        .map(|k| (a[k] as i32 - b[k] as i32).pow(2) as u32)
+        .sum()
+}
+
+impl Inverse {
+    /// The inverse of `palette`.
+    pub fn new(palette: Palette) -> Self {
+        Inverse {
+            palette,
+            lut: palette.lut(),
+        }
+    }
+
+    /// The map value of one colour and its squared distance to the palette's colour.
+    pub fn value(&self, c: [u8; 3]) -> (u8, u32) {
+        let mut best = (0u8, u32::MAX);
+        for (i, &l) in self.lut.iter().enumerate() {
+            let d = dist2(c, l);
+            if d < best.1 {
+                best = (i as u8, d);
+            }
+        }
+        best
+    }
+
+    /// A frame's map values (interleaved RGB in, one value per pixel out) and its mean
+    /// colour distance to the palette.
+    pub fn frame(&self, rgb: &[u8]) -> (Vec<u8>, f64) {
+        let mut memo: std::collections::HashMap<[u8; 3], (u8, u32)> = Default::default();
+        let mut total = 0.0;
+        let out: Vec<u8> = rgb
+            .chunks_exact(3)
+            .map(|p| {
+                let c = [p[0], p[1], p[2]];
+                let (v, d) = *memo.entry(c).or_insert_with(|| self.value(c));
+                total += (d as f64).sqrt();
+                v
+            })
+            .collect();
+        let n = out.len().max(1) as f64;
+        (out, total / n)
+    }
+}
+
+/// Names a rendered frame's palette from its colours (a sample of at most 20,000 pixels):
+/// the known palette whose colours lie nearest, if within [`MAX_PALETTE_ERROR`]. Grey frames
+/// read as white-hot (black-hot has the same colours reversed: name it to read one).
+pub fn recognise(rgb: &[u8]) -> Result<Recognised, UnknownPalette> {
+    let pixels = rgb.len() / 3;
+    let step = (pixels / 20_000).max(1);
+    let sample: Vec<u8> = rgb
+        .chunks_exact(3)
+        .step_by(step)
+        .flatten()
+        .copied()
+        .collect();
+    let best = Palette::ALL
+        .iter()
+        .map(|&p| Recognised {
+            palette: p,
+            mean_error: Inverse::new(p).frame(&sample).1,
+        })
+        // Ties (white-hot and black-hot on a grey frame) go to the first listed.
+        .min_by(|a, b| a.mean_error.total_cmp(&b.mean_error))
+        .expect("palettes");
+    if best.mean_error <= MAX_PALETTE_ERROR {
+        Ok(best)
+    } else {
+        Err(UnknownPalette {
+            nearest: best.palette,
+            mean_error: best.mean_error,
+        })
+    }
+}
+
+/// Map values (0–255) back to °C over the span the frame was rendered with.
+pub fn to_celsius(map: &[u8], (min_c, max_c): (f32, f32)) -> Vec<f32> {
+    let step = (max_c - min_c) / 255.0;
+    map.iter().map(|&v| min_c + v as f32 * step).collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn rendered_frames_invert_to_their_temperatures_within_a_step() {
+        // A smooth field with hot spots, rendered in each palette over a fixed span, read
+        // back: within one map step (0.16 K over 40 K) wherever the palette's colours are
+        // distinct, which every palette's are here but a few of sepia's and ironbow's ends.
+        let (w, h) = (120usize, 90usize);
+        let temps: Vec<f32> = (0..w * h)
+            .map(|i| {
+                let (x, y) = ((i % w) as f32, (i / w) as f32);
+                let hot = if (x - 40.0).abs() < 3.0 && (y - 30.0).abs() < 3.0 {
+                    15.0
+                } else {
+                    0.0
+                };
+                30.0 + 0.1 * x + 0.05 * y + hot
+            })
+            .collect();
+        let span = (20.0f32, 60.0f32);
+        let fixed = Span::Fixed {
+            min_c: span.0,
+            max_c: span.1,
+        };
+        let step = (span.1 - span.0) / 255.0;
+        for p in Palette::ALL {
+            let (gray, _) = normalise(&temps, fixed);
+            let rgb = render(&gray, p);
+            let (back, err) = Inverse::new(p).frame(&rgb);
+            assert!(err < 1.0, "{}: {err}", p.name());
+            let t = to_celsius(&back, span);
+            let worst = temps
+                .iter()
+                .zip(&t)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0f32, f32::max);
+            assert!(worst <= 1.5 * step + 1e-4, "{}: {worst} K", p.name());
+            // And the palette is recognised from the rendering alone (grey as white-hot).
+            let named = recognise(&rgb).unwrap();
+            let want = if p == Palette::BlackHot {
+                Palette::WhiteHot
+            } else {
+                p
+            };
+            assert_eq!(named.palette, want, "{}", p.name());
+        }
+    }
+
+    #[test]
+    fn jpeg_like_noise_costs_a_few_steps_and_a_foreign_palette_is_refused() {
+        let gray: Vec<u8> = (0..=255u8).cycle().take(256 * 40).collect();
+        let rgb = render(&gray, Palette::Ironbow);
+        let mut rng = pvfleet_core::rng::Rng(5);
+        let noisy: Vec<u8> = rgb
+            .iter()
+            .map(|&c| (c as f64 + rng.gauss() * 3.0).round().clamp(0.0, 255.0) as u8)
+            .collect();
+        let (back, err) = Inverse::new(Palette::Ironbow).frame(&noisy);
+        assert!(err < MAX_PALETTE_ERROR, "{err}");
+        let mean_steps = back
+            .iter()
+            .zip(&gray)
+            .map(|(a, b)| (*a as f64 - *b as f64).abs())
+            .sum::<f64>()
+            / gray.len() as f64;
+        assert!(mean_steps < 3.0, "{mean_steps}");
+        // Pure greens and magentas are no known palette.
+        let foreign: Vec<u8> = (0..5000)
+            .flat_map(|i| {
+                if i % 2 == 0 {
+                    [0, 255, 0]
+                } else {
+                    [255, 0, 255]
+                }
+            })
+            .collect();
+        let e = recognise(&foreign).unwrap_err();
+        assert!(e.mean_error > MAX_PALETTE_ERROR);
+        assert!(e.to_string().starts_with("unknown palette"), "{e}");
+    }
 
     fn luma(c: [u8; 3]) -> f64 {
         0.299 * c[0] as f64 + 0.587 * c[1] as f64 + 0.114 * c[2] as f64

@@ -41,10 +41,219 @@ enum Command {
     Eval(EvalArgs),
     /// Draws the precision–recall curves written by `eval --curve` into one SVG.
     PrPlot(PrPlotArgs),
+    /// Palette-rendered JPEG frames (no radiometry) read back through their palette over a
+    /// stated span and screened for hot spots against the local background: relative ΔT,
+    /// each frame drawn with its boxes (PNG) and every spot listed (CSV).
+    Screen(ScreenArgs),
+    /// Scores `screen` on simulated frames rendered as archives hold them (each training
+    /// palette; span locked or auto-gain), over several seeds: a markdown table.
+    ScreenEval(ScreenEvalArgs),
     /// A FLIR radiometric file's temperatures (FFF, or a radiometric JPEG) as CSV
     /// `row,col,raw,temp_c`, converted with the file's own calibration and scene; the
     /// metadata used goes to standard error.
     Temps(TempsArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct ScreenEvalArgs {
+    /// Test-split frames per seed.
+    #[arg(long, default_value_t = 100)]
+    frames: usize,
+    /// Seeds (datasets drawn anew), from 2025.
+    #[arg(long, default_value_t = 3)]
+    seeds: u64,
+}
+
+fn screen_eval(a: &ScreenEvalArgs) -> Result<String, String> {
+    use pvfleet_detector::dataset::{indices, sample, DatasetConfig, Split};
+    use pvfleet_detector::palette::Palette;
+    use pvfleet_detector::relative::{score_samples, ArchiveSpan, ScreenSettings};
+    if a.frames == 0 || a.seeds == 0 {
+        return Err("--frames and --seeds must be at least 1".into());
+    }
+    let settings = ScreenSettings::default();
+    let spans = [
+        ("locked", ArchiveSpan::Locked),
+        ("auto-gain", ArchiveSpan::AutoGain),
+    ];
+    // (palette, span) → per-seed scores.
+    let mut scores: Vec<Vec<pvfleet_detector::relative::ScreenScore>> =
+        vec![Vec::new(); Palette::TRAINING.len() * spans.len()];
+    let bar = indicatif::ProgressBar::new(a.seeds * a.frames as u64);
+    for seed in 2025..2025 + a.seeds {
+        let cfg = DatasetConfig {
+            seed,
+            ..Default::default()
+        };
+        let samples: Vec<_> = indices(seed, Split::Test, a.frames)
+            .into_iter()
+            .map(|i| {
+                bar.inc(1);
+                sample(&cfg, i)
+            })
+            .collect();
+        for (pi, p) in Palette::TRAINING.iter().enumerate() {
+            for (si, (_, span)) in spans.iter().enumerate() {
+                scores[pi * spans.len() + si].push(score_samples(&samples, *p, *span, &settings));
+            }
+        }
+    }
+    bar.finish_and_clear();
+    let spread = |v: Vec<f64>, digits: usize| {
+        let mean = v.iter().sum::<f64>() / v.len() as f64;
+        let lo = v.iter().copied().fold(f64::MAX, f64::min);
+        let hi = v.iter().copied().fold(f64::MIN, f64::max);
+        format!("{mean:.digits$} [{lo:.digits$}–{hi:.digits$}]")
+    };
+    let mut md = format!(
+        "| palette | span | hot defects (ΔT ≥ {} K) | recall | unmatched spots a frame |\n|---|---|---:|---:|---:|\n",
+        settings.min_delta_k
+    );
+    for (pi, p) in Palette::TRAINING.iter().enumerate() {
+        for (si, (name, _)) in spans.iter().enumerate() {
+            let v = &scores[pi * spans.len() + si];
+            md.push_str(&format!(
+                "| {} | {name} | {} | {} | {} |\n",
+                p.name(),
+                v.iter().map(|s| s.hot_defects).sum::<usize>(),
+                spread(v.iter().map(|s| s.recall()).collect(), 3),
+                spread(
+                    v.iter()
+                        .map(|s| s.unmatched_spots as f64 / s.frames.max(1) as f64)
+                        .collect(),
+                    2
+                ),
+            ));
+        }
+    }
+    Ok(format!(
+        "{md}\n{} seeds ({}–{}) × {} test frames each; mean [min–max] over the seeds.",
+        a.seeds,
+        2025,
+        2025 + a.seeds - 1,
+        a.frames
+    ))
+}
+
+#[derive(Debug, clap::Args)]
+struct ScreenArgs {
+    /// The frames: JPEG files, or folders of them.
+    #[arg(required = true)]
+    frames: Vec<PathBuf>,
+    /// The span the frames were rendered with, °C: cold,hot (a palette frame carries none).
+    #[arg(long, value_name = "MIN,MAX")]
+    span_c: String,
+    /// Their palette: auto (recognised from each frame's colours), ironbow, whitehot,
+    /// blackhot, rainbow or sepia.
+    #[arg(long, default_value = "auto")]
+    palette: String,
+    /// ΔT over the local background that makes a pixel hot, K.
+    #[arg(long, default_value_t = 5.0)]
+    min_delta_k: f32,
+    /// The smallest hot spot, pixels.
+    #[arg(long, default_value_t = 6)]
+    min_pixels: usize,
+    /// Where the drawn frames (PNG) and `hot-spots.csv` go (created when missing).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+fn screen_cmd(a: &ScreenArgs) -> Result<String, String> {
+    use pvfleet_detector::palette::Palette;
+    use pvfleet_detector::relative;
+    let span = a
+        .span_c
+        .split_once(',')
+        .and_then(|(lo, hi)| {
+            Some((
+                lo.trim().parse::<f32>().ok()?,
+                hi.trim().parse::<f32>().ok()?,
+            ))
+        })
+        .ok_or_else(|| format!("--span-c {:?}: two temperatures, cold,hot (°C)", a.span_c))?;
+    let palette = match a.palette.as_str() {
+        "auto" => None,
+        name => Some(
+            Palette::ALL
+                .into_iter()
+                .find(|p| p.name() == name)
+                .ok_or_else(|| {
+                    format!(
+                        "--palette {name:?}: auto, {}",
+                        Palette::ALL.map(|p| p.name()).join(", ")
+                    )
+                })?,
+        ),
+    };
+    let mut files = Vec::new();
+    for f in &a.frames {
+        if f.is_dir() {
+            let mut inside: Vec<PathBuf> = std::fs::read_dir(f)
+                .map_err(|e| format!("{}: {e}", f.display()))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| {
+                    p.extension().and_then(|x| x.to_str()).is_some_and(|x| {
+                        x.eq_ignore_ascii_case("jpg") || x.eq_ignore_ascii_case("jpeg")
+                    })
+                })
+                .collect();
+            inside.sort();
+            files.extend(inside);
+        } else {
+            files.push(f.clone());
+        }
+    }
+    if files.is_empty() {
+        return Err("no JPEG frames given".into());
+    }
+    std::fs::create_dir_all(&a.out).map_err(|e| format!("{}: {e}", a.out.display()))?;
+    let settings = relative::ScreenSettings {
+        min_delta_k: a.min_delta_k,
+        min_pixels: a.min_pixels,
+        ..Default::default()
+    };
+    let mut csv = format!("{}\n", relative::CSV_HEADER);
+    let bar = indicatif::ProgressBar::new(files.len() as u64);
+    let mut total = 0;
+    for path in &files {
+        let name = path.display();
+        let bytes = std::fs::read(path).map_err(|e| format!("{name}: {e}"))?;
+        if pvfleet_detector::flir::fff_of_jpeg(&bytes).is_ok() {
+            return Err(format!(
+                "{name}: a FLIR radiometric JPEG: its temperatures are absolute, use `pvdetect temps` or `run`"
+            ));
+        }
+        let (w, h, rgb) = relative::decode_jpeg(&bytes).map_err(|e| format!("{name}: {e}"))?;
+        let f = relative::read_relative(w, h, &rgb, palette, span)
+            .map_err(|e| format!("{name}: {e}"))?;
+        let spots = relative::screen(&f, &settings);
+        let stem = path
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let png = relative::png_rgb8(w, h, &relative::draw_boxes(&rgb, w, &spots));
+        let png_path = a.out.join(format!("{stem}.png"));
+        std::fs::write(&png_path, png).map_err(|e| format!("{}: {e}", png_path.display()))?;
+        let file = path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        csv.push_str(&relative::csv_rows(&file, &f, &spots));
+        total += spots.len();
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let list = a.out.join("hot-spots.csv");
+    std::fs::write(&list, csv).map_err(|e| format!("{}: {e}", list.display()))?;
+    Ok(format!(
+        "{} frames, {total} hot spots (relative ΔT ≥ {} K over {}–{} °C): {} and the drawn frames in {}",
+        files.len(),
+        a.min_delta_k,
+        span.0,
+        span.1,
+        list.display(),
+        a.out.display()
+    ))
 }
 
 #[derive(Debug, clap::Args)]
@@ -832,6 +1041,8 @@ fn main() -> ExitCode {
         Command::Eval(args) => eval_cmd(args),
         Command::PrPlot(args) => pr_plot(args),
         Command::Temps(args) => temps(args),
+        Command::Screen(args) => screen_cmd(args),
+        Command::ScreenEval(args) => screen_eval(args),
     };
     match result {
         Ok(line) => {
