@@ -670,8 +670,13 @@ pub async fn inspection_pdf(
         limit: None,
         ..Default::default()
     };
+    // The map colours each defect as the tables grade it: by this inspection's sightings.
+    let grades: std::collections::HashMap<String, ClassOfAbnormality> = seen
+        .iter()
+        .map(|s| (s.defect_id.clone(), graded(s, &thresholds)))
+        .collect();
     let map_svg = Some(
-        super::map::svg_document(state, site_id, q.clone())
+        super::map::inspection_svg(state, site_id, inspection_id, &grades)
             .await
             .map_err(ReportFailed::Map)?,
     );

@@ -71,38 +71,6 @@ async fn produce(
     send(rest, &tx).await
 }
 
-/// The map of the defects `q` selects over the site's whole extent, as one SVG document
-/// (the inspection report embeds it).
-pub async fn svg_document(
-    state: &AppState,
-    site_id: &str,
-    mut q: crate::store::DefectQuery,
-) -> Result<String, String> {
-    let bounds = state
-        .store
-        .site_extent(site_id)
-        .await
-        .map_err(|e| e.to_string())?;
-    q.sort = SortKey::Severity;
-    q.desc = false;
-    let (tx, mut rx) = tokio::sync::mpsc::channel(ROWS_IN_FLIGHT);
-    let made = produce(state.clone(), site_id.to_string(), q, true, bounds, tx);
-    let collect = async {
-        let mut out = Vec::new();
-        while let Some(chunk) = rx.recv().await {
-            match chunk {
-                Ok(b) => out.extend_from_slice(&b),
-                Err(e) => return Err(e),
-            }
-        }
-        Ok(out)
-    };
-    let (made, bytes) = tokio::join!(made, collect);
-    made.map_err(|e| e.to_string())?;
-    let bytes = bytes.map_err(|e| e.to_string())?;
-    String::from_utf8(bytes).map_err(|e| format!("not UTF-8: {e}"))
-}
-
 /// A map of what became of each defect between two inspections (the comparison's
 /// defects coloured by change over the site's layout), as one SVG document.
 pub async fn comparison_svg(
@@ -111,11 +79,6 @@ pub async fn comparison_svg(
     c: &crate::inspection::Comparison,
 ) -> Result<String, String> {
     use pvfleet_core::export::svg::MapKey;
-    let bounds = state
-        .store
-        .site_extent(site_id)
-        .await
-        .map_err(|e| e.to_string())?;
     let changes: std::collections::HashMap<&str, &str> = c
         .defects
         .iter()
@@ -153,18 +116,74 @@ pub async fn comparison_svg(
         _ => 5,
     };
     defects.sort_by_key(|d| (rank(d), d.id.clone()));
-    let mut map = SvgMapWriter::keyed(
-        Vec::new(),
+    drawn_svg(
+        state,
+        site_id,
         &format!("{site_id}: {} → {}, what became of each defect", c.a, c.b),
         &format!(
             "ΔT step {} K · made {} · WGS84, north up",
             c.step_k,
             chrono::Utc::now().format("%Y-%m-%d %H:%M UTC")
         ),
-        bounds,
         MapKey::Change,
+        &defects,
     )
-    .map_err(|e| e.to_string())?;
+    .await
+}
+
+/// The defects an inspection saw, each coloured by the CoA of **that inspection's** own
+/// sightings (`grades`, by defect id; as its report's tables grade them), CoA 3 on top.
+pub async fn inspection_svg(
+    state: &AppState,
+    site_id: &str,
+    inspection_id: &str,
+    grades: &std::collections::HashMap<String, pvfleet_core::taxonomy::ClassOfAbnormality>,
+) -> Result<String, String> {
+    use pvfleet_core::export::svg::MapKey;
+    let q = crate::store::DefectQuery {
+        inspection: Some(inspection_id.to_string()),
+        limit: None,
+        ..Default::default()
+    };
+    let mut defects = crate::store::collected(|tx| state.store.stream_defects(site_id, &q, tx))
+        .await
+        .map_err(|e| e.to_string())?;
+    for d in &mut defects {
+        if let Some(&coa) = grades.get(&d.id) {
+            d.coa = coa;
+        }
+    }
+    defects.sort_by_key(|d| (d.coa.number(), d.id.clone()));
+    drawn_svg(
+        state,
+        site_id,
+        &format!("{site_id}: inspection {inspection_id}, defects by class of abnormality"),
+        &format!(
+            "CoA from this inspection's sightings · made {} · WGS84, north up",
+            chrono::Utc::now().format("%Y-%m-%d %H:%M UTC")
+        ),
+        MapKey::Coa,
+        &defects,
+    )
+    .await
+}
+
+/// `defects`, in their order, over the site's layout and whole extent, keyed by `key`.
+async fn drawn_svg(
+    state: &AppState,
+    site_id: &str,
+    title: &str,
+    subtitle: &str,
+    key: pvfleet_core::export::svg::MapKey,
+    defects: &[pvfleet_core::merge::DefectSummary],
+) -> Result<String, String> {
+    let bounds = state
+        .store
+        .site_extent(site_id)
+        .await
+        .map_err(|e| e.to_string())?;
+    let mut map =
+        SvgMapWriter::keyed(Vec::new(), title, subtitle, bounds, key).map_err(|e| e.to_string())?;
     if let Some(b) = bounds {
         let rings = crate::store::collected(|tx| state.store.stream_modules(site_id, b, tx))
             .await
@@ -173,7 +192,7 @@ pub async fn comparison_svg(
             map.write_module(r).map_err(|e| e.to_string())?;
         }
     }
-    for d in &defects {
+    for d in defects {
         map.write_defect(d).map_err(|e| e.to_string())?;
     }
     let (out, _) = map.finish().map_err(|e| e.to_string())?;

@@ -505,6 +505,8 @@ async fn pdf_behaves(b: Backend) {
         "persisting 1".to_string(),
         "resolved 1".to_string(),
         "Map of the defects by CoA".to_string(),
+        // The map grades as the tables do: by this inspection's own sightings.
+        "CoA from this inspection's sightings".to_string(),
         "What became of each defect since 2025 (2025)".to_string(),
         "Defects of CoA 2 and 3 (2 listed, worst first)".to_string(),
     ] {
