@@ -45,6 +45,10 @@ impl Application {
     /// Connects to the database, migrates it, checks PostGIS and binds the listener (port 0
     /// picks a free one).
     pub async fn build(config: Config) -> Result<Application, StartError> {
+        // The service's HTTP clients (webhooks) and TLS need a crypto provider; a service
+        // embedded without `main` (a benchmark, a tool) would otherwise panic in the
+        // webhook worker when it builds its client. Idempotent.
+        crate::install_tls_provider();
         #[cfg(feature = "embedded-broker")]
         let mut config = config;
         let store = AnyStore::connect(
