@@ -284,6 +284,53 @@ mod tests {
         assert_eq!(n, 3);
     }
 
+    /// A binary PPM (P6, as the fixture script writes it): width, height, RGB bytes.
+    fn read_ppm(name: &str) -> (usize, usize, Vec<u8>) {
+        let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/fixtures")
+            .join(name);
+        let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let head: Vec<&[u8]> = bytes.splitn(4, |b| *b == b'\n').collect();
+        assert_eq!(head[0], b"P6");
+        let dims: Vec<usize> = std::str::from_utf8(head[1])
+            .unwrap()
+            .split(' ')
+            .map(|x| x.parse().unwrap())
+            .collect();
+        (dims[0], dims[1], head[3].to_vec())
+    }
+
+    #[test]
+    fn the_rgb_path_matches_opencvs_ycrcb_round_trip_within_a_stated_bound() {
+        // OpenCV (the fixture script): RGB → YCrCb (8-bit Cr and Cb), CLAHE on Y, back. Ours
+        // keeps Cr and Cb exactly (adds the luma change to each channel), so the two differ
+        // by OpenCV's rounding of Cr and Cb and its conversions back: the bound is stated
+        // here and measured below.
+        let (w, h, input) = read_ppm("clahe_rgb_in.ppm");
+        let (_, _, expected) = read_ppm("clahe_rgb_out.ppm");
+        let got = Clahe {
+            clip_limit: 2.0,
+            tiles_x: 8,
+            tiles_y: 8,
+        }
+        .apply_rgb(&input, w, h);
+        let diffs: Vec<i32> = got
+            .iter()
+            .zip(&expected)
+            .map(|(a, b)| (*a as i32 - *b as i32).abs())
+            .collect();
+        let worst = diffs.iter().max().copied().unwrap();
+        let mean = diffs.iter().sum::<i32>() as f64 / diffs.len() as f64;
+        let within_one = diffs.iter().filter(|d| **d <= 1).count() as f64 / diffs.len() as f64;
+        eprintln!(
+            "RGB CLAHE against OpenCV: worst {worst}, mean {mean:.3}, within 1: {within_one:.4}"
+        );
+        assert!(
+            worst <= 3 && mean <= 0.6 && within_one >= 0.95,
+            "worst {worst}, mean {mean}, within one {within_one}"
+        );
+    }
+
     #[test]
     fn low_contrast_spreads_over_more_of_the_range() {
         // A dim ramp of 20 grey levels comes out with a wider spread (CLAHE is local, so
