@@ -1,13 +1,17 @@
 //! Per-stage time of the onboard pipeline without the learned model, per frame: a 640 × 512
 //! radiometric thermal frame and a 1920 × 1080 RGB frame (run through `scripts/bench/detector`,
 //! pinned to one core). Prints a markdown table; the frames are synthetic (a field of
-//! modules at 10 m with hot spots), deterministic.
+//! modules at 10 m with hot spots), deterministic. The RGB frame goes the way the fusion
+//! model's input is made (`fusion::push_inputs`): registered onto the thermal grid, then
+//! CLAHE on the registered 640 × 512 frame; CLAHE on the full 1920 × 1080 frame is timed
+//! beside it, outside the pipeline's total, for the anchor of that size.
 
 use pvfleet_detector::camera::{pixel_to_wgs84, wgs84_to_pixel, Intrinsics, Pose};
 use pvfleet_detector::clahe::Clahe;
 use pvfleet_detector::delta_t::{detect, DeltaTSettings, ModuleInFrame};
 use pvfleet_detector::palette::{normalise, render, Palette, Span};
 use pvfleet_detector::radiometry::{CountsToCelsius, PlanckProfile, Radiometry, Scene};
+use pvfleet_detector::registration::register_rgb;
 use std::time::Instant;
 
 const TW: usize = 640;
@@ -92,6 +96,20 @@ fn main() {
         .expect("a temporary TIFF");
     let (mut t_tiff, mut t_rad, mut t_pal, mut t_clahe, mut t_det, mut t_proj, mut t_all) =
         (vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
+    let mut t_reg = vec![];
+    // The RGB camera's frame onto the thermal grid: the calibrated homography of a
+    // boresighted pair, here a plain scale (the warp costs the same whatever it is).
+    let to_thermal = [
+        TW as f64 / RW as f64,
+        0.0,
+        0.0,
+        0.0,
+        TH as f64 / RH as f64,
+        0.0,
+        0.0,
+        0.0,
+        1.0,
+    ];
     let mut found = 0;
     for _ in 0..frames {
         let tr = Instant::now();
@@ -118,7 +136,14 @@ fn main() {
             bytes += render(&gray, p).len();
         }
         let t2 = Instant::now();
-        let eq = clahe.apply_rgb(&rgb, RW, RH);
+        let registered = register_rgb(
+            &rgb,
+            (RW as u32, RH as u32),
+            &to_thermal,
+            (TW as u32, TH as u32),
+        );
+        let t2b = Instant::now();
+        let eq = clahe.apply_rgb(&registered, TW, TH);
         let t3 = Instant::now();
         let hot = detect(&temps, TW, TH, &modules, &DeltaTSettings::default());
         let t4 = Instant::now();
@@ -142,12 +167,21 @@ fn main() {
         t_tiff.push(ms(tr, t0));
         t_rad.push(ms(t0, t1));
         t_pal.push(ms(t1, t2));
-        t_clahe.push(ms(t2, t3));
+        t_reg.push(ms(t2, t2b));
+        t_clahe.push(ms(t2b, t3));
         t_det.push(ms(t3, t4));
         t_proj.push(ms(t4, t5));
         t_all.push(ms(tr, t5));
     }
     let _ = std::fs::remove_file(&tiff_path);
+    // For reference (not in the pipeline): CLAHE on the whole RGB frame, the anchor's size.
+    let full: Vec<f64> = (0..frames)
+        .map(|_| {
+            let t = Instant::now();
+            std::hint::black_box(clahe.apply_rgb(&rgb, RW, RH).len());
+            t.elapsed().as_secs_f64() * 1000.0
+        })
+        .collect();
     let total = median(t_all);
     println!(
         "Per frame, median of {frames} ({found} hot spots found per frame, 12 modules in view):"
@@ -165,7 +199,11 @@ fn main() {
         median(t_pal)
     );
     println!(
-        "| CLAHE on RGB luminance, 1920 × 1080, 8 × 8 tiles | {:.2} |",
+        "| RGB → thermal registration (1920 × 1080 warped onto 640 × 512) | {:.2} |",
+        median(t_reg)
+    );
+    println!(
+        "| CLAHE on the registered RGB's luminance, 640 × 512, 8 × 8 tiles | {:.2} |",
         median(t_clahe)
     );
     println!("| ΔT detector, 12 modules | {:.2} |", median(t_det));
@@ -174,6 +212,10 @@ fn main() {
         median(t_proj)
     );
     println!("| **whole non-model pipeline** | **{total:.2}** |");
+    println!(
+        "| (for reference, not in the pipeline: CLAHE on the whole RGB frame, 1920 × 1080) | {:.2} |",
+        median(full)
+    );
     println!();
     println!("The radiometry table (all 65,536 counts) is built once per camera and scene: {table_ms:.2} ms.");
 }

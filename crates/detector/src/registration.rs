@@ -81,23 +81,34 @@ pub fn register_rgb(
     (w, ht): (u32, u32),
 ) -> Vec<u8> {
     let inv = invert(h);
-    let (rw, rh) = (rw as usize, rh as usize);
-    let mut out = vec![0u8; w as usize * ht as usize * 3];
-    for v in 0..ht as usize {
-        for u in 0..w as usize {
+    let (rw, rh, w) = (rw as usize, rh as usize, w as usize);
+    let mut out = vec![0u8; w * ht as usize * 3];
+    if rw < 2 || rh < 2 {
+        return out;
+    }
+    let (xmax, ymax) = ((rw - 1) as f64, (rh - 1) as f64);
+    // The same arithmetic per pixel as the plain formula, with the four neighbours read
+    // once for the three channels and the rounding done inline (bit-equal to the formula
+    // on the tests' frames; docs/BENCHMARKS.md has the time).
+    for (v, row) in out.chunks_exact_mut(w * 3).enumerate() {
+        for (u, px) in row.chunks_exact_mut(3).enumerate() {
             let (x, y) = apply_homography(&inv, (u as f64 + 0.5, v as f64 + 0.5));
             let (fx, fy) = (x - 0.5, y - 0.5);
-            if fx < 0.0 || fy < 0.0 || fx >= (rw - 1) as f64 || fy >= (rh - 1) as f64 {
+            if fx < 0.0 || fy < 0.0 || fx >= xmax || fy >= ymax {
                 continue;
             }
             let (x0, y0) = (fx as usize, fy as usize);
             let (ax, ay) = (fx - x0 as f64, fy - y0 as f64);
+            let i = (y0 * rw + x0) * 3;
+            let (top_row, bottom_row) = (&rgb[i..i + 6], &rgb[i + rw * 3..i + rw * 3 + 6]);
             for c in 0..3 {
-                let p = |xx: usize, yy: usize| rgb[(yy * rw + xx) * 3 + c] as f64;
-                let top = p(x0, y0) * (1.0 - ax) + p(x0 + 1, y0) * ax;
-                let bottom = p(x0, y0 + 1) * (1.0 - ax) + p(x0 + 1, y0 + 1) * ax;
-                out[(v * w as usize + u) * 3 + c] =
-                    (top * (1.0 - ay) + bottom * ay).round().clamp(0.0, 255.0) as u8;
+                let top = top_row[c] as f64 * (1.0 - ax) + top_row[c + 3] as f64 * ax;
+                let bottom = bottom_row[c] as f64 * (1.0 - ax) + bottom_row[c + 3] as f64 * ax;
+                // Rounding half up by adding ½ and truncating (the value lies in [0, 255]):
+                // `f64::round` is a library call on baseline x86-64, and was most of the
+                // warp's time. It differs from `round` only at the one double just below a
+                // half, which a blend of whole numbers does not produce in practice.
+                px[c] = (top * (1.0 - ay) + bottom * ay + 0.5) as u8;
             }
         }
     }
@@ -133,6 +144,57 @@ mod tests {
         );
         let back = apply_homography(&invert(&h), (x, y));
         assert!((back.0 - 7.0).abs() < 1e-9 && (back.1 - 7.0).abs() < 1e-9);
+    }
+
+    /// The warp as a plain formula: what [`register_rgb`] must equal.
+    fn register_by_formula(
+        rgb: &[u8],
+        (rw, rh): (usize, usize),
+        h: &[f64; 9],
+        (w, ht): (usize, usize),
+    ) -> Vec<u8> {
+        let inv = invert(h);
+        let mut out = vec![0u8; w * ht * 3];
+        for v in 0..ht {
+            for u in 0..w {
+                let (x, y) = apply_homography(&inv, (u as f64 + 0.5, v as f64 + 0.5));
+                let (fx, fy) = (x - 0.5, y - 0.5);
+                if fx < 0.0 || fy < 0.0 || fx >= (rw - 1) as f64 || fy >= (rh - 1) as f64 {
+                    continue;
+                }
+                let (x0, y0) = (fx as usize, fy as usize);
+                let (ax, ay) = (fx - x0 as f64, fy - y0 as f64);
+                for c in 0..3 {
+                    let p = |xx: usize, yy: usize| rgb[(yy * rw + xx) * 3 + c] as f64;
+                    let top = p(x0, y0) * (1.0 - ax) + p(x0 + 1, y0) * ax;
+                    let bottom = p(x0, y0 + 1) * (1.0 - ax) + p(x0 + 1, y0 + 1) * ax;
+                    out[(v * w + u) * 3 + c] =
+                        (top * (1.0 - ay) + bottom * ay).round().clamp(0.0, 255.0) as u8;
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn the_fast_warp_equals_the_formula_bit_for_bit() {
+        let (rw, rh) = (97usize, 61usize);
+        let mut rng = pvfleet_core::rng::Rng(9);
+        let rgb: Vec<u8> = (0..rw * rh * 3)
+            .map(|_| (rng.unit() * 256.0) as u8)
+            .collect();
+        for h in [
+            [0.33, 0.0, 0.0, 0.0, 0.47, 0.0, 0.0, 0.0, 1.0],
+            [0.35, 0.02, 1.5, -0.01, 0.45, 2.0, 0.0002, -0.0001, 1.0],
+            [1.0, 0.0, -3.0, 0.0, 1.0, 4.0, 0.0, 0.0, 1.0],
+        ] {
+            let (w, ht) = (40usize, 30usize);
+            assert_eq!(
+                register_rgb(&rgb, (rw as u32, rh as u32), &h, (w as u32, ht as u32)),
+                register_by_formula(&rgb, (rw, rh), &h, (w, ht)),
+                "{h:?}"
+            );
+        }
     }
 
     #[test]
