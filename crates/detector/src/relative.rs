@@ -5,7 +5,7 @@
 //! found is **relative**: ΔT over the surroundings in the stated span's kelvins, no °C.
 //!
 //! Without a layout in the frame, hot spots are found against a local background: the
-//! upper quartile of each block (a tenth of the frame's short side, 48 px on 640 × 512:
+//! upper quartile of each block (3/32 of the frame's short side, 48 px on 640 × 512:
 //! the modules' level, the gaps between rows being cooler), interpolated between block
 //! centres; pixels at least
 //! `min_delta_k` above it form 8-connected components; a component of `min_pixels` to
@@ -135,10 +135,10 @@ pub struct RelativeHotSpot {
     pub peak: (u32, u32),
 }
 
-/// The background's block side for a frame: a tenth of its short side, 12 to 64 px (48 px
-/// on a 640 × 512 frame).
+/// The background's block side for a frame: 3/32 of its short side, 12 to 64 px (48 px on
+/// a 640 × 512 frame, 12 on 160 × 128).
 fn block_of(w: usize, h: usize) -> usize {
-    (w.min(h) / 10).clamp(12, 64)
+    (w.min(h) * 3 / 32).clamp(12, 64)
 }
 
 /// The local background: each block's upper quartile, bilinear between block centres.
