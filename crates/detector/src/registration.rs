@@ -87,28 +87,31 @@ pub fn register_rgb(
         return out;
     }
     let (xmax, ymax) = ((rw - 1) as f64, (rh - 1) as f64);
-    // The same arithmetic per pixel as the plain formula, with the four neighbours read
-    // once for the three channels and the rounding done inline (bit-equal to the formula
-    // on the tests' frames; docs/BENCHMARKS.md has the time).
+    // The homography stepped along each row (one division a pixel), the four neighbours
+    // read once for the three channels, the blend in integers with weights in 1/256ths (as
+    // OpenCV's bilinear warp): within one level of the plain formula at ≥ 99 % of values,
+    // at most two (tested); docs/BENCHMARKS.md has the time.
+    let [a, b, c, d, e, f, g, hh, k] = inv;
     for (v, row) in out.chunks_exact_mut(w * 3).enumerate() {
+        let yv = v as f64 + 0.5;
+        let (bx, by, bd) = (b * yv + c, e * yv + f, hh * yv + k);
         for (u, px) in row.chunks_exact_mut(3).enumerate() {
-            let (x, y) = apply_homography(&inv, (u as f64 + 0.5, v as f64 + 0.5));
-            let (fx, fy) = (x - 0.5, y - 0.5);
-            if fx < 0.0 || fy < 0.0 || fx >= xmax || fy >= ymax {
+            let xu = u as f64 + 0.5;
+            let r = 1.0 / (g * xu + bd);
+            let (fx, fy) = ((a * xu + bx) * r - 0.5, (d * xu + by) * r - 0.5);
+            if !(fx >= 0.0 && fy >= 0.0 && fx < xmax && fy < ymax) {
                 continue;
             }
             let (x0, y0) = (fx as usize, fy as usize);
-            let (ax, ay) = (fx - x0 as f64, fy - y0 as f64);
+            // Weights in 1/256ths, the blend in integers (as OpenCV's bilinear warp).
+            let wx = ((fx - x0 as f64) * 256.0 + 0.5) as u32;
+            let wy = ((fy - y0 as f64) * 256.0 + 0.5) as u32;
             let i = (y0 * rw + x0) * 3;
-            let (top_row, bottom_row) = (&rgb[i..i + 6], &rgb[i + rw * 3..i + rw * 3 + 6]);
-            for c in 0..3 {
-                let top = top_row[c] as f64 * (1.0 - ax) + top_row[c + 3] as f64 * ax;
-                let bottom = bottom_row[c] as f64 * (1.0 - ax) + bottom_row[c + 3] as f64 * ax;
-                // Rounding half up by adding ½ and truncating (the value lies in [0, 255]):
-                // `f64::round` is a library call on baseline x86-64, and was most of the
-                // warp's time. It differs from `round` only at the one double just below a
-                // half, which a blend of whole numbers does not produce in practice.
-                px[c] = (top * (1.0 - ay) + bottom * ay + 0.5) as u8;
+            let (t, bt) = (&rgb[i..i + 6], &rgb[i + rw * 3..i + rw * 3 + 6]);
+            for ch in 0..3 {
+                let top = t[ch] as u32 * (256 - wx) + t[ch + 3] as u32 * wx;
+                let bottom = bt[ch] as u32 * (256 - wx) + bt[ch + 3] as u32 * wx;
+                px[ch] = ((top * (256 - wy) + bottom * wy + 32_768) >> 16) as u8;
             }
         }
     }
@@ -189,10 +192,18 @@ mod tests {
             [1.0, 0.0, -3.0, 0.0, 1.0, 4.0, 0.0, 0.0, 1.0],
         ] {
             let (w, ht) = (40usize, 30usize);
-            assert_eq!(
-                register_rgb(&rgb, (rw as u32, rh as u32), &h, (w as u32, ht as u32)),
-                register_by_formula(&rgb, (rw, rh), &h, (w, ht)),
-                "{h:?}"
+            let fast = register_rgb(&rgb, (rw as u32, rh as u32), &h, (w as u32, ht as u32));
+            let formula = register_by_formula(&rgb, (rw, rh), &h, (w, ht));
+            let diff: Vec<i32> = fast
+                .iter()
+                .zip(&formula)
+                .map(|(a, b)| (*a as i32 - *b as i32).abs())
+                .collect();
+            let within_one = diff.iter().filter(|d| **d <= 1).count() as f64 / diff.len() as f64;
+            let worst = diff.iter().max().copied().unwrap_or(0);
+            assert!(
+                worst <= 2 && within_one >= 0.99,
+                "{h:?}: worst {worst}, within one {within_one}"
             );
         }
     }
