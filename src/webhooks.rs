@@ -86,7 +86,7 @@ async fn deliver(state: &AppState, http: &reqwest::Client, d: &Delivery) -> Resu
         // The site (and its journal) is gone: nothing to send.
         return state.store.delivery_done(d, 0).await;
     };
-    let id = format!("{}:{}", d.site_id, d.seq);
+    let id = d.id();
     let body = serde_json::to_vec(&serde_json::json!({
         "delivery_id": id,
         "webhook_id": d.webhook_id,

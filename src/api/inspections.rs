@@ -230,8 +230,7 @@ pub async fn group_flights(
         "grouping flights into an inspection",
     )
     .await?;
-    let req: GroupFlights = serde_json::from_slice(&body)
-        .map_err(|e| ApiError::BadRequest(format!("invalid JSON body: {e}")))?;
+    let req: GroupFlights = super::json_body(&body)?;
     crate::admin::check_id("inspection_id", &req.inspection_id)?;
     crate::admin::check_text("name", req.name.as_deref())?;
     if req.name.as_deref().is_some_and(|n| n.trim().is_empty()) {

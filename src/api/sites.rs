@@ -159,8 +159,7 @@ pub async fn post_flight_conditions(
     .await?;
     let pairs = only_params(raw.as_deref(), &["uav"])?;
     let uav = super::query::param(&pairs, "uav");
-    let value: Value = serde_json::from_slice(&body)
-        .map_err(|e| ApiError::BadRequest(format!("invalid JSON body: {e}")))?;
+    let value: Value = super::json_body(&body)?;
     let posted =
         pvfleet_core::report::validate_conditions(&value, "").map_err(ApiError::InvalidRequest)?;
     // A report may carry members of its own; an operator's measurement is only what

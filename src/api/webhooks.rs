@@ -103,6 +103,17 @@ fn check(req: &WebhookRequest) -> Result<(), ApiError> {
     Ok(())
 }
 
+/// A webhook as the listing shows it, right after this request wrote it.
+async fn listed(state: &AppState, id: &str) -> Result<crate::store::WebhookInfo, ApiError> {
+    state
+        .store
+        .webhooks()
+        .await?
+        .into_iter()
+        .find(|w| w.webhook_id == id)
+        .ok_or_else(|| ApiError::Internal(format!("webhook {id} vanished")))
+}
+
 /// `POST /api/v1/admin/webhooks`.
 #[utoipa::path(
     post,
@@ -125,8 +136,7 @@ pub async fn create_webhook(
     body: axum::body::Bytes,
 ) -> Result<Response, ApiError> {
     super::admin(&state, &headers).await?;
-    let req: WebhookRequest = serde_json::from_slice(&body)
-        .map_err(|e| ApiError::BadRequest(format!("invalid JSON body: {e}")))?;
+    let req: WebhookRequest = super::json_body(&body)?;
     check(&req)?;
     for (k, s) in req.sites.iter().enumerate() {
         if !state.store.site_exists(s).await? {
@@ -153,13 +163,7 @@ pub async fn create_webhook(
             secret: &req.secret,
         })
         .await?;
-    let made = state
-        .store
-        .webhooks()
-        .await?
-        .into_iter()
-        .find(|w| w.webhook_id == id)
-        .ok_or_else(|| ApiError::Internal(format!("webhook {id} vanished")))?;
+    let made = listed(&state, &id).await?;
     Ok((StatusCode::CREATED, Json(made)).into_response())
 }
 
@@ -245,19 +249,12 @@ pub async fn change_webhook(
     body: axum::body::Bytes,
 ) -> Result<Response, ApiError> {
     let p = super::admin(&state, &headers).await?;
-    let change: WebhookChange = serde_json::from_slice(&body)
-        .map_err(|e| ApiError::BadRequest(format!("invalid JSON body: {e}")))?;
+    let change: WebhookChange = super::json_body(&body)?;
     let reason = format!("paused by token {}", p.token_id);
     state
         .store
         .set_webhook_disabled(&webhook_id, (!change.enabled).then_some(reason.as_str()))
         .await?;
-    let now = state
-        .store
-        .webhooks()
-        .await?
-        .into_iter()
-        .find(|w| w.webhook_id == webhook_id)
-        .ok_or_else(|| ApiError::Internal(format!("webhook {webhook_id} vanished")))?;
+    let now = listed(&state, &webhook_id).await?;
     Ok(Json(now).into_response())
 }

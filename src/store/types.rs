@@ -189,6 +189,25 @@ pub struct Delivery {
     pub attempts: i32,
 }
 
+impl Delivery {
+    /// `{site_id}:{seq}`: the event's id, the same on every attempt (receivers dedupe by it).
+    pub fn id(&self) -> String {
+        format!("{}:{}", self.site_id, self.seq)
+    }
+
+    /// The journal event that says this delivery's webhook was disabled, this attempt (its
+    /// last) having failed for `reason`.
+    pub fn disabled_event(&self, reason: &str) -> pvfleet_core::journal::JournalEvent {
+        pvfleet_core::journal::JournalEvent::webhook_disabled(
+            &self.webhook_id,
+            &self.url,
+            &self.id(),
+            self.attempts as u32 + 1,
+            reason,
+        )
+    }
+}
+
 /// What a defect row carries beyond its summary: its capture validity, and the module of
 /// the site's layout its centroid lies on.
 #[derive(Debug, Clone, Copy, PartialEq)]

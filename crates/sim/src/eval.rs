@@ -551,6 +551,14 @@ fn two_years(
     (year, score)
 }
 
+/// The mean, least and greatest of figures over seeds (the spread the tables report).
+fn mean_min_max(v: &[f64]) -> (f64, f64, f64) {
+    let mean = v.iter().sum::<f64>() / v.len().max(1) as f64;
+    let lo = v.iter().copied().fold(f64::MAX, f64::min);
+    let hi = v.iter().copied().fold(f64::MIN, f64::max);
+    (mean, lo, hi)
+}
+
 /// The fleet's flights over one plant.
 struct Campaign {
     truth: Vec<Defect>,
@@ -942,14 +950,8 @@ pub fn run(cfg: &EvalConfig, progress: &mut dyn FnMut(&str)) -> EvalOutput {
             glare.push(100.0 * e.actionable_glare as f64 / e.actionable.max(1) as f64);
             recall.push(e.seen_actionable as f64 / e.seen.max(1) as f64);
         }
-        let stats = |v: &[f64]| {
-            let mean = v.iter().sum::<f64>() / v.len() as f64;
-            let lo = v.iter().copied().fold(f64::MAX, f64::min);
-            let hi = v.iter().copied().fold(f64::MIN, f64::max);
-            (mean, lo, hi)
-        };
-        let (gm, gl, gh) = stats(&glare);
-        let (rm, rl, rh) = stats(&recall);
+        let (gm, gl, gh) = mean_min_max(&glare);
+        let (rm, rl, rh) = mean_min_max(&recall);
         let _ = writeln!(
             md,
             "| {} | {gm:.1} % [{gl:.1}–{gh:.1}] | {rm:.3} [{rl:.3}–{rh:.3}] |",
@@ -1048,9 +1050,7 @@ pub fn run(cfg: &EvalConfig, progress: &mut dyn FnMut(&str)) -> EvalOutput {
         cfg.seed + 4
     );
     let spread = |v: Vec<f64>| {
-        let mean = v.iter().sum::<f64>() / v.len().max(1) as f64;
-        let lo = v.iter().copied().fold(f64::MAX, f64::min);
-        let hi = v.iter().copied().fold(f64::MIN, f64::max);
+        let (mean, lo, hi) = mean_min_max(&v);
         format!("{mean:.3} [{lo:.3}–{hi:.3}]")
     };
     for c in Change::ALL {

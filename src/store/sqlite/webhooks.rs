@@ -240,13 +240,7 @@ pub(super) async fn delivery_failed(
         if disabled.rows_affected() == 1 {
             // Told in the journal of the site whose delivery failed, in the same
             // transaction (other webhooks that take the event hear of it).
-            let event = pvfleet_core::journal::JournalEvent::webhook_disabled(
-                &d.webhook_id,
-                &d.url,
-                &format!("{}:{}", d.site_id, d.seq),
-                d.attempts as u32 + 1,
-                error,
-            );
+            let event = d.disabled_event(error);
             journal(&mut tx.tx, tx.now, &d.site_id, &[event]).await?;
         }
     }

@@ -188,17 +188,7 @@ fn screen_cmd(a: &ScreenArgs) -> Result<String, String> {
     let mut files = Vec::new();
     for f in &a.frames {
         if f.is_dir() {
-            let mut inside: Vec<PathBuf> = std::fs::read_dir(f)
-                .map_err(|e| format!("{}: {e}", f.display()))?
-                .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|p| {
-                    p.extension().and_then(|x| x.to_str()).is_some_and(|x| {
-                        x.eq_ignore_ascii_case("jpg") || x.eq_ignore_ascii_case("jpeg")
-                    })
-                })
-                .collect();
-            inside.sort();
-            files.extend(inside);
+            files.extend(files_with(f, &["jpg", "jpeg"])?);
         } else {
             files.push(f.clone());
         }
@@ -814,20 +804,24 @@ enum FrameSource {
     Flir(Vec<PathBuf>),
 }
 
-/// The folder's FLIR files (`.fff`, `.jpg`, `.jpeg`), in name order.
-fn flir_files(dir: &std::path::Path) -> Result<Vec<PathBuf>, String> {
+/// The files of `dir` whose extension is one of `extensions` (any case), in name order.
+fn files_with(dir: &std::path::Path, extensions: &[&str]) -> Result<Vec<PathBuf>, String> {
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
         .map_err(|e| format!("{}: {e}", dir.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| {
-            p.extension().and_then(|x| x.to_str()).is_some_and(|x| {
-                ["fff", "jpg", "jpeg"]
-                    .iter()
-                    .any(|e| x.eq_ignore_ascii_case(e))
-            })
+            p.extension()
+                .and_then(|x| x.to_str())
+                .is_some_and(|x| extensions.iter().any(|e| x.eq_ignore_ascii_case(e)))
         })
         .collect();
     files.sort();
+    Ok(files)
+}
+
+/// The folder's FLIR files (`.fff`, `.jpg`, `.jpeg`), in name order.
+fn flir_files(dir: &std::path::Path) -> Result<Vec<PathBuf>, String> {
+    let files = files_with(dir, &["fff", "jpg", "jpeg"])?;
     if files.is_empty() {
         return Err(format!(
             "{}: no FLIR files (.fff, .jpg) in it; TIFF frames need a pose log (--poses)",
