@@ -127,12 +127,18 @@ pub fn resolve_span(temps: &[f32], span: Span) -> (f32, f32) {
                 return (0.0, 1.0);
             }
             let last = v.len() - 1;
-            let mut at = |p: f32| {
-                let k = ((p / 100.0) * last as f32).round() as usize;
-                *v.select_nth_unstable_by(k.min(last), f32::total_cmp).1
+            let rank = |p: f32| (((p / 100.0) * last as f32).round() as usize).min(last);
+            let (k_lo, k_hi) = (rank(low_pct), rank(high_pct));
+            let lo = *v.select_nth_unstable_by(k_lo, f32::total_cmp).1;
+            // The upper order statistic lies in the part above the lower one (the same
+            // value as selecting in the whole, on half the values or less).
+            let hi = if k_hi >= k_lo {
+                *v[k_lo..]
+                    .select_nth_unstable_by(k_hi - k_lo, f32::total_cmp)
+                    .1
+            } else {
+                *v.select_nth_unstable_by(k_hi, f32::total_cmp).1
             };
-            let lo = at(low_pct);
-            let hi = at(high_pct);
             (lo, hi)
         }
     }
@@ -146,8 +152,11 @@ pub fn normalise(temps: &[f32], span: Span) -> (Vec<u8>, (f32, f32)) {
     let map = temps
         .iter()
         .map(|&t| {
-            if t.is_finite() {
-                ((t - lo) * scale).round().clamp(0.0, 255.0) as u8
+            // round(x) clamped to 0..=255, as floor(x + 0.5) in f64 (exact for every f32
+            // x ≥ 0; `f32::round` is a library call on baseline x86-64).
+            let x = ((t - lo) * scale) as f64;
+            if t.is_finite() && x > 0.0 {
+                (x.min(255.0) + 0.5) as u8
             } else {
                 0
             }
@@ -398,6 +407,49 @@ mod tests {
         );
         assert_eq!(Palette::Ironbow.lut()[0], [0, 0, 0]);
         assert_eq!(Palette::Ironbow.lut()[255], [255, 255, 255]);
+    }
+
+    /// The fast normalisation equals `round(x).clamp(0, 255)` and the span the sorted
+    /// values' order statistics, on shuffled temperatures with NaNs and the rounding's edges.
+    #[test]
+    fn the_fast_normalisation_equals_rounding_and_the_span_equals_sorting() {
+        let mut rng = pvfleet_core::rng::Rng(17);
+        let mut temps: Vec<f32> = (0..20_000)
+            .map(|i| match i % 97 {
+                0 => f32::NAN,
+                1 => f32::INFINITY,
+                _ => (rng.unit() * 80.0 - 10.0) as f32,
+            })
+            .collect();
+        // x = 0.49999997 (the float below ½) must round to 0, x = 0.5 to 1, 254.5 to 255.
+        temps.extend([0.499_999_97_f32, 0.5, 254.5, 254.499_98, -0.3, 300.0]);
+        let (g, (lo, hi)) = normalise(
+            &temps,
+            Span::Fixed {
+                min_c: 0.0,
+                max_c: 255.0,
+            },
+        );
+        assert_eq!((lo, hi), (0.0, 255.0));
+        for (t, q) in temps.iter().zip(&g) {
+            let want = if t.is_finite() {
+                t.round().clamp(0.0, 255.0) as u8
+            } else {
+                0
+            };
+            assert_eq!(*q, want, "{t}");
+        }
+        for (low_pct, high_pct) in [(1.0, 99.0), (0.0, 100.0), (50.0, 50.0), (90.0, 10.0)] {
+            let mut sorted: Vec<f32> = temps.iter().copied().filter(|t| t.is_finite()).collect();
+            sorted.sort_by(f32::total_cmp);
+            let last = sorted.len() - 1;
+            let at = |p: f32| sorted[(((p / 100.0) * last as f32).round() as usize).min(last)];
+            assert_eq!(
+                resolve_span(&temps, Span::Auto { low_pct, high_pct }),
+                (at(low_pct), at(high_pct)),
+                "{low_pct}–{high_pct} %"
+            );
+        }
     }
 
     #[test]

@@ -87,31 +87,51 @@ pub fn register_rgb(
         return out;
     }
     let (xmax, ymax) = ((rw - 1) as f64, (rh - 1) as f64);
-    // The homography stepped along each row (one division a pixel), the four neighbours
-    // read once for the three channels, the blend in integers with weights in 1/256ths (as
-    // OpenCV's bilinear warp): within one level of the plain formula at ≥ 99 % of values,
-    // at most two (tested); docs/BENCHMARKS.md has the time.
+    // Two passes a row. First the source position of every pixel, stepped along the row
+    // (one division a pixel), in fixed point with 1/256ths: `round(fx · 256)` splits into
+    // the column (`>> 8`) and the weight (`& 255`) exactly as `floor(fx)` and
+    // `round((fx − floor(fx)) · 256)` do, since both products are exact in f64. A pixel
+    // outside the frame gets −1. Then the blend in integers (as OpenCV's bilinear warp),
+    // the four neighbours read once for the three channels: within one level of the plain
+    // formula at ≥ 99 % of values, at most two (tested); docs/BENCHMARKS.md has the time.
     let [a, b, c, d, e, f, g, hh, k] = inv;
+    // Per pixel of a row: the offset of its top-left neighbour in `rgb` (u32::MAX outside
+    // the frame) and its two weights.
+    let (mut at, mut wxs, mut wys) = (vec![0u32; w], vec![0u32; w], vec![0u32; w]);
+    let (last_x, last_y) = (rw as i32 - 2, rh as i32 - 2);
+    let stride = rw * 3;
     for (v, row) in out.chunks_exact_mut(w * 3).enumerate() {
         let yv = v as f64 + 0.5;
         let (bx, by, bd) = (b * yv + c, e * yv + f, hh * yv + k);
-        for (u, px) in row.chunks_exact_mut(3).enumerate() {
+        for (u, ((o, wx), wy)) in at.iter_mut().zip(&mut wxs).zip(&mut wys).enumerate() {
             let xu = u as f64 + 0.5;
             let r = 1.0 / (g * xu + bd);
             let (fx, fy) = ((a * xu + bx) * r - 0.5, (d * xu + by) * r - 0.5);
-            if !(fx >= 0.0 && fy >= 0.0 && fx < xmax && fy < ymax) {
+            let inside = fx >= 0.0 && fy >= 0.0 && fx < xmax && fy < ymax;
+            // A position that rounds onto the last column or row blends its neighbour
+            // before with the full weight on it.
+            let (xq, yq) = ((fx * 256.0 + 0.5) as i32, (fy * 256.0 + 0.5) as i32);
+            let (x0, y0) = ((xq >> 8).min(last_x), (yq >> 8).min(last_y));
+            *wx = (xq - (x0 << 8)) as u32;
+            *wy = (yq - (y0 << 8)) as u32;
+            *o = if inside {
+                (y0 as u32 * rw as u32 + x0 as u32) * 3
+            } else {
+                u32::MAX
+            };
+        }
+        for (((px, &o), &wx), &wy) in row.chunks_exact_mut(3).zip(&at).zip(&wxs).zip(&wys) {
+            if o == u32::MAX {
                 continue;
             }
-            let (x0, y0) = (fx as usize, fy as usize);
-            // Weights in 1/256ths, the blend in integers (as OpenCV's bilinear warp).
-            let wx = ((fx - x0 as f64) * 256.0 + 0.5) as u32;
-            let wy = ((fy - y0 as f64) * 256.0 + 0.5) as u32;
-            let i = (y0 * rw + x0) * 3;
-            let (t, bt) = (&rgb[i..i + 6], &rgb[i + rw * 3..i + rw * 3 + 6]);
+            let i = o as usize;
+            let (t, bt) = (&rgb[i..i + 6], &rgb[i + stride..i + stride + 6]);
+            // a·(256 − w) + b·w written as 256·a + w·(b − a): one product instead of two.
+            let (wx, wy) = (wx as i32, wy as i32);
             for ch in 0..3 {
-                let top = t[ch] as u32 * (256 - wx) + t[ch + 3] as u32 * wx;
-                let bottom = bt[ch] as u32 * (256 - wx) + bt[ch + 3] as u32 * wx;
-                px[ch] = ((top * (256 - wy) + bottom * wy + 32_768) >> 16) as u8;
+                let top = ((t[ch] as i32) << 8) + wx * (t[ch + 3] as i32 - t[ch] as i32);
+                let bottom = ((bt[ch] as i32) << 8) + wx * (bt[ch + 3] as i32 - bt[ch] as i32);
+                px[ch] = (((top << 8) + wy * (bottom - top) + 32_768) >> 16) as u8;
             }
         }
     }
@@ -222,5 +242,39 @@ mod tests {
                 assert_eq!(out[i..i + 3], rgb[i..i + 3], "pixel ({u}, {v})");
             }
         }
+    }
+}
+#[cfg(test)]
+mod tmp_hash {
+    #[test]
+    fn tmp_hash() {
+        let (rw, rh) = (1920usize, 1080usize);
+        let mut rng = pvfleet_core::rng::Rng(3);
+        let rgb: Vec<u8> = (0..rw * rh * 3)
+            .map(|_| (rng.unit() * 256.0) as u8)
+            .collect();
+        let mut h64 = 0u64;
+        for h in [
+            [
+                0.3333, 0.001, 2.5, -0.002, 0.474, 3.0, 0.00002, -0.00001, 1.0,
+            ],
+            [
+                640.0 / 1920.0,
+                0.0,
+                0.0,
+                0.0,
+                512.0 / 1080.0,
+                0.0,
+                0.0,
+                0.0,
+                1.0,
+            ],
+        ] {
+            let out = super::register_rgb(&rgb, (rw as u32, rh as u32), &h, (640, 512));
+            for b in out {
+                h64 = h64.wrapping_mul(1099511628211).wrapping_add(b as u64);
+            }
+        }
+        println!("HASH {h64}");
     }
 }
