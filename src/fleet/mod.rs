@@ -102,25 +102,33 @@ impl SiteFleet {
         site: &LockedSite,
         batch: &[Sighting],
     ) -> Result<usize, StoreError> {
+        let t = std::time::Instant::now();
         self.search.reach_from(batch.iter().map(|s| s.at));
+        let (mut rounds, mut probed, mut near_rows) = (0usize, 0usize, 0usize);
+        let mut t_near = std::time::Duration::ZERO;
         loop {
             let probes = self.search.probes();
             if probes.is_empty() {
                 break;
             }
+            rounds += 1;
+            probed += probes.len();
+            let tn = std::time::Instant::now();
             let near = tx.observations_near(site_id, &probes, self.start).await?;
+            t_near += tn.elapsed();
+            near_rows += near.len();
             let held = &self.held;
-            self.search.offer(
-                near.iter()
-                    .filter(|r| !held.contains(&r.obs_seq))
-                    .map(|r| (r.obs_seq, r.centroid)),
-            );
+            self.search
+                .offer(near.into_iter().filter(|(seq, _)| !held.contains(seq)));
         }
+        let t_search = t.elapsed();
         let wanted = self.search.take_found();
         if wanted.is_empty() {
             return Ok(0);
         }
+        let t = std::time::Instant::now();
         let found = tx.observations_by_seq(site_id, &wanted).await?;
+        let t_by_seq = t.elapsed();
         if found.len() != wanted.len() {
             return Err(StoreError::Busy(format!(
                 "site {site_id}: {} sightings found near the report but {} read back; retry",
@@ -132,7 +140,9 @@ impl SiteFleet {
             self.obs_seq.push(r.obs_seq);
             self.held.insert(r.obs_seq);
         }
+        let t = std::time::Instant::now();
         replay(&mut self.clustering, &found, site);
+        tracing::debug!(rounds, probed, near_rows, read = found.len(), ?t_near, ?t_search, ?t_by_seq, t_replay = ?t.elapsed(), "reach read");
         self.read_total += found.len();
         Ok(found.len())
     }

@@ -347,7 +347,7 @@ impl SiteTx for AnyTx {
         site_id: &str,
         probes: &[Probe],
         before_obs_seq: i64,
-    ) -> Result<Vec<ReplayRow>, StoreError> {
+    ) -> Result<Vec<(i64, LatLon)>, StoreError> {
         each_tx!(self, t => t.observations_near(site_id, probes, before_obs_seq).await)
     }
     async fn observations_by_seq(

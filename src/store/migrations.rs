@@ -40,6 +40,7 @@ pub const POSTGIS: &[File] = files!("migrations":
     "0016_webhooks.sql",
     "0017_site_inverters.sql",
     "0018_webhook_disabled_event.sql",
+    "0019_observation_tiles.sql",
 );
 
 /// `migrations-sqlite/`: the embedded SQLite store.
@@ -116,6 +117,6 @@ mod tests {
         // migrated before).
         assert_eq!(embedded(POSTGIS), from_folder("migrations").await);
         assert_eq!(embedded(SQLITE), from_folder("migrations-sqlite").await);
-        assert_eq!(embedded(POSTGIS).len(), 18);
+        assert_eq!(embedded(POSTGIS).len(), 19);
     }
 }

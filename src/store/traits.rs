@@ -290,15 +290,16 @@ pub trait SiteTx: Send {
         site_id: &str,
         from_obs_seq: i64,
     ) -> Result<Vec<ReplayRow>, StoreError>;
-    /// The site's observations before `before_obs_seq` within each probe's disc (at least;
-    /// each once, in no order): the store's half of
-    /// [`pvfleet_core::neighbourhood::ClosureSearch`].
+    /// `(obs_seq, centroid)` of the site's observations before `before_obs_seq` within
+    /// each probe's disc (at least; each once, in no order): the store's half of
+    /// [`pvfleet_core::neighbourhood::ClosureSearch`], which needs only where they are (the
+    /// ones it reaches are read whole by [`SiteTx::observations_by_seq`]).
     async fn observations_near(
         &mut self,
         site_id: &str,
         probes: &[Probe],
         before_obs_seq: i64,
-    ) -> Result<Vec<ReplayRow>, StoreError>;
+    ) -> Result<Vec<(i64, LatLon)>, StoreError>;
     /// These observations of the site (by `obs_seq`), in consolidation order.
     async fn observations_by_seq(
         &mut self,

@@ -850,6 +850,22 @@ async fn working_set_behaves(b: Backend) {
     assert_eq!(metric(&k, reads), 0.0);
     assert!(metric(&d, drops) >= 3.0, "{}", metric(&d, drops));
     assert!(metric(&d, reads) > 0.0);
+    if b == Backend::Postgis {
+        // The store's tile column (migration 0019) is the core's `tile_key`, which the
+        // reads of a report's tiles rely on.
+        let rows: Vec<(i64, f64, f64)> = sqlx::query_as(
+            "SELECT tile, ST_Y(centroid::geometry), ST_X(centroid::geometry) FROM observations",
+        )
+        .fetch_all(dropped.pool())
+        .await
+        .unwrap();
+        assert!(rows.len() as f64 >= stored);
+        for (tile, lat, lon) in rows {
+            let key =
+                pvfleet_core::neighbourhood::tile_key(pvfleet_core::geodesy::LatLon::new(lat, lon));
+            assert_eq!(tile, key, "({lat}, {lon})");
+        }
+    }
     kept.stop().await;
     dropped.stop().await;
 }

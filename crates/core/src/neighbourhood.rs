@@ -68,12 +68,64 @@ impl Probe {
         }
     }
 
+    /// The tiles ([`tile_key`], sorted, each once) that hold every probe's boxes, so that
+    /// a store returns at least the probes' discs; `None` when they would be more than
+    /// `max` (a probe near a pole, a huge group): the caller asks disc by disc instead.
+    /// Holding is exact whatever the store's rounding: `tile_key` is monotonic in each
+    /// coordinate, so a point inside a box has its tile inside the box's range.
+    pub fn tiles(probes: &[Probe], max: usize) -> Option<Vec<i64>> {
+        let mut out = Vec::new();
+        for probe in probes {
+            for b in probe.boxes() {
+                let idx = |deg: f64| (deg * TILES_PER_DEGREE).floor() as i64;
+                let (lat0, lat1, lon0, lon1) = (idx(b[0]), idx(b[2]), idx(b[1]), idx(b[3]));
+                let n = (lat1 - lat0 + 1).saturating_mul(lon1 - lon0 + 1) as usize;
+                if out.len().saturating_add(n) > max.saturating_mul(2) {
+                    return None;
+                }
+                for lat in lat0..=lat1 {
+                    out.extend((lon0..=lon1).map(|lon| key_of_tile(lat, lon)));
+                }
+            }
+            if out.len() > max {
+                out.sort_unstable();
+                out.dedup();
+                if out.len() > max {
+                    return None;
+                }
+            }
+        }
+        out.sort_unstable();
+        out.dedup();
+        Some(out)
+    }
+
     /// Whether `p` lies in one of [`Probe::boxes`].
     pub fn boxes_hold(boxes: &[LatLonBox], p: LatLon) -> bool {
         boxes.iter().any(|b| {
             p.lat_deg >= b[0] && p.lat_deg <= b[2] && p.lon_deg >= b[1] && p.lon_deg <= b[3]
         })
     }
+}
+
+/// Tiles of the store's coarse grid per degree of latitude and per degree of longitude
+/// (1e-4°: about 11 m north–south, 7 m east–west at 49°). A store may key its sightings
+/// by [`tile_key`] and answer probes by [`Probe::tiles`]: one index lookup for a whole
+/// report instead of a spatial scan per probe.
+pub const TILES_PER_DEGREE: f64 = 10_000.0;
+
+/// The tile of `p` in the store's coarse grid, `floor(lat · 10⁴) · 4·10⁶ +
+/// floor(lon · 10⁴) + 1.8·10⁶`: the formula of the PostGIS store's generated
+/// `observations.tile` column (migration 0019), in the same IEEE double arithmetic.
+pub fn tile_key(p: LatLon) -> i64 {
+    key_of_tile(
+        (p.lat_deg * TILES_PER_DEGREE).floor() as i64,
+        (p.lon_deg * TILES_PER_DEGREE).floor() as i64,
+    )
+}
+
+fn key_of_tile(lat_idx: i64, lon_idx: i64) -> i64 {
+    lat_idx * 4_000_000 + lon_idx + 1_800_000
 }
 
 /// The grid cell of `p` ([lat, lon] radians), as the fleet index keys its cells.
@@ -318,6 +370,63 @@ mod tests {
                 assert!(!Probe::boxes_hold(&boxes, far), "{at:?}");
             }
         }
+    }
+
+    #[test]
+    fn tiles_hold_every_point_of_the_probes_discs_or_decline() {
+        let mut rng = crate::rng::Rng(11);
+        let centres = [
+            LatLon::new(49.4, 26.98),
+            LatLon::new(10.0, 179.99999),
+            LatLon::new(-33.00005, -179.99999),
+            LatLon::new(-0.00001, -0.00001),
+            LatLon::new(69.9, -140.0),
+        ];
+        for at in centres {
+            let probes: Vec<Probe> = (0..20)
+                .map(|_| Probe {
+                    at: destination(at, rng.unit() * 360.0, rng.unit() * 40.0),
+                    radius_m: 1.0 + rng.unit() * 12.0,
+                })
+                .collect();
+            let tiles = Probe::tiles(&probes, 100_000).expect("a few tiles");
+            assert!(tiles.windows(2).all(|w| w[0] < w[1]), "sorted, once each");
+            for q in &probes {
+                for _ in 0..200 {
+                    let p = destination(q.at, rng.unit() * 360.0, rng.unit() * q.radius_m);
+                    assert!(
+                        tiles.binary_search(&tile_key(p)).is_ok(),
+                        "{p:?} of {q:?} outside the tiles"
+                    );
+                }
+            }
+            // A probe is a few tiles, not the whole region.
+            assert!(tiles.len() < probes.len() * 40, "{} tiles", tiles.len());
+        }
+        // Too many tiles (a probe at a pole takes every longitude): declined.
+        let pole = Probe {
+            at: LatLon::new(89.99999, 0.0),
+            radius_m: 3.0,
+        };
+        assert_eq!(Probe::tiles(&[pole], 100_000), None);
+        let wide = Probe {
+            at: LatLon::new(49.0, 26.0),
+            radius_m: 5_000.0,
+        };
+        assert_eq!(Probe::tiles(&[wide], 10_000), None);
+    }
+
+    #[test]
+    fn tile_keys_are_distinct_per_tile_and_grow_with_latitude_then_longitude() {
+        let a = tile_key(LatLon::new(-89.99995, -179.99995));
+        let b = tile_key(LatLon::new(-89.99995, 179.99995));
+        let c = tile_key(LatLon::new(-89.99985, -179.99995));
+        assert!(a < b && b < c, "{a} {b} {c}");
+        assert_eq!(tile_key(LatLon::new(0.00004, 0.00004)), 1_800_000);
+        assert_eq!(
+            tile_key(LatLon::new(-0.00004, -0.00004)),
+            -4_000_000 + 1_799_999
+        );
     }
 
     /// A store that answers probes by brute force.

@@ -156,41 +156,63 @@ fn replay_row(r: &sqlx::postgres::PgRow) -> ReplayRow {
     }
 }
 
-/// The site's observations before `before_obs_seq` within each probe's radius
-/// (great-circle, PostGIS's sphere), by the centroid's GiST index; each once, in no order.
+/// Tiles asked for in one lookup at most; beyond, probe by probe on the GiST index.
+const MAX_TILES: usize = 200_000;
+
+/// `(obs_seq, centroid)` of the site's observations before `before_obs_seq` within each
+/// probe's radius (at least; each once, in no order): every observation of the tiles that
+/// hold the probes' discs, by the `(site_id, tile)` btree (migration 0019: one index scan
+/// of a sorted key list, for a whole report), or, where the tiles would be too many (near a
+/// pole), by great-circle distance on the centroid's GiST index, a scan per probe.
 pub async fn observations_near(
     tx: &mut PgConnection,
     site_id: &str,
     probes: &[Probe],
     before_obs_seq: i64,
-) -> Result<Vec<ReplayRow>, StoreError> {
-    let lat: Vec<f64> = probes.iter().map(|p| p.at.lat_deg).collect();
-    let lon: Vec<f64> = probes.iter().map(|p| p.at.lon_deg).collect();
-    let radius: Vec<f64> = probes.iter().map(|p| p.radius_m).collect();
-    let rows = sqlx::query(
+) -> Result<Vec<(i64, LatLon)>, StoreError> {
+    // The history bound is written so that no btree index can serve it: with statistics a
+    // little stale (a site growing fast) the planner ANDed the primary key's range
+    // `obs_seq < $n`, estimated at 99 rows and in fact the whole site, into every probe
+    // (200 ms a report in the soak). It is a filter on the few rows found.
+    let rows = if let Some(tiles) = Probe::tiles(probes, MAX_TILES) {
+        sqlx::query(
+            "SELECT obs_seq, ST_Y(centroid::geometry), ST_X(centroid::geometry)
+             FROM observations
+             WHERE site_id = $1 AND tile = ANY($2) AND obs_seq + 0 < $3",
+        )
+        .bind(site_id)
+        .bind(&tiles)
+        .bind(before_obs_seq)
+        .fetch_all(&mut *tx)
+        .await
+    } else {
+        let lat: Vec<f64> = probes.iter().map(|p| p.at.lat_deg).collect();
+        let lon: Vec<f64> = probes.iter().map(|p| p.at.lon_deg).collect();
+        let radius: Vec<f64> = probes.iter().map(|p| p.radius_m).collect();
         // Driven from the probes, one GiST index scan each (a semi-join from the site's
-        // observations would scan all of them). The site and the history bound are written so
-        // that no btree index can serve them: with statistics a little stale (a site growing
-        // fast) the planner ANDed the primary key's range `obs_seq < $5`, estimated at 99
-        // rows and in fact the whole site, into every probe (200 ms a report in the soak).
-        // The bound is a filter on the GiST's few rows.
-        "SELECT DISTINCT ON (o.obs_seq) o.consolidation_seq, ST_Y(o.centroid::geometry), ST_X(o.centroid::geometry),
-                o.captured_at, o.report_key, o.detection_id, o.module_idx, o.uav_id, o.pos_sigma_m, o.obs_seq
-         FROM UNNEST($2::float8[], $3::float8[], $4::float8[]) AS p(lat, lon, r)
-         JOIN observations o
-           ON ST_DWithin(o.centroid, ST_SetSRID(ST_MakePoint(p.lon, p.lat), 4326)::geography, p.r, false)
-         WHERE coalesce(o.site_id, '') = $1 AND o.obs_seq + 0 < $5
-         ORDER BY o.obs_seq",
-    )
-    .bind(site_id)
-    .bind(&lat)
-    .bind(&lon)
-    .bind(&radius)
-    .bind(before_obs_seq)
-    .fetch_all(&mut *tx)
-    .await
+        // observations would scan all of them); the site is written so that no btree
+        // serves it either.
+        sqlx::query(
+            "SELECT DISTINCT ON (o.obs_seq) o.obs_seq, ST_Y(o.centroid::geometry), ST_X(o.centroid::geometry)
+             FROM UNNEST($2::float8[], $3::float8[], $4::float8[]) AS p(lat, lon, r)
+             JOIN observations o
+               ON ST_DWithin(o.centroid, ST_SetSRID(ST_MakePoint(p.lon, p.lat), 4326)::geography, p.r, false)
+             WHERE coalesce(o.site_id, '') = $1 AND o.obs_seq + 0 < $5
+             ORDER BY o.obs_seq",
+        )
+        .bind(site_id)
+        .bind(&lat)
+        .bind(&lon)
+        .bind(&radius)
+        .bind(before_obs_seq)
+        .fetch_all(&mut *tx)
+        .await
+    }
     .doing("reading the sightings near a report")?;
-    Ok(rows.iter().map(replay_row).collect())
+    Ok(rows
+        .iter()
+        .map(|r| (r.get(0), LatLon::new(r.get(1), r.get(2))))
+        .collect())
 }
 
 /// These observations of the site (by `obs_seq`), in consolidation order.
@@ -725,7 +747,7 @@ impl SiteTx for PgTx {
         site_id: &str,
         probes: &[Probe],
         before_obs_seq: i64,
-    ) -> Result<Vec<ReplayRow>, StoreError> {
+    ) -> Result<Vec<(i64, LatLon)>, StoreError> {
         observations_near(&mut self.0, site_id, probes, before_obs_seq).await
     }
 

@@ -116,15 +116,14 @@ impl SiteTx for LiteTx {
         site_id: &str,
         probes: &[Probe],
         before_obs_seq: i64,
-    ) -> Result<Vec<ReplayRow>, StoreError> {
+    ) -> Result<Vec<(i64, LatLon)>, StoreError> {
         // A latitude range on (site_id, lat) per probe box, then the exact box test.
         let mut out = Vec::new();
         let mut seen = HashSet::new();
         for probe in probes {
             for b in probe.boxes() {
                 let rows = sqlx::query(
-                    "SELECT consolidation_seq, lat, lon, captured_at, report_key, detection_id, module_idx, uav_id,
-                            pos_sigma_m, obs_seq
+                    "SELECT obs_seq, lat, lon
                      FROM observations
                      WHERE site_id = ?1 AND lat BETWEEN ?2 AND ?4 AND lon BETWEEN ?3 AND ?5
                        AND obs_seq < ?6",
@@ -140,8 +139,8 @@ impl SiteTx for LiteTx {
                 .doing("reading the sightings near a report")?;
                 out.extend(
                     rows.iter()
-                        .map(replay_row)
-                        .filter(|r| seen.insert(r.obs_seq)),
+                        .map(|r| (r.get::<i64, _>(0), LatLon::new(r.get(1), r.get(2))))
+                        .filter(|(seq, _)| seen.insert(*seq)),
                 );
             }
         }
