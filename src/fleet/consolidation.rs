@@ -262,6 +262,7 @@ impl SiteConsolidation {
         // all its observations when it lost one (a border move) or has no accumulator yet.
         let t = Instant::now();
         let mut touched = updated_summaries(tx, site_id, &outcome, &rows).await?;
+        let t_summaries = t.elapsed();
         for (now, _, before) in &mut touched {
             now.grade(&self.site.severity);
             if let Some(b) = before {
@@ -274,7 +275,9 @@ impl SiteConsolidation {
         let regraded_flight = super::capture::fold_report(tx, site_id, &self.site, report).await?;
         let marks =
             super::capture::defect_marks(tx, site_id, &rows_out, fleet.layout.as_deref()).await?;
+        let t_marks = t.elapsed();
         tx.upsert_defects(site_id, &rows_out, &marks).await?;
+        let t_upserted = t.elapsed();
         if let Some(flight) = regraded_flight {
             // The flight's grade changed: the defects it saw before this report too.
             super::capture::regrade_defects_of(tx, site_id, &[flight]).await?;
@@ -318,6 +321,9 @@ impl SiteConsolidation {
             ?t_consolidated,
             ?t_observations,
             ?t_defects,
+            ?t_summaries,
+            ?t_marks,
+            ?t_upserted,
             ?t_evidence,
             ?t_journal,
             "report consolidated"

@@ -24,7 +24,7 @@ use crate::store::{SiteTx, StoreError};
 use pvfleet_core::dbscan::DbscanParams;
 use pvfleet_core::fleet::{FleetClustering, ObservationKey, Sighting, NO_GROUP};
 use pvfleet_core::layout::ModuleLayout;
-use pvfleet_core::neighbourhood::ClosureSearch;
+use pvfleet_core::neighbourhood::{ClosureSearch, MAX_TILES_PER_READ};
 use pvfleet_core::split::SplitParams;
 use std::collections::{HashMap, HashSet};
 use std::sync::{Arc, Mutex};
@@ -114,7 +114,10 @@ impl SiteFleet {
             rounds += 1;
             probed += probes.len();
             let tn = std::time::Instant::now();
-            let near = tx.observations_near(site_id, &probes, self.start).await?;
+            let tiles = self.search.unread_tiles(&probes, MAX_TILES_PER_READ);
+            let near = tx
+                .observations_near(site_id, &probes, tiles.as_deref(), self.start)
+                .await?;
             t_near += tn.elapsed();
             near_rows += near.len();
             let held = &self.held;

@@ -346,9 +346,10 @@ impl SiteTx for AnyTx {
         &mut self,
         site_id: &str,
         probes: &[Probe],
+        tiles: Option<&[i64]>,
         before_obs_seq: i64,
     ) -> Result<Vec<(i64, LatLon)>, StoreError> {
-        each_tx!(self, t => t.observations_near(site_id, probes, before_obs_seq).await)
+        each_tx!(self, t => t.observations_near(site_id, probes, tiles, before_obs_seq).await)
     }
     async fn observations_by_seq(
         &mut self,

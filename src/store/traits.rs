@@ -293,11 +293,15 @@ pub trait SiteTx: Send {
     /// `(obs_seq, centroid)` of the site's observations before `before_obs_seq` within
     /// each probe's disc (at least; each once, in no order): the store's half of
     /// [`pvfleet_core::neighbourhood::ClosureSearch`], which needs only where they are (the
-    /// ones it reaches are read whole by [`SiteTx::observations_by_seq`]).
+    /// ones it reaches are read whole by [`SiteTx::observations_by_seq`]). `tiles`, where
+    /// given, are the tiles (`pvfleet_core::neighbourhood::tile_key`) that hold the discs
+    /// and were not read before: a store keyed by tile reads just these (and nothing when
+    /// there are none), another reads the discs.
     async fn observations_near(
         &mut self,
         site_id: &str,
         probes: &[Probe],
+        tiles: Option<&[i64]>,
         before_obs_seq: i64,
     ) -> Result<Vec<(i64, LatLon)>, StoreError>;
     /// These observations of the site (by `obs_seq`), in consolidation order.

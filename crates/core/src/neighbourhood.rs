@@ -114,6 +114,9 @@ impl Probe {
 /// report instead of a spatial scan per probe.
 pub const TILES_PER_DEGREE: f64 = 10_000.0;
 
+/// Tiles asked for in one read at most; beyond, a store reads probe by probe.
+pub const MAX_TILES_PER_READ: usize = 200_000;
+
 /// The tile of `p` in the store's coarse grid, `floor(lat · 10⁴) · 4·10⁶ +
 /// floor(lon · 10⁴) + 1.8·10⁶`: the formula of the PostGIS store's generated
 /// `observations.tile` column (migration 0019), in the same IEEE double arithmetic.
@@ -164,6 +167,8 @@ pub struct ClosureSearch {
     unlinked: HashMap<Cell, Vec<(i64, [f64; 2])>>,
     seen: HashSet<i64>,
     found: Vec<i64>,
+    /// Tiles read already ([`ClosureSearch::unread_tiles`]).
+    tiles_read: HashSet<i64>,
 }
 
 impl ClosureSearch {
@@ -185,6 +190,7 @@ impl ClosureSearch {
             unlinked: HashMap::new(),
             seen: HashSet::new(),
             found: Vec::new(),
+            tiles_read: HashSet::new(),
         }
     }
 
@@ -257,6 +263,17 @@ impl ClosureSearch {
                 .unwrap_or(std::cmp::Ordering::Equal)
         });
         out
+    }
+
+    /// The tiles ([`Probe::tiles`]) that hold `probes`' discs and were not read before in
+    /// this search, now marked read; `None` when they would be more than `max` (the store
+    /// reads the discs instead). A tile once read need not be read again, as a cell: what
+    /// it held then is either held by the caller or remembered here as not reached, and
+    /// whatever came later went into the working set itself.
+    pub fn unread_tiles(&mut self, probes: &[Probe], max: usize) -> Option<Vec<i64>> {
+        let mut tiles = Probe::tiles(probes, max)?;
+        tiles.retain(|t| self.tiles_read.insert(*t));
+        Some(tiles)
     }
 
     /// Takes what the store returned for the last [`ClosureSearch::probes`]: `(id, where)`
@@ -337,6 +354,7 @@ impl ClosureSearch {
             + self.probed.capacity() * 25
             + self.seen.capacity() * 9
             + self.found.capacity() * 8
+            + self.tiles_read.capacity() * 9
     }
 }
 #[cfg(test)]
@@ -414,6 +432,32 @@ mod tests {
             radius_m: 5_000.0,
         };
         assert_eq!(Probe::tiles(&[wide], 10_000), None);
+    }
+
+    #[test]
+    fn a_search_asks_for_each_tile_once() {
+        let mut search = ClosureSearch::new(1.0);
+        let at = LatLon::new(49.4, 26.98);
+        let probe = |p| Probe {
+            at: p,
+            radius_m: 3.0,
+        };
+        let first = search.unread_tiles(&[probe(at)], 1000).unwrap();
+        assert_eq!(first, Probe::tiles(&[probe(at)], 1000).unwrap());
+        assert_eq!(search.unread_tiles(&[probe(at)], 1000), Some(vec![]));
+        let east = destination(at, 90.0, 20.0);
+        let second = search
+            .unread_tiles(&[probe(at), probe(east)], 1000)
+            .unwrap();
+        assert!(!second.is_empty() && second.iter().all(|t| !first.contains(t)));
+        assert_eq!(
+            second,
+            Probe::tiles(&[probe(east)], 1000).unwrap(),
+            "20 m apart: no tile shared"
+        );
+        // Too many: none marked, the discs are read.
+        let pole = probe(LatLon::new(89.99999, 0.0));
+        assert_eq!(search.unread_tiles(&[pole], 1000), None);
     }
 
     #[test]

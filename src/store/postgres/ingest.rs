@@ -156,32 +156,34 @@ fn replay_row(r: &sqlx::postgres::PgRow) -> ReplayRow {
     }
 }
 
-/// Tiles asked for in one lookup at most; beyond, probe by probe on the GiST index.
-const MAX_TILES: usize = 200_000;
-
 /// `(obs_seq, centroid)` of the site's observations before `before_obs_seq` within each
-/// probe's radius (at least; each once, in no order): every observation of the tiles that
-/// hold the probes' discs, by the `(site_id, tile)` btree (migration 0019: one index scan
-/// of a sorted key list, for a whole report), or, where the tiles would be too many (near a
-/// pole), by great-circle distance on the centroid's GiST index, a scan per probe.
+/// probe's radius (at least; each once, in no order): every observation of `tiles` (the
+/// unread ones that hold the probes' discs), by the `(site_id, tile)` btree (migration
+/// 0019: one index scan of a sorted key list, for a whole report), or, where no tiles are
+/// given (too many of them, near a pole), by great-circle distance on the centroid's GiST
+/// index, a scan per probe.
 pub async fn observations_near(
     tx: &mut PgConnection,
     site_id: &str,
     probes: &[Probe],
+    tiles: Option<&[i64]>,
     before_obs_seq: i64,
 ) -> Result<Vec<(i64, LatLon)>, StoreError> {
     // The history bound is written so that no btree index can serve it: with statistics a
     // little stale (a site growing fast) the planner ANDed the primary key's range
     // `obs_seq < $n`, estimated at 99 rows and in fact the whole site, into every probe
     // (200 ms a report in the soak). It is a filter on the few rows found.
-    let rows = if let Some(tiles) = Probe::tiles(probes, MAX_TILES) {
+    let rows = if let Some(tiles) = tiles {
+        if tiles.is_empty() {
+            return Ok(Vec::new());
+        }
         sqlx::query(
             "SELECT obs_seq, ST_Y(centroid::geometry), ST_X(centroid::geometry)
              FROM observations
              WHERE site_id = $1 AND tile = ANY($2) AND obs_seq + 0 < $3",
         )
         .bind(site_id)
-        .bind(&tiles)
+        .bind(tiles)
         .bind(before_obs_seq)
         .fetch_all(&mut *tx)
         .await
@@ -746,9 +748,10 @@ impl SiteTx for PgTx {
         &mut self,
         site_id: &str,
         probes: &[Probe],
+        tiles: Option<&[i64]>,
         before_obs_seq: i64,
     ) -> Result<Vec<(i64, LatLon)>, StoreError> {
-        observations_near(&mut self.0, site_id, probes, before_obs_seq).await
+        observations_near(&mut self.0, site_id, probes, tiles, before_obs_seq).await
     }
 
     async fn observations_by_seq(

@@ -115,9 +115,11 @@ impl SiteTx for LiteTx {
         &mut self,
         site_id: &str,
         probes: &[Probe],
+        _tiles: Option<&[i64]>,
         before_obs_seq: i64,
     ) -> Result<Vec<(i64, LatLon)>, StoreError> {
-        // A latitude range on (site_id, lat) per probe box, then the exact box test.
+        // A latitude range on (site_id, lat) per probe box, then the exact box test (this
+        // store keys no tiles).
         let mut out = Vec::new();
         let mut seen = HashSet::new();
         for probe in probes {
