@@ -317,6 +317,9 @@ pub struct ScreenScore {
     pub unmatched_spots: usize,
     /// Hot spots.
     pub spots: usize,
+    /// Frames that could not be read back (palette not recognised, JPEG not decoded):
+    /// their hot defects count as missed.
+    pub unreadable: usize,
 }
 
 impl ScreenScore {
@@ -352,15 +355,27 @@ pub fn score_on_simulated(
         .into_iter()
         .map(|i| sample(cfg, i))
         .collect();
-    score_samples(&samples, palette, span, settings)
+    score_samples(&samples, palette, span, None, settings)
+}
+
+/// A frame encoded as a baseline JPEG at `quality` (1–100), as a camera or an archive
+/// stores palette renderings.
+pub fn encode_jpeg(rgb: &[u8], width: u32, height: u32, quality: u8) -> Vec<u8> {
+    let mut out = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, quality.clamp(1, 100))
+        .encode(rgb, width, height, image::ExtendedColorType::Rgb8)
+        .expect("an RGB frame of its stated size encodes");
+    out
 }
 
 /// [`score_on_simulated`] over samples already rendered (one set scored in every palette
-/// and span).
+/// and span); with `jpeg_quality`, each rendering goes through a JPEG file at that quality
+/// and back (the product's decoder), as archive frames do.
 pub fn score_samples(
     samples: &[crate::dataset::Sample],
     palette: Palette,
     span: ArchiveSpan,
+    jpeg_quality: Option<u8>,
     settings: &ScreenSettings,
 ) -> ScreenScore {
     use crate::palette::{normalise, render, Span};
@@ -383,8 +398,21 @@ pub fn score_samples(
             }
         };
         let (gray, span) = normalise(&s.temps, chosen);
-        let rgb = render(&gray, palette);
+        let hot = |b: &&crate::dataset::GtBox| b.delta_t_k >= settings.min_delta_k;
+        let mut rgb = render(&gray, palette);
+        // A frame read back or not, its hot defects are there to be found.
+        score.hot_defects += s.boxes.iter().filter(hot).count();
+        if let Some(q) = jpeg_quality {
+            match decode_jpeg(&encode_jpeg(&rgb, width, height, q)) {
+                Ok((_, _, decoded)) => rgb = decoded,
+                Err(_) => {
+                    score.unreadable += 1;
+                    continue;
+                }
+            }
+        }
         let Ok(f) = read_relative(width, height, &rgb, None, span) else {
+            score.unreadable += 1;
             continue;
         };
         let spots = screen(&f, settings);
@@ -394,12 +422,7 @@ pub fn score_samples(
             let (x, y) = (x as f32, y as f32);
             b.bbox.0 - 2.0 <= x && x <= b.bbox.2 + 2.0 && b.bbox.1 - 2.0 <= y && y <= b.bbox.3 + 2.0
         };
-        for b in s
-            .boxes
-            .iter()
-            .filter(|b| b.delta_t_k >= settings.min_delta_k)
-        {
-            score.hot_defects += 1;
+        for b in s.boxes.iter().filter(hot) {
             if spots.iter().any(|sp| inside(b, sp.peak)) {
                 score.found += 1;
             }
@@ -497,6 +520,37 @@ mod tests {
         assert!(locked.recall() > 0.5, "{locked:?}");
         // Auto-gain clips the hot spots: their heat, and so recall, is lost.
         assert!(auto.recall() <= locked.recall(), "{auto:?} {locked:?}");
+    }
+
+    /// Through a JPEG file at an archive's quality (its compression noise),
+    /// the palette is still recognised and the two hot spots found, their ΔT within a
+    /// stated bound: 1.5 K at quality 90 and 75 (a map step is 40 K / 255 ≈ 0.16 K).
+    #[test]
+    fn a_palette_frame_through_jpeg_is_still_read_and_screened() {
+        for p in Palette::TRAINING {
+            let (rgb, truth) = rendered(p);
+            for q in [90u8, 75] {
+                let (w, h, back) = decode_jpeg(&encode_jpeg(&rgb, 160, 128, q)).unwrap();
+                assert_eq!((w, h), (160, 128));
+                assert_ne!(back, rgb, "JPEG is lossy");
+                let f = read_relative(160, 128, &back, None, (20.0, 60.0)).unwrap();
+                assert_eq!(f.palette, p, "{} at quality {q}: recognised", p.name());
+                let spots = screen(&f, &ScreenSettings::default());
+                assert_eq!(spots.len(), 2, "{} at {q}: {spots:?}", p.name());
+                for (s, &(x, y, dt)) in spots.iter().zip(&truth) {
+                    assert!(
+                        s.bbox.0 <= x && x <= s.bbox.2 && s.bbox.1 <= y && y <= s.bbox.3,
+                        "{} at {q}: {s:?} misses ({x}, {y})",
+                        p.name()
+                    );
+                    assert!(
+                        (s.peak_delta_k - dt).abs() < 1.5,
+                        "{} at {q}: {s:?} for {dt} K",
+                        p.name()
+                    );
+                }
+            }
+        }
     }
 
     #[test]

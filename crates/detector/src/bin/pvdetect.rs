@@ -72,9 +72,13 @@ fn screen_eval(a: &ScreenEvalArgs) -> Result<String, String> {
         return Err("--frames and --seeds must be at least 1".into());
     }
     let settings = ScreenSettings::default();
+    // (span, JPEG quality): each rendering as rendered, and through a JPEG file at two
+    // archive qualities (locked span only: auto-gain is already the worse).
     let spans = [
-        ("locked", ArchiveSpan::Locked),
-        ("auto-gain", ArchiveSpan::AutoGain),
+        ("locked", ArchiveSpan::Locked, None),
+        ("locked", ArchiveSpan::Locked, Some(90u8)),
+        ("locked", ArchiveSpan::Locked, Some(75)),
+        ("auto-gain", ArchiveSpan::AutoGain, None),
     ];
     // (palette, span) → per-seed scores.
     let mut scores: Vec<Vec<pvfleet_detector::relative::ScreenScore>> =
@@ -93,8 +97,9 @@ fn screen_eval(a: &ScreenEvalArgs) -> Result<String, String> {
             })
             .collect();
         for (pi, p) in Palette::TRAINING.iter().enumerate() {
-            for (si, (_, span)) in spans.iter().enumerate() {
-                scores[pi * spans.len() + si].push(score_samples(&samples, *p, *span, &settings));
+            for (si, (_, span, jpeg)) in spans.iter().enumerate() {
+                scores[pi * spans.len() + si]
+                    .push(score_samples(&samples, *p, *span, *jpeg, &settings));
             }
         }
     }
@@ -106,15 +111,16 @@ fn screen_eval(a: &ScreenEvalArgs) -> Result<String, String> {
         format!("{mean:.digits$} [{lo:.digits$}–{hi:.digits$}]")
     };
     let mut md = format!(
-        "| palette | span | hot defects (ΔT ≥ {} K) | recall | unmatched spots a frame |\n|---|---|---:|---:|---:|\n",
+        "| palette | span | frames as | hot defects (ΔT ≥ {} K) | recall | unmatched spots a frame | frames not read |\n|---|---|---|---:|---:|---:|---:|\n",
         settings.min_delta_k
     );
     for (pi, p) in Palette::TRAINING.iter().enumerate() {
-        for (si, (name, _)) in spans.iter().enumerate() {
+        for (si, (name, _, jpeg)) in spans.iter().enumerate() {
             let v = &scores[pi * spans.len() + si];
             md.push_str(&format!(
-                "| {} | {name} | {} | {} | {} |\n",
+                "| {} | {name} | {} | {} | {} | {} | {} |\n",
                 p.name(),
+                jpeg.map_or("rendered".to_string(), |q| format!("JPEG q{q}")),
                 v.iter().map(|s| s.hot_defects).sum::<usize>(),
                 spread(v.iter().map(|s| s.recall()).collect(), 3),
                 spread(
@@ -123,6 +129,7 @@ fn screen_eval(a: &ScreenEvalArgs) -> Result<String, String> {
                         .collect(),
                     2
                 ),
+                v.iter().map(|s| s.unreadable).sum::<usize>(),
             ));
         }
     }
