@@ -244,37 +244,3 @@ mod tests {
         }
     }
 }
-#[cfg(test)]
-mod tmp_hash {
-    #[test]
-    fn tmp_hash() {
-        let (rw, rh) = (1920usize, 1080usize);
-        let mut rng = pvfleet_core::rng::Rng(3);
-        let rgb: Vec<u8> = (0..rw * rh * 3)
-            .map(|_| (rng.unit() * 256.0) as u8)
-            .collect();
-        let mut h64 = 0u64;
-        for h in [
-            [
-                0.3333, 0.001, 2.5, -0.002, 0.474, 3.0, 0.00002, -0.00001, 1.0,
-            ],
-            [
-                640.0 / 1920.0,
-                0.0,
-                0.0,
-                0.0,
-                512.0 / 1080.0,
-                0.0,
-                0.0,
-                0.0,
-                1.0,
-            ],
-        ] {
-            let out = super::register_rgb(&rgb, (rw as u32, rh as u32), &h, (640, 512));
-            for b in out {
-                h64 = h64.wrapping_mul(1099511628211).wrapping_add(b as u64);
-            }
-        }
-        println!("HASH {h64}");
-    }
-}

@@ -467,27 +467,30 @@ mod tests {
         (render(&gray, palette), spots)
     }
 
+    /// The screening of a frame from [`rendered`] finds the 12 K and 8 K spots (not the 3 K
+    /// one, below the 5 K threshold), each inside its box and its ΔT within `tol_k`.
+    fn assert_two_hot_spots(f: &RelativeFrame, truth: &[(u32, u32, f32)], tol_k: f32, what: &str) {
+        let spots = screen(f, &ScreenSettings::default());
+        assert_eq!(spots.len(), 2, "{what}: {spots:?}");
+        for (s, &(x, y, dt)) in spots.iter().zip(truth) {
+            assert!(
+                s.bbox.0 <= x && x <= s.bbox.2 && s.bbox.1 <= y && y <= s.bbox.3,
+                "{what}: {s:?} misses ({x}, {y})"
+            );
+            assert!(
+                (s.peak_delta_k - dt).abs() < tol_k,
+                "{what}: {s:?} for {dt} K"
+            );
+        }
+    }
+
     #[test]
     fn hot_spots_are_found_in_every_palette_with_their_delta_t() {
         for p in Palette::TRAINING {
             let (rgb, truth) = rendered(p);
             let f = read_relative(160, 128, &rgb, None, (20.0, 60.0)).unwrap();
             assert_eq!(f.palette, p, "recognised");
-            let spots = screen(&f, &ScreenSettings::default());
-            // The 12 K and 8 K spots, not the 3 K one (below the 5 K threshold).
-            assert_eq!(spots.len(), 2, "{}: {spots:?}", p.name());
-            for (s, &(x, y, dt)) in spots.iter().zip(&truth) {
-                assert!(
-                    s.bbox.0 <= x && x <= s.bbox.2 && s.bbox.1 <= y && y <= s.bbox.3,
-                    "{}: {s:?} misses ({x}, {y})",
-                    p.name()
-                );
-                assert!(
-                    (s.peak_delta_k - dt).abs() < 0.6,
-                    "{}: {s:?} for {dt} K",
-                    p.name()
-                );
-            }
+            assert_two_hot_spots(&f, &truth, 0.6, p.name());
         }
     }
 
@@ -535,20 +538,7 @@ mod tests {
                 assert_ne!(back, rgb, "JPEG is lossy");
                 let f = read_relative(160, 128, &back, None, (20.0, 60.0)).unwrap();
                 assert_eq!(f.palette, p, "{} at quality {q}: recognised", p.name());
-                let spots = screen(&f, &ScreenSettings::default());
-                assert_eq!(spots.len(), 2, "{} at {q}: {spots:?}", p.name());
-                for (s, &(x, y, dt)) in spots.iter().zip(&truth) {
-                    assert!(
-                        s.bbox.0 <= x && x <= s.bbox.2 && s.bbox.1 <= y && y <= s.bbox.3,
-                        "{} at {q}: {s:?} misses ({x}, {y})",
-                        p.name()
-                    );
-                    assert!(
-                        (s.peak_delta_k - dt).abs() < 1.5,
-                        "{} at {q}: {s:?} for {dt} K",
-                        p.name()
-                    );
-                }
+                assert_two_hot_spots(&f, &truth, 1.5, &format!("{} at {q}", p.name()));
             }
         }
     }
