@@ -89,15 +89,15 @@ pub fn register_rgb(
     let (xmax, ymax) = ((rw - 1) as f64, (rh - 1) as f64);
     // Two passes a row. First the source position of every pixel, stepped along the row
     // (one division a pixel), in fixed point with 1/256ths: `round(fx · 256)` splits into
-    // the column (`>> 8`) and the weight (`& 255`) exactly as `floor(fx)` and
-    // `round((fx − floor(fx)) · 256)` do, since both products are exact in f64. A pixel
-    // outside the frame gets −1. Then the blend in integers (as OpenCV's bilinear warp),
-    // the four neighbours read once for the three channels: within one level of the plain
-    // formula at ≥ 99 % of values, at most two (tested); docs/BENCHMARKS.md has the time.
+    // the column (`>> 8`) and the weight (the rest) exactly as `floor(fx)` and
+    // `round((fx − floor(fx)) · 256)` do, since both products are exact in f64. Then the
+    // blend in integers (as OpenCV's bilinear warp), the four neighbours read once for the
+    // three channels: within one level of the plain formula at ≥ 99 % of values, at most
+    // two (tested); docs/BENCHMARKS.md has the time.
     let [a, b, c, d, e, f, g, hh, k] = inv;
     // Per pixel of a row: the offset of its top-left neighbour in `rgb` (u32::MAX outside
     // the frame) and its two weights.
-    let (mut at, mut wxs, mut wys) = (vec![0u32; w], vec![0u32; w], vec![0u32; w]);
+    let (mut at, mut wxs, mut wys) = (vec![0u32; w], vec![0i32; w], vec![0i32; w]);
     let (last_x, last_y) = (rw as i32 - 2, rh as i32 - 2);
     let stride = rw * 3;
     for (v, row) in out.chunks_exact_mut(w * 3).enumerate() {
@@ -112,8 +112,8 @@ pub fn register_rgb(
             // before with the full weight on it.
             let (xq, yq) = ((fx * 256.0 + 0.5) as i32, (fy * 256.0 + 0.5) as i32);
             let (x0, y0) = ((xq >> 8).min(last_x), (yq >> 8).min(last_y));
-            *wx = (xq - (x0 << 8)) as u32;
-            *wy = (yq - (y0 << 8)) as u32;
+            *wx = xq - (x0 << 8);
+            *wy = yq - (y0 << 8);
             *o = if inside {
                 (y0 as u32 * rw as u32 + x0 as u32) * 3
             } else {
@@ -127,7 +127,6 @@ pub fn register_rgb(
             let i = o as usize;
             let (t, bt) = (&rgb[i..i + 6], &rgb[i + stride..i + stride + 6]);
             // a·(256 − w) + b·w written as 256·a + w·(b − a): one product instead of two.
-            let (wx, wy) = (wx as i32, wy as i32);
             for ch in 0..3 {
                 let top = ((t[ch] as i32) << 8) + wx * (t[ch + 3] as i32 - t[ch] as i32);
                 let bottom = ((bt[ch] as i32) << 8) + wx * (bt[ch + 3] as i32 - bt[ch] as i32);
