@@ -6,7 +6,10 @@
 //! runs on them as shot (downscale 1); the downscale-4 row is a frame from 5–15 m shrunk
 //! to the model's input. What is timed is the RGB frame's registration onto the thermal
 //! grid (960 × 768 → 640 × 512) and `Detector::detect`: renderings, CLAHE, the network,
-//! decoding and the boxes' temperatures. Prints a markdown table.
+//! decoding and the boxes' temperatures. Prints a markdown table, then the network alone
+//! on the same frames' inputs in burn's forward pass (what the detector ran before the
+//! inference pass, and what training still runs) against the inference pass, with the
+//! largest difference of their heatmaps.
 //!
 //! `cargo run --release -p pvfleet-detector --example fusion_fps [-- FRAMES]`
 
@@ -128,4 +131,68 @@ fn main() {
             fps / 24.0
         );
     }
+    network_rows(&weights, &survey_frames);
+}
+
+/// burn's forward pass against the inference pass, the network alone on each frame's
+/// inputs (normalised map, renderings, CLAHE; their making is timed in both).
+fn network_rows(weights: &Path, frames: &[pvfleet_detector::dataset::Sample]) {
+    use burn::prelude::*;
+    use burn::tensor::TensorData;
+    use pvfleet_detector::clahe::Clahe;
+    use pvfleet_detector::fusion::{normalised_input, push_inputs};
+    use pvfleet_detector::inference::FusionInference;
+    use pvfleet_detector::palette::Palette;
+    let dev = Device::flex();
+    let net = pvfleet_detector::model::load(weights, &dev).expect("shipped weights");
+    let fast = FusionInference::of(&net);
+    let clahe = Clahe::default();
+    let palettes = Palette::TRAINING;
+    let (mut burn_ms, mut fast_ms, mut worst) = (Vec::new(), Vec::new(), 0f32);
+    for s in frames {
+        let size = (s.camera.width as usize, s.camera.height as usize);
+        let rgb = register_rgb(&s.rgb_raw, s.rgb_size, &s.homography, (640, 512));
+        let t = Instant::now();
+        let (mut pal, mut rgb_chw) = (Vec::new(), Vec::new());
+        push_inputs(
+            &s.temps,
+            &rgb,
+            size,
+            &palettes,
+            &clahe,
+            (&mut pal, &mut rgb_chw),
+        );
+        let shape = |n| [n, 3, size.1, size.0];
+        let out = net.forward(
+            Tensor::from_data(TensorData::new(pal, shape(palettes.len())), &dev),
+            Tensor::from_data(TensorData::new(rgb_chw, shape(1)), &dev),
+            Variant::Fusion,
+        );
+        let heat: Vec<f32> = out.heat.into_data().try_to_vec().expect("f32");
+        burn_ms.push(t.elapsed().as_secs_f64() * 1000.0);
+        let t = Instant::now();
+        let (gray, rgb) = normalised_input(&s.temps, &rgb, size, &clahe);
+        let got = fast.run(&gray, &palettes, &rgb, size, Variant::Fusion);
+        fast_ms.push(t.elapsed().as_secs_f64() * 1000.0);
+        for (a, b) in got.heat.iter().zip(&heat) {
+            worst = worst.max((a - b).abs());
+        }
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (b, f) = (median(&mut burn_ms), median(&mut fast_ms));
+    println!();
+    println!("The network alone, four renderings + RGB at 640 × 512 (inputs made inside the timed part):");
+    println!();
+    println!("| forward pass | ms per frame | vs burn |");
+    println!("|---|---:|---:|");
+    println!("| burn (anchor: the training framework's CPU backend) | {b:.1} | 1.00× |");
+    println!(
+        "| inference pass (`pvfleet_detector::inference`) | {f:.1} | {:.2}× faster |",
+        b / f
+    );
+    println!();
+    println!("Largest heatmap difference between the two over the frames: {worst:.2e}");
 }

@@ -7,11 +7,12 @@
 use crate::clahe::Clahe;
 use crate::dataset::CLASSES;
 use crate::delta_t::{detect, inside, DeltaTSettings, HotSpot, ModuleInFrame};
-use crate::fusion::{push_inputs, FusionNet, Variant, STRIDE};
+use crate::fusion::{normalised_input, FusionNet, Variant, STRIDE};
+use crate::inference::{FusionInference, InferenceOutput};
 use crate::model::{decode, load, ModelError};
 use crate::palette::Palette;
 use burn::prelude::*;
-use burn::tensor::TensorData;
+use std::borrow::Cow;
 use std::path::Path;
 
 /// One frame as a detector sees it.
@@ -70,7 +71,7 @@ impl Detector for DeltaT {
 /// the ground sampling distance the model was trained at, padded to a multiple of the
 /// stride, run, and the boxes mapped back to the frame's pixels.
 pub struct FusionDetector {
-    net: FusionNet,
+    net: FusionInference,
     variant: Variant,
     palettes: Vec<Palette>,
     /// Peaks below this confidence are not reported.
@@ -78,27 +79,25 @@ pub struct FusionDetector {
     /// Input pixels per model pixel (1: the frame as shot).
     pub downscale: usize,
     clahe: Clahe,
-    dev: Device,
 }
 
 impl FusionDetector {
     /// The weights at `path` (SafeTensors, as `pvdetect train` writes them), run as
     /// `variant` (the variant they were trained as).
     pub fn load(path: &Path, variant: Variant) -> Result<FusionDetector, ModelError> {
-        let dev = Device::flex();
-        Ok(FusionDetector::new(load(path, &dev)?, variant, dev))
+        Ok(FusionDetector::new(&load(path, &Device::flex())?, variant))
     }
 
-    /// A detector over a network already in memory.
-    pub fn new(net: FusionNet, variant: Variant, dev: Device) -> FusionDetector {
+    /// A detector over a network already in memory (its weights copied into the
+    /// inference pass, [`FusionInference`]).
+    pub fn new(net: &FusionNet, variant: Variant) -> FusionDetector {
         FusionDetector {
-            net,
+            net: FusionInference::of(net),
             variant,
             palettes: Palette::TRAINING.to_vec(),
             min_conf: 0.3,
             downscale: 1,
             clahe: Clahe::default(),
-            dev,
         }
     }
 
@@ -160,7 +159,6 @@ impl Detector for FusionDetector {
 
     fn detect(&mut self, f: &FrameView<'_>) -> Vec<HotSpot> {
         let d = self.downscale.max(1);
-        let (temps, pw, ph) = shrink(f.temps, (f.width, f.height), 1, d);
         // Without an RGB frame (a thermal-only payload, a night flight) the RGB stream
         // sees a flat grey frame: the gate learned to lean on the thermal embedding there.
         let grey;
@@ -171,29 +169,21 @@ impl Detector for FusionDetector {
                 &grey
             }
         };
-        let (rgb, _, _) = shrink(rgb_in, (f.width, f.height), 3, d);
-        let rgb: Vec<u8> = rgb.iter().map(|v| v.round() as u8).collect();
-        let m = self.palettes.len();
-        let mut pal = Vec::with_capacity(m * 3 * pw * ph);
-        let mut rgb_chw = Vec::with_capacity(3 * pw * ph);
-        push_inputs(
-            &temps,
-            &rgb,
-            (pw, ph),
-            &self.palettes,
-            &self.clahe,
-            (&mut pal, &mut rgb_chw),
-        );
-        let t = |v: Vec<f32>, shape: [usize; 4]| {
-            Tensor::<4>::from_data(TensorData::new(v, shape), &self.dev)
+        // A frame run as shot on the stride's grid is its own shrink (one pixel's average is
+        // itself): no copy.
+        let as_shot = d == 1 && f.width % STRIDE == 0 && f.height % STRIDE == 0;
+        let (temps, rgb, pw, ph): (Cow<[f32]>, Cow<[u8]>, _, _) = if as_shot {
+            (f.temps.into(), rgb_in.into(), f.width, f.height)
+        } else {
+            let (temps, pw, ph) = shrink(f.temps, (f.width, f.height), 1, d);
+            let (rgb, _, _) = shrink(rgb_in, (f.width, f.height), 3, d);
+            let rgb: Vec<u8> = rgb.iter().map(|v| v.round() as u8).collect();
+            (temps.into(), rgb.into(), pw, ph)
         };
-        let out = self.net.forward(
-            t(pal, [m, 3, ph, pw]),
-            t(rgb_chw, [1, 3, ph, pw]),
-            self.variant,
-        );
-        let heat: Vec<f32> = out.heat.into_data().try_to_vec::<f32>().expect("f32");
-        let sides: Vec<f32> = out.boxes.into_data().try_to_vec::<f32>().expect("f32");
+        let (gray, rgb) = normalised_input(&temps, &rgb, (pw, ph), &self.clahe);
+        let InferenceOutput { heat, sides } =
+            self.net
+                .run(&gray, &self.palettes, &rgb, (pw, ph), self.variant);
         let found = decode(&heat, &sides, pw / STRIDE, ph / STRIDE, self.min_conf);
         found
             .into_iter()

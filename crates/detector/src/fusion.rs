@@ -12,7 +12,7 @@
 
 use crate::clahe::Clahe;
 use crate::dataset::{Sample, CLASSES};
-use crate::palette::{renderings, Palette, Span};
+use crate::palette::{normalise, render, Palette, Span};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::PaddingConfig2d;
 use burn::prelude::*;
@@ -99,6 +99,16 @@ pub struct FusionNet {
     boxes: Conv2d,
 }
 
+/// The network's layers, borrowed, for [`crate::inference::FusionInference`].
+pub(crate) struct Parts<'a> {
+    pub thermal: [&'a Conv2d; 4],
+    pub rgb: [&'a Conv2d; 4],
+    pub gate: &'a Conv2d,
+    pub head: &'a Conv2d,
+    pub cls: &'a Conv2d,
+    pub boxes: &'a Conv2d,
+}
+
 /// What the network says of a batch: class probabilities `[B, K, h, w]`, box distances
 /// `[B, 4, h, w]` (left, top, right, bottom, in strides) and the palette-invariance term.
 pub struct Output {
@@ -111,6 +121,21 @@ pub struct Output {
 }
 
 impl FusionNet {
+    /// The layers, in the order the forward pass runs them.
+    pub(crate) fn parts(&self) -> Parts<'_> {
+        fn e(e: &Encoder) -> [&Conv2d; 4] {
+            [&e.c1, &e.c2, &e.c3, &e.c4]
+        }
+        Parts {
+            thermal: e(&self.thermal),
+            rgb: e(&self.rgb),
+            gate: &self.gate,
+            head: &self.head,
+            cls: &self.cls,
+            boxes: &self.boxes,
+        }
+    }
+
     /// A freshly initialised network on `dev`.
     pub fn new(dev: &Device) -> Self {
         FusionNet {
@@ -199,9 +224,35 @@ fn push_chw(rgb: &[u8], w: usize, h: usize, out: &mut Vec<f32>) {
     }
 }
 
-/// Appends one frame's network inputs: its M palette renderings (auto-gain 1–99 %) and
-/// its CLAHE-normalised registered RGB, each `[3, H, W]` in [0, 1]. One function for
-/// training, evaluation and the onboard detector, so they cannot drift apart.
+/// One frame's network inputs before the palettes: its 8-bit thermal map (auto-gain 1–99 %)
+/// and its CLAHE-normalised registered RGB (interleaved bytes). One function for training,
+/// evaluation and the onboard detector, so they cannot drift apart.
+pub fn normalised_input(
+    temps: &[f32],
+    rgb: &[u8],
+    (width, height): (usize, usize),
+    clahe: &Clahe,
+) -> (Vec<u8>, Vec<u8>) {
+    // The two are independent: each on its own core where there are two.
+    rayon::join(
+        || {
+            let span = Span::Auto {
+                low_pct: 1.0,
+                high_pct: 99.0,
+            };
+            normalise(temps, span).0
+        },
+        || clahe.apply_rgb(rgb, width, height),
+    )
+}
+
+/// The map's renderings in `palettes`, interleaved RGB bytes each.
+pub fn renderings_of(gray: &[u8], palettes: &[Palette]) -> Vec<Vec<u8>> {
+    palettes.iter().map(|p| render(gray, *p)).collect()
+}
+
+/// Appends one frame's network inputs (its renderings in `palettes`, its RGB; as
+/// [`normalised_input`]), each `[3, H, W]` in [0, 1].
 pub fn push_inputs(
     temps: &[f32],
     rgb: &[u8],
@@ -210,18 +261,11 @@ pub fn push_inputs(
     clahe: &Clahe,
     (palette_out, rgb_out): (&mut Vec<f32>, &mut Vec<f32>),
 ) {
-    let (_, renders) = renderings(
-        temps,
-        Span::Auto {
-            low_pct: 1.0,
-            high_pct: 99.0,
-        },
-        palettes,
-    );
-    for r in &renders {
+    let (gray, rgb) = normalised_input(temps, rgb, (width, height), clahe);
+    for r in &renderings_of(&gray, palettes) {
         push_chw(r, width, height, palette_out);
     }
-    push_chw(&clahe.apply_rgb(rgb, width, height), width, height, rgb_out);
+    push_chw(&rgb, width, height, rgb_out);
 }
 
 /// The M palettes of a frame's renderings: `palettes` cycled (the four training palettes:

@@ -23,6 +23,7 @@ pub mod eval;
 pub mod flir;
 pub mod frames;
 pub mod fusion;
+pub mod inference;
 pub mod model;
 pub mod outbox;
 pub mod palette;
