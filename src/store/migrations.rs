@@ -41,6 +41,7 @@ pub const POSTGIS: &[File] = files!("migrations":
     "0017_site_inverters.sql",
     "0018_webhook_disabled_event.sql",
     "0019_observation_tiles.sql",
+    "0020_defect_counts.sql",
 );
 
 /// `migrations-sqlite/`: the embedded SQLite store.
@@ -56,6 +57,7 @@ pub const SQLITE: &[File] = files!("migrations-sqlite":
     "0009_webhooks.sql",
     "0010_site_inverters.sql",
     "0011_webhook_disabled_event.sql",
+    "0012_defect_counts.sql",
 );
 
 /// The migrator of these files, as sqlx would read them from their folder.

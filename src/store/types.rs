@@ -1704,3 +1704,147 @@ mod tests {
         assert_eq!(severity_name(-7), "safety");
     }
 }
+
+/// One group of a site's defects as the defect counts keep them (`defect_counts`, kept by
+/// triggers on `defects` in the same transaction; migrations 0020 / SQLite 0012): live
+/// defects of one class, CoA, status, evidence state and capture validity, their summed
+/// power loss, and when a defect of the group (live or merged away) last changed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DefectCountRow {
+    /// Defect class.
+    pub class: String,
+    /// Class of abnormality, 1–3.
+    pub coa: i16,
+    /// Workflow status.
+    pub status: String,
+    /// Evidence state.
+    pub evidence_state: String,
+    /// Capture validity `invalid`.
+    pub invalid: bool,
+    /// Live defects.
+    pub n: i64,
+    /// Σ power-loss fraction of the live defects.
+    pub loss: f64,
+}
+
+/// A site's defect figures from its counts: the SCADA summary and the site overview read
+/// these instead of scanning the site's defects (a poller asks every few seconds, and a
+/// site holds hundreds of thousands of defects). One reading for both stores.
+#[derive(Debug, Clone, Default)]
+pub struct DefectCounts(pub Vec<DefectCountRow>);
+
+impl DefectCounts {
+    /// Whether a group needs work: not closed by an operator and not `transient` (the
+    /// stores' `OPEN`).
+    fn open(r: &DefectCountRow) -> bool {
+        Self::open_status(r) && r.evidence_state != "transient"
+    }
+
+    fn open_status(r: &DefectCountRow) -> bool {
+        matches!(r.status.as_str(), "open" | "acknowledged" | "dispatched")
+    }
+
+    fn sum(&self, keep: impl Fn(&DefectCountRow) -> bool) -> i64 {
+        self.0.iter().filter(|r| keep(r)).map(|r| r.n).sum()
+    }
+
+    /// Counts by `key` of the groups `keep` keeps, keys with none left out.
+    fn by(
+        &self,
+        keep: impl Fn(&DefectCountRow) -> bool,
+        key: impl Fn(&DefectCountRow) -> String,
+    ) -> BTreeMap<String, i64> {
+        let mut out = BTreeMap::new();
+        for r in self.0.iter().filter(|r| keep(r)) {
+            *out.entry(key(r)).or_insert(0) += r.n;
+        }
+        out.retain(|_, n| *n != 0);
+        out
+    }
+
+    /// Live defects.
+    pub fn live(&self) -> i64 {
+        self.sum(|_| true)
+    }
+
+    /// Open defects.
+    pub fn open_total(&self) -> i64 {
+        self.sum(Self::open)
+    }
+
+    /// Open defects of one CoA.
+    pub fn open_of_coa(&self, coa: i16) -> i64 {
+        self.sum(|r| Self::open(r) && r.coa == coa)
+    }
+
+    /// Open defects seen only in flights out of the capture limits.
+    pub fn open_invalid(&self) -> i64 {
+        self.sum(|r| Self::open(r) && r.invalid)
+    }
+
+    /// Σ power-loss fraction of the open defects.
+    pub fn open_loss(&self) -> f64 {
+        let s: f64 = self
+            .0
+            .iter()
+            .filter(|r| Self::open(r))
+            .map(|r| r.loss)
+            .sum();
+        // Kept by adding and subtracting: a group emptied can hold a rounding residue.
+        if s.abs() < 1e-9 {
+            0.0
+        } else {
+            s
+        }
+    }
+
+    /// Open defects by class.
+    pub fn open_by_class(&self) -> BTreeMap<String, i64> {
+        self.by(Self::open, |r| r.class.clone())
+    }
+
+    /// Open defects by severity name.
+    pub fn open_by_severity(&self) -> BTreeMap<String, i64> {
+        self.by(Self::open, |r| severity_name(r.coa).to_string())
+    }
+
+    /// Live defects by status.
+    pub fn by_status(&self) -> BTreeMap<String, i64> {
+        self.by(|_| true, |r| r.status.clone())
+    }
+
+    /// Live defects by evidence state, every state present.
+    pub fn by_evidence(&self) -> BTreeMap<String, i64> {
+        evidence_counts(self.by(|_| true, |r| r.evidence_state.clone()).into_iter())
+    }
+
+    /// Defects of an open status (transient ones included) by evidence state.
+    pub fn open_status_by_evidence(&self) -> BTreeMap<String, i64> {
+        self.by(Self::open_status, |r| r.evidence_state.clone())
+    }
+}
+
+impl DefectCounts {
+    /// The counts as both stores' queries return them: a JSON array of
+    /// `[class, coa, status, evidence_state, invalid, n, loss]` (invalid as a boolean or
+    /// 0/1).
+    pub fn from_json(v: &Value) -> DefectCounts {
+        let row = |r: &Value| -> Option<DefectCountRow> {
+            let a = r.as_array()?;
+            let text = |i: usize| a.get(i)?.as_str().map(str::to_string);
+            let invalid = a.get(4)?;
+            Some(DefectCountRow {
+                class: text(0)?,
+                coa: i16::try_from(a.get(1)?.as_i64()?).ok()?,
+                status: text(2)?,
+                evidence_state: text(3)?,
+                invalid: invalid.as_bool().or(invalid.as_i64().map(|i| i != 0))?,
+                n: a.get(5)?
+                    .as_i64()
+                    .or(a.get(5)?.as_f64().map(|f| f as i64))?,
+                loss: a.get(6)?.as_f64()?,
+            })
+        };
+        DefectCounts(v.as_array().into_iter().flatten().filter_map(row).collect())
+    }
+}

@@ -17,6 +17,10 @@ on_both!(exports_and_map, exports_behave);
 on_both!(layout_recluster_and_severity, site_settings_behave);
 on_both!(a_failed_transaction_leaves_nothing, rollback_behaves);
 on_both!(
+    the_summary_counts_follow_every_change_of_the_defects,
+    counts_behave
+);
+on_both!(
     rejected_reports_are_kept_within_their_retention,
     retention_behaves
 );
@@ -752,6 +756,162 @@ async fn both_backends_give_the_same_defects_for_the_same_reports() {
     assert_eq!(lite.store.backend(), "sqlite");
     pg.stop().await;
     lite.stop().await;
+}
+
+/// The SCADA summary's and the site overview's counts (kept with the defects, not counted
+/// per poll) against a recount of the defect list, after each kind of change.
+async fn check_counts(app: &TestApp, step: &str) {
+    let list = app
+        .get_json("/api/v1/sites/S1/defects?limit=1000", &app.admin)
+        .await;
+    let defects = list["defects"].as_array().unwrap();
+    let open = |d: &&Value| {
+        ["open", "acknowledged", "dispatched"].contains(&d["status"].as_str().unwrap())
+            && d["evidence"]["state"] != "transient"
+    };
+    let count_by = |keep: &dyn Fn(&&Value) -> bool, key: &dyn Fn(&Value) -> String| {
+        let mut m = std::collections::BTreeMap::<String, i64>::new();
+        for d in defects.iter().filter(|d| keep(d)) {
+            *m.entry(key(d)).or_default() += 1;
+        }
+        m
+    };
+    let summary = app.store.scada_summary("S1").await.unwrap().unwrap();
+    let detail = json_of(app.store.site_detail("S1").await.unwrap().unwrap());
+    let n_open = defects.iter().filter(open).count() as i64;
+    assert!(!defects.is_empty(), "{step}: defects to count");
+    assert_eq!(summary.open_alarms, n_open, "{step}");
+    assert_eq!(detail["open_defects"], n_open, "{step}");
+    assert_eq!(detail["defects"], defects.len(), "{step}");
+    for (coa, got) in [
+        (1, summary.open_none),
+        (2, summary.open_thermal),
+        (3, summary.open_safety),
+    ] {
+        let want = defects
+            .iter()
+            .filter(open)
+            .filter(|d| d["coa"] == coa)
+            .count();
+        assert_eq!(got, want as i64, "{step}: open of CoA {coa}");
+    }
+    let class = |d: &Value| d["class"].as_str().unwrap().to_string();
+    assert_eq!(summary.open_by_class, count_by(&open, &class), "{step}");
+    assert_eq!(
+        json!(summary.open_by_class),
+        detail["open_by_class"],
+        "{step}"
+    );
+    let status = |d: &Value| d["status"].as_str().unwrap().to_string();
+    assert_eq!(
+        detail["by_status"],
+        json!(count_by(&|_| true, &status)),
+        "{step}"
+    );
+    let state = |d: &Value| d["evidence"]["state"].as_str().unwrap().to_string();
+    let mut by_state = count_by(&|_| true, &state);
+    for s in ["confirmed", "probable", "unconfirmed", "transient"] {
+        by_state.entry(s.to_string()).or_default();
+    }
+    assert_eq!(summary.by_evidence, by_state, "{step}");
+    let hottest = defects
+        .iter()
+        .filter(open)
+        .filter_map(|d| d["temp_peak_c"].as_f64())
+        .fold(None, |m: Option<f64>, t| Some(m.map_or(t, |m| m.max(t))));
+    assert_eq!(summary.highest_temp_c, hottest, "{step}");
+    let newest = defects
+        .iter()
+        .map(|d| d["updated_at"].as_str().unwrap().to_string())
+        .max()
+        .unwrap();
+    let last = summary.last_update.expect("a last change").to_rfc3339();
+    assert!(
+        last.as_str() >= &newest[..19],
+        "{step}: last change {last} before the newest listed {newest}"
+    );
+}
+
+async fn counts_behave(b: Backend) {
+    let app = app(b).await;
+    app.without_split("S1").await;
+    let mut r = report(
+        "c1",
+        "S1",
+        "U1",
+        vec![
+            det_at("a", "hotspot", 0.9, 0.0, 0.0),
+            det_at("b", "hotspot", 0.9, 0.1, 0.0),
+            det_at("c", "hotspot", 0.9, 1.6, 0.0),
+            det_at("d", "hotspot", 0.9, 1.7, 0.0),
+            det_at("e", "diode", 0.8, 20.0, 0.0),
+            det_at("f", "soiling", 0.7, 40.0, 0.0),
+            det_at("g", "crack", 0.9, 60.0, 0.0),
+        ],
+    );
+    r["detections"][4]["temp_peak_c"] = json!(91.5);
+    let (status, first) = app.post_report(&app.ingest_u1, &r).await;
+    assert_eq!(status, 201, "{first}");
+    check_counts(&app, "after the first report").await;
+    // A second UAV's sightings: one bridges the first two defects (a merge), one re-sees
+    // the diode (an update of a counted defect).
+    let bridge = report(
+        "c2",
+        "S1",
+        "U2",
+        vec![
+            det_at("h", "hotspot", 0.9, 0.8, 0.0),
+            det_at("i", "hotspot", 0.9, 0.85, 0.0),
+            det_at("j", "diode", 0.8, 20.1, 0.0),
+        ],
+    );
+    let (status, merged) = app.post_report(&app.ingest_u2, &bridge).await;
+    assert_eq!(status, 201, "{merged}");
+    assert_eq!(merged["merges"].as_array().unwrap().len(), 1, "{merged}");
+    check_counts(&app, "after a merge").await;
+    // Operators close two: the hottest (so the summary's highest temperature moves) and
+    // another as a false positive.
+    let id = |i: usize| {
+        first["detections"][i]["defect_id"]
+            .as_str()
+            .unwrap()
+            .to_string()
+    };
+    for (i, to) in [(4, "resolved"), (5, "false_positive")] {
+        let (status, v) = app
+            .patch(
+                &format!("/api/v1/defects/{}", id(i)),
+                &app.admin,
+                json!({ "status": to }),
+            )
+            .await;
+        assert_eq!(status, 200, "{v}");
+    }
+    check_counts(&app, "after status changes").await;
+    // A recluster rewrites the site's defects.
+    let r = app
+        .post(
+            "/api/v1/admin/sites/S1/recluster",
+            &app.admin,
+            json!({"eps_m": 1.5}).to_string(),
+        )
+        .await;
+    assert_eq!(r.status().as_u16(), 200, "{}", r.text().await.unwrap());
+    check_counts(&app, "after a recluster").await;
+    // A failed transaction leaves the counts as they were.
+    let before = app.store.scada_summary("S1").await.unwrap().unwrap();
+    {
+        let mut tx = app.store.begin().await.unwrap();
+        let site = tx.lock_site("S1").await.unwrap().unwrap();
+        tx.save_clustering("S1", &site).await.unwrap();
+    }
+    let after = app.store.scada_summary("S1").await.unwrap().unwrap();
+    assert_eq!(
+        (before.open_alarms, &before.open_by_class),
+        (after.open_alarms, &after.open_by_class)
+    );
+    check_counts(&app, "after a rolled-back transaction").await;
+    app.stop().await;
 }
 
 /// `rejected_reports` is bounded: refused reports past their age go, and beyond the cap the

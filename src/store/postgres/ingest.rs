@@ -575,6 +575,30 @@ pub async fn upsert_defects(
     .execute(&mut *tx)
     .await
     .doing("writing the changed defects")?;
+    fold_defect_counts(tx, site_id).await
+}
+
+/// Folds the site's committed `defect_counts` deltas (and this transaction's) into one row
+/// per group (migration 0020): what a reader sums stays a few dozen rows. Rows appended by
+/// transactions not yet committed are not seen, so not folded, and count once when they
+/// commit. Empty groups go, but for the one holding the site's last change time.
+pub(super) async fn fold_defect_counts(
+    tx: &mut PgConnection,
+    site_id: &str,
+) -> Result<(), StoreError> {
+    sqlx::query(
+        "WITH gone AS (DELETE FROM defect_counts WHERE site_id = $1 RETURNING *),
+              last AS (SELECT max(changed_at) AS at FROM gone)
+         INSERT INTO defect_counts
+         SELECT g.site_id, g.class, g.coa, g.status, g.evidence_state, g.invalid,
+                sum(g.n), sum(g.loss), max(g.changed_at)
+         FROM gone g GROUP BY 1, 2, 3, 4, 5, 6
+         HAVING sum(g.n) <> 0 OR max(g.changed_at) = (SELECT at FROM last)",
+    )
+    .bind(site_id)
+    .execute(&mut *tx)
+    .await
+    .doing("folding the defect counts")?;
     Ok(())
 }
 

@@ -6,7 +6,6 @@ use super::*;
 use crate::store::*;
 use serde_json::Value;
 use sqlx::PgPool;
-use std::collections::BTreeMap;
 
 /// Whether the site exists.
 pub async fn site_exists(pool: &PgPool, site_id: &str) -> Result<bool, StoreError> {
@@ -22,6 +21,13 @@ pub async fn site_exists(pool: &PgPool, site_id: &str) -> Result<bool, StoreErro
 /// shadow: looked at again and not re-seen).
 const OPEN: &str = "d.merged_into IS NULL AND d.status IN ('open', 'acknowledged', 'dispatched')
     AND d.evidence_state <> 'transient'";
+
+/// A site's defect counts (`defect_counts`, summed per group) as one JSON value, for a
+/// query over `sites s` ([`DefectCounts::from_json`]).
+const COUNTS: &str = "COALESCE((SELECT json_agg(json_build_array(x.class, x.coa, x.status,
+        x.evidence_state, x.invalid, x.n, x.loss))
+    FROM (SELECT c.class, c.coa, c.status, c.evidence_state, c.invalid, sum(c.n) AS n, sum(c.loss) AS loss
+          FROM defect_counts c WHERE c.site_id = s.site_id GROUP BY 1, 2, 3, 4, 5) x), '[]')";
 
 /// The open defects on modules with an inverter: `(inverter, coa, count, Σ loss)`.
 async fn inverter_rows(
@@ -62,10 +68,7 @@ pub async fn site_detail(pool: &PgPool, site_id: &str) -> Result<Option<SiteDeta
             (SELECT count(*) FROM flights f WHERE f.site_id = s.site_id
                AND f.last_report_at >= now() - interval '30 days') AS flights_30d,
             (SELECT max(f.last_report_at) FROM flights f WHERE f.site_id = s.site_id) AS last_report_at,
-            (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND d.merged_into IS NULL) AS defects,
-            (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}) AS open_defects,
-            COALESCE((SELECT sum(d.power_loss_fraction) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}), 0)
-                AS open_loss
+            {COUNTS} AS counts
          FROM sites s WHERE s.site_id = $1"
     );
     let Some(r) = sqlx::query(sqlx::AssertSqlSafe(q))
@@ -76,45 +79,9 @@ pub async fn site_detail(pool: &PgPool, site_id: &str) -> Result<Option<SiteDeta
     else {
         return Ok(None);
     };
-    let counts = |sql: String| async move {
-        sqlx::query_as::<_, (String, i64)>(sqlx::AssertSqlSafe(sql))
-            .bind(site_id)
-            .fetch_all(pool)
-            .await
-            .doing("counting a site's defects")
-            .map(|rows| rows.into_iter().collect::<BTreeMap<String, i64>>())
-    };
-    let by_status = counts(
-        "SELECT d.status, count(*) FROM defects d WHERE d.site_id = $1 AND d.merged_into IS NULL GROUP BY d.status"
-            .to_string(),
-    )
-    .await?;
-    let open_by_evidence = counts(
-        "SELECT d.evidence_state, count(*) FROM defects d WHERE d.site_id = $1
-           AND d.merged_into IS NULL AND d.status IN ('open', 'acknowledged', 'dispatched')
-         GROUP BY d.evidence_state"
-            .to_string(),
-    )
-    .await?;
-    let open_by_class = counts(format!(
-        "SELECT d.class, count(*) FROM defects d WHERE d.site_id = $1 AND {OPEN} GROUP BY d.class"
-    ))
-    .await?;
-    let mut open_by_severity = BTreeMap::new();
-    for (coa, n) in sqlx::query_as::<_, (i16, i64)>(sqlx::AssertSqlSafe(format!(
-        "SELECT d.coa, count(*) FROM defects d WHERE d.site_id = $1 AND {OPEN} GROUP BY d.coa"
-    )))
-    .bind(site_id)
-    .fetch_all(pool)
-    .await
-    .doing("counting a site's defects")?
-    {
-        *open_by_severity
-            .entry(severity_name(coa).to_string())
-            .or_insert(0) += n;
-    }
+    let counts = DefectCounts::from_json(&r.get::<Value, _>("counts"));
     let power_w: f64 = r.get("module_power_w");
-    let loss: f64 = r.get("open_loss");
+    let loss = counts.open_loss();
     let open_by_inverter = inverter_rollups(
         &inverter_names(r.get("inverters")),
         inverter_rows(pool, site_id).await?,
@@ -123,9 +90,9 @@ pub async fn site_detail(pool: &PgPool, site_id: &str) -> Result<Option<SiteDeta
     Ok(Some(SiteDetail {
         open_by_inverter,
         basemap: None,
-        by_status,
+        by_status: counts.by_status(),
         created_at: r.get("created_at"),
-        defects: r.get("defects"),
+        defects: counts.live(),
         estimated_affected_kw: round_to(loss * power_w / 1000.0, 3),
         flights: r.get("flights"),
         flights_last_30_days: r.get("flights_30d"),
@@ -134,10 +101,10 @@ pub async fn site_detail(pool: &PgPool, site_id: &str) -> Result<Option<SiteDeta
         modules: r.get("modules"),
         name: r.get("name"),
         observations: r.get("observations"),
-        open_by_class,
-        open_by_evidence,
-        open_by_severity,
-        open_defects: r.get("open_defects"),
+        open_by_class: counts.open_by_class(),
+        open_by_evidence: counts.open_status_by_evidence(),
+        open_by_severity: counts.open_by_severity(),
+        open_defects: counts.open_total(),
         reports: r.get("reports"),
         settings: SiteSettings {
             capture_limits: crate::severity::CaptureLimits {
@@ -338,30 +305,17 @@ pub async fn scada_summary(
     site_id: &str,
 ) -> Result<Option<ScadaSummary>, StoreError> {
     use sqlx::Row;
-    // One pass over the site's live defects, grouped, instead of a scan per figure (a
-    // poller asks every few seconds, and a site holds hundreds of thousands of defects).
+    // The counts from `defect_counts` (kept with the defects), the hottest open defect by
+    // the temperature sort indexes: no scan of the site's defects per poll. One statement,
+    // one snapshot.
     let q = format!(
-        "WITH g AS (
-            SELECT d.class, d.evidence_state, d.coa, ({OPEN}) AS open, d.capture_validity = 'invalid' AS invalid,
-                   count(*) AS n,
-                   max(d.temp_peak_c) AS t, max(d.delta_t_k) AS dt, sum(d.power_loss_fraction) AS loss
-            FROM defects d WHERE d.site_id = $1 AND d.merged_into IS NULL
-            GROUP BY 1, 2, 3, 4, 5)
-         SELECT s.alarm_seq,
-            COALESCE((SELECT sum(n) FROM g WHERE open), 0)::bigint,
-            COALESCE((SELECT sum(n) FROM g WHERE open AND coa = 1), 0)::bigint,
-            COALESCE((SELECT sum(n) FROM g WHERE open AND coa = 2), 0)::bigint,
-            COALESCE((SELECT sum(n) FROM g WHERE open AND coa = 3), 0)::bigint,
-            COALESCE((SELECT jsonb_object_agg(class, n) FROM (SELECT class, sum(n)::bigint AS n FROM g
-                WHERE open GROUP BY class) x), '{{}}'),
-            (SELECT max(t) FROM g WHERE open),
-            (SELECT max(dt) FROM g WHERE open),
-            COALESCE((SELECT sum(loss) FROM g WHERE open) * s.module_power_w / 1000.0, 0),
-            (SELECT max(d.updated_at) FROM defects d WHERE d.site_id = s.site_id),
+        "SELECT s.alarm_seq, {COUNTS},
+            (SELECT d.temp_peak_c FROM defects d WHERE d.site_id = s.site_id AND {OPEN}
+               AND d.temp_peak_c IS NOT NULL ORDER BY COALESCE(d.temp_peak_c, -1e300) DESC LIMIT 1),
+            (SELECT d.delta_t_k FROM defects d WHERE d.site_id = s.site_id AND {OPEN}
+               AND d.delta_t_k IS NOT NULL ORDER BY COALESCE(d.delta_t_k, -1e300) DESC LIMIT 1),
+            (SELECT max(c.changed_at) FROM defect_counts c WHERE c.site_id = s.site_id),
             extract(epoch FROM now())::bigint,
-            COALESCE((SELECT jsonb_object_agg(evidence_state, n) FROM (SELECT evidence_state, sum(n)::bigint AS n
-                FROM g GROUP BY evidence_state) x), '{{}}'),
-            COALESCE((SELECT sum(n) FROM g WHERE open AND invalid), 0)::bigint,
             s.inverters, s.module_power_w
          FROM sites s WHERE s.site_id = $1"
     );
@@ -373,42 +327,30 @@ pub async fn scada_summary(
     else {
         return Ok(None);
     };
-    let by_class: Value = r.get(5);
+    let counts = DefectCounts::from_json(&r.get::<Value, _>(1));
+    let power_w: f64 = r.get(7);
     let inverters = inverter_rollups(
-        &inverter_names(r.get(13)),
+        &inverter_names(r.get(6)),
         inverter_rows(pool, site_id).await?,
-        r.get(14),
+        power_w,
     );
     Ok(Some(ScadaSummary {
         open_by_inverter: open_by_inverter(&inverters),
         inverters,
-        open_seen_only_in_invalid_flights: r.get(12),
+        open_seen_only_in_invalid_flights: counts.open_invalid(),
         site_id: site_id.to_string(),
         last_seq: r.get(0),
-        open_alarms: r.get(1),
-        open_none: r.get(2),
-        open_thermal: r.get(3),
-        open_safety: r.get(4),
-        open_by_class: by_class
-            .as_object()
-            .map(|m| {
-                m.iter()
-                    .map(|(k, v)| (k.clone(), v.as_i64().unwrap_or(0)))
-                    .collect()
-            })
-            .unwrap_or_default(),
-        highest_temp_c: r.get(6),
-        highest_delta_t_k: r.get(7),
-        affected_kw: (r.get::<f64, _>(8) * 1000.0).round() / 1000.0,
-        by_evidence: evidence_counts(
-            r.get::<Value, _>(11)
-                .as_object()
-                .into_iter()
-                .flatten()
-                .map(|(k, v)| (k.clone(), v.as_i64().unwrap_or(0))),
-        ),
-        last_update: r.get(9),
-        heartbeat: r.get(10),
+        open_alarms: counts.open_total(),
+        open_none: counts.open_of_coa(1),
+        open_thermal: counts.open_of_coa(2),
+        open_safety: counts.open_of_coa(3),
+        open_by_class: counts.open_by_class(),
+        highest_temp_c: r.get(2),
+        highest_delta_t_k: r.get(3),
+        affected_kw: round_to(counts.open_loss() * power_w / 1000.0, 3),
+        by_evidence: counts.by_evidence(),
+        last_update: r.get(4),
+        heartbeat: r.get(5),
     }))
 }
 

@@ -9,23 +9,6 @@ pub(super) const OPEN: &str =
     "d.merged_into IS NULL AND d.status IN ('open', 'acknowledged', 'dispatched')
     AND d.evidence_state <> 'transient'";
 
-/// Counts `(key, n)` of a grouping query as a JSON object.
-pub(super) async fn counts(
-    pool: &SqlitePool,
-    sql: &'static str,
-    site_id: &str,
-) -> Result<BTreeMap<String, i64>, StoreError> {
-    let rows = sqlx::query(sql)
-        .bind(site_id)
-        .fetch_all(pool)
-        .await
-        .doing("counting a site's defects")?;
-    Ok(rows
-        .iter()
-        .map(|r| (r.get::<String, _>(0), r.get::<i64, _>(1)))
-        .collect())
-}
-
 pub(super) async fn create_site(
     store: &SqliteStore,
     site_id: &str,
@@ -123,9 +106,7 @@ pub(super) async fn site_detail(
             (SELECT count(*) FROM uavs u WHERE u.site_id = s.site_id),
             (SELECT count(*) FROM flights f WHERE f.site_id = s.site_id),
             (SELECT max(f.last_report_at) FROM flights f WHERE f.site_id = s.site_id),
-            (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND d.merged_into IS NULL),
-            (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}),
-            COALESCE((SELECT sum(d.power_loss_fraction) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}), 0.0),
+            {COUNTS},
             s.split, s.pos_sigma_m,
             (SELECT count(*) FROM flights f WHERE f.site_id = s.site_id AND f.last_report_at >= ?2),
             s.validity_irradiance_min_w_m2, s.validity_irradiance_marginal_w_m2, s.validity_wind_max_m_s,
@@ -142,75 +123,40 @@ pub(super) async fn site_detail(
     else {
         return Ok(None);
     };
-    let by_status = counts(
-        &store.pool,
-        "SELECT d.status, count(*) FROM defects d WHERE d.site_id = ?1 AND d.merged_into IS NULL GROUP BY d.status",
-        site_id,
-    )
-    .await?;
-    let by_evidence = counts(
-        &store.pool,
-        "SELECT d.evidence_state, count(*) FROM defects d WHERE d.site_id = ?1
-           AND d.merged_into IS NULL AND d.status IN ('open', 'acknowledged', 'dispatched')
-         GROUP BY d.evidence_state",
-        site_id,
-    )
-    .await?;
-    let by_class = counts(
-        &store.pool,
-        "SELECT d.class, count(*) FROM defects d WHERE d.site_id = ?1
-           AND d.merged_into IS NULL AND d.status IN ('open', 'acknowledged', 'dispatched')
-           AND d.evidence_state <> 'transient' GROUP BY d.class",
-        site_id,
-    )
-    .await?;
-    let by_severity = counts(
-        &store.pool,
-        "SELECT CAST(d.coa AS TEXT), count(*)
-         FROM defects d WHERE d.site_id = ?1
-           AND d.merged_into IS NULL AND d.status IN ('open', 'acknowledged', 'dispatched')
-           AND d.evidence_state <> 'transient' GROUP BY d.coa",
-        site_id,
-    )
-    .await?;
-    let mut open_by_severity = BTreeMap::new();
-    for (coa, n) in by_severity {
-        let name = severity_name(coa.parse().unwrap_or(3));
-        *open_by_severity.entry(name.to_string()).or_insert(0) += n;
-    }
+    let counts = counts_of(r.get(16));
     let power_w: f64 = r.get(7);
-    let loss: f64 = r.get(18);
+    let loss = counts.open_loss();
     let open_by_inverter = inverter_rollups(
-        &inverter_names(r.get(27)),
+        &inverter_names(r.get(25)),
         inverter_rows(store, site_id).await?,
         power_w,
     );
     Ok(Some(SiteDetail {
         open_by_inverter,
         basemap: None,
-        by_status,
+        by_status: counts.by_status(),
         created_at: time(r.get(8)),
-        defects: r.get(16),
+        defects: counts.live(),
         estimated_affected_kw: round_to(loss * power_w / 1000.0, 3),
         flights: r.get(14),
-        flights_last_30_days: r.get(21),
+        flights_last_30_days: r.get(19),
         last_alarm_seq: r.get(11),
         last_report_at: r.get::<Option<i64>, _>(15).map(time),
         modules: r.get(12),
         name: r.get(1),
         observations: r.get(10),
-        open_by_class: by_class,
-        open_by_evidence: by_evidence,
-        open_by_severity,
-        open_defects: r.get(17),
+        open_by_class: counts.open_by_class(),
+        open_by_evidence: counts.open_status_by_evidence(),
+        open_by_severity: counts.open_by_severity(),
+        open_defects: counts.open_total(),
         reports: r.get(9),
         settings: SiteSettings {
             capture_limits: crate::severity::CaptureLimits {
-                irradiance_min_w_m2: r.get(22),
-                irradiance_marginal_w_m2: r.get(23),
-                wind_max_m_s: r.get(24),
-                wind_marginal_m_s: r.get(25),
-                cloud_max_okta: r.get::<i64, _>(26).clamp(0, 8) as u8,
+                irradiance_min_w_m2: r.get(20),
+                irradiance_marginal_w_m2: r.get(21),
+                wind_max_m_s: r.get(22),
+                wind_marginal_m_s: r.get(23),
+                cloud_max_okta: r.get::<i64, _>(24).clamp(0, 8) as u8,
             },
             coa2_delta_t_k: r.get(5),
             coa3_delta_t_k: r.get(6),
@@ -218,8 +164,8 @@ pub(super) async fn site_detail(
             eps_m: r.get(2),
             min_pts: r.get(3),
             module_power_w: power_w,
-            pos_sigma_m: r.get(20),
-            split: r.get(19),
+            pos_sigma_m: r.get(18),
+            split: r.get(17),
         },
         site_id: r.get(0),
         uavs: r.get(13),
@@ -434,19 +380,14 @@ pub(super) async fn scada_summary(
     store: &SqliteStore,
     site_id: &str,
 ) -> Result<Option<ScadaSummary>, StoreError> {
+    // The counts from `defect_counts` (kept with the defects; SQLite 0012). The hottest
+    // open defect is still a scan of the site's defects here: the embedded store serves a
+    // site or a demo, PostGIS reads it from its sort index.
     let q = format!(
-        "SELECT s.alarm_seq,
-            (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}),
-            (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN} AND d.coa = 1),
-            (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN} AND d.coa = 2),
-            (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN} AND d.coa = 3),
+        "SELECT s.alarm_seq, {COUNTS},
             (SELECT max(d.temp_peak_c) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}),
             (SELECT max(d.delta_t_k) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}),
-            COALESCE((SELECT sum(d.power_loss_fraction) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}), 0.0)
-                * s.module_power_w / 1000.0,
-            (SELECT max(d.updated_at) FROM defects d WHERE d.site_id = s.site_id),
-            (SELECT count(*) FROM defects d WHERE d.site_id = s.site_id AND {OPEN}
-                AND d.capture_validity = 'invalid'),
+            (SELECT max(c.changed_at) FROM defect_counts c WHERE c.site_id = s.site_id),
             s.inverters, s.module_power_w
          FROM sites s WHERE s.site_id = ?1"
     );
@@ -458,44 +399,42 @@ pub(super) async fn scada_summary(
     else {
         return Ok(None);
     };
-    let by_class = counts(
-        &store.pool,
-        "SELECT d.class, count(*) FROM defects d WHERE d.site_id = ?1
-           AND d.merged_into IS NULL AND d.status IN ('open', 'acknowledged', 'dispatched')
-           AND d.evidence_state <> 'transient' GROUP BY d.class",
-        site_id,
-    )
-    .await?;
-    let by_evidence = counts(
-        &store.pool,
-        "SELECT d.evidence_state, count(*) FROM defects d WHERE d.site_id = ?1
-           AND d.merged_into IS NULL GROUP BY d.evidence_state",
-        site_id,
-    )
-    .await?;
+    let counts = counts_of(r.get(1));
+    let power_w: f64 = r.get(6);
     let inverters = inverter_rollups(
-        &inverter_names(r.get(10)),
+        &inverter_names(r.get(5)),
         inverter_rows(store, site_id).await?,
-        r.get(11),
+        power_w,
     );
     Ok(Some(ScadaSummary {
         open_by_inverter: open_by_inverter(&inverters),
         inverters,
-        open_seen_only_in_invalid_flights: r.get(9),
+        open_seen_only_in_invalid_flights: counts.open_invalid(),
         site_id: site_id.to_string(),
         last_seq: r.get(0),
-        open_alarms: r.get(1),
-        open_none: r.get(2),
-        open_thermal: r.get(3),
-        open_safety: r.get(4),
-        open_by_class: by_class.into_iter().collect(),
-        highest_temp_c: r.get(5),
-        highest_delta_t_k: r.get(6),
-        affected_kw: round_to(r.get(7), 3),
-        by_evidence: evidence_counts(by_evidence.into_iter()),
-        last_update: r.get::<Option<i64>, _>(8).map(time),
+        open_alarms: counts.open_total(),
+        open_none: counts.open_of_coa(1),
+        open_thermal: counts.open_of_coa(2),
+        open_safety: counts.open_of_coa(3),
+        open_by_class: counts.open_by_class(),
+        highest_temp_c: r.get(2),
+        highest_delta_t_k: r.get(3),
+        affected_kw: round_to(counts.open_loss() * power_w / 1000.0, 3),
+        by_evidence: counts.by_evidence(),
+        last_update: r.get::<Option<i64>, _>(4).map(time),
         heartbeat: Utc::now().timestamp(),
     }))
+}
+
+/// A site's defect counts (`defect_counts`) as one JSON text, for a query over `sites s`
+/// ([`counts_of`]).
+const COUNTS: &str = "(SELECT json_group_array(json_array(c.class, c.coa, c.status,
+        c.evidence_state, c.invalid, c.n, c.loss))
+    FROM defect_counts c WHERE c.site_id = s.site_id)";
+
+/// [`COUNTS`]' text as counts.
+fn counts_of(text: &str) -> DefectCounts {
+    DefectCounts::from_json(&serde_json::from_str(text).unwrap_or(Value::Null))
 }
 
 pub(super) async fn site_version(
