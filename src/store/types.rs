@@ -1649,14 +1649,15 @@ pub struct OpenDefectCount {
     pub count: i64,
 }
 
-/// The SQL of [`OpenDefectCount`]s, the same in both backends (the partial index
-/// `defects_by_evidence` serves it).
+/// The SQL of [`OpenDefectCount`]s, the same in both backends: from the defect counts kept
+/// with the defects ([`DefectCounts`]), not a scan of every defect of every site per scrape.
 pub(crate) const OPEN_DEFECT_COUNTS_SQL: &str =
-    "SELECT d.site_id, d.coa, d.evidence_state, count(*) AS n
-     FROM defects d
-     WHERE d.merged_into IS NULL AND d.status IN ('open', 'acknowledged', 'dispatched')
-     GROUP BY d.site_id, d.coa, d.evidence_state
-     ORDER BY d.site_id, d.coa, d.evidence_state";
+    "SELECT c.site_id, c.coa, c.evidence_state, CAST(sum(c.n) AS BIGINT) AS n
+     FROM defect_counts c
+     WHERE c.status IN ('open', 'acknowledged', 'dispatched')
+     GROUP BY c.site_id, c.coa, c.evidence_state
+     HAVING sum(c.n) <> 0
+     ORDER BY c.site_id, c.coa, c.evidence_state";
 
 #[cfg(test)]
 mod tests {
