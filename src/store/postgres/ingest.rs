@@ -193,13 +193,18 @@ pub async fn observations_near(
         let radius: Vec<f64> = probes.iter().map(|p| p.radius_m).collect();
         // Driven from the probes, one GiST index scan each (a semi-join from the site's
         // observations would scan all of them); the site is written so that no btree
-        // serves it either.
+        // serves it either. Each probe is its own subquery (LATERAL, fenced by OFFSET 0),
+        // as in `coverage_in_boxes`: a join could be planned as a scan of every row when
+        // the statistics lag a fast-growing table.
         sqlx::query(
-            "SELECT DISTINCT ON (o.obs_seq) o.obs_seq, ST_Y(o.centroid::geometry), ST_X(o.centroid::geometry)
+            "SELECT DISTINCT ON (o.obs_seq) o.obs_seq, o.lat, o.lon
              FROM UNNEST($2::float8[], $3::float8[], $4::float8[]) AS p(lat, lon, r)
-             JOIN observations o
-               ON ST_DWithin(o.centroid, ST_SetSRID(ST_MakePoint(p.lon, p.lat), 4326)::geography, p.r, false)
-             WHERE coalesce(o.site_id, '') = $1 AND o.obs_seq + 0 < $5
+             CROSS JOIN LATERAL (
+                 SELECT o.obs_seq, ST_Y(o.centroid::geometry) AS lat, ST_X(o.centroid::geometry) AS lon
+                 FROM observations o
+                 WHERE ST_DWithin(o.centroid, ST_SetSRID(ST_MakePoint(p.lon, p.lat), 4326)::geography, p.r, false)
+                   AND coalesce(o.site_id, '') = $1 AND o.obs_seq + 0 < $5
+                 OFFSET 0) o
              ORDER BY o.obs_seq",
         )
         .bind(site_id)
@@ -1133,14 +1138,19 @@ impl SiteTx for PgTx {
         let col = |k: usize| boxes.iter().map(|b| b[k]).collect::<Vec<f64>>();
         // The box expression is the one report_coverage_box indexes (0011).
         // Driven from the boxes, one index scan each; the site is written so that the
-        // primary key cannot serve it (see `observations_near`).
+        // primary key cannot serve it (see `observations_near`). Each box is its own
+        // subquery (LATERAL, fenced by OFFSET 0 so it is not flattened into a join): with
+        // the table's statistics behind a fast-growing site, the planner once joined the
+        // boxes to a sequential scan of every coverage row (250–340 ms a read in the soak).
         let rows = sqlx::query(
             "SELECT DISTINCT ON (c.consolidation_seq, c.idx) c.consolidation_seq, c.idx, c.flight_key, c.ring
              FROM UNNEST($2::float8[], $3::float8[], $4::float8[], $5::float8[]) AS b(lat0, lon0, lat1, lon1)
-             JOIN report_coverage c
-               ON box(point(c.min_lon, c.min_lat), point(c.max_lon, c.max_lat))
-                  && box(point(b.lon0, b.lat0), point(b.lon1, b.lat1))
-             WHERE coalesce(c.site_id, '') = $1
+             CROSS JOIN LATERAL (
+                 SELECT c.consolidation_seq, c.idx, c.flight_key, c.ring FROM report_coverage c
+                 WHERE box(point(c.min_lon, c.min_lat), point(c.max_lon, c.max_lat))
+                       && box(point(b.lon0, b.lat0), point(b.lon1, b.lat1))
+                   AND coalesce(c.site_id, '') = $1
+                 OFFSET 0) c
              ORDER BY c.consolidation_seq, c.idx",
         )
         .bind(site_id)
