@@ -158,7 +158,7 @@ fn network_rows(weights: &Path, frames: &[pvfleet_detector::dataset::Sample]) {
             &s.temps,
             &rgb,
             size,
-            &palettes,
+            &palettes.map(Palette::lut),
             &clahe,
             (&mut pal, &mut rgb_chw),
         );

@@ -65,6 +65,10 @@ pub struct DatasetConfig {
     pub shadow_p: f64,
     /// The palettes the camera renders with (one per sample, chosen by the seed).
     pub palettes: Vec<Palette>,
+    /// The UAV's heading is drawn within ± this, degrees, off the rows: 8 by default (a
+    /// survey flown along the rows); 180 renders the plant in any direction (rotation
+    /// augmentation: the views a gimbal re-aimed in yaw shows).
+    pub max_yaw_deg: f64,
 }
 
 impl Default for DatasetConfig {
@@ -78,6 +82,7 @@ impl Default for DatasetConfig {
             glare_p: 0.35,
             shadow_p: 0.25,
             palettes: Palette::TRAINING.to_vec(),
+            max_yaw_deg: 8.0,
         }
     }
 }
@@ -413,7 +418,7 @@ fn render_view(cfg: &DatasetConfig, index: u64, reshot: Option<Reshot>) -> Sampl
     let mut pose = Pose::nadir(pvfleet_core::geodesy::LatLon::new(0.0, 0.0), 0.0, altitude);
     pose.roll_deg = rng.range((-3.0, 3.0));
     pose.pitch_deg = rng.range((-3.0, 3.0));
-    pose.yaw_deg = rng.range((-8.0, 8.0));
+    pose.yaw_deg = rng.range((-cfg.max_yaw_deg, cfg.max_yaw_deg));
     // The H20T thermal's field of view at the model's size; the wide camera beside it.
     let thermal = Intrinsics::ideal(cfg.width, cfg.height, 13.5, 12.0 * 640.0 / cfg.width as f64);
     let rgb_size = (cfg.width * 3 / 2, cfg.height * 3 / 2);

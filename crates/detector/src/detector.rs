@@ -74,6 +74,8 @@ pub struct FusionDetector {
     net: FusionInference,
     variant: Variant,
     palettes: Vec<Palette>,
+    /// Whether the normalised map goes in after the renderings.
+    normalised: bool,
     /// Peaks below this confidence are not reported.
     pub min_conf: f32,
     /// Input pixels per model pixel (1: the frame as shot).
@@ -84,8 +86,20 @@ pub struct FusionDetector {
 impl FusionDetector {
     /// The weights at `path` (SafeTensors, as `pvdetect train` writes them), run as
     /// `variant` (the variant they were trained as).
+    ///
+    /// A model trained with the normalised map as an input (its `progress.json` beside the
+    /// weights says `normalised_input`) gets it here too.
     pub fn load(path: &Path, variant: Variant) -> Result<FusionDetector, ModelError> {
-        Ok(FusionDetector::new(&load(path, &Device::flex())?, variant))
+        let det = FusionDetector::new(&load(path, &Device::flex())?, variant);
+        Ok(det.with_normalised_input(trained_with_normalised_input(path)))
+    }
+
+    /// Adds the normalised single-channel map after the renderings, as a model trained
+    /// with `normalised_input` takes it. The map as an input is the white-hot rendering
+    /// exactly (level `i` as grey `i`; `palette::tests`), so it runs as one more palette.
+    pub fn with_normalised_input(mut self, on: bool) -> Self {
+        self.normalised = on;
+        self
     }
 
     /// A detector over a network already in memory (its weights copied into the
@@ -95,6 +109,7 @@ impl FusionDetector {
             net: FusionInference::of(net),
             variant,
             palettes: Palette::TRAINING.to_vec(),
+            normalised: false,
             min_conf: 0.3,
             downscale: 1,
             clahe: Clahe::default(),
@@ -120,6 +135,18 @@ impl FusionDetector {
         let gsd = altitude_m / width as f64;
         ((train_gsd / gsd).round() as usize).max(1)
     }
+}
+
+/// Whether the weights at `path` were trained with the normalised map as an input: the
+/// training run's `progress.json` beside them says so (weights without one, as copied
+/// alone, were not).
+fn trained_with_normalised_input(path: &Path) -> bool {
+    let progress = path.with_file_name("progress.json");
+    std::fs::read_to_string(progress)
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v["config"]["normalised_input"].as_bool())
+        .unwrap_or(false)
 }
 
 /// Area-average downscale by `d` of a `w × h` grid of `ch` channels, to `(w/d) × (h/d)`
@@ -181,9 +208,15 @@ impl Detector for FusionDetector {
             (temps.into(), rgb.into(), pw, ph)
         };
         let (gray, rgb) = normalised_input(&temps, &rgb, (pw, ph), &self.clahe);
+        let inputs: Cow<[Palette]> = if self.normalised {
+            let mut v = self.palettes.clone();
+            v.push(Palette::WhiteHot);
+            v.into()
+        } else {
+            self.palettes.as_slice().into()
+        };
         let InferenceOutput { heat, sides } =
-            self.net
-                .run(&gray, &self.palettes, &rgb, (pw, ph), self.variant);
+            self.net.run(&gray, &inputs, &rgb, (pw, ph), self.variant);
         let found = decode(&heat, &sides, pw / STRIDE, ph / STRIDE, self.min_conf);
         found
             .into_iter()
@@ -271,6 +304,24 @@ mod tests {
         assert_eq!(out[9], 18.5);
         assert_eq!(out[15], 18.5);
         assert_eq!(out[7 * pw], out[5 * pw], "padded rows repeat the last one");
+    }
+
+    #[test]
+    fn a_model_trained_with_the_normalised_map_is_known_by_its_progress_file() {
+        let dir = std::env::temp_dir().join(format!("pvfleet-normalised-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let weights = dir.join("model.safetensors");
+        // Weights alone (copied without their run), or from a run before the option.
+        assert!(!trained_with_normalised_input(&weights));
+        std::fs::write(dir.join("progress.json"), r#"{"config": {"steps": 3}}"#).unwrap();
+        assert!(!trained_with_normalised_input(&weights));
+        std::fs::write(
+            dir.join("progress.json"),
+            r#"{"config": {"steps": 3, "normalised_input": true}}"#,
+        )
+        .unwrap();
+        assert!(trained_with_normalised_input(&weights));
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

@@ -6,9 +6,9 @@
 //! and the re-acquisition rule's effect ([`reacquire`]).
 
 use crate::dataset::{indices, sample, DatasetConfig, GtBox, Sample, Split, CLASSES};
-use crate::fusion::{Batch, FusionNet, Variant, STRIDE};
+use crate::fusion::{input_tables, Batch, FusionNet, Variant, STRIDE};
 use crate::model::{decode, Detected};
-use crate::palette::Palette;
+use crate::palette::ColourTable;
 use burn::prelude::*;
 
 fn iou(a: (f32, f32, f32, f32), b: (f32, f32, f32, f32)) -> f32 {
@@ -117,12 +117,12 @@ pub fn model_detections(
     net: &FusionNet,
     variant: Variant,
     s: &Sample,
-    palettes: &[Palette],
+    tables: &[ColourTable],
     dev: &Device,
 ) -> (Vec<Detected>, f64) {
     let (w, h) = (s.camera.width as usize, s.camera.height as usize);
     let (gw, gh) = (w / STRIDE, h / STRIDE);
-    let b = Batch::new(std::slice::from_ref(s), palettes, w, h, dev);
+    let b = Batch::with_tables(std::slice::from_ref(s), &[tables.to_vec()], w, h, dev);
     let t = std::time::Instant::now();
     let out = net.forward(b.palettes, b.rgb, variant);
     let heat: Vec<f32> = out.heat.into_data().try_to_vec::<f32>().expect("f32");
@@ -173,6 +173,10 @@ pub struct ReacquireRule {
     pub tau_confirm: f64,
     /// How near the re-shot's centre it must be, px.
     pub radius_px: f64,
+    /// Whether the re-shot view is turned back about the principal point before the
+    /// detector sees it (for a model trained along the rows; one trained in every
+    /// direction, rotation augmentation, sees it as shot).
+    pub turn_back: bool,
 }
 
 impl Default for ReacquireRule {
@@ -186,6 +190,7 @@ impl Default for ReacquireRule {
             // it sees the class near its centre at all; 0.1 and 0.3 scored lower.
             tau_confirm: 0.05,
             radius_px: 12.0,
+            turn_back: true,
         }
     }
 }
@@ -252,9 +257,15 @@ pub fn reacquire(
         );
         let (cx, cy) = (s.camera.cx, s.camera.cy);
         // Near nadir a yaw–pitch gimbal turns far in yaw to tilt sideways, so the re-shot
-        // view is turned by up to 90°: it is turned back about the principal point (the
-        // turn is known from the gimbal angles) before the detector sees it.
-        let again = detect(&upright(shot, s));
+        // view is turned by up to 90°: for a model trained along the rows it is turned
+        // back about the principal point (the turn is known from the gimbal angles) before
+        // the detector sees it; a model trained in every direction sees it as shot.
+        let view = if rule.turn_back {
+            upright(shot, s)
+        } else {
+            shot
+        };
+        let again = detect(&view);
         let nearest = again.iter().filter(|x| x.class == d.class).min_by(|a, b| {
             let dist = |x: &Detected| {
                 let (u, v) = centre(x);
@@ -325,17 +336,19 @@ fn upright(shot: Sample, frame: &Sample) -> Sample {
     Sample { temps, rgb, ..shot }
 }
 
-/// Scores weights on the first `frames` test-split frames of `data`.
+/// Scores weights on the first `frames` test-split frames of `data`, their inputs rendered
+/// in its palettes (with the normalised map after them for a model trained with it).
 pub fn evaluate(
     net: &FusionNet,
     data: &DatasetConfig,
-    variant: Variant,
+    (variant, normalised): (Variant, bool),
     frames: usize,
     conf_threshold: f32,
 ) -> Scores {
     let dev = Device::flex();
+    let tables = input_tables(&data.palettes, normalised);
     score(data, Split::Test, frames, conf_threshold, |_, s| {
-        model_detections(net, variant, s, &data.palettes, &dev)
+        model_detections(net, variant, s, &tables, &dev)
     })
 }
 

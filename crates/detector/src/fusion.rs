@@ -12,7 +12,7 @@
 
 use crate::clahe::Clahe;
 use crate::dataset::{Sample, CLASSES};
-use crate::palette::{normalise, render, Palette, Span};
+use crate::palette::{grey_table, normalise, render, render_table, ColourTable, Palette, Span};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::PaddingConfig2d;
 use burn::prelude::*;
@@ -251,19 +251,19 @@ pub fn renderings_of(gray: &[u8], palettes: &[Palette]) -> Vec<Vec<u8>> {
     palettes.iter().map(|p| render(gray, *p)).collect()
 }
 
-/// Appends one frame's network inputs (its renderings in `palettes`, its RGB; as
+/// Appends one frame's network inputs (its renderings through `tables`, its RGB; as
 /// [`normalised_input`]), each `[3, H, W]` in [0, 1].
 pub fn push_inputs(
     temps: &[f32],
     rgb: &[u8],
     (width, height): (usize, usize),
-    palettes: &[Palette],
+    tables: &[ColourTable],
     clahe: &Clahe,
     (palette_out, rgb_out): (&mut Vec<f32>, &mut Vec<f32>),
 ) {
     let (gray, rgb) = normalised_input(temps, rgb, (width, height), clahe);
-    for r in &renderings_of(&gray, palettes) {
-        push_chw(r, width, height, palette_out);
+    for t in tables {
+        push_chw(&render_table(&gray, t), width, height, palette_out);
     }
     push_chw(&rgb, width, height, rgb_out);
 }
@@ -273,6 +273,18 @@ pub fn push_inputs(
 pub fn cycled(palettes: &[Palette]) -> Vec<Palette> {
     assert!(!palettes.is_empty(), "at least one palette");
     (0..M).map(|m| palettes[m % palettes.len()]).collect()
+}
+
+/// The colour tables of a frame's thermal inputs: the M renderings in `palettes` cycled,
+/// and, for a model trained with it (`normalised`), the normalised single-channel map
+/// itself after them ([`grey_table`]): M + 1 inputs, whose embeddings the thermal stream
+/// averages alike.
+pub fn input_tables(palettes: &[Palette], normalised: bool) -> Vec<ColourTable> {
+    let mut t: Vec<ColourTable> = cycled(palettes).iter().map(|p| p.lut()).collect();
+    if normalised {
+        t.push(grey_table());
+    }
+    t
 }
 
 impl Batch {
@@ -286,11 +298,30 @@ impl Batch {
         height: usize,
         dev: &Device,
     ) -> Batch {
-        let cycled = cycled(palettes);
+        let tables = vec![input_tables(palettes, false); samples.len()];
+        Batch::with_tables(samples, &tables, width, height, dev)
+    }
+
+    /// As [`Batch::new`], each frame rendered through its own colour tables (`tables[n]`
+    /// for `samples[n]`, the same number for every frame): training with palettes drawn
+    /// per frame, and models with the normalised map as an input.
+    pub fn with_tables(
+        samples: &[Sample],
+        tables: &[Vec<ColourTable>],
+        width: usize,
+        height: usize,
+        dev: &Device,
+    ) -> Batch {
+        assert_eq!(tables.len(), samples.len(), "one list of tables a frame");
+        let m = tables.first().map_or(M, Vec::len);
+        assert!(
+            m > 0 && tables.iter().all(|t| t.len() == m),
+            "every frame has the same number of renderings"
+        );
         let (gw, gh) = (width / STRIDE, height / STRIDE);
         let k = CLASSES.len();
         let b = samples.len();
-        let mut palette_data = Vec::with_capacity(b * M * 3 * width * height);
+        let mut palette_data = Vec::with_capacity(b * m * 3 * width * height);
         let mut rgb = Vec::with_capacity(b * 3 * width * height);
         let mut heat = vec![0f32; b * k * gw * gh];
         let mut boxes = vec![0f32; b * 4 * gw * gh];
@@ -301,7 +332,7 @@ impl Batch {
                 &s.temps,
                 &s.rgb,
                 (width, height),
-                &cycled,
+                &tables[n],
                 &clahe,
                 (&mut palette_data, &mut rgb),
             );
@@ -343,7 +374,7 @@ impl Batch {
         let t =
             |v: Vec<f32>, shape: [usize; 4]| Tensor::<4>::from_data(TensorData::new(v, shape), dev);
         Batch {
-            palettes: t(palette_data, [b * M, 3, height, width]),
+            palettes: t(palette_data, [b * m, 3, height, width]),
             rgb: t(rgb, [b, 3, height, width]),
             heat: t(heat, [b, k, gh, gw]),
             boxes: t(boxes, [b, 4, gh, gw]),

@@ -167,12 +167,70 @@ pub fn normalise(temps: &[f32], span: Span) -> (Vec<u8>, (f32, f32)) {
 
 /// A rendering: interleaved RGB bytes, row-major.
 pub fn render(gray: &[u8], palette: Palette) -> Vec<u8> {
-    let lut = palette.lut();
+    render_table(gray, &palette.lut())
+}
+
+/// A colour table: the colour of each of the normalised map's 256 levels (a palette's
+/// [`Palette::lut`], or one drawn for training).
+pub type ColourTable = [[u8; 3]; 256];
+
+/// The map rendered through `table`: interleaved RGB bytes, row-major.
+pub fn render_table(gray: &[u8], table: &ColourTable) -> Vec<u8> {
     let mut out = vec![0u8; gray.len() * 3];
     for (o, &g) in out.chunks_exact_mut(3).zip(gray) {
-        o.copy_from_slice(&lut[g as usize]);
+        o.copy_from_slice(&table[g as usize]);
     }
     out
+}
+
+/// The normalised single-channel map itself as an input: level `i` as grey `i` in each of
+/// the three channels (the paper keeps it beside the renderings; no palette changes it).
+pub fn grey_table() -> ColourTable {
+    std::array::from_fn(|i| [i as u8; 3])
+}
+
+/// `table` read backwards: cold shown as hot was (an inverted palette, as black-hot is
+/// white-hot inverted).
+pub fn inverted(table: &ColourTable) -> ColourTable {
+    std::array::from_fn(|i| table[255 - i])
+}
+
+/// A random colour ramp: 2 to 6 stops at sorted random levels, the ends included, each a
+/// random colour at least 80 (RGB distance) from the stop before it, linear between them.
+/// Its luminance need not rise with temperature (as rainbow's does not), so a model trained
+/// on many such ramps cannot rely on "bright is hot".
+pub fn random_table(rng: &mut pvfleet_core::rng::Rng) -> ColourTable {
+    let n = 2 + rng.below(5);
+    let mut at: Vec<f64> = (0..n - 2).map(|_| rng.unit()).collect();
+    at.push(0.0);
+    at.push(1.0);
+    at.sort_by(f64::total_cmp);
+    let mut colours: Vec<[f64; 3]> = Vec::with_capacity(n);
+    while colours.len() < n {
+        let c = [
+            rng.range((0.0, 255.0)),
+            rng.range((0.0, 255.0)),
+            rng.range((0.0, 255.0)),
+        ];
+        let far = colours.last().is_none_or(|p: &[f64; 3]| {
+            (0..3).map(|k| (p[k] - c[k]).powi(2)).sum::<f64>().sqrt() >= 80.0
+        });
+        if far {
+            colours.push(c);
+        }
+    }
+    std::array::from_fn(|i| {
+        let x = i as f64 / 255.0;
+        let k = at.windows(2).position(|w| x <= w[1]).unwrap_or(n - 2);
+        let t = if at[k + 1] > at[k] {
+            ((x - at[k]) / (at[k + 1] - at[k])).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        std::array::from_fn(|ch| {
+            (colours[k][ch] + t * (colours[k + 1][ch] - colours[k][ch])).round() as u8
+        })
+    })
 }
 
 /// The inputs the fusion model consumes for one frame: the normalised map and its
@@ -521,5 +579,49 @@ mod tests {
             ),
             (0.0, 1.0)
         );
+    }
+
+    #[test]
+    fn the_normalised_map_as_an_input_is_the_white_hot_table_and_inversion_undoes_itself() {
+        // The onboard detector feeds the normalised map as the white-hot rendering: the
+        // two must be the same bytes.
+        assert_eq!(grey_table(), Palette::WhiteHot.lut());
+        assert_eq!(inverted(&Palette::WhiteHot.lut()), Palette::BlackHot.lut());
+        for p in Palette::ALL {
+            assert_eq!(inverted(&inverted(&p.lut())), p.lut());
+        }
+        let gray: Vec<u8> = (0..=255).collect();
+        assert_eq!(
+            render_table(&gray, &grey_table()),
+            render(&gray, Palette::WhiteHot)
+        );
+    }
+
+    #[test]
+    fn random_ramps_are_fixed_by_their_seed_varied_and_never_flat() {
+        let draw = |seed: u64| random_table(&mut pvfleet_core::rng::Rng(seed));
+        assert_eq!(draw(5), draw(5));
+        let tables: Vec<ColourTable> = (0..200).map(draw).collect();
+        let mut distinct = tables.clone();
+        distinct.sort();
+        distinct.dedup();
+        assert_eq!(distinct.len(), tables.len(), "200 seeds, 200 ramps");
+        let dist = |a: [u8; 3], b: [u8; 3]| {
+            (0..3)
+                .map(|k| (a[k] as f64 - b[k] as f64).powi(2))
+                .sum::<f64>()
+                .sqrt()
+        };
+        let mut falling = 0;
+        for t in &tables {
+            // The stop after the first is at least 80 away and lies on the table, so the
+            // ramp moves at least that far from its cold end (within rounding).
+            let reach = t.iter().map(|c| dist(*c, t[0])).fold(0.0, f64::max);
+            assert!(reach >= 79.0, "a ramp that barely changes: {reach}");
+            let luma = |c: [u8; 3]| 0.299 * c[0] as f64 + 0.587 * c[1] as f64 + 0.114 * c[2] as f64;
+            falling += usize::from(luma(t[255]) < luma(t[0]));
+        }
+        // Luminance falls towards hot in a good share of them: "bright is hot" cannot hold.
+        assert!((40..=160).contains(&falling), "{falling} of 200 fall");
     }
 }

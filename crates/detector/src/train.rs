@@ -6,12 +6,13 @@
 //! of its progress, and resumes from them.
 
 use crate::dataset::{indices, sample, DatasetConfig, Sample, Split};
-use crate::fusion::{loss, Batch, FusionNet, LossWeights, Variant, STRIDE};
+use crate::fusion::{input_tables, loss, Batch, FusionNet, LossWeights, Variant, M, STRIDE};
 use crate::model::{load, weights_path, ModelError};
-use crate::palette::Palette;
+use crate::palette::{grey_table, inverted, random_table, ColourTable, Palette};
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::prelude::*;
 use burn::store::{ModuleSnapshot, SafetensorsStore};
+use pvfleet_core::rng::Rng;
 use std::path::{Path, PathBuf};
 
 /// What `pvdetect train` reads (TOML).
@@ -21,6 +22,11 @@ pub struct TrainConfig {
     /// Dataset and initialisation seed.
     #[serde(default = "defaults::seed")]
     pub seed: u64,
+    /// The network's initialisation and the palette draws, when they should differ from
+    /// `seed` (which also fixes the dataset: runs of several `init_seed`s on one `seed`
+    /// are scored on the same test frames, for the spread between runs).
+    #[serde(default)]
+    pub init_seed: Option<u64>,
     /// Optimiser steps.
     pub steps: usize,
     /// Frames per step.
@@ -54,6 +60,20 @@ pub struct TrainConfig {
     /// Save every this many steps.
     #[serde(default = "defaults::checkpoint_every")]
     pub checkpoint_every: usize,
+    /// The paper's normalised single-channel map as one more thermal input beside the M
+    /// renderings (in training, scoring and inference alike; [`input_tables`]).
+    #[serde(default)]
+    pub normalised_input: bool,
+    /// Each of a training frame's M renderings drawn afresh (per step, frame and slot) from
+    /// a wide pool instead of `palettes` cycled: one of `palettes`, one of them inverted, or
+    /// a random colour ramp ([`random_table`]), a third each. Scoring still renders in
+    /// `palettes` (or `pvdetect eval --palettes`).
+    #[serde(default)]
+    pub wide_palettes: bool,
+    /// Headings drawn within ± this, degrees (default 8: along the rows; 180: rotation
+    /// augmentation, any direction).
+    #[serde(default = "defaults::max_yaw_deg")]
+    pub max_yaw_deg: f64,
 }
 
 mod defaults {
@@ -86,6 +106,9 @@ mod defaults {
     }
     pub fn checkpoint_every() -> usize {
         200
+    }
+    pub fn max_yaw_deg() -> f64 {
+        8.0
     }
 }
 
@@ -136,13 +159,48 @@ impl TrainConfig {
                 })
                 .collect::<Result<_, _>>()?
         };
+        if !(0.0..=180.0).contains(&self.max_yaw_deg) {
+            return Err(TrainError::Config(format!(
+                "max_yaw_deg must be within 0 to 180: {}",
+                self.max_yaw_deg
+            )));
+        }
         Ok(DatasetConfig {
             seed: self.seed,
             width: self.width,
             height: self.height,
             palettes,
+            max_yaw_deg: self.max_yaw_deg,
             ..Default::default()
         })
+    }
+
+    /// The colour tables of training frame `j` of step `step`: the M renderings (drawn from
+    /// the wide pool when `wide_palettes`, else `palettes` cycled), then the normalised map
+    /// when `normalised_input`.
+    pub fn training_tables(&self, palettes: &[Palette], step: usize, j: usize) -> Vec<ColourTable> {
+        if !self.wide_palettes {
+            return input_tables(palettes, self.normalised_input);
+        }
+        let mut t: Vec<ColourTable> = (0..M)
+            .map(|slot| {
+                // Its own stream per (seed, step, frame, slot), so a resumed run draws the
+                // same tables as an uninterrupted one.
+                let mut rng = Rng(self.init_seed.unwrap_or(self.seed)
+                    ^ ((step * self.batch + j) as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+                    ^ ((slot as u64 + 1) << 58));
+                rng.next_u64();
+                match rng.below(3) {
+                    0 => palettes[rng.below(palettes.len())].lut(),
+                    1 => inverted(&palettes[rng.below(palettes.len())].lut()),
+                    _ => random_table(&mut rng),
+                }
+            })
+            .collect();
+        if self.normalised_input {
+            t.push(grey_table());
+        }
+        t
     }
 
     /// Parses a TOML configuration.
@@ -283,7 +341,7 @@ pub fn train(
     let variant = cfg.variant()?;
     let data = cfg.dataset()?;
     let dev = Device::flex().autodiff();
-    dev.seed(cfg.seed);
+    dev.seed(cfg.init_seed.unwrap_or(cfg.seed));
     let mut log = TrainLog {
         config: cfg.clone(),
         steps_done: 0,
@@ -334,9 +392,12 @@ pub fn train(
             all.extend(mine);
             all
         });
-        let b = Batch::new(
+        let tables: Vec<Vec<ColourTable>> = (0..samples.len())
+            .map(|j| cfg.training_tables(&data.palettes, step, j))
+            .collect();
+        let b = Batch::with_tables(
             &samples,
-            &data.palettes,
+            &tables,
             cfg.width as usize,
             cfg.height as usize,
             &dev,
@@ -403,7 +464,13 @@ mod tests {
         };
         assert!(train(&other, &dir, |_, _, _| {}).is_err());
         let net = load(&weights_path(&dir), &Device::flex()).unwrap();
-        let s = evaluate(&net, &cfg.dataset().unwrap(), Variant::Fusion, 6, 0.3);
+        let s = evaluate(
+            &net,
+            &cfg.dataset().unwrap(),
+            (Variant::Fusion, false),
+            6,
+            0.3,
+        );
         assert_eq!(s.frames, 6);
         assert!((0.0..=1.0).contains(&s.map50) && s.fps > 0.0);
         assert!(!s.pr_curve.is_empty() && s.pr_curve.len() <= s.truths + 1);
@@ -420,15 +487,31 @@ mod tests {
 
     #[test]
     fn a_resumed_run_ends_where_an_uninterrupted_one_does() {
-        let cfg = TrainConfig::from_toml(
-            "steps = 6\nbatch = 2\nwidth = 64\nheight = 48\nframes = 12\ncheckpoint_every = 3\n",
-        )
-        .unwrap();
+        let base =
+            "steps = 6\nbatch = 2\nwidth = 64\nheight = 48\nframes = 12\ncheckpoint_every = 3\n";
+        // As shipped, and with palettes drawn per frame, the normalised map as an input
+        // and headings in every direction (the draws must resume exactly too).
+        for (k, extra) in [
+            "",
+            "wide_palettes = true\nnormalised_input = true\nmax_yaw_deg = 180\n",
+        ]
+        .iter()
+        .enumerate()
+        {
+            resumes_exactly(
+                &TrainConfig::from_toml(&format!("{base}{extra}")).unwrap(),
+                k,
+            );
+        }
+    }
+
+    fn resumes_exactly(cfg: &TrainConfig, k: usize) {
+        let cfg = cfg.clone();
         let _one_at_a_time = crate::TRAINING_LOCK
             .lock()
             .unwrap_or_else(|e| e.into_inner());
-        let whole = tempfile_dir("resume").join("whole");
-        let cut = tempfile_dir("resume").join("cut");
+        let whole = tempfile_dir(&format!("resume{k}")).join("whole");
+        let cut = tempfile_dir(&format!("resume{k}")).join("cut");
         train(&cfg, &whole, |_, _, _| {}).unwrap();
         // Killed after the checkpoint at step 3 (the progress bar's callback panics).
         let killed = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
@@ -443,7 +526,8 @@ mod tests {
         let weights = |dir: &Path| -> Vec<f32> {
             let dev = Device::flex();
             let net = load(&weights_path(dir), &dev).unwrap();
-            let b = Batch::new(std::slice::from_ref(&frame), &data.palettes, 64, 48, &dev);
+            let tables = [input_tables(&data.palettes, cfg.normalised_input)];
+            let b = Batch::with_tables(std::slice::from_ref(&frame), &tables, 64, 48, &dev);
             let out = net.forward(b.palettes, b.rgb, Variant::Fusion);
             out.heat.into_data().try_to_vec::<f32>().unwrap()
         };
@@ -457,6 +541,48 @@ mod tests {
         // With the optimiser's moments restarted the outputs differ by far more.
         assert!(worst < 1e-5, "largest difference {worst}");
         let _ = std::fs::remove_dir_all(whole.parent().unwrap());
+    }
+
+    #[test]
+    fn training_tables_are_drawn_per_frame_and_step_and_the_map_comes_last() {
+        let plain =
+            TrainConfig::from_toml("steps = 1\npalettes = [\"ironbow\", \"sepia\"]").unwrap();
+        let pal = plain.dataset().unwrap().palettes;
+        assert_eq!(plain.training_tables(&pal, 3, 1), input_tables(&pal, false));
+        let wide = TrainConfig {
+            wide_palettes: true,
+            normalised_input: true,
+            ..plain.clone()
+        };
+        let a = wide.training_tables(&pal, 3, 1);
+        assert_eq!(a.len(), M + 1);
+        assert_eq!(a[M], grey_table());
+        assert_eq!(
+            a,
+            wide.training_tables(&pal, 3, 1),
+            "fixed by seed, step and frame"
+        );
+        assert_ne!(a, wide.training_tables(&pal, 3, 0));
+        assert_ne!(a, wide.training_tables(&pal, 4, 1));
+        // Over many frames every kind of draw turns up, and never the held-out palettes.
+        let allowed: Vec<ColourTable> = pal
+            .iter()
+            .flat_map(|p| [p.lut(), inverted(&p.lut())])
+            .collect();
+        let (mut named, mut random) = (0, 0);
+        for step in 0..50 {
+            for t in &wide.training_tables(&pal, step, 0)[..M] {
+                assert_ne!(*t, Palette::Rainbow.lut());
+                assert_ne!(*t, Palette::WhiteHot.lut());
+                if allowed.contains(t) {
+                    named += 1;
+                } else {
+                    random += 1;
+                }
+            }
+        }
+        assert!(named > 80 && random > 40, "{named} named, {random} random");
+        assert!(TrainConfig::from_toml("steps = 1\nmax_yaw_deg = 200").is_err());
     }
 
     fn tempfile_dir(name: &str) -> PathBuf {

@@ -21,7 +21,13 @@ fn the_shipped_weights_detect_defects_on_the_test_split() {
     let cfg = TrainConfig::from_toml(&std::fs::read_to_string(models.join("fusion.toml")).unwrap())
         .unwrap();
     let net = load(&models.join("fusion/model.safetensors"), &Device::flex()).unwrap();
-    let s = evaluate(&net, &cfg.dataset().unwrap(), Variant::Fusion, 40, 0.3);
+    let s = evaluate(
+        &net,
+        &cfg.dataset().unwrap(),
+        (Variant::Fusion, false),
+        40,
+        0.3,
+    );
     assert_eq!(s.frames, 40);
     assert!(s.truths > 10, "{s:?}");
     assert!(

@@ -390,6 +390,11 @@ struct EvalArgs {
     /// Re-acquisition: a re-shot detection confirms at this confidence.
     #[arg(long, default_value_t = ReacquireRule::default().tau_confirm)]
     tau_confirm: f64,
+    /// Re-acquisition: hand the re-shot views to the detector as shot, not turned back
+    /// about the principal point first (the default for weights trained with
+    /// `max_yaw_deg` ≥ 90, rotation augmentation).
+    #[arg(long)]
+    as_shot: bool,
     /// Re-acquisition: detections below this confidence are uncertain (τ_ra).
     #[arg(long, default_value_t = ReacquireRule::default().tau_ra)]
     tau_ra: f64,
@@ -441,6 +446,7 @@ fn eval_cmd(a: &EvalArgs) -> Result<String, String> {
     use pvfleet_detector::eval::{
         delta_t_detections, model_detections, reacquire, score, ReacquireStats,
     };
+    use pvfleet_detector::fusion::input_tables;
     use pvfleet_detector::model::{load, Detected};
     use pvfleet_detector::train::TrainConfig;
     let text =
@@ -456,6 +462,7 @@ fn eval_cmd(a: &EvalArgs) -> Result<String, String> {
     let rule = ReacquireRule {
         tau_confirm: a.tau_confirm,
         tau_ra: a.tau_ra,
+        turn_back: !(a.as_shot || cfg.max_yaw_deg >= 90.0),
         ..ReacquireRule::default()
     };
     let split = match a.split.as_str() {
@@ -471,7 +478,8 @@ fn eval_cmd(a: &EvalArgs) -> Result<String, String> {
         "delta-t" => Box::new(delta_t_detections),
         "fusion" => {
             net = load(&a.weights, &dev).map_err(|e| e.to_string())?;
-            Box::new(|s: &Sample| model_detections(&net, variant, s, &data.palettes, &dev))
+            let tables = input_tables(&data.palettes, cfg.normalised_input);
+            Box::new(move |s: &Sample| model_detections(&net, variant, s, &tables, &dev))
         }
         d => return Err(format!("--detector {d:?}: use fusion or delta-t")),
     };
