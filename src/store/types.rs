@@ -1728,6 +1728,52 @@ pub struct DefectCountRow {
     pub loss: f64,
 }
 
+/// What a store reads beside a site's counts for its SCADA summary.
+#[derive(Debug, Clone, Copy)]
+pub struct SummaryReads {
+    /// The site's alarm journal sequence.
+    pub last_seq: i64,
+    /// The hottest open defect's peak, °C.
+    pub highest_temp_c: Option<f64>,
+    /// The largest open ΔT, K.
+    pub highest_delta_t_k: Option<f64>,
+    /// When the counts last changed.
+    pub last_update: Option<DateTime<Utc>>,
+    /// The store's clock, Unix seconds.
+    pub heartbeat: i64,
+}
+
+impl ScadaSummary {
+    /// The summary of `site_id` from its defect counts, its inverters' rollups, its module
+    /// power and what the store read beside them: one builder for both stores.
+    pub fn from_counts(
+        site_id: &str,
+        counts: &DefectCounts,
+        inverters: Vec<InverterRollup>,
+        power_w: f64,
+        reads: SummaryReads,
+    ) -> ScadaSummary {
+        ScadaSummary {
+            open_by_inverter: open_by_inverter(&inverters),
+            inverters,
+            open_seen_only_in_invalid_flights: counts.open_invalid(),
+            site_id: site_id.to_string(),
+            last_seq: reads.last_seq,
+            open_alarms: counts.open_total(),
+            open_none: counts.open_of_coa(1),
+            open_thermal: counts.open_of_coa(2),
+            open_safety: counts.open_of_coa(3),
+            open_by_class: counts.open_by_class(),
+            highest_temp_c: reads.highest_temp_c,
+            highest_delta_t_k: reads.highest_delta_t_k,
+            affected_kw: round_to(counts.open_loss() * power_w / 1000.0, 3),
+            by_evidence: counts.by_evidence(),
+            last_update: reads.last_update,
+            heartbeat: reads.heartbeat,
+        }
+    }
+}
+
 /// A site's defect figures from its counts: the SCADA summary and the site overview read
 /// these instead of scanning the site's defects (a poller asks every few seconds, and a
 /// site holds hundreds of thousands of defects). One reading for both stores.

@@ -406,24 +406,19 @@ pub(super) async fn scada_summary(
         inverter_rows(store, site_id).await?,
         power_w,
     );
-    Ok(Some(ScadaSummary {
-        open_by_inverter: open_by_inverter(&inverters),
+    Ok(Some(ScadaSummary::from_counts(
+        site_id,
+        &counts,
         inverters,
-        open_seen_only_in_invalid_flights: counts.open_invalid(),
-        site_id: site_id.to_string(),
-        last_seq: r.get(0),
-        open_alarms: counts.open_total(),
-        open_none: counts.open_of_coa(1),
-        open_thermal: counts.open_of_coa(2),
-        open_safety: counts.open_of_coa(3),
-        open_by_class: counts.open_by_class(),
-        highest_temp_c: r.get(2),
-        highest_delta_t_k: r.get(3),
-        affected_kw: round_to(counts.open_loss() * power_w / 1000.0, 3),
-        by_evidence: counts.by_evidence(),
-        last_update: r.get::<Option<i64>, _>(4).map(time),
-        heartbeat: Utc::now().timestamp(),
-    }))
+        power_w,
+        SummaryReads {
+            last_seq: r.get(0),
+            highest_temp_c: r.get(2),
+            highest_delta_t_k: r.get(3),
+            last_update: r.get::<Option<i64>, _>(4).map(time),
+            heartbeat: Utc::now().timestamp(),
+        },
+    )))
 }
 
 /// A site's defect counts (`defect_counts`) as one JSON text, for a query over `sites s`
