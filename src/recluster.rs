@@ -82,7 +82,7 @@ pub async fn recluster(
     // Replay every report in committed order.
     let rows = tx.observations_since(site_id, 0).await?;
     crate::fleet::replay(&mut clustering, &rows, &site);
-    let old: Vec<(i64, String)> = tx.observation_defects(site_id).await?;
+    let old = tx.observation_defects(site_id).await?;
     let new: Vec<String> = (0..old.len() as u32)
         .map(|o| clustering.defect_of(o).to_string())
         .collect();
@@ -90,8 +90,8 @@ pub async fn recluster(
     // Compare old and new membership.
     let mut old_members: HashMap<&str, Vec<usize>> = HashMap::new();
     let mut new_members: BTreeMap<&str, Vec<usize>> = BTreeMap::new();
-    for (k, ((_, o), n)) in old.iter().zip(&new).enumerate() {
-        old_members.entry(o.as_str()).or_default().push(k);
+    for (k, (o, n)) in old.iter().zip(&new).enumerate() {
+        old_members.entry(o.defect_id.as_str()).or_default().push(k);
         new_members.entry(n.as_str()).or_default().push(k);
     }
     let mut summary = ReclusterSummary {
@@ -134,9 +134,11 @@ pub async fn recluster(
     let moves: Vec<(i64, String)> = old
         .iter()
         .zip(&new)
-        .filter(|(o, n)| &o.1 != *n)
-        .map(|(o, n)| (o.0, n.clone()))
+        .filter(|(o, n)| &o.defect_id != *n)
+        .map(|(o, n)| (o.obs_seq, n.clone()))
         .collect();
+    tx.set_observation_hosts(site_id, &crate::fleet::host_changes(&clustering, &old))
+        .await?;
     tx.move_observations(site_id, &moves).await?;
     let ids: Vec<String> = new_members.keys().map(|s| s.to_string()).collect();
     let mut summaries = summarise_defects(tx, site_id, &ids).await?;

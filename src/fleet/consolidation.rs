@@ -207,12 +207,20 @@ impl SiteConsolidation {
         let t_read = t.elapsed();
         self.state.metrics.working_set_reads.inc_by(read as u64);
         let t = Instant::now();
+        let local_base = fleet.clustering.len() as u32;
         let outcome = fleet
             .clustering
             .insert_report(&batch, consolidation_seq as u64);
         for k in 0..batch.len() as i64 {
             fleet.obs_seq.push(base + k);
         }
+        // The host each absorbed sighting follows (hosts are earlier, indexed sightings).
+        let hosts: Vec<Option<i64>> = (0..batch.len() as u32)
+            .map(|k| {
+                let host = fleet.clustering.host_of(local_base + k)?;
+                Some(fleet.obs_seq[host as usize])
+            })
+            .collect();
         fleet.observations += batch.len() as i64;
         self.state
             .metrics
@@ -225,14 +233,16 @@ impl SiteConsolidation {
             .zip(&outcome.assignments)
             .zip(&modules)
             .zip(&sigmas)
+            .zip(&hosts)
             .enumerate()
-            .map(|(i, (((observation, a), m), sigma))| NewObservation {
+            .map(|(i, ((((observation, a), m), sigma), host))| NewObservation {
                 obs_seq: base + i as i64,
                 observation,
                 report_id: report_id.to_string(),
                 defect_id: a.defect_id.clone(),
                 module_idx: *m,
                 pos_sigma_m: *sigma,
+                host_seq: *host,
             })
             .collect();
         let t = Instant::now();
@@ -256,6 +266,8 @@ impl SiteConsolidation {
             .map(|mv| (fleet.obs_seq[mv.observation as usize], mv.into.clone()))
             .collect();
         tx.move_observations(site_id, &moves).await?;
+        // Absorbed sightings this working set never read follow their hosts in the store.
+        tx.move_hosted(site_id, &moves).await?;
         let t_observations = t.elapsed();
         // Update the summary of every defect whose membership changed: from its stored
         // accumulator plus what this report added (cost proportional to the report), or from

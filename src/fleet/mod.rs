@@ -292,6 +292,11 @@ impl FleetCache {
         let mut dropped = 0;
         let bytes = fleet.as_ref().map_or(0, SiteFleet::heap_estimate);
         if let Some(f) = fleet.as_ref() {
+            if f.clustering.len() % 50 < 10 {
+                tracing::debug!(target: "pvfleet::memparts", total = f.heap_bytes(), clustering = f.clustering.heap_bytes(), indexed = f.clustering.indexed(), held_obs = f.clustering.len(), coverage = f.coverage.heap_bytes(), coverage_n = f.coverage.len(), obs_seq = f.obs_seq.len() * 8, held = f.held.capacity() * 9, search = f.search.heap_bytes(), read_total = f.read_total, "memparts");
+            }
+        }
+        if let Some(f) = fleet.as_ref() {
             let mostly_live = f.clustering.len() > 2 * f.read_total;
             if bytes > self.budget_bytes && (mostly_live || bytes > 4 * self.budget_bytes) {
                 tracing::debug!(
@@ -336,6 +341,27 @@ impl FleetCache {
         }
         dropped
     }
+}
+
+/// The stored hosts that a full replay of the site (`clustering`, local index `k` the
+/// site's `stored[k]`) changes: `(obs_seq, host)` for each sighting whose absorption
+/// differs from what is recorded (new settings, or sightings stored before hosts were
+/// recorded). Written before the replay's moves, so that every absorbed sighting's row names
+/// the host whose defect it has.
+pub fn host_changes(
+    clustering: &FleetClustering,
+    stored: &[crate::store::StoredAssignment],
+) -> Vec<(i64, Option<i64>)> {
+    stored
+        .iter()
+        .enumerate()
+        .filter_map(|(k, row)| {
+            let host = clustering
+                .host_of(k as u32)
+                .map(|h| stored[h as usize].obs_seq);
+            (host != row.host_seq).then_some((row.obs_seq, host))
+        })
+        .collect()
 }
 
 /// Inserts stored observations report by report (rows in consolidation order, all of a

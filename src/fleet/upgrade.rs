@@ -73,7 +73,7 @@ pub async fn upgrade_site(store: &AnyStore, site_id: &str) -> Result<IdUpgrade, 
     let mut clustering = super::clustering_for(site_id, &site)?;
     let rows = tx.observations_since(site_id, 0).await?;
     replay(&mut clustering, &rows, &site);
-    let old: Vec<(i64, String)> = tx.observation_defects(site_id).await?;
+    let old = tx.observation_defects(site_id).await?;
     if old.len() != clustering.len() {
         return Err(StoreError::Busy(format!(
             "site {site_id}: {} sightings replayed but {} stored; retry",
@@ -89,7 +89,8 @@ pub async fn upgrade_site(store: &AnyStore, site_id: &str) -> Result<IdUpgrade, 
     // then sequence): the sighting its id was derived from.
     let mut spread: BTreeMap<&str, BTreeSet<&str>> = BTreeMap::new();
     let mut earliest: HashMap<&str, (chrono::DateTime<chrono::Utc>, usize)> = HashMap::new();
-    for (k, ((_, o), n)) in old.iter().zip(&new).enumerate() {
+    for (k, (o, n)) in old.iter().zip(&new).enumerate() {
+        let o = &o.defect_id;
         spread.entry(o).or_default().insert(n);
         let e = earliest.entry(o).or_insert((rows[k].captured, k));
         if (rows[k].captured, k) < *e {
@@ -124,9 +125,11 @@ pub async fn upgrade_site(store: &AnyStore, site_id: &str) -> Result<IdUpgrade, 
     let moves: Vec<(i64, String)> = old
         .iter()
         .zip(&new)
-        .filter(|((_, o), n)| target[o.as_str()] != n.as_str())
-        .map(|((seq, _), n)| (*seq, n.clone()))
+        .filter(|(o, n)| target[o.defect_id.as_str()] != n.as_str())
+        .map(|(o, n)| (o.obs_seq, n.clone()))
         .collect();
+    tx.set_observation_hosts(site_id, &super::host_changes(&clustering, &old))
+        .await?;
     tx.move_observations(site_id, &moves).await?;
     let live: BTreeSet<&str> = new.iter().map(String::as_str).collect();
     upgrade.after = live.len();

@@ -389,6 +389,13 @@ impl SiteTx for AnyTx {
     ) -> Result<(), StoreError> {
         each_tx!(self, t => t.move_observations(site_id, moves).await)
     }
+    async fn move_hosted(
+        &mut self,
+        site_id: &str,
+        moves: &[(i64, String)],
+    ) -> Result<(), StoreError> {
+        each_tx!(self, t => t.move_hosted(site_id, moves).await)
+    }
     async fn defect_members(
         &mut self,
         site_id: &str,
@@ -448,8 +455,15 @@ impl SiteTx for AnyTx {
     async fn observation_defects(
         &mut self,
         site_id: &str,
-    ) -> Result<Vec<(i64, String)>, StoreError> {
+    ) -> Result<Vec<StoredAssignment>, StoreError> {
         each_tx!(self, t => t.observation_defects(site_id).await)
+    }
+    async fn set_observation_hosts(
+        &mut self,
+        site_id: &str,
+        hosts: &[(i64, Option<i64>)],
+    ) -> Result<(), StoreError> {
+        each_tx!(self, t => t.set_observation_hosts(site_id, hosts).await)
     }
     async fn save_severity(
         &mut self,

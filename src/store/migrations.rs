@@ -42,6 +42,7 @@ pub const POSTGIS: &[File] = files!("migrations":
     "0018_webhook_disabled_event.sql",
     "0019_observation_tiles.sql",
     "0020_defect_counts.sql",
+    "0021_absorbed_hosts.sql",
 );
 
 /// `migrations-sqlite/`: the embedded SQLite store.
@@ -58,6 +59,7 @@ pub const SQLITE: &[File] = files!("migrations-sqlite":
     "0010_site_inverters.sql",
     "0011_webhook_disabled_event.sql",
     "0012_defect_counts.sql",
+    "0013_absorbed_hosts.sql",
 );
 
 /// The migrator of these files, as sqlx would read them from their folder.

@@ -290,7 +290,8 @@ pub trait SiteTx: Send {
         site_id: &str,
         from_obs_seq: i64,
     ) -> Result<Vec<ReplayRow>, StoreError>;
-    /// `(obs_seq, centroid)` of the site's observations before `before_obs_seq` within
+    /// `(obs_seq, centroid)` of the site's observations before `before_obs_seq` that host
+    /// none (absorbed sightings, with a `host_seq`, change no clustering) within
     /// each probe's disc (at least; each once, in no order): the store's half of
     /// [`pvfleet_core::neighbourhood::ClosureSearch`], which needs only where they are (the
     /// ones it reaches are read whole by [`SiteTx::observations_by_seq`]). `tiles`, where
@@ -333,6 +334,13 @@ pub trait SiteTx: Send {
     ) -> Result<HashMap<String, DefectAccumulator>, StoreError>;
     /// Moves observations `(obs_seq, defect)` to other defects.
     async fn move_observations(
+        &mut self,
+        site_id: &str,
+        moves: &[(i64, String)],
+    ) -> Result<(), StoreError>;
+    /// Moves the sightings hosted by these `(obs_seq, defect)` (absorbed into them,
+    /// `host_seq`) to the same defects: an absorbed sighting follows its host.
+    async fn move_hosted(
         &mut self,
         site_id: &str,
         moves: &[(i64, String)],
@@ -386,11 +394,17 @@ pub trait SiteTx: Send {
         site_id: &str,
         settings: &LockedSite,
     ) -> Result<(), StoreError>;
-    /// Every sighting's `(obs_seq, defect_id)`, in sequence order.
+    /// Every sighting's defect and host, in sequence order.
     async fn observation_defects(
         &mut self,
         site_id: &str,
-    ) -> Result<Vec<(i64, String)>, StoreError>;
+    ) -> Result<Vec<StoredAssignment>, StoreError>;
+    /// Sets the host of sightings `(obs_seq, host_seq)` (`None`: indexed).
+    async fn set_observation_hosts(
+        &mut self,
+        site_id: &str,
+        hosts: &[(i64, Option<i64>)],
+    ) -> Result<(), StoreError>;
     /// Saves the severity thresholds (and the module power when given); returns the power.
     async fn save_severity(
         &mut self,

@@ -316,6 +316,20 @@ pub struct NewObservation {
     pub module_idx: Option<i32>,
     /// The position error its report stated, m.
     pub pos_sigma_m: Option<f64>,
+    /// The sighting that hosts it when saturation absorbed it (it follows that sighting's
+    /// defect and the neighbour search does not read it back).
+    pub host_seq: Option<i64>,
+}
+
+/// A stored sighting's defect and host, as a full replay compares them.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct StoredAssignment {
+    /// The sighting's place in the site's order.
+    pub obs_seq: i64,
+    /// Its defect.
+    pub defect_id: String,
+    /// The sighting that hosts it, when it was absorbed.
+    pub host_seq: Option<i64>,
 }
 
 /// Parses PostGIS's `POLYGON((lon lat,...))` into an open [lat, lon] ring.

@@ -23,6 +23,9 @@ use crate::split::{split_cluster, SplitParams, SplitSighting};
 use chrono::{DateTime, Utc};
 use std::collections::{HashMap, HashSet};
 
+mod keys;
+use keys::{KeyRef, KeyStore};
+
 /// What identifies an observation: its age and the key its defect id derives from.
 #[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
 pub struct ObservationKey {
@@ -142,7 +145,8 @@ pub struct FleetClustering {
     pts: Vec<[f64; 2]>,
     /// Module (or other group) of each point: only points of one group are neighbours.
     group: Vec<u32>,
-    keys: Vec<ObservationKey>,
+    /// Each indexed point's key (its texts stored once, [`keys`]).
+    keys: KeyStore,
     grid: HashMap<(i64, i64, i64), Vec<u32>>,
     count: Vec<u32>,
     core: Vec<bool>,
@@ -281,7 +285,7 @@ impl FleetClustering {
             cell_m: chord * 1.001,
             pts: Vec::new(),
             group: Vec::new(),
-            keys: Vec::new(),
+            keys: KeyStore::default(),
             grid: HashMap::new(),
             count: Vec::new(),
             core: Vec::new(),
@@ -337,6 +341,14 @@ impl FleetClustering {
     /// The indexed point observation `i` is, or is hosted by.
     fn point_of(&self, i: u32) -> u32 {
         self.obs[i as usize] & !ABSORBED
+    }
+
+    /// The observation that hosts observation `i` when `i` was absorbed (saturation): `i`
+    /// follows its host's defect and changes nothing else, so a store may keep it out of the
+    /// neighbour search and move it with its host. `None` for an indexed observation.
+    pub fn host_of(&self, i: u32) -> Option<u32> {
+        let v = self.obs[i as usize];
+        (v & ABSORBED != 0).then(|| self.obs_of_point[(v & !ABSORBED) as usize])
     }
 
     /// An empty clustering that splits each DBSCAN cluster into the defects it holds
@@ -395,12 +407,8 @@ impl FleetClustering {
         let grid_entry = size_of::<(i64, i64, i64)>() + size_of::<Vec<u32>>() + 1;
         let by_id_entry = size_of::<String>() + size_of::<u32>() + 1;
         let n = self.pts.len();
-        n * (size_of::<[f64; 2]>() + 4 * 4 + 1 + size_of::<ObservationKey>())
-            + self
-                .keys
-                .iter()
-                .map(|k| strings(&k.uav) + strings(&k.report_key) + strings(&k.detection_id))
-                .sum::<usize>()
+        n * (size_of::<[f64; 2]>() + 4 * 4 + 1)
+            + self.keys.heap_bytes()
             + self.grid.capacity() * grid_entry
             + self.grid.values().map(|v| v.len() * 4).sum::<usize>()
             + self.defects.len() * size_of::<Defect>()
@@ -482,8 +490,8 @@ impl FleetClustering {
     }
 
     fn new_defect(&mut self, key_of: u32) -> u32 {
-        let k = &self.keys[key_of as usize];
-        let id = defect_id(&self.site_id, &k.uav, &k.report_key, &k.detection_id);
+        let k = self.keys.get(key_of);
+        let id = defect_id(&self.site_id, k.uav, k.report_key, k.detection_id);
         let d = self.defects.len() as u32;
         self.by_id.insert(id.clone(), d);
         self.defects.push(Defect {
@@ -500,8 +508,8 @@ impl FleetClustering {
     /// created it, then its founding sighting's key. Both are the same whatever else the
     /// clustering holds, so a clustering of some of a site's components, replayed in the
     /// site's order, ages them as the whole history does ([`crate::neighbourhood`]).
-    fn age(&self, seq: u64, founder: u32) -> (u64, &ObservationKey) {
-        (seq, &self.keys[founder as usize])
+    fn age(&self, seq: u64, founder: u32) -> (u64, KeyRef<'_>) {
+        (seq, self.keys.get(founder))
     }
 
     /// Inserts one report's observations (WGS84 centroids with their keys). Coordinates
@@ -695,7 +703,7 @@ impl FleetClustering {
             let q = [p.lat_deg.to_radians(), p.lon_deg.to_radians()];
             let i = self.pts.len() as u32;
             self.pts.push(q);
-            self.keys.push(key.clone());
+            self.keys.push(key);
             self.count.push(1);
             self.core.push(false);
             self.anchor.push(NONE);
@@ -850,7 +858,7 @@ impl FleetClustering {
                     let pts = &comp_new_points[&r];
                     let first = *pts
                         .iter()
-                        .min_by(|&&a, &&b| self.keys[a as usize].cmp(&self.keys[b as usize]))
+                        .min_by(|&&a, &&b| self.keys.get(a).cmp(&self.keys.get(b)))
                         .expect("a component has a point");
                     let d = self.new_defect(first);
                     created.insert(d);
@@ -975,7 +983,7 @@ impl FleetClustering {
             let keys = &self.keys;
             claims.sort_by(|&a, &b| {
                 let (a, b) = (&layer.records[a as usize], &layer.records[b as usize]);
-                (a.seq, &keys[a.founder as usize]).cmp(&(b.seq, &keys[b.founder as usize]))
+                (a.seq, keys.get(a.founder)).cmp(&(b.seq, keys.get(b.founder)))
             });
             let record = match claims.first() {
                 Some(&w) => {
@@ -993,10 +1001,10 @@ impl FleetClustering {
                 None => {
                     let first = *part
                         .iter()
-                        .min_by(|&&a, &&b| self.keys[a as usize].cmp(&self.keys[b as usize]))
+                        .min_by(|&&a, &&b| self.keys.get(a).cmp(&self.keys.get(b)))
                         .expect("a part has a sighting");
-                    let k = &self.keys[first as usize];
-                    let id = defect_id(&self.site_id, &k.uav, &k.report_key, &k.detection_id);
+                    let k = self.keys.get(first);
+                    let id = defect_id(&self.site_id, k.uav, k.report_key, k.detection_id);
                     match layer.by_id.get(&id) {
                         Some(&r) => {
                             layer.records[r as usize].merged_into = None;

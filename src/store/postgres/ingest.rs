@@ -180,7 +180,7 @@ pub async fn observations_near(
         sqlx::query(
             "SELECT obs_seq, ST_Y(centroid::geometry), ST_X(centroid::geometry)
              FROM observations
-             WHERE site_id = $1 AND tile = ANY($2) AND obs_seq + 0 < $3",
+             WHERE site_id = $1 AND tile = ANY($2) AND obs_seq + 0 < $3 AND host_seq IS NULL",
         )
         .bind(site_id)
         .bind(tiles)
@@ -203,7 +203,7 @@ pub async fn observations_near(
                  SELECT o.obs_seq, ST_Y(o.centroid::geometry) AS lat, ST_X(o.centroid::geometry) AS lon
                  FROM observations o
                  WHERE ST_DWithin(o.centroid, ST_SetSRID(ST_MakePoint(p.lon, p.lat), 4326)::geography, p.r, false)
-                   AND coalesce(o.site_id, '') = $1 AND o.obs_seq + 0 < $5
+                   AND coalesce(o.site_id, '') = $1 AND o.obs_seq + 0 < $5 AND o.host_seq IS NULL
                  OFFSET 0) o
              ORDER BY o.obs_seq",
         )
@@ -277,14 +277,15 @@ pub async fn insert_observations(
             .text(&r.defect_id)
             .opt_plain(r.module_idx)
             .opt_plain(o.delta_t_k)
-            .opt_plain(r.pos_sigma_m);
+            .opt_plain(r.pos_sigma_m)
+            .opt_plain(r.host_seq);
         text.end_row();
     }
     let mut copy = tx
         .copy_in_raw(
             "COPY observations (site_id, obs_seq, consolidation_seq, uav_id, report_id, report_key, flight_id,
                 detection_id, class, label, conf, temp_c, centroid, polygon, media, captured_at, defect_id, module_idx,
-                delta_t_k, pos_sigma_m)
+                delta_t_k, pos_sigma_m, host_seq)
              FROM STDIN",
         )
         .await
@@ -416,6 +417,32 @@ pub async fn move_observations(
     .execute(&mut *tx)
     .await
     .doing("moving observations")?;
+    Ok(())
+}
+
+/// Moves the sightings hosted by these `(obs_seq, defect)` with their hosts (by the partial
+/// `(site_id, host_seq)` index: only absorbed sightings are in it).
+pub async fn move_hosted(
+    tx: &mut PgConnection,
+    site_id: &str,
+    moves: &[(i64, String)],
+) -> Result<(), StoreError> {
+    if moves.is_empty() {
+        return Ok(());
+    }
+    let seqs: Vec<i64> = moves.iter().map(|m| m.0).collect();
+    let into: Vec<&str> = moves.iter().map(|m| m.1.as_str()).collect();
+    sqlx::query(
+        "UPDATE observations o SET defect_id = x.d FROM UNNEST($2::bigint[], $3::text[]) AS x(s, d)
+         WHERE o.site_id = $1 AND o.host_seq = ANY($2::bigint[]) AND o.host_seq = x.s
+           AND o.defect_id <> x.d",
+    )
+    .bind(site_id)
+    .bind(&seqs)
+    .bind(&into)
+    .execute(&mut *tx)
+    .await
+    .doing("moving absorbed sightings with their hosts")?;
     Ok(())
 }
 
@@ -826,6 +853,14 @@ impl SiteTx for PgTx {
         move_observations(&mut self.0, site_id, moves).await
     }
 
+    async fn move_hosted(
+        &mut self,
+        site_id: &str,
+        moves: &[(i64, String)],
+    ) -> Result<(), StoreError> {
+        move_hosted(&mut self.0, site_id, moves).await
+    }
+
     async fn defect_members(
         &mut self,
         site_id: &str,
@@ -989,17 +1024,44 @@ impl SiteTx for PgTx {
     async fn observation_defects(
         &mut self,
         site_id: &str,
-    ) -> Result<Vec<(i64, String)>, StoreError> {
+    ) -> Result<Vec<StoredAssignment>, StoreError> {
         Ok(sqlx::query(
-            "SELECT obs_seq, defect_id FROM observations WHERE site_id = $1 ORDER BY obs_seq",
+            "SELECT obs_seq, defect_id, host_seq FROM observations WHERE site_id = $1 ORDER BY obs_seq",
         )
         .bind(site_id)
         .fetch_all(&mut *self.0)
         .await
         .doing("reading the current assignment")?
         .into_iter()
-        .map(|r| (r.get(0), r.get(1)))
+        .map(|r| StoredAssignment {
+            obs_seq: r.get(0),
+            defect_id: r.get(1),
+            host_seq: r.get(2),
+        })
         .collect())
+    }
+
+    async fn set_observation_hosts(
+        &mut self,
+        site_id: &str,
+        hosts: &[(i64, Option<i64>)],
+    ) -> Result<(), StoreError> {
+        if hosts.is_empty() {
+            return Ok(());
+        }
+        let seqs: Vec<i64> = hosts.iter().map(|h| h.0).collect();
+        let host: Vec<Option<i64>> = hosts.iter().map(|h| h.1).collect();
+        sqlx::query(
+            "UPDATE observations o SET host_seq = x.h FROM UNNEST($2::bigint[], $3::bigint[]) AS x(s, h)
+             WHERE o.site_id = $1 AND o.obs_seq = ANY($2::bigint[]) AND o.obs_seq = x.s",
+        )
+        .bind(site_id)
+        .bind(&seqs)
+        .bind(&host)
+        .execute(&mut *self.0)
+        .await
+        .doing("recording the absorbed sightings' hosts")?;
+        Ok(())
     }
 
     async fn save_severity(

@@ -128,7 +128,7 @@ impl SiteTx for LiteTx {
                     "SELECT obs_seq, lat, lon
                      FROM observations
                      WHERE site_id = ?1 AND lat BETWEEN ?2 AND ?4 AND lon BETWEEN ?3 AND ?5
-                       AND obs_seq < ?6",
+                       AND obs_seq < ?6 AND host_seq IS NULL",
                 )
                 .bind(site_id)
                 .bind(b[0])
@@ -178,7 +178,7 @@ impl SiteTx for LiteTx {
             let mut b: QueryBuilder<Sqlite> = QueryBuilder::new(
                 "INSERT INTO observations (site_id, obs_seq, consolidation_seq, uav_id, report_id, report_key,
                     flight_id, detection_id, class, label, conf, temp_c, lat, lon, polygon, media, captured_at,
-                    defect_id, module_idx, delta_t_k, pos_sigma_m) ",
+                    defect_id, module_idx, delta_t_k, pos_sigma_m, host_seq) ",
             );
             b.push_values(chunk, |mut row, r| {
                 let o = &r.observation;
@@ -206,7 +206,8 @@ impl SiteTx for LiteTx {
                     .push_bind(r.defect_id.clone())
                     .push_bind(r.module_idx)
                     .push_bind(o.delta_t_k)
-                    .push_bind(r.pos_sigma_m);
+                    .push_bind(r.pos_sigma_m)
+                    .push_bind(r.host_seq);
             });
             b.build()
                 .execute(&mut *self.tx)
@@ -314,6 +315,28 @@ impl SiteTx for LiteTx {
         .execute(&mut *self.tx)
         .await
         .doing("moving observations")?;
+        Ok(())
+    }
+
+    async fn move_hosted(
+        &mut self,
+        site_id: &str,
+        moves: &[(i64, String)],
+    ) -> Result<(), StoreError> {
+        if moves.is_empty() {
+            return Ok(());
+        }
+        sqlx::query(
+            "UPDATE observations SET defect_id = x.d
+             FROM (SELECT value ->> 0 AS s, value ->> 1 AS d FROM json_each(?2)) AS x
+             WHERE observations.site_id = ?1 AND observations.host_seq = x.s
+               AND observations.defect_id <> x.d",
+        )
+        .bind(site_id)
+        .bind(json_list(moves))
+        .execute(&mut *self.tx)
+        .await
+        .doing("moving absorbed sightings with their hosts")?;
         Ok(())
     }
 
@@ -689,17 +712,42 @@ impl SiteTx for LiteTx {
     async fn observation_defects(
         &mut self,
         site_id: &str,
-    ) -> Result<Vec<(i64, String)>, StoreError> {
+    ) -> Result<Vec<StoredAssignment>, StoreError> {
         Ok(sqlx::query(
-            "SELECT obs_seq, defect_id FROM observations WHERE site_id = ?1 ORDER BY obs_seq",
+            "SELECT obs_seq, defect_id, host_seq FROM observations WHERE site_id = ?1 ORDER BY obs_seq",
         )
         .bind(site_id)
         .fetch_all(&mut *self.tx)
         .await
         .doing("reading the current assignment")?
         .into_iter()
-        .map(|r| (r.get(0), r.get(1)))
+        .map(|r| StoredAssignment {
+            obs_seq: r.get(0),
+            defect_id: r.get(1),
+            host_seq: r.get(2),
+        })
         .collect())
+    }
+
+    async fn set_observation_hosts(
+        &mut self,
+        site_id: &str,
+        hosts: &[(i64, Option<i64>)],
+    ) -> Result<(), StoreError> {
+        if hosts.is_empty() {
+            return Ok(());
+        }
+        sqlx::query(
+            "UPDATE observations SET host_seq = x.h
+             FROM (SELECT value ->> 0 AS s, value ->> 1 AS h FROM json_each(?2)) AS x
+             WHERE observations.site_id = ?1 AND observations.obs_seq = x.s",
+        )
+        .bind(site_id)
+        .bind(json_list(hosts))
+        .execute(&mut *self.tx)
+        .await
+        .doing("recording the absorbed sightings' hosts")?;
+        Ok(())
     }
 
     async fn save_severity(

@@ -655,3 +655,184 @@ proptest! {
         }
     }
 }
+
+/// A saturated clustering (two indexed sightings a fine cell, so most are absorbed), with
+/// the split or without.
+fn saturated(split: bool) -> FleetClustering {
+    let params = DbscanParams {
+        eps_m: 1.0,
+        min_pts: 2,
+    };
+    let base = if split {
+        FleetClustering::with_split("s1", params, SplitParams::default()).unwrap()
+    } else {
+        FleetClustering::new("s1", params).unwrap()
+    };
+    base.with_saturation(2)
+}
+
+/// One stored sighting as the service keeps it: its report, the sighting, the host it was
+/// absorbed by (a global index) and its defect.
+struct StoredSighting {
+    report: usize,
+    sighting: Sighting,
+    host: Option<usize>,
+    defect: String,
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(80))]
+
+    /// Absorbed sightings left in the store: the replica's neighbour search never reads a
+    /// sighting with a recorded host, the store moves absorbed rows with their hosts, and
+    /// still every report gets the whole history's assignments and merges, every stored
+    /// row the whole history's defect, and every recorded host the whole history's host.
+    #[test]
+    fn absorbed_sightings_left_in_the_store_keep_the_whole_historys_defects(
+        anchor in anchors(),
+        reports in prop::collection::vec(
+            (prop::collection::vec((0usize..4, 0.0f64..360.0, 0.0f64..0.9, 0u32..2), 0..14),
+             any::<bool>()), 1..20),
+        split in any::<bool>(),
+        module_aware in any::<bool>(),
+    ) {
+        // Three spots 0.6 and 0.7 m apart, so that clusters chain, split and move their
+        // (hosting) sightings between defects, and one far off (counted when the test was
+        // written: some 400 moves of absorbed rows the working set did not hold).
+        let centres = [
+            anchor,
+            destination(anchor, 90.0, 0.6),
+            destination(anchor, 90.0, 1.3),
+            destination(anchor, 0.0, 9.0),
+        ];
+        let mut whole = saturated(split);
+        let fresh = || WorkingSet {
+            clustering: saturated(split),
+            global: Vec::new(),
+            held: HashSet::new(),
+            search: ClosureSearch::new(1.0),
+        };
+        let mut ws = fresh();
+        let mut store: Vec<StoredSighting> = Vec::new();
+        let mut absorbed = 0usize;
+        for (r, (pts, drop_first)) in reports.iter().enumerate() {
+            let batch = report_around(&centres, r, pts, module_aware, 0.25);
+            if *drop_first {
+                ws = fresh();
+            }
+            let search = &mut ws.search;
+            search.reach_from(batch.iter().map(|s| s.at));
+            loop {
+                let probes = search.probes();
+                if probes.is_empty() {
+                    break;
+                }
+                let rows: Vec<(i64, LatLon)> = store
+                    .iter()
+                    .enumerate()
+                    .filter(|(g, s)| {
+                        s.host.is_none()
+                            && !ws.held.contains(g)
+                            && probes.iter().any(|p| haversine_m(p.at, s.sighting.at) <= p.radius_m)
+                    })
+                    .map(|(g, s)| (g as i64, s.sighting.at))
+                    .collect();
+                search.offer(rows);
+            }
+            let mut found: Vec<usize> = search.take_found().iter().map(|&g| g as usize).collect();
+            found.sort_unstable();
+            let mut i = 0;
+            while i < found.len() {
+                let report = store[found[i]].report;
+                let mut replay = Vec::new();
+                while i < found.len() && store[found[i]].report == report {
+                    replay.push(store[found[i]].sighting.clone());
+                    ws.global.push(found[i]);
+                    ws.held.insert(found[i]);
+                    i += 1;
+                }
+                let first = ws.clustering.len() as u32;
+                ws.clustering.insert_report(&replay, report as u64);
+                // What the store read back was indexed, and indexed it stays.
+                for local in first..ws.clustering.len() as u32 {
+                    prop_assert_eq!(ws.clustering.host_of(local), None);
+                }
+            }
+            let base = store.len();
+            let local_base = ws.clustering.len() as u32;
+            let expected = whole.insert_sightings(&batch);
+            let got = ws.clustering.insert_report(&batch, r as u64);
+            let global_whole: Vec<usize> = (0..base + batch.len()).collect();
+            for k in 0..batch.len() {
+                ws.global.push(base + k);
+                ws.held.insert(base + k);
+            }
+            let (ga, gm, _, _) = canonical(&got, &ws.global);
+            let (ea, em, _, _) = canonical(&expected, &global_whole);
+            prop_assert_eq!(ga, ea, "assignments, report {}", r);
+            prop_assert_eq!(gm, em, "merges and splits, report {}", r);
+            // The store, as the service writes it: the rows with their hosts, merges
+            // re-point, moves re-point a row and the rows it hosts.
+            for (k, (s, a)) in batch.iter().zip(&got.assignments).enumerate() {
+                let host = ws.clustering.host_of(local_base + k as u32).map(|h| ws.global[h as usize]);
+                absorbed += usize::from(host.is_some());
+                store.push(StoredSighting {
+                    report: r,
+                    sighting: s.clone(),
+                    host,
+                    defect: a.defect_id.clone(),
+                });
+            }
+            for m in &got.merges {
+                for row in store.iter_mut().filter(|row| row.defect == m.from) {
+                    row.defect = m.into.clone();
+                }
+            }
+            for mv in &got.moves {
+                let g = ws.global[mv.observation as usize];
+                store[g].defect = mv.into.clone();
+                for row in store.iter_mut().filter(|row| row.host == Some(g)) {
+                    row.defect = mv.into.clone();
+                }
+            }
+            for (g, row) in store.iter().enumerate() {
+                prop_assert_eq!(row.defect.as_str(), whole.defect_of(g as u32), "row {} after report {}", g, r);
+                prop_assert_eq!(row.host, whole.host_of(g as u32).map(|h| h as usize), "host of row {}", g);
+            }
+        }
+        // Up to 14 sightings a report within 0.9 m of four spots, two indexed a fine cell:
+        // a long enough sequence absorbs.
+        if store.len() > 120 {
+            prop_assert!(absorbed > 0, "{} sightings, none absorbed", store.len());
+        }
+    }
+}
+
+#[test]
+fn dense_reports_leave_most_sightings_absorbed_and_hosted() {
+    // One spot seen 60 times: the whole history's hosts are earlier, indexed sightings.
+    let mut fleet = saturated(true);
+    let spot = LatLon::new(49.4, 26.98);
+    for r in 0..60 {
+        let batch: Vec<Sighting> = (0..5)
+            .map(|d| Sighting {
+                at: destination(spot, (r * 5 + d) as f64 * 47.0, 0.05 * (d as f64)),
+                key: key(r, d),
+                group: pvfleet_core::fleet::NO_GROUP,
+                module: None,
+                sigma_m: 0.25,
+            })
+            .collect();
+        fleet.insert_sightings(&batch);
+    }
+    let hosts: Vec<Option<u32>> = (0..fleet.len() as u32).map(|i| fleet.host_of(i)).collect();
+    let absorbed = hosts.iter().filter(|h| h.is_some()).count();
+    assert!(absorbed > 250, "{absorbed} of 300 absorbed");
+    for (i, h) in hosts.iter().enumerate() {
+        if let Some(h) = *h {
+            assert!((h as usize) < i, "host {h} of {i} comes first");
+            assert_eq!(fleet.host_of(h), None, "a host is indexed");
+            assert_eq!(fleet.defect_of(i as u32), fleet.defect_of(h));
+        }
+    }
+}
