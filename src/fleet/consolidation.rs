@@ -235,15 +235,17 @@ impl SiteConsolidation {
             .zip(&sigmas)
             .zip(&hosts)
             .enumerate()
-            .map(|(i, ((((observation, a), m), sigma), host))| NewObservation {
-                obs_seq: base + i as i64,
-                observation,
-                report_id: report_id.to_string(),
-                defect_id: a.defect_id.clone(),
-                module_idx: *m,
-                pos_sigma_m: *sigma,
-                host_seq: *host,
-            })
+            .map(
+                |(i, ((((observation, a), m), sigma), host))| NewObservation {
+                    obs_seq: base + i as i64,
+                    observation,
+                    report_id: report_id.to_string(),
+                    defect_id: a.defect_id.clone(),
+                    module_idx: *m,
+                    pos_sigma_m: *sigma,
+                    host_seq: *host,
+                },
+            )
             .collect();
         let t = Instant::now();
         tx.insert_observations(site_id, consolidation_seq, &rows)

@@ -292,17 +292,17 @@ impl FleetCache {
         let mut dropped = 0;
         let bytes = fleet.as_ref().map_or(0, SiteFleet::heap_estimate);
         if let Some(f) = fleet.as_ref() {
-            if f.clustering.len() % 50 < 10 {
-                tracing::debug!(target: "pvfleet::memparts", total = f.heap_bytes(), clustering = f.clustering.heap_bytes(), indexed = f.clustering.indexed(), held_obs = f.clustering.len(), coverage = f.coverage.heap_bytes(), coverage_n = f.coverage.len(), obs_seq = f.obs_seq.len() * 8, held = f.held.capacity() * 9, search = f.search.heap_bytes(), read_total = f.read_total, "memparts");
-            }
-        }
-        if let Some(f) = fleet.as_ref() {
             let mostly_live = f.clustering.len() > 2 * f.read_total;
             if bytes > self.budget_bytes && (mostly_live || bytes > 4 * self.budget_bytes) {
                 tracing::debug!(
                     site_id,
                     bytes,
                     observations = f.clustering.len(),
+                    indexed = f.clustering.indexed(),
+                    clustering = f.clustering.heap_bytes(),
+                    coverage = f.coverage.heap_bytes(),
+                    search = f.search.heap_bytes(),
+                    read = f.read_total,
                     "consolidation working set over budget; dropped"
                 );
                 *fleet = None;

@@ -28,6 +28,10 @@ on_both!(
     a_working_set_dropped_and_read_again_gives_the_whole_historys_defects,
     working_set_behaves
 );
+on_both!(
+    absorbed_sightings_stay_in_the_store_and_follow_their_hosts,
+    absorbed_behaves
+);
 
 async fn app(backend: Backend) -> TestApp {
     spawn_app_on(backend, None, "", None).await
@@ -1026,6 +1030,120 @@ async fn working_set_behaves(b: Backend) {
             assert_eq!(tile, key, "({lat}, {lon})");
         }
     }
+    kept.stop().await;
+    dropped.stop().await;
+}
+
+/// Every stored sighting's defect and host.
+async fn assignments(store: &AnyStore, site_id: &str) -> Vec<pvfleet::store::StoredAssignment> {
+    let mut tx = store.begin().await.unwrap();
+    tx.lock_site(site_id).await.unwrap().unwrap();
+    tx.observation_defects(site_id).await.unwrap()
+}
+
+/// A dense site (three spots 0.6 and 0.7 m apart seen by 60 reports, so that fine cells
+/// saturate and the split moves hosting sightings between defects): absorbed sightings
+/// record their hosts and are never read back, yet a replica that drops its working set
+/// after every report ends with the same defects, journal, counts and rows as one that
+/// keeps it, every absorbed row has its host's defect, and a recluster changes nothing.
+async fn absorbed_behaves(b: Backend) {
+    let kept = app(b).await;
+    let dropped = spawn_app_tuned(b, |c| c.consolidation_cache_bytes = 0).await;
+    let spots = [(0.0, 0.0), (0.6, 0.0), (1.3, 0.0)];
+    let per_report = 12;
+    let reports = 60;
+    for app in [&kept, &dropped] {
+        for r in 0..reports {
+            let dets: Vec<Value> = (0..per_report)
+                .map(|i| {
+                    let (e, n) = spots[i % 3];
+                    // A deterministic scatter of up to 0.3 m about the spot.
+                    let k = (r * per_report + i) as f64;
+                    let (dist, bearing) = (0.3 * ((k * 0.618).fract()), k * 137.5);
+                    let (de, dn) = (
+                        dist * bearing.to_radians().sin(),
+                        dist * bearing.to_radians().cos(),
+                    );
+                    det_at(&format!("d{i}"), "hotspot", 0.9, e + de, n + dn)
+                })
+                .collect();
+            let (uav, token) = if r % 2 == 0 {
+                ("U1", &app.ingest_u1)
+            } else {
+                ("U2", &app.ingest_u2)
+            };
+            let (status, body) = app
+                .post_report(token, &report(&format!("dense-{r}"), "S1", uav, dets))
+                .await;
+            assert_eq!(status, 201, "report {r}: {body}");
+        }
+    }
+    let a = outcome_of(&kept.store, &kept, "S1").await;
+    let d = outcome_of(&dropped.store, &dropped, "S1").await;
+    assert_eq!(a["defects"], d["defects"]);
+    assert_eq!(a["journal"], d["journal"]);
+    assert_eq!(a["site"], d["site"]);
+    let rows = assignments(&dropped.store, "S1").await;
+    assert_eq!(rows, assignments(&kept.store, "S1").await);
+    assert_eq!(rows.len(), reports * per_report);
+    let by_seq: std::collections::HashMap<i64, &pvfleet::store::StoredAssignment> =
+        rows.iter().map(|r| (r.obs_seq, r)).collect();
+    let absorbed = rows.iter().filter(|r| r.host_seq.is_some()).count();
+    assert!(
+        absorbed * 4 > rows.len(),
+        "{absorbed} of {} absorbed",
+        rows.len()
+    );
+    for row in &rows {
+        if let Some(h) = row.host_seq {
+            let host = by_seq[&h];
+            assert!(
+                h < row.obs_seq && host.host_seq.is_none(),
+                "host {h} of {}",
+                row.obs_seq
+            );
+            assert_eq!(
+                row.defect_id, host.defect_id,
+                "sighting {} and its host",
+                row.obs_seq
+            );
+        }
+    }
+    // The replica that dropped its set read back, before each report, only the indexed
+    // sightings stored before it (each report reaches all three spots).
+    let metric = |m: &str, name: &str| -> f64 {
+        m.lines()
+            .find_map(|l| l.strip_prefix(&format!("{name} ")))
+            .unwrap_or_else(|| panic!("no {name}"))
+            .trim()
+            .parse()
+            .unwrap()
+    };
+    let reads = metric(
+        &dropped.metrics().await,
+        "pvfleet_consolidation_working_set_reads_total",
+    ) as usize;
+    let indexed_before: usize = (0..reports)
+        .map(|r| {
+            rows[..r * per_report]
+                .iter()
+                .filter(|x| x.host_seq.is_none())
+                .count()
+        })
+        .sum();
+    assert_eq!(reads, indexed_before, "sightings read back");
+    // A recluster derives the same defects and hosts from the whole history.
+    let r = dropped
+        .post(
+            "/api/v1/admin/sites/S1/recluster",
+            &dropped.admin,
+            json!({}).to_string(),
+        )
+        .await;
+    let body: Value = r.json().await.unwrap();
+    assert_eq!(body["changed"], 0, "{body}");
+    assert_eq!(body["new"], 0, "{body}");
+    assert_eq!(assignments(&dropped.store, "S1").await, rows);
     kept.stop().await;
     dropped.stop().await;
 }

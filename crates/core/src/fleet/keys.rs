@@ -171,7 +171,12 @@ mod tests {
         let mut store = KeyStore::default();
         for r in 0..100 {
             for d in 0..50 {
-                store.push(&key(r, "uav-07", &format!("flight-2026-12-22-{r:03}"), &format!("clu_{d:04}")));
+                store.push(&key(
+                    r,
+                    "uav-07",
+                    &format!("flight-2026-12-22-{r:03}"),
+                    &format!("clu_{d:04}"),
+                ));
             }
         }
         let per = store.heap_bytes() / store.rows.len();
