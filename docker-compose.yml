@@ -5,6 +5,10 @@
 services:
   db:
     image: postgis/postgis:15-3.4
+    # Autovacuum every 10 s instead of every minute: a site flown over and over rewrites
+    # the same defect rows hundreds of times a second, and their dead versions slow every
+    # lookup until vacuum runs (docs/RELIABILITY.md, "The dense soak").
+    command: ["postgres", "-c", "autovacuum_naptime=10s"]
     environment:
       POSTGRES_USER: pvfleet
       POSTGRES_PASSWORD: ${PVFLEET_DB_PASSWORD:?set PVFLEET_DB_PASSWORD}

@@ -222,6 +222,14 @@ impl SiteConsolidation {
             })
             .collect();
         fleet.observations += batch.len() as i64;
+        let joined = outcome
+            .assignments
+            .iter()
+            .filter(|a| {
+                a.status != AssignmentStatus::New && fleet.read_defects.contains(&a.defect_id)
+            })
+            .count();
+        fleet.note_report(joined, batch.len());
         self.state
             .metrics
             .consolidation_seconds
@@ -457,12 +465,17 @@ async fn updated_summaries(
             .push(&r.observation);
     }
     let (mut out, recompute) = accumulate(outcome, &added, &mut stored);
-    out.extend(
-        summarise_defects(tx, site_id, &recompute)
-            .await?
-            .into_iter()
-            .map(|(s, a)| (s, a, None)),
+    let rebuilt = summarise_defects(tx, site_id, &recompute).await?;
+    tracing::debug!(
+        accumulated = out.len(),
+        rebuilt = rebuilt.len(),
+        sightings_read = rebuilt
+            .iter()
+            .map(|(s, _)| s.observation_count)
+            .sum::<u32>(),
+        "touched defects summarised"
     );
+    out.extend(rebuilt.into_iter().map(|(s, a)| (s, a, None)));
     Ok(out)
 }
 

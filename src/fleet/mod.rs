@@ -53,6 +53,15 @@ pub struct SiteFleet {
     /// Sightings read from the store into this set since it was made: a set filled mostly
     /// by reads is not dropped only to read the same components again (thrashing).
     pub read_total: usize,
+    /// The defects of the components read back from the store into this set.
+    pub read_defects: HashSet<String>,
+    /// The share of recent reports' sightings that joined a defect read back from the
+    /// store (an exponential average over reports, [`SiteFleet::note_report`]): ground that
+    /// was dropped once and that reports keep landing on is hot, and a drop would only read
+    /// it back again. (Joins to defects founded while the set lived say nothing: on fresh
+    /// ground the UAVs of one pass join each other's defects, and the set is still cold
+    /// once the pass moves on.)
+    pub joined_share: f64,
     /// The last exact heap measurement: `(sightings held, bytes)`.
     measured: std::cell::Cell<(usize, usize)>,
     /// The site's module layout, when it has one (observations snap to its modules).
@@ -77,6 +86,7 @@ impl SiteFleet {
             + self.obs_seq.len() * 8
             + self.held.capacity() * 9
             + self.search.heap_bytes()
+            + self.read_defects.capacity() * 41
     }
 
     /// [`SiteFleet::heap_bytes`] measured again only when the set grew by an eighth (or
@@ -144,10 +154,31 @@ impl SiteFleet {
             self.held.insert(r.obs_seq);
         }
         let t = std::time::Instant::now();
+        let first = self.clustering.len() as u32;
         replay(&mut self.clustering, &found, site);
+        for local in first..self.clustering.len() as u32 {
+            let id = self.clustering.defect_of(local);
+            if !self.read_defects.contains(id) {
+                self.read_defects.insert(id.to_string());
+            }
+        }
         tracing::debug!(rounds, probed, near_rows, read = found.len(), ?t_near, ?t_search, ?t_by_seq, t_replay = ?t.elapsed(), "reach read");
         self.read_total += found.len();
         Ok(found.len())
+    }
+
+    /// Notes where a report's sightings went: `joined` of `sightings` joined defects read
+    /// back from the store ([`SiteFleet::read_defects`]).
+    pub fn note_report(&mut self, joined: usize, sightings: usize) {
+        if sightings > 0 {
+            let share = joined as f64 / sightings as f64;
+            self.joined_share = 0.9 * self.joined_share + 0.1 * share;
+        }
+    }
+
+    /// Whether recent reports landed mostly on defects read back from the store.
+    pub fn is_hot(&self) -> bool {
+        self.joined_share >= 0.5
     }
 
     /// The group an observation clusters in: its module when consolidation is module-aware.
@@ -281,10 +312,11 @@ impl FleetCache {
     }
 
     /// Keeps the budget after a commit put `fleet` back for `site_id`: a working set over
-    /// the budget on its own is dropped (unless half of it or more was read from the store
-    /// since it was made: dropping it would only read the same hot components again on the
-    /// next reports, so such a set may grow to four times the budget), and while the sets
-    /// together are over it,
+    /// the budget on its own is dropped, unless dropping it would only read the same
+    /// components again on the next reports: half of it or more was read from the store
+    /// since it was made, or recent reports' sightings mostly joined defects read back (a
+    /// site flown over and over, [`SiteFleet::is_hot`]); such a set may grow to four times
+    /// the budget. While the sets together are over it,
     /// other sites' are dropped, least recently used first (a site busy right now is
     /// skipped).
     /// Returns how many sets were dropped.
@@ -292,8 +324,8 @@ impl FleetCache {
         let mut dropped = 0;
         let bytes = fleet.as_ref().map_or(0, SiteFleet::heap_estimate);
         if let Some(f) = fleet.as_ref() {
-            let mostly_live = f.clustering.len() > 2 * f.read_total;
-            if bytes > self.budget_bytes && (mostly_live || bytes > 4 * self.budget_bytes) {
+            let cold = f.clustering.len() > 2 * f.read_total && !f.is_hot();
+            if bytes > self.budget_bytes && (cold || bytes > 4 * self.budget_bytes) {
                 tracing::debug!(
                     site_id,
                     bytes,
@@ -303,6 +335,7 @@ impl FleetCache {
                     coverage = f.coverage.heap_bytes(),
                     search = f.search.heap_bytes(),
                     read = f.read_total,
+                    joined_share = f.joined_share,
                     "consolidation working set over budget; dropped"
                 );
                 *fleet = None;
@@ -448,6 +481,8 @@ impl SiteFleet {
             seq: site.consolidation_seq,
             observations: site.observation_count,
             read_total: 0,
+            read_defects: HashSet::new(),
+            joined_share: 0.0,
             measured: Default::default(),
             layout,
             module_aware: site.module_aware,
@@ -456,5 +491,94 @@ impl SiteFleet {
             layout_version: site.layout_version,
             coverage: Default::default(),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use pvfleet_core::geodesy::{destination, LatLon};
+
+    fn site() -> LockedSite {
+        LockedSite {
+            eps_m: 1.0,
+            min_pts: 2,
+            consolidation_seq: 0,
+            observation_count: 0,
+            module_aware: false,
+            split: true,
+            pos_sigma_m: 0.25,
+            layout_version: 0,
+            severity: Default::default(),
+            defect_id_scheme: 2,
+            validity: Default::default(),
+        }
+    }
+
+    /// A set of 40 reports of 20 sightings on fresh spots: every report founds defects.
+    fn filled() -> SiteFleet {
+        let mut f = SiteFleet::empty("S", &site(), None).unwrap();
+        let origin = LatLon::new(49.4, 26.98);
+        for r in 0..40u32 {
+            let batch: Vec<Sighting> = (0..20u32)
+                .map(|d| {
+                    f.sighting(
+                        ObservationKey {
+                            captured: chrono::DateTime::from_timestamp(1_700_000_000 + r as i64, 0)
+                                .unwrap(),
+                            uav: "U1".into(),
+                            report_key: format!("r{r}"),
+                            detection_id: format!("d{d}"),
+                        },
+                        destination(origin, 90.0, 5.0 * (r * 20 + d) as f64),
+                        None,
+                        None,
+                    )
+                })
+                .collect();
+            let out = f.clustering.insert_report(&batch, r as u64 + 1);
+            let joined = out
+                .assignments
+                .iter()
+                .filter(|a| f.read_defects.contains(&a.defect_id))
+                .count();
+            f.note_report(joined, batch.len());
+        }
+        f
+    }
+
+    #[test]
+    fn a_set_over_budget_is_dropped_unless_reports_keep_landing_on_ground_read_back() {
+        let bytes = filled().heap_estimate();
+        let cache = FleetCache::with_budget(bytes / 2);
+        // Fresh ground: nothing read back, nothing joined: dropped.
+        let mut cold = Some(filled());
+        assert!(!cold.as_ref().unwrap().is_hot());
+        assert_eq!(cache.after_commit("S", &mut cold), 1);
+        assert!(cold.is_none());
+        // Ground read back once and landed on by report after report: kept (dropping it
+        // would read the same components back on the next report) ...
+        let mut hot = filled();
+        for _ in 0..10 {
+            hot.note_report(20, 20);
+        }
+        assert!(hot.is_hot());
+        let mut hot = Some(hot);
+        assert_eq!(cache.after_commit("S", &mut hot), 0);
+        assert!(hot.is_some());
+        // ... but not beyond four times the budget.
+        let small = FleetCache::with_budget(bytes / 5);
+        assert_eq!(small.after_commit("S", &mut hot), 1);
+        // A set that turned cold again (reports moved on to fresh ground) is dropped.
+        let mut cooled = filled();
+        for _ in 0..10 {
+            cooled.note_report(20, 20);
+        }
+        for _ in 0..10 {
+            cooled.note_report(0, 20);
+        }
+        assert!(!cooled.is_hot());
+        let mut cooled = Some(cooled);
+        assert_eq!(cache.after_commit("S", &mut cooled), 1);
     }
 }
