@@ -121,6 +121,6 @@ mod tests {
         // migrated before).
         assert_eq!(embedded(POSTGIS), from_folder("migrations").await);
         assert_eq!(embedded(SQLITE), from_folder("migrations-sqlite").await);
-        assert_eq!(embedded(POSTGIS).len(), 20);
+        assert_eq!(embedded(POSTGIS).len(), 21);
     }
 }
