@@ -267,7 +267,7 @@ async fn copy_anchor(db: &str, rows: usize) -> f64 {
             .map(|p| format!("{} {}", p[1], p[0]))
             .collect();
         text.push_str(&format!(
-            "S1\t{i}\t1\tU1\tr{}\tr{}\tf\td{i}\thotspot_single\thotspot_single\t{}\t{}\tSRID=4326;POINT({lon} {lat})\tSRID=4326;POLYGON(({}))\t{{\"rgb\":\"gs://b/x.jpg\"}}\t2025-09-30 10:12:31+00\tD{i}\t\\N\t\\N\t\\N\n",
+            "S1\t{i}\t1\tU1\tr{}\tr{}\tf\td{i}\thotspot_single\thotspot_single\t{}\t{}\tSRID=4326;POINT({lon} {lat})\tSRID=4326;POLYGON(({}))\t{{\"rgb\":\"gs://b/x.jpg\"}}\t2025-09-30 10:12:31+00\tD{i}\t\\N\t\\N\t\\N\t\\N\n",
             i / 50, i / 50, d["conf"], d["temp_C"], ring.join(",")
         ));
     }
