@@ -957,6 +957,16 @@ async fn retention_behaves(b: Backend) {
     app.stop().await;
 }
 
+/// The value of an unlabelled metric in a `/metrics` page.
+fn metric(page: &str, name: &str) -> f64 {
+    page.lines()
+        .find_map(|l| l.strip_prefix(&format!("{name} ")))
+        .unwrap_or_else(|| panic!("no {name}"))
+        .trim()
+        .parse()
+        .unwrap()
+}
+
 /// The consolidation working set is a cache: a replica that keeps nothing between reports
 /// (budget 0: dropped after each commit, unless its last read left it over half its size)
 /// and reads what each report reaches from the store leaves the same defects, journal and
@@ -992,14 +1002,6 @@ async fn working_set_behaves(b: Backend) {
     assert_eq!(a["site"], d["site"]);
     // The one kept its working set whole; the other dropped its set again and again and
     // read what each report reached back from the store.
-    let metric = |m: &str, name: &str| -> f64 {
-        m.lines()
-            .find_map(|l| l.strip_prefix(&format!("{name} ")))
-            .unwrap_or_else(|| panic!("no {name}"))
-            .trim()
-            .parse()
-            .unwrap()
-    };
     let (k, d) = (kept.metrics().await, dropped.metrics().await);
     let stored = a["site"]["observations"].as_f64().unwrap();
     let held = "pvfleet_consolidation_index_observations";
@@ -1111,14 +1113,6 @@ async fn absorbed_behaves(b: Backend) {
     }
     // The replica that dropped its set read back, before each report, only the indexed
     // sightings stored before it (each report reaches all three spots).
-    let metric = |m: &str, name: &str| -> f64 {
-        m.lines()
-            .find_map(|l| l.strip_prefix(&format!("{name} ")))
-            .unwrap_or_else(|| panic!("no {name}"))
-            .trim()
-            .parse()
-            .unwrap()
-    };
     let reads = metric(
         &dropped.metrics().await,
         "pvfleet_consolidation_working_set_reads_total",

@@ -402,22 +402,7 @@ pub async fn move_observations(
     site_id: &str,
     moves: &[(i64, String)],
 ) -> Result<(), StoreError> {
-    if moves.is_empty() {
-        return Ok(());
-    }
-    let seqs: Vec<i64> = moves.iter().map(|m| m.0).collect();
-    let into: Vec<&str> = moves.iter().map(|m| m.1.as_str()).collect();
-    sqlx::query(
-        "UPDATE observations o SET defect_id = x.d FROM UNNEST($2::bigint[], $3::text[]) AS x(s, d)
-         WHERE o.site_id = $1 AND o.obs_seq = ANY($2::bigint[]) AND o.obs_seq = x.s",
-    )
-    .bind(site_id)
-    .bind(&seqs)
-    .bind(&into)
-    .execute(&mut *tx)
-    .await
-    .doing("moving observations")?;
-    Ok(())
+    set_defects_by(tx, site_id, moves, "obs_seq", "moving observations").await
 }
 
 /// Moves the sightings hosted by these `(obs_seq, defect)` with their hosts (by the partial
@@ -427,22 +412,42 @@ pub async fn move_hosted(
     site_id: &str,
     moves: &[(i64, String)],
 ) -> Result<(), StoreError> {
+    set_defects_by(
+        tx,
+        site_id,
+        moves,
+        "host_seq",
+        "moving absorbed sightings with their hosts",
+    )
+    .await
+}
+
+/// Sets `defect_id` of the rows whose `key` (`obs_seq` or `host_seq`) is one of `moves`'
+/// sequence numbers to its defect, in one statement; rows already there are not rewritten.
+async fn set_defects_by(
+    tx: &mut PgConnection,
+    site_id: &str,
+    moves: &[(i64, String)],
+    key: &'static str,
+    doing: &'static str,
+) -> Result<(), StoreError> {
     if moves.is_empty() {
         return Ok(());
     }
     let seqs: Vec<i64> = moves.iter().map(|m| m.0).collect();
     let into: Vec<&str> = moves.iter().map(|m| m.1.as_str()).collect();
-    sqlx::query(
+    // `key` is one of two column names written here, never input.
+    sqlx::query(sqlx::AssertSqlSafe(format!(
         "UPDATE observations o SET defect_id = x.d FROM UNNEST($2::bigint[], $3::text[]) AS x(s, d)
-         WHERE o.site_id = $1 AND o.host_seq = ANY($2::bigint[]) AND o.host_seq = x.s
-           AND o.defect_id <> x.d",
-    )
+         WHERE o.site_id = $1 AND o.{key} = ANY($2::bigint[]) AND o.{key} = x.s
+           AND o.defect_id <> x.d"
+    )))
     .bind(site_id)
     .bind(&seqs)
     .bind(&into)
     .execute(&mut *tx)
     .await
-    .doing("moving absorbed sightings with their hosts")?;
+    .doing(doing)?;
     Ok(())
 }
 

@@ -302,20 +302,15 @@ impl SiteTx for LiteTx {
         site_id: &str,
         moves: &[(i64, String)],
     ) -> Result<(), StoreError> {
-        if moves.is_empty() {
-            return Ok(());
-        }
-        sqlx::query(
-            "UPDATE observations SET defect_id = x.d
-             FROM (SELECT value ->> 0 AS s, value ->> 1 AS d FROM json_each(?2)) AS x
-             WHERE observations.site_id = ?1 AND observations.obs_seq = x.s",
+        set_observations(
+            &mut self.tx,
+            site_id,
+            "defect_id",
+            "obs_seq",
+            moves,
+            "moving observations",
         )
-        .bind(site_id)
-        .bind(json_list(moves))
-        .execute(&mut *self.tx)
         .await
-        .doing("moving observations")?;
-        Ok(())
     }
 
     async fn move_hosted(
@@ -323,21 +318,15 @@ impl SiteTx for LiteTx {
         site_id: &str,
         moves: &[(i64, String)],
     ) -> Result<(), StoreError> {
-        if moves.is_empty() {
-            return Ok(());
-        }
-        sqlx::query(
-            "UPDATE observations SET defect_id = x.d
-             FROM (SELECT value ->> 0 AS s, value ->> 1 AS d FROM json_each(?2)) AS x
-             WHERE observations.site_id = ?1 AND observations.host_seq = x.s
-               AND observations.defect_id <> x.d",
+        set_observations(
+            &mut self.tx,
+            site_id,
+            "defect_id",
+            "host_seq",
+            moves,
+            "moving absorbed sightings with their hosts",
         )
-        .bind(site_id)
-        .bind(json_list(moves))
-        .execute(&mut *self.tx)
         .await
-        .doing("moving absorbed sightings with their hosts")?;
-        Ok(())
     }
 
     async fn defect_members(
@@ -668,20 +657,15 @@ impl SiteTx for LiteTx {
         site_id: &str,
         modules: &[(i64, Option<i32>)],
     ) -> Result<(), StoreError> {
-        if modules.is_empty() {
-            return Ok(());
-        }
-        sqlx::query(
-            "UPDATE observations SET module_idx = x.m
-             FROM (SELECT value ->> 0 AS s, value ->> 1 AS m FROM json_each(?2)) AS x
-             WHERE observations.site_id = ?1 AND observations.obs_seq = x.s",
+        set_observations(
+            &mut self.tx,
+            site_id,
+            "module_idx",
+            "obs_seq",
+            modules,
+            "snapping sightings to modules",
         )
-        .bind(site_id)
-        .bind(json_list(modules))
-        .execute(&mut *self.tx)
         .await
-        .doing("snapping sightings to modules")?;
-        Ok(())
     }
 
     async fn save_clustering(
@@ -734,20 +718,15 @@ impl SiteTx for LiteTx {
         site_id: &str,
         hosts: &[(i64, Option<i64>)],
     ) -> Result<(), StoreError> {
-        if hosts.is_empty() {
-            return Ok(());
-        }
-        sqlx::query(
-            "UPDATE observations SET host_seq = x.h
-             FROM (SELECT value ->> 0 AS s, value ->> 1 AS h FROM json_each(?2)) AS x
-             WHERE observations.site_id = ?1 AND observations.obs_seq = x.s",
+        set_observations(
+            &mut self.tx,
+            site_id,
+            "host_seq",
+            "obs_seq",
+            hosts,
+            "recording the absorbed sightings' hosts",
         )
-        .bind(site_id)
-        .bind(json_list(hosts))
-        .execute(&mut *self.tx)
         .await
-        .doing("recording the absorbed sightings' hosts")?;
-        Ok(())
     }
 
     async fn save_severity(
@@ -1317,4 +1296,33 @@ pub(super) async fn report_status(
         .iter()
         .map(|r| (r.get(0), time(r.get(1)), r.get(2)))
         .collect())
+}
+
+/// Sets column `set` of the site's observations whose `key` (`obs_seq` or `host_seq`) is
+/// the first of a pair in `values` to the pair's second, in one statement (rows that hold
+/// it already are not rewritten).
+async fn set_observations<T: serde::Serialize>(
+    conn: &mut sqlx::SqliteConnection,
+    site_id: &str,
+    set: &'static str,
+    key: &'static str,
+    values: &[(i64, T)],
+    doing: &'static str,
+) -> Result<(), StoreError> {
+    if values.is_empty() {
+        return Ok(());
+    }
+    // `set` and `key` are column names written here, never input.
+    sqlx::query(sqlx::AssertSqlSafe(format!(
+        "UPDATE observations SET {set} = x.v
+         FROM (SELECT value ->> 0 AS s, value ->> 1 AS v FROM json_each(?2)) AS x
+         WHERE observations.site_id = ?1 AND observations.{key} = x.s
+           AND observations.{set} IS NOT x.v"
+    )))
+    .bind(site_id)
+    .bind(json_list(values))
+    .execute(conn)
+    .await
+    .doing(doing)?;
+    Ok(())
 }
