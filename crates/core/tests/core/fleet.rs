@@ -531,6 +531,59 @@ fn working_set(split: bool) -> WorkingSet {
     }
 }
 
+impl WorkingSet {
+    /// Loads what `batch` reaches and the set does not hold from a store of `rows` sightings
+    /// (by global index), `row(g)` answering `(report, sighting)` or `None` for a row the
+    /// store does not return, replayed report by report in the site's order. Returns the
+    /// first local index loaded.
+    fn load_reach<'a>(
+        &mut self,
+        batch: &[Sighting],
+        rows: usize,
+        row: impl Fn(usize) -> Option<(usize, &'a Sighting)>,
+    ) -> u32 {
+        let first = self.clustering.len() as u32;
+        self.search.reach_from(batch.iter().map(|s| s.at));
+        loop {
+            let probes = self.search.probes();
+            if probes.is_empty() {
+                break;
+            }
+            let near: Vec<(i64, LatLon)> = (0..rows)
+                .filter(|g| !self.held.contains(g))
+                .filter_map(|g| row(g).map(|(_, s)| (g, s)))
+                .filter(|(_, s)| probes.iter().any(|p| haversine_m(p.at, s.at) <= p.radius_m))
+                .map(|(g, s)| (g as i64, s.at))
+                .collect();
+            self.search.offer(near);
+        }
+        let mut found: Vec<usize> = self
+            .search
+            .take_found()
+            .iter()
+            .map(|&g| g as usize)
+            .collect();
+        found.sort_unstable();
+        let mut i = 0;
+        while i < found.len() {
+            let report = row(found[i]).expect("found rows were answered").0;
+            let mut replay = Vec::new();
+            while i < found.len() {
+                let (r, s) = row(found[i]).expect("found rows were answered");
+                if r != report {
+                    break;
+                }
+                replay.push(s.clone());
+                self.global.push(found[i]);
+                self.held.insert(found[i]);
+                i += 1;
+            }
+            self.clustering.insert_report(&replay, report as u64);
+        }
+        first
+    }
+}
+
 /// Assignments, merges and splits, moves, touched: an outcome in comparable form.
 type Canonical = (
     Vec<String>,
@@ -602,38 +655,7 @@ proptest! {
                 ws = working_set(split);
             }
             // Load what the report reaches and the replica does not hold.
-            let search = &mut ws.search;
-            search.reach_from(batch.iter().map(|s| s.at));
-            loop {
-                let probes = search.probes();
-                if probes.is_empty() {
-                    break;
-                }
-                let rows: Vec<(i64, LatLon)> = stored
-                    .iter()
-                    .enumerate()
-                    .filter(|(g, (_, s))| {
-                        !ws.held.contains(g)
-                            && probes.iter().any(|p| haversine_m(p.at, s.at) <= p.radius_m)
-                    })
-                    .map(|(g, (_, s))| (g as i64, s.at))
-                    .collect();
-                search.offer(rows);
-            }
-            let mut found: Vec<usize> = search.take_found().iter().map(|&g| g as usize).collect();
-            found.sort_unstable();
-            let mut i = 0;
-            while i < found.len() {
-                let report = stored[found[i]].0;
-                let mut replay = Vec::new();
-                while i < found.len() && stored[found[i]].0 == report {
-                    replay.push(stored[found[i]].1.clone());
-                    ws.global.push(found[i]);
-                    ws.held.insert(found[i]);
-                    i += 1;
-                }
-                ws.clustering.insert_report(&replay, report as u64);
-            }
+            ws.load_reach(&batch, stored.len(), |g| Some((stored[g].0, &stored[g].1)));
             let base = stored.len();
             let expected = whole.insert_sightings(&batch);
             let global_whole: Vec<usize> = (0..base + batch.len()).collect();
@@ -720,43 +742,14 @@ proptest! {
             if *drop_first {
                 ws = fresh();
             }
-            let search = &mut ws.search;
-            search.reach_from(batch.iter().map(|s| s.at));
-            loop {
-                let probes = search.probes();
-                if probes.is_empty() {
-                    break;
-                }
-                let rows: Vec<(i64, LatLon)> = store
-                    .iter()
-                    .enumerate()
-                    .filter(|(g, s)| {
-                        s.host.is_none()
-                            && !ws.held.contains(g)
-                            && probes.iter().any(|p| haversine_m(p.at, s.sighting.at) <= p.radius_m)
-                    })
-                    .map(|(g, s)| (g as i64, s.sighting.at))
-                    .collect();
-                search.offer(rows);
-            }
-            let mut found: Vec<usize> = search.take_found().iter().map(|&g| g as usize).collect();
-            found.sort_unstable();
-            let mut i = 0;
-            while i < found.len() {
-                let report = store[found[i]].report;
-                let mut replay = Vec::new();
-                while i < found.len() && store[found[i]].report == report {
-                    replay.push(store[found[i]].sighting.clone());
-                    ws.global.push(found[i]);
-                    ws.held.insert(found[i]);
-                    i += 1;
-                }
-                let first = ws.clustering.len() as u32;
-                ws.clustering.insert_report(&replay, report as u64);
-                // What the store read back was indexed, and indexed it stays.
-                for local in first..ws.clustering.len() as u32 {
-                    prop_assert_eq!(ws.clustering.host_of(local), None);
-                }
+            // The store never answers with an absorbed row.
+            let first = ws.load_reach(&batch, store.len(), |g| {
+                let row = &store[g];
+                row.host.is_none().then_some((row.report, &row.sighting))
+            });
+            // What the store read back was indexed, and indexed it stays.
+            for local in first..ws.clustering.len() as u32 {
+                prop_assert_eq!(ws.clustering.host_of(local), None);
             }
             let base = store.len();
             let local_base = ws.clustering.len() as u32;
