@@ -334,6 +334,7 @@ mod tests {
 
     #[test]
     fn the_shipped_weights_behind_the_interface_find_the_test_frames_defects() {
+        let _generator = crate::burn_generator();
         let weights =
             Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/fusion/model.safetensors");
         let mut det = FusionDetector::load(&weights, Variant::Fusion).unwrap();

@@ -495,6 +495,7 @@ mod tests {
 
     #[test]
     fn every_variant_runs_and_only_thermal_ones_pay_l_pal() {
+        let _generator = crate::burn_generator();
         let dev = Device::flex();
         let net = FusionNet::new(&dev);
         let b = batch(2, &dev);
@@ -511,9 +512,7 @@ mod tests {
     fn a_few_training_steps_lower_the_loss() {
         // Seeded (under the lock: the generator is global), so the start is the same on
         // every run; unseeded, one start in many fell short of the bar.
-        let _one_at_a_time = crate::TRAINING_LOCK
-            .lock()
-            .unwrap_or_else(|e| e.into_inner());
+        let _one_at_a_time = crate::burn_generator();
         let dev = Device::flex().autodiff();
         dev.seed(2025);
         let mut net = FusionNet::new(&dev);

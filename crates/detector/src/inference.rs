@@ -515,6 +515,7 @@ mod tests {
 
     #[test]
     fn the_inference_pass_equals_burns_forward_on_every_variant() {
+        let _generator = crate::burn_generator();
         let dev = Device::flex();
         // The shipped weights (a trained network has the activations that matter: a fresh
         // one's are mostly near the prior) on a test frame with defects, at the training size
@@ -554,6 +555,7 @@ mod tests {
 
     #[test]
     fn a_layer_matches_the_convolution_formula_at_the_edges() {
+        let _generator = crate::burn_generator();
         // A 3 × 3 stride-2 layer with padding on a 5 × 3 input of 2 channels, by hand.
         let dev = Device::flex();
         let conv = burn::nn::conv::Conv2dConfig::new([2, 3], [3, 3])

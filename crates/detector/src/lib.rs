@@ -37,10 +37,15 @@ pub mod relative;
 pub mod synth;
 pub mod train;
 
-/// Training seeds burn's one global generator: tests that initialise or train networks take
-/// this lock, so that parallel tests do not draw from each other's seeds.
+/// Burn's ndarray backend has one global generator, and every module it builds (a fresh
+/// network, a network about to be loaded, a single layer) draws from it. Every test that builds
+/// one holds this guard, so that a seeded test's draws are not taken by a parallel test
+/// between its seed and its network (CI caught exactly that: the seeded start differed).
 #[cfg(test)]
-pub(crate) static TRAINING_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+pub(crate) fn burn_generator() -> std::sync::MutexGuard<'static, ()> {
+    static GENERATOR: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    GENERATOR.lock().unwrap_or_else(|e| e.into_inner())
+}
 
 /// Installs rustls' ring crypto provider for the publishers' TLS (HTTPS, MQTT over TLS);
 /// idempotent.

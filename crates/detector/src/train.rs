@@ -442,9 +442,7 @@ mod tests {
 
     #[test]
     fn a_short_run_trains_saves_resumes_and_scores() {
-        let _one_at_a_time = crate::TRAINING_LOCK
-            .lock()
-            .unwrap_or_else(|e| e.into_inner());
+        let _one_at_a_time = crate::burn_generator();
         let dir = tempfile_dir("short");
         let cfg = TrainConfig::from_toml(
             "steps = 6\nbatch = 2\nwidth = 64\nheight = 48\nframes = 12\ncheckpoint_every = 3\n",
@@ -507,9 +505,7 @@ mod tests {
 
     fn resumes_exactly(cfg: &TrainConfig, k: usize) {
         let cfg = cfg.clone();
-        let _one_at_a_time = crate::TRAINING_LOCK
-            .lock()
-            .unwrap_or_else(|e| e.into_inner());
+        let _one_at_a_time = crate::burn_generator();
         let whole = tempfile_dir(&format!("resume{k}")).join("whole");
         let cut = tempfile_dir(&format!("resume{k}")).join("cut");
         train(&cfg, &whole, |_, _, _| {}).unwrap();
