@@ -68,6 +68,8 @@ pub async fn recluster(
     site.min_pts = settings.min_pts.unwrap_or(site.min_pts);
     site.module_aware = settings.module_aware.unwrap_or(site.module_aware);
     site.split = settings.split.unwrap_or(site.split);
+    // Every sighting is replayed: a split site gets the split this build derives with.
+    site.split_reports = site.split;
     site.pos_sigma_m = settings.pos_sigma_m.unwrap_or(site.pos_sigma_m);
     let site = c.site().clone();
     let tx = c.tx();

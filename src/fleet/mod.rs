@@ -229,6 +229,15 @@ fn sighting(
     }
 }
 
+/// The split a site's defects are derived with: none, or the statistical split, weighing
+/// reports where the site's defects were derived so (new sites, and sites reclustered since).
+pub fn split_params(site: &LockedSite) -> Option<SplitParams> {
+    site.split.then(|| SplitParams {
+        reports: site.split_reports,
+        ..SplitParams::default()
+    })
+}
+
 /// An empty clustering with the site's settings: DBSCAN with its ε and minPts, and the
 /// statistical split when the site uses it.
 pub fn clustering_for(site_id: &str, site: &LockedSite) -> Result<FleetClustering, StoreError> {
@@ -236,11 +245,11 @@ pub fn clustering_for(site_id: &str, site: &LockedSite) -> Result<FleetClusterin
         eps_m: site.eps_m,
         min_pts: site.min_pts.max(1) as usize,
     };
-    let built = if site.split {
+    let built = if let Some(split) = split_params(site) {
         // The statistical consolidation also bounds its index where defects are seen over
         // and over (saturation); sites without the split keep exact DBSCAN, as their
         // stored defects were derived.
-        FleetClustering::with_split(site_id, params, SplitParams::default())
+        FleetClustering::with_split(site_id, params, split)
             .map(|c| c.with_saturation(SATURATION_PER_CELL))
     } else {
         FleetClustering::new(site_id, params)
@@ -443,7 +452,7 @@ pub async fn catch_up(
         eps_m: site.eps_m,
         min_pts: site.min_pts.max(1) as usize,
     };
-    let split = site.split.then(SplitParams::default);
+    let split = split_params(site);
     if site.defect_id_scheme < upgrade::DEFECT_ID_SCHEME {
         return Err(StoreError::Busy(format!(
             "site {site_id}: its defect ids are not yet migrated (run `pvfleet migrate`); retry"
@@ -507,6 +516,7 @@ mod tests {
             observation_count: 0,
             module_aware: false,
             split: true,
+            split_reports: true,
             pos_sigma_m: 0.25,
             layout_version: 0,
             severity: Default::default(),

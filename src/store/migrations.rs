@@ -43,6 +43,7 @@ pub const POSTGIS: &[File] = files!("migrations":
     "0019_observation_tiles.sql",
     "0020_defect_counts.sql",
     "0021_absorbed_hosts.sql",
+    "0022_split_reports.sql",
 );
 
 /// `migrations-sqlite/`: the embedded SQLite store.
@@ -60,6 +61,7 @@ pub const SQLITE: &[File] = files!("migrations-sqlite":
     "0011_webhook_disabled_event.sql",
     "0012_defect_counts.sql",
     "0013_absorbed_hosts.sql",
+    "0014_split_reports.sql",
 );
 
 /// The migrator of these files, as sqlx would read them from their folder.
@@ -121,6 +123,6 @@ mod tests {
         // migrated before).
         assert_eq!(embedded(POSTGIS), from_folder("migrations").await);
         assert_eq!(embedded(SQLITE), from_folder("migrations-sqlite").await);
-        assert_eq!(embedded(POSTGIS).len(), 21);
+        assert_eq!(embedded(POSTGIS).len(), 22);
     }
 }

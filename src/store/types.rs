@@ -28,6 +28,10 @@ pub struct LockedSite {
     pub module_aware: bool,
     /// Split each DBSCAN cluster into the defects it holds ([`pvfleet_core::split`]).
     pub split: bool,
+    /// The split also weighs which report listed which sighting
+    /// ([`pvfleet_core::split::SplitParams::reports`]): new sites, and any site reclustered
+    /// with the split since.
+    pub split_reports: bool,
     /// Position error assumed for a sighting whose report states none, m per axis.
     pub pos_sigma_m: f64,
     /// Bumped on every layout import.
@@ -1278,6 +1282,9 @@ pub struct SiteSettings {
     pub pos_sigma_m: f64,
     /// `statistical` or `none` (whether a cluster is split into the defects it holds).
     pub split: String,
+    /// Whether the split also weighs which report listed which sighting (a report lists one
+    /// defect once): new sites, and sites reclustered with the split since it exists.
+    pub split_reports: bool,
 }
 
 /// One defect as a map draws it (`GET …/map/points`): what the list's row holds, less

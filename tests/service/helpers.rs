@@ -539,3 +539,21 @@ pub fn layout_geojson(n: usize) -> Value {
         .collect();
     json!({"type": "FeatureCollection", "features": features})
 }
+
+/// Runs one SQL statement on the test store, whichever it is (literal SQL: test values).
+pub async fn exec(store: &AnyStore, sql: &str) {
+    match store {
+        AnyStore::Postgis(s) => {
+            sqlx::query(sqlx::AssertSqlSafe(sql.to_string()))
+                .execute(s.pool())
+                .await
+                .unwrap_or_else(|e| panic!("{sql}: {e}"));
+        }
+        AnyStore::Sqlite(s) => {
+            sqlx::query(sqlx::AssertSqlSafe(sql.to_string()))
+                .execute(s.pool())
+                .await
+                .unwrap_or_else(|e| panic!("{sql}: {e}"));
+        }
+    }
+}

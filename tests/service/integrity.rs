@@ -38,24 +38,6 @@ fn point(east: f64, north: f64) -> LatLon {
     LatLon::new(lat, lon)
 }
 
-/// Runs one SQL statement on the test store, whichever it is (literal SQL: test values).
-async fn exec(store: &AnyStore, sql: &str) {
-    match store {
-        AnyStore::Postgis(s) => {
-            sqlx::query(sqlx::AssertSqlSafe(sql.to_string()))
-                .execute(s.pool())
-                .await
-                .unwrap_or_else(|e| panic!("{sql}: {e}"));
-        }
-        AnyStore::Sqlite(s) => {
-            sqlx::query(sqlx::AssertSqlSafe(sql.to_string()))
-                .execute(s.pool())
-                .await
-                .unwrap_or_else(|e| panic!("{sql}: {e}"));
-        }
-    }
-}
-
 async fn same_ids_behave(b: Backend) {
     let app = spawn_app_on(b, None, "", None).await;
     // Report ids are idempotency keys per UAV: U1 and U2 both send "r1" with a detection

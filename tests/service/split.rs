@@ -17,6 +17,10 @@ on_both!(
     with_a_layout_a_defect_spilling_over_a_module_edge_stays_one,
     spill_behaves
 );
+on_both!(
+    a_site_split_without_report_evidence_keeps_it_until_reclustered,
+    report_evidence_behaves
+);
 
 /// Deterministic scatter of a few centimetres to 0.2 m (well within RTK's σ of 0.25 m).
 const JITTER: [(f64, f64); 8] = [
@@ -251,5 +255,85 @@ async fn spill_behaves(b: Backend) {
     assert_eq!(r.status(), 422);
     let p: Value = r.json().await.unwrap();
     assert!(p.to_string().contains("/pos_sigma_m"), "{p}");
+    app.stop().await;
+}
+
+/// Two spots `gap` m apart, each listed once by each of six reports: the sightings the
+/// service gets, and what the core's split makes of them with and without the reports.
+fn close_pair(gap: f64) -> (Vec<Value>, usize, usize) {
+    use pvfleet_core::split::{split_cluster, SplitParams, SplitSighting};
+    let (a, b) = ((20.0, 8.0), (20.0 + gap, 8.0));
+    let mut reports = Vec::new();
+    let mut sightings = Vec::new();
+    for f in 0..6 {
+        let dets = vec![sighting("a", a, 2 * f), sighting("b", b, 2 * f + 5)];
+        for d in &dets {
+            sightings.push(SplitSighting {
+                at: LatLon::new(
+                    d["centroid_wgs84"][0].as_f64().unwrap(),
+                    d["centroid_wgs84"][1].as_f64().unwrap(),
+                ),
+                sigma_m: 0.25,
+                module: None,
+                report: Some(f as u32),
+            });
+        }
+        reports.push(report(&format!("p{f}"), "S1", "U1", dets));
+    }
+    let parts = |reports: bool| {
+        let params = SplitParams {
+            reports,
+            ..SplitParams::default()
+        };
+        let labels = split_cluster(&sightings, &params);
+        labels.iter().copied().max().map_or(0, |m| m as usize + 1)
+    };
+    (reports, parts(false), parts(true))
+}
+
+async fn report_evidence_behaves(b: Backend) {
+    let app = spawn_app_on(b, None, "", None).await;
+    let site = app.get_json("/api/v1/sites/S1", &app.admin).await;
+    assert_eq!(
+        site["settings"]["split_reports"], true,
+        "a new site: {site}"
+    );
+    // A site whose defects were derived before the split weighed reports (migration 0022
+    // leaves existing sites so).
+    exec(
+        &app.store,
+        "UPDATE sites SET split_reports = false WHERE site_id = 'S1'",
+    )
+    .await;
+    // A gap the positions alone do not split but the reports do (the core's split says
+    // which; the test needs them to differ).
+    let (reports, positions_only, with_reports) = close_pair(0.55);
+    assert_eq!((positions_only, with_reports), (1, 2));
+    for r in &reports {
+        let (status, body) = app.post_report(&app.ingest_u1, r).await;
+        assert_eq!(status, 201, "{body}");
+    }
+    assert_eq!(
+        live_defects(&app).await.len(),
+        positions_only,
+        "the site keeps the split its defects were derived with"
+    );
+    // A recluster replays everything: the site gets this build's split.
+    let r = app
+        .post(
+            "/api/v1/admin/sites/S1/recluster",
+            &app.admin,
+            String::new(),
+        )
+        .await;
+    assert_eq!(r.status(), 200, "{}", r.text().await.unwrap());
+    let site = app.get_json("/api/v1/sites/S1", &app.admin).await;
+    assert_eq!(site["settings"]["split_reports"], true, "{site}");
+    let defects = live_defects(&app).await;
+    assert_eq!(defects.len(), with_reports, "{defects:?}");
+    // Each spot's record holds its six sightings.
+    for d in &defects {
+        assert_eq!(d["observations"], 6, "{d}");
+    }
     app.stop().await;
 }

@@ -946,14 +946,20 @@ impl FleetClustering {
         let mut parts: Vec<Vec<u32>> = Vec::new();
         for &c in &touched_clusters {
             let members = &self.defects[c as usize].members;
+            // Reports by their UAV and key (the key store's own numbering depends on the
+            // order sightings were loaded in; replicas must agree).
+            let mut reports: HashMap<(&str, &str), u32> = HashMap::new();
             let sightings: Vec<SplitSighting> = members
                 .iter()
                 .map(|&o| {
                     let p = self.pts[o as usize];
+                    let key = self.keys.get(o);
+                    let next = reports.len() as u32;
                     SplitSighting {
                         at: LatLon::new(p[0].to_degrees(), p[1].to_degrees()),
                         sigma_m: layer.sigma[o as usize],
                         module: layer.module[o as usize],
+                        report: Some(*reports.entry((key.uav, key.report_key)).or_insert(next)),
                     }
                 })
                 .collect();
@@ -1216,15 +1222,24 @@ pub fn batch_partition(
     let Some(split) = split else {
         return Ok(clusters);
     };
+    let mut reports: HashMap<(&str, &str), u32> = HashMap::new();
     let parts: Vec<SplitSighting> = sightings
         .iter()
-        .map(|s| SplitSighting {
-            at: LatLon::new(
-                s.at.lat_deg.to_radians().to_degrees(),
-                s.at.lon_deg.to_radians().to_degrees(),
-            ),
-            sigma_m: s.sigma_m,
-            module: s.module,
+        .map(|s| {
+            let next = reports.len() as u32;
+            SplitSighting {
+                at: LatLon::new(
+                    s.at.lat_deg.to_radians().to_degrees(),
+                    s.at.lon_deg.to_radians().to_degrees(),
+                ),
+                sigma_m: s.sigma_m,
+                module: s.module,
+                report: Some(
+                    *reports
+                        .entry((s.key.uav.as_str(), s.key.report_key.as_str()))
+                        .or_insert(next),
+                ),
+            }
         })
         .collect();
     Ok(crate::split::split_clusters(&parts, &clusters, split))

@@ -17,6 +17,16 @@
 //!   is a function of its position, so it is no evidence of its own; the layout enters as the
 //!   prior on the defects instead: at most one per module in a cluster.
 //!
+//! **Which report saw what** is evidence too, and the criterion scores it beside the
+//! positions. A report has been de-duplicated on board, so it lists one defect once (or, at
+//! the fragment rate, more than once); a report that lists two sightings inside one cluster
+//! most likely saw two defects there. And two real defects under a metre apart are imaged by
+//! the same frames, so each is seen by most of the reports that saw the other; a split of one
+//! defect's sightings into two groups that never share a report is unlikely. The count model
+//! ([`SplitParams::fragment_rate`]): within the reports that list a sighting of the cluster,
+//! each defect appears in a report with its own probability (fitted), and a report that lists
+//! it lists it `m` times with probability `(1 − f) f^(m − 1)`.
+//!
 //! The result depends only on the set of sightings, never on their order (they are sorted
 //! before anything is summed), so an incremental consolidation that re-splits a cluster
 //! whenever it changes gives exactly what a batch run gives.
@@ -36,6 +46,9 @@ pub struct SplitSighting {
     pub sigma_m: f64,
     /// The module it lies on, when the site has a layout.
     pub module: Option<u32>,
+    /// The report that carried it, as any number equal exactly for the sightings of one
+    /// report (only equality is used); `None` where unknown (then it is no count evidence).
+    pub report: Option<u32>,
 }
 
 /// The split's parameters.
@@ -56,6 +69,16 @@ pub struct SplitParams {
     /// a chain of many defects (a row of hot modules) whose split would hold its site's lock
     /// for minutes. Such a cluster is listed as one record, as before the split existed.
     pub max_fit_points: usize,
+    /// The share of reports that list one defect more than once (fragments that on-board
+    /// de-duplication left). The higher it is, the less two sightings of one report in a
+    /// cluster count as two defects: set it at or above the fleet's rate. A rate set too low turns
+    /// fragments into duplicate records; one set too high only weakens the evidence (docs/EVALUATION.md
+    /// measures both).  Default 0.3.
+    pub fragment_rate: f64,
+    /// Whether the split weighs which report listed which sighting at all (the count model);
+    /// `false` scores positions only, as the split did before (sites whose defects were
+    /// derived so keep it until they are reclustered).
+    pub reports: bool,
 }
 
 impl Default for SplitParams {
@@ -66,6 +89,8 @@ impl Default for SplitParams {
             max_components: 32,
             max_points: 512,
             max_fit_points: 1024,
+            fragment_rate: 0.3,
+            reports: true,
         }
     }
 }
@@ -79,13 +104,19 @@ struct Pt {
     var: f64,
     w: f64,
     module: Option<u32>,
+    /// Dense report number within the cluster (`None`: unknown, or a bin of many).
+    report: Option<u32>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Comp {
     x: f64,
     y: f64,
+    /// Mixture weight (for the points no report is known for).
     pi: f64,
+    /// The probability that a report listing the cluster lists this defect (1 for a
+    /// cluster's only defect).
+    q: f64,
 }
 
 /// A fitted mixture.
@@ -95,6 +126,8 @@ struct Fit {
     log_lik: f64,
     /// Responsibilities, point-major (`n × k`).
     resp: Vec<f64>,
+    /// Free parameters (for the BIC).
+    parameters: f64,
 }
 
 const MAX_ITER: usize = 60;
@@ -106,22 +139,93 @@ fn log_phi(p: &Pt, c: &Comp) -> f64 {
     -d2 / (2.0 * p.var) - (2.0 * std::f64::consts::PI * p.var).ln()
 }
 
-/// EM for the means and weights from these starting means.
-fn em(pts: &[Pt], start: &[Comp]) -> Fit {
+/// A report that lists at most this many of a cluster's sightings is scored jointly (its
+/// `k^m` assignments enumerated); one that lists more (a row of hot modules seen by one
+/// flight) has its points scored one by one, as the mixture does. The choice depends on the
+/// report alone, never on `k`, so fits with different `k` are compared under one model.
+const MAX_REPORT_SIGHTINGS: usize = 3;
+
+/// The points grouped for the joint model: each report's (its points' indices), and the
+/// points scored one by one (no report, a bin, or a report listing too many to enumerate).
+struct Grouping {
+    reports: Vec<Vec<usize>>,
+    loose: Vec<usize>,
+}
+
+impl Grouping {
+    fn of(pts: &[Pt]) -> Grouping {
+        let mut by: std::collections::BTreeMap<u32, Vec<usize>> = Default::default();
+        let mut loose = Vec::new();
+        for (i, p) in pts.iter().enumerate() {
+            match p.report {
+                Some(r) => by.entry(r).or_default().push(i),
+                None => loose.push(i),
+            }
+        }
+        let mut reports = Vec::new();
+        for (_, members) in by {
+            if members.len() <= MAX_REPORT_SIGHTINGS {
+                reports.push(members);
+            } else {
+                loose.extend(members);
+            }
+        }
+        loose.sort_unstable();
+        Grouping { reports, loose }
+    }
+}
+
+/// Parameters of a `k`-component fit under this grouping: the means, the weights where
+/// some point is loose, and each defect's `q` where there are reports and two or more.
+fn parameters(g: &Grouping, k: usize) -> f64 {
+    let weights = if g.loose.is_empty() { 0 } else { k - 1 };
+    let q = if g.reports.is_empty() || k < 2 { 0 } else { k };
+    (2 * k + weights + q) as f64
+}
+
+/// EM for the means, weights and report probabilities from these starting components.
+///
+/// Loose points are a mixture (`π_j φ_j`). A report's points are scored jointly: for each way
+/// `z` to assign them, which defects the report lists how often (the count model of the
+/// module header, `q_j`, fragment rate `f`, conditioned on the report listing one at least)
+/// times their positions' densities; the report's likelihood sums over `z`.
+fn em(pts: &[Pt], start: &[Comp], fragment_rate: f64) -> Fit {
     let k = start.len();
     let n = pts.len();
+    let g = Grouping::of(pts);
     let mut comps = start.to_vec();
+    if k == 1 {
+        comps[0].q = 1.0;
+    } else {
+        // A defect every report lists leaves no room for a second: start below 1.
+        for c in &mut comps {
+            c.q = c.q.clamp(0.05, 0.95);
+        }
+    }
+    let f = fragment_rate.clamp(1e-6, 1.0 - 1e-6);
+    let (ln_once, ln_again) = ((1.0 - f).ln(), f.ln());
     let mut resp = vec![0.0; n * k];
     let mut prev = f64::NEG_INFINITY;
     let mut log_lik = prev;
     let mut lp = vec![0.0; k];
+    let mut phi = vec![0.0; n * k];
+    let mut appears = vec![0.0; k];
+    let mut z: Vec<usize> = Vec::new();
+    let mut counts = vec![0u32; k];
+    let mut ways: Vec<f64> = Vec::new();
     for _ in 0..MAX_ITER {
-        // E step.
-        log_lik = 0.0;
         for (i, p) in pts.iter().enumerate() {
+            for (j, c) in comps.iter().enumerate() {
+                phi[i * k + j] = log_phi(p, c);
+            }
+        }
+        log_lik = 0.0;
+        // E step, loose points.
+        for &i in &g.loose {
+            let p = &pts[i];
             let mut m = f64::NEG_INFINITY;
             for (j, c) in comps.iter().enumerate() {
-                lp[j] = c.pi.max(1e-300).ln() + log_phi(p, c);
+                lp[j] = c.pi.max(1e-300).ln() + phi[i * k + j];
                 m = m.max(lp[j]);
             }
             let s: f64 = lp.iter().map(|v| (v - m).exp()).sum();
@@ -131,14 +235,85 @@ fn em(pts: &[Pt], start: &[Comp]) -> Fit {
                 resp[i * k + j] = (lp[j] - lse).exp();
             }
         }
-        // M step: precision-weighted means, weights by responsibility.
-        let total: f64 = pts.iter().map(|p| p.w).sum();
+        // E step, reports: every assignment of their points.
+        let ln_q: Vec<f64> = comps.iter().map(|c| c.q.max(1e-300).ln()).collect();
+        let ln_not_q: Vec<f64> = comps
+            .iter()
+            .map(|c| {
+                if c.q >= 1.0 {
+                    f64::NEG_INFINITY
+                } else {
+                    (1.0 - c.q).ln()
+                }
+            })
+            .collect();
+        let ln_any = if k == 1 {
+            0.0
+        } else {
+            (1.0 - comps.iter().map(|c| 1.0 - c.q).product::<f64>())
+                .max(1e-300)
+                .ln()
+        };
+        appears.iter_mut().for_each(|a| *a = 0.0);
+        for members in &g.reports {
+            let m = members.len();
+            let total = k.pow(m as u32);
+            ways.clear();
+            for code in 0..total {
+                z.clear();
+                let mut c = code;
+                for _ in 0..m {
+                    z.push(c % k);
+                    c /= k;
+                }
+                counts.iter_mut().for_each(|x| *x = 0);
+                let mut v = -ln_any;
+                for (&i, &j) in members.iter().zip(&z) {
+                    counts[j] += 1;
+                    v += phi[i * k + j];
+                }
+                for j in 0..k {
+                    v += if counts[j] > 0 {
+                        ln_q[j] + ln_once + f64::from(counts[j] - 1) * ln_again
+                    } else {
+                        ln_not_q[j]
+                    };
+                }
+                ways.push(v);
+            }
+            let top = ways.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            let lse = top + ways.iter().map(|v| (v - top).exp()).sum::<f64>().ln();
+            log_lik += lse;
+            for &i in members {
+                resp[i * k..(i + 1) * k].iter_mut().for_each(|r| *r = 0.0);
+            }
+            for (code, v) in ways.iter().enumerate() {
+                let post = (v - lse).exp();
+                if post == 0.0 {
+                    continue;
+                }
+                let mut c = code;
+                let mut listed = 0u64;
+                for &i in members {
+                    let j = c % k;
+                    c /= k;
+                    resp[i * k + j] += post;
+                    listed |= 1 << j.min(63);
+                }
+                for (j, a) in appears.iter_mut().enumerate() {
+                    if listed & (1 << j.min(63)) != 0 {
+                        *a += post;
+                    }
+                }
+            }
+        }
+        // M step: precision-weighted means; weights from the loose points; each defect's q
+        // as the expected share of reports listing it.
+        let loose_total: f64 = g.loose.iter().map(|&i| pts[i].w).sum();
         for (j, c) in comps.iter_mut().enumerate() {
-            let (mut sw, mut sx, mut sy, mut sr) = (0.0, 0.0, 0.0, 0.0);
+            let (mut sw, mut sx, mut sy) = (0.0, 0.0, 0.0);
             for (i, p) in pts.iter().enumerate() {
-                let r = resp[i * k + j] * p.w;
-                sr += r;
-                let a = r / p.var;
+                let a = resp[i * k + j] * p.w / p.var;
                 sw += a;
                 sx += a * p.x;
                 sy += a * p.y;
@@ -147,7 +322,13 @@ fn em(pts: &[Pt], start: &[Comp]) -> Fit {
                 c.x = sx / sw;
                 c.y = sy / sw;
             }
-            c.pi = sr / total;
+            if loose_total > 0.0 {
+                let sr: f64 = g.loose.iter().map(|&i| resp[i * k + j] * pts[i].w).sum();
+                c.pi = sr / loose_total;
+            }
+            if k >= 2 && !g.reports.is_empty() {
+                c.q = (appears[j] / g.reports.len() as f64).clamp(1e-9, 1.0);
+            }
         }
         if (log_lik - prev).abs() <= TOL * log_lik.abs().max(1.0) {
             break;
@@ -158,12 +339,12 @@ fn em(pts: &[Pt], start: &[Comp]) -> Fit {
         comps,
         log_lik,
         resp,
+        parameters: parameters(&g, k),
     }
 }
 
 fn bic(fit: &Fit, n_eff: f64) -> f64 {
-    let k = fit.comps.len() as f64;
-    -2.0 * fit.log_lik + (3.0 * k - 1.0) * n_eff.ln()
+    -2.0 * fit.log_lik + fit.parameters * n_eff.ln()
 }
 
 /// The component each point is assigned to (largest responsibility, ties to the lower).
@@ -289,11 +470,13 @@ fn principal_split(pts: &[Pt], fit: &Fit, c: usize) -> Option<[Comp; 2]> {
             x: mx - s * vx,
             y: my - s * vy,
             pi,
+            q: 0.8,
         },
         Comp {
             x: mx + s * vx,
             y: my + s * vy,
             pi,
+            q: 0.8,
         },
     ])
 }
@@ -329,6 +512,7 @@ fn module_split(pts: &[Pt], fit: &Fit, c: usize, params: &SplitParams) -> Option
                 x: g.2 / g.1,
                 y: g.3 / g.1,
                 pi,
+                q: 0.8,
             })
             .collect(),
     )
@@ -352,6 +536,14 @@ fn canonical_order(sightings: &[SplitSighting]) -> Vec<usize> {
 /// order), binned when there are many.
 fn prepare(sightings: &[SplitSighting], params: &SplitParams) -> (Vec<Pt>, Vec<usize>, Vec<usize>) {
     let order = canonical_order(sightings);
+    // The reports renumbered 0.. in canonical order (only equality counts).
+    let mut dense: std::collections::HashMap<u32, u32> = std::collections::HashMap::new();
+    for &i in &order {
+        if let Some(r) = sightings[i].report {
+            let next = dense.len() as u32;
+            dense.entry(r).or_insert(next);
+        }
+    }
     let frame = LocalFrame::new(sightings[order[0]].at);
     let raw: Vec<Pt> = order
         .iter()
@@ -364,6 +556,7 @@ fn prepare(sightings: &[SplitSighting], params: &SplitParams) -> (Vec<Pt>, Vec<u
                 var: s.sigma_m * s.sigma_m,
                 w: 1.0,
                 module: s.module,
+                report: s.report.filter(|_| params.reports).map(|r| dense[&r]),
             }
         })
         .collect();
@@ -390,6 +583,9 @@ fn prepare(sightings: &[SplitSighting], params: &SplitParams) -> (Vec<Pt>, Vec<u
                 var: 0.0,
                 w: 0.0,
                 module: p.module,
+                // A bin holds many reports' sightings: no count evidence (a cluster this
+                // large is decided by its positions).
+                report: None,
             });
             bins.len() - 1
         });
@@ -425,13 +621,16 @@ pub fn split_cluster(sightings: &[SplitSighting], params: &SplitParams) -> Vec<u
         (a.0 + p.w * p.x / p.var, a.1 + p.w * p.y / p.var)
     });
     let sp: f64 = pts.iter().map(|p| p.w / p.var).sum();
+    let f = params.fragment_rate;
     let mut best = em(
         &pts,
         &[Comp {
             x: sx / sp,
             y: sy / sp,
             pi: 1.0,
+            q: 1.0,
         }],
+        f,
     );
     let mut best_bic = bic(&best, n_eff);
     while best.comps.len() < params.max_components {
@@ -454,8 +653,10 @@ pub fn split_cluster(sightings: &[SplitSighting], params: &SplitParams) -> Vec<u
                 &local,
                 &[Comp {
                     pi: 1.0,
+                    q: 1.0,
                     ..best.comps[c]
                 }],
+                f,
             );
             let mut proposals: Vec<Vec<Comp>> = Vec::new();
             if let Some(two) = principal_split(&local, &one, 0) {
@@ -468,9 +669,9 @@ pub fn split_cluster(sightings: &[SplitSighting], params: &SplitParams) -> Vec<u
                 if best.comps.len() - 1 + parts.len() > params.max_components {
                     continue;
                 }
-                let fit = em(&local, &parts);
+                let fit = em(&local, &parts, f);
                 let gain = -2.0 * (fit.log_lik - one.log_lik)
-                    + 3.0 * (parts.len() as f64 - 1.0) * n_eff.ln();
+                    + (fit.parameters - one.parameters) * n_eff.ln();
                 if gain < 0.0 && admissible(&local, &fit, params) {
                     candidates.push((gain, c, fit.comps));
                 }
@@ -488,7 +689,7 @@ pub fn split_cluster(sightings: &[SplitSighting], params: &SplitParams) -> Vec<u
                     ..p
                 }),
             );
-            let fit = em(&pts, &start);
+            let fit = em(&pts, &start, f);
             let b = bic(&fit, n_eff);
             if b < best_bic && admissible(&pts, &fit, params) {
                 best_bic = b;
@@ -572,6 +773,7 @@ mod tests {
                 at: f.to_geo((gauss(seed) * sigma, gauss(seed) * sigma)),
                 sigma_m: sigma,
                 module: None,
+                report: None,
             })
             .collect()
     }
@@ -614,6 +816,7 @@ mod tests {
             at: destination(a, 90.0, 1.0),
             sigma_m: 0.25,
             module: None,
+            report: None,
         });
         assert_eq!(parts(&split_cluster(&s, &SplitParams::default())), 1);
         // Two defects 0.3 m apart (1.2 σ) cannot be told apart: one.
@@ -689,22 +892,129 @@ mod tests {
         assert!(wrong < 100, "{wrong} of 5000 sightings misassigned");
     }
 
+    /// `n` reports over one spot: each lists it once, and with probability `fragments` twice.
+    fn reported(
+        c: LatLon,
+        reports: std::ops::Range<u32>,
+        fragments: f64,
+        seed: &mut u64,
+    ) -> Vec<SplitSighting> {
+        let mut out = Vec::new();
+        for r in reports {
+            let extra = usize::from(unit(seed) < fragments);
+            for mut s in around(c, 1 + extra, 0.25, seed) {
+                s.report = Some(r);
+                out.push(s);
+            }
+        }
+        out
+    }
+
+    fn unit(state: &mut u64) -> f64 {
+        *state = state
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((*state >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+    }
+
+    fn without_reports(s: &[SplitSighting]) -> Vec<SplitSighting> {
+        s.iter()
+            .map(|x| SplitSighting { report: None, ..*x })
+            .collect()
+    }
+
+    #[test]
+    fn reports_that_list_both_tell_two_close_defects_apart() {
+        // Two defects 0.55 m apart (2.2 σ), both listed by each of nine reports: the
+        // positions alone often cannot tell them apart; that the same reports list both is
+        // the evidence.
+        let a = LatLon::new(49.4, 26.98);
+        let b = destination(a, 90.0, 0.55);
+        let (mut with, mut without) = (0, 0);
+        for trial in 0..60u64 {
+            let mut seed = trial * 104729 + 3;
+            let mut s = reported(a, 0..9, 0.0, &mut seed);
+            s.extend(reported(b, 0..9, 0.0, &mut seed));
+            with += usize::from(parts(&split_cluster(&s, &SplitParams::default())) == 2);
+            without += usize::from(
+                parts(&split_cluster(
+                    &without_reports(&s),
+                    &SplitParams::default(),
+                )) == 2,
+            );
+        }
+        // (45 and 30 of 60 when this was written.)
+        assert!(with >= 40, "two found in {with}/60 with reports");
+        assert!(
+            with >= without + 8,
+            "{with} with reports, {without} without"
+        );
+    }
+
+    #[test]
+    fn one_defect_listed_once_per_report_stays_one_even_with_fragments() {
+        let a = LatLon::new(-33.9, 18.4);
+        let mut kept = 0;
+        for trial in 0..60u64 {
+            let mut seed = trial * 7727 + 11;
+            // Fragments at the rate the split assumes.
+            let s = reported(a, 0..9, SplitParams::default().fragment_rate, &mut seed);
+            kept += usize::from(parts(&split_cluster(&s, &SplitParams::default())) == 1);
+        }
+        assert!(kept >= 58, "one defect kept whole in {kept}/60");
+    }
+
+    #[test]
+    fn a_split_into_groups_no_report_shares_is_not_two_defects() {
+        // One defect seen by ten reports whose positions fall in two groups 0.5 m apart
+        // (2 σ, a bias between two flights' poses): groups that never share a report are
+        // one defect.
+        let a = LatLon::new(10.0, 100.0);
+        let b = destination(a, 0.0, 0.5);
+        let mut split_without_reports = 0;
+        let mut split_with = 0;
+        for trial in 0..60u64 {
+            let mut seed = trial * 31 + 5;
+            // Reports 0–4 saw it at a, 5–9 at b: each report lists one sighting.
+            let mut s = reported(a, 0..5, 0.0, &mut seed);
+            s.extend(reported(b, 5..10, 0.0, &mut seed));
+            split_with += usize::from(parts(&split_cluster(&s, &SplitParams::default())) > 1);
+            split_without_reports += usize::from(
+                parts(&split_cluster(
+                    &without_reports(&s),
+                    &SplitParams::default(),
+                )) > 1,
+            );
+        }
+        // (2 and 12 of 60 when this was written: the positions alone are tempted.)
+        assert!(
+            split_without_reports >= 6,
+            "{split_without_reports}/60 without reports"
+        );
+        assert!(
+            split_with * 3 <= split_without_reports,
+            "{split_with} with reports, {split_without_reports} without"
+        );
+    }
+
     proptest::proptest! {
         #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
 
         #[test]
         fn the_split_does_not_depend_on_the_order(
-            pts in proptest::collection::vec((0.0f64..360.0, 0.0f64..2.5, 0u32..3), 1..40),
+            pts in proptest::collection::vec((0.0f64..360.0, 0.0f64..2.5, 0u32..3, 0u32..6), 1..40),
             rot in 0usize..40,
         ) {
             let a = LatLon::new(49.4, 26.98);
             let s: Vec<SplitSighting> = pts
                 .iter()
-                .map(|&(b, d, m)| SplitSighting { at: destination(a, b, d), sigma_m: 0.25, module: Some(m) })
+                .map(|&(b, d, m, r)| SplitSighting { at: destination(a, b, d), sigma_m: 0.25, module: Some(m), report: Some(r) })
                 .collect();
             let labels = split_cluster(&s, &SplitParams::default());
             let mut r = s.clone();
             r.rotate_left(rot % s.len());
+            // Only which sightings share a report counts, not its number.
+            r.iter_mut().for_each(|x| x.report = x.report.map(|v| v * 7 + 3));
             let mut back = split_cluster(&r, &SplitParams::default());
             back.rotate_right(rot % s.len());
             proptest::prop_assert!(crate::dbscan::same_partition(&labels, &back));

@@ -732,6 +732,7 @@ pub fn onboard_labels(
                     at,
                     sigma_m,
                     module: None,
+                    report: None,
                 })
                 .collect();
             pvfleet_core::split::split_clusters(

@@ -57,7 +57,7 @@ fn inverter_names(v: Value) -> Vec<String> {
 /// status, with the estimated affected power of the open ones.
 pub async fn site_detail(pool: &PgPool, site_id: &str) -> Result<Option<SiteDetail>, StoreError> {
     let q = format!(
-        "SELECT s.site_id, s.name, s.eps_m, s.min_pts, s.consolidation, s.split, s.pos_sigma_m,
+        "SELECT s.site_id, s.name, s.eps_m, s.min_pts, s.consolidation, s.split, s.split_reports, s.pos_sigma_m,
             s.coa2_delta_t_k, s.coa3_delta_t_k, s.module_power_w, s.created_at, s.inverters,
             s.validity_irradiance_min_w_m2, s.validity_irradiance_marginal_w_m2, s.validity_wind_max_m_s,
             s.validity_wind_marginal_m_s, s.validity_cloud_max_okta,
@@ -122,6 +122,7 @@ pub async fn site_detail(pool: &PgPool, site_id: &str) -> Result<Option<SiteDeta
             module_power_w: power_w,
             pos_sigma_m: r.get("pos_sigma_m"),
             split: r.get("split"),
+            split_reports: r.get("split_reports"),
         },
         site_id: r.get("site_id"),
         uavs: r.get("uavs"),
@@ -358,7 +359,8 @@ pub(super) async fn create_site(
     min_pts: i32,
 ) -> Result<Site, StoreError> {
     let r = sqlx::query(
-        "INSERT INTO sites (site_id, name, eps_m, min_pts, split) VALUES ($1, $2, $3, $4, 'statistical')
+        "INSERT INTO sites (site_id, name, eps_m, min_pts, split, split_reports)
+         VALUES ($1, $2, $3, $4, 'statistical', true)
          ON CONFLICT (site_id) DO NOTHING",
     )
     .bind(site_id)

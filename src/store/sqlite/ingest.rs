@@ -17,7 +17,8 @@ impl SiteTx for LiteTx {
             "SELECT eps_m, min_pts, consolidation_seq, observation_count, consolidation = 'module_aware',
                     layout_version, coa2_delta_t_k, coa3_delta_t_k, defect_id_scheme, split = 'statistical',
                     pos_sigma_m, validity_irradiance_min_w_m2, validity_irradiance_marginal_w_m2,
-                    validity_wind_max_m_s, validity_wind_marginal_m_s, validity_cloud_max_okta
+                    validity_wind_max_m_s, validity_wind_marginal_m_s, validity_cloud_max_okta,
+                    split_reports
              FROM sites WHERE site_id = ?1",
         )
         .bind(site_id)
@@ -45,6 +46,7 @@ impl SiteTx for LiteTx {
                 wind_marginal_m_s: r.get(14),
                 cloud_max_okta: r.get::<i64, _>(15).clamp(0, 8) as u8,
             },
+            split_reports: r.get(16),
         }))
     }
 
@@ -674,7 +676,8 @@ impl SiteTx for LiteTx {
         settings: &LockedSite,
     ) -> Result<(), StoreError> {
         sqlx::query(
-            "UPDATE sites SET eps_m = ?2, min_pts = ?3, consolidation = ?4, split = ?5, pos_sigma_m = ?6
+            "UPDATE sites SET eps_m = ?2, min_pts = ?3, consolidation = ?4, split = ?5, pos_sigma_m = ?6,
+                split_reports = ?7
              WHERE site_id = ?1",
         )
         .bind(site_id)
@@ -687,6 +690,7 @@ impl SiteTx for LiteTx {
         })
         .bind(if settings.split { "statistical" } else { "none" })
         .bind(settings.pos_sigma_m)
+        .bind(settings.split_reports)
         .execute(&mut *self.tx)
         .await
         .doing("saving the site's settings")?;

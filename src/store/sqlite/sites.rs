@@ -17,8 +17,8 @@ pub(super) async fn create_site(
     min_pts: i32,
 ) -> Result<Site, StoreError> {
     let r = sqlx::query(
-        "INSERT INTO sites (site_id, name, eps_m, min_pts, created_at, defect_id_scheme, split)
-         VALUES (?1, ?2, ?3, ?4, ?5, 2, 'statistical')
+        "INSERT INTO sites (site_id, name, eps_m, min_pts, created_at, defect_id_scheme, split, split_reports)
+         VALUES (?1, ?2, ?3, ?4, ?5, 2, 'statistical', 1)
          ON CONFLICT (site_id) DO NOTHING",
     )
     .bind(site_id)
@@ -110,7 +110,7 @@ pub(super) async fn site_detail(
             s.split, s.pos_sigma_m,
             (SELECT count(*) FROM flights f WHERE f.site_id = s.site_id AND f.last_report_at >= ?2),
             s.validity_irradiance_min_w_m2, s.validity_irradiance_marginal_w_m2, s.validity_wind_max_m_s,
-            s.validity_wind_marginal_m_s, s.validity_cloud_max_okta, s.inverters
+            s.validity_wind_marginal_m_s, s.validity_cloud_max_okta, s.inverters, s.split_reports
          FROM sites s WHERE s.site_id = ?1"
     );
     let month_ago = now_us() - 30 * 86_400 * 1_000_000;
@@ -166,6 +166,7 @@ pub(super) async fn site_detail(
             module_power_w: power_w,
             pos_sigma_m: r.get(18),
             split: r.get(17),
+            split_reports: r.get(26),
         },
         site_id: r.get(0),
         uavs: r.get(13),

@@ -20,23 +20,39 @@ enum Mode {
     Plain,
     Linked,
     Split,
-    Statistical { layout: bool },
+    Statistical { layout: bool, reports: bool },
+}
+
+/// One simulated run's sightings as the methods see them.
+struct Sightings<'a> {
+    pts: &'a [LatLon],
+    /// The module each lies on ([`NO_GROUP`] off the layout).
+    groups: &'a [u32],
+    /// The flight (one report each) that carried it.
+    flights: &'a [u32],
 }
 
 /// The service's consolidation on these sightings: grouped DBSCAN (plain linking), then
-/// each cluster split with the stated σ, the modules as the prior when `layout`
+/// each cluster split with the stated σ, the modules as the prior when `layout`, and which
+/// report carried which sighting when `reports` (each flight sends one report)
 /// ([`batch_partition`], what the incremental engine reaches).
-fn statistical(pts: &[LatLon], groups: &[u32], eps: f64, sigma: f64, layout: bool) -> Vec<u32> {
-    let sightings: Vec<Sighting> = pts
+fn statistical(s: &Sightings, eps: f64, sigma: f64, layout: bool, reports: bool) -> Vec<u32> {
+    let params = DbscanParams {
+        eps_m: eps,
+        min_pts: 2,
+    };
+    let sightings: Vec<Sighting> = s
+        .pts
         .iter()
-        .zip(groups)
+        .zip(s.groups)
+        .zip(s.flights)
         .enumerate()
-        .map(|(i, (p, &g))| Sighting {
+        .map(|(i, ((p, &g), &flight))| Sighting {
             at: *p,
             key: ObservationKey {
                 captured: chrono::DateTime::UNIX_EPOCH,
                 uav: String::new(),
-                report_key: String::new(),
+                report_key: flight.to_string(),
                 detection_id: i.to_string(),
             },
             group: NO_GROUP,
@@ -44,11 +60,12 @@ fn statistical(pts: &[LatLon], groups: &[u32], eps: f64, sigma: f64, layout: boo
             sigma_m: sigma,
         })
         .collect();
-    let params = DbscanParams {
-        eps_m: eps,
-        min_pts: 2,
+    // Without reports: the split before it weighed them (positions and modules only).
+    let split = SplitParams {
+        reports,
+        ..SplitParams::default()
     };
-    batch_partition(&sightings, params, Some(&SplitParams::default())).expect("valid")
+    batch_partition(&sightings, params, Some(&split)).expect("valid")
 }
 
 /// Splits each cluster by module where two or more modules each hold ≥ 2 of its sightings
@@ -134,26 +151,39 @@ fn read_layout(path: &str) -> ModuleLayout {
 struct Runs(Vec<pvfleet_sim::Scores>);
 
 impl Runs {
-    fn of(
+    /// Over seeds 1–5 of the default simulation at this accuracy.
+    fn of(layout: &ModuleLayout, sigma: f64, labels: impl Fn(&Sightings) -> Vec<u32>) -> Runs {
+        let cfg = SimConfig {
+            sigma_m: sigma,
+            ..SimConfig::default()
+        };
+        Runs::with(layout, &cfg, 1..=5, labels)
+    }
+
+    /// Over these seeds of this simulation (its seed replaced).
+    fn with(
         layout: &ModuleLayout,
-        sigma: f64,
-        labels: impl Fn(&[LatLon], &[u32]) -> Vec<u32>,
+        base: &SimConfig,
+        seeds: std::ops::RangeInclusive<u64>,
+        labels: impl Fn(&Sightings) -> Vec<u32>,
     ) -> Runs {
         Runs(
-            (1..=5)
+            seeds
                 .map(|seed| {
-                    let cfg = SimConfig {
-                        sigma_m: sigma,
-                        seed,
-                        ..SimConfig::default()
-                    };
+                    let cfg = SimConfig { seed, ..*base };
                     let (truth, obs) = simulate(layout, &cfg);
                     let pts: Vec<LatLon> = obs.iter().map(|o| o.centroid).collect();
                     let groups: Vec<u32> = pts
                         .iter()
                         .map(|p| layout.locate(*p).unwrap_or(NO_GROUP))
                         .collect();
-                    score(&obs, &labels(&pts, &groups), truth.len())
+                    let flights: Vec<u32> = obs.iter().map(|o| o.flight as u32).collect();
+                    let s = Sightings {
+                        pts: &pts,
+                        groups: &groups,
+                        flights: &flights,
+                    };
+                    score(&obs, &labels(&s), truth.len())
                 })
                 .collect(),
         )
@@ -168,6 +198,14 @@ impl Runs {
         let hi = v.iter().copied().fold(f64::MIN, f64::max);
         format!("{:.digits$} [{lo:.digits$}–{hi:.digits$}]", self.mean(&f))
     }
+    /// `mean ± standard error` of a per-seed figure.
+    fn mean_se(&self, f: impl Fn(&pvfleet_sim::Scores) -> f64, digits: usize) -> String {
+        let v: Vec<f64> = self.0.iter().map(&f).collect();
+        let n = v.len() as f64;
+        let m = v.iter().sum::<f64>() / n;
+        let var = v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
+        format!("{m:.digits$} ± {:.digits$}", (var / n).sqrt())
+    }
 }
 
 fn share(n: usize, s: &pvfleet_sim::Scores) -> f64 {
@@ -181,8 +219,8 @@ fn targets(plants: &[(String, ModuleLayout)]) {
     for (name, layout) in plants {
         for (acc, sigma) in [("RTK (σ 0.25 m)", 0.25), ("no RTK (σ 1.0 m)", 1.0)] {
             for with_layout in [false, true] {
-                let runs = Runs::of(layout, sigma, |pts, groups| {
-                    statistical(pts, groups, 1.0, sigma, with_layout)
+                let runs = Runs::of(layout, sigma, |s| {
+                    statistical(s, 1.0, sigma, with_layout, true)
                 });
                 let recall = runs.mean(|s| s.recall);
                 let dup = runs.mean(|s| share(s.duplicates_left, s));
@@ -247,6 +285,12 @@ fn main() {
     );
     println!();
     targets(&plants);
+    println!();
+    println!("### How the split holds when the fleet differs from its assumptions (RTK, ε 1 m, no layout)");
+    println!();
+    println!("The split assumes a fragment rate of 0.3 (`SplitParams::fragment_rate`); seeds 1–{SENSITIVITY_SEEDS}, mean ± standard error over seeds.");
+    println!();
+    sensitivity(&plants);
     for (name, layout) in &plants {
         println!();
         println!(
@@ -271,12 +315,25 @@ fn methods(layout: &ModuleLayout) {
                 Mode::Split,
             ),
             (
+                "statistical split, positions only (no layout)",
+                Mode::Statistical {
+                    layout: false,
+                    reports: false,
+                },
+            ),
+            (
                 "statistical split (no layout)",
-                Mode::Statistical { layout: false },
+                Mode::Statistical {
+                    layout: false,
+                    reports: true,
+                },
             ),
             (
                 "statistical split (layout as prior)",
-                Mode::Statistical { layout: true },
+                Mode::Statistical {
+                    layout: true,
+                    reports: true,
+                },
             ),
         ] {
             for eps in [0.5, 1.0, 1.5, 2.0, 3.0] {
@@ -284,22 +341,22 @@ fn methods(layout: &ModuleLayout) {
                     eps_m: eps,
                     min_pts: 2,
                 };
-                let runs = Runs::of(layout, sigma, |pts, groups| {
+                let runs = Runs::of(layout, sigma, |s| {
                     let plain = || {
-                        dbscan_haversine_grouped(pts, None, params)
+                        dbscan_haversine_grouped(s.pts, None, params)
                             .expect("valid")
                             .labels
                     };
                     match mode {
                         Mode::Plain => plain(),
                         Mode::Linked => {
-                            dbscan_haversine_grouped(pts, Some(groups), params)
+                            dbscan_haversine_grouped(s.pts, Some(s.groups), params)
                                 .expect("valid")
                                 .labels
                         }
-                        Mode::Split => split_by_module(pts, groups, &plain()),
-                        Mode::Statistical { layout } => {
-                            statistical(pts, groups, eps, sigma, layout)
+                        Mode::Split => split_by_module(s.pts, s.groups, &plain()),
+                        Mode::Statistical { layout, reports } => {
+                            statistical(s, eps, sigma, layout, reports)
                         }
                     }
                 });
@@ -311,6 +368,40 @@ fn methods(layout: &ModuleLayout) {
                     runs.mean(|s| s.over_merges as f64),
                     runs.mean(|s| s.mixed_records as f64),
                     runs.mean(|s| s.false_alarms as f64),
+                );
+            }
+        }
+    }
+}
+
+/// Seeds of each sensitivity row (more than the targets' five: the rows compare two splits).
+const SENSITIVITY_SEEDS: u64 = 20;
+
+/// The service's consolidation with the split's fragment rate at its default (0.3) while the
+/// simulated fleet fragments more or less often and detects less often, beside the split on
+/// positions only: whether the report counts still help where their assumptions are off.
+fn sensitivity(plants: &[(String, ModuleLayout)]) {
+    println!("| plant | simulated fleet | split | defect records | unique-defect recall | duplicates (% of true defects) | over-merges (%) |");
+    println!("|---|---|---|---:|---:|---:|---:|");
+    for (name, layout) in plants {
+        for (p_detect, p_fragment) in [(0.9, 0.05), (0.9, 0.15), (0.9, 0.3), (0.6, 0.15)] {
+            let cfg = SimConfig {
+                sigma_m: 0.25,
+                p_detect,
+                p_fragment,
+                ..SimConfig::default()
+            };
+            for (split, reports) in [("positions only", false), ("positions and reports", true)] {
+                let runs = Runs::with(layout, &cfg, 1..=SENSITIVITY_SEEDS, |s| {
+                    statistical(s, 1.0, 0.25, false, reports)
+                });
+                println!(
+                    "| {name} | p(detect) {p_detect}, {:.0} % fragments | {split} | {:.0} | {} | {} | {} |",
+                    100.0 * p_fragment,
+                    runs.mean(|s| s.clusters as f64),
+                    runs.mean_se(|s| s.recall, 3),
+                    runs.mean_se(|s| share(s.duplicates_left, s), 2),
+                    runs.mean_se(|s| share(s.over_merges, s), 2),
                 );
             }
         }
