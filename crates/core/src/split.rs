@@ -203,16 +203,14 @@ fn em(pts: &[Pt], start: &[Comp], fragment_rate: f64) -> Fit {
         }
     }
     let f = fragment_rate.clamp(1e-6, 1.0 - 1e-6);
-    let (ln_once, ln_again) = ((1.0 - f).ln(), f.ln());
+    // listing[j * (MAX_REPORT_SIGHTINGS + 1) + m]: P(a report lists defect j m times).
+    let mut listing = vec![0.0; k * (MAX_REPORT_SIGHTINGS + 1)];
     let mut resp = vec![0.0; n * k];
     let mut prev = f64::NEG_INFINITY;
     let mut log_lik = prev;
     let mut lp = vec![0.0; k];
     let mut phi = vec![0.0; n * k];
     let mut appears = vec![0.0; k];
-    let mut z: Vec<usize> = Vec::new();
-    let mut counts = vec![0u32; k];
-    let mut ways: Vec<f64> = Vec::new();
     for _ in 0..MAX_ITER {
         for (i, p) in pts.iter().enumerate() {
             for (j, c) in comps.iter().enumerate() {
@@ -235,18 +233,16 @@ fn em(pts: &[Pt], start: &[Comp], fragment_rate: f64) -> Fit {
                 resp[i * k + j] = (lp[j] - lse).exp();
             }
         }
-        // E step, reports: every assignment of their points.
-        let ln_q: Vec<f64> = comps.iter().map(|c| c.q.max(1e-300).ln()).collect();
-        let ln_not_q: Vec<f64> = comps
-            .iter()
-            .map(|c| {
-                if c.q >= 1.0 {
-                    f64::NEG_INFINITY
-                } else {
-                    (1.0 - c.q).ln()
-                }
-            })
-            .collect();
+        // E step, reports: all ways to assign each report's points, summed by a dynamic
+        // programme over the defects.
+        let width = MAX_REPORT_SIGHTINGS + 1;
+        for (j, c) in comps.iter().enumerate() {
+            listing[j * width] = 1.0 - c.q;
+            for times in 1..width {
+                listing[j * width + times] = c.q * (1.0 - f) * f.powi(times as i32 - 1);
+            }
+        }
+        // P(a report lists at least one of the k): the condition every counted report meets.
         let ln_any = if k == 1 {
             0.0
         } else {
@@ -256,56 +252,7 @@ fn em(pts: &[Pt], start: &[Comp], fragment_rate: f64) -> Fit {
         };
         appears.iter_mut().for_each(|a| *a = 0.0);
         for members in &g.reports {
-            let m = members.len();
-            let total = k.pow(m as u32);
-            ways.clear();
-            for code in 0..total {
-                z.clear();
-                let mut c = code;
-                for _ in 0..m {
-                    z.push(c % k);
-                    c /= k;
-                }
-                counts.iter_mut().for_each(|x| *x = 0);
-                let mut v = -ln_any;
-                for (&i, &j) in members.iter().zip(&z) {
-                    counts[j] += 1;
-                    v += phi[i * k + j];
-                }
-                for j in 0..k {
-                    v += if counts[j] > 0 {
-                        ln_q[j] + ln_once + f64::from(counts[j] - 1) * ln_again
-                    } else {
-                        ln_not_q[j]
-                    };
-                }
-                ways.push(v);
-            }
-            let top = ways.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-            let lse = top + ways.iter().map(|v| (v - top).exp()).sum::<f64>().ln();
-            log_lik += lse;
-            for &i in members {
-                resp[i * k..(i + 1) * k].iter_mut().for_each(|r| *r = 0.0);
-            }
-            for (code, v) in ways.iter().enumerate() {
-                let post = (v - lse).exp();
-                if post == 0.0 {
-                    continue;
-                }
-                let mut c = code;
-                let mut listed = 0u64;
-                for &i in members {
-                    let j = c % k;
-                    c /= k;
-                    resp[i * k + j] += post;
-                    listed |= 1 << j.min(63);
-                }
-                for (j, a) in appears.iter_mut().enumerate() {
-                    if listed & (1 << j.min(63)) != 0 {
-                        *a += post;
-                    }
-                }
-            }
+            log_lik += score_report(members, &phi, k, &listing, &mut resp, &mut appears) - ln_any;
         }
         // M step: precision-weighted means; weights from the loose points; each defect's q
         // as the expected share of reports listing it.
@@ -327,7 +274,9 @@ fn em(pts: &[Pt], start: &[Comp], fragment_rate: f64) -> Fit {
                 c.pi = sr / loose_total;
             }
             if k >= 2 && !g.reports.is_empty() {
-                c.q = (appears[j] / g.reports.len() as f64).clamp(1e-9, 1.0);
+                // Below 1: a defect certain to be listed would make a report that lists
+                // fewer sightings than such defects impossible.
+                c.q = (appears[j] / g.reports.len() as f64).clamp(1e-9, 1.0 - 1e-9);
             }
         }
         if (log_lik - prev).abs() <= TOL * log_lik.abs().max(1.0) {
@@ -341,6 +290,105 @@ fn em(pts: &[Pt], start: &[Comp], fragment_rate: f64) -> Fit {
         resp,
         parameters: parameters(&g, k),
     }
+}
+
+/// One report's points under the count model: the log-likelihood of which defects it lists
+/// how often and where (without the condition that it lists one), and, added into `resp`
+/// and `appears`, each point's responsibilities and each defect's probability of being
+/// listed. A dynamic programme over the defects, its states the subsets of the report's at
+/// most [`MAX_REPORT_SIGHTINGS`] points already assigned: `k · 3^m` terms instead of `k^m`
+/// assignments. `listing[j · (MAX + 1) + c]` is P(defect j listed c times).
+fn score_report(
+    members: &[usize],
+    phi: &[f64],
+    k: usize,
+    listing: &[f64],
+    resp: &mut [f64],
+    appears: &mut [f64],
+) -> f64 {
+    let m = members.len();
+    let width = MAX_REPORT_SIGHTINGS + 1;
+    let states = 1usize << m;
+    let full = states - 1;
+    // Each point's densities scaled by its largest (the scale returns in the result).
+    let mut scale = 0.0;
+    let mut dens = vec![0.0; m * k];
+    for (a, &i) in members.iter().enumerate() {
+        let row = &phi[i * k..(i + 1) * k];
+        let top = row.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        scale += top;
+        for j in 0..k {
+            dens[a * k + j] = (row[j] - top).exp();
+        }
+    }
+    // Defect j takes exactly the points of subset `set`.
+    let weight = |j: usize, set: usize| -> f64 {
+        let mut v = listing[j * width + set.count_ones() as usize];
+        let mut rest = set;
+        while rest != 0 {
+            v *= dens[rest.trailing_zeros() as usize * k + j];
+            rest &= rest - 1;
+        }
+        v
+    };
+    // Every subset of `free`, the empty one included.
+    let subsets = |free: usize| {
+        let mut next = Some(free);
+        std::iter::from_fn(move || {
+            let s = next?;
+            next = (s != 0).then(|| (s - 1) & free);
+            Some(s)
+        })
+    };
+    // ahead[j][t]: the points in t assigned to defects before j; behind[j][t]: the others
+    // assigned to j and after.
+    let mut ahead = vec![0.0; (k + 1) * states];
+    ahead[0] = 1.0;
+    for j in 0..k {
+        for t in 0..states {
+            let a = ahead[j * states + t];
+            if a == 0.0 {
+                continue;
+            }
+            for set in subsets(full & !t) {
+                ahead[(j + 1) * states + (t | set)] += a * weight(j, set);
+            }
+        }
+    }
+    let z = ahead[k * states + full];
+    if z <= 0.0 {
+        return f64::NEG_INFINITY;
+    }
+    let mut behind = vec![0.0; (k + 1) * states];
+    behind[k * states + full] = 1.0;
+    for j in (0..k).rev() {
+        for t in 0..states {
+            behind[j * states + t] = subsets(full & !t)
+                .map(|set| weight(j, set) * behind[(j + 1) * states + (t | set)])
+                .sum();
+        }
+    }
+    for &i in members {
+        resp[i * k..(i + 1) * k].iter_mut().for_each(|r| *r = 0.0);
+    }
+    for j in 0..k {
+        for t in 0..states {
+            let a = ahead[j * states + t];
+            if a == 0.0 {
+                continue;
+            }
+            for set in subsets(full & !t).filter(|&s| s != 0) {
+                let p = a * weight(j, set) * behind[(j + 1) * states + (t | set)] / z;
+                appears[j] += p;
+                let mut rest = set;
+                while rest != 0 {
+                    resp[members[rest.trailing_zeros() as usize] * k + j] += p;
+                    rest &= rest - 1;
+                }
+            }
+        }
+    }
+    z.ln() + scale
 }
 
 fn bic(fit: &Fit, n_eff: f64) -> f64 {
@@ -995,6 +1043,79 @@ mod tests {
             split_with * 3 <= split_without_reports,
             "{split_with} with reports, {split_without_reports} without"
         );
+    }
+
+    /// [`score_report`] by brute force: every assignment of the report's points.
+    fn score_by_enumeration(
+        members: &[usize],
+        phi: &[f64],
+        k: usize,
+        listing: &[f64],
+    ) -> (f64, Vec<f64>, Vec<f64>) {
+        let width = MAX_REPORT_SIGHTINGS + 1;
+        let m = members.len();
+        let mut ways = Vec::new();
+        for code in 0..k.pow(m as u32) {
+            let z: Vec<usize> = (0..m).map(|a| code / k.pow(a as u32) % k).collect();
+            let mut v = 1.0;
+            for j in 0..k {
+                v *= listing[j * width + z.iter().filter(|&&x| x == j).count()];
+            }
+            let ln = v.ln()
+                + members
+                    .iter()
+                    .zip(&z)
+                    .map(|(&i, &j)| phi[i * k + j])
+                    .sum::<f64>();
+            ways.push((z, ln));
+        }
+        let top = ways.iter().map(|w| w.1).fold(f64::NEG_INFINITY, f64::max);
+        let lse = top + ways.iter().map(|w| (w.1 - top).exp()).sum::<f64>().ln();
+        let (mut resp, mut appears) = (vec![0.0; phi.len()], vec![0.0; k]);
+        for (z, ln) in &ways {
+            let p = (ln - lse).exp();
+            for (&i, &j) in members.iter().zip(z) {
+                resp[i * k + j] += p;
+            }
+            for (j, a) in appears.iter_mut().enumerate() {
+                if z.contains(&j) {
+                    *a += p;
+                }
+            }
+        }
+        (lse, resp, appears)
+    }
+
+    #[test]
+    fn the_report_programme_equals_every_assignment_summed() {
+        let mut seed = 17u64;
+        for trial in 0..300 {
+            let k = 1 + trial % 4;
+            let m = 1 + (trial / 4) % MAX_REPORT_SIGHTINGS;
+            let n = m + 2;
+            let members: Vec<usize> = (2..n).collect();
+            let phi: Vec<f64> = (0..n * k).map(|_| -30.0 * unit(&mut seed)).collect();
+            let width = MAX_REPORT_SIGHTINGS + 1;
+            let (f, mut listing) = (0.1 + 0.5 * unit(&mut seed), vec![0.0; k * width]);
+            for j in 0..k {
+                let q = if k == 1 { 1.0 } else { unit(&mut seed) };
+                listing[j * width] = 1.0 - q;
+                for c in 1..width {
+                    listing[j * width + c] = q * (1.0 - f) * f.powi(c as i32 - 1);
+                }
+            }
+            let (mut resp, mut appears) = (vec![0.0; n * k], vec![0.0; k]);
+            let got = score_report(&members, &phi, k, &listing, &mut resp, &mut appears);
+            let (want, want_resp, want_appears) = score_by_enumeration(&members, &phi, k, &listing);
+            assert!((got - want).abs() < 1e-9, "trial {trial}: {got} vs {want}");
+            for (a, b) in resp
+                .iter()
+                .zip(&want_resp)
+                .chain(appears.iter().zip(&want_appears))
+            {
+                assert!((a - b).abs() < 1e-9, "trial {trial}: {a} vs {b}");
+            }
+        }
     }
 
     proptest::proptest! {
