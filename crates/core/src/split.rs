@@ -79,6 +79,11 @@ pub struct SplitParams {
     /// `false` scores positions only, as the split did before (sites whose defects were
     /// derived so keep it until they are reclustered).
     pub reports: bool,
+    /// A report could have listed the defects within this distance (plus three of the
+    /// sighting's σ) of one of its sightings, m: the frames that imaged one spot imaged its
+    /// neighbours. A report is no evidence
+    /// against a defect farther away (a long cluster, a flight's segment ending inside it).
+    pub report_reach_m: f64,
 }
 
 impl Default for SplitParams {
@@ -91,6 +96,7 @@ impl Default for SplitParams {
             max_fit_points: 1024,
             fragment_rate: 0.3,
             reports: true,
+            report_reach_m: 2.0,
         }
     }
 }
@@ -189,7 +195,7 @@ fn parameters(g: &Grouping, k: usize) -> f64 {
 /// `z` to assign them, which defects the report lists how often (the count model of the
 /// module header, `q_j`, fragment rate `f`, conditioned on the report listing one at least)
 /// times their positions' densities; the report's likelihood sums over `z`.
-fn em(pts: &[Pt], start: &[Comp], fragment_rate: f64) -> Fit {
+fn em(pts: &[Pt], start: &[Comp], fragment_rate: f64, report_reach_m: f64) -> Fit {
     let k = start.len();
     let n = pts.len();
     let g = Grouping::of(pts);
@@ -211,6 +217,12 @@ fn em(pts: &[Pt], start: &[Comp], fragment_rate: f64) -> Fit {
     let mut lp = vec![0.0; k];
     let mut phi = vec![0.0; n * k];
     let mut appears = vec![0.0; k];
+    let mut reachable = vec![0.0; k];
+    let mut reach: Vec<usize> = Vec::with_capacity(k);
+    let reach_m = report_reach_m;
+    let (mut local_phi, mut local_listing) = (Vec::new(), Vec::new());
+    let (mut local_resp, mut local_appears) = (Vec::new(), Vec::new());
+    let mut scratch = Scratch::default();
     for _ in 0..MAX_ITER {
         for (i, p) in pts.iter().enumerate() {
             for (j, c) in comps.iter().enumerate() {
@@ -242,17 +254,69 @@ fn em(pts: &[Pt], start: &[Comp], fragment_rate: f64) -> Fit {
                 listing[j * width + times] = c.q * (1.0 - f) * f.powi(times as i32 - 1);
             }
         }
-        // P(a report lists at least one of the k): the condition every counted report meets.
-        let ln_any = if k == 1 {
-            0.0
-        } else {
-            (1.0 - comps.iter().map(|c| 1.0 - c.q).product::<f64>())
-                .max(1e-300)
-                .ln()
-        };
         appears.iter_mut().for_each(|a| *a = 0.0);
+        reachable.iter_mut().for_each(|r| *r = 0.0);
         for members in &g.reports {
-            log_lik += score_report(members, &phi, k, &listing, &mut resp, &mut appears) - ln_any;
+            // The defects this report could have listed: those within reach of one of its
+            // sightings (frames that image one spot image its neighbours), and each
+            // sighting's likeliest.
+            reach.clear();
+            for (j, c) in comps.iter().enumerate() {
+                let near = members.iter().any(|&i| {
+                    let p = &pts[i];
+                    // The reach, widened by three of the sighting's σ (it is where the report
+                    // put it, not where it is).
+                    let r = reach_m + 3.0 * p.var.sqrt();
+                    (p.x - c.x).powi(2) + (p.y - c.y).powi(2) <= r * r
+                });
+                if near {
+                    reach.push(j);
+                }
+            }
+            for &i in members {
+                let row = &phi[i * k..(i + 1) * k];
+                let best = (0..k).fold(0, |b, j| if row[j] > row[b] { j } else { b });
+                if !reach.contains(&best) {
+                    reach.push(best);
+                }
+            }
+            reach.sort_unstable();
+            let (m, kr) = (members.len(), reach.len());
+            local_phi.clear();
+            for &i in members {
+                local_phi.extend(reach.iter().map(|&j| phi[i * k + j]));
+            }
+            local_listing.clear();
+            for &j in &reach {
+                local_listing.extend_from_slice(&listing[j * width..(j + 1) * width]);
+            }
+            // P(the report lists at least one of them): the condition it meets.
+            let ln_any = (1.0 - reach.iter().map(|&j| 1.0 - comps[j].q).product::<f64>())
+                .max(1e-300)
+                .ln();
+            local_resp.clear();
+            local_resp.resize(m * kr, 0.0);
+            local_appears.clear();
+            local_appears.resize(kr, 0.0);
+            log_lik += score_report(
+                m,
+                &local_phi,
+                kr,
+                &local_listing,
+                &mut local_resp,
+                &mut local_appears,
+                &mut scratch,
+            ) - ln_any;
+            for (a, &i) in members.iter().enumerate() {
+                resp[i * k..(i + 1) * k].iter_mut().for_each(|r| *r = 0.0);
+                for (b, &j) in reach.iter().enumerate() {
+                    resp[i * k + j] = local_resp[a * kr + b];
+                }
+            }
+            for (b, &j) in reach.iter().enumerate() {
+                appears[j] += local_appears[b];
+                reachable[j] += 1.0;
+            }
         }
         // M step: precision-weighted means; weights from the loose points; each defect's q
         // as the expected share of reports listing it.
@@ -276,7 +340,9 @@ fn em(pts: &[Pt], start: &[Comp], fragment_rate: f64) -> Fit {
             if k >= 2 && !g.reports.is_empty() {
                 // Below 1: a defect certain to be listed would make a report that lists
                 // fewer sightings than such defects impossible.
-                c.q = (appears[j] / g.reports.len() as f64).clamp(1e-9, 1.0 - 1e-9);
+                if reachable[j] > 0.0 {
+                    c.q = (appears[j] / reachable[j]).clamp(1e-9, 1.0 - 1e-9);
+                }
             }
         }
         if (log_lik - prev).abs() <= TOL * log_lik.abs().max(1.0) {
@@ -292,29 +358,35 @@ fn em(pts: &[Pt], start: &[Comp], fragment_rate: f64) -> Fit {
     }
 }
 
-/// One report's points under the count model: the log-likelihood of which defects it lists
-/// how often and where (without the condition that it lists one), and, added into `resp`
-/// and `appears`, each point's responsibilities and each defect's probability of being
-/// listed. A dynamic programme over the defects, its states the subsets of the report's at
+/// One report's `m` points under the count model, over the `k` defects it could have listed
+/// (`phi` and `resp` are `m × k`): the log-likelihood of which it lists how often and where
+/// (without the condition that it lists one), and, added into `resp` and `appears`, each
+/// point's responsibilities and each defect's probability of being listed. A dynamic programme over the defects, its states the subsets of the report's at
 /// most [`MAX_REPORT_SIGHTINGS`] points already assigned: `k · 3^m` terms instead of `k^m`
 /// assignments. `listing[j · (MAX + 1) + c]` is P(defect j listed c times).
 fn score_report(
-    members: &[usize],
+    m: usize,
     phi: &[f64],
     k: usize,
     listing: &[f64],
     resp: &mut [f64],
     appears: &mut [f64],
+    scratch: &mut Scratch,
 ) -> f64 {
-    let m = members.len();
     let width = MAX_REPORT_SIGHTINGS + 1;
     let states = 1usize << m;
     let full = states - 1;
     // Each point's densities scaled by its largest (the scale returns in the result).
     let mut scale = 0.0;
-    let mut dens = vec![0.0; m * k];
-    for (a, &i) in members.iter().enumerate() {
-        let row = &phi[i * k..(i + 1) * k];
+    let Scratch {
+        dens,
+        ahead,
+        behind,
+    } = scratch;
+    dens.clear();
+    dens.resize(m * k, 0.0);
+    for a in 0..m {
+        let row = &phi[a * k..(a + 1) * k];
         let top = row.iter().copied().fold(f64::NEG_INFINITY, f64::max);
         scale += top;
         for j in 0..k {
@@ -342,7 +414,8 @@ fn score_report(
     };
     // ahead[j][t]: the points in t assigned to defects before j; behind[j][t]: the others
     // assigned to j and after.
-    let mut ahead = vec![0.0; (k + 1) * states];
+    ahead.clear();
+    ahead.resize((k + 1) * states, 0.0);
     ahead[0] = 1.0;
     for j in 0..k {
         for t in 0..states {
@@ -359,7 +432,8 @@ fn score_report(
     if z <= 0.0 {
         return f64::NEG_INFINITY;
     }
-    let mut behind = vec![0.0; (k + 1) * states];
+    behind.clear();
+    behind.resize((k + 1) * states, 0.0);
     behind[k * states + full] = 1.0;
     for j in (0..k).rev() {
         for t in 0..states {
@@ -367,9 +441,6 @@ fn score_report(
                 .map(|set| weight(j, set) * behind[(j + 1) * states + (t | set)])
                 .sum();
         }
-    }
-    for &i in members {
-        resp[i * k..(i + 1) * k].iter_mut().for_each(|r| *r = 0.0);
     }
     for j in 0..k {
         for t in 0..states {
@@ -382,13 +453,21 @@ fn score_report(
                 appears[j] += p;
                 let mut rest = set;
                 while rest != 0 {
-                    resp[members[rest.trailing_zeros() as usize] * k + j] += p;
+                    resp[rest.trailing_zeros() as usize * k + j] += p;
                     rest &= rest - 1;
                 }
             }
         }
     }
     z.ln() + scale
+}
+
+/// Buffers [`score_report`] reuses from one report to the next.
+#[derive(Default)]
+struct Scratch {
+    dens: Vec<f64>,
+    ahead: Vec<f64>,
+    behind: Vec<f64>,
 }
 
 fn bic(fit: &Fit, n_eff: f64) -> f64 {
@@ -669,7 +748,7 @@ pub fn split_cluster(sightings: &[SplitSighting], params: &SplitParams) -> Vec<u
         (a.0 + p.w * p.x / p.var, a.1 + p.w * p.y / p.var)
     });
     let sp: f64 = pts.iter().map(|p| p.w / p.var).sum();
-    let f = params.fragment_rate;
+    let (f, reach) = (params.fragment_rate, params.report_reach_m);
     let mut best = em(
         &pts,
         &[Comp {
@@ -679,6 +758,7 @@ pub fn split_cluster(sightings: &[SplitSighting], params: &SplitParams) -> Vec<u
             q: 1.0,
         }],
         f,
+        reach,
     );
     let mut best_bic = bic(&best, n_eff);
     while best.comps.len() < params.max_components {
@@ -705,6 +785,7 @@ pub fn split_cluster(sightings: &[SplitSighting], params: &SplitParams) -> Vec<u
                     ..best.comps[c]
                 }],
                 f,
+                reach,
             );
             let mut proposals: Vec<Vec<Comp>> = Vec::new();
             if let Some(two) = principal_split(&local, &one, 0) {
@@ -717,7 +798,7 @@ pub fn split_cluster(sightings: &[SplitSighting], params: &SplitParams) -> Vec<u
                 if best.comps.len() - 1 + parts.len() > params.max_components {
                     continue;
                 }
-                let fit = em(&local, &parts, f);
+                let fit = em(&local, &parts, f, reach);
                 let gain = -2.0 * (fit.log_lik - one.log_lik)
                     + (fit.parameters - one.parameters) * n_eff.ln();
                 if gain < 0.0 && admissible(&local, &fit, params) {
@@ -737,7 +818,7 @@ pub fn split_cluster(sightings: &[SplitSighting], params: &SplitParams) -> Vec<u
                     ..p
                 }),
             );
-            let fit = em(&pts, &start, f);
+            let fit = em(&pts, &start, f, reach);
             let b = bic(&fit, n_eff);
             if b < best_bic && admissible(&pts, &fit, params) {
                 best_bic = b;
@@ -1092,9 +1173,8 @@ mod tests {
         for trial in 0..300 {
             let k = 1 + trial % 4;
             let m = 1 + (trial / 4) % MAX_REPORT_SIGHTINGS;
-            let n = m + 2;
-            let members: Vec<usize> = (2..n).collect();
-            let phi: Vec<f64> = (0..n * k).map(|_| -30.0 * unit(&mut seed)).collect();
+            let members: Vec<usize> = (0..m).collect();
+            let phi: Vec<f64> = (0..m * k).map(|_| -30.0 * unit(&mut seed)).collect();
             let width = MAX_REPORT_SIGHTINGS + 1;
             let (f, mut listing) = (0.1 + 0.5 * unit(&mut seed), vec![0.0; k * width]);
             for j in 0..k {
@@ -1104,8 +1184,16 @@ mod tests {
                     listing[j * width + c] = q * (1.0 - f) * f.powi(c as i32 - 1);
                 }
             }
-            let (mut resp, mut appears) = (vec![0.0; n * k], vec![0.0; k]);
-            let got = score_report(&members, &phi, k, &listing, &mut resp, &mut appears);
+            let (mut resp, mut appears) = (vec![0.0; m * k], vec![0.0; k]);
+            let got = score_report(
+                m,
+                &phi,
+                k,
+                &listing,
+                &mut resp,
+                &mut appears,
+                &mut Scratch::default(),
+            );
             let (want, want_resp, want_appears) = score_by_enumeration(&members, &phi, k, &listing);
             assert!((got - want).abs() < 1e-9, "trial {trial}: {got} vs {want}");
             for (a, b) in resp
