@@ -640,6 +640,7 @@ async fn rollback_behaves(b: Backend) {
             eps_m: 3.0,
             min_pts: 5,
             split: !site.split,
+            split_reports: !site.split_reports,
             pos_sigma_m: 1.0,
             ..site.clone()
         };
