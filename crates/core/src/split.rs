@@ -17,15 +17,20 @@
 //!   is a function of its position, so it is no evidence of its own; the layout enters as the
 //!   prior on the defects instead: at most one per module in a cluster.
 //!
-//! **Which report saw what** is evidence too, and the criterion scores it beside the
-//! positions. A report has been de-duplicated on board, so it lists one defect once (or, at
-//! the fragment rate, more than once); a report that lists two sightings inside one cluster
-//! most likely saw two defects there. And two real defects under a metre apart are imaged by
-//! the same frames, so each is seen by most of the reports that saw the other; a split of one
+//! **Which report saw what** is evidence too, and the EM fits it with the positions. A
+//! report has been de-duplicated on board, so it lists one defect once (or, at the fragment
+//! rate, more than once); a report that lists two sightings inside one cluster most likely
+//! saw two defects there. And two real defects under a metre apart are imaged by the same
+//! frames, so each is listed by most of the reports that list the other; a split of one
 //! defect's sightings into two groups that never share a report is unlikely. The count model
-//! ([`SplitParams::fragment_rate`]): within the reports that list a sighting of the cluster,
-//! each defect appears in a report with its own probability (fitted), and a report that lists
-//! it lists it `m` times with probability `(1 − f) f^(m − 1)`.
+//! ([`SplitParams::fragment_rate`], [`SplitParams::report_reach_m`]): a report could have
+//! listed the defects near its sightings; it lists each with that defect's own probability
+//! `q` (fitted; 1 for a cluster's only defect), `m` times with probability
+//! `(1 − f) f^(m − 1)`, conditioned on listing one at least. A report's sightings (up to
+//! three in the cluster) are scored together, summed over every way to assign them (by a
+//! dynamic programme over the defects); `q` stands in for their mixture weights, and the BIC
+//! counts it. Sightings without a report, bins, and reports listing more are scored one by
+//! one as a plain mixture.
 //!
 //! The result depends only on the set of sightings, never on their order (they are sorted
 //! before anything is summed), so an incremental consolidation that re-splits a cluster
