@@ -890,13 +890,7 @@ mod tests {
 
     fn gauss(state: &mut u64) -> f64 {
         // Box–Muller on a 64-bit LCG: deterministic test noise.
-        let mut u = || {
-            *state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((*state >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-        };
-        let (a, b) = (u(), u());
+        let (a, b) = (unit(state), unit(state));
         (-2.0 * a.ln()).sqrt() * (2.0 * std::f64::consts::PI * b).cos()
     }
 
@@ -1044,6 +1038,7 @@ mod tests {
         out
     }
 
+    /// A uniform draw in (0, 1) from a 64-bit LCG.
     fn unit(state: &mut u64) -> f64 {
         *state = state
             .wrapping_mul(6364136223846793005)
