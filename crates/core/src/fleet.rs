@@ -948,18 +948,17 @@ impl FleetClustering {
             let members = &self.defects[c as usize].members;
             // Reports by their UAV and key (the key store's own numbering depends on the
             // order sightings were loaded in; replicas must agree).
-            let mut reports: HashMap<(&str, &str), u32> = HashMap::new();
+            let mut reports = ReportNumbers::default();
             let sightings: Vec<SplitSighting> = members
                 .iter()
                 .map(|&o| {
                     let p = self.pts[o as usize];
                     let key = self.keys.get(o);
-                    let next = reports.len() as u32;
                     SplitSighting {
                         at: LatLon::new(p[0].to_degrees(), p[1].to_degrees()),
                         sigma_m: layer.sigma[o as usize],
                         module: layer.module[o as usize],
-                        report: Some(*reports.entry((key.uav, key.report_key)).or_insert(next)),
+                        report: Some(reports.of(key.uav, key.report_key)),
                     }
                 })
                 .collect();
@@ -1208,6 +1207,18 @@ impl FleetClustering {
     }
 }
 
+/// Numbers for reports, one per (UAV, report key), for the split ([`SplitSighting::report`]:
+/// only which sightings share a number counts).
+#[derive(Default)]
+struct ReportNumbers<'a>(HashMap<(&'a str, &'a str), u32>);
+
+impl<'a> ReportNumbers<'a> {
+    fn of(&mut self, uav: &'a str, report_key: &'a str) -> u32 {
+        let next = self.0.len() as u32;
+        *self.0.entry((uav, report_key)).or_insert(next)
+    }
+}
+
 /// The partition [`FleetClustering`] reaches on these sightings, computed in one batch:
 /// grouped DBSCAN, then, with `split`, each cluster split as the incremental engine splits
 /// it (from the same radians its index keeps). The reference the engine is tested against.
@@ -1222,24 +1233,17 @@ pub fn batch_partition(
     let Some(split) = split else {
         return Ok(clusters);
     };
-    let mut reports: HashMap<(&str, &str), u32> = HashMap::new();
+    let mut reports = ReportNumbers::default();
     let parts: Vec<SplitSighting> = sightings
         .iter()
-        .map(|s| {
-            let next = reports.len() as u32;
-            SplitSighting {
-                at: LatLon::new(
-                    s.at.lat_deg.to_radians().to_degrees(),
-                    s.at.lon_deg.to_radians().to_degrees(),
-                ),
-                sigma_m: s.sigma_m,
-                module: s.module,
-                report: Some(
-                    *reports
-                        .entry((s.key.uav.as_str(), s.key.report_key.as_str()))
-                        .or_insert(next),
-                ),
-            }
+        .map(|s| SplitSighting {
+            at: LatLon::new(
+                s.at.lat_deg.to_radians().to_degrees(),
+                s.at.lon_deg.to_radians().to_degrees(),
+            ),
+            sigma_m: s.sigma_m,
+            module: s.module,
+            report: Some(reports.of(&s.key.uav, &s.key.report_key)),
         })
         .collect();
     Ok(crate::split::split_clusters(&parts, &clusters, split))
