@@ -200,7 +200,7 @@ fn parameters(g: &Grouping, k: usize) -> f64 {
 /// `z` to assign them, which defects the report lists how often (the count model of the
 /// module header, `q_j`, fragment rate `f`, conditioned on the report listing one at least)
 /// times their positions' densities; the report's likelihood sums over `z`.
-fn em(pts: &[Pt], start: &[Comp], fragment_rate: f64, report_reach_m: f64) -> Fit {
+fn em(pts: &[Pt], start: &[Comp], fragment_rate: f64, reach_m: f64) -> Fit {
     let k = start.len();
     let n = pts.len();
     let g = Grouping::of(pts);
@@ -214,8 +214,9 @@ fn em(pts: &[Pt], start: &[Comp], fragment_rate: f64, report_reach_m: f64) -> Fi
         }
     }
     let f = fragment_rate.clamp(1e-6, 1.0 - 1e-6);
-    // listing[j * (MAX_REPORT_SIGHTINGS + 1) + m]: P(a report lists defect j m times).
-    let mut listing = vec![0.0; k * (MAX_REPORT_SIGHTINGS + 1)];
+    // listing[j * width + m]: P(a report lists defect j m times).
+    let width = MAX_REPORT_SIGHTINGS + 1;
+    let mut listing = vec![0.0; k * width];
     let mut resp = vec![0.0; n * k];
     let mut prev = f64::NEG_INFINITY;
     let mut log_lik = prev;
@@ -224,7 +225,6 @@ fn em(pts: &[Pt], start: &[Comp], fragment_rate: f64, report_reach_m: f64) -> Fi
     let mut appears = vec![0.0; k];
     let mut reachable = vec![0.0; k];
     let mut reach: Vec<usize> = Vec::with_capacity(k);
-    let reach_m = report_reach_m;
     let (mut local_phi, mut local_listing) = (Vec::new(), Vec::new());
     let (mut local_resp, mut local_appears) = (Vec::new(), Vec::new());
     let mut scratch = Scratch::default();
@@ -252,7 +252,6 @@ fn em(pts: &[Pt], start: &[Comp], fragment_rate: f64, report_reach_m: f64) -> Fi
         }
         // E step, reports: all ways to assign each report's points, summed by a dynamic
         // programme over the defects.
-        let width = MAX_REPORT_SIGHTINGS + 1;
         for (j, c) in comps.iter().enumerate() {
             listing[j * width] = 1.0 - c.q;
             for times in 1..width {
@@ -342,12 +341,10 @@ fn em(pts: &[Pt], start: &[Comp], fragment_rate: f64, report_reach_m: f64) -> Fi
                 let sr: f64 = g.loose.iter().map(|&i| resp[i * k + j] * pts[i].w).sum();
                 c.pi = sr / loose_total;
             }
-            if k >= 2 && !g.reports.is_empty() {
+            if k >= 2 && reachable[j] > 0.0 {
                 // Below 1: a defect certain to be listed would make a report that lists
                 // fewer sightings than such defects impossible.
-                if reachable[j] > 0.0 {
-                    c.q = (appears[j] / reachable[j]).clamp(1e-9, 1.0 - 1e-9);
-                }
+                c.q = (appears[j] / reachable[j]).clamp(1e-9, 1.0 - 1e-9);
             }
         }
         if (log_lik - prev).abs() <= TOL * log_lik.abs().max(1.0) {
@@ -366,8 +363,9 @@ fn em(pts: &[Pt], start: &[Comp], fragment_rate: f64, report_reach_m: f64) -> Fi
 /// One report's `m` points under the count model, over the `k` defects it could have listed
 /// (`phi` and `resp` are `m × k`): the log-likelihood of which it lists how often and where
 /// (without the condition that it lists one), and, added into `resp` and `appears`, each
-/// point's responsibilities and each defect's probability of being listed. A dynamic programme over the defects, its states the subsets of the report's at
-/// most [`MAX_REPORT_SIGHTINGS`] points already assigned: `k · 3^m` terms instead of `k^m`
+/// point's responsibilities and each defect's probability of being listed. A dynamic
+/// programme over the defects, its states the subsets of the report's at most
+/// [`MAX_REPORT_SIGHTINGS`] points already assigned: `k · 3^m` terms instead of `k^m`
 /// assignments. `listing[j · (MAX + 1) + c]` is P(defect j listed c times).
 fn score_report(
     m: usize,
