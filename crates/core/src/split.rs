@@ -881,6 +881,43 @@ pub fn split_clusters(
     out
 }
 
+/// One flight's onboard de-duplication: DBSCAN over its frame detections (`params`), then
+/// each cluster split into the defects it holds by the frame scatter of its detections
+/// (`sigmas_m`, one per point, m; `None` leaves DBSCAN's clusters whole). Within a flight
+/// the GNSS error is common to every frame, so what scatters one defect's detections is
+/// attitude and pixel error alone: a tighter σ than the one the service splits by. The
+/// onboard pipeline and the simulator's onboard stage both run this, so what the
+/// evaluation scores is what the drone does.
+pub fn split_flight(
+    points: &[LatLon],
+    sigmas_m: Option<&[f64]>,
+    params: crate::dbscan::DbscanParams,
+) -> Result<crate::dbscan::Clustering, crate::dbscan::DbscanError> {
+    let mut clustering = crate::dbscan::dbscan_haversine(points, params)?;
+    let Some(sigmas) = sigmas_m else {
+        return Ok(clustering);
+    };
+    assert_eq!(sigmas.len(), points.len(), "one σ per point");
+    let sightings: Vec<SplitSighting> = points
+        .iter()
+        .zip(sigmas)
+        .map(|(&at, &sigma_m)| SplitSighting {
+            at,
+            sigma_m,
+            module: None,
+            report: None,
+        })
+        .collect();
+    clustering.labels = split_clusters(&sightings, &clustering.labels, &SplitParams::default());
+    clustering.n_clusters = clustering
+        .labels
+        .iter()
+        .copied()
+        .max()
+        .map_or(0, |m| m as usize + 1);
+    Ok(clustering)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -16,10 +16,11 @@ use crate::detector::{DeltaT, Detector, FrameView};
 use crate::radiometry::CountsToCelsius;
 use crate::reacquire::{GimbalLimits, Reacquisition, Verdict};
 use chrono::{DateTime, Utc};
-use pvfleet_core::dbscan::{dbscan_haversine, DbscanParams};
-use pvfleet_core::geodesy::{ring_contains, LatLon};
+use pvfleet_core::dbscan::DbscanParams;
+use pvfleet_core::geodesy::{haversine_m, ring_contains, LatLon};
 use pvfleet_core::merge::{merge_clusters, Observation};
 use pvfleet_core::report::{Detection, Report};
+use pvfleet_core::split::split_flight;
 
 /// One thermal frame with its pose.
 #[derive(Debug, Clone)]
@@ -90,6 +91,10 @@ pub struct FlightPipeline {
     observations: Vec<Observation>,
     /// The frame each observation was taken in.
     observation_frames: Vec<u64>,
+    /// Each observation's frame-to-frame scatter, m ([`FlightPipeline::frame_scatter_m`]).
+    observation_sigmas: Vec<f64>,
+    /// The gimbal and IMU attitude error, degrees (1σ, per frame).
+    attitude_sigma_deg: f64,
     /// Each frame's ground footprint (its image corners on the ground), for the reports'
     /// coverage.
     footprints: Vec<Vec<LatLon>>,
@@ -100,6 +105,20 @@ pub struct FlightPipeline {
     last_in_view: Vec<u32>,
     frames: u64,
 }
+
+/// The attitude error assumed of the gimbal and IMU, degrees (1σ, per frame): the M300's
+/// IMU with the H20T's gimbal holds about 0.1–0.3°; the larger end, so that one defect's
+/// detections are not split on noise. It is what the simulator flies with.
+pub const ATTITUDE_SIGMA_DEG: f64 = 0.3;
+
+/// A frame detection's ground position is taken to scatter by at least this much, m (the
+/// split's numbers stay sound for a camera a metre up) and at most this much (a line of
+/// sight near the horizon, where one pixel spans metres).
+const FRAME_SCATTER_RANGE_M: (f64, f64) = (0.02, 5.0);
+
+/// Pixels of error in a hot spot's centroid from frame to frame (its outline moves by a
+/// pixel or two at the detector's threshold).
+const CENTROID_ERROR_PX: f64 = 2.0;
 
 /// At most this many coverage polygons per report (below the service's limit of
 /// [`pvfleet_core::report::MAX_COVERAGE_POLYGONS`]); consecutive frames merge into the
@@ -140,6 +159,8 @@ impl FlightPipeline {
             flight: flight.into(),
             observations: Vec::new(),
             observation_frames: Vec::new(),
+            observation_sigmas: Vec::new(),
+            attitude_sigma_deg: ATTITUDE_SIGMA_DEG,
             footprints: Vec::new(),
             frames_modules: Vec::new(),
             last_in_view: Vec::new(),
@@ -184,6 +205,31 @@ impl FlightPipeline {
     pub fn with_reacquisition(mut self, policy: Reacquisition, limits: GimbalLimits) -> Self {
         self.reacquisition = Some((policy, limits));
         self
+    }
+
+    /// Splits the flight's clusters by an attitude error of `deg` (1σ, degrees) instead of
+    /// [`ATTITUDE_SIGMA_DEG`]: for a gimbal and IMU known to hold better or worse.
+    pub fn with_attitude_sigma_deg(mut self, deg: f64) -> Self {
+        self.attitude_sigma_deg = deg;
+        self
+    }
+
+    /// How far a hot spot seen at pixel (`u`, `v`) of a frame taken from `pose`, on the
+    /// ground at `at`, lies from where the next frame puts it, m per axis: the line of sight
+    /// tilted by the attitude error and [`CENTROID_ERROR_PX`] of centroid error, both through
+    /// the camera model (so an oblique view scatters more than nadir). The GNSS error is
+    /// common to a flight's frames and moves them all together, so it is left out.
+    fn frame_scatter_m(&self, pose: &Pose, u: f64, v: f64, at: LatLon) -> f64 {
+        let (lo, hi) = FRAME_SCATTER_RANGE_M;
+        let mut tilted = *pose;
+        tilted.gimbal_pitch_deg += self.attitude_sigma_deg;
+        let attitude = pixel_to_wgs84(&self.cam, &tilted, u, v).map(|p| haversine_m(p, at));
+        let pixel =
+            pixel_to_wgs84(&self.cam, pose, u + CENTROID_ERROR_PX, v).map(|p| haversine_m(p, at));
+        match (attitude, pixel) {
+            (Some(a), Some(p)) => a.hypot(p).clamp(lo, hi),
+            _ => hi,
+        }
     }
 
     /// What re-acquisition did so far.
@@ -252,6 +298,8 @@ impl FlightPipeline {
         ) else {
             return;
         };
+        let sigma = self.frame_scatter_m(&f.pose, s.centroid.0, s.centroid.1, centroid);
+        self.observation_sigmas.push(sigma);
         self.observations.push(Observation {
             site_id: self.site.clone(),
             report_key: self.flight.clone(),
@@ -370,13 +418,18 @@ impl FlightPipeline {
     }
 
     /// Ends the flight: within-flight DBSCAN (`params`, the paper's eps 1 m and min_pts 2
-    /// by default), one detection per cluster, `per_report` detections a report.
+    /// by default), each cluster split into the defects it holds by the frames' scatter
+    /// ([`pvfleet_core::split::split_flight`]), one detection per defect, `per_report`
+    /// detections a report.
     pub fn finish(self, params: DbscanParams, per_report: usize, at: DateTime<Utc>) -> Vec<Report> {
         if self.observations.is_empty() {
             return Vec::new();
         }
         let points: Vec<LatLon> = self.observations.iter().map(|o| o.centroid).collect();
-        let Ok(clustering) = dbscan_haversine(&points, params) else {
+        // DBSCAN chains hot spots on neighbouring modules (under a metre apart) into one
+        // cluster; the split tells them apart by the frames' scatter, as the service does
+        // across flights by theirs.
+        let Ok(clustering) = split_flight(&points, Some(&self.observation_sigmas), params) else {
             return Vec::new();
         };
         let defects = merge_clusters(&self.observations, &clustering);
@@ -552,6 +605,109 @@ mod tests {
         let json = serde_json::to_vec(&reports[0]).unwrap();
         let back = pvfleet_core::report::parse_report(&json, &Default::default()).unwrap();
         assert_eq!(back.detections.len(), 1);
+    }
+
+    /// A pipeline flown north over `modules` with `hot` patches, 0.5 m a frame at nadir from
+    /// 8 m, `frames` frames from 0.5 m south of `origin`; its reports' detections.
+    fn flown_over(
+        origin: LatLon,
+        modules: &[pvfleet_core::layout::Module],
+        hot: Vec<HotPatch>,
+        frames: usize,
+    ) -> Vec<Detection> {
+        let f = LocalFrame::new(origin);
+        let scene = SceneTruth {
+            layout: ModuleLayout::new(modules.to_vec()).unwrap(),
+            module_c: 45.0,
+            ground_c: 30.0,
+            hot,
+        };
+        let r = survey_radiometry();
+        let cam = Intrinsics::ideal(160, 128, 13.5, 48.0);
+        let mut p = FlightPipeline::new(
+            cam,
+            CountsToCelsius::new(r.clone()).unwrap(),
+            ModuleFootprint::from_modules(modules, 60),
+            "S1",
+            "U1",
+            "U1-f1",
+        );
+        let t0 = DateTime::parse_from_rfc3339("2026-06-01T09:00:00Z")
+            .unwrap()
+            .to_utc();
+        for k in 0..frames {
+            let pose = Pose::nadir(f.to_geo((0.0, -0.5 + 0.5 * k as f64)), 320.0, 8.0);
+            let raw = render(&cam, &pose, &scene, &r);
+            p.process(&Frame {
+                raw,
+                pose,
+                captured: t0 + chrono::Duration::milliseconds(200 * k as i64),
+                rgb: None,
+            });
+        }
+        p.finish(DbscanParams::default(), 50, t0)
+            .into_iter()
+            .flat_map(|r| r.detections)
+            .collect()
+    }
+
+    #[test]
+    fn hot_spots_on_neighbouring_modules_stay_two_defects() {
+        // DBSCAN at eps 1 m chains the two modules' sightings into one cluster (found: the
+        // pipeline de-duplicated by DBSCAN alone and listed one defect between them).
+        let origin = LatLon::new(49.4072, 26.9841);
+        let f = LocalFrame::new(origin);
+        let modules = module_column(origin, 3, -3.0, "M");
+        // Near the shared edge of the middle and the northern module, 0.6 m apart.
+        let (a, b) = (f.to_geo((0.1, 0.75)), f.to_geo((0.1, 1.45)));
+        let patch = |centre| HotPatch {
+            centre,
+            radius_m: 0.15,
+            temp_c: 65.0,
+        };
+        let d = flown_over(origin, &modules, vec![patch(a), patch(b)], 6);
+        assert_eq!(d.len(), 2, "two defects: {d:?}");
+        for truth in [a, b] {
+            let nearest = d
+                .iter()
+                .map(|x| haversine_m(x.centroid, truth))
+                .fold(f64::MAX, f64::min);
+            assert!(nearest < 0.15, "{nearest} m from the nearest detection");
+        }
+        // One patch seen in the same frames stays one defect.
+        let one = flown_over(origin, &modules, vec![patch(a)], 6);
+        assert_eq!(one.len(), 1, "{one:?}");
+        assert!(one[0].observations >= Some(2), "{one:?}");
+    }
+
+    #[test]
+    fn the_frame_scatter_is_the_attitude_and_pixel_error_through_the_camera() {
+        let cam = Intrinsics::h20t_thermal();
+        let p = FlightPipeline::new(
+            cam,
+            CountsToCelsius::new(survey_radiometry()).unwrap(),
+            Vec::new(),
+            "S1",
+            "U1",
+            "F",
+        );
+        let pose = Pose::nadir(LatLon::new(49.4, 26.98), 300.0, 30.0);
+        let at = pixel_to_wgs84(&cam, &pose, cam.cx, cam.cy).unwrap();
+        // At nadir: the height times tan(0.3°) and two pixels of ground sampling distance.
+        let gsd = 30.0 / cam.fx;
+        let expected = (30.0 * ATTITUDE_SIGMA_DEG.to_radians().tan()).hypot(2.0 * gsd);
+        let got = p.frame_scatter_m(&pose, cam.cx, cam.cy, at);
+        assert!(
+            (got - expected).abs() < 0.01 * expected,
+            "{got} against {expected}"
+        );
+        // An oblique view scatters more; a better gimbal less.
+        let mut oblique = pose;
+        oblique.gimbal_pitch_deg = -45.0;
+        let at_oblique = pixel_to_wgs84(&cam, &oblique, cam.cx, cam.cy).unwrap();
+        assert!(p.frame_scatter_m(&oblique, cam.cx, cam.cy, at_oblique) > 1.5 * got);
+        let steady = p.with_attitude_sigma_deg(0.05);
+        assert!(steady.frame_scatter_m(&pose, cam.cx, cam.cy, at) < 0.6 * got);
     }
 
     /// A pipeline over `modules` with re-acquisition by `policy`, and the flight's start.

@@ -119,6 +119,21 @@ fn frames_in_a_folder_become_reports_in_the_outbox() {
             .len(),
         1
     );
+    for bad in ["0", "-1", "NaN", "45"] {
+        let out = run(&["--attitude-sigma-deg", bad]);
+        assert!(!out.status.success(), "{bad}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            err.starts_with("pvdetect: --attitude-sigma-deg") && err.lines().count() == 1,
+            "{bad}: {err}"
+        );
+    }
+    assert_eq!(
+        Outbox::open(dir.join("outbox"), OutboxLimits::default())
+            .unwrap()
+            .len(),
+        1
+    );
     // --publish with nobody listening: the run's reports wait in the outbox (nothing is
     // lost), and the command says so and fails.
     let closed = std::net::TcpListener::bind("127.0.0.1:0")

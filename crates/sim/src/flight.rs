@@ -16,7 +16,7 @@
 //!   reflections move with the viewpoint), so they rarely line up across frames.
 
 use crate::Rng;
-use pvfleet_core::dbscan::{dbscan_haversine, DbscanParams};
+use pvfleet_core::dbscan::DbscanParams;
 use pvfleet_core::geodesy::{LatLon, LocalFrame};
 use pvfleet_core::layout::{Module, ModuleLayout};
 use pvfleet_core::taxonomy::DefectClass;
@@ -716,33 +716,18 @@ pub struct MergedDetection {
 
 /// The onboard clustering of one flight's frame detections: DBSCAN, then, with
 /// `split_sigma_m`, each cluster split into the defects it holds by that scatter
-/// ([`pvfleet_core::split`]). A label per detection; `None` for unusable parameters.
+/// ([`pvfleet_core::split::split_flight`], what the product's onboard pipeline runs). A
+/// label per detection; `None` for unusable parameters.
 pub fn onboard_labels(
     dets: &[FrameDetection],
     params: DbscanParams,
     split_sigma_m: Option<f64>,
 ) -> Option<Vec<u32>> {
     let points: Vec<LatLon> = dets.iter().map(|d| d.centroid).collect();
-    let c = dbscan_haversine(&points, params).ok()?;
-    Some(match split_sigma_m {
-        Some(sigma_m) => {
-            let s: Vec<pvfleet_core::split::SplitSighting> = points
-                .iter()
-                .map(|&at| pvfleet_core::split::SplitSighting {
-                    at,
-                    sigma_m,
-                    module: None,
-                    report: None,
-                })
-                .collect();
-            pvfleet_core::split::split_clusters(
-                &s,
-                &c.labels,
-                &pvfleet_core::split::SplitParams::default(),
-            )
-        }
-        None => c.labels,
-    })
+    let sigmas = split_sigma_m.map(|s| vec![s; points.len()]);
+    pvfleet_core::split::split_flight(&points, sigmas.as_deref(), params)
+        .ok()
+        .map(|c| c.labels)
 }
 /// The onboard de-duplication: the flight's frame detections clustered by
 /// [`onboard_labels`] (DBSCAN, split by `split_sigma_m` when given), every part (noise

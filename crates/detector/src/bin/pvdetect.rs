@@ -742,6 +742,11 @@ struct RunArgs {
     /// Detections per report.
     #[arg(long, default_value_t = 50)]
     per_report: usize,
+    /// The gimbal and IMU attitude error, degrees (1σ per frame): what one defect's
+    /// detections scatter by from frame to frame, so what tells hot spots on neighbouring
+    /// modules apart from one defect seen several times.
+    #[arg(long, default_value_t = pvfleet_detector::pipeline::ATTITUDE_SIGMA_DEG, allow_hyphen_values = true)]
+    attitude_sigma_deg: f64,
     /// Then send the outbox: the service (http://…) or its broker (mqtt://…), as `send`.
     #[arg(long, value_name = "URL")]
     publish: Option<String>,
@@ -899,6 +904,12 @@ fn load_flir(path: &std::path::Path, a: &RunArgs) -> Result<FlirInput, String> {
 }
 
 fn run(a: &RunArgs) -> Result<String, String> {
+    if !(a.attitude_sigma_deg > 0.0 && a.attitude_sigma_deg <= 10.0) {
+        return Err(format!(
+            "--attitude-sigma-deg {}: give the attitude error in degrees, above 0 and at most 10",
+            a.attitude_sigma_deg
+        ));
+    }
     let cam = camera(&a.camera)?;
     let counts = CountsToCelsius::new(radiometry(a)?).map_err(|e| e.to_string())?;
     let text =
@@ -934,7 +945,8 @@ fn run(a: &RunArgs) -> Result<String, String> {
         FrameSource::Tiff(poses) => poses[0].pose.altitude_agl_m,
         FrameSource::Flir(_) => a.altitude_agl.unwrap_or(10.0),
     };
-    let mut pipeline = FlightPipeline::new(cam, counts, modules, &a.site, &a.uav, &a.flight);
+    let mut pipeline = FlightPipeline::new(cam, counts, modules, &a.site, &a.uav, &a.flight)
+        .with_attitude_sigma_deg(a.attitude_sigma_deg);
     let homography: Option<[f64; 9]> = match (&a.rgb_frames, &a.rgb_homography) {
         (Some(_), Some(h)) => Some(h.as_slice().try_into().map_err(|_| {
             format!(
