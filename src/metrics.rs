@@ -37,6 +37,10 @@ pub struct Metrics {
     pub index_observations: Gauge,
     /// Estimated heap bytes of those indexes.
     pub index_bytes: Gauge,
+    /// Of the observations held, those in the neighbour index (the rest were absorbed).
+    pub index_indexed: Gauge,
+    /// Live defects the working sets hold.
+    pub index_defects: Gauge,
     /// Consolidation working sets dropped (over the memory budget).
     pub working_set_drops: Counter,
     /// Stored sightings read back into working sets (components a report reached).
@@ -71,6 +75,8 @@ impl Default for Metrics {
             rate_limited: Family::default(),
             index_observations: Gauge::default(),
             index_bytes: Gauge::default(),
+            index_indexed: Gauge::default(),
+            index_defects: Gauge::default(),
             working_set_drops: Counter::default(),
             working_set_reads: Counter::default(),
             webhook_deliveries: Counter::default(),
@@ -125,6 +131,16 @@ impl Default for Metrics {
             "consolidation_index_observations",
             "Observations held in memory by the consolidation indexes of the cached sites",
             m.index_observations.clone(),
+        );
+        registry.register(
+            "consolidation_index_indexed",
+            "Of the observations held, those in the neighbour index (the rest were absorbed by saturation)",
+            m.index_indexed.clone(),
+        );
+        registry.register(
+            "consolidation_index_defects",
+            "Live defects held by the consolidation working sets of the cached sites",
+            m.index_defects.clone(),
         );
         registry.register(
             "consolidation_index_bytes",

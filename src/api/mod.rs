@@ -482,9 +482,11 @@ async fn readyz(State(state): State<AppState>) -> Response {
 #[utoipa::path(get, path = "/metrics", tag = "ops", summary = "Prometheus metrics (OpenMetrics text)",
     responses((status = 200, description = "Metrics", body = String, content_type = "application/openmetrics-text")))]
 async fn metrics(State(state): State<AppState>) -> Response {
-    let (observations, bytes) = state.fleets.index_size();
-    state.metrics.index_observations.set(observations as i64);
-    state.metrics.index_bytes.set(bytes as i64);
+    let size = state.fleets.index_size();
+    state.metrics.index_observations.set(size.observations as i64);
+    state.metrics.index_indexed.set(size.indexed as i64);
+    state.metrics.index_defects.set(size.defects as i64);
+    state.metrics.index_bytes.set(size.bytes as i64);
     // Read at each scrape, so the gauge is never behind the store; a store that cannot
     // answer leaves the last counts (and the scrape still answers: /metrics is how one
     // sees that the store is down).

@@ -268,6 +268,20 @@ pub const SATURATION_PER_CELL: u32 = 32;
 /// The per-site slot: `None` until loaded, or after a failed transaction.
 pub type Slot = Arc<tokio::sync::Mutex<Option<SiteFleet>>>;
 
+/// What the consolidation working sets hold, summed over the cached sites.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct IndexSize {
+    /// Sightings held.
+    pub observations: usize,
+    /// Of those, the ones in the neighbour index (the rest were absorbed by saturation and
+    /// cost a few bytes each).
+    pub indexed: usize,
+    /// Live defects held.
+    pub defects: usize,
+    /// Estimated heap bytes.
+    pub bytes: usize,
+}
+
 /// Every site's slot, and the memory budget over all of them.
 #[derive(Debug, Default)]
 pub struct FleetCache {
@@ -282,6 +296,10 @@ pub struct FleetCache {
 #[derive(Debug, Clone, Copy, Default)]
 struct SiteSize {
     observations: usize,
+    /// Of `observations`, those in the neighbour index (the rest were absorbed).
+    indexed: usize,
+    /// Live defects the working set holds.
+    defects: usize,
     bytes: usize,
     used: Option<std::time::Instant>,
 }
@@ -295,9 +313,9 @@ impl FleetCache {
         }
     }
 
-    /// Observations held and estimated heap bytes over every cached site's working set. A
-    /// site busy ingesting right now keeps the figure it had at its last measurement.
-    pub fn index_size(&self) -> (usize, usize) {
+    /// What every cached site's working set holds together. A site busy ingesting right
+    /// now keeps the figures it had at its last measurement.
+    pub fn index_size(&self) -> IndexSize {
         let slots: Vec<(String, Slot)> = {
             let m = self.sites.lock().expect("fleet cache lock");
             m.iter().map(|(k, v)| (k.clone(), v.clone())).collect()
@@ -307,11 +325,17 @@ impl FleetCache {
             if let Ok(g) = slot.try_lock() {
                 let e = last.entry(site).or_default();
                 e.observations = g.as_ref().map_or(0, |f| f.clustering.len());
+                e.indexed = g.as_ref().map_or(0, |f| f.clustering.indexed());
+                e.defects = g.as_ref().map_or(0, |f| f.clustering.live_defects().count());
                 e.bytes = g.as_ref().map_or(0, SiteFleet::heap_estimate);
             }
         }
-        last.values()
-            .fold((0, 0), |a, s| (a.0 + s.observations, a.1 + s.bytes))
+        last.values().fold(IndexSize::default(), |a, s| IndexSize {
+            observations: a.observations + s.observations,
+            indexed: a.indexed + s.indexed,
+            defects: a.defects + s.defects,
+            bytes: a.bytes + s.bytes,
+        })
     }
 
     /// The slot of a site (created empty on first use).
@@ -355,6 +379,7 @@ impl FleetCache {
         let me = last.entry(site_id.to_string()).or_default();
         me.bytes = fleet.as_ref().map_or(0, SiteFleet::heap_estimate);
         me.observations = fleet.as_ref().map_or(0, |f| f.clustering.len());
+        me.indexed = fleet.as_ref().map_or(0, |f| f.clustering.indexed());
         me.used = Some(std::time::Instant::now());
         let mut total: usize = last.values().map(|s| s.bytes).sum();
         if total <= self.budget_bytes {

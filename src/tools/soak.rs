@@ -143,6 +143,12 @@ pub struct SoakSummary {
     pub index_end_mib: Option<f64>,
     /// See `index_end_mib`.
     pub index_observations: Option<u64>,
+    /// Of those, the ones in the neighbour index at the end (the rest were absorbed).
+    #[serde(default)]
+    pub index_indexed: Option<u64>,
+    /// Live defects the index held at the end.
+    #[serde(default)]
+    pub index_defects: Option<u64>,
     /// Slope of the resident memory less the index over the second half, MiB per minute:
     /// what must be flat.
     pub rest_slope_mib_per_min: Option<f64>,
@@ -166,7 +172,11 @@ impl SoakSummary {
         };
         let index = match (self.index_end_mib, self.index_observations) {
             (Some(m), Some(n)) => format!(
-                "{m:.1} MiB for {n} observations; the rest {:+.2} MiB/min",
+                "{m:.1} MiB for {n} observations{}; the rest {:+.2} MiB/min",
+                match (self.index_indexed, self.index_defects) {
+                    (Some(i), Some(d)) => format!(" ({i} indexed, {d} defects)"),
+                    _ => String::new(),
+                },
                 self.rest_slope_mib_per_min.unwrap_or(0.0)
             ),
             _ => "not sampled".into(),
@@ -230,8 +240,12 @@ fn rss_mib(pid: u32) -> Option<f64> {
     Some(kb / 1024.0)
 }
 
-/// The service's consolidation index, from its `/metrics`: (MiB, observations).
-async fn index_of(http: &reqwest::Client, base: &str) -> Option<(f64, u64)> {
+/// The service's consolidation index, from its `/metrics`: (MiB, observations, and of
+/// those indexed, and live defects held; the last two where the service reports them).
+async fn index_of(
+    http: &reqwest::Client,
+    base: &str,
+) -> Option<(f64, u64, Option<u64>, Option<u64>)> {
     let text = http
         .get(format!("{base}/metrics"))
         .send()
@@ -248,6 +262,8 @@ async fn index_of(http: &reqwest::Client, base: &str) -> Option<(f64, u64)> {
     Some((
         value("pvfleet_consolidation_index_bytes")? / (1024.0 * 1024.0),
         value("pvfleet_consolidation_index_observations")? as u64,
+        value("pvfleet_consolidation_index_indexed").map(|v| v as u64),
+        value("pvfleet_consolidation_index_defects").map(|v| v as u64),
     ))
 }
 
@@ -646,6 +662,8 @@ pub async fn soak(args: &SoakArgs) -> anyhow::Result<SoakSummary> {
     );
     let mut rss: Vec<(f64, f64)> = Vec::new();
     let mut index: Vec<(f64, f64, u64)> = Vec::new();
+    // The last reading's indexed sightings and defects held.
+    let mut held: (Option<u64>, Option<u64>) = (None, None);
     let mut second = 0u64;
     while Instant::now() < until {
         tokio::time::sleep(Duration::from_secs(1)).await;
@@ -654,8 +672,9 @@ pub async fn soak(args: &SoakArgs) -> anyhow::Result<SoakSummary> {
         if let Some(m) = args.service_pid.and_then(rss_mib) {
             rss.push((t, m));
             if second % 5 == 0 {
-                if let Some((mib, n)) = index_of(&http, &api.base).await {
+                if let Some((mib, n, indexed, defects)) = index_of(&http, &api.base).await {
                     index.push((t, mib, n));
+                    held = (indexed, defects);
                 }
             }
         }
@@ -752,6 +771,8 @@ pub async fn soak(args: &SoakArgs) -> anyhow::Result<SoakSummary> {
         rss_slope_mib_per_min: slope(&second_half),
         index_end_mib: index.last().map(|i| i.1),
         index_observations: index.last().map(|i| i.2),
+        index_indexed: held.0,
+        index_defects: held.1,
         rest_slope_mib_per_min: slope(&rest),
         reads_ok,
         reads_failed,
@@ -989,6 +1010,8 @@ mod tests {
             rss_slope_mib_per_min: Some(0.1),
             index_end_mib: Some(1.0),
             index_observations: Some(4000),
+            index_indexed: Some(1500),
+            index_defects: Some(300),
             rest_slope_mib_per_min: Some(0.0),
             reads_ok: 3,
             reads_failed: 0,

@@ -1015,6 +1015,15 @@ async fn working_set_behaves(b: Backend) {
     );
     assert_eq!(metric(&k, drops), 0.0);
     assert_eq!(metric(&k, reads), 0.0);
+    // What the kept set holds: every live defect of the site (the list shows the live
+    // ones), and its indexed sightings among the held ones.
+    assert_eq!(
+        metric(&k, "pvfleet_consolidation_index_defects"),
+        n as f64,
+        "the kept working set holds every live defect"
+    );
+    let indexed = metric(&k, "pvfleet_consolidation_index_indexed");
+    assert!(indexed > 0.0 && indexed <= stored, "{indexed} of {stored}");
     assert!(metric(&d, drops) >= 3.0, "{}", metric(&d, drops));
     assert!(metric(&d, reads) > 0.0);
     if b == Backend::Postgis {
