@@ -483,7 +483,10 @@ async fn readyz(State(state): State<AppState>) -> Response {
     responses((status = 200, description = "Metrics", body = String, content_type = "application/openmetrics-text")))]
 async fn metrics(State(state): State<AppState>) -> Response {
     let size = state.fleets.index_size();
-    state.metrics.index_observations.set(size.observations as i64);
+    state
+        .metrics
+        .index_observations
+        .set(size.observations as i64);
     state.metrics.index_indexed.set(size.indexed as i64);
     state.metrics.index_defects.set(size.defects as i64);
     state.metrics.index_bytes.set(size.bytes as i64);

@@ -326,7 +326,9 @@ impl FleetCache {
                 let e = last.entry(site).or_default();
                 e.observations = g.as_ref().map_or(0, |f| f.clustering.len());
                 e.indexed = g.as_ref().map_or(0, |f| f.clustering.indexed());
-                e.defects = g.as_ref().map_or(0, |f| f.clustering.live_defects().count());
+                e.defects = g
+                    .as_ref()
+                    .map_or(0, |f| f.clustering.live_defects().count());
                 e.bytes = g.as_ref().map_or(0, SiteFleet::heap_estimate);
             }
         }
