@@ -95,6 +95,9 @@ pub struct FlightPipeline {
     observation_sigmas: Vec<f64>,
     /// The gimbal and IMU attitude error, degrees (1σ, per frame).
     attitude_sigma_deg: f64,
+    /// The GNSS receiver's horizontal error, m (1σ per axis), when known: the reports then
+    /// state each detection's position error.
+    gnss_sigma_m: Option<f64>,
     /// Each frame's ground footprint (its image corners on the ground), for the reports'
     /// coverage.
     footprints: Vec<Vec<LatLon>>,
@@ -161,6 +164,7 @@ impl FlightPipeline {
             observation_frames: Vec::new(),
             observation_sigmas: Vec::new(),
             attitude_sigma_deg: ATTITUDE_SIGMA_DEG,
+            gnss_sigma_m: None,
             footprints: Vec::new(),
             frames_modules: Vec::new(),
             last_in_view: Vec::new(),
@@ -211,6 +215,16 @@ impl FlightPipeline {
     /// [`ATTITUDE_SIGMA_DEG`]: for a gimbal and IMU known to hold better or worse.
     pub fn with_attitude_sigma_deg(mut self, deg: f64) -> Self {
         self.attitude_sigma_deg = deg;
+        self
+    }
+
+    /// States each detection's position error in the reports (`pos_sigma_m`): the GNSS
+    /// receiver's horizontal error `m` (1σ per axis; about 0.03 m with an RTK fix, 1–2 m
+    /// without), common to the flight, with the frames' scatter of the detection's
+    /// sightings. Without it the reports state none and the service takes the site's
+    /// default (0.25 m, RTK), which splits a flight without RTK into too many defects.
+    pub fn with_gnss_sigma_m(mut self, m: f64) -> Self {
+        self.gnss_sigma_m = Some(m);
         self
     }
 
@@ -439,6 +453,22 @@ impl FlightPipeline {
         for (i, &l) in clustering.labels.iter().enumerate() {
             seen_in[l as usize].push(self.observation_frames[i]);
         }
+        // Each defect's frame scatter: the root mean square of its sightings' σ.
+        let mut scatter = vec![(0.0f64, 0u32); clustering.n_clusters];
+        for (&l, &sigma) in clustering.labels.iter().zip(&self.observation_sigmas) {
+            let s = &mut scatter[l as usize];
+            s.0 += sigma * sigma;
+            s.1 += 1;
+        }
+        let pos_sigma_m: Vec<Option<f64>> = scatter
+            .iter()
+            .map(|&(sum, n)| {
+                let gnss = self.gnss_sigma_m?;
+                let frame = (sum / n.max(1) as f64).sqrt();
+                let s = (gnss.hypot(frame) * 1000.0).round() / 1000.0;
+                Some(s.clamp(0.001, pvfleet_core::report::MAX_POS_SIGMA_M))
+            })
+            .collect();
         let frames_seen: Vec<u32> = seen_in
             .iter_mut()
             .map(|v| {
@@ -466,7 +496,7 @@ impl FlightPipeline {
                 media: None,
                 observations: Some(d.observation_count),
                 captured_utc: Some(d.first_seen),
-                pos_sigma_m: None,
+                pos_sigma_m: pos_sigma_m[i],
                 frames_seen: Some(frames_seen[i].max(1)),
                 frames_covering: Some(self.frames_covering(d.centroid).max(frames_seen[i].max(1))),
                 conditions: None,
@@ -614,6 +644,7 @@ mod tests {
         modules: &[pvfleet_core::layout::Module],
         hot: Vec<HotPatch>,
         frames: usize,
+        gnss_sigma_m: Option<f64>,
     ) -> Vec<Detection> {
         let f = LocalFrame::new(origin);
         let scene = SceneTruth {
@@ -632,6 +663,9 @@ mod tests {
             "U1",
             "U1-f1",
         );
+        if let Some(m) = gnss_sigma_m {
+            p = p.with_gnss_sigma_m(m);
+        }
         let t0 = DateTime::parse_from_rfc3339("2026-06-01T09:00:00Z")
             .unwrap()
             .to_utc();
@@ -665,7 +699,7 @@ mod tests {
             radius_m: 0.15,
             temp_c: 65.0,
         };
-        let d = flown_over(origin, &modules, vec![patch(a), patch(b)], 6);
+        let d = flown_over(origin, &modules, vec![patch(a), patch(b)], 6, None);
         assert_eq!(d.len(), 2, "two defects: {d:?}");
         for truth in [a, b] {
             let nearest = d
@@ -675,9 +709,20 @@ mod tests {
             assert!(nearest < 0.15, "{nearest} m from the nearest detection");
         }
         // One patch seen in the same frames stays one defect.
-        let one = flown_over(origin, &modules, vec![patch(a)], 6);
+        let one = flown_over(origin, &modules, vec![patch(a)], 6, None);
         assert_eq!(one.len(), 1, "{one:?}");
         assert!(one[0].observations >= Some(2), "{one:?}");
+        // Without the receiver's error the report states none (the site's default applies).
+        assert_eq!(one[0].pos_sigma_m, None);
+        // With it, each detection states the receiver's error with its frames' scatter: a
+        // flight without RTK says so, and the service does not split it on RTK's σ.
+        let stated = flown_over(origin, &modules, vec![patch(a)], 6, Some(1.5));
+        let s = stated[0].pos_sigma_m.expect("stated");
+        // The frames' scatter at 8 m with this coarse camera: ~0.1 m.
+        assert!(s > 1.5 && s < 1.51, "{s}");
+        let rtk = flown_over(origin, &modules, vec![patch(a)], 6, Some(0.03));
+        let s = rtk[0].pos_sigma_m.expect("stated");
+        assert!(s > 0.05 && s < 0.2, "{s}");
     }
 
     #[test]

@@ -119,13 +119,22 @@ fn frames_in_a_folder_become_reports_in_the_outbox() {
             .len(),
         1
     );
-    for bad in ["0", "-1", "NaN", "45"] {
-        let out = run(&["--attitude-sigma-deg", bad]);
-        assert!(!out.status.success(), "{bad}");
+    for (flag, bad) in [
+        ("--attitude-sigma-deg", "0"),
+        ("--attitude-sigma-deg", "-1"),
+        ("--attitude-sigma-deg", "NaN"),
+        ("--attitude-sigma-deg", "45"),
+        ("--gnss-sigma-m", "0"),
+        ("--gnss-sigma-m", "-0.5"),
+        ("--gnss-sigma-m", "inf"),
+        ("--gnss-sigma-m", "51"),
+    ] {
+        let out = run(&[flag, bad]);
+        assert!(!out.status.success(), "{flag} {bad}");
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(
-            err.starts_with("pvdetect: --attitude-sigma-deg") && err.lines().count() == 1,
-            "{bad}: {err}"
+            err.starts_with(&format!("pvdetect: {flag}")) && err.lines().count() == 1,
+            "{flag} {bad}: {err}"
         );
     }
     assert_eq!(

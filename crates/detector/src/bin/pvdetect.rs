@@ -747,6 +747,11 @@ struct RunArgs {
     /// modules apart from one defect seen several times.
     #[arg(long, default_value_t = pvfleet_detector::pipeline::ATTITUDE_SIGMA_DEG, allow_hyphen_values = true)]
     attitude_sigma_deg: f64,
+    /// The GNSS receiver's horizontal error, m (1σ per axis: about 0.03 with an RTK fix, 1–2
+    /// without). With it each detection states its position error (`pos_sigma_m`), so the
+    /// service weighs it; without it the site's default applies (0.25 m, RTK).
+    #[arg(long, allow_hyphen_values = true)]
+    gnss_sigma_m: Option<f64>,
     /// Then send the outbox: the service (http://…) or its broker (mqtt://…), as `send`.
     #[arg(long, value_name = "URL")]
     publish: Option<String>,
@@ -910,6 +915,14 @@ fn run(a: &RunArgs) -> Result<String, String> {
             a.attitude_sigma_deg
         ));
     }
+    if let Some(m) = a.gnss_sigma_m {
+        if !(m > 0.0 && m <= pvfleet_core::report::MAX_POS_SIGMA_M) {
+            return Err(format!(
+                "--gnss-sigma-m {m}: give the receiver's error in metres, above 0 and at most {}",
+                pvfleet_core::report::MAX_POS_SIGMA_M
+            ));
+        }
+    }
     let cam = camera(&a.camera)?;
     let counts = CountsToCelsius::new(radiometry(a)?).map_err(|e| e.to_string())?;
     let text =
@@ -947,6 +960,9 @@ fn run(a: &RunArgs) -> Result<String, String> {
     };
     let mut pipeline = FlightPipeline::new(cam, counts, modules, &a.site, &a.uav, &a.flight)
         .with_attitude_sigma_deg(a.attitude_sigma_deg);
+    if let Some(m) = a.gnss_sigma_m {
+        pipeline = pipeline.with_gnss_sigma_m(m);
+    }
     let homography: Option<[f64; 9]> = match (&a.rgb_frames, &a.rgb_homography) {
         (Some(_), Some(h)) => Some(h.as_slice().try_into().map_err(|_| {
             format!(
