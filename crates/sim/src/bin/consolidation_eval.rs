@@ -5,7 +5,9 @@
 //! markdown tables of docs/EVALUATION.md.
 //!
 //! `cargo run --release -p pvfleet-sim --bin consolidation-eval -- [LAYOUT.kml|LAYOUT.geojson]`
-//! (with a file: only that layout).
+//! (with a file: only that layout). `-- --dense` prints only the saturation table instead:
+//! the service's incremental consolidation on ground flown many times, at several
+//! saturation levels.
 
 use pvfleet_core::dbscan::{dbscan_haversine_grouped, DbscanParams};
 use pvfleet_core::fleet::NO_GROUP;
@@ -165,7 +167,7 @@ impl Runs {
         layout: &ModuleLayout,
         base: &SimConfig,
         seeds: std::ops::RangeInclusive<u64>,
-        labels: impl Fn(&Sightings) -> Vec<u32>,
+        mut labels: impl FnMut(&Sightings) -> Vec<u32>,
     ) -> Runs {
         Runs(
             seeds
@@ -257,6 +259,10 @@ fn targets(plants: &[(String, ModuleLayout)]) {
 
 fn main() {
     let arg = std::env::args().nth(1);
+    if arg.as_deref() == Some("--dense") {
+        dense();
+        return;
+    }
     let plants: Vec<(String, ModuleLayout)> = match &arg {
         Some(path) => vec![(
             path.rsplit('/').next().unwrap_or(path).to_string(),
@@ -405,5 +411,101 @@ fn sensitivity(plants: &[(String, ModuleLayout)]) {
                 );
             }
         }
+    }
+}
+
+/// Passes over the same ground for the saturation table: 3 UAVs × this many flights each.
+const DENSE_FLIGHTS_PER_UAV: usize = 20;
+/// Seeds of the saturation table.
+const DENSE_SEEDS: u64 = 3;
+
+/// Saturation on dense ground: the service's incremental consolidation (the split weighing
+/// reports, one report a flight, flights in order) of the synthetic block flown
+/// [`DENSE_FLIGHTS_PER_UAV`] times by each of 3 UAVs, without saturation (every sighting
+/// indexed: what the batch reference gives) and with a fine cell holding at most 32 (the
+/// service's), 16, 8, 4 or 2 indexed sightings; how good the list stays and how many
+/// sightings each true defect keeps indexed (what the working set's memory grows with).
+fn dense() {
+    use pvfleet_core::fleet::FleetClustering;
+    let layout = synthetic_layout(LatLon::new(49.4072, 26.9841), 40, 2, 30);
+    let cfg = SimConfig {
+        flights_per_uav: DENSE_FLIGHTS_PER_UAV,
+        ..SimConfig::default()
+    };
+    println!(
+        "Synthetic block, 3 UAVs × {DENSE_FLIGHTS_PER_UAV} flights, RTK (σ 0.25 m), no layout, p(detect) 0.9, 15 % fragments; seeds 1–{DENSE_SEEDS}, mean [min–max]."
+    );
+    println!();
+    println!("| saturation (indexed sightings a fine cell) | sightings | indexed, per true defect seen (glare's included) | indexed of all | unique-defect recall | duplicates (% of true defects) | over-merges (%) |");
+    println!("|---|---:|---:|---:|---:|---:|---:|");
+    for per_cell in [None, Some(32), Some(16), Some(8), Some(4), Some(2)] {
+        let mut indexed_share = Vec::new();
+        let mut per_defect = Vec::new();
+        let mut sightings = Vec::new();
+        let runs = Runs::with(&layout, &cfg, 1..=DENSE_SEEDS, |s| {
+            let params = DbscanParams {
+                eps_m: 1.0,
+                min_pts: 2,
+            };
+            let mut c =
+                FleetClustering::with_split("S", params, SplitParams::default()).expect("valid");
+            if let Some(k) = per_cell {
+                c = c.with_saturation(k);
+            }
+            // One report a flight, in flight order; remember where each sighting went.
+            let mut order: Vec<usize> = (0..s.pts.len()).collect();
+            order.sort_by_key(|&i| (s.flights[i], i));
+            let mut start = 0;
+            while start < order.len() {
+                let flight = s.flights[order[start]];
+                let end = order[start..]
+                    .iter()
+                    .position(|&i| s.flights[i] != flight)
+                    .map_or(order.len(), |n| start + n);
+                let batch: Vec<Sighting> = order[start..end]
+                    .iter()
+                    .map(|&i| Sighting {
+                        at: s.pts[i],
+                        key: ObservationKey {
+                            captured: chrono::DateTime::UNIX_EPOCH,
+                            uav: String::new(),
+                            report_key: flight.to_string(),
+                            detection_id: i.to_string(),
+                        },
+                        group: NO_GROUP,
+                        module: None,
+                        sigma_m: 0.25,
+                    })
+                    .collect();
+                c.insert_report(&batch, flight as u64 + 1);
+                start = end;
+            }
+            let inserted = c.labels();
+            let mut labels = vec![0; s.pts.len()];
+            for (k, &i) in order.iter().enumerate() {
+                labels[i] = inserted[k];
+            }
+            indexed_share.push(c.indexed() as f64 / c.len().max(1) as f64);
+            per_defect.push(c.indexed());
+            sightings.push(c.len());
+            labels
+        });
+        let per_true: Vec<f64> = per_defect
+            .iter()
+            .zip(&runs.0)
+            .map(|(&n, sc)| n as f64 / sc.seen.max(1) as f64)
+            .collect();
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        println!(
+            "| {} | {:.0} | {:.1} | {:.0} % | {} | {} | {} |",
+            per_cell.map_or("none (every sighting indexed)".to_string(), |k| k
+                .to_string()),
+            mean(&sightings.iter().map(|&n| n as f64).collect::<Vec<_>>()),
+            mean(&per_true),
+            100.0 * mean(&indexed_share),
+            runs.spread(|s| s.recall, 3),
+            runs.spread(|s| share(s.duplicates_left, s), 1),
+            runs.spread(|s| share(s.over_merges, s), 1),
+        );
     }
 }
