@@ -34,6 +34,26 @@ struct Sightings<'a> {
     flights: &'a [u32],
 }
 
+impl Sightings<'_> {
+    /// Sighting `i` as the service holds it: keyed by its flight (one report a flight), its
+    /// module as the split's prior when `layout`, with position error `sigma`.
+    fn sighting(&self, i: usize, sigma: f64, layout: bool) -> Sighting {
+        let g = self.groups[i];
+        Sighting {
+            at: self.pts[i],
+            key: ObservationKey {
+                captured: chrono::DateTime::UNIX_EPOCH,
+                uav: String::new(),
+                report_key: self.flights[i].to_string(),
+                detection_id: i.to_string(),
+            },
+            group: NO_GROUP,
+            module: (layout && g != NO_GROUP).then_some(g),
+            sigma_m: sigma,
+        }
+    }
+}
+
 /// The service's consolidation on these sightings: grouped DBSCAN (plain linking), then
 /// each cluster split with the stated σ, the modules as the prior when `layout`, and which
 /// report carried which sighting when `reports` (each flight sends one report)
@@ -43,24 +63,8 @@ fn statistical(s: &Sightings, eps: f64, sigma: f64, layout: bool, reports: bool)
         eps_m: eps,
         min_pts: 2,
     };
-    let sightings: Vec<Sighting> = s
-        .pts
-        .iter()
-        .zip(s.groups)
-        .zip(s.flights)
-        .enumerate()
-        .map(|(i, ((p, &g), &flight))| Sighting {
-            at: *p,
-            key: ObservationKey {
-                captured: chrono::DateTime::UNIX_EPOCH,
-                uav: String::new(),
-                report_key: flight.to_string(),
-                detection_id: i.to_string(),
-            },
-            group: NO_GROUP,
-            module: (layout && g != NO_GROUP).then_some(g),
-            sigma_m: sigma,
-        })
+    let sightings: Vec<Sighting> = (0..s.pts.len())
+        .map(|i| s.sighting(i, sigma, layout))
         .collect();
     // Without reports: the split before it weighed them (positions and modules only).
     let split = SplitParams {
@@ -464,18 +468,7 @@ fn dense() {
                     .map_or(order.len(), |n| start + n);
                 let batch: Vec<Sighting> = order[start..end]
                     .iter()
-                    .map(|&i| Sighting {
-                        at: s.pts[i],
-                        key: ObservationKey {
-                            captured: chrono::DateTime::UNIX_EPOCH,
-                            uav: String::new(),
-                            report_key: flight.to_string(),
-                            detection_id: i.to_string(),
-                        },
-                        group: NO_GROUP,
-                        module: None,
-                        sigma_m: 0.25,
-                    })
+                    .map(|&i| s.sighting(i, 0.25, false))
                     .collect();
                 c.insert_report(&batch, flight as u64 + 1);
                 start = end;
