@@ -133,12 +133,22 @@ pub struct PoseLine {
     pub captured: DateTime<Utc>,
     /// The pose.
     pub pose: Pose,
+    /// The GNSS receiver's horizontal error at the frame, m (1σ per axis), from the
+    /// optional last column [`POSE_ACCURACY_COLUMN`]; `None` without it or when empty.
+    pub h_accuracy_m: Option<f64>,
 }
+
+/// The optional last column of a pose log: the receiver's horizontal error at each frame,
+/// m (1σ; about 0.03 with an RTK fix, 1–2 without; empty where unknown), so that the
+/// detections state their position error frame by frame (an RTK fix lost over part of a
+/// plant).
+pub const POSE_ACCURACY_COLUMN: &str = "h_accuracy_m";
 
 /// The header of a pose log (the columns, in order).
 pub const POSE_COLUMNS: &str = "file,captured_utc,lat_deg,lon_deg,h_ellipsoid_m,altitude_agl_m,roll_deg,pitch_deg,yaw_deg,gimbal_pitch_deg,gimbal_yaw_deg,gimbal_roll_deg";
 
-/// Reads a pose log: the header [`POSE_COLUMNS`], then one line per frame.
+/// Reads a pose log: the header [`POSE_COLUMNS`] (with [`POSE_ACCURACY_COLUMN`] after it or
+/// not), then one line per frame.
 pub fn read_poses(path: &Path) -> Result<Vec<PoseLine>, FrameError> {
     let text = std::fs::read_to_string(path).map_err(|source| FrameError::Io {
         path: path.to_path_buf(),
@@ -153,21 +163,48 @@ pub fn read_poses(path: &Path) -> Result<Vec<PoseLine>, FrameError> {
         .lines()
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty());
-    match lines.next() {
-        Some((_, h)) if h.trim() == POSE_COLUMNS => {}
-        _ => return Err(err(1, format!("the header must be `{POSE_COLUMNS}`"))),
-    }
+    let with_accuracy = format!("{POSE_COLUMNS},{POSE_ACCURACY_COLUMN}");
+    let columns = match lines.next() {
+        Some((_, h)) if h.trim() == POSE_COLUMNS => 12,
+        Some((_, h)) if h.trim() == with_accuracy => 13,
+        _ => return Err(err(
+            1,
+            format!(
+                "the header must be `{POSE_COLUMNS}`, optionally with `,{POSE_ACCURACY_COLUMN}`"
+            ),
+        )),
+    };
     lines
         .map(|(i, l)| {
             let f: Vec<&str> = l.split(',').map(str::trim).collect();
-            if f.len() != 12 {
-                return Err(err(i + 1, format!("{} fields, the header has 12", f.len())));
+            if f.len() != columns {
+                return Err(err(
+                    i + 1,
+                    format!("{} fields, the header has {columns}", f.len()),
+                ));
             }
+            let h_accuracy_m = match f.get(12) {
+                None | Some(&"") => None,
+                Some(v) => Some(
+                    v.parse::<f64>()
+                        .ok()
+                        .filter(|x| *x > 0.0 && *x <= pvfleet_core::report::MAX_POS_SIGMA_M)
+                        .ok_or_else(|| {
+                            err(
+                                i + 1,
+                                format!(
+                                    "{POSE_ACCURACY_COLUMN} {v:?}: metres, above 0 and at most {}",
+                                    pvfleet_core::report::MAX_POS_SIGMA_M
+                                ),
+                            )
+                        })?,
+                ),
+            };
             let captured = DateTime::parse_from_rfc3339(f[1])
                 .map_err(|e| err(i + 1, format!("captured_utc {:?}: {e}", f[1])))?
                 .to_utc();
             let mut n = [0.0f64; 10];
-            for (k, v) in f[2..].iter().enumerate() {
+            for (k, v) in f[2..12].iter().enumerate() {
                 n[k] = v
                     .parse::<f64>()
                     .ok()
@@ -197,6 +234,7 @@ pub fn read_poses(path: &Path) -> Result<Vec<PoseLine>, FrameError> {
                     gimbal_yaw_deg: n[8],
                     gimbal_roll_deg: n[9],
                 },
+                h_accuracy_m,
             })
         })
         .collect()
@@ -240,6 +278,38 @@ mod tests {
         .unwrap();
         let e = read_poses(&path).unwrap_err().to_string();
         assert!(e.contains("line 2") && e.contains("column 4"), "{e}");
+        // The optional accuracy column: a value, or empty where the receiver gave none.
+        std::fs::write(
+            &path,
+            format!(
+                "{POSE_COLUMNS},{POSE_ACCURACY_COLUMN}\nf0.tif,2026-06-01T09:00:00Z,49.4,26.98,330,10,0,0,90,-90,0,0,1.5\nf1.tif,2026-06-01T09:00:01Z,49.4,26.98,330,10,0,0,90,-90,0,0,\n"
+            ),
+        )
+        .unwrap();
+        let p = read_poses(&path).unwrap();
+        assert_eq!((p[0].h_accuracy_m, p[1].h_accuracy_m), (Some(1.5), None));
+        for bad in ["0", "-1", "x", "NaN", "51"] {
+            std::fs::write(
+                &path,
+                format!(
+                    "{POSE_COLUMNS},{POSE_ACCURACY_COLUMN}\nf0.tif,2026-06-01T09:00:00Z,49.4,26.98,330,10,0,0,90,-90,0,0,{bad}\n"
+                ),
+            )
+            .unwrap();
+            let e = read_poses(&path).unwrap_err().to_string();
+            assert!(
+                e.contains("line 2") && e.contains(POSE_ACCURACY_COLUMN),
+                "{bad}: {e}"
+            );
+        }
+        // Without the column in the header, a 13th field is one too many.
+        std::fs::write(
+            &path,
+            format!("{POSE_COLUMNS}\nf0.tif,2026-06-01T09:00:00Z,49.4,26.98,330,10,0,0,90,-90,0,0,1.5\n"),
+        )
+        .unwrap();
+        let e = read_poses(&path).unwrap_err().to_string();
+        assert!(e.contains("13 fields, the header has 12"), "{e}");
         std::fs::write(&path, "file,when\n").unwrap();
         assert!(read_poses(&path)
             .unwrap_err()

@@ -95,9 +95,11 @@ pub struct FlightPipeline {
     observation_sigmas: Vec<f64>,
     /// The gimbal and IMU attitude error, degrees (1σ, per frame).
     attitude_sigma_deg: f64,
-    /// The GNSS receiver's horizontal error, m (1σ per axis), when known: the reports then
-    /// state each detection's position error.
+    /// The GNSS receiver's horizontal error at the next frames, m (1σ per axis), when
+    /// known: the reports then state each detection's position error.
     gnss_sigma_m: Option<f64>,
+    /// That error at each observation's frame.
+    observation_gnss: Vec<Option<f64>>,
     /// Each frame's ground footprint (its image corners on the ground), for the reports'
     /// coverage.
     footprints: Vec<Vec<LatLon>>,
@@ -165,6 +167,7 @@ impl FlightPipeline {
             observation_sigmas: Vec::new(),
             attitude_sigma_deg: ATTITUDE_SIGMA_DEG,
             gnss_sigma_m: None,
+            observation_gnss: Vec::new(),
             footprints: Vec::new(),
             frames_modules: Vec::new(),
             last_in_view: Vec::new(),
@@ -219,13 +222,15 @@ impl FlightPipeline {
     }
 
     /// States each detection's position error in the reports (`pos_sigma_m`): the GNSS
-    /// receiver's horizontal error `m` (1σ per axis; about 0.03 m with an RTK fix, 1–2 m
-    /// without), common to the flight, with the frames' scatter of the detection's
-    /// sightings. Without it the reports state none and the service takes the site's
-    /// default (0.25 m, RTK), which splits a flight without RTK into too many defects.
-    pub fn with_gnss_sigma_m(mut self, m: f64) -> Self {
-        self.gnss_sigma_m = Some(m);
-        self
+    /// receiver's horizontal error `m` from the next frame on (1σ per axis; about 0.03 m
+    /// with an RTK fix, 1–2 m without; `None`: unknown), with the frames' scatter of the
+    /// detection's sightings. A pose log that gives it frame by frame
+    /// ([`crate::frames::POSE_ACCURACY_COLUMN`]) sets it before each frame, so an RTK fix
+    /// lost over part of a plant shows in the detections seen there. Where no sighting's
+    /// error is known the report states none and the service takes the site's default
+    /// (0.25 m, RTK), which splits a flight without RTK into too many defects.
+    pub fn set_gnss_sigma_m(&mut self, m: Option<f64>) {
+        self.gnss_sigma_m = m;
     }
 
     /// How far a hot spot seen at pixel (`u`, `v`) of a frame taken from `pose`, on the
@@ -314,6 +319,7 @@ impl FlightPipeline {
         };
         let sigma = self.frame_scatter_m(&f.pose, s.centroid.0, s.centroid.1, centroid);
         self.observation_sigmas.push(sigma);
+        self.observation_gnss.push(self.gnss_sigma_m);
         self.observations.push(Observation {
             site_id: self.site.clone(),
             report_key: self.flight.clone(),
@@ -453,20 +459,29 @@ impl FlightPipeline {
         for (i, &l) in clustering.labels.iter().enumerate() {
             seen_in[l as usize].push(self.observation_frames[i]);
         }
-        // Each defect's frame scatter: the root mean square of its sightings' σ.
-        let mut scatter = vec![(0.0f64, 0u32); clustering.n_clusters];
-        for (&l, &sigma) in clustering.labels.iter().zip(&self.observation_sigmas) {
-            let s = &mut scatter[l as usize];
-            s.0 += sigma * sigma;
-            s.1 += 1;
+        // Each defect's position error: the root mean square, over its sightings whose
+        // receiver error is known, of that error with the frame's scatter (none known: the
+        // report states none).
+        let mut squares = vec![(0.0f64, 0u32); clustering.n_clusters];
+        for ((&l, &frame), gnss) in clustering
+            .labels
+            .iter()
+            .zip(&self.observation_sigmas)
+            .zip(&self.observation_gnss)
+        {
+            if let Some(g) = gnss {
+                let s = &mut squares[l as usize];
+                s.0 += g * g + frame * frame;
+                s.1 += 1;
+            }
         }
-        let pos_sigma_m: Vec<Option<f64>> = scatter
+        let pos_sigma_m: Vec<Option<f64>> = squares
             .iter()
             .map(|&(sum, n)| {
-                let gnss = self.gnss_sigma_m?;
-                let frame = (sum / n.max(1) as f64).sqrt();
-                let s = (gnss.hypot(frame) * 1000.0).round() / 1000.0;
-                Some(s.clamp(0.001, pvfleet_core::report::MAX_POS_SIGMA_M))
+                (n > 0).then(|| {
+                    let s = ((sum / n as f64).sqrt() * 1000.0).round() / 1000.0;
+                    s.clamp(0.001, pvfleet_core::report::MAX_POS_SIGMA_M)
+                })
             })
             .collect();
         let frames_seen: Vec<u32> = seen_in
@@ -644,7 +659,7 @@ mod tests {
         modules: &[pvfleet_core::layout::Module],
         hot: Vec<HotPatch>,
         frames: usize,
-        gnss_sigma_m: Option<f64>,
+        gnss_at: &dyn Fn(usize) -> Option<f64>,
     ) -> Vec<Detection> {
         let f = LocalFrame::new(origin);
         let scene = SceneTruth {
@@ -663,15 +678,13 @@ mod tests {
             "U1",
             "U1-f1",
         );
-        if let Some(m) = gnss_sigma_m {
-            p = p.with_gnss_sigma_m(m);
-        }
         let t0 = DateTime::parse_from_rfc3339("2026-06-01T09:00:00Z")
             .unwrap()
             .to_utc();
         for k in 0..frames {
             let pose = Pose::nadir(f.to_geo((0.0, -0.5 + 0.5 * k as f64)), 320.0, 8.0);
             let raw = render(&cam, &pose, &scene, &r);
+            p.set_gnss_sigma_m(gnss_at(k));
             p.process(&Frame {
                 raw,
                 pose,
@@ -699,7 +712,7 @@ mod tests {
             radius_m: 0.15,
             temp_c: 65.0,
         };
-        let d = flown_over(origin, &modules, vec![patch(a), patch(b)], 6, None);
+        let d = flown_over(origin, &modules, vec![patch(a), patch(b)], 6, &|_| None);
         assert_eq!(d.len(), 2, "two defects: {d:?}");
         for truth in [a, b] {
             let nearest = d
@@ -709,20 +722,29 @@ mod tests {
             assert!(nearest < 0.15, "{nearest} m from the nearest detection");
         }
         // One patch seen in the same frames stays one defect.
-        let one = flown_over(origin, &modules, vec![patch(a)], 6, None);
+        let one = flown_over(origin, &modules, vec![patch(a)], 6, &|_| None);
         assert_eq!(one.len(), 1, "{one:?}");
         assert!(one[0].observations >= Some(2), "{one:?}");
         // Without the receiver's error the report states none (the site's default applies).
         assert_eq!(one[0].pos_sigma_m, None);
         // With it, each detection states the receiver's error with its frames' scatter: a
         // flight without RTK says so, and the service does not split it on RTK's σ.
-        let stated = flown_over(origin, &modules, vec![patch(a)], 6, Some(1.5));
-        let s = stated[0].pos_sigma_m.expect("stated");
+        let stated = |gnss_at: &dyn Fn(usize) -> Option<f64>| {
+            let d = flown_over(origin, &modules, vec![patch(a)], 6, gnss_at);
+            assert_eq!(d.len(), 1, "{d:?}");
+            d[0].pos_sigma_m.expect("stated")
+        };
         // The frames' scatter at 8 m with this coarse camera: ~0.1 m.
+        let s = stated(&|_| Some(1.5));
         assert!(s > 1.5 && s < 1.51, "{s}");
-        let rtk = flown_over(origin, &modules, vec![patch(a)], 6, Some(0.03));
-        let s = rtk[0].pos_sigma_m.expect("stated");
-        assert!(s > 0.05 && s < 0.2, "{s}");
+        let rtk = stated(&|_| Some(0.03));
+        assert!(rtk > 0.05 && rtk < 0.2, "{rtk}");
+        // Frame by frame (a pose log's accuracy column): the fix lost on some frames shows
+        // in the detection seen on them, and frames of unknown accuracy do not count.
+        let mixed = stated(&|k| Some(if k % 2 == 0 { 0.03 } else { 1.5 }));
+        assert!(mixed > 0.7 && mixed < 1.3, "{mixed}");
+        let partly = stated(&|k| (k % 2 == 0).then_some(0.03));
+        assert!((partly - rtk).abs() < 0.05, "{partly} against {rtk}");
     }
 
     #[test]

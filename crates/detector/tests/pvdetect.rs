@@ -5,7 +5,7 @@
 use pvfleet_core::geodesy::{haversine_m, LatLon, LocalFrame};
 use pvfleet_core::layout::ModuleLayout;
 use pvfleet_detector::camera::{Intrinsics, Pose};
-use pvfleet_detector::frames::{write_tiff16, POSE_COLUMNS};
+use pvfleet_detector::frames::{write_tiff16, POSE_ACCURACY_COLUMN, POSE_COLUMNS};
 use pvfleet_detector::outbox::{Outbox, OutboxLimits};
 use pvfleet_detector::radiometry::Radiometry;
 use pvfleet_detector::synth::{module_column, render, HotPatch, SceneTruth};
@@ -105,6 +105,57 @@ fn frames_in_a_folder_become_reports_in_the_outbox() {
         haversine_m(d.centroid, truth)
     );
     assert!((d.temp_c.unwrap() - 67.0).abs() < 0.5);
+    // No receiver error given: the report states none (the site's default applies).
+    assert_eq!(d.pos_sigma_m, None);
+    // The same flight with the pose log's accuracy column (RTK lost: 1.5 m): the detection
+    // states its position error.
+    let log = std::fs::read_to_string(dir.join("poses.csv")).unwrap();
+    let mut with_accuracy = String::new();
+    for (i, line) in log.lines().enumerate() {
+        let extra = if i == 0 {
+            format!(",{POSE_ACCURACY_COLUMN}")
+        } else {
+            ",1.5".into()
+        };
+        with_accuracy.push_str(&format!("{line}{extra}\n"));
+    }
+    std::fs::write(dir.join("poses-accuracy.csv"), with_accuracy).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_pvdetect"))
+        .args(["run", "--frames"])
+        .arg(dir.join("frames"))
+        .arg("--poses")
+        .arg(dir.join("poses-accuracy.csv"))
+        .arg("--layout")
+        .arg(dir.join("layout.geojson"))
+        .args([
+            "--site",
+            "S1",
+            "--uav",
+            "U1",
+            "--flight",
+            "U1-f9",
+            "--camera",
+            "160x128:13.5:48",
+        ])
+        .arg("--outbox")
+        .arg(dir.join("outbox-accuracy"))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let pending = Outbox::open(dir.join("outbox-accuracy"), OutboxLimits::default())
+        .unwrap()
+        .pending()
+        .unwrap();
+    let stated = pvfleet_core::report::parse_report(&pending[0].body, &Default::default())
+        .unwrap()
+        .detections[0]
+        .pos_sigma_m
+        .expect("stated");
+    assert!(stated > 1.5 && stated < 1.52, "{stated}");
     // Bad input: one readable line, a non-zero exit, nothing new in the outbox.
     let out = run(&["--radiometry", "planck:1,2"]);
     assert!(!out.status.success());

@@ -664,8 +664,9 @@ struct RunArgs {
     #[arg(long)]
     frames: PathBuf,
     /// Pose log (CSV: file,captured_utc,lat_deg,lon_deg,h_ellipsoid_m,altitude_agl_m,roll_deg,
-    /// pitch_deg,yaw_deg,gimbal_pitch_deg,gimbal_yaw_deg,gimbal_roll_deg); without it the
-    /// folder's FLIR files give the poses.
+    /// pitch_deg,yaw_deg,gimbal_pitch_deg,gimbal_yaw_deg,gimbal_roll_deg, optionally then
+    /// h_accuracy_m, the receiver's horizontal error at the frame); without it the folder's
+    /// FLIR files give the poses.
     #[arg(long)]
     poses: Option<PathBuf>,
     /// FLIR files without a pose log: the height above the modules, m (their GPS altitude is
@@ -749,7 +750,8 @@ struct RunArgs {
     attitude_sigma_deg: f64,
     /// The GNSS receiver's horizontal error, m (1σ per axis: about 0.03 with an RTK fix, 1–2
     /// without). With it each detection states its position error (`pos_sigma_m`), so the
-    /// service weighs it; without it the site's default applies (0.25 m, RTK).
+    /// service weighs it; without it the site's default applies (0.25 m, RTK). A pose log
+    /// with the `h_accuracy_m` column gives it frame by frame (this fills its empty cells).
     #[arg(long, allow_hyphen_values = true)]
     gnss_sigma_m: Option<f64>,
     /// Then send the outbox: the service (http://…) or its broker (mqtt://…), as `send`.
@@ -960,9 +962,7 @@ fn run(a: &RunArgs) -> Result<String, String> {
     };
     let mut pipeline = FlightPipeline::new(cam, counts, modules, &a.site, &a.uav, &a.flight)
         .with_attitude_sigma_deg(a.attitude_sigma_deg);
-    if let Some(m) = a.gnss_sigma_m {
-        pipeline = pipeline.with_gnss_sigma_m(m);
-    }
+    pipeline.set_gnss_sigma_m(a.gnss_sigma_m);
     let homography: Option<[f64; 9]> = match (&a.rgb_frames, &a.rgb_homography) {
         (Some(_), Some(h)) => Some(h.as_slice().try_into().map_err(|_| {
             format!(
@@ -996,6 +996,8 @@ fn run(a: &RunArgs) -> Result<String, String> {
         let (file, w, h, raw, pose, captured) = match &source {
             FrameSource::Tiff(poses) => {
                 let p = &poses[k];
+                // The log's accuracy at this frame, else the flight's.
+                pipeline.set_gnss_sigma_m(p.h_accuracy_m.or(a.gnss_sigma_m));
                 let (w, h, raw) =
                     read_tiff16(&a.frames.join(&p.file)).map_err(|e| e.to_string())?;
                 (p.file.clone(), w, h, raw, p.pose, p.captured)
