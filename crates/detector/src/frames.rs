@@ -164,15 +164,14 @@ pub fn read_poses(path: &Path) -> Result<Vec<PoseLine>, FrameError> {
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty());
     let with_accuracy = format!("{POSE_COLUMNS},{POSE_ACCURACY_COLUMN}");
-    let columns = match lines.next() {
-        Some((_, h)) if h.trim() == POSE_COLUMNS => 12,
-        Some((_, h)) if h.trim() == with_accuracy => 13,
-        _ => return Err(err(
-            1,
-            format!(
-                "the header must be `{POSE_COLUMNS}`, optionally with `,{POSE_ACCURACY_COLUMN}`"
-            ),
-        )),
+    let header = lines.next().map(|(_, h)| h.trim());
+    let columns = if header == Some(POSE_COLUMNS) {
+        12
+    } else if header == Some(with_accuracy.as_str()) {
+        13
+    } else {
+        let want = format!("`{POSE_COLUMNS}`, optionally with `,{POSE_ACCURACY_COLUMN}`");
+        return Err(err(1, format!("the header must be {want}")));
     };
     lines
         .map(|(i, l)| {
