@@ -595,44 +595,13 @@ mod tests {
         // Three modules of 2 × 1 m in a row along the flight line.
         let modules = module_column(origin, 3, -3.0, "M");
         let hot = f.to_geo((0.1, 0.3)); // on the middle module
-        let scene = SceneTruth {
-            layout: ModuleLayout::new(modules.clone()).unwrap(),
-            module_c: 45.0,
-            ground_c: 30.0,
-            hot: vec![HotPatch {
-                centre: hot,
-                radius_m: 0.15,
-                temp_c: 65.0,
-            }],
+        let patch = HotPatch {
+            centre: hot,
+            radius_m: 0.15,
+            temp_c: 65.0,
         };
-        let footprints = ModuleFootprint::from_modules(&modules, 60);
-        let r = survey_radiometry();
-        // A coarse camera (same field of view as the H20T's thermal, 160 × 128 px).
-        let cam = Intrinsics::ideal(160, 128, 13.5, 48.0);
-        let mut p = FlightPipeline::new(
-            cam,
-            CountsToCelsius::new(r.clone()).unwrap(),
-            footprints,
-            "S1",
-            "U1",
-            "U1-f1",
-        );
-        let t0 = DateTime::parse_from_rfc3339("2026-06-01T09:00:00Z")
-            .unwrap()
-            .to_utc();
-        for k in 0..3 {
-            // Flying north 0.5 m a frame, heading north, camera at nadir, 8 m up.
-            let at = f.to_geo((0.0, -0.5 + 0.5 * k as f64));
-            let pose = Pose::nadir(at, 320.0, 8.0);
-            let raw = render(&cam, &pose, &scene, &r);
-            let found = p.process(&Frame {
-                raw,
-                pose,
-                captured: t0 + chrono::Duration::milliseconds(200 * k),
-                rgb: None,
-            });
-            assert_eq!(found, 1, "frame {k}");
-        }
+        let (p, found, t0) = flown(origin, &modules, vec![patch], 3, &|_| None);
+        assert_eq!(found, [1, 1, 1], "one hot spot a frame");
         assert_eq!((p.frames(), p.detections()), (3, 3));
         let reports = p.finish(DbscanParams::default(), 50, t0);
         assert_eq!(reports.len(), 1);
@@ -652,15 +621,17 @@ mod tests {
         assert_eq!(back.detections.len(), 1);
     }
 
-    /// A pipeline flown north over `modules` with `hot` patches, 0.5 m a frame at nadir from
-    /// 8 m, `frames` frames from 0.5 m south of `origin`; its reports' detections.
-    fn flown_over(
+    /// A pipeline flown north over `modules` with `hot` patches (a coarse camera with the
+    /// H20T thermal's field of view, 160 × 128 px), 0.5 m a frame at nadir from 8 m,
+    /// `frames` frames from 0.5 m south of `origin`, the receiver's error at frame `k`
+    /// `gnss_at(k)`: the pipeline, the hot spots each frame found, and the flight's start.
+    fn flown(
         origin: LatLon,
         modules: &[pvfleet_core::layout::Module],
         hot: Vec<HotPatch>,
         frames: usize,
         gnss_at: &dyn Fn(usize) -> Option<f64>,
-    ) -> Vec<Detection> {
+    ) -> (FlightPipeline, Vec<usize>, DateTime<Utc>) {
         let f = LocalFrame::new(origin);
         let scene = SceneTruth {
             layout: ModuleLayout::new(modules.to_vec()).unwrap(),
@@ -681,17 +652,32 @@ mod tests {
         let t0 = DateTime::parse_from_rfc3339("2026-06-01T09:00:00Z")
             .unwrap()
             .to_utc();
-        for k in 0..frames {
-            let pose = Pose::nadir(f.to_geo((0.0, -0.5 + 0.5 * k as f64)), 320.0, 8.0);
-            let raw = render(&cam, &pose, &scene, &r);
-            p.set_gnss_sigma_m(gnss_at(k));
-            p.process(&Frame {
-                raw,
-                pose,
-                captured: t0 + chrono::Duration::milliseconds(200 * k as i64),
-                rgb: None,
-            });
-        }
+        let found = (0..frames)
+            .map(|k| {
+                // Flying north 0.5 m a frame, heading north, camera at nadir, 8 m up.
+                let pose = Pose::nadir(f.to_geo((0.0, -0.5 + 0.5 * k as f64)), 320.0, 8.0);
+                let raw = render(&cam, &pose, &scene, &r);
+                p.set_gnss_sigma_m(gnss_at(k));
+                p.process(&Frame {
+                    raw,
+                    pose,
+                    captured: t0 + chrono::Duration::milliseconds(200 * k as i64),
+                    rgb: None,
+                })
+            })
+            .collect();
+        (p, found, t0)
+    }
+
+    /// [`flown`]'s flight, finished: its reports' detections.
+    fn flown_over(
+        origin: LatLon,
+        modules: &[pvfleet_core::layout::Module],
+        hot: Vec<HotPatch>,
+        frames: usize,
+        gnss_at: &dyn Fn(usize) -> Option<f64>,
+    ) -> Vec<Detection> {
+        let (p, _, t0) = flown(origin, modules, hot, frames, gnss_at);
         p.finish(DbscanParams::default(), 50, t0)
             .into_iter()
             .flat_map(|r| r.detections)

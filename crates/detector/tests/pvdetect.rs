@@ -58,12 +58,14 @@ fn frames_in_a_folder_become_reports_in_the_outbox() {
         ));
     }
     std::fs::write(dir.join("poses.csv"), poses).unwrap();
-    let run = |extra: &[&str]| {
+    // `pvdetect run` over the frames with the pose log `poses` into the outbox `outbox`
+    // (both in `dir`).
+    let run_with = |poses: &str, outbox: &str, extra: &[&str]| {
         Command::new(env!("CARGO_BIN_EXE_pvdetect"))
             .args(["run", "--frames"])
             .arg(dir.join("frames"))
             .arg("--poses")
-            .arg(dir.join("poses.csv"))
+            .arg(dir.join(poses))
             .arg("--layout")
             .arg(dir.join("layout.geojson"))
             .args([
@@ -77,11 +79,12 @@ fn frames_in_a_folder_become_reports_in_the_outbox() {
                 "160x128:13.5:48",
             ])
             .arg("--outbox")
-            .arg(dir.join("outbox"))
+            .arg(dir.join(outbox))
             .args(extra)
             .output()
             .unwrap()
     };
+    let run = |extra: &[&str]| run_with("poses.csv", "outbox", extra);
     let out = run(&[]);
     assert!(
         out.status.success(),
@@ -120,27 +123,7 @@ fn frames_in_a_folder_become_reports_in_the_outbox() {
         with_accuracy.push_str(&format!("{line}{extra}\n"));
     }
     std::fs::write(dir.join("poses-accuracy.csv"), with_accuracy).unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_pvdetect"))
-        .args(["run", "--frames"])
-        .arg(dir.join("frames"))
-        .arg("--poses")
-        .arg(dir.join("poses-accuracy.csv"))
-        .arg("--layout")
-        .arg(dir.join("layout.geojson"))
-        .args([
-            "--site",
-            "S1",
-            "--uav",
-            "U1",
-            "--flight",
-            "U1-f9",
-            "--camera",
-            "160x128:13.5:48",
-        ])
-        .arg("--outbox")
-        .arg(dir.join("outbox-accuracy"))
-        .output()
-        .unwrap();
+    let out = run_with("poses-accuracy.csv", "outbox-accuracy", &[]);
     assert!(
         out.status.success(),
         "{}",
