@@ -27,6 +27,10 @@ pub struct Metrics {
     pub reports_rejected: Family<Labels, Counter>,
     /// Time from receipt to commit, by transport.
     pub ingest_seconds: Family<Labels, Histogram, fn() -> Histogram>,
+    /// Reports waiting for their site's consolidation or in it (group commit's backlog).
+    pub ingest_waiting: Gauge,
+    /// Reports committed per consolidation transaction (group commit).
+    pub ingest_group_reports: Histogram,
     /// Time spent in fleet consolidation per report.
     pub consolidation_seconds: Histogram,
     /// 1 while connected to the MQTT broker.
@@ -71,6 +75,8 @@ impl Default for Metrics {
             reports_rejected: Family::default(),
             ingest_seconds: Family::new_with_constructor(latency_histogram),
             consolidation_seconds: latency_histogram(),
+            ingest_waiting: Gauge::default(),
+            ingest_group_reports: Histogram::new(exponential_buckets(1.0, 2.0, 7)),
             mqtt_connected: Gauge::default(),
             rate_limited: Family::default(),
             index_observations: Gauge::default(),
@@ -116,6 +122,16 @@ impl Default for Metrics {
             "consolidation_seconds",
             "Fleet consolidation of one report",
             m.consolidation_seconds.clone(),
+        );
+        registry.register(
+            "ingest_waiting_reports",
+            "Reports waiting for their site's consolidation or in it",
+            m.ingest_waiting.clone(),
+        );
+        registry.register(
+            "ingest_group_reports",
+            "Reports committed per consolidation transaction (reports waiting for a site share one)",
+            m.ingest_group_reports.clone(),
         );
         registry.register(
             "mqtt_connected",

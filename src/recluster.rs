@@ -150,7 +150,14 @@ pub async fn recluster(
     let rows_out: Vec<_> = summaries.iter().map(|(s, a)| (s, a)).collect();
     let marks =
         crate::fleet::capture::defect_marks(tx, site_id, &rows_out, layout.as_deref()).await?;
-    tx.upsert_defects(site_id, &rows_out, &marks).await?;
+    // Evidence follows the new membership, written with the summaries (counts journal
+    // nothing here: the defects' alarms were raised or cleared by their sightings, and a
+    // recluster is no sighting).
+    let mut coverage = crate::fleet::evidence::CoverageIndex::default();
+    let evidence =
+        crate::fleet::evidence::assess_known(tx, site_id, &mut coverage, &rows_out).await?;
+    tx.upsert_defects(site_id, &rows_out, &marks, &evidence.rows)
+        .await?;
     let reason = format!(
         "recluster at eps {} m, min_pts {}",
         site.eps_m, site.min_pts
@@ -174,11 +181,6 @@ pub async fn recluster(
             events.push(JournalEvent::rederived(kind, s, Rederivation::Recluster));
         }
     }
-    // Evidence follows the new membership (counts journal nothing here: the defects'
-    // alarms were raised or cleared by their sightings, and a recluster is no sighting).
-    let mut coverage = crate::fleet::evidence::CoverageIndex::default();
-    let known: Vec<_> = summaries.iter().map(|(s, a)| (s, a)).collect();
-    crate::fleet::evidence::refresh(tx, site_id, &mut coverage, &known, &[]).await?;
     c.journal(events);
     // This replica's working set stays empty (the consolidation opened rebuilding): the
     // next report reads what it reaches under the new settings.

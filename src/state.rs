@@ -20,6 +20,8 @@ pub struct Inner {
     pub fleets: FleetCache,
     /// Prometheus metrics.
     pub metrics: Metrics,
+    /// Each site's reports waiting for its consolidation (group commit).
+    pub ingest_queues: crate::ingest::queue::IngestQueues,
 }
 
 impl AppState {
@@ -30,6 +32,7 @@ impl AppState {
             config,
             store,
             metrics: Metrics::default(),
+            ingest_queues: Default::default(),
         }))
     }
 }

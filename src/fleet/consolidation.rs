@@ -56,7 +56,7 @@ impl SiteConsolidation {
     /// transaction; `None` when the site does not exist.
     pub async fn open(state: &AppState, site_id: &str) -> Result<Option<Self>, StoreError> {
         let slot = state.fleets.slot(site_id).lock_owned().await;
-        Self::locked(state, site_id, slot).await
+        Self::with_slot(state, site_id, slot).await
     }
 
     /// As [`open`](Self::open), discarding this replica's state first: for a change that
@@ -67,10 +67,12 @@ impl SiteConsolidation {
     ) -> Result<Option<Self>, StoreError> {
         let mut slot = state.fleets.slot(site_id).lock_owned().await;
         *slot = None;
-        Self::locked(state, site_id, slot).await
+        Self::with_slot(state, site_id, slot).await
     }
 
-    async fn locked(
+    /// As [`open`](Self::open), with the site's slot already taken (a group of reports
+    /// waiting for it, [`crate::ingest`]).
+    pub async fn with_slot(
         state: &AppState,
         site_id: &str,
         slot: OwnedMutexGuard<Option<SiteFleet>>,
@@ -298,26 +300,32 @@ impl SiteConsolidation {
         let marks =
             super::capture::defect_marks(tx, site_id, &rows_out, fleet.layout.as_deref()).await?;
         let t_marks = t.elapsed();
-        tx.upsert_defects(site_id, &rows_out, &marks).await?;
+        // Evidence: where this report looked, and what that says of the defects it touched
+        // (written with their summaries, one write a row) and of those it looked at without
+        // seeing them.
+        let t_evidence_start = Instant::now();
+        let coverage = CoverageRow::of_report(report, consolidation_seq);
+        tx.insert_coverage(site_id, &coverage).await?;
+        for row in &coverage {
+            fleet.coverage.add(row);
+        }
+        let known =
+            super::evidence::assess_known(tx, site_id, &mut fleet.coverage, &rows_out).await?;
+        let mut t_evidence = t_evidence_start.elapsed();
+        let t = Instant::now();
+        tx.upsert_defects(site_id, &rows_out, &marks, &known.rows)
+            .await?;
         let t_upserted = t.elapsed();
         if let Some(flight) = regraded_flight {
             // The flight's grade changed: the defects it saw before this report too.
             super::capture::regrade_defects_of(tx, site_id, &[flight]).await?;
         }
         let t_defects = t.elapsed();
-
-        // Evidence: where this report looked, and what that says of the defects it touched
-        // and of those it looked at without seeing them.
         let t = Instant::now();
-        let coverage = CoverageRow::of_report(report, consolidation_seq);
-        tx.insert_coverage(site_id, &coverage).await?;
-        for row in &coverage {
-            fleet.coverage.add(row);
-        }
         let evidence =
-            super::evidence::refresh(tx, site_id, &mut fleet.coverage, &rows_out, &coverage)
+            super::evidence::assess_covered(tx, site_id, &mut fleet.coverage, known, &coverage)
                 .await?;
-        let t_evidence = t.elapsed();
+        t_evidence += t.elapsed();
 
         // A resolved defect seen again reopens: the fault is back (or the repair did not
         // hold).

@@ -209,7 +209,7 @@ pub fn evidence_of(
 /// An evidence state change worth a journal event: `(defect, from, to, p_real)`.
 pub type StateChange = (String, EvidenceState, EvidenceState, Option<f64>);
 
-/// What [`refresh`] found: every assessed defect's state, and the changes among them.
+/// What [`assess_covered`] found: every assessed defect's state, and the changes among them.
 #[derive(Debug, Default)]
 pub struct Refreshed {
     /// Each assessed defect's state now.
@@ -218,90 +218,144 @@ pub struct Refreshed {
     pub changes: Vec<StateChange>,
 }
 
-/// Re-assesses these defects (summaries with their accumulators at hand) and the live,
-/// non-transient defects inside `new_coverage`, writes their evidence, and returns what
-/// changed.
-#[tracing::instrument(name = "evidence", skip_all, fields(known = known.len(), coverage = new_coverage.len()))]
-pub async fn refresh(
+/// The evidence of the defects a change is about to write ([`assess_known`]): their rows
+/// carry it with their summaries, so a touched defect row is written once, not once for
+/// its summary and again for its evidence (an update of a defect row writes an entry into
+/// each of its indexes: the costliest write of ingest).
+#[derive(Debug, Default)]
+pub struct Assessed {
+    /// Per defect, in the order given to [`assess_known`]: the evidence its row carries.
+    pub rows: Vec<EvidenceRow>,
+    refreshed: Refreshed,
+}
+
+/// Assesses the defects about to be written (summaries with their accumulators at hand),
+/// before their rows are: the caller writes [`Assessed::rows`] with them, then calls
+/// [`assess_covered`].
+#[tracing::instrument(name = "evidence", skip_all, fields(known = known.len()))]
+pub async fn assess_known(
     tx: &mut impl SiteTx,
     site_id: &str,
     coverage: &mut CoverageIndex,
     known: &[(&DefectSummary, &DefectAccumulator)],
-    new_coverage: &[CoverageRow],
-) -> Result<Refreshed, StoreError> {
+) -> Result<Assessed, StoreError> {
     let t0 = std::time::Instant::now();
     coverage
         .read_cells(tx, site_id, known.iter().map(|(s, _)| s.centroid))
         .await?;
-    let mut assessed: Vec<(String, Evidence)> = known
+    let assessed: Vec<(String, Evidence)> = known
         .iter()
         .map(|(s, a)| (s.id.clone(), evidence_of(s, a, coverage)))
         .collect();
-    let t_known = t0.elapsed();
-    let known_ids: HashSet<&str> = known.iter().map(|(s, _)| s.id.as_str()).collect();
+    let ids: Vec<String> = assessed.iter().map(|(id, _)| id.clone()).collect();
+    let before = tx.evidence_states(site_id, &ids).await?;
+    let mut refreshed = Refreshed::default();
+    let rows = compare(&assessed, &before, &mut refreshed)
+        .into_iter()
+        .map(|(row, _)| row)
+        .collect();
+    tracing::debug!(t = ?t0.elapsed(), "known defects assessed");
+    Ok(Assessed { rows, refreshed })
+}
+
+/// After [`assess_known`]'s defects are written with their evidence: assesses the live,
+/// non-transient defects inside `new_coverage` that it did not (looked at, not seen),
+/// writes the evidence of those whose evidence changed, and returns every state and change.
+#[tracing::instrument(name = "evidence", skip_all, fields(known = known.rows.len(), coverage = new_coverage.len()))]
+pub async fn assess_covered(
+    tx: &mut impl SiteTx,
+    site_id: &str,
+    coverage: &mut CoverageIndex,
+    known: Assessed,
+    new_coverage: &[CoverageRow],
+) -> Result<Refreshed, StoreError> {
+    let Assessed {
+        rows: known_rows,
+        mut refreshed,
+    } = known;
+    if new_coverage.is_empty() {
+        return Ok(refreshed);
+    }
+    let t0 = std::time::Instant::now();
+    let known_ids: HashSet<&str> = known_rows.iter().map(|r| r.defect_id.as_str()).collect();
     // One box query over the whole new coverage (a report's frames are one stretch of its
     // flight), then the exact test against each polygon.
+    let boxes: Vec<[f64; 4]> = new_coverage.iter().map(CoverageRow::bbox).collect();
+    let all = boxes.iter().fold(boxes[0], |a, b| {
+        [
+            a[0].min(b[0]),
+            a[1].min(b[1]),
+            a[2].max(b[2]),
+            a[3].max(b[3]),
+        ]
+    });
     let mut inside: Vec<String> = Vec::new();
-    if !new_coverage.is_empty() {
-        let boxes: Vec<[f64; 4]> = new_coverage.iter().map(CoverageRow::bbox).collect();
-        let all = boxes.iter().fold(boxes[0], |a, b| {
-            [
-                a[0].min(b[0]),
-                a[1].min(b[1]),
-                a[2].max(b[2]),
-                a[3].max(b[3]),
-            ]
+    for (id, c) in tx.live_defects_in_box(site_id, all).await? {
+        let covered = new_coverage.iter().zip(&boxes).any(|(row, b)| {
+            c.lat_deg >= b[0]
+                && c.lat_deg <= b[2]
+                && c.lon_deg >= b[1]
+                && c.lon_deg <= b[3]
+                && ring_contains(&row.ring, c)
         });
-        for (id, c) in tx.live_defects_in_box(site_id, all).await? {
-            let covered = new_coverage.iter().zip(&boxes).any(|(row, b)| {
-                c.lat_deg >= b[0]
-                    && c.lat_deg <= b[2]
-                    && c.lon_deg >= b[1]
-                    && c.lon_deg <= b[3]
-                    && ring_contains(&row.ring, c)
-            });
-            if covered && !known_ids.contains(id.as_str()) {
-                inside.push(id);
-            }
+        if covered && !known_ids.contains(id.as_str()) {
+            inside.push(id);
         }
     }
     let t_box = t0.elapsed();
-    let mut t_accs = t_box;
-    if !inside.is_empty() {
-        let accs = tx.accumulators(site_id, &inside).await?;
-        t_accs = t0.elapsed();
-        let summaries: Vec<(DefectSummary, &DefectAccumulator)> = inside
-            .iter()
-            .filter_map(|id| accs.get(id).map(|a| (a.summary(id), a)))
-            .collect();
-        coverage
-            .read_cells(tx, site_id, summaries.iter().map(|(s, _)| s.centroid))
-            .await?;
-        for (s, a) in &summaries {
-            assessed.push((s.id.clone(), evidence_of(s, a, coverage)));
-        }
+    if inside.is_empty() {
+        return Ok(refreshed);
     }
-    let t_inside = t0.elapsed();
+    let accs = tx.accumulators(site_id, &inside).await?;
+    let summaries: Vec<(DefectSummary, &DefectAccumulator)> = inside
+        .iter()
+        .filter_map(|id| accs.get(id).map(|a| (a.summary(id), a)))
+        .collect();
+    coverage
+        .read_cells(tx, site_id, summaries.iter().map(|(s, _)| s.centroid))
+        .await?;
+    let assessed: Vec<(String, Evidence)> = summaries
+        .iter()
+        .map(|(s, a)| (s.id.clone(), evidence_of(s, a, coverage)))
+        .collect();
     let ids: Vec<String> = assessed.iter().map(|(id, _)| id.clone()).collect();
     let before = tx.evidence_states(site_id, &ids).await?;
-    let t_before = t0.elapsed();
-    let mut changes = Vec::new();
-    let states = assessed
-        .iter()
-        .map(|(id, e)| (id.clone(), e.state))
+    // Only what changed is written: a re-flight over a defect already counted changes nothing.
+    let rows: Vec<EvidenceRow> = compare(&assessed, &before, &mut refreshed)
+        .into_iter()
+        .filter_map(|(row, unchanged)| (!unchanged).then_some(row))
         .collect();
-    // Only what changed is written: a defect row is the costliest write of ingest, and a
-    // re-sighting by the same flight changes no count.
-    let rows: Vec<EvidenceRow> = assessed
+    tx.set_evidence(site_id, &rows).await?;
+    // Where the evidence step's time goes, cumulative (`pvfleet::fleet=debug`).
+    tracing::debug!(
+        inside = inside.len(),
+        polygons = coverage.len(),
+        ?t_box,
+        t_written = ?t0.elapsed(),
+        written = rows.len(),
+        "covered defects assessed"
+    );
+    Ok(refreshed)
+}
+
+/// Each assessed defect's row, and whether it equals the stored one; records the states in
+/// `refreshed`, and the state changes.
+fn compare(
+    assessed: &[(String, Evidence)],
+    before: &HashMap<String, EvidenceRow>,
+    refreshed: &mut Refreshed,
+) -> Vec<(EvidenceRow, bool)> {
+    assessed
         .iter()
-        .filter_map(|(id, e)| {
+        .map(|(id, e)| {
             let stored = before.get(id);
             let was = stored
                 .and_then(|s| EvidenceState::from_name(s.state))
                 .unwrap_or(EvidenceState::Unconfirmed);
             if was != e.state {
-                changes.push((id.clone(), was, e.state, e.p_real));
+                refreshed.changes.push((id.clone(), was, e.state, e.p_real));
             }
+            refreshed.states.insert(id.clone(), e.state);
             let unchanged = stored.is_some_and(|s| {
                 s.state == e.state.name()
                     && match (s.p_real, e.p_real) {
@@ -312,30 +366,15 @@ pub async fn refresh(
                     // Stored 0 (never written) reads as covered by the sighting flights.
                     && s.flights_covering.max(e.flights_seen as i32) == e.flights_covering as i32
             });
-            (!unchanged).then(|| EvidenceRow {
+            let row = EvidenceRow {
                 defect_id: id.clone(),
                 state: e.state.name(),
                 p_real: e.p_real,
                 flights_covering: e.flights_covering as i32,
-            })
+            };
+            (row, unchanged)
         })
-        .collect();
-    tx.set_evidence(site_id, &rows).await?;
-    // Where the evidence step's time goes, cumulative (`pvfleet::fleet=debug`).
-    tracing::debug!(
-        known = known.len(),
-        inside = inside.len(),
-        polygons = coverage.len(),
-        ?t_known,
-        ?t_box,
-        ?t_accs,
-        ?t_inside,
-        ?t_before,
-        t_written = ?t0.elapsed(),
-        written = rows.len(),
-        "evidence refreshed"
-    );
-    Ok(Refreshed { states, changes })
+        .collect()
 }
 
 #[cfg(test)]

@@ -141,11 +141,12 @@ pub async fn upgrade_site(store: &AnyStore, site_id: &str) -> Result<IdUpgrade, 
     let rows_out: Vec<_> = summaries.iter().map(|(s, a)| (s, a)).collect();
     let layout = tx.load_layout(site_id).await?;
     let marks = super::capture::defect_marks(&mut tx, site_id, &rows_out, layout.as_ref()).await?;
-    tx.upsert_defects(site_id, &rows_out, &marks).await?;
-    tx.carry_workflow(site_id, &renames).await?;
     let mut coverage = super::evidence::CoverageIndex::default();
-    let known: Vec<_> = summaries.iter().map(|(s, a)| (s, a)).collect();
-    super::evidence::refresh(&mut tx, site_id, &mut coverage, &known, &[]).await?;
+    let evidence =
+        super::evidence::assess_known(&mut tx, site_id, &mut coverage, &rows_out).await?;
+    tx.upsert_defects(site_id, &rows_out, &marks, &evidence.rows)
+        .await?;
+    tx.carry_workflow(site_id, &renames).await?;
 
     let targets: BTreeSet<&str> = target.values().copied().collect();
     let mut events = Vec::new();

@@ -8,165 +8,44 @@ use crate::fleet::consolidation::{ReportConsolidated, SiteConsolidation};
 use crate::state::AppState;
 use crate::store::StoredReport;
 use crate::store::{SiteTx, Store, StoreError};
-use pvfleet_core::fleet::AssignmentStatus;
 use pvfleet_core::report::{parse_report, Problem, ProblemKind, Rejection, Report};
-use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 use std::time::Instant;
 use tracing::Instrument;
 
-/// How a report arrived.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Transport {
-    /// `POST /api/v1/reports`.
-    Http,
-    /// The MQTT reports topic.
-    Mqtt,
-    /// The command line.
-    Cli,
-}
+mod outcome;
+pub mod queue;
 
-impl Transport {
-    /// The name stored and used as a metrics label.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Transport::Http => "http",
-            Transport::Mqtt => "mqtt",
-            Transport::Cli => "cli",
-        }
-    }
-}
+pub use outcome::*;
 
-/// A report that is stored: just now, or earlier (a replay).
-#[derive(Debug, Clone, PartialEq)]
-pub struct Accepted {
-    /// True when the report was already stored and nothing new was written.
-    pub duplicate: bool,
-    /// The answer both transports give.
-    pub result: IngestResult,
-}
-
-/// Whether the answer is the report's first or a replay's.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
-#[serde(rename_all = "snake_case")]
-pub enum ReportState {
-    /// Stored just now (HTTP 201).
-    Stored,
-    /// Stored earlier; nothing new written (HTTP 200).
-    Duplicate,
-}
-
-/// What happened to each detection of a stored report: the answer to `POST
-/// /api/v1/reports` and the MQTT ack, stored with the report so a replay gets it again.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
-pub struct IngestResult {
-    /// The report id (sent or derived).
-    pub report_id: String,
-    /// Site.
-    pub site_id: String,
-    /// UAV.
-    pub uav: String,
-    /// `stored` (201) or `duplicate` (200, a replay).
-    pub status: ReportState,
-    /// Its place in the site's consolidation order.
-    pub consolidation_seq: i64,
-    /// Per detection, in the report's order.
-    pub detections: Vec<Assignment>,
-    /// Defects this report merged.
-    pub merges: Vec<DefectPair>,
-    /// Defects split off an existing one by the statistical split (`from` keeps the rest,
-    /// `into` is the part now a defect of its own; empty in answers stored before the
-    /// split existed).
-    #[serde(default)]
-    pub splits: Vec<DefectPair>,
-}
-
-/// A detection's defect.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
-pub struct Assignment {
-    /// The detection id.
-    pub id: String,
-    /// Its defect.
-    pub defect_id: String,
-    /// `new`, `joined` or `merged`.
-    #[schema(value_type = String, example = "new")]
-    pub assignment: AssignmentStatus,
-}
-
-/// Two defects: one became part of the other (a merge), or one was split off the other.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
-#[schema(as = Merge)]
-pub struct DefectPair {
-    /// The absorbed defect (a merge) or the one that keeps the rest (a split).
-    pub from: String,
-    /// The survivor (a merge) or the part split off (a split).
-    pub into: String,
-}
-
-impl IngestResult {
-    /// The answer for a report just consolidated.
-    fn of(report: &Report, report_id: &str, done: &ReportConsolidated) -> Self {
-        let pair = |from: &str, into: &str| DefectPair {
-            from: from.to_string(),
-            into: into.to_string(),
-        };
-        IngestResult {
-            report_id: report_id.to_string(),
-            site_id: report.site_id.clone(),
-            uav: report.uav.clone(),
-            status: ReportState::Stored,
-            consolidation_seq: done.consolidation_seq,
-            detections: report
-                .detections
-                .iter()
-                .zip(&done.outcome.assignments)
-                .map(|(d, a)| Assignment {
-                    id: d.id.clone(),
-                    defect_id: a.defect_id.clone(),
-                    assignment: a.status,
-                })
-                .collect(),
-            merges: (done.outcome.merges.iter())
-                .map(|m| pair(&m.from, &m.into))
-                .collect(),
-            splits: (done.outcome.splits.iter())
-                .map(|m| pair(&m.from, &m.into))
-                .collect(),
-        }
-    }
-}
-
-/// Why a report was not stored.
-#[derive(Debug, thiserror::Error)]
-pub enum IngestError {
-    /// The report is invalid; it will never become valid.
-    #[error(transparent)]
-    Invalid(#[from] Rejection),
-    /// The caller may not send this report.
-    #[error("{0}")]
-    Forbidden(String),
-    /// The same report id was stored earlier with different content.
-    #[error("report {report_id} of UAV {uav} was already stored with different content")]
-    Conflict {
-        /// The report id.
-        report_id: String,
-        /// The UAV.
-        uav: String,
-    },
-    /// The database failed; the report may be sent again.
-    #[error(transparent)]
-    Store(#[from] StoreError),
-}
-
-impl IngestError {
-    /// The metrics reason of a refusal.
-    pub fn reason(&self) -> &'static str {
-        match self {
-            IngestError::Invalid(r) => r.primary_kind().as_str(),
-            IngestError::Forbidden(_) => "forbidden",
-            IngestError::Conflict { .. } => "conflict",
-            IngestError::Store(_) => "store",
-        }
+/// The answer for a report just consolidated.
+fn result_of(report: &Report, report_id: &str, done: &ReportConsolidated) -> IngestResult {
+    let pair = |from: &str, into: &str| DefectPair {
+        from: from.to_string(),
+        into: into.to_string(),
+    };
+    IngestResult {
+        report_id: report_id.to_string(),
+        site_id: report.site_id.clone(),
+        uav: report.uav.clone(),
+        status: ReportState::Stored,
+        consolidation_seq: done.consolidation_seq,
+        detections: report
+            .detections
+            .iter()
+            .zip(&done.outcome.assignments)
+            .map(|(d, a)| Assignment {
+                id: d.id.clone(),
+                defect_id: a.defect_id.clone(),
+                assignment: a.status,
+            })
+            .collect(),
+        merges: (done.outcome.merges.iter())
+            .map(|m| pair(&m.from, &m.into))
+            .collect(),
+        splits: (done.outcome.splits.iter())
+            .map(|m| pair(&m.from, &m.into))
+            .collect(),
     }
 }
 
@@ -291,7 +170,7 @@ async fn accept_inner(
     let task_state = state.clone();
     let raw = raw.to_vec();
     tokio::spawn(
-        async move { consolidate_report(&task_state, report, &raw, transport).await }
+        async move { consolidate_queued(&task_state, report, raw, transport).await }
             .in_current_span(),
     )
     .await
@@ -302,28 +181,135 @@ async fn accept_inner(
     })?
 }
 
-/// Validated and authorised: the report's consolidation and writes, under the site's lock.
+/// Queues the report behind its site's others, then takes the site's lock and
+/// consolidates every report waiting (group commit, [`queue`]), until its own answer is in:
+/// at the latest it consolidates its own, since each report's task takes the lock once it
+/// has queued.
+async fn consolidate_queued(
+    state: &AppState,
+    report: Report,
+    raw: Vec<u8>,
+    transport: Transport,
+) -> Result<Accepted, IngestError> {
+    let site_id = report.site_id.clone();
+    let (reply, mut answer) = tokio::sync::oneshot::channel();
+    state.metrics.ingest_waiting.inc();
+    state.ingest_queues.push(queue::Queued {
+        report,
+        raw,
+        transport,
+        reply,
+    });
+    loop {
+        let slot = state.fleets.slot(&site_id).lock_owned().await;
+        let group = state.ingest_queues.take(&site_id);
+        if !group.is_empty() {
+            consolidate_group(state, &site_id, slot, group).await;
+        }
+        // Nothing waiting means the task before took this report and answered it (it held
+        // the lock until then).
+        match answer.try_recv() {
+            Ok(result) => return result,
+            Err(tokio::sync::oneshot::error::TryRecvError::Empty) => continue,
+            Err(tokio::sync::oneshot::error::TryRecvError::Closed) => {
+                return Err(IngestError::Store(StoreError::Busy(
+                    "the consolidation of this report failed; send it again".into(),
+                )))
+            }
+        }
+    }
+}
+
+/// Consolidates a group of one site's reports in one transaction, in order, and answers
+/// each. A refusal (unknown UAV, conflicting replay) writes nothing and leaves the others
+/// be; a store failure rolls the transaction back, and a group of several is then tried
+/// again report by report, so that one report's failure fails no other.
+async fn consolidate_group(
+    state: &AppState,
+    site_id: &str,
+    slot: tokio::sync::OwnedMutexGuard<Option<crate::fleet::SiteFleet>>,
+    group: Vec<queue::Queued>,
+) {
+    let n = group.len();
+    let t_start = Instant::now();
+    let answers = match SiteConsolidation::with_slot(state, site_id, slot).await {
+        Ok(Some(mut site)) => {
+            let mut answers = Vec::with_capacity(n);
+            let mut failed = None;
+            for q in &group {
+                match consolidate_report(&mut site, &q.report, &q.raw, q.transport).await {
+                    Err(IngestError::Store(e)) => {
+                        failed = Some(e);
+                        break;
+                    }
+                    answer => answers.push(answer),
+                }
+            }
+            let failed = match failed {
+                None => site.commit().await.err(),
+                Some(e) => {
+                    // Rolled back, and the site's slot let go (taken again below).
+                    drop(site);
+                    Some(e)
+                }
+            };
+            match failed {
+                None => answers,
+                Some(e) if n == 1 => vec![Err(IngestError::Store(e))],
+                Some(e) => {
+                    tracing::warn!(error = %e, reports = n, "a group of reports failed; consolidating them one by one");
+                    for q in group {
+                        let slot = state.fleets.slot(site_id).lock_owned().await;
+                        Box::pin(consolidate_group(state, site_id, slot, vec![q])).await;
+                    }
+                    return;
+                }
+            }
+        }
+        Ok(None) => group
+            .iter()
+            .map(|_| {
+                Err(problem(
+                    "/site_id",
+                    ProblemKind::OutOfRange,
+                    format!("unknown site {site_id:?}"),
+                )
+                .into())
+            })
+            .collect(),
+        Err(e) => {
+            // Each report gets the failure (the first as it came, the others as a retry).
+            let again = e.to_string();
+            std::iter::once(Err(IngestError::Store(e)))
+                .chain((1..n).map(|_| Err(IngestError::Store(StoreError::Busy(again.clone())))))
+                .collect()
+        }
+    };
+    tracing::debug!(reports = n, t = ?t_start.elapsed(), "group committed");
+    if answers.iter().any(|a| a.is_ok()) {
+        state.metrics.ingest_group_reports.observe(n as f64);
+    }
+    for (q, answer) in group.into_iter().zip(answers) {
+        state.metrics.ingest_waiting.dec();
+        // The caller's task waits for this (a caller gone is no matter).
+        let _ = q.reply.send(answer);
+    }
+}
+
+/// One report of a group: the idempotency check, its consolidation and its report row, in
+/// the group's transaction.
 #[tracing::instrument(
     name = "consolidate_report",
     skip_all,
     fields(site = %report.site_id, uav = %report.uav, report_id = report.report_id.as_deref().unwrap_or(""), detections = report.detections.len())
 )]
 async fn consolidate_report(
-    state: &AppState,
-    report: Report,
+    site: &mut SiteConsolidation,
+    report: &Report,
     raw: &[u8],
     transport: Transport,
 ) -> Result<Accepted, IngestError> {
     let t_start = Instant::now();
-    let Some(mut site) = SiteConsolidation::open(state, &report.site_id).await? else {
-        return Err(problem(
-            "/site_id",
-            ProblemKind::OutOfRange,
-            format!("unknown site {:?}", report.site_id),
-        )
-        .into());
-    };
-    let t_locked = t_start.elapsed();
     let report_id = report.effective_id();
     let digest = report.content_digest();
     let pre = site
@@ -359,8 +345,8 @@ async fn consolidate_report(
             result,
         });
     }
-    let done = site.add_report(&report, &report_id).await?;
-    let result = IngestResult::of(&report, &report_id, &done);
+    let done = site.add_report(report, &report_id).await?;
+    let result = result_of(report, &report_id, &done);
     let stored_result = serde_json::to_value(&result).expect("answers serialise");
     site.tx()
         .insert_report(&StoredReport {
@@ -391,15 +377,11 @@ async fn consolidate_report(
                 }),
         })
         .await?;
-    let t_written = t_start.elapsed();
-    site.commit().await?;
     // Where a report's time goes under its site's lock, for tuning (`pvfleet::ingest=debug`).
     tracing::debug!(
-        ?t_locked,
-        ?t_written,
-        t_committed = ?t_start.elapsed(),
+        t_written = ?t_start.elapsed(),
         touched = done.touched,
-        "report committed"
+        "report written"
     );
     Ok(Accepted {
         duplicate: false,

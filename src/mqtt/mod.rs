@@ -3,8 +3,9 @@
 //! One task owns the rumqttc event loop (polling it is what keeps the connection alive) and
 //! hands each PUBLISH to one worker over a bounded channel; the broker's in-flight window
 //! bounds what is queued. The worker runs every message through the same
-//! [`crate::ingest::accept_report`] as HTTP and acks it **only after the
-//! commit**, in arrival order (as MQTT 3.1.1 requires). The session is persistent
+//! [`crate::ingest::accept_report`] as HTTP, up to [`MESSAGES_IN_FLIGHT`] at once (a site's
+//! waiting reports share a transaction), and acks each **only after its commit**, in
+//! arrival order (as MQTT 3.1.1 requires). The session is persistent
 //! (`clean_session = false`), so what UAVs publish while the service is down is delivered
 //! when it is back, and an unacked message is delivered again after a crash.
 //!
@@ -144,42 +145,71 @@ pub fn spawn(
     })
 }
 
+/// Messages consolidating at once: reports for one site that wait together are
+/// consolidated in one transaction (group commit, [`crate::ingest::queue`]), so a backlog
+/// drains many reports a commit; acks still go out in arrival order.
+const MESSAGES_IN_FLIGHT: usize = 32;
+
+/// What became of one message, acked in arrival order.
+enum Done {
+    /// Stored or refused for good: ack, then send the receipt (site, UAV, body) if any.
+    Ack(Option<(String, String, Value)>),
+    /// The service is stopping with the message not stored: left unacked, so the broker
+    /// delivers it again.
+    Unacked,
+}
+
 async fn worker(
     state: AppState,
     client: AsyncClient,
     mut rx: mpsc::Receiver<Publish>,
     stop: watch::Receiver<bool>,
 ) {
+    // Each message is processed by a task of its own; this channel holds them in arrival
+    // order (and bounds how many run) for the task that acks.
+    let (order_tx, mut order_rx) =
+        mpsc::channel::<(Publish, tokio::task::JoinHandle<Done>)>(MESSAGES_IN_FLIGHT);
+    let acker_client = client.clone();
+    let acker = tokio::spawn(async move {
+        while let Some((p, task)) = order_rx.recv().await {
+            match task.await {
+                Ok(Done::Ack(receipt_to)) => {
+                    ack(&acker_client, &p).await;
+                    if let Some((site, uav, body)) = receipt_to {
+                        receipt(&acker_client, &site, &uav, body).await;
+                    }
+                }
+                Ok(Done::Unacked) => break,
+                Err(e) => {
+                    // Left unacked: the broker delivers it again after a reconnect.
+                    tracing::error!(error = %e, topic = %p.topic, "processing an MQTT message failed");
+                }
+            }
+        }
+    });
     while let Some(p) = rx.recv().await {
         if *stop.borrow() {
             // Not acked: the broker delivers it again to the next session.
             break;
         }
-        if !handle(&state, &client, &p, &stop).await {
+        let (state, stop) = (state.clone(), stop.clone());
+        let message = p.clone();
+        let task = tokio::spawn(async move { handle(&state, &message, &stop).await });
+        if order_tx.send((p, task)).await.is_err() {
             break;
         }
     }
+    // Let the messages in flight finish (and be acked) before the connection goes.
+    drop(order_tx);
+    let _ = acker.await;
 }
 
-/// Processes one message; false when the service is stopping and the message was left
-/// unacked.
-async fn handle(
-    state: &AppState,
-    client: &AsyncClient,
-    p: &Publish,
-    stop: &watch::Receiver<bool>,
-) -> bool {
+/// Processes one message (stores or refuses it), without acking it.
+async fn handle(state: &AppState, p: &Publish, stop: &watch::Receiver<bool>) -> Done {
     let topic = p.topic.clone();
     let Some((site, uav)) = parse_topic(&topic) else {
-        reject_topic(
-            state,
-            client,
-            p,
-            "wrong_topic",
-            "not a pvfleet reports topic",
-        )
-        .await;
-        return true;
+        reject_topic(state, p, "wrong_topic", "not a pvfleet reports topic").await;
+        return Done::Ack(None);
     };
     let principal = Principal {
         token_id: format!("mqtt:{uav}"),
@@ -191,22 +221,15 @@ async fn handle(
     loop {
         match accept_report(state, &principal, &p.payload, Transport::Mqtt).await {
             Ok(accepted) => {
-                ack(client, p).await;
-                receipt(
-                    client,
-                    &site,
-                    &uav,
-                    json!({"report_id": accepted.result.report_id, "status": accepted.result.status}),
-                )
-                .await;
-                return true;
+                let body = json!({"report_id": accepted.result.report_id, "status": accepted.result.status});
+                return Done::Ack(Some((site, uav, body)));
             }
             Err(IngestError::Store(e)) => {
                 tracing::warn!(error = %e, %topic, retry_in = ?backoff, "could not store an MQTT report; not acked, retrying");
                 let mut s = stop.clone();
                 tokio::select! {
                     _ = tokio::time::sleep(backoff) => {}
-                    _ = s.wait_for(|v| *v) => return false,
+                    _ = s.wait_for(|v| *v) => return Done::Unacked,
                 }
                 backoff = (backoff * 2).min(Duration::from_secs(10));
             }
@@ -216,28 +239,17 @@ async fn handle(
                 let report_id = serde_json::from_slice::<Value>(&p.payload)
                     .ok()
                     .and_then(|v| v.get("report_id").cloned());
-                ack(client, p).await;
-                receipt(
-                    client,
-                    &site,
-                    &uav,
-                    json!({"report_id": report_id, "status": "rejected", "reason": e.to_string()}),
-                )
-                .await;
-                return true;
+                let body =
+                    json!({"report_id": report_id, "status": "rejected", "reason": e.to_string()});
+                return Done::Ack(Some((site, uav, body)));
             }
         }
     }
 }
 
-/// Keeps and acks a message on a topic that names no site and UAV (no receipt can go back).
-async fn reject_topic(
-    state: &AppState,
-    client: &AsyncClient,
-    p: &Publish,
-    reason: &str,
-    why: &str,
-) {
+/// Keeps a message on a topic that names no site and UAV (no receipt can go back); the
+/// caller acks it.
+async fn reject_topic(state: &AppState, p: &Publish, reason: &str, why: &str) {
     let problems = json!([{"pointer": "", "message": why}]);
     if let Err(e) = state
         .store
@@ -247,7 +259,6 @@ async fn reject_topic(
         tracing::warn!(error = %e, "could not keep a rejected MQTT message");
     }
     state.metrics.rejected("mqtt", reason);
-    ack(client, p).await;
 }
 
 async fn ack(client: &AsyncClient, p: &Publish) {

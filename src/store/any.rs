@@ -408,8 +408,9 @@ impl SiteTx for AnyTx {
         site_id: &str,
         defects: &[(&DefectSummary, &DefectAccumulator)],
         marks: &[DefectMarks],
+        evidence: &[EvidenceRow],
     ) -> Result<(), StoreError> {
-        each_tx!(self, t => t.upsert_defects(site_id, defects, marks).await)
+        each_tx!(self, t => t.upsert_defects(site_id, defects, marks, evidence).await)
     }
     async fn journal(&mut self, site_id: &str, events: &[JournalEvent]) -> Result<(), StoreError> {
         each_tx!(self, t => t.journal(site_id, events).await)

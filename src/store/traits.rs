@@ -351,13 +351,14 @@ pub trait SiteTx: Send {
         site_id: &str,
         defect_ids: &[String],
     ) -> Result<Vec<(String, Observation)>, StoreError>;
-    /// Writes defect summaries (insert or update) with each one's marks (`marks[i]` is
-    /// `defects[i]`'s), keeping operator status.
+    /// Writes defect summaries (insert or update) with each one's marks and evidence
+    /// (`marks[i]` and `evidence[i]` are `defects[i]`'s), keeping operator status.
     async fn upsert_defects(
         &mut self,
         site_id: &str,
         defects: &[(&DefectSummary, &DefectAccumulator)],
         marks: &[DefectMarks],
+        evidence: &[EvidenceRow],
     ) -> Result<(), StoreError>;
     /// Appends alarm events with the site's next sequence numbers.
     async fn journal(&mut self, site_id: &str, events: &[JournalEvent]) -> Result<(), StoreError>;

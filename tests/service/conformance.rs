@@ -958,16 +958,6 @@ async fn retention_behaves(b: Backend) {
     app.stop().await;
 }
 
-/// The value of an unlabelled metric in a `/metrics` page.
-fn metric(page: &str, name: &str) -> f64 {
-    page.lines()
-        .find_map(|l| l.strip_prefix(&format!("{name} ")))
-        .unwrap_or_else(|| panic!("no {name}"))
-        .trim()
-        .parse()
-        .unwrap()
-}
-
 /// The consolidation working set is a cache: a replica that keeps nothing between reports
 /// (budget 0: dropped after each commit, unless its last read left it over half its size)
 /// and reads what each report reaches from the store leaves the same defects, journal and

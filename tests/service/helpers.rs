@@ -557,3 +557,13 @@ pub async fn exec(store: &AnyStore, sql: &str) {
         }
     }
 }
+
+/// The value of an unlabelled metric in a `/metrics` page.
+pub fn metric(page: &str, name: &str) -> f64 {
+    page.lines()
+        .find_map(|l| l.strip_prefix(&format!("{name} ")))
+        .unwrap_or_else(|| panic!("no {name}"))
+        .trim()
+        .parse()
+        .unwrap()
+}

@@ -370,3 +370,130 @@ async fn accumulators_stored_as_json_before_the_binary_form_still_count() {
     );
     app.stop().await;
 }
+
+/// Five detections on the same five spots, a little off each time: report `g{i}` of U1.
+fn same_ground_report(i: usize) -> Value {
+    let dets = (0..5)
+        .map(|k| {
+            let p = at(
+                6.0 * k as f64 + 0.01 * (i % 7) as f64,
+                0.02 * (i % 5) as f64,
+            );
+            detection(&format!("d{k}"), "hotspot_single", 0.9, p.0, p.1)
+        })
+        .collect();
+    report(&format!("g{i}"), "S1", "U1", dets)
+}
+
+/// Holds site S1's consolidation lock (as another replica's transaction would) until the
+/// service has `n` reports waiting for the site, then lets them go.
+async fn hold_site_until_waiting(app: &TestApp, n: f64) {
+    let mut blocker = app.pool().begin().await.unwrap();
+    sqlx::query("SELECT pg_advisory_xact_lock(hashtextextended('pvfleet/site/S1', 0))")
+        .execute(&mut *blocker)
+        .await
+        .unwrap();
+    let mut tries = 0;
+    while metric(&app.metrics().await, "pvfleet_ingest_waiting_reports") < n {
+        tries += 1;
+        assert!(tries < 600, "the reports never all waited");
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+    blocker.rollback().await.unwrap();
+}
+
+/// Reports waiting for one site share a transaction (group commit): held behind the site's
+/// lock, 40 reports and a replay of one of them are committed in at most two transactions,
+/// each report in its own place of the site's order, the replay answered as one.
+#[tokio::test]
+async fn reports_waiting_for_a_site_are_committed_together() {
+    let app = spawn_app().await;
+    let bodies: Vec<Value> = (0..40).map(same_ground_report).collect();
+    let sends = futures_util::future::join_all(
+        bodies
+            .iter()
+            .chain(std::iter::once(&bodies[0]))
+            .map(|b| app.post_report(&app.ingest_u1, b)),
+    );
+    let (answers, ()) = tokio::join!(sends, hold_site_until_waiting(&app, 41.0));
+    let stored: Vec<&Value> = answers
+        .iter()
+        .filter(|(status, _)| *status == 201)
+        .map(|(_, v)| v)
+        .collect();
+    assert_eq!(stored.len(), 40, "{answers:?}");
+    let replays: Vec<&Value> = answers
+        .iter()
+        .filter(|(status, _)| *status == 200)
+        .map(|(_, v)| v)
+        .collect();
+    assert_eq!(replays.len(), 1, "{answers:?}");
+    assert_eq!(replays[0]["status"], "duplicate");
+    let first = stored.iter().find(|v| v["report_id"] == "g0").unwrap();
+    assert_eq!(replays[0]["detections"], first["detections"]);
+    let mut seqs: Vec<i64> = stored
+        .iter()
+        .map(|v| v["consolidation_seq"].as_i64().unwrap())
+        .collect();
+    seqs.sort_unstable();
+    assert_eq!(seqs, (1..=40).collect::<Vec<i64>>());
+    let page = app.metrics().await;
+    assert!(
+        metric(&page, "pvfleet_ingest_group_reports_count") <= 2.0,
+        "{page}"
+    );
+    assert_eq!(metric(&page, "pvfleet_ingest_group_reports_sum"), 41.0);
+    assert_eq!(metric(&page, "pvfleet_ingest_waiting_reports"), 0.0);
+    // Each spot one defect of 40 sightings, as the reports sent one by one give.
+    let counts: Vec<i32> = sqlx::query_scalar(
+        "SELECT observation_count FROM defects WHERE merged_into IS NULL ORDER BY 1",
+    )
+    .fetch_all(app.pool())
+    .await
+    .unwrap();
+    assert_eq!(counts, [40; 5]);
+    assert_eq!(app.count("observations").await, 200);
+    app.stop().await;
+}
+
+/// A report whose writes fail inside a group's transaction fails no other: the group is
+/// rolled back and tried again report by report; the others are stored, the failing one
+/// is answered as the failure it is (500: a client sends it again) and leaves nothing (the failure: a real trigger refusing its row).
+#[tokio::test]
+async fn a_report_failing_in_a_group_fails_no_other() {
+    let app = spawn_app().await;
+    for sql in [
+        "CREATE FUNCTION refuse_poison() RETURNS trigger LANGUAGE plpgsql AS
+         $$ BEGIN IF NEW.report_id = 'g3' THEN RAISE EXCEPTION 'refused by the test'; END IF;
+         RETURN NEW; END $$",
+        "CREATE TRIGGER refuse_poison BEFORE INSERT ON reports FOR EACH ROW
+         EXECUTE FUNCTION refuse_poison()",
+    ] {
+        sqlx::query(sql).execute(app.pool()).await.unwrap();
+    }
+    let bodies: Vec<Value> = (0..8).map(same_ground_report).collect();
+    let sends =
+        futures_util::future::join_all(bodies.iter().map(|b| app.post_report(&app.ingest_u1, b)));
+    let (answers, ()) = tokio::join!(sends, hold_site_until_waiting(&app, 8.0));
+    for (i, (status, body)) in answers.iter().enumerate() {
+        let want = if i == 3 { 500 } else { 201 };
+        assert_eq!(*status, want, "report g{i}: {body}");
+    }
+    assert_eq!(app.count("reports").await, 7);
+    assert_eq!(app.count("observations").await, 35);
+    let seqs: Vec<i64> =
+        sqlx::query_scalar("SELECT consolidation_seq FROM reports ORDER BY consolidation_seq")
+            .fetch_all(app.pool())
+            .await
+            .unwrap();
+    assert_eq!(seqs, (1..=7).collect::<Vec<i64>>());
+    // Sent again once the fault is gone, it is stored.
+    sqlx::query("DROP TRIGGER refuse_poison ON reports")
+        .execute(app.pool())
+        .await
+        .unwrap();
+    let (status, body) = app.post_report(&app.ingest_u1, &bodies[3]).await;
+    assert_eq!(status, 201, "{body}");
+    assert_eq!(app.count("observations").await, 40);
+    app.stop().await;
+}

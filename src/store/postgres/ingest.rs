@@ -503,10 +503,19 @@ pub async fn upsert_defects(
     site_id: &str,
     defects: &[(&DefectSummary, &DefectAccumulator)],
     marks: &[DefectMarks],
+    evidence: &[EvidenceRow],
 ) -> Result<(), StoreError> {
     assert_eq!(defects.len(), marks.len(), "one set of marks per defect");
+    assert_eq!(defects.len(), evidence.len(), "one evidence row per defect");
+    debug_assert!(defects
+        .iter()
+        .zip(evidence)
+        .all(|((d, _), e)| d.id == e.defect_id));
     let capture: Vec<&str> = marks.iter().map(|m| m.capture.name()).collect();
     let modules: Vec<Option<i32>> = marks.iter().map(|m| m.module_idx).collect();
+    let states: Vec<&str> = evidence.iter().map(|e| e.state).collect();
+    let p_real: Vec<Option<f64>> = evidence.iter().map(|e| e.p_real).collect();
+    let covering: Vec<i32> = evidence.iter().map(|e| e.flights_covering).collect();
     if defects.is_empty() {
         return Ok(());
     }
@@ -571,13 +580,15 @@ pub async fn upsert_defects(
         // ON CONFLICT always probes the primary key.
         "INSERT INTO defects (site_id, defect_id, class, label, class_histogram, conf_max, conf_mean, temp_peak_c,
             centroid, polygon, area_m2, observation_count, flight_count, uav_count, first_seen, last_seen, coa,
-            power_loss_fraction, media, acc, delta_t_k, capture_validity, module_idx)
-         SELECT $1, i, c, l, h, cx, cm, t, ST_GeogFromText(ce), ST_GeogFromText(po), a, no, nf, nu, fs, ls, co, lo, me, ac, dt, cv, mi
+            power_loss_fraction, media, acc, delta_t_k, capture_validity, module_idx,
+            evidence_state, p_real, flights_covering)
+         SELECT $1, i, c, l, h, cx, cm, t, ST_GeogFromText(ce), ST_GeogFromText(po), a, no, nf, nu, fs, ls, co, lo, me, ac, dt, cv, mi,
+                es, pr, fc
          FROM UNNEST($2::text[], $3::text[], $4::text[], $5::jsonb[], $6::float8[], $7::float8[], $8::float8[],
                      $9::text[], $10::text[], $11::float8[], $12::int4[], $13::int4[], $14::int4[],
                      $15::timestamptz[], $16::timestamptz[], $17::int2[], $18::float8[], $19::jsonb[], $20::bytea[],
-                     $21::float8[], $22::text[], $23::int4[])
-              AS x(i, c, l, h, cx, cm, t, ce, po, a, no, nf, nu, fs, ls, co, lo, me, ac, dt, cv, mi)
+                     $21::float8[], $22::text[], $23::int4[], $24::text[], $25::float8[], $26::int4[])
+              AS x(i, c, l, h, cx, cm, t, ce, po, a, no, nf, nu, fs, ls, co, lo, me, ac, dt, cv, mi, es, pr, fc)
          ON CONFLICT (site_id, defect_id) DO UPDATE SET class = EXCLUDED.class, label = EXCLUDED.label,
             class_histogram = EXCLUDED.class_histogram, conf_max = EXCLUDED.conf_max, conf_mean = EXCLUDED.conf_mean,
             temp_peak_c = EXCLUDED.temp_peak_c, centroid = EXCLUDED.centroid, polygon = EXCLUDED.polygon,
@@ -585,7 +596,9 @@ pub async fn upsert_defects(
             flight_count = EXCLUDED.flight_count, uav_count = EXCLUDED.uav_count, first_seen = EXCLUDED.first_seen,
             last_seen = EXCLUDED.last_seen, coa = EXCLUDED.coa, power_loss_fraction = EXCLUDED.power_loss_fraction,
             media = EXCLUDED.media, acc = EXCLUDED.acc, delta_t_k = EXCLUDED.delta_t_k, merged_into = NULL,
-            capture_validity = EXCLUDED.capture_validity, module_idx = EXCLUDED.module_idx, updated_at = now()",
+            capture_validity = EXCLUDED.capture_validity, module_idx = EXCLUDED.module_idx,
+            evidence_state = EXCLUDED.evidence_state, p_real = EXCLUDED.p_real,
+            flights_covering = EXCLUDED.flights_covering, updated_at = now()",
     )
     .bind(site_id)
     .bind(&id)
@@ -610,6 +623,9 @@ pub async fn upsert_defects(
     .bind(&dts)
     .bind(&capture)
     .bind(&modules)
+    .bind(&states)
+    .bind(&p_real)
+    .bind(&covering)
     .execute(&mut *tx)
     .await
     .doing("writing the changed defects")?;
@@ -880,8 +896,9 @@ impl SiteTx for PgTx {
         site_id: &str,
         defects: &[(&DefectSummary, &DefectAccumulator)],
         marks: &[DefectMarks],
+        evidence: &[EvidenceRow],
     ) -> Result<(), StoreError> {
-        upsert_defects(&mut self.0, site_id, defects, marks).await
+        upsert_defects(&mut self.0, site_id, defects, marks, evidence).await
     }
 
     async fn journal(&mut self, site_id: &str, events: &[JournalEvent]) -> Result<(), StoreError> {

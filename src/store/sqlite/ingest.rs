@@ -380,18 +380,21 @@ impl SiteTx for LiteTx {
         site_id: &str,
         defects: &[(&DefectSummary, &DefectAccumulator)],
         marks: &[DefectMarks],
+        evidence: &[EvidenceRow],
     ) -> Result<(), StoreError> {
         assert_eq!(defects.len(), marks.len(), "one set of marks per defect");
+        assert_eq!(defects.len(), evidence.len(), "one evidence row per defect");
         let now = self.now;
-        let rows: Vec<_> = defects.iter().zip(marks).collect();
+        let rows: Vec<_> = defects.iter().zip(marks.iter().zip(evidence)).collect();
         for chunk in rows.chunks(ROWS_PER_INSERT) {
             let mut b: QueryBuilder<Sqlite> = QueryBuilder::new(
                 "INSERT INTO defects (site_id, defect_id, class, label, class_histogram, conf_max, conf_mean,
                     temp_peak_c, delta_t_k, lat, lon, polygon, min_lat, min_lon, max_lat, max_lon, area_m2,
                     observation_count, flight_count, uav_count, first_seen, last_seen, coa, power_loss_fraction,
-                    media, acc, created_at, updated_at, capture_validity, module_idx) ",
+                    media, acc, created_at, updated_at, capture_validity, module_idx,
+                    evidence_state, p_real, flights_covering) ",
             );
-            b.push_values(chunk, |mut row, &(&(d, acc), marks)| {
+            b.push_values(chunk, |mut row, &(&(d, acc), (marks, evidence))| {
                 let hist: Map<String, Value> = d
                     .class_histogram
                     .iter()
@@ -431,7 +434,10 @@ impl SiteTx for LiteTx {
                     .push_bind(now)
                     .push_bind(now)
                     .push_bind(marks.capture.name())
-                    .push_bind(marks.module_idx);
+                    .push_bind(marks.module_idx)
+                    .push_bind(evidence.state)
+                    .push_bind(evidence.p_real)
+                    .push_bind(evidence.flights_covering);
             });
             b.push(
                 " ON CONFLICT (site_id, defect_id) DO UPDATE SET class = excluded.class, label = excluded.label,
@@ -444,7 +450,9 @@ impl SiteTx for LiteTx {
                 first_seen = excluded.first_seen, last_seen = excluded.last_seen, coa = excluded.coa,
                 power_loss_fraction = excluded.power_loss_fraction, media = excluded.media, acc = excluded.acc,
                 merged_into = NULL, updated_at = excluded.updated_at,
-                capture_validity = excluded.capture_validity, module_idx = excluded.module_idx",
+                capture_validity = excluded.capture_validity, module_idx = excluded.module_idx,
+                evidence_state = excluded.evidence_state, p_real = excluded.p_real,
+                flights_covering = excluded.flights_covering",
             );
             b.build()
                 .execute(&mut *self.tx)

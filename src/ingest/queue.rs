@@ -1,0 +1,143 @@
+//! Group commit: a site's validated reports wait in its queue, and whichever of their tasks
+//! takes the site's lock first consolidates every report waiting then, in arrival order, in
+//! one transaction: one lock, one catch-up, one journal write and one commit (one WAL
+//! flush) for all of them. Each report's answer goes back to its own task.
+//!
+//! A report is consolidated exactly as it would be alone: [`SiteConsolidation`] takes
+//! several reports in one transaction in order, each with the next `consolidation_seq`, so
+//! ids and summaries do not depend on how reports were grouped.
+//!
+//! [`SiteConsolidation`]: crate::fleet::consolidation::SiteConsolidation
+
+use super::outcome::{Accepted, IngestError, Transport};
+use pvfleet_core::report::Report;
+use std::collections::{HashMap, VecDeque};
+use std::sync::{Arc, Mutex};
+use tokio::sync::oneshot;
+
+/// The most detections one transaction takes from a queue (a larger report goes alone):
+/// enough to share a transaction's fixed costs among many small reports, few enough that
+/// the first report of a group is not kept waiting long for the last.
+pub const MAX_GROUP_DETECTIONS: usize = 2_000;
+
+/// The most reports one transaction takes from a queue.
+pub const MAX_GROUP_REPORTS: usize = 64;
+
+/// A validated, authorised report waiting for its site's consolidation.
+pub struct Queued {
+    /// The report.
+    pub report: Report,
+    /// Its body as received (stored with it).
+    pub raw: Vec<u8>,
+    /// How it came.
+    pub transport: Transport,
+    /// Where its answer goes.
+    pub reply: oneshot::Sender<Result<Accepted, IngestError>>,
+}
+
+/// Each site's reports waiting for its lock (see the module header).
+#[derive(Default)]
+pub struct IngestQueues {
+    sites: Mutex<HashMap<String, Arc<Mutex<VecDeque<Queued>>>>>,
+}
+
+impl IngestQueues {
+    fn queue(&self, site_id: &str) -> Arc<Mutex<VecDeque<Queued>>> {
+        let mut sites = self.sites.lock().expect("ingest queues lock");
+        sites.entry(site_id.to_string()).or_default().clone()
+    }
+
+    /// Puts a report at the end of its site's queue.
+    pub fn push(&self, queued: Queued) {
+        let queue = self.queue(&queued.report.site_id);
+        queue.lock().expect("ingest queue lock").push_back(queued);
+    }
+
+    /// Takes the reports waiting at the head of a site's queue, in order: at least one when
+    /// any waits, then as many as fit [`MAX_GROUP_DETECTIONS`] and [`MAX_GROUP_REPORTS`].
+    pub fn take(&self, site_id: &str) -> Vec<Queued> {
+        let queue = self.queue(site_id);
+        let mut queue = queue.lock().expect("ingest queue lock");
+        let mut group = Vec::new();
+        let mut detections = 0;
+        while let Some(next) = queue.front() {
+            let n = next.report.detections.len();
+            if !group.is_empty()
+                && (detections + n > MAX_GROUP_DETECTIONS || group.len() == MAX_GROUP_REPORTS)
+            {
+                break;
+            }
+            detections += n;
+            group.extend(queue.pop_front());
+        }
+        group
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use pvfleet_core::report::parse_report;
+
+    fn report(site: &str, id: &str, detections: usize) -> Report {
+        let dets: Vec<_> = (0..detections)
+            .map(|i| {
+                let (lat, lon) = (48.0, 11.0 + i as f64 * 1e-4);
+                serde_json::json!({"id": format!("d{i}"), "class": "hotspot_single", "conf": 0.9,
+                    "centroid_wgs84": [lat, lon],
+                    "polygon_wgs84": [[lat - 1e-6, lon - 1e-6], [lat - 1e-6, lon + 1e-6],
+                                      [lat + 1e-6, lon + 1e-6], [lat + 1e-6, lon - 1e-6]]})
+            })
+            .collect();
+        let body = serde_json::json!({"report_id": id, "site_id": site, "uav": "U1",
+            "ts_utc": "2026-06-01T10:00:00Z", "detections": dets});
+        let limits = pvfleet_core::report::Limits {
+            max_detections: 10_000,
+            max_body_bytes: 16 << 20,
+            ..Default::default()
+        };
+        parse_report(body.to_string().as_bytes(), &limits).expect("a valid report")
+    }
+
+    fn queued(site: &str, id: &str, detections: usize) -> Queued {
+        Queued {
+            report: report(site, id, detections),
+            raw: vec![],
+            transport: Transport::Http,
+            reply: oneshot::channel().0,
+        }
+    }
+
+    fn ids(group: &[Queued]) -> Vec<String> {
+        group
+            .iter()
+            .map(|q| q.report.report_id.clone().unwrap())
+            .collect()
+    }
+
+    #[test]
+    fn a_group_takes_the_sites_waiting_reports_in_order_within_its_bounds() {
+        let q = IngestQueues::default();
+        assert!(q.take("S").is_empty());
+        q.push(queued("S", "a", 1_500));
+        q.push(queued("T", "other", 1));
+        q.push(queued("S", "b", 400));
+        q.push(queued("S", "c", 200));
+        q.push(queued("S", "d", 10));
+        // 1,500 + 400 fit, c would go over: it heads the next group.
+        assert_eq!(ids(&q.take("S")), ["a", "b"]);
+        assert_eq!(ids(&q.take("S")), ["c", "d"]);
+        assert!(q.take("S").is_empty());
+        assert_eq!(ids(&q.take("T")), ["other"]);
+        // A report over the bound still goes, alone.
+        q.push(queued("S", "big", 10_000));
+        q.push(queued("S", "e", 1));
+        assert_eq!(ids(&q.take("S")), ["big"]);
+        assert_eq!(ids(&q.take("S")), ["e"]);
+        for i in 0..MAX_GROUP_REPORTS + 3 {
+            q.push(queued("S", &format!("r{i}"), 1));
+        }
+        assert_eq!(q.take("S").len(), MAX_GROUP_REPORTS);
+        assert_eq!(q.take("S").len(), 3);
+    }
+}
