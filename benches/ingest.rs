@@ -116,13 +116,13 @@ async fn http_run(
     tag: &str,
 ) -> Run {
     pvfleet::install_tls_provider();
-    let http = reqwest::Client::new();
     let lat = Arc::new(Mutex::new(Vec::new()));
     let started = Instant::now();
     let mut tasks = Vec::new();
     for w in 0..concurrency {
+        // A client (connection pool) of its own per worker: each worker stands for a UAV.
         let (http, token, site, uav, lat, tag) = (
-            http.clone(),
+            reqwest::Client::new(),
             token.to_string(),
             site.to_string(),
             uav.to_string(),

@@ -181,10 +181,11 @@ async fn accept_inner(
     })?
 }
 
-/// Queues the report behind its site's others, then takes the site's lock and
-/// consolidates every report waiting (group commit, [`queue`]), until its own answer is in:
-/// at the latest it consolidates its own, since each report's task takes the lock once it
-/// has queued.
+/// Queues the report behind its site's others, then waits for its answer or the site's
+/// lock, whichever comes first; with the lock it consolidates every report waiting (group
+/// commit, [`queue`]). A report is answered by the first task to take it, at the latest its
+/// own: a task waits for the lock only while its report is unanswered, and every report
+/// waiting has its task in that wait.
 async fn consolidate_queued(
     state: &AppState,
     report: Report,
@@ -200,22 +201,28 @@ async fn consolidate_queued(
         transport,
         reply,
     });
+    let closed = || {
+        IngestError::Store(StoreError::Busy(
+            "the consolidation of this report failed; send it again".into(),
+        ))
+    };
     loop {
-        let slot = state.fleets.slot(&site_id).lock_owned().await;
+        // Either this report's answer comes (a task before took it into its group), or
+        // the site's lock does: then take the reports waiting, this one among them unless
+        // it was taken meanwhile.
+        let slot = tokio::select! {
+            biased;
+            result = &mut answer => return result.unwrap_or_else(|_| Err(closed())),
+            slot = state.fleets.slot(&site_id).lock_owned() => slot,
+        };
+        match answer.try_recv() {
+            Ok(result) => return result,
+            Err(tokio::sync::oneshot::error::TryRecvError::Closed) => return Err(closed()),
+            Err(tokio::sync::oneshot::error::TryRecvError::Empty) => {}
+        }
         let group = state.ingest_queues.take(&site_id);
         if !group.is_empty() {
             consolidate_group(state, &site_id, slot, group).await;
-        }
-        // Nothing waiting means the task before took this report and answered it (it held
-        // the lock until then).
-        match answer.try_recv() {
-            Ok(result) => return result,
-            Err(tokio::sync::oneshot::error::TryRecvError::Empty) => continue,
-            Err(tokio::sync::oneshot::error::TryRecvError::Closed) => {
-                return Err(IngestError::Store(StoreError::Busy(
-                    "the consolidation of this report failed; send it again".into(),
-                )))
-            }
         }
     }
 }

@@ -50,7 +50,9 @@ impl IngestQueues {
     /// Puts a report at the end of its site's queue.
     pub fn push(&self, queued: Queued) {
         let queue = self.queue(&queued.report.site_id);
-        queue.lock().expect("ingest queue lock").push_back(queued);
+        let mut q = queue.lock().expect("ingest queue lock");
+        q.push_back(queued);
+        tracing::trace!(waiting = q.len(), "report queued");
     }
 
     /// Takes the reports waiting at the head of a site's queue, in order: at least one when
@@ -70,6 +72,7 @@ impl IngestQueues {
             detections += n;
             group.extend(queue.pop_front());
         }
+        tracing::trace!(taken = group.len(), left = queue.len(), "group taken");
         group
     }
 }

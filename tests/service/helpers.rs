@@ -567,3 +567,34 @@ pub fn metric(page: &str, name: &str) -> f64 {
         .parse()
         .unwrap()
 }
+
+/// Holds site S1's consolidation lock, as another replica's transaction would: taken
+/// before the reports are sent (else the first could slip through), let go by
+/// [`release_when_waiting`].
+pub async fn hold_site(app: &TestApp) -> sqlx::Transaction<'static, sqlx::Postgres> {
+    let mut blocker = app.pool().begin().await.unwrap();
+    sqlx::query("SELECT pg_advisory_xact_lock(hashtextextended('pvfleet/site/S1', 0))")
+        .execute(&mut *blocker)
+        .await
+        .unwrap();
+    blocker
+}
+
+/// Lets [`hold_site`]'s lock go once the service has `n` reports waiting for it.
+pub async fn release_when_waiting(
+    app: &TestApp,
+    blocker: sqlx::Transaction<'static, sqlx::Postgres>,
+    n: f64,
+) {
+    let mut tries = 0;
+    loop {
+        let waiting = metric(&app.metrics().await, "pvfleet_ingest_waiting_reports");
+        if waiting >= n {
+            break;
+        }
+        tries += 1;
+        assert!(tries < 600, "only {waiting} of {n} reports ever waited");
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+    blocker.rollback().await.unwrap();
+}

@@ -385,23 +385,6 @@ fn same_ground_report(i: usize) -> Value {
     report(&format!("g{i}"), "S1", "U1", dets)
 }
 
-/// Holds site S1's consolidation lock (as another replica's transaction would) until the
-/// service has `n` reports waiting for the site, then lets them go.
-async fn hold_site_until_waiting(app: &TestApp, n: f64) {
-    let mut blocker = app.pool().begin().await.unwrap();
-    sqlx::query("SELECT pg_advisory_xact_lock(hashtextextended('pvfleet/site/S1', 0))")
-        .execute(&mut *blocker)
-        .await
-        .unwrap();
-    let mut tries = 0;
-    while metric(&app.metrics().await, "pvfleet_ingest_waiting_reports") < n {
-        tries += 1;
-        assert!(tries < 600, "the reports never all waited");
-        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
-    }
-    blocker.rollback().await.unwrap();
-}
-
 /// Reports waiting for one site share a transaction (group commit): held behind the site's
 /// lock, 40 reports and a replay of one of them are committed in at most two transactions,
 /// each report in its own place of the site's order, the replay answered as one.
@@ -409,13 +392,14 @@ async fn hold_site_until_waiting(app: &TestApp, n: f64) {
 async fn reports_waiting_for_a_site_are_committed_together() {
     let app = spawn_app().await;
     let bodies: Vec<Value> = (0..40).map(same_ground_report).collect();
+    let blocker = hold_site(&app).await;
     let sends = futures_util::future::join_all(
         bodies
             .iter()
             .chain(std::iter::once(&bodies[0]))
             .map(|b| app.post_report(&app.ingest_u1, b)),
     );
-    let (answers, ()) = tokio::join!(sends, hold_site_until_waiting(&app, 41.0));
+    let (answers, ()) = tokio::join!(sends, release_when_waiting(&app, blocker, 41.0));
     let stored: Vec<&Value> = answers
         .iter()
         .filter(|(status, _)| *status == 201)
@@ -472,9 +456,10 @@ async fn a_report_failing_in_a_group_fails_no_other() {
         sqlx::query(sql).execute(app.pool()).await.unwrap();
     }
     let bodies: Vec<Value> = (0..8).map(same_ground_report).collect();
+    let blocker = hold_site(&app).await;
     let sends =
         futures_util::future::join_all(bodies.iter().map(|b| app.post_report(&app.ingest_u1, b)));
-    let (answers, ()) = tokio::join!(sends, hold_site_until_waiting(&app, 8.0));
+    let (answers, ()) = tokio::join!(sends, release_when_waiting(&app, blocker, 8.0));
     for (i, (status, body)) in answers.iter().enumerate() {
         let want = if i == 3 { 500 } else { 201 };
         assert_eq!(*status, want, "report g{i}: {body}");

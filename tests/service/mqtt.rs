@@ -297,3 +297,36 @@ async fn replicas_on_a_shared_subscription_store_each_report_once() {
     second.stop().await;
     app.stop().await;
 }
+
+/// A backlog of reports for one site shares transactions (the worker runs many messages at
+/// once, group commit), and each is still acked, and receipted, in the order published.
+#[tokio::test]
+async fn a_backlog_shares_transactions_and_is_receipted_in_order() {
+    let broker = Broker::start();
+    let app = spawn_app_with(Some(&broker.url()), "svc-backlog", None).await;
+    let mut u = uav(&broker, "uav-backlog", "S1", "U1").await;
+    wait_connected(&app).await;
+    let ids: Vec<String> = (0..20).map(|i| format!("b-{i}")).collect();
+    let blocker = hold_site(&app).await;
+    let publish = async {
+        for (i, id) in ids.iter().enumerate() {
+            u.publish("S1", "U1", &u1_report(id, 3.0 * i as f64)).await;
+        }
+    };
+    tokio::join!(publish, release_when_waiting(&app, blocker, 20.0));
+    let mut receipted = Vec::new();
+    for _ in 0..20 {
+        let r = u.receipt().await;
+        assert_eq!(r["status"], "stored", "{r}");
+        receipted.push(r["report_id"].as_str().unwrap().to_string());
+    }
+    assert_eq!(receipted, ids);
+    let page = app.metrics().await;
+    assert!(
+        metric(&page, "pvfleet_ingest_group_reports_count") <= 2.0,
+        "{page}"
+    );
+    assert_eq!(metric(&page, "pvfleet_ingest_group_reports_sum"), 20.0);
+    assert_eq!(app.count("observations").await, 20);
+    app.stop().await;
+}
