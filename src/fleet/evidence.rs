@@ -240,17 +240,9 @@ pub async fn assess_known(
     known: &[(&DefectSummary, &DefectAccumulator)],
 ) -> Result<Assessed, StoreError> {
     let t0 = std::time::Instant::now();
-    coverage
-        .read_cells(tx, site_id, known.iter().map(|(s, _)| s.centroid))
-        .await?;
-    let assessed: Vec<(String, Evidence)> = known
-        .iter()
-        .map(|(s, a)| (s.id.clone(), evidence_of(s, a, coverage)))
-        .collect();
-    let ids: Vec<String> = assessed.iter().map(|(id, _)| id.clone()).collect();
-    let before = tx.evidence_states(site_id, &ids).await?;
     let mut refreshed = Refreshed::default();
-    let rows = compare(&assessed, &before, &mut refreshed)
+    let rows = against_stored(tx, site_id, coverage, known, &mut refreshed)
+        .await?
         .into_iter()
         .map(|(row, _)| row)
         .collect();
@@ -311,17 +303,11 @@ pub async fn assess_covered(
         .iter()
         .filter_map(|id| accs.get(id).map(|a| (a.summary(id), a)))
         .collect();
-    coverage
-        .read_cells(tx, site_id, summaries.iter().map(|(s, _)| s.centroid))
-        .await?;
-    let assessed: Vec<(String, Evidence)> = summaries
-        .iter()
-        .map(|(s, a)| (s.id.clone(), evidence_of(s, a, coverage)))
-        .collect();
-    let ids: Vec<String> = assessed.iter().map(|(id, _)| id.clone()).collect();
-    let before = tx.evidence_states(site_id, &ids).await?;
+    let summaries: Vec<(&DefectSummary, &DefectAccumulator)> =
+        summaries.iter().map(|(s, a)| (s, *a)).collect();
     // Only what changed is written: a re-flight over a defect already counted changes nothing.
-    let rows: Vec<EvidenceRow> = compare(&assessed, &before, &mut refreshed)
+    let rows: Vec<EvidenceRow> = against_stored(tx, site_id, coverage, &summaries, &mut refreshed)
+        .await?
         .into_iter()
         .filter_map(|(row, unchanged)| (!unchanged).then_some(row))
         .collect();
@@ -338,14 +324,26 @@ pub async fn assess_covered(
     Ok(refreshed)
 }
 
-/// Each assessed defect's row, and whether it equals the stored one; records the states in
-/// `refreshed`, and the state changes.
-fn compare(
-    assessed: &[(String, Evidence)],
-    before: &HashMap<String, EvidenceRow>,
+/// Assesses these defects against the coverage (reading the cells they lie in) and reads
+/// their stored evidence: each one's row, and whether it equals the stored one; records
+/// the states in `refreshed`, and the state changes.
+async fn against_stored(
+    tx: &mut impl SiteTx,
+    site_id: &str,
+    coverage: &mut CoverageIndex,
+    defects: &[(&DefectSummary, &DefectAccumulator)],
     refreshed: &mut Refreshed,
-) -> Vec<(EvidenceRow, bool)> {
-    assessed
+) -> Result<Vec<(EvidenceRow, bool)>, StoreError> {
+    coverage
+        .read_cells(tx, site_id, defects.iter().map(|(s, _)| s.centroid))
+        .await?;
+    let assessed: Vec<(String, Evidence)> = defects
+        .iter()
+        .map(|(s, a)| (s.id.clone(), evidence_of(s, a, coverage)))
+        .collect();
+    let ids: Vec<String> = assessed.iter().map(|(id, _)| id.clone()).collect();
+    let before = tx.evidence_states(site_id, &ids).await?;
+    Ok(assessed
         .iter()
         .map(|(id, e)| {
             let stored = before.get(id);
@@ -374,7 +372,7 @@ fn compare(
             };
             (row, unchanged)
         })
-        .collect()
+        .collect())
 }
 
 #[cfg(test)]

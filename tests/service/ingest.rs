@@ -400,17 +400,16 @@ async fn reports_waiting_for_a_site_are_committed_together() {
             .map(|b| app.post_report(&app.ingest_u1, b)),
     );
     let (answers, ()) = tokio::join!(sends, release_when_waiting(&app, blocker, 41.0));
-    let stored: Vec<&Value> = answers
-        .iter()
-        .filter(|(status, _)| *status == 201)
-        .map(|(_, v)| v)
-        .collect();
+    let answered = |code: u16| -> Vec<&Value> {
+        answers
+            .iter()
+            .filter(|(status, _)| *status == code)
+            .map(|(_, v)| v)
+            .collect()
+    };
+    let stored = answered(201);
     assert_eq!(stored.len(), 40, "{answers:?}");
-    let replays: Vec<&Value> = answers
-        .iter()
-        .filter(|(status, _)| *status == 200)
-        .map(|(_, v)| v)
-        .collect();
+    let replays = answered(200);
     assert_eq!(replays.len(), 1, "{answers:?}");
     assert_eq!(replays[0]["status"], "duplicate");
     let first = stored.iter().find(|v| v["report_id"] == "g0").unwrap();
