@@ -193,14 +193,9 @@ async fn consolidate_queued(
     transport: Transport,
 ) -> Result<Accepted, IngestError> {
     let site_id = report.site_id.clone();
-    let (reply, mut answer) = tokio::sync::oneshot::channel();
-    state.metrics.ingest_waiting.inc();
-    state.ingest_queues.push(queue::Queued {
-        report,
-        raw,
-        transport,
-        reply,
-    });
+    let (queued, mut answer) =
+        queue::Queued::new(report, raw, transport, &state.metrics.ingest_waiting);
+    state.ingest_queues.push(queued);
     let closed = || {
         IngestError::Store(StoreError::Busy(
             "the consolidation of this report failed; send it again".into(),
@@ -297,9 +292,7 @@ async fn consolidate_group(
         state.metrics.ingest_group_reports.observe(n as f64);
     }
     for (q, answer) in group.into_iter().zip(answers) {
-        state.metrics.ingest_waiting.dec();
-        // The caller's task waits for this (a caller gone is no matter).
-        let _ = q.reply.send(answer);
+        q.answer(answer);
     }
 }
 

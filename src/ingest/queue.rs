@@ -10,6 +10,7 @@
 //! [`SiteConsolidation`]: crate::fleet::consolidation::SiteConsolidation
 
 use super::outcome::{Accepted, IngestError, Transport};
+use prometheus_client::metrics::gauge::Gauge;
 use pvfleet_core::report::Report;
 use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Mutex};
@@ -31,8 +32,48 @@ pub struct Queued {
     pub raw: Vec<u8>,
     /// How it came.
     pub transport: Transport,
-    /// Where its answer goes.
-    pub reply: oneshot::Sender<Result<Accepted, IngestError>>,
+    /// Where its answer goes (taken by [`Queued::answer`]).
+    reply: Option<oneshot::Sender<Result<Accepted, IngestError>>>,
+    /// The backlog gauge: counted up here, down when the report leaves the queue's care
+    /// (answered, or dropped unanswered by a consolidation that panicked).
+    waiting: Gauge,
+}
+
+/// What waits for a [`Queued`] report's answer.
+pub type Answer = oneshot::Receiver<Result<Accepted, IngestError>>;
+
+impl Queued {
+    /// A report to queue, counted in `waiting`, and where its answer will come.
+    pub fn new(
+        report: Report,
+        raw: Vec<u8>,
+        transport: Transport,
+        waiting: &Gauge,
+    ) -> (Self, Answer) {
+        let (reply, answer) = oneshot::channel();
+        waiting.inc();
+        let queued = Queued {
+            report,
+            raw,
+            transport,
+            reply: Some(reply),
+            waiting: waiting.clone(),
+        };
+        (queued, answer)
+    }
+
+    /// Sends the answer (the caller's task waits for it; a caller gone is no matter).
+    pub fn answer(mut self, result: Result<Accepted, IngestError>) {
+        if let Some(reply) = self.reply.take() {
+            let _ = reply.send(result);
+        }
+    }
+}
+
+impl Drop for Queued {
+    fn drop(&mut self) {
+        self.waiting.dec();
+    }
 }
 
 /// Each site's reports waiting for its lock (see the module header).
@@ -103,12 +144,13 @@ mod tests {
     }
 
     fn queued(site: &str, id: &str, detections: usize) -> Queued {
-        Queued {
-            report: report(site, id, detections),
-            raw: vec![],
-            transport: Transport::Http,
-            reply: oneshot::channel().0,
-        }
+        Queued::new(
+            report(site, id, detections),
+            vec![],
+            Transport::Http,
+            &Gauge::default(),
+        )
+        .0
     }
 
     fn ids(group: &[Queued]) -> Vec<String> {
@@ -142,5 +184,24 @@ mod tests {
         }
         assert_eq!(q.take("S").len(), MAX_GROUP_REPORTS);
         assert_eq!(q.take("S").len(), 3);
+    }
+
+    /// Bug: a consolidation that panicked dropped its group's reports unanswered and left
+    /// the backlog gauge counting them for ever.
+    #[test]
+    fn the_backlog_gauge_counts_each_report_until_it_is_answered_or_dropped() {
+        let waiting = Gauge::default();
+        let (a, mut answer_a) = Queued::new(report("S", "a", 1), vec![], Transport::Http, &waiting);
+        let (b, mut answer_b) = Queued::new(report("S", "b", 1), vec![], Transport::Mqtt, &waiting);
+        assert_eq!(waiting.get(), 2);
+        a.answer(Err(IngestError::Forbidden("no".into())));
+        assert_eq!(waiting.get(), 1);
+        assert!(matches!(
+            answer_a.try_recv(),
+            Ok(Err(IngestError::Forbidden(_)))
+        ));
+        drop(b);
+        assert_eq!(waiting.get(), 0);
+        assert!(answer_b.try_recv().is_err());
     }
 }
