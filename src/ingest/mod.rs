@@ -183,9 +183,9 @@ async fn accept_inner(
 
 /// Queues the report behind its site's others, then waits for its answer or the site's
 /// lock, whichever comes first; with the lock it consolidates every report waiting (group
-/// commit, [`queue`]). A report is answered by the first task to take it, at the latest its
-/// own: a task waits for the lock only while its report is unanswered, and every report
-/// waiting has its task in that wait.
+/// commit, [`queue`]). A report is answered by the task that takes it, at the latest its
+/// own: a task takes reports from the queue only while its own still waits there, so it
+/// never holds its caller up with later reports.
 async fn consolidate_queued(
     state: &AppState,
     report: Report,
@@ -195,7 +195,7 @@ async fn consolidate_queued(
     let site_id = report.site_id.clone();
     let (queued, mut answer) =
         queue::Queued::new(report, raw, transport, &state.metrics.ingest_waiting);
-    state.ingest_queues.push(queued);
+    let ticket = state.ingest_queues.push(queued);
     let closed = || {
         IngestError::Store(StoreError::Busy(
             "the consolidation of this report failed; send it again".into(),
@@ -203,22 +203,21 @@ async fn consolidate_queued(
     };
     loop {
         // Either this report's answer comes (a task before took it into its group), or
-        // the site's lock does: then take the reports waiting, this one among them unless
-        // it was taken meanwhile.
+        // the site's lock does: then take the reports waiting, as long as this one is
+        // among them.
         let slot = tokio::select! {
             biased;
             result = &mut answer => return result.unwrap_or_else(|_| Err(closed())),
             slot = state.fleets.slot(&site_id).lock_owned() => slot,
         };
-        match answer.try_recv() {
-            Ok(result) => return result,
-            Err(tokio::sync::oneshot::error::TryRecvError::Closed) => return Err(closed()),
-            Err(tokio::sync::oneshot::error::TryRecvError::Empty) => {}
+        let group = state.ingest_queues.take(&site_id, ticket);
+        if group.is_empty() {
+            // Taken by the task before, which answers it as soon as its commit is done (the
+            // lock goes first).
+            drop(slot);
+            return answer.await.unwrap_or_else(|_| Err(closed()));
         }
-        let group = state.ingest_queues.take(&site_id);
-        if !group.is_empty() {
-            consolidate_group(state, &site_id, slot, group).await;
-        }
+        consolidate_group(state, &site_id, slot, group).await;
     }
 }
 

@@ -13,6 +13,7 @@ use super::outcome::{Accepted, IngestError, Transport};
 use prometheus_client::metrics::gauge::Gauge;
 use pvfleet_core::report::Report;
 use std::collections::{HashMap, VecDeque};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use tokio::sync::oneshot;
 
@@ -32,6 +33,8 @@ pub struct Queued {
     pub raw: Vec<u8>,
     /// How it came.
     pub transport: Transport,
+    /// Its place among every report queued by this replica (set by [`IngestQueues::push`]).
+    ticket: u64,
     /// Where its answer goes (taken by [`Queued::answer`]).
     reply: Option<oneshot::Sender<Result<Accepted, IngestError>>>,
     /// The backlog gauge: counted up here, down when the report leaves the queue's care
@@ -56,6 +59,7 @@ impl Queued {
             report,
             raw,
             transport,
+            ticket: 0,
             reply: Some(reply),
             waiting: waiting.clone(),
         };
@@ -80,6 +84,7 @@ impl Drop for Queued {
 #[derive(Default)]
 pub struct IngestQueues {
     sites: Mutex<HashMap<String, Arc<Mutex<VecDeque<Queued>>>>>,
+    next_ticket: AtomicU64,
 }
 
 impl IngestQueues {
@@ -88,20 +93,29 @@ impl IngestQueues {
         sites.entry(site_id.to_string()).or_default().clone()
     }
 
-    /// Puts a report at the end of its site's queue.
-    pub fn push(&self, queued: Queued) {
+    /// Puts a report at the end of its site's queue; returns its ticket, for [`take`](Self::take).
+    pub fn push(&self, mut queued: Queued) -> u64 {
+        let ticket = self.next_ticket.fetch_add(1, Ordering::Relaxed);
+        queued.ticket = ticket;
         let queue = self.queue(&queued.report.site_id);
         let mut q = queue.lock().expect("ingest queue lock");
         q.push_back(queued);
         tracing::trace!(waiting = q.len(), "report queued");
+        ticket
     }
 
-    /// Takes the reports waiting at the head of a site's queue, in order: at least one when
-    /// any waits, then as many as fit [`MAX_GROUP_DETECTIONS`] and [`MAX_GROUP_REPORTS`].
-    pub fn take(&self, site_id: &str) -> Vec<Queued> {
+    /// For the task of the report with this `ticket`, holding the site's lock: while that
+    /// report still waits, takes the reports at the head of the site's queue, in order (at
+    /// least one, then as many as fit [`MAX_GROUP_DETECTIONS`] and [`MAX_GROUP_REPORTS`]);
+    /// once another task has taken it, nothing: that task answers it, and this one must not
+    /// hold its caller up with later reports.
+    pub fn take(&self, site_id: &str, ticket: u64) -> Vec<Queued> {
         let queue = self.queue(site_id);
         let mut queue = queue.lock().expect("ingest queue lock");
         let mut group = Vec::new();
+        if !queue.iter().any(|q| q.ticket == ticket) {
+            return group;
+        }
         let mut detections = 0;
         while let Some(next) = queue.front() {
             let n = next.report.detections.len();
@@ -163,27 +177,31 @@ mod tests {
     #[test]
     fn a_group_takes_the_sites_waiting_reports_in_order_within_its_bounds() {
         let q = IngestQueues::default();
-        assert!(q.take("S").is_empty());
-        q.push(queued("S", "a", 1_500));
-        q.push(queued("T", "other", 1));
+        assert!(q.take("S", 0).is_empty());
+        let a = q.push(queued("S", "a", 1_500));
+        let other = q.push(queued("T", "other", 1));
         q.push(queued("S", "b", 400));
-        q.push(queued("S", "c", 200));
+        let c = q.push(queued("S", "c", 200));
         q.push(queued("S", "d", 10));
         // 1,500 + 400 fit, c would go over: it heads the next group.
-        assert_eq!(ids(&q.take("S")), ["a", "b"]);
-        assert_eq!(ids(&q.take("S")), ["c", "d"]);
-        assert!(q.take("S").is_empty());
-        assert_eq!(ids(&q.take("T")), ["other"]);
-        // A report over the bound still goes, alone.
+        assert_eq!(ids(&q.take("S", a)), ["a", "b"]);
+        // a was taken: its task takes nothing more.
+        assert!(q.take("S", a).is_empty());
+        assert_eq!(ids(&q.take("S", c)), ["c", "d"]);
+        assert!(q.take("S", c).is_empty());
+        assert_eq!(ids(&q.take("T", other)), ["other"]);
+        // A report over the bound still goes, alone; a task whose report waits behind
+        // others takes those first.
         q.push(queued("S", "big", 10_000));
-        q.push(queued("S", "e", 1));
-        assert_eq!(ids(&q.take("S")), ["big"]);
-        assert_eq!(ids(&q.take("S")), ["e"]);
+        let e = q.push(queued("S", "e", 1));
+        assert_eq!(ids(&q.take("S", e)), ["big"]);
+        assert_eq!(ids(&q.take("S", e)), ["e"]);
+        let mut last = 0;
         for i in 0..MAX_GROUP_REPORTS + 3 {
-            q.push(queued("S", &format!("r{i}"), 1));
+            last = q.push(queued("S", &format!("r{i}"), 1));
         }
-        assert_eq!(q.take("S").len(), MAX_GROUP_REPORTS);
-        assert_eq!(q.take("S").len(), 3);
+        assert_eq!(q.take("S", last).len(), MAX_GROUP_REPORTS);
+        assert_eq!(q.take("S", last).len(), 3);
     }
 
     /// Bug: a consolidation that panicked dropped its group's reports unanswered and left
