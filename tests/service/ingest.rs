@@ -481,3 +481,143 @@ async fn a_report_failing_in_a_group_fails_no_other() {
     assert_eq!(app.count("observations").await, 40);
     app.stop().await;
 }
+
+/// A site's rows looked up by a list of keys are found by index however stale the table's
+/// statistics: a site missing from them (planned as one row) had each lookup scan the whole
+/// site (`Index Cond: site_id`, `Filter: key = ANY`), so a fast-growing site's reports
+/// slowed with it until the next ANALYZE. Counted in rows fetched, not time.
+#[tokio::test]
+async fn key_lookups_fetch_their_rows_not_a_site_missing_from_the_statistics() {
+    use pvfleet::store::postgres::ingest as sql;
+    let app = spawn_app().await;
+    let p = at(0.0, 0.0);
+    let first = report(
+        "r-1",
+        "S1",
+        "U1",
+        vec![detection("d1", "hotspot_single", 0.8, p.0, p.1)],
+    );
+    assert_eq!(app.post_report(&app.ingest_u1, &first).await.0, 201);
+    // An established table whose statistics know only S1 (2,000 more copies of its rows,
+    // 17 m apart), then a new site, S2, grown to 10,000 defects and observations with no
+    // ANALYZE since: it is not in the statistics, and planned as one row.
+    for table in ["defects", "observations"] {
+        sqlx::query(sqlx::AssertSqlSafe(format!(
+            "ALTER TABLE {table} SET (autovacuum_enabled = off)"
+        )))
+        .execute(app.pool())
+        .await
+        .unwrap();
+    }
+    let copy_defects = |site: &str, prefix: &str, n: i32| {
+        sqlx::query(
+            "INSERT INTO defects SELECT (jsonb_populate_record(NULL::defects, to_jsonb(d)
+                 || jsonb_build_object('site_id', $1::text, 'defect_id', $2::text || g))).*
+             FROM (SELECT * FROM defects WHERE site_id = 'S1' LIMIT 1) d, generate_series(1, $3) g",
+        )
+        .bind(site.to_string())
+        .bind(prefix.to_string())
+        .bind(n)
+    };
+    // `tile` is generated from the centroid: every copy moved to a tile of its own.
+    let columns: String = sqlx::query_scalar(
+        "SELECT string_agg(column_name, ', ' ORDER BY ordinal_position)
+         FROM information_schema.columns WHERE table_name = 'observations' AND is_generated = 'NEVER'",
+    )
+    .fetch_one(app.pool())
+    .await
+    .unwrap();
+    let copy_observations = format!(
+        "INSERT INTO observations ({columns}) SELECT {columns} FROM (
+             SELECT (jsonb_populate_record(NULL::observations, to_jsonb(o) || jsonb_build_object(
+                 'site_id', $1::text, 'obs_seq', $2::bigint + g, 'defect_id', $3::text || g,
+                 'centroid', ST_AsEWKT(ST_Translate(o.centroid::geometry, $4::float8 * g, $5::float8 * g))))).*
+             FROM (SELECT * FROM observations WHERE site_id = 'S1' LIMIT 1) o,
+                  generate_series(1, $6) g) x"
+    );
+    copy_defects("S1", "A", 2000)
+        .execute(app.pool())
+        .await
+        .unwrap();
+    sqlx::query(sqlx::AssertSqlSafe(copy_observations.clone()))
+        .bind("S1")
+        .bind(1000_i64)
+        .bind("A")
+        .bind(0.0_f64)
+        .bind(1.5e-4_f64)
+        .bind(2000)
+        .execute(app.pool())
+        .await
+        .unwrap();
+    sqlx::query("ANALYZE defects, observations")
+        .execute(app.pool())
+        .await
+        .unwrap();
+    copy_defects("S2", "G", 10_000)
+        .execute(app.pool())
+        .await
+        .unwrap();
+    sqlx::query(sqlx::AssertSqlSafe(copy_observations))
+        .bind("S2")
+        .bind(0_i64)
+        .bind("G")
+        .bind(1.5e-4_f64)
+        .bind(0.0_f64)
+        .bind(10_000)
+        .execute(app.pool())
+        .await
+        .unwrap();
+    let tiles: Vec<i64> = sqlx::query_scalar(
+        "SELECT tile FROM observations WHERE site_id = 'S2' AND obs_seq IN (7, 700, 7000)",
+    )
+    .fetch_all(app.pool())
+    .await
+    .unwrap();
+    assert_eq!(tiles.len(), 3);
+    let mut tx = app.pool().begin().await.unwrap();
+    // As the ingest transaction plans (`lock_site`).
+    sqlx::query("SET LOCAL plan_cache_mode = force_custom_plan")
+        .execute(&mut *tx)
+        .await
+        .unwrap();
+    let ids: Vec<String> = ["G7", "G700", "G7000"].map(String::from).to_vec();
+    let fetched = |table: &'static str| {
+        sqlx::query_scalar::<_, i64>(
+            "SELECT coalesce((SELECT coalesce(seq_tup_read, 0) + coalesce(idx_tup_fetch, 0)
+                              FROM pg_stat_xact_user_tables WHERE relname = $1), 0)",
+        )
+        .bind(table)
+    };
+    let before = (
+        fetched("defects").fetch_one(&mut *tx).await.unwrap(),
+        fetched("observations").fetch_one(&mut *tx).await.unwrap(),
+    );
+    let accs = sql::accumulators(&mut tx, "S2", &ids).await.unwrap();
+    assert_eq!(accs.len(), 3);
+    let near = sql::observations_near(&mut tx, "S2", &[], Some(&tiles), i64::MAX)
+        .await
+        .unwrap();
+    assert_eq!(near.len(), 3);
+    let members = sql::defect_members(&mut tx, "S2", &ids).await.unwrap();
+    assert_eq!(members.len(), 3);
+    let by_seq = sql::observations_by_seq(&mut tx, "S2", &[7, 700, 7000])
+        .await
+        .unwrap();
+    assert_eq!(by_seq.len(), 3);
+    let after = (
+        fetched("defects").fetch_one(&mut *tx).await.unwrap(),
+        fetched("observations").fetch_one(&mut *tx).await.unwrap(),
+    );
+    // Three rows of defects, nine of observations; a scan of the site fetches 10,000 each.
+    assert!(
+        after.0 - before.0 <= 30,
+        "defects rows fetched: {}",
+        after.0 - before.0
+    );
+    assert!(
+        after.1 - before.1 <= 90,
+        "observation rows fetched: {}",
+        after.1 - before.1
+    );
+    app.stop().await;
+}

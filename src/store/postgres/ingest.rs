@@ -2,6 +2,20 @@
 //! merges, coverage, evidence, reopening, and rejected reports; [`PgTx`], the site
 //! transaction. Every function here runs inside the one transaction of a report (except
 //! [`insert_rejected`], `prune_rejected` and [`report_status`]).
+//!
+//! A lookup of a site's rows by a list of keys (`key = ANY($2)`, a join on an array, a
+//! bounding box) names the site as `site_id = (SELECT $1::text)`, not `site_id = $1`: the
+//! planner then weighs the site as an average one of the table (`1 / n_distinct`) instead
+//! of by its statistics (the subquery is an InitPlan: evaluated once, still an index
+//! condition). A site added to an established table is not in them until the
+//! next ANALYZE (which a big table reaches only after 10 % of it has changed), so it was
+//! planned as one row, and its key list became a filter on a scan of the whole site
+//! (`Index Cond: site_id`, `Filter: key = ANY`): each report's lookups grew with the site
+//! (a 60-tile read of a 40,000-row site: 18 ms instead of 0.3 ms). Statistics gathered
+//! while the whole table was tiny mislead about the keys too, which no form of a query
+//! can undo: there only a prompt ANALYZE helps (autovacuum_naptime 10 s, as deployed;
+//! docs/BENCHMARKS.md). Were the schema distributed by site with Citus (migration 0001),
+//! these would name the site plainly again: Citus routes a statement by a plain value.
 
 use super::copy::CopyText;
 use super::*;
@@ -181,7 +195,7 @@ pub async fn observations_near(
         sqlx::query(
             "SELECT obs_seq, ST_Y(centroid::geometry), ST_X(centroid::geometry)
              FROM observations
-             WHERE site_id = $1 AND tile = ANY($2) AND obs_seq + 0 < $3 AND host_seq IS NULL",
+             WHERE site_id = (SELECT $1::text) AND tile = ANY($2) AND obs_seq + 0 < $3 AND host_seq IS NULL",
         )
         .bind(site_id)
         .bind(tiles)
@@ -232,7 +246,7 @@ pub async fn observations_by_seq(
     let rows = sqlx::query(
         "SELECT consolidation_seq, ST_Y(centroid::geometry), ST_X(centroid::geometry), captured_at, report_key, detection_id,
                 module_idx, uav_id, pos_sigma_m, obs_seq
-         FROM observations WHERE site_id = $1 AND obs_seq = ANY($2) ORDER BY obs_seq",
+         FROM observations WHERE site_id = (SELECT $1::text) AND obs_seq = ANY($2) ORDER BY obs_seq",
     )
     .bind(site_id)
     .bind(obs_seqs)
@@ -317,7 +331,7 @@ pub async fn record_merges(
     // to go on, and a site's statistics stale, the planner scanned every row of the site.
     sqlx::query(
         "UPDATE observations o SET defect_id = x.i FROM UNNEST($2::text[], $3::text[]) AS x(f, i)
-         WHERE o.site_id = $1 AND o.defect_id = ANY($2::text[]) AND o.defect_id = x.f",
+         WHERE o.site_id = (SELECT $1::text) AND o.defect_id = ANY($2::text[]) AND o.defect_id = x.f",
     )
     .bind(site_id)
     .bind(&from)
@@ -327,7 +341,7 @@ pub async fn record_merges(
     .doing("moving merged defects' observations")?;
     sqlx::query(
         "UPDATE defects d SET merged_into = x.i, updated_at = now() FROM UNNEST($2::text[], $3::text[]) AS x(f, i)
-         WHERE d.site_id = $1 AND d.defect_id = ANY($2::text[]) AND d.defect_id = x.f",
+         WHERE d.site_id = (SELECT $1::text) AND d.defect_id = ANY($2::text[]) AND d.defect_id = x.f",
     )
     .bind(site_id)
     .bind(&from)
@@ -338,7 +352,7 @@ pub async fn record_merges(
     // Earlier merges into an absorbed defect now point at its survivor: a redirect is one hop.
     sqlx::query(
         "UPDATE defects d SET merged_into = x.i, updated_at = now() FROM UNNEST($2::text[], $3::text[]) AS x(f, i)
-         WHERE d.site_id = $1 AND d.merged_into = ANY($2::text[]) AND d.merged_into = x.f",
+         WHERE d.site_id = (SELECT $1::text) AND d.merged_into = ANY($2::text[]) AND d.merged_into = x.f",
     )
     .bind(site_id)
     .bind(&from)
@@ -372,7 +386,7 @@ pub async fn accumulators(
     // Planned for its ids (the ingest transaction forces custom plans, `lock_site`): a
     // generic plan of this lookup once scanned the whole site (docs/BENCHMARKS.md).
     let rows = sqlx::query(
-        "SELECT defect_id, acc FROM defects WHERE site_id = $1 AND defect_id = ANY($2) AND acc IS NOT NULL",
+        "SELECT defect_id, acc FROM defects WHERE site_id = (SELECT $1::text) AND defect_id = ANY($2) AND acc IS NOT NULL",
     )
     .bind(site_id)
     .bind(defect_ids)
@@ -440,7 +454,7 @@ async fn set_defects_by(
     // `key` is one of two column names written here, never input.
     sqlx::query(sqlx::AssertSqlSafe(format!(
         "UPDATE observations o SET defect_id = x.d FROM UNNEST($2::bigint[], $3::text[]) AS x(s, d)
-         WHERE o.site_id = $1 AND o.{key} = ANY($2::bigint[]) AND o.{key} = x.s
+         WHERE o.site_id = (SELECT $1::text) AND o.{key} = ANY($2::bigint[]) AND o.{key} = x.s
            AND o.defect_id <> x.d"
     )))
     .bind(site_id)
@@ -461,7 +475,7 @@ pub async fn defect_members(
     let rows = sqlx::query(
         "SELECT defect_id, report_key, detection_id, uav_id, flight_id, class, label, conf, temp_c,
                 ST_Y(centroid::geometry), ST_X(centroid::geometry), ST_AsText(polygon::geometry), captured_at, media, delta_t_k
-         FROM observations WHERE site_id = $1 AND defect_id = ANY($2) ORDER BY defect_id, obs_seq",
+         FROM observations WHERE site_id = (SELECT $1::text) AND defect_id = ANY($2) ORDER BY defect_id, obs_seq",
     )
     .bind(site_id)
     .bind(defect_ids)
@@ -767,7 +781,7 @@ pub async fn reopen_resolved(
     }
     let reopened: Vec<String> = sqlx::query_scalar(
         "UPDATE defects SET status = 'open', updated_at = now()
-         WHERE site_id = $1 AND defect_id = ANY($2) AND status = 'resolved' RETURNING defect_id",
+         WHERE site_id = (SELECT $1::text) AND defect_id = ANY($2) AND status = 'resolved' RETURNING defect_id",
     )
     .bind(site_id)
     .bind(defect_ids)
@@ -1078,7 +1092,7 @@ impl SiteTx for PgTx {
         let host: Vec<Option<i64>> = hosts.iter().map(|h| h.1).collect();
         sqlx::query(
             "UPDATE observations o SET host_seq = x.h FROM UNNEST($2::bigint[], $3::bigint[]) AS x(s, h)
-             WHERE o.site_id = $1 AND o.obs_seq = ANY($2::bigint[]) AND o.obs_seq = x.s",
+             WHERE o.site_id = (SELECT $1::text) AND o.obs_seq = ANY($2::bigint[]) AND o.obs_seq = x.s",
         )
         .bind(site_id)
         .bind(&seqs)
@@ -1137,7 +1151,7 @@ impl SiteTx for PgTx {
         let values: Vec<i16> = coas.iter().map(|c| c.1).collect();
         sqlx::query(
             "UPDATE defects d SET coa = x.c, updated_at = now() FROM UNNEST($2::text[], $3::int2[]) AS x(i, c)
-             WHERE d.site_id = $1 AND d.defect_id = ANY($2::text[]) AND d.defect_id = x.i",
+             WHERE d.site_id = (SELECT $1::text) AND d.defect_id = ANY($2::text[]) AND d.defect_id = x.i",
         )
         .bind(site_id)
         .bind(&ids)
@@ -1258,7 +1272,7 @@ impl SiteTx for PgTx {
     ) -> Result<Vec<(String, LatLon)>, StoreError> {
         let rows = sqlx::query(
             "SELECT defect_id, ST_Y(centroid::geometry), ST_X(centroid::geometry) FROM defects
-             WHERE site_id = $1 AND merged_into IS NULL AND evidence_state <> 'transient'
+             WHERE site_id = (SELECT $1::text) AND merged_into IS NULL AND evidence_state <> 'transient'
                AND centroid && ST_MakeEnvelope($3, $2, $5, $4, 4326)::geography",
         )
         .bind(site_id)
@@ -1282,7 +1296,7 @@ impl SiteTx for PgTx {
     ) -> Result<HashMap<String, EvidenceRow>, StoreError> {
         let rows = sqlx::query(
             "SELECT defect_id, evidence_state, p_real, flights_covering FROM defects
-             WHERE site_id = $1 AND defect_id = ANY($2)",
+             WHERE site_id = (SELECT $1::text) AND defect_id = ANY($2)",
         )
         .bind(site_id)
         .bind(defect_ids)
@@ -1310,7 +1324,7 @@ impl SiteTx for PgTx {
         sqlx::query(
             "UPDATE defects d SET evidence_state = x.s, p_real = x.p, flights_covering = x.c
              FROM UNNEST($2::text[], $3::text[], $4::float8[], $5::int4[]) AS x(i, s, p, c)
-             WHERE d.site_id = $1 AND d.defect_id = ANY($2::text[]) AND d.defect_id = x.i",
+             WHERE d.site_id = (SELECT $1::text) AND d.defect_id = ANY($2::text[]) AND d.defect_id = x.i",
         )
         .bind(site_id)
         .bind(&ids)
@@ -1418,7 +1432,7 @@ impl SiteTx for PgTx {
         let hashes: Vec<i64> = flight_hashes.iter().map(|h| *h as i64).collect();
         let rows = sqlx::query(
             "SELECT flight_hash, validity FROM flights
-             WHERE site_id = $1 AND validity <> 'unknown' AND flight_hash = ANY($2)",
+             WHERE site_id = (SELECT $1::text) AND validity <> 'unknown' AND flight_hash = ANY($2)",
         )
         .bind(site_id)
         .bind(&hashes)
@@ -1469,7 +1483,7 @@ impl SiteTx for PgTx {
         sqlx::query(
             "UPDATE defects d SET capture_validity = x.v, updated_at = now()
              FROM UNNEST($2::text[], $3::text[]) AS x(i, v)
-             WHERE d.site_id = $1 AND d.defect_id = ANY($2::text[]) AND d.defect_id = x.i
+             WHERE d.site_id = (SELECT $1::text) AND d.defect_id = ANY($2::text[]) AND d.defect_id = x.i
                AND d.capture_validity IS DISTINCT FROM x.v",
         )
         .bind(site_id)
@@ -1512,7 +1526,7 @@ impl SiteTx for PgTx {
         sqlx::query(
             "UPDATE defects d SET module_idx = x.m
              FROM UNNEST($2::text[], $3::int4[]) AS x(i, m)
-             WHERE d.site_id = $1 AND d.defect_id = ANY($2::text[]) AND d.defect_id = x.i
+             WHERE d.site_id = (SELECT $1::text) AND d.defect_id = ANY($2::text[]) AND d.defect_id = x.i
                AND d.module_idx IS DISTINCT FROM x.m",
         )
         .bind(site_id)
