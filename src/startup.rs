@@ -59,6 +59,9 @@ impl Application {
         .await?;
         let version = store.migrate().await?;
         tracing::info!(database = %config.redacted_database_url(), backend = store.backend(), %version, "database ready");
+        if let Some(advice) = store.server_advice().await {
+            tracing::warn!("{advice}");
+        }
         // First start: no token at all, so nobody could administer the service. Make one
         // admin token; the caller shows it this once (only its hash is stored).
         let first_start = if store.has_tokens().await? {

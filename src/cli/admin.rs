@@ -129,6 +129,9 @@ pub async fn migrate(db: DbArgs) -> Result<()> {
         "database at {} is migrated (PostGIS {postgis})",
         config.redacted_database_url()
     );
+    if let Some(advice) = s.server_advice().await {
+        eprintln!("warning: {advice}");
+    }
     Ok(())
 }
 

@@ -73,6 +73,15 @@ impl AnyStore {
 }
 
 impl AnyStore {
+    /// What to change on the database server for ingest to keep its pace, if anything
+    /// (PostGIS: `PgStore::autovacuum_advice`; SQLite has no server).
+    pub async fn server_advice(&self) -> Option<String> {
+        match self {
+            AnyStore::Postgis(s) => s.autovacuum_advice().await,
+            AnyStore::Sqlite(_) => None,
+        }
+    }
+
     /// The PostgreSQL pool, when this is PostGIS (benchmarks and tests that inspect rows).
     pub fn postgis_pool(&self) -> Option<&sqlx::PgPool> {
         match self {

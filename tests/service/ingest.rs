@@ -621,3 +621,36 @@ async fn key_lookups_fetch_their_rows_not_a_site_missing_from_the_statistics() {
     );
     app.stop().await;
 }
+
+/// `serve` and `migrate` advise a shorter autovacuum naptime exactly when the server's is
+/// longer than 10 s (PostgreSQL's default is a minute) or autovacuum is off; SQLite has no
+/// server to advise on.
+#[tokio::test]
+async fn the_server_is_advised_on_autovacuum_when_it_would_slow_ingest() {
+    let app = spawn_app().await;
+    let (on, naptime_s): (String, i64) = sqlx::query_as(
+        "SELECT current_setting('autovacuum'),
+                (SELECT setting::bigint FROM pg_settings WHERE name = 'autovacuum_naptime')",
+    )
+    .fetch_one(app.pool())
+    .await
+    .unwrap();
+    let advice = app.store.server_advice().await;
+    assert_eq!(
+        advice.is_some(),
+        on != "on" || naptime_s > 10,
+        "autovacuum {on}, naptime {naptime_s} s: {advice:?}"
+    );
+    if let Some(advice) = advice {
+        assert!(advice.contains("autovacuum"), "{advice}");
+    }
+    app.stop().await;
+    let sqlite = pvfleet::store::AnyStore::connect(
+        &fresh_store(Backend::Sqlite).await,
+        1,
+        std::time::Duration::from_secs(5),
+    )
+    .await
+    .unwrap();
+    assert_eq!(sqlite.server_advice().await, None);
+}

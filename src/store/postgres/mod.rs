@@ -80,11 +80,11 @@ impl PgStore {
         Ok(found)
     }
 
-    /// Warns when the server's autovacuum visits less often than every 10 s (PostgreSQL's
-    /// default is a minute): dead defect versions and statistics that lag a growing site
-    /// then slow every report (half the ingest benchmark's throughput, docs/BENCHMARKS.md).
-    /// A warning, not an error: the service is correct either way.
-    pub async fn check_autovacuum(&self) {
+    /// Advice when the server's autovacuum visits less often than every 10 s (PostgreSQL's
+    /// default is a minute) or is off: dead defect versions and statistics that lag a
+    /// growing site then slow every report (half the ingest benchmark's throughput,
+    /// docs/BENCHMARKS.md). Advice, not an error: the service is correct either way.
+    pub async fn autovacuum_advice(&self) -> Option<String> {
         let settings: Result<(String, i64), _> = sqlx::query_as(
             "SELECT current_setting('autovacuum'),
                     (SELECT setting::bigint FROM pg_settings WHERE name = 'autovacuum_naptime')",
@@ -92,17 +92,20 @@ impl PgStore {
         .fetch_one(&self.pool)
         .await;
         match settings {
-            Ok((on, _)) if on != "on" => tracing::warn!(
+            Ok((on, _)) if on != "on" => Some(
                 "autovacuum is off on this PostgreSQL server: ingest slows as defect rows are \
                  rewritten and statistics go stale (README, \"The service\")"
+                    .into(),
             ),
-            Ok((_, naptime_s)) if naptime_s > 10 => tracing::warn!(
-                naptime_s,
-                "autovacuum_naptime is above 10 s on this PostgreSQL server: busy sites ingest \
-                 slower until autovacuum visits (set autovacuum_naptime = 10s; README, \"The service\")"
-            ),
-            Ok(_) => {}
-            Err(e) => tracing::debug!(error = %e, "could not read the autovacuum settings"),
+            Ok((_, naptime_s)) if naptime_s > 10 => Some(format!(
+                "autovacuum_naptime is {naptime_s} s on this PostgreSQL server: busy sites ingest \
+                 slower until autovacuum visits; set autovacuum_naptime = 10s (README, \"The service\")"
+            )),
+            Ok(_) => None,
+            Err(e) => {
+                tracing::debug!(error = %e, "could not read the autovacuum settings");
+                None
+            }
         }
     }
 
@@ -124,9 +127,7 @@ impl Store for PgStore {
         super::migrations::migrator(super::migrations::POSTGIS)
             .run(&self.pool)
             .await?;
-        let postgis = self.check_postgis().await?;
-        self.check_autovacuum().await;
-        Ok(postgis)
+        self.check_postgis().await
     }
 
     /// Whether the database answers.
